@@ -1,0 +1,47 @@
+//! The E-Flite μ-CX coaxial helicopter of Section 3.5, eq. (3.36)-(3.38).
+
+use super::LagrangianModel;
+use nalgebra::{DMatrix, DVector};
+
+/// `m q̈ = -f̃(q̇) + u`, q = [x, y, z, ψ], gravity cancelled by trim (3.36).
+///
+/// Decision: the text gives m = 0.028 kg but no dissipation law beyond
+/// (3.37) `q̇ᵀ f̃(q̇) ≥ ρ‖q̇‖²` with an unknown ρ. We take
+/// `f̃(q̇) = ρ q̇ + c_q |q̇| ∘ q̇` (linear rotor/servo damping plus quadratic
+/// air drag, per coordinate) with ρ = 0.60 and c_q = 0.05. It satisfies (3.37)
+/// with the advertised bound ρ = 0.60, which is larger than the printed wave
+/// impedance b = 0.5, as Theorem 3.3.1 requires. The same m multiplies the
+/// yaw coordinate, as (3.36) is written for the whole vector q.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Helicopter4 {
+    pub mass: f64,
+    pub rho: f64,
+    pub drag_quadratic: f64,
+}
+
+impl Default for Helicopter4 {
+    fn default() -> Self {
+        Self { mass: 0.028, rho: 0.60, drag_quadratic: 0.05 }
+    }
+}
+
+impl LagrangianModel for Helicopter4 {
+    fn name(&self) -> &'static str {
+        "helicopter4"
+    }
+    fn dof(&self) -> usize {
+        4
+    }
+    fn inertia(&self, _q: &DVector<f64>) -> DMatrix<f64> {
+        DMatrix::identity(4, 4) * self.mass
+    }
+    fn coriolis(&self, _q: &DVector<f64>, _qd: &DVector<f64>) -> DMatrix<f64> {
+        DMatrix::zeros(4, 4)
+    }
+    fn dissipation(&self, qd: &DVector<f64>) -> DVector<f64> {
+        qd.map(|v| self.rho * v + self.drag_quadratic * v.abs() * v)
+    }
+    fn rho(&self) -> f64 {
+        self.rho
+    }
+}

@@ -1,0 +1,119 @@
+//! Fixed-step RK4 integration of a Lagrangian model under a held input.
+
+use super::{acceleration, energy, LagrangianModel};
+use nalgebra::DVector;
+
+/// Generalized position and velocity.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlantState {
+    pub q: DVector<f64>,
+    pub qd: DVector<f64>,
+}
+
+/// A model plus its state, stepped with classical RK4 and `substeps`
+/// sub-steps per call; the input torque and the environment force law are
+/// held (zero-order hold) over the call, as a sampled actuator would.
+#[derive(Debug)]
+pub struct Rk4Plant {
+    pub model: Box<dyn LagrangianModel>,
+    pub state: PlantState,
+    pub substeps: usize,
+}
+
+impl Rk4Plant {
+    pub fn new(model: Box<dyn LagrangianModel>, q0: DVector<f64>, qd0: DVector<f64>, substeps: usize) -> Self {
+        Self { model, state: PlantState { q: q0, qd: qd0 }, substeps: substeps.max(1) }
+    }
+
+    /// Advance by `dt` with torque `tau` and environment force `env(q, q̇)`.
+    pub fn step_with<F>(&mut self, tau: &DVector<f64>, dt: f64, env: F)
+    where
+        F: Fn(&DVector<f64>, &DVector<f64>) -> DVector<f64>,
+    {
+        let h = dt / self.substeps as f64;
+        let m = self.model.as_ref();
+        let f = |q: &DVector<f64>, qd: &DVector<f64>| acceleration(m, q, qd, tau, &env(q, qd));
+        let (mut q, mut qd) = (self.state.q.clone(), self.state.qd.clone());
+        for _ in 0..self.substeps {
+            let a1 = f(&q, &qd);
+            let (q2, v2) = (&q + &qd * (h / 2.0), &qd + &a1 * (h / 2.0));
+            let a2 = f(&q2, &v2);
+            let (q3, v3) = (&q + &v2 * (h / 2.0), &qd + &a2 * (h / 2.0));
+            let a3 = f(&q3, &v3);
+            let (q4, v4) = (&q + &v3 * h, &qd + &a3 * h);
+            let a4 = f(&q4, &v4);
+            q += (&qd + &v2 * 2.0 + &v3 * 2.0 + &v4) * (h / 6.0);
+            qd += (&a1 + &a2 * 2.0 + &a3 * 2.0 + &a4) * (h / 6.0);
+        }
+        self.state = PlantState { q, qd };
+    }
+
+    /// Advance by `dt` with torque `tau` and no environment force.
+    pub fn step(&mut self, tau: &DVector<f64>, dt: f64) {
+        let n = self.model.dof();
+        self.step_with(tau, dt, |_, _| DVector::zeros(n));
+    }
+
+    pub fn energy(&self) -> f64 {
+        energy(self.model.as_ref(), &self.state.q, &self.state.qd)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dynamics::{model_by_name, ModelOverrides, KNOWN_MODELS};
+
+    /// Energy identity (2.6): dH/dt = q̇ᵀu - q̇ᵀ ∂F/∂q̇. Integrated over a
+    /// trajectory driven by a smooth torque, H(t) - H(0) must equal the
+    /// injected minus the dissipated work, for every model.
+    #[test]
+    fn energy_identity_2_6_along_trajectory() {
+        for name in KNOWN_MODELS {
+            let model = model_by_name(name, &ModelOverrides::default()).unwrap();
+            let n = model.dof();
+            let mut p = Rk4Plant::new(
+                model,
+                DVector::from_fn(n, |i, _| 0.3 * i as f64 - 0.5),
+                DVector::from_fn(n, |i, _| 0.2 - 0.1 * i as f64),
+                4,
+            );
+            let dt = 1e-4;
+            let h0 = p.energy();
+            let mut work = 0.0;
+            let mut dissipated = 0.0;
+            let power = |p: &Rk4Plant, tau: &DVector<f64>| {
+                let qd = &p.state.qd;
+                (qd.dot(tau), qd.dot(&p.model.dissipation(qd)))
+            };
+            for k in 0..20_000 {
+                let t = k as f64 * dt;
+                let tau = DVector::from_fn(n, |i, _| 0.2 * (1.7 * t + i as f64).sin());
+                let (w0, d0) = power(&p, &tau);
+                p.step(&tau, dt);
+                let (w1, d1) = power(&p, &tau);
+                work += 0.5 * (w0 + w1) * dt;
+                dissipated += 0.5 * (d0 + d1) * dt;
+            }
+            let lhs = p.energy() - h0;
+            let rhs = work - dissipated;
+            let scale = work.abs() + dissipated.abs() + 1e-9;
+            assert!((lhs - rhs).abs() / scale < 1e-5, "{name}: ΔH = {lhs}, ∫(q̇ᵀu - q̇ᵀD) = {rhs}");
+            assert!(dissipated > 0.0);
+        }
+    }
+
+    #[test]
+    fn unforced_plant_loses_energy() {
+        // Remark 2.3.1: H is non-increasing for u ≡ 0.
+        let model = model_by_name("manipulator2", &ModelOverrides::default()).unwrap();
+        let mut p = Rk4Plant::new(model, DVector::from_vec(vec![0.1, 0.2]), DVector::from_vec(vec![2.0, -3.0]), 2);
+        let mut h = p.energy();
+        for _ in 0..1000 {
+            p.step(&DVector::zeros(2), 1e-3);
+            let h1 = p.energy();
+            assert!(h1 <= h + 1e-12);
+            h = h1;
+        }
+    }
+}

@@ -1,0 +1,611 @@
+//! The launch-file schema: a graph of nodes and the keys that connect them.
+//!
+//! A graph file is TOML with a `[scenario]` table, an optional
+//! `[supervision]` and `[metrics]` table, and one `[nodes.<name>]` table per
+//! node. [`Graph::from_toml`] validates everything before anything is
+//! started — shapes, units, wiring, dimensions and the stability condition
+//! of the law — and every error names the file, line and field.
+//!
+//! Keys are written relative to the run (`plant/state`); on the transport
+//! they become `lagnet/<run>/plant/state`.
+
+use crate::config::{apply_override_as, parse_toml, ConfigError, Item, Reader};
+use crate::control::mrrc::{CompensatorParams, MrrcParams};
+use crate::dynamics::{model_by_name, ModelOverrides};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, BTreeSet};
+
+/// What the launcher does when a node exits before the end of the run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ExitPolicy {
+    /// Stop every other node and fail the run, naming the node.
+    StopAll,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Graph {
+    pub name: String,
+    pub title: String,
+    pub source_file: String,
+    /// Default duration (simulation seconds); `--duration` overrides.
+    pub duration: f64,
+    /// Default speed factor; `--speed` overrides.
+    pub speed: f64,
+    pub seed: u64,
+    pub on_node_exit: ExitPolicy,
+    pub metrics: Option<MetricsSpec>,
+    pub nodes: Vec<NodeSpec>,
+    /// The `--set` overrides that were applied, for the record.
+    pub overrides: Vec<String>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct NodeSpec {
+    pub name: String,
+    /// Loop rate in Hz (simulation time); `None` for event-driven nodes.
+    pub rate: Option<f64>,
+    /// Phase of the loop as a fraction of the period, in [0, 1).
+    pub phase: f64,
+    /// Input port -> relative key.
+    pub inputs: BTreeMap<String, String>,
+    pub kind: NodeKind,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum NodeKind {
+    Plant(PlantSpec),
+    Controller(ControllerSpec),
+    Channel(ChannelSpec),
+    Master(MasterSpec),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlantSpec {
+    pub model: String,
+    pub overrides: ModelOverrides,
+    pub q0: Vec<f64>,
+    pub qd0: Vec<f64>,
+    pub substeps: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum ControllerSpec {
+    Mrrc { params: MrrcParams, substeps: usize },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RouteSpec {
+    pub from: String,
+    pub to: String,
+    /// Constant delay in simulation seconds.
+    pub delay: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChannelSpec {
+    pub routes: Vec<RouteSpec>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MasterSpec {
+    /// (start time, q_d) pairs, sorted by time, the first at t = 0.
+    pub schedule: Vec<(f64, Vec<f64>)>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MetricsSpec {
+    pub kind: String,
+    pub plant: String,
+    pub controller: String,
+    pub reference: String,
+    pub settle_tolerance: f64,
+}
+
+/// The node binary that runs a kind.
+pub fn binary_of(kind: &NodeKind) -> &'static str {
+    match kind {
+        NodeKind::Plant(_) => "plant-node",
+        NodeKind::Controller(_) => "controller-node",
+        NodeKind::Channel(_) => "channel-node",
+        NodeKind::Master(_) => "master-node",
+    }
+}
+
+impl NodeSpec {
+    /// Output port names and their relative keys.
+    pub fn outputs(&self) -> Vec<(String, String)> {
+        let own = |p: &str| (p.to_string(), format!("{}/{p}", self.name));
+        match &self.kind {
+            NodeKind::Plant(_) => vec![own("state")],
+            NodeKind::Controller(ControllerSpec::Mrrc { .. }) => vec![own("wave"), own("monitor")],
+            NodeKind::Master(_) => vec![own("reference")],
+            NodeKind::Channel(c) => c.routes.iter().enumerate().map(|(i, r)| (format!("route{i}"), r.to.clone())).collect(),
+        }
+    }
+
+    /// Required input ports.
+    pub fn input_ports(&self) -> Vec<String> {
+        match &self.kind {
+            NodeKind::Plant(_) => vec!["command".into()],
+            NodeKind::Controller(ControllerSpec::Mrrc { .. }) => vec!["reference".into(), "state".into()],
+            NodeKind::Master(_) => vec![],
+            NodeKind::Channel(c) => (0..c.routes.len()).map(|i| format!("route{i}")).collect(),
+        }
+    }
+
+    /// Input ports with their keys, in port order.
+    pub fn input_keys(&self) -> Vec<(String, String)> {
+        match &self.kind {
+            NodeKind::Channel(c) => c.routes.iter().enumerate().map(|(i, r)| (format!("route{i}"), r.from.clone())).collect(),
+            _ => self.input_ports().into_iter().map(|p| (p.clone(), self.inputs[&p].clone())).collect(),
+        }
+    }
+
+    pub fn period(&self) -> Option<f64> {
+        self.rate.map(|r| 1.0 / r)
+    }
+}
+
+/// Top-level tables of a graph file.
+pub const TOP_LEVEL: &[&str] = &["scenario", "supervision", "metrics", "nodes"];
+
+impl Graph {
+    pub fn node(&self, name: &str) -> Option<&NodeSpec> {
+        self.nodes.iter().find(|n| n.name == name)
+    }
+
+    /// Parse, apply `--set` overrides, and validate a graph file.
+    pub fn from_toml(path: &str, src: &str, overrides: &[String]) -> Result<Graph, ConfigError> {
+        let mut root = parse_toml(path, src)?;
+        for o in overrides {
+            // `--set controller.b=0.3` is short for `--set nodes.controller.b=0.3`.
+            let first = o.split(['.', '=']).next().unwrap_or_default();
+            let resolved = if TOP_LEVEL.contains(&first) { o.clone() } else { format!("nodes.{o}") };
+            apply_override_as(&mut root, &resolved, o)?;
+        }
+        let mut g = build(&root)?;
+        g.source_file = path.to_string();
+        g.overrides = overrides.to_vec();
+        Ok(g)
+    }
+}
+
+fn valid_name(s: &str) -> bool {
+    !s.is_empty() && s.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-')
+}
+
+fn valid_key(s: &str) -> bool {
+    !s.is_empty() && s.split('/').all(valid_name)
+}
+
+fn diag(r: &Reader, key: &str, n: usize) -> Result<Vec<f64>, ConfigError> {
+    let v = r.vec_f64(key)?;
+    if v.len() != n {
+        return Err(r.error(key, format!("has {} entries, the plant has {n} coordinates", v.len())));
+    }
+    Ok(v)
+}
+
+fn build(root: &Item) -> Result<Graph, ConfigError> {
+    let top = Reader::new("", root)?;
+    let sc = top.table("scenario")?;
+    let name = sc.str("name")?;
+    if !valid_name(&name) {
+        return Err(sc.error("name", "use lowercase letters, digits, '_' or '-'"));
+    }
+    let title = sc.opt_str("title")?.unwrap_or_default();
+    let duration = sc.f64("duration")?;
+    if duration <= 0.0 {
+        return Err(sc.error("duration", "must be > 0 s"));
+    }
+    let speed = sc.f64_or("speed", 1.0)?;
+    if speed <= 0.0 {
+        return Err(sc.error("speed", "must be > 0"));
+    }
+    let seed = sc.opt_u64("seed")?.unwrap_or(1);
+    sc.opt_str("source")?; // free text: the dissertation section reproduced
+    sc.finish()?;
+
+    let on_node_exit = match top.opt_table("supervision")? {
+        None => ExitPolicy::StopAll,
+        Some(s) => {
+            let p = s.opt_str("on_node_exit")?.unwrap_or_else(|| "stop-all".into());
+            s.finish()?;
+            match p.as_str() {
+                "stop-all" => ExitPolicy::StopAll,
+                _ => return Err(s.error("on_node_exit", format!("unknown policy \"{p}\" (known: stop-all)"))),
+            }
+        }
+    };
+
+    let nodes_r = top.table("nodes")?;
+    let names = nodes_r.keys();
+    if names.is_empty() {
+        return Err(nodes_r.error("", "a graph needs at least one node"));
+    }
+    // First pass: kinds and plants, so controllers can be checked against
+    // the plant dimension they drive.
+    let mut readers = Vec::new();
+    for n in &names {
+        let r = nodes_r.table(n)?;
+        if !valid_name(n) {
+            return Err(r.error("", format!("node name \"{n}\": use lowercase letters, digits, '_' or '-'")));
+        }
+        readers.push((n.clone(), r));
+    }
+    let mut nodes = Vec::new();
+    let mut plant_dof: BTreeMap<String, (usize, f64, String)> = BTreeMap::new();
+    for (n, r) in &readers {
+        let kind = r.str("kind")?;
+        if kind == "plant" {
+            let model_name = r.str("model")?;
+            let overrides = ModelOverrides {
+                rho: r.opt_f64("rho")?,
+                mass: r.opt_f64("mass")?,
+                drag_quadratic: r.opt_f64("drag_quadratic")?,
+            };
+            let model = model_by_name(&model_name, &overrides).map_err(|e| {
+                let key = match &e {
+                    crate::dynamics::ModelError::Unknown(_) => "model",
+                    crate::dynamics::ModelError::BadParameter { name, .. } => {
+                        if r.has(name) { name } else { "model" }
+                    }
+                };
+                r.error(key, e.to_string())
+            })?;
+            plant_dof.insert(n.clone(), (model.dof(), model.rho(), model_name));
+        }
+    }
+    for (n, r) in &readers {
+        let kind_s = r.str("kind")?;
+        let rate = r.opt_f64("rate")?;
+        if let Some(x) = rate {
+            if x <= 0.0 {
+                return Err(r.error("rate", "must be > 0 Hz"));
+            }
+        }
+        let phase = r.f64_or("phase", 0.0)?;
+        if !(0.0..1.0).contains(&phase) {
+            return Err(r.error("phase", "a fraction of the period, in [0, 1)"));
+        }
+        let inputs = r.string_map("inputs")?;
+        let need_rate = |r: &Reader| -> Result<f64, ConfigError> {
+            rate.ok_or_else(|| r.error("rate", "missing (expected the loop rate in Hz)"))
+        };
+        let kind = match kind_s.as_str() {
+            "plant" => {
+                need_rate(r)?;
+                let (n_dof, _, model) = plant_dof[n].clone();
+                let q0 = r.opt_vec_f64("q0")?.unwrap_or_else(|| vec![0.0; n_dof]);
+                if q0.len() != n_dof {
+                    return Err(r.error("q0", format!("has {} entries, model {model} has {n_dof} coordinates", q0.len())));
+                }
+                let qd0 = r.opt_vec_f64("qd0")?.unwrap_or_else(|| vec![0.0; n_dof]);
+                if qd0.len() != n_dof {
+                    return Err(r.error("qd0", format!("has {} entries, model {model} has {n_dof} coordinates", qd0.len())));
+                }
+                let substeps = r.opt_u64("substeps")?.unwrap_or(4).max(1) as usize;
+                NodeKind::Plant(PlantSpec {
+                    model,
+                    overrides: ModelOverrides { rho: r.opt_f64("rho")?, mass: r.opt_f64("mass")?, drag_quadratic: r.opt_f64("drag_quadratic")? },
+                    q0,
+                    qd0,
+                    substeps,
+                })
+            }
+            "controller" => {
+                need_rate(r)?;
+                let law = r.str("law")?;
+                match law.as_str() {
+                    "mrrc" => {
+                        let plant = r.str("plant")?;
+                        let Some((n_dof, _, _)) = plant_dof.get(&plant).cloned() else {
+                            return Err(r.error("plant", format!("no plant node named \"{plant}\"")));
+                        };
+                        let b = r.f64("b")?;
+                        let compensator = if r.opt_bool("compensator")?.unwrap_or(true) {
+                            Some(CompensatorParams {
+                                gamma: diag(r, "gamma", n_dof)?,
+                                delta: diag(r, "delta", n_dof)?,
+                                sigma: diag(r, "sigma", n_dof)?,
+                                alpha: diag(r, "alpha", n_dof)?,
+                            })
+                        } else {
+                            for k in ["gamma", "delta", "sigma", "alpha"] {
+                                r.opt_vec_f64(k)?; // allowed, unused
+                            }
+                            None
+                        };
+                        let params = MrrcParams {
+                            a_m: diag(r, "a_m", n_dof)?,
+                            k_d: diag(r, "k_d", n_dof)?,
+                            b,
+                            k_m: diag(r, "k_m", n_dof)?,
+                            compensator,
+                            q_m0: r.opt_vec_f64("q_m0")?.unwrap_or_else(|| vec![0.0; n_dof]),
+                        };
+                        params.validate(n_dof).map_err(|e| r.error(e.field, e.message))?;
+                        let substeps = r.opt_u64("substeps")?.unwrap_or(1).max(1) as usize;
+                        NodeKind::Controller(ControllerSpec::Mrrc { params, substeps })
+                    }
+                    other => return Err(r.error("law", format!("unknown law \"{other}\" (known: mrrc)"))),
+                }
+            }
+            "master" => {
+                need_rate(r)?;
+                let mut schedule = Vec::new();
+                for s in r.tables("schedule")? {
+                    let at = s.f64("at")?;
+                    let q_d = s.vec_f64("q_d")?;
+                    s.finish()?;
+                    if let Some((prev, q)) = schedule.last() {
+                        if at <= *prev {
+                            return Err(s.error("at", format!("schedule times must increase ({at} after {prev})")));
+                        }
+                        let q: &Vec<f64> = q;
+                        if q.len() != q_d.len() {
+                            return Err(s.error("q_d", "every schedule entry needs the same number of coordinates"));
+                        }
+                    } else if at != 0.0 {
+                        return Err(s.error("at", "the first schedule entry must start at 0"));
+                    }
+                    schedule.push((at, q_d));
+                }
+                if schedule.is_empty() {
+                    return Err(r.error("schedule", "missing (expected [[nodes.<name>.schedule]] entries with `at` and `q_d`)"));
+                }
+                NodeKind::Master(MasterSpec { schedule })
+            }
+            "channel" => {
+                let mut routes = Vec::new();
+                for s in r.tables("routes")? {
+                    let from = s.str("from")?;
+                    if !valid_key(&from) {
+                        return Err(s.error("from", "a key like node/signal"));
+                    }
+                    let to = s.opt_str("to")?.unwrap_or_else(|| format!("{from}/rx"));
+                    if !valid_key(&to) {
+                        return Err(s.error("to", "a key like node/signal/rx"));
+                    }
+                    let delay = s.f64("delay")?;
+                    if delay < 0.0 {
+                        return Err(s.error("delay", format!("{delay} s: a delay cannot be negative")));
+                    }
+                    s.finish()?;
+                    routes.push(RouteSpec { from, to, delay });
+                }
+                if routes.is_empty() {
+                    return Err(r.error("routes", "missing (expected [[nodes.<name>.routes]] with `from` and `delay`)"));
+                }
+                NodeKind::Channel(ChannelSpec { routes })
+            }
+            other => {
+                return Err(r.error("kind", format!("unknown kind \"{other}\" (known: plant, controller, channel, master)")))
+            }
+        };
+        r.finish()?;
+        nodes.push(NodeSpec { name: n.clone(), rate, phase, inputs, kind });
+    }
+
+    // Wiring: every output key is produced once; every input is produced.
+    let mut producers: BTreeMap<String, String> = BTreeMap::new();
+    for n in &nodes {
+        for (_, key) in n.outputs() {
+            if let Some(other) = producers.insert(key.clone(), n.name.clone()) {
+                let r = &readers.iter().find(|(x, _)| *x == n.name).unwrap().1;
+                return Err(r.error("", format!("key {key} is published by both {other} and {}", n.name)));
+            }
+        }
+    }
+    for (n, (_, r)) in nodes.iter().zip(&readers) {
+        let need: BTreeSet<String> = n.input_ports().into_iter().collect();
+        if !matches!(n.kind, NodeKind::Channel(_)) {
+            let inputs = r.table("inputs").ok();
+            for p in &need {
+                if !n.inputs.contains_key(p) {
+                    return Err(r.error("inputs", format!("input port `{p}` is not wired (ports: {})", need.iter().cloned().collect::<Vec<_>>().join(", "))));
+                }
+            }
+            for (p, key) in &n.inputs {
+                let ir = inputs.as_ref().unwrap();
+                if !need.contains(p) {
+                    return Err(ir.error(p, format!("no input port `{p}` on this node (ports: {})", need.iter().cloned().collect::<Vec<_>>().join(", "))));
+                }
+                if !producers.contains_key(key) {
+                    return Err(ir.error(p, format!("no node or route publishes key {key} (published: {})", producers.keys().cloned().collect::<Vec<_>>().join(", "))));
+                }
+            }
+        } else {
+            let routes = r.tables("routes")?;
+            for ((_, key), rr) in n.input_keys().iter().zip(&routes) {
+                if !producers.contains_key(key) {
+                    return Err(rr.error("from", format!("no node publishes key {key} (published: {})", producers.keys().cloned().collect::<Vec<_>>().join(", "))));
+                }
+            }
+        }
+    }
+
+    // Stability: Theorem 3.3.1 needs b < ρ (ρ: the plant's advertised bound).
+    for (n, (_, r)) in nodes.iter().zip(&readers) {
+        if let NodeKind::Controller(ControllerSpec::Mrrc { params, .. }) = &n.kind {
+            let plant = r.str("plant")?;
+            let (_, rho, model) = &plant_dof[&plant];
+            if params.b >= *rho {
+                return Err(r.error(
+                    "b",
+                    format!(
+                        "violates the stability condition b < ρ of Theorem 3.3.1 (Remark 3.3.1): b = {} but plant `{plant}` (model {model}) advertises ρ = {rho}",
+                        params.b
+                    ),
+                ));
+            }
+            // The state input must come from that plant, possibly through routes.
+            let origin = trace_origin(&nodes, &n.inputs["state"]);
+            if origin.as_deref() != Some(&format!("{plant}/state")) {
+                return Err(r.error("plant", format!("input `state` ({}) is not the state of plant `{plant}`", n.inputs["state"])));
+            }
+        }
+    }
+    // Dimensions of the reference source.
+    for (n, (_, r)) in nodes.iter().zip(&readers) {
+        if let NodeKind::Controller(ControllerSpec::Mrrc { params, .. }) = &n.kind {
+            let src = trace_origin(&nodes, &n.inputs["reference"]).unwrap_or_default();
+            let src_node = src.split('/').next().unwrap_or_default();
+            if let Some(NodeSpec { kind: NodeKind::Master(m), .. }) = nodes.iter().find(|x| x.name == src_node) {
+                if m.schedule[0].1.len() != params.a_m.len() {
+                    return Err(r.error("inputs", format!("reference from `{src_node}` has {} coordinates, the plant has {}", m.schedule[0].1.len(), params.a_m.len())));
+                }
+            } else {
+                return Err(r.error("inputs", format!("input `reference` ({src}) must come from a master node")));
+            }
+        }
+    }
+
+    let metrics = match top.opt_table("metrics")? {
+        None => None,
+        Some(m) => {
+            let spec = MetricsSpec {
+                kind: m.str("kind")?,
+                plant: m.str("plant")?,
+                controller: m.str("controller")?,
+                reference: m.str("reference")?,
+                settle_tolerance: m.f64_or("settle_tolerance", 0.05)?,
+            };
+            m.finish()?;
+            if spec.kind != "mrrc" {
+                return Err(m.error("kind", format!("unknown metrics kind \"{}\" (known: mrrc)", spec.kind)));
+            }
+            for (k, v) in [("plant", &spec.plant), ("controller", &spec.controller), ("reference", &spec.reference)] {
+                if !nodes.iter().any(|n| &n.name == v) {
+                    return Err(m.error(k, format!("no node named \"{v}\"")));
+                }
+            }
+            Some(spec)
+        }
+    };
+    top.finish()?;
+    Ok(Graph { name, title, source_file: String::new(), duration, speed, seed, on_node_exit, metrics, nodes, overrides: vec![] })
+}
+
+/// Follow channel routes back from a key to the key a non-channel node
+/// published.
+pub fn trace_origin(nodes: &[NodeSpec], key: &str) -> Option<String> {
+    let mut key = key.to_string();
+    for _ in 0..nodes.len() + 1 {
+        let mut next = None;
+        for n in nodes {
+            if let NodeKind::Channel(c) = &n.kind {
+                if let Some(r) = c.routes.iter().find(|r| r.to == key) {
+                    next = Some(r.from.clone());
+                }
+            } else if n.outputs().iter().any(|(_, k)| *k == key) {
+                return Some(key);
+            }
+        }
+        key = next?;
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) const MANIP: &str = r#"
+[scenario]
+name = "t"
+duration = 10.0
+speed = 10.0
+
+[nodes.master]
+kind = "master"
+rate = 50.0
+[[nodes.master.schedule]]
+at = 0.0
+q_d = [3.14, 3.14]
+
+[nodes.controller]
+kind = "controller"
+law = "mrrc"
+plant = "plant"
+rate = 200.0
+phase = 0.5
+inputs = { reference = "master/reference", state = "plant/state/rx" }
+b = 0.3
+a_m = [-10.0, -10.0]
+k_d = [4.0, 4.0]
+k_m = [0.09, 0.09]
+gamma = [2.0, 10.0]
+delta = [2.0, 10.0]
+sigma = [0.01, 0.0001]
+alpha = [6.0, 25.0]
+
+[nodes.plant]
+kind = "plant"
+model = "manipulator2"
+rate = 200.0
+inputs = { command = "controller/wave/rx" }
+q0 = [-0.5, -0.785]
+
+[nodes.net]
+kind = "channel"
+[[nodes.net.routes]]
+from = "controller/wave"
+delay = 0.5
+[[nodes.net.routes]]
+from = "plant/state"
+delay = 1.0
+"#;
+
+    fn err(src: &str, sets: &[&str]) -> String {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        Graph::from_toml("g.toml", src, &sets).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn parses_the_manipulator_graph() {
+        let g = Graph::from_toml("g.toml", MANIP, &[]).unwrap();
+        assert_eq!(g.nodes.len(), 4);
+        let net = g.node("net").unwrap();
+        assert_eq!(net.outputs()[1].1, "plant/state/rx");
+        assert_eq!(trace_origin(&g.nodes, "plant/state/rx").as_deref(), Some("plant/state"));
+    }
+
+    #[test]
+    fn stability_condition_is_checked_with_location() {
+        let e = err(MANIP, &["controller.b=0.6"]);
+        assert!(e.starts_with("--set controller.b=0.6: field `nodes.controller.b`"), "{e}");
+        assert!(e.contains("Theorem 3.3.1"), "{e}");
+        let e2 = err(MANIP, &["nodes.controller.b=0.6"]);
+        assert!(e2.contains("ρ = 0.5") && e2.contains("b = 0.6"), "{e2}");
+        let src = MANIP.replace("b = 0.3", "b = 0.5");
+        let e = err(&src, &[]);
+        let line = src.lines().position(|l| l == "b = 0.5").unwrap() + 1;
+        assert!(e.starts_with(&format!("g.toml:{line}:")), "{e}");
+    }
+
+    #[test]
+    fn unknown_model_and_fields_are_refused() {
+        let e = err(&MANIP.replace("manipulator2", "quadrotor"), &[]);
+        assert!(e.contains("field `nodes.plant.model`") && e.contains("unknown model \"quadrotor\""), "{e}");
+        let e = err(&MANIP.replace("q0 =", "qzero ="), &[]);
+        assert!(e.contains("field `nodes.plant.qzero`: unknown field"), "{e}");
+        let e = err(&MANIP.replace("delay = 0.5", "delay = -0.5"), &[]);
+        assert!(e.contains("routes[0].delay") && e.contains("negative"), "{e}");
+        let e = err(&MANIP.replace("\"plant/state/rx\"", "\"plant/stat/rx\""), &[]);
+        assert!(e.contains("nodes.controller.inputs.state") && e.contains("no node or route publishes"), "{e}");
+        let e = err(&MANIP.replace("k_d = [4.0, 4.0]", "k_d = [4.0]"), &[]);
+        assert!(e.contains("nodes.controller.k_d") && e.contains("1 entries"), "{e}");
+        let e = err(&MANIP.replace("a_m = [-10.0, -10.0]", "a_m = [-10.0, 1.0]"), &[]);
+        assert!(e.contains("Hurwitz"), "{e}");
+    }
+
+    #[test]
+    fn compensator_can_be_switched_off() {
+        let g = Graph::from_toml("g.toml", MANIP, &["controller.compensator=false".into()]).unwrap();
+        match &g.node("controller").unwrap().kind {
+            NodeKind::Controller(ControllerSpec::Mrrc { params, .. }) => assert!(params.compensator.is_none()),
+            _ => panic!(),
+        }
+    }
+}

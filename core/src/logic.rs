@@ -1,0 +1,319 @@
+//! Node logics: what each node does with the messages it receives and at
+//! each tick of its loop. Pure: time is an argument, messages are values.
+//! The node binaries (real processes) and `lagnet sim` (one process,
+//! virtual time) drive the very same objects.
+
+use crate::control::mrrc::{DelayedPlant, Mrrc};
+use crate::dynamics::{model_by_name, Rk4Plant};
+use crate::graph::{ChannelSpec, ControllerSpec, Graph, MasterSpec, NodeKind, NodeSpec, PlantSpec};
+use crate::msg::{Body, Envelope};
+use nalgebra::DVector;
+use std::collections::VecDeque;
+
+/// Something a node wants published on one of its output ports.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Emit {
+    /// A new sample; the shell wraps it in an envelope stamped with `now`.
+    Body { port: usize, body: Body },
+    /// A forwarded envelope (channels), published unchanged but for `due`.
+    Forward { port: usize, env: Envelope },
+}
+
+/// The behaviour of a node.
+pub trait NodeLogic: Send {
+    /// Periodic loop: period in simulation seconds, `None` if event-driven.
+    fn period(&self) -> Option<f64>;
+    /// Offset of the loop's ticks within a period, in seconds.
+    fn phase(&self) -> f64 {
+        0.0
+    }
+    /// A message arrived on input port `input`. An `Err` means the message
+    /// is well-formed but unusable here (wrong body, wrong dimension); the
+    /// shell drops and counts it.
+    fn on_message(&mut self, now: f64, input: usize, env: &Envelope) -> Result<(), String>;
+    /// A tick of the periodic loop at exactly `now`.
+    fn on_tick(&mut self, _now: f64, _out: &mut Vec<Emit>) {}
+    /// Earliest time the node has something due (event-driven nodes).
+    fn next_due(&self) -> Option<f64> {
+        None
+    }
+    /// Emit whatever is due at `now`.
+    fn on_due(&mut self, _now: f64, _out: &mut Vec<Emit>) {}
+}
+
+/// Tick times of a periodic loop: t_k = phase + k·period, computed from k so
+/// that no rounding error accumulates.
+pub fn tick_time(k: u64, period: f64, phase: f64) -> f64 {
+    phase + k as f64 * period
+}
+
+/// Build the logic of node `name` of a validated graph.
+pub fn build_logic(graph: &Graph, name: &str) -> Result<Box<dyn NodeLogic>, String> {
+    let spec = graph.node(name).ok_or_else(|| format!("no node named {name} in graph {}", graph.name))?;
+    Ok(match &spec.kind {
+        NodeKind::Plant(p) => Box::new(PlantLogic::new(spec, p)?),
+        NodeKind::Controller(ControllerSpec::Mrrc { params, substeps }) => {
+            let mut m = Mrrc::new(params.clone()).map_err(|e| e.to_string())?;
+            m.substeps = *substeps;
+            Box::new(MrrcLogic::new(spec, m))
+        }
+        NodeKind::Master(m) => Box::new(MasterLogic::new(spec, m)),
+        NodeKind::Channel(c) => Box::new(ChannelLogic::new(c)),
+    })
+}
+
+fn period_of(spec: &NodeSpec) -> f64 {
+    spec.period().expect("validated: periodic nodes have a rate")
+}
+
+/// The plant: applies the latest input (zero-order hold) and publishes its
+/// state with the applied wave echoed.
+pub struct PlantLogic {
+    plant: Rk4Plant,
+    period: f64,
+    phase: f64,
+    tau: DVector<f64>,
+    w: DVector<f64>,
+    b: f64,
+}
+
+impl PlantLogic {
+    pub fn new(spec: &NodeSpec, p: &PlantSpec) -> Result<Self, String> {
+        let model = model_by_name(&p.model, &p.overrides).map_err(|e| e.to_string())?;
+        let n = model.dof();
+        let period = period_of(spec);
+        Ok(Self {
+            plant: Rk4Plant::new(model, DVector::from_vec(p.q0.clone()), DVector::from_vec(p.qd0.clone()), p.substeps),
+            period,
+            phase: spec.phase * period,
+            tau: DVector::zeros(n),
+            w: DVector::zeros(n),
+            b: 0.0,
+        })
+    }
+
+    pub fn state(&self) -> &crate::dynamics::PlantState {
+        &self.plant.state
+    }
+}
+
+impl NodeLogic for PlantLogic {
+    fn period(&self) -> Option<f64> {
+        Some(self.period)
+    }
+    fn phase(&self) -> f64 {
+        self.phase
+    }
+    fn on_message(&mut self, _now: f64, _input: usize, env: &Envelope) -> Result<(), String> {
+        let n = self.plant.model.dof();
+        match &env.body {
+            Body::Wave { w, b } => {
+                if w.len() != n {
+                    return Err(format!("wave with {} entries for a {n}-coordinate plant", w.len()));
+                }
+                if *b <= 0.0 {
+                    return Err(format!("wave impedance b = {b} must be > 0"));
+                }
+                self.w = DVector::from_vec(w.clone());
+                self.b = *b;
+                // (3.10): τ = √(2b) w
+                self.tau = &self.w * (2.0 * b).sqrt();
+            }
+            Body::Torque { tau } => {
+                if tau.len() != n {
+                    return Err(format!("torque with {} entries for a {n}-coordinate plant", tau.len()));
+                }
+                self.tau = DVector::from_vec(tau.clone());
+                self.w = DVector::zeros(n);
+                self.b = 0.0;
+            }
+            other => return Err(format!("a plant takes wave or torque, not {}", other.kind())),
+        }
+        Ok(())
+    }
+    fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
+        let s = &self.plant.state;
+        out.push(Emit::Body {
+            port: 0,
+            body: Body::State { q: s.q.as_slice().to_vec(), qd: s.qd.as_slice().to_vec(), w: self.w.as_slice().to_vec(), b: self.b },
+        });
+        let tau = self.tau.clone();
+        self.plant.step(&tau, self.period);
+    }
+}
+
+/// The MRRC controller node: inputs `reference` (0) and `state` (1);
+/// outputs `wave` (0) and `monitor` (1).
+pub struct MrrcLogic {
+    ctl: Mrrc,
+    period: f64,
+    phase: f64,
+    q_d: Option<DVector<f64>>,
+    plant: Option<DelayedPlant>,
+}
+
+impl MrrcLogic {
+    pub fn new(spec: &NodeSpec, ctl: Mrrc) -> Self {
+        let period = period_of(spec);
+        Self { ctl, period, phase: spec.phase * period, q_d: None, plant: None }
+    }
+}
+
+impl NodeLogic for MrrcLogic {
+    fn period(&self) -> Option<f64> {
+        Some(self.period)
+    }
+    fn phase(&self) -> f64 {
+        self.phase
+    }
+    fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
+        let n = self.ctl.dof();
+        match (input, &env.body) {
+            (0, Body::Reference { q_d }) if q_d.len() == n => self.q_d = Some(DVector::from_vec(q_d.clone())),
+            (1, Body::State { q, qd, w, .. }) if q.len() == n && qd.len() == n && w.len() == n => {
+                self.plant = Some(DelayedPlant {
+                    q: DVector::from_vec(q.clone()),
+                    qd: DVector::from_vec(qd.clone()),
+                    w: DVector::from_vec(w.clone()),
+                });
+            }
+            (i, b) => return Err(format!("unexpected {} ({} coordinates expected) on input {i}", b.kind(), n)),
+        }
+        Ok(())
+    }
+    fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
+        // Until the first reference arrives the model holds its own state.
+        let q_d = self.q_d.clone().unwrap_or_else(|| self.ctl.q_m.clone());
+        let before = (self.ctl.q_m.clone(), self.ctl.qd_m.clone(), self.ctl.q_md.clone(), self.ctl.energy.clone());
+        let o = self.ctl.step(&q_d, self.plant.as_ref(), self.period);
+        out.push(Emit::Body { port: 0, body: Body::Wave { w: o.w_m.as_slice().to_vec(), b: self.ctl.params().b } });
+        out.push(Emit::Body {
+            port: 1,
+            body: Body::MrrcMonitor {
+                q_m: before.0.as_slice().to_vec(),
+                qd_m: before.1.as_slice().to_vec(),
+                q_md: before.2.as_slice().to_vec(),
+                q_d: q_d.as_slice().to_vec(),
+                v: o.v.as_slice().to_vec(),
+                v_m: o.v_m.as_slice().to_vec(),
+                energy: before.3.as_slice().to_vec(),
+            },
+        });
+    }
+}
+
+/// The command source: publishes q_d(t) from a piecewise-constant schedule.
+pub struct MasterLogic {
+    schedule: Vec<(f64, Vec<f64>)>,
+    period: f64,
+    phase: f64,
+}
+
+impl MasterLogic {
+    pub fn new(spec: &NodeSpec, m: &MasterSpec) -> Self {
+        let period = period_of(spec);
+        Self { schedule: m.schedule.clone(), period, phase: spec.phase * period }
+    }
+
+    pub fn q_d(&self, t: f64) -> &[f64] {
+        let i = self.schedule.iter().rposition(|(at, _)| *at <= t).unwrap_or(0);
+        &self.schedule[i].1
+    }
+}
+
+impl NodeLogic for MasterLogic {
+    fn period(&self) -> Option<f64> {
+        Some(self.period)
+    }
+    fn phase(&self) -> f64 {
+        self.phase
+    }
+    fn on_message(&mut self, _now: f64, input: usize, _env: &Envelope) -> Result<(), String> {
+        Err(format!("the master has no input {input}"))
+    }
+    fn on_tick(&mut self, now: f64, out: &mut Vec<Emit>) {
+        out.push(Emit::Body { port: 0, body: Body::Reference { q_d: self.q_d(now).to_vec() } });
+    }
+}
+
+/// The channel: one FIFO per route, each message due at its sample time
+/// plus the route's delay. Every message is delivered (no loss here).
+pub struct ChannelLogic {
+    delays: Vec<f64>,
+    queues: Vec<VecDeque<Envelope>>,
+}
+
+impl ChannelLogic {
+    pub fn new(c: &ChannelSpec) -> Self {
+        Self { delays: c.routes.iter().map(|r| r.delay).collect(), queues: c.routes.iter().map(|_| VecDeque::new()).collect() }
+    }
+
+    pub fn queued(&self) -> usize {
+        self.queues.iter().map(VecDeque::len).sum()
+    }
+}
+
+impl NodeLogic for ChannelLogic {
+    fn period(&self) -> Option<f64> {
+        None
+    }
+    fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
+        let Some(q) = self.queues.get_mut(input) else {
+            return Err(format!("no route {input}"));
+        };
+        let mut e = env.clone();
+        e.due = env.stamp + self.delays[input];
+        e.hops = e.hops.saturating_add(1);
+        // Constant delay: due times are non-decreasing per sender, so the
+        // queue stays sorted; an out-of-order arrival is inserted in place.
+        let pos = q.iter().rposition(|x| x.due <= e.due).map(|p| p + 1).unwrap_or(0);
+        q.insert(pos, e);
+        Ok(())
+    }
+    fn next_due(&self) -> Option<f64> {
+        self.queues.iter().filter_map(|q| q.front().map(|e| e.due)).min_by(f64::total_cmp)
+    }
+    fn on_due(&mut self, now: f64, out: &mut Vec<Emit>) {
+        for (port, q) in self.queues.iter_mut().enumerate() {
+            while q.front().is_some_and(|e| e.due <= now) {
+                let env = q.pop_front().expect("front exists");
+                out.push(Emit::Forward { port, env });
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::RouteSpec;
+
+    #[test]
+    fn channel_delivers_everything_in_order_at_due_time() {
+        let mut c = ChannelLogic::new(&ChannelSpec {
+            routes: vec![RouteSpec { from: "a/x".into(), to: "a/x/rx".into(), delay: 0.5 }],
+        });
+        for k in 0..100 {
+            let t = k as f64 * 0.01;
+            c.on_message(t, 0, &Envelope::new(k, "a", t, Body::Reference { q_d: vec![t] })).unwrap();
+        }
+        let mut out = Vec::new();
+        c.on_due(0.499, &mut out);
+        assert!(out.is_empty());
+        let mut seen = Vec::new();
+        let mut t = 0.5;
+        while let Some(d) = c.next_due() {
+            assert!(d >= t - 1e-12);
+            t = d;
+            out.clear();
+            c.on_due(d, &mut out);
+            for e in &out {
+                let Emit::Forward { env, .. } = e else { panic!() };
+                assert!((env.due - env.stamp - 0.5).abs() < 1e-12);
+                seen.push(env.seq);
+            }
+        }
+        assert_eq!(seen, (0..100).collect::<Vec<_>>());
+        assert_eq!(c.queued(), 0);
+    }
+}

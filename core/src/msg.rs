@@ -1,0 +1,243 @@
+//! The one envelope every topic carries, and its typed bodies.
+//!
+//! Wire format: bincode 2 (standard configuration) of [`Envelope`]. The
+//! first field is the schema version, so a receiver can refuse a message
+//! from a binary built against another schema before it decodes the body.
+
+use serde::{Deserialize, Serialize};
+
+/// Bumped whenever [`Envelope`] or [`Body`] changes shape.
+pub const SCHEMA_VERSION: u16 = 1;
+
+/// Largest encoded envelope a port accepts (bytes).
+pub const MAX_MESSAGE_BYTES: usize = 4096;
+
+/// The envelope: who sent what, when it was sampled, when it is due.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Envelope {
+    pub version: u16,
+    /// Sequence number per (sender, port), starting at 0.
+    pub seq: u64,
+    /// Name of the node that produced the sample.
+    pub sender: String,
+    /// Simulation time (s) at which the sample was taken.
+    pub stamp: f64,
+    /// Simulation time (s) at which a channel scheduled its delivery; equal
+    /// to `stamp` until a channel forwards it.
+    pub due: f64,
+    /// Number of channel hops so far.
+    pub hops: u8,
+    pub body: Body,
+}
+
+/// Typed message bodies.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Body {
+    /// Plant output: state and the wave it was applying at `stamp` (echoed
+    /// so the controller can decode v without knowing the delays, (3.41)).
+    State { q: Vec<f64>, qd: Vec<f64>, w: Vec<f64>, b: f64 },
+    /// Wave variable with the impedance it was encoded with: τ = √(2b) w.
+    Wave { w: Vec<f64>, b: f64 },
+    /// Direct torque command.
+    Torque { tau: Vec<f64> },
+    /// Desired configuration q_d.
+    Reference { q_d: Vec<f64> },
+    /// MRRC controller internals, for recording and metrics.
+    MrrcMonitor {
+        q_m: Vec<f64>,
+        qd_m: Vec<f64>,
+        q_md: Vec<f64>,
+        q_d: Vec<f64>,
+        v: Vec<f64>,
+        v_m: Vec<f64>,
+        energy: Vec<f64>,
+    },
+}
+
+/// Why a received message was refused.
+#[derive(Debug, Clone, PartialEq)]
+pub enum DecodeError {
+    /// The bytes are not an envelope of any known shape.
+    Malformed(String),
+    /// Another schema version (wire-format skew between binaries).
+    Version { got: u16, want: u16 },
+    /// A field carries NaN or ±∞.
+    NonFinite { field: &'static str },
+    /// Oversized payload.
+    TooLarge(usize),
+}
+
+impl std::fmt::Display for DecodeError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DecodeError::Malformed(e) => write!(f, "malformed message: {e}"),
+            DecodeError::Version { got, want } => write!(f, "schema version {got}, expected {want}"),
+            DecodeError::NonFinite { field } => write!(f, "non-finite value in field {field}"),
+            DecodeError::TooLarge(n) => write!(f, "message of {n} bytes exceeds {MAX_MESSAGE_BYTES}"),
+        }
+    }
+}
+
+impl Body {
+    /// Short name of the body type, used in CSV headers and logs.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Body::State { .. } => "state",
+            Body::Wave { .. } => "wave",
+            Body::Torque { .. } => "torque",
+            Body::Reference { .. } => "reference",
+            Body::MrrcMonitor { .. } => "mrrc_monitor",
+        }
+    }
+
+    /// Named numeric fields of the body, in a fixed order; vectors are
+    /// flattened as `name[i]`. Used by the recorder and the metrics.
+    pub fn fields(&self) -> Vec<(&'static str, &[f64])> {
+        match self {
+            Body::State { q, qd, w, b } => vec![("q", q), ("qd", qd), ("w", w), ("b", std::slice::from_ref(b))],
+            Body::Wave { w, b } => vec![("w", w), ("b", std::slice::from_ref(b))],
+            Body::Torque { tau } => vec![("tau", tau)],
+            Body::Reference { q_d } => vec![("q_d", q_d)],
+            Body::MrrcMonitor { q_m, qd_m, q_md, q_d, v, v_m, energy } => vec![
+                ("q_m", q_m),
+                ("qd_m", qd_m),
+                ("q_md", q_md),
+                ("q_d", q_d),
+                ("v", v),
+                ("v_m", v_m),
+                ("energy", energy),
+            ],
+        }
+    }
+
+    /// CSV column names for this body.
+    pub fn columns(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        for (name, v) in self.fields() {
+            if v.len() == 1 && matches!(name, "b") {
+                out.push(name.to_string());
+            } else {
+                out.extend((0..v.len()).map(|i| format!("{name}[{i}]")));
+            }
+        }
+        out
+    }
+
+    /// Check every numeric field is finite.
+    pub fn check_finite(&self) -> Result<(), DecodeError> {
+        for (name, v) in self.fields() {
+            if v.iter().any(|x| !x.is_finite()) {
+                return Err(DecodeError::NonFinite { field: name });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// bincode configuration. The limit bounds what a decoder may allocate, so
+/// a garbage length prefix cannot make a node allocate gigabytes.
+fn cfg() -> impl bincode::config::Config {
+    bincode::config::standard().with_limit::<MAX_MESSAGE_BYTES>()
+}
+
+impl Envelope {
+    pub fn new(seq: u64, sender: &str, stamp: f64, body: Body) -> Self {
+        Self { version: SCHEMA_VERSION, seq, sender: sender.to_string(), stamp, due: stamp, hops: 0, body }
+    }
+
+    /// Encode into `buf` (cleared first).
+    pub fn encode_into(&self, buf: &mut Vec<u8>) {
+        buf.clear();
+        // Encoding a value of this shape cannot fail; a failure would be a bug.
+        bincode::serde::encode_into_std_write(self, buf, cfg()).expect("envelope encodes");
+    }
+
+    pub fn encode(&self) -> Vec<u8> {
+        let mut v = Vec::with_capacity(128);
+        self.encode_into(&mut v);
+        v
+    }
+
+    /// Decode and validate: version first, then shape, then finiteness.
+    /// Never panics, whatever the bytes.
+    pub fn decode(bytes: &[u8]) -> Result<Envelope, DecodeError> {
+        if bytes.len() > MAX_MESSAGE_BYTES {
+            return Err(DecodeError::TooLarge(bytes.len()));
+        }
+        let (version, _): (u16, usize) =
+            bincode::serde::decode_from_slice(bytes, cfg()).map_err(|e| DecodeError::Malformed(e.to_string()))?;
+        if version != SCHEMA_VERSION {
+            return Err(DecodeError::Version { got: version, want: SCHEMA_VERSION });
+        }
+        let (env, used): (Envelope, usize) =
+            bincode::serde::decode_from_slice(bytes, cfg()).map_err(|e| DecodeError::Malformed(e.to_string()))?;
+        if used != bytes.len() {
+            return Err(DecodeError::Malformed(format!("{} trailing bytes", bytes.len() - used)));
+        }
+        if !env.stamp.is_finite() {
+            return Err(DecodeError::NonFinite { field: "stamp" });
+        }
+        if !env.due.is_finite() {
+            return Err(DecodeError::NonFinite { field: "due" });
+        }
+        env.body.check_finite()?;
+        Ok(env)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> Envelope {
+        Envelope::new(7, "plant", 1.25, Body::State { q: vec![1.0, 2.0], qd: vec![0.1, -0.2], w: vec![0.0, 0.5], b: 0.3 })
+    }
+
+    #[test]
+    fn roundtrip() {
+        let e = sample();
+        assert_eq!(Envelope::decode(&e.encode()).unwrap(), e);
+    }
+
+    #[test]
+    fn refuses_other_version() {
+        let mut e = sample();
+        e.version = SCHEMA_VERSION + 1;
+        assert_eq!(Envelope::decode(&e.encode()), Err(DecodeError::Version { got: SCHEMA_VERSION + 1, want: SCHEMA_VERSION }));
+    }
+
+    #[test]
+    fn refuses_nan() {
+        let mut e = sample();
+        if let Body::State { qd, .. } = &mut e.body {
+            qd[1] = f64::NAN;
+        }
+        assert_eq!(Envelope::decode(&e.encode()), Err(DecodeError::NonFinite { field: "qd" }));
+        let mut e = sample();
+        e.stamp = f64::INFINITY;
+        assert_eq!(Envelope::decode(&e.encode()), Err(DecodeError::NonFinite { field: "stamp" }));
+    }
+
+    #[test]
+    fn garbage_never_panics() {
+        let good = sample().encode();
+        let mut s = 99u64;
+        for len in 0..good.len() {
+            let _ = Envelope::decode(&good[..len]);
+        }
+        for _ in 0..5000 {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let mut b = good.clone();
+            let i = (s >> 33) as usize % b.len();
+            b[i] ^= (s >> 13) as u8 | 1;
+            let _ = Envelope::decode(&b);
+        }
+        assert!(Envelope::decode(&[0xff; 64]).is_err());
+        assert!(Envelope::decode(&vec![1u8; MAX_MESSAGE_BYTES + 1]).is_err());
+    }
+
+    #[test]
+    fn columns_flatten_vectors() {
+        assert_eq!(sample().body.columns(), vec!["q[0]", "q[1]", "qd[0]", "qd[1]", "w[0]", "w[1]", "b"]);
+    }
+}
