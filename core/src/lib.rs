@@ -14,6 +14,7 @@ pub mod graph;
 pub mod logic;
 pub mod metrics;
 pub mod msg;
+pub mod sim;
 pub mod stats;
 pub mod wave;
 

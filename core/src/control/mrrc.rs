@@ -8,7 +8,7 @@
 //! compensator (3.27)-(3.30) then modifies v_m.
 
 use crate::wave;
-use nalgebra::{DMatrix, DVector};
+use nalgebra::DVector;
 
 /// Parameters of the full-state compensator (3.28)-(3.30), one entry per
 /// coordinate.
@@ -347,5 +347,56 @@ mod tests {
             c.step(&qd, None, 0.005);
         }
         assert!((&c.q_m - &qd).abs().max() < 1e-3, "{}", c.q_m);
+    }
+
+    /// (3.14)-(3.15) along a closed-loop trajectory with the manipulator and
+    /// delay lines of N2 and N1 samples: the energy put into the channel,
+    /// Σ (q̇_mdᵀτ_m - q̇ᵀ(τ - b q̇)) dt, equals the energy of the waves in
+    /// flight plus ½ Σ E_i, and so stays ≥ 0 — with and without the
+    /// compensator (whose E_i ≥ 0 is exactly what keeps the channel passive).
+    #[test]
+    fn channel_energy_3_15_is_stored_never_created() {
+        use crate::dynamics::{Manipulator2, Rk4Plant};
+        use std::collections::VecDeque;
+        for comp in [false, true] {
+            let mut c = Mrrc::new(manip_params(comp)).unwrap();
+            let b = c.params().b;
+            let s2b = (2.0 * b).sqrt();
+            let mut plant = Rk4Plant::new(Box::new(Manipulator2::default()), DVector::from_vec(vec![-0.5, -0.785]), DVector::zeros(2), 4);
+            let dt = 0.005;
+            let (n2, n1) = (100usize, 200usize); // T2 = 0.5 s, T1 = 1.0 s
+            let mut down: VecDeque<DVector<f64>> = (0..n2).map(|_| DVector::zeros(2)).collect();
+            let mut up: VecDeque<Option<DelayedPlant>> = (0..n1).map(|_| None).collect();
+            let q_d = DVector::from_vec(vec![std::f64::consts::PI; 2]);
+            let mut injected = 0.0;
+            let mut min_injected = f64::INFINITY;
+            for _ in 0..16_000 {
+                // plant side at t_k: w_k = w_m(t_k - T2)
+                let w = down.pop_front().unwrap();
+                let tau = &w * s2b;
+                let qd = plant.state.qd.clone();
+                up.push_back(Some(DelayedPlant { q: plant.state.q.clone(), qd: qd.clone(), w: w.clone() }));
+                // controller side at t_k with the state of t_k - T1
+                let arrived = up.pop_front().unwrap();
+                let o = c.step(&q_d, arrived.as_ref(), dt);
+                let qd_md = (&o.tau_m - &o.v_m * s2b) / b;
+                down.push_back(o.w_m.clone());
+                injected += (qd_md.dot(&o.tau_m) - qd.dot(&(&tau - &qd * b))) * dt;
+                min_injected = min_injected.min(injected);
+                plant.step(&tau, dt);
+                // stored: ½∫w_m² over the down line + ½∫v² over the up line + ½ΣE
+                let in_down: f64 = down.iter().map(|w| 0.5 * w.norm_squared() * dt).sum();
+                let in_up: f64 = up.iter().flatten().map(|p| 0.5 * c.returning_wave(p).norm_squared() * dt).sum();
+                let stored = in_down + in_up + 0.5 * c.energy.sum();
+                assert!((injected - stored).abs() <= 1e-9 * (1.0 + stored.abs()), "comp={comp}: {injected} vs {stored}");
+            }
+            assert!(min_injected >= -1e-12, "comp={comp}: channel generated energy ({min_injected})");
+            assert!(c.energy.min() >= 0.0);
+            if comp {
+                assert!(c.energy.max() > 0.01, "the compensator never built energy: {}", c.energy);
+            } else {
+                assert_eq!(c.energy.max(), 0.0);
+            }
+        }
     }
 }

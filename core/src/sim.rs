@@ -1,0 +1,219 @@
+//! Deterministic one-process execution of a graph in virtual time.
+//!
+//! Every node's logic is the object its binary would run; messages pass
+//! with zero transport latency, channel deliveries happen exactly at their
+//! due times, and ticks happen exactly at their deadlines. At equal times a
+//! tick runs before a delivery, which is what the real processes see: a
+//! message delivered "at" t reaches its reader a few microseconds after t.
+
+use crate::graph::Graph;
+use crate::logic::{build_logic, tick_time, Emit, NodeLogic};
+use crate::msg::Envelope;
+use std::cmp::Ordering;
+use std::collections::{BTreeMap, BinaryHeap};
+
+/// Receives everything the simulated nodes publish and refuse.
+pub trait SimSink {
+    /// `node` published `env` on output `port` (key `key`) at time `now`.
+    fn published(&mut self, node: &str, port: &str, key: &str, now: f64, env: &Envelope);
+    /// `node` refused a message on input `port`.
+    fn refused(&mut self, node: &str, port: &str, why: &str);
+}
+
+struct SimNode {
+    name: String,
+    logic: Box<dyn NodeLogic>,
+    outputs: Vec<(String, String)>,
+    inputs: Vec<String>,
+    seq: Vec<u64>,
+    tick: u64,
+}
+
+#[derive(Debug, PartialEq)]
+struct Event {
+    t: f64,
+    class: u8, // 0 = tick, 1 = due
+    node: usize,
+    order: u64,
+}
+
+impl Eq for Event {}
+impl PartialOrd for Event {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Event {
+    // BinaryHeap is a max-heap: reverse for earliest first.
+    fn cmp(&self, o: &Self) -> Ordering {
+        o.t.total_cmp(&self.t).then(o.class.cmp(&self.class)).then(o.node.cmp(&self.node)).then(o.order.cmp(&self.order))
+    }
+}
+
+/// The simulator of one graph.
+pub struct Simulator {
+    nodes: Vec<SimNode>,
+    subscribers: BTreeMap<String, Vec<(usize, usize)>>,
+    queue: BinaryHeap<Event>,
+    order: u64,
+    pub messages: u64,
+}
+
+impl Simulator {
+    pub fn new(graph: &Graph) -> Result<Self, String> {
+        let mut nodes = Vec::new();
+        let mut subscribers: BTreeMap<String, Vec<(usize, usize)>> = BTreeMap::new();
+        for (i, spec) in graph.nodes.iter().enumerate() {
+            let logic = build_logic(graph, &spec.name)?;
+            let inputs = spec.input_keys();
+            for (j, (_, key)) in inputs.iter().enumerate() {
+                subscribers.entry(key.clone()).or_default().push((i, j));
+            }
+            let outputs = spec.outputs();
+            nodes.push(SimNode {
+                name: spec.name.clone(),
+                seq: vec![0; outputs.len()],
+                outputs,
+                inputs: inputs.into_iter().map(|(p, _)| p).collect(),
+                logic,
+                tick: 0,
+            });
+        }
+        let mut s = Simulator { nodes, subscribers, queue: BinaryHeap::new(), order: 0, messages: 0 };
+        for i in 0..s.nodes.len() {
+            if let Some(p) = s.nodes[i].logic.period() {
+                let t = tick_time(0, p, s.nodes[i].logic.phase());
+                s.push(t, 0, i);
+            }
+        }
+        Ok(s)
+    }
+
+    fn push(&mut self, t: f64, class: u8, node: usize) {
+        self.order += 1;
+        self.queue.push(Event { t, class, node, order: self.order });
+    }
+
+    /// Run every event with t < `until`.
+    pub fn run(&mut self, until: f64, sink: &mut dyn SimSink) {
+        let mut out = Vec::new();
+        while let Some(ev) = self.queue.pop() {
+            if ev.t >= until {
+                break;
+            }
+            let i = ev.node;
+            out.clear();
+            if ev.class == 0 {
+                self.nodes[i].logic.on_tick(ev.t, &mut out);
+                let n = &mut self.nodes[i];
+                n.tick += 1;
+                let p = n.logic.period().expect("ticking node is periodic");
+                let next = tick_time(n.tick, p, n.logic.phase());
+                self.push(next, 0, i);
+            } else {
+                match self.nodes[i].logic.next_due() {
+                    Some(d) if d <= ev.t => self.nodes[i].logic.on_due(ev.t, &mut out),
+                    _ => continue, // stale wake-up
+                }
+                if let Some(d) = self.nodes[i].logic.next_due() {
+                    self.push(d, 1, i);
+                }
+            }
+            let emits: Vec<Emit> = std::mem::take(&mut out);
+            for e in emits {
+                self.publish(i, ev.t, e, sink);
+            }
+        }
+    }
+
+    fn publish(&mut self, i: usize, now: f64, e: Emit, sink: &mut dyn SimSink) {
+        let (port, env) = {
+            let n = &mut self.nodes[i];
+            match e {
+                Emit::Body { port, body } => {
+                    let env = Envelope::new(n.seq[port], &n.name, now, body);
+                    n.seq[port] += 1;
+                    (port, env)
+                }
+                Emit::Forward { port, env } => (port, env),
+            }
+        };
+        let (pname, key) = self.nodes[i].outputs[port].clone();
+        sink.published(&self.nodes[i].name, &pname, &key, now, &env);
+        self.messages += 1;
+        let subs = self.subscribers.get(&key).cloned().unwrap_or_default();
+        for (j, input) in subs {
+            let before = self.nodes[j].logic.next_due();
+            if let Err(why) = self.nodes[j].logic.on_message(now, input, &env) {
+                let port = self.nodes[j].inputs[input].clone();
+                sink.refused(&self.nodes[j].name.clone(), &port, &why);
+            }
+            let after = self.nodes[j].logic.next_due();
+            if let Some(d) = after {
+                if before.is_none_or(|b| d < b) {
+                    self.push(d, 1, j);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::Graph;
+
+    #[derive(Default)]
+    struct Collect {
+        last: BTreeMap<String, Envelope>,
+        count: BTreeMap<String, usize>,
+        refused: usize,
+    }
+    impl SimSink for Collect {
+        fn published(&mut self, _n: &str, _p: &str, key: &str, _now: f64, env: &Envelope) {
+            self.last.insert(key.to_string(), env.clone());
+            *self.count.entry(key.to_string()).or_default() += 1;
+        }
+        fn refused(&mut self, _n: &str, _p: &str, _w: &str) {
+            self.refused += 1;
+        }
+    }
+
+    fn graph(sets: &[&str]) -> Graph {
+        let src = include_str!("../../launch/graphs/mrrc_manipulator.toml");
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        Graph::from_toml("mrrc_manipulator.toml", src, &sets).unwrap()
+    }
+
+    fn final_state(sets: &[&str], until: f64) -> (Vec<f64>, Vec<f64>, Collect) {
+        let g = graph(sets);
+        let mut sim = Simulator::new(&g).unwrap();
+        let mut c = Collect::default();
+        sim.run(until, &mut c);
+        let crate::msg::Body::State { q, .. } = c.last["plant/state"].body.clone() else { panic!() };
+        let crate::msg::Body::MrrcMonitor { q_m, .. } = c.last["controller/monitor"].body.clone() else { panic!() };
+        (q, q_m, c)
+    }
+
+    /// Fig. 3.4: without the compensator q_m → q_d and q_m - q → q_m(0) - q(0)
+    /// = [1/2, π/4] (3.26).
+    #[test]
+    fn fig_3_4_offset_without_compensator() {
+        let (q, q_m, c) = final_state(&["controller.compensator=false"], 120.0);
+        let pi = std::f64::consts::PI;
+        assert_eq!(c.refused, 0);
+        assert!((q_m[0] - pi).abs() < 0.02 && (q_m[1] - pi).abs() < 0.02, "q_m = {q_m:?}");
+        assert!((q_m[0] - q[0] - 0.5).abs() < 0.02, "offset 1 = {}", q_m[0] - q[0]);
+        assert!((q_m[1] - q[1] - pi / 4.0).abs() < 0.02, "offset 2 = {}", q_m[1] - q[1]);
+    }
+
+    /// Fig. 3.5: with the compensator q → [π, π].
+    #[test]
+    fn fig_3_5_compensator_reaches_q_d() {
+        let (q, _, c) = final_state(&[], 120.0);
+        let pi = std::f64::consts::PI;
+        assert!((q[0] - pi).abs() < 0.05 && (q[1] - pi).abs() < 0.05, "q = {q:?}");
+        // every sample the plant published reached the controller
+        assert_eq!(c.count["plant/state"], c.count["plant/state/rx"] + 200, "1.0 s of samples still in flight");
+    }
+}
