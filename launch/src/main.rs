@@ -1,0 +1,100 @@
+//! `lagnet`: run a launch graph as real processes (`run`), simulate the same
+//! graph deterministically in one process (`sim`), or validate it (`check`).
+
+mod run;
+mod simulate;
+mod summary;
+
+use clap::{Args, Parser, Subcommand};
+use lagnet::graph::Graph;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "lagnet", version, about = "Networked Lagrangian systems with delays: launch, simulate, check")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run the graph: every node a process, topics over iceoryx2.
+    Run(RunArgs),
+    /// Step the same graph in one process in virtual time (deterministic).
+    Sim(RunArgs),
+    /// Validate the graph (schema, wiring, stability conditions) and exit.
+    Check(CheckArgs),
+}
+
+#[derive(Args, Clone)]
+pub struct CheckArgs {
+    /// Launch graph (TOML).
+    pub graph: PathBuf,
+    /// Override a parameter: `node.param=value` or `scenario.duration=10`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+}
+
+#[derive(Args, Clone)]
+pub struct RunArgs {
+    #[command(flatten)]
+    pub check: CheckArgs,
+    /// Speed factor (simulated seconds per wall second); default from the graph.
+    #[arg(long)]
+    pub speed: Option<f64>,
+    /// Duration in simulated seconds; default from the graph.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Run directory; default runs/<timestamp>-<scenario>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Seed for every random decision of the run.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Print only the summary's path and metrics, no progress lines.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// Load and validate a graph with the command-line overrides applied.
+pub fn load(check: &CheckArgs, speed: Option<f64>, duration: Option<f64>, seed: Option<u64>) -> Result<Graph, String> {
+    let path = check.graph.to_string_lossy().to_string();
+    let text = std::fs::read_to_string(&check.graph).map_err(|e| format!("{path}: {e}"))?;
+    let mut g = Graph::from_toml(&path, &text, &check.set).map_err(|e| e.to_string())?;
+    if let Some(s) = speed {
+        if !(s.is_finite() && s > 0.0) {
+            return Err(format!("--speed {s}: must be > 0"));
+        }
+        g.speed = s;
+    }
+    if let Some(d) = duration {
+        if !(d.is_finite() && d > 0.0) {
+            return Err(format!("--duration {d}: must be > 0 s"));
+        }
+        g.duration = d;
+    }
+    if let Some(s) = seed {
+        g.seed = s;
+    }
+    Ok(g)
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let r = match cli.cmd {
+        Cmd::Check(c) => load(&c, None, None, None).map(|g| {
+            println!("{}: ok ({} nodes: {})", c.graph.display(), g.nodes.len(), g.nodes.iter().map(|n| n.name.as_str()).collect::<Vec<_>>().join(", "));
+            0
+        }),
+        Cmd::Run(a) => run::run(&a),
+        Cmd::Sim(a) => simulate::sim(&a),
+    };
+    match r {
+        Ok(code) => ExitCode::from(code),
+        Err(e) => {
+            eprintln!("lagnet: {e}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,309 @@
+//! `lagnet run`: every node of the graph as its own process.
+//!
+//! Start-up is a barrier: each node opens all its ports, prints `READY`, and
+//! waits; when all are ready the launcher picks one epoch a little in the
+//! future and sends `START <epoch_ns>` to each, so no sample is sent before
+//! its subscriber exists. Supervision: a node that exits before the end of
+//! the run, or with a failure status, stops the whole graph (policy
+//! `stop-all`) and the launcher exits non-zero naming it. Ctrl-C and SIGTERM
+//! stop the graph cleanly. Nodes live in their own process group (a
+//! terminal's Ctrl-C reaches only the launcher, which then stops them), get
+//! SIGTERM from the kernel if the launcher dies (PR_SET_PDEATHSIG), and also
+//! stop when the launcher's end of their stdin closes.
+
+use crate::summary;
+use crate::RunArgs;
+use lagnet::graph::{binary_of, Graph};
+use lagnet_runtime::{Clock, NodeReport};
+use lagnet_transport::{cleanup_run, leftovers, monotonic_ns};
+use serde_json::{json, Value};
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::os::unix::process::ExitStatusExt;
+use std::path::Path;
+use std::process::{ExitStatus, Stdio};
+use std::time::Duration;
+use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
+use tokio::process::{ChildStdin, Command};
+use tokio::sync::mpsc;
+
+enum Ev {
+    Line(usize, String),
+    Exit(usize, std::io::Result<ExitStatus>),
+}
+
+struct Proc {
+    name: String,
+    binary: &'static str,
+    pid: u32,
+    stdin: Option<ChildStdin>,
+    status: Option<String>,
+    success: Option<bool>,
+    ready: bool,
+    exited_at: Option<f64>,
+}
+
+fn describe(s: &std::io::Result<ExitStatus>) -> (String, bool) {
+    match s {
+        Ok(s) => match (s.code(), s.signal()) {
+            (Some(c), _) => (format!("exit code {c}"), c == 0),
+            (None, Some(sig)) => (format!("killed by signal {sig}"), false),
+            _ => ("unknown".into(), false),
+        },
+        Err(e) => (format!("wait failed: {e}"), false),
+    }
+}
+
+fn tail(path: &Path, n: usize) -> String {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let lines: Vec<&str> = text.lines().collect();
+    lines[lines.len().saturating_sub(n)..].join("\n")
+}
+
+pub fn run(a: &RunArgs) -> Result<u8, String> {
+    let g = crate::load(&a.check, a.speed, a.duration, a.seed)?;
+    let bin_dir = std::env::current_exe().map_err(|e| e.to_string())?.parent().map(Path::to_path_buf).unwrap_or_default();
+    // Every binary must be there before anything starts.
+    for n in &g.nodes {
+        let b = bin_dir.join(binary_of(&n.kind));
+        if !b.exists() {
+            return Err(format!("node {}: binary {} not found (build the workspace: cargo build --release)", n.name, b.display()));
+        }
+    }
+    let run_id = summary::new_run_id();
+    let dir = summary::out_dir(&a.out, &g, &run_id);
+    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let resolved = dir.join("graph.resolved.json");
+    std::fs::write(&resolved, serde_json::to_string_pretty(&g).expect("json")).map_err(|e| format!("{}: {e}", resolved.display()))?;
+    println!("lagnet: run {run_id} of {} ({} nodes), speed {}, {} s simulated; run directory {}", g.name, g.nodes.len(), g.speed, g.duration, dir.display());
+
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| e.to_string())?;
+    let t0 = std::time::Instant::now();
+    let outcome = rt.block_on(supervise(&g, &dir, &resolved, &run_id, &bin_dir, a.quiet));
+    drop(rt);
+    // Whatever happened, the run's shared memory goes.
+    let cleanup = cleanup_run(&run_id);
+    let left = leftovers(&run_id);
+    let (status, code, procs) = match outcome {
+        Ok((status, code, procs)) => (status, code, procs),
+        Err(e) => return Err(e),
+    };
+    let mut reports = BTreeMap::new();
+    for p in &procs {
+        let f = dir.join(format!("{}.stats.json", p.name));
+        if let Ok(text) = std::fs::read_to_string(&f) {
+            if let Ok(r) = serde_json::from_str::<NodeReport>(&text) {
+                reports.insert(p.name.clone(), r);
+            }
+        }
+    }
+    let nodes: Vec<Value> = procs
+        .iter()
+        .map(|p| {
+            json!({ "name": p.name, "binary": p.binary, "pid": p.pid, "exit_status": p.status, "exit_reason": reports.get(&p.name).map(|r| r.exit.clone()), "exited_at_s": p.exited_at })
+        })
+        .collect();
+    let mut timing = summary::timing(&g, &reports);
+    timing["shared_memory"] = json!({ "removed": cleanup.as_ref().map(|n| *n as i64).unwrap_or(-1), "leftovers": left });
+    let s = summary::write(&dir, &g, "run", &run_id, timing, json!(nodes), t0.elapsed().as_secs_f64(), &status)?;
+    if a.quiet {
+        println!("{}", dir.join("summary.json").display());
+    } else {
+        summary::print(&s, &dir);
+    }
+    if code != 0 {
+        eprintln!("lagnet: {status}");
+    }
+    Ok(code)
+}
+
+async fn supervise(g: &Graph, dir: &Path, resolved: &Path, run_id: &str, bin_dir: &Path, quiet: bool) -> Result<(String, u8, Vec<Proc>), String> {
+    let (tx, mut rx) = mpsc::unbounded_channel::<Ev>();
+    let mut procs: Vec<Proc> = Vec::new();
+    let mut spawn_error = None;
+    for (i, n) in g.nodes.iter().enumerate() {
+        let binary = binary_of(&n.kind);
+        let log_path = dir.join(format!("{}.log", n.name));
+        let log = std::fs::File::create(&log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
+        let mut cmd = Command::new(bin_dir.join(binary));
+        cmd.arg("--graph").arg(resolved).arg("--node").arg(&n.name).arg("--run").arg(run_id).arg("--out").arg(dir);
+        cmd.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::from(log)).kill_on_drop(true);
+        let parent = std::process::id() as i32;
+        // SAFETY: only async-signal-safe calls between fork and exec.
+        unsafe {
+            cmd.pre_exec(move || {
+                libc::setpgid(0, 0);
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                if libc::getppid() != parent {
+                    libc::_exit(3); // the launcher died before prctl took effect
+                }
+                Ok(())
+            });
+        }
+        let mut child = match cmd.spawn() {
+            Ok(c) => c,
+            Err(e) => {
+                spawn_error = Some(format!("node {}: cannot start {}: {e}", n.name, binary));
+                break;
+            }
+        };
+        let pid = child.id().unwrap_or(0);
+        let stdin = child.stdin.take();
+        if let Some(out) = child.stdout.take() {
+            let tx = tx.clone();
+            tokio::spawn(async move {
+                let mut lines = BufReader::new(out).lines();
+                while let Ok(Some(l)) = lines.next_line().await {
+                    let _ = tx.send(Ev::Line(i, l));
+                }
+            });
+        }
+        let txe = tx.clone();
+        tokio::spawn(async move {
+            let s = child.wait().await;
+            let _ = txe.send(Ev::Exit(i, s));
+        });
+        procs.push(Proc { name: n.name.clone(), binary, pid, stdin, status: None, success: None, ready: false, exited_at: None });
+    }
+
+    let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(|e| e.to_string())?;
+    let mut sigint = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt()).map_err(|e| e.to_string())?;
+    let mut failure: Option<String> = spawn_error;
+    let mut interrupted = false;
+
+    // Phase 1: the ready barrier.
+    if failure.is_none() {
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+        while failure.is_none() && !interrupted && !procs.iter().all(|p| p.ready) {
+            tokio::select! {
+                ev = rx.recv() => match ev {
+                    Some(Ev::Line(i, l)) if l.trim() == "READY" => procs[i].ready = true,
+                    Some(Ev::Line(..)) => {}
+                    Some(Ev::Exit(i, s)) => {
+                        let (d, ok) = describe(&s);
+                        procs[i].status = Some(d.clone());
+                        procs[i].success = Some(ok);
+                        let log = dir.join(format!("{}.log", procs[i].name));
+                        failure = Some(format!("node `{}` ({}) exited during start-up with {d}; log {}:\n{}", procs[i].name, procs[i].binary, log.display(), tail(&log, 5)));
+                    }
+                    None => failure = Some("supervision channel closed".into()),
+                },
+                _ = tokio::time::sleep_until(deadline) => {
+                    let late: Vec<&str> = procs.iter().filter(|p| !p.ready).map(|p| p.name.as_str()).collect();
+                    failure = Some(format!("nodes not ready after 30 s: {}", late.join(", ")));
+                }
+                _ = sigint.recv() => interrupted = true,
+                _ = sigterm.recv() => interrupted = true,
+            }
+        }
+    }
+
+    // Phase 2: one epoch for all.
+    let epoch = monotonic_ns() + 100_000_000;
+    let clock = Clock::new(epoch, g.speed);
+    if failure.is_none() && !interrupted {
+        for p in procs.iter_mut() {
+            if let Some(s) = p.stdin.as_mut() {
+                if let Err(e) = s.write_all(format!("START {epoch}\n").as_bytes()).await {
+                    failure = Some(format!("node `{}`: cannot send START: {e}", p.name));
+                }
+                let _ = s.flush().await;
+            }
+        }
+    }
+
+    // Phase 3: supervision until every node has finished.
+    let tty = std::io::stdout().is_terminal();
+    let wall_budget = Duration::from_secs_f64(g.duration / g.speed + 30.0);
+    let hard_deadline = tokio::time::Instant::now() + wall_budget;
+    let mut ticker = tokio::time::interval(Duration::from_millis(if tty { 250 } else { 5000 }));
+    while failure.is_none() && !interrupted && procs.iter().any(|p| p.status.is_none()) {
+        tokio::select! {
+            ev = rx.recv() => match ev {
+                Some(Ev::Exit(i, s)) => {
+                    let t = clock.now();
+                    let (d, ok) = describe(&s);
+                    let p = &mut procs[i];
+                    p.status = Some(d.clone());
+                    p.success = Some(ok);
+                    p.exited_at = Some(t);
+                    if !ok || t < g.duration {
+                        let log = dir.join(format!("{}.log", p.name));
+                        failure = Some(format!(
+                            "node `{}` ({}, pid {}) exited {} at t = {t:.3} s of {} s with {d}; stopping the rest (policy stop-all); log {}:\n{}",
+                            p.name, p.binary, p.pid, if t < g.duration { "early" } else { "with a failure" }, g.duration, log.display(), tail(&log, 5)
+                        ));
+                    }
+                }
+                Some(Ev::Line(..)) => {}
+                None => failure = Some("supervision channel closed".into()),
+            },
+            _ = ticker.tick() => {
+                if !quiet {
+                    let t = clock.now().clamp(0.0, g.duration);
+                    let wall = (monotonic_ns().saturating_sub(epoch)) as f64 * 1e-9;
+                    if tty {
+                        print!("\r  t = {t:7.2} / {:.1} s simulated   wall {wall:6.2} s   speed x{}   ", g.duration, g.speed);
+                        let _ = std::io::Write::flush(&mut std::io::stdout());
+                    } else {
+                        println!("  t = {t:.1} / {:.1} s simulated, wall {wall:.1} s, speed x{}", g.duration, g.speed);
+                    }
+                }
+            }
+            _ = tokio::time::sleep_until(hard_deadline) => {
+                failure = Some(format!("the run did not finish within {:.0} s of wall time", wall_budget.as_secs_f64()));
+            }
+            _ = sigint.recv() => interrupted = true,
+            _ = sigterm.recv() => interrupted = true,
+        }
+    }
+    if tty && !quiet {
+        println!();
+    }
+
+    // Stop whatever still runs: SIGTERM, then SIGKILL after 3 s.
+    stop_all(&mut procs, &mut rx, &clock).await;
+
+    let (status, code) = match (&failure, interrupted) {
+        (Some(f), _) => (format!("failed: {f}"), 1),
+        (None, true) => ("interrupted".to_string(), 130),
+        (None, false) => ("ok".to_string(), 0),
+    };
+    Ok((status, code, procs))
+}
+
+async fn stop_all(procs: &mut [Proc], rx: &mut mpsc::UnboundedReceiver<Ev>, clock: &Clock) {
+    for p in procs.iter_mut() {
+        p.stdin = None; // EOF: the node's watchdog stops it
+        if p.status.is_none() && p.pid != 0 {
+            // SAFETY: signalling our own child by pid.
+            unsafe { libc::kill(p.pid as i32, libc::SIGTERM) };
+        }
+    }
+    let mut killed = false;
+    let soft = tokio::time::Instant::now() + Duration::from_secs(3);
+    let hard = soft + Duration::from_secs(3);
+    while procs.iter().any(|p| p.status.is_none() && p.pid != 0) {
+        tokio::select! {
+            ev = rx.recv() => match ev {
+                Some(Ev::Exit(i, s)) => {
+                    let (d, ok) = describe(&s);
+                    procs[i].status = Some(d);
+                    procs[i].success = Some(ok);
+                    procs[i].exited_at = Some(clock.now());
+                }
+                Some(_) => {}
+                None => break,
+            },
+            _ = tokio::time::sleep_until(soft), if !killed => {
+                for p in procs.iter().filter(|p| p.status.is_none() && p.pid != 0) {
+                    // SAFETY: as above.
+                    unsafe { libc::kill(p.pid as i32, libc::SIGKILL) };
+                }
+                killed = true;
+            }
+            _ = tokio::time::sleep_until(hard) => break,
+        }
+    }
+}
+

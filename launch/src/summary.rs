@@ -1,0 +1,174 @@
+//! The run directory's summary: scenario, parameters, metrics, timing and
+//! node statuses, computed the same way for `run` and `sim`.
+
+use lagnet::graph::{Graph, NodeKind};
+use lagnet::metrics::{mrrc_metrics, Series};
+use lagnet_runtime::NodeReport;
+use serde_json::{json, Map, Value};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// A unique run id: short, file-name safe.
+pub fn new_run_id() -> String {
+    let ns = lagnet_transport::monotonic_ns();
+    format!("r{:x}{:x}", std::process::id(), ns % 0xffff_ffff)
+}
+
+/// UTC timestamp `YYYYmmdd-HHMMSS` without a date library.
+pub fn timestamp() -> String {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0) as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // civil-from-days (proleptic Gregorian)
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}", rem / 3600, rem % 3600 / 60, rem % 60)
+}
+
+pub fn out_dir(requested: &Option<PathBuf>, g: &Graph, run_id: &str) -> PathBuf {
+    requested.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-{run_id}", timestamp(), g.name)))
+}
+
+fn read_series(dir: &Path, node: &str, port: &str) -> Result<Series, String> {
+    let p = dir.join(format!("{node}.{port}.csv"));
+    let text = std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+    Series::parse_csv(&text).map_err(|e| format!("{}: {e}", p.display()))
+}
+
+/// Scenario metrics from the recorded CSVs.
+pub fn metrics(dir: &Path, g: &Graph) -> Value {
+    let Some(m) = &g.metrics else { return Value::Null };
+    let r = (|| -> Result<Value, String> {
+        let plant = read_series(dir, &m.plant, "state")?;
+        let monitor = read_series(dir, &m.controller, "monitor")?;
+        let reference = read_series(dir, &m.reference, "reference")?;
+        Ok(mrrc_metrics(m, &plant, &monitor, &reference))
+    })();
+    r.unwrap_or_else(|e| json!({ "error": e }))
+}
+
+/// Timing and loss figures from the nodes' reports (`run` mode).
+pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
+    let mut nodes = Map::new();
+    for (name, r) in reports {
+        nodes.insert(
+            name.clone(),
+            json!({
+                "period_error_us": { "p50": r.period_error_us.p50, "p99": r.period_error_us.p99, "max": r.period_error_us.max, "n": r.period_error_us.n },
+                "ticks": r.ticks,
+                "overruns": r.overruns,
+            }),
+        );
+    }
+    // who receives each key
+    let mut readers: BTreeMap<String, Vec<(String, &lagnet_runtime::NodeReport, String)>> = BTreeMap::new();
+    for n in &g.nodes {
+        if let Some(r) = reports.get(&n.name) {
+            for (port, key) in n.input_keys() {
+                readers.entry(key).or_default().push((n.name.clone(), r, port));
+            }
+        }
+    }
+    let mut edges = Vec::new();
+    let (mut dropped, mut malformed, mut refused) = (0u64, 0u64, 0u64);
+    for n in &g.nodes {
+        let Some(r) = reports.get(&n.name) else { continue };
+        for (port, key) in n.outputs() {
+            let sent = r.outputs.get(&port).map(|x| x.1).unwrap_or(0);
+            for (reader, rr, rport) in readers.get(&key).map(Vec::as_slice).unwrap_or(&[]) {
+                let inp = &rr.inputs[rport];
+                let lost = sent.saturating_sub(inp.received);
+                dropped += lost;
+                malformed += inp.malformed + inp.version_mismatch;
+                refused += inp.refused;
+                edges.push(json!({ "key": key, "from": n.name, "to": reader, "sent": sent, "received": inp.received, "dropped": lost,
+                    "malformed": inp.malformed, "version_mismatch": inp.version_mismatch, "refused": inp.refused,
+                    "age_beyond_due_us": { "p50": inp.age_beyond_due_us.p50, "p99": inp.age_beyond_due_us.p99, "max": inp.age_beyond_due_us.max } }));
+            }
+        }
+    }
+    let mut routes = Vec::new();
+    for n in &g.nodes {
+        let NodeKind::Channel(c) = &n.kind else { continue };
+        let Some(r) = reports.get(&n.name) else { continue };
+        for (i, route) in c.routes.iter().enumerate() {
+            let port = format!("route{i}");
+            let received = r.inputs.get(&port).map(|x| x.received).unwrap_or(0);
+            let delivered = r.outputs.get(&port).map(|x| x.1).unwrap_or(0);
+            let d = r.delivery_error_us.get(&port).cloned().unwrap_or_default();
+            let age = readers
+                .get(&route.to)
+                .and_then(|v| v.first())
+                .map(|(_, rr, p)| rr.inputs[p].age_beyond_due_us)
+                .unwrap_or_default();
+            routes.push(json!({
+                "channel": n.name, "from": route.from, "to": route.to, "delay_s": route.delay,
+                "received": received, "delivered": delivered, "in_flight_at_end": received.saturating_sub(delivered),
+                "delivery_error_us": { "p50": d.p50, "p99": d.p99, "max": d.max },
+                "age_beyond_delay_us": { "p50": age.p50, "p99": age.p99, "max": age.max },
+            }));
+        }
+    }
+    json!({ "nodes": nodes, "routes": routes, "edges": edges, "dropped": dropped, "malformed": malformed, "refused": refused })
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn write(dir: &Path, g: &Graph, mode: &str, run_id: &str, timing: Value, nodes: Value, wall_s: f64, status: &str) -> Result<Value, String> {
+    let parameters = serde_json::to_value(&g.nodes).map_err(|e| e.to_string())?;
+    let s = json!({
+        "scenario": g.name,
+        "title": g.title,
+        "graph": g.source_file,
+        "overrides": g.overrides,
+        "mode": mode,
+        "status": status,
+        "run_id": run_id,
+        "speed": g.speed,
+        "duration_s": g.duration,
+        "seed": g.seed,
+        "wall_time_s": wall_s,
+        "parameters": parameters,
+        "metrics": metrics(dir, g),
+        "timing": timing,
+        "nodes": nodes,
+    });
+    let p = dir.join("summary.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&s).expect("json")).map_err(|e| format!("{}: {e}", p.display()))?;
+    Ok(s)
+}
+
+/// A few lines for the terminal.
+pub fn print(s: &Value, dir: &Path) {
+    println!("run directory: {}", dir.display());
+    println!("scenario {} ({}), mode {}, status {}", s["scenario"].as_str().unwrap_or(""), s["title"].as_str().unwrap_or(""), s["mode"].as_str().unwrap_or(""), s["status"].as_str().unwrap_or(""));
+    let m = &s["metrics"];
+    if !m.is_null() {
+        for k in ["final_q", "final_qm", "final_q_d", "final_tracking_error", "settle_time_s", "compensator_energy_final"] {
+            println!("  {k:26} {}", fmt_val(&m[k]));
+        }
+    }
+    let t = &s["timing"];
+    if let Some(nodes) = t["nodes"].as_object() {
+        for (n, v) in nodes {
+            println!("  loop {n:10} period error p50 {:>8.1} us  p99 {:>8.1} us  overruns {}", v["period_error_us"]["p50"].as_f64().unwrap_or(f64::NAN), v["period_error_us"]["p99"].as_f64().unwrap_or(f64::NAN), v["overruns"]);
+        }
+        for r in t["routes"].as_array().into_iter().flatten() {
+            println!("  route {} -> {} ({} s): age beyond delay p50 {:.1} us p99 {:.1} us", r["from"].as_str().unwrap_or(""), r["to"].as_str().unwrap_or(""), r["delay_s"], r["age_beyond_delay_us"]["p50"].as_f64().unwrap_or(f64::NAN), r["age_beyond_delay_us"]["p99"].as_f64().unwrap_or(f64::NAN));
+        }
+        println!("  dropped {}  malformed {}  refused {}", t["dropped"], t["malformed"], t["refused"]);
+    }
+}
+
+fn fmt_val(v: &Value) -> String {
+    match v {
+        Value::Array(a) => format!("[{}]", a.iter().map(fmt_val).collect::<Vec<_>>().join(", ")),
+        Value::Number(n) => format!("{:.4}", n.as_f64().unwrap_or(f64::NAN)),
+        other => other.to_string(),
+    }
+}

@@ -1,0 +1,20 @@
+//! The imperative shell around a [`NodeLogic`]: everything a node binary
+//! does that is not control math.
+//!
+//! Life of a node process, as the launcher drives it:
+//! 1. parse arguments, read the resolved graph, build the logic, open the
+//!    bus and every port (nothing is sent yet);
+//! 2. print `READY` on stdout; wait for `START <epoch_ns>` on stdin;
+//! 3. loop at absolute deadlines `epoch + t/speed` until the duration ends,
+//!    a signal arrives, the launcher's pipe closes or the parent dies;
+//! 4. flush the CSVs, write `<node>.stats.json`, drop the ports, exit 0.
+
+mod clock;
+mod node;
+mod recorder;
+mod signals;
+
+pub use clock::Clock;
+pub use node::{node_main, run_node, NodeArgs, NodeReport};
+pub use recorder::CsvRecorder;
+pub use signals::{install_signal_handlers, stop_requested, request_stop};

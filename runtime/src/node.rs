@@ -1,0 +1,399 @@
+//! The node loop.
+
+use crate::clock::Clock;
+use crate::recorder::CsvRecorder;
+use crate::signals::{install_signal_handlers, request_stop, stop_requested};
+use clap::Parser;
+use lagnet::graph::{binary_of, Graph, NodeKind};
+use lagnet::logic::{build_logic, tick_time, Emit, NodeLogic};
+use lagnet::msg::{DecodeError, Envelope};
+use lagnet::stats::Percentiles;
+use lagnet_transport::{monotonic_ns, with_reactor, Bus, DeadlineTimer, Pub, Sub, Wake};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::io::{BufRead, Write};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// Command line shared by every node binary.
+#[derive(Parser, Debug, Clone)]
+pub struct NodeArgs {
+    /// Graph file: the launcher's resolved JSON, or a TOML launch file.
+    #[arg(long)]
+    pub graph: PathBuf,
+    /// Which node of the graph this process is.
+    #[arg(long)]
+    pub node: String,
+    /// Run id (isolates this run's topics and shared memory).
+    #[arg(long)]
+    pub run: String,
+    /// Run directory for CSVs and statistics.
+    #[arg(long, default_value = ".")]
+    pub out: PathBuf,
+    /// `--set node.param=value` overrides (TOML graphs only).
+    #[arg(long = "set")]
+    pub set: Vec<String>,
+    /// Start at this CLOCK_MONOTONIC epoch (ns) instead of the stdin handshake.
+    #[arg(long)]
+    pub epoch_ns: Option<u64>,
+    /// plant-node: the model this process must run (checked against the graph).
+    #[arg(long)]
+    pub model: Option<String>,
+    /// controller-node: the law this process must run (checked against the graph).
+    #[arg(long)]
+    pub law: Option<String>,
+}
+
+/// Per-input statistics.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct InputReport {
+    pub key: String,
+    pub received: u64,
+    pub malformed: u64,
+    pub version_mismatch: u64,
+    pub refused: u64,
+    /// Reception time minus due time, wall-clock microseconds.
+    pub age_beyond_due_us: Percentiles,
+}
+
+/// What a node writes to `<node>.stats.json` when it exits.
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+pub struct NodeReport {
+    pub node: String,
+    pub binary: String,
+    pub exit: String,
+    pub speed: f64,
+    pub ticks: u64,
+    /// Ticks that started more than one period late.
+    pub overruns: u64,
+    /// Wake-up time minus deadline, wall-clock microseconds.
+    pub period_error_us: Percentiles,
+    pub inputs: BTreeMap<String, InputReport>,
+    pub outputs: BTreeMap<String, (String, u64)>,
+    /// Channels: delivery time minus due time per route, wall-clock microseconds.
+    pub delivery_error_us: BTreeMap<String, Percentiles>,
+    pub publish_errors: u64,
+    pub last_t: f64,
+}
+
+fn load_graph(a: &NodeArgs) -> Result<Graph, String> {
+    let text = std::fs::read_to_string(&a.graph).map_err(|e| format!("{}: {e}", a.graph.display()))?;
+    if a.graph.extension().is_some_and(|e| e == "json") {
+        if !a.set.is_empty() {
+            return Err("--set applies to TOML graphs; a resolved JSON graph is final".into());
+        }
+        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", a.graph.display()))
+    } else {
+        Graph::from_toml(&a.graph.to_string_lossy(), &text, &a.set).map_err(|e| e.to_string())
+    }
+}
+
+/// Entry point of a node binary: `binary` is its own name.
+pub fn node_main(binary: &str) -> ! {
+    install_signal_handlers();
+    let args = NodeArgs::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(std::io::stderr)
+        .with_ansi(false)
+        .init();
+    match run_node(binary, &args) {
+        Ok(r) => {
+            tracing::info!(exit = %r.exit, ticks = r.ticks, "node {} done", r.node);
+            std::process::exit(0)
+        }
+        Err(e) => {
+            tracing::error!("{e}");
+            eprintln!("{binary} {}: {e}", args.node);
+            std::process::exit(2)
+        }
+    }
+}
+
+struct Port {
+    name: String,
+    pubr: Pub,
+    seq: u64,
+    rec: CsvRecorder,
+}
+
+/// Statistics of one input; indexed like the subscribers (which the
+/// WaitSet borrows for the whole loop).
+struct Input {
+    name: String,
+    report: InputReport,
+    ages: Vec<f64>,
+    warned: bool,
+}
+
+fn read_start_line() -> Result<u64, String> {
+    let mut line = String::new();
+    std::io::stdin().lock().read_line(&mut line).map_err(|e| format!("reading START: {e}"))?;
+    let l = line.trim();
+    if l.is_empty() {
+        return Err("launcher closed the pipe before START".into());
+    }
+    l.strip_prefix("START ")
+        .and_then(|x| x.trim().parse::<u64>().ok())
+        .ok_or_else(|| format!("expected `START <epoch_ns>`, got `{l}`"))
+}
+
+fn watch_stdin() {
+    std::thread::spawn(|| {
+        let stdin = std::io::stdin();
+        let mut line = String::new();
+        loop {
+            line.clear();
+            match stdin.lock().read_line(&mut line) {
+                Ok(0) | Err(_) => break,
+                Ok(_) if line.trim() == "STOP" => break,
+                Ok(_) => {}
+            }
+        }
+        request_stop();
+    });
+}
+
+/// Run one node to completion.
+pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
+    let graph = load_graph(a)?;
+    let spec = graph.node(&a.node).ok_or_else(|| format!("graph {} has no node {}", graph.name, a.node))?.clone();
+    if binary_of(&spec.kind) != binary {
+        return Err(format!("node {} is a {}, not a {binary}", spec.name, binary_of(&spec.kind)));
+    }
+    match (&spec.kind, &a.model, &a.law) {
+        (NodeKind::Plant(p), Some(m), _) if &p.model != m => {
+            return Err(format!("--model {m}, but the graph gives node {} model {}", spec.name, p.model))
+        }
+        (NodeKind::Controller(lagnet::graph::ControllerSpec::Mrrc { .. }), _, Some(l)) if l != "mrrc" => {
+            return Err(format!("--law {l}, but the graph gives node {} law mrrc", spec.name))
+        }
+        _ => {}
+    }
+    let mut logic: Box<dyn NodeLogic> = build_logic(&graph, &a.node)?;
+    std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
+
+    let bus = Bus::open(&a.run, &a.node).map_err(|e| e.to_string())?;
+    let mut ports = Vec::new();
+    for (name, key) in spec.outputs() {
+        let pubr = bus.publisher(&key).map_err(|e| e.to_string())?;
+        ports.push(Port { rec: CsvRecorder::new(&a.out, &a.node, &name), name, pubr, seq: 0 });
+    }
+    let mut inputs = Vec::new();
+    let mut subs = Vec::new();
+    for (name, key) in spec.input_keys() {
+        subs.push(bus.subscriber(&key).map_err(|e| e.to_string())?);
+        inputs.push((name, key));
+    }
+    let timer = DeadlineTimer::new().map_err(|e| format!("timerfd: {e}"))?;
+
+    let epoch = match a.epoch_ns {
+        Some(e) => e,
+        None => {
+            println!("READY");
+            std::io::stdout().flush().map_err(|e| e.to_string())?;
+            let e = read_start_line()?;
+            watch_stdin();
+            e
+        }
+    };
+    let clock = Clock::new(epoch, graph.speed);
+    let parent = unsafe { libc::getppid() };
+    tracing::info!(node = %a.node, run = %a.run, speed = graph.speed, duration = graph.duration, "started");
+
+    let mut ins: Vec<Input> = inputs
+        .iter()
+        .map(|(name, key)| Input { name: name.clone(), report: InputReport { key: key.clone(), ..Default::default() }, ages: Vec::new(), warned: false })
+        .collect();
+    let mut report = NodeReport { node: a.node.clone(), binary: binary.into(), speed: graph.speed, ..Default::default() };
+    let mut delivery: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+    let mut ctx = LoopCtx { clock, end: graph.duration, parent, timer: &timer, report: &mut report, delivery: &mut delivery };
+    let exit = with_reactor(&subs, &timer, |r| node_loop(r, &mut ctx, logic.as_mut(), &subs, &mut ins, &mut ports))
+    .map_err(|e| e.to_string())??;
+    report.exit = exit;
+    for p in &mut ports {
+        if let Err(e) = p.rec.flush() {
+            tracing::warn!("flushing {}: {e}", p.rec.path().display());
+        }
+        report.outputs.insert(p.name.clone(), (p.pubr.key().to_string(), p.pubr.sent));
+    }
+    for i in ins {
+        let mut rep = i.report;
+        rep.age_beyond_due_us = Percentiles::of(&i.ages);
+        report.inputs.insert(i.name, rep);
+    }
+    for (route, v) in delivery {
+        report.delivery_error_us.insert(format!("route{route}"), Percentiles::of(&v));
+    }
+    write_report(&a.out, &report)?;
+    Ok(report)
+}
+
+fn write_report(dir: &Path, r: &NodeReport) -> Result<(), String> {
+    let p = dir.join(format!("{}.stats.json", r.node));
+    std::fs::write(&p, serde_json::to_string_pretty(r).expect("report serializes")).map_err(|e| format!("{}: {e}", p.display()))
+}
+
+struct LoopCtx<'a> {
+    clock: Clock,
+    end: f64,
+    parent: i32,
+    timer: &'a DeadlineTimer,
+    report: &'a mut NodeReport,
+    delivery: &'a mut BTreeMap<usize, Vec<f64>>,
+}
+
+fn node_loop(
+    r: &mut lagnet_transport::Reactor,
+    cx: &mut LoopCtx,
+    logic: &mut dyn NodeLogic,
+    subs: &[Sub],
+    ins: &mut [Input],
+    ports: &mut [Port],
+) -> Result<String, String> {
+    let clock = cx.clock;
+    let (end, parent, timer) = (cx.end, cx.parent, cx.timer);
+    let period = logic.period();
+    let phase = logic.phase();
+    let mut k: u64 = 0;
+    let mut period_err = Vec::new();
+    let mut out: Vec<Emit> = Vec::new();
+    let exit = loop {
+        if stop_requested() {
+            break "signal".to_string();
+        }
+        if unsafe { libc::getppid() } != parent {
+            break "launcher-gone".to_string();
+        }
+        let now = clock.now();
+        if now >= end {
+            break "duration".to_string();
+        }
+        let next_tick = period.map(|p| tick_time(k, p, phase)).unwrap_or(f64::INFINITY);
+        let target = next_tick.min(logic.next_due().unwrap_or(f64::INFINITY)).min(end);
+        timer.arm_at(clock.deadline_ns(target));
+        match r.wait(Duration::from_millis(50)).map_err(|e| e.to_string())? {
+            Wake::Interrupted => continue, // the flag decides
+            Wake::Ready => {}
+        }
+        // Everything that arrived, before anything is computed.
+        drain_inputs(subs, ins, &clock, |t, i, env| logic.on_message(t, i, env));
+        let wake_ns = monotonic_ns();
+        let now = clock.sim_at(wake_ns);
+        if let Some(p) = period {
+            let mut first = true;
+            while tick_time(k, p, phase) <= now && tick_time(k, p, phase) < end {
+                let t = tick_time(k, p, phase);
+                if first {
+                    period_err.push((wake_ns as f64 - clock.deadline_ns(t) as f64) / 1e3);
+                    first = false;
+                }
+                if now - t > p {
+                    cx.report.overruns += 1;
+                }
+                out.clear();
+                logic.on_tick(t, &mut out);
+                publish(&mut out, ports, t, cx);
+                cx.report.ticks += 1;
+                cx.report.last_t = t;
+                k += 1;
+            }
+        }
+        if logic.next_due().is_some_and(|d| d <= now) {
+            out.clear();
+            logic.on_due(now, &mut out);
+            publish(&mut out, ports, now, cx);
+            cx.report.last_t = now;
+        }
+    };
+    cx.report.period_error_us = Percentiles::of(&period_err);
+    if exit == "duration" {
+        // Every node stops at the same simulated instant. Keep reading for a
+        // moment so the samples sent just before the end are counted as
+        // received, not lost: then `sent - received` per edge is a true
+        // drop count. Nothing is computed or published any more.
+        let quiet_until = monotonic_ns() + DRAIN_NS;
+        while monotonic_ns() < quiet_until && !stop_requested() {
+            timer.arm_at(quiet_until);
+            if r.wait(Duration::from_millis(20)).map_err(|e| e.to_string())? == Wake::Interrupted {
+                continue;
+            }
+            drain_inputs(subs, ins, &clock, |_, _, _| Ok(()));
+        }
+    }
+    Ok(exit)
+}
+
+/// How long a node keeps reading after the end of the run (wall time).
+const DRAIN_NS: u64 = 150_000_000;
+
+/// Decode everything queued on every input and hand it to `deliver`.
+fn drain_inputs(
+    subs: &[Sub],
+    ins: &mut [Input],
+    clock: &Clock,
+    mut deliver: impl FnMut(f64, usize, &Envelope) -> Result<(), String>,
+) {
+    for (i, s) in subs.iter().enumerate() {
+        let inp = &mut ins[i];
+        let res = s.drain(|bytes| {
+            let t = clock.now();
+            match Envelope::decode(bytes) {
+                Ok(env) => {
+                    inp.report.received += 1;
+                    inp.ages.push(clock.wall_us(t - env.due));
+                    if let Err(why) = deliver(t, i, &env) {
+                        inp.report.refused += 1;
+                        if !inp.warned {
+                            tracing::warn!(input = %inp.name, "refused message (further ones counted silently): {why}");
+                            inp.warned = true;
+                        }
+                    }
+                }
+                Err(e) => {
+                    if matches!(e, DecodeError::Version { .. }) {
+                        inp.report.version_mismatch += 1;
+                    } else {
+                        inp.report.malformed += 1;
+                    }
+                    if !inp.warned {
+                        tracing::warn!(input = %inp.name, "dropped message (further ones counted silently): {e}");
+                        inp.warned = true;
+                    }
+                }
+            }
+        });
+        if let Err(e) = res {
+            tracing::warn!("{e}");
+        }
+    }
+}
+
+fn publish(out: &mut Vec<Emit>, ports: &mut [Port], now: f64, cx: &mut LoopCtx) {
+    let clock = cx.clock;
+    let report = &mut *cx.report;
+    for e in out.drain(..) {
+        let (port, env, t) = match e {
+            Emit::Body { port, body } => {
+                let p = &mut ports[port];
+                let env = Envelope::new(p.seq, &report.node, now, body);
+                p.seq += 1;
+                (port, env, now)
+            }
+            Emit::Forward { port, env } => {
+                cx.delivery.entry(port).or_default().push(clock.wall_us(clock.now() - env.due));
+                let t = env.due;
+                (port, env, t)
+            }
+        };
+        let p = &mut ports[port];
+        if let Err(e) = p.pubr.send(&env) {
+            report.publish_errors += 1;
+            tracing::warn!("{e}");
+        }
+        if let Err(e) = p.rec.record(t, &env) {
+            report.publish_errors += 1;
+            tracing::warn!("recording {}: {e}", p.rec.path().display());
+        }
+    }
+}

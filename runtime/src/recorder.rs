@@ -1,0 +1,64 @@
+//! CSV recording of every message a node publishes: one file per output
+//! port, `t,seq,stamp,due,<body columns>`, time in simulation seconds.
+
+use lagnet::metrics::BASE_COLUMNS;
+use lagnet::msg::Envelope;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+pub struct CsvRecorder {
+    path: PathBuf,
+    out: Option<BufWriter<File>>,
+    columns: usize,
+    pub rows: u64,
+    pub skipped: u64,
+    line: String,
+}
+
+impl CsvRecorder {
+    /// `<dir>/<node>.<port>.csv`, created on the first row.
+    pub fn new(dir: &Path, node: &str, port: &str) -> Self {
+        Self { path: dir.join(format!("{node}.{port}.csv")), out: None, columns: 0, rows: 0, skipped: 0, line: String::new() }
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn record(&mut self, t: f64, env: &Envelope) -> std::io::Result<()> {
+        use std::fmt::Write as _;
+        if self.out.is_none() {
+            let mut w = BufWriter::with_capacity(1 << 16, File::create(&self.path)?);
+            let cols = env.body.columns();
+            self.columns = cols.len();
+            writeln!(w, "{},{}", BASE_COLUMNS.join(","), cols.join(","))?;
+            self.out = Some(w);
+        }
+        let fields = env.body.fields();
+        let n: usize = fields.iter().map(|(_, v)| v.len()).sum();
+        if n != self.columns {
+            // A body of another shape on the same port: keep the file rectangular.
+            self.skipped += 1;
+            return Ok(());
+        }
+        self.line.clear();
+        let _ = write!(self.line, "{t},{},{},{}", env.seq, env.stamp, env.due);
+        for (_, v) in fields {
+            for x in v {
+                let _ = write!(self.line, ",{x}");
+            }
+        }
+        self.line.push('\n');
+        self.out.as_mut().expect("opened above").write_all(self.line.as_bytes())?;
+        self.rows += 1;
+        Ok(())
+    }
+
+    pub fn flush(&mut self) -> std::io::Result<()> {
+        if let Some(w) = self.out.as_mut() {
+            w.flush()?;
+        }
+        Ok(())
+    }
+}
