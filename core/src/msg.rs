@@ -9,12 +9,17 @@ use serde::{Deserialize, Serialize};
 /// Bumped whenever [`Envelope`] or [`Body`] changes shape.
 pub const SCHEMA_VERSION: u16 = 1;
 
+/// First four bytes of every envelope on the wire: tells a lagnet message
+/// from arbitrary bytes before the version is even looked at.
+pub const MAGIC: [u8; 4] = *b"LGNT";
+
 /// Largest encoded envelope a port accepts (bytes).
 pub const MAX_MESSAGE_BYTES: usize = 4096;
 
 /// The envelope: who sent what, when it was sampled, when it is due.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Envelope {
+    pub magic: [u8; 4],
     pub version: u16,
     /// Sequence number per (sender, port), starting at 0.
     pub seq: u64,
@@ -142,7 +147,7 @@ fn cfg() -> impl bincode::config::Config {
 
 impl Envelope {
     pub fn new(seq: u64, sender: &str, stamp: f64, body: Body) -> Self {
-        Self { version: SCHEMA_VERSION, seq, sender: sender.to_string(), stamp, due: stamp, hops: 0, body }
+        Self { magic: MAGIC, version: SCHEMA_VERSION, seq, sender: sender.to_string(), stamp, due: stamp, hops: 0, body }
     }
 
     /// Encode into `buf` (cleared first).
@@ -164,8 +169,11 @@ impl Envelope {
         if bytes.len() > MAX_MESSAGE_BYTES {
             return Err(DecodeError::TooLarge(bytes.len()));
         }
+        if bytes.len() < 5 || bytes[..4] != MAGIC {
+            return Err(DecodeError::Malformed("not a lagnet envelope (bad magic)".into()));
+        }
         let (version, _): (u16, usize) =
-            bincode::serde::decode_from_slice(bytes, cfg()).map_err(|e| DecodeError::Malformed(e.to_string()))?;
+            bincode::serde::decode_from_slice(&bytes[4..], cfg()).map_err(|e| DecodeError::Malformed(e.to_string()))?;
         if version != SCHEMA_VERSION {
             return Err(DecodeError::Version { got: version, want: SCHEMA_VERSION });
         }
@@ -232,7 +240,8 @@ mod tests {
             b[i] ^= (s >> 13) as u8 | 1;
             let _ = Envelope::decode(&b);
         }
-        assert!(Envelope::decode(&[0xff; 64]).is_err());
+        assert!(matches!(Envelope::decode(&[0xff; 64]), Err(DecodeError::Malformed(_))));
+        assert!(matches!(Envelope::decode(&[0x01, 0x00, 0x00]), Err(DecodeError::Malformed(_))));
         assert!(Envelope::decode(&vec![1u8; MAX_MESSAGE_BYTES + 1]).is_err());
     }
 

@@ -25,6 +25,8 @@ enum Cmd {
     Sim(RunArgs),
     /// Validate the graph (schema, wiring, stability conditions) and exit.
     Check(CheckArgs),
+    /// Remove the shared-memory files of runs whose processes are all gone.
+    Clean,
 }
 
 #[derive(Args, Clone)]
@@ -52,9 +54,13 @@ pub struct RunArgs {
     /// Seed for every random decision of the run.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Print only the summary's path and metrics, no progress lines.
+    /// Print only the summary's path, no progress lines.
     #[arg(long)]
     pub quiet: bool,
+    /// Use this run id instead of a fresh one (tools and tests that attach
+    /// to the run's topics need to know it).
+    #[arg(long)]
+    pub run_id: Option<String>,
 }
 
 /// Load and validate a graph with the command-line overrides applied.
@@ -87,6 +93,11 @@ fn main() -> ExitCode {
             println!("{}: ok ({} nodes: {})", c.graph.display(), g.nodes.len(), g.nodes.iter().map(|n| n.name.as_str()).collect::<Vec<_>>().join(", "));
             0
         }),
+        Cmd::Clean => {
+            let swept = lagnet_transport::sweep_stale_runs();
+            println!("removed the files of {} stale run(s){}", swept.len(), if swept.is_empty() { String::new() } else { format!(": {}", swept.join(", ")) });
+            Ok(0)
+        }
         Cmd::Run(a) => run::run(&a),
         Cmd::Sim(a) => simulate::sim(&a),
     };

@@ -70,7 +70,16 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
             return Err(format!("node {}: binary {} not found (build the workspace: cargo build --release)", n.name, b.display()));
         }
     }
-    let run_id = summary::new_run_id();
+    let run_id = match &a.run_id {
+        Some(r) if !lagnet_transport::valid_run_id(r) => return Err(format!("--run-id {r}: use 1-48 letters, digits or '-'")),
+        Some(r) if !lagnet_transport::processes_of_run(r).is_empty() => return Err(format!("--run-id {r}: a run with this id is still running")),
+        Some(r) => r.clone(),
+        None => summary::new_run_id(),
+    };
+    // Files of runs whose launcher was killed (-9) before it could clean up.
+    for stale in lagnet_transport::sweep_stale_runs() {
+        eprintln!("lagnet: removed stale shared memory of run {stale}");
+    }
     let dir = summary::out_dir(&a.out, &g, &run_id);
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let resolved = dir.join("graph.resolved.json");

@@ -258,6 +258,7 @@ fn node_loop(
     let mut k: u64 = 0;
     let mut period_err = Vec::new();
     let mut out: Vec<Emit> = Vec::new();
+    let mut pending: Vec<(usize, Envelope)> = Vec::new();
     let exit = loop {
         if stop_requested() {
             break "signal".to_string();
@@ -276,8 +277,20 @@ fn node_loop(
             Wake::Interrupted => continue, // the flag decides
             Wake::Ready => {}
         }
-        // Everything that arrived, before anything is computed.
-        drain_inputs(subs, ins, &clock, |t, i, env| logic.on_message(t, i, env));
+        // Everything that arrived, before anything is computed. A periodic
+        // node's tick at t sees exactly the messages due by t: when a tick
+        // runs late, samples that arrived after its deadline wait for the
+        // next tick, as they would have had the tick been on time. (This is
+        // causality of the sampler, not a delay: nothing is held past the
+        // first tick at or after its due time.)
+        if period.is_some() {
+            drain_inputs(subs, ins, &clock, |_, i, env| {
+                pending.push((i, env.clone()));
+                Ok(())
+            });
+        } else {
+            drain_inputs(subs, ins, &clock, |t, i, env| logic.on_message(t, i, env));
+        }
         let wake_ns = monotonic_ns();
         let now = clock.sim_at(wake_ns);
         if let Some(p) = period {
@@ -291,6 +304,22 @@ fn node_loop(
                 if now - t > p {
                     cx.report.overruns += 1;
                 }
+                let mut kept = Vec::new();
+                for (i, env) in pending.drain(..) {
+                    if env.due <= t {
+                        if let Err(why) = logic.on_message(t, i, &env) {
+                            let inp = &mut ins[i];
+                            inp.report.refused += 1;
+                            if !inp.warned {
+                                tracing::warn!(input = %inp.name, "refused message (further ones counted silently): {why}");
+                                inp.warned = true;
+                            }
+                        }
+                    } else {
+                        kept.push((i, env));
+                    }
+                }
+                pending = kept;
                 out.clear();
                 logic.on_tick(t, &mut out);
                 publish(&mut out, ports, t, cx);

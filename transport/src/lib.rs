@@ -321,3 +321,38 @@ fn remove_shm(prefix: &str) -> std::io::Result<usize> {
     }
     Ok(n)
 }
+
+/// Run ids that still have files under [`ROOT`].
+pub fn runs_on_disk() -> Vec<String> {
+    std::fs::read_dir(ROOT)
+        .map(|rd| rd.flatten().filter(|e| e.path().is_dir()).map(|e| e.file_name().to_string_lossy().to_string()).collect())
+        .unwrap_or_default()
+}
+
+/// Pids of live processes whose command line carries `--run <run>`.
+pub fn processes_of_run(run: &str) -> Vec<u32> {
+    let mut out = Vec::new();
+    let Ok(rd) = std::fs::read_dir("/proc") else { return out };
+    for e in rd.flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let args: Vec<&[u8]> = cmd.split(|b| *b == 0).collect();
+        if args.windows(2).any(|w| w[0] == b"--run" && w[1] == run.as_bytes()) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+/// Remove the files of every run that has no live process any more (a
+/// launcher killed with SIGKILL cannot clean up after itself; the next one
+/// does). Returns the run ids swept.
+pub fn sweep_stale_runs() -> Vec<String> {
+    let mut swept = Vec::new();
+    for run in runs_on_disk() {
+        if valid_run_id(&run) && processes_of_run(&run).is_empty() && cleanup_run(&run).is_ok() {
+            swept.push(run);
+        }
+    }
+    swept
+}

@@ -1,0 +1,124 @@
+//! Helpers for the integration tests: find the built binaries, serialize
+//! graph runs (two cores: two graphs at once would starve each other's
+//! loops), run the launcher, read what it wrote, and check that nothing of
+//! a run is left behind.
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+/// target/<profile>/, where cargo put the binaries.
+pub fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    let dir = exe.parent().and_then(Path::parent).expect("target/<profile>/deps/..").to_path_buf();
+    for b in ["lagnet", "plant-node", "controller-node", "channel-node", "master-node"] {
+        assert!(
+            dir.join(b).exists(),
+            "{} is missing: build the workspace first (cargo build --release --workspace), then run the tests with the same profile",
+            dir.join(b).display()
+        );
+    }
+    dir
+}
+
+pub fn lagnet() -> Command {
+    let mut c = Command::new(bin_dir().join("lagnet"));
+    c.current_dir(workspace());
+    c
+}
+
+pub fn workspace() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root").to_path_buf()
+}
+
+pub fn graph(name: &str) -> String {
+    workspace().join("launch/graphs").join(name).to_string_lossy().to_string()
+}
+
+/// Holds an exclusive lock so that only one test at a time runs a graph of
+/// processes, across every test binary of the workspace.
+pub struct GraphLock {
+    _fd: std::fs::File,
+}
+
+pub fn graph_lock() -> GraphLock {
+    let p = bin_dir().join("lagnet-graph-tests.lock");
+    let f = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&p).expect("lock file");
+    use std::os::fd::AsRawFd;
+    // SAFETY: flock on a descriptor we own; released when the file closes.
+    let r = unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX) };
+    assert_eq!(r, 0, "flock {}", p.display());
+    GraphLock { _fd: f }
+}
+
+/// A fresh, empty directory for one run.
+pub fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("lagnet-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+pub fn summary(dir: &Path) -> Value {
+    let p = dir.join("summary.json");
+    let text = std::fs::read_to_string(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&text).expect("summary.json is JSON")
+}
+
+pub fn vec_of(v: &Value) -> Vec<f64> {
+    v.as_array().unwrap_or_else(|| panic!("not an array: {v}")).iter().map(|x| x.as_f64().expect("number")).collect()
+}
+
+/// Run `lagnet <args>` to completion.
+pub fn run(args: &[&str]) -> Output {
+    let out = lagnet().args(args).output().expect("spawn lagnet");
+    eprintln!("--- lagnet {}\n{}{}", args.join(" "), String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+/// After a run: no process of it alive, no file of it left.
+pub fn assert_clean(run_id: &str) {
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let alive = lagnet_transport::processes_of_run(run_id);
+        if alive.is_empty() {
+            break;
+        }
+        assert!(Instant::now() < deadline, "processes of run {run_id} still alive: {alive:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let left = lagnet_transport::leftovers(run_id);
+    assert!(left.is_empty(), "run {run_id} left files behind: {left:?}");
+}
+
+/// Pids of processes whose command line contains every one of `needles`.
+pub fn pids_with(needles: &[&str]) -> Vec<u32> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
+        if needles.iter().all(|n| cmd.contains(n)) {
+            out.push(pid);
+        }
+    }
+    out
+}
+
+pub fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<T>) -> T {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(x) = f() {
+            return x;
+        }
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Recorded CSV as (header, rows).
+pub fn csv(path: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let s = lagnet::metrics::Series::parse_csv(&text).expect("csv");
+    (s.columns, s.rows)
+}

@@ -1,0 +1,139 @@
+//! Chapter 3 end to end, as real processes: the manipulator of Section 3.4
+//! (Figs 3.4 and 3.5) and the helicopter of Section 3.5.
+
+use lagnet_tests::*;
+use std::f64::consts::PI;
+
+fn run_id_of(s: &serde_json::Value) -> String {
+    s["run_id"].as_str().expect("run_id").to_string()
+}
+
+/// Fig. 3.5: with the compensator the plant reaches q_d = [π, π] although it
+/// starts at [-1/2, -π/4] unknown to the controller. Tolerance 0.05 rad: the
+/// issue's criterion; link 2 is still converging slowly at 120 s.
+/// The same graph in `sim` must agree sample by sample (see below).
+#[test]
+fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
+    let _l = graph_lock();
+    let dir = scratch("fig35");
+    let out = run(&["run", &graph("mrrc_manipulator.toml"), "--out", dir.to_str().unwrap()]);
+    assert!(out.status.success(), "lagnet run failed");
+    let s = summary(&dir);
+    assert_eq!(s["mode"], "run");
+    assert_eq!(s["status"], "ok");
+    assert_eq!(s["scenario"], "mrrc_manipulator");
+    assert_eq!(s["speed"], 10.0);
+    assert_eq!(s["duration_s"], 120.0);
+    assert!(s["parameters"].is_array());
+    let m = &s["metrics"];
+    let q = vec_of(&m["final_q"]);
+    assert!((q[0] - PI).abs() < 0.05 && (q[1] - PI).abs() < 0.05, "final q = {q:?}");
+    let settle = m["settle_time_s"].as_array().unwrap();
+    assert!(settle.iter().all(|x| x.as_f64().is_some_and(|t| t > 0.0 && t < 120.0)), "settle {settle:?}");
+    assert_eq!(vec_of(&m["final_tracking_error"]).len(), 2);
+    // E_i(t) >= 0 throughout: the compensator never made the channel active (3.27)
+    assert!(vec_of(&m["compensator_energy_min"]).iter().all(|e| *e >= 0.0));
+    assert!(vec_of(&m["compensator_energy_final"]).iter().all(|e| *e >= 0.0));
+    // four kinds of processes, each exited cleanly at the end of the run
+    let nodes = s["nodes"].as_array().unwrap();
+    let mut binaries: Vec<&str> = nodes.iter().map(|n| n["binary"].as_str().unwrap()).collect();
+    binaries.sort();
+    assert_eq!(binaries, ["channel-node", "controller-node", "master-node", "plant-node"]);
+    for n in nodes {
+        assert_eq!(n["exit_status"], "exit code 0", "{n}");
+        assert_eq!(n["exit_reason"], "duration", "{n}");
+        assert!(n["pid"].as_u64().unwrap() > 0);
+    }
+    // every sample delivered, nothing malformed; timing figures present
+    let t = &s["timing"];
+    assert_eq!(t["dropped"], 0, "{t}");
+    assert_eq!(t["malformed"], 0);
+    for n in ["plant", "controller", "master"] {
+        let p = &t["nodes"][n]["period_error_us"];
+        assert!(p["p50"].as_f64().unwrap() >= 0.0 && p["p99"].as_f64().unwrap() >= p["p50"].as_f64().unwrap(), "{n}: {p}");
+    }
+    let routes = t["routes"].as_array().unwrap();
+    assert_eq!(routes.len(), 2);
+    for r in routes {
+        assert!(r["age_beyond_delay_us"]["p50"].as_f64().unwrap() > 0.0, "{r}");
+        // at the end, what is still in the line is one delay's worth of samples
+        let in_flight = r["in_flight_at_end"].as_u64().unwrap() as f64;
+        let expect = r["delay_s"].as_f64().unwrap() * 200.0;
+        assert!((in_flight - expect).abs() <= 2.0, "{r}");
+    }
+    for f in ["plant.state.csv", "controller.wave.csv", "controller.monitor.csv", "master.reference.csv", "net.route0.csv", "plant.log", "plant.stats.json", "graph.resolved.json"] {
+        assert!(dir.join(f).exists(), "{f} missing");
+    }
+    assert_clean(&run_id_of(&s));
+
+    // run vs sim, sample by sample. In `sim` every sample reaches its reader
+    // at the first tick after its due time; in `run` too, because readers
+    // tick half a period (250 us of wall time at speed 10) after the
+    // deliveries and a late tick only sees samples due by its own time.
+    // They differ only when a delivery takes longer than that half period;
+    // the reader then uses the previous sample for one period, which moves
+    // q by well under 1e-3 rad. Tolerance 5e-3 rad.
+    let sdir = scratch("fig35-sim");
+    let out = run(&["sim", &graph("mrrc_manipulator.toml"), "--out", sdir.to_str().unwrap()]);
+    assert!(out.status.success());
+    let ss = summary(&sdir);
+    assert_eq!(ss["mode"], "sim");
+    let (hr, rr) = csv(&dir.join("plant.state.csv"));
+    let (hs, rs) = csv(&sdir.join("plant.state.csv"));
+    assert_eq!(hr, hs);
+    assert_eq!(rr.len(), rs.len(), "same number of samples");
+    assert_eq!(rr.len(), 24_000);
+    let q0 = hr.iter().position(|c| c == "q[0]").unwrap();
+    let mut worst = 0.0f64;
+    for (a, b) in rr.iter().zip(&rs) {
+        assert!((a[0] - b[0]).abs() < 1e-9, "sample times differ: {} vs {}", a[0], b[0]);
+        assert_eq!(a[1], b[1], "sequence numbers differ");
+        worst = worst.max((a[q0] - b[q0]).abs()).max((a[q0 + 1] - b[q0 + 1]).abs());
+    }
+    eprintln!("max |q_run - q_sim| = {worst:e} rad");
+    assert!(worst < 5e-3, "run and sim differ by {worst} rad");
+    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&sdir);
+}
+
+/// Fig. 3.4: without the compensator q_m → q_d and the offset
+/// q_m - q → q_m(0) - q(0) = [1/2, π/4] (3.26). Tolerance 0.02 rad: (3.26)
+/// is asymptotic and the reference model is within 1e-3 of q_d by 120 s.
+#[test]
+fn fig_3_4_without_compensator_keeps_the_initial_offset() {
+    let _l = graph_lock();
+    let dir = scratch("fig34");
+    let out = run(&["run", &graph("mrrc_manipulator.toml"), "--set", "controller.compensator=false", "--out", dir.to_str().unwrap()]);
+    assert!(out.status.success());
+    let s = summary(&dir);
+    let m = &s["metrics"];
+    let qm = vec_of(&m["final_qm"]);
+    let err = vec_of(&m["final_tracking_error"]);
+    assert!((qm[0] - PI).abs() < 0.02 && (qm[1] - PI).abs() < 0.02, "q_m = {qm:?}");
+    assert!((err[0] - 0.5).abs() < 0.02 && (err[1] - PI / 4.0).abs() < 0.02, "q_m - q = {err:?}");
+    assert_eq!(vec_of(&m["compensator_energy_final"]), vec![0.0, 0.0]);
+    assert_eq!(s["overrides"][0], "controller.compensator=false");
+    assert_clean(&run_id_of(&s));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Section 3.5: the same controller binary drives the 4-DOF helicopter to
+/// the second configuration of (3.40), [0, 0, 0.4 m, π], by the end.
+#[test]
+fn helicopter_reaches_q_d_with_the_same_controller_binary() {
+    let _l = graph_lock();
+    let dir = scratch("heli");
+    let out = run(&["run", &graph("mrrc_helicopter.toml"), "--out", dir.to_str().unwrap()]);
+    assert!(out.status.success());
+    let s = summary(&dir);
+    let q = vec_of(&s["metrics"]["final_q"]);
+    let qd = [0.0, 0.0, 0.4, PI];
+    for i in 0..4 {
+        assert!((q[i] - qd[i]).abs() < 0.05, "q = {q:?}");
+    }
+    let ctl = s["nodes"].as_array().unwrap().iter().find(|n| n["name"] == "controller").unwrap();
+    assert_eq!(ctl["binary"], "controller-node");
+    assert_eq!(s["timing"]["dropped"], 0);
+    assert_clean(&run_id_of(&s));
+    let _ = std::fs::remove_dir_all(&dir);
+}

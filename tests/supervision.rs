@@ -1,0 +1,199 @@
+//! Supervision and robustness of a running graph: refusal before launch,
+//! a crashing node, a killed launcher, Ctrl-C, and garbage on a topic.
+
+use lagnet::msg::{Body, Envelope};
+use lagnet_tests::*;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+fn spawn_run(run_id: &str, dir: &std::path::Path, extra: &[&str]) -> std::process::Child {
+    let mut c: Command = lagnet();
+    c.args(["run", &graph("mrrc_manipulator.toml"), "--quiet", "--run-id", run_id, "--out", dir.to_str().unwrap()]);
+    c.args(extra);
+    c.stdout(Stdio::piped()).stderr(Stdio::piped());
+    c.spawn().expect("spawn lagnet run")
+}
+
+fn wait_nodes(run_id: &str, n: usize) -> Vec<u32> {
+    wait_for("all nodes started", Duration::from_secs(20), || {
+        let p = lagnet_transport::processes_of_run(run_id);
+        (p.len() >= n).then_some(p)
+    })
+}
+
+fn finish(child: std::process::Child) -> (i32, String) {
+    let out = wait_for_output(child, Duration::from_secs(60));
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
+    eprintln!("{}{err}", String::from_utf8_lossy(&out.stdout));
+    (out.status.code().unwrap_or(-1), err)
+}
+
+fn wait_for_output(mut child: std::process::Child, timeout: Duration) -> std::process::Output {
+    let deadline = std::time::Instant::now() + timeout;
+    while child.try_wait().expect("try_wait").is_none() {
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("lagnet did not exit within {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().expect("output")
+}
+
+fn write_graph(name: &str, edit: impl Fn(String) -> String) -> std::path::PathBuf {
+    let src = std::fs::read_to_string(graph("mrrc_manipulator.toml")).unwrap();
+    let p = std::env::temp_dir().join(format!("lagnet-{name}-{}.toml", std::process::id()));
+    std::fs::write(&p, edit(src)).unwrap();
+    p
+}
+
+/// Bad input is refused before anything starts, with file, line and field.
+#[test]
+fn bad_graphs_are_refused_before_launch() {
+    // b ≥ ρ violates Theorem 3.3.1
+    let g = write_graph("unstable", |s| s.replace("b = 0.30", "b = 0.55"));
+    let line = std::fs::read_to_string(&g).unwrap().lines().position(|l| l.starts_with("b = 0.55")).unwrap() + 1;
+    let dir = scratch("refused");
+    let out = run(&["run", g.to_str().unwrap(), "--out", dir.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains(&format!("{}:{line}:", g.display())), "{err}");
+    assert!(err.contains("nodes.controller.b") && err.contains("Theorem 3.3.1") && err.contains("0.55") && err.contains("0.5"), "{err}");
+    assert!(!dir.exists(), "nothing may be half-started: {} exists", dir.display());
+    assert!(pids_with(&[dir.to_str().unwrap()]).is_empty());
+
+    // the same through --set, and through `check`
+    let out = run(&["check", &graph("mrrc_manipulator.toml"), "--set", "controller.b=0.7"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--set controller.b=0.7: field `nodes.controller.b`"));
+
+    // unknown model, malformed TOML, negative delay, unknown field
+    for (name, edit, want) in [
+        ("model", ("manipulator2", "scara9"), "unknown model \"scara9\""),
+        ("syntax", ("kind = \"plant\"", "kind = = \"plant\""), "TOML syntax error"),
+        ("delay", ("delay = 0.5", "delay = -0.5"), "a delay cannot be negative"),
+        ("field", ("substeps = 4", "substep = 4"), "nodes.plant.substep`: unknown field"),
+    ] {
+        let g = write_graph(name, |s| s.replacen(edit.0, edit.1, 1));
+        let out = run(&["check", g.to_str().unwrap()]);
+        assert_eq!(out.status.code(), Some(2), "{name}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(want) && err.contains(&format!("{}:", g.display())), "{name}: {err}");
+        let _ = std::fs::remove_file(g);
+    }
+    let out = run(&["check", &graph("mrrc_manipulator.toml")]);
+    assert!(out.status.success());
+    let _ = std::fs::remove_file(g);
+}
+
+/// A node killed mid-run is detected: the launcher stops the others, exits
+/// non-zero naming the node and its status, and nothing is left behind.
+#[test]
+fn a_crashed_node_stops_the_graph_and_is_named() {
+    let _l = graph_lock();
+    let run_id = format!("crash{}", std::process::id());
+    let dir = scratch("crash");
+    let child = spawn_run(&run_id, &dir, &[]);
+    wait_nodes(&run_id, 4);
+    std::thread::sleep(Duration::from_millis(800));
+    let plant = pids_with(&["--run", &run_id, "--node plant"]);
+    assert_eq!(plant.len(), 1);
+    // SAFETY: signalling a process this test started.
+    unsafe { libc::kill(plant[0] as i32, libc::SIGKILL) };
+    let (code, err) = finish(child);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("node `plant`") && err.contains("killed by signal 9") && err.contains("stop-all"), "{err}");
+    let s = summary(&dir);
+    assert!(s["status"].as_str().unwrap().starts_with("failed"));
+    for n in s["nodes"].as_array().unwrap() {
+        if n["name"] != "plant" {
+            assert_eq!(n["exit_status"], "exit code 0", "the others stop cleanly: {n}");
+        }
+    }
+    assert_clean(&run_id);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// kill -9 of the launcher: every node notices (PR_SET_PDEATHSIG, the
+/// closed stdin) and exits; the next launcher sweeps the stale files.
+#[test]
+fn killing_the_launcher_leaves_no_node_running() {
+    let _l = graph_lock();
+    let run_id = format!("orphan{}", std::process::id());
+    let dir = scratch("orphan");
+    let mut child = spawn_run(&run_id, &dir, &[]);
+    wait_nodes(&run_id, 4);
+    std::thread::sleep(Duration::from_millis(500));
+    child.kill().expect("kill -9 the launcher");
+    let _ = child.wait();
+    wait_for("nodes to exit after the launcher died", Duration::from_secs(5), || {
+        lagnet_transport::processes_of_run(&run_id).is_empty().then_some(())
+    });
+    let out = run(&["clean"]);
+    assert!(out.status.success());
+    assert_clean(&run_id);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// SIGINT (Ctrl-C) to the launcher stops every node cleanly; the summary
+/// says so and the exit code is 130.
+#[test]
+fn ctrl_c_stops_every_node_cleanly() {
+    let _l = graph_lock();
+    let run_id = format!("sigint{}", std::process::id());
+    let dir = scratch("sigint");
+    let child = spawn_run(&run_id, &dir, &[]);
+    wait_nodes(&run_id, 4);
+    std::thread::sleep(Duration::from_millis(800));
+    // SAFETY: signalling a process this test started.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let (code, _) = finish(child);
+    assert_eq!(code, 130);
+    let s = summary(&dir);
+    assert_eq!(s["status"], "interrupted");
+    for n in s["nodes"].as_array().unwrap() {
+        assert_eq!(n["exit_status"], "exit code 0", "{n}");
+        assert_eq!(n["exit_reason"], "signal", "{n}");
+    }
+    assert_clean(&run_id);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Garbage, NaN, a foreign schema version and a wrong dimension on the
+/// plant's input topic: the plant drops and counts each, and keeps running.
+#[test]
+fn nodes_survive_and_count_bad_messages() {
+    let _l = graph_lock();
+    let run_id = format!("fuzz{}", std::process::id());
+    let dir = scratch("fuzz");
+    let child = spawn_run(&run_id, &dir, &["--duration", "20"]);
+    wait_nodes(&run_id, 4);
+    std::thread::sleep(Duration::from_millis(500));
+    {
+        let bus = lagnet_transport::Bus::open(&run_id, "intruder").expect("bus");
+        let mut p = bus.publisher("controller/wave/rx").expect("publisher");
+        p.send_raw(&[0xde, 0xad, 0xbe, 0xef]).unwrap();
+        p.send_raw(&[]).unwrap();
+        let mut nan = Envelope::new(0, "intruder", 0.0, Body::Wave { w: vec![f64::NAN, 0.0], b: 0.3 });
+        p.send(&nan).unwrap();
+        nan.version = 999;
+        nan.body = Body::Wave { w: vec![0.0, 0.0], b: 0.3 };
+        p.send(&nan).unwrap();
+        p.send(&Envelope::new(1, "intruder", 0.0, Body::Wave { w: vec![1.0, 2.0, 3.0], b: 0.3 })).unwrap();
+        std::thread::sleep(Duration::from_millis(300));
+    }
+    let (code, err) = finish(child);
+    assert_eq!(code, 0, "{err}");
+    let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("plant.stats.json")).unwrap()).unwrap();
+    let cmd = &stats["inputs"]["command"];
+    assert_eq!(cmd["malformed"], 3, "{cmd}");
+    assert_eq!(cmd["version_mismatch"], 1, "{cmd}");
+    assert_eq!(cmd["refused"], 1, "{cmd}");
+    let log = std::fs::read_to_string(dir.join("plant.log")).unwrap();
+    assert!(log.contains("dropped message"), "{log}");
+    let s = summary(&dir);
+    assert_eq!(s["status"], "ok");
+    assert!(s["timing"]["malformed"].as_u64().unwrap() >= 4);
+    assert_clean(&run_id);
+    let _ = std::fs::remove_dir_all(&dir);
+}
