@@ -11,8 +11,18 @@ use std::time::{Duration, Instant};
 /// target/<profile>/, where cargo put the binaries.
 pub fn bin_dir() -> PathBuf {
     let exe = std::env::current_exe().expect("test executable path");
-    let dir = exe.parent().and_then(Path::parent).expect("target/<profile>/deps/..").to_path_buf();
-    for b in ["lagnet", "plant-node", "controller-node", "channel-node", "master-node"] {
+    let dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>/deps/..")
+        .to_path_buf();
+    for b in [
+        "lagnet",
+        "plant-node",
+        "controller-node",
+        "channel-node",
+        "master-node",
+    ] {
         assert!(
             dir.join(b).exists(),
             "{} is missing: build the workspace first (cargo build --release --workspace), then run the tests with the same profile",
@@ -29,11 +39,18 @@ pub fn lagnet() -> Command {
 }
 
 pub fn workspace() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace root").to_path_buf()
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("workspace root")
+        .to_path_buf()
 }
 
 pub fn graph(name: &str) -> String {
-    workspace().join("launch/graphs").join(name).to_string_lossy().to_string()
+    workspace()
+        .join("launch/graphs")
+        .join(name)
+        .to_string_lossy()
+        .to_string()
 }
 
 /// Holds an exclusive lock so that only one test at a time runs a graph of
@@ -44,7 +61,12 @@ pub struct GraphLock {
 
 pub fn graph_lock() -> GraphLock {
     let p = bin_dir().join("lagnet-graph-tests.lock");
-    let f = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&p).expect("lock file");
+    let f = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(&p)
+        .expect("lock file");
     use std::os::fd::AsRawFd;
     // SAFETY: flock on a descriptor we own; released when the file closes.
     let r = unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX) };
@@ -66,13 +88,22 @@ pub fn summary(dir: &Path) -> Value {
 }
 
 pub fn vec_of(v: &Value) -> Vec<f64> {
-    v.as_array().unwrap_or_else(|| panic!("not an array: {v}")).iter().map(|x| x.as_f64().expect("number")).collect()
+    v.as_array()
+        .unwrap_or_else(|| panic!("not an array: {v}"))
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
 }
 
 /// Run `lagnet <args>` to completion.
 pub fn run(args: &[&str]) -> Output {
     let out = lagnet().args(args).output().expect("spawn lagnet");
-    eprintln!("--- lagnet {}\n{}{}", args.join(" "), String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    eprintln!(
+        "--- lagnet {}\n{}{}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
     out
 }
 
@@ -84,7 +115,10 @@ pub fn assert_clean(run_id: &str) {
         if alive.is_empty() {
             break;
         }
-        assert!(Instant::now() < deadline, "processes of run {run_id} still alive: {alive:?}");
+        assert!(
+            Instant::now() < deadline,
+            "processes of run {run_id} still alive: {alive:?}"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     let left = lagnet_transport::leftovers(run_id);
@@ -95,8 +129,12 @@ pub fn assert_clean(run_id: &str) {
 pub fn pids_with(needles: &[&str]) -> Vec<u32> {
     let mut out = Vec::new();
     for e in std::fs::read_dir("/proc").into_iter().flatten().flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
-        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
         let cmd = String::from_utf8_lossy(&cmd).replace('\0', " ");
         if needles.iter().all(|n| cmd.contains(n)) {
             out.push(pid);

@@ -16,7 +16,12 @@ fn run_id_of(s: &serde_json::Value) -> String {
 fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     let _l = graph_lock();
     let dir = scratch("fig35");
-    let out = run(&["run", &graph("mrrc_manipulator.toml"), "--out", dir.to_str().unwrap()]);
+    let out = run(&[
+        "run",
+        &graph("mrrc_manipulator.toml"),
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
     assert!(out.status.success(), "lagnet run failed");
     let s = summary(&dir);
     assert_eq!(s["mode"], "run");
@@ -27,18 +32,41 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     assert!(s["parameters"].is_array());
     let m = &s["metrics"];
     let q = vec_of(&m["final_q"]);
-    assert!((q[0] - PI).abs() < 0.05 && (q[1] - PI).abs() < 0.05, "final q = {q:?}");
+    assert!(
+        (q[0] - PI).abs() < 0.05 && (q[1] - PI).abs() < 0.05,
+        "final q = {q:?}"
+    );
     let settle = m["settle_time_s"].as_array().unwrap();
-    assert!(settle.iter().all(|x| x.as_f64().is_some_and(|t| t > 0.0 && t < 120.0)), "settle {settle:?}");
+    assert!(
+        settle
+            .iter()
+            .all(|x| x.as_f64().is_some_and(|t| t > 0.0 && t < 120.0)),
+        "settle {settle:?}"
+    );
     assert_eq!(vec_of(&m["final_tracking_error"]).len(), 2);
     // E_i(t) >= 0 throughout: the compensator never made the channel active (3.27)
-    assert!(vec_of(&m["compensator_energy_min"]).iter().all(|e| *e >= 0.0));
-    assert!(vec_of(&m["compensator_energy_final"]).iter().all(|e| *e >= 0.0));
+    assert!(vec_of(&m["compensator_energy_min"])
+        .iter()
+        .all(|e| *e >= 0.0));
+    assert!(vec_of(&m["compensator_energy_final"])
+        .iter()
+        .all(|e| *e >= 0.0));
     // four kinds of processes, each exited cleanly at the end of the run
     let nodes = s["nodes"].as_array().unwrap();
-    let mut binaries: Vec<&str> = nodes.iter().map(|n| n["binary"].as_str().unwrap()).collect();
+    let mut binaries: Vec<&str> = nodes
+        .iter()
+        .map(|n| n["binary"].as_str().unwrap())
+        .collect();
     binaries.sort();
-    assert_eq!(binaries, ["channel-node", "controller-node", "master-node", "plant-node"]);
+    assert_eq!(
+        binaries,
+        [
+            "channel-node",
+            "controller-node",
+            "master-node",
+            "plant-node"
+        ]
+    );
     for n in nodes {
         assert_eq!(n["exit_status"], "exit code 0", "{n}");
         assert_eq!(n["exit_reason"], "duration", "{n}");
@@ -50,18 +78,34 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     assert_eq!(t["malformed"], 0);
     for n in ["plant", "controller", "master"] {
         let p = &t["nodes"][n]["period_error_us"];
-        assert!(p["p50"].as_f64().unwrap() >= 0.0 && p["p99"].as_f64().unwrap() >= p["p50"].as_f64().unwrap(), "{n}: {p}");
+        assert!(
+            p["p50"].as_f64().unwrap() >= 0.0
+                && p["p99"].as_f64().unwrap() >= p["p50"].as_f64().unwrap(),
+            "{n}: {p}"
+        );
     }
     let routes = t["routes"].as_array().unwrap();
     assert_eq!(routes.len(), 2);
     for r in routes {
-        assert!(r["age_beyond_delay_us"]["p50"].as_f64().unwrap() > 0.0, "{r}");
+        assert!(
+            r["age_beyond_delay_us"]["p50"].as_f64().unwrap() > 0.0,
+            "{r}"
+        );
         // at the end, what is still in the line is one delay's worth of samples
         let in_flight = r["in_flight_at_end"].as_u64().unwrap() as f64;
         let expect = r["delay_s"].as_f64().unwrap() * 200.0;
         assert!((in_flight - expect).abs() <= 2.0, "{r}");
     }
-    for f in ["plant.state.csv", "controller.wave.csv", "controller.monitor.csv", "master.reference.csv", "net.route0.csv", "plant.log", "plant.stats.json", "graph.resolved.json"] {
+    for f in [
+        "plant.state.csv",
+        "controller.wave.csv",
+        "controller.monitor.csv",
+        "master.reference.csv",
+        "net.route0.csv",
+        "plant.log",
+        "plant.stats.json",
+        "graph.resolved.json",
+    ] {
         assert!(dir.join(f).exists(), "{f} missing");
     }
     assert_clean(&run_id_of(&s));
@@ -74,7 +118,12 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     // the reader then uses the previous sample for one period, which moves
     // q by well under 1e-3 rad. Tolerance 5e-3 rad.
     let sdir = scratch("fig35-sim");
-    let out = run(&["sim", &graph("mrrc_manipulator.toml"), "--out", sdir.to_str().unwrap()]);
+    let out = run(&[
+        "sim",
+        &graph("mrrc_manipulator.toml"),
+        "--out",
+        sdir.to_str().unwrap(),
+    ]);
     assert!(out.status.success());
     let ss = summary(&sdir);
     assert_eq!(ss["mode"], "sim");
@@ -86,9 +135,16 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     let q0 = hr.iter().position(|c| c == "q[0]").unwrap();
     let mut worst = 0.0f64;
     for (a, b) in rr.iter().zip(&rs) {
-        assert!((a[0] - b[0]).abs() < 1e-9, "sample times differ: {} vs {}", a[0], b[0]);
+        assert!(
+            (a[0] - b[0]).abs() < 1e-9,
+            "sample times differ: {} vs {}",
+            a[0],
+            b[0]
+        );
         assert_eq!(a[1], b[1], "sequence numbers differ");
-        worst = worst.max((a[q0] - b[q0]).abs()).max((a[q0 + 1] - b[q0 + 1]).abs());
+        worst = worst
+            .max((a[q0] - b[q0]).abs())
+            .max((a[q0 + 1] - b[q0 + 1]).abs());
     }
     eprintln!("max |q_run - q_sim| = {worst:e} rad");
     assert!(worst < 5e-3, "run and sim differ by {worst} rad");
@@ -103,14 +159,27 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
 fn fig_3_4_without_compensator_keeps_the_initial_offset() {
     let _l = graph_lock();
     let dir = scratch("fig34");
-    let out = run(&["run", &graph("mrrc_manipulator.toml"), "--set", "controller.compensator=false", "--out", dir.to_str().unwrap()]);
+    let out = run(&[
+        "run",
+        &graph("mrrc_manipulator.toml"),
+        "--set",
+        "controller.compensator=false",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
     assert!(out.status.success());
     let s = summary(&dir);
     let m = &s["metrics"];
     let qm = vec_of(&m["final_qm"]);
     let err = vec_of(&m["final_tracking_error"]);
-    assert!((qm[0] - PI).abs() < 0.02 && (qm[1] - PI).abs() < 0.02, "q_m = {qm:?}");
-    assert!((err[0] - 0.5).abs() < 0.02 && (err[1] - PI / 4.0).abs() < 0.02, "q_m - q = {err:?}");
+    assert!(
+        (qm[0] - PI).abs() < 0.02 && (qm[1] - PI).abs() < 0.02,
+        "q_m = {qm:?}"
+    );
+    assert!(
+        (err[0] - 0.5).abs() < 0.02 && (err[1] - PI / 4.0).abs() < 0.02,
+        "q_m - q = {err:?}"
+    );
     assert_eq!(vec_of(&m["compensator_energy_final"]), vec![0.0, 0.0]);
     assert_eq!(s["overrides"][0], "controller.compensator=false");
     assert_clean(&run_id_of(&s));
@@ -123,7 +192,12 @@ fn fig_3_4_without_compensator_keeps_the_initial_offset() {
 fn helicopter_reaches_q_d_with_the_same_controller_binary() {
     let _l = graph_lock();
     let dir = scratch("heli");
-    let out = run(&["run", &graph("mrrc_helicopter.toml"), "--out", dir.to_str().unwrap()]);
+    let out = run(&[
+        "run",
+        &graph("mrrc_helicopter.toml"),
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
     assert!(out.status.success());
     let s = summary(&dir);
     let q = vec_of(&s["metrics"]["final_q"]);
@@ -131,7 +205,12 @@ fn helicopter_reaches_q_d_with_the_same_controller_binary() {
     for i in 0..4 {
         assert!((q[i] - qd[i]).abs() < 0.05, "q = {q:?}");
     }
-    let ctl = s["nodes"].as_array().unwrap().iter().find(|n| n["name"] == "controller").unwrap();
+    let ctl = s["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|n| n["name"] == "controller")
+        .unwrap();
     assert_eq!(ctl["binary"], "controller-node");
     assert_eq!(s["timing"]["dropped"], 0);
     assert_clean(&run_id_of(&s));

@@ -8,7 +8,15 @@ use std::time::Duration;
 
 fn spawn_run(run_id: &str, dir: &std::path::Path, extra: &[&str]) -> std::process::Child {
     let mut c: Command = lagnet();
-    c.args(["run", &graph("mrrc_manipulator.toml"), "--quiet", "--run-id", run_id, "--out", dir.to_str().unwrap()]);
+    c.args([
+        "run",
+        &graph("mrrc_manipulator.toml"),
+        "--quiet",
+        "--run-id",
+        run_id,
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
     c.args(extra);
     c.stdout(Stdio::piped()).stderr(Stdio::piped());
     c.spawn().expect("spawn lagnet run")
@@ -52,33 +60,73 @@ fn write_graph(name: &str, edit: impl Fn(String) -> String) -> std::path::PathBu
 fn bad_graphs_are_refused_before_launch() {
     // b ≥ ρ violates Theorem 3.3.1
     let g = write_graph("unstable", |s| s.replace("b = 0.30", "b = 0.55"));
-    let line = std::fs::read_to_string(&g).unwrap().lines().position(|l| l.starts_with("b = 0.55")).unwrap() + 1;
+    let line = std::fs::read_to_string(&g)
+        .unwrap()
+        .lines()
+        .position(|l| l.starts_with("b = 0.55"))
+        .unwrap()
+        + 1;
     let dir = scratch("refused");
     let out = run(&["run", g.to_str().unwrap(), "--out", dir.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains(&format!("{}:{line}:", g.display())), "{err}");
-    assert!(err.contains("nodes.controller.b") && err.contains("Theorem 3.3.1") && err.contains("0.55") && err.contains("0.5"), "{err}");
-    assert!(!dir.exists(), "nothing may be half-started: {} exists", dir.display());
+    assert!(
+        err.contains("nodes.controller.b")
+            && err.contains("Theorem 3.3.1")
+            && err.contains("0.55")
+            && err.contains("0.5"),
+        "{err}"
+    );
+    assert!(
+        !dir.exists(),
+        "nothing may be half-started: {} exists",
+        dir.display()
+    );
     assert!(pids_with(&[dir.to_str().unwrap()]).is_empty());
 
     // the same through --set, and through `check`
-    let out = run(&["check", &graph("mrrc_manipulator.toml"), "--set", "controller.b=0.7"]);
+    let out = run(&[
+        "check",
+        &graph("mrrc_manipulator.toml"),
+        "--set",
+        "controller.b=0.7",
+    ]);
     assert_eq!(out.status.code(), Some(2));
-    assert!(String::from_utf8_lossy(&out.stderr).contains("--set controller.b=0.7: field `nodes.controller.b`"));
+    assert!(String::from_utf8_lossy(&out.stderr)
+        .contains("--set controller.b=0.7: field `nodes.controller.b`"));
 
     // unknown model, malformed TOML, negative delay, unknown field
     for (name, edit, want) in [
-        ("model", ("manipulator2", "scara9"), "unknown model \"scara9\""),
-        ("syntax", ("kind = \"plant\"", "kind = = \"plant\""), "TOML syntax error"),
-        ("delay", ("delay = 0.5", "delay = -0.5"), "a delay cannot be negative"),
-        ("field", ("substeps = 4", "substep = 4"), "nodes.plant.substep`: unknown field"),
+        (
+            "model",
+            ("manipulator2", "scara9"),
+            "unknown model \"scara9\"",
+        ),
+        (
+            "syntax",
+            ("kind = \"plant\"", "kind = = \"plant\""),
+            "TOML syntax error",
+        ),
+        (
+            "delay",
+            ("delay = 0.5", "delay = -0.5"),
+            "a delay cannot be negative",
+        ),
+        (
+            "field",
+            ("substeps = 4", "substep = 4"),
+            "nodes.plant.substep`: unknown field",
+        ),
     ] {
         let g = write_graph(name, |s| s.replacen(edit.0, edit.1, 1));
         let out = run(&["check", g.to_str().unwrap()]);
         assert_eq!(out.status.code(), Some(2), "{name}");
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains(want) && err.contains(&format!("{}:", g.display())), "{name}: {err}");
+        assert!(
+            err.contains(want) && err.contains(&format!("{}:", g.display())),
+            "{name}: {err}"
+        );
         let _ = std::fs::remove_file(g);
     }
     let out = run(&["check", &graph("mrrc_manipulator.toml")]);
@@ -102,12 +150,20 @@ fn a_crashed_node_stops_the_graph_and_is_named() {
     unsafe { libc::kill(plant[0] as i32, libc::SIGKILL) };
     let (code, err) = finish(child);
     assert_eq!(code, 1, "{err}");
-    assert!(err.contains("node `plant`") && err.contains("killed by signal 9") && err.contains("stop-all"), "{err}");
+    assert!(
+        err.contains("node `plant`")
+            && err.contains("killed by signal 9")
+            && err.contains("stop-all"),
+        "{err}"
+    );
     let s = summary(&dir);
     assert!(s["status"].as_str().unwrap().starts_with("failed"));
     for n in s["nodes"].as_array().unwrap() {
         if n["name"] != "plant" {
-            assert_eq!(n["exit_status"], "exit code 0", "the others stop cleanly: {n}");
+            assert_eq!(
+                n["exit_status"], "exit code 0",
+                "the others stop cleanly: {n}"
+            );
         }
     }
     assert_clean(&run_id);
@@ -126,9 +182,15 @@ fn killing_the_launcher_leaves_no_node_running() {
     std::thread::sleep(Duration::from_millis(500));
     child.kill().expect("kill -9 the launcher");
     let _ = child.wait();
-    wait_for("nodes to exit after the launcher died", Duration::from_secs(5), || {
-        lagnet_transport::processes_of_run(&run_id).is_empty().then_some(())
-    });
+    wait_for(
+        "nodes to exit after the launcher died",
+        Duration::from_secs(5),
+        || {
+            lagnet_transport::processes_of_run(&run_id)
+                .is_empty()
+                .then_some(())
+        },
+    );
     let out = run(&["clean"]);
     assert!(out.status.success());
     assert_clean(&run_id);
@@ -174,17 +236,39 @@ fn nodes_survive_and_count_bad_messages() {
         let mut p = bus.publisher("controller/wave/rx").expect("publisher");
         p.send_raw(&[0xde, 0xad, 0xbe, 0xef]).unwrap();
         p.send_raw(&[]).unwrap();
-        let mut nan = Envelope::new(0, "intruder", 0.0, Body::Wave { w: vec![f64::NAN, 0.0], b: 0.3 });
+        let mut nan = Envelope::new(
+            0,
+            "intruder",
+            0.0,
+            Body::Wave {
+                w: vec![f64::NAN, 0.0],
+                b: 0.3,
+            },
+        );
         p.send(&nan).unwrap();
         nan.version = 999;
-        nan.body = Body::Wave { w: vec![0.0, 0.0], b: 0.3 };
+        nan.body = Body::Wave {
+            w: vec![0.0, 0.0],
+            b: 0.3,
+        };
         p.send(&nan).unwrap();
-        p.send(&Envelope::new(1, "intruder", 0.0, Body::Wave { w: vec![1.0, 2.0, 3.0], b: 0.3 })).unwrap();
+        p.send(&Envelope::new(
+            1,
+            "intruder",
+            0.0,
+            Body::Wave {
+                w: vec![1.0, 2.0, 3.0],
+                b: 0.3,
+            },
+        ))
+        .unwrap();
         std::thread::sleep(Duration::from_millis(300));
     }
     let (code, err) = finish(child);
     assert_eq!(code, 0, "{err}");
-    let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("plant.stats.json")).unwrap()).unwrap();
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("plant.stats.json")).unwrap())
+            .unwrap();
     let cmd = &stats["inputs"]["command"];
     assert_eq!(cmd["malformed"], 3, "{cmd}");
     assert_eq!(cmd["version_mismatch"], 1, "{cmd}");

@@ -12,7 +12,11 @@ use toml::Spanned;
 /// Where a value was written.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Origin {
-    File { path: Arc<str>, line: usize, col: usize },
+    File {
+        path: Arc<str>,
+        line: usize,
+        col: usize,
+    },
     Override(String),
     Default,
 }
@@ -40,7 +44,11 @@ impl fmt::Display for ConfigError {
         if self.field.is_empty() {
             write!(f, "{}: {}", self.origin, self.message)
         } else {
-            write!(f, "{}: field `{}`: {}", self.origin, self.field, self.message)
+            write!(
+                f,
+                "{}: field `{}`: {}",
+                self.origin, self.field, self.message
+            )
         }
     }
 }
@@ -81,13 +89,20 @@ impl Val {
 fn line_col(src: &str, offset: usize) -> (usize, usize) {
     let before = &src[..offset.min(src.len())];
     let line = before.matches('\n').count() + 1;
-    let col = before.rfind('\n').map(|i| before.len() - i).unwrap_or(before.len() + 1);
+    let col = before
+        .rfind('\n')
+        .map(|i| before.len() - i)
+        .unwrap_or(before.len() + 1);
     (line, col)
 }
 
 fn convert(v: &Spanned<DeValue<'_>>, path: &Arc<str>, src: &str) -> Result<Item, String> {
     let (line, col) = line_col(src, v.span().start);
-    let origin = Origin::File { path: path.clone(), line, col };
+    let origin = Origin::File {
+        path: path.clone(),
+        line,
+        col,
+    };
     let val = match v.get_ref() {
         DeValue::String(s) => Val::Str(s.to_string()),
         DeValue::Integer(i) => {
@@ -96,7 +111,9 @@ fn convert(v: &Spanned<DeValue<'_>>, path: &Arc<str>, src: &str) -> Result<Item,
                 10 => s.parse::<i64>().ok(),
                 r => i64::from_str_radix(&s, r).ok(),
             };
-            Val::Int(parsed.ok_or_else(|| format!("{origin}: integer {} out of range", i.as_str()))?)
+            Val::Int(
+                parsed.ok_or_else(|| format!("{origin}: integer {} out of range", i.as_str()))?,
+            )
         }
         DeValue::Float(x) => {
             let s = x.as_str().replace('_', "");
@@ -104,19 +121,29 @@ fn convert(v: &Spanned<DeValue<'_>>, path: &Arc<str>, src: &str) -> Result<Item,
                 "inf" | "+inf" => f64::INFINITY,
                 "-inf" => f64::NEG_INFINITY,
                 "nan" | "+nan" | "-nan" => f64::NAN,
-                _ => s.parse::<f64>().map_err(|e| format!("{origin}: bad float {s}: {e}"))?,
+                _ => s
+                    .parse::<f64>()
+                    .map_err(|e| format!("{origin}: bad float {s}: {e}"))?,
             };
             Val::Float(f)
         }
         DeValue::Boolean(b) => Val::Bool(*b),
         DeValue::Datetime(d) => Val::Str(d.to_string()),
-        DeValue::Array(a) => Val::Array(a.iter().map(|e| convert(e, path, src)).collect::<Result<_, _>>()?),
+        DeValue::Array(a) => Val::Array(
+            a.iter()
+                .map(|e| convert(e, path, src))
+                .collect::<Result<_, _>>()?,
+        ),
         DeValue::Table(t) => Val::Table(convert_table(t, path, src)?),
     };
     Ok(Item { val, origin })
 }
 
-fn convert_table(t: &DeTable<'_>, path: &Arc<str>, src: &str) -> Result<BTreeMap<String, Item>, String> {
+fn convert_table(
+    t: &DeTable<'_>,
+    path: &Arc<str>,
+    src: &str,
+) -> Result<BTreeMap<String, Item>, String> {
     let mut out = BTreeMap::new();
     for (k, v) in t.iter() {
         out.insert(k.get_ref().to_string(), convert(v, path, src)?);
@@ -130,17 +157,32 @@ pub fn parse_toml(path: &str, src: &str) -> Result<Item, ConfigError> {
     let doc = DeTable::parse(src).map_err(|e| {
         let (line, col) = e.span().map(|s| line_col(src, s.start)).unwrap_or((1, 1));
         ConfigError {
-            origin: Origin::File { path: path.clone(), line, col },
+            origin: Origin::File {
+                path: path.clone(),
+                line,
+                col,
+            },
             field: String::new(),
             message: format!("TOML syntax error: {}", e.message()),
         }
     })?;
     let table = convert_table(doc.get_ref(), &path, src).map_err(|m| ConfigError {
-        origin: Origin::File { path: path.clone(), line: 1, col: 1 },
+        origin: Origin::File {
+            path: path.clone(),
+            line: 1,
+            col: 1,
+        },
         field: String::new(),
         message: m,
     })?;
-    Ok(Item { val: Val::Table(table), origin: Origin::File { path, line: 1, col: 1 } })
+    Ok(Item {
+        val: Val::Table(table),
+        origin: Origin::File {
+            path,
+            line: 1,
+            col: 1,
+        },
+    })
 }
 
 /// Apply `a.b.c=value`. The value is read as a TOML value (`0.3`, `true`,
@@ -151,10 +193,20 @@ pub fn apply_override(root: &mut Item, arg: &str) -> Result<(), ConfigError> {
 }
 
 /// [`apply_override`] of `resolved`, reported as the user's `arg`.
-pub fn apply_override_as(root: &mut Item, resolved: &str, user_arg: &str) -> Result<(), ConfigError> {
+pub fn apply_override_as(
+    root: &mut Item,
+    resolved: &str,
+    user_arg: &str,
+) -> Result<(), ConfigError> {
     let arg = resolved;
-    let err = |m: String| ConfigError { origin: Origin::Override(user_arg.to_string()), field: String::new(), message: m };
-    let (path, raw) = arg.split_once('=').ok_or_else(|| err("expected key.path=value".into()))?;
+    let err = |m: String| ConfigError {
+        origin: Origin::Override(user_arg.to_string()),
+        field: String::new(),
+        message: m,
+    };
+    let (path, raw) = arg
+        .split_once('=')
+        .ok_or_else(|| err("expected key.path=value".into()))?;
     let keys: Vec<&str> = path.trim().split('.').collect();
     if keys.iter().any(|k| k.is_empty()) {
         return Err(err(format!("bad key path `{path}`")));
@@ -177,9 +229,10 @@ pub fn apply_override_as(root: &mut Item, resolved: &str, user_arg: &str) -> Res
             t.insert(k.to_string(), Item { val, origin });
             return Ok(());
         }
-        cur = t
-            .entry(k.to_string())
-            .or_insert_with(|| Item { val: Val::Table(BTreeMap::new()), origin: origin.clone() });
+        cur = t.entry(k.to_string()).or_insert_with(|| Item {
+            val: Val::Table(BTreeMap::new()),
+            origin: origin.clone(),
+        });
     }
     unreachable!("keys is never empty")
 }
@@ -205,7 +258,12 @@ pub struct Reader<'a> {
 impl<'a> Reader<'a> {
     pub fn new(path: &str, item: &'a Item) -> Result<Self, ConfigError> {
         match &item.val {
-            Val::Table(t) => Ok(Self { path: path.to_string(), origin: &item.origin, table: t, used: RefCell::default() }),
+            Val::Table(t) => Ok(Self {
+                path: path.to_string(),
+                origin: &item.origin,
+                table: t,
+                used: RefCell::default(),
+            }),
             other => Err(ConfigError {
                 origin: item.origin.clone(),
                 field: path.to_string(),
@@ -229,8 +287,16 @@ impl<'a> Reader<'a> {
 
     /// An error about `key` located at its value (or at the table if absent).
     pub fn error(&self, key: &str, message: impl Into<String>) -> ConfigError {
-        let origin = self.table.get(key).map(|i| i.origin.clone()).unwrap_or_else(|| self.origin.clone());
-        ConfigError { origin, field: self.field(key), message: message.into() }
+        let origin = self
+            .table
+            .get(key)
+            .map(|i| i.origin.clone())
+            .unwrap_or_else(|| self.origin.clone());
+        ConfigError {
+            origin,
+            field: self.field(key),
+            message: message.into(),
+        }
     }
 
     pub fn has(&self, key: &str) -> bool {
@@ -247,7 +313,11 @@ impl<'a> Reader<'a> {
     }
 
     fn missing(&self, key: &str, what: &str) -> ConfigError {
-        ConfigError { origin: self.origin.clone(), field: self.field(key), message: format!("missing (expected {what})") }
+        ConfigError {
+            origin: self.origin.clone(),
+            field: self.field(key),
+            message: format!("missing (expected {what})"),
+        }
     }
 
     fn wrong(&self, key: &str, item: &Item, what: &str) -> ConfigError {
@@ -265,7 +335,11 @@ impl<'a> Reader<'a> {
             _ => return Err(self.wrong(key, item, "a number")),
         };
         if !x.is_finite() {
-            return Err(ConfigError { origin: item.origin.clone(), field: self.field(key), message: format!("{x} is not a finite number") });
+            return Err(ConfigError {
+                origin: item.origin.clone(),
+                field: self.field(key),
+                message: format!("{x} is not a finite number"),
+            });
         }
         Ok(x)
     }
@@ -275,7 +349,8 @@ impl<'a> Reader<'a> {
     }
 
     pub fn f64(&self, key: &str) -> Result<f64, ConfigError> {
-        self.opt_f64(key)?.ok_or_else(|| self.missing(key, "a number"))
+        self.opt_f64(key)?
+            .ok_or_else(|| self.missing(key, "a number"))
     }
 
     pub fn f64_or(&self, key: &str, default: f64) -> Result<f64, ConfigError> {
@@ -296,14 +371,19 @@ impl<'a> Reader<'a> {
         match self.get(key) {
             None => Ok(None),
             Some(item) => match &item.val {
-                Val::Array(a) => a.iter().map(|e| self.num(key, e)).collect::<Result<Vec<_>, _>>().map(Some),
+                Val::Array(a) => a
+                    .iter()
+                    .map(|e| self.num(key, e))
+                    .collect::<Result<Vec<_>, _>>()
+                    .map(Some),
                 _ => Err(self.wrong(key, item, "an array of numbers")),
             },
         }
     }
 
     pub fn vec_f64(&self, key: &str) -> Result<Vec<f64>, ConfigError> {
-        self.opt_vec_f64(key)?.ok_or_else(|| self.missing(key, "an array of numbers"))
+        self.opt_vec_f64(key)?
+            .ok_or_else(|| self.missing(key, "an array of numbers"))
     }
 
     pub fn opt_str(&self, key: &str) -> Result<Option<String>, ConfigError> {
@@ -317,7 +397,8 @@ impl<'a> Reader<'a> {
     }
 
     pub fn str(&self, key: &str) -> Result<String, ConfigError> {
-        self.opt_str(key)?.ok_or_else(|| self.missing(key, "a string"))
+        self.opt_str(key)?
+            .ok_or_else(|| self.missing(key, "a string"))
     }
 
     pub fn opt_bool(&self, key: &str) -> Result<Option<bool>, ConfigError> {
@@ -331,11 +412,14 @@ impl<'a> Reader<'a> {
     }
 
     pub fn opt_table(&self, key: &str) -> Result<Option<Reader<'a>>, ConfigError> {
-        self.get(key).map(|i| Reader::new(&self.field(key), i)).transpose()
+        self.get(key)
+            .map(|i| Reader::new(&self.field(key), i))
+            .transpose()
     }
 
     pub fn table(&self, key: &str) -> Result<Reader<'a>, ConfigError> {
-        self.opt_table(key)?.ok_or_else(|| self.missing(key, "a table"))
+        self.opt_table(key)?
+            .ok_or_else(|| self.missing(key, "a table"))
     }
 
     /// An array of tables (`[[key]]`); absent means empty.
@@ -343,9 +427,11 @@ impl<'a> Reader<'a> {
         match self.get(key) {
             None => Ok(Vec::new()),
             Some(item) => match &item.val {
-                Val::Array(a) => {
-                    a.iter().enumerate().map(|(i, e)| Reader::new(&format!("{}[{i}]", self.field(key)), e)).collect()
-                }
+                Val::Array(a) => a
+                    .iter()
+                    .enumerate()
+                    .map(|(i, e)| Reader::new(&format!("{}[{i}]", self.field(key)), e))
+                    .collect(),
                 _ => Err(self.wrong(key, item, "an array of tables")),
             },
         }
@@ -391,7 +477,10 @@ mod tests {
         assert_eq!(a.f64("x").unwrap(), 1.5);
         assert_eq!(a.vec_f64("y").unwrap(), vec![1.0, 2.5]);
         let e = a.str("x").unwrap_err();
-        assert_eq!(e.to_string(), "g.toml:2:5: field `a.x`: expected a string, found a float");
+        assert_eq!(
+            e.to_string(),
+            "g.toml:2:5: field `a.x`: expected a string, found a float"
+        );
         let e = a.f64("missing").unwrap_err();
         assert!(e.to_string().contains("field `a.missing`: missing"));
     }

@@ -119,7 +119,12 @@ impl NodeSpec {
             NodeKind::Plant(_) => vec![own("state")],
             NodeKind::Controller(ControllerSpec::Mrrc { .. }) => vec![own("wave"), own("monitor")],
             NodeKind::Master(_) => vec![own("reference")],
-            NodeKind::Channel(c) => c.routes.iter().enumerate().map(|(i, r)| (format!("route{i}"), r.to.clone())).collect(),
+            NodeKind::Channel(c) => c
+                .routes
+                .iter()
+                .enumerate()
+                .map(|(i, r)| (format!("route{i}"), r.to.clone()))
+                .collect(),
         }
     }
 
@@ -127,7 +132,9 @@ impl NodeSpec {
     pub fn input_ports(&self) -> Vec<String> {
         match &self.kind {
             NodeKind::Plant(_) => vec!["command".into()],
-            NodeKind::Controller(ControllerSpec::Mrrc { .. }) => vec!["reference".into(), "state".into()],
+            NodeKind::Controller(ControllerSpec::Mrrc { .. }) => {
+                vec!["reference".into(), "state".into()]
+            }
             NodeKind::Master(_) => vec![],
             NodeKind::Channel(c) => (0..c.routes.len()).map(|i| format!("route{i}")).collect(),
         }
@@ -136,8 +143,17 @@ impl NodeSpec {
     /// Input ports with their keys, in port order.
     pub fn input_keys(&self) -> Vec<(String, String)> {
         match &self.kind {
-            NodeKind::Channel(c) => c.routes.iter().enumerate().map(|(i, r)| (format!("route{i}"), r.from.clone())).collect(),
-            _ => self.input_ports().into_iter().map(|p| (p.clone(), self.inputs[&p].clone())).collect(),
+            NodeKind::Channel(c) => c
+                .routes
+                .iter()
+                .enumerate()
+                .map(|(i, r)| (format!("route{i}"), r.from.clone()))
+                .collect(),
+            _ => self
+                .input_ports()
+                .into_iter()
+                .map(|p| (p.clone(), self.inputs[&p].clone()))
+                .collect(),
         }
     }
 
@@ -160,7 +176,11 @@ impl Graph {
         for o in overrides {
             // `--set controller.b=0.3` is short for `--set nodes.controller.b=0.3`.
             let first = o.split(['.', '=']).next().unwrap_or_default();
-            let resolved = if TOP_LEVEL.contains(&first) { o.clone() } else { format!("nodes.{o}") };
+            let resolved = if TOP_LEVEL.contains(&first) {
+                o.clone()
+            } else {
+                format!("nodes.{o}")
+            };
             apply_override_as(&mut root, &resolved, o)?;
         }
         let mut g = build(&root)?;
@@ -171,7 +191,9 @@ impl Graph {
 }
 
 fn valid_name(s: &str) -> bool {
-    !s.is_empty() && s.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-')
+    !s.is_empty()
+        && s.chars()
+            .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-')
 }
 
 fn valid_key(s: &str) -> bool {
@@ -181,7 +203,10 @@ fn valid_key(s: &str) -> bool {
 fn diag(r: &Reader, key: &str, n: usize) -> Result<Vec<f64>, ConfigError> {
     let v = r.vec_f64(key)?;
     if v.len() != n {
-        return Err(r.error(key, format!("has {} entries, the plant has {n} coordinates", v.len())));
+        return Err(r.error(
+            key,
+            format!("has {} entries, the plant has {n} coordinates", v.len()),
+        ));
     }
     Ok(v)
 }
@@ -209,11 +234,18 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
     let on_node_exit = match top.opt_table("supervision")? {
         None => ExitPolicy::StopAll,
         Some(s) => {
-            let p = s.opt_str("on_node_exit")?.unwrap_or_else(|| "stop-all".into());
+            let p = s
+                .opt_str("on_node_exit")?
+                .unwrap_or_else(|| "stop-all".into());
             s.finish()?;
             match p.as_str() {
                 "stop-all" => ExitPolicy::StopAll,
-                _ => return Err(s.error("on_node_exit", format!("unknown policy \"{p}\" (known: stop-all)"))),
+                _ => {
+                    return Err(s.error(
+                        "on_node_exit",
+                        format!("unknown policy \"{p}\" (known: stop-all)"),
+                    ))
+                }
             }
         }
     };
@@ -229,7 +261,10 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
     for n in &names {
         let r = nodes_r.table(n)?;
         if !valid_name(n) {
-            return Err(r.error("", format!("node name \"{n}\": use lowercase letters, digits, '_' or '-'")));
+            return Err(r.error(
+                "",
+                format!("node name \"{n}\": use lowercase letters, digits, '_' or '-'"),
+            ));
         }
         readers.push((n.clone(), r));
     }
@@ -248,7 +283,11 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
                 let key = match &e {
                     crate::dynamics::ModelError::Unknown(_) => "model",
                     crate::dynamics::ModelError::BadParameter { name, .. } => {
-                        if r.has(name) { name } else { "model" }
+                        if r.has(name) {
+                            name
+                        } else {
+                            "model"
+                        }
                     }
                 };
                 r.error(key, e.to_string())
@@ -278,16 +317,32 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
                 let (n_dof, _, model) = plant_dof[n].clone();
                 let q0 = r.opt_vec_f64("q0")?.unwrap_or_else(|| vec![0.0; n_dof]);
                 if q0.len() != n_dof {
-                    return Err(r.error("q0", format!("has {} entries, model {model} has {n_dof} coordinates", q0.len())));
+                    return Err(r.error(
+                        "q0",
+                        format!(
+                            "has {} entries, model {model} has {n_dof} coordinates",
+                            q0.len()
+                        ),
+                    ));
                 }
                 let qd0 = r.opt_vec_f64("qd0")?.unwrap_or_else(|| vec![0.0; n_dof]);
                 if qd0.len() != n_dof {
-                    return Err(r.error("qd0", format!("has {} entries, model {model} has {n_dof} coordinates", qd0.len())));
+                    return Err(r.error(
+                        "qd0",
+                        format!(
+                            "has {} entries, model {model} has {n_dof} coordinates",
+                            qd0.len()
+                        ),
+                    ));
                 }
                 let substeps = r.opt_u64("substeps")?.unwrap_or(4).max(1) as usize;
                 NodeKind::Plant(PlantSpec {
                     model,
-                    overrides: ModelOverrides { rho: r.opt_f64("rho")?, mass: r.opt_f64("mass")?, drag_quadratic: r.opt_f64("drag_quadratic")? },
+                    overrides: ModelOverrides {
+                        rho: r.opt_f64("rho")?,
+                        mass: r.opt_f64("mass")?,
+                        drag_quadratic: r.opt_f64("drag_quadratic")?,
+                    },
                     q0,
                     qd0,
                     substeps,
@@ -300,7 +355,9 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
                     "mrrc" => {
                         let plant = r.str("plant")?;
                         let Some((n_dof, _, _)) = plant_dof.get(&plant).cloned() else {
-                            return Err(r.error("plant", format!("no plant node named \"{plant}\"")));
+                            return Err(
+                                r.error("plant", format!("no plant node named \"{plant}\""))
+                            );
                         };
                         let b = r.f64("b")?;
                         let compensator = if r.opt_bool("compensator")?.unwrap_or(true) {
@@ -324,11 +381,15 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
                             compensator,
                             q_m0: r.opt_vec_f64("q_m0")?.unwrap_or_else(|| vec![0.0; n_dof]),
                         };
-                        params.validate(n_dof).map_err(|e| r.error(e.field, e.message))?;
+                        params
+                            .validate(n_dof)
+                            .map_err(|e| r.error(e.field, e.message))?;
                         let substeps = r.opt_u64("substeps")?.unwrap_or(1).max(1) as usize;
                         NodeKind::Controller(ControllerSpec::Mrrc { params, substeps })
                     }
-                    other => return Err(r.error("law", format!("unknown law \"{other}\" (known: mrrc)"))),
+                    other => {
+                        return Err(r.error("law", format!("unknown law \"{other}\" (known: mrrc)")))
+                    }
                 }
             }
             "master" => {
@@ -340,11 +401,17 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
                     s.finish()?;
                     if let Some((prev, q)) = schedule.last() {
                         if at <= *prev {
-                            return Err(s.error("at", format!("schedule times must increase ({at} after {prev})")));
+                            return Err(s.error(
+                                "at",
+                                format!("schedule times must increase ({at} after {prev})"),
+                            ));
                         }
                         let q: &Vec<f64> = q;
                         if q.len() != q_d.len() {
-                            return Err(s.error("q_d", "every schedule entry needs the same number of coordinates"));
+                            return Err(s.error(
+                                "q_d",
+                                "every schedule entry needs the same number of coordinates",
+                            ));
                         }
                     } else if at != 0.0 {
                         return Err(s.error("at", "the first schedule entry must start at 0"));
@@ -352,7 +419,10 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
                     schedule.push((at, q_d));
                 }
                 if schedule.is_empty() {
-                    return Err(r.error("schedule", "missing (expected [[nodes.<name>.schedule]] entries with `at` and `q_d`)"));
+                    return Err(r.error(
+                        "schedule",
+                        "missing (expected [[nodes.<name>.schedule]] entries with `at` and `q_d`)",
+                    ));
                 }
                 NodeKind::Master(MasterSpec { schedule })
             }
@@ -369,22 +439,36 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
                     }
                     let delay = s.f64("delay")?;
                     if delay < 0.0 {
-                        return Err(s.error("delay", format!("{delay} s: a delay cannot be negative")));
+                        return Err(
+                            s.error("delay", format!("{delay} s: a delay cannot be negative"))
+                        );
                     }
                     s.finish()?;
                     routes.push(RouteSpec { from, to, delay });
                 }
                 if routes.is_empty() {
-                    return Err(r.error("routes", "missing (expected [[nodes.<name>.routes]] with `from` and `delay`)"));
+                    return Err(r.error(
+                        "routes",
+                        "missing (expected [[nodes.<name>.routes]] with `from` and `delay`)",
+                    ));
                 }
                 NodeKind::Channel(ChannelSpec { routes })
             }
             other => {
-                return Err(r.error("kind", format!("unknown kind \"{other}\" (known: plant, controller, channel, master)")))
+                return Err(r.error(
+                    "kind",
+                    format!("unknown kind \"{other}\" (known: plant, controller, channel, master)"),
+                ))
             }
         };
         r.finish()?;
-        nodes.push(NodeSpec { name: n.clone(), rate, phase, inputs, kind });
+        nodes.push(NodeSpec {
+            name: n.clone(),
+            rate,
+            phase,
+            inputs,
+            kind,
+        });
     }
 
     // Wiring: every output key is produced once; every input is produced.
@@ -393,7 +477,10 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
         for (_, key) in n.outputs() {
             if let Some(other) = producers.insert(key.clone(), n.name.clone()) {
                 let r = &readers.iter().find(|(x, _)| *x == n.name).unwrap().1;
-                return Err(r.error("", format!("key {key} is published by both {other} and {}", n.name)));
+                return Err(r.error(
+                    "",
+                    format!("key {key} is published by both {other} and {}", n.name),
+                ));
             }
         }
     }
@@ -403,23 +490,47 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
             let inputs = r.table("inputs").ok();
             for p in &need {
                 if !n.inputs.contains_key(p) {
-                    return Err(r.error("inputs", format!("input port `{p}` is not wired (ports: {})", need.iter().cloned().collect::<Vec<_>>().join(", "))));
+                    return Err(r.error(
+                        "inputs",
+                        format!(
+                            "input port `{p}` is not wired (ports: {})",
+                            need.iter().cloned().collect::<Vec<_>>().join(", ")
+                        ),
+                    ));
                 }
             }
             for (p, key) in &n.inputs {
                 let ir = inputs.as_ref().unwrap();
                 if !need.contains(p) {
-                    return Err(ir.error(p, format!("no input port `{p}` on this node (ports: {})", need.iter().cloned().collect::<Vec<_>>().join(", "))));
+                    return Err(ir.error(
+                        p,
+                        format!(
+                            "no input port `{p}` on this node (ports: {})",
+                            need.iter().cloned().collect::<Vec<_>>().join(", ")
+                        ),
+                    ));
                 }
                 if !producers.contains_key(key) {
-                    return Err(ir.error(p, format!("no node or route publishes key {key} (published: {})", producers.keys().cloned().collect::<Vec<_>>().join(", "))));
+                    return Err(ir.error(
+                        p,
+                        format!(
+                            "no node or route publishes key {key} (published: {})",
+                            producers.keys().cloned().collect::<Vec<_>>().join(", ")
+                        ),
+                    ));
                 }
             }
         } else {
             let routes = r.tables("routes")?;
             for ((_, key), rr) in n.input_keys().iter().zip(&routes) {
                 if !producers.contains_key(key) {
-                    return Err(rr.error("from", format!("no node publishes key {key} (published: {})", producers.keys().cloned().collect::<Vec<_>>().join(", "))));
+                    return Err(rr.error(
+                        "from",
+                        format!(
+                            "no node publishes key {key} (published: {})",
+                            producers.keys().cloned().collect::<Vec<_>>().join(", ")
+                        ),
+                    ));
                 }
             }
         }
@@ -442,7 +553,13 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
             // The state input must come from that plant, possibly through routes.
             let origin = trace_origin(&nodes, &n.inputs["state"]);
             if origin.as_deref() != Some(&format!("{plant}/state")) {
-                return Err(r.error("plant", format!("input `state` ({}) is not the state of plant `{plant}`", n.inputs["state"])));
+                return Err(r.error(
+                    "plant",
+                    format!(
+                        "input `state` ({}) is not the state of plant `{plant}`",
+                        n.inputs["state"]
+                    ),
+                ));
             }
         }
     }
@@ -451,12 +568,26 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
         if let NodeKind::Controller(ControllerSpec::Mrrc { params, .. }) = &n.kind {
             let src = trace_origin(&nodes, &n.inputs["reference"]).unwrap_or_default();
             let src_node = src.split('/').next().unwrap_or_default();
-            if let Some(NodeSpec { kind: NodeKind::Master(m), .. }) = nodes.iter().find(|x| x.name == src_node) {
+            if let Some(NodeSpec {
+                kind: NodeKind::Master(m),
+                ..
+            }) = nodes.iter().find(|x| x.name == src_node)
+            {
                 if m.schedule[0].1.len() != params.a_m.len() {
-                    return Err(r.error("inputs", format!("reference from `{src_node}` has {} coordinates, the plant has {}", m.schedule[0].1.len(), params.a_m.len())));
+                    return Err(r.error(
+                        "inputs",
+                        format!(
+                            "reference from `{src_node}` has {} coordinates, the plant has {}",
+                            m.schedule[0].1.len(),
+                            params.a_m.len()
+                        ),
+                    ));
                 }
             } else {
-                return Err(r.error("inputs", format!("input `reference` ({src}) must come from a master node")));
+                return Err(r.error(
+                    "inputs",
+                    format!("input `reference` ({src}) must come from a master node"),
+                ));
             }
         }
     }
@@ -473,9 +604,16 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
             };
             m.finish()?;
             if spec.kind != "mrrc" {
-                return Err(m.error("kind", format!("unknown metrics kind \"{}\" (known: mrrc)", spec.kind)));
+                return Err(m.error(
+                    "kind",
+                    format!("unknown metrics kind \"{}\" (known: mrrc)", spec.kind),
+                ));
             }
-            for (k, v) in [("plant", &spec.plant), ("controller", &spec.controller), ("reference", &spec.reference)] {
+            for (k, v) in [
+                ("plant", &spec.plant),
+                ("controller", &spec.controller),
+                ("reference", &spec.reference),
+            ] {
                 if !nodes.iter().any(|n| &n.name == v) {
                     return Err(m.error(k, format!("no node named \"{v}\"")));
                 }
@@ -484,7 +622,18 @@ fn build(root: &Item) -> Result<Graph, ConfigError> {
         }
     };
     top.finish()?;
-    Ok(Graph { name, title, source_file: String::new(), duration, speed, seed, on_node_exit, metrics, nodes, overrides: vec![] })
+    Ok(Graph {
+        name,
+        title,
+        source_file: String::new(),
+        duration,
+        speed,
+        seed,
+        on_node_exit,
+        metrics,
+        nodes,
+        overrides: vec![],
+    })
 }
 
 /// Follow channel routes back from a key to the key a non-channel node
@@ -559,7 +708,9 @@ delay = 1.0
 
     fn err(src: &str, sets: &[&str]) -> String {
         let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
-        Graph::from_toml("g.toml", src, &sets).unwrap_err().to_string()
+        Graph::from_toml("g.toml", src, &sets)
+            .unwrap_err()
+            .to_string()
     }
 
     #[test]
@@ -568,13 +719,19 @@ delay = 1.0
         assert_eq!(g.nodes.len(), 4);
         let net = g.node("net").unwrap();
         assert_eq!(net.outputs()[1].1, "plant/state/rx");
-        assert_eq!(trace_origin(&g.nodes, "plant/state/rx").as_deref(), Some("plant/state"));
+        assert_eq!(
+            trace_origin(&g.nodes, "plant/state/rx").as_deref(),
+            Some("plant/state")
+        );
     }
 
     #[test]
     fn stability_condition_is_checked_with_location() {
         let e = err(MANIP, &["controller.b=0.6"]);
-        assert!(e.starts_with("--set controller.b=0.6: field `nodes.controller.b`"), "{e}");
+        assert!(
+            e.starts_with("--set controller.b=0.6: field `nodes.controller.b`"),
+            "{e}"
+        );
         assert!(e.contains("Theorem 3.3.1"), "{e}");
         let e2 = err(MANIP, &["nodes.controller.b=0.6"]);
         assert!(e2.contains("ρ = 0.5") && e2.contains("b = 0.6"), "{e2}");
@@ -587,24 +744,48 @@ delay = 1.0
     #[test]
     fn unknown_model_and_fields_are_refused() {
         let e = err(&MANIP.replace("manipulator2", "quadrotor"), &[]);
-        assert!(e.contains("field `nodes.plant.model`") && e.contains("unknown model \"quadrotor\""), "{e}");
+        assert!(
+            e.contains("field `nodes.plant.model`") && e.contains("unknown model \"quadrotor\""),
+            "{e}"
+        );
         let e = err(&MANIP.replace("q0 =", "qzero ="), &[]);
-        assert!(e.contains("field `nodes.plant.qzero`: unknown field"), "{e}");
+        assert!(
+            e.contains("field `nodes.plant.qzero`: unknown field"),
+            "{e}"
+        );
         let e = err(&MANIP.replace("delay = 0.5", "delay = -0.5"), &[]);
-        assert!(e.contains("routes[0].delay") && e.contains("negative"), "{e}");
-        let e = err(&MANIP.replace("\"plant/state/rx\"", "\"plant/stat/rx\""), &[]);
-        assert!(e.contains("nodes.controller.inputs.state") && e.contains("no node or route publishes"), "{e}");
+        assert!(
+            e.contains("routes[0].delay") && e.contains("negative"),
+            "{e}"
+        );
+        let e = err(
+            &MANIP.replace("\"plant/state/rx\"", "\"plant/stat/rx\""),
+            &[],
+        );
+        assert!(
+            e.contains("nodes.controller.inputs.state") && e.contains("no node or route publishes"),
+            "{e}"
+        );
         let e = err(&MANIP.replace("k_d = [4.0, 4.0]", "k_d = [4.0]"), &[]);
-        assert!(e.contains("nodes.controller.k_d") && e.contains("1 entries"), "{e}");
-        let e = err(&MANIP.replace("a_m = [-10.0, -10.0]", "a_m = [-10.0, 1.0]"), &[]);
+        assert!(
+            e.contains("nodes.controller.k_d") && e.contains("1 entries"),
+            "{e}"
+        );
+        let e = err(
+            &MANIP.replace("a_m = [-10.0, -10.0]", "a_m = [-10.0, 1.0]"),
+            &[],
+        );
         assert!(e.contains("Hurwitz"), "{e}");
     }
 
     #[test]
     fn compensator_can_be_switched_off() {
-        let g = Graph::from_toml("g.toml", MANIP, &["controller.compensator=false".into()]).unwrap();
+        let g =
+            Graph::from_toml("g.toml", MANIP, &["controller.compensator=false".into()]).unwrap();
         match &g.node("controller").unwrap().kind {
-            NodeKind::Controller(ControllerSpec::Mrrc { params, .. }) => assert!(params.compensator.is_none()),
+            NodeKind::Controller(ControllerSpec::Mrrc { params, .. }) => {
+                assert!(params.compensator.is_none())
+            }
             _ => panic!(),
         }
     }

@@ -49,7 +49,9 @@ pub fn tick_time(k: u64, period: f64, phase: f64) -> f64 {
 
 /// Build the logic of node `name` of a validated graph.
 pub fn build_logic(graph: &Graph, name: &str) -> Result<Box<dyn NodeLogic>, String> {
-    let spec = graph.node(name).ok_or_else(|| format!("no node named {name} in graph {}", graph.name))?;
+    let spec = graph
+        .node(name)
+        .ok_or_else(|| format!("no node named {name} in graph {}", graph.name))?;
     Ok(match &spec.kind {
         NodeKind::Plant(p) => Box::new(PlantLogic::new(spec, p)?),
         NodeKind::Controller(ControllerSpec::Mrrc { params, substeps }) => {
@@ -63,7 +65,8 @@ pub fn build_logic(graph: &Graph, name: &str) -> Result<Box<dyn NodeLogic>, Stri
 }
 
 fn period_of(spec: &NodeSpec) -> f64 {
-    spec.period().expect("validated: periodic nodes have a rate")
+    spec.period()
+        .expect("validated: periodic nodes have a rate")
 }
 
 /// The plant: applies the latest input (zero-order hold) and publishes its
@@ -83,7 +86,12 @@ impl PlantLogic {
         let n = model.dof();
         let period = period_of(spec);
         Ok(Self {
-            plant: Rk4Plant::new(model, DVector::from_vec(p.q0.clone()), DVector::from_vec(p.qd0.clone()), p.substeps),
+            plant: Rk4Plant::new(
+                model,
+                DVector::from_vec(p.q0.clone()),
+                DVector::from_vec(p.qd0.clone()),
+                p.substeps,
+            ),
             period,
             phase: spec.phase * period,
             tau: DVector::zeros(n),
@@ -109,7 +117,10 @@ impl NodeLogic for PlantLogic {
         match &env.body {
             Body::Wave { w, b } => {
                 if w.len() != n {
-                    return Err(format!("wave with {} entries for a {n}-coordinate plant", w.len()));
+                    return Err(format!(
+                        "wave with {} entries for a {n}-coordinate plant",
+                        w.len()
+                    ));
                 }
                 if *b <= 0.0 {
                     return Err(format!("wave impedance b = {b} must be > 0"));
@@ -121,13 +132,21 @@ impl NodeLogic for PlantLogic {
             }
             Body::Torque { tau } => {
                 if tau.len() != n {
-                    return Err(format!("torque with {} entries for a {n}-coordinate plant", tau.len()));
+                    return Err(format!(
+                        "torque with {} entries for a {n}-coordinate plant",
+                        tau.len()
+                    ));
                 }
                 self.tau = DVector::from_vec(tau.clone());
                 self.w = DVector::zeros(n);
                 self.b = 0.0;
             }
-            other => return Err(format!("a plant takes wave or torque, not {}", other.kind())),
+            other => {
+                return Err(format!(
+                    "a plant takes wave or torque, not {}",
+                    other.kind()
+                ))
+            }
         }
         Ok(())
     }
@@ -135,7 +154,12 @@ impl NodeLogic for PlantLogic {
         let s = &self.plant.state;
         out.push(Emit::Body {
             port: 0,
-            body: Body::State { q: s.q.as_slice().to_vec(), qd: s.qd.as_slice().to_vec(), w: self.w.as_slice().to_vec(), b: self.b },
+            body: Body::State {
+                q: s.q.as_slice().to_vec(),
+                qd: s.qd.as_slice().to_vec(),
+                w: self.w.as_slice().to_vec(),
+                b: self.b,
+            },
         });
         let tau = self.tau.clone();
         self.plant.step(&tau, self.period);
@@ -155,7 +179,13 @@ pub struct MrrcLogic {
 impl MrrcLogic {
     pub fn new(spec: &NodeSpec, ctl: Mrrc) -> Self {
         let period = period_of(spec);
-        Self { ctl, period, phase: spec.phase * period, q_d: None, plant: None }
+        Self {
+            ctl,
+            period,
+            phase: spec.phase * period,
+            q_d: None,
+            plant: None,
+        }
     }
 }
 
@@ -169,7 +199,9 @@ impl NodeLogic for MrrcLogic {
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.ctl.dof();
         match (input, &env.body) {
-            (0, Body::Reference { q_d }) if q_d.len() == n => self.q_d = Some(DVector::from_vec(q_d.clone())),
+            (0, Body::Reference { q_d }) if q_d.len() == n => {
+                self.q_d = Some(DVector::from_vec(q_d.clone()))
+            }
             (1, Body::State { q, qd, w, .. }) if q.len() == n && qd.len() == n && w.len() == n => {
                 self.plant = Some(DelayedPlant {
                     q: DVector::from_vec(q.clone()),
@@ -177,16 +209,33 @@ impl NodeLogic for MrrcLogic {
                     w: DVector::from_vec(w.clone()),
                 });
             }
-            (i, b) => return Err(format!("unexpected {} ({} coordinates expected) on input {i}", b.kind(), n)),
+            (i, b) => {
+                return Err(format!(
+                    "unexpected {} ({} coordinates expected) on input {i}",
+                    b.kind(),
+                    n
+                ))
+            }
         }
         Ok(())
     }
     fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
         // Until the first reference arrives the model holds its own state.
         let q_d = self.q_d.clone().unwrap_or_else(|| self.ctl.q_m.clone());
-        let before = (self.ctl.q_m.clone(), self.ctl.qd_m.clone(), self.ctl.q_md.clone(), self.ctl.energy.clone());
+        let before = (
+            self.ctl.q_m.clone(),
+            self.ctl.qd_m.clone(),
+            self.ctl.q_md.clone(),
+            self.ctl.energy.clone(),
+        );
         let o = self.ctl.step(&q_d, self.plant.as_ref(), self.period);
-        out.push(Emit::Body { port: 0, body: Body::Wave { w: o.w_m.as_slice().to_vec(), b: self.ctl.params().b } });
+        out.push(Emit::Body {
+            port: 0,
+            body: Body::Wave {
+                w: o.w_m.as_slice().to_vec(),
+                b: self.ctl.params().b,
+            },
+        });
         out.push(Emit::Body {
             port: 1,
             body: Body::MrrcMonitor {
@@ -212,11 +261,19 @@ pub struct MasterLogic {
 impl MasterLogic {
     pub fn new(spec: &NodeSpec, m: &MasterSpec) -> Self {
         let period = period_of(spec);
-        Self { schedule: m.schedule.clone(), period, phase: spec.phase * period }
+        Self {
+            schedule: m.schedule.clone(),
+            period,
+            phase: spec.phase * period,
+        }
     }
 
     pub fn q_d(&self, t: f64) -> &[f64] {
-        let i = self.schedule.iter().rposition(|(at, _)| *at <= t).unwrap_or(0);
+        let i = self
+            .schedule
+            .iter()
+            .rposition(|(at, _)| *at <= t)
+            .unwrap_or(0);
         &self.schedule[i].1
     }
 }
@@ -232,7 +289,12 @@ impl NodeLogic for MasterLogic {
         Err(format!("the master has no input {input}"))
     }
     fn on_tick(&mut self, now: f64, out: &mut Vec<Emit>) {
-        out.push(Emit::Body { port: 0, body: Body::Reference { q_d: self.q_d(now).to_vec() } });
+        out.push(Emit::Body {
+            port: 0,
+            body: Body::Reference {
+                q_d: self.q_d(now).to_vec(),
+            },
+        });
     }
 }
 
@@ -245,7 +307,10 @@ pub struct ChannelLogic {
 
 impl ChannelLogic {
     pub fn new(c: &ChannelSpec) -> Self {
-        Self { delays: c.routes.iter().map(|r| r.delay).collect(), queues: c.routes.iter().map(|_| VecDeque::new()).collect() }
+        Self {
+            delays: c.routes.iter().map(|r| r.delay).collect(),
+            queues: c.routes.iter().map(|_| VecDeque::new()).collect(),
+        }
     }
 
     pub fn queued(&self) -> usize {
@@ -266,12 +331,19 @@ impl NodeLogic for ChannelLogic {
         e.hops = e.hops.saturating_add(1);
         // Constant delay: due times are non-decreasing per sender, so the
         // queue stays sorted; an out-of-order arrival is inserted in place.
-        let pos = q.iter().rposition(|x| x.due <= e.due).map(|p| p + 1).unwrap_or(0);
+        let pos = q
+            .iter()
+            .rposition(|x| x.due <= e.due)
+            .map(|p| p + 1)
+            .unwrap_or(0);
         q.insert(pos, e);
         Ok(())
     }
     fn next_due(&self) -> Option<f64> {
-        self.queues.iter().filter_map(|q| q.front().map(|e| e.due)).min_by(f64::total_cmp)
+        self.queues
+            .iter()
+            .filter_map(|q| q.front().map(|e| e.due))
+            .min_by(f64::total_cmp)
     }
     fn on_due(&mut self, now: f64, out: &mut Vec<Emit>) {
         for (port, q) in self.queues.iter_mut().enumerate() {
@@ -291,11 +363,20 @@ mod tests {
     #[test]
     fn channel_delivers_everything_in_order_at_due_time() {
         let mut c = ChannelLogic::new(&ChannelSpec {
-            routes: vec![RouteSpec { from: "a/x".into(), to: "a/x/rx".into(), delay: 0.5 }],
+            routes: vec![RouteSpec {
+                from: "a/x".into(),
+                to: "a/x/rx".into(),
+                delay: 0.5,
+            }],
         });
         for k in 0..100 {
             let t = k as f64 * 0.01;
-            c.on_message(t, 0, &Envelope::new(k, "a", t, Body::Reference { q_d: vec![t] })).unwrap();
+            c.on_message(
+                t,
+                0,
+                &Envelope::new(k, "a", t, Body::Reference { q_d: vec![t] }),
+            )
+            .unwrap();
         }
         let mut out = Vec::new();
         c.on_due(0.499, &mut out);
@@ -308,7 +389,9 @@ mod tests {
             out.clear();
             c.on_due(d, &mut out);
             for e in &out {
-                let Emit::Forward { env, .. } = e else { panic!() };
+                let Emit::Forward { env, .. } = e else {
+                    panic!()
+                };
                 assert!((env.due - env.stamp - 0.5).abs() < 1e-12);
                 seen.push(env.seq);
             }

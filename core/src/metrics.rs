@@ -26,10 +26,18 @@ impl Series {
             }
             let row: Vec<f64> = l
                 .split(',')
-                .map(|x| x.parse::<f64>().map_err(|e| format!("line {}: {x}: {e}", i + 2)))
+                .map(|x| {
+                    x.parse::<f64>()
+                        .map_err(|e| format!("line {}: {x}: {e}", i + 2))
+                })
                 .collect::<Result<_, _>>()?;
             if row.len() != columns.len() {
-                return Err(format!("line {}: {} fields, header has {}", i + 2, row.len(), columns.len()));
+                return Err(format!(
+                    "line {}: {} fields, header has {}",
+                    i + 2,
+                    row.len(),
+                    columns.len()
+                ));
             }
             rows.push(row);
         }
@@ -42,7 +50,9 @@ impl Series {
 
     /// Indices of `name[0]`, `name[1]`, ...
     pub fn vector_cols(&self, name: &str) -> Vec<usize> {
-        (0..).map_while(|i| self.col(&format!("{name}[{i}]"))).collect()
+        (0..)
+            .map_while(|i| self.col(&format!("{name}[{i}]")))
+            .collect()
     }
 
     pub fn times(&self) -> Vec<f64> {
@@ -77,7 +87,9 @@ pub fn settle_times(plant: &Series, reference: &Series, tol: f64) -> Vec<Option<
         let mut settled: Option<f64> = None;
         for row in &plant.rows {
             let t = row[tc];
-            let Some(qd) = reference.vector_at("q_d", t) else { continue };
+            let Some(qd) = reference.vector_at("q_d", t) else {
+                continue;
+            };
             let inside = (row[c] - qd[i]).abs() < tol;
             match (inside, settled) {
                 (true, None) => settled = Some(t),
@@ -91,7 +103,12 @@ pub fn settle_times(plant: &Series, reference: &Series, tol: f64) -> Vec<Option<
 }
 
 /// Metrics of an MRRC scenario (Chapter 3) as a JSON object.
-pub fn mrrc_metrics(spec: &MetricsSpec, plant: &Series, monitor: &Series, reference: &Series) -> Value {
+pub fn mrrc_metrics(
+    spec: &MetricsSpec,
+    plant: &Series,
+    monitor: &Series,
+    reference: &Series,
+) -> Value {
     let q = plant.last_vector("q");
     let qm = monitor.last_vector("q_m");
     let err = match (&q, &qm) {
@@ -134,7 +151,8 @@ mod tests {
 
     #[test]
     fn vector_at_uses_last_sample_before() {
-        let s = Series::parse_csv("t,seq,stamp,due,q_d[0],q_d[1]\n0,0,0,0,1,2\n40,1,40,40,3,4\n").unwrap();
+        let s = Series::parse_csv("t,seq,stamp,due,q_d[0],q_d[1]\n0,0,0,0,1,2\n40,1,40,40,3,4\n")
+            .unwrap();
         assert_eq!(s.vector_at("q_d", 39.9), Some(vec![1.0, 2.0]));
         assert_eq!(s.vector_at("q_d", 40.0), Some(vec![3.0, 4.0]));
         assert_eq!(s.vector_at("q_d", -1.0), None);

@@ -40,7 +40,12 @@ pub struct Envelope {
 pub enum Body {
     /// Plant output: state and the wave it was applying at `stamp` (echoed
     /// so the controller can decode v without knowing the delays, (3.41)).
-    State { q: Vec<f64>, qd: Vec<f64>, w: Vec<f64>, b: f64 },
+    State {
+        q: Vec<f64>,
+        qd: Vec<f64>,
+        w: Vec<f64>,
+        b: f64,
+    },
     /// Wave variable with the impedance it was encoded with: τ = √(2b) w.
     Wave { w: Vec<f64>, b: f64 },
     /// Direct torque command.
@@ -76,9 +81,13 @@ impl std::fmt::Display for DecodeError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             DecodeError::Malformed(e) => write!(f, "malformed message: {e}"),
-            DecodeError::Version { got, want } => write!(f, "schema version {got}, expected {want}"),
+            DecodeError::Version { got, want } => {
+                write!(f, "schema version {got}, expected {want}")
+            }
             DecodeError::NonFinite { field } => write!(f, "non-finite value in field {field}"),
-            DecodeError::TooLarge(n) => write!(f, "message of {n} bytes exceeds {MAX_MESSAGE_BYTES}"),
+            DecodeError::TooLarge(n) => {
+                write!(f, "message of {n} bytes exceeds {MAX_MESSAGE_BYTES}")
+            }
         }
     }
 }
@@ -99,11 +108,24 @@ impl Body {
     /// flattened as `name[i]`. Used by the recorder and the metrics.
     pub fn fields(&self) -> Vec<(&'static str, &[f64])> {
         match self {
-            Body::State { q, qd, w, b } => vec![("q", q), ("qd", qd), ("w", w), ("b", std::slice::from_ref(b))],
+            Body::State { q, qd, w, b } => vec![
+                ("q", q),
+                ("qd", qd),
+                ("w", w),
+                ("b", std::slice::from_ref(b)),
+            ],
             Body::Wave { w, b } => vec![("w", w), ("b", std::slice::from_ref(b))],
             Body::Torque { tau } => vec![("tau", tau)],
             Body::Reference { q_d } => vec![("q_d", q_d)],
-            Body::MrrcMonitor { q_m, qd_m, q_md, q_d, v, v_m, energy } => vec![
+            Body::MrrcMonitor {
+                q_m,
+                qd_m,
+                q_md,
+                q_d,
+                v,
+                v_m,
+                energy,
+            } => vec![
                 ("q_m", q_m),
                 ("qd_m", qd_m),
                 ("q_md", q_md),
@@ -147,7 +169,16 @@ fn cfg() -> impl bincode::config::Config {
 
 impl Envelope {
     pub fn new(seq: u64, sender: &str, stamp: f64, body: Body) -> Self {
-        Self { magic: MAGIC, version: SCHEMA_VERSION, seq, sender: sender.to_string(), stamp, due: stamp, hops: 0, body }
+        Self {
+            magic: MAGIC,
+            version: SCHEMA_VERSION,
+            seq,
+            sender: sender.to_string(),
+            stamp,
+            due: stamp,
+            hops: 0,
+            body,
+        }
     }
 
     /// Encode into `buf` (cleared first).
@@ -170,17 +201,25 @@ impl Envelope {
             return Err(DecodeError::TooLarge(bytes.len()));
         }
         if bytes.len() < 5 || bytes[..4] != MAGIC {
-            return Err(DecodeError::Malformed("not a lagnet envelope (bad magic)".into()));
+            return Err(DecodeError::Malformed(
+                "not a lagnet envelope (bad magic)".into(),
+            ));
         }
-        let (version, _): (u16, usize) =
-            bincode::serde::decode_from_slice(&bytes[4..], cfg()).map_err(|e| DecodeError::Malformed(e.to_string()))?;
+        let (version, _): (u16, usize) = bincode::serde::decode_from_slice(&bytes[4..], cfg())
+            .map_err(|e| DecodeError::Malformed(e.to_string()))?;
         if version != SCHEMA_VERSION {
-            return Err(DecodeError::Version { got: version, want: SCHEMA_VERSION });
+            return Err(DecodeError::Version {
+                got: version,
+                want: SCHEMA_VERSION,
+            });
         }
-        let (env, used): (Envelope, usize) =
-            bincode::serde::decode_from_slice(bytes, cfg()).map_err(|e| DecodeError::Malformed(e.to_string()))?;
+        let (env, used): (Envelope, usize) = bincode::serde::decode_from_slice(bytes, cfg())
+            .map_err(|e| DecodeError::Malformed(e.to_string()))?;
         if used != bytes.len() {
-            return Err(DecodeError::Malformed(format!("{} trailing bytes", bytes.len() - used)));
+            return Err(DecodeError::Malformed(format!(
+                "{} trailing bytes",
+                bytes.len() - used
+            )));
         }
         if !env.stamp.is_finite() {
             return Err(DecodeError::NonFinite { field: "stamp" });
@@ -198,7 +237,17 @@ mod tests {
     use super::*;
 
     fn sample() -> Envelope {
-        Envelope::new(7, "plant", 1.25, Body::State { q: vec![1.0, 2.0], qd: vec![0.1, -0.2], w: vec![0.0, 0.5], b: 0.3 })
+        Envelope::new(
+            7,
+            "plant",
+            1.25,
+            Body::State {
+                q: vec![1.0, 2.0],
+                qd: vec![0.1, -0.2],
+                w: vec![0.0, 0.5],
+                b: 0.3,
+            },
+        )
     }
 
     #[test]
@@ -211,7 +260,13 @@ mod tests {
     fn refuses_other_version() {
         let mut e = sample();
         e.version = SCHEMA_VERSION + 1;
-        assert_eq!(Envelope::decode(&e.encode()), Err(DecodeError::Version { got: SCHEMA_VERSION + 1, want: SCHEMA_VERSION }));
+        assert_eq!(
+            Envelope::decode(&e.encode()),
+            Err(DecodeError::Version {
+                got: SCHEMA_VERSION + 1,
+                want: SCHEMA_VERSION
+            })
+        );
     }
 
     #[test]
@@ -220,10 +275,16 @@ mod tests {
         if let Body::State { qd, .. } = &mut e.body {
             qd[1] = f64::NAN;
         }
-        assert_eq!(Envelope::decode(&e.encode()), Err(DecodeError::NonFinite { field: "qd" }));
+        assert_eq!(
+            Envelope::decode(&e.encode()),
+            Err(DecodeError::NonFinite { field: "qd" })
+        );
         let mut e = sample();
         e.stamp = f64::INFINITY;
-        assert_eq!(Envelope::decode(&e.encode()), Err(DecodeError::NonFinite { field: "stamp" }));
+        assert_eq!(
+            Envelope::decode(&e.encode()),
+            Err(DecodeError::NonFinite { field: "stamp" })
+        );
     }
 
     #[test]
@@ -234,19 +295,30 @@ mod tests {
             let _ = Envelope::decode(&good[..len]);
         }
         for _ in 0..5000 {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             let mut b = good.clone();
             let i = (s >> 33) as usize % b.len();
             b[i] ^= (s >> 13) as u8 | 1;
             let _ = Envelope::decode(&b);
         }
-        assert!(matches!(Envelope::decode(&[0xff; 64]), Err(DecodeError::Malformed(_))));
-        assert!(matches!(Envelope::decode(&[0x01, 0x00, 0x00]), Err(DecodeError::Malformed(_))));
+        assert!(matches!(
+            Envelope::decode(&[0xff; 64]),
+            Err(DecodeError::Malformed(_))
+        ));
+        assert!(matches!(
+            Envelope::decode(&[0x01, 0x00, 0x00]),
+            Err(DecodeError::Malformed(_))
+        ));
         assert!(Envelope::decode(&vec![1u8; MAX_MESSAGE_BYTES + 1]).is_err());
     }
 
     #[test]
     fn columns_flatten_vectors() {
-        assert_eq!(sample().body.columns(), vec!["q[0]", "q[1]", "qd[0]", "qd[1]", "w[0]", "w[1]", "b"]);
+        assert_eq!(
+            sample().body.columns(),
+            vec!["q[0]", "q[1]", "qd[0]", "qd[1]", "w[0]", "w[1]", "b"]
+        );
     }
 }

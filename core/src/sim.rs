@@ -46,7 +46,10 @@ impl PartialOrd for Event {
 impl Ord for Event {
     // BinaryHeap is a max-heap: reverse for earliest first.
     fn cmp(&self, o: &Self) -> Ordering {
-        o.t.total_cmp(&self.t).then(o.class.cmp(&self.class)).then(o.node.cmp(&self.node)).then(o.order.cmp(&self.order))
+        o.t.total_cmp(&self.t)
+            .then(o.class.cmp(&self.class))
+            .then(o.node.cmp(&self.node))
+            .then(o.order.cmp(&self.order))
     }
 }
 
@@ -79,7 +82,13 @@ impl Simulator {
                 tick: 0,
             });
         }
-        let mut s = Simulator { nodes, subscribers, queue: BinaryHeap::new(), order: 0, messages: 0 };
+        let mut s = Simulator {
+            nodes,
+            subscribers,
+            queue: BinaryHeap::new(),
+            order: 0,
+            messages: 0,
+        };
         for i in 0..s.nodes.len() {
             if let Some(p) = s.nodes[i].logic.period() {
                 let t = tick_time(0, p, s.nodes[i].logic.phase());
@@ -91,7 +100,12 @@ impl Simulator {
 
     fn push(&mut self, t: f64, class: u8, node: usize) {
         self.order += 1;
-        self.queue.push(Event { t, class, node, order: self.order });
+        self.queue.push(Event {
+            t,
+            class,
+            node,
+            order: self.order,
+        });
     }
 
     /// Run every event with t < `until`.
@@ -190,8 +204,13 @@ mod tests {
         let mut sim = Simulator::new(&g).unwrap();
         let mut c = Collect::default();
         sim.run(until, &mut c);
-        let crate::msg::Body::State { q, .. } = c.last["plant/state"].body.clone() else { panic!() };
-        let crate::msg::Body::MrrcMonitor { q_m, .. } = c.last["controller/monitor"].body.clone() else { panic!() };
+        let crate::msg::Body::State { q, .. } = c.last["plant/state"].body.clone() else {
+            panic!()
+        };
+        let crate::msg::Body::MrrcMonitor { q_m, .. } = c.last["controller/monitor"].body.clone()
+        else {
+            panic!()
+        };
         (q, q_m, c)
     }
 
@@ -202,9 +221,20 @@ mod tests {
         let (q, q_m, c) = final_state(&["controller.compensator=false"], 120.0);
         let pi = std::f64::consts::PI;
         assert_eq!(c.refused, 0);
-        assert!((q_m[0] - pi).abs() < 0.02 && (q_m[1] - pi).abs() < 0.02, "q_m = {q_m:?}");
-        assert!((q_m[0] - q[0] - 0.5).abs() < 0.02, "offset 1 = {}", q_m[0] - q[0]);
-        assert!((q_m[1] - q[1] - pi / 4.0).abs() < 0.02, "offset 2 = {}", q_m[1] - q[1]);
+        assert!(
+            (q_m[0] - pi).abs() < 0.02 && (q_m[1] - pi).abs() < 0.02,
+            "q_m = {q_m:?}"
+        );
+        assert!(
+            (q_m[0] - q[0] - 0.5).abs() < 0.02,
+            "offset 1 = {}",
+            q_m[0] - q[0]
+        );
+        assert!(
+            (q_m[1] - q[1] - pi / 4.0).abs() < 0.02,
+            "offset 2 = {}",
+            q_m[1] - q[1]
+        );
     }
 
     /// Fig. 3.5: with the compensator q → [π, π].
@@ -212,8 +242,15 @@ mod tests {
     fn fig_3_5_compensator_reaches_q_d() {
         let (q, _, c) = final_state(&[], 120.0);
         let pi = std::f64::consts::PI;
-        assert!((q[0] - pi).abs() < 0.05 && (q[1] - pi).abs() < 0.05, "q = {q:?}");
+        assert!(
+            (q[0] - pi).abs() < 0.05 && (q[1] - pi).abs() < 0.05,
+            "q = {q:?}"
+        );
         // every sample the plant published reached the controller
-        assert_eq!(c.count["plant/state"], c.count["plant/state/rx"] + 200, "1.0 s of samples still in flight");
+        assert_eq!(
+            c.count["plant/state"],
+            c.count["plant/state/rx"] + 200,
+            "1.0 s of samples still in flight"
+        );
     }
 }

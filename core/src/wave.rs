@@ -51,7 +51,11 @@ mod tests {
 
     #[test]
     fn controller_tau_solves_3_5_with_3_7() {
-        for &(b, qdm, vm, kme) in &[(0.3, 1.0, -0.4, 0.2), (0.5, -2.0, 3.0, -1.0), (2.0, 0.0, 0.7, 0.0)] {
+        for &(b, qdm, vm, kme) in &[
+            (0.3, 1.0, -0.4, 0.2),
+            (0.5, -2.0, 3.0, -1.0),
+            (2.0, 0.0, 0.7, 0.0),
+        ] {
             let tau = controller_tau(b, qdm, vm, kme);
             let qd_md = controller_qd_md(b, tau, vm);
             // (3.5): τ_m = b (q̇_m - q̇_md) + K_m e_m
@@ -78,7 +82,10 @@ mod tests {
             let v = plant_return_wave(b, w, qd);
             let lhs = channel_power_lhs(b, qd_md, tau_m, qd, tau);
             let rhs = channel_power_rhs(w_m, w, v, vm);
-            assert!((lhs - rhs).abs() < 1e-9 * (1.0 + lhs.abs()), "{lhs} vs {rhs}");
+            assert!(
+                (lhs - rhs).abs() < 1e-9 * (1.0 + lhs.abs()),
+                "{lhs} vs {rhs}"
+            );
         }
     }
 }

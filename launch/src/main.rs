@@ -11,7 +11,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "lagnet", version, about = "Networked Lagrangian systems with delays: launch, simulate, check")]
+#[command(
+    name = "lagnet",
+    version,
+    about = "Networked Lagrangian systems with delays: launch, simulate, check"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -64,7 +68,12 @@ pub struct RunArgs {
 }
 
 /// Load and validate a graph with the command-line overrides applied.
-pub fn load(check: &CheckArgs, speed: Option<f64>, duration: Option<f64>, seed: Option<u64>) -> Result<Graph, String> {
+pub fn load(
+    check: &CheckArgs,
+    speed: Option<f64>,
+    duration: Option<f64>,
+    seed: Option<u64>,
+) -> Result<Graph, String> {
     let path = check.graph.to_string_lossy().to_string();
     let text = std::fs::read_to_string(&check.graph).map_err(|e| format!("{path}: {e}"))?;
     let mut g = Graph::from_toml(&path, &text, &check.set).map_err(|e| e.to_string())?;
@@ -90,12 +99,29 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match cli.cmd {
         Cmd::Check(c) => load(&c, None, None, None).map(|g| {
-            println!("{}: ok ({} nodes: {})", c.graph.display(), g.nodes.len(), g.nodes.iter().map(|n| n.name.as_str()).collect::<Vec<_>>().join(", "));
+            println!(
+                "{}: ok ({} nodes: {})",
+                c.graph.display(),
+                g.nodes.len(),
+                g.nodes
+                    .iter()
+                    .map(|n| n.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
             0
         }),
         Cmd::Clean => {
             let swept = lagnet_transport::sweep_stale_runs();
-            println!("removed the files of {} stale run(s){}", swept.len(), if swept.is_empty() { String::new() } else { format!(": {}", swept.join(", ")) });
+            println!(
+                "removed the files of {} stale run(s){}",
+                swept.len(),
+                if swept.is_empty() {
+                    String::new()
+                } else {
+                    format!(": {}", swept.join(", "))
+                }
+            );
             Ok(0)
         }
         Cmd::Run(a) => run::run(&a),

@@ -62,17 +62,29 @@ fn tail(path: &Path, n: usize) -> String {
 
 pub fn run(a: &RunArgs) -> Result<u8, String> {
     let g = crate::load(&a.check, a.speed, a.duration, a.seed)?;
-    let bin_dir = std::env::current_exe().map_err(|e| e.to_string())?.parent().map(Path::to_path_buf).unwrap_or_default();
+    let bin_dir = std::env::current_exe()
+        .map_err(|e| e.to_string())?
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
     // Every binary must be there before anything starts.
     for n in &g.nodes {
         let b = bin_dir.join(binary_of(&n.kind));
         if !b.exists() {
-            return Err(format!("node {}: binary {} not found (build the workspace: cargo build --release)", n.name, b.display()));
+            return Err(format!(
+                "node {}: binary {} not found (build the workspace: cargo build --release)",
+                n.name,
+                b.display()
+            ));
         }
     }
     let run_id = match &a.run_id {
-        Some(r) if !lagnet_transport::valid_run_id(r) => return Err(format!("--run-id {r}: use 1-48 letters, digits or '-'")),
-        Some(r) if !lagnet_transport::processes_of_run(r).is_empty() => return Err(format!("--run-id {r}: a run with this id is still running")),
+        Some(r) if !lagnet_transport::valid_run_id(r) => {
+            return Err(format!("--run-id {r}: use 1-48 letters, digits or '-'"))
+        }
+        Some(r) if !lagnet_transport::processes_of_run(r).is_empty() => {
+            return Err(format!("--run-id {r}: a run with this id is still running"))
+        }
         Some(r) => r.clone(),
         None => summary::new_run_id(),
     };
@@ -83,10 +95,21 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     let dir = summary::out_dir(&a.out, &g, &run_id);
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
     let resolved = dir.join("graph.resolved.json");
-    std::fs::write(&resolved, serde_json::to_string_pretty(&g).expect("json")).map_err(|e| format!("{}: {e}", resolved.display()))?;
-    println!("lagnet: run {run_id} of {} ({} nodes), speed {}, {} s simulated; run directory {}", g.name, g.nodes.len(), g.speed, g.duration, dir.display());
+    std::fs::write(&resolved, serde_json::to_string_pretty(&g).expect("json"))
+        .map_err(|e| format!("{}: {e}", resolved.display()))?;
+    println!(
+        "lagnet: run {run_id} of {} ({} nodes), speed {}, {} s simulated; run directory {}",
+        g.name,
+        g.nodes.len(),
+        g.speed,
+        g.duration,
+        dir.display()
+    );
 
-    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| e.to_string())?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| e.to_string())?;
     let t0 = std::time::Instant::now();
     let outcome = rt.block_on(supervise(&g, &dir, &resolved, &run_id, &bin_dir, a.quiet));
     drop(rt);
@@ -113,8 +136,18 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         })
         .collect();
     let mut timing = summary::timing(&g, &reports);
-    timing["shared_memory"] = json!({ "removed": cleanup.as_ref().map(|n| *n as i64).unwrap_or(-1), "leftovers": left });
-    let s = summary::write(&dir, &g, "run", &run_id, timing, json!(nodes), t0.elapsed().as_secs_f64(), &status)?;
+    timing["shared_memory"] =
+        json!({ "removed": cleanup.as_ref().map(|n| *n as i64).unwrap_or(-1), "leftovers": left });
+    let s = summary::write(
+        &dir,
+        &g,
+        "run",
+        &run_id,
+        timing,
+        json!(nodes),
+        t0.elapsed().as_secs_f64(),
+        &status,
+    )?;
     if a.quiet {
         println!("{}", dir.join("summary.json").display());
     } else {
@@ -126,17 +159,35 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     Ok(code)
 }
 
-async fn supervise(g: &Graph, dir: &Path, resolved: &Path, run_id: &str, bin_dir: &Path, quiet: bool) -> Result<(String, u8, Vec<Proc>), String> {
+async fn supervise(
+    g: &Graph,
+    dir: &Path,
+    resolved: &Path,
+    run_id: &str,
+    bin_dir: &Path,
+    quiet: bool,
+) -> Result<(String, u8, Vec<Proc>), String> {
     let (tx, mut rx) = mpsc::unbounded_channel::<Ev>();
     let mut procs: Vec<Proc> = Vec::new();
     let mut spawn_error = None;
     for (i, n) in g.nodes.iter().enumerate() {
         let binary = binary_of(&n.kind);
         let log_path = dir.join(format!("{}.log", n.name));
-        let log = std::fs::File::create(&log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
+        let log =
+            std::fs::File::create(&log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
         let mut cmd = Command::new(bin_dir.join(binary));
-        cmd.arg("--graph").arg(resolved).arg("--node").arg(&n.name).arg("--run").arg(run_id).arg("--out").arg(dir);
-        cmd.stdin(Stdio::piped()).stdout(Stdio::piped()).stderr(Stdio::from(log)).kill_on_drop(true);
+        cmd.arg("--graph")
+            .arg(resolved)
+            .arg("--node")
+            .arg(&n.name)
+            .arg("--run")
+            .arg(run_id)
+            .arg("--out")
+            .arg(dir);
+        cmd.stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::from(log))
+            .kill_on_drop(true);
         let parent = std::process::id() as i32;
         // SAFETY: only async-signal-safe calls between fork and exec.
         unsafe {
@@ -172,11 +223,22 @@ async fn supervise(g: &Graph, dir: &Path, resolved: &Path, run_id: &str, bin_dir
             let s = child.wait().await;
             let _ = txe.send(Ev::Exit(i, s));
         });
-        procs.push(Proc { name: n.name.clone(), binary, pid, stdin, status: None, success: None, ready: false, exited_at: None });
+        procs.push(Proc {
+            name: n.name.clone(),
+            binary,
+            pid,
+            stdin,
+            status: None,
+            success: None,
+            ready: false,
+            exited_at: None,
+        });
     }
 
-    let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).map_err(|e| e.to_string())?;
-    let mut sigint = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt()).map_err(|e| e.to_string())?;
+    let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        .map_err(|e| e.to_string())?;
+    let mut sigint = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())
+        .map_err(|e| e.to_string())?;
     let mut failure: Option<String> = spawn_error;
     let mut interrupted = false;
 
@@ -315,4 +377,3 @@ async fn stop_all(procs: &mut [Proc], rx: &mut mpsc::UnboundedReceiver<Ev>, cloc
         }
     }
 }
-

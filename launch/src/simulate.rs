@@ -20,11 +20,15 @@ struct Recorders {
 impl SimSink for Recorders {
     fn published(&mut self, node: &str, port: &str, _key: &str, now: f64, env: &Envelope) {
         let dir = self.dir.clone();
-        let rec = self.files.entry((node.to_string(), port.to_string())).or_insert_with(|| CsvRecorder::new(&dir, node, port));
+        let rec = self
+            .files
+            .entry((node.to_string(), port.to_string()))
+            .or_insert_with(|| CsvRecorder::new(&dir, node, port));
         // forwarded envelopes are recorded at their due time, as in `run`
         let t = if env.hops > 0 { env.due } else { now };
         if let Err(e) = rec.record(t, env) {
-            self.error.get_or_insert(format!("{}: {e}", rec.path().display()));
+            self.error
+                .get_or_insert(format!("{}: {e}", rec.path().display()));
         }
         *self.counts.entry(format!("{node}.{port}")).or_default() += 1;
     }
@@ -38,20 +42,45 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     let run_id = summary::new_run_id();
     let dir = summary::out_dir(&a.out, &g, &run_id);
     std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-    std::fs::write(dir.join("graph.resolved.json"), serde_json::to_string_pretty(&g).expect("json")).map_err(|e| e.to_string())?;
+    std::fs::write(
+        dir.join("graph.resolved.json"),
+        serde_json::to_string_pretty(&g).expect("json"),
+    )
+    .map_err(|e| e.to_string())?;
     let t0 = std::time::Instant::now();
     let mut simr = Simulator::new(&g)?;
-    let mut rec = Recorders { dir: dir.clone(), files: BTreeMap::new(), counts: BTreeMap::new(), refused: BTreeMap::new(), error: None };
+    let mut rec = Recorders {
+        dir: dir.clone(),
+        files: BTreeMap::new(),
+        counts: BTreeMap::new(),
+        refused: BTreeMap::new(),
+        error: None,
+    };
     simr.run(g.duration, &mut rec);
     for r in rec.files.values_mut() {
-        r.flush().map_err(|e| format!("{}: {e}", r.path().display()))?;
+        r.flush()
+            .map_err(|e| format!("{}: {e}", r.path().display()))?;
     }
     if let Some(e) = rec.error {
         return Err(e);
     }
-    let timing = json!({ "messages": simr.messages, "published": rec.counts, "refused": rec.refused });
-    let nodes = json!(g.nodes.iter().map(|n| json!({ "name": n.name, "pid": null, "exit_status": null })).collect::<Vec<_>>());
-    let s = summary::write(&dir, &g, "sim", &run_id, timing, nodes, t0.elapsed().as_secs_f64(), "ok")?;
+    let timing =
+        json!({ "messages": simr.messages, "published": rec.counts, "refused": rec.refused });
+    let nodes = json!(g
+        .nodes
+        .iter()
+        .map(|n| json!({ "name": n.name, "pid": null, "exit_status": null }))
+        .collect::<Vec<_>>());
+    let s = summary::write(
+        &dir,
+        &g,
+        "sim",
+        &run_id,
+        timing,
+        nodes,
+        t0.elapsed().as_secs_f64(),
+        "ok",
+    )?;
     if a.quiet {
         println!("{}", dir.join("summary.json").display());
     } else {

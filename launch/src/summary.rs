@@ -16,7 +16,10 @@ pub fn new_run_id() -> String {
 
 /// UTC timestamp `YYYYmmdd-HHMMSS` without a date library.
 pub fn timestamp() -> String {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0) as i64;
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0) as i64;
     let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
     // civil-from-days (proleptic Gregorian)
     let z = days + 719_468;
@@ -28,11 +31,18 @@ pub fn timestamp() -> String {
     let d = doy - (153 * mp + 2) / 5 + 1;
     let m = if mp < 10 { mp + 3 } else { mp - 9 };
     let y = yoe + era * 400 + i64::from(m <= 2);
-    format!("{y:04}{m:02}{d:02}-{:02}{:02}{:02}", rem / 3600, rem % 3600 / 60, rem % 60)
+    format!(
+        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60
+    )
 }
 
 pub fn out_dir(requested: &Option<PathBuf>, g: &Graph, run_id: &str) -> PathBuf {
-    requested.clone().unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-{run_id}", timestamp(), g.name)))
+    requested
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-{run_id}", timestamp(), g.name)))
 }
 
 fn read_series(dir: &Path, node: &str, port: &str) -> Result<Series, String> {
@@ -43,7 +53,9 @@ fn read_series(dir: &Path, node: &str, port: &str) -> Result<Series, String> {
 
 /// Scenario metrics from the recorded CSVs.
 pub fn metrics(dir: &Path, g: &Graph) -> Value {
-    let Some(m) = &g.metrics else { return Value::Null };
+    let Some(m) = &g.metrics else {
+        return Value::Null;
+    };
     let r = (|| -> Result<Value, String> {
         let plant = read_series(dir, &m.plant, "state")?;
         let monitor = read_series(dir, &m.controller, "monitor")?;
@@ -67,18 +79,24 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
         );
     }
     // who receives each key
-    let mut readers: BTreeMap<String, Vec<(String, &lagnet_runtime::NodeReport, String)>> = BTreeMap::new();
+    let mut readers: BTreeMap<String, Vec<(String, &lagnet_runtime::NodeReport, String)>> =
+        BTreeMap::new();
     for n in &g.nodes {
         if let Some(r) = reports.get(&n.name) {
             for (port, key) in n.input_keys() {
-                readers.entry(key).or_default().push((n.name.clone(), r, port));
+                readers
+                    .entry(key)
+                    .or_default()
+                    .push((n.name.clone(), r, port));
             }
         }
     }
     let mut edges = Vec::new();
     let (mut dropped, mut malformed, mut refused) = (0u64, 0u64, 0u64);
     for n in &g.nodes {
-        let Some(r) = reports.get(&n.name) else { continue };
+        let Some(r) = reports.get(&n.name) else {
+            continue;
+        };
         for (port, key) in n.outputs() {
             let sent = r.outputs.get(&port).map(|x| x.1).unwrap_or(0);
             for (reader, rr, rport) in readers.get(&key).map(Vec::as_slice).unwrap_or(&[]) {
@@ -95,8 +113,12 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
     }
     let mut routes = Vec::new();
     for n in &g.nodes {
-        let NodeKind::Channel(c) = &n.kind else { continue };
-        let Some(r) = reports.get(&n.name) else { continue };
+        let NodeKind::Channel(c) = &n.kind else {
+            continue;
+        };
+        let Some(r) = reports.get(&n.name) else {
+            continue;
+        };
         for (i, route) in c.routes.iter().enumerate() {
             let port = format!("route{i}");
             let received = r.inputs.get(&port).map(|x| x.received).unwrap_or(0);
@@ -119,7 +141,16 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
 }
 
 #[allow(clippy::too_many_arguments)]
-pub fn write(dir: &Path, g: &Graph, mode: &str, run_id: &str, timing: Value, nodes: Value, wall_s: f64, status: &str) -> Result<Value, String> {
+pub fn write(
+    dir: &Path,
+    g: &Graph,
+    mode: &str,
+    run_id: &str,
+    timing: Value,
+    nodes: Value,
+    wall_s: f64,
+    status: &str,
+) -> Result<Value, String> {
     let parameters = serde_json::to_value(&g.nodes).map_err(|e| e.to_string())?;
     let s = json!({
         "scenario": g.name,
@@ -139,29 +170,58 @@ pub fn write(dir: &Path, g: &Graph, mode: &str, run_id: &str, timing: Value, nod
         "nodes": nodes,
     });
     let p = dir.join("summary.json");
-    std::fs::write(&p, serde_json::to_string_pretty(&s).expect("json")).map_err(|e| format!("{}: {e}", p.display()))?;
+    std::fs::write(&p, serde_json::to_string_pretty(&s).expect("json"))
+        .map_err(|e| format!("{}: {e}", p.display()))?;
     Ok(s)
 }
 
 /// A few lines for the terminal.
 pub fn print(s: &Value, dir: &Path) {
     println!("run directory: {}", dir.display());
-    println!("scenario {} ({}), mode {}, status {}", s["scenario"].as_str().unwrap_or(""), s["title"].as_str().unwrap_or(""), s["mode"].as_str().unwrap_or(""), s["status"].as_str().unwrap_or(""));
+    println!(
+        "scenario {} ({}), mode {}, status {}",
+        s["scenario"].as_str().unwrap_or(""),
+        s["title"].as_str().unwrap_or(""),
+        s["mode"].as_str().unwrap_or(""),
+        s["status"].as_str().unwrap_or("")
+    );
     let m = &s["metrics"];
     if !m.is_null() {
-        for k in ["final_q", "final_qm", "final_q_d", "final_tracking_error", "settle_time_s", "compensator_energy_final"] {
+        for k in [
+            "final_q",
+            "final_qm",
+            "final_q_d",
+            "final_tracking_error",
+            "settle_time_s",
+            "compensator_energy_final",
+        ] {
             println!("  {k:26} {}", fmt_val(&m[k]));
         }
     }
     let t = &s["timing"];
     if let Some(nodes) = t["nodes"].as_object() {
         for (n, v) in nodes {
-            println!("  loop {n:10} period error p50 {:>8.1} us  p99 {:>8.1} us  overruns {}", v["period_error_us"]["p50"].as_f64().unwrap_or(f64::NAN), v["period_error_us"]["p99"].as_f64().unwrap_or(f64::NAN), v["overruns"]);
+            println!(
+                "  loop {n:10} period error p50 {:>8.1} us  p99 {:>8.1} us  overruns {}",
+                v["period_error_us"]["p50"].as_f64().unwrap_or(f64::NAN),
+                v["period_error_us"]["p99"].as_f64().unwrap_or(f64::NAN),
+                v["overruns"]
+            );
         }
         for r in t["routes"].as_array().into_iter().flatten() {
-            println!("  route {} -> {} ({} s): age beyond delay p50 {:.1} us p99 {:.1} us", r["from"].as_str().unwrap_or(""), r["to"].as_str().unwrap_or(""), r["delay_s"], r["age_beyond_delay_us"]["p50"].as_f64().unwrap_or(f64::NAN), r["age_beyond_delay_us"]["p99"].as_f64().unwrap_or(f64::NAN));
+            println!(
+                "  route {} -> {} ({} s): age beyond delay p50 {:.1} us p99 {:.1} us",
+                r["from"].as_str().unwrap_or(""),
+                r["to"].as_str().unwrap_or(""),
+                r["delay_s"],
+                r["age_beyond_delay_us"]["p50"].as_f64().unwrap_or(f64::NAN),
+                r["age_beyond_delay_us"]["p99"].as_f64().unwrap_or(f64::NAN)
+            );
         }
-        println!("  dropped {}  malformed {}  refused {}", t["dropped"], t["malformed"], t["refused"]);
+        println!(
+            "  dropped {}  malformed {}  refused {}",
+            t["dropped"], t["malformed"], t["refused"]
+        );
     }
 }
 

@@ -17,4 +17,4 @@ mod signals;
 pub use clock::Clock;
 pub use node::{node_main, run_node, NodeArgs, NodeReport};
 pub use recorder::CsvRecorder;
-pub use signals::{install_signal_handlers, stop_requested, request_stop};
+pub use signals::{install_signal_handlers, request_stop, stop_requested};

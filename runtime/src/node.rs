@@ -77,7 +77,8 @@ pub struct NodeReport {
 }
 
 fn load_graph(a: &NodeArgs) -> Result<Graph, String> {
-    let text = std::fs::read_to_string(&a.graph).map_err(|e| format!("{}: {e}", a.graph.display()))?;
+    let text =
+        std::fs::read_to_string(&a.graph).map_err(|e| format!("{}: {e}", a.graph.display()))?;
     if a.graph.extension().is_some_and(|e| e == "json") {
         if !a.set.is_empty() {
             return Err("--set applies to TOML graphs; a resolved JSON graph is final".into());
@@ -93,7 +94,9 @@ pub fn node_main(binary: &str) -> ! {
     install_signal_handlers();
     let args = NodeArgs::parse();
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_writer(std::io::stderr)
         .with_ansi(false)
         .init();
@@ -126,9 +129,37 @@ struct Input {
     warned: bool,
 }
 
+impl Input {
+    /// Count a message the logic refused; log the first one.
+    fn refused(&mut self, why: &str) {
+        self.report.refused += 1;
+        self.warn_once(&format!("refused message: {why}"));
+    }
+
+    /// Count a message that could not be decoded; log the first one.
+    fn undecodable(&mut self, e: &DecodeError) {
+        if matches!(e, DecodeError::Version { .. }) {
+            self.report.version_mismatch += 1;
+        } else {
+            self.report.malformed += 1;
+        }
+        self.warn_once(&format!("dropped message: {e}"));
+    }
+
+    fn warn_once(&mut self, what: &str) {
+        if !self.warned {
+            tracing::warn!(input = %self.name, "{what} (further ones are counted silently)");
+            self.warned = true;
+        }
+    }
+}
+
 fn read_start_line() -> Result<u64, String> {
     let mut line = String::new();
-    std::io::stdin().lock().read_line(&mut line).map_err(|e| format!("reading START: {e}"))?;
+    std::io::stdin()
+        .lock()
+        .read_line(&mut line)
+        .map_err(|e| format!("reading START: {e}"))?;
     let l = line.trim();
     if l.is_empty() {
         return Err("launcher closed the pipe before START".into());
@@ -157,16 +188,31 @@ fn watch_stdin() {
 /// Run one node to completion.
 pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
     let graph = load_graph(a)?;
-    let spec = graph.node(&a.node).ok_or_else(|| format!("graph {} has no node {}", graph.name, a.node))?.clone();
+    let spec = graph
+        .node(&a.node)
+        .ok_or_else(|| format!("graph {} has no node {}", graph.name, a.node))?
+        .clone();
     if binary_of(&spec.kind) != binary {
-        return Err(format!("node {} is a {}, not a {binary}", spec.name, binary_of(&spec.kind)));
+        return Err(format!(
+            "node {} is a {}, not a {binary}",
+            spec.name,
+            binary_of(&spec.kind)
+        ));
     }
     match (&spec.kind, &a.model, &a.law) {
         (NodeKind::Plant(p), Some(m), _) if &p.model != m => {
-            return Err(format!("--model {m}, but the graph gives node {} model {}", spec.name, p.model))
+            return Err(format!(
+                "--model {m}, but the graph gives node {} model {}",
+                spec.name, p.model
+            ))
         }
-        (NodeKind::Controller(lagnet::graph::ControllerSpec::Mrrc { .. }), _, Some(l)) if l != "mrrc" => {
-            return Err(format!("--law {l}, but the graph gives node {} law mrrc", spec.name))
+        (NodeKind::Controller(lagnet::graph::ControllerSpec::Mrrc { .. }), _, Some(l))
+            if l != "mrrc" =>
+        {
+            return Err(format!(
+                "--law {l}, but the graph gives node {} law mrrc",
+                spec.name
+            ))
         }
         _ => {}
     }
@@ -177,7 +223,12 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
     let mut ports = Vec::new();
     for (name, key) in spec.outputs() {
         let pubr = bus.publisher(&key).map_err(|e| e.to_string())?;
-        ports.push(Port { rec: CsvRecorder::new(&a.out, &a.node, &name), name, pubr, seq: 0 });
+        ports.push(Port {
+            rec: CsvRecorder::new(&a.out, &a.node, &name),
+            name,
+            pubr,
+            seq: 0,
+        });
     }
     let mut inputs = Vec::new();
     let mut subs = Vec::new();
@@ -203,19 +254,43 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
 
     let mut ins: Vec<Input> = inputs
         .iter()
-        .map(|(name, key)| Input { name: name.clone(), report: InputReport { key: key.clone(), ..Default::default() }, ages: Vec::new(), warned: false })
+        .map(|(name, key)| Input {
+            name: name.clone(),
+            report: InputReport {
+                key: key.clone(),
+                ..Default::default()
+            },
+            ages: Vec::new(),
+            warned: false,
+        })
         .collect();
-    let mut report = NodeReport { node: a.node.clone(), binary: binary.into(), speed: graph.speed, ..Default::default() };
+    let mut report = NodeReport {
+        node: a.node.clone(),
+        binary: binary.into(),
+        speed: graph.speed,
+        ..Default::default()
+    };
     let mut delivery: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
-    let mut ctx = LoopCtx { clock, end: graph.duration, parent, timer: &timer, report: &mut report, delivery: &mut delivery };
-    let exit = with_reactor(&subs, &timer, |r| node_loop(r, &mut ctx, logic.as_mut(), &subs, &mut ins, &mut ports))
+    let mut ctx = LoopCtx {
+        clock,
+        end: graph.duration,
+        parent,
+        timer: &timer,
+        report: &mut report,
+        delivery: &mut delivery,
+    };
+    let exit = with_reactor(&subs, &timer, |r| {
+        node_loop(r, &mut ctx, logic.as_mut(), &subs, &mut ins, &mut ports)
+    })
     .map_err(|e| e.to_string())??;
     report.exit = exit;
     for p in &mut ports {
         if let Err(e) = p.rec.flush() {
             tracing::warn!("flushing {}: {e}", p.rec.path().display());
         }
-        report.outputs.insert(p.name.clone(), (p.pubr.key().to_string(), p.pubr.sent));
+        report
+            .outputs
+            .insert(p.name.clone(), (p.pubr.key().to_string(), p.pubr.sent));
     }
     for i in ins {
         let mut rep = i.report;
@@ -223,7 +298,9 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
         report.inputs.insert(i.name, rep);
     }
     for (route, v) in delivery {
-        report.delivery_error_us.insert(format!("route{route}"), Percentiles::of(&v));
+        report
+            .delivery_error_us
+            .insert(format!("route{route}"), Percentiles::of(&v));
     }
     write_report(&a.out, &report)?;
     Ok(report)
@@ -231,7 +308,11 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
 
 fn write_report(dir: &Path, r: &NodeReport) -> Result<(), String> {
     let p = dir.join(format!("{}.stats.json", r.node));
-    std::fs::write(&p, serde_json::to_string_pretty(r).expect("report serializes")).map_err(|e| format!("{}: {e}", p.display()))
+    std::fs::write(
+        &p,
+        serde_json::to_string_pretty(r).expect("report serializes"),
+    )
+    .map_err(|e| format!("{}: {e}", p.display()))
 }
 
 struct LoopCtx<'a> {
@@ -270,10 +351,17 @@ fn node_loop(
         if now >= end {
             break "duration".to_string();
         }
-        let next_tick = period.map(|p| tick_time(k, p, phase)).unwrap_or(f64::INFINITY);
-        let target = next_tick.min(logic.next_due().unwrap_or(f64::INFINITY)).min(end);
+        let next_tick = period
+            .map(|p| tick_time(k, p, phase))
+            .unwrap_or(f64::INFINITY);
+        let target = next_tick
+            .min(logic.next_due().unwrap_or(f64::INFINITY))
+            .min(end);
         timer.arm_at(clock.deadline_ns(target));
-        match r.wait(Duration::from_millis(50)).map_err(|e| e.to_string())? {
+        match r
+            .wait(Duration::from_millis(50))
+            .map_err(|e| e.to_string())?
+        {
             Wake::Interrupted => continue, // the flag decides
             Wake::Ready => {}
         }
@@ -308,12 +396,7 @@ fn node_loop(
                 for (i, env) in pending.drain(..) {
                     if env.due <= t {
                         if let Err(why) = logic.on_message(t, i, &env) {
-                            let inp = &mut ins[i];
-                            inp.report.refused += 1;
-                            if !inp.warned {
-                                tracing::warn!(input = %inp.name, "refused message (further ones counted silently): {why}");
-                                inp.warned = true;
-                            }
+                            ins[i].refused(&why);
                         }
                     } else {
                         kept.push((i, env));
@@ -328,9 +411,12 @@ fn node_loop(
                 k += 1;
             }
         }
-        if logic.next_due().is_some_and(|d| d <= now) {
+        // Deliveries due at or after the end belong to no run (as in `sim`,
+        // which stops before `end`), even when this wake-up came late.
+        let due_now = now.min(end - 1e-9);
+        if logic.next_due().is_some_and(|d| d <= due_now) {
             out.clear();
-            logic.on_due(now, &mut out);
+            logic.on_due(due_now, &mut out);
             publish(&mut out, ports, now, cx);
             cx.report.last_t = now;
         }
@@ -344,7 +430,10 @@ fn node_loop(
         let quiet_until = monotonic_ns() + DRAIN_NS;
         while monotonic_ns() < quiet_until && !stop_requested() {
             timer.arm_at(quiet_until);
-            if r.wait(Duration::from_millis(20)).map_err(|e| e.to_string())? == Wake::Interrupted {
+            if r.wait(Duration::from_millis(20))
+                .map_err(|e| e.to_string())?
+                == Wake::Interrupted
+            {
                 continue;
             }
             drain_inputs(subs, ins, &clock, |_, _, _| Ok(()));
@@ -372,24 +461,10 @@ fn drain_inputs(
                     inp.report.received += 1;
                     inp.ages.push(clock.wall_us(t - env.due));
                     if let Err(why) = deliver(t, i, &env) {
-                        inp.report.refused += 1;
-                        if !inp.warned {
-                            tracing::warn!(input = %inp.name, "refused message (further ones counted silently): {why}");
-                            inp.warned = true;
-                        }
+                        inp.refused(&why);
                     }
                 }
-                Err(e) => {
-                    if matches!(e, DecodeError::Version { .. }) {
-                        inp.report.version_mismatch += 1;
-                    } else {
-                        inp.report.malformed += 1;
-                    }
-                    if !inp.warned {
-                        tracing::warn!(input = %inp.name, "dropped message (further ones counted silently): {e}");
-                        inp.warned = true;
-                    }
-                }
+                Err(e) => inp.undecodable(&e),
             }
         });
         if let Err(e) = res {
@@ -410,7 +485,10 @@ fn publish(out: &mut Vec<Emit>, ports: &mut [Port], now: f64, cx: &mut LoopCtx) 
                 (port, env, now)
             }
             Emit::Forward { port, env } => {
-                cx.delivery.entry(port).or_default().push(clock.wall_us(clock.now() - env.due));
+                cx.delivery
+                    .entry(port)
+                    .or_default()
+                    .push(clock.wall_us(clock.now() - env.due));
                 let t = env.due;
                 (port, env, t)
             }

@@ -19,7 +19,14 @@ pub struct CsvRecorder {
 impl CsvRecorder {
     /// `<dir>/<node>.<port>.csv`, created on the first row.
     pub fn new(dir: &Path, node: &str, port: &str) -> Self {
-        Self { path: dir.join(format!("{node}.{port}.csv")), out: None, columns: 0, rows: 0, skipped: 0, line: String::new() }
+        Self {
+            path: dir.join(format!("{node}.{port}.csv")),
+            out: None,
+            columns: 0,
+            rows: 0,
+            skipped: 0,
+            line: String::new(),
+        }
     }
 
     pub fn path(&self) -> &Path {
@@ -50,7 +57,10 @@ impl CsvRecorder {
             }
         }
         self.line.push('\n');
-        self.out.as_mut().expect("opened above").write_all(self.line.as_bytes())?;
+        self.out
+            .as_mut()
+            .expect("opened above")
+            .write_all(self.line.as_bytes())?;
         self.rows += 1;
         Ok(())
     }

@@ -27,7 +27,10 @@ const N: usize = 20_000;
 const WARMUP: usize = 500;
 
 fn graph() -> Graph {
-    let path = concat!(env!("CARGO_MANIFEST_DIR"), "/../launch/graphs/mrrc_manipulator.toml");
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../launch/graphs/mrrc_manipulator.toml"
+    );
     Graph::from_toml(path, &std::fs::read_to_string(path).unwrap(), &[]).unwrap()
 }
 
@@ -35,25 +38,48 @@ fn graph() -> Graph {
 
 fn bare_services(run: &str) -> (Node<ipc::Service>, ServiceName, ServiceName) {
     let cfg = lagnet_transport::run_config(run).unwrap();
-    let node = NodeBuilder::new().config(&cfg).signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>().unwrap();
+    let node = NodeBuilder::new()
+        .config(&cfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
     let ping: ServiceName = "bench/ping".try_into().unwrap();
     let pong: ServiceName = "bench/pong".try_into().unwrap();
     (node, ping, pong)
 }
 
-fn bare_side(run: &str, send_on: &ServiceName, recv_on: &ServiceName, node: &Node<ipc::Service>, pinger: bool, len: usize) -> Vec<f64> {
+fn bare_side(
+    run: &str,
+    send_on: &ServiceName,
+    recv_on: &ServiceName,
+    node: &Node<ipc::Service>,
+    pinger: bool,
+    len: usize,
+) -> Vec<f64> {
     let mk = |n: &ServiceName| {
-        let ps = node.service_builder(n).publish_subscribe::<[u8]>().subscriber_max_buffer_size(16).open_or_create().unwrap();
+        let ps = node
+            .service_builder(n)
+            .publish_subscribe::<[u8]>()
+            .subscriber_max_buffer_size(16)
+            .open_or_create()
+            .unwrap();
         let ev = node.service_builder(n).event().open_or_create().unwrap();
         (ps, ev)
     };
     let (ps_tx, ev_tx) = mk(send_on);
     let (ps_rx, ev_rx) = mk(recv_on);
-    let publisher = ps_tx.publisher_builder().initial_max_slice_len(4096).create().unwrap();
+    let publisher = ps_tx
+        .publisher_builder()
+        .initial_max_slice_len(4096)
+        .create()
+        .unwrap();
     let notifier = ev_tx.notifier_builder().create().unwrap();
     let subscriber = ps_rx.subscriber_builder().create().unwrap();
     let listener = ev_rx.listener_builder().create().unwrap();
-    let ws = WaitSetBuilder::new().signal_handling_mode(SignalHandlingMode::Disabled).create::<ipc::Service>().unwrap();
+    let ws = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .unwrap();
     let _g = ws.attach_notification(&listener).unwrap();
     let payload = vec![7u8; len];
     let _ = run;
@@ -65,7 +91,10 @@ fn bare_side(run: &str, send_on: &ServiceName, recv_on: &ServiceName, node: &Nod
         notifier.notify().unwrap();
     };
     let recv_one = || loop {
-        let _ = ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_millis(100));
+        let _ = ws.wait_and_process_once_with_timeout(
+            |_| CallbackProgression::Continue,
+            Duration::from_millis(100),
+        );
         let _ = listener.try_wait(|_| {});
         if let Some(s) = subscriber.receive().unwrap() {
             return s.payload().len();
@@ -92,7 +121,11 @@ fn bare_side(run: &str, send_on: &ServiceName, recv_on: &ServiceName, node: &Nod
 fn lagnet_side(run: &str, pinger: bool) -> Vec<f64> {
     let g = graph();
     let bus = Bus::open(run, if pinger { "plant" } else { "controller" }).unwrap();
-    let (tx_key, rx_key) = if pinger { ("plant/state", "controller/wave") } else { ("controller/wave", "plant/state") };
+    let (tx_key, rx_key) = if pinger {
+        ("plant/state", "controller/wave")
+    } else {
+        ("controller/wave", "plant/state")
+    };
     let mut publ = bus.publisher(tx_key).unwrap();
     let subs = vec![bus.subscriber(rx_key).unwrap()];
     let timer = DeadlineTimer::new().unwrap();
@@ -108,7 +141,9 @@ fn lagnet_side(run: &str, pinger: bool) -> Vec<f64> {
             if pinger {
                 out.clear();
                 logic.on_tick(t, &mut out);
-                let Emit::Body { body, .. } = out.remove(0) else { unreachable!() };
+                let Emit::Body { body, .. } = out.remove(0) else {
+                    unreachable!()
+                };
                 publ.send(&Envelope::new(seq, "plant", t, body)).unwrap();
                 seq += 1;
             }
@@ -122,7 +157,9 @@ fn lagnet_side(run: &str, pinger: bool) -> Vec<f64> {
                 subs[0]
                     .drain(|b| {
                         let env = Envelope::decode(b).expect("valid envelope");
-                        logic.on_message(t, if pinger { 0 } else { 1 }, &env).expect("accepted");
+                        logic
+                            .on_message(t, if pinger { 0 } else { 1 }, &env)
+                            .expect("accepted");
                         got = true;
                     })
                     .unwrap();
@@ -134,8 +171,11 @@ fn lagnet_side(run: &str, pinger: bool) -> Vec<f64> {
             } else {
                 out.clear();
                 logic.on_tick(t, &mut out);
-                let Emit::Body { body, .. } = out.remove(0) else { unreachable!() };
-                publ.send(&Envelope::new(seq, "controller", t, body)).unwrap();
+                let Emit::Body { body, .. } = out.remove(0) else {
+                    unreachable!()
+                };
+                publ.send(&Envelope::new(seq, "controller", t, body))
+                    .unwrap();
                 seq += 1;
             }
             t += 0.005;
@@ -184,7 +224,9 @@ fn state_len() -> usize {
     let mut l = build_logic(&g, "plant").unwrap();
     let mut out = Vec::new();
     l.on_tick(0.0, &mut out);
-    let Emit::Body { body, .. } = out.remove(0) else { unreachable!() };
+    let Emit::Body { body, .. } = out.remove(0) else {
+        unreachable!()
+    };
     Envelope::new(0, "plant", 0.0, body).encode().len()
 }
 
@@ -209,7 +251,11 @@ fn bare_timer_loop(rate: f64, seconds: f64) -> Percentiles {
     let start = monotonic_ns() + 10_000_000;
     let n = (rate * seconds) as u64;
     let mut err = Vec::with_capacity(n as usize);
-    let mut fds: libc::pollfd = libc::pollfd { fd: 0, events: libc::POLLIN, revents: 0 };
+    let mut fds: libc::pollfd = libc::pollfd {
+        fd: 0,
+        events: libc::POLLIN,
+        revents: 0,
+    };
     use iceoryx2_bb_posix::file_descriptor::FileDescriptorBased;
     fds.fd = unsafe { timer.file_descriptor().native_handle() };
     for k in 0..n {
@@ -226,20 +272,42 @@ fn graph_at_1khz() -> Option<serde_json::Value> {
     let exe = std::env::current_exe().ok()?;
     let lagnet = exe.parent()?.parent()?.join("lagnet");
     if !lagnet.exists() {
-        eprintln!("{} not found: cargo build --release --workspace first", lagnet.display());
+        eprintln!(
+            "{} not found: cargo build --release --workspace first",
+            lagnet.display()
+        );
         return None;
     }
     let out = std::env::temp_dir().join(format!("lagnet-bench-1khz-{}", std::process::id()));
-    let g = concat!(env!("CARGO_MANIFEST_DIR"), "/../launch/graphs/mrrc_manipulator.toml");
+    let g = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../launch/graphs/mrrc_manipulator.toml"
+    );
     let st = Command::new(&lagnet)
-        .args(["run", g, "--quiet", "--speed", "1", "--duration", "10", "--set", "plant.rate=1000", "--set", "controller.rate=1000", "--set", "master.rate=1000", "--out"])
+        .args([
+            "run",
+            g,
+            "--quiet",
+            "--speed",
+            "1",
+            "--duration",
+            "10",
+            "--set",
+            "plant.rate=1000",
+            "--set",
+            "controller.rate=1000",
+            "--set",
+            "master.rate=1000",
+            "--out",
+        ])
         .arg(&out)
         .status()
         .ok()?;
     if !st.success() {
         return None;
     }
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).ok()?).ok()?;
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).ok()?).ok()?;
     let _ = std::fs::remove_dir_all(&out);
     Some(s["timing"].clone())
 }
@@ -254,18 +322,41 @@ fn main() {
     if std::env::args().any(|a| a == "--list" || a == "--test") {
         return; // `cargo test --benches` asks for a listing
     }
-    println!("lagnet transport benchmark ({} round trips each, {} warm-up; wall-clock microseconds)", N, WARMUP);
+    println!(
+        "lagnet transport benchmark ({} round trips each, {} warm-up; wall-clock microseconds)",
+        N, WARMUP
+    );
     println!("payload: state envelope of {} bytes", state_len());
     let bare = pair("bare");
     let lag = pair("lagnet");
-    println!("{:<44} {:>9} {:>9} {:>9}", "round trip (2 processes)", "p50", "p99", "max");
-    println!("{:<44} {:>9.1} {:>9.1} {:>9.1}", "bare iceoryx2 WaitSet ping-pong", bare.p50, bare.p99, bare.max);
-    println!("{:<44} {:>9.1} {:>9.1} {:>9.1}", "lagnet plant -> controller -> plant", lag.p50, lag.p99, lag.max);
-    println!("{:<44} {:>9.2} {:>9.2}", "ratio lagnet / bare", lag.p50 / bare.p50, lag.p99 / bare.p99);
+    println!(
+        "{:<44} {:>9} {:>9} {:>9}",
+        "round trip (2 processes)", "p50", "p99", "max"
+    );
+    println!(
+        "{:<44} {:>9.1} {:>9.1} {:>9.1}",
+        "bare iceoryx2 WaitSet ping-pong", bare.p50, bare.p99, bare.max
+    );
+    println!(
+        "{:<44} {:>9.1} {:>9.1} {:>9.1}",
+        "lagnet plant -> controller -> plant", lag.p50, lag.p99, lag.max
+    );
+    println!(
+        "{:<44} {:>9.2} {:>9.2}",
+        "ratio lagnet / bare",
+        lag.p50 / bare.p50,
+        lag.p99 / bare.p99
+    );
     let bt = bare_timer_loop(1000.0, 5.0);
     println!();
-    println!("{:<44} {:>9} {:>9} {:>9}", "loop period error at 1 kHz", "p50", "p99", "max");
-    println!("{:<44} {:>9.1} {:>9.1} {:>9.1}", "bare timerfd deadline loop (alone, 5 s)", bt.p50, bt.p99, bt.max);
+    println!(
+        "{:<44} {:>9} {:>9} {:>9}",
+        "loop period error at 1 kHz", "p50", "p99", "max"
+    );
+    println!(
+        "{:<44} {:>9.1} {:>9.1} {:>9.1}",
+        "bare timerfd deadline loop (alone, 5 s)", bt.p50, bt.p99, bt.max
+    );
     match graph_at_1khz() {
         Some(t) => {
             for (n, v) in t["nodes"].as_object().into_iter().flatten() {
@@ -274,14 +365,35 @@ fn main() {
                     continue;
                 }
                 let label = format!("graph node {n} (4 nodes running, 10 s)");
-                println!("{label:<44} {:>9.1} {:>9.1} {:>9.1}", p["p50"].as_f64().unwrap(), p["p99"].as_f64().unwrap(), p["max"].as_f64().unwrap());
+                println!(
+                    "{label:<44} {:>9.1} {:>9.1} {:>9.1}",
+                    p["p50"].as_f64().unwrap(),
+                    p["p99"].as_f64().unwrap(),
+                    p["max"].as_f64().unwrap()
+                );
             }
             for r in t["routes"].as_array().into_iter().flatten() {
                 let label = format!("age beyond delay {}", r["to"].as_str().unwrap_or(""));
                 let a = &r["age_beyond_delay_us"];
-                println!("{label:<44} {:>9.1} {:>9.1} {:>9.1}", a["p50"].as_f64().unwrap(), a["p99"].as_f64().unwrap(), a["max"].as_f64().unwrap());
+                println!(
+                    "{label:<44} {:>9.1} {:>9.1} {:>9.1}",
+                    a["p50"].as_f64().unwrap(),
+                    a["p99"].as_f64().unwrap(),
+                    a["max"].as_f64().unwrap()
+                );
             }
-            println!("dropped {}  overruns: {}", t["dropped"], t["nodes"].as_object().map(|o| o.iter().map(|(k, v)| format!("{k}={}", v["overruns"])).collect::<Vec<_>>().join(" ")).unwrap_or_default());
+            println!(
+                "dropped {}  overruns: {}",
+                t["dropped"],
+                t["nodes"]
+                    .as_object()
+                    .map(|o| o
+                        .iter()
+                        .map(|(k, v)| format!("{k}={}", v["overruns"]))
+                        .collect::<Vec<_>>()
+                        .join(" "))
+                    .unwrap_or_default()
+            );
         }
         None => println!("(1 kHz graph run failed or lagnet binary missing)"),
     }

@@ -18,8 +18,8 @@ pub use timer::{monotonic_ns, DeadlineTimer};
 
 use iceoryx2::config::Config;
 use iceoryx2::prelude::*;
-use iceoryx2::waitset::WaitSetRunResult;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
+use iceoryx2::waitset::WaitSetRunResult;
 use iceoryx2_bb_system_types::file_name::FileName;
 use iceoryx2_bb_system_types::path::Path;
 use lagnet::msg::{Envelope, MAX_MESSAGE_BYTES};
@@ -71,11 +71,14 @@ pub fn valid_run_id(run: &str) -> bool {
 /// The iceoryx2 configuration of a run.
 pub fn run_config(run: &str) -> Result<Config, TransportError> {
     if !valid_run_id(run) {
-        return Err(TransportError(format!("bad run id \"{run}\": use 1-48 letters, digits or '-'")));
+        return Err(TransportError(format!(
+            "bad run id \"{run}\": use 1-48 letters, digits or '-'"
+        )));
     }
     let mut c = Config::default();
     c.global.prefix = FileName::new(run_prefix(run).as_bytes()).map_err(|e| err("prefix", e))?;
-    c.global.set_root_path(&Path::new(run_root(run).as_bytes()).map_err(|e| err("root path", e))?);
+    c.global
+        .set_root_path(&Path::new(run_root(run).as_bytes()).map_err(|e| err("root path", e))?);
     Ok(c)
 }
 
@@ -88,24 +91,45 @@ pub struct Bus {
 impl Bus {
     pub fn open(run: &str, node_name: &str) -> Result<Bus, TransportError> {
         let config = run_config(run)?;
-        let name = NodeName::new(node_name).map_err(|e| err(format!("node name {node_name}"), e))?;
+        let name =
+            NodeName::new(node_name).map_err(|e| err(format!("node name {node_name}"), e))?;
         let node = NodeBuilder::new()
             .name(&name)
             .config(&config)
             // lagnet installs its own SIGINT/SIGTERM handling (lagnet-runtime).
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<Ipc>()
-            .map_err(|e| err(format!("creating iceoryx2 node {node_name} for run {run}"), e))?;
-        Ok(Bus { node, run: run.to_string() })
+            .map_err(|e| {
+                err(
+                    format!("creating iceoryx2 node {node_name} for run {run}"),
+                    e,
+                )
+            })?;
+        Ok(Bus {
+            node,
+            run: run.to_string(),
+        })
     }
 
     pub fn run_id(&self) -> &str {
         &self.run
     }
 
-    fn services(&self, rel: &str) -> Result<(publish_subscribe::PortFactory<Ipc, [u8], ()>, event::PortFactory<Ipc>), TransportError> {
+    fn services(
+        &self,
+        rel: &str,
+    ) -> Result<
+        (
+            publish_subscribe::PortFactory<Ipc, [u8], ()>,
+            event::PortFactory<Ipc>,
+        ),
+        TransportError,
+    > {
         let key = full_key(&self.run, rel);
-        let name: ServiceName = key.as_str().try_into().map_err(|e| err(format!("service name {key}"), e))?;
+        let name: ServiceName = key
+            .as_str()
+            .try_into()
+            .map_err(|e| err(format!("service name {key}"), e))?;
         let ps = self
             .node
             .service_builder(&name)
@@ -138,8 +162,17 @@ impl Bus {
             .initial_max_slice_len(MAX_MESSAGE_BYTES)
             .create()
             .map_err(|e| err(format!("publisher {key}"), e))?;
-        let notifier = ev.notifier_builder().create().map_err(|e| err(format!("notifier {key}"), e))?;
-        Ok(Pub { publisher, notifier, buf: Vec::with_capacity(256), key, sent: 0 })
+        let notifier = ev
+            .notifier_builder()
+            .create()
+            .map_err(|e| err(format!("notifier {key}"), e))?;
+        Ok(Pub {
+            publisher,
+            notifier,
+            buf: Vec::with_capacity(256),
+            key,
+            sent: 0,
+        })
     }
 
     pub fn subscriber(&self, rel: &str) -> Result<Sub, TransportError> {
@@ -150,8 +183,15 @@ impl Bus {
             .buffer_size(SUBSCRIBER_BUFFER)
             .create()
             .map_err(|e| err(format!("subscriber {key}"), e))?;
-        let listener = ev.listener_builder().create().map_err(|e| err(format!("listener {key}"), e))?;
-        Ok(Sub { subscriber, listener, key })
+        let listener = ev
+            .listener_builder()
+            .create()
+            .map_err(|e| err(format!("listener {key}"), e))?;
+        Ok(Sub {
+            subscriber,
+            listener,
+            key,
+        })
     }
 }
 
@@ -188,8 +228,12 @@ impl Pub {
             .loan_slice_uninit(self.buf.len())
             .map_err(|e| err(format!("loan on {}", self.key), e))?;
         let sample = sample.write_from_slice(&self.buf);
-        sample.send().map_err(|e| err(format!("send on {}", self.key), e))?;
-        self.notifier.notify().map_err(|e| err(format!("notify on {}", self.key), e))?;
+        sample
+            .send()
+            .map_err(|e| err(format!("send on {}", self.key), e))?;
+        self.notifier
+            .notify()
+            .map_err(|e| err(format!("notify on {}", self.key), e))?;
         self.sent += 1;
         Ok(())
     }
@@ -212,7 +256,11 @@ impl Sub {
         // reset the wake-up first, so a message that arrives meanwhile wakes us again
         let _ = self.listener.try_wait(|_| {});
         let mut n = 0;
-        while let Some(s) = self.subscriber.receive().map_err(|e| err(format!("receive on {}", self.key), e))? {
+        while let Some(s) = self
+            .subscriber
+            .receive()
+            .map_err(|e| err(format!("receive on {}", self.key), e))?
+        {
             f(s.payload());
             n += 1;
         }
@@ -251,7 +299,9 @@ impl Reactor<'_> {
         );
         self.timer.acknowledge();
         match r {
-            Ok(WaitSetRunResult::Interrupt) | Ok(WaitSetRunResult::TerminationRequest) => Ok(Wake::Interrupted),
+            Ok(WaitSetRunResult::Interrupt) | Ok(WaitSetRunResult::TerminationRequest) => {
+                Ok(Wake::Interrupted)
+            }
             Ok(_) => Ok(Wake::Ready),
             Err(e) => Err(err("waitset", e)),
         }
@@ -259,17 +309,31 @@ impl Reactor<'_> {
 }
 
 /// Build a WaitSet over `subs` and `timer`, and run `body` with it.
-pub fn with_reactor<R>(subs: &[Sub], timer: &DeadlineTimer, body: impl FnOnce(&mut Reactor) -> R) -> Result<R, TransportError> {
+pub fn with_reactor<R>(
+    subs: &[Sub],
+    timer: &DeadlineTimer,
+    body: impl FnOnce(&mut Reactor) -> R,
+) -> Result<R, TransportError> {
     let ws = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
         .map_err(|e| err("waitset", e))?;
     let mut guards = Vec::new();
     for s in subs {
-        guards.push(ws.attach_notification(&s.listener).map_err(|e| err(format!("attach {}", s.key), e))?);
+        guards.push(
+            ws.attach_notification(&s.listener)
+                .map_err(|e| err(format!("attach {}", s.key), e))?,
+        );
     }
-    guards.push(ws.attach_notification(timer).map_err(|e| err("attach timer", e))?);
-    let mut r = Reactor { ws: &ws, subs, timer };
+    guards.push(
+        ws.attach_notification(timer)
+            .map_err(|e| err("attach timer", e))?,
+    );
+    let mut r = Reactor {
+        ws: &ws,
+        subs,
+        timer,
+    };
     let out = body(&mut r);
     drop(guards);
     Ok(out)
@@ -308,7 +372,19 @@ pub fn leftovers(run: &str) -> Vec<String> {
 }
 
 fn count_files(p: &std::path::Path) -> usize {
-    std::fs::read_dir(p).map(|rd| rd.flatten().map(|e| if e.path().is_dir() { count_files(&e.path()) } else { 1 }).sum()).unwrap_or(0)
+    std::fs::read_dir(p)
+        .map(|rd| {
+            rd.flatten()
+                .map(|e| {
+                    if e.path().is_dir() {
+                        count_files(&e.path())
+                    } else {
+                        1
+                    }
+                })
+                .sum()
+        })
+        .unwrap_or(0)
 }
 
 fn remove_shm(prefix: &str) -> std::io::Result<usize> {
@@ -325,19 +401,33 @@ fn remove_shm(prefix: &str) -> std::io::Result<usize> {
 /// Run ids that still have files under [`ROOT`].
 pub fn runs_on_disk() -> Vec<String> {
     std::fs::read_dir(ROOT)
-        .map(|rd| rd.flatten().filter(|e| e.path().is_dir()).map(|e| e.file_name().to_string_lossy().to_string()).collect())
+        .map(|rd| {
+            rd.flatten()
+                .filter(|e| e.path().is_dir())
+                .map(|e| e.file_name().to_string_lossy().to_string())
+                .collect()
+        })
         .unwrap_or_default()
 }
 
 /// Pids of live processes whose command line carries `--run <run>`.
 pub fn processes_of_run(run: &str) -> Vec<u32> {
     let mut out = Vec::new();
-    let Ok(rd) = std::fs::read_dir("/proc") else { return out };
+    let Ok(rd) = std::fs::read_dir("/proc") else {
+        return out;
+    };
     for e in rd.flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
-        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else { continue };
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
         let args: Vec<&[u8]> = cmd.split(|b| *b == 0).collect();
-        if args.windows(2).any(|w| w[0] == b"--run" && w[1] == run.as_bytes()) {
+        if args
+            .windows(2)
+            .any(|w| w[0] == b"--run" && w[1] == run.as_bytes())
+        {
             out.push(pid);
         }
     }

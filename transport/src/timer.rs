@@ -6,7 +6,10 @@ use iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing;
 /// CLOCK_MONOTONIC now, in nanoseconds. The same clock in every process of
 /// the machine, which is what lets all nodes share one epoch.
 pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists on Linux.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
@@ -21,11 +24,17 @@ pub struct DeadlineTimer {
 impl DeadlineTimer {
     pub fn new() -> std::io::Result<Self> {
         // SAFETY: plain syscall; the result is checked.
-        let raw = unsafe { libc::timerfd_create(libc::CLOCK_MONOTONIC, libc::TFD_NONBLOCK | libc::TFD_CLOEXEC) };
+        let raw = unsafe {
+            libc::timerfd_create(
+                libc::CLOCK_MONOTONIC,
+                libc::TFD_NONBLOCK | libc::TFD_CLOEXEC,
+            )
+        };
         if raw < 0 {
             return Err(std::io::Error::last_os_error());
         }
-        let fd = FileDescriptor::new(raw).ok_or_else(|| std::io::Error::other("timerfd is not a valid descriptor"))?;
+        let fd = FileDescriptor::new(raw)
+            .ok_or_else(|| std::io::Error::other("timerfd is not a valid descriptor"))?;
         // Timer slack of 1 ns: the kernel may otherwise defer the wake-up by 50 us.
         // SAFETY: prctl with integer arguments.
         unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1, 0, 0, 0) };
@@ -41,11 +50,24 @@ impl DeadlineTimer {
     pub fn arm_at(&self, deadline_ns: u64) {
         let deadline_ns = deadline_ns.max(1);
         let spec = libc::itimerspec {
-            it_interval: libc::timespec { tv_sec: 0, tv_nsec: 0 },
-            it_value: libc::timespec { tv_sec: (deadline_ns / 1_000_000_000) as i64, tv_nsec: (deadline_ns % 1_000_000_000) as i64 },
+            it_interval: libc::timespec {
+                tv_sec: 0,
+                tv_nsec: 0,
+            },
+            it_value: libc::timespec {
+                tv_sec: (deadline_ns / 1_000_000_000) as i64,
+                tv_nsec: (deadline_ns % 1_000_000_000) as i64,
+            },
         };
         // SAFETY: valid fd and pointers.
-        unsafe { libc::timerfd_settime(self.raw(), libc::TFD_TIMER_ABSTIME, &spec, std::ptr::null_mut()) };
+        unsafe {
+            libc::timerfd_settime(
+                self.raw(),
+                libc::TFD_TIMER_ABSTIME,
+                &spec,
+                std::ptr::null_mut(),
+            )
+        };
     }
 
     /// Consume an expiration, if any (non-blocking).

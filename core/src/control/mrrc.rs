@@ -52,17 +52,26 @@ impl std::fmt::Display for ParamError {
 
 fn check_len(field: &'static str, v: &[f64], n: usize) -> Result<(), ParamError> {
     if v.len() != n {
-        return Err(ParamError { field, message: format!("has {} entries, the plant has {n} coordinates", v.len()) });
+        return Err(ParamError {
+            field,
+            message: format!("has {} entries, the plant has {n} coordinates", v.len()),
+        });
     }
     if let Some(x) = v.iter().find(|x| !x.is_finite()) {
-        return Err(ParamError { field, message: format!("entry {x} is not finite") });
+        return Err(ParamError {
+            field,
+            message: format!("entry {x} is not finite"),
+        });
     }
     Ok(())
 }
 
 fn check_positive(field: &'static str, v: &[f64], what: &str) -> Result<(), ParamError> {
     if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| **x <= 0.0) {
-        return Err(ParamError { field, message: format!("entry {i} = {x}: {what}") });
+        return Err(ParamError {
+            field,
+            message: format!("entry {i} = {x}: {what}"),
+        });
     }
     Ok(())
 }
@@ -79,18 +88,32 @@ impl MrrcParams {
         if let Some((i, x)) = self.a_m.iter().enumerate().find(|(_, x)| **x >= 0.0) {
             return Err(ParamError {
                 field: "a_m",
-                message: format!("entry {i} = {x}: A_m must be Hurwitz (3.3), every diagonal entry < 0"),
+                message: format!(
+                    "entry {i} = {x}: A_m must be Hurwitz (3.3), every diagonal entry < 0"
+                ),
             });
         }
         check_positive("k_d", &self.k_d, "K_d must be positive definite (3.4)")?;
         check_positive("k_m", &self.k_m, "K_m must be positive definite (3.5)")?;
         if !(self.b.is_finite() && self.b > 0.0) {
-            return Err(ParamError { field: "b", message: format!("{}: the wave impedance must be > 0", self.b) });
+            return Err(ParamError {
+                field: "b",
+                message: format!("{}: the wave impedance must be > 0", self.b),
+            });
         }
         if let Some(c) = &self.compensator {
-            for (field, v) in [("gamma", &c.gamma), ("delta", &c.delta), ("sigma", &c.sigma), ("alpha", &c.alpha)] {
+            for (field, v) in [
+                ("gamma", &c.gamma),
+                ("delta", &c.delta),
+                ("sigma", &c.sigma),
+                ("alpha", &c.alpha),
+            ] {
                 check_len(field, v, n)?;
-                check_positive(field, v, "the compensator constants of (3.28)-(3.30) must be positive")?;
+                check_positive(
+                    field,
+                    v,
+                    "the compensator constants of (3.28)-(3.30) must be positive",
+                )?;
             }
         }
         Ok(())
@@ -144,7 +167,17 @@ pub struct Mrrc {
 /// one step of that branch could remove more than E_i; the step is then taken
 /// with the first branch instead, so E_i(t + dt) ≥ 0 holds exactly.
 #[allow(clippy::too_many_arguments)]
-pub fn compensate(e: f64, v: f64, err: f64, speed: f64, gamma: f64, delta: f64, sigma: f64, alpha: f64, dt: f64) -> (f64, bool) {
+pub fn compensate(
+    e: f64,
+    v: f64,
+    err: f64,
+    speed: f64,
+    gamma: f64,
+    delta: f64,
+    sigma: f64,
+    alpha: f64,
+    dt: f64,
+) -> (f64, bool) {
     let denom = alpha * speed + 1.0;
     // (3.30)
     let v_bar = v + gamma * (1.0 - (-delta * sigma).exp()) / denom * err;
@@ -188,25 +221,44 @@ impl Mrrc {
     /// Decode v(t - T1) from the echoed wave, (3.11) with (3.41).
     pub fn returning_wave(&self, plant: &DelayedPlant) -> DVector<f64> {
         let b = self.p.b;
-        DVector::from_fn(self.dof(), |i, _| wave::plant_return_wave(b, plant.w[i], plant.qd[i]))
+        DVector::from_fn(self.dof(), |i, _| {
+            wave::plant_return_wave(b, plant.w[i], plant.qd[i])
+        })
     }
 
     /// One sample period: compute v_m with the compensator, the outgoing wave
     /// w_m(t), update E_i and integrate the reference model over `dt` with
     /// v_m and q_d held.
-    pub fn step(&mut self, q_d: &DVector<f64>, plant: Option<&DelayedPlant>, dt: f64) -> MrrcOutput {
+    pub fn step(
+        &mut self,
+        q_d: &DVector<f64>,
+        plant: Option<&DelayedPlant>,
+        dt: f64,
+    ) -> MrrcOutput {
         let n = self.dof();
         let b = self.p.b;
         // Before the first measurement arrives the line from the plant is
         // still empty: v(t - T1) = 0 (zero initial channel state).
-        let v = plant.map(|p| self.returning_wave(p)).unwrap_or_else(|| DVector::zeros(n));
+        let v = plant
+            .map(|p| self.returning_wave(p))
+            .unwrap_or_else(|| DVector::zeros(n));
         let mut compensating = vec![false; n];
         let v_m = match (&self.p.compensator, plant) {
             (Some(c), Some(p)) => {
                 let speed = self.qd_m.norm() + p.qd.norm();
                 DVector::from_fn(n, |i, _| {
                     let err = self.q_m[i] - p.q[i];
-                    let (vm, on) = compensate(self.energy[i], v[i], err, speed, c.gamma[i], c.delta[i], c.sigma[i], c.alpha[i], dt);
+                    let (vm, on) = compensate(
+                        self.energy[i],
+                        v[i],
+                        err,
+                        speed,
+                        c.gamma[i],
+                        c.delta[i],
+                        c.sigma[i],
+                        c.alpha[i],
+                        dt,
+                    );
                     compensating[i] = on;
                     vm
                 })
@@ -220,10 +272,22 @@ impl Mrrc {
         let tau_m = self.tau_m(&self.q_m, &self.qd_m, &self.q_md, &v_m);
         let w_m = DVector::from_fn(n, |i, _| wave::controller_wave(b, tau_m[i], v_m[i]));
         self.integrate(q_d, &v_m, dt);
-        MrrcOutput { w_m, v, v_m, tau_m, compensating }
+        MrrcOutput {
+            w_m,
+            v,
+            v_m,
+            tau_m,
+            compensating,
+        }
     }
 
-    fn tau_m(&self, q_m: &DVector<f64>, qd_m: &DVector<f64>, q_md: &DVector<f64>, v_m: &DVector<f64>) -> DVector<f64> {
+    fn tau_m(
+        &self,
+        q_m: &DVector<f64>,
+        qd_m: &DVector<f64>,
+        q_md: &DVector<f64>,
+        v_m: &DVector<f64>,
+    ) -> DVector<f64> {
         let b = self.p.b;
         DVector::from_fn(self.dof(), |i, _| {
             wave::controller_tau(b, qd_m[i], v_m[i], self.p.k_m[i] * (q_m[i] - q_md[i]))
@@ -231,12 +295,19 @@ impl Mrrc {
     }
 
     /// Derivative of (q_m, q̇_m, q_md): (3.3)-(3.4) with u_m = -τ_m, and (3.7).
-    fn deriv(&self, x: &[DVector<f64>; 3], q_d: &DVector<f64>, v_m: &DVector<f64>) -> [DVector<f64>; 3] {
+    fn deriv(
+        &self,
+        x: &[DVector<f64>; 3],
+        q_d: &DVector<f64>,
+        v_m: &DVector<f64>,
+    ) -> [DVector<f64>; 3] {
         let (q_m, qd_m, q_md) = (&x[0], &x[1], &x[2]);
         let b = self.p.b;
         let tau = self.tau_m(q_m, qd_m, q_md, v_m);
         let n = self.dof();
-        let qdd_m = DVector::from_fn(n, |i, _| self.p.a_m[i] * qd_m[i] - tau[i] + self.p.k_d[i] * (q_d[i] - q_m[i]));
+        let qdd_m = DVector::from_fn(n, |i, _| {
+            self.p.a_m[i] * qd_m[i] - tau[i] + self.p.k_d[i] * (q_d[i] - q_m[i])
+        });
         let qd_md = DVector::from_fn(n, |i, _| wave::controller_qd_md(b, tau[i], v_m[i]));
         [qd_m.clone(), qdd_m, qd_md]
     }
@@ -262,7 +333,9 @@ impl Mrrc {
     /// q̇_md at the current state for a given v_m, (3.7).
     pub fn qd_md(&self, v_m: &DVector<f64>) -> DVector<f64> {
         let tau = self.tau_m(&self.q_m, &self.qd_m, &self.q_md, v_m);
-        DVector::from_fn(self.dof(), |i, _| wave::controller_qd_md(self.p.b, tau[i], v_m[i]))
+        DVector::from_fn(self.dof(), |i, _| {
+            wave::controller_qd_md(self.p.b, tau[i], v_m[i])
+        })
     }
 }
 
@@ -273,7 +346,13 @@ mod tests {
     #[test]
     fn compensator_first_branch_never_amplifies() {
         // E ≤ σ: |v_m| ≤ |v| so E cannot decrease, and the sign follows v̄.
-        for &(v, err) in &[(1.0, 0.5), (1.0, -5.0), (-0.3, 0.2), (0.0, 1.0), (2.0, -0.01)] {
+        for &(v, err) in &[
+            (1.0, 0.5),
+            (1.0, -5.0),
+            (-0.3, 0.2),
+            (0.0, 1.0),
+            (2.0, -0.01),
+        ] {
             let (vm, on) = compensate(0.0, v, err, 0.1, 2.0, 2.0, 0.01, 6.0, 1e-3);
             assert!(!on);
             assert!(vm.abs() <= v.abs() + 1e-15);
@@ -289,7 +368,17 @@ mod tests {
         let (gamma, delta, sigma, alpha) = (2.0, 2.0, 0.01, 6.0);
         let (v, err, speed) = (0.2, 0.5, 0.3);
         // just below σ: first branch (limited to |v|)
-        let (vm_lo, on_lo) = compensate(sigma * 0.999, v, err, speed, gamma, delta, sigma, alpha, 1e-3);
+        let (vm_lo, on_lo) = compensate(
+            sigma * 0.999,
+            v,
+            err,
+            speed,
+            gamma,
+            delta,
+            sigma,
+            alpha,
+            1e-3,
+        );
         assert!(!on_lo);
         assert!((vm_lo - v).abs() < 1e-15, "v̄ > v so the min picks |v|");
         // above σ: second branch, v + φ(E) err with φ from (3.29)
@@ -362,7 +451,12 @@ mod tests {
             let mut c = Mrrc::new(manip_params(comp)).unwrap();
             let b = c.params().b;
             let s2b = (2.0 * b).sqrt();
-            let mut plant = Rk4Plant::new(Box::new(Manipulator2::default()), DVector::from_vec(vec![-0.5, -0.785]), DVector::zeros(2), 4);
+            let mut plant = Rk4Plant::new(
+                Box::new(Manipulator2::default()),
+                DVector::from_vec(vec![-0.5, -0.785]),
+                DVector::zeros(2),
+                4,
+            );
             let dt = 0.005;
             let (n2, n1) = (100usize, 200usize); // T2 = 0.5 s, T1 = 1.0 s
             let mut down: VecDeque<DVector<f64>> = (0..n2).map(|_| DVector::zeros(2)).collect();
@@ -375,7 +469,11 @@ mod tests {
                 let w = down.pop_front().unwrap();
                 let tau = &w * s2b;
                 let qd = plant.state.qd.clone();
-                up.push_back(Some(DelayedPlant { q: plant.state.q.clone(), qd: qd.clone(), w: w.clone() }));
+                up.push_back(Some(DelayedPlant {
+                    q: plant.state.q.clone(),
+                    qd: qd.clone(),
+                    w: w.clone(),
+                }));
                 // controller side at t_k with the state of t_k - T1
                 let arrived = up.pop_front().unwrap();
                 let o = c.step(&q_d, arrived.as_ref(), dt);
@@ -386,14 +484,28 @@ mod tests {
                 plant.step(&tau, dt);
                 // stored: ½∫w_m² over the down line + ½∫v² over the up line + ½ΣE
                 let in_down: f64 = down.iter().map(|w| 0.5 * w.norm_squared() * dt).sum();
-                let in_up: f64 = up.iter().flatten().map(|p| 0.5 * c.returning_wave(p).norm_squared() * dt).sum();
+                let in_up: f64 = up
+                    .iter()
+                    .flatten()
+                    .map(|p| 0.5 * c.returning_wave(p).norm_squared() * dt)
+                    .sum();
                 let stored = in_down + in_up + 0.5 * c.energy.sum();
-                assert!((injected - stored).abs() <= 1e-9 * (1.0 + stored.abs()), "comp={comp}: {injected} vs {stored}");
+                assert!(
+                    (injected - stored).abs() <= 1e-9 * (1.0 + stored.abs()),
+                    "comp={comp}: {injected} vs {stored}"
+                );
             }
-            assert!(min_injected >= -1e-12, "comp={comp}: channel generated energy ({min_injected})");
+            assert!(
+                min_injected >= -1e-12,
+                "comp={comp}: channel generated energy ({min_injected})"
+            );
             assert!(c.energy.min() >= 0.0);
             if comp {
-                assert!(c.energy.max() > 0.01, "the compensator never built energy: {}", c.energy);
+                assert!(
+                    c.energy.max() > 0.01,
+                    "the compensator never built energy: {}",
+                    c.energy
+                );
             } else {
                 assert_eq!(c.energy.max(), 0.0);
             }

@@ -21,7 +21,11 @@ pub struct Helicopter4 {
 
 impl Default for Helicopter4 {
     fn default() -> Self {
-        Self { mass: 0.028, rho: 0.60, drag_quadratic: 0.05 }
+        Self {
+            mass: 0.028,
+            rho: 0.60,
+            drag_quadratic: 0.05,
+        }
     }
 }
 

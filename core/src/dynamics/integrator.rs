@@ -21,8 +21,17 @@ pub struct Rk4Plant {
 }
 
 impl Rk4Plant {
-    pub fn new(model: Box<dyn LagrangianModel>, q0: DVector<f64>, qd0: DVector<f64>, substeps: usize) -> Self {
-        Self { model, state: PlantState { q: q0, qd: qd0 }, substeps: substeps.max(1) }
+    pub fn new(
+        model: Box<dyn LagrangianModel>,
+        q0: DVector<f64>,
+        qd0: DVector<f64>,
+        substeps: usize,
+    ) -> Self {
+        Self {
+            model,
+            state: PlantState { q: q0, qd: qd0 },
+            substeps: substeps.max(1),
+        }
     }
 
     /// Advance by `dt` with torque `tau` and environment force `env(q, q̇)`.
@@ -98,7 +107,10 @@ mod tests {
             let lhs = p.energy() - h0;
             let rhs = work - dissipated;
             let scale = work.abs() + dissipated.abs() + 1e-9;
-            assert!((lhs - rhs).abs() / scale < 1e-5, "{name}: ΔH = {lhs}, ∫(q̇ᵀu - q̇ᵀD) = {rhs}");
+            assert!(
+                (lhs - rhs).abs() / scale < 1e-5,
+                "{name}: ΔH = {lhs}, ∫(q̇ᵀu - q̇ᵀD) = {rhs}"
+            );
             assert!(dissipated > 0.0);
         }
     }
@@ -107,7 +119,12 @@ mod tests {
     fn unforced_plant_loses_energy() {
         // Remark 2.3.1: H is non-increasing for u ≡ 0.
         let model = model_by_name("manipulator2", &ModelOverrides::default()).unwrap();
-        let mut p = Rk4Plant::new(model, DVector::from_vec(vec![0.1, 0.2]), DVector::from_vec(vec![2.0, -3.0]), 2);
+        let mut p = Rk4Plant::new(
+            model,
+            DVector::from_vec(vec![0.1, 0.2]),
+            DVector::from_vec(vec![2.0, -3.0]),
+            2,
+        );
         let mut h = p.energy();
         for _ in 0..1000 {
             p.step(&DVector::zeros(2), 1e-3);

@@ -59,14 +59,22 @@ pub struct ModelOverrides {
 #[derive(Debug, Clone, PartialEq)]
 pub enum ModelError {
     Unknown(String),
-    BadParameter { name: &'static str, value: f64, why: &'static str },
+    BadParameter {
+        name: &'static str,
+        value: f64,
+        why: &'static str,
+    },
 }
 
 impl std::fmt::Display for ModelError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             ModelError::Unknown(m) => {
-                write!(f, "unknown model \"{m}\" (known: {})", KNOWN_MODELS.join(", "))
+                write!(
+                    f,
+                    "unknown model \"{m}\" (known: {})",
+                    KNOWN_MODELS.join(", ")
+                )
             }
             ModelError::BadParameter { name, value, why } => {
                 write!(f, "model parameter {name} = {value} is invalid: {why}")
@@ -81,7 +89,11 @@ fn positive(name: &'static str, v: f64) -> Result<f64, ModelError> {
     if v.is_finite() && v > 0.0 {
         Ok(v)
     } else {
-        Err(ModelError::BadParameter { name, value: v, why: "must be finite and > 0" })
+        Err(ModelError::BadParameter {
+            name,
+            value: v,
+            why: "must be finite and > 0",
+        })
     }
 }
 
@@ -140,7 +152,10 @@ pub fn acceleration(
     // M is SPD (Property 2.2.2); Cholesky is the cheapest safe solve.
     match m.clone().cholesky() {
         Some(ch) => ch.solve(&rhs),
-        None => m.lu().solve(&rhs).unwrap_or_else(|| DVector::zeros(q.len())),
+        None => m
+            .lu()
+            .solve(&rhs)
+            .unwrap_or_else(|| DVector::zeros(q.len())),
     }
 }
 
@@ -154,7 +169,9 @@ mod tests {
     fn skew_symmetry_holds_for_all_models() {
         let mut seed = 12345u64;
         let mut rnd = || {
-            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((seed >> 11) as f64 / (1u64 << 53) as f64) * 4.0 - 2.0
         };
         for name in KNOWN_MODELS {
@@ -187,7 +204,10 @@ mod tests {
                 let x = k as f64 * 0.37 - 18.0;
                 let qd = DVector::from_fn(m.dof(), |i, _| x * (i as f64 + 1.0).sin());
                 let p = qd.dot(&m.dissipation(&qd));
-                assert!(p >= m.rho() * qd.norm_squared() - 1e-12, "{name} violates (2.2)");
+                assert!(
+                    p >= m.rho() * qd.norm_squared() - 1e-12,
+                    "{name} violates (2.2)"
+                );
             }
         }
     }
