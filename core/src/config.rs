@@ -299,6 +299,29 @@ impl<'a> Reader<'a> {
         }
     }
 
+    /// Is `key` present and a table?
+    pub fn is_table(&self, key: &str) -> bool {
+        matches!(self.table.get(key).map(|i| &i.val), Some(Val::Table(_)))
+    }
+
+    /// Strings of an array (`["q", "qd"]`).
+    pub fn opt_strings(&self, key: &str) -> Result<Option<Vec<String>>, ConfigError> {
+        match self.get(key) {
+            None => Ok(None),
+            Some(item) => match &item.val {
+                Val::Array(a) => a
+                    .iter()
+                    .map(|e| match &e.val {
+                        Val::Str(s) => Ok(s.clone()),
+                        _ => Err(self.wrong(key, e, "a string")),
+                    })
+                    .collect::<Result<Vec<_>, _>>()
+                    .map(Some),
+                _ => Err(self.wrong(key, item, "an array of strings")),
+            },
+        }
+    }
+
     pub fn has(&self, key: &str) -> bool {
         self.table.contains_key(key)
     }

@@ -7,6 +7,7 @@
 //! one-process simulator) drive. No clock is read and no file or socket is
 //! touched here: time comes in as an argument, messages come in as values.
 
+pub mod channel;
 pub mod config;
 pub mod control;
 pub mod dynamics;
@@ -14,6 +15,7 @@ pub mod graph;
 pub mod logic;
 pub mod metrics;
 pub mod msg;
+pub mod netem;
 pub mod sim;
 pub mod stats;
 pub mod wave;

@@ -3,12 +3,12 @@
 //! The node binaries (real processes) and `lagnet sim` (one process,
 //! virtual time) drive the very same objects.
 
+pub use crate::channel::{ChannelLogic, PacketRecord};
 use crate::control::mrrc::{DelayedPlant, Mrrc};
 use crate::dynamics::{model_by_name, Rk4Plant};
-use crate::graph::{ChannelSpec, ControllerSpec, Graph, MasterSpec, NodeKind, NodeSpec, PlantSpec};
+use crate::graph::{ControllerSpec, Graph, MasterSpec, NodeKind, NodeSpec, PlantSpec};
 use crate::msg::{Body, Envelope};
 use nalgebra::DVector;
-use std::collections::VecDeque;
 
 /// Something a node wants published on one of its output ports.
 #[derive(Debug, Clone, PartialEq)]
@@ -39,6 +39,16 @@ pub trait NodeLogic: Send {
     }
     /// Emit whatever is due at `now`.
     fn on_due(&mut self, _now: f64, _out: &mut Vec<Emit>) {}
+    /// Ground-truth records accumulated since the last call (channels).
+    fn take_records(&mut self) -> Vec<PacketRecord> {
+        Vec::new()
+    }
+    /// The run is over: account for what is still queued.
+    fn finish(&mut self) {}
+    /// The logic's own statistics for the summary (channels), or null.
+    fn report(&self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
 }
 
 /// Tick times of a periodic loop: t_k = phase + k·period, computed from k so
@@ -60,7 +70,7 @@ pub fn build_logic(graph: &Graph, name: &str) -> Result<Box<dyn NodeLogic>, Stri
             Box::new(MrrcLogic::new(spec, m))
         }
         NodeKind::Master(m) => Box::new(MasterLogic::new(spec, m)),
-        NodeKind::Channel(c) => Box::new(ChannelLogic::new(c)),
+        NodeKind::Channel(c) => Box::new(ChannelLogic::new(c, graph.seed, &spec.name)),
     })
 }
 
@@ -295,108 +305,5 @@ impl NodeLogic for MasterLogic {
                 q_d: self.q_d(now).to_vec(),
             },
         });
-    }
-}
-
-/// The channel: one FIFO per route, each message due at its sample time
-/// plus the route's delay. Every message is delivered (no loss here).
-pub struct ChannelLogic {
-    delays: Vec<f64>,
-    queues: Vec<VecDeque<Envelope>>,
-}
-
-impl ChannelLogic {
-    pub fn new(c: &ChannelSpec) -> Self {
-        Self {
-            delays: c.routes.iter().map(|r| r.delay).collect(),
-            queues: c.routes.iter().map(|_| VecDeque::new()).collect(),
-        }
-    }
-
-    pub fn queued(&self) -> usize {
-        self.queues.iter().map(VecDeque::len).sum()
-    }
-}
-
-impl NodeLogic for ChannelLogic {
-    fn period(&self) -> Option<f64> {
-        None
-    }
-    fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
-        let Some(q) = self.queues.get_mut(input) else {
-            return Err(format!("no route {input}"));
-        };
-        let mut e = env.clone();
-        e.due = env.stamp + self.delays[input];
-        e.hops = e.hops.saturating_add(1);
-        // Constant delay: due times are non-decreasing per sender, so the
-        // queue stays sorted; an out-of-order arrival is inserted in place.
-        let pos = q
-            .iter()
-            .rposition(|x| x.due <= e.due)
-            .map(|p| p + 1)
-            .unwrap_or(0);
-        q.insert(pos, e);
-        Ok(())
-    }
-    fn next_due(&self) -> Option<f64> {
-        self.queues
-            .iter()
-            .filter_map(|q| q.front().map(|e| e.due))
-            .min_by(f64::total_cmp)
-    }
-    fn on_due(&mut self, now: f64, out: &mut Vec<Emit>) {
-        for (port, q) in self.queues.iter_mut().enumerate() {
-            while q.front().is_some_and(|e| e.due <= now) {
-                let env = q.pop_front().expect("front exists");
-                out.push(Emit::Forward { port, env });
-            }
-        }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::graph::RouteSpec;
-
-    #[test]
-    fn channel_delivers_everything_in_order_at_due_time() {
-        let mut c = ChannelLogic::new(&ChannelSpec {
-            routes: vec![RouteSpec {
-                from: "a/x".into(),
-                to: "a/x/rx".into(),
-                delay: 0.5,
-            }],
-        });
-        for k in 0..100 {
-            let t = k as f64 * 0.01;
-            c.on_message(
-                t,
-                0,
-                &Envelope::new(k, "a", t, Body::Reference { q_d: vec![t] }),
-            )
-            .unwrap();
-        }
-        let mut out = Vec::new();
-        c.on_due(0.499, &mut out);
-        assert!(out.is_empty());
-        let mut seen = Vec::new();
-        let mut t = 0.5;
-        while let Some(d) = c.next_due() {
-            assert!(d >= t - 1e-12);
-            t = d;
-            out.clear();
-            c.on_due(d, &mut out);
-            for e in &out {
-                let Emit::Forward { env, .. } = e else {
-                    panic!()
-                };
-                assert!((env.due - env.stamp - 0.5).abs() < 1e-12);
-                seen.push(env.seq);
-            }
-        }
-        assert_eq!(seen, (0..100).collect::<Vec<_>>());
-        assert_eq!(c.queued(), 0);
     }
 }

@@ -62,6 +62,8 @@ pub enum Body {
         v_m: Vec<f64>,
         energy: Vec<f64>,
     },
+    /// Wave energy stored in each route of a channel, (3.15)/(5.13).
+    ChannelEnergy { stored: Vec<f64> },
 }
 
 /// Why a received message was refused.
@@ -101,6 +103,7 @@ impl Body {
             Body::Torque { .. } => "torque",
             Body::Reference { .. } => "reference",
             Body::MrrcMonitor { .. } => "mrrc_monitor",
+            Body::ChannelEnergy { .. } => "channel_energy",
         }
     }
 
@@ -134,6 +137,20 @@ impl Body {
                 ("v_m", v_m),
                 ("energy", energy),
             ],
+            Body::ChannelEnergy { stored } => vec![("stored", stored)],
+        }
+    }
+
+    /// Mutable access to a named numeric field (channel impairments:
+    /// quantization and noise on e.g. `q`).
+    pub fn field_mut(&mut self, name: &str) -> Option<&mut Vec<f64>> {
+        match (self, name) {
+            (Body::State { q, .. }, "q") => Some(q),
+            (Body::State { qd, .. }, "qd") => Some(qd),
+            (Body::State { w, .. }, "w") | (Body::Wave { w, .. }, "w") => Some(w),
+            (Body::Torque { tau }, "tau") => Some(tau),
+            (Body::Reference { q_d }, "q_d") => Some(q_d),
+            _ => None,
         }
     }
 

@@ -18,6 +18,8 @@ pub trait SimSink {
     fn published(&mut self, node: &str, port: &str, key: &str, now: f64, env: &Envelope);
     /// `node` refused a message on input `port`.
     fn refused(&mut self, node: &str, port: &str, why: &str);
+    /// Ground-truth packet records of a channel node.
+    fn packets(&mut self, _node: &str, _recs: &[crate::logic::PacketRecord]) {}
 }
 
 struct SimNode {
@@ -137,7 +139,30 @@ impl Simulator {
             for e in emits {
                 self.publish(i, ev.t, e, sink);
             }
+            self.flush_records(sink);
         }
+    }
+
+    fn flush_records(&mut self, sink: &mut dyn SimSink) {
+        for n in &mut self.nodes {
+            let recs = n.logic.take_records();
+            if !recs.is_empty() {
+                sink.packets(&n.name, &recs);
+            }
+        }
+    }
+
+    /// End of the run: every node accounts for what it still holds; returns
+    /// each node's own report.
+    pub fn finish(&mut self, sink: &mut dyn SimSink) -> Vec<(String, serde_json::Value)> {
+        for n in &mut self.nodes {
+            n.logic.finish();
+        }
+        self.flush_records(sink);
+        self.nodes
+            .iter()
+            .map(|n| (n.name.clone(), n.logic.report()))
+            .collect()
     }
 
     fn publish(&mut self, i: usize, now: f64, e: Emit, sink: &mut dyn SimSink) {

@@ -76,7 +76,18 @@ pub fn load(
 ) -> Result<Graph, String> {
     let path = check.graph.to_string_lossy().to_string();
     let text = std::fs::read_to_string(&check.graph).map_err(|e| format!("{path}: {e}"))?;
-    let mut g = Graph::from_toml(&path, &text, &check.set).map_err(|e| e.to_string())?;
+    // Files a graph refers to (delay traces) are relative to the graph file.
+    let base = check
+        .graph
+        .parent()
+        .map(std::path::Path::to_path_buf)
+        .unwrap_or_default();
+    let read = move |f: &str| -> Result<String, String> {
+        let p = base.join(f);
+        std::fs::read_to_string(&p).map_err(|e| format!("cannot read {}: {e}", p.display()))
+    };
+    let mut g =
+        Graph::from_toml_with_files(&path, &text, &check.set, &read).map_err(|e| e.to_string())?;
     if let Some(s) = speed {
         if !(s.is_finite() && s > 0.0) {
             return Err(format!("--speed {s}: must be > 0"));

@@ -138,12 +138,18 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     let mut timing = summary::timing(&g, &reports);
     timing["shared_memory"] =
         json!({ "removed": cleanup.as_ref().map(|n| *n as i64).unwrap_or(-1), "leftovers": left });
+    let logic: BTreeMap<String, Value> = reports
+        .iter()
+        .map(|(k, r)| (k.clone(), r.logic.clone()))
+        .collect();
+    let channel = summary::channel_routes(&g, &logic, Some(&reports));
     let s = summary::write(
         &dir,
         &g,
         "run",
         &run_id,
         timing,
+        channel,
         json!(nodes),
         t0.elapsed().as_secs_f64(),
         &status,

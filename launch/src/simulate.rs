@@ -2,9 +2,10 @@
 
 use crate::summary;
 use crate::RunArgs;
+use lagnet::logic::PacketRecord;
 use lagnet::msg::Envelope;
 use lagnet::sim::{SimSink, Simulator};
-use lagnet_runtime::CsvRecorder;
+use lagnet_runtime::{CsvRecorder, PacketLog};
 use serde_json::json;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -14,6 +15,7 @@ struct Recorders {
     files: BTreeMap<(String, String), CsvRecorder>,
     counts: BTreeMap<String, u64>,
     refused: BTreeMap<String, u64>,
+    packets: BTreeMap<String, PacketLog>,
     error: Option<String>,
 }
 
@@ -32,8 +34,21 @@ impl SimSink for Recorders {
         }
         *self.counts.entry(format!("{node}.{port}")).or_default() += 1;
     }
+
     fn refused(&mut self, node: &str, port: &str, _why: &str) {
         *self.refused.entry(format!("{node}.{port}")).or_default() += 1;
+    }
+
+    fn packets(&mut self, node: &str, recs: &[PacketRecord]) {
+        let dir = self.dir.clone();
+        let log = self
+            .packets
+            .entry(node.to_string())
+            .or_insert_with(|| PacketLog::new(&dir, node));
+        if let Err(e) = log.write(recs) {
+            self.error
+                .get_or_insert(format!("packet log of {node}: {e}"));
+        }
     }
 }
 
@@ -54,12 +69,17 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         files: BTreeMap::new(),
         counts: BTreeMap::new(),
         refused: BTreeMap::new(),
+        packets: BTreeMap::new(),
         error: None,
     };
     simr.run(g.duration, &mut rec);
+    let logic: BTreeMap<String, serde_json::Value> = simr.finish(&mut rec).into_iter().collect();
     for r in rec.files.values_mut() {
         r.flush()
             .map_err(|e| format!("{}: {e}", r.path().display()))?;
+    }
+    for p in rec.packets.values_mut() {
+        p.flush().map_err(|e| format!("packet log: {e}"))?;
     }
     if let Some(e) = rec.error {
         return Err(e);
@@ -71,12 +91,14 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         .iter()
         .map(|n| json!({ "name": n.name, "pid": null, "exit_status": null }))
         .collect::<Vec<_>>());
+    let channel = summary::channel_routes(&g, &logic, None);
     let s = summary::write(
         &dir,
         &g,
         "sim",
         &run_id,
         timing,
+        channel,
         nodes,
         t0.elapsed().as_secs_f64(),
         "ok",

@@ -130,7 +130,7 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
                 .map(|(_, rr, p)| rr.inputs[p].age_beyond_due_us)
                 .unwrap_or_default();
             routes.push(json!({
-                "channel": n.name, "from": route.from, "to": route.to, "delay_s": route.delay,
+                "channel": n.name, "from": route.from, "to": route.to, "delay_s": delay_json(&route.imp.delay),
                 "received": received, "delivered": delivered, "in_flight_at_end": received.saturating_sub(delivered),
                 "delivery_error_us": { "p50": d.p50, "p99": d.p99, "max": d.max },
                 "age_beyond_delay_us": { "p50": age.p50, "p99": age.p99, "max": age.max },
@@ -140,6 +140,58 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
     json!({ "nodes": nodes, "routes": routes, "edges": edges, "dropped": dropped, "malformed": malformed, "refused": refused })
 }
 
+/// A constant delay as its number of seconds, any other model as itself.
+pub fn delay_json(d: &lagnet::netem::DelayModel) -> Value {
+    match d {
+        lagnet::netem::DelayModel::Constant(v) => json!(v),
+        lagnet::netem::DelayModel::Trace { file, points } => {
+            json!({ "trace": file, "points": points.len() })
+        }
+        other => serde_json::to_value(other).unwrap_or(Value::Null),
+    }
+}
+
+/// Per-route channel statistics from the channel logics' own reports
+/// (both modes), with the wall-clock delivery error added in `run` mode.
+pub fn channel_routes(
+    g: &Graph,
+    logic: &BTreeMap<String, Value>,
+    nodes: Option<&BTreeMap<String, NodeReport>>,
+) -> Value {
+    let mut out = Vec::new();
+    let mut energy_min: Option<f64> = None;
+    for n in &g.nodes {
+        let NodeKind::Channel(c) = &n.kind else {
+            continue;
+        };
+        for (i, route) in c.routes.iter().enumerate() {
+            let mut r = logic
+                .get(&n.name)
+                .and_then(|v| v["routes"].get(i))
+                .cloned()
+                .unwrap_or_else(|| json!({}));
+            r["channel"] = json!(n.name);
+            r["route"] = json!(format!("route{i}"));
+            r["delay_model"] = serde_json::to_value(&route.imp.delay).unwrap_or(Value::Null);
+            r["order"] = json!(format!("{:?}", route.imp.order).to_lowercase());
+            if let Some(rep) = nodes.and_then(|m| m.get(&n.name)) {
+                let d = rep
+                    .delivery_error_us
+                    .get(&format!("route{i}"))
+                    .cloned()
+                    .unwrap_or_default();
+                r["delivery_error_us"] =
+                    json!({ "p50": d.p50, "p99": d.p99, "max": d.max, "n": d.n });
+            }
+            if let Some(m) = r["energy"]["min"].as_f64() {
+                energy_min = Some(energy_min.map_or(m, |e: f64| e.min(m)));
+            }
+            out.push(r);
+        }
+    }
+    json!({ "routes": out, "energy_min": energy_min })
+}
+
 #[allow(clippy::too_many_arguments)]
 pub fn write(
     dir: &Path,
@@ -147,6 +199,7 @@ pub fn write(
     mode: &str,
     run_id: &str,
     timing: Value,
+    channel: Value,
     nodes: Value,
     wall_s: f64,
     status: &str,
@@ -167,6 +220,7 @@ pub fn write(
         "parameters": parameters,
         "metrics": metrics(dir, g),
         "timing": timing,
+        "channel": channel,
         "nodes": nodes,
     });
     let p = dir.join("summary.json");
@@ -222,6 +276,22 @@ pub fn print(s: &Value, dir: &Path) {
             "  dropped {}  malformed {}  refused {}",
             t["dropped"], t["malformed"], t["refused"]
         );
+    }
+    for r in s["channel"]["routes"].as_array().into_iter().flatten() {
+        let lossy = r["loss_rate_configured"].as_f64().unwrap_or(0.0) > 0.0;
+        if lossy || r["energy"].is_object() {
+            println!(
+                "  channel {} {}: in {} out {} dropped {} (loss rate {:.4}, configured {:.4}), stored wave energy min {}",
+                r["channel"].as_str().unwrap_or(""),
+                r["route"].as_str().unwrap_or(""),
+                r["in"],
+                r["out"],
+                r["dropped"],
+                r["loss_rate"].as_f64().unwrap_or(f64::NAN),
+                r["loss_rate_configured"].as_f64().unwrap_or(f64::NAN),
+                r["energy"]["min"]
+            );
+        }
     }
 }
 

@@ -16,5 +16,5 @@ mod signals;
 
 pub use clock::Clock;
 pub use node::{node_main, run_node, NodeArgs, NodeReport};
-pub use recorder::CsvRecorder;
+pub use recorder::{CsvRecorder, PacketLog};
 pub use signals::{install_signal_handlers, request_stop, stop_requested};

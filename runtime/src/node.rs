@@ -1,7 +1,7 @@
 //! The node loop.
 
 use crate::clock::Clock;
-use crate::recorder::CsvRecorder;
+use crate::recorder::{CsvRecorder, PacketLog};
 use crate::signals::{install_signal_handlers, request_stop, stop_requested};
 use clap::Parser;
 use lagnet::graph::{binary_of, Graph, NodeKind};
@@ -74,6 +74,9 @@ pub struct NodeReport {
     pub delivery_error_us: BTreeMap<String, Percentiles>,
     pub publish_errors: u64,
     pub last_t: f64,
+    /// The logic's own report (channels: per-route statistics).
+    #[serde(default)]
+    pub logic: serde_json::Value,
 }
 
 fn load_graph(a: &NodeArgs) -> Result<Graph, String> {
@@ -271,6 +274,7 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
         ..Default::default()
     };
     let mut delivery: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+    let mut packets = PacketLog::new(&a.out, &a.node);
     let mut ctx = LoopCtx {
         clock,
         end: graph.duration,
@@ -278,12 +282,19 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
         timer: &timer,
         report: &mut report,
         delivery: &mut delivery,
+        packets: &mut packets,
     };
     let exit = with_reactor(&subs, &timer, |r| {
         node_loop(r, &mut ctx, logic.as_mut(), &subs, &mut ins, &mut ports)
     })
     .map_err(|e| e.to_string())??;
     report.exit = exit;
+    logic.finish();
+    let recs = logic.take_records();
+    if let Err(e) = packets.write(&recs).and_then(|_| packets.flush()) {
+        tracing::warn!("writing packet logs: {e}");
+    }
+    report.logic = logic.report();
     for p in &mut ports {
         if let Err(e) = p.rec.flush() {
             tracing::warn!("flushing {}: {e}", p.rec.path().display());
@@ -322,6 +333,7 @@ struct LoopCtx<'a> {
     timer: &'a DeadlineTimer,
     report: &'a mut NodeReport,
     delivery: &'a mut BTreeMap<usize, Vec<f64>>,
+    packets: &'a mut PacketLog,
 }
 
 fn node_loop(
@@ -418,6 +430,12 @@ fn node_loop(
             out.clear();
             logic.on_due(due_now, &mut out);
             publish(&mut out, ports, now, cx);
+            let recs = logic.take_records();
+            if !recs.is_empty() {
+                if let Err(e) = cx.packets.write(&recs) {
+                    tracing::warn!("writing packet logs: {e}");
+                }
+            }
             cx.report.last_t = now;
         }
     };

@@ -1,6 +1,7 @@
 //! CSV recording of every message a node publishes: one file per output
 //! port, `t,seq,stamp,due,<body columns>`, time in simulation seconds.
 
+use lagnet::logic::PacketRecord;
 use lagnet::metrics::BASE_COLUMNS;
 use lagnet::msg::Envelope;
 use std::fs::File;
@@ -67,6 +68,50 @@ impl CsvRecorder {
 
     pub fn flush(&mut self) -> std::io::Result<()> {
         if let Some(w) = self.out.as_mut() {
+            w.flush()?;
+        }
+        Ok(())
+    }
+}
+
+/// Ground-truth packet logs of a channel: `<node>.<route>.packets.csv`,
+/// one per route, created on the first record.
+pub struct PacketLog {
+    dir: PathBuf,
+    node: String,
+    files: Vec<Option<BufWriter<File>>>,
+}
+
+impl PacketLog {
+    pub fn new(dir: &Path, node: &str) -> Self {
+        Self {
+            dir: dir.to_path_buf(),
+            node: node.to_string(),
+            files: Vec::new(),
+        }
+    }
+
+    pub fn write(&mut self, recs: &[PacketRecord]) -> std::io::Result<()> {
+        for r in recs {
+            if self.files.len() <= r.route {
+                self.files.resize_with(r.route + 1, || None);
+            }
+            if self.files[r.route].is_none() {
+                let p = self
+                    .dir
+                    .join(format!("{}.route{}.packets.csv", self.node, r.route));
+                let mut w = BufWriter::with_capacity(1 << 16, File::create(p)?);
+                writeln!(w, "{}", PacketRecord::CSV_HEADER)?;
+                self.files[r.route] = Some(w);
+            }
+            let w = self.files[r.route].as_mut().expect("created above");
+            writeln!(w, "{}", r.csv_row())?;
+        }
+        Ok(())
+    }
+
+    pub fn flush(&mut self) -> std::io::Result<()> {
+        for w in self.files.iter_mut().flatten() {
             w.flush()?;
         }
         Ok(())

@@ -1,0 +1,866 @@
+//! The channel node's logic: one impaired route per (from, to) key pair.
+//!
+//! Per message, in this order and from the route's own seeded RNG: loss;
+//! payload impairments (quantization, then noise); nominal delay at the
+//! sample time plus jitter (clamped at 0); the ordering policy; duplication.
+//! Deliveries happen at due times, or, with sample-and-hold, at the instants
+//! k/f_s with the latest sample that has arrived by then.
+
+use crate::graph::ChannelSpec;
+use crate::logic::{Emit, NodeLogic};
+use crate::msg::{Body, Envelope};
+use crate::netem::{Impairments, Order, RouteRng};
+use serde_json::json;
+
+/// Ground truth of one message on one route.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PacketRecord {
+    pub route: usize,
+    pub seq: u64,
+    /// Sample time at the sender.
+    pub stamp: f64,
+    /// Scheduled delivery (NaN if dropped).
+    pub due: f64,
+    /// Actual delivery time (NaN if dropped or still in flight at the end).
+    pub delivered: f64,
+    pub dropped: bool,
+    pub duplicate: bool,
+    pub reordered: bool,
+}
+
+impl PacketRecord {
+    pub const CSV_HEADER: &'static str = "seq,stamp,due,delivered,dropped,duplicate,reordered";
+
+    pub fn csv_row(&self) -> String {
+        format!(
+            "{},{},{},{},{},{},{}",
+            self.seq,
+            self.stamp,
+            self.due,
+            self.delivered,
+            self.dropped as u8,
+            self.duplicate as u8,
+            self.reordered as u8
+        )
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Queued {
+    env: Envelope,
+    dup: bool,
+    order: u64,
+}
+
+/// Wave energy accounting of one route: ½∫|in|² - ½∫|out|² (3.15), with
+/// each sample held (ZOH) until the next one, at the sender's sample times
+/// on the way in and at the due times on the way out.
+#[derive(Debug, Clone, Default)]
+struct Energy {
+    e_in: f64,
+    e_out: f64,
+    last_in: Option<(f64, f64)>,
+    last_out: Option<(f64, f64)>,
+    min: f64,
+}
+
+impl Energy {
+    fn stored(&self) -> f64 {
+        self.e_in - self.e_out
+    }
+    fn add_in(&mut self, t: f64, sq: f64) {
+        if let Some((t0, s0)) = self.last_in {
+            self.e_in += 0.5 * s0 * (t - t0);
+        }
+        self.last_in = Some((t, sq));
+        self.min = self.min.min(self.stored());
+    }
+    fn add_out(&mut self, t: f64, sq: f64) {
+        if let Some((t0, s0)) = self.last_out {
+            self.e_out += 0.5 * s0 * (t - t0);
+        }
+        self.last_out = Some((t, sq));
+        self.min = self.min.min(self.stored());
+    }
+}
+
+/// |wave|² carried by a body: w for a wave, the returning wave
+/// v = w - √(2b) q̇ (3.11) for a plant state; None for other bodies.
+pub fn wave_power(body: &Body) -> Option<f64> {
+    match body {
+        Body::Wave { w, .. } => Some(w.iter().map(|x| x * x).sum()),
+        Body::State { w, qd, b, .. } if *b > 0.0 => {
+            let s = (2.0 * b).sqrt();
+            Some(
+                w.iter()
+                    .zip(qd)
+                    .map(|(w, v)| (w - s * v) * (w - s * v))
+                    .sum(),
+            )
+        }
+        _ => None,
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Route {
+    from: String,
+    to: String,
+    imp: Impairments,
+    rng: RouteRng,
+    queue: Vec<Queued>,
+    order: u64,
+    last_due: f64,
+    hold_k: u64,
+    held: Option<Envelope>,
+    max_seq: Option<u64>,
+    energy: Option<Energy>,
+    // statistics
+    n_in: u64,
+    n_out: u64,
+    dropped: u64,
+    duplicated: u64,
+    reordered: u64,
+    clamped: u64,
+    in_flight_at_end: u64,
+    realized: Vec<f64>,
+    nominal: Vec<f64>,
+}
+
+impl Route {
+    fn hold_time(&self, k: u64) -> Option<f64> {
+        self.imp.hold_rate.map(|f| k as f64 / f)
+    }
+
+    fn next_due(&self) -> Option<f64> {
+        if self.imp.hold_rate.is_some() {
+            if self.held.is_some() || !self.queue.is_empty() {
+                return self.hold_time(self.hold_k);
+            }
+            return None;
+        }
+        self.queue.first().map(|q| q.env.due)
+    }
+
+    fn insert(&mut self, env: Envelope, dup: bool) {
+        self.order += 1;
+        let key = (env.due, self.order);
+        let pos = self.queue.partition_point(|q| (q.env.due, q.order) <= key);
+        self.queue.insert(
+            pos,
+            Queued {
+                env,
+                dup,
+                order: self.order,
+            },
+        );
+    }
+}
+
+pub struct ChannelLogic {
+    routes: Vec<Route>,
+    records: Vec<PacketRecord>,
+    has_energy: bool,
+}
+
+fn apply_payload(imp: &Impairments, rng: &mut RouteRng, body: &mut Body) {
+    if let Some(q) = &imp.quantize {
+        for f in &q.fields {
+            if let Some(v) = body.field_mut(f) {
+                v.iter_mut()
+                    .for_each(|x| *x = (*x / q.step).round() * q.step);
+            }
+        }
+    }
+    if let Some(n) = &imp.noise {
+        for f in &n.fields {
+            if let Some(v) = body.field_mut(f) {
+                let d = rng.in_ball(v.len(), n.radius);
+                v.iter_mut().zip(d).for_each(|(x, e)| *x += e);
+            }
+        }
+    }
+}
+
+impl ChannelLogic {
+    pub fn new(c: &ChannelSpec, seed: u64, name: &str) -> Self {
+        let routes: Vec<Route> = c
+            .routes
+            .iter()
+            .enumerate()
+            .map(|(i, r)| Route {
+                from: r.from.clone(),
+                to: r.to.clone(),
+                imp: r.imp.clone(),
+                rng: RouteRng::new(seed, i, name),
+                queue: Vec::new(),
+                order: 0,
+                last_due: f64::NEG_INFINITY,
+                hold_k: 0,
+                held: None,
+                max_seq: None,
+                energy: r.imp.energy.then(Energy::default),
+                n_in: 0,
+                n_out: 0,
+                dropped: 0,
+                duplicated: 0,
+                reordered: 0,
+                clamped: 0,
+                in_flight_at_end: 0,
+                realized: Vec::new(),
+                nominal: Vec::new(),
+            })
+            .collect();
+        let has_energy = routes.iter().any(|r| r.energy.is_some());
+        Self {
+            routes,
+            records: Vec::new(),
+            has_energy,
+        }
+    }
+
+    pub fn queued(&self) -> usize {
+        self.routes.iter().map(|r| r.queue.len()).sum()
+    }
+
+    /// Minimum and present stored energy per energy-accounted route.
+    pub fn energy(&self) -> Vec<Option<(f64, f64)>> {
+        self.routes
+            .iter()
+            .map(|r| r.energy.as_ref().map(|e| (e.min, e.stored())))
+            .collect()
+    }
+
+    fn deliver(&mut self, i: usize, q: Queued, now: f64, out: &mut Vec<Emit>) {
+        let r = &mut self.routes[i];
+        let reordered = r.max_seq.is_some_and(|m| q.env.seq < m);
+        if reordered {
+            r.reordered += 1;
+        }
+        r.max_seq = Some(r.max_seq.map_or(q.env.seq, |m| m.max(q.env.seq)));
+        if let (Some(e), Some(sq)) = (r.energy.as_mut(), wave_power(&q.env.body)) {
+            e.add_out(q.env.due, sq);
+        }
+        r.n_out += 1;
+        self.records.push(PacketRecord {
+            route: i,
+            seq: q.env.seq,
+            stamp: q.env.stamp,
+            due: q.env.due,
+            delivered: now,
+            dropped: false,
+            duplicate: q.dup,
+            reordered,
+        });
+        out.push(Emit::Forward {
+            port: i,
+            env: q.env,
+        });
+    }
+}
+
+impl NodeLogic for ChannelLogic {
+    fn period(&self) -> Option<f64> {
+        None
+    }
+
+    fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
+        let Some(r) = self.routes.get_mut(input) else {
+            return Err(format!("no route {input}"));
+        };
+        r.n_in += 1;
+        if let (Some(e), Some(sq)) = (r.energy.as_mut(), wave_power(&env.body)) {
+            e.add_in(env.stamp, sq);
+        }
+        if r.rng.lost(&r.imp.loss) {
+            r.dropped += 1;
+            self.records.push(PacketRecord {
+                route: input,
+                seq: env.seq,
+                stamp: env.stamp,
+                due: f64::NAN,
+                delivered: f64::NAN,
+                dropped: true,
+                duplicate: false,
+                reordered: false,
+            });
+            return Ok(());
+        }
+        let mut e = env.clone();
+        apply_payload(&r.imp, &mut r.rng, &mut e.body);
+        let base = r.rng.base_delay(&r.imp.delay, env.stamp);
+        let jit = r.imp.jitter.map(|j| r.rng.jitter(&j)).unwrap_or(0.0);
+        let mut d = base + jit;
+        if d < 0.0 {
+            r.clamped += 1;
+            d = 0.0;
+        }
+        let mut due = env.stamp + d;
+        if r.imp.order == Order::Fifo {
+            due = due.max(r.last_due);
+            r.last_due = due;
+        }
+        e.due = due;
+        e.hops = e.hops.saturating_add(1);
+        r.nominal.push(base);
+        r.realized.push(due - env.stamp);
+        let dup = r.imp.duplicate > 0.0 && r.rng.uniform() < r.imp.duplicate;
+        if dup {
+            r.duplicated += 1;
+            r.insert(e.clone(), true);
+        }
+        r.insert(e, false);
+        Ok(())
+    }
+
+    fn next_due(&self) -> Option<f64> {
+        self.routes
+            .iter()
+            .filter_map(Route::next_due)
+            .min_by(f64::total_cmp)
+    }
+
+    fn on_due(&mut self, now: f64, out: &mut Vec<Emit>) {
+        let mut any_energy = false;
+        for i in 0..self.routes.len() {
+            if self.routes[i].imp.hold_rate.is_some() {
+                // sample-and-hold: at each instant k/f_s, the latest sample due by then
+                while let Some(th) = self.routes[i].next_due().filter(|t| *t <= now) {
+                    let r = &mut self.routes[i];
+                    while r.queue.first().is_some_and(|q| q.env.due <= th) {
+                        let q = r.queue.remove(0);
+                        if r.held.as_ref().is_none_or(|h| q.env.stamp >= h.stamp) {
+                            r.held = Some(q.env);
+                        }
+                    }
+                    r.hold_k += 1;
+                    if let Some(mut h) = r.held.clone() {
+                        h.due = th;
+                        self.deliver(
+                            i,
+                            Queued {
+                                env: h,
+                                dup: false,
+                                order: 0,
+                            },
+                            now,
+                            out,
+                        );
+                    }
+                }
+            } else {
+                while self.routes[i]
+                    .queue
+                    .first()
+                    .is_some_and(|q| q.env.due <= now)
+                {
+                    let q = self.routes[i].queue.remove(0);
+                    self.deliver(i, q, now, out);
+                }
+            }
+            any_energy |= self.routes[i].energy.is_some();
+        }
+        if any_energy && self.has_energy && !out.is_empty() {
+            let stored = self
+                .routes
+                .iter()
+                .map(|r| r.energy.as_ref().map(Energy::stored).unwrap_or(0.0))
+                .collect();
+            out.push(Emit::Body {
+                port: self.routes.len(),
+                body: Body::ChannelEnergy { stored },
+            });
+        }
+    }
+
+    fn take_records(&mut self) -> Vec<PacketRecord> {
+        std::mem::take(&mut self.records)
+    }
+
+    fn finish(&mut self) {
+        for (i, r) in self.routes.iter_mut().enumerate() {
+            r.in_flight_at_end = r.queue.len() as u64;
+            for q in r.queue.drain(..) {
+                self.records.push(PacketRecord {
+                    route: i,
+                    seq: q.env.seq,
+                    stamp: q.env.stamp,
+                    due: q.env.due,
+                    delivered: f64::NAN,
+                    dropped: false,
+                    duplicate: q.dup,
+                    reordered: false,
+                });
+            }
+        }
+    }
+
+    fn report(&self) -> serde_json::Value {
+        let routes: Vec<serde_json::Value> = self
+            .routes
+            .iter()
+            .map(|r| {
+                let (rm, rs) = mean_std(&r.realized);
+                let (nm, ns) = mean_std(&r.nominal);
+                let sigma = r.imp.jitter.map(|j| j.sigma).unwrap_or(0.0);
+                json!({
+                    "from": r.from, "to": r.to,
+                    "in": r.n_in, "out": r.n_out, "dropped": r.dropped, "duplicated": r.duplicated,
+                    "reordered": r.reordered, "clamped_at_zero": r.clamped, "in_flight_at_end": r.in_flight_at_end,
+                    "loss_rate": if r.n_in > 0 { r.dropped as f64 / r.n_in as f64 } else { 0.0 },
+                    "loss_rate_configured": r.imp.loss.stationary_loss(),
+                    "delay_mean_s": rm, "delay_std_s": rs,
+                    "delay_mean_configured_s": nm,
+                    "delay_std_configured_s": (ns * ns + sigma * sigma).sqrt(),
+                    "error_bounds": r.imp.error_bounds(),
+                    "energy": r.energy.as_ref().map(|e| json!({ "min": e.min, "final": e.stored(), "in": e.e_in, "out": e.e_out })),
+                })
+            })
+            .collect();
+        json!({ "routes": routes })
+    }
+}
+
+fn mean_std(v: &[f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 {
+        v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (m, var.sqrt())
+}
+
+#[cfg(test)]
+mod tests {
+    //! The emulator, tested in `sim` mode (deterministic) through real graph
+    //! files, each with ≥ 10^4 messages. Tolerances are 4 standard errors of
+    //! the estimator at the sample size used (a false alarm about 1 in 16 000
+    //! per check), with the dependence of the samples accounted for.
+    use crate::graph::Graph;
+    use crate::logic::PacketRecord;
+    use crate::msg::{Body, Envelope};
+    use crate::netem::interpolate;
+    use crate::sim::{SimSink, Simulator};
+
+    #[derive(Default)]
+    struct Tap {
+        delivered: Vec<(f64, Envelope)>,
+        records: Vec<PacketRecord>,
+    }
+    impl SimSink for Tap {
+        fn published(&mut self, node: &str, _p: &str, _k: &str, now: f64, env: &Envelope) {
+            if node == "net" && env.hops > 0 {
+                self.delivered.push((now, env.clone()));
+            }
+        }
+        fn refused(&mut self, n: &str, p: &str, w: &str) {
+            panic!("{n}.{p} refused: {w}");
+        }
+        fn packets(&mut self, _n: &str, r: &[PacketRecord]) {
+            self.records.extend_from_slice(r);
+        }
+    }
+
+    /// A 1 kHz source (a master whose q_d changes every 10 ms through
+    /// `levels` values) feeding one route with the given TOML body.
+    fn graph(route: &str, seconds: f64, seed: u64) -> Graph {
+        let mut src = format!("[scenario]\nname = \"t\"\nduration = {seconds}\nseed = {seed}\n\n[nodes.src]\nkind = \"master\"\nrate = 1000.0\n");
+        let steps = (seconds * 100.0) as usize;
+        for k in 0..steps.min(2000) {
+            let v = ((k * 7919) % 1000) as f64 * 0.001_234 - 0.6;
+            src += &format!(
+                "[[nodes.src.schedule]]\nat = {}\nq_d = [{v}, {}]\n",
+                k as f64 * 0.01,
+                -v * 0.5
+            );
+        }
+        src += &format!("\n[nodes.net]\nkind = \"channel\"\n[[nodes.net.routes]]\nfrom = \"src/reference\"\n{route}\n");
+        Graph::from_toml("t.toml", &src, &[]).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    fn run(route: &str, seconds: f64, seed: u64) -> (Tap, serde_json::Value, Graph) {
+        let g = graph(route, seconds, seed);
+        let mut sim = Simulator::new(&g).unwrap();
+        let mut tap = Tap::default();
+        sim.run(g.duration, &mut tap);
+        let rep = sim
+            .finish(&mut tap)
+            .into_iter()
+            .find(|(n, _)| n == "net")
+            .unwrap()
+            .1;
+        tap.records.sort_by_key(|r| (r.seq, r.duplicate));
+        (tap, rep["routes"][0].clone(), g)
+    }
+
+    fn moments(v: &[f64]) -> (f64, f64) {
+        let n = v.len() as f64;
+        let m = v.iter().sum::<f64>() / n;
+        (
+            m,
+            (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0)).sqrt(),
+        )
+    }
+
+    #[test]
+    fn jitter_distributions_have_the_configured_mean_and_std() {
+        // kurtosis of each standardized distribution (uniform 1.8, normal 3,
+        // pareto α=5: 3 + 70.8, paretonormal: (0.25⁴·3 + 6·0.25²·0.75² + 0.75⁴·73.8)/0.625²)
+        let k_pn =
+            (0.25f64.powi(4) * 3.0 + 6.0 * 0.0625 * 0.5625 + 0.75f64.powi(4) * 73.8) / 0.390625;
+        for (dist, kurt) in [
+            ("uniform", 1.8),
+            ("normal", 3.0),
+            ("pareto", 73.8),
+            ("paretonormal", k_pn),
+        ] {
+            let (base, sigma) = (0.1, 0.01);
+            let (_, rep, _) = run(&format!("delay = {base}\njitter = {{ dist = \"{dist}\", sigma = {sigma} }}\norder = \"reorder\""), 100.0, 7);
+            let n = rep["out"].as_f64().unwrap();
+            assert!(n >= 99_000.0, "{n}");
+            let m = rep["delay_mean_s"].as_f64().unwrap();
+            let s = rep["delay_std_s"].as_f64().unwrap();
+            let tol_m = 4.0 * sigma / n.sqrt();
+            let tol_s = 4.0 * sigma * ((kurt - 1.0) / (4.0 * n)).sqrt();
+            assert!(
+                (m - base).abs() < tol_m,
+                "{dist}: mean {m} vs {base} ± {tol_m}"
+            );
+            assert!(
+                (s - sigma).abs() < tol_s,
+                "{dist}: std {s} vs {sigma} ± {tol_s}"
+            );
+            assert_eq!(rep["clamped_at_zero"], 0);
+            assert!((rep["delay_std_configured_s"].as_f64().unwrap() - sigma).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn correlated_jitter_keeps_its_std() {
+        // AR(1) with ρ = 0.5: effective sample size n(1-ρ²)/(1+ρ²) for the
+        // variance estimate of a normal AR(1), n(1-ρ)/(1+ρ) for the mean.
+        let (rho, sigma) = (0.5f64, 0.01);
+        let (tap, rep, _) = run(&format!("delay = 0.1\njitter = {{ dist = \"normal\", sigma = {sigma}, correlation = {rho} }}\norder = \"reorder\""), 50.0, 3);
+        let n = rep["out"].as_f64().unwrap();
+        let s = rep["delay_std_s"].as_f64().unwrap();
+        let n_var = n * (1.0 - rho * rho) / (1.0 + rho * rho);
+        assert!(
+            (s - sigma).abs() < 4.0 * sigma / (2.0 * n_var).sqrt(),
+            "std {s}"
+        );
+        // successive delays really are correlated
+        let d: Vec<f64> = tap
+            .records
+            .iter()
+            .filter(|r| !r.duplicate)
+            .map(|r| r.due - r.stamp - 0.1)
+            .collect();
+        let (_, sd) = moments(&d);
+        let lag1 =
+            d.windows(2).map(|w| w[0] * w[1]).sum::<f64>() / (d.len() - 1) as f64 / (sd * sd);
+        assert!((lag1 - rho).abs() < 0.05, "lag-1 correlation {lag1}");
+    }
+
+    #[test]
+    fn bernoulli_loss_rate() {
+        let p = 0.1;
+        let (_, rep, _) = run(
+            &format!("delay = 0.01\nloss = {{ model = \"bernoulli\", p = {p} }}"),
+            50.0,
+            11,
+        );
+        let n = rep["in"].as_f64().unwrap();
+        let rate = rep["loss_rate"].as_f64().unwrap();
+        assert!(
+            (rate - p).abs() < 4.0 * (p * (1.0 - p) / n).sqrt(),
+            "{rate}"
+        );
+        assert_eq!(rep["loss_rate_configured"].as_f64().unwrap(), p);
+    }
+
+    #[test]
+    fn gilbert_elliott_loss_rate_and_burst_length() {
+        let (p, r) = (0.05, 0.25);
+        let (tap, rep, _) = run(
+            &format!("delay = 0.01\nloss = {{ model = \"gilbert-elliott\", p = {p}, r = {r} }}"),
+            100.0,
+            5,
+        );
+        let n = rep["in"].as_f64().unwrap();
+        let pi_b = p / (p + r);
+        let rate = rep["loss_rate"].as_f64().unwrap();
+        // a two-state chain with eigenvalue λ = 1 - p - r: variance of the
+        // loss fraction ≈ π(1-π)/n · (1+λ)/(1-λ)
+        let lam = 1.0 - p - r;
+        let tol = 4.0 * (pi_b * (1.0 - pi_b) / n * (1.0 + lam) / (1.0 - lam)).sqrt();
+        assert!((rate - pi_b).abs() < tol, "loss {rate} vs {pi_b} ± {tol}");
+        assert!((rep["loss_rate_configured"].as_f64().unwrap() - pi_b).abs() < 1e-12);
+        // bursts: maximal runs of consecutive lost sequence numbers; with
+        // 1-h = 1, 1-k = 0 their length is geometric with mean 1/r
+        let mut bursts = Vec::new();
+        let mut run_len = 0usize;
+        for rec in &tap.records {
+            if rec.dropped {
+                run_len += 1;
+            } else if run_len > 0 {
+                bursts.push(run_len as f64);
+                run_len = 0;
+            }
+        }
+        let (mean, _) = moments(&bursts);
+        let sd = (1.0 - r).sqrt() / r;
+        let tol = 4.0 * sd / (bursts.len() as f64).sqrt();
+        assert!(
+            (mean - 1.0 / r).abs() < tol,
+            "mean burst {mean} vs {} ± {tol} over {} bursts",
+            1.0 / r,
+            bursts.len()
+        );
+        // general four-parameter form: stationary loss (1-π_B)(1-k) + π_B(1-h)
+        let (_, rep, _) = run("delay = 0.01\nloss = { model = \"gilbert-elliott\", p = 0.02, r = 0.2, loss_bad = 0.7, loss_good = 0.01 }", 100.0, 9);
+        let pib = 0.02 / 0.22;
+        let want = (1.0 - pib) * 0.01 + pib * 0.7;
+        let got = rep["loss_rate"].as_f64().unwrap();
+        assert!((got - want).abs() < 0.01, "{got} vs {want}");
+    }
+
+    #[test]
+    fn fifo_never_reorders_under_large_jitter_while_reorder_does() {
+        // jitter std 20 ms on a 1 ms sample period
+        let route = "delay = 0.1\njitter = { dist = \"normal\", sigma = 0.02 }";
+        let (tap, rep, _) = run(&format!("{route}\norder = \"fifo\""), 20.0, 1);
+        assert_eq!(rep["reordered"], 0);
+        let seqs: Vec<u64> = tap.delivered.iter().map(|(_, e)| e.seq).collect();
+        assert!(
+            seqs.windows(2).all(|w| w[0] < w[1]),
+            "fifo delivered out of order"
+        );
+        assert!(tap.delivered.windows(2).all(|w| w[0].0 <= w[1].0));
+        let (tap, rep, _) = run(&format!("{route}\norder = \"reorder\""), 20.0, 1);
+        assert!(
+            rep["reordered"].as_u64().unwrap() > 1000,
+            "{}",
+            rep["reordered"]
+        );
+        assert!(tap.delivered.windows(2).any(|w| w[0].1.seq > w[1].1.seq));
+    }
+
+    #[test]
+    fn duplication_rate() {
+        let (tap, rep, _) = run("delay = 0.01\nduplicate = 0.05", 20.0, 2);
+        let n = rep["in"].as_f64().unwrap();
+        let d = rep["duplicated"].as_f64().unwrap();
+        assert!((d / n - 0.05).abs() < 4.0 * (0.05 * 0.95 / n).sqrt());
+        assert_eq!(tap.records.iter().filter(|r| r.duplicate).count() as f64, d);
+    }
+
+    #[test]
+    fn sample_and_hold_delivers_at_its_rate() {
+        let f = 25.0;
+        let (tap, rep, g) = run(&format!("delay = 0.05\nhold_rate = {f}"), 400.0, 1);
+        let times: Vec<f64> = tap.delivered.iter().map(|(t, _)| *t).collect();
+        // the first sample arrives at 0.05 s; from then on one delivery per 1/f
+        let first = (0.05 * f as f64).ceil() as u64;
+        let expect = (g.duration * f) as u64 - first;
+        assert_eq!(times.len() as u64, expect);
+        assert_eq!(rep["out"].as_u64().unwrap(), expect);
+        for (i, t) in times.iter().enumerate() {
+            assert!((t - (first + i as u64) as f64 / f).abs() < 1e-9, "{t}");
+        }
+        // each delivery is the latest sample due by then: staleness ≤ 1/f + delay
+        for (t, e) in &tap.delivered {
+            assert!(t - e.stamp <= 1.0 / f + 0.05 + 1e-9 && t - e.stamp >= 0.05 - 1e-9);
+        }
+        assert!(
+            (rep["error_bounds"]["hold_staleness_s"].as_f64().unwrap() - 1.0 / f).abs() < 1e-12
+        );
+    }
+
+    fn original(g: &Graph, t: f64) -> Vec<f64> {
+        let crate::graph::NodeKind::Master(m) = &g.node("src").unwrap().kind else {
+            panic!()
+        };
+        let pts: Vec<&(f64, Vec<f64>)> = m.schedule.iter().collect();
+        let i = pts.iter().rposition(|(at, _)| *at <= t).unwrap();
+        pts[i].1.clone()
+    }
+
+    #[test]
+    fn quantization_and_noise_stay_within_their_bounds() {
+        let (tap, rep, g) = run(
+            "delay = 0.01\nquantize = { step = 0.01, fields = [\"q_d\"] }",
+            15.0,
+            1,
+        );
+        let mut worst = 0.0f64;
+        for (_, e) in &tap.delivered {
+            let Body::Reference { q_d } = &e.body else {
+                panic!()
+            };
+            let o = original(&g, e.stamp);
+            for (a, b) in q_d.iter().zip(&o) {
+                worst = worst.max((a - b).abs());
+                assert!(
+                    ((a / 0.01).round() * 0.01 - a).abs() < 1e-12,
+                    "{a} is not on the grid"
+                );
+            }
+        }
+        assert!(
+            worst <= 0.005 + 1e-12 && worst > 0.004,
+            "quantization error {worst}"
+        );
+        assert_eq!(rep["error_bounds"]["quantization_per_component"], 0.005);
+        let (tap, rep, g) = run(
+            "delay = 0.01\nnoise = { radius = 0.05, fields = [\"q_d\"] }",
+            15.0,
+            1,
+        );
+        let mut worst = 0.0f64;
+        for (_, e) in &tap.delivered {
+            let Body::Reference { q_d } = &e.body else {
+                panic!()
+            };
+            let o = original(&g, e.stamp);
+            let err = q_d
+                .iter()
+                .zip(&o)
+                .map(|(a, b)| (a - b) * (a - b))
+                .sum::<f64>()
+                .sqrt();
+            worst = worst.max(err);
+        }
+        assert!(worst <= 0.05 + 1e-12 && worst > 0.045, "noise {worst}");
+        assert_eq!(rep["error_bounds"]["noise_norm"], 0.05);
+    }
+
+    #[test]
+    fn same_seed_same_packet_log_other_seed_other_log() {
+        let route = "delay = 0.05\njitter = { dist = \"paretonormal\", sigma = 0.01, correlation = 0.3 }\nloss = { model = \"gilbert-elliott\", p = 0.01, r = 0.3 }\nduplicate = 0.01\norder = \"reorder\"";
+        let (a, _, _) = run(route, 12.0, 42);
+        let (b, _, _) = run(route, 12.0, 42);
+        let (c, _, _) = run(route, 12.0, 43);
+        assert!(a.records.len() >= 12_000);
+        let rows = |t: &Tap| {
+            t.records
+                .iter()
+                .map(PacketRecord::csv_row)
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(rows(&a), rows(&b));
+        assert_ne!(rows(&a), rows(&c));
+    }
+
+    #[test]
+    fn time_varying_delays_follow_their_model() {
+        // trace replay, linear interpolation
+        let pts = vec![(0.0, 0.1), (5.0, 0.3), (10.0, 0.05)];
+        let text: String = pts.iter().map(|(t, d)| format!("{t},{d}\n")).collect();
+        let read = move |_: &str| Ok(text.clone());
+        let gsrc = graph_src_with("delay = { model = \"trace\", file = \"d.csv\" }", 12.0);
+        let g = Graph::from_toml_with_files("t.toml", &gsrc, &[], &read).unwrap();
+        let mut sim = Simulator::new(&g).unwrap();
+        let mut tap = Tap::default();
+        sim.run(g.duration, &mut tap);
+        for r in &tap.records {
+            let want = interpolate(&pts, r.stamp);
+            assert!(
+                (r.due - r.stamp - want).abs() < 1e-9,
+                "at {}: {} vs {want}",
+                r.stamp,
+                r.due - r.stamp
+            );
+        }
+        assert!(tap.records.len() > 10_000);
+        // sinusoid
+        let (tap, _, _) = run("delay = { model = \"sine\", base = 0.2, amplitude = 0.1, frequency = 0.5 }\norder = \"reorder\"", 12.0, 1);
+        for r in &tap.records {
+            let want = 0.2 + 0.1 * (std::f64::consts::TAU * 0.5 * r.stamp).sin();
+            assert!((r.due - r.stamp - want).abs() < 1e-9);
+        }
+        // bounded random walk with bounded rate
+        let (tap, _, _) = run("delay = { model = \"walk\", min = 0.1, max = 0.3, max_rate = 0.05 }\norder = \"reorder\"", 12.0, 1);
+        let d: Vec<f64> = tap.records.iter().map(|r| r.due - r.stamp).collect();
+        assert!(d.iter().all(|x| (0.1 - 1e-12..=0.3 + 1e-12).contains(x)));
+        assert!(d
+            .windows(2)
+            .all(|w| (w[1] - w[0]).abs() <= 0.05 * 0.001 + 1e-9));
+    }
+
+    fn graph_src_with(route: &str, seconds: f64) -> String {
+        format!(
+            "[scenario]\nname = \"t\"\nduration = {seconds}\n\n[nodes.src]\nkind = \"master\"\nrate = 1000.0\n[[nodes.src.schedule]]\nat = 0.0\nq_d = [1.0]\n\n[nodes.net]\nkind = \"channel\"\n[[nodes.net.routes]]\nfrom = \"src/reference\"\n{route}\n"
+        )
+    }
+
+    #[test]
+    fn bad_impairments_are_refused_with_their_field() {
+        let cases = [
+            (
+                "delay = 0.1\nloss = { model = \"bernoulli\", p = 1.5 }",
+                "routes[0].loss.p",
+                "not a probability",
+            ),
+            ("delay = -0.1", "routes[0].delay", "cannot be negative"),
+            (
+                "delay = { model = \"sine\", base = 0.1, amplitude = 0.2, frequency = 1.0 }",
+                "amplitude",
+                "negative",
+            ),
+            (
+                "delay = 0.1\njitter = { dist = \"cauchy\", sigma = 0.01 }",
+                "routes[0].jitter.dist",
+                "unknown distribution \"cauchy\"",
+            ),
+            (
+                "delay = 0.1\nduplicate = -0.1",
+                "routes[0].duplicate",
+                "not a probability",
+            ),
+            (
+                "delay = 0.1\nloss = { model = \"gilbert-elliott\", p = 0.1, r = 2.0 }",
+                "loss.r",
+                "not a probability",
+            ),
+            (
+                "delay = 0.1\norder = \"random\"",
+                "routes[0].order",
+                "unknown ordering",
+            ),
+        ];
+        for (route, field, want) in cases {
+            let e = Graph::from_toml("t.toml", &graph_src_with(route, 1.0), &[])
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.starts_with("t.toml:") && e.contains(field) && e.contains(want),
+                "{route}: {e}"
+            );
+        }
+        let trace = "delay = { model = \"trace\", file = \"d.csv\" }";
+        for (text, want) in [
+            ("0,0.1\n2,0.2\n1,0.3\n", "d.csv:3:"),
+            ("0,0.1\n1,x\n", "d.csv:2:"),
+        ] {
+            let t = text.to_string();
+            let read = move |_: &str| Ok(t.clone());
+            let e = Graph::from_toml_with_files("t.toml", &graph_src_with(trace, 1.0), &[], &read)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(want) && e.contains("routes[0].delay.file"),
+                "{e}"
+            );
+        }
+        let missing = |f: &str| Err(format!("cannot read {f}: No such file or directory"));
+        let e = Graph::from_toml_with_files("t.toml", &graph_src_with(trace, 1.0), &[], &missing)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("cannot read d.csv"), "{e}");
+    }
+}
