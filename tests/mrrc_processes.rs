@@ -96,7 +96,15 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
         let expect = r["delay_s"].as_f64().unwrap() * 200.0;
         assert!((in_flight - expect).abs() <= 2.0, "{r}");
     }
+    // (3.15): with constant delays the lines only store energy
+    let emin = s["channel"]["energy_min"]
+        .as_f64()
+        .expect("energy accounted");
+    assert!(emin >= -1e-9, "channel energy went to {emin}");
     for f in [
+        "net.energy.csv",
+        "net.route0.packets.csv",
+        "net.route1.packets.csv",
         "plant.state.csv",
         "controller.wave.csv",
         "controller.monitor.csv",

@@ -364,32 +364,33 @@ fn parse_impairments(s: &Reader, read: &FileReader) -> Result<Impairments, Confi
         None => LossModel::None,
         Some(l) => {
             let model = l.str("model")?;
-            let m =
-                match model.as_str() {
-                    "bernoulli" => LossModel::Bernoulli {
-                        p: probability(&l, "p")?,
+            let m = match model.as_str() {
+                "bernoulli" => LossModel::Bernoulli {
+                    p: probability(&l, "p")?,
+                },
+                "gilbert-elliott" => LossModel::GilbertElliott {
+                    p: probability(&l, "p")?,
+                    r: probability(&l, "r")?,
+                    loss_bad: if l.has("loss_bad") {
+                        probability(&l, "loss_bad")?
+                    } else {
+                        1.0
                     },
-                    "gilbert-elliott" => LossModel::GilbertElliott {
-                        p: probability(&l, "p")?,
-                        r: probability(&l, "r")?,
-                        loss_bad: if l.has("loss_bad") {
-                            probability(&l, "loss_bad")?
-                        } else {
-                            1.0
-                        },
-                        loss_good: if l.has("loss_good") {
-                            probability(&l, "loss_good")?
-                        } else {
-                            0.0
-                        },
+                    loss_good: if l.has("loss_good") {
+                        probability(&l, "loss_good")?
+                    } else {
+                        0.0
                     },
-                    other => return Err(l.error(
+                },
+                other => {
+                    return Err(l.error(
                         "model",
                         format!(
                             "unknown loss model \"{other}\" (known: bernoulli, gilbert-elliott)"
                         ),
-                    )),
-                };
+                    ))
+                }
+            };
             l.finish()?;
             m
         }

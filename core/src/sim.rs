@@ -278,4 +278,57 @@ mod tests {
             "1.0 s of samples still in flight"
         );
     }
+
+    fn energy_min(sets: &[&str]) -> (Vec<f64>, Vec<f64>) {
+        let g = graph(sets);
+        let mut sim = Simulator::new(&g).unwrap();
+        let mut c = Collect::default();
+        sim.run(g.duration, &mut c);
+        let rep = sim
+            .finish(&mut c)
+            .into_iter()
+            .find(|(n, _)| n == "net")
+            .unwrap()
+            .1;
+        let mins = rep["routes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|r| r["energy"]["min"].as_f64().unwrap())
+            .collect();
+        let crate::msg::Body::State { q, .. } = c.last["plant/state"].body.clone() else {
+            panic!()
+        };
+        (mins, q)
+    }
+
+    const SINE: &str = "net.routes=[{from=\"controller/wave\",to=\"controller/wave/rx\",delay={model=\"sine\",base=0.5,amplitude=0.3,frequency=0.1},energy=true},{from=\"plant/state\",to=\"plant/state/rx\",delay={model=\"sine\",base=1.0,amplitude=0.5,frequency=0.07},energy=true}]";
+    const LOSSY: &str = "net.routes=[{from=\"controller/wave\",to=\"controller/wave/rx\",delay=0.5,loss={model=\"bernoulli\",p=0.1},energy=true},{from=\"plant/state\",to=\"plant/state/rx\",delay=1.0,loss={model=\"bernoulli\",p=0.1},energy=true}]";
+
+    /// (3.15) made observable: with constant delays the energy stored in
+    /// each line never goes below zero (the bound is the rounding of a sum
+    /// of 24 000 terms); with a sinusoidal delay it does, and is reported.
+    #[test]
+    fn channel_energy_is_nonnegative_with_constant_delays_only() {
+        let (mins, _) = energy_min(&[]);
+        assert!(mins.iter().all(|m| *m >= -1e-12), "{mins:?}");
+        let (mins, _) = energy_min(&[SINE]);
+        assert!(
+            mins.iter().any(|m| *m < -1e-3),
+            "a time-varying delay should make a line active: {mins:?}"
+        );
+    }
+
+    /// Section 3.3's claim that the compensator recovers from transmission
+    /// losses: 10 % Bernoulli loss on both lines, and the plant still ends
+    /// within 0.05 rad of q_d.
+    #[test]
+    fn compensator_recovers_from_ten_percent_loss() {
+        let (_, q) = energy_min(&[LOSSY]);
+        let pi = std::f64::consts::PI;
+        assert!(
+            (q[0] - pi).abs() < 0.05 && (q[1] - pi).abs() < 0.05,
+            "q = {q:?}"
+        );
+    }
 }

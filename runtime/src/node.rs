@@ -389,6 +389,10 @@ fn node_loop(
                 Ok(())
             });
         } else {
+            // An event-driven node (a channel) first serves what is due: a
+            // message arriving now cannot be due before now, and draining a
+            // burst of arrivals first would make every delivery late.
+            serve_due(logic, clock.now(), &mut out, ports, cx);
             drain_inputs(subs, ins, &clock, |t, i, env| logic.on_message(t, i, env));
         }
         let wake_ns = monotonic_ns();
@@ -423,21 +427,7 @@ fn node_loop(
                 k += 1;
             }
         }
-        // Deliveries due at or after the end belong to no run (as in `sim`,
-        // which stops before `end`), even when this wake-up came late.
-        let due_now = now.min(end - 1e-9);
-        if logic.next_due().is_some_and(|d| d <= due_now) {
-            out.clear();
-            logic.on_due(due_now, &mut out);
-            publish(&mut out, ports, now, cx);
-            let recs = logic.take_records();
-            if !recs.is_empty() {
-                if let Err(e) = cx.packets.write(&recs) {
-                    tracing::warn!("writing packet logs: {e}");
-                }
-            }
-            cx.report.last_t = now;
-        }
+        serve_due(logic, clock.now(), &mut out, ports, cx);
     };
     cx.report.period_error_us = Percentiles::of(&period_err);
     if exit == "duration" {
@@ -458,6 +448,31 @@ fn node_loop(
         }
     }
     Ok(exit)
+}
+
+/// Publish what the logic has due by `now`. Deliveries due at or after the
+/// end belong to no run (as in `sim`, which stops before `end`), even when
+/// this wake-up came late.
+fn serve_due(
+    logic: &mut dyn NodeLogic,
+    now: f64,
+    out: &mut Vec<Emit>,
+    ports: &mut [Port],
+    cx: &mut LoopCtx,
+) {
+    let due_now = now.min(cx.end - 1e-9);
+    if logic.next_due().is_some_and(|d| d <= due_now) {
+        out.clear();
+        logic.on_due(due_now, out);
+        publish(out, ports, now, cx);
+        let recs = logic.take_records();
+        if !recs.is_empty() {
+            if let Err(e) = cx.packets.write(&recs) {
+                tracing::warn!("writing packet logs: {e}");
+            }
+        }
+        cx.report.last_t = now;
+    }
 }
 
 /// How long a node keeps reading after the end of the run (wall time).

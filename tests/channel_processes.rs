@@ -1,0 +1,68 @@
+//! The channel node as a real process at 1 kHz: delivery accuracy, packet
+//! logs, statistics.
+
+use lagnet_tests::*;
+
+/// Stated bounds: at 1 kHz and speed 1, the median delivery error is under
+/// 0.4 ms and the 99th percentile under 5 ms. Typical here: p50 ≈ 50 us,
+/// p99 ≈ 0.2 ms; the machine's own timer jitter (bare timerfd loop, see the
+/// benchmark) is p99 ≈ 0.2-0.3 ms with excursions to several ms when the
+/// shared host is busy, which is why p99 gets a wide margin. The median
+/// bound still catches a channel that waits with millisecond granularity
+/// (iceoryx2's epoll timeout rounds up to whole ms: median ≈ 0.5 ms), and
+/// the p99 bound one that polls.
+#[test]
+fn delivery_error_at_1khz_is_within_bounds() {
+    let _l = graph_lock();
+    let dir = scratch("chan1k");
+    let out = run(&[
+        "run",
+        &graph("mrrc_manipulator.toml"),
+        "--speed",
+        "1",
+        "--duration",
+        "5",
+        "--set",
+        "plant.rate=1000",
+        "--set",
+        "controller.rate=1000",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success());
+    let s = summary(&dir);
+    let routes = s["channel"]["routes"].as_array().unwrap();
+    assert_eq!(routes.len(), 2);
+    for r in routes {
+        let d = &r["delivery_error_us"];
+        let p99 = d["p99"].as_f64().unwrap();
+        eprintln!(
+            "{}: delivery error p50 {} us p99 {p99} us max {} us",
+            r["route"], d["p50"], d["max"]
+        );
+        assert!(d["n"].as_u64().unwrap() > 3000, "{r}");
+        let p50 = d["p50"].as_f64().unwrap();
+        assert!(p50 < 400.0, "delivery error p50 {p50} us ≥ 0.4 ms: {r}");
+        assert!(p99 < 5000.0, "delivery error p99 {p99} us ≥ 5 ms: {r}");
+        assert_eq!(r["dropped"], 0);
+        assert_eq!(
+            r["in"].as_u64().unwrap(),
+            r["out"].as_u64().unwrap() + r["in_flight_at_end"].as_u64().unwrap()
+        );
+        // the ground-truth log has one row per message
+        let (h, rows) = csv(&dir.join(format!("net.{}.packets.csv", r["route"].as_str().unwrap())));
+        assert_eq!(
+            h.join(","),
+            "seq,stamp,due,delivered,dropped,duplicate,reordered"
+        );
+        assert_eq!(rows.len() as u64, r["in"].as_u64().unwrap());
+        let delivered: Vec<&Vec<f64>> = rows.iter().filter(|x| x[3].is_finite()).collect();
+        assert_eq!(delivered.len() as u64, r["out"].as_u64().unwrap());
+        for x in delivered {
+            assert!(x[3] >= x[2], "delivered before due: {x:?}");
+        }
+    }
+    assert!(s["channel"]["energy_min"].as_f64().unwrap() >= -1e-9);
+    assert_clean(s["run_id"].as_str().unwrap());
+    let _ = std::fs::remove_dir_all(&dir);
+}

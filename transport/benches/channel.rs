@@ -1,0 +1,204 @@
+//! Channel benchmark (prints figures; not a test): 16 routes × 1 kHz ×
+//! 50 ms delay for 10 s through one `channel-node` process.
+//!
+//! Measured in the same run:
+//! - a bare absolute-deadline wake-up loop at 1 kHz (timerfd + poll), alone:
+//!   the machine's own timer jitter, the physical limit of any delivery;
+//! - the channel's delivery error (publish time minus due time) over all
+//!   16 routes, while this process publishes the 16 sources at 1 kHz;
+//! - the CPU time the channel process used (user + system, from wait4).
+//!
+//! Run: `cargo bench -p lagnet-transport --bench channel` after
+//! `cargo build --release --workspace`.
+
+use lagnet::msg::{Body, Envelope};
+use lagnet::stats::Percentiles;
+use lagnet_transport::{monotonic_ns, Bus, DeadlineTimer};
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Command, Stdio};
+
+const ROUTES: usize = 16;
+const RATE: f64 = 1000.0;
+const SECONDS: f64 = 10.0;
+const DELAY: f64 = 0.05;
+
+fn poll_fd(timer: &DeadlineTimer) -> libc::pollfd {
+    use iceoryx2_bb_posix::file_descriptor::FileDescriptorBased;
+    libc::pollfd {
+        fd: unsafe { timer.file_descriptor().native_handle() },
+        events: libc::POLLIN,
+        revents: 0,
+    }
+}
+
+/// Sleep until `deadline` (monotonic ns) on the timerfd; returns the lateness in µs.
+fn sleep_until(timer: &DeadlineTimer, fd: &mut libc::pollfd, deadline: u64) -> f64 {
+    timer.arm_at(deadline);
+    unsafe { libc::poll(fd, 1, 1000) };
+    timer.acknowledge();
+    (monotonic_ns() as f64 - deadline as f64) / 1e3
+}
+
+fn bare_loop(seconds: f64) -> Percentiles {
+    let timer = DeadlineTimer::new().unwrap();
+    let mut fd = poll_fd(&timer);
+    let period = (1e9 / RATE) as u64;
+    let start = monotonic_ns() + 10_000_000;
+    let v: Vec<f64> = (0..(seconds * RATE) as u64)
+        .map(|k| sleep_until(&timer, &mut fd, start + k * period))
+        .collect();
+    Percentiles::of(&v)
+}
+
+fn graph_toml() -> String {
+    let mut s =
+        format!("[scenario]\nname = \"bench_channel\"\nduration = {SECONDS}\nspeed = 1.0\n\n");
+    for i in 0..ROUTES {
+        s += &format!("[nodes.m{i}]\nkind = \"master\"\nrate = {RATE}\n[[nodes.m{i}.schedule]]\nat = 0.0\nq_d = [0.0, 0.0]\n\n");
+    }
+    s += "[nodes.net]\nkind = \"channel\"\n";
+    for i in 0..ROUTES {
+        s += &format!("[[nodes.net.routes]]\nfrom = \"m{i}/reference\"\ndelay = {DELAY}\n");
+    }
+    s
+}
+
+fn main() {
+    if std::env::args().any(|a| a == "--list" || a == "--test") {
+        return;
+    }
+    let exe = std::env::current_exe().unwrap();
+    let node = exe.parent().unwrap().parent().unwrap().join("channel-node");
+    if !node.exists() {
+        eprintln!(
+            "{} missing: cargo build --release --workspace first",
+            node.display()
+        );
+        std::process::exit(1);
+    }
+    let run = format!("benchch{}", std::process::id());
+    let dir = std::env::temp_dir().join(format!("lagnet-bench-{run}"));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let graph = dir.join("bench_channel.toml");
+    std::fs::write(&graph, graph_toml()).unwrap();
+
+    println!("channel benchmark: {ROUTES} routes x {RATE} Hz x {} ms delay for {SECONDS} s (wall-clock microseconds)", DELAY * 1e3);
+    let bare = bare_loop(5.0);
+
+    let bus = Bus::open(&run, "bench-sources").unwrap();
+    let mut pubs: Vec<_> = (0..ROUTES)
+        .map(|i| bus.publisher(&format!("m{i}/reference")).unwrap())
+        .collect();
+    let mut child = Command::new(&node)
+        .args([
+            "--graph",
+            graph.to_str().unwrap(),
+            "--node",
+            "net",
+            "--run",
+            &run,
+            "--out",
+            dir.to_str().unwrap(),
+        ])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::from(
+            std::fs::File::create(dir.join("net.log")).unwrap(),
+        ))
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    assert_eq!(
+        line.trim(),
+        "READY",
+        "channel-node did not start: see {}",
+        dir.join("net.log").display()
+    );
+    let epoch = monotonic_ns() + 100_000_000;
+    let mut stdin = child.stdin.take().unwrap();
+    writeln!(stdin, "START {epoch}").unwrap();
+
+    let timer = DeadlineTimer::new().unwrap();
+    let mut fd = poll_fd(&timer);
+    let period = 1.0 / RATE;
+    let mut late = Vec::new();
+    let n = (SECONDS * RATE) as u64;
+    for k in 0..n {
+        let t = k as f64 * period;
+        late.push(sleep_until(&timer, &mut fd, epoch + (t * 1e9) as u64));
+        for (i, p) in pubs.iter_mut().enumerate() {
+            p.send(&Envelope::new(
+                k,
+                &format!("m{i}"),
+                t,
+                Body::Reference { q_d: vec![t, -t] },
+            ))
+            .unwrap();
+        }
+    }
+    let sources = Percentiles::of(&late);
+    // the channel stops by itself at the end of the duration
+    let mut status = 0;
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::wait4(child.id() as i32, &mut status, 0, &mut ru) };
+    drop(stdin);
+    let cpu = ru.ru_utime.tv_sec as f64
+        + ru.ru_utime.tv_usec as f64 * 1e-6
+        + ru.ru_stime.tv_sec as f64
+        + ru.ru_stime.tv_usec as f64 * 1e-6;
+    drop(pubs);
+    drop(bus);
+
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("net.stats.json")).unwrap())
+            .unwrap();
+    let d = stats["delivery_error_us"].as_object().unwrap();
+    let get = |k: &str| {
+        d.values()
+            .map(|v| v[k].as_f64().unwrap())
+            .collect::<Vec<f64>>()
+    };
+    let (p50s, p99s, maxs, ns) = (get("p50"), get("p99"), get("max"), get("n"));
+    let med = |v: &[f64]| Percentiles::of(v).p50;
+    println!("{:<52} {:>9} {:>9} {:>9}", "", "p50", "p99", "max");
+    println!(
+        "{:<52} {:>9.1} {:>9.1} {:>9.1}",
+        "bare timerfd deadline loop, 1 kHz, alone (5 s)", bare.p50, bare.p99, bare.max
+    );
+    println!(
+        "{:<52} {:>9.1} {:>9.1} {:>9.1}",
+        "source loop in this process (16 sends per tick)", sources.p50, sources.p99, sources.max
+    );
+    println!(
+        "{:<52} {:>9.1} {:>9.1} {:>9.1}",
+        "channel delivery error (median route; worst route)",
+        med(&p50s),
+        med(&p99s),
+        maxs.iter().cloned().fold(0.0, f64::max)
+    );
+    println!(
+        "{:<52} {:>9.1} {:>9.1}",
+        "  worst route p50 / p99",
+        p50s.iter().cloned().fold(0.0, f64::max),
+        p99s.iter().cloned().fold(0.0, f64::max)
+    );
+    println!(
+        "{:<52} {:>9.2} {:>9.2}",
+        "ratio channel / bare loop (median route)",
+        med(&p50s) / bare.p50,
+        med(&p99s) / bare.p99
+    );
+    let delivered: f64 = ns.iter().sum();
+    println!(
+        "messages delivered: {delivered:.0} of {} sent ({} in flight at the end expected)",
+        n * ROUTES as u64,
+        (DELAY * RATE) as usize * ROUTES
+    );
+    println!("channel process CPU time: {cpu:.2} s over {SECONDS} s ({:.1} % of one core), {:.2} us per message", cpu / SECONDS * 100.0, cpu / delivered * 1e6);
+    let _ = lagnet_transport::cleanup_run(&run);
+    let _ = std::fs::remove_dir_all(&dir);
+}
