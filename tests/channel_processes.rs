@@ -66,3 +66,57 @@ fn delivery_error_at_1khz_is_within_bounds() {
     assert_clean(s["run_id"].as_str().unwrap());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The same seed takes the same per-message decisions in `run` (real
+/// processes) and in `sim`: identical drops, duplicates and due times in the
+/// ground-truth packet logs. (Messages sent in the last 0.1 s are left out:
+/// in `run` some reach the channel after its loop ended.)
+#[test]
+fn same_seed_same_decisions_in_run_and_sim() {
+    let _l = graph_lock();
+    let sets = [
+        "--set",
+        "net.routes.0.loss={model=\"gilbert-elliott\",p=0.05,r=0.3}",
+        "--set",
+        "net.routes.0.duplicate=0.02",
+        "--set",
+        "net.routes.1.jitter={dist=\"pareto\",sigma=0.05,correlation=0.2}",
+        "--set",
+        "net.routes.1.order=\"reorder\"",
+        "--duration",
+        "20",
+        "--seed",
+        "1234",
+    ];
+    let rdir = scratch("seed-run");
+    let sdir = scratch("seed-sim");
+    let g = graph("mrrc_manipulator.toml");
+    let r = [&["run", g.as_str()][..], &sets[..], &["--out", rdir.to_str().unwrap()]].concat();
+    assert!(run(&r).status.success());
+    let s = [&["sim", g.as_str()][..], &sets[..], &["--out", sdir.to_str().unwrap()]].concat();
+    assert!(run(&s).status.success());
+    for route in ["route0", "route1"] {
+        let f = format!("net.{route}.packets.csv");
+        let key = |rows: Vec<Vec<f64>>| -> Vec<String> {
+            let mut v: Vec<String> = rows
+                .into_iter()
+                .filter(|x| x[1] < 19.9)
+                .map(|x| format!("{} {} {:.9} {} {}", x[0], x[1], x[2], x[4], x[5]))
+                .collect();
+            v.sort();
+            v
+        };
+        let (_, rr) = csv(&rdir.join(&f));
+        let (_, sr) = csv(&sdir.join(&f));
+        let (kr, ks) = (key(rr), key(sr));
+        assert!(kr.len() > 3000, "{route}: {} records", kr.len());
+        assert_eq!(kr, ks, "{route}: decisions differ between run and sim");
+    }
+    let s = summary(&rdir);
+    let dropped = s["channel"]["routes"][0]["dropped"].as_u64().unwrap();
+    assert!(dropped > 100, "the lossy route dropped {dropped}");
+    assert!(s["channel"]["routes"][1]["reordered"].as_u64().unwrap() > 0);
+    assert_clean(s["run_id"].as_str().unwrap());
+    let _ = std::fs::remove_dir_all(&rdir);
+    let _ = std::fs::remove_dir_all(&sdir);
+}

@@ -222,6 +222,20 @@ pub fn apply_override_as(
     };
     let mut cur = root;
     for (i, k) in keys.iter().enumerate() {
+        // a numeric segment indexes an array: `net.routes.0.delay=0.3`
+        if let (true, Ok(idx)) = (matches!(cur.val, Val::Array(_)), k.parse::<usize>()) {
+            let Val::Array(a) = &mut cur.val else { unreachable!("checked above") };
+            let len = a.len();
+            if idx >= len {
+                return Err(err(format!("`{}` has {len} entries, no index {idx}", keys[..i].join("."))));
+            }
+            if i + 1 == keys.len() {
+                a[idx] = Item { val, origin };
+                return Ok(());
+            }
+            cur = &mut a[idx];
+            continue;
+        }
         let Val::Table(t) = &mut cur.val else {
             return Err(err(format!("`{}` is not a table", keys[..i].join("."))));
         };
@@ -541,6 +555,10 @@ mod tests {
         assert_eq!(a.table("b").unwrap().opt_bool("flag").unwrap(), Some(false));
         let e = a.str("x").unwrap_err();
         assert!(e.to_string().starts_with("--set a.x=0.25"), "{e}");
+        apply_override(&mut root, "a.y.1=7").unwrap();
+        let r = Reader::new("", &root).unwrap();
+        assert_eq!(r.table("a").unwrap().vec_f64("y").unwrap(), vec![1.0, 7.0]);
+        assert!(apply_override(&mut root, "a.y.5=7").unwrap_err().to_string().contains("no index 5"));
         assert!(apply_override(&mut root, "a.x.y=1").is_err());
         assert!(apply_override(&mut root, "nokey").is_err());
     }
