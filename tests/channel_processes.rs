@@ -91,9 +91,19 @@ fn same_seed_same_decisions_in_run_and_sim() {
     let rdir = scratch("seed-run");
     let sdir = scratch("seed-sim");
     let g = graph("mrrc_manipulator.toml");
-    let r = [&["run", g.as_str()][..], &sets[..], &["--out", rdir.to_str().unwrap()]].concat();
+    let r = [
+        &["run", g.as_str()][..],
+        &sets[..],
+        &["--out", rdir.to_str().unwrap()],
+    ]
+    .concat();
     assert!(run(&r).status.success());
-    let s = [&["sim", g.as_str()][..], &sets[..], &["--out", sdir.to_str().unwrap()]].concat();
+    let s = [
+        &["sim", g.as_str()][..],
+        &sets[..],
+        &["--out", sdir.to_str().unwrap()],
+    ]
+    .concat();
     assert!(run(&s).status.success());
     for route in ["route0", "route1"] {
         let f = format!("net.{route}.packets.csv");

@@ -89,6 +89,7 @@ impl Energy {
 pub fn wave_power(body: &Body) -> Option<f64> {
     match body {
         Body::Wave { w, .. } => Some(w.iter().map(|x| x * x).sum()),
+        Body::TeleopWave { wave, .. } => Some(wave.iter().map(|x| x * x).sum()),
         Body::State { w, qd, b, .. } if *b > 0.0 => {
             let s = (2.0 * b).sqrt();
             Some(

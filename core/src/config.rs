@@ -224,10 +224,15 @@ pub fn apply_override_as(
     for (i, k) in keys.iter().enumerate() {
         // a numeric segment indexes an array: `net.routes.0.delay=0.3`
         if let (true, Ok(idx)) = (matches!(cur.val, Val::Array(_)), k.parse::<usize>()) {
-            let Val::Array(a) = &mut cur.val else { unreachable!("checked above") };
+            let Val::Array(a) = &mut cur.val else {
+                unreachable!("checked above")
+            };
             let len = a.len();
             if idx >= len {
-                return Err(err(format!("`{}` has {len} entries, no index {idx}", keys[..i].join("."))));
+                return Err(err(format!(
+                    "`{}` has {len} entries, no index {idx}",
+                    keys[..i].join(".")
+                )));
             }
             if i + 1 == keys.len() {
                 a[idx] = Item { val, origin };
@@ -558,7 +563,10 @@ mod tests {
         apply_override(&mut root, "a.y.1=7").unwrap();
         let r = Reader::new("", &root).unwrap();
         assert_eq!(r.table("a").unwrap().vec_f64("y").unwrap(), vec![1.0, 7.0]);
-        assert!(apply_override(&mut root, "a.y.5=7").unwrap_err().to_string().contains("no index 5"));
+        assert!(apply_override(&mut root, "a.y.5=7")
+            .unwrap_err()
+            .to_string()
+            .contains("no index 5"));
         assert!(apply_override(&mut root, "a.x.y=1").is_err());
         assert!(apply_override(&mut root, "nokey").is_err());
     }

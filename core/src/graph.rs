@@ -11,6 +11,8 @@
 
 use crate::config::{apply_override_as, parse_toml, ConfigError, Item, Reader};
 use crate::control::mrrc::{CompensatorParams, MrrcParams};
+use crate::control::teleop::{Impedance, ImpedanceLaw, Operator};
+use crate::dynamics::Wall;
 use crate::dynamics::{model_by_name, ModelOverrides};
 use crate::netem::{
     parse_trace, DelayModel, Impairments, Jitter, JitterDist, LossModel, Noise, Order, Quantize,
@@ -61,6 +63,31 @@ pub enum NodeKind {
     Controller(ControllerSpec),
     Channel(ChannelSpec),
     Master(MasterSpec),
+    /// The master side of a teleoperator (Chapter 5), run by master-node.
+    TeleopMaster(TeleopMasterSpec),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TeleopMasterSpec {
+    pub model: String,
+    pub q0: Vec<f64>,
+    pub qd0: Vec<f64>,
+    /// Λ of (5.4)/(5.6), diagonal.
+    pub lambda: Vec<f64>,
+    pub impedance: Impedance,
+    pub operator: Operator,
+    pub substeps: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TeleopSlaveSpec {
+    /// The teleoperation master this slave is paired with.
+    pub master: String,
+    /// The slave controller's model of its robot, for (5.4).
+    pub model: String,
+    pub lambda: Vec<f64>,
+    /// b_s before the first wave arrives (the master's b_free).
+    pub b0: Vec<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -70,11 +97,14 @@ pub struct PlantSpec {
     pub q0: Vec<f64>,
     pub qd0: Vec<f64>,
     pub substeps: usize,
+    /// A wall the plant can touch, with its force sensor.
+    pub wall: Option<Wall>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum ControllerSpec {
     Mrrc { params: MrrcParams, substeps: usize },
+    TeleopSlave(TeleopSlaveSpec),
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -111,7 +141,7 @@ pub fn binary_of(kind: &NodeKind) -> &'static str {
         NodeKind::Plant(_) => "plant-node",
         NodeKind::Controller(_) => "controller-node",
         NodeKind::Channel(_) => "channel-node",
-        NodeKind::Master(_) => "master-node",
+        NodeKind::Master(_) | NodeKind::TeleopMaster(_) => "master-node",
     }
 }
 
@@ -122,6 +152,10 @@ impl NodeSpec {
         match &self.kind {
             NodeKind::Plant(_) => vec![own("state")],
             NodeKind::Controller(ControllerSpec::Mrrc { .. }) => vec![own("wave"), own("monitor")],
+            NodeKind::Controller(ControllerSpec::TeleopSlave(_)) => {
+                vec![own("torque"), own("wave"), own("monitor")]
+            }
+            NodeKind::TeleopMaster(_) => vec![own("wave"), own("monitor")],
             NodeKind::Master(_) => vec![own("reference")],
             NodeKind::Channel(c) => {
                 let mut v: Vec<(String, String)> = c
@@ -146,6 +180,10 @@ impl NodeSpec {
                 vec!["reference".into(), "state".into()]
             }
             NodeKind::Master(_) => vec![],
+            NodeKind::TeleopMaster(_) => vec!["wave".into()],
+            NodeKind::Controller(ControllerSpec::TeleopSlave(_)) => {
+                vec!["wave".into(), "state".into()]
+            }
             NodeKind::Channel(c) => (0..c.routes.len()).map(|i| format!("route{i}")).collect(),
         }
     }
@@ -451,6 +489,175 @@ fn parse_impairments(s: &Reader, read: &FileReader) -> Result<Impairments, Confi
     })
 }
 
+/// A vector of exactly `n` numbers.
+fn vec_n(r: &Reader, key: &str, n: usize) -> Result<Vec<f64>, ConfigError> {
+    let v = r.vec_f64(key)?;
+    if v.len() != n {
+        return Err(r.error(
+            key,
+            format!("has {} entries, the robot has {n} joints", v.len()),
+        ));
+    }
+    Ok(v)
+}
+
+fn positive_entries(r: &Reader, key: &str, v: &[f64], why: &str) -> Result<(), ConfigError> {
+    if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| **x <= 0.0) {
+        return Err(r.error(key, format!("entry {i} = {x}: {why}")));
+    }
+    Ok(())
+}
+
+fn parse_wall(r: &Reader, n: usize) -> Result<Option<Wall>, ConfigError> {
+    let Some(w) = r.opt_table("wall")? else {
+        return Ok(None);
+    };
+    let point = vec_n(&w, "point", n)?;
+    let normal = vec_n(&w, "normal", n)?;
+    let norm = normal.iter().map(|x| x * x).sum::<f64>().sqrt();
+    if norm == 0.0 {
+        return Err(w.error("normal", "the wall normal cannot be zero"));
+    }
+    let stiffness = w.f64("stiffness")?;
+    let damping = w.f64_or("damping", 0.0)?;
+    if stiffness <= 0.0 || damping < 0.0 {
+        return Err(w.error("stiffness", "need stiffness > 0 and damping >= 0"));
+    }
+    w.finish()?;
+    Ok(Some(Wall {
+        point,
+        normal: normal.iter().map(|x| x / norm).collect(),
+        stiffness,
+        damping,
+    }))
+}
+
+fn parse_teleop_master(r: &Reader) -> Result<TeleopMasterSpec, ConfigError> {
+    let model = r.str("model")?;
+    let m = model_by_name(&model, &ModelOverrides::default())
+        .map_err(|e| r.error("model", e.to_string()))?;
+    let n = m.dof();
+    let q0 = r.opt_vec_f64("q0")?.unwrap_or_else(|| vec![0.0; n]);
+    let qd0 = r.opt_vec_f64("qd0")?.unwrap_or_else(|| vec![0.0; n]);
+    if q0.len() != n || qd0.len() != n {
+        return Err(r.error("q0", format!("q0 and qd0 need {n} entries")));
+    }
+    let lambda = vec_n(r, "lambda", n)?;
+    positive_entries(r, "lambda", &lambda, "Λ must be positive definite (5.4)")?;
+    let lambda_hat = match r.opt_vec_f64("lambda_hat")? {
+        None => lambda.iter().map(|l| l / 1.01).collect(),
+        Some(v) => {
+            if v.len() != n {
+                return Err(r.error(
+                    "lambda_hat",
+                    format!("has {} entries, the robot has {n} joints", v.len()),
+                ));
+            }
+            v
+        }
+    };
+    positive_entries(
+        r,
+        "lambda_hat",
+        &lambda_hat,
+        "Λ̂ must be positive definite (5.16)",
+    )?;
+    if let Some(j) = (0..n).find(|&j| lambda_hat[j] >= lambda[j]) {
+        return Err(r.error(
+            "lambda_hat",
+            format!(
+                "Λ̂[{j}] = {} >= Λ[{j}] = {}: Theorems 5.4.1-5.4.2 need Λ̂ < Λ (the proof of (5.20) uses Λ - Λ̂ > 0)",
+                lambda_hat[j], lambda[j]
+            ),
+        ));
+    }
+    let b_free = vec_n(r, "b_free", n)?;
+    positive_entries(
+        r,
+        "b_free",
+        &b_free,
+        "the free-motion wave impedance must be > 0",
+    )?;
+    let b_cont = vec_n(r, "b_cont", n)?;
+    if let Some(j) = (0..n).find(|&j| b_cont[j] < b_free[j]) {
+        return Err(r.error("b_cont", format!("b_cont[{j}] = {} < b_free[{j}] = {}: the contact impedance must be >= the free one", b_cont[j], b_free[j])));
+    }
+    let mode = r.opt_str("impedance")?.unwrap_or_else(|| "adaptive".into());
+    let law = match (mode.as_str(), r.opt_str("law")?.as_deref()) {
+        ("constant", _) => ImpedanceLaw::Constant,
+        ("adaptive", Some("ramp") | None) => ImpedanceLaw::Ramp,
+        ("adaptive", Some("proportional")) => ImpedanceLaw::Proportional,
+        ("adaptive", Some(l)) => {
+            return Err(r.error(
+                "law",
+                format!(
+                    "unknown impedance law \"{l}\" (known: ramp (5.5.1), proportional (5.5.2))"
+                ),
+            ))
+        }
+        (m, _) => {
+            return Err(r.error(
+                "impedance",
+                format!("unknown impedance mode \"{m}\" (known: adaptive, constant)"),
+            ))
+        }
+    };
+    let o = r.table("operator")?;
+    let operator = match o.str("model")?.as_str() {
+        "force-then-pd" => Operator::ForceThenPd {
+            force: vec_n(&o, "force", n)?,
+            switch_time: o.f64("switch_time")?,
+            kp: vec_n(&o, "kp", n)?,
+            kd: vec_n(&o, "kd", n)?,
+        },
+        "pd-hand" => {
+            let (t_go, t_move, t_hold) = (o.f64("t_go")?, o.f64("t_move")?, o.f64("t_hold")?);
+            if t_move <= 0.0 || t_go < 0.0 || t_hold < 0.0 {
+                return Err(o.error("t_move", "need t_go >= 0, t_move > 0, t_hold >= 0"));
+            }
+            let f_max = vec_n(&o, "f_max", n)?;
+            positive_entries(
+                &o,
+                "f_max",
+                &f_max,
+                "Theorem 5.4.2 assumes a bounded human force",
+            )?;
+            Operator::PdHand {
+                q0: vec_n(&o, "q0", n)?,
+                q_c: vec_n(&o, "q_c", n)?,
+                t_go,
+                t_move,
+                t_hold,
+                kp: vec_n(&o, "kp", n)?,
+                kd: vec_n(&o, "kd", n)?,
+                f_max,
+            }
+        }
+        other => {
+            return Err(o.error(
+                "model",
+                format!("unknown operator \"{other}\" (known: force-then-pd, pd-hand)"),
+            ))
+        }
+    };
+    o.finish()?;
+    let substeps = r.opt_u64("substeps")?.unwrap_or(4).max(1) as usize;
+    Ok(TeleopMasterSpec {
+        model,
+        q0,
+        qd0,
+        lambda,
+        impedance: Impedance {
+            law,
+            b_free,
+            b_cont,
+            lambda_hat,
+        },
+        operator,
+        substeps,
+    })
+}
+
 fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
     let top = Reader::new("", root)?;
     let sc = top.table("scenario")?;
@@ -586,6 +793,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
                     q0,
                     qd0,
                     substeps,
+                    wall: parse_wall(r, n_dof)?,
                 })
             }
             "controller" => {
@@ -627,13 +835,48 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
                         let substeps = r.opt_u64("substeps")?.unwrap_or(1).max(1) as usize;
                         NodeKind::Controller(ControllerSpec::Mrrc { params, substeps })
                     }
+                    "teleop-slave" => {
+                        let model = r.str("model")?;
+                        let m = model_by_name(&model, &ModelOverrides::default())
+                            .map_err(|e| r.error("model", e.to_string()))?;
+                        let lambda = vec_n(r, "lambda", m.dof())?;
+                        positive_entries(
+                            r,
+                            "lambda",
+                            &lambda,
+                            "Λ must be positive definite (5.4)",
+                        )?;
+                        // b0 is filled in from the master once all nodes are read
+                        let master = r.str("master")?;
+                        NodeKind::Controller(ControllerSpec::TeleopSlave(TeleopSlaveSpec {
+                            master,
+                            model,
+                            lambda,
+                            b0: vec![],
+                        }))
+                    }
                     other => {
-                        return Err(r.error("law", format!("unknown law \"{other}\" (known: mrrc)")))
+                        return Err(r.error(
+                            "law",
+                            format!("unknown law \"{other}\" (known: mrrc, teleop-slave)"),
+                        ))
                     }
                 }
             }
+            "master" if r.opt_str("mode")?.as_deref() == Some("teleop") => {
+                need_rate(r)?;
+                NodeKind::TeleopMaster(parse_teleop_master(r)?)
+            }
             "master" => {
                 need_rate(r)?;
+                if let Some(m) = r.opt_str("mode")? {
+                    if m != "reference" {
+                        return Err(r.error(
+                            "mode",
+                            format!("unknown master mode \"{m}\" (known: reference, teleop)"),
+                        ));
+                    }
+                }
                 let mut schedule = Vec::new();
                 for s in r.tables("schedule")? {
                     let at = s.f64("at")?;
@@ -771,6 +1014,43 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         }
     }
 
+    // Teleoperation: the slave runs the master's Λ and starts from its b_free;
+    // the slave controller's model must be the robot it drives.
+    let masters: Vec<(String, TeleopMasterSpec)> = nodes
+        .iter()
+        .filter_map(|n| {
+            if let NodeKind::TeleopMaster(m) = &n.kind {
+                Some((n.name.clone(), m.clone()))
+            } else {
+                None
+            }
+        })
+        .collect();
+    for (n, (_, r)) in nodes.iter_mut().zip(&readers) {
+        if let NodeKind::Controller(ControllerSpec::TeleopSlave(c)) = &mut n.kind {
+            let master = c.master.clone();
+            let Some((_, m)) = masters.iter().find(|(name, _)| *name == master) else {
+                return Err(r.error(
+                    "master",
+                    format!("no teleoperation master named \"{master}\""),
+                ));
+            };
+            if m.lambda != c.lambda {
+                return Err(r.error(
+                    "lambda",
+                    format!(
+                        "{:?} differs from the master's Λ {:?}: both sides run (5.4) with one Λ",
+                        c.lambda, m.lambda
+                    ),
+                ));
+            }
+            if m.model != c.model {
+                return Err(r.error("model", format!("{} differs from the master's model {}: the teleoperators of Chapter 5 are identical", c.model, m.model)));
+            }
+            c.b0 = m.impedance.b_free.clone();
+        }
+    }
+
     // Stability: Theorem 3.3.1 needs b < ρ (ρ: the plant's advertised bound).
     for (n, (_, r)) in nodes.iter().zip(&readers) {
         if let NodeKind::Controller(ControllerSpec::Mrrc { params, .. }) = &n.kind {
@@ -838,10 +1118,13 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
                 settle_tolerance: m.f64_or("settle_tolerance", 0.05)?,
             };
             m.finish()?;
-            if spec.kind != "mrrc" {
+            if spec.kind != "mrrc" && spec.kind != "teleop" {
                 return Err(m.error(
                     "kind",
-                    format!("unknown metrics kind \"{}\" (known: mrrc)", spec.kind),
+                    format!(
+                        "unknown metrics kind \"{}\" (known: mrrc, teleop)",
+                        spec.kind
+                    ),
                 ));
             }
             for (k, v) in [
@@ -1023,5 +1306,61 @@ delay = 1.0
             }
             _ => panic!(),
         }
+    }
+
+    #[test]
+    fn teleop_graphs_parse_and_bad_impedance_designs_are_refused() {
+        let src = include_str!("../../launch/graphs/teleop_2dof_wall.toml");
+        let g = Graph::from_toml("t2.toml", src, &[]).unwrap();
+        let NodeKind::Controller(ControllerSpec::TeleopSlave(s)) = &g.node("slave").unwrap().kind
+        else {
+            panic!()
+        };
+        assert_eq!(
+            s.b0,
+            vec![0.8, 0.6],
+            "the slave starts from the master's b_free"
+        );
+        Graph::from_toml(
+            "t1.toml",
+            include_str!("../../launch/graphs/teleop_1dof_wall.toml"),
+            &[],
+        )
+        .unwrap();
+        let e = |set: &str| {
+            Graph::from_toml("t2.toml", src, &[set.to_string()])
+                .unwrap_err()
+                .to_string()
+        };
+        let m = e("master.lambda_hat=[10.0, 7.0]");
+        assert!(
+            m.contains("nodes.master.lambda_hat") && m.contains("Λ̂ < Λ") && m.contains("5.20"),
+            "{m}"
+        );
+        let m = e("master.b_free=[0.0, 0.6]");
+        assert!(
+            m.contains("nodes.master.b_free") && m.contains("must be > 0"),
+            "{m}"
+        );
+        let m = e("master.b_cont=[12.0, 0.5]");
+        assert!(
+            m.contains("nodes.master.b_cont") && m.contains("b_cont[1] = 0.5 < b_free[1] = 0.6"),
+            "{m}"
+        );
+        let m = e("master.impedance=wobbly");
+        assert!(m.contains("unknown impedance mode"), "{m}");
+        let m = e("slave.lambda=[10.0, 7.0]");
+        assert!(m.contains("differs from the master's Λ"), "{m}");
+        // a line of the file is named for errors written in it
+        let bad = src.replace("b_free = [0.8, 0.6]", "b_free = [-0.8, 0.6]");
+        let line = bad
+            .lines()
+            .position(|l| l.starts_with("b_free = [-0.8"))
+            .unwrap()
+            + 1;
+        let m = Graph::from_toml("t2.toml", &bad, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(m.starts_with(&format!("t2.toml:{line}:")), "{m}");
     }
 }

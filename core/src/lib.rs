@@ -18,6 +18,7 @@ pub mod msg;
 pub mod netem;
 pub mod sim;
 pub mod stats;
+pub mod teleop_logic;
 pub mod wave;
 
 pub use nalgebra::{DMatrix, DVector};

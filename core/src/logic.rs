@@ -70,6 +70,12 @@ pub fn build_logic(graph: &Graph, name: &str) -> Result<Box<dyn NodeLogic>, Stri
             Box::new(MrrcLogic::new(spec, m))
         }
         NodeKind::Master(m) => Box::new(MasterLogic::new(spec, m)),
+        NodeKind::TeleopMaster(m) => {
+            Box::new(crate::teleop_logic::TeleopMasterLogic::new(spec, m)?)
+        }
+        NodeKind::Controller(ControllerSpec::TeleopSlave(c)) => {
+            Box::new(crate::teleop_logic::TeleopSlaveLogic::new(spec, c)?)
+        }
         NodeKind::Channel(c) => Box::new(ChannelLogic::new(c, graph.seed, &spec.name)),
     })
 }
@@ -88,6 +94,7 @@ pub struct PlantLogic {
     tau: DVector<f64>,
     w: DVector<f64>,
     b: f64,
+    wall: Option<crate::dynamics::Wall>,
 }
 
 impl PlantLogic {
@@ -107,6 +114,7 @@ impl PlantLogic {
             tau: DVector::zeros(n),
             w: DVector::zeros(n),
             b: 0.0,
+            wall: p.wall.clone(),
         })
     }
 
@@ -162,6 +170,13 @@ impl NodeLogic for PlantLogic {
     }
     fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
         let s = &self.plant.state;
+        let n = s.q.len();
+        // the force sensor reads the environment's reaction at the sample time
+        let f = self
+            .wall
+            .as_ref()
+            .map(|w| w.force(&s.q, &s.qd))
+            .unwrap_or_else(|| DVector::zeros(n));
         out.push(Emit::Body {
             port: 0,
             body: Body::State {
@@ -169,10 +184,17 @@ impl NodeLogic for PlantLogic {
                 qd: s.qd.as_slice().to_vec(),
                 w: self.w.as_slice().to_vec(),
                 b: self.b,
+                f: f.as_slice().to_vec(),
             },
         });
         let tau = self.tau.clone();
-        self.plant.step(&tau, self.period);
+        match self.wall.clone() {
+            // the contact force acts continuously within the step
+            Some(wall) => self
+                .plant
+                .step_with(&tau, self.period, |q, qd| wall.force(q, qd)),
+            None => self.plant.step(&tau, self.period),
+        }
     }
 }
 

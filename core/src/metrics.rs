@@ -137,6 +137,112 @@ pub fn mrrc_metrics(
     })
 }
 
+fn norm(v: &[f64]) -> f64 {
+    v.iter().map(|x| x * x).sum::<f64>().sqrt()
+}
+
+fn diff(a: &[f64], b: &[f64]) -> Vec<f64> {
+    a.iter().zip(b).map(|(x, y)| x - y).collect()
+}
+
+/// Metrics of a teleoperation scenario (Chapter 5), from the master's
+/// monitor (q_m, q̇_m, f_m = operator force, b_m) and the slave robot's state
+/// (q_s, q̇_s, f_s = contact force). `t_m` is the master-to-slave delay,
+/// `lambda` the master's Λ.
+///
+/// - contact interval: from the first to the last slave sample with f_s ≠ 0;
+///   a sample of it is *static* when ‖q̇_m‖ and ‖q̇_s‖ are below 1e-2 then
+///   and 0.1 s later;
+/// - `contact_error`: ‖q_m - q_s‖ over the contact: its mean, its value at
+///   the end of contact, and its value at the last static sample (the
+///   position drift at rest against the wall, what Section 5.5 reports);
+/// - `free_motion_error`: max ‖q_m - q_s‖ after the contact ended;
+/// - `rms_tracking_error`: RMS of ‖q_m(t - T_m) - q_s(t)‖ over the run;
+/// - `force_reflection_error`: ‖f_m + f_s‖ at the last static sample, (5.3);
+/// - `quasi_static_error_prediction`: 2‖(b_m Λ)⁻¹ f_m‖ at that sample, the
+///   steady-state error of Section 5.4.4 (exact only once b_m is constant).
+pub fn teleop_metrics(master: &Series, slave: &Series, t_m: f64, lambda: &[f64]) -> Value {
+    let st = slave.times();
+    let sq = slave.vector_cols("q");
+    let sqd = slave.vector_cols("qd");
+    let sf = slave.vector_cols("f");
+    let row = |r: &Vec<f64>, cols: &[usize]| cols.iter().map(|&c| r[c]).collect::<Vec<f64>>();
+    let contact: Vec<usize> = (0..slave.rows.len())
+        .filter(|&i| norm(&row(&slave.rows[i], &sf)) > 0.0)
+        .collect();
+    let err_at = |i: usize| -> Option<f64> {
+        let qm = master.vector_at("q", st[i])?;
+        Some(norm(&diff(&qm, &row(&slave.rows[i], &sq))))
+    };
+    let is_static = |i: usize| -> bool {
+        let r = &slave.rows[i];
+        norm(&row(r, &sf)) > 0.0
+            && norm(&row(r, &sqd)) < 1e-2
+            && master
+                .vector_at("qd", st[i])
+                .is_some_and(|v| norm(&v) < 1e-2)
+    };
+    let mut out = json!({
+        "contact_interval_s": null,
+        "contact_error": null,
+        "free_motion_error": null,
+        "force_reflection_error": null,
+        "quasi_static_error_prediction": null,
+    });
+    if let (Some(&a), Some(&b)) = (contact.first(), contact.last()) {
+        let errs: Vec<f64> = (a..=b).filter_map(err_at).collect();
+        let mean = errs.iter().sum::<f64>() / errs.len().max(1) as f64;
+        let free = (b + 1..slave.rows.len())
+            .filter_map(err_at)
+            .fold(None, |m: Option<f64>, e| Some(m.map_or(e, |m| m.max(e))));
+        // static: at rest now and still 0.1 s later (so the instant an input
+        // jumps, before the robots have had time to move, does not count)
+        let later = |i: usize| st.partition_point(|t| *t < st[i] + 0.1).min(st.len() - 1);
+        let last_static = (a..=b).rev().find(|&i| is_static(i) && is_static(later(i)));
+        let mut stat = json!(null);
+        if let Some(i) = last_static {
+            let t = st[i];
+            let f_s = row(&slave.rows[i], &sf);
+            let fm = master.vector_at("f", t).unwrap_or_default();
+            let bm = master.vector_at("b", t).unwrap_or_default();
+            let refl = norm(&fm.iter().zip(&f_s).map(|(x, y)| x + y).collect::<Vec<_>>());
+            let pred = 2.0
+                * norm(
+                    &fm.iter()
+                        .zip(&bm)
+                        .zip(lambda)
+                        .map(|((f, b), l)| f / (b * l))
+                        .collect::<Vec<_>>(),
+                );
+            out["force_reflection_error"] = json!(refl);
+            out["quasi_static_error_prediction"] = json!(pred);
+            stat = json!({ "t": t, "error": err_at(i), "f_m": fm, "f_s": f_s, "b_m": bm });
+        }
+        out["contact_interval_s"] = json!([st[a], st[b]]);
+        out["contact_error"] =
+            json!({ "mean": mean, "at_end_of_contact": err_at(b), "static": stat["error"] });
+        out["last_static_contact"] = stat;
+        out["free_motion_error"] = json!(free);
+    }
+    let mut sq_sum = 0.0;
+    let mut count = 0usize;
+    for (i, &t) in st.iter().enumerate() {
+        if t < t_m {
+            continue;
+        }
+        if let Some(qm) = master.vector_at("q", t - t_m) {
+            let e = norm(&diff(&qm, &row(&slave.rows[i], &sq)));
+            sq_sum += e * e;
+            count += 1;
+        }
+    }
+    out["rms_tracking_error"] = json!((count > 0).then(|| (sq_sum / count as f64).sqrt()));
+    out["b_m_final"] = json!(master.last_vector("b"));
+    out["final_q_m"] = json!(master.last_vector("q"));
+    out["final_q_s"] = json!(slave.last_vector("q"));
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever [`Envelope`] or [`Body`] changes shape.
-pub const SCHEMA_VERSION: u16 = 1;
+pub const SCHEMA_VERSION: u16 = 2;
 
 /// First four bytes of every envelope on the wire: tells a lagnet message
 /// from arbitrary bytes before the version is even looked at.
@@ -40,11 +40,13 @@ pub struct Envelope {
 pub enum Body {
     /// Plant output: state and the wave it was applying at `stamp` (echoed
     /// so the controller can decode v without knowing the delays, (3.41)).
+    /// `f` is the environment force the plant's sensor reads (zero in free motion).
     State {
         q: Vec<f64>,
         qd: Vec<f64>,
         w: Vec<f64>,
         b: f64,
+        f: Vec<f64>,
     },
     /// Wave variable with the impedance it was encoded with: τ = √(2b) w.
     Wave { w: Vec<f64>, b: f64 },
@@ -64,6 +66,26 @@ pub enum Body {
     },
     /// Wave energy stored in each route of a channel, (3.15)/(5.13).
     ChannelEnergy { stored: Vec<f64> },
+    /// Teleoperation wave (u_m or v_s) with the diagonal impedance it was
+    /// encoded with (b_m(t) travels with u_m, (5.16)) and, from the slave,
+    /// its contact-force reading f_s.
+    TeleopWave {
+        wave: Vec<f64>,
+        b: Vec<f64>,
+        force: Vec<f64>,
+    },
+    /// One side of a teleoperator, for recording and metrics: robot state,
+    /// the operator's (master) or environment's (slave) force, the
+    /// coordination torque τ, the impedance, and the other side's force as
+    /// it arrived (master: f_s(t - T_s)).
+    TeleopMonitor {
+        q: Vec<f64>,
+        qd: Vec<f64>,
+        f: Vec<f64>,
+        tau: Vec<f64>,
+        b: Vec<f64>,
+        f_remote: Vec<f64>,
+    },
 }
 
 /// Why a received message was refused.
@@ -104,6 +126,8 @@ impl Body {
             Body::Reference { .. } => "reference",
             Body::MrrcMonitor { .. } => "mrrc_monitor",
             Body::ChannelEnergy { .. } => "channel_energy",
+            Body::TeleopWave { .. } => "teleop_wave",
+            Body::TeleopMonitor { .. } => "teleop_monitor",
         }
     }
 
@@ -111,11 +135,12 @@ impl Body {
     /// flattened as `name[i]`. Used by the recorder and the metrics.
     pub fn fields(&self) -> Vec<(&'static str, &[f64])> {
         match self {
-            Body::State { q, qd, w, b } => vec![
+            Body::State { q, qd, w, b, f } => vec![
                 ("q", q),
                 ("qd", qd),
                 ("w", w),
                 ("b", std::slice::from_ref(b)),
+                ("f", f),
             ],
             Body::Wave { w, b } => vec![("w", w), ("b", std::slice::from_ref(b))],
             Body::Torque { tau } => vec![("tau", tau)],
@@ -138,6 +163,24 @@ impl Body {
                 ("energy", energy),
             ],
             Body::ChannelEnergy { stored } => vec![("stored", stored)],
+            Body::TeleopWave { wave, b, force } => vec![("wave", wave), ("b", b), ("force", force)],
+            Body::TeleopMonitor {
+                q,
+                qd,
+                f,
+                tau,
+                b,
+                f_remote,
+            } => {
+                vec![
+                    ("q", q),
+                    ("qd", qd),
+                    ("f", f),
+                    ("tau", tau),
+                    ("b", b),
+                    ("f_remote", f_remote),
+                ]
+            }
         }
     }
 
@@ -150,6 +193,8 @@ impl Body {
             (Body::State { w, .. }, "w") | (Body::Wave { w, .. }, "w") => Some(w),
             (Body::Torque { tau }, "tau") => Some(tau),
             (Body::Reference { q_d }, "q_d") => Some(q_d),
+            (Body::State { f, .. }, "f") => Some(f),
+            (Body::TeleopWave { force, .. }, "force") => Some(force),
             _ => None,
         }
     }
@@ -158,7 +203,8 @@ impl Body {
     pub fn columns(&self) -> Vec<String> {
         let mut out = Vec::new();
         for (name, v) in self.fields() {
-            if v.len() == 1 && matches!(name, "b") {
+            let scalar_b = matches!(self, Body::State { .. } | Body::Wave { .. });
+            if v.len() == 1 && name == "b" && scalar_b {
                 out.push(name.to_string());
             } else {
                 out.extend((0..v.len()).map(|i| format!("{name}[{i}]")));
@@ -263,6 +309,7 @@ mod tests {
                 qd: vec![0.1, -0.2],
                 w: vec![0.0, 0.5],
                 b: 0.3,
+                f: vec![0.0, 0.0],
             },
         )
     }
@@ -335,7 +382,7 @@ mod tests {
     fn columns_flatten_vectors() {
         assert_eq!(
             sample().body.columns(),
-            vec!["q[0]", "q[1]", "qd[0]", "qd[1]", "w[0]", "w[1]", "b"]
+            vec!["q[0]", "q[1]", "qd[0]", "qd[1]", "w[0]", "w[1]", "b", "f[0]", "f[1]"]
         );
     }
 }

@@ -57,12 +57,48 @@ pub fn metrics(dir: &Path, g: &Graph) -> Value {
         return Value::Null;
     };
     let r = (|| -> Result<Value, String> {
+        if m.kind == "teleop" {
+            // plant = the slave robot, reference = the master
+            let slave = read_series(dir, &m.plant, "state")?;
+            let master = read_series(dir, &m.reference, "monitor")?;
+            let (t_m, lambda) = teleop_params(g, &m.reference);
+            return Ok(lagnet::metrics::teleop_metrics(
+                &master, &slave, t_m, &lambda,
+            ));
+        }
         let plant = read_series(dir, &m.plant, "state")?;
         let monitor = read_series(dir, &m.controller, "monitor")?;
         let reference = read_series(dir, &m.reference, "reference")?;
         Ok(mrrc_metrics(m, &plant, &monitor, &reference))
     })();
     r.unwrap_or_else(|e| json!({ "error": e }))
+}
+
+/// The master's Λ and the nominal delay of the route that carries its wave.
+fn teleop_params(g: &Graph, master: &str) -> (f64, Vec<f64>) {
+    let lambda = match g.node(master).map(|n| &n.kind) {
+        Some(NodeKind::TeleopMaster(m)) => m.lambda.clone(),
+        _ => vec![],
+    };
+    let key = format!("{master}/wave");
+    let t_m = g
+        .nodes
+        .iter()
+        .filter_map(|n| {
+            if let NodeKind::Channel(c) = &n.kind {
+                Some(c)
+            } else {
+                None
+            }
+        })
+        .flat_map(|c| c.routes.iter())
+        .find(|r| r.from == key)
+        .map(|r| match &r.imp.delay {
+            lagnet::netem::DelayModel::Constant(d) => *d,
+            _ => 0.0,
+        })
+        .unwrap_or(0.0);
+    (t_m, lambda)
 }
 
 /// Timing and loss figures from the nodes' reports (`run` mode).
@@ -248,8 +284,17 @@ pub fn print(s: &Value, dir: &Path) {
             "final_tracking_error",
             "settle_time_s",
             "compensator_energy_final",
+            "contact_interval_s",
+            "contact_error",
+            "free_motion_error",
+            "rms_tracking_error",
+            "force_reflection_error",
+            "quasi_static_error_prediction",
+            "b_m_final",
         ] {
-            println!("  {k:26} {}", fmt_val(&m[k]));
+            if !m[k].is_null() {
+                println!("  {k:30} {}", fmt_val(&m[k]));
+            }
         }
     }
     let t = &s["timing"];
@@ -297,6 +342,11 @@ pub fn print(s: &Value, dir: &Path) {
 
 fn fmt_val(v: &Value) -> String {
     match v {
+        Value::Object(o) => o
+            .iter()
+            .map(|(k, v)| format!("{k} {}", fmt_val(v)))
+            .collect::<Vec<_>>()
+            .join(", "),
         Value::Array(a) => format!("[{}]", a.iter().map(fmt_val).collect::<Vec<_>>().join(", ")),
         Value::Number(n) => format!("{:.4}", n.as_f64().unwrap_or(f64::NAN)),
         other => other.to_string(),

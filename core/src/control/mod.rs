@@ -2,3 +2,4 @@
 //! inputs; none reads a clock or touches I/O.
 
 pub mod mrrc;
+pub mod teleop;

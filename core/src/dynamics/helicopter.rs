@@ -1,4 +1,5 @@
-//! The E-Flite μ-CX coaxial helicopter of Section 3.5, eq. (3.36)-(3.38).
+//! Point-mass models: the E-Flite μ-CX coaxial helicopter of Section 3.5,
+//! (3.36)-(3.38), and the 1-DOF teleoperators of Section 5.5.1.
 
 use super::LagrangianModel;
 use nalgebra::{DMatrix, DVector};
@@ -47,5 +48,39 @@ impl LagrangianModel for Helicopter4 {
     }
     fn rho(&self) -> f64 {
         self.rho
+    }
+}
+
+/// The 1-DOF teleoperators of Section 5.5.1: M = 1 kg, C = 0, g = 0, no
+/// dissipation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mass1 {
+    pub mass: f64,
+}
+
+impl Default for Mass1 {
+    fn default() -> Self {
+        Self { mass: 1.0 }
+    }
+}
+
+impl LagrangianModel for Mass1 {
+    fn name(&self) -> &'static str {
+        "mass1"
+    }
+    fn dof(&self) -> usize {
+        1
+    }
+    fn inertia(&self, _q: &DVector<f64>) -> DMatrix<f64> {
+        DMatrix::identity(1, 1) * self.mass
+    }
+    fn coriolis(&self, _q: &DVector<f64>, _qd: &DVector<f64>) -> DMatrix<f64> {
+        DMatrix::zeros(1, 1)
+    }
+    fn dissipation(&self, qd: &DVector<f64>) -> DVector<f64> {
+        DVector::zeros(qd.len())
+    }
+    fn rho(&self) -> f64 {
+        0.0
     }
 }

@@ -111,7 +111,12 @@ mod tests {
                 (lhs - rhs).abs() / scale < 1e-5,
                 "{name}: ΔH = {lhs}, ∫(q̇ᵀu - q̇ᵀD) = {rhs}"
             );
-            assert!(dissipated > 0.0);
+            // dissipative models lose energy; the undamped teleoperators none
+            if p.model.rho() > 0.0 {
+                assert!(dissipated > 0.0);
+            } else {
+                assert_eq!(dissipated, 0.0);
+            }
         }
     }
 

@@ -1,4 +1,5 @@
-//! The 2-DOF planar manipulator of Section 3.4 (Fig. 3.3).
+//! Planar two-link arms: the manipulator of Section 3.4 (Fig. 3.3) and the
+//! teleoperation robots of Section 5.5.2 (5.23).
 
 use super::LagrangianModel;
 use nalgebra::{DMatrix, DVector};
@@ -21,16 +22,95 @@ pub struct Manipulator2 {
 
 impl Manipulator2 {
     pub const RHO: f64 = 0.50;
-    const A1: f64 = 52.72e-2;
-    const C1: f64 = 5.85e-2 / 2.0; // M11 = A1 + 2 C1 cos q2
-    const A2: f64 = 3.27e-2;
-    const C2: f64 = 2.92e-2; // M12 = A2 + C2 cos q2
-    const A3: f64 = 3.27e-2;
+    /// M11 = a1 + 2 c1 cos q2, M12 = a2 + c2 cos q2, M22 = a3.
+    pub const LINKS: TwoLink = TwoLink {
+        a1: 52.72e-2,
+        c1: 5.85e-2 / 2.0,
+        a2: 3.27e-2,
+        c2: 2.92e-2,
+        a3: 3.27e-2,
+    };
 }
 
 impl Default for Manipulator2 {
     fn default() -> Self {
         Self { rho: Self::RHO }
+    }
+}
+
+/// Inertia constants of a planar two-link revolute arm:
+/// M = [[a1 + 2 c1 cos q2, a2 + c2 cos q2], [a2 + c2 cos q2, a3]], and C
+/// from the Christoffel symbols of M (2.4).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TwoLink {
+    pub a1: f64,
+    pub c1: f64,
+    pub a2: f64,
+    pub c2: f64,
+    pub a3: f64,
+}
+
+impl TwoLink {
+    pub fn inertia(&self, q: &DVector<f64>) -> DMatrix<f64> {
+        let c = q[1].cos();
+        let m1 = self.a1 + 2.0 * self.c1 * c;
+        let m2 = self.a2 + self.c2 * c;
+        DMatrix::from_row_slice(2, 2, &[m1, m2, m2, self.a3])
+    }
+
+    pub fn coriolis(&self, q: &DVector<f64>, qd: &DVector<f64>) -> DMatrix<f64> {
+        let s = q[1].sin();
+        let (d1, d2) = (qd[0], qd[1]);
+        DMatrix::from_row_slice(
+            2,
+            2,
+            &[
+                -self.c1 * s * d2,
+                -(self.c1 * d1 + self.c2 * d2) * s,
+                self.c1 * s * d1,
+                0.0,
+            ],
+        )
+    }
+}
+
+/// The 2-DOF planar robots of the teleoperation experiment, (5.23):
+/// α = 0.834 + 0.150 cos q2, β = 0.111 + 0.075 cos q2, γ = 0.111,
+/// δ = -0.075 sin q2 (kg·m²). The print is self-consistent (0.150 = 2·0.075),
+/// so C from (2.4) is exactly the printed C. No dissipation: Chapter 5
+/// "ignores previous restrictions regarding dissipative forces", and the
+/// bearing friction of the real testbed is not modelled.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Planar2;
+
+impl Planar2 {
+    pub const LINKS: TwoLink = TwoLink {
+        a1: 0.834,
+        c1: 0.075,
+        a2: 0.111,
+        c2: 0.075,
+        a3: 0.111,
+    };
+}
+
+impl LagrangianModel for Planar2 {
+    fn name(&self) -> &'static str {
+        "planar2"
+    }
+    fn dof(&self) -> usize {
+        2
+    }
+    fn inertia(&self, q: &DVector<f64>) -> DMatrix<f64> {
+        Self::LINKS.inertia(q)
+    }
+    fn coriolis(&self, q: &DVector<f64>, qd: &DVector<f64>) -> DMatrix<f64> {
+        Self::LINKS.coriolis(q, qd)
+    }
+    fn dissipation(&self, qd: &DVector<f64>) -> DVector<f64> {
+        DVector::zeros(qd.len())
+    }
+    fn rho(&self) -> f64 {
+        0.0
     }
 }
 
@@ -42,24 +122,10 @@ impl LagrangianModel for Manipulator2 {
         2
     }
     fn inertia(&self, q: &DVector<f64>) -> DMatrix<f64> {
-        let c = q[1].cos();
-        let m1 = Self::A1 + 2.0 * Self::C1 * c;
-        let m2 = Self::A2 + Self::C2 * c;
-        DMatrix::from_row_slice(2, 2, &[m1, m2, m2, Self::A3])
+        Self::LINKS.inertia(q)
     }
     fn coriolis(&self, q: &DVector<f64>, qd: &DVector<f64>) -> DMatrix<f64> {
-        let s = q[1].sin();
-        let (d1, d2) = (qd[0], qd[1]);
-        DMatrix::from_row_slice(
-            2,
-            2,
-            &[
-                -Self::C1 * s * d2,
-                -(Self::C1 * d1 + Self::C2 * d2) * s,
-                Self::C1 * s * d1,
-                0.0,
-            ],
-        )
+        Self::LINKS.coriolis(q, qd)
     }
     fn dissipation(&self, qd: &DVector<f64>) -> DVector<f64> {
         qd * self.rho
@@ -83,6 +149,18 @@ mod tests {
         let mq = m.inertia(&DVector::from_vec(vec![0.0, std::f64::consts::FRAC_PI_2]));
         assert!((mq[(0, 0)] - 52.72e-2).abs() < 1e-12);
         assert!((mq[(1, 0)] - 3.27e-2).abs() < 1e-12);
+    }
+
+    #[test]
+    fn planar2_matches_5_23() {
+        let q = DVector::from_vec(vec![0.3, 0.9]);
+        let qd = DVector::from_vec(vec![-0.7, 1.1]);
+        let m = Planar2.inertia(&q);
+        assert!((m[(0, 0)] - (0.834 + 0.150 * 0.9f64.cos())).abs() < 1e-12);
+        assert!((m[(0, 1)] - (0.111 + 0.075 * 0.9f64.cos())).abs() < 1e-12);
+        let d = -0.075 * 0.9f64.sin();
+        let printed = DMatrix::from_row_slice(2, 2, &[d * 1.1, d * (-0.7 + 1.1), -d * -0.7, 0.0]);
+        assert!((Planar2.coriolis(&q, &qd) - printed).abs().max() < 1e-12);
     }
 
     #[test]

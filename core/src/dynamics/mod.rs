@@ -1,13 +1,15 @@
 //! Lagrangian plant models, eq. (2.3) of the dissertation:
 //! `M(q) q̈ + C(q, q̇) q̇ + ∂F/∂q̇ + g(q) = u + f`.
 
+mod environment;
 mod helicopter;
 mod integrator;
 mod manipulator;
 
-pub use helicopter::Helicopter4;
+pub use environment::Wall;
+pub use helicopter::{Helicopter4, Mass1};
 pub use integrator::{PlantState, Rk4Plant};
-pub use manipulator::Manipulator2;
+pub use manipulator::{Manipulator2, Planar2, TwoLink};
 
 use nalgebra::{DMatrix, DVector};
 
@@ -42,7 +44,7 @@ pub trait LagrangianModel: Send + Sync + std::fmt::Debug {
 }
 
 /// Names accepted by [`model_by_name`].
-pub const KNOWN_MODELS: &[&str] = &["manipulator2", "helicopter4"];
+pub const KNOWN_MODELS: &[&str] = &["manipulator2", "helicopter4", "mass1", "planar2"];
 
 /// Optional overrides of a model's physical parameters.
 #[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -129,6 +131,25 @@ pub fn model_by_name(
                 rho: positive("rho", o.rho.unwrap_or(d.rho))?,
                 drag_quadratic: drag,
             }))
+        }
+        "mass1" | "planar2" => {
+            if o.rho.is_some()
+                || o.drag_quadratic.is_some()
+                || (name == "planar2" && o.mass.is_some())
+            {
+                return Err(ModelError::BadParameter {
+                    name: "rho/mass/drag_quadratic",
+                    value: f64::NAN,
+                    why: "this teleoperation model has no such parameter",
+                });
+            }
+            if name == "mass1" {
+                Ok(Box::new(Mass1 {
+                    mass: positive("mass", o.mass.unwrap_or(1.0))?,
+                }))
+            } else {
+                Ok(Box::new(Planar2))
+            }
         }
         other => Err(ModelError::Unknown(other.to_string())),
     }

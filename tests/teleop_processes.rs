@@ -1,0 +1,173 @@
+//! Chapter 5 end to end, as real processes: master-node (robot, operator,
+//! impedance), channel-node (T_m, T_s), controller-node (slave law),
+//! plant-node (slave robot, wall, force sensor).
+
+use lagnet_tests::*;
+use serde_json::Value;
+
+fn run_teleop(graph_file: &str, impedance: &str, name: &str) -> (Value, std::path::PathBuf) {
+    let dir = scratch(name);
+    let set = format!("master.impedance={impedance}");
+    let out = run(&[
+        "run",
+        &graph(graph_file),
+        "--set",
+        &set,
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "lagnet run {graph_file} {impedance} failed"
+    );
+    let s = summary(&dir);
+    assert_eq!(s["status"], "ok");
+    assert_eq!(s["timing"]["dropped"], 0, "{}", s["timing"]);
+    // the wave lines are passive for any b(t), (5.13): stored energy >= 0
+    let emin = s["channel"]["energy_min"].as_f64().unwrap();
+    assert!(emin >= -1e-9, "channel energy {emin}");
+    let mut binaries: Vec<&str> = s["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n["binary"].as_str().unwrap())
+        .collect();
+    binaries.sort();
+    assert_eq!(
+        binaries,
+        [
+            "channel-node",
+            "controller-node",
+            "master-node",
+            "plant-node"
+        ]
+    );
+    assert_clean(s["run_id"].as_str().unwrap());
+    (s, dir)
+}
+
+fn static_error(s: &Value) -> f64 {
+    s["metrics"]["contact_error"]["static"]
+        .as_f64()
+        .expect("a static contact was reached")
+}
+
+/// `run` and `sim` of the same graph agree sample by sample on the master's
+/// position. As for Chapter 3 the two differ only when a delivery is later
+/// than half a sample period, here 2 ms of simulated time = 200 us of wall
+/// time at speed 10, which the p99 of the delivery latency reaches (about
+/// one sample in a hundred). Each such sample shifts the stiff wall contact
+/// by one 4 ms period; measured differences are 1e-4..2e-3. Tolerance 1e-2
+/// (m or rad), under 1 % of the motion.
+fn assert_run_matches_sim(
+    graph_file: &str,
+    impedance: &str,
+    run_dir: &std::path::Path,
+    name: &str,
+) {
+    let sdir = scratch(name);
+    let set = format!("master.impedance={impedance}");
+    let out = run(&[
+        "sim",
+        &graph(graph_file),
+        "--set",
+        &set,
+        "--out",
+        sdir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success());
+    let (h, rr) = csv(&run_dir.join("master.monitor.csv"));
+    let (_, rs) = csv(&sdir.join("master.monitor.csv"));
+    assert_eq!(rr.len(), rs.len());
+    let qc: Vec<usize> = h
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| c.starts_with("q["))
+        .map(|(i, _)| i)
+        .collect();
+    let mut worst = 0.0f64;
+    for (a, b) in rr.iter().zip(&rs) {
+        assert!((a[0] - b[0]).abs() < 1e-9);
+        for &c in &qc {
+            worst = worst.max((a[c] - b[c]).abs());
+        }
+    }
+    eprintln!("{graph_file} {impedance}: max |q_m run - sim| = {worst:e}");
+    assert!(worst < 1e-2, "{graph_file}: run and sim differ by {worst}");
+    let _ = std::fs::remove_dir_all(&sdir);
+}
+
+/// Section 5.5.1. Constant b: the drift is the quasi-static 2|f_m|/(bΛ) =
+/// 4.8 m (printed 4.800 m) and static force reflection holds (Theorem
+/// 5.4.1: f_m → -f_s at rest in contact). Adaptive b: the drift falls by
+/// more than two orders of magnitude (printed 0.016 m; see the graph file
+/// for why it is Γ, not the quasi-static error, that makes it so small).
+#[test]
+fn one_dof_wall_constant_and_adaptive_impedance() {
+    let _l = graph_lock();
+    let (c, cdir) = run_teleop("teleop_1dof_wall.toml", "constant", "t1c");
+    let drift_c = static_error(&c);
+    assert!((drift_c - 4.8).abs() < 0.01, "constant-b drift {drift_c}");
+    let refl = c["metrics"]["force_reflection_error"].as_f64().unwrap();
+    assert!(
+        refl < 0.01,
+        "static force reflection |f_m + f_s| = {refl} N"
+    );
+    let pred = c["metrics"]["quasi_static_error_prediction"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        (pred - drift_c).abs() < 0.01,
+        "2|f_m|/(bΛ) = {pred} vs {drift_c}"
+    );
+    assert_eq!(c["metrics"]["b_m_final"][0], 1.0);
+    assert_run_matches_sim("teleop_1dof_wall.toml", "constant", &cdir, "t1c-sim");
+
+    let (a, adir) = run_teleop("teleop_1dof_wall.toml", "adaptive", "t1a");
+    let drift_a = static_error(&a);
+    assert!(
+        drift_a < 0.05 && drift_a < drift_c / 100.0,
+        "adaptive-b drift {drift_a}"
+    );
+    let b_static = a["metrics"]["last_static_contact"]["b_m"][0]
+        .as_f64()
+        .unwrap();
+    assert!(b_static > 40.0, "b_m grew to {b_static} in contact");
+    // back in free motion b returns to b_free and the robots to the origin
+    assert!((a["metrics"]["b_m_final"][0].as_f64().unwrap() - 1.0).abs() < 1e-9);
+    assert!(a["metrics"]["final_q_s"][0].as_f64().unwrap().abs() < 0.01);
+    assert_run_matches_sim("teleop_1dof_wall.toml", "adaptive", &adir, "t1a-sim");
+    let _ = std::fs::remove_dir_all(&cdir);
+    let _ = std::fs::remove_dir_all(&adir);
+}
+
+/// Section 5.5.2: the contact error with the adaptive b is several times
+/// smaller than with b = b_free (the experiment: 0.79 → 0.12 rad).
+#[test]
+fn two_dof_wall_adaptive_impedance_cuts_the_contact_error() {
+    let _l = graph_lock();
+    let (c, cdir) = run_teleop("teleop_2dof_wall.toml", "constant", "t2c");
+    let (a, adir) = run_teleop("teleop_2dof_wall.toml", "adaptive", "t2a");
+    let (ec, ea) = (static_error(&c), static_error(&a));
+    eprintln!("2-DOF static contact error: constant {ec:.3} rad, adaptive {ea:.3} rad");
+    assert!(
+        ea * 3.0 < ec,
+        "adaptive {ea} is not several times below constant {ec}"
+    );
+    // the impedance reached b_cont in contact and went back to b_free
+    let b = &a["metrics"]["last_static_contact"]["b_m"];
+    assert!(
+        (b[0].as_f64().unwrap() - 12.0).abs() < 0.1 && (b[1].as_f64().unwrap() - 9.0).abs() < 0.1,
+        "{b}"
+    );
+    let bf = vec_of(&a["metrics"]["b_m_final"]);
+    assert!(
+        (bf[0] - 0.8).abs() < 1e-6 && (bf[1] - 0.6).abs() < 1e-6,
+        "{bf:?}"
+    );
+    // static force reflection with b = b_free (Theorem 5.4.1)
+    assert!(c["metrics"]["force_reflection_error"].as_f64().unwrap() < 0.01);
+    assert_run_matches_sim("teleop_2dof_wall.toml", "adaptive", &adir, "t2a-sim");
+    let _ = std::fs::remove_dir_all(&cdir);
+    let _ = std::fs::remove_dir_all(&adir);
+}
