@@ -46,7 +46,10 @@ fn delivery_error_at_1khz_is_within_bounds() {
             .fold(0.0, f64::max);
         for r in s["channel"]["routes"].as_array().unwrap() {
             let p50 = r["delivery_error_us"]["p50"].as_f64().unwrap();
-            assert!(p50 < 400.0, "attempt {attempt}: delivery error p50 {p50} us ≥ 0.4 ms: {r}");
+            assert!(
+                p50 < 400.0,
+                "attempt {attempt}: delivery error p50 {p50} us ≥ 0.4 ms: {r}"
+            );
         }
         eprintln!("attempt {attempt}: worst route delivery error p99 {worst_p99} us");
         assert_clean(s["run_id"].as_str().unwrap());

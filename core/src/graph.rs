@@ -43,6 +43,33 @@ pub struct Graph {
     pub nodes: Vec<NodeSpec>,
     /// The `--set` overrides that were applied, for the record.
     pub overrides: Vec<String>,
+    /// Figures the scenario draws at the end of a run (`[[figures]]`).
+    pub figures: Vec<FigureSpec>,
+}
+
+/// One figure: lines of recorded fields against time (or another field).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FigureSpec {
+    /// File stem in the run's `plots/` directory.
+    pub file: String,
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    /// Where the legend goes: upper-right (default), upper-left, lower-right, lower-left.
+    pub legend: String,
+    pub series: Vec<SeriesSpec>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeriesSpec {
+    /// Run-relative key of the topic.
+    pub key: String,
+    /// Column of the topic's CSV, e.g. `q[0]`.
+    pub field: String,
+    /// x column (default `t`).
+    pub x_field: Option<String>,
+    pub label: String,
+    pub dashed: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -1139,8 +1166,50 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             Some(spec)
         }
     };
+    let mut figures = Vec::new();
+    for f in top.tables("figures")? {
+        let file = f.str("file")?;
+        if !valid_name(&file) {
+            return Err(f.error("file", "use lowercase letters, digits, '_' or '-'"));
+        }
+        let mut series = Vec::new();
+        for s in f.tables("series")? {
+            let key = s.str("key")?;
+            if !producers.contains_key(&key) {
+                return Err(s.error("key", format!("no node or route publishes key {key}")));
+            }
+            let field = s.str("field")?;
+            series.push(SeriesSpec {
+                label: s
+                    .opt_str("label")?
+                    .unwrap_or_else(|| format!("{key} {field}")),
+                key,
+                field,
+                x_field: s.opt_str("x_field")?,
+                dashed: s.opt_bool("dashed")?.unwrap_or(false),
+            });
+            s.finish()?;
+        }
+        if series.is_empty() {
+            return Err(f.error("series", "a figure needs at least one series"));
+        }
+        figures.push(FigureSpec {
+            title: f.opt_str("title")?.unwrap_or_else(|| file.clone()),
+            x_label: f.opt_str("x_label")?.unwrap_or_else(|| "time (s)".into()),
+            y_label: f.opt_str("y_label")?.unwrap_or_default(),
+            legend: match f.opt_str("legend")?.as_deref() {
+                None => "upper-right".into(),
+                Some(l @ ("upper-right" | "upper-left" | "lower-right" | "lower-left")) => l.to_string(),
+                Some(l) => return Err(f.error("legend", format!("unknown position \"{l}\" (known: upper-right, upper-left, lower-right, lower-left)"))),
+            },
+            file,
+            series,
+        });
+        f.finish()?;
+    }
     top.finish()?;
     Ok(Graph {
+        figures,
         name,
         title,
         source_file: String::new(),

@@ -201,16 +201,8 @@ impl Body {
 
     /// CSV column names for this body.
     pub fn columns(&self) -> Vec<String> {
-        let mut out = Vec::new();
-        for (name, v) in self.fields() {
-            let scalar_b = matches!(self, Body::State { .. } | Body::Wave { .. });
-            if v.len() == 1 && name == "b" && scalar_b {
-                out.push(name.to_string());
-            } else {
-                out.extend((0..v.len()).map(|i| format!("{name}[{i}]")));
-            }
-        }
-        out
+        let fields: Vec<(&str, usize)> = self.fields().iter().map(|(n, v)| (*n, v.len())).collect();
+        column_names(self.kind(), &fields)
     }
 
     /// Check every numeric field is finite.
@@ -226,6 +218,23 @@ impl Body {
 
 /// bincode configuration. The limit bounds what a decoder may allocate, so
 /// a garbage length prefix cannot make a node allocate gigabytes.
+/// CSV column names of a body of `kind` with (field, length) pairs: vectors
+/// flatten to `name[i]`; the scalar impedance of a state or wave is `b`.
+/// Shared by the node recorders and the export of a recording, so both
+/// write the same columns.
+pub fn column_names(kind: &str, fields: &[(&str, usize)]) -> Vec<String> {
+    let scalar_b = matches!(kind, "state" | "wave");
+    let mut out = Vec::new();
+    for (name, n) in fields {
+        if *n == 1 && *name == "b" && scalar_b {
+            out.push(name.to_string());
+        } else {
+            out.extend((0..*n).map(|i| format!("{name}[{i}]")));
+        }
+    }
+    out
+}
+
 fn cfg() -> impl bincode::config::Config {
     bincode::config::standard().with_limit::<MAX_MESSAGE_BYTES>()
 }

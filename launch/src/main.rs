@@ -1,6 +1,8 @@
 //! `lagnet`: run a launch graph as real processes (`run`), simulate the same
 //! graph deterministically in one process (`sim`), or validate it (`check`).
 
+mod introspect;
+mod recorder;
 mod run;
 mod simulate;
 mod summary;
@@ -31,6 +33,57 @@ enum Cmd {
     Check(CheckArgs),
     /// Remove the shared-memory files of runs whose processes are all gone.
     Clean,
+    /// Draw a finished run's figures again (into <run-dir>/plots).
+    Report { run_dir: PathBuf },
+    /// Export a run's recording: one CSV per topic.
+    Export {
+        run_dir: PathBuf,
+        /// CSV output (the only format for now).
+        #[arg(long)]
+        csv: bool,
+        /// Directory for the CSVs; default <run-dir>/export.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// List the keys of running graphs, with their rates.
+    Topics {
+        /// Seconds spent measuring each key's rate.
+        #[arg(long, default_value_t = 0.5)]
+        window: f64,
+    },
+    /// Print the messages of a key as JSON lines.
+    Echo {
+        /// Full key, lagnet/<run>/<node>/<signal>.
+        key: String,
+        /// Exit after this many messages.
+        #[arg(long)]
+        count: Option<u64>,
+        /// Give up after this many seconds.
+        #[arg(long, default_value_t = 3600.0)]
+        timeout: f64,
+    },
+    /// Print the rate of a key.
+    Hz {
+        key: String,
+        /// Measuring window, seconds of wall time.
+        #[arg(long, default_value_t = 1.0)]
+        window: f64,
+        /// Exit after this many windows.
+        #[arg(long)]
+        count: Option<u64>,
+        #[arg(long, default_value_t = 3600.0)]
+        timeout: f64,
+    },
+    /// (internal) the recorder process of `lagnet run`.
+    #[command(hide = true)]
+    RecordNode {
+        #[arg(long)]
+        graph: PathBuf,
+        #[arg(long)]
+        run: String,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Args, Clone)]
@@ -61,6 +114,9 @@ pub struct RunArgs {
     /// Print only the summary's path, no progress lines.
     #[arg(long)]
     pub quiet: bool,
+    /// Do not record the run to MCAP (recording is on by default).
+    #[arg(long)]
+    pub no_record: bool,
     /// Use this run id instead of a fresh one (tools and tests that attach
     /// to the run's topics need to know it).
     #[arg(long)]
@@ -106,6 +162,18 @@ pub fn load(
     Ok(g)
 }
 
+fn report(dir: &std::path::Path) -> Result<u8, String> {
+    let p = dir.join("graph.resolved.json");
+    let text = std::fs::read_to_string(&p)
+        .map_err(|e| format!("{}: {e} (is this a run directory?)", p.display()))?;
+    let g: Graph = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
+    let files = summary::draw_figures(dir, &g)?;
+    for f in &files {
+        println!("{}", f.display());
+    }
+    Ok(0)
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match cli.cmd {
@@ -135,6 +203,33 @@ fn main() -> ExitCode {
             );
             Ok(0)
         }
+        Cmd::Report { run_dir } => report(&run_dir),
+        Cmd::Export { run_dir, csv, out } => {
+            if !csv {
+                Err("lagnet export: say the format (--csv)".to_string())
+            } else {
+                let out = out.unwrap_or_else(|| run_dir.join("export"));
+                lagnet_record::export_csv(&run_dir.join(lagnet_record::RECORDING_FILE), &out).map(
+                    |files| {
+                        println!("{} topics exported to {}", files.len(), out.display());
+                        0
+                    },
+                )
+            }
+        }
+        Cmd::Topics { window } => introspect::topics(window),
+        Cmd::Echo {
+            key,
+            count,
+            timeout,
+        } => introspect::echo(&key, count, timeout),
+        Cmd::Hz {
+            key,
+            window,
+            count,
+            timeout,
+        } => introspect::hz(&key, window, count, timeout),
+        Cmd::RecordNode { graph, run, out } => recorder::record_node(&graph, &run, &out),
         Cmd::Run(a) => run::run(&a),
         Cmd::Sim(a) => simulate::sim(&a),
     };

@@ -20,7 +20,7 @@ use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
 use std::os::unix::process::ExitStatusExt;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{ExitStatus, Stdio};
 use std::time::Duration;
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
@@ -58,6 +58,13 @@ fn tail(path: &Path, n: usize) -> String {
     let text = std::fs::read_to_string(path).unwrap_or_default();
     let lines: Vec<&str> = text.lines().collect();
     lines[lines.len().saturating_sub(n)..].join("\n")
+}
+
+/// Why a process of the run stopped, as it wrote in its stats file.
+fn exit_reason(dir: &Path, name: &str) -> Option<String> {
+    let text = std::fs::read_to_string(dir.join(format!("{name}.stats.json"))).ok()?;
+    let v: Value = serde_json::from_str(&text).ok()?;
+    v["exit"].as_str().map(str::to_string)
 }
 
 pub fn run(a: &RunArgs) -> Result<u8, String> {
@@ -111,7 +118,8 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         .build()
         .map_err(|e| e.to_string())?;
     let t0 = std::time::Instant::now();
-    let outcome = rt.block_on(supervise(&g, &dir, &resolved, &run_id, &bin_dir, a.quiet));
+    let plan = launches(&g, &dir, &resolved, &run_id, &bin_dir, !a.no_record)?;
+    let outcome = rt.block_on(supervise(&g, &dir, plan, a.quiet));
     drop(rt);
     // Whatever happened, the run's shared memory goes.
     let cleanup = cleanup_run(&run_id);
@@ -132,7 +140,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     let nodes: Vec<Value> = procs
         .iter()
         .map(|p| {
-            json!({ "name": p.name, "binary": p.binary, "pid": p.pid, "exit_status": p.status, "exit_reason": reports.get(&p.name).map(|r| r.exit.clone()), "exited_at_s": p.exited_at })
+            json!({ "name": p.name, "binary": p.binary, "pid": p.pid, "exit_status": p.status, "exit_reason": exit_reason(&dir, &p.name), "exited_at_s": p.exited_at })
         })
         .collect();
     let mut timing = summary::timing(&g, &reports);
@@ -143,6 +151,24 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         .map(|(k, r)| (k.clone(), r.logic.clone()))
         .collect();
     let channel = summary::channel_routes(&g, &logic, Some(&reports));
+    let mut published = BTreeMap::new();
+    for n in &g.nodes {
+        if let Some(r) = reports.get(&n.name) {
+            for (port, key) in n.outputs() {
+                published.insert(key, r.outputs.get(&port).map(|x| x.1).unwrap_or(0));
+            }
+        }
+    }
+    let recorded: Option<BTreeMap<String, u64>> = if a.no_record {
+        None
+    } else {
+        std::fs::read_to_string(dir.join("recorder.stats.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .and_then(|v| serde_json::from_value(v["recorded"].clone()).ok())
+            .or_else(|| Some(BTreeMap::new()))
+    };
+    let recording = summary::recording(&dir, &published, recorded.as_ref());
     let s = summary::write(
         &dir,
         &g,
@@ -151,6 +177,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         timing,
         channel,
         json!(nodes),
+        recording,
         t0.elapsed().as_secs_f64(),
         &status,
     )?;
@@ -165,31 +192,76 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     Ok(code)
 }
 
-async fn supervise(
+/// One process of a run: a node, or the recorder.
+struct Launch {
+    name: String,
+    binary: &'static str,
+    path: PathBuf,
+    args: Vec<std::ffi::OsString>,
+}
+
+fn launches(
     g: &Graph,
     dir: &Path,
     resolved: &Path,
     run_id: &str,
     bin_dir: &Path,
+    record: bool,
+) -> Result<Vec<Launch>, String> {
+    let mut v: Vec<Launch> = g
+        .nodes
+        .iter()
+        .map(|n| Launch {
+            name: n.name.clone(),
+            binary: binary_of(&n.kind),
+            path: bin_dir.join(binary_of(&n.kind)),
+            args: vec![
+                "--graph".into(),
+                resolved.into(),
+                "--node".into(),
+                n.name.clone().into(),
+                "--run".into(),
+                run_id.into(),
+                "--out".into(),
+                dir.into(),
+            ],
+        })
+        .collect();
+    if record {
+        v.push(Launch {
+            name: "recorder".into(),
+            binary: "lagnet",
+            path: std::env::current_exe().map_err(|e| e.to_string())?,
+            args: vec![
+                "record-node".into(),
+                "--graph".into(),
+                resolved.into(),
+                "--run".into(),
+                run_id.into(),
+                "--out".into(),
+                dir.into(),
+            ],
+        });
+    }
+    Ok(v)
+}
+
+async fn supervise(
+    g: &Graph,
+    dir: &Path,
+    launches: Vec<Launch>,
     quiet: bool,
 ) -> Result<(String, u8, Vec<Proc>), String> {
     let (tx, mut rx) = mpsc::unbounded_channel::<Ev>();
     let mut procs: Vec<Proc> = Vec::new();
     let mut spawn_error = None;
-    for (i, n) in g.nodes.iter().enumerate() {
-        let binary = binary_of(&n.kind);
+    for (i, n) in launches.iter().enumerate() {
+        let binary = n.binary;
         let log_path = dir.join(format!("{}.log", n.name));
         let log =
             std::fs::File::create(&log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
-        let mut cmd = Command::new(bin_dir.join(binary));
-        cmd.arg("--graph")
-            .arg(resolved)
-            .arg("--node")
-            .arg(&n.name)
-            .arg("--run")
-            .arg(run_id)
-            .arg("--out")
-            .arg(dir);
+        let mut cmd = Command::new(&n.path);
+        cmd.args(&n.args);
         cmd.stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::from(log))

@@ -16,11 +16,20 @@ struct Recorders {
     counts: BTreeMap<String, u64>,
     refused: BTreeMap<String, u64>,
     packets: BTreeMap<String, PacketLog>,
+    mcap: Option<lagnet_record::McapRecorder>,
+    run_id: String,
+    published: BTreeMap<String, u64>,
     error: Option<String>,
 }
 
 impl SimSink for Recorders {
-    fn published(&mut self, node: &str, port: &str, _key: &str, now: f64, env: &Envelope) {
+    fn published(&mut self, node: &str, port: &str, key: &str, now: f64, env: &Envelope) {
+        *self.published.entry(key.to_string()).or_default() += 1;
+        if let Some(m) = self.mcap.as_mut() {
+            if let Err(e) = m.record(&lagnet_transport::full_key(&self.run_id, key), env) {
+                self.error.get_or_insert(e);
+            }
+        }
         let dir = self.dir.clone();
         let rec = self
             .files
@@ -70,6 +79,15 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         counts: BTreeMap::new(),
         refused: BTreeMap::new(),
         packets: BTreeMap::new(),
+        mcap: if a.no_record {
+            None
+        } else {
+            Some(lagnet_record::McapRecorder::create(
+                &dir.join(lagnet_record::RECORDING_FILE),
+            )?)
+        },
+        run_id: run_id.clone(),
+        published: BTreeMap::new(),
         error: None,
     };
     simr.run(g.duration, &mut rec);
@@ -81,9 +99,19 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     for p in rec.packets.values_mut() {
         p.flush().map_err(|e| format!("packet log: {e}"))?;
     }
-    if let Some(e) = rec.error {
+    if let Some(e) = rec.error.take() {
         return Err(e);
     }
+    let recorded: Option<BTreeMap<String, u64>> = match rec.mcap.take() {
+        None => None,
+        Some(m) => Some(
+            m.finish()?
+                .into_iter()
+                .map(|(k, v)| (k.splitn(3, '/').nth(2).unwrap_or_default().to_string(), v))
+                .collect(),
+        ),
+    };
+    let recording = summary::recording(&dir, &rec.published, recorded.as_ref());
     let timing =
         json!({ "messages": simr.messages, "published": rec.counts, "refused": rec.refused });
     let nodes = json!(g
@@ -100,6 +128,7 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         timing,
         channel,
         nodes,
+        recording,
         t0.elapsed().as_secs_f64(),
         "ok",
     )?;

@@ -237,10 +237,18 @@ pub fn write(
     timing: Value,
     channel: Value,
     nodes: Value,
+    recording: Value,
     wall_s: f64,
     status: &str,
 ) -> Result<Value, String> {
     let parameters = serde_json::to_value(&g.nodes).map_err(|e| e.to_string())?;
+    let plots = match draw_figures(dir, g) {
+        Ok(files) => json!(files
+            .iter()
+            .map(|f| f.display().to_string())
+            .collect::<Vec<_>>()),
+        Err(e) => json!({ "error": e }),
+    };
     let s = json!({
         "scenario": g.name,
         "title": g.title,
@@ -258,11 +266,87 @@ pub fn write(
         "timing": timing,
         "channel": channel,
         "nodes": nodes,
+        "recording": recording,
+        "plots": plots,
     });
     let p = dir.join("summary.json");
     std::fs::write(&p, serde_json::to_string_pretty(&s).expect("json"))
         .map_err(|e| format!("{}: {e}", p.display()))?;
     Ok(s)
+}
+
+/// The recorded series of a run-relative key: the CSV of the node port
+/// that publishes it.
+pub fn series_of(dir: &Path, g: &Graph, key: &str) -> Result<Series, String> {
+    for n in &g.nodes {
+        if let Some((port, _)) = n.outputs().into_iter().find(|(_, k)| k == key) {
+            return read_series(dir, &n.name, &port);
+        }
+    }
+    Err(format!("no node publishes {key}"))
+}
+
+/// "delays T: key 0.5 s, ..." for plot titles.
+pub fn delays_subtitle(g: &Graph) -> String {
+    let mut parts = Vec::new();
+    for n in &g.nodes {
+        if let NodeKind::Channel(c) = &n.kind {
+            for r in &c.routes {
+                let d = match &r.imp.delay {
+                    lagnet::netem::DelayModel::Constant(d) => format!("{d} s"),
+                    lagnet::netem::DelayModel::Sine {
+                        base, amplitude, ..
+                    } => format!("{base}±{amplitude} s"),
+                    lagnet::netem::DelayModel::Walk { min, max, .. } => format!("{min}-{max} s"),
+                    lagnet::netem::DelayModel::Trace { file, .. } => format!("trace {file}"),
+                };
+                parts.push(format!("{} {d}", r.from));
+            }
+        }
+    }
+    if parts.is_empty() {
+        String::new()
+    } else {
+        format!("delays: {}", parts.join(", "))
+    }
+}
+
+/// Draw the graph's figures into `<dir>/plots/`.
+pub fn draw_figures(dir: &Path, g: &Graph) -> Result<Vec<PathBuf>, String> {
+    let sub = delays_subtitle(g);
+    let mut out = Vec::new();
+    for f in &g.figures {
+        out.extend(lagnet_record::plots::draw(
+            f,
+            &|k: &str| series_of(dir, g, k),
+            &sub,
+            &dir.join("plots"),
+        )?);
+    }
+    Ok(out)
+}
+
+/// The recording section: per topic, messages published and recorded;
+/// what the recorder missed is said, not hidden.
+pub fn recording(
+    dir: &Path,
+    published: &BTreeMap<String, u64>,
+    recorded: Option<&BTreeMap<String, u64>>,
+) -> Value {
+    let Some(recorded) = recorded else {
+        return json!({ "enabled": false });
+    };
+    let mut topics = Map::new();
+    let mut missed = 0u64;
+    for (k, p) in published {
+        let r = recorded.get(k).copied().unwrap_or(0);
+        missed += p.saturating_sub(r);
+        topics.insert(k.clone(), json!({ "published": p, "recorded": r }));
+    }
+    if missed > 0 {
+        eprintln!("lagnet: the recorder fell behind: {missed} published messages are missing from the recording (see summary.json recording.topics)");
+    }
+    json!({ "enabled": true, "file": dir.join(lagnet_record::RECORDING_FILE).display().to_string(), "topics": topics, "missed": missed })
 }
 
 /// A few lines for the terminal.

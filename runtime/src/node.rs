@@ -157,6 +157,17 @@ impl Input {
     }
 }
 
+/// The launcher's start barrier, seen from a process of the graph: say
+/// `READY` once every port is open, wait for `START <epoch_ns>`, and from
+/// then on stop when the launcher's end of stdin closes (or says `STOP`).
+pub fn handshake() -> Result<u64, String> {
+    println!("READY");
+    std::io::stdout().flush().map_err(|e| e.to_string())?;
+    let e = read_start_line()?;
+    watch_stdin();
+    Ok(e)
+}
+
 fn read_start_line() -> Result<u64, String> {
     let mut line = String::new();
     std::io::stdin()
@@ -243,13 +254,7 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
 
     let epoch = match a.epoch_ns {
         Some(e) => e,
-        None => {
-            println!("READY");
-            std::io::stdout().flush().map_err(|e| e.to_string())?;
-            let e = read_start_line()?;
-            watch_stdin();
-            e
-        }
+        None => handshake()?,
     };
     let clock = Clock::new(epoch, graph.speed);
     let parent = unsafe { libc::getppid() };
@@ -476,7 +481,7 @@ fn serve_due(
 }
 
 /// How long a node keeps reading after the end of the run (wall time).
-const DRAIN_NS: u64 = 150_000_000;
+pub const DRAIN_NS: u64 = 150_000_000;
 
 /// Decode everything queued on every input and hand it to `deliver`.
 fn drain_inputs(

@@ -1,0 +1,91 @@
+//! The recorder process of `lagnet run`: subscribes to every key of the
+//! graph before t = 0 (it takes part in the start barrier like a node) and
+//! writes them all into the run's MCAP file. What it could not keep up with
+//! shows at the end as published minus recorded, per topic, in the summary.
+
+use lagnet::graph::Graph;
+use lagnet::msg::Envelope;
+use lagnet_record::{McapRecorder, RECORDING_FILE};
+use lagnet_runtime::{handshake, install_signal_handlers, stop_requested, Clock, DRAIN_NS};
+use lagnet_transport::{full_key, monotonic_ns, with_reactor, Bus, DeadlineTimer, Wake};
+use serde_json::json;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Duration;
+
+/// Every output key of a graph (run-relative), in a stable order.
+pub fn all_keys(g: &Graph) -> Vec<String> {
+    let mut keys: Vec<String> = g
+        .nodes
+        .iter()
+        .flat_map(|n| n.outputs().into_iter().map(|(_, k)| k))
+        .collect();
+    keys.sort();
+    keys.dedup();
+    keys
+}
+
+pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
+    install_signal_handlers();
+    let text = std::fs::read_to_string(graph).map_err(|e| format!("{}: {e}", graph.display()))?;
+    let g: Graph = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", graph.display()))?;
+    let keys = all_keys(&g);
+    let bus = Bus::open(run, "recorder").map_err(|e| e.to_string())?;
+    let subs = keys
+        .iter()
+        .map(|k| bus.subscriber(k))
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| e.to_string())?;
+    let timer = DeadlineTimer::new().map_err(|e| e.to_string())?;
+    let mut rec = McapRecorder::create(&out.join(RECORDING_FILE))?;
+    let epoch = handshake()?;
+    let clock = Clock::new(epoch, g.speed);
+    let parent = unsafe { libc::getppid() };
+    let mut malformed = 0u64;
+    let mut error: Option<String> = None;
+    let topics: Vec<String> = keys.iter().map(|k| full_key(run, k)).collect();
+    let end_ns = clock.deadline_ns(g.duration) + DRAIN_NS;
+    let exit = with_reactor(&subs, &timer, |r| loop {
+        if stop_requested() {
+            break "signal";
+        }
+        if unsafe { libc::getppid() } != parent {
+            break "launcher-gone";
+        }
+        if monotonic_ns() >= end_ns {
+            break "duration";
+        }
+        timer.arm_at(end_ns);
+        if let Ok(Wake::Interrupted) | Err(_) = r.wait(Duration::from_millis(50)) {
+            continue;
+        }
+        for (i, s) in subs.iter().enumerate() {
+            let res = s.drain(|bytes| match Envelope::decode(bytes) {
+                Ok(env) => {
+                    if let Err(e) = rec.record(&topics[i], &env) {
+                        error.get_or_insert(e);
+                    }
+                }
+                Err(_) => malformed += 1,
+            });
+            if let Err(e) = res {
+                error.get_or_insert(e.to_string());
+            }
+        }
+    })
+    .map_err(|e| e.to_string())?;
+    let counts = rec.finish()?;
+    let per_key: BTreeMap<String, u64> = keys
+        .iter()
+        .zip(&topics)
+        .map(|(k, t)| (k.clone(), counts.get(t).copied().unwrap_or(0)))
+        .collect();
+    let stats = json!({ "exit": exit, "file": RECORDING_FILE, "recorded": per_key, "malformed": malformed, "error": error });
+    let p = out.join("recorder.stats.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&stats).expect("json"))
+        .map_err(|e| format!("{}: {e}", p.display()))?;
+    match error {
+        Some(e) => Err(format!("recording failed: {e}")),
+        None => Ok(0),
+    }
+}
