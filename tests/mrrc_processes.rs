@@ -60,9 +60,11 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     binaries.sort();
     assert_eq!(
         binaries,
+        // four kinds of node, plus the launcher's recorder process
         [
             "channel-node",
             "controller-node",
+            "lagnet",
             "master-node",
             "plant-node"
         ]

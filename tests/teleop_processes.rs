@@ -35,9 +35,11 @@ fn run_teleop(graph_file: &str, impedance: &str, name: &str) -> (Value, std::pat
     binaries.sort();
     assert_eq!(
         binaries,
+        // four kinds of node, plus the launcher's recorder process
         [
             "channel-node",
             "controller-node",
+            "lagnet",
             "master-node",
             "plant-node"
         ]

@@ -10,6 +10,19 @@ use crate::logic::{Emit, NodeLogic};
 use crate::msg::{Body, Envelope};
 use nalgebra::DVector;
 
+/// The wave a side would receive if the other side mirrored it exactly,
+/// √(b/2) r: it makes the coordination torque zero.
+///
+/// Decision (start-up): until the first wave arrives from the other side,
+/// each side behaves as if the lines held the waves of a teleoperator at
+/// rest in the same configuration (filled, not empty). Empty lines (zero
+/// waves) with r = q̇ + Λq ≠ 0 at q0 ≠ 0 would pull both robots towards
+/// q = 0 for a round trip, a start-up kick the experiment of 5.5.2 (which
+/// starts at q0 = [0, -π]) does not have. For q0 = 0 both choices agree.
+fn mirror(b: f64, r: f64) -> f64 {
+    (b / 2.0).sqrt() * r
+}
+
 fn period_of(spec: &NodeSpec) -> f64 {
     spec.period()
         .expect("validated: periodic nodes have a rate")
@@ -23,7 +36,8 @@ pub struct TeleopMasterLogic {
     impedance: Impedance,
     operator: Operator,
     b: Vec<f64>,
-    v_m: Vec<f64>,
+    /// The last wave from the slave; None until the first one arrives.
+    v_m: Option<Vec<f64>>,
     f_remote: Vec<f64>,
     period: f64,
     phase: f64,
@@ -46,7 +60,7 @@ impl TeleopMasterLogic {
             b: m.impedance.b_free.clone(),
             impedance: m.impedance.clone(),
             operator: m.operator.clone(),
-            v_m: vec![0.0; n],
+            v_m: None,
             f_remote: vec![0.0; n],
             period,
             phase: spec.phase * period,
@@ -62,10 +76,10 @@ impl NodeLogic for TeleopMasterLogic {
         self.phase
     }
     fn on_message(&mut self, _now: f64, _input: usize, env: &Envelope) -> Result<(), String> {
-        let n = self.v_m.len();
+        let n = self.b.len();
         match &env.body {
             Body::TeleopWave { wave, force, .. } if wave.len() == n && force.len() == n => {
-                self.v_m = wave.clone();
+                self.v_m = Some(wave.clone());
                 self.f_remote = force.clone();
                 Ok(())
             }
@@ -82,7 +96,13 @@ impl NodeLogic for TeleopMasterLogic {
         let mut tau = vec![0.0; n];
         let mut u = vec![0.0; n];
         for j in 0..n {
-            let (tj, _, uj) = scatter(self.b[j], self.v_m[j], r[j]);
+            let (tj, _, uj) = scatter(
+                self.b[j],
+                self.v_m
+                    .as_ref()
+                    .map_or_else(|| mirror(self.b[j], r[j]), |v| v[j]),
+                r[j],
+            );
             tau[j] = tj;
             u[j] = uj;
         }
@@ -130,7 +150,8 @@ pub struct TeleopSlaveLogic {
     model: Box<dyn LagrangianModel>,
     lambda: Vec<f64>,
     b: Vec<f64>,
-    u_s: Vec<f64>,
+    /// The last wave from the master; None until the first one arrives.
+    u_s: Option<Vec<f64>>,
     state: Option<(DVector<f64>, DVector<f64>, Vec<f64>)>,
     period: f64,
     phase: f64,
@@ -140,13 +161,12 @@ impl TeleopSlaveLogic {
     pub fn new(spec: &NodeSpec, c: &TeleopSlaveSpec) -> Result<Self, String> {
         let model =
             model_by_name(&c.model, &ModelOverrides::default()).map_err(|e| e.to_string())?;
-        let n = model.dof();
         let period = period_of(spec);
         Ok(Self {
             model,
             lambda: c.lambda.clone(),
             b: c.b0.clone(),
-            u_s: vec![0.0; n],
+            u_s: None,
             state: None,
             period,
             phase: spec.phase * period,
@@ -162,13 +182,13 @@ impl NodeLogic for TeleopSlaveLogic {
         self.phase
     }
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
-        let n = self.u_s.len();
+        let n = self.b.len();
         match (input, &env.body) {
             (0, Body::TeleopWave { wave, b, .. }) if wave.len() == n && b.len() == n => {
                 if b.iter().any(|x| *x <= 0.0) {
                     return Err(format!("wave impedance {b:?} must be > 0"));
                 }
-                self.u_s = wave.clone();
+                self.u_s = Some(wave.clone());
                 self.b = b.clone();
             }
             (1, Body::State { q, qd, f, .. }) if q.len() == n && qd.len() == n && f.len() == n => {
@@ -188,7 +208,7 @@ impl NodeLogic for TeleopSlaveLogic {
         Ok(())
     }
     fn on_tick(&mut self, _t: f64, out: &mut Vec<Emit>) {
-        let n = self.u_s.len();
+        let n = self.b.len();
         let Some((q, qd, f)) = self.state.clone() else {
             out.push(Emit::Body {
                 port: 0,
@@ -200,7 +220,13 @@ impl NodeLogic for TeleopSlaveLogic {
         let mut tau = vec![0.0; n];
         let mut v = vec![0.0; n];
         for j in 0..n {
-            let (tj, _, vj) = scatter(self.b[j], self.u_s[j], r[j]);
+            let (tj, _, vj) = scatter(
+                self.b[j],
+                self.u_s
+                    .as_ref()
+                    .map_or_else(|| mirror(self.b[j], r[j]), |u| u[j]),
+                r[j],
+            );
             tau[j] = tj;
             v[j] = vj;
         }
