@@ -268,7 +268,7 @@ fn bare_timer_loop(rate: f64, seconds: f64) -> Percentiles {
     Percentiles::of(&err)
 }
 
-fn graph_at_1khz() -> Option<serde_json::Value> {
+fn graph_at_1khz(record: bool) -> Option<serde_json::Value> {
     let exe = std::env::current_exe().ok()?;
     let lagnet = exe.parent()?.parent()?.join("lagnet");
     if !lagnet.exists() {
@@ -301,6 +301,7 @@ fn graph_at_1khz() -> Option<serde_json::Value> {
             "--out",
         ])
         .arg(&out)
+        .args(if record { vec![] } else { vec!["--no-record"] })
         .status()
         .ok()?;
     if !st.success() {
@@ -357,7 +358,26 @@ fn main() {
         "{:<44} {:>9.1} {:>9.1} {:>9.1}",
         "bare timerfd deadline loop (alone, 5 s)", bt.p50, bt.p99, bt.max
     );
-    match graph_at_1khz() {
+    // 3. recording overhead: the same 1 kHz graph without and with the
+    // MCAP recorder process, one after the other in this run
+    let plain = graph_at_1khz(false);
+    if let (Some(a), Some(b)) = (plain.as_ref(), graph_at_1khz(true).as_ref()) {
+        println!();
+        println!("{:<44} {:>9} {:>9} {:>9} {:>9}", "recording overhead, period error (us)", "p50 off", "p50 on", "p99 off", "p99 on");
+        for n in ["plant", "controller", "master"] {
+            let (x, y) = (&a["nodes"][n]["period_error_us"], &b["nodes"][n]["period_error_us"]);
+            println!(
+                "{:<44} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
+                format!("graph node {n}"),
+                x["p50"].as_f64().unwrap_or(f64::NAN),
+                y["p50"].as_f64().unwrap_or(f64::NAN),
+                x["p99"].as_f64().unwrap_or(f64::NAN),
+                y["p99"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
+        println!();
+    }
+    match plain {
         Some(t) => {
             for (n, v) in t["nodes"].as_object().into_iter().flatten() {
                 let p = &v["period_error_us"];
