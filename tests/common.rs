@@ -160,3 +160,29 @@ pub fn csv(path: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
     let s = lagnet::metrics::Series::parse_csv(&text).expect("csv");
     (s.columns, s.rows)
 }
+
+/// The processes of a finished run: the four kinds of node, plus the
+/// launcher's recorder, each exited cleanly.
+pub fn assert_graph_processes(s: &Value) {
+    let mut binaries: Vec<&str> = s["nodes"]
+        .as_array()
+        .expect("nodes")
+        .iter()
+        .map(|n| n["binary"].as_str().unwrap())
+        .collect();
+    binaries.sort();
+    binaries.dedup();
+    assert_eq!(
+        binaries,
+        [
+            "channel-node",
+            "controller-node",
+            "lagnet",
+            "master-node",
+            "plant-node"
+        ]
+    );
+    for n in s["nodes"].as_array().unwrap() {
+        assert_eq!(n["exit_status"], "exit code 0", "{n}");
+    }
+}

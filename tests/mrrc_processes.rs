@@ -51,24 +51,9 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     assert!(vec_of(&m["compensator_energy_final"])
         .iter()
         .all(|e| *e >= 0.0));
-    // four kinds of processes, each exited cleanly at the end of the run
+    // four kinds of processes (and the recorder), each exited cleanly at the end of the run
+    assert_graph_processes(&s);
     let nodes = s["nodes"].as_array().unwrap();
-    let mut binaries: Vec<&str> = nodes
-        .iter()
-        .map(|n| n["binary"].as_str().unwrap())
-        .collect();
-    binaries.sort();
-    assert_eq!(
-        binaries,
-        // four kinds of node, plus the launcher's recorder process
-        [
-            "channel-node",
-            "controller-node",
-            "lagnet",
-            "master-node",
-            "plant-node"
-        ]
-    );
     for n in nodes {
         assert_eq!(n["exit_status"], "exit code 0", "{n}");
         assert_eq!(n["exit_reason"], "duration", "{n}");

@@ -26,24 +26,7 @@ fn run_teleop(graph_file: &str, impedance: &str, name: &str) -> (Value, std::pat
     // the wave lines are passive for any b(t), (5.13): stored energy >= 0
     let emin = s["channel"]["energy_min"].as_f64().unwrap();
     assert!(emin >= -1e-9, "channel energy {emin}");
-    let mut binaries: Vec<&str> = s["nodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|n| n["binary"].as_str().unwrap())
-        .collect();
-    binaries.sort();
-    assert_eq!(
-        binaries,
-        // four kinds of node, plus the launcher's recorder process
-        [
-            "channel-node",
-            "controller-node",
-            "lagnet",
-            "master-node",
-            "plant-node"
-        ]
-    );
+    assert_graph_processes(&s);
     assert_clean(s["run_id"].as_str().unwrap());
     (s, dir)
 }

@@ -363,9 +363,15 @@ fn main() {
     let plain = graph_at_1khz(false);
     if let (Some(a), Some(b)) = (plain.as_ref(), graph_at_1khz(true).as_ref()) {
         println!();
-        println!("{:<44} {:>9} {:>9} {:>9} {:>9}", "recording overhead, period error (us)", "p50 off", "p50 on", "p99 off", "p99 on");
+        println!(
+            "{:<44} {:>9} {:>9} {:>9} {:>9}",
+            "recording overhead, period error (us)", "p50 off", "p50 on", "p99 off", "p99 on"
+        );
         for n in ["plant", "controller", "master"] {
-            let (x, y) = (&a["nodes"][n]["period_error_us"], &b["nodes"][n]["period_error_us"]);
+            let (x, y) = (
+                &a["nodes"][n]["period_error_us"],
+                &b["nodes"][n]["period_error_us"],
+            );
             println!(
                 "{:<44} {:>9.1} {:>9.1} {:>9.1} {:>9.1}",
                 format!("graph node {n}"),

@@ -452,7 +452,7 @@ mod tests {
             let b = c.params().b;
             let s2b = (2.0 * b).sqrt();
             let mut plant = Rk4Plant::new(
-                Box::new(Manipulator2::default()),
+                Box::new(Manipulator2::arm()),
                 DVector::from_vec(vec![-0.5, -0.785]),
                 DVector::zeros(2),
                 4,

@@ -15,10 +15,7 @@ use nalgebra::{DMatrix, DVector};
 /// has the printed form [[h q̇2, h(q̇1+q̇2)], [-h q̇1, 0]] with the two
 /// coefficients kept apart. The energy identity (2.6) then holds exactly.
 /// (The print also writes the joint angle of m1, m2, h as x2; it is q2.)
-#[derive(Debug, Clone, PartialEq)]
-pub struct Manipulator2 {
-    pub rho: f64,
-}
+pub struct Manipulator2;
 
 impl Manipulator2 {
     pub const RHO: f64 = 0.50;
@@ -30,11 +27,44 @@ impl Manipulator2 {
         c2: 2.92e-2,
         a3: 3.27e-2,
     };
+
+    /// The arm with the printed ρ.
+    pub fn arm() -> TwoLinkArm {
+        Self::with_rho(Self::RHO)
+    }
+
+    pub fn with_rho(rho: f64) -> TwoLinkArm {
+        TwoLinkArm {
+            name: "manipulator2",
+            links: Self::LINKS,
+            rho,
+        }
+    }
 }
 
-impl Default for Manipulator2 {
-    fn default() -> Self {
-        Self { rho: Self::RHO }
+/// The 2-DOF planar robots of the teleoperation experiment, (5.23):
+/// α = 0.834 + 0.150 cos q2, β = 0.111 + 0.075 cos q2, γ = 0.111,
+/// δ = -0.075 sin q2 (kg·m²). The print is self-consistent (0.150 = 2·0.075),
+/// so C from (2.4) is exactly the printed C. No dissipation: Chapter 5
+/// "ignores previous restrictions regarding dissipative forces", and the
+/// bearing friction of the real testbed is not modelled.
+pub struct Planar2;
+
+impl Planar2 {
+    pub const LINKS: TwoLink = TwoLink {
+        a1: 0.834,
+        c1: 0.075,
+        a2: 0.111,
+        c2: 0.075,
+        a3: 0.111,
+    };
+
+    pub fn arm() -> TwoLinkArm {
+        TwoLinkArm {
+            name: "planar2",
+            links: Self::LINKS,
+            rho: 0.0,
+        }
     }
 }
 
@@ -74,58 +104,26 @@ impl TwoLink {
     }
 }
 
-/// The 2-DOF planar robots of the teleoperation experiment, (5.23):
-/// α = 0.834 + 0.150 cos q2, β = 0.111 + 0.075 cos q2, γ = 0.111,
-/// δ = -0.075 sin q2 (kg·m²). The print is self-consistent (0.150 = 2·0.075),
-/// so C from (2.4) is exactly the printed C. No dissipation: Chapter 5
-/// "ignores previous restrictions regarding dissipative forces", and the
-/// bearing friction of the real testbed is not modelled.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct Planar2;
-
-impl Planar2 {
-    pub const LINKS: TwoLink = TwoLink {
-        a1: 0.834,
-        c1: 0.075,
-        a2: 0.111,
-        c2: 0.075,
-        a3: 0.111,
-    };
+/// A planar two-link arm with linear joint damping ∂F/∂q̇ = ρ q̇ (ρ ≥ 0).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TwoLinkArm {
+    pub name: &'static str,
+    pub links: TwoLink,
+    pub rho: f64,
 }
 
-impl LagrangianModel for Planar2 {
+impl LagrangianModel for TwoLinkArm {
     fn name(&self) -> &'static str {
-        "planar2"
+        self.name
     }
     fn dof(&self) -> usize {
         2
     }
     fn inertia(&self, q: &DVector<f64>) -> DMatrix<f64> {
-        Self::LINKS.inertia(q)
+        self.links.inertia(q)
     }
     fn coriolis(&self, q: &DVector<f64>, qd: &DVector<f64>) -> DMatrix<f64> {
-        Self::LINKS.coriolis(q, qd)
-    }
-    fn dissipation(&self, qd: &DVector<f64>) -> DVector<f64> {
-        DVector::zeros(qd.len())
-    }
-    fn rho(&self) -> f64 {
-        0.0
-    }
-}
-
-impl LagrangianModel for Manipulator2 {
-    fn name(&self) -> &'static str {
-        "manipulator2"
-    }
-    fn dof(&self) -> usize {
-        2
-    }
-    fn inertia(&self, q: &DVector<f64>) -> DMatrix<f64> {
-        Self::LINKS.inertia(q)
-    }
-    fn coriolis(&self, q: &DVector<f64>, qd: &DVector<f64>) -> DMatrix<f64> {
-        Self::LINKS.coriolis(q, qd)
+        self.links.coriolis(q, qd)
     }
     fn dissipation(&self, qd: &DVector<f64>) -> DVector<f64> {
         qd * self.rho
@@ -141,7 +139,7 @@ mod tests {
 
     #[test]
     fn inertia_matches_print_at_zero_and_quarter_turn() {
-        let m = Manipulator2::default();
+        let m = Manipulator2::arm();
         let m0 = m.inertia(&DVector::from_vec(vec![0.3, 0.0]));
         assert!((m0[(0, 0)] - 58.57e-2).abs() < 1e-12);
         assert!((m0[(0, 1)] - 6.19e-2).abs() < 1e-12);
@@ -155,18 +153,18 @@ mod tests {
     fn planar2_matches_5_23() {
         let q = DVector::from_vec(vec![0.3, 0.9]);
         let qd = DVector::from_vec(vec![-0.7, 1.1]);
-        let m = Planar2.inertia(&q);
+        let m = Planar2::arm().inertia(&q);
         assert!((m[(0, 0)] - (0.834 + 0.150 * 0.9f64.cos())).abs() < 1e-12);
         assert!((m[(0, 1)] - (0.111 + 0.075 * 0.9f64.cos())).abs() < 1e-12);
         let d = -0.075 * 0.9f64.sin();
         let printed = DMatrix::from_row_slice(2, 2, &[d * 1.1, d * (-0.7 + 1.1), -d * -0.7, 0.0]);
-        assert!((Planar2.coriolis(&q, &qd) - printed).abs().max() < 1e-12);
+        assert!((Planar2::arm().coriolis(&q, &qd) - printed).abs().max() < 1e-12);
     }
 
     #[test]
     fn coriolis_has_printed_form_up_to_rounding() {
         // printed: C = [[h q̇2, h(q̇1+q̇2)], [-h q̇1, 0]], h = -2.92e-2 sin q2
-        let m = Manipulator2::default();
+        let m = Manipulator2::arm();
         let q = DVector::from_vec(vec![0.0, 0.7]);
         let qd = DVector::from_vec(vec![1.3, -0.4]);
         let h = -2.92e-2 * 0.7f64.sin();

@@ -9,7 +9,7 @@ mod manipulator;
 pub use environment::Wall;
 pub use helicopter::{Helicopter4, Mass1};
 pub use integrator::{PlantState, Rk4Plant};
-pub use manipulator::{Manipulator2, Planar2, TwoLink};
+pub use manipulator::{Manipulator2, Planar2, TwoLink, TwoLinkArm};
 
 use nalgebra::{DMatrix, DVector};
 
@@ -114,7 +114,7 @@ pub fn model_by_name(
                 });
             }
             let rho = positive("rho", o.rho.unwrap_or(Manipulator2::RHO))?;
-            Ok(Box::new(Manipulator2 { rho }))
+            Ok(Box::new(Manipulator2::with_rho(rho)))
         }
         "helicopter4" => {
             let d = Helicopter4::default();
@@ -148,7 +148,7 @@ pub fn model_by_name(
                     mass: positive("mass", o.mass.unwrap_or(1.0))?,
                 }))
             } else {
-                Ok(Box::new(Planar2))
+                Ok(Box::new(Planar2::arm()))
             }
         }
         other => Err(ModelError::Unknown(other.to_string())),
