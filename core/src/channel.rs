@@ -666,7 +666,7 @@ mod tests {
         let (tap, rep, g) = run(&format!("delay = 0.05\nhold_rate = {f}"), 400.0, 1);
         let times: Vec<f64> = tap.delivered.iter().map(|(t, _)| *t).collect();
         // the first sample arrives at 0.05 s; from then on one delivery per 1/f
-        let first = (0.05 * f as f64).ceil() as u64;
+        let first = (0.05 * f).ceil() as u64;
         let expect = (g.duration * f) as u64 - first;
         assert_eq!(times.len() as u64, expect);
         assert_eq!(rep["out"].as_u64().unwrap(), expect);

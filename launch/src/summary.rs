@@ -351,6 +351,31 @@ pub fn recording(
 
 /// A few lines for the terminal.
 pub fn print(s: &Value, dir: &Path) {
+    print_body(s, dir);
+    let r = &s["recording"];
+    if r["enabled"] == true {
+        let n: u64 = r["topics"]
+            .as_object()
+            .map(|t| t.values().filter_map(|v| v["recorded"].as_u64()).sum())
+            .unwrap_or(0);
+        println!(
+            "  recording {} ({n} messages, {} missed)",
+            r["file"].as_str().unwrap_or(""),
+            r["missed"]
+        );
+    }
+    match s["plots"].as_array() {
+        Some(p) if !p.is_empty() => println!(
+            "  plots {} ({} files)",
+            dir.join("plots").display(),
+            p.len()
+        ),
+        _ if s["plots"]["error"].is_string() => println!("  plots failed: {}", s["plots"]["error"]),
+        _ => {}
+    }
+}
+
+fn print_body(s: &Value, dir: &Path) {
     println!("run directory: {}", dir.display());
     println!(
         "scenario {} ({}), mode {}, status {}",
@@ -384,6 +409,9 @@ pub fn print(s: &Value, dir: &Path) {
     let t = &s["timing"];
     if let Some(nodes) = t["nodes"].as_object() {
         for (n, v) in nodes {
+            if v["period_error_us"]["n"].as_u64().unwrap_or(0) == 0 {
+                continue; // event-driven (a channel): no loop to time
+            }
             println!(
                 "  loop {n:10} period error p50 {:>8.1} us  p99 {:>8.1} us  overruns {}",
                 v["period_error_us"]["p50"].as_f64().unwrap_or(f64::NAN),

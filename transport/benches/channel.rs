@@ -144,7 +144,9 @@ fn main() {
     // the channel stops by itself at the end of the duration
     let mut status = 0;
     let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    // wait4 reaps the child and gives its CPU time (Child::wait would not)
     unsafe { libc::wait4(child.id() as i32, &mut status, 0, &mut ru) };
+    let _ = child.try_wait();
     drop(stdin);
     let cpu = ru.ru_utime.tv_sec as f64
         + ru.ru_utime.tv_usec as f64 * 1e-6

@@ -82,6 +82,12 @@ pub fn run_config(run: &str) -> Result<Config, TransportError> {
     Ok(c)
 }
 
+/// The pub/sub and event services of one key.
+type Services = (
+    publish_subscribe::PortFactory<Ipc, [u8], ()>,
+    event::PortFactory<Ipc>,
+);
+
 /// One process's attachment to a run's bus.
 pub struct Bus {
     node: Node<Ipc>,
@@ -115,16 +121,7 @@ impl Bus {
         &self.run
     }
 
-    fn services(
-        &self,
-        rel: &str,
-    ) -> Result<
-        (
-            publish_subscribe::PortFactory<Ipc, [u8], ()>,
-            event::PortFactory<Ipc>,
-        ),
-        TransportError,
-    > {
+    fn services(&self, rel: &str) -> Result<Services, TransportError> {
         let key = full_key(&self.run, rel);
         let name: ServiceName = key
             .as_str()
