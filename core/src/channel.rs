@@ -662,7 +662,7 @@ mod tests {
 
     #[test]
     fn sample_and_hold_delivers_at_its_rate() {
-        let f = 25.0;
+        let f: f64 = 25.0;
         let (tap, rep, g) = run(&format!("delay = 0.05\nhold_rate = {f}"), 400.0, 1);
         let times: Vec<f64> = tap.delivered.iter().map(|(t, _)| *t).collect();
         // the first sample arrives at 0.05 s; from then on one delivery per 1/f
