@@ -129,6 +129,39 @@ fn bad_graphs_are_refused_before_launch() {
         );
         let _ = std::fs::remove_file(g);
     }
+    // a delay trace is read relative to the graph file: missing, unsorted, fine
+    let tdir = scratch("trace");
+    std::fs::create_dir_all(&tdir).unwrap();
+    let tg = tdir.join("g.toml");
+    let src = std::fs::read_to_string(graph("mrrc_manipulator.toml")).unwrap();
+    std::fs::write(
+        &tg,
+        src.replacen(
+            "delay = 0.5",
+            "delay = { model = \"trace\", file = \"wifi.csv\" }",
+            1,
+        ),
+    )
+    .unwrap();
+    let out = run(&["check", tg.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("routes[0].delay.file")
+            && err.contains("cannot read")
+            && err.contains("wifi.csv"),
+        "{err}"
+    );
+    std::fs::write(tdir.join("wifi.csv"), "time,delay\n0,0.5\n10,0.6\n5,0.4\n").unwrap();
+    let err = String::from_utf8_lossy(&run(&["check", tg.to_str().unwrap()]).stderr).to_string();
+    assert!(
+        err.contains("wifi.csv:4:") && err.contains("sorted"),
+        "{err}"
+    );
+    std::fs::write(tdir.join("wifi.csv"), "time,delay\n0,0.5\n10,0.6\n").unwrap();
+    assert!(run(&["check", tg.to_str().unwrap()]).status.success());
+    let _ = std::fs::remove_dir_all(&tdir);
+
     let out = run(&["check", &graph("mrrc_manipulator.toml")]);
     assert!(out.status.success());
     let _ = std::fs::remove_file(g);
