@@ -279,3 +279,67 @@ fn topics_echo_and_hz_on_a_running_graph() {
     let _ = std::fs::remove_dir_all(&dir);
     let _ = Command::new("true").status();
 }
+
+/// A recorder that falls behind says so: freeze it (SIGSTOP) for 1.5 s of
+/// wall time while the graph publishes at 2000 samples/s per topic, more
+/// than its 512-sample queues hold; the recording then misses samples, and
+/// the recorder's log, the launcher's stderr and the summary all say how
+/// many.
+#[test]
+fn a_recorder_that_falls_behind_says_so() {
+    let _l = graph_lock();
+    let run_id = format!("slowrec{}", std::process::id());
+    let dir = scratch("slowrec");
+    let child = lagnet()
+        .args([
+            "run",
+            &graph("mrrc_manipulator.toml"),
+            "--quiet",
+            "--duration",
+            "40",
+            "--run-id",
+            &run_id,
+            "--out",
+            dir.to_str().unwrap(),
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for("the graph to start", Duration::from_secs(20), || {
+        (lagnet_transport::processes_of_run(&run_id).len() >= 5).then_some(())
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    let rec = pids_with(&["record-node", "--run", &run_id]);
+    assert_eq!(rec.len(), 1, "one recorder process");
+    unsafe { libc::kill(rec[0] as i32, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_millis(1500));
+    unsafe { libc::kill(rec[0] as i32, libc::SIGCONT) };
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("the recorder fell behind"), "{err}");
+    let s = summary(&dir);
+    let missed = s["recording"]["missed"].as_u64().unwrap();
+    assert!(missed > 1000, "missed {missed}");
+    let t = &s["recording"]["topics"]["plant/state"];
+    assert!(t["recorded"].as_u64().unwrap() < t["published"].as_u64().unwrap());
+    let log = std::fs::read_to_string(dir.join("recorder.log")).unwrap();
+    assert!(
+        log.contains("the recorder fell behind") && log.contains("plant/state"),
+        "{log}"
+    );
+    // what the recording holds is still a valid MCAP file
+    let msgs = lagnet_record::read_recording(&dir.join(lagnet_record::RECORDING_FILE)).unwrap();
+    assert_eq!(
+        msgs.len() as u64,
+        s["recording"]["topics"]
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|v| v["recorded"].as_u64().unwrap())
+            .sum::<u64>()
+    );
+    assert_clean(&run_id);
+    let _ = std::fs::remove_dir_all(&dir);
+}

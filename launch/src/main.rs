@@ -229,7 +229,17 @@ fn main() -> ExitCode {
             count,
             timeout,
         } => introspect::hz(&key, window, count, timeout),
-        Cmd::RecordNode { graph, run, out } => recorder::record_node(&graph, &run, &out),
+        Cmd::RecordNode { graph, run, out } => {
+            tracing_subscriber::fmt()
+                .with_env_filter(
+                    tracing_subscriber::EnvFilter::try_from_default_env()
+                        .unwrap_or_else(|_| "info".into()),
+                )
+                .with_writer(std::io::stderr)
+                .with_ansi(false)
+                .init();
+            recorder::record_node(&graph, &run, &out)
+        }
         Cmd::Run(a) => run::run(&a),
         Cmd::Sim(a) => simulate::sim(&a),
     };

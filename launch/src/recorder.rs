@@ -44,6 +44,20 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
     let mut malformed = 0u64;
     let mut error: Option<String> = None;
     let topics: Vec<String> = keys.iter().map(|k| full_key(run, k)).collect();
+    let channel_outputs: Vec<String> = g
+        .nodes
+        .iter()
+        .filter(|n| matches!(n.kind, lagnet::graph::NodeKind::Channel(_)))
+        .flat_map(|n| {
+            n.outputs()
+                .into_iter()
+                .filter(|(p, _)| p.starts_with("route"))
+                .map(|(_, k)| k)
+        })
+        .collect();
+    let numbered: Vec<bool> = keys.iter().map(|k| !channel_outputs.contains(k)).collect();
+    let mut last_seq: Vec<Option<u64>> = vec![None; keys.len()];
+    let mut gaps: Vec<u64> = vec![0; keys.len()];
     let end_ns = clock.deadline_ns(g.duration) + DRAIN_NS;
     let exit = with_reactor(&subs, &timer, |r| loop {
         if stop_requested() {
@@ -62,6 +76,21 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
         for (i, s) in subs.iter().enumerate() {
             let res = s.drain(|bytes| match Envelope::decode(bytes) {
                 Ok(env) => {
+                    // A node's own port numbers its samples 0, 1, 2, ...: a
+                    // gap there is a sample the recorder lost (its queue
+                    // overflowed), said at once. (A channel's outputs keep
+                    // the sender's numbers, so their gaps are the channel's
+                    // losses, not ours; those are counted at the end.)
+                    if numbered[i] {
+                        if let Some(prev) = last_seq[i] {
+                            if env.seq > prev + 1 {
+                                let n = env.seq - prev - 1;
+                                gaps[i] += n;
+                                tracing::warn!(topic = %topics[i], "the recorder fell behind: {n} samples lost (seq {} -> {})", prev, env.seq);
+                            }
+                        }
+                        last_seq[i] = Some(env.seq);
+                    }
                     if let Err(e) = rec.record(&topics[i], &env) {
                         error.get_or_insert(e);
                     }
@@ -80,7 +109,13 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
         .zip(&topics)
         .map(|(k, t)| (k.clone(), counts.get(t).copied().unwrap_or(0)))
         .collect();
-    let stats = json!({ "exit": exit, "file": RECORDING_FILE, "recorded": per_key, "malformed": malformed, "error": error });
+    let gaps: BTreeMap<String, u64> = keys
+        .iter()
+        .zip(&gaps)
+        .filter(|(_, g)| **g > 0)
+        .map(|(k, g)| (k.clone(), *g))
+        .collect();
+    let stats = json!({ "exit": exit, "file": RECORDING_FILE, "recorded": per_key, "gaps_seen_live": gaps, "malformed": malformed, "error": error });
     let p = out.join("recorder.stats.json");
     std::fs::write(&p, serde_json::to_string_pretty(&stats).expect("json"))
         .map_err(|e| format!("{}: {e}", p.display()))?;
