@@ -220,18 +220,6 @@ impl ChannelLogic {
         }
     }
 
-    pub fn queued(&self) -> usize {
-        self.routes.iter().map(|r| r.queue.len()).sum()
-    }
-
-    /// Minimum and present stored energy per energy-accounted route.
-    pub fn energy(&self) -> Vec<Option<(f64, f64)>> {
-        self.routes
-            .iter()
-            .map(|r| r.energy.as_ref().map(|e| (e.min, e.stored())))
-            .collect()
-    }
-
     fn deliver(&mut self, i: usize, q: Queued, now: f64, out: &mut Vec<Emit>) {
         let r = &mut self.routes[i];
         let reordered = r.max_seq.is_some_and(|m| q.env.seq < m);

@@ -117,10 +117,6 @@ impl PlantLogic {
             wall: p.wall.clone(),
         })
     }
-
-    pub fn state(&self) -> &crate::dynamics::PlantState {
-        &self.plant.state
-    }
 }
 
 impl NodeLogic for PlantLogic {

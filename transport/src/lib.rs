@@ -275,25 +275,20 @@ pub enum Wake {
 }
 
 /// A WaitSet with every subscriber's listener and one deadline timer.
+/// The readers drain every subscriber after each wake-up ([`Sub::drain`]
+/// also resets its listener), so the WaitSet's callback has nothing to do
+/// but let the wait return.
 pub struct Reactor<'a> {
     ws: &'a WaitSet<Ipc>,
-    subs: &'a [Sub],
     timer: &'a DeadlineTimer,
 }
 
 impl Reactor<'_> {
     /// Sleep until a message arrives, the timer fires, or `timeout` passes.
     pub fn wait(&mut self, timeout: Duration) -> Result<Wake, TransportError> {
-        let subs = self.subs;
-        let timer = self.timer;
-        let r = self.ws.wait_and_process_once_with_timeout(
-            |_id| {
-                // Drained below by the caller; here only reset the triggers.
-                let _ = (subs, timer);
-                CallbackProgression::Continue
-            },
-            timeout,
-        );
+        let r = self
+            .ws
+            .wait_and_process_once_with_timeout(|_id| CallbackProgression::Continue, timeout);
         self.timer.acknowledge();
         match r {
             Ok(WaitSetRunResult::Interrupt) | Ok(WaitSetRunResult::TerminationRequest) => {
@@ -326,11 +321,7 @@ pub fn with_reactor<R>(
         ws.attach_notification(timer)
             .map_err(|e| err("attach timer", e))?,
     );
-    let mut r = Reactor {
-        ws: &ws,
-        subs,
-        timer,
-    };
+    let mut r = Reactor { ws: &ws, timer };
     let out = body(&mut r);
     drop(guards);
     Ok(out)

@@ -329,14 +329,6 @@ impl Mrrc {
         }
         [self.q_m, self.qd_m, self.q_md] = x;
     }
-
-    /// q̇_md at the current state for a given v_m, (3.7).
-    pub fn qd_md(&self, v_m: &DVector<f64>) -> DVector<f64> {
-        let tau = self.tau_m(&self.q_m, &self.qd_m, &self.q_md, v_m);
-        DVector::from_fn(self.dof(), |i, _| {
-            wave::controller_qd_md(self.p.b, tau[i], v_m[i])
-        })
-    }
 }
 
 #[cfg(test)]
