@@ -249,7 +249,7 @@ impl ChannelLogic {
 }
 
 impl NodeLogic for ChannelLogic {
-    fn period(&self) -> Option<f64> {
+    fn timing(&self) -> Option<crate::logic::LoopTiming> {
         None
     }
 

@@ -21,12 +21,8 @@ pub enum Emit {
 
 /// The behaviour of a node.
 pub trait NodeLogic: Send {
-    /// Periodic loop: period in simulation seconds, `None` if event-driven.
-    fn period(&self) -> Option<f64>;
-    /// Offset of the loop's ticks within a period, in seconds.
-    fn phase(&self) -> f64 {
-        0.0
-    }
+    /// The periodic loop, `None` if event-driven.
+    fn timing(&self) -> Option<LoopTiming>;
     /// A message arrived on input port `input`. An `Err` means the message
     /// is well-formed but unusable here (wrong body, wrong dimension); the
     /// shell drops and counts it.
@@ -51,10 +47,31 @@ pub trait NodeLogic: Send {
     }
 }
 
-/// Tick times of a periodic loop: t_k = phase + k·period, computed from k so
-/// that no rounding error accumulates.
-pub fn tick_time(k: u64, period: f64, phase: f64) -> f64 {
-    phase + k as f64 * period
+/// The periodic loop of a node, in simulation seconds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopTiming {
+    pub period: f64,
+    /// Offset of the ticks within a period.
+    pub phase: f64,
+}
+
+impl LoopTiming {
+    /// The loop of a validated node spec (periodic nodes have a rate).
+    pub fn of(spec: &NodeSpec) -> Self {
+        let period = spec
+            .period()
+            .expect("validated: periodic nodes have a rate");
+        Self {
+            period,
+            phase: spec.phase * period,
+        }
+    }
+
+    /// t_k = phase + k·period, computed from k so that no rounding error
+    /// accumulates.
+    pub fn tick(&self, k: u64) -> f64 {
+        self.phase + k as f64 * self.period
+    }
 }
 
 /// Build the logic of node `name` of a validated graph.
@@ -80,17 +97,11 @@ pub fn build_logic(graph: &Graph, name: &str) -> Result<Box<dyn NodeLogic>, Stri
     })
 }
 
-fn period_of(spec: &NodeSpec) -> f64 {
-    spec.period()
-        .expect("validated: periodic nodes have a rate")
-}
-
 /// The plant: applies the latest input (zero-order hold) and publishes its
 /// state with the applied wave echoed.
 pub struct PlantLogic {
     plant: Rk4Plant,
-    period: f64,
-    phase: f64,
+    timing: LoopTiming,
     tau: DVector<f64>,
     w: DVector<f64>,
     b: f64,
@@ -101,7 +112,6 @@ impl PlantLogic {
     pub fn new(spec: &NodeSpec, p: &PlantSpec) -> Result<Self, String> {
         let model = model_by_name(&p.model, &p.overrides).map_err(|e| e.to_string())?;
         let n = model.dof();
-        let period = period_of(spec);
         Ok(Self {
             plant: Rk4Plant::new(
                 model,
@@ -109,8 +119,7 @@ impl PlantLogic {
                 DVector::from_vec(p.qd0.clone()),
                 p.substeps,
             ),
-            period,
-            phase: spec.phase * period,
+            timing: LoopTiming::of(spec),
             tau: DVector::zeros(n),
             w: DVector::zeros(n),
             b: 0.0,
@@ -120,11 +129,8 @@ impl PlantLogic {
 }
 
 impl NodeLogic for PlantLogic {
-    fn period(&self) -> Option<f64> {
-        Some(self.period)
-    }
-    fn phase(&self) -> f64 {
-        self.phase
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
     }
     fn on_message(&mut self, _now: f64, _input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.plant.model.dof();
@@ -188,8 +194,8 @@ impl NodeLogic for PlantLogic {
             // the contact force acts continuously within the step
             Some(wall) => self
                 .plant
-                .step_with(&tau, self.period, |q, qd| wall.force(q, qd)),
-            None => self.plant.step(&tau, self.period),
+                .step_with(&tau, self.timing.period, |q, qd| wall.force(q, qd)),
+            None => self.plant.step(&tau, self.timing.period),
         }
     }
 }
@@ -198,19 +204,16 @@ impl NodeLogic for PlantLogic {
 /// outputs `wave` (0) and `monitor` (1).
 pub struct MrrcLogic {
     ctl: Mrrc,
-    period: f64,
-    phase: f64,
+    timing: LoopTiming,
     q_d: Option<DVector<f64>>,
     plant: Option<DelayedPlant>,
 }
 
 impl MrrcLogic {
     pub fn new(spec: &NodeSpec, ctl: Mrrc) -> Self {
-        let period = period_of(spec);
         Self {
             ctl,
-            period,
-            phase: spec.phase * period,
+            timing: LoopTiming::of(spec),
             q_d: None,
             plant: None,
         }
@@ -218,11 +221,8 @@ impl MrrcLogic {
 }
 
 impl NodeLogic for MrrcLogic {
-    fn period(&self) -> Option<f64> {
-        Some(self.period)
-    }
-    fn phase(&self) -> f64 {
-        self.phase
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
     }
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.ctl.dof();
@@ -256,7 +256,7 @@ impl NodeLogic for MrrcLogic {
             self.ctl.q_md.clone(),
             self.ctl.energy.clone(),
         );
-        let o = self.ctl.step(&q_d, self.plant.as_ref(), self.period);
+        let o = self.ctl.step(&q_d, self.plant.as_ref(), self.timing.period);
         out.push(Emit::Body {
             port: 0,
             body: Body::Wave {
@@ -282,17 +282,14 @@ impl NodeLogic for MrrcLogic {
 /// The command source: publishes q_d(t) from a piecewise-constant schedule.
 pub struct MasterLogic {
     schedule: Vec<(f64, Vec<f64>)>,
-    period: f64,
-    phase: f64,
+    timing: LoopTiming,
 }
 
 impl MasterLogic {
     pub fn new(spec: &NodeSpec, m: &MasterSpec) -> Self {
-        let period = period_of(spec);
         Self {
             schedule: m.schedule.clone(),
-            period,
-            phase: spec.phase * period,
+            timing: LoopTiming::of(spec),
         }
     }
 
@@ -307,11 +304,8 @@ impl MasterLogic {
 }
 
 impl NodeLogic for MasterLogic {
-    fn period(&self) -> Option<f64> {
-        Some(self.period)
-    }
-    fn phase(&self) -> f64 {
-        self.phase
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
     }
     fn on_message(&mut self, _now: f64, input: usize, _env: &Envelope) -> Result<(), String> {
         Err(format!("the master has no input {input}"))

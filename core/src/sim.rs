@@ -7,7 +7,7 @@
 //! message delivered "at" t reaches its reader a few microseconds after t.
 
 use crate::graph::Graph;
-use crate::logic::{build_logic, tick_time, Emit, NodeLogic};
+use crate::logic::{build_logic, Emit, NodeLogic};
 use crate::msg::Envelope;
 use std::cmp::Ordering;
 use std::collections::{BTreeMap, BinaryHeap};
@@ -92,9 +92,8 @@ impl Simulator {
             messages: 0,
         };
         for i in 0..s.nodes.len() {
-            if let Some(p) = s.nodes[i].logic.period() {
-                let t = tick_time(0, p, s.nodes[i].logic.phase());
-                s.push(t, 0, i);
+            if let Some(l) = s.nodes[i].logic.timing() {
+                s.push(l.tick(0), 0, i);
             }
         }
         Ok(s)
@@ -123,8 +122,11 @@ impl Simulator {
                 self.nodes[i].logic.on_tick(ev.t, &mut out);
                 let n = &mut self.nodes[i];
                 n.tick += 1;
-                let p = n.logic.period().expect("ticking node is periodic");
-                let next = tick_time(n.tick, p, n.logic.phase());
+                let next = n
+                    .logic
+                    .timing()
+                    .expect("ticking node is periodic")
+                    .tick(n.tick);
                 self.push(next, 0, i);
             } else {
                 match self.nodes[i].logic.next_due() {

@@ -6,7 +6,7 @@
 use crate::control::teleop::{pbc_torque, r_of, scatter, Impedance, Operator};
 use crate::dynamics::{model_by_name, LagrangianModel, ModelOverrides, Rk4Plant};
 use crate::graph::{NodeSpec, TeleopMasterSpec, TeleopSlaveSpec};
-use crate::logic::{Emit, NodeLogic};
+use crate::logic::{Emit, LoopTiming, NodeLogic};
 use crate::msg::{Body, Envelope};
 use nalgebra::DVector;
 
@@ -23,11 +23,6 @@ fn mirror(b: f64, r: f64) -> f64 {
     (b / 2.0).sqrt() * r
 }
 
-fn period_of(spec: &NodeSpec) -> f64 {
-    spec.period()
-        .expect("validated: periodic nodes have a rate")
-}
-
 /// Master: input `wave` (0) = v_m(t) = v_s(t - T_s) with f_s(t - T_s);
 /// outputs `wave` (0) = u_m with b_m(t), `monitor` (1).
 pub struct TeleopMasterLogic {
@@ -39,8 +34,7 @@ pub struct TeleopMasterLogic {
     /// The last wave from the slave; None until the first one arrives.
     v_m: Option<Vec<f64>>,
     f_remote: Vec<f64>,
-    period: f64,
-    phase: f64,
+    timing: LoopTiming,
 }
 
 impl TeleopMasterLogic {
@@ -48,7 +42,6 @@ impl TeleopMasterLogic {
         let model =
             model_by_name(&m.model, &ModelOverrides::default()).map_err(|e| e.to_string())?;
         let n = model.dof();
-        let period = period_of(spec);
         Ok(Self {
             robot: Rk4Plant::new(
                 model,
@@ -62,18 +55,14 @@ impl TeleopMasterLogic {
             operator: m.operator.clone(),
             v_m: None,
             f_remote: vec![0.0; n],
-            period,
-            phase: spec.phase * period,
+            timing: LoopTiming::of(spec),
         })
     }
 }
 
 impl NodeLogic for TeleopMasterLogic {
-    fn period(&self) -> Option<f64> {
-        Some(self.period)
-    }
-    fn phase(&self) -> f64 {
-        self.phase
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
     }
     fn on_message(&mut self, _now: f64, _input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.b.len();
@@ -128,7 +117,7 @@ impl NodeLogic for TeleopMasterLogic {
         });
         // (5.16), driven by the contact force as it arrived, f_s(t - T_s)
         self.impedance
-            .step(&mut self.b, &self.f_remote, self.period);
+            .step(&mut self.b, &self.f_remote, self.timing.period);
         // (5.4) with the model known exactly (Remark 5.4.2), held over the sample
         let tau_bar = pbc_torque(
             self.robot.model.as_ref(),
@@ -139,7 +128,7 @@ impl NodeLogic for TeleopMasterLogic {
         );
         let op = self.operator.clone();
         self.robot
-            .step_with(&tau_bar, self.period, |q, qd| op.force(t, q, qd));
+            .step_with(&tau_bar, self.timing.period, |q, qd| op.force(t, q, qd));
     }
 }
 
@@ -153,33 +142,27 @@ pub struct TeleopSlaveLogic {
     /// The last wave from the master; None until the first one arrives.
     u_s: Option<Vec<f64>>,
     state: Option<(DVector<f64>, DVector<f64>, Vec<f64>)>,
-    period: f64,
-    phase: f64,
+    timing: LoopTiming,
 }
 
 impl TeleopSlaveLogic {
     pub fn new(spec: &NodeSpec, c: &TeleopSlaveSpec) -> Result<Self, String> {
         let model =
             model_by_name(&c.model, &ModelOverrides::default()).map_err(|e| e.to_string())?;
-        let period = period_of(spec);
         Ok(Self {
             model,
             lambda: c.lambda.clone(),
             b: c.b0.clone(),
             u_s: None,
             state: None,
-            period,
-            phase: spec.phase * period,
+            timing: LoopTiming::of(spec),
         })
     }
 }
 
 impl NodeLogic for TeleopSlaveLogic {
-    fn period(&self) -> Option<f64> {
-        Some(self.period)
-    }
-    fn phase(&self) -> f64 {
-        self.phase
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
     }
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.b.len();

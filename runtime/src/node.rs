@@ -5,7 +5,7 @@ use crate::recorder::{CsvRecorder, PacketLog};
 use crate::signals::{install_signal_handlers, request_stop, stop_requested};
 use clap::Parser;
 use lagnet::graph::{binary_of, Graph, NodeKind};
-use lagnet::logic::{build_logic, tick_time, Emit, NodeLogic};
+use lagnet::logic::{build_logic, Emit, NodeLogic};
 use lagnet::msg::{DecodeError, Envelope};
 use lagnet::stats::Percentiles;
 use lagnet_transport::{monotonic_ns, with_reactor, Bus, DeadlineTimer, Pub, Sub, Wake};
@@ -351,8 +351,7 @@ fn node_loop(
 ) -> Result<String, String> {
     let clock = cx.clock;
     let (end, parent, timer) = (cx.end, cx.parent, cx.timer);
-    let period = logic.period();
-    let phase = logic.phase();
+    let timing = logic.timing();
     let mut k: u64 = 0;
     let mut period_err = Vec::new();
     let mut out: Vec<Emit> = Vec::new();
@@ -368,9 +367,7 @@ fn node_loop(
         if now >= end {
             break "duration".to_string();
         }
-        let next_tick = period
-            .map(|p| tick_time(k, p, phase))
-            .unwrap_or(f64::INFINITY);
+        let next_tick = timing.map(|l| l.tick(k)).unwrap_or(f64::INFINITY);
         let target = next_tick
             .min(logic.next_due().unwrap_or(f64::INFINITY))
             .min(end);
@@ -388,7 +385,7 @@ fn node_loop(
         // next tick, as they would have had the tick been on time. (This is
         // causality of the sampler, not a delay: nothing is held past the
         // first tick at or after its due time.)
-        if period.is_some() {
+        if timing.is_some() {
             drain_inputs(subs, ins, &clock, |_, i, env| {
                 pending.push((i, env.clone()));
                 Ok(())
@@ -402,10 +399,11 @@ fn node_loop(
         }
         let wake_ns = monotonic_ns();
         let now = clock.sim_at(wake_ns);
-        if let Some(p) = period {
+        if let Some(l) = timing {
+            let p = l.period;
             let mut first = true;
-            while tick_time(k, p, phase) <= now && tick_time(k, p, phase) < end {
-                let t = tick_time(k, p, phase);
+            while l.tick(k) <= now && l.tick(k) < end {
+                let t = l.tick(k);
                 if first {
                     period_err.push((wake_ns as f64 - clock.deadline_ns(t) as f64) / 1e3);
                     first = false;
