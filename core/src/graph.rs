@@ -289,17 +289,6 @@ fn valid_key(s: &str) -> bool {
     !s.is_empty() && s.split('/').all(valid_name)
 }
 
-fn diag(r: &Reader, key: &str, n: usize) -> Result<Vec<f64>, ConfigError> {
-    let v = r.vec_f64(key)?;
-    if v.len() != n {
-        return Err(r.error(
-            key,
-            format!("has {} entries, the plant has {n} coordinates", v.len()),
-        ));
-    }
-    Ok(v)
-}
-
 /// Gives the text of a file the graph refers to.
 pub type FileReader = dyn Fn(&str) -> Result<String, String>;
 
@@ -522,7 +511,7 @@ fn vec_n(r: &Reader, key: &str, n: usize) -> Result<Vec<f64>, ConfigError> {
     if v.len() != n {
         return Err(r.error(
             key,
-            format!("has {} entries, the robot has {n} joints", v.len()),
+            format!("has {} entries, expected {n} (one per coordinate)", v.len()),
         ));
     }
     Ok(v)
@@ -577,7 +566,7 @@ fn parse_teleop_master(r: &Reader) -> Result<TeleopMasterSpec, ConfigError> {
             if v.len() != n {
                 return Err(r.error(
                     "lambda_hat",
-                    format!("has {} entries, the robot has {n} joints", v.len()),
+                    format!("has {} entries, expected {n} (one per coordinate)", v.len()),
                 ));
             }
             v
@@ -837,10 +826,10 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
                         let b = r.f64("b")?;
                         let compensator = if r.opt_bool("compensator")?.unwrap_or(true) {
                             Some(CompensatorParams {
-                                gamma: diag(r, "gamma", n_dof)?,
-                                delta: diag(r, "delta", n_dof)?,
-                                sigma: diag(r, "sigma", n_dof)?,
-                                alpha: diag(r, "alpha", n_dof)?,
+                                gamma: vec_n(r, "gamma", n_dof)?,
+                                delta: vec_n(r, "delta", n_dof)?,
+                                sigma: vec_n(r, "sigma", n_dof)?,
+                                alpha: vec_n(r, "alpha", n_dof)?,
                             })
                         } else {
                             for k in ["gamma", "delta", "sigma", "alpha"] {
@@ -849,10 +838,10 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
                             None
                         };
                         let params = MrrcParams {
-                            a_m: diag(r, "a_m", n_dof)?,
-                            k_d: diag(r, "k_d", n_dof)?,
+                            a_m: vec_n(r, "a_m", n_dof)?,
+                            k_d: vec_n(r, "k_d", n_dof)?,
                             b,
-                            k_m: diag(r, "k_m", n_dof)?,
+                            k_m: vec_n(r, "k_m", n_dof)?,
                             compensator,
                             q_m0: r.opt_vec_f64("q_m0")?.unwrap_or_else(|| vec![0.0; n_dof]),
                         };
