@@ -19,11 +19,7 @@ pub fn running() -> Vec<(String, Option<Graph>)> {
             continue;
         }
         let graph = pids.iter().find_map(|pid| {
-            let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
-            let args: Vec<String> = cmd
-                .split(|b| *b == 0)
-                .map(|a| String::from_utf8_lossy(a).to_string())
-                .collect();
+            let args = lagnet_transport::cmdline_of(*pid)?;
             let path = args
                 .windows(2)
                 .find(|w| w[0] == "--graph")

@@ -327,36 +327,17 @@ pub fn with_reactor<R>(
     Ok(out)
 }
 
-/// Remove every file a run left: its root directory and its shared-memory
-/// segments in /dev/shm. Returns the number of paths removed.
-pub fn cleanup_run(run: &str) -> std::io::Result<usize> {
-    let mut removed = 0;
-    let root = run_root(run);
-    if std::path::Path::new(&root).exists() {
-        removed += count_files(std::path::Path::new(&root));
-        std::fs::remove_dir_all(&root)?;
-    }
-    removed += remove_shm(&run_prefix(run))?;
-    Ok(removed)
-}
-
-/// Paths of a run still present (for tests: must be empty after a run).
-pub fn leftovers(run: &str) -> Vec<String> {
-    let mut out = Vec::new();
-    let root = run_root(run);
-    if std::path::Path::new(&root).exists() {
-        out.push(root);
-    }
+/// The shared-memory segments of a run in /dev/shm.
+fn shm_files(run: &str) -> Vec<std::path::PathBuf> {
     let prefix = run_prefix(run);
-    if let Ok(rd) = std::fs::read_dir("/dev/shm") {
-        for e in rd.flatten() {
-            let n = e.file_name().to_string_lossy().to_string();
-            if n.starts_with(&prefix) {
-                out.push(format!("/dev/shm/{n}"));
-            }
-        }
-    }
-    out
+    std::fs::read_dir("/dev/shm")
+        .map(|rd| {
+            rd.flatten()
+                .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+                .map(|e| e.path())
+                .collect()
+        })
+        .unwrap_or_default()
 }
 
 fn count_files(p: &std::path::Path) -> usize {
@@ -375,15 +356,32 @@ fn count_files(p: &std::path::Path) -> usize {
         .unwrap_or(0)
 }
 
-fn remove_shm(prefix: &str) -> std::io::Result<usize> {
-    let mut n = 0;
-    for e in std::fs::read_dir("/dev/shm")?.flatten() {
-        if e.file_name().to_string_lossy().starts_with(prefix) {
-            std::fs::remove_file(e.path())?;
-            n += 1;
-        }
+/// Remove every file a run left: its root directory and its shared-memory
+/// segments in /dev/shm. Returns the number of paths removed.
+pub fn cleanup_run(run: &str) -> std::io::Result<usize> {
+    let mut removed = 0;
+    let root = run_root(run);
+    if std::path::Path::new(&root).exists() {
+        removed += count_files(std::path::Path::new(&root));
+        std::fs::remove_dir_all(&root)?;
     }
-    Ok(n)
+    for f in shm_files(run) {
+        std::fs::remove_file(f)?;
+        removed += 1;
+    }
+    Ok(removed)
+}
+
+/// Paths of a run still present (for tests: must be empty after a run).
+pub fn leftovers(run: &str) -> Vec<String> {
+    let root = run_root(run);
+    let mut out: Vec<String> = if std::path::Path::new(&root).exists() {
+        vec![root]
+    } else {
+        vec![]
+    };
+    out.extend(shm_files(run).iter().map(|p| p.display().to_string()));
+    out
 }
 
 /// Run ids that still have files under [`ROOT`].
@@ -398,28 +396,29 @@ pub fn runs_on_disk() -> Vec<String> {
         .unwrap_or_default()
 }
 
+/// The command line of a live process, argument by argument.
+pub fn cmdline_of(pid: u32) -> Option<Vec<String>> {
+    let cmd = std::fs::read(format!("/proc/{pid}/cmdline")).ok()?;
+    Some(
+        cmd.split(|b| *b == 0)
+            .filter(|a| !a.is_empty())
+            .map(|a| String::from_utf8_lossy(a).to_string())
+            .collect(),
+    )
+}
+
 /// Pids of live processes whose command line carries `--run <run>`.
 pub fn processes_of_run(run: &str) -> Vec<u32> {
-    let mut out = Vec::new();
     let Ok(rd) = std::fs::read_dir("/proc") else {
-        return out;
+        return Vec::new();
     };
-    for e in rd.flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else {
-            continue;
-        };
-        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<&[u8]> = cmd.split(|b| *b == 0).collect();
-        if args
-            .windows(2)
-            .any(|w| w[0] == b"--run" && w[1] == run.as_bytes())
-        {
-            out.push(pid);
-        }
-    }
-    out
+    rd.flatten()
+        .filter_map(|e| e.file_name().to_string_lossy().parse::<u32>().ok())
+        .filter(|pid| {
+            cmdline_of(*pid)
+                .is_some_and(|args| args.windows(2).any(|w| w[0] == "--run" && w[1] == run))
+        })
+        .collect()
 }
 
 /// Remove the files of every run that has no live process any more (a
