@@ -2,7 +2,6 @@
 
 use lagnet_tests::*;
 use std::collections::BTreeMap;
-use std::process::{Command, Stdio};
 use std::time::Duration;
 
 fn all_keys(s: &serde_json::Value) -> Vec<String> {
@@ -144,26 +143,8 @@ fn topics_echo_and_hz_on_a_running_graph() {
     let _l = graph_lock();
     let run_id = format!("live{}", std::process::id());
     let dir = scratch("live");
-    let mut child = lagnet()
-        .args([
-            "run",
-            &graph("mrrc_manipulator.toml"),
-            "--quiet",
-            "--no-record",
-            "--duration",
-            "80",
-            "--run-id",
-            &run_id,
-            "--out",
-            dir.to_str().unwrap(),
-        ])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    wait_for("the graph to start", Duration::from_secs(20), || {
-        (lagnet_transport::processes_of_run(&run_id).len() >= 4).then_some(())
-    });
+    let mut child = spawn_run(&run_id, &dir, &["--no-record", "--duration", "80"]);
+    wait_nodes(&run_id, 4);
     std::thread::sleep(Duration::from_millis(500));
     let key = format!("lagnet/{run_id}/plant/state");
 
@@ -277,7 +258,6 @@ fn topics_echo_and_hz_on_a_running_graph() {
     let _ = child.wait();
     assert_clean(&run_id);
     let _ = std::fs::remove_dir_all(&dir);
-    let _ = Command::new("true").status();
 }
 
 /// A recorder that falls behind says so: freeze it (SIGSTOP) for 1.5 s of
@@ -290,25 +270,8 @@ fn a_recorder_that_falls_behind_says_so() {
     let _l = graph_lock();
     let run_id = format!("slowrec{}", std::process::id());
     let dir = scratch("slowrec");
-    let child = lagnet()
-        .args([
-            "run",
-            &graph("mrrc_manipulator.toml"),
-            "--quiet",
-            "--duration",
-            "40",
-            "--run-id",
-            &run_id,
-            "--out",
-            dir.to_str().unwrap(),
-        ])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    wait_for("the graph to start", Duration::from_secs(20), || {
-        (lagnet_transport::processes_of_run(&run_id).len() >= 5).then_some(())
-    });
+    let child = spawn_run(&run_id, &dir, &["--duration", "40"]);
+    wait_nodes(&run_id, 5);
     std::thread::sleep(Duration::from_millis(500));
     let rec = pids_with(&["record-node", "--run", &run_id]);
     assert_eq!(rec.len(), 1, "one recorder process");

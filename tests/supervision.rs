@@ -3,50 +3,7 @@
 
 use lagnet::msg::{Body, Envelope};
 use lagnet_tests::*;
-use std::process::{Command, Stdio};
 use std::time::Duration;
-
-fn spawn_run(run_id: &str, dir: &std::path::Path, extra: &[&str]) -> std::process::Child {
-    let mut c: Command = lagnet();
-    c.args([
-        "run",
-        &graph("mrrc_manipulator.toml"),
-        "--quiet",
-        "--run-id",
-        run_id,
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
-    c.args(extra);
-    c.stdout(Stdio::piped()).stderr(Stdio::piped());
-    c.spawn().expect("spawn lagnet run")
-}
-
-fn wait_nodes(run_id: &str, n: usize) -> Vec<u32> {
-    wait_for("all nodes started", Duration::from_secs(20), || {
-        let p = lagnet_transport::processes_of_run(run_id);
-        (p.len() >= n).then_some(p)
-    })
-}
-
-fn finish(child: std::process::Child) -> (i32, String) {
-    let out = wait_for_output(child, Duration::from_secs(60));
-    let err = String::from_utf8_lossy(&out.stderr).to_string();
-    eprintln!("{}{err}", String::from_utf8_lossy(&out.stdout));
-    (out.status.code().unwrap_or(-1), err)
-}
-
-fn wait_for_output(mut child: std::process::Child, timeout: Duration) -> std::process::Output {
-    let deadline = std::time::Instant::now() + timeout;
-    while child.try_wait().expect("try_wait").is_none() {
-        if std::time::Instant::now() > deadline {
-            let _ = child.kill();
-            panic!("lagnet did not exit within {timeout:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    child.wait_with_output().expect("output")
-}
 
 fn write_graph(name: &str, edit: impl Fn(String) -> String) -> std::path::PathBuf {
     let src = std::fs::read_to_string(graph("mrrc_manipulator.toml")).unwrap();
