@@ -23,6 +23,18 @@ fn mirror(b: f64, r: f64) -> f64 {
     (b / 2.0).sqrt() * r
 }
 
+/// Every joint's scattering (one side): the coordination torques τ and the
+/// outgoing waves, from the arriving waves (or the mirror, before any).
+fn scatter_joints(b: &[f64], incoming: Option<&[f64]>, r: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    (0..r.len())
+        .map(|j| {
+            let arriving = incoming.map_or_else(|| mirror(b[j], r[j]), |w| w[j]);
+            let (tau, _, out) = scatter(b[j], arriving, r[j]);
+            (tau, out)
+        })
+        .unzip()
+}
+
 /// Master: input `wave` (0) = v_m(t) = v_s(t - T_s) with f_s(t - T_s);
 /// outputs `wave` (0) = u_m with b_m(t), `monitor` (1).
 pub struct TeleopMasterLogic {
@@ -82,19 +94,7 @@ impl NodeLogic for TeleopMasterLogic {
         let (q, qd) = (self.robot.state.q.clone(), self.robot.state.qd.clone());
         let n = q.len();
         let r = r_of(q.as_slice(), qd.as_slice(), &self.lambda);
-        let mut tau = vec![0.0; n];
-        let mut u = vec![0.0; n];
-        for j in 0..n {
-            let (tj, _, uj) = scatter(
-                self.b[j],
-                self.v_m
-                    .as_ref()
-                    .map_or_else(|| mirror(self.b[j], r[j]), |v| v[j]),
-                r[j],
-            );
-            tau[j] = tj;
-            u[j] = uj;
-        }
+        let (tau, u) = scatter_joints(&self.b, self.v_m.as_deref(), &r);
         let f_h = self.operator.force(t, &q, &qd);
         out.push(Emit::Body {
             port: 0,
@@ -200,19 +200,7 @@ impl NodeLogic for TeleopSlaveLogic {
             return;
         };
         let r = r_of(q.as_slice(), qd.as_slice(), &self.lambda);
-        let mut tau = vec![0.0; n];
-        let mut v = vec![0.0; n];
-        for j in 0..n {
-            let (tj, _, vj) = scatter(
-                self.b[j],
-                self.u_s
-                    .as_ref()
-                    .map_or_else(|| mirror(self.b[j], r[j]), |u| u[j]),
-                r[j],
-            );
-            tau[j] = tj;
-            v[j] = vj;
-        }
+        let (tau, v) = scatter_joints(&self.b, self.u_s.as_deref(), &r);
         let tau_bar = pbc_torque(
             self.model.as_ref(),
             &q,

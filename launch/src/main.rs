@@ -230,14 +230,7 @@ fn main() -> ExitCode {
             timeout,
         } => introspect::hz(&key, window, count, timeout),
         Cmd::RecordNode { graph, run, out } => {
-            tracing_subscriber::fmt()
-                .with_env_filter(
-                    tracing_subscriber::EnvFilter::try_from_default_env()
-                        .unwrap_or_else(|_| "info".into()),
-                )
-                .with_writer(std::io::stderr)
-                .with_ansi(false)
-                .init();
+            lagnet_runtime::init_logging();
             recorder::record_node(&graph, &run, &out)
         }
         Cmd::Run(a) => run::run(&a),

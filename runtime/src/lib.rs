@@ -15,6 +15,6 @@ mod recorder;
 mod signals;
 
 pub use clock::Clock;
-pub use node::{handshake, node_main, run_node, NodeArgs, NodeReport, DRAIN_NS};
+pub use node::{handshake, init_logging, node_main, run_node, NodeArgs, NodeReport, DRAIN_NS};
 pub use recorder::{CsvRecorder, PacketLog};
 pub use signals::{install_signal_handlers, request_stop, stop_requested};

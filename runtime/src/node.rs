@@ -92,10 +92,9 @@ fn load_graph(a: &NodeArgs) -> Result<Graph, String> {
     }
 }
 
-/// Entry point of a node binary: `binary` is its own name.
-pub fn node_main(binary: &str) -> ! {
-    install_signal_handlers();
-    let args = NodeArgs::parse();
+/// `tracing` to stderr (the launcher sends it to `<node>.log`), level from
+/// `RUST_LOG` (default info).
+pub fn init_logging() {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
@@ -103,6 +102,13 @@ pub fn node_main(binary: &str) -> ! {
         .with_writer(std::io::stderr)
         .with_ansi(false)
         .init();
+}
+
+/// Entry point of a node binary: `binary` is its own name.
+pub fn node_main(binary: &str) -> ! {
+    install_signal_handlers();
+    let args = NodeArgs::parse();
+    init_logging();
     match run_node(binary, &args) {
         Ok(r) => {
             tracing::info!(exit = %r.exit, ticks = r.ticks, "node {} done", r.node);
