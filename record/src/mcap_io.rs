@@ -82,8 +82,14 @@ pub struct McapRecorder {
 impl McapRecorder {
     pub fn create(path: &Path) -> Result<Self, String> {
         let f = File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        // zstd chunk compression (standard MCAP, read by Foxglove): JSON
+        // messages of a run compress ~15x. Single-threaded on purpose: the
+        // recorder shares the machine with control loops and must not spawn
+        // a compression pool that competes with them for cores.
         let writer = mcap::WriteOptions::new()
             .profile("lagnet")
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(0)
             .create(BufWriter::with_capacity(1 << 16, f))
             .map_err(|e| format!("{}: {e}", path.display()))?;
         Ok(Self {
