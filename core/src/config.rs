@@ -19,6 +19,13 @@ pub enum Origin {
     },
     Override(String),
     Default,
+    /// A value produced by a template (`graph/expand.rs`): where the
+    /// template wrote it, the template's name and the instance's index.
+    Expanded {
+        at: Box<Origin>,
+        template: Arc<str>,
+        index: Arc<str>,
+    },
 }
 
 impl fmt::Display for Origin {
@@ -27,6 +34,11 @@ impl fmt::Display for Origin {
             Origin::File { path, line, col } => write!(f, "{path}:{line}:{col}"),
             Origin::Override(arg) => write!(f, "--set {arg}"),
             Origin::Default => write!(f, "(default)"),
+            Origin::Expanded {
+                at,
+                template,
+                index,
+            } => write!(f, "{at} (template `{template}`, {index})"),
         }
     }
 }
@@ -54,6 +66,10 @@ impl fmt::Display for ConfigError {
 }
 
 impl std::error::Error for ConfigError {}
+
+/// Gives the text of a file a configuration refers to (delay traces), by
+/// the path written in it.
+pub type FileReader = dyn Fn(&str) -> Result<String, String>;
 
 /// A value of the tree.
 #[derive(Debug, Clone, PartialEq)]
@@ -323,6 +339,11 @@ impl<'a> Reader<'a> {
         matches!(self.table.get(key).map(|i| &i.val), Some(Val::Table(_)))
     }
 
+    /// Is `key` present and an array?
+    pub fn is_array(&self, key: &str) -> bool {
+        matches!(self.table.get(key).map(|i| &i.val), Some(Val::Array(_)))
+    }
+
     /// Strings of an array (`["q", "qd"]`).
     pub fn opt_strings(&self, key: &str) -> Result<Option<Vec<String>>, ConfigError> {
         match self.get(key) {
@@ -488,6 +509,26 @@ impl<'a> Reader<'a> {
             }
         }
         Ok(out)
+    }
+
+    /// A vector of exactly `n` numbers.
+    pub fn vec_len(&self, key: &str, n: usize) -> Result<Vec<f64>, ConfigError> {
+        let v = self.vec_f64(key)?;
+        if v.len() != n {
+            return Err(self.error(
+                key,
+                format!("has {} entries, expected {n} (one per coordinate)", v.len()),
+            ));
+        }
+        Ok(v)
+    }
+
+    /// Refuse a vector with an entry <= 0, saying `why` it must be positive.
+    pub fn positive_entries(&self, key: &str, v: &[f64], why: &str) -> Result<(), ConfigError> {
+        if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| **x <= 0.0) {
+            return Err(self.error(key, format!("entry {i} = {x}: {why}")));
+        }
+        Ok(())
     }
 
     /// Refuse every key that no accessor asked for.

@@ -7,18 +7,16 @@
 //! one-process simulator) drive. No clock is read and no file or socket is
 //! touched here: time comes in as an argument, messages come in as values.
 
-pub mod channel;
 pub mod config;
-pub mod control;
 pub mod dynamics;
 pub mod graph;
-pub mod logic;
+pub mod kinds;
+pub mod laws;
 pub mod metrics;
 pub mod msg;
-pub mod netem;
+pub mod net;
+pub mod node;
 pub mod sim;
 pub mod stats;
-pub mod teleop_logic;
-pub mod wave;
 
 pub use nalgebra::{DMatrix, DVector};

@@ -7,7 +7,7 @@
 //! message delivered "at" t reaches its reader a few microseconds after t.
 
 use crate::graph::Graph;
-use crate::logic::{build_logic, Emit, NodeLogic};
+use crate::node::{build_logic, Emit, NodeLogic};
 use crate::msg::Envelope;
 use std::cmp::Ordering;
 use std::collections::{BTreeMap, BinaryHeap};
@@ -19,7 +19,7 @@ pub trait SimSink {
     /// `node` refused a message on input `port`.
     fn refused(&mut self, node: &str, port: &str, why: &str);
     /// Ground-truth packet records of a channel node.
-    fn packets(&mut self, _node: &str, _recs: &[crate::logic::PacketRecord]) {}
+    fn packets(&mut self, _node: &str, _recs: &[crate::node::PacketRecord]) {}
 }
 
 struct SimNode {

@@ -30,7 +30,16 @@ enum Cmd {
     /// Step the same graph in one process in virtual time (deterministic).
     Sim(RunArgs),
     /// Validate the graph (schema, wiring, stability conditions) and exit.
-    Check(CheckArgs),
+    Check {
+        #[command(flatten)]
+        check: CheckArgs,
+        /// Print the expanded graph: every node, input, output and route.
+        #[arg(long)]
+        expand: bool,
+        /// Print the expanded graph as JSON (what the nodes receive).
+        #[arg(long)]
+        json: bool,
+    },
     /// Remove the shared-memory files of runs whose processes are all gone.
     Clean,
     /// Draw a finished run's figures again (into <run-dir>/plots).
@@ -177,7 +186,19 @@ fn report(dir: &std::path::Path) -> Result<u8, String> {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match cli.cmd {
-        Cmd::Check(c) => load(&c, None, None, None).map(|g| {
+        Cmd::Check {
+            check: c,
+            expand,
+            json,
+        } => load(&c, None, None, None).map(|g| {
+            if json {
+                println!("{}", serde_json::to_string_pretty(&g).expect("json"));
+                return 0;
+            }
+            if expand {
+                print!("{}", g.describe());
+                return 0;
+            }
             println!(
                 "{}: ok ({} nodes: {})",
                 c.graph.display(),

@@ -2,7 +2,7 @@
 
 use crate::summary;
 use crate::RunArgs;
-use lagnet::logic::PacketRecord;
+use lagnet::net::PacketRecord;
 use lagnet::msg::Envelope;
 use lagnet::sim::{SimSink, Simulator};
 use lagnet_runtime::{CsvRecorder, PacketLog};

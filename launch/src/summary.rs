@@ -1,8 +1,9 @@
 //! The run directory's summary: scenario, parameters, metrics, timing and
 //! node statuses, computed the same way for `run` and `sim`.
 
-use lagnet::graph::{Graph, NodeKind};
-use lagnet::metrics::{mrrc_metrics, Series};
+use lagnet::graph::Graph;
+use lagnet::kinds::channel::ChannelSpec;
+use lagnet::metrics::{Series, SeriesSource};
 use lagnet_runtime::NodeReport;
 use serde_json::{json, Map, Value};
 use std::collections::BTreeMap;
@@ -51,54 +52,21 @@ fn read_series(dir: &Path, node: &str, port: &str) -> Result<Series, String> {
     Series::parse_csv(&text).map_err(|e| format!("{}: {e}", p.display()))
 }
 
+/// A run directory's CSVs as the source of metrics.
+pub struct CsvDir<'a>(pub &'a Path);
+
+impl SeriesSource for CsvDir<'_> {
+    fn series(&self, node: &str, port: &str) -> Result<Series, String> {
+        read_series(self.0, node, port)
+    }
+}
+
 /// Scenario metrics from the recorded CSVs.
 pub fn metrics(dir: &Path, g: &Graph) -> Value {
     let Some(m) = &g.metrics else {
         return Value::Null;
     };
-    let r = (|| -> Result<Value, String> {
-        if m.kind == "teleop" {
-            // plant = the slave robot, reference = the master
-            let slave = read_series(dir, &m.plant, "state")?;
-            let master = read_series(dir, &m.reference, "monitor")?;
-            let (t_m, lambda) = teleop_params(g, &m.reference);
-            return Ok(lagnet::metrics::teleop_metrics(
-                &master, &slave, t_m, &lambda,
-            ));
-        }
-        let plant = read_series(dir, &m.plant, "state")?;
-        let monitor = read_series(dir, &m.controller, "monitor")?;
-        let reference = read_series(dir, &m.reference, "reference")?;
-        Ok(mrrc_metrics(m, &plant, &monitor, &reference))
-    })();
-    r.unwrap_or_else(|e| json!({ "error": e }))
-}
-
-/// The master's Λ and the nominal delay of the route that carries its wave.
-fn teleop_params(g: &Graph, master: &str) -> (f64, Vec<f64>) {
-    let lambda = match g.node(master).map(|n| &n.kind) {
-        Some(NodeKind::TeleopMaster(m)) => m.lambda.clone(),
-        _ => vec![],
-    };
-    let key = format!("{master}/wave");
-    let t_m = g
-        .nodes
-        .iter()
-        .filter_map(|n| {
-            if let NodeKind::Channel(c) = &n.kind {
-                Some(c)
-            } else {
-                None
-            }
-        })
-        .flat_map(|c| c.routes.iter())
-        .find(|r| r.from == key)
-        .map(|r| match &r.imp.delay {
-            lagnet::netem::DelayModel::Constant(d) => *d,
-            _ => 0.0,
-        })
-        .unwrap_or(0.0);
-    (t_m, lambda)
+    lagnet::kinds::compute_metrics(m, g, &CsvDir(dir)).unwrap_or_else(|e| json!({ "error": e }))
 }
 
 /// Timing and loss figures from the nodes' reports (`run` mode).
@@ -149,7 +117,7 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
     }
     let mut routes = Vec::new();
     for n in &g.nodes {
-        let NodeKind::Channel(c) = &n.kind else {
+        let Some(c) = n.kind.get::<ChannelSpec>() else {
             continue;
         };
         let Some(r) = reports.get(&n.name) else {
@@ -177,10 +145,10 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
 }
 
 /// A constant delay as its number of seconds, any other model as itself.
-pub fn delay_json(d: &lagnet::netem::DelayModel) -> Value {
+pub fn delay_json(d: &lagnet::net::DelayModel) -> Value {
     match d {
-        lagnet::netem::DelayModel::Constant(v) => json!(v),
-        lagnet::netem::DelayModel::Trace { file, points } => {
+        lagnet::net::DelayModel::Constant(v) => json!(v),
+        lagnet::net::DelayModel::Trace { file, points } => {
             json!({ "trace": file, "points": points.len() })
         }
         other => serde_json::to_value(other).unwrap_or(Value::Null),
@@ -197,7 +165,7 @@ pub fn channel_routes(
     let mut out = Vec::new();
     let mut energy_min: Option<f64> = None;
     for n in &g.nodes {
-        let NodeKind::Channel(c) = &n.kind else {
+        let Some(c) = n.kind.get::<ChannelSpec>() else {
             continue;
         };
         for (i, route) in c.routes.iter().enumerate() {
@@ -290,16 +258,9 @@ pub fn series_of(dir: &Path, g: &Graph, key: &str) -> Result<Series, String> {
 pub fn delays_subtitle(g: &Graph) -> String {
     let mut parts = Vec::new();
     for n in &g.nodes {
-        if let NodeKind::Channel(c) = &n.kind {
+        if let Some(c) = n.kind.get::<ChannelSpec>() {
             for r in &c.routes {
-                let d = match &r.imp.delay {
-                    lagnet::netem::DelayModel::Constant(d) => format!("{d} s"),
-                    lagnet::netem::DelayModel::Sine {
-                        base, amplitude, ..
-                    } => format!("{base}±{amplitude} s"),
-                    lagnet::netem::DelayModel::Walk { min, max, .. } => format!("{min}-{max} s"),
-                    lagnet::netem::DelayModel::Trace { file, .. } => format!("trace {file}"),
-                };
+                let d = r.imp.delay.short();
                 parts.push(format!("{} {d}", r.from));
             }
         }

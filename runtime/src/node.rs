@@ -4,8 +4,9 @@ use crate::clock::Clock;
 use crate::recorder::{CsvRecorder, PacketLog};
 use crate::signals::{install_signal_handlers, request_stop, stop_requested};
 use clap::Parser;
-use lagnet::graph::{binary_of, Graph, NodeKind};
-use lagnet::logic::{build_logic, Emit, NodeLogic};
+use lagnet::graph::{binary_of, Graph};
+use lagnet::kinds::plant::PlantSpec;
+use lagnet::node::{build_logic, Emit, NodeLogic};
 use lagnet::msg::{DecodeError, Envelope};
 use lagnet::stats::Percentiles;
 use lagnet_transport::{monotonic_ns, with_reactor, Bus, DeadlineTimer, Pub, Sub, Wake};
@@ -219,22 +220,25 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
             binary_of(&spec.kind)
         ));
     }
-    match (&spec.kind, &a.model, &a.law) {
-        (NodeKind::Plant(p), Some(m), _) if &p.model != m => {
+    if let Some(m) = &a.model {
+        let given = spec.kind.get::<PlantSpec>().map(|p| p.model.name.as_str());
+        if given != Some(m.as_str()) {
             return Err(format!(
-                "--model {m}, but the graph gives node {} model {}",
-                spec.name, p.model
-            ))
+                "--model {m}, but the graph gives node {} {}",
+                spec.name,
+                given.map_or_else(|| format!("kind {}", spec.kind.name()), |g| format!("model {g}"))
+            ));
         }
-        (NodeKind::Controller(lagnet::graph::ControllerSpec::Mrrc { .. }), _, Some(l))
-            if l != "mrrc" =>
-        {
+    }
+    if let Some(l) = &a.law {
+        let law = spec.kind.spec().entry().select.as_ref().filter(|s| s.field == "law").map(|s| s.value);
+        if law != Some(l.as_str()) {
             return Err(format!(
-                "--law {l}, but the graph gives node {} law mrrc",
-                spec.name
-            ))
+                "--law {l}, but the graph gives node {} {}",
+                spec.name,
+                law.map_or_else(|| format!("kind {}", spec.kind.name()), |g| format!("law {g}"))
+            ));
         }
-        _ => {}
     }
     let mut logic: Box<dyn NodeLogic> = build_logic(&graph, &a.node)?;
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;

@@ -1,7 +1,7 @@
 //! CSV recording of every message a node publishes: one file per output
 //! port, `t,seq,stamp,due,<body columns>`, time in simulation seconds.
 
-use lagnet::logic::PacketRecord;
+use lagnet::net::PacketRecord;
 use lagnet::metrics::BASE_COLUMNS;
 use lagnet::msg::Envelope;
 use std::fs::File;

@@ -16,7 +16,7 @@
 
 use iceoryx2::prelude::*;
 use lagnet::graph::Graph;
-use lagnet::logic::{build_logic, Emit};
+use lagnet::node::{build_logic, Emit};
 use lagnet::msg::Envelope;
 use lagnet::stats::Percentiles;
 use lagnet_transport::{monotonic_ns, with_reactor, Bus, DeadlineTimer, Wake};

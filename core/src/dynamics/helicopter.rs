@@ -1,8 +1,52 @@
 //! Point-mass models: the E-Flite μ-CX coaxial helicopter of Section 3.5,
 //! (3.36)-(3.38), and the 1-DOF teleoperators of Section 5.5.1.
 
-use super::LagrangianModel;
+use super::{LagrangianModel, ModelEntry, Param, Range};
 use nalgebra::{DMatrix, DVector};
+
+/// Registry line of the Section 3.5 helicopter.
+pub const HELICOPTER4: ModelEntry = ModelEntry {
+    name: "helicopter4",
+    params: &[
+        Param {
+            name: "mass",
+            default: 0.028,
+            range: Range::Positive,
+            doc: "m (kg), (3.36)",
+        },
+        Param {
+            name: "rho",
+            default: 0.60,
+            range: Range::Positive,
+            doc: "linear damping, the bound ρ of (3.37)",
+        },
+        Param {
+            name: "drag_quadratic",
+            default: 0.05,
+            range: Range::NonNegative,
+            doc: "quadratic air drag c_q",
+        },
+    ],
+    build: |p| {
+        Box::new(Helicopter4 {
+            mass: p["mass"],
+            rho: p["rho"],
+            drag_quadratic: p["drag_quadratic"],
+        })
+    },
+};
+
+/// Registry line of the Section 5.5.1 unit masses.
+pub const MASS1: ModelEntry = ModelEntry {
+    name: "mass1",
+    params: &[Param {
+        name: "mass",
+        default: 1.0,
+        range: Range::Positive,
+        doc: "M (kg)",
+    }],
+    build: |p| Box::new(Mass1 { mass: p["mass"] }),
+};
 
 /// `m q̈ = -f̃(q̇) + u`, q = [x, y, z, ψ], gravity cancelled by trim (3.36).
 ///

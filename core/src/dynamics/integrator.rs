@@ -71,15 +71,15 @@ impl Rk4Plant {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dynamics::{model_by_name, ModelOverrides, KNOWN_MODELS};
+    use crate::dynamics::{known_models, ModelSpec};
 
     /// Energy identity (2.6): dH/dt = q̇ᵀu - q̇ᵀ ∂F/∂q̇. Integrated over a
     /// trajectory driven by a smooth torque, H(t) - H(0) must equal the
     /// injected minus the dissipated work, for every model.
     #[test]
     fn energy_identity_2_6_along_trajectory() {
-        for name in KNOWN_MODELS {
-            let model = model_by_name(name, &ModelOverrides::default()).unwrap();
+        for name in known_models() {
+            let model = ModelSpec::new(name, &[]).unwrap().build().unwrap();
             let n = model.dof();
             let mut p = Rk4Plant::new(
                 model,
@@ -123,7 +123,7 @@ mod tests {
     #[test]
     fn unforced_plant_loses_energy() {
         // Remark 2.3.1: H is non-increasing for u ≡ 0.
-        let model = model_by_name("manipulator2", &ModelOverrides::default()).unwrap();
+        let model = ModelSpec::new("manipulator2", &[]).unwrap().build().unwrap();
         let mut p = Rk4Plant::new(
             model,
             DVector::from_vec(vec![0.1, 0.2]),

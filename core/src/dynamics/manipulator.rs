@@ -1,8 +1,27 @@
 //! Planar two-link arms: the manipulator of Section 3.4 (Fig. 3.3) and the
 //! teleoperation robots of Section 5.5.2 (5.23).
 
-use super::LagrangianModel;
+use super::{LagrangianModel, ModelEntry, Param, Range};
 use nalgebra::{DMatrix, DVector};
+
+/// Registry line of the Section 3.4 manipulator: ρ is its only parameter.
+pub const MANIPULATOR2: ModelEntry = ModelEntry {
+    name: "manipulator2",
+    params: &[Param {
+        name: "rho",
+        default: Manipulator2::RHO,
+        range: Range::Positive,
+        doc: "linear joint damping ρ (N·m·s/rad), the bound of (2.2)",
+    }],
+    build: |p| Box::new(Manipulator2::with_rho(p["rho"])),
+};
+
+/// Registry line of the Section 5.5.2 robots (5.23): no parameters.
+pub const PLANAR2: ModelEntry = ModelEntry {
+    name: "planar2",
+    params: &[],
+    build: |_| Box::new(Planar2::arm()),
+};
 
 /// 2-DOF revolute planar arm, parameters as printed in Section 3.4:
 /// m1 = (52.72 + 5.85 cos q2)·10⁻², m2 = (3.27 + 2.92 cos q2)·10⁻²,

@@ -11,7 +11,10 @@ pub use helicopter::{Helicopter4, Mass1};
 pub use integrator::{PlantState, Rk4Plant};
 pub use manipulator::{Manipulator2, Planar2, TwoLink, TwoLinkArm};
 
+use crate::config::{ConfigError, Reader};
 use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// A fully actuated Lagrangian system (2.3).
 ///
@@ -43,28 +46,63 @@ pub trait LagrangianModel: Send + Sync + std::fmt::Debug {
     }
 }
 
-/// Names accepted by [`model_by_name`].
-pub const KNOWN_MODELS: &[&str] = &["manipulator2", "helicopter4", "mass1", "planar2"];
+/// THE model registry: one line per model. A model declares its own
+/// parameters (name, default, range); [`ModelSpec::parse`] reads exactly
+/// those from the node's table, so a field another model has is refused as
+/// unknown, with its line.
+pub const MODELS: &[ModelEntry] = &[
+    manipulator::MANIPULATOR2,
+    helicopter::HELICOPTER4,
+    helicopter::MASS1,
+    manipulator::PLANAR2,
+];
 
-/// Optional overrides of a model's physical parameters.
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct ModelOverrides {
-    /// Linear damping coefficient (the ρ of the model).
-    pub rho: Option<f64>,
-    /// Mass (helicopter4 only).
-    pub mass: Option<f64>,
-    /// Quadratic drag coefficient (helicopter4 only).
-    pub drag_quadratic: Option<f64>,
+/// Names of the registered models.
+pub fn known_models() -> Vec<&'static str> {
+    MODELS.iter().map(|m| m.name).collect()
 }
 
-/// Error of [`model_by_name`].
+/// What a parameter may be.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Range {
+    /// finite and > 0
+    Positive,
+    /// finite and >= 0
+    NonNegative,
+}
+
+/// One physical parameter of a model.
+#[derive(Debug, Clone, Copy)]
+pub struct Param {
+    pub name: &'static str,
+    pub default: f64,
+    pub range: Range,
+    pub doc: &'static str,
+}
+
+/// A registered model: its parameters and how to build it from them.
+pub struct ModelEntry {
+    pub name: &'static str,
+    pub params: &'static [Param],
+    pub build: fn(&BTreeMap<String, f64>) -> Box<dyn LagrangianModel>,
+}
+
+/// A model with its parameters as configured: what a graph stores and the
+/// node process rebuilds the model from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModelSpec {
+    pub name: String,
+    pub params: BTreeMap<String, f64>,
+}
+
+/// Error of [`ModelSpec::new`].
 #[derive(Debug, Clone, PartialEq)]
 pub enum ModelError {
     Unknown(String),
     BadParameter {
-        name: &'static str,
+        name: String,
         value: f64,
-        why: &'static str,
+        why: String,
     },
 }
 
@@ -75,7 +113,7 @@ impl std::fmt::Display for ModelError {
                 write!(
                     f,
                     "unknown model \"{m}\" (known: {})",
-                    KNOWN_MODELS.join(", ")
+                    known_models().join(", ")
                 )
             }
             ModelError::BadParameter { name, value, why } => {
@@ -87,71 +125,85 @@ impl std::fmt::Display for ModelError {
 
 impl std::error::Error for ModelError {}
 
-fn positive(name: &'static str, v: f64) -> Result<f64, ModelError> {
-    if v.is_finite() && v > 0.0 {
-        Ok(v)
+fn entry(name: &str) -> Result<&'static ModelEntry, ModelError> {
+    MODELS
+        .iter()
+        .find(|m| m.name == name)
+        .ok_or_else(|| ModelError::Unknown(name.to_string()))
+}
+
+fn check_param(p: &Param, v: f64) -> Result<(), ModelError> {
+    let ok = v.is_finite()
+        && match p.range {
+            Range::Positive => v > 0.0,
+            Range::NonNegative => v >= 0.0,
+        };
+    if ok {
+        Ok(())
     } else {
         Err(ModelError::BadParameter {
-            name,
+            name: p.name.to_string(),
             value: v,
-            why: "must be finite and > 0",
+            why: match p.range {
+                Range::Positive => "must be finite and > 0".into(),
+                Range::NonNegative => "must be finite and >= 0".into(),
+            },
         })
     }
 }
 
-/// Build a model from its registry name.
-pub fn model_by_name(
-    name: &str,
-    o: &ModelOverrides,
-) -> Result<Box<dyn LagrangianModel>, ModelError> {
-    match name {
-        "manipulator2" => {
-            if o.mass.is_some() || o.drag_quadratic.is_some() {
-                return Err(ModelError::BadParameter {
-                    name: "mass/drag_quadratic",
-                    value: f64::NAN,
-                    why: "manipulator2 has no such parameter",
-                });
-            }
-            let rho = positive("rho", o.rho.unwrap_or(Manipulator2::RHO))?;
-            Ok(Box::new(Manipulator2::with_rho(rho)))
+impl ModelSpec {
+    /// A model by name with the given parameters (the rest at defaults).
+    pub fn new(name: &str, given: &[(&str, f64)]) -> Result<Self, ModelError> {
+        let e = entry(name)?;
+        let mut params = BTreeMap::new();
+        for p in e.params {
+            let v = given
+                .iter()
+                .find(|(n, _)| *n == p.name)
+                .map_or(p.default, |(_, v)| *v);
+            check_param(p, v)?;
+            params.insert(p.name.to_string(), v);
         }
-        "helicopter4" => {
-            let d = Helicopter4::default();
-            let drag = o.drag_quadratic.unwrap_or(d.drag_quadratic);
-            if !(drag.is_finite() && drag >= 0.0) {
-                return Err(ModelError::BadParameter {
-                    name: "drag_quadratic",
-                    value: drag,
-                    why: "must be finite and >= 0",
-                });
-            }
-            Ok(Box::new(Helicopter4 {
-                mass: positive("mass", o.mass.unwrap_or(d.mass))?,
-                rho: positive("rho", o.rho.unwrap_or(d.rho))?,
-                drag_quadratic: drag,
-            }))
+        if let Some((n, v)) = given.iter().find(|(n, _)| !params.contains_key(*n)) {
+            return Err(ModelError::BadParameter {
+                name: n.to_string(),
+                value: *v,
+                why: format!("model {name} has no such parameter"),
+            });
         }
-        "mass1" | "planar2" => {
-            if o.rho.is_some()
-                || o.drag_quadratic.is_some()
-                || (name == "planar2" && o.mass.is_some())
-            {
-                return Err(ModelError::BadParameter {
-                    name: "rho/mass/drag_quadratic",
-                    value: f64::NAN,
-                    why: "this teleoperation model has no such parameter",
-                });
-            }
-            if name == "mass1" {
-                Ok(Box::new(Mass1 {
-                    mass: positive("mass", o.mass.unwrap_or(1.0))?,
-                }))
-            } else {
-                Ok(Box::new(Planar2::arm()))
-            }
+        Ok(Self {
+            name: name.to_string(),
+            params,
+        })
+    }
+
+    /// The model named by field `key` of `r`, with the parameters it
+    /// declares read from the same table.
+    pub fn parse(r: &Reader, key: &str) -> Result<Self, ConfigError> {
+        let name = r.str(key)?;
+        let e = entry(&name).map_err(|err| r.error(key, err.to_string()))?;
+        let mut params = BTreeMap::new();
+        for p in e.params {
+            let v = r.f64_or(p.name, p.default)?;
+            check_param(p, v).map_err(|err| r.error(p.name, err.to_string()))?;
+            params.insert(p.name.to_string(), v);
         }
-        other => Err(ModelError::Unknown(other.to_string())),
+        Ok(Self { name, params })
+    }
+
+    /// The model itself.
+    pub fn build(&self) -> Result<Box<dyn LagrangianModel>, ModelError> {
+        let e = entry(&self.name)?;
+        for p in e.params {
+            let v = *self.params.get(p.name).ok_or_else(|| ModelError::BadParameter {
+                name: p.name.to_string(),
+                value: f64::NAN,
+                why: "missing".into(),
+            })?;
+            check_param(p, v)?;
+        }
+        Ok((e.build)(&self.params))
     }
 }
 
@@ -195,8 +247,8 @@ mod tests {
                 .wrapping_add(1442695040888963407);
             ((seed >> 11) as f64 / (1u64 << 53) as f64) * 4.0 - 2.0
         };
-        for name in KNOWN_MODELS {
-            let m = model_by_name(name, &ModelOverrides::default()).unwrap();
+        for name in known_models() {
+            let m = ModelSpec::new(name, &[]).unwrap().build().unwrap();
             let n = m.dof();
             for _ in 0..50 {
                 let q = DVector::from_fn(n, |_, _| rnd());
@@ -212,15 +264,15 @@ mod tests {
 
     #[test]
     fn unknown_model_is_named() {
-        let e = model_by_name("quadrotor", &ModelOverrides::default()).unwrap_err();
+        let e = ModelSpec::new("quadrotor", &[]).unwrap_err();
         let s = e.to_string();
         assert!(s.contains("quadrotor") && s.contains("manipulator2") && s.contains("helicopter4"));
     }
 
     #[test]
     fn dissipation_respects_advertised_rho() {
-        for name in KNOWN_MODELS {
-            let m = model_by_name(name, &ModelOverrides::default()).unwrap();
+        for name in known_models() {
+            let m = ModelSpec::new(name, &[]).unwrap().build().unwrap();
             for k in 0..100 {
                 let x = k as f64 * 0.37 - 18.0;
                 let qd = DVector::from_fn(m.dof(), |i, _| x * (i as f64 + 1.0).sin());

@@ -7,7 +7,7 @@
 //! without knowing T1 or T2 (Section 3.6). The full-state tracking
 //! compensator (3.27)-(3.30) then modifies v_m.
 
-use crate::wave;
+use crate::laws::scattering as wave;
 use nalgebra::DVector;
 
 /// Parameters of the full-state compensator (3.28)-(3.30), one entry per

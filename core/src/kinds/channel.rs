@@ -6,42 +6,114 @@
 //! Deliveries happen at due times, or, with sample-and-hold, at the instants
 //! k/f_s with the latest sample that has arrived by then.
 
-use crate::graph::ChannelSpec;
-use crate::logic::{Emit, NodeLogic};
+use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx};
+use crate::config::{ConfigError, Reader};
+use crate::graph::{producers, valid_key, Graph, NodeSpec};
 use crate::msg::{Body, Envelope};
-use crate::netem::{Impairments, Order, RouteRng};
+use crate::net::{parse_impairments, wave_power, Energy, Impairments, Order, PacketRecord, RouteRng};
+use crate::node::{Emit, LoopTiming, NodeLogic};
+use serde::{Deserialize, Serialize};
 use serde_json::json;
+use std::any::Any;
 
-/// Ground truth of one message on one route.
-#[derive(Debug, Clone, PartialEq)]
-pub struct PacketRecord {
-    pub route: usize,
-    pub seq: u64,
-    /// Sample time at the sender.
-    pub stamp: f64,
-    /// Scheduled delivery (NaN if dropped).
-    pub due: f64,
-    /// Actual delivery time (NaN if dropped or still in flight at the end).
-    pub delivered: f64,
-    pub dropped: bool,
-    pub duplicate: bool,
-    pub reordered: bool,
+pub static ENTRY: KindEntry = KindEntry {
+    name: "channel",
+    kind: "channel",
+    select: None,
+    binary: "channel-node",
+    periodic: false,
+    parse,
+    from_json: from_json::<ChannelSpec>,
+    doc: "the network: impaired routes from key to key (docs/channel.md)",
+};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RouteSpec {
+    pub from: String,
+    pub to: String,
+    /// What the route does to each message (delay, loss, ...).
+    pub imp: Impairments,
 }
 
-impl PacketRecord {
-    pub const CSV_HEADER: &'static str = "seq,stamp,due,delivered,dropped,duplicate,reordered";
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChannelSpec {
+    pub routes: Vec<RouteSpec>,
+}
 
-    pub fn csv_row(&self) -> String {
-        format!(
-            "{},{},{},{},{},{},{}",
-            self.seq,
-            self.stamp,
-            self.due,
-            self.delivered,
-            self.dropped as u8,
-            self.duplicate as u8,
-            self.reordered as u8
-        )
+fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    let mut routes = Vec::new();
+    for s in r.tables("routes")? {
+        let from = s.str("from")?;
+        if !valid_key(&from) {
+            return Err(s.error("from", "a key like node/signal"));
+        }
+        let to = s.opt_str("to")?.unwrap_or_else(|| format!("{from}/rx"));
+        if !valid_key(&to) {
+            return Err(s.error("to", "a key like node/signal/rx"));
+        }
+        let imp = parse_impairments(&s, cx.read)?;
+        s.finish()?;
+        routes.push(RouteSpec { from, to, imp });
+    }
+    if routes.is_empty() {
+        return Err(r.error(
+            "routes",
+            "missing (expected [[nodes.<name>.routes]] with `from` and `delay`)",
+        ));
+    }
+    Ok(Kind::new(ChannelSpec { routes }))
+}
+
+impl KindSpec for ChannelSpec {
+    fn entry(&self) -> &'static KindEntry {
+        &ENTRY
+    }
+    /// Route i publishes on its `to` key; with energy accounting, the
+    /// stored energy of every route goes out on `<node>/energy`.
+    fn outputs(&self, node: &str) -> Vec<(String, String)> {
+        let mut v: Vec<(String, String)> = self
+            .routes
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (format!("route{i}"), r.to.clone()))
+            .collect();
+        if self.routes.iter().any(|r| r.imp.energy) {
+            v.push(("energy".into(), format!("{node}/energy")));
+        }
+        v
+    }
+    /// Route i reads its `from` key on input `route<i>`.
+    fn input_keys(&self, _node: &NodeSpec) -> Vec<(String, String)> {
+        self.routes
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (format!("route{i}"), r.from.clone()))
+            .collect()
+    }
+    /// Every route reads a key some node publishes.
+    fn check(&self, _me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
+        let producers = producers(cx.nodes);
+        for (r, rr) in self.routes.iter().zip(cx.table.tables("routes")?) {
+            if !producers.contains_key(&r.from) {
+                let known: Vec<&str> = producers.keys().take(24).map(String::as_str).collect();
+                return Err(rr.error(
+                    "from",
+                    format!(
+                        "no node publishes key {} (published: {}{})",
+                        r.from,
+                        known.join(", "),
+                        if producers.len() > 24 { ", ..." } else { "" }
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+    fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
+        Ok(Box::new(ChannelLogic::new(self, g.seed, &me.name)))
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
     }
 }
 
@@ -50,57 +122,6 @@ struct Queued {
     env: Envelope,
     dup: bool,
     order: u64,
-}
-
-/// Wave energy accounting of one route: ½∫|in|² - ½∫|out|² (3.15), with
-/// each sample held (ZOH) until the next one, at the sender's sample times
-/// on the way in and at the due times on the way out.
-#[derive(Debug, Clone, Default)]
-struct Energy {
-    e_in: f64,
-    e_out: f64,
-    last_in: Option<(f64, f64)>,
-    last_out: Option<(f64, f64)>,
-    min: f64,
-}
-
-impl Energy {
-    fn stored(&self) -> f64 {
-        self.e_in - self.e_out
-    }
-    fn add_in(&mut self, t: f64, sq: f64) {
-        if let Some((t0, s0)) = self.last_in {
-            self.e_in += 0.5 * s0 * (t - t0);
-        }
-        self.last_in = Some((t, sq));
-        self.min = self.min.min(self.stored());
-    }
-    fn add_out(&mut self, t: f64, sq: f64) {
-        if let Some((t0, s0)) = self.last_out {
-            self.e_out += 0.5 * s0 * (t - t0);
-        }
-        self.last_out = Some((t, sq));
-        self.min = self.min.min(self.stored());
-    }
-}
-
-/// |wave|² carried by a body: w for a wave, the returning wave
-/// v = w - √(2b) q̇ (3.11) for a plant state; None for other bodies.
-pub fn wave_power(body: &Body) -> Option<f64> {
-    match body {
-        Body::Wave { w, .. } => Some(w.iter().map(|x| x * x).sum()),
-        Body::TeleopWave { wave, .. } => Some(wave.iter().map(|x| x * x).sum()),
-        Body::State { w, qd, b, .. } if *b > 0.0 => {
-            let s = (2.0 * b).sqrt();
-            Some(
-                w.iter()
-                    .zip(qd)
-                    .map(|(w, v)| (w - s * v) * (w - s * v))
-                    .sum(),
-            )
-        }
-        _ => None,
-    }
 }
 
 #[derive(Debug, Clone)]
@@ -249,7 +270,7 @@ impl ChannelLogic {
 }
 
 impl NodeLogic for ChannelLogic {
-    fn timing(&self) -> Option<crate::logic::LoopTiming> {
+    fn timing(&self) -> Option<LoopTiming> {
         None
     }
 
@@ -431,9 +452,9 @@ mod tests {
     //! the estimator at the sample size used (a false alarm about 1 in 16 000
     //! per check), with the dependence of the samples accounted for.
     use crate::graph::Graph;
-    use crate::logic::PacketRecord;
+    use crate::net::PacketRecord;
     use crate::msg::{Body, Envelope};
-    use crate::netem::interpolate;
+    use crate::net::interpolate;
     use crate::sim::{SimSink, Simulator};
 
     #[derive(Default)]
@@ -671,9 +692,12 @@ mod tests {
     }
 
     fn original(g: &Graph, t: f64) -> Vec<f64> {
-        let crate::graph::NodeKind::Master(m) = &g.node("src").unwrap().kind else {
-            panic!()
-        };
+        let m = g
+            .node("src")
+            .unwrap()
+            .kind
+            .get::<crate::kinds::reference::ReferenceSpec>()
+            .unwrap();
         let pts: Vec<&(f64, Vec<f64>)> = m.schedule.iter().collect();
         let i = pts.iter().rposition(|(at, _)| *at <= t).unwrap();
         pts[i].1.clone()

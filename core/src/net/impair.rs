@@ -33,6 +33,20 @@ pub enum DelayModel {
     },
 }
 
+impl DelayModel {
+    /// A short description for titles and listings ("0.5 s", "0.5±0.3 s").
+    pub fn short(&self) -> String {
+        match self {
+            DelayModel::Constant(d) => format!("{d} s"),
+            DelayModel::Sine {
+                base, amplitude, ..
+            } => format!("{base}±{amplitude} s"),
+            DelayModel::Walk { min, max, .. } => format!("{min}-{max} s"),
+            DelayModel::Trace { file, .. } => format!("trace {file}"),
+        }
+    }
+}
+
 /// Jitter distributions (netem's four). `sigma` is always the standard
 /// deviation (netem's uniform `delay 100ms 10ms` means ±10 ms, a std of
 /// 5.8 ms; here uniform with sigma spans ±√3·sigma).

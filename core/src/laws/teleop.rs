@@ -16,6 +16,9 @@
 //! follows (5.7)-(5.12); the tests check the corrected forms.
 
 use crate::dynamics::LagrangianModel;
+use crate::laws::scattering;
+#[cfg(test)]
+use crate::laws::scattering::teleop_side as scatter;
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
@@ -41,13 +44,29 @@ pub fn r_of(q: &[f64], qd: &[f64], lambda: &[f64]) -> Vec<f64> {
         .collect()
 }
 
-/// One side of the scattering transformation for one joint: given the
-/// arriving wave `incoming` and the local r, returns (τ, r_d, outgoing).
-pub fn scatter(b: f64, incoming: f64, r: f64) -> (f64, f64, f64) {
-    let tau = ((2.0 * b).sqrt() * incoming - b * r) / 2.0;
-    let r_d = r + tau / b;
-    let outgoing = (b * r_d - tau) / (2.0 * b).sqrt();
-    (tau, r_d, outgoing)
+/// The wave a side would receive if the other side mirrored it exactly,
+/// √(b/2) r: it makes the coordination torque zero.
+///
+/// Decision (start-up): until the first wave arrives from the other side,
+/// each side behaves as if the lines held the waves of a teleoperator at
+/// rest in the same configuration (filled, not empty). Empty lines (zero
+/// waves) with r = q̇ + Λq ≠ 0 at q0 ≠ 0 would pull both robots towards
+/// q = 0 for a round trip, a start-up kick the experiment of 5.5.2 (which
+/// starts at q0 = [0, -π]) does not have. For q0 = 0 both choices agree.
+pub fn mirror(b: f64, r: f64) -> f64 {
+    (b / 2.0).sqrt() * r
+}
+
+/// Every joint's scattering (one side): the coordination torques τ and the
+/// outgoing waves, from the arriving waves (or the mirror, before any).
+pub fn scatter_joints(b: &[f64], incoming: Option<&[f64]>, r: &[f64]) -> (Vec<f64>, Vec<f64>) {
+    (0..r.len())
+        .map(|j| {
+            let arriving = incoming.map_or_else(|| mirror(b[j], r[j]), |w| w[j]);
+            let (tau, _, out) = scattering::teleop_side(b[j], arriving, r[j]);
+            (tau, out)
+        })
+        .unzip()
 }
 
 /// Which impedance update law (5.16) runs at the master.

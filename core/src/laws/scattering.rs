@@ -5,6 +5,11 @@
 //! τ_m = b ė_m + K_m e_m (3.5), w_m = √(2/b) τ_m - v_m (3.6),
 //! q̇_md = (τ_m - √(2b) v_m)/b (3.7), e_m = q_m - q_md (3.9).
 //! Plant side: τ = √(2b) w (3.10), v = w - √(2b) q̇ (3.11).
+//!
+//! Teleoperation (Chapter 5) uses the same transformation on r = q̇ + Λq,
+//! one side at a time: [`teleop_side`] solves (5.7)-(5.12) for one joint.
+//! This file is the only place these equations are written; the plant, the
+//! controllers and the channel's energy accounting all call it.
 
 /// τ_m from (3.5) with ė_m = q̇_m - q̇_md and q̇_md from (3.7) substituted:
 /// τ_m = b(q̇_m - (τ_m - √(2b) v_m)/b) + K_m e_m, solved for τ_m:
@@ -32,6 +37,28 @@ pub fn plant_tau(b: f64, w: f64) -> f64 {
 /// velocity. Evaluated at the controller from the echoed w (3.41).
 pub fn plant_return_wave(b: f64, w: f64, qd: f64) -> f64 {
     w - (2.0 * b).sqrt() * qd
+}
+
+/// |v|² of the returning wave (3.11) for a whole vector: what the channel's
+/// energy accounting integrates for a plant state message.
+pub fn return_wave_power(b: f64, w: &[f64], qd: &[f64]) -> f64 {
+    w.iter()
+        .zip(qd)
+        .map(|(w, v)| {
+            let r = plant_return_wave(b, *w, *v);
+            r * r
+        })
+        .sum()
+}
+
+/// One side of the teleoperation scattering (5.7)-(5.12) for one joint:
+/// given the arriving wave `incoming` and the local r, returns (τ, r_d,
+/// outgoing wave).
+pub fn teleop_side(b: f64, incoming: f64, r: f64) -> (f64, f64, f64) {
+    let tau = ((2.0 * b).sqrt() * incoming - b * r) / 2.0;
+    let r_d = r + tau / b;
+    let outgoing = (b * r_d - tau) / (2.0 * b).sqrt();
+    (tau, r_d, outgoing)
 }
 
 /// Left side of the power balance (3.14) for one coordinate:

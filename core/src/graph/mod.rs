@@ -1,0 +1,840 @@
+//! The launch-file schema: a graph of nodes and the keys that connect them.
+//!
+//! A graph file is TOML with a `[scenario]` table, optional `[supervision]`,
+//! `[metrics]`, `[vars]` and `[[figures]]` tables, and one `[nodes.<name>]`
+//! table per node (or per template of nodes, see [`expand`]).
+//! [`Graph::from_toml`] expands templates, applies `--set` overrides and
+//! validates everything before anything is started — shapes, units, wiring,
+//! dimensions and the stability conditions of the laws — and every error
+//! names the file, line and field (and, inside a template, the index).
+//!
+//! What a node table may say beyond `kind`, `rate`, `phase` and `inputs`
+//! is the business of its kind (`kinds/`), found through the registry.
+//!
+//! Keys are written relative to the run (`plant/state`); on the transport
+//! they become `lagnet/<run>/plant/state`.
+
+pub mod expand;
+
+use crate::config::{apply_override_as, parse_toml, ConfigError, FileReader, Item, Reader, Val};
+use crate::kinds::channel::ChannelSpec;
+use crate::kinds::{self, CheckCtx, Kind, MetricsSpec, ParseCtx, PortDecl};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// What the launcher does when a node exits before the end of the run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum ExitPolicy {
+    /// Stop every other node and fail the run, naming the node.
+    StopAll,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Graph {
+    pub name: String,
+    pub title: String,
+    pub source_file: String,
+    /// Default duration (simulation seconds); `--duration` overrides.
+    pub duration: f64,
+    /// Default speed factor; `--speed` overrides.
+    pub speed: f64,
+    pub seed: u64,
+    pub on_node_exit: ExitPolicy,
+    pub metrics: Option<MetricsSpec>,
+    pub nodes: Vec<NodeSpec>,
+    /// The `--set` overrides that were applied, for the record.
+    pub overrides: Vec<String>,
+    /// Figures the scenario draws at the end of a run (`[[figures]]`).
+    pub figures: Vec<FigureSpec>,
+}
+
+/// One figure: lines of recorded fields against time (or another field).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FigureSpec {
+    /// File stem in the run's `plots/` directory.
+    pub file: String,
+    pub title: String,
+    pub x_label: String,
+    pub y_label: String,
+    /// Where the legend goes: upper-right (default), upper-left, lower-right, lower-left.
+    pub legend: String,
+    pub series: Vec<SeriesSpec>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SeriesSpec {
+    /// Run-relative key of the topic.
+    pub key: String,
+    /// Column of the topic's CSV, e.g. `q[0]`.
+    pub field: String,
+    /// x column (default `t`).
+    pub x_field: Option<String>,
+    pub label: String,
+    pub dashed: bool,
+}
+
+/// The key(s) wired to one input port.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum InputKeys {
+    One(String),
+    Many(Vec<String>),
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct NodeSpec {
+    pub name: String,
+    /// Loop rate in Hz (simulation time); `None` for event-driven nodes.
+    pub rate: Option<f64>,
+    /// Phase of the loop as a fraction of the period, in [0, 1).
+    pub phase: f64,
+    /// Input port -> relative key(s).
+    pub inputs: BTreeMap<String, InputKeys>,
+    pub kind: Kind,
+}
+
+/// The node binary that runs a kind.
+pub fn binary_of(kind: &Kind) -> &'static str {
+    kind.binary()
+}
+
+impl NodeSpec {
+    /// Output port names and their relative keys.
+    pub fn outputs(&self) -> Vec<(String, String)> {
+        self.kind.spec().outputs(&self.name)
+    }
+
+    /// Input ports with their keys, in port order (the logic's input index).
+    pub fn input_keys(&self) -> Vec<(String, String)> {
+        self.kind.spec().input_keys(self)
+    }
+
+    /// The key wired to a single-key input port.
+    pub fn input_key(&self, port: &str) -> Option<String> {
+        match self.inputs.get(port)? {
+            InputKeys::One(k) => Some(k.clone()),
+            InputKeys::Many(_) => None,
+        }
+    }
+
+    /// Ports and keys of the declared inputs: `p` for a single key,
+    /// `p[0]`, `p[1]`, ... for a list.
+    pub fn declared_input_keys(&self, decls: &[PortDecl]) -> Vec<(String, String)> {
+        let mut out = Vec::new();
+        for d in decls {
+            match self.inputs.get(d.name) {
+                Some(InputKeys::One(k)) => out.push((d.name.to_string(), k.clone())),
+                Some(InputKeys::Many(ks)) => {
+                    for (i, k) in ks.iter().enumerate() {
+                        out.push((format!("{}[{i}]", d.name), k.clone()));
+                    }
+                }
+                None => {}
+            }
+        }
+        out
+    }
+
+    pub fn period(&self) -> Option<f64> {
+        self.rate.map(|r| 1.0 / r)
+    }
+}
+
+/// Top-level tables of a graph file.
+pub const TOP_LEVEL: &[&str] = &[
+    "scenario",
+    "supervision",
+    "metrics",
+    "nodes",
+    "figures",
+    "vars",
+];
+
+impl Graph {
+    pub fn node(&self, name: &str) -> Option<&NodeSpec> {
+        self.nodes.iter().find(|n| n.name == name)
+    }
+
+    /// Parse, apply `--set` overrides, and validate a graph file that
+    /// references no other file.
+    pub fn from_toml(path: &str, src: &str, overrides: &[String]) -> Result<Graph, ConfigError> {
+        Self::from_toml_with_files(path, src, overrides, &|f: &str| {
+            Err(format!("cannot read {f}: no file access here"))
+        })
+    }
+
+    /// As [`Graph::from_toml`], with `read` giving the text of files the
+    /// graph references (delay traces), by the path written in the graph.
+    pub fn from_toml_with_files(
+        path: &str,
+        src: &str,
+        overrides: &[String],
+        read: &FileReader,
+    ) -> Result<Graph, ConfigError> {
+        let root = expanded_tree(path, src, overrides)?;
+        let mut g = build(&root, read)?;
+        g.source_file = path.to_string();
+        g.overrides = overrides.to_vec();
+        Ok(g)
+    }
+}
+
+/// The located tree of a graph file after template expansion, with every
+/// `--set` applied: an override that names a table of the file as written
+/// (a template, `vars`, `scenario`) is applied before expansion, one that
+/// names an expanded node (`vehicle3.q0=[...]`) after it.
+pub fn expanded_tree(path: &str, src: &str, overrides: &[String]) -> Result<Item, ConfigError> {
+    let mut root = parse_toml(path, src)?;
+    let resolve = |o: &str| {
+        // `--set controller.b=0.3` is short for `--set nodes.controller.b=0.3`.
+        let first = o.split(['.', '=']).next().unwrap_or_default();
+        if TOP_LEVEL.contains(&first) {
+            o.to_string()
+        } else {
+            format!("nodes.{o}")
+        }
+    };
+    let names_existing = |root: &Item, resolved: &str| -> bool {
+        let mut parts = resolved.split(['.', '=']);
+        let (top, node) = (parts.next(), parts.next());
+        if top != Some("nodes") {
+            return true;
+        }
+        let Val::Table(t) = &root.val else {
+            return true;
+        };
+        match (t.get("nodes"), node) {
+            (Some(Item {
+                val: Val::Table(nodes),
+                ..
+            }), Some(n)) => nodes.contains_key(n),
+            _ => true,
+        }
+    };
+    let mut late = Vec::new();
+    for o in overrides {
+        let r = resolve(o);
+        if names_existing(&root, &r) {
+            apply_override_as(&mut root, &r, o)?;
+        } else {
+            late.push((r, o.clone()));
+        }
+    }
+    expand::expand(&mut root)?;
+    for (r, o) in late {
+        if !names_existing(&root, &r) {
+            let node = r.split(['.', '=']).nth(1).unwrap_or_default().to_string();
+            return Err(ConfigError {
+                origin: crate::config::Origin::Override(o),
+                field: String::new(),
+                message: format!("no node named `{node}` in the graph, even after expanding its templates"),
+            });
+        }
+        apply_override_as(&mut root, &r, &o)?;
+    }
+    Ok(root)
+}
+
+/// Sort key that orders the digit runs of a name by value.
+fn natural_key(s: &str) -> Vec<(String, u64)> {
+    let mut out = Vec::new();
+    let mut text = String::new();
+    let mut num: Option<u64> = None;
+    for c in s.chars() {
+        match (c.to_digit(10), num) {
+            (Some(d), Some(n)) => num = Some(n.saturating_mul(10).saturating_add(d as u64)),
+            (Some(d), None) => num = Some(d as u64),
+            (None, Some(n)) => {
+                out.push((std::mem::take(&mut text), n.saturating_add(1)));
+                num = None;
+                text.push(c);
+            }
+            (None, None) => text.push(c),
+        }
+    }
+    out.push((text, num.map_or(0, |n| n.saturating_add(1))));
+    out
+}
+
+pub fn valid_name(s: &str) -> bool {
+    !s.is_empty()
+        && s.chars()
+            .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-')
+}
+
+pub fn valid_key(s: &str) -> bool {
+    !s.is_empty() && s.split('/').all(valid_name)
+}
+
+/// The `inputs` table of a node: port -> key or list of keys.
+fn read_inputs(r: &Reader) -> Result<BTreeMap<String, InputKeys>, ConfigError> {
+    let mut out = BTreeMap::new();
+    if let Some(t) = r.opt_table("inputs")? {
+        for k in t.keys() {
+            let v = if t.is_array(&k) {
+                InputKeys::Many(t.opt_strings(&k)?.unwrap_or_default())
+            } else {
+                InputKeys::One(t.str(&k)?)
+            };
+            out.insert(k, v);
+        }
+    }
+    Ok(out)
+}
+
+fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
+    let top = Reader::new("", root)?;
+    // template variables were used by the expansion
+    top.opt_table("vars")?;
+    let sc = top.table("scenario")?;
+    let name = sc.str("name")?;
+    if !valid_name(&name) {
+        return Err(sc.error("name", "use lowercase letters, digits, '_' or '-'"));
+    }
+    let title = sc.opt_str("title")?.unwrap_or_default();
+    let duration = sc.f64("duration")?;
+    if duration <= 0.0 {
+        return Err(sc.error("duration", "must be > 0 s"));
+    }
+    let speed = sc.f64_or("speed", 1.0)?;
+    if speed <= 0.0 {
+        return Err(sc.error("speed", "must be > 0"));
+    }
+    let seed = sc.opt_u64("seed")?.unwrap_or(1);
+    sc.opt_str("source")?; // free text: the dissertation section reproduced
+    sc.finish()?;
+
+    let on_node_exit = match top.opt_table("supervision")? {
+        None => ExitPolicy::StopAll,
+        Some(s) => {
+            let p = s
+                .opt_str("on_node_exit")?
+                .unwrap_or_else(|| "stop-all".into());
+            s.finish()?;
+            match p.as_str() {
+                "stop-all" => ExitPolicy::StopAll,
+                _ => {
+                    return Err(s.error(
+                        "on_node_exit",
+                        format!("unknown policy \"{p}\" (known: stop-all)"),
+                    ))
+                }
+            }
+        }
+    };
+
+    let nodes_r = top.table("nodes")?;
+    let mut names = nodes_r.keys();
+    // natural order: heli2 before heli10 (templates number their nodes)
+    names.sort_by_cached_key(|n| natural_key(n));
+    if names.is_empty() {
+        return Err(nodes_r.error("", "a graph needs at least one node"));
+    }
+    let mut readers = Vec::new();
+    for n in &names {
+        let r = nodes_r.table(n)?;
+        if !valid_name(n) {
+            return Err(r.error(
+                "",
+                format!("node name \"{n}\": use lowercase letters, digits, '_' or '-'"),
+            ));
+        }
+        readers.push((n.clone(), r));
+    }
+    // Each node through its kind's parser.
+    let mut nodes = Vec::new();
+    for (n, r) in &readers {
+        let entry = kinds::select(r)?;
+        let rate = r.opt_f64("rate")?;
+        if let Some(x) = rate {
+            if x <= 0.0 {
+                return Err(r.error("rate", "must be > 0 Hz"));
+            }
+        }
+        if entry.periodic && rate.is_none() {
+            return Err(r.error("rate", "missing (expected the loop rate in Hz)"));
+        }
+        let phase = r.f64_or("phase", 0.0)?;
+        if !(0.0..1.0).contains(&phase) {
+            return Err(r.error("phase", "a fraction of the period, in [0, 1)"));
+        }
+        let inputs = read_inputs(r)?;
+        let kind = (entry.parse)(r, &ParseCtx { node: n, read })?;
+        r.finish()?;
+        nodes.push(NodeSpec {
+            name: n.clone(),
+            rate,
+            phase,
+            inputs,
+            kind,
+        });
+    }
+
+    wire(&nodes, &readers)?;
+    let producers = producers(&nodes);
+
+    // Cross-checks of each kind against the rest of the graph.
+    for (n, (_, r)) in nodes.iter().zip(&readers) {
+        n.kind.spec().check(
+            n,
+            &CheckCtx {
+                nodes: &nodes,
+                table: r,
+            },
+        )?;
+    }
+
+    let metrics = match top.opt_table("metrics")? {
+        None => None,
+        Some(m) => Some(kinds::parse_metrics(&m, &nodes)?),
+    };
+
+    let mut figures = Vec::new();
+    for f in top.tables("figures")? {
+        let file = f.str("file")?;
+        if !valid_name(&file) {
+            return Err(f.error("file", "use lowercase letters, digits, '_' or '-'"));
+        }
+        let mut series = Vec::new();
+        for s in f.tables("series")? {
+            let key = s.str("key")?;
+            if !producers.contains_key(&key) {
+                return Err(s.error("key", format!("no node or route publishes key {key}")));
+            }
+            let field = s.str("field")?;
+            series.push(SeriesSpec {
+                label: s
+                    .opt_str("label")?
+                    .unwrap_or_else(|| format!("{key} {field}")),
+                key,
+                field,
+                x_field: s.opt_str("x_field")?,
+                dashed: s.opt_bool("dashed")?.unwrap_or(false),
+            });
+            s.finish()?;
+        }
+        if series.is_empty() {
+            return Err(f.error("series", "a figure needs at least one series"));
+        }
+        figures.push(FigureSpec {
+            title: f.opt_str("title")?.unwrap_or_else(|| file.clone()),
+            x_label: f.opt_str("x_label")?.unwrap_or_else(|| "time (s)".into()),
+            y_label: f.opt_str("y_label")?.unwrap_or_default(),
+            legend: match f.opt_str("legend")?.as_deref() {
+                None => "upper-right".into(),
+                Some(l @ ("upper-right" | "upper-left" | "lower-right" | "lower-left")) => l.to_string(),
+                Some(l) => return Err(f.error("legend", format!("unknown position \"{l}\" (known: upper-right, upper-left, lower-right, lower-left)"))),
+            },
+            file,
+            series,
+        });
+        f.finish()?;
+    }
+    top.finish()?;
+    Ok(Graph {
+        figures,
+        name,
+        title,
+        source_file: String::new(),
+        duration,
+        speed,
+        seed,
+        on_node_exit,
+        metrics,
+        nodes,
+        overrides: vec![],
+    })
+}
+
+
+impl Graph {
+    /// The graph as it will run, templates expanded: every node with its
+    /// kind, binary, loop, inputs and outputs, and every channel route with
+    /// its delay (`lagnet check --expand`).
+    pub fn describe(&self) -> String {
+        use std::fmt::Write;
+        let mut s = String::new();
+        let routes: usize = self
+            .nodes
+            .iter()
+            .filter_map(|n| n.kind.get::<ChannelSpec>())
+            .map(|c| c.routes.len())
+            .sum();
+        let _ = writeln!(
+            s,
+            "graph {}: {} nodes, {} channel routes",
+            self.name,
+            self.nodes.len(),
+            routes
+        );
+        let mut count: BTreeMap<&str, usize> = BTreeMap::new();
+        for n in &self.nodes {
+            *count.entry(n.kind.name()).or_default() += 1;
+        }
+        let _ = writeln!(
+            s,
+            "kinds: {}",
+            count
+                .iter()
+                .map(|(k, c)| format!("{c} {k}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        for n in &self.nodes {
+            let timing = match n.rate {
+                Some(r) if n.phase > 0.0 => format!("{r} Hz, phase {}", n.phase),
+                Some(r) => format!("{r} Hz"),
+                None => "event-driven".into(),
+            };
+            let _ = writeln!(
+                s,
+                "node {} ({}, {}, {timing})",
+                n.name,
+                n.kind.name(),
+                n.kind.binary()
+            );
+            match n.kind.get::<ChannelSpec>() {
+                Some(c) => {
+                    for (i, r) in c.routes.iter().enumerate() {
+                        let _ = writeln!(
+                            s,
+                            "  route{i}: {} -> {}  delay {}",
+                            r.from,
+                            r.to,
+                            r.imp.delay.short()
+                        );
+                    }
+                }
+                None => {
+                    for (p, k) in n.input_keys() {
+                        let _ = writeln!(s, "  in  {p} <- {k}");
+                    }
+                }
+            }
+            for (p, k) in n.outputs() {
+                if !p.starts_with("route") || n.kind.get::<ChannelSpec>().is_none() {
+                    let _ = writeln!(s, "  out {p} -> {k}");
+                }
+            }
+        }
+        s
+    }
+}
+
+/// Which node publishes each key: every output key is produced once.
+pub fn producers(nodes: &[NodeSpec]) -> BTreeMap<String, String> {
+    let mut p = BTreeMap::new();
+    for n in nodes {
+        for (_, key) in n.outputs() {
+            p.entry(key).or_insert_with(|| n.name.clone());
+        }
+    }
+    p
+}
+
+fn published_list(p: &BTreeMap<String, String>) -> String {
+    const SHOWN: usize = 24;
+    let mut s: Vec<String> = p.keys().take(SHOWN).cloned().collect();
+    if p.len() > SHOWN {
+        s.push(format!("... {} more", p.len() - SHOWN));
+    }
+    s.join(", ")
+}
+
+/// Wiring: every output key is published by one node; every declared input
+/// port is wired, to keys that some node or route publishes.
+fn wire(nodes: &[NodeSpec], readers: &[(String, Reader)]) -> Result<(), ConfigError> {
+    let mut producers: BTreeMap<String, String> = BTreeMap::new();
+    for (n, (_, r)) in nodes.iter().zip(readers) {
+        for (_, key) in n.outputs() {
+            if let Some(other) = producers.insert(key.clone(), n.name.clone()) {
+                return Err(r.error(
+                    "",
+                    format!("key {key} is published by both {other} and {}", n.name),
+                ));
+            }
+        }
+    }
+    for (n, (_, r)) in nodes.iter().zip(readers) {
+        let decls = n.kind.spec().input_ports();
+        let names = || {
+            decls
+                .iter()
+                .map(|d| d.name)
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        for d in &decls {
+            match n.inputs.get(d.name) {
+                None => {
+                    return Err(r.error(
+                        "inputs",
+                        format!("input port `{}` is not wired (ports: {})", d.name, names()),
+                    ))
+                }
+                Some(InputKeys::Many(_)) if !d.many => {
+                    return Err(r.table("inputs")?.error(
+                        d.name,
+                        "this port takes one key, not a list",
+                    ))
+                }
+                Some(_) => {}
+            }
+        }
+        let Some(ir) = r.opt_table("inputs")? else {
+            continue;
+        };
+        for (p, keys) in &n.inputs {
+            if !decls.iter().any(|d| d.name == p) {
+                return Err(ir.error(
+                    p,
+                    format!("no input port `{p}` on this node (ports: {})", names()),
+                ));
+            }
+            let keys: Vec<&String> = match keys {
+                InputKeys::One(k) => vec![k],
+                InputKeys::Many(ks) => ks.iter().collect(),
+            };
+            for (i, key) in keys.into_iter().enumerate() {
+                if !producers.contains_key(key) {
+                    let which = match &n.inputs[p] {
+                        InputKeys::Many(_) => format!(" (entry {i})"),
+                        InputKeys::One(_) => String::new(),
+                    };
+                    return Err(ir.error(
+                        p,
+                        format!(
+                            "no node or route publishes key {key}{which} (published: {})",
+                            published_list(&producers)
+                        ),
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Follow channel routes back from a key to the key a non-channel node
+/// published.
+pub fn trace_origin(nodes: &[NodeSpec], key: &str) -> Option<String> {
+    let mut key = key.to_string();
+    for _ in 0..nodes.len() + 1 {
+        let mut next = None;
+        for n in nodes {
+            if let Some(c) = n.kind.get::<ChannelSpec>() {
+                if let Some(r) = c.routes.iter().find(|r| r.to == key) {
+                    next = Some(r.from.clone());
+                }
+            } else if n.outputs().iter().any(|(_, k)| *k == key) {
+                return Some(key);
+            }
+        }
+        key = next?;
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    pub(crate) const MANIP: &str = r#"
+[scenario]
+name = "t"
+duration = 10.0
+speed = 10.0
+
+[nodes.master]
+kind = "master"
+rate = 50.0
+[[nodes.master.schedule]]
+at = 0.0
+q_d = [3.14, 3.14]
+
+[nodes.controller]
+kind = "controller"
+law = "mrrc"
+plant = "plant"
+rate = 200.0
+phase = 0.5
+inputs = { reference = "master/reference", state = "plant/state/rx" }
+b = 0.3
+a_m = [-10.0, -10.0]
+k_d = [4.0, 4.0]
+k_m = [0.09, 0.09]
+gamma = [2.0, 10.0]
+delta = [2.0, 10.0]
+sigma = [0.01, 0.0001]
+alpha = [6.0, 25.0]
+
+[nodes.plant]
+kind = "plant"
+model = "manipulator2"
+rate = 200.0
+inputs = { command = "controller/wave/rx" }
+q0 = [-0.5, -0.785]
+
+[nodes.net]
+kind = "channel"
+[[nodes.net.routes]]
+from = "controller/wave"
+delay = 0.5
+[[nodes.net.routes]]
+from = "plant/state"
+delay = 1.0
+"#;
+
+    fn err(src: &str, sets: &[&str]) -> String {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        Graph::from_toml("g.toml", src, &sets)
+            .unwrap_err()
+            .to_string()
+    }
+
+    #[test]
+    fn parses_the_manipulator_graph() {
+        let g = Graph::from_toml("g.toml", MANIP, &[]).unwrap();
+        assert_eq!(g.nodes.len(), 4);
+        let net = g.node("net").unwrap();
+        assert_eq!(net.outputs()[1].1, "plant/state/rx");
+        assert_eq!(
+            trace_origin(&g.nodes, "plant/state/rx").as_deref(),
+            Some("plant/state")
+        );
+    }
+
+    #[test]
+    fn stability_condition_is_checked_with_location() {
+        let e = err(MANIP, &["controller.b=0.6"]);
+        assert!(
+            e.starts_with("--set controller.b=0.6: field `nodes.controller.b`"),
+            "{e}"
+        );
+        assert!(e.contains("Theorem 3.3.1"), "{e}");
+        let e2 = err(MANIP, &["nodes.controller.b=0.6"]);
+        assert!(e2.contains("ρ = 0.5") && e2.contains("b = 0.6"), "{e2}");
+        let src = MANIP.replace("b = 0.3", "b = 0.5");
+        let e = err(&src, &[]);
+        let line = src.lines().position(|l| l == "b = 0.5").unwrap() + 1;
+        assert!(e.starts_with(&format!("g.toml:{line}:")), "{e}");
+    }
+
+    #[test]
+    fn unknown_model_and_fields_are_refused() {
+        let e = err(&MANIP.replace("manipulator2", "quadrotor"), &[]);
+        assert!(
+            e.contains("field `nodes.plant.model`") && e.contains("unknown model \"quadrotor\""),
+            "{e}"
+        );
+        let e = err(&MANIP.replace("q0 =", "qzero ="), &[]);
+        assert!(
+            e.contains("field `nodes.plant.qzero`: unknown field"),
+            "{e}"
+        );
+        let e = err(&MANIP.replace("delay = 0.5", "delay = -0.5"), &[]);
+        assert!(
+            e.contains("routes[0].delay") && e.contains("negative"),
+            "{e}"
+        );
+        let e = err(
+            &MANIP.replace("\"plant/state/rx\"", "\"plant/stat/rx\""),
+            &[],
+        );
+        assert!(
+            e.contains("nodes.controller.inputs.state") && e.contains("no node or route publishes"),
+            "{e}"
+        );
+        let e = err(&MANIP.replace("k_d = [4.0, 4.0]", "k_d = [4.0]"), &[]);
+        assert!(
+            e.contains("nodes.controller.k_d") && e.contains("1 entries"),
+            "{e}"
+        );
+        let e = err(
+            &MANIP.replace("a_m = [-10.0, -10.0]", "a_m = [-10.0, 1.0]"),
+            &[],
+        );
+        assert!(e.contains("Hurwitz"), "{e}");
+    }
+
+    #[test]
+    fn compensator_can_be_switched_off() {
+        let g =
+            Graph::from_toml("g.toml", MANIP, &["controller.compensator=false".into()]).unwrap();
+        let m = g.node("controller").unwrap().kind.get::<crate::kinds::mrrc::MrrcSpec>();
+        assert!(m.unwrap().params.compensator.is_none());
+    }
+
+    #[test]
+    fn teleop_graphs_parse_and_bad_impedance_designs_are_refused() {
+        let src = include_str!("../../../launch/graphs/teleop_2dof_wall.toml");
+        let g = Graph::from_toml("t2.toml", src, &[]).unwrap();
+        // before any wave arrives the slave encodes with the master's b_free
+        let mut slave = crate::node::build_logic(&g, "slave").unwrap();
+        let state = crate::msg::Body::State {
+            q: vec![0.0, -3.14],
+            qd: vec![0.0, 0.0],
+            w: vec![0.0, 0.0],
+            b: 0.0,
+            f: vec![0.0, 0.0],
+        };
+        slave
+            .on_message(0.0, 1, &crate::msg::Envelope::new(0, "plant", 0.0, state))
+            .unwrap();
+        let mut out = Vec::new();
+        slave.on_tick(0.0, &mut out);
+        let b = out.iter().find_map(|e| match e {
+            crate::node::Emit::Body {
+                body: crate::msg::Body::TeleopWave { b, .. },
+                ..
+            } => Some(b.clone()),
+            _ => None,
+        });
+        assert_eq!(
+            b,
+            Some(vec![0.8, 0.6]),
+            "the slave starts from the master's b_free"
+        );
+        Graph::from_toml(
+            "t1.toml",
+            include_str!("../../../launch/graphs/teleop_1dof_wall.toml"),
+            &[],
+        )
+        .unwrap();
+        let e = |set: &str| {
+            Graph::from_toml("t2.toml", src, &[set.to_string()])
+                .unwrap_err()
+                .to_string()
+        };
+        let m = e("master.lambda_hat=[10.0, 7.0]");
+        assert!(
+            m.contains("nodes.master.lambda_hat") && m.contains("Λ̂ < Λ") && m.contains("5.20"),
+            "{m}"
+        );
+        let m = e("master.b_free=[0.0, 0.6]");
+        assert!(
+            m.contains("nodes.master.b_free") && m.contains("must be > 0"),
+            "{m}"
+        );
+        let m = e("master.b_cont=[12.0, 0.5]");
+        assert!(
+            m.contains("nodes.master.b_cont") && m.contains("b_cont[1] = 0.5 < b_free[1] = 0.6"),
+            "{m}"
+        );
+        let m = e("master.impedance=wobbly");
+        assert!(m.contains("unknown impedance mode"), "{m}");
+        let m = e("slave.lambda=[10.0, 7.0]");
+        assert!(m.contains("differs from the master's Λ"), "{m}");
+        // a line of the file is named for errors written in it
+        let bad = src.replace("b_free = [0.8, 0.6]", "b_free = [-0.8, 0.6]");
+        let line = bad
+            .lines()
+            .position(|l| l.starts_with("b_free = [-0.8"))
+            .unwrap()
+            + 1;
+        let m = Graph::from_toml("t2.toml", &bad, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(m.starts_with(&format!("t2.toml:{line}:")), "{m}");
+    }
+}

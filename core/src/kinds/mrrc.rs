@@ -1,0 +1,299 @@
+//! Kind `mrrc` (`kind = "controller"`, `law = "mrrc"`): the passivity-based
+//! model reference robust controller of Chapter 3 with the full-state
+//! compensator (3.27)-(3.30). Inputs `reference` (q_d from a reference
+//! source) and `state` (the plant's state through the channel); outputs
+//! `wave` (w_m, to the plant through the channel) and `monitor`.
+//! Cross-checks: the plant it names exists, has as many coordinates, and
+//! advertises ρ > b (Theorem 3.3.1); its state input comes from that plant.
+
+use super::plant::PlantSpec;
+use super::reference::ReferenceSpec;
+use super::{
+    from_json, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
+    Select,
+};
+use crate::config::{ConfigError, Reader};
+use crate::graph::{trace_origin, Graph, NodeSpec};
+use crate::laws::mrrc::{CompensatorParams, DelayedPlant, Mrrc, MrrcParams};
+use crate::metrics::{settle_times, Series, SeriesSource};
+use crate::msg::{Body, Envelope};
+use crate::node::{Emit, LoopTiming, NodeLogic};
+use nalgebra::DVector;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use std::any::Any;
+
+pub static ENTRY: KindEntry = KindEntry {
+    name: "mrrc",
+    kind: "controller",
+    select: Some(Select {
+        field: "law",
+        value: "mrrc",
+        default: false,
+    }),
+    binary: "controller-node",
+    periodic: true,
+    parse,
+    from_json: from_json::<MrrcSpec>,
+    doc: "MRRC with scattering and the full-state compensator (Chapter 3)",
+};
+
+pub static METRICS: MetricEntry = MetricEntry {
+    name: "mrrc",
+    roles: &["plant", "controller", "reference"],
+    params: &[("settle_tolerance", 0.05)],
+    compute: metrics,
+};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MrrcSpec {
+    /// The plant node this controller drives.
+    pub plant: String,
+    pub params: MrrcParams,
+    pub substeps: usize,
+}
+
+fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    let plant = r.str("plant")?;
+    let b = r.f64("b")?;
+    let a_m = r.vec_f64("a_m")?;
+    let n = a_m.len();
+    let compensator = if r.opt_bool("compensator")?.unwrap_or(true) {
+        Some(CompensatorParams {
+            gamma: r.vec_len("gamma", n)?,
+            delta: r.vec_len("delta", n)?,
+            sigma: r.vec_len("sigma", n)?,
+            alpha: r.vec_len("alpha", n)?,
+        })
+    } else {
+        for k in ["gamma", "delta", "sigma", "alpha"] {
+            r.opt_vec_f64(k)?; // allowed, unused
+        }
+        None
+    };
+    let params = MrrcParams {
+        a_m,
+        k_d: r.vec_len("k_d", n)?,
+        b,
+        k_m: r.vec_len("k_m", n)?,
+        compensator,
+        q_m0: match r.opt_vec_f64("q_m0")? {
+            None => vec![0.0; n],
+            Some(_) => r.vec_len("q_m0", n)?,
+        },
+    };
+    params
+        .validate(n)
+        .map_err(|e| r.error(e.field, e.message))?;
+    let substeps = r.opt_u64("substeps")?.unwrap_or(1).max(1) as usize;
+    Ok(Kind::new(MrrcSpec {
+        plant,
+        params,
+        substeps,
+    }))
+}
+
+impl KindSpec for MrrcSpec {
+    fn entry(&self) -> &'static KindEntry {
+        &ENTRY
+    }
+    fn outputs(&self, node: &str) -> Vec<(String, String)> {
+        vec![
+            ("wave".into(), format!("{node}/wave")),
+            ("monitor".into(), format!("{node}/monitor")),
+        ]
+    }
+    fn input_ports(&self) -> Vec<PortDecl> {
+        vec![PortDecl::one("reference"), PortDecl::one("state")]
+    }
+    fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
+        let r = cx.table;
+        let plant = &self.plant;
+        let Some(p) = cx.node(plant).and_then(|n| n.kind.get::<PlantSpec>()) else {
+            return Err(r.error("plant", format!("no plant node named \"{plant}\"")));
+        };
+        let n = self.params.a_m.len();
+        if p.dof != n {
+            return Err(r.error(
+                "a_m",
+                format!(
+                    "has {n} entries, plant `{plant}` (model {}) has {} coordinates",
+                    p.model.name, p.dof
+                ),
+            ));
+        }
+        // Stability: Theorem 3.3.1 needs b < ρ (ρ: the plant's advertised bound).
+        if self.params.b >= p.rho {
+            return Err(r.error(
+                "b",
+                format!(
+                    "violates the stability condition b < ρ of Theorem 3.3.1 (Remark 3.3.1): b = {} but plant `{plant}` (model {}) advertises ρ = {}",
+                    self.params.b, p.model.name, p.rho
+                ),
+            ));
+        }
+        // The state input must come from that plant, possibly through routes.
+        let state = me.input_key("state").unwrap_or_default();
+        if trace_origin(cx.nodes, &state).as_deref() != Some(&format!("{plant}/state")) {
+            return Err(r.error(
+                "plant",
+                format!("input `state` ({state}) is not the state of plant `{plant}`"),
+            ));
+        }
+        // The reference must come from a reference source of the same size.
+        let src = trace_origin(cx.nodes, &me.input_key("reference").unwrap_or_default())
+            .unwrap_or_default();
+        let src_node = src.split('/').next().unwrap_or_default();
+        match cx
+            .node(src_node)
+            .and_then(|x| x.kind.get::<ReferenceSpec>())
+        {
+            Some(m) if m.dof() != n => Err(r.error(
+                "inputs",
+                format!(
+                    "reference from `{src_node}` has {} coordinates, the plant has {n}",
+                    m.dof()
+                ),
+            )),
+            Some(_) => Ok(()),
+            None => Err(r.error(
+                "inputs",
+                format!("input `reference` ({src}) must come from a master node"),
+            )),
+        }
+    }
+    fn build(&self, me: &NodeSpec, _g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
+        let mut m = Mrrc::new(self.params.clone()).map_err(|e| e.to_string())?;
+        m.substeps = self.substeps;
+        Ok(Box::new(MrrcLogic::new(me, m)))
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
+
+fn metrics(m: &MetricsSpec, _g: &Graph, src: &dyn SeriesSource) -> Result<Value, String> {
+    let plant = src.series(m.role("plant"), "state")?;
+    let monitor = src.series(m.role("controller"), "monitor")?;
+    let reference = src.series(m.role("reference"), "reference")?;
+    Ok(mrrc_metrics(
+        m.param("settle_tolerance"),
+        &plant,
+        &monitor,
+        &reference,
+    ))
+}
+
+/// The MRRC controller node: inputs `reference` (0) and `state` (1);
+/// outputs `wave` (0) and `monitor` (1).
+pub struct MrrcLogic {
+    ctl: Mrrc,
+    timing: LoopTiming,
+    q_d: Option<DVector<f64>>,
+    plant: Option<DelayedPlant>,
+}
+
+impl MrrcLogic {
+    pub fn new(spec: &NodeSpec, ctl: Mrrc) -> Self {
+        Self {
+            ctl,
+            timing: LoopTiming::of(spec),
+            q_d: None,
+            plant: None,
+        }
+    }
+}
+
+impl NodeLogic for MrrcLogic {
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
+    }
+    fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
+        let n = self.ctl.dof();
+        match (input, &env.body) {
+            (0, Body::Reference { q_d }) if q_d.len() == n => {
+                self.q_d = Some(DVector::from_vec(q_d.clone()))
+            }
+            (1, Body::State { q, qd, w, .. }) if q.len() == n && qd.len() == n && w.len() == n => {
+                self.plant = Some(DelayedPlant {
+                    q: DVector::from_vec(q.clone()),
+                    qd: DVector::from_vec(qd.clone()),
+                    w: DVector::from_vec(w.clone()),
+                });
+            }
+            (i, b) => {
+                return Err(format!(
+                    "unexpected {} ({} coordinates expected) on input {i}",
+                    b.kind(),
+                    n
+                ))
+            }
+        }
+        Ok(())
+    }
+    fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
+        // Until the first reference arrives the model holds its own state.
+        let q_d = self.q_d.clone().unwrap_or_else(|| self.ctl.q_m.clone());
+        let before = (
+            self.ctl.q_m.clone(),
+            self.ctl.qd_m.clone(),
+            self.ctl.q_md.clone(),
+            self.ctl.energy.clone(),
+        );
+        let o = self.ctl.step(&q_d, self.plant.as_ref(), self.timing.period);
+        out.push(Emit::Body {
+            port: 0,
+            body: Body::Wave {
+                w: o.w_m.as_slice().to_vec(),
+                b: self.ctl.params().b,
+            },
+        });
+        out.push(Emit::Body {
+            port: 1,
+            body: Body::MrrcMonitor {
+                q_m: before.0.as_slice().to_vec(),
+                qd_m: before.1.as_slice().to_vec(),
+                q_md: before.2.as_slice().to_vec(),
+                q_d: q_d.as_slice().to_vec(),
+                v: o.v.as_slice().to_vec(),
+                v_m: o.v_m.as_slice().to_vec(),
+                energy: before.3.as_slice().to_vec(),
+            },
+        });
+    }
+}
+
+/// Metrics of an MRRC scenario (Chapter 3) as a JSON object.
+pub fn mrrc_metrics(
+    settle_tolerance: f64,
+    plant: &Series,
+    monitor: &Series,
+    reference: &Series,
+) -> Value {
+    let q = plant.last_vector("q");
+    let qm = monitor.last_vector("q_m");
+    let err = match (&q, &qm) {
+        (Some(q), Some(qm)) => Some(qm.iter().zip(q).map(|(a, b)| a - b).collect::<Vec<f64>>()),
+        _ => None,
+    };
+    let q_d = reference.last_vector("q_d");
+    let final_error_to_qd = match (&q, &q_d) {
+        (Some(q), Some(qd)) => Some(q.iter().zip(qd).map(|(a, b)| a - b).collect::<Vec<f64>>()),
+        _ => None,
+    };
+    json!({
+        "final_t": plant.times().last(),
+        "final_q": q,
+        "final_qm": qm,
+        "final_q_d": q_d,
+        "final_tracking_error": err,
+        "final_error_to_q_d": final_error_to_qd,
+        "settle_tolerance": settle_tolerance,
+        "settle_time_s": settle_times(plant, reference, settle_tolerance),
+        "compensator_energy_final": monitor.last_vector("energy"),
+        "compensator_energy_min": monitor.vector_cols("energy").iter().map(|&c| {
+            monitor.rows.iter().map(|r| r[c]).fold(f64::INFINITY, f64::min)
+        }).collect::<Vec<f64>>(),
+        "samples": { "plant": plant.rows.len(), "monitor": monitor.rows.len(), "reference": reference.rows.len() },
+    })
+}

@@ -1,0 +1,215 @@
+//! Kind `plant`: a Lagrangian plant (2.3) integrated with RK4 under a held
+//! input. It takes a wave (τ = √(2b) w, (3.10)) or a torque on `command`,
+//! and publishes its state with the applied wave echoed (3.41) on `state`;
+//! with a wall it also reads the contact force (Chapter 5).
+
+use super::{from_json, Kind, KindEntry, KindSpec, ParseCtx, PortDecl};
+use crate::config::{ConfigError, Reader};
+use crate::dynamics::{ModelSpec, Rk4Plant, Wall};
+use crate::graph::{Graph, NodeSpec};
+use crate::laws::scattering;
+use crate::msg::{Body, Envelope};
+use crate::node::{Emit, LoopTiming, NodeLogic};
+use nalgebra::DVector;
+use serde::{Deserialize, Serialize};
+use std::any::Any;
+
+pub static ENTRY: KindEntry = KindEntry {
+    name: "plant",
+    kind: "plant",
+    select: None,
+    binary: "plant-node",
+    periodic: true,
+    parse,
+    from_json: from_json::<PlantSpec>,
+    doc: "Lagrangian plant (model + parameters), wave or torque in, state out",
+};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlantSpec {
+    pub model: ModelSpec,
+    /// Generalized coordinates of the model (its dof).
+    pub dof: usize,
+    /// The model's dissipation bound ρ of (2.2), for stability checks.
+    pub rho: f64,
+    pub q0: Vec<f64>,
+    pub qd0: Vec<f64>,
+    pub substeps: usize,
+    /// A wall the plant can touch, with its force sensor.
+    pub wall: Option<Wall>,
+}
+
+fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    let model = ModelSpec::parse(r, "model")?;
+    let m = model.build().map_err(|e| r.error("model", e.to_string()))?;
+    let (n, rho) = (m.dof(), m.rho());
+    let name = &model.name;
+    let vec_of = |key: &str| -> Result<Vec<f64>, ConfigError> {
+        let v = r.opt_vec_f64(key)?.unwrap_or_else(|| vec![0.0; n]);
+        if v.len() != n {
+            return Err(r.error(
+                key,
+                format!("has {} entries, model {name} has {n} coordinates", v.len()),
+            ));
+        }
+        Ok(v)
+    };
+    let q0 = vec_of("q0")?;
+    let qd0 = vec_of("qd0")?;
+    let substeps = r.opt_u64("substeps")?.unwrap_or(4).max(1) as usize;
+    let wall = parse_wall(r, n)?;
+    Ok(Kind::new(PlantSpec {
+        model,
+        dof: n,
+        rho,
+        q0,
+        qd0,
+        substeps,
+        wall,
+    }))
+}
+
+fn parse_wall(r: &Reader, n: usize) -> Result<Option<Wall>, ConfigError> {
+    let Some(w) = r.opt_table("wall")? else {
+        return Ok(None);
+    };
+    let point = w.vec_len("point", n)?;
+    let normal = w.vec_len("normal", n)?;
+    let norm = normal.iter().map(|x| x * x).sum::<f64>().sqrt();
+    if norm == 0.0 {
+        return Err(w.error("normal", "the wall normal cannot be zero"));
+    }
+    let stiffness = w.f64("stiffness")?;
+    let damping = w.f64_or("damping", 0.0)?;
+    if stiffness <= 0.0 || damping < 0.0 {
+        return Err(w.error("stiffness", "need stiffness > 0 and damping >= 0"));
+    }
+    w.finish()?;
+    Ok(Some(Wall {
+        point,
+        normal: normal.iter().map(|x| x / norm).collect(),
+        stiffness,
+        damping,
+    }))
+}
+
+impl KindSpec for PlantSpec {
+    fn entry(&self) -> &'static KindEntry {
+        &ENTRY
+    }
+    fn outputs(&self, node: &str) -> Vec<(String, String)> {
+        vec![("state".into(), format!("{node}/state"))]
+    }
+    fn input_ports(&self) -> Vec<PortDecl> {
+        vec![PortDecl::one("command")]
+    }
+    fn build(&self, me: &NodeSpec, _g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
+        Ok(Box::new(PlantLogic::new(me, self)?))
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
+
+/// The plant: applies the latest input (zero-order hold) and publishes its
+/// state with the applied wave echoed.
+pub struct PlantLogic {
+    plant: Rk4Plant,
+    timing: LoopTiming,
+    tau: DVector<f64>,
+    w: DVector<f64>,
+    b: f64,
+    wall: Option<Wall>,
+}
+
+impl PlantLogic {
+    pub fn new(spec: &NodeSpec, p: &PlantSpec) -> Result<Self, String> {
+        let model = p.model.build().map_err(|e| e.to_string())?;
+        let n = model.dof();
+        Ok(Self {
+            plant: Rk4Plant::new(
+                model,
+                DVector::from_vec(p.q0.clone()),
+                DVector::from_vec(p.qd0.clone()),
+                p.substeps,
+            ),
+            timing: LoopTiming::of(spec),
+            tau: DVector::zeros(n),
+            w: DVector::zeros(n),
+            b: 0.0,
+            wall: p.wall.clone(),
+        })
+    }
+}
+
+impl NodeLogic for PlantLogic {
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
+    }
+    fn on_message(&mut self, _now: f64, _input: usize, env: &Envelope) -> Result<(), String> {
+        let n = self.plant.model.dof();
+        match &env.body {
+            Body::Wave { w, b } => {
+                if w.len() != n {
+                    return Err(format!(
+                        "wave with {} entries for a {n}-coordinate plant",
+                        w.len()
+                    ));
+                }
+                if *b <= 0.0 {
+                    return Err(format!("wave impedance b = {b} must be > 0"));
+                }
+                self.w = DVector::from_vec(w.clone());
+                self.b = *b;
+                // (3.10)
+                self.tau = self.w.map(|w| scattering::plant_tau(*b, w));
+            }
+            Body::Torque { tau } => {
+                if tau.len() != n {
+                    return Err(format!(
+                        "torque with {} entries for a {n}-coordinate plant",
+                        tau.len()
+                    ));
+                }
+                self.tau = DVector::from_vec(tau.clone());
+                self.w = DVector::zeros(n);
+                self.b = 0.0;
+            }
+            other => {
+                return Err(format!(
+                    "a plant takes wave or torque, not {}",
+                    other.kind()
+                ))
+            }
+        }
+        Ok(())
+    }
+    fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
+        let s = &self.plant.state;
+        let n = s.q.len();
+        // the force sensor reads the environment's reaction at the sample time
+        let f = self
+            .wall
+            .as_ref()
+            .map(|w| w.force(&s.q, &s.qd))
+            .unwrap_or_else(|| DVector::zeros(n));
+        out.push(Emit::Body {
+            port: 0,
+            body: Body::State {
+                q: s.q.as_slice().to_vec(),
+                qd: s.qd.as_slice().to_vec(),
+                w: self.w.as_slice().to_vec(),
+                b: self.b,
+                f: f.as_slice().to_vec(),
+            },
+        });
+        let tau = self.tau.clone();
+        match self.wall.clone() {
+            // the contact force acts continuously within the step
+            Some(wall) => self
+                .plant
+                .step_with(&tau, self.timing.period, |q, qd| wall.force(q, qd)),
+            None => self.plant.step(&tau, self.timing.period),
+        }
+    }
+}

@@ -1,0 +1,124 @@
+//! Kind `reference` (`kind = "master"`, `mode = "reference"` or no mode):
+//! the command source of Chapter 3, publishing q_d(t) on `reference` from a
+//! piecewise-constant schedule.
+
+use super::{from_json, Kind, KindEntry, KindSpec, ParseCtx, Select};
+use crate::config::{ConfigError, Reader};
+use crate::graph::{Graph, NodeSpec};
+use crate::msg::{Body, Envelope};
+use crate::node::{Emit, LoopTiming, NodeLogic};
+use serde::{Deserialize, Serialize};
+use std::any::Any;
+
+pub static ENTRY: KindEntry = KindEntry {
+    name: "reference",
+    kind: "master",
+    select: Some(Select {
+        field: "mode",
+        value: "reference",
+        default: true,
+    }),
+    binary: "master-node",
+    periodic: true,
+    parse,
+    from_json: from_json::<ReferenceSpec>,
+    doc: "q_d(t) from a schedule of (at, q_d) entries",
+};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReferenceSpec {
+    /// (start time, q_d) pairs, sorted by time, the first at t = 0.
+    pub schedule: Vec<(f64, Vec<f64>)>,
+}
+
+impl ReferenceSpec {
+    /// Number of coordinates of q_d.
+    pub fn dof(&self) -> usize {
+        self.schedule[0].1.len()
+    }
+}
+
+fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    let mut schedule: Vec<(f64, Vec<f64>)> = Vec::new();
+    for s in r.tables("schedule")? {
+        let at = s.f64("at")?;
+        let q_d = s.vec_f64("q_d")?;
+        s.finish()?;
+        if let Some((prev, q)) = schedule.last() {
+            if at <= *prev {
+                return Err(s.error(
+                    "at",
+                    format!("schedule times must increase ({at} after {prev})"),
+                ));
+            }
+            if q.len() != q_d.len() {
+                return Err(s.error(
+                    "q_d",
+                    "every schedule entry needs the same number of coordinates",
+                ));
+            }
+        } else if at != 0.0 {
+            return Err(s.error("at", "the first schedule entry must start at 0"));
+        }
+        schedule.push((at, q_d));
+    }
+    if schedule.is_empty() {
+        return Err(r.error(
+            "schedule",
+            "missing (expected [[nodes.<name>.schedule]] entries with `at` and `q_d`)",
+        ));
+    }
+    Ok(Kind::new(ReferenceSpec { schedule }))
+}
+
+impl KindSpec for ReferenceSpec {
+    fn entry(&self) -> &'static KindEntry {
+        &ENTRY
+    }
+    fn outputs(&self, node: &str) -> Vec<(String, String)> {
+        vec![("reference".into(), format!("{node}/reference"))]
+    }
+    fn build(&self, me: &NodeSpec, _g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
+        Ok(Box::new(ReferenceLogic {
+            schedule: self.schedule.clone(),
+            timing: LoopTiming::of(me),
+        }))
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
+
+/// Publishes q_d(t) at every tick.
+pub struct ReferenceLogic {
+    schedule: Vec<(f64, Vec<f64>)>,
+    timing: LoopTiming,
+}
+
+impl ReferenceLogic {
+    pub fn q_d(&self, t: f64) -> &[f64] {
+        let i = self
+            .schedule
+            .iter()
+            .rposition(|(at, _)| *at <= t)
+            .unwrap_or(0);
+        &self.schedule[i].1
+    }
+}
+
+impl NodeLogic for ReferenceLogic {
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
+    }
+    fn on_message(&mut self, _now: f64, input: usize, _env: &Envelope) -> Result<(), String> {
+        Err(format!("the reference source has no input {input}"))
+    }
+    fn on_tick(&mut self, now: f64, out: &mut Vec<Emit>) {
+        out.push(Emit::Body {
+            port: 0,
+            body: Body::Reference {
+                q_d: self.q_d(now).to_vec(),
+            },
+        });
+    }
+}

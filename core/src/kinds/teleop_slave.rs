@@ -1,0 +1,223 @@
+//! Kind `teleop-slave` (`kind = "controller"`, `law = "teleop-slave"`): the
+//! slave controller of a bilateral teleoperator (Chapter 5): the PBC law
+//! (5.4) and the scattering (5.10)-(5.12); the slave robot and its wall are
+//! a plain plant node. Inputs `wave` (u_s with b_s = b_m(t - T_m)) and
+//! `state` (the local robot); outputs `torque`, `wave` (v_s with f_s) and
+//! `monitor`. Paired with one teleoperation master by name.
+
+use super::teleop_master::TeleopMasterSpec;
+use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
+use crate::config::{ConfigError, Reader};
+use crate::dynamics::{LagrangianModel, ModelSpec};
+use crate::graph::{Graph, NodeSpec};
+use crate::laws::teleop::{pbc_torque, r_of, scatter_joints};
+use crate::msg::{Body, Envelope};
+use crate::node::{Emit, LoopTiming, NodeLogic};
+use nalgebra::DVector;
+use serde::{Deserialize, Serialize};
+use std::any::Any;
+
+pub static ENTRY: KindEntry = KindEntry {
+    name: "teleop-slave",
+    kind: "controller",
+    select: Some(Select {
+        field: "law",
+        value: "teleop-slave",
+        default: false,
+    }),
+    binary: "controller-node",
+    periodic: true,
+    parse,
+    from_json: from_json::<TeleopSlaveSpec>,
+    doc: "teleoperation slave controller: PBC and scattering (Chapter 5)",
+};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TeleopSlaveSpec {
+    /// The teleoperation master this slave is paired with.
+    pub master: String,
+    /// The slave controller's model of its robot, for (5.4).
+    pub model: ModelSpec,
+    pub lambda: Vec<f64>,
+}
+
+fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    let model = ModelSpec::parse(r, "model")?;
+    let n = model
+        .build()
+        .map_err(|e| r.error("model", e.to_string()))?
+        .dof();
+    let lambda = r.vec_len("lambda", n)?;
+    r.positive_entries("lambda", &lambda, "Λ must be positive definite (5.4)")?;
+    let master = r.str("master")?;
+    Ok(Kind::new(TeleopSlaveSpec {
+        master,
+        model,
+        lambda,
+    }))
+}
+
+impl TeleopSlaveSpec {
+    fn master_spec<'a>(&self, nodes: &'a [NodeSpec]) -> Option<&'a TeleopMasterSpec> {
+        nodes
+            .iter()
+            .find(|n| n.name == self.master)
+            .and_then(|n| n.kind.get::<TeleopMasterSpec>())
+    }
+}
+
+impl KindSpec for TeleopSlaveSpec {
+    fn entry(&self) -> &'static KindEntry {
+        &ENTRY
+    }
+    fn outputs(&self, node: &str) -> Vec<(String, String)> {
+        vec![
+            ("torque".into(), format!("{node}/torque")),
+            ("wave".into(), format!("{node}/wave")),
+            ("monitor".into(), format!("{node}/monitor")),
+        ]
+    }
+    fn input_ports(&self) -> Vec<PortDecl> {
+        vec![PortDecl::one("wave"), PortDecl::one("state")]
+    }
+    /// The slave runs the master's Λ and the same robot model.
+    fn check(&self, _me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
+        let r = cx.table;
+        let Some(m) = self.master_spec(cx.nodes) else {
+            return Err(r.error(
+                "master",
+                format!("no teleoperation master named \"{}\"", self.master),
+            ));
+        };
+        if m.lambda != self.lambda {
+            return Err(r.error(
+                "lambda",
+                format!(
+                    "{:?} differs from the master's Λ {:?}: both sides run (5.4) with one Λ",
+                    self.lambda, m.lambda
+                ),
+            ));
+        }
+        if m.model != self.model {
+            return Err(r.error("model", format!("{} differs from the master's model {}: the teleoperators of Chapter 5 are identical", self.model.name, m.model.name)));
+        }
+        Ok(())
+    }
+    /// b_s starts from the master's b_free until the first wave arrives.
+    fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
+        let m = self
+            .master_spec(&g.nodes)
+            .ok_or_else(|| format!("no teleoperation master named {}", self.master))?;
+        Ok(Box::new(TeleopSlaveLogic::new(
+            me,
+            self,
+            &m.impedance.b_free,
+        )?))
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
+
+/// Slave controller: inputs `wave` (0) = u_s(t) = u_m(t - T_m) with
+/// b_s(t) = b_m(t - T_m), `state` (1) = the slave robot (local, undelayed);
+/// outputs `torque` (0) to the robot, `wave` (1) = v_s with f_s, `monitor` (2).
+pub struct TeleopSlaveLogic {
+    model: Box<dyn LagrangianModel>,
+    lambda: Vec<f64>,
+    b: Vec<f64>,
+    /// The last wave from the master; None until the first one arrives.
+    u_s: Option<Vec<f64>>,
+    state: Option<(DVector<f64>, DVector<f64>, Vec<f64>)>,
+    timing: LoopTiming,
+}
+
+impl TeleopSlaveLogic {
+    pub fn new(spec: &NodeSpec, c: &TeleopSlaveSpec, b0: &[f64]) -> Result<Self, String> {
+        let model = c.model.build().map_err(|e| e.to_string())?;
+        Ok(Self {
+            model,
+            lambda: c.lambda.clone(),
+            b: b0.to_vec(),
+            u_s: None,
+            state: None,
+            timing: LoopTiming::of(spec),
+        })
+    }
+}
+
+impl NodeLogic for TeleopSlaveLogic {
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
+    }
+    fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
+        let n = self.b.len();
+        match (input, &env.body) {
+            (0, Body::TeleopWave { wave, b, .. }) if wave.len() == n && b.len() == n => {
+                if b.iter().any(|x| *x <= 0.0) {
+                    return Err(format!("wave impedance {b:?} must be > 0"));
+                }
+                self.u_s = Some(wave.clone());
+                self.b = b.clone();
+            }
+            (1, Body::State { q, qd, f, .. }) if q.len() == n && qd.len() == n && f.len() == n => {
+                self.state = Some((
+                    DVector::from_vec(q.clone()),
+                    DVector::from_vec(qd.clone()),
+                    f.clone(),
+                ));
+            }
+            (i, other) => {
+                return Err(format!(
+                    "unexpected {} on input {i} ({n} joints)",
+                    other.kind()
+                ))
+            }
+        }
+        Ok(())
+    }
+    fn on_tick(&mut self, _t: f64, out: &mut Vec<Emit>) {
+        let n = self.b.len();
+        let Some((q, qd, f)) = self.state.clone() else {
+            out.push(Emit::Body {
+                port: 0,
+                body: Body::Torque { tau: vec![0.0; n] },
+            });
+            return;
+        };
+        let r = r_of(q.as_slice(), qd.as_slice(), &self.lambda);
+        let (tau, v) = scatter_joints(&self.b, self.u_s.as_deref(), &r);
+        let tau_bar = pbc_torque(
+            self.model.as_ref(),
+            &q,
+            &qd,
+            &self.lambda,
+            &DVector::from_vec(tau.clone()),
+        );
+        out.push(Emit::Body {
+            port: 0,
+            body: Body::Torque {
+                tau: tau_bar.as_slice().to_vec(),
+            },
+        });
+        out.push(Emit::Body {
+            port: 1,
+            body: Body::TeleopWave {
+                wave: v,
+                b: self.b.clone(),
+                force: f.clone(),
+            },
+        });
+        out.push(Emit::Body {
+            port: 2,
+            body: Body::TeleopMonitor {
+                q: q.as_slice().to_vec(),
+                qd: qd.as_slice().to_vec(),
+                f,
+                tau,
+                b: self.b.clone(),
+                f_remote: vec![0.0; n],
+            },
+        });
+    }
+}

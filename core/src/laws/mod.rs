@@ -1,0 +1,6 @@
+//! Control laws of the dissertation, pure functions and plain structs, with
+//! the equation numbers in their comments.
+
+pub mod mrrc;
+pub mod scattering;
+pub mod teleop;
