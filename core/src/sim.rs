@@ -7,8 +7,8 @@
 //! message delivered "at" t reaches its reader a few microseconds after t.
 
 use crate::graph::Graph;
-use crate::node::{build_logic, Emit, NodeLogic};
 use crate::msg::Envelope;
+use crate::node::{build_logic, Emit, NodeLogic};
 use std::cmp::Ordering;
 use std::collections::{BTreeMap, BinaryHeap};
 

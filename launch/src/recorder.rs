@@ -47,7 +47,11 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
     let channel_outputs: Vec<String> = g
         .nodes
         .iter()
-        .filter(|n| n.kind.get::<lagnet::kinds::channel::ChannelSpec>().is_some())
+        .filter(|n| {
+            n.kind
+                .get::<lagnet::kinds::channel::ChannelSpec>()
+                .is_some()
+        })
         .flat_map(|n| {
             n.outputs()
                 .into_iter()

@@ -2,8 +2,8 @@
 
 use crate::summary;
 use crate::RunArgs;
-use lagnet::net::PacketRecord;
 use lagnet::msg::Envelope;
+use lagnet::net::PacketRecord;
 use lagnet::sim::{SimSink, Simulator};
 use lagnet_runtime::{CsvRecorder, PacketLog};
 use serde_json::json;

@@ -6,8 +6,8 @@ use crate::signals::{install_signal_handlers, request_stop, stop_requested};
 use clap::Parser;
 use lagnet::graph::{binary_of, Graph};
 use lagnet::kinds::plant::PlantSpec;
-use lagnet::node::{build_logic, Emit, NodeLogic};
 use lagnet::msg::{DecodeError, Envelope};
+use lagnet::node::{build_logic, Emit, NodeLogic};
 use lagnet::stats::Percentiles;
 use lagnet_transport::{monotonic_ns, with_reactor, Bus, DeadlineTimer, Pub, Sub, Wake};
 use serde::{Deserialize, Serialize};
@@ -226,17 +226,30 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
             return Err(format!(
                 "--model {m}, but the graph gives node {} {}",
                 spec.name,
-                given.map_or_else(|| format!("kind {}", spec.kind.name()), |g| format!("model {g}"))
+                given.map_or_else(
+                    || format!("kind {}", spec.kind.name()),
+                    |g| format!("model {g}")
+                )
             ));
         }
     }
     if let Some(l) = &a.law {
-        let law = spec.kind.spec().entry().select.as_ref().filter(|s| s.field == "law").map(|s| s.value);
+        let law = spec
+            .kind
+            .spec()
+            .entry()
+            .select
+            .as_ref()
+            .filter(|s| s.field == "law")
+            .map(|s| s.value);
         if law != Some(l.as_str()) {
             return Err(format!(
                 "--law {l}, but the graph gives node {} {}",
                 spec.name,
-                law.map_or_else(|| format!("kind {}", spec.kind.name()), |g| format!("law {g}"))
+                law.map_or_else(
+                    || format!("kind {}", spec.kind.name()),
+                    |g| format!("law {g}")
+                )
             ));
         }
     }

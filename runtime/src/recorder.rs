@@ -1,9 +1,9 @@
 //! CSV recording of every message a node publishes: one file per output
 //! port, `t,seq,stamp,due,<body columns>`, time in simulation seconds.
 
-use lagnet::net::PacketRecord;
 use lagnet::metrics::BASE_COLUMNS;
 use lagnet::msg::Envelope;
+use lagnet::net::PacketRecord;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};

@@ -16,8 +16,8 @@
 
 use iceoryx2::prelude::*;
 use lagnet::graph::Graph;
-use lagnet::node::{build_logic, Emit};
 use lagnet::msg::Envelope;
+use lagnet::node::{build_logic, Emit};
 use lagnet::stats::Percentiles;
 use lagnet_transport::{monotonic_ns, with_reactor, Bus, DeadlineTimer, Wake};
 use std::process::Command;

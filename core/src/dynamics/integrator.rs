@@ -123,7 +123,10 @@ mod tests {
     #[test]
     fn unforced_plant_loses_energy() {
         // Remark 2.3.1: H is non-increasing for u ≡ 0.
-        let model = ModelSpec::new("manipulator2", &[]).unwrap().build().unwrap();
+        let model = ModelSpec::new("manipulator2", &[])
+            .unwrap()
+            .build()
+            .unwrap();
         let mut p = Rk4Plant::new(
             model,
             DVector::from_vec(vec![0.1, 0.2]),

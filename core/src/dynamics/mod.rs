@@ -196,11 +196,14 @@ impl ModelSpec {
     pub fn build(&self) -> Result<Box<dyn LagrangianModel>, ModelError> {
         let e = entry(&self.name)?;
         for p in e.params {
-            let v = *self.params.get(p.name).ok_or_else(|| ModelError::BadParameter {
-                name: p.name.to_string(),
-                value: f64::NAN,
-                why: "missing".into(),
-            })?;
+            let v = *self
+                .params
+                .get(p.name)
+                .ok_or_else(|| ModelError::BadParameter {
+                    name: p.name.to_string(),
+                    value: f64::NAN,
+                    why: "missing".into(),
+                })?;
             check_param(p, v)?;
         }
         Ok((e.build)(&self.params))

@@ -22,9 +22,9 @@
 //!   those for which the condition holds.
 //! - In the strings of a template `{expr}` is replaced by the value of the
 //!   expression (`agent{i}`, `net/{i}_{j}`, `{i % n + 1}`); a string that
-//!   starts with `=` becomes the number it computes. Expressions have
-//!   + - * / % ^, comparisons, && || !, parentheses, `pi`, and sin, cos,
-//!   tan, sqrt, abs, floor, ceil, round, min, max.
+//!   starts with `=` becomes the number it computes. Expressions have the
+//!   operators `+ - * / % ^`, comparisons, `&& || !`, parentheses, `pi`,
+//!   and sin, cos, tan, sqrt, abs, floor, ceil, round, min, max.
 //! - In `nodes`, a template becomes one node per combination, named by its
 //!   table name with the variables substituted.
 //! - In an array (`[[nodes.net.routes]]`), a template element becomes one
@@ -101,8 +101,8 @@ pub fn expand(root: &mut Item) -> Result<(), ConfigError> {
         if is_template(&item) {
             for (inst_scope, index, mut inst) in instances(&item, &scope, &field)? {
                 let inst_name = subst_str(&name, &inst_scope, &item.origin, &field)?;
-                walk(&mut inst, &inst_scope, true, &format!("nodes.{inst_name}"))?;
                 tag(&mut inst, &name, &index);
+                walk(&mut inst, &inst_scope, true, &format!("nodes.{inst_name}"))?;
                 if let Some(prev) = out.insert(inst_name.clone(), inst) {
                     return Err(err(
                         &prev.origin,
@@ -242,7 +242,10 @@ fn instances(
     let cond = match t.get("where") {
         None => None,
         Some(w) => match &w.val {
-            Val::Str(s) => Some((parse_expr(s).map_err(|m| err(&w.origin, &format!("{field}.where"), m))?, w)),
+            Val::Str(s) => Some((
+                parse_expr(s).map_err(|m| err(&w.origin, &format!("{field}.where"), m))?,
+                w,
+            )),
             _ => {
                 return Err(err(
                     &w.origin,
@@ -288,7 +291,11 @@ fn instances(
                 for (k, v) in pt {
                     let f = format!("{field}.per_index.{k}");
                     let Val::Array(a) = &v.val else {
-                        return Err(err(&v.origin, &f, "expected an array with one entry per index"));
+                        return Err(err(
+                            &v.origin,
+                            &f,
+                            "expected an array with one entry per index",
+                        ));
                     };
                     if a.len() != combos.len() {
                         return Err(err(
@@ -298,7 +305,12 @@ fn instances(
                                 "has {} entries, the template has {} instances ({})",
                                 a.len(),
                                 combos.len(),
-                                combos.iter().map(|c| c.1.as_str()).take(8).collect::<Vec<_>>().join("; ")
+                                combos
+                                    .iter()
+                                    .map(|c| c.1.as_str())
+                                    .take(8)
+                                    .collect::<Vec<_>>()
+                                    .join("; ")
                             ),
                         ));
                     }
@@ -386,21 +398,38 @@ fn range(s: &str, scope: &Scope, origin: &Origin, field: &str) -> Result<Vec<f64
     } else if let Some((a, b)) = s.split_once("..") {
         (a, b, false)
     } else {
-        return Err(err(origin, field, format!("\"{s}\": expected a range a..=b or a..b")));
+        return Err(err(
+            origin,
+            field,
+            format!("\"{s}\": expected a range a..=b or a..b"),
+        ));
     };
-    let strip = |x: &str| x.trim().trim_start_matches('{').trim_end_matches('}').to_string();
+    let strip = |x: &str| {
+        x.trim()
+            .trim_start_matches('{')
+            .trim_end_matches('}')
+            .to_string()
+    };
     let ev = |x: &str| -> Result<f64, ConfigError> {
         let e = parse_expr(&strip(x)).map_err(|m| err(origin, field, m))?;
         let v = eval(&e, scope).map_err(|m| err(origin, field, m))?;
         if v.fract() != 0.0 || v.abs() > 1e12 {
-            return Err(err(origin, field, format!("range bound {v} is not an integer")));
+            return Err(err(
+                origin,
+                field,
+                format!("range bound {v} is not an integer"),
+            ));
         }
         Ok(v)
     };
     let (lo, hi) = (ev(a)?, ev(b)?);
     let hi = if inclusive { hi } else { hi - 1.0 };
     if hi - lo + 1.0 > MAX_INSTANCES as f64 {
-        return Err(err(origin, field, format!("more than {MAX_INSTANCES} values")));
+        return Err(err(
+            origin,
+            field,
+            format!("more than {MAX_INSTANCES} values"),
+        ));
     }
     let mut v = Vec::new();
     let mut x = lo;
@@ -432,8 +461,8 @@ fn walk(item: &mut Item, scope: &Scope, subst: bool, field: &str) -> Result<(), 
                 if is_template(&e) {
                     let label_base = field.rsplit('.').next().unwrap_or(field).to_string();
                     for (s2, index, mut inst) in instances(&e, scope, &f)? {
-                        walk(&mut inst, &s2, true, &f)?;
                         tag(&mut inst, &format!("{label_base}[{i}]"), &index);
+                        walk(&mut inst, &s2, true, &f)?;
                         out.push(inst);
                     }
                 } else {
@@ -448,7 +477,9 @@ fn walk(item: &mut Item, scope: &Scope, subst: bool, field: &str) -> Result<(), 
             for (k, v) in t.iter_mut() {
                 let f = format!("{field}.{k}");
                 if is_template(v) {
-                    let Val::Table(vt) = &v.val else { unreachable!() };
+                    let Val::Table(vt) = &v.val else {
+                        unreachable!()
+                    };
                     if !vt.contains_key("each") {
                         return Err(err(
                             &v.origin,
@@ -458,7 +489,9 @@ fn walk(item: &mut Item, scope: &Scope, subst: bool, field: &str) -> Result<(), 
                     }
                     let mut list = Vec::new();
                     for (s2, index, inst) in instances(v, scope, &f)? {
-                        let Val::Table(mut it) = inst.val else { unreachable!() };
+                        let Val::Table(mut it) = inst.val else {
+                            unreachable!()
+                        };
                         if let Some(extra) = it.keys().find(|k| *k != "each") {
                             return Err(err(
                                 &it[extra].origin,
@@ -467,8 +500,8 @@ fn walk(item: &mut Item, scope: &Scope, subst: bool, field: &str) -> Result<(), 
                             ));
                         }
                         let mut each = it.remove("each").expect("checked above");
-                        walk(&mut each, &s2, true, &f)?;
                         tag(&mut each, k, &index);
+                        walk(&mut each, &s2, true, &f)?;
                         list.push(each);
                     }
                     *v = Item {
@@ -494,7 +527,8 @@ fn subst_str(s: &str, scope: &Scope, origin: &Origin, field: &str) -> Result<Str
         let Some(b) = rest[a..].find('}') else {
             return Err(err(origin, field, format!("\"{s}\": unclosed {{")));
         };
-        let e = parse_expr(&rest[a + 1..a + b]).map_err(|m| err(origin, field, format!("\"{s}\": {m}")))?;
+        let e = parse_expr(&rest[a + 1..a + b])
+            .map_err(|m| err(origin, field, format!("\"{s}\": {m}")))?;
         let v = eval(&e, scope).map_err(|m| err(origin, field, format!("\"{s}\": {m}")))?;
         out.push_str(&fmt_num(v));
         rest = &rest[a + b + 1..];
@@ -543,7 +577,12 @@ fn lex(s: &str) -> Result<Vec<String>, String> {
             i += 1;
         } else if ch.is_ascii_digit() || ch == '.' {
             let st = i;
-            while i < c.len() && (c[i].is_ascii_digit() || c[i] == '.' || c[i] == 'e' || ((c[i] == '-' || c[i] == '+') && c[i - 1] == 'e')) {
+            while i < c.len()
+                && (c[i].is_ascii_digit()
+                    || c[i] == '.'
+                    || c[i] == 'e'
+                    || ((c[i] == '-' || c[i] == '+') && c[i - 1] == 'e'))
+            {
                 i += 1;
             }
             out.push(c[st..i].iter().collect());
@@ -633,12 +672,20 @@ impl Parser<'_> {
                 self.i += 1;
                 Ok(e)
             }
-            Some(t) if t.chars().next().is_some_and(|c| c.is_ascii_digit() || c == '.') => {
+            Some(t)
+                if t.chars()
+                    .next()
+                    .is_some_and(|c| c.is_ascii_digit() || c == '.') =>
+            {
                 let v: f64 = t.parse().map_err(|_| format!("bad number `{t}`"))?;
                 self.i += 1;
                 Ok(Expr::Num(v))
             }
-            Some(t) if t.chars().next().is_some_and(|c| c.is_ascii_alphabetic() || c == '_') => {
+            Some(t)
+                if t.chars()
+                    .next()
+                    .is_some_and(|c| c.is_ascii_alphabetic() || c == '_') =>
+            {
                 let name = t.to_string();
                 self.i += 1;
                 if self.peek() == Some("(") {
@@ -650,7 +697,11 @@ impl Parser<'_> {
                             match self.peek() {
                                 Some(",") => self.i += 1,
                                 Some(")") => break,
-                                _ => return Err(format!("missing `)` after the arguments of {name}")),
+                                _ => {
+                                    return Err(format!(
+                                        "missing `)` after the arguments of {name}"
+                                    ))
+                                }
                             }
                         }
                     }
@@ -758,7 +809,11 @@ mod tests {
         assert!(parse_expr("(i").is_err());
         let e = eval(&parse_expr("k + 1").unwrap(), &vec![("i".into(), 1.0)]).unwrap_err();
         assert!(e.contains("unknown variable `k`") && e.contains("i"), "{e}");
-        assert!(eval(&parse_expr("1 / (i - 1)").unwrap(), &vec![("i".into(), 1.0)]).is_err());
+        assert!(eval(
+            &parse_expr("1 / (i - 1)").unwrap(),
+            &vec![("i".into(), 1.0)]
+        )
+        .is_err());
     }
 
     #[test]
@@ -770,5 +825,66 @@ mod tests {
         assert!(range("1..=1e9", &s, &o, "f").is_err());
         assert!(range("1-3", &s, &o, "f").is_err());
         assert!(range("1..=2.5", &s, &o, "f").is_err());
+    }
+
+    /// Many-to-many: one route per ordered pair (i, j), i != j, generated
+    /// inside a channel node; and a list input built by an `each` template.
+    #[test]
+    fn pairwise_routes_and_list_inputs() {
+        let src = r#"
+[vars]
+n = 3
+[nodes.net]
+kind = "channel"
+[[nodes.net.routes]]
+foreach = { i = "1..=n", j = "1..=n" }
+where = "i != j"
+from = "agent{j}/state"
+to = "agent{j}/state/to{i}"
+delay = "=0.1 * i + 0.01 * j"
+[nodes."agent{i}"]
+foreach = { i = "1..=n" }
+inputs = { others = { foreach = { j = "1..=n" }, where = "j != i", each = "agent{j}/state/to{i}" } }
+"#;
+        let mut root = crate::config::parse_toml("g.toml", src).unwrap();
+        expand(&mut root).unwrap();
+        let Val::Table(top) = &root.val else { panic!() };
+        let Val::Table(nodes) = &top["nodes"].val else {
+            panic!()
+        };
+        let Val::Table(net) = &nodes["net"].val else {
+            panic!()
+        };
+        let Val::Array(routes) = &net["routes"].val else {
+            panic!()
+        };
+        assert_eq!(routes.len(), 6);
+        let Val::Table(r) = &routes[1].val else {
+            panic!()
+        };
+        assert_eq!(r["to"].val, Val::Str("agent3/state/to1".into()));
+        assert_eq!(r["delay"].val, Val::Float(0.1 * 1.0 + 0.01 * 3.0));
+        assert!(!r.contains_key("foreach") && !r.contains_key("where"));
+        assert!(r["to"]
+            .origin
+            .to_string()
+            .contains("(template `routes[0]`, i = 1, j = 3)"));
+        let Val::Table(a2) = &nodes["agent2"].val else {
+            panic!()
+        };
+        let Val::Table(inputs) = &a2["inputs"].val else {
+            panic!()
+        };
+        let Val::Array(others) = &inputs["others"].val else {
+            panic!()
+        };
+        let keys: Vec<&Val> = others.iter().map(|e| &e.val).collect();
+        assert_eq!(
+            keys,
+            [
+                &Val::Str("agent1/state/to2".into()),
+                &Val::Str("agent3/state/to2".into())
+            ]
+        );
     }
 }

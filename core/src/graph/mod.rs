@@ -204,10 +204,13 @@ pub fn expanded_tree(path: &str, src: &str, overrides: &[String]) -> Result<Item
             return true;
         };
         match (t.get("nodes"), node) {
-            (Some(Item {
-                val: Val::Table(nodes),
-                ..
-            }), Some(n)) => nodes.contains_key(n),
+            (
+                Some(Item {
+                    val: Val::Table(nodes),
+                    ..
+                }),
+                Some(n),
+            ) => nodes.contains_key(n),
             _ => true,
         }
     };
@@ -227,7 +230,9 @@ pub fn expanded_tree(path: &str, src: &str, overrides: &[String]) -> Result<Item
             return Err(ConfigError {
                 origin: crate::config::Origin::Override(o),
                 field: String::new(),
-                message: format!("no node named `{node}` in the graph, even after expanding its templates"),
+                message: format!(
+                    "no node named `{node}` in the graph, even after expanding its templates"
+                ),
             });
         }
         apply_override_as(&mut root, &r, &o)?;
@@ -446,7 +451,6 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
     })
 }
 
-
 impl Graph {
     /// The graph as it will run, templates expanded: every node with its
     /// kind, binary, loop, inputs and outputs, and every channel route with
@@ -557,13 +561,7 @@ fn wire(nodes: &[NodeSpec], readers: &[(String, Reader)]) -> Result<(), ConfigEr
     }
     for (n, (_, r)) in nodes.iter().zip(readers) {
         let decls = n.kind.spec().input_ports();
-        let names = || {
-            decls
-                .iter()
-                .map(|d| d.name)
-                .collect::<Vec<_>>()
-                .join(", ")
-        };
+        let names = || decls.iter().map(|d| d.name).collect::<Vec<_>>().join(", ");
         for d in &decls {
             match n.inputs.get(d.name) {
                 None => {
@@ -573,10 +571,9 @@ fn wire(nodes: &[NodeSpec], readers: &[(String, Reader)]) -> Result<(), ConfigEr
                     ))
                 }
                 Some(InputKeys::Many(_)) if !d.many => {
-                    return Err(r.table("inputs")?.error(
-                        d.name,
-                        "this port takes one key, not a list",
-                    ))
+                    return Err(r
+                        .table("inputs")?
+                        .error(d.name, "this port takes one key, not a list"))
                 }
                 Some(_) => {}
             }
@@ -761,7 +758,11 @@ delay = 1.0
     fn compensator_can_be_switched_off() {
         let g =
             Graph::from_toml("g.toml", MANIP, &["controller.compensator=false".into()]).unwrap();
-        let m = g.node("controller").unwrap().kind.get::<crate::kinds::mrrc::MrrcSpec>();
+        let m = g
+            .node("controller")
+            .unwrap()
+            .kind
+            .get::<crate::kinds::mrrc::MrrcSpec>();
         assert!(m.unwrap().params.compensator.is_none());
     }
 
@@ -772,7 +773,7 @@ delay = 1.0
         // before any wave arrives the slave encodes with the master's b_free
         let mut slave = crate::node::build_logic(&g, "slave").unwrap();
         let state = crate::msg::Body::State {
-            q: vec![0.0, -3.14],
+            q: vec![0.0, -1.5],
             qd: vec![0.0, 0.0],
             w: vec![0.0, 0.0],
             b: 0.0,
@@ -836,5 +837,135 @@ delay = 1.0
             .unwrap_err()
             .to_string();
         assert!(m.starts_with(&format!("t2.toml:{line}:")), "{m}");
+    }
+
+    /// Invalid graphs as data: every file of `tests/graphs/invalid/` must be
+    /// refused with the messages its `# expect:` lines give (and, with
+    /// `# expect-line: <prefix>`, located at the first line starting with
+    /// that prefix); `# set:` lines are `--set` overrides.
+    #[test]
+    fn invalid_graph_files_give_their_errors() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/graphs/invalid");
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_none_or(|x| x != "toml") {
+                continue;
+            }
+            let src = std::fs::read_to_string(&p).unwrap();
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            let tag = |t: &str| -> Vec<String> {
+                src.lines()
+                    .filter_map(|l| l.strip_prefix(t))
+                    .map(|x| x.trim().to_string())
+                    .collect()
+            };
+            let expects = tag("# expect:");
+            assert!(!expects.is_empty(), "{name}: no `# expect:` line");
+            let e = match Graph::from_toml(&name, &src, &tag("# set:")) {
+                Ok(_) => panic!("{name}: accepted"),
+                Err(e) => e.to_string(),
+            };
+            for x in &expects {
+                assert!(
+                    e.contains(x.as_str()),
+                    "{name}: error does not contain `{x}`:\n{e}"
+                );
+            }
+            for prefix in tag("# expect-line:") {
+                let line = src
+                    .lines()
+                    .position(|l| l.starts_with(&prefix))
+                    .unwrap_or_else(|| panic!("{name}: no line starts with {prefix}"))
+                    + 1;
+                assert!(
+                    e.starts_with(&format!("{name}:{line}:")),
+                    "{name}: not at line {line}: {e}"
+                );
+            }
+            n += 1;
+        }
+        assert!(n >= 10, "only {n} invalid graph files");
+    }
+
+    fn scale(sets: &[&str]) -> Graph {
+        let src = include_str!("../../../launch/graphs/scale_helicopters.toml");
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        Graph::from_toml("scale.toml", src, &sets).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    fn q0(g: &Graph, node: &str) -> Vec<f64> {
+        g.node(node)
+            .unwrap()
+            .kind
+            .get::<crate::kinds::plant::PlantSpec>()
+            .unwrap()
+            .q0
+            .clone()
+    }
+
+    /// The 64-agent template: 64 plants, 64 controllers, 128 routes with
+    /// the per-agent delays of their formulas, per-index overrides, and
+    /// `--set` on the variables and on one expanded node.
+    #[test]
+    fn sixty_four_agents_expand_with_their_own_parameters() {
+        let g = scale(&[]);
+        let count = |k: &str| g.nodes.iter().filter(|n| n.kind.name() == k).count();
+        assert_eq!(
+            (count("plant"), count("mrrc"), count("channel")),
+            (64, 64, 1)
+        );
+        let net = g.node("net").unwrap().kind.get::<ChannelSpec>().unwrap();
+        assert_eq!(net.routes.len(), 128);
+        let r = net
+            .routes
+            .iter()
+            .find(|r| r.from == "heli64/state")
+            .unwrap();
+        assert_eq!(r.to, "heli64/state/rx");
+        assert_eq!(
+            r.imp.delay,
+            crate::net::DelayModel::Constant(0.50 + 0.005 * 63.0)
+        );
+        let w = net.routes.iter().find(|r| r.from == "ctl7/wave").unwrap();
+        assert_eq!(
+            w.imp.delay,
+            crate::net::DelayModel::Constant(0.03 + 0.001 * 6.0)
+        );
+        let pi = std::f64::consts::PI;
+        let q = q0(&g, "heli16");
+        assert!((q[0] - (1.0 + (2.0 * pi * 16.0 / 64.0).cos())).abs() < 1e-15 && q[2] == 0.2);
+        assert_eq!(q0(&g, "heli3"), vec![1.0, 0.9, 0.7, 0.0], "at.3 override");
+        assert_eq!(
+            g.node("ctl5").unwrap().input_key("state").as_deref(),
+            Some("heli5/state/rx")
+        );
+        // natural order of the expanded nodes
+        let names: Vec<&str> = g.nodes.iter().map(|n| n.name.as_str()).take(3).collect();
+        assert_eq!(names, ["ctl1", "ctl2", "ctl3"]);
+        assert!(g
+            .describe()
+            .contains("graph scale_helicopters: 130 nodes, 128 channel routes"));
+
+        let g8 = scale(&["vars.n=8", "heli5.q0=[0.6, 0.9, -0.5, 0.0]"]);
+        assert_eq!(g8.nodes.len(), 8 * 2 + 2);
+        assert_eq!(q0(&g8, "heli5"), vec![0.6, 0.9, -0.5, 0.0]);
+        assert_ne!(
+            q0(&g8, "heli4"),
+            vec![0.6, 0.9, -0.5, 0.0],
+            "only heli5 changed"
+        );
+        // an override of a template changes every instance
+        let gt = scale(&["vars.n=4", "nodes.ctl{i}.b=0.4"]);
+        let b = |n: &str| {
+            gt.node(n)
+                .unwrap()
+                .kind
+                .get::<crate::kinds::mrrc::MrrcSpec>()
+                .unwrap()
+                .params
+                .b
+        };
+        assert_eq!((b("ctl1"), b("ctl4")), (0.4, 0.4));
     }
 }

@@ -10,7 +10,9 @@ use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx};
 use crate::config::{ConfigError, Reader};
 use crate::graph::{producers, valid_key, Graph, NodeSpec};
 use crate::msg::{Body, Envelope};
-use crate::net::{parse_impairments, wave_power, Energy, Impairments, Order, PacketRecord, RouteRng};
+use crate::net::{
+    parse_impairments, wave_power, Energy, Impairments, Order, PacketRecord, RouteRng,
+};
 use crate::node::{Emit, LoopTiming, NodeLogic};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -452,9 +454,9 @@ mod tests {
     //! the estimator at the sample size used (a false alarm about 1 in 16 000
     //! per check), with the dependence of the samples accounted for.
     use crate::graph::Graph;
-    use crate::net::PacketRecord;
     use crate::msg::{Body, Envelope};
     use crate::net::interpolate;
+    use crate::net::PacketRecord;
     use crate::sim::{SimSink, Simulator};
 
     #[derive(Default)]

@@ -195,8 +195,12 @@ impl<'de> Deserialize<'de> for Kind {
 
 /// Every `kind` word, for error messages.
 pub fn kind_words() -> Vec<&'static str> {
-    let mut v: Vec<&'static str> = REGISTRY.iter().map(|e| e.kind).collect();
-    v.dedup();
+    let mut v: Vec<&'static str> = Vec::new();
+    for e in REGISTRY {
+        if !v.contains(&e.kind) {
+            v.push(e.kind);
+        }
+    }
     v
 }
 

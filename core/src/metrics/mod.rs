@@ -1,7 +1,6 @@
 //! Recorded series and the scenario metrics computed from them. The same
 //! functions serve `lagnet run` and `lagnet sim`: both write the same CSVs.
 
-
 /// Where metrics get a node port's recorded series from: the CSVs of a run
 /// directory, or the simulator's memory.
 pub trait SeriesSource {

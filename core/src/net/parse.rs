@@ -219,4 +219,3 @@ pub fn parse_impairments(s: &Reader, read: &FileReader) -> Result<Impairments, C
         energy,
     })
 }
-

@@ -1,0 +1,76 @@
+//! `lagnet check` on template graphs, through the real binary: the expanded
+//! 64-agent graph, `--set` on one expanded node, and a bad template refused
+//! with its location and index. No processes of a graph are started.
+
+use lagnet_tests::{graph, lagnet};
+
+fn check(args: &[&str]) -> (i32, String, String) {
+    let o = lagnet()
+        .arg("check")
+        .args(args)
+        .output()
+        .expect("lagnet runs");
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).to_string(),
+        String::from_utf8_lossy(&o.stderr).to_string(),
+    )
+}
+
+#[test]
+fn check_expand_prints_64_agents_and_their_routes() {
+    let g = graph("scale_helicopters.toml");
+    let (code, out, err) = check(&["--expand", &g]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        out.starts_with("graph scale_helicopters: 130 nodes, 128 channel routes"),
+        "{out}"
+    );
+    let plants = out.lines().filter(|l| l.starts_with("node heli")).count();
+    let controllers = out.lines().filter(|l| l.starts_with("node ctl")).count();
+    assert_eq!((plants, controllers), (64, 64));
+    assert!(
+        out.contains("  route127: heli64/state -> heli64/state/rx  delay 0.815 s"),
+        "{out}"
+    );
+    assert!(out.contains("  in  state <- heli64/state/rx"), "{out}");
+
+    // the JSON form is what the nodes receive; --set reaches one expanded node
+    let (code, out, err) = check(&[
+        "--json",
+        &g,
+        "--set",
+        "vars.n=4",
+        "--set",
+        "heli3.q0=[0.6,0.9,-0.5,0.0]",
+    ]);
+    assert_eq!(code, 0, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).expect("JSON");
+    let nodes = v["nodes"].as_array().unwrap();
+    assert_eq!(nodes.len(), 10);
+    let heli3 = nodes.iter().find(|n| n["name"] == "heli3").unwrap();
+    assert_eq!(
+        heli3["kind"]["spec"]["q0"],
+        serde_json::json!([0.6, 0.9, -0.5, 0.0])
+    );
+}
+
+#[test]
+fn a_bad_template_is_refused_with_its_location_and_index() {
+    let g = graph("scale_helicopters.toml");
+    let (code, _, err) = check(&[&g, "--set", "heli7.q0=[1.0]"]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains("--set heli7.q0=[1.0]: field `nodes.heli7.q0`: has 1 entries, model helicopter4 has 4 coordinates"),
+        "{err}"
+    );
+    let bad = lagnet_tests::workspace().join("tests/graphs/invalid/stability_in_template.toml");
+    let (code, _, err) = check(&[bad.to_str().unwrap()]);
+    assert_eq!(code, 2);
+    assert!(
+        err.contains(
+            "stability_in_template.toml:41:5 (template `ctl{i}`, i = 11): field `nodes.ctl11.b`"
+        ) && err.contains("Theorem 3.3.1"),
+        "{err}"
+    );
+}
