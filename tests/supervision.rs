@@ -222,6 +222,7 @@ fn nodes_survive_and_count_bad_messages() {
     wait_nodes(&run_id, 4);
     std::thread::sleep(Duration::from_millis(500));
     {
+        use lagnet_transport::{Publisher, Transport};
         let bus = lagnet_transport::Bus::open(&run_id, "intruder").expect("bus");
         let mut p = bus.publisher("controller/wave/rx").expect("publisher");
         p.send_raw(&[0xde, 0xad, 0xbe, 0xef]).unwrap();

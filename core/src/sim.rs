@@ -26,6 +26,8 @@ struct SimNode {
     name: String,
     logic: Box<dyn NodeLogic>,
     outputs: Vec<(String, String)>,
+    /// Per output port: the (node, input) pairs subscribed to its key.
+    readers: Vec<Vec<(usize, usize)>>,
     inputs: Vec<String>,
     seq: Vec<u64>,
     tick: u64,
@@ -58,7 +60,6 @@ impl Ord for Event {
 /// The simulator of one graph.
 pub struct Simulator {
     nodes: Vec<SimNode>,
-    subscribers: BTreeMap<String, Vec<(usize, usize)>>,
     queue: BinaryHeap<Event>,
     order: u64,
     pub messages: u64,
@@ -78,15 +79,22 @@ impl Simulator {
             nodes.push(SimNode {
                 name: spec.name.clone(),
                 seq: vec![0; outputs.len()],
+                readers: Vec::new(),
                 outputs,
                 inputs: inputs.into_iter().map(|(p, _)| p).collect(),
                 logic,
                 tick: 0,
             });
         }
+        for n in &mut nodes {
+            n.readers = n
+                .outputs
+                .iter()
+                .map(|(_, key)| subscribers.get(key).cloned().unwrap_or_default())
+                .collect();
+        }
         let mut s = Simulator {
             nodes,
-            subscribers,
             queue: BinaryHeap::new(),
             order: 0,
             messages: 0,
@@ -179,11 +187,14 @@ impl Simulator {
                 Emit::Forward { port, env } => (port, env),
             }
         };
-        let (pname, key) = self.nodes[i].outputs[port].clone();
-        sink.published(&self.nodes[i].name, &pname, &key, now, &env);
+        {
+            let n = &self.nodes[i];
+            let (pname, key) = &n.outputs[port];
+            sink.published(&n.name, pname, key, now, &env);
+        }
         self.messages += 1;
-        let subs = self.subscribers.get(&key).cloned().unwrap_or_default();
-        for (j, input) in subs {
+        for k in 0..self.nodes[i].readers[port].len() {
+            let (j, input) = self.nodes[i].readers[port][k];
             let before = self.nodes[j].logic.next_due();
             if let Err(why) = self.nodes[j].logic.on_message(now, input, &env) {
                 let port = self.nodes[j].inputs[input].clone();

@@ -5,7 +5,7 @@ use lagnet::graph::Graph;
 use lagnet::msg::Envelope;
 use lagnet_record::envelope_json;
 use lagnet_transport::{
-    monotonic_ns, processes_of_run, runs_on_disk, with_reactor, Bus, DeadlineTimer, Wake,
+    monotonic_ns, processes_of_run, runs_on_disk, Bus, DeadlineTimer, Subscriber, Transport, Wake,
 };
 use std::time::Duration;
 
@@ -61,14 +61,14 @@ fn listen(
     lagnet_runtime::install_signal_handlers();
     let deadline = monotonic_ns() + (timeout * 1e9) as u64;
     let mut n = 0u64;
-    with_reactor(&subs, &timer, |r| {
+    bus.with_reactor(&subs, &timer, |r| {
         let mut done = false;
         while !done && !lagnet_runtime::stop_requested() && monotonic_ns() < deadline {
             timer.arm_at(deadline);
             if let Ok(Wake::Interrupted) | Err(_) = r.wait(Duration::from_millis(100)) {
                 continue;
             }
-            let _ = subs[0].drain(|b| {
+            let _ = subs[0].drain(&mut |b| {
                 if done {
                     return;
                 }

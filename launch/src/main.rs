@@ -12,6 +12,12 @@ use lagnet::graph::Graph;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+// `lagnet sim` steps models and laws written with heap-allocated nalgebra
+// vectors; mimalloc's small-object path roughly halves what glibc malloc
+// costs there (measured: README, performance).
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 #[derive(Parser)]
 #[command(
     name = "lagnet",
@@ -176,7 +182,7 @@ fn report(dir: &std::path::Path) -> Result<u8, String> {
     let text = std::fs::read_to_string(&p)
         .map_err(|e| format!("{}: {e} (is this a run directory?)", p.display()))?;
     let g: Graph = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
-    let files = summary::draw_figures(dir, &g)?;
+    let files = summary::draw_figures(dir, &g, &summary::CsvDir(dir))?;
     for f in &files {
         println!("{}", f.display());
     }

@@ -7,7 +7,7 @@ use lagnet::graph::Graph;
 use lagnet::msg::Envelope;
 use lagnet_record::{McapRecorder, RECORDING_FILE};
 use lagnet_runtime::{handshake, install_signal_handlers, stop_requested, Clock, DRAIN_NS};
-use lagnet_transport::{full_key, monotonic_ns, with_reactor, Bus, DeadlineTimer, Wake};
+use lagnet_transport::{full_key, monotonic_ns, Bus, DeadlineTimer, Subscriber, Transport, Wake};
 use serde_json::json;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -63,7 +63,7 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
     let mut last_seq: Vec<Option<u64>> = vec![None; keys.len()];
     let mut gaps: Vec<u64> = vec![0; keys.len()];
     let end_ns = clock.deadline_ns(g.duration) + DRAIN_NS;
-    let exit = with_reactor(&subs, &timer, |r| loop {
+    let exit = bus.with_reactor(&subs, &timer, |r| loop {
         if stop_requested() {
             break "signal";
         }
@@ -78,7 +78,7 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
             continue;
         }
         for (i, s) in subs.iter().enumerate() {
-            let res = s.drain(|bytes| match Envelope::decode(bytes) {
+            let res = s.drain(&mut |bytes| match Envelope::decode(bytes) {
                 Ok(env) => {
                     // A node's own port numbers its samples 0, 1, 2, ...: a
                     // gap there is a sample the recorder lost (its queue

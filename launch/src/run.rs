@@ -180,6 +180,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         recording,
         t0.elapsed().as_secs_f64(),
         &status,
+        &summary::CsvDir(&dir),
     )?;
     if a.quiet {
         println!("{}", dir.join("summary.json").display());

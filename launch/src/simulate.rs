@@ -1,21 +1,28 @@
 //! `lagnet sim`: the graph's node logics stepped in one process.
+//!
+//! Every published sample goes into a typed, in-memory series; metrics and
+//! figures read those. The CSVs (the same files `lagnet run`'s nodes write)
+//! and the MCAP recording are exports written from memory, skipped with
+//! `--no-record`.
 
 use crate::summary;
 use crate::RunArgs;
+use lagnet::metrics::SeriesStore;
 use lagnet::msg::Envelope;
 use lagnet::net::PacketRecord;
 use lagnet::sim::{SimSink, Simulator};
-use lagnet_runtime::{CsvRecorder, PacketLog};
+use lagnet_runtime::PacketLog;
 use serde_json::json;
 use std::collections::BTreeMap;
-use std::path::PathBuf;
+use std::io::Write;
+use std::path::Path;
 
 struct Recorders {
-    dir: PathBuf,
-    files: BTreeMap<(String, String), CsvRecorder>,
+    series: SeriesStore,
     counts: BTreeMap<String, u64>,
     refused: BTreeMap<String, u64>,
-    packets: BTreeMap<String, PacketLog>,
+    /// Ground-truth packet records per channel node (kept only when recording).
+    packets: Option<BTreeMap<String, Vec<PacketRecord>>>,
     mcap: Option<lagnet_record::McapRecorder>,
     run_id: String,
     published: BTreeMap<String, u64>,
@@ -24,24 +31,20 @@ struct Recorders {
 
 impl SimSink for Recorders {
     fn published(&mut self, node: &str, port: &str, key: &str, now: f64, env: &Envelope) {
-        *self.published.entry(key.to_string()).or_default() += 1;
+        match self.published.get_mut(key) {
+            Some(c) => *c += 1,
+            None => {
+                self.published.insert(key.to_string(), 1);
+            }
+        }
         if let Some(m) = self.mcap.as_mut() {
             if let Err(e) = m.record(&lagnet_transport::full_key(&self.run_id, key), env) {
                 self.error.get_or_insert(e);
             }
         }
-        let dir = self.dir.clone();
-        let rec = self
-            .files
-            .entry((node.to_string(), port.to_string()))
-            .or_insert_with(|| CsvRecorder::new(&dir, node, port));
         // forwarded envelopes are recorded at their due time, as in `run`
         let t = if env.hops > 0 { env.due } else { now };
-        if let Err(e) = rec.record(t, env) {
-            self.error
-                .get_or_insert(format!("{}: {e}", rec.path().display()));
-        }
-        *self.counts.entry(format!("{node}.{port}")).or_default() += 1;
+        self.series.push(node, port, t, env);
     }
 
     fn refused(&mut self, node: &str, port: &str, _why: &str) {
@@ -49,16 +52,36 @@ impl SimSink for Recorders {
     }
 
     fn packets(&mut self, node: &str, recs: &[PacketRecord]) {
-        let dir = self.dir.clone();
-        let log = self
-            .packets
-            .entry(node.to_string())
-            .or_insert_with(|| PacketLog::new(&dir, node));
-        if let Err(e) = log.write(recs) {
-            self.error
-                .get_or_insert(format!("packet log of {node}: {e}"));
+        if let Some(p) = self.packets.as_mut() {
+            p.entry(node.to_string())
+                .or_default()
+                .extend_from_slice(recs);
         }
     }
+}
+
+/// The CSV exports of a simulated run: one file per node port, one packet
+/// log per channel route, buffered.
+fn write_csvs(
+    dir: &Path,
+    series: &SeriesStore,
+    packets: &BTreeMap<String, Vec<PacketRecord>>,
+) -> Result<(), String> {
+    for (node, port, s) in series.iter() {
+        let p = dir.join(format!("{node}.{port}.csv"));
+        let f = std::fs::File::create(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+        let mut w = std::io::BufWriter::with_capacity(1 << 16, f);
+        s.write_csv(&mut w)
+            .and_then(|_| w.flush())
+            .map_err(|e| format!("{}: {e}", p.display()))?;
+    }
+    for (node, recs) in packets {
+        let mut log = PacketLog::new(dir, node);
+        log.write(recs)
+            .and_then(|_| log.flush())
+            .map_err(|e| format!("packet log of {node}: {e}"))?;
+    }
+    Ok(())
 }
 
 pub fn sim(a: &RunArgs) -> Result<u8, String> {
@@ -71,14 +94,22 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         serde_json::to_string_pretty(&g).expect("json"),
     )
     .map_err(|e| e.to_string())?;
+    // an old run's exports must not survive in a reused directory
+    if let Ok(rd) = std::fs::read_dir(&dir) {
+        for e in rd.flatten() {
+            let n = e.file_name().to_string_lossy().to_string();
+            if n.ends_with(".csv") || n == lagnet_record::RECORDING_FILE {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
     let t0 = std::time::Instant::now();
     let mut simr = Simulator::new(&g)?;
     let mut rec = Recorders {
-        dir: dir.clone(),
-        files: BTreeMap::new(),
+        series: SeriesStore::default(),
         counts: BTreeMap::new(),
         refused: BTreeMap::new(),
-        packets: BTreeMap::new(),
+        packets: (!a.no_record).then(BTreeMap::new),
         mcap: if a.no_record {
             None
         } else {
@@ -92,15 +123,16 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     };
     simr.run(g.duration, &mut rec);
     let logic: BTreeMap<String, serde_json::Value> = simr.finish(&mut rec).into_iter().collect();
-    for r in rec.files.values_mut() {
-        r.flush()
-            .map_err(|e| format!("{}: {e}", r.path().display()))?;
-    }
-    for p in rec.packets.values_mut() {
-        p.flush().map_err(|e| format!("packet log: {e}"))?;
-    }
+    let stepped_s = t0.elapsed().as_secs_f64();
     if let Some(e) = rec.error.take() {
         return Err(e);
+    }
+    if let Some(p) = &rec.packets {
+        write_csvs(&dir, &rec.series, p)?;
+    }
+    for (node, port, s) in rec.series.iter() {
+        rec.counts
+            .insert(format!("{node}.{port}"), s.rows.len() as u64);
     }
     let recorded: Option<BTreeMap<String, u64>> = match rec.mcap.take() {
         None => None,
@@ -112,8 +144,13 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         ),
     };
     let recording = summary::recording(&dir, &rec.published, recorded.as_ref());
-    let timing =
-        json!({ "messages": simr.messages, "published": rec.counts, "refused": rec.refused });
+    let timing = json!({
+        "messages": simr.messages,
+        "published": rec.counts,
+        "refused": rec.refused,
+        "stepping_wall_s": stepped_s,
+        "sim_seconds_per_wall_second": g.duration / stepped_s.max(1e-9),
+    });
     let nodes = json!(g
         .nodes
         .iter()
@@ -131,6 +168,7 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         recording,
         t0.elapsed().as_secs_f64(),
         "ok",
+        &rec.series,
     )?;
     if a.quiet {
         println!("{}", dir.join("summary.json").display());

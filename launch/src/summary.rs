@@ -6,6 +6,7 @@ use lagnet::kinds::channel::ChannelSpec;
 use lagnet::metrics::{Series, SeriesSource};
 use lagnet_runtime::NodeReport;
 use serde_json::{json, Map, Value};
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -56,17 +57,17 @@ fn read_series(dir: &Path, node: &str, port: &str) -> Result<Series, String> {
 pub struct CsvDir<'a>(pub &'a Path);
 
 impl SeriesSource for CsvDir<'_> {
-    fn series(&self, node: &str, port: &str) -> Result<Series, String> {
-        read_series(self.0, node, port)
+    fn series(&self, node: &str, port: &str) -> Result<Cow<'_, Series>, String> {
+        read_series(self.0, node, port).map(Cow::Owned)
     }
 }
 
-/// Scenario metrics from the recorded CSVs.
-pub fn metrics(dir: &Path, g: &Graph) -> Value {
+/// Scenario metrics from the recorded series.
+pub fn metrics(g: &Graph, src: &dyn SeriesSource) -> Value {
     let Some(m) = &g.metrics else {
         return Value::Null;
     };
-    lagnet::kinds::compute_metrics(m, g, &CsvDir(dir)).unwrap_or_else(|e| json!({ "error": e }))
+    lagnet::kinds::compute_metrics(m, g, src).unwrap_or_else(|e| json!({ "error": e }))
 }
 
 /// Timing and loss figures from the nodes' reports (`run` mode).
@@ -208,9 +209,10 @@ pub fn write(
     recording: Value,
     wall_s: f64,
     status: &str,
+    src: &dyn SeriesSource,
 ) -> Result<Value, String> {
     let parameters = serde_json::to_value(&g.nodes).map_err(|e| e.to_string())?;
-    let plots = match draw_figures(dir, g) {
+    let plots = match draw_figures(dir, g, src) {
         Ok(files) => json!(files
             .iter()
             .map(|f| f.display().to_string())
@@ -230,7 +232,7 @@ pub fn write(
         "seed": g.seed,
         "wall_time_s": wall_s,
         "parameters": parameters,
-        "metrics": metrics(dir, g),
+        "metrics": metrics(g, src),
         "timing": timing,
         "channel": channel,
         "nodes": nodes,
@@ -245,10 +247,14 @@ pub fn write(
 
 /// The recorded series of a run-relative key: the CSV of the node port
 /// that publishes it.
-pub fn series_of(dir: &Path, g: &Graph, key: &str) -> Result<Series, String> {
+pub fn series_of<'a>(
+    src: &'a dyn SeriesSource,
+    g: &Graph,
+    key: &str,
+) -> Result<Cow<'a, Series>, String> {
     for n in &g.nodes {
         if let Some((port, _)) = n.outputs().into_iter().find(|(_, k)| k == key) {
-            return read_series(dir, &n.name, &port);
+            return src.series(&n.name, &port);
         }
     }
     Err(format!("no node publishes {key}"))
@@ -273,13 +279,13 @@ pub fn delays_subtitle(g: &Graph) -> String {
 }
 
 /// Draw the graph's figures into `<dir>/plots/`.
-pub fn draw_figures(dir: &Path, g: &Graph) -> Result<Vec<PathBuf>, String> {
+pub fn draw_figures(dir: &Path, g: &Graph, src: &dyn SeriesSource) -> Result<Vec<PathBuf>, String> {
     let sub = delays_subtitle(g);
     let mut out = Vec::new();
     for f in &g.figures {
         out.extend(lagnet_record::plots::draw(
             f,
-            &|k: &str| series_of(dir, g, k),
+            &|k: &str| series_of(src, g, k),
             &sub,
             &dir.join("plots"),
         )?);

@@ -6,6 +6,7 @@ use lagnet::graph::FigureSpec;
 use lagnet::metrics::Series;
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use std::borrow::Cow;
 use std::path::{Path, PathBuf};
 use std::sync::Once;
 
@@ -38,9 +39,9 @@ struct Line {
     points: Vec<(f64, f64)>,
 }
 
-fn lines(
+fn lines<'a>(
     fig: &FigureSpec,
-    load: &dyn Fn(&str) -> Result<Series, String>,
+    load: &dyn Fn(&str) -> Result<Cow<'a, Series>, String>,
 ) -> Result<Vec<Line>, String> {
     let mut out = Vec::new();
     for s in &fig.series {
@@ -168,9 +169,9 @@ where
 /// Draw `fig` into `out_dir` as `<file>.png` and `<file>.svg`. `load` gives
 /// the recorded series of a run-relative key; `subtitle` (the delays) is
 /// appended to the title.
-pub fn draw(
+pub fn draw<'a>(
     fig: &FigureSpec,
-    load: &dyn Fn(&str) -> Result<Series, String>,
+    load: &dyn Fn(&str) -> Result<Cow<'a, Series>, String>,
     subtitle: &str,
     out_dir: &Path,
 ) -> Result<Vec<PathBuf>, String> {

@@ -9,7 +9,9 @@ use lagnet::kinds::plant::PlantSpec;
 use lagnet::msg::{DecodeError, Envelope};
 use lagnet::node::{build_logic, Emit, NodeLogic};
 use lagnet::stats::Percentiles;
-use lagnet_transport::{monotonic_ns, with_reactor, Bus, DeadlineTimer, Pub, Sub, Wake};
+use lagnet_transport::{
+    monotonic_ns, Bus, DeadlineTimer, Publisher, Reactor, Subscriber, Transport, Wake,
+};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::{BufRead, Write};
@@ -123,9 +125,9 @@ pub fn node_main(binary: &str) -> ! {
     }
 }
 
-struct Port {
+struct Port<P> {
     name: String,
-    pubr: Pub,
+    pubr: P,
     seq: u64,
     rec: CsvRecorder,
 }
@@ -206,8 +208,13 @@ fn watch_stdin() {
     });
 }
 
-/// Run one node to completion.
+/// Run one node to completion on the host's transport (iceoryx2).
 pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
+    run_node_on::<Bus>(binary, a)
+}
+
+/// Run one node to completion on transport `T`.
+pub fn run_node_on<T: Transport>(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
     let graph = load_graph(a)?;
     let spec = graph
         .node(&a.node)
@@ -256,7 +263,7 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
     let mut logic: Box<dyn NodeLogic> = build_logic(&graph, &a.node)?;
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
 
-    let bus = Bus::open(&a.run, &a.node).map_err(|e| e.to_string())?;
+    let bus = T::open(&a.run, &a.node).map_err(|e| e.to_string())?;
     let mut ports = Vec::new();
     for (name, key) in spec.outputs() {
         let pubr = bus.publisher(&key).map_err(|e| e.to_string())?;
@@ -312,10 +319,11 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
         delivery: &mut delivery,
         packets: &mut packets,
     };
-    let exit = with_reactor(&subs, &timer, |r| {
-        node_loop(r, &mut ctx, logic.as_mut(), &subs, &mut ins, &mut ports)
-    })
-    .map_err(|e| e.to_string())??;
+    let exit = bus
+        .with_reactor(&subs, &timer, |r| {
+            node_loop(r, &mut ctx, logic.as_mut(), &subs, &mut ins, &mut ports)
+        })
+        .map_err(|e| e.to_string())??;
     report.exit = exit;
     logic.finish();
     let recs = logic.take_records();
@@ -329,7 +337,7 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
         }
         report
             .outputs
-            .insert(p.name.clone(), (p.pubr.key().to_string(), p.pubr.sent));
+            .insert(p.name.clone(), (p.pubr.key().to_string(), p.pubr.sent()));
     }
     for i in ins {
         let mut rep = i.report;
@@ -364,13 +372,13 @@ struct LoopCtx<'a> {
     packets: &'a mut PacketLog,
 }
 
-fn node_loop(
-    r: &mut lagnet_transport::Reactor,
+fn node_loop<S: Subscriber, P: Publisher>(
+    r: &mut dyn Reactor,
     cx: &mut LoopCtx,
     logic: &mut dyn NodeLogic,
-    subs: &[Sub],
+    subs: &[S],
     ins: &mut [Input],
-    ports: &mut [Port],
+    ports: &mut [Port<P>],
 ) -> Result<String, String> {
     let clock = cx.clock;
     let (end, parent, timer) = (cx.end, cx.parent, cx.timer);
@@ -479,11 +487,11 @@ fn node_loop(
 /// Publish what the logic has due by `now`. Deliveries due at or after the
 /// end belong to no run (as in `sim`, which stops before `end`), even when
 /// this wake-up came late.
-fn serve_due(
+fn serve_due<P: Publisher>(
     logic: &mut dyn NodeLogic,
     now: f64,
     out: &mut Vec<Emit>,
-    ports: &mut [Port],
+    ports: &mut [Port<P>],
     cx: &mut LoopCtx,
 ) {
     let due_now = now.min(cx.end - 1e-9);
@@ -505,15 +513,15 @@ fn serve_due(
 pub const DRAIN_NS: u64 = 150_000_000;
 
 /// Decode everything queued on every input and hand it to `deliver`.
-fn drain_inputs(
-    subs: &[Sub],
+fn drain_inputs<S: Subscriber>(
+    subs: &[S],
     ins: &mut [Input],
     clock: &Clock,
     mut deliver: impl FnMut(f64, usize, &Envelope) -> Result<(), String>,
 ) {
     for (i, s) in subs.iter().enumerate() {
         let inp = &mut ins[i];
-        let res = s.drain(|bytes| {
+        let res = s.drain(&mut |bytes| {
             let t = clock.now();
             match Envelope::decode(bytes) {
                 Ok(env) => {
@@ -532,7 +540,7 @@ fn drain_inputs(
     }
 }
 
-fn publish(out: &mut Vec<Emit>, ports: &mut [Port], now: f64, cx: &mut LoopCtx) {
+fn publish<P: Publisher>(out: &mut Vec<Emit>, ports: &mut [Port<P>], now: f64, cx: &mut LoopCtx) {
     let clock = cx.clock;
     let report = &mut *cx.report;
     for e in out.drain(..) {

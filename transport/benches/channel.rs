@@ -13,7 +13,7 @@
 
 use lagnet::msg::{Body, Envelope};
 use lagnet::stats::Percentiles;
-use lagnet_transport::{monotonic_ns, Bus, DeadlineTimer};
+use lagnet_transport::{monotonic_ns, Bus, DeadlineTimer, Publisher, Transport};
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Command, Stdio};
 

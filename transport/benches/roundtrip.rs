@@ -19,7 +19,7 @@ use lagnet::graph::Graph;
 use lagnet::msg::Envelope;
 use lagnet::node::{build_logic, Emit};
 use lagnet::stats::Percentiles;
-use lagnet_transport::{monotonic_ns, with_reactor, Bus, DeadlineTimer, Wake};
+use lagnet_transport::{monotonic_ns, Bus, DeadlineTimer, Publisher, Subscriber, Transport, Wake};
 use std::process::Command;
 use std::time::Duration;
 
@@ -134,7 +134,7 @@ fn lagnet_side(run: &str, pinger: bool) -> Vec<f64> {
     let mut rtt = Vec::with_capacity(N);
     let mut out = Vec::new();
     let mut seq = 0u64;
-    with_reactor(&subs, &timer, |r| {
+    bus.with_reactor(&subs, &timer, |r| {
         let mut t = 0.0;
         for i in 0..N + WARMUP {
             let t0 = monotonic_ns();
@@ -155,7 +155,7 @@ fn lagnet_side(run: &str, pinger: bool) -> Vec<f64> {
                     continue;
                 }
                 subs[0]
-                    .drain(|b| {
+                    .drain(&mut |b| {
                         let env = Envelope::decode(b).expect("valid envelope");
                         logic
                             .on_message(t, if pinger { 0 } else { 1 }, &env)

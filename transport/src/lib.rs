@@ -1,5 +1,7 @@
-//! lagnet's transport: typed publish/subscribe of [`Envelope`]s over
-//! iceoryx2 shared memory.
+//! lagnet's transport: typed publish/subscribe of [`Envelope`]s behind the
+//! [`Transport`] trait, with iceoryx2 shared memory as the backend on one
+//! host ([`iox`]). `tests/conformance.rs` holds the behaviour every backend
+//! must show, written once, generic over the trait.
 //!
 //! - Keys are zenoh-style, `lagnet/<run>/<node>/<signal>`; a pub/sub service
 //!   and an event service share each key's name. The publisher notifies the
@@ -12,26 +14,16 @@
 //!   deadlines are therefore kept by a Linux `timerfd` armed at the absolute
 //!   CLOCK_MONOTONIC deadline and attached to the same WaitSet.
 
+mod iox;
 mod timer;
 
+pub use iox::{
+    run_config, run_prefix, run_root, Bus, IoxReactor, Pub, Sub, ROOT, SUBSCRIBER_BUFFER,
+};
 pub use timer::{monotonic_ns, DeadlineTimer};
 
-use iceoryx2::config::Config;
-use iceoryx2::prelude::*;
-use iceoryx2::service::port_factory::{event, publish_subscribe};
-use iceoryx2::waitset::WaitSetRunResult;
-use iceoryx2_bb_system_types::file_name::FileName;
-use iceoryx2_bb_system_types::path::Path;
-use lagnet::msg::{Envelope, MAX_MESSAGE_BYTES};
+use lagnet::msg::Envelope;
 use std::time::Duration;
-
-type Ipc = ipc::Service;
-
-/// Root of every run's iceoryx2 files.
-pub const ROOT: &str = "/tmp/iceoryx2/lagnet";
-/// Size of every subscriber's queue. A reader that falls this far behind
-/// loses the oldest samples (safe overflow), which its `lost` count shows.
-pub const SUBSCRIBER_BUFFER: usize = 512;
 
 /// Transport failure, with the key it concerns.
 #[derive(Debug)]
@@ -44,8 +36,9 @@ impl std::fmt::Display for TransportError {
 }
 impl std::error::Error for TransportError {}
 
-fn err(ctx: impl std::fmt::Display, e: impl std::fmt::Debug) -> TransportError {
-    TransportError(format!("{ctx}: {e:?}"))
+/// Is `run` a usable run id (it becomes part of file names and keys)?
+pub fn valid_run_id(run: &str) -> bool {
+    !run.is_empty() && run.len() <= 48 && run.chars().all(|c| c.is_ascii_alphanumeric() || c == '-')
 }
 
 /// Full key of a run-relative key.
@@ -53,216 +46,61 @@ pub fn full_key(run: &str, rel: &str) -> String {
     format!("lagnet/{run}/{rel}")
 }
 
-/// iceoryx2 file prefix of a run.
-pub fn run_prefix(run: &str) -> String {
-    format!("lagnet_{run}_")
-}
-
-/// Root directory of a run's iceoryx2 files.
-pub fn run_root(run: &str) -> String {
-    format!("{ROOT}/{run}/")
-}
-
-/// Is `run` a usable run id (it becomes part of file names)?
-pub fn valid_run_id(run: &str) -> bool {
-    !run.is_empty() && run.len() <= 48 && run.chars().all(|c| c.is_ascii_alphanumeric() || c == '-')
-}
-
-/// The iceoryx2 configuration of a run.
-pub fn run_config(run: &str) -> Result<Config, TransportError> {
-    if !valid_run_id(run) {
-        return Err(TransportError(format!(
-            "bad run id \"{run}\": use 1-48 letters, digits or '-'"
-        )));
-    }
-    let mut c = Config::default();
-    c.global.prefix = FileName::new(run_prefix(run).as_bytes()).map_err(|e| err("prefix", e))?;
-    c.global
-        .set_root_path(&Path::new(run_root(run).as_bytes()).map_err(|e| err("root path", e))?);
-    Ok(c)
-}
-
-/// The pub/sub and event services of one key.
-type Services = (
-    publish_subscribe::PortFactory<Ipc, [u8], ()>,
-    event::PortFactory<Ipc>,
-);
-
-/// One process's attachment to a run's bus.
-pub struct Bus {
-    node: Node<Ipc>,
-    run: String,
-}
-
-impl Bus {
-    pub fn open(run: &str, node_name: &str) -> Result<Bus, TransportError> {
-        let config = run_config(run)?;
-        let name =
-            NodeName::new(node_name).map_err(|e| err(format!("node name {node_name}"), e))?;
-        let node = NodeBuilder::new()
-            .name(&name)
-            .config(&config)
-            // lagnet installs its own SIGINT/SIGTERM handling (lagnet-runtime).
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<Ipc>()
-            .map_err(|e| {
-                err(
-                    format!("creating iceoryx2 node {node_name} for run {run}"),
-                    e,
-                )
-            })?;
-        Ok(Bus {
-            node,
-            run: run.to_string(),
-        })
-    }
-
-    pub fn run_id(&self) -> &str {
-        &self.run
-    }
-
-    fn services(&self, rel: &str) -> Result<Services, TransportError> {
-        let key = full_key(&self.run, rel);
-        let name: ServiceName = key
-            .as_str()
-            .try_into()
-            .map_err(|e| err(format!("service name {key}"), e))?;
-        let ps = self
-            .node
-            .service_builder(&name)
-            .publish_subscribe::<[u8]>()
-            .max_publishers(2)
-            .max_subscribers(8)
-            .max_nodes(16)
-            .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
-            .history_size(0)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| err(format!("pub/sub service {key}"), e))?;
-        let ev = self
-            .node
-            .service_builder(&name)
-            .event()
-            .max_notifiers(4)
-            .max_listeners(8)
-            .max_nodes(16)
-            .open_or_create()
-            .map_err(|e| err(format!("event service {key}"), e))?;
-        Ok((ps, ev))
-    }
-
-    pub fn publisher(&self, rel: &str) -> Result<Pub, TransportError> {
-        let (ps, ev) = self.services(rel)?;
-        let key = full_key(&self.run, rel);
-        let publisher = ps
-            .publisher_builder()
-            .initial_max_slice_len(MAX_MESSAGE_BYTES)
-            .create()
-            .map_err(|e| err(format!("publisher {key}"), e))?;
-        let notifier = ev
-            .notifier_builder()
-            .create()
-            .map_err(|e| err(format!("notifier {key}"), e))?;
-        Ok(Pub {
-            publisher,
-            notifier,
-            buf: Vec::with_capacity(256),
-            key,
-            sent: 0,
-        })
-    }
-
-    pub fn subscriber(&self, rel: &str) -> Result<Sub, TransportError> {
-        let (ps, ev) = self.services(rel)?;
-        let key = full_key(&self.run, rel);
-        let subscriber = ps
-            .subscriber_builder()
-            .buffer_size(SUBSCRIBER_BUFFER)
-            .create()
-            .map_err(|e| err(format!("subscriber {key}"), e))?;
-        let listener = ev
-            .listener_builder()
-            .create()
-            .map_err(|e| err(format!("listener {key}"), e))?;
-        Ok(Sub {
-            subscriber,
-            listener,
-            key,
-        })
-    }
+/// A publish/subscribe backend: one process's attachment to a run's bus.
+///
+/// Contract (checked by `tests/conformance.rs` for every backend):
+/// - messages of one publisher reach every subscriber of the key in the
+///   order sent, none lost while the reader keeps within its buffer;
+/// - runs are isolated: the same key in another run is another topic;
+/// - a subscriber that joins late receives what is sent after it joined;
+/// - a reactor wakes when a message arrives on any of its subscribers and
+///   at the deadline of its timer, and reports signals as `Interrupted`;
+/// - [`Subscriber::publishers`] counts live publishers: a publisher whose
+///   process died stops counting.
+pub trait Transport: Sized {
+    type Pub: Publisher;
+    type Sub: Subscriber;
+    /// Backend name, for reports.
+    const NAME: &'static str;
+    /// Attach process-local node `node` to run `run`.
+    fn open(run: &str, node: &str) -> Result<Self, TransportError>;
+    fn run_id(&self) -> &str;
+    /// A publisher of the run-relative key `rel`.
+    fn publisher(&self, rel: &str) -> Result<Self::Pub, TransportError>;
+    /// A subscriber of the run-relative key `rel`.
+    fn subscriber(&self, rel: &str) -> Result<Self::Sub, TransportError>;
+    /// Run `body` with a reactor over `subs` and `timer`.
+    fn with_reactor<R>(
+        &self,
+        subs: &[Self::Sub],
+        timer: &DeadlineTimer,
+        body: impl FnOnce(&mut dyn Reactor) -> R,
+    ) -> Result<R, TransportError>;
+    /// Remove what run `run` left on this host once it is over; returns
+    /// the number of resources removed.
+    fn cleanup(run: &str) -> std::io::Result<usize>;
+    /// Resources of run `run` still present (must be none after cleanup).
+    fn leftovers(run: &str) -> Vec<String>;
 }
 
 /// Publisher of envelopes on one key.
-pub struct Pub {
-    publisher: iceoryx2::port::publisher::Publisher<Ipc, [u8], ()>,
-    notifier: iceoryx2::port::notifier::Notifier<Ipc>,
-    buf: Vec<u8>,
-    key: String,
-    pub sent: u64,
-}
-
-impl Pub {
-    pub fn key(&self) -> &str {
-        &self.key
-    }
-
+pub trait Publisher {
+    fn key(&self) -> &str;
     /// Encode, send, and wake the readers.
-    pub fn send(&mut self, env: &Envelope) -> Result<(), TransportError> {
-        env.encode_into(&mut self.buf);
-        self.send_bytes_inner()
-    }
-
+    fn send(&mut self, env: &Envelope) -> Result<(), TransportError>;
     /// Send raw bytes (tests and fault injection: a node must survive them).
-    pub fn send_raw(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
-        self.buf.clear();
-        self.buf.extend_from_slice(bytes);
-        self.send_bytes_inner()
-    }
-
-    fn send_bytes_inner(&mut self) -> Result<(), TransportError> {
-        let sample = self
-            .publisher
-            .loan_slice_uninit(self.buf.len())
-            .map_err(|e| err(format!("loan on {}", self.key), e))?;
-        let sample = sample.write_from_slice(&self.buf);
-        sample
-            .send()
-            .map_err(|e| err(format!("send on {}", self.key), e))?;
-        self.notifier
-            .notify()
-            .map_err(|e| err(format!("notify on {}", self.key), e))?;
-        self.sent += 1;
-        Ok(())
-    }
+    fn send_raw(&mut self, bytes: &[u8]) -> Result<(), TransportError>;
+    /// Messages sent so far.
+    fn sent(&self) -> u64;
 }
 
 /// Subscriber of envelopes on one key.
-pub struct Sub {
-    subscriber: iceoryx2::port::subscriber::Subscriber<Ipc, [u8], ()>,
-    listener: iceoryx2::port::listener::Listener<Ipc>,
-    key: String,
-}
-
-impl Sub {
-    pub fn key(&self) -> &str {
-        &self.key
-    }
-
+pub trait Subscriber {
+    fn key(&self) -> &str;
     /// Hand every queued message to `f`; returns how many there were.
-    pub fn drain(&self, mut f: impl FnMut(&[u8])) -> Result<usize, TransportError> {
-        // reset the wake-up first, so a message that arrives meanwhile wakes us again
-        let _ = self.listener.try_wait(|_| {});
-        let mut n = 0;
-        while let Some(s) = self
-            .subscriber
-            .receive()
-            .map_err(|e| err(format!("receive on {}", self.key), e))?
-        {
-            f(s.payload());
-            n += 1;
-        }
-        Ok(n)
-    }
+    fn drain(&self, f: &mut dyn FnMut(&[u8])) -> Result<usize, TransportError>;
+    /// Live publishers of the key (after reaping those of dead processes).
+    fn publishers(&self) -> Result<usize, TransportError>;
 }
 
 /// Why [`Reactor::wait`] returned.
@@ -274,57 +112,19 @@ pub enum Wake {
     Interrupted,
 }
 
-/// A WaitSet with every subscriber's listener and one deadline timer.
-/// The readers drain every subscriber after each wake-up ([`Sub::drain`]
-/// also resets its listener), so the WaitSet's callback has nothing to do
-/// but let the wait return.
-pub struct Reactor<'a> {
-    ws: &'a WaitSet<Ipc>,
-    timer: &'a DeadlineTimer,
+/// Sleeps until a message arrives, the timer fires, or a timeout passes.
+pub trait Reactor {
+    fn wait(&mut self, timeout: Duration) -> Result<Wake, TransportError>;
 }
 
-impl Reactor<'_> {
-    /// Sleep until a message arrives, the timer fires, or `timeout` passes.
-    pub fn wait(&mut self, timeout: Duration) -> Result<Wake, TransportError> {
-        let r = self
-            .ws
-            .wait_and_process_once_with_timeout(|_id| CallbackProgression::Continue, timeout);
-        self.timer.acknowledge();
-        match r {
-            Ok(WaitSetRunResult::Interrupt) | Ok(WaitSetRunResult::TerminationRequest) => {
-                Ok(Wake::Interrupted)
-            }
-            Ok(_) => Ok(Wake::Ready),
-            Err(e) => Err(err("waitset", e)),
-        }
-    }
+/// Run-relative helpers on the iceoryx2 backend that the launcher uses.
+pub fn cleanup_run(run: &str) -> std::io::Result<usize> {
+    <Bus as Transport>::cleanup(run)
 }
 
-/// Build a WaitSet over `subs` and `timer`, and run `body` with it.
-pub fn with_reactor<R>(
-    subs: &[Sub],
-    timer: &DeadlineTimer,
-    body: impl FnOnce(&mut Reactor) -> R,
-) -> Result<R, TransportError> {
-    let ws = WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Ipc>()
-        .map_err(|e| err("waitset", e))?;
-    let mut guards = Vec::new();
-    for s in subs {
-        guards.push(
-            ws.attach_notification(&s.listener)
-                .map_err(|e| err(format!("attach {}", s.key), e))?,
-        );
-    }
-    guards.push(
-        ws.attach_notification(timer)
-            .map_err(|e| err("attach timer", e))?,
-    );
-    let mut r = Reactor { ws: &ws, timer };
-    let out = body(&mut r);
-    drop(guards);
-    Ok(out)
+/// Paths of a run still present (for tests: must be empty after a run).
+pub fn leftovers(run: &str) -> Vec<String> {
+    <Bus as Transport>::leftovers(run)
 }
 
 /// The shared-memory segments of a run in /dev/shm.
@@ -358,7 +158,7 @@ fn count_files(p: &std::path::Path) -> usize {
 
 /// Remove every file a run left: its root directory and its shared-memory
 /// segments in /dev/shm. Returns the number of paths removed.
-pub fn cleanup_run(run: &str) -> std::io::Result<usize> {
+pub(crate) fn remove_run_files(run: &str) -> std::io::Result<usize> {
     let mut removed = 0;
     let root = run_root(run);
     if std::path::Path::new(&root).exists() {
@@ -372,8 +172,7 @@ pub fn cleanup_run(run: &str) -> std::io::Result<usize> {
     Ok(removed)
 }
 
-/// Paths of a run still present (for tests: must be empty after a run).
-pub fn leftovers(run: &str) -> Vec<String> {
+pub(crate) fn run_files(run: &str) -> Vec<String> {
     let root = run_root(run);
     let mut out: Vec<String> = if std::path::Path::new(&root).exists() {
         vec![root]

@@ -39,28 +39,64 @@ impl Rk4Plant {
     where
         F: Fn(&DVector<f64>, &DVector<f64>) -> DVector<f64>,
     {
-        let h = dt / self.substeps as f64;
-        let m = self.model.as_ref();
-        let f = |q: &DVector<f64>, qd: &DVector<f64>| acceleration(m, q, qd, tau, &env(q, qd));
-        let (mut q, mut qd) = (self.state.q.clone(), self.state.qd.clone());
-        for _ in 0..self.substeps {
-            let a1 = f(&q, &qd);
-            let (q2, v2) = (&q + &qd * (h / 2.0), &qd + &a1 * (h / 2.0));
-            let a2 = f(&q2, &v2);
-            let (q3, v3) = (&q + &v2 * (h / 2.0), &qd + &a2 * (h / 2.0));
-            let a3 = f(&q3, &v3);
-            let (q4, v4) = (&q + &v3 * h, &qd + &a3 * h);
-            let a4 = f(&q4, &v4);
-            q += (&qd + &v2 * 2.0 + &v3 * 2.0 + &v4) * (h / 6.0);
-            qd += (&a1 + &a2 * 2.0 + &a3 * 2.0 + &a4) * (h / 6.0);
-        }
-        self.state = PlantState { q, qd };
+        self.integrate(tau, dt, Some(&env));
     }
 
     /// Advance by `dt` with torque `tau` and no environment force.
     pub fn step(&mut self, tau: &DVector<f64>, dt: f64) {
-        let n = self.model.dof();
-        self.step_with(tau, dt, |_, _| DVector::zeros(n));
+        self.integrate(tau, dt, None);
+    }
+
+    /// Classical RK4 with the stage vectors kept in place (the same
+    /// arithmetic, term by term, as the textbook expressions
+    /// q + h/2·q̇ and q + h/6·(k1 + 2k2 + 2k3 + k4), without a heap
+    /// allocation per term).
+    #[allow(clippy::type_complexity)]
+    fn integrate(
+        &mut self,
+        tau: &DVector<f64>,
+        dt: f64,
+        env: Option<&dyn Fn(&DVector<f64>, &DVector<f64>) -> DVector<f64>>,
+    ) {
+        let h = dt / self.substeps as f64;
+        let m = self.model.as_ref();
+        let zero = DVector::zeros(self.state.q.len());
+        let f = |q: &DVector<f64>, qd: &DVector<f64>| match env {
+            Some(e) => acceleration(m, q, qd, tau, &e(q, qd)),
+            None => acceleration(m, q, qd, tau, &zero),
+        };
+        let (mut q, mut qd) = (self.state.q.clone(), self.state.qd.clone());
+        let mut st = [(); 7].map(|_| zero.clone());
+        for _ in 0..self.substeps {
+            let [q2, v2, q3, v3, q4, v4, sum] = &mut st;
+            let a1 = f(&q, &qd);
+            q2.copy_from(&q);
+            q2.axpy(h / 2.0, &qd, 1.0);
+            v2.copy_from(&qd);
+            v2.axpy(h / 2.0, &a1, 1.0);
+            let a2 = f(q2, v2);
+            q3.copy_from(&q);
+            q3.axpy(h / 2.0, v2, 1.0);
+            v3.copy_from(&qd);
+            v3.axpy(h / 2.0, &a2, 1.0);
+            let a3 = f(q3, v3);
+            q4.copy_from(&q);
+            q4.axpy(h, v3, 1.0);
+            v4.copy_from(&qd);
+            v4.axpy(h, &a3, 1.0);
+            let a4 = f(q4, v4);
+            sum.copy_from(&qd);
+            sum.axpy(2.0, v2, 1.0);
+            sum.axpy(2.0, v3, 1.0);
+            *sum += &*v4;
+            q.axpy(h / 6.0, sum, 1.0);
+            sum.copy_from(&a1);
+            sum.axpy(2.0, &a2, 1.0);
+            sum.axpy(2.0, &a3, 1.0);
+            *sum += &a4;
+            qd.axpy(h / 6.0, sum, 1.0);
+        }
+        self.state = PlantState { q, qd };
     }
 
     pub fn energy(&self) -> f64 {

@@ -223,12 +223,19 @@ pub fn acceleration(
     tau: &DVector<f64>,
     f: &DVector<f64>,
 ) -> DVector<f64> {
-    let m = model.inertia(q);
-    let rhs = tau + f - model.coriolis(q, qd) * qd - model.dissipation(qd) - model.gravity(q);
+    // rhs = τ + f - C q̇ - ∂F/∂q̇ - g, left to right, in one buffer
+    let mut rhs = tau + f;
+    rhs -= model.coriolis(q, qd) * qd;
+    rhs -= model.dissipation(qd);
+    rhs -= model.gravity(q);
     // M is SPD (Property 2.2.2); Cholesky is the cheapest safe solve.
-    match m.clone().cholesky() {
-        Some(ch) => ch.solve(&rhs),
-        None => m
+    match model.inertia(q).cholesky() {
+        Some(ch) => {
+            ch.solve_mut(&mut rhs);
+            rhs
+        }
+        None => model
+            .inertia(q)
             .lu()
             .solve(&rhs)
             .unwrap_or_else(|| DVector::zeros(q.len())),

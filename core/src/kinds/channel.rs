@@ -17,6 +17,7 @@ use crate::node::{Emit, LoopTiming, NodeLogic};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::any::Any;
+use std::collections::VecDeque;
 
 pub static ENTRY: KindEntry = KindEntry {
     name: "channel",
@@ -132,7 +133,7 @@ struct Route {
     to: String,
     imp: Impairments,
     rng: RouteRng,
-    queue: Vec<Queued>,
+    queue: VecDeque<Queued>,
     order: u64,
     last_due: f64,
     hold_k: u64,
@@ -163,7 +164,7 @@ impl Route {
             }
             return None;
         }
-        self.queue.first().map(|q| q.env.due)
+        self.queue.front().map(|q| q.env.due)
     }
 
     fn insert(&mut self, env: Envelope, dup: bool) {
@@ -217,7 +218,7 @@ impl ChannelLogic {
                 to: r.to.clone(),
                 imp: r.imp.clone(),
                 rng: RouteRng::new(seed, i, name),
-                queue: Vec::new(),
+                queue: VecDeque::new(),
                 order: 0,
                 last_due: f64::NEG_INFINITY,
                 hold_k: 0,
@@ -339,8 +340,8 @@ impl NodeLogic for ChannelLogic {
                 // sample-and-hold: at each instant k/f_s, the latest sample due by then
                 while let Some(th) = self.routes[i].next_due().filter(|t| *t <= now) {
                     let r = &mut self.routes[i];
-                    while r.queue.first().is_some_and(|q| q.env.due <= th) {
-                        let q = r.queue.remove(0);
+                    while r.queue.front().is_some_and(|q| q.env.due <= th) {
+                        let q = r.queue.pop_front().expect("front checked");
                         if r.held.as_ref().is_none_or(|h| q.env.stamp >= h.stamp) {
                             r.held = Some(q.env);
                         }
@@ -363,10 +364,10 @@ impl NodeLogic for ChannelLogic {
             } else {
                 while self.routes[i]
                     .queue
-                    .first()
+                    .front()
                     .is_some_and(|q| q.env.due <= now)
                 {
-                    let q = self.routes[i].queue.remove(0);
+                    let q = self.routes[i].queue.pop_front().expect("front checked");
                     self.deliver(i, q, now, out);
                 }
             }

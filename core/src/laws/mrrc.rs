@@ -315,16 +315,31 @@ impl Mrrc {
     fn integrate(&mut self, q_d: &DVector<f64>, v_m: &DVector<f64>, dt: f64) {
         let h = dt / self.substeps.max(1) as f64;
         let mut x = [self.q_m.clone(), self.qd_m.clone(), self.q_md.clone()];
-        let add = |x: &[DVector<f64>; 3], k: &[DVector<f64>; 3], s: f64| -> [DVector<f64>; 3] {
-            [&x[0] + &k[0] * s, &x[1] + &k[1] * s, &x[2] + &k[2] * s]
-        };
+        // x + s·k, into a stage buffer (the same arithmetic as &x + &k * s)
+        let add =
+            |out: &mut [DVector<f64>; 3], x: &[DVector<f64>; 3], k: &[DVector<f64>; 3], s: f64| {
+                for j in 0..3 {
+                    out[j].copy_from(&x[j]);
+                    out[j].axpy(s, &k[j], 1.0);
+                }
+            };
+        let mut stage = x.clone();
+        let mut sum = self.q_m.clone();
         for _ in 0..self.substeps.max(1) {
             let k1 = self.deriv(&x, q_d, v_m);
-            let k2 = self.deriv(&add(&x, &k1, h / 2.0), q_d, v_m);
-            let k3 = self.deriv(&add(&x, &k2, h / 2.0), q_d, v_m);
-            let k4 = self.deriv(&add(&x, &k3, h), q_d, v_m);
+            add(&mut stage, &x, &k1, h / 2.0);
+            let k2 = self.deriv(&stage, q_d, v_m);
+            add(&mut stage, &x, &k2, h / 2.0);
+            let k3 = self.deriv(&stage, q_d, v_m);
+            add(&mut stage, &x, &k3, h);
+            let k4 = self.deriv(&stage, q_d, v_m);
             for j in 0..3 {
-                x[j] += (&k1[j] + &k2[j] * 2.0 + &k3[j] * 2.0 + &k4[j]) * (h / 6.0);
+                // x += (k1 + 2 k2 + 2 k3 + k4) h/6
+                sum.copy_from(&k1[j]);
+                sum.axpy(2.0, &k2[j], 1.0);
+                sum.axpy(2.0, &k3[j], 1.0);
+                sum += &k4[j];
+                x[j].axpy(h / 6.0, &sum, 1.0);
             }
         }
         [self.q_m, self.qd_m, self.q_md] = x;

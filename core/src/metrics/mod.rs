@@ -1,10 +1,76 @@
-//! Recorded series and the scenario metrics computed from them. The same
-//! functions serve `lagnet run` and `lagnet sim`: both write the same CSVs.
+//! Recorded series, typed: what metrics and figures read. `lagnet sim`
+//! keeps them in memory ([`SeriesStore`]); `lagnet run` reads the CSVs its
+//! nodes wrote. Both give the same rows, and CSV is an export of them.
+
+use crate::msg::Envelope;
+use std::borrow::Cow;
+use std::collections::BTreeMap;
 
 /// Where metrics get a node port's recorded series from: the CSVs of a run
 /// directory, or the simulator's memory.
 pub trait SeriesSource {
-    fn series(&self, node: &str, port: &str) -> Result<Series, String>;
+    fn series(&self, node: &str, port: &str) -> Result<Cow<'_, Series>, String>;
+}
+
+/// The series of a run in memory, one per (node, output port), with the
+/// rows its CSV would have: `t, seq, stamp, due, <body columns>`.
+#[derive(Debug, Default)]
+pub struct SeriesStore {
+    map: BTreeMap<String, BTreeMap<String, Series>>,
+    /// Messages whose body had another shape than the first on their port.
+    pub skipped: u64,
+}
+
+impl SeriesStore {
+    /// Record `env`, published by `node` on `port`, at time `t`.
+    pub fn push(&mut self, node: &str, port: &str, t: f64, env: &Envelope) {
+        if !self.map.get(node).is_some_and(|m| m.contains_key(port)) {
+            let mut columns: Vec<String> = BASE_COLUMNS.iter().map(|c| c.to_string()).collect();
+            columns.extend(env.body.columns());
+            self.map.entry(node.to_string()).or_default().insert(
+                port.to_string(),
+                Series {
+                    columns,
+                    rows: Vec::new(),
+                },
+            );
+        }
+        let s = self
+            .map
+            .get_mut(node)
+            .and_then(|m| m.get_mut(port))
+            .expect("inserted above");
+        let mut row = Vec::with_capacity(s.columns.len());
+        row.extend_from_slice(&[t, env.seq as f64, env.stamp, env.due]);
+        for (_, v) in env.body.fields() {
+            row.extend_from_slice(v);
+        }
+        if row.len() != s.columns.len() {
+            // keep the series rectangular, as the CSV recorder does
+            self.skipped += 1;
+            return;
+        }
+        s.rows.push(row);
+    }
+
+    pub fn get(&self, node: &str, port: &str) -> Option<&Series> {
+        self.map.get(node)?.get(port)
+    }
+
+    /// (node, port, series) in a stable order.
+    pub fn iter(&self) -> impl Iterator<Item = (&str, &str, &Series)> {
+        self.map
+            .iter()
+            .flat_map(|(n, m)| m.iter().map(move |(p, s)| (n.as_str(), p.as_str(), s)))
+    }
+}
+
+impl SeriesSource for SeriesStore {
+    fn series(&self, node: &str, port: &str) -> Result<Cow<'_, Series>, String> {
+        self.get(node, port)
+            .map(Cow::Borrowed)
+            .ok_or_else(|| format!("{node}.{port}: nothing was published"))
+    }
 }
 
 /// Columns every recorded CSV starts with.
@@ -45,6 +111,26 @@ impl Series {
             rows.push(row);
         }
         Ok(Series { columns, rows })
+    }
+
+    /// The CSV text of the series (the format `lagnet run`'s nodes write),
+    /// into any writer.
+    pub fn write_csv(&self, w: &mut dyn std::io::Write) -> std::io::Result<()> {
+        use std::fmt::Write as _;
+        writeln!(w, "{}", self.columns.join(","))?;
+        let mut line = String::new();
+        for r in &self.rows {
+            line.clear();
+            for (i, x) in r.iter().enumerate() {
+                if i > 0 {
+                    line.push(',');
+                }
+                let _ = write!(line, "{x}");
+            }
+            line.push('\n');
+            w.write_all(line.as_bytes())?;
+        }
+        Ok(())
     }
 
     pub fn col(&self, name: &str) -> Option<usize> {

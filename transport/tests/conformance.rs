@@ -1,0 +1,283 @@
+//! The transport conformance suite: what every backend of the `Transport`
+//! trait must do, written once and generic over the backend. The iceoryx2
+//! backend runs it here; another backend (zenoh) adds one line to
+//! `conformance!` below and must pass it unchanged.
+//!
+//! No test asserts a maximum runtime: waits have generous watchdogs that
+//! only turn a hang into a failure.
+
+use lagnet::msg::{Body, Envelope};
+use lagnet_transport::{monotonic_ns, Bus, DeadlineTimer, Publisher, Subscriber, Transport, Wake};
+use std::time::{Duration, Instant};
+
+/// A run id unique to this process and test.
+fn run_id(test: &str) -> String {
+    format!("conf{}-{test}", std::process::id())
+}
+
+fn env(seq: u64, x: f64) -> Envelope {
+    Envelope::new(
+        seq,
+        "conformance",
+        seq as f64 * 1e-3,
+        Body::Wave {
+            w: vec![x, -x],
+            b: 0.5,
+        },
+    )
+}
+
+fn decode_all<S: Subscriber>(s: &S) -> Vec<Envelope> {
+    let mut out = Vec::new();
+    s.drain(&mut |b| {
+        out.push(Envelope::decode(b).expect("a conforming transport delivers the bytes sent"))
+    })
+    .expect("drain");
+    out
+}
+
+/// Wait (with the backend's reactor) until `n` messages arrived or the
+/// watchdog fires.
+fn collect<T: Transport>(bus: &T, sub: T::Sub, n: usize, watchdog: Duration) -> Vec<Envelope> {
+    let timer = DeadlineTimer::new().unwrap();
+    let subs = [sub];
+    let t0 = Instant::now();
+    let mut got = Vec::new();
+    bus.with_reactor(&subs, &timer, |r| {
+        while got.len() < n && t0.elapsed() < watchdog {
+            let _ = r.wait(Duration::from_millis(100));
+            got.extend(decode_all(&subs[0]));
+        }
+    })
+    .unwrap();
+    got
+}
+
+fn finish<T: Transport>(run: &str) {
+    T::cleanup(run).unwrap();
+    assert!(
+        T::leftovers(run).is_empty(),
+        "{run}: {:?}",
+        T::leftovers(run)
+    );
+}
+
+/// Every message, in the order sent, bytes intact, while the reader keeps
+/// within its buffer.
+fn in_order_and_intact<T: Transport>() {
+    let run = run_id("order");
+    {
+        let a = T::open(&run, "a").unwrap();
+        let b = T::open(&run, "b").unwrap();
+        let mut p = a.publisher("src/wave").unwrap();
+        let s = b.subscriber("src/wave").unwrap();
+        let mut got = Vec::new();
+        for batch in 0..20u64 {
+            for k in 0..100 {
+                let seq = batch * 100 + k;
+                p.send(&env(seq, seq as f64 * 0.25)).unwrap();
+            }
+            got.extend(decode_all(&s));
+        }
+        assert_eq!(p.sent(), 2000);
+        assert_eq!(got.len(), 2000);
+        for (i, e) in got.iter().enumerate() {
+            assert_eq!(*e, env(i as u64, i as f64 * 0.25), "message {i}");
+        }
+    }
+    finish::<T>(&run);
+}
+
+/// A publisher thread at 1 kHz for 1 s, a reader woken by the reactor:
+/// nothing lost, nothing reordered (the rates lagnet's loops use).
+fn no_loss_at_1khz<T: Transport>() {
+    let run = run_id("rate");
+    {
+        let b = T::open(&run, "reader").unwrap();
+        let s = b.subscriber("src/state").unwrap();
+        let r2 = run.clone();
+        let h = std::thread::spawn(move || {
+            let a = T::open(&r2, "writer").unwrap();
+            let mut p = a.publisher("src/state").unwrap();
+            let t0 = monotonic_ns();
+            for k in 0..1000u64 {
+                while monotonic_ns() < t0 + k * 1_000_000 {
+                    std::thread::sleep(Duration::from_micros(200));
+                }
+                p.send(&env(k, k as f64)).unwrap();
+            }
+        });
+        let got = collect(&b, s, 1000, Duration::from_secs(30));
+        h.join().unwrap();
+        assert_eq!(got.len(), 1000);
+        assert!(got.iter().enumerate().all(|(i, e)| e.seq == i as u64));
+    }
+    finish::<T>(&run);
+}
+
+/// The same key in two runs is two topics.
+fn runs_are_isolated<T: Transport>() {
+    let (ra, rb) = (run_id("iso-a"), run_id("iso-b"));
+    {
+        let a = T::open(&ra, "n").unwrap();
+        let b = T::open(&rb, "n").unwrap();
+        let (sa, sb) = (a.subscriber("x/y").unwrap(), b.subscriber("x/y").unwrap());
+        let mut pa = a.publisher("x/y").unwrap();
+        let mut pb = b.publisher("x/y").unwrap();
+        for k in 0..10 {
+            pa.send(&env(k, 1.0)).unwrap();
+        }
+        for k in 0..20 {
+            pb.send(&env(k, 2.0)).unwrap();
+        }
+        let (ga, gb) = (decode_all(&sa), decode_all(&sb));
+        assert_eq!(ga.len(), 10);
+        assert_eq!(gb.len(), 20);
+        assert!(ga.iter().all(|e| e == &env(e.seq, 1.0)));
+        assert!(gb.iter().all(|e| e == &env(e.seq, 2.0)));
+    }
+    finish::<T>(&ra);
+    finish::<T>(&rb);
+}
+
+/// A subscriber that joins late gets what is sent after it joined (and a
+/// publisher that joins late reaches the subscribers already there).
+fn late_join<T: Transport>() {
+    let run = run_id("late");
+    {
+        let a = T::open(&run, "a").unwrap();
+        let mut p = a.publisher("src/wave").unwrap();
+        for k in 0..5 {
+            p.send(&env(k, 0.0)).unwrap();
+        }
+        let b = T::open(&run, "b").unwrap();
+        let s = b.subscriber("src/wave").unwrap();
+        for k in 5..10 {
+            p.send(&env(k, 0.0)).unwrap();
+        }
+        let seqs: Vec<u64> = decode_all(&s).iter().map(|e| e.seq).collect();
+        assert_eq!(seqs, vec![5, 6, 7, 8, 9]);
+        let mut p2 = b.publisher("other/key").unwrap();
+        let s2 = a.subscriber("other/key").unwrap();
+        p2.send(&env(0, 3.0)).unwrap();
+        assert_eq!(decode_all(&s2), vec![env(0, 3.0)]);
+    }
+    finish::<T>(&run);
+}
+
+/// The reactor wakes on an arrival, and at the timer's deadline (not
+/// before), long before its own timeout.
+fn reactor_wakes_on_arrival_and_deadline<T: Transport>() {
+    let run = run_id("wake");
+    {
+        let b = T::open(&run, "reader").unwrap();
+        let subs = [b.subscriber("src/wave").unwrap()];
+        let timer = DeadlineTimer::new().unwrap();
+        let r2 = run.clone();
+        let h = std::thread::spawn(move || {
+            let a = T::open(&r2, "writer").unwrap();
+            let mut p = a.publisher("src/wave").unwrap();
+            std::thread::sleep(Duration::from_millis(50));
+            p.send(&env(0, 1.0)).unwrap();
+            std::thread::sleep(Duration::from_millis(200));
+        });
+        b.with_reactor(&subs, &timer, |r| {
+            let t0 = Instant::now();
+            let mut got = Vec::new();
+            while got.is_empty() && t0.elapsed() < Duration::from_secs(20) {
+                assert_eq!(r.wait(Duration::from_secs(10)).unwrap(), Wake::Ready);
+                got.extend(decode_all(&subs[0]));
+            }
+            assert_eq!(got, vec![env(0, 1.0)]);
+            assert!(
+                t0.elapsed() < Duration::from_secs(5),
+                "woken by the arrival, not the timeout"
+            );
+            let t1 = monotonic_ns();
+            timer.arm_at(t1 + 30_000_000);
+            let mut woke = t1;
+            while woke < t1 + 30_000_000 && woke < t1 + 20_000_000_000 {
+                r.wait(Duration::from_secs(10)).unwrap();
+                woke = monotonic_ns();
+            }
+            assert!(woke >= t1 + 30_000_000);
+            assert!(
+                woke < t1 + 5_000_000_000,
+                "woken by the timer, not the timeout"
+            );
+        })
+        .unwrap();
+        h.join().unwrap();
+    }
+    finish::<T>(&run);
+}
+
+const CHILD: &str = "LAGNET_CONFORMANCE_CHILD";
+
+/// The child process of `dead_publisher_is_detected`: publish one message
+/// on the key it is given, then wait to be killed.
+#[test]
+fn child_publisher() {
+    let Ok(spec) = std::env::var(CHILD) else {
+        return; // only a helper process
+    };
+    let (run, key) = spec.split_once('|').unwrap();
+    let a = Bus::open(run, "child").unwrap();
+    let mut p = a.publisher(key).unwrap();
+    for k in 0.. {
+        p.send(&env(k, 7.0)).unwrap();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// A publisher whose process is killed with SIGKILL stops counting as a
+/// live publisher of its key.
+fn dead_publisher_is_detected<T: Transport>() {
+    let run = run_id("dead");
+    {
+        let b = T::open(&run, "reader").unwrap();
+        let s = b.subscriber("src/state").unwrap();
+        let mut child = std::process::Command::new(std::env::current_exe().unwrap())
+            .args([
+                "--exact",
+                "child_publisher",
+                "--nocapture",
+                "--test-threads=1",
+            ])
+            .env(CHILD, format!("{run}|src/state"))
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let got = collect(&b, s, 1, Duration::from_secs(30));
+        let s = b.subscriber("src/state").unwrap();
+        assert!(!got.is_empty(), "the child's messages arrive");
+        assert_eq!(s.publishers().unwrap(), 1);
+        child.kill().unwrap(); // SIGKILL: no destructor runs
+        child.wait().unwrap();
+        let t0 = Instant::now();
+        while s.publishers().unwrap() != 0 {
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "the dead publisher still counts"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+    finish::<T>(&run);
+}
+
+macro_rules! conformance {
+    ($($backend:ident: $t:ty),*) => {$(
+        mod $backend {
+            use super::*;
+            #[test] fn in_order_and_intact() { super::in_order_and_intact::<$t>() }
+            #[test] fn no_loss_at_1khz() { super::no_loss_at_1khz::<$t>() }
+            #[test] fn runs_are_isolated() { super::runs_are_isolated::<$t>() }
+            #[test] fn late_join() { super::late_join::<$t>() }
+            #[test] fn reactor_wakes_on_arrival_and_deadline() { super::reactor_wakes_on_arrival_and_deadline::<$t>() }
+            #[test] fn dead_publisher_is_detected() { super::dead_publisher_is_detected::<$t>() }
+        }
+    )*};
+}
+
+conformance!(iceoryx2: Bus);
