@@ -14,7 +14,7 @@ fn all_keys(s: &serde_json::Value) -> Vec<String> {
 }
 
 /// The MCAP file of a run, read back with the mcap crate's reader: every
-/// topic is there with its JSON schema, each topic holds exactly the
+/// topic is there with its ros2msg schema (CDR messages), each topic holds exactly the
 /// messages its publisher sent (= the counts of summary.json), and log
 /// times never go backwards within a topic. The CSV export of the
 /// recording equals the recorded values and the node's own CSV.
@@ -40,8 +40,11 @@ fn mcap_recording_matches_the_summary_and_exports_to_csv() {
     let mut last: BTreeMap<String, u64> = BTreeMap::new();
     for m in &msgs {
         let (name, enc) = m.schema.clone().expect("every channel has a schema");
-        assert_eq!(enc, "jsonschema");
-        assert_eq!(name, format!("lagnet.{}", m.json["kind"].as_str().unwrap()));
+        assert_eq!(enc, "ros2msg");
+        assert_eq!(
+            name,
+            lagnet_record::schema_name(m.json["kind"].as_str().unwrap())
+        );
         *count.entry(m.topic.clone()).or_default() += 1;
         let prev = last.insert(m.topic.clone(), m.log_time).unwrap_or(0);
         assert!(

@@ -34,39 +34,169 @@ pub fn envelope_json(env: &Envelope) -> Value {
     Value::Object(m)
 }
 
-fn schema_of(body: &Body) -> Value {
-    let mut props = Map::new();
-    props.insert(
-        "seq".into(),
-        json!({ "type": "integer", "description": "sequence number per sender and port" }),
-    );
-    props.insert("sender".into(), json!({ "type": "string" }));
-    props.insert(
-        "stamp".into(),
-        json!({ "type": "number", "description": "sample time, simulated s" }),
-    );
-    props.insert(
-        "due".into(),
-        json!({ "type": "number", "description": "scheduled delivery time, simulated s" }),
-    );
-    props.insert("hops".into(), json!({ "type": "integer" }));
-    props.insert(
-        "kind".into(),
-        json!({ "type": "string", "const": body.kind() }),
+/// The ROS 2 message type of a body kind (`mrrc_monitor` ->
+/// `lagnet_msgs/msg/MrrcMonitor`): what Foxglove shows as the schema.
+pub fn schema_name(kind: &str) -> String {
+    let camel: String = kind
+        .split('_')
+        .map(|w| {
+            let mut c = w.chars();
+            c.next()
+                .map(|f| f.to_ascii_uppercase().to_string() + c.as_str())
+                .unwrap_or_default()
+        })
+        .collect();
+    format!("lagnet_msgs/msg/{camel}")
+}
+
+/// The `ros2msg` schema of a body: the envelope's header fields, then every
+/// numeric field of the body as a float64 sequence.
+fn schema_text(body: &Body) -> String {
+    let mut s = String::from(
+        "# lagnet envelope: sequence number per sender and port, sample and due\n\
+         # times in simulated seconds, channel hops; then the body's fields\n\
+         uint64 seq\nstring sender\nfloat64 stamp\nfloat64 due\nuint8 hops\n",
     );
     for (name, _) in body.fields() {
-        props.insert(
-            name.into(),
-            json!({ "type": "array", "items": { "type": "number" } }),
-        );
+        s.push_str(&format!("float64[] {name}\n"));
     }
-    json!({
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": format!("lagnet.{}", body.kind()),
-        "type": "object",
-        "properties": props,
-        "required": props.keys().collect::<Vec<_>>(),
-    })
+    s
+}
+
+/// CDR (XCDR1, little endian) as ROS 2 and Foxglove read it: a 4-byte
+/// encapsulation header, then each field aligned to its size counted from
+/// the end of the header.
+struct Cdr(Vec<u8>);
+
+impl Cdr {
+    fn new() -> Self {
+        Cdr(vec![0x00, 0x01, 0x00, 0x00])
+    }
+    fn align(&mut self, n: usize) {
+        while (self.0.len() - 4) % n != 0 {
+            self.0.push(0);
+        }
+    }
+    fn u32(&mut self, v: u32) {
+        self.align(4);
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn u64(&mut self, v: u64) {
+        self.align(8);
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn f64(&mut self, v: f64) {
+        self.align(8);
+        self.0.extend_from_slice(&v.to_le_bytes());
+    }
+    fn string(&mut self, v: &str) {
+        self.u32(v.len() as u32 + 1);
+        self.0.extend_from_slice(v.as_bytes());
+        self.0.push(0);
+    }
+    fn f64s(&mut self, v: &[f64]) {
+        self.u32(v.len() as u32);
+        for x in v {
+            self.f64(*x);
+        }
+    }
+}
+
+/// The CDR bytes of an envelope, in the field order of [`schema_text`].
+pub fn envelope_cdr(env: &Envelope) -> Vec<u8> {
+    let mut c = Cdr::new();
+    c.u64(env.seq);
+    c.string(&env.sender);
+    c.f64(env.stamp);
+    c.f64(env.due);
+    c.0.push(env.hops);
+    for (_, v) in env.body.fields() {
+        c.f64s(v);
+    }
+    c.0
+}
+
+/// Reads CDR written by [`envelope_cdr`] back, by its schema text.
+struct CdrReader<'a> {
+    b: &'a [u8],
+    at: usize,
+}
+
+impl CdrReader<'_> {
+    fn align(&mut self, n: usize) {
+        while (self.at - 4) % n != 0 {
+            self.at += 1;
+        }
+    }
+    fn take(&mut self, n: usize) -> Result<&[u8], String> {
+        let s = self
+            .b
+            .get(self.at..self.at + n)
+            .ok_or_else(|| format!("CDR message ends at byte {} (needs {n} more)", self.at))?;
+        self.at += n;
+        Ok(s)
+    }
+    fn u32(&mut self) -> Result<u32, String> {
+        self.align(4);
+        Ok(u32::from_le_bytes(
+            self.take(4)?.try_into().expect("4 bytes"),
+        ))
+    }
+    fn u64(&mut self) -> Result<u64, String> {
+        self.align(8);
+        Ok(u64::from_le_bytes(
+            self.take(8)?.try_into().expect("8 bytes"),
+        ))
+    }
+    fn f64(&mut self) -> Result<f64, String> {
+        self.align(8);
+        Ok(f64::from_le_bytes(
+            self.take(8)?.try_into().expect("8 bytes"),
+        ))
+    }
+}
+
+/// Decode a CDR message into the JSON form of [`envelope_json`], with the
+/// field list of its `ros2msg` schema.
+fn cdr_to_json(schema: &str, kind: &str, data: &[u8]) -> Result<Value, String> {
+    if data.len() < 4 || data[..2] != [0x00, 0x01] {
+        return Err("not little-endian plain CDR".into());
+    }
+    let mut r = CdrReader { b: data, at: 4 };
+    let mut m = Map::new();
+    for line in schema.lines() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let (ty, name) = line
+            .split_once(' ')
+            .ok_or_else(|| format!("schema line `{line}`"))?;
+        let v = match ty {
+            "uint64" => json!(r.u64()?),
+            "uint8" => json!(r.take(1)?[0]),
+            "float64" => json!(r.f64()?),
+            "string" => {
+                let n = r.u32()? as usize;
+                let s = r.take(n)?;
+                json!(String::from_utf8_lossy(&s[..n.saturating_sub(1)]))
+            }
+            "float64[]" => {
+                let n = r.u32()? as usize;
+                let mut v = Vec::with_capacity(n.min(1 << 16));
+                for _ in 0..n {
+                    v.push(r.f64()?);
+                }
+                json!(v)
+            }
+            other => return Err(format!("unknown schema type {other}")),
+        };
+        m.insert(name.to_string(), v);
+        if name == "hops" {
+            m.insert("kind".into(), json!(kind));
+        }
+    }
+    Ok(Value::Object(m))
 }
 
 /// Writes envelopes of many topics into one MCAP file.
@@ -82,13 +212,23 @@ pub struct McapRecorder {
 impl McapRecorder {
     pub fn create(path: &Path) -> Result<Self, String> {
         let f = File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        // zstd chunk compression (standard MCAP, read by Foxglove): JSON
-        // messages of a run compress ~15x. Single-threaded on purpose: the
-        // recorder shares the machine with control loops and must not spawn
-        // a compression pool that competes with them for cores.
+        // Messages are CDR with `ros2msg` schemas (what ROS 2 bags carry;
+        // Foxglove decodes them without ROS): 8 bytes per number instead
+        // of ~19 characters of JSON. Chunks are zstd-compressed (level 6,
+        // 4 MB chunks: the 120 s manipulator run is 6.0 MB instead of 46 MB
+        // of plain JSON). Single-threaded on purpose: the recorder shares
+        // the machine with control loops and must not spawn a compression
+        // pool that competes with them for cores.
         let writer = mcap::WriteOptions::new()
             .profile("lagnet")
             .compression(Some(mcap::Compression::Zstd))
+            .compression_level(6)
+            .chunk_size(Some(4 << 20))
+            // Message indexes (16 uncompressed bytes per message after each
+            // chunk) would be a third of the file; readers, Foxglove
+            // included, find messages through the chunk indexes and the
+            // chunks' own contents without them.
+            .emit_message_indexes(false)
             .compression_threads(0)
             .create(BufWriter::with_capacity(1 << 16, f))
             .map_err(|e| format!("{}: {e}", path.display()))?;
@@ -112,10 +252,13 @@ impl McapRecorder {
         let schema = match self.schemas.get(kind) {
             Some(id) => *id,
             None => {
-                let data = serde_json::to_vec(&schema_of(&env.body)).expect("schema serializes");
                 let id = self
                     .writer
-                    .add_schema(&format!("lagnet.{kind}"), "jsonschema", &data)
+                    .add_schema(
+                        &schema_name(kind),
+                        "ros2msg",
+                        schema_text(&env.body).as_bytes(),
+                    )
                     .map_err(|e| e.to_string())?;
                 self.schemas.insert(kind, id);
                 id
@@ -127,7 +270,7 @@ impl McapRecorder {
                 let meta = BTreeMap::from([("lagnet.kind".to_string(), kind.to_string())]);
                 let id = self
                     .writer
-                    .add_channel(schema, topic, "json", &meta)
+                    .add_channel(schema, topic, "cdr", &meta)
                     .map_err(|e| e.to_string())?;
                 self.channels.insert(topic.to_string(), id);
                 id
@@ -135,7 +278,7 @@ impl McapRecorder {
         };
         let seq = self.seq.entry(channel).or_insert(0);
         *seq += 1;
-        let data = serde_json::to_vec(&envelope_json(env)).expect("json");
+        let data = envelope_cdr(env);
         let header = MessageHeader {
             channel_id: channel,
             sequence: *seq,
@@ -172,8 +315,20 @@ pub fn read_recording(path: &Path) -> Result<Vec<RecordedMessage>, String> {
     let mut out = Vec::new();
     for m in mcap::MessageStream::new(&bytes).map_err(|e| format!("{}: {e}", path.display()))? {
         let m = m.map_err(|e| format!("{}: {e}", path.display()))?;
-        let json: Value = serde_json::from_slice(&m.data)
-            .map_err(|e| format!("{}: message on {}: {e}", path.display(), m.channel.topic))?;
+        let bad = |e: String| format!("{}: message on {}: {e}", path.display(), m.channel.topic);
+        let json: Value = match (m.channel.message_encoding.as_str(), &m.channel.schema) {
+            ("json", _) => serde_json::from_slice(&m.data).map_err(|e| bad(e.to_string()))?,
+            ("cdr", Some(s)) if s.encoding == "ros2msg" => {
+                let kind = m
+                    .channel
+                    .metadata
+                    .get("lagnet.kind")
+                    .cloned()
+                    .unwrap_or_default();
+                cdr_to_json(&String::from_utf8_lossy(&s.data), &kind, &m.data).map_err(bad)?
+            }
+            (enc, _) => return Err(bad(format!("unknown message encoding {enc}"))),
+        };
         out.push(RecordedMessage {
             topic: m.channel.topic.clone(),
             schema: m
@@ -244,4 +399,92 @@ pub fn export_csv(recording: &Path, out_dir: &Path) -> Result<Vec<PathBuf>, Stri
         out.push(p);
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The CDR layout of XCDR1 little endian, byte by byte: alignment is
+    /// counted from the end of the 4-byte encapsulation header.
+    #[test]
+    fn cdr_layout_is_plain_little_endian_cdr() {
+        let env = Envelope {
+            seq: 2,
+            stamp: 0.5,
+            due: 0.5,
+            hops: 0,
+            ..Envelope::new(2, "m", 0.5, Body::Reference { q_d: vec![1.0] })
+        };
+        let b = envelope_cdr(&env);
+        let mut want = vec![0x00, 0x01, 0x00, 0x00];
+        want.extend_from_slice(&2u64.to_le_bytes()); // seq @0
+        want.extend_from_slice(&2u32.to_le_bytes()); // string length incl. NUL @8
+        want.extend_from_slice(b"m\0"); // @12
+        want.extend_from_slice(&[0, 0]); // pad to 16
+        want.extend_from_slice(&0.5f64.to_le_bytes()); // stamp @16
+        want.extend_from_slice(&0.5f64.to_le_bytes()); // due @24
+        want.push(0); // hops @32
+        want.extend_from_slice(&[0, 0, 0]); // pad to 36
+        want.extend_from_slice(&1u32.to_le_bytes()); // q_d count @36
+        want.extend_from_slice(&1.0f64.to_le_bytes()); // q_d[0] @40
+        assert_eq!(b, want);
+    }
+
+    /// Every body kind survives CDR and its schema exactly.
+    #[test]
+    fn cdr_round_trips_every_body() {
+        let bodies = vec![
+            Body::State {
+                q: vec![0.1, -0.2],
+                qd: vec![1e-300, 3.0],
+                w: vec![0.0, -0.0],
+                b: 0.3,
+                f: vec![5.0, 6.0],
+            },
+            Body::Wave {
+                w: vec![1.5; 4],
+                b: 0.5,
+            },
+            Body::Torque { tau: vec![2.0] },
+            Body::Reference { q_d: vec![] },
+            Body::MrrcMonitor {
+                q_m: vec![1.0],
+                qd_m: vec![2.0],
+                q_md: vec![3.0],
+                q_d: vec![4.0],
+                v: vec![5.0],
+                v_m: vec![6.0],
+                energy: vec![7.0],
+            },
+            Body::ChannelEnergy {
+                stored: vec![0.25, 0.5, 0.75],
+            },
+            Body::TeleopWave {
+                wave: vec![1.0, 2.0],
+                b: vec![0.8, 0.6],
+                force: vec![0.0, 9.0],
+            },
+            Body::TeleopMonitor {
+                q: vec![1.0],
+                qd: vec![2.0],
+                f: vec![3.0],
+                tau: vec![4.0],
+                b: vec![5.0],
+                f_remote: vec![6.0],
+            },
+        ];
+        for (i, body) in bodies.into_iter().enumerate() {
+            let mut env = Envelope::new(i as u64 * 1000 + 7, "a-node", 1.0 / 3.0, body);
+            env.due = 2.0 / 3.0;
+            env.hops = 3;
+            let kind = env.body.kind();
+            let back = cdr_to_json(&schema_text(&env.body), kind, &envelope_cdr(&env)).unwrap();
+            assert_eq!(back, envelope_json(&env), "{kind}");
+        }
+        // a truncated message is an error, not a panic
+        let env = Envelope::new(0, "x", 0.0, Body::Torque { tau: vec![1.0] });
+        let b = envelope_cdr(&env);
+        assert!(cdr_to_json(&schema_text(&env.body), "torque", &b[..b.len() - 3]).is_err());
+    }
 }

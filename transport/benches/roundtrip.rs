@@ -23,7 +23,11 @@ use lagnet_transport::{monotonic_ns, Bus, DeadlineTimer, Publisher, Subscriber, 
 use std::process::Command;
 use std::time::Duration;
 
-const N: usize = 20_000;
+/// Round trips per block; bare and lagnet alternate in BLOCKS blocks each,
+/// so a drift of the machine's state (frequency, idle states, neighbours)
+/// hits both alike.
+const N: usize = 5_000;
+const BLOCKS: usize = 4;
 const WARMUP: usize = 500;
 
 fn graph() -> Graph {
@@ -200,7 +204,7 @@ fn barrier(pinger: bool) {
     std::thread::sleep(Duration::from_millis(100));
 }
 
-fn pair(kind: &str) -> Percentiles {
+fn pair(kind: &str) -> Vec<f64> {
     let run = format!("bench{}{kind}", std::process::id());
     let dir = std::env::temp_dir().join(format!("lagnet-bench-{run}"));
     let _ = std::fs::remove_dir_all(&dir);
@@ -216,7 +220,7 @@ fn pair(kind: &str) -> Percentiles {
     child.wait().unwrap();
     let _ = lagnet_transport::cleanup_run(&run);
     let _ = std::fs::remove_dir_all(&dir);
-    Percentiles::of(&rtt)
+    rtt
 }
 
 fn state_len() -> usize {
@@ -324,12 +328,17 @@ fn main() {
         return; // `cargo test --benches` asks for a listing
     }
     println!(
-        "lagnet transport benchmark ({} round trips each, {} warm-up; wall-clock microseconds)",
-        N, WARMUP
+        "lagnet transport benchmark ({} round trips each in {BLOCKS} alternating blocks, {} warm-up per block; wall-clock microseconds)",
+        N * BLOCKS,
+        WARMUP
     );
     println!("payload: state envelope of {} bytes", state_len());
-    let bare = pair("bare");
-    let lag = pair("lagnet");
+    let (mut bare, mut lag) = (Vec::new(), Vec::new());
+    for _ in 0..BLOCKS {
+        bare.extend(pair("bare"));
+        lag.extend(pair("lagnet"));
+    }
+    let (bare, lag) = (Percentiles::of(&bare), Percentiles::of(&lag));
     println!(
         "{:<44} {:>9} {:>9} {:>9}",
         "round trip (2 processes)", "p50", "p99", "max"
@@ -348,6 +357,9 @@ fn main() {
         lag.p50 / bare.p50,
         lag.p99 / bare.p99
     );
+    if std::env::var("LAGNET_BENCH_ONLY").is_ok_and(|v| v == "roundtrip") {
+        return;
+    }
     let bt = bare_timer_loop(1000.0, 5.0);
     println!();
     println!(

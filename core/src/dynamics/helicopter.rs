@@ -1,5 +1,6 @@
 //! Point-mass models: the E-Flite μ-CX coaxial helicopter of Section 3.5,
-//! (3.36)-(3.38), and the 1-DOF teleoperators of Section 5.5.1.
+//! (3.36)-(3.38), the 1-DOF teleoperators of Section 5.5.1, and the double
+//! integrators of Chapters 7-8, (7.1).
 
 use super::{LagrangianModel, ModelEntry, Param, Range};
 use nalgebra::{DMatrix, DVector};
@@ -128,3 +129,78 @@ impl LagrangianModel for Mass1 {
         0.0
     }
 }
+
+/// Point masses in the plane and in space, `m q̈ = u - c q̇` (c >= 0): the
+/// double-integrator agents of Chapters 7-8, (7.1), with an optional linear
+/// damping (zero by default, as printed).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PointMass {
+    pub dim: usize,
+    pub mass: f64,
+    pub damping: f64,
+}
+
+impl LagrangianModel for PointMass {
+    fn name(&self) -> &'static str {
+        match self.dim {
+            2 => "double_integrator2",
+            _ => "double_integrator3",
+        }
+    }
+    fn dof(&self) -> usize {
+        self.dim
+    }
+    fn inertia(&self, _q: &DVector<f64>) -> DMatrix<f64> {
+        DMatrix::identity(self.dim, self.dim) * self.mass
+    }
+    fn coriolis(&self, _q: &DVector<f64>, _qd: &DVector<f64>) -> DMatrix<f64> {
+        DMatrix::zeros(self.dim, self.dim)
+    }
+    fn dissipation(&self, qd: &DVector<f64>) -> DVector<f64> {
+        qd * self.damping
+    }
+    fn rho(&self) -> f64 {
+        self.damping
+    }
+}
+
+const POINT_MASS_PARAMS: &[Param] = &[
+    Param {
+        name: "mass",
+        default: 1.0,
+        range: Range::Positive,
+        doc: "m_i (kg), (7.1)",
+    },
+    Param {
+        name: "damping",
+        default: 0.0,
+        range: Range::NonNegative,
+        doc: "linear damping c (N·s/m); 0 is the printed double integrator",
+    },
+];
+
+/// Registry line of the planar double integrator (Chapter 7).
+pub const DOUBLE_INTEGRATOR2: ModelEntry = ModelEntry {
+    name: "double_integrator2",
+    params: POINT_MASS_PARAMS,
+    build: |p| {
+        Box::new(PointMass {
+            dim: 2,
+            mass: p["mass"],
+            damping: p["damping"],
+        })
+    },
+};
+
+/// Registry line of the spatial double integrator (Chapter 8).
+pub const DOUBLE_INTEGRATOR3: ModelEntry = ModelEntry {
+    name: "double_integrator3",
+    params: POINT_MASS_PARAMS,
+    build: |p| {
+        Box::new(PointMass {
+            dim: 3,
+            mass: p["mass"],
+            damping: p["damping"],
+        })
+    },
+};

@@ -1,5 +1,6 @@
 //! Lagrangian plant models, eq. (2.3) of the dissertation:
-//! `M(q) q̈ + C(q, q̇) q̇ + ∂F/∂q̇ + g(q) = u + f`.
+//! `M(q) q̈ + C(q, q̇) q̇ + ∂F/∂q̇ + g(q) = u + f`. A model is one
+//! `LagrangianModel` impl plus one `ModelEntry` line in [`MODELS`].
 
 mod environment;
 mod helicopter;
@@ -7,7 +8,7 @@ mod integrator;
 mod manipulator;
 
 pub use environment::Wall;
-pub use helicopter::{Helicopter4, Mass1};
+pub use helicopter::{Helicopter4, Mass1, PointMass};
 pub use integrator::{PlantState, Rk4Plant};
 pub use manipulator::{Manipulator2, Planar2, TwoLink, TwoLinkArm};
 
@@ -55,6 +56,8 @@ pub const MODELS: &[ModelEntry] = &[
     helicopter::HELICOPTER4,
     helicopter::MASS1,
     manipulator::PLANAR2,
+    helicopter::DOUBLE_INTEGRATOR2,
+    helicopter::DOUBLE_INTEGRATOR3,
 ];
 
 /// Names of the registered models.
