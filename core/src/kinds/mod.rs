@@ -128,6 +128,14 @@ pub trait KindSpec: AsJson + Debug + Send + Sync + 'static {
     fn as_any(&self) -> &dyn Any;
 }
 
+/// Output ports named `ports`, each on the key `<node>/<port>`.
+pub fn own_ports(node: &str, ports: &[&str]) -> Vec<(String, String)> {
+    ports
+        .iter()
+        .map(|p| (p.to_string(), format!("{node}/{p}")))
+        .collect()
+}
+
 /// JSON form of a spec (blanket for every serializable spec).
 pub trait AsJson {
     fn to_json(&self) -> Value;

@@ -9,6 +9,7 @@
 use super::plant::PlantSpec;
 use super::reference::ReferenceSpec;
 use super::{
+    own_ports,
     from_json, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
     Select,
 };
@@ -98,10 +99,7 @@ impl KindSpec for MrrcSpec {
         &ENTRY
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
-        vec![
-            ("wave".into(), format!("{node}/wave")),
-            ("monitor".into(), format!("{node}/monitor")),
-        ]
+        own_ports(node, &["wave", "monitor"])
     }
     fn input_ports(&self) -> Vec<PortDecl> {
         vec![PortDecl::one("reference"), PortDecl::one("state")]

@@ -3,7 +3,7 @@
 //! and publishes its state with the applied wave echoed (3.41) on `state`;
 //! with a wall it also reads the contact force (Chapter 5).
 
-use super::{from_json, Kind, KindEntry, KindSpec, ParseCtx, PortDecl};
+use super::{from_json, own_ports, Kind, KindEntry, KindSpec, ParseCtx, PortDecl};
 use crate::config::{ConfigError, Reader};
 use crate::dynamics::{ModelSpec, Rk4Plant, Wall};
 use crate::graph::{Graph, NodeSpec};
@@ -98,7 +98,7 @@ impl KindSpec for PlantSpec {
         &ENTRY
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
-        vec![("state".into(), format!("{node}/state"))]
+        own_ports(node, &["state"])
     }
     fn input_ports(&self) -> Vec<PortDecl> {
         vec![PortDecl::one("command")]

@@ -2,7 +2,7 @@
 //! the command source of Chapter 3, publishing q_d(t) on `reference` from a
 //! piecewise-constant schedule.
 
-use super::{from_json, Kind, KindEntry, KindSpec, ParseCtx, Select};
+use super::{from_json, own_ports, Kind, KindEntry, KindSpec, ParseCtx, Select};
 use crate::config::{ConfigError, Reader};
 use crate::graph::{Graph, NodeSpec};
 use crate::msg::{Body, Envelope};
@@ -76,7 +76,7 @@ impl KindSpec for ReferenceSpec {
         &ENTRY
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
-        vec![("reference".into(), format!("{node}/reference"))]
+        own_ports(node, &["reference"])
     }
     fn build(&self, me: &NodeSpec, _g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         Ok(Box::new(ReferenceLogic {

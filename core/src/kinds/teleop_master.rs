@@ -7,6 +7,7 @@
 
 use super::channel::ChannelSpec;
 use super::{
+    own_ports,
     from_json, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl, Select,
 };
 use crate::config::{ConfigError, Reader};
@@ -185,10 +186,7 @@ impl KindSpec for TeleopMasterSpec {
         &ENTRY
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
-        vec![
-            ("wave".into(), format!("{node}/wave")),
-            ("monitor".into(), format!("{node}/monitor")),
-        ]
+        own_ports(node, &["wave", "monitor"])
     }
     fn input_ports(&self) -> Vec<PortDecl> {
         vec![PortDecl::one("wave")]

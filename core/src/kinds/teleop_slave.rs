@@ -6,7 +6,7 @@
 //! `monitor`. Paired with one teleoperation master by name.
 
 use super::teleop_master::TeleopMasterSpec;
-use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
+use super::{from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::config::{ConfigError, Reader};
 use crate::dynamics::{LagrangianModel, ModelSpec};
 use crate::graph::{Graph, NodeSpec};
@@ -71,11 +71,7 @@ impl KindSpec for TeleopSlaveSpec {
         &ENTRY
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
-        vec![
-            ("torque".into(), format!("{node}/torque")),
-            ("wave".into(), format!("{node}/wave")),
-            ("monitor".into(), format!("{node}/monitor")),
-        ]
+        own_ports(node, &["torque", "wave", "monitor"])
     }
     fn input_ports(&self) -> Vec<PortDecl> {
         vec![PortDecl::one("wave"), PortDecl::one("state")]
