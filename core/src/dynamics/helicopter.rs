@@ -5,6 +5,22 @@
 use super::{LagrangianModel, ModelEntry, Param, Range};
 use nalgebra::{DMatrix, DVector};
 
+/// The allocation-free forms of a model with M = m I and C = 0, term by
+/// term what the matrix forms compute (signed zeros included).
+fn diagonal_inertia_into(mass: f64, m: &mut DMatrix<f64>) {
+    m.fill(0.0 * mass);
+    m.fill_diagonal(mass);
+}
+
+fn zero_coriolis_qd_into(qd: &DVector<f64>, out: &mut DVector<f64>) {
+    // (0 · q̇) summed column by column, as the product with a zero matrix
+    let mut y = 0.0 * qd[0];
+    for j in 1..qd.len() {
+        y += 0.0 * qd[j];
+    }
+    out.fill(y);
+}
+
 /// Registry line of the Section 3.5 helicopter.
 pub const HELICOPTER4: ModelEntry = ModelEntry {
     name: "helicopter4",
@@ -93,6 +109,20 @@ impl LagrangianModel for Helicopter4 {
     }
     fn rho(&self) -> f64 {
         self.rho
+    }
+    fn inertia_into(&self, _q: &DVector<f64>, m: &mut DMatrix<f64>) {
+        diagonal_inertia_into(self.mass, m);
+    }
+    fn coriolis_qd_into(&self, _q: &DVector<f64>, qd: &DVector<f64>, out: &mut DVector<f64>) {
+        zero_coriolis_qd_into(qd, out);
+    }
+    fn dissipation_into(&self, qd: &DVector<f64>, out: &mut DVector<f64>) {
+        for (o, v) in out.iter_mut().zip(qd.iter()) {
+            *o = self.rho * v + self.drag_quadratic * v.abs() * v;
+        }
+    }
+    fn gravity_into(&self, _q: &DVector<f64>, out: &mut DVector<f64>) {
+        out.fill(0.0);
     }
 }
 

@@ -1,6 +1,6 @@
 //! Fixed-step RK4 integration of a Lagrangian model under a held input.
 
-use super::{acceleration, energy, LagrangianModel};
+use super::{acceleration, acceleration_into, energy, AccelWork, LagrangianModel};
 use nalgebra::DVector;
 
 /// Generalized position and velocity.
@@ -61,39 +61,42 @@ impl Rk4Plant {
         let h = dt / self.substeps as f64;
         let m = self.model.as_ref();
         let zero = DVector::zeros(self.state.q.len());
-        let f = |q: &DVector<f64>, qd: &DVector<f64>| match env {
-            Some(e) => acceleration(m, q, qd, tau, &e(q, qd)),
-            None => acceleration(m, q, qd, tau, &zero),
+        let mut ws = AccelWork::new(zero.len());
+        let mut f = |q: &DVector<f64>, qd: &DVector<f64>, out: &mut DVector<f64>| match env {
+            Some(e) => out.copy_from(&acceleration(m, q, qd, tau, &e(q, qd))),
+            None => acceleration_into(m, q, qd, tau, &zero, &mut ws, out),
         };
         let (mut q, mut qd) = (self.state.q.clone(), self.state.qd.clone());
         let mut st = [(); 7].map(|_| zero.clone());
+        let mut acc = [(); 4].map(|_| zero.clone());
         for _ in 0..self.substeps {
             let [q2, v2, q3, v3, q4, v4, sum] = &mut st;
-            let a1 = f(&q, &qd);
+            let [a1, a2, a3, a4] = &mut acc;
+            f(&q, &qd, a1);
             q2.copy_from(&q);
             q2.axpy(h / 2.0, &qd, 1.0);
             v2.copy_from(&qd);
-            v2.axpy(h / 2.0, &a1, 1.0);
-            let a2 = f(q2, v2);
+            v2.axpy(h / 2.0, a1, 1.0);
+            f(q2, v2, a2);
             q3.copy_from(&q);
             q3.axpy(h / 2.0, v2, 1.0);
             v3.copy_from(&qd);
-            v3.axpy(h / 2.0, &a2, 1.0);
-            let a3 = f(q3, v3);
+            v3.axpy(h / 2.0, a2, 1.0);
+            f(q3, v3, a3);
             q4.copy_from(&q);
             q4.axpy(h, v3, 1.0);
             v4.copy_from(&qd);
-            v4.axpy(h, &a3, 1.0);
-            let a4 = f(q4, v4);
+            v4.axpy(h, a3, 1.0);
+            f(q4, v4, a4);
             sum.copy_from(&qd);
             sum.axpy(2.0, v2, 1.0);
             sum.axpy(2.0, v3, 1.0);
             *sum += &*v4;
             q.axpy(h / 6.0, sum, 1.0);
-            sum.copy_from(&a1);
-            sum.axpy(2.0, &a2, 1.0);
-            sum.axpy(2.0, &a3, 1.0);
-            *sum += &a4;
+            sum.copy_from(a1);
+            sum.axpy(2.0, a2, 1.0);
+            sum.axpy(2.0, a3, 1.0);
+            *sum += &*a4;
             qd.axpy(h / 6.0, sum, 1.0);
         }
         self.state = PlantState { q, qd };

@@ -150,6 +150,34 @@ impl LagrangianModel for TwoLinkArm {
     fn rho(&self) -> f64 {
         self.rho
     }
+    fn inertia_into(&self, q: &DVector<f64>, m: &mut DMatrix<f64>) {
+        let l = &self.links;
+        let c = q[1].cos();
+        let m1 = l.a1 + 2.0 * l.c1 * c;
+        let m2 = l.a2 + l.c2 * c;
+        m[(0, 0)] = m1;
+        m[(0, 1)] = m2;
+        m[(1, 0)] = m2;
+        m[(1, 1)] = l.a3;
+    }
+    fn coriolis_qd_into(&self, q: &DVector<f64>, qd: &DVector<f64>, out: &mut DVector<f64>) {
+        // the entries of `TwoLink::coriolis`, times q̇ term by term
+        let l = &self.links;
+        let s = q[1].sin();
+        let (d1, d2) = (qd[0], qd[1]);
+        let c00 = -l.c1 * s * d2;
+        let c01 = -(l.c1 * d1 + l.c2 * d2) * s;
+        let c10 = l.c1 * s * d1;
+        out[0] = c00 * d1 + c01 * d2;
+        out[1] = c10 * d1 + 0.0 * d2;
+    }
+    fn dissipation_into(&self, qd: &DVector<f64>, out: &mut DVector<f64>) {
+        out[0] = qd[0] * self.rho;
+        out[1] = qd[1] * self.rho;
+    }
+    fn gravity_into(&self, _q: &DVector<f64>, out: &mut DVector<f64>) {
+        out.fill(0.0);
+    }
 }
 
 #[cfg(test)]

@@ -45,6 +45,86 @@ pub trait LagrangianModel: Send + Sync + std::fmt::Debug {
     fn potential(&self, _q: &DVector<f64>) -> f64 {
         0.0
     }
+
+    // Allocation-free forms for the integrator's inner loop. The defaults
+    // go through the methods above; a model overrides them to write into
+    // the caller's buffers with the same arithmetic.
+
+    /// M(q) into `m` (n x n).
+    fn inertia_into(&self, q: &DVector<f64>, m: &mut DMatrix<f64>) {
+        m.copy_from(&self.inertia(q));
+    }
+    /// C(q, q̇) q̇ into `out`.
+    fn coriolis_qd_into(&self, q: &DVector<f64>, qd: &DVector<f64>, out: &mut DVector<f64>) {
+        out.copy_from(&(self.coriolis(q, qd) * qd));
+    }
+    /// ∂F/∂q̇ into `out`.
+    fn dissipation_into(&self, qd: &DVector<f64>, out: &mut DVector<f64>) {
+        out.copy_from(&self.dissipation(qd));
+    }
+    /// g(q) into `out`.
+    fn gravity_into(&self, q: &DVector<f64>, out: &mut DVector<f64>) {
+        out.copy_from(&self.gravity(q));
+    }
+}
+
+/// Buffers [`acceleration_into`] reuses from call to call.
+#[derive(Debug, Clone)]
+pub struct AccelWork {
+    m: DMatrix<f64>,
+    v: DVector<f64>,
+}
+
+impl AccelWork {
+    pub fn new(n: usize) -> Self {
+        Self {
+            m: DMatrix::zeros(n, n),
+            v: DVector::zeros(n),
+        }
+    }
+}
+
+/// [`acceleration`] into `out`, with the same arithmetic, allocating
+/// nothing once `ws` is sized (for models that override the `_into` forms).
+pub fn acceleration_into(
+    model: &dyn LagrangianModel,
+    q: &DVector<f64>,
+    qd: &DVector<f64>,
+    tau: &DVector<f64>,
+    f: &DVector<f64>,
+    ws: &mut AccelWork,
+    out: &mut DVector<f64>,
+) {
+    let n = q.len();
+    // rhs = τ + f - C q̇ - ∂F/∂q̇ - g, left to right
+    out.copy_from(tau);
+    *out += f;
+    model.coriolis_qd_into(q, qd, &mut ws.v);
+    *out -= &ws.v;
+    model.dissipation_into(qd, &mut ws.v);
+    *out -= &ws.v;
+    model.gravity_into(q, &mut ws.v);
+    *out -= &ws.v;
+    let mut m = std::mem::replace(&mut ws.m, DMatrix::zeros(0, 0));
+    if m.shape() != (n, n) {
+        m = DMatrix::zeros(n, n);
+    }
+    model.inertia_into(q, &mut m);
+    match m.cholesky() {
+        Some(ch) => {
+            ch.solve_mut(out);
+            ws.m = ch.unpack();
+        }
+        None => {
+            let x = model
+                .inertia(q)
+                .lu()
+                .solve(&*out)
+                .unwrap_or_else(|| DVector::zeros(n));
+            out.copy_from(&x);
+            ws.m = DMatrix::zeros(n, n);
+        }
+    }
 }
 
 /// THE model registry: one line per model. A model declares its own
@@ -271,6 +351,37 @@ mod tests {
                 let c = m.coriolis(&q, &qd);
                 let err = (mdot - (&c + c.transpose())).abs().max();
                 assert!(err < 1e-7, "{name}: |Ṁ - C - Cᵀ| = {err}");
+            }
+        }
+    }
+
+    /// The allocation-free path computes q̈ bit for bit like the matrix
+    /// forms, for every registered model (what keeps `sim` reproducible
+    /// when a model overrides the `_into` methods).
+    #[test]
+    fn acceleration_into_matches_acceleration_exactly() {
+        let mut seed = 99u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 6.0 - 3.0
+        };
+        for name in known_models() {
+            let m = ModelSpec::new(name, &[]).unwrap().build().unwrap();
+            let n = m.dof();
+            let mut ws = AccelWork::new(n);
+            let mut out = DVector::zeros(n);
+            for _ in 0..200 {
+                let q = DVector::from_fn(n, |_, _| rnd());
+                let qd = DVector::from_fn(n, |_, _| rnd());
+                let tau = DVector::from_fn(n, |_, _| rnd());
+                let f = DVector::zeros(n);
+                acceleration_into(m.as_ref(), &q, &qd, &tau, &f, &mut ws, &mut out);
+                let a = acceleration(m.as_ref(), &q, &qd, &tau, &f);
+                for i in 0..n {
+                    assert_eq!(out[i].to_bits(), a[i].to_bits(), "{name}");
+                }
             }
         }
     }

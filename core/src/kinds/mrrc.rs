@@ -9,9 +9,8 @@
 use super::plant::PlantSpec;
 use super::reference::ReferenceSpec;
 use super::{
-    own_ports,
-    from_json, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
-    Select,
+    from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx,
+    PortDecl, Select,
 };
 use crate::config::{ConfigError, Reader};
 use crate::graph::{trace_origin, Graph, NodeSpec};

@@ -7,8 +7,8 @@
 
 use super::channel::ChannelSpec;
 use super::{
-    own_ports,
-    from_json, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl, Select,
+    from_json, own_ports, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
+    Select,
 };
 use crate::config::{ConfigError, Reader};
 use crate::dynamics::{ModelSpec, Rk4Plant};

@@ -6,7 +6,9 @@
 //! `monitor`. Paired with one teleoperation master by name.
 
 use super::teleop_master::TeleopMasterSpec;
-use super::{from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
+use super::{
+    from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
+};
 use crate::config::{ConfigError, Reader};
 use crate::dynamics::{LagrangianModel, ModelSpec};
 use crate::graph::{Graph, NodeSpec};
