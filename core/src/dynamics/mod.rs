@@ -6,11 +6,13 @@ mod environment;
 mod helicopter;
 mod integrator;
 mod manipulator;
+mod omni;
 
 pub use environment::Wall;
 pub use helicopter::{Helicopter4, Mass1, PointMass};
 pub use integrator::{PlantState, Rk4Plant};
 pub use manipulator::{Manipulator2, Planar2, TwoLink, TwoLinkArm};
+pub use omni::Omni3;
 
 use crate::config::{ConfigError, Reader};
 use nalgebra::{DMatrix, DVector};
@@ -138,6 +140,7 @@ pub const MODELS: &[ModelEntry] = &[
     manipulator::PLANAR2,
     helicopter::DOUBLE_INTEGRATOR2,
     helicopter::DOUBLE_INTEGRATOR3,
+    omni::OMNI3,
 ];
 
 /// Names of the registered models.

@@ -1,0 +1,247 @@
+//! The omnidirectional vehicle of Section 4.4, (4.29)-(4.30): three
+//! omni-wheels at 120°, q = [x, y, φ] (centre of mass and heading).
+//!
+//! M = diag(m_p + 3I_r/(2r²), m_p + 3I_r/(2r²), I_p + 3I_r L²/r²),
+//! C = [[0, -3I_r/(2r²) φ̇, 0], [3I_r/(2r²) φ̇, 0, 0], [0, 0, 0]],
+//! ∂F/∂q̇ = diag(m_p g μ1, m_p g μ1, m_p g μ2) q̇ (friction, [136]),
+//! and the wheel forces û enter through B(φ) of (4.29).
+//!
+//! M is constant and C is skew-symmetric, so Ṁ = C + Cᵀ = 0 (Property
+//! 2.2.1) holds exactly. The dissipation bound of (4.2) is
+//! ρ = m_p g min(μ1, μ2).
+//!
+//! Decision (units): the print gives g = 9.81 "kg·m/s²"; it is the
+//! acceleration of gravity, 9.81 m/s².
+
+use super::{LagrangianModel, ModelEntry, Param, Range};
+use nalgebra::{DMatrix, DVector};
+
+/// The vehicle's parameters, as printed in Section 4.4.1.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Omni3 {
+    /// Wheel inertia I_r (kg·m²).
+    pub i_r: f64,
+    /// Platform inertia I_p (kg·m²).
+    pub i_p: f64,
+    /// Gravity g (m/s²).
+    pub g: f64,
+    /// Translational friction coefficient μ1.
+    pub mu1: f64,
+    /// Rotational friction coefficient μ2.
+    pub mu2: f64,
+    /// Wheel placement angle θ (rad).
+    pub theta: f64,
+    /// Platform mass m_p (kg).
+    pub m_p: f64,
+    /// Wheel radius r (m).
+    pub r: f64,
+    /// Distance L from the centre to the wheels (m).
+    pub l: f64,
+}
+
+impl Omni3 {
+    /// 3 I_r / (2 r²), the wheels' share of the translational inertia.
+    fn k(&self) -> f64 {
+        3.0 * self.i_r / (2.0 * self.r * self.r)
+    }
+
+    /// B(φ) of (4.29): generalized force = B(φ) û.
+    pub fn input_matrix(&self, phi: f64) -> DMatrix<f64> {
+        let (t, l) = (self.theta, self.l);
+        DMatrix::from_row_slice(
+            3,
+            3,
+            &[
+                -(t + phi).sin(),
+                -(t - phi).sin(),
+                phi.cos(),
+                (t + phi).cos(),
+                -(t - phi).cos(),
+                phi.sin(),
+                l,
+                l,
+                l,
+            ],
+        )
+    }
+
+    /// (4.30): the wheel forces û = B(φ̂)⁻¹ u for a heading estimate φ̂
+    /// (the text uses the delayed measurement φ(t - T_i)); `None` if B is
+    /// singular there.
+    pub fn wheel_forces(&self, phi_hat: f64, u: &DVector<f64>) -> Option<DVector<f64>> {
+        self.input_matrix(phi_hat).lu().solve(u)
+    }
+
+    /// The generalized force the wheels apply at heading φ when commanded
+    /// for heading φ̂: B(φ) B(φ̂)⁻¹ u (= u when φ̂ = φ; the text assumes φ
+    /// varies slowly enough for this to hold approximately).
+    pub fn applied_force(&self, phi: f64, phi_hat: f64, u: &DVector<f64>) -> Option<DVector<f64>> {
+        Some(self.input_matrix(phi) * self.wheel_forces(phi_hat, u)?)
+    }
+}
+
+impl LagrangianModel for Omni3 {
+    fn name(&self) -> &'static str {
+        "omni3"
+    }
+    fn dof(&self) -> usize {
+        3
+    }
+    fn inertia(&self, _q: &DVector<f64>) -> DMatrix<f64> {
+        let k = self.k();
+        let j = self.i_p + 3.0 * self.i_r * self.l * self.l / (self.r * self.r);
+        DMatrix::from_diagonal(&DVector::from_vec(vec![self.m_p + k, self.m_p + k, j]))
+    }
+    fn coriolis(&self, _q: &DVector<f64>, qd: &DVector<f64>) -> DMatrix<f64> {
+        let c = self.k() * qd[2];
+        DMatrix::from_row_slice(3, 3, &[0.0, -c, 0.0, c, 0.0, 0.0, 0.0, 0.0, 0.0])
+    }
+    fn dissipation(&self, qd: &DVector<f64>) -> DVector<f64> {
+        let (f1, f2) = (self.m_p * self.g * self.mu1, self.m_p * self.g * self.mu2);
+        DVector::from_vec(vec![f1 * qd[0], f1 * qd[1], f2 * qd[2]])
+    }
+    fn rho(&self) -> f64 {
+        self.m_p * self.g * self.mu1.min(self.mu2)
+    }
+}
+
+/// Registry line of the omnidirectional vehicle; the defaults are the
+/// printed values of vehicles 1 and 2 (vehicles 3 and 4: m_p = 11.58,
+/// r = 0.089, L = 0.305).
+pub const OMNI3: ModelEntry = ModelEntry {
+    name: "omni3",
+    params: &[
+        Param {
+            name: "i_r",
+            default: 0.52,
+            range: Range::Positive,
+            doc: "wheel inertia I_r (kg·m²)",
+        },
+        Param {
+            name: "i_p",
+            default: 0.17,
+            range: Range::Positive,
+            doc: "platform inertia I_p (kg·m²)",
+        },
+        Param {
+            name: "g",
+            default: 9.81,
+            range: Range::Positive,
+            doc: "gravity (m/s²)",
+        },
+        Param {
+            name: "mu1",
+            default: 0.25,
+            range: Range::Positive,
+            doc: "translational friction μ1",
+        },
+        Param {
+            name: "mu2",
+            default: 0.1,
+            range: Range::Positive,
+            doc: "rotational friction μ2",
+        },
+        Param {
+            name: "theta",
+            default: 0.0,
+            range: Range::NonNegative,
+            doc: "wheel placement angle θ (rad)",
+        },
+        Param {
+            name: "m_p",
+            default: 9.58,
+            range: Range::Positive,
+            doc: "platform mass m_p (kg)",
+        },
+        Param {
+            name: "r",
+            default: 0.079,
+            range: Range::Positive,
+            doc: "wheel radius r (m)",
+        },
+        Param {
+            name: "l",
+            default: 0.205,
+            range: Range::Positive,
+            doc: "centre-to-wheel distance L (m)",
+        },
+    ],
+    build: |p| {
+        Box::new(Omni3 {
+            i_r: p["i_r"],
+            i_p: p["i_p"],
+            g: p["g"],
+            mu1: p["mu1"],
+            mu2: p["mu2"],
+            theta: p["theta"],
+            m_p: p["m_p"],
+            r: p["r"],
+            l: p["l"],
+        })
+    },
+};
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dynamics::ModelSpec;
+
+    fn vehicle(third: bool) -> Omni3 {
+        let given: &[(&str, f64)] = if third {
+            &[("m_p", 11.58), ("r", 0.089), ("l", 0.305)]
+        } else {
+            &[]
+        };
+        let s = ModelSpec::new("omni3", given).unwrap();
+        let p = &s.params;
+        Omni3 {
+            i_r: p["i_r"],
+            i_p: p["i_p"],
+            g: p["g"],
+            mu1: p["mu1"],
+            mu2: p["mu2"],
+            theta: p["theta"],
+            m_p: p["m_p"],
+            r: p["r"],
+            l: p["l"],
+        }
+    }
+
+    /// (4.29) with the printed parameters of vehicles 1-2 and 3-4.
+    #[test]
+    fn matrices_match_4_29() {
+        for (third, m_p, r, l) in [(false, 9.58, 0.079, 0.205), (true, 11.58, 0.089, 0.305)] {
+            let v = vehicle(third);
+            let q = DVector::from_vec(vec![1.0, 2.0, 0.3]);
+            let qd = DVector::from_vec(vec![0.4, -0.2, 0.7]);
+            let k = 3.0 * 0.52 / (2.0 * r * r);
+            let m = v.inertia(&q);
+            assert!((m[(0, 0)] - (m_p + k)).abs() < 1e-12 && (m[(1, 1)] - (m_p + k)).abs() < 1e-12);
+            assert!((m[(2, 2)] - (0.17 + 3.0 * 0.52 * l * l / (r * r))).abs() < 1e-12);
+            assert_eq!(m[(0, 1)], 0.0);
+            let c = v.coriolis(&q, &qd);
+            assert!((c[(0, 1)] + k * 0.7).abs() < 1e-12 && (c[(1, 0)] - k * 0.7).abs() < 1e-12);
+            let d = v.dissipation(&qd);
+            assert!((d[0] - m_p * 9.81 * 0.25 * 0.4).abs() < 1e-12);
+            assert!((d[2] - m_p * 9.81 * 0.1 * 0.7).abs() < 1e-12);
+            assert!((v.rho() - m_p * 9.81 * 0.1).abs() < 1e-12);
+        }
+    }
+
+    /// B(φ) of (4.29) is invertible for every heading (det = 2L at θ = 0),
+    /// (4.30) inverts it, and B(φ)B(φ̂)⁻¹u = u exactly only when φ̂ = φ.
+    #[test]
+    fn input_map_4_29_and_its_inverse_4_30() {
+        let v = vehicle(false);
+        let u = DVector::from_vec(vec![3.0, -1.0, 0.5]);
+        for k in 0..24 {
+            let phi = -3.0 + k as f64 * 0.25;
+            let b = v.input_matrix(phi);
+            assert!((b.determinant() - 2.0 * v.l).abs() < 1e-12, "det at {phi}");
+            let back = v.applied_force(phi, phi, &u).unwrap();
+            assert!((back - &u).norm() < 1e-12);
+        }
+        let off = v.applied_force(0.5, 0.3, &u).unwrap();
+        assert!((off - &u).norm() > 0.1, "a stale heading rotates the force");
+    }
+}
