@@ -233,14 +233,16 @@ fn nodes_survive_and_count_bad_messages() {
             0.0,
             Body::Wave {
                 w: vec![f64::NAN, 0.0],
-                b: 0.3,
+                b: vec![0.3],
+                q_hat: vec![],
             },
         );
         p.send(&nan).unwrap();
         nan.version = 999;
         nan.body = Body::Wave {
             w: vec![0.0, 0.0],
-            b: 0.3,
+            b: vec![0.3],
+            q_hat: vec![],
         };
         p.send(&nan).unwrap();
         p.send(&Envelope::new(
@@ -249,7 +251,8 @@ fn nodes_survive_and_count_bad_messages() {
             0.0,
             Body::Wave {
                 w: vec![1.0, 2.0, 3.0],
-                b: 0.3,
+                b: vec![0.3],
+                q_hat: vec![],
             },
         ))
         .unwrap();

@@ -511,6 +511,39 @@ impl<'a> Reader<'a> {
         Ok(out)
     }
 
+    /// An array of arrays of numbers (`b = [[5, 5, 1], [4, 4, 0.8]]`), each
+    /// row of length `cols`.
+    pub fn opt_matrix(&self, key: &str, cols: usize) -> Result<Option<Vec<Vec<f64>>>, ConfigError> {
+        let Some(item) = self.get(key) else {
+            return Ok(None);
+        };
+        let Val::Array(rows) = &item.val else {
+            return Err(self.wrong(key, item, "an array of arrays of numbers"));
+        };
+        let mut out = Vec::new();
+        for (i, row) in rows.iter().enumerate() {
+            let Val::Array(a) = &row.val else {
+                return Err(self.wrong(&format!("{key}[{i}]"), row, "an array of numbers"));
+            };
+            let v = a
+                .iter()
+                .map(|e| self.num(key, e))
+                .collect::<Result<Vec<f64>, _>>()?;
+            if v.len() != cols {
+                return Err(ConfigError {
+                    origin: row.origin.clone(),
+                    field: format!("{}[{i}]", self.field(key)),
+                    message: format!(
+                        "has {} entries, expected {cols} (one per coordinate)",
+                        v.len()
+                    ),
+                });
+            }
+            out.push(v);
+        }
+        Ok(Some(out))
+    }
+
     /// A vector of exactly `n` numbers.
     pub fn vec_len(&self, key: &str, n: usize) -> Result<Vec<f64>, ConfigError> {
         let v = self.vec_f64(key)?;

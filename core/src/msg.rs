@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever [`Envelope`] or [`Body`] changes shape.
-pub const SCHEMA_VERSION: u16 = 2;
+pub const SCHEMA_VERSION: u16 = 3;
 
 /// First four bytes of every envelope on the wire: tells a lagnet message
 /// from arbitrary bytes before the version is even looked at.
@@ -40,16 +40,26 @@ pub struct Envelope {
 pub enum Body {
     /// Plant output: state and the wave it was applying at `stamp` (echoed
     /// so the controller can decode v without knowing the delays, (3.41)).
-    /// `f` is the environment force the plant's sensor reads (zero in free motion).
+    /// `f` is the environment force the plant's sensor reads (zero in free
+    /// motion). `b` is the wave impedance the applied wave was encoded with:
+    /// one entry (a scalar b, Chapter 3) or one per coordinate (a diagonal
+    /// b_i, Chapter 4); empty before any wave arrived.
     State {
         q: Vec<f64>,
         qd: Vec<f64>,
         w: Vec<f64>,
-        b: f64,
+        b: Vec<f64>,
         f: Vec<f64>,
     },
-    /// Wave variable with the impedance it was encoded with: τ = √(2b) w.
-    Wave { w: Vec<f64>, b: f64 },
+    /// Wave variable with the impedance it was encoded with: τ = √(2b) w
+    /// ((3.10), (4.11)); `b` has one entry or one per coordinate. `q_hat` is
+    /// the plant configuration the controller last measured, echoed for
+    /// plants whose input map depends on it ((4.30)); empty otherwise.
+    Wave {
+        w: Vec<f64>,
+        b: Vec<f64>,
+        q_hat: Vec<f64>,
+    },
     /// Direct torque command.
     Torque { tau: Vec<f64> },
     /// Desired configuration q_d.
@@ -63,6 +73,15 @@ pub enum Body {
         v: Vec<f64>,
         v_m: Vec<f64>,
         energy: Vec<f64>,
+    },
+    /// Multi-agent MRRC internals (Chapter 4): the reference model, q_d,
+    /// and per agent (concatenated, agent by agent) q_md_i and τ_m_i.
+    FormationMonitor {
+        q_m: Vec<f64>,
+        qd_m: Vec<f64>,
+        q_d: Vec<f64>,
+        q_md: Vec<f64>,
+        tau_m: Vec<f64>,
     },
     /// Wave energy stored in each route of a channel, (3.15)/(5.13).
     ChannelEnergy { stored: Vec<f64> },
@@ -125,6 +144,7 @@ impl Body {
             Body::Torque { .. } => "torque",
             Body::Reference { .. } => "reference",
             Body::MrrcMonitor { .. } => "mrrc_monitor",
+            Body::FormationMonitor { .. } => "formation_monitor",
             Body::ChannelEnergy { .. } => "channel_energy",
             Body::TeleopWave { .. } => "teleop_wave",
             Body::TeleopMonitor { .. } => "teleop_monitor",
@@ -135,14 +155,10 @@ impl Body {
     /// flattened as `name[i]`. Used by the recorder and the metrics.
     pub fn fields(&self) -> Vec<(&'static str, &[f64])> {
         match self {
-            Body::State { q, qd, w, b, f } => vec![
-                ("q", q),
-                ("qd", qd),
-                ("w", w),
-                ("b", std::slice::from_ref(b)),
-                ("f", f),
-            ],
-            Body::Wave { w, b } => vec![("w", w), ("b", std::slice::from_ref(b))],
+            Body::State { q, qd, w, b, f } => {
+                vec![("q", q), ("qd", qd), ("w", w), ("b", b), ("f", f)]
+            }
+            Body::Wave { w, b, q_hat } => vec![("w", w), ("b", b), ("q_hat", q_hat)],
             Body::Torque { tau } => vec![("tau", tau)],
             Body::Reference { q_d } => vec![("q_d", q_d)],
             Body::MrrcMonitor {
@@ -163,6 +179,19 @@ impl Body {
                 ("energy", energy),
             ],
             Body::ChannelEnergy { stored } => vec![("stored", stored)],
+            Body::FormationMonitor {
+                q_m,
+                qd_m,
+                q_d,
+                q_md,
+                tau_m,
+            } => vec![
+                ("q_m", q_m),
+                ("qd_m", qd_m),
+                ("q_d", q_d),
+                ("q_md", q_md),
+                ("tau_m", tau_m),
+            ],
             Body::TeleopWave { wave, b, force } => vec![("wave", wave), ("b", b), ("force", force)],
             Body::TeleopMonitor {
                 q,
@@ -317,7 +346,7 @@ mod tests {
                 q: vec![1.0, 2.0],
                 qd: vec![0.1, -0.2],
                 w: vec![0.0, 0.5],
-                b: 0.3,
+                b: vec![0.3],
                 f: vec![0.0, 0.0],
             },
         )

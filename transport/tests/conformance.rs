@@ -22,7 +22,8 @@ fn env(seq: u64, x: f64) -> Envelope {
         seq as f64 * 1e-3,
         Body::Wave {
             w: vec![x, -x],
-            b: 0.5,
+            b: vec![0.5],
+            q_hat: vec![],
         },
     )
 }

@@ -48,6 +48,14 @@ pub trait LagrangianModel: Send + Sync + std::fmt::Debug {
         0.0
     }
 
+    /// The input map B(q) of a model whose actuators do not act on the
+    /// generalized coordinates directly (generalized force = B(q) û, e.g.
+    /// the omni-wheels of (4.29)); `None`: the input is the generalized
+    /// force itself.
+    fn input_map(&self, _q: &DVector<f64>) -> Option<DMatrix<f64>> {
+        None
+    }
+
     // Allocation-free forms for the integrator's inner loop. The defaults
     // go through the methods above; a model overrides them to write into
     // the caller's buffers with the same arithmetic.

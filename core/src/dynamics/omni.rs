@@ -103,6 +103,9 @@ impl LagrangianModel for Omni3 {
     fn rho(&self) -> f64 {
         self.m_p * self.g * self.mu1.min(self.mu2)
     }
+    fn input_map(&self, q: &DVector<f64>) -> Option<DMatrix<f64>> {
+        Some(self.input_matrix(q[2]))
+    }
 }
 
 /// Registry line of the omnidirectional vehicle; the defaults are the

@@ -6,6 +6,7 @@
 //! plus one line here.
 
 pub mod channel;
+pub mod formation;
 pub mod mrrc;
 pub mod plant;
 pub mod reference;
@@ -32,10 +33,12 @@ pub static REGISTRY: &[&KindEntry] = &[
     &mrrc::ENTRY,
     &teleop_master::ENTRY,
     &teleop_slave::ENTRY,
+    &formation::ENTRY,
 ];
 
 /// THE registry of scenario metrics (`[metrics] kind = "..."`): one line each.
-pub static METRICS: &[&MetricEntry] = &[&mrrc::METRICS, &teleop_master::METRICS];
+pub static METRICS: &[&MetricEntry] =
+    &[&mrrc::METRICS, &teleop_master::METRICS, &formation::METRICS];
 
 /// How a graph file selects a kind: `kind = "<kind>"`, and where several
 /// kinds share that word, a second field (`law = "mrrc"`, `mode = "teleop"`).

@@ -242,7 +242,8 @@ impl NodeLogic for MrrcLogic {
             port: 0,
             body: Body::Wave {
                 w: o.w_m.as_slice().to_vec(),
-                b: self.ctl.params().b,
+                b: vec![self.ctl.params().b],
+                q_hat: Vec::new(),
             },
         });
         out.push(Emit::Body {

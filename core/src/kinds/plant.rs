@@ -37,6 +37,24 @@ pub struct PlantSpec {
     pub substeps: usize,
     /// A wall the plant can touch, with its force sensor.
     pub wall: Option<Wall>,
+    /// How the commanded generalized force reaches a model with an input
+    /// map B(q) (the omni-wheels of (4.29)).
+    pub input_map: InputMap,
+}
+
+/// Actuation of a model whose input enters through B(q).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum InputMap {
+    /// The model has no input map: the command is the generalized force.
+    Direct,
+    /// (4.30) as printed: the wheels get û = B(q̂)⁻¹u with q̂ the
+    /// configuration the controller measured (echoed in the wave, so
+    /// q̂ = q(t - T1 - T2)); the plant feels B(q(t)) û ≈ u while the heading
+    /// varies slowly. Until a wave with q̂ arrives the plant uses `Exact`.
+    Delayed,
+    /// The vehicle inverts B with its own current configuration: the plant
+    /// feels exactly u.
+    Exact,
 }
 
 fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
@@ -58,6 +76,24 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let qd0 = vec_of("qd0")?;
     let substeps = r.opt_u64("substeps")?.unwrap_or(4).max(1) as usize;
     let wall = parse_wall(r, n)?;
+    let has_map = m.input_map(&DVector::from_vec(q0.clone())).is_some();
+    let input_map = match (r.opt_str("input_map")?.as_deref(), has_map) {
+        (None, false) => InputMap::Direct,
+        (None | Some("delayed"), true) => InputMap::Delayed,
+        (Some("exact"), true) => InputMap::Exact,
+        (Some(x), true) => {
+            return Err(r.error(
+                "input_map",
+                format!("unknown input map \"{x}\" (known: delayed (4.30), exact)"),
+            ))
+        }
+        (Some(_), false) => {
+            return Err(r.error(
+                "input_map",
+                format!("model {name} takes the generalized force directly: it has no input map"),
+            ))
+        }
+    };
     Ok(Kind::new(PlantSpec {
         model,
         dof: n,
@@ -66,6 +102,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         qd0,
         substeps,
         wall,
+        input_map,
     }))
 }
 
@@ -118,8 +155,13 @@ pub struct PlantLogic {
     timing: LoopTiming,
     tau: DVector<f64>,
     w: DVector<f64>,
-    b: f64,
+    /// Impedance per coordinate of the applied wave (0 before any).
+    b: Vec<f64>,
     wall: Option<Wall>,
+    /// A second copy of the model for the input map inside the step.
+    map: Option<(InputMap, Box<dyn crate::dynamics::LagrangianModel>)>,
+    /// q̂ echoed by the controller with the wave, for (4.30).
+    q_hat: Option<DVector<f64>>,
 }
 
 impl PlantLogic {
@@ -136,8 +178,13 @@ impl PlantLogic {
             timing: LoopTiming::of(spec),
             tau: DVector::zeros(n),
             w: DVector::zeros(n),
-            b: 0.0,
+            b: vec![0.0; n],
             wall: p.wall.clone(),
+            map: match p.input_map {
+                InputMap::Direct => None,
+                m => Some((m, p.model.build().map_err(|e| e.to_string())?)),
+            },
+            q_hat: None,
         })
     }
 }
@@ -149,20 +196,29 @@ impl NodeLogic for PlantLogic {
     fn on_message(&mut self, _now: f64, _input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.plant.model.dof();
         match &env.body {
-            Body::Wave { w, b } => {
+            Body::Wave { w, b, q_hat } => {
                 if w.len() != n {
                     return Err(format!(
                         "wave with {} entries for a {n}-coordinate plant",
                         w.len()
                     ));
                 }
-                if *b <= 0.0 {
-                    return Err(format!("wave impedance b = {b} must be > 0"));
+                if !(b.len() == 1 || b.len() == n) || b.iter().any(|x| *x <= 0.0) {
+                    return Err(format!("wave impedance {b:?}: one entry or {n}, each > 0"));
+                }
+                if !(q_hat.is_empty() || q_hat.len() == n) {
+                    return Err(format!(
+                        "q_hat with {} entries for a {n}-coordinate plant",
+                        q_hat.len()
+                    ));
                 }
                 self.w = DVector::from_vec(w.clone());
-                self.b = *b;
-                // (3.10)
-                self.tau = self.w.map(|w| scattering::plant_tau(*b, w));
+                self.b = (0..n).map(|j| scattering::impedance(b, j)).collect();
+                // (3.10), (4.11), per coordinate
+                self.tau = DVector::from_fn(n, |j, _| scattering::plant_tau(self.b[j], self.w[j]));
+                if !q_hat.is_empty() {
+                    self.q_hat = Some(DVector::from_vec(q_hat.clone()));
+                }
             }
             Body::Torque { tau } => {
                 if tau.len() != n {
@@ -173,7 +229,7 @@ impl NodeLogic for PlantLogic {
                 }
                 self.tau = DVector::from_vec(tau.clone());
                 self.w = DVector::zeros(n);
-                self.b = 0.0;
+                self.b = vec![0.0; n];
             }
             other => {
                 return Err(format!(
@@ -199,11 +255,30 @@ impl NodeLogic for PlantLogic {
                 q: s.q.as_slice().to_vec(),
                 qd: s.qd.as_slice().to_vec(),
                 w: self.w.as_slice().to_vec(),
-                b: self.b,
+                b: self.b.clone(),
                 f: f.as_slice().to_vec(),
             },
         });
         let tau = self.tau.clone();
+        // (4.30) as printed: wheel forces from the echoed q̂, felt through
+        // B(q(t)) continuously within the step
+        if let (Some((InputMap::Delayed, model)), Some(q_hat)) = (&self.map, &self.q_hat) {
+            let u_hat = model.input_map(q_hat).and_then(|b| b.lu().solve(&tau));
+            if let Some(u_hat) = u_hat {
+                let zero = DVector::zeros(n);
+                let wall = self.wall.clone();
+                self.plant.step_with(&zero, self.timing.period, |q, qd| {
+                    let mut f = model
+                        .input_map(q)
+                        .map_or_else(|| u_hat.clone(), |b| b * &u_hat);
+                    if let Some(w) = &wall {
+                        f += w.force(q, qd);
+                    }
+                    f
+                });
+                return;
+            }
+        }
         match self.wall.clone() {
             // the contact force acts continuously within the step
             Some(wall) => self

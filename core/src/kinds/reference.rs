@@ -1,6 +1,7 @@
 //! Kind `reference` (`kind = "master"`, `mode = "reference"` or no mode):
-//! the command source of Chapter 3, publishing q_d(t) on `reference` from a
-//! piecewise-constant schedule.
+//! the command source, publishing q_d(t) on `reference` from a schedule of
+//! entries `at`, `q_d` and an optional `rate` (q_d(t) = q_d + rate (t - at)
+//! until the next entry: Chapter 4's q_d(t) = [t/20, 5, 0]).
 
 use super::{from_json, own_ports, Kind, KindEntry, KindSpec, ParseCtx, Select};
 use crate::config::{ConfigError, Reader};
@@ -29,6 +30,9 @@ pub static ENTRY: KindEntry = KindEntry {
 pub struct ReferenceSpec {
     /// (start time, q_d) pairs, sorted by time, the first at t = 0.
     pub schedule: Vec<(f64, Vec<f64>)>,
+    /// Per entry, dq_d/dt while it holds (empty: constant).
+    #[serde(default)]
+    pub rates: Vec<Vec<f64>>,
 }
 
 impl ReferenceSpec {
@@ -40,10 +44,16 @@ impl ReferenceSpec {
 
 fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let mut schedule: Vec<(f64, Vec<f64>)> = Vec::new();
+    let mut rates = Vec::new();
     for s in r.tables("schedule")? {
         let at = s.f64("at")?;
         let q_d = s.vec_f64("q_d")?;
+        let rate = match s.opt_vec_f64("rate")? {
+            None => vec![0.0; q_d.len()],
+            Some(_) => s.vec_len("rate", q_d.len())?,
+        };
         s.finish()?;
+        rates.push(rate);
         if let Some((prev, q)) = schedule.last() {
             if at <= *prev {
                 return Err(s.error(
@@ -68,7 +78,10 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
             "missing (expected [[nodes.<name>.schedule]] entries with `at` and `q_d`)",
         ));
     }
-    Ok(Kind::new(ReferenceSpec { schedule }))
+    if rates.iter().all(|r| r.iter().all(|x| *x == 0.0)) {
+        rates.clear(); // constant pieces: the Chapter 3 schedules
+    }
+    Ok(Kind::new(ReferenceSpec { schedule, rates }))
 }
 
 impl KindSpec for ReferenceSpec {
@@ -81,6 +94,7 @@ impl KindSpec for ReferenceSpec {
     fn build(&self, me: &NodeSpec, _g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         Ok(Box::new(ReferenceLogic {
             schedule: self.schedule.clone(),
+            rates: self.rates.clone(),
             timing: LoopTiming::of(me),
         }))
     }
@@ -92,17 +106,22 @@ impl KindSpec for ReferenceSpec {
 /// Publishes q_d(t) at every tick.
 pub struct ReferenceLogic {
     schedule: Vec<(f64, Vec<f64>)>,
+    rates: Vec<Vec<f64>>,
     timing: LoopTiming,
 }
 
 impl ReferenceLogic {
-    pub fn q_d(&self, t: f64) -> &[f64] {
+    pub fn q_d(&self, t: f64) -> Vec<f64> {
         let i = self
             .schedule
             .iter()
             .rposition(|(at, _)| *at <= t)
             .unwrap_or(0);
-        &self.schedule[i].1
+        let (at, q) = &self.schedule[i];
+        match self.rates.get(i) {
+            Some(r) => q.iter().zip(r).map(|(q, r)| q + r * (t - at)).collect(),
+            None => q.clone(),
+        }
     }
 }
 
@@ -116,9 +135,7 @@ impl NodeLogic for ReferenceLogic {
     fn on_tick(&mut self, now: f64, out: &mut Vec<Emit>) {
         out.push(Emit::Body {
             port: 0,
-            body: Body::Reference {
-                q_d: self.q_d(now).to_vec(),
-            },
+            body: Body::Reference { q_d: self.q_d(now) },
         });
     }
 }

@@ -39,13 +39,24 @@ pub fn plant_return_wave(b: f64, w: f64, qd: f64) -> f64 {
     w - (2.0 * b).sqrt() * qd
 }
 
-/// |v|² of the returning wave (3.11) for a whole vector: what the channel's
-/// energy accounting integrates for a plant state message.
-pub fn return_wave_power(b: f64, w: &[f64], qd: &[f64]) -> f64 {
+/// The impedance of coordinate `j` of a wave impedance given as one entry
+/// (a scalar b, Chapter 3) or one per coordinate (a diagonal b_i, Chapter 4).
+pub fn impedance(b: &[f64], j: usize) -> f64 {
+    if b.len() == 1 {
+        b[0]
+    } else {
+        b[j]
+    }
+}
+
+/// |v|² of the returning wave (3.11)/(4.12) for a whole vector: what the
+/// channel's energy accounting integrates for a plant state message.
+pub fn return_wave_power(b: &[f64], w: &[f64], qd: &[f64]) -> f64 {
     w.iter()
         .zip(qd)
-        .map(|(w, v)| {
-            let r = plant_return_wave(b, *w, *v);
+        .enumerate()
+        .map(|(j, (w, v))| {
+            let r = plant_return_wave(impedance(b, j), *w, *v);
             r * r
         })
         .sum()

@@ -41,7 +41,9 @@ pub fn wave_power(body: &Body) -> Option<f64> {
     match body {
         Body::Wave { w, .. } => Some(w.iter().map(|x| x * x).sum()),
         Body::TeleopWave { wave, .. } => Some(wave.iter().map(|x| x * x).sum()),
-        Body::State { w, qd, b, .. } if *b > 0.0 => Some(scattering::return_wave_power(*b, w, qd)),
+        Body::State { w, qd, b, .. } if b.iter().all(|x| *x > 0.0) && !b.is_empty() => {
+            Some(scattering::return_wave_power(b, w, qd))
+        }
         _ => None,
     }
 }

@@ -1,0 +1,536 @@
+//! Kind `formation-mrrc` (`kind = "controller"`, `law = "formation-mrrc"`):
+//! the centralized multi-agent MRRC of Chapter 4 (Fig. 4.2), one reference
+//! model and one scattering block per agent (`laws/formation.rs`).
+//!
+//! Inputs: `reference` (q_d) and `states` (one key per agent, in the order
+//! of `agents`, each the agent's state through its own channel route).
+//! Outputs: `wave_<agent>` (w_m_i with b_i and the measured q echoed for
+//! (4.30)) and `monitor`. Cross-checks: every agent is a plant with as many
+//! coordinates, its state input comes from it, b_i < ρ_i (Theorem 4.3.1),
+//! and the offsets satisfy (4.3). q_md_i(0) = q_i(0) - γ_i (Corollary
+//! 4.3.1) from the agents' q0. Owns the formation metrics.
+
+use super::plant::PlantSpec;
+use super::reference::ReferenceSpec;
+use super::{
+    from_json, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
+    Select,
+};
+use crate::config::{ConfigError, Reader};
+use crate::graph::{trace_origin, Graph, NodeSpec};
+use crate::laws::formation::{AgentBlock, AgentMeasurement, FormationMrrc, FormationParams};
+use crate::metrics::{norm, Series, SeriesSource};
+use crate::msg::{Body, Envelope};
+use crate::node::{Emit, LoopTiming, NodeLogic};
+use nalgebra::DVector;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use std::any::Any;
+
+pub static ENTRY: KindEntry = KindEntry {
+    name: "formation-mrrc",
+    kind: "controller",
+    select: Some(Select {
+        field: "law",
+        value: "formation-mrrc",
+        default: false,
+    }),
+    binary: "controller-node",
+    periodic: true,
+    parse,
+    from_json: from_json::<FormationSpec>,
+    doc: "multi-agent MRRC: one reference model, N scattering blocks (Chapter 4)",
+};
+
+pub static METRICS: MetricEntry = MetricEntry {
+    name: "formation",
+    roles: &["controller", "reference"],
+    params: &[("settle_tolerance", 0.05)],
+    compute: metrics,
+};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FormationSpec {
+    /// The agents' plant nodes, in the order of the `states` input.
+    pub agents: Vec<String>,
+    pub a_m: Vec<f64>,
+    pub k_d: Vec<f64>,
+    /// Per agent: diagonal b_i, diagonal K_m_i, offset γ_i.
+    pub b: Vec<Vec<f64>>,
+    pub k_m: Vec<Vec<f64>>,
+    pub gamma: Vec<Vec<f64>>,
+    /// q_m(0); `None`: the centroid of the q_md_i(0).
+    pub q_m0: Option<Vec<f64>>,
+    pub substeps: usize,
+}
+
+fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    let agents = r
+        .opt_strings("agents")?
+        .ok_or_else(|| r.error("agents", "missing (expected the agents' plant nodes)"))?;
+    if agents.is_empty() {
+        return Err(r.error("agents", "name at least one agent"));
+    }
+    let a_m = r.vec_f64("a_m")?;
+    let n = a_m.len();
+    if let Some((j, x)) = a_m.iter().enumerate().find(|(_, x)| **x >= 0.0) {
+        return Err(r.error(
+            "a_m",
+            format!("entry {j} = {x}: A_m must be Hurwitz, (4.4)"),
+        ));
+    }
+    let k_d = r.vec_len("k_d", n)?;
+    r.positive_entries("k_d", &k_d, "K_d must be positive definite, (4.5)")?;
+    let per_agent = |key: &str| -> Result<Vec<Vec<f64>>, ConfigError> {
+        let m = r
+            .opt_matrix(key, n)?
+            .ok_or_else(|| r.error(key, "missing (one row per agent)"))?;
+        if m.len() != agents.len() {
+            return Err(r.error(
+                key,
+                format!("has {} rows, there are {} agents", m.len(), agents.len()),
+            ));
+        }
+        Ok(m)
+    };
+    let b = per_agent("b")?;
+    let k_m = per_agent("k_m")?;
+    let gamma = per_agent("gamma")?;
+    for (i, (bi, ki)) in b.iter().zip(&k_m).enumerate() {
+        if bi.iter().chain(ki).any(|x| *x <= 0.0) {
+            return Err(r.error(
+                if bi.iter().any(|x| *x <= 0.0) {
+                    "b"
+                } else {
+                    "k_m"
+                },
+                format!(
+                    "agent {} ({}): b_i and K_m_i must be positive definite, (4.6)",
+                    i + 1,
+                    agents[i]
+                ),
+            ));
+        }
+    }
+    // (4.3): distinct offsets that sum to zero
+    for j in 0..n {
+        let s: f64 = gamma.iter().map(|g| g[j]).sum();
+        if s.abs() > 1e-9 {
+            return Err(r.error(
+                "gamma",
+                format!("coordinate {j} of the offsets sums to {s}: (4.3) needs Σ γ_i = 0"),
+            ));
+        }
+    }
+    for i in 0..gamma.len() {
+        for k in i + 1..gamma.len() {
+            if gamma[i] == gamma[k] {
+                return Err(r.error(
+                    "gamma",
+                    format!(
+                        "agents {} and {} have the same offset: (4.3) needs γ_i ≠ γ_j",
+                        agents[i], agents[k]
+                    ),
+                ));
+            }
+        }
+    }
+    let q_m0 = match r.opt_vec_f64("q_m0")? {
+        None => None,
+        Some(_) => Some(r.vec_len("q_m0", n)?),
+    };
+    let substeps = r.opt_u64("substeps")?.unwrap_or(1).max(1) as usize;
+    Ok(Kind::new(FormationSpec {
+        agents,
+        a_m,
+        k_d,
+        b,
+        k_m,
+        gamma,
+        q_m0,
+        substeps,
+    }))
+}
+
+impl FormationSpec {
+    fn plant<'a>(&self, nodes: &'a [NodeSpec], i: usize) -> Option<&'a PlantSpec> {
+        nodes
+            .iter()
+            .find(|n| n.name == self.agents[i])
+            .and_then(|n| n.kind.get::<PlantSpec>())
+    }
+
+    /// The law's parameters, with q_md_i(0) = q_i(0) - γ_i (Corollary 4.3.1).
+    pub fn law(&self, nodes: &[NodeSpec]) -> Result<FormationParams, String> {
+        let n = self.a_m.len();
+        let mut agents = Vec::new();
+        for i in 0..self.agents.len() {
+            let p = self
+                .plant(nodes, i)
+                .ok_or_else(|| format!("no plant node named {}", self.agents[i]))?;
+            agents.push(AgentBlock {
+                b: self.b[i].clone(),
+                k_m: self.k_m[i].clone(),
+                q_md0: (0..n).map(|j| p.q0[j] - self.gamma[i][j]).collect(),
+            });
+        }
+        let q_m0 = self.q_m0.clone().unwrap_or_else(|| {
+            (0..n)
+                .map(|j| agents.iter().map(|a| a.q_md0[j]).sum::<f64>() / agents.len() as f64)
+                .collect()
+        });
+        Ok(FormationParams {
+            a_m: self.a_m.clone(),
+            k_d: self.k_d.clone(),
+            q_m0,
+            agents,
+        })
+    }
+}
+
+impl KindSpec for FormationSpec {
+    fn entry(&self) -> &'static KindEntry {
+        &ENTRY
+    }
+    fn outputs(&self, node: &str) -> Vec<(String, String)> {
+        let mut v: Vec<(String, String)> = self
+            .agents
+            .iter()
+            .map(|a| (format!("wave_{a}"), format!("{node}/wave_{a}")))
+            .collect();
+        v.push(("monitor".into(), format!("{node}/monitor")));
+        v
+    }
+    fn input_ports(&self) -> Vec<PortDecl> {
+        vec![PortDecl::one("reference"), PortDecl::many("states")]
+    }
+    fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
+        let r = cx.table;
+        let n = self.a_m.len();
+        let states: Vec<String> = me
+            .input_keys()
+            .into_iter()
+            .filter(|(p, _)| p.starts_with("states["))
+            .map(|(_, k)| k)
+            .collect();
+        if states.len() != self.agents.len() {
+            return Err(r.error(
+                "inputs",
+                format!(
+                    "`states` has {} keys, there are {} agents (one state per agent, in order)",
+                    states.len(),
+                    self.agents.len()
+                ),
+            ));
+        }
+        for (i, agent) in self.agents.iter().enumerate() {
+            let Some(p) = self.plant(cx.nodes, i) else {
+                return Err(r.error("agents", format!("no plant node named \"{agent}\"")));
+            };
+            if p.dof != n {
+                return Err(r.error(
+                    "agents",
+                    format!(
+                        "agent {agent} (model {}) has {} coordinates, the reference model {n}",
+                        p.model.name, p.dof
+                    ),
+                ));
+            }
+            // Theorem 4.3.1: b_i < ρ_i (a diagonal b_i: its largest entry)
+            let b_max = self.b[i].iter().cloned().fold(f64::MIN, f64::max);
+            if b_max >= p.rho {
+                return Err(r.error(
+                    "b",
+                    format!(
+                        "agent {} ({agent}): violates the stability condition b_i < ρ_i of Theorem 4.3.1: max b_i = {b_max} but plant `{agent}` (model {}) advertises ρ_i = {}",
+                        i + 1,
+                        p.model.name,
+                        p.rho
+                    ),
+                ));
+            }
+            if trace_origin(cx.nodes, &states[i]).as_deref() != Some(&format!("{agent}/state")) {
+                return Err(r.error(
+                    "inputs",
+                    format!(
+                        "`states` entry {i} ({}) is not the state of agent {agent}",
+                        states[i]
+                    ),
+                ));
+            }
+        }
+        let src = trace_origin(cx.nodes, &me.input_key("reference").unwrap_or_default())
+            .unwrap_or_default();
+        let src_node = src.split('/').next().unwrap_or_default();
+        match cx
+            .node(src_node)
+            .and_then(|x| x.kind.get::<ReferenceSpec>())
+        {
+            Some(m) if m.dof() != n => Err(r.error(
+                "inputs",
+                format!(
+                    "reference from `{src_node}` has {} coordinates, the agents {n}",
+                    m.dof()
+                ),
+            )),
+            Some(_) => Ok(()),
+            None => Err(r.error(
+                "inputs",
+                format!("input `reference` ({src}) must come from a master node"),
+            )),
+        }
+    }
+    fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
+        let mut ctl = FormationMrrc::new(self.law(&g.nodes)?);
+        ctl.substeps = self.substeps;
+        Ok(Box::new(FormationLogic {
+            timing: LoopTiming::of(me),
+            q_d: None,
+            meas: vec![None; self.agents.len()],
+            ctl,
+        }))
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
+
+/// The coordinator: input 0 = reference, 1..=N = agent states; outputs
+/// 0..N = waves, N = monitor.
+pub struct FormationLogic {
+    ctl: FormationMrrc,
+    timing: LoopTiming,
+    q_d: Option<DVector<f64>>,
+    meas: Vec<Option<AgentMeasurement>>,
+}
+
+impl NodeLogic for FormationLogic {
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
+    }
+    fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
+        let n = self.ctl.dof();
+        match (input, &env.body) {
+            (0, Body::Reference { q_d }) if q_d.len() == n => {
+                self.q_d = Some(DVector::from_vec(q_d.clone()));
+            }
+            (i, Body::State { q, qd, w, .. })
+                if i >= 1
+                    && i <= self.meas.len()
+                    && q.len() == n
+                    && qd.len() == n
+                    && w.len() == n =>
+            {
+                self.meas[i - 1] = Some(AgentMeasurement {
+                    q: DVector::from_vec(q.clone()),
+                    qd: DVector::from_vec(qd.clone()),
+                    w: DVector::from_vec(w.clone()),
+                });
+            }
+            (i, b) => {
+                return Err(format!(
+                    "unexpected {} ({n} coordinates expected) on input {i}",
+                    b.kind()
+                ))
+            }
+        }
+        Ok(())
+    }
+    fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
+        let q_d = self.q_d.clone().unwrap_or_else(|| self.ctl.q_m.clone());
+        let (q_m, qd_m) = (self.ctl.q_m.clone(), self.ctl.qd_m.clone());
+        let q_md: Vec<f64> = self
+            .ctl
+            .q_md
+            .iter()
+            .flat_map(|v| v.iter().copied())
+            .collect();
+        let o = self.ctl.step(&q_d, &self.meas, self.timing.period);
+        for (i, w) in o.w_m.iter().enumerate() {
+            out.push(Emit::Body {
+                port: i,
+                body: Body::Wave {
+                    w: w.as_slice().to_vec(),
+                    b: self.ctl.params().agents[i].b.clone(),
+                    q_hat: self.meas[i]
+                        .as_ref()
+                        .map(|m| m.q.as_slice().to_vec())
+                        .unwrap_or_default(),
+                },
+            });
+        }
+        out.push(Emit::Body {
+            port: o.w_m.len(),
+            body: Body::FormationMonitor {
+                q_m: q_m.as_slice().to_vec(),
+                qd_m: qd_m.as_slice().to_vec(),
+                q_d: q_d.as_slice().to_vec(),
+                q_md,
+                tau_m: o.tau_m.iter().flat_map(|v| v.iter().copied()).collect(),
+            },
+        });
+    }
+}
+
+/// Per agent, from its true state and q_d(t) + γ_i: the final position
+/// error ‖(x_d + γ_i1, y_d + γ_i2) - (x_i, y_i)‖ (Figs 4.5, 4.8), the
+/// final heading error |φ_d + γ_i3 - φ_i| (Figs 4.6, 4.9), and when the
+/// position error last entered the tolerance; the centroid's final error
+/// ‖(1/N) Σ q_i - q_d‖ (4.28). Coordinates past the first two count as
+/// heading.
+fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, String> {
+    let ctl = g
+        .node(m.role("controller"))
+        .and_then(|n| n.kind.get::<FormationSpec>())
+        .ok_or_else(|| format!("{} is not a formation controller", m.role("controller")))?;
+    let reference = src.series(m.role("reference"), "reference")?;
+    let tol = m.param("settle_tolerance");
+    let mut agents = Vec::new();
+    let mut finals: Vec<Vec<f64>> = Vec::new();
+    let mut t_end = f64::NAN;
+    for (i, a) in ctl.agents.iter().enumerate() {
+        let s: std::borrow::Cow<Series> = src.series(a, "state")?;
+        let qc = s.vector_cols("q");
+        let tc = s.col("t").unwrap_or(0);
+        let n = qc.len();
+        let split = n.min(2);
+        let err_at = |row: &Vec<f64>| -> Option<(f64, f64)> {
+            let qd = reference.vector_at("q_d", row[tc])?;
+            let e: Vec<f64> = (0..n)
+                .map(|j| qd[j] + ctl.gamma[i][j] - row[qc[j]])
+                .collect();
+            Some((norm(&e[..split]), norm(&e[split..])))
+        };
+        let mut settled: Option<f64> = None;
+        for row in &s.rows {
+            match err_at(row) {
+                Some((p, _)) if p < tol => {
+                    settled.get_or_insert(row[tc]);
+                }
+                Some(_) => settled = None,
+                None => {}
+            }
+        }
+        let last = s.rows.last().ok_or_else(|| format!("{a}: no samples"))?;
+        t_end = last[tc];
+        let (pos, head) = err_at(last).unwrap_or((f64::NAN, f64::NAN));
+        finals.push(qc.iter().map(|&c| last[c]).collect());
+        agents.push(json!({
+            "agent": a,
+            "final_q": qc.iter().map(|&c| last[c]).collect::<Vec<f64>>(),
+            "final_position_error": pos,
+            "final_heading_error": head,
+            "position_settle_time_s": settled,
+        }));
+    }
+    let q_d = reference.vector_at("q_d", t_end).unwrap_or_default();
+    let centroid: Vec<f64> = (0..q_d.len())
+        .map(|j| finals.iter().map(|f| f[j]).sum::<f64>() / finals.len() as f64)
+        .collect();
+    let c_err: Vec<f64> = centroid.iter().zip(&q_d).map(|(c, d)| c - d).collect();
+    let worst = |k: &str| {
+        agents
+            .iter()
+            .map(|a| a[k].as_f64().unwrap_or(f64::NAN))
+            .fold(0.0f64, f64::max)
+    };
+    Ok(json!({
+        "final_t": t_end,
+        "final_q_d": q_d,
+        "agents": agents,
+        "max_final_position_error": worst("final_position_error"),
+        "max_final_heading_error": worst("final_heading_error"),
+        "final_centroid": centroid,
+        "final_centroid_error": norm(&c_err),
+        "settle_tolerance": tol,
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::graph::Graph;
+    use crate::metrics::SeriesStore;
+    use crate::msg::Envelope;
+    use crate::sim::{SimSink, Simulator};
+    use serde_json::Value;
+
+    struct Keep(SeriesStore);
+    impl SimSink for Keep {
+        fn published(&mut self, node: &str, port: &str, _k: &str, now: f64, env: &Envelope) {
+            let t = if env.hops > 0 { env.due } else { now };
+            self.0.push(node, port, t, env);
+        }
+        fn refused(&mut self, n: &str, p: &str, w: &str) {
+            panic!("{n}.{p} refused: {w}");
+        }
+    }
+
+    fn run(src: &str, sets: &[&str]) -> (Value, Value) {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        let g = Graph::from_toml("f.toml", src, &sets).unwrap_or_else(|e| panic!("{e}"));
+        let mut s = Simulator::new(&g).unwrap();
+        let mut k = Keep(SeriesStore::default());
+        s.run(g.duration, &mut k);
+        let net = s
+            .finish(&mut k)
+            .into_iter()
+            .find(|(n, _)| n == "net")
+            .unwrap()
+            .1;
+        let m = crate::kinds::compute_metrics(g.metrics.as_ref().unwrap(), &g, &k.0).unwrap();
+        (m, net)
+    }
+
+    fn err(m: &Value, i: usize, k: &str) -> f64 {
+        m["agents"][i][k].as_f64().unwrap()
+    }
+
+    /// Figs 4.4-4.6: with per-vehicle delays the four vehicles reach the
+    /// trapezoid around q_d (Corollary 4.3.1) up to the sampled loop's
+    /// O(dt) residual, and no line of the channel ever generates energy.
+    #[test]
+    fn static_formation_converges_with_per_vehicle_delays() {
+        let src = include_str!("../../../launch/graphs/formation_static.toml");
+        let (m, net) = run(src, &[]);
+        for i in 0..4 {
+            assert!(
+                err(&m, i, "final_position_error") < 0.06,
+                "{}",
+                m["agents"][i]
+            );
+            assert!(
+                err(&m, i, "final_heading_error") < 0.02,
+                "{}",
+                m["agents"][i]
+            );
+        }
+        assert!(m["final_centroid_error"].as_f64().unwrap() < 0.01, "{m}");
+        for r in net["routes"].as_array().unwrap() {
+            assert!(r["energy"]["min"].as_f64().unwrap() >= -1e-9, "{r}");
+        }
+        // the printed (4.30) and the exact inversion end in the same place
+        let (mx, _) = run(src, &["nodes.vehicle{i}.input_map=exact"]);
+        for i in 0..4 {
+            let d = err(&m, i, "final_position_error") - err(&mx, i, "final_position_error");
+            assert!(d.abs() < 0.01, "vehicle {}: {d}", i + 1);
+        }
+    }
+
+    /// Figs 4.7-4.9: the moving formation is followed with a constant lag
+    /// along the direction of motion and none across it.
+    #[test]
+    fn moving_formation_follows_with_a_constant_lag() {
+        let src = include_str!("../../../launch/graphs/formation_moving.toml");
+        let (m, _) = run(src, &[]);
+        let q_d = m["final_q_d"].as_array().unwrap();
+        assert!((q_d[0].as_f64().unwrap() - 80.0 / 20.0).abs() < 0.01, "{m}");
+        let gamma = [[-0.5, 1.5], [0.5, 0.65], [0.5, -0.65], [-0.5, -1.5]];
+        for (i, g) in gamma.iter().enumerate() {
+            let q = m["agents"][i]["final_q"].as_array().unwrap();
+            let lag = q_d[0].as_f64().unwrap() + g[0] - q[0].as_f64().unwrap();
+            let across = q_d[1].as_f64().unwrap() + g[1] - q[1].as_f64().unwrap();
+            assert!(lag > 0.2 && lag < 0.6, "vehicle {}: lag {lag}", i + 1);
+            assert!(across.abs() < 0.06, "vehicle {}: {across}", i + 1);
+        }
+    }
+}
