@@ -376,14 +376,18 @@ impl NodeLogic for FormationLogic {
 /// error ‖(x_d + γ_i1, y_d + γ_i2) - (x_i, y_i)‖ (Figs 4.5, 4.8), the
 /// final heading error |φ_d + γ_i3 - φ_i| (Figs 4.6, 4.9), and when the
 /// position error last entered the tolerance; the centroid's final error
-/// ‖(1/N) Σ q_i - q_d‖ (4.28). Coordinates past the first two count as
-/// heading.
+/// ‖(1/N) Σ q_i - q_d‖ (4.28); and how far the identity (4.26) that drives
+/// Corollary 4.3.1, q_md_i(t) - q_md_i(0) → q_i(t) - q_i(0), is from holding
+/// at the end of the run. Coordinates past the first two count as heading.
 fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, String> {
     let ctl = g
         .node(m.role("controller"))
         .and_then(|n| n.kind.get::<FormationSpec>())
         .ok_or_else(|| format!("{} is not a formation controller", m.role("controller")))?;
     let reference = src.series(m.role("reference"), "reference")?;
+    let monitor = src.series(m.role("controller"), "monitor")?;
+    let law = ctl.law(&g.nodes)?;
+    let q_md_end = monitor.last_vector("q_md").unwrap_or_default();
     let tol = m.param("settle_tolerance");
     let mut agents = Vec::new();
     let mut finals: Vec<Vec<f64>> = Vec::new();
@@ -415,12 +419,23 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
         t_end = last[tc];
         let (pos, head) = err_at(last).unwrap_or((f64::NAN, f64::NAN));
         finals.push(qc.iter().map(|&c| last[c]).collect());
+        // (4.26): q_md_i(t) - q_md_i(0) -> q_i(t) - q_i(0); at the end of the run
+        let q0 = &s.rows[0];
+        let identity = (0..n)
+            .map(|j| {
+                let md = q_md_end.get(i * n + j).copied().unwrap_or(f64::NAN);
+                (md - law.agents[i].q_md0[j]) - (last[qc[j]] - q0[qc[j]])
+            })
+            .map(|x| x * x)
+            .sum::<f64>()
+            .sqrt();
         agents.push(json!({
             "agent": a,
             "final_q": qc.iter().map(|&c| last[c]).collect::<Vec<f64>>(),
             "final_position_error": pos,
             "final_heading_error": head,
-            "position_settle_time_s": settled,
+            "settle_time_s": settled,
+            "identity_4_26_final_violation": identity,
         }));
     }
     let q_d = reference.vector_at("q_d", t_end).unwrap_or_default();
@@ -505,6 +520,14 @@ mod tests {
             );
         }
         assert!(m["final_centroid_error"].as_f64().unwrap() < 0.01, "{m}");
+        // (4.26) at the end: the sampled loop's residual, the same few cm
+        for i in 0..4 {
+            assert!(
+                err(&m, i, "identity_4_26_final_violation") < 0.06,
+                "{}",
+                m["agents"][i]
+            );
+        }
         for r in net["routes"].as_array().unwrap() {
             assert!(r["energy"]["min"].as_f64().unwrap() >= -1e-9, "{r}");
         }
