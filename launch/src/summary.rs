@@ -273,6 +273,27 @@ pub fn delays_subtitle(g: &Graph) -> String {
     }
     if parts.is_empty() {
         String::new()
+    } else if parts.len() > 4 {
+        // many routes do not fit a title: their number and range
+        let d: Vec<f64> = g
+            .nodes
+            .iter()
+            .filter_map(|n| n.kind.get::<ChannelSpec>())
+            .flat_map(|c| c.routes.iter())
+            .map(|r| match &r.imp.delay {
+                lagnet::net::DelayModel::Constant(v) => *v,
+                lagnet::net::DelayModel::Sine { base, .. } => *base,
+                lagnet::net::DelayModel::Walk { min, .. } => *min,
+                lagnet::net::DelayModel::Trace { .. } => f64::NAN,
+            })
+            .filter(|x| x.is_finite())
+            .collect();
+        let (lo, hi) = d
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
+                (a.min(*x), b.max(*x))
+            });
+        format!("{} routes, delays {lo}-{hi} s", parts.len())
     } else {
         format!("delays: {}", parts.join(", "))
     }
