@@ -83,6 +83,12 @@ pub enum Body {
         q_md: Vec<f64>,
         tau_m: Vec<f64>,
     },
+    /// Formation errors per agent, from the true states (Figs 4.5-4.6):
+    /// ‖(x_d + γ_i1, y_d + γ_i2) - (x_i, y_i)‖ and |φ_d + γ_i3 - φ_i|.
+    FormationErrors {
+        position: Vec<f64>,
+        heading: Vec<f64>,
+    },
     /// Wave energy stored in each route of a channel, (3.15)/(5.13).
     ChannelEnergy { stored: Vec<f64> },
     /// Teleoperation wave (u_m or v_s) with the diagonal impedance it was
@@ -145,6 +151,7 @@ impl Body {
             Body::Reference { .. } => "reference",
             Body::MrrcMonitor { .. } => "mrrc_monitor",
             Body::FormationMonitor { .. } => "formation_monitor",
+            Body::FormationErrors { .. } => "formation_errors",
             Body::ChannelEnergy { .. } => "channel_energy",
             Body::TeleopWave { .. } => "teleop_wave",
             Body::TeleopMonitor { .. } => "teleop_monitor",
@@ -179,6 +186,9 @@ impl Body {
                 ("energy", energy),
             ],
             Body::ChannelEnergy { stored } => vec![("stored", stored)],
+            Body::FormationErrors { position, heading } => {
+                vec![("position", position), ("heading", heading)]
+            }
             Body::FormationMonitor {
                 q_m,
                 qd_m,

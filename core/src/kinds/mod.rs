@@ -7,6 +7,7 @@
 
 pub mod channel;
 pub mod formation;
+pub mod formation_errors;
 pub mod mrrc;
 pub mod plant;
 pub mod reference;
@@ -34,6 +35,7 @@ pub static REGISTRY: &[&KindEntry] = &[
     &teleop_master::ENTRY,
     &teleop_slave::ENTRY,
     &formation::ENTRY,
+    &formation_errors::ENTRY,
 ];
 
 /// THE registry of scenario metrics (`[metrics] kind = "..."`): one line each.
