@@ -117,6 +117,15 @@ impl NodeSpec {
         }
     }
 
+    /// The keys wired to a list port (empty if none).
+    pub fn input_list(&self, port: &str) -> Vec<String> {
+        match self.inputs.get(port) {
+            Some(InputKeys::Many(ks)) => ks.clone(),
+            Some(InputKeys::One(k)) => vec![k.clone()],
+            None => Vec::new(),
+        }
+    }
+
     /// Ports and keys of the declared inputs: `p` for a single key,
     /// `p[0]`, `p[1]`, ... for a list.
     pub fn declared_input_keys(&self, decls: &[PortDecl]) -> Vec<(String, String)> {

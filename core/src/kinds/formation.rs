@@ -11,7 +11,7 @@
 //! 4.3.1) from the agents' q0. Owns the formation metrics.
 
 use super::plant::PlantSpec;
-use super::reference::ReferenceSpec;
+use super::reference::check_reference_input;
 use super::{
     from_json, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
     Select,
@@ -207,12 +207,7 @@ impl KindSpec for FormationSpec {
     fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
         let r = cx.table;
         let n = self.a_m.len();
-        let states: Vec<String> = me
-            .input_keys()
-            .into_iter()
-            .filter(|(p, _)| p.starts_with("states["))
-            .map(|(_, k)| k)
-            .collect();
+        let states = me.input_list("states");
         if states.len() != self.agents.len() {
             return Err(r.error(
                 "inputs",
@@ -259,26 +254,7 @@ impl KindSpec for FormationSpec {
                 ));
             }
         }
-        let src = trace_origin(cx.nodes, &me.input_key("reference").unwrap_or_default())
-            .unwrap_or_default();
-        let src_node = src.split('/').next().unwrap_or_default();
-        match cx
-            .node(src_node)
-            .and_then(|x| x.kind.get::<ReferenceSpec>())
-        {
-            Some(m) if m.dof() != n => Err(r.error(
-                "inputs",
-                format!(
-                    "reference from `{src_node}` has {} coordinates, the agents {n}",
-                    m.dof()
-                ),
-            )),
-            Some(_) => Ok(()),
-            None => Err(r.error(
-                "inputs",
-                format!("input `reference` ({src}) must come from a master node"),
-            )),
-        }
+        check_reference_input(me, cx, n)
     }
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         let mut ctl = FormationMrrc::new(self.law(&g.nodes)?);

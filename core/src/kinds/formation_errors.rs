@@ -67,12 +67,7 @@ impl KindSpec for FormationErrorsSpec {
                 format!("no formation-mrrc controller named \"{}\"", self.controller),
             ));
         };
-        let states: Vec<String> = me
-            .input_keys()
-            .into_iter()
-            .filter(|(p, _)| p.starts_with("states["))
-            .map(|(_, k)| k)
-            .collect();
+        let states = me.input_list("states");
         let want: Vec<String> = f.agents.iter().map(|a| format!("{a}/state")).collect();
         if states != want {
             return Err(r.error(

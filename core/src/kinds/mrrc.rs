@@ -7,7 +7,7 @@
 //! advertises ρ > b (Theorem 3.3.1); its state input comes from that plant.
 
 use super::plant::PlantSpec;
-use super::reference::ReferenceSpec;
+use super::reference::check_reference_input;
 use super::{
     from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx,
     PortDecl, Select,
@@ -137,27 +137,7 @@ impl KindSpec for MrrcSpec {
                 format!("input `state` ({state}) is not the state of plant `{plant}`"),
             ));
         }
-        // The reference must come from a reference source of the same size.
-        let src = trace_origin(cx.nodes, &me.input_key("reference").unwrap_or_default())
-            .unwrap_or_default();
-        let src_node = src.split('/').next().unwrap_or_default();
-        match cx
-            .node(src_node)
-            .and_then(|x| x.kind.get::<ReferenceSpec>())
-        {
-            Some(m) if m.dof() != n => Err(r.error(
-                "inputs",
-                format!(
-                    "reference from `{src_node}` has {} coordinates, the plant has {n}",
-                    m.dof()
-                ),
-            )),
-            Some(_) => Ok(()),
-            None => Err(r.error(
-                "inputs",
-                format!("input `reference` ({src}) must come from a master node"),
-            )),
-        }
+        check_reference_input(me, cx, n)
     }
     fn build(&self, me: &NodeSpec, _g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         let mut m = Mrrc::new(self.params.clone()).map_err(|e| e.to_string())?;

@@ -3,9 +3,9 @@
 //! entries `at`, `q_d` and an optional `rate` (q_d(t) = q_d + rate (t - at)
 //! until the next entry: Chapter 4's q_d(t) = [t/20, 5, 0]).
 
-use super::{from_json, own_ports, Kind, KindEntry, KindSpec, ParseCtx, Select};
+use super::{from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, Select};
 use crate::config::{ConfigError, Reader};
-use crate::graph::{Graph, NodeSpec};
+use crate::graph::{trace_origin, Graph, NodeSpec};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
 use serde::{Deserialize, Serialize};
@@ -39,6 +39,33 @@ impl ReferenceSpec {
     /// Number of coordinates of q_d.
     pub fn dof(&self) -> usize {
         self.schedule[0].1.len()
+    }
+}
+
+/// The cross-check of a node whose `reference` input must come (possibly
+/// through routes) from a reference source with `n` coordinates.
+pub fn check_reference_input(me: &NodeSpec, cx: &CheckCtx, n: usize) -> Result<(), ConfigError> {
+    let r = cx.table;
+    let src =
+        trace_origin(cx.nodes, &me.input_key("reference").unwrap_or_default()).unwrap_or_default();
+    let src_node = src.split('/').next().unwrap_or_default();
+    match cx
+        .node(src_node)
+        .and_then(|x| x.kind.get::<ReferenceSpec>())
+    {
+        Some(m) if m.dof() != n => Err(r.error(
+            "inputs",
+            format!(
+                "reference from `{src_node}` has {} coordinates, `{}` expects {n}",
+                m.dof(),
+                me.name
+            ),
+        )),
+        Some(_) => Ok(()),
+        None => Err(r.error(
+            "inputs",
+            format!("input `reference` ({src}) must come from a master node"),
+        )),
     }
 }
 
