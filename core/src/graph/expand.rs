@@ -24,7 +24,8 @@
 //!   expression (`agent{i}`, `net/{i}_{j}`, `{i % n + 1}`); a string that
 //!   starts with `=` becomes the number it computes. Expressions have the
 //!   operators `+ - * / % ^`, comparisons, `&& || !`, parentheses, `pi`,
-//!   and sin, cos, tan, sqrt, abs, floor, ceil, round, min, max.
+//!   and sin, cos, tan, sqrt, abs, floor, ceil, round, min, max, and
+//!   `uniform(seed, k, lo, hi)`: a reproducible draw in [lo, hi) for index k.
 //! - In `nodes`, a template becomes one node per combination, named by its
 //!   table name with the variables substituted.
 //! - In an array (`[[nodes.net.routes]]`), a template element becomes one
@@ -36,7 +37,8 @@
 //!   tables are keyed by the index values joined with commas (`at."2,3"`).
 //!
 //! Templates nest (routes inside a channel template see the node's
-//! variables). Every expanded value keeps the location of the template it
+//! variables). Outside templates, the strings of node tables see `[vars]`
+//! (`k_d = ["=5 * n", ...]`). Every expanded value keeps the location of the template it
 //! came from, and errors name that location and the index.
 
 use crate::config::{ConfigError, Item, Origin, Val};
@@ -123,7 +125,7 @@ pub fn expand(root: &mut Item) -> Result<(), ConfigError> {
                 ));
             }
             let mut item = item;
-            walk(&mut item, &scope, false, &field)?;
+            walk(&mut item, &scope, true, &field)?;
             if let Some(prev) = out.get(&name) {
                 let t = from_template.get(&name).cloned().unwrap_or_default();
                 return Err(err(
@@ -717,6 +719,17 @@ impl Parser<'_> {
     }
 }
 
+/// A number in [0, 1) that depends only on (seed, k): SplitMix64 of both.
+/// Graphs draw per-agent values from it (`uniform(seed, i, 0.4, 0.8)`), so
+/// the same graph always expands the same way.
+fn hash_unit(seed: f64, k: f64) -> f64 {
+    let mut z = (seed.to_bits() ^ k.to_bits().rotate_left(32)).wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^= z >> 31;
+    (z >> 11) as f64 / (1u64 << 53) as f64
+}
+
 /// Evaluate an expression; booleans are 1 and 0.
 pub fn eval(e: &Expr, scope: &Scope) -> Result<f64, String> {
     let b = |x: bool| if x { 1.0 } else { 0.0 };
@@ -776,9 +789,13 @@ pub fn eval(e: &Expr, scope: &Scope) -> Result<f64, String> {
                     let fold = if f == "min" { f64::min } else { f64::max };
                     a[1..].iter().fold(a[0], |m, x| fold(m, *x))
                 }
+                "uniform" => match a.as_slice() {
+                    [seed, k, lo, hi] => lo + (hi - lo) * hash_unit(*seed, *k),
+                    _ => return Err("uniform takes (seed, index, low, high)".into()),
+                },
                 _ => {
                     return Err(format!(
-                        "unknown function {f} (known: sin, cos, tan, sqrt, abs, floor, ceil, round, min, max)"
+                        "unknown function {f} (known: sin, cos, tan, sqrt, abs, floor, ceil, round, min, max, uniform)"
                     ))
                 }
             }
@@ -805,6 +822,15 @@ mod tests {
         assert_eq!(ev("1 - 2 - 3", &[]), -4.0);
         assert!((ev("2*cos(2*pi*i/n)", &[("i", 1.0), ("n", 4.0)])).abs() < 1e-15);
         assert_eq!(ev("max(1, i, 3)", &[("i", 7.0)]), 7.0);
+        // seeded draws: reproducible, in range, different per index and seed
+        let d: Vec<f64> = (1..=64)
+            .map(|i| ev("uniform(7, i, 0.4, 0.8)", &[("i", i as f64)]))
+            .collect();
+        assert!(d.iter().all(|x| (0.4..0.8).contains(x)));
+        assert_eq!(d[5], ev("uniform(7, 6, 0.4, 0.8)", &[]));
+        assert_ne!(d[5], ev("uniform(8, 6, 0.4, 0.8)", &[]));
+        let mean = d.iter().sum::<f64>() / 64.0;
+        assert!((mean - 0.6).abs() < 0.05, "{mean}");
         assert!(parse_expr("i +").is_err());
         assert!(parse_expr("(i").is_err());
         let e = eval(&parse_expr("k + 1").unwrap(), &vec![("i".into(), 1.0)]).unwrap_err();

@@ -532,4 +532,45 @@ mod tests {
             assert!(across.abs() < 0.06, "vehicle {}: {across}", i + 1);
         }
     }
+
+    /// The N-vehicle template: at N = 16, with delays drawn per vehicle,
+    /// every vehicle ends within 0.1 m of its place on the ring; at N = 64
+    /// the graph expands to 64 vehicles, 128 routes and a 64-block
+    /// coordinator, each certificate checked.
+    #[test]
+    fn n_vehicle_template_converges_and_scales() {
+        let src = include_str!("../../../launch/graphs/formation_n.toml");
+        let (m, _) = run(src, &["vars.n=16"]);
+        assert_eq!(m["agents"].as_array().unwrap().len(), 16);
+        assert!(m["max_final_position_error"].as_f64().unwrap() < 0.1, "{m}");
+        assert!(m["final_centroid_error"].as_f64().unwrap() < 0.02, "{m}");
+        let g = Graph::from_toml("f.toml", src, &["vars.n=64".to_string()]).unwrap();
+        let c = g
+            .node("coord")
+            .unwrap()
+            .kind
+            .get::<super::FormationSpec>()
+            .unwrap();
+        assert_eq!((c.agents.len(), c.k_d[0]), (64, 320.0));
+        let net = g
+            .node("net")
+            .unwrap()
+            .kind
+            .get::<crate::kinds::channel::ChannelSpec>()
+            .unwrap();
+        assert_eq!(net.routes.len(), 128);
+        let delays: Vec<f64> = net
+            .routes
+            .iter()
+            .map(|r| match r.imp.delay {
+                crate::net::DelayModel::Constant(d) => d,
+                _ => panic!(),
+            })
+            .collect();
+        assert!(delays.iter().all(|d| (0.2..0.8).contains(d)));
+        assert!(
+            delays.windows(2).any(|w| w[0] != w[1]),
+            "per-vehicle delays"
+        );
+    }
 }
