@@ -573,4 +573,46 @@ mod tests {
             "per-vehicle delays"
         );
     }
+
+    /// Heterogeneity: vehicle 4 swapped for a damped point mass by changing
+    /// its line only; the coordinator, the channel and the other vehicles
+    /// are untouched, the formation still forms, and the certificate
+    /// follows the new model (Theorem 4.3.1 refuses too little damping).
+    #[test]
+    fn a_vehicle_swapped_for_another_model_changes_only_its_line() {
+        let src = include_str!("../../../launch/graphs/formation_static.toml");
+        let line = "at.4 = { m_p = 11.58, r = 0.089, l = 0.305 }";
+        assert!(src.contains(line));
+        let swapped = src.replace(
+            line,
+            "at.4 = { model = \"double_integrator3\", mass = 12.0, damping = 12.0, input_map = \"\" }",
+        );
+        // a point mass has no input map: its line must not carry one
+        let e = Graph::from_toml("f.toml", &swapped, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("nodes.vehicle4.input_map"), "{e}");
+        let swapped = src.replace(
+            line,
+            "at.4 = { model = \"double_integrator3\", mass = 12.0, damping = 12.0 }",
+        );
+        let (m, _) = run(&swapped, &[]);
+        for i in 0..4 {
+            assert!(
+                err(&m, i, "final_position_error") < 0.1,
+                "{}",
+                m["agents"][i]
+            );
+        }
+        let weak = swapped.replace("damping = 12.0", "damping = 3.0");
+        let e = Graph::from_toml("f.toml", &weak, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("agent 4 (vehicle4)")
+                && e.contains("Theorem 4.3.1")
+                && e.contains("ρ_i = 3"),
+            "{e}"
+        );
+    }
 }
