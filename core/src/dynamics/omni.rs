@@ -15,6 +15,7 @@
 
 use super::{LagrangianModel, ModelEntry, Param, Range};
 use nalgebra::{DMatrix, DVector};
+use std::collections::BTreeMap;
 
 /// The vehicle's parameters, as printed in Section 4.4.1.
 #[derive(Debug, Clone, PartialEq)]
@@ -40,6 +41,21 @@ pub struct Omni3 {
 }
 
 impl Omni3 {
+    /// The vehicle of a registry parameter set (the names of [`OMNI3`]).
+    pub fn from_params(p: &BTreeMap<String, f64>) -> Self {
+        Omni3 {
+            i_r: p["i_r"],
+            i_p: p["i_p"],
+            g: p["g"],
+            mu1: p["mu1"],
+            mu2: p["mu2"],
+            theta: p["theta"],
+            m_p: p["m_p"],
+            r: p["r"],
+            l: p["l"],
+        }
+    }
+
     /// 3 I_r / (2 r²), the wheels' share of the translational inertia.
     fn k(&self) -> f64 {
         3.0 * self.i_r / (2.0 * self.r * self.r)
@@ -169,19 +185,7 @@ pub const OMNI3: ModelEntry = ModelEntry {
             doc: "centre-to-wheel distance L (m)",
         },
     ],
-    build: |p| {
-        Box::new(Omni3 {
-            i_r: p["i_r"],
-            i_p: p["i_p"],
-            g: p["g"],
-            mu1: p["mu1"],
-            mu2: p["mu2"],
-            theta: p["theta"],
-            m_p: p["m_p"],
-            r: p["r"],
-            l: p["l"],
-        })
-    },
+    build: |p| Box::new(Omni3::from_params(p)),
 };
 
 #[cfg(test)]
@@ -195,19 +199,7 @@ mod tests {
         } else {
             &[]
         };
-        let s = ModelSpec::new("omni3", given).unwrap();
-        let p = &s.params;
-        Omni3 {
-            i_r: p["i_r"],
-            i_p: p["i_p"],
-            g: p["g"],
-            mu1: p["mu1"],
-            mu2: p["mu2"],
-            theta: p["theta"],
-            m_p: p["m_p"],
-            r: p["r"],
-            l: p["l"],
-        }
+        Omni3::from_params(&ModelSpec::new("omni3", given).unwrap().params)
     }
 
     /// (4.29) with the printed parameters of vehicles 1-2 and 3-4.

@@ -104,7 +104,7 @@ pub fn expand(root: &mut Item) -> Result<(), ConfigError> {
             for (inst_scope, index, mut inst) in instances(&item, &scope, &field)? {
                 let inst_name = subst_str(&name, &inst_scope, &item.origin, &field)?;
                 tag(&mut inst, &name, &index);
-                walk(&mut inst, &inst_scope, true, &format!("nodes.{inst_name}"))?;
+                walk(&mut inst, &inst_scope, &format!("nodes.{inst_name}"))?;
                 if let Some(prev) = out.insert(inst_name.clone(), inst) {
                     return Err(err(
                         &prev.origin,
@@ -125,7 +125,7 @@ pub fn expand(root: &mut Item) -> Result<(), ConfigError> {
                 ));
             }
             let mut item = item;
-            walk(&mut item, &scope, true, &field)?;
+            walk(&mut item, &scope, &field)?;
             if let Some(prev) = out.get(&name) {
                 let t = from_template.get(&name).cloned().unwrap_or_default();
                 return Err(err(
@@ -442,11 +442,11 @@ fn range(s: &str, scope: &Scope, origin: &Origin, field: &str) -> Result<Vec<f64
     Ok(v)
 }
 
-/// Substitute inside an instance (or, outside templates, only expand nested
-/// templates: `subst` false leaves strings alone).
-fn walk(item: &mut Item, scope: &Scope, subst: bool, field: &str) -> Result<(), ConfigError> {
+/// Substitute `{expr}` and `=expr` in the strings of `item` with `scope`,
+/// and expand the templates nested in it.
+fn walk(item: &mut Item, scope: &Scope, field: &str) -> Result<(), ConfigError> {
     match &mut item.val {
-        Val::Str(s) if subst => {
+        Val::Str(s) => {
             if let Some(e) = s.strip_prefix('=') {
                 let ex = parse_expr(e).map_err(|m| err(&item.origin, field, m))?;
                 let v = eval(&ex, scope).map_err(|m| err(&item.origin, field, m))?;
@@ -464,12 +464,12 @@ fn walk(item: &mut Item, scope: &Scope, subst: bool, field: &str) -> Result<(), 
                     let label_base = field.rsplit('.').next().unwrap_or(field).to_string();
                     for (s2, index, mut inst) in instances(&e, scope, &f)? {
                         tag(&mut inst, &format!("{label_base}[{i}]"), &index);
-                        walk(&mut inst, &s2, true, &f)?;
+                        walk(&mut inst, &s2, &f)?;
                         out.push(inst);
                     }
                 } else {
                     let mut e = e;
-                    walk(&mut e, scope, subst, &f)?;
+                    walk(&mut e, scope, &f)?;
                     out.push(e);
                 }
             }
@@ -503,7 +503,7 @@ fn walk(item: &mut Item, scope: &Scope, subst: bool, field: &str) -> Result<(), 
                         }
                         let mut each = it.remove("each").expect("checked above");
                         tag(&mut each, k, &index);
-                        walk(&mut each, &s2, true, &f)?;
+                        walk(&mut each, &s2, &f)?;
                         list.push(each);
                     }
                     *v = Item {
@@ -511,7 +511,7 @@ fn walk(item: &mut Item, scope: &Scope, subst: bool, field: &str) -> Result<(), 
                         origin: v.origin.clone(),
                     };
                 } else {
-                    walk(v, scope, subst, &f)?;
+                    walk(v, scope, &f)?;
                 }
             }
         }

@@ -545,7 +545,8 @@ pub fn producers(nodes: &[NodeSpec]) -> BTreeMap<String, String> {
     p
 }
 
-fn published_list(p: &BTreeMap<String, String>) -> String {
+/// The published keys for an error message (the first 24, then a count).
+pub fn published_list(p: &BTreeMap<String, String>) -> String {
     const SHOWN: usize = 24;
     let mut s: Vec<String> = p.keys().take(SHOWN).cloned().collect();
     if p.len() > SHOWN {

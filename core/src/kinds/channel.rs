@@ -8,7 +8,7 @@
 
 use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx};
 use crate::config::{ConfigError, Reader};
-use crate::graph::{producers, valid_key, Graph, NodeSpec};
+use crate::graph::{producers, published_list, valid_key, Graph, NodeSpec};
 use crate::msg::{Body, Envelope};
 use crate::net::{
     parse_impairments, wave_power, Energy, Impairments, Order, PacketRecord, RouteRng,
@@ -98,14 +98,12 @@ impl KindSpec for ChannelSpec {
         let producers = producers(cx.nodes);
         for (r, rr) in self.routes.iter().zip(cx.table.tables("routes")?) {
             if !producers.contains_key(&r.from) {
-                let known: Vec<&str> = producers.keys().take(24).map(String::as_str).collect();
                 return Err(rr.error(
                     "from",
                     format!(
-                        "no node publishes key {} (published: {}{})",
+                        "no node publishes key {} (published: {})",
                         r.from,
-                        known.join(", "),
-                        if producers.len() > 24 { ", ..." } else { "" }
+                        published_list(&producers)
                     ),
                 ));
             }
