@@ -74,10 +74,15 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     let routes = t["routes"].as_array().unwrap();
     assert_eq!(routes.len(), 2);
     for r in routes {
+        // the channel sends ahead of due (DELIVERY_LEAD_NS, 2 ms) and the
+        // reader holds each sample until due: most arrive early, and at
+        // most 1 % too late for the tick that should have used them
         assert!(
-            r["age_beyond_delay_us"]["p50"].as_f64().unwrap() > 0.0,
+            r["age_beyond_delay_us"]["p50"].as_f64().unwrap() < 0.0,
             "{r}"
         );
+        let late = r["late"].as_u64().unwrap();
+        assert!(late * 100 <= r["received"].as_u64().unwrap(), "{r}");
         // at the end, what is still in the line is one delay's worth of samples
         let in_flight = r["in_flight_at_end"].as_u64().unwrap() as f64;
         let expect = r["delay_s"].as_f64().unwrap() * 200.0;

@@ -36,6 +36,14 @@ pub trait NodeLogic: Send {
     }
     /// Emit whatever is due at `now`.
     fn on_due(&mut self, _now: f64, _out: &mut Vec<Emit>) {}
+    /// How far ahead of their due time (simulation s) this node may emit
+    /// what [`NodeLogic::on_due`] gives, knowing that its inputs up to
+    /// `now` may not all have arrived: a reader holds every message until
+    /// its due time, so emitting ahead changes no result as long as what
+    /// is emitted does not depend on messages still to come.
+    fn max_lead(&self) -> f64 {
+        f64::INFINITY
+    }
     /// Ground-truth records accumulated since the last call (channels).
     fn take_records(&mut self) -> Vec<PacketRecord> {
         Vec::new()

@@ -25,6 +25,9 @@ pub fn all_keys(g: &Graph) -> Vec<String> {
     keys
 }
 
+/// How often the recorder reads its subscribers (wall-clock ns).
+const POLL_NS: u64 = 10_000_000;
+
 pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
     install_signal_handlers();
     let text = std::fs::read_to_string(graph).map_err(|e| format!("{}: {e}", graph.display()))?;
@@ -33,7 +36,7 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
     let bus = Bus::open(run, "recorder").map_err(|e| e.to_string())?;
     let subs = keys
         .iter()
-        .map(|k| bus.subscriber(k))
+        .map(|k| bus.polled_subscriber(k))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| e.to_string())?;
     let timer = DeadlineTimer::new().map_err(|e| e.to_string())?;
@@ -73,7 +76,9 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
         if monotonic_ns() >= end_ns {
             break "duration";
         }
-        timer.arm_at(end_ns);
+        // Polled every 10 ms (wall): no publisher has to wake the recorder,
+        // and 10 ms of the fastest topic (1 kHz) is far within its queue.
+        timer.arm_at(end_ns.min(monotonic_ns() + POLL_NS));
         if let Ok(Wake::Interrupted) | Err(_) = r.wait(Duration::from_millis(50)) {
             continue;
         }

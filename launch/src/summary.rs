@@ -129,16 +129,18 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
             let received = r.inputs.get(&port).map(|x| x.received).unwrap_or(0);
             let delivered = r.outputs.get(&port).map(|x| x.1).unwrap_or(0);
             let d = r.delivery_error_us.get(&port).cloned().unwrap_or_default();
-            let age = readers
-                .get(&route.to)
-                .and_then(|v| v.first())
+            let reader = readers.get(&route.to).and_then(|v| v.first());
+            let age = reader
                 .map(|(_, rr, p)| rr.inputs[p].age_beyond_due_us)
                 .unwrap_or_default();
+            let late = reader.map(|(_, rr, p)| rr.inputs[p].late).unwrap_or(0);
             routes.push(json!({
                 "channel": n.name, "from": route.from, "to": route.to, "delay_s": delay_json(&route.imp.delay),
                 "received": received, "delivered": delivered, "in_flight_at_end": received.saturating_sub(delivered),
                 "delivery_error_us": { "p50": d.p50, "p99": d.p99, "max": d.max },
+                // negative: sent ahead of due by the channel, held by the reader
                 "age_beyond_delay_us": { "p50": age.p50, "p99": age.p99, "max": age.max },
+                "late": late,
             }));
         }
     }
@@ -409,12 +411,13 @@ fn print_body(s: &Value, dir: &Path) {
         }
         for r in t["routes"].as_array().into_iter().flatten() {
             println!(
-                "  route {} -> {} ({} s): age beyond delay p50 {:.1} us p99 {:.1} us",
+                "  route {} -> {} ({} s): age beyond delay p50 {:.1} us p99 {:.1} us, {} late",
                 r["from"].as_str().unwrap_or(""),
                 r["to"].as_str().unwrap_or(""),
                 r["delay_s"],
                 r["age_beyond_delay_us"]["p50"].as_f64().unwrap_or(f64::NAN),
-                r["age_beyond_delay_us"]["p99"].as_f64().unwrap_or(f64::NAN)
+                r["age_beyond_delay_us"]["p99"].as_f64().unwrap_or(f64::NAN),
+                r["late"]
             );
         }
         println!(

@@ -10,7 +10,7 @@ use lagnet::msg::{DecodeError, Envelope};
 use lagnet::node::{build_logic, Emit, NodeLogic};
 use lagnet::stats::Percentiles;
 use lagnet_transport::{
-    monotonic_ns, Bus, DeadlineTimer, Publisher, Reactor, Subscriber, Transport, Wake,
+    monotonic_ns, Bus, DeadlineTimer, Doorbell, Publisher, Reactor, Subscriber, Transport, Wake,
 };
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -55,7 +55,13 @@ pub struct InputReport {
     pub malformed: u64,
     pub version_mismatch: u64,
     pub refused: u64,
-    /// Reception time minus due time, wall-clock microseconds.
+    /// Messages that arrived after the tick that should have applied them
+    /// (due by a tick already run): the only way a run's inputs can
+    /// differ from `sim`'s. Periodic nodes only.
+    #[serde(default)]
+    pub late: u64,
+    /// Reception time minus due time, wall-clock microseconds (negative:
+    /// a channel sent it ahead and the node held it until due).
     pub age_beyond_due_us: Percentiles,
 }
 
@@ -261,12 +267,31 @@ pub fn run_node_on<T: Transport>(binary: &str, a: &NodeArgs) -> Result<NodeRepor
         }
     }
     let mut logic: Box<dyn NodeLogic> = build_logic(&graph, &a.node)?;
+    if logic.timing().is_some() != spec.kind.spec().entry().periodic {
+        // The publishers ring the doorbells of the kinds registered as
+        // event-driven; a logic that disagrees would sleep through arrivals.
+        return Err(format!(
+            "kind {}: its registry entry and its logic disagree on having a loop",
+            spec.kind.name()
+        ));
+    }
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
 
     let bus = T::open(&a.run, &a.node).map_err(|e| e.to_string())?;
     let mut ports = Vec::new();
     for (name, key) in spec.outputs() {
-        let pubr = bus.publisher(&key).map_err(|e| e.to_string())?;
+        let ring: Vec<Doorbell> = graph
+            .event_readers_of(&key)
+            .into_iter()
+            .map(|(node, input, inputs)| Doorbell {
+                node,
+                input,
+                inputs,
+            })
+            .collect();
+        let pubr = bus
+            .publisher_ringing(&key, &ring)
+            .map_err(|e| e.to_string())?;
         ports.push(Port {
             rec: CsvRecorder::new(&a.out, &a.node, &name),
             name,
@@ -276,8 +301,18 @@ pub fn run_node_on<T: Transport>(binary: &str, a: &NodeArgs) -> Result<NodeRepor
     }
     let mut inputs = Vec::new();
     let mut subs = Vec::new();
-    for (name, key) in spec.input_keys() {
-        subs.push(bus.subscriber(&key).map_err(|e| e.to_string())?);
+    // A periodic node reads its inputs at its ticks (every message due by
+    // t is in its queue at t), so arrivals need not wake it. An
+    // event-driven node (a channel) is woken by arrivals through its one
+    // doorbell, which the publishers of its inputs ring; a burst on many
+    // inputs wakes it once, and the wake-up names the inputs to read.
+    let in_keys = spec.input_keys();
+    if !spec.kind.spec().entry().periodic && !in_keys.is_empty() {
+        bus.open_doorbell(in_keys.len())
+            .map_err(|e| e.to_string())?;
+    }
+    for (name, key) in in_keys {
+        subs.push(bus.polled_subscriber(&key).map_err(|e| e.to_string())?);
         inputs.push((name, key));
     }
     let timer = DeadlineTimer::new().map_err(|e| format!("timerfd: {e}"))?;
@@ -318,6 +353,8 @@ pub fn run_node_on<T: Transport>(binary: &str, a: &NodeArgs) -> Result<NodeRepor
         report: &mut report,
         delivery: &mut delivery,
         packets: &mut packets,
+        sent: &mut Vec::new(),
+        lead: (DELIVERY_LEAD_NS as f64 * 1e-9 * graph.speed).min(logic.max_lead()),
     };
     let exit = bus
         .with_reactor(&subs, &timer, |r| {
@@ -370,6 +407,10 @@ struct LoopCtx<'a> {
     report: &'a mut NodeReport,
     delivery: &'a mut BTreeMap<usize, Vec<f64>>,
     packets: &'a mut PacketLog,
+    /// What `publish` sent and has still to record (kept to reuse its buffer).
+    sent: &'a mut Vec<(usize, Envelope, f64)>,
+    /// [`DELIVERY_LEAD_NS`] in simulation seconds.
+    lead: f64,
 }
 
 fn node_loop<S: Subscriber, P: Publisher>(
@@ -387,6 +428,8 @@ fn node_loop<S: Subscriber, P: Publisher>(
     let mut period_err = Vec::new();
     let mut out: Vec<Emit> = Vec::new();
     let mut pending: Vec<(usize, Envelope)> = Vec::new();
+    let mut ready: Vec<usize> = Vec::new();
+    let mut late_in: Vec<u64> = vec![0; ins.len()];
     let exit = loop {
         if stop_requested() {
             break "signal".to_string();
@@ -400,7 +443,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
         }
         let next_tick = timing.map(|l| l.tick(k)).unwrap_or(f64::INFINITY);
         let target = next_tick
-            .min(logic.next_due().unwrap_or(f64::INFINITY))
+            .min(logic.next_due().map_or(f64::INFINITY, |d| d - cx.lead))
             .min(end);
         timer.arm_at(clock.deadline_ns(target));
         match r
@@ -416,8 +459,12 @@ fn node_loop<S: Subscriber, P: Publisher>(
         // next tick, as they would have had the tick been on time. (This is
         // causality of the sampler, not a delay: nothing is held past the
         // first tick at or after its due time.)
-        if timing.is_some() {
-            drain_inputs(subs, ins, &clock, |_, i, env| {
+        if let Some(l) = timing {
+            let last_tick = if k > 0 { l.tick(k - 1) } else { f64::NEG_INFINITY };
+            drain_inputs(subs, None, ins, &clock, |_, i, env| {
+                if env.due <= last_tick {
+                    late_in[i] += 1;
+                }
                 pending.push((i, env.clone()));
                 Ok(())
             });
@@ -425,8 +472,12 @@ fn node_loop<S: Subscriber, P: Publisher>(
             // An event-driven node (a channel) first serves what is due: a
             // message arriving now cannot be due before now, and draining a
             // burst of arrivals first would make every delivery late.
-            serve_due(logic, clock.now(), &mut out, ports, cx);
-            drain_inputs(subs, ins, &clock, |t, i, env| logic.on_message(t, i, env));
+            serve_due(logic, clock.now() + cx.lead, &mut out, ports, cx);
+            ready.clear();
+            ready.extend_from_slice(r.ready());
+            drain_inputs(subs, Some(&ready), ins, &clock, |t, i, env| {
+                logic.on_message(t, i, env)
+            });
         }
         let wake_ns = monotonic_ns();
         let now = clock.sim_at(wake_ns);
@@ -443,6 +494,10 @@ fn node_loop<S: Subscriber, P: Publisher>(
                     cx.report.overruns += 1;
                 }
                 let mut kept = Vec::new();
+                // In due order, as `sim` delivers them: a channel sends
+                // ahead of due, so a reordered message can arrive after
+                // one due later than it.
+                pending.sort_by(|a, b| a.1.due.total_cmp(&b.1.due));
                 for (i, env) in pending.drain(..) {
                     if env.due <= t {
                         if let Err(why) = logic.on_message(t, i, &env) {
@@ -461,9 +516,12 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 k += 1;
             }
         }
-        serve_due(logic, clock.now(), &mut out, ports, cx);
+        serve_due(logic, clock.now() + cx.lead, &mut out, ports, cx);
     };
     cx.report.period_error_us = Percentiles::of(&period_err);
+    for (i, n) in late_in.into_iter().enumerate() {
+        ins[i].report.late = n;
+    }
     if exit == "duration" {
         // Every node stops at the same simulated instant. Keep reading for a
         // moment so the samples sent just before the end are counted as
@@ -478,28 +536,35 @@ fn node_loop<S: Subscriber, P: Publisher>(
             {
                 continue;
             }
-            drain_inputs(subs, ins, &clock, |_, _, _| Ok(()));
+            drain_inputs(subs, None, ins, &clock, |_, _, _| Ok(()));
         }
     }
     Ok(exit)
 }
 
-/// Publish what the logic has due by `now`. Deliveries due at or after the
-/// end belong to no run (as in `sim`, which stops before `end`), even when
-/// this wake-up came late.
+/// Publish what the logic has due by `horizon` (now plus the delivery
+/// lead). Deliveries due at or after the end belong to no run (as in
+/// `sim`, which stops before `end`), even when this wake-up came late.
 fn serve_due<P: Publisher>(
     logic: &mut dyn NodeLogic,
-    now: f64,
+    horizon: f64,
     out: &mut Vec<Emit>,
     ports: &mut [Port<P>],
     cx: &mut LoopCtx,
 ) {
-    let due_now = now.min(cx.end - 1e-9);
+    let due_now = horizon.min(cx.end - 1e-9);
     if logic.next_due().is_some_and(|d| d <= due_now) {
         out.clear();
         logic.on_due(due_now, out);
+        let now = horizon - cx.lead;
         publish(out, ports, now, cx);
-        let recs = logic.take_records();
+        let mut recs = logic.take_records();
+        // A message sent ahead is usable at its due time, one sent late
+        // when it was sent: that is its delivery.
+        let sent_at = cx.clock.now();
+        for r in recs.iter_mut().filter(|r| !r.dropped && r.delivered.is_finite()) {
+            r.delivered = r.due.max(sent_at);
+        }
         if !recs.is_empty() {
             if let Err(e) = cx.packets.write(&recs) {
                 tracing::warn!("writing packet logs: {e}");
@@ -512,14 +577,35 @@ fn serve_due<P: Publisher>(
 /// How long a node keeps reading after the end of the run (wall time).
 pub const DRAIN_NS: u64 = 150_000_000;
 
-/// Decode everything queued on every input and hand it to `deliver`.
+/// How far ahead of its due time an event-driven node (a channel)
+/// publishes a message, wall-clock ns. Every reader holds a message until
+/// its due time (a tick at t applies exactly those due by t), so sending
+/// ahead changes nothing a reader computes; it only removes the race
+/// between a delivery due at t and a reader's tick at t, which the reader
+/// used to lose whenever the channel woke later than it did (the run then
+/// differed from `sim` by a sample). 2 ms is above this machine's p99
+/// wake-up latency under load.
+pub const DELIVERY_LEAD_NS: u64 = 2_000_000;
+
+/// Decode everything queued on the inputs `only` (all if `None`) and hand
+/// it to `deliver`.
 fn drain_inputs<S: Subscriber>(
     subs: &[S],
+    only: Option<&[usize]>,
     ins: &mut [Input],
     clock: &Clock,
     mut deliver: impl FnMut(f64, usize, &Envelope) -> Result<(), String>,
 ) {
-    for (i, s) in subs.iter().enumerate() {
+    let all: Vec<usize>;
+    let which = match only {
+        Some(w) => w,
+        None => {
+            all = (0..subs.len()).collect();
+            &all
+        }
+    };
+    for &i in which {
+        let s = &subs[i];
         let inp = &mut ins[i];
         let res = s.drain(&mut |bytes| {
             let t = clock.now();
@@ -540,9 +626,13 @@ fn drain_inputs<S: Subscriber>(
     }
 }
 
+/// Send everything in `out`, then record it: a batch of deliveries due at
+/// one instant goes out before any CSV line is formatted.
 fn publish<P: Publisher>(out: &mut Vec<Emit>, ports: &mut [Port<P>], now: f64, cx: &mut LoopCtx) {
     let clock = cx.clock;
     let report = &mut *cx.report;
+    let sent = &mut *cx.sent;
+    sent.clear();
     for e in out.drain(..) {
         let (port, env, t) = match e {
             Emit::Body { port, body } => {
@@ -552,19 +642,23 @@ fn publish<P: Publisher>(out: &mut Vec<Emit>, ports: &mut [Port<P>], now: f64, c
                 (port, env, now)
             }
             Emit::Forward { port, env } => {
+                // scheduling error: sent minus when it was meant to be sent
                 cx.delivery
                     .entry(port)
                     .or_default()
-                    .push(clock.wall_us(clock.now() - env.due));
+                    .push(clock.wall_us(clock.now() - (env.due - cx.lead)));
                 let t = env.due;
                 (port, env, t)
             }
         };
-        let p = &mut ports[port];
-        if let Err(e) = p.pubr.send(&env) {
+        if let Err(e) = ports[port].pubr.send(&env) {
             report.publish_errors += 1;
             tracing::warn!("{e}");
         }
+        sent.push((port, env, t));
+    }
+    for (port, env, t) in sent.drain(..) {
+        let p = &mut ports[port];
         if let Err(e) = p.rec.record(t, &env) {
             report.publish_errors += 1;
             tracing::warn!("recording {}: {e}", p.rec.path().display());

@@ -1,7 +1,7 @@
 //! CSV recording of every message a node publishes: one file per output
 //! port, `t,seq,stamp,due,<body columns>`, time in simulation seconds.
 
-use lagnet::metrics::BASE_COLUMNS;
+use lagnet::metrics::{push_f64, BASE_COLUMNS};
 use lagnet::msg::Envelope;
 use lagnet::net::PacketRecord;
 use std::fs::File;
@@ -15,6 +15,7 @@ pub struct CsvRecorder {
     pub rows: u64,
     pub skipped: u64,
     line: String,
+    num: zmij::Buffer,
 }
 
 impl CsvRecorder {
@@ -27,6 +28,7 @@ impl CsvRecorder {
             rows: 0,
             skipped: 0,
             line: String::new(),
+            num: zmij::Buffer::new(),
         }
     }
 
@@ -51,10 +53,15 @@ impl CsvRecorder {
             return Ok(());
         }
         self.line.clear();
-        let _ = write!(self.line, "{t},{},{},{}", env.seq, env.stamp, env.due);
+        push_f64(&mut self.line, &mut self.num, t);
+        let _ = write!(self.line, ",{},", env.seq);
+        push_f64(&mut self.line, &mut self.num, env.stamp);
+        self.line.push(',');
+        push_f64(&mut self.line, &mut self.num, env.due);
         for (_, v) in fields {
             for x in v {
-                let _ = write!(self.line, ",{x}");
+                self.line.push(',');
+                push_f64(&mut self.line, &mut self.num, *x);
             }
         }
         self.line.push('\n');
@@ -80,6 +87,8 @@ pub struct PacketLog {
     dir: PathBuf,
     node: String,
     files: Vec<Option<BufWriter<File>>>,
+    line: String,
+    num: zmij::Buffer,
 }
 
 impl PacketLog {
@@ -88,6 +97,8 @@ impl PacketLog {
             dir: dir.to_path_buf(),
             node: node.to_string(),
             files: Vec::new(),
+            line: String::new(),
+            num: zmij::Buffer::new(),
         }
     }
 
@@ -104,8 +115,11 @@ impl PacketLog {
                 writeln!(w, "{}", PacketRecord::CSV_HEADER)?;
                 self.files[r.route] = Some(w);
             }
+            self.line.clear();
+            r.push_csv_row(&mut self.line, &mut self.num);
+            self.line.push('\n');
             let w = self.files[r.route].as_mut().expect("created above");
-            writeln!(w, "{}", r.csv_row())?;
+            w.write_all(self.line.as_bytes())?;
         }
         Ok(())
     }

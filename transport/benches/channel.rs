@@ -13,7 +13,7 @@
 
 use lagnet::msg::{Body, Envelope};
 use lagnet::stats::Percentiles;
-use lagnet_transport::{monotonic_ns, Bus, DeadlineTimer, Publisher, Transport};
+use lagnet_transport::{monotonic_ns, Bus, DeadlineTimer, Doorbell, Publisher, Transport};
 use std::io::{BufRead, BufReader, Write};
 use std::process::{Command, Stdio};
 
@@ -88,7 +88,16 @@ fn main() {
 
     let bus = Bus::open(&run, "bench-sources").unwrap();
     let mut pubs: Vec<_> = (0..ROUTES)
-        .map(|i| bus.publisher(&format!("m{i}/reference")).unwrap())
+        .map(|i| {
+            // as the runtime does: ring the channel's doorbell with the input
+            let ring = [Doorbell {
+                node: "net".into(),
+                input: i,
+                inputs: ROUTES,
+            }];
+            bus.publisher_ringing(&format!("m{i}/reference"), &ring)
+                .unwrap()
+        })
         .collect();
     let mut child = Command::new(&node)
         .args([

@@ -4,9 +4,12 @@
 //! the subscribers' listeners and a `timerfd` deadline.
 
 use crate::{
-    full_key, valid_run_id, DeadlineTimer, Publisher, Reactor, Subscriber, Transport,
+    full_key, valid_run_id, DeadlineTimer, Doorbell, Publisher, Reactor, Subscriber, Transport,
     TransportError, Wake,
 };
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::rc::Rc;
 use iceoryx2::config::Config;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
@@ -58,11 +61,26 @@ type Services = (
     event::PortFactory<Ipc>,
 );
 
+type Listener = iceoryx2::port::listener::Listener<Ipc>;
+type Notifier = iceoryx2::port::notifier::Notifier<Ipc>;
+
 /// One process's attachment to a run's bus.
 pub struct Bus {
     node: Node<Ipc>,
+    name: String,
     run: String,
     config: Config,
+    /// This node's own doorbell, once opened ([`Transport::open_doorbell`]).
+    doorbell: RefCell<Option<Rc<Listener>>>,
+    /// Notifiers of the doorbells this node rings, one per reader node,
+    /// shared by all of this node's publishers that ring it.
+    bells: RefCell<HashMap<String, Rc<Notifier>>>,
+}
+
+/// Name of a node's doorbell event service. Keys are `<node>/<port>`; a
+/// leading `_` is not a node name the graph accepts, so none collides.
+fn doorbell_key(run: &str, node: &str) -> String {
+    full_key(run, &format!("_doorbell/{node}"))
 }
 
 impl Bus {
@@ -84,9 +102,50 @@ impl Bus {
             })?;
         Ok(Bus {
             node,
+            name: node_name.to_string(),
             run: run.to_string(),
             config,
+            doorbell: RefCell::new(None),
+            bells: RefCell::new(HashMap::new()),
         })
+    }
+
+    /// The event service of `node`'s doorbell: event id i is input i of a
+    /// node with `inputs` inputs. Reader and ringers derive `inputs` from
+    /// the same graph, so whichever creates the service creates it alike.
+    fn doorbell_service(
+        &self,
+        node: &str,
+        inputs: usize,
+    ) -> Result<event::PortFactory<Ipc>, TransportError> {
+        let key = doorbell_key(&self.run, node);
+        let name: ServiceName = key
+            .as_str()
+            .try_into()
+            .map_err(|e| err(format!("service name {key}"), e))?;
+        self.node
+            .service_builder(&name)
+            .event()
+            .event_id_max_value(inputs.max(1) - 1)
+            .max_notifiers(inputs + 4)
+            .max_listeners(2)
+            .max_nodes(inputs + 6)
+            .open_or_create()
+            .map_err(|e| err(format!("doorbell {key}"), e))
+    }
+
+    fn bell(&self, d: &Doorbell) -> Result<Rc<Notifier>, TransportError> {
+        if let Some(n) = self.bells.borrow().get(&d.node) {
+            return Ok(n.clone());
+        }
+        let n = Rc::new(
+            self.doorbell_service(&d.node, d.inputs)?
+                .notifier_builder()
+                .create()
+                .map_err(|e| err(format!("doorbell notifier of {}", d.node), e))?,
+        );
+        self.bells.borrow_mut().insert(d.node.clone(), n.clone());
+        Ok(n)
     }
 
     fn services(&self, rel: &str) -> Result<Services, TransportError> {
@@ -111,6 +170,10 @@ impl Bus {
             .node
             .service_builder(&name)
             .event()
+            // lagnet notifies with the default id 0 only; the listener resets
+            // one counter per possible id on every read, so the default range
+            // (0..=255) cost ~2 us per wake-up (a quarter of a channel's CPU).
+            .event_id_max_value(0)
             .max_notifiers(4)
             .max_listeners(8)
             .max_nodes(16)
@@ -119,7 +182,7 @@ impl Bus {
         Ok((ps, ev))
     }
 
-    fn make_publisher(&self, rel: &str) -> Result<Pub, TransportError> {
+    fn make_publisher(&self, rel: &str, ring: &[Doorbell]) -> Result<Pub, TransportError> {
         let (ps, ev) = self.services(rel)?;
         let key = full_key(&self.run, rel);
         let publisher = ps
@@ -131,16 +194,27 @@ impl Bus {
             .notifier_builder()
             .create()
             .map_err(|e| err(format!("notifier {key}"), e))?;
+        let mut rings = Vec::new();
+        for d in ring {
+            if d.input >= d.inputs {
+                return Err(TransportError(format!(
+                    "publisher {key}: doorbell of {} names input {} of {}",
+                    d.node, d.input, d.inputs
+                )));
+            }
+            rings.push((self.bell(d)?, EventId::new(d.input)));
+        }
         Ok(Pub {
             publisher,
             notifier,
+            rings,
             buf: Vec::with_capacity(256),
             key,
             sent: 0,
         })
     }
 
-    fn make_subscriber(&self, rel: &str) -> Result<Sub, TransportError> {
+    fn make_subscriber(&self, rel: &str, wakes: bool) -> Result<Sub, TransportError> {
         let (ps, ev) = self.services(rel)?;
         let key = full_key(&self.run, rel);
         let subscriber = ps
@@ -148,10 +222,15 @@ impl Bus {
             .buffer_size(SUBSCRIBER_BUFFER)
             .create()
             .map_err(|e| err(format!("subscriber {key}"), e))?;
-        let listener = ev
-            .listener_builder()
-            .create()
-            .map_err(|e| err(format!("listener {key}"), e))?;
+        let listener = if wakes {
+            Some(
+                ev.listener_builder()
+                    .create()
+                    .map_err(|e| err(format!("listener {key}"), e))?,
+            )
+        } else {
+            None
+        };
         Ok(Sub {
             subscriber,
             listener,
@@ -173,11 +252,23 @@ impl Transport for Bus {
     fn run_id(&self) -> &str {
         &self.run
     }
-    fn publisher(&self, rel: &str) -> Result<Pub, TransportError> {
-        self.make_publisher(rel)
+    fn publisher_ringing(&self, rel: &str, ring: &[Doorbell]) -> Result<Pub, TransportError> {
+        self.make_publisher(rel, ring)
+    }
+    fn open_doorbell(&self, inputs: usize) -> Result<(), TransportError> {
+        let l = self
+            .doorbell_service(&self.name, inputs)?
+            .listener_builder()
+            .create()
+            .map_err(|e| err(format!("doorbell listener of {}", self.name), e))?;
+        *self.doorbell.borrow_mut() = Some(Rc::new(l));
+        Ok(())
     }
     fn subscriber(&self, rel: &str) -> Result<Sub, TransportError> {
-        self.make_subscriber(rel)
+        self.make_subscriber(rel, true)
+    }
+    fn polled_subscriber(&self, rel: &str) -> Result<Sub, TransportError> {
+        self.make_subscriber(rel, false)
     }
     fn with_reactor<R>(
         &self,
@@ -185,7 +276,8 @@ impl Transport for Bus {
         timer: &DeadlineTimer,
         body: impl FnOnce(&mut dyn Reactor) -> R,
     ) -> Result<R, TransportError> {
-        with_waitset(subs, timer, |r| body(r))
+        let bell = self.doorbell.borrow().clone();
+        with_waitset(subs, bell.as_deref(), timer, |r| body(r))
     }
     fn cleanup(run: &str) -> std::io::Result<usize> {
         crate::remove_run_files(run)
@@ -198,7 +290,9 @@ impl Transport for Bus {
 /// Publisher of envelopes on one key.
 pub struct Pub {
     publisher: iceoryx2::port::publisher::Publisher<Ipc, [u8], ()>,
-    notifier: iceoryx2::port::notifier::Notifier<Ipc>,
+    notifier: Notifier,
+    /// The doorbells of the event-driven readers, with this key's input id.
+    rings: Vec<(Rc<Notifier>, EventId)>,
     buf: Vec<u8>,
     key: String,
     sent: u64,
@@ -232,9 +326,16 @@ impl Pub {
         sample
             .send()
             .map_err(|e| err(format!("send on {}", self.key), e))?;
+        // Listeners of the key itself (tools); no listener, no syscall.
         self.notifier
             .notify()
             .map_err(|e| err(format!("notify on {}", self.key), e))?;
+        // A doorbell already rung and not yet read costs no syscall either:
+        // a burst to one reader wakes it once.
+        for (n, id) in &self.rings {
+            n.notify_with_custom_event_id(*id)
+                .map_err(|e| err(format!("doorbell on {}", self.key), e))?;
+        }
         self.sent += 1;
         Ok(())
     }
@@ -243,7 +344,9 @@ impl Pub {
 /// Subscriber of envelopes on one key.
 pub struct Sub {
     subscriber: iceoryx2::port::subscriber::Subscriber<Ipc, [u8], ()>,
-    listener: iceoryx2::port::listener::Listener<Ipc>,
+    /// `None` for a polled subscriber: nothing wakes for it, and a
+    /// publisher whose key has no listener notifies no one (no syscall).
+    listener: Option<Listener>,
     service: publish_subscribe::PortFactory<Ipc, [u8], ()>,
     config: Config,
     key: String,
@@ -268,8 +371,8 @@ impl Subscriber for Sub {
     }
 
     fn drain(&self, f: &mut dyn FnMut(&[u8])) -> Result<usize, TransportError> {
-        // reset the wake-up first, so a message that arrives meanwhile wakes us again
-        let _ = self.listener.try_wait(|_| {});
+        // The reactor resets the wake-up of the listeners that fired (before
+        // this runs), so a message that arrives meanwhile wakes it again.
         let mut n = 0;
         while let Some(s) = self
             .subscriber
@@ -284,19 +387,47 @@ impl Subscriber for Sub {
 }
 
 /// A WaitSet with every subscriber's listener and one deadline timer.
-/// The readers drain every subscriber after each wake-up ([`Sub::drain`]
-/// also resets its listener), so the WaitSet's callback has nothing to do
-/// but let the wait return.
-pub struct IoxReactor<'a> {
+/// The WaitSet's callback consumes the events of exactly the listeners
+/// that fired (one read each; resetting all of them after every wake-up
+/// was a quarter of a 16-route channel's CPU); the readers then drain
+/// every subscriber, which costs a few atomic loads when one is empty.
+pub struct IoxReactor<'a, 'g> {
     ws: &'a WaitSet<Ipc>,
     timer: &'a DeadlineTimer,
+    /// The listeners attached, in the order of `guards`, with the index
+    /// of their subscriber.
+    listeners: &'g [(usize, &'a Listener)],
+    guards: &'g [WaitSetGuard<'a, 'a, Ipc>],
+    /// The node's doorbell and its guard: its event ids are input indices.
+    bell: Option<(&'a Listener, &'g WaitSetGuard<'a, 'a, Ipc>)>,
+    ready: Vec<usize>,
 }
 
-impl Reactor for IoxReactor<'_> {
+impl Reactor for IoxReactor<'_, '_> {
     fn wait(&mut self, timeout: Duration) -> Result<Wake, TransportError> {
-        let r = self
-            .ws
-            .wait_and_process_once_with_timeout(|_id| CallbackProgression::Continue, timeout);
+        let (listeners, guards, bell) = (self.listeners, self.guards, self.bell);
+        let ready = &mut self.ready;
+        ready.clear();
+        let r = self.ws.wait_and_process_once_with_timeout(
+            |id| {
+                if let Some((l, _)) = bell.filter(|(_, g)| id.has_event_from(g)) {
+                    let _ = l.try_wait(|a| {
+                        let i = a.id.as_value();
+                        if !ready.contains(&i) {
+                            ready.push(i);
+                        }
+                    });
+                } else if let Some(k) = guards.iter().position(|g| id.has_event_from(g)) {
+                    let (sub, l) = listeners[k];
+                    let _ = l.try_wait(|_| {});
+                    if !ready.contains(&sub) {
+                        ready.push(sub);
+                    }
+                }
+                CallbackProgression::Continue
+            },
+            timeout,
+        );
         self.timer.acknowledge();
         match r {
             Ok(WaitSetRunResult::Interrupt) | Ok(WaitSetRunResult::TerminationRequest) => {
@@ -306,11 +437,16 @@ impl Reactor for IoxReactor<'_> {
             Err(e) => Err(err("waitset", e)),
         }
     }
+
+    fn ready(&self) -> &[usize] {
+        &self.ready
+    }
 }
 
 /// Build a WaitSet over `subs` and `timer`, and run `body` with it.
 fn with_waitset<R>(
     subs: &[Sub],
+    bell: Option<&Listener>,
     timer: &DeadlineTimer,
     body: impl FnOnce(&mut IoxReactor) -> R,
 ) -> Result<R, TransportError> {
@@ -319,18 +455,38 @@ fn with_waitset<R>(
         .create::<Ipc>()
         .map_err(|e| err("waitset", e))?;
     let mut guards = Vec::new();
-    for s in subs {
-        guards.push(
-            ws.attach_notification(&s.listener)
-                .map_err(|e| err(format!("attach {}", s.key), e))?,
-        );
+    let mut listeners = Vec::new();
+    for (i, s) in subs.iter().enumerate() {
+        if let Some(l) = &s.listener {
+            guards.push(
+                ws.attach_notification(l)
+                    .map_err(|e| err(format!("attach {}", s.key), e))?,
+            );
+            listeners.push((i, l));
+        }
     }
-    guards.push(
-        ws.attach_notification(timer)
-            .map_err(|e| err("attach timer", e))?,
-    );
-    let mut r = IoxReactor { ws: &ws, timer };
+    let timer_guard = ws
+        .attach_notification(timer)
+        .map_err(|e| err("attach timer", e))?;
+    let bell_guard = match bell {
+        Some(l) => Some(
+            ws.attach_notification(l)
+                .map_err(|e| err("attach doorbell", e))?,
+        ),
+        None => None,
+    };
+    let mut r = IoxReactor {
+        ws: &ws,
+        timer,
+        listeners: &listeners,
+        guards: &guards,
+        bell: bell.zip(bell_guard.as_ref()),
+        ready: Vec::with_capacity(subs.len()),
+    };
     let out = body(&mut r);
+    drop(r);
+    drop(bell_guard);
+    drop(timer_guard);
     drop(guards);
     Ok(out)
 }

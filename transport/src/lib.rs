@@ -5,8 +5,10 @@
 //!
 //! - Keys are zenoh-style, `lagnet/<run>/<node>/<signal>`; a pub/sub service
 //!   and an event service share each key's name. The publisher notifies the
-//!   event service after every send, so readers sleep in a WaitSet instead of
-//!   polling (IPC-FACTS: 8-12 us round trip p50).
+//!   event service after every send, so event-driven readers (channels)
+//!   sleep in a WaitSet instead of polling (IPC-FACTS: 8-12 us round trip
+//!   p50). Periodic readers use polled subscribers, which have no listener:
+//!   they drain at their own ticks and no message wakes them for nothing.
 //! - Every run uses its own iceoryx2 file prefix and root directory, so
 //!   concurrent runs (parallel tests) never see each other's services, and
 //!   [`cleanup_run`] can remove everything a run left.
@@ -53,8 +55,10 @@ pub fn full_key(run: &str, rel: &str) -> String {
 ///   order sent, none lost while the reader keeps within its buffer;
 /// - runs are isolated: the same key in another run is another topic;
 /// - a subscriber that joins late receives what is sent after it joined;
-/// - a reactor wakes when a message arrives on any of its subscribers and
-///   at the deadline of its timer, and reports signals as `Interrupted`;
+/// - a reactor wakes when a message arrives on any of its (non-polled)
+///   subscribers and at the deadline of its timer, and reports signals as
+///   `Interrupted`; a message on a polled subscriber wakes no one, but is
+///   there at the next drain;
 /// - [`Subscriber::publishers`] counts live publishers: a publisher whose
 ///   process died stops counting.
 pub trait Transport: Sized {
@@ -66,9 +70,28 @@ pub trait Transport: Sized {
     fn open(run: &str, node: &str) -> Result<Self, TransportError>;
     fn run_id(&self) -> &str;
     /// A publisher of the run-relative key `rel`.
-    fn publisher(&self, rel: &str) -> Result<Self::Pub, TransportError>;
-    /// A subscriber of the run-relative key `rel`.
+    fn publisher(&self, rel: &str) -> Result<Self::Pub, TransportError> {
+        self.publisher_ringing(rel, &[])
+    }
+    /// A publisher of `rel` that, after each send, also rings the doorbell
+    /// of each reader in `ring` with that reader's input index of `rel`.
+    fn publisher_ringing(&self, rel: &str, ring: &[Doorbell])
+        -> Result<Self::Pub, TransportError>;
+    /// Open this node's doorbell (`inputs` = its number of inputs): from
+    /// now on its reactors also wake when a publisher rings it, and
+    /// [`Reactor::ready`] names the rung inputs. An event-driven node with
+    /// many inputs reads them all through polled subscribers and its one
+    /// doorbell: a burst of arrivals on any number of keys costs it one
+    /// wake-up, where a listener per key cost one system call per key.
+    fn open_doorbell(&self, inputs: usize) -> Result<(), TransportError>;
+    /// A subscriber of the run-relative key `rel`: a message on it wakes a
+    /// reactor that holds it (event-driven readers: channels, tools).
     fn subscriber(&self, rel: &str) -> Result<Self::Sub, TransportError>;
+    /// A subscriber that wakes no one: its owner drains it on its own
+    /// schedule (periodic nodes at their ticks, the recorder). Messages
+    /// queue in it as in any subscriber; publishers of a key that only
+    /// polled subscribers read skip the wake-up altogether.
+    fn polled_subscriber(&self, rel: &str) -> Result<Self::Sub, TransportError>;
     /// Run `body` with a reactor over `subs` and `timer`.
     fn with_reactor<R>(
         &self,
@@ -103,6 +126,15 @@ pub trait Subscriber {
     fn publishers(&self) -> Result<usize, TransportError>;
 }
 
+/// A reader to wake: event-driven node `node`, for which the key is input
+/// `input` of its `inputs` inputs.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Doorbell {
+    pub node: String,
+    pub input: usize,
+    pub inputs: usize,
+}
+
 /// Why [`Reactor::wait`] returned.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Wake {
@@ -115,6 +147,11 @@ pub enum Wake {
 /// Sleeps until a message arrives, the timer fires, or a timeout passes.
 pub trait Reactor {
     fn wait(&mut self, timeout: Duration) -> Result<Wake, TransportError>;
+    /// Indices (into the reactor's subscribers) of those whose arrivals
+    /// woke the last [`Reactor::wait`], each once, their wake-up consumed:
+    /// an event-driven reader drains just these. Polled subscribers never
+    /// appear; a subscriber may appear with nothing left to read.
+    fn ready(&self) -> &[usize];
 }
 
 /// Run-relative helpers on the iceoryx2 backend that the launcher uses.

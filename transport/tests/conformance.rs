@@ -185,11 +185,14 @@ fn reactor_wakes_on_arrival_and_deadline<T: Transport>() {
         b.with_reactor(&subs, &timer, |r| {
             let t0 = Instant::now();
             let mut got = Vec::new();
+            let mut named = false;
             while got.is_empty() && t0.elapsed() < Duration::from_secs(20) {
                 assert_eq!(r.wait(Duration::from_secs(10)).unwrap(), Wake::Ready);
+                named |= r.ready() == [0];
                 got.extend(decode_all(&subs[0]));
             }
             assert_eq!(got, vec![env(0, 1.0)]);
+            assert!(named, "the wake-up did not name the subscriber");
             assert!(
                 t0.elapsed() < Duration::from_secs(5),
                 "woken by the arrival, not the timeout"
@@ -209,6 +212,109 @@ fn reactor_wakes_on_arrival_and_deadline<T: Transport>() {
         })
         .unwrap();
         h.join().unwrap();
+    }
+    finish::<T>(&run);
+}
+
+/// A polled subscriber wakes no reactor (the timer does, at its deadline),
+/// yet holds every message sent meanwhile, in order, while a subscriber
+/// of the same key that wakes still wakes.
+fn polled_subscriber_queues_without_waking<T: Transport>() {
+    let run = run_id("polled");
+    {
+        let b = T::open(&run, "reader").unwrap();
+        let subs = [b.polled_subscriber("src/wave").unwrap()];
+        let timer = DeadlineTimer::new().unwrap();
+        let a = T::open(&run, "writer").unwrap();
+        let mut p = a.publisher("src/wave").unwrap();
+        b.with_reactor(&subs, &timer, |r| {
+            let t1 = monotonic_ns();
+            timer.arm_at(t1 + 300_000_000);
+            for k in 0..5 {
+                p.send(&env(k, k as f64)).unwrap();
+            }
+            let mut woke = t1;
+            while woke < t1 + 300_000_000 && woke < t1 + 20_000_000_000 {
+                r.wait(Duration::from_secs(10)).unwrap();
+                assert!(r.ready().is_empty(), "a polled subscriber was named ready");
+                woke = monotonic_ns();
+            }
+            assert!(
+                woke >= t1 + 300_000_000,
+                "a message on a polled subscriber woke the reactor"
+            );
+            let want: Vec<Envelope> = (0..5).map(|k| env(k, k as f64)).collect();
+            assert_eq!(decode_all(&subs[0]), want);
+        })
+        .unwrap();
+        // the same key read by a waking subscriber: the publisher wakes it
+        let woken = [b.subscriber("src/wave").unwrap()];
+        b.with_reactor(&woken, &timer, |r| {
+            timer.arm_at(monotonic_ns() + 20_000_000_000);
+            let t0 = Instant::now();
+            p.send(&env(5, 5.0)).unwrap();
+            let mut got = Vec::new();
+            while got.is_empty() && t0.elapsed() < Duration::from_secs(20) {
+                r.wait(Duration::from_secs(10)).unwrap();
+                got.extend(decode_all(&woken[0]));
+            }
+            assert_eq!(got, vec![env(5, 5.0)]);
+            assert!(t0.elapsed() < Duration::from_secs(5), "not woken by the arrival");
+        })
+        .unwrap();
+        assert_eq!(decode_all(&subs[0]), vec![env(5, 5.0)]);
+    }
+    finish::<T>(&run);
+}
+
+/// A node's doorbell: publishers that ring it with an input index wake
+/// its reactor, which names exactly the inputs rung; its subscribers are
+/// polled, and a burst on several keys is all there after one wake-up.
+fn doorbell_names_the_inputs_rung<T: Transport>() {
+    let run = run_id("bell");
+    {
+        let b = T::open(&run, "reader").unwrap();
+        b.open_doorbell(3).unwrap();
+        let keys = ["a/x", "b/x", "c/x"];
+        let subs: Vec<T::Sub> = keys.iter().map(|k| b.polled_subscriber(k).unwrap()).collect();
+        let timer = DeadlineTimer::new().unwrap();
+        let a = T::open(&run, "writer").unwrap();
+        let ring = |i| {
+            vec![lagnet_transport::Doorbell {
+                node: "reader".into(),
+                input: i,
+                inputs: 3,
+            }]
+        };
+        let mut pubs: Vec<T::Pub> = (0..3)
+            .map(|i| a.publisher_ringing(keys[i], &ring(i)).unwrap())
+            .collect();
+        assert!(
+            a.publisher_ringing("d/x", &ring(3)).is_err(),
+            "input 3 of 3 accepted"
+        );
+        b.with_reactor(&subs, &timer, |r| {
+            timer.arm_at(monotonic_ns() + 20_000_000_000);
+            let t0 = Instant::now();
+            for k in 0..4 {
+                pubs[0].send(&env(k, 0.0)).unwrap();
+                pubs[2].send(&env(k, 2.0)).unwrap();
+            }
+            let mut named: Vec<usize> = Vec::new();
+            while named.len() < 2 && t0.elapsed() < Duration::from_secs(20) {
+                r.wait(Duration::from_secs(10)).unwrap();
+                named.extend(r.ready());
+                named.sort();
+                named.dedup();
+            }
+            assert_eq!(named, vec![0, 2]);
+            assert!(t0.elapsed() < Duration::from_secs(5), "not woken by the doorbell");
+            let want = |x: f64| (0..4).map(|k| env(k, x)).collect::<Vec<_>>();
+            assert_eq!(decode_all(&subs[0]), want(0.0));
+            assert!(decode_all(&subs[1]).is_empty());
+            assert_eq!(decode_all(&subs[2]), want(2.0));
+        })
+        .unwrap();
     }
     finish::<T>(&run);
 }
@@ -276,6 +382,8 @@ macro_rules! conformance {
             #[test] fn runs_are_isolated() { super::runs_are_isolated::<$t>() }
             #[test] fn late_join() { super::late_join::<$t>() }
             #[test] fn reactor_wakes_on_arrival_and_deadline() { super::reactor_wakes_on_arrival_and_deadline::<$t>() }
+            #[test] fn polled_subscriber_queues_without_waking() { super::polled_subscriber_queues_without_waking::<$t>() }
+            #[test] fn doorbell_names_the_inputs_rung() { super::doorbell_names_the_inputs_rung::<$t>() }
             #[test] fn dead_publisher_is_detected() { super::dead_publisher_is_detected::<$t>() }
         }
     )*};

@@ -164,6 +164,22 @@ impl Graph {
         self.nodes.iter().find(|n| n.name == name)
     }
 
+    /// The event-driven readers of `key` (nodes of a kind with no loop,
+    /// which act on each arrival): `(node, input index of key, number of
+    /// inputs)`. Periodic readers are absent: they read at their ticks.
+    pub fn event_readers_of(&self, key: &str) -> Vec<(String, usize, usize)> {
+        self.nodes
+            .iter()
+            .filter(|n| !n.kind.spec().entry().periodic)
+            .filter_map(|n| {
+                let ins = n.input_keys();
+                ins.iter()
+                    .position(|(_, k)| k == key)
+                    .map(|i| (n.name.clone(), i, ins.len()))
+            })
+            .collect()
+    }
+
     /// Parse, apply `--set` overrides, and validate a graph file that
     /// references no other file.
     pub fn from_toml(path: &str, src: &str, overrides: &[String]) -> Result<Graph, ConfigError> {
@@ -347,10 +363,12 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
     let mut readers = Vec::new();
     for n in &names {
         let r = nodes_r.table(n)?;
-        if !valid_name(n) {
+        // A leading '_' is kept for the transport's own services (a node's
+        // doorbell is `_doorbell/<node>`).
+        if !valid_name(n) || n.starts_with('_') {
             return Err(r.error(
                 "",
-                format!("node name \"{n}\": use lowercase letters, digits, '_' or '-'"),
+                format!("node name \"{n}\": use lowercase letters, digits, '_' or '-', starting with a letter or digit"),
             ));
         }
         readers.push((n.clone(), r));

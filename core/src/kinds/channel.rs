@@ -324,6 +324,24 @@ impl NodeLogic for ChannelLogic {
         Ok(())
     }
 
+    fn max_lead(&self) -> f64 {
+        // A queued message does not change when others arrive; a held one
+        // does: the sample held at t_h is the latest due by t_h, which may
+        // still be in flight unless the route's delay keeps it from being
+        // due before t_h + lead.
+        self.routes
+            .iter()
+            .filter(|r| r.imp.hold_rate.is_some())
+            .map(|r| {
+                if r.imp.jitter.is_some() {
+                    0.0
+                } else {
+                    r.imp.delay.min_delay()
+                }
+            })
+            .fold(f64::INFINITY, f64::min)
+    }
+
     fn next_due(&self) -> Option<f64> {
         self.routes
             .iter()

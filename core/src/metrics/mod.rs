@@ -21,6 +21,14 @@ pub struct SeriesStore {
     pub skipped: u64,
 }
 
+/// Append `x` to a CSV line: the shortest text that reads back as the
+/// same f64 (zmij; std's formatter was the largest cost of recording).
+/// Every CSV lagnet writes goes through here, so `run` and `sim` files
+/// agree to the character.
+pub fn push_f64(line: &mut String, buf: &mut zmij::Buffer, x: f64) {
+    line.push_str(buf.format(x));
+}
+
 impl SeriesStore {
     /// Record `env`, published by `node` on `port`, at time `t`.
     pub fn push(&mut self, node: &str, port: &str, t: f64, env: &Envelope) {
@@ -116,16 +124,16 @@ impl Series {
     /// The CSV text of the series (the format `lagnet run`'s nodes write),
     /// into any writer.
     pub fn write_csv(&self, w: &mut dyn std::io::Write) -> std::io::Result<()> {
-        use std::fmt::Write as _;
         writeln!(w, "{}", self.columns.join(","))?;
         let mut line = String::new();
+        let mut num = zmij::Buffer::new();
         for r in &self.rows {
             line.clear();
             for (i, x) in r.iter().enumerate() {
                 if i > 0 {
                     line.push(',');
                 }
-                let _ = write!(line, "{x}");
+                push_f64(&mut line, &mut num, *x);
             }
             line.push('\n');
             w.write_all(line.as_bytes())?;

@@ -34,6 +34,21 @@ pub enum DelayModel {
 }
 
 impl DelayModel {
+    /// The smallest base delay the model can give (s).
+    pub fn min_delay(&self) -> f64 {
+        match self {
+            DelayModel::Constant(d) => *d,
+            DelayModel::Sine {
+                base, amplitude, ..
+            } => base - amplitude.abs(),
+            DelayModel::Walk { min, .. } => *min,
+            DelayModel::Trace { points, .. } => {
+                points.iter().map(|p| p.1).fold(f64::INFINITY, f64::min)
+            }
+        }
+        .max(0.0)
+    }
+
     /// A short description for titles and listings ("0.5 s", "0.5±0.3 s").
     pub fn short(&self) -> String {
         match self {
