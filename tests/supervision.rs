@@ -223,7 +223,12 @@ fn nodes_survive_and_count_bad_messages() {
     std::thread::sleep(Duration::from_millis(500));
     {
         use lagnet_transport::{Publisher, Transport};
-        let bus = lagnet_transport::Bus::open(&run_id, "intruder").expect("bus");
+        let bus = <lagnet_transport::Bus as Transport>::open_sized(
+            &run_id,
+            "intruder",
+            lagnet_transport::Limits::minimal(),
+        )
+        .expect("bus");
         let mut p = bus.publisher("controller/wave/rx").expect("publisher");
         p.send_raw(&[0xde, 0xad, 0xbe, 0xef]).unwrap();
         p.send_raw(&[]).unwrap();

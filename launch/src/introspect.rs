@@ -5,7 +5,8 @@ use lagnet::graph::Graph;
 use lagnet::msg::Envelope;
 use lagnet_record::envelope_json;
 use lagnet_transport::{
-    monotonic_ns, processes_of_run, runs_on_disk, Bus, DeadlineTimer, Subscriber, Transport, Wake,
+    monotonic_ns, processes_of_run, runs_on_disk, Bus, DeadlineTimer, Limits, Subscriber, Transport,
+    Wake,
 };
 use std::time::Duration;
 
@@ -55,7 +56,9 @@ fn listen(
         return Err(format!("no running run {run} (see `lagnet topics`)"));
     }
     let bus =
-        Bus::open(&run, &format!("introspect{}", std::process::id())).map_err(|e| e.to_string())?;
+        // the least limits: a tool opens the run's services whatever their size
+        Bus::open_sized(&run, &format!("introspect{}", std::process::id()), Limits::minimal())
+            .map_err(|e| e.to_string())?;
     let subs = vec![bus.subscriber(&rel).map_err(|e| e.to_string())?];
     let timer = DeadlineTimer::new().map_err(|e| e.to_string())?;
     lagnet_runtime::install_signal_handlers();

@@ -7,7 +7,9 @@ use lagnet::graph::Graph;
 use lagnet::msg::Envelope;
 use lagnet_record::{McapRecorder, RECORDING_FILE};
 use lagnet_runtime::{handshake, install_signal_handlers, stop_requested, Clock, DRAIN_NS};
-use lagnet_transport::{full_key, monotonic_ns, Bus, DeadlineTimer, Subscriber, Transport, Wake};
+use lagnet_transport::{
+    full_key, monotonic_ns, Bus, DeadlineTimer, Limits, Subscriber, Transport, Wake,
+};
 use serde_json::json;
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -30,10 +32,12 @@ const POLL_NS: u64 = 10_000_000;
 
 pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
     install_signal_handlers();
+    lagnet_transport::capacity::raise_fd_limit();
     let text = std::fs::read_to_string(graph).map_err(|e| format!("{}: {e}", graph.display()))?;
     let g: Graph = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", graph.display()))?;
     let keys = all_keys(&g);
-    let bus = Bus::open(run, "recorder").map_err(|e| e.to_string())?;
+    let limits = Limits::for_fan_out(g.max_fan_out());
+    let bus = Bus::open_sized(run, "recorder", limits).map_err(|e| e.to_string())?;
     let subs = keys
         .iter()
         .map(|k| bus.polled_subscriber(k))

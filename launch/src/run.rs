@@ -85,6 +85,22 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
             ));
         }
     }
+    // Can this host hold the run? Refused before anything starts.
+    let keys = crate::recorder::all_keys(&g);
+    let mut processes: Vec<(String, usize)> = g
+        .nodes
+        .iter()
+        .map(|n| (n.name.clone(), n.outputs().len() + n.input_keys().len()))
+        .collect();
+    if !a.no_record {
+        processes.push(("recorder".into(), keys.len()));
+    }
+    lagnet_transport::capacity::check(&lagnet_transport::capacity::Demand {
+        topics: keys.len(),
+        limits: lagnet_transport::Limits::for_fan_out(g.max_fan_out()),
+        processes,
+    })
+    .map_err(|e| format!("{}: {e}", a.check.graph.display()))?;
     let run_id = match &a.run_id {
         Some(r) if !lagnet_transport::valid_run_id(r) => {
             return Err(format!("--run-id {r}: use 1-48 letters, digits or '-'"))

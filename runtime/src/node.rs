@@ -10,7 +10,7 @@ use lagnet::msg::{DecodeError, Envelope};
 use lagnet::node::{build_logic, Emit, NodeLogic};
 use lagnet::stats::Percentiles;
 use lagnet_transport::{
-    monotonic_ns, Bus, DeadlineTimer, Doorbell, Publisher, Reactor, Subscriber, Transport, Wake,
+    monotonic_ns, Bus, DeadlineTimer, Doorbell, Limits, Publisher, Reactor, Subscriber, Transport, Wake,
 };
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -116,6 +116,7 @@ pub fn init_logging() {
 /// Entry point of a node binary: `binary` is its own name.
 pub fn node_main(binary: &str) -> ! {
     install_signal_handlers();
+    lagnet_transport::capacity::raise_fd_limit();
     let args = NodeArgs::parse();
     init_logging();
     match run_node(binary, &args) {
@@ -277,7 +278,8 @@ pub fn run_node_on<T: Transport>(binary: &str, a: &NodeArgs) -> Result<NodeRepor
     }
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
 
-    let bus = T::open(&a.run, &a.node).map_err(|e| e.to_string())?;
+    let limits = Limits::for_fan_out(graph.max_fan_out());
+    let bus = T::open_sized(&a.run, &a.node, limits).map_err(|e| e.to_string())?;
     let mut ports = Vec::new();
     for (name, key) in spec.outputs() {
         let ring: Vec<Doorbell> = graph

@@ -4,7 +4,7 @@
 //! the subscribers' listeners and a `timerfd` deadline.
 
 use crate::{
-    full_key, valid_run_id, DeadlineTimer, Doorbell, Publisher, Reactor, Subscriber, Transport,
+    full_key, valid_run_id, DeadlineTimer, Doorbell, Limits, Publisher, Reactor, Subscriber, Transport,
     TransportError, Wake,
 };
 use std::cell::RefCell;
@@ -68,6 +68,7 @@ type Notifier = iceoryx2::port::notifier::Notifier<Ipc>;
 pub struct Bus {
     node: Node<Ipc>,
     name: String,
+    limits: Limits,
     run: String,
     config: Config,
     /// This node's own doorbell, once opened ([`Transport::open_doorbell`]).
@@ -84,7 +85,7 @@ fn doorbell_key(run: &str, node: &str) -> String {
 }
 
 impl Bus {
-    fn attach(run: &str, node_name: &str) -> Result<Bus, TransportError> {
+    fn attach(run: &str, node_name: &str, limits: Limits) -> Result<Bus, TransportError> {
         let config = run_config(run)?;
         let name =
             NodeName::new(node_name).map_err(|e| err(format!("node name {node_name}"), e))?;
@@ -103,6 +104,7 @@ impl Bus {
         Ok(Bus {
             node,
             name: node_name.to_string(),
+            limits,
             run: run.to_string(),
             config,
             doorbell: RefCell::new(None),
@@ -158,9 +160,9 @@ impl Bus {
             .node
             .service_builder(&name)
             .publish_subscribe::<[u8]>()
-            .max_publishers(2)
-            .max_subscribers(8)
-            .max_nodes(16)
+            .max_publishers(self.limits.publishers)
+            .max_subscribers(self.limits.subscribers)
+            .max_nodes(self.limits.nodes)
             .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
             .history_size(0)
             .enable_safe_overflow(true)
@@ -174,9 +176,9 @@ impl Bus {
             // one counter per possible id on every read, so the default range
             // (0..=255) cost ~2 us per wake-up (a quarter of a channel's CPU).
             .event_id_max_value(0)
-            .max_notifiers(4)
-            .max_listeners(8)
-            .max_nodes(16)
+            .max_notifiers(self.limits.publishers)
+            .max_listeners(self.limits.subscribers)
+            .max_nodes(self.limits.nodes)
             .open_or_create()
             .map_err(|e| err(format!("event service {key}"), e))?;
         Ok((ps, ev))
@@ -246,8 +248,8 @@ impl Transport for Bus {
     type Sub = Sub;
     const NAME: &'static str = "iceoryx2";
 
-    fn open(run: &str, node: &str) -> Result<Self, TransportError> {
-        Bus::attach(run, node)
+    fn open_sized(run: &str, node: &str, limits: Limits) -> Result<Self, TransportError> {
+        Bus::attach(run, node, limits)
     }
     fn run_id(&self) -> &str {
         &self.run

@@ -16,6 +16,7 @@
 //!   deadlines are therefore kept by a Linux `timerfd` armed at the absolute
 //!   CLOCK_MONOTONIC deadline and attached to the same WaitSet.
 
+pub mod capacity;
 mod iox;
 mod timer;
 
@@ -66,8 +67,12 @@ pub trait Transport: Sized {
     type Sub: Subscriber;
     /// Backend name, for reports.
     const NAME: &'static str;
-    /// Attach process-local node `node` to run `run`.
-    fn open(run: &str, node: &str) -> Result<Self, TransportError>;
+    /// Attach process-local node `node` to run `run`, with the default limits.
+    fn open(run: &str, node: &str) -> Result<Self, TransportError> {
+        Self::open_sized(run, node, Limits::default())
+    }
+    /// Attach with the run's per-key limits (the same in every process).
+    fn open_sized(run: &str, node: &str, limits: Limits) -> Result<Self, TransportError>;
     fn run_id(&self) -> &str;
     /// A publisher of the run-relative key `rel`.
     fn publisher(&self, rel: &str) -> Result<Self::Pub, TransportError> {
@@ -124,6 +129,55 @@ pub trait Subscriber {
     fn drain(&self, f: &mut dyn FnMut(&[u8])) -> Result<usize, TransportError>;
     /// Live publishers of the key (after reaping those of dead processes).
     fn publishers(&self) -> Result<usize, TransportError>;
+}
+
+/// Per-key limits of a run's services. Every process of a run opens its
+/// services with the same limits (the launcher derives them from the
+/// graph, [`Limits::for_fan_out`]); the backend sizes its shared memory
+/// from them, so they are kept as small as the graph allows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Subscribers of one key.
+    pub subscribers: usize,
+    /// Publishers of one key.
+    pub publishers: usize,
+    /// Processes (nodes) attached to one key.
+    pub nodes: usize,
+}
+
+impl Default for Limits {
+    /// What a run without a graph (tests, benchmarks) gets.
+    fn default() -> Self {
+        Limits::for_fan_out(6)
+    }
+}
+
+impl Limits {
+    /// Readers a run adds to every key besides the graph's own: the
+    /// recorder and two live tools (`lagnet topic echo`, a bridge).
+    pub const EXTRA_READERS: usize = 3;
+
+    /// Limits for a graph whose busiest key has `readers` readers: those,
+    /// plus [`Limits::EXTRA_READERS`]; two publishers (the node, and a
+    /// fault injector in tests).
+    pub fn for_fan_out(readers: usize) -> Limits {
+        let subscribers = readers + Self::EXTRA_READERS;
+        Limits {
+            subscribers,
+            publishers: 2,
+            nodes: subscribers + 2,
+        }
+    }
+
+    /// What a tool that joins a live run asks for: the least, so that it
+    /// opens services of any size.
+    pub const fn minimal() -> Limits {
+        Limits {
+            subscribers: 1,
+            publishers: 1,
+            nodes: 1,
+        }
+    }
 }
 
 /// A reader to wake: event-driven node `node`, for which the key is input

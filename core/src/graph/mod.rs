@@ -164,6 +164,18 @@ impl Graph {
         self.nodes.iter().find(|n| n.name == name)
     }
 
+    /// Readers of the busiest key: what the transport sizes every key's
+    /// subscriber slots (and shared memory) for.
+    pub fn max_fan_out(&self) -> usize {
+        let mut readers: BTreeMap<String, usize> = BTreeMap::new();
+        for n in &self.nodes {
+            for (_, k) in n.input_keys() {
+                *readers.entry(k).or_default() += 1;
+            }
+        }
+        readers.into_values().max().unwrap_or(0)
+    }
+
     /// The event-driven readers of `key` (nodes of a kind with no loop,
     /// which act on each arrival): `(node, input index of key, number of
     /// inputs)`. Periodic readers are absent: they read at their ticks.
