@@ -51,3 +51,59 @@ fn formation_runs_as_processes_like_in_sim() {
     }
     assert_clean(r["run_id"].as_str().unwrap());
 }
+
+/// Composition: the four vehicles in one OS process (`process = "fleet"`
+/// on their template, set from the command line), the other nodes in their
+/// own. Same topics, same logics: the vehicles end where `sim`'s do, the
+/// container exits cleanly as a unit, and the run leaves nothing behind.
+#[test]
+fn composed_vehicles_share_one_process_and_match_sim() {
+    let _l = graph_lock();
+    let (dr, ds) = (scratch("formation-comp"), scratch("formation-comp-sim"));
+    let g = graph("formation_static.toml");
+    let common = ["--duration", "20", "--speed", "4"];
+    let place = ["--set", "vehicle{i}.process=fleet"];
+    let out = run(&[&["run", &g, "--out", dr.to_str().unwrap()][..], &common[..], &place[..]].concat());
+    assert!(out.status.success(), "lagnet run failed");
+    let out = run(&[&["sim", &g, "--out", ds.to_str().unwrap()][..], &common[..], &place[..]].concat());
+    assert!(out.status.success(), "lagnet sim failed");
+    let (r, s) = (summary(&dr), summary(&ds));
+    assert_eq!(r["status"], "ok");
+    assert_graph_processes(&r);
+    let nodes = r["nodes"].as_array().unwrap();
+    let pid = |name: &str| {
+        nodes
+            .iter()
+            .find(|n| n["name"] == name)
+            .unwrap_or_else(|| panic!("{name} missing"))["pid"]
+            .as_u64()
+            .unwrap()
+    };
+    let fleet = pid("vehicle1");
+    for v in ["vehicle2", "vehicle3", "vehicle4"] {
+        assert_eq!(pid(v), fleet, "{v} not in the container");
+    }
+    for other in ["coord", "net", "master", "errors", "recorder"] {
+        assert_ne!(pid(other), fleet, "{other} was composed");
+    }
+    let mut pids: Vec<u64> = nodes.iter().map(|n| n["pid"].as_u64().unwrap()).collect();
+    pids.sort();
+    pids.dedup();
+    assert_eq!(pids.len(), 6, "coord, errors, master, net, fleet, recorder");
+    for n in nodes.iter().filter(|n| n["pid"].as_u64() == Some(fleet)) {
+        assert_eq!(n["process"], "fleet", "{n}");
+        assert_eq!(n["exit_reason"], "duration", "{n}");
+    }
+    assert_eq!(r["timing"]["dropped"], 0, "{}", r["timing"]);
+    for i in 0..4 {
+        let (a, b) = (final_q(&r, i), final_q(&s, i));
+        let d = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        assert!(d < 0.1, "vehicle {}: run {a:?} vs sim {b:?}", i + 1);
+    }
+    assert_clean(r["run_id"].as_str().unwrap());
+}

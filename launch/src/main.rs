@@ -89,6 +89,19 @@ enum Cmd {
         #[arg(long, default_value_t = 3600.0)]
         timeout: f64,
     },
+    /// (internal) a process of `lagnet run` holding several nodes of the
+    /// graph (`process = "<name>"` on them), one thread each.
+    #[command(hide = true)]
+    Container {
+        #[arg(long)]
+        graph: PathBuf,
+        #[arg(long)]
+        run: String,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long = "node", required = true)]
+        nodes: Vec<String>,
+    },
     /// (internal) the recorder process of `lagnet run`.
     #[command(hide = true)]
     RecordNode {
@@ -256,6 +269,15 @@ fn main() -> ExitCode {
             count,
             timeout,
         } => introspect::hz(&key, window, count, timeout),
+        Cmd::Container {
+            graph,
+            run,
+            out,
+            nodes,
+        } => {
+            lagnet_runtime::init_logging();
+            lagnet_runtime::container_main(&graph, &run, &out, &nodes).map(|()| 0)
+        }
         Cmd::RecordNode { graph, run, out } => {
             lagnet_runtime::init_logging();
             recorder::record_node(&graph, &run, &out)

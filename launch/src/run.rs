@@ -75,7 +75,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         .map(Path::to_path_buf)
         .unwrap_or_default();
     // Every binary must be there before anything starts.
-    for n in &g.nodes {
+    for n in g.nodes.iter().filter(|n| n.process.is_none()) {
         let b = bin_dir.join(binary_of(&n.kind));
         if !b.exists() {
             return Err(format!(
@@ -145,18 +145,37 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         Err(e) => return Err(e),
     };
     let mut reports = BTreeMap::new();
-    for p in &procs {
-        let f = dir.join(format!("{}.stats.json", p.name));
+    for n in &g.nodes {
+        let f = dir.join(format!("{}.stats.json", n.name));
         if let Ok(text) = std::fs::read_to_string(&f) {
             if let Ok(r) = serde_json::from_str::<NodeReport>(&text) {
-                reports.insert(p.name.clone(), r);
+                reports.insert(n.name.clone(), r);
             }
         }
     }
-    let nodes: Vec<Value> = procs
+    // One entry per node (and the recorder), with the process it ran in.
+    let proc_of = |name: &str| -> Option<&Proc> {
+        let pname = g
+            .node(name)
+            .and_then(|n| n.process.as_deref())
+            .unwrap_or(name);
+        procs.iter().find(|p| p.name == pname)
+    };
+    let mut names: Vec<&str> = g.nodes.iter().map(|n| n.name.as_str()).collect();
+    if procs.iter().any(|p| p.name == "recorder") {
+        names.push("recorder");
+    }
+    let nodes: Vec<Value> = names
         .iter()
-        .map(|p| {
-            json!({ "name": p.name, "binary": p.binary, "pid": p.pid, "exit_status": p.status, "exit_reason": exit_reason(&dir, &p.name), "exited_at_s": p.exited_at })
+        .filter_map(|&name| {
+            let p = proc_of(name)?;
+            let composed = (p.name != name).then(|| p.name.clone());
+            let binary = if composed.is_some() {
+                g.node(name).map_or(p.binary, |n| binary_of(&n.kind))
+            } else {
+                p.binary
+            };
+            Some(json!({ "name": name, "binary": binary, "process": composed, "pid": p.pid, "exit_status": p.status, "exit_reason": exit_reason(&dir, name), "exited_at_s": p.exited_at }))
         })
         .collect();
     let mut timing = summary::timing(&g, &reports);
@@ -225,9 +244,11 @@ fn launches(
     bin_dir: &Path,
     record: bool,
 ) -> Result<Vec<Launch>, String> {
+    let me = std::env::current_exe().map_err(|e| e.to_string())?;
     let mut v: Vec<Launch> = g
         .nodes
         .iter()
+        .filter(|n| n.process.is_none())
         .map(|n| Launch {
             name: n.name.clone(),
             binary: binary_of(&n.kind),
@@ -244,6 +265,38 @@ fn launches(
             ],
         })
         .collect();
+    // Composed nodes: one container process per process name, in the
+    // order of the graph.
+    let mut containers: Vec<(String, Vec<String>)> = Vec::new();
+    for n in &g.nodes {
+        if let Some(p) = &n.process {
+            match containers.iter_mut().find(|(c, _)| c == p) {
+                Some((_, v)) => v.push(n.name.clone()),
+                None => containers.push((p.clone(), vec![n.name.clone()])),
+            }
+        }
+    }
+    for (name, members) in containers {
+        let mut args: Vec<std::ffi::OsString> = vec![
+            "container".into(),
+            "--graph".into(),
+            resolved.into(),
+            "--run".into(),
+            run_id.into(),
+            "--out".into(),
+            dir.into(),
+        ];
+        for m in members {
+            args.push("--node".into());
+            args.push(m.into());
+        }
+        v.push(Launch {
+            name,
+            binary: "lagnet container",
+            path: me.clone(),
+            args,
+        });
+    }
     if record {
         v.push(Launch {
             name: "recorder".into(),

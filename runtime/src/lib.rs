@@ -10,11 +10,16 @@
 //! 4. flush the CSVs, write `<node>.stats.json`, drop the ports, exit 0.
 
 mod clock;
+mod container;
 mod node;
 mod recorder;
 mod signals;
 
 pub use clock::Clock;
-pub use node::{handshake, init_logging, node_main, run_node, NodeArgs, NodeReport, DRAIN_NS};
+pub use container::container_main;
+pub use node::{
+    handshake, init_logging, node_main, run_node, run_node_with_start, NodeArgs, NodeReport,
+    DELIVERY_LEAD_NS, DRAIN_NS,
+};
 pub use recorder::{CsvRecorder, PacketLog};
 pub use signals::{install_signal_handlers, request_stop, stop_requested};

@@ -86,6 +86,28 @@ pub struct NodeReport {
     /// The logic's own report (channels: per-route statistics).
     #[serde(default)]
     pub logic: serde_json::Value,
+    /// CPU time of the node's thread (user + system), seconds.
+    #[serde(default)]
+    pub cpu_s: f64,
+    /// Peak resident memory of the node's process, KiB (in a container:
+    /// the container's, shared by its nodes).
+    #[serde(default)]
+    pub max_rss_kb: u64,
+    /// The OS process it ran in, if composed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub process: Option<String>,
+}
+
+fn rusage(who: i32) -> libc::rusage {
+    // SAFETY: getrusage fills the struct we own.
+    let mut r: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(who, &mut r) };
+    r
+}
+
+fn cpu_seconds(r: &libc::rusage) -> f64 {
+    let tv = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    tv(r.ru_utime) + tv(r.ru_stime)
 }
 
 fn load_graph(a: &NodeArgs) -> Result<Graph, String> {
@@ -222,6 +244,27 @@ pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
 
 /// Run one node to completion on transport `T`.
 pub fn run_node_on<T: Transport>(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
+    run_node_on_with::<T>(binary, a, || match a.epoch_ns {
+        Some(e) => Ok(e),
+        None => handshake(),
+    })
+}
+
+/// Run one node on the host's transport, with `start` giving the epoch
+/// once every port is open (a container's barrier).
+pub fn run_node_with_start(
+    binary: &str,
+    a: &NodeArgs,
+    start: impl FnOnce() -> Result<u64, String>,
+) -> Result<NodeReport, String> {
+    run_node_on_with::<Bus>(binary, a, start)
+}
+
+fn run_node_on_with<T: Transport>(
+    binary: &str,
+    a: &NodeArgs,
+    start: impl FnOnce() -> Result<u64, String>,
+) -> Result<NodeReport, String> {
     let graph = load_graph(a)?;
     let spec = graph
         .node(&a.node)
@@ -319,10 +362,7 @@ pub fn run_node_on<T: Transport>(binary: &str, a: &NodeArgs) -> Result<NodeRepor
     }
     let timer = DeadlineTimer::new().map_err(|e| format!("timerfd: {e}"))?;
 
-    let epoch = match a.epoch_ns {
-        Some(e) => e,
-        None => handshake()?,
-    };
+    let epoch = start()?;
     let clock = Clock::new(epoch, graph.speed);
     let parent = unsafe { libc::getppid() };
     tracing::info!(node = %a.node, run = %a.run, speed = graph.speed, duration = graph.duration, "started");
@@ -388,6 +428,9 @@ pub fn run_node_on<T: Transport>(binary: &str, a: &NodeArgs) -> Result<NodeRepor
             .delivery_error_us
             .insert(format!("route{route}"), Percentiles::of(&v));
     }
+    report.cpu_s = cpu_seconds(&rusage(libc::RUSAGE_THREAD));
+    report.max_rss_kb = rusage(libc::RUSAGE_SELF).ru_maxrss as u64;
+    report.process = spec.process.clone();
     write_report(&a.out, &report)?;
     Ok(report)
 }

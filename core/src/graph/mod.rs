@@ -8,7 +8,7 @@
 //! dimensions and the stability conditions of the laws — and every error
 //! names the file, line and field (and, inside a template, the index).
 //!
-//! What a node table may say beyond `kind`, `rate`, `phase` and `inputs`
+//! What a node table may say beyond `kind`, `rate`, `phase`, `inputs` and `process`
 //! is the business of its kind (`kinds/`), found through the registry.
 //!
 //! Keys are written relative to the run (`plant/state`); on the transport
@@ -91,6 +91,11 @@ pub struct NodeSpec {
     /// Input port -> relative key(s).
     pub inputs: BTreeMap<String, InputKeys>,
     pub kind: Kind,
+    /// The OS process this node shares with the other nodes of the same
+    /// name (composition, `process = "fleet-a"`); `None`: its own process.
+    /// `sim` ignores it: placement changes no result.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub process: Option<String>,
 }
 
 /// The node binary that runs a kind.
@@ -403,6 +408,15 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             return Err(r.error("phase", "a fraction of the period, in [0, 1)"));
         }
         let inputs = read_inputs(r)?;
+        let process = r.opt_str("process")?;
+        if let Some(p) = &process {
+            if !valid_name(p) {
+                return Err(r.error(
+                    "process",
+                    format!("process name \"{p}\": use lowercase letters, digits, '_' or '-'"),
+                ));
+            }
+        }
         let kind = (entry.parse)(r, &ParseCtx { node: n, read })?;
         r.finish()?;
         nodes.push(NodeSpec {
@@ -411,7 +425,20 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             phase,
             inputs,
             kind,
+            process,
         });
+    }
+    // A process name is not also a node's own process.
+    for n in &nodes {
+        if let Some(p) = &n.process {
+            if let Some(other) = nodes.iter().find(|m| &m.name == p && m.process.as_ref() != Some(p)) {
+                let (_, r) = readers.iter().find(|(x, _)| x == &n.name).expect("read above");
+                return Err(r.error(
+                    "process",
+                    format!("\"{p}\" is the name of node {} (which runs in its own process); name the shared process otherwise", other.name),
+                ));
+            }
+        }
     }
 
     wire(&nodes, &readers)?;
