@@ -63,9 +63,19 @@ fn composed_vehicles_share_one_process_and_match_sim() {
     let g = graph("formation_static.toml");
     let common = ["--duration", "20", "--speed", "4"];
     let place = ["--set", "vehicle{i}.process=fleet"];
-    let out = run(&[&["run", &g, "--out", dr.to_str().unwrap()][..], &common[..], &place[..]].concat());
+    let out = run(&[
+        &["run", &g, "--out", dr.to_str().unwrap()][..],
+        &common[..],
+        &place[..],
+    ]
+    .concat());
     assert!(out.status.success(), "lagnet run failed");
-    let out = run(&[&["sim", &g, "--out", ds.to_str().unwrap()][..], &common[..], &place[..]].concat());
+    let out = run(&[
+        &["sim", &g, "--out", ds.to_str().unwrap()][..],
+        &common[..],
+        &place[..],
+    ]
+    .concat());
     assert!(out.status.success(), "lagnet sim failed");
     let (r, s) = (summary(&dr), summary(&ds));
     assert_eq!(r["status"], "ok");

@@ -63,6 +63,8 @@ pub struct Simulator {
     queue: BinaryHeap<Event>,
     order: u64,
     pub messages: u64,
+    /// Nodes that ran or received during the current event.
+    touched: Vec<usize>,
 }
 
 impl Simulator {
@@ -98,6 +100,7 @@ impl Simulator {
             queue: BinaryHeap::new(),
             order: 0,
             messages: 0,
+            touched: Vec::new(),
         };
         for i in 0..s.nodes.len() {
             if let Some(l) = s.nodes[i].logic.timing() {
@@ -146,10 +149,26 @@ impl Simulator {
                 }
             }
             let emits: Vec<Emit> = std::mem::take(&mut out);
+            self.touched.push(i);
             for e in emits {
                 self.publish(i, ev.t, e, sink);
             }
-            self.flush_records(sink);
+            // Records come from the node that ran and the readers it fed
+            // (asking all N nodes after every event made sim quadratic).
+            let touched = std::mem::take(&mut self.touched);
+            for &n in &touched {
+                self.flush_node_records(n, sink);
+            }
+            self.touched = touched;
+            self.touched.clear();
+        }
+    }
+
+    fn flush_node_records(&mut self, i: usize, sink: &mut dyn SimSink) {
+        let n = &mut self.nodes[i];
+        let recs = n.logic.take_records();
+        if !recs.is_empty() {
+            sink.packets(&n.name, &recs);
         }
     }
 
@@ -195,6 +214,9 @@ impl Simulator {
         self.messages += 1;
         for k in 0..self.nodes[i].readers[port].len() {
             let (j, input) = self.nodes[i].readers[port][k];
+            if !self.touched.contains(&j) {
+                self.touched.push(j);
+            }
             let before = self.nodes[j].logic.next_due();
             if let Err(why) = self.nodes[j].logic.on_message(now, input, &env) {
                 let port = self.nodes[j].inputs[input].clone();

@@ -5,8 +5,8 @@ use lagnet::graph::Graph;
 use lagnet::msg::Envelope;
 use lagnet_record::envelope_json;
 use lagnet_transport::{
-    monotonic_ns, processes_of_run, runs_on_disk, Bus, DeadlineTimer, Limits, Subscriber, Transport,
-    Wake,
+    monotonic_ns, processes_of_run, runs_on_disk, Bus, DeadlineTimer, Limits, Subscriber,
+    Transport, Wake,
 };
 use std::time::Duration;
 

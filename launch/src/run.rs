@@ -140,10 +140,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     // Whatever happened, the run's shared memory goes.
     let cleanup = cleanup_run(&run_id);
     let left = leftovers(&run_id);
-    let (status, code, procs) = match outcome {
-        Ok((status, code, procs)) => (status, code, procs),
-        Err(e) => return Err(e),
-    };
+    let (status, code, procs, startup_s) = outcome?;
     let mut reports = BTreeMap::new();
     for n in &g.nodes {
         let f = dir.join(format!("{}.stats.json", n.name));
@@ -179,6 +176,8 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         })
         .collect();
     let mut timing = summary::timing(&g, &reports);
+    timing["startup_s"] = json!(startup_s);
+    timing["processes"] = json!(procs.len());
     timing["shared_memory"] =
         json!({ "removed": cleanup.as_ref().map(|n| *n as i64).unwrap_or(-1), "leftovers": left });
     let logic: BTreeMap<String, Value> = reports
@@ -321,7 +320,8 @@ async fn supervise(
     dir: &Path,
     launches: Vec<Launch>,
     quiet: bool,
-) -> Result<(String, u8, Vec<Proc>), String> {
+) -> Result<(String, u8, Vec<Proc>, Option<f64>), String> {
+    let spawned_at = std::time::Instant::now();
     let (tx, mut rx) = mpsc::unbounded_channel::<Ev>();
     let mut procs: Vec<Proc> = Vec::new();
     let mut spawn_error = None;
@@ -417,6 +417,8 @@ async fn supervise(
         }
     }
 
+    // Start-up: from the first spawn until every process had opened its ports.
+    let startup_s = (failure.is_none() && !interrupted).then(|| spawned_at.elapsed().as_secs_f64());
     // Phase 2: one epoch for all.
     let epoch = monotonic_ns() + 100_000_000;
     let clock = Clock::new(epoch, g.speed);
@@ -488,7 +490,7 @@ async fn supervise(
         (None, true) => ("interrupted".to_string(), 130),
         (None, false) => ("ok".to_string(), 0),
     };
-    Ok((status, code, procs))
+    Ok((status, code, procs, startup_s))
 }
 
 async fn stop_all(procs: &mut [Proc], rx: &mut mpsc::UnboundedReceiver<Ev>, clock: &Clock) {

@@ -80,6 +80,8 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
                 "period_error_us": { "p50": r.period_error_us.p50, "p99": r.period_error_us.p99, "max": r.period_error_us.max, "n": r.period_error_us.n },
                 "ticks": r.ticks,
                 "overruns": r.overruns,
+                "cpu_s": r.cpu_s,
+                "max_rss_kb": r.max_rss_kb,
             }),
         );
     }

@@ -10,7 +10,8 @@ use lagnet::msg::{DecodeError, Envelope};
 use lagnet::node::{build_logic, Emit, NodeLogic};
 use lagnet::stats::Percentiles;
 use lagnet_transport::{
-    monotonic_ns, Bus, DeadlineTimer, Doorbell, Limits, Publisher, Reactor, Subscriber, Transport, Wake,
+    monotonic_ns, Bus, DeadlineTimer, Doorbell, Limits, Publisher, Reactor, Subscriber, Transport,
+    Wake,
 };
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -505,7 +506,11 @@ fn node_loop<S: Subscriber, P: Publisher>(
         // causality of the sampler, not a delay: nothing is held past the
         // first tick at or after its due time.)
         if let Some(l) = timing {
-            let last_tick = if k > 0 { l.tick(k - 1) } else { f64::NEG_INFINITY };
+            let last_tick = if k > 0 {
+                l.tick(k - 1)
+            } else {
+                f64::NEG_INFINITY
+            };
             drain_inputs(subs, None, ins, &clock, |_, i, env| {
                 if env.due <= last_tick {
                     late_in[i] += 1;
@@ -607,7 +612,10 @@ fn serve_due<P: Publisher>(
         // A message sent ahead is usable at its due time, one sent late
         // when it was sent: that is its delivery.
         let sent_at = cx.clock.now();
-        for r in recs.iter_mut().filter(|r| !r.dropped && r.delivered.is_finite()) {
+        for r in recs
+            .iter_mut()
+            .filter(|r| !r.dropped && r.delivered.is_finite())
+        {
             r.delivered = r.due.max(sent_at);
         }
         if !recs.is_empty() {

@@ -104,8 +104,12 @@ pub fn check(d: &Demand) -> Result<(), String> {
         let running = std::fs::read_dir("/proc")
             .map(|r| {
                 r.filter(|e| {
-                    e.as_ref()
-                        .is_ok_and(|e| e.file_name().to_string_lossy().bytes().all(|b| b.is_ascii_digit()))
+                    e.as_ref().is_ok_and(|e| {
+                        e.file_name()
+                            .to_string_lossy()
+                            .bytes()
+                            .all(|b| b.is_ascii_digit())
+                    })
                 })
                 .count() as u64
             })
@@ -135,7 +139,10 @@ mod tests {
                 nodes: subs + 2,
             };
             let e = segment_bytes(l) as f64;
-            assert!((e - measured).abs() / measured < 1e-3, "{subs}: {e} vs {measured}");
+            assert!(
+                (e - measured).abs() / measured < 1e-3,
+                "{subs}: {e} vs {measured}"
+            );
         }
     }
 
@@ -147,7 +154,10 @@ mod tests {
             processes: vec![("a".into(), 2)],
         };
         let e = check(&d).unwrap_err();
-        assert!(e.contains("GiB of shared memory") && e.contains("10000000 topics"), "{e}");
+        assert!(
+            e.contains("GiB of shared memory") && e.contains("10000000 topics"),
+            "{e}"
+        );
         let ok = Demand {
             topics: 4,
             limits: Limits::for_fan_out(2),
@@ -168,6 +178,9 @@ mod tests {
             processes: vec![("net".into(), hard as usize)],
         };
         let e = check(&d).unwrap_err();
-        assert!(e.contains("process net") && e.contains("file descriptors"), "{e}");
+        assert!(
+            e.contains("process net") && e.contains("file descriptors"),
+            "{e}"
+        );
     }
 }

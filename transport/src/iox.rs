@@ -4,12 +4,9 @@
 //! the subscribers' listeners and a `timerfd` deadline.
 
 use crate::{
-    full_key, valid_run_id, DeadlineTimer, Doorbell, Limits, Publisher, Reactor, Subscriber, Transport,
-    TransportError, Wake,
+    full_key, valid_run_id, DeadlineTimer, Doorbell, Limits, Publisher, Reactor, Subscriber,
+    Transport, TransportError, Wake,
 };
-use std::cell::RefCell;
-use std::collections::HashMap;
-use std::rc::Rc;
 use iceoryx2::config::Config;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
@@ -17,6 +14,9 @@ use iceoryx2::waitset::WaitSetRunResult;
 use iceoryx2_bb_system_types::file_name::FileName;
 use iceoryx2_bb_system_types::path::Path;
 use lagnet::msg::{Envelope, MAX_MESSAGE_BYTES};
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::rc::Rc;
 use std::time::Duration;
 
 type Ipc = ipc::Service;

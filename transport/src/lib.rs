@@ -80,8 +80,7 @@ pub trait Transport: Sized {
     }
     /// A publisher of `rel` that, after each send, also rings the doorbell
     /// of each reader in `ring` with that reader's input index of `rel`.
-    fn publisher_ringing(&self, rel: &str, ring: &[Doorbell])
-        -> Result<Self::Pub, TransportError>;
+    fn publisher_ringing(&self, rel: &str, ring: &[Doorbell]) -> Result<Self::Pub, TransportError>;
     /// Open this node's doorbell (`inputs` = its number of inputs): from
     /// now on its reactors also wake when a publisher rings it, and
     /// [`Reactor::ready`] names the rung inputs. An event-driven node with

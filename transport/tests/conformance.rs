@@ -259,7 +259,10 @@ fn polled_subscriber_queues_without_waking<T: Transport>() {
                 got.extend(decode_all(&woken[0]));
             }
             assert_eq!(got, vec![env(5, 5.0)]);
-            assert!(t0.elapsed() < Duration::from_secs(5), "not woken by the arrival");
+            assert!(
+                t0.elapsed() < Duration::from_secs(5),
+                "not woken by the arrival"
+            );
         })
         .unwrap();
         assert_eq!(decode_all(&subs[0]), vec![env(5, 5.0)]);
@@ -276,7 +279,10 @@ fn doorbell_names_the_inputs_rung<T: Transport>() {
         let b = T::open(&run, "reader").unwrap();
         b.open_doorbell(3).unwrap();
         let keys = ["a/x", "b/x", "c/x"];
-        let subs: Vec<T::Sub> = keys.iter().map(|k| b.polled_subscriber(k).unwrap()).collect();
+        let subs: Vec<T::Sub> = keys
+            .iter()
+            .map(|k| b.polled_subscriber(k).unwrap())
+            .collect();
         let timer = DeadlineTimer::new().unwrap();
         let a = T::open(&run, "writer").unwrap();
         let ring = |i| {
@@ -308,7 +314,10 @@ fn doorbell_names_the_inputs_rung<T: Transport>() {
                 named.dedup();
             }
             assert_eq!(named, vec![0, 2]);
-            assert!(t0.elapsed() < Duration::from_secs(5), "not woken by the doorbell");
+            assert!(
+                t0.elapsed() < Duration::from_secs(5),
+                "not woken by the doorbell"
+            );
             let want = |x: f64| (0..4).map(|k| env(k, x)).collect::<Vec<_>>();
             assert_eq!(decode_all(&subs[0]), want(0.0));
             assert!(decode_all(&subs[1]).is_empty());

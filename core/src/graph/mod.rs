@@ -431,8 +431,14 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
     // A process name is not also a node's own process.
     for n in &nodes {
         if let Some(p) = &n.process {
-            if let Some(other) = nodes.iter().find(|m| &m.name == p && m.process.as_ref() != Some(p)) {
-                let (_, r) = readers.iter().find(|(x, _)| x == &n.name).expect("read above");
+            if let Some(other) = nodes
+                .iter()
+                .find(|m| &m.name == p && m.process.as_ref() != Some(p))
+            {
+                let (_, r) = readers
+                    .iter()
+                    .find(|(x, _)| x == &n.name)
+                    .expect("read above");
                 return Err(r.error(
                     "process",
                     format!("\"{p}\" is the name of node {} (which runs in its own process); name the shared process otherwise", other.name),

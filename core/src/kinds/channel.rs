@@ -17,7 +17,24 @@ use crate::node::{Emit, LoopTiming, NodeLogic};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use std::any::Any;
-use std::collections::VecDeque;
+use std::cmp::{Ordering, Reverse};
+use std::collections::{BinaryHeap, VecDeque};
+
+/// A due time ordered by `total_cmp`, then its route (so that routes due
+/// at one instant are served in route order, as they always were).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct DueAt(f64, usize);
+impl Eq for DueAt {}
+impl PartialOrd for DueAt {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for DueAt {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.0.total_cmp(&o.0).then(self.1.cmp(&o.1))
+    }
+}
 
 pub static ENTRY: KindEntry = KindEntry {
     name: "channel",
@@ -184,6 +201,13 @@ pub struct ChannelLogic {
     routes: Vec<Route>,
     records: Vec<PacketRecord>,
     has_energy: bool,
+    /// Each route's next due time, earliest first; an entry is current
+    /// only while it equals `scheduled[route]` (older ones are skipped).
+    /// With 2N routes for N agents, scanning every route per event made
+    /// `sim` quadratic in N (62 % of a 1024-agent run).
+    heap: BinaryHeap<Reverse<DueAt>>,
+    scheduled: Vec<Option<f64>>,
+    next: Option<f64>,
 }
 
 fn apply_payload(imp: &Impairments, rng: &mut RouteRng, body: &mut Body) {
@@ -235,10 +259,75 @@ impl ChannelLogic {
             })
             .collect();
         let has_energy = routes.iter().any(|r| r.energy.is_some());
+        let n = routes.len();
         Self {
             routes,
             records: Vec::new(),
             has_energy,
+            heap: BinaryHeap::new(),
+            scheduled: vec![None; n],
+            next: None,
+        }
+    }
+
+    /// Route `i` changed: put its next due time in the heap.
+    fn reschedule(&mut self, i: usize) {
+        let d = self.routes[i].next_due();
+        if d != self.scheduled[i] {
+            self.scheduled[i] = d;
+            if let Some(d) = d {
+                self.heap.push(Reverse(DueAt(d, i)));
+            }
+        }
+    }
+
+    /// Drop stale heap entries and cache the earliest due time.
+    fn settle(&mut self) {
+        while let Some(Reverse(DueAt(d, i))) = self.heap.peek().copied() {
+            if self.scheduled[i] == Some(d) {
+                break;
+            }
+            self.heap.pop();
+        }
+        self.next = self.heap.peek().map(|Reverse(DueAt(d, _))| *d);
+    }
+
+    /// Deliver what route `i` has due by `now`.
+    fn serve_route(&mut self, i: usize, now: f64, out: &mut Vec<Emit>) {
+        if self.routes[i].imp.hold_rate.is_some() {
+            // sample-and-hold: at each instant k/f_s, the latest sample due by then
+            while let Some(th) = self.routes[i].next_due().filter(|t| *t <= now) {
+                let r = &mut self.routes[i];
+                while r.queue.front().is_some_and(|q| q.env.due <= th) {
+                    let q = r.queue.pop_front().expect("front checked");
+                    if r.held.as_ref().is_none_or(|h| q.env.stamp >= h.stamp) {
+                        r.held = Some(q.env);
+                    }
+                }
+                r.hold_k += 1;
+                if let Some(mut h) = r.held.clone() {
+                    h.due = th;
+                    self.deliver(
+                        i,
+                        Queued {
+                            env: h,
+                            dup: false,
+                            order: 0,
+                        },
+                        now,
+                        out,
+                    );
+                }
+            }
+        } else {
+            while self.routes[i]
+                .queue
+                .front()
+                .is_some_and(|q| q.env.due <= now)
+            {
+                let q = self.routes[i].queue.pop_front().expect("front checked");
+                self.deliver(i, q, now, out);
+            }
         }
     }
 
@@ -321,6 +410,8 @@ impl NodeLogic for ChannelLogic {
             r.insert(e.clone(), true);
         }
         r.insert(e, false);
+        self.reschedule(input);
+        self.settle();
         Ok(())
     }
 
@@ -343,53 +434,24 @@ impl NodeLogic for ChannelLogic {
     }
 
     fn next_due(&self) -> Option<f64> {
-        self.routes
-            .iter()
-            .filter_map(Route::next_due)
-            .min_by(f64::total_cmp)
+        self.next
     }
 
     fn on_due(&mut self, now: f64, out: &mut Vec<Emit>) {
-        let mut any_energy = false;
-        for i in 0..self.routes.len() {
-            if self.routes[i].imp.hold_rate.is_some() {
-                // sample-and-hold: at each instant k/f_s, the latest sample due by then
-                while let Some(th) = self.routes[i].next_due().filter(|t| *t <= now) {
-                    let r = &mut self.routes[i];
-                    while r.queue.front().is_some_and(|q| q.env.due <= th) {
-                        let q = r.queue.pop_front().expect("front checked");
-                        if r.held.as_ref().is_none_or(|h| q.env.stamp >= h.stamp) {
-                            r.held = Some(q.env);
-                        }
-                    }
-                    r.hold_k += 1;
-                    if let Some(mut h) = r.held.clone() {
-                        h.due = th;
-                        self.deliver(
-                            i,
-                            Queued {
-                                env: h,
-                                dup: false,
-                                order: 0,
-                            },
-                            now,
-                            out,
-                        );
-                    }
-                }
-            } else {
-                while self.routes[i]
-                    .queue
-                    .front()
-                    .is_some_and(|q| q.env.due <= now)
-                {
-                    let q = self.routes[i].queue.pop_front().expect("front checked");
-                    self.deliver(i, q, now, out);
-                }
+        while let Some(Reverse(DueAt(d, i))) = self.heap.peek().copied() {
+            if d > now {
+                break;
             }
-            any_energy |= self.routes[i].energy.is_some();
+            self.heap.pop();
+            if self.scheduled[i] != Some(d) {
+                continue; // stale
+            }
+            self.scheduled[i] = None;
+            self.serve_route(i, now, out);
+            self.reschedule(i);
         }
-        if any_energy && self.has_energy && !out.is_empty() {
+        self.settle();
+        if self.has_energy && !out.is_empty() {
             let stored = self
                 .routes
                 .iter()
