@@ -61,7 +61,10 @@ fn composed_vehicles_share_one_process_and_match_sim() {
     let _l = graph_lock();
     let (dr, ds) = (scratch("formation-comp"), scratch("formation-comp-sim"));
     let g = graph("formation_static.toml");
-    let common = ["--duration", "20", "--speed", "4"];
+    // 40 s: compared once the formation has settled, as above. At 20 s,
+    // mid-transient, 7 samples of 4000 per route that came too late for
+    // their tick on a loaded CI host moved a vehicle 0.2 m from sim's.
+    let common = ["--duration", "40", "--speed", "4"];
     let place = ["--set", "vehicle{i}.process=fleet"];
     let out = run(&[
         &["run", &g, "--out", dr.to_str().unwrap()][..],
