@@ -474,7 +474,6 @@ fn node_loop<S: Subscriber, P: Publisher>(
     let mut period_err = Vec::new();
     let mut out: Vec<Emit> = Vec::new();
     let mut pending: Vec<(usize, Envelope)> = Vec::new();
-    let mut ready: Vec<usize> = Vec::new();
     let mut late_in: Vec<u64> = vec![0; ins.len()];
     let exit = loop {
         if stop_requested() {
@@ -511,7 +510,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
             } else {
                 f64::NEG_INFINITY
             };
-            drain_inputs(subs, None, ins, &clock, |_, i, env| {
+            drain_inputs(subs, 0..subs.len(), ins, &clock, |_, i, env| {
                 if env.due <= last_tick {
                     late_in[i] += 1;
                 }
@@ -523,9 +522,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
             // message arriving now cannot be due before now, and draining a
             // burst of arrivals first would make every delivery late.
             serve_due(logic, clock.now() + cx.lead, &mut out, ports, cx);
-            ready.clear();
-            ready.extend_from_slice(r.ready());
-            drain_inputs(subs, Some(&ready), ins, &clock, |t, i, env| {
+            drain_inputs(subs, r.ready().iter().copied(), ins, &clock, |t, i, env| {
                 logic.on_message(t, i, env)
             });
         }
@@ -586,7 +583,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
             {
                 continue;
             }
-            drain_inputs(subs, None, ins, &clock, |_, _, _| Ok(()));
+            drain_inputs(subs, 0..subs.len(), ins, &clock, |_, _, _| Ok(()));
         }
     }
     Ok(exit)
@@ -640,24 +637,15 @@ pub const DRAIN_NS: u64 = 150_000_000;
 /// wake-up latency under load.
 pub const DELIVERY_LEAD_NS: u64 = 2_000_000;
 
-/// Decode everything queued on the inputs `only` (all if `None`) and hand
-/// it to `deliver`.
+/// Decode everything queued on the inputs `which` and hand it to `deliver`.
 fn drain_inputs<S: Subscriber>(
     subs: &[S],
-    only: Option<&[usize]>,
+    which: impl Iterator<Item = usize>,
     ins: &mut [Input],
     clock: &Clock,
     mut deliver: impl FnMut(f64, usize, &Envelope) -> Result<(), String>,
 ) {
-    let all: Vec<usize>;
-    let which = match only {
-        Some(w) => w,
-        None => {
-            all = (0..subs.len()).collect();
-            &all
-        }
-    };
-    for &i in which {
+    for i in which {
         let s = &subs[i];
         let inp = &mut ins[i];
         let res = s.drain(&mut |bytes| {
