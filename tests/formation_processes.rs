@@ -8,6 +8,14 @@ fn final_q(s: &serde_json::Value, i: usize) -> Vec<f64> {
     vec_of(&s["metrics"]["agents"][i]["final_q"])
 }
 
+fn distance(a: &[f64], b: &[f64]) -> f64 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).powi(2))
+        .sum::<f64>()
+        .sqrt()
+}
+
 /// Fig. 4.4 for 40 s: the run's vehicles end where the simulator's do (the
 /// same logics; timing differences only), every process exits cleanly and
 /// nothing of the run is left behind. Speed 2: five 200 Hz loops at 400 Hz
@@ -33,12 +41,7 @@ fn formation_runs_as_processes_like_in_sim() {
     assert_eq!(r["timing"]["dropped"], 0, "{}", r["timing"]);
     for i in 0..4 {
         let (a, b) = (final_q(&r, i), final_q(&s, i));
-        let d = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).powi(2))
-            .sum::<f64>()
-            .sqrt();
+        let d = distance(&a, &b);
         assert!(d < 0.1, "vehicle {}: run {a:?} vs sim {b:?}", i + 1);
         assert!(
             r["metrics"]["agents"][i]["final_position_error"]
@@ -110,12 +113,7 @@ fn composed_vehicles_share_one_process_and_match_sim() {
     assert_eq!(r["timing"]["dropped"], 0, "{}", r["timing"]);
     for i in 0..4 {
         let (a, b) = (final_q(&r, i), final_q(&s, i));
-        let d = a
-            .iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y).powi(2))
-            .sum::<f64>()
-            .sqrt();
+        let d = distance(&a, &b);
         assert!(d < 0.1, "vehicle {}: run {a:?} vs sim {b:?}", i + 1);
     }
     assert_clean(r["run_id"].as_str().unwrap());
