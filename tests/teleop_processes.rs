@@ -5,6 +5,10 @@
 use lagnet_tests::*;
 use serde_json::Value;
 
+/// The speed the process runs are compared with `sim` at: see
+/// [`assert_run_matches_sim`] for why not the graphs' speed 10.
+const COMPARE_SPEED: &str = "4";
+
 fn run_teleop(graph_file: &str, impedance: &str, name: &str) -> (Value, std::path::PathBuf) {
     let dir = scratch(name);
     let set = format!("master.impedance={impedance}");
@@ -13,6 +17,8 @@ fn run_teleop(graph_file: &str, impedance: &str, name: &str) -> (Value, std::pat
         &graph(graph_file),
         "--set",
         &set,
+        "--speed",
+        COMPARE_SPEED,
         "--out",
         dir.to_str().unwrap(),
     ]);
@@ -38,15 +44,19 @@ fn static_error(s: &Value) -> f64 {
 }
 
 /// `run` and `sim` of the same graph agree sample by sample on the master's
-/// position. As for Chapter 3 the two differ only when a delivery is later
-/// than half a sample period, here 2 ms of simulated time = 200 us of wall
-/// time at speed 10, which the p99 of the delivery latency reaches (about
-/// one sample in a hundred). Each such sample shifts the stiff wall contact
-/// (and, with the adaptive b, the switching of (5.16)) by one 4 ms period;
-/// measured differences are 1e-4..2e-3, and a stall of the shared host can
-/// produce a transient of 0.1 m that the stable loop then removes. So the
-/// check is on the 99th percentile of the per-sample difference (1e-2, under
-/// 1 % of the motion) and on the final state (1e-2), not on the maximum.
+/// position. The two differ only where a sample reached its reader after
+/// the tick that should have used it (`late` per input in the summary, or
+/// a tick that overran). Each such sample shifts the stiff wall contact
+/// (and, with the adaptive b, the switching of (5.16)) by one 4 ms period.
+/// At the graphs' speed 10 a period is 400 us of wall time, and on the
+/// shared 2-core CI host 1-2 % of ticks overran by more than that (CI,
+/// 2026-12-13: 184-323 overruns per loop, 22 late deliveries per route,
+/// adaptive-b p99 difference 0.037 m); so the comparison runs at speed 4
+/// (1 ms of wall time per period), where the measured differences are
+/// 2e-5..1e-4 at the p99 even with a busy loop taking one of the two cores
+/// (250-350 overruns per loop, tick p99 1.5 ms late). The check is on the 99th percentile of the per-sample
+/// difference (1e-2, under 1 % of the motion) and on the final state
+/// (1e-2), not on the maximum, which one stall of the host can set.
 fn assert_run_matches_sim(
     graph_file: &str,
     impedance: &str,
@@ -85,9 +95,11 @@ fn assert_run_matches_sim(
     eprintln!(
         "{graph_file} {impedance}: |q_m run - sim| p99 {p99:e}, max {worst:e}, final {last:e}"
     );
+    let s = summary(run_dir);
     assert!(
         p99 < 1e-2,
-        "{graph_file}: run and sim differ by {p99} at the 99th percentile"
+        "{graph_file}: run and sim differ by {p99} at the 99th percentile (timing: {})",
+        s["timing"]
     );
     assert!(last < 1e-2, "{graph_file}: run and sim end {last} apart");
     let _ = std::fs::remove_dir_all(&sdir);
