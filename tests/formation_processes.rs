@@ -53,6 +53,58 @@ fn formation_runs_as_processes_like_in_sim() {
         );
     }
     assert_clean(r["run_id"].as_str().unwrap());
+    fig_4_4_has_heading_marks_and_the_trapezoid(&ds.join("plots/fig4_4_xy.svg"));
+}
+
+/// Fig. 4.4 as printed: a triangle per vehicle every 0.5 s pointing along
+/// its heading, and the desired trapezoid in grey. Read back from the SVG:
+/// 40 s give 80 marks per vehicle; vehicle 1's first mark (q0 = [1, 3,
+/// 0.5]) points at 0.5 rad (the axes are equal, so the drawn angle is the
+/// heading, to the pixel rounding); the grey outline has the 4 vertices
+/// and the closing one.
+fn fig_4_4_has_heading_marks_and_the_trapezoid(svg: &std::path::Path) {
+    let text = std::fs::read_to_string(svg).unwrap();
+    let attr = |el: &str, name: &str| -> String {
+        let at = el.find(&format!(" {name}=\"")).unwrap() + name.len() + 3;
+        el[at..at + el[at..].find('"').unwrap()].to_string()
+    };
+    let points = |el: &str| -> Vec<(f64, f64)> {
+        attr(el, "points")
+            .split_whitespace()
+            .map(|p| {
+                let (x, y) = p.split_once(',').unwrap();
+                (x.parse().unwrap(), y.parse().unwrap())
+            })
+            .collect()
+    };
+    let polygons: Vec<&str> = text.split("<polygon").skip(1).collect();
+    let blue: Vec<&&str> = polygons.iter().filter(|p| attr(p, "fill") == "#1F77B4").collect();
+    assert_eq!(polygons.len(), 4 * 80, "marks in {}", svg.display());
+    assert_eq!(blue.len(), 80);
+    let tri = points(blue[0]);
+    let c = (
+        tri.iter().map(|p| p.0).sum::<f64>() / 3.0,
+        tri.iter().map(|p| p.1).sum::<f64>() / 3.0,
+    );
+    let tip = tri
+        .iter()
+        .max_by(|a, b| {
+            let d = |p: &&(f64, f64)| (p.0 - c.0).hypot(p.1 - c.1);
+            d(a).total_cmp(&d(b))
+        })
+        .unwrap();
+    let angle = (-(tip.1 - c.1)).atan2(tip.0 - c.0);
+    assert!((angle - 0.5).abs() < 0.15, "first mark points at {angle} rad, heading 0.5");
+    let grey: Vec<&str> = text
+        .split("<polyline")
+        .skip(1)
+        .filter(|p| attr(p, "stroke") == "#969696")
+        .collect();
+    assert!(
+        grey.iter().any(|p| points(p).len() == 5),
+        "no closed grey outline of 4 vertices in {}",
+        svg.display()
+    );
 }
 
 /// Composition: the four vehicles in one OS process (`process = "fleet"`

@@ -84,10 +84,14 @@ pub enum Body {
         tau_m: Vec<f64>,
     },
     /// Formation errors per agent, from the true states (Figs 4.5-4.6):
-    /// ‖(x_d + γ_i1, y_d + γ_i2) - (x_i, y_i)‖ and |φ_d + γ_i3 - φ_i|.
+    /// ‖(x_d + γ_i1, y_d + γ_i2) - (x_i, y_i)‖ and |φ_d + γ_i3 - φ_i|,
+    /// and where each agent should be, (x_d + γ_i1, y_d + γ_i2) (the
+    /// desired formation the xy figures draw).
     FormationErrors {
         position: Vec<f64>,
         heading: Vec<f64>,
+        desired_x: Vec<f64>,
+        desired_y: Vec<f64>,
     },
     /// Wave energy stored in each route of a channel, (3.15)/(5.13).
     ChannelEnergy { stored: Vec<f64> },
@@ -186,9 +190,17 @@ impl Body {
                 ("energy", energy),
             ],
             Body::ChannelEnergy { stored } => vec![("stored", stored)],
-            Body::FormationErrors { position, heading } => {
-                vec![("position", position), ("heading", heading)]
-            }
+            Body::FormationErrors {
+                position,
+                heading,
+                desired_x,
+                desired_y,
+            } => vec![
+                ("position", position),
+                ("heading", heading),
+                ("desired_x", desired_x),
+                ("desired_y", desired_y),
+            ],
             Body::FormationMonitor {
                 q_m,
                 qd_m,

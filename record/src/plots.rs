@@ -37,6 +37,90 @@ struct Line {
     label: String,
     dashed: bool,
     points: Vec<(f64, f64)>,
+    /// Marks along the line: position and, for a triangle, the heading.
+    marks: Vec<(f64, f64, Option<f64>)>,
+}
+
+/// A closed outline (vertices in order).
+struct Outline {
+    label: String,
+    points: Vec<(f64, f64)>,
+}
+
+/// Light grey of the outlines (the printed figures' grey trapezoid).
+const OUTLINE: RGBColor = RGBColor(150, 150, 150);
+/// Pixel size of a mark (triangle length, tip to base).
+const MARK_PX: f64 = 12.0;
+
+fn column(fig: &FigureSpec, data: &Series, key: &str, field: &str) -> Result<usize, String> {
+    data.col(field).ok_or_else(|| {
+        format!(
+            "figure {}: topic {key} has no field {field} (fields: {})",
+            fig.file,
+            data.columns.join(", ")
+        )
+    })
+}
+
+/// Sample indices at the first sample at or after each multiple of `every`
+/// seconds of `t` (from 0).
+fn mark_rows(t: &[f64], every: f64) -> Vec<usize> {
+    let mut out = Vec::new();
+    let mut next = 0.0_f64;
+    for (i, &ti) in t.iter().enumerate() {
+        if ti.is_finite() && ti >= next - 1e-9 {
+            out.push(i);
+            // skip multiples a sparse series jumped over
+            next = ((ti + 1e-9) / every).floor() * every + every;
+        }
+    }
+    out
+}
+
+fn outlines<'a>(
+    fig: &FigureSpec,
+    load: &dyn Fn(&str) -> Result<Cow<'a, Series>, String>,
+) -> Result<Vec<Outline>, String> {
+    let mut out = Vec::new();
+    for p in &fig.polygons {
+        let data = load(&p.key)?;
+        let xs = p
+            .x
+            .iter()
+            .map(|f| column(fig, &data, &p.key, f))
+            .collect::<Result<Vec<_>, _>>()?;
+        let ys = p
+            .y
+            .iter()
+            .map(|f| column(fig, &data, &p.key, f))
+            .collect::<Result<Vec<_>, _>>()?;
+        let t = column(fig, &data, &p.key, "t")?;
+        let row = match p.at {
+            None => data.rows.last(),
+            Some(at) => data
+                .rows
+                .iter()
+                .filter(|r| r[t].is_finite())
+                .min_by(|a, b| (a[t] - at).abs().total_cmp(&(b[t] - at).abs())),
+        }
+        .ok_or_else(|| {
+            format!(
+                "figure {}: topic {} has no sample {}",
+                fig.file,
+                p.key,
+                p.at.map_or("at all".to_string(), |a| format!("near t = {a} s"))
+            )
+        })?;
+        let points: Vec<(f64, f64)> = xs.iter().zip(&ys).map(|(&x, &y)| (row[x], row[y])).collect();
+        if points.iter().any(|(x, y)| !(x.is_finite() && y.is_finite())) {
+            return Err(format!("figure {}: polygon of {} has a non-finite vertex", fig.file, p.key));
+        }
+        out.push(Outline {
+            label: p.label.clone(),
+            points,
+        });
+    }
+    Ok(out)
 }
 
 fn lines<'a>(
@@ -46,42 +130,51 @@ fn lines<'a>(
     let mut out = Vec::new();
     for s in &fig.series {
         let data = load(&s.key)?;
-        let y = data.col(&s.field).ok_or_else(|| {
-            format!(
-                "figure {}: topic {} has no field {} (fields: {})",
-                fig.file,
-                s.key,
-                s.field,
-                data.columns.join(", ")
-            )
-        })?;
-        let xname = s.x_field.as_deref().unwrap_or("t");
-        let x = data
-            .col(xname)
-            .ok_or_else(|| format!("figure {}: topic {} has no field {xname}", fig.file, s.key))?;
+        let y = column(fig, &data, &s.key, &s.field)?;
+        let x = column(fig, &data, &s.key, s.x_field.as_deref().unwrap_or("t"))?;
         let points = data
             .rows
             .iter()
             .map(|r| (r[x], r[y]))
             .filter(|(a, b)| a.is_finite() && b.is_finite())
             .collect();
+        let mut marks = Vec::new();
+        if let Some(every) = s.marks_every {
+            let t = column(fig, &data, &s.key, "t")?;
+            let h = match &s.heading {
+                Some(f) => Some(column(fig, &data, &s.key, f)?),
+                None => None,
+            };
+            let times: Vec<f64> = data.rows.iter().map(|r| r[t]).collect();
+            for i in mark_rows(&times, every) {
+                let r = &data.rows[i];
+                if r[x].is_finite() && r[y].is_finite() {
+                    marks.push((r[x], r[y], h.map(|h| r[h]).filter(|a| a.is_finite())));
+                }
+            }
+        }
         out.push(Line {
             label: s.label.clone(),
             dashed: s.dashed,
             points,
+            marks,
         });
     }
     Ok(out)
 }
 
-fn bounds(lines: &[Line]) -> ((f64, f64), (f64, f64)) {
+fn bounds(lines: &[Line], outlines: &[Outline]) -> ((f64, f64), (f64, f64)) {
     let (mut x0, mut x1, mut y0, mut y1) = (
         f64::INFINITY,
         f64::NEG_INFINITY,
         f64::INFINITY,
         f64::NEG_INFINITY,
     );
-    for (x, y) in lines.iter().flat_map(|l| l.points.iter()) {
+    let all = lines
+        .iter()
+        .flat_map(|l| l.points.iter())
+        .chain(outlines.iter().flat_map(|o| o.points.iter()));
+    for (x, y) in all {
         x0 = x0.min(*x);
         x1 = x1.max(*x);
         y0 = y0.min(*y);
@@ -101,23 +194,83 @@ fn bounds(lines: &[Line]) -> ((f64, f64), (f64, f64)) {
     (if x1 > x0 { (x0, x1) } else { pad(x0, x1) }, pad(y0, y1))
 }
 
+/// The canvas: 1100 x 620 pixels; a figure with equal axes is narrowed
+/// (down to 780 px or the title's width) towards its data's aspect ratio, so
+/// the plane is not mostly empty margin.
+fn canvas(fig: &FigureSpec, title: &str, lines: &[Line], outlines: &[Outline]) -> (u32, u32) {
+    const W: u32 = 1100;
+    const H: u32 = 620;
+    if !fig.equal_axes {
+        return (W, H);
+    }
+    let ((x0, x1), (y0, y1)) = bounds(lines, outlines);
+    // the plotting area's height, as `render` lays it out (title ~ 40 px)
+    let ph = (H - 40 - 2 * 18 - 50) as f64;
+    let want = ph * (x1 - x0) / (y1 - y0) + (2 * 18 + 70) as f64;
+    let title_w = ("sans-serif", 22)
+        .into_font()
+        .box_size(title)
+        .map_or(W, |(w, _)| w + 40);
+    (want.clamp(780.0_f64.max(title_w as f64), W as f64) as u32, H)
+}
+
+/// Widen one of the ranges so a unit on x spans as many pixels as a unit
+/// on y in a plotting area of `w` x `h` pixels.
+fn equalize(((x0, x1), (y0, y1)): ((f64, f64), (f64, f64)), w: f64, h: f64) -> ((f64, f64), (f64, f64)) {
+    let (sx, sy) = ((x1 - x0) / w, (y1 - y0) / h); // units per pixel
+    if sx > sy {
+        let (c, half) = ((y0 + y1) / 2.0, sx * h / 2.0);
+        ((x0, x1), (c - half, c + half))
+    } else {
+        let (c, half) = ((x0 + x1) / 2.0, sy * w / 2.0);
+        ((c - half, c + half), (y0, y1))
+    }
+}
+
+/// A triangle of [`MARK_PX`] pointing along `heading` (rad, from +x, in
+/// data space), as pixel offsets from its centre; `sx`, `sy` are pixels
+/// per unit, so the drawn direction is right on unequal axes too.
+fn triangle(heading: f64, sx: f64, sy: f64) -> Vec<(i32, i32)> {
+    let (dx, dy) = (heading.cos() * sx, -heading.sin() * sy); // screen y grows down
+    let n = dx.hypot(dy).max(1e-12);
+    let (ux, uy) = (dx / n, dy / n);
+    let (px, py) = (-uy, ux);
+    let (l, w) = (MARK_PX, MARK_PX * 0.28); // slim: the tip must read at a glance
+    let at = |a: f64, b: f64| ((ux * a + px * b).round() as i32, (uy * a + py * b).round() as i32);
+    vec![at(l * 2.0 / 3.0, 0.0), at(-l / 3.0, w), at(-l / 3.0, -w)]
+}
+
 fn render<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     fig: &FigureSpec,
     title: &str,
     lines: &[Line],
+    outlines: &[Outline],
 ) -> Result<(), String>
 where
     DB::ErrorType: 'static,
 {
     let e = |x: DrawingAreaErrorKind<DB::ErrorType>| format!("figure {}: {x:?}", fig.file);
     root.fill(&WHITE).map_err(e)?;
-    let ((x0, x1), (y0, y1)) = bounds(lines);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 22))
-        .margin(18)
-        .x_label_area_size(50)
-        .y_label_area_size(70)
+    let area = root.titled(title, ("sans-serif", 22)).map_err(e)?;
+    const MARGIN: u32 = 18;
+    const X_LABELS: u32 = 50;
+    const Y_LABELS: u32 = 70;
+    let (w, h) = area.dim_in_pixel();
+    let (pw, ph) = (
+        w.saturating_sub(2 * MARGIN + Y_LABELS).max(1) as f64,
+        h.saturating_sub(2 * MARGIN + X_LABELS).max(1) as f64,
+    );
+    let mut b = bounds(lines, outlines);
+    if fig.equal_axes {
+        b = equalize(b, pw, ph);
+    }
+    let ((x0, x1), (y0, y1)) = b;
+    let (sx, sy) = (pw / (x1 - x0), ph / (y1 - y0));
+    let mut chart = ChartBuilder::on(&area)
+        .margin(MARGIN)
+        .x_label_area_size(X_LABELS)
+        .y_label_area_size(Y_LABELS)
         .build_cartesian_2d(x0..x1, y0..y1)
         .map_err(e)?;
     chart
@@ -129,6 +282,18 @@ where
         .light_line_style(RGBColor(235, 235, 235))
         .draw()
         .map_err(e)?;
+    for o in outlines {
+        let mut closed = o.points.clone();
+        closed.push(o.points[0]);
+        let series = chart
+            .draw_series(std::iter::once(PathElement::new(closed, OUTLINE.stroke_width(3))))
+            .map_err(e)?;
+        if !o.label.is_empty() {
+            series.label(o.label.as_str()).legend(|(x, y)| {
+                PathElement::new(vec![(x, y), (x + 22, y)], OUTLINE.stroke_width(3))
+            });
+        }
+    }
     for (i, l) in lines.iter().enumerate() {
         let color = PALETTE[i % PALETTE.len()];
         let style = color.stroke_width(2);
@@ -148,6 +313,14 @@ where
                 .label(l.label.as_str())
                 .legend(legend);
         }
+        let marks = l.marks.iter().map(|&(x, y, h)| match h {
+            Some(h) => EmptyElement::at((x, y)) + Polygon::new(triangle(h, sx, sy), color.filled()),
+            None => EmptyElement::at((x, y)) + Polygon::new(
+                vec![(-3, -3), (3, -3), (3, 3), (-3, 3)],
+                color.filled(),
+            ),
+        });
+        chart.draw_series(marks).map_err(e)?;
     }
     chart
         .configure_series_labels()
@@ -178,24 +351,75 @@ pub fn draw<'a>(
     fonts();
     std::fs::create_dir_all(out_dir).map_err(|e| format!("{}: {e}", out_dir.display()))?;
     let lines = lines(fig, load)?;
+    let outlines = outlines(fig, load)?;
     let title = if subtitle.is_empty() {
         fig.title.clone()
     } else {
         format!("{} ({subtitle})", fig.title)
     };
+    let size = canvas(fig, &title, &lines, &outlines);
     let png = out_dir.join(format!("{}.png", fig.file));
     let svg = out_dir.join(format!("{}.svg", fig.file));
     render(
-        BitMapBackend::new(&png, (1100, 620)).into_drawing_area(),
+        BitMapBackend::new(&png, size).into_drawing_area(),
         fig,
         &title,
         &lines,
+        &outlines,
     )?;
     render(
-        SVGBackend::new(&svg, (1100, 620)).into_drawing_area(),
+        SVGBackend::new(&svg, size).into_drawing_area(),
         fig,
         &title,
         &lines,
+        &outlines,
     )?;
     Ok(vec![png, svg])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn marks_fall_on_the_first_sample_of_each_interval() {
+        let t: Vec<f64> = (0..=250).map(|k| k as f64 * 0.005).collect(); // 200 Hz, 1.25 s
+        let rows = mark_rows(&t, 0.5);
+        let at: Vec<f64> = rows.iter().map(|&i| t[i]).collect();
+        assert_eq!(at.len(), 3);
+        for (a, want) in at.iter().zip([0.0, 0.5, 1.0]) {
+            assert!((a - want).abs() < 1e-9, "{at:?}");
+        }
+        // a sparse series gets one mark per interval it has samples in
+        let sparse = [0.0, 0.4, 1.3, 1.35, 2.6];
+        let at: Vec<f64> = mark_rows(&sparse, 0.5).iter().map(|&i| sparse[i]).collect();
+        assert_eq!(at, vec![0.0, 1.3, 2.6]);
+    }
+
+    #[test]
+    fn a_triangle_points_along_its_heading() {
+        // tip = the vertex farthest from the centre, in screen pixels (y down)
+        let tip = |h: f64, sx: f64, sy: f64| {
+            *triangle(h, sx, sy)
+                .iter()
+                .max_by_key(|(x, y)| x * x + y * y)
+                .unwrap()
+        };
+        let (x, y) = tip(0.0, 10.0, 10.0);
+        assert!(x > 0 && y == 0, "heading 0 points right: {x},{y}");
+        let (x, y) = tip(std::f64::consts::FRAC_PI_2, 10.0, 10.0);
+        assert!(x == 0 && y < 0, "heading pi/2 points up: {x},{y}");
+        // 45 degrees on axes with twice as many pixels per unit on y: the
+        // drawn direction is steeper than 45 degrees on screen
+        let (x, y) = tip(std::f64::consts::FRAC_PI_4, 10.0, 20.0);
+        assert!(x > 0 && -y > x, "{x},{y}");
+    }
+
+    #[test]
+    fn equal_axes_give_a_unit_the_same_pixels_on_x_and_y() {
+        let ((x0, x1), (y0, y1)) = equalize(((0.0, 6.0), (-2.0, 7.0)), 1000.0, 500.0);
+        assert!((((x1 - x0) / 1000.0) - ((y1 - y0) / 500.0)).abs() < 1e-12);
+        // the data stay inside
+        assert!(x0 <= 0.0 && x1 >= 6.0 && y0 <= -2.0 && y1 >= 7.0);
+    }
 }

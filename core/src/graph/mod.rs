@@ -58,7 +58,27 @@ pub struct FigureSpec {
     pub y_label: String,
     /// Where the legend goes: upper-right (default), upper-left, lower-right, lower-left.
     pub legend: String,
+    /// One metre on x is as long as one on y (`aspect = "equal"`), for
+    /// paths in the plane.
+    pub equal_axes: bool,
     pub series: Vec<SeriesSpec>,
+    /// Closed outlines drawn under the lines (`[[figures.polygons]]`).
+    pub polygons: Vec<PolygonSpec>,
+}
+
+/// A closed outline whose vertices are recorded fields of one topic at one
+/// instant: vertex j is (`x[j]`, `y[j]`) of the sample nearest to `at`
+/// (default: the last sample of the run). E.g. the
+/// desired formation, from the formation evaluator's `desired_x[i]`,
+/// `desired_y[i]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolygonSpec {
+    pub key: String,
+    pub x: Vec<String>,
+    pub y: Vec<String>,
+    /// Simulated time of the sample (the nearest is taken); `None`: the last.
+    pub at: Option<f64>,
+    pub label: String,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -71,6 +91,12 @@ pub struct SeriesSpec {
     pub x_field: Option<String>,
     pub label: String,
     pub dashed: bool,
+    /// Marks along the line every this many simulated seconds (the first
+    /// sample at or after each multiple, from t = 0).
+    pub marks_every: Option<f64>,
+    /// With marks: a field holding an angle (rad, from the +x axis); each
+    /// mark is then a triangle pointing that way (a vehicle's heading).
+    pub heading: Option<String>,
 }
 
 /// The key(s) wired to one input port.
@@ -479,7 +505,22 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
                 return Err(s.error("key", format!("no node or route publishes key {key}")));
             }
             let field = s.str("field")?;
+            let marks_every = s.opt_f64("marks_every")?;
+            if let Some(m) = marks_every {
+                if !(m.is_finite() && m > 0.0) {
+                    return Err(s.error("marks_every", "expected a positive number of seconds"));
+                }
+            }
+            let heading = s.opt_str("heading")?;
+            if heading.is_some() && marks_every.is_none() {
+                return Err(s.error(
+                    "heading",
+                    "a heading is drawn as marks: give `marks_every` (seconds) too",
+                ));
+            }
             series.push(SeriesSpec {
+                marks_every,
+                heading,
                 label: s
                     .opt_str("label")?
                     .unwrap_or_else(|| format!("{key} {field}")),
@@ -493,6 +534,49 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         if series.is_empty() {
             return Err(f.error("series", "a figure needs at least one series"));
         }
+        let mut polygons = Vec::new();
+        for p in f.tables("polygons")? {
+            let key = p.str("key")?;
+            if !producers.contains_key(&key) {
+                return Err(p.error("key", format!("no node or route publishes key {key}")));
+            }
+            let x = p.opt_strings("x")?.unwrap_or_default();
+            let y = p.opt_strings("y")?.unwrap_or_default();
+            if x.len() < 2 || x.len() != y.len() {
+                return Err(p.error(
+                    "x",
+                    format!(
+                        "a polygon needs the same number (>= 2) of x and y fields (got {} and {})",
+                        x.len(),
+                        y.len()
+                    ),
+                ));
+            }
+            let at = p.opt_f64("at")?;
+            if let Some(a) = at {
+                if !(a.is_finite() && a >= 0.0) {
+                    return Err(p.error("at", "expected a simulated time >= 0 (s)"));
+                }
+            }
+            polygons.push(PolygonSpec {
+                label: p.opt_str("label")?.unwrap_or_default(),
+                key,
+                x,
+                y,
+                at,
+            });
+            p.finish()?;
+        }
+        let equal_axes = match f.opt_str("aspect")?.as_deref() {
+            None | Some("auto") => false,
+            Some("equal") => true,
+            Some(a) => {
+                return Err(f.error(
+                    "aspect",
+                    format!("unknown aspect \"{a}\" (known: auto, equal)"),
+                ))
+            }
+        };
         figures.push(FigureSpec {
             title: f.opt_str("title")?.unwrap_or_else(|| file.clone()),
             x_label: f.opt_str("x_label")?.unwrap_or_else(|| "time (s)".into()),
@@ -504,6 +588,8 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             },
             file,
             series,
+            polygons,
+            equal_axes,
         });
         f.finish()?;
     }

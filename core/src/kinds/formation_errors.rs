@@ -125,6 +125,7 @@ impl NodeLogic for ErrorsLogic {
         };
         let split = q_d.len().min(2);
         let (mut position, mut heading) = (Vec::new(), Vec::new());
+        let (mut desired_x, mut desired_y) = (Vec::new(), Vec::new());
         for (q, g) in self.q.iter().zip(&self.gamma) {
             let Some(q) = q else {
                 return; // every agent heard from first
@@ -132,10 +133,17 @@ impl NodeLogic for ErrorsLogic {
             let e: Vec<f64> = (0..q.len()).map(|j| q_d[j] + g[j] - q[j]).collect();
             position.push(norm(&e[..split]));
             heading.push(norm(&e[split..]));
+            desired_x.push(q_d[0] + g[0]);
+            desired_y.push(q_d.get(1).map_or(0.0, |y| y + g.get(1).copied().unwrap_or(0.0)));
         }
         out.push(Emit::Body {
             port: 0,
-            body: Body::FormationErrors { position, heading },
+            body: Body::FormationErrors {
+                position,
+                heading,
+                desired_x,
+                desired_y,
+            },
         });
     }
 }
