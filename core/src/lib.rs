@@ -8,6 +8,7 @@
 //! touched here: time comes in as an argument, messages come in as values.
 
 pub mod config;
+pub mod design;
 pub mod dynamics;
 pub mod graph;
 pub mod kinds;
