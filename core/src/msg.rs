@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever [`Envelope`] or [`Body`] changes shape.
-pub const SCHEMA_VERSION: u16 = 3;
+pub const SCHEMA_VERSION: u16 = 4;
 
 /// First four bytes of every envelope on the wire: tells a lagnet message
 /// from arbitrary bytes before the version is even looked at.
@@ -115,6 +115,20 @@ pub enum Body {
         b: Vec<f64>,
         f_remote: Vec<f64>,
     },
+    /// An avoidance controller's tick (Chapters 7-8): the input applied u
+    /// (before the mass), its objective and avoidance parts, its own
+    /// position as measured and where it sensed each other agent
+    /// (n coordinates per agent, in the order of its `others` input).
+    AvoidanceMonitor {
+        u: Vec<f64>,
+        u_o: Vec<f64>,
+        u_a: Vec<f64>,
+        own: Vec<f64>,
+        sensed: Vec<f64>,
+    },
+    /// The distances between every pair of agents (i < j, in order) from
+    /// their true states, and the avoidance radius r (Figs 7.5, 7.7, 8.3).
+    Distances { d: Vec<f64>, r: Vec<f64> },
 }
 
 /// Why a received message was refused.
@@ -159,6 +173,8 @@ impl Body {
             Body::ChannelEnergy { .. } => "channel_energy",
             Body::TeleopWave { .. } => "teleop_wave",
             Body::TeleopMonitor { .. } => "teleop_monitor",
+            Body::AvoidanceMonitor { .. } => "avoidance_monitor",
+            Body::Distances { .. } => "distances",
         }
     }
 
@@ -215,6 +231,20 @@ impl Body {
                 ("tau_m", tau_m),
             ],
             Body::TeleopWave { wave, b, force } => vec![("wave", wave), ("b", b), ("force", force)],
+            Body::AvoidanceMonitor {
+                u,
+                u_o,
+                u_a,
+                own,
+                sensed,
+            } => vec![
+                ("u", u),
+                ("u_o", u_o),
+                ("u_a", u_a),
+                ("own", own),
+                ("sensed", sensed),
+            ],
+            Body::Distances { d, r } => vec![("d", d), ("r", r)],
             Body::TeleopMonitor {
                 q,
                 qd,

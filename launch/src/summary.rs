@@ -392,9 +392,45 @@ fn print_body(s: &Value, dir: &Path) {
             "force_reflection_error",
             "quasi_static_error_prediction",
             "b_m_final",
+            "max_final_position_error",
+            "max_final_heading_error",
+            "final_centroid_error",
+            "min_distance",
+            "min_distance_pair",
+            "min_distance_time_s",
+            "avoidance_radius",
+            "entered_avoidance_region",
+            "certificate_holds",
         ] {
             if !m[k].is_null() {
                 println!("  {k:30} {}", fmt_val(&m[k]));
+            }
+        }
+        for a in m["agents"].as_array().into_iter().flatten() {
+            let mut line = format!("  {:30}", a["agent"].as_str().unwrap_or(""));
+            for k in [
+                "final_position_error",
+                "final_heading_error",
+                "final_goal_error",
+                "max_speed",
+                "eta",
+                "delta_bound",
+                "realized_sensing_error",
+            ] {
+                if !a[k].is_null() {
+                    line += &format!(" {k} {}", fmt_val(&a[k]));
+                }
+            }
+            println!("{line}");
+        }
+        for c in m["certificate"].as_array().into_iter().flatten() {
+            if c["holds"] == false {
+                println!(
+                    "  certificate FAILS: {} (lhs {}, rhs {})",
+                    c["name"].as_str().unwrap_or(""),
+                    fmt_val(&c["lhs"]),
+                    fmt_val(&c["rhs"])
+                );
             }
         }
     }

@@ -474,6 +474,13 @@ mod tests {
                 b: vec![5.0],
                 f_remote: vec![6.0],
             },
+            Body::AvoidanceMonitor {
+                u: vec![1.0, 2.0],
+                u_o: vec![3.0, 4.0],
+                u_a: vec![0.0, -1.0],
+                own: vec![5.0, 6.0],
+                sensed: vec![7.0, 8.0, 9.0, 10.0],
+            },
         ];
         for (i, body) in bodies.into_iter().enumerate() {
             let mut env = Envelope::new(i as u64 * 1000 + 7, "a-node", 1.0 / 3.0, body);

@@ -298,7 +298,14 @@ impl ChannelLogic {
             // sample-and-hold: at each instant k/f_s, the latest sample due by then
             while let Some(th) = self.routes[i].next_due().filter(|t| *t <= now) {
                 let r = &mut self.routes[i];
-                while r.queue.front().is_some_and(|q| q.env.due <= th) {
+                // within TIME_EPS: a sample due at the hold instant (up to
+                // rounding of stamp + delay) is taken there, which is what
+                // the Δ bounds of net::staleness assume
+                while r
+                    .queue
+                    .front()
+                    .is_some_and(|q| q.env.due <= th + crate::net::staleness::TIME_EPS)
+                {
                     let q = r.queue.pop_front().expect("front checked");
                     if r.held.as_ref().is_none_or(|h| q.env.stamp >= h.stamp) {
                         r.held = Some(q.env);

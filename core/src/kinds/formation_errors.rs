@@ -7,7 +7,7 @@
 //! of the formation controller it names. It takes no part in the loop.
 
 use super::formation::FormationSpec;
-use super::{from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl};
+use super::{from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::config::{ConfigError, Reader};
 use crate::graph::{Graph, NodeSpec};
 use crate::metrics::norm;
@@ -19,7 +19,11 @@ use std::any::Any;
 pub static ENTRY: KindEntry = KindEntry {
     name: "formation-errors",
     kind: "monitor",
-    select: None,
+    select: Some(Select {
+        field: "of",
+        value: "formation",
+        default: true,
+    }),
     binary: "controller-node",
     periodic: true,
     parse,
@@ -34,6 +38,7 @@ pub struct FormationErrorsSpec {
 }
 
 fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    let _ = r.opt_str("of")?; // the selector, consumed
     Ok(Kind::new(FormationErrorsSpec {
         controller: r.str("controller")?,
     }))

@@ -5,6 +5,9 @@
 //! below are the only places that list them: adding a kind is its own file
 //! plus one line here.
 
+pub mod avoidance;
+pub mod avoidance_distances;
+pub mod avoidance_n;
 pub mod channel;
 pub mod formation;
 pub mod formation_errors;
@@ -36,11 +39,19 @@ pub static REGISTRY: &[&KindEntry] = &[
     &teleop_slave::ENTRY,
     &formation::ENTRY,
     &formation_errors::ENTRY,
+    &avoidance::ENTRY,
+    &avoidance_n::ENTRY,
+    &avoidance_distances::ENTRY,
 ];
 
 /// THE registry of scenario metrics (`[metrics] kind = "..."`): one line each.
 pub static METRICS: &[&MetricEntry] =
-    &[&mrrc::METRICS, &teleop_master::METRICS, &formation::METRICS];
+    &[
+    &mrrc::METRICS,
+    &teleop_master::METRICS,
+    &formation::METRICS,
+    &avoidance::METRICS,
+];
 
 /// How a graph file selects a kind: `kind = "<kind>"`, and where several
 /// kinds share that word, a second field (`law = "mrrc"`, `mode = "teleop"`).

@@ -49,6 +49,20 @@ impl DelayModel {
         .max(0.0)
     }
 
+    /// The largest base delay the model can give (s).
+    pub fn max_delay(&self) -> f64 {
+        match self {
+            DelayModel::Constant(d) => *d,
+            DelayModel::Sine {
+                base, amplitude, ..
+            } => base + amplitude.abs(),
+            DelayModel::Walk { max, .. } => *max,
+            DelayModel::Trace { points, .. } => {
+                points.iter().map(|p| p.1).fold(0.0, f64::max)
+            }
+        }
+    }
+
     /// A short description for titles and listings ("0.5 s", "0.5±0.3 s").
     pub fn short(&self) -> String {
         match self {

@@ -6,6 +6,7 @@ pub mod energy;
 pub mod impair;
 pub mod packet;
 pub mod parse;
+pub mod staleness;
 
 pub use energy::{wave_power, Energy};
 pub use impair::*;

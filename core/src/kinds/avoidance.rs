@@ -1,0 +1,788 @@
+//! Kind `avoidance` (`kind = "controller"`, `law = "avoidance"`): one
+//! agent's bounded collision avoidance of Chapter 7, the input (7.4) with
+//! the objective (7.20) and the avoidance input (7.6) (its saturated sum of
+//! Section 7.4.2 with more than one other agent: with one it is (7.6)).
+//!
+//! Inputs: `state` (the agent's own plant, a direct edge) and `others`
+//! (one key per other agent, each that agent's state through this agent's
+//! own channel route: the agent never reads another's true state).
+//! Outputs: `force` (m u to the plant) and `monitor`.
+//!
+//! Δ_i, the sensing uncertainty bound the law uses (h_i = r̄_i + Δ_i), is
+//! computed from the graph: per sensing route, η_j times the largest age
+//! of the held sample (delay, jitter, sample-and-hold and the loops'
+//! sampling, `net::staleness`) plus the route's noise radius and
+//! quantization, and η_i times the age of the agent's own state. r and r̄_i
+//! are given, or designed (`from_design = true`, `design.rs`), and the
+//! graph is refused unless Theorem 7.3.1 (some agents do not avoid) or
+//! Theorem 7.3.2 (all do) holds, with `certify = "warn"` to run anyway.
+//! Owns the avoidance metrics (shared with `avoidance-n`).
+
+use super::avoidance_n::AvoidanceNSpec;
+use super::plant::PlantSpec;
+use super::{
+    from_json, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
+    Select,
+};
+use crate::config::{ConfigError, Reader};
+use crate::design::{certify7, design7, Agent7, Condition, Design7, Mode};
+use crate::graph::{producers, Graph, NodeSpec};
+use crate::kinds::channel::ChannelSpec;
+use crate::laws::avoidance::{control7, objective7, saturate, Avoidance7};
+use crate::metrics::{norm, Series, SeriesSource};
+use crate::msg::{Body, Envelope};
+use crate::net::staleness::{max_age, payload_bound};
+use crate::net::Impairments;
+use crate::node::{Emit, LoopTiming, NodeLogic};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use std::any::Any;
+
+pub static ENTRY: KindEntry = KindEntry {
+    name: "avoidance",
+    kind: "controller",
+    select: Some(Select {
+        field: "law",
+        value: "avoidance",
+        default: false,
+    }),
+    binary: "controller-node",
+    periodic: true,
+    parse,
+    from_json: from_json::<AvoidanceSpec>,
+    doc: "bounded collision avoidance of one agent under sensing uncertainty (Chapter 7)",
+};
+
+pub static METRICS: MetricEntry = MetricEntry {
+    name: "avoidance",
+    roles: &[],
+    params: &[],
+    compute: metrics,
+};
+
+/// What happens when the theorem's conditions fail.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Certify {
+    /// `lagnet check` and `run` refuse the graph (default).
+    Refuse,
+    /// The graph runs; the failed conditions are logged and reported.
+    Warn,
+}
+
+pub fn parse_certify(r: &Reader) -> Result<Certify, ConfigError> {
+    match r.opt_str("certify")?.as_deref() {
+        None | Some("refuse") => Ok(Certify::Refuse),
+        Some("warn") => Ok(Certify::Warn),
+        Some(x) => Err(r.error("certify", format!("unknown \"{x}\" (known: refuse, warn)"))),
+    }
+}
+
+/// Where r and r̄_i come from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Radii {
+    /// Given in the graph: the avoidance radius r and this agent's r̄_i.
+    Given { r: f64, r_bar: f64 },
+    /// From `design7` over every avoidance agent of the graph, on a grid.
+    Design { step: f64 },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AvoidanceSpec {
+    /// μ_i: the input bound (μ̄_i = μ_i/2 bounds u^o and u^a).
+    pub mu: f64,
+    /// η_i = μ̄_i / k_i, the velocity bound of Lemma 7.2.1.
+    pub eta: f64,
+    /// R_i: the detection radius.
+    pub detection_radius: f64,
+    /// r*: the minimum safe separation.
+    pub r_star: f64,
+    /// ε of Theorems 7.3.1/7.3.2 (r_ε = r + ε).
+    pub epsilon: f64,
+    /// Does this agent run the avoidance input (7.6)? (Section 7.4.1's
+    /// second agent does not.)
+    pub avoids: bool,
+    pub goal: Vec<f64>,
+    /// Diagonal K_p of (7.20).
+    pub kp: Vec<f64>,
+    /// The agent's mass: the plant gets the force m u.
+    pub mass: f64,
+    pub radii: Radii,
+    /// A stated Δ_i (m), which must not be below what the routes give.
+    pub delta: Option<f64>,
+    pub certify: Certify,
+}
+
+impl AvoidanceSpec {
+    pub fn mu_bar(&self) -> f64 {
+        self.mu / 2.0
+    }
+    pub fn k(&self) -> f64 {
+        self.mu_bar() / self.eta
+    }
+}
+
+fn positive(r: &Reader, key: &str, v: f64) -> Result<f64, ConfigError> {
+    if !(v.is_finite() && v > 0.0) {
+        return Err(r.error(key, format!("{v}: expected a positive number")));
+    }
+    Ok(v)
+}
+
+fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    let goal = r.vec_f64("goal")?;
+    let n = goal.len();
+    if !(2..=3).contains(&n) {
+        return Err(r.error("goal", format!("{n} coordinates: the agents are 2-D or 3-D (7.1)")));
+    }
+    let mu = positive(r, "mu", r.f64("mu")?)?;
+    let eta = match (r.opt_f64("k")?, r.opt_f64("eta")?) {
+        (Some(k), None) => mu / 2.0 / positive(r, "k", k)?,
+        (None, Some(e)) => positive(r, "eta", e)?,
+        _ => {
+            return Err(r.error(
+                "k",
+                "give the damping k_i or the velocity bound eta_i (k_i = mu_i/(2 eta_i), Lemma 7.2.1), one of them",
+            ))
+        }
+    };
+    let kp = if r.is_array("kp") {
+        let v = r.vec_len("kp", n)?;
+        r.positive_entries("kp", &v, "K_p of (7.20) must be positive")?;
+        v
+    } else {
+        vec![positive(r, "kp", r.f64("kp")?)?; n]
+    };
+    let radii = if r.opt_bool("from_design")?.unwrap_or(false) {
+        if r.has("r") || r.has("r_bar") {
+            return Err(r.error("from_design", "with from_design = true, r and r_bar come from the design: remove them"));
+        }
+        let step = r.f64_or("design_step", 0.01)?;
+        if !(step > 0.0 && step <= 0.1) {
+            return Err(r.error("design_step", format!("{step}: expected (0, 0.1]")));
+        }
+        Radii::Design { step }
+    } else {
+        let rr = positive(r, "r", r.f64("r")?)?;
+        let rb = positive(r, "r_bar", r.f64("r_bar")?)?;
+        Radii::Given { r: rr, r_bar: rb }
+    };
+    let spec = AvoidanceSpec {
+        mu,
+        eta,
+        detection_radius: positive(r, "detection_radius", r.f64("detection_radius")?)?,
+        r_star: positive(r, "r_star", r.f64("r_star")?)?,
+        epsilon: positive(r, "epsilon", r.f64("epsilon")?)?,
+        avoids: r.opt_bool("avoid")?.unwrap_or(true),
+        goal,
+        kp,
+        mass: positive(r, "mass", r.f64_or("mass", 1.0)?)?,
+        radii,
+        delta: match r.opt_f64("delta")? {
+            None => None,
+            Some(d) if d.is_finite() && d >= 0.0 => Some(d),
+            Some(d) => return Err(r.error("delta", format!("{d}: expected >= 0 (m)"))),
+        },
+        certify: parse_certify(r)?,
+    };
+    Ok(Kind::new(spec))
+}
+
+/// One agent of a graph's avoidance team, whatever its law.
+#[derive(Debug, Clone)]
+pub struct Member {
+    /// The controller node.
+    pub node: String,
+    /// Its plant node (the producer of its `state` input).
+    pub plant: String,
+    pub dim: usize,
+    pub eta: f64,
+    pub q0: Vec<f64>,
+    pub qd0: Vec<f64>,
+    /// Per `others` entry: the member index of the sensed agent.
+    pub sources: Vec<usize>,
+    /// Δ_i from the routes and loops.
+    pub delta_routes: f64,
+    /// The Δ_i the law uses (the stated one if any, else the routes').
+    pub delta: f64,
+}
+
+/// The common view of the two avoidance kinds the team needs.
+struct View<'a> {
+    node: &'a NodeSpec,
+    eta: f64,
+    delta: Option<f64>,
+}
+
+fn view(n: &NodeSpec) -> Option<View<'_>> {
+    if let Some(a) = n.kind.get::<AvoidanceSpec>() {
+        return Some(View {
+            node: n,
+            eta: a.eta,
+            delta: a.delta,
+        });
+    }
+    n.kind.get::<AvoidanceNSpec>().map(|a| View {
+        node: n,
+        eta: a.eta,
+        delta: a.delta,
+    })
+}
+
+fn route_to<'a>(nodes: &'a [NodeSpec], key: &str) -> Option<&'a crate::kinds::channel::RouteSpec> {
+    nodes
+        .iter()
+        .filter_map(|n| n.kind.get::<ChannelSpec>())
+        .flat_map(|c| c.routes.iter())
+        .find(|r| r.to == key)
+}
+
+fn timing_of(n: &NodeSpec) -> Option<LoopTiming> {
+    n.period().map(|p| LoopTiming {
+        period: p,
+        phase: n.phase * p,
+    })
+}
+
+/// Every avoidance controller of the graph, in graph order, with its plant,
+/// whom it senses and its Δ_i. Errors name the node and what is wrong.
+pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, (String, String, String)> {
+    let views: Vec<View> = nodes.iter().filter_map(view).collect();
+    let prod = producers(nodes);
+    let state_key = |v: &View| v.node.input_key("state").unwrap_or_default();
+    let mut out = Vec::new();
+    for v in &views {
+        let name = v.node.name.clone();
+        let fail = |field: &str, m: String| (name.clone(), field.to_string(), m);
+        let sk = state_key(v);
+        let plant_name = prod.get(&sk).cloned().unwrap_or_default();
+        let plant_node = nodes.iter().find(|n| n.name == plant_name);
+        let Some((pn, ps)) = plant_node.and_then(|n| n.kind.get::<PlantSpec>().map(|p| (n, p))) else {
+            return Err(fail("inputs", format!("`state` ({sk}) must be the state of a plant node, directly (not through a channel)")));
+        };
+        let me_t = timing_of(v.node).expect("controllers are periodic");
+        let own_t = timing_of(pn).expect("plants are periodic");
+        let own_age = max_age(None, own_t, me_t, 10.0).map_err(|e| fail("inputs", e))?;
+        let mut sources = Vec::new();
+        let mut d_routes: f64 = 0.0;
+        for (k, key) in v.node.input_list("others").iter().enumerate() {
+            let Some(route) = route_to(nodes, key) else {
+                return Err(fail(
+                    "inputs",
+                    format!("`others` entry {k} ({key}) is not the output of a channel route: an agent senses the others through the channel"),
+                ));
+            };
+            let Some(j) = views.iter().position(|w| state_key(w) == route.from) else {
+                return Err(fail(
+                    "inputs",
+                    format!("`others` entry {k}: route {} -> {key} does not carry another avoidance agent's state", route.from),
+                ));
+            };
+            if views[j].node.name == name {
+                return Err(fail("inputs", format!("`others` entry {k} ({key}) is the agent itself")));
+            }
+            let src_plant = nodes
+                .iter()
+                .find(|n| Some(&n.name) == prod.get(&route.from))
+                .and_then(timing_of)
+                .expect("a state key's producer is a periodic plant");
+            let imp: &Impairments = &route.imp;
+            let age = max_age(Some(imp), src_plant, me_t, 10.0)
+                .map_err(|e| fail("inputs", format!("route {} -> {key}: {e}", route.from)))?;
+            let d = views[j].eta * age + payload_bound(imp, "q", ps.dof);
+            d_routes = d_routes.max(d);
+            sources.push(j);
+        }
+        if sources.is_empty() {
+            return Err(fail("inputs", "`others` lists no agent to avoid".into()));
+        }
+        let delta_routes = d_routes + v.eta * own_age;
+        if let Some(d) = v.delta {
+            if d < delta_routes - 1e-12 {
+                return Err(fail(
+                    "delta",
+                    format!("Delta_i = {d} m is below what this agent's sensing can err by: {delta_routes:.6} m (delays, hold, noise, quantization and sampling of its routes, times the velocity bounds)"),
+                ));
+            }
+        }
+        out.push(Member {
+            node: name,
+            plant: pn.name.clone(),
+            dim: ps.dof,
+            eta: v.eta,
+            q0: ps.q0.clone(),
+            qd0: ps.qd0.clone(),
+            sources,
+            delta_routes,
+            delta: v.delta.unwrap_or(delta_routes),
+        });
+    }
+    Ok(out)
+}
+
+/// The Chapter 7 team: the members running `avoidance`, the theorem's mode,
+/// the design (or the given radii) and the certificate.
+#[derive(Debug, Clone)]
+pub struct Team7 {
+    pub members: Vec<Member>,
+    pub specs: Vec<AvoidanceSpec>,
+    pub mode: Mode,
+    pub r: f64,
+    /// Per member: r̄_i (NaN for agents that do not avoid).
+    pub r_bar: Vec<f64>,
+    pub design: Option<Design7>,
+    pub conditions: Vec<Condition>,
+}
+
+impl Team7 {
+    pub fn agents7(&self) -> Vec<Agent7> {
+        self.members
+            .iter()
+            .zip(&self.specs)
+            .map(|(m, s)| Agent7 {
+                name: m.node.clone(),
+                mu: s.mu,
+                eta: s.eta,
+                big_r: s.detection_radius,
+                delta: m.delta,
+                avoids: s.avoids,
+            })
+            .collect()
+    }
+    pub fn certify(&self) -> Certify {
+        if self.specs.iter().any(|s| s.certify == Certify::Refuse) {
+            Certify::Refuse
+        } else {
+            Certify::Warn
+        }
+    }
+    pub fn failed(&self) -> Vec<&Condition> {
+        self.conditions.iter().filter(|c| !c.holds).collect()
+    }
+}
+
+/// Build the Chapter 7 team of a graph: (node, field, message) on error.
+pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, (String, String, String)> {
+    let members = team(nodes)?;
+    if members.iter().any(|m| nodes.iter().any(|n| n.name == m.node && n.kind.get::<AvoidanceSpec>().is_none())) {
+        let m = members.iter().find(|m| nodes.iter().any(|n| n.name == m.node && n.kind.get::<AvoidanceSpec>().is_none())).unwrap();
+        return Err((m.node.clone(), "law".into(), "a graph mixes the laws of Chapter 7 (avoidance) and Chapter 8 (avoidance-n): use one".into()));
+    }
+    let specs: Vec<AvoidanceSpec> = members
+        .iter()
+        .map(|m| {
+            nodes
+                .iter()
+                .find(|n| n.name == m.node)
+                .and_then(|n| n.kind.get::<AvoidanceSpec>())
+                .cloned()
+                .expect("members are avoidance nodes")
+        })
+        .collect();
+    let first = specs[0].clone();
+    for (m, s) in members.iter().zip(&specs) {
+        let err = |f: &str, what: &str| (m.node.clone(), f.to_string(), format!("{what} differs from {}'s: one value for the whole team", members[0].node));
+        if s.epsilon != first.epsilon {
+            return Err(err("epsilon", "epsilon"));
+        }
+        if s.r_star != first.r_star {
+            return Err(err("r_star", "r_star"));
+        }
+        if std::mem::discriminant(&s.radii) != std::mem::discriminant(&first.radii) {
+            return Err(err("from_design", "from_design"));
+        }
+        if let (Radii::Given { r, .. }, Radii::Given { r: r0, .. }) = (&s.radii, &first.radii) {
+            if r != r0 {
+                return Err(err("r", "the avoidance radius r"));
+            }
+        }
+        if m.dim != members[0].dim || s.goal.len() != m.dim {
+            return Err((m.node.clone(), "goal".into(), format!("{} coordinates, its plant {} has {}", s.goal.len(), m.plant, m.dim)));
+        }
+    }
+    let mode = if specs.iter().all(|s| s.avoids) {
+        Mode::Cooperative
+    } else {
+        Mode::Noncooperative
+    };
+    let mut t = Team7 {
+        members,
+        specs,
+        mode,
+        r: f64::NAN,
+        r_bar: Vec::new(),
+        design: None,
+        conditions: Vec::new(),
+    };
+    let agents = t.agents7();
+    let (r, r_bar, design) = match first.radii {
+        Radii::Design { step } => {
+            let d = design7(mode, &agents, first.r_star, first.epsilon, step)
+                .map_err(|e| (t.members[0].node.clone(), "from_design".to_string(), e))?;
+            let rb: Vec<f64> = agents
+                .iter()
+                .map(|a| d.agents.iter().find(|x| x.name == a.name).map_or(f64::NAN, |x| x.r_bar))
+                .collect();
+            (d.r, rb, Some(d))
+        }
+        Radii::Given { r, .. } => (
+            r,
+            t.specs
+                .iter()
+                .map(|s| match (s.avoids, &s.radii) {
+                    (true, Radii::Given { r_bar, .. }) => *r_bar,
+                    _ => f64::NAN,
+                })
+                .collect(),
+            None,
+        ),
+    };
+    let pairs: Vec<(usize, f64)> = r_bar
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| mode == Mode::Cooperative || t.specs[*i].avoids)
+        .map(|(i, rb)| (i, *rb))
+        .collect();
+    let mut conditions = certify7(mode, &agents, first.r_star, r, first.epsilon, &pairs);
+    // the initial conditions: q(0) outside W_i and Ω, speeds within η_i
+    for (i, m) in t.members.iter().enumerate() {
+        conditions.push(Condition {
+            name: format!("initial speed of {}: ||qd_i(0)|| <= eta_i (Lemma 7.2.1)", m.node),
+            lhs: norm(&m.qd0),
+            rhs: m.eta,
+            holds: norm(&m.qd0) <= m.eta,
+        });
+        if r_bar[i].is_nan() {
+            continue;
+        }
+        for (j, o) in t.members.iter().enumerate() {
+            if j != i {
+                let d = norm(&m.q0.iter().zip(&o.q0).map(|(a, b)| a - b).collect::<Vec<_>>());
+                conditions.push(Condition {
+                    name: format!("initial distance {} - {}: ||q_i(0) - q_j(0)|| > r_bar_i (q(0) outside W_i and Omega)", m.node, o.node),
+                    lhs: d,
+                    rhs: r_bar[i],
+                    holds: d > r_bar[i],
+                });
+            }
+        }
+    }
+    t.r = r;
+    t.r_bar = r_bar;
+    t.design = design;
+    t.conditions = conditions;
+    Ok(t)
+}
+
+impl KindSpec for AvoidanceSpec {
+    fn entry(&self) -> &'static KindEntry {
+        &ENTRY
+    }
+    fn outputs(&self, node: &str) -> Vec<(String, String)> {
+        super::own_ports(node, &["force", "monitor"])
+    }
+    fn input_ports(&self) -> Vec<PortDecl> {
+        vec![PortDecl::one("state"), PortDecl::many("others")]
+    }
+    /// The team, its Δ_i, its design and the theorem's conditions: a failed
+    /// condition refuses the graph (unless `certify = "warn"`), naming it.
+    fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
+        let t = team7(cx.nodes).map_err(|(node, field, m)| {
+            if node == me.name {
+                cx.table.error(&field, m)
+            } else {
+                cx.table.error("", format!("{node}.{field}: {m}"))
+            }
+        })?;
+        let i = t.members.iter().position(|m| m.node == me.name).expect("a member");
+        let failed = t.failed();
+        if t.certify() == Certify::Refuse && !failed.is_empty() {
+            // reported once, by the first member
+            if i == 0 {
+                let list: Vec<String> = failed
+                    .iter()
+                    .map(|c| format!("{} (lhs {:.6}, rhs {:.6})", c.name, c.lhs, c.rhs))
+                    .collect();
+                return Err(cx.table.error(
+                    "certify",
+                    format!(
+                        "the avoidance parameters fail: {}; fix them, use from_design = true, or set certify = \"warn\" to run anyway",
+                        list.join("; ")
+                    ),
+                ));
+            }
+        }
+        Ok(())
+    }
+    fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
+        let t = team7(&g.nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
+        let i = t
+            .members
+            .iter()
+            .position(|m| m.node == me.name)
+            .ok_or("not an avoidance member")?;
+        let m = &t.members[i];
+        let params = Avoidance7 {
+            r: t.r,
+            big_r: self.detection_radius,
+            h: t.r_bar[i] + m.delta,
+            mu_bar: self.mu_bar(),
+        };
+        Ok(Box::new(AvoidanceLogic {
+            timing: LoopTiming::of(me),
+            spec: self.clone(),
+            params: if self.avoids { Some(params) } else { None },
+            own: None,
+            others: vec![None; m.sources.len()],
+            saturated: 0,
+        }))
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
+
+/// Input 0 = own state, 1.. = the sensed agents. Output 0 = force, 1 = monitor.
+pub struct AvoidanceLogic {
+    timing: LoopTiming,
+    spec: AvoidanceSpec,
+    /// None: the agent does not avoid (u^a = 0).
+    params: Option<Avoidance7>,
+    own: Option<(Vec<f64>, Vec<f64>)>,
+    others: Vec<Option<Vec<f64>>>,
+    /// Ticks whose input had to be clipped to μ_i (the law keeps within
+    /// it when ‖q̇‖ <= η_i; counted, not expected).
+    saturated: u64,
+}
+
+/// A State body's q and qd of dimension n, for the avoidance kinds.
+pub fn state_of(env: &Envelope, n: usize) -> Option<(&Vec<f64>, &Vec<f64>)> {
+    match &env.body {
+        Body::State { q, qd, .. } if q.len() == n && qd.len() == n => Some((q, qd)),
+        _ => None,
+    }
+}
+
+impl NodeLogic for AvoidanceLogic {
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
+    }
+    fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
+        let n = self.spec.goal.len();
+        let Some((q, qd)) = state_of(env, n) else {
+            return Err(format!("expected a {n}-D state on input {input}, got {}", env.body.kind()));
+        };
+        if input == 0 {
+            self.own = Some((q.clone(), qd.clone()));
+        } else if let Some(slot) = self.others.get_mut(input - 1) {
+            *slot = Some(q.clone());
+        } else {
+            return Err(format!("no input {input}"));
+        }
+        Ok(())
+    }
+    fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
+        let n = self.spec.goal.len();
+        let Some((q, qd)) = &self.own else {
+            out.push(Emit::Body {
+                port: 0,
+                body: Body::Torque { tau: vec![0.0; n] },
+            });
+            return;
+        };
+        let mb = self.spec.mu_bar();
+        let sensed: Vec<&[f64]> = self.others.iter().flatten().map(|v| v.as_slice()).collect();
+        let u_a = match &self.params {
+            Some(p) => p.sum(q, &sensed),
+            None => vec![0.0; n],
+        };
+        let u_o = objective7(&self.spec.kp, &self.spec.goal, q, mb);
+        let u_raw = control7(&u_o, &u_a, qd, mb, self.spec.k());
+        let u = saturate(&u_raw, self.spec.mu);
+        if u != u_raw {
+            self.saturated += 1;
+        }
+        out.push(Emit::Body {
+            port: 0,
+            body: Body::Torque {
+                tau: u.iter().map(|x| self.spec.mass * x).collect(),
+            },
+        });
+        // the monitor once every other agent has been sensed
+        if sensed.len() == self.others.len() {
+            out.push(Emit::Body {
+                port: 1,
+                body: Body::AvoidanceMonitor {
+                    u,
+                    u_o,
+                    u_a,
+                    own: q.clone(),
+                    sensed: sensed.iter().flat_map(|v| v.iter().copied()).collect(),
+                },
+            });
+        }
+    }
+    fn report(&self) -> Value {
+        json!({ "saturated_ticks": self.saturated })
+    }
+}
+
+/// q of a plant series at time t, linearly interpolated between samples.
+fn q_at(s: &Series, qc: &[usize], tc: usize, t: f64) -> Option<Vec<f64>> {
+    let i = s.rows.partition_point(|r| r[tc] <= t);
+    if i == 0 {
+        return None;
+    }
+    let a = &s.rows[i - 1];
+    let Some(b) = s.rows.get(i) else {
+        return Some(qc.iter().map(|&c| a[c]).collect());
+    };
+    let w = if b[tc] > a[tc] { (t - a[tc]) / (b[tc] - a[tc]) } else { 0.0 };
+    Some(qc.iter().map(|&c| a[c] + w * (b[c] - a[c])).collect())
+}
+
+/// Metrics of an avoidance scenario (both laws): the smallest pairwise
+/// distance of the true states over the run (with the pair and the time),
+/// against r; per agent the final goal error, the largest speed (against
+/// η_i), the Δ_i the law used and the largest sensing error it actually
+/// had: ‖(q_i - q̂_j) - (q_i(t) - q_j(t))‖ over its ticks, with q_i, q̂_j as
+/// the monitor recorded them and the true positions interpolated from the
+/// plants' states at the tick's time; and the certificate.
+fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, String> {
+    let members = team(&g.nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
+    let summary = team_summary(&g.nodes)?;
+    let mut plants = Vec::new();
+    for m in &members {
+        let s = src.series(&m.plant, "state")?.into_owned();
+        plants.push(s);
+    }
+    let cols: Vec<(Vec<usize>, Vec<usize>, usize)> = plants
+        .iter()
+        .map(|s| (s.vector_cols("q"), s.vector_cols("qd"), s.col("t").unwrap_or(0)))
+        .collect();
+    // pairwise distances on the first agent's sample times
+    let (mut dmin, mut pair, mut tmin) = (f64::INFINITY, [0usize, 0usize], f64::NAN);
+    let (q0c, _, t0c) = &cols[0];
+    let _ = q0c;
+    for row in &plants[0].rows {
+        let t = row[*t0c];
+        let qs: Vec<Option<Vec<f64>>> = plants
+            .iter()
+            .zip(&cols)
+            .map(|(s, (qc, _, tc))| q_at(s, qc, *tc, t))
+            .collect();
+        for i in 0..qs.len() {
+            for j in i + 1..qs.len() {
+                if let (Some(a), Some(b)) = (&qs[i], &qs[j]) {
+                    let d = norm(&a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<_>>());
+                    if d < dmin {
+                        (dmin, pair, tmin) = (d, [i + 1, j + 1], t);
+                    }
+                }
+            }
+        }
+    }
+    let mut agents = Vec::new();
+    for (i, m) in members.iter().enumerate() {
+        let (qc, qdc, tc) = &cols[i];
+        let last = plants[i].rows.last().ok_or_else(|| format!("{}: no samples", m.plant))?;
+        let goal = summary["agents"][i]["goal"].as_array().map(|a| a.iter().filter_map(Value::as_f64).collect::<Vec<f64>>()).unwrap_or_default();
+        let fq: Vec<f64> = qc.iter().map(|&c| last[c]).collect();
+        let goal_err = norm(&fq.iter().zip(&goal).map(|(a, b)| a - b).collect::<Vec<_>>());
+        let vmax = plants[i]
+            .rows
+            .iter()
+            .map(|r| norm(&qdc.iter().map(|&c| r[c]).collect::<Vec<_>>()))
+            .fold(0.0, f64::max);
+        // realized sensing error, from the monitor
+        let mon = src.series(&m.node, "monitor").ok();
+        let mut worst: f64 = 0.0;
+        let mut samples = 0u64;
+        if let Some(mon) = mon {
+            let (oc, sc, mt) = (mon.vector_cols("own"), mon.vector_cols("sensed"), mon.col("t").unwrap_or(0));
+            let n = m.dim;
+            for row in &mon.rows {
+                let t = row[mt];
+                let Some(qi) = q_at(&plants[i], qc, *tc, t) else { continue };
+                for (k, &j) in m.sources.iter().enumerate() {
+                    let (qjc, _, tjc) = &cols[j];
+                    let Some(qj) = q_at(&plants[j], qjc, *tjc, t) else { continue };
+                    let e: Vec<f64> = (0..n)
+                        .map(|c| (row[oc[c]] - row[sc[k * n + c]]) - (qi[c] - qj[c]))
+                        .collect();
+                    worst = worst.max(norm(&e));
+                }
+                samples += 1;
+            }
+        }
+        agents.push(json!({
+            "agent": m.node,
+            "plant": m.plant,
+            "final_q": fq,
+            "final_goal_error": goal_err,
+            "max_speed": vmax,
+            "eta": m.eta,
+            "delta_bound": m.delta,
+            "delta_from_routes": m.delta_routes,
+            "realized_sensing_error": if samples > 0 { json!(worst) } else { Value::Null },
+            "sensing_error_within_bound": samples > 0 && worst <= m.delta + 1e-9,
+            "conflict_radius": summary["agents"][i]["r_bar"].clone(),
+        }));
+    }
+    let r = summary["r"].as_f64().unwrap_or(f64::NAN);
+    Ok(json!({
+        "law": summary["law"],
+        "min_distance": dmin,
+        "min_distance_pair": pair,
+        "min_distance_time_s": tmin,
+        "avoidance_radius": r,
+        "entered_avoidance_region": dmin <= r,
+        "agents": agents,
+        "parameters": summary["parameters"],
+        "certificate": summary["conditions"],
+        "certificate_holds": summary["conditions"].as_array().is_some_and(|c| c.iter().all(|x| x["holds"] == true)),
+    }))
+}
+
+/// The team's law, radii, design and certificate as JSON (for `lagnet
+/// design <graph>` and the metrics), whichever chapter's law it runs.
+pub fn team_summary(nodes: &[NodeSpec]) -> Result<Value, String> {
+    let any_n = nodes.iter().any(|n| n.kind.get::<AvoidanceNSpec>().is_some());
+    if any_n {
+        return super::avoidance_n::team_summary8(nodes);
+    }
+    let t = team7(nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
+    let agents: Vec<Value> = t
+        .members
+        .iter()
+        .zip(&t.specs)
+        .zip(&t.r_bar)
+        .map(|((m, s), rb)| {
+            json!({
+                "agent": m.node, "mu": s.mu, "mu_bar": s.mu_bar(), "eta": s.eta, "k": s.k(),
+                "detection_radius": s.detection_radius, "delta": m.delta, "avoids": s.avoids,
+                "r_bar": if rb.is_nan() { Value::Null } else { json!(rb) },
+                "theta": if rb.is_nan() { Value::Null } else { json!(rb / (t.r + s.epsilon) - 1.0) },
+                "h": if rb.is_nan() { Value::Null } else { json!(rb + m.delta) },
+                "goal": s.goal,
+            })
+        })
+        .collect();
+    Ok(json!({
+        "law": "avoidance",
+        "chapter": 7,
+        "mode": t.mode,
+        "r": t.r,
+        "epsilon": t.specs[0].epsilon,
+        "r_star": t.specs[0].r_star,
+        "agents": agents,
+        "parameters": {
+            "r": t.r,
+            "epsilon": t.specs[0].epsilon,
+            "r_plus_epsilon": t.r + t.specs[0].epsilon,
+            "from_design": t.design.is_some(),
+            "design": t.design,
+        },
+        "conditions": t.conditions,
+    }))
+}

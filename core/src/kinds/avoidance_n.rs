@@ -1,0 +1,412 @@
+//! Kind `avoidance-n` (`kind = "controller"`, `law = "avoidance-n"`): one
+//! agent of Chapter 8's N-agent collision avoidance, the input (8.2) =
+//! objective (8.3)/(8.17) + avoidance (8.4) with the bounded avoidance
+//! function (8.8)-(8.9) and the gains μ̄_i (8.5), γ_i (8.6).
+//!
+//! Same wiring as `avoidance` (Chapter 7): inputs `state` (own plant,
+//! direct) and `others` (each other agent through this agent's own channel
+//! route); outputs `force` and `monitor`. Δ = max_i Δ_i, each computed from
+//! the routes and loops as in `avoidance`. r and h are given or designed
+//! (`from_design = true`: Theorem 8.4.1's synthesis as Table 8.1 does it),
+//! and the graph is refused unless Theorem 8.4.1 (Corollary 8.4.1 when
+//! ε = 0) holds, with `certify = "warn"` to run anyway.
+
+use super::avoidance::{parse_certify, state_of, team, Certify, Member};
+use super::plant::PlantSpec;
+use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
+use crate::config::{ConfigError, Reader};
+use crate::design::{certify8, design8, Agent8, Condition, Design8};
+use crate::graph::{Graph, NodeSpec};
+use crate::laws::avoidance::{saturate, Avoidance8, Law8, Objective8};
+use crate::metrics::norm;
+use crate::msg::{Body, Envelope};
+use crate::node::{Emit, LoopTiming, NodeLogic};
+use nalgebra::DVector;
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
+use std::any::Any;
+
+pub static ENTRY: KindEntry = KindEntry {
+    name: "avoidance-n",
+    kind: "controller",
+    select: Some(Select {
+        field: "law",
+        value: "avoidance-n",
+        default: false,
+    }),
+    binary: "controller-node",
+    periodic: true,
+    parse,
+    from_json: from_json::<AvoidanceNSpec>,
+    doc: "N-agent bounded collision avoidance with a Lipschitz avoidance function (Chapter 8)",
+};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Radii8 {
+    /// r and h given in the graph.
+    Given { r: f64, h: f64 },
+    /// From Theorem 8.4.1's synthesis (L̄ = ε/((N-1)Δ), smallest r, largest h).
+    Design,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AvoidanceNSpec {
+    pub mu: f64,
+    /// η_i: the bound on the initial speed (Theorem 8.4.1).
+    pub eta: f64,
+    /// R: the detection radius (one for the team, R = min_i R_i).
+    pub detection_radius: f64,
+    pub r_star: f64,
+    /// ε of (8.5)-(8.6), in [0, 1).
+    pub epsilon: f64,
+    pub goal: Vec<f64>,
+    /// The objective function (8.16): α_i, σ_i, δ_i (`power`).
+    pub alpha: f64,
+    pub sigma: f64,
+    pub power: f64,
+    pub radii: Radii8,
+    pub delta: Option<f64>,
+    pub certify: Certify,
+}
+
+impl AvoidanceNSpec {
+    pub fn objective(&self) -> Objective8 {
+        Objective8 {
+            alpha: self.alpha,
+            sigma: self.sigma,
+            delta: self.power,
+        }
+    }
+}
+
+fn positive(r: &Reader, key: &str) -> Result<f64, ConfigError> {
+    let v = r.f64(key)?;
+    if !(v.is_finite() && v > 0.0) {
+        return Err(r.error(key, format!("{v}: expected a positive number")));
+    }
+    Ok(v)
+}
+
+fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    let goal = r.vec_f64("goal")?;
+    if !(2..=3).contains(&goal.len()) {
+        return Err(r.error("goal", format!("{} coordinates: the agents are 2-D or 3-D", goal.len())));
+    }
+    let epsilon = r.f64("epsilon")?;
+    if !(0.0..1.0).contains(&epsilon) {
+        return Err(r.error("epsilon", format!("{epsilon}: (8.5)-(8.7) take epsilon in [0, 1)")));
+    }
+    let power = positive(r, "power")?;
+    if power < 1.0 {
+        return Err(r.error("power", format!("{power}: (8.16) needs delta_i >= 1 for a bounded slope at the goal")));
+    }
+    let radii = if r.opt_bool("from_design")?.unwrap_or(false) {
+        if r.has("r") || r.has("h") {
+            return Err(r.error("from_design", "with from_design = true, r and h come from the design: remove them"));
+        }
+        Radii8::Design
+    } else {
+        Radii8::Given {
+            r: positive(r, "r")?,
+            h: positive(r, "h")?,
+        }
+    };
+    Ok(Kind::new(AvoidanceNSpec {
+        mu: positive(r, "mu")?,
+        eta: positive(r, "eta")?,
+        detection_radius: positive(r, "detection_radius")?,
+        r_star: positive(r, "r_star")?,
+        epsilon,
+        goal,
+        alpha: positive(r, "alpha")?,
+        sigma: positive(r, "sigma")?,
+        power,
+        radii,
+        delta: match r.opt_f64("delta")? {
+            None => None,
+            Some(d) if d.is_finite() && d >= 0.0 => Some(d),
+            Some(d) => return Err(r.error("delta", format!("{d}: expected >= 0 (m)"))),
+        },
+        certify: parse_certify(r)?,
+    }))
+}
+
+/// The Chapter 8 team: members, their specs, the design and the conditions.
+#[derive(Debug, Clone)]
+pub struct Team8 {
+    pub members: Vec<Member>,
+    pub specs: Vec<AvoidanceNSpec>,
+    pub agents: Vec<Agent8>,
+    pub design: Design8,
+    pub from_design: bool,
+    pub conditions: Vec<Condition>,
+}
+
+/// The largest eigenvalue of M(q0) of a plant (λ̄_i of Theorem 8.4.1).
+fn lambda_bar(p: &PlantSpec) -> Result<f64, String> {
+    let m = p.model.build().map_err(|e| e.to_string())?;
+    let mm = m.inertia(&DVector::from_vec(p.q0.clone()));
+    Ok(mm.symmetric_eigen().eigenvalues.max())
+}
+
+pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
+    let members = team(nodes)?;
+    let mut specs = Vec::new();
+    for m in &members {
+        let s = nodes
+            .iter()
+            .find(|n| n.name == m.node)
+            .and_then(|n| n.kind.get::<AvoidanceNSpec>())
+            .cloned()
+            .ok_or_else(|| (m.node.clone(), "law".to_string(), "a graph mixes the laws of Chapter 7 (avoidance) and Chapter 8 (avoidance-n): use one".to_string()))?;
+        specs.push(s);
+    }
+    let first = specs[0].clone();
+    for (m, s) in members.iter().zip(&specs) {
+        let err = |f: &str| (m.node.clone(), f.to_string(), format!("{f} differs from {}'s: Theorem 8.4.1 takes one value for the team", members[0].node));
+        if s.epsilon != first.epsilon {
+            return Err(err("epsilon"));
+        }
+        if s.detection_radius != first.detection_radius {
+            return Err(err("detection_radius"));
+        }
+        if s.r_star != first.r_star {
+            return Err(err("r_star"));
+        }
+        if s.radii != first.radii {
+            return Err(err("r"));
+        }
+        if s.goal.len() != m.dim {
+            return Err((m.node.clone(), "goal".into(), format!("{} coordinates, its plant {} has {}", s.goal.len(), m.plant, m.dim)));
+        }
+    }
+    let mut agents = Vec::new();
+    for (m, s) in members.iter().zip(&specs) {
+        let p = nodes
+            .iter()
+            .find(|n| n.name == m.plant)
+            .and_then(|n| n.kind.get::<PlantSpec>())
+            .expect("a member's plant");
+        agents.push(Agent8 {
+            name: m.node.clone(),
+            mu: s.mu,
+            beta: s.objective().beta(),
+            alpha: s.alpha,
+            lambda_bar: lambda_bar(p).map_err(|e| (m.plant.clone(), "model".to_string(), e))?,
+            eta: s.eta,
+        });
+    }
+    let delta = members.iter().map(|m| m.delta).fold(0.0, f64::max);
+    let dim = members[0].dim;
+    let (r_h, from_design) = match first.radii {
+        Radii8::Given { r, h } => (Some((r, h)), false),
+        Radii8::Design => (None, true),
+    };
+    let design = design8(&agents, dim, first.epsilon, delta, first.detection_radius, r_h)
+        .map_err(|e| (members[0].node.clone(), "from_design".to_string(), e))?;
+    let mut conditions = certify8(&agents, &design, dim, first.r_star);
+    if first.epsilon == 0.0 {
+        conditions.push(Condition {
+            name: "Corollary 8.4.1: Delta = 0 (perfect sensing)".into(),
+            lhs: delta,
+            rhs: 0.0,
+            holds: delta == 0.0,
+        });
+    }
+    for (i, m) in members.iter().enumerate() {
+        conditions.push(Condition {
+            name: format!("initial speed of {}: ||qd_i(0)|| <= eta_i", m.node),
+            lhs: norm(&m.qd0),
+            rhs: m.eta,
+            holds: norm(&m.qd0) <= m.eta + 1e-12,
+        });
+        for o in &members[i + 1..] {
+            let d = norm(&m.q0.iter().zip(&o.q0).map(|(a, b)| a - b).collect::<Vec<_>>());
+            conditions.push(Condition {
+                name: format!("initial distance {} - {}: ||q_i(0) - q_j(0)|| >= R", m.node, o.node),
+                lhs: d,
+                rhs: first.detection_radius,
+                holds: d >= first.detection_radius,
+            });
+        }
+    }
+    Ok(Team8 {
+        members,
+        specs,
+        agents,
+        design,
+        from_design,
+        conditions,
+    })
+}
+
+/// The Chapter 8 team as JSON (see `avoidance::team_summary`).
+pub fn team_summary8(nodes: &[NodeSpec]) -> Result<Value, String> {
+    let t = team8(nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
+    let d = &t.design;
+    let agents: Vec<Value> = t
+        .members
+        .iter()
+        .zip(&t.specs)
+        .zip(&d.agents)
+        .zip(&t.agents)
+        .map(|(((m, s), p), a)| {
+            json!({
+                "agent": m.node, "mu": s.mu, "eta": s.eta, "beta": p.beta, "mu_bar": p.mu_bar,
+                "gamma": p.gamma, "lambda_bar": a.lambda_bar, "alpha": s.alpha,
+                "delta": m.delta, "r_bar": d.h - d.delta, "goal": s.goal,
+            })
+        })
+        .collect();
+    Ok(json!({
+        "law": "avoidance-n",
+        "chapter": 8,
+        "r": d.r,
+        "agents": agents,
+        "parameters": {
+            "r": d.r, "h": d.h, "L": d.l, "epsilon": d.epsilon, "delta": d.delta,
+            "R": d.big_r, "R_delta": d.r_delta, "h_low": d.h_low, "h_high": d.h_high,
+            "from_design": t.from_design,
+        },
+        "conditions": t.conditions,
+    }))
+}
+
+impl KindSpec for AvoidanceNSpec {
+    fn entry(&self) -> &'static KindEntry {
+        &ENTRY
+    }
+    fn outputs(&self, node: &str) -> Vec<(String, String)> {
+        super::own_ports(node, &["force", "monitor"])
+    }
+    fn input_ports(&self) -> Vec<PortDecl> {
+        vec![PortDecl::one("state"), PortDecl::many("others")]
+    }
+    fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
+        let t = team8(cx.nodes).map_err(|(node, field, m)| {
+            if node == me.name {
+                cx.table.error(&field, m)
+            } else {
+                cx.table.error("", format!("{node}.{field}: {m}"))
+            }
+        })?;
+        let refuse = t.specs.iter().any(|s| s.certify == Certify::Refuse);
+        let failed: Vec<&Condition> = t.conditions.iter().filter(|c| !c.holds).collect();
+        if refuse && !failed.is_empty() && t.members[0].node == me.name {
+            let list: Vec<String> = failed
+                .iter()
+                .map(|c| format!("{} (lhs {:.6}, rhs {:.6})", c.name, c.lhs, c.rhs))
+                .collect();
+            return Err(cx.table.error(
+                "certify",
+                format!(
+                    "the avoidance parameters fail: {}; fix them, use from_design = true, or set certify = \"warn\" to run anyway",
+                    list.join("; ")
+                ),
+            ));
+        }
+        Ok(())
+    }
+    fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
+        let t = team8(&g.nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
+        let i = t
+            .members
+            .iter()
+            .position(|m| m.node == me.name)
+            .ok_or("not an avoidance member")?;
+        let d = &t.design;
+        let p = &d.agents[i];
+        let law = Law8 {
+            avoid: Avoidance8 {
+                h: d.h,
+                r_delta: d.r_delta,
+            },
+            objective: self.objective(),
+            mu_bar: p.mu_bar,
+            gamma: p.gamma,
+            agents: t.members.len(),
+            big_r: d.big_r,
+        };
+        Ok(Box::new(AvoidanceNLogic {
+            timing: LoopTiming::of(me),
+            law,
+            goal: self.goal.clone(),
+            mu: self.mu,
+            own: None,
+            others: vec![None; t.members[i].sources.len()],
+            saturated: 0,
+        }))
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
+
+pub struct AvoidanceNLogic {
+    timing: LoopTiming,
+    law: Law8,
+    goal: Vec<f64>,
+    mu: f64,
+    own: Option<(Vec<f64>, Vec<f64>)>,
+    others: Vec<Option<Vec<f64>>>,
+    saturated: u64,
+}
+
+impl NodeLogic for AvoidanceNLogic {
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
+    }
+    fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
+        let n = self.goal.len();
+        let Some((q, qd)) = state_of(env, n) else {
+            return Err(format!("expected a {n}-D state on input {input}, got {}", env.body.kind()));
+        };
+        if input == 0 {
+            self.own = Some((q.clone(), qd.clone()));
+        } else if let Some(slot) = self.others.get_mut(input - 1) {
+            *slot = Some(q.clone());
+        } else {
+            return Err(format!("no input {input}"));
+        }
+        Ok(())
+    }
+    /// (8.2): u = u^o + u^a, the force itself (the Lagrangian plant (8.1)
+    /// takes u as its generalized force).
+    fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
+        let n = self.goal.len();
+        let Some((q, qd)) = &self.own else {
+            out.push(Emit::Body {
+                port: 0,
+                body: Body::Torque { tau: vec![0.0; n] },
+            });
+            return;
+        };
+        let sensed: Vec<&[f64]> = self.others.iter().flatten().map(|v| v.as_slice()).collect();
+        let u_o = self.law.objective(q, &self.goal);
+        let u_a = self.law.avoidance(q, qd, &sensed);
+        let raw: Vec<f64> = u_o.iter().zip(&u_a).map(|(a, b)| a + b).collect();
+        let u = saturate(&raw, self.mu);
+        if u != raw {
+            self.saturated += 1;
+        }
+        out.push(Emit::Body {
+            port: 0,
+            body: Body::Torque { tau: u.clone() },
+        });
+        if sensed.len() == self.others.len() {
+            out.push(Emit::Body {
+                port: 1,
+                body: Body::AvoidanceMonitor {
+                    u,
+                    u_o,
+                    u_a,
+                    own: q.clone(),
+                    sensed: sensed.iter().flat_map(|v| v.iter().copied()).collect(),
+                },
+            });
+        }
+    }
+    fn report(&self) -> Value {
+        json!({ "saturated_ticks": self.saturated })
+    }
+}
