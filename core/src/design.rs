@@ -497,7 +497,7 @@ pub fn design8(
     })
 }
 
-/// The conditions of Theorem 8.4.1 (Corollary 8.4.1 when Δ = 0 and ε = 0)
+/// The conditions of Theorem 8.4.1 (Corollary 8.4.1 when ε = 0)
 /// for a design, with the mass and speed terms of condition iii.
 pub fn certify8(agents: &[Agent8], d: &Design8, dim: usize, r_star: f64) -> Vec<Condition> {
     let n_agents = agents.len() as f64;
@@ -508,8 +508,11 @@ pub fn certify8(agents: &[Agent8], d: &Design8, dim: usize, r_star: f64) -> Vec<
         .sum();
     let sum_alpha: f64 = agents.iter().map(|a| a.alpha).sum();
     let mut out = Vec::new();
-    if d.delta == 0.0 && d.epsilon == 0.0 {
+    if d.epsilon == 0.0 {
+        // without the damping term only the corollary applies, and it
+        // needs exact sensing
         let c = "Corollary 8.4.1";
+        out.push(Condition::new(format!("{c}: Delta = 0 (perfect sensing)"), d.delta, 0.0, d.delta == 0.0));
         out.push(Condition::ge(format!("{c}: r >= r*"), d.r, r_star));
         out.push(Condition::lt(format!("{c}: h < R"), d.h, d.big_r));
         out.push(Condition::gt(format!("{c}: h > r"), d.h, d.r));

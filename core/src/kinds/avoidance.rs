@@ -210,6 +210,8 @@ pub struct Member {
 /// The common view of the two avoidance kinds the team needs.
 struct View<'a> {
     node: &'a NodeSpec,
+    /// The speed bound the Δ_i of the agents sensing this one rest on
+    /// (η_i in Chapter 7; the stated `speed_bound` in Chapter 8).
     eta: f64,
     delta: Option<f64>,
 }
@@ -224,7 +226,7 @@ fn view(n: &NodeSpec) -> Option<View<'_>> {
     }
     n.kind.get::<AvoidanceNSpec>().map(|a| View {
         node: n,
-        eta: a.eta,
+        eta: a.speed_bound,
         delta: a.delta,
     })
 }

@@ -54,6 +54,12 @@ pub struct AvoidanceNSpec {
     pub mu: f64,
     /// η_i: the bound on the initial speed (Theorem 8.4.1).
     pub eta: f64,
+    /// The speed the agent is assumed never to exceed (m/s), for Δ: the
+    /// theorem bounds only the initial speed, and its energy argument
+    /// bounds the speed only loosely (√(2 μ̄_i V(0)/λ_min)), so the bound
+    /// Δ rests on is an assumption of the graph, checked by the run
+    /// (`max_speed` and the realized sensing error in the metrics).
+    pub speed_bound: f64,
     /// R: the detection radius (one for the team, R = min_i R_i).
     pub detection_radius: f64,
     pub r_star: f64,
@@ -114,6 +120,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     Ok(Kind::new(AvoidanceNSpec {
         mu: positive(r, "mu")?,
         eta: positive(r, "eta")?,
+        speed_bound: positive(r, "speed_bound")?,
         detection_radius: positive(r, "detection_radius")?,
         r_star: positive(r, "r_star")?,
         epsilon,
@@ -205,20 +212,12 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
     let design = design8(&agents, dim, first.epsilon, delta, first.detection_radius, r_h)
         .map_err(|e| (members[0].node.clone(), "from_design".to_string(), e))?;
     let mut conditions = certify8(&agents, &design, dim, first.r_star);
-    if first.epsilon == 0.0 {
-        conditions.push(Condition {
-            name: "Corollary 8.4.1: Delta = 0 (perfect sensing)".into(),
-            lhs: delta,
-            rhs: 0.0,
-            holds: delta == 0.0,
-        });
-    }
-    for (i, m) in members.iter().enumerate() {
+    for (i, (m, s)) in members.iter().zip(&specs).enumerate() {
         conditions.push(Condition {
             name: format!("initial speed of {}: ||qd_i(0)|| <= eta_i", m.node),
             lhs: norm(&m.qd0),
-            rhs: m.eta,
-            holds: norm(&m.qd0) <= m.eta + 1e-12,
+            rhs: s.eta,
+            holds: norm(&m.qd0) <= s.eta + 1e-9,
         });
         for o in &members[i + 1..] {
             let d = norm(&m.q0.iter().zip(&o.q0).map(|(a, b)| a - b).collect::<Vec<_>>());
