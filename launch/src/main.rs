@@ -1,6 +1,7 @@
 //! `lagnet`: run a launch graph as real processes (`run`), simulate the same
 //! graph deterministically in one process (`sim`), or validate it (`check`).
 
+mod design_cmd;
 mod introspect;
 mod recorder;
 mod run;
@@ -46,6 +47,10 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Design the avoidance parameters of Chapters 7-8 and print their
+    /// certificate (each condition, its two sides, pass or fail), for a
+    /// graph's agents or for bounds given with --agent.
+    Design(design_cmd::DesignArgs),
     /// Remove the shared-memory files of runs whose processes are all gone.
     Clean,
     /// Draw a finished run's figures again (into <run-dir>/plots).
@@ -230,6 +235,7 @@ fn main() -> ExitCode {
             );
             0
         }),
+        Cmd::Design(a) => design_cmd::design(&a),
         Cmd::Clean => {
             let swept = lagnet_transport::sweep_stale_runs();
             println!(
