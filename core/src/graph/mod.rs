@@ -209,18 +209,21 @@ impl Graph {
 
     /// The event-driven readers of `key` (nodes of a kind with no loop,
     /// which act on each arrival): `(node, input index of key, number of
-    /// inputs)`. Periodic readers are absent: they read at their ticks.
+    /// inputs)`, one entry per input that reads the key (a channel with
+    /// several routes from one key, as when every agent senses one agent
+    /// through its own route, has several). Periodic readers are absent:
+    /// they read at their ticks.
     pub fn event_readers_of(&self, key: &str) -> Vec<(String, usize, usize)> {
-        self.nodes
-            .iter()
-            .filter(|n| !n.kind.spec().entry().periodic)
-            .filter_map(|n| {
-                let ins = n.input_keys();
-                ins.iter()
-                    .position(|(_, k)| k == key)
-                    .map(|i| (n.name.clone(), i, ins.len()))
-            })
-            .collect()
+        let mut out = Vec::new();
+        for n in self.nodes.iter().filter(|n| !n.kind.spec().entry().periodic) {
+            let ins = n.input_keys();
+            for (i, (_, k)) in ins.iter().enumerate() {
+                if k == key {
+                    out.push((n.name.clone(), i, ins.len()));
+                }
+            }
+        }
+        out
     }
 
     /// Parse, apply `--set` overrides, and validate a graph file that
@@ -996,6 +999,36 @@ delay = 1.0
             .unwrap_err()
             .to_string();
         assert!(m.starts_with(&format!("t2.toml:{line}:")), "{m}");
+    }
+
+    /// Every input of an event-driven node that reads a key is rung: two
+    /// routes from one key are two inputs of the channel (the N-agent
+    /// sensing pattern; the second route used to starve).
+    #[test]
+    fn event_readers_name_every_input_of_a_key() {
+        let src = r#"
+[scenario]
+name = "t"
+duration = 1.0
+[nodes.a]
+kind = "plant"
+model = "mass1"
+rate = 10.0
+inputs = { command = "a/state/x" }
+[nodes.net]
+kind = "channel"
+[[nodes.net.routes]]
+from = "a/state"
+to = "a/state/x"
+delay = 0.1
+[[nodes.net.routes]]
+from = "a/state"
+to = "a/state/y"
+delay = 0.2
+"#;
+        let g = Graph::from_toml("t.toml", src, &[]).unwrap();
+        let r = g.event_readers_of("a/state");
+        assert_eq!(r, vec![("net".to_string(), 0, 2), ("net".to_string(), 1, 2)]);
     }
 
     /// Invalid graphs as data: every file of `tests/graphs/invalid/` must be
