@@ -164,6 +164,15 @@ pub fn csv(path: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
 /// The processes of a finished run: the four kinds of node, plus the
 /// launcher's recorder, each exited cleanly.
 pub fn assert_graph_processes(s: &Value) {
+    assert_processes(
+        s,
+        &["channel-node", "controller-node", "lagnet", "master-node", "plant-node"],
+    );
+}
+
+/// The processes of a finished run ran exactly these binaries (sorted),
+/// and each exited cleanly.
+pub fn assert_processes(s: &Value, want: &[&str]) {
     let mut binaries: Vec<&str> = s["nodes"]
         .as_array()
         .expect("nodes")
@@ -172,16 +181,7 @@ pub fn assert_graph_processes(s: &Value) {
         .collect();
     binaries.sort();
     binaries.dedup();
-    assert_eq!(
-        binaries,
-        [
-            "channel-node",
-            "controller-node",
-            "lagnet",
-            "master-node",
-            "plant-node"
-        ]
-    );
+    assert_eq!(binaries, want);
     for n in s["nodes"].as_array().unwrap() {
         assert_eq!(n["exit_status"], "exit code 0", "{n}");
     }
