@@ -118,13 +118,16 @@ pub enum Body {
     /// An avoidance controller's tick (Chapters 7-8): the input applied u
     /// (before the mass), its objective and avoidance parts, its own
     /// position as measured and where it sensed each other agent
-    /// (n coordinates per agent, in the order of its `others` input).
+    /// (n coordinates per agent, in the order of its `others` input), and
+    /// its radii [r, r̄_i, R_i] (avoidance, conflict, detection; r̄_i = 0
+    /// for an agent that does not avoid), for the figures' circles.
     AvoidanceMonitor {
         u: Vec<f64>,
         u_o: Vec<f64>,
         u_a: Vec<f64>,
         own: Vec<f64>,
         sensed: Vec<f64>,
+        radii: Vec<f64>,
     },
     /// The distances between every pair of agents (i < j, in order) from
     /// their true states, and the avoidance radius r (Figs 7.5, 7.7, 8.3).
@@ -237,12 +240,14 @@ impl Body {
                 u_a,
                 own,
                 sensed,
+                radii,
             } => vec![
                 ("u", u),
                 ("u_o", u_o),
                 ("u_a", u_a),
                 ("own", own),
                 ("sensed", sensed),
+                ("radii", radii),
             ],
             Body::Distances { d, r } => vec![("d", d), ("r", r)],
             Body::TeleopMonitor {

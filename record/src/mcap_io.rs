@@ -480,6 +480,7 @@ mod tests {
                 u_a: vec![0.0, -1.0],
                 own: vec![5.0, 6.0],
                 sensed: vec![7.0, 8.0, 9.0, 10.0],
+                radii: vec![2.0, 3.5, 6.0],
             },
         ];
         for (i, body) in bodies.into_iter().enumerate() {

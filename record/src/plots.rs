@@ -45,6 +45,7 @@ struct Line {
 struct Outline {
     label: String,
     points: Vec<(f64, f64)>,
+    dashed: bool,
 }
 
 /// Light grey of the outlines (the printed figures' grey trapezoid).
@@ -95,15 +96,7 @@ fn outlines<'a>(
             .map(|f| column(fig, &data, &p.key, f))
             .collect::<Result<Vec<_>, _>>()?;
         let t = column(fig, &data, &p.key, "t")?;
-        let row = match p.at {
-            None => data.rows.last(),
-            Some(at) => data
-                .rows
-                .iter()
-                .filter(|r| r[t].is_finite())
-                .min_by(|a, b| (a[t] - at).abs().total_cmp(&(b[t] - at).abs())),
-        }
-        .ok_or_else(|| {
+        let row = sample_at(&data, t, p.at).ok_or_else(|| {
             format!(
                 "figure {}: topic {} has no sample {}",
                 fig.file,
@@ -118,9 +111,49 @@ fn outlines<'a>(
         out.push(Outline {
             label: p.label.clone(),
             points,
+            dashed: false,
+        });
+    }
+    for c in &fig.circles {
+        let data = load(&c.key)?;
+        let (x, y, r, t) = (
+            column(fig, &data, &c.key, &c.x)?,
+            column(fig, &data, &c.key, &c.y)?,
+            column(fig, &data, &c.key, &c.radius)?,
+            column(fig, &data, &c.key, "t")?,
+        );
+        let row = sample_at(&data, t, c.at).ok_or_else(|| {
+            format!("figure {}: topic {} has no sample for a circle", fig.file, c.key)
+        })?;
+        let (cx, cy, rad) = (row[x], row[y], row[r]);
+        if !(cx.is_finite() && cy.is_finite() && rad.is_finite() && rad >= 0.0) {
+            return Err(format!("figure {}: circle of {} is not finite", fig.file, c.key));
+        }
+        let points = (0..=96)
+            .map(|k| {
+                let a = k as f64 / 96.0 * std::f64::consts::TAU;
+                (cx + rad * a.cos(), cy + rad * a.sin())
+            })
+            .collect();
+        out.push(Outline {
+            label: c.label.clone(),
+            points,
+            dashed: c.dashed,
         });
     }
     Ok(out)
+}
+
+/// The sample nearest to `at` (the last one if `at` is None).
+fn sample_at(data: &Series, t: usize, at: Option<f64>) -> Option<&Vec<f64>> {
+    match at {
+        None => data.rows.last(),
+        Some(at) => data
+            .rows
+            .iter()
+            .filter(|r| r[t].is_finite())
+            .min_by(|a, b| (a[t] - at).abs().total_cmp(&(b[t] - at).abs())),
+    }
 }
 
 fn lines<'a>(
@@ -132,8 +165,13 @@ fn lines<'a>(
         let data = load(&s.key)?;
         let y = column(fig, &data, &s.key, &s.field)?;
         let x = column(fig, &data, &s.key, s.x_field.as_deref().unwrap_or("t"))?;
-        let points = data
-            .rows
+        let tc = column(fig, &data, &s.key, "t")?;
+        let in_range = |r: &&Vec<f64>| {
+            fig.t_range
+                .is_none_or(|(a, b)| r[tc] >= a - 1e-9 && r[tc] <= b + 1e-9)
+        };
+        let rows: Vec<&Vec<f64>> = data.rows.iter().filter(in_range).collect();
+        let points = rows
             .iter()
             .map(|r| (r[x], r[y]))
             .filter(|(a, b)| a.is_finite() && b.is_finite())
@@ -145,9 +183,9 @@ fn lines<'a>(
                 Some(f) => Some(column(fig, &data, &s.key, f)?),
                 None => None,
             };
-            let times: Vec<f64> = data.rows.iter().map(|r| r[t]).collect();
+            let times: Vec<f64> = rows.iter().map(|r| r[t]).collect();
             for i in mark_rows(&times, every) {
-                let r = &data.rows[i];
+                let r = rows[i];
                 if r[x].is_finite() && r[y].is_finite() {
                     marks.push((r[x], r[y], h.map(|h| r[h]).filter(|a| a.is_finite())));
                 }
@@ -285,9 +323,15 @@ where
     for o in outlines {
         let mut closed = o.points.clone();
         closed.push(o.points[0]);
-        let series = chart
-            .draw_series(std::iter::once(PathElement::new(closed, OUTLINE.stroke_width(3))))
-            .map_err(e)?;
+        let series = if o.dashed {
+            chart
+                .draw_series(DashedLineSeries::new(closed, 6, 4, OUTLINE.stroke_width(2)))
+                .map_err(e)?
+        } else {
+            chart
+                .draw_series(std::iter::once(PathElement::new(closed, OUTLINE.stroke_width(3))))
+                .map_err(e)?
+        };
         if !o.label.is_empty() {
             series.label(o.label.as_str()).legend(|(x, y)| {
                 PathElement::new(vec![(x, y), (x + 22, y)], OUTLINE.stroke_width(3))

@@ -64,6 +64,25 @@ pub struct FigureSpec {
     pub series: Vec<SeriesSpec>,
     /// Closed outlines drawn under the lines (`[[figures.polygons]]`).
     pub polygons: Vec<PolygonSpec>,
+    /// Circles around a recorded point (`[[figures.circles]]`).
+    pub circles: Vec<CircleSpec>,
+    /// Only the samples with t in [from, to] (`t_range = [from, to]`), as
+    /// the printed figures split a run into intervals.
+    pub t_range: Option<(f64, f64)>,
+}
+
+/// A circle of recorded radius around a recorded point, both fields of
+/// one sample of one topic (nearest to `at`; default the last): e.g. an
+/// agent's avoidance and conflict radii from its monitor (Fig. 7.4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CircleSpec {
+    pub key: String,
+    pub x: String,
+    pub y: String,
+    pub radius: String,
+    pub at: Option<f64>,
+    pub label: String,
+    pub dashed: bool,
 }
 
 /// A closed outline whose vertices are recorded fields of one topic at one
@@ -570,6 +589,41 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             });
             p.finish()?;
         }
+        let mut circles = Vec::new();
+        for c in f.tables("circles")? {
+            let key = c.str("key")?;
+            if !producers.contains_key(&key) {
+                return Err(c.error("key", format!("no node or route publishes key {key}")));
+            }
+            let at = c.opt_f64("at")?;
+            if let Some(a) = at {
+                if !(a.is_finite() && a >= 0.0) {
+                    return Err(c.error("at", "expected a simulated time >= 0 (s)"));
+                }
+            }
+            circles.push(CircleSpec {
+                x: c.str("x")?,
+                y: c.str("y")?,
+                radius: c.str("radius")?,
+                label: c.opt_str("label")?.unwrap_or_default(),
+                dashed: c.opt_bool("dashed")?.unwrap_or(false),
+                key,
+                at,
+            });
+            c.finish()?;
+        }
+        let t_range = match f.opt_vec_f64("t_range")? {
+            None => None,
+            Some(v) if v.len() == 2 && v[0].is_finite() && v[1].is_finite() && v[0] < v[1] => {
+                Some((v[0], v[1]))
+            }
+            Some(v) => {
+                return Err(f.error(
+                    "t_range",
+                    format!("{v:?}: expected [from, to] with from < to (s)"),
+                ))
+            }
+        };
         let equal_axes = match f.opt_str("aspect")?.as_deref() {
             None | Some("auto") => false,
             Some("equal") => true,
@@ -592,6 +646,8 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             file,
             series,
             polygons,
+            circles,
+            t_range,
             equal_axes,
         });
         f.finish()?;

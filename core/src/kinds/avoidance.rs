@@ -534,6 +534,11 @@ impl KindSpec for AvoidanceSpec {
             timing: LoopTiming::of(me),
             spec: self.clone(),
             params: if self.avoids { Some(params) } else { None },
+            radii: vec![
+                t.r,
+                if self.avoids { t.r_bar[i] } else { 0.0 },
+                self.detection_radius,
+            ],
             own: None,
             others: vec![None; m.sources.len()],
             saturated: 0,
@@ -550,6 +555,8 @@ pub struct AvoidanceLogic {
     spec: AvoidanceSpec,
     /// None: the agent does not avoid (u^a = 0).
     params: Option<Avoidance7>,
+    /// [r, r̄_i, R_i] for the monitor.
+    radii: Vec<f64>,
     own: Option<(Vec<f64>, Vec<f64>)>,
     others: Vec<Option<Vec<f64>>>,
     /// Ticks whose input had to be clipped to μ_i (the law keeps within
@@ -620,6 +627,7 @@ impl NodeLogic for AvoidanceLogic {
                     u_a,
                     own: q.clone(),
                     sensed: sensed.iter().flat_map(|v| v.iter().copied()).collect(),
+                    radii: self.radii.clone(),
                 },
             });
         }

@@ -331,6 +331,7 @@ impl KindSpec for AvoidanceNSpec {
             law,
             goal: self.goal.clone(),
             mu: self.mu,
+            radii: vec![d.r, d.h - d.delta, d.big_r],
             own: None,
             others: vec![None; t.members[i].sources.len()],
             saturated: 0,
@@ -346,6 +347,8 @@ pub struct AvoidanceNLogic {
     law: Law8,
     goal: Vec<f64>,
     mu: f64,
+    /// [r, r̄ = h - Δ, R] for the monitor.
+    radii: Vec<f64>,
     own: Option<(Vec<f64>, Vec<f64>)>,
     others: Vec<Option<Vec<f64>>>,
     saturated: u64,
@@ -401,6 +404,7 @@ impl NodeLogic for AvoidanceNLogic {
                     u_a,
                     own: q.clone(),
                     sensed: sensed.iter().flat_map(|v| v.iter().copied()).collect(),
+                    radii: self.radii.clone(),
                 },
             });
         }
