@@ -72,6 +72,12 @@ pub struct Agent7 {
     pub delta: f64,
     /// Runs the avoidance input (7.6).
     pub avoids: bool,
+    /// The damping k_i of (7.4) if it is not μ̄_i/η_i: Lemma 7.3.1's
+    /// bound holds for any damping k_i with ‖q̇_i‖ <= η_i (the proof uses k_i
+    /// as the decay of q̇ and η_i as its bound), and a k_i above μ̄_i/η_i
+    /// keeps the speed within η_i (Lemma 7.2.1).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub k: Option<f64>,
 }
 
 impl Agent7 {
@@ -79,7 +85,7 @@ impl Agent7 {
         self.mu / 2.0
     }
     pub fn k(&self) -> f64 {
-        self.mu_bar() / self.eta
+        self.k.unwrap_or(self.mu_bar() / self.eta)
     }
 }
 
@@ -565,6 +571,7 @@ mod tests {
             big_r,
             delta,
             avoids,
+            k: None,
         }
     }
 

@@ -92,10 +92,12 @@ fn agent7(s: &str, i: usize) -> Result<Agent7, String> {
         }
     }
     let mu = mu.ok_or(format!("--agent {s}: mu missing"))?;
-    let eta = match (eta, k) {
-        (Some(e), None) => e,
-        (None, Some(k)) => mu / 2.0 / k,
-        _ => return Err(format!("--agent {s}: give eta or k (k = mu/(2 eta))")),
+    let (eta, k) = match (eta, k) {
+        (Some(e), None) => (e, None),
+        (None, Some(k)) => (mu / 2.0 / k, None),
+        (Some(e), Some(k)) if e >= mu / 2.0 / k - 1e-12 => (e, Some(k)),
+        (Some(e), Some(k)) => return Err(format!("--agent {s}: eta = {e} is below mu/(2k) = {} (Lemma 7.2.1)", mu / 2.0 / k)),
+        (None, None) => return Err(format!("--agent {s}: give eta or k (k = mu/(2 eta))")),
     };
     Ok(Agent7 {
         name,
@@ -104,6 +106,7 @@ fn agent7(s: &str, i: usize) -> Result<Agent7, String> {
         big_r: big_r.ok_or(format!("--agent {s}: R missing"))?,
         delta: delta.ok_or(format!("--agent {s}: delta missing"))?,
         avoids,
+        k,
     })
 }
 

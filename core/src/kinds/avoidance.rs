@@ -91,8 +91,10 @@ pub enum Radii {
 pub struct AvoidanceSpec {
     /// μ_i: the input bound (μ̄_i = μ_i/2 bounds u^o and u^a).
     pub mu: f64,
-    /// η_i = μ̄_i / k_i, the velocity bound of Lemma 7.2.1.
+    /// η_i, the velocity bound (>= μ̄_i / k_i, Lemma 7.2.1).
     pub eta: f64,
+    /// k_i, the velocity damping of (7.4).
+    pub k: f64,
     /// R_i: the detection radius.
     pub detection_radius: f64,
     /// r*: the minimum safe separation.
@@ -118,7 +120,7 @@ impl AvoidanceSpec {
         self.mu / 2.0
     }
     pub fn k(&self) -> f64 {
-        self.mu_bar() / self.eta
+        self.k
     }
 }
 
@@ -136,13 +138,33 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         return Err(r.error("goal", format!("{n} coordinates: the agents are 2-D or 3-D (7.1)")));
     }
     let mu = positive(r, "mu", r.f64("mu")?)?;
-    let eta = match (r.opt_f64("k")?, r.opt_f64("eta")?) {
-        (Some(k), None) => mu / 2.0 / positive(r, "k", k)?,
-        (None, Some(e)) => positive(r, "eta", e)?,
-        _ => {
+    // k_i alone: eta_i = mu_bar_i/k_i (Lemma 7.2.1). eta_i alone: k_i =
+    // mu_bar_i/eta_i. Both (Section 7.5 prints k = 7 with a measured eta =
+    // 0.6): the law damps with k_i, the bounds use eta_i, which must be at
+    // least mu_bar_i/k_i for Lemma 7.2.1 to guarantee it.
+    let (k, eta) = match (r.opt_f64("k")?, r.opt_f64("eta")?) {
+        (Some(k), None) => {
+            let k = positive(r, "k", k)?;
+            (k, mu / 2.0 / k)
+        }
+        (None, Some(e)) => {
+            let e = positive(r, "eta", e)?;
+            (mu / 2.0 / e, e)
+        }
+        (Some(k), Some(e)) => {
+            let (k, e) = (positive(r, "k", k)?, positive(r, "eta", e)?);
+            if e < mu / 2.0 / k - 1e-12 {
+                return Err(r.error(
+                    "eta",
+                    format!("{e} m/s is below mu_bar_i/k_i = {} m/s: Lemma 7.2.1 bounds the speed by mu_bar_i/k_i, not by eta_i", mu / 2.0 / k),
+                ));
+            }
+            (k, e)
+        }
+        (None, None) => {
             return Err(r.error(
                 "k",
-                "give the damping k_i or the velocity bound eta_i (k_i = mu_i/(2 eta_i), Lemma 7.2.1), one of them",
+                "give the damping k_i or the velocity bound eta_i (k_i = mu_i/(2 eta_i), Lemma 7.2.1)",
             ))
         }
     };
@@ -170,6 +192,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let spec = AvoidanceSpec {
         mu,
         eta,
+        k,
         detection_radius: positive(r, "detection_radius", r.f64("detection_radius")?)?,
         r_star: positive(r, "r_star", r.f64("r_star")?)?,
         epsilon: positive(r, "epsilon", r.f64("epsilon")?)?,
@@ -348,6 +371,7 @@ impl Team7 {
                 big_r: s.detection_radius,
                 delta: m.delta,
                 avoids: s.avoids,
+                k: Some(s.k),
             })
             .collect()
     }
