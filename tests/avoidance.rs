@@ -22,22 +22,47 @@ fn close(v: &Value, want: f64, tol: f64) -> bool {
 fn design_reproduces_the_printed_designs() {
     // 7.4.1, noncooperative: theta_1 = 0.81, r + eps = 1.94, r_bar_1 = 3.51
     let (v, code) = design_json(&[
-        "--chapter", "7", "--mode", "noncooperative", "--r-star", "1", "--epsilon", "0.01",
-        "--agent", "mu=60,k=7.5,R=6,delta=0.8",
-        "--agent", "mu=60,k=15,R=6,delta=0.8,avoids=false",
+        "--chapter",
+        "7",
+        "--mode",
+        "noncooperative",
+        "--r-star",
+        "1",
+        "--epsilon",
+        "0.01",
+        "--agent",
+        "mu=60,k=7.5,R=6,delta=0.8",
+        "--agent",
+        "mu=60,k=15,R=6,delta=0.8,avoids=false",
     ]);
     assert_eq!(code, 0, "{v}");
     let p = &v["parameters"];
     assert!(close(&p["r_plus_epsilon"], 1.94, 1e-9), "{p}");
     assert!(close(&p["agents"][0]["theta"], 0.81, 1e-9), "{p}");
     assert!(close(&p["agents"][0]["r_bar"], 3.51, 0.005), "{p}");
-    assert!(v["conditions"].as_array().unwrap().iter().all(|c| c["holds"] == true));
+    assert!(v["conditions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .all(|c| c["holds"] == true));
     // 7.4.2, cooperative: r + eps = 2.07, theta_1,2 = 0.57 (r_bar 3.25)
     let a12 = "mu=60,k=7.5,R=5,delta=1.5";
     let a34 = "mu=80,k=10,R=5,delta=1.5";
     let (v, code) = design_json(&[
-        "--chapter", "7", "--r-star", "1", "--epsilon", "0.01",
-        "--agent", a12, "--agent", a12, "--agent", a34, "--agent", a34,
+        "--chapter",
+        "7",
+        "--r-star",
+        "1",
+        "--epsilon",
+        "0.01",
+        "--agent",
+        a12,
+        "--agent",
+        a12,
+        "--agent",
+        a34,
+        "--agent",
+        a34,
     ]);
     assert_eq!(code, 0);
     let p = &v["parameters"];
@@ -49,18 +74,43 @@ fn design_reproduces_the_printed_designs() {
     assert!(close(&p["agents"][2]["alone_r_bar"], 2.85, 1e-9), "{p}");
     // Table 8.1
     let (v, code) = design_json(&[
-        "--chapter", "8", "--epsilon", "0.16", "--delta", "0.15", "--R", "20", "--r-star", "1.5",
-        "--agent", "mu=100,alpha=3,sigma=5,power=7,lambda=1.5,eta=2",
-        "--agent", "mu=100,alpha=3,sigma=5,power=7,lambda=1.5,eta=2",
-        "--agent", "mu=100,alpha=2.5,sigma=5,power=7,lambda=1.5,eta=2",
-        "--agent", "mu=100,alpha=2.5,sigma=5,power=7,lambda=1.5,eta=2",
+        "--chapter",
+        "8",
+        "--epsilon",
+        "0.16",
+        "--delta",
+        "0.15",
+        "--R",
+        "20",
+        "--r-star",
+        "1.5",
+        "--agent",
+        "mu=100,alpha=3,sigma=5,power=7,lambda=1.5,eta=2",
+        "--agent",
+        "mu=100,alpha=3,sigma=5,power=7,lambda=1.5,eta=2",
+        "--agent",
+        "mu=100,alpha=2.5,sigma=5,power=7,lambda=1.5,eta=2",
+        "--agent",
+        "mu=100,alpha=2.5,sigma=5,power=7,lambda=1.5,eta=2",
     ]);
     let p = &v["parameters"];
-    assert!(close(&p["L"], 0.356, 5e-4) && close(&p["r"], 3.67, 5e-3) && close(&p["h"], 10.19, 5e-3), "{p}");
-    assert!(close(&p["agents"][2]["beta"], 0.196, 5e-4) && close(&p["agents"][2]["mu_bar"], 29.80, 6e-3), "{p}");
+    assert!(
+        close(&p["L"], 0.356, 5e-4) && close(&p["r"], 3.67, 5e-3) && close(&p["h"], 10.19, 5e-3),
+        "{p}"
+    );
+    assert!(
+        close(&p["agents"][2]["beta"], 0.196, 5e-4)
+            && close(&p["agents"][2]["mu_bar"], 29.80, 6e-3),
+        "{p}"
+    );
     // condition iii fails for the printed alphas: exit code 1
     assert_eq!(code, 1);
-    let failed: Vec<&Value> = v["conditions"].as_array().unwrap().iter().filter(|c| c["holds"] != true).collect();
+    let failed: Vec<&Value> = v["conditions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["holds"] != true)
+        .collect();
     assert_eq!(failed.len(), 1, "{failed:?}");
     assert!(failed[0]["name"].as_str().unwrap().contains("iii"));
 }
@@ -74,14 +124,27 @@ fn a_failed_certificate_refuses_the_graph() {
     let out = run(&["check", bad]);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("(7.12) >= 0") && err.contains("certify = \"warn\""), "{err}");
+    assert!(
+        err.contains("(7.12) >= 0") && err.contains("certify = \"warn\""),
+        "{err}"
+    );
     let dir = scratch("avoid-refused");
     let out = run(&["run", bad, "--out", dir.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(2));
     assert!(!dir.join("summary.json").exists(), "nothing may start");
     assert!(pids_with(&[dir.to_str().unwrap()]).is_empty());
     // with certify = "warn" it runs, and the summary lists the failure
-    let out = run(&["sim", bad, "--set", "avoid{i}.certify=warn", "--duration", "1", "--no-record", "--out", dir.to_str().unwrap()]);
+    let out = run(&[
+        "sim",
+        bad,
+        "--set",
+        "avoid{i}.certify=warn",
+        "--duration",
+        "1",
+        "--no-record",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
     assert!(out.status.success());
     let s = summary(&dir);
     assert_eq!(s["metrics"]["certificate_holds"], false);
@@ -90,7 +153,17 @@ fn a_failed_certificate_refuses_the_graph() {
 
 fn sim_metrics(graph_file: &str, extra: &[&str], name: &str) -> Value {
     let dir = scratch(name);
-    let out = run(&[&["sim", &graph(graph_file), "--no-record", "--out", dir.to_str().unwrap()][..], extra].concat());
+    let out = run(&[
+        &[
+            "sim",
+            &graph(graph_file),
+            "--no-record",
+            "--out",
+            dir.to_str().unwrap(),
+        ][..],
+        extra,
+    ]
+    .concat());
     assert!(out.status.success(), "sim {graph_file}");
     let m = summary(&dir)["metrics"].clone();
     let _ = std::fs::remove_dir_all(&dir);
@@ -109,25 +182,47 @@ fn every_avoidance_scenario_keeps_the_agents_apart() {
     for (g, chapter) in [
         ("avoid_pair_noncoop.toml", 7),
         ("avoid_four_coop.toml", 7),
+        ("avoid_helicopters.toml", 7),
         ("avoid_n_delayed.toml", 8),
         ("avoid_n_exact.toml", 8),
     ] {
         let m = sim_metrics(g, &[], &format!("avoid-{chapter}"));
-        let (d, r) = (m["min_distance"].as_f64().unwrap(), m["avoidance_radius"].as_f64().unwrap());
-        eprintln!("{g}: min distance {d:.4} m (pair {}), r = {r:.4} m", m["min_distance_pair"]);
+        let (d, r) = (
+            m["min_distance"].as_f64().unwrap(),
+            m["avoidance_radius"].as_f64().unwrap(),
+        );
+        eprintln!(
+            "{g}: min distance {d:.4} m (pair {}), r = {r:.4} m",
+            m["min_distance_pair"]
+        );
         assert_eq!(m["entered_avoidance_region"], false, "{g}");
         assert!(d > r, "{g}: {d} <= {r}");
         let agents = m["agents"].as_array().unwrap();
-        let fastest = agents.iter().map(|a| a["max_speed"].as_f64().unwrap()).fold(0.0, f64::max);
+        let fastest = agents
+            .iter()
+            .map(|a| a["max_speed"].as_f64().unwrap())
+            .fold(0.0, f64::max);
         for a in agents {
-            let (e, b) = (a["realized_sensing_error"].as_f64().unwrap(), a["delta_bound"].as_f64().unwrap());
-            eprintln!("  {}: realized sensing error {e:.4} m, Delta {b:.4} m, max speed {}", a["agent"], a["max_speed"]);
+            let (e, b) = (
+                a["realized_sensing_error"].as_f64().unwrap(),
+                a["delta_bound"].as_f64().unwrap(),
+            );
+            eprintln!(
+                "  {}: realized sensing error {e:.4} m, Delta {b:.4} m, max speed {}",
+                a["agent"], a["max_speed"]
+            );
             if chapter == 7 {
                 assert!(e <= b + 1e-9, "{g} {}: {e} > {b}", a["agent"]);
-                assert!(a["max_speed"].as_f64().unwrap() <= a["eta"].as_f64().unwrap() + 1e-6, "Lemma 7.2.1");
+                assert!(
+                    a["max_speed"].as_f64().unwrap() <= a["eta"].as_f64().unwrap() + 1e-6,
+                    "Lemma 7.2.1"
+                );
             } else if e > b {
                 assert_eq!(a["sensing_error_within_bound"], false);
-                assert!(fastest > a["eta"].as_f64().unwrap(), "{g}: the bound broke without a speed above the assumed one");
+                assert!(
+                    fastest > a["eta"].as_f64().unwrap(),
+                    "{g}: the bound broke without a speed above the assumed one"
+                );
             }
         }
     }
@@ -140,16 +235,29 @@ fn four_agents_with_noise_over_20_seeds() {
     let _l = graph_lock();
     let mut mins = Vec::new();
     for seed in 1..=20u64 {
-        let m = sim_metrics("avoid_four_coop.toml", &["--seed", &seed.to_string()], "avoid-seeds");
+        let m = sim_metrics(
+            "avoid_four_coop.toml",
+            &["--seed", &seed.to_string()],
+            "avoid-seeds",
+        );
         assert_eq!(m["entered_avoidance_region"], false, "seed {seed}");
         for a in m["agents"].as_array().unwrap() {
-            assert!(a["realized_sensing_error"].as_f64().unwrap() <= a["delta_bound"].as_f64().unwrap() + 1e-9, "seed {seed}");
+            assert!(
+                a["realized_sensing_error"].as_f64().unwrap()
+                    <= a["delta_bound"].as_f64().unwrap() + 1e-9,
+                "seed {seed}"
+            );
         }
         mins.push(m["min_distance"].as_f64().unwrap());
     }
     let mut s = mins.clone();
     s.sort_by(f64::total_cmp);
-    eprintln!("min_distance over 20 seeds: min {:.4}, median {:.4}, max {:.4} (r = 2.06)", s[0], (s[9] + s[10]) / 2.0, s[19]);
+    eprintln!(
+        "min_distance over 20 seeds: min {:.4}, median {:.4}, max {:.4} (r = 2.06)",
+        s[0],
+        (s[9] + s[10]) / 2.0,
+        s[19]
+    );
     // the noise changes the runs: the seeds are not all one run
     assert!(s[19] - s[0] > 1e-3, "{mins:?}");
 }
@@ -171,15 +279,26 @@ fn four_agents_as_processes_match_sim() {
     let (r, s) = (summary(&dr), summary(&ds));
     assert_eq!(r["status"], "ok");
     // no master in this chapter: plants, controllers, the channel, the recorder
-    assert_processes(&r, &["channel-node", "controller-node", "lagnet", "plant-node"]);
+    assert_processes(
+        &r,
+        &["channel-node", "controller-node", "lagnet", "plant-node"],
+    );
     for route in r["timing"]["routes"].as_array().unwrap() {
         assert_eq!(route["received"], 2500, "{route}");
     }
     let (a, b) = (&r["metrics"], &s["metrics"]);
     let dd = (a["min_distance"].as_f64().unwrap() - b["min_distance"].as_f64().unwrap()).abs();
-    assert!(dd < 0.05, "min distance run {} vs sim {}", a["min_distance"], b["min_distance"]);
+    assert!(
+        dd < 0.05,
+        "min distance run {} vs sim {}",
+        a["min_distance"],
+        b["min_distance"]
+    );
     for i in 0..4 {
-        let (x, y) = (vec_of(&a["agents"][i]["final_q"]), vec_of(&b["agents"][i]["final_q"]));
+        let (x, y) = (
+            vec_of(&a["agents"][i]["final_q"]),
+            vec_of(&b["agents"][i]["final_q"]),
+        );
         let d = ((x[0] - y[0]).powi(2) + (x[1] - y[1]).powi(2)).sqrt();
         assert!(d < 0.01, "agent {}: {x:?} vs {y:?}", i + 1);
     }

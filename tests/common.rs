@@ -166,7 +166,13 @@ pub fn csv(path: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
 pub fn assert_graph_processes(s: &Value) {
     assert_processes(
         s,
-        &["channel-node", "controller-node", "lagnet", "master-node", "plant-node"],
+        &[
+            "channel-node",
+            "controller-node",
+            "lagnet",
+            "master-node",
+            "plant-node",
+        ],
     );
 }
 

@@ -78,7 +78,10 @@ fn fig_4_4_has_heading_marks_and_the_trapezoid(svg: &std::path::Path) {
             .collect()
     };
     let polygons: Vec<&str> = text.split("<polygon").skip(1).collect();
-    let blue: Vec<&&str> = polygons.iter().filter(|p| attr(p, "fill") == "#1F77B4").collect();
+    let blue: Vec<&&str> = polygons
+        .iter()
+        .filter(|p| attr(p, "fill") == "#1F77B4")
+        .collect();
     assert_eq!(polygons.len(), 4 * 80, "marks in {}", svg.display());
     assert_eq!(blue.len(), 80);
     let tri = points(blue[0]);
@@ -94,7 +97,10 @@ fn fig_4_4_has_heading_marks_and_the_trapezoid(svg: &std::path::Path) {
         })
         .unwrap();
     let angle = (-(tip.1 - c.1)).atan2(tip.0 - c.0);
-    assert!((angle - 0.5).abs() < 0.15, "first mark points at {angle} rad, heading 0.5");
+    assert!(
+        (angle - 0.5).abs() < 0.15,
+        "first mark points at {angle} rad, heading 0.5"
+    );
     let grey: Vec<&str> = text
         .split("<polyline")
         .skip(1)

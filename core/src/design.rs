@@ -191,7 +191,7 @@ pub fn design7(
     if !(step > 0.0 && step <= 0.1) {
         return Err(format!("grid step {step}: expected (0, 0.1]"));
     }
-    if !(epsilon > 0.0) {
+    if epsilon.is_nan() || epsilon <= 0.0 {
         return Err(format!("epsilon {epsilon}: expected > 0"));
     }
     let avoiding: Vec<usize> = (0..agents.len())
@@ -202,7 +202,10 @@ pub fn design7(
     }
     let r_max = agents.iter().map(|a| a.big_r).fold(0.0, f64::max);
     // r_ε on the grid: r = r_ε - ε >= r*, r > Δ_i
-    let d_max = avoiding.iter().map(|&i| agents[i].delta).fold(0.0, f64::max);
+    let d_max = avoiding
+        .iter()
+        .map(|&i| agents[i].delta)
+        .fold(0.0, f64::max);
     let first = (((r_star + epsilon).max(d_max + epsilon)) / step - 1e-9).ceil() as u64;
     let last = (r_max / step).floor() as u64;
     let mut alone: Vec<Option<(f64, f64, f64)>> = vec![None; agents.len()];
@@ -224,11 +227,13 @@ pub fn design7(
         }
         if thetas.len() == avoiding.len() {
             let rbs: Vec<f64> = thetas.iter().map(|t| (t + 1.0) * r_eps).collect();
-            let (mx, sum) = (rbs.iter().cloned().fold(0.0, f64::max), rbs.iter().sum::<f64>());
-            if best
-                .as_ref()
-                .is_none_or(|(bm, bs, _, _)| mx < bm - 1e-12 || (mx < bm + 1e-12 && sum < bs - 1e-12))
-            {
+            let (mx, sum) = (
+                rbs.iter().cloned().fold(0.0, f64::max),
+                rbs.iter().sum::<f64>(),
+            );
+            if best.as_ref().is_none_or(|(bm, bs, _, _)| {
+                mx < bm - 1e-12 || (mx < bm + 1e-12 && sum < bs - 1e-12)
+            }) {
                 best = Some((mx, sum, r_eps, thetas));
             }
         }
@@ -290,7 +295,11 @@ pub fn certify7(
         let a = &agents[i];
         let theta = r_bar / r_eps - 1.0;
         let n = &a.name;
-        out.push(Condition::gt(format!("{thm} ({n}): r > Delta_i (Lemma 7.3.1)"), r, a.delta));
+        out.push(Condition::gt(
+            format!("{thm} ({n}): r > Delta_i (Lemma 7.3.1)"),
+            r,
+            a.delta,
+        ));
         let tmax = theta_max(r_eps, a.delta);
         out.push(Condition::new(
             format!("{thm} ({n}): theta_i = r_bar_i/(r + eps) - 1 in (0, asin(sqrt((r+eps)^2 - Delta_i^2)/(r+eps)))"),
@@ -328,18 +337,28 @@ pub fn certify7(
 
 /// Corollaries 7.3.1 / 7.3.2: the smallest r (7.15)/(7.19) allows at θ
 /// (θ_i for agent i), a simpler but more conservative bound.
-pub fn corollary_r(mode: Mode, agents: &[Agent7], i: usize, r_star: f64, epsilon: f64, theta: f64) -> f64 {
+pub fn corollary_r(
+    mode: Mode,
+    agents: &[Agent7],
+    i: usize,
+    r_star: f64,
+    epsilon: f64,
+    theta: f64,
+) -> f64 {
     let a = &agents[i];
     let eta_j = eta_others(agents, i);
     let alpha = a.eta * (a.eta + eta_j) / a.mu_bar();
     let d = a.delta;
     let num = match mode {
         Mode::Noncooperative => {
-            alpha * (1.0 + eta_j / a.eta * (theta * (a.big_r - d) / alpha).exp()) + d * (1.0 - theta.cos())
+            alpha * (1.0 + eta_j / a.eta * (theta * (a.big_r - d) / alpha).exp())
+                + d * (1.0 - theta.cos())
         }
         Mode::Cooperative => alpha + d * (1.0 - theta.cos()),
     };
-    let r = ((num / theta.sin()).powi(2) + d * d - epsilon).max(0.0).sqrt();
+    let r = ((num / theta.sin()).powi(2) + d * d - epsilon)
+        .max(0.0)
+        .sqrt();
     r.max(r_star)
 }
 
@@ -461,7 +480,9 @@ pub fn design8(
         return Err("Theorem 8.4.1 needs at least two agents".into());
     }
     if !(0.0..1.0).contains(&epsilon) {
-        return Err(format!("epsilon {epsilon}: Theorem 8.4.1 takes epsilon in [0, 1)"));
+        return Err(format!(
+            "epsilon {epsilon}: Theorem 8.4.1 takes epsilon in [0, 1)"
+        ));
     }
     let r_delta = big_r - delta;
     let per: Vec<AgentDesign8> = agents
@@ -518,7 +539,12 @@ pub fn certify8(agents: &[Agent8], d: &Design8, dim: usize, r_star: f64) -> Vec<
         // without the damping term only the corollary applies, and it
         // needs exact sensing
         let c = "Corollary 8.4.1";
-        out.push(Condition::new(format!("{c}: Delta = 0 (perfect sensing)"), d.delta, 0.0, d.delta == 0.0));
+        out.push(Condition::new(
+            format!("{c}: Delta = 0 (perfect sensing)"),
+            d.delta,
+            0.0,
+            d.delta == 0.0,
+        ));
         out.push(Condition::ge(format!("{c}: r >= r*"), d.r, r_star));
         out.push(Condition::lt(format!("{c}: h < R"), d.h, d.big_r));
         out.push(Condition::gt(format!("{c}: h > r"), d.h, d.r));
@@ -539,17 +565,46 @@ pub fn certify8(agents: &[Agent8], d: &Design8, dim: usize, r_star: f64) -> Vec<
         l > 0.0 && l <= l_max * (1.0 + 1e-12),
     ));
     let r_min = (3.0 + 2.0 * ((dim as f64) - 1.0).sqrt()) / (4.0 * l) + d.delta;
-    out.push(Condition::le(format!("{t}: i. r* <= (3 + 2 sqrt(n-1))/(4L) + Delta"), r_star, r_min));
-    out.push(Condition::le(format!("{t}: i. (3 + 2 sqrt(n-1))/(4L) + Delta <= r"), r_min, d.r * (1.0 + 1e-12)));
-    out.push(Condition::lt(format!("{t}: i. r < R_Delta"), d.r, d.r_delta));
+    out.push(Condition::le(
+        format!("{t}: i. r* <= (3 + 2 sqrt(n-1))/(4L) + Delta"),
+        r_star,
+        r_min,
+    ));
+    out.push(Condition::le(
+        format!("{t}: i. (3 + 2 sqrt(n-1))/(4L) + Delta <= r"),
+        r_min,
+        d.r * (1.0 + 1e-12),
+    ));
+    out.push(Condition::lt(
+        format!("{t}: i. r < R_Delta"),
+        d.r,
+        d.r_delta,
+    ));
     match h_bounds(l, d.r_delta, dim) {
         Some((lo, hi)) => {
-            out.push(Condition::le(format!("{t}: ii. h_low <= h"), lo, d.h * (1.0 + 1e-12)));
-            out.push(Condition::le(format!("{t}: ii. h <= h_high"), d.h, hi * (1.0 + 1e-12)));
+            out.push(Condition::le(
+                format!("{t}: ii. h_low <= h"),
+                lo,
+                d.h * (1.0 + 1e-12),
+            ));
+            out.push(Condition::le(
+                format!("{t}: ii. h <= h_high"),
+                d.h,
+                hi * (1.0 + 1e-12),
+            ));
             out.push(Condition::gt(format!("{t}: ii. h_low > r"), lo, d.r));
-            out.push(Condition::lt(format!("{t}: ii. h_high < R_Delta"), hi, d.r_delta));
+            out.push(Condition::lt(
+                format!("{t}: ii. h_high < R_Delta"),
+                hi,
+                d.r_delta,
+            ));
         }
-        None => out.push(Condition::new(format!("{t}: ii. real bounds on h"), f64::NAN, 0.0, false)),
+        None => out.push(Condition::new(
+            format!("{t}: ii. real bounds on h"),
+            f64::NAN,
+            0.0,
+            false,
+        )),
     }
     out.push(Condition::lt(
         format!("{t}: iii. sum alpha_i < (R_Delta + h)/2 - r - sum lambda_i eta_i^2/(2 mu_bar_i)"),
@@ -589,7 +644,14 @@ mod tests {
         assert!((d.agents[0].theta - 0.81).abs() < 1e-9);
         assert!((d.agents[0].r_bar - 3.51).abs() < 0.005);
         assert_eq!(d.agents.len(), 1);
-        let c = certify7(Mode::Noncooperative, &a, 1.0, 1.93, 0.01, &[(0, 1.81 * 1.94)]);
+        let c = certify7(
+            Mode::Noncooperative,
+            &a,
+            1.0,
+            1.93,
+            0.01,
+            &[(0, 1.81 * 1.94)],
+        );
         assert!(c.iter().all(|c| c.holds), "{c:#?}");
         // a finer grid finds a slightly smaller r̄ elsewhere on the boundary
         let fine = design7(Mode::Noncooperative, &a, 1.0, 0.01, 0.001).unwrap();
@@ -628,7 +690,10 @@ mod tests {
         );
         let failed: Vec<&Condition> = printed.iter().filter(|c| !c.holds).collect();
         assert_eq!(failed.len(), 2, "{failed:#?}");
-        assert!(failed.iter().all(|c| c.name.contains("(7.17)") && c.name.contains("agent3") || c.name.contains("agent4")));
+        assert!(failed
+            .iter()
+            .all(|c| c.name.contains("(7.17)") && c.name.contains("agent3")
+                || c.name.contains("agent4")));
     }
 
     /// Section 7.5: the printed θ = 0.73, r = 0.44, ε = 0.001 satisfy
@@ -641,7 +706,14 @@ mod tests {
             agent("heli1", 6.0, 0.6, 1.21, 0.3, true),
             agent("heli2", 6.0, 0.6, 1.21, 0.3, true),
         ];
-        let c = certify7(Mode::Cooperative, &a, 0.2, 0.44, 0.001, &[(0, 0.76), (1, 0.76)]);
+        let c = certify7(
+            Mode::Cooperative,
+            &a,
+            0.2,
+            0.44,
+            0.001,
+            &[(0, 0.76), (1, 0.76)],
+        );
         assert!(c.iter().all(|c| c.holds), "{c:#?}");
         let d = design7(Mode::Cooperative, &a, 0.2, 0.001, 0.001).unwrap();
         assert!((d.agents[0].r_bar - 0.6885).abs() < 1e-3, "{d:?}");

@@ -30,7 +30,10 @@ fn lagnet() -> PathBuf {
 }
 
 fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
 }
 
 /// Deterministic pseudo-random positions in a 20 m square.
@@ -50,10 +53,22 @@ fn positions(n: usize) -> Vec<Vec<f64>> {
 }
 
 fn law_cost(n: usize) -> (Percentiles, Percentiles) {
-    let p7 = Avoidance7 { r: 2.06, big_r: 5.0, h: 4.75, mu_bar: 30.0 };
+    let p7 = Avoidance7 {
+        r: 2.06,
+        big_r: 5.0,
+        h: 4.75,
+        mu_bar: 30.0,
+    };
     let law8 = Law8 {
-        avoid: Avoidance8 { h: 10.19, r_delta: 19.85 },
-        objective: Objective8 { alpha: 3.0, sigma: 5.0, delta: 7.0 },
+        avoid: Avoidance8 {
+            h: 10.19,
+            r_delta: 19.85,
+        },
+        objective: Objective8 {
+            alpha: 3.0,
+            sigma: 5.0,
+            delta: 7.0,
+        },
         mu_bar: 29.45,
         gamma: 4.71,
         agents: n,
@@ -85,8 +100,20 @@ fn lagnet_run(mode: &str, n: usize, seconds: f64) -> Result<Value, String> {
     let _ = std::fs::remove_dir_all(&dir);
     let graph = root().join("launch/graphs/avoid_n_ring.toml");
     let out = Command::new(lagnet())
-        .args([mode, graph.to_str().unwrap(), "--quiet", "--no-record", "--speed", "1"])
-        .args(["--duration", &seconds.to_string(), "--out", dir.to_str().unwrap()])
+        .args([
+            mode,
+            graph.to_str().unwrap(),
+            "--quiet",
+            "--no-record",
+            "--speed",
+            "1",
+        ])
+        .args([
+            "--duration",
+            &seconds.to_string(),
+            "--out",
+            dir.to_str().unwrap(),
+        ])
         .args(["--set", &format!("vars.n={n}")])
         .output()
         .expect("lagnet runs");
@@ -103,25 +130,43 @@ fn main() {
         return;
     }
     if !lagnet().exists() {
-        eprintln!("{} missing: cargo build --release --workspace first", lagnet().display());
+        eprintln!(
+            "{} missing: cargo build --release --workspace first",
+            lagnet().display()
+        );
         std::process::exit(1);
     }
-    let seconds: f64 = std::env::var("LAGNET_AVOID_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(20.0);
+    let seconds: f64 = std::env::var("LAGNET_AVOID_SECONDS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(20.0);
     println!("avoidance law cost per tick (ns), over N - 1 sensed agents: median / p99");
-    println!("{:>6} {:>22} {:>22} {:>14}", "N", "Ch. 7 sum (7.4.2)", "Ch. 8 (8.4)", "Ch. 7 ns/agent");
+    println!(
+        "{:>6} {:>22} {:>22} {:>14}",
+        "N", "Ch. 7 sum (7.4.2)", "Ch. 8 (8.4)", "Ch. 7 ns/agent"
+    );
     for n in [4usize, 16, 64, 256] {
         let (a, b) = law_cost(n);
         println!(
             "{n:>6} {:>10.0} / {:>9.0} {:>10.0} / {:>9.0} {:>14.1}",
-            a.p50, a.p99, b.p50, b.p99, a.p50 / (n - 1) as f64
+            a.p50,
+            a.p99,
+            b.p50,
+            b.p99,
+            a.p50 / (n - 1) as f64
         );
     }
     println!("\nlagnet sim of avoid_n_ring.toml, {seconds} s simulated, no recording");
-    println!("{:>6} {:>8} {:>14} {:>14} {:>12} {:>10}", "N", "routes", "sim s/wall s", "msgs/wall s", "min dist m", "entered");
+    println!(
+        "{:>6} {:>8} {:>14} {:>14} {:>12} {:>10}",
+        "N", "routes", "sim s/wall s", "msgs/wall s", "min dist m", "entered"
+    );
     for n in [4usize, 16, 64] {
         match lagnet_run("sim", n, seconds) {
             Ok(s) => {
-                let rate = s["timing"]["sim_seconds_per_wall_second"].as_f64().unwrap_or(f64::NAN);
+                let rate = s["timing"]["sim_seconds_per_wall_second"]
+                    .as_f64()
+                    .unwrap_or(f64::NAN);
                 let routes = n * (n - 1);
                 // each tick: n plant states, n forces, n monitors (~), routes deliveries
                 let msgs = (routes + 3 * n) as f64 * 100.0 * rate;
@@ -136,7 +181,10 @@ fn main() {
     }
     let secs = (seconds / 4.0).max(5.0);
     println!("\nlagnet run (processes), {secs} s at speed 1, no recorder");
-    println!("{:>6} {:>6} {:>10} {:>10} {:>9} {:>10}", "N", "procs", "p50 us", "p99 us", "missed%", "cpu% all");
+    println!(
+        "{:>6} {:>6} {:>10} {:>10} {:>9} {:>10}",
+        "N", "procs", "p50 us", "p99 us", "missed%", "cpu% all"
+    );
     for n in [4usize, 8, 12, 16, 24, 32] {
         match lagnet_run("run", n, secs) {
             Ok(s) => {
@@ -164,7 +212,10 @@ fn main() {
                 );
             }
             Err(e) => {
-                println!("{n:>6} refused or failed: {}", e.lines().last().unwrap_or(""));
+                println!(
+                    "{n:>6} refused or failed: {}",
+                    e.lines().last().unwrap_or("")
+                );
                 break;
             }
         }

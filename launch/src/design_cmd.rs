@@ -77,8 +77,15 @@ fn num(s: &str, k: &str, v: &str) -> Result<f64, String> {
 }
 
 fn agent7(s: &str, i: usize) -> Result<Agent7, String> {
-    let (mut mu, mut eta, mut k, mut big_r, mut delta, mut avoids, mut name) =
-        (None, None, None, None, None, true, format!("agent{}", i + 1));
+    let (mut mu, mut eta, mut k, mut big_r, mut delta, mut avoids, mut name) = (
+        None,
+        None,
+        None,
+        None,
+        None,
+        true,
+        format!("agent{}", i + 1),
+    );
     for (key, v) in kv(s)? {
         match key.as_str() {
             "mu" => mu = Some(num(s, &key, &v)?),
@@ -88,7 +95,9 @@ fn agent7(s: &str, i: usize) -> Result<Agent7, String> {
             "delta" => delta = Some(num(s, &key, &v)?),
             "avoids" => avoids = v == "true",
             "name" => name = v,
-            _ => return Err(format!("--agent {s}: unknown key {key} (Chapter 7: mu, eta or k, R, delta, avoids, name)")),
+            _ => return Err(format!(
+                "--agent {s}: unknown key {key} (Chapter 7: mu, eta or k, R, delta, avoids, name)"
+            )),
         }
     }
     let mu = mu.ok_or(format!("--agent {s}: mu missing"))?;
@@ -96,7 +105,12 @@ fn agent7(s: &str, i: usize) -> Result<Agent7, String> {
         (Some(e), None) => (e, None),
         (None, Some(k)) => (mu / 2.0 / k, None),
         (Some(e), Some(k)) if e >= mu / 2.0 / k - 1e-12 => (e, Some(k)),
-        (Some(e), Some(k)) => return Err(format!("--agent {s}: eta = {e} is below mu/(2k) = {} (Lemma 7.2.1)", mu / 2.0 / k)),
+        (Some(e), Some(k)) => {
+            return Err(format!(
+                "--agent {s}: eta = {e} is below mu/(2k) = {} (Lemma 7.2.1)",
+                mu / 2.0 / k
+            ))
+        }
         (None, None) => return Err(format!("--agent {s}: give eta or k (k = mu/(2 eta))")),
     };
     Ok(Agent7 {
@@ -116,7 +130,8 @@ fn agent8(s: &str, i: usize) -> Result<Agent8, String> {
     for (key, v) in kv(s)? {
         if key == "name" {
             name = v;
-        } else if ["mu", "alpha", "sigma", "power", "beta", "lambda", "eta"].contains(&key.as_str()) {
+        } else if ["mu", "alpha", "sigma", "power", "beta", "lambda", "eta"].contains(&key.as_str())
+        {
             m.insert(key.clone(), num(s, &key, &v)?);
         } else {
             return Err(format!("--agent {s}: unknown key {key} (Chapter 8: mu, alpha, sigma, power or beta, lambda, eta, name)"));
@@ -154,12 +169,22 @@ fn from_bounds(a: &DesignArgs) -> Result<Value, String> {
                 "noncooperative" => Mode::Noncooperative,
                 m => return Err(format!("--mode {m}: cooperative or noncooperative")),
             };
-            let agents: Vec<Agent7> = a.agents.iter().enumerate().map(|(i, s)| agent7(s, i)).collect::<Result<_, _>>()?;
+            let agents: Vec<Agent7> = a
+                .agents
+                .iter()
+                .enumerate()
+                .map(|(i, s)| agent7(s, i))
+                .collect::<Result<_, _>>()?;
             let d = design7(mode, &agents, a.r_star, a.epsilon, a.step)?;
             let pairs: Vec<(usize, f64)> = d
                 .agents
                 .iter()
-                .map(|x| (agents.iter().position(|g| g.name == x.name).expect("named"), x.r_bar))
+                .map(|x| {
+                    (
+                        agents.iter().position(|g| g.name == x.name).expect("named"),
+                        x.r_bar,
+                    )
+                })
                 .collect();
             let conditions = certify7(mode, &agents, a.r_star, d.r, a.epsilon, &pairs);
             let corollaries: Vec<Value> = pairs
@@ -185,7 +210,12 @@ fn from_bounds(a: &DesignArgs) -> Result<Value, String> {
             }))
         }
         8 => {
-            let agents: Vec<Agent8> = a.agents.iter().enumerate().map(|(i, s)| agent8(s, i)).collect::<Result<_, _>>()?;
+            let agents: Vec<Agent8> = a
+                .agents
+                .iter()
+                .enumerate()
+                .map(|(i, s)| agent8(s, i))
+                .collect::<Result<_, _>>()?;
             let delta = a.delta.ok_or("--chapter 8 needs --delta")?;
             let big_r = a.big_r.ok_or("--chapter 8 needs --R")?;
             let d = design8(&agents, a.dim, a.epsilon, delta, big_r, None)?;
@@ -215,7 +245,8 @@ fn from_graph(path: &PathBuf, a: &DesignArgs) -> Result<Value, String> {
         if let Some(Val::Table(nodes)) = t.get("nodes").map(|n| &n.val) {
             for (name, n) in nodes {
                 if let Val::Table(f) = &n.val {
-                    if matches!(f.get("law").map(|l| &l.val), Some(Val::Str(l)) if l == "avoidance" || l == "avoidance-n") {
+                    if matches!(f.get("law").map(|l| &l.val), Some(Val::Str(l)) if l == "avoidance" || l == "avoidance-n")
+                    {
                         set.push(format!("{name}.certify=warn"));
                     }
                 }
@@ -252,8 +283,12 @@ fn print_conditions(c: &[Value]) {
             "  [{}] {}: {} vs {}",
             if holds { "pass" } else { "FAIL" },
             x["name"].as_str().unwrap_or(""),
-            x["lhs"].as_f64().map_or("n/a".into(), |v| format!("{v:.6}")),
-            x["rhs"].as_f64().map_or("n/a".into(), |v| format!("{v:.6}")),
+            x["lhs"]
+                .as_f64()
+                .map_or("n/a".into(), |v| format!("{v:.6}")),
+            x["rhs"]
+                .as_f64()
+                .map_or("n/a".into(), |v| format!("{v:.6}")),
         );
     }
 }
@@ -270,7 +305,10 @@ pub fn design(a: &DesignArgs) -> Result<u8, String> {
         println!("{}", serde_json::to_string_pretty(&v).expect("json"));
     } else {
         println!("design (Chapter {}):", v["chapter"]);
-        println!("{}", serde_json::to_string_pretty(&v["parameters"]).expect("json"));
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&v["parameters"]).expect("json")
+        );
         println!("certificate:");
         print_conditions(&conditions);
         let failed: Vec<&Value> = conditions.iter().filter(|c| c["holds"] != true).collect();

@@ -85,16 +85,14 @@ fn outlines<'a>(
     let mut out = Vec::new();
     for p in &fig.polygons {
         let data = load(&p.key)?;
-        let xs = p
-            .x
-            .iter()
-            .map(|f| column(fig, &data, &p.key, f))
-            .collect::<Result<Vec<_>, _>>()?;
-        let ys = p
-            .y
-            .iter()
-            .map(|f| column(fig, &data, &p.key, f))
-            .collect::<Result<Vec<_>, _>>()?;
+        let xs =
+            p.x.iter()
+                .map(|f| column(fig, &data, &p.key, f))
+                .collect::<Result<Vec<_>, _>>()?;
+        let ys =
+            p.y.iter()
+                .map(|f| column(fig, &data, &p.key, f))
+                .collect::<Result<Vec<_>, _>>()?;
         let t = column(fig, &data, &p.key, "t")?;
         let row = sample_at(&data, t, p.at).ok_or_else(|| {
             format!(
@@ -104,9 +102,19 @@ fn outlines<'a>(
                 p.at.map_or("at all".to_string(), |a| format!("near t = {a} s"))
             )
         })?;
-        let points: Vec<(f64, f64)> = xs.iter().zip(&ys).map(|(&x, &y)| (row[x], row[y])).collect();
-        if points.iter().any(|(x, y)| !(x.is_finite() && y.is_finite())) {
-            return Err(format!("figure {}: polygon of {} has a non-finite vertex", fig.file, p.key));
+        let points: Vec<(f64, f64)> = xs
+            .iter()
+            .zip(&ys)
+            .map(|(&x, &y)| (row[x], row[y]))
+            .collect();
+        if points
+            .iter()
+            .any(|(x, y)| !(x.is_finite() && y.is_finite()))
+        {
+            return Err(format!(
+                "figure {}: polygon of {} has a non-finite vertex",
+                fig.file, p.key
+            ));
         }
         out.push(Outline {
             label: p.label.clone(),
@@ -123,11 +131,17 @@ fn outlines<'a>(
             column(fig, &data, &c.key, "t")?,
         );
         let row = sample_at(&data, t, c.at).ok_or_else(|| {
-            format!("figure {}: topic {} has no sample for a circle", fig.file, c.key)
+            format!(
+                "figure {}: topic {} has no sample for a circle",
+                fig.file, c.key
+            )
         })?;
         let (cx, cy, rad) = (row[x], row[y], row[r]);
         if !(cx.is_finite() && cy.is_finite() && rad.is_finite() && rad >= 0.0) {
-            return Err(format!("figure {}: circle of {} is not finite", fig.file, c.key));
+            return Err(format!(
+                "figure {}: circle of {} is not finite",
+                fig.file, c.key
+            ));
         }
         let points = (0..=96)
             .map(|k| {
@@ -249,12 +263,19 @@ fn canvas(fig: &FigureSpec, title: &str, lines: &[Line], outlines: &[Outline]) -
         .into_font()
         .box_size(title)
         .map_or(W, |(w, _)| w + 40);
-    (want.clamp(780.0_f64.max(title_w as f64), W as f64) as u32, H)
+    (
+        want.clamp(780.0_f64.max(title_w as f64), W as f64) as u32,
+        H,
+    )
 }
 
 /// Widen one of the ranges so a unit on x spans as many pixels as a unit
 /// on y in a plotting area of `w` x `h` pixels.
-fn equalize(((x0, x1), (y0, y1)): ((f64, f64), (f64, f64)), w: f64, h: f64) -> ((f64, f64), (f64, f64)) {
+fn equalize(
+    ((x0, x1), (y0, y1)): ((f64, f64), (f64, f64)),
+    w: f64,
+    h: f64,
+) -> ((f64, f64), (f64, f64)) {
     let (sx, sy) = ((x1 - x0) / w, (y1 - y0) / h); // units per pixel
     if sx > sy {
         let (c, half) = ((y0 + y1) / 2.0, sx * h / 2.0);
@@ -274,7 +295,12 @@ fn triangle(heading: f64, sx: f64, sy: f64) -> Vec<(i32, i32)> {
     let (ux, uy) = (dx / n, dy / n);
     let (px, py) = (-uy, ux);
     let (l, w) = (MARK_PX, MARK_PX * 0.28); // slim: the tip must read at a glance
-    let at = |a: f64, b: f64| ((ux * a + px * b).round() as i32, (uy * a + py * b).round() as i32);
+    let at = |a: f64, b: f64| {
+        (
+            (ux * a + px * b).round() as i32,
+            (uy * a + py * b).round() as i32,
+        )
+    };
     vec![at(l * 2.0 / 3.0, 0.0), at(-l / 3.0, w), at(-l / 3.0, -w)]
 }
 
@@ -329,7 +355,10 @@ where
                 .map_err(e)?
         } else {
             chart
-                .draw_series(std::iter::once(PathElement::new(closed, OUTLINE.stroke_width(3))))
+                .draw_series(std::iter::once(PathElement::new(
+                    closed,
+                    OUTLINE.stroke_width(3),
+                )))
                 .map_err(e)?
         };
         if !o.label.is_empty() {
@@ -359,10 +388,10 @@ where
         }
         let marks = l.marks.iter().map(|&(x, y, h)| match h {
             Some(h) => EmptyElement::at((x, y)) + Polygon::new(triangle(h, sx, sy), color.filled()),
-            None => EmptyElement::at((x, y)) + Polygon::new(
-                vec![(-3, -3), (3, -3), (3, 3), (-3, 3)],
-                color.filled(),
-            ),
+            None => {
+                EmptyElement::at((x, y))
+                    + Polygon::new(vec![(-3, -3), (3, -3), (3, 3), (-3, 3)], color.filled())
+            }
         });
         chart.draw_series(marks).map_err(e)?;
     }

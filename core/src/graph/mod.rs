@@ -234,7 +234,11 @@ impl Graph {
     /// they read at their ticks.
     pub fn event_readers_of(&self, key: &str) -> Vec<(String, usize, usize)> {
         let mut out = Vec::new();
-        for n in self.nodes.iter().filter(|n| !n.kind.spec().entry().periodic) {
+        for n in self
+            .nodes
+            .iter()
+            .filter(|n| !n.kind.spec().entry().periodic)
+        {
             let ins = n.input_keys();
             for (i, (_, k)) in ins.iter().enumerate() {
                 if k == key {
@@ -1084,7 +1088,10 @@ delay = 0.2
 "#;
         let g = Graph::from_toml("t.toml", src, &[]).unwrap();
         let r = g.event_readers_of("a/state");
-        assert_eq!(r, vec![("net".to_string(), 0, 2), ("net".to_string(), 1, 2)]);
+        assert_eq!(
+            r,
+            vec![("net".to_string(), 0, 2), ("net".to_string(), 1, 2)]
+        );
     }
 
     /// Invalid graphs as data: every file of `tests/graphs/invalid/` must be

@@ -135,7 +135,10 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let goal = r.vec_f64("goal")?;
     let n = goal.len();
     if !(2..=3).contains(&n) {
-        return Err(r.error("goal", format!("{n} coordinates: the agents are 2-D or 3-D (7.1)")));
+        return Err(r.error(
+            "goal",
+            format!("{n} coordinates: the agents are 2-D or 3-D (7.1)"),
+        ));
     }
     let mu = positive(r, "mu", r.f64("mu")?)?;
     // k_i alone: eta_i = mu_bar_i/k_i (Lemma 7.2.1). eta_i alone: k_i =
@@ -161,12 +164,10 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
             }
             (k, e)
         }
-        (None, None) => {
-            return Err(r.error(
-                "k",
-                "give the damping k_i or the velocity bound eta_i (k_i = mu_i/(2 eta_i), Lemma 7.2.1)",
-            ))
-        }
+        (None, None) => return Err(r.error(
+            "k",
+            "give the damping k_i or the velocity bound eta_i (k_i = mu_i/(2 eta_i), Lemma 7.2.1)",
+        )),
     };
     let kp = if r.is_array("kp") {
         let v = r.vec_len("kp", n)?;
@@ -177,7 +178,10 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     };
     let radii = if r.opt_bool("from_design")?.unwrap_or(false) {
         if r.has("r") || r.has("r_bar") {
-            return Err(r.error("from_design", "with from_design = true, r and r_bar come from the design: remove them"));
+            return Err(r.error(
+                "from_design",
+                "with from_design = true, r and r_bar come from the design: remove them",
+            ));
         }
         let step = r.f64_or("design_step", 0.01)?;
         if !(step > 0.0 && step <= 0.1) {
@@ -282,7 +286,8 @@ pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, (String, String, String)>
         let sk = state_key(v);
         let plant_name = prod.get(&sk).cloned().unwrap_or_default();
         let plant_node = nodes.iter().find(|n| n.name == plant_name);
-        let Some((pn, ps)) = plant_node.and_then(|n| n.kind.get::<PlantSpec>().map(|p| (n, p))) else {
+        let Some((pn, ps)) = plant_node.and_then(|n| n.kind.get::<PlantSpec>().map(|p| (n, p)))
+        else {
             return Err(fail("inputs", format!("`state` ({sk}) must be the state of a plant node, directly (not through a channel)")));
         };
         let me_t = timing_of(v.node).expect("controllers are periodic");
@@ -304,7 +309,10 @@ pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, (String, String, String)>
                 ));
             };
             if views[j].node.name == name {
-                return Err(fail("inputs", format!("`others` entry {k} ({key}) is the agent itself")));
+                return Err(fail(
+                    "inputs",
+                    format!("`others` entry {k} ({key}) is the agent itself"),
+                ));
             }
             let src_plant = nodes
                 .iter()
@@ -390,9 +398,25 @@ impl Team7 {
 /// Build the Chapter 7 team of a graph: (node, field, message) on error.
 pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, (String, String, String)> {
     let members = team(nodes)?;
-    if members.iter().any(|m| nodes.iter().any(|n| n.name == m.node && n.kind.get::<AvoidanceSpec>().is_none())) {
-        let m = members.iter().find(|m| nodes.iter().any(|n| n.name == m.node && n.kind.get::<AvoidanceSpec>().is_none())).unwrap();
-        return Err((m.node.clone(), "law".into(), "a graph mixes the laws of Chapter 7 (avoidance) and Chapter 8 (avoidance-n): use one".into()));
+    if members.iter().any(|m| {
+        nodes
+            .iter()
+            .any(|n| n.name == m.node && n.kind.get::<AvoidanceSpec>().is_none())
+    }) {
+        let m = members
+            .iter()
+            .find(|m| {
+                nodes
+                    .iter()
+                    .any(|n| n.name == m.node && n.kind.get::<AvoidanceSpec>().is_none())
+            })
+            .unwrap();
+        return Err((
+            m.node.clone(),
+            "law".into(),
+            "a graph mixes the laws of Chapter 7 (avoidance) and Chapter 8 (avoidance-n): use one"
+                .into(),
+        ));
     }
     let specs: Vec<AvoidanceSpec> = members
         .iter()
@@ -407,7 +431,16 @@ pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, (String, String, String)> {
         .collect();
     let first = specs[0].clone();
     for (m, s) in members.iter().zip(&specs) {
-        let err = |f: &str, what: &str| (m.node.clone(), f.to_string(), format!("{what} differs from {}'s: one value for the whole team", members[0].node));
+        let err = |f: &str, what: &str| {
+            (
+                m.node.clone(),
+                f.to_string(),
+                format!(
+                    "{what} differs from {}'s: one value for the whole team",
+                    members[0].node
+                ),
+            )
+        };
         if s.epsilon != first.epsilon {
             return Err(err("epsilon", "epsilon"));
         }
@@ -423,7 +456,16 @@ pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, (String, String, String)> {
             }
         }
         if m.dim != members[0].dim || s.goal.len() != m.dim {
-            return Err((m.node.clone(), "goal".into(), format!("{} coordinates, its plant {} has {}", s.goal.len(), m.plant, m.dim)));
+            return Err((
+                m.node.clone(),
+                "goal".into(),
+                format!(
+                    "{} coordinates, its plant {} has {}",
+                    s.goal.len(),
+                    m.plant,
+                    m.dim
+                ),
+            ));
         }
     }
     let mode = if specs.iter().all(|s| s.avoids) {
@@ -447,7 +489,12 @@ pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, (String, String, String)> {
                 .map_err(|e| (t.members[0].node.clone(), "from_design".to_string(), e))?;
             let rb: Vec<f64> = agents
                 .iter()
-                .map(|a| d.agents.iter().find(|x| x.name == a.name).map_or(f64::NAN, |x| x.r_bar))
+                .map(|a| {
+                    d.agents
+                        .iter()
+                        .find(|x| x.name == a.name)
+                        .map_or(f64::NAN, |x| x.r_bar)
+                })
                 .collect();
             (d.r, rb, Some(d))
         }
@@ -473,7 +520,10 @@ pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, (String, String, String)> {
     // the initial conditions: q(0) outside W_i and Ω, speeds within η_i
     for (i, m) in t.members.iter().enumerate() {
         conditions.push(Condition {
-            name: format!("initial speed of {}: ||qd_i(0)|| <= eta_i (Lemma 7.2.1)", m.node),
+            name: format!(
+                "initial speed of {}: ||qd_i(0)|| <= eta_i (Lemma 7.2.1)",
+                m.node
+            ),
             lhs: norm(&m.qd0),
             rhs: m.eta,
             holds: norm(&m.qd0) <= m.eta,
@@ -483,7 +533,13 @@ pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, (String, String, String)> {
         }
         for (j, o) in t.members.iter().enumerate() {
             if j != i {
-                let d = norm(&m.q0.iter().zip(&o.q0).map(|(a, b)| a - b).collect::<Vec<_>>());
+                let d = norm(
+                    &m.q0
+                        .iter()
+                        .zip(&o.q0)
+                        .map(|(a, b)| a - b)
+                        .collect::<Vec<_>>(),
+                );
                 conditions.push(Condition {
                     name: format!("initial distance {} - {}: ||q_i(0) - q_j(0)|| > r_bar_i (q(0) outside W_i and Omega)", m.node, o.node),
                     lhs: d,
@@ -520,7 +576,11 @@ impl KindSpec for AvoidanceSpec {
                 cx.table.error("", format!("{node}.{field}: {m}"))
             }
         })?;
-        let i = t.members.iter().position(|m| m.node == me.name).expect("a member");
+        let i = t
+            .members
+            .iter()
+            .position(|m| m.node == me.name)
+            .expect("a member");
         let failed = t.failed();
         if t.certify() == Certify::Refuse && !failed.is_empty() {
             // reported once, by the first member
@@ -603,7 +663,10 @@ impl NodeLogic for AvoidanceLogic {
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.spec.goal.len();
         let Some((q, qd)) = state_of(env, n) else {
-            return Err(format!("expected a {n}-D state on input {input}, got {}", env.body.kind()));
+            return Err(format!(
+                "expected a {n}-D state on input {input}, got {}",
+                env.body.kind()
+            ));
         };
         if input == 0 {
             self.own = Some((q.clone(), qd.clone()));
@@ -671,7 +734,11 @@ fn q_at(s: &Series, qc: &[usize], tc: usize, t: f64) -> Option<Vec<f64>> {
     let Some(b) = s.rows.get(i) else {
         return Some(qc.iter().map(|&c| a[c]).collect());
     };
-    let w = if b[tc] > a[tc] { (t - a[tc]) / (b[tc] - a[tc]) } else { 0.0 };
+    let w = if b[tc] > a[tc] {
+        (t - a[tc]) / (b[tc] - a[tc])
+    } else {
+        0.0
+    };
     Some(qc.iter().map(|&c| a[c] + w * (b[c] - a[c])).collect())
 }
 
@@ -692,7 +759,13 @@ fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value,
     }
     let cols: Vec<(Vec<usize>, Vec<usize>, usize)> = plants
         .iter()
-        .map(|s| (s.vector_cols("q"), s.vector_cols("qd"), s.col("t").unwrap_or(0)))
+        .map(|s| {
+            (
+                s.vector_cols("q"),
+                s.vector_cols("qd"),
+                s.col("t").unwrap_or(0),
+            )
+        })
         .collect();
     // pairwise distances on the first agent's sample times
     let (mut dmin, mut pair, mut tmin) = (f64::INFINITY, [0usize, 0usize], f64::NAN);
@@ -719,8 +792,14 @@ fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value,
     let mut agents = Vec::new();
     for (i, m) in members.iter().enumerate() {
         let (qc, qdc, tc) = &cols[i];
-        let last = plants[i].rows.last().ok_or_else(|| format!("{}: no samples", m.plant))?;
-        let goal = summary["agents"][i]["goal"].as_array().map(|a| a.iter().filter_map(Value::as_f64).collect::<Vec<f64>>()).unwrap_or_default();
+        let last = plants[i]
+            .rows
+            .last()
+            .ok_or_else(|| format!("{}: no samples", m.plant))?;
+        let goal = summary["agents"][i]["goal"]
+            .as_array()
+            .map(|a| a.iter().filter_map(Value::as_f64).collect::<Vec<f64>>())
+            .unwrap_or_default();
         let fq: Vec<f64> = qc.iter().map(|&c| last[c]).collect();
         let goal_err = norm(&fq.iter().zip(&goal).map(|(a, b)| a - b).collect::<Vec<_>>());
         let vmax = plants[i]
@@ -733,14 +812,22 @@ fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value,
         let mut worst: f64 = 0.0;
         let mut samples = 0u64;
         if let Some(mon) = mon {
-            let (oc, sc, mt) = (mon.vector_cols("own"), mon.vector_cols("sensed"), mon.col("t").unwrap_or(0));
+            let (oc, sc, mt) = (
+                mon.vector_cols("own"),
+                mon.vector_cols("sensed"),
+                mon.col("t").unwrap_or(0),
+            );
             let n = m.dim;
             for row in &mon.rows {
                 let t = row[mt];
-                let Some(qi) = q_at(&plants[i], qc, *tc, t) else { continue };
+                let Some(qi) = q_at(&plants[i], qc, *tc, t) else {
+                    continue;
+                };
                 for (k, &j) in m.sources.iter().enumerate() {
                     let (qjc, _, tjc) = &cols[j];
-                    let Some(qj) = q_at(&plants[j], qjc, *tjc, t) else { continue };
+                    let Some(qj) = q_at(&plants[j], qjc, *tjc, t) else {
+                        continue;
+                    };
                     let e: Vec<f64> = (0..n)
                         .map(|c| (row[oc[c]] - row[sc[k * n + c]]) - (qi[c] - qj[c]))
                         .collect();
@@ -781,7 +868,9 @@ fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value,
 /// The team's law, radii, design and certificate as JSON (for `lagnet
 /// design <graph>` and the metrics), whichever chapter's law it runs.
 pub fn team_summary(nodes: &[NodeSpec]) -> Result<Value, String> {
-    let any_n = nodes.iter().any(|n| n.kind.get::<AvoidanceNSpec>().is_some());
+    let any_n = nodes
+        .iter()
+        .any(|n| n.kind.get::<AvoidanceNSpec>().is_some());
     if any_n {
         return super::avoidance_n::team_summary8(nodes);
     }

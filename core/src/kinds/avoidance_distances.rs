@@ -6,7 +6,9 @@
 //! avoidance radius r (Figs 7.5, 7.7, 8.3). It takes no part in the loop.
 
 use super::avoidance::team_summary;
-use super::{from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
+use super::{
+    from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
+};
 use crate::config::{ConfigError, Reader};
 use crate::graph::{Graph, NodeSpec};
 use crate::metrics::norm;
@@ -63,7 +65,10 @@ impl KindSpec for DistancesSpec {
         if me.input_list("states") != want {
             return Err(cx.table.error(
                 "inputs",
-                format!("`states` must be the agents' own plant states, in order: {}", want.join(", ")),
+                format!(
+                    "`states` must be the agents' own plant states, in order: {}",
+                    want.join(", ")
+                ),
             ));
         }
         Ok(())
@@ -107,15 +112,14 @@ impl NodeLogic for DistancesLogic {
                 let (Some(a), Some(b)) = (&self.q[i], &self.q[j]) else {
                     return; // every agent heard from first
                 };
-                d.push(norm(&a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<_>>()));
+                d.push(norm(
+                    &a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<_>>(),
+                ));
             }
         }
         out.push(Emit::Body {
             port: 0,
-            body: Body::Distances {
-                d,
-                r: vec![self.r],
-            },
+            body: Body::Distances { d, r: vec![self.r] },
         });
     }
 }

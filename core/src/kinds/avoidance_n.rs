@@ -96,19 +96,31 @@ fn positive(r: &Reader, key: &str) -> Result<f64, ConfigError> {
 fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let goal = r.vec_f64("goal")?;
     if !(2..=3).contains(&goal.len()) {
-        return Err(r.error("goal", format!("{} coordinates: the agents are 2-D or 3-D", goal.len())));
+        return Err(r.error(
+            "goal",
+            format!("{} coordinates: the agents are 2-D or 3-D", goal.len()),
+        ));
     }
     let epsilon = r.f64("epsilon")?;
     if !(0.0..1.0).contains(&epsilon) {
-        return Err(r.error("epsilon", format!("{epsilon}: (8.5)-(8.7) take epsilon in [0, 1)")));
+        return Err(r.error(
+            "epsilon",
+            format!("{epsilon}: (8.5)-(8.7) take epsilon in [0, 1)"),
+        ));
     }
     let power = positive(r, "power")?;
     if power < 1.0 {
-        return Err(r.error("power", format!("{power}: (8.16) needs delta_i >= 1 for a bounded slope at the goal")));
+        return Err(r.error(
+            "power",
+            format!("{power}: (8.16) needs delta_i >= 1 for a bounded slope at the goal"),
+        ));
     }
     let radii = if r.opt_bool("from_design")?.unwrap_or(false) {
         if r.has("r") || r.has("h") {
-            return Err(r.error("from_design", "with from_design = true, r and h come from the design: remove them"));
+            return Err(r.error(
+                "from_design",
+                "with from_design = true, r and h come from the design: remove them",
+            ));
         }
         Radii8::Design
     } else {
@@ -170,7 +182,16 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
     }
     let first = specs[0].clone();
     for (m, s) in members.iter().zip(&specs) {
-        let err = |f: &str| (m.node.clone(), f.to_string(), format!("{f} differs from {}'s: Theorem 8.4.1 takes one value for the team", members[0].node));
+        let err = |f: &str| {
+            (
+                m.node.clone(),
+                f.to_string(),
+                format!(
+                    "{f} differs from {}'s: Theorem 8.4.1 takes one value for the team",
+                    members[0].node
+                ),
+            )
+        };
         if s.epsilon != first.epsilon {
             return Err(err("epsilon"));
         }
@@ -184,7 +205,16 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
             return Err(err("r"));
         }
         if s.goal.len() != m.dim {
-            return Err((m.node.clone(), "goal".into(), format!("{} coordinates, its plant {} has {}", s.goal.len(), m.plant, m.dim)));
+            return Err((
+                m.node.clone(),
+                "goal".into(),
+                format!(
+                    "{} coordinates, its plant {} has {}",
+                    s.goal.len(),
+                    m.plant,
+                    m.dim
+                ),
+            ));
         }
     }
     let mut agents = Vec::new();
@@ -209,8 +239,15 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
         Radii8::Given { r, h } => (Some((r, h)), false),
         Radii8::Design => (None, true),
     };
-    let design = design8(&agents, dim, first.epsilon, delta, first.detection_radius, r_h)
-        .map_err(|e| (members[0].node.clone(), "from_design".to_string(), e))?;
+    let design = design8(
+        &agents,
+        dim,
+        first.epsilon,
+        delta,
+        first.detection_radius,
+        r_h,
+    )
+    .map_err(|e| (members[0].node.clone(), "from_design".to_string(), e))?;
     let mut conditions = certify8(&agents, &design, dim, first.r_star);
     for (i, (m, s)) in members.iter().zip(&specs).enumerate() {
         conditions.push(Condition {
@@ -220,9 +257,18 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
             holds: norm(&m.qd0) <= s.eta + 1e-9,
         });
         for o in &members[i + 1..] {
-            let d = norm(&m.q0.iter().zip(&o.q0).map(|(a, b)| a - b).collect::<Vec<_>>());
+            let d = norm(
+                &m.q0
+                    .iter()
+                    .zip(&o.q0)
+                    .map(|(a, b)| a - b)
+                    .collect::<Vec<_>>(),
+            );
             conditions.push(Condition {
-                name: format!("initial distance {} - {}: ||q_i(0) - q_j(0)|| >= R", m.node, o.node),
+                name: format!(
+                    "initial distance {} - {}: ||q_i(0) - q_j(0)|| >= R",
+                    m.node, o.node
+                ),
                 lhs: d,
                 rhs: first.detection_radius,
                 holds: d >= first.detection_radius,
@@ -361,7 +407,10 @@ impl NodeLogic for AvoidanceNLogic {
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.goal.len();
         let Some((q, qd)) = state_of(env, n) else {
-            return Err(format!("expected a {n}-D state on input {input}, got {}", env.body.kind()));
+            return Err(format!(
+                "expected a {n}-D state on input {input}, got {}",
+                env.body.kind()
+            ));
         };
         if input == 0 {
             self.own = Some((q.clone(), qd.clone()));

@@ -7,7 +7,9 @@
 //! of the formation controller it names. It takes no part in the loop.
 
 use super::formation::FormationSpec;
-use super::{from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
+use super::{
+    from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
+};
 use crate::config::{ConfigError, Reader};
 use crate::graph::{Graph, NodeSpec};
 use crate::metrics::norm;
@@ -139,7 +141,10 @@ impl NodeLogic for ErrorsLogic {
             position.push(norm(&e[..split]));
             heading.push(norm(&e[split..]));
             desired_x.push(q_d[0] + g[0]);
-            desired_y.push(q_d.get(1).map_or(0.0, |y| y + g.get(1).copied().unwrap_or(0.0)));
+            desired_y.push(
+                q_d.get(1)
+                    .map_or(0.0, |y| y + g.get(1).copied().unwrap_or(0.0)),
+            );
         }
         out.push(Emit::Body {
             port: 0,

@@ -45,8 +45,7 @@ pub static REGISTRY: &[&KindEntry] = &[
 ];
 
 /// THE registry of scenario metrics (`[metrics] kind = "..."`): one line each.
-pub static METRICS: &[&MetricEntry] =
-    &[
+pub static METRICS: &[&MetricEntry] = &[
     &mrrc::METRICS,
     &teleop_master::METRICS,
     &formation::METRICS,

@@ -306,8 +306,13 @@ mod tests {
                 let (mut a, mut b) = (qi, qi);
                 a[k] += eps;
                 b[k] -= eps;
-                let g = (p.value(norm(&diff(&a, &qj))) - p.value(norm(&diff(&b, &qj)))) / (2.0 * eps);
-                assert!((u[k] + g).abs() < 1e-5 * (1.0 + g.abs()), "d {d}: u {u:?}, -dV {}", -g);
+                let g =
+                    (p.value(norm(&diff(&a, &qj))) - p.value(norm(&diff(&b, &qj)))) / (2.0 * eps);
+                assert!(
+                    (u[k] + g).abs() < 1e-5 * (1.0 + g.abs()),
+                    "d {d}: u {u:?}, -dV {}",
+                    -g
+                );
             }
         }
     }
@@ -364,7 +369,10 @@ mod tests {
             assert!(norm(&u) <= 2.0 * mu_bar + 1e-9, "{u:?}");
         }
         // near the goal (7.20) is the linear K_p (q^d - q)
-        assert_eq!(objective7(&[6.0, 6.0], &[1.0, 1.0], &[0.5, 1.0], 30.0), vec![3.0, 0.0]);
+        assert_eq!(
+            objective7(&[6.0, 6.0], &[1.0, 1.0], &[0.5, 1.0], 30.0),
+            vec![3.0, 0.0]
+        );
     }
 
     /// (8.9) is the gradient of (8.8); ‖(8.9)‖ <= 1; and the objective's
@@ -388,7 +396,10 @@ mod tests {
                 assert!((g[k] - num).abs() < 1e-5, "d {d}");
             }
         }
-        assert!((a.value(a.h) - (a.r_delta - a.h) / 2.0).abs() < 1e-12, "continuous at h");
+        assert!(
+            (a.value(a.h) - (a.r_delta - a.h) / 2.0).abs() < 1e-12,
+            "continuous at h"
+        );
         let o = Objective8 {
             alpha: 3.0,
             sigma: 5.0,
@@ -402,7 +413,8 @@ mod tests {
                 let (mut p, mut m) = (q, q);
                 p[k] += eps;
                 m[k] -= eps;
-                let num = (o.value(norm(&diff(&p, &qd))) - o.value(norm(&diff(&m, &qd)))) / (2.0 * eps);
+                let num =
+                    (o.value(norm(&diff(&p, &qd))) - o.value(norm(&diff(&m, &qd)))) / (2.0 * eps);
                 assert!((g[k] - num).abs() < 1e-6, "{q:?}");
             }
         }

@@ -57,9 +57,7 @@ impl DelayModel {
                 base, amplitude, ..
             } => base + amplitude.abs(),
             DelayModel::Walk { max, .. } => *max,
-            DelayModel::Trace { points, .. } => {
-                points.iter().map(|p| p.1).fold(0.0, f64::max)
-            }
+            DelayModel::Trace { points, .. } => points.iter().map(|p| p.1).fold(0.0, f64::max),
         }
     }
 

@@ -48,7 +48,9 @@ pub fn max_age(
         None => (0.0, None),
         Some(i) => {
             if i.loss != LossModel::None {
-                return Err("the route loses samples: the age of the held sample is unbounded".into());
+                return Err(
+                    "the route loses samples: the age of the held sample is unbounded".into(),
+                );
             }
             (i.delay.max_delay() + jitter_bound(i)?, i.hold_rate)
         }
