@@ -225,6 +225,49 @@ fn every_avoidance_scenario_keeps_the_agents_apart() {
                 );
             }
         }
+        if chapter == 8 {
+            energy_speed_bound_keeps_the_sensing_error_within_delta(g, &m);
+        }
+    }
+}
+
+/// Chapter 8 with the speed bound the theorem's energy gives (the
+/// certificate's `speed bound ... >= sqrt(2 mu_bar_i V(0)/lambda_min_i)`
+/// condition, its right side): Δ computed from it holds in the run.
+fn energy_speed_bound_keeps_the_sensing_error_within_delta(g: &str, m: &Value) {
+    let bound = m["certificate"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|c| c["name"].as_str().unwrap().starts_with("speed bound of"))
+        .map(|c| c["rhs"].as_f64().unwrap())
+        .fold(0.0, f64::max);
+    assert!(bound > 0.0, "{g}: no energy speed bound in the certificate");
+    let p = &m["parameters"];
+    let set_v = format!("avoid{{i}}.speed_bound={}", bound.ceil());
+    let set_r = format!("avoid{{i}}.r={}", p["r"]);
+    let set_h = format!("avoid{{i}}.h={}", p["h"]);
+    let sets = [
+        "--set",
+        &set_v,
+        "--set",
+        "avoid{i}.from_design=false",
+        "--set",
+        &set_r,
+        "--set",
+        &set_h,
+    ];
+    let m2 = sim_metrics(g, &sets, "avoid-energy");
+    assert_eq!(m2["entered_avoidance_region"], false, "{g}");
+    for a in m2["agents"].as_array().unwrap() {
+        let e = a["realized_sensing_error"].as_f64().unwrap();
+        let b = a["delta_bound"].as_f64().unwrap();
+        eprintln!(
+            "  {g} at speed bound {}: {}: realized {e:.4} m <= Delta {b:.4} m",
+            bound.ceil(),
+            a["agent"]
+        );
+        assert!(e <= b, "{g} {}: {e} > {b}", a["agent"]);
     }
 }
 

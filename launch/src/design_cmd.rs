@@ -95,9 +95,11 @@ fn agent7(s: &str, i: usize) -> Result<Agent7, String> {
             "delta" => delta = Some(num(s, &key, &v)?),
             "avoids" => avoids = v == "true",
             "name" => name = v,
-            _ => return Err(format!(
+            _ => {
+                return Err(format!(
                 "--agent {s}: unknown key {key} (Chapter 7: mu, eta or k, R, delta, avoids, name)"
-            )),
+            ))
+            }
         }
     }
     let mu = mu.ok_or(format!("--agent {s}: mu missing"))?;
@@ -263,15 +265,15 @@ fn from_graph(path: &PathBuf, a: &DesignArgs) -> Result<Value, String> {
         None,
     )?;
     let s = team_summary(&g.nodes)?;
+    // the same shape as from bounds: the global parameters, and per agent
+    let mut parameters = s["parameters"].clone();
+    parameters["agents"] = s["agents"].clone();
     Ok(json!({
         "graph": p,
         "law": s["law"],
         "chapter": s["chapter"],
         "mode": s["mode"],
-        "parameters": {
-            "global": s["parameters"],
-            "agents": s["agents"],
-        },
+        "parameters": parameters,
         "conditions": s["conditions"],
     }))
 }

@@ -161,11 +161,13 @@ pub struct Team8 {
     pub conditions: Vec<Condition>,
 }
 
-/// The largest eigenvalue of M(q0) of a plant (λ̄_i of Theorem 8.4.1).
-fn lambda_bar(p: &PlantSpec) -> Result<f64, String> {
+/// The largest and smallest eigenvalues of M(q0) of a plant (λ̄_i of
+/// Theorem 8.4.1, and the λ_min_i that turns energy into a speed bound).
+fn eigen_range(p: &PlantSpec) -> Result<(f64, f64), String> {
     let m = p.model.build().map_err(|e| e.to_string())?;
     let mm = m.inertia(&DVector::from_vec(p.q0.clone()));
-    Ok(mm.symmetric_eigen().eigenvalues.max())
+    let e = mm.symmetric_eigen().eigenvalues;
+    Ok((e.max(), e.min()))
 }
 
 pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
@@ -218,18 +220,21 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
         }
     }
     let mut agents = Vec::new();
+    let mut lambda_min = Vec::new();
     for (m, s) in members.iter().zip(&specs) {
         let p = nodes
             .iter()
             .find(|n| n.name == m.plant)
             .and_then(|n| n.kind.get::<PlantSpec>())
             .expect("a member's plant");
+        let (hi, lo) = eigen_range(p).map_err(|e| (m.plant.clone(), "model".to_string(), e))?;
+        lambda_min.push(lo);
         agents.push(Agent8 {
             name: m.node.clone(),
             mu: s.mu,
             beta: s.objective().beta(),
             alpha: s.alpha,
-            lambda_bar: lambda_bar(p).map_err(|e| (m.plant.clone(), "model".to_string(), e))?,
+            lambda_bar: hi,
             eta: s.eta,
         });
     }
@@ -249,6 +254,49 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
     )
     .map_err(|e| (members[0].node.clone(), "from_design".to_string(), e))?;
     let mut conditions = certify8(&agents, &design, dim, first.r_star);
+    // Δ rests on the speed bounds; the theorem bounds the speeds only
+    // through its energy, V(t) <= V(0) of (8.13), so ½ λ_min_i ‖q̇_i‖²/μ̄_i
+    // <= V(0): the stated speed_bound_i must be at least √(2 μ̄_i V(0)/λ_min_i).
+    let av = Avoidance8 {
+        h: design.h,
+        r_delta: design.r_delta,
+    };
+    let mut v0 = 0.0;
+    for (i, (m, s)) in members.iter().zip(&specs).enumerate() {
+        let d_goal = norm(
+            &m.q0
+                .iter()
+                .zip(&s.goal)
+                .map(|(a, b)| a - b)
+                .collect::<Vec<_>>(),
+        );
+        v0 += s.objective().value(d_goal);
+        v0 += agents[i].lambda_bar * norm(&m.qd0).powi(2) / (2.0 * design.agents[i].mu_bar);
+        for (j, o) in members.iter().enumerate() {
+            if j != i {
+                let d = norm(
+                    &m.q0
+                        .iter()
+                        .zip(&o.q0)
+                        .map(|(a, b)| a - b)
+                        .collect::<Vec<_>>(),
+                );
+                v0 += 0.5 * av.value(d);
+            }
+        }
+    }
+    for (i, (m, s)) in members.iter().zip(&specs).enumerate() {
+        let bound = (2.0 * design.agents[i].mu_bar * v0 / lambda_min[i]).sqrt();
+        conditions.push(Condition {
+            name: format!(
+                "speed bound of {} (Delta rests on it) >= sqrt(2 mu_bar_i V(0)/lambda_min_i), V(t) <= V(0) of (8.13), V(0) = {v0:.4}",
+                m.node
+            ),
+            lhs: s.speed_bound,
+            rhs: bound,
+            holds: s.speed_bound >= bound,
+        });
+    }
     for (i, (m, s)) in members.iter().zip(&specs).enumerate() {
         conditions.push(Condition {
             name: format!("initial speed of {}: ||qd_i(0)|| <= eta_i", m.node),
