@@ -185,7 +185,7 @@ fn main() {
         "{:>6} {:>6} {:>10} {:>10} {:>9} {:>10}",
         "N", "procs", "p50 us", "p99 us", "missed%", "cpu% all"
     );
-    for n in [4usize, 8, 12, 16, 24, 32] {
+    for n in [4usize, 8, 16, 24, 32, 48] {
         match lagnet_run("run", n, secs) {
             Ok(s) => {
                 let t = &s["timing"];

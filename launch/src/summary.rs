@@ -128,7 +128,12 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
         };
         for (i, route) in c.routes.iter().enumerate() {
             let port = format!("route{i}");
-            let received = r.inputs.get(&port).map(|x| x.received).unwrap_or(0);
+            // the channel reads each source key once and fans it out
+            let received = r
+                .inputs
+                .get(&c.input_port_of_route(i))
+                .map(|x| x.received)
+                .unwrap_or(0);
             let delivered = r.outputs.get(&port).map(|x| x.1).unwrap_or(0);
             let d = r.delivery_error_us.get(&port).cloned().unwrap_or_default();
             let reader = readers.get(&route.to).and_then(|v| v.first());

@@ -1061,11 +1061,12 @@ delay = 1.0
         assert!(m.starts_with(&format!("t2.toml:{line}:")), "{m}");
     }
 
-    /// Every input of an event-driven node that reads a key is rung: two
-    /// routes from one key are two inputs of the channel (the N-agent
-    /// sensing pattern; the second route used to starve).
+    /// A channel reads a key once, however many routes it feeds (the
+    /// N-agent sensing pattern: one agent's state to N - 1 routes), and
+    /// the key's publisher rings that one input. (With one input per route
+    /// only the first was rung and the others starved at 512 samples.)
     #[test]
-    fn event_readers_name_every_input_of_a_key() {
+    fn a_channel_reads_each_key_once() {
         let src = r#"
 [scenario]
 name = "t"
@@ -1088,10 +1089,8 @@ delay = 0.2
 "#;
         let g = Graph::from_toml("t.toml", src, &[]).unwrap();
         let r = g.event_readers_of("a/state");
-        assert_eq!(
-            r,
-            vec![("net".to_string(), 0, 2), ("net".to_string(), 1, 2)]
-        );
+        assert_eq!(r, vec![("net".to_string(), 0, 1)]);
+        assert_eq!(g.max_fan_out(), 1);
     }
 
     /// Invalid graphs as data: every file of `tests/graphs/invalid/` must be

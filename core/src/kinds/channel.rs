@@ -84,6 +84,31 @@ fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
     Ok(Kind::new(ChannelSpec { routes }))
 }
 
+impl ChannelSpec {
+    /// The distinct keys the routes read, in order of first appearance:
+    /// the channel subscribes once per key (input `from<k>`) and fans each
+    /// message out to every route from that key (N agents sensing one agent
+    /// through N - 1 routes are one subscription, not N - 1).
+    pub fn sources(&self) -> Vec<String> {
+        let mut v: Vec<String> = Vec::new();
+        for r in &self.routes {
+            if !v.contains(&r.from) {
+                v.push(r.from.clone());
+            }
+        }
+        v
+    }
+    /// The input port of route `i` (`from<k>`).
+    pub fn input_port_of_route(&self, i: usize) -> String {
+        let k = self
+            .sources()
+            .iter()
+            .position(|s| *s == self.routes[i].from)
+            .expect("a route reads one of the sources");
+        format!("from{k}")
+    }
+}
+
 impl KindSpec for ChannelSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
@@ -102,12 +127,12 @@ impl KindSpec for ChannelSpec {
         }
         v
     }
-    /// Route i reads its `from` key on input `route<i>`.
+    /// One input `from<k>` per distinct key the routes read.
     fn input_keys(&self, _node: &NodeSpec) -> Vec<(String, String)> {
-        self.routes
-            .iter()
+        self.sources()
+            .into_iter()
             .enumerate()
-            .map(|(i, r)| (format!("route{i}"), r.from.clone()))
+            .map(|(k, key)| (format!("from{k}"), key))
             .collect()
     }
     /// Every route reads a key some node publishes.
@@ -199,6 +224,8 @@ impl Route {
 
 pub struct ChannelLogic {
     routes: Vec<Route>,
+    /// Per input (distinct source key): the routes it feeds.
+    fan_out: Vec<Vec<usize>>,
     records: Vec<PacketRecord>,
     has_energy: bool,
     /// Each route's next due time, earliest first; an entry is current
@@ -260,14 +287,70 @@ impl ChannelLogic {
             .collect();
         let has_energy = routes.iter().any(|r| r.energy.is_some());
         let n = routes.len();
+        let fan_out = c
+            .sources()
+            .iter()
+            .map(|k| (0..n).filter(|&i| c.routes[i].from == *k).collect())
+            .collect();
         Self {
             routes,
+            fan_out,
             records: Vec::new(),
             has_energy,
             heap: BinaryHeap::new(),
             scheduled: vec![None; n],
             next: None,
         }
+    }
+
+    /// Route `input` takes one message: loss, payload impairments, delay,
+    /// ordering, duplication, in that order, from the route's own RNG.
+    fn accept(&mut self, input: usize, env: &Envelope) {
+        let r = &mut self.routes[input];
+        r.n_in += 1;
+        if let (Some(e), Some(sq)) = (r.energy.as_mut(), wave_power(&env.body)) {
+            e.add_in(env.stamp, sq);
+        }
+        if r.rng.lost(&r.imp.loss) {
+            r.dropped += 1;
+            self.records.push(PacketRecord {
+                route: input,
+                seq: env.seq,
+                stamp: env.stamp,
+                due: f64::NAN,
+                delivered: f64::NAN,
+                dropped: true,
+                duplicate: false,
+                reordered: false,
+            });
+            return;
+        }
+        let mut e = env.clone();
+        apply_payload(&r.imp, &mut r.rng, &mut e.body);
+        let base = r.rng.base_delay(&r.imp.delay, env.stamp);
+        let jit = r.imp.jitter.map(|j| r.rng.jitter(&j)).unwrap_or(0.0);
+        let mut d = base + jit;
+        if d < 0.0 {
+            r.clamped += 1;
+            d = 0.0;
+        }
+        let mut due = env.stamp + d;
+        if r.imp.order == Order::Fifo {
+            due = due.max(r.last_due);
+            r.last_due = due;
+        }
+        e.due = due;
+        e.hops = e.hops.saturating_add(1);
+        r.nominal.push(base);
+        r.realized.push(due - env.stamp);
+        let dup = r.imp.duplicate > 0.0 && r.rng.uniform() < r.imp.duplicate;
+        if dup {
+            r.duplicated += 1;
+            r.insert(e.clone(), true);
+        }
+        r.insert(e, false);
+        self.reschedule(input);
+        self.settle();
     }
 
     /// Route `i` changed: put its next due time in the heap.
@@ -371,54 +454,16 @@ impl NodeLogic for ChannelLogic {
         None
     }
 
+    /// A message on input `input` (one source key) goes to every route
+    /// from that key, each with its own impairments and RNG.
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
-        let Some(r) = self.routes.get_mut(input) else {
-            return Err(format!("no route {input}"));
+        let Some(routes) = self.fan_out.get(input) else {
+            return Err(format!("no input {input}"));
         };
-        r.n_in += 1;
-        if let (Some(e), Some(sq)) = (r.energy.as_mut(), wave_power(&env.body)) {
-            e.add_in(env.stamp, sq);
+        for k in 0..routes.len() {
+            let i = self.fan_out[input][k];
+            self.accept(i, env);
         }
-        if r.rng.lost(&r.imp.loss) {
-            r.dropped += 1;
-            self.records.push(PacketRecord {
-                route: input,
-                seq: env.seq,
-                stamp: env.stamp,
-                due: f64::NAN,
-                delivered: f64::NAN,
-                dropped: true,
-                duplicate: false,
-                reordered: false,
-            });
-            return Ok(());
-        }
-        let mut e = env.clone();
-        apply_payload(&r.imp, &mut r.rng, &mut e.body);
-        let base = r.rng.base_delay(&r.imp.delay, env.stamp);
-        let jit = r.imp.jitter.map(|j| r.rng.jitter(&j)).unwrap_or(0.0);
-        let mut d = base + jit;
-        if d < 0.0 {
-            r.clamped += 1;
-            d = 0.0;
-        }
-        let mut due = env.stamp + d;
-        if r.imp.order == Order::Fifo {
-            due = due.max(r.last_due);
-            r.last_due = due;
-        }
-        e.due = due;
-        e.hops = e.hops.saturating_add(1);
-        r.nominal.push(base);
-        r.realized.push(due - env.stamp);
-        let dup = r.imp.duplicate > 0.0 && r.rng.uniform() < r.imp.duplicate;
-        if dup {
-            r.duplicated += 1;
-            r.insert(e.clone(), true);
-        }
-        r.insert(e, false);
-        self.reschedule(input);
-        self.settle();
         Ok(())
     }
 
