@@ -130,6 +130,32 @@ mod tests {
         assert!((s - (0.4 + 0.01 - 0.0005)).abs() < 1e-9, "{s}");
     }
 
+    /// Noise adds its radius; quantization step/2 per component, √n in
+    /// norm; only on the fields they act on.
+    #[test]
+    fn payload_bounds() {
+        let mut imp = Impairments::constant(0.1);
+        imp.noise = Some(crate::net::impair::Noise {
+            radius: 0.3,
+            fields: vec!["q".into()],
+        });
+        imp.quantize = Some(crate::net::impair::Quantize {
+            step: 0.02,
+            fields: vec!["q".into()],
+        });
+        assert!((payload_bound(&imp, "q", 2) - (0.3 + 0.01 * 2f64.sqrt())).abs() < 1e-12);
+        assert_eq!(payload_bound(&imp, "qd", 2), 0.0);
+        // uniform jitter: ±√3σ
+        imp.jitter = Some(crate::net::impair::Jitter {
+            dist: JitterDist::Uniform,
+            sigma: 0.01,
+            correlation: 0.0,
+        });
+        assert!((jitter_bound(&imp).unwrap() - 0.01 * 3f64.sqrt()).abs() < 1e-12);
+        imp.jitter.as_mut().unwrap().dist = JitterDist::Normal;
+        assert!(jitter_bound(&imp).is_err());
+    }
+
     #[test]
     fn losses_and_unbounded_jitter_have_no_bound() {
         let mut imp = Impairments::constant(0.1);
