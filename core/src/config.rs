@@ -557,6 +557,25 @@ impl<'a> Reader<'a> {
     }
 
     /// Refuse a vector with an entry <= 0, saying `why` it must be positive.
+    /// A required finite number > 0.
+    pub fn positive(&self, key: &str) -> Result<f64, ConfigError> {
+        let v = self.f64(key)?;
+        if !(v.is_finite() && v > 0.0) {
+            return Err(self.error(key, format!("{v}: expected a positive number")));
+        }
+        Ok(v)
+    }
+
+    /// An optional finite number >= 0.
+    pub fn opt_non_negative(&self, key: &str) -> Result<Option<f64>, ConfigError> {
+        match self.opt_f64(key)? {
+            Some(v) if !(v.is_finite() && v >= 0.0) => {
+                Err(self.error(key, format!("{v}: expected a number >= 0")))
+            }
+            v => Ok(v),
+        }
+    }
+
     pub fn positive_entries(&self, key: &str, v: &[f64], why: &str) -> Result<(), ConfigError> {
         if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| **x <= 0.0) {
             return Err(self.error(key, format!("entry {i} = {x}: {why}")));

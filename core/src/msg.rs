@@ -120,7 +120,8 @@ pub enum Body {
     /// position as measured and where it sensed each other agent
     /// (n coordinates per agent, in the order of its `others` input), and
     /// its radii [r, r̄_i, R_i] (avoidance, conflict, detection; r̄_i = 0
-    /// for an agent that does not avoid), for the figures' circles.
+    /// for an agent that does not avoid), for the figures' circles, and
+    /// ‖q_i - q_i^d‖ (Figs 8.4, 8.7).
     AvoidanceMonitor {
         u: Vec<f64>,
         u_o: Vec<f64>,
@@ -128,6 +129,7 @@ pub enum Body {
         own: Vec<f64>,
         sensed: Vec<f64>,
         radii: Vec<f64>,
+        goal_error: Vec<f64>,
     },
     /// The distances between every pair of agents (i < j, in order) from
     /// their true states, and the avoidance radius r (Figs 7.5, 7.7, 8.3).
@@ -241,6 +243,7 @@ impl Body {
                 own,
                 sensed,
                 radii,
+                goal_error,
             } => vec![
                 ("u", u),
                 ("u_o", u_o),
@@ -248,6 +251,7 @@ impl Body {
                 ("own", own),
                 ("sensed", sensed),
                 ("radii", radii),
+                ("goal_error", goal_error),
             ],
             Body::Distances { d, r } => vec![("d", d), ("r", r)],
             Body::TeleopMonitor {

@@ -481,6 +481,7 @@ mod tests {
                 own: vec![5.0, 6.0],
                 sensed: vec![7.0, 8.0, 9.0, 10.0],
                 radii: vec![2.0, 3.5, 6.0],
+                goal_error: vec![0.5],
             },
         ];
         for (i, body) in bodies.into_iter().enumerate() {

@@ -124,6 +124,7 @@ impl AvoidanceSpec {
     }
 }
 
+/// `v` (already read from `key`) must be a finite number > 0.
 fn positive(r: &Reader, key: &str, v: f64) -> Result<f64, ConfigError> {
     if !(v.is_finite() && v > 0.0) {
         return Err(r.error(key, format!("{v}: expected a positive number")));
@@ -140,7 +141,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
             format!("{n} coordinates: the agents are 2-D or 3-D (7.1)"),
         ));
     }
-    let mu = positive(r, "mu", r.f64("mu")?)?;
+    let mu = r.positive("mu")?;
     // k_i alone: eta_i = mu_bar_i/k_i (Lemma 7.2.1). eta_i alone: k_i =
     // mu_bar_i/eta_i. Both (Section 7.5 prints k = 7 with a measured eta =
     // 0.6): the law damps with k_i, the bounds use eta_i, which must be at
@@ -174,7 +175,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         r.positive_entries("kp", &v, "K_p of (7.20) must be positive")?;
         v
     } else {
-        vec![positive(r, "kp", r.f64("kp")?)?; n]
+        vec![r.positive("kp")?; n]
     };
     let radii = if r.opt_bool("from_design")?.unwrap_or(false) {
         if r.has("r") || r.has("r_bar") {
@@ -189,27 +190,23 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         }
         Radii::Design { step }
     } else {
-        let rr = positive(r, "r", r.f64("r")?)?;
-        let rb = positive(r, "r_bar", r.f64("r_bar")?)?;
+        let rr = r.positive("r")?;
+        let rb = r.positive("r_bar")?;
         Radii::Given { r: rr, r_bar: rb }
     };
     let spec = AvoidanceSpec {
         mu,
         eta,
         k,
-        detection_radius: positive(r, "detection_radius", r.f64("detection_radius")?)?,
-        r_star: positive(r, "r_star", r.f64("r_star")?)?,
-        epsilon: positive(r, "epsilon", r.f64("epsilon")?)?,
+        detection_radius: r.positive("detection_radius")?,
+        r_star: r.positive("r_star")?,
+        epsilon: r.positive("epsilon")?,
         avoids: r.opt_bool("avoid")?.unwrap_or(true),
         goal,
         kp,
         mass: positive(r, "mass", r.f64_or("mass", 1.0)?)?,
         radii,
-        delta: match r.opt_f64("delta")? {
-            None => None,
-            Some(d) if d.is_finite() && d >= 0.0 => Some(d),
-            Some(d) => return Err(r.error("delta", format!("{d}: expected >= 0 (m)"))),
-        },
+        delta: r.opt_non_negative("delta")?,
         certify: parse_certify(r)?,
     };
     Ok(Kind::new(spec))
@@ -715,6 +712,12 @@ impl NodeLogic for AvoidanceLogic {
                     own: q.clone(),
                     sensed: sensed.iter().flat_map(|v| v.iter().copied()).collect(),
                     radii: self.radii.clone(),
+                    goal_error: vec![crate::metrics::norm(
+                        &q.iter()
+                            .zip(&self.spec.goal)
+                            .map(|(a, b)| a - b)
+                            .collect::<Vec<_>>(),
+                    )],
                 },
             });
         }

@@ -85,14 +85,6 @@ impl AvoidanceNSpec {
     }
 }
 
-fn positive(r: &Reader, key: &str) -> Result<f64, ConfigError> {
-    let v = r.f64(key)?;
-    if !(v.is_finite() && v > 0.0) {
-        return Err(r.error(key, format!("{v}: expected a positive number")));
-    }
-    Ok(v)
-}
-
 fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let goal = r.vec_f64("goal")?;
     if !(2..=3).contains(&goal.len()) {
@@ -108,7 +100,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
             format!("{epsilon}: (8.5)-(8.7) take epsilon in [0, 1)"),
         ));
     }
-    let power = positive(r, "power")?;
+    let power = r.positive("power")?;
     if power < 1.0 {
         return Err(r.error(
             "power",
@@ -125,27 +117,23 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         Radii8::Design
     } else {
         Radii8::Given {
-            r: positive(r, "r")?,
-            h: positive(r, "h")?,
+            r: r.positive("r")?,
+            h: r.positive("h")?,
         }
     };
     Ok(Kind::new(AvoidanceNSpec {
-        mu: positive(r, "mu")?,
-        eta: positive(r, "eta")?,
-        speed_bound: positive(r, "speed_bound")?,
-        detection_radius: positive(r, "detection_radius")?,
-        r_star: positive(r, "r_star")?,
+        mu: r.positive("mu")?,
+        eta: r.positive("eta")?,
+        speed_bound: r.positive("speed_bound")?,
+        detection_radius: r.positive("detection_radius")?,
+        r_star: r.positive("r_star")?,
         epsilon,
         goal,
-        alpha: positive(r, "alpha")?,
-        sigma: positive(r, "sigma")?,
+        alpha: r.positive("alpha")?,
+        sigma: r.positive("sigma")?,
         power,
         radii,
-        delta: match r.opt_f64("delta")? {
-            None => None,
-            Some(d) if d.is_finite() && d >= 0.0 => Some(d),
-            Some(d) => return Err(r.error("delta", format!("{d}: expected >= 0 (m)"))),
-        },
+        delta: r.opt_non_negative("delta")?,
         certify: parse_certify(r)?,
     }))
 }
@@ -502,6 +490,12 @@ impl NodeLogic for AvoidanceNLogic {
                     own: q.clone(),
                     sensed: sensed.iter().flat_map(|v| v.iter().copied()).collect(),
                     radii: self.radii.clone(),
+                    goal_error: vec![crate::metrics::norm(
+                        &q.iter()
+                            .zip(&self.goal)
+                            .map(|(a, b)| a - b)
+                            .collect::<Vec<_>>(),
+                    )],
                 },
             });
         }
