@@ -573,29 +573,12 @@ impl KindSpec for AvoidanceSpec {
                 cx.table.error("", format!("{node}.{field}: {m}"))
             }
         })?;
-        let i = t
-            .members
-            .iter()
-            .position(|m| m.node == me.name)
-            .expect("a member");
-        let failed = t.failed();
-        if t.certify() == Certify::Refuse && !failed.is_empty() {
-            // reported once, by the first member
-            if i == 0 {
-                let list: Vec<String> = failed
-                    .iter()
-                    .map(|c| format!("{} (lhs {:.6}, rhs {:.6})", c.name, c.lhs, c.rhs))
-                    .collect();
-                return Err(cx.table.error(
-                    "certify",
-                    format!(
-                        "the avoidance parameters fail: {}; fix them, use from_design = true, or set certify = \"warn\" to run anyway",
-                        list.join("; ")
-                    ),
-                ));
-            }
-        }
-        Ok(())
+        refuse_failed(
+            &t.conditions,
+            t.certify() == Certify::Refuse,
+            t.members[0].node == me.name,
+            cx.table,
+        )
     }
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         let t = team7(&g.nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
@@ -620,8 +603,7 @@ impl KindSpec for AvoidanceSpec {
                 if self.avoids { t.r_bar[i] } else { 0.0 },
                 self.detection_radius,
             ],
-            own: None,
-            others: vec![None; m.sources.len()],
+            sensing: Sensing::new(self.goal.len(), m.sources.len()),
             saturated: 0,
         }))
     }
@@ -638,32 +620,38 @@ pub struct AvoidanceLogic {
     params: Option<Avoidance7>,
     /// [r, r̄_i, R_i] for the monitor.
     radii: Vec<f64>,
-    own: Option<(Vec<f64>, Vec<f64>)>,
-    others: Vec<Option<Vec<f64>>>,
+    sensing: Sensing,
     /// Ticks whose input had to be clipped to μ_i (the law keeps within
     /// it when ‖q̇‖ <= η_i; counted, not expected).
     saturated: u64,
 }
 
-/// A State body's q and qd of dimension n, for the avoidance kinds.
-pub fn state_of(env: &Envelope, n: usize) -> Option<(&Vec<f64>, &Vec<f64>)> {
-    match &env.body {
-        Body::State { q, qd, .. } if q.len() == n && qd.len() == n => Some((q, qd)),
-        _ => None,
-    }
+/// What an avoidance controller has heard (both laws): its own state on
+/// input 0 and, on inputs 1.., where it last sensed each other agent.
+pub struct Sensing {
+    n: usize,
+    pub own: Option<(Vec<f64>, Vec<f64>)>,
+    others: Vec<Option<Vec<f64>>>,
 }
 
-impl NodeLogic for AvoidanceLogic {
-    fn timing(&self) -> Option<LoopTiming> {
-        Some(self.timing)
+impl Sensing {
+    pub fn new(n: usize, others: usize) -> Self {
+        Self {
+            n,
+            own: None,
+            others: vec![None; others],
+        }
     }
-    fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
-        let n = self.spec.goal.len();
-        let Some((q, qd)) = state_of(env, n) else {
-            return Err(format!(
-                "expected a {n}-D state on input {input}, got {}",
-                env.body.kind()
-            ));
+    pub fn on_message(&mut self, input: usize, env: &Envelope) -> Result<(), String> {
+        let n = self.n;
+        let (q, qd) = match &env.body {
+            Body::State { q, qd, .. } if q.len() == n && qd.len() == n => (q, qd),
+            b => {
+                return Err(format!(
+                    "expected a {n}-D state on input {input}, got {}",
+                    b.kind()
+                ))
+            }
         };
         if input == 0 {
             self.own = Some((q.clone(), qd.clone()));
@@ -674,9 +662,51 @@ impl NodeLogic for AvoidanceLogic {
         }
         Ok(())
     }
+    /// The sensed positions heard so far.
+    pub fn sensed(&self) -> Vec<&[f64]> {
+        self.others.iter().flatten().map(|v| v.as_slice()).collect()
+    }
+    /// Every other agent heard from (the monitor waits for it).
+    pub fn complete(&self) -> bool {
+        self.others.iter().all(Option::is_some)
+    }
+}
+
+/// A team's failed conditions refuse the graph unless every member says
+/// `certify = "warn"`; reported once, on the first member's table.
+pub fn refuse_failed(
+    conditions: &[Condition],
+    refuse: bool,
+    first: bool,
+    table: &Reader,
+) -> Result<(), ConfigError> {
+    let failed: Vec<String> = conditions
+        .iter()
+        .filter(|c| !c.holds)
+        .map(|c| format!("{} (lhs {:.6}, rhs {:.6})", c.name, c.lhs, c.rhs))
+        .collect();
+    if refuse && first && !failed.is_empty() {
+        return Err(table.error(
+            "certify",
+            format!(
+                "the avoidance parameters fail: {}; fix them, use from_design = true, or set certify = \"warn\" to run anyway",
+                failed.join("; ")
+            ),
+        ));
+    }
+    Ok(())
+}
+
+impl NodeLogic for AvoidanceLogic {
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
+    }
+    fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
+        self.sensing.on_message(input, env)
+    }
     fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
         let n = self.spec.goal.len();
-        let Some((q, qd)) = &self.own else {
+        let Some((q, qd)) = &self.sensing.own else {
             out.push(Emit::Body {
                 port: 0,
                 body: Body::Torque { tau: vec![0.0; n] },
@@ -684,7 +714,7 @@ impl NodeLogic for AvoidanceLogic {
             return;
         };
         let mb = self.spec.mu_bar();
-        let sensed: Vec<&[f64]> = self.others.iter().flatten().map(|v| v.as_slice()).collect();
+        let sensed = self.sensing.sensed();
         let u_a = match &self.params {
             Some(p) => p.sum(q, &sensed),
             None => vec![0.0; n],
@@ -702,7 +732,7 @@ impl NodeLogic for AvoidanceLogic {
             },
         });
         // the monitor once every other agent has been sensed
-        if sensed.len() == self.others.len() {
+        if self.sensing.complete() {
             out.push(Emit::Body {
                 port: 1,
                 body: Body::AvoidanceMonitor {

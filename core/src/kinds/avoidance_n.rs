@@ -11,7 +11,7 @@
 //! and the graph is refused unless Theorem 8.4.1 (Corollary 8.4.1 when
 //! ε = 0) holds, with `certify = "warn"` to run anyway.
 
-use super::avoidance::{parse_certify, state_of, team, Certify, Member};
+use super::avoidance::{parse_certify, refuse_failed, team, Certify, Member, Sensing};
 use super::plant::PlantSpec;
 use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::config::{ConfigError, Reader};
@@ -371,22 +371,12 @@ impl KindSpec for AvoidanceNSpec {
                 cx.table.error("", format!("{node}.{field}: {m}"))
             }
         })?;
-        let refuse = t.specs.iter().any(|s| s.certify == Certify::Refuse);
-        let failed: Vec<&Condition> = t.conditions.iter().filter(|c| !c.holds).collect();
-        if refuse && !failed.is_empty() && t.members[0].node == me.name {
-            let list: Vec<String> = failed
-                .iter()
-                .map(|c| format!("{} (lhs {:.6}, rhs {:.6})", c.name, c.lhs, c.rhs))
-                .collect();
-            return Err(cx.table.error(
-                "certify",
-                format!(
-                    "the avoidance parameters fail: {}; fix them, use from_design = true, or set certify = \"warn\" to run anyway",
-                    list.join("; ")
-                ),
-            ));
-        }
-        Ok(())
+        refuse_failed(
+            &t.conditions,
+            t.specs.iter().any(|s| s.certify == Certify::Refuse),
+            t.members[0].node == me.name,
+            cx.table,
+        )
     }
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         let t = team8(&g.nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
@@ -414,8 +404,7 @@ impl KindSpec for AvoidanceNSpec {
             goal: self.goal.clone(),
             mu: self.mu,
             radii: vec![d.r, d.h - d.delta, d.big_r],
-            own: None,
-            others: vec![None; t.members[i].sources.len()],
+            sensing: Sensing::new(self.goal.len(), t.members[i].sources.len()),
             saturated: 0,
         }))
     }
@@ -431,8 +420,7 @@ pub struct AvoidanceNLogic {
     mu: f64,
     /// [r, r̄ = h - Δ, R] for the monitor.
     radii: Vec<f64>,
-    own: Option<(Vec<f64>, Vec<f64>)>,
-    others: Vec<Option<Vec<f64>>>,
+    sensing: Sensing,
     saturated: u64,
 }
 
@@ -441,34 +429,20 @@ impl NodeLogic for AvoidanceNLogic {
         Some(self.timing)
     }
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
-        let n = self.goal.len();
-        let Some((q, qd)) = state_of(env, n) else {
-            return Err(format!(
-                "expected a {n}-D state on input {input}, got {}",
-                env.body.kind()
-            ));
-        };
-        if input == 0 {
-            self.own = Some((q.clone(), qd.clone()));
-        } else if let Some(slot) = self.others.get_mut(input - 1) {
-            *slot = Some(q.clone());
-        } else {
-            return Err(format!("no input {input}"));
-        }
-        Ok(())
+        self.sensing.on_message(input, env)
     }
     /// (8.2): u = u^o + u^a, the force itself (the Lagrangian plant (8.1)
     /// takes u as its generalized force).
     fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
         let n = self.goal.len();
-        let Some((q, qd)) = &self.own else {
+        let Some((q, qd)) = &self.sensing.own else {
             out.push(Emit::Body {
                 port: 0,
                 body: Body::Torque { tau: vec![0.0; n] },
             });
             return;
         };
-        let sensed: Vec<&[f64]> = self.others.iter().flatten().map(|v| v.as_slice()).collect();
+        let sensed = self.sensing.sensed();
         let u_o = self.law.objective(q, &self.goal);
         let u_a = self.law.avoidance(q, qd, &sensed);
         let raw: Vec<f64> = u_o.iter().zip(&u_a).map(|(a, b)| a + b).collect();
@@ -480,7 +454,7 @@ impl NodeLogic for AvoidanceNLogic {
             port: 0,
             body: Body::Torque { tau: u.clone() },
         });
-        if sensed.len() == self.others.len() {
+        if self.sensing.complete() {
             out.push(Emit::Body {
                 port: 1,
                 body: Body::AvoidanceMonitor {
