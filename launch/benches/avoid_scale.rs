@@ -16,25 +16,15 @@
 //! (`LAGNET_AVOID_SECONDS`, default 20, sets the length of each sim run;
 //! process runs last a quarter of it).
 
+#[path = "common/mod.rs"]
+mod common;
+use common::{lagnet, require_build, root};
 use lagnet::laws::avoidance::{Avoidance7, Avoidance8, Law8, Objective8};
 use lagnet::stats::Percentiles;
 use serde_json::Value;
 use std::hint::black_box;
-use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
-
-fn lagnet() -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    exe.parent().unwrap().parent().unwrap().join("lagnet")
-}
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap()
-        .to_path_buf()
-}
 
 /// Deterministic pseudo-random positions in a 20 m square.
 fn positions(n: usize) -> Vec<Vec<f64>> {
@@ -129,13 +119,7 @@ fn main() {
     if std::env::args().any(|a| a == "--list" || a == "--test") {
         return;
     }
-    if !lagnet().exists() {
-        eprintln!(
-            "{} missing: cargo build --release --workspace first",
-            lagnet().display()
-        );
-        std::process::exit(1);
-    }
+    require_build();
     let seconds: f64 = std::env::var("LAGNET_AVOID_SECONDS")
         .ok()
         .and_then(|s| s.parse().ok())

@@ -14,21 +14,11 @@
 //! Run: `cargo build --release --workspace && cargo bench -p lagnet-launch --bench scale`
 //! (`LAGNET_SCALE_SECONDS`, default 20, sets each run's length).
 
+#[path = "common/mod.rs"]
+mod common;
+use common::{lagnet, require_build, root};
 use serde_json::Value;
-use std::path::PathBuf;
 use std::process::Command;
-
-fn lagnet() -> PathBuf {
-    let exe = std::env::current_exe().unwrap();
-    exe.parent().unwrap().parent().unwrap().join("lagnet")
-}
-
-fn root() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap()
-        .to_path_buf()
-}
 
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -122,13 +112,7 @@ fn main() {
     if std::env::args().any(|a| a == "--list" || a == "--test") {
         return;
     }
-    if !lagnet().exists() {
-        eprintln!(
-            "{} missing: cargo build --release --workspace first",
-            lagnet().display()
-        );
-        std::process::exit(1);
-    }
+    require_build();
     let seconds: f64 = std::env::var("LAGNET_SCALE_SECONDS")
         .ok()
         .and_then(|s| s.parse().ok())

@@ -29,7 +29,7 @@ use crate::design::{certify7, design7, Agent7, Condition, Design7, Mode};
 use crate::graph::{producers, Graph, NodeSpec};
 use crate::kinds::channel::ChannelSpec;
 use crate::laws::avoidance::{control7, objective7, saturate, Avoidance7};
-use crate::metrics::{norm, Series, SeriesSource};
+use crate::metrics::{diff, norm, Series, SeriesSource};
 use crate::msg::{Body, Envelope};
 use crate::net::staleness::{max_age, payload_bound};
 use crate::net::Impairments;
@@ -270,9 +270,31 @@ fn timing_of(n: &NodeSpec) -> Option<LoopTiming> {
     })
 }
 
+/// Why a team cannot be formed: (node, field, message).
+pub type TeamError = (String, String, String);
+
+/// A team error as text (`node.field: message`), for builds and metrics.
+pub fn team_error_text((node, field, m): TeamError) -> String {
+    format!("{node}.{field}: {m}")
+}
+
+/// A team error located in the checked node's table: at the field when it
+/// is this node's, else at the table naming the other node.
+pub fn locate_team_error(
+    me: &NodeSpec,
+    table: &Reader,
+    (node, field, m): TeamError,
+) -> ConfigError {
+    if node == me.name {
+        table.error(&field, m)
+    } else {
+        table.error("", format!("{node}.{field}: {m}"))
+    }
+}
+
 /// Every avoidance controller of the graph, in graph order, with its plant,
 /// whom it senses and its Δ_i. Errors name the node and what is wrong.
-pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, (String, String, String)> {
+pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, TeamError> {
     let views: Vec<View> = nodes.iter().filter_map(view).collect();
     let prod = producers(nodes);
     let state_key = |v: &View| v.node.input_key("state").unwrap_or_default();
@@ -393,7 +415,7 @@ impl Team7 {
 }
 
 /// Build the Chapter 7 team of a graph: (node, field, message) on error.
-pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, (String, String, String)> {
+pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, TeamError> {
     let members = team(nodes)?;
     if members.iter().any(|m| {
         nodes
@@ -530,13 +552,7 @@ pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, (String, String, String)> {
         }
         for (j, o) in t.members.iter().enumerate() {
             if j != i {
-                let d = norm(
-                    &m.q0
-                        .iter()
-                        .zip(&o.q0)
-                        .map(|(a, b)| a - b)
-                        .collect::<Vec<_>>(),
-                );
+                let d = norm(&diff(&m.q0, &o.q0));
                 conditions.push(Condition {
                     name: format!("initial distance {} - {}: ||q_i(0) - q_j(0)|| > r_bar_i (q(0) outside W_i and Omega)", m.node, o.node),
                     lhs: d,
@@ -566,13 +582,7 @@ impl KindSpec for AvoidanceSpec {
     /// The team, its Δ_i, its design and the theorem's conditions: a failed
     /// condition refuses the graph (unless `certify = "warn"`), naming it.
     fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
-        let t = team7(cx.nodes).map_err(|(node, field, m)| {
-            if node == me.name {
-                cx.table.error(&field, m)
-            } else {
-                cx.table.error("", format!("{node}.{field}: {m}"))
-            }
-        })?;
+        let t = team7(cx.nodes).map_err(|e| locate_team_error(me, cx.table, e))?;
         refuse_failed(
             &t.conditions,
             t.certify() == Certify::Refuse,
@@ -581,7 +591,7 @@ impl KindSpec for AvoidanceSpec {
         )
     }
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
-        let t = team7(&g.nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
+        let t = team7(&g.nodes).map_err(team_error_text)?;
         let i = t
             .members
             .iter()
@@ -742,12 +752,7 @@ impl NodeLogic for AvoidanceLogic {
                     own: q.clone(),
                     sensed: sensed.iter().flat_map(|v| v.iter().copied()).collect(),
                     radii: self.radii.clone(),
-                    goal_error: vec![crate::metrics::norm(
-                        &q.iter()
-                            .zip(&self.spec.goal)
-                            .map(|(a, b)| a - b)
-                            .collect::<Vec<_>>(),
-                    )],
+                    goal_error: vec![norm(&diff(q, &self.spec.goal))],
                 },
             });
         }
@@ -783,7 +788,7 @@ fn q_at(s: &Series, qc: &[usize], tc: usize, t: f64) -> Option<Vec<f64>> {
 /// the monitor recorded them and the true positions interpolated from the
 /// plants' states at the tick's time; and the certificate.
 fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, String> {
-    let members = team(&g.nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
+    let members = team(&g.nodes).map_err(team_error_text)?;
     let summary = team_summary(&g.nodes)?;
     let mut plants = Vec::new();
     for m in &members {
@@ -814,7 +819,7 @@ fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value,
         for i in 0..qs.len() {
             for j in i + 1..qs.len() {
                 if let (Some(a), Some(b)) = (&qs[i], &qs[j]) {
-                    let d = norm(&a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<_>>());
+                    let d = norm(&diff(a, b));
                     if d < dmin {
                         (dmin, pair, tmin) = (d, [i + 1, j + 1], t);
                     }
@@ -834,7 +839,7 @@ fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value,
             .map(|a| a.iter().filter_map(Value::as_f64).collect::<Vec<f64>>())
             .unwrap_or_default();
         let fq: Vec<f64> = qc.iter().map(|&c| last[c]).collect();
-        let goal_err = norm(&fq.iter().zip(&goal).map(|(a, b)| a - b).collect::<Vec<_>>());
+        let goal_err = norm(&diff(&fq, &goal));
         let vmax = plants[i]
             .rows
             .iter()
@@ -907,7 +912,7 @@ pub fn team_summary(nodes: &[NodeSpec]) -> Result<Value, String> {
     if any_n {
         return super::avoidance_n::team_summary8(nodes);
     }
-    let t = team7(nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
+    let t = team7(nodes).map_err(team_error_text)?;
     let agents: Vec<Value> = t
         .members
         .iter()

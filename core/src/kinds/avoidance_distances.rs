@@ -11,7 +11,7 @@ use super::{
 };
 use crate::config::{ConfigError, Reader};
 use crate::graph::{Graph, NodeSpec};
-use crate::metrics::norm;
+use crate::metrics::{diff, norm};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
 use serde::{Deserialize, Serialize};
@@ -41,7 +41,7 @@ fn parse(_r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
 
 /// The team's plants' state keys, in team order, and its r.
 fn plants(nodes: &[NodeSpec]) -> Result<(Vec<String>, f64), String> {
-    let t = super::avoidance::team(nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
+    let t = super::avoidance::team(nodes).map_err(super::avoidance::team_error_text)?;
     let s = team_summary(nodes)?;
     Ok((
         t.iter().map(|m| format!("{}/state", m.plant)).collect(),
@@ -112,9 +112,7 @@ impl NodeLogic for DistancesLogic {
                 let (Some(a), Some(b)) = (&self.q[i], &self.q[j]) else {
                     return; // every agent heard from first
                 };
-                d.push(norm(
-                    &a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<_>>(),
-                ));
+                d.push(norm(&diff(a, b)));
             }
         }
         out.push(Emit::Body {

@@ -11,14 +11,17 @@
 //! and the graph is refused unless Theorem 8.4.1 (Corollary 8.4.1 when
 //! ε = 0) holds, with `certify = "warn"` to run anyway.
 
-use super::avoidance::{parse_certify, refuse_failed, team, Certify, Member, Sensing};
+use super::avoidance::{
+    locate_team_error, parse_certify, refuse_failed, team, team_error_text, Certify, Member,
+    Sensing, TeamError,
+};
 use super::plant::PlantSpec;
 use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::config::{ConfigError, Reader};
 use crate::design::{certify8, design8, Agent8, Condition, Design8};
 use crate::graph::{Graph, NodeSpec};
 use crate::laws::avoidance::{saturate, Avoidance8, Law8, Objective8};
-use crate::metrics::norm;
+use crate::metrics::{diff, norm};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
 use nalgebra::DVector;
@@ -158,7 +161,7 @@ fn eigen_range(p: &PlantSpec) -> Result<(f64, f64), String> {
     Ok((e.max(), e.min()))
 }
 
-pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
+pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, TeamError> {
     let members = team(nodes)?;
     let mut specs = Vec::new();
     for m in &members {
@@ -251,24 +254,12 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
     };
     let mut v0 = 0.0;
     for (i, (m, s)) in members.iter().zip(&specs).enumerate() {
-        let d_goal = norm(
-            &m.q0
-                .iter()
-                .zip(&s.goal)
-                .map(|(a, b)| a - b)
-                .collect::<Vec<_>>(),
-        );
+        let d_goal = norm(&diff(&m.q0, &s.goal));
         v0 += s.objective().value(d_goal);
         v0 += agents[i].lambda_bar * norm(&m.qd0).powi(2) / (2.0 * design.agents[i].mu_bar);
         for (j, o) in members.iter().enumerate() {
             if j != i {
-                let d = norm(
-                    &m.q0
-                        .iter()
-                        .zip(&o.q0)
-                        .map(|(a, b)| a - b)
-                        .collect::<Vec<_>>(),
-                );
+                let d = norm(&diff(&m.q0, &o.q0));
                 v0 += 0.5 * av.value(d);
             }
         }
@@ -293,13 +284,7 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
             holds: norm(&m.qd0) <= s.eta + 1e-9,
         });
         for o in &members[i + 1..] {
-            let d = norm(
-                &m.q0
-                    .iter()
-                    .zip(&o.q0)
-                    .map(|(a, b)| a - b)
-                    .collect::<Vec<_>>(),
-            );
+            let d = norm(&diff(&m.q0, &o.q0));
             conditions.push(Condition {
                 name: format!(
                     "initial distance {} - {}: ||q_i(0) - q_j(0)|| >= R",
@@ -323,7 +308,7 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, (String, String, String)> {
 
 /// The Chapter 8 team as JSON (see `avoidance::team_summary`).
 pub fn team_summary8(nodes: &[NodeSpec]) -> Result<Value, String> {
-    let t = team8(nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
+    let t = team8(nodes).map_err(team_error_text)?;
     let d = &t.design;
     let agents: Vec<Value> = t
         .members
@@ -364,13 +349,7 @@ impl KindSpec for AvoidanceNSpec {
         vec![PortDecl::one("state"), PortDecl::many("others")]
     }
     fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
-        let t = team8(cx.nodes).map_err(|(node, field, m)| {
-            if node == me.name {
-                cx.table.error(&field, m)
-            } else {
-                cx.table.error("", format!("{node}.{field}: {m}"))
-            }
-        })?;
+        let t = team8(cx.nodes).map_err(|e| locate_team_error(me, cx.table, e))?;
         refuse_failed(
             &t.conditions,
             t.specs.iter().any(|s| s.certify == Certify::Refuse),
@@ -379,7 +358,7 @@ impl KindSpec for AvoidanceNSpec {
         )
     }
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
-        let t = team8(&g.nodes).map_err(|(n, f, m)| format!("{n}.{f}: {m}"))?;
+        let t = team8(&g.nodes).map_err(team_error_text)?;
         let i = t
             .members
             .iter()
@@ -464,12 +443,7 @@ impl NodeLogic for AvoidanceNLogic {
                     own: q.clone(),
                     sensed: sensed.iter().flat_map(|v| v.iter().copied()).collect(),
                     radii: self.radii.clone(),
-                    goal_error: vec![crate::metrics::norm(
-                        &q.iter()
-                            .zip(&self.goal)
-                            .map(|(a, b)| a - b)
-                            .collect::<Vec<_>>(),
-                    )],
+                    goal_error: vec![norm(&diff(q, &self.goal))],
                 },
             });
         }
