@@ -305,7 +305,9 @@ fn four_agents_with_noise_over_20_seeds() {
     assert!(s[19] - s[0] > 1e-3, "{mins:?}");
 }
 
-/// The four agents as processes (ten nodes and the recorder) at speed 5,
+/// The four agents as processes (ten nodes and the recorder) at speed 2
+/// (a 10 ms period is 5 ms of wall time, so the 2 ms delivery lead and the
+/// shared CI host's stalls leave room; speed 5 agreed as well here),
 /// against `sim` of the same seed: every sensing route delivers every
 /// sample, and the runs agree to 0.05 m in the smallest distance and 0.01
 /// m at the end (measured: 0.004 m and 1e-4 m; they differ only where a
@@ -315,7 +317,7 @@ fn four_agents_as_processes_match_sim() {
     let _l = graph_lock();
     let (dr, ds) = (scratch("avoid4-run"), scratch("avoid4-sim"));
     let g = graph("avoid_four_coop.toml");
-    let out = run(&["run", &g, "--speed", "5", "--out", dr.to_str().unwrap()]);
+    let out = run(&["run", &g, "--speed", "2", "--out", dr.to_str().unwrap()]);
     assert!(out.status.success(), "run failed");
     let out = run(&["sim", &g, "--no-record", "--out", ds.to_str().unwrap()]);
     assert!(out.status.success());
