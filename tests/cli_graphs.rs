@@ -74,3 +74,38 @@ fn a_bad_template_is_refused_with_its_location_and_index() {
         "{err}"
     );
 }
+
+/// Out-of-range run arguments are refused before anything starts, with
+/// the range in the message (they used to panic after the nodes had
+/// started: `--duration 1e300`, `--speed 1e-300`; `--duration -1` got
+/// clap's "unexpected argument").
+#[test]
+fn out_of_range_run_arguments_start_nothing() {
+    let g = graph("mrrc_manipulator.toml");
+    let dir = lagnet_tests::scratch("bad-args");
+    for (args, want) in [
+        (
+            vec!["--duration", "1e300"],
+            "--duration 1e300 s: expected (0, 10000000] s",
+        ),
+        (
+            vec!["--speed", "1e-300"],
+            "expected a speed factor in [0.001, 1000]",
+        ),
+        (vec!["--duration", "-1"], "--duration -1 s: expected"),
+        (
+            vec!["--speed", "0.001", "--duration", "1e6"],
+            "of wall time (at most 10000000 s)",
+        ),
+    ] {
+        let o = lagnet()
+            .args(["run", &g, "--out", dir.to_str().unwrap()])
+            .args(&args)
+            .output()
+            .expect("lagnet runs");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(want), "{args:?}: {err}");
+        assert!(!dir.exists(), "{args:?}: a run directory was made");
+    }
+}

@@ -133,10 +133,10 @@ pub struct RunArgs {
     #[command(flatten)]
     pub check: CheckArgs,
     /// Speed factor (simulated seconds per wall second); default from the graph.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub speed: Option<f64>,
     /// Duration in simulated seconds; default from the graph.
-    #[arg(long)]
+    #[arg(long, allow_negative_numbers = true)]
     pub duration: Option<f64>,
     /// Run directory; default runs/<timestamp>-<scenario>.
     #[arg(long)]
@@ -177,17 +177,24 @@ pub fn load(
     };
     let mut g =
         Graph::from_toml_with_files(&path, &text, &check.set, &read).map_err(|e| e.to_string())?;
+    if let Some(d) = duration {
+        lagnet::graph::check_duration(d).map_err(|m| format!("--duration {m}"))?;
+        g.duration = d;
+    }
     if let Some(s) = speed {
-        if !(s.is_finite() && s > 0.0) {
-            return Err(format!("--speed {s}: must be > 0"));
-        }
         g.speed = s;
     }
-    if let Some(d) = duration {
-        if !(d.is_finite() && d > 0.0) {
-            return Err(format!("--duration {d}: must be > 0 s"));
-        }
-        g.duration = d;
+    if speed.is_some() || duration.is_some() {
+        lagnet::graph::check_speed(g.speed, g.duration).map_err(|m| {
+            format!(
+                "--speed/--duration: {m}{}",
+                if speed.is_some() {
+                    ""
+                } else {
+                    " (the graph's speed)"
+                }
+            )
+        })?;
     }
     if let Some(s) = seed {
         g.seed = s;

@@ -199,6 +199,54 @@ impl NodeSpec {
     }
 }
 
+/// The longest run a graph may ask for, simulated or wall-clock seconds
+/// (about 116 days): beyond it the clock's nanosecond arithmetic would
+/// overflow long before the run could end.
+pub const MAX_DURATION_S: f64 = 1e7;
+/// Speed factors (simulated seconds per wall second) a run may take.
+pub const SPEED_RANGE: (f64, f64) = (1e-3, 1e3);
+/// The fastest loop a node may run (simulated Hz).
+pub const MAX_RATE_HZ: f64 = 1e5;
+
+/// A number for an error message: plain, or in exponent form when huge or
+/// tiny (1e300 rather than three hundred digits).
+pub fn show(x: f64) -> String {
+    if x != 0.0 && x.is_finite() && !(1e-3..1e7).contains(&x.abs()) {
+        format!("{x:e}")
+    } else {
+        format!("{x}")
+    }
+}
+
+/// A run's simulated duration: (0, MAX_DURATION_S] s.
+pub fn check_duration(d: f64) -> Result<(), String> {
+    if d.is_finite() && d > 0.0 && d <= MAX_DURATION_S {
+        Ok(())
+    } else {
+        Err(format!("{} s: expected (0, {MAX_DURATION_S}] s", show(d)))
+    }
+}
+
+/// A run's speed factor, and the wall time it makes of `duration`.
+pub fn check_speed(speed: f64, duration: f64) -> Result<(), String> {
+    let (lo, hi) = SPEED_RANGE;
+    if !(speed.is_finite() && (lo..=hi).contains(&speed)) {
+        return Err(format!(
+            "{}: expected a speed factor in [{lo}, {hi}]",
+            show(speed)
+        ));
+    }
+    if duration / speed > MAX_DURATION_S {
+        return Err(format!(
+            "{} s at speed {} is {} s of wall time (at most {MAX_DURATION_S} s)",
+            show(duration),
+            show(speed),
+            show(duration / speed)
+        ));
+    }
+    Ok(())
+}
+
 /// Top-level tables of a graph file.
 pub const TOP_LEVEL: &[&str] = &[
     "scenario",
@@ -392,12 +440,12 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
     }
     let title = sc.opt_str("title")?.unwrap_or_default();
     let duration = sc.f64("duration")?;
-    if duration <= 0.0 {
-        return Err(sc.error("duration", "must be > 0 s"));
+    if let Err(m) = check_duration(duration) {
+        return Err(sc.error("duration", m));
     }
     let speed = sc.f64_or("speed", 1.0)?;
-    if speed <= 0.0 {
-        return Err(sc.error("speed", "must be > 0"));
+    if let Err(m) = check_speed(speed, duration) {
+        return Err(sc.error("speed", m));
     }
     let seed = sc.opt_u64("seed")?.unwrap_or(1);
     sc.opt_str("source")?; // free text: the dissertation section reproduced
@@ -448,8 +496,11 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         let entry = kinds::select(r)?;
         let rate = r.opt_f64("rate")?;
         if let Some(x) = rate {
-            if x <= 0.0 {
-                return Err(r.error("rate", "must be > 0 Hz"));
+            if !(x > 0.0 && x <= MAX_RATE_HZ) {
+                return Err(r.error(
+                    "rate",
+                    format!("{} Hz: expected (0, {MAX_RATE_HZ}] Hz", show(x)),
+                ));
             }
         }
         if entry.periodic && rate.is_none() {

@@ -139,7 +139,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         None => None,
         Some(_) => Some(r.vec_len("q_m0", n)?),
     };
-    let substeps = r.opt_u64("substeps")?.unwrap_or(1).max(1) as usize;
+    let substeps = super::parse_substeps(r, 1)?;
     Ok(Kind::new(FormationSpec {
         agents,
         a_m,

@@ -278,6 +278,19 @@ pub fn select(r: &Reader) -> Result<&'static KindEntry, ConfigError> {
     }
 }
 
+/// Integration substeps per tick (`substeps`): 1..=10000, `default` when
+/// absent. 0 is refused, not made 1.
+pub fn parse_substeps(r: &Reader, default: u64) -> Result<usize, ConfigError> {
+    let n = r.opt_u64("substeps")?.unwrap_or(default);
+    if !(1..=10_000).contains(&n) {
+        return Err(r.error(
+            "substeps",
+            format!("{n}: expected 1..=10000 substeps per tick"),
+        ));
+    }
+    Ok(n as usize)
+}
+
 /// A scenario's metrics: which nodes play which role, and its parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MetricsSpec {

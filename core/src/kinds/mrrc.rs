@@ -85,7 +85,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     params
         .validate(n)
         .map_err(|e| r.error(e.field, e.message))?;
-    let substeps = r.opt_u64("substeps")?.unwrap_or(1).max(1) as usize;
+    let substeps = super::parse_substeps(r, 1)?;
     Ok(Kind::new(MrrcSpec {
         plant,
         params,

@@ -74,7 +74,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     };
     let q0 = vec_of("q0")?;
     let qd0 = vec_of("qd0")?;
-    let substeps = r.opt_u64("substeps")?.unwrap_or(4).max(1) as usize;
+    let substeps = super::parse_substeps(r, 4)?;
     let wall = parse_wall(r, n)?;
     let has_map = m.input_map(&DVector::from_vec(q0.clone())).is_some();
     let input_map = match (r.opt_str("input_map")?.as_deref(), has_map) {
