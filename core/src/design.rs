@@ -210,6 +210,23 @@ pub fn design7(
     let last = (r_max / step).floor() as u64;
     let mut alone: Vec<Option<(f64, f64, f64)>> = vec![None; agents.len()];
     let mut best: Option<(f64, f64, f64, Vec<f64>)> = None; // (max r̄, sum r̄, r_ε, θs)
+                                                            // per agent: the first avoiding agent with the same bounds
+    let bounds: Vec<[f64; 6]> = (0..agents.len())
+        .map(|i| {
+            let a = &agents[i];
+            [a.mu, a.eta, a.big_r, a.delta, a.k(), eta_others(agents, i)]
+        })
+        .collect();
+    let group: Vec<usize> = (0..agents.len())
+        .map(|i| {
+            avoiding
+                .iter()
+                .copied()
+                .find(|&j| bounds[j] == bounds[i])
+                .unwrap_or(i)
+        })
+        .collect();
+    let mut cache: Vec<Option<f64>> = vec![None; agents.len()];
     for m in first..=last {
         let r_eps = m as f64 * step;
         if r_eps - epsilon <= d_max {
@@ -217,7 +234,13 @@ pub fn design7(
         }
         let mut thetas = Vec::new();
         for &i in &avoiding {
-            if let Some(th) = min_theta(mode, agents, i, r_eps, step) {
+            // agents with the same bounds have the same smallest θ: scan once
+            let th = match group[i] {
+                g if g != i => cache[g],
+                _ => min_theta(mode, agents, i, r_eps, step),
+            };
+            cache[i] = th;
+            if let Some(th) = th {
                 let rb = (th + 1.0) * r_eps;
                 if alone[i].is_none_or(|(b, _, _)| rb < b - 1e-12) {
                     alone[i] = Some((rb, th, r_eps));

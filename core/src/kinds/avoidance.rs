@@ -37,6 +37,7 @@ use crate::node::{Emit, LoopTiming, NodeLogic};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use std::any::Any;
+use std::collections::BTreeMap;
 
 pub static ENTRY: KindEntry = KindEntry {
     name: "avoidance",
@@ -255,12 +256,14 @@ fn view(n: &NodeSpec) -> Option<View<'_>> {
     })
 }
 
-fn route_to<'a>(nodes: &'a [NodeSpec], key: &str) -> Option<&'a crate::kinds::channel::RouteSpec> {
+/// Every channel route of the graph by the key it delivers on.
+fn routes_by_to(nodes: &[NodeSpec]) -> BTreeMap<&str, &crate::kinds::channel::RouteSpec> {
     nodes
         .iter()
         .filter_map(|n| n.kind.get::<ChannelSpec>())
         .flat_map(|c| c.routes.iter())
-        .find(|r| r.to == key)
+        .map(|r| (r.to.as_str(), r))
+        .collect()
 }
 
 fn timing_of(n: &NodeSpec) -> Option<LoopTiming> {
@@ -292,36 +295,73 @@ pub fn locate_team_error(
     }
 }
 
+/// How many seconds of reader ticks the age of a held sample is evaluated
+/// over: the pattern of source ticks, hold instants and reader ticks
+/// repeats with the longest of their periods, which is well under this
+/// for every loop and hold rate a graph uses.
+const AGE_HORIZON_S: f64 = 2.0;
+
+/// Is `me` the first avoidance agent of the graph? The team is checked
+/// once, by it (every member's check used to recompute the whole team:
+/// 12 s for 64 agents).
+pub fn checks_the_team(me: &NodeSpec, nodes: &[NodeSpec]) -> bool {
+    nodes
+        .iter()
+        .find(|n| view(n).is_some())
+        .is_some_and(|n| n.name == me.name)
+}
+
+/// The index of node `name` in a team.
+pub fn member_index(members: &[Member], name: &str) -> Result<usize, String> {
+    members
+        .iter()
+        .position(|m| m.node == name)
+        .ok_or_else(|| format!("{name} is not an avoidance agent of the graph"))
+}
+
 /// Every avoidance controller of the graph, in graph order, with its plant,
 /// whom it senses and its Δ_i. Errors name the node and what is wrong.
 pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, TeamError> {
     let views: Vec<View> = nodes.iter().filter_map(view).collect();
     let prod = producers(nodes);
+    let routes = routes_by_to(nodes);
     let state_key = |v: &View| v.node.input_key("state").unwrap_or_default();
+    let node_index: BTreeMap<&str, usize> = nodes
+        .iter()
+        .enumerate()
+        .map(|(i, n)| (n.name.as_str(), i))
+        .collect();
+    let agent_of: BTreeMap<String, usize> = views
+        .iter()
+        .enumerate()
+        .map(|(j, w)| (state_key(w), j))
+        .collect();
+    // many routes share one configuration (the N (N - 1) sensing routes of
+    // a template): the age is evaluated once per distinct case
+    let mut ages: Vec<(&Impairments, LoopTiming, LoopTiming, f64)> = Vec::new();
     let mut out = Vec::new();
     for v in &views {
         let name = v.node.name.clone();
         let fail = |field: &str, m: String| (name.clone(), field.to_string(), m);
         let sk = state_key(v);
-        let plant_name = prod.get(&sk).cloned().unwrap_or_default();
-        let plant_node = nodes.iter().find(|n| n.name == plant_name);
+        let plant_node = prod.get(&sk).map(|p| &nodes[node_index[p.as_str()]]);
         let Some((pn, ps)) = plant_node.and_then(|n| n.kind.get::<PlantSpec>().map(|p| (n, p)))
         else {
             return Err(fail("inputs", format!("`state` ({sk}) must be the state of a plant node, directly (not through a channel)")));
         };
         let me_t = timing_of(v.node).expect("controllers are periodic");
         let own_t = timing_of(pn).expect("plants are periodic");
-        let own_age = max_age(None, own_t, me_t, 10.0).map_err(|e| fail("inputs", e))?;
+        let own_age = max_age(None, own_t, me_t, AGE_HORIZON_S).map_err(|e| fail("inputs", e))?;
         let mut sources = Vec::new();
         let mut d_routes: f64 = 0.0;
         for (k, key) in v.node.input_list("others").iter().enumerate() {
-            let Some(route) = route_to(nodes, key) else {
+            let Some(route) = routes.get(key.as_str()).copied() else {
                 return Err(fail(
                     "inputs",
                     format!("`others` entry {k} ({key}) is not the output of a channel route: an agent senses the others through the channel"),
                 ));
             };
-            let Some(j) = views.iter().position(|w| state_key(w) == route.from) else {
+            let Some(&j) = agent_of.get(&route.from) else {
                 return Err(fail(
                     "inputs",
                     format!("`others` entry {k}: route {} -> {key} does not carry another avoidance agent's state", route.from),
@@ -333,14 +373,23 @@ pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, TeamError> {
                     format!("`others` entry {k} ({key}) is the agent itself"),
                 ));
             }
-            let src_plant = nodes
-                .iter()
-                .find(|n| Some(&n.name) == prod.get(&route.from))
-                .and_then(timing_of)
+            let src_plant = timing_of(&nodes[node_index[prod[&route.from].as_str()]])
                 .expect("a state key's producer is a periodic plant");
             let imp: &Impairments = &route.imp;
-            let age = max_age(Some(imp), src_plant, me_t, 10.0)
-                .map_err(|e| fail("inputs", format!("route {} -> {key}: {e}", route.from)))?;
+            let known = ages
+                .iter()
+                .find(|(i, s, r, _)| **i == *imp && *s == src_plant && *r == me_t)
+                .map(|a| a.3);
+            let age = match known {
+                Some(a) => a,
+                None => {
+                    let a = max_age(Some(imp), src_plant, me_t, AGE_HORIZON_S).map_err(|e| {
+                        fail("inputs", format!("route {} -> {key}: {e}", route.from))
+                    })?;
+                    ages.push((imp, src_plant, me_t, a));
+                    a
+                }
+            };
             let d = views[j].eta * age + payload_bound(imp, "q", ps.dof);
             d_routes = d_routes.max(d);
             sources.push(j);
@@ -582,21 +631,15 @@ impl KindSpec for AvoidanceSpec {
     /// The team, its Δ_i, its design and the theorem's conditions: a failed
     /// condition refuses the graph (unless `certify = "warn"`), naming it.
     fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
+        if !checks_the_team(me, cx.nodes) {
+            return Ok(());
+        }
         let t = team7(cx.nodes).map_err(|e| locate_team_error(me, cx.table, e))?;
-        refuse_failed(
-            &t.conditions,
-            t.certify() == Certify::Refuse,
-            t.members[0].node == me.name,
-            cx.table,
-        )
+        refuse_failed(&t.conditions, t.certify() == Certify::Refuse, cx.table)
     }
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         let t = team7(&g.nodes).map_err(team_error_text)?;
-        let i = t
-            .members
-            .iter()
-            .position(|m| m.node == me.name)
-            .ok_or("not an avoidance member")?;
+        let i = member_index(&t.members, &me.name)?;
         let m = &t.members[i];
         let params = Avoidance7 {
             r: t.r,
@@ -683,11 +726,10 @@ impl Sensing {
 }
 
 /// A team's failed conditions refuse the graph unless every member says
-/// `certify = "warn"`; reported once, on the first member's table.
+/// `certify = "warn"` (reported on the checking member's table).
 pub fn refuse_failed(
     conditions: &[Condition],
     refuse: bool,
-    first: bool,
     table: &Reader,
 ) -> Result<(), ConfigError> {
     let failed: Vec<String> = conditions
@@ -695,7 +737,7 @@ pub fn refuse_failed(
         .filter(|c| !c.holds)
         .map(|c| format!("{} (lhs {:.6}, rhs {:.6})", c.name, c.lhs, c.rhs))
         .collect();
-    if refuse && first && !failed.is_empty() {
+    if refuse && !failed.is_empty() {
         return Err(table.error(
             "certify",
             format!(

@@ -12,8 +12,8 @@
 //! ε = 0) holds, with `certify = "warn"` to run anyway.
 
 use super::avoidance::{
-    locate_team_error, parse_certify, refuse_failed, team, team_error_text, Certify, Member,
-    Sensing, TeamError,
+    checks_the_team, locate_team_error, member_index, parse_certify, refuse_failed, team,
+    team_error_text, Certify, Member, Sensing, TeamError,
 };
 use super::plant::PlantSpec;
 use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
@@ -349,21 +349,16 @@ impl KindSpec for AvoidanceNSpec {
         vec![PortDecl::one("state"), PortDecl::many("others")]
     }
     fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
+        if !checks_the_team(me, cx.nodes) {
+            return Ok(());
+        }
         let t = team8(cx.nodes).map_err(|e| locate_team_error(me, cx.table, e))?;
-        refuse_failed(
-            &t.conditions,
-            t.specs.iter().any(|s| s.certify == Certify::Refuse),
-            t.members[0].node == me.name,
-            cx.table,
-        )
+        let refuse = t.specs.iter().any(|s| s.certify == Certify::Refuse);
+        refuse_failed(&t.conditions, refuse, cx.table)
     }
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         let t = team8(&g.nodes).map_err(team_error_text)?;
-        let i = t
-            .members
-            .iter()
-            .position(|m| m.node == me.name)
-            .ok_or("not an avoidance member")?;
+        let i = member_index(&t.members, &me.name)?;
         let d = &t.design;
         let p = &d.agents[i];
         let law = Law8 {
