@@ -458,45 +458,28 @@ impl Team7 {
             Certify::Warn
         }
     }
-    pub fn failed(&self) -> Vec<&Condition> {
-        self.conditions.iter().filter(|c| !c.holds).collect()
-    }
 }
 
 /// Build the Chapter 7 team of a graph: (node, field, message) on error.
 pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, TeamError> {
     let members = team(nodes)?;
-    if members.iter().any(|m| {
-        nodes
+    let mut specs: Vec<AvoidanceSpec> = Vec::new();
+    for m in &members {
+        match nodes
             .iter()
-            .any(|n| n.name == m.node && n.kind.get::<AvoidanceSpec>().is_none())
-    }) {
-        let m = members
-            .iter()
-            .find(|m| {
-                nodes
-                    .iter()
-                    .any(|n| n.name == m.node && n.kind.get::<AvoidanceSpec>().is_none())
-            })
-            .unwrap();
-        return Err((
-            m.node.clone(),
-            "law".into(),
-            "a graph mixes the laws of Chapter 7 (avoidance) and Chapter 8 (avoidance-n): use one"
-                .into(),
-        ));
+            .find(|n| n.name == m.node)
+            .and_then(|n| n.kind.get::<AvoidanceSpec>())
+        {
+            Some(s) => specs.push(s.clone()),
+            None => {
+                return Err((
+                    m.node.clone(),
+                    "law".into(),
+                    "a graph mixes the laws of Chapter 7 (avoidance) and Chapter 8 (avoidance-n): use one".into(),
+                ))
+            }
+        }
     }
-    let specs: Vec<AvoidanceSpec> = members
-        .iter()
-        .map(|m| {
-            nodes
-                .iter()
-                .find(|n| n.name == m.node)
-                .and_then(|n| n.kind.get::<AvoidanceSpec>())
-                .cloned()
-                .expect("members are avoidance nodes")
-        })
-        .collect();
     let first = specs[0].clone();
     for (m, s) in members.iter().zip(&specs) {
         let err = |f: &str, what: &str| {
