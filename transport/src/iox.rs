@@ -4,8 +4,8 @@
 //! the subscribers' listeners and a `timerfd` deadline.
 
 use crate::{
-    full_key, valid_run_id, DeadlineTimer, Doorbell, Limits, Publisher, Reactor, Subscriber,
-    Transport, TransportError, Wake,
+    full_key, monotonic_ns, valid_run_id, DeadlineTimer, Doorbell, Limits, Publisher, Reactor,
+    Subscriber, Transport, TransportError, Wake,
 };
 use iceoryx2::config::Config;
 use iceoryx2::prelude::*;
@@ -403,13 +403,33 @@ pub struct IoxReactor<'a, 'g> {
     /// The node's doorbell and its guard: its event ids are input indices.
     bell: Option<(&'a Listener, &'g WaitSetGuard<'a, 'a, Ipc>)>,
     ready: Vec<usize>,
+    /// When the listeners were last read without having fired (ns).
+    last_sweep: u64,
 }
+
+/// How often a reactor with listeners reads all of them whether or not
+/// they fired, and so the longest it sleeps. iceoryx2 0.10's event loses
+/// its wake-up when a notification lands between the listener's reset of
+/// its state and its drain: the state stays "notified" with nothing in
+/// the socket, every later notifier sees "notified" and sends nothing,
+/// and the listener never fires again, though its event bits keep being
+/// set (a 40 s formation run on CI: the channel stopped receiving at
+/// 19 s; `doorbell_wakes_under_contention` loses a third of its messages
+/// without this). Reading the listener resets that state and returns the
+/// bits, so a sweep turns a lost wake-up into one at most this late.
+pub const SWEEP_NS: u64 = 1_000_000;
 
 impl Reactor for IoxReactor<'_, '_> {
     fn wait(&mut self, timeout: Duration) -> Result<Wake, TransportError> {
         let (listeners, guards, bell) = (self.listeners, self.guards, self.bell);
         let ready = &mut self.ready;
         ready.clear();
+        let sweeps = bell.is_some() || !listeners.is_empty();
+        let timeout = if sweeps {
+            timeout.min(Duration::from_nanos(SWEEP_NS))
+        } else {
+            timeout
+        };
         let r = self.ws.wait_and_process_once_with_timeout(
             |id| {
                 if let Some((l, _)) = bell.filter(|(_, g)| id.has_event_from(g)) {
@@ -431,6 +451,25 @@ impl Reactor for IoxReactor<'_, '_> {
             timeout,
         );
         self.timer.acknowledge();
+        if sweeps {
+            let now = monotonic_ns();
+            if now.saturating_sub(self.last_sweep) >= SWEEP_NS {
+                self.last_sweep = now;
+                if let Some((l, _)) = bell {
+                    let _ = l.try_wait(|a| {
+                        let i = a.id.as_value();
+                        if !ready.contains(&i) {
+                            ready.push(i);
+                        }
+                    });
+                }
+                for &(sub, l) in listeners {
+                    if !ready.contains(&sub) && l.try_wait(|_| {}).unwrap_or(0) > 0 {
+                        ready.push(sub);
+                    }
+                }
+            }
+        }
         match r {
             Ok(WaitSetRunResult::Interrupt) | Ok(WaitSetRunResult::TerminationRequest) => {
                 Ok(Wake::Interrupted)
@@ -484,6 +523,7 @@ fn with_waitset<R>(
         guards: &guards,
         bell: bell.zip(bell_guard.as_ref()),
         ready: Vec::with_capacity(subs.len()),
+        last_sweep: monotonic_ns(),
     };
     let out = body(&mut r);
     drop(r);

@@ -328,6 +328,96 @@ fn doorbell_names_the_inputs_rung<T: Transport>() {
     finish::<T>(&run);
 }
 
+/// Publishers on other threads ringing one doorbell as fast as they can,
+/// for a while: the reader, which drains only the inputs its reactor
+/// names (as a channel does) and waits with a long timeout, receives
+/// every message, none later than 250 ms after it was sent. iceoryx2
+/// 0.10's event can lose its wake-up when a notification lands between
+/// the listener's state reset and its drain (the notifier then sees
+/// "notified" and sends nothing, for ever after); the reactor must
+/// recover from that within the sweep period, not at its timeout.
+fn doorbell_wakes_under_contention<T: Transport>() {
+    let run = run_id("contend");
+    const WRITERS: usize = 3;
+    let per_writer: u64 = std::env::var("LAGNET_CONTENTION_MESSAGES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20_000);
+    {
+        let b = T::open(&run, "reader").unwrap();
+        b.open_doorbell(WRITERS).unwrap();
+        let keys: Vec<String> = (0..WRITERS).map(|i| format!("w{i}/x")).collect();
+        let subs: Vec<T::Sub> = keys
+            .iter()
+            .map(|k| b.polled_subscriber(k).unwrap())
+            .collect();
+        let timer = DeadlineTimer::new().unwrap();
+        let go = std::sync::Arc::new(std::sync::Barrier::new(WRITERS + 1));
+        let writers: Vec<_> = (0..WRITERS)
+            .map(|i| {
+                let (run, key, go) = (run.clone(), keys[i].clone(), go.clone());
+                std::thread::spawn(move || {
+                    let a = T::open(&run, &format!("writer{i}")).unwrap();
+                    let bell = lagnet_transport::Doorbell {
+                        node: "reader".into(),
+                        input: i,
+                        inputs: WRITERS,
+                    };
+                    let mut p = a.publisher_ringing(&key, &[bell]).unwrap();
+                    go.wait();
+                    for k in 0..per_writer {
+                        let sent = monotonic_ns() as f64 * 1e-9;
+                        p.send(&env(k, sent)).unwrap();
+                        // a few microseconds apart, so the reader keeps up
+                        // (its buffer holds 512) and wakes often
+                        let t = Instant::now();
+                        while t.elapsed() < Duration::from_micros(20) {
+                            std::hint::spin_loop();
+                        }
+                    }
+                })
+            })
+            .collect();
+        let mut got = vec![0u64; WRITERS];
+        let mut worst = 0.0f64;
+        b.with_reactor(&subs, &timer, |r| {
+            go.wait();
+            let t0 = Instant::now();
+            let want = per_writer * WRITERS as u64;
+            while got.iter().sum::<u64>() < want && t0.elapsed() < Duration::from_secs(60) {
+                r.wait(Duration::from_secs(2)).unwrap();
+                let now = monotonic_ns() as f64 * 1e-9;
+                for &i in r.ready() {
+                    subs[i]
+                        .drain(&mut |bytes| {
+                            let e = Envelope::decode(bytes).unwrap();
+                            if let Body::Wave { w, .. } = &e.body {
+                                worst = worst.max(now - w[0]);
+                            }
+                            got[i] += 1;
+                        })
+                        .unwrap();
+                }
+            }
+        })
+        .unwrap();
+        for w in writers {
+            w.join().unwrap();
+        }
+        assert_eq!(got, vec![per_writer; WRITERS], "messages lost");
+        eprintln!(
+            "contention: {} messages, longest wait for a wake-up {:.1} ms",
+            got.iter().sum::<u64>(),
+            worst * 1e3
+        );
+        assert!(
+            worst < 0.25,
+            "a message waited {worst:.3} s for its wake-up"
+        );
+    }
+    finish::<T>(&run);
+}
+
 const CHILD: &str = "LAGNET_CONFORMANCE_CHILD";
 
 /// The child process of `dead_publisher_is_detected`: publish one message
@@ -393,6 +483,7 @@ macro_rules! conformance {
             #[test] fn reactor_wakes_on_arrival_and_deadline() { super::reactor_wakes_on_arrival_and_deadline::<$t>() }
             #[test] fn polled_subscriber_queues_without_waking() { super::polled_subscriber_queues_without_waking::<$t>() }
             #[test] fn doorbell_names_the_inputs_rung() { super::doorbell_names_the_inputs_rung::<$t>() }
+            #[test] fn doorbell_wakes_under_contention() { super::doorbell_wakes_under_contention::<$t>() }
             #[test] fn dead_publisher_is_detected() { super::dead_publisher_is_detected::<$t>() }
         }
     )*};
