@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever [`Envelope`] or [`Body`] changes shape.
-pub const SCHEMA_VERSION: u16 = 4;
+pub const SCHEMA_VERSION: u16 = 5;
 
 /// First four bytes of every envelope on the wire: tells a lagnet message
 /// from arbitrary bytes before the version is even looked at.
@@ -134,6 +134,51 @@ pub enum Body {
     /// The distances between every pair of agents (i < j, in order) from
     /// their true states, and the avoidance radius r (Figs 7.5, 7.7, 8.3).
     Distances { d: Vec<f64>, r: Vec<f64> },
+    /// The master side of an SMMS teleoperator to one slave (Chapter 6):
+    /// the virtual helicopter's q_v, q̇_v and the slave's formation offset
+    /// γ_i, all sampled at `stamp` (so the slave applies γ_i(t - T_mi)).
+    Coordination {
+        q: Vec<f64>,
+        qd: Vec<f64>,
+        gamma: Vec<f64>,
+    },
+    /// The SMMS master node's tick: the haptic device q_m, q̇_m, the
+    /// virtual helicopter q_v, q̇_v, the operator's force f_h and the
+    /// coupling's force on the device f_c, the operator's reference, and
+    /// the commanded offsets γ_1..γ_N (concatenated).
+    SmmsMaster {
+        q_m: Vec<f64>,
+        qd_m: Vec<f64>,
+        q_v: Vec<f64>,
+        qd_v: Vec<f64>,
+        f_h: Vec<f64>,
+        f_c: Vec<f64>,
+        reference: Vec<f64>,
+        gamma: Vec<f64>,
+    },
+    /// An SMMS slave controller's tick: the coordination input (6.8), the
+    /// avoidance input (6.23), its position as sensed and the velocity it
+    /// estimated from it, q_v, γ_i as they arrived, and its radii [r, R]
+    /// (for the figures' circles).
+    SmmsSlave {
+        tau: Vec<f64>,
+        u_a: Vec<f64>,
+        own: Vec<f64>,
+        qd: Vec<f64>,
+        q_v: Vec<f64>,
+        gamma: Vec<f64>,
+        radii: Vec<f64>,
+    },
+    /// SMMS errors from the true states (Figs 6.7, 6.9, 6.11): |e_cf|, the
+    /// formation's centre, |e_γi| per slave, the distance of every pair of
+    /// slaves (i < j) and each slave's distance to its nearest obstacle.
+    SmmsErrors {
+        e_cf: Vec<f64>,
+        centre: Vec<f64>,
+        e_gamma: Vec<f64>,
+        d_agents: Vec<f64>,
+        d_obstacles: Vec<f64>,
+    },
 }
 
 /// Why a received message was refused.
@@ -180,6 +225,10 @@ impl Body {
             Body::TeleopMonitor { .. } => "teleop_monitor",
             Body::AvoidanceMonitor { .. } => "avoidance_monitor",
             Body::Distances { .. } => "distances",
+            Body::Coordination { .. } => "coordination",
+            Body::SmmsMaster { .. } => "smms_master",
+            Body::SmmsSlave { .. } => "smms_slave",
+            Body::SmmsErrors { .. } => "smms_errors",
         }
     }
 
@@ -254,6 +303,56 @@ impl Body {
                 ("goal_error", goal_error),
             ],
             Body::Distances { d, r } => vec![("d", d), ("r", r)],
+            Body::Coordination { q, qd, gamma } => vec![("q", q), ("qd", qd), ("gamma", gamma)],
+            Body::SmmsMaster {
+                q_m,
+                qd_m,
+                q_v,
+                qd_v,
+                f_h,
+                f_c,
+                reference,
+                gamma,
+            } => vec![
+                ("q_m", q_m),
+                ("qd_m", qd_m),
+                ("q_v", q_v),
+                ("qd_v", qd_v),
+                ("f_h", f_h),
+                ("f_c", f_c),
+                ("reference", reference),
+                ("gamma", gamma),
+            ],
+            Body::SmmsSlave {
+                tau,
+                u_a,
+                own,
+                qd,
+                q_v,
+                gamma,
+                radii,
+            } => vec![
+                ("tau", tau),
+                ("u_a", u_a),
+                ("own", own),
+                ("qd", qd),
+                ("q_v", q_v),
+                ("gamma", gamma),
+                ("radii", radii),
+            ],
+            Body::SmmsErrors {
+                e_cf,
+                centre,
+                e_gamma,
+                d_agents,
+                d_obstacles,
+            } => vec![
+                ("e_cf", e_cf),
+                ("centre", centre),
+                ("e_gamma", e_gamma),
+                ("d_agents", d_agents),
+                ("d_obstacles", d_obstacles),
+            ],
             Body::TeleopMonitor {
                 q,
                 qd,
@@ -284,6 +383,8 @@ impl Body {
             (Body::Torque { tau }, "tau") => Some(tau),
             (Body::Reference { q_d }, "q_d") => Some(q_d),
             (Body::State { f, .. }, "f") => Some(f),
+            (Body::Coordination { q, .. }, "q") => Some(q),
+            (Body::Coordination { qd, .. }, "qd") => Some(qd),
             (Body::TeleopWave { force, .. }, "force") => Some(force),
             _ => None,
         }

@@ -234,3 +234,87 @@ pub const DOUBLE_INTEGRATOR3: ModelEntry = ModelEntry {
         })
     },
 };
+
+/// Registry line of the Section 6.4.2 helicopter.
+pub const CX2: ModelEntry = ModelEntry {
+    name: "cx2",
+    params: &[
+        Param {
+            name: "mass",
+            default: 0.22,
+            range: Range::Positive,
+            doc: "m (kg), the CX2's 220 g (Section 6.4.2)",
+        },
+        Param {
+            name: "rho",
+            default: 0.10,
+            range: Range::NonNegative,
+            doc: "linear damping (N·s/m)",
+        },
+        Param {
+            name: "drag_quadratic",
+            default: 0.05,
+            range: Range::NonNegative,
+            doc: "quadratic air drag c_q (N·s²/m²)",
+        },
+    ],
+    build: |p| {
+        Box::new(Cx2 {
+            mass: p["mass"],
+            rho: p["rho"],
+            drag_quadratic: p["drag_quadratic"],
+        })
+    },
+};
+
+/// The E-Flite Blade CX2 of Section 6.4.2 as a translational Lagrangian
+/// system, q = [x, y, z]: `m q̈ = -f̃(q̇) + u + f`, gravity cancelled by the
+/// trim (the text's "nominal control inputs for equilibrium"), yaw held at
+/// zero by its own loop and not modelled (footnote 2 of Chapter 6).
+///
+/// Decision: the text prints only m = 0.22 kg. As for the μ-CX of Chapter
+/// 3, f̃(q̇) = ρ q̇ + c_q |q̇| ∘ q̇ per coordinate, with ρ = 0.10 N·s/m and
+/// c_q = 0.05 N·s²/m² (a larger airframe than the μ-CX's, moving at the
+/// experiments' 0.1-0.3 m/s, where drag is a small part of the damping;
+/// the coordination law's K_v + K_di does the rest).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cx2 {
+    pub mass: f64,
+    pub rho: f64,
+    pub drag_quadratic: f64,
+}
+
+impl LagrangianModel for Cx2 {
+    fn name(&self) -> &'static str {
+        "cx2"
+    }
+    fn dof(&self) -> usize {
+        3
+    }
+    fn inertia(&self, _q: &DVector<f64>) -> DMatrix<f64> {
+        DMatrix::identity(3, 3) * self.mass
+    }
+    fn coriolis(&self, _q: &DVector<f64>, _qd: &DVector<f64>) -> DMatrix<f64> {
+        DMatrix::zeros(3, 3)
+    }
+    fn dissipation(&self, qd: &DVector<f64>) -> DVector<f64> {
+        qd.map(|v| self.rho * v + self.drag_quadratic * v.abs() * v)
+    }
+    fn rho(&self) -> f64 {
+        self.rho
+    }
+    fn inertia_into(&self, _q: &DVector<f64>, m: &mut DMatrix<f64>) {
+        diagonal_inertia_into(self.mass, m);
+    }
+    fn coriolis_qd_into(&self, _q: &DVector<f64>, qd: &DVector<f64>, out: &mut DVector<f64>) {
+        zero_coriolis_qd_into(qd, out);
+    }
+    fn dissipation_into(&self, qd: &DVector<f64>, out: &mut DVector<f64>) {
+        for (o, v) in out.iter_mut().zip(qd.iter()) {
+            *o = self.rho * v + self.drag_quadratic * v.abs() * v;
+        }
+    }
+    fn gravity_into(&self, _q: &DVector<f64>, out: &mut DVector<f64>) {
+        out.fill(0.0);
+    }
+}

@@ -9,7 +9,7 @@ mod manipulator;
 mod omni;
 
 pub use environment::Wall;
-pub use helicopter::{Helicopter4, Mass1, PointMass};
+pub use helicopter::{Cx2, Helicopter4, Mass1, PointMass};
 pub use integrator::{PlantState, Rk4Plant};
 pub use manipulator::{Manipulator2, Planar2, TwoLink, TwoLinkArm};
 pub use omni::Omni3;
@@ -149,6 +149,7 @@ pub const MODELS: &[ModelEntry] = &[
     helicopter::DOUBLE_INTEGRATOR2,
     helicopter::DOUBLE_INTEGRATOR3,
     omni::OMNI3,
+    helicopter::CX2,
 ];
 
 /// Names of the registered models.

@@ -14,6 +14,9 @@ pub mod formation_errors;
 pub mod mrrc;
 pub mod plant;
 pub mod reference;
+pub mod smms_errors;
+pub mod smms_master;
+pub mod smms_slave;
 pub mod teleop_master;
 pub mod teleop_slave;
 
@@ -42,6 +45,9 @@ pub static REGISTRY: &[&KindEntry] = &[
     &avoidance::ENTRY,
     &avoidance_n::ENTRY,
     &avoidance_distances::ENTRY,
+    &smms_master::ENTRY,
+    &smms_slave::ENTRY,
+    &smms_errors::ENTRY,
 ];
 
 /// THE registry of scenario metrics (`[metrics] kind = "..."`): one line each.
@@ -50,6 +56,7 @@ pub static METRICS: &[&MetricEntry] = &[
     &teleop_master::METRICS,
     &formation::METRICS,
     &avoidance::METRICS,
+    &smms_errors::METRICS,
 ];
 
 /// How a graph file selects a kind: `kind = "<kind>"`, and where several

@@ -5,4 +5,5 @@ pub mod avoidance;
 pub mod formation;
 pub mod mrrc;
 pub mod scattering;
+pub mod smms;
 pub mod teleop;

@@ -1,0 +1,225 @@
+//! Chapter 6: single-master multi-slave teleoperation. The three
+//! experiments of Section 6.5 and the static force reflection in `sim`, the
+//! same template with four slaves, the certificate refusal, and experiment
+//! 1 as real processes (the master at 1 kHz, the slaves at 40 Hz) against
+//! `sim`.
+
+use lagnet_tests::*;
+use serde_json::Value;
+
+fn sim(graph_file: &str, name: &str, extra: &[&str]) -> Value {
+    sim_in(graph_file, name, extra).0
+}
+
+fn sim_in(graph_file: &str, name: &str, extra: &[&str]) -> (Value, std::path::PathBuf) {
+    let d = scratch(name);
+    let out = run(&[
+        &["sim", graph_file, "--out", d.to_str().unwrap()][..],
+        extra,
+    ]
+    .concat());
+    assert!(out.status.success(), "lagnet sim {graph_file} failed");
+    let s = summary(&d);
+    assert_eq!(s["status"], "ok", "{s}");
+    (s, d)
+}
+
+fn f(v: &Value) -> f64 {
+    v.as_f64().unwrap_or_else(|| panic!("not a number: {v}"))
+}
+
+/// Experiment 1: the formation within 0.2 m after 5 s, the centre within
+/// 0.15 m of the virtual helicopter throughout, the swap at the start done
+/// without entering each other's avoidance region (the text's figures).
+#[test]
+fn experiment_1_free_room() {
+    let s = sim(&graph("smms_free.toml"), "smms-free", &[]);
+    let m = &s["metrics"];
+    assert!(f(&m["formation_error_max_all_slaves"]) < 0.2, "{m}");
+    assert!(f(&m["coordination_error_max"]["all"]) < 0.15, "{m}");
+    assert_eq!(m["entered_avoidance_region"], false, "{m}");
+    // they did swap: they start 1.41 m apart on each other's side
+    assert!(f(&m["min_agent_distance"]) < 0.9, "{m}");
+    // and came back: the virtual helicopter ends where the path does
+    let q_v = vec_of(&m["final_q_v"]);
+    assert!(
+        (q_v[0] + 1.2).abs() < 0.01 && (q_v[1] + 0.9).abs() < 0.01,
+        "{q_v:?}"
+    );
+}
+
+/// Experiment 2: past the obstacles and the wall, no entry, the formation
+/// error within the 0.35 m the text reports.
+#[test]
+fn experiment_2_obstacles() {
+    let s = sim(&graph("smms_obstacles.toml"), "smms-obst", &[]);
+    let m = &s["metrics"];
+    assert_eq!(m["entered_avoidance_region"], false, "{m}");
+    assert!(f(&m["formation_error_max_all_slaves"]) < 0.35, "{m}");
+    // the obstacle was felt: a slave came inside its detection radius (1 m)
+    assert!(f(&m["min_obstacle_distance"]) < 1.0, "{m}");
+}
+
+/// Experiment 3: the formation ends at the front, beyond the obstacles,
+/// having flown between them (each slave crossed x = 0.4 with y inside
+/// the gap) without entering an avoidance region; after the switch at
+/// 26 s the slaves take the new offsets (the formation error settles to
+/// zero before the switch back at 37.9 s).
+#[test]
+fn experiment_3_switch() {
+    let d = scratch("smms-switch");
+    let out = run(&[
+        "sim",
+        &graph("smms_switch.toml"),
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    assert!(out.status.success());
+    let s = summary(&d);
+    let m = &s["metrics"];
+    assert_eq!(m["entered_avoidance_region"], false, "{m}");
+    for h in ["heli1", "heli2"] {
+        let (cols, rows) = csv(&d.join(format!("{h}.state.csv")));
+        let (x, y) = (
+            cols.iter().position(|c| c == "q[0]").unwrap(),
+            cols.iter().position(|c| c == "q[1]").unwrap(),
+        );
+        let last = rows.last().unwrap();
+        assert!(last[x] > 1.0, "{h} ends at x = {}", last[x]);
+        let cross = rows
+            .iter()
+            .find(|r| r[x] >= 0.4)
+            .expect("crossed the obstacles' line");
+        assert!(
+            cross[y] > -0.738 && cross[y] < 0.856,
+            "{h} crossed at y = {}",
+            cross[y]
+        );
+    }
+    let (cols, rows) = csv(&d.join("errors.errors.csv"));
+    let t = cols.iter().position(|c| c == "t").unwrap();
+    let eg = cols.iter().position(|c| c == "e_gamma[0]").unwrap();
+    let at = |time: f64| rows.iter().find(|r| r[t] >= time).unwrap()[eg];
+    assert!(at(26.5) > 0.1, "the switch moves the target: {}", at(26.5));
+    assert!(at(37.5) < 0.05, "the new formation is held: {}", at(37.5));
+}
+
+/// (6.15) at rest through the virtual helicopter: the operator feels
+/// -(1/N) Σ f_i, within the tolerance derived from what motion is left.
+#[test]
+fn static_force_reflection() {
+    let s = sim(&graph("smms_contact.toml"), "smms-contact", &[]);
+    let fr = &s["metrics"]["force_reflection"];
+    assert!(fr.is_object(), "never at rest in contact: {fr}");
+    let f_h = vec_of(&fr["f_h"]);
+    let mean = vec_of(&fr["mean_f_slaves"]);
+    let push: f64 = f_h.iter().map(|x| x * x).sum::<f64>().sqrt();
+    assert!(push > 0.1, "the operator pushes: {fr}");
+    assert!(mean[0] < 0.0, "the wall pushes helicopter 1 back: {fr}");
+    assert!(f(&fr["error"]) <= f(&fr["tolerance"]), "{fr}");
+    assert!(
+        f(&fr["tolerance"]) < 0.01 * push,
+        "a tolerance that proves something: {fr}"
+    );
+}
+
+/// The template with four slaves: the same graph file with n = 4, four
+/// starts, offsets and delays.
+#[test]
+fn four_slaves_from_the_same_template() {
+    let text = std::fs::read_to_string(graph("smms_free.toml")).unwrap();
+    let text = text
+        .replace("n = 2\n", "n = 4\n")
+        .replace(
+            "per_index = { q0 = [[-1.7, -0.4, 1.05], [-0.7, -1.4, 0.95]] }",
+            "per_index = { q0 = [[-0.2, -0.9, 1.0], [-2.2, -0.9, 1.0], [-1.2, 0.1, 1.0], [-1.2, -1.9, 1.0]] }",
+        )
+        .replace(
+            "gamma = [[0.5, -0.5, 0.0], [-0.5, 0.5, 0.0]]",
+            "gamma = [[0.6, 0.0, 0.0], [-0.6, 0.0, 0.0], [0.0, 0.6, 0.0], [0.0, -0.6, 0.0]]",
+        )
+        .replace("[0.0465, 0.062]", "[0.0465, 0.062, 0.05, 0.07]");
+    assert!(text.contains("n = 4") && text.contains("0.07]"));
+    let p = scratch("smms-four-graph").join("smms_four.toml");
+    std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+    std::fs::write(&p, text).unwrap();
+    let (s, d) = sim_in(p.to_str().unwrap(), "smms-four", &["--duration", "20"]);
+    let m = &s["metrics"];
+    assert_eq!(m["formation_error_max"].as_array().unwrap().len(), 4, "{m}");
+    assert_eq!(m["entered_avoidance_region"], false, "{m}");
+    assert!(f(&m["formation_error_max_all_slaves"]) < 0.2, "{m}");
+    // six pairs of slaves
+    let (cols, _) = csv(&d.join("errors.errors.csv"));
+    assert!(cols.iter().any(|c| c == "d_agents[5]"), "{cols:?}");
+}
+
+/// K_di too small for the configured delays: refused before anything
+/// starts, naming the condition, the slave and both sides.
+#[test]
+fn dissipation_condition_refuses_the_graph() {
+    let g = workspace().join("tests/graphs/invalid/smms_kd_too_small.toml");
+    let out = run(&[
+        "run",
+        g.to_str().unwrap(),
+        "--out",
+        scratch("smms-refused").to_str().unwrap(),
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("(6.3) heli2: K_di[0] >= (T_mi + T_im)/2 K_p[0] fails: 0.050000 vs 0.064100"),
+        "{err}"
+    );
+    assert!(!scratch("smms-refused").join("summary.json").exists());
+}
+
+/// Experiment 1 for 15 s as processes: master-node at 1 kHz, two
+/// plant-nodes at 120 Hz, two controller-nodes at 40 Hz, the channel and
+/// the evaluator; the helicopters end where `sim`'s do and every loop's
+/// timing is in the summary.
+#[test]
+fn experiment_1_as_processes() {
+    let _l = graph_lock();
+    let (dr, ds) = (scratch("smms-run"), scratch("smms-run-sim"));
+    let g = graph("smms_free.toml");
+    let common = ["--duration", "15"];
+    let out = run(&[&["run", &g, "--out", dr.to_str().unwrap()][..], &common[..]].concat());
+    assert!(out.status.success(), "lagnet run failed");
+    let out = run(&[&["sim", &g, "--out", ds.to_str().unwrap()][..], &common[..]].concat());
+    assert!(out.status.success());
+    let (r, s) = (summary(&dr), summary(&ds));
+    assert_eq!(r["status"], "ok");
+    // the recorder is `lagnet` itself
+    assert_processes(
+        &r,
+        &["channel-node", "controller-node", "lagnet", "master-node", "plant-node"],
+    );
+    let t = &r["timing"];
+    assert_eq!(t["dropped"], 0, "{t}");
+    for n in ["master", "heli1", "pd1", "pd2"] {
+        let p = &t["nodes"][n]["period_error_us"];
+        assert!(f(&p["p99"]) >= f(&p["p50"]), "{n}: {p}");
+    }
+    let last_q = |dir: &std::path::Path, h: &str| -> Vec<f64> {
+        let (cols, rows) = csv(&dir.join(format!("{h}.state.csv")));
+        let last = rows.last().unwrap().clone();
+        (0..3)
+            .map(|k| last[cols.iter().position(|c| *c == format!("q[{k}]")).unwrap()])
+            .collect()
+    };
+    for h in ["heli1", "heli2"] {
+        let (a, b) = (last_q(&dr, h), last_q(&ds, h));
+        let d: f64 = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        // timing differences only (late ticks, jitter drawn in another order)
+        assert!(d < 0.05, "{h}: run {a:?} vs sim {b:?}");
+    }
+    let mr = &r["metrics"];
+    assert!(f(&mr["coordination_error_max"]["all"]) < 0.15, "{mr}");
+    assert_eq!(mr["entered_avoidance_region"], false, "{mr}");
+    assert_clean(r["run_id"].as_str().unwrap());
+}
