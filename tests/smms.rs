@@ -189,10 +189,17 @@ fn experiment_1_as_processes() {
     assert!(out.status.success());
     let (r, s) = (summary(&dr), summary(&ds));
     assert_eq!(r["status"], "ok");
+    assert_eq!(s["status"], "ok");
     // the recorder is `lagnet` itself
     assert_processes(
         &r,
-        &["channel-node", "controller-node", "lagnet", "master-node", "plant-node"],
+        &[
+            "channel-node",
+            "controller-node",
+            "lagnet",
+            "master-node",
+            "plant-node",
+        ],
     );
     let t = &r["timing"];
     assert_eq!(t["dropped"], 0, "{t}");

@@ -49,6 +49,32 @@ pub static METRICS: MetricEntry = MetricEntry {
     compute: metrics,
 };
 
+/// (4.3) for a set of offsets (one row per agent, `names` in the same
+/// order): what is wrong, if anything. The offsets must sum to zero and be
+/// distinct. Shared by Chapter 4's coordinator and Chapter 6's formations.
+pub fn offsets_error(gamma: &[Vec<f64>], names: &[String]) -> Option<String> {
+    let n = gamma.first().map_or(0, Vec::len);
+    for j in 0..n {
+        let s: f64 = gamma.iter().map(|g| g[j]).sum();
+        if s.abs() > 1e-9 {
+            return Some(format!(
+                "coordinate {j} of the offsets sums to {s}: (4.3) needs Σ γ_i = 0"
+            ));
+        }
+    }
+    for i in 0..gamma.len() {
+        for k in i + 1..gamma.len() {
+            if gamma[i] == gamma[k] {
+                return Some(format!(
+                    "agents {} and {} have the same offset: (4.3) needs γ_i ≠ γ_j",
+                    names[i], names[k]
+                ));
+            }
+        }
+    }
+    None
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FormationSpec {
     /// The agents' plant nodes, in the order of the `states` input.
@@ -112,28 +138,8 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
             ));
         }
     }
-    // (4.3): distinct offsets that sum to zero
-    for j in 0..n {
-        let s: f64 = gamma.iter().map(|g| g[j]).sum();
-        if s.abs() > 1e-9 {
-            return Err(r.error(
-                "gamma",
-                format!("coordinate {j} of the offsets sums to {s}: (4.3) needs Σ γ_i = 0"),
-            ));
-        }
-    }
-    for i in 0..gamma.len() {
-        for k in i + 1..gamma.len() {
-            if gamma[i] == gamma[k] {
-                return Err(r.error(
-                    "gamma",
-                    format!(
-                        "agents {} and {} have the same offset: (4.3) needs γ_i ≠ γ_j",
-                        agents[i], agents[k]
-                    ),
-                ));
-            }
-        }
+    if let Some(e) = offsets_error(&gamma, &agents) {
+        return Err(r.error("gamma", e));
     }
     let q_m0 = match r.opt_vec_f64("q_m0")? {
         None => None,

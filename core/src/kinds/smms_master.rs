@@ -182,7 +182,9 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
                 format!("has {} rows, there are {n} slaves", gamma.len()),
             ));
         }
-        check_offsets(&f, &gamma, &slaves)?;
+        if let Some(e) = super::formation::offsets_error(&gamma, &slaves) {
+            return Err(f.error("gamma", e));
+        }
         if let Some(prev) = formations.last().map(|p: &Formation| p.at) {
             if at <= prev {
                 return Err(f.error(
@@ -220,13 +222,12 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
                 "f_max",
                 "Theorem 6.2.2 (ii) assumes a bounded operator force",
             )?;
-            Operator3 {
+            OperatorSpec::Path(PathOperator {
                 path,
                 kp: diag(&o, "kp", "the hand's stiffness must be > 0")?,
                 kd: o.vec_len("kd", DIM)?,
                 f_max,
-            }
-            .into_spec()
+            })
         }
         other => {
             return Err(o.error(
@@ -256,51 +257,6 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         downlink_every,
         substeps,
     }))
-}
-
-struct Operator3 {
-    path: Vec<(f64, Vec<f64>)>,
-    kp: Vec<f64>,
-    kd: Vec<f64>,
-    f_max: Vec<f64>,
-}
-
-impl Operator3 {
-    fn into_spec(self) -> OperatorSpec {
-        OperatorSpec::Path(PathOperator {
-            path: self.path,
-            kp: self.kp,
-            kd: self.kd,
-            f_max: self.f_max,
-        })
-    }
-}
-
-/// (4.3) for a formation: the offsets sum to zero and are distinct.
-fn check_offsets(f: &Reader, gamma: &[Vec<f64>], slaves: &[String]) -> Result<(), ConfigError> {
-    for k in 0..DIM {
-        let s: f64 = gamma.iter().map(|g| g[k]).sum();
-        if s.abs() > 1e-9 {
-            return Err(f.error(
-                "gamma",
-                format!("coordinate {k} of the offsets sums to {s}: (4.3) needs Σ γ_i = 0"),
-            ));
-        }
-    }
-    for i in 0..gamma.len() {
-        for j in i + 1..gamma.len() {
-            if gamma[i] == gamma[j] {
-                return Err(f.error(
-                    "gamma",
-                    format!(
-                        "{} and {} have the same offset: (4.3) needs γ_i ≠ γ_j",
-                        slaves[i], slaves[j]
-                    ),
-                ));
-            }
-        }
-    }
-    Ok(())
 }
 
 /// The largest delay of the routes a key crossed on its way to `key`
