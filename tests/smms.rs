@@ -230,3 +230,116 @@ fn experiment_1_as_processes() {
     assert_eq!(mr["entered_avoidance_region"], false, "{mr}");
     assert_clean(r["run_id"].as_str().unwrap());
 }
+
+/// A pseudo-terminal pair: the master side (the test types there) and
+/// the path of the slave side (the launcher's controlling terminal).
+fn open_pty() -> (std::fs::File, std::ffi::CString) {
+    use std::os::fd::FromRawFd;
+    // SAFETY: plain libc calls on a descriptor we own; ptsname_r writes a
+    // NUL-terminated path into our buffer.
+    unsafe {
+        let m = libc::posix_openpt(libc::O_RDWR | libc::O_NOCTTY);
+        assert!(m >= 0, "posix_openpt: {}", std::io::Error::last_os_error());
+        assert_eq!(libc::grantpt(m), 0);
+        assert_eq!(libc::unlockpt(m), 0);
+        let mut buf = [0 as libc::c_char; 128];
+        assert_eq!(libc::ptsname_r(m, buf.as_mut_ptr(), buf.len()), 0);
+        let path = std::ffi::CStr::from_ptr(buf.as_ptr()).to_owned();
+        (std::fs::File::from_raw_fd(m), path)
+    }
+}
+
+/// `--set master.operator=keyboard`: the same graph, driven from a
+/// terminal. `lagnet run` gets a pseudo-terminal as its controlling
+/// terminal; the test types Up five times and PageUp twice; the master's
+/// commanded position moves 0.5 m in x and 0.2 m in z from q0, the device
+/// and the virtual helicopter follow it, and `sim` refuses the operator.
+#[test]
+fn keyboard_operator_through_a_pseudo_terminal() {
+    use std::io::Write;
+    use std::os::unix::process::CommandExt;
+    let _l = graph_lock();
+    let g = graph("smms_free.toml");
+    let d = scratch("smms-keyboard");
+    let (mut pty, slave) = open_pty();
+    let mut cmd = lagnet();
+    cmd.args([
+        "run",
+        &g,
+        "--quiet",
+        "--out",
+        d.to_str().unwrap(),
+        "--duration",
+        "9",
+        "--set",
+        "master.operator=keyboard",
+    ]);
+    cmd.stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    // SAFETY: only async-signal-safe calls between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::setsid() < 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            let fd = libc::open(slave.as_ptr(), libc::O_RDWR);
+            if fd < 0 || libc::ioctl(fd, libc::TIOCSCTTY, 0) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            libc::close(fd);
+            Ok(())
+        });
+    }
+    let child = cmd.spawn().expect("spawn lagnet run");
+    // the master node opens the terminal once it runs: type after that
+    std::thread::sleep(std::time::Duration::from_secs(3));
+    for _ in 0..5 {
+        pty.write_all(b"\x1b[A").unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    pty.write_all(b"\x1b[5~\x1b[5~").unwrap();
+    let out = wait_for_output(child, std::time::Duration::from_secs(60));
+    assert!(
+        out.status.success(),
+        "lagnet run: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = summary(&d);
+    let (cols, rows) = csv(&d.join("master.monitor.csv"));
+    let col = |c: &str| cols.iter().position(|x| x == c).unwrap();
+    let last = rows.last().unwrap();
+    let reference = [
+        last[col("reference[0]")],
+        last[col("reference[1]")],
+        last[col("reference[2]")],
+    ];
+    let want = [-1.2 + 0.5, -0.9, 1.0 + 0.2];
+    for k in 0..3 {
+        assert!(
+            (reference[k] - want[k]).abs() < 1e-9,
+            "commanded {reference:?}, want {want:?}"
+        );
+    }
+    // the virtual helicopter followed the hand (within the coupling's lag)
+    let q_v = vec_of(&s["metrics"]["final_q_v"]);
+    assert!(
+        (q_v[0] - want[0]).abs() < 0.1 && (q_v[2] - want[2]).abs() < 0.1,
+        "{q_v:?}"
+    );
+    assert_clean(s["run_id"].as_str().unwrap());
+    // virtual time has no one at the keyboard
+    let out = run(&[
+        "sim",
+        &g,
+        "--out",
+        scratch("smms-kb-sim").to_str().unwrap(),
+        "--set",
+        "master.operator=keyboard",
+    ]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("reads the terminal"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

@@ -50,6 +50,15 @@ pub trait NodeLogic: Send {
     }
     /// The run is over: account for what is still queued.
     fn finish(&mut self) {}
+    /// Does the logic read the terminal (a live operator)? The process
+    /// shell then opens the controlling terminal, unbuffered and without
+    /// echo, and hands over what was typed before each tick; `sim` refuses
+    /// such a node (virtual time has no one at the keyboard).
+    fn wants_terminal(&self) -> bool {
+        false
+    }
+    /// Bytes typed on the terminal since the last tick.
+    fn on_terminal(&mut self, _bytes: &[u8]) {}
     /// The logic's own statistics for the summary (channels), or null.
     fn report(&self) -> serde_json::Value {
         serde_json::Value::Null

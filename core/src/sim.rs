@@ -73,6 +73,12 @@ impl Simulator {
         let mut subscribers: BTreeMap<String, Vec<(usize, usize)>> = BTreeMap::new();
         for (i, spec) in graph.nodes.iter().enumerate() {
             let logic = build_logic(graph, &spec.name)?;
+            if logic.wants_terminal() {
+                return Err(format!(
+                    "node {} reads the terminal (a live operator): run the graph with `lagnet run`; `sim` runs in virtual time, with no one at the keyboard",
+                    spec.name
+                ));
+            }
             let inputs = spec.input_keys();
             for (j, (_, key)) in inputs.iter().enumerate() {
                 subscribers.entry(key.clone()).or_default().push((i, j));

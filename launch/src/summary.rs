@@ -406,6 +406,12 @@ fn print_body(s: &Value, dir: &Path) {
             "avoidance_radius",
             "entered_avoidance_region",
             "certificate_holds",
+            "coordination_error_max",
+            "formation_error_max_all_slaves",
+            "min_agent_distance",
+            "min_obstacle_distance",
+            "force_reflection",
+            "final_q_v",
         ] {
             if !m[k].is_null() {
                 println!("  {k:30} {}", fmt_val(&m[k]));

@@ -14,6 +14,7 @@ mod container;
 mod node;
 mod recorder;
 mod signals;
+mod terminal;
 
 pub use clock::Clock;
 pub use container::container_main;

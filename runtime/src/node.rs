@@ -398,6 +398,11 @@ fn run_node_on_with<T: Transport>(
         packets: &mut packets,
         sent: &mut Vec::new(),
         lead: (DELIVERY_LEAD_NS as f64 * 1e-9 * graph.speed).min(logic.max_lead()),
+        terminal: if logic.wants_terminal() {
+            Some(crate::terminal::Terminal::open()?)
+        } else {
+            None
+        },
     };
     let exit = bus
         .with_reactor(&subs, &timer, |r| {
@@ -457,6 +462,8 @@ struct LoopCtx<'a> {
     sent: &'a mut Vec<(usize, Envelope, f64)>,
     /// [`DELIVERY_LEAD_NS`] in simulation seconds.
     lead: f64,
+    /// The operator's terminal, for a logic that reads it.
+    terminal: Option<crate::terminal::Terminal>,
 }
 
 fn node_loop<S: Subscriber, P: Publisher>(
@@ -475,6 +482,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
     let mut out: Vec<Emit> = Vec::new();
     let mut pending: Vec<(usize, Envelope)> = Vec::new();
     let mut late_in: Vec<u64> = vec![0; ins.len()];
+    let mut typed: Vec<u8> = Vec::new();
     let exit = loop {
         if stop_requested() {
             break "signal".to_string();
@@ -556,6 +564,12 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 }
                 pending = kept;
                 out.clear();
+                if let Some(term) = &cx.terminal {
+                    term.read_available(&mut typed);
+                    if !typed.is_empty() {
+                        logic.on_terminal(&typed);
+                    }
+                }
                 logic.on_tick(t, &mut out);
                 publish(&mut out, ports, t, cx);
                 cx.report.ticks += 1;

@@ -24,8 +24,8 @@ use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, 
 use crate::config::{ConfigError, Reader};
 use crate::graph::{Graph, NodeSpec};
 use crate::laws::smms::{
-    dissipation_conditions, haptic_passivity_conditions, Condition, PathOperator, PdGains,
-    VirtualHelicopter,
+    apply_key, dissipation_conditions, haptic_passivity_conditions, Condition, KeyDecoder,
+    PathOperator, PdGains, VirtualHelicopter,
 };
 use crate::msg::{Body, Envelope};
 use crate::net::JitterDist;
@@ -63,7 +63,21 @@ pub struct Formation {
 pub enum OperatorSpec {
     /// A scripted hand following waypoints with a bounded PD grip.
     Path(PathOperator),
+    /// A live operator at the terminal: the arrow and page keys move the
+    /// hand's commanded position by `step` metres a press (from q0); the
+    /// same bounded PD grip follows it.
+    Keyboard {
+        step: f64,
+        kp: Vec<f64>,
+        kd: Vec<f64>,
+        f_max: Vec<f64>,
+    },
 }
+
+/// The keyboard hand's grip when `operator = "keyboard"` gives no table:
+/// the scripted operator's of the Chapter 6 graphs (50 N/m, 2 N·s/m, 5 N)
+/// and 0.1 m a key press.
+const KEYBOARD_DEFAULT: (f64, f64, f64, f64) = (0.1, 50.0, 2.0, 5.0);
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct SmmsMasterSpec {
@@ -201,6 +215,41 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     if formations.is_empty() {
         return Err(r.error("formations", "missing (at least the formation at 0 s)"));
     }
+    let operator = if r.opt_str("operator").ok().flatten().as_deref() == Some("keyboard") {
+        let (step, kp, kd, f_max) = KEYBOARD_DEFAULT;
+        OperatorSpec::Keyboard {
+            step,
+            kp: vec![kp; DIM],
+            kd: vec![kd; DIM],
+            f_max: vec![f_max; DIM],
+        }
+    } else {
+        parse_operator(r)?
+    };
+    let downlink_every = r.opt_u64("downlink_every")?.unwrap_or(1);
+    if downlink_every == 0 {
+        return Err(r.error("downlink_every", "0: expected a number of ticks >= 1"));
+    }
+    let substeps = super::parse_substeps(r, 4)?;
+    Ok(Kind::new(SmmsMasterSpec {
+        slaves,
+        gains,
+        kd,
+        device_mass,
+        device_damping,
+        q0,
+        virtual_mass,
+        kp_bar,
+        kv_bar,
+        formations,
+        operator,
+        downlink_every,
+        substeps,
+    }))
+}
+
+/// The `operator` table: a scripted path or a keyboard hand.
+fn parse_operator(r: &Reader) -> Result<OperatorSpec, ConfigError> {
     let o = r.table("operator")?;
     let operator = match o.str("model")?.as_str() {
         "path" => {
@@ -229,34 +278,28 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
                 f_max,
             })
         }
+        "keyboard" => {
+            let step = o.positive("step")?;
+            OperatorSpec::Keyboard {
+                step,
+                kp: diag(&o, "kp", "the hand's stiffness must be > 0")?,
+                kd: o.vec_len("kd", DIM)?,
+                f_max: diag(
+                    &o,
+                    "f_max",
+                    "Theorem 6.2.2 (ii) assumes a bounded operator force",
+                )?,
+            }
+        }
         other => {
             return Err(o.error(
                 "model",
-                format!("unknown operator \"{other}\" (known: path)"),
+                format!("unknown operator \"{other}\" (known: path, keyboard)"),
             ))
         }
     };
     o.finish()?;
-    let downlink_every = r.opt_u64("downlink_every")?.unwrap_or(1);
-    if downlink_every == 0 {
-        return Err(r.error("downlink_every", "0: expected a number of ticks >= 1"));
-    }
-    let substeps = super::parse_substeps(r, 4)?;
-    Ok(Kind::new(SmmsMasterSpec {
-        slaves,
-        gains,
-        kd,
-        device_mass,
-        device_damping,
-        q0,
-        virtual_mass,
-        kp_bar,
-        kv_bar,
-        formations,
-        operator,
-        downlink_every,
-        substeps,
-    }))
+    Ok(operator)
 }
 
 /// The largest delay of the routes a key crossed on its way to `key`
@@ -458,6 +501,10 @@ pub struct SmmsMasterLogic {
     /// Each slave's state as it last arrived.
     slaves: Vec<Option<(Vec<f64>, Vec<f64>)>>,
     ticks: u64,
+    /// The hand: the scripted path, or for the keyboard operator a path of
+    /// one waypoint at the commanded position.
+    hand: PathOperator,
+    keys: KeyDecoder,
 }
 
 impl SmmsMasterLogic {
@@ -471,6 +518,16 @@ impl SmmsMasterLogic {
             qd_v: vec![0.0; DIM],
             slaves: vec![None; spec.slaves.len()],
             ticks: 0,
+            hand: match &spec.operator {
+                OperatorSpec::Path(p) => p.clone(),
+                OperatorSpec::Keyboard { kp, kd, f_max, .. } => PathOperator {
+                    path: vec![(0.0, spec.q0.clone())],
+                    kp: kp.clone(),
+                    kd: kd.clone(),
+                    f_max: f_max.clone(),
+                },
+            },
+            keys: KeyDecoder::default(),
             spec: spec.clone(),
         }
     }
@@ -479,6 +536,16 @@ impl SmmsMasterLogic {
 impl NodeLogic for SmmsMasterLogic {
     fn timing(&self) -> Option<LoopTiming> {
         Some(self.timing)
+    }
+    fn wants_terminal(&self) -> bool {
+        matches!(self.spec.operator, OperatorSpec::Keyboard { .. })
+    }
+    fn on_terminal(&mut self, bytes: &[u8]) {
+        if let OperatorSpec::Keyboard { step, .. } = self.spec.operator {
+            for k in self.keys.feed(bytes) {
+                apply_key(&mut self.hand.path[0].1, k, step);
+            }
+        }
     }
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
         match (&env.body, self.slaves.get_mut(input)) {
@@ -499,7 +566,7 @@ impl NodeLogic for SmmsMasterLogic {
         let f_c = self
             .v
             .coupling_on_master(&q_m, &qd_m, &self.q_v, &self.qd_v);
-        let OperatorSpec::Path(op) = &self.spec.operator;
+        let op = &self.hand;
         let f_h = op.force(t, &q_m, &qd_m);
         let gamma = self.spec.gamma_at(t).to_vec();
         if self.ticks % self.spec.downlink_every == 0 {

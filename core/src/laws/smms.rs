@@ -309,6 +309,75 @@ impl PathOperator {
     }
 }
 
+/// A key of the live operator (Section 6.5's operator holds the PHANTOM;
+/// here a terminal's keys move the hand's commanded position).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Key {
+    Up,
+    Down,
+    Left,
+    Right,
+    PageUp,
+    PageDown,
+}
+
+/// Turns the bytes a terminal sends into keys: the VT100/xterm sequences
+/// ESC [ A..D (arrows), ESC [ 5 ~ and ESC [ 6 ~ (page up/down), and their
+/// application-mode forms ESC O A..D. A sequence split across reads is
+/// kept until its end arrives; other bytes are ignored.
+#[derive(Debug, Default, Clone)]
+pub struct KeyDecoder {
+    pending: Vec<u8>,
+}
+
+impl KeyDecoder {
+    pub fn feed(&mut self, bytes: &[u8]) -> Vec<Key> {
+        let mut keys = Vec::new();
+        for &b in bytes {
+            if self.pending.is_empty() {
+                if b == 0x1b {
+                    self.pending.push(b);
+                }
+                continue;
+            }
+            self.pending.push(b);
+            let p = self.pending.as_slice();
+            let key = match p {
+                [0x1b, b'[' | b'O'] | [0x1b, b'[', b'5' | b'6'] => continue,
+                [0x1b, b'[' | b'O', b'A'] => Some(Key::Up),
+                [0x1b, b'[' | b'O', b'B'] => Some(Key::Down),
+                [0x1b, b'[' | b'O', b'C'] => Some(Key::Right),
+                [0x1b, b'[' | b'O', b'D'] => Some(Key::Left),
+                [0x1b, b'[', b'5', b'~'] => Some(Key::PageUp),
+                [0x1b, b'[', b'6', b'~'] => Some(Key::PageDown),
+                _ => None,
+            };
+            keys.extend(key);
+            self.pending.clear();
+            // an ESC that broke a sequence starts the next one
+            if b == 0x1b {
+                self.pending.push(b);
+            }
+        }
+        keys
+    }
+}
+
+/// The commanded position a key moves, in the room's frame (footnote 3 of
+/// Chapter 6: +x front, +y left, +z up): Up/Down = ±x, Left/Right = ±y,
+/// PageUp/PageDown = ±z, `step` metres a press.
+pub fn apply_key(position: &mut [f64], key: Key, step: f64) {
+    let (axis, sign) = match key {
+        Key::Up => (0, 1.0),
+        Key::Down => (0, -1.0),
+        Key::Left => (1, 1.0),
+        Key::Right => (1, -1.0),
+        Key::PageUp => (2, 1.0),
+        Key::PageDown => (2, -1.0),
+    };
+    position[axis] += sign * step;
+}
+
 /// One condition of a certificate: `lhs >= rhs` must hold.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Condition {
@@ -600,6 +669,28 @@ mod tests {
         assert_eq!(
             h.iter().map(|c| c.holds).collect::<Vec<_>>(),
             vec![true, false, false]
+        );
+    }
+
+    #[test]
+    fn keys_from_terminal_bytes() {
+        let mut d = KeyDecoder::default();
+        assert_eq!(
+            d.feed(b"\x1b[A\x1b[Dx\x1bOB"),
+            vec![Key::Up, Key::Left, Key::Down]
+        );
+        // split across reads
+        assert_eq!(d.feed(b"\x1b[5"), vec![]);
+        assert_eq!(d.feed(b"~\x1b"), vec![Key::PageUp]);
+        assert_eq!(d.feed(b"[6~"), vec![Key::PageDown]);
+        // a broken sequence is dropped, the ESC that broke it starts anew
+        assert_eq!(d.feed(b"\x1b[Z\x1b\x1b[C"), vec![Key::Right]);
+        let mut p = vec![0.0, 0.0, 1.0];
+        for k in [Key::Up, Key::Up, Key::Right, Key::PageDown] {
+            apply_key(&mut p, k, 0.1);
+        }
+        assert!(
+            (p[0] - 0.2).abs() < 1e-12 && (p[1] + 0.1).abs() < 1e-12 && (p[2] - 0.9).abs() < 1e-12
         );
     }
 }
