@@ -203,8 +203,22 @@ fn experiment_1_as_processes() {
     );
     let t = &r["timing"];
     assert_eq!(t["dropped"], 0, "{t}");
-    for n in ["master", "heli1", "pd1", "pd2"] {
-        let p = &t["nodes"][n]["period_error_us"];
+    // the haptic loop at 1 kHz, the MoCap at 120 Hz, the slaves at 40 Hz:
+    // every tick of the 15 s ran, and its lateness is measured
+    for (n, hz) in [
+        ("master", 1000.0),
+        ("heli1", 120.0),
+        ("pd1", 40.0),
+        ("pd2", 40.0),
+    ] {
+        let node = &t["nodes"][n];
+        assert_eq!(f(&node["rate_hz"]), hz, "{n}: {node}");
+        let ticks = f(&node["ticks"]);
+        assert!(
+            (ticks - hz * 15.0).abs() <= 1.0,
+            "{n}: {ticks} ticks at {hz} Hz in 15 s"
+        );
+        let p = &node["period_error_us"];
         assert!(f(&p["p99"]) >= f(&p["p50"]), "{n}: {p}");
     }
     let last_q = |dir: &std::path::Path, h: &str| -> Vec<f64> {

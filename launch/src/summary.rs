@@ -74,10 +74,13 @@ pub fn metrics(g: &Graph, src: &dyn SeriesSource) -> Value {
 pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
     let mut nodes = Map::new();
     for (name, r) in reports {
+        // the configured loop rate (simulation Hz), beside the ticks it ran
+        let rate = g.node(name).and_then(|n| n.period()).map(|p| 1.0 / p);
         nodes.insert(
             name.clone(),
             json!({
                 "period_error_us": { "p50": r.period_error_us.p50, "p99": r.period_error_us.p99, "max": r.period_error_us.max, "n": r.period_error_us.n },
+                "rate_hz": rate,
                 "ticks": r.ticks,
                 "overruns": r.overruns,
                 "cpu_s": r.cpu_s,

@@ -2,7 +2,7 @@
 //! as PNG and SVG. Text is set in DejaVu Sans (embedded, so no system font
 //! is needed).
 
-use lagnet::graph::FigureSpec;
+use lagnet::graph::{CircleSource, FigureSpec};
 use lagnet::metrics::Series;
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -123,26 +123,38 @@ fn outlines<'a>(
         });
     }
     for c in &fig.circles {
-        let data = load(&c.key)?;
-        let (x, y, r, t) = (
-            column(fig, &data, &c.key, &c.x)?,
-            column(fig, &data, &c.key, &c.y)?,
-            column(fig, &data, &c.key, &c.radius)?,
-            column(fig, &data, &c.key, "t")?,
-        );
-        let row = sample_at(&data, t, c.at).ok_or_else(|| {
-            format!(
-                "figure {}: topic {} has no sample for a circle",
-                fig.file, c.key
-            )
-        })?;
-        let (cx, cy, rad) = (row[x], row[y], row[r]);
-        if !(cx.is_finite() && cy.is_finite() && rad.is_finite() && rad >= 0.0) {
-            return Err(format!(
-                "figure {}: circle of {} is not finite",
-                fig.file, c.key
-            ));
-        }
+        let (cx, cy, rad) = match &c.source {
+            CircleSource::Fixed { x, y, radius } => (*x, *y, *radius),
+            CircleSource::Recorded {
+                key,
+                x,
+                y,
+                radius,
+                at,
+            } => {
+                let data = load(key)?;
+                let (x, y, r, t) = (
+                    column(fig, &data, key, x)?,
+                    column(fig, &data, key, y)?,
+                    column(fig, &data, key, radius)?,
+                    column(fig, &data, key, "t")?,
+                );
+                let row = sample_at(&data, t, *at).ok_or_else(|| {
+                    format!(
+                        "figure {}: topic {key} has no sample for a circle",
+                        fig.file
+                    )
+                })?;
+                let (cx, cy, rad) = (row[x], row[y], row[r]);
+                if !(cx.is_finite() && cy.is_finite() && rad.is_finite() && rad >= 0.0) {
+                    return Err(format!(
+                        "figure {}: circle of {key} is not finite",
+                        fig.file
+                    ));
+                }
+                (cx, cy, rad)
+            }
+        };
         let points = (0..=96)
             .map(|k| {
                 let a = k as f64 / 96.0 * std::f64::consts::TAU;

@@ -73,16 +73,30 @@ pub struct FigureSpec {
 
 /// A circle of recorded radius around a recorded point, both fields of
 /// one sample of one topic (nearest to `at`; default the last): e.g. an
-/// agent's avoidance and conflict radii from its monitor (Fig. 7.4).
+/// agent's avoidance and conflict radii from its monitor (Fig. 7.4). With
+/// no `key`, `x`, `y` and `radius` are numbers: a fixed circle (an
+/// obstacle of Figs 6.8-6.10).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CircleSpec {
-    pub key: String,
-    pub x: String,
-    pub y: String,
-    pub radius: String,
-    pub at: Option<f64>,
+    pub source: CircleSource,
     pub label: String,
     pub dashed: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum CircleSource {
+    Recorded {
+        key: String,
+        x: String,
+        y: String,
+        radius: String,
+        at: Option<f64>,
+    },
+    Fixed {
+        x: f64,
+        y: f64,
+        radius: f64,
+    },
 }
 
 /// A closed outline whose vertices are recorded fields of one topic at one
@@ -646,24 +660,41 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         }
         let mut circles = Vec::new();
         for c in f.tables("circles")? {
-            let key = c.str("key")?;
-            if !producers.contains_key(&key) {
-                return Err(c.error("key", format!("no node or route publishes key {key}")));
-            }
-            let at = c.opt_f64("at")?;
-            if let Some(a) = at {
-                if !(a.is_finite() && a >= 0.0) {
-                    return Err(c.error("at", "expected a simulated time >= 0 (s)"));
+            let source = match c.opt_str("key")? {
+                None => {
+                    let radius = c.f64("radius")?;
+                    if !(radius.is_finite() && radius > 0.0) {
+                        return Err(c.error("radius", "expected a radius > 0 (m)"));
+                    }
+                    CircleSource::Fixed {
+                        x: c.f64("x")?,
+                        y: c.f64("y")?,
+                        radius,
+                    }
                 }
-            }
+                Some(key) => {
+                    if !producers.contains_key(&key) {
+                        return Err(c.error("key", format!("no node or route publishes key {key}")));
+                    }
+                    let at = c.opt_f64("at")?;
+                    if let Some(a) = at {
+                        if !(a.is_finite() && a >= 0.0) {
+                            return Err(c.error("at", "expected a simulated time >= 0 (s)"));
+                        }
+                    }
+                    CircleSource::Recorded {
+                        x: c.str("x")?,
+                        y: c.str("y")?,
+                        radius: c.str("radius")?,
+                        key,
+                        at,
+                    }
+                }
+            };
             circles.push(CircleSpec {
-                x: c.str("x")?,
-                y: c.str("y")?,
-                radius: c.str("radius")?,
+                source,
                 label: c.opt_str("label")?.unwrap_or_default(),
                 dashed: c.opt_bool("dashed")?.unwrap_or(false),
-                key,
-                at,
             });
             c.finish()?;
         }
