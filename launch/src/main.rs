@@ -154,6 +154,10 @@ pub struct RunArgs {
     /// to the run's topics need to know it).
     #[arg(long)]
     pub run_id: Option<String>,
+    /// Replace the files of an earlier run in `--out` (only a lagnet run
+    /// directory; without it a non-empty directory is refused).
+    #[arg(long)]
+    pub force: bool,
 }
 
 /// Load and validate a graph with the command-line overrides applied.

@@ -105,18 +105,24 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         Some(r) if !lagnet_transport::valid_run_id(r) => {
             return Err(format!("--run-id {r}: use 1-48 letters, digits or '-'"))
         }
-        Some(r) if !lagnet_transport::processes_of_run(r).is_empty() => {
-            return Err(format!("--run-id {r}: a run with this id is still running"))
-        }
         Some(r) => r.clone(),
         None => summary::new_run_id(),
     };
+    // The run id is this launcher's until it returns: claimed atomically
+    // (two launchers given the same id cannot both pass), then checked for
+    // processes of an earlier run with that id still alive.
+    let _claim = lagnet_transport::claim_run(&run_id).map_err(|e| format!("--run-id: {e}"))?;
+    if !lagnet_transport::processes_of_run(&run_id).is_empty() {
+        return Err(format!(
+            "--run-id {run_id}: processes of an earlier run with this id are still alive"
+        ));
+    }
     // Files of runs whose launcher was killed (-9) before it could clean up.
     for stale in lagnet_transport::sweep_stale_runs() {
         eprintln!("lagnet: removed stale shared memory of run {stale}");
     }
     let dir = summary::out_dir(&a.out, &g, &run_id);
-    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let _out = summary::claim_out_dir(&dir, a.force)?;
     let resolved = dir.join("graph.resolved.json");
     std::fs::write(&resolved, serde_json::to_string_pretty(&g).expect("json"))
         .map_err(|e| format!("{}: {e}", resolved.display()))?;
@@ -224,7 +230,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     if code != 0 {
         eprintln!("lagnet: {status}");
     }
-    Ok(code)
+    Ok(summary::exit_code(&s, &g, code))
 }
 
 /// One process of a run: a node, or the recorder.

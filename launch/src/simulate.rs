@@ -88,21 +88,14 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     let g = crate::load(&a.check, a.speed, a.duration, a.seed)?;
     let run_id = summary::new_run_id();
     let dir = summary::out_dir(&a.out, &g, &run_id);
-    std::fs::create_dir_all(&dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    // held until the summary is written: no other run writes here meanwhile,
+    // and nothing of an earlier one is left (see `claim_out_dir`)
+    let _out = summary::claim_out_dir(&dir, a.force)?;
     std::fs::write(
         dir.join("graph.resolved.json"),
         serde_json::to_string_pretty(&g).expect("json"),
     )
     .map_err(|e| e.to_string())?;
-    // an old run's exports must not survive in a reused directory
-    if let Ok(rd) = std::fs::read_dir(&dir) {
-        for e in rd.flatten() {
-            let n = e.file_name().to_string_lossy().to_string();
-            if n.ends_with(".csv") || n == lagnet_record::RECORDING_FILE {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
-    }
     let t0 = std::time::Instant::now();
     let mut simr = Simulator::new(&g)?;
     let mut rec = Recorders {
@@ -175,5 +168,5 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     } else {
         summary::print(&s, &dir);
     }
-    Ok(0)
+    Ok(summary::exit_code(&s, &g, 0))
 }

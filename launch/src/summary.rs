@@ -47,6 +47,70 @@ pub fn out_dir(requested: &Option<PathBuf>, g: &Graph, run_id: &str) -> PathBuf 
         .unwrap_or_else(|| PathBuf::from(format!("runs/{}-{}-{run_id}", timestamp(), g.name)))
 }
 
+/// The lock file a run holds in its directory while it writes there.
+pub const OUT_LOCK: &str = ".lagnet.lock";
+
+/// Take the run directory `dir` for this run: created if absent, locked
+/// for as long as the returned lock lives (a second run into it is
+/// refused), and new or empty, so that nothing of an earlier run mixes in.
+/// `force` replaces an earlier run's files, and only in a lagnet run
+/// directory (one with a `graph.resolved.json` or `summary.json`).
+pub fn claim_out_dir(dir: &Path, force: bool) -> Result<lagnet_transport::FileLock, String> {
+    use lagnet_transport::{ClaimError, FileLock};
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let lock = FileLock::try_claim(&dir.join(OUT_LOCK)).map_err(|e| match e {
+        ClaimError::Held(pid) => format!(
+            "{}: another run{} is writing into this directory",
+            dir.display(),
+            pid.map_or(String::new(), |p| format!(" (pid {p})"))
+        ),
+        ClaimError::Io(e) => e,
+    })?;
+    let others: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| format!("{}: {e}", dir.display()))?
+        .flatten()
+        .filter(|e| e.file_name() != OUT_LOCK)
+        .map(|e| e.path())
+        .collect();
+    if others.is_empty() {
+        return Ok(lock);
+    }
+    let is_run_dir = ["graph.resolved.json", "summary.json"]
+        .iter()
+        .any(|f| dir.join(f).exists());
+    if !force {
+        return Err(format!(
+            "{}: the directory is not empty{}: choose a new --out, or add --force to replace {}",
+            dir.display(),
+            if is_run_dir {
+                " (an earlier run's files)"
+            } else {
+                ""
+            },
+            if is_run_dir {
+                "that run"
+            } else {
+                "its contents (refused: not a lagnet run directory)"
+            }
+        ));
+    }
+    if !is_run_dir {
+        return Err(format!(
+            "{}: --force replaces only a lagnet run directory, and this one has no graph.resolved.json or summary.json",
+            dir.display()
+        ));
+    }
+    for p in others {
+        let r = if p.is_dir() {
+            std::fs::remove_dir_all(&p)
+        } else {
+            std::fs::remove_file(&p)
+        };
+        r.map_err(|e| format!("{}: {e}", p.display()))?;
+    }
+    Ok(lock)
+}
+
 fn read_series(dir: &Path, node: &str, port: &str) -> Result<Series, String> {
     let p = dir.join(format!("{node}.{port}.csv"));
     let text = std::fs::read_to_string(&p).map_err(|e| format!("{}: {e}", p.display()))?;
@@ -251,10 +315,77 @@ pub fn write(
         "recording": recording,
         "plots": plots,
     });
+    let mut s = s;
+    let (v, reasons) = verdict(&s, g);
+    s["verdict"] = json!({ "verdict": v, "reasons": reasons });
     let p = dir.join("summary.json");
     std::fs::write(&p, serde_json::to_string_pretty(&s).expect("json"))
         .map_err(|e| format!("{}: {e}", p.display()))?;
     Ok(s)
+}
+
+/// The run's verdict from its summary (see [`lagnet::graph::VerdictPolicy`]):
+/// `ok`, `degraded` or `failed`, with every reason found.
+pub fn verdict(s: &Value, g: &Graph) -> (&'static str, Vec<String>) {
+    let mut failed = Vec::new();
+    let mut degraded = Vec::new();
+    if let Some(st) = s["status"].as_str().filter(|st| *st != "ok") {
+        failed.push(format!("status: {st}"));
+    }
+    if let Some(e) = s["metrics"]["error"].as_str() {
+        degraded.push(format!("the metrics could not be computed: {e}"));
+    }
+    if let Some(e) = s["plots"]["error"].as_str() {
+        degraded.push(format!("the figures could not be drawn: {e}"));
+    }
+    let t = &s["timing"];
+    let count = |v: &Value| v.as_u64().unwrap_or(0);
+    if count(&t["dropped"]) > 0 {
+        degraded.push(format!(
+            "{} messages lost between nodes (outside the configured impairments)",
+            t["dropped"]
+        ));
+    }
+    if count(&t["malformed"]) > 0 {
+        degraded.push(format!("{} malformed messages", t["malformed"]));
+    }
+    for (name, n) in t["nodes"].as_object().into_iter().flatten() {
+        let (ticks, over) = (count(&n["ticks"]), count(&n["overruns"]));
+        if ticks > 0 && over as f64 > g.verdict.max_missed * ticks as f64 {
+            degraded.push(format!(
+                "node {name} missed {over} of {ticks} deadlines ({:.2} %, more than {} %)",
+                100.0 * over as f64 / ticks as f64,
+                100.0 * g.verdict.max_missed
+            ));
+        }
+    }
+    if count(&s["recording"]["missed"]) > 0 {
+        degraded.push(format!(
+            "the recorder missed {} messages",
+            s["recording"]["missed"]
+        ));
+    }
+    if !failed.is_empty() {
+        failed.extend(degraded);
+        ("failed", failed)
+    } else if !degraded.is_empty() {
+        ("degraded", degraded)
+    } else {
+        ("ok", Vec::new())
+    }
+}
+
+/// The exit code of a finished run: the launcher's own (a failure, 1)
+/// unless 0; else the verdict's (`degraded_exit` for a degraded run).
+pub fn exit_code(s: &Value, g: &Graph, launcher: u8) -> u8 {
+    if launcher != 0 {
+        return launcher;
+    }
+    match s["verdict"]["verdict"].as_str() {
+        Some("failed") => 1,
+        Some("degraded") => g.verdict.degraded_exit,
+        _ => 0,
+    }
 }
 
 /// The recorded series of a run-relative key: the CSV of the node port
@@ -384,6 +515,15 @@ fn print_body(s: &Value, dir: &Path) {
         s["mode"].as_str().unwrap_or(""),
         s["status"].as_str().unwrap_or("")
     );
+    match s["verdict"]["verdict"].as_str() {
+        Some("ok") | None => {}
+        Some(v) => {
+            println!("  verdict {v}:");
+            for r in s["verdict"]["reasons"].as_array().into_iter().flatten() {
+                println!("    - {}", r.as_str().unwrap_or(""));
+            }
+        }
+    }
     let m = &s["metrics"];
     if !m.is_null() {
         for k in [

@@ -17,9 +17,11 @@
 //!   CLOCK_MONOTONIC deadline and attached to the same WaitSet.
 
 pub mod capacity;
+mod claim;
 mod iox;
 mod timer;
 
+pub use claim::{claim_run, run_claim_path, run_is_claimed, ClaimError, FileLock};
 pub use iox::{
     run_config, run_prefix, run_root, Bus, IoxReactor, Pub, Sub, ROOT, SUBSCRIBER_BUFFER,
 };
@@ -316,7 +318,12 @@ pub fn processes_of_run(run: &str) -> Vec<u32> {
 pub fn sweep_stale_runs() -> Vec<String> {
     let mut swept = Vec::new();
     for run in runs_on_disk() {
-        if valid_run_id(&run) && processes_of_run(&run).is_empty() && cleanup_run(&run).is_ok() {
+        // a run claimed by a live launcher may not have started its nodes yet
+        if valid_run_id(&run)
+            && !run_is_claimed(&run)
+            && processes_of_run(&run).is_empty()
+            && cleanup_run(&run).is_ok()
+        {
             swept.push(run);
         }
     }

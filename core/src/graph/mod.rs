@@ -29,6 +29,28 @@ pub enum ExitPolicy {
     StopAll,
 }
 
+/// When a run that ended is not `ok` (`[verdict]`): it is `degraded` when
+/// a node missed more than `max_missed` of its deadlines, messages were
+/// lost between nodes outside the configured impairments, messages were
+/// malformed, the recorder missed messages, or a metric or figure could
+/// not be computed; `failed` when a node failed or the run was stopped.
+/// A degraded run exits with `degraded_exit` (default 0; the launcher's
+/// failures use 1).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct VerdictPolicy {
+    pub max_missed: f64,
+    pub degraded_exit: u8,
+}
+
+impl Default for VerdictPolicy {
+    fn default() -> Self {
+        Self {
+            max_missed: 0.01,
+            degraded_exit: 0,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Graph {
     pub name: String,
@@ -40,6 +62,8 @@ pub struct Graph {
     pub speed: f64,
     pub seed: u64,
     pub on_node_exit: ExitPolicy,
+    #[serde(default)]
+    pub verdict: VerdictPolicy,
     pub metrics: Option<MetricsSpec>,
     pub nodes: Vec<NodeSpec>,
     /// The `--set` overrides that were applied, for the record.
@@ -265,6 +289,7 @@ pub fn check_speed(speed: f64, duration: f64) -> Result<(), String> {
 pub const TOP_LEVEL: &[&str] = &[
     "scenario",
     "supervision",
+    "verdict",
     "metrics",
     "nodes",
     "figures",
@@ -465,6 +490,30 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
     sc.opt_str("source")?; // free text: the dissertation section reproduced
     sc.finish()?;
 
+    let verdict = match top.opt_table("verdict")? {
+        None => VerdictPolicy::default(),
+        Some(v) => {
+            let max_missed = v.f64_or("max_missed", 0.01)?;
+            if !(0.0..=1.0).contains(&max_missed) {
+                return Err(v.error(
+                    "max_missed",
+                    format!("{max_missed}: a fraction of a node's deadlines, 0..=1"),
+                ));
+            }
+            let degraded_exit = v.opt_u64("degraded_exit")?.unwrap_or(0);
+            if degraded_exit == 1 || degraded_exit > 125 {
+                return Err(v.error(
+                    "degraded_exit",
+                    format!("{degraded_exit}: 0 (a degraded run exits like an ok one) or 2..=125 (1 is a failed run's)"),
+                ));
+            }
+            v.finish()?;
+            VerdictPolicy {
+                max_missed,
+                degraded_exit: degraded_exit as u8,
+            }
+        }
+    };
     let on_node_exit = match top.opt_table("supervision")? {
         None => ExitPolicy::StopAll,
         Some(s) => {
@@ -748,6 +797,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         speed,
         seed,
         on_node_exit,
+        verdict,
         metrics,
         nodes,
         overrides: vec![],
