@@ -9,6 +9,12 @@ use std::sync::Arc;
 use toml::de::{DeTable, DeValue};
 use toml::Spanned;
 
+/// The largest magnitude of any number in a graph file. Far beyond every
+/// physical quantity lagnet models, and far enough below f64's range that
+/// squares and products of such numbers stay finite (a state of 1e308
+/// overflows the first step of an integrator).
+pub const MAX_MAGNITUDE: f64 = 1e12;
+
 /// Where a value was written.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Origin {
@@ -402,6 +408,15 @@ impl<'a> Reader<'a> {
                 origin: item.origin.clone(),
                 field: self.field(key),
                 message: format!("{x} is not a finite number"),
+            });
+        }
+        if x.abs() > MAX_MAGNITUDE {
+            return Err(ConfigError {
+                origin: item.origin.clone(),
+                field: self.field(key),
+                message: format!(
+                    "{x:e} is out of range: a graph's numbers are at most {MAX_MAGNITUDE:e} in magnitude"
+                ),
             });
         }
         Ok(x)

@@ -442,8 +442,13 @@ fn natural_key(s: &str) -> Vec<(String, u64)> {
     out
 }
 
+/// The longest scenario, node, process or figure name (characters): a
+/// name becomes part of keys, file names and iceoryx2 service names.
+pub const MAX_NAME: usize = 64;
+
 pub fn valid_name(s: &str) -> bool {
     !s.is_empty()
+        && s.len() <= MAX_NAME
         && s.chars()
             .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-')
 }
@@ -475,7 +480,10 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
     let sc = top.table("scenario")?;
     let name = sc.str("name")?;
     if !valid_name(&name) {
-        return Err(sc.error("name", "use lowercase letters, digits, '_' or '-'"));
+        return Err(sc.error(
+            "name",
+            "use at most 64 lowercase letters, digits, '_' or '-'",
+        ));
     }
     let title = sc.opt_str("title")?.unwrap_or_default();
     let duration = sc.f64("duration")?;
@@ -548,7 +556,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         if !valid_name(n) || n.starts_with('_') {
             return Err(r.error(
                 "",
-                format!("node name \"{n}\": use lowercase letters, digits, '_' or '-', starting with a letter or digit"),
+                format!("node name \"{n}\": use at most {MAX_NAME} lowercase letters, digits, '_' or '-', starting with a letter or digit"),
             ));
         }
         readers.push((n.clone(), r));
@@ -579,7 +587,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             if !valid_name(p) {
                 return Err(r.error(
                     "process",
-                    format!("process name \"{p}\": use lowercase letters, digits, '_' or '-'"),
+                    format!("process name \"{p}\": use at most {MAX_NAME} lowercase letters, digits, '_' or '-'"),
                 ));
             }
         }
@@ -636,7 +644,10 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
     for f in top.tables("figures")? {
         let file = f.str("file")?;
         if !valid_name(&file) {
-            return Err(f.error("file", "use lowercase letters, digits, '_' or '-'"));
+            return Err(f.error(
+                "file",
+                "use at most 64 lowercase letters, digits, '_' or '-'",
+            ));
         }
         let mut series = Vec::new();
         for s in f.tables("series")? {

@@ -15,6 +15,9 @@ fn probability(r: &Reader, key: &str) -> Result<f64, ConfigError> {
     Ok(p)
 }
 
+/// The longest delay a route may have (s).
+pub const MAX_DELAY: f64 = 1e7;
+
 pub fn parse_impairments(s: &Reader, read: &FileReader) -> Result<Impairments, ConfigError> {
     let delay = if s.is_table("delay") {
         let d = s.table("delay")?;
@@ -90,6 +93,17 @@ pub fn parse_impairments(s: &Reader, read: &FileReader) -> Result<Impairments, C
         }
         DelayModel::Constant(v)
     };
+    // the longest run is 1e7 s (`graph::check_duration`): a delay beyond it
+    // delivers nothing and is a typo
+    if delay.max_delay() > MAX_DELAY {
+        return Err(s.error(
+            "delay",
+            format!(
+                "up to {:e} s: a delay is at most {MAX_DELAY:e} s (the longest run)",
+                delay.max_delay()
+            ),
+        ));
+    }
     let jitter = match s.opt_table("jitter")? {
         None => None,
         Some(j) => {
