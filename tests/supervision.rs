@@ -148,6 +148,23 @@ fn a_crashed_node_stops_the_graph_and_is_named() {
     );
     let s = summary(&dir);
     assert!(s["status"].as_str().unwrap().starts_with("failed"));
+    assert_eq!(s["verdict"]["verdict"], "failed", "{}", s["verdict"]);
+    // the killed plant wrote no report: the route into it has no ages
+    // measured, and says so (null, printed "unknown"), not 0
+    let into_plant = s["timing"]["routes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| {
+            r["to"]
+                .as_str()
+                .is_some_and(|k| k.starts_with("controller/"))
+        })
+        .expect("the route into the plant");
+    assert!(
+        into_plant["age_beyond_delay_us"]["p50"].is_null(),
+        "{into_plant}"
+    );
     for n in s["nodes"].as_array().unwrap() {
         if n["name"] != "plant" {
             assert_eq!(

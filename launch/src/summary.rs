@@ -134,6 +134,22 @@ pub fn metrics(g: &Graph, src: &dyn SeriesSource) -> Value {
     lagnet::kinds::compute_metrics(m, g, src).unwrap_or_else(|e| json!({ "error": e }))
 }
 
+/// Percentiles as JSON; with no samples (a node that died before its
+/// first tick, a route into a dead node) every figure is null, printed
+/// "unknown": never a 0 that reads as measured.
+fn pct(p: &lagnet::stats::Percentiles) -> Value {
+    if p.n == 0 {
+        return json!({ "p50": null, "p99": null, "max": null, "n": 0 });
+    }
+    json!({ "p50": p.p50, "p99": p.p99, "max": p.max, "n": p.n })
+}
+
+/// A figure of microseconds, or "unknown".
+fn us(v: &Value) -> String {
+    v.as_f64()
+        .map_or_else(|| "unknown".to_string(), |x| format!("{x:.1} us"))
+}
+
 /// Timing and loss figures from the nodes' reports (`run` mode).
 pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
     let mut nodes = Map::new();
@@ -143,7 +159,7 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
         nodes.insert(
             name.clone(),
             json!({
-                "period_error_us": { "p50": r.period_error_us.p50, "p99": r.period_error_us.p99, "max": r.period_error_us.max, "n": r.period_error_us.n },
+                "period_error_us": pct(&r.period_error_us),
                 "rate_hz": rate,
                 "ticks": r.ticks,
                 "overruns": r.overruns,
@@ -181,7 +197,7 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
                 refused += inp.refused;
                 edges.push(json!({ "key": key, "from": n.name, "to": reader, "sent": sent, "received": inp.received, "dropped": lost,
                     "malformed": inp.malformed, "version_mismatch": inp.version_mismatch, "refused": inp.refused,
-                    "age_beyond_due_us": { "p50": inp.age_beyond_due_us.p50, "p99": inp.age_beyond_due_us.p99, "max": inp.age_beyond_due_us.max } }));
+                    "age_beyond_due_us": pct(&inp.age_beyond_due_us) }));
             }
         }
     }
@@ -211,9 +227,9 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
             routes.push(json!({
                 "channel": n.name, "from": route.from, "to": route.to, "delay_s": delay_json(&route.imp.delay),
                 "received": received, "delivered": delivered, "in_flight_at_end": received.saturating_sub(delivered),
-                "delivery_error_us": { "p50": d.p50, "p99": d.p99, "max": d.max },
+                "delivery_error_us": pct(&d),
                 // negative: sent ahead of due by the channel, held by the reader
-                "age_beyond_delay_us": { "p50": age.p50, "p99": age.p99, "max": age.max },
+                "age_beyond_delay_us": pct(&age),
                 "late": late,
             }));
         }
@@ -261,8 +277,7 @@ pub fn channel_routes(
                     .get(&format!("route{i}"))
                     .cloned()
                     .unwrap_or_default();
-                r["delivery_error_us"] =
-                    json!({ "p50": d.p50, "p99": d.p99, "max": d.max, "n": d.n });
+                r["delivery_error_us"] = pct(&d);
             }
             if let Some(m) = r["energy"]["min"].as_f64() {
                 energy_min = Some(energy_min.map_or(m, |e: f64| e.min(m)));
@@ -591,24 +606,24 @@ fn print_body(s: &Value, dir: &Path) {
     let t = &s["timing"];
     if let Some(nodes) = t["nodes"].as_object() {
         for (n, v) in nodes {
-            if v["period_error_us"]["n"].as_u64().unwrap_or(0) == 0 {
+            if v["rate_hz"].is_null() {
                 continue; // event-driven (a channel): no loop to time
             }
             println!(
-                "  loop {n:10} period error p50 {:>8.1} us  p99 {:>8.1} us  overruns {}",
-                v["period_error_us"]["p50"].as_f64().unwrap_or(f64::NAN),
-                v["period_error_us"]["p99"].as_f64().unwrap_or(f64::NAN),
+                "  loop {n:10} period error p50 {:>10}  p99 {:>10}  overruns {}",
+                us(&v["period_error_us"]["p50"]),
+                us(&v["period_error_us"]["p99"]),
                 v["overruns"]
             );
         }
         for r in t["routes"].as_array().into_iter().flatten() {
             println!(
-                "  route {} -> {} ({} s): age beyond delay p50 {:.1} us p99 {:.1} us, {} late",
+                "  route {} -> {} ({} s): age beyond delay p50 {} p99 {}, {} late",
                 r["from"].as_str().unwrap_or(""),
                 r["to"].as_str().unwrap_or(""),
                 r["delay_s"],
-                r["age_beyond_delay_us"]["p50"].as_f64().unwrap_or(f64::NAN),
-                r["age_beyond_delay_us"]["p99"].as_f64().unwrap_or(f64::NAN),
+                us(&r["age_beyond_delay_us"]["p50"]),
+                us(&r["age_beyond_delay_us"]["p99"]),
                 r["late"]
             );
         }
