@@ -216,10 +216,14 @@ fn ctrl_c_stops_every_node_cleanly() {
     std::thread::sleep(Duration::from_millis(800));
     // SAFETY: signalling a process this test started.
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
-    let (code, _) = finish(child);
+    let (code, err) = finish(child);
     assert_eq!(code, 130);
     let s = summary(&dir);
     assert_eq!(s["status"], "interrupted");
+    // the recorder stops after the nodes and records their last samples:
+    // no false "fell behind"
+    assert_eq!(s["recording"]["missed"], 0, "{}", s["recording"]);
+    assert!(!err.contains("fell behind"), "{err}");
     for n in s["nodes"].as_array().unwrap() {
         assert_eq!(n["exit_status"], "exit code 0", "{n}");
         assert_eq!(n["exit_reason"], "signal", "{n}");

@@ -70,22 +70,8 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
     let mut last_seq: Vec<Option<u64>> = vec![None; keys.len()];
     let mut gaps: Vec<u64> = vec![0; keys.len()];
     let end_ns = clock.deadline_ns(g.duration) + DRAIN_NS;
-    let exit = bus.with_reactor(&subs, &timer, |r| loop {
-        if stop_requested() {
-            break "signal";
-        }
-        if unsafe { libc::getppid() } != parent {
-            break "launcher-gone";
-        }
-        if monotonic_ns() >= end_ns {
-            break "duration";
-        }
-        // Polled every 10 ms (wall): no publisher has to wake the recorder,
-        // and 10 ms of the fastest topic (1 kHz) is far within its queue.
-        timer.arm_at(end_ns.min(monotonic_ns() + POLL_NS));
-        if let Ok(Wake::Interrupted) | Err(_) = r.wait(Duration::from_millis(50)) {
-            continue;
-        }
+    // Everything queued on every topic, into the recording.
+    let mut drain_all = || {
         for (i, s) in subs.iter().enumerate() {
             let res = s.drain(&mut |bytes| match Envelope::decode(bytes) {
                 Ok(env) => {
@@ -114,8 +100,32 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
                 error.get_or_insert(e.to_string());
             }
         }
-    })
-    .map_err(|e| e.to_string())?;
+    };
+    let exit = bus
+        .with_reactor(&subs, &timer, |r| loop {
+            if stop_requested() {
+                break "signal";
+            }
+            if unsafe { libc::getppid() } != parent {
+                break "launcher-gone";
+            }
+            if monotonic_ns() >= end_ns {
+                break "duration";
+            }
+            // Polled every 10 ms (wall): no publisher has to wake the recorder,
+            // and 10 ms of the fastest topic (1 kHz) is far within its queue.
+            timer.arm_at(end_ns.min(monotonic_ns() + POLL_NS));
+            if let Ok(Wake::Interrupted) | Err(_) = r.wait(Duration::from_millis(50)) {
+                continue;
+            }
+            drain_all();
+        })
+        .map_err(|e| e.to_string())?;
+    // Stopped by a signal: the launcher stops the recorder after every
+    // node has exited, so what is still queued is the nodes' last samples.
+    if exit != "launcher-gone" {
+        drain_all();
+    }
     let counts = rec.finish()?;
     let per_key: BTreeMap<String, u64> = keys
         .iter()

@@ -499,8 +499,27 @@ async fn supervise(
     Ok((status, code, procs, startup_s))
 }
 
+/// Stop every process still running: the nodes first, then the recorder,
+/// so that it records the nodes' last samples before it stops (stopping
+/// them together lost those samples and gave a false "fell behind").
 async fn stop_all(procs: &mut [Proc], rx: &mut mpsc::UnboundedReceiver<Ev>, clock: &Clock) {
-    for p in procs.iter_mut() {
+    for recorder_phase in [false, true] {
+        stop_some(procs, rx, clock, |p| (p.name == RECORDER) == recorder_phase).await;
+    }
+}
+
+/// The name of the recorder's process among a run's processes.
+const RECORDER: &str = "recorder";
+
+async fn stop_some(
+    procs: &mut [Proc],
+    rx: &mut mpsc::UnboundedReceiver<Ev>,
+    clock: &Clock,
+    which: impl Fn(&Proc) -> bool,
+) {
+    let picked: Vec<usize> = (0..procs.len()).filter(|&i| which(&procs[i])).collect();
+    for &i in &picked {
+        let p = &mut procs[i];
         p.stdin = None; // EOF: the node's watchdog stops it
         if p.status.is_none() && p.pid != 0 {
             // SAFETY: signalling our own child by pid.
@@ -510,7 +529,12 @@ async fn stop_all(procs: &mut [Proc], rx: &mut mpsc::UnboundedReceiver<Ev>, cloc
     let mut killed = false;
     let soft = tokio::time::Instant::now() + Duration::from_secs(3);
     let hard = soft + Duration::from_secs(3);
-    while procs.iter().any(|p| p.status.is_none() && p.pid != 0) {
+    let running = |procs: &[Proc]| {
+        picked
+            .iter()
+            .any(|&i| procs[i].status.is_none() && procs[i].pid != 0)
+    };
+    while running(procs) {
         tokio::select! {
             ev = rx.recv() => match ev {
                 Some(Ev::Exit(i, s)) => {
@@ -523,9 +547,12 @@ async fn stop_all(procs: &mut [Proc], rx: &mut mpsc::UnboundedReceiver<Ev>, cloc
                 None => break,
             },
             _ = tokio::time::sleep_until(soft), if !killed => {
-                for p in procs.iter().filter(|p| p.status.is_none() && p.pid != 0) {
-                    // SAFETY: as above.
-                    unsafe { libc::kill(p.pid as i32, libc::SIGKILL) };
+                for &i in &picked {
+                    let p = &procs[i];
+                    if p.status.is_none() && p.pid != 0 {
+                        // SAFETY: as above.
+                        unsafe { libc::kill(p.pid as i32, libc::SIGKILL) };
+                    }
                 }
                 killed = true;
             }
