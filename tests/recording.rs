@@ -309,3 +309,45 @@ fn a_recorder_that_falls_behind_says_so() {
     assert_clean(&run_id);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// kill -9 of the recorder in the middle of a run: the recording it leaves
+/// is read back up to its last complete chunk (the recorder closes one a
+/// second), `lagnet export` says how much it recovered, and the graph is
+/// stopped and reported as failed, naming the recorder.
+#[test]
+fn a_killed_recorder_leaves_a_readable_recording() {
+    let _l = graph_lock();
+    let run_id = format!("reckill{}", std::process::id());
+    let dir = scratch("reckill");
+    let child = spawn_run(&run_id, &dir, &[]);
+    wait_nodes(&run_id, 5);
+    std::thread::sleep(std::time::Duration::from_millis(1600));
+    let rec = pids_with(&["--run", &run_id, "record-node"]);
+    assert_eq!(rec.len(), 1, "the recorder's process");
+    // SAFETY: signalling a process this test started.
+    unsafe { libc::kill(rec[0] as i32, libc::SIGKILL) };
+    let (code, err) = finish(child);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("recorder"), "{err}");
+    let file = dir.join(lagnet_record::RECORDING_FILE);
+    assert!(
+        lagnet_record::read_recording(&file).is_err(),
+        "a killed recording is not complete"
+    );
+    let (msgs, note) = lagnet_record::read_recording_recovering(&file).unwrap();
+    let note = note.expect("the recovery says so");
+    assert!(note.contains("recovered"), "{note}");
+    // 1.6 s in: the chunk closed at 1 s (without the periodic flush the
+    // first 4 MB chunk is still open and nothing is recovered)
+    eprintln!("recovered {} messages", msgs.len());
+    assert!(msgs.len() > 1000, "{} messages recovered", msgs.len());
+    let out = run(&["export", dir.to_str().unwrap(), "--csv"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(String::from_utf8_lossy(&out.stderr).contains("recovered"));
+    assert!(std::fs::read_dir(dir.join("export")).unwrap().count() > 3);
+    assert_clean(&run_id);
+}

@@ -267,7 +267,10 @@ fn main() -> ExitCode {
             } else {
                 let out = out.unwrap_or_else(|| run_dir.join("export"));
                 lagnet_record::export_csv(&run_dir.join(lagnet_record::RECORDING_FILE), &out).map(
-                    |files| {
+                    |(files, note)| {
+                        if let Some(n) = note {
+                            eprintln!("lagnet export: {n}");
+                        }
                         println!("{} topics exported to {}", files.len(), out.display());
                         0
                     },

@@ -29,6 +29,8 @@ pub fn all_keys(g: &Graph) -> Vec<String> {
 
 /// How often the recorder reads its subscribers (wall-clock ns).
 const POLL_NS: u64 = 10_000_000;
+/// How often (wall ns) the recorder closes a chunk and writes it out.
+const FLUSH_NS: u64 = 1_000_000_000;
 
 pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
     install_signal_handlers();
@@ -70,6 +72,7 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
     let mut last_seq: Vec<Option<u64>> = vec![None; keys.len()];
     let mut gaps: Vec<u64> = vec![0; keys.len()];
     let end_ns = clock.deadline_ns(g.duration) + DRAIN_NS;
+    let mut next_flush = monotonic_ns() + FLUSH_NS;
     // Everything queued on every topic, into the recording.
     let mut drain_all = || {
         for (i, s) in subs.iter().enumerate() {
@@ -99,6 +102,14 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
             if let Err(e) = res {
                 error.get_or_insert(e.to_string());
             }
+        }
+        // a finished chunk a second: killing the recorder loses at most
+        // the last second of the recording
+        if monotonic_ns() >= next_flush {
+            if let Err(e) = rec.flush() {
+                error.get_or_insert(e);
+            }
+            next_flush = monotonic_ns() + FLUSH_NS;
         }
     };
     let exit = bus

@@ -292,6 +292,15 @@ impl McapRecorder {
         Ok(())
     }
 
+    /// Close the current chunk and push everything to the file: what was
+    /// recorded so far survives the recorder being killed (a reader
+    /// recovers the file up to its last complete chunk).
+    pub fn flush(&mut self) -> Result<(), String> {
+        self.writer
+            .flush()
+            .map_err(|e| format!("{}: {e}", self.path.display()))
+    }
+
     pub fn finish(mut self) -> Result<BTreeMap<String, u64>, String> {
         self.writer
             .finish()
@@ -311,10 +320,39 @@ pub struct RecordedMessage {
 
 /// Every message of a recording, in file order.
 pub fn read_recording(path: &Path) -> Result<Vec<RecordedMessage>, String> {
+    match read_recording_recovering(path)? {
+        (msgs, None) => Ok(msgs),
+        (_, Some(why)) => Err(why),
+    }
+}
+
+/// Every message of a recording up to its last complete chunk, and, if
+/// the file does not end as a finished recording does (its writer was
+/// killed), why and after how many messages it stops. An error only when
+/// not even the file's start is readable.
+pub fn read_recording_recovering(
+    path: &Path,
+) -> Result<(Vec<RecordedMessage>, Option<String>), String> {
     let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
     let mut out = Vec::new();
-    for m in mcap::MessageStream::new(&bytes).map_err(|e| format!("{}: {e}", path.display()))? {
-        let m = m.map_err(|e| format!("{}: {e}", path.display()))?;
+    let stream =
+        mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+            .map_err(|e| format!("{}: {e}", path.display()))?;
+    let complete = bytes.len() >= 8 && bytes[bytes.len() - 8..] == mcap::MAGIC[..];
+    for m in stream {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                return Ok((
+                    out.clone(),
+                    Some(format!(
+                        "{}: truncated after {} messages ({e}): recovered up to the last complete chunk",
+                        path.display(),
+                        out.len()
+                    )),
+                ))
+            }
+        };
         let bad = |e: String| format!("{}: message on {}: {e}", path.display(), m.channel.topic);
         let json: Value = match (m.channel.message_encoding.as_str(), &m.channel.schema) {
             ("json", _) => serde_json::from_slice(&m.data).map_err(|e| bad(e.to_string()))?,
@@ -340,16 +378,27 @@ pub fn read_recording(path: &Path) -> Result<Vec<RecordedMessage>, String> {
             json,
         });
     }
-    Ok(out)
+    let note = (!complete).then(|| {
+        format!(
+            "{}: the recording was not finished (no end marker); {} messages recovered up to the last complete chunk",
+            path.display(),
+            out.len()
+        )
+    });
+    Ok((out, note))
 }
 
 /// CSV of every topic of a recording in `out_dir`, one file per topic
 /// (`lagnet_r1_plant_state.csv` for `lagnet/r1/plant/state`):
 /// `t,seq,stamp,due,<fields flattened>`, t = log time in simulated s.
-/// Returns the files written.
-pub fn export_csv(recording: &Path, out_dir: &Path) -> Result<Vec<PathBuf>, String> {
+/// Returns the files written and, for a recording whose writer was killed,
+/// what was recovered (everything up to its last complete chunk).
+pub fn export_csv(
+    recording: &Path,
+    out_dir: &Path,
+) -> Result<(Vec<PathBuf>, Option<String>), String> {
     use std::io::Write;
-    let msgs = read_recording(recording)?;
+    let (msgs, note) = read_recording_recovering(recording)?;
     std::fs::create_dir_all(out_dir).map_err(|e| format!("{}: {e}", out_dir.display()))?;
     let mut files: BTreeMap<String, (PathBuf, BufWriter<File>, Vec<String>)> = BTreeMap::new();
     for m in &msgs {
@@ -398,7 +447,7 @@ pub fn export_csv(recording: &Path, out_dir: &Path) -> Result<Vec<PathBuf>, Stri
         w.flush().map_err(|e| e.to_string())?;
         out.push(p);
     }
-    Ok(out)
+    Ok((out, note))
 }
 
 #[cfg(test)]
