@@ -301,3 +301,45 @@ fn nodes_survive_and_count_bad_messages() {
     assert_clean(&run_id);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// A channel frozen for half a second (SIGSTOP, then SIGCONT): the nodes it
+/// feeds notice their inputs went stale at once (deadline: three of the
+/// slower loop's periods), the plant applies its safe action (no input),
+/// the run finishes, and its verdict is `degraded`, naming the stale
+/// inputs (it used to say "ok" with thousands of samples lost).
+#[test]
+fn a_frozen_channel_makes_its_readers_stale_and_the_run_degraded() {
+    let _l = graph_lock();
+    let run_id = format!("freeze{}", std::process::id());
+    let dir = scratch("freeze");
+    let child = spawn_run(&run_id, &dir, &[]);
+    wait_nodes(&run_id, 4);
+    std::thread::sleep(Duration::from_millis(500));
+    let net = pids_with(&["--run", &run_id, "--node net"]);
+    assert_eq!(net.len(), 1);
+    // SAFETY: signalling a process this test started.
+    unsafe { libc::kill(net[0] as i32, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_millis(500));
+    unsafe { libc::kill(net[0] as i32, libc::SIGCONT) };
+    let (code, err) = finish(child);
+    assert_eq!(code, 0, "degraded exits 0 by default: {err}");
+    let s = summary(&dir);
+    assert_eq!(s["status"], "ok");
+    assert_eq!(s["verdict"]["verdict"], "degraded", "{}", s["verdict"]);
+    let stale = s["timing"]["stale"].as_array().unwrap();
+    let plant = stale
+        .iter()
+        .find(|x| x["node"] == "plant" && x["input"] == "command")
+        .unwrap_or_else(|| panic!("the plant's command went stale: {stale:?}"));
+    assert!(plant["events"].as_u64().unwrap() >= 1);
+    // half a second of wall time at the graph's speed 10: ~5 s simulated
+    assert!(plant["stale_s"].as_f64().unwrap() > 2.0, "{plant}");
+    let reasons = s["verdict"]["reasons"].to_string();
+    assert!(
+        reasons.contains("input command of plant went stale"),
+        "{reasons}"
+    );
+    let log = std::fs::read_to_string(dir.join("plant.log")).unwrap();
+    assert!(log.contains("stale input"), "logged at once: {log}");
+    assert_clean(&run_id);
+}

@@ -50,6 +50,11 @@ pub trait NodeLogic: Send {
     }
     /// The run is over: account for what is still queued.
     fn finish(&mut self) {}
+    /// Input `input` went stale (`true`: nothing new within its deadline)
+    /// or came back (`false`); see [`Liveliness`]. The logic applies its
+    /// kind's safe action while stale. Default: none (it keeps using the
+    /// last sample, as a zero-order hold does).
+    fn on_stale(&mut self, _input: usize, _stale: bool) {}
     /// Does the logic read the terminal (a live operator)? The process
     /// shell then opens the controlling terminal, unbuffered and without
     /// echo, and hands over what was typed before each tick; `sim` refuses
@@ -98,4 +103,116 @@ pub fn build_logic(graph: &Graph, name: &str) -> Result<Box<dyn NodeLogic>, Stri
         .node(name)
         .ok_or_else(|| format!("no node named {name} in graph {}", graph.name))?;
     spec.kind.spec().build(spec, graph)
+}
+
+/// Liveliness of one input of a periodic node (the deadline QoS of ROS 2):
+/// the input is *stale* when nothing new has been due on it for longer
+/// than its deadline (simulation s). Counted from its first message (an
+/// input that has not started yet is not stale), checked before each tick.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Liveliness {
+    pub deadline: Option<f64>,
+    last: Option<f64>,
+    stale_since: Option<f64>,
+    /// Times the input went stale, and for how long in all (s).
+    pub events: u64,
+    pub stale_s: f64,
+}
+
+/// What [`Liveliness::check`] found.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LivelinessChange {
+    Same,
+    /// Nothing new for `silent_s` seconds, more than the deadline.
+    WentStale {
+        silent_s: f64,
+    },
+    /// New data again after `stale_s` seconds stale.
+    Recovered {
+        stale_s: f64,
+    },
+}
+
+impl Liveliness {
+    pub fn new(deadline: Option<f64>) -> Self {
+        Self {
+            deadline,
+            ..Default::default()
+        }
+    }
+    /// A message due at `due` was applied.
+    pub fn arrived(&mut self, due: f64) {
+        if self.last.is_none_or(|l| due > l) {
+            self.last = Some(due);
+        }
+    }
+    pub fn is_stale(&self) -> bool {
+        self.stale_since.is_some()
+    }
+    /// The state at the tick at `now`.
+    pub fn check(&mut self, now: f64) -> LivelinessChange {
+        let (Some(d), Some(l)) = (self.deadline, self.last) else {
+            return LivelinessChange::Same;
+        };
+        let silent = now - l;
+        match self.stale_since {
+            None if silent > d => {
+                self.stale_since = Some(now);
+                self.events += 1;
+                LivelinessChange::WentStale { silent_s: silent }
+            }
+            Some(since) if silent <= d => {
+                self.stale_since = None;
+                self.stale_s += now - since;
+                LivelinessChange::Recovered {
+                    stale_s: now - since,
+                }
+            }
+            _ => LivelinessChange::Same,
+        }
+    }
+    /// The run ended at `end`: a stale spell still open counts to there.
+    pub fn finish(&mut self, end: f64) {
+        if let Some(since) = self.stale_since.take() {
+            self.stale_s += (end - since).max(0.0);
+        }
+    }
+}
+
+#[cfg(test)]
+mod liveliness_tests {
+    use super::*;
+
+    #[test]
+    fn stale_after_the_deadline_and_recovered_when_data_returns() {
+        let mut l = Liveliness::new(Some(0.03));
+        assert_eq!(l.check(1.0), LivelinessChange::Same, "not started yet");
+        for k in 0..10 {
+            l.arrived(k as f64 * 0.01);
+            assert_eq!(l.check(k as f64 * 0.01), LivelinessChange::Same);
+        }
+        assert_eq!(
+            l.check(0.12),
+            LivelinessChange::Same,
+            "0.03 s silent: at the deadline"
+        );
+        assert!(matches!(l.check(0.125), LivelinessChange::WentStale { .. }));
+        assert_eq!(l.check(0.2), LivelinessChange::Same);
+        assert!(l.is_stale());
+        l.arrived(0.3);
+        match l.check(0.3) {
+            LivelinessChange::Recovered { stale_s } => assert!((stale_s - 0.175).abs() < 1e-12),
+            c => panic!("{c:?}"),
+        }
+        assert_eq!((l.events, l.is_stale()), (1, false));
+        // an old message (reordered) does not make it fresh
+        l.arrived(0.1);
+        assert!(matches!(l.check(0.5), LivelinessChange::WentStale { .. }));
+        l.finish(0.6);
+        assert!((l.stale_s - 0.275).abs() < 1e-12);
+        // no deadline: never stale
+        let mut n = Liveliness::new(None);
+        n.arrived(0.0);
+        assert_eq!(n.check(100.0), LivelinessChange::Same);
+    }
 }

@@ -8,7 +8,7 @@
 
 use crate::graph::Graph;
 use crate::msg::Envelope;
-use crate::node::{build_logic, Emit, NodeLogic};
+use crate::node::{build_logic, Emit, Liveliness, LivelinessChange, NodeLogic};
 use std::cmp::Ordering;
 use std::collections::{BTreeMap, BinaryHeap};
 
@@ -31,6 +31,8 @@ struct SimNode {
     inputs: Vec<String>,
     seq: Vec<u64>,
     tick: u64,
+    /// Per input: its deadline and staleness, as a process would track it.
+    live: Vec<Liveliness>,
 }
 
 #[derive(Debug, PartialEq)]
@@ -84,7 +86,13 @@ impl Simulator {
                 subscribers.entry(key.clone()).or_default().push((i, j));
             }
             let outputs = spec.outputs();
+            let live = graph
+                .input_deadlines(spec)
+                .into_iter()
+                .map(Liveliness::new)
+                .collect();
             nodes.push(SimNode {
+                live,
                 name: spec.name.clone(),
                 seq: vec![0; outputs.len()],
                 readers: Vec::new(),
@@ -136,6 +144,14 @@ impl Simulator {
             let i = ev.node;
             out.clear();
             if ev.class == 0 {
+                let n = &mut self.nodes[i];
+                for (k, l) in n.live.iter_mut().enumerate() {
+                    match l.check(ev.t) {
+                        LivelinessChange::Same => {}
+                        LivelinessChange::WentStale { .. } => n.logic.on_stale(k, true),
+                        LivelinessChange::Recovered { .. } => n.logic.on_stale(k, false),
+                    }
+                }
                 self.nodes[i].logic.on_tick(ev.t, &mut out);
                 let n = &mut self.nodes[i];
                 n.tick += 1;
@@ -189,6 +205,21 @@ impl Simulator {
 
     /// End of the run: every node accounts for what it still holds; returns
     /// each node's own report.
+    /// Inputs that went stale during the run: (node, input port, times,
+    /// seconds stale in all), the stale spells still open closed at `end`.
+    pub fn stale_inputs(&mut self, end: f64) -> Vec<(String, String, u64, f64)> {
+        let mut out = Vec::new();
+        for n in &mut self.nodes {
+            for (k, l) in n.live.iter_mut().enumerate() {
+                l.finish(end);
+                if l.events > 0 {
+                    out.push((n.name.clone(), n.inputs[k].clone(), l.events, l.stale_s));
+                }
+            }
+        }
+        out
+    }
+
     pub fn finish(&mut self, sink: &mut dyn SimSink) -> Vec<(String, serde_json::Value)> {
         for n in &mut self.nodes {
             n.logic.finish();
@@ -224,9 +255,12 @@ impl Simulator {
                 self.touched.push(j);
             }
             let before = self.nodes[j].logic.next_due();
-            if let Err(why) = self.nodes[j].logic.on_message(now, input, &env) {
-                let port = self.nodes[j].inputs[input].clone();
-                sink.refused(&self.nodes[j].name.clone(), &port, &why);
+            match self.nodes[j].logic.on_message(now, input, &env) {
+                Ok(()) => self.nodes[j].live[input].arrived(env.due),
+                Err(why) => {
+                    let port = self.nodes[j].inputs[input].clone();
+                    sink.refused(&self.nodes[j].name.clone(), &port, &why);
+                }
             }
             let after = self.nodes[j].logic.next_due();
             if let Some(d) = after {

@@ -137,7 +137,13 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         ),
     };
     let recording = summary::recording(&dir, &rec.published, recorded.as_ref());
+    let stale: Vec<serde_json::Value> = simr
+        .stale_inputs(g.duration)
+        .into_iter()
+        .map(|(node, input, events, secs)| json!({ "node": node, "input": input, "events": events, "stale_s": secs }))
+        .collect();
     let timing = json!({
+        "stale": stale,
         "messages": simr.messages,
         "published": rec.counts,
         "refused": rec.refused,

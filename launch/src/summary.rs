@@ -234,7 +234,16 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
             }));
         }
     }
-    json!({ "nodes": nodes, "routes": routes, "edges": edges, "dropped": dropped, "malformed": malformed, "refused": refused })
+    // inputs that went stale (nothing new within their deadline)
+    let mut stale = Vec::new();
+    for (name, r) in reports {
+        for (port, inp) in &r.inputs {
+            if inp.stale_events > 0 {
+                stale.push(json!({ "node": name, "input": port, "events": inp.stale_events, "stale_s": inp.stale_s, "deadline_s": inp.deadline_s }));
+            }
+        }
+    }
+    json!({ "nodes": nodes, "routes": routes, "edges": edges, "dropped": dropped, "malformed": malformed, "refused": refused, "stale": stale })
 }
 
 /// A constant delay as its number of seconds, any other model as itself.
@@ -373,6 +382,15 @@ pub fn verdict(s: &Value, g: &Graph) -> (&'static str, Vec<String>) {
                 100.0 * g.verdict.max_missed
             ));
         }
+    }
+    for st in t["stale"].as_array().into_iter().flatten() {
+        degraded.push(format!(
+            "input {} of {} went stale {} times ({:.3} s in all): its safe action ran",
+            st["input"].as_str().unwrap_or(""),
+            st["node"].as_str().unwrap_or(""),
+            st["events"],
+            st["stale_s"].as_f64().unwrap_or(f64::NAN)
+        ));
     }
     if count(&s["recording"]["missed"]) > 0 {
         degraded.push(format!(

@@ -64,6 +64,14 @@ pub struct InputReport {
     /// Reception time minus due time, wall-clock microseconds (negative:
     /// a channel sent it ahead and the node held it until due).
     pub age_beyond_due_us: Percentiles,
+    /// Times the input went stale (nothing new within its deadline) and
+    /// the seconds (simulation) it stayed so; its deadline (None: never).
+    #[serde(default)]
+    pub stale_events: u64,
+    #[serde(default)]
+    pub stale_s: f64,
+    #[serde(default)]
+    pub deadline_s: Option<f64>,
 }
 
 /// What a node writes to `<node>.stats.json` when it exits.
@@ -169,6 +177,7 @@ struct Input {
     report: InputReport,
     ages: Vec<f64>,
     warned: bool,
+    live: lagnet::node::Liveliness,
 }
 
 impl Input {
@@ -368,16 +377,20 @@ fn run_node_on_with<T: Transport>(
     let parent = unsafe { libc::getppid() };
     tracing::info!(node = %a.node, run = %a.run, speed = graph.speed, duration = graph.duration, "started");
 
+    let deadlines = graph.input_deadlines(&spec);
     let mut ins: Vec<Input> = inputs
         .iter()
-        .map(|(name, key)| Input {
+        .zip(deadlines)
+        .map(|((name, key), d)| Input {
             name: name.clone(),
             report: InputReport {
                 key: key.clone(),
+                deadline_s: d,
                 ..Default::default()
             },
             ages: Vec::new(),
             warned: false,
+            live: lagnet::node::Liveliness::new(d),
         })
         .collect();
     let mut report = NodeReport {
@@ -424,8 +437,11 @@ fn run_node_on_with<T: Transport>(
             .outputs
             .insert(p.name.clone(), (p.pubr.key().to_string(), p.pubr.sent()));
     }
-    for i in ins {
+    for mut i in ins {
+        i.live.finish(report.last_t);
         let mut rep = i.report;
+        rep.stale_events = i.live.events;
+        rep.stale_s = i.live.stale_s;
         rep.age_beyond_due_us = Percentiles::of(&i.ages);
         report.inputs.insert(i.name, rep);
     }
@@ -439,6 +455,25 @@ fn run_node_on_with<T: Transport>(
     report.process = spec.process.clone();
     write_report(&a.out, &report)?;
     Ok(report)
+}
+
+/// Before a tick at `t`: inputs that went stale or came back, logged at
+/// once and handed to the logic (its safe action).
+fn check_liveliness(t: f64, ins: &mut [Input], logic: &mut dyn NodeLogic) {
+    use lagnet::node::LivelinessChange;
+    for (i, inp) in ins.iter_mut().enumerate() {
+        match inp.live.check(t) {
+            LivelinessChange::Same => {}
+            LivelinessChange::WentStale { silent_s } => {
+                tracing::warn!(input = %inp.name, key = %inp.report.key, "stale input: nothing new for {silent_s:.3} s (deadline {:.3} s) at t = {t:.3} s; safe action", inp.live.deadline.unwrap_or(f64::NAN));
+                logic.on_stale(i, true);
+            }
+            LivelinessChange::Recovered { stale_s } => {
+                tracing::info!(input = %inp.name, "input back after {stale_s:.3} s stale at t = {t:.3} s");
+                logic.on_stale(i, false);
+            }
+        }
+    }
 }
 
 fn write_report(dir: &Path, r: &NodeReport) -> Result<(), String> {
@@ -555,8 +590,9 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 pending.sort_by(|a, b| a.1.due.total_cmp(&b.1.due));
                 for (i, env) in pending.drain(..) {
                     if env.due <= t {
-                        if let Err(why) = logic.on_message(t, i, &env) {
-                            ins[i].refused(&why);
+                        match logic.on_message(t, i, &env) {
+                            Ok(()) => ins[i].live.arrived(env.due),
+                            Err(why) => ins[i].refused(&why),
                         }
                     } else {
                         kept.push((i, env));
@@ -564,6 +600,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 }
                 pending = kept;
                 out.clear();
+                check_liveliness(t, ins, logic);
                 if let Some(term) = &cx.terminal {
                     term.read_available(&mut typed);
                     if !typed.is_empty() {

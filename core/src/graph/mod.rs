@@ -179,6 +179,11 @@ pub struct NodeSpec {
     /// `sim` ignores it: placement changes no result.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub process: Option<String>,
+    /// Per input port, how stale it may get (s) before the node applies its
+    /// safe action (`deadlines = { command = 0.05 }`; 0: never stale); ports
+    /// not named get the default of [`Graph::input_deadlines`].
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub deadlines: BTreeMap<String, f64>,
 }
 
 /// The node binary that runs a kind.
@@ -285,6 +290,10 @@ pub fn check_speed(speed: f64, duration: f64) -> Result<(), String> {
     Ok(())
 }
 
+/// The shortest default input deadline in wall seconds (see
+/// [`Graph::input_deadlines`]).
+pub const DEADLINE_WALL_FLOOR_S: f64 = 0.1;
+
 /// Top-level tables of a graph file.
 pub const TOP_LEVEL: &[&str] = &[
     "scenario",
@@ -299,6 +308,57 @@ pub const TOP_LEVEL: &[&str] = &[
 impl Graph {
     pub fn node(&self, name: &str) -> Option<&NodeSpec> {
         self.nodes.iter().find(|n| n.name == name)
+    }
+
+    /// The deadline of each input of `node` (in input order; None: never
+    /// stale). A port named in the node's `deadlines` takes that value (0:
+    /// none). Otherwise: three times the slowest of the reader's period,
+    /// the source's period and the route's hold period, plus twice the
+    /// route's jitter margin (its bound for uniform jitter, 3 sigma for the
+    /// others), and never less than 0.1 s of wall time at the run's speed
+    /// (a loaded machine's scheduling hiccups are not a fault: at speed 10
+    /// a 1 kHz loop would otherwise be stale after 0.3 ms of wall time);
+    /// none for an event-driven reader or source, and none for a route
+    /// configured to lose samples (losses are the experiment there; give
+    /// the deadline explicitly to watch such a route).
+    pub fn input_deadlines(&self, node: &NodeSpec) -> Vec<Option<f64>> {
+        let reader = node.period();
+        node.input_keys()
+            .iter()
+            .map(|(port, key)| {
+                let base = port.split('[').next().unwrap_or(port);
+                if let Some(d) = node.deadlines.get(base) {
+                    return (*d > 0.0).then_some(*d);
+                }
+                let reader = reader?;
+                let route = self.nodes.iter().find_map(|n| {
+                    n.kind
+                        .get::<ChannelSpec>()
+                        .and_then(|c| c.routes.iter().find(|r| r.to == *key))
+                });
+                let origin = trace_origin(&self.nodes, key)?;
+                let src = self
+                    .nodes
+                    .iter()
+                    .find(|n| n.outputs().iter().any(|(_, k)| *k == origin))?
+                    .period()?;
+                let mut slowest = reader.max(src);
+                let mut margin = 0.0;
+                if let Some(r) = route {
+                    if r.imp.loss != crate::net::LossModel::None {
+                        return None;
+                    }
+                    if let Some(h) = r.imp.hold_rate {
+                        slowest = slowest.max(1.0 / h);
+                    }
+                    if let Some(j) = &r.imp.jitter {
+                        margin = 2.0
+                            * crate::net::staleness::jitter_bound(&r.imp).unwrap_or(3.0 * j.sigma);
+                    }
+                }
+                Some((3.0 * slowest + margin).max(DEADLINE_WALL_FLOOR_S * self.speed))
+            })
+            .collect()
     }
 
     /// Readers of the busiest key: what the transport sizes every key's
@@ -591,6 +651,31 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
                 ));
             }
         }
+        let mut deadlines = BTreeMap::new();
+        if let Some(t) = r.opt_table("deadlines")? {
+            for port in t.keys() {
+                if !inputs.contains_key(&port) {
+                    return Err(t.error(
+                        &port,
+                        format!(
+                            "not an input of {n} (its inputs: {})",
+                            inputs.keys().cloned().collect::<Vec<_>>().join(", ")
+                        ),
+                    ));
+                }
+                let d = t.f64(&port)?;
+                if !(0.0..=1e7).contains(&d) {
+                    return Err(t.error(
+                        &port,
+                        format!(
+                            "{} s: a deadline is in [0, 1e7] s (0: never stale)",
+                            show(d)
+                        ),
+                    ));
+                }
+                deadlines.insert(port, d);
+            }
+        }
         let kind = (entry.parse)(r, &ParseCtx { node: n, read })?;
         r.finish()?;
         nodes.push(NodeSpec {
@@ -600,6 +685,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             inputs,
             kind,
             process,
+            deadlines,
         });
     }
     // A process name is not also a node's own process.

@@ -193,6 +193,16 @@ impl NodeLogic for PlantLogic {
     fn timing(&self) -> Option<LoopTiming> {
         Some(self.timing)
     }
+    /// Safe action: a plant whose command went stale applies no input
+    /// (zero torque, zero wave) until a command arrives again, instead of
+    /// holding a command that may be arbitrarily old.
+    fn on_stale(&mut self, _input: usize, stale: bool) {
+        if stale {
+            let n = self.plant.model.dof();
+            self.tau = DVector::zeros(n);
+            self.w = DVector::zeros(n);
+        }
+    }
     fn on_message(&mut self, _now: f64, _input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.plant.model.dof();
         match &env.body {
