@@ -6,8 +6,8 @@ use lagnet_tests::*;
 /// The manipulator at 1000x real time: its 1 kHz loops cannot keep up
 /// (a tick every microsecond of wall time), so the run is `degraded`,
 /// naming the nodes that missed their deadlines; with
-/// `verdict.degraded_exit = 3` it exits 3. The same graph at its own speed
-/// is `ok`, and so is `sim` (virtual time misses nothing).
+/// `verdict.degraded_exit = 3` it exits 3. The same graph at speed 2 is
+/// `ok`, and so is `sim` (virtual time misses nothing).
 #[test]
 fn overrunning_loops_degrade_the_verdict() {
     let _l = graph_lock();
@@ -41,13 +41,17 @@ fn overrunning_loops_degrade_the_verdict() {
         "{reasons:?}"
     );
     assert_eq!(out.status.code(), Some(3), "{reasons:?}");
+    // at speed 2 the loops have room even on a loaded 2-core host (at the
+    // graph's speed 10, CI hosts miss 1-2 % of the 2 kHz wall-time ticks)
     let d = scratch("verdict-ok");
     let out = run(&[
         "run",
         &g,
         "--quiet",
+        "--speed",
+        "2",
         "--duration",
-        "20",
+        "10",
         "--out",
         d.to_str().unwrap(),
     ]);

@@ -93,7 +93,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         .map(|n| (n.name.clone(), n.outputs().len() + n.input_keys().len()))
         .collect();
     if !a.no_record {
-        processes.push(("recorder".into(), keys.len()));
+        processes.push((RECORDER.into(), keys.len()));
     }
     lagnet_transport::capacity::check(&lagnet_transport::capacity::Demand {
         topics: keys.len(),
@@ -165,8 +165,8 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         procs.iter().find(|p| p.name == pname)
     };
     let mut names: Vec<&str> = g.nodes.iter().map(|n| n.name.as_str()).collect();
-    if procs.iter().any(|p| p.name == "recorder") {
-        names.push("recorder");
+    if procs.iter().any(|p| p.name == RECORDER) {
+        names.push(RECORDER);
     }
     let nodes: Vec<Value> = names
         .iter()
@@ -304,7 +304,7 @@ fn launches(
     }
     if record {
         v.push(Launch {
-            name: "recorder".into(),
+            name: RECORDER.into(),
             binary: "lagnet",
             path: std::env::current_exe().map_err(|e| e.to_string())?,
             args: vec![

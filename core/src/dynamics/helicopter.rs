@@ -1,6 +1,6 @@
 //! Point-mass models: the E-Flite μ-CX coaxial helicopter of Section 3.5,
-//! (3.36)-(3.38), the 1-DOF teleoperators of Section 5.5.1, and the double
-//! integrators of Chapters 7-8, (7.1).
+//! (3.36)-(3.38), the CX2 of Section 6.4.2, the 1-DOF teleoperators of
+//! Section 5.5.1, and the double integrators of Chapters 7-8, (7.1).
 
 use super::{LagrangianModel, ModelEntry, Param, Range};
 use nalgebra::{DMatrix, DVector};
@@ -45,7 +45,9 @@ pub const HELICOPTER4: ModelEntry = ModelEntry {
         },
     ],
     build: |p| {
-        Box::new(Helicopter4 {
+        Box::new(DraggedMass {
+            name: "helicopter4",
+            dim: 4,
             mass: p["mass"],
             rho: p["rho"],
             drag_quadratic: p["drag_quadratic"],
@@ -65,44 +67,44 @@ pub const MASS1: ModelEntry = ModelEntry {
     build: |p| Box::new(Mass1 { mass: p["mass"] }),
 };
 
-/// `m q̈ = -f̃(q̇) + u`, q = [x, y, z, ψ], gravity cancelled by trim (3.36).
+/// A point mass with linear and quadratic drag in `dim` coordinates:
+/// `m q̈ = -f̃(q̇) + u + f`, f̃(q̇) = ρ q̇ + c_q |q̇| ∘ q̇ per coordinate,
+/// gravity cancelled by trim. Two registered models are this system:
 ///
-/// Decision: the text gives m = 0.028 kg but no dissipation law beyond
-/// (3.37) `q̇ᵀ f̃(q̇) ≥ ρ‖q̇‖²` with an unknown ρ. We take
-/// `f̃(q̇) = ρ q̇ + c_q |q̇| ∘ q̇` (linear rotor/servo damping plus quadratic
-/// air drag, per coordinate) with ρ = 0.60 and c_q = 0.05. It satisfies (3.37)
-/// with the advertised bound ρ = 0.60, which is larger than the printed wave
-/// impedance b = 0.5, as Theorem 3.3.1 requires. The same m multiplies the
-/// yaw coordinate, as (3.36) is written for the whole vector q.
+/// - `helicopter4`, the μ-CX of Section 3.5, q = [x, y, z, ψ], (3.36).
+///   Decision: the text gives m = 0.028 kg but no dissipation law beyond
+///   (3.37) `q̇ᵀ f̃(q̇) ≥ ρ‖q̇‖²` with an unknown ρ. We take ρ = 0.60 and
+///   c_q = 0.05 (linear rotor/servo damping plus quadratic air drag). It
+///   satisfies (3.37) with the advertised bound ρ = 0.60, larger than the
+///   printed wave impedance b = 0.5, as Theorem 3.3.1 requires. The same m
+///   multiplies the yaw coordinate, as (3.36) is written for the whole q.
+/// - `cx2`, the E-Flite Blade CX2 of Section 6.4.2, q = [x, y, z], yaw held
+///   at zero by its own loop and not modelled (footnote 2 of Chapter 6).
+///   Decision: the text prints only m = 0.22 kg; ρ = 0.10 N·s/m and c_q =
+///   0.05 N·s²/m² (a larger airframe than the μ-CX's, moving at the
+///   experiments' 0.1-0.3 m/s, where drag is a small part of the damping;
+///   the coordination law's K_v + K_di does the rest).
 #[derive(Debug, Clone, PartialEq)]
-pub struct Helicopter4 {
+pub struct DraggedMass {
+    pub name: &'static str,
+    pub dim: usize,
     pub mass: f64,
     pub rho: f64,
     pub drag_quadratic: f64,
 }
 
-impl Default for Helicopter4 {
-    fn default() -> Self {
-        Self {
-            mass: 0.028,
-            rho: 0.60,
-            drag_quadratic: 0.05,
-        }
-    }
-}
-
-impl LagrangianModel for Helicopter4 {
+impl LagrangianModel for DraggedMass {
     fn name(&self) -> &'static str {
-        "helicopter4"
+        self.name
     }
     fn dof(&self) -> usize {
-        4
+        self.dim
     }
     fn inertia(&self, _q: &DVector<f64>) -> DMatrix<f64> {
-        DMatrix::identity(4, 4) * self.mass
+        DMatrix::identity(self.dim, self.dim) * self.mass
     }
     fn coriolis(&self, _q: &DVector<f64>, _qd: &DVector<f64>) -> DMatrix<f64> {
-        DMatrix::zeros(4, 4)
+        DMatrix::zeros(self.dim, self.dim)
     }
     fn dissipation(&self, qd: &DVector<f64>) -> DVector<f64> {
         qd.map(|v| self.rho * v + self.drag_quadratic * v.abs() * v)
@@ -259,62 +261,12 @@ pub const CX2: ModelEntry = ModelEntry {
         },
     ],
     build: |p| {
-        Box::new(Cx2 {
+        Box::new(DraggedMass {
+            name: "cx2",
+            dim: 3,
             mass: p["mass"],
             rho: p["rho"],
             drag_quadratic: p["drag_quadratic"],
         })
     },
 };
-
-/// The E-Flite Blade CX2 of Section 6.4.2 as a translational Lagrangian
-/// system, q = [x, y, z]: `m q̈ = -f̃(q̇) + u + f`, gravity cancelled by the
-/// trim (the text's "nominal control inputs for equilibrium"), yaw held at
-/// zero by its own loop and not modelled (footnote 2 of Chapter 6).
-///
-/// Decision: the text prints only m = 0.22 kg. As for the μ-CX of Chapter
-/// 3, f̃(q̇) = ρ q̇ + c_q |q̇| ∘ q̇ per coordinate, with ρ = 0.10 N·s/m and
-/// c_q = 0.05 N·s²/m² (a larger airframe than the μ-CX's, moving at the
-/// experiments' 0.1-0.3 m/s, where drag is a small part of the damping;
-/// the coordination law's K_v + K_di does the rest).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Cx2 {
-    pub mass: f64,
-    pub rho: f64,
-    pub drag_quadratic: f64,
-}
-
-impl LagrangianModel for Cx2 {
-    fn name(&self) -> &'static str {
-        "cx2"
-    }
-    fn dof(&self) -> usize {
-        3
-    }
-    fn inertia(&self, _q: &DVector<f64>) -> DMatrix<f64> {
-        DMatrix::identity(3, 3) * self.mass
-    }
-    fn coriolis(&self, _q: &DVector<f64>, _qd: &DVector<f64>) -> DMatrix<f64> {
-        DMatrix::zeros(3, 3)
-    }
-    fn dissipation(&self, qd: &DVector<f64>) -> DVector<f64> {
-        qd.map(|v| self.rho * v + self.drag_quadratic * v.abs() * v)
-    }
-    fn rho(&self) -> f64 {
-        self.rho
-    }
-    fn inertia_into(&self, _q: &DVector<f64>, m: &mut DMatrix<f64>) {
-        diagonal_inertia_into(self.mass, m);
-    }
-    fn coriolis_qd_into(&self, _q: &DVector<f64>, qd: &DVector<f64>, out: &mut DVector<f64>) {
-        zero_coriolis_qd_into(qd, out);
-    }
-    fn dissipation_into(&self, qd: &DVector<f64>, out: &mut DVector<f64>) {
-        for (o, v) in out.iter_mut().zip(qd.iter()) {
-            *o = self.rho * v + self.drag_quadratic * v.abs() * v;
-        }
-    }
-    fn gravity_into(&self, _q: &DVector<f64>, out: &mut DVector<f64>) {
-        out.fill(0.0);
-    }
-}

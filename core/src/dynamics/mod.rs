@@ -9,7 +9,7 @@ mod manipulator;
 mod omni;
 
 pub use environment::Wall;
-pub use helicopter::{Cx2, Helicopter4, Mass1, PointMass};
+pub use helicopter::{DraggedMass, Mass1, PointMass};
 pub use integrator::{PlantState, Rk4Plant};
 pub use manipulator::{Manipulator2, Planar2, TwoLink, TwoLinkArm};
 pub use omni::Omni3;
