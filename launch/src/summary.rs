@@ -243,7 +243,15 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
             }
         }
     }
-    json!({ "nodes": nodes, "routes": routes, "edges": edges, "dropped": dropped, "malformed": malformed, "refused": refused, "stale": stale })
+    let csv_skipped: Vec<Value> = reports
+        .iter()
+        .flat_map(|(name, r)| {
+            r.csv_skipped
+                .iter()
+                .map(move |(port, n)| json!({ "node": name, "port": port, "rows": n }))
+        })
+        .collect();
+    json!({ "nodes": nodes, "routes": routes, "edges": edges, "dropped": dropped, "malformed": malformed, "refused": refused, "stale": stale, "csv_skipped": csv_skipped })
 }
 
 /// A constant delay as its number of seconds, any other model as itself.
@@ -390,6 +398,14 @@ pub fn verdict(s: &Value, g: &Graph) -> (&'static str, Vec<String>) {
             st["node"].as_str().unwrap_or(""),
             st["events"],
             st["stale_s"].as_f64().unwrap_or(f64::NAN)
+        ));
+    }
+    for c in t["csv_skipped"].as_array().into_iter().flatten() {
+        degraded.push(format!(
+            "{} rows of {}.{}.csv not written: the body changed shape on the port",
+            c["rows"],
+            c["node"].as_str().unwrap_or(""),
+            c["port"].as_str().unwrap_or("")
         ));
     }
     if count(&s["recording"]["missed"]) > 0 {
@@ -678,5 +694,62 @@ fn fmt_val(v: &Value) -> String {
         Value::Array(a) => format!("[{}]", a.iter().map(fmt_val).collect::<Vec<_>>().join(", ")),
         Value::Number(n) => format!("{:.4}", n.as_f64().unwrap_or(f64::NAN)),
         other => other.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn graph() -> Graph {
+        let text = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/graphs/mrrc_helicopter.toml"
+        ))
+        .unwrap();
+        Graph::from_toml("mrrc_helicopter.toml", &text, &[]).unwrap()
+    }
+
+    #[test]
+    fn verdicts_name_every_reason() {
+        let g = graph();
+        let ok = json!({ "status": "ok", "timing": { "dropped": 0, "nodes": { "plant": { "ticks": 1000, "overruns": 5 } } } });
+        assert_eq!(verdict(&ok, &g), ("ok", vec![]));
+        let bad = json!({
+            "status": "ok",
+            "timing": {
+                "dropped": 3,
+                "nodes": { "plant": { "ticks": 1000, "overruns": 50 } },
+                "csv_skipped": [{ "node": "pd1", "port": "monitor", "rows": 7 }],
+                "stale": [{ "node": "plant", "input": "command", "events": 2, "stale_s": 0.5 }],
+            },
+            "recording": { "missed": 4 },
+            "plots": { "error": "no field q[9]" },
+        });
+        let (v, reasons) = verdict(&bad, &g);
+        assert_eq!(v, "degraded");
+        for want in [
+            "figures",
+            "3 messages lost",
+            "node plant missed 50 of 1000",
+            "7 rows of pd1.monitor.csv",
+            "input command of plant",
+            "recorder missed 4",
+        ] {
+            assert!(
+                reasons.iter().any(|r| r.contains(want)),
+                "{want}: {reasons:?}"
+            );
+        }
+        let failed = json!({ "status": "failed: node plant killed by signal 9", "timing": { "dropped": 3 } });
+        let (v, reasons) = verdict(&failed, &g);
+        assert_eq!(v, "failed");
+        assert_eq!(reasons.len(), 2, "{reasons:?}");
+        let mut s = failed.clone();
+        s["verdict"] = json!({ "verdict": v });
+        assert_eq!(exit_code(&s, &g, 0), 1);
+        s["verdict"] = json!({ "verdict": "degraded" });
+        assert_eq!(exit_code(&s, &g, 0), g.verdict.degraded_exit);
+        assert_eq!(exit_code(&s, &g, 130), 130, "the launcher's own code first");
     }
 }

@@ -105,6 +105,10 @@ pub struct NodeReport {
     /// The OS process it ran in, if composed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub process: Option<String>,
+    /// Rows of its CSVs not written because a body changed shape on the
+    /// port (output port -> rows).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub csv_skipped: BTreeMap<String, u64>,
 }
 
 fn rusage(who: i32) -> libc::rusage {
@@ -436,6 +440,9 @@ fn run_node_on_with<T: Transport>(
         report
             .outputs
             .insert(p.name.clone(), (p.pubr.key().to_string(), p.pubr.sent()));
+        if p.rec.skipped > 0 {
+            report.csv_skipped.insert(p.name.clone(), p.rec.skipped);
+        }
     }
     for mut i in ins {
         i.live.finish(report.last_t);

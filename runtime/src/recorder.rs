@@ -48,7 +48,17 @@ impl CsvRecorder {
         let fields = env.body.fields();
         let n: usize = fields.iter().map(|(_, v)| v.len()).sum();
         if n != self.columns {
-            // A body of another shape on the same port: keep the file rectangular.
+            // A body of another shape on the same port: keep the file
+            // rectangular, and say so (the first time here, the count in
+            // the node's report, the verdict from there).
+            if self.skipped == 0 {
+                tracing::warn!(
+                    "{}: a {} of {n} numbers after rows of {}: not written (the CSV keeps its columns)",
+                    self.path.display(),
+                    env.body.kind(),
+                    self.columns
+                );
+            }
             self.skipped += 1;
             return Ok(());
         }
@@ -129,5 +139,28 @@ impl PacketLog {
             w.flush()?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lagnet::msg::Body;
+
+    #[test]
+    fn a_body_of_another_shape_is_counted_not_written() {
+        let dir = std::env::temp_dir().join(format!("lagnet-csvrec-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut r = CsvRecorder::new(&dir, "n", "p");
+        let e =
+            |seq, n: usize| Envelope::new(seq, "n", seq as f64, Body::Torque { tau: vec![1.0; n] });
+        r.record(0.0, &e(0, 2)).unwrap();
+        r.record(1.0, &e(1, 3)).unwrap();
+        r.record(2.0, &e(2, 2)).unwrap();
+        r.flush().unwrap();
+        assert_eq!((r.rows, r.skipped), (2, 1));
+        let text = std::fs::read_to_string(r.path()).unwrap();
+        assert_eq!(text.lines().count(), 3, "header and two rows: {text}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
