@@ -33,10 +33,10 @@ impl Condition {
             holds,
         }
     }
-    fn ge(name: impl Into<String>, lhs: f64, rhs: f64) -> Self {
+    pub(crate) fn ge(name: impl Into<String>, lhs: f64, rhs: f64) -> Self {
         Self::new(name, lhs, rhs, lhs >= rhs)
     }
-    fn gt(name: impl Into<String>, lhs: f64, rhs: f64) -> Self {
+    pub(crate) fn gt(name: impl Into<String>, lhs: f64, rhs: f64) -> Self {
         Self::new(name, lhs, rhs, lhs > rhs)
     }
     fn lt(name: impl Into<String>, lhs: f64, rhs: f64) -> Self {

@@ -311,6 +311,19 @@ pub fn checks_the_team(me: &NodeSpec, nodes: &[NodeSpec]) -> bool {
         .is_some_and(|n| n.name == me.name)
 }
 
+/// The team error of a member whose goal does not have its plant's
+/// coordinates.
+pub fn goal_mismatch(m: &Member, goal_len: usize) -> TeamError {
+    (
+        m.node.clone(),
+        "goal".into(),
+        format!(
+            "{goal_len} coordinates, its plant {} has {}",
+            m.plant, m.dim
+        ),
+    )
+}
+
 /// The index of node `name` in a team.
 pub fn member_index(members: &[Member], name: &str) -> Result<usize, String> {
     members
@@ -507,16 +520,7 @@ pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, TeamError> {
             }
         }
         if m.dim != members[0].dim || s.goal.len() != m.dim {
-            return Err((
-                m.node.clone(),
-                "goal".into(),
-                format!(
-                    "{} coordinates, its plant {} has {}",
-                    s.goal.len(),
-                    m.plant,
-                    m.dim
-                ),
-            ));
+            return Err(goal_mismatch(m, s.goal.len()));
         }
     }
     let mode = if specs.iter().all(|s| s.avoids) {

@@ -198,16 +198,7 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, TeamError> {
             return Err(err("r"));
         }
         if s.goal.len() != m.dim {
-            return Err((
-                m.node.clone(),
-                "goal".into(),
-                format!(
-                    "{} coordinates, its plant {} has {}",
-                    s.goal.len(),
-                    m.plant,
-                    m.dim
-                ),
-            ));
+            return Err(super::avoidance::goal_mismatch(m, s.goal.len()));
         }
     }
     let mut agents = Vec::new();

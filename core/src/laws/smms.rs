@@ -378,14 +378,8 @@ pub fn apply_key(position: &mut [f64], key: Key, step: f64) {
     position[axis] += sign * step;
 }
 
-/// One condition of a certificate: `lhs >= rhs` must hold.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct Condition {
-    pub name: String,
-    pub lhs: f64,
-    pub rhs: f64,
-    pub holds: bool,
-}
+/// A certificate's condition, as the design module writes every theorem's.
+pub use crate::design::Condition;
 
 /// The dissipation condition under (6.3), per coordinate k:
 /// K_di[k] >= (T_mi + T_im)/2 · K_p[k], with the round trip `t_round` =
@@ -398,13 +392,11 @@ pub fn dissipation_conditions(
 ) -> Vec<Condition> {
     (0..kp.len())
         .map(|k| {
-            let rhs = t_round / 2.0 * kp[k];
-            Condition {
-                name: format!("(6.3) {slave}: K_di[{k}] >= (T_mi + T_im)/2 K_p[{k}]"),
-                lhs: kd_i[k],
-                rhs,
-                holds: kd_i[k] >= rhs,
-            }
+            Condition::ge(
+                format!("(6.3) {slave}: K_di[{k}] >= (T_mi + T_im)/2 K_p[{k}]"),
+                kd_i[k],
+                t_round / 2.0 * kp[k],
+            )
         })
         .collect()
 }
@@ -424,13 +416,11 @@ pub fn haptic_passivity_conditions(
 ) -> Vec<Condition> {
     (0..b_m.len())
         .map(|k| {
-            let rhs = kp_bar[k] * period / 2.0 + kv_bar[k].abs();
-            Condition {
-                name: format!("Colgate-Schenkel [{k}]: b_m > K̄_p T/2 + |K̄_v|"),
-                lhs: b_m[k],
-                rhs,
-                holds: b_m[k] > rhs,
-            }
+            Condition::gt(
+                format!("Colgate-Schenkel [{k}]: b_m > K̄_p T/2 + |K̄_v|"),
+                b_m[k],
+                kp_bar[k] * period / 2.0 + kv_bar[k].abs(),
+            )
         })
         .collect()
 }
