@@ -15,14 +15,48 @@ use lagnet::sim::{SimSink, Simulator};
 use std::path::Path;
 use std::time::Instant;
 
+/// mimalloc (as the `lagnet` binary uses), counting allocations, so the
+/// table can say what a message costs in heap traffic.
+struct Counting;
+static ALLOCS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+unsafe impl std::alloc::GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: std::alloc::Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        unsafe { mimalloc::MiMalloc.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: std::alloc::Layout) {
+        unsafe { mimalloc::MiMalloc.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: std::alloc::Layout, n: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        unsafe { mimalloc::MiMalloc.realloc(p, l, n) }
+    }
+}
+
 #[global_allocator]
-static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
+static ALLOC: Counting = Counting;
+
+fn allocs() -> u64 {
+    ALLOCS.load(std::sync::atomic::Ordering::Relaxed)
+}
 
 struct Keep(SeriesStore);
 impl SimSink for Keep {
     fn published(&mut self, node: &str, port: &str, _key: &str, now: f64, env: &Envelope) {
         let t = if env.hops > 0 { env.due } else { now };
         self.0.push(node, port, t, env);
+    }
+    fn published_slot(
+        &mut self,
+        slot: usize,
+        node: &str,
+        port: &str,
+        _key: &str,
+        now: f64,
+        env: &Envelope,
+    ) {
+        let t = if env.hops > 0 { env.due } else { now };
+        self.0.push_slot(slot, node, port, t, env);
     }
     fn refused(&mut self, _: &str, _: &str, _: &str) {}
 }
@@ -33,11 +67,15 @@ impl SimSink for Discard {
     fn refused(&mut self, _: &str, _: &str, _: &str) {}
 }
 
-fn once(g: &Graph, keep: bool) -> (f64, u64) {
+fn once(g: &Graph, keep: bool) -> (f64, u64, u64) {
     let mut s = Simulator::new(g).expect("graph builds");
+    let a0 = allocs();
     let t0 = Instant::now();
     if keep {
         let mut k = Keep(SeriesStore::default());
+        for (node, port, rows) in s.expected_rows(g.duration) {
+            k.0.expect(&node, &port, rows);
+        }
         s.run(g.duration, &mut k);
         s.finish(&mut k);
         std::hint::black_box(&k.0);
@@ -45,7 +83,7 @@ fn once(g: &Graph, keep: bool) -> (f64, u64) {
         s.run(g.duration, &mut Discard);
         s.finish(&mut Discard);
     }
-    (t0.elapsed().as_secs_f64(), s.messages)
+    (t0.elapsed().as_secs_f64(), s.messages, allocs() - a0)
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -64,7 +102,7 @@ fn main() {
         .collect();
     files.sort();
     println!(
-        "{:<22} {:>8} {:>9} {:>12} {:>12} {:>10} {:>10} {:>7}",
+        "{:<22} {:>8} {:>9} {:>12} {:>12} {:>10} {:>10} {:>7} {:>16}",
         "graph",
         "sim s",
         "messages",
@@ -72,7 +110,8 @@ fn main() {
         "x real (min-max)",
         "ns/msg",
         "ns/msg bare",
-        "ratio"
+        "ratio",
+        "allocs/msg bare"
     );
     for p in files {
         let name = p.file_stem().unwrap().to_string_lossy().to_string();
@@ -91,12 +130,14 @@ fn main() {
         };
         let reps = 7;
         let (mut keep, mut bare) = (Vec::new(), Vec::new());
-        let mut msgs = 0;
+        let (mut msgs, mut heap) = (0, 0);
         for _ in 0..reps {
-            let (w, m) = once(&g, true);
+            let (w, m, _) = once(&g, true);
             keep.push(w);
             msgs = m;
-            bare.push(once(&g, false).0);
+            let (w, _, a) = once(&g, false);
+            bare.push(w);
+            heap = a;
         }
         let (lo, hi) = (
             g.duration / keep.iter().cloned().fold(f64::MIN, f64::max),
@@ -104,7 +145,7 @@ fn main() {
         );
         let (k, b) = (median(&mut keep), median(&mut bare));
         println!(
-            "{:<22} {:>8.0} {:>9} {:>12.0} {:>7.0}-{:<6.0} {:>10.0} {:>10.0} {:>7.2}",
+            "{:<22} {:>8.0} {:>9} {:>12.0} {:>7.0}-{:<6.0} {:>10.0} {:>10.0} {:>7.2} {:>16.1}",
             name,
             g.duration,
             msgs,
@@ -113,7 +154,8 @@ fn main() {
             hi,
             k * 1e9 / msgs as f64,
             b * 1e9 / msgs as f64,
-            k / b
+            k / b,
+            heap as f64 / msgs.max(1) as f64
         );
     }
 }

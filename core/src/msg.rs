@@ -23,8 +23,9 @@ pub struct Envelope {
     pub version: u16,
     /// Sequence number per (sender, port), starting at 0.
     pub seq: u64,
-    /// Name of the node that produced the sample.
-    pub sender: String,
+    /// Name of the node that produced the sample (shared: a node stamps
+    /// every message with the same name, and a copy costs no allocation).
+    pub sender: std::sync::Arc<str>,
     /// Simulation time (s) at which the sample was taken.
     pub stamp: f64,
     /// Simulation time (s) at which a channel scheduled its delivery; equal
@@ -209,6 +210,52 @@ impl std::fmt::Display for DecodeError {
     }
 }
 
+/// Most named fields a body has.
+pub const MAX_FIELDS: usize = 8;
+
+/// The named fields of a body (see [`Body::fields`]), held inline: the
+/// recorders ask for them once per message, so they allocate nothing.
+#[derive(Debug, Clone, Copy)]
+pub struct Fields<'a> {
+    items: [(&'static str, &'a [f64]); MAX_FIELDS],
+    len: usize,
+}
+
+impl<'a> Fields<'a> {
+    fn of(items: &[(&'static str, &'a [f64])]) -> Self {
+        // a body with more fields is a compile-time fact that the
+        // msg tests (every body's columns) would catch at once
+        assert!(items.len() <= MAX_FIELDS, "raise MAX_FIELDS");
+        let mut out = Fields {
+            items: [("", &[]); MAX_FIELDS],
+            len: items.len(),
+        };
+        out.items[..items.len()].copy_from_slice(items);
+        out
+    }
+}
+
+impl<'a> std::ops::Deref for Fields<'a> {
+    type Target = [(&'static str, &'a [f64])];
+    fn deref(&self) -> &Self::Target {
+        &self.items[..self.len]
+    }
+}
+
+impl<'a> IntoIterator for Fields<'a> {
+    type Item = (&'static str, &'a [f64]);
+    type IntoIter = std::iter::Take<std::array::IntoIter<Self::Item, MAX_FIELDS>>;
+    fn into_iter(self) -> Self::IntoIter {
+        self.items.into_iter().take(self.len)
+    }
+}
+
+macro_rules! fields {
+    ($(($n:expr, $v:expr)),* $(,)?) => {
+        Fields::of(&[$(($n, $v.as_slice())),*])
+    };
+}
+
 impl Body {
     /// Short name of the body type, used in CSV headers and logs.
     pub fn kind(&self) -> &'static str {
@@ -234,14 +281,14 @@ impl Body {
 
     /// Named numeric fields of the body, in a fixed order; vectors are
     /// flattened as `name[i]`. Used by the recorder and the metrics.
-    pub fn fields(&self) -> Vec<(&'static str, &[f64])> {
+    pub fn fields(&self) -> Fields<'_> {
         match self {
             Body::State { q, qd, w, b, f } => {
-                vec![("q", q), ("qd", qd), ("w", w), ("b", b), ("f", f)]
+                fields![("q", q), ("qd", qd), ("w", w), ("b", b), ("f", f)]
             }
-            Body::Wave { w, b, q_hat } => vec![("w", w), ("b", b), ("q_hat", q_hat)],
-            Body::Torque { tau } => vec![("tau", tau)],
-            Body::Reference { q_d } => vec![("q_d", q_d)],
+            Body::Wave { w, b, q_hat } => fields![("w", w), ("b", b), ("q_hat", q_hat)],
+            Body::Torque { tau } => fields![("tau", tau)],
+            Body::Reference { q_d } => fields![("q_d", q_d)],
             Body::MrrcMonitor {
                 q_m,
                 qd_m,
@@ -250,7 +297,7 @@ impl Body {
                 v,
                 v_m,
                 energy,
-            } => vec![
+            } => fields![
                 ("q_m", q_m),
                 ("qd_m", qd_m),
                 ("q_md", q_md),
@@ -259,13 +306,13 @@ impl Body {
                 ("v_m", v_m),
                 ("energy", energy),
             ],
-            Body::ChannelEnergy { stored } => vec![("stored", stored)],
+            Body::ChannelEnergy { stored } => fields![("stored", stored)],
             Body::FormationErrors {
                 position,
                 heading,
                 desired_x,
                 desired_y,
-            } => vec![
+            } => fields![
                 ("position", position),
                 ("heading", heading),
                 ("desired_x", desired_x),
@@ -277,14 +324,16 @@ impl Body {
                 q_d,
                 q_md,
                 tau_m,
-            } => vec![
+            } => fields![
                 ("q_m", q_m),
                 ("qd_m", qd_m),
                 ("q_d", q_d),
                 ("q_md", q_md),
                 ("tau_m", tau_m),
             ],
-            Body::TeleopWave { wave, b, force } => vec![("wave", wave), ("b", b), ("force", force)],
+            Body::TeleopWave { wave, b, force } => {
+                fields![("wave", wave), ("b", b), ("force", force)]
+            }
             Body::AvoidanceMonitor {
                 u,
                 u_o,
@@ -293,7 +342,7 @@ impl Body {
                 sensed,
                 radii,
                 goal_error,
-            } => vec![
+            } => fields![
                 ("u", u),
                 ("u_o", u_o),
                 ("u_a", u_a),
@@ -302,8 +351,8 @@ impl Body {
                 ("radii", radii),
                 ("goal_error", goal_error),
             ],
-            Body::Distances { d, r } => vec![("d", d), ("r", r)],
-            Body::Coordination { q, qd, gamma } => vec![("q", q), ("qd", qd), ("gamma", gamma)],
+            Body::Distances { d, r } => fields![("d", d), ("r", r)],
+            Body::Coordination { q, qd, gamma } => fields![("q", q), ("qd", qd), ("gamma", gamma)],
             Body::SmmsMaster {
                 q_m,
                 qd_m,
@@ -313,7 +362,7 @@ impl Body {
                 f_c,
                 reference,
                 gamma,
-            } => vec![
+            } => fields![
                 ("q_m", q_m),
                 ("qd_m", qd_m),
                 ("q_v", q_v),
@@ -331,7 +380,7 @@ impl Body {
                 q_v,
                 gamma,
                 radii,
-            } => vec![
+            } => fields![
                 ("tau", tau),
                 ("u_a", u_a),
                 ("own", own),
@@ -346,7 +395,7 @@ impl Body {
                 e_gamma,
                 d_agents,
                 d_obstacles,
-            } => vec![
+            } => fields![
                 ("e_cf", e_cf),
                 ("centre", centre),
                 ("e_gamma", e_gamma),
@@ -361,7 +410,7 @@ impl Body {
                 b,
                 f_remote,
             } => {
-                vec![
+                fields![
                     ("q", q),
                     ("qd", qd),
                     ("f", f),
@@ -432,11 +481,16 @@ fn cfg() -> impl bincode::config::Config {
 
 impl Envelope {
     pub fn new(seq: u64, sender: &str, stamp: f64, body: Body) -> Self {
+        Self::from(seq, sender.into(), stamp, body)
+    }
+
+    /// [`Envelope::new`] with the sender's name already shared.
+    pub fn from(seq: u64, sender: std::sync::Arc<str>, stamp: f64, body: Body) -> Self {
         Self {
             magic: MAGIC,
             version: SCHEMA_VERSION,
             seq,
-            sender: sender.to_string(),
+            sender,
             stamp,
             due: stamp,
             hops: 0,

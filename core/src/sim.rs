@@ -16,6 +16,20 @@ use std::collections::{BTreeMap, BinaryHeap};
 pub trait SimSink {
     /// `node` published `env` on output `port` (key `key`) at time `now`.
     fn published(&mut self, node: &str, port: &str, key: &str, now: f64, env: &Envelope);
+    /// [`SimSink::published`] with the publisher's number: (node, port)
+    /// pairs are numbered 0..[`Simulator::slots`], so a sink can index by
+    /// it instead of looking names up per message.
+    fn published_slot(
+        &mut self,
+        _slot: usize,
+        node: &str,
+        port: &str,
+        key: &str,
+        now: f64,
+        env: &Envelope,
+    ) {
+        self.published(node, port, key, now, env)
+    }
     /// `node` refused a message on input `port`.
     fn refused(&mut self, node: &str, port: &str, why: &str);
     /// Ground-truth packet records of a channel node.
@@ -24,12 +38,16 @@ pub trait SimSink {
 
 struct SimNode {
     name: String,
+    /// `name`, shared by every envelope the node publishes.
+    sender: std::sync::Arc<str>,
     logic: Box<dyn NodeLogic>,
     outputs: Vec<(String, String)>,
     /// Per output port: the (node, input) pairs subscribed to its key.
     readers: Vec<Vec<(usize, usize)>>,
     inputs: Vec<String>,
     seq: Vec<u64>,
+    /// Publisher number of output port 0; port k is `slot + k`.
+    slot: usize,
     tick: u64,
     /// Per input: its deadline and staleness, as a process would track it.
     live: Vec<Liveliness>,
@@ -94,7 +112,9 @@ impl Simulator {
             nodes.push(SimNode {
                 live,
                 name: spec.name.clone(),
+                sender: spec.name.as_str().into(),
                 seq: vec![0; outputs.len()],
+                slot: nodes.iter().map(|n: &SimNode| n.outputs.len()).sum(),
                 readers: Vec::new(),
                 outputs,
                 inputs: inputs.into_iter().map(|(p, _)| p).collect(),
@@ -124,6 +144,72 @@ impl Simulator {
         Ok(s)
     }
 
+    /// About how many messages each (node, output port) publishes in a run
+    /// of `until` s: a periodic node one per tick, an event-driven node (a
+    /// channel) on each output as many as its busiest input receives. A
+    /// sink sizes its buffers with it once instead of growing them by
+    /// copies; over-estimates cost address space only.
+    pub fn expected_rows(&self, until: f64) -> Vec<(String, String, usize)> {
+        let mut per_key: BTreeMap<&str, usize> = BTreeMap::new();
+        let mut rows: Vec<Vec<usize>> = self
+            .nodes
+            .iter()
+            .map(|n| vec![0; n.outputs.len()])
+            .collect();
+        for (i, n) in self.nodes.iter().enumerate() {
+            if let Some(l) = n.logic.timing() {
+                let ticks = ((until - l.phase) / l.period).ceil().max(0.0) as usize + 1;
+                for (k, (_, key)) in n.outputs.iter().enumerate() {
+                    rows[i][k] = ticks;
+                    per_key.insert(key.as_str(), ticks);
+                }
+            }
+        }
+        // event-driven nodes may feed each other: a few passes settle chains
+        for _ in 0..4 {
+            for (i, n) in self.nodes.iter().enumerate() {
+                if n.logic.timing().is_some() {
+                    continue;
+                }
+                let all: usize = self
+                    .input_keys(i)
+                    .filter_map(|k| per_key.get(k))
+                    .max()
+                    .map_or(0, |m| m * 2);
+                for (k, (_, key)) in n.outputs.iter().enumerate() {
+                    rows[i][k] = all;
+                    per_key.insert(key.as_str(), all);
+                }
+            }
+        }
+        self.nodes
+            .iter()
+            .zip(rows)
+            .flat_map(|(n, r)| {
+                n.outputs
+                    .iter()
+                    .zip(r)
+                    .map(|((port, _), rows)| (n.name.clone(), port.clone(), rows))
+            })
+            .collect()
+    }
+
+    /// The keys node `i` reads.
+    fn input_keys(&self, i: usize) -> impl Iterator<Item = &str> {
+        self.nodes.iter().flat_map(move |n| {
+            n.outputs
+                .iter()
+                .zip(&n.readers)
+                .filter(move |(_, rd)| rd.iter().any(|(j, _)| *j == i))
+                .map(|((_, key), _)| key.as_str())
+        })
+    }
+
+    /// How many (node, output port) publishers the graph has.
+    pub fn slots(&self) -> usize {
+        self.nodes.iter().map(|n| n.outputs.len()).sum()
+    }
+
     fn push(&mut self, t: f64, class: u8, node: usize) {
         self.order += 1;
         self.queue.push(Event {
@@ -136,7 +222,7 @@ impl Simulator {
 
     /// Run every event with t < `until`.
     pub fn run(&mut self, until: f64, sink: &mut dyn SimSink) {
-        let mut out = Vec::new();
+        let (mut out, mut emits) = (Vec::new(), Vec::new());
         while let Some(ev) = self.queue.pop() {
             if ev.t >= until {
                 break;
@@ -170,9 +256,10 @@ impl Simulator {
                     self.push(d, 1, i);
                 }
             }
-            let emits: Vec<Emit> = std::mem::take(&mut out);
+            // swapped, not taken: both buffers keep their capacity
+            std::mem::swap(&mut out, &mut emits);
             self.touched.push(i);
-            for e in emits {
+            for e in emits.drain(..) {
                 self.publish(i, ev.t, e, sink);
             }
             // Records come from the node that ran and the readers it fed
@@ -236,7 +323,7 @@ impl Simulator {
             let n = &mut self.nodes[i];
             match e {
                 Emit::Body { port, body } => {
-                    let env = Envelope::new(n.seq[port], &n.name, now, body);
+                    let env = Envelope::from(n.seq[port], n.sender.clone(), now, body);
                     n.seq[port] += 1;
                     (port, env)
                 }
@@ -246,7 +333,7 @@ impl Simulator {
         {
             let n = &self.nodes[i];
             let (pname, key) = &n.outputs[port];
-            sink.published(&n.name, pname, key, now, &env);
+            sink.published_slot(n.slot + port, &n.name, pname, key, now, &env);
         }
         self.messages += 1;
         for k in 0..self.nodes[i].readers[port].len() {
@@ -335,6 +422,40 @@ mod tests {
             "offset 2 = {}",
             q_m[1] - q[1]
         );
+    }
+
+    /// The simulator's size estimate covers what each publisher sends: one
+    /// message per tick of a periodic node, and a channel's outputs at most
+    /// twice what its busiest input receives.
+    #[test]
+    fn expected_rows_bound_the_published_counts() {
+        let g = graph(&[]);
+        let mut sim = Simulator::new(&g).unwrap();
+        let expected = sim.expected_rows(g.duration);
+        let mut c = Collect::default();
+        sim.run(g.duration, &mut c);
+        let keys: BTreeMap<(String, String), String> = g
+            .nodes
+            .iter()
+            .flat_map(|n| {
+                n.outputs()
+                    .into_iter()
+                    .map(|(p, k)| ((n.name.clone(), p), k))
+            })
+            .collect();
+        assert_eq!(expected.len(), keys.len());
+        for (node, port, rows) in expected {
+            let got = c
+                .count
+                .get(&keys[&(node.clone(), port.clone())])
+                .copied()
+                .unwrap_or(0);
+            assert!(got <= rows, "{node}.{port}: {got} of {rows}");
+            if !node.starts_with("net") {
+                assert!(got + 1 >= rows, "{node}.{port}: {got} of {rows}");
+            }
+        }
+        assert_eq!(sim.slots(), keys.len());
     }
 
     /// Fig. 3.5: with the compensator q → [π, π].

@@ -342,7 +342,7 @@ fn set_overrides_never_panic() {
         let v = EXTREMES[below(&mut rng, EXTREMES.len())];
         let over = match below(&mut rng, 4) {
             0 => format!("{k}={v}"),
-            1 => format!("{k}"),
+            1 => k.to_string(),
             2 => format!("={v}"),
             _ => format!("{k}={v}={v}"),
         };

@@ -26,25 +26,35 @@ struct Recorders {
     mcap: Option<lagnet_record::McapRecorder>,
     run_id: String,
     published: BTreeMap<String, u64>,
+    /// Messages per publisher slot, folded into `published` by key at the end.
+    per_slot: Vec<(String, u64)>,
     error: Option<String>,
 }
 
 impl SimSink for Recorders {
     fn published(&mut self, node: &str, port: &str, key: &str, now: f64, env: &Envelope) {
-        match self.published.get_mut(key) {
-            Some(c) => *c += 1,
-            None => {
-                self.published.insert(key.to_string(), 1);
-            }
+        *self.published.entry(key.to_string()).or_default() += 1;
+        self.record(None, node, port, key, now, env);
+    }
+
+    fn published_slot(
+        &mut self,
+        slot: usize,
+        node: &str,
+        port: &str,
+        key: &str,
+        now: f64,
+        env: &Envelope,
+    ) {
+        if self.per_slot.len() <= slot {
+            self.per_slot.resize(slot + 1, (String::new(), 0));
         }
-        if let Some(m) = self.mcap.as_mut() {
-            if let Err(e) = m.record(&lagnet_transport::full_key(&self.run_id, key), env) {
-                self.error.get_or_insert(e);
-            }
+        let c = &mut self.per_slot[slot];
+        if c.1 == 0 {
+            c.0 = key.to_string();
         }
-        // forwarded envelopes are recorded at their due time, as in `run`
-        let t = if env.hops > 0 { env.due } else { now };
-        self.series.push(node, port, t, env);
+        c.1 += 1;
+        self.record(Some(slot), node, port, key, now, env);
     }
 
     fn refused(&mut self, node: &str, port: &str, _why: &str) {
@@ -57,6 +67,41 @@ impl SimSink for Recorders {
                 .or_default()
                 .extend_from_slice(recs);
         }
+    }
+}
+
+impl Recorders {
+    fn record(
+        &mut self,
+        slot: Option<usize>,
+        node: &str,
+        port: &str,
+        key: &str,
+        now: f64,
+        env: &Envelope,
+    ) {
+        if let Some(m) = self.mcap.as_mut() {
+            if let Err(e) = m.record(&lagnet_transport::full_key(&self.run_id, key), env) {
+                self.error.get_or_insert(e);
+            }
+        }
+        // forwarded envelopes are recorded at their due time, as in `run`
+        let t = if env.hops > 0 { env.due } else { now };
+        match slot {
+            Some(s) => self.series.push_slot(s, node, port, t, env),
+            None => self.series.push(node, port, t, env),
+        }
+    }
+
+    /// Messages per key, the slots' counts included.
+    fn published_per_key(&self) -> BTreeMap<String, u64> {
+        let mut out = self.published.clone();
+        for (key, n) in &self.per_slot {
+            if *n > 0 {
+                *out.entry(key.clone()).or_default() += n;
+            }
+        }
+        out
     }
 }
 
@@ -112,8 +157,12 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         },
         run_id: run_id.clone(),
         published: BTreeMap::new(),
+        per_slot: Vec::new(),
         error: None,
     };
+    for (node, port, rows) in simr.expected_rows(g.duration) {
+        rec.series.expect(&node, &port, rows);
+    }
     simr.run(g.duration, &mut rec);
     let logic: BTreeMap<String, serde_json::Value> = simr.finish(&mut rec).into_iter().collect();
     let stepped_s = t0.elapsed().as_secs_f64();
@@ -124,8 +173,7 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         write_csvs(&dir, &rec.series, p)?;
     }
     for (node, port, s) in rec.series.iter() {
-        rec.counts
-            .insert(format!("{node}.{port}"), s.rows.len() as u64);
+        rec.counts.insert(format!("{node}.{port}"), s.len() as u64);
     }
     let recorded: Option<BTreeMap<String, u64>> = match rec.mcap.take() {
         None => None,
@@ -136,7 +184,7 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
                 .collect(),
         ),
     };
-    let recording = summary::recording(&dir, &rec.published, recorded.as_ref());
+    let recording = summary::recording(&dir, &rec.published_per_key(), recorded.as_ref());
     let stale: Vec<serde_json::Value> = simr
         .stale_inputs(g.duration)
         .into_iter()

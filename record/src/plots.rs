@@ -171,12 +171,11 @@ fn outlines<'a>(
 }
 
 /// The sample nearest to `at` (the last one if `at` is None).
-fn sample_at(data: &Series, t: usize, at: Option<f64>) -> Option<&Vec<f64>> {
+fn sample_at(data: &Series, t: usize, at: Option<f64>) -> Option<&[f64]> {
     match at {
-        None => data.rows.last(),
+        None => data.last_row(),
         Some(at) => data
-            .rows
-            .iter()
+            .rows()
             .filter(|r| r[t].is_finite())
             .min_by(|a, b| (a[t] - at).abs().total_cmp(&(b[t] - at).abs())),
     }
@@ -192,11 +191,11 @@ fn lines<'a>(
         let y = column(fig, &data, &s.key, &s.field)?;
         let x = column(fig, &data, &s.key, s.x_field.as_deref().unwrap_or("t"))?;
         let tc = column(fig, &data, &s.key, "t")?;
-        let in_range = |r: &&Vec<f64>| {
+        let in_range = |r: &&[f64]| {
             fig.t_range
                 .is_none_or(|(a, b)| r[tc] >= a - 1e-9 && r[tc] <= b + 1e-9)
         };
-        let rows: Vec<&Vec<f64>> = data.rows.iter().filter(in_range).collect();
+        let rows: Vec<&[f64]> = data.rows().filter(in_range).collect();
         let points = rows
             .iter()
             .map(|r| (r[x], r[y]))
@@ -298,6 +297,26 @@ fn equalize(
     }
 }
 
+/// The points of a polyline worth drawing at `sx`, `sy` pixels per unit:
+/// a point within half a pixel of the last one kept is dropped (the first
+/// and last are always kept), so the drawn line is within half a pixel of
+/// the full one. A 120 s run at 200 Hz has 24 000 samples per line on ~1000
+/// pixels of width; drawing and storing all of them was most of a
+/// figure's cost and size.
+fn thin(points: &[(f64, f64)], sx: f64, sy: f64) -> Vec<(f64, f64)> {
+    let mut out: Vec<(f64, f64)> = Vec::with_capacity(points.len().min(8192));
+    for (i, &(x, y)) in points.iter().enumerate() {
+        let keep = match out.last() {
+            None => true,
+            Some(&(lx, ly)) => i + 1 == points.len() || ((x - lx) * sx).hypot((y - ly) * sy) >= 0.5,
+        };
+        if keep {
+            out.push((x, y));
+        }
+    }
+    out
+}
+
 /// A triangle of [`MARK_PX`] pointing along `heading` (rad, from +x, in
 /// data space), as pixel offsets from its centre; `sx`, `sy` are pixels
 /// per unit, so the drawn direction is right on unequal axes too.
@@ -385,15 +404,16 @@ where
         let legend = move |(x, y): (i32, i32)| {
             PathElement::new(vec![(x, y), (x + 22, y)], color.stroke_width(2))
         };
+        let points = thin(&l.points, sx, sy);
         if l.dashed {
             chart
-                .draw_series(DashedLineSeries::new(l.points.iter().copied(), 8, 5, style))
+                .draw_series(DashedLineSeries::new(points, 8, 5, style))
                 .map_err(e)?
                 .label(l.label.as_str())
                 .legend(legend);
         } else {
             chart
-                .draw_series(LineSeries::new(l.points.iter().copied(), style))
+                .draw_series(LineSeries::new(points, style))
                 .map_err(e)?
                 .label(l.label.as_str())
                 .legend(legend);
@@ -479,6 +499,22 @@ mod tests {
         let sparse = [0.0, 0.4, 1.3, 1.35, 2.6];
         let at: Vec<f64> = mark_rows(&sparse, 0.5).iter().map(|&i| sparse[i]).collect();
         assert_eq!(at, vec![0.0, 1.3, 2.6]);
+    }
+
+    /// Thinning keeps the ends, drops what lies within half a pixel of the
+    /// last kept point, and keeps every point of a line that moves more.
+    #[test]
+    fn thinning_keeps_every_visible_point() {
+        let dense: Vec<(f64, f64)> = (0..=1000).map(|i| (i as f64 * 1e-3, 0.0)).collect();
+        let t = thin(&dense, 100.0, 100.0); // 0.1 px per sample
+        assert_eq!(t.first(), dense.first());
+        assert_eq!(t.last(), dense.last());
+        assert!(t.len() <= 1000 / 5 + 2, "{}", t.len());
+        for w in t.windows(2) {
+            assert!((w[1].0 - w[0].0) * 100.0 <= 0.5 + 0.1 + 1e-9);
+        }
+        let zigzag: Vec<(f64, f64)> = (0..100).map(|i| (0.0, (i % 2) as f64)).collect();
+        assert_eq!(thin(&zigzag, 1.0, 1.0), zigzag, "1 px jumps all kept");
     }
 
     #[test]

@@ -18,6 +18,29 @@ pub struct Rk4Plant {
     pub model: Box<dyn LagrangianModel>,
     pub state: PlantState,
     pub substeps: usize,
+    work: Rk4Work,
+}
+
+/// The stage vectors of [`Rk4Plant::integrate`], kept from call to call so
+/// that a step allocates nothing.
+#[derive(Debug)]
+struct Rk4Work {
+    zero: DVector<f64>,
+    accel: AccelWork,
+    stages: [DVector<f64>; 7],
+    slopes: [DVector<f64>; 4],
+}
+
+impl Rk4Work {
+    fn new(n: usize) -> Self {
+        let z = DVector::zeros(n);
+        Self {
+            accel: AccelWork::new(n),
+            stages: [(); 7].map(|_| z.clone()),
+            slopes: [(); 4].map(|_| z.clone()),
+            zero: z,
+        }
+    }
 }
 
 impl Rk4Plant {
@@ -29,6 +52,7 @@ impl Rk4Plant {
     ) -> Self {
         Self {
             model,
+            work: Rk4Work::new(q0.len()),
             state: PlantState { q: q0, qd: qd0 },
             substeps: substeps.max(1),
         }
@@ -60,35 +84,41 @@ impl Rk4Plant {
     ) {
         let h = dt / self.substeps as f64;
         let m = self.model.as_ref();
-        let zero = DVector::zeros(self.state.q.len());
-        let mut ws = AccelWork::new(zero.len());
+        if self.work.zero.len() != self.state.q.len() {
+            self.work = Rk4Work::new(self.state.q.len());
+        }
+        let Rk4Work {
+            zero,
+            accel,
+            stages,
+            slopes,
+        } = &mut self.work;
+        let zero = &*zero;
         let mut f = |q: &DVector<f64>, qd: &DVector<f64>, out: &mut DVector<f64>| match env {
             Some(e) => out.copy_from(&acceleration(m, q, qd, tau, &e(q, qd))),
-            None => acceleration_into(m, q, qd, tau, &zero, &mut ws, out),
+            None => acceleration_into(m, q, qd, tau, zero, accel, out),
         };
-        let (mut q, mut qd) = (self.state.q.clone(), self.state.qd.clone());
-        let mut st = [(); 7].map(|_| zero.clone());
-        let mut acc = [(); 4].map(|_| zero.clone());
+        let PlantState { q, qd } = &mut self.state;
         for _ in 0..self.substeps {
-            let [q2, v2, q3, v3, q4, v4, sum] = &mut st;
-            let [a1, a2, a3, a4] = &mut acc;
-            f(&q, &qd, a1);
-            q2.copy_from(&q);
-            q2.axpy(h / 2.0, &qd, 1.0);
-            v2.copy_from(&qd);
+            let [q2, v2, q3, v3, q4, v4, sum] = &mut *stages;
+            let [a1, a2, a3, a4] = &mut *slopes;
+            f(q, qd, a1);
+            q2.copy_from(q);
+            q2.axpy(h / 2.0, qd, 1.0);
+            v2.copy_from(qd);
             v2.axpy(h / 2.0, a1, 1.0);
             f(q2, v2, a2);
-            q3.copy_from(&q);
+            q3.copy_from(q);
             q3.axpy(h / 2.0, v2, 1.0);
-            v3.copy_from(&qd);
+            v3.copy_from(qd);
             v3.axpy(h / 2.0, a2, 1.0);
             f(q3, v3, a3);
-            q4.copy_from(&q);
+            q4.copy_from(q);
             q4.axpy(h, v3, 1.0);
-            v4.copy_from(&qd);
+            v4.copy_from(qd);
             v4.axpy(h, a3, 1.0);
             f(q4, v4, a4);
-            sum.copy_from(&qd);
+            sum.copy_from(qd);
             sum.axpy(2.0, v2, 1.0);
             sum.axpy(2.0, v3, 1.0);
             *sum += &*v4;
@@ -99,7 +129,6 @@ impl Rk4Plant {
             *sum += &*a4;
             qd.axpy(h / 6.0, sum, 1.0);
         }
-        self.state = PlantState { q, qd };
     }
 
     pub fn energy(&self) -> f64 {

@@ -115,26 +115,146 @@ pub fn acceleration_into(
     *out -= &ws.v;
     model.gravity_into(q, &mut ws.v);
     *out -= &ws.v;
-    let mut m = std::mem::replace(&mut ws.m, DMatrix::zeros(0, 0));
-    if m.shape() != (n, n) {
-        m = DMatrix::zeros(n, n);
+    if ws.m.shape() != (n, n) {
+        ws.m = DMatrix::zeros(n, n);
     }
-    model.inertia_into(q, &mut m);
-    match m.cholesky() {
-        Some(ch) => {
-            ch.solve_mut(out);
-            ws.m = ch.unpack();
+    model.inertia_into(q, &mut ws.m);
+    solve_inertia(model, q, &mut ws.m, out);
+}
+
+/// Solve M x = rhs in place (`rhs` becomes x), M being the model's inertia
+/// at q already in `m` (overwritten). M is symmetric positive definite
+/// (Property 2.2.2), so Cholesky is the cheapest safe solve; a matrix that
+/// is not (a model bug, or rounding at an extreme state) falls back to LU,
+/// and to zero if singular.
+fn solve_inertia(
+    model: &dyn LagrangianModel,
+    q: &DVector<f64>,
+    m: &mut DMatrix<f64>,
+    rhs: &mut DVector<f64>,
+) {
+    let n = rhs.len();
+    if !spd_solve_in_place(m.as_mut_slice(), n, rhs.as_mut_slice()) {
+        let x = model
+            .inertia(q)
+            .lu()
+            .solve(&*rhs)
+            .unwrap_or_else(|| DVector::zeros(n));
+        rhs.copy_from(&x);
+    }
+}
+
+/// Solve M x = b for a symmetric positive definite n x n M given
+/// column-major in `a` (overwritten), x written over `b`; `false` (with
+/// `b` untouched) if M is not positive definite. n = 1 and 2 (most of the
+/// plant models) in closed form (Cramer's rule, positive definite iff
+/// m11 > 0 and det > 0); larger n by Cholesky M = L Lᵀ in place, then
+/// L y = b and Lᵀ x = y with the reciprocals of L's diagonal. nalgebra's
+/// general factorization of a dynamic 2 x 2 matrix was the largest single
+/// cost of the simulator.
+pub fn spd_solve_in_place(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
+    debug_assert!(a.len() == n * n && b.len() == n);
+    match n {
+        0 => return true,
+        1 => {
+            if !(a[0] > 0.0 && a[0].is_finite()) {
+                return false;
+            }
+            b[0] /= a[0];
+            return true;
         }
-        None => {
-            let x = model
-                .inertia(q)
-                .lu()
-                .solve(&*out)
-                .unwrap_or_else(|| DVector::zeros(n));
-            out.copy_from(&x);
-            ws.m = DMatrix::zeros(n, n);
+        2 => {
+            let (m11, m21, m22) = (a[0], a[1], a[3]);
+            let det = m11 * m22 - m21 * m21;
+            if !(m11 > 0.0 && det > 0.0 && det.is_finite()) {
+                return false;
+            }
+            let inv = 1.0 / det;
+            let (b1, b2) = (b[0], b[1]);
+            b[0] = (m22 * b1 - m21 * b2) * inv;
+            b[1] = (m11 * b2 - m21 * b1) * inv;
+            return true;
+        }
+        _ => {}
+    }
+    let at = |i: usize, j: usize| j * n + i;
+    let mut inv_diag = [0.0; 16];
+    if n > inv_diag.len() {
+        // beyond the models' sizes: no fixed buffer, the plain divisions
+        return cholesky_large(a, n, b);
+    }
+    for j in 0..n {
+        let mut d = a[at(j, j)];
+        for k in 0..j {
+            d -= a[at(j, k)] * a[at(j, k)];
+        }
+        if !(d > 0.0 && d.is_finite()) {
+            return false;
+        }
+        let r = 1.0 / d.sqrt();
+        inv_diag[j] = r;
+        for i in j + 1..n {
+            let mut s = a[at(i, j)];
+            for k in 0..j {
+                s -= a[at(i, k)] * a[at(j, k)];
+            }
+            a[at(i, j)] = s * r;
         }
     }
+    for i in 0..n {
+        let mut s = b[i];
+        for k in 0..i {
+            s -= a[at(i, k)] * b[k];
+        }
+        b[i] = s * inv_diag[i];
+    }
+    for i in (0..n).rev() {
+        let mut s = b[i];
+        for k in i + 1..n {
+            s -= a[at(k, i)] * b[k];
+        }
+        b[i] = s * inv_diag[i];
+    }
+    true
+}
+
+/// [`spd_solve_in_place`] for n > 16: Cholesky with L's diagonal kept in
+/// `a`.
+fn cholesky_large(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
+    let at = |i: usize, j: usize| j * n + i;
+    for j in 0..n {
+        let mut d = a[at(j, j)];
+        for k in 0..j {
+            d -= a[at(j, k)] * a[at(j, k)];
+        }
+        if !(d > 0.0 && d.is_finite()) {
+            return false;
+        }
+        let d = d.sqrt();
+        a[at(j, j)] = d;
+        for i in j + 1..n {
+            let mut s = a[at(i, j)];
+            for k in 0..j {
+                s -= a[at(i, k)] * a[at(j, k)];
+            }
+            a[at(i, j)] = s / d;
+        }
+    }
+    for i in 0..n {
+        let mut s = b[i];
+        for k in 0..i {
+            s -= a[at(i, k)] * b[k];
+        }
+        b[i] = s / a[at(i, i)];
+    }
+    for i in (0..n).rev() {
+        let mut s = b[i];
+        for k in i + 1..n {
+            s -= a[at(k, i)] * b[k];
+        }
+        b[i] = s / a[at(i, i)];
+    }
+    true
 }
 
 /// THE model registry: one line per model. A model declares its own
@@ -323,18 +443,9 @@ pub fn acceleration(
     rhs -= model.coriolis(q, qd) * qd;
     rhs -= model.dissipation(qd);
     rhs -= model.gravity(q);
-    // M is SPD (Property 2.2.2); Cholesky is the cheapest safe solve.
-    match model.inertia(q).cholesky() {
-        Some(ch) => {
-            ch.solve_mut(&mut rhs);
-            rhs
-        }
-        None => model
-            .inertia(q)
-            .lu()
-            .solve(&rhs)
-            .unwrap_or_else(|| DVector::zeros(q.len())),
-    }
+    let mut m = model.inertia(q);
+    solve_inertia(model, q, &mut m, &mut rhs);
+    rhs
 }
 
 #[cfg(test)]
@@ -395,6 +506,37 @@ mod tests {
                     assert_eq!(out[i].to_bits(), a[i].to_bits(), "{name}");
                 }
             }
+        }
+    }
+
+    /// The written-out SPD solve (closed forms for n = 1, 2, Cholesky with
+    /// reciprocals up to 16, plain Cholesky beyond) against nalgebra's LU on
+    /// random SPD matrices, and its refusal of indefinite ones.
+    #[test]
+    fn spd_solve_solves_spd_systems_and_refuses_others() {
+        let mut seed = 7u64;
+        let mut rnd = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        };
+        for n in (1..=8).chain([16, 17, 20]) {
+            for _ in 0..50 {
+                let r = DMatrix::from_fn(n, n, |_, _| rnd());
+                let m = &r * r.transpose() + DMatrix::identity(n, n) * 0.1;
+                let b = DVector::from_fn(n, |_, _| rnd());
+                let want = m.clone().lu().solve(&b).unwrap();
+                let (mut a, mut x) = (m.clone(), b.clone());
+                assert!(spd_solve_in_place(a.as_mut_slice(), n, x.as_mut_slice()));
+                assert!((&x - &want).norm() <= 1e-9 * (1.0 + want.norm()), "n = {n}");
+                assert!((&m * &x - &b).norm() < 1e-9);
+            }
+            let mut bad = DMatrix::<f64>::identity(n, n);
+            bad[(n - 1, n - 1)] = -1.0;
+            let mut x = DVector::from_element(n, 1.0);
+            assert!(!spd_solve_in_place(bad.as_mut_slice(), n, x.as_mut_slice()));
+            assert_eq!(x, DVector::from_element(n, 1.0), "b untouched when refused");
         }
     }
 

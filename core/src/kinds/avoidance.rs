@@ -793,12 +793,12 @@ impl NodeLogic for AvoidanceLogic {
 
 /// q of a plant series at time t, linearly interpolated between samples.
 fn q_at(s: &Series, qc: &[usize], tc: usize, t: f64) -> Option<Vec<f64>> {
-    let i = s.rows.partition_point(|r| r[tc] <= t);
+    let i = s.partition_point(|r| r[tc] <= t);
     if i == 0 {
         return None;
     }
-    let a = &s.rows[i - 1];
-    let Some(b) = s.rows.get(i) else {
+    let a = s.row(i - 1);
+    let Some(b) = s.get(i) else {
         return Some(qc.iter().map(|&c| a[c]).collect());
     };
     let w = if b[tc] > a[tc] {
@@ -838,7 +838,7 @@ fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value,
     let (mut dmin, mut pair, mut tmin) = (f64::INFINITY, [0usize, 0usize], f64::NAN);
     let (q0c, _, t0c) = &cols[0];
     let _ = q0c;
-    for row in &plants[0].rows {
+    for row in plants[0].rows() {
         let t = row[*t0c];
         let qs: Vec<Option<Vec<f64>>> = plants
             .iter()
@@ -860,8 +860,7 @@ fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value,
     for (i, m) in members.iter().enumerate() {
         let (qc, qdc, tc) = &cols[i];
         let last = plants[i]
-            .rows
-            .last()
+            .last_row()
             .ok_or_else(|| format!("{}: no samples", m.plant))?;
         let goal = summary["agents"][i]["goal"]
             .as_array()
@@ -870,8 +869,7 @@ fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value,
         let fq: Vec<f64> = qc.iter().map(|&c| last[c]).collect();
         let goal_err = norm(&diff(&fq, &goal));
         let vmax = plants[i]
-            .rows
-            .iter()
+            .rows()
             .map(|r| norm(&qdc.iter().map(|&c| r[c]).collect::<Vec<_>>()))
             .fold(0.0, f64::max);
         // realized sensing error, from the monitor
@@ -885,7 +883,7 @@ fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value,
                 mon.col("t").unwrap_or(0),
             );
             let n = m.dim;
-            for row in &mon.rows {
+            for row in mon.rows() {
                 let t = row[mt];
                 let Some(qi) = q_at(&plants[i], qc, *tc, t) else {
                     continue;

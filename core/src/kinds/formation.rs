@@ -380,7 +380,7 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
         let tc = s.col("t").unwrap_or(0);
         let n = qc.len();
         let split = n.min(2);
-        let err_at = |row: &Vec<f64>| -> Option<(f64, f64)> {
+        let err_at = |row: &[f64]| -> Option<(f64, f64)> {
             let qd = reference.vector_at("q_d", row[tc])?;
             let e: Vec<f64> = (0..n)
                 .map(|j| qd[j] + ctl.gamma[i][j] - row[qc[j]])
@@ -388,7 +388,7 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
             Some((norm(&e[..split]), norm(&e[split..])))
         };
         let mut settled: Option<f64> = None;
-        for row in &s.rows {
+        for row in s.rows() {
             match err_at(row) {
                 Some((p, _)) if p < tol => {
                     settled.get_or_insert(row[tc]);
@@ -397,12 +397,12 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
                 None => {}
             }
         }
-        let last = s.rows.last().ok_or_else(|| format!("{a}: no samples"))?;
+        let last = s.last_row().ok_or_else(|| format!("{a}: no samples"))?;
         t_end = last[tc];
         let (pos, head) = err_at(last).unwrap_or((f64::NAN, f64::NAN));
         finals.push(qc.iter().map(|&c| last[c]).collect());
         // (4.26): q_md_i(t) - q_md_i(0) -> q_i(t) - q_i(0); at the end of the run
-        let q0 = &s.rows[0];
+        let q0 = s.row(0);
         let identity = (0..n)
             .map(|j| {
                 let md = q_md_end.get(i * n + j).copied().unwrap_or(f64::NAN);

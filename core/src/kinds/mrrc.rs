@@ -188,15 +188,26 @@ impl NodeLogic for MrrcLogic {
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.ctl.dof();
         match (input, &env.body) {
-            (0, Body::Reference { q_d }) if q_d.len() == n => {
-                self.q_d = Some(DVector::from_vec(q_d.clone()))
-            }
+            (0, Body::Reference { q_d }) if q_d.len() == n => match &mut self.q_d {
+                Some(held) => held.copy_from_slice(q_d),
+                None => self.q_d = Some(DVector::from_column_slice(q_d)),
+            },
             (1, Body::State { q, qd, w, .. }) if q.len() == n && qd.len() == n && w.len() == n => {
-                self.plant = Some(DelayedPlant {
-                    q: DVector::from_vec(q.clone()),
-                    qd: DVector::from_vec(qd.clone()),
-                    w: DVector::from_vec(w.clone()),
-                });
+                // into the held sample's buffers: a measurement allocates nothing
+                match &mut self.plant {
+                    Some(p) => {
+                        p.q.copy_from_slice(q);
+                        p.qd.copy_from_slice(qd);
+                        p.w.copy_from_slice(w);
+                    }
+                    None => {
+                        self.plant = Some(DelayedPlant {
+                            q: DVector::from_column_slice(q),
+                            qd: DVector::from_column_slice(qd),
+                            w: DVector::from_column_slice(w),
+                        })
+                    }
+                }
             }
             (i, b) => {
                 return Err(format!(
@@ -209,19 +220,28 @@ impl NodeLogic for MrrcLogic {
         Ok(())
     }
     fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
-        // Until the first reference arrives the model holds its own state.
-        let q_d = self.q_d.clone().unwrap_or_else(|| self.ctl.q_m.clone());
-        let before = (
-            self.ctl.q_m.clone(),
-            self.ctl.qd_m.clone(),
-            self.ctl.q_md.clone(),
-            self.ctl.energy.clone(),
+        // The monitor records the state the step starts from; until the
+        // first reference arrives the model holds its own state.
+        let c = &self.ctl;
+        let q_d = self.q_d.as_ref().unwrap_or(&c.q_m).as_slice().to_vec();
+        let (q_m, qd_m, q_md, energy) = (
+            c.q_m.as_slice().to_vec(),
+            c.qd_m.as_slice().to_vec(),
+            c.q_md.as_slice().to_vec(),
+            c.energy.as_slice().to_vec(),
         );
-        let o = self.ctl.step(&q_d, self.plant.as_ref(), self.timing.period);
+        let o = match &self.q_d {
+            Some(q_d) => self.ctl.step(q_d, self.plant.as_ref(), self.timing.period),
+            None => {
+                let held = self.ctl.q_m.clone();
+                self.ctl
+                    .step(&held, self.plant.as_ref(), self.timing.period)
+            }
+        };
         out.push(Emit::Body {
             port: 0,
             body: Body::Wave {
-                w: o.w_m.as_slice().to_vec(),
+                w: o.w_m.data.into(),
                 b: vec![self.ctl.params().b],
                 q_hat: Vec::new(),
             },
@@ -229,13 +249,13 @@ impl NodeLogic for MrrcLogic {
         out.push(Emit::Body {
             port: 1,
             body: Body::MrrcMonitor {
-                q_m: before.0.as_slice().to_vec(),
-                qd_m: before.1.as_slice().to_vec(),
-                q_md: before.2.as_slice().to_vec(),
-                q_d: q_d.as_slice().to_vec(),
-                v: o.v.as_slice().to_vec(),
-                v_m: o.v_m.as_slice().to_vec(),
-                energy: before.3.as_slice().to_vec(),
+                q_m,
+                qd_m,
+                q_md,
+                q_d,
+                v: o.v.data.into(),
+                v_m: o.v_m.data.into(),
+                energy,
             },
         });
     }
@@ -270,8 +290,8 @@ pub fn mrrc_metrics(
         "settle_time_s": settle_times(plant, reference, settle_tolerance),
         "compensator_energy_final": monitor.last_vector("energy"),
         "compensator_energy_min": monitor.vector_cols("energy").iter().map(|&c| {
-            monitor.rows.iter().map(|r| r[c]).fold(f64::INFINITY, f64::min)
+            monitor.rows().map(|r| r[c]).fold(f64::INFINITY, f64::min)
         }).collect::<Vec<f64>>(),
-        "samples": { "plant": plant.rows.len(), "monitor": monitor.rows.len(), "reference": reference.rows.len() },
+        "samples": { "plant": plant.len(), "monitor": monitor.len(), "reference": reference.len() },
     })
 }

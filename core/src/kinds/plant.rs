@@ -222,12 +222,16 @@ impl NodeLogic for PlantLogic {
                         q_hat.len()
                     ));
                 }
-                self.w = DVector::from_vec(w.clone());
-                self.b = (0..n).map(|j| scattering::impedance(b, j)).collect();
-                // (3.10), (4.11), per coordinate
-                self.tau = DVector::from_fn(n, |j, _| scattering::plant_tau(self.b[j], self.w[j]));
+                // into the held buffers (w, b, tau have n entries from the
+                // start): a wave allocates nothing
+                self.w.copy_from_slice(w);
+                for j in 0..n {
+                    self.b[j] = scattering::impedance(b, j);
+                    // (3.10), (4.11), per coordinate
+                    self.tau[j] = scattering::plant_tau(self.b[j], self.w[j]);
+                }
                 if !q_hat.is_empty() {
-                    self.q_hat = Some(DVector::from_vec(q_hat.clone()));
+                    self.q_hat = Some(DVector::from_column_slice(q_hat));
                 }
             }
             Body::Torque { tau } => {

@@ -231,8 +231,7 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
     let (ecf, eg, da) = (col("e_cf"), col("e_gamma"), col("d_agents"));
     let max_over = |c: usize, after: f64| {
         errors
-            .rows
-            .iter()
+            .rows()
             .zip(&t)
             .filter(|(_, t)| **t >= after)
             .map(|(r, _)| r[c])
@@ -240,8 +239,7 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
     };
     let min_of = |cols: &[usize]| {
         errors
-            .rows
-            .iter()
+            .rows()
             .flat_map(|r| cols.iter().map(move |&c| r[c]))
             .fold(f64::INFINITY, f64::min)
     };
@@ -263,7 +261,7 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
     for s in &slaves {
         let qs = src.series(&s.plant, "state")?;
         let qc = qs.vector_cols("q");
-        for row in &qs.rows {
+        for row in qs.rows() {
             let q: Vec<f64> = qc.iter().map(|&c| row[c]).collect();
             for o in &s.obstacles {
                 let (d, _) = o.distance(&q);

@@ -569,7 +569,7 @@ impl NodeLogic for SmmsMasterLogic {
         let op = &self.hand;
         let f_h = op.force(t, &q_m, &qd_m);
         let gamma = self.spec.gamma_at(t).to_vec();
-        if self.ticks % self.spec.downlink_every == 0 {
+        if self.ticks.is_multiple_of(self.spec.downlink_every) {
             for (i, g) in gamma.iter().enumerate() {
                 out.push(Emit::Body {
                     port: i,

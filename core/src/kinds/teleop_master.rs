@@ -342,16 +342,16 @@ pub fn teleop_metrics(master: &Series, slave: &Series, t_m: f64, lambda: &[f64])
     let sq = slave.vector_cols("q");
     let sqd = slave.vector_cols("qd");
     let sf = slave.vector_cols("f");
-    let row = |r: &Vec<f64>, cols: &[usize]| cols.iter().map(|&c| r[c]).collect::<Vec<f64>>();
-    let contact: Vec<usize> = (0..slave.rows.len())
-        .filter(|&i| norm(&row(&slave.rows[i], &sf)) > 0.0)
+    let row = |r: &[f64], cols: &[usize]| cols.iter().map(|&c| r[c]).collect::<Vec<f64>>();
+    let contact: Vec<usize> = (0..slave.len())
+        .filter(|&i| norm(&row(slave.row(i), &sf)) > 0.0)
         .collect();
     let err_at = |i: usize| -> Option<f64> {
         let qm = master.vector_at("q", st[i])?;
-        Some(norm(&diff(&qm, &row(&slave.rows[i], &sq))))
+        Some(norm(&diff(&qm, &row(slave.row(i), &sq))))
     };
     let is_static = |i: usize| -> bool {
-        let r = &slave.rows[i];
+        let r = slave.row(i);
         norm(&row(r, &sf)) > 0.0
             && norm(&row(r, &sqd)) < 1e-2
             && master
@@ -368,7 +368,7 @@ pub fn teleop_metrics(master: &Series, slave: &Series, t_m: f64, lambda: &[f64])
     if let (Some(&a), Some(&b)) = (contact.first(), contact.last()) {
         let errs: Vec<f64> = (a..=b).filter_map(err_at).collect();
         let mean = errs.iter().sum::<f64>() / errs.len().max(1) as f64;
-        let free = (b + 1..slave.rows.len())
+        let free = (b + 1..slave.len())
             .filter_map(err_at)
             .fold(None, |m: Option<f64>, e| Some(m.map_or(e, |m| m.max(e))));
         // static: at rest now and still 0.1 s later (so the instant an input
@@ -378,7 +378,7 @@ pub fn teleop_metrics(master: &Series, slave: &Series, t_m: f64, lambda: &[f64])
         let mut stat = json!(null);
         if let Some(i) = last_static {
             let t = st[i];
-            let f_s = row(&slave.rows[i], &sf);
+            let f_s = row(slave.row(i), &sf);
             let fm = master.vector_at("f", t).unwrap_or_default();
             let bm = master.vector_at("b", t).unwrap_or_default();
             let refl = norm(&fm.iter().zip(&f_s).map(|(x, y)| x + y).collect::<Vec<_>>());
@@ -407,7 +407,7 @@ pub fn teleop_metrics(master: &Series, slave: &Series, t_m: f64, lambda: &[f64])
             continue;
         }
         if let Some(qm) = master.vector_at("q", t - t_m) {
-            let e = norm(&diff(&qm, &row(&slave.rows[i], &sq)));
+            let e = norm(&diff(&qm, &row(slave.row(i), &sq)));
             sq_sum += e * e;
             count += 1;
         }

@@ -155,6 +155,7 @@ pub struct Mrrc {
     pub energy: DVector<f64>,
     /// RK4 sub-steps per `step` call (internal model integration).
     pub substeps: usize,
+    work: RkWork,
 }
 
 /// Branch choice of (3.28) for one coordinate, with the discrete-time guard.
@@ -206,6 +207,7 @@ impl Mrrc {
             q_m,
             energy: DVector::zeros(n),
             substeps: 1,
+            work: RkWork::new(n),
             p,
         })
     }
@@ -294,27 +296,40 @@ impl Mrrc {
         })
     }
 
-    /// Derivative of (q_m, q̇_m, q_md): (3.3)-(3.4) with u_m = -τ_m, and (3.7).
-    fn deriv(
+    /// Derivative of (q_m, q̇_m, q_md): (3.3)-(3.4) with u_m = -τ_m, and
+    /// (3.7), written into `out`.
+    fn deriv_into(
         &self,
         x: &[DVector<f64>; 3],
         q_d: &DVector<f64>,
         v_m: &DVector<f64>,
-    ) -> [DVector<f64>; 3] {
+        out: &mut [DVector<f64>; 3],
+    ) {
         let (q_m, qd_m, q_md) = (&x[0], &x[1], &x[2]);
         let b = self.p.b;
-        let tau = self.tau_m(q_m, qd_m, q_md, v_m);
-        let n = self.dof();
-        let qdd_m = DVector::from_fn(n, |i, _| {
-            self.p.a_m[i] * qd_m[i] - tau[i] + self.p.k_d[i] * (q_d[i] - q_m[i])
-        });
-        let qd_md = DVector::from_fn(n, |i, _| wave::controller_qd_md(b, tau[i], v_m[i]));
-        [qd_m.clone(), qdd_m, qd_md]
+        for i in 0..self.dof() {
+            // τ_m,i as `tau_m` computes it
+            let tau = wave::controller_tau(b, qd_m[i], v_m[i], self.p.k_m[i] * (q_m[i] - q_md[i]));
+            out[0][i] = qd_m[i];
+            out[1][i] = self.p.a_m[i] * qd_m[i] - tau + self.p.k_d[i] * (q_d[i] - q_m[i]);
+            out[2][i] = wave::controller_qd_md(b, tau, v_m[i]);
+        }
     }
 
+    /// RK4 over `dt` in `substeps` sub-steps, with the stage and slope
+    /// vectors in a buffer kept from call to call (a controller tick
+    /// allocates nothing).
     fn integrate(&mut self, q_d: &DVector<f64>, v_m: &DVector<f64>, dt: f64) {
         let h = dt / self.substeps.max(1) as f64;
-        let mut x = [self.q_m.clone(), self.qd_m.clone(), self.q_md.clone()];
+        let n = self.dof();
+        let mut w = std::mem::take(&mut self.work);
+        if w.sum.len() != n {
+            w = RkWork::new(n);
+        }
+        let RkWork { x, stage, k, sum } = &mut w;
+        x[0].copy_from(&self.q_m);
+        x[1].copy_from(&self.qd_m);
+        x[2].copy_from(&self.q_md);
         // x + s·k, into a stage buffer (the same arithmetic as &x + &k * s)
         let add =
             |out: &mut [DVector<f64>; 3], x: &[DVector<f64>; 3], k: &[DVector<f64>; 3], s: f64| {
@@ -323,26 +338,50 @@ impl Mrrc {
                     out[j].axpy(s, &k[j], 1.0);
                 }
             };
-        let mut stage = x.clone();
-        let mut sum = self.q_m.clone();
         for _ in 0..self.substeps.max(1) {
-            let k1 = self.deriv(&x, q_d, v_m);
-            add(&mut stage, &x, &k1, h / 2.0);
-            let k2 = self.deriv(&stage, q_d, v_m);
-            add(&mut stage, &x, &k2, h / 2.0);
-            let k3 = self.deriv(&stage, q_d, v_m);
-            add(&mut stage, &x, &k3, h);
-            let k4 = self.deriv(&stage, q_d, v_m);
+            let [k1, k2, k3, k4] = &mut *k;
+            self.deriv_into(x, q_d, v_m, k1);
+            add(stage, x, k1, h / 2.0);
+            self.deriv_into(stage, q_d, v_m, k2);
+            add(stage, x, k2, h / 2.0);
+            self.deriv_into(stage, q_d, v_m, k3);
+            add(stage, x, k3, h);
+            self.deriv_into(stage, q_d, v_m, k4);
             for j in 0..3 {
                 // x += (k1 + 2 k2 + 2 k3 + k4) h/6
                 sum.copy_from(&k1[j]);
                 sum.axpy(2.0, &k2[j], 1.0);
                 sum.axpy(2.0, &k3[j], 1.0);
-                sum += &k4[j];
-                x[j].axpy(h / 6.0, &sum, 1.0);
+                *sum += &k4[j];
+                x[j].axpy(h / 6.0, &*sum, 1.0);
             }
         }
-        [self.q_m, self.qd_m, self.q_md] = x;
+        self.q_m.copy_from(&x[0]);
+        self.qd_m.copy_from(&x[1]);
+        self.q_md.copy_from(&x[2]);
+        self.work = w;
+    }
+}
+
+/// Stage buffers of [`Mrrc`]'s reference-model integration.
+#[derive(Debug, Clone, Default)]
+struct RkWork {
+    x: [DVector<f64>; 3],
+    stage: [DVector<f64>; 3],
+    k: [[DVector<f64>; 3]; 4],
+    sum: DVector<f64>,
+}
+
+impl RkWork {
+    fn new(n: usize) -> Self {
+        let z = || DVector::zeros(n);
+        let three = || [z(), z(), z()];
+        Self {
+            x: three(),
+            stage: three(),
+            k: [three(), three(), three(), three()],
+            sum: z(),
+        }
     }
 }
 

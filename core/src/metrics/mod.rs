@@ -16,7 +16,15 @@ pub trait SeriesSource {
 /// rows its CSV would have: `t, seq, stamp, due, <body columns>`.
 #[derive(Debug, Default)]
 pub struct SeriesStore {
-    map: BTreeMap<String, BTreeMap<String, Series>>,
+    /// node -> port -> index into `series`.
+    map: BTreeMap<String, BTreeMap<String, usize>>,
+    series: Vec<Series>,
+    /// Per publisher slot (see [`SeriesStore::push_slot`]): its series.
+    slots: Vec<Option<usize>>,
+    /// Expected rows per (node, port), see [`SeriesStore::expect`].
+    hints: BTreeMap<(String, String), usize>,
+    /// Values reserved on hints so far (at most [`RESERVE_BUDGET`]).
+    reserved: usize,
     /// Messages whose body had another shape than the first on their port.
     pub skipped: u64,
 }
@@ -32,44 +40,94 @@ pub fn push_f64(line: &mut String, buf: &mut zmij::Buffer, x: f64) {
 impl SeriesStore {
     /// Record `env`, published by `node` on `port`, at time `t`.
     pub fn push(&mut self, node: &str, port: &str, t: f64, env: &Envelope) {
-        if !self.map.get(node).is_some_and(|m| m.contains_key(port)) {
-            let mut columns: Vec<String> = BASE_COLUMNS.iter().map(|c| c.to_string()).collect();
-            columns.extend(env.body.columns());
-            self.map.entry(node.to_string()).or_default().insert(
-                port.to_string(),
-                Series {
-                    columns,
-                    rows: Vec::new(),
-                },
-            );
+        let i = self.index_of(node, port, env);
+        self.append(i, t, env);
+    }
+
+    /// [`SeriesStore::push`] for a caller that numbers its publishers
+    /// (node, port) 0, 1, ...: after the first message of a slot, no name
+    /// is looked up (the lookups were most of the simulator's recording
+    /// cost).
+    pub fn push_slot(&mut self, slot: usize, node: &str, port: &str, t: f64, env: &Envelope) {
+        let i = match self.slots.get(slot).copied().flatten() {
+            Some(i) => i,
+            None => {
+                let i = self.index_of(node, port, env);
+                if self.slots.len() <= slot {
+                    self.slots.resize(slot + 1, None);
+                }
+                self.slots[slot] = Some(i);
+                i
+            }
+        };
+        self.append(i, t, env);
+    }
+
+    /// The series of (`node`, `port`), created with the columns of `env`'s
+    /// body if it is the first message.
+    fn index_of(&mut self, node: &str, port: &str, env: &Envelope) -> usize {
+        if let Some(i) = self.map.get(node).and_then(|m| m.get(port)) {
+            return *i;
         }
-        let s = self
-            .map
-            .get_mut(node)
-            .and_then(|m| m.get_mut(port))
-            .expect("inserted above");
-        let mut row = Vec::with_capacity(s.columns.len());
-        row.extend_from_slice(&[t, env.seq as f64, env.stamp, env.due]);
-        for (_, v) in env.body.fields() {
-            row.extend_from_slice(v);
-        }
-        if row.len() != s.columns.len() {
-            // keep the series rectangular, as the CSV recorder does
+        let mut columns: Vec<String> = BASE_COLUMNS.iter().map(|c| c.to_string()).collect();
+        columns.extend(env.body.columns());
+        // reserve what the hint says, within a budget for the whole store
+        // (a graph of thousands of topics must not reserve terabytes)
+        let hint = self.hints.get(&(node.to_string(), port.to_string()));
+        let width = columns.len();
+        let rows = hint
+            .copied()
+            .unwrap_or(0)
+            .min(RESERVE_BUDGET.saturating_sub(self.reserved) / width);
+        self.reserved += rows * width;
+        self.series.push(Series::with_capacity(columns, rows));
+        let i = self.series.len() - 1;
+        self.map
+            .entry(node.to_string())
+            .or_default()
+            .insert(port.to_string(), i);
+        i
+    }
+
+    fn append(&mut self, i: usize, t: f64, env: &Envelope) {
+        let s = &mut self.series[i];
+        // keep the series rectangular, as the CSV recorder does
+        let width: usize = BASE_COLUMNS.len()
+            + env
+                .body
+                .fields()
+                .iter()
+                .map(|(_, v)| v.len())
+                .sum::<usize>();
+        if width != s.columns.len() {
             self.skipped += 1;
             return;
         }
-        s.rows.push(row);
+        s.data
+            .extend_from_slice(&[t, env.seq as f64, env.stamp, env.due]);
+        for (_, v) in env.body.fields() {
+            s.data.extend_from_slice(v);
+        }
+    }
+
+    /// Expect about `rows` messages on (`node`, `port`): its series is
+    /// allocated once at that size (a run's length and a port's rate give
+    /// it), instead of growing by copies.
+    pub fn expect(&mut self, node: &str, port: &str, rows: usize) {
+        self.hints
+            .insert((node.to_string(), port.to_string()), rows);
     }
 
     pub fn get(&self, node: &str, port: &str) -> Option<&Series> {
-        self.map.get(node)?.get(port)
+        Some(&self.series[*self.map.get(node)?.get(port)?])
     }
 
     /// (node, port, series) in a stable order.
     pub fn iter(&self) -> impl Iterator<Item = (&str, &str, &Series)> {
-        self.map
-            .iter()
-            .flat_map(|(n, m)| m.iter().map(move |(p, s)| (n.as_str(), p.as_str(), s)))
+        self.map.iter().flat_map(move |(n, m)| {
+            m.iter()
+                .map(move |(p, i)| (n.as_str(), p.as_str(), &self.series[*i]))
+        })
     }
 }
 
@@ -81,44 +139,124 @@ impl SeriesSource for SeriesStore {
     }
 }
 
+/// Most values (f64) a store reserves ahead on hints, over all its series
+/// (1 GiB); beyond it series grow as they fill.
+pub const RESERVE_BUDGET: usize = 1 << 27;
+
 /// Columns every recorded CSV starts with.
 pub const BASE_COLUMNS: [&str; 4] = ["t", "seq", "stamp", "due"];
 
-/// A recorded signal: named columns, one row per message.
+/// A recorded signal: named columns, one row per message, stored row after
+/// row in one buffer (a row per allocation made the simulator's memory and
+/// page faults its largest cost).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Series {
     pub columns: Vec<String>,
-    pub rows: Vec<Vec<f64>>,
+    data: Vec<f64>,
 }
 
 impl Series {
+    /// An empty series with room for `rows` rows.
+    pub fn with_capacity(columns: Vec<String>, rows: usize) -> Series {
+        let data = Vec::with_capacity(rows.saturating_mul(columns.len()).min(RESERVE_BUDGET));
+        Series { columns, data }
+    }
+
+    /// A series of the given rows; every row must have one value per column.
+    pub fn from_rows(columns: Vec<String>, rows: &[Vec<f64>]) -> Result<Series, String> {
+        let mut s = Series::with_capacity(columns, rows.len());
+        for (i, r) in rows.iter().enumerate() {
+            if r.len() != s.columns.len() {
+                return Err(format!(
+                    "row {i}: {} values, {} columns",
+                    r.len(),
+                    s.columns.len()
+                ));
+            }
+            s.data.extend_from_slice(r);
+        }
+        Ok(s)
+    }
+
+    fn width(&self) -> usize {
+        self.columns.len().max(1)
+    }
+
+    /// Number of rows.
+    pub fn len(&self) -> usize {
+        self.data.len() / self.width()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+
+    /// Row `i` (panics past the end, as slice indexing does).
+    pub fn row(&self, i: usize) -> &[f64] {
+        let w = self.width();
+        &self.data[i * w..(i + 1) * w]
+    }
+
+    /// Row `i`, if there is one.
+    pub fn get(&self, i: usize) -> Option<&[f64]> {
+        (i < self.len()).then(|| self.row(i))
+    }
+
+    pub fn last_row(&self) -> Option<&[f64]> {
+        self.len().checked_sub(1).map(|i| self.row(i))
+    }
+
+    /// The rows, in order.
+    pub fn rows(&self) -> std::slice::ChunksExact<'_, f64> {
+        self.data.chunks_exact(self.width())
+    }
+
+    /// The rows as owned vectors (tests and tools).
+    pub fn to_rows(&self) -> Vec<Vec<f64>> {
+        self.rows().map(<[f64]>::to_vec).collect()
+    }
+
+    /// Index of the first row for which `pred` is false, the rows being
+    /// partitioned by it (true first), as `slice::partition_point`.
+    pub fn partition_point(&self, pred: impl Fn(&[f64]) -> bool) -> usize {
+        let (mut lo, mut hi) = (0, self.len());
+        while lo < hi {
+            let mid = lo + (hi - lo) / 2;
+            if pred(self.row(mid)) {
+                lo = mid + 1;
+            } else {
+                hi = mid;
+            }
+        }
+        lo
+    }
+
     pub fn parse_csv(text: &str) -> Result<Series, String> {
         let mut lines = text.lines();
         let header = lines.next().ok_or("empty CSV")?;
         let columns: Vec<String> = header.split(',').map(str::to_string).collect();
-        let mut rows = Vec::new();
+        let mut data = Vec::new();
         for (i, l) in lines.enumerate() {
             if l.is_empty() {
                 continue;
             }
-            let row: Vec<f64> = l
-                .split(',')
-                .map(|x| {
+            let start = data.len();
+            for x in l.split(',') {
+                data.push(
                     x.parse::<f64>()
-                        .map_err(|e| format!("line {}: {x}: {e}", i + 2))
-                })
-                .collect::<Result<_, _>>()?;
-            if row.len() != columns.len() {
+                        .map_err(|e| format!("line {}: {x}: {e}", i + 2))?,
+                );
+            }
+            if data.len() - start != columns.len() {
                 return Err(format!(
                     "line {}: {} fields, header has {}",
                     i + 2,
-                    row.len(),
+                    data.len() - start,
                     columns.len()
                 ));
             }
-            rows.push(row);
         }
-        Ok(Series { columns, rows })
+        Ok(Series { columns, data })
     }
 
     /// The CSV text of the series (the format `lagnet run`'s nodes write),
@@ -127,7 +265,7 @@ impl Series {
         writeln!(w, "{}", self.columns.join(","))?;
         let mut line = String::new();
         let mut num = zmij::Buffer::new();
-        for r in &self.rows {
+        for r in self.rows() {
             line.clear();
             for (i, x) in r.iter().enumerate() {
                 if i > 0 {
@@ -154,13 +292,13 @@ impl Series {
 
     pub fn times(&self) -> Vec<f64> {
         let c = self.col("t").unwrap_or(0);
-        self.rows.iter().map(|r| r[c]).collect()
+        self.rows().map(|r| r[c]).collect()
     }
 
     /// Value of vector `name` in the last row.
     pub fn last_vector(&self, name: &str) -> Option<Vec<f64>> {
         let cols = self.vector_cols(name);
-        let row = self.rows.last()?;
+        let row = self.last_row()?;
         (!cols.is_empty()).then(|| cols.iter().map(|&c| row[c]).collect())
     }
 
@@ -168,8 +306,8 @@ impl Series {
     pub fn vector_at(&self, name: &str, t: f64) -> Option<Vec<f64>> {
         let tc = self.col("t")?;
         let cols = self.vector_cols(name);
-        let i = self.rows.partition_point(|r| r[tc] <= t);
-        let row = self.rows.get(i.checked_sub(1)?)?;
+        let i = self.partition_point(|r| r[tc] <= t);
+        let row = self.get(i.checked_sub(1)?)?;
         Some(cols.iter().map(|&c| row[c]).collect())
     }
 }
@@ -182,7 +320,7 @@ pub fn settle_times(plant: &Series, reference: &Series, tol: f64) -> Vec<Option<
     let mut out = Vec::new();
     for (i, &c) in qc.iter().enumerate() {
         let mut settled: Option<f64> = None;
-        for row in &plant.rows {
+        for row in plant.rows() {
             let t = row[tc];
             let Some(qd) = reference.vector_at("q_d", t) else {
                 continue;
@@ -217,6 +355,35 @@ mod tests {
         let reference = Series::parse_csv("t,seq,stamp,due,q_d[0]\n0,0,0,0,1\n").unwrap();
         assert_eq!(settle_times(&plant, &reference, 0.05), vec![Some(3.0)]);
         assert_eq!(settle_times(&plant, &reference, 0.001), vec![None]);
+    }
+
+    /// The store keeps one rectangular series per (node, port) whether a
+    /// message comes by name or by slot, refuses (and counts) a body of
+    /// another shape, and lists its series in name order.
+    #[test]
+    fn store_rows_by_name_and_by_slot() {
+        use crate::msg::Body;
+        let env =
+            |seq: u64, tau: Vec<f64>| Envelope::new(seq, "c", seq as f64, Body::Torque { tau });
+        let mut st = SeriesStore::default();
+        st.expect("c", "torque", 10);
+        st.push_slot(3, "c", "torque", 0.0, &env(0, vec![1.0, 2.0]));
+        st.push("c", "torque", 1.0, &env(1, vec![3.0, 4.0]));
+        st.push_slot(3, "c", "torque", 2.0, &env(2, vec![5.0, 6.0]));
+        st.push_slot(3, "c", "torque", 3.0, &env(3, vec![7.0]));
+        st.push("a", "torque", 0.5, &env(0, vec![9.0]));
+        assert_eq!(st.skipped, 1);
+        let s = st.get("c", "torque").unwrap();
+        assert_eq!(s.columns, ["t", "seq", "stamp", "due", "tau[0]", "tau[1]"]);
+        assert_eq!(s.len(), 3);
+        assert_eq!(s.row(1), &[1.0, 1.0, 1.0, 1.0, 3.0, 4.0]);
+        assert_eq!(s.last_row().unwrap()[5], 6.0);
+        assert_eq!(s.times(), vec![0.0, 1.0, 2.0]);
+        assert_eq!(s.partition_point(|r| r[0] < 1.5), 2);
+        let names: Vec<(&str, &str)> = st.iter().map(|(n, p, _)| (n, p)).collect();
+        assert_eq!(names, [("a", "torque"), ("c", "torque")]);
+        let back = Series::from_rows(s.columns.clone(), &s.to_rows()).unwrap();
+        assert_eq!(&back, s);
     }
 
     #[test]
