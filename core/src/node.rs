@@ -70,6 +70,45 @@ pub trait NodeLogic: Send {
     }
 }
 
+/// How far ahead of its due time an event-driven node (a channel)
+/// publishes a message, wall-clock ns. Every reader holds a message until
+/// its due time (a tick at t applies exactly those due by t), so sending
+/// ahead changes nothing a reader computes; it only removes the race
+/// between a delivery due at t and a reader's tick at t, which the reader
+/// used to lose whenever the channel woke later than it did (the run then
+/// differed from `sim` by a sample). 2 ms is above this machine's p99
+/// wake-up latency under load.
+pub const DELIVERY_LEAD_NS: u64 = 2_000_000;
+
+/// The batching window of an event-driven node that polls its inputs
+/// (wall-clock ns): it wakes at most once per window, reads everything that
+/// arrived and publishes everything due within the delivery lead plus one
+/// window. A wake-up costs ~37 us of CPU on this VM (a bare timerfd loop),
+/// more than all the work of a message; 16 routes at 1 kHz woken by every
+/// arrival made it 2.5 us per message before any work was done.
+pub const POLL_WINDOW_NS: u64 = 4_000_000;
+
+/// Margin for a late wake-up of a polling node (wall ns), on top of the
+/// lead: a message arriving just after a wake waits a window, and the wake
+/// that reads it may itself be this late.
+pub const POLL_MARGIN_NS: u64 = 2_000_000;
+
+/// Does event-driven node `spec` poll its inputs once per
+/// [`POLL_WINDOW_NS`] instead of being woken by every arrival? Only when
+/// every arrival may wait that long (its kind's `arrival_slack`, at the
+/// run's speed): a message then still reaches its readers at least the
+/// delivery lead before it is due, so nothing any node computes changes.
+/// The publishers of its inputs ring no doorbell for it (the graph says so
+/// to both sides, see `Graph::event_readers_of`).
+pub fn polls_inputs(spec: &NodeSpec, speed: f64) -> bool {
+    let e = spec.kind.spec();
+    if e.entry().periodic {
+        return false;
+    }
+    let need = (DELIVERY_LEAD_NS + POLL_WINDOW_NS + POLL_MARGIN_NS) as f64 * 1e-9 * speed;
+    e.arrival_slack(spec) >= need
+}
+
 /// The periodic loop of a node, in simulation seconds.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopTiming {

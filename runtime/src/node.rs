@@ -366,7 +366,10 @@ fn run_node_on_with<T: Transport>(
     // doorbell, which the publishers of its inputs ring; a burst on many
     // inputs wakes it once, and the wake-up names the inputs to read.
     let in_keys = spec.input_keys();
-    if !spec.kind.spec().entry().periodic && !in_keys.is_empty() {
+    // ... unless every arrival may wait a batching window: then it polls
+    // its inputs at its own wake-ups and nobody rings it.
+    let polls = lagnet::node::polls_inputs(&spec, graph.speed);
+    if !spec.kind.spec().entry().periodic && !polls && !in_keys.is_empty() {
         bus.open_doorbell(in_keys.len())
             .map_err(|e| e.to_string())?;
     }
@@ -415,6 +418,12 @@ fn run_node_on_with<T: Transport>(
         packets: &mut packets,
         sent: &mut Vec::new(),
         lead: (DELIVERY_LEAD_NS as f64 * 1e-9 * graph.speed).min(logic.max_lead()),
+        window: if polls {
+            POLL_WINDOW_NS as f64 * 1e-9 * graph.speed
+        } else {
+            0.0
+        },
+        planned: 0.0,
         terminal: if logic.wants_terminal() {
             Some(crate::terminal::Terminal::open()?)
         } else {
@@ -504,6 +513,11 @@ struct LoopCtx<'a> {
     sent: &'a mut Vec<(usize, Envelope, f64)>,
     /// [`DELIVERY_LEAD_NS`] in simulation seconds.
     lead: f64,
+    /// The batching window of a node that polls its inputs
+    /// ([`POLL_WINDOW_NS`], simulation s), 0 for one woken by arrivals.
+    window: f64,
+    /// When the current wake-up was planned (simulation s).
+    planned: f64,
     /// The operator's terminal, for a logic that reads it.
     terminal: Option<crate::terminal::Terminal>,
 }
@@ -537,9 +551,16 @@ fn node_loop<S: Subscriber, P: Publisher>(
             break "duration".to_string();
         }
         let next_tick = timing.map(|l| l.tick(k)).unwrap_or(f64::INFINITY);
-        let target = next_tick
-            .min(logic.next_due().map_or(f64::INFINITY, |d| d - cx.lead))
-            .min(end);
+        // A polling node wakes once per window: each wake-up reads what
+        // arrived and sends everything due before the next one plus the
+        // lead, so the next delivery is never due before then.
+        let target = if cx.window > 0.0 {
+            now + cx.window
+        } else {
+            next_tick.min(logic.next_due().map_or(f64::INFINITY, |d| d - cx.lead))
+        }
+        .min(end);
+        cx.planned = target.max(now);
         timer.arm_at(clock.deadline_ns(target));
         match r
             .wait(Duration::from_millis(50))
@@ -571,10 +592,19 @@ fn node_loop<S: Subscriber, P: Publisher>(
             // An event-driven node (a channel) first serves what is due: a
             // message arriving now cannot be due before now, and draining a
             // burst of arrivals first would make every delivery late.
-            serve_due(logic, clock.now() + cx.lead, &mut out, ports, cx);
-            drain_inputs(subs, r.ready().iter().copied(), ins, &clock, |t, i, env| {
-                logic.on_message(t, i, env)
-            });
+            serve_due(
+                logic,
+                clock.now() + cx.lead + cx.window,
+                &mut out,
+                ports,
+                cx,
+            );
+            let deliver = |t: f64, i: usize, env: &Envelope| logic.on_message(t, i, env);
+            if cx.window > 0.0 {
+                drain_inputs(subs, 0..subs.len(), ins, &clock, deliver);
+            } else {
+                drain_inputs(subs, r.ready().iter().copied(), ins, &clock, deliver);
+            }
         }
         let wake_ns = monotonic_ns();
         let now = clock.sim_at(wake_ns);
@@ -621,7 +651,13 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 k += 1;
             }
         }
-        serve_due(logic, clock.now() + cx.lead, &mut out, ports, cx);
+        serve_due(
+            logic,
+            clock.now() + cx.lead + cx.window,
+            &mut out,
+            ports,
+            cx,
+        );
     };
     cx.report.period_error_us = Percentiles::of(&period_err);
     for (i, n) in late_in.into_iter().enumerate() {
@@ -661,7 +697,7 @@ fn serve_due<P: Publisher>(
     if logic.next_due().is_some_and(|d| d <= due_now) {
         out.clear();
         logic.on_due(due_now, out);
-        let now = horizon - cx.lead;
+        let now = horizon - cx.lead - cx.window;
         publish(out, ports, now, cx);
         let mut recs = logic.take_records();
         // A message sent ahead is usable at its due time, one sent late
@@ -685,15 +721,7 @@ fn serve_due<P: Publisher>(
 /// How long a node keeps reading after the end of the run (wall time).
 pub const DRAIN_NS: u64 = 150_000_000;
 
-/// How far ahead of its due time an event-driven node (a channel)
-/// publishes a message, wall-clock ns. Every reader holds a message until
-/// its due time (a tick at t applies exactly those due by t), so sending
-/// ahead changes nothing a reader computes; it only removes the race
-/// between a delivery due at t and a reader's tick at t, which the reader
-/// used to lose whenever the channel woke later than it did (the run then
-/// differed from `sim` by a sample). 2 ms is above this machine's p99
-/// wake-up latency under load.
-pub const DELIVERY_LEAD_NS: u64 = 2_000_000;
+pub use lagnet::node::{DELIVERY_LEAD_NS, POLL_WINDOW_NS};
 
 /// Decode everything queued on the inputs `which` and hand it to `deliver`.
 fn drain_inputs<S: Subscriber>(
@@ -742,10 +770,17 @@ fn publish<P: Publisher>(out: &mut Vec<Emit>, ports: &mut [Port<P>], now: f64, c
             }
             Emit::Forward { port, env } => {
                 // scheduling error: sent minus when it was meant to be sent
+                // (a polling node means to send it at the planned wake-up
+                // of the window it falls in)
+                let meant = if cx.window > 0.0 {
+                    (env.due - cx.lead - cx.window).max(cx.planned)
+                } else {
+                    env.due - cx.lead
+                };
                 cx.delivery
                     .entry(port)
                     .or_default()
-                    .push(clock.wall_us(clock.now() - (env.due - cx.lead)));
+                    .push(clock.wall_us(clock.now() - meant));
                 let t = env.due;
                 (port, env, t)
             }

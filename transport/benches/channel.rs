@@ -39,6 +39,14 @@ fn sleep_until(timer: &DeadlineTimer, fd: &mut libc::pollfd, deadline: u64) -> f
     (monotonic_ns() as f64 - deadline as f64) / 1e3
 }
 
+/// CPU time (user, system) of the calling thread, in seconds.
+fn thread_cpu() -> (f64, f64) {
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_THREAD, &mut ru) };
+    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
+    (t(ru.ru_utime), t(ru.ru_stime))
+}
+
 fn bare_loop(seconds: f64) -> Percentiles {
     let timer = DeadlineTimer::new().unwrap();
     let mut fd = poll_fd(&timer);
@@ -50,13 +58,13 @@ fn bare_loop(seconds: f64) -> Percentiles {
     Percentiles::of(&v)
 }
 
-fn graph_toml() -> String {
+fn graph_toml(wake: &str) -> String {
     let mut s =
         format!("[scenario]\nname = \"bench_channel\"\nduration = {SECONDS}\nspeed = 1.0\n\n");
     for i in 0..ROUTES {
         s += &format!("[nodes.m{i}]\nkind = \"master\"\nrate = {RATE}\n[[nodes.m{i}.schedule]]\nat = 0.0\nq_d = [0.0, 0.0]\n\n");
     }
-    s += "[nodes.net]\nkind = \"channel\"\n";
+    s += &format!("[nodes.net]\nkind = \"channel\"\nwake = \"{wake}\"\n");
     for i in 0..ROUTES {
         s += &format!("[[nodes.net.routes]]\nfrom = \"m{i}/reference\"\ndelay = {DELAY}\n");
     }
@@ -76,30 +84,51 @@ fn main() {
         );
         std::process::exit(1);
     }
-    let run = format!("benchch{}", std::process::id());
+    println!("channel benchmark: {ROUTES} routes x {RATE} Hz x {} ms delay for {SECONDS} s (wall-clock microseconds)", DELAY * 1e3);
+    let c0 = thread_cpu();
+    let bare = bare_loop(5.0);
+    let c1 = thread_cpu();
+    let bare_wakes = 5.0 * RATE;
+    let bare_cpu_per_wake = ((c1.0 - c0.0) + (c1.1 - c0.1)) / bare_wakes * 1e6;
+
+    for wake in ["arrival", "auto"] {
+        trial(&node, wake, &bare, bare_cpu_per_wake);
+    }
+}
+
+/// One run of the channel with `wake` ("arrival": woken by every arrival;
+/// "auto": polling once per batching window, as these delays allow).
+fn trial(node: &std::path::Path, wake: &str, bare: &Percentiles, bare_cpu_per_wake: f64) {
+    let run = format!("benchch{}{wake}", std::process::id());
     let dir = std::env::temp_dir().join(format!("lagnet-bench-{run}"));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
     let graph = dir.join("bench_channel.toml");
-    std::fs::write(&graph, graph_toml()).unwrap();
+    std::fs::write(&graph, graph_toml(wake)).unwrap();
 
-    println!("channel benchmark: {ROUTES} routes x {RATE} Hz x {} ms delay for {SECONDS} s (wall-clock microseconds)", DELAY * 1e3);
-    let bare = bare_loop(5.0);
-
+    let g = lagnet::graph::Graph::from_toml("bench_channel.toml", &graph_toml(wake), &[]).unwrap();
+    println!(
+        "\nchannel with wake = \"{wake}\" (polls its inputs: {})",
+        lagnet::node::polls_inputs(g.node("net").unwrap(), g.speed)
+    );
     let bus = Bus::open(&run, "bench-sources").unwrap();
     let mut pubs: Vec<_> = (0..ROUTES)
         .map(|i| {
-            // as the runtime does: ring the channel's doorbell with the input
-            let ring = [Doorbell {
-                node: "net".into(),
-                input: i,
-                inputs: ROUTES,
-            }];
+            // as the runtime does: ring the doorbells the graph names
+            let ring: Vec<Doorbell> = g
+                .event_readers_of(&format!("m{i}/reference"))
+                .into_iter()
+                .map(|(node, input, inputs)| Doorbell {
+                    node,
+                    input,
+                    inputs,
+                })
+                .collect();
             bus.publisher_ringing(&format!("m{i}/reference"), &ring)
                 .unwrap()
         })
         .collect();
-    let mut child = Command::new(&node)
+    let mut child = Command::new(node)
         .args([
             "--graph",
             graph.to_str().unwrap(),
@@ -210,6 +239,18 @@ fn main() {
         (DELAY * RATE) as usize * ROUTES
     );
     println!("channel process CPU time: {cpu:.2} s over {SECONDS} s ({:.1} % of one core), {:.2} us per message", cpu / SECONDS * 100.0, cpu / delivered * 1e6);
+    let user = ru.ru_utime.tv_sec as f64 + ru.ru_utime.tv_usec as f64 * 1e-6;
+    println!(
+        "  user {:.2} us, system {:.2} us per message; {} wake-ups (voluntary switches), {:.1} messages per wake-up",
+        user / delivered * 1e6,
+        (cpu - user) / delivered * 1e6,
+        ru.ru_nvcsw,
+        delivered / (ru.ru_nvcsw.max(1) as f64)
+    );
+    println!(
+        "  a bare timerfd wake-up costs {bare_cpu_per_wake:.1} us of CPU here: {:.2} us per message at the channel's wake-ups",
+        bare_cpu_per_wake * ru.ru_nvcsw as f64 / delivered
+    );
     let _ = lagnet_transport::cleanup_run(&run);
     let _ = std::fs::remove_dir_all(&dir);
 }

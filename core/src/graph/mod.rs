@@ -378,14 +378,13 @@ impl Graph {
     /// inputs)`, one entry per input that reads the key (a channel with
     /// several routes from one key, as when every agent senses one agent
     /// through its own route, has several). Periodic readers are absent:
-    /// they read at their ticks.
+    /// they read at their ticks, and so are event-driven nodes that poll
+    /// their inputs ([`crate::node::polls_inputs`]).
     pub fn event_readers_of(&self, key: &str) -> Vec<(String, usize, usize)> {
         let mut out = Vec::new();
-        for n in self
-            .nodes
-            .iter()
-            .filter(|n| !n.kind.spec().entry().periodic)
-        {
+        for n in self.nodes.iter().filter(|n| {
+            !n.kind.spec().entry().periodic && !crate::node::polls_inputs(n, self.speed)
+        }) {
             let ins = n.input_keys();
             for (i, (_, k)) in ins.iter().enumerate() {
                 if k == key {
@@ -1307,6 +1306,7 @@ rate = 10.0
 inputs = { command = "a/state/x" }
 [nodes.net]
 kind = "channel"
+wake = "arrival"
 [[nodes.net.routes]]
 from = "a/state"
 to = "a/state/x"
@@ -1320,6 +1320,43 @@ delay = 0.2
         let r = g.event_readers_of("a/state");
         assert_eq!(r, vec![("net".to_string(), 0, 1)]);
         assert_eq!(g.max_fan_out(), 1);
+    }
+
+    /// A channel polls its inputs (and nobody rings it) exactly when every
+    /// route's delay leaves room for the lead, a batching window and the
+    /// margin at the run's speed, and no route has jitter or a hold.
+    #[test]
+    fn a_channel_polls_only_when_every_arrival_may_wait() {
+        let g = |route: &str, speed: f64| {
+            let src = format!(
+                "[scenario]\nname = \"t\"\nduration = 1.0\nspeed = {speed}\n[nodes.a]\nkind = \"plant\"\nmodel = \"mass1\"\nrate = 10.0\ninputs = {{ command = \"a/state/rx\" }}\n[nodes.net]\nkind = \"channel\"\n[[nodes.net.routes]]\nfrom = \"a/state\"\n{route}\n"
+            );
+            Graph::from_toml("t.toml", &src, &[]).unwrap()
+        };
+        let polls = |g: &Graph| crate::node::polls_inputs(g.node("net").unwrap(), g.speed);
+        // 8 ms of wall time are needed (2 lead + 4 window + 2 margin)
+        assert!(polls(&g("delay = 0.1", 1.0)));
+        assert!(
+            polls(&g("delay = 0.1", 12.0)),
+            "0.1 s at speed 12 is 8.3 ms of wall time"
+        );
+        assert!(!polls(&g("delay = 0.1", 13.0)));
+        assert!(!polls(&g("delay = 0.005", 1.0)));
+        assert!(!polls(&g(
+            "delay = 0.1\njitter = { dist = \"normal\", sigma = 0.01 }",
+            1.0
+        )));
+        assert!(!polls(&g("delay = 0.1\nhold_rate = 100.0", 1.0)));
+        assert!(g("delay = 0.1", 1.0).event_readers_of("a/state").is_empty());
+        assert_eq!(g("delay = 0.005", 1.0).event_readers_of("a/state").len(), 1);
+        assert!(crate::node::polls_inputs(
+            g("delay = 0.1", 1.0).node("net").unwrap(),
+            1.0
+        ));
+        assert!(
+            !crate::node::polls_inputs(g("delay = 0.1", 1.0).node("a").unwrap(), 1.0),
+            "a periodic node never polls this way"
+        );
     }
 
     /// Invalid graphs as data: every file of `tests/graphs/invalid/` must be

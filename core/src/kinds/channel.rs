@@ -58,6 +58,11 @@ pub struct RouteSpec {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ChannelSpec {
     pub routes: Vec<RouteSpec>,
+    /// `wake = "arrival"`: woken by every arrival even when its routes'
+    /// delays would let it batch (see `crate::node::polls_inputs`); the
+    /// default `"auto"` batches whenever that changes nothing.
+    #[serde(default)]
+    pub wake_on_arrival: bool,
 }
 
 fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
@@ -81,7 +86,20 @@ fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
             "missing (expected [[nodes.<name>.routes]] with `from` and `delay`)",
         ));
     }
-    Ok(Kind::new(ChannelSpec { routes }))
+    let wake_on_arrival = match r.opt_str("wake")?.as_deref() {
+        None | Some("auto") => false,
+        Some("arrival") => true,
+        Some(_) => {
+            return Err(r.error(
+                "wake",
+                "\"auto\" (batch deliveries when every route's delay allows) or \"arrival\"",
+            ))
+        }
+    };
+    Ok(Kind::new(ChannelSpec {
+        routes,
+        wake_on_arrival,
+    }))
 }
 
 impl ChannelSpec {
@@ -126,6 +144,26 @@ impl KindSpec for ChannelSpec {
             v.push(("energy".into(), format!("{node}/energy")));
         }
         v
+    }
+    /// A message is due no earlier than its route's smallest delay after
+    /// it was sent, and nothing a route emits depends on it before then.
+    /// Routes with jitter (which may make a delay shorter than its base)
+    /// or a sample-and-hold (whose output at a hold instant depends on what
+    /// arrived just before it) need every arrival at once.
+    fn arrival_slack(&self, _me: &NodeSpec) -> f64 {
+        if self.wake_on_arrival {
+            return 0.0;
+        }
+        self.routes
+            .iter()
+            .map(|r| {
+                if r.imp.jitter.is_some() || r.imp.hold_rate.is_some() {
+                    0.0
+                } else {
+                    r.imp.delay.min_delay()
+                }
+            })
+            .fold(f64::INFINITY, f64::min)
     }
     /// One input `from<k>` per distinct key the routes read.
     fn input_keys(&self, _node: &NodeSpec) -> Vec<(String, String)> {

@@ -147,6 +147,13 @@ pub trait KindSpec: AsJson + Debug + Send + Sync + 'static {
     }
     /// The node's logic.
     fn build(&self, me: &NodeSpec, graph: &Graph) -> Result<Box<dyn NodeLogic>, String>;
+    /// How long (simulated s) a message arriving on any input of this
+    /// event-driven node may wait before its logic must see it without
+    /// changing anything it emits. Default 0: every arrival at once. See
+    /// [`crate::node::polls_inputs`].
+    fn arrival_slack(&self, _me: &NodeSpec) -> f64 {
+        0.0
+    }
     fn as_any(&self) -> &dyn Any;
 }
 
