@@ -134,6 +134,66 @@ impl LoopTiming {
     pub fn tick(&self, k: u64) -> f64 {
         self.phase + k as f64 * self.period
     }
+
+    /// The last tick before `t` (at `t` too when `inclusive`), if the loop
+    /// has ticked by then: the sample of this publisher that a reader
+    /// ticking at `t` uses in `sim`.
+    pub fn latest_tick_before(&self, t: f64, inclusive: bool) -> Option<f64> {
+        if t < self.phase || (!inclusive && t <= self.phase) {
+            return None;
+        }
+        let mut k = ((t - self.phase) / self.period).floor() as u64;
+        // rounding of the division: step to the exact neighbour
+        while self.tick(k) > t || (!inclusive && self.tick(k) >= t) {
+            k = k.checked_sub(1)?;
+        }
+        while self.tick(k + 1) < t || (inclusive && self.tick(k + 1) <= t) {
+            k += 1;
+        }
+        Some(self.tick(k))
+    }
+}
+
+/// A periodic publisher feeding an input directly (no channel between):
+/// its loop and whether it ticks first when both tick at the same instant
+/// (in `sim`, the node listed first in the graph).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DirectSource {
+    pub timing: LoopTiming,
+    pub first_at_ties: bool,
+}
+
+impl DirectSource {
+    /// Stamp of the newest sample of this source a reader's tick at `t`
+    /// applies in `sim` (None before the source's first tick).
+    pub fn expected_at(&self, t: f64) -> Option<f64> {
+        self.timing.latest_tick_before(t, self.first_at_ties)
+    }
+}
+
+/// Per input of periodic node `spec`, its direct periodic source, if any.
+/// A process whose tick at t runs before that source's sample due by t has
+/// arrived waits for it briefly (the runtime's ordered read of direct
+/// edges), so a run applies what `sim` applies.
+pub fn direct_sources(graph: &Graph, spec: &NodeSpec) -> Vec<Option<DirectSource>> {
+    let me = graph.nodes.iter().position(|n| n.name == spec.name);
+    spec.input_keys()
+        .iter()
+        .map(|(_, key)| {
+            let (j, p) = graph
+                .nodes
+                .iter()
+                .enumerate()
+                .find(|(_, n)| n.outputs().iter().any(|(_, k)| k == key))?;
+            if !p.kind.spec().entry().periodic || p.period().is_none() {
+                return None;
+            }
+            Some(DirectSource {
+                timing: LoopTiming::of(p),
+                first_at_ties: me.is_some_and(|m| j < m),
+            })
+        })
+        .collect()
 }
 
 /// Build the logic of node `name` of a validated graph.
@@ -221,6 +281,56 @@ impl Liveliness {
 #[cfg(test)]
 mod liveliness_tests {
     use super::*;
+
+    /// The sample of a periodic source a reader's tick uses: its last tick
+    /// strictly before, or at the same instant when it ticks first.
+    #[test]
+    fn latest_tick_before_picks_the_sample_sim_applies() {
+        let l = LoopTiming {
+            period: 0.02,
+            phase: 0.0,
+        };
+        assert_eq!(l.latest_tick_before(0.0, false), None);
+        assert_eq!(l.latest_tick_before(0.0, true), Some(0.0));
+        assert_eq!(l.latest_tick_before(0.0025, false), Some(0.0));
+        assert_eq!(l.latest_tick_before(0.04, false), Some(l.tick(1)));
+        assert_eq!(l.latest_tick_before(0.04, true), Some(l.tick(2)));
+        assert_eq!(l.latest_tick_before(1.0001, false), Some(l.tick(50)));
+        let shifted = LoopTiming {
+            period: 0.005,
+            phase: 0.0025,
+        };
+        assert_eq!(shifted.latest_tick_before(0.002, true), None);
+        for k in 1..2000u64 {
+            let t = shifted.tick(k);
+            assert_eq!(
+                shifted.latest_tick_before(t, false),
+                Some(shifted.tick(k - 1))
+            );
+            assert_eq!(shifted.latest_tick_before(t, true), Some(t));
+        }
+    }
+
+    /// Direct sources: the master feeds the controller directly, the
+    /// plant's state reaches it through the channel.
+    #[test]
+    fn direct_sources_are_the_periodic_producers_of_an_input() {
+        let src = include_str!("../../launch/graphs/mrrc_manipulator.toml");
+        let g = Graph::from_toml("mrrc_manipulator.toml", src, &[]).unwrap();
+        let ctl = g.node("controller").unwrap();
+        let d = direct_sources(&g, ctl);
+        let keys = ctl.input_keys();
+        assert_eq!(d.len(), keys.len());
+        for ((_, key), s) in keys.iter().zip(&d) {
+            let producer = g
+                .nodes
+                .iter()
+                .find(|n| n.outputs().iter().any(|(_, k)| k == key))
+                .unwrap();
+            assert_eq!(s.is_some(), producer.kind.spec().entry().periodic, "{key}");
+        }
+        assert!(d.iter().any(|s| s.is_some()) && d.iter().any(|s| s.is_none()));
+    }
 
     #[test]
     fn stale_after_the_deadline_and_recovered_when_data_returns() {

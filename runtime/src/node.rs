@@ -72,6 +72,13 @@ pub struct InputReport {
     pub stale_s: f64,
     #[serde(default)]
     pub deadline_s: Option<f64>,
+    /// Ticks that waited for this direct input's sample (published by its
+    /// periodic source for that tick, not yet arrived), and those whose
+    /// wait ran out ([`DIRECT_WAIT_NS`]).
+    #[serde(default)]
+    pub waited: u64,
+    #[serde(default)]
+    pub wait_timeouts: u64,
 }
 
 /// What a node writes to `<node>.stats.json` when it exits.
@@ -182,6 +189,10 @@ struct Input {
     ages: Vec<f64>,
     warned: bool,
     live: lagnet::node::Liveliness,
+    /// The last wait for this direct input ran out with nothing new: the
+    /// source is gone or stalled, so ticks stop waiting until it sends
+    /// again (a dead source must not make every tick late).
+    gave_up_at: Option<f64>,
 }
 
 impl Input {
@@ -398,6 +409,7 @@ fn run_node_on_with<T: Transport>(
             ages: Vec::new(),
             warned: false,
             live: lagnet::node::Liveliness::new(d),
+            gave_up_at: None,
         })
         .collect();
     let mut report = NodeReport {
@@ -424,6 +436,11 @@ fn run_node_on_with<T: Transport>(
             0.0
         },
         planned: 0.0,
+        direct: if spec.kind.spec().entry().periodic {
+            lagnet::node::direct_sources(&graph, &spec)
+        } else {
+            Vec::new()
+        },
         terminal: if logic.wants_terminal() {
             Some(crate::terminal::Terminal::open()?)
         } else {
@@ -518,6 +535,8 @@ struct LoopCtx<'a> {
     window: f64,
     /// When the current wake-up was planned (simulation s).
     planned: f64,
+    /// Per input, its direct periodic source (see `direct_sources`).
+    direct: Vec<Option<lagnet::node::DirectSource>>,
     /// The operator's terminal, for a logic that reads it.
     terminal: Option<crate::terminal::Terminal>,
 }
@@ -538,6 +557,8 @@ fn node_loop<S: Subscriber, P: Publisher>(
     let mut out: Vec<Emit> = Vec::new();
     let mut pending: Vec<(usize, Envelope)> = Vec::new();
     let mut late_in: Vec<u64> = vec![0; ins.len()];
+    // newest stamp received per input (what a direct source has sent)
+    let mut newest: Vec<f64> = vec![f64::NEG_INFINITY; ins.len()];
     let mut typed: Vec<u8> = Vec::new();
     let exit = loop {
         if stop_requested() {
@@ -585,6 +606,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 if env.due <= last_tick {
                     late_in[i] += 1;
                 }
+                newest[i] = newest[i].max(env.stamp);
                 pending.push((i, env.clone()));
                 Ok(())
             });
@@ -620,6 +642,17 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 if now - t > p {
                     cx.report.overruns += 1;
                 }
+                let last_tick = if k > 0 {
+                    l.tick(k - 1)
+                } else {
+                    f64::NEG_INFINITY
+                };
+                let mut seen = Seen {
+                    newest: &mut newest,
+                    late: &mut late_in,
+                    last_tick,
+                };
+                await_direct(t, subs, ins, cx, &mut seen, &mut pending);
                 let mut kept = Vec::new();
                 // In due order, as `sim` delivers them: a channel sends
                 // ahead of due, so a reordered message can arrive after
@@ -681,6 +714,76 @@ fn node_loop<S: Subscriber, P: Publisher>(
         }
     }
     Ok(exit)
+}
+
+/// How long (wall ns past its deadline) a tick waits for a sample its
+/// direct periodic source published for it: the source ticked before this
+/// tick (in `sim` its sample is applied), but its process ran later than
+/// this one, as at start-up when its first publication touches fresh
+/// shared memory. Beyond it the tick runs without (the sample then counts
+/// as late).
+pub const DIRECT_WAIT_NS: u64 = 1_000_000;
+
+/// Before the tick at `t`: for every input fed directly by a periodic
+/// source, wait (up to [`DIRECT_WAIT_NS`] past the tick's deadline) until
+/// the sample that source published for this tick has arrived.
+/// What a periodic node tracks of its inputs as it drains them.
+struct Seen<'a> {
+    /// Newest stamp received per input.
+    newest: &'a mut [f64],
+    /// Per input, messages that came after the tick that should have used them.
+    late: &'a mut [u64],
+    /// The previous tick (a message due by it is late).
+    last_tick: f64,
+}
+
+fn await_direct<S: Subscriber>(
+    t: f64,
+    subs: &[S],
+    ins: &mut [Input],
+    cx: &mut LoopCtx,
+    seen: &mut Seen,
+    pending: &mut Vec<(usize, Envelope)>,
+) {
+    let clock = cx.clock;
+    let limit = clock.deadline_ns(t) + DIRECT_WAIT_NS;
+    for i in 0..ins.len() {
+        let Some(want) = cx
+            .direct
+            .get(i)
+            .copied()
+            .flatten()
+            .and_then(|d| d.expected_at(t))
+        else {
+            continue;
+        };
+        if seen.newest[i] >= want - 1e-9 {
+            continue;
+        }
+        if ins[i].gave_up_at == Some(seen.newest[i]) {
+            continue;
+        }
+        ins[i].report.waited += 1;
+        loop {
+            drain_inputs(subs, i..i + 1, ins, &clock, |_, i, env| {
+                if env.due <= seen.last_tick {
+                    seen.late[i] += 1;
+                }
+                seen.newest[i] = seen.newest[i].max(env.stamp);
+                pending.push((i, env.clone()));
+                Ok(())
+            });
+            if seen.newest[i] >= want - 1e-9 {
+                break;
+            }
+            if monotonic_ns() >= limit || stop_requested() {
+                ins[i].report.wait_timeouts += 1;
+                ins[i].gave_up_at = Some(seen.newest[i]);
+                break;
+            }
+            std::thread::sleep(Duration::from_micros(20));
+        }
+    }
 }
 
 /// Publish what the logic has due by `horizon` (now plus the delivery
