@@ -7,6 +7,7 @@ mod recorder;
 mod run;
 mod simulate;
 mod summary;
+mod sweep;
 
 use clap::{Args, Parser, Subcommand};
 use lagnet::graph::Graph;
@@ -36,6 +37,11 @@ enum Cmd {
     Run(RunArgs),
     /// Step the same graph in one process in virtual time (deterministic).
     Sim(RunArgs),
+    /// Run the graph over the cartesian product of parameter values (and
+    /// seeds), each point a run directory; resumable; one table of every
+    /// point's verdict and metrics, and plots of a metric against a
+    /// parameter.
+    Sweep(sweep::SweepArgs),
     /// Validate the graph (schema, wiring, stability conditions) and exit.
     Check {
         #[command(flatten)]
@@ -304,6 +310,7 @@ fn main() -> ExitCode {
         }
         Cmd::Run(a) => run::run(&a),
         Cmd::Sim(a) => simulate::sim(&a),
+        Cmd::Sweep(a) => sweep::sweep(&a),
     };
     match r {
         Ok(code) => ExitCode::from(code),

@@ -482,6 +482,132 @@ pub fn draw<'a>(
     Ok(vec![png, svg])
 }
 
+/// One line of a sweep figure: (x, mean, min, max) of a metric over the
+/// seeds of each point.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepLine {
+    pub label: String,
+    pub points: Vec<(f64, f64, f64, f64)>,
+}
+
+fn render_sweep<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    lines: &[SweepLine],
+) -> Result<(), String>
+where
+    DB::ErrorType: 'static,
+{
+    let e = |x: DrawingAreaErrorKind<DB::ErrorType>| format!("sweep figure: {x:?}");
+    root.fill(&WHITE).map_err(e)?;
+    let as_lines: Vec<Line> = lines
+        .iter()
+        .map(|l| Line {
+            label: String::new(),
+            dashed: false,
+            points: l
+                .points
+                .iter()
+                .flat_map(|&(x, _, lo, hi)| [(x, lo), (x, hi)])
+                .filter(|(x, y)| x.is_finite() && y.is_finite())
+                .collect(),
+            marks: Vec::new(),
+        })
+        .collect();
+    let ((x0, x1), (y0, y1)) = bounds(&as_lines, &[]);
+    let area = root.titled(title, ("sans-serif", 20)).map_err(e)?;
+    let mut chart = ChartBuilder::on(&area)
+        .margin(18)
+        .x_label_area_size(50)
+        .y_label_area_size(80)
+        .build_cartesian_2d(x0..x1, y0..y1)
+        .map_err(e)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .label_style(("sans-serif", 15))
+        .axis_desc_style(("sans-serif", 17))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(e)?;
+    for (i, l) in lines.iter().enumerate() {
+        let color = PALETTE[i % PALETTE.len()];
+        // the min-max band over seeds, then the mean with its points
+        let mut band: Vec<(f64, f64)> = l.points.iter().map(|p| (p.0, p.3)).collect();
+        band.extend(l.points.iter().rev().map(|p| (p.0, p.2)));
+        if l.points.iter().any(|p| p.3 > p.2) {
+            chart
+                .draw_series(std::iter::once(Polygon::new(
+                    band,
+                    color.mix(0.18).filled(),
+                )))
+                .map_err(e)?;
+        }
+        chart
+            .draw_series(LineSeries::new(
+                l.points.iter().map(|p| (p.0, p.1)),
+                color.stroke_width(2),
+            ))
+            .map_err(e)?
+            .label(l.label.as_str())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 22, y)], color.stroke_width(2))
+            });
+        chart
+            .draw_series(
+                l.points
+                    .iter()
+                    .map(|p| Circle::new((p.0, p.1), 4, color.filled())),
+            )
+            .map_err(e)?;
+    }
+    chart
+        .configure_series_labels()
+        .label_font(("sans-serif", 15))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::UpperRight)
+        .draw()
+        .map_err(e)?;
+    root.present().map_err(e)?;
+    Ok(())
+}
+
+/// Draw a sweep figure as `<base>.png` and `<base>.svg`.
+pub fn draw_sweep(
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    lines: &[SweepLine],
+    base: &Path,
+) -> Result<Vec<PathBuf>, String> {
+    fonts();
+    if let Some(d) = base.parent() {
+        std::fs::create_dir_all(d).map_err(|e| format!("{}: {e}", d.display()))?;
+    }
+    let png = base.with_extension("png");
+    let svg = base.with_extension("svg");
+    let size = (1000, 620);
+    render_sweep(
+        BitMapBackend::new(&png, size).into_drawing_area(),
+        title,
+        x_label,
+        y_label,
+        lines,
+    )?;
+    render_sweep(
+        SVGBackend::new(&svg, size).into_drawing_area(),
+        title,
+        x_label,
+        y_label,
+        lines,
+    )?;
+    Ok(vec![png, svg])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

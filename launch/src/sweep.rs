@@ -1,0 +1,758 @@
+//! `lagnet sweep`: a graph over the cartesian product of parameter values
+//! (and seeds), each point a full run directory made by `lagnet sim` or
+//! `lagnet run` as a child process (a point that crashes or is refused
+//! does not stop the others), up to `--jobs` at a time; resumable (a point
+//! whose run finished is not run again); one table of every point's
+//! verdict and scalar metrics; plots of a metric against a parameter.
+//!
+//! Layout of `--out DIR`: `sweep.json` (what was asked), per point
+//! `<name>/` (its run directory), `<name>.point.json` (its overrides and
+//! seed) and `<name>.log` (its stderr); the table as `sweep.csv` and
+//! `table.json`; figures `<metric>.png/.svg`. A point's name is a hash of
+//! its overrides and seed, so a changed sweep reuses the points it shares
+//! with an earlier one.
+
+use crate::CheckArgs;
+use clap::{Args, ValueEnum};
+use serde_json::{json, Map, Value};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+#[derive(Clone, Copy, Debug, PartialEq, ValueEnum)]
+pub enum Mode {
+    Sim,
+    Run,
+}
+
+#[derive(Args, Clone)]
+pub struct SweepArgs {
+    #[command(flatten)]
+    pub check: CheckArgs,
+    /// A parameter and its values: `key=v1,v2,...` or `key=start:stop:count`
+    /// (count values, evenly spaced, both ends included). Repeatable; the
+    /// points are the cartesian product, the first --vary varying slowest.
+    #[arg(long = "vary", value_name = "KEY=VALUES", required = true)]
+    pub vary: Vec<String>,
+    /// Seeds per point: the graph's seed, +1, ..., +N-1.
+    #[arg(long, default_value_t = 1)]
+    pub seeds: u64,
+    /// `sim` (deterministic, parallel) or `run` (processes in real time).
+    #[arg(long, value_enum, default_value_t = Mode::Sim)]
+    pub mode: Mode,
+    /// Points run at once; default: the cores in `sim`, 1 in `run` (real
+    /// time runs compete for the CPU, which changes their results).
+    #[arg(long)]
+    pub jobs: Option<usize>,
+    /// Sweep directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Duration of every point (simulated s); default from the graph.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Keep each point's MCAP recording (off: sweeps are about metrics).
+    #[arg(long)]
+    pub record: bool,
+    /// Plot this metric (a column of the table, e.g. `final_error_to_q_d[0]`)
+    /// against `--against`; repeatable.
+    #[arg(long = "plot", value_name = "METRIC")]
+    pub plot: Vec<String>,
+    /// The varied key the plots put on x; default the first --vary.
+    #[arg(long)]
+    pub against: Option<String>,
+}
+
+/// One --vary: the override key and its values as text.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Vary {
+    pub key: String,
+    pub values: Vec<String>,
+}
+
+/// Split `s` at the commas outside brackets and braces.
+fn split_top(s: &str) -> Vec<String> {
+    let (mut out, mut cur, mut depth) = (Vec::new(), String::new(), 0i32);
+    for c in s.chars() {
+        match c {
+            '[' | '{' => depth += 1,
+            ']' | '}' => depth -= 1,
+            _ => {}
+        }
+        if c == ',' && depth == 0 {
+            out.push(cur.trim().to_string());
+            cur.clear();
+        } else {
+            cur.push(c);
+        }
+    }
+    out.push(cur.trim().to_string());
+    out
+}
+
+/// Parse one `--vary key=v1,v2` or `--vary key=start:stop:count`.
+pub fn parse_vary(arg: &str) -> Result<Vary, String> {
+    let bad = |m: &str| format!("--vary {arg}: {m}");
+    let (key, vals) = arg
+        .split_once('=')
+        .ok_or_else(|| bad("expected KEY=VALUES (v1,v2,... or start:stop:count)"))?;
+    let key = key.trim();
+    if key.is_empty() || key.contains(char::is_whitespace) {
+        return Err(bad("the key is empty or has spaces"));
+    }
+    let vals = vals.trim();
+    let range: Vec<&str> = vals.split(':').collect();
+    let values = if range.len() == 3 && !vals.contains(',') && !vals.starts_with('[') {
+        let num = |s: &str, what: &str| {
+            s.trim()
+                .parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| bad(&format!("{what} `{s}` is not a finite number")))
+        };
+        let (a, b) = (num(range[0], "start")?, num(range[1], "stop")?);
+        let n: usize = range[2]
+            .trim()
+            .parse()
+            .ok()
+            .filter(|n| (1..=10_000).contains(n))
+            .ok_or_else(|| bad("count must be an integer from 1 to 10000"))?;
+        (0..n)
+            .map(|i| {
+                let x = if n == 1 {
+                    a
+                } else {
+                    a + (b - a) * i as f64 / (n - 1) as f64
+                };
+                // the shortest text that reads back as x
+                format!("{x:?}")
+            })
+            .collect()
+    } else {
+        split_top(vals)
+    };
+    if values.iter().any(String::is_empty) {
+        return Err(bad("an empty value"));
+    }
+    Ok(Vary {
+        key: key.to_string(),
+        values,
+    })
+}
+
+/// One point of the sweep: its overrides (in --vary order) and seed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Point {
+    pub values: Vec<(String, String)>,
+    pub seed: u64,
+}
+
+impl Point {
+    /// The `--set` arguments of the point.
+    pub fn sets(&self) -> Vec<String> {
+        self.values
+            .iter()
+            .map(|(k, v)| format!("{k}={v}"))
+            .collect()
+    }
+
+    /// A stable directory name: a hash (FNV-1a, 64 bits) of the overrides
+    /// and the seed.
+    pub fn name(&self) -> String {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        let text = format!("{}|seed={}", self.sets().join("|"), self.seed);
+        for b in text.bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+        format!("p-{h:016x}")
+    }
+
+    fn json(&self) -> Value {
+        json!({ "set": self.sets(), "seed": self.seed })
+    }
+}
+
+/// The cartesian product of `vary` (first varying slowest) times the seeds
+/// `base .. base + seeds`.
+pub fn points(vary: &[Vary], base_seed: u64, seeds: u64) -> Vec<Point> {
+    let mut out = vec![Vec::new()];
+    for v in vary {
+        let mut next = Vec::new();
+        for prefix in &out {
+            for val in &v.values {
+                let mut p: Vec<(String, String)> = prefix.clone();
+                p.push((v.key.clone(), val.clone()));
+                next.push(p);
+            }
+        }
+        out = next;
+    }
+    out.into_iter()
+        .flat_map(|values| {
+            (0..seeds.max(1)).map(move |k| Point {
+                values: values.clone(),
+                seed: base_seed.wrapping_add(k),
+            })
+        })
+        .collect()
+}
+
+/// The scalar metrics of a summary, flattened: `a.b`, `a[3]`, `a[0].b`;
+/// numbers and booleans (as 0/1) only.
+pub fn flatten_metrics(v: &Value) -> Vec<(String, f64)> {
+    fn walk(prefix: &str, v: &Value, out: &mut Vec<(String, f64)>) {
+        match v {
+            Value::Number(n) => {
+                if let Some(x) = n.as_f64() {
+                    out.push((prefix.to_string(), x));
+                }
+            }
+            Value::Bool(b) => out.push((prefix.to_string(), if *b { 1.0 } else { 0.0 })),
+            Value::Array(a) => {
+                for (i, x) in a.iter().enumerate() {
+                    walk(&format!("{prefix}[{i}]"), x, out);
+                }
+            }
+            Value::Object(m) => {
+                for (k, x) in m {
+                    let p = if prefix.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{prefix}.{k}")
+                    };
+                    walk(&p, x, out);
+                }
+            }
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    walk("", v, &mut out);
+    out
+}
+
+/// What became of a point.
+#[derive(Debug, Clone)]
+struct Outcome {
+    status: String,
+    verdict: Value,
+    wall_s: Option<f64>,
+    metrics: Vec<(String, f64)>,
+    reason: Option<String>,
+}
+
+/// Read a finished point's run directory: `None` if it did not finish.
+fn finished(dir: &Path) -> Option<Outcome> {
+    let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
+    let s: Value = serde_json::from_str(&text).ok()?;
+    let verdict = s["verdict"].clone();
+    Some(Outcome {
+        status: verdict["verdict"].as_str().unwrap_or("unknown").to_string(),
+        verdict,
+        wall_s: s["wall_time_s"].as_f64(),
+        metrics: flatten_metrics(&s["metrics"]),
+        reason: None,
+    })
+}
+
+fn point_matches(file: &Path, p: &Point) -> bool {
+    std::fs::read_to_string(file)
+        .ok()
+        .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+        .is_some_and(|v| v == p.json())
+}
+
+pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
+    let t0 = Instant::now();
+    lagnet_runtime::install_signal_handlers();
+    let vary: Vec<Vary> = a
+        .vary
+        .iter()
+        .map(|s| parse_vary(s))
+        .collect::<Result<_, _>>()?;
+    for (i, v) in vary.iter().enumerate() {
+        if vary[..i].iter().any(|w| w.key == v.key) {
+            return Err(format!("--vary {}: the key is varied twice", v.key));
+        }
+    }
+    if a.seeds == 0 || a.seeds > 100_000 {
+        return Err("--seeds: from 1 to 100000".into());
+    }
+    let against = a.against.clone().unwrap_or_else(|| vary[0].key.clone());
+    if !vary.iter().any(|v| v.key == against) {
+        return Err(format!("--against {against}: not a varied key"));
+    }
+    // The graph and every key must be right before anything starts: the
+    // first value of every --vary applied together.
+    let first: Vec<String> = vary
+        .iter()
+        .map(|v| format!("{}={}", v.key, v.values[0]))
+        .collect();
+    let with = |sets: &[String]| {
+        let mut c = a.check.clone();
+        c.set.extend_from_slice(sets);
+        c
+    };
+    let g = crate::load(&with(&first), None, a.duration, None).map_err(|e| {
+        format!(
+            "the sweep's first point ({}) does not load: {e}",
+            first.join(" ")
+        )
+    })?;
+    let pts = points(&vary, g.seed, a.seeds);
+    let jobs = a
+        .jobs
+        .unwrap_or(match a.mode {
+            Mode::Sim => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            Mode::Run => 1,
+        })
+        .max(1);
+    std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
+    let spec = json!({
+        "graph": a.check.graph.display().to_string(),
+        "set": a.check.set,
+        "vary": vary.iter().map(|v| json!({ "key": v.key, "values": v.values })).collect::<Vec<_>>(),
+        "seeds": a.seeds,
+        "mode": format!("{:?}", a.mode).to_lowercase(),
+        "duration": a.duration,
+        "points": pts.len(),
+    });
+    std::fs::write(
+        a.out.join("sweep.json"),
+        serde_json::to_string_pretty(&spec).expect("json"),
+    )
+    .map_err(|e| format!("{}: {e}", a.out.display()))?;
+
+    let mut outcomes: Vec<Option<Outcome>> = vec![None; pts.len()];
+    let mut todo = Vec::new();
+    let mut reused = 0usize;
+    for (i, p) in pts.iter().enumerate() {
+        let dir = a.out.join(p.name());
+        let pfile = a.out.join(format!("{}.point.json", p.name()));
+        if point_matches(&pfile, p) {
+            if let Some(o) = finished(&dir) {
+                outcomes[i] = Some(o);
+                reused += 1;
+                continue;
+            }
+        }
+        // refused before it starts (a stability certificate, a bad value):
+        // an outcome of the sweep, not a failure of it
+        if let Err(e) = crate::load(&with(&p.sets()), None, a.duration, Some(p.seed)) {
+            outcomes[i] = Some(Outcome {
+                status: "refused".into(),
+                verdict: Value::Null,
+                wall_s: None,
+                metrics: Vec::new(),
+                reason: Some(e),
+            });
+            continue;
+        }
+        std::fs::write(
+            &pfile,
+            serde_json::to_string_pretty(&p.json()).expect("json"),
+        )
+        .map_err(|e| format!("{}: {e}", pfile.display()))?;
+        todo.push(i);
+    }
+    eprintln!(
+        "lagnet sweep: {} points ({} finished earlier, {} refused, {} to run, {jobs} at a time)",
+        pts.len(),
+        reused,
+        outcomes
+            .iter()
+            .flatten()
+            .filter(|o| o.status == "refused")
+            .count(),
+        todo.len()
+    );
+
+    let exe = std::env::current_exe().map_err(|e| format!("lagnet executable: {e}"))?;
+    let mode = match a.mode {
+        Mode::Sim => "sim",
+        Mode::Run => "run",
+    };
+    let mut running: Vec<(usize, Child, Instant)> = Vec::new();
+    let mut queue = todo.into_iter();
+    let (total, mut done) = (outcomes.iter().filter(|o| o.is_none()).count(), 0usize);
+    let started = Instant::now();
+    loop {
+        while running.len() < jobs {
+            let Some(i) = queue.next() else { break };
+            let p = &pts[i];
+            let log = std::fs::File::create(a.out.join(format!("{}.log", p.name())))
+                .map_err(|e| format!("{}: {e}", a.out.display()))?;
+            let mut cmd = Command::new(&exe);
+            cmd.arg(mode).arg(&a.check.graph);
+            for s in a.check.set.iter().chain(p.sets().iter()) {
+                cmd.arg("--set").arg(s);
+            }
+            cmd.arg("--seed")
+                .arg(p.seed.to_string())
+                .arg("--out")
+                .arg(a.out.join(p.name()))
+                .arg("--force")
+                .arg("--quiet");
+            if let Some(d) = a.duration {
+                cmd.arg("--duration").arg(d.to_string());
+            }
+            if !a.record {
+                cmd.arg("--no-record");
+            }
+            let child = cmd
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(Stdio::from(log))
+                .spawn()
+                .map_err(|e| format!("{}: {e}", exe.display()))?;
+            running.push((i, child, Instant::now()));
+        }
+        if running.is_empty() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+        if lagnet_runtime::stop_requested() {
+            for (_, c, _) in &mut running {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+            return Err(
+                "interrupted: the finished points are kept; run the same sweep again to resume"
+                    .into(),
+            );
+        }
+        let mut k = 0;
+        while k < running.len() {
+            let status = running[k].1.try_wait().map_err(|e| e.to_string())?;
+            let Some(st) = status else {
+                k += 1;
+                continue;
+            };
+            let (i, _, t) = running.swap_remove(k);
+            let p = &pts[i];
+            let o = finished(&a.out.join(p.name())).unwrap_or_else(|| {
+                let log = std::fs::read_to_string(a.out.join(format!("{}.log", p.name())))
+                    .unwrap_or_default();
+                Outcome {
+                    status: "failed".into(),
+                    verdict: Value::Null,
+                    wall_s: Some(t.elapsed().as_secs_f64()),
+                    metrics: Vec::new(),
+                    reason: Some(format!(
+                        "{st}: {}",
+                        log.lines().last().unwrap_or("no output")
+                    )),
+                }
+            });
+            done += 1;
+            let eta = started.elapsed().as_secs_f64() / done as f64 * (total - done) as f64;
+            eprintln!(
+                "[{done}/{total}] {} seed={}: {}{} ({:.1} s), ETA {:.0} s",
+                p.sets().join(" "),
+                p.seed,
+                o.status,
+                o.reason
+                    .as_ref()
+                    .map(|r| format!(": {r}"))
+                    .unwrap_or_default(),
+                t.elapsed().as_secs_f64(),
+                eta
+            );
+            outcomes[i] = Some(o);
+        }
+    }
+
+    let outcomes: Vec<Outcome> = outcomes
+        .into_iter()
+        .map(|o| o.expect("every point ran"))
+        .collect();
+    let table = write_table(&a.out, &vary, &pts, &outcomes)?;
+    for m in &a.plot {
+        let files = plot(&a.out, &vary, &against, m, &table)?;
+        for f in files {
+            eprintln!("lagnet sweep: {}", f.display());
+        }
+    }
+    let failed = outcomes.iter().filter(|o| o.status == "failed").count();
+    let count = |s: &str| outcomes.iter().filter(|o| o.status == s).count();
+    println!(
+        "{}: {} points in {:.1} s: {} ok, {} degraded, {} failed, {} refused ({} from an earlier sweep)",
+        a.out.join("sweep.csv").display(),
+        pts.len(),
+        t0.elapsed().as_secs_f64(),
+        count("ok"),
+        count("degraded"),
+        failed,
+        count("refused"),
+        reused
+    );
+    Ok(if failed > 0 { 1 } else { 0 })
+}
+
+/// The table: one row per point (varied values, seed, status, verdict
+/// reasons, wall time, every scalar metric), as CSV and JSON.
+fn write_table(
+    out: &Path,
+    vary: &[Vary],
+    pts: &[Point],
+    outcomes: &[Outcome],
+) -> Result<Vec<Map<String, Value>>, String> {
+    let mut metric_cols: Vec<String> = Vec::new();
+    for o in outcomes {
+        for (k, _) in &o.metrics {
+            if !metric_cols.contains(k) {
+                metric_cols.push(k.clone());
+            }
+        }
+    }
+    let mut rows = Vec::new();
+    for (p, o) in pts.iter().zip(outcomes) {
+        let mut r = Map::new();
+        r.insert("point".into(), json!(p.name()));
+        for (k, v) in &p.values {
+            // numbers as numbers, so the JSON plots and sorts
+            let val = v.parse::<f64>().map_or_else(|_| json!(v), |x| json!(x));
+            r.insert(k.clone(), val);
+        }
+        r.insert("seed".into(), json!(p.seed));
+        r.insert("status".into(), json!(o.status));
+        r.insert(
+            "reasons".into(),
+            json!(o
+                .reason
+                .clone()
+                .map(|x| vec![Value::String(x)])
+                .or_else(|| o.verdict["reasons"].as_array().cloned())
+                .unwrap_or_default()),
+        );
+        r.insert("wall_s".into(), json!(o.wall_s));
+        let m: BTreeMap<&str, f64> = o.metrics.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+        for c in &metric_cols {
+            r.insert(c.clone(), json!(m.get(c.as_str())));
+        }
+        rows.push(r);
+    }
+    let mut cols: Vec<String> = vec!["point".into()];
+    cols.extend(vary.iter().map(|v| v.key.clone()));
+    cols.extend(["seed", "status", "reasons", "wall_s"].map(String::from));
+    cols.extend(metric_cols);
+    let cell = |v: &Value| -> String {
+        match v {
+            Value::Null => String::new(),
+            Value::String(s) => csv_quote(s),
+            Value::Array(a) => csv_quote(
+                &a.iter()
+                    .map(|x| x.as_str().map_or_else(|| x.to_string(), str::to_string))
+                    .collect::<Vec<_>>()
+                    .join("; "),
+            ),
+            other => other.to_string(),
+        }
+    };
+    let mut text = cols
+        .iter()
+        .map(|c| csv_quote(c))
+        .collect::<Vec<_>>()
+        .join(",")
+        + "\n";
+    for r in &rows {
+        let line: Vec<String> = cols
+            .iter()
+            .map(|c| r.get(c).map(cell).unwrap_or_default())
+            .collect();
+        text += &line.join(",");
+        text.push('\n');
+    }
+    let csv = out.join("sweep.csv");
+    std::fs::write(&csv, text).map_err(|e| format!("{}: {e}", csv.display()))?;
+    let js = out.join("table.json");
+    std::fs::write(&js, serde_json::to_string_pretty(&rows).expect("json"))
+        .map_err(|e| format!("{}: {e}", js.display()))?;
+    Ok(rows)
+}
+
+fn csv_quote(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+/// Lines of `metric` against the varied key `against`: one per value of
+/// the other varied keys, each x with the mean and the min-max over seeds.
+pub fn plot_lines(
+    vary: &[Vary],
+    against: &str,
+    metric: &str,
+    rows: &[Map<String, Value>],
+) -> Result<Vec<lagnet_record::plots::SweepLine>, String> {
+    let others: Vec<&str> = vary
+        .iter()
+        .map(|v| v.key.as_str())
+        .filter(|k| *k != against)
+        .collect();
+    let mut groups: BTreeMap<String, BTreeMap<u64, (f64, Vec<f64>)>> = BTreeMap::new();
+    let mut order: Vec<String> = Vec::new();
+    let mut any_metric = false;
+    for r in rows {
+        let x = r
+            .get(against)
+            .and_then(Value::as_f64)
+            .ok_or_else(|| format!("--against {against}: its values must be numbers"))?;
+        let label = others
+            .iter()
+            .map(|k| {
+                let v = r.get(*k).map_or(String::new(), |v| {
+                    v.as_str().map_or_else(|| v.to_string(), str::to_string)
+                });
+                format!("{k} = {v}")
+            })
+            .collect::<Vec<_>>()
+            .join(", ");
+        if !order.contains(&label) {
+            order.push(label.clone());
+        }
+        let e = groups
+            .entry(label)
+            .or_default()
+            .entry(x.to_bits())
+            .or_insert((x, Vec::new()));
+        if let Some(y) = r.get(metric).and_then(Value::as_f64) {
+            any_metric = true;
+            e.1.push(y);
+        }
+    }
+    if !any_metric {
+        return Err(format!(
+            "--plot {metric}: no point has this metric (the columns of sweep.csv are the metric names)"
+        ));
+    }
+    Ok(order
+        .into_iter()
+        .map(|label| {
+            let mut pts: Vec<(f64, f64, f64, f64)> = groups[&label]
+                .values()
+                .filter(|(_, ys)| !ys.is_empty())
+                .map(|(x, ys)| {
+                    let mean = ys.iter().sum::<f64>() / ys.len() as f64;
+                    let lo = ys.iter().copied().fold(f64::INFINITY, f64::min);
+                    let hi = ys.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    (*x, mean, lo, hi)
+                })
+                .collect();
+            pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+            lagnet_record::plots::SweepLine {
+                label: if label.is_empty() {
+                    metric.to_string()
+                } else {
+                    label
+                },
+                points: pts,
+            }
+        })
+        .collect())
+}
+
+fn plot(
+    out: &Path,
+    vary: &[Vary],
+    against: &str,
+    metric: &str,
+    rows: &[Map<String, Value>],
+) -> Result<Vec<PathBuf>, String> {
+    let lines = plot_lines(vary, against, metric, rows)?;
+    let file: String = metric
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
+        .collect();
+    lagnet_record::plots::draw_sweep(
+        &format!("{metric} against {against} (mean, min-max over seeds)"),
+        against,
+        metric,
+        &lines,
+        &out.join(file),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vary_lists_ranges_and_arrays() {
+        let v = parse_vary("controller.b=0.1,0.2, 0.3").unwrap();
+        assert_eq!(v.key, "controller.b");
+        assert_eq!(v.values, ["0.1", "0.2", "0.3"]);
+        let r = parse_vary("net.routes.1.delay=0.5:1.5:3").unwrap();
+        assert_eq!(r.values, ["0.5", "1.0", "1.5"]);
+        let a = parse_vary("vehicle3.q0=[0,1,2],[3,4,5]").unwrap();
+        assert_eq!(a.values, ["[0,1,2]", "[3,4,5]"]);
+        for bad in ["b", "=1,2", "b=0:1:0", "b=0:x:3", "b=1,,2", "b=0:1:1e9"] {
+            assert!(parse_vary(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn points_are_the_product_first_slowest_then_seeds() {
+        let v = [parse_vary("a=1,2").unwrap(), parse_vary("b=x,y,z").unwrap()];
+        let p = points(&v, 10, 2);
+        assert_eq!(p.len(), 12);
+        assert_eq!(p[0].sets(), ["a=1", "b=x"]);
+        assert_eq!((p[0].seed, p[1].seed), (10, 11));
+        assert_eq!(p[2].sets(), ["a=1", "b=y"]);
+        assert_eq!(p[6].sets(), ["a=2", "b=x"]);
+        // names: stable, distinct
+        let mut names: Vec<String> = p.iter().map(Point::name).collect();
+        assert_eq!(names[0], points(&v, 10, 2)[0].name());
+        names.sort();
+        names.dedup();
+        assert_eq!(names.len(), 12);
+    }
+
+    #[test]
+    fn metrics_flatten_to_scalars() {
+        let m = json!({ "a": 1.5, "b": [1, 2], "c": { "d": true, "e": "text" }, "f": [{ "g": 3 }], "h": null });
+        let f = flatten_metrics(&m);
+        assert_eq!(
+            f,
+            [
+                ("a".to_string(), 1.5),
+                ("b[0]".to_string(), 1.0),
+                ("b[1]".to_string(), 2.0),
+                ("c.d".to_string(), 1.0),
+                ("f[0].g".to_string(), 3.0)
+            ]
+        );
+    }
+
+    #[test]
+    fn plot_lines_group_by_the_other_keys_and_band_over_seeds() {
+        let v = [parse_vary("a=1,2").unwrap(), parse_vary("b=x,y").unwrap()];
+        let row = |a: f64, b: &str, seed: u64, m: f64| {
+            let mut r = Map::new();
+            r.insert("a".into(), json!(a));
+            r.insert("b".into(), json!(b));
+            r.insert("seed".into(), json!(seed));
+            r.insert("m".into(), json!(m));
+            r
+        };
+        let rows = vec![
+            row(1.0, "x", 0, 1.0),
+            row(1.0, "x", 1, 3.0),
+            row(2.0, "x", 0, 5.0),
+            row(1.0, "y", 0, 7.0),
+        ];
+        let l = plot_lines(&v, "a", "m", &rows).unwrap();
+        assert_eq!(l.len(), 2);
+        assert_eq!(l[0].label, "b = x");
+        assert_eq!(
+            l[0].points,
+            vec![(1.0, 2.0, 1.0, 3.0), (2.0, 5.0, 5.0, 5.0)]
+        );
+        assert_eq!(l[1].points, vec![(1.0, 7.0, 7.0, 7.0)]);
+        assert!(plot_lines(&v, "a", "nope", &rows).is_err());
+        assert!(plot_lines(&v, "b", "m", &rows).is_err(), "b is not numeric");
+    }
+}

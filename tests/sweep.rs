@@ -1,0 +1,108 @@
+//! `lagnet sweep` through the real binary, in `sim` mode: the cartesian
+//! product of two parameters, a point refused by its stability
+//! certificate, the table and the plot, and resuming a half-finished sweep
+//! runs only what is missing. A key that does not exist starts nothing.
+
+use lagnet_tests::{graph, run, scratch};
+use serde_json::Value;
+
+fn table(dir: &std::path::Path) -> Vec<serde_json::Map<String, Value>> {
+    let t = std::fs::read_to_string(dir.join("table.json")).expect("table.json");
+    serde_json::from_str(&t).expect("table is JSON")
+}
+
+#[test]
+fn sweep_runs_the_product_refuses_what_the_theorem_refuses_and_resumes() {
+    let dir = scratch("sweep");
+    let d = dir.to_str().unwrap();
+    let g = graph("mrrc_manipulator.toml");
+    // b = 0.6 violates b < rho = 0.5 (Theorem 3.3.1): refused, not run
+    let args = [
+        "sweep",
+        &g,
+        "--vary",
+        "controller.b=0.2,0.6",
+        "--vary",
+        "net.routes.1.delay=0.5:1.0:2",
+        "--duration",
+        "20",
+        "--jobs",
+        "2",
+        "--plot",
+        "final_error_to_q_d[0]",
+        "--out",
+        d,
+    ];
+    let out = run(&args);
+    assert!(out.status.success(), "sweep failed");
+    let rows = table(&dir);
+    assert_eq!(rows.len(), 4);
+    let status: Vec<&str> = rows.iter().map(|r| r["status"].as_str().unwrap()).collect();
+    assert_eq!(status, ["ok", "ok", "refused", "refused"], "{rows:?}");
+    assert!(rows[2]["reasons"][0].as_str().unwrap().contains("3.3.1"));
+    assert_eq!(rows[0]["controller.b"], 0.2);
+    assert_eq!(rows[1]["net.routes.1.delay"], 1.0);
+    // the two run points differ (T1 changes the transient) and are real runs
+    let e = |r: &serde_json::Map<String, Value>| r["final_error_to_q_d[0]"].as_f64().unwrap();
+    assert!(e(&rows[0]) != e(&rows[1]));
+    for r in &rows[..2] {
+        let p = dir.join(r["point"].as_str().unwrap()).join("summary.json");
+        assert!(p.exists(), "{}", p.display());
+    }
+    let csv = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 5);
+    assert!(csv
+        .lines()
+        .next()
+        .unwrap()
+        .starts_with("point,controller.b,net.routes.1.delay,seed,status"));
+    assert!(dir.join("final_error_to_q_d_0_.png").exists());
+    assert!(dir.join("final_error_to_q_d_0_.svg").exists());
+
+    // half-finished: lose one point's result; the rerun runs only it
+    let lost = dir.join(rows[1]["point"].as_str().unwrap());
+    std::fs::remove_file(lost.join("summary.json")).unwrap();
+    let again = run(&args);
+    assert!(again.status.success());
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        err.contains("1 finished earlier, 2 refused, 1 to run"),
+        "{err}"
+    );
+    assert_eq!(
+        table(&dir)[1]["final_error_to_q_d[0]"],
+        rows[1]["final_error_to_q_d[0]"],
+        "sim is deterministic"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_key_the_graph_does_not_have_starts_nothing() {
+    let dir = scratch("sweep-bad");
+    let out = run(&[
+        "sweep",
+        &graph("mrrc_manipulator.toml"),
+        "--vary",
+        "controler.b=0.1,0.2",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("controler"), "{err}");
+    assert!(
+        !dir.exists(),
+        "nothing written for a sweep that cannot start"
+    );
+    let out = run(&[
+        "sweep",
+        &graph("mrrc_manipulator.toml"),
+        "--vary",
+        "controller.b=0.1:0.2:0",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("count"));
+}
