@@ -343,3 +343,65 @@ fn a_frozen_channel_makes_its_readers_stale_and_the_run_degraded() {
     assert!(log.contains("stale input"), "logged at once: {log}");
     assert_clean(&run_id);
 }
+
+/// `keep-safe`: a controller killed mid-run is left out, the rest of the
+/// graph runs to the end; the plant's command goes stale and its safe
+/// action (zero input) runs; the run ends degraded, naming the node, and
+/// (default `degraded_exit`) exits 0. The recorder under `keep-safe` too:
+/// killing it leaves the control loop running.
+#[test]
+fn keep_safe_leaves_a_crashed_node_out_and_the_rest_runs_on() {
+    for (victim, set) in [
+        ("--node controller", "controller.on_exit=keep-safe"),
+        ("record-node", "supervision.recorder=keep-safe"),
+    ] {
+        let _l = graph_lock();
+        let run_id = format!("keep{}{}", std::process::id(), victim.len());
+        let dir = scratch(&format!("keep-{}", victim.len()));
+        let child = spawn_run(&run_id, &dir, &["--set", set]);
+        wait_nodes(&run_id, 4);
+        std::thread::sleep(Duration::from_millis(800));
+        let pid = pids_with(&["--run", &run_id, victim]);
+        assert_eq!(pid.len(), 1, "{victim}");
+        // SAFETY: signalling a process this test started.
+        unsafe { libc::kill(pid[0] as i32, libc::SIGKILL) };
+        let (code, err) = finish(child);
+        assert_eq!(code, 0, "{err}");
+        assert!(
+            err.contains("keep-safe") && err.contains("killed by signal 9"),
+            "{err}"
+        );
+        let s = summary(&dir);
+        assert_eq!(s["status"], "ok", "the run was not stopped");
+        assert_eq!(s["verdict"]["verdict"], "degraded", "{}", s["verdict"]);
+        let reasons = s["verdict"]["reasons"].to_string();
+        assert!(reasons.contains("went on without it"), "{reasons}");
+        let name = if victim.contains("controller") {
+            "controller"
+        } else {
+            "recorder"
+        };
+        for n in s["nodes"].as_array().unwrap() {
+            if n["name"] == name {
+                assert_eq!(n["kept_out"], true, "{n}");
+                assert_eq!(n["policy"], "keep-safe");
+            } else {
+                assert_eq!(n["exit_status"], "exit code 0", "{n}");
+                assert_eq!(
+                    n["exit_reason"], "duration",
+                    "the others ran to the end: {n}"
+                );
+            }
+        }
+        if name == "controller" {
+            // the plant's command stopped: stale, and its safe action ran
+            let stale = s["timing"]["stale"].to_string();
+            assert!(
+                stale.contains("plant") && stale.contains("command"),
+                "{stale}"
+            );
+        }
+        assert_clean(&run_id);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

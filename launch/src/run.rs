@@ -13,7 +13,7 @@
 
 use crate::summary;
 use crate::RunArgs;
-use lagnet::graph::{binary_of, Graph};
+use lagnet::graph::{binary_of, ExitPolicy, Graph};
 use lagnet_runtime::{Clock, NodeReport};
 use lagnet_transport::{cleanup_run, leftovers, monotonic_ns};
 use serde_json::{json, Value};
@@ -41,6 +41,9 @@ struct Proc {
     success: Option<bool>,
     ready: bool,
     exited_at: Option<f64>,
+    policy: ExitPolicy,
+    /// Exited early or failed under `keep-safe`: left out, the rest went on.
+    kept_out: bool,
 }
 
 fn describe(s: &std::io::Result<ExitStatus>) -> (String, bool) {
@@ -178,7 +181,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
             } else {
                 p.binary
             };
-            Some(json!({ "name": name, "binary": binary, "process": composed, "pid": p.pid, "exit_status": p.status, "exit_reason": exit_reason(&dir, name), "exited_at_s": p.exited_at }))
+            Some(json!({ "name": name, "binary": binary, "process": composed, "pid": p.pid, "exit_status": p.status, "exit_reason": exit_reason(&dir, name), "exited_at_s": p.exited_at, "policy": p.policy.name(), "kept_out": p.kept_out }))
         })
         .collect();
     let mut timing = summary::timing(&g, &reports);
@@ -239,6 +242,7 @@ struct Launch {
     binary: &'static str,
     path: PathBuf,
     args: Vec<std::ffi::OsString>,
+    policy: ExitPolicy,
 }
 
 fn launches(
@@ -256,6 +260,7 @@ fn launches(
         .filter(|n| n.process.is_none())
         .map(|n| Launch {
             name: n.name.clone(),
+            policy: g.exit_policy_of(n),
             binary: binary_of(&n.kind),
             path: bin_dir.join(binary_of(&n.kind)),
             args: vec![
@@ -291,11 +296,22 @@ fn launches(
             "--out".into(),
             dir.into(),
         ];
+        // a container is kept safe only if every node in it may be
+        let policy = if members
+            .iter()
+            .filter_map(|m| g.node(m))
+            .all(|n| g.exit_policy_of(n) == ExitPolicy::KeepSafe)
+        {
+            ExitPolicy::KeepSafe
+        } else {
+            ExitPolicy::StopAll
+        };
         for m in members {
             args.push("--node".into());
             args.push(m.into());
         }
         v.push(Launch {
+            policy,
             name,
             binary: "lagnet container",
             path: me.clone(),
@@ -304,6 +320,7 @@ fn launches(
     }
     if record {
         v.push(Launch {
+            policy: g.recorder_exit,
             name: RECORDER.into(),
             binary: "lagnet",
             path: std::env::current_exe().map_err(|e| e.to_string())?,
@@ -386,6 +403,8 @@ async fn supervise(
             success: None,
             ready: false,
             exited_at: None,
+            policy: n.policy,
+            kept_out: false,
         });
     }
 
@@ -454,7 +473,15 @@ async fn supervise(
                     p.status = Some(d.clone());
                     p.success = Some(ok);
                     p.exited_at = Some(t);
-                    if !ok || t < g.duration {
+                    if (!ok || t < g.duration) && p.policy == ExitPolicy::KeepSafe {
+                        // left out; its readers go stale and act safely
+                        p.kept_out = true;
+                        let log = dir.join(format!("{}.log", p.name));
+                        eprintln!(
+                            "lagnet: node `{}` ({}, pid {}) exited {} at t = {t:.3} s of {} s with {d}; the rest goes on without it (policy keep-safe); log {}",
+                            p.name, p.binary, p.pid, if t < g.duration { "early" } else { "with a failure" }, g.duration, log.display()
+                        );
+                    } else if !ok || t < g.duration {
                         let log = dir.join(format!("{}.log", p.name));
                         failure = Some(format!(
                             "node `{}` ({}, pid {}) exited {} at t = {t:.3} s of {} s with {d}; stopping the rest (policy stop-all); log {}:\n{}",

@@ -370,6 +370,16 @@ pub fn verdict(s: &Value, g: &Graph) -> (&'static str, Vec<String>) {
     if let Some(e) = s["plots"]["error"].as_str() {
         degraded.push(format!("the figures could not be drawn: {e}"));
     }
+    for n in s["nodes"].as_array().into_iter().flatten() {
+        if n["kept_out"] == true {
+            degraded.push(format!(
+                "node {} exited at t = {:.3} s with {} and the run went on without it (policy keep-safe)",
+                n["name"].as_str().unwrap_or(""),
+                n["exited_at_s"].as_f64().unwrap_or(f64::NAN),
+                n["exit_status"].as_str().unwrap_or("?")
+            ));
+        }
+    }
     let t = &s["timing"];
     let count = |v: &Value| v.as_u64().unwrap_or(0);
     if count(&t["dropped"]) > 0 {

@@ -22,11 +22,49 @@ use crate::kinds::{self, CheckCtx, Kind, MetricsSpec, ParseCtx, PortDecl};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
-/// What the launcher does when a node exits before the end of the run.
+/// What the launcher does when a node exits before the end of the run (or
+/// with a failure status): `[supervision] on_node_exit` for every node,
+/// `on_exit` on a node for that node, `[supervision] recorder` for the
+/// recorder.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum ExitPolicy {
     /// Stop every other node and fail the run, naming the node.
     StopAll,
+    /// Leave the node out and let the rest of the graph go on: its readers
+    /// see their inputs go stale and apply their kinds' safe actions (a
+    /// plant: zero input); the run ends `degraded`, naming the node. E.g. a
+    /// crashed recorder must not stop the control loop.
+    KeepSafe,
+}
+
+impl ExitPolicy {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "stop-all" => Some(Self::StopAll),
+            "keep-safe" => Some(Self::KeepSafe),
+            _ => None,
+        }
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Self::StopAll => "stop-all",
+            Self::KeepSafe => "keep-safe",
+        }
+    }
+}
+
+/// The exit policy named in field `f` of `r`, if any.
+fn exit_policy(r: &Reader, f: &str) -> Result<Option<ExitPolicy>, ConfigError> {
+    match r.opt_str(f)? {
+        None => Ok(None),
+        Some(p) => ExitPolicy::parse(&p).map(Some).ok_or_else(|| {
+            r.error(
+                f,
+                format!("unknown policy \"{p}\" (known: stop-all, keep-safe)"),
+            )
+        }),
+    }
 }
 
 /// When a run that ended is not `ok` (`[verdict]`): it is `degraded` when
@@ -62,6 +100,9 @@ pub struct Graph {
     pub speed: f64,
     pub seed: u64,
     pub on_node_exit: ExitPolicy,
+    /// What a crash of the recorder does (default: as any node).
+    #[serde(default = "stop_all")]
+    pub recorder_exit: ExitPolicy,
     #[serde(default)]
     pub verdict: VerdictPolicy,
     pub metrics: Option<MetricsSpec>,
@@ -179,11 +220,25 @@ pub struct NodeSpec {
     /// `sim` ignores it: placement changes no result.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub process: Option<String>,
+    /// This node's exit policy (`on_exit`), if not the graph's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub on_exit: Option<ExitPolicy>,
     /// Per input port, how stale it may get (s) before the node applies its
     /// safe action (`deadlines = { command = 0.05 }`; 0: never stale); ports
     /// not named get the default of [`Graph::input_deadlines`].
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub deadlines: BTreeMap<String, f64>,
+}
+
+fn stop_all() -> ExitPolicy {
+    ExitPolicy::StopAll
+}
+
+impl Graph {
+    /// The exit policy of node `n` (its own, or the graph's).
+    pub fn exit_policy_of(&self, n: &NodeSpec) -> ExitPolicy {
+        n.on_exit.unwrap_or(self.on_node_exit)
+    }
 }
 
 /// The node binary that runs a kind.
@@ -581,22 +636,13 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             }
         }
     };
-    let on_node_exit = match top.opt_table("supervision")? {
-        None => ExitPolicy::StopAll,
+    let (on_node_exit, recorder_exit) = match top.opt_table("supervision")? {
+        None => (ExitPolicy::StopAll, ExitPolicy::StopAll),
         Some(s) => {
-            let p = s
-                .opt_str("on_node_exit")?
-                .unwrap_or_else(|| "stop-all".into());
+            let all = exit_policy(&s, "on_node_exit")?.unwrap_or(ExitPolicy::StopAll);
+            let rec = exit_policy(&s, "recorder")?.unwrap_or(all);
             s.finish()?;
-            match p.as_str() {
-                "stop-all" => ExitPolicy::StopAll,
-                _ => {
-                    return Err(s.error(
-                        "on_node_exit",
-                        format!("unknown policy \"{p}\" (known: stop-all)"),
-                    ))
-                }
-            }
+            (all, rec)
         }
     };
 
@@ -675,6 +721,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
                 deadlines.insert(port, d);
             }
         }
+        let on_exit = exit_policy(r, "on_exit")?;
         let kind = (entry.parse)(r, &ParseCtx { node: n, read })?;
         r.finish()?;
         nodes.push(NodeSpec {
@@ -684,6 +731,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             inputs,
             kind,
             process,
+            on_exit,
             deadlines,
         });
     }
@@ -893,6 +941,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         speed,
         seed,
         on_node_exit,
+        recorder_exit,
         verdict,
         metrics,
         nodes,
