@@ -16,7 +16,7 @@ fn write_graph(name: &str, edit: impl Fn(String) -> String) -> std::path::PathBu
 #[test]
 fn bad_graphs_are_refused_before_launch() {
     // b ≥ ρ violates Theorem 3.3.1
-    let g = write_graph("unstable", |s| s.replace("b = 0.30", "b = 0.55"));
+    let g = write_graph("unstable", |s| s.replace("b = \"=b\"", "b = 0.55"));
     let line = std::fs::read_to_string(&g)
         .unwrap()
         .lines()
@@ -404,4 +404,114 @@ fn keep_safe_leaves_a_crashed_node_out_and_the_rest_runs_on() {
         assert_clean(&run_id);
         let _ = std::fs::remove_dir_all(&dir);
     }
+}
+
+/// `restart`: a controller killed mid-run is started again after its
+/// backoff, joins the running graph at the current time and runs to the
+/// end; its CSV continues the first process's file (one header); the run
+/// is degraded, naming the restart. Killed more often than `max`, the graph
+/// stops as with stop-all.
+#[test]
+fn restart_starts_a_crashed_node_again_within_its_limit() {
+    let _l = graph_lock();
+    let run_id = format!("restart{}", std::process::id());
+    let dir = scratch("restart");
+    let child = spawn_run(
+        &run_id,
+        &dir,
+        &[
+            "--set",
+            "controller.on_exit=restart",
+            "--set",
+            "controller.restart={ max = 1, backoff = 0.2 }",
+        ],
+    );
+    wait_nodes(&run_id, 4);
+    std::thread::sleep(Duration::from_millis(800));
+    let first = pids_with(&["--run", &run_id, "--node controller"]);
+    assert_eq!(first.len(), 1);
+    // SAFETY: signalling a process this test started.
+    unsafe { libc::kill(first[0] as i32, libc::SIGKILL) };
+    let second = wait_for("the controller restarted", Duration::from_secs(10), || {
+        let p = pids_with(&["--run", &run_id, "--node controller"]);
+        (p.len() == 1 && p[0] != first[0]).then(|| p[0])
+    });
+    assert_ne!(second, first[0]);
+    let (code, err) = finish(child);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        err.contains("starting it again") && err.contains("started again (restart 1 of 1)"),
+        "{err}"
+    );
+    let s = summary(&dir);
+    assert_eq!(s["status"], "ok");
+    assert_eq!(s["verdict"]["verdict"], "degraded", "{}", s["verdict"]);
+    assert!(s["verdict"]["reasons"]
+        .to_string()
+        .contains("started again 1 time"));
+    let ctl = s["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|n| n["name"] == "controller")
+        .unwrap()
+        .clone();
+    assert_eq!(ctl["restarts"], 1, "{ctl}");
+    assert_eq!(
+        ctl["exit_reason"], "duration",
+        "the restarted one ran to the end: {ctl}"
+    );
+    // one file, one header, rows from before and after the crash
+    let text = std::fs::read_to_string(dir.join("controller.wave.csv")).unwrap();
+    assert_eq!(text.lines().filter(|l| l.starts_with("t,")).count(), 1);
+    let (_, rows) = csv(&dir.join("controller.wave.csv"));
+    let t: Vec<f64> = rows.iter().map(|r| r[0]).collect();
+    assert!(
+        t.first().unwrap() < &5.0 && t.last().unwrap() > &119.0,
+        "{:?}",
+        (t.first(), t.last())
+    );
+    let gap = t.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max);
+    assert!(gap > 0.1, "the restart left a gap of its downtime: {gap}");
+    assert!(std::fs::read_to_string(dir.join("controller.log"))
+        .unwrap()
+        .contains("restart 1 of this process"));
+    assert_clean(&run_id);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Past its restart limit, a node stops the graph as under stop-all.
+#[test]
+fn a_node_past_its_restart_limit_stops_the_graph() {
+    let _l = graph_lock();
+    let run_id = format!("relimit{}", std::process::id());
+    let dir = scratch("relimit");
+    let child = spawn_run(
+        &run_id,
+        &dir,
+        &[
+            "--set",
+            "controller.on_exit=restart",
+            "--set",
+            "controller.restart={ max = 1, backoff = 0.1 }",
+        ],
+    );
+    wait_nodes(&run_id, 4);
+    let mut last = 0;
+    for _ in 0..2 {
+        let pid = wait_for("a controller process", Duration::from_secs(10), || {
+            let p = pids_with(&["--run", &run_id, "--node controller"]);
+            (p.len() == 1 && p[0] != last).then(|| p[0])
+        });
+        std::thread::sleep(Duration::from_millis(500));
+        // SAFETY: signalling a process this test started.
+        unsafe { libc::kill(pid as i32, libc::SIGKILL) };
+        last = pid;
+    }
+    let (code, err) = finish(child);
+    assert_eq!(code, 1, "{err}");
+    assert!(err.contains("started again 1 times already"), "{err}");
+    assert_eq!(summary(&dir)["verdict"]["verdict"], "failed");
+    assert_clean(&run_id);
+    let _ = std::fs::remove_dir_all(&dir);
 }

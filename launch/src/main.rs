@@ -112,6 +112,8 @@ enum Cmd {
         out: PathBuf,
         #[arg(long = "node", required = true)]
         nodes: Vec<String>,
+        #[arg(long, default_value_t = 0)]
+        attempt: u32,
     },
     /// (internal) the recorder process of `lagnet run`.
     #[command(hide = true)]
@@ -300,9 +302,10 @@ fn main() -> ExitCode {
             run,
             out,
             nodes,
+            attempt,
         } => {
             lagnet_runtime::init_logging();
-            lagnet_runtime::container_main(&graph, &run, &out, &nodes).map(|()| 0)
+            lagnet_runtime::container_main(&graph, &run, &out, &nodes, attempt).map(|()| 0)
         }
         Cmd::RecordNode { graph, run, out } => {
             lagnet_runtime::init_logging();

@@ -13,7 +13,7 @@
 
 use crate::summary;
 use crate::RunArgs;
-use lagnet::graph::{binary_of, ExitPolicy, Graph};
+use lagnet::graph::{binary_of, ExitPolicy, Graph, RestartLimits};
 use lagnet_runtime::{Clock, NodeReport};
 use lagnet_transport::{cleanup_run, leftovers, monotonic_ns};
 use serde_json::{json, Value};
@@ -44,6 +44,8 @@ struct Proc {
     policy: ExitPolicy,
     /// Exited early or failed under `keep-safe`: left out, the rest went on.
     kept_out: bool,
+    /// Times its process was started again (policy `restart`).
+    restarts: u32,
 }
 
 fn describe(s: &std::io::Result<ExitStatus>) -> (String, bool) {
@@ -181,7 +183,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
             } else {
                 p.binary
             };
-            Some(json!({ "name": name, "binary": binary, "process": composed, "pid": p.pid, "exit_status": p.status, "exit_reason": exit_reason(&dir, name), "exited_at_s": p.exited_at, "policy": p.policy.name(), "kept_out": p.kept_out }))
+            Some(json!({ "name": name, "binary": binary, "process": composed, "pid": p.pid, "exit_status": p.status, "exit_reason": exit_reason(&dir, name), "exited_at_s": p.exited_at, "policy": p.policy.name(), "kept_out": p.kept_out, "restarts": p.restarts }))
         })
         .collect();
     let mut timing = summary::timing(&g, &reports);
@@ -243,6 +245,7 @@ struct Launch {
     path: PathBuf,
     args: Vec<std::ffi::OsString>,
     policy: ExitPolicy,
+    restart: RestartLimits,
 }
 
 fn launches(
@@ -261,6 +264,7 @@ fn launches(
         .map(|n| Launch {
             name: n.name.clone(),
             policy: g.exit_policy_of(n),
+            restart: g.restart_limits_of(n),
             binary: binary_of(&n.kind),
             path: bin_dir.join(binary_of(&n.kind)),
             args: vec![
@@ -296,22 +300,42 @@ fn launches(
             "--out".into(),
             dir.into(),
         ];
-        // a container is kept safe only if every node in it may be
-        let policy = if members
-            .iter()
-            .filter_map(|m| g.node(m))
-            .all(|n| g.exit_policy_of(n) == ExitPolicy::KeepSafe)
-        {
+        // a container is kept safe (restarted) only if every node in it
+        // may be; its restart limits are the tightest of its nodes'
+        let of = |p: ExitPolicy| {
+            members
+                .iter()
+                .filter_map(|m| g.node(m))
+                .all(|n| g.exit_policy_of(n) == p)
+        };
+        let policy = if of(ExitPolicy::KeepSafe) {
             ExitPolicy::KeepSafe
+        } else if of(ExitPolicy::Restart) {
+            ExitPolicy::Restart
         } else {
             ExitPolicy::StopAll
         };
+        let restart = members
+            .iter()
+            .filter_map(|m| g.node(m))
+            .map(|n| g.restart_limits_of(n))
+            .fold(
+                RestartLimits {
+                    max: 100,
+                    backoff: 0.0,
+                },
+                |a, b| RestartLimits {
+                    max: a.max.min(b.max),
+                    backoff: a.backoff.max(b.backoff),
+                },
+            );
         for m in members {
             args.push("--node".into());
             args.push(m.into());
         }
         v.push(Launch {
             policy,
+            restart,
             name,
             binary: "lagnet container",
             path: me.clone(),
@@ -321,6 +345,7 @@ fn launches(
     if record {
         v.push(Launch {
             policy: g.recorder_exit,
+            restart: RestartLimits::default(),
             name: RECORDER.into(),
             binary: "lagnet",
             path: std::env::current_exe().map_err(|e| e.to_string())?,
@@ -338,6 +363,74 @@ fn launches(
     Ok(v)
 }
 
+/// Start process `i` of the run (`attempt` > 0: a restart, told so with
+/// `--attempt`, its log appended to): its stdout lines and its exit go to
+/// `tx`. Returns its pid and stdin.
+fn spawn_one(
+    i: usize,
+    n: &Launch,
+    dir: &Path,
+    attempt: u32,
+    tx: &mpsc::UnboundedSender<Ev>,
+) -> Result<(u32, Option<ChildStdin>), String> {
+    let log_path = dir.join(format!("{}.log", n.name));
+    let log = if attempt == 0 {
+        std::fs::File::create(&log_path)
+    } else {
+        std::fs::OpenOptions::new()
+            .append(true)
+            .create(true)
+            .open(&log_path)
+            .and_then(|mut f| {
+                use std::io::Write;
+                writeln!(f, "--- lagnet: restart {attempt} of this process ---")?;
+                Ok(f)
+            })
+    }
+    .map_err(|e| format!("{}: {e}", log_path.display()))?;
+    let mut cmd = Command::new(&n.path);
+    cmd.args(&n.args);
+    if attempt > 0 {
+        cmd.arg("--attempt").arg(attempt.to_string());
+    }
+    cmd.stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::from(log))
+        .kill_on_drop(true);
+    let parent = std::process::id() as i32;
+    // SAFETY: only async-signal-safe calls between fork and exec.
+    unsafe {
+        cmd.pre_exec(move || {
+            libc::setpgid(0, 0);
+            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            if libc::getppid() != parent {
+                libc::_exit(3); // the launcher died before prctl took effect
+            }
+            Ok(())
+        });
+    }
+    let mut child = cmd
+        .spawn()
+        .map_err(|e| format!("node {}: cannot start {}: {e}", n.name, n.binary))?;
+    let pid = child.id().unwrap_or(0);
+    let stdin = child.stdin.take();
+    if let Some(out) = child.stdout.take() {
+        let tx = tx.clone();
+        tokio::spawn(async move {
+            let mut lines = BufReader::new(out).lines();
+            while let Ok(Some(l)) = lines.next_line().await {
+                let _ = tx.send(Ev::Line(i, l));
+            }
+        });
+    }
+    let txe = tx.clone();
+    tokio::spawn(async move {
+        let s = child.wait().await;
+        let _ = txe.send(Ev::Exit(i, s));
+    });
+    Ok((pid, stdin))
+}
+
 async fn supervise(
     g: &Graph,
     dir: &Path,
@@ -349,54 +442,16 @@ async fn supervise(
     let mut procs: Vec<Proc> = Vec::new();
     let mut spawn_error = None;
     for (i, n) in launches.iter().enumerate() {
-        let binary = n.binary;
-        let log_path = dir.join(format!("{}.log", n.name));
-        let log =
-            std::fs::File::create(&log_path).map_err(|e| format!("{}: {e}", log_path.display()))?;
-        let mut cmd = Command::new(&n.path);
-        cmd.args(&n.args);
-        cmd.stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::from(log))
-            .kill_on_drop(true);
-        let parent = std::process::id() as i32;
-        // SAFETY: only async-signal-safe calls between fork and exec.
-        unsafe {
-            cmd.pre_exec(move || {
-                libc::setpgid(0, 0);
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-                if libc::getppid() != parent {
-                    libc::_exit(3); // the launcher died before prctl took effect
-                }
-                Ok(())
-            });
-        }
-        let mut child = match cmd.spawn() {
-            Ok(c) => c,
+        let (pid, stdin) = match spawn_one(i, n, dir, 0, &tx) {
+            Ok(x) => x,
             Err(e) => {
-                spawn_error = Some(format!("node {}: cannot start {}: {e}", n.name, binary));
+                spawn_error = Some(e);
                 break;
             }
         };
-        let pid = child.id().unwrap_or(0);
-        let stdin = child.stdin.take();
-        if let Some(out) = child.stdout.take() {
-            let tx = tx.clone();
-            tokio::spawn(async move {
-                let mut lines = BufReader::new(out).lines();
-                while let Ok(Some(l)) = lines.next_line().await {
-                    let _ = tx.send(Ev::Line(i, l));
-                }
-            });
-        }
-        let txe = tx.clone();
-        tokio::spawn(async move {
-            let s = child.wait().await;
-            let _ = txe.send(Ev::Exit(i, s));
-        });
         procs.push(Proc {
             name: n.name.clone(),
-            binary,
+            binary: n.binary,
             pid,
             stdin,
             status: None,
@@ -405,8 +460,11 @@ async fn supervise(
             exited_at: None,
             policy: n.policy,
             kept_out: false,
+            restarts: 0,
         });
     }
+    // restarts due: (process, when)
+    let mut due: Vec<(usize, tokio::time::Instant)> = Vec::new();
 
     let mut sigterm = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
         .map_err(|e| e.to_string())?;
@@ -463,9 +521,42 @@ async fn supervise(
     let wall_budget = Duration::from_secs_f64(g.duration / g.speed + 30.0);
     let hard_deadline = tokio::time::Instant::now() + wall_budget;
     let mut ticker = tokio::time::interval(Duration::from_millis(if tty { 250 } else { 5000 }));
-    while failure.is_none() && !interrupted && procs.iter().any(|p| p.status.is_none()) {
+    while failure.is_none()
+        && !interrupted
+        && (procs.iter().any(|p| p.status.is_none()) || !due.is_empty())
+    {
+        let next_restart = due.iter().map(|d| d.1).min();
         tokio::select! {
+            _ = async { tokio::time::sleep_until(next_restart.expect("guarded")).await }, if next_restart.is_some() => {
+                let now = tokio::time::Instant::now();
+                let ready: Vec<usize> = due.iter().filter(|d| d.1 <= now).map(|d| d.0).collect();
+                due.retain(|d| d.1 > now);
+                for i in ready {
+                    let attempt = procs[i].restarts + 1;
+                    match spawn_one(i, &launches[i], dir, attempt, &tx) {
+                        Ok((pid, stdin)) => {
+                            let p = &mut procs[i];
+                            eprintln!("lagnet: node `{}` started again (restart {attempt} of {}), pid {pid}", p.name, launches[i].restart.max);
+                            p.pid = pid;
+                            p.stdin = stdin;
+                            p.status = None;
+                            p.success = None;
+                            p.ready = false;
+                            p.restarts = attempt;
+                        }
+                        Err(e) => failure = Some(format!("{e} (restart {attempt})")),
+                    }
+                }
+            }
             ev = rx.recv() => match ev {
+                Some(Ev::Line(i, l)) if l.trim() == "READY" && procs[i].restarts > 0 && !procs[i].ready => {
+                    // a restarted process joins the run's clock
+                    procs[i].ready = true;
+                    if let Some(s) = procs[i].stdin.as_mut() {
+                        let _ = s.write_all(format!("START {epoch}\n").as_bytes()).await;
+                        let _ = s.flush().await;
+                    }
+                }
                 Some(Ev::Exit(i, s)) => {
                     let t = clock.now();
                     let (d, ok) = describe(&s);
@@ -473,7 +564,15 @@ async fn supervise(
                     p.status = Some(d.clone());
                     p.success = Some(ok);
                     p.exited_at = Some(t);
-                    if (!ok || t < g.duration) && p.policy == ExitPolicy::KeepSafe {
+                    let limits = launches[i].restart;
+                    if t < g.duration && p.policy == ExitPolicy::Restart && p.restarts < limits.max {
+                        let wait = limits.backoff * 2f64.powi(p.restarts as i32);
+                        eprintln!(
+                            "lagnet: node `{}` ({}, pid {}) exited early at t = {t:.3} s with {d}; starting it again in {wait:.2} s (policy restart, {} of {})",
+                            p.name, p.binary, p.pid, p.restarts + 1, limits.max
+                        );
+                        due.push((i, tokio::time::Instant::now() + Duration::from_secs_f64(wait)));
+                    } else if (!ok || t < g.duration) && p.policy == ExitPolicy::KeepSafe {
                         // left out; its readers go stale and act safely
                         p.kept_out = true;
                         let log = dir.join(format!("{}.log", p.name));
@@ -484,8 +583,10 @@ async fn supervise(
                     } else if !ok || t < g.duration {
                         let log = dir.join(format!("{}.log", p.name));
                         failure = Some(format!(
-                            "node `{}` ({}, pid {}) exited {} at t = {t:.3} s of {} s with {d}; stopping the rest (policy stop-all); log {}:\n{}",
-                            p.name, p.binary, p.pid, if t < g.duration { "early" } else { "with a failure" }, g.duration, log.display(), tail(&log, 5)
+                            "node `{}` ({}, pid {}) exited {} at t = {t:.3} s of {} s with {d}; stopping the rest ({}); log {}:\n{}",
+                            p.name, p.binary, p.pid, if t < g.duration { "early" } else { "with a failure" }, g.duration,
+                            if p.policy == ExitPolicy::Restart { format!("policy restart: started again {} times already", p.restarts) } else { "policy stop-all".to_string() },
+                            log.display(), tail(&log, 5)
                         ));
                     }
                 }

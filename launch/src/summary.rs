@@ -371,6 +371,13 @@ pub fn verdict(s: &Value, g: &Graph) -> (&'static str, Vec<String>) {
         degraded.push(format!("the figures could not be drawn: {e}"));
     }
     for n in s["nodes"].as_array().into_iter().flatten() {
+        if let Some(r) = n["restarts"].as_u64().filter(|r| *r > 0) {
+            degraded.push(format!(
+                "node {} was started again {r} time{} after exiting early (policy restart)",
+                n["name"].as_str().unwrap_or(""),
+                if r == 1 { "" } else { "s" }
+            ));
+        }
         if n["kept_out"] == true {
             degraded.push(format!(
                 "node {} exited at t = {:.3} s with {} and the run went on without it (policy keep-safe)",

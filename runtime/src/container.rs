@@ -12,7 +12,13 @@ use std::path::Path;
 
 /// Run `nodes` of the resolved graph `graph` in this process until the
 /// run ends; an error names every node that failed.
-pub fn container_main(graph: &Path, run: &str, out: &Path, nodes: &[String]) -> Result<(), String> {
+pub fn container_main(
+    graph: &Path,
+    run: &str,
+    out: &Path,
+    nodes: &[String],
+    attempt: u32,
+) -> Result<(), String> {
     install_signal_handlers();
     lagnet_transport::capacity::raise_fd_limit();
     let text = std::fs::read_to_string(graph).map_err(|e| format!("{}: {e}", graph.display()))?;
@@ -42,6 +48,7 @@ pub fn container_main(graph: &Path, run: &str, out: &Path, nodes: &[String]) -> 
             out: out.to_path_buf(),
             set: Vec::new(),
             epoch_ns: None,
+            attempt,
             model: None,
             law: None,
         };

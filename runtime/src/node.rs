@@ -46,6 +46,11 @@ pub struct NodeArgs {
     /// controller-node: the law this process must run (checked against the graph).
     #[arg(long)]
     pub law: Option<String>,
+    /// The launcher's restart count of this process (0: first start). A
+    /// restarted node joins the running graph at the current time (no
+    /// catching up on the ticks it missed) and appends to its CSVs.
+    #[arg(long, default_value_t = 0)]
+    pub attempt: u32,
 }
 
 /// Per-input statistics.
@@ -420,7 +425,11 @@ fn run_node_on_with<T: Transport>(
     };
     let mut delivery: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
     let mut packets = PacketLog::new(&a.out, &a.node);
+    if a.attempt > 0 {
+        crate::recorder::append_to_existing_files();
+    }
     let mut ctx = LoopCtx {
+        restarted: a.attempt > 0,
         clock,
         end: graph.duration,
         parent,
@@ -519,6 +528,8 @@ fn write_report(dir: &Path, r: &NodeReport) -> Result<(), String> {
 }
 
 struct LoopCtx<'a> {
+    /// A restarted process: start at the current tick.
+    restarted: bool,
     clock: Clock,
     end: f64,
     parent: i32,
@@ -553,6 +564,13 @@ fn node_loop<S: Subscriber, P: Publisher>(
     let (end, parent, timer) = (cx.end, cx.parent, cx.timer);
     let timing = logic.timing();
     let mut k: u64 = 0;
+    if let (Some(l), true) = (timing, cx.restarted) {
+        // join at the first tick still ahead; the missed ones are gone
+        let now = clock.now();
+        while l.tick(k) < now {
+            k += ((now - l.tick(k)) / l.period).floor().max(1.0) as u64;
+        }
+    }
     let mut period_err = Vec::new();
     let mut out: Vec<Emit> = Vec::new();
     let mut pending: Vec<(usize, Envelope)> = Vec::new();

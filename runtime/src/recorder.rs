@@ -8,6 +8,27 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
+static APPEND: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// This process is a node restarted after a crash: its CSVs and packet
+/// logs continue the files its first process wrote (no second header)
+/// instead of starting them over.
+pub fn append_to_existing_files() {
+    APPEND.store(true, std::sync::atomic::Ordering::SeqCst);
+}
+
+/// Open `path` for a recorder: created (header wanted) or, in a restarted
+/// process with a non-empty file there, appended to (no header).
+fn open_log(path: &Path) -> std::io::Result<(File, bool)> {
+    let append = APPEND.load(std::sync::atomic::Ordering::SeqCst)
+        && std::fs::metadata(path).is_ok_and(|m| m.len() > 0);
+    if append {
+        Ok((std::fs::OpenOptions::new().append(true).open(path)?, false))
+    } else {
+        Ok((File::create(path)?, true))
+    }
+}
+
 pub struct CsvRecorder {
     path: PathBuf,
     out: Option<BufWriter<File>>,
@@ -39,10 +60,13 @@ impl CsvRecorder {
     pub fn record(&mut self, t: f64, env: &Envelope) -> std::io::Result<()> {
         use std::fmt::Write as _;
         if self.out.is_none() {
-            let mut w = BufWriter::with_capacity(1 << 16, File::create(&self.path)?);
+            let (f, header) = open_log(&self.path)?;
+            let mut w = BufWriter::with_capacity(1 << 16, f);
             let cols = env.body.columns();
             self.columns = cols.len();
-            writeln!(w, "{},{}", BASE_COLUMNS.join(","), cols.join(","))?;
+            if header {
+                writeln!(w, "{},{}", BASE_COLUMNS.join(","), cols.join(","))?;
+            }
             self.out = Some(w);
         }
         let fields = env.body.fields();
@@ -121,8 +145,11 @@ impl PacketLog {
                 let p = self
                     .dir
                     .join(format!("{}.route{}.packets.csv", self.node, r.route));
-                let mut w = BufWriter::with_capacity(1 << 16, File::create(p)?);
-                writeln!(w, "{}", PacketRecord::CSV_HEADER)?;
+                let (f, header) = open_log(&p)?;
+                let mut w = BufWriter::with_capacity(1 << 16, f);
+                if header {
+                    writeln!(w, "{}", PacketRecord::CSV_HEADER)?;
+                }
                 self.files[r.route] = Some(w);
             }
             self.line.clear();

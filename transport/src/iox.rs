@@ -101,6 +101,15 @@ impl Bus {
                     e,
                 )
             })?;
+        // A process of this run killed earlier (a node restarted after a
+        // crash) left its iceoryx2 node registered: remove its ports before
+        // ours are counted against the services' limits.
+        let _ = Node::<Ipc>::list(&config, |state| {
+            if let NodeState::Dead(view) = state {
+                let _ = view.try_remove_stale_resources();
+            }
+            CallbackProgression::Continue
+        });
         Ok(Bus {
             node,
             name: node_name.to_string(),

@@ -35,6 +35,55 @@ pub enum ExitPolicy {
     /// plant: zero input); the run ends `degraded`, naming the node. E.g. a
     /// crashed recorder must not stop the control loop.
     KeepSafe,
+    /// Start the node's process again (on failure or early exit), up to
+    /// `restart.max` times, waiting `restart.backoff` s of wall time before
+    /// the first attempt and twice as long before each next one; it joins
+    /// the running graph at the current time, from its initial state. After
+    /// the last attempt the graph is stopped as with `stop-all`. The run
+    /// ends `degraded`, naming the restarts.
+    Restart,
+}
+
+/// Limits of the `restart` policy (`restart = { max = 3, backoff = 0.5 }`
+/// on a node or in `[supervision]`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RestartLimits {
+    pub max: u32,
+    /// Wall seconds before the first restart; doubled for each next one.
+    pub backoff: f64,
+}
+
+impl Default for RestartLimits {
+    fn default() -> Self {
+        Self {
+            max: 3,
+            backoff: 0.5,
+        }
+    }
+}
+
+/// `restart = { max, backoff }` of `r`, if given.
+fn restart_limits(r: &Reader) -> Result<Option<RestartLimits>, ConfigError> {
+    let Some(t) = r.opt_table("restart")? else {
+        return Ok(None);
+    };
+    let d = RestartLimits::default();
+    let max = t.opt_u64("max")?.unwrap_or(d.max as u64);
+    if !(1..=100).contains(&max) {
+        return Err(t.error("max", format!("{max}: restarts from 1 to 100")));
+    }
+    let backoff = t.f64_or("backoff", d.backoff)?;
+    if !(0.0..=60.0).contains(&backoff) {
+        return Err(t.error(
+            "backoff",
+            format!("{backoff} s: from 0 to 60 s of wall time"),
+        ));
+    }
+    t.finish()?;
+    Ok(Some(RestartLimits {
+        max: max as u32,
+        backoff,
+    }))
 }
 
 impl ExitPolicy {
@@ -42,6 +91,7 @@ impl ExitPolicy {
         match s {
             "stop-all" => Some(Self::StopAll),
             "keep-safe" => Some(Self::KeepSafe),
+            "restart" => Some(Self::Restart),
             _ => None,
         }
     }
@@ -50,6 +100,7 @@ impl ExitPolicy {
         match self {
             Self::StopAll => "stop-all",
             Self::KeepSafe => "keep-safe",
+            Self::Restart => "restart",
         }
     }
 }
@@ -61,7 +112,7 @@ fn exit_policy(r: &Reader, f: &str) -> Result<Option<ExitPolicy>, ConfigError> {
         Some(p) => ExitPolicy::parse(&p).map(Some).ok_or_else(|| {
             r.error(
                 f,
-                format!("unknown policy \"{p}\" (known: stop-all, keep-safe)"),
+                format!("unknown policy \"{p}\" (known: stop-all, keep-safe, restart)"),
             )
         }),
     }
@@ -103,6 +154,9 @@ pub struct Graph {
     /// What a crash of the recorder does (default: as any node).
     #[serde(default = "stop_all")]
     pub recorder_exit: ExitPolicy,
+    /// Limits of the `restart` policy for nodes that set none.
+    #[serde(default)]
+    pub restart: RestartLimits,
     #[serde(default)]
     pub verdict: VerdictPolicy,
     pub metrics: Option<MetricsSpec>,
@@ -223,6 +277,9 @@ pub struct NodeSpec {
     /// This node's exit policy (`on_exit`), if not the graph's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub on_exit: Option<ExitPolicy>,
+    /// This node's restart limits, if not the graph's.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub restart: Option<RestartLimits>,
     /// Per input port, how stale it may get (s) before the node applies its
     /// safe action (`deadlines = { command = 0.05 }`; 0: never stale); ports
     /// not named get the default of [`Graph::input_deadlines`].
@@ -238,6 +295,11 @@ impl Graph {
     /// The exit policy of node `n` (its own, or the graph's).
     pub fn exit_policy_of(&self, n: &NodeSpec) -> ExitPolicy {
         n.on_exit.unwrap_or(self.on_node_exit)
+    }
+
+    /// The restart limits of node `n` (its own, or the graph's).
+    pub fn restart_limits_of(&self, n: &NodeSpec) -> RestartLimits {
+        n.restart.unwrap_or(self.restart)
     }
 }
 
@@ -636,13 +698,26 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             }
         }
     };
-    let (on_node_exit, recorder_exit) = match top.opt_table("supervision")? {
-        None => (ExitPolicy::StopAll, ExitPolicy::StopAll),
+    let (on_node_exit, recorder_exit, restart) = match top.opt_table("supervision")? {
+        None => (
+            ExitPolicy::StopAll,
+            ExitPolicy::StopAll,
+            RestartLimits::default(),
+        ),
         Some(s) => {
             let all = exit_policy(&s, "on_node_exit")?.unwrap_or(ExitPolicy::StopAll);
-            let rec = exit_policy(&s, "recorder")?.unwrap_or(all);
+            let rec = match exit_policy(&s, "recorder")? {
+                Some(ExitPolicy::Restart) => return Err(s.error(
+                    "recorder",
+                    "stop-all or keep-safe: a restarted recorder would start its recording over",
+                )),
+                Some(p) => p,
+                None if all == ExitPolicy::Restart => ExitPolicy::StopAll,
+                None => all,
+            };
+            let limits = restart_limits(&s)?.unwrap_or_default();
             s.finish()?;
-            (all, rec)
+            (all, rec, limits)
         }
     };
 
@@ -722,6 +797,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             }
         }
         let on_exit = exit_policy(r, "on_exit")?;
+        let restart = restart_limits(r)?;
         let kind = (entry.parse)(r, &ParseCtx { node: n, read })?;
         r.finish()?;
         nodes.push(NodeSpec {
@@ -732,6 +808,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             kind,
             process,
             on_exit,
+            restart,
             deadlines,
         });
     }
@@ -942,6 +1019,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         seed,
         on_node_exit,
         recorder_exit,
+        restart,
         verdict,
         metrics,
         nodes,

@@ -740,6 +740,15 @@ impl NodeLogic for AvoidanceLogic {
     fn timing(&self) -> Option<LoopTiming> {
         Some(self.timing)
     }
+    /// Safe action of an avoidance agent: with its own state stale it
+    /// commands zero input (as before its first sample); a stale other
+    /// agent keeps its last sensed position (the run is degraded: the
+    /// certificate's sensing bound no longer holds for it).
+    fn on_stale(&mut self, input: usize, stale: bool) {
+        if stale && input == 0 {
+            self.sensing.own = None;
+        }
+    }
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
         self.sensing.on_message(input, env)
     }

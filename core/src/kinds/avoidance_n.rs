@@ -393,6 +393,12 @@ impl NodeLogic for AvoidanceNLogic {
     fn timing(&self) -> Option<LoopTiming> {
         Some(self.timing)
     }
+    /// As the Chapter 7 agent: zero input while its own state is stale.
+    fn on_stale(&mut self, input: usize, stale: bool) {
+        if stale && input == 0 {
+            self.sensing.own = None;
+        }
+    }
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
         self.sensing.on_message(input, env)
     }

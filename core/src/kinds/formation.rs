@@ -287,6 +287,17 @@ pub struct FormationLogic {
 }
 
 impl NodeLogic for FormationLogic {
+    /// Safe action of the formation coordinator: a stale state of agent i
+    /// (input i) makes its returning line empty (zero wave, as before its
+    /// first sample), so no energy enters the reference through it; a stale
+    /// reference keeps the last q_d.
+    fn on_stale(&mut self, input: usize, stale: bool) {
+        if stale && input >= 1 {
+            if let Some(m) = self.meas.get_mut(input - 1) {
+                *m = None;
+            }
+        }
+    }
     fn timing(&self) -> Option<LoopTiming> {
         Some(self.timing)
     }

@@ -182,6 +182,17 @@ impl MrrcLogic {
 }
 
 impl NodeLogic for MrrcLogic {
+    /// Safe action of the MRRC controller: when the plant's state (input
+    /// 1) goes stale, the line from the plant is treated as empty, as
+    /// before its first sample: v(t - T1) = 0 and no compensation. A zero
+    /// wave carries no energy, so the controller stays passive whatever
+    /// the line does; the reference model keeps tracking q_d. A stale
+    /// reference (input 0) keeps the last q_d (a set-point, safe to hold).
+    fn on_stale(&mut self, input: usize, stale: bool) {
+        if stale && input == 1 {
+            self.plant = None;
+        }
+    }
     fn timing(&self) -> Option<LoopTiming> {
         Some(self.timing)
     }
@@ -294,4 +305,57 @@ pub fn mrrc_metrics(
         }).collect::<Vec<f64>>(),
         "samples": { "plant": plant.len(), "monitor": monitor.len(), "reference": reference.len() },
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::Graph;
+    use crate::node::build_logic;
+
+    fn monitor_v(out: &[Emit]) -> Vec<f64> {
+        out.iter()
+            .find_map(|e| match e {
+                Emit::Body {
+                    body: Body::MrrcMonitor { v, .. },
+                    ..
+                } => Some(v.clone()),
+                _ => None,
+            })
+            .expect("a monitor sample")
+    }
+
+    /// The MRRC safe action: a stale plant state empties the returning
+    /// line (v = 0), a fresh one brings it back.
+    #[test]
+    fn a_stale_plant_state_is_an_empty_line() {
+        let src = include_str!("../../../launch/graphs/mrrc_manipulator.toml");
+        let g = Graph::from_toml("mrrc_manipulator.toml", src, &[]).unwrap();
+        let mut l = build_logic(&g, "controller").unwrap();
+        let state = Envelope::new(
+            0,
+            "plant",
+            0.0,
+            Body::State {
+                q: vec![0.1, 0.2],
+                qd: vec![0.3, -0.4],
+                w: vec![0.5, 0.6],
+                b: vec![0.3],
+                f: vec![0.0, 0.0],
+            },
+        );
+        l.on_message(0.0, 1, &state).unwrap();
+        let mut out = Vec::new();
+        l.on_tick(0.0025, &mut out);
+        assert!(monitor_v(&out).iter().any(|v| *v != 0.0));
+        l.on_stale(1, true);
+        out.clear();
+        l.on_tick(0.0075, &mut out);
+        assert_eq!(monitor_v(&out), vec![0.0, 0.0]);
+        l.on_stale(1, false);
+        l.on_message(0.01, 1, &state).unwrap();
+        out.clear();
+        l.on_tick(0.0125, &mut out);
+        assert!(monitor_v(&out).iter().any(|v| *v != 0.0));
+    }
 }

@@ -299,6 +299,23 @@ impl NodeLogic for SmmsSlaveLogic {
     fn timing(&self) -> Option<LoopTiming> {
         Some(self.timing)
     }
+    /// Safe action of an SMMS slave: with its own position stale, zero
+    /// force (and no velocity differentiated across the gap); with the
+    /// master's coordination stale, damping only, as before its first
+    /// sample; a stale other slave keeps its last sensed position.
+    fn on_stale(&mut self, input: usize, stale: bool) {
+        if !stale {
+            return;
+        }
+        match input {
+            0 => {
+                self.own = None;
+                self.prev = None;
+            }
+            1 => self.coord = None,
+            _ => {}
+        }
+    }
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
         match (input, &env.body) {
             (0, Body::State { q, qd, .. }) if q.len() == DIM && qd.len() == DIM => {

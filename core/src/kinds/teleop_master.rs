@@ -235,6 +235,8 @@ pub struct TeleopMasterLogic {
     b: Vec<f64>,
     /// The last wave from the slave; None until the first one arrives.
     v_m: Option<Vec<f64>>,
+    /// The slave's wave is stale: brake (see `on_stale`).
+    wave_stale: bool,
     f_remote: Vec<f64>,
     timing: LoopTiming,
 }
@@ -255,6 +257,7 @@ impl TeleopMasterLogic {
             impedance: m.impedance.clone(),
             operator: m.operator.clone(),
             v_m: None,
+            wave_stale: false,
             f_remote: vec![0.0; n],
             timing: LoopTiming::of(spec),
         })
@@ -264,6 +267,16 @@ impl TeleopMasterLogic {
 impl NodeLogic for TeleopMasterLogic {
     fn timing(&self) -> Option<LoopTiming> {
         Some(self.timing)
+    }
+    /// Safe action of the teleoperation master: while the slave's wave is
+    /// stale, the device acts as if the slave were at rest where the device
+    /// is (`at_rest_waves`: τ = -b q̇/2, the operator feels a brake) and no
+    /// remote force is displayed, never one that is arbitrarily old.
+    fn on_stale(&mut self, _input: usize, stale: bool) {
+        self.wave_stale = stale;
+        if stale {
+            self.f_remote.iter_mut().for_each(|f| *f = 0.0);
+        }
     }
     fn on_message(&mut self, _now: f64, _input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.b.len();
@@ -283,7 +296,10 @@ impl NodeLogic for TeleopMasterLogic {
         let (q, qd) = (self.robot.state.q.clone(), self.robot.state.qd.clone());
         let n = q.len();
         let r = r_of(q.as_slice(), qd.as_slice(), &self.lambda);
-        let (tau, u) = scatter_joints(&self.b, self.v_m.as_deref(), &r);
+        let brake = self
+            .wave_stale
+            .then(|| crate::laws::teleop::at_rest_waves(&self.b, q.as_slice(), &self.lambda));
+        let (tau, u) = scatter_joints(&self.b, brake.as_deref().or(self.v_m.as_deref()), &r);
         let f_h = self.operator.force(t, &q, &qd);
         out.push(Emit::Body {
             port: 0,

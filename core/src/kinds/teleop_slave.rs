@@ -126,6 +126,8 @@ pub struct TeleopSlaveLogic {
     b: Vec<f64>,
     /// The last wave from the master; None until the first one arrives.
     u_s: Option<Vec<f64>>,
+    /// The master's wave is stale: brake (see `on_stale`).
+    wave_stale: bool,
     state: Option<(DVector<f64>, DVector<f64>, Vec<f64>)>,
     timing: LoopTiming,
 }
@@ -138,6 +140,7 @@ impl TeleopSlaveLogic {
             lambda: c.lambda.clone(),
             b: b0.to_vec(),
             u_s: None,
+            wave_stale: false,
             state: None,
             timing: LoopTiming::of(spec),
         })
@@ -145,6 +148,17 @@ impl TeleopSlaveLogic {
 }
 
 impl NodeLogic for TeleopSlaveLogic {
+    /// Safe action of the teleoperation slave: while the master's wave
+    /// (input 0) is stale, the slave acts as if its partner were at rest
+    /// where the slave is (`at_rest_waves`): τ = -b q̇/2, a brake; a stale
+    /// robot state (input 1) commands zero torque until it returns.
+    fn on_stale(&mut self, input: usize, stale: bool) {
+        match input {
+            0 => self.wave_stale = stale,
+            _ if stale => self.state = None,
+            _ => {}
+        }
+    }
     fn timing(&self) -> Option<LoopTiming> {
         Some(self.timing)
     }
@@ -184,7 +198,10 @@ impl NodeLogic for TeleopSlaveLogic {
             return;
         };
         let r = r_of(q.as_slice(), qd.as_slice(), &self.lambda);
-        let (tau, v) = scatter_joints(&self.b, self.u_s.as_deref(), &r);
+        let brake = self
+            .wave_stale
+            .then(|| crate::laws::teleop::at_rest_waves(&self.b, q.as_slice(), &self.lambda));
+        let (tau, v) = scatter_joints(&self.b, brake.as_deref().or(self.u_s.as_deref()), &r);
         let tau_bar = pbc_torque(
             self.model.as_ref(),
             &q,
@@ -217,5 +234,107 @@ impl NodeLogic for TeleopSlaveLogic {
                 f_remote: vec![0.0; n],
             },
         });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::Graph;
+    use crate::node::build_logic;
+
+    fn w0_waves(lambda: &[f64]) -> Vec<f64> {
+        crate::laws::teleop::at_rest_waves(&[10.0], &[0.5], lambda)
+    }
+
+    fn torque(out: &[Emit]) -> Vec<f64> {
+        out.iter()
+            .find_map(|e| match e {
+                Emit::Body {
+                    port: 0,
+                    body: Body::Torque { tau },
+                } => Some(tau.clone()),
+                _ => None,
+            })
+            .expect("a torque")
+    }
+
+    /// The slave's safe action: with the master's wave stale it acts as if
+    /// its partner were at rest where it is (a brake, -b q̇/2 of
+    /// coordination torque); with its robot's state stale, zero torque.
+    #[test]
+    fn a_stale_master_wave_brakes_and_a_stale_state_gives_zero_torque() {
+        let src = include_str!("../../../launch/graphs/teleop_1dof_wall.toml");
+        let g = Graph::from_toml("teleop_1dof_wall.toml", src, &[]).unwrap();
+        let state = Envelope::new(
+            0,
+            "robot",
+            0.0,
+            Body::State {
+                q: vec![0.5],
+                qd: vec![0.2],
+                w: vec![],
+                b: vec![],
+                f: vec![0.0],
+            },
+        );
+        let wave = Envelope::new(
+            0,
+            "master",
+            0.0,
+            Body::TeleopWave {
+                wave: vec![3.0],
+                b: vec![10.0],
+                force: vec![0.0],
+            },
+        );
+        // the reference: no wave yet
+        let mut fresh = build_logic(&g, "slave").unwrap();
+        fresh.on_message(0.0, 1, &state).unwrap();
+        let mut out = Vec::new();
+        fresh.on_tick(0.004, &mut out);
+        let no_wave = torque(&out);
+
+        let mut l = build_logic(&g, "slave").unwrap();
+        l.on_message(0.0, 1, &state).unwrap();
+        l.on_message(0.0, 0, &wave).unwrap();
+        out.clear();
+        l.on_tick(0.004, &mut out);
+        let with_wave = torque(&out);
+        assert_ne!(with_wave, no_wave);
+        l.on_stale(0, true);
+        out.clear();
+        l.on_tick(0.008, &mut out);
+        let stale = torque(&out);
+        // the same as receiving the waves of a partner at rest here
+        let lambda = g
+            .node("slave")
+            .unwrap()
+            .kind
+            .get::<TeleopSlaveSpec>()
+            .unwrap()
+            .lambda
+            .clone();
+        let mut rest = build_logic(&g, "slave").unwrap();
+        rest.on_message(0.0, 1, &state).unwrap();
+        let mut w0 = wave.clone();
+        w0.body = Body::TeleopWave {
+            wave: crate::laws::teleop::at_rest_waves(&[10.0], &[0.5], &lambda),
+            b: vec![10.0],
+            force: vec![0.0],
+        };
+        rest.on_message(0.0, 0, &w0).unwrap();
+        out.clear();
+        rest.on_tick(0.004, &mut out);
+        assert_eq!(stale, torque(&out), "stale wave = a partner at rest");
+        assert_ne!(stale, with_wave);
+        // and the coordination torque of those waves is the brake -b q̇/2
+        let r = crate::laws::teleop::r_of(&[0.5], &[0.2], &lambda);
+        let (tau, _) = crate::laws::teleop::scatter_joints(&[10.0], Some(&w0_waves(&lambda)), &r);
+        assert!((tau[0] + 10.0 * 0.2 / 2.0).abs() < 1e-12, "{tau:?}");
+        l.on_stale(1, true);
+        out.clear();
+        l.on_tick(0.012, &mut out);
+        assert_eq!(torque(&out), vec![0.0]);
     }
 }

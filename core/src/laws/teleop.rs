@@ -57,6 +57,18 @@ pub fn mirror(b: f64, r: f64) -> f64 {
     (b / 2.0).sqrt() * r
 }
 
+/// The waves a side receives from a partner at rest where it is, √(b/2) Λq
+/// per joint: the safe action when the other side's waves stop coming
+/// (stale). With (5.7) the coordination torque is then τ = -b q̇ / 2, a
+/// pure brake that dissipates and pulls the robot nowhere (a zero wave
+/// would give τ = -b (q̇ + Λq)/2, dragging it towards q = 0; the mirror
+/// of the whole r gives τ = 0, letting it coast).
+pub fn at_rest_waves(b: &[f64], q: &[f64], lambda: &[f64]) -> Vec<f64> {
+    (0..q.len())
+        .map(|j| mirror(b[j], lambda[j] * q[j]))
+        .collect()
+}
+
 /// Every joint's scattering (one side): the coordination torques τ and the
 /// outgoing waves, from the arriving waves (or the mirror, before any).
 pub fn scatter_joints(b: &[f64], incoming: Option<&[f64]>, r: &[f64]) -> (Vec<f64>, Vec<f64>) {
