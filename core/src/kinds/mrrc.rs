@@ -182,8 +182,8 @@ impl MrrcLogic {
 }
 
 impl NodeLogic for MrrcLogic {
-    /// Safe action of the MRRC controller: when the plant's state (input
-    /// 1) goes stale, the line from the plant is treated as empty, as
+    /// Safe action of the MRRC controller: when the plant's state (its
+    /// input 1) goes stale, the line from the plant is treated as empty, as
     /// before its first sample: v(t - T1) = 0 and no compensation. A zero
     /// wave carries no energy, so the controller stays passive whatever
     /// the line does; the reference model keeps tracking q_d. A stale
