@@ -127,13 +127,32 @@ fn composed_vehicles_share_one_process_and_match_sim() {
     // their tick on a loaded CI host moved a vehicle 0.2 m from sim's.
     let common = ["--duration", "40", "--speed", "4"];
     let place = ["--set", "vehicle{i}.process=fleet"];
-    let out = run(&[
-        &["run", &g, "--out", dr.to_str().unwrap()][..],
-        &common[..],
-        &place[..],
-    ]
-    .concat());
-    assert!(out.status.success(), "lagnet run failed");
+    // A freeze of the whole shared host (every process late by tens of
+    // ms at once, as seen here: 73-110 ms in all nodes) makes the samples
+    // of that instant late for their ticks and moves the vehicles off
+    // sim's path; the verdict says so (degraded). Such a run is retried
+    // once: what this test checks is composition, not the host.
+    let stalled = |r: &serde_json::Value| {
+        r["timing"]["nodes"].as_object().is_some_and(|m| {
+            m.values()
+                .filter(|n| n["period_error_us"]["max"].as_f64().unwrap_or(0.0) > 50_000.0)
+                .count()
+                >= 3
+        })
+    };
+    for attempt in 0..2 {
+        let out = run(&[
+            &["run", &g, "--force", "--out", dr.to_str().unwrap()][..],
+            &common[..],
+            &place[..],
+        ]
+        .concat());
+        assert!(out.status.success(), "lagnet run failed");
+        if !stalled(&summary(&dr)) {
+            break;
+        }
+        eprintln!("attempt {attempt}: the host stalled every node for > 50 ms; running again");
+    }
     let out = run(&[
         &["sim", &g, "--out", ds.to_str().unwrap()][..],
         &common[..],

@@ -201,6 +201,34 @@ fn killing_the_launcher_leaves_no_node_running() {
     let out = run(&["clean"]);
     assert!(out.status.success());
     assert_clean(&run_id);
+    // the directory of the killed run is summarised afterwards from what
+    // the nodes left: verdict failed, metrics from the CSVs, figures
+    assert!(!dir.join("summary.json").exists());
+    let out = run(&["report", dir.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1), "a failed verdict");
+    let s = summary(&dir);
+    assert!(
+        s["status"]
+            .as_str()
+            .unwrap()
+            .contains("the launcher did not finish"),
+        "{}",
+        s["status"]
+    );
+    assert_eq!(s["verdict"]["verdict"], "failed");
+    assert_eq!(s["run_id"], run_id.as_str());
+    assert!(s["metrics"]["final_q"].is_array(), "{}", s["metrics"]);
+    assert!(s["timing"]["nodes"]["plant"]["ticks"].as_u64().unwrap() > 0);
+    for n in s["nodes"].as_array().unwrap() {
+        if n["name"] != "recorder" {
+            // the parent-death signal or the parent check, whichever first
+            assert!(
+                n["exit_reason"] == "signal" || n["exit_reason"] == "launcher-gone",
+                "{n}"
+            );
+        }
+    }
+    assert!(dir.join("plots").exists());
     let _ = std::fs::remove_dir_all(&dir);
 }
 

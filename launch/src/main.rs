@@ -59,7 +59,9 @@ enum Cmd {
     Design(design_cmd::DesignArgs),
     /// Remove the shared-memory files of runs whose processes are all gone.
     Clean,
-    /// Draw a finished run's figures again (into <run-dir>/plots).
+    /// Draw a finished run's figures again (into <run-dir>/plots); for a
+    /// run whose launcher was killed (no summary.json), write the summary
+    /// the nodes' files allow (verdict failed), figures included.
     Report { run_dir: PathBuf },
     /// Export a run's recording: one CSV per topic.
     Export {
@@ -219,6 +221,9 @@ fn report(dir: &std::path::Path) -> Result<u8, String> {
     let text = std::fs::read_to_string(&p)
         .map_err(|e| format!("{}: {e} (is this a run directory?)", p.display()))?;
     let g: Graph = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", p.display()))?;
+    if !dir.join("summary.json").exists() {
+        return run::report_unfinished(dir, &g);
+    }
     let files = summary::draw_figures(dir, &g, &summary::CsvDir(dir))?;
     for f in &files {
         println!("{}", f.display());

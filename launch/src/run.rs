@@ -152,15 +152,12 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     let cleanup = cleanup_run(&run_id);
     let left = leftovers(&run_id);
     let (status, code, procs, startup_s) = outcome?;
-    let mut reports = BTreeMap::new();
-    for n in &g.nodes {
-        let f = dir.join(format!("{}.stats.json", n.name));
-        if let Ok(text) = std::fs::read_to_string(&f) {
-            if let Ok(r) = serde_json::from_str::<NodeReport>(&text) {
-                reports.insert(n.name.clone(), r);
-            }
-        }
-    }
+    let Collected {
+        mut timing,
+        channel,
+        recording,
+        ..
+    } = collect(&g, &dir, !a.no_record);
     // One entry per node (and the recorder), with the process it ran in.
     let proc_of = |name: &str| -> Option<&Proc> {
         let pname = g
@@ -186,34 +183,10 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
             Some(json!({ "name": name, "binary": binary, "process": composed, "pid": p.pid, "exit_status": p.status, "exit_reason": exit_reason(&dir, name), "exited_at_s": p.exited_at, "policy": p.policy.name(), "kept_out": p.kept_out, "restarts": p.restarts }))
         })
         .collect();
-    let mut timing = summary::timing(&g, &reports);
     timing["startup_s"] = json!(startup_s);
     timing["processes"] = json!(procs.len());
     timing["shared_memory"] =
         json!({ "removed": cleanup.as_ref().map(|n| *n as i64).unwrap_or(-1), "leftovers": left });
-    let logic: BTreeMap<String, Value> = reports
-        .iter()
-        .map(|(k, r)| (k.clone(), r.logic.clone()))
-        .collect();
-    let channel = summary::channel_routes(&g, &logic, Some(&reports));
-    let mut published = BTreeMap::new();
-    for n in &g.nodes {
-        if let Some(r) = reports.get(&n.name) {
-            for (port, key) in n.outputs() {
-                published.insert(key, r.outputs.get(&port).map(|x| x.1).unwrap_or(0));
-            }
-        }
-    }
-    let recorded: Option<BTreeMap<String, u64>> = if a.no_record {
-        None
-    } else {
-        std::fs::read_to_string(dir.join("recorder.stats.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
-            .and_then(|v| serde_json::from_value(v["recorded"].clone()).ok())
-            .or_else(|| Some(BTreeMap::new()))
-    };
-    let recording = summary::recording(&dir, &published, recorded.as_ref());
     let s = summary::write(
         &dir,
         &g,
@@ -236,6 +209,159 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         eprintln!("lagnet: {status}");
     }
     Ok(summary::exit_code(&s, &g, code))
+}
+
+/// What the nodes of a run left in `dir` (their `<node>.stats.json` and,
+/// when recording, the recorder's), as the summary's timing, channel and
+/// recording sections; shared by `lagnet run` and by `lagnet report` of a
+/// run whose launcher was killed.
+/// The sections, and per key the messages its publisher sent.
+pub struct Collected {
+    pub reports: BTreeMap<String, NodeReport>,
+    pub timing: Value,
+    pub channel: Value,
+    pub recording: Value,
+    pub published: BTreeMap<String, u64>,
+}
+
+pub fn collect(g: &Graph, dir: &Path, record: bool) -> Collected {
+    let mut reports = BTreeMap::new();
+    for n in &g.nodes {
+        let f = dir.join(format!("{}.stats.json", n.name));
+        if let Ok(text) = std::fs::read_to_string(&f) {
+            if let Ok(r) = serde_json::from_str::<NodeReport>(&text) {
+                reports.insert(n.name.clone(), r);
+            }
+        }
+    }
+    let timing = summary::timing(g, &reports);
+    let logic: BTreeMap<String, Value> = reports
+        .iter()
+        .map(|(k, r)| (k.clone(), r.logic.clone()))
+        .collect();
+    let channel = summary::channel_routes(g, &logic, Some(&reports));
+    let mut published = BTreeMap::new();
+    for n in &g.nodes {
+        if let Some(r) = reports.get(&n.name) {
+            for (port, key) in n.outputs() {
+                published.insert(key, r.outputs.get(&port).map(|x| x.1).unwrap_or(0));
+            }
+        }
+    }
+    let recorded: Option<BTreeMap<String, u64>> = if !record {
+        None
+    } else {
+        std::fs::read_to_string(dir.join("recorder.stats.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .and_then(|v| serde_json::from_value(v["recorded"].clone()).ok())
+            .or_else(|| Some(BTreeMap::new()))
+    };
+    let recording = summary::recording(dir, &published, recorded.as_ref());
+    Collected {
+        reports,
+        timing,
+        channel,
+        recording,
+        published,
+    }
+}
+
+/// `lagnet report` of a run directory without a summary (its launcher was
+/// killed): the summary its nodes' files allow. Nodes write their stats
+/// when they stop (the kernel's parent-death signal stops them cleanly),
+/// metrics and figures come from the CSVs; the recording is counted as
+/// far as it can be read (to its last complete chunk). The verdict is
+/// `failed`: the run was not supervised to its end.
+pub fn report_unfinished(dir: &Path, g: &Graph) -> Result<u8, String> {
+    // no run may be writing here (a live launcher holds this lock)
+    let _out = lagnet_transport::FileLock::try_claim(&dir.join(summary::OUT_LOCK)).map_err(
+        |e| match e {
+            lagnet_transport::ClaimError::Held(pid) => format!(
+                "{}: a run{} is still writing into this directory",
+                dir.display(),
+                pid.map_or(String::new(), |p| format!(" (pid {p})"))
+            ),
+            lagnet_transport::ClaimError::Io(e) => e,
+        },
+    )?;
+    let rec_file = dir.join(lagnet_record::RECORDING_FILE);
+    let record = rec_file.exists();
+    let Collected {
+        reports,
+        mut timing,
+        channel,
+        mut recording,
+        published,
+    } = collect(g, dir, record);
+    // the recorder (killed with the launcher, or stopped by its signal)
+    // may have left no stats: count what the file holds
+    if record && !dir.join("recorder.stats.json").exists() {
+        if let Ok((msgs, note)) = lagnet_record::read_recording_recovering(&rec_file) {
+            let mut per: BTreeMap<String, u64> = BTreeMap::new();
+            for m in &msgs {
+                let rel = m
+                    .topic
+                    .splitn(3, '/')
+                    .nth(2)
+                    .unwrap_or(&m.topic)
+                    .to_string();
+                *per.entry(rel).or_default() += 1;
+            }
+            recording = summary::recording(dir, &published, Some(&per));
+            if let Some(n) = note {
+                recording["recovered"] = json!(n);
+            }
+        }
+    }
+    let run_id = run_id_from_logs(dir).unwrap_or_else(|| "unknown".into());
+    let nodes: Vec<Value> = g
+        .nodes
+        .iter()
+        .map(|n| {
+            json!({ "name": n.name, "binary": binary_of(&n.kind), "process": n.process, "pid": null,
+                    "exit_status": null, "exit_reason": exit_reason(dir, &n.name),
+                    "exited_at_s": reports.get(&n.name).map(|r| r.last_t) })
+        })
+        .collect();
+    timing["startup_s"] = json!(null);
+    let status = "failed: the launcher did not finish the run (summary written afterwards by lagnet report from the nodes' files)";
+    let s = summary::write(
+        dir,
+        g,
+        "run",
+        &run_id,
+        timing,
+        channel,
+        json!(nodes),
+        recording,
+        f64::NAN,
+        status,
+        &summary::CsvDir(dir),
+    )?;
+    summary::print(&s, dir);
+    Ok(summary::exit_code(&s, g, 1))
+}
+
+/// The run id a node logged when it started (`run=<id>`).
+fn run_id_from_logs(dir: &Path) -> Option<String> {
+    let entries = std::fs::read_dir(dir).ok()?;
+    for e in entries.flatten() {
+        let p = e.path();
+        if p.extension().is_some_and(|x| x == "log") {
+            let text = std::fs::read_to_string(&p).ok()?;
+            if let Some(i) = text.find(" run=") {
+                let id: String = text[i + 5..]
+                    .chars()
+                    .take_while(|c| c.is_ascii_alphanumeric() || *c == '-')
+                    .collect();
+                if !id.is_empty() {
+                    return Some(id);
+                }
+            }
+        }
+    }
+    None
 }
 
 /// One process of a run: a node, or the recorder.
