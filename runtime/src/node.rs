@@ -552,6 +552,14 @@ struct LoopCtx<'a> {
     terminal: Option<crate::terminal::Terminal>,
 }
 
+impl LoopCtx<'_> {
+    /// Everything due by now plus the lead (and a polling node's window)
+    /// goes out at this wake-up.
+    fn horizon(&self) -> f64 {
+        self.clock.now() + self.lead + self.window
+    }
+}
+
 fn node_loop<S: Subscriber, P: Publisher>(
     r: &mut dyn Reactor,
     cx: &mut LoopCtx,
@@ -620,25 +628,20 @@ fn node_loop<S: Subscriber, P: Publisher>(
             } else {
                 f64::NEG_INFINITY
             };
+            let mut seen = Seen {
+                newest: &mut newest,
+                late: &mut late_in,
+                last_tick,
+            };
             drain_inputs(subs, 0..subs.len(), ins, &clock, |_, i, env| {
-                if env.due <= last_tick {
-                    late_in[i] += 1;
-                }
-                newest[i] = newest[i].max(env.stamp);
-                pending.push((i, env.clone()));
+                seen.take(i, env, &mut pending);
                 Ok(())
             });
         } else {
             // An event-driven node (a channel) first serves what is due: a
             // message arriving now cannot be due before now, and draining a
             // burst of arrivals first would make every delivery late.
-            serve_due(
-                logic,
-                clock.now() + cx.lead + cx.window,
-                &mut out,
-                ports,
-                cx,
-            );
+            serve_due(logic, cx.horizon(), &mut out, ports, cx);
             let deliver = |t: f64, i: usize, env: &Envelope| logic.on_message(t, i, env);
             if cx.window > 0.0 {
                 drain_inputs(subs, 0..subs.len(), ins, &clock, deliver);
@@ -702,13 +705,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 k += 1;
             }
         }
-        serve_due(
-            logic,
-            clock.now() + cx.lead + cx.window,
-            &mut out,
-            ports,
-            cx,
-        );
+        serve_due(logic, cx.horizon(), &mut out, ports, cx);
     };
     cx.report.period_error_us = Percentiles::of(&period_err);
     for (i, n) in late_in.into_iter().enumerate() {
@@ -755,6 +752,18 @@ struct Seen<'a> {
     last_tick: f64,
 }
 
+impl Seen<'_> {
+    /// A message drained from input `i`: counted late if it was due by the
+    /// previous tick, its stamp noted, queued for the tick that applies it.
+    fn take(&mut self, i: usize, env: &Envelope, pending: &mut Vec<(usize, Envelope)>) {
+        if env.due <= self.last_tick {
+            self.late[i] += 1;
+        }
+        self.newest[i] = self.newest[i].max(env.stamp);
+        pending.push((i, env.clone()));
+    }
+}
+
 fn await_direct<S: Subscriber>(
     t: f64,
     subs: &[S],
@@ -784,11 +793,7 @@ fn await_direct<S: Subscriber>(
         ins[i].report.waited += 1;
         loop {
             drain_inputs(subs, i..i + 1, ins, &clock, |_, i, env| {
-                if env.due <= seen.last_tick {
-                    seen.late[i] += 1;
-                }
-                seen.newest[i] = seen.newest[i].max(env.stamp);
-                pending.push((i, env.clone()));
+                seen.take(i, env, pending);
                 Ok(())
             });
             if seen.newest[i] >= want - 1e-9 {

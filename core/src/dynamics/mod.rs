@@ -149,7 +149,8 @@ fn solve_inertia(
 /// `b` untouched) if M is not positive definite. n = 1 and 2 (most of the
 /// plant models) in closed form (Cramer's rule, positive definite iff
 /// m11 > 0 and det > 0); larger n by Cholesky M = L Lᵀ in place, then
-/// L y = b and Lᵀ x = y with the reciprocals of L's diagonal. nalgebra's
+/// L y = b and Lᵀ x = y with the reciprocals of L's diagonal (kept on the
+/// stack up to n = 16). nalgebra's
 /// general factorization of a dynamic 2 x 2 matrix was the largest single
 /// cost of the simulator.
 pub fn spd_solve_in_place(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
@@ -178,11 +179,14 @@ pub fn spd_solve_in_place(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
         _ => {}
     }
     let at = |i: usize, j: usize| j * n + i;
-    let mut inv_diag = [0.0; 16];
-    if n > inv_diag.len() {
-        // beyond the models' sizes: no fixed buffer, the plain divisions
-        return cholesky_large(a, n, b);
-    }
+    // L's reciprocal diagonal: on the stack for the models' sizes
+    let (mut stack, mut heap) = ([0.0; 16], Vec::new());
+    let inv_diag: &mut [f64] = if n <= stack.len() {
+        &mut stack[..n]
+    } else {
+        heap.resize(n, 0.0);
+        &mut heap
+    };
     for j in 0..n {
         let mut d = a[at(j, j)];
         for k in 0..j {
@@ -214,45 +218,6 @@ pub fn spd_solve_in_place(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
             s -= a[at(k, i)] * b[k];
         }
         b[i] = s * inv_diag[i];
-    }
-    true
-}
-
-/// [`spd_solve_in_place`] for n > 16: Cholesky with L's diagonal kept in
-/// `a`.
-fn cholesky_large(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
-    let at = |i: usize, j: usize| j * n + i;
-    for j in 0..n {
-        let mut d = a[at(j, j)];
-        for k in 0..j {
-            d -= a[at(j, k)] * a[at(j, k)];
-        }
-        if !(d > 0.0 && d.is_finite()) {
-            return false;
-        }
-        let d = d.sqrt();
-        a[at(j, j)] = d;
-        for i in j + 1..n {
-            let mut s = a[at(i, j)];
-            for k in 0..j {
-                s -= a[at(i, k)] * a[at(j, k)];
-            }
-            a[at(i, j)] = s / d;
-        }
-    }
-    for i in 0..n {
-        let mut s = b[i];
-        for k in 0..i {
-            s -= a[at(i, k)] * b[k];
-        }
-        b[i] = s / a[at(i, i)];
-    }
-    for i in (0..n).rev() {
-        let mut s = b[i];
-        for k in i + 1..n {
-            s -= a[at(k, i)] * b[k];
-        }
-        b[i] = s / a[at(i, i)];
     }
     true
 }
@@ -452,17 +417,22 @@ pub fn acceleration(
 mod tests {
     use super::*;
 
+    /// Uniform numbers in [lo, hi) from a 64-bit LCG: reproducible states
+    /// for the property tests.
+    fn uniform(mut seed: u64, lo: f64, hi: f64) -> impl FnMut() -> f64 {
+        move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            lo + ((seed >> 11) as f64 / (1u64 << 53) as f64) * (hi - lo)
+        }
+    }
+
     /// Property 2.2.1: Ṁ = C + Cᵀ, checked with a central difference of M
     /// along q̇ at random states, for every model in the registry.
     #[test]
     fn skew_symmetry_holds_for_all_models() {
-        let mut seed = 12345u64;
-        let mut rnd = || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 4.0 - 2.0
-        };
+        let mut rnd = uniform(12345, -2.0, 2.0);
         for name in known_models() {
             let m = ModelSpec::new(name, &[]).unwrap().build().unwrap();
             let n = m.dof();
@@ -483,13 +453,7 @@ mod tests {
     /// when a model overrides the `_into` methods).
     #[test]
     fn acceleration_into_matches_acceleration_exactly() {
-        let mut seed = 99u64;
-        let mut rnd = || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 6.0 - 3.0
-        };
+        let mut rnd = uniform(99, -3.0, 3.0);
         for name in known_models() {
             let m = ModelSpec::new(name, &[]).unwrap().build().unwrap();
             let n = m.dof();
@@ -510,17 +474,11 @@ mod tests {
     }
 
     /// The written-out SPD solve (closed forms for n = 1, 2, Cholesky with
-    /// reciprocals up to 16, plain Cholesky beyond) against nalgebra's LU on
+    /// the reciprocals on the stack up to 16, on the heap beyond) against nalgebra's LU on
     /// random SPD matrices, and its refusal of indefinite ones.
     #[test]
     fn spd_solve_solves_spd_systems_and_refuses_others() {
-        let mut seed = 7u64;
-        let mut rnd = || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            ((seed >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-        };
+        let mut rnd = uniform(7, -1.0, 1.0);
         for n in (1..=8).chain([16, 17, 20]) {
             for _ in 0..50 {
                 let r = DMatrix::from_fn(n, n, |_, _| rnd());
