@@ -135,6 +135,11 @@ impl LoopTiming {
         self.phase + k as f64 * self.period
     }
 
+    /// The tick before tick `k` (-inf before the first).
+    pub fn previous_tick(&self, k: u64) -> f64 {
+        k.checked_sub(1).map_or(f64::NEG_INFINITY, |j| self.tick(j))
+    }
+
     /// The last tick before `t` (at `t` too when `inclusive`), if the loop
     /// has ticked by then: the sample of this publisher that a reader
     /// ticking at `t` uses in `sim`.

@@ -355,15 +355,7 @@ fn run_node_on_with<T: Transport>(
     let bus = T::open_sized(&a.run, &a.node, limits).map_err(|e| e.to_string())?;
     let mut ports = Vec::new();
     for (name, key) in spec.outputs() {
-        let ring: Vec<Doorbell> = graph
-            .event_readers_of(&key)
-            .into_iter()
-            .map(|(node, input, inputs)| Doorbell {
-                node,
-                input,
-                inputs,
-            })
-            .collect();
+        let ring = Doorbell::of_readers(graph.event_readers_of(&key));
         let pubr = bus
             .publisher_ringing(&key, &ring)
             .map_err(|e| e.to_string())?;
@@ -582,9 +574,11 @@ fn node_loop<S: Subscriber, P: Publisher>(
     let mut period_err = Vec::new();
     let mut out: Vec<Emit> = Vec::new();
     let mut pending: Vec<(usize, Envelope)> = Vec::new();
-    let mut late_in: Vec<u64> = vec![0; ins.len()];
-    // newest stamp received per input (what a direct source has sent)
-    let mut newest: Vec<f64> = vec![f64::NEG_INFINITY; ins.len()];
+    let mut seen = Seen {
+        newest: vec![f64::NEG_INFINITY; ins.len()],
+        late: vec![0; ins.len()],
+        last_tick: f64::NEG_INFINITY,
+    };
     let mut typed: Vec<u8> = Vec::new();
     let exit = loop {
         if stop_requested() {
@@ -623,16 +617,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
         // causality of the sampler, not a delay: nothing is held past the
         // first tick at or after its due time.)
         if let Some(l) = timing {
-            let last_tick = if k > 0 {
-                l.tick(k - 1)
-            } else {
-                f64::NEG_INFINITY
-            };
-            let mut seen = Seen {
-                newest: &mut newest,
-                late: &mut late_in,
-                last_tick,
-            };
+            seen.last_tick = l.previous_tick(k);
             drain_inputs(subs, 0..subs.len(), ins, &clock, |_, i, env| {
                 seen.take(i, env, &mut pending);
                 Ok(())
@@ -663,16 +648,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 if now - t > p {
                     cx.report.overruns += 1;
                 }
-                let last_tick = if k > 0 {
-                    l.tick(k - 1)
-                } else {
-                    f64::NEG_INFINITY
-                };
-                let mut seen = Seen {
-                    newest: &mut newest,
-                    late: &mut late_in,
-                    last_tick,
-                };
+                seen.last_tick = l.previous_tick(k);
                 await_direct(t, subs, ins, cx, &mut seen, &mut pending);
                 let mut kept = Vec::new();
                 // In due order, as `sim` delivers them: a channel sends
@@ -708,7 +684,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
         serve_due(logic, cx.horizon(), &mut out, ports, cx);
     };
     cx.report.period_error_us = Percentiles::of(&period_err);
-    for (i, n) in late_in.into_iter().enumerate() {
+    for (i, n) in seen.late.into_iter().enumerate() {
         ins[i].report.late = n;
     }
     if exit == "duration" {
@@ -739,20 +715,17 @@ fn node_loop<S: Subscriber, P: Publisher>(
 /// as late).
 pub const DIRECT_WAIT_NS: u64 = 1_000_000;
 
-/// Before the tick at `t`: for every input fed directly by a periodic
-/// source, wait (up to [`DIRECT_WAIT_NS`] past the tick's deadline) until
-/// the sample that source published for this tick has arrived.
 /// What a periodic node tracks of its inputs as it drains them.
-struct Seen<'a> {
-    /// Newest stamp received per input.
-    newest: &'a mut [f64],
+struct Seen {
+    /// Newest stamp received per input (what a direct source has sent).
+    newest: Vec<f64>,
     /// Per input, messages that came after the tick that should have used them.
-    late: &'a mut [u64],
+    late: Vec<u64>,
     /// The previous tick (a message due by it is late).
     last_tick: f64,
 }
 
-impl Seen<'_> {
+impl Seen {
     /// A message drained from input `i`: counted late if it was due by the
     /// previous tick, its stamp noted, queued for the tick that applies it.
     fn take(&mut self, i: usize, env: &Envelope, pending: &mut Vec<(usize, Envelope)>) {
@@ -764,6 +737,9 @@ impl Seen<'_> {
     }
 }
 
+/// Before the tick at `t`: for every input fed directly by a periodic
+/// source, wait (up to [`DIRECT_WAIT_NS`] past the tick's deadline) until
+/// the sample that source published for this tick has arrived.
 fn await_direct<S: Subscriber>(
     t: f64,
     subs: &[S],

@@ -115,15 +115,7 @@ fn trial(node: &std::path::Path, wake: &str, bare: &Percentiles, bare_cpu_per_wa
     let mut pubs: Vec<_> = (0..ROUTES)
         .map(|i| {
             // as the runtime does: ring the doorbells the graph names
-            let ring: Vec<Doorbell> = g
-                .event_readers_of(&format!("m{i}/reference"))
-                .into_iter()
-                .map(|(node, input, inputs)| Doorbell {
-                    node,
-                    input,
-                    inputs,
-                })
-                .collect();
+            let ring = Doorbell::of_readers(g.event_readers_of(&format!("m{i}/reference")));
             bus.publisher_ringing(&format!("m{i}/reference"), &ring)
                 .unwrap()
         })

@@ -190,6 +190,21 @@ pub struct Doorbell {
     pub inputs: usize,
 }
 
+impl Doorbell {
+    /// The doorbells of a key's event-driven readers, as
+    /// `Graph::event_readers_of` lists them: what its publisher rings.
+    pub fn of_readers(readers: Vec<(String, usize, usize)>) -> Vec<Doorbell> {
+        readers
+            .into_iter()
+            .map(|(node, input, inputs)| Doorbell {
+                node,
+                input,
+                inputs,
+            })
+            .collect()
+    }
+}
+
 /// Why [`Reactor::wait`] returned.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Wake {
