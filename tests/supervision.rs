@@ -289,6 +289,7 @@ fn nodes_survive_and_count_bad_messages() {
                 w: vec![f64::NAN, 0.0],
                 b: vec![0.3],
                 q_hat: vec![],
+                e: 0.0,
             },
         );
         p.send(&nan).unwrap();
@@ -297,6 +298,7 @@ fn nodes_survive_and_count_bad_messages() {
             w: vec![0.0, 0.0],
             b: vec![0.3],
             q_hat: vec![],
+            e: 0.0,
         };
         p.send(&nan).unwrap();
         p.send(&Envelope::new(
@@ -307,6 +309,7 @@ fn nodes_survive_and_count_bad_messages() {
                 w: vec![1.0, 2.0, 3.0],
                 b: vec![0.3],
                 q_hat: vec![],
+                e: 0.0,
             },
         ))
         .unwrap();

@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever [`Envelope`] or [`Body`] changes shape.
-pub const SCHEMA_VERSION: u16 = 5;
+pub const SCHEMA_VERSION: u16 = 6;
 
 /// First four bytes of every envelope on the wire: tells a lagnet message
 /// from arbitrary bytes before the version is even looked at.
@@ -44,22 +44,32 @@ pub enum Body {
     /// `f` is the environment force the plant's sensor reads (zero in free
     /// motion). `b` is the wave impedance the applied wave was encoded with:
     /// one entry (a scalar b, Chapter 3) or one per coordinate (a diagonal
-    /// b_i, Chapter 4); empty before any wave arrived.
+    /// b_i, Chapter 4); empty before any wave arrived. `e` is the energy
+    /// the plant has put into the returning line, ½Σ|v|²h with v from
+    /// (3.11) (`laws::passivity`; 0 for a plant driven by torques).
+    /// `line` is the plant's view of the wave line it receives, after the
+    /// tick that applied `w` (see [`LINE_FIELDS`]); empty for a plant
+    /// driven by torques.
     State {
         q: Vec<f64>,
         qd: Vec<f64>,
         w: Vec<f64>,
         b: Vec<f64>,
         f: Vec<f64>,
+        e: f64,
+        line: Vec<f64>,
     },
     /// Wave variable with the impedance it was encoded with: τ = √(2b) w
     /// ((3.10), (4.11)); `b` has one entry or one per coordinate. `q_hat` is
     /// the plant configuration the controller last measured, echoed for
-    /// plants whose input map depends on it ((4.30)); empty otherwise.
+    /// plants whose input map depends on it ((4.30)); empty otherwise. `e`
+    /// is the sender's cumulative wave energy ½Σ|w|²h including this
+    /// sample (`laws::passivity`).
     Wave {
         w: Vec<f64>,
         b: Vec<f64>,
         q_hat: Vec<f64>,
+        e: f64,
     },
     /// Direct torque command.
     Torque { tau: Vec<f64> },
@@ -74,6 +84,8 @@ pub enum Body {
         v: Vec<f64>,
         v_m: Vec<f64>,
         energy: Vec<f64>,
+        /// The returning line as the controller received it ([`LINE_FIELDS`]).
+        line: Vec<f64>,
     },
     /// Multi-agent MRRC internals (Chapter 4): the reference model, q_d,
     /// and per agent (concatenated, agent by agent) q_md_i and τ_m_i.
@@ -83,6 +95,8 @@ pub enum Body {
         q_d: Vec<f64>,
         q_md: Vec<f64>,
         tau_m: Vec<f64>,
+        /// The returning line of each agent ([`LINE_FIELDS`], agent by agent).
+        line: Vec<f64>,
     },
     /// Formation errors per agent, from the true states (Figs 4.5-4.6):
     /// ‖(x_d + γ_i1, y_d + γ_i2) - (x_i, y_i)‖ and |φ_d + γ_i3 - φ_i|,
@@ -98,11 +112,13 @@ pub enum Body {
     ChannelEnergy { stored: Vec<f64> },
     /// Teleoperation wave (u_m or v_s) with the diagonal impedance it was
     /// encoded with (b_m(t) travels with u_m, (5.16)) and, from the slave,
-    /// its contact-force reading f_s.
+    /// its contact-force reading f_s; `e` is the sender's cumulative wave
+    /// energy ½Σ|wave|²h including this sample.
     TeleopWave {
         wave: Vec<f64>,
         b: Vec<f64>,
         force: Vec<f64>,
+        e: f64,
     },
     /// One side of a teleoperator, for recording and metrics: robot state,
     /// the operator's (master) or environment's (slave) force, the
@@ -115,6 +131,8 @@ pub enum Body {
         tau: Vec<f64>,
         b: Vec<f64>,
         f_remote: Vec<f64>,
+        /// The line from the other side as received ([`LINE_FIELDS`]).
+        line: Vec<f64>,
     },
     /// An avoidance controller's tick (Chapters 7-8): the input applied u
     /// (before the mass), its objective and avoidance parts, its own
@@ -181,6 +199,14 @@ pub enum Body {
         d_obstacles: Vec<f64>,
     },
 }
+
+/// What a receiving end reports of each wave line it reads, in the `line`
+/// field of its state or monitor (one group per line, in this order):
+/// E_rx = energy received - energy output (J, the certificate of
+/// `laws::passivity`), the energy its remedy took out so far (J), the
+/// measured delay of the newest sample (s; NaN before the first) and this
+/// tick's gain |y|/|held|.
+pub const LINE_FIELDS: [&str; 4] = ["stored", "dissipated", "delay", "gain"];
 
 /// Why a received message was refused.
 #[derive(Debug, Clone, PartialEq)]
@@ -283,10 +309,29 @@ impl Body {
     /// flattened as `name[i]`. Used by the recorder and the metrics.
     pub fn fields(&self) -> Fields<'_> {
         match self {
-            Body::State { q, qd, w, b, f } => {
-                fields![("q", q), ("qd", qd), ("w", w), ("b", b), ("f", f)]
-            }
-            Body::Wave { w, b, q_hat } => fields![("w", w), ("b", b), ("q_hat", q_hat)],
+            Body::State {
+                q,
+                qd,
+                w,
+                b,
+                f,
+                e,
+                line,
+            } => Fields::of(&[
+                ("q", q.as_slice()),
+                ("qd", qd.as_slice()),
+                ("w", w.as_slice()),
+                ("b", b.as_slice()),
+                ("f", f.as_slice()),
+                ("e", std::slice::from_ref(e)),
+                ("line", line.as_slice()),
+            ]),
+            Body::Wave { w, b, q_hat, e } => Fields::of(&[
+                ("w", w.as_slice()),
+                ("b", b.as_slice()),
+                ("q_hat", q_hat.as_slice()),
+                ("e", std::slice::from_ref(e)),
+            ]),
             Body::Torque { tau } => fields![("tau", tau)],
             Body::Reference { q_d } => fields![("q_d", q_d)],
             Body::MrrcMonitor {
@@ -297,6 +342,7 @@ impl Body {
                 v,
                 v_m,
                 energy,
+                line,
             } => fields![
                 ("q_m", q_m),
                 ("qd_m", qd_m),
@@ -305,6 +351,7 @@ impl Body {
                 ("v", v),
                 ("v_m", v_m),
                 ("energy", energy),
+                ("line", line),
             ],
             Body::ChannelEnergy { stored } => fields![("stored", stored)],
             Body::FormationErrors {
@@ -324,16 +371,21 @@ impl Body {
                 q_d,
                 q_md,
                 tau_m,
+                line,
             } => fields![
                 ("q_m", q_m),
                 ("qd_m", qd_m),
                 ("q_d", q_d),
                 ("q_md", q_md),
                 ("tau_m", tau_m),
+                ("line", line),
             ],
-            Body::TeleopWave { wave, b, force } => {
-                fields![("wave", wave), ("b", b), ("force", force)]
-            }
+            Body::TeleopWave { wave, b, force, e } => Fields::of(&[
+                ("wave", wave.as_slice()),
+                ("b", b.as_slice()),
+                ("force", force.as_slice()),
+                ("e", std::slice::from_ref(e)),
+            ]),
             Body::AvoidanceMonitor {
                 u,
                 u_o,
@@ -409,6 +461,7 @@ impl Body {
                 tau,
                 b,
                 f_remote,
+                line,
             } => {
                 fields![
                     ("q", q),
@@ -417,6 +470,7 @@ impl Body {
                     ("tau", tau),
                     ("b", b),
                     ("f_remote", f_remote),
+                    ("line", line),
                 ]
             }
         }
@@ -459,14 +513,16 @@ impl Body {
 /// bincode configuration. The limit bounds what a decoder may allocate, so
 /// a garbage length prefix cannot make a node allocate gigabytes.
 /// CSV column names of a body of `kind` with (field, length) pairs: vectors
-/// flatten to `name[i]`; the scalar impedance of a state or wave is `b`.
+/// flatten to `name[i]`; the scalar impedance of a state or wave is `b`,
+/// and the energy counter of a state or wave is `e`.
 /// Shared by the node recorders and the export of a recording, so both
 /// write the same columns.
 pub fn column_names(kind: &str, fields: &[(&str, usize)]) -> Vec<String> {
     let scalar_b = matches!(kind, "state" | "wave");
+    let scalar_e = matches!(kind, "state" | "wave" | "teleop_wave");
     let mut out = Vec::new();
     for (name, n) in fields {
-        if *n == 1 && *name == "b" && scalar_b {
+        if *n == 1 && ((*name == "b" && scalar_b) || (*name == "e" && scalar_e)) {
             out.push(name.to_string());
         } else {
             out.extend((0..*n).map(|i| format!("{name}[{i}]")));
@@ -564,6 +620,8 @@ mod tests {
                 w: vec![0.0, 0.5],
                 b: vec![0.3],
                 f: vec![0.0, 0.0],
+                e: 0.0,
+                line: vec![],
             },
         )
     }
@@ -636,7 +694,13 @@ mod tests {
     fn columns_flatten_vectors() {
         assert_eq!(
             sample().body.columns(),
-            vec!["q[0]", "q[1]", "qd[0]", "qd[1]", "w[0]", "w[1]", "b", "f[0]", "f[1]"]
+            vec!["q[0]", "q[1]", "qd[0]", "qd[1]", "w[0]", "w[1]", "b", "f[0]", "f[1]", "e"]
         );
+        // the line's figures of a wave-fed plant flatten like any vector
+        let mut s = sample().body;
+        if let Body::State { line, .. } = &mut s {
+            *line = vec![0.0; 4];
+        }
+        assert_eq!(s.columns()[9..], ["e", "line[0]", "line[1]", "line[2]", "line[3]"]);
     }
 }

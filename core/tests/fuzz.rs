@@ -36,11 +36,14 @@ fn samples() -> Vec<Envelope> {
             w: v(2),
             b: v(1),
             f: v(2),
+            e: 0.25,
+            line: v(4),
         },
         Body::Wave {
             w: v(3),
             b: v(3),
             q_hat: v(0),
+            e: 1.5,
         },
         Body::Torque { tau: v(4) },
         Body::Reference { q_d: v(2) },
@@ -52,6 +55,7 @@ fn samples() -> Vec<Envelope> {
             v: v(2),
             v_m: v(2),
             energy: v(3),
+            line: v(4),
         },
         Body::FormationMonitor {
             q_m: v(3),
@@ -59,6 +63,7 @@ fn samples() -> Vec<Envelope> {
             q_d: v(3),
             q_md: v(12),
             tau_m: v(12),
+            line: v(16),
         },
         Body::FormationErrors {
             position: v(4),
@@ -71,6 +76,7 @@ fn samples() -> Vec<Envelope> {
             wave: v(2),
             b: v(2),
             force: v(2),
+            e: 2.0,
         },
         Body::TeleopMonitor {
             q: v(2),
@@ -79,6 +85,7 @@ fn samples() -> Vec<Envelope> {
             tau: v(2),
             b: v(2),
             f_remote: v(2),
+            line: v(4),
         },
         Body::AvoidanceMonitor {
             u: v(2),

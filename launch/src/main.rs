@@ -213,6 +213,9 @@ pub fn load(
     if let Some(s) = seed {
         g.seed = s;
     }
+    for w in g.warnings() {
+        eprintln!("warning: {w}");
+    }
     Ok(g)
 }
 

@@ -155,6 +155,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     let Collected {
         mut timing,
         channel,
+        passivity,
         recording,
         ..
     } = collect(&g, &dir, !a.no_record);
@@ -194,6 +195,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         &run_id,
         timing,
         channel,
+        passivity,
         json!(nodes),
         recording,
         t0.elapsed().as_secs_f64(),
@@ -220,6 +222,7 @@ pub struct Collected {
     pub reports: BTreeMap<String, NodeReport>,
     pub timing: Value,
     pub channel: Value,
+    pub passivity: Value,
     pub recording: Value,
     pub published: BTreeMap<String, u64>,
 }
@@ -240,6 +243,7 @@ pub fn collect(g: &Graph, dir: &Path, record: bool) -> Collected {
         .map(|(k, r)| (k.clone(), r.logic.clone()))
         .collect();
     let channel = summary::channel_routes(g, &logic, Some(&reports));
+    let passivity = summary::wave_lines(g, &logic);
     let mut published = BTreeMap::new();
     for n in &g.nodes {
         if let Some(r) = reports.get(&n.name) {
@@ -262,6 +266,7 @@ pub fn collect(g: &Graph, dir: &Path, record: bool) -> Collected {
         reports,
         timing,
         channel,
+        passivity,
         recording,
         published,
     }
@@ -291,6 +296,7 @@ pub fn report_unfinished(dir: &Path, g: &Graph) -> Result<u8, String> {
         reports,
         mut timing,
         channel,
+        passivity,
         mut recording,
         published,
     } = collect(g, dir, record);
@@ -333,6 +339,7 @@ pub fn report_unfinished(dir: &Path, g: &Graph) -> Result<u8, String> {
         &run_id,
         timing,
         channel,
+        passivity,
         json!(nodes),
         recording,
         f64::NAN,

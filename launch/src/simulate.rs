@@ -204,6 +204,7 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         .map(|n| json!({ "name": n.name, "pid": null, "exit_status": null }))
         .collect::<Vec<_>>());
     let channel = summary::channel_routes(&g, &logic, None);
+    let passivity = summary::wave_lines(&g, &logic);
     let s = summary::write(
         &dir,
         &g,
@@ -211,6 +212,7 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         &run_id,
         timing,
         channel,
+        passivity,
         nodes,
         recording,
         t0.elapsed().as_secs_f64(),

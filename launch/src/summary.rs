@@ -305,6 +305,11 @@ pub fn channel_routes(
     json!({ "routes": out, "energy_min": energy_min })
 }
 
+/// The certificate of every wave line (see `lagnet::graph::wave_line_report`).
+pub fn wave_lines(g: &Graph, logic: &BTreeMap<String, Value>) -> Value {
+    lagnet::graph::wave_line_report(&g.nodes, logic)
+}
+
 #[allow(clippy::too_many_arguments)]
 pub fn write(
     dir: &Path,
@@ -313,6 +318,7 @@ pub fn write(
     run_id: &str,
     timing: Value,
     channel: Value,
+    passivity: Value,
     nodes: Value,
     recording: Value,
     wall_s: f64,
@@ -343,6 +349,7 @@ pub fn write(
         "metrics": metrics(g, src),
         "timing": timing,
         "channel": channel,
+        "passivity": passivity,
         "nodes": nodes,
         "recording": recording,
         "plots": plots,
@@ -424,6 +431,19 @@ pub fn verdict(s: &Value, g: &Graph) -> (&'static str, Vec<String>) {
             c["node"].as_str().unwrap_or(""),
             c["port"].as_str().unwrap_or("")
         ));
+    }
+    for l in s["passivity"]["lines"].as_array().into_iter().flatten() {
+        if l["passive"] == false {
+            degraded.push(format!(
+                "wave line {} -> {}.{} generated energy: its stored energy fell to {:.3e} J (below -{:.1e}) with remedy {}; with a time-varying delay or losses the line is active (the dissertation's Section 9.2): set [passivity] remedy = \"tv-gain\" or \"energy-limit\"",
+                l["from"].as_str().unwrap_or(""),
+                l["receiver"].as_str().unwrap_or(""),
+                l["input"].as_str().unwrap_or(""),
+                l["min_stored"].as_f64().unwrap_or(f64::NAN),
+                l["epsilon"].as_f64().unwrap_or(f64::NAN),
+                l["remedy"].as_str().unwrap_or("")
+            ));
+        }
     }
     if count(&s["recording"]["missed"]) > 0 {
         degraded.push(format!(
@@ -687,7 +707,7 @@ fn print_body(s: &Value, dir: &Path) {
         let lossy = r["loss_rate_configured"].as_f64().unwrap_or(0.0) > 0.0;
         if lossy || r["energy"].is_object() {
             println!(
-                "  channel {} {}: in {} out {} dropped {} (loss rate {:.4}, configured {:.4}), stored wave energy min {}",
+                "  channel {} {}: in {} out {} dropped {} (loss rate {:.4}, configured {:.4}), stored wave energy min {} (as delivered, held until the next delivery)",
                 r["channel"].as_str().unwrap_or(""),
                 r["route"].as_str().unwrap_or(""),
                 r["in"],
@@ -698,6 +718,27 @@ fn print_body(s: &Value, dir: &Path) {
                 r["energy"]["min"]
             );
         }
+    }
+    for l in s["passivity"]["lines"].as_array().into_iter().flatten() {
+        let num = |k: &str| l[k].as_f64().map_or("unknown".to_string(), |x| format!("{x:.3e}"));
+        println!(
+            "  wave line {} -> {}.{} (remedy {}): min stored {} J, dissipated {} J, {}{}",
+            l["from"].as_str().unwrap_or(""),
+            l["receiver"].as_str().unwrap_or(""),
+            l["input"].as_str().unwrap_or(""),
+            l["remedy"].as_str().unwrap_or(""),
+            num("min_stored"),
+            num("dissipated"),
+            match l["passive"].as_bool() {
+                Some(true) => "passive",
+                Some(false) => "NOT passive",
+                None => "unknown",
+            },
+            match l["missing"].as_u64() {
+                Some(m) if m > 0 => format!(", {m} samples missing"),
+                _ => String::new(),
+            }
+        );
     }
 }
 

@@ -251,9 +251,54 @@ fn finished(dir: &Path) -> Option<Outcome> {
         status: verdict["verdict"].as_str().unwrap_or("unknown").to_string(),
         verdict,
         wall_s: s["wall_time_s"].as_f64(),
-        metrics: flatten_metrics(&s["metrics"]),
+        metrics: {
+            let mut m = flatten_metrics(&s["metrics"]);
+            m.extend(passivity_columns(&s["passivity"]));
+            m
+        },
         reason: None,
     })
+}
+
+/// The wave lines' certificate as table columns: over all lines
+/// `passivity.passive` (0/1), `passivity.min_stored` (J) and
+/// `passivity.dissipated` (J, summed), then per line (in the summary's
+/// order) `passivity.line<i>.min_stored` and `.dissipated`.
+fn passivity_columns(p: &Value) -> Vec<(String, f64)> {
+    let lines = p["lines"].as_array().cloned().unwrap_or_default();
+    if lines.is_empty() {
+        return Vec::new();
+    }
+    let mut out = Vec::new();
+    if let Some(b) = p["passive"].as_bool() {
+        out.push(("passivity.passive".to_string(), f64::from(u8::from(b))));
+    }
+    let num = |l: &Value, k: &str| l[k].as_f64();
+    if let Some(m) = lines
+        .iter()
+        .map(|l| num(l, "min_stored"))
+        .collect::<Option<Vec<f64>>>()
+    {
+        out.push((
+            "passivity.min_stored".to_string(),
+            m.iter().copied().fold(f64::INFINITY, f64::min),
+        ));
+    }
+    if let Some(d) = lines
+        .iter()
+        .map(|l| num(l, "dissipated"))
+        .collect::<Option<Vec<f64>>>()
+    {
+        out.push(("passivity.dissipated".to_string(), d.iter().sum()));
+    }
+    for (i, l) in lines.iter().enumerate() {
+        for k in ["min_stored", "dissipated"] {
+            if let Some(x) = num(l, k) {
+                out.push((format!("passivity.line{i}.{k}"), x));
+            }
+        }
+    }
+    out
 }
 
 fn point_matches(file: &Path, p: &Point) -> bool {

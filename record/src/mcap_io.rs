@@ -490,11 +490,14 @@ mod tests {
                 w: vec![0.0, -0.0],
                 b: vec![0.3],
                 f: vec![5.0, 6.0],
+                e: 0.0,
+                line: vec![],
             },
             Body::Wave {
                 w: vec![1.5; 3],
                 b: vec![5.0, 5.0, 1.0],
                 q_hat: vec![0.1, 0.2, 0.3],
+                e: 0.0,
             },
             Body::Torque { tau: vec![2.0] },
             Body::Reference { q_d: vec![] },
@@ -506,6 +509,7 @@ mod tests {
                 v: vec![5.0],
                 v_m: vec![6.0],
                 energy: vec![7.0],
+                line: vec![],
             },
             Body::ChannelEnergy {
                 stored: vec![0.25, 0.5, 0.75],
@@ -514,6 +518,7 @@ mod tests {
                 wave: vec![1.0, 2.0],
                 b: vec![0.8, 0.6],
                 force: vec![0.0, 9.0],
+                e: 0.0,
             },
             Body::TeleopMonitor {
                 q: vec![1.0],
@@ -522,6 +527,7 @@ mod tests {
                 tau: vec![4.0],
                 b: vec![5.0],
                 f_remote: vec![6.0],
+                line: vec![],
             },
             Body::AvoidanceMonitor {
                 u: vec![1.0, 2.0],

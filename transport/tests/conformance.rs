@@ -24,6 +24,7 @@ fn env(seq: u64, x: f64) -> Envelope {
             w: vec![x, -x],
             b: vec![0.5],
             q_hat: vec![],
+            e: 0.0,
         },
     )
 }

@@ -19,6 +19,7 @@ pub mod expand;
 use crate::config::{apply_override_as, parse_toml, ConfigError, FileReader, Item, Reader, Val};
 use crate::kinds::channel::ChannelSpec;
 use crate::kinds::{self, CheckCtx, Kind, MetricsSpec, ParseCtx, PortDecl};
+use crate::laws::passivity::Remedy;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
@@ -159,6 +160,9 @@ pub struct Graph {
     pub restart: RestartLimits,
     #[serde(default)]
     pub verdict: VerdictPolicy,
+    /// `[passivity] remedy`: the default remedy of every wave line.
+    #[serde(default)]
+    pub passivity: Remedy,
     pub metrics: Option<MetricsSpec>,
     pub nodes: Vec<NodeSpec>,
     /// The `--set` overrides that were applied, for the record.
@@ -420,6 +424,7 @@ pub const TOP_LEVEL: &[&str] = &[
     "nodes",
     "figures",
     "vars",
+    "passivity",
 ];
 
 impl Graph {
@@ -721,6 +726,26 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         }
     };
 
+    let passivity = match top.opt_table("passivity")? {
+        None => Remedy::None,
+        Some(p) => {
+            let remedy = match p.opt_str("remedy")? {
+                None => Remedy::None,
+                Some(s) => Remedy::parse(&s).ok_or_else(|| {
+                    p.error(
+                        "remedy",
+                        format!(
+                            "unknown remedy \"{s}\" (known: {})",
+                            Remedy::NAMES.join(", ")
+                        ),
+                    )
+                })?,
+            };
+            p.finish()?;
+            remedy
+        }
+    };
+
     let nodes_r = top.table("nodes")?;
     let mut names = nodes_r.keys();
     // natural order: heli2 before heli10 (templates number their nodes)
@@ -798,7 +823,14 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         }
         let on_exit = exit_policy(r, "on_exit")?;
         let restart = restart_limits(r)?;
-        let kind = (entry.parse)(r, &ParseCtx { node: n, read })?;
+        let kind = (entry.parse)(
+            r,
+            &ParseCtx {
+                node: n,
+                read,
+                passivity,
+            },
+        )?;
         r.finish()?;
         nodes.push(NodeSpec {
             name: n.clone(),
@@ -1021,6 +1053,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         recorder_exit,
         restart,
         verdict,
+        passivity,
         metrics,
         nodes,
         overrides: vec![],
@@ -1209,6 +1242,169 @@ pub fn trace_origin(nodes: &[NodeSpec], key: &str) -> Option<String> {
     None
 }
 
+/// One wave line of a graph: a wave output of `sender` read by input
+/// `input` (the logic's input index; `port` its name) of `receiver`, on
+/// `key`, through channel route `route` (node, index) if any.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WaveLine {
+    pub sender: String,
+    pub origin: String,
+    pub receiver: String,
+    pub input: usize,
+    pub port: String,
+    pub key: String,
+    pub route: Option<(String, usize)>,
+    pub remedy: Remedy,
+}
+
+impl Graph {
+    /// What `lagnet check` warns about (the graph is valid, but): every
+    /// wave line whose route has a time-varying delay, jitter, losses or
+    /// duplicates while its receiving end has no passivity remedy; such a
+    /// line can generate energy (the dissertation's Section 9.2), and the
+    /// stability argument of its chapter no longer holds.
+    pub fn warnings(&self) -> Vec<String> {
+        let mut out = Vec::new();
+        for l in wave_lines(&self.nodes) {
+            let Some((chan, i)) = &l.route else { continue };
+            if l.remedy != Remedy::None {
+                continue;
+            }
+            let Some(r) = self
+                .node(chan)
+                .and_then(|n| n.kind.get::<ChannelSpec>())
+                .and_then(|c| c.routes.get(*i))
+            else {
+                continue;
+            };
+            let imp = &r.imp;
+            let mut why = Vec::new();
+            match &imp.delay {
+                crate::net::DelayModel::Constant(_) => {}
+                d => why.push(format!("a time-varying delay ({})", d.name())),
+            }
+            if imp.jitter.is_some() {
+                why.push("jitter".to_string());
+            }
+            if imp.loss != crate::net::LossModel::None {
+                why.push("losses".to_string());
+            }
+            if imp.duplicate > 0.0 {
+                why.push("duplicates".to_string());
+            }
+            if why.is_empty() {
+                continue;
+            }
+            out.push(format!(
+                "{}: nodes.{chan}.routes[{i}] ({} -> {}) has {} and carries a wave line that {} reads with passivity = \"none\": the line can generate energy (Section 9.2) and the stability argument of the chapter does not hold; set [passivity] remedy = \"tv-gain\" or \"energy-limit\" (or passivity = ... on node {})",
+                if self.source_file.is_empty() { "<graph>" } else { &self.source_file },
+                r.from,
+                r.to,
+                why.join(", "),
+                l.receiver,
+                l.receiver,
+            ));
+        }
+        out
+    }
+}
+
+/// The certificate of every wave line (`laws::passivity`), from the
+/// receiving ends' own reports (`NodeLogic::report`, keyed by node; the
+/// same in `run` and `sim`): per line its sender, the input that reads it,
+/// the route, the remedy, the minimum stored energy E_rx and whether the
+/// line stayed passive (>= -epsilon); `passive` over all lines.
+pub fn wave_line_report(
+    nodes: &[NodeSpec],
+    logic: &BTreeMap<String, serde_json::Value>,
+) -> serde_json::Value {
+    use serde_json::{json, Value};
+    let mut lines = Vec::new();
+    for l in wave_lines(nodes) {
+        let cert = logic
+            .get(&l.receiver)
+            .and_then(|v| v["wave_lines"].as_array())
+            .and_then(|a| a.iter().find(|c| c["input"].as_u64() == Some(l.input as u64)))
+            .cloned();
+        let mut e = json!({
+            "from": l.origin,
+            "sender": l.sender,
+            "receiver": l.receiver,
+            "input": l.port,
+            "key": l.key,
+            "route": l.route.as_ref().map(|(c, i)| format!("{c}.routes[{i}]")),
+            "remedy": l.remedy.as_str(),
+        });
+        match cert {
+            Some(Value::Object(c)) => {
+                for (k, v) in c {
+                    if k != "input" && k != "remedy" {
+                        e[k] = v;
+                    }
+                }
+            }
+            // the receiver never reported (it did not finish): unknown, not passive
+            _ => e["passive"] = Value::Null,
+        }
+        lines.push(e);
+    }
+    let passive = if lines.is_empty() {
+        Value::Null
+    } else if lines.iter().all(|l| l["passive"] == true) {
+        json!(true)
+    } else if lines.iter().any(|l| l["passive"] == false) {
+        json!(false)
+    } else {
+        Value::Null
+    };
+    json!({ "lines": lines, "passive": passive })
+}
+
+/// Every wave line of a graph, receiver by receiver in node order.
+pub fn wave_lines(nodes: &[NodeSpec]) -> Vec<WaveLine> {
+    let mut out = Vec::new();
+    for r in nodes {
+        let spec = r.kind.spec();
+        let ports = spec.wave_inputs();
+        if ports.is_empty() {
+            continue;
+        }
+        for (input, (port, key)) in r.input_keys().into_iter().enumerate() {
+            let base = port.split('[').next().unwrap_or(&port);
+            if !ports.contains(&base) {
+                continue;
+            }
+            let Some(origin) = trace_origin(nodes, &key) else {
+                continue;
+            };
+            let Some(sender) = nodes.iter().find(|n| {
+                let waves = n.kind.spec().wave_outputs();
+                n.outputs()
+                    .iter()
+                    .any(|(p, k)| *k == origin && waves.contains(p))
+            }) else {
+                continue;
+            };
+            let route = nodes.iter().find_map(|n| {
+                let c = n.kind.get::<ChannelSpec>()?;
+                let i = c.routes.iter().position(|x| x.to == key)?;
+                Some((n.name.clone(), i))
+            });
+            out.push(WaveLine {
+                sender: sender.name.clone(),
+                origin,
+                receiver: r.name.clone(),
+                input,
+                port,
+                key,
+                route,
+                remedy: spec.remedy(),
+            });
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1355,6 +1551,8 @@ delay = 1.0
             w: vec![0.0, 0.0],
             b: vec![0.0, 0.0],
             f: vec![0.0, 0.0],
+            e: 0.0,
+            line: vec![],
         };
         slave
             .on_message(0.0, 1, &crate::msg::Envelope::new(0, "plant", 0.0, state))

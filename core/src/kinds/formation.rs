@@ -19,6 +19,7 @@ use super::{
 use crate::config::{ConfigError, Reader};
 use crate::graph::{trace_origin, Graph, NodeSpec};
 use crate::laws::formation::{AgentBlock, AgentMeasurement, FormationMrrc, FormationParams};
+use crate::laws::passivity::{Accepted, Arrival, LineReceiver, LineSender, Remedy};
 use crate::metrics::{norm, Series, SeriesSource};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
@@ -88,9 +89,13 @@ pub struct FormationSpec {
     /// q_m(0); `None`: the centroid of the q_md_i(0).
     pub q_m0: Option<Vec<f64>>,
     pub substeps: usize,
+    /// How the coordinator treats the agents' returning lines (`laws::passivity`).
+    #[serde(default)]
+    pub passivity: Remedy,
 }
 
-fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    let passivity = super::parse_remedy(r, cx)?;
     let agents = r
         .opt_strings("agents")?
         .ok_or_else(|| r.error("agents", "missing (expected the agents' plant nodes)"))?;
@@ -155,6 +160,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         gamma,
         q_m0,
         substeps,
+        passivity,
     }))
 }
 
@@ -262,13 +268,26 @@ impl KindSpec for FormationSpec {
         }
         check_reference_input(me, cx, n)
     }
+    fn wave_outputs(&self) -> Vec<String> {
+        self.agents.iter().map(|a| format!("wave_{a}")).collect()
+    }
+    fn wave_inputs(&self) -> &'static [&'static str] {
+        &["states"]
+    }
+    fn remedy(&self) -> Remedy {
+        self.passivity
+    }
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         let mut ctl = FormationMrrc::new(self.law(&g.nodes)?);
         ctl.substeps = self.substeps;
+        let (na, n) = (self.agents.len(), self.a_m.len());
         Ok(Box::new(FormationLogic {
             timing: LoopTiming::of(me),
             q_d: None,
-            meas: vec![None; self.agents.len()],
+            meas: vec![None; na],
+            lines: vec![LineReceiver::new(self.passivity); na],
+            sent: vec![LineSender::default(); na],
+            v: vec![DVector::zeros(n); na],
             ctl,
         }))
     }
@@ -284,17 +303,31 @@ pub struct FormationLogic {
     timing: LoopTiming,
     q_d: Option<DVector<f64>>,
     meas: Vec<Option<AgentMeasurement>>,
+    /// Per agent: its returning line (v_i decoded from each state as it
+    /// arrives), its outgoing line's energy, the v_i of this tick.
+    lines: Vec<LineReceiver>,
+    sent: Vec<LineSender>,
+    v: Vec<DVector<f64>>,
 }
 
 impl NodeLogic for FormationLogic {
+    /// The certificates of the agents' returning lines (inputs 1..=N).
+    fn report(&self) -> Value {
+        let lines: Vec<(usize, &LineReceiver)> =
+            self.lines.iter().enumerate().map(|(i, l)| (i + 1, l)).collect();
+        crate::laws::passivity::report(&lines)
+    }
     /// Safe action of the formation coordinator: a stale state of agent i
     /// (input i) makes its returning line empty (zero wave, as before its
     /// first sample), so no energy enters the reference through it; a stale
     /// reference keeps the last q_d.
     fn on_stale(&mut self, input: usize, stale: bool) {
-        if stale && input >= 1 {
-            if let Some(m) = self.meas.get_mut(input - 1) {
-                *m = None;
+        if input >= 1 {
+            if let Some(l) = self.lines.get_mut(input - 1) {
+                l.set_stale(stale);
+            }
+            if stale {
+                self.meas[input - 1] = None;
             }
         }
     }
@@ -307,18 +340,34 @@ impl NodeLogic for FormationLogic {
             (0, Body::Reference { q_d }) if q_d.len() == n => {
                 self.q_d = Some(DVector::from_vec(q_d.clone()));
             }
-            (i, Body::State { q, qd, w, .. })
+            (i, Body::State { q, qd, w, e, .. })
                 if i >= 1
                     && i <= self.meas.len()
                     && q.len() == n
                     && qd.len() == n
                     && w.len() == n =>
             {
-                self.meas[i - 1] = Some(AgentMeasurement {
-                    q: DVector::from_vec(q.clone()),
-                    qd: DVector::from_vec(qd.clone()),
-                    w: DVector::from_vec(w.clone()),
+                let a = i - 1;
+                // v_i = w - √(2 b_i) q̇ (4.12), (3.41), into agent i's line
+                let b = &self.ctl.params().agents[a].b;
+                for j in 0..n {
+                    self.v[a][j] = crate::laws::scattering::plant_return_wave(b[j], w[j], qd[j]);
+                }
+                let took = self.lines[a].accept(Arrival {
+                    seq: env.seq,
+                    stamp: env.stamp,
+                    arrival: env.due,
+                    energy: *e,
+                    wave: self.v[a].as_slice(),
                 });
+                // a remedy drops a reordered sample: its measurement too
+                if took == Accepted::Newest || self.lines[a].remedy() == Remedy::None {
+                    self.meas[a] = Some(AgentMeasurement {
+                        q: DVector::from_vec(q.clone()),
+                        qd: DVector::from_vec(qd.clone()),
+                        w: DVector::from_vec(w.clone()),
+                    });
+                }
             }
             (i, b) => {
                 return Err(format!(
@@ -338,8 +387,17 @@ impl NodeLogic for FormationLogic {
             .iter()
             .flat_map(|v| v.iter().copied())
             .collect();
-        let o = self.ctl.step(&q_d, &self.meas, self.timing.period);
+        // each v_i as its line delivers it (zero before its first sample
+        // and while stale: an empty line)
+        let h = self.timing.period;
+        let mut line = Vec::with_capacity(4 * self.lines.len());
+        for (l, v) in self.lines.iter_mut().zip(&mut self.v) {
+            let t = l.tick(h, v.as_mut_slice());
+            line.extend(l.line_values(&t));
+        }
+        let o = self.ctl.step_with_waves(&q_d, &self.v, h);
         for (i, w) in o.w_m.iter().enumerate() {
+            let sq: f64 = w.iter().map(|x| x * x).sum();
             out.push(Emit::Body {
                 port: i,
                 body: Body::Wave {
@@ -349,6 +407,7 @@ impl NodeLogic for FormationLogic {
                         .as_ref()
                         .map(|m| m.q.as_slice().to_vec())
                         .unwrap_or_default(),
+                    e: self.sent[i].send(sq, h),
                 },
             });
         }
@@ -360,6 +419,7 @@ impl NodeLogic for FormationLogic {
                 q_d: q_d.as_slice().to_vec(),
                 q_md,
                 tau_m: o.tau_m.iter().flat_map(|v| v.iter().copied()).collect(),
+                line,
             },
         });
     }

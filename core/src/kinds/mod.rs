@@ -93,6 +93,29 @@ pub struct KindEntry {
 pub struct ParseCtx<'a> {
     pub node: &'a str,
     pub read: &'a FileReader,
+    /// The graph's `[passivity] remedy`, the default of every wave line.
+    pub passivity: crate::laws::passivity::Remedy,
+}
+
+/// The remedy a receiving end applies to the wave lines it reads: its own
+/// `passivity = "..."`, else the graph's `[passivity] remedy`.
+pub fn parse_remedy(
+    r: &Reader,
+    cx: &ParseCtx,
+) -> Result<crate::laws::passivity::Remedy, ConfigError> {
+    use crate::laws::passivity::Remedy;
+    match r.opt_str("passivity")? {
+        None => Ok(cx.passivity),
+        Some(s) => Remedy::parse(&s).ok_or_else(|| {
+            r.error(
+                "passivity",
+                format!(
+                    "unknown remedy \"{s}\" (known: {})",
+                    Remedy::NAMES.join(", ")
+                ),
+            )
+        }),
+    }
 }
 
 /// What a kind's cross-check sees: every node of the graph and the located
@@ -153,6 +176,20 @@ pub trait KindSpec: AsJson + Debug + Send + Sync + 'static {
     /// [`crate::node::polls_inputs`].
     fn arrival_slack(&self, _me: &NodeSpec) -> f64 {
         0.0
+    }
+    /// Output ports whose samples are waves of a wave line: each carries
+    /// the sender's cumulative energy (`laws::passivity`).
+    fn wave_outputs(&self) -> Vec<String> {
+        Vec::new()
+    }
+    /// Input ports this kind reads as the receiving end of a wave line (a
+    /// list port: each of its keys), when their origin is a wave output.
+    fn wave_inputs(&self) -> &'static [&'static str] {
+        &[]
+    }
+    /// The remedy its wave inputs get (`passivity = "..."` or the graph's).
+    fn remedy(&self) -> crate::laws::passivity::Remedy {
+        crate::laws::passivity::Remedy::None
     }
     fn as_any(&self) -> &dyn Any;
 }

@@ -15,6 +15,7 @@ use super::{
 use crate::config::{ConfigError, Reader};
 use crate::graph::{trace_origin, Graph, NodeSpec};
 use crate::laws::mrrc::{CompensatorParams, DelayedPlant, Mrrc, MrrcParams};
+use crate::laws::passivity::{Accepted, Arrival, LineReceiver, LineSender, Remedy};
 use crate::metrics::{settle_times, Series, SeriesSource};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
@@ -51,10 +52,14 @@ pub struct MrrcSpec {
     pub plant: String,
     pub params: MrrcParams,
     pub substeps: usize,
+    /// How the controller treats the returning line (`laws::passivity`).
+    #[serde(default)]
+    pub passivity: Remedy,
 }
 
-fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let plant = r.str("plant")?;
+    let passivity = super::parse_remedy(r, cx)?;
     let b = r.f64("b")?;
     let a_m = r.vec_f64("a_m")?;
     let n = a_m.len();
@@ -90,6 +95,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         plant,
         params,
         substeps,
+        passivity,
     }))
 }
 
@@ -139,10 +145,19 @@ impl KindSpec for MrrcSpec {
         }
         check_reference_input(me, cx, n)
     }
+    fn wave_outputs(&self) -> Vec<String> {
+        vec!["wave".into()]
+    }
+    fn wave_inputs(&self) -> &'static [&'static str] {
+        &["state"]
+    }
+    fn remedy(&self) -> Remedy {
+        self.passivity
+    }
     fn build(&self, me: &NodeSpec, _g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         let mut m = Mrrc::new(self.params.clone()).map_err(|e| e.to_string())?;
         m.substeps = self.substeps;
-        Ok(Box::new(MrrcLogic::new(me, m)))
+        Ok(Box::new(MrrcLogic::new(me, m, self.passivity)))
     }
     fn as_any(&self) -> &dyn Any {
         self
@@ -168,20 +183,33 @@ pub struct MrrcLogic {
     timing: LoopTiming,
     q_d: Option<DVector<f64>>,
     plant: Option<DelayedPlant>,
+    /// The returning line (v decoded from each state as it arrives) and
+    /// the outgoing one's energy.
+    line: LineReceiver,
+    sent: LineSender,
+    v: DVector<f64>,
 }
 
 impl MrrcLogic {
-    pub fn new(spec: &NodeSpec, ctl: Mrrc) -> Self {
+    pub fn new(spec: &NodeSpec, ctl: Mrrc, remedy: Remedy) -> Self {
+        let n = ctl.dof();
         Self {
             ctl,
             timing: LoopTiming::of(spec),
             q_d: None,
             plant: None,
+            line: LineReceiver::new(remedy),
+            sent: LineSender::default(),
+            v: DVector::zeros(n),
         }
     }
 }
 
 impl NodeLogic for MrrcLogic {
+    /// The certificate of the returning line (input 1).
+    fn report(&self) -> Value {
+        crate::laws::passivity::report(&[(1, &self.line)])
+    }
     /// Safe action of the MRRC controller: when the plant's state (its
     /// input 1) goes stale, the line from the plant is treated as empty, as
     /// before its first sample: v(t - T1) = 0 and no compensation. A zero
@@ -189,8 +217,8 @@ impl NodeLogic for MrrcLogic {
     /// the line does; the reference model keeps tracking q_d. A stale
     /// reference (input 0) keeps the last q_d (a set-point, safe to hold).
     fn on_stale(&mut self, input: usize, stale: bool) {
-        if stale && input == 1 {
-            self.plant = None;
+        if input == 1 {
+            self.line.set_stale(stale);
         }
     }
     fn timing(&self) -> Option<LoopTiming> {
@@ -203,7 +231,25 @@ impl NodeLogic for MrrcLogic {
                 Some(held) => held.copy_from_slice(q_d),
                 None => self.q_d = Some(DVector::from_column_slice(q_d)),
             },
-            (1, Body::State { q, qd, w, .. }) if q.len() == n && qd.len() == n && w.len() == n => {
+            (1, Body::State { q, qd, w, e, .. })
+                if q.len() == n && qd.len() == n && w.len() == n =>
+            {
+                // the returning wave v = w - √(2b) q̇ (3.11), (3.41), into the line
+                let b = self.ctl.params().b;
+                for i in 0..n {
+                    self.v[i] = crate::laws::scattering::plant_return_wave(b, w[i], qd[i]);
+                }
+                let took = self.line.accept(Arrival {
+                    seq: env.seq,
+                    stamp: env.stamp,
+                    arrival: env.due,
+                    energy: *e,
+                    wave: self.v.as_slice(),
+                });
+                // a remedy drops a reordered sample: its measurement too
+                if took == Accepted::Stale && self.line.remedy() != Remedy::None {
+                    return Ok(());
+                }
                 // into the held sample's buffers: a measurement allocates nothing
                 match &mut self.plant {
                     Some(p) => {
@@ -241,20 +287,21 @@ impl NodeLogic for MrrcLogic {
             c.q_md.as_slice().to_vec(),
             c.energy.as_slice().to_vec(),
         );
-        let o = match &self.q_d {
-            Some(q_d) => self.ctl.step(q_d, self.plant.as_ref(), self.timing.period),
-            None => {
-                let held = self.ctl.q_m.clone();
-                self.ctl
-                    .step(&held, self.plant.as_ref(), self.timing.period)
-            }
-        };
+        // v(t - T1) as the line delivers it; nothing before the first
+        // sample or while stale: an empty line, v = 0, no compensation
+        let h = self.timing.period;
+        let tick = self.line.tick(h, self.v.as_mut_slice());
+        let plant = if tick.some { self.plant.as_ref() } else { None };
+        let q_d_now = self.q_d.clone().unwrap_or_else(|| self.ctl.q_m.clone());
+        let o = self.ctl.step_with_wave(&q_d_now, plant, self.v.clone(), h);
+        let sq: f64 = o.w_m.iter().map(|x| x * x).sum();
         out.push(Emit::Body {
             port: 0,
             body: Body::Wave {
                 w: o.w_m.data.into(),
                 b: vec![self.ctl.params().b],
                 q_hat: Vec::new(),
+                e: self.sent.send(sq, h),
             },
         });
         out.push(Emit::Body {
@@ -267,6 +314,7 @@ impl NodeLogic for MrrcLogic {
                 v: o.v.data.into(),
                 v_m: o.v_m.data.into(),
                 energy,
+                line: self.line.line_values(&tick).to_vec(),
             },
         });
     }
@@ -342,6 +390,8 @@ mod tests {
                 w: vec![0.5, 0.6],
                 b: vec![0.3],
                 f: vec![0.0, 0.0],
+                e: 0.0,
+                line: vec![],
             },
         );
         l.on_message(0.0, 1, &state).unwrap();

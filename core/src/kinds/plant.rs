@@ -7,6 +7,7 @@ use super::{from_json, own_ports, Kind, KindEntry, KindSpec, ParseCtx, PortDecl}
 use crate::config::{ConfigError, Reader};
 use crate::dynamics::{ModelSpec, Rk4Plant, Wall};
 use crate::graph::{Graph, NodeSpec};
+use crate::laws::passivity::{Arrival, LineReceiver, LineSender, Remedy};
 use crate::laws::scattering;
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
@@ -40,6 +41,9 @@ pub struct PlantSpec {
     /// How the commanded generalized force reaches a model with an input
     /// map B(q) (the omni-wheels of (4.29)).
     pub input_map: InputMap,
+    /// How the plant treats the wave line it reads (`laws::passivity`).
+    #[serde(default)]
+    pub passivity: Remedy,
 }
 
 /// Actuation of a model whose input enters through B(q).
@@ -57,8 +61,9 @@ pub enum InputMap {
     Exact,
 }
 
-fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let model = ModelSpec::parse(r, "model")?;
+    let passivity = super::parse_remedy(r, cx)?;
     let m = model.build().map_err(|e| r.error("model", e.to_string()))?;
     let (n, rho) = (m.dof(), m.rho());
     let name = &model.name;
@@ -103,6 +108,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         substeps,
         wall,
         input_map,
+        passivity,
     }))
 }
 
@@ -140,21 +146,45 @@ impl KindSpec for PlantSpec {
     fn input_ports(&self) -> Vec<PortDecl> {
         vec![PortDecl::one("command")]
     }
-    fn build(&self, me: &NodeSpec, _g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
-        Ok(Box::new(PlantLogic::new(me, self)?))
+    fn wave_outputs(&self) -> Vec<String> {
+        vec!["state".into()]
+    }
+    fn wave_inputs(&self) -> &'static [&'static str] {
+        &["command"]
+    }
+    fn remedy(&self) -> Remedy {
+        self.passivity
+    }
+    fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
+        let mut l = PlantLogic::new(me, self)?;
+        // fed by a wave line: its receiving end from the start, so every
+        // state carries the line's figures (a fixed shape)
+        if crate::graph::wave_lines(&g.nodes)
+            .iter()
+            .any(|w| w.receiver == me.name)
+        {
+            l.line = Some(LineReceiver::new(self.passivity));
+        }
+        Ok(Box::new(l))
     }
     fn as_any(&self) -> &dyn Any {
         self
     }
 }
 
-/// The plant: applies the latest input (zero-order hold) and publishes its
-/// state with the applied wave echoed.
+/// The plant: applies the latest input (zero-order hold, or what the wave
+/// line's remedy gives) and publishes its state with the applied wave
+/// echoed.
 pub struct PlantLogic {
     plant: Rk4Plant,
     timing: LoopTiming,
     tau: DVector<f64>,
     w: DVector<f64>,
+    /// The wave line in (`None` until a wave arrives: a plant driven by
+    /// torques has none) and the returning line's energy out.
+    line: Option<LineReceiver>,
+    remedy: Remedy,
+    sent: LineSender,
     /// Impedance per coordinate of the applied wave (0 before any).
     b: Vec<f64>,
     wall: Option<Wall>,
@@ -178,6 +208,9 @@ impl PlantLogic {
             timing: LoopTiming::of(spec),
             tau: DVector::zeros(n),
             w: DVector::zeros(n),
+            line: None,
+            remedy: p.passivity,
+            sent: LineSender::default(),
             b: vec![0.0; n],
             wall: p.wall.clone(),
             map: match p.input_map {
@@ -190,6 +223,13 @@ impl PlantLogic {
 }
 
 impl NodeLogic for PlantLogic {
+    /// The certificate of the wave line the plant reads, if it reads one.
+    fn report(&self) -> serde_json::Value {
+        match &self.line {
+            Some(l) => crate::laws::passivity::report(&[(0, l)]),
+            None => serde_json::Value::Null,
+        }
+    }
     fn timing(&self) -> Option<LoopTiming> {
         Some(self.timing)
     }
@@ -197,6 +237,9 @@ impl NodeLogic for PlantLogic {
     /// (zero torque, zero wave) until a command arrives again, instead of
     /// holding a command that may be arbitrarily old.
     fn on_stale(&mut self, _input: usize, stale: bool) {
+        if let Some(l) = &mut self.line {
+            l.set_stale(stale);
+        }
         if stale {
             let n = self.plant.model.dof();
             self.tau = DVector::zeros(n);
@@ -206,7 +249,7 @@ impl NodeLogic for PlantLogic {
     fn on_message(&mut self, _now: f64, _input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.plant.model.dof();
         match &env.body {
-            Body::Wave { w, b, q_hat } => {
+            Body::Wave { w, b, q_hat, e } => {
                 if w.len() != n {
                     return Err(format!(
                         "wave with {} entries for a {n}-coordinate plant",
@@ -222,13 +265,20 @@ impl NodeLogic for PlantLogic {
                         q_hat.len()
                     ));
                 }
-                // into the held buffers (w, b, tau have n entries from the
-                // start): a wave allocates nothing
-                self.w.copy_from_slice(w);
+                // the line decides what is applied at the tick (w, b, tau
+                // have n entries from the start: a wave allocates nothing)
+                let remedy = self.remedy;
+                self.line
+                    .get_or_insert_with(|| LineReceiver::new(remedy))
+                    .accept(Arrival {
+                        seq: env.seq,
+                        stamp: env.stamp,
+                        arrival: env.due,
+                        energy: *e,
+                        wave: w,
+                    });
                 for j in 0..n {
                     self.b[j] = scattering::impedance(b, j);
-                    // (3.10), (4.11), per coordinate
-                    self.tau[j] = scattering::plant_tau(self.b[j], self.w[j]);
                 }
                 if !q_hat.is_empty() {
                     self.q_hat = Some(DVector::from_column_slice(q_hat));
@@ -255,8 +305,25 @@ impl NodeLogic for PlantLogic {
         Ok(())
     }
     fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
+        let h = self.timing.period;
+        // the wave applied over this period: the line's output
+        let line = self.line.as_mut().map(|l| {
+            let t = l.tick(h, self.w.as_mut_slice());
+            for j in 0..self.w.len() {
+                // (3.10), (4.11), per coordinate
+                self.tau[j] = scattering::plant_tau(self.b[j], self.w[j]);
+            }
+            l.line_values(&t).to_vec()
+        });
         let s = &self.plant.state;
         let n = s.q.len();
+        // the returning wave v = w - √(2b) q̇ (3.11) enters its line now
+        let e = if line.is_some() {
+            let sq = scattering::return_wave_power(&self.b, self.w.as_slice(), s.qd.as_slice());
+            self.sent.send(sq, h)
+        } else {
+            0.0
+        };
         // the force sensor reads the environment's reaction at the sample time
         let f = self
             .wall
@@ -271,6 +338,8 @@ impl NodeLogic for PlantLogic {
                 w: self.w.as_slice().to_vec(),
                 b: self.b.clone(),
                 f: f.as_slice().to_vec(),
+                e,
+                line: line.unwrap_or_default(),
             },
         });
         let tau = self.tau.clone();

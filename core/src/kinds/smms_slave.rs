@@ -402,6 +402,8 @@ impl NodeLogic for SmmsSlaveLogic {
                 w: vec![],
                 b: vec![],
                 f: vec![],
+                e: 0.0,
+                line: vec![],
             },
         });
         out.push(Emit::Body {

@@ -13,6 +13,7 @@ use super::{
 use crate::config::{ConfigError, Reader};
 use crate::dynamics::{ModelSpec, Rk4Plant};
 use crate::graph::{Graph, NodeSpec};
+use crate::laws::passivity::{Accepted, Arrival, LineReceiver, LineSender, Remedy};
 use crate::laws::teleop::{pbc_torque, r_of, scatter_joints, Impedance, ImpedanceLaw, Operator};
 use crate::metrics::{diff, norm, Series, SeriesSource};
 use crate::msg::{Body, Envelope};
@@ -55,10 +56,14 @@ pub struct TeleopMasterSpec {
     pub impedance: Impedance,
     pub operator: Operator,
     pub substeps: usize,
+    /// How the master treats the slave's wave line (`laws::passivity`).
+    #[serde(default)]
+    pub passivity: Remedy,
 }
 
-fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let model = ModelSpec::parse(r, "model")?;
+    let passivity = super::parse_remedy(r, cx)?;
     let n = model
         .build()
         .map_err(|e| r.error("model", e.to_string()))?
@@ -178,6 +183,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         },
         operator,
         substeps,
+        passivity,
     }))
 }
 
@@ -190,6 +196,15 @@ impl KindSpec for TeleopMasterSpec {
     }
     fn input_ports(&self) -> Vec<PortDecl> {
         vec![PortDecl::one("wave")]
+    }
+    fn wave_outputs(&self) -> Vec<String> {
+        vec!["wave".into()]
+    }
+    fn wave_inputs(&self) -> &'static [&'static str] {
+        &["wave"]
+    }
+    fn remedy(&self) -> Remedy {
+        self.passivity
     }
     fn build(&self, me: &NodeSpec, _g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         Ok(Box::new(TeleopMasterLogic::new(me, self)?))
@@ -233,8 +248,11 @@ pub struct TeleopMasterLogic {
     impedance: Impedance,
     operator: Operator,
     b: Vec<f64>,
-    /// The last wave from the slave; None until the first one arrives.
-    v_m: Option<Vec<f64>>,
+    /// The slave's wave line (what is applied of v_m each tick) and the
+    /// outgoing line's energy.
+    line: LineReceiver,
+    sent: LineSender,
+    v_m: Vec<f64>,
     /// The slave's wave is stale: brake (see `on_stale`).
     wave_stale: bool,
     f_remote: Vec<f64>,
@@ -256,7 +274,9 @@ impl TeleopMasterLogic {
             b: m.impedance.b_free.clone(),
             impedance: m.impedance.clone(),
             operator: m.operator.clone(),
-            v_m: None,
+            line: LineReceiver::new(m.passivity),
+            sent: LineSender::default(),
+            v_m: vec![0.0; n],
             wave_stale: false,
             f_remote: vec![0.0; n],
             timing: LoopTiming::of(spec),
@@ -265,6 +285,10 @@ impl TeleopMasterLogic {
 }
 
 impl NodeLogic for TeleopMasterLogic {
+    /// The certificate of the slave's wave line (input 0).
+    fn report(&self) -> Value {
+        crate::laws::passivity::report(&[(0, &self.line)])
+    }
     fn timing(&self) -> Option<LoopTiming> {
         Some(self.timing)
     }
@@ -274,6 +298,7 @@ impl NodeLogic for TeleopMasterLogic {
     /// remote force is displayed, never one that is arbitrarily old.
     fn on_stale(&mut self, _input: usize, stale: bool) {
         self.wave_stale = stale;
+        self.line.set_stale(stale);
         if stale {
             self.f_remote.iter_mut().for_each(|f| *f = 0.0);
         }
@@ -281,9 +306,18 @@ impl NodeLogic for TeleopMasterLogic {
     fn on_message(&mut self, _now: f64, _input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.b.len();
         match &env.body {
-            Body::TeleopWave { wave, force, .. } if wave.len() == n && force.len() == n => {
-                self.v_m = Some(wave.clone());
-                self.f_remote = force.clone();
+            Body::TeleopWave { wave, force, e, .. } if wave.len() == n && force.len() == n => {
+                let took = self.line.accept(Arrival {
+                    seq: env.seq,
+                    stamp: env.stamp,
+                    arrival: env.due,
+                    energy: *e,
+                    wave,
+                });
+                // a remedy drops a reordered sample, its force reading too
+                if took == Accepted::Newest || self.line.remedy() == Remedy::None {
+                    self.f_remote.copy_from_slice(force);
+                }
                 Ok(())
             }
             other => Err(format!(
@@ -299,7 +333,13 @@ impl NodeLogic for TeleopMasterLogic {
         let brake = self
             .wave_stale
             .then(|| crate::laws::teleop::at_rest_waves(&self.b, q.as_slice(), &self.lambda));
-        let (tau, u) = scatter_joints(&self.b, brake.as_deref().or(self.v_m.as_deref()), &r);
+        // v_m as the line delivers it this tick (None: the start-up mirror)
+        let h = self.timing.period;
+        let tick = self.line.tick(h, &mut self.v_m);
+        let arriving = tick.some.then_some(self.v_m.as_slice());
+        let (tau, u) = scatter_joints(&self.b, brake.as_deref().or(arriving), &r);
+        let sq: f64 = u.iter().map(|x| x * x).sum();
+        let e = self.sent.send(sq, h);
         let f_h = self.operator.force(t, &q, &qd);
         out.push(Emit::Body {
             port: 0,
@@ -307,6 +347,7 @@ impl NodeLogic for TeleopMasterLogic {
                 wave: u,
                 b: self.b.clone(),
                 force: vec![0.0; n],
+                e,
             },
         });
         out.push(Emit::Body {
@@ -318,6 +359,7 @@ impl NodeLogic for TeleopMasterLogic {
                 tau: tau.clone(),
                 b: self.b.clone(),
                 f_remote: self.f_remote.clone(),
+                line: self.line.line_values(&tick).to_vec(),
             },
         });
         // (5.16), driven by the contact force as it arrived, f_s(t - T_s)

@@ -12,6 +12,7 @@ use super::{
 use crate::config::{ConfigError, Reader};
 use crate::dynamics::{LagrangianModel, ModelSpec};
 use crate::graph::{Graph, NodeSpec};
+use crate::laws::passivity::{Accepted, Arrival, LineReceiver, LineSender, Remedy};
 use crate::laws::teleop::{pbc_torque, r_of, scatter_joints};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
@@ -41,10 +42,14 @@ pub struct TeleopSlaveSpec {
     /// The slave controller's model of its robot, for (5.4).
     pub model: ModelSpec,
     pub lambda: Vec<f64>,
+    /// How the slave treats the master's wave line (`laws::passivity`).
+    #[serde(default)]
+    pub passivity: Remedy,
 }
 
-fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let model = ModelSpec::parse(r, "model")?;
+    let passivity = super::parse_remedy(r, cx)?;
     let n = model
         .build()
         .map_err(|e| r.error("model", e.to_string()))?
@@ -56,6 +61,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         master,
         model,
         lambda,
+        passivity,
     }))
 }
 
@@ -101,6 +107,15 @@ impl KindSpec for TeleopSlaveSpec {
         }
         Ok(())
     }
+    fn wave_outputs(&self) -> Vec<String> {
+        vec!["wave".into()]
+    }
+    fn wave_inputs(&self) -> &'static [&'static str] {
+        &["wave"]
+    }
+    fn remedy(&self) -> Remedy {
+        self.passivity
+    }
     /// b_s starts from the master's b_free until the first wave arrives.
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         let m = self
@@ -124,8 +139,11 @@ pub struct TeleopSlaveLogic {
     model: Box<dyn LagrangianModel>,
     lambda: Vec<f64>,
     b: Vec<f64>,
-    /// The last wave from the master; None until the first one arrives.
-    u_s: Option<Vec<f64>>,
+    /// The master's wave line (what is applied of u_s each tick) and the
+    /// returning line's energy.
+    line: LineReceiver,
+    sent: LineSender,
+    u_s: Vec<f64>,
     /// The master's wave is stale: brake (see `on_stale`).
     wave_stale: bool,
     state: Option<(DVector<f64>, DVector<f64>, Vec<f64>)>,
@@ -139,7 +157,9 @@ impl TeleopSlaveLogic {
             model,
             lambda: c.lambda.clone(),
             b: b0.to_vec(),
-            u_s: None,
+            line: LineReceiver::new(c.passivity),
+            sent: LineSender::default(),
+            u_s: vec![0.0; b0.len()],
             wave_stale: false,
             state: None,
             timing: LoopTiming::of(spec),
@@ -148,13 +168,20 @@ impl TeleopSlaveLogic {
 }
 
 impl NodeLogic for TeleopSlaveLogic {
+    /// The certificate of the master's wave line (input 0).
+    fn report(&self) -> serde_json::Value {
+        crate::laws::passivity::report(&[(0, &self.line)])
+    }
     /// Safe action of the teleoperation slave: while the master's wave
     /// (input 0) is stale, the slave acts as if its partner were at rest
     /// where the slave is (`at_rest_waves`): τ = -b q̇/2, a brake; a stale
     /// robot state (input 1) commands zero torque until it returns.
     fn on_stale(&mut self, input: usize, stale: bool) {
         match input {
-            0 => self.wave_stale = stale,
+            0 => {
+                self.wave_stale = stale;
+                self.line.set_stale(stale);
+            }
             _ if stale => self.state = None,
             _ => {}
         }
@@ -165,12 +192,22 @@ impl NodeLogic for TeleopSlaveLogic {
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
         let n = self.b.len();
         match (input, &env.body) {
-            (0, Body::TeleopWave { wave, b, .. }) if wave.len() == n && b.len() == n => {
+            (0, Body::TeleopWave { wave, b, e, .. }) if wave.len() == n && b.len() == n => {
                 if b.iter().any(|x| *x <= 0.0) {
                     return Err(format!("wave impedance {b:?} must be > 0"));
                 }
-                self.u_s = Some(wave.clone());
-                self.b = b.clone();
+                let took = self.line.accept(Arrival {
+                    seq: env.seq,
+                    stamp: env.stamp,
+                    arrival: env.due,
+                    energy: *e,
+                    wave,
+                });
+                // b_s = b_m(t - T_m) of the sample applied: a remedy drops
+                // a reordered one, its impedance too
+                if took == Accepted::Newest || self.line.remedy() == Remedy::None {
+                    self.b.copy_from_slice(b);
+                }
             }
             (1, Body::State { q, qd, f, .. }) if q.len() == n && qd.len() == n && f.len() == n => {
                 self.state = Some((
@@ -190,6 +227,11 @@ impl NodeLogic for TeleopSlaveLogic {
     }
     fn on_tick(&mut self, _t: f64, out: &mut Vec<Emit>) {
         let n = self.b.len();
+        let h = self.timing.period;
+        // u_s as the line delivers it this tick (None: before the first
+        // wave, the start-up mirror of `scatter_joints`; while stale, the brake)
+        let tick = self.line.tick(h, &mut self.u_s);
+        let line = self.line.line_values(&tick).to_vec();
         let Some((q, qd, f)) = self.state.clone() else {
             out.push(Emit::Body {
                 port: 0,
@@ -201,7 +243,10 @@ impl NodeLogic for TeleopSlaveLogic {
         let brake = self
             .wave_stale
             .then(|| crate::laws::teleop::at_rest_waves(&self.b, q.as_slice(), &self.lambda));
-        let (tau, v) = scatter_joints(&self.b, brake.as_deref().or(self.u_s.as_deref()), &r);
+        let arriving = tick.some.then_some(self.u_s.as_slice());
+        let (tau, v) = scatter_joints(&self.b, brake.as_deref().or(arriving), &r);
+        let sq: f64 = v.iter().map(|x| x * x).sum();
+        let e = self.sent.send(sq, h);
         let tau_bar = pbc_torque(
             self.model.as_ref(),
             &q,
@@ -221,6 +266,7 @@ impl NodeLogic for TeleopSlaveLogic {
                 wave: v,
                 b: self.b.clone(),
                 force: f.clone(),
+                e,
             },
         });
         out.push(Emit::Body {
@@ -232,6 +278,7 @@ impl NodeLogic for TeleopSlaveLogic {
                 tau,
                 b: self.b.clone(),
                 f_remote: vec![0.0; n],
+                line,
             },
         });
     }
@@ -276,6 +323,8 @@ mod tests {
                 w: vec![],
                 b: vec![],
                 f: vec![0.0],
+                e: 0.0,
+                line: vec![],
             },
         );
         let wave = Envelope::new(
@@ -286,6 +335,7 @@ mod tests {
                 wave: vec![3.0],
                 b: vec![10.0],
                 force: vec![0.0],
+                e: 0.0,
             },
         );
         // the reference: no wave yet
@@ -322,6 +372,7 @@ mod tests {
             wave: crate::laws::teleop::at_rest_waves(&[10.0], &[0.5], &lambda),
             b: vec![10.0],
             force: vec![0.0],
+            e: 0.0,
         };
         rest.on_message(0.0, 0, &w0).unwrap();
         out.clear();

@@ -130,6 +130,18 @@ impl FormationMrrc {
         let v_m: Vec<DVector<f64>> = (0..n_agents)
             .map(|i| self.returning_wave(i, plants.get(i).and_then(Option::as_ref)))
             .collect();
+        self.step_with_waves(q_d, &v_m, dt)
+    }
+
+    /// [`FormationMrrc::step`] with each agent's returning wave v_i given
+    /// as the receiving end of its line delivers it (`laws::passivity`).
+    pub fn step_with_waves(
+        &mut self,
+        q_d: &DVector<f64>,
+        v_m: &[DVector<f64>],
+        dt: f64,
+    ) -> FormationOutput {
+        let n_agents = self.p.agents.len();
         let tau_m: Vec<DVector<f64>> = (0..n_agents)
             .map(|i| self.tau_i(i, &self.q_m, &self.qd_m, &self.q_md[i], &v_m[i]))
             .collect();
@@ -141,7 +153,7 @@ impl FormationMrrc {
                 })
             })
             .collect();
-        self.integrate(q_d, &v_m, dt);
+        self.integrate(q_d, v_m, dt);
         FormationOutput { w_m, tau_m }
     }
 

@@ -4,6 +4,7 @@
 pub mod avoidance;
 pub mod formation;
 pub mod mrrc;
+pub mod passivity;
 pub mod scattering;
 pub mod smms;
 pub mod teleop;

@@ -237,13 +237,26 @@ impl Mrrc {
         plant: Option<&DelayedPlant>,
         dt: f64,
     ) -> MrrcOutput {
-        let n = self.dof();
-        let b = self.p.b;
         // Before the first measurement arrives the line from the plant is
         // still empty: v(t - T1) = 0 (zero initial channel state).
         let v = plant
             .map(|p| self.returning_wave(p))
-            .unwrap_or_else(|| DVector::zeros(n));
+            .unwrap_or_else(|| DVector::zeros(self.dof()));
+        self.step_with_wave(q_d, plant, v, dt)
+    }
+
+    /// [`Mrrc::step`] with the returning wave given: v as the receiving
+    /// end of the line delivers it (`laws::passivity`: a remedy may have
+    /// scaled it), the plant's measurement for the compensator.
+    pub fn step_with_wave(
+        &mut self,
+        q_d: &DVector<f64>,
+        plant: Option<&DelayedPlant>,
+        v: DVector<f64>,
+        dt: f64,
+    ) -> MrrcOutput {
+        let n = self.dof();
+        let b = self.p.b;
         let mut compensating = vec![false; n];
         let v_m = match (&self.p.compensator, plant) {
             (Some(c), Some(p)) => {

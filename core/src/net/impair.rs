@@ -34,6 +34,16 @@ pub enum DelayModel {
 }
 
 impl DelayModel {
+    /// The model's name in a graph file.
+    pub fn name(&self) -> &'static str {
+        match self {
+            DelayModel::Constant(_) => "constant",
+            DelayModel::Sine { .. } => "sine",
+            DelayModel::Walk { .. } => "walk",
+            DelayModel::Trace { .. } => "trace",
+        }
+    }
+
     /// The smallest base delay the model can give (s).
     pub fn min_delay(&self) -> f64 {
         match self {

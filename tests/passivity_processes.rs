@@ -1,0 +1,80 @@
+//! Passivity of the wave lines with real processes (`lagnet run`): the
+//! Chapter 3 manipulator under sinusoidal delays, once per remedy. Without a
+//! remedy the lines generate energy and the verdict says so; with each
+//! remedy both lines stay passive, and the certificate is the one `sim`
+//! computes for the same graph.
+
+mod common;
+use common::*;
+
+const SINE: [&str; 6] = [
+    "--set",
+    "net.routes.0.delay={model=\"sine\",base=0.5,amplitude=0.3,frequency=0.1}",
+    "--set",
+    "net.routes.1.delay={model=\"sine\",base=1.0,amplitude=0.5,frequency=0.07}",
+    "--duration",
+    "30",
+];
+
+fn certificate(mode: &str, remedy: &str) -> serde_json::Value {
+    let dir = scratch(&format!("passivity-{mode}-{remedy}"));
+    let g = graph("mrrc_manipulator.toml");
+    let set = format!("passivity.remedy=\"{remedy}\"");
+    let args = [
+        &[mode, g.as_str(), "--no-record", "--out", dir.to_str().unwrap(), "--set", &set][..],
+        &SINE[..],
+    ]
+    .concat();
+    let out = run(&args);
+    assert!(
+        out.status.success(),
+        "{mode} {remedy}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = summary(&dir);
+    if mode == "run" {
+        assert_graph_processes(&s);
+        assert_clean(s["run_id"].as_str().unwrap());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    s
+}
+
+#[test]
+fn each_remedy_keeps_the_lines_passive_in_a_real_run() {
+    let _l = graph_lock();
+    let plain = certificate("run", "none");
+    assert_eq!(plain["passivity"]["passive"], false, "{}", plain["passivity"]);
+    let reasons = plain["verdict"]["reasons"].to_string();
+    assert!(reasons.contains("generated energy"), "{reasons}");
+    for remedy in ["tv-gain", "energy-limit"] {
+        let r = certificate("run", remedy);
+        let p = &r["passivity"];
+        assert_eq!(p["passive"], true, "{remedy}: {p}");
+        assert!(
+            !r["verdict"]["reasons"].to_string().contains("generated energy"),
+            "{remedy}: {}",
+            r["verdict"]
+        );
+        // the processes compute what sim computes: same samples, same decisions
+        let s = certificate("sim", remedy);
+        for (a, b) in p["lines"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(s["passivity"]["lines"].as_array().unwrap())
+        {
+            assert_eq!(a["from"], b["from"]);
+            assert!(a["dissipated"].as_f64().unwrap() > 0.0, "{remedy}: {a}");
+            let (da, db) = (
+                a["dissipated"].as_f64().unwrap(),
+                b["dissipated"].as_f64().unwrap(),
+            );
+            assert!(
+                (da - db).abs() <= 0.02 * db.abs() + 1e-9,
+                "{remedy} {}: dissipated {da} in run, {db} in sim",
+                a["from"]
+            );
+        }
+    }
+}
