@@ -216,7 +216,7 @@ fn main() -> Result<(), String> {
     let wall = t0.elapsed().as_secs_f64();
     let mut md = format!(
         "# Passivity grid\n\n{} runs in `sim` ({} conditions x {} remedies x {} scenarios) in {wall:.1} s of wall time ({jobs} threads).\n\
-         Per line (forward, return in the graph's receiver order): E_rx min = the minimum over the run of the energy received minus the energy output at the receiving end (J; negative = the line generated energy); passive = every line >= -epsilon; dissipated = the energy the remedies took out (J, both lines).\n",
+         Per line (in the graph's receiver order): E min = the minimum over the run of the line's stored energy, energy sent minus energy output at the receiving end, at every receiver tick (J; negative: the line generated energy); passive = every line >= -epsilon; dissipated = the energy the remedies took out (J, both lines).\n",
         work.len(),
         CONDITIONS.len(),
         REMEDIES.len(),
@@ -224,7 +224,7 @@ fn main() -> Result<(), String> {
     );
     let mut rows_json = Vec::new();
     for (s, cols) in SCENARIOS {
-        md.push_str(&format!("\n## {s}\n\n| condition | remedy | E_rx min, line 1 | E_rx min, line 2 | passive | dissipated |"));
+        md.push_str(&format!("\n## {s}\n\n| condition | remedy | E min, line 1 | E min, line 2 | passive | dissipated |"));
         for (c, _) in cols.iter() {
             md.push_str(&format!(" {c} |"));
         }

@@ -378,7 +378,7 @@ impl NodeLogic for FormationLogic {
         }
         Ok(())
     }
-    fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
+    fn on_tick(&mut self, now: f64, out: &mut Vec<Emit>) {
         let q_d = self.q_d.clone().unwrap_or_else(|| self.ctl.q_m.clone());
         let (q_m, qd_m) = (self.ctl.q_m.clone(), self.ctl.qd_m.clone());
         let q_md: Vec<f64> = self
@@ -392,7 +392,7 @@ impl NodeLogic for FormationLogic {
         let h = self.timing.period;
         let mut line = Vec::with_capacity(4 * self.lines.len());
         for (l, v) in self.lines.iter_mut().zip(&mut self.v) {
-            let t = l.tick(h, v.as_mut_slice());
+            let t = l.tick(now, h, v.as_mut_slice());
             line.extend(l.line_values(&t));
         }
         let o = self.ctl.step_with_waves(&q_d, &self.v, h);

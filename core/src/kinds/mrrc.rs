@@ -276,7 +276,7 @@ impl NodeLogic for MrrcLogic {
         }
         Ok(())
     }
-    fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
+    fn on_tick(&mut self, now: f64, out: &mut Vec<Emit>) {
         // The monitor records the state the step starts from; until the
         // first reference arrives the model holds its own state.
         let c = &self.ctl;
@@ -290,7 +290,7 @@ impl NodeLogic for MrrcLogic {
         // v(t - T1) as the line delivers it; nothing before the first
         // sample or while stale: an empty line, v = 0, no compensation
         let h = self.timing.period;
-        let tick = self.line.tick(h, self.v.as_mut_slice());
+        let tick = self.line.tick(now, h, self.v.as_mut_slice());
         let plant = if tick.some { self.plant.as_ref() } else { None };
         let q_d_now = self.q_d.clone().unwrap_or_else(|| self.ctl.q_m.clone());
         let o = self.ctl.step_with_wave(&q_d_now, plant, self.v.clone(), h);

@@ -304,11 +304,11 @@ impl NodeLogic for PlantLogic {
         }
         Ok(())
     }
-    fn on_tick(&mut self, _now: f64, out: &mut Vec<Emit>) {
+    fn on_tick(&mut self, now: f64, out: &mut Vec<Emit>) {
         let h = self.timing.period;
         // the wave applied over this period: the line's output
         let line = self.line.as_mut().map(|l| {
-            let t = l.tick(h, self.w.as_mut_slice());
+            let t = l.tick(now, h, self.w.as_mut_slice());
             for j in 0..self.w.len() {
                 // (3.10), (4.11), per coordinate
                 self.tau[j] = scattering::plant_tau(self.b[j], self.w[j]);

@@ -335,7 +335,7 @@ impl NodeLogic for TeleopMasterLogic {
             .then(|| crate::laws::teleop::at_rest_waves(&self.b, q.as_slice(), &self.lambda));
         // v_m as the line delivers it this tick (None: the start-up mirror)
         let h = self.timing.period;
-        let tick = self.line.tick(h, &mut self.v_m);
+        let tick = self.line.tick(t, h, &mut self.v_m);
         let arriving = tick.some.then_some(self.v_m.as_slice());
         let (tau, u) = scatter_joints(&self.b, brake.as_deref().or(arriving), &r);
         let sq: f64 = u.iter().map(|x| x * x).sum();

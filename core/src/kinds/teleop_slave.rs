@@ -225,12 +225,12 @@ impl NodeLogic for TeleopSlaveLogic {
         }
         Ok(())
     }
-    fn on_tick(&mut self, _t: f64, out: &mut Vec<Emit>) {
+    fn on_tick(&mut self, t: f64, out: &mut Vec<Emit>) {
         let n = self.b.len();
         let h = self.timing.period;
         // u_s as the line delivers it this tick (None: before the first
         // wave, the start-up mirror of `scatter_joints`; while stale, the brake)
-        let tick = self.line.tick(h, &mut self.u_s);
+        let tick = self.line.tick(t, h, &mut self.u_s);
         let line = self.line.line_values(&tick).to_vec();
         let Some((q, qd, f)) = self.state.clone() else {
             out.push(Emit::Body {

@@ -156,9 +156,16 @@ pub struct DelayStats {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LineCertificate {
     pub remedy: Remedy,
-    /// Minimum over the run of E_rx = e_received - e_output (J), checked
-    /// after every tick's output.
+    /// Minimum over the run of the line's stored energy E(t) = energy sent
+    /// by t - energy output by t (J), at every receiver tick, with the
+    /// energy sent known from the samples that arrived later (a lower
+    /// bound: a sample counts from the end of its hold, lost ones not at
+    /// all). E ≥ -epsilon: the line is passive.
     pub min_stored: f64,
+    /// Minimum over the run of E_rx = energy received - energy output (J),
+    /// after every tick: the receiver's own online view (energy in flight
+    /// not counted), never above E; a remedy keeps it ≥ -epsilon.
+    pub min_received_minus_output: f64,
     pub final_stored: f64,
     /// Energy the sender had put in up to the newest sample received (J).
     pub e_received: f64,
@@ -168,8 +175,7 @@ pub struct LineCertificate {
     /// output (J): the energy the remedy took out.
     pub dissipated: f64,
     /// The tolerance of the verdict (J): floating-point rounding of the two
-    /// cumulative sums, plus the energy of samples that arrived before the
-    /// sender had finished holding them (delay below the sample interval).
+    /// cumulative sums and the remedies' rounding slack.
     pub epsilon: f64,
     /// min_stored ≥ -epsilon.
     pub passive: bool,
@@ -232,10 +238,22 @@ pub struct LineReceiver {
     delay_n: u64,
     rate_min: f64,
     rate_max: f64,
-    /// Stamp and (raw) energy counter of the previous accepted sample.
-    prev: Option<(f64, f64)>,
-    eps_sampling: f64,
+    /// The line's stored energy, resolved as the samples arrive: the
+    /// receiver's ticks (time, cumulative output after the tick) whose
+    /// sent energy is not known yet; the newest sample's stamp, sequence
+    /// number and the counter before it; the sender's period as the
+    /// stamps show it; the minimum so far.
+    pending: std::collections::VecDeque<(f64, f64)>,
+    newest_stamp: f64,
+    newest_seq: u64,
+    e_before_newest: f64,
+    period: f64,
+    min_line: f64,
 }
+
+/// Ticks a receiver keeps waiting for the samples that tell the energy
+/// sent by then (a dead sender must not make it grow without bound).
+const MAX_PENDING: usize = 1 << 16;
 
 /// One tick's output of a receiver.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -278,8 +296,12 @@ impl LineReceiver {
             delay_n: 0,
             rate_min: f64::INFINITY,
             rate_max: f64::NEG_INFINITY,
-            prev: None,
-            eps_sampling: 0.0,
+            pending: std::collections::VecDeque::new(),
+            newest_stamp: f64::NEG_INFINITY,
+            newest_seq: 0,
+            e_before_newest: 0.0,
+            period: f64::INFINITY,
+            min_line: 0.0,
         }
     }
 
@@ -321,7 +343,6 @@ impl LineReceiver {
             self.restarts += 1;
             self.e_base = self.e_recv;
             self.max_seq = None;
-            self.prev = None;
         }
         let newer = match self.max_seq {
             None => true,
@@ -340,15 +361,22 @@ impl LineReceiver {
         }
         self.max_seq = Some(a.seq);
         let e = self.e_base + a.energy;
-        // the sampling part of epsilon: a sample that arrived before its
-        // sender finished holding it is counted whole but partly not sent yet
         let d = a.arrival - a.stamp;
-        if let Some((s0, e0)) = self.prev {
-            if d < a.stamp - s0 {
-                self.eps_sampling = self.eps_sampling.max(a.energy - e0);
+        if a.stamp > self.newest_stamp {
+            // the sender's period: stamps advance by it per sequence number
+            if self.newest_stamp.is_finite() && a.seq > self.newest_seq {
+                self.period = (a.stamp - self.newest_stamp) / (a.seq - self.newest_seq) as f64;
             }
+            // every tick before this stamp is now resolved: the energy sent
+            // by then is known (see `sent_by`)
+            while self.pending.front().is_some_and(|p| p.0 < a.stamp) {
+                let (t, out) = self.pending.pop_front().expect("front checked");
+                self.min_line = self.min_line.min(self.sent_by(t) - out);
+            }
+            self.e_before_newest = self.e_recv;
+            self.newest_stamp = a.stamp;
+            self.newest_seq = a.seq;
         }
-        self.prev = Some((a.stamp, a.energy));
         self.e_recv = self.e_recv.max(e);
         // delay and its rate
         self.delay_min = self.delay_min.min(d);
@@ -378,12 +406,46 @@ impl LineReceiver {
         self.held_stamp = stamp;
     }
 
-    /// The wave to apply over the next `h` seconds, written into `out`
+    /// Energy the sender had surely put in by `t`, for t at or after the
+    /// newest stamp received (before any sample stamped after t): the
+    /// counter before the newest sample, plus that sample's energy as its
+    /// hold goes by (linear over one sender period, the hold (3.15)
+    /// integrates), all of it once a period has passed. Samples lost after
+    /// it are not counted: a lower bound.
+    fn sent_by(&self, t: f64) -> f64 {
+        if !(t >= self.newest_stamp) {
+            return self.e_before_newest;
+        }
+        let frac = ((t - self.newest_stamp) / self.period).clamp(0.0, 1.0);
+        self.e_before_newest + (self.e_recv - self.e_before_newest) * frac
+    }
+
+    /// A tick at `now` output what `e_out` says: its stored energy is
+    /// known once a sample stamped after `now` arrives.
+    fn note_tick(&mut self, now: f64) {
+        if self.pending.len() >= MAX_PENDING {
+            let (t, out) = self.pending.pop_front().expect("full");
+            self.min_line = self.min_line.min(self.sent_by(t) - out);
+        }
+        self.pending.push_back((now, self.e_out));
+    }
+
+    /// The minimum of the line's stored energy over the ticks so far, those
+    /// still waiting for later samples counted with what was surely sent.
+    pub fn min_line_energy(&self) -> f64 {
+        self.pending
+            .iter()
+            .map(|(t, out)| self.sent_by(*t) - out)
+            .fold(self.min_line, f64::min)
+    }
+
+    /// The wave to apply over the next `h` seconds from `now`, written into `out`
     /// (which must have the wave's length); accounts its energy.
-    pub fn tick(&mut self, h: f64, out: &mut [f64]) -> TickOut {
+    pub fn tick(&mut self, now: f64, h: f64, out: &mut [f64]) -> TickOut {
         self.ticks += 1;
         if self.held.is_empty() || self.stale {
             out.iter_mut().for_each(|x| *x = 0.0);
+            self.note_tick(now);
             return TickOut {
                 some: false,
                 gain: 1.0,
@@ -451,6 +513,7 @@ impl LineReceiver {
         self.e_out += e_y;
         self.dissipated += plain - e_y;
         self.min_stored = self.min_stored.min(self.stored());
+        self.note_tick(now);
         if sq > 0.0 {
             self.min_gain = self.min_gain.min(f);
         }
@@ -475,23 +538,25 @@ impl LineReceiver {
     /// n_s samples is off by at most n_s·u·E and the receiver's sum of its
     /// n_r ticks by n_r·u·E; each scaled output by a few u of itself; the
     /// rounding slack the remedies allow themselves is 4u·E per tick. Hence
-    /// (2 n_s + 6 n_r + 16)·u·E, plus the sampling term.
+    /// (2 n_s + 6 n_r + 16)·u·E.
     pub fn epsilon(&self) -> f64 {
         let (ns, nr) = ((self.received + self.missing) as f64, self.ticks as f64);
-        (2.0 * ns + 6.0 * nr + 16.0) * U * self.e_recv.max(self.e_out) + self.eps_sampling
+        (2.0 * ns + 6.0 * nr + 16.0) * U * self.e_recv.max(self.e_out)
     }
 
     pub fn certificate(&self) -> LineCertificate {
         let eps = self.epsilon();
+        let min_line = self.min_line_energy();
         LineCertificate {
             remedy: self.remedy,
-            min_stored: self.min_stored,
+            min_stored: min_line,
+            min_received_minus_output: self.min_stored,
             final_stored: self.stored(),
             e_received: self.e_recv,
             e_output: self.e_out,
             dissipated: self.dissipated,
             epsilon: eps,
-            passive: self.min_stored >= -eps,
+            passive: min_line >= -eps,
             received: self.received,
             missing: self.missing,
             out_of_order: self.out_of_order,
@@ -619,7 +684,7 @@ mod tests {
                 next += 1;
             }
             let e_out_before = rx.e_out;
-            rx.tick(hr, &mut out);
+            rx.tick(t, hr, &mut out);
             outputs.push(out.clone());
             // the line's true stored energy at t + hr (end of this output):
             // the sender's E_in there (linear within a hold) minus the output
@@ -707,6 +772,16 @@ mod tests {
             for &(t, rx, line) in &res.trace {
                 assert!(rx <= line + 1e-12, "{r:?} t = {t}: {rx} > {line}");
             }
+            // the certificate's stored energy is a lower bound too (it
+            // takes the energy sent by the tick's start against the output
+            // of the whole tick), and never below the online view
+            let truth = res.trace.iter().map(|x| x.2).fold(f64::INFINITY, f64::min);
+            let c = &res.cert;
+            assert!(c.min_stored <= truth + 1e-12, "{r:?}: {} > {truth}", c.min_stored);
+            assert!(
+                c.min_stored >= c.min_received_minus_output - 1e-12,
+                "{r:?}: {c:?}"
+            );
         }
     }
 
@@ -777,6 +852,11 @@ mod tests {
         let mut rx = LineReceiver::new(Remedy::EnergyLimit);
         let mut out = [0.0];
         let mut e = LineSender::default();
+        let mut now = 0.0;
+        let mut tick = |rx: &mut LineReceiver, out: &mut [f64]| {
+            now += 1.0;
+            rx.tick(now, 1.0, out)
+        };
         let send = |rx: &mut LineReceiver, e: &mut LineSender, seq: u64, w: f64, deliver: bool| {
             let en = e.send(w * w, 1.0);
             if deliver {
@@ -790,13 +870,13 @@ mod tests {
             }
         };
         send(&mut rx, &mut e, 0, 1.0, true);
-        rx.tick(1.0, &mut out);
+        tick(&mut rx, &mut out);
         assert_eq!(out[0], 1.0);
         send(&mut rx, &mut e, 1, 0.5, false); // lost
-        rx.tick(1.0, &mut out);
+        tick(&mut rx, &mut out);
         assert_eq!(out[0], 0.0, "no energy banked: an energy-limited hold outputs nothing");
         send(&mut rx, &mut e, 2, 2.0, true);
-        rx.tick(1.0, &mut out);
+        tick(&mut rx, &mut out);
         // received 0.5 + 0.125 + 2 = 2.625, output 0.5 before: 2.125 left, the
         // sample asks for 2: applied in full
         assert_eq!(out[0], 2.0);
@@ -814,7 +894,7 @@ mod tests {
             }),
             Accepted::Stale
         );
-        rx.tick(1.0, &mut out);
+        tick(&mut rx, &mut out);
         assert_eq!(rx.certificate().out_of_order, 1);
         // the held 2.0 scaled to the 0.125 J left: ½ y² = 0.125
         assert!((out[0] - 0.5).abs() < 1e-12, "{}", out[0]);
@@ -828,21 +908,21 @@ mod tests {
             rx.accept(Arrival {
                 seq: k,
                 stamp: k as f64,
-                arrival: k as f64 + 0.5,
+                arrival: k as f64 + 1.0,
                 energy: 0.5 * (k + 1) as f64,
                 wave: &[1.0],
             });
-            rx.tick(1.0, &mut out);
+            rx.tick(k as f64 + 1.25, 1.0, &mut out);
         }
         // the sender restarts: seq and its counter from 0, stamps go on
         rx.accept(Arrival {
             seq: 0,
             stamp: 7.0,
-            arrival: 7.5,
+            arrival: 8.0,
             energy: 0.5,
             wave: &[1.0],
         });
-        rx.tick(1.0, &mut out);
+        rx.tick(8.25, 1.0, &mut out);
         assert_eq!(out[0], 1.0);
         let c = rx.certificate();
         assert_eq!(c.sender_restarts, 1);
