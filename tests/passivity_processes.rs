@@ -4,8 +4,7 @@
 //! remedy both lines stay passive, and the certificate is the one `sim`
 //! computes for the same graph.
 
-mod common;
-use common::*;
+use lagnet_tests::*;
 
 const SINE: [&str; 6] = [
     "--set",
@@ -21,7 +20,15 @@ fn certificate(mode: &str, remedy: &str) -> serde_json::Value {
     let g = graph("mrrc_manipulator.toml");
     let set = format!("passivity.remedy=\"{remedy}\"");
     let args = [
-        &[mode, g.as_str(), "--no-record", "--out", dir.to_str().unwrap(), "--set", &set][..],
+        &[
+            mode,
+            g.as_str(),
+            "--no-record",
+            "--out",
+            dir.to_str().unwrap(),
+            "--set",
+            &set,
+        ][..],
         &SINE[..],
     ]
     .concat();
@@ -33,7 +40,16 @@ fn certificate(mode: &str, remedy: &str) -> serde_json::Value {
     );
     let s = summary(&dir);
     if mode == "run" {
-        assert_graph_processes(&s);
+        // every node was its own process (no recorder: --no-record)
+        assert_processes(
+            &s,
+            &[
+                "channel-node",
+                "controller-node",
+                "master-node",
+                "plant-node",
+            ],
+        );
         assert_clean(s["run_id"].as_str().unwrap());
     }
     let _ = std::fs::remove_dir_all(&dir);
@@ -44,7 +60,11 @@ fn certificate(mode: &str, remedy: &str) -> serde_json::Value {
 fn each_remedy_keeps_the_lines_passive_in_a_real_run() {
     let _l = graph_lock();
     let plain = certificate("run", "none");
-    assert_eq!(plain["passivity"]["passive"], false, "{}", plain["passivity"]);
+    assert_eq!(
+        plain["passivity"]["passive"], false,
+        "{}",
+        plain["passivity"]
+    );
     let reasons = plain["verdict"]["reasons"].to_string();
     assert!(reasons.contains("generated energy"), "{reasons}");
     for remedy in ["tv-gain", "energy-limit"] {
@@ -52,7 +72,9 @@ fn each_remedy_keeps_the_lines_passive_in_a_real_run() {
         let p = &r["passivity"];
         assert_eq!(p["passive"], true, "{remedy}: {p}");
         assert!(
-            !r["verdict"]["reasons"].to_string().contains("generated energy"),
+            !r["verdict"]["reasons"]
+                .to_string()
+                .contains("generated energy"),
             "{remedy}: {}",
             r["verdict"]
         );

@@ -701,6 +701,9 @@ mod tests {
         if let Body::State { line, .. } = &mut s {
             *line = vec![0.0; 4];
         }
-        assert_eq!(s.columns()[9..], ["e", "line[0]", "line[1]", "line[2]", "line[3]"]);
+        assert_eq!(
+            s.columns()[9..],
+            ["e", "line[0]", "line[1]", "line[2]", "line[3]"]
+        );
     }
 }

@@ -125,7 +125,10 @@ fn losses_are_counted_and_a_remedy_never_replays_energy() {
         let lossy = on_every_route(src, |_, _| "loss={model=\"bernoulli\",p=0.2}".into());
         let (_, plain) = run(src, &lossy);
         for l in lines(&plain) {
-            let (got, missing) = (l["received"].as_f64().unwrap(), l["missing"].as_f64().unwrap());
+            let (got, missing) = (
+                l["received"].as_f64().unwrap(),
+                l["missing"].as_f64().unwrap(),
+            );
             let rate = missing / (got + missing);
             assert!((rate - 0.2).abs() < 0.02, "{name}: loss rate {rate}");
         }

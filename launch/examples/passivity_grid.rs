@@ -131,7 +131,8 @@ fn run(dir: &Path, scenario: &str, cond: &Condition, remedy: &str) -> Result<Val
     let mut k = Keep(SeriesStore::default());
     s.run(g.duration, &mut k);
     let reports: BTreeMap<String, Value> = s.finish(&mut k).into_iter().collect();
-    let metrics = lagnet::kinds::compute_metrics(g.metrics.as_ref().ok_or("no metrics")?, &g, &k.0)?;
+    let metrics =
+        lagnet::kinds::compute_metrics(g.metrics.as_ref().ok_or("no metrics")?, &g, &k.0)?;
     Ok(json!({
         "scenario": scenario,
         "condition": cond.0,
@@ -161,7 +162,7 @@ fn metric(m: &Value, path: &str) -> Option<f64> {
 fn fmt(x: Option<f64>) -> String {
     match x {
         None => "unknown".into(),
-        Some(x) if x == 0.0 => "0".into(),
+        Some(0.0) => "0".into(),
         Some(x) if x.abs() >= 0.01 && x.abs() < 1e4 => format!("{x:.3}"),
         Some(x) => format!("{x:.2e}"),
     }
@@ -209,7 +210,10 @@ fn main() -> Result<(), String> {
                 })
             })
             .collect();
-        handles.into_iter().flat_map(|h| h.join().expect("worker")).collect()
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("worker"))
+            .collect()
     });
     let mut results = results;
     results.sort_by_key(|(i, _)| *i);
@@ -238,15 +242,15 @@ fn main() -> Result<(), String> {
             match res {
                 Err(e) => md.push_str(&format!("| {} | {r} | error: {e} |\n", c.0)),
                 Ok(v) => {
-                    let lines = v["passivity"]["lines"].as_array().cloned().unwrap_or_default();
+                    let lines = v["passivity"]["lines"]
+                        .as_array()
+                        .cloned()
+                        .unwrap_or_default();
                     let mins: Vec<String> = lines
                         .iter()
                         .map(|l| fmt(l["min_stored"].as_f64()))
                         .collect();
-                    let diss: f64 = lines
-                        .iter()
-                        .filter_map(|l| l["dissipated"].as_f64())
-                        .sum();
+                    let diss: f64 = lines.iter().filter_map(|l| l["dissipated"].as_f64()).sum();
                     md.push_str(&format!(
                         "| {} | {r} | {} | {} | {} | {} |",
                         c.0,

@@ -720,7 +720,10 @@ fn print_body(s: &Value, dir: &Path) {
         }
     }
     for l in s["passivity"]["lines"].as_array().into_iter().flatten() {
-        let num = |k: &str| l[k].as_f64().map_or("unknown".to_string(), |x| format!("{x:.3e}"));
+        let num = |k: &str| {
+            l[k].as_f64()
+                .map_or("unknown".to_string(), |x| format!("{x:.3e}"))
+        };
         println!(
             "  wave line {} -> {}.{} (remedy {}): min stored {} J, dissipated {} J, {}{}",
             l["from"].as_str().unwrap_or(""),

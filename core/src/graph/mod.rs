@@ -1324,7 +1324,10 @@ pub fn wave_line_report(
         let cert = logic
             .get(&l.receiver)
             .and_then(|v| v["wave_lines"].as_array())
-            .and_then(|a| a.iter().find(|c| c["input"].as_u64() == Some(l.input as u64)))
+            .and_then(|a| {
+                a.iter()
+                    .find(|c| c["input"].as_u64() == Some(l.input as u64))
+            })
             .cloned();
         let mut e = json!({
             "from": l.origin,

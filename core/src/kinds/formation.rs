@@ -313,8 +313,12 @@ pub struct FormationLogic {
 impl NodeLogic for FormationLogic {
     /// The certificates of the agents' returning lines (inputs 1..=N).
     fn report(&self) -> Value {
-        let lines: Vec<(usize, &LineReceiver)> =
-            self.lines.iter().enumerate().map(|(i, l)| (i + 1, l)).collect();
+        let lines: Vec<(usize, &LineReceiver)> = self
+            .lines
+            .iter()
+            .enumerate()
+            .map(|(i, l)| (i + 1, l))
+            .collect();
         crate::laws::passivity::report(&lines)
     }
     /// Safe action of the formation coordinator: a stale state of agent i

@@ -413,7 +413,7 @@ impl LineReceiver {
     /// integrates), all of it once a period has passed. Samples lost after
     /// it are not counted: a lower bound.
     fn sent_by(&self, t: f64) -> f64 {
-        if !(t >= self.newest_stamp) {
+        if t < self.newest_stamp || self.newest_stamp.is_nan() {
             return self.e_before_newest;
         }
         let frac = ((t - self.newest_stamp) / self.period).clamp(0.0, 1.0);
@@ -517,7 +517,10 @@ impl LineReceiver {
         if sq > 0.0 {
             self.min_gain = self.min_gain.min(f);
         }
-        TickOut { some: true, gain: f }
+        TickOut {
+            some: true,
+            gain: f,
+        }
     }
 
     /// What a receiving end publishes of this line after a tick, in the
@@ -566,8 +569,16 @@ impl LineReceiver {
                 min: self.delay_min,
                 max: self.delay_max,
                 mean: self.delay_sum / self.delay_n as f64,
-                min_rate: if self.rate_min.is_finite() { self.rate_min } else { 0.0 },
-                max_rate: if self.rate_max.is_finite() { self.rate_max } else { 0.0 },
+                min_rate: if self.rate_min.is_finite() {
+                    self.rate_min
+                } else {
+                    0.0
+                },
+                max_rate: if self.rate_max.is_finite() {
+                    self.rate_max
+                } else {
+                    0.0
+                },
             }),
         }
     }
@@ -735,7 +746,11 @@ mod tests {
             plain.cert.min_stored
         );
         // the line's true stored energy goes negative too, not only E_rx
-        let true_min = plain.trace.iter().map(|x| x.2).fold(f64::INFINITY, f64::min);
+        let true_min = plain
+            .trace
+            .iter()
+            .map(|x| x.2)
+            .fold(f64::INFINITY, f64::min);
         assert!(true_min < -0.01, "{true_min}");
         assert!(!plain.cert.passive);
         for r in [Remedy::TvGain, Remedy::EnergyLimit] {
@@ -749,7 +764,10 @@ mod tests {
             // dT/dt = T'/(1 + T') spans -0.605 ..= 0.274
             assert!((d.max_rate - 0.274).abs() < 0.005, "{d:?}");
             assert!((d.min_rate + 0.605).abs() < 0.005, "{d:?}");
-            assert!((d.min - 0.2).abs() < 0.01 && (d.max - 0.8).abs() < 0.01, "{d:?}");
+            assert!(
+                (d.min - 0.2).abs() < 0.01 && (d.max - 0.8).abs() < 0.01,
+                "{d:?}"
+            );
         }
     }
 
@@ -777,7 +795,11 @@ mod tests {
             // of the whole tick), and never below the online view
             let truth = res.trace.iter().map(|x| x.2).fold(f64::INFINITY, f64::min);
             let c = &res.cert;
-            assert!(c.min_stored <= truth + 1e-12, "{r:?}: {} > {truth}", c.min_stored);
+            assert!(
+                c.min_stored <= truth + 1e-12,
+                "{r:?}: {} > {truth}",
+                c.min_stored
+            );
             assert!(
                 c.min_stored >= c.min_received_minus_output - 1e-12,
                 "{r:?}: {c:?}"
@@ -874,7 +896,10 @@ mod tests {
         assert_eq!(out[0], 1.0);
         send(&mut rx, &mut e, 1, 0.5, false); // lost
         tick(&mut rx, &mut out);
-        assert_eq!(out[0], 0.0, "no energy banked: an energy-limited hold outputs nothing");
+        assert_eq!(
+            out[0], 0.0,
+            "no energy banked: an energy-limited hold outputs nothing"
+        );
         send(&mut rx, &mut e, 2, 2.0, true);
         tick(&mut rx, &mut out);
         // received 0.5 + 0.125 + 2 = 2.625, output 0.5 before: 2.125 left, the
