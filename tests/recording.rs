@@ -106,7 +106,11 @@ fn mcap_recording_matches_the_summary_and_exports_to_csv() {
     }
     // every declared figure exists as a PNG and an SVG; `report` redraws them
     let plots = s["plots"].as_array().unwrap();
-    assert_eq!(plots.len(), 8, "{plots:?}");
+    let declared = std::fs::read_to_string(graph("mrrc_manipulator.toml"))
+        .unwrap()
+        .matches("[[figures]]")
+        .count();
+    assert_eq!(plots.len(), 2 * declared, "{plots:?}");
     for p in plots {
         let p = std::path::PathBuf::from(p.as_str().unwrap());
         let bytes = std::fs::read(&p).unwrap();

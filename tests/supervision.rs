@@ -546,3 +546,58 @@ fn a_node_past_its_restart_limit_stops_the_graph() {
     assert_clean(&run_id);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Liveliness from the transport (issue 12, item 2): the reference source
+/// is killed mid-run and left out (`keep-safe`); the controller reads it
+/// directly and has no deadline on that input (`deadlines = { reference =
+/// 0 }`), so only iceoryx2's node liveness can tell it that the publisher
+/// is gone. It does within the check period: the input goes stale at once
+/// (the safe action: the last q_d is held), logged, counted, and the run
+/// is degraded naming it.
+#[test]
+fn a_dead_publisher_is_found_by_node_liveness_without_a_deadline() {
+    let _l = graph_lock();
+    let run_id = format!("alive{}", std::process::id());
+    let dir = scratch("alive");
+    let child = spawn_run(
+        &run_id,
+        &dir,
+        &[
+            "--set",
+            "master.on_exit=keep-safe",
+            "--set",
+            "controller.deadlines={reference=0}",
+            "--duration",
+            "40",
+        ],
+    );
+    wait_nodes(&run_id, 4);
+    std::thread::sleep(Duration::from_millis(800));
+    let pid = pids_with(&["--run", &run_id, "--node master"]);
+    assert_eq!(pid.len(), 1);
+    // SAFETY: signalling a process this test started.
+    unsafe { libc::kill(pid[0] as i32, libc::SIGKILL) };
+    let killed_at = std::time::Instant::now();
+    let log = dir.join("controller.log");
+    wait_for("the controller to notice", Duration::from_secs(10), || {
+        std::fs::read_to_string(&log)
+            .ok()
+            .filter(|t| t.contains("publisher of this input is gone"))
+    });
+    let noticed = killed_at.elapsed();
+    let (code, err) = finish(child);
+    assert_eq!(code, 0, "{err}");
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("controller.stats.json")).unwrap())
+            .unwrap();
+    let input = &stats["inputs"]["reference"];
+    assert_eq!(input["publisher_lost"], 1, "{input}");
+    assert_eq!(input["stale_events"], 1, "{input}");
+    assert!(input["deadline_s"].is_null(), "no deadline: {input}");
+    let s = summary(&dir);
+    let stale = s["timing"]["stale"].to_string();
+    assert!(stale.contains("controller") && stale.contains("reference"), "{stale}");
+    eprintln!("the controller noticed the dead publisher {noticed:?} after the kill");
+    assert_clean(&run_id);
+    let _ = std::fs::remove_dir_all(&dir);
+}

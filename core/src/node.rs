@@ -221,6 +221,11 @@ pub struct Liveliness {
     /// Times the input went stale, and for how long in all (s).
     pub events: u64,
     pub stale_s: f64,
+    /// When its publisher was found gone (its process died), if it was and
+    /// nothing newer has arrived since.
+    gone_at: Option<f64>,
+    /// Times the publisher was found gone.
+    pub publisher_lost: u64,
 }
 
 /// What [`Liveliness::check`] found.
@@ -253,8 +258,47 @@ impl Liveliness {
     pub fn is_stale(&self) -> bool {
         self.stale_since.is_some()
     }
+    /// The input's publisher is gone (its process died, as the transport's
+    /// node liveness shows) at `now`: the input is stale at once, whatever
+    /// its deadline, until something newer than `now` arrives. Returns the
+    /// change (`Same` if it was stale already).
+    pub fn publisher_gone(&mut self, now: f64) -> LivelinessChange {
+        if self.gone_at.is_some() {
+            return LivelinessChange::Same;
+        }
+        self.gone_at = Some(now);
+        self.publisher_lost += 1;
+        if self.stale_since.is_some() {
+            return LivelinessChange::Same;
+        }
+        self.stale_since = Some(now);
+        self.events += 1;
+        LivelinessChange::WentStale {
+            silent_s: self.last.map_or(0.0, |l| now - l),
+        }
+    }
+
+    /// Is the input's publisher known to be gone?
+    pub fn publisher_is_gone(&self) -> bool {
+        self.gone_at.is_some()
+    }
+
     /// The state at the tick at `now`.
     pub fn check(&mut self, now: f64) -> LivelinessChange {
+        if let Some(g) = self.gone_at {
+            // a gone publisher's input recovers only with data sent after
+            // it was found gone (a restarted process)
+            if !self.last.is_some_and(|l| l > g) {
+                return LivelinessChange::Same;
+            }
+            self.gone_at = None;
+            if let Some(since) = self.stale_since.take() {
+                self.stale_s += now - since;
+                return LivelinessChange::Recovered {
+                    stale_s: now - since,
+                };
+            }
+        }
         let (Some(d), Some(l)) = (self.deadline, self.last) else {
             return LivelinessChange::Same;
         };
@@ -286,6 +330,29 @@ impl Liveliness {
 #[cfg(test)]
 mod liveliness_tests {
     use super::*;
+
+    /// A publisher found gone makes its input stale at once, even one with
+    /// no deadline, and only data sent after that brings it back.
+    #[test]
+    fn a_gone_publisher_is_stale_until_it_sends_again() {
+        for deadline in [None, Some(10.0)] {
+            let mut l = Liveliness::new(deadline);
+            l.arrived(1.0);
+            assert_eq!(l.check(1.1), LivelinessChange::Same);
+            assert!(matches!(l.publisher_gone(1.2), LivelinessChange::WentStale { .. }));
+            assert_eq!(l.publisher_gone(1.3), LivelinessChange::Same, "once");
+            // still within the deadline of the last sample: stays stale
+            assert_eq!(l.check(1.4), LivelinessChange::Same);
+            assert!(l.is_stale() && l.publisher_is_gone());
+            l.arrived(1.1); // an old sample still in a queue
+            assert_eq!(l.check(1.5), LivelinessChange::Same);
+            l.arrived(2.0); // the restarted publisher
+            assert!(matches!(l.check(2.0), LivelinessChange::Recovered { .. }));
+            assert!(!l.is_stale() && !l.publisher_is_gone());
+            assert_eq!((l.events, l.publisher_lost), (1, 1));
+            assert!((l.stale_s - 0.8).abs() < 1e-12);
+        }
+    }
 
     /// The sample of a periodic source a reader's tick uses: its last tick
     /// strictly before, or at the same instant when it ticks first.

@@ -75,6 +75,9 @@ pub struct InputReport {
     pub stale_events: u64,
     #[serde(default)]
     pub stale_s: f64,
+    /// Times the input's publisher was found gone (iceoryx2 node liveness).
+    #[serde(default)]
+    pub publisher_lost: u64,
     #[serde(default)]
     pub deadline_s: Option<f64>,
     /// Ticks that waited for this direct input's sample (published by its
@@ -198,6 +201,9 @@ struct Input {
     /// source is gone or stalled, so ticks stop waiting until it sends
     /// again (a dead source must not make every tick late).
     gave_up_at: Option<f64>,
+    /// A publisher of the key has been seen alive (a key whose publisher
+    /// has not started yet is not "gone").
+    publishers_seen: bool,
 }
 
 impl Input {
@@ -407,6 +413,7 @@ fn run_node_on_with<T: Transport>(
             warned: false,
             live: lagnet::node::Liveliness::new(d),
             gave_up_at: None,
+            publishers_seen: false,
         })
         .collect();
     let mut report = NodeReport {
@@ -476,6 +483,7 @@ fn run_node_on_with<T: Transport>(
         let mut rep = i.report;
         rep.stale_events = i.live.events;
         rep.stale_s = i.live.stale_s;
+        rep.publisher_lost = i.live.publisher_lost;
         rep.age_beyond_due_us = Percentiles::of(&i.ages);
         report.inputs.insert(i.name, rep);
     }
@@ -489,6 +497,49 @@ fn run_node_on_with<T: Transport>(
     report.process = spec.process.clone();
     write_report(&a.out, &report)?;
     Ok(report)
+}
+
+/// How often a periodic node asks the transport whether its inputs'
+/// publishers are alive (wall ns): iceoryx2 keeps a node registry with
+/// liveness, so a publisher whose process died is found within this
+/// period, whatever the input's deadline (ROS 2's liveliness QoS).
+pub const LIVENESS_CHECK_NS: u64 = 100_000_000;
+
+/// Not in the last this many wall seconds of a run: at the end publishers
+/// exit on their own, and a reader a little behind must not call that a
+/// death.
+const LIVENESS_END_MARGIN_S: f64 = 0.5;
+
+/// Inputs whose publisher is gone: the transport's node liveness (one
+/// reap of the run's dead processes, then every key's registered count)
+/// says no process publishes the key any more. Logged at once; the input
+/// goes stale (the logic's safe action) until data sent after that arrives.
+fn check_publishers<S: Subscriber>(
+    t: f64,
+    subs: &[S],
+    ins: &mut [Input],
+    logic: &mut dyn NodeLogic,
+) {
+    for (i, (s, inp)) in subs.iter().zip(ins.iter_mut()).enumerate() {
+        let n = if i == 0 {
+            s.publishers()
+        } else {
+            s.registered_publishers()
+        };
+        let Ok(n) = n else { continue };
+        if n > 0 {
+            inp.publishers_seen = true;
+            continue;
+        }
+        if !inp.publishers_seen || inp.live.publisher_is_gone() {
+            continue;
+        }
+        let change = inp.live.publisher_gone(t);
+        tracing::warn!(input = %inp.name, key = %inp.report.key, "the publisher of this input is gone (no live process publishes it: iceoryx2 node liveness) at t = {t:.3} s; safe action");
+        if matches!(change, lagnet::node::LivelinessChange::WentStale { .. }) {
+            logic.on_stale(i, true);
+        }
+    }
 }
 
 /// Before a tick at `t`: inputs that went stale or came back, logged at
@@ -572,6 +623,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
         }
     }
     let mut period_err = Vec::new();
+    let mut next_liveness_ns = 0u64;
     let mut out: Vec<Emit> = Vec::new();
     let mut pending: Vec<(usize, Envelope)> = Vec::new();
     let mut seen = Seen {
@@ -667,6 +719,11 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 }
                 pending = kept;
                 out.clear();
+                let wall = monotonic_ns();
+                if wall >= next_liveness_ns && t < end - LIVENESS_END_MARGIN_S * clock.speed {
+                    next_liveness_ns = wall + LIVENESS_CHECK_NS;
+                    check_publishers(t, subs, ins, logic);
+                }
                 check_liveliness(t, ins, logic);
                 if let Some(term) = &cx.terminal {
                     term.read_available(&mut typed);

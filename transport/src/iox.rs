@@ -381,6 +381,10 @@ impl Subscriber for Sub {
         Ok(self.service.dynamic_config().number_of_publishers())
     }
 
+    fn registered_publishers(&self) -> Result<usize, TransportError> {
+        Ok(self.service.dynamic_config().number_of_publishers())
+    }
+
     fn drain(&self, f: &mut dyn FnMut(&[u8])) -> Result<usize, TransportError> {
         // The reactor resets the wake-up of the listeners that fired (before
         // this runs), so a message that arrives meanwhile wakes it again.

@@ -130,6 +130,12 @@ pub trait Subscriber {
     fn drain(&self, f: &mut dyn FnMut(&[u8])) -> Result<usize, TransportError>;
     /// Live publishers of the key (after reaping those of dead processes).
     fn publishers(&self) -> Result<usize, TransportError>;
+    /// Publishers of the key as registered, without reaping first: after
+    /// one [`Subscriber::publishers`] of the run (which reaps every dead
+    /// process's ports), the live count of every other key at no cost.
+    fn registered_publishers(&self) -> Result<usize, TransportError> {
+        self.publishers()
+    }
 }
 
 /// Per-key limits of a run's services. Every process of a run opens its
