@@ -186,7 +186,12 @@ fn killing_the_launcher_leaves_no_node_running() {
     let dir = scratch("orphan");
     let mut child = spawn_run(&run_id, &dir, &[]);
     wait_nodes(&run_id, 4);
-    std::thread::sleep(Duration::from_millis(500));
+    // the run has started (a loaded machine may take longer than a fixed
+    // sleep): the plant has written its first rows
+    wait_for("the plant's first rows", Duration::from_secs(20), || {
+        dir.join("plant.state.csv").exists().then_some(())
+    });
+    std::thread::sleep(Duration::from_millis(300));
     child.kill().expect("kill -9 the launcher");
     let _ = child.wait();
     wait_for(
