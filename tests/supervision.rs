@@ -133,6 +133,7 @@ fn a_crashed_node_stops_the_graph_and_is_named() {
     let dir = scratch("crash");
     let child = spawn_run(&run_id, &dir, &[]);
     wait_nodes(&run_id, 4);
+    wait_running(&dir);
     std::thread::sleep(Duration::from_millis(800));
     let plant = pids_with(&["--run", &run_id, "--node plant"]);
     assert_eq!(plant.len(), 1);
@@ -186,11 +187,7 @@ fn killing_the_launcher_leaves_no_node_running() {
     let dir = scratch("orphan");
     let mut child = spawn_run(&run_id, &dir, &[]);
     wait_nodes(&run_id, 4);
-    // the run has started (a loaded machine may take longer than a fixed
-    // sleep): the plant has written its first rows
-    wait_for("the plant's first rows", Duration::from_secs(20), || {
-        dir.join("plant.state.csv").exists().then_some(())
-    });
+    wait_running(&dir);
     std::thread::sleep(Duration::from_millis(300));
     child.kill().expect("kill -9 the launcher");
     let _ = child.wait();
@@ -246,6 +243,7 @@ fn ctrl_c_stops_every_node_cleanly() {
     let dir = scratch("sigint");
     let child = spawn_run(&run_id, &dir, &[]);
     wait_nodes(&run_id, 4);
+    wait_running(&dir);
     std::thread::sleep(Duration::from_millis(800));
     // SAFETY: signalling a process this test started.
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
@@ -274,6 +272,7 @@ fn nodes_survive_and_count_bad_messages() {
     let dir = scratch("fuzz");
     let child = spawn_run(&run_id, &dir, &["--duration", "20"]);
     wait_nodes(&run_id, 4);
+    wait_running(&dir);
     std::thread::sleep(Duration::from_millis(500));
     {
         use lagnet_transport::{Publisher, Transport};
@@ -350,6 +349,7 @@ fn a_frozen_channel_makes_its_readers_stale_and_the_run_degraded() {
     let dir = scratch("freeze");
     let child = spawn_run(&run_id, &dir, &[]);
     wait_nodes(&run_id, 4);
+    wait_running(&dir);
     std::thread::sleep(Duration::from_millis(500));
     let net = pids_with(&["--run", &run_id, "--node net"]);
     assert_eq!(net.len(), 1);
@@ -396,6 +396,7 @@ fn keep_safe_leaves_a_crashed_node_out_and_the_rest_runs_on() {
         let dir = scratch(&format!("keep-{}", victim.len()));
         let child = spawn_run(&run_id, &dir, &["--set", set]);
         wait_nodes(&run_id, 4);
+        wait_running(&dir);
         std::thread::sleep(Duration::from_millis(800));
         let pid = pids_with(&["--run", &run_id, victim]);
         assert_eq!(pid.len(), 1, "{victim}");
@@ -463,6 +464,7 @@ fn restart_starts_a_crashed_node_again_within_its_limit() {
         ],
     );
     wait_nodes(&run_id, 4);
+    wait_running(&dir);
     std::thread::sleep(Duration::from_millis(800));
     let first = pids_with(&["--run", &run_id, "--node controller"]);
     assert_eq!(first.len(), 1);
@@ -533,6 +535,7 @@ fn a_node_past_its_restart_limit_stops_the_graph() {
         ],
     );
     wait_nodes(&run_id, 4);
+    wait_running(&dir);
     let mut last = 0;
     for _ in 0..2 {
         let pid = wait_for("a controller process", Duration::from_secs(10), || {
@@ -577,6 +580,7 @@ fn a_dead_publisher_is_found_by_node_liveness_without_a_deadline() {
         ],
     );
     wait_nodes(&run_id, 4);
+    wait_running(&dir);
     std::thread::sleep(Duration::from_millis(800));
     let pid = pids_with(&["--run", &run_id, "--node master"]);
     assert_eq!(pid.len(), 1);
@@ -601,7 +605,10 @@ fn a_dead_publisher_is_found_by_node_liveness_without_a_deadline() {
     assert!(input["deadline_s"].is_null(), "no deadline: {input}");
     let s = summary(&dir);
     let stale = s["timing"]["stale"].to_string();
-    assert!(stale.contains("controller") && stale.contains("reference"), "{stale}");
+    assert!(
+        stale.contains("controller") && stale.contains("reference"),
+        "{stale}"
+    );
     eprintln!("the controller noticed the dead publisher {noticed:?} after the kill");
     assert_clean(&run_id);
     let _ = std::fs::remove_dir_all(&dir);

@@ -339,7 +339,10 @@ mod liveliness_tests {
             let mut l = Liveliness::new(deadline);
             l.arrived(1.0);
             assert_eq!(l.check(1.1), LivelinessChange::Same);
-            assert!(matches!(l.publisher_gone(1.2), LivelinessChange::WentStale { .. }));
+            assert!(matches!(
+                l.publisher_gone(1.2),
+                LivelinessChange::WentStale { .. }
+            ));
             assert_eq!(l.publisher_gone(1.3), LivelinessChange::Same, "once");
             // still within the deadline of the last sample: stays stale
             assert_eq!(l.check(1.4), LivelinessChange::Same);

@@ -103,13 +103,27 @@ impl Bus {
             })?;
         // A process of this run killed earlier (a node restarted after a
         // crash) left its iceoryx2 node registered: remove its ports before
-        // ours are counted against the services' limits.
-        let _ = Node::<Ipc>::list(&config, |state| {
-            if let NodeState::Dead(view) = state {
-                let _ = view.try_remove_stale_resources();
+        // ours are counted against the services' limits. Another process
+        // may be removing them at this moment (every periodic node reaps
+        // when it checks its publishers' liveness), and then our removal
+        // returns at once with the ports still there: list again until no
+        // dead node is left (at most 1 s; then go on and let the port
+        // creation say what is wrong).
+        let until = std::time::Instant::now() + Duration::from_secs(1);
+        loop {
+            let mut dead = 0usize;
+            let _ = Node::<Ipc>::list(&config, |state| {
+                if let NodeState::Dead(view) = state {
+                    dead += 1;
+                    let _ = view.try_remove_stale_resources();
+                }
+                CallbackProgression::Continue
+            });
+            if dead == 0 || std::time::Instant::now() >= until {
+                break;
             }
-            CallbackProgression::Continue
-        });
+            std::thread::sleep(Duration::from_millis(5));
+        }
         Ok(Bus {
             node,
             name: node_name.to_string(),
