@@ -101,6 +101,9 @@ pub struct NodeReport {
     pub overruns: u64,
     /// Wake-up time minus deadline, wall-clock microseconds.
     pub period_error_us: Percentiles,
+    /// What one check of the inputs' publishers' liveness took (wall us).
+    #[serde(default)]
+    pub liveness_check_us: Percentiles,
     pub inputs: BTreeMap<String, InputReport>,
     pub outputs: BTreeMap<String, (String, u64)>,
     /// Channels: delivery time minus due time per route, wall-clock microseconds.
@@ -500,9 +503,10 @@ fn run_node_on_with<T: Transport>(
 }
 
 /// How often a periodic node asks the transport whether its inputs'
-/// publishers are alive (wall ns): iceoryx2 keeps a node registry with
-/// liveness, so a publisher whose process died is found within this
-/// period, whatever the input's deadline (ROS 2's liveliness QoS).
+/// publishers are alive (wall ns): iceoryx2's registry says which process
+/// owns each publisher of a key, so a publisher whose process died is
+/// found within this period, whatever the input's deadline (ROS 2's
+/// liveliness QoS). A check costs a few us per input.
 pub const LIVENESS_CHECK_NS: u64 = 100_000_000;
 
 /// Not in the last this many wall seconds of a run: at the end publishers
@@ -510,10 +514,11 @@ pub const LIVENESS_CHECK_NS: u64 = 100_000_000;
 /// death.
 const LIVENESS_END_MARGIN_S: f64 = 0.5;
 
-/// Inputs whose publisher is gone: the transport's node liveness (one
-/// reap of the run's dead processes, then every key's registered count)
-/// says no process publishes the key any more. Logged at once; the input
-/// goes stale (the logic's safe action) until data sent after that arrives.
+/// Inputs whose publisher is gone: the transport's registry of the key's
+/// publishers says none of their processes is alive any more (iceoryx2
+/// records with each port the node, and with the node the process, that
+/// created it). Logged at once; the input goes stale (the logic's safe
+/// action) until data sent after that arrives.
 fn check_publishers<S: Subscriber>(
     t: f64,
     subs: &[S],
@@ -521,12 +526,7 @@ fn check_publishers<S: Subscriber>(
     logic: &mut dyn NodeLogic,
 ) {
     for (i, (s, inp)) in subs.iter().zip(ins.iter_mut()).enumerate() {
-        let n = if i == 0 {
-            s.publishers()
-        } else {
-            s.registered_publishers()
-        };
-        let Ok(n) = n else { continue };
+        let Ok(n) = s.live_publishers() else { continue };
         if n > 0 {
             inp.publishers_seen = true;
             continue;
@@ -623,7 +623,8 @@ fn node_loop<S: Subscriber, P: Publisher>(
         }
     }
     let mut period_err = Vec::new();
-    let mut next_liveness_ns = 0u64;
+    let mut liveness_us = Vec::new();
+    let mut next_liveness_ns = monotonic_ns() + LIVENESS_CHECK_NS;
     let mut out: Vec<Emit> = Vec::new();
     let mut pending: Vec<(usize, Envelope)> = Vec::new();
     let mut seen = Seen {
@@ -719,11 +720,6 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 }
                 pending = kept;
                 out.clear();
-                let wall = monotonic_ns();
-                if wall >= next_liveness_ns && t < end - LIVENESS_END_MARGIN_S * clock.speed {
-                    next_liveness_ns = wall + LIVENESS_CHECK_NS;
-                    check_publishers(t, subs, ins, logic);
-                }
                 check_liveliness(t, ins, logic);
                 if let Some(term) = &cx.terminal {
                     term.read_available(&mut typed);
@@ -736,11 +732,21 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 cx.report.ticks += 1;
                 cx.report.last_t = t;
                 k += 1;
+                // after the tick's samples are out: listing the run's
+                // nodes touches files, and must not delay what readers wait for
+                let wall = monotonic_ns();
+                if wall >= next_liveness_ns && t < end - LIVENESS_END_MARGIN_S * clock.speed {
+                    check_publishers(t, subs, ins, logic);
+                    let done = monotonic_ns();
+                    liveness_us.push((done - wall) as f64 / 1e3);
+                    next_liveness_ns = done + LIVENESS_CHECK_NS;
+                }
             }
         }
         serve_due(logic, cx.horizon(), &mut out, ports, cx);
     };
     cx.report.period_error_us = Percentiles::of(&period_err);
+    cx.report.liveness_check_us = Percentiles::of(&liveness_us);
     for (i, n) in seen.late.into_iter().enumerate() {
         ins[i].report.late = n;
     }

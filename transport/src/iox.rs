@@ -395,8 +395,25 @@ impl Subscriber for Sub {
         Ok(self.service.dynamic_config().number_of_publishers())
     }
 
-    fn registered_publishers(&self) -> Result<usize, TransportError> {
-        Ok(self.service.dynamic_config().number_of_publishers())
+    fn live_publishers(&self) -> Result<usize, TransportError> {
+        // Each publisher port records the node that created it, and the
+        // node id the process that created the node: probe that process
+        // (signal 0). A process killed with SIGKILL leaves its port
+        // registered until someone reaps it; this sees it dead at once.
+        let mut n = 0;
+        self.service.dynamic_config().list_publishers(|d| {
+            let alive = match d.node_id.pid::<Ipc>() {
+                // SAFETY: kill with signal 0 only checks that the process exists.
+                Ok(pid) => {
+                    let r = unsafe { libc::kill(pid.value(), 0) };
+                    r == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
+                }
+                Err(_) => true, // unknown: do not call it dead
+            };
+            n += usize::from(alive);
+            CallbackProgression::Continue
+        });
+        Ok(n)
     }
 
     fn drain(&self, f: &mut dyn FnMut(&[u8])) -> Result<usize, TransportError> {

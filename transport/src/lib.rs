@@ -130,10 +130,11 @@ pub trait Subscriber {
     fn drain(&self, f: &mut dyn FnMut(&[u8])) -> Result<usize, TransportError>;
     /// Live publishers of the key (after reaping those of dead processes).
     fn publishers(&self) -> Result<usize, TransportError>;
-    /// Publishers of the key as registered, without reaping first: after
-    /// one [`Subscriber::publishers`] of the run (which reaps every dead
-    /// process's ports), the live count of every other key at no cost.
-    fn registered_publishers(&self) -> Result<usize, TransportError> {
+    /// Publishers of the key whose process is alive, from the registry
+    /// alone: no reaping, no listing of the run's nodes (a shared-memory
+    /// read and one liveness probe per publisher), so a control loop can
+    /// afford it. Default: [`Subscriber::publishers`].
+    fn live_publishers(&self) -> Result<usize, TransportError> {
         self.publishers()
     }
 }

@@ -438,7 +438,8 @@ fn child_publisher() {
 }
 
 /// A publisher whose process is killed with SIGKILL stops counting as a
-/// live publisher of its key.
+/// live publisher of its key: at once for the registry probe
+/// (`live_publishers`), once reaped for `publishers`.
 fn dead_publisher_is_detected<T: Transport>() {
     let run = run_id("dead");
     {
@@ -459,8 +460,15 @@ fn dead_publisher_is_detected<T: Transport>() {
         let s = b.subscriber("src/state").unwrap();
         assert!(!got.is_empty(), "the child's messages arrive");
         assert_eq!(s.publishers().unwrap(), 1);
+        assert_eq!(s.live_publishers().unwrap(), 1);
         child.kill().unwrap(); // SIGKILL: no destructor runs
         child.wait().unwrap();
+        // the cheap probe sees it at once, before anyone reaps the port
+        assert_eq!(
+            s.live_publishers().unwrap(),
+            0,
+            "the dead publisher is alive"
+        );
         let t0 = Instant::now();
         while s.publishers().unwrap() != 0 {
             assert!(

@@ -281,10 +281,20 @@ impl KindSpec for FormationSpec {
         let mut ctl = FormationMrrc::new(self.law(&g.nodes)?);
         ctl.substeps = self.substeps;
         let (na, n) = (self.agents.len(), self.a_m.len());
+        // q̂_i before the first measurement: the initial history of a delay
+        // system at rest, q_i(t) = q_i(0) for t < 0
+        let q_hat = (0..na)
+            .map(|i| {
+                self.plant(&g.nodes, i)
+                    .map(|p| p.q0.clone())
+                    .ok_or_else(|| format!("no plant node named {}", self.agents[i]))
+            })
+            .collect::<Result<Vec<_>, String>>()?;
         Ok(Box::new(FormationLogic {
             timing: LoopTiming::of(me),
             q_d: None,
             meas: vec![None; na],
+            q_hat,
             lines: vec![LineReceiver::new(self.passivity); na],
             sent: vec![LineSender::default(); na],
             v: vec![DVector::zeros(n); na],
@@ -303,6 +313,11 @@ pub struct FormationLogic {
     timing: LoopTiming,
     q_d: Option<DVector<f64>>,
     meas: Vec<Option<AgentMeasurement>>,
+    /// Per agent, the configuration echoed with its wave for (4.30): the
+    /// last one measured, q_i(0) before the first (so every wave has the
+    /// same shape: a recorder keeps one CSV per port), kept while stale
+    /// (what the vehicle would hold anyway).
+    q_hat: Vec<Vec<f64>>,
     /// Per agent: its returning line (v_i decoded from each state as it
     /// arrives), its outgoing line's energy, the v_i of this tick.
     lines: Vec<LineReceiver>,
@@ -366,6 +381,7 @@ impl NodeLogic for FormationLogic {
                 });
                 // a remedy drops a reordered sample: its measurement too
                 if took == Accepted::Newest || self.lines[a].remedy() == Remedy::None {
+                    self.q_hat[a].copy_from_slice(q);
                     self.meas[a] = Some(AgentMeasurement {
                         q: DVector::from_vec(q.clone()),
                         qd: DVector::from_vec(qd.clone()),
@@ -407,10 +423,7 @@ impl NodeLogic for FormationLogic {
                 body: Body::Wave {
                     w: w.as_slice().to_vec(),
                     b: self.ctl.params().agents[i].b.clone(),
-                    q_hat: self.meas[i]
-                        .as_ref()
-                        .map(|m| m.q.as_slice().to_vec())
-                        .unwrap_or_default(),
+                    q_hat: self.q_hat[i].clone(),
                     e: self.sent[i].send(sq, h),
                 },
             });
