@@ -89,6 +89,14 @@ impl Agent7 {
     }
 }
 
+/// The finest design grid step (m and rad): the θ scans of a grid point
+/// take π/2/step steps, so the design stays bounded.
+pub const MIN_STEP: f64 = 1e-5;
+
+/// The most r_ε grid points a design scans (a detection radius of 10^9 m
+/// must be refused, not scanned).
+pub const MAX_GRID: u64 = 1_000_000;
+
 /// The largest θ_i Lemma 7.3.1 allows: sin⁻¹(√(r_ε² - Δ²)/r_ε).
 pub fn theta_max(r_eps: f64, delta: f64) -> f64 {
     ((r_eps * r_eps - delta * delta).max(0.0).sqrt() / r_eps).asin()
@@ -188,8 +196,8 @@ pub fn design7(
     epsilon: f64,
     step: f64,
 ) -> Result<Design7, String> {
-    if !(step > 0.0 && step <= 0.1) {
-        return Err(format!("grid step {step}: expected (0, 0.1]"));
+    if !(MIN_STEP..=0.1).contains(&step) {
+        return Err(format!("grid step {step}: expected [{MIN_STEP}, 0.1]"));
     }
     if epsilon.is_nan() || epsilon <= 0.0 {
         return Err(format!("epsilon {epsilon}: expected > 0"));
@@ -208,6 +216,14 @@ pub fn design7(
         .fold(0.0, f64::max);
     let first = (((r_star + epsilon).max(d_max + epsilon)) / step - 1e-9).ceil() as u64;
     let last = (r_max / step).floor() as u64;
+    if last.saturating_sub(first) > MAX_GRID {
+        return Err(format!(
+            "the design grid of r + epsilon from {:.3} m to the detection radius {} m in steps of {step} m has {} points (at most {MAX_GRID}): a smaller detection radius or a coarser design_step",
+            first as f64 * step,
+            r_max,
+            last - first
+        ));
+    }
     let mut alone: Vec<Option<(f64, f64, f64)>> = vec![None; agents.len()];
     let mut best: Option<(f64, f64, f64, Vec<f64>)> = None; // (max r̄, sum r̄, r_ε, θs)
                                                             // per agent: the first avoiding agent with the same bounds

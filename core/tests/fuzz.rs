@@ -7,7 +7,12 @@
 //! printed when something panics. `LAGNET_FUZZ_CASES` scales every count
 //! (CI runs the defaults: 2e5 decoder cases, 3e3 graphs, 3e3 overrides; a
 //! longer run is `LAGNET_FUZZ_CASES=50 cargo test --release -p lagnet
-//! --test fuzz`).
+//! --test fuzz`: 1e7 + 1.5e5 + 1.5e5 inputs, 0 panics, 114 s here; it
+//! found a detection radius of 2^32 m that made the avoidance design scan
+//! 4e11 grid points, now refused, tests/graphs/invalid/
+//! avoidance_design_grid_too_large.toml). `LAGNET_FUZZ_TRACE=<file>`
+//! writes each mutated graph there before parsing it, so a run that hangs
+//! leaves its culprit behind.
 
 use lagnet::graph::Graph;
 use lagnet::msg::{Body, Envelope};
@@ -306,7 +311,13 @@ fn the_graph_parser_never_panics_on_mutated_files() {
     for _ in 0..cases {
         let (path, text) = &texts[below(&mut rng, texts.len())];
         let m = mutate_text(&mut rng, text);
-        match catch_unwind(AssertUnwindSafe(|| Graph::from_toml(path, &m, &[]))) {
+        // LAGNET_FUZZ_TRACE=<file>: each input is written there before it
+        // is parsed, so a run that hangs leaves the culprit behind
+        if let Ok(f) = std::env::var("LAGNET_FUZZ_TRACE") {
+            let _ = std::fs::write(f, &m);
+        }
+        let r = catch_unwind(AssertUnwindSafe(|| Graph::from_toml(path, &m, &[])));
+        match r {
             Err(_) => panic!("the graph parser panicked on a mutation of {path}:\n{m}"),
             Ok(Err(e)) => {
                 refused += 1;

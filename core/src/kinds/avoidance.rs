@@ -186,8 +186,11 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
             ));
         }
         let step = r.f64_or("design_step", 0.01)?;
-        if !(step > 0.0 && step <= 0.1) {
-            return Err(r.error("design_step", format!("{step}: expected (0, 0.1]")));
+        if !(crate::design::MIN_STEP..=0.1).contains(&step) {
+            return Err(r.error(
+                "design_step",
+                format!("{step}: expected [{}, 0.1]", crate::design::MIN_STEP),
+            ));
         }
         Radii::Design { step }
     } else {
