@@ -729,18 +729,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
     let passivity = match top.opt_table("passivity")? {
         None => Remedy::None,
         Some(p) => {
-            let remedy = match p.opt_str("remedy")? {
-                None => Remedy::None,
-                Some(s) => Remedy::parse(&s).ok_or_else(|| {
-                    p.error(
-                        "remedy",
-                        format!(
-                            "unknown remedy \"{s}\" (known: {})",
-                            Remedy::NAMES.join(", ")
-                        ),
-                    )
-                })?,
-            };
+            let remedy = kinds::read_remedy(&p, "remedy", Remedy::None)?;
             p.finish()?;
             remedy
         }

@@ -18,8 +18,8 @@ use super::{
 };
 use crate::config::{ConfigError, Reader};
 use crate::graph::{trace_origin, Graph, NodeSpec};
-use crate::laws::formation::{AgentBlock, AgentMeasurement, FormationMrrc, FormationParams};
-use crate::laws::passivity::{Accepted, Arrival, LineReceiver, LineSender, Remedy};
+use crate::laws::formation::{AgentBlock, FormationMrrc, FormationParams};
+use crate::laws::passivity::{LineReceiver, LineSender, Remedy};
 use crate::metrics::{norm, Series, SeriesSource};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
@@ -293,7 +293,6 @@ impl KindSpec for FormationSpec {
         Ok(Box::new(FormationLogic {
             timing: LoopTiming::of(me),
             q_d: None,
-            meas: vec![None; na],
             q_hat,
             lines: vec![LineReceiver::new(self.passivity); na],
             sent: vec![LineSender::default(); na],
@@ -312,7 +311,6 @@ pub struct FormationLogic {
     ctl: FormationMrrc,
     timing: LoopTiming,
     q_d: Option<DVector<f64>>,
-    meas: Vec<Option<AgentMeasurement>>,
     /// Per agent, the configuration echoed with its wave for (4.30): the
     /// last one measured, q_i(0) before the first (so every wave has the
     /// same shape: a recorder keeps one CSV per port), kept while stale
@@ -345,9 +343,6 @@ impl NodeLogic for FormationLogic {
             if let Some(l) = self.lines.get_mut(input - 1) {
                 l.set_stale(stale);
             }
-            if stale {
-                self.meas[input - 1] = None;
-            }
         }
     }
     fn timing(&self) -> Option<LoopTiming> {
@@ -361,7 +356,7 @@ impl NodeLogic for FormationLogic {
             }
             (i, Body::State { q, qd, w, e, .. })
                 if i >= 1
-                    && i <= self.meas.len()
+                    && i <= self.lines.len()
                     && q.len() == n
                     && qd.len() == n
                     && w.len() == n =>
@@ -372,21 +367,9 @@ impl NodeLogic for FormationLogic {
                 for j in 0..n {
                     self.v[a][j] = crate::laws::scattering::plant_return_wave(b[j], w[j], qd[j]);
                 }
-                let took = self.lines[a].accept(Arrival {
-                    seq: env.seq,
-                    stamp: env.stamp,
-                    arrival: env.due,
-                    energy: *e,
-                    wave: self.v[a].as_slice(),
-                });
                 // a remedy drops a reordered sample: its measurement too
-                if took == Accepted::Newest || self.lines[a].remedy() == Remedy::None {
+                if self.lines[a].take(super::arrival(env, *e, self.v[a].as_slice())) {
                     self.q_hat[a].copy_from_slice(q);
-                    self.meas[a] = Some(AgentMeasurement {
-                        q: DVector::from_vec(q.clone()),
-                        qd: DVector::from_vec(qd.clone()),
-                        w: DVector::from_vec(w.clone()),
-                    });
                 }
             }
             (i, b) => {

@@ -103,18 +103,44 @@ pub fn parse_remedy(
     r: &Reader,
     cx: &ParseCtx,
 ) -> Result<crate::laws::passivity::Remedy, ConfigError> {
+    read_remedy(r, "passivity", cx.passivity)
+}
+
+/// A remedy named in field `field` of table `r`, or `default`.
+pub fn read_remedy(
+    r: &Reader,
+    field: &str,
+    default: crate::laws::passivity::Remedy,
+) -> Result<crate::laws::passivity::Remedy, ConfigError> {
     use crate::laws::passivity::Remedy;
-    match r.opt_str("passivity")? {
-        None => Ok(cx.passivity),
+    match r.opt_str(field)? {
+        None => Ok(default),
         Some(s) => Remedy::parse(&s).ok_or_else(|| {
             r.error(
-                "passivity",
+                field,
                 format!(
                     "unknown remedy \"{s}\" (known: {})",
                     Remedy::NAMES.join(", ")
                 ),
             )
         }),
+    }
+}
+
+/// A wave sample of envelope `env` as the receiving end of its line sees
+/// it: sequence number, send time, arrival (its due time), the sender's
+/// energy counter and the wave (decoded by the kind).
+pub fn arrival<'a>(
+    env: &crate::msg::Envelope,
+    energy: f64,
+    wave: &'a [f64],
+) -> crate::laws::passivity::Arrival<'a> {
+    crate::laws::passivity::Arrival {
+        seq: env.seq,
+        stamp: env.stamp,
+        arrival: env.due,
+        energy,
+        wave,
     }
 }
 

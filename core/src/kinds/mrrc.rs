@@ -15,7 +15,7 @@ use super::{
 use crate::config::{ConfigError, Reader};
 use crate::graph::{trace_origin, Graph, NodeSpec};
 use crate::laws::mrrc::{CompensatorParams, DelayedPlant, Mrrc, MrrcParams};
-use crate::laws::passivity::{Accepted, Arrival, LineReceiver, LineSender, Remedy};
+use crate::laws::passivity::{LineReceiver, LineSender, Remedy};
 use crate::metrics::{settle_times, Series, SeriesSource};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
@@ -239,15 +239,8 @@ impl NodeLogic for MrrcLogic {
                 for i in 0..n {
                     self.v[i] = crate::laws::scattering::plant_return_wave(b, w[i], qd[i]);
                 }
-                let took = self.line.accept(Arrival {
-                    seq: env.seq,
-                    stamp: env.stamp,
-                    arrival: env.due,
-                    energy: *e,
-                    wave: self.v.as_slice(),
-                });
                 // a remedy drops a reordered sample: its measurement too
-                if took == Accepted::Stale && self.line.remedy() != Remedy::None {
+                if !self.line.take(super::arrival(env, *e, self.v.as_slice())) {
                     return Ok(());
                 }
                 // into the held sample's buffers: a measurement allocates nothing

@@ -7,7 +7,7 @@ use super::{from_json, own_ports, Kind, KindEntry, KindSpec, ParseCtx, PortDecl}
 use crate::config::{ConfigError, Reader};
 use crate::dynamics::{ModelSpec, Rk4Plant, Wall};
 use crate::graph::{Graph, NodeSpec};
-use crate::laws::passivity::{Arrival, LineReceiver, LineSender, Remedy};
+use crate::laws::passivity::{LineReceiver, LineSender, Remedy};
 use crate::laws::scattering;
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
@@ -270,13 +270,7 @@ impl NodeLogic for PlantLogic {
                 let remedy = self.remedy;
                 self.line
                     .get_or_insert_with(|| LineReceiver::new(remedy))
-                    .accept(Arrival {
-                        seq: env.seq,
-                        stamp: env.stamp,
-                        arrival: env.due,
-                        energy: *e,
-                        wave: w,
-                    });
+                    .accept(super::arrival(env, *e, w));
                 for j in 0..n {
                     self.b[j] = scattering::impedance(b, j);
                 }

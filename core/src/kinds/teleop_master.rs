@@ -13,7 +13,7 @@ use super::{
 use crate::config::{ConfigError, Reader};
 use crate::dynamics::{ModelSpec, Rk4Plant};
 use crate::graph::{Graph, NodeSpec};
-use crate::laws::passivity::{Accepted, Arrival, LineReceiver, LineSender, Remedy};
+use crate::laws::passivity::{LineReceiver, LineSender, Remedy};
 use crate::laws::teleop::{pbc_torque, r_of, scatter_joints, Impedance, ImpedanceLaw, Operator};
 use crate::metrics::{diff, norm, Series, SeriesSource};
 use crate::msg::{Body, Envelope};
@@ -307,15 +307,8 @@ impl NodeLogic for TeleopMasterLogic {
         let n = self.b.len();
         match &env.body {
             Body::TeleopWave { wave, force, e, .. } if wave.len() == n && force.len() == n => {
-                let took = self.line.accept(Arrival {
-                    seq: env.seq,
-                    stamp: env.stamp,
-                    arrival: env.due,
-                    energy: *e,
-                    wave,
-                });
                 // a remedy drops a reordered sample, its force reading too
-                if took == Accepted::Newest || self.line.remedy() == Remedy::None {
+                if self.line.take(super::arrival(env, *e, wave)) {
                     self.f_remote.copy_from_slice(force);
                 }
                 Ok(())

@@ -12,7 +12,7 @@ use super::{
 use crate::config::{ConfigError, Reader};
 use crate::dynamics::{LagrangianModel, ModelSpec};
 use crate::graph::{Graph, NodeSpec};
-use crate::laws::passivity::{Accepted, Arrival, LineReceiver, LineSender, Remedy};
+use crate::laws::passivity::{LineReceiver, LineSender, Remedy};
 use crate::laws::teleop::{pbc_torque, r_of, scatter_joints};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
@@ -196,16 +196,9 @@ impl NodeLogic for TeleopSlaveLogic {
                 if b.iter().any(|x| *x <= 0.0) {
                     return Err(format!("wave impedance {b:?} must be > 0"));
                 }
-                let took = self.line.accept(Arrival {
-                    seq: env.seq,
-                    stamp: env.stamp,
-                    arrival: env.due,
-                    energy: *e,
-                    wave,
-                });
                 // b_s = b_m(t - T_m) of the sample applied: a remedy drops
                 // a reordered one, its impedance too
-                if took == Accepted::Newest || self.line.remedy() == Remedy::None {
+                if self.line.take(super::arrival(env, *e, wave)) {
                     self.b.copy_from_slice(b);
                 }
             }

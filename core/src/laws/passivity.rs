@@ -397,6 +397,14 @@ impl LineReceiver {
         Accepted::Newest
     }
 
+    /// [`LineReceiver::accept`], answering whether the sample is the one
+    /// applied, so that what travels with it (a measurement, an impedance,
+    /// a force reading) is taken too: the newest, or with [`Remedy::None`]
+    /// whatever arrived last, as a plain hold does.
+    pub fn take(&mut self, a: Arrival) -> bool {
+        self.accept(a) == Accepted::Newest || self.remedy == Remedy::None
+    }
+
     fn set_held(&mut self, w: &[f64], stamp: f64) {
         if self.held.len() == w.len() {
             self.held.copy_from_slice(w);
