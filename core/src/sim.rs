@@ -36,6 +36,39 @@ pub trait SimSink {
     fn packets(&mut self, _node: &str, _recs: &[crate::node::PacketRecord]) {}
 }
 
+/// A sink that keeps every published sample as typed series (at its due
+/// time once a channel forwarded it, as the recorders do) and the
+/// refusals, for callers that want a run's series in memory (tests, the
+/// passivity grid).
+#[derive(Default)]
+pub struct KeepSeries {
+    pub series: crate::metrics::SeriesStore,
+    /// `node.port: why` of every refused message.
+    pub refused: Vec<String>,
+}
+
+impl SimSink for KeepSeries {
+    fn published(&mut self, node: &str, port: &str, _key: &str, now: f64, env: &Envelope) {
+        let t = if env.hops > 0 { env.due } else { now };
+        self.series.push(node, port, t, env);
+    }
+    fn published_slot(
+        &mut self,
+        slot: usize,
+        node: &str,
+        port: &str,
+        _key: &str,
+        now: f64,
+        env: &Envelope,
+    ) {
+        let t = if env.hops > 0 { env.due } else { now };
+        self.series.push_slot(slot, node, port, t, env);
+    }
+    fn refused(&mut self, node: &str, port: &str, why: &str) {
+        self.refused.push(format!("{node}.{port}: {why}"));
+    }
+}
+
 struct SimNode {
     name: String,
     /// `name`, shared by every envelope the node publishes.

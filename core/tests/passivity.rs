@@ -5,22 +5,9 @@
 //! does; with a constant delay a remedy changes nothing.
 
 use lagnet::graph::Graph;
-use lagnet::metrics::SeriesStore;
-use lagnet::msg::Envelope;
-use lagnet::sim::{SimSink, Simulator};
+use lagnet::sim::{KeepSeries, Simulator};
 use serde_json::Value;
 use std::collections::BTreeMap;
-
-struct Keep(SeriesStore);
-impl SimSink for Keep {
-    fn published(&mut self, node: &str, port: &str, _k: &str, now: f64, env: &Envelope) {
-        let t = if env.hops > 0 { env.due } else { now };
-        self.0.push(node, port, t, env);
-    }
-    fn refused(&mut self, n: &str, p: &str, w: &str) {
-        panic!("{n}.{p} refused: {w}");
-    }
-}
 
 const SCENARIOS: &[(&str, &str)] = &[
     (
@@ -43,10 +30,11 @@ const REMEDIES: &[&str] = &["tv-gain", "energy-limit"];
 fn run(src: &str, sets: &[String]) -> (Value, Value) {
     let g = Graph::from_toml("g.toml", src, sets).unwrap_or_else(|e| panic!("{e}"));
     let mut s = Simulator::new(&g).unwrap();
-    let mut k = Keep(SeriesStore::default());
+    let mut k = KeepSeries::default();
     s.run(g.duration, &mut k);
+    assert!(k.refused.is_empty(), "{:?}", k.refused);
     let reports: BTreeMap<String, Value> = s.finish(&mut k).into_iter().collect();
-    let m = lagnet::kinds::compute_metrics(g.metrics.as_ref().unwrap(), &g, &k.0).unwrap();
+    let m = lagnet::kinds::compute_metrics(g.metrics.as_ref().unwrap(), &g, &k.series).unwrap();
     (m, lagnet::graph::wave_line_report(&g.nodes, &reports))
 }
 

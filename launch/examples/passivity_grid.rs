@@ -13,21 +13,10 @@
 //! jitter (sigma 20 ms).
 
 use lagnet::graph::Graph;
-use lagnet::metrics::SeriesStore;
-use lagnet::msg::Envelope;
-use lagnet::sim::{SimSink, Simulator};
+use lagnet::sim::{KeepSeries, Simulator};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-
-struct Keep(SeriesStore);
-impl SimSink for Keep {
-    fn published(&mut self, node: &str, port: &str, _k: &str, now: f64, env: &Envelope) {
-        let t = if env.hops > 0 { env.due } else { now };
-        self.0.push(node, port, t, env);
-    }
-    fn refused(&mut self, _n: &str, _p: &str, _w: &str) {}
-}
 
 /// (name, the route field set for a route of nominal delay d).
 type Condition = (&'static str, fn(f64, usize) -> Vec<String>);
@@ -128,11 +117,11 @@ fn run(dir: &Path, scenario: &str, cond: &Condition, remedy: &str) -> Result<Val
     }
     let g = graph(dir, scenario, &sets)?;
     let mut s = Simulator::new(&g)?;
-    let mut k = Keep(SeriesStore::default());
+    let mut k = KeepSeries::default();
     s.run(g.duration, &mut k);
     let reports: BTreeMap<String, Value> = s.finish(&mut k).into_iter().collect();
     let metrics =
-        lagnet::kinds::compute_metrics(g.metrics.as_ref().ok_or("no metrics")?, &g, &k.0)?;
+        lagnet::kinds::compute_metrics(g.metrics.as_ref().ok_or("no metrics")?, &g, &k.series)?;
     Ok(json!({
         "scenario": scenario,
         "condition": cond.0,

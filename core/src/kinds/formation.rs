@@ -517,35 +517,23 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
 #[cfg(test)]
 mod tests {
     use crate::graph::Graph;
-    use crate::metrics::SeriesStore;
-    use crate::msg::Envelope;
-    use crate::sim::{SimSink, Simulator};
+    use crate::sim::{KeepSeries, Simulator};
     use serde_json::Value;
-
-    struct Keep(SeriesStore);
-    impl SimSink for Keep {
-        fn published(&mut self, node: &str, port: &str, _k: &str, now: f64, env: &Envelope) {
-            let t = if env.hops > 0 { env.due } else { now };
-            self.0.push(node, port, t, env);
-        }
-        fn refused(&mut self, n: &str, p: &str, w: &str) {
-            panic!("{n}.{p} refused: {w}");
-        }
-    }
 
     fn run(src: &str, sets: &[&str]) -> (Value, Value) {
         let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
         let g = Graph::from_toml("f.toml", src, &sets).unwrap_or_else(|e| panic!("{e}"));
         let mut s = Simulator::new(&g).unwrap();
-        let mut k = Keep(SeriesStore::default());
+        let mut k = KeepSeries::default();
         s.run(g.duration, &mut k);
+        assert!(k.refused.is_empty(), "{:?}", k.refused);
         let net = s
             .finish(&mut k)
             .into_iter()
             .find(|(n, _)| n == "net")
             .unwrap()
             .1;
-        let m = crate::kinds::compute_metrics(g.metrics.as_ref().unwrap(), &g, &k.0).unwrap();
+        let m = crate::kinds::compute_metrics(g.metrics.as_ref().unwrap(), &g, &k.series).unwrap();
         (m, net)
     }
 
