@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever [`Envelope`] or [`Body`] changes shape.
-pub const SCHEMA_VERSION: u16 = 6;
+pub const SCHEMA_VERSION: u16 = 7;
 
 /// First four bytes of every envelope on the wire: tells a lagnet message
 /// from arbitrary bytes before the version is even looked at.
@@ -198,6 +198,10 @@ pub enum Body {
         d_agents: Vec<f64>,
         d_obstacles: Vec<f64>,
     },
+    /// A node's own status, published on `_status/<node>` about twice a
+    /// wall second for `lagnet top` (not a graph output: not recorded,
+    /// read by no node). `values` in the order of [`STATUS_FIELDS`].
+    NodeStatus { values: Vec<f64> },
 }
 
 /// What a receiving end reports of each wave line it reads, in the `line`
@@ -207,6 +211,37 @@ pub enum Body {
 /// measured delay of the newest sample (s; NaN before the first) and this
 /// tick's gain |y|/|held|.
 pub const LINE_FIELDS: [&str; 4] = ["stored", "dissipated", "delay", "gain"];
+
+/// The layout of [`Body::NodeStatus`]: the process id; wall seconds since
+/// the run's epoch; the node's simulated time; ticks run and those that
+/// started more than a period late (overruns: missed deadlines); its tick
+/// period (s simulated; 0 for an event-driven node); CPU seconds of its
+/// thread; messages sent on all its outputs; its inputs: how many, how many
+/// are stale now, the age (simulated s) of the oldest newest sample over
+/// its inputs and which input that is (-1: none received yet), messages
+/// received, late and refused, in total.
+pub const STATUS_FIELDS: [&str; 15] = [
+    "pid",
+    "wall_s",
+    "t",
+    "ticks",
+    "overruns",
+    "period_s",
+    "cpu_s",
+    "sent",
+    "inputs",
+    "inputs_stale",
+    "oldest_input_age_s",
+    "oldest_input",
+    "received",
+    "late",
+    "refused",
+];
+
+/// The run-relative key on which node `node` publishes its status.
+pub fn status_key(node: &str) -> String {
+    format!("_status/{node}")
+}
 
 /// Why a received message was refused.
 #[derive(Debug, Clone, PartialEq)]
@@ -302,6 +337,7 @@ impl Body {
             Body::SmmsMaster { .. } => "smms_master",
             Body::SmmsSlave { .. } => "smms_slave",
             Body::SmmsErrors { .. } => "smms_errors",
+            Body::NodeStatus { .. } => "node_status",
         }
     }
 
@@ -441,6 +477,7 @@ impl Body {
                 ("gamma", gamma),
                 ("radii", radii),
             ],
+            Body::NodeStatus { values } => fields![("values", values)],
             Body::SmmsErrors {
                 e_cf,
                 centre,

@@ -133,6 +133,7 @@ fn samples() -> Vec<Envelope> {
             d_agents: v(1),
             d_obstacles: v(2),
         },
+        Body::NodeStatus { values: v(15) },
     ];
     bodies
         .into_iter()

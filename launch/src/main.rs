@@ -3,11 +3,13 @@
 
 mod design_cmd;
 mod introspect;
+mod live;
 mod recorder;
 mod run;
 mod simulate;
 mod summary;
 mod sweep;
+mod top;
 
 use clap::{Args, Parser, Subcommand};
 use lagnet::graph::Graph;
@@ -102,6 +104,23 @@ enum Cmd {
         #[arg(long, default_value_t = 3600.0)]
         timeout: f64,
     },
+    /// The running graphs and their nodes, live: pid, CPU %, memory, loop
+    /// rate, messages out, missed deadlines, stale inputs and the oldest
+    /// input's age (redrawn in a terminal, plain lines otherwise).
+    Top {
+        /// Only this run.
+        #[arg(long)]
+        run: Option<String>,
+        /// Refresh every this many wall seconds.
+        #[arg(long, default_value_t = 1.0)]
+        interval: f64,
+        /// Exit after this many refreshes.
+        #[arg(long)]
+        count: Option<u64>,
+        /// Plain lines even in a terminal.
+        #[arg(long)]
+        plain: bool,
+    },
     /// (internal) a process of `lagnet run` holding several nodes of the
     /// graph (`process = "<name>"` on them), one thread each.
     #[command(hide = true)]
@@ -126,6 +145,32 @@ enum Cmd {
         run: String,
         #[arg(long)]
         out: PathBuf,
+    },
+    /// (internal) the live view process of `lagnet run --live`.
+    #[command(hide = true)]
+    LiveNode {
+        #[arg(long)]
+        graph: PathBuf,
+        #[arg(long)]
+        run: String,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long)]
+        addr: String,
+    },
+    /// Connect to a live view (`lagnet run --live`) as Foxglove would:
+    /// list its channels, subscribe to all, and print what arrived per
+    /// topic (messages, rate, sequence gaps = messages dropped on the way).
+    LiveProbe {
+        /// ws://HOST:PORT (default: the address `--live` uses by default).
+        #[arg(default_value = "ws://127.0.0.1:8765")]
+        url: String,
+        /// Listen this many wall seconds at most.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -160,6 +205,11 @@ pub struct RunArgs {
     /// Do not record the run to MCAP (recording is on by default).
     #[arg(long)]
     pub no_record: bool,
+    /// Serve the run's topics live over the Foxglove WebSocket protocol
+    /// (open ws://127.0.0.1:8765 in Foxglove); ADDR: HOST:PORT, :PORT or
+    /// PORT (0: any free port, written to <run-dir>/live.json). `run` only.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = lagnet_live::DEFAULT_ADDR)]
+    pub live: Option<String>,
     /// Use this run id instead of a fresh one (tools and tests that attach
     /// to the run's topics need to know it).
     #[arg(long)]
@@ -319,6 +369,22 @@ fn main() -> ExitCode {
             lagnet_runtime::init_logging();
             recorder::record_node(&graph, &run, &out)
         }
+        Cmd::LiveNode {
+            graph,
+            run,
+            out,
+            addr,
+        } => {
+            lagnet_runtime::init_logging();
+            live::live_node(&graph, &run, &out, &addr)
+        }
+        Cmd::Top {
+            run,
+            interval,
+            count,
+            plain,
+        } => top::top(run.as_deref(), interval, count, plain),
+        Cmd::LiveProbe { url, seconds, json } => live::probe_cmd(&url, seconds, json),
         Cmd::Run(a) => run::run(&a),
         Cmd::Sim(a) => simulate::sim(&a),
         Cmd::Sweep(a) => sweep::sweep(&a),

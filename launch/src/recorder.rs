@@ -1,7 +1,9 @@
-//! The recorder process of `lagnet run`: subscribes to every key of the
-//! graph before t = 0 (it takes part in the start barrier like a node) and
-//! writes them all into the run's MCAP file. What it could not keep up with
-//! shows at the end as published minus recorded, per topic, in the summary.
+//! The taps of `lagnet run`: processes that subscribe to every key of the
+//! graph before t = 0 (they take part in the start barrier like nodes).
+//! The recorder writes everything into the run's MCAP file (what it could
+//! not keep up with shows at the end as published minus recorded, per
+//! topic, in the summary); the live view (`--live`, [`crate::live`]) serves
+//! it to Foxglove over WebSocket.
 
 use lagnet::graph::Graph;
 use lagnet::msg::Envelope;
@@ -32,21 +34,86 @@ const POLL_NS: u64 = 10_000_000;
 /// How often (wall ns) the recorder closes a chunk and writes it out.
 const FLUSH_NS: u64 = 1_000_000_000;
 
+/// What a tap does with what it reads.
+pub trait TapSink {
+    /// `env` arrived on the full key `topic`.
+    fn take(&mut self, topic: &str, env: &Envelope) -> Result<(), String>;
+    /// After each poll of the subscribers, at simulated time `sim_now`.
+    fn polled(&mut self, sim_now: f64) -> Result<(), String>;
+    /// The run is over: finish, and say what was kept per full key and
+    /// anything else the stats file should hold.
+    fn finish(self: Box<Self>) -> Result<(BTreeMap<String, u64>, serde_json::Value), String>;
+}
+
+/// The recording: every message into the run's MCAP file.
+struct McapSink {
+    rec: McapRecorder,
+    next_flush: u64,
+}
+
+impl TapSink for McapSink {
+    fn take(&mut self, topic: &str, env: &Envelope) -> Result<(), String> {
+        self.rec.record(topic, env)
+    }
+    fn polled(&mut self, _sim_now: f64) -> Result<(), String> {
+        // a finished chunk a second: killing the recorder loses at most
+        // the last second of the recording
+        if monotonic_ns() >= self.next_flush {
+            self.rec.flush()?;
+            self.next_flush = monotonic_ns() + FLUSH_NS;
+        }
+        Ok(())
+    }
+    fn finish(self: Box<Self>) -> Result<(BTreeMap<String, u64>, serde_json::Value), String> {
+        Ok((self.rec.finish()?, json!({ "file": RECORDING_FILE })))
+    }
+}
+
+/// The recorder process of `lagnet run`.
 pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
+    let rec = McapRecorder::create(&out.join(RECORDING_FILE))?;
+    tap_node(
+        graph,
+        run,
+        out,
+        RECORDER,
+        "recorded",
+        Box::new(McapSink {
+            rec,
+            next_flush: monotonic_ns() + FLUSH_NS,
+        }),
+    )
+}
+
+/// The process name of the recorder and of the live view.
+pub const RECORDER: &str = "recorder";
+pub const LIVE: &str = "live";
+
+/// A process that reads every key of the graph from before t = 0 (it
+/// takes part in the start barrier like a node) and hands each message to
+/// `sink`; its `<name>.stats.json` says what it kept per key (`counted`),
+/// the sequence gaps it saw (its own queue overflowed), and why it stopped.
+pub fn tap_node(
+    graph: &Path,
+    run: &str,
+    out: &Path,
+    name: &str,
+    counted: &str,
+    mut sink: Box<dyn TapSink>,
+) -> Result<u8, String> {
     install_signal_handlers();
     lagnet_transport::capacity::raise_fd_limit();
     let text = std::fs::read_to_string(graph).map_err(|e| format!("{}: {e}", graph.display()))?;
     let g: Graph = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", graph.display()))?;
     let keys = all_keys(&g);
     let limits = Limits::for_fan_out(g.max_fan_out());
-    let bus = Bus::open_sized(run, "recorder", limits).map_err(|e| e.to_string())?;
+    let bus = Bus::open_sized(run, name, limits).map_err(|e| e.to_string())?;
     let subs = keys
         .iter()
         .map(|k| bus.polled_subscriber(k))
         .collect::<Result<Vec<_>, _>>()
         .map_err(|e| e.to_string())?;
     let timer = DeadlineTimer::new().map_err(|e| e.to_string())?;
-    let mut rec = McapRecorder::create(&out.join(RECORDING_FILE))?;
     let epoch = handshake()?;
     let clock = Clock::new(epoch, g.speed);
     let parent = unsafe { libc::getppid() };
@@ -72,14 +139,13 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
     let mut last_seq: Vec<Option<u64>> = vec![None; keys.len()];
     let mut gaps: Vec<u64> = vec![0; keys.len()];
     let end_ns = clock.deadline_ns(g.duration) + DRAIN_NS;
-    let mut next_flush = monotonic_ns() + FLUSH_NS;
-    // Everything queued on every topic, into the recording.
-    let mut drain_all = || {
+    // Everything queued on every topic, to the sink.
+    let mut drain_all = |sink: &mut dyn TapSink| {
         for (i, s) in subs.iter().enumerate() {
             let res = s.drain(&mut |bytes| match Envelope::decode(bytes) {
                 Ok(env) => {
                     // A node's own port numbers its samples 0, 1, 2, ...: a
-                    // gap there is a sample the recorder lost (its queue
+                    // gap there is a sample the tap lost (its queue
                     // overflowed), said at once. (A channel's outputs keep
                     // the sender's numbers, so their gaps are the channel's
                     // losses, not ours; those are counted at the end.)
@@ -88,12 +154,12 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
                             if env.seq > prev + 1 {
                                 let n = env.seq - prev - 1;
                                 gaps[i] += n;
-                                tracing::warn!(topic = %topics[i], "the recorder fell behind: {n} samples lost (seq {} -> {})", prev, env.seq);
+                                tracing::warn!(topic = %topics[i], "the {name} fell behind: {n} samples lost (seq {} -> {})", prev, env.seq);
                             }
                         }
                         last_seq[i] = Some(env.seq);
                     }
-                    if let Err(e) = rec.record(&topics[i], &env) {
+                    if let Err(e) = sink.take(&topics[i], &env) {
                         error.get_or_insert(e);
                     }
                 }
@@ -103,13 +169,8 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
                 error.get_or_insert(e.to_string());
             }
         }
-        // a finished chunk a second: killing the recorder loses at most
-        // the last second of the recording
-        if monotonic_ns() >= next_flush {
-            if let Err(e) = rec.flush() {
-                error.get_or_insert(e);
-            }
-            next_flush = monotonic_ns() + FLUSH_NS;
+        if let Err(e) = sink.polled(clock.now()) {
+            error.get_or_insert(e);
         }
     };
     let exit = bus
@@ -123,21 +184,21 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
             if monotonic_ns() >= end_ns {
                 break "duration";
             }
-            // Polled every 10 ms (wall): no publisher has to wake the recorder,
+            // Polled every 10 ms (wall): no publisher has to wake the tap,
             // and 10 ms of the fastest topic (1 kHz) is far within its queue.
             timer.arm_at(end_ns.min(monotonic_ns() + POLL_NS));
             if let Ok(Wake::Interrupted) | Err(_) = r.wait(Duration::from_millis(50)) {
                 continue;
             }
-            drain_all();
+            drain_all(sink.as_mut());
         })
         .map_err(|e| e.to_string())?;
-    // Stopped by a signal: the launcher stops the recorder after every
-    // node has exited, so what is still queued is the nodes' last samples.
+    // Stopped by a signal: the launcher stops the taps after every node
+    // has exited, so what is still queued is the nodes' last samples.
     if exit != "launcher-gone" {
-        drain_all();
+        drain_all(sink.as_mut());
     }
-    let counts = rec.finish()?;
+    let (counts, extra) = sink.finish()?;
     let per_key: BTreeMap<String, u64> = keys
         .iter()
         .zip(&topics)
@@ -149,12 +210,18 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
         .filter(|(_, g)| **g > 0)
         .map(|(k, g)| (k.clone(), *g))
         .collect();
-    let stats = json!({ "exit": exit, "file": RECORDING_FILE, "recorded": per_key, "gaps_seen_live": gaps, "malformed": malformed, "error": error });
-    let p = out.join("recorder.stats.json");
+    let (cpu_s, max_rss_kb) = lagnet_runtime::process_usage();
+    let mut stats = json!({ "exit": exit, counted: per_key, "gaps_seen_live": gaps, "malformed": malformed, "error": error, "cpu_s": cpu_s, "max_rss_kb": max_rss_kb });
+    if let (Some(m), Some(x)) = (stats.as_object_mut(), extra.as_object()) {
+        for (k, v) in x {
+            m.insert(k.clone(), v.clone());
+        }
+    }
+    let p = out.join(format!("{name}.stats.json"));
     std::fs::write(&p, serde_json::to_string_pretty(&stats).expect("json"))
         .map_err(|e| format!("{}: {e}", p.display()))?;
     match error {
-        Some(e) => Err(format!("recording failed: {e}")),
+        Some(e) => Err(format!("{name} failed: {e}")),
         None => Ok(0),
     }
 }

@@ -11,6 +11,7 @@
 //! SIGTERM from the kernel if the launcher dies (PR_SET_PDEATHSIG), and also
 //! stop when the launcher's end of their stdin closes.
 
+use crate::recorder::{LIVE, RECORDER};
 use crate::summary;
 use crate::RunArgs;
 use lagnet::graph::{binary_of, ExitPolicy, Graph, RestartLimits};
@@ -95,13 +96,18 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     let mut processes: Vec<(String, usize)> = g
         .nodes
         .iter()
-        .map(|n| (n.name.clone(), n.outputs().len() + n.input_keys().len()))
+        // + its status port
+        .map(|n| (n.name.clone(), n.outputs().len() + n.input_keys().len() + 1))
         .collect();
     if !a.no_record {
         processes.push((RECORDER.into(), keys.len()));
     }
+    if a.live.is_some() {
+        processes.push((LIVE.into(), keys.len()));
+    }
     lagnet_transport::capacity::check(&lagnet_transport::capacity::Demand {
-        topics: keys.len(),
+        // the graph's keys and one status key per node
+        topics: keys.len() + g.nodes.len(),
         limits: lagnet_transport::Limits::for_fan_out(g.max_fan_out()),
         processes,
     })
@@ -145,7 +151,15 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         .build()
         .map_err(|e| e.to_string())?;
     let t0 = std::time::Instant::now();
-    let plan = launches(&g, &dir, &resolved, &run_id, &bin_dir, !a.no_record)?;
+    let plan = launches(
+        &g,
+        &dir,
+        &resolved,
+        &run_id,
+        &bin_dir,
+        !a.no_record,
+        a.live.as_deref(),
+    )?;
     let outcome = rt.block_on(supervise(&g, &dir, plan, a.quiet));
     drop(rt);
     // Whatever happened, the run's shared memory goes.
@@ -168,8 +182,10 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         procs.iter().find(|p| p.name == pname)
     };
     let mut names: Vec<&str> = g.nodes.iter().map(|n| n.name.as_str()).collect();
-    if procs.iter().any(|p| p.name == RECORDER) {
-        names.push(RECORDER);
+    for tap in [RECORDER, LIVE] {
+        if procs.iter().any(|p| p.name == tap) {
+            names.push(tap);
+        }
     }
     let nodes: Vec<Value> = names
         .iter()
@@ -388,6 +404,7 @@ fn launches(
     run_id: &str,
     bin_dir: &Path,
     record: bool,
+    live: Option<&str>,
 ) -> Result<Vec<Launch>, String> {
     let me = std::env::current_exe().map_err(|e| e.to_string())?;
     let mut v: Vec<Launch> = g
@@ -490,6 +507,28 @@ fn launches(
                 run_id.into(),
                 "--out".into(),
                 dir.into(),
+            ],
+        });
+    }
+    if let Some(addr) = live {
+        // A viewer that crashes must not stop the control loops: the
+        // graph goes on without it (the run ends degraded, naming it).
+        v.push(Launch {
+            policy: ExitPolicy::KeepSafe,
+            restart: RestartLimits::default(),
+            name: LIVE.into(),
+            binary: "lagnet",
+            path: me.clone(),
+            args: vec![
+                "live-node".into(),
+                "--graph".into(),
+                resolved.into(),
+                "--run".into(),
+                run_id.into(),
+                "--out".into(),
+                dir.into(),
+                "--addr".into(),
+                addr.into(),
             ],
         });
     }
@@ -633,6 +672,15 @@ async fn supervise(
         }
     }
 
+    if failure.is_none() && !interrupted && procs.iter().any(|p| p.name == LIVE) {
+        let url = std::fs::read_to_string(dir.join(crate::live::LIVE_FILE))
+            .ok()
+            .and_then(|t| serde_json::from_str::<Value>(&t).ok())
+            .and_then(|v| v["url"].as_str().map(str::to_string));
+        if let Some(u) = url {
+            eprintln!("lagnet: live view on {u} (Foxglove: Open connection, Foxglove WebSocket)");
+        }
+    }
     // Start-up: from the first spawn until every process had opened its ports.
     let startup_s = (failure.is_none() && !interrupted).then(|| spawned_at.elapsed().as_secs_f64());
     // Phase 2: one epoch for all.
@@ -760,17 +808,17 @@ async fn supervise(
     Ok((status, code, procs, startup_s))
 }
 
-/// Stop every process still running: the nodes first, then the recorder,
-/// so that it records the nodes' last samples before it stops (stopping
+/// Stop every process still running: the nodes first, then the taps
+/// (recorder, live view), so that they take the nodes' last samples before it stops (stopping
 /// them together lost those samples and gave a false "fell behind").
 async fn stop_all(procs: &mut [Proc], rx: &mut mpsc::UnboundedReceiver<Ev>, clock: &Clock) {
     for recorder_phase in [false, true] {
-        stop_some(procs, rx, clock, |p| (p.name == RECORDER) == recorder_phase).await;
+        stop_some(procs, rx, clock, |p| {
+            (p.name == RECORDER || p.name == LIVE) == recorder_phase
+        })
+        .await;
     }
 }
-
-/// The name of the recorder's process among a run's processes.
-const RECORDER: &str = "recorder";
 
 async fn stop_some(
     procs: &mut [Proc],

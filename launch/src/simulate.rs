@@ -130,6 +130,10 @@ fn write_csvs(
 }
 
 pub fn sim(a: &RunArgs) -> Result<u8, String> {
+    if a.live.is_some() {
+        // before anything is loaded or written
+        return Err("--live serves the topics of a running graph (`lagnet run`); `lagnet sim` steps it in virtual time, thousands of times faster than a viewer could follow: open its recording in Foxglove instead".into());
+    }
     let g = crate::load(&a.check, a.speed, a.duration, a.seed)?;
     let run_id = summary::new_run_id();
     let dir = summary::out_dir(&a.out, &g, &run_id);

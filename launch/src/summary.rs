@@ -725,12 +725,15 @@ fn print_body(s: &Value, dir: &Path) {
                 .map_or("unknown".to_string(), |x| format!("{x:.3e}"))
         };
         println!(
-            "  wave line {} -> {}.{} (remedy {}): min stored {} J, dissipated {} J, {}{}",
+            "  wave line {} -> {}.{} (remedy {}): min stored {} J to t = {} s, dissipated {} J, {}{}",
             l["from"].as_str().unwrap_or(""),
             l["receiver"].as_str().unwrap_or(""),
             l["input"].as_str().unwrap_or(""),
             l["remedy"].as_str().unwrap_or(""),
             num("min_stored"),
+            l["resolved_until_s"]
+                .as_f64()
+                .map_or("?".to_string(), |t| format!("{t:.2}")),
             num("dissipated"),
             match l["passive"].as_bool() {
                 Some(true) => "passive",

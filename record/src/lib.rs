@@ -13,6 +13,7 @@ mod mcap_io;
 pub mod plots;
 
 pub use mcap_io::{
-    envelope_cdr, envelope_json, export_csv, log_time_ns, read_recording,
-    read_recording_recovering, schema_name, McapRecorder, RecordedMessage, RECORDING_FILE,
+    cdr_to_json, envelope_cdr, envelope_json, export_csv, log_time_ns, read_recording,
+    read_recording_recovering, schema_name, schema_text, McapRecorder, RecordedMessage,
+    RECORDING_FILE,
 };

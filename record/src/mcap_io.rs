@@ -51,7 +51,7 @@ pub fn schema_name(kind: &str) -> String {
 
 /// The `ros2msg` schema of a body: the envelope's header fields, then every
 /// numeric field of the body as a float64 sequence.
-fn schema_text(body: &Body) -> String {
+pub fn schema_text(body: &Body) -> String {
     let mut s = String::from(
         "# lagnet envelope: sequence number per sender and port, sample and due\n\
          # times in simulated seconds, channel hops; then the body's fields\n\
@@ -158,7 +158,7 @@ impl CdrReader<'_> {
 
 /// Decode a CDR message into the JSON form of [`envelope_json`], with the
 /// field list of its `ros2msg` schema.
-fn cdr_to_json(schema: &str, kind: &str, data: &[u8]) -> Result<Value, String> {
+pub fn cdr_to_json(schema: &str, kind: &str, data: &[u8]) -> Result<Value, String> {
     if data.len() < 4 || data[..2] != [0x00, 0x01] {
         return Err("not little-endian plain CDR".into());
     }

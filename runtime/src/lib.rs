@@ -19,8 +19,8 @@ mod terminal;
 pub use clock::Clock;
 pub use container::container_main;
 pub use node::{
-    handshake, init_logging, node_main, run_node, run_node_with_start, NodeArgs, NodeReport,
-    DELIVERY_LEAD_NS, DRAIN_NS,
+    handshake, init_logging, node_main, process_usage, run_node, run_node_with_start, NodeArgs,
+    NodeReport, DELIVERY_LEAD_NS, DRAIN_NS, STATUS_NS,
 };
 pub use recorder::{CsvRecorder, PacketLog};
 pub use signals::{install_signal_handlers, request_stop, stop_requested};

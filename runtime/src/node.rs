@@ -141,6 +141,13 @@ fn cpu_seconds(r: &libc::rusage) -> f64 {
     tv(r.ru_utime) + tv(r.ru_stime)
 }
 
+/// CPU seconds (user + system) and peak resident memory (KiB) of this
+/// whole process so far.
+pub fn process_usage() -> (f64, u64) {
+    let r = rusage(libc::RUSAGE_SELF);
+    (cpu_seconds(&r), r.ru_maxrss.max(0) as u64)
+}
+
 fn load_graph(a: &NodeArgs) -> Result<Graph, String> {
     let text =
         std::fs::read_to_string(&a.graph).map_err(|e| format!("{}: {e}", a.graph.display()))?;
@@ -207,6 +214,8 @@ struct Input {
     /// A publisher of the key has been seen alive (a key whose publisher
     /// has not started yet is not "gone").
     publishers_seen: bool,
+    /// The newest due time received (for the status' input age).
+    newest_due: Option<f64>,
 }
 
 impl Input {
@@ -375,6 +384,16 @@ fn run_node_on_with<T: Transport>(
             seq: 0,
         });
     }
+    let mut status = StatusPort {
+        pubr: bus
+            .publisher(&lagnet::msg::status_key(&a.node))
+            .map_err(|e| e.to_string())?,
+        seq: 0,
+        next_ns: 0,
+        epoch_ns: 0,
+        period: logic.timing().map_or(0.0, |l| l.period),
+        failed: false,
+    };
     let mut inputs = Vec::new();
     let mut subs = Vec::new();
     // A periodic node reads its inputs at its ticks (every message due by
@@ -398,6 +417,7 @@ fn run_node_on_with<T: Transport>(
 
     let epoch = start()?;
     let clock = Clock::new(epoch, graph.speed);
+    status.epoch_ns = epoch;
     let parent = unsafe { libc::getppid() };
     tracing::info!(node = %a.node, run = %a.run, speed = graph.speed, duration = graph.duration, "started");
 
@@ -417,6 +437,7 @@ fn run_node_on_with<T: Transport>(
             live: lagnet::node::Liveliness::new(d),
             gave_up_at: None,
             publishers_seen: false,
+            newest_due: None,
         })
         .collect();
     let mut report = NodeReport {
@@ -460,7 +481,15 @@ fn run_node_on_with<T: Transport>(
     };
     let exit = bus
         .with_reactor(&subs, &timer, |r| {
-            node_loop(r, &mut ctx, logic.as_mut(), &subs, &mut ins, &mut ports)
+            node_loop(
+                r,
+                &mut ctx,
+                logic.as_mut(),
+                &subs,
+                &mut ins,
+                &mut ports,
+                &mut status,
+            )
         })
         .map_err(|e| e.to_string())??;
     report.exit = exit;
@@ -603,6 +632,76 @@ impl LoopCtx<'_> {
     }
 }
 
+/// How often (wall ns) a node publishes its status (`lagnet top`).
+pub const STATUS_NS: u64 = 500_000_000;
+
+/// A node's status port (`_status/<node>`, [`lagnet::msg::STATUS_FIELDS`]).
+struct StatusPort<P> {
+    pubr: P,
+    seq: u64,
+    next_ns: u64,
+    epoch_ns: u64,
+    period: f64,
+    failed: bool,
+}
+
+impl<P: Publisher> StatusPort<P> {
+    /// Publish the status if it is due (after the wake-up's work: what
+    /// readers wait for is out first). Costs a clock read when not due.
+    fn maybe_publish(&mut self, cx: &LoopCtx, ins: &[Input], late: &[u64], ports: &[Port<P>]) {
+        let wall = monotonic_ns();
+        if wall < self.next_ns {
+            return;
+        }
+        self.next_ns = wall + STATUS_NS;
+        let now = cx.clock.sim_at(wall);
+        let (oldest, which) = ins
+            .iter()
+            .enumerate()
+            .map(|(i, inp)| (inp.newest_due.map_or(f64::INFINITY, |d| now - d), i))
+            .fold((f64::NEG_INFINITY, -1.0), |acc, (age, i)| {
+                if age > acc.0 {
+                    (age, i as f64)
+                } else {
+                    acc
+                }
+            });
+        let r = &*cx.report;
+        let values = vec![
+            std::process::id() as f64,
+            wall.saturating_sub(self.epoch_ns) as f64 * 1e-9,
+            r.last_t,
+            r.ticks as f64,
+            r.overruns as f64,
+            self.period,
+            cpu_seconds(&rusage(libc::RUSAGE_THREAD)),
+            ports.iter().map(|p| p.pubr.sent()).sum::<u64>() as f64,
+            ins.len() as f64,
+            ins.iter().filter(|i| i.live.is_stale()).count() as f64,
+            // an input with nothing yet: age -1 (the wire refuses infinities)
+            if oldest.is_finite() { oldest } else { -1.0 },
+            which,
+            ins.iter().map(|i| i.report.received).sum::<u64>() as f64,
+            late.iter().sum::<u64>() as f64,
+            ins.iter().map(|i| i.report.refused).sum::<u64>() as f64,
+        ];
+        debug_assert_eq!(values.len(), lagnet::msg::STATUS_FIELDS.len());
+        let env = Envelope::new(
+            self.seq,
+            &r.node,
+            now,
+            lagnet::msg::Body::NodeStatus { values },
+        );
+        self.seq += 1;
+        if let Err(e) = self.pubr.send(&env) {
+            if !self.failed {
+                tracing::warn!("status: {e}");
+                self.failed = true;
+            }
+        }
+    }
+}
+
 fn node_loop<S: Subscriber, P: Publisher>(
     r: &mut dyn Reactor,
     cx: &mut LoopCtx,
@@ -610,6 +709,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
     subs: &[S],
     ins: &mut [Input],
     ports: &mut [Port<P>],
+    status: &mut StatusPort<P>,
 ) -> Result<String, String> {
     let clock = cx.clock;
     let (end, parent, timer) = (cx.end, cx.parent, cx.timer);
@@ -744,6 +844,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
             }
         }
         serve_due(logic, cx.horizon(), &mut out, ports, cx);
+        status.maybe_publish(cx, ins, &seen.late, ports);
     };
     cx.report.period_error_us = Percentiles::of(&period_err);
     cx.report.liveness_check_us = Percentiles::of(&liveness_us);
@@ -904,6 +1005,9 @@ fn drain_inputs<S: Subscriber>(
             match Envelope::decode(bytes) {
                 Ok(env) => {
                     inp.report.received += 1;
+                    if inp.newest_due.is_none_or(|d| env.due > d) {
+                        inp.newest_due = Some(env.due);
+                    }
                     inp.ages.push(clock.wall_us(t - env.due));
                     if let Err(why) = deliver(t, i, &env) {
                         inp.refused(&why);

@@ -179,6 +179,16 @@ impl Bus {
             .as_str()
             .try_into()
             .map_err(|e| err(format!("service name {key}"), e))?;
+        // A tool that joins a live run (the least limits) opens what the
+        // run's processes created and creates nothing: a service it
+        // created would have its limits, too small for the nodes that
+        // open it later.
+        let tool = self.limits == Limits::minimal();
+        let not_yet = |what: &str, e: &dyn std::fmt::Debug| {
+            TransportError(format!(
+                "{what} {key}: not (yet) created by the run's processes ({e:?})"
+            ))
+        };
         let ps = self
             .node
             .service_builder(&name)
@@ -188,9 +198,13 @@ impl Bus {
             .max_nodes(self.limits.nodes)
             .subscriber_max_buffer_size(SUBSCRIBER_BUFFER)
             .history_size(0)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .map_err(|e| err(format!("pub/sub service {key}"), e))?;
+            .enable_safe_overflow(true);
+        let ps = if tool {
+            ps.open().map_err(|e| not_yet("pub/sub service", &e))?
+        } else {
+            ps.open_or_create()
+                .map_err(|e| err(format!("pub/sub service {key}"), e))?
+        };
         let ev = self
             .node
             .service_builder(&name)
@@ -201,9 +215,13 @@ impl Bus {
             .event_id_max_value(0)
             .max_notifiers(self.limits.publishers)
             .max_listeners(self.limits.subscribers)
-            .max_nodes(self.limits.nodes)
-            .open_or_create()
-            .map_err(|e| err(format!("event service {key}"), e))?;
+            .max_nodes(self.limits.nodes);
+        let ev = if tool {
+            ev.open().map_err(|e| not_yet("event service", &e))?
+        } else {
+            ev.open_or_create()
+                .map_err(|e| err(format!("event service {key}"), e))?
+        };
         Ok((ps, ev))
     }
 

@@ -156,12 +156,27 @@ pub struct DelayStats {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LineCertificate {
     pub remedy: Remedy,
-    /// Minimum over the run of the line's stored energy E(t) = energy sent
-    /// by t - energy output by t (J), at every receiver tick, with the
-    /// energy sent known from the samples that arrived later (a lower
-    /// bound: a sample counts from the end of its hold, lost ones not at
-    /// all). E ≥ -epsilon: the line is passive.
+    /// Minimum of the line's stored energy E(t) = energy sent by t -
+    /// energy output by t (J), at every receiver tick up to
+    /// `resolved_until_s`, with the energy sent known from the samples
+    /// that arrived later (a lower bound: a sample counts from the end of
+    /// its hold, lost ones not at all). E ≥ -epsilon: the line is passive.
     pub min_stored: f64,
+    /// The ticks are certified up to this time (s): the stamp of the newest
+    /// sample received. The ticks after it (the last delay's worth of the
+    /// run, its samples in flight when the run ended) are not: what was
+    /// sent by then is unknown at the receiving end, and the bound from
+    /// what was received (`min_stored_unresolved`) is negative as soon as
+    /// the receiver's output ran ahead of the samples it knows, e.g. after
+    /// one sample applied a tick late (OS scheduling), which the energy in
+    /// flight covers (a remedy bounds that tail by E_rx ≥ 0).
+    #[serde(default)]
+    pub resolved_until_s: f64,
+    #[serde(default)]
+    pub unresolved_ticks: u64,
+    /// The lower bound over those ticks, from what was received.
+    #[serde(default)]
+    pub min_stored_unresolved: Option<f64>,
     /// Minimum over the run of E_rx = energy received - energy output (J),
     /// after every tick: the receiver's own online view (energy in flight
     /// not counted), never above E; a remedy keeps it ≥ -epsilon.
@@ -438,13 +453,19 @@ impl LineReceiver {
         self.pending.push_back((now, self.e_out));
     }
 
-    /// The minimum of the line's stored energy over the ticks so far, those
-    /// still waiting for later samples counted with what was surely sent.
+    /// The minimum of the line's stored energy over the ticks resolved so
+    /// far (those before the newest stamp received).
     pub fn min_line_energy(&self) -> f64 {
+        self.min_line
+    }
+
+    /// The lower bound over the ticks still waiting for later samples,
+    /// counted with what was surely sent (None: no such tick).
+    pub fn min_unresolved_energy(&self) -> Option<f64> {
         self.pending
             .iter()
             .map(|(t, out)| self.sent_by(*t) - out)
-            .fold(self.min_line, f64::min)
+            .reduce(f64::min)
     }
 
     /// The wave to apply over the next `h` seconds from `now`, written into `out`
@@ -561,6 +582,13 @@ impl LineReceiver {
         LineCertificate {
             remedy: self.remedy,
             min_stored: min_line,
+            resolved_until_s: if self.newest_stamp.is_finite() {
+                self.newest_stamp
+            } else {
+                0.0
+            },
+            unresolved_ticks: self.pending.len() as u64,
+            min_stored_unresolved: self.min_unresolved_energy(),
             min_received_minus_output: self.min_stored,
             final_stored: self.stored(),
             e_received: self.e_recv,
@@ -801,8 +829,19 @@ mod tests {
             // the certificate's stored energy is a lower bound too (it
             // takes the energy sent by the tick's start against the output
             // of the whole tick), and never below the online view
-            let truth = res.trace.iter().map(|x| x.2).fold(f64::INFINITY, f64::min);
             let c = &res.cert;
+            // (over the ticks it certifies: those before the newest stamp)
+            let truth = res
+                .trace
+                .iter()
+                .filter(|x| x.0 < c.resolved_until_s)
+                .map(|x| x.2)
+                .fold(f64::INFINITY, f64::min);
+            assert!(c.unresolved_ticks > 0 && c.resolved_until_s > 15.0, "{c:?}");
+            assert!(
+                c.min_stored_unresolved.unwrap() <= c.final_stored + 1e-12,
+                "{c:?}"
+            );
             assert!(
                 c.min_stored <= truth + 1e-12,
                 "{r:?}: {} > {truth}",

@@ -1,0 +1,210 @@
+//! Watching a running graph: the live view in Foxglove's protocol
+//! (`lagnet run --live`) and `lagnet top`.
+
+use lagnet_tests::*;
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+fn json_file(p: &std::path::Path) -> Value {
+    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&text).expect("json")
+}
+
+/// A WebSocket client connects to a running graph's live view, receives
+/// an advertisement for every key of the graph with the recording's
+/// schemas and CDR messages whose content is the recording's, and the
+/// simulated clock; what the live view served is what the nodes published.
+#[test]
+fn live_view_serves_every_topic_as_the_recording_has_it() {
+    let _l = graph_lock();
+    let run_id = format!("live{}", std::process::id());
+    let dir = scratch("live");
+    let child = spawn_run(&run_id, &dir, &["--duration", "30", "--live", ":0"]);
+    let url = wait_for("live.json", Duration::from_secs(30), || {
+        let v: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("live.json")).ok()?).ok()?;
+        v["url"].as_str().map(str::to_string)
+    });
+    let rep = lagnet_live::probe(
+        &url,
+        &lagnet_live::ProbeOptions {
+            connect_timeout: 10.0,
+            seconds: 60.0,
+            until_quiet: Some(3.0),
+            keep: 40,
+        },
+    )
+    .expect("probe");
+    let (code, err) = finish(child);
+    assert_eq!(code, 0, "{err}");
+    assert_clean(&run_id);
+
+    // the server, its channels
+    assert!(rep.server_name.contains(&run_id), "{}", rep.server_name);
+    assert!(
+        rep.capabilities.iter().any(|c| c == "time"),
+        "{:?}",
+        rep.capabilities
+    );
+    let g: Value = json_file(&dir.join("graph.resolved.json"));
+    let recorder = json_file(&dir.join("recorder.stats.json"));
+    let keys: Vec<String> = recorder["recorded"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .cloned()
+        .collect();
+    assert_eq!(keys.len(), 7, "{keys:?}");
+    let mut advertised: Vec<String> = rep.channels.iter().map(|c| c.topic.clone()).collect();
+    advertised.sort();
+    let want: Vec<String> = keys
+        .iter()
+        .map(|k| format!("lagnet/{run_id}/{k}"))
+        .collect();
+    assert_eq!(advertised, want, "one channel per key of the graph");
+    for c in &rep.channels {
+        assert_eq!(c.encoding, "cdr", "{c:?}");
+        assert_eq!(c.schema_encoding, "ros2msg", "{c:?}");
+        assert!(c.schema_name.starts_with("lagnet_msgs/msg/"), "{c:?}");
+        assert!(c.schema.contains("uint64 seq"), "{c:?}");
+    }
+    let state = rep
+        .channels
+        .iter()
+        .find(|c| c.topic.ends_with("/plant/state"))
+        .expect("plant/state advertised");
+    assert_eq!(state.schema_name, "lagnet_msgs/msg/State");
+    assert!(state.schema.contains("float64[] q\n"), "{}", state.schema);
+
+    // the live view's own count: everything the recorder got (same data,
+    // another reader), nothing it lost
+    let live = json_file(&dir.join("live.stats.json"));
+    assert_eq!(live["exit"], "duration", "{live}");
+    assert_eq!(live["served_per_key"], recorder["recorded"], "{live}");
+    assert_eq!(live["gaps_seen_live"], serde_json::json!({}), "{live}");
+    assert_eq!(live["peak_clients"], 1, "{live}");
+    let served = live["served"].as_u64().unwrap();
+    let received = rep.received();
+    eprintln!(
+        "live view: served {served}, this client received {received} ({:.0}/s over {:.2} s), {} sequence gaps, {} time messages",
+        rep.rate(),
+        rep.active_s,
+        rep.gaps(),
+        rep.time_messages
+    );
+    // The client connected while the graph was starting: it misses at
+    // most what came before its subscription (under a second of wall).
+    assert!(
+        received * 10 >= served * 7,
+        "received {received} of {served}"
+    );
+    assert_eq!(rep.undecodable, 0);
+
+    // content: the first messages of every topic are the recording's,
+    // field by field, with the recording's log time
+    let recs = lagnet_record::read_recording(&dir.join(lagnet_record::RECORDING_FILE)).unwrap();
+    let mut by_topic_seq: BTreeMap<(String, u64), (u64, Value)> = BTreeMap::new();
+    for m in recs {
+        let seq = m.json["seq"].as_u64().unwrap();
+        by_topic_seq.insert((m.topic.clone(), seq), (m.log_time, m.json));
+    }
+    let mut compared = 0;
+    for (topic, t) in &rep.topics {
+        assert!(t.received > 0, "{topic}");
+        assert!(!t.kept.is_empty(), "{topic}");
+        for (log_time, json) in &t.kept {
+            let seq = json["seq"].as_u64().unwrap();
+            let (rec_time, rec) = by_topic_seq
+                .get(&(topic.clone(), seq))
+                .unwrap_or_else(|| panic!("{topic} seq {seq} is not in the recording"));
+            assert_eq!(log_time, rec_time, "{topic} seq {seq}");
+            assert_eq!(json, rec, "{topic} seq {seq}");
+            compared += 1;
+        }
+    }
+    assert!(compared >= 7 * 20, "{compared} messages compared");
+    // the simulated clock: broadcast while the run went on, up to its end
+    assert!(rep.time_messages > 10, "{}", rep.time_messages);
+    let last = rep.last_time_ns.unwrap() as f64 / 1e9;
+    let duration = g["duration"].as_f64().unwrap();
+    assert!(
+        last > 0.8 * duration && last < duration + 5.0,
+        "last time {last}"
+    );
+}
+
+/// `lagnet top` on a running graph: every node, with the pid the run
+/// reports, its loop rate and its counters; a run without `--live` has no
+/// live view process; an unknown run is refused.
+#[test]
+fn top_shows_every_node_of_a_running_graph() {
+    let _l = graph_lock();
+    let run_id = format!("top{}", std::process::id());
+    let dir = scratch("top");
+    let child = spawn_run(&run_id, &dir, &["--duration", "60"]);
+    wait_running(&dir);
+    let out = lagnet()
+        .args(["top", "--run", &run_id, "--count", "2", "--interval", "1"])
+        .output()
+        .expect("lagnet top");
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    eprintln!("{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(out.status.success());
+    let (code, err) = finish(child);
+    assert_eq!(code, 0, "{err}");
+    assert_clean(&run_id);
+
+    // not a terminal: plain lines, two refreshes, each a header and a table
+    let blocks: Vec<&str> = text.split("# lagnet top:").skip(1).collect();
+    assert_eq!(blocks.len(), 2, "{text}");
+    let s = summary(&dir);
+    let nodes = s["nodes"].as_array().unwrap();
+    assert!(
+        nodes.iter().all(|n| n["name"] != "live"),
+        "no live view without --live"
+    );
+    assert!(!dir.join("live.json").exists());
+    let last = blocks[1];
+    let header = last.lines().nth(1).unwrap();
+    assert!(
+        header.starts_with("RUN") && header.contains("LOOP Hz") && header.contains("MISSED"),
+        "{header}"
+    );
+    for n in nodes.iter().filter(|n| n["name"] != "recorder") {
+        let name = n["name"].as_str().unwrap();
+        let line = last
+            .lines()
+            .find(|l| l.split_whitespace().nth(1) == Some(name))
+            .unwrap_or_else(|| panic!("node {name} not in\n{last}"));
+        let f: Vec<&str> = line.split_whitespace().collect();
+        assert_eq!(f[0], run_id);
+        assert_eq!(f[2], n["pid"].to_string(), "{line}");
+        let cpu: f64 = f[3].parse().unwrap_or_else(|_| panic!("CPU% in {line}"));
+        assert!((0.0..=200.0).contains(&cpu), "{line}");
+        let rss: f64 = f[4].parse().unwrap();
+        assert!(rss > 1.0, "{line}");
+        let ticks: u64 = f[7].parse().unwrap();
+        if name == "net" {
+            // the channel is event-driven: no loop, messages out
+            assert_eq!(f[5], "-", "{line}");
+            assert!(f[6].parse::<f64>().unwrap() > 100.0, "{line}");
+        } else {
+            // at speed 10 the plant and controller tick at 2 kHz of wall
+            // time, the master at 500 Hz
+            let hz: f64 = f[5].parse().unwrap();
+            let want = if name == "master" { 500.0 } else { 2000.0 };
+            assert!((hz - want).abs() < 0.2 * want, "{line}");
+            assert!(ticks > 0, "{line}");
+        }
+        assert!(f[9].contains('/'), "stale inputs k/n in {line}");
+    }
+
+    // a run that is not there
+    let out = lagnet()
+        .args(["top", "--run", "no-such-run", "--count", "1"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no running run no-such-run"));
+}
