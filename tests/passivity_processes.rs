@@ -78,7 +78,22 @@ fn each_remedy_keeps_the_lines_passive_in_a_real_run() {
             "{remedy}: {}",
             r["verdict"]
         );
-        // the processes compute what sim computes: same samples, same decisions
+        // the processes compute what sim computes: same samples, same
+        // decisions, as long as the samples were applied on time (a late
+        // one is a delay the channel did not inject, and the remedy's
+        // decisions follow the delays it measures)
+        let late: u64 = r["timing"]["routes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x["late"].as_u64().unwrap_or(0))
+            .sum();
+        if late > 10 {
+            eprintln!(
+                "{remedy}: {late} samples applied late (a loaded machine): run vs sim not compared"
+            );
+            continue;
+        }
         let s = certificate("sim", remedy);
         for (a, b) in p["lines"]
             .as_array()

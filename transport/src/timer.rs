@@ -41,6 +41,11 @@ impl DeadlineTimer {
         Ok(Self { fd })
     }
 
+    /// The timerfd, for a backend's own poll.
+    pub fn raw_fd(&self) -> i32 {
+        self.raw()
+    }
+
     fn raw(&self) -> i32 {
         // SAFETY: the descriptor lives as long as self; it is never closed by hand.
         unsafe { self.fd.native_handle() }

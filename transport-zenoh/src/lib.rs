@@ -1,0 +1,648 @@
+//! The zenoh backend of lagnet's [`Transport`]: the same envelopes on the
+//! same keys (`lagnet/<run>/<node>/<signal>` are zenoh key expressions),
+//! for the keys that cross hosts (within a host iceoryx2 stays).
+//!
+//! - **Sessions.** Each [`ZBus`] is one zenoh session in peer mode with
+//!   multicast scouting off: it listens on `LAGNET_ZENOH_LISTEN` (default
+//!   `tcp/127.0.0.1:0`, a free port) and connects to the endpoints in
+//!   `LAGNET_ZENOH_CONNECT` (comma-separated) and to every session of the
+//!   same run on this host. Those find each other through a rendezvous
+//!   directory, `/tmp/lagnet-zenoh/<run>/`, one file per session with its
+//!   listening locators; opening is serialized by a lock on that directory
+//!   (scan, open, register), so sessions that start together still all
+//!   see each other. Runs never connect to each other's sessions, and the
+//!   keys carry the run id as well.
+//! - **Publishers** put with congestion control `Block` (no drop at the
+//!   sender) and `express` (no batching delay), and declare a liveliness
+//!   token `lagnet/<run>/_pub/<rel>/<host>-<pid>-<n>`.
+//! - **Subscribers** queue what arrives (512 samples, the oldest dropped
+//!   beyond, as iceoryx2's safe overflow does) and, unless polled, wake
+//!   their reactor through the bus's eventfd. With a doorbell open
+//!   ([`Transport::open_doorbell`]), polled subscribers wake it too and the
+//!   reactor names them: the readers' subscribers are their inputs in
+//!   order, the index a publisher rings with (checked against the reader's
+//!   input count).
+//! - **Liveness.** `publishers` counts the key's liveliness tokens (zenoh
+//!   drops a session's tokens when its connection closes); `live_publishers`
+//!   also probes with signal 0 the process of each token from this host,
+//!   so a publisher killed with SIGKILL stops counting at once.
+
+use lagnet::msg::Envelope;
+use lagnet_transport::{
+    full_key, valid_run_id, DeadlineTimer, Doorbell, Limits, Publisher, Reactor, Subscriber,
+    Transport, TransportError, Wake,
+};
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use zenoh::Wait;
+
+/// Queue of every subscriber (samples); the oldest go beyond it.
+pub const SUBSCRIBER_BUFFER: usize = 512;
+
+/// Root of the runs' rendezvous directories.
+pub const ROOT: &str = "/tmp/lagnet-zenoh";
+
+fn err(ctx: impl std::fmt::Display, e: impl std::fmt::Display) -> TransportError {
+    TransportError(format!("{ctx}: {e}"))
+}
+
+/// The rendezvous directory of a run.
+pub fn run_dir(run: &str) -> PathBuf {
+    Path::new(ROOT).join(run)
+}
+
+fn host_name() -> String {
+    let mut buf = [0u8; 256];
+    // SAFETY: gethostname writes at most buf.len() bytes into our buffer.
+    let r = unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) };
+    let name = if r == 0 {
+        let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
+        String::from_utf8_lossy(&buf[..end]).to_string()
+    } else {
+        "localhost".to_string()
+    };
+    // a key expression chunk: no wildcards, no separators
+    name.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+fn process_alive(pid: i32) -> bool {
+    // SAFETY: signal 0 only checks that the process exists.
+    pid > 0
+        && (unsafe { libc::kill(pid, 0) } == 0
+            || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM))
+}
+
+/// Serializes the sessions of a run that open on this host.
+struct DirLock(#[allow(dead_code)] std::fs::File);
+
+impl DirLock {
+    fn take(dir: &Path) -> Result<Self, TransportError> {
+        std::fs::create_dir_all(dir).map_err(|e| err(dir.display(), e))?;
+        let p = dir.join(".lock");
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&p)
+            .map_err(|e| err(p.display(), e))?;
+        use std::os::fd::AsRawFd;
+        // SAFETY: flock on a descriptor we own; released when it closes.
+        if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX) } != 0 {
+            return Err(err(p.display(), std::io::Error::last_os_error()));
+        }
+        Ok(DirLock(f))
+    }
+}
+
+/// Locators registered in a run's rendezvous directory by live sessions
+/// of this host; files of dead processes are removed on the way.
+fn registered(dir: &Path) -> Vec<String> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let name = e.file_name().to_string_lossy().to_string();
+        let Some(stem) = name.strip_suffix(".locators") else {
+            continue;
+        };
+        // <node>-<pid>-<n>.locators
+        let pid: i32 = stem
+            .rsplit('-')
+            .nth(1)
+            .and_then(|p| p.parse().ok())
+            .unwrap_or(0);
+        if !process_alive(pid) {
+            let _ = std::fs::remove_file(e.path());
+            continue;
+        }
+        if let Ok(text) = std::fs::read_to_string(e.path()) {
+            out.extend(text.lines().filter(|l| !l.is_empty()).map(str::to_string));
+        }
+    }
+    out
+}
+
+fn env_list(name: &str) -> Vec<String> {
+    std::env::var(name)
+        .map(|v| {
+            v.split(',')
+                .map(str::trim)
+                .filter(|s| !s.is_empty())
+                .map(str::to_string)
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// A TCP port free on the loopback interface now.
+fn free_port() -> Result<u16, TransportError> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| err("a free port", e))?;
+    l.local_addr()
+        .map(|a| a.port())
+        .map_err(|e| err("a free port", e))
+}
+
+/// A number unique within this process (sessions, tokens).
+fn next_id() -> u64 {
+    static N: AtomicU64 = AtomicU64::new(0);
+    N.fetch_add(1, Ordering::Relaxed)
+}
+
+/// An eventfd a reactor sleeps on.
+struct EventFd(i32);
+
+impl EventFd {
+    fn new() -> Result<Self, TransportError> {
+        // SAFETY: plain syscall, result checked.
+        let fd = unsafe { libc::eventfd(0, libc::EFD_NONBLOCK | libc::EFD_CLOEXEC) };
+        if fd < 0 {
+            return Err(err("eventfd", std::io::Error::last_os_error()));
+        }
+        Ok(EventFd(fd))
+    }
+    fn signal(&self) {
+        let one: u64 = 1;
+        // SAFETY: writing 8 bytes from a local to our own fd.
+        unsafe { libc::write(self.0, (&one as *const u64).cast(), 8) };
+    }
+    fn reset(&self) {
+        let mut v: u64 = 0;
+        // SAFETY: reading 8 bytes into a local from our own fd.
+        unsafe { libc::read(self.0, (&mut v as *mut u64).cast(), 8) };
+    }
+}
+
+impl Drop for EventFd {
+    fn drop(&mut self) {
+        // SAFETY: closing the descriptor we opened, once.
+        unsafe { libc::close(self.0) };
+    }
+}
+
+/// One process's attachment to a run over zenoh.
+pub struct ZBus {
+    session: zenoh::Session,
+    run: String,
+    wake: Arc<EventFd>,
+    /// The doorbell's input count, once opened.
+    doorbell: Mutex<Option<usize>>,
+    /// The rendezvous file of this session.
+    registration: Option<PathBuf>,
+    listening: Vec<String>,
+}
+
+impl ZBus {
+    /// The endpoints this session listens on.
+    pub fn locators(&self) -> &[String] {
+        &self.listening
+    }
+
+    fn config(listen: &[String], connect: &[String]) -> Result<zenoh::Config, TransportError> {
+        let mut c = zenoh::Config::default();
+        let set = |c: &mut zenoh::Config, k: &str, v: String| {
+            c.insert_json5(k, &v)
+                .map_err(|e| err(format!("zenoh config {k}"), e))
+        };
+        let json_list = |v: &[String]| {
+            format!(
+                "[{}]",
+                v.iter()
+                    .map(|s| format!("\"{}\"", s.replace('"', "")))
+                    .collect::<Vec<_>>()
+                    .join(",")
+            )
+        };
+        set(&mut c, "mode", "\"peer\"".into())?;
+        set(&mut c, "scouting/multicast/enabled", "false".into())?;
+        // every session connects to every other of its run itself
+        set(&mut c, "scouting/gossip/enabled", "false".into())?;
+        set(&mut c, "listen/endpoints", json_list(listen))?;
+        set(&mut c, "connect/endpoints", json_list(connect))?;
+        // one attempt each: a registered session that just died must not
+        // hold the open up
+        set(&mut c, "connect/timeout_ms", "0".into())?;
+        set(&mut c, "connect/exit_on_failure", "false".into())?;
+        Ok(c)
+    }
+}
+
+impl Drop for ZBus {
+    fn drop(&mut self) {
+        if let Some(p) = &self.registration {
+            let _ = std::fs::remove_file(p);
+        }
+        let _ = self.session.close().wait();
+    }
+}
+
+impl Transport for ZBus {
+    type Pub = ZPub;
+    type Sub = ZSub;
+    const NAME: &'static str = "zenoh";
+
+    fn open_sized(run: &str, node: &str, _limits: Limits) -> Result<Self, TransportError> {
+        // (zenoh has no per-key sizes to agree on: every process may open
+        // a key with any limits)
+        if !valid_run_id(run) {
+            return Err(TransportError(format!(
+                "bad run id \"{run}\": use 1-48 letters, digits or '-'"
+            )));
+        }
+        let dir = run_dir(run);
+        let lock = DirLock::take(&dir)?;
+        let mut connect = env_list("LAGNET_ZENOH_CONNECT");
+        connect.extend(registered(&dir));
+        // Listening on a free loopback port: zenoh's own report of its
+        // locators is unstable API, so the port is chosen here (bound and
+        // released, then given to zenoh; taken meanwhile: another one)
+        let given = env_list("LAGNET_ZENOH_LISTEN");
+        let mut attempt = 0;
+        let (session, listening) = loop {
+            let listen = if given.is_empty() {
+                vec![format!("tcp/127.0.0.1:{}", free_port()?)]
+            } else {
+                given.clone()
+            };
+            match zenoh::open(Self::config(&listen, &connect)?).wait() {
+                Ok(s) => break (s, listen),
+                Err(e) if given.is_empty() && attempt < 5 => {
+                    attempt += 1;
+                    let _ = e;
+                }
+                Err(e) => {
+                    return Err(err(
+                        format!("zenoh session of {node} in run {run} (listen {listen:?})"),
+                        e,
+                    ))
+                }
+            }
+        };
+        let mut bus = ZBus {
+            session,
+            run: run.to_string(),
+            wake: Arc::new(EventFd::new()?),
+            doorbell: Mutex::new(None),
+            registration: None,
+            listening,
+        };
+        let safe: String = node
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || c == '_' {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .collect();
+        let file = dir.join(format!(
+            "{safe}-{}-{}.locators",
+            std::process::id(),
+            next_id()
+        ));
+        std::fs::write(&file, bus.locators().join("\n")).map_err(|e| err(file.display(), e))?;
+        bus.registration = Some(file);
+        drop(lock);
+        Ok(bus)
+    }
+
+    fn run_id(&self) -> &str {
+        &self.run
+    }
+
+    fn publisher_ringing(&self, rel: &str, ring: &[Doorbell]) -> Result<ZPub, TransportError> {
+        let key = full_key(&self.run, rel);
+        for d in ring {
+            if d.input >= d.inputs {
+                return Err(TransportError(format!(
+                    "publisher {key}: doorbell of {} names input {} of {}",
+                    d.node, d.input, d.inputs
+                )));
+            }
+        }
+        let publisher = self
+            .session
+            .declare_publisher(key.clone())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .express(true)
+            .wait()
+            .map_err(|e| err(format!("publisher {key}"), e))?;
+        let token_key = format!(
+            "{}/{}-{}-{}",
+            token_prefix(&self.run, rel),
+            host_name(),
+            std::process::id(),
+            next_id()
+        );
+        let token = self
+            .session
+            .liveliness()
+            .declare_token(token_key.clone())
+            .wait()
+            .map_err(|e| err(format!("liveliness token {token_key}"), e))?;
+        Ok(ZPub {
+            publisher,
+            _token: token,
+            buf: Vec::new(),
+            key,
+            sent: 0,
+        })
+    }
+
+    fn open_doorbell(&self, inputs: usize) -> Result<(), TransportError> {
+        *self.doorbell.lock().expect("doorbell lock") = Some(inputs);
+        Ok(())
+    }
+
+    fn subscriber(&self, rel: &str) -> Result<ZSub, TransportError> {
+        self.make_subscriber(rel, true)
+    }
+
+    fn polled_subscriber(&self, rel: &str) -> Result<ZSub, TransportError> {
+        // with a doorbell open, a reader's inputs are rung by their publishers
+        let rung = self.doorbell.lock().expect("doorbell lock").is_some();
+        self.make_subscriber(rel, rung)
+    }
+
+    fn with_reactor<R>(
+        &self,
+        subs: &[ZSub],
+        timer: &DeadlineTimer,
+        body: impl FnOnce(&mut dyn Reactor) -> R,
+    ) -> Result<R, TransportError> {
+        let mut r = ZReactor {
+            wake: &self.wake,
+            timer,
+            subs,
+            ready: Vec::with_capacity(subs.len()),
+        };
+        Ok(body(&mut r))
+    }
+
+    fn cleanup(run: &str) -> std::io::Result<usize> {
+        let dir = run_dir(run);
+        if !dir.exists() {
+            return Ok(0);
+        }
+        let n = std::fs::read_dir(&dir)?.count();
+        std::fs::remove_dir_all(&dir)?;
+        Ok(n)
+    }
+
+    fn leftovers(run: &str) -> Vec<String> {
+        let dir = run_dir(run);
+        if dir.exists() {
+            vec![dir.display().to_string()]
+        } else {
+            Vec::new()
+        }
+    }
+}
+
+impl ZBus {
+    fn make_subscriber(&self, rel: &str, wakes: bool) -> Result<ZSub, TransportError> {
+        let key = full_key(&self.run, rel);
+        let inbox = Arc::new(Inbox {
+            queue: Mutex::new(VecDeque::new()),
+            rung: AtomicBool::new(false),
+            lost: AtomicU64::new(0),
+        });
+        let (ib, wake) = (inbox.clone(), self.wake.clone());
+        let subscriber = self
+            .session
+            .declare_subscriber(key.clone())
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes().to_vec();
+                {
+                    let mut q = ib.queue.lock().expect("inbox lock");
+                    if q.len() >= SUBSCRIBER_BUFFER {
+                        q.pop_front();
+                        ib.lost.fetch_add(1, Ordering::Relaxed);
+                    }
+                    q.push_back(bytes);
+                }
+                if wakes && !ib.rung.swap(true, Ordering::AcqRel) {
+                    wake.signal();
+                }
+            })
+            .wait()
+            .map_err(|e| err(format!("subscriber {key}"), e))?;
+        Ok(ZSub {
+            _subscriber: subscriber,
+            inbox,
+            key,
+            rel: rel.to_string(),
+            bus: BusRef {
+                session: self.session.clone(),
+                run: self.run.clone(),
+            },
+        })
+    }
+}
+
+/// What a subscriber needs of its bus for liveness queries.
+struct BusRef {
+    session: zenoh::Session,
+    run: String,
+}
+
+struct Inbox {
+    queue: Mutex<VecDeque<Vec<u8>>>,
+    /// Something arrived since the reactor last named this subscriber.
+    rung: AtomicBool,
+    lost: AtomicU64,
+}
+
+/// Publisher of envelopes on one key.
+pub struct ZPub {
+    publisher: zenoh::pubsub::Publisher<'static>,
+    _token: zenoh::liveliness::LivelinessToken,
+    buf: Vec<u8>,
+    key: String,
+    sent: u64,
+}
+
+impl Publisher for ZPub {
+    fn key(&self) -> &str {
+        &self.key
+    }
+    fn send(&mut self, env: &Envelope) -> Result<(), TransportError> {
+        env.encode_into(&mut self.buf);
+        self.put()
+    }
+    fn send_raw(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
+        self.buf.clear();
+        self.buf.extend_from_slice(bytes);
+        self.put()
+    }
+    fn sent(&self) -> u64 {
+        self.sent
+    }
+}
+
+impl ZPub {
+    fn put(&mut self) -> Result<(), TransportError> {
+        self.publisher
+            .put(self.buf.clone())
+            .wait()
+            .map_err(|e| err(format!("put on {}", self.key), e))?;
+        self.sent += 1;
+        Ok(())
+    }
+}
+
+/// Subscriber of envelopes on one key.
+pub struct ZSub {
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+    inbox: Arc<Inbox>,
+    key: String,
+    rel: String,
+    bus: BusRef,
+}
+
+impl ZSub {
+    /// Samples dropped because the queue was full.
+    pub fn lost(&self) -> u64 {
+        self.inbox.lost.load(Ordering::Relaxed)
+    }
+
+    fn tokens(&self) -> Result<Vec<(String, i32)>, TransportError> {
+        publisher_tokens(&self.bus.session, &self.bus.run, &self.rel)
+    }
+}
+
+/// The liveliness tokens of run `run`'s publishers of `rel`: (host, pid) each.
+fn publisher_tokens(
+    session: &zenoh::Session,
+    run: &str,
+    rel: &str,
+) -> Result<Vec<(String, i32)>, TransportError> {
+    let replies = session
+        .liveliness()
+        .get(format!("{}/*", token_prefix(run, rel)))
+        .timeout(Duration::from_secs(2))
+        .wait()
+        .map_err(|e| err(format!("liveliness of {rel}"), e))?;
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv() {
+        if let Ok(s) = r.result() {
+            // <host>-<pid>-<n>
+            let last = s.key_expr().as_str().rsplit('/').next().unwrap_or("");
+            let mut it = last.rsplitn(3, '-');
+            let _n = it.next();
+            let pid = it.next().and_then(|p| p.parse().ok()).unwrap_or(0);
+            let host = it.next().unwrap_or("").to_string();
+            out.push((host, pid));
+        }
+    }
+    Ok(out)
+}
+
+/// Where the liveliness tokens of `rel`'s publishers live.
+fn token_prefix(run: &str, rel: &str) -> String {
+    full_key(run, &format!("_pub/{rel}"))
+}
+
+impl Subscriber for ZSub {
+    fn key(&self) -> &str {
+        &self.key
+    }
+    fn drain(&self, f: &mut dyn FnMut(&[u8])) -> Result<usize, TransportError> {
+        // taken out under the lock, handed over outside it: the callback
+        // thread is never held up by the reader's work
+        let batch: Vec<Vec<u8>> = self
+            .inbox
+            .queue
+            .lock()
+            .expect("inbox lock")
+            .drain(..)
+            .collect();
+        for b in &batch {
+            f(b);
+        }
+        Ok(batch.len())
+    }
+    fn publishers(&self) -> Result<usize, TransportError> {
+        Ok(self.tokens()?.len())
+    }
+    fn live_publishers(&self) -> Result<usize, TransportError> {
+        let here = host_name();
+        Ok(self
+            .tokens()?
+            .into_iter()
+            .filter(|(h, pid)| *h != here || process_alive(*pid))
+            .count())
+    }
+}
+
+/// Sleeps on the bus's eventfd and the deadline timer.
+pub struct ZReactor<'a> {
+    wake: &'a EventFd,
+    timer: &'a DeadlineTimer,
+    subs: &'a [ZSub],
+    ready: Vec<usize>,
+}
+
+impl Reactor for ZReactor<'_> {
+    fn wait(&mut self, timeout: Duration) -> Result<Wake, TransportError> {
+        self.ready.clear();
+        let mut fds = [
+            libc::pollfd {
+                fd: self.wake.0,
+                events: libc::POLLIN,
+                revents: 0,
+            },
+            libc::pollfd {
+                fd: self.timer.raw_fd(),
+                events: libc::POLLIN,
+                revents: 0,
+            },
+        ];
+        let ts = libc::timespec {
+            tv_sec: timeout.as_secs() as i64,
+            tv_nsec: timeout.subsec_nanos() as i64,
+        };
+        // SAFETY: two pollfds we own, a timespec on the stack, no sigmask.
+        let r = unsafe { libc::ppoll(fds.as_mut_ptr(), 2, &ts, std::ptr::null()) };
+        if r < 0 {
+            let e = std::io::Error::last_os_error();
+            if e.raw_os_error() == Some(libc::EINTR) {
+                return Ok(Wake::Interrupted);
+            }
+            return Err(err("ppoll", e));
+        }
+        self.wake.reset();
+        self.timer.acknowledge();
+        for (i, s) in self.subs.iter().enumerate() {
+            if s.inbox.rung.swap(false, Ordering::AcqRel) {
+                self.ready.push(i);
+            }
+        }
+        Ok(Wake::Ready)
+    }
+    fn ready(&self) -> &[usize] {
+        &self.ready
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn token_keys_name_host_and_process() {
+        let h = host_name();
+        assert!(!h.is_empty() && !h.contains('/') && !h.contains('*'));
+        assert!(process_alive(std::process::id() as i32));
+        assert!(!process_alive(0));
+    }
+}
