@@ -41,17 +41,18 @@ fn overrunning_loops_degrade_the_verdict() {
         "{reasons:?}"
     );
     assert_eq!(out.status.code(), Some(3), "{reasons:?}");
-    // at speed 2 the loops have room even on a loaded 2-core host (at the
-    // graph's speed 10, CI hosts miss 1-2 % of the 2 kHz wall-time ticks)
+    // in real time (a 5 ms wall period) the loops have room even on a
+    // noisy 2-core VM (at the graph's speed 10, CI hosts miss 1-2 % of the
+    // 2 kHz wall-time ticks; at speed 2 one VM missed 1.5 % of 400 Hz)
     let d = scratch("verdict-ok");
     let out = run(&[
         "run",
         &g,
         "--quiet",
         "--speed",
-        "2",
+        "1",
         "--duration",
-        "10",
+        "6",
         "--out",
         d.to_str().unwrap(),
     ]);

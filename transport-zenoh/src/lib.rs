@@ -445,6 +445,7 @@ impl ZBus {
                 session: self.session.clone(),
                 run: self.run.clone(),
             },
+            watch: std::sync::OnceLock::new(),
         })
     }
 }
@@ -507,6 +508,25 @@ pub struct ZSub {
     key: String,
     rel: String,
     bus: BusRef,
+    /// The key's publishers' tokens, kept by a liveliness subscriber from
+    /// the first question on: a count is then a lock, not a network query
+    /// (a control loop asks every 100 ms).
+    watch: std::sync::OnceLock<Watch>,
+}
+
+/// The liveliness tokens of one key's publishers, as they come and go.
+struct Watch {
+    tokens: Arc<Mutex<std::collections::BTreeSet<String>>>,
+    _subscriber: zenoh::pubsub::Subscriber<()>,
+}
+
+/// (host, pid) of a token `<prefix>/<host>-<pid>-<n>`.
+fn token_owner(key: &str) -> (String, i32) {
+    let last = key.rsplit('/').next().unwrap_or("");
+    let mut it = last.rsplitn(3, '-');
+    let _n = it.next();
+    let pid = it.next().and_then(|p| p.parse().ok()).unwrap_or(0);
+    (it.next().unwrap_or("").to_string(), pid)
 }
 
 impl ZSub {
@@ -516,16 +536,45 @@ impl ZSub {
     }
 
     fn tokens(&self) -> Result<Vec<(String, i32)>, TransportError> {
-        publisher_tokens(&self.bus.session, &self.bus.run, &self.rel)
+        if self.watch.get().is_none() {
+            let tokens = Arc::new(Mutex::new(std::collections::BTreeSet::new()));
+            let t = tokens.clone();
+            let sub = self
+                .bus
+                .session
+                .liveliness()
+                .declare_subscriber(format!("{}/*", token_prefix(&self.bus.run, &self.rel)))
+                .callback(move |s| {
+                    let k = s.key_expr().as_str().to_string();
+                    let mut t = t.lock().expect("tokens lock");
+                    match s.kind() {
+                        zenoh::sample::SampleKind::Put => t.insert(k),
+                        zenoh::sample::SampleKind::Delete => t.remove(&k),
+                    };
+                })
+                .wait()
+                .map_err(|e| err(format!("liveliness of {}", self.key), e))?;
+            // what is alive now, asked once (the subscriber sees changes)
+            for k in publisher_tokens(&self.bus.session, &self.bus.run, &self.rel)? {
+                tokens.lock().expect("tokens lock").insert(k);
+            }
+            let _ = self.watch.set(Watch {
+                tokens,
+                _subscriber: sub,
+            });
+        }
+        let w = self.watch.get().expect("set above");
+        let t = w.tokens.lock().expect("tokens lock");
+        Ok(t.iter().map(|k| token_owner(k)).collect())
     }
 }
 
-/// The liveliness tokens of run `run`'s publishers of `rel`: (host, pid) each.
+/// The liveliness tokens of run `run`'s publishers of `rel` (their keys).
 fn publisher_tokens(
     session: &zenoh::Session,
     run: &str,
     rel: &str,
-) -> Result<Vec<(String, i32)>, TransportError> {
+) -> Result<Vec<String>, TransportError> {
     let replies = session
         .liveliness()
         .get(format!("{}/*", token_prefix(run, rel)))
@@ -535,13 +584,7 @@ fn publisher_tokens(
     let mut out = Vec::new();
     while let Ok(r) = replies.recv() {
         if let Ok(s) = r.result() {
-            // <host>-<pid>-<n>
-            let last = s.key_expr().as_str().rsplit('/').next().unwrap_or("");
-            let mut it = last.rsplitn(3, '-');
-            let _n = it.next();
-            let pid = it.next().and_then(|p| p.parse().ok()).unwrap_or(0);
-            let host = it.next().unwrap_or("").to_string();
-            out.push((host, pid));
+            out.push(s.key_expr().as_str().to_string());
         }
     }
     Ok(out)
@@ -644,5 +687,11 @@ mod tests {
         assert!(!h.is_empty() && !h.contains('/') && !h.contains('*'));
         assert!(process_alive(std::process::id() as i32));
         assert!(!process_alive(0));
+        // host names may hold dashes: the pid and the counter are the last two
+        assert_eq!(
+            token_owner("lagnet/r1/_pub/plant/state/ci-host-2-4242-7"),
+            ("ci-host-2".to_string(), 4242)
+        );
+        assert_eq!(token_owner("garbage").1, 0);
     }
 }
