@@ -125,12 +125,8 @@ enum Cmd {
     /// graph (`process = "<name>"` on them), one thread each.
     #[command(hide = true)]
     Container {
-        #[arg(long)]
-        graph: PathBuf,
-        #[arg(long)]
-        run: String,
-        #[arg(long)]
-        out: PathBuf,
+        #[command(flatten)]
+        of: RunProcess,
         #[arg(long = "node", required = true)]
         nodes: Vec<String>,
         #[arg(long, default_value_t = 0)]
@@ -139,22 +135,14 @@ enum Cmd {
     /// (internal) the recorder process of `lagnet run`.
     #[command(hide = true)]
     RecordNode {
-        #[arg(long)]
-        graph: PathBuf,
-        #[arg(long)]
-        run: String,
-        #[arg(long)]
-        out: PathBuf,
+        #[command(flatten)]
+        of: RunProcess,
     },
     /// (internal) the live view process of `lagnet run --live`.
     #[command(hide = true)]
     LiveNode {
-        #[arg(long)]
-        graph: PathBuf,
-        #[arg(long)]
-        run: String,
-        #[arg(long)]
-        out: PathBuf,
+        #[command(flatten)]
+        of: RunProcess,
         #[arg(long)]
         addr: String,
     },
@@ -172,6 +160,19 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+}
+
+/// What every internal process of a run is told (see `run::internal_args`).
+#[derive(Args, Clone)]
+pub struct RunProcess {
+    /// The run's resolved graph (JSON).
+    #[arg(long)]
+    pub graph: PathBuf,
+    #[arg(long)]
+    pub run: String,
+    /// The run directory.
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(Args, Clone)]
@@ -355,28 +356,17 @@ fn main() -> ExitCode {
             count,
             timeout,
         } => introspect::hz(&key, window, count, timeout),
-        Cmd::Container {
-            graph,
-            run,
-            out,
-            nodes,
-            attempt,
-        } => {
+        Cmd::Container { of, nodes, attempt } => {
             lagnet_runtime::init_logging();
-            lagnet_runtime::container_main(&graph, &run, &out, &nodes, attempt).map(|()| 0)
+            lagnet_runtime::container_main(&of.graph, &of.run, &of.out, &nodes, attempt).map(|()| 0)
         }
-        Cmd::RecordNode { graph, run, out } => {
+        Cmd::RecordNode { of } => {
             lagnet_runtime::init_logging();
-            recorder::record_node(&graph, &run, &out)
+            recorder::record_node(&of.graph, &of.run, &of.out)
         }
-        Cmd::LiveNode {
-            graph,
-            run,
-            out,
-            addr,
-        } => {
+        Cmd::LiveNode { of, addr } => {
             lagnet_runtime::init_logging();
-            live::live_node(&graph, &run, &out, &addr)
+            live::live_node(&of.graph, &of.run, &of.out, &addr)
         }
         Cmd::Top {
             run,

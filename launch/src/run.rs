@@ -397,6 +397,21 @@ struct Launch {
     restart: RestartLimits,
 }
 
+/// The command line of an internal `lagnet` process of the run
+/// (`crate::RunProcess`): the subcommand, the resolved graph, the run id
+/// and the run directory.
+fn internal_args(sub: &str, resolved: &Path, run_id: &str, dir: &Path) -> Vec<std::ffi::OsString> {
+    vec![
+        sub.into(),
+        "--graph".into(),
+        resolved.into(),
+        "--run".into(),
+        run_id.into(),
+        "--out".into(),
+        dir.into(),
+    ]
+}
+
 fn launches(
     g: &Graph,
     dir: &Path,
@@ -441,15 +456,7 @@ fn launches(
         }
     }
     for (name, members) in containers {
-        let mut args: Vec<std::ffi::OsString> = vec![
-            "container".into(),
-            "--graph".into(),
-            resolved.into(),
-            "--run".into(),
-            run_id.into(),
-            "--out".into(),
-            dir.into(),
-        ];
+        let mut args = internal_args("container", resolved, run_id, dir);
         // a container is kept safe (restarted) only if every node in it
         // may be; its restart limits are the tightest of its nodes'
         let of = |p: ExitPolicy| {
@@ -499,15 +506,7 @@ fn launches(
             name: RECORDER.into(),
             binary: "lagnet",
             path: std::env::current_exe().map_err(|e| e.to_string())?,
-            args: vec![
-                "record-node".into(),
-                "--graph".into(),
-                resolved.into(),
-                "--run".into(),
-                run_id.into(),
-                "--out".into(),
-                dir.into(),
-            ],
+            args: internal_args("record-node", resolved, run_id, dir),
         });
     }
     if let Some(addr) = live {
@@ -519,17 +518,11 @@ fn launches(
             name: LIVE.into(),
             binary: "lagnet",
             path: me.clone(),
-            args: vec![
-                "live-node".into(),
-                "--graph".into(),
-                resolved.into(),
-                "--run".into(),
-                run_id.into(),
-                "--out".into(),
-                dir.into(),
-                "--addr".into(),
-                addr.into(),
-            ],
+            args: {
+                let mut a = internal_args("live-node", resolved, run_id, dir);
+                a.extend(["--addr".into(), addr.into()]);
+                a
+            },
         });
     }
     Ok(v)
