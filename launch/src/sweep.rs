@@ -422,6 +422,7 @@ pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
     let mut queue = todo.into_iter();
     let (total, mut done) = (outcomes.iter().filter(|o| o.is_none()).count(), 0usize);
     let started = Instant::now();
+    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     loop {
         while running.len() < jobs {
             let Some(i) = queue.next() else { break };
@@ -492,7 +493,7 @@ pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
             });
             done += 1;
             let eta = started.elapsed().as_secs_f64() / done as f64 * (total - done) as f64;
-            eprintln!(
+            let line = format!(
                 "[{done}/{total}] {} seed={}: {}{} ({:.1} s), ETA {:.0} s",
                 p.sets().join(" "),
                 p.seed,
@@ -504,6 +505,19 @@ pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
                 t.elapsed().as_secs_f64(),
                 eta
             );
+            if tty {
+                // a bar redrawn in place; a point that is not ok gets its
+                // own line above it
+                if o.status != "ok" {
+                    eprintln!("\r\x1b[2K{line}");
+                }
+                eprint!("\r\x1b[2K{}", bar(done, total, eta, 30));
+                if done == total {
+                    eprintln!();
+                }
+            } else {
+                eprintln!("{line}");
+            }
             outcomes[i] = Some(o);
         }
     }
@@ -721,9 +735,34 @@ fn plot(
     )
 }
 
+/// A progress bar: `[#####-----] 12/40 (30 %), ETA 8 s`.
+fn bar(done: usize, total: usize, eta_s: f64, width: usize) -> String {
+    let frac = if total == 0 {
+        1.0
+    } else {
+        done as f64 / total as f64
+    };
+    let full = ((frac * width as f64).round() as usize).min(width);
+    format!(
+        "[{}{}] {done}/{total} ({:.0} %), ETA {:.0} s",
+        "#".repeat(full),
+        "-".repeat(width - full),
+        frac * 100.0,
+        eta_s
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_bar_fills_with_the_points_done() {
+        assert_eq!(bar(0, 4, 9.0, 8), "[--------] 0/4 (0 %), ETA 9 s");
+        assert_eq!(bar(1, 4, 3.0, 8), "[##------] 1/4 (25 %), ETA 3 s");
+        assert_eq!(bar(4, 4, 0.0, 8), "[########] 4/4 (100 %), ETA 0 s");
+        assert_eq!(bar(0, 0, 0.0, 4), "[####] 0/0 (100 %), ETA 0 s");
+    }
 
     #[test]
     fn vary_lists_ranges_and_arrays() {
