@@ -208,3 +208,42 @@ fn top_shows_every_node_of_a_running_graph() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("no running run no-such-run"));
 }
+
+/// A live view address that cannot be listened on is refused before
+/// anything starts: exit 2, the address named, no run directory.
+#[test]
+fn a_busy_live_address_starts_nothing() {
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let port = taken.local_addr().unwrap().port();
+    let dir = scratch("live-busy");
+    let out = lagnet()
+        .args([
+            "run",
+            &graph("mrrc_manipulator.toml"),
+            "--live",
+            &format!("127.0.0.1:{port}"),
+            "--out",
+            dir.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains(&format!("--live 127.0.0.1:{port}: cannot listen")),
+        "{err}"
+    );
+    assert!(!dir.exists(), "a run directory was made");
+    // and a malformed address
+    let out = lagnet()
+        .args([
+            "run",
+            &graph("mrrc_manipulator.toml"),
+            "--live",
+            "host:port",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expected HOST:PORT"));
+}

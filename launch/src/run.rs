@@ -102,7 +102,14 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     if !a.no_record {
         processes.push((RECORDER.into(), keys.len()));
     }
-    if a.live.is_some() {
+    if let Some(addr) = &a.live {
+        // the live view's address is usable: refused before anything starts
+        let (host, port) = lagnet_live::parse_addr(addr)?;
+        if let Err(e) = std::net::TcpListener::bind((host.as_str(), port)) {
+            return Err(format!(
+                "--live {addr}: cannot listen on {host}:{port}: {e} (another live view? `--live :0` takes any free port)"
+            ));
+        }
         processes.push((LIVE.into(), keys.len()));
     }
     lagnet_transport::capacity::check(&lagnet_transport::capacity::Demand {
