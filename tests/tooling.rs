@@ -198,6 +198,16 @@ fn top_shows_every_node_of_a_running_graph() {
             assert!(ticks > 0, "{line}");
         }
         assert!(f[9].contains('/'), "stale inputs k/n in {line}");
+        // every input has data: the oldest one's age (>= 0) and name
+        if name == "master" {
+            assert_eq!(f[10], "-", "no inputs: {line}");
+        } else {
+            let age: f64 = f[10]
+                .strip_suffix('s')
+                .and_then(|a| a.parse().ok())
+                .unwrap_or_else(|| panic!("the oldest input's age in {line}"));
+            assert!((0.0..1.0).contains(&age), "{line}");
+        }
     }
 
     // a run that is not there

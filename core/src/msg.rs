@@ -217,8 +217,9 @@ pub const LINE_FIELDS: [&str; 4] = ["stored", "dissipated", "delay", "gain"];
 /// started more than a period late (overruns: missed deadlines); its tick
 /// period (s simulated; 0 for an event-driven node); CPU seconds of its
 /// thread; messages sent on all its outputs; its inputs: how many, how many
-/// are stale now, the age (simulated s) of the oldest newest sample over
-/// its inputs and which input that is (-1: none received yet), messages
+/// are stale now, the age (simulated s; 0 for a sample not yet due) of the
+/// oldest newest sample over its inputs (-1: that input has received
+/// nothing) and which input that is (-1: the node has none), messages
 /// received, late and refused, in total.
 pub const STATUS_FIELDS: [&str; 15] = [
     "pid",

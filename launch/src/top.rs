@@ -64,7 +64,8 @@ pub fn row(
         (dt > 0.0).then(|| (v(n) - p[at(n)]) / dt)
     };
     let which = v("oldest_input");
-    let oldest = (which >= 0.0 && v("oldest_input_age_s") >= 0.0).then(|| {
+    // age -1: that input has received nothing yet
+    let oldest = (which >= 0.0).then(|| {
         (
             v("oldest_input_age_s"),
             inputs
@@ -140,9 +141,16 @@ pub fn table(rows: &[Row]) -> Vec<String> {
                 r.ticks.to_string(),
                 r.missed.to_string(),
                 format!("{}/{}", r.stale, r.inputs),
-                r.oldest
-                    .as_ref()
-                    .map_or_else(|| "-".into(), |(a, n)| format!("{a:.3}s {n}")),
+                r.oldest.as_ref().map_or_else(
+                    || "-".into(),
+                    |(a, n)| {
+                        if *a < 0.0 {
+                            format!("never {n}")
+                        } else {
+                            format!("{a:.3}s {n}")
+                        }
+                    },
+                ),
                 format!("{:.2}", r.t),
             ]
         }))
@@ -380,6 +388,12 @@ mod tests {
         assert_eq!(r.missed, 3);
         assert_eq!((r.stale, r.inputs), (1, 2));
         assert_eq!(r.oldest, Some((0.25, "reference".to_string())));
+        // an input that never received anything is named as such
+        let mut never = cur.clone();
+        never[at("oldest_input_age_s")] = -1.0;
+        let r = row("r1", "plant", &ins, &never, Some(&prev)).unwrap();
+        assert_eq!(r.oldest, Some((-1.0, "reference".to_string())));
+        assert!(table(&[r])[1].contains("never reference"));
         // one status only: no rates yet
         let r = row("r1", "plant", &ins, &cur, None).unwrap();
         assert_eq!((r.loop_hz, r.cpu_pct), (None, None));

@@ -658,7 +658,13 @@ impl<P: Publisher> StatusPort<P> {
         let (oldest, which) = ins
             .iter()
             .enumerate()
-            .map(|(i, inp)| (inp.newest_due.map_or(f64::INFINITY, |d| now - d), i))
+            // a sample held until its due time (sent ahead) is fresh: age 0
+            .map(|(i, inp)| {
+                (
+                    inp.newest_due.map_or(f64::INFINITY, |d| (now - d).max(0.0)),
+                    i,
+                )
+            })
             .fold((f64::NEG_INFINITY, -1.0), |acc, (age, i)| {
                 if age > acc.0 {
                     (age, i as f64)
