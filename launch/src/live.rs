@@ -19,21 +19,29 @@ pub const LIVE_FILE: &str = "live.json";
 struct LiveSink {
     server: Option<LiveServer>,
     started_ns: u64,
+    /// Messages served by the last poll, and the polls (wall ns) that first
+    /// and last found new ones: the span the rate is taken over, read once
+    /// per poll, not per message.
+    seen: u64,
     first_ns: Option<u64>,
     last_ns: u64,
 }
 
 impl TapSink for LiveSink {
     fn take(&mut self, topic: &str, env: &Envelope) -> Result<(), String> {
-        let now = monotonic_ns();
-        self.first_ns.get_or_insert(now);
-        self.last_ns = now;
+        self.seen += 1;
         self.server
             .as_mut()
             .expect("running until finish")
             .publish(topic, env)
     }
     fn polled(&mut self, sim_now: f64) -> Result<(), String> {
+        if self.seen > 0 {
+            let now = monotonic_ns();
+            self.first_ns.get_or_insert(now);
+            self.last_ns = now;
+            self.seen = 0;
+        }
         let s = self.server.as_mut().expect("running until finish");
         // Foxglove's clock follows the simulated one (log times are
         // simulated too), every poll: 100 times a wall second
@@ -80,6 +88,7 @@ pub fn live_node(graph: &Path, run: &str, out: &Path, addr: &str) -> Result<u8, 
         Box::new(LiveSink {
             server: Some(server),
             started_ns: monotonic_ns(),
+            seen: 0,
             first_ns: None,
             last_ns: 0,
         }),
