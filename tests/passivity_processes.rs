@@ -94,6 +94,12 @@ fn each_remedy_keeps_the_lines_passive_in_a_real_run() {
             );
             continue;
         }
+        // A late sample is a delay the channel did not inject; tv-gain's
+        // gain follows the measured delay rate, so each late sample moves
+        // the dissipated energy (9 late samples moved it 4 % on a loaded CI
+        // machine). Exact agreement (2 %) only when none was late; up to
+        // 10 late, 10 % (a run without the remedy dissipates nothing).
+        let tol = if late == 0 { 0.02 } else { 0.10 };
         let s = certificate("sim", remedy);
         for (a, b) in p["lines"]
             .as_array()
@@ -108,7 +114,7 @@ fn each_remedy_keeps_the_lines_passive_in_a_real_run() {
                 b["dissipated"].as_f64().unwrap(),
             );
             assert!(
-                (da - db).abs() <= 0.02 * db.abs() + 1e-9,
+                (da - db).abs() <= tol * db.abs() + 1e-9,
                 "{remedy} {}: dissipated {da} in run, {db} in sim",
                 a["from"]
             );

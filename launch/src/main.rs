@@ -1,6 +1,7 @@
 //! `lagnet`: run a launch graph as real processes (`run`), simulate the same
 //! graph deterministically in one process (`sim`), or validate it (`check`).
 
+mod bridge;
 mod design_cmd;
 mod introspect;
 mod live;
@@ -137,6 +138,14 @@ enum Cmd {
     RecordNode {
         #[command(flatten)]
         of: RunProcess,
+    },
+    /// (internal) the bridge of one host of a run across hosts.
+    #[command(hide = true)]
+    BridgeNode {
+        #[command(flatten)]
+        of: RunProcess,
+        #[arg(long)]
+        host: String,
     },
     /// (internal) the live view process of `lagnet run --live`.
     #[command(hide = true)]
@@ -363,6 +372,10 @@ fn main() -> ExitCode {
         Cmd::RecordNode { of } => {
             lagnet_runtime::init_logging();
             recorder::record_node(&of.graph, &of.run, &of.out)
+        }
+        Cmd::BridgeNode { of, host } => {
+            lagnet_runtime::init_logging();
+            bridge::bridge_node(&of.graph, &of.run, &of.out, &host)
         }
         Cmd::LiveNode { of, addr } => {
             lagnet_runtime::init_logging();

@@ -169,9 +169,15 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     )?;
     let outcome = rt.block_on(supervise(&g, &dir, plan, a.quiet));
     drop(rt);
-    // Whatever happened, the run's shared memory goes.
+    // Whatever happened, the run's shared memory goes (every host's
+    // domain), and so does its zenoh rendezvous directory.
     let cleanup = cleanup_run(&run_id);
-    let left = leftovers(&run_id);
+    let mut left = leftovers(&run_id);
+    {
+        use lagnet_transport::Transport;
+        let _ = lagnet_transport_zenoh::ZBus::cleanup(&run_id);
+        left.extend(lagnet_transport_zenoh::ZBus::leftovers(&run_id));
+    }
     let (status, code, procs, startup_s) = outcome?;
     let Collected {
         mut timing,
@@ -400,8 +406,41 @@ struct Launch {
     binary: &'static str,
     path: PathBuf,
     args: Vec<std::ffi::OsString>,
+    /// Environment of its own (a run across hosts: the host's iceoryx2
+    /// domain, a bridge's zenoh endpoints).
+    env: Vec<(String, String)>,
     policy: ExitPolicy,
     restart: RestartLimits,
+}
+
+/// The environment of a process on host `host` of graph `g`: its iceoryx2
+/// domain when it is not the launcher's host.
+fn host_env(g: &Graph, host: &str) -> Vec<(String, String)> {
+    match g.home_host() {
+        Some(home) if home != host => {
+            vec![(lagnet_transport::DOMAIN_ENV.to_string(), host.to_string())]
+        }
+        _ => Vec::new(),
+    }
+}
+
+/// Each host's zenoh endpoint for this run: a loopback endpoint with port
+/// 0 gets a port free now.
+fn resolve_endpoints(g: &Graph) -> Result<Vec<(String, String)>, String> {
+    let mut out = Vec::new();
+    for h in &g.hosts {
+        let a = lagnet::graph::hosts::parse_endpoint(&h.endpoint)?;
+        let e = if a.port() == 0 {
+            let l = std::net::TcpListener::bind((a.ip(), 0))
+                .map_err(|e| format!("host {}: no free port on {}: {e}", h.name, a.ip()))?;
+            let port = l.local_addr().map_err(|e| e.to_string())?.port();
+            format!("tcp/{}", std::net::SocketAddr::new(a.ip(), port))
+        } else {
+            h.endpoint.clone()
+        };
+        out.push((h.name.clone(), e));
+    }
+    Ok(out)
 }
 
 /// The command line of an internal `lagnet` process of the run
@@ -435,6 +474,7 @@ fn launches(
         .filter(|n| n.process.is_none())
         .map(|n| Launch {
             name: n.name.clone(),
+            env: host_env(g, g.host_of(n)),
             policy: g.exit_policy_of(n),
             restart: g.restart_limits_of(n),
             binary: binary_of(&n.kind),
@@ -493,11 +533,17 @@ fn launches(
                     backoff: a.backoff.max(b.backoff),
                 },
             );
+        let env = members
+            .first()
+            .and_then(|m| g.node(m))
+            .map(|n| host_env(g, g.host_of(n)))
+            .unwrap_or_default();
         for m in members {
             args.push("--node".into());
             args.push(m.into());
         }
         v.push(Launch {
+            env,
             policy,
             restart,
             name,
@@ -508,6 +554,7 @@ fn launches(
     }
     if record {
         v.push(Launch {
+            env: Vec::new(),
             policy: g.recorder_exit,
             restart: RestartLimits::default(),
             name: RECORDER.into(),
@@ -520,6 +567,7 @@ fn launches(
         // A viewer that crashes must not stop the control loops: the
         // graph goes on without it (the run ends degraded, naming it).
         v.push(Launch {
+            env: Vec::new(),
             policy: ExitPolicy::KeepSafe,
             restart: RestartLimits::default(),
             name: LIVE.into(),
@@ -530,6 +578,34 @@ fn launches(
                 a.extend(["--addr".into(), addr.into()]);
                 a
             },
+        });
+    }
+    // A run across hosts: one bridge per host, told its own endpoint to
+    // listen on and the others' to connect to. A bridge that fails cuts
+    // its host off: the graph's policy for nodes decides what follows.
+    let endpoints = resolve_endpoints(g)?;
+    for (h, own) in &endpoints {
+        let mut env = host_env(g, h);
+        env.push(("LAGNET_ZENOH_LISTEN".into(), own.clone()));
+        env.push((
+            "LAGNET_ZENOH_CONNECT".into(),
+            endpoints
+                .iter()
+                .filter(|(o, _)| o != h)
+                .map(|(_, e)| e.as_str())
+                .collect::<Vec<_>>()
+                .join(","),
+        ));
+        let mut args = internal_args("bridge-node", resolved, run_id, dir);
+        args.extend(["--host".into(), h.into()]);
+        v.push(Launch {
+            name: crate::bridge::process_name(h),
+            binary: "lagnet bridge",
+            path: me.clone(),
+            args,
+            env,
+            policy: g.on_node_exit,
+            restart: RestartLimits::default(),
         });
     }
     Ok(v)
@@ -562,6 +638,7 @@ fn spawn_one(
     .map_err(|e| format!("{}: {e}", log_path.display()))?;
     let mut cmd = Command::new(&n.path);
     cmd.args(&n.args);
+    cmd.envs(n.env.iter().map(|(k, v)| (k, v)));
     if attempt > 0 {
         cmd.arg("--attempt").arg(attempt.to_string());
     }
@@ -704,7 +781,8 @@ async fn supervise(
     let mut ticker = tokio::time::interval(Duration::from_millis(if tty { 250 } else { 5000 }));
     while failure.is_none()
         && !interrupted
-        && (procs.iter().any(|p| p.status.is_none()) || !due.is_empty())
+        // (the bridges outlive the nodes and the taps: stopped after them)
+        && (procs.iter().any(|p| p.status.is_none() && !crate::bridge::is_bridge(&p.name)) || !due.is_empty())
     {
         let next_restart = due.iter().map(|d| d.1).min();
         tokio::select! {
@@ -810,13 +888,20 @@ async fn supervise(
 
 /// Stop every process still running: the nodes first, then the taps
 /// (recorder, live view), so that they take the nodes' last samples before it stops (stopping
-/// them together lost those samples and gave a false "fell behind").
+/// them together lost those samples and gave a false "fell behind"), then
+/// the bridges of a run across hosts, which carry those last samples.
 async fn stop_all(procs: &mut [Proc], rx: &mut mpsc::UnboundedReceiver<Ev>, clock: &Clock) {
-    for recorder_phase in [false, true] {
-        stop_some(procs, rx, clock, |p| {
-            (p.name == RECORDER || p.name == LIVE) == recorder_phase
-        })
-        .await;
+    let phase = |p: &Proc| {
+        if crate::bridge::is_bridge(&p.name) {
+            2
+        } else if p.name == RECORDER || p.name == LIVE {
+            1
+        } else {
+            0
+        }
+    };
+    for k in 0..3 {
+        stop_some(procs, rx, clock, |p| phase(p) == k).await;
     }
 }
 

@@ -320,42 +320,7 @@ impl Transport for ZBus {
     }
 
     fn publisher_ringing(&self, rel: &str, ring: &[Doorbell]) -> Result<ZPub, TransportError> {
-        let key = full_key(&self.run, rel);
-        for d in ring {
-            if d.input >= d.inputs {
-                return Err(TransportError(format!(
-                    "publisher {key}: doorbell of {} names input {} of {}",
-                    d.node, d.input, d.inputs
-                )));
-            }
-        }
-        let publisher = self
-            .session
-            .declare_publisher(key.clone())
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .express(true)
-            .wait()
-            .map_err(|e| err(format!("publisher {key}"), e))?;
-        let token_key = format!(
-            "{}/{}-{}-{}",
-            token_prefix(&self.run, rel),
-            host_name(),
-            std::process::id(),
-            next_id()
-        );
-        let token = self
-            .session
-            .liveliness()
-            .declare_token(token_key.clone())
-            .wait()
-            .map_err(|e| err(format!("liveliness token {token_key}"), e))?;
-        Ok(ZPub {
-            publisher,
-            _token: token,
-            buf: Vec::new(),
-            key,
-            sent: 0,
-        })
+        self.make_publisher(rel, ring, true)
     }
 
     fn open_doorbell(&self, inputs: usize) -> Result<(), TransportError> {
@@ -409,6 +374,59 @@ impl Transport for ZBus {
 }
 
 impl ZBus {
+    /// A publisher whose puts zenoh may coalesce with the puts queued
+    /// with it into one batch (one write, one wake-up of the peer's reader
+    /// thread) instead of sending each on its own (`express`). A put still
+    /// leaves at once when nothing is queued before it; a bridge that puts
+    /// a window's messages in a burst (`lagnet bridge`) sends them as one.
+    pub fn batching_publisher(&self, rel: &str) -> Result<ZPub, TransportError> {
+        self.make_publisher(rel, &[], false)
+    }
+
+    fn make_publisher(
+        &self,
+        rel: &str,
+        ring: &[Doorbell],
+        express: bool,
+    ) -> Result<ZPub, TransportError> {
+        let key = full_key(&self.run, rel);
+        for d in ring {
+            if d.input >= d.inputs {
+                return Err(TransportError(format!(
+                    "publisher {key}: doorbell of {} names input {} of {}",
+                    d.node, d.input, d.inputs
+                )));
+            }
+        }
+        let publisher = self
+            .session
+            .declare_publisher(key.clone())
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .express(express)
+            .wait()
+            .map_err(|e| err(format!("publisher {key}"), e))?;
+        let token_key = format!(
+            "{}/{}-{}-{}",
+            token_prefix(&self.run, rel),
+            host_name(),
+            std::process::id(),
+            next_id()
+        );
+        let token = self
+            .session
+            .liveliness()
+            .declare_token(token_key.clone())
+            .wait()
+            .map_err(|e| err(format!("liveliness token {token_key}"), e))?;
+        Ok(ZPub {
+            publisher,
+            _token: token,
+            buf: Vec::new(),
+            key,
+            sent: 0,
+        })
+    }
+
     fn make_subscriber(&self, rel: &str, wakes: bool) -> Result<ZSub, TransportError> {
         let key = full_key(&self.run, rel);
         let inbox = Arc::new(Inbox {

@@ -31,14 +31,45 @@ pub const ROOT: &str = "/tmp/iceoryx2/lagnet";
 /// loses the oldest samples (safe overflow), which its `lost` count shows.
 pub const SUBSCRIBER_BUFFER: usize = 512;
 
-/// iceoryx2 file prefix of a run.
-pub fn run_prefix(run: &str) -> String {
+/// The environment variable naming this process's iceoryx2 domain within
+/// its run: the host it runs on, when a run spans hosts and this is not
+/// the launcher's host. The hosts of one machine (tests, one machine
+/// standing in for several) then share nothing through shared memory: each
+/// has its own root directory and file prefix, and only their bridges
+/// connect them (over zenoh).
+pub const DOMAIN_ENV: &str = "LAGNET_IOX_DOMAIN";
+
+/// This process's domain ([`DOMAIN_ENV`]), if it is set to a usable name.
+pub fn domain() -> Option<String> {
+    std::env::var(DOMAIN_ENV).ok().filter(|d| {
+        !d.is_empty()
+            && d.len() <= 64
+            && d.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-')
+    })
+}
+
+/// The iceoryx2 file prefix every domain of a run starts with.
+pub(crate) fn base_prefix(run: &str) -> String {
     format!("lagnet_{run}_")
 }
 
-/// Root directory of a run's iceoryx2 files.
+/// iceoryx2 file prefix of a run (in this process's domain).
+pub fn run_prefix(run: &str) -> String {
+    match domain() {
+        None => base_prefix(run),
+        // '.' is in no run id, domain or iceoryx2 name: no other run's or
+        // domain's prefix starts with this one
+        Some(d) => format!("lagnet_{run}_{d}."),
+    }
+}
+
+/// Root directory of a run's iceoryx2 files (in this process's domain).
 pub fn run_root(run: &str) -> String {
-    format!("{ROOT}/{run}/")
+    match domain() {
+        None => format!("{ROOT}/{run}/"),
+        // '+' is in no run id: the run's other domains sit beside its root
+        Some(d) => format!("{ROOT}/{run}+{d}/"),
+    }
 }
 
 /// The iceoryx2 configuration of a run.

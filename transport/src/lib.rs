@@ -23,7 +23,8 @@ mod timer;
 
 pub use claim::{claim_run, run_claim_path, run_is_claimed, ClaimError, FileLock};
 pub use iox::{
-    run_config, run_prefix, run_root, Bus, IoxReactor, Pub, Sub, ROOT, SUBSCRIBER_BUFFER,
+    domain, run_config, run_prefix, run_root, Bus, IoxReactor, Pub, Sub, DOMAIN_ENV, ROOT,
+    SUBSCRIBER_BUFFER,
 };
 pub use timer::{monotonic_ns, DeadlineTimer};
 
@@ -241,9 +242,9 @@ pub fn leftovers(run: &str) -> Vec<String> {
     <Bus as Transport>::leftovers(run)
 }
 
-/// The shared-memory segments of a run in /dev/shm.
+/// The shared-memory segments of a run in /dev/shm (every domain's).
 fn shm_files(run: &str) -> Vec<std::path::PathBuf> {
-    let prefix = run_prefix(run);
+    let prefix = iox::base_prefix(run);
     std::fs::read_dir("/dev/shm")
         .map(|rd| {
             rd.flatten()
@@ -252,6 +253,25 @@ fn shm_files(run: &str) -> Vec<std::path::PathBuf> {
                 .collect()
         })
         .unwrap_or_default()
+}
+
+/// The root directories of a run's domains: `<ROOT>/<run>/` and, for the
+/// other hosts of a run across hosts, `<ROOT>/<run>+<host>/`.
+fn run_roots(run: &str) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    let own = std::path::Path::new(ROOT).join(run);
+    if own.exists() {
+        out.push(own);
+    }
+    let domains = format!("{run}+");
+    if let Ok(rd) = std::fs::read_dir(ROOT) {
+        for e in rd.flatten() {
+            if e.file_name().to_string_lossy().starts_with(&domains) && e.path().is_dir() {
+                out.push(e.path());
+            }
+        }
+    }
+    out
 }
 
 fn count_files(p: &std::path::Path) -> usize {
@@ -270,13 +290,13 @@ fn count_files(p: &std::path::Path) -> usize {
         .unwrap_or(0)
 }
 
-/// Remove every file a run left: its root directory and its shared-memory
-/// segments in /dev/shm. Returns the number of paths removed.
+/// Remove every file a run left, in all its domains: the root directories
+/// and the shared-memory segments in /dev/shm. Returns the number of paths
+/// removed.
 pub(crate) fn remove_run_files(run: &str) -> std::io::Result<usize> {
     let mut removed = 0;
-    let root = run_root(run);
-    if std::path::Path::new(&root).exists() {
-        removed += count_files(std::path::Path::new(&root));
+    for root in run_roots(run) {
+        removed += count_files(&root);
         std::fs::remove_dir_all(&root)?;
     }
     for f in shm_files(run) {
@@ -287,26 +307,30 @@ pub(crate) fn remove_run_files(run: &str) -> std::io::Result<usize> {
 }
 
 pub(crate) fn run_files(run: &str) -> Vec<String> {
-    let root = run_root(run);
-    let mut out: Vec<String> = if std::path::Path::new(&root).exists() {
-        vec![root]
-    } else {
-        vec![]
-    };
+    let mut out: Vec<String> = run_roots(run)
+        .iter()
+        .map(|p| p.display().to_string())
+        .collect();
     out.extend(shm_files(run).iter().map(|p| p.display().to_string()));
     out
 }
 
-/// Run ids that still have files under [`ROOT`].
+/// Run ids that still have files under [`ROOT`] (in any domain).
 pub fn runs_on_disk() -> Vec<String> {
-    std::fs::read_dir(ROOT)
+    let mut runs: Vec<String> = std::fs::read_dir(ROOT)
         .map(|rd| {
             rd.flatten()
                 .filter(|e| e.path().is_dir())
-                .map(|e| e.file_name().to_string_lossy().to_string())
+                .map(|e| {
+                    let n = e.file_name().to_string_lossy().to_string();
+                    n.split('+').next().unwrap_or_default().to_string()
+                })
                 .collect()
         })
-        .unwrap_or_default()
+        .unwrap_or_default();
+    runs.sort();
+    runs.dedup();
+    runs
 }
 
 /// The command line of a live process, argument by argument.

@@ -15,6 +15,7 @@
 //! they become `lagnet/<run>/plant/state`.
 
 pub mod expand;
+pub mod hosts;
 
 use crate::config::{apply_override_as, parse_toml, ConfigError, FileReader, Item, Reader, Val};
 use crate::kinds::channel::ChannelSpec;
@@ -169,6 +170,9 @@ pub struct Graph {
     pub overrides: Vec<String>,
     /// Figures the scenario draws at the end of a run (`[[figures]]`).
     pub figures: Vec<FigureSpec>,
+    /// The hosts the graph runs on (`[hosts]`, [`hosts`]); empty: one host.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub hosts: Vec<hosts::HostSpec>,
 }
 
 /// One figure: lines of recorded fields against time (or another field).
@@ -278,6 +282,10 @@ pub struct NodeSpec {
     /// `sim` ignores it: placement changes no result.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub process: Option<String>,
+    /// The host this node runs on (`host = "b"`), if not the home host.
+    /// `sim` ignores it: placement changes no result.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub host: Option<String>,
     /// This node's exit policy (`on_exit`), if not the graph's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub on_exit: Option<ExitPolicy>,
@@ -735,6 +743,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         }
     };
 
+    let host_list = hosts::parse_hosts(&top)?;
     let nodes_r = top.table("nodes")?;
     let mut names = nodes_r.keys();
     // natural order: heli2 before heli10 (templates number their nodes)
@@ -812,6 +821,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         }
         let on_exit = exit_policy(r, "on_exit")?;
         let restart = restart_limits(r)?;
+        let host = hosts::read_node_host(r, &host_list)?;
         let kind = (entry.parse)(
             r,
             &ParseCtx {
@@ -828,6 +838,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
             inputs,
             kind,
             process,
+            host,
             on_exit,
             restart,
             deadlines,
@@ -853,6 +864,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
     }
 
     wire(&nodes, &readers)?;
+    hosts::check_placement(&nodes, &host_list, &readers)?;
     let producers = producers(&nodes);
 
     // Cross-checks of each kind against the rest of the graph.
@@ -1046,10 +1058,26 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         metrics,
         nodes,
         overrides: vec![],
+        hosts: host_list,
     })
 }
 
 impl Graph {
+    /// The launcher's host, if the graph names hosts.
+    pub fn home_host(&self) -> Option<&str> {
+        self.hosts.iter().find(|h| h.home).map(|h| h.name.as_str())
+    }
+
+    /// The host node `n` runs on (`""` for a graph on one host).
+    pub fn host_of<'a>(&'a self, n: &'a NodeSpec) -> &'a str {
+        hosts::host_of(n, &self.hosts)
+    }
+
+    /// What the bridge of `host` carries.
+    pub fn bridge_plan(&self, host: &str) -> hosts::BridgePlan {
+        hosts::bridge_plan(&self.nodes, &self.hosts, host)
+    }
+
     /// The graph as it will run, templates expanded: every node with its
     /// kind, binary, loop, inputs and outputs, and every channel route with
     /// its delay (`lagnet check --expand`).
@@ -1082,15 +1110,31 @@ impl Graph {
                 .collect::<Vec<_>>()
                 .join(", ")
         );
+        for h in &self.hosts {
+            let plan = self.bridge_plan(&h.name);
+            let _ = writeln!(
+                s,
+                "host {}{} at {}: bridge exports {}, imports {}",
+                h.name,
+                if h.home { " (home)" } else { "" },
+                h.endpoint,
+                plan.exports.len(),
+                plan.imports.len()
+            );
+        }
         for n in &self.nodes {
             let timing = match n.rate {
                 Some(r) if n.phase > 0.0 => format!("{r} Hz, phase {}", n.phase),
                 Some(r) => format!("{r} Hz"),
                 None => "event-driven".into(),
             };
+            let on = match &self.hosts[..] {
+                [] => String::new(),
+                h => format!(", host {}", hosts::host_of(n, h)),
+            };
             let _ = writeln!(
                 s,
-                "node {} ({}, {}, {timing})",
+                "node {} ({}, {}, {timing}{on})",
                 n.name,
                 n.kind.name(),
                 n.kind.binary()

@@ -1,0 +1,354 @@
+//! Graphs across hosts: the `[hosts]` table, each node's `host`, where a
+//! channel route may run, and what each host's bridge carries.
+//!
+//! ```toml
+//! [hosts.a]
+//! home = true                      # the launcher's host: recorder, live view, summary
+//! endpoint = "tcp/127.0.0.1:0"     # where a's bridge listens (port 0: any free one)
+//! [hosts.b]
+//! endpoint = "tcp/127.0.0.1:0"
+//!
+//! [nodes.plant]
+//! host = "b"                       # a node without `host` runs on the home host
+//! ```
+//!
+//! Within a host the nodes talk over iceoryx2 as on one machine; a bridge
+//! per host carries the keys that cross hosts over zenoh ([`BridgePlan`]).
+//! A channel route runs on the host of the node that reads its output, so
+//! the route's delay counts the hop between the hosts: the channel delivers
+//! at the sample's stamp + the configured delay whatever the network took
+//! (the delay is topped up), and a sample that arrives later than that is
+//! delivered at once and counted late.
+//!
+//! A graph without `[hosts]` runs on one host exactly as before.
+
+use super::{valid_name, NodeSpec, MAX_NAME};
+use crate::config::{ConfigError, Reader};
+use crate::kinds::channel::ChannelSpec;
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, BTreeSet};
+
+/// One host of a graph.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct HostSpec {
+    pub name: String,
+    /// The zenoh endpoint the host's bridge listens on, `tcp/<ip>:<port>`;
+    /// port 0 (loopback only): a free port chosen when the run starts.
+    pub endpoint: String,
+    /// The launcher's host.
+    pub home: bool,
+}
+
+/// Parse an endpoint `tcp/<ip>:<port>` (the transports lagnet's zenoh is
+/// built with: tcp only).
+pub fn parse_endpoint(e: &str) -> Result<std::net::SocketAddr, String> {
+    let Some(addr) = e.strip_prefix("tcp/") else {
+        return Err(format!(
+            "\"{e}\": expected tcp/<ip>:<port> (lagnet's zenoh is built with the tcp transport only)"
+        ));
+    };
+    let a: std::net::SocketAddr = addr
+        .parse()
+        .map_err(|_| format!("\"{e}\": expected tcp/<ip>:<port>, e.g. tcp/10.0.0.2:7447"))?;
+    if a.port() == 0 && !a.ip().is_loopback() {
+        return Err(format!(
+            "\"{e}\": port 0 (any free port) only on a loopback address, where the launcher picks it; a remote host needs a fixed port its peers can be told"
+        ));
+    }
+    Ok(a)
+}
+
+/// The `[hosts]` table (empty if absent).
+pub(super) fn parse_hosts(top: &Reader) -> Result<Vec<HostSpec>, ConfigError> {
+    let Some(t) = top.opt_table("hosts")? else {
+        return Ok(Vec::new());
+    };
+    let mut hosts: Vec<HostSpec> = Vec::new();
+    let mut tables = Vec::new();
+    for name in t.keys() {
+        let h = t.table(&name)?;
+        if !valid_name(&name) || name.starts_with('_') {
+            return Err(h.error(
+                "",
+                format!("host name \"{name}\": use at most {MAX_NAME} lowercase letters, digits, '_' or '-', starting with a letter or digit"),
+            ));
+        }
+        let endpoint = h.str("endpoint")?;
+        let addr = parse_endpoint(&endpoint).map_err(|m| h.error("endpoint", m))?;
+        if addr.port() != 0 {
+            if let Some(o) = hosts
+                .iter()
+                .find(|o| parse_endpoint(&o.endpoint).ok() == Some(addr))
+            {
+                return Err(h.error(
+                    "endpoint",
+                    format!("{endpoint} is host {}'s endpoint too", o.name),
+                ));
+            }
+        }
+        let home = h.opt_bool("home")?.unwrap_or(false);
+        h.finish()?;
+        hosts.push(HostSpec {
+            name,
+            endpoint,
+            home,
+        });
+        tables.push(h);
+    }
+    match hosts.iter().filter(|h| h.home).count() {
+        1 => {}
+        0 => {
+            return Err(t.error(
+                "",
+                "no host says `home = true`: name the launcher's host (it runs the recorder and the nodes without `host`)",
+            ))
+        }
+        _ => {
+            let (i, _) = hosts
+                .iter()
+                .enumerate()
+                .filter(|(_, h)| h.home)
+                .nth(1)
+                .expect("two homes");
+            return Err(tables[i].error("home", "only one host can be the launcher's (home = true)"));
+        }
+    }
+    if hosts.len() < 2 {
+        return Err(t.error(
+            "",
+            "a [hosts] table names at least two hosts (a graph on one host needs none)",
+        ));
+    }
+    Ok(hosts)
+}
+
+/// A node's `host`, checked against the `[hosts]` table.
+pub(super) fn read_node_host(
+    r: &Reader,
+    hosts: &[HostSpec],
+) -> Result<Option<String>, ConfigError> {
+    let Some(h) = r.opt_str("host")? else {
+        return Ok(None);
+    };
+    if hosts.is_empty() {
+        return Err(r.error(
+            "host",
+            format!("host \"{h}\", but the graph has no [hosts] table naming its hosts"),
+        ));
+    }
+    if !hosts.iter().any(|x| x.name == h) {
+        return Err(r.error(
+            "host",
+            format!(
+                "unknown host \"{h}\" (the graph's hosts: {})",
+                hosts
+                    .iter()
+                    .map(|x| x.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            ),
+        ));
+    }
+    Ok(Some(h))
+}
+
+/// The host a node runs on: its own, or the home host (`""` without hosts).
+pub fn host_of<'a>(n: &'a NodeSpec, hosts: &'a [HostSpec]) -> &'a str {
+    match &n.host {
+        Some(h) => h,
+        None => hosts
+            .iter()
+            .find(|h| h.home)
+            .map_or("", |h| h.name.as_str()),
+    }
+}
+
+/// Placement rules across hosts: the nodes of one process share a host,
+/// and each channel route runs on the host of the nodes reading its output
+/// (so that its delay counts the hop between hosts).
+pub(super) fn check_placement(
+    nodes: &[NodeSpec],
+    hosts: &[HostSpec],
+    readers: &[(String, Reader)],
+) -> Result<(), ConfigError> {
+    if hosts.is_empty() {
+        return Ok(());
+    }
+    let table = |name: &str| {
+        &readers
+            .iter()
+            .find(|(x, _)| x == name)
+            .expect("every node has its table")
+            .1
+    };
+    for n in nodes {
+        if let Some(p) = &n.process {
+            if let Some(m) = nodes.iter().find(|m| {
+                m.process.as_ref() == Some(p) && host_of(m, hosts) != host_of(n, hosts)
+            }) {
+                return Err(table(&n.name).error(
+                    "host",
+                    format!(
+                        "node {} runs on host {} but shares process \"{p}\" with {}, on host {}: the nodes of one process share its host",
+                        n.name,
+                        host_of(n, hosts),
+                        m.name,
+                        host_of(m, hosts)
+                    ),
+                ));
+            }
+        }
+    }
+    for n in nodes {
+        let Some(ch) = n.kind.get::<ChannelSpec>() else {
+            continue;
+        };
+        let here = host_of(n, hosts);
+        for (i, route) in ch.routes.iter().enumerate() {
+            for m in nodes {
+                if m.input_keys().iter().any(|(_, k)| *k == route.to) && host_of(m, hosts) != here
+                {
+                    return Err(table(&n.name).error(
+                        "host",
+                        format!(
+                            "routes[{i}] ({} -> {}) is read by {} on host {}, but channel {} runs on host {here}: a route runs on its reader's host, so that its delay counts the hop between hosts (move the route to a channel node with host = \"{}\")",
+                            route.from,
+                            route.to,
+                            m.name,
+                            host_of(m, hosts),
+                            n.name,
+                            host_of(m, hosts)
+                        ),
+                    ));
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// What one host's bridge carries between its iceoryx2 bus and zenoh
+/// (run-relative keys, sorted).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct BridgePlan {
+    /// Published on this host, wanted elsewhere: iceoryx2 -> zenoh.
+    pub exports: Vec<String>,
+    /// Published elsewhere, wanted here: zenoh -> iceoryx2.
+    pub imports: Vec<String>,
+}
+
+/// The bridge plan of `host`. A key is wanted on a host when a node there
+/// reads it; the home host also wants every key (the recorder and the live
+/// view tap them all) and every node's status key (`lagnet top`).
+pub fn bridge_plan(nodes: &[NodeSpec], hosts: &[HostSpec], host: &str) -> BridgePlan {
+    let home = hosts.iter().find(|h| h.home).map_or("", |h| h.name.as_str());
+    // key -> the host publishing it
+    let mut made: BTreeMap<String, &str> = BTreeMap::new();
+    for n in nodes {
+        let h = host_of(n, hosts);
+        for (_, k) in n.outputs() {
+            made.insert(k, h);
+        }
+        made.insert(crate::msg::status_key(&n.name), h);
+    }
+    // key -> the hosts wanting it
+    let mut wanted: BTreeMap<String, BTreeSet<&str>> = BTreeMap::new();
+    for n in nodes {
+        for (_, k) in n.input_keys() {
+            wanted.entry(k).or_default().insert(host_of(n, hosts));
+        }
+    }
+    for k in made.keys() {
+        wanted.entry(k.clone()).or_default().insert(home);
+    }
+    let mut plan = BridgePlan::default();
+    for (k, at) in &made {
+        let w = wanted.get(k);
+        if *at == host {
+            if w.is_some_and(|w| w.iter().any(|h| *h != host)) {
+                plan.exports.push(k.clone());
+            }
+        } else if w.is_some_and(|w| w.contains(host)) {
+            plan.imports.push(k.clone());
+        }
+    }
+    plan
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::graph::Graph;
+
+    /// The shipped two-host graph (its checks are this module's).
+    const TWO: &str = include_str!("../../../launch/graphs/mrrc_manipulator_two_hosts.toml");
+
+    fn graph(src: &str) -> Result<Graph, String> {
+        Graph::from_toml("two.toml", src, &[]).map_err(|e| e.to_string())
+    }
+
+    #[test]
+    fn each_bridge_carries_what_crosses_its_host() {
+        let g = graph(TWO).unwrap();
+        assert_eq!(g.hosts.len(), 2);
+        let a = bridge_plan(&g.nodes, &g.hosts, "a");
+        let b = bridge_plan(&g.nodes, &g.hosts, "b");
+        // b's channel reads the controller's wave; a's reads the plant's
+        // state; the home host (a) also wants all of b's keys and statuses
+        assert_eq!(a.exports, vec!["controller/wave"]);
+        assert!(a.imports.contains(&"plant/state".to_string()));
+        assert!(a.imports.contains(&"controller/wave/rx".to_string()));
+        assert!(a.imports.contains(&"_status/plant".to_string()));
+        assert!(a.imports.contains(&"_status/net_b".to_string()));
+        assert!(!a.imports.contains(&"plant/state/rx".to_string()), "made on a");
+        assert_eq!(b.imports, vec!["controller/wave"]);
+        assert_eq!(b.exports, a.imports);
+        // every import of one host is an export of another
+        for k in &a.imports {
+            assert!(b.exports.contains(k));
+        }
+    }
+
+    #[test]
+    fn bad_placements_name_the_field_and_the_fix() {
+        // the T2 route read by the plant on b, run by a channel on a
+        let moved = TWO.replace("kind = \"channel\"\nhost = \"b\"\n", "kind = \"channel\"\n");
+        assert_ne!(moved, TWO);
+        let e = graph(&moved).unwrap_err();
+        assert!(e.contains("nodes.net_b.host"), "{e}");
+        assert!(e.contains("read by plant on host b"), "{e}");
+        assert!(e.contains("host = \"b\""), "{e}");
+        let e = graph(&TWO.replace("kind = \"plant\"\nhost = \"b\"", "kind = \"plant\"\nhost = \"c\"")).unwrap_err();
+        assert!(e.contains("unknown host \"c\"") && e.contains("a, b"), "{e}");
+        let e = graph(&TWO.replace("home = true\n", "")).unwrap_err();
+        assert!(e.contains("home = true"), "{e}");
+        let e = graph(&TWO.replace(
+            "[hosts.b]\nendpoint = \"tcp/127.0.0.1:0\"",
+            "[hosts.b]\nendpoint = \"udp/10.0.0.2:7447\"",
+        ))
+        .unwrap_err();
+        assert!(e.contains("hosts.b.endpoint") && e.contains("tcp transport only"), "{e}");
+        let e = graph(&TWO.replace(
+            "[hosts.b]\nendpoint = \"tcp/127.0.0.1:0\"",
+            "[hosts.b]\nendpoint = \"tcp/10.0.0.2:0\"",
+        ))
+        .unwrap_err();
+        assert!(e.contains("port 0"), "{e}");
+        // a host without a [hosts] table
+        let start = TWO.find("[hosts.a]").unwrap();
+        let end = TWO.find("[supervision]").unwrap();
+        let none = format!("{}{}", &TWO[..start], &TWO[end..]);
+        let e = graph(&none).unwrap_err();
+        assert!(e.contains("nodes.net_b.host") && e.contains("no [hosts]"), "{e}");
+    }
+
+    #[test]
+    fn endpoints_are_tcp_with_a_usable_port() {
+        assert!(parse_endpoint("tcp/10.0.0.2:7447").is_ok());
+        assert!(parse_endpoint("tcp/127.0.0.1:0").is_ok());
+        assert!(parse_endpoint("tcp/[::1]:0").is_ok());
+        assert!(parse_endpoint("tcp/10.0.0.2").is_err());
+        assert!(parse_endpoint("10.0.0.2:7447").is_err());
+        assert!(parse_endpoint("tcp/0.0.0.0:0").is_err());
+    }
+}

@@ -1,0 +1,341 @@
+//! The bridge of one host of a run across hosts (`[hosts]`): the keys that
+//! cross hosts, between this host's iceoryx2 bus and zenoh.
+//!
+//! Nodes stay iceoryx2 publishers and subscribers whatever host they run
+//! on; the bridge of each host forwards its exports (published here, read
+//! elsewhere) to zenoh and its imports (published elsewhere, read here)
+//! from zenoh to iceoryx2, as dora's daemons route between machines. The
+//! envelopes are forwarded as received (no decode, no re-encode); the
+//! local event-driven readers of an import (channels) are rung as the
+//! publisher on their own host would ring them.
+//!
+//! Why a bridge rather than nodes publishing on both transports: a node's
+//! code and its process stay the same on one host and on many, one zenoh
+//! session per host (one TCP link between two hosts, not one per pair of
+//! nodes), and the recorder and the tools of the home host see every key
+//! on their own bus. Its cost is two more shared-memory hops per crossing,
+//! measured by `cargo bench -p lagnet-launch --bench hosts`.
+//!
+//! Two threads, each with its own iceoryx2 node: *out* sleeps in a WaitSet
+//! over the exports and puts what arrives; *in* sleeps on the zenoh
+//! session's eventfd and publishes what arrives. It is ready when every
+//! import has a publisher on the zenoh side (the other bridges declared
+//! their subscribers before their publishers, so by then they also know
+//! ours), and it stops when the launcher says so, after the taps.
+
+use lagnet::graph::Graph;
+use lagnet_runtime::{handshake, install_signal_handlers, stop_requested, Clock, DRAIN_NS};
+use lagnet_transport::{
+    monotonic_ns, Bus, DeadlineTimer, Doorbell, Limits, Publisher, Subscriber, Transport, Wake,
+};
+use lagnet_transport_zenoh::ZBus;
+use serde_json::json;
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc;
+use std::time::Duration;
+
+/// The process name of host `host`'s bridge.
+pub fn process_name(host: &str) -> String {
+    format!("bridge-{host}")
+}
+
+/// Is `name` a bridge's process name?
+pub fn is_bridge(name: &str) -> bool {
+    name.starts_with("bridge-")
+}
+
+/// How long (wall) a bridge outlives the end of the run on its own, when
+/// no launcher stops it: the taps stop `DRAIN_NS` after the end.
+const LINGER_NS: u64 = 2 * DRAIN_NS + 1_000_000_000;
+
+/// The exports are read once per window (wall ns) and put in a burst,
+/// which zenoh sends as one batch: a wake-up costs ~30-40 us of CPU on
+/// this VM, more than forwarding a message, and waking for each of them
+/// (2000 per second per 200 Hz key at speed 10) took a third of a core
+/// per bridge and made the control loops miss deadlines. The window adds
+/// at most this much latency to a crossing, which a route delivering at
+/// stamp + delay absorbs (see `lagnet::graph::hosts`).
+pub const WINDOW_NS: u64 = 1_000_000;
+
+/// How long a bridge waits for the other hosts' bridges at start-up.
+const JOIN_TIMEOUT: Duration = Duration::from_secs(25);
+
+/// What one direction forwarded.
+#[derive(Default)]
+struct Flow {
+    per_key: BTreeMap<String, u64>,
+    wakeups: u64,
+    error: Option<String>,
+}
+
+/// The bridge process of host `host`.
+pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8, String> {
+    install_signal_handlers();
+    lagnet_transport::capacity::raise_fd_limit();
+    let text = std::fs::read_to_string(graph).map_err(|e| format!("{}: {e}", graph.display()))?;
+    let g: Graph = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", graph.display()))?;
+    if !g.hosts.iter().any(|h| h.name == host) {
+        return Err(format!("graph {} has no host {host}", g.name));
+    }
+    let plan = g.bridge_plan(host);
+    let limits = Limits::for_fan_out(g.max_fan_out());
+    let name = process_name(host);
+    let zbus = ZBus::open_sized(run, &name, limits).map_err(|e| e.to_string())?;
+    // the local event-driven readers of each import
+    let rings: Vec<Vec<Doorbell>> = plan
+        .imports
+        .iter()
+        .map(|k| {
+            Doorbell::of_readers(
+                g.event_readers_of(k)
+                    .into_iter()
+                    .filter(|(n, _, _)| g.node(n).is_some_and(|n| g.host_of(n) == host))
+                    .collect(),
+            )
+        })
+        .collect();
+    let stop = AtomicBool::new(false);
+    let epoch = std::sync::OnceLock::<u64>::new();
+    let started = std::sync::Barrier::new(3);
+    let (ready_tx, ready_rx) = mpsc::channel::<Result<&'static str, String>>();
+    let (subs_tx, subs_rx) = mpsc::channel::<()>();
+    let (flow_in, flow_out) = std::thread::scope(|s| {
+        let zb = &zbus;
+        let (stop, epoch, started, plan, rings) = (&stop, &epoch, &started, &plan, &rings);
+        let name = name.as_str();
+        let tx = ready_tx.clone();
+        let inbound = s.spawn(move || {
+            // zenoh -> iceoryx2
+            let setup = || -> Result<_, String> {
+                let bus = Bus::open_sized(run, &format!("{name}-in"), limits)
+                    .map_err(|e| e.to_string())?;
+                let mut pubs = Vec::new();
+                for (k, r) in plan.imports.iter().zip(rings) {
+                    pubs.push(bus.publisher_ringing(k, r).map_err(|e| e.to_string())?);
+                }
+                let subs = plan
+                    .imports
+                    .iter()
+                    .map(|k| zb.subscriber(k))
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(|e| e.to_string())?;
+                // our subscribers are declared: the exports may follow
+                let _ = subs_tx.send(());
+                let until = std::time::Instant::now() + JOIN_TIMEOUT;
+                for s in &subs {
+                    while s.publishers().map_err(|e| e.to_string())? == 0 {
+                        if std::time::Instant::now() > until || stop_requested() {
+                            return Err(format!(
+                                "no bridge of another host publishes {} after {} s (is the other host's bridge up and its endpoint reachable?)",
+                                s.key(),
+                                JOIN_TIMEOUT.as_secs()
+                            ));
+                        }
+                        std::thread::sleep(Duration::from_millis(5));
+                    }
+                }
+                Ok((bus, pubs, subs))
+            };
+            let (bus, mut pubs, subs) = match setup() {
+                Ok(x) => x,
+                Err(e) => {
+                    let _ = subs_tx.send(());
+                    let _ = tx.send(Err(e));
+                    started.wait();
+                    return Flow::default();
+                }
+            };
+            let _ = tx.send(Ok("in"));
+            started.wait();
+            let mut flow = Flow::default();
+            if epoch.get().is_none() {
+                return flow;
+            }
+            let timer = DeadlineTimer::new().expect("timerfd");
+            let mut counts = vec![0u64; subs.len()];
+            let r = zb.with_reactor(&subs, &timer, |r| {
+                let mut forward = |i: usize, flow: &mut Flow| {
+                    let p = &mut pubs[i];
+                    let res = subs[i].drain(&mut |bytes| {
+                        if let Err(e) = p.send_raw(bytes) {
+                            flow.error.get_or_insert(e.to_string());
+                        } else {
+                            counts[i] += 1;
+                        }
+                    });
+                    if let Err(e) = res {
+                        flow.error.get_or_insert(e.to_string());
+                    }
+                };
+                loop {
+                    if stop.load(Ordering::Relaxed) {
+                        // what came in meanwhile
+                        for i in 0..subs.len() {
+                            forward(i, &mut flow);
+                        }
+                        break;
+                    }
+                    if let Ok(Wake::Ready) = r.wait(Duration::from_millis(20)) {
+                        flow.wakeups += 1;
+                        let ready: Vec<usize> = r.ready().to_vec();
+                        for i in ready {
+                            forward(i, &mut flow);
+                        }
+                    }
+                }
+            });
+            if let Err(e) = r {
+                flow.error.get_or_insert(e.to_string());
+            }
+            drop(bus);
+            flow.per_key = plan.imports.iter().cloned().zip(counts).collect();
+            flow
+        });
+        let tx = ready_tx.clone();
+        let outbound = s.spawn(move || {
+            // iceoryx2 -> zenoh
+            let setup = || -> Result<_, String> {
+                let bus = Bus::open_sized(run, &format!("{name}-out"), limits)
+                    .map_err(|e| e.to_string())?;
+                let subs = plan
+                    .exports
+                    .iter()
+                    .map(|k| bus.polled_subscriber(k))
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(|e| e.to_string())?;
+                let _ = subs_rx.recv();
+                let pubs = plan
+                    .exports
+                    .iter()
+                    .map(|k| zb.batching_publisher(k))
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(|e| e.to_string())?;
+                Ok((bus, subs, pubs))
+            };
+            let (bus, subs, mut pubs) = match setup() {
+                Ok(x) => x,
+                Err(e) => {
+                    let _ = tx.send(Err(e));
+                    started.wait();
+                    return Flow::default();
+                }
+            };
+            let _ = tx.send(Ok("out"));
+            started.wait();
+            let mut flow = Flow::default();
+            if epoch.get().is_none() {
+                return flow;
+            }
+            let timer = DeadlineTimer::new().expect("timerfd");
+            let mut counts = vec![0u64; subs.len()];
+            let r = bus.with_reactor(&subs, &timer, |r| {
+                let mut forward = |i: usize, flow: &mut Flow| {
+                    let p = &mut pubs[i];
+                    let res = subs[i].drain(&mut |bytes| {
+                        if let Err(e) = p.send_raw(bytes) {
+                            flow.error.get_or_insert(e.to_string());
+                        } else {
+                            counts[i] += 1;
+                        }
+                    });
+                    if let Err(e) = res {
+                        flow.error.get_or_insert(e.to_string());
+                    }
+                };
+                loop {
+                    let last = stop.load(Ordering::Relaxed);
+                    timer.arm_at(monotonic_ns() + WINDOW_NS);
+                    if let Ok(Wake::Ready) = r.wait(Duration::from_millis(20)) {
+                        flow.wakeups += 1;
+                    }
+                    for i in 0..subs.len() {
+                        forward(i, &mut flow);
+                    }
+                    if last {
+                        break;
+                    }
+                }
+            });
+            if let Err(e) = r {
+                flow.error.get_or_insert(e.to_string());
+            }
+            flow.per_key = plan.exports.iter().cloned().zip(counts).collect();
+            drop(bus);
+            flow
+        });
+        // both directions set up (or failed): the barrier
+        let mut failed = None;
+        for _ in 0..2 {
+            match ready_rx.recv() {
+                Ok(Ok(_)) => {}
+                Ok(Err(e)) => {
+                    failed.get_or_insert(e);
+                }
+                Err(_) => {
+                    failed.get_or_insert("a bridge thread ended during start-up".to_string());
+                }
+            }
+        }
+        let start = match failed {
+            Some(e) => Err(e),
+            None => handshake(),
+        };
+        let exit = match &start {
+            Ok(e) => {
+                let _ = epoch.set(*e);
+                started.wait();
+                let clock = Clock::new(*e, g.speed);
+                let end_ns = clock.deadline_ns(g.duration) + LINGER_NS;
+                let parent = unsafe { libc::getppid() };
+                loop {
+                    if stop_requested() {
+                        break "signal";
+                    }
+                    if unsafe { libc::getppid() } != parent {
+                        break "launcher-gone";
+                    }
+                    if monotonic_ns() >= end_ns {
+                        break "duration";
+                    }
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            }
+            Err(_) => {
+                started.wait();
+                "start-up failed"
+            }
+        };
+        stop.store(true, Ordering::Relaxed);
+        let fin = inbound.join().unwrap_or_default();
+        let fout = outbound.join().unwrap_or_default();
+        ((fin, exit, start), fout)
+    });
+    let ((fin, exit, start), fout) = (flow_in, flow_out);
+    let (cpu_s, max_rss_kb) = lagnet_runtime::process_usage();
+    let error = start
+        .as_ref()
+        .err()
+        .cloned()
+        .or(fin.error.clone())
+        .or(fout.error.clone());
+    let stats = json!({
+        "exit": exit,
+        "host": host,
+        "locators": zbus.locators(),
+        "exported": fout.per_key,
+        "imported": fin.per_key,
+        "wakeups": { "out": fout.wakeups, "in": fin.wakeups },
+        "error": error,
+        "cpu_s": cpu_s,
+        "max_rss_kb": max_rss_kb,
+    });
+    let p = out.join(format!("{name}.stats.json"));
+    std::fs::write(&p, serde_json::to_string_pretty(&stats).expect("json"))
+        .map_err(|e| format!("{}: {e}", p.display()))?;
+    match error {
+        Some(e) => Err(format!("{name}: {e}")),
+        None => Ok(0),
+    }
+}
