@@ -345,6 +345,11 @@ impl<'a> Reader<'a> {
         matches!(self.table.get(key).map(|i| &i.val), Some(Val::Table(_)))
     }
 
+    /// Is `key` present and a string?
+    pub fn is_str(&self, key: &str) -> bool {
+        matches!(self.table.get(key).map(|i| &i.val), Some(Val::Str(_)))
+    }
+
     /// Is `key` present and an array?
     pub fn is_array(&self, key: &str) -> bool {
         matches!(self.table.get(key).map(|i| &i.val), Some(Val::Array(_)))

@@ -68,6 +68,8 @@ struct Flow {
     per_key: BTreeMap<String, u64>,
     wakeups: u64,
     error: Option<String>,
+    /// Per message forwarded in: stamp to arrival here (wall us).
+    latency_us: Vec<f64>,
 }
 
 /// The bridge process of host `host`.
@@ -81,6 +83,7 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
     }
     let plan = g.bridge_plan(host);
     let limits = Limits::for_fan_out(g.max_fan_out());
+    let speed = g.speed;
     let name = process_name(host);
     let zbus = ZBus::open_sized(run, &name, limits).map_err(|e| e.to_string())?;
     // the local event-driven readers of each import
@@ -96,6 +99,19 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
             )
         })
         .collect();
+    // The imports whose stamp is their publication time: the samples of
+    // periodic nodes (a channel's output keeps its sender's stamp and
+    // leaves at its due time; a status carries wall time).
+    let timed: Vec<bool> = plan
+        .imports
+        .iter()
+        .map(|k| {
+            g.nodes.iter().any(|n| {
+                n.kind.spec().entry().periodic && n.outputs().iter().any(|(_, o)| o == k)
+            })
+        })
+        .collect();
+    let timed = &timed;
     let stop = AtomicBool::new(false);
     let epoch = std::sync::OnceLock::<u64>::new();
     let started = std::sync::Barrier::new(3);
@@ -118,7 +134,7 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
                 let subs = plan
                     .imports
                     .iter()
-                    .map(|k| zb.subscriber(k))
+                    .map(|k| zb.polled_subscriber(k))
                     .collect::<Result<Vec<_>, _>>()
                     .map_err(|e| e.to_string())?;
                 // our subscribers are declared: the exports may follow
@@ -153,12 +169,22 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
             if epoch.get().is_none() {
                 return flow;
             }
+            let mut flow_latency = Vec::new();
             let timer = DeadlineTimer::new().expect("timerfd");
             let mut counts = vec![0u64; subs.len()];
+            let clock = Clock::new(*epoch.get().expect("checked"), speed);
+            let latency = &mut flow_latency;
             let r = zb.with_reactor(&subs, &timer, |r| {
                 let mut forward = |i: usize, flow: &mut Flow| {
                     let p = &mut pubs[i];
                     let res = subs[i].drain(&mut |bytes| {
+                        // the crossing's latency: from the sender's stamp
+                        // (the shared clock) to here, in wall microseconds
+                        if timed[i] {
+                            if let Ok(env) = lagnet::msg::Envelope::decode(bytes) {
+                                latency.push((clock.now() - env.stamp) / speed * 1e6);
+                            }
+                        }
                         if let Err(e) = p.send_raw(bytes) {
                             flow.error.get_or_insert(e.to_string());
                         } else {
@@ -170,19 +196,16 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
                     }
                 };
                 loop {
-                    if stop.load(Ordering::Relaxed) {
-                        // what came in meanwhile
-                        for i in 0..subs.len() {
-                            forward(i, &mut flow);
-                        }
-                        break;
-                    }
+                    let last = stop.load(Ordering::Relaxed);
+                    timer.arm_at(monotonic_ns() + WINDOW_NS);
                     if let Ok(Wake::Ready) = r.wait(Duration::from_millis(20)) {
                         flow.wakeups += 1;
-                        let ready: Vec<usize> = r.ready().to_vec();
-                        for i in ready {
-                            forward(i, &mut flow);
-                        }
+                    }
+                    for i in 0..subs.len() {
+                        forward(i, &mut flow);
+                    }
+                    if last {
+                        break;
                     }
                 }
             });
@@ -191,6 +214,7 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
             }
             drop(bus);
             flow.per_key = plan.imports.iter().cloned().zip(counts).collect();
+            flow.latency_us = flow_latency;
             flow
         });
         let tx = ready_tx.clone();
@@ -327,6 +351,10 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
         "exported": fout.per_key,
         "imported": fin.per_key,
         "wakeups": { "out": fout.wakeups, "in": fin.wakeups },
+        // stamp (the sender's tick, shared clock) to this bridge, for the
+        // periodic nodes' samples: the sender's own lateness, the other
+        // bridge's window, zenoh and the network
+        "crossing_latency_us": lagnet::stats::Percentiles::of(&fin.latency_us),
         "error": error,
         "cpu_s": cpu_s,
         "max_rss_kb": max_rss_kb,
@@ -338,4 +366,38 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
         Some(e) => Err(format!("{name}: {e}")),
         None => Ok(0),
     }
+}
+
+/// The `timing.hosts` section of a run across hosts: per host, its
+/// endpoint and what its bridge forwarded (from `bridge-<host>.stats.json`).
+pub fn hosts_summary(g: &Graph, dir: &Path) -> serde_json::Value {
+    let hosts: Vec<serde_json::Value> = g
+        .hosts
+        .iter()
+        .map(|h| {
+            let st: serde_json::Value = std::fs::read_to_string(
+                dir.join(format!("{}.stats.json", process_name(&h.name))),
+            )
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or_default();
+            let total = |k: &str| -> u64 {
+                st[k]
+                    .as_object()
+                    .map_or(0, |m| m.values().filter_map(|v| v.as_u64()).sum())
+            };
+            let lat = &st["crossing_latency_us"];
+            json!({
+                "host": h.name,
+                "home": h.home,
+                "endpoint": st["locators"][0].as_str().unwrap_or(&h.endpoint),
+                "exported": total("exported"),
+                "imported": total("imported"),
+                "crossing_latency_us": { "p50": lat["p50"], "p99": lat["p99"], "max": lat["max"], "n": lat["n"] },
+                "cpu_s": st["cpu_s"],
+                "exit": st["exit"],
+            })
+        })
+        .collect();
+    json!(hosts)
 }

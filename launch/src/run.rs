@@ -213,6 +213,9 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
             Some(json!({ "name": name, "binary": binary, "process": composed, "pid": p.pid, "exit_status": p.status, "exit_reason": exit_reason(&dir, name), "exited_at_s": p.exited_at, "policy": p.policy.name(), "kept_out": p.kept_out, "restarts": p.restarts }))
         })
         .collect();
+    if !g.hosts.is_empty() {
+        timing["hosts"] = crate::bridge::hosts_summary(&g, &dir);
+    }
     timing["startup_s"] = json!(startup_s);
     timing["processes"] = json!(procs.len());
     timing["shared_memory"] =

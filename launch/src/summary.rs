@@ -513,6 +513,7 @@ pub fn delays_subtitle(g: &Graph) -> String {
                 lagnet::net::DelayModel::Constant(v) => *v,
                 lagnet::net::DelayModel::Sine { base, .. } => *base,
                 lagnet::net::DelayModel::Walk { min, .. } => *min,
+                lagnet::net::DelayModel::Network => f64::NAN,
                 lagnet::net::DelayModel::Trace { .. } => f64::NAN,
             })
             .filter(|x| x.is_finite())
@@ -702,6 +703,18 @@ fn print_body(s: &Value, dir: &Path) {
             "  dropped {}  malformed {}  refused {}",
             t["dropped"], t["malformed"], t["refused"]
         );
+        for h in t["hosts"].as_array().into_iter().flatten() {
+            println!(
+                "  host {:6} {}: bridge out {} in {} messages, crossing latency p50 {} p99 {}, cpu {:.2} s",
+                h["host"].as_str().unwrap_or(""),
+                h["endpoint"].as_str().unwrap_or(""),
+                h["exported"],
+                h["imported"],
+                us(&h["crossing_latency_us"]["p50"]),
+                us(&h["crossing_latency_us"]["p99"]),
+                h["cpu_s"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
     }
     for r in s["channel"]["routes"].as_array().into_iter().flatten() {
         let lossy = r["loss_rate_configured"].as_f64().unwrap_or(0.0) > 0.0;

@@ -1314,6 +1314,9 @@ impl Graph {
             let mut why = Vec::new();
             match &imp.delay {
                 crate::net::DelayModel::Constant(_) => {}
+                crate::net::DelayModel::Network => {
+                    why.push("the real network's delay (it varies)".to_string())
+                }
                 d => why.push(format!("a time-varying delay ({})", d.name())),
             }
             if imp.jitter.is_some() {

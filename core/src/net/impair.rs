@@ -31,6 +31,12 @@ pub enum DelayModel {
         file: String,
         points: Vec<(f64, f64)>,
     },
+    /// `delay = "network"`: nothing injected; the route's delay is what the
+    /// real network (between hosts, `graph::hosts`) takes, measured by the
+    /// readers (the route's `age_beyond_delay_us` is that latency). In `sim`
+    /// there is no network: zero. The laws whose stability does not depend
+    /// on the delay's size (MRRC, wave teleoperation) must work with it.
+    Network,
 }
 
 impl DelayModel {
@@ -41,6 +47,7 @@ impl DelayModel {
             DelayModel::Sine { .. } => "sine",
             DelayModel::Walk { .. } => "walk",
             DelayModel::Trace { .. } => "trace",
+            DelayModel::Network => "network",
         }
     }
 
@@ -55,6 +62,7 @@ impl DelayModel {
             DelayModel::Trace { points, .. } => {
                 points.iter().map(|p| p.1).fold(f64::INFINITY, f64::min)
             }
+            DelayModel::Network => 0.0,
         }
         .max(0.0)
     }
@@ -68,6 +76,7 @@ impl DelayModel {
             } => base + amplitude.abs(),
             DelayModel::Walk { max, .. } => *max,
             DelayModel::Trace { points, .. } => points.iter().map(|p| p.1).fold(0.0, f64::max),
+            DelayModel::Network => 0.0,
         }
     }
 
@@ -80,6 +89,7 @@ impl DelayModel {
             } => format!("{base}±{amplitude} s"),
             DelayModel::Walk { min, max, .. } => format!("{min}-{max} s"),
             DelayModel::Trace { file, .. } => format!("trace {file}"),
+            DelayModel::Network => "network".to_string(),
         }
     }
 }
@@ -373,6 +383,7 @@ impl RouteRng {
                 frequency,
             } => base + amplitude * (std::f64::consts::TAU * frequency * t).sin(),
             DelayModel::Trace { points, .. } => interpolate(points, t),
+            DelayModel::Network => 0.0,
             DelayModel::Walk {
                 min,
                 max,

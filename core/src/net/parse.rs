@@ -70,6 +70,7 @@ pub fn parse_impairments(s: &Reader, read: &FileReader) -> Result<Impairments, C
                     start,
                 }
             }
+            "network" => DelayModel::Network,
             "trace" => {
                 let file = d.str("file")?;
                 let text = read(&file).map_err(|e| d.error("file", e))?;
@@ -80,12 +81,22 @@ pub fn parse_impairments(s: &Reader, read: &FileReader) -> Result<Impairments, C
             other => {
                 return Err(d.error(
                     "model",
-                    format!("unknown delay model \"{other}\" (known: constant, sine, walk, trace)"),
+                    format!("unknown delay model \"{other}\" (known: constant, sine, walk, trace, network)"),
                 ))
             }
         };
         d.finish()?;
         m
+    } else if s.is_str("delay") {
+        match s.str("delay")?.as_str() {
+            "network" => DelayModel::Network,
+            other => {
+                return Err(s.error(
+                    "delay",
+                    format!("\"{other}\": a delay is a number of seconds, a table with a model, or \"network\" (what the real network takes, nothing injected)"),
+                ))
+            }
+        }
     } else {
         let v = s.f64("delay")?;
         if v < 0.0 {
