@@ -324,7 +324,10 @@ fn main() -> ExitCode {
         }),
         Cmd::Design(a) => design_cmd::design(&a),
         Cmd::Clean => {
-            let swept = lagnet_transport::sweep_stale_runs();
+            let mut swept = lagnet_transport::sweep_stale_runs();
+            swept.extend(lagnet_transport_zenoh::sweep_stale_runs());
+            swept.sort();
+            swept.dedup();
             println!(
                 "removed the files of {} stale run(s){}",
                 swept.len(),

@@ -139,6 +139,9 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     for stale in lagnet_transport::sweep_stale_runs() {
         eprintln!("lagnet: removed stale shared memory of run {stale}");
     }
+    for stale in lagnet_transport_zenoh::sweep_stale_runs() {
+        eprintln!("lagnet: removed the stale zenoh rendezvous of run {stale}");
+    }
     let dir = summary::out_dir(&a.out, &g, &run_id);
     let _out = summary::claim_out_dir(&dir, a.force)?;
     let resolved = dir.join("graph.resolved.json");

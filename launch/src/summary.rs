@@ -261,6 +261,7 @@ pub fn delay_json(d: &lagnet::net::DelayModel) -> Value {
         lagnet::net::DelayModel::Trace { file, points } => {
             json!({ "trace": file, "points": points.len() })
         }
+        lagnet::net::DelayModel::Network => json!("network"),
         other => serde_json::to_value(other).unwrap_or(Value::Null),
     }
 }
@@ -690,10 +691,14 @@ fn print_body(s: &Value, dir: &Path) {
         }
         for r in t["routes"].as_array().into_iter().flatten() {
             println!(
-                "  route {} -> {} ({} s): age beyond delay p50 {} p99 {}, {} late",
+                "  route {} -> {} ({}): age beyond delay p50 {} p99 {}, {} late",
                 r["from"].as_str().unwrap_or(""),
                 r["to"].as_str().unwrap_or(""),
-                r["delay_s"],
+                match &r["delay_s"] {
+                    Value::Number(n) => format!("{n} s"),
+                    Value::String(m) => m.clone(),
+                    other => format!("{other}"),
+                },
                 us(&r["age_beyond_delay_us"]["p50"]),
                 us(&r["age_beyond_delay_us"]["p99"]),
                 r["late"]

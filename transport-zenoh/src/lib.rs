@@ -49,6 +49,23 @@ fn err(ctx: impl std::fmt::Display, e: impl std::fmt::Display) -> TransportError
     TransportError(format!("{ctx}: {e}"))
 }
 
+/// Remove the rendezvous directories of runs that have no live process
+/// (a test or launcher killed before its cleanup); returns their run ids.
+pub fn sweep_stale_runs() -> Vec<String> {
+    let mut swept = Vec::new();
+    for e in std::fs::read_dir(ROOT).into_iter().flatten().flatten() {
+        let run = e.file_name().to_string_lossy().to_string();
+        if valid_run_id(&run)
+            && !lagnet_transport::run_is_claimed(&run)
+            && lagnet_transport::processes_of_run(&run).is_empty()
+            && std::fs::remove_dir_all(e.path()).is_ok()
+        {
+            swept.push(run);
+        }
+    }
+    swept
+}
+
 /// The rendezvous directory of a run.
 pub fn run_dir(run: &str) -> PathBuf {
     Path::new(ROOT).join(run)

@@ -227,6 +227,40 @@ pub(super) fn check_placement(
     Ok(())
 }
 
+/// Warnings for keys that a node reads straight from a node on another
+/// host (no channel route between them): the hop takes real time that
+/// `sim` does not have, so the reader applies such samples later than
+/// `sim` does.
+pub fn direct_crossings(nodes: &[NodeSpec], hosts: &[HostSpec]) -> Vec<String> {
+    let mut out = Vec::new();
+    if hosts.is_empty() {
+        return out;
+    }
+    // (a channel reading across hosts is what absorbs the hop: its route
+    // delivers at stamp + delay)
+    for n in nodes.iter().filter(|n| n.kind.get::<ChannelSpec>().is_none()) {
+        for (port, key) in n.input_keys() {
+            let Some(p) = nodes
+                .iter()
+                .find(|p| p.outputs().iter().any(|(_, k)| *k == key))
+            else {
+                continue;
+            };
+            if p.kind.get::<ChannelSpec>().is_none() && host_of(p, hosts) != host_of(n, hosts) {
+                out.push(format!(
+                    "node {} (host {}) reads {key} ({port}) straight from {} on host {}: the hop between the hosts takes real time that sim does not have, so run and sim differ; route it through a channel on host {} (delay = \"network\" to take just the network's)",
+                    n.name,
+                    host_of(n, hosts),
+                    p.name,
+                    host_of(p, hosts),
+                    host_of(n, hosts)
+                ));
+            }
+        }
+    }
+    out
+}
+
 /// What one host's bridge carries between its iceoryx2 bus and zenoh
 /// (run-relative keys, sorted).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -340,6 +374,23 @@ mod tests {
         let none = format!("{}{}", &TWO[..start], &TWO[end..]);
         let e = graph(&none).unwrap_err();
         assert!(e.contains("nodes.net_b.host") && e.contains("no [hosts]"), "{e}");
+    }
+
+    #[test]
+    fn a_direct_read_across_hosts_is_warned_about() {
+        let g = graph(TWO).unwrap();
+        assert!(g.warnings().iter().all(|w| !w.contains("straight from")));
+        // the controller reads the plant's state without the T1 route
+        let direct = TWO.replace(
+            "state = \"plant/state/rx\"",
+            "state = \"plant/state\"",
+        );
+        assert_ne!(direct, TWO);
+        let w = graph(&direct).unwrap().warnings();
+        assert!(
+            w.iter().any(|w| w.contains("controller (host a) reads plant/state (state) straight from plant on host b")),
+            "{w:?}"
+        );
     }
 
     #[test]

@@ -1297,7 +1297,7 @@ impl Graph {
     /// line can generate energy (the dissertation's Section 9.2), and the
     /// stability argument of its chapter no longer holds.
     pub fn warnings(&self) -> Vec<String> {
-        let mut out = Vec::new();
+        let mut out = hosts::direct_crossings(&self.nodes, &self.hosts);
         for l in wave_lines(&self.nodes) {
             let Some((chan, i)) = &l.route else { continue };
             if l.remedy != Remedy::None {

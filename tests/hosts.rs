@@ -1,0 +1,278 @@
+//! Graphs across two hosts on one machine (`[hosts]`): each host with its
+//! own iceoryx2 domain, the crossing keys carried by the hosts' bridges
+//! over zenoh. The results must be those of the same graph on one host:
+//! the hosts share this machine's clock (no offset to estimate), so the
+//! tolerance is the one-host run's against `sim` (a sample applied one
+//! period late on a loaded machine moves q by well under 1e-3 rad).
+
+use lagnet_tests::*;
+use std::f64::consts::PI;
+use std::time::Duration;
+
+fn run_id_of(s: &serde_json::Value) -> String {
+    s["run_id"].as_str().expect("run_id").to_string()
+}
+
+fn zenoh_dir(run: &str) -> std::path::PathBuf {
+    std::path::Path::new("/tmp/lagnet-zenoh").join(run)
+}
+
+/// Two hosts' bridges agree: what b exported per key, a imported.
+fn assert_bridges_agree(dir: &std::path::Path, s: &serde_json::Value) {
+    let read = |h: &str| -> serde_json::Value {
+        serde_json::from_str(
+            &std::fs::read_to_string(dir.join(format!("bridge-{h}.stats.json"))).unwrap(),
+        )
+        .unwrap()
+    };
+    let (a, b) = (read("a"), read("b"));
+    assert_eq!(a["exported"], b["imported"], "a -> b");
+    assert_eq!(a["imported"], b["exported"], "b -> a");
+    for st in [&a, &b] {
+        assert_eq!(st["error"], serde_json::Value::Null, "{st}");
+        assert!(
+            st["imported"].as_object().unwrap().values().all(|v| v.as_u64().unwrap() > 0),
+            "every import carried something: {st}"
+        );
+    }
+    let hosts = s["timing"]["hosts"].as_array().expect("timing.hosts");
+    assert_eq!(hosts.len(), 2);
+    for h in hosts {
+        let lat = &h["crossing_latency_us"];
+        // stamp -> the other host's bridge: > 0, and far below the routes'
+        // delays (50 ms of wall time at speed 10) that absorb it
+        assert!(lat["p50"].as_f64().unwrap() > 0.0, "{h}");
+        assert!(lat["p50"].as_f64().unwrap() < 20_000.0, "{h}");
+    }
+}
+
+#[test]
+fn manipulator_with_the_plant_on_another_host_matches_one_host() {
+    let _l = graph_lock();
+    let dir = scratch("two-hosts-mrrc");
+    let out = run(&[
+        "run",
+        &graph("mrrc_manipulator_two_hosts.toml"),
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "lagnet run failed");
+    let s = summary(&dir);
+    assert_eq!(s["status"], "ok");
+    // five nodes, the recorder and one bridge per host, each exited cleanly
+    let names: Vec<&str> = s["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n["name"].as_str().unwrap())
+        .collect();
+    for n in ["plant", "controller", "master", "net", "net_b", "recorder"] {
+        assert!(names.contains(&n), "{names:?}");
+    }
+    let stats_hosts: Vec<String> = ["a", "b"]
+        .iter()
+        .filter(|h| dir.join(format!("bridge-{h}.stats.json")).exists())
+        .map(|h| h.to_string())
+        .collect();
+    assert_eq!(stats_hosts, ["a", "b"]);
+    for n in s["nodes"].as_array().unwrap() {
+        assert_eq!(n["exit_status"], "exit code 0", "{n}");
+    }
+    assert_bridges_agree(&dir, &s);
+    let t = &s["timing"];
+    assert_eq!(t["dropped"], 0, "{t}");
+    // the recording on the home host holds the other host's keys too
+    let rec = &s["recording"]["topics"];
+    for k in ["plant/state", "controller/wave/rx", "net_b/energy"] {
+        assert!(
+            rec[k]["recorded"].as_u64().unwrap() > 0
+                && rec[k]["recorded"] == rec[k]["published"],
+            "{k}: {}",
+            rec[k]
+        );
+    }
+    let run_id = run_id_of(&s);
+    assert_clean(&run_id);
+    assert!(!zenoh_dir(&run_id).exists(), "zenoh rendezvous left");
+
+    // the same scenario on one host, in sim
+    let sdir = scratch("two-hosts-mrrc-sim");
+    let out = run(&[
+        "sim",
+        &graph("mrrc_manipulator.toml"),
+        "--out",
+        sdir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success());
+    let (hr, rr) = csv(&dir.join("plant.state.csv"));
+    let (hs, rs) = csv(&sdir.join("plant.state.csv"));
+    assert_eq!(hr, hs);
+    assert_eq!(rr.len(), rs.len());
+    let q0 = hr.iter().position(|c| c == "q[0]").unwrap();
+    let mut diffs: Vec<f64> = rr
+        .iter()
+        .zip(&rs)
+        .map(|(a, b)| {
+            assert!((a[0] - b[0]).abs() < 1e-9, "sample times differ");
+            (a[q0] - b[q0]).abs().max((a[q0 + 1] - b[q0 + 1]).abs())
+        })
+        .collect();
+    let last = *diffs.last().unwrap();
+    diffs.sort_by(f64::total_cmp);
+    let p99 = diffs[diffs.len() * 99 / 100];
+    assert!(p99 < 5e-3, "p99 |q_run - q_sim| = {p99}");
+    assert!(last < 5e-3, "final |q_run - q_sim| = {last}");
+    let (m, ms) = (&s["metrics"], &summary(&sdir)["metrics"]);
+    for (a, b) in vec_of(&m["final_q"]).iter().zip(vec_of(&ms["final_q"])) {
+        assert!((a - b).abs() < 5e-3, "final_q {a} vs {b}");
+    }
+    let q = vec_of(&m["final_q"]);
+    assert!((q[0] - PI).abs() < 0.05 && (q[1] - PI).abs() < 0.05, "{q:?}");
+}
+
+#[test]
+fn teleoperator_with_the_slave_on_another_host_matches_one_host() {
+    let _l = graph_lock();
+    let dir = scratch("two-hosts-teleop");
+    let out = run(&[
+        "run",
+        &graph("teleop_1dof_wall_two_hosts.toml"),
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "lagnet run failed");
+    let s = summary(&dir);
+    assert_eq!(s["status"], "ok");
+    assert_bridges_agree(&dir, &s);
+    assert_clean(&run_id_of(&s));
+    let sdir = scratch("two-hosts-teleop-sim");
+    let out = run(&[
+        "sim",
+        &graph("teleop_1dof_wall.toml"),
+        "--out",
+        sdir.to_str().unwrap(),
+    ]);
+    assert!(out.status.success());
+    let (m, ms) = (&s["metrics"], &summary(&sdir)["metrics"]);
+    // Section 5.5.1's figures: the drift at rest (0.0153 m, printed 0.016),
+    // force reflection, tracking, the contact interval
+    let close = |a: &serde_json::Value, b: &serde_json::Value, tol: f64, what: &str| {
+        let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
+        assert!((a - b).abs() <= tol, "{what}: {a} across hosts, {b} on one");
+    };
+    close(&m["contact_error"]["static"], &ms["contact_error"]["static"], 1e-3, "static drift");
+    close(&m["rms_tracking_error"], &ms["rms_tracking_error"], 5e-3, "rms tracking");
+    close(&m["force_reflection_error"], &ms["force_reflection_error"], 0.05, "force reflection");
+    close(&m["contact_interval_s"][0], &ms["contact_interval_s"][0], 0.02, "contact start");
+}
+
+#[test]
+fn routes_on_the_real_network_alone_still_converge() {
+    // delay = "network": nothing injected, the hop between the hosts is
+    // the whole delay; MRRC's stability does not depend on its size
+    let _l = graph_lock();
+    let dir = scratch("two-hosts-network");
+    let out = run(&[
+        "run",
+        &graph("mrrc_manipulator_two_hosts.toml"),
+        "--out",
+        dir.to_str().unwrap(),
+        "--no-record",
+        "--set",
+        "net.routes.0.delay=\"network\"",
+        "--set",
+        "net_b.routes.0.delay=\"network\"",
+    ]);
+    assert!(out.status.success(), "lagnet run failed");
+    let s = summary(&dir);
+    assert_eq!(s["status"], "ok");
+    // In sim there is no network: the same graph with zero delay. Link 2
+    // converges more slowly without delay (its compensator, alpha = 25:
+    // q2(120 s) = 2.87 in sim at zero delay as at 20 ms); link 1 reaches
+    // q_d. The run's network takes 1-10 ms of wall time per hop (10-100 ms
+    // simulated at speed 10): within 0.02 rad of sim (20 ms of delay in
+    // sim moves q2 by 5e-3).
+    let sdir = scratch("two-hosts-network-sim");
+    let out = run(&[
+        "sim",
+        &graph("mrrc_manipulator_two_hosts.toml"),
+        "--out",
+        sdir.to_str().unwrap(),
+        "--no-record",
+        "--set",
+        "net.routes.0.delay=\"network\"",
+        "--set",
+        "net_b.routes.0.delay=\"network\"",
+    ]);
+    assert!(out.status.success());
+    let q = vec_of(&s["metrics"]["final_q"]);
+    let qs = vec_of(&summary(&sdir)["metrics"]["final_q"]);
+    assert!((q[0] - PI).abs() < 0.05, "{q:?}");
+    for (a, b) in q.iter().zip(&qs) {
+        assert!((a - b).abs() < 0.02, "final q {q:?} across hosts, {qs:?} in sim");
+    }
+    // the readers measured the real latency: positive, below the window
+    // sums and zenoh's own (a few ms of wall time)
+    for r in s["timing"]["routes"].as_array().unwrap() {
+        let a = &r["age_beyond_delay_us"];
+        assert!(a["p50"].as_f64().unwrap() > 0.0, "{r}");
+        assert!(a["p50"].as_f64().unwrap() < 50_000.0, "{r}");
+    }
+    assert_clean(&run_id_of(&s));
+}
+
+#[test]
+fn a_lost_host_stops_the_graph_and_leaves_nothing_on_either_host() {
+    let _l = graph_lock();
+    let dir = scratch("two-hosts-kill");
+    let run_id = "hostkill1";
+    let mut c = lagnet();
+    c.args([
+        "run",
+        &graph("mrrc_manipulator_two_hosts.toml"),
+        "--quiet",
+        "--run-id",
+        run_id,
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    c.stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    let child = c.spawn().expect("spawn");
+    wait_running(&dir);
+    // each host has its own shared memory: the home host's root and b's
+    let roots: Vec<String> = std::fs::read_dir(lagnet_transport::ROOT)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().to_string())
+        .filter(|n| n.starts_with(run_id))
+        .collect();
+    assert!(roots.contains(&run_id.to_string()), "{roots:?}");
+    assert!(roots.contains(&format!("{run_id}+b")), "{roots:?}");
+    let bridge = wait_for("bridge-b", Duration::from_secs(10), || {
+        pids_with(&["bridge-node", "--host b", run_id]).first().copied()
+    });
+    // SAFETY: killing a process this test's run started.
+    unsafe { libc::kill(bridge as i32, libc::SIGKILL) };
+    let (code, err) = finish(child);
+    assert_eq!(code, 1, "{err}");
+    let s = summary(&dir);
+    let status = s["status"].as_str().unwrap();
+    assert!(status.contains("bridge-b"), "{status}");
+    assert_clean(run_id);
+    assert!(!zenoh_dir(run_id).exists(), "zenoh rendezvous left");
+}
+
+#[test]
+fn clean_sweeps_a_dead_runs_zenoh_rendezvous() {
+    // what a run killed before its cleanup leaves: a session file of a
+    // process that is gone
+    let id = "zsweep1";
+    let d = zenoh_dir(id);
+    std::fs::create_dir_all(&d).unwrap();
+    std::fs::write(d.join("bridge-b-999999-0.locators"), "tcp/127.0.0.1:1\n").unwrap();
+    let out = run(&["clean"]);
+    assert!(out.status.success());
+    assert!(!d.exists(), "rendezvous of a dead run kept");
+    assert!(String::from_utf8_lossy(&out.stdout).contains(id));
+}
