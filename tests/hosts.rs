@@ -276,3 +276,143 @@ fn clean_sweeps_a_dead_runs_zenoh_rendezvous() {
     assert!(!d.exists(), "rendezvous of a dead run kept");
     assert!(String::from_utf8_lossy(&out.stdout).contains(id));
 }
+
+/// Two network namespaces' worth of hosts on this machine: host a stays
+/// in the launcher's namespace, host b gets its own, joined to it by a
+/// veth pair with a /30 between them. Removed on drop (deleting the
+/// namespace deletes the pair).
+struct VethPair {
+    ns: String,
+    a_ip: String,
+    b_ip: String,
+}
+
+fn ip(args: &[&str]) -> Result<(), String> {
+    let out = std::process::Command::new("ip")
+        .args(args)
+        .output()
+        .map_err(|e| format!("ip {}: {e}", args.join(" ")))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "ip {}: {}",
+            args.join(" "),
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
+    }
+}
+
+impl VethPair {
+    fn new() -> Result<Self, String> {
+        let id = std::process::id();
+        let ns = format!("lgnt{id}b");
+        let (va, vb) = (format!("lg{id}a"), format!("lg{id}b"));
+        let x = id % 250 + 1;
+        let (a_ip, b_ip) = (format!("10.231.{x}.1"), format!("10.231.{x}.2"));
+        ip(&["netns", "add", &ns])?;
+        let pair = VethPair { ns, a_ip, b_ip };
+        let ns = pair.ns.as_str();
+        ip(&["link", "add", &va, "type", "veth", "peer", "name", &vb])?;
+        ip(&["link", "set", &vb, "netns", ns])?;
+        ip(&["addr", "add", &format!("{}/30", pair.a_ip), "dev", &va])?;
+        ip(&["link", "set", &va, "up"])?;
+        ip(&["-n", ns, "addr", "add", &format!("{}/30", pair.b_ip), "dev", &vb])?;
+        ip(&["-n", ns, "link", "set", &vb, "up"])?;
+        ip(&["-n", ns, "link", "set", "lo", "up"])?;
+        Ok(pair)
+    }
+}
+
+impl Drop for VethPair {
+    fn drop(&mut self) {
+        let _ = ip(&["netns", "del", &self.ns]);
+    }
+}
+
+#[test]
+fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
+    let _l = graph_lock();
+    let pair = match VethPair::new() {
+        Ok(p) => p,
+        Err(e) => {
+            // CI runs as root, where namespaces work; elsewhere say why
+            eprintln!("skipped: cannot make network namespaces here ({e}); the loopback tests above cover the rest");
+            return;
+        }
+    };
+    // a free port on a's side of the link; b's namespace is new and empty
+    let a_port = std::net::TcpListener::bind((pair.a_ip.as_str(), 0))
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let src = std::fs::read_to_string(graph("mrrc_manipulator_two_hosts.toml")).unwrap();
+    let src = src
+        .replacen(
+            "[hosts.a]\nhome = true\nendpoint = \"tcp/127.0.0.1:0\"",
+            &format!("[hosts.a]\nhome = true\nendpoint = \"tcp/{}:{a_port}\"", pair.a_ip),
+            1,
+        )
+        .replacen(
+            "[hosts.b]\nendpoint = \"tcp/127.0.0.1:0\"",
+            &format!(
+                "[hosts.b]\nendpoint = \"tcp/{}:17447\"\nnetns = \"{}\"",
+                pair.b_ip, pair.ns
+            ),
+            1,
+        );
+    assert!(src.contains(&pair.ns) && src.contains(&pair.a_ip), "graph not rewritten");
+    let dir = scratch("two-hosts-netns");
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.with_extension("toml");
+    std::fs::write(&file, src).unwrap();
+    let out = run(&[
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+        "--duration",
+        "30",
+        "--force",
+    ]);
+    assert!(out.status.success(), "lagnet run failed");
+    let s = summary(&dir);
+    assert_eq!(s["status"], "ok");
+    assert_bridges_agree(&dir, &s);
+    let read = |h: &str| -> serde_json::Value {
+        serde_json::from_str(
+            &std::fs::read_to_string(dir.join(format!("bridge-{h}.stats.json"))).unwrap(),
+        )
+        .unwrap()
+    };
+    let (a, b) = (read("a"), read("b"));
+    // each bridge in its own namespace, on its side of the link
+    assert_ne!(a["netns"], b["netns"], "{a} {b}");
+    assert!(b["locators"][0].as_str().unwrap().contains(&pair.b_ip), "{b}");
+    assert_clean(&run_id_of(&s));
+    // the same as one host in sim
+    let sdir = scratch("two-hosts-netns-sim");
+    let out = run(&[
+        "sim",
+        &graph("mrrc_manipulator.toml"),
+        "--out",
+        sdir.to_str().unwrap(),
+        "--duration",
+        "30",
+    ]);
+    assert!(out.status.success());
+    let (_, rr) = csv(&dir.join("plant.state.csv"));
+    let (hs, rs) = csv(&sdir.join("plant.state.csv"));
+    assert_eq!(rr.len(), rs.len());
+    let q0 = hs.iter().position(|c| c == "q[0]").unwrap();
+    let mut d: Vec<f64> = rr
+        .iter()
+        .zip(&rs)
+        .map(|(a, b)| (a[q0] - b[q0]).abs().max((a[q0 + 1] - b[q0 + 1]).abs()))
+        .collect();
+    d.sort_by(f64::total_cmp);
+    assert!(d[d.len() * 99 / 100] < 5e-3, "p99 {}", d[d.len() * 99 / 100]);
+    drop(pair);
+    let _ = std::fs::remove_file(&file);
+}

@@ -347,6 +347,9 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
     let stats = json!({
         "exit": exit,
         "host": host,
+        // the network namespace this bridge ran in (hosts on one machine
+        // as namespaces: each its own)
+        "netns": std::fs::read_link("/proc/self/ns/net").ok().map(|p| p.display().to_string()),
         "locators": zbus.locators(),
         "exported": fout.per_key,
         "imported": fin.per_key,

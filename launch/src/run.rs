@@ -91,6 +91,19 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
             ));
         }
     }
+    // The hosts' network namespaces exist (`ip netns add`).
+    for h in &g.hosts {
+        if let Some(ns) = &h.netns {
+            if !netns_path(ns).exists() {
+                return Err(format!(
+                    "{}: host {} runs in network namespace {ns}, which does not exist ({} missing; create it with `ip netns add {ns}` and link it to the others)",
+                    a.check.graph.display(),
+                    h.name,
+                    netns_path(ns).display()
+                ));
+            }
+        }
+    }
     // Can this host hold the run? Refused before anything starts.
     let keys = crate::recorder::all_keys(&g);
     let mut processes: Vec<(String, usize)> = g
@@ -415,6 +428,8 @@ struct Launch {
     /// Environment of its own (a run across hosts: the host's iceoryx2
     /// domain, a bridge's zenoh endpoints).
     env: Vec<(String, String)>,
+    /// The network namespace it is started in (its host's `netns`).
+    netns: Option<String>,
     policy: ExitPolicy,
     restart: RestartLimits,
 }
@@ -428,6 +443,19 @@ fn host_env(g: &Graph, host: &str) -> Vec<(String, String)> {
         }
         _ => Vec::new(),
     }
+}
+
+/// The network namespace of host `host` of graph `g`, if it has one.
+fn host_netns(g: &Graph, host: &str) -> Option<String> {
+    g.hosts
+        .iter()
+        .find(|h| h.name == host)
+        .and_then(|h| h.netns.clone())
+}
+
+/// Where the namespace `ns` made by `ip netns add` is.
+fn netns_path(ns: &str) -> PathBuf {
+    Path::new("/var/run/netns").join(ns)
 }
 
 /// Each host's zenoh endpoint for this run: a loopback endpoint with port
@@ -481,6 +509,7 @@ fn launches(
         .map(|n| Launch {
             name: n.name.clone(),
             env: host_env(g, g.host_of(n)),
+            netns: host_netns(g, g.host_of(n)),
             policy: g.exit_policy_of(n),
             restart: g.restart_limits_of(n),
             binary: binary_of(&n.kind),
@@ -544,12 +573,17 @@ fn launches(
             .and_then(|m| g.node(m))
             .map(|n| host_env(g, g.host_of(n)))
             .unwrap_or_default();
+        let netns = members
+            .first()
+            .and_then(|m| g.node(m))
+            .and_then(|n| host_netns(g, g.host_of(n)));
         for m in members {
             args.push("--node".into());
             args.push(m.into());
         }
         v.push(Launch {
             env,
+            netns,
             policy,
             restart,
             name,
@@ -561,6 +595,7 @@ fn launches(
     if record {
         v.push(Launch {
             env: Vec::new(),
+            netns: host_netns(g, g.home_host().unwrap_or("")),
             policy: g.recorder_exit,
             restart: RestartLimits::default(),
             name: RECORDER.into(),
@@ -574,6 +609,7 @@ fn launches(
         // graph goes on without it (the run ends degraded, naming it).
         v.push(Launch {
             env: Vec::new(),
+            netns: host_netns(g, g.home_host().unwrap_or("")),
             policy: ExitPolicy::KeepSafe,
             restart: RestartLimits::default(),
             name: LIVE.into(),
@@ -610,6 +646,7 @@ fn launches(
             path: me.clone(),
             args,
             env,
+            netns: host_netns(g, h),
             policy: g.on_node_exit,
             restart: RestartLimits::default(),
         });
@@ -653,9 +690,23 @@ fn spawn_one(
         .stderr(Stdio::from(log))
         .kill_on_drop(true);
     let parent = std::process::id() as i32;
+    // The host's network namespace, opened here (no allocation after fork)
+    // and entered in the child before exec.
+    let ns = match &n.netns {
+        None => None,
+        Some(ns) => Some(std::fs::File::open(netns_path(ns)).map_err(|e| {
+            format!("node {}: network namespace {ns}: {e}", n.name)
+        })?),
+    };
+    let ns_fd = ns.as_ref().map(std::os::fd::AsRawFd::as_raw_fd);
     // SAFETY: only async-signal-safe calls between fork and exec.
     unsafe {
         cmd.pre_exec(move || {
+            if let Some(fd) = ns_fd {
+                if libc::setns(fd, libc::CLONE_NEWNET) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+            }
             libc::setpgid(0, 0);
             libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
             if libc::getppid() != parent {

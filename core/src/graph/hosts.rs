@@ -37,6 +37,12 @@ pub struct HostSpec {
     pub endpoint: String,
     /// The launcher's host.
     pub home: bool,
+    /// A Linux network namespace (`ip netns add <name>`) that stands for
+    /// this host on the launcher's machine: its processes are started in
+    /// it, so the hosts reach each other only over the namespaces' link
+    /// (a veth pair), as two machines would.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub netns: Option<String>,
 }
 
 /// Parse an endpoint `tcp/<ip>:<port>` (the transports lagnet's zenoh is
@@ -87,11 +93,33 @@ pub(super) fn parse_hosts(top: &Reader) -> Result<Vec<HostSpec>, ConfigError> {
             }
         }
         let home = h.opt_bool("home")?.unwrap_or(false);
+        let netns = h.opt_str("netns")?;
+        if let Some(ns) = &netns {
+            if ns.is_empty()
+                || ns.len() > 64
+                || !ns
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-' || c == '.')
+                || ns.starts_with('.')
+            {
+                return Err(h.error(
+                    "netns",
+                    format!("\"{ns}\": a namespace name of at most 64 letters, digits, '_', '-' or '.'"),
+                ));
+            }
+            if addr.port() == 0 {
+                return Err(h.error(
+                    "endpoint",
+                    format!("{endpoint}: a host in a network namespace needs a fixed port (the launcher cannot pick a free one inside it)"),
+                ));
+            }
+        }
         h.finish()?;
         hosts.push(HostSpec {
             name,
             endpoint,
             home,
+            netns,
         });
         tables.push(h);
     }
