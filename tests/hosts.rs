@@ -252,6 +252,17 @@ fn a_lost_host_stops_the_graph_and_leaves_nothing_on_either_host() {
     let bridge = wait_for("bridge-b", Duration::from_secs(10), || {
         pids_with(&["bridge-node", "--host b", run_id]).first().copied()
     });
+    // the bridges accept only this run's peers: the run's secret is in
+    // their environment and in a file only its owner reads
+    let environ = std::fs::read(format!("/proc/{bridge}/environ")).unwrap();
+    let environ = String::from_utf8_lossy(&environ);
+    assert!(environ.contains(&format!("LAGNET_ZENOH_USER=lagnet-{run_id}")), "no credentials");
+    let peers = dir.join("zenoh-peers");
+    use std::os::unix::fs::PermissionsExt;
+    assert_eq!(
+        std::fs::metadata(&peers).unwrap().permissions().mode() & 0o777,
+        0o600
+    );
     // SAFETY: killing a process this test's run started.
     unsafe { libc::kill(bridge as i32, libc::SIGKILL) };
     let (code, err) = finish(child);
@@ -259,6 +270,7 @@ fn a_lost_host_stops_the_graph_and_leaves_nothing_on_either_host() {
     let s = summary(&dir);
     let status = s["status"].as_str().unwrap();
     assert!(status.contains("bridge-b"), "{status}");
+    assert!(!peers.exists(), "the run's secret outlived it");
     assert_clean(run_id);
     assert!(!zenoh_dir(run_id).exists(), "zenoh rendezvous left");
 }

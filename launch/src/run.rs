@@ -185,6 +185,8 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     )?;
     let outcome = rt.block_on(supervise(&g, &dir, plan, a.quiet));
     drop(rt);
+    // the secret is of no use after the run
+    let _ = std::fs::remove_file(dir.join(PEERS_FILE));
     // Whatever happened, the run's shared memory goes (every host's
     // domain), and so does its zenoh rendezvous directory.
     let cleanup = cleanup_run(&run_id);
@@ -445,6 +447,9 @@ fn host_env(g: &Graph, host: &str) -> Vec<(String, String)> {
     }
 }
 
+/// The run's zenoh credentials (`user:password`, mode 0600) while it runs.
+const PEERS_FILE: &str = "zenoh-peers";
+
 /// The network namespace of host `host` of graph `g`, if it has one.
 fn host_netns(g: &Graph, host: &str) -> Option<String> {
     g.hosts
@@ -626,8 +631,20 @@ fn launches(
     // listen on and the others' to connect to. A bridge that fails cuts
     // its host off: the graph's policy for nodes decides what follows.
     let endpoints = resolve_endpoints(g)?;
+    // One secret per run: a bridge accepts only the peers that prove it
+    // (zenoh user/password authentication), so nothing but this run's
+    // bridges can open a link to them. Removed when the run ends.
+    let auth = if endpoints.is_empty() {
+        None
+    } else {
+        Some(
+            lagnet_transport_zenoh::Auth::generate(run_id, &dir.join(PEERS_FILE))
+                .map_err(|e| e.to_string())?,
+        )
+    };
     for (h, own) in &endpoints {
         let mut env = host_env(g, h);
+        env.extend(auth.iter().flat_map(|a| a.env()));
         env.push(("LAGNET_ZENOH_LISTEN".into(), own.clone()));
         env.push((
             "LAGNET_ZENOH_CONNECT".into(),

@@ -205,6 +205,72 @@ impl Drop for EventFd {
     }
 }
 
+/// The credentials of a run's sessions (zenoh's user/password
+/// authentication, checked when a link opens): a session proves `user` and
+/// `password` to the peers it connects to, and accepts only the peers that
+/// prove one of the pairs in `dictionary` (a file of `user:password`
+/// lines). The launcher makes one secret per run and gives it to the run's
+/// bridges, so a session that was not told it (a stranger on the network,
+/// another run) cannot open a link, publish or subscribe.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Auth {
+    pub user: String,
+    pub password: String,
+    pub dictionary: PathBuf,
+}
+
+impl Auth {
+    /// From `LAGNET_ZENOH_USER`, `LAGNET_ZENOH_PASSWORD` and
+    /// `LAGNET_ZENOH_PEERS` (the dictionary), when all three are set.
+    pub fn from_env() -> Option<Auth> {
+        let get = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
+        Some(Auth {
+            user: get("LAGNET_ZENOH_USER")?,
+            password: get("LAGNET_ZENOH_PASSWORD")?,
+            dictionary: get("LAGNET_ZENOH_PEERS")?.into(),
+        })
+    }
+
+    /// A fresh secret for run `run`, its dictionary written to `dictionary`
+    /// (readable by its owner only).
+    pub fn generate(run: &str, dictionary: &Path) -> Result<Auth, TransportError> {
+        let mut bytes = [0u8; 16];
+        use std::io::Read;
+        std::fs::File::open("/dev/urandom")
+            .and_then(|mut f| f.read_exact(&mut bytes))
+            .map_err(|e| err("/dev/urandom", e))?;
+        let password: String = bytes.iter().map(|b| format!("{b:02x}")).collect();
+        let user = format!("lagnet-{run}");
+        use std::os::unix::fs::OpenOptionsExt;
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(true)
+            .write(true)
+            .mode(0o600)
+            .open(dictionary)
+            .map_err(|e| err(dictionary.display(), e))?;
+        use std::io::Write;
+        writeln!(f, "{user}:{password}").map_err(|e| err(dictionary.display(), e))?;
+        Ok(Auth {
+            user,
+            password,
+            dictionary: dictionary.to_path_buf(),
+        })
+    }
+
+    /// The environment that hands these credentials to a process.
+    pub fn env(&self) -> Vec<(String, String)> {
+        vec![
+            ("LAGNET_ZENOH_USER".into(), self.user.clone()),
+            ("LAGNET_ZENOH_PASSWORD".into(), self.password.clone()),
+            (
+                "LAGNET_ZENOH_PEERS".into(),
+                self.dictionary.display().to_string(),
+            ),
+        ]
+    }
+}
+
 /// One process's attachment to a run over zenoh.
 pub struct ZBus {
     session: zenoh::Session,
@@ -223,7 +289,11 @@ impl ZBus {
         &self.listening
     }
 
-    fn config(listen: &[String], connect: &[String]) -> Result<zenoh::Config, TransportError> {
+    fn config(
+        listen: &[String],
+        connect: &[String],
+        auth: Option<&Auth>,
+    ) -> Result<zenoh::Config, TransportError> {
         let mut c = zenoh::Config::default();
         let set = |c: &mut zenoh::Config, k: &str, v: String| {
             c.insert_json5(k, &v)
@@ -248,6 +318,16 @@ impl ZBus {
         // hold the open up
         set(&mut c, "connect/timeout_ms", "0".into())?;
         set(&mut c, "connect/exit_on_failure", "false".into())?;
+        if let Some(a) = auth {
+            let q = |v: &str| format!("\"{}\"", v.replace(['"', '\\'], ""));
+            set(&mut c, "transport/auth/usrpwd/user", q(&a.user))?;
+            set(&mut c, "transport/auth/usrpwd/password", q(&a.password))?;
+            set(
+                &mut c,
+                "transport/auth/usrpwd/dictionary_file",
+                q(&a.dictionary.display().to_string()),
+            )?;
+        }
         Ok(c)
     }
 }
@@ -269,67 +349,7 @@ impl Transport for ZBus {
     fn open_sized(run: &str, node: &str, _limits: Limits) -> Result<Self, TransportError> {
         // (zenoh has no per-key sizes to agree on: every process may open
         // a key with any limits)
-        if !valid_run_id(run) {
-            return Err(TransportError(format!(
-                "bad run id \"{run}\": use 1-48 letters, digits or '-'"
-            )));
-        }
-        let dir = run_dir(run);
-        let lock = DirLock::take(&dir)?;
-        let mut connect = env_list("LAGNET_ZENOH_CONNECT");
-        connect.extend(registered(&dir));
-        // Listening on a free loopback port: zenoh's own report of its
-        // locators is unstable API, so the port is chosen here (bound and
-        // released, then given to zenoh; taken meanwhile: another one)
-        let given = env_list("LAGNET_ZENOH_LISTEN");
-        let mut attempt = 0;
-        let (session, listening) = loop {
-            let listen = if given.is_empty() {
-                vec![format!("tcp/127.0.0.1:{}", free_port()?)]
-            } else {
-                given.clone()
-            };
-            match zenoh::open(Self::config(&listen, &connect)?).wait() {
-                Ok(s) => break (s, listen),
-                Err(e) if given.is_empty() && attempt < 5 => {
-                    attempt += 1;
-                    let _ = e;
-                }
-                Err(e) => {
-                    return Err(err(
-                        format!("zenoh session of {node} in run {run} (listen {listen:?})"),
-                        e,
-                    ))
-                }
-            }
-        };
-        let mut bus = ZBus {
-            session,
-            run: run.to_string(),
-            wake: Arc::new(EventFd::new()?),
-            doorbell: Mutex::new(None),
-            registration: None,
-            listening,
-        };
-        let safe: String = node
-            .chars()
-            .map(|c| {
-                if c.is_ascii_alphanumeric() || c == '_' {
-                    c
-                } else {
-                    '_'
-                }
-            })
-            .collect();
-        let file = dir.join(format!(
-            "{safe}-{}-{}.locators",
-            std::process::id(),
-            next_id()
-        ));
-        std::fs::write(&file, bus.locators().join("\n")).map_err(|e| err(file.display(), e))?;
-        bus.registration = Some(file);
-        drop(lock);
-        Ok(bus)
+        Self::open_authenticated(run, node, Auth::from_env().as_ref())
     }
 
     fn run_id(&self) -> &str {
@@ -391,6 +411,76 @@ impl Transport for ZBus {
 }
 
 impl ZBus {
+    /// Attach `node` to run `run` with explicit credentials (`None`: a
+    /// session that proves nothing and accepts any peer, as on one host).
+    pub fn open_authenticated(
+        run: &str,
+        node: &str,
+        auth: Option<&Auth>,
+    ) -> Result<Self, TransportError> {
+        if !valid_run_id(run) {
+            return Err(TransportError(format!(
+                "bad run id \"{run}\": use 1-48 letters, digits or '-'"
+            )));
+        }
+        let dir = run_dir(run);
+        let lock = DirLock::take(&dir)?;
+        let mut connect = env_list("LAGNET_ZENOH_CONNECT");
+        connect.extend(registered(&dir));
+        // Listening on a free loopback port: zenoh's own report of its
+        // locators is unstable API, so the port is chosen here (bound and
+        // released, then given to zenoh; taken meanwhile: another one)
+        let given = env_list("LAGNET_ZENOH_LISTEN");
+        let mut attempt = 0;
+        let (session, listening) = loop {
+            let listen = if given.is_empty() {
+                vec![format!("tcp/127.0.0.1:{}", free_port()?)]
+            } else {
+                given.clone()
+            };
+            match zenoh::open(Self::config(&listen, &connect, auth)?).wait() {
+                Ok(s) => break (s, listen),
+                Err(e) if given.is_empty() && attempt < 5 => {
+                    attempt += 1;
+                    let _ = e;
+                }
+                Err(e) => {
+                    return Err(err(
+                        format!("zenoh session of {node} in run {run} (listen {listen:?})"),
+                        e,
+                    ))
+                }
+            }
+        };
+        let mut bus = ZBus {
+            session,
+            run: run.to_string(),
+            wake: Arc::new(EventFd::new()?),
+            doorbell: Mutex::new(None),
+            registration: None,
+            listening,
+        };
+        let safe: String = node
+            .chars()
+            .map(|c| {
+                if c.is_ascii_alphanumeric() || c == '_' {
+                    c
+                } else {
+                    '_'
+                }
+            })
+            .collect();
+        let file = dir.join(format!(
+            "{safe}-{}-{}.locators",
+            std::process::id(),
+            next_id()
+        ));
+        std::fs::write(&file, bus.locators().join("\n")).map_err(|e| err(file.display(), e))?;
+        bus.registration = Some(file);
+        drop(lock);
+        Ok(bus)
+    }
+
     /// A publisher whose puts zenoh may coalesce with the puts queued
     /// with it into one batch (one write, one wake-up of the peer's reader
     /// thread) instead of sending each on its own (`express`). A put still
