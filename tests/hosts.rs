@@ -31,7 +31,11 @@ fn assert_bridges_agree(dir: &std::path::Path, s: &serde_json::Value) {
     for st in [&a, &b] {
         assert_eq!(st["error"], serde_json::Value::Null, "{st}");
         assert!(
-            st["imported"].as_object().unwrap().values().all(|v| v.as_u64().unwrap() > 0),
+            st["imported"]
+                .as_object()
+                .unwrap()
+                .values()
+                .all(|v| v.as_u64().unwrap() > 0),
             "every import carried something: {st}"
         );
     }
@@ -44,6 +48,30 @@ fn assert_bridges_agree(dir: &std::path::Path, s: &serde_json::Value) {
         assert!(lat["p50"].as_f64().unwrap() > 0.0, "{h}");
         assert!(lat["p50"].as_f64().unwrap() < 20_000.0, "{h}");
     }
+}
+
+/// The manipulator run in `dir` follows `sim` in `sdir` sample by sample:
+/// the same sample times, and |q_run - q_sim| within 5e-3 rad at the 99th
+/// percentile and at the end.
+fn assert_plant_follows(dir: &std::path::Path, sdir: &std::path::Path) {
+    let (hr, rr) = csv(&dir.join("plant.state.csv"));
+    let (hs, rs) = csv(&sdir.join("plant.state.csv"));
+    assert_eq!(hr, hs);
+    assert_eq!(rr.len(), rs.len());
+    let q0 = hr.iter().position(|c| c == "q[0]").unwrap();
+    let mut diffs: Vec<f64> = rr
+        .iter()
+        .zip(&rs)
+        .map(|(a, b)| {
+            assert!((a[0] - b[0]).abs() < 1e-9, "sample times differ");
+            (a[q0] - b[q0]).abs().max((a[q0 + 1] - b[q0 + 1]).abs())
+        })
+        .collect();
+    let last = *diffs.last().unwrap();
+    diffs.sort_by(f64::total_cmp);
+    let p99 = diffs[diffs.len() * 99 / 100];
+    assert!(p99 < 5e-3, "p99 |q_run - q_sim| = {p99}");
+    assert!(last < 5e-3, "final |q_run - q_sim| = {last}");
 }
 
 #[test]
@@ -85,8 +113,7 @@ fn manipulator_with_the_plant_on_another_host_matches_one_host() {
     let rec = &s["recording"]["topics"];
     for k in ["plant/state", "controller/wave/rx", "net_b/energy"] {
         assert!(
-            rec[k]["recorded"].as_u64().unwrap() > 0
-                && rec[k]["recorded"] == rec[k]["published"],
+            rec[k]["recorded"].as_u64().unwrap() > 0 && rec[k]["recorded"] == rec[k]["published"],
             "{k}: {}",
             rec[k]
         );
@@ -104,30 +131,16 @@ fn manipulator_with_the_plant_on_another_host_matches_one_host() {
         sdir.to_str().unwrap(),
     ]);
     assert!(out.status.success());
-    let (hr, rr) = csv(&dir.join("plant.state.csv"));
-    let (hs, rs) = csv(&sdir.join("plant.state.csv"));
-    assert_eq!(hr, hs);
-    assert_eq!(rr.len(), rs.len());
-    let q0 = hr.iter().position(|c| c == "q[0]").unwrap();
-    let mut diffs: Vec<f64> = rr
-        .iter()
-        .zip(&rs)
-        .map(|(a, b)| {
-            assert!((a[0] - b[0]).abs() < 1e-9, "sample times differ");
-            (a[q0] - b[q0]).abs().max((a[q0 + 1] - b[q0 + 1]).abs())
-        })
-        .collect();
-    let last = *diffs.last().unwrap();
-    diffs.sort_by(f64::total_cmp);
-    let p99 = diffs[diffs.len() * 99 / 100];
-    assert!(p99 < 5e-3, "p99 |q_run - q_sim| = {p99}");
-    assert!(last < 5e-3, "final |q_run - q_sim| = {last}");
+    assert_plant_follows(&dir, &sdir);
     let (m, ms) = (&s["metrics"], &summary(&sdir)["metrics"]);
     for (a, b) in vec_of(&m["final_q"]).iter().zip(vec_of(&ms["final_q"])) {
         assert!((a - b).abs() < 5e-3, "final_q {a} vs {b}");
     }
     let q = vec_of(&m["final_q"]);
-    assert!((q[0] - PI).abs() < 0.05 && (q[1] - PI).abs() < 0.05, "{q:?}");
+    assert!(
+        (q[0] - PI).abs() < 0.05 && (q[1] - PI).abs() < 0.05,
+        "{q:?}"
+    );
 }
 
 #[test]
@@ -160,10 +173,30 @@ fn teleoperator_with_the_slave_on_another_host_matches_one_host() {
         let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
         assert!((a - b).abs() <= tol, "{what}: {a} across hosts, {b} on one");
     };
-    close(&m["contact_error"]["static"], &ms["contact_error"]["static"], 1e-3, "static drift");
-    close(&m["rms_tracking_error"], &ms["rms_tracking_error"], 5e-3, "rms tracking");
-    close(&m["force_reflection_error"], &ms["force_reflection_error"], 0.05, "force reflection");
-    close(&m["contact_interval_s"][0], &ms["contact_interval_s"][0], 0.02, "contact start");
+    close(
+        &m["contact_error"]["static"],
+        &ms["contact_error"]["static"],
+        1e-3,
+        "static drift",
+    );
+    close(
+        &m["rms_tracking_error"],
+        &ms["rms_tracking_error"],
+        5e-3,
+        "rms tracking",
+    );
+    close(
+        &m["force_reflection_error"],
+        &ms["force_reflection_error"],
+        0.05,
+        "force reflection",
+    );
+    close(
+        &m["contact_interval_s"][0],
+        &ms["contact_interval_s"][0],
+        0.02,
+        "contact start",
+    );
 }
 
 #[test]
@@ -209,7 +242,10 @@ fn routes_on_the_real_network_alone_still_converge() {
     let qs = vec_of(&summary(&sdir)["metrics"]["final_q"]);
     assert!((q[0] - PI).abs() < 0.05, "{q:?}");
     for (a, b) in q.iter().zip(&qs) {
-        assert!((a - b).abs() < 0.02, "final q {q:?} across hosts, {qs:?} in sim");
+        assert!(
+            (a - b).abs() < 0.02,
+            "final q {q:?} across hosts, {qs:?} in sim"
+        );
     }
     // the readers measured the real latency: positive, below the window
     // sums and zenoh's own (a few ms of wall time)
@@ -250,13 +286,18 @@ fn a_lost_host_stops_the_graph_and_leaves_nothing_on_either_host() {
     assert!(roots.contains(&run_id.to_string()), "{roots:?}");
     assert!(roots.contains(&format!("{run_id}+b")), "{roots:?}");
     let bridge = wait_for("bridge-b", Duration::from_secs(10), || {
-        pids_with(&["bridge-node", "--host b", run_id]).first().copied()
+        pids_with(&["bridge-node", "--host b", run_id])
+            .first()
+            .copied()
     });
     // the bridges accept only this run's peers: the run's secret is in
     // their environment and in a file only its owner reads
     let environ = std::fs::read(format!("/proc/{bridge}/environ")).unwrap();
     let environ = String::from_utf8_lossy(&environ);
-    assert!(environ.contains(&format!("LAGNET_ZENOH_USER=lagnet-{run_id}")), "no credentials");
+    assert!(
+        environ.contains(&format!("LAGNET_ZENOH_USER=lagnet-{run_id}")),
+        "no credentials"
+    );
     let peers = dir.join("zenoh-peers");
     use std::os::unix::fs::PermissionsExt;
     assert_eq!(
@@ -329,7 +370,15 @@ impl VethPair {
         ip(&["link", "set", &vb, "netns", ns])?;
         ip(&["addr", "add", &format!("{}/30", pair.a_ip), "dev", &va])?;
         ip(&["link", "set", &va, "up"])?;
-        ip(&["-n", ns, "addr", "add", &format!("{}/30", pair.b_ip), "dev", &vb])?;
+        ip(&[
+            "-n",
+            ns,
+            "addr",
+            "add",
+            &format!("{}/30", pair.b_ip),
+            "dev",
+            &vb,
+        ])?;
         ip(&["-n", ns, "link", "set", &vb, "up"])?;
         ip(&["-n", ns, "link", "set", "lo", "up"])?;
         Ok(pair)
@@ -363,7 +412,10 @@ fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
     let src = src
         .replacen(
             "[hosts.a]\nhome = true\nendpoint = \"tcp/127.0.0.1:0\"",
-            &format!("[hosts.a]\nhome = true\nendpoint = \"tcp/{}:{a_port}\"", pair.a_ip),
+            &format!(
+                "[hosts.a]\nhome = true\nendpoint = \"tcp/{}:{a_port}\"",
+                pair.a_ip
+            ),
             1,
         )
         .replacen(
@@ -374,7 +426,10 @@ fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
             ),
             1,
         );
-    assert!(src.contains(&pair.ns) && src.contains(&pair.a_ip), "graph not rewritten");
+    assert!(
+        src.contains(&pair.ns) && src.contains(&pair.a_ip),
+        "graph not rewritten"
+    );
     let dir = scratch("two-hosts-netns");
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.with_extension("toml");
@@ -401,7 +456,10 @@ fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
     let (a, b) = (read("a"), read("b"));
     // each bridge in its own namespace, on its side of the link
     assert_ne!(a["netns"], b["netns"], "{a} {b}");
-    assert!(b["locators"][0].as_str().unwrap().contains(&pair.b_ip), "{b}");
+    assert!(
+        b["locators"][0].as_str().unwrap().contains(&pair.b_ip),
+        "{b}"
+    );
     assert_clean(&run_id_of(&s));
     // the same as one host in sim
     let sdir = scratch("two-hosts-netns-sim");
@@ -414,17 +472,7 @@ fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
         "30",
     ]);
     assert!(out.status.success());
-    let (_, rr) = csv(&dir.join("plant.state.csv"));
-    let (hs, rs) = csv(&sdir.join("plant.state.csv"));
-    assert_eq!(rr.len(), rs.len());
-    let q0 = hs.iter().position(|c| c == "q[0]").unwrap();
-    let mut d: Vec<f64> = rr
-        .iter()
-        .zip(&rs)
-        .map(|(a, b)| (a[q0] - b[q0]).abs().max((a[q0 + 1] - b[q0 + 1]).abs()))
-        .collect();
-    d.sort_by(f64::total_cmp);
-    assert!(d[d.len() * 99 / 100] < 5e-3, "p99 {}", d[d.len() * 99 / 100]);
+    assert_plant_follows(&dir, &sdir);
     drop(pair);
     let _ = std::fs::remove_file(&file);
 }

@@ -26,7 +26,8 @@
 use lagnet::graph::Graph;
 use lagnet_runtime::{handshake, install_signal_handlers, stop_requested, Clock, DRAIN_NS};
 use lagnet_transport::{
-    monotonic_ns, Bus, DeadlineTimer, Doorbell, Limits, Publisher, Subscriber, Transport, Wake,
+    monotonic_ns, Bus, DeadlineTimer, Doorbell, Limits, Publisher, Reactor, Subscriber, Transport,
+    Wake,
 };
 use lagnet_transport_zenoh::ZBus;
 use serde_json::json;
@@ -106,9 +107,9 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
         .imports
         .iter()
         .map(|k| {
-            g.nodes.iter().any(|n| {
-                n.kind.spec().entry().periodic && n.outputs().iter().any(|(_, o)| o == k)
-            })
+            g.nodes
+                .iter()
+                .any(|n| n.kind.spec().entry().periodic && n.outputs().iter().any(|(_, o)| o == k))
         })
         .collect();
     let timed = &timed;
@@ -169,52 +170,27 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
             if epoch.get().is_none() {
                 return flow;
             }
-            let mut flow_latency = Vec::new();
-            let timer = DeadlineTimer::new().expect("timerfd");
-            let mut counts = vec![0u64; subs.len()];
             let clock = Clock::new(*epoch.get().expect("checked"), speed);
-            let latency = &mut flow_latency;
+            let mut latency = Vec::new();
+            let timer = DeadlineTimer::new().expect("timerfd");
             let r = zb.with_reactor(&subs, &timer, |r| {
-                let mut forward = |i: usize, flow: &mut Flow| {
-                    let p = &mut pubs[i];
-                    let res = subs[i].drain(&mut |bytes| {
-                        // the crossing's latency: from the sender's stamp
-                        // (the shared clock) to here, in wall microseconds
-                        if timed[i] {
-                            if let Ok(env) = lagnet::msg::Envelope::decode(bytes) {
-                                latency.push((clock.now() - env.stamp) / speed * 1e6);
-                            }
+                // the crossing's latency: from the sender's stamp (the
+                // shared clock) to here, in wall microseconds
+                pump(r, &timer, &subs, &mut pubs, stop, &mut flow, |i, bytes| {
+                    if timed[i] {
+                        if let Ok(env) = lagnet::msg::Envelope::decode(bytes) {
+                            latency.push((clock.now() - env.stamp) / speed * 1e6);
                         }
-                        if let Err(e) = p.send_raw(bytes) {
-                            flow.error.get_or_insert(e.to_string());
-                        } else {
-                            counts[i] += 1;
-                        }
-                    });
-                    if let Err(e) = res {
-                        flow.error.get_or_insert(e.to_string());
                     }
-                };
-                loop {
-                    let last = stop.load(Ordering::Relaxed);
-                    timer.arm_at(monotonic_ns() + WINDOW_NS);
-                    if let Ok(Wake::Ready) = r.wait(Duration::from_millis(20)) {
-                        flow.wakeups += 1;
-                    }
-                    for i in 0..subs.len() {
-                        forward(i, &mut flow);
-                    }
-                    if last {
-                        break;
-                    }
-                }
+                })
             });
-            if let Err(e) = r {
+            let counts = r.unwrap_or_else(|e| {
                 flow.error.get_or_insert(e.to_string());
-            }
+                Vec::new()
+            });
             drop(bus);
             flow.per_key = plan.imports.iter().cloned().zip(counts).collect();
-            flow.latency_us = flow_latency;
+            flow.latency_us = latency;
             flow
         });
         let tx = ready_tx.clone();
@@ -253,38 +229,13 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
                 return flow;
             }
             let timer = DeadlineTimer::new().expect("timerfd");
-            let mut counts = vec![0u64; subs.len()];
             let r = bus.with_reactor(&subs, &timer, |r| {
-                let mut forward = |i: usize, flow: &mut Flow| {
-                    let p = &mut pubs[i];
-                    let res = subs[i].drain(&mut |bytes| {
-                        if let Err(e) = p.send_raw(bytes) {
-                            flow.error.get_or_insert(e.to_string());
-                        } else {
-                            counts[i] += 1;
-                        }
-                    });
-                    if let Err(e) = res {
-                        flow.error.get_or_insert(e.to_string());
-                    }
-                };
-                loop {
-                    let last = stop.load(Ordering::Relaxed);
-                    timer.arm_at(monotonic_ns() + WINDOW_NS);
-                    if let Ok(Wake::Ready) = r.wait(Duration::from_millis(20)) {
-                        flow.wakeups += 1;
-                    }
-                    for i in 0..subs.len() {
-                        forward(i, &mut flow);
-                    }
-                    if last {
-                        break;
-                    }
-                }
+                pump(r, &timer, &subs, &mut pubs, stop, &mut flow, |_, _| {})
             });
-            if let Err(e) = r {
+            let counts = r.unwrap_or_else(|e| {
                 flow.error.get_or_insert(e.to_string());
-            }
+                Vec::new()
+            });
             flow.per_key = plan.exports.iter().cloned().zip(counts).collect();
             drop(bus);
             flow
@@ -368,6 +319,45 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
     match error {
         Some(e) => Err(format!("{name}: {e}")),
         None => Ok(0),
+    }
+}
+
+/// Forward what each of `subs` queued to the publisher of the same index,
+/// once per [`WINDOW_NS`], until `stop` (and once more after it), showing
+/// each message to `seen` first. Returns the messages forwarded per key.
+fn pump<S: Subscriber, P: Publisher>(
+    r: &mut dyn Reactor,
+    timer: &DeadlineTimer,
+    subs: &[S],
+    pubs: &mut [P],
+    stop: &AtomicBool,
+    flow: &mut Flow,
+    mut seen: impl FnMut(usize, &[u8]),
+) -> Vec<u64> {
+    let mut counts = vec![0u64; subs.len()];
+    loop {
+        let last = stop.load(Ordering::Relaxed);
+        timer.arm_at(monotonic_ns() + WINDOW_NS);
+        if let Ok(Wake::Ready) = r.wait(Duration::from_millis(20)) {
+            flow.wakeups += 1;
+        }
+        for (i, (s, p)) in subs.iter().zip(pubs.iter_mut()).enumerate() {
+            let res = s.drain(&mut |bytes| {
+                seen(i, bytes);
+                match p.send_raw(bytes) {
+                    Ok(()) => counts[i] += 1,
+                    Err(e) => {
+                        flow.error.get_or_insert(e.to_string());
+                    }
+                }
+            });
+            if let Err(e) = res {
+                flow.error.get_or_insert(e.to_string());
+            }
+        }
+        if last {
+            return counts;
+        }
     }
 }
 

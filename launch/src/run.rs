@@ -711,9 +711,10 @@ fn spawn_one(
     // and entered in the child before exec.
     let ns = match &n.netns {
         None => None,
-        Some(ns) => Some(std::fs::File::open(netns_path(ns)).map_err(|e| {
-            format!("node {}: network namespace {ns}: {e}", n.name)
-        })?),
+        Some(ns) => Some(
+            std::fs::File::open(netns_path(ns))
+                .map_err(|e| format!("node {}: network namespace {ns}: {e}", n.name))?,
+        ),
     };
     let ns_fd = ns.as_ref().map(std::os::fd::AsRawFd::as_raw_fd);
     // SAFETY: only async-signal-safe calls between fork and exec.

@@ -13,7 +13,8 @@ fn delivered(bus: &ZBus, sub: &impl Subscriber, wall: Duration) -> usize {
     let mut n = 0;
     let until = Instant::now() + wall;
     while Instant::now() < until && n == 0 {
-        p.send_raw(b"not an envelope: counted, not decoded").expect("send");
+        p.send_raw(b"not an envelope: counted, not decoded")
+            .expect("send");
         std::thread::sleep(Duration::from_millis(20));
         n += sub.drain(&mut |_| {}).expect("drain");
     }
@@ -28,7 +29,11 @@ fn only_peers_with_the_runs_secret_get_a_link() {
     let good = Auth::generate(&run, &dir.join("peers")).unwrap();
     let mode = std::fs::metadata(&good.dictionary).unwrap();
     use std::os::unix::fs::PermissionsExt;
-    assert_eq!(mode.permissions().mode() & 0o777, 0o600, "secret readable by others");
+    assert_eq!(
+        mode.permissions().mode() & 0o777,
+        0o600,
+        "secret readable by others"
+    );
     let a = ZBus::open_authenticated(&run, "a", Some(&good)).unwrap();
     let sub = a.polled_subscriber("auth/probe").unwrap();
 
@@ -36,15 +41,26 @@ fn only_peers_with_the_runs_secret_get_a_link() {
     let wrong = Auth::generate(&run, &dir.join("other-peers")).unwrap();
     assert_ne!(wrong.password, good.password);
     let b = ZBus::open_authenticated(&run, "b", Some(&wrong)).unwrap();
-    assert_eq!(delivered(&b, &sub, Duration::from_millis(1500)), 0, "a wrong secret got through");
+    assert_eq!(
+        delivered(&b, &sub, Duration::from_millis(1500)),
+        0,
+        "a wrong secret got through"
+    );
     drop(b);
     // no credentials at all
     let c = ZBus::open_authenticated(&run, "c", None).unwrap();
-    assert_eq!(delivered(&c, &sub, Duration::from_millis(1500)), 0, "no secret got through");
+    assert_eq!(
+        delivered(&c, &sub, Duration::from_millis(1500)),
+        0,
+        "no secret got through"
+    );
     drop(c);
     // the run's secret
     let d = ZBus::open_authenticated(&run, "d", Some(&good)).unwrap();
-    assert!(delivered(&d, &sub, Duration::from_secs(10)) > 0, "the run's own peer was refused");
+    assert!(
+        delivered(&d, &sub, Duration::from_secs(10)) > 0,
+        "the run's own peer was refused"
+    );
     drop((a, d));
     <ZBus as Transport>::cleanup(&run).unwrap();
     let _ = std::fs::remove_dir_all(&dir);

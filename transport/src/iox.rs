@@ -44,7 +44,8 @@ pub fn domain() -> Option<String> {
     std::env::var(DOMAIN_ENV).ok().filter(|d| {
         !d.is_empty()
             && d.len() <= 64
-            && d.chars().all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-')
+            && d.chars()
+                .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_' || c == '-')
     })
 }
 

@@ -104,7 +104,9 @@ pub(super) fn parse_hosts(top: &Reader) -> Result<Vec<HostSpec>, ConfigError> {
             {
                 return Err(h.error(
                     "netns",
-                    format!("\"{ns}\": a namespace name of at most 64 letters, digits, '_', '-' or '.'"),
+                    format!(
+                        "\"{ns}\": a namespace name of at most 64 letters, digits, '_', '-' or '.'"
+                    ),
                 ));
             }
             if addr.port() == 0 {
@@ -211,9 +213,10 @@ pub(super) fn check_placement(
     };
     for n in nodes {
         if let Some(p) = &n.process {
-            if let Some(m) = nodes.iter().find(|m| {
-                m.process.as_ref() == Some(p) && host_of(m, hosts) != host_of(n, hosts)
-            }) {
+            if let Some(m) = nodes
+                .iter()
+                .find(|m| m.process.as_ref() == Some(p) && host_of(m, hosts) != host_of(n, hosts))
+            {
                 return Err(table(&n.name).error(
                     "host",
                     format!(
@@ -234,8 +237,7 @@ pub(super) fn check_placement(
         let here = host_of(n, hosts);
         for (i, route) in ch.routes.iter().enumerate() {
             for m in nodes {
-                if m.input_keys().iter().any(|(_, k)| *k == route.to) && host_of(m, hosts) != here
-                {
+                if m.input_keys().iter().any(|(_, k)| *k == route.to) && host_of(m, hosts) != here {
                     return Err(table(&n.name).error(
                         "host",
                         format!(
@@ -266,7 +268,10 @@ pub fn direct_crossings(nodes: &[NodeSpec], hosts: &[HostSpec]) -> Vec<String> {
     }
     // (a channel reading across hosts is what absorbs the hop: its route
     // delivers at stamp + delay)
-    for n in nodes.iter().filter(|n| n.kind.get::<ChannelSpec>().is_none()) {
+    for n in nodes
+        .iter()
+        .filter(|n| n.kind.get::<ChannelSpec>().is_none())
+    {
         for (port, key) in n.input_keys() {
             let Some(p) = nodes
                 .iter()
@@ -303,7 +308,10 @@ pub struct BridgePlan {
 /// reads it; the home host also wants every key (the recorder and the live
 /// view tap them all) and every node's status key (`lagnet top`).
 pub fn bridge_plan(nodes: &[NodeSpec], hosts: &[HostSpec], host: &str) -> BridgePlan {
-    let home = hosts.iter().find(|h| h.home).map_or("", |h| h.name.as_str());
+    let home = hosts
+        .iter()
+        .find(|h| h.home)
+        .map_or("", |h| h.name.as_str());
     // key -> the host publishing it
     let mut made: BTreeMap<String, &str> = BTreeMap::new();
     for n in nodes {
@@ -362,7 +370,10 @@ mod tests {
         assert!(a.imports.contains(&"controller/wave/rx".to_string()));
         assert!(a.imports.contains(&"_status/plant".to_string()));
         assert!(a.imports.contains(&"_status/net_b".to_string()));
-        assert!(!a.imports.contains(&"plant/state/rx".to_string()), "made on a");
+        assert!(
+            !a.imports.contains(&"plant/state/rx".to_string()),
+            "made on a"
+        );
         assert_eq!(b.imports, vec!["controller/wave"]);
         assert_eq!(b.exports, a.imports);
         // every import of one host is an export of another
@@ -380,8 +391,15 @@ mod tests {
         assert!(e.contains("nodes.net_b.host"), "{e}");
         assert!(e.contains("read by plant on host b"), "{e}");
         assert!(e.contains("host = \"b\""), "{e}");
-        let e = graph(&TWO.replace("kind = \"plant\"\nhost = \"b\"", "kind = \"plant\"\nhost = \"c\"")).unwrap_err();
-        assert!(e.contains("unknown host \"c\"") && e.contains("a, b"), "{e}");
+        let e = graph(&TWO.replace(
+            "kind = \"plant\"\nhost = \"b\"",
+            "kind = \"plant\"\nhost = \"c\"",
+        ))
+        .unwrap_err();
+        assert!(
+            e.contains("unknown host \"c\"") && e.contains("a, b"),
+            "{e}"
+        );
         let e = graph(&TWO.replace("home = true\n", "")).unwrap_err();
         assert!(e.contains("home = true"), "{e}");
         let e = graph(&TWO.replace(
@@ -389,7 +407,10 @@ mod tests {
             "[hosts.b]\nendpoint = \"udp/10.0.0.2:7447\"",
         ))
         .unwrap_err();
-        assert!(e.contains("hosts.b.endpoint") && e.contains("tcp transport only"), "{e}");
+        assert!(
+            e.contains("hosts.b.endpoint") && e.contains("tcp transport only"),
+            "{e}"
+        );
         let e = graph(&TWO.replace(
             "[hosts.b]\nendpoint = \"tcp/127.0.0.1:0\"",
             "[hosts.b]\nendpoint = \"tcp/10.0.0.2:0\"",
@@ -401,7 +422,10 @@ mod tests {
         let end = TWO.find("[supervision]").unwrap();
         let none = format!("{}{}", &TWO[..start], &TWO[end..]);
         let e = graph(&none).unwrap_err();
-        assert!(e.contains("nodes.net_b.host") && e.contains("no [hosts]"), "{e}");
+        assert!(
+            e.contains("nodes.net_b.host") && e.contains("no [hosts]"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -409,14 +433,13 @@ mod tests {
         let g = graph(TWO).unwrap();
         assert!(g.warnings().iter().all(|w| !w.contains("straight from")));
         // the controller reads the plant's state without the T1 route
-        let direct = TWO.replace(
-            "state = \"plant/state/rx\"",
-            "state = \"plant/state\"",
-        );
+        let direct = TWO.replace("state = \"plant/state/rx\"", "state = \"plant/state\"");
         assert_ne!(direct, TWO);
         let w = graph(&direct).unwrap().warnings();
         assert!(
-            w.iter().any(|w| w.contains("controller (host a) reads plant/state (state) straight from plant on host b")),
+            w.iter().any(|w| w.contains(
+                "controller (host a) reads plant/state (state) straight from plant on host b"
+            )),
             "{w:?}"
         );
     }
