@@ -41,6 +41,19 @@ fn assert_bridges_agree(dir: &std::path::Path, s: &serde_json::Value) {
     }
     let hosts = s["timing"]["hosts"].as_array().expect("timing.hosts");
     assert_eq!(hosts.len(), 2);
+    // one machine: b's clock is a's, so the estimate's interval holds 0
+    // (the bound is rigorous, whatever the path's asymmetry)
+    let b = hosts.iter().find(|h| h["host"] == "b").unwrap();
+    let (off, unc) = (
+        b["clock_offset_us"].as_f64().expect("b's clock measured"),
+        b["clock_uncertainty_us"].as_f64().unwrap(),
+    );
+    assert!(
+        off.abs() <= unc + 1e-3,
+        "offset {off} us ± {unc} us excludes 0"
+    );
+    assert!(unc > 0.0 && unc < 2_000.0, "{b}");
+    assert_eq!(s["timing"]["clock_warnings"], serde_json::json!([]));
     for h in hosts {
         let lat = &h["crossing_latency_us"];
         // stamp -> the other host's bridge: > 0, and far below the routes'
@@ -318,6 +331,8 @@ fn a_lost_host_stops_the_graph_and_leaves_nothing_on_either_host() {
 
 #[test]
 fn clean_sweeps_a_dead_runs_zenoh_rendezvous() {
+    // (a launcher starting meanwhile sweeps it too: one at a time)
+    let _l = graph_lock();
     // what a run killed before its cleanup leaves: a session file of a
     // process that is gone
     let id = "zsweep1";

@@ -7,6 +7,7 @@
 //! one-process simulator) drive. No clock is read and no file or socket is
 //! touched here: time comes in as an argument, messages come in as values.
 
+pub mod clock_sync;
 pub mod config;
 pub mod design;
 pub mod dynamics;

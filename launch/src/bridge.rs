@@ -60,6 +60,20 @@ const LINGER_NS: u64 = 2 * DRAIN_NS + 1_000_000_000;
 /// stamp + delay absorbs (see `lagnet::graph::hosts`).
 pub const WINDOW_NS: u64 = 1_000_000;
 
+/// The window of this bridge (ns): `LAGNET_BRIDGE_WINDOW_US` (0: woken
+/// by every message, each put on its own, the least latency and the most
+/// wake-ups), or [`WINDOW_NS`].
+fn window_ns() -> u64 {
+    std::env::var("LAGNET_BRIDGE_WINDOW_US")
+        .ok()
+        .and_then(|v| v.parse::<u64>().ok())
+        .map_or(WINDOW_NS, |us| us.saturating_mul(1000))
+}
+
+/// The bound the home bridge aims at for each host's clock offset (ns):
+/// exchanges go on until it is reached (or 400 of them, or 2 s).
+const CLOCK_TARGET_NS: f64 = 50_000.0;
+
 /// How long a bridge waits for the other hosts' bridges at start-up.
 const JOIN_TIMEOUT: Duration = Duration::from_secs(25);
 
@@ -85,8 +99,17 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
     let plan = g.bridge_plan(host);
     let limits = Limits::for_fan_out(g.max_fan_out());
     let speed = g.speed;
+    let window = window_ns();
     let name = process_name(host);
     let zbus = ZBus::open_sized(run, &name, limits).map_err(|e| e.to_string())?;
+    // The home host's clock is the run's; the others answer its exchanges
+    // (declared before our publishers, so it is there when they join).
+    let home = g.home_host().unwrap_or(host).to_string();
+    let _clock_server = if host != home {
+        Some(zbus.serve_clock(host).map_err(|e| e.to_string())?)
+    } else {
+        None
+    };
     // the local event-driven readers of each import
     let rings: Vec<Vec<Doorbell>> = plan
         .imports
@@ -135,7 +158,13 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
                 let subs = plan
                     .imports
                     .iter()
-                    .map(|k| zb.polled_subscriber(k))
+                    .map(|k| {
+                        if window > 0 {
+                            zb.polled_subscriber(k)
+                        } else {
+                            zb.subscriber(k)
+                        }
+                    })
                     .collect::<Result<Vec<_>, _>>()
                     .map_err(|e| e.to_string())?;
                 // our subscribers are declared: the exports may follow
@@ -176,7 +205,7 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
             let r = zb.with_reactor(&subs, &timer, |r| {
                 // the crossing's latency: from the sender's stamp (the
                 // shared clock) to here, in wall microseconds
-                pump(r, &timer, &subs, &mut pubs, stop, &mut flow, |i, bytes| {
+                pump(r, &timer, window, &subs, &mut pubs, stop, &mut flow, |i, bytes| {
                     if timed[i] {
                         if let Ok(env) = lagnet::msg::Envelope::decode(bytes) {
                             latency.push((clock.now() - env.stamp) / speed * 1e6);
@@ -202,14 +231,26 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
                 let subs = plan
                     .exports
                     .iter()
-                    .map(|k| bus.polled_subscriber(k))
+                    .map(|k| {
+                        if window > 0 {
+                            bus.polled_subscriber(k)
+                        } else {
+                            bus.subscriber(k)
+                        }
+                    })
                     .collect::<Result<Vec<_>, _>>()
                     .map_err(|e| e.to_string())?;
                 let _ = subs_rx.recv();
                 let pubs = plan
                     .exports
                     .iter()
-                    .map(|k| zb.batching_publisher(k))
+                    .map(|k| {
+                        if window > 0 {
+                            zb.batching_publisher(k)
+                        } else {
+                            zb.publisher(k)
+                        }
+                    })
                     .collect::<Result<Vec<_>, _>>()
                     .map_err(|e| e.to_string())?;
                 Ok((bus, subs, pubs))
@@ -230,7 +271,16 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
             }
             let timer = DeadlineTimer::new().expect("timerfd");
             let r = bus.with_reactor(&subs, &timer, |r| {
-                pump(r, &timer, &subs, &mut pubs, stop, &mut flow, |_, _| {})
+                pump(
+                    r,
+                    &timer,
+                    window,
+                    &subs,
+                    &mut pubs,
+                    stop,
+                    &mut flow,
+                    |_, _| {},
+                )
             });
             let counts = r.unwrap_or_else(|e| {
                 flow.error.get_or_insert(e.to_string());
@@ -250,6 +300,20 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
                 }
                 Err(_) => {
                     failed.get_or_insert("a bridge thread ended during start-up".to_string());
+                }
+            }
+        }
+        // joined: the home host measures every other host's clock
+        let mut clocks = serde_json::Map::new();
+        if failed.is_none() && host == home {
+            for h in g.hosts.iter().filter(|h| h.name != home) {
+                match zb.sync_clock(&h.name, CLOCK_TARGET_NS, 400, Duration::from_secs(2)) {
+                    Ok(e) => {
+                        clocks.insert(h.name.clone(), json!(e));
+                    }
+                    Err(e) => {
+                        failed.get_or_insert(e.to_string());
+                    }
                 }
             }
         }
@@ -285,9 +349,9 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
         stop.store(true, Ordering::Relaxed);
         let fin = inbound.join().unwrap_or_default();
         let fout = outbound.join().unwrap_or_default();
-        ((fin, exit, start), fout)
+        ((fin, exit, start, clocks), fout)
     });
-    let ((fin, exit, start), fout) = (flow_in, flow_out);
+    let ((fin, exit, start, clocks), fout) = (flow_in, flow_out);
     let (cpu_s, max_rss_kb) = lagnet_runtime::process_usage();
     let error = start
         .as_ref()
@@ -309,6 +373,9 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
         // periodic nodes' samples: the sender's own lateness, the other
         // bridge's window, zenoh and the network
         "crossing_latency_us": lagnet::stats::Percentiles::of(&fin.latency_us),
+        // the home bridge: each other host's clock minus ours (ns), with
+        // its bound (lagnet::clock_sync)
+        "clock": clocks,
         "error": error,
         "cpu_s": cpu_s,
         "max_rss_kb": max_rss_kb,
@@ -323,11 +390,14 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
 }
 
 /// Forward what each of `subs` queued to the publisher of the same index,
-/// once per [`WINDOW_NS`], until `stop` (and once more after it), showing
-/// each message to `seen` first. Returns the messages forwarded per key.
+/// once per `window` (ns; 0: at each wake-up by an arrival), until `stop`
+/// (and once more after it), showing each message to `seen` first.
+/// Returns the messages forwarded per key.
+#[allow(clippy::too_many_arguments)]
 fn pump<S: Subscriber, P: Publisher>(
     r: &mut dyn Reactor,
     timer: &DeadlineTimer,
+    window: u64,
     subs: &[S],
     pubs: &mut [P],
     stop: &AtomicBool,
@@ -337,7 +407,9 @@ fn pump<S: Subscriber, P: Publisher>(
     let mut counts = vec![0u64; subs.len()];
     loop {
         let last = stop.load(Ordering::Relaxed);
-        timer.arm_at(monotonic_ns() + WINDOW_NS);
+        if window > 0 {
+            timer.arm_at(monotonic_ns() + window);
+        }
         if let Ok(Wake::Ready) = r.wait(Duration::from_millis(20)) {
             flow.wakeups += 1;
         }
@@ -364,22 +436,25 @@ fn pump<S: Subscriber, P: Publisher>(
 /// The `timing.hosts` section of a run across hosts: per host, its
 /// endpoint and what its bridge forwarded (from `bridge-<host>.stats.json`).
 pub fn hosts_summary(g: &Graph, dir: &Path) -> serde_json::Value {
+    let read = |h: &str| -> serde_json::Value {
+        std::fs::read_to_string(dir.join(format!("{}.stats.json", process_name(h))))
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or_default()
+    };
+    let home_stats = read(g.home_host().unwrap_or(""));
     let hosts: Vec<serde_json::Value> = g
         .hosts
         .iter()
         .map(|h| {
-            let st: serde_json::Value = std::fs::read_to_string(
-                dir.join(format!("{}.stats.json", process_name(&h.name))),
-            )
-            .ok()
-            .and_then(|t| serde_json::from_str(&t).ok())
-            .unwrap_or_default();
+            let st = read(&h.name);
             let total = |k: &str| -> u64 {
                 st[k]
                     .as_object()
                     .map_or(0, |m| m.values().filter_map(|v| v.as_u64()).sum())
             };
             let lat = &st["crossing_latency_us"];
+            let clock = home_stats["clock"][&h.name].clone();
             json!({
                 "host": h.name,
                 "home": h.home,
@@ -389,8 +464,95 @@ pub fn hosts_summary(g: &Graph, dir: &Path) -> serde_json::Value {
                 "crossing_latency_us": { "p50": lat["p50"], "p99": lat["p99"], "max": lat["max"], "n": lat["n"] },
                 "cpu_s": st["cpu_s"],
                 "exit": st["exit"],
+                // this host's clock minus the home host's, and the bound
+                // on it (null for the home host itself)
+                "clock_offset_us": clock["offset_ns"].as_f64().map(|x| x * 1e-3),
+                "clock_uncertainty_us": clock["uncertainty_ns"].as_f64().map(|x| x * 1e-3),
+                "clock_exchanges": clock["exchanges"],
             })
         })
         .collect();
     json!(hosts)
+}
+
+/// Routes across hosts whose delay (in wall time) is shorter than what
+/// the clocks of their two ends are known to: their delay top-up cannot be
+/// trusted to that precision. `hosts` is [`hosts_summary`]'s.
+pub fn clock_warnings(g: &Graph, hosts: &serde_json::Value) -> Vec<String> {
+    let unc = |h: &str| -> f64 {
+        hosts
+            .as_array()
+            .into_iter()
+            .flatten()
+            .find(|x| x["host"] == h)
+            .and_then(|x| x["clock_uncertainty_us"].as_f64())
+            .unwrap_or(0.0)
+    };
+    let mut out = Vec::new();
+    for n in &g.nodes {
+        let Some(c) = n.kind.get::<lagnet::kinds::channel::ChannelSpec>() else {
+            continue;
+        };
+        let at = g.host_of(n);
+        for r in &c.routes {
+            let Some(p) = g
+                .nodes
+                .iter()
+                .find(|p| p.outputs().iter().any(|(_, k)| *k == r.from))
+            else {
+                continue;
+            };
+            let from = g.host_of(p);
+            if from == at || matches!(r.imp.delay, lagnet::net::DelayModel::Network) {
+                continue;
+            }
+            let bound_us = unc(from) + unc(at);
+            let delay_us = r.imp.delay.min_delay() / g.speed * 1e6;
+            if delay_us < bound_us {
+                out.push(format!(
+                    "route {} -> {} (host {from} to host {at}): its delay, {delay_us:.0} us of wall time at speed {}, is shorter than the hosts' clock uncertainty ({bound_us:.0} us): the delivered delay is only known to that",
+                    r.from, r.to, g.speed
+                ));
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn two_hosts(overrides: &[String]) -> Graph {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/graphs/mrrc_manipulator_two_hosts.toml"
+        );
+        let src = std::fs::read_to_string(path).unwrap();
+        Graph::from_toml(path, &src, overrides).unwrap()
+    }
+
+    #[test]
+    fn routes_shorter_than_the_clock_bound_are_warned_about() {
+        let hosts = json!([
+            { "host": "a", "clock_uncertainty_us": null },
+            { "host": "b", "clock_uncertainty_us": 120.0 },
+        ]);
+        // 0.5 s and 1 s at speed 10: 50 ms and 100 ms of wall time
+        assert!(clock_warnings(&two_hosts(&[]), &hosts).is_empty());
+        // 1 ms at speed 10 = 100 us < 120 us: only the crossing routes
+        let g = two_hosts(&[
+            "net_b.routes.0.delay=0.001".to_string(),
+            "net.routes.0.delay=0.001".to_string(),
+        ]);
+        let w = clock_warnings(&g, &hosts);
+        assert_eq!(w.len(), 2, "{w:?}");
+        assert!(w[0].contains("100 us") && w[0].contains("120 us"), "{w:?}");
+        // a network route injects nothing: nothing to top up
+        let g = two_hosts(&[
+            "net_b.routes.0.delay=\"network\"".to_string(),
+            "net.routes.0.delay=0.001".to_string(),
+        ]);
+        assert_eq!(clock_warnings(&g, &hosts).len(), 1);
+    }
 }

@@ -232,7 +232,13 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         })
         .collect();
     if !g.hosts.is_empty() {
-        timing["hosts"] = crate::bridge::hosts_summary(&g, &dir);
+        let hosts = crate::bridge::hosts_summary(&g, &dir);
+        let warn = crate::bridge::clock_warnings(&g, &hosts);
+        for w in &warn {
+            eprintln!("lagnet: warning: {w}");
+        }
+        timing["clock_warnings"] = json!(warn);
+        timing["hosts"] = hosts;
     }
     timing["startup_s"] = json!(startup_s);
     timing["processes"] = json!(procs.len());

@@ -709,8 +709,12 @@ fn print_body(s: &Value, dir: &Path) {
             t["dropped"], t["malformed"], t["refused"]
         );
         for h in t["hosts"].as_array().into_iter().flatten() {
+            let clock = match h["clock_offset_us"].as_f64() {
+                Some(o) => format!(", clock {o:+.1} us ± {}", us(&h["clock_uncertainty_us"])),
+                None => String::new(),
+            };
             println!(
-                "  host {:6} {}: bridge out {} in {} messages, crossing latency p50 {} p99 {}, cpu {:.2} s",
+                "  host {:6} {}: bridge out {} in {} messages, crossing latency p50 {} p99 {}, cpu {:.2} s{clock}",
                 h["host"].as_str().unwrap_or(""),
                 h["endpoint"].as_str().unwrap_or(""),
                 h["exported"],

@@ -78,12 +78,14 @@ pub fn parse_impairments(s: &Reader, read: &FileReader) -> Result<Impairments, C
                     .map_err(|(line, m)| d.error("file", format!("{file}:{line}: {m}")))?;
                 DelayModel::Trace { file, points }
             }
-            other => return Err(d.error(
-                "model",
-                format!(
+            other => {
+                return Err(d.error(
+                    "model",
+                    format!(
                     "unknown delay model \"{other}\" (known: constant, sine, walk, trace, network)"
                 ),
-            )),
+                ))
+            }
         };
         d.finish()?;
         m

@@ -265,6 +265,18 @@ pub fn reactor_wakes_on_arrival_and_deadline<T: Transport>() {
                 got.extend(decode_all(&subs[0]));
             }
             assert_eq!(got, vec![env(0, 1.0)]);
+            // A wake-up for another reason (seen once on a loaded CI
+            // machine) can come after the sample is in the queue and
+            // before its notification is: the drain then takes the sample,
+            // and the arrival's own wake-up, which names the subscriber
+            // with nothing left to read, comes next.
+            if !named {
+                let t = Instant::now();
+                while !named && t.elapsed() < Duration::from_secs(2) {
+                    assert_eq!(r.wait(Duration::from_secs(2)).unwrap(), Wake::Ready);
+                    named |= r.ready() == [0];
+                }
+            }
             assert!(named, "the wake-up did not name the subscriber");
             assert!(
                 t0.elapsed() < Duration::from_secs(5),

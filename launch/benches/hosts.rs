@@ -1,0 +1,317 @@
+//! Round trip across two hosts on this machine through lagnet's bridges,
+//! against a bare zenoh ping-pong between the same two processes, measured
+//! in the same run in alternating blocks (prints figures; not a test).
+//!
+//! - lagnet: this process stands for the controller on host a (home
+//!   domain): it publishes a wave envelope on `controller/wave` over
+//!   iceoryx2; bridge a puts it on zenoh, bridge b publishes it in host b's
+//!   iceoryx2 domain, where the echo process (standing for the plant) is
+//!   woken, decodes it and publishes a state envelope with the same
+//!   sequence number on `plant/state`, which comes back the same way. The
+//!   keys, bridges and plans are those of
+//!   `launch/graphs/mrrc_manipulator_two_hosts.toml` (its nodes are not
+//!   started: this process and the echo take their places).
+//! - bare: a payload of the same size, put by this process and put back by
+//!   the echo process's subscriber callback, both sessions peer-to-peer
+//!   over TCP loopback, `Block` and `express`.
+//!
+//! For each bridge window (the default 1 ms, and 0: woken by every
+//! message), at 1 kHz and at 40 Hz. `cargo build --release --workspace &&
+//! cargo bench -p lagnet-launch --bench hosts`.
+
+mod common;
+
+use lagnet::graph::Graph;
+use lagnet::msg::{Body, Envelope};
+use lagnet::stats::Percentiles;
+use lagnet_transport::{Bus, DeadlineTimer, Limits, Publisher, Subscriber, Transport, Wake};
+use std::io::{BufRead, Write};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+const ECHO: &str = "LAGNET_HBENCH_ECHO";
+
+fn wave(seq: u64) -> Envelope {
+    Envelope::new(
+        seq,
+        "controller",
+        seq as f64 * 1e-3,
+        Body::Wave {
+            w: vec![0.5, 0.6],
+            b: vec![0.3],
+            q_hat: vec![],
+            e: 1.0,
+        },
+    )
+}
+
+fn state(seq: u64) -> Envelope {
+    Envelope::new(
+        seq,
+        "plant",
+        seq as f64 * 1e-3,
+        Body::State {
+            q: vec![0.1, 0.2],
+            qd: vec![0.3, 0.4],
+            w: vec![0.5, 0.6],
+            b: vec![0.3],
+            f: vec![0.0, 0.0],
+            e: 1.0,
+            line: vec![0.0; 4],
+        },
+    )
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn bare_config(listen: &str, connect: &[String]) -> zenoh::Config {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"peer\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    c.insert_json5("scouting/gossip/enabled", "false").unwrap();
+    c.insert_json5("listen/endpoints", &format!("[\"{listen}\"]"))
+        .unwrap();
+    let list: Vec<String> = connect.iter().map(|e| format!("\"{e}\"")).collect();
+    c.insert_json5("connect/endpoints", &format!("[{}]", list.join(",")))
+        .unwrap();
+    c
+}
+
+/// The echo process, in host b's domain: lagnet echo in a reactor loop,
+/// bare echo in zenoh's callback, until killed.
+fn echo(spec: &str) {
+    let mut it = spec.split('|');
+    let (bare_endpoint, run, fan_out) = (
+        it.next().unwrap(),
+        it.next().unwrap(),
+        it.next().unwrap().parse::<usize>().unwrap(),
+    );
+    let bare = zenoh::open(bare_config(
+        &format!("tcp/127.0.0.1:{}", free_port()),
+        &[bare_endpoint.to_string()],
+    ))
+    .wait()
+    .unwrap();
+    let pong = bare
+        .declare_publisher("bench/pong")
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .express(true)
+        .wait()
+        .unwrap();
+    let _ping = bare
+        .declare_subscriber("bench/ping")
+        .callback(move |s| pong.put(s.payload().clone()).wait().unwrap())
+        .wait()
+        .unwrap();
+    // the run's limits, as the bridges open the services with
+    let bus = Bus::open_sized(run, "echo", Limits::for_fan_out(fan_out)).unwrap();
+    let mut out = bus.publisher("plant/state").unwrap();
+    let subs = [bus.subscriber("controller/wave").unwrap()];
+    let timer = DeadlineTimer::new().unwrap();
+    bus.with_reactor(&subs, &timer, |r| loop {
+        if let Ok(Wake::Ready) = r.wait(Duration::from_secs(1)) {
+            let mut seqs = Vec::new();
+            subs[0]
+                .drain(&mut |b| seqs.push(Envelope::decode(b).unwrap().seq))
+                .unwrap();
+            for s in seqs {
+                out.send(&state(s)).unwrap();
+            }
+        }
+    })
+    .unwrap();
+}
+
+/// The two hosts' bridges of run `run`, started and past START.
+fn bridges(
+    resolved: &std::path::Path,
+    run: &str,
+    dir: &std::path::Path,
+    window_us: u64,
+) -> Vec<Child> {
+    let (ea, eb) = (
+        format!("tcp/127.0.0.1:{}", free_port()),
+        format!("tcp/127.0.0.1:{}", free_port()),
+    );
+    let mut kids: Vec<Child> = [("a", &ea, &eb), ("b", &eb, &ea)]
+        .iter()
+        .map(|(h, own, other)| {
+            let mut c = Command::new(common::lagnet());
+            c.args(["bridge-node", "--graph"])
+                .arg(resolved)
+                .args(["--run", run, "--out"])
+                .arg(dir)
+                .args(["--host", h])
+                .env("LAGNET_ZENOH_LISTEN", own)
+                .env("LAGNET_ZENOH_CONNECT", other)
+                .env("LAGNET_BRIDGE_WINDOW_US", window_us.to_string())
+                .stdin(Stdio::piped())
+                .stdout(Stdio::piped())
+                .stderr(Stdio::null());
+            if *h == "b" {
+                c.env(lagnet_transport::DOMAIN_ENV, "b");
+            }
+            c.spawn().expect("lagnet bridge-node")
+        })
+        .collect();
+    for k in &mut kids {
+        let mut line = String::new();
+        std::io::BufReader::new(k.stdout.as_mut().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        assert_eq!(line.trim(), "READY", "a bridge did not start");
+    }
+    let epoch = lagnet_transport::monotonic_ns() + 50_000_000;
+    for k in &mut kids {
+        writeln!(k.stdin.as_mut().unwrap(), "START {epoch}").unwrap();
+    }
+    std::thread::sleep(Duration::from_millis(100));
+    kids
+}
+
+fn main() {
+    if let Ok(spec) = std::env::var(ECHO) {
+        echo(&spec);
+        return;
+    }
+    common::require_build();
+    let pid = std::process::id();
+    let dir = std::env::temp_dir().join(format!("lagnet-hbench-{pid}"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = common::root().join("launch/graphs/mrrc_manipulator_two_hosts.toml");
+    let src = std::fs::read_to_string(&path).unwrap();
+    // long enough that the bridges outlive the measurement
+    let g = Graph::from_toml(
+        path.to_str().unwrap(),
+        &src,
+        &["scenario.duration=100000".to_string()],
+    )
+    .unwrap();
+    let resolved = dir.join("graph.resolved.json");
+    std::fs::write(&resolved, serde_json::to_string(&g).unwrap()).unwrap();
+
+    let bare_endpoint = format!("tcp/127.0.0.1:{}", free_port());
+    let bare = zenoh::open(bare_config(&bare_endpoint, &[]))
+        .wait()
+        .unwrap();
+    let (tx, rx) = std::sync::mpsc::channel::<Instant>();
+    let _pong = bare
+        .declare_subscriber("bench/pong")
+        .callback(move |_| {
+            let _ = tx.send(Instant::now());
+        })
+        .wait()
+        .unwrap();
+    let ping = bare
+        .declare_publisher("bench/ping")
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .express(true)
+        .wait()
+        .unwrap();
+    let payload = state(0).encode();
+
+    println!("round trip across two hosts on this machine (us): lagnet = controller -> bridge a -> zenoh -> bridge b -> plant and back; bare = a zenoh ping-pong between the same processes");
+    for window_us in [1000u64, 0] {
+        let run = format!("hbench{pid}w{window_us}");
+        let mut kids = bridges(&resolved, &run, &dir, window_us);
+        let mut echo = Command::new(std::env::current_exe().unwrap())
+            .env(ECHO, format!("{bare_endpoint}|{run}|{}", g.max_fan_out()))
+            .env(lagnet_transport::DOMAIN_ENV, "b")
+            .spawn()
+            .unwrap();
+        let bus = Bus::open_sized(&run, "pinger", Limits::for_fan_out(g.max_fan_out())).unwrap();
+        let mut out = bus.publisher("controller/wave").unwrap();
+        let subs = [bus.subscriber("plant/state").unwrap()];
+        let timer = DeadlineTimer::new().unwrap();
+        let mut lagnet_rtt = |seq: u64| -> Option<f64> {
+            let t = Instant::now();
+            out.send(&wave(seq)).unwrap();
+            let mut back = false;
+            bus.with_reactor(&subs, &timer, |r| {
+                while !back && t.elapsed() < Duration::from_millis(200) {
+                    let _ = r.wait(Duration::from_millis(200));
+                    subs[0]
+                        .drain(&mut |b| back |= Envelope::decode(b).is_ok_and(|e| e.seq == seq))
+                        .unwrap();
+                }
+            })
+            .unwrap();
+            back.then(|| t.elapsed().as_secs_f64() * 1e6)
+        };
+        // both paths joined
+        let t0 = Instant::now();
+        while lagnet_rtt(u64::MAX).is_none() {
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "the lagnet echo never answered"
+            );
+        }
+        loop {
+            ping.put(payload.clone()).wait().unwrap();
+            if rx.recv_timeout(Duration::from_millis(20)).is_ok() {
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(20),
+                "the bare echo never answered"
+            );
+        }
+        for (rate, period, per_block) in [("1 kHz", 1e-3, 1500usize), ("40 Hz", 0.025, 100)] {
+            let (mut bare_v, mut lag_v) = (Vec::new(), Vec::new());
+            let mut lost = (0, 0);
+            let mut seq = 0u64;
+            for _block in 0..2 {
+                for lagnet in [false, true] {
+                    let start = Instant::now();
+                    for k in 0..per_block {
+                        let due = start + Duration::from_secs_f64(period * k as f64);
+                        if let Some(d) = due.checked_duration_since(Instant::now()) {
+                            std::thread::sleep(d);
+                        }
+                        if lagnet {
+                            seq += 1;
+                            match lagnet_rtt(seq) {
+                                Some(us) => lag_v.push(us),
+                                None => lost.1 += 1,
+                            }
+                        } else {
+                            while rx.try_recv().is_ok() {}
+                            let t = Instant::now();
+                            ping.put(payload.clone()).wait().unwrap();
+                            match rx.recv_timeout(Duration::from_millis(200)) {
+                                Ok(at) => bare_v.push((at - t).as_secs_f64() * 1e6),
+                                Err(_) => lost.0 += 1,
+                            }
+                        }
+                    }
+                }
+            }
+            let (b, l) = (Percentiles::of(&bare_v), Percentiles::of(&lag_v));
+            println!(
+                "  window {window_us:4} us, {rate}: bare zenoh p50 {:.1} p99 {:.1} (n {}, lost {}) | lagnet p50 {:.1} p99 {:.1} (n {}, lost {}) | ratio p50 {:.2} p99 {:.2}",
+                b.p50, b.p99, b.n, lost.0, l.p50, l.p99, l.n, lost.1,
+                l.p50 / b.p50, l.p99 / b.p99
+            );
+        }
+        let _ = echo.kill();
+        let _ = echo.wait();
+        for k in &mut kids {
+            drop(k.stdin.take()); // EOF: the bridge stops
+        }
+        for mut k in kids {
+            let _ = k.wait();
+        }
+        drop(bus);
+        let _ = lagnet_transport::cleanup_run(&run);
+        let _ = <lagnet_transport_zenoh::ZBus as Transport>::cleanup(&run);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
