@@ -303,6 +303,14 @@ fn a_lost_host_stops_the_graph_and_leaves_nothing_on_either_host() {
             .first()
             .copied()
     });
+    // `lagnet top` on the home host sees host b's nodes too (their status
+    // keys come over the bridges)
+    let top = wait_for("host b's nodes in top", Duration::from_secs(10), || {
+        let out = run(&["top", "--run", run_id, "--count", "1", "--plain"]);
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        (text.contains("net_b") && text.contains("plant")).then_some(text)
+    });
+    assert!(top.contains("controller"), "{top}");
     // the bridges accept only this run's peers: the run's secret is in
     // their environment and in a file only its owner reads
     let environ = std::fs::read(format!("/proc/{bridge}/environ")).unwrap();

@@ -16,12 +16,15 @@
 //! on their own bus. Its cost is two more shared-memory hops per crossing,
 //! measured by `cargo bench -p lagnet-launch --bench hosts`.
 //!
-//! Two threads, each with its own iceoryx2 node: *out* sleeps in a WaitSet
-//! over the exports and puts what arrives; *in* sleeps on the zenoh
-//! session's eventfd and publishes what arrives. It is ready when every
-//! import has a publisher on the zenoh side (the other bridges declared
-//! their subscribers before their publishers, so by then they also know
-//! ours), and it stops when the launcher says so, after the taps.
+//! Two threads, each with its own iceoryx2 node: *out* reads the exports
+//! (iceoryx2) and puts them on zenoh, *in* reads the imports (zenoh) and
+//! publishes them on iceoryx2, both once per window ([`WINDOW_NS`]; with
+//! `LAGNET_BRIDGE_WINDOW_US=0`, woken by each arrival instead). It is
+//! ready when every import has a publisher on the zenoh side (the other
+//! bridges declared their subscribers before their publishers, so by then
+//! they also know ours) and, on the home host, once every other host's
+//! clock offset is measured; it stops when the launcher says so, after
+//! the taps.
 
 use lagnet::graph::Graph;
 use lagnet_runtime::{handshake, install_signal_handlers, stop_requested, Clock, DRAIN_NS};

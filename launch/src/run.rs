@@ -115,6 +115,14 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     if !a.no_record {
         processes.push((RECORDER.into(), keys.len()));
     }
+    // a bridge per host: one port per key it carries
+    for h in &g.hosts {
+        let plan = g.bridge_plan(&h.name);
+        processes.push((
+            crate::bridge::process_name(&h.name),
+            plan.exports.len() + plan.imports.len(),
+        ));
+    }
     if let Some(addr) = &a.live {
         // the live view's address is usable: refused before anything starts
         let (host, port) = lagnet_live::parse_addr(addr)?;
