@@ -332,14 +332,8 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
                 let end_ns = clock.deadline_ns(g.duration) + LINGER_NS;
                 let parent = unsafe { libc::getppid() };
                 loop {
-                    if stop_requested() {
-                        break "signal";
-                    }
-                    if unsafe { libc::getppid() } != parent {
-                        break "launcher-gone";
-                    }
-                    if monotonic_ns() >= end_ns {
-                        break "duration";
+                    if let Some(why) = crate::recorder::stop_reason(parent, end_ns) {
+                        break why;
                     }
                     std::thread::sleep(Duration::from_millis(10));
                 }

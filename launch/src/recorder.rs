@@ -85,6 +85,21 @@ pub fn record_node(graph: &Path, run: &str, out: &Path) -> Result<u8, String> {
     )
 }
 
+/// Why an internal process of the run (a tap, a bridge) stops now, if it
+/// does: a signal or the launcher's STOP, the launcher gone (`parent` is
+/// no longer our parent), or the wall deadline `end_ns` passed.
+pub fn stop_reason(parent: i32, end_ns: u64) -> Option<&'static str> {
+    if stop_requested() {
+        Some("signal")
+    } else if unsafe { libc::getppid() } != parent {
+        Some("launcher-gone")
+    } else if monotonic_ns() >= end_ns {
+        Some("duration")
+    } else {
+        None
+    }
+}
+
 /// The process name of the recorder and of the live view.
 pub const RECORDER: &str = "recorder";
 pub const LIVE: &str = "live";
@@ -175,14 +190,8 @@ pub fn tap_node(
     };
     let exit = bus
         .with_reactor(&subs, &timer, |r| loop {
-            if stop_requested() {
-                break "signal";
-            }
-            if unsafe { libc::getppid() } != parent {
-                break "launcher-gone";
-            }
-            if monotonic_ns() >= end_ns {
-                break "duration";
+            if let Some(why) = stop_reason(parent, end_ns) {
+                break why;
             }
             // Polled every 10 ms (wall): no publisher has to wake the tap,
             // and 10 ms of the fastest topic (1 kHz) is far within its queue.

@@ -266,6 +266,7 @@ pub fn direct_crossings(nodes: &[NodeSpec], hosts: &[HostSpec]) -> Vec<String> {
     if hosts.is_empty() {
         return out;
     }
+    let made = super::producers(nodes);
     // (a channel reading across hosts is what absorbs the hop: its route
     // delivers at stamp + delay)
     for n in nodes
@@ -273,9 +274,9 @@ pub fn direct_crossings(nodes: &[NodeSpec], hosts: &[HostSpec]) -> Vec<String> {
         .filter(|n| n.kind.get::<ChannelSpec>().is_none())
     {
         for (port, key) in n.input_keys() {
-            let Some(p) = nodes
-                .iter()
-                .find(|p| p.outputs().iter().any(|(_, k)| *k == key))
+            let Some(p) = made
+                .get(&key)
+                .and_then(|name| nodes.iter().find(|p| p.name == *name))
             else {
                 continue;
             };
