@@ -1,9 +1,12 @@
 //! Graphs across two hosts on one machine (`[hosts]`): each host with its
-//! own iceoryx2 domain, the crossing keys carried by the hosts' bridges
-//! over zenoh. The results must be those of the same graph on one host:
-//! the hosts share this machine's clock (no offset to estimate), so the
-//! tolerance is the one-host run's against `sim` (a sample applied one
-//! period late on a loaded machine moves q by well under 1e-3 rad).
+//! own iceoryx2 domain and its own agent (started by the launcher, or on
+//! its own as on another machine), the crossing keys carried by the
+//! hosts' bridges over zenoh. The results must be those of the same graph
+//! on one host: once each host's processes run on the shared epoch (an
+//! agent's clock offset is measured to tens of us, a small fraction of the
+//! 1 ms tick at speed 10) the tolerance is the one-host run's against
+//! `sim` (a sample applied one period late on a loaded machine moves q by
+//! well under 1e-3 rad).
 
 use lagnet_tests::*;
 use std::f64::consts::PI;
@@ -17,8 +20,9 @@ fn zenoh_dir(run: &str) -> std::path::PathBuf {
     std::path::Path::new("/tmp/lagnet-zenoh").join(run)
 }
 
-/// Two hosts' bridges agree: what b exported per key, a imported.
-fn assert_bridges_agree(dir: &std::path::Path, s: &serde_json::Value) {
+/// Two hosts' bridges agree: what b exported per key, a imported; b's
+/// clock offset was measured as `offset_us` (0 on this machine's clock).
+fn assert_bridges_agree(dir: &std::path::Path, s: &serde_json::Value, offset_us: f64) {
     let read = |h: &str| -> serde_json::Value {
         serde_json::from_str(
             &std::fs::read_to_string(dir.join(format!("bridge-{h}.stats.json"))).unwrap(),
@@ -41,16 +45,17 @@ fn assert_bridges_agree(dir: &std::path::Path, s: &serde_json::Value) {
     }
     let hosts = s["timing"]["hosts"].as_array().expect("timing.hosts");
     assert_eq!(hosts.len(), 2);
-    // one machine: b's clock is a's, so the estimate's interval holds 0
-    // (the bound is rigorous, whatever the path's asymmetry)
+    // one machine: b's clock is a's (plus the offset its agent was given),
+    // so the estimate's interval holds it (the bound is rigorous, whatever
+    // the path's asymmetry)
     let b = hosts.iter().find(|h| h["host"] == "b").unwrap();
     let (off, unc) = (
         b["clock_offset_us"].as_f64().expect("b's clock measured"),
         b["clock_uncertainty_us"].as_f64().unwrap(),
     );
     assert!(
-        off.abs() <= unc + 1e-3,
-        "offset {off} us ± {unc} us excludes 0"
+        (off - offset_us).abs() <= unc + 1e-3,
+        "offset {off} us ± {unc} us excludes {offset_us} us"
     );
     assert!(unc > 0.0 && unc < 2_000.0, "{b}");
     assert_eq!(s["timing"]["clock_warnings"], serde_json::json!([]));
@@ -119,7 +124,7 @@ fn manipulator_with_the_plant_on_another_host_matches_one_host() {
     for n in s["nodes"].as_array().unwrap() {
         assert_eq!(n["exit_status"], "exit code 0", "{n}");
     }
-    assert_bridges_agree(&dir, &s);
+    assert_bridges_agree(&dir, &s, 0.0);
     let t = &s["timing"];
     assert_eq!(t["dropped"], 0, "{t}");
     // the recording on the home host holds the other host's keys too
@@ -169,7 +174,7 @@ fn teleoperator_with_the_slave_on_another_host_matches_one_host() {
     assert!(out.status.success(), "lagnet run failed");
     let s = summary(&dir);
     assert_eq!(s["status"], "ok");
-    assert_bridges_agree(&dir, &s);
+    assert_bridges_agree(&dir, &s, 0.0);
     assert_clean(&run_id_of(&s));
     let sdir = scratch("two-hosts-teleop-sim");
     let out = run(&[
@@ -469,7 +474,7 @@ fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
     assert!(out.status.success(), "lagnet run failed");
     let s = summary(&dir);
     assert_eq!(s["status"], "ok");
-    assert_bridges_agree(&dir, &s);
+    assert_bridges_agree(&dir, &s, 0.0);
     let read = |h: &str| -> serde_json::Value {
         serde_json::from_str(
             &std::fs::read_to_string(dir.join(format!("bridge-{h}.stats.json"))).unwrap(),
@@ -496,6 +501,344 @@ fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
     ]);
     assert!(out.status.success());
     assert_plant_follows(&dir, &sdir);
+    drop(pair);
+    let _ = std::fs::remove_file(&file);
+}
+
+/// A free TCP port on loopback (free when asked).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind(("127.0.0.1", 0))
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// `lagnet agent --listen` started on its own, as on another machine:
+/// its clock `offset_ns` ahead of this one's (`LAGNET_CLOCK_OFFSET_NS`
+/// reaches it and every process it starts), its own work directory, a
+/// secret shared with the launcher. Stopped (SIGTERM) and its directories
+/// removed on drop.
+struct Agent {
+    child: std::process::Child,
+    port: u16,
+    secret: std::path::PathBuf,
+    work: std::path::PathBuf,
+    log: std::path::PathBuf,
+}
+
+impl Agent {
+    fn start(name: &str, offset_ns: u64) -> Agent {
+        use std::os::unix::fs::PermissionsExt;
+        let base = scratch(name);
+        std::fs::create_dir_all(&base).unwrap();
+        let secret = base.join("agent-secret");
+        std::fs::write(
+            &secret,
+            format!("lagnet-test-secret-{}\n", std::process::id()),
+        )
+        .unwrap();
+        std::fs::set_permissions(&secret, std::fs::Permissions::from_mode(0o600)).unwrap();
+        let work = base.join("work");
+        let log = base.join("agent.log");
+        let port = free_port();
+        let child = lagnet()
+            .args([
+                "agent",
+                "--listen",
+                &format!("tcp/127.0.0.1:{port}"),
+                "--secret-file",
+                secret.to_str().unwrap(),
+                "--work-dir",
+                work.to_str().unwrap(),
+            ])
+            .env(lagnet_transport::CLOCK_OFFSET_ENV, offset_ns.to_string())
+            .stdout(std::process::Stdio::null())
+            .stderr(std::fs::File::create(&log).unwrap())
+            .spawn()
+            .expect("spawn lagnet agent");
+        wait_for("the agent to listen", Duration::from_secs(10), || {
+            std::fs::read_to_string(&log)
+                .unwrap_or_default()
+                .contains("listening on")
+                .then_some(())
+        });
+        Agent {
+            child,
+            port,
+            secret,
+            work,
+            log,
+        }
+    }
+
+    /// The two-host manipulator with host b served by this agent.
+    fn graph(&self, dir: &std::path::Path) -> std::path::PathBuf {
+        let src = std::fs::read_to_string(graph("mrrc_manipulator_two_hosts.toml")).unwrap();
+        let src = src.replacen(
+            "[hosts.b]\nendpoint = \"tcp/127.0.0.1:0\"",
+            &format!(
+                "[hosts.b]\nendpoint = \"tcp/127.0.0.1:{}\"\nagent = \"tcp/127.0.0.1:{}\"",
+                free_port(),
+                self.port
+            ),
+            1,
+        );
+        assert!(src.contains("agent = "), "graph not rewritten");
+        let file = dir.with_extension("toml");
+        std::fs::write(&file, src).unwrap();
+        file
+    }
+
+    fn alive(&mut self) -> bool {
+        self.child.try_wait().unwrap().is_none()
+    }
+}
+
+impl Drop for Agent {
+    fn drop(&mut self) {
+        // SAFETY: signalling the agent this test started.
+        unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        let _ = self.child.wait();
+        eprintln!(
+            "--- agent log\n{}",
+            std::fs::read_to_string(&self.log).unwrap_or_default()
+        );
+        let _ = std::fs::remove_dir_all(self.secret.parent().unwrap());
+    }
+}
+
+#[test]
+fn an_agent_on_another_machine_with_its_own_clock_runs_host_b() {
+    let _l = graph_lock();
+    // b's clock 7 s ahead: without the epoch translated by the measured
+    // offset, b's processes would start 7 s (70 simulated s) out of step
+    let offset_ns = 7_000_000_000u64;
+    let mut agent = Agent::start("agent-remote", offset_ns);
+    let dir = scratch("agent-remote-run");
+    let file = agent.graph(&dir);
+    let out = run(&[
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+        "--duration",
+        "30",
+        "--force",
+        "--agent-secret",
+        agent.secret.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "lagnet run failed");
+    let s = summary(&dir);
+    assert_eq!(s["status"], "ok");
+    assert_bridges_agree(&dir, &s, offset_ns as f64 * 1e-3);
+    let b = s["timing"]["hosts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|h| h["host"] == "b")
+        .unwrap()
+        .clone();
+    assert_eq!(b["agent"]["end"], "done", "{b}");
+    assert!(
+        b["agent"]["started_by"]
+            .as_str()
+            .unwrap()
+            .contains("itself"),
+        "{b}"
+    );
+    // what b's processes wrote came back into the launcher's directory,
+    // and the agent's copy is gone
+    for f in [
+        "plant.log",
+        "plant.stats.json",
+        "plant.state.csv",
+        "net_b.stats.json",
+        "bridge-b.stats.json",
+    ] {
+        assert!(dir.join(f).exists(), "{f} not brought back");
+    }
+    let left: Vec<_> = std::fs::read_dir(&agent.work).unwrap().flatten().collect();
+    assert!(left.is_empty(), "the agent kept {left:?}");
+    let run_id = run_id_of(&s);
+    assert_clean(&run_id);
+    let sdir = scratch("agent-remote-sim");
+    let out = run(&[
+        "sim",
+        &graph("mrrc_manipulator.toml"),
+        "--out",
+        sdir.to_str().unwrap(),
+        "--duration",
+        "30",
+    ]);
+    assert!(out.status.success());
+    assert_plant_follows(&dir, &sdir);
+
+    // a launcher without the secret is refused before anything starts;
+    // the agent goes on serving
+    let wrong = dir.with_extension("wrong-secret");
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::write(&wrong, "not-the-agents-secret-at-all").unwrap();
+        std::fs::set_permissions(&wrong, std::fs::Permissions::from_mode(0o600)).unwrap();
+    }
+    let dir2 = scratch("agent-remote-refused");
+    let out = run(&[
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        dir2.to_str().unwrap(),
+        "--duration",
+        "5",
+        "--force",
+        "--agent-secret",
+        wrong.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    let s2 = summary(&dir2);
+    let status = s2["status"].as_str().unwrap();
+    assert!(
+        status.contains("host b") && status.contains("wrong secret"),
+        "{status}"
+    );
+    assert_clean(&run_id_of(&s2));
+    assert!(agent.alive(), "the agent stopped after refusing a launcher");
+    let _ = std::fs::remove_file(&wrong);
+    let _ = std::fs::remove_file(&file);
+}
+
+#[test]
+fn a_lost_agent_stops_the_graph_and_leaves_nothing_behind() {
+    let _l = graph_lock();
+    let mut agent = Agent::start("agent-lost", 0);
+    let dir = scratch("agent-lost-run");
+    let file = agent.graph(&dir);
+    let run_id = "agentlost1";
+    let mut c = lagnet();
+    c.args([
+        "run",
+        file.to_str().unwrap(),
+        "--quiet",
+        "--run-id",
+        run_id,
+        "--out",
+        dir.to_str().unwrap(),
+        "--force",
+        "--agent-secret",
+        agent.secret.to_str().unwrap(),
+    ]);
+    c.stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    let child = c.spawn().expect("spawn");
+    // past the start: b's plant writes rows in the agent's directory
+    let b_dir = agent.work.join(format!("{run_id}+b"));
+    wait_for("the run to start", Duration::from_secs(30), || {
+        b_dir.join("plant.state.csv").exists().then_some(())
+    });
+    std::thread::sleep(Duration::from_millis(500));
+    // SAFETY: killing the agent this test started.
+    unsafe { libc::kill(agent.child.id() as i32, libc::SIGKILL) };
+    let (code, err) = finish(child);
+    assert_eq!(code, 1, "{err}");
+    assert!(!agent.alive());
+    let s = summary(&dir);
+    let status = s["status"].as_str().unwrap();
+    assert!(
+        status.contains("host b") && status.contains("lost"),
+        "{status}"
+    );
+    // b's processes died with their agent (their parent-death signal);
+    // the shared memory of both hosts' domains is gone
+    assert_clean(run_id);
+    assert!(!zenoh_dir(run_id).exists(), "zenoh rendezvous left");
+    // what b's processes wrote stays where they wrote it, for a look
+    assert!(b_dir.join("plant.log").exists());
+}
+
+#[test]
+fn killing_a_hosts_whole_namespace_stops_the_graph() {
+    let _l = graph_lock();
+    let pair = match VethPair::new() {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("skipped: cannot make network namespaces here ({e})");
+            return;
+        }
+    };
+    let a_port = std::net::TcpListener::bind((pair.a_ip.as_str(), 0))
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let src = std::fs::read_to_string(graph("mrrc_manipulator_two_hosts.toml")).unwrap();
+    let src = src
+        .replacen(
+            "[hosts.a]\nhome = true\nendpoint = \"tcp/127.0.0.1:0\"",
+            &format!(
+                "[hosts.a]\nhome = true\nendpoint = \"tcp/{}:{a_port}\"",
+                pair.a_ip
+            ),
+            1,
+        )
+        .replacen(
+            "[hosts.b]\nendpoint = \"tcp/127.0.0.1:0\"",
+            &format!(
+                "[hosts.b]\nendpoint = \"tcp/{}:17448\"\nnetns = \"{}\"",
+                pair.b_ip, pair.ns
+            ),
+            1,
+        );
+    let dir = scratch("netns-kill");
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.with_extension("toml");
+    std::fs::write(&file, src).unwrap();
+    let run_id = "nskill1";
+    let mut c = lagnet();
+    c.args([
+        "run",
+        file.to_str().unwrap(),
+        "--quiet",
+        "--run-id",
+        run_id,
+        "--out",
+        dir.to_str().unwrap(),
+        "--force",
+    ]);
+    c.stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    let child = c.spawn().expect("spawn");
+    wait_running(&dir);
+    // every process in b's namespace: its agent, its nodes, its bridge
+    let pids = String::from_utf8(
+        std::process::Command::new("ip")
+            .args(["netns", "pids", &pair.ns])
+            .output()
+            .unwrap()
+            .stdout,
+    )
+    .unwrap();
+    let pids: Vec<i32> = pids
+        .split_whitespace()
+        .filter_map(|p| p.parse().ok())
+        .collect();
+    assert!(pids.len() >= 4, "agent, plant, net_b, bridge-b: {pids:?}");
+    for p in &pids {
+        // SAFETY: processes of this test's run, in its own namespace.
+        unsafe { libc::kill(*p, libc::SIGKILL) };
+    }
+    let (code, err) = finish(child);
+    assert_eq!(code, 1, "{err}");
+    let s = summary(&dir);
+    let status = s["status"].as_str().unwrap();
+    // the agent's end or one of its processes' is seen first
+    assert!(
+        ["host b", "plant", "net_b", "bridge-b"]
+            .iter()
+            .any(|n| status.contains(n)),
+        "{status}"
+    );
+    assert_clean(run_id);
+    assert!(!zenoh_dir(run_id).exists(), "zenoh rendezvous left");
     drop(pair);
     let _ = std::fs::remove_file(&file);
 }

@@ -22,9 +22,9 @@
 //! `LAGNET_BRIDGE_WINDOW_US=0`, woken by each arrival instead). It is
 //! ready when every import has a publisher on the zenoh side (the other
 //! bridges declared their subscribers before their publishers, so by then
-//! they also know ours) and, on the home host, once every other host's
-//! clock offset is measured; it stops when the launcher says so, after
-//! the taps.
+//! they also know ours); it stops when the launcher says so, after the
+//! taps. (The hosts' clocks are measured by the launcher over the links to
+//! their agents, `crate::agent`, before any process starts.)
 
 use lagnet::graph::Graph;
 use lagnet_runtime::{handshake, install_signal_handlers, stop_requested, Clock, DRAIN_NS};
@@ -73,10 +73,6 @@ fn window_ns() -> u64 {
         .map_or(WINDOW_NS, |us| us.saturating_mul(1000))
 }
 
-/// The bound the home bridge aims at for each host's clock offset (ns):
-/// exchanges go on until it is reached (or 400 of them, or 2 s).
-const CLOCK_TARGET_NS: f64 = 50_000.0;
-
 /// How long a bridge waits for the other hosts' bridges at start-up.
 const JOIN_TIMEOUT: Duration = Duration::from_secs(25);
 
@@ -105,14 +101,6 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
     let window = window_ns();
     let name = process_name(host);
     let zbus = ZBus::open_sized(run, &name, limits).map_err(|e| e.to_string())?;
-    // The home host's clock is the run's; the others answer its exchanges
-    // (declared before our publishers, so it is there when they join).
-    let home = g.home_host().unwrap_or(host).to_string();
-    let _clock_server = if host != home {
-        Some(zbus.serve_clock(host).map_err(|e| e.to_string())?)
-    } else {
-        None
-    };
     // the local event-driven readers of each import
     let rings: Vec<Vec<Doorbell>> = plan
         .imports
@@ -306,20 +294,6 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
                 }
             }
         }
-        // joined: the home host measures every other host's clock
-        let mut clocks = serde_json::Map::new();
-        if failed.is_none() && host == home {
-            for h in g.hosts.iter().filter(|h| h.name != home) {
-                match zb.sync_clock(&h.name, CLOCK_TARGET_NS, 400, Duration::from_secs(2)) {
-                    Ok(e) => {
-                        clocks.insert(h.name.clone(), json!(e));
-                    }
-                    Err(e) => {
-                        failed.get_or_insert(e.to_string());
-                    }
-                }
-            }
-        }
         let start = match failed {
             Some(e) => Err(e),
             None => handshake(),
@@ -346,9 +320,9 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
         stop.store(true, Ordering::Relaxed);
         let fin = inbound.join().unwrap_or_default();
         let fout = outbound.join().unwrap_or_default();
-        ((fin, exit, start, clocks), fout)
+        ((fin, exit, start), fout)
     });
-    let ((fin, exit, start, clocks), fout) = (flow_in, flow_out);
+    let ((fin, exit, start), fout) = (flow_in, flow_out);
     let (cpu_s, max_rss_kb) = lagnet_runtime::process_usage();
     let error = start
         .as_ref()
@@ -370,9 +344,6 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
         // periodic nodes' samples: the sender's own lateness, the other
         // bridge's window, zenoh and the network
         "crossing_latency_us": lagnet::stats::Percentiles::of(&fin.latency_us),
-        // the home bridge: each other host's clock minus ours (ns), with
-        // its bound (lagnet::clock_sync)
-        "clock": clocks,
         "error": error,
         "cpu_s": cpu_s,
         "max_rss_kb": max_rss_kb,
@@ -430,16 +401,30 @@ fn pump<S: Subscriber, P: Publisher>(
     }
 }
 
+/// What the launcher knows of one host's agent after the run.
+pub struct AgentInfo {
+    pub host: String,
+    /// The machine's hostname.
+    pub machine: String,
+    /// Started by the launcher on its own machine.
+    pub local: bool,
+    /// The host's clock minus the launcher's, as measured over the link.
+    pub clock: lagnet::clock_sync::OffsetEstimate,
+    /// Its cleanup at the end (files removed, leftovers), or why the link
+    /// ended otherwise.
+    pub end: Result<(i64, Vec<String>), String>,
+}
+
 /// The `timing.hosts` section of a run across hosts: per host, its
-/// endpoint and what its bridge forwarded (from `bridge-<host>.stats.json`).
-pub fn hosts_summary(g: &Graph, dir: &Path) -> serde_json::Value {
+/// endpoint, what its bridge forwarded (from `bridge-<host>.stats.json`)
+/// and its agent (machine, clock offset and bound, how it ended).
+pub fn hosts_summary(g: &Graph, dir: &Path, agents: &[AgentInfo]) -> serde_json::Value {
     let read = |h: &str| -> serde_json::Value {
         std::fs::read_to_string(dir.join(format!("{}.stats.json", process_name(h))))
             .ok()
             .and_then(|t| serde_json::from_str(&t).ok())
             .unwrap_or_default()
     };
-    let home_stats = read(g.home_host().unwrap_or(""));
     let hosts: Vec<serde_json::Value> = g
         .hosts
         .iter()
@@ -451,7 +436,7 @@ pub fn hosts_summary(g: &Graph, dir: &Path) -> serde_json::Value {
                     .map_or(0, |m| m.values().filter_map(|v| v.as_u64()).sum())
             };
             let lat = &st["crossing_latency_us"];
-            let clock = home_stats["clock"][&h.name].clone();
+            let ag = agents.iter().find(|a| a.host == h.name);
             json!({
                 "host": h.name,
                 "home": h.home,
@@ -463,9 +448,16 @@ pub fn hosts_summary(g: &Graph, dir: &Path) -> serde_json::Value {
                 "exit": st["exit"],
                 // this host's clock minus the home host's, and the bound
                 // on it (null for the home host itself)
-                "clock_offset_us": clock["offset_ns"].as_f64().map(|x| x * 1e-3),
-                "clock_uncertainty_us": clock["uncertainty_ns"].as_f64().map(|x| x * 1e-3),
-                "clock_exchanges": clock["exchanges"],
+                "clock_offset_us": ag.map(|a| a.clock.offset_ns * 1e-3),
+                "clock_uncertainty_us": ag.map(|a| a.clock.uncertainty_ns * 1e-3),
+                "clock_exchanges": ag.map(|a| a.clock.exchanges),
+                "clock_min_round_trip_us": ag.map(|a| a.clock.min_round_trip_ns as f64 * 1e-3),
+                "agent": ag.map(|a| json!({
+                    "machine": a.machine,
+                    "started_by": if a.local { "launcher" } else { "itself (agent = ...)" },
+                    "end": match &a.end { Ok(_) => "done".to_string(), Err(e) => e.clone() },
+                    "shared_memory_removed": a.end.as_ref().ok().map(|x| x.0),
+                })),
             })
         })
         .collect();

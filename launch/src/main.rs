@@ -1,6 +1,7 @@
 //! `lagnet`: run a launch graph as real processes (`run`), simulate the same
 //! graph deterministically in one process (`sim`), or validate it (`check`).
 
+mod agent;
 mod bridge;
 mod design_cmd;
 mod introspect;
@@ -147,6 +148,29 @@ enum Cmd {
         #[arg(long)]
         host: String,
     },
+    /// The agent of one host of runs across machines: started on that
+    /// machine, it starts and supervises the host's processes for the
+    /// launcher that connects (one run at a time). The graph names it in
+    /// `[hosts.<h>] agent = "tcp/<ip>:<port>"`.
+    Agent {
+        /// Listen for launchers here: tcp/<ip>:<port>.
+        #[arg(long, required_unless_present = "stdio")]
+        listen: Option<String>,
+        /// The secret a launcher must prove (a file of mode 0600, at
+        /// least 16 characters; the launcher's --agent-secret).
+        #[arg(long, value_name = "FILE", required_unless_present = "stdio")]
+        secret_file: Option<PathBuf>,
+        /// Where the runs' directories are made (each sent back to the
+        /// launcher and removed at the end of its run).
+        #[arg(long, default_value = "/tmp/lagnet-agent")]
+        work_dir: PathBuf,
+        /// (internal) started by the launcher: the link is stdin/stdout
+        /// and the run directory --out.
+        #[arg(long, hide = true, conflicts_with = "listen")]
+        stdio: bool,
+        #[arg(long, hide = true, requires = "stdio")]
+        out: Option<PathBuf>,
+    },
     /// (internal) the live view process of `lagnet run --live`.
     #[command(hide = true)]
     LiveNode {
@@ -228,6 +252,11 @@ pub struct RunArgs {
     /// directory; without it a non-empty directory is refused).
     #[arg(long)]
     pub force: bool,
+    /// The secret shared with the agents already running on other
+    /// machines (hosts with `agent = ...`; a file of mode 0600, the same
+    /// as their `--secret-file`); default $LAGNET_AGENT_SECRET_FILE.
+    #[arg(long, value_name = "FILE")]
+    pub agent_secret: Option<PathBuf>,
 }
 
 /// Load and validate a graph with the command-line overrides applied.
@@ -391,6 +420,29 @@ fn main() -> ExitCode {
             plain,
         } => top::top(run.as_deref(), interval, count, plain),
         Cmd::LiveProbe { url, seconds, json } => live::probe_cmd(&url, seconds, json),
+        Cmd::Agent {
+            listen,
+            secret_file,
+            work_dir,
+            stdio,
+            out,
+        } => {
+            lagnet_runtime::init_logging();
+            let mode = if stdio {
+                out.ok_or_else(|| "--stdio needs --out".to_string())
+                    .map(|out| agent::Mode::Stdio { out })
+            } else {
+                secret_file
+                    .ok_or_else(|| "--secret-file FILE".to_string())
+                    .and_then(|p| agent::read_secret(&p))
+                    .map(|secret| agent::Mode::Listen {
+                        listen: listen.unwrap_or_default(),
+                        secret,
+                        work_dir,
+                    })
+            };
+            mode.and_then(agent::agent_main)
+        }
         Cmd::Run(a) => run::run(&a),
         Cmd::Sim(a) => simulate::sim(&a),
         Cmd::Sweep(a) => sweep::sweep(&a),

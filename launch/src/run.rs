@@ -17,6 +17,7 @@ use crate::RunArgs;
 use lagnet::graph::{binary_of, ExitPolicy, Graph, RestartLimits};
 use lagnet_runtime::{Clock, NodeReport};
 use lagnet_transport::{cleanup_run, leftovers, monotonic_ns};
+use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
@@ -28,16 +29,49 @@ use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::process::{ChildStdin, Command};
 use tokio::sync::mpsc;
 
-enum Ev {
+/// What the supervision hears, per process (by its index in the run's
+/// table): from its own pipes, or from the agent of its host.
+pub(crate) enum Ev {
     Line(usize, String),
-    Exit(usize, std::io::Result<ExitStatus>),
+    Exit(usize, ExitDesc),
+    /// Started by its host's agent, with that pid (on the agent's machine).
+    Spawned(usize, u32),
+    SpawnFailed(usize, String),
+    /// The link to agent `link` ended: its cleanup (files removed, what
+    /// could not be), or why it broke.
+    AgentEnded(usize, Result<(i64, Vec<String>), String>),
+}
+
+/// How a process ended.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) enum ExitDesc {
+    Code(i32),
+    Signal(i32),
+    WaitFailed(String),
+    /// Its host's agent is gone, and with it the news of the process.
+    Lost(String),
+}
+
+impl ExitDesc {
+    fn of(s: std::io::Result<ExitStatus>) -> ExitDesc {
+        match s {
+            Ok(s) => match (s.code(), s.signal()) {
+                (Some(c), _) => ExitDesc::Code(c),
+                (None, Some(sig)) => ExitDesc::Signal(sig),
+                _ => ExitDesc::WaitFailed("no code and no signal".into()),
+            },
+            Err(e) => ExitDesc::WaitFailed(e.to_string()),
+        }
+    }
 }
 
 struct Proc {
     name: String,
-    binary: &'static str,
+    binary: String,
     pid: u32,
     stdin: Option<ChildStdin>,
+    /// The link to its host's agent (None: the launcher's own child).
+    link: Option<usize>,
     status: Option<String>,
     success: Option<bool>,
     ready: bool,
@@ -49,14 +83,12 @@ struct Proc {
     restarts: u32,
 }
 
-fn describe(s: &std::io::Result<ExitStatus>) -> (String, bool) {
+fn describe(s: &ExitDesc) -> (String, bool) {
     match s {
-        Ok(s) => match (s.code(), s.signal()) {
-            (Some(c), _) => (format!("exit code {c}"), c == 0),
-            (None, Some(sig)) => (format!("killed by signal {sig}"), false),
-            _ => ("unknown".into(), false),
-        },
-        Err(e) => (format!("wait failed: {e}"), false),
+        ExitDesc::Code(c) => (format!("exit code {c}"), *c == 0),
+        ExitDesc::Signal(sig) => (format!("killed by signal {sig}"), false),
+        ExitDesc::WaitFailed(e) => (format!("wait failed: {e}"), false),
+        ExitDesc::Lost(why) => (format!("lost ({why})"), false),
     }
 }
 
@@ -80,8 +112,14 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         .parent()
         .map(Path::to_path_buf)
         .unwrap_or_default();
-    // Every binary must be there before anything starts.
-    for n in g.nodes.iter().filter(|n| n.process.is_none()) {
+    // Every binary must be there before anything starts (on a machine
+    // with a running agent, the agent checks its own).
+    let remote = |n: &lagnet::graph::NodeSpec| {
+        g.hosts
+            .iter()
+            .any(|h| h.name == g.host_of(n) && h.agent.is_some())
+    };
+    for n in g.nodes.iter().filter(|n| n.process.is_none() && !remote(n)) {
         let b = bin_dir.join(binary_of(&n.kind));
         if !b.exists() {
             return Err(format!(
@@ -191,7 +229,32 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         !a.no_record,
         a.live.as_deref(),
     )?;
-    let outcome = rt.block_on(supervise(&g, &dir, plan, a.quiet));
+    // the secret of the agents already running on other machines
+    let secret = if g.hosts.iter().any(|h| h.agent.is_some()) {
+        let path = a
+            .agent_secret
+            .clone()
+            .or_else(|| std::env::var_os("LAGNET_AGENT_SECRET_FILE").map(PathBuf::from))
+            .ok_or_else(|| {
+                format!(
+                    "{}: hosts {} have running agents: give their secret with --agent-secret FILE (or LAGNET_AGENT_SECRET_FILE)",
+                    a.check.graph.display(),
+                    g.hosts.iter().filter(|h| h.agent.is_some()).map(|h| h.name.as_str()).collect::<Vec<_>>().join(", ")
+                )
+            })?;
+        Some(crate::agent::read_secret(&path).map_err(|e| format!("--agent-secret {e}"))?)
+    } else {
+        None
+    };
+    let graph_json = std::fs::read_to_string(&resolved).map_err(|e| e.to_string())?;
+    let setup = crate::agent::LinkSetup {
+        run_id: &run_id,
+        dir: &dir,
+        resolved: &resolved,
+        graph_json: &graph_json,
+        secret: secret.as_deref(),
+    };
+    let outcome = rt.block_on(supervise(&g, &dir, plan, a.quiet, setup));
     drop(rt);
     // the secret is of no use after the run
     let _ = std::fs::remove_file(dir.join(PEERS_FILE));
@@ -204,7 +267,22 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         let _ = lagnet_transport_zenoh::ZBus::cleanup(&run_id);
         left.extend(lagnet_transport_zenoh::ZBus::leftovers(&run_id));
     }
-    let (status, code, procs, startup_s) = outcome?;
+    let Supervised {
+        status,
+        code,
+        procs,
+        startup_s,
+        agents,
+    } = outcome?;
+    // what the agents on other machines could not remove on theirs
+    for ag in agents.iter().filter(|x| !x.local) {
+        if let Ok((_, l)) = &ag.end {
+            left.extend(
+                l.iter()
+                    .map(|f| format!("{} (host {}): {f}", ag.machine, ag.host)),
+            );
+        }
+    }
     let Collected {
         mut timing,
         channel,
@@ -232,15 +310,15 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
             let p = proc_of(name)?;
             let composed = (p.name != name).then(|| p.name.clone());
             let binary = if composed.is_some() {
-                g.node(name).map_or(p.binary, |n| binary_of(&n.kind))
+                g.node(name).map_or(p.binary.clone(), |n| binary_of(&n.kind).to_string())
             } else {
-                p.binary
+                p.binary.clone()
             };
             Some(json!({ "name": name, "binary": binary, "process": composed, "pid": p.pid, "exit_status": p.status, "exit_reason": exit_reason(&dir, name), "exited_at_s": p.exited_at, "policy": p.policy.name(), "kept_out": p.kept_out, "restarts": p.restarts }))
         })
         .collect();
     if !g.hosts.is_empty() {
-        let hosts = crate::bridge::hosts_summary(&g, &dir);
+        let hosts = crate::bridge::hosts_summary(&g, &dir, &agents);
         let warn = crate::bridge::clock_warnings(&g, &hosts);
         for w in &warn {
             eprintln!("lagnet: warning: {w}");
@@ -436,18 +514,25 @@ fn run_id_from_logs(dir: &Path) -> Option<String> {
 }
 
 /// One process of a run: a node, or the recorder.
-struct Launch {
-    name: String,
-    binary: &'static str,
-    path: PathBuf,
-    args: Vec<std::ffi::OsString>,
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(crate) struct Launch {
+    pub name: String,
+    /// What it is: a node binary's file name, or `lagnet ...` (the
+    /// launcher's own executable).
+    pub binary: String,
+    pub path: PathBuf,
+    pub args: Vec<std::ffi::OsString>,
     /// Environment of its own (a run across hosts: the host's iceoryx2
     /// domain, a bridge's zenoh endpoints).
-    env: Vec<(String, String)>,
+    pub env: Vec<(String, String)>,
     /// The network namespace it is started in (its host's `netns`).
-    netns: Option<String>,
-    policy: ExitPolicy,
-    restart: RestartLimits,
+    pub netns: Option<String>,
+    pub policy: ExitPolicy,
+    pub restart: RestartLimits,
+    /// The host it runs on, when that is not the launcher's: its agent
+    /// starts it.
+    #[serde(default)]
+    pub host: Option<String>,
 }
 
 /// The environment of a process on host `host` of graph `g`: its iceoryx2
@@ -463,6 +548,14 @@ fn host_env(g: &Graph, host: &str) -> Vec<(String, String)> {
 
 /// The run's zenoh credentials (`user:password`, mode 0600) while it runs.
 const PEERS_FILE: &str = "zenoh-peers";
+
+/// `host` if it is not the launcher's (its processes are its agent's).
+fn away(g: &Graph, host: &str) -> Option<String> {
+    match g.home_host() {
+        Some(home) if home != host => Some(host.to_string()),
+        _ => None,
+    }
+}
 
 /// The network namespace of host `host` of graph `g`, if it has one.
 fn host_netns(g: &Graph, host: &str) -> Option<String> {
@@ -529,9 +622,10 @@ fn launches(
             name: n.name.clone(),
             env: host_env(g, g.host_of(n)),
             netns: host_netns(g, g.host_of(n)),
+            host: away(g, g.host_of(n)),
             policy: g.exit_policy_of(n),
             restart: g.restart_limits_of(n),
-            binary: binary_of(&n.kind),
+            binary: binary_of(&n.kind).into(),
             path: bin_dir.join(binary_of(&n.kind)),
             args: vec![
                 "--graph".into(),
@@ -596,6 +690,10 @@ fn launches(
             .first()
             .and_then(|m| g.node(m))
             .and_then(|n| host_netns(g, g.host_of(n)));
+        let host = members
+            .first()
+            .and_then(|m| g.node(m))
+            .and_then(|n| away(g, g.host_of(n)));
         for m in members {
             args.push("--node".into());
             args.push(m.into());
@@ -603,10 +701,11 @@ fn launches(
         v.push(Launch {
             env,
             netns,
+            host,
             policy,
             restart,
             name,
-            binary: "lagnet container",
+            binary: "lagnet container".into(),
             path: me.clone(),
             args,
         });
@@ -617,8 +716,9 @@ fn launches(
             netns: host_netns(g, g.home_host().unwrap_or("")),
             policy: g.recorder_exit,
             restart: RestartLimits::default(),
+            host: None,
             name: RECORDER.into(),
-            binary: "lagnet",
+            binary: "lagnet".into(),
             path: std::env::current_exe().map_err(|e| e.to_string())?,
             args: internal_args("record-node", resolved, run_id, dir),
         });
@@ -631,8 +731,9 @@ fn launches(
             netns: host_netns(g, g.home_host().unwrap_or("")),
             policy: ExitPolicy::KeepSafe,
             restart: RestartLimits::default(),
+            host: None,
             name: LIVE.into(),
-            binary: "lagnet",
+            binary: "lagnet".into(),
             path: me.clone(),
             args: {
                 let mut a = internal_args("live-node", resolved, run_id, dir);
@@ -673,7 +774,8 @@ fn launches(
         args.extend(["--host".into(), h.into()]);
         v.push(Launch {
             name: crate::bridge::process_name(h),
-            binary: "lagnet bridge",
+            host: away(g, h),
+            binary: "lagnet bridge".into(),
             path: me.clone(),
             args,
             env,
@@ -685,16 +787,11 @@ fn launches(
     Ok(v)
 }
 
-/// Start process `i` of the run (`attempt` > 0: a restart, told so with
-/// `--attempt`, its log appended to): its stdout lines and its exit go to
-/// `tx`. Returns its pid and stdin.
-fn spawn_one(
-    i: usize,
-    n: &Launch,
-    dir: &Path,
-    attempt: u32,
-    tx: &mpsc::UnboundedSender<Ev>,
-) -> Result<(u32, Option<ChildStdin>), String> {
+/// The command that starts `n` (`attempt` > 0: a restart, told so with
+/// `--attempt`, its log appended to): stdin and stdout piped, stderr to
+/// `<dir>/<name>.log`, in its own process group, in its network
+/// namespace, SIGTERM when its parent dies.
+pub(crate) fn command(n: &Launch, dir: &Path, attempt: u32) -> Result<Command, String> {
     let log_path = dir.join(format!("{}.log", n.name));
     let log = if attempt == 0 {
         std::fs::File::create(&log_path)
@@ -730,12 +827,13 @@ fn spawn_one(
                 .map_err(|e| format!("node {}: network namespace {ns}: {e}", n.name))?,
         ),
     };
-    let ns_fd = ns.as_ref().map(std::os::fd::AsRawFd::as_raw_fd);
-    // SAFETY: only async-signal-safe calls between fork and exec.
+    // SAFETY: only async-signal-safe calls between fork and exec (the
+    // namespace file moves into the closure: open until the command is
+    // spawned and dropped).
     unsafe {
         cmd.pre_exec(move || {
-            if let Some(fd) = ns_fd {
-                if libc::setns(fd, libc::CLONE_NEWNET) != 0 {
+            if let Some(f) = &ns {
+                if libc::setns(std::os::fd::AsRawFd::as_raw_fd(f), libc::CLONE_NEWNET) != 0 {
                     return Err(std::io::Error::last_os_error());
                 }
             }
@@ -747,7 +845,19 @@ fn spawn_one(
             Ok(())
         });
     }
-    let mut child = cmd
+    Ok(cmd)
+}
+
+/// Start process `i` of the run (see [`command`]): its stdout lines and
+/// its exit go to `tx`. Returns its pid and stdin.
+pub(crate) fn spawn_one(
+    i: usize,
+    n: &Launch,
+    dir: &Path,
+    attempt: u32,
+    tx: &mpsc::UnboundedSender<Ev>,
+) -> Result<(u32, Option<ChildStdin>), String> {
+    let mut child = command(n, dir, attempt)?
         .spawn()
         .map_err(|e| format!("node {}: cannot start {}: {e}", n.name, n.binary))?;
     let pid = child.id().unwrap_or(0);
@@ -764,9 +874,74 @@ fn spawn_one(
     let txe = tx.clone();
     tokio::spawn(async move {
         let s = child.wait().await;
-        let _ = txe.send(Ev::Exit(i, s));
+        let _ = txe.send(Ev::Exit(i, ExitDesc::of(s)));
     });
     Ok((pid, stdin))
+}
+
+/// How the supervision of a run ended.
+struct Supervised {
+    status: String,
+    code: u8,
+    procs: Vec<Proc>,
+    startup_s: Option<f64>,
+    /// Per host other than the launcher's: its agent.
+    agents: Vec<crate::bridge::AgentInfo>,
+}
+
+/// Write `line` to process `i`'s stdin: its own pipe, or through its
+/// host's agent.
+async fn tell(
+    p: &mut Proc,
+    i: usize,
+    links: &[crate::agent::Link],
+    line: &str,
+) -> Result<(), String> {
+    match p.link {
+        Some(a) => {
+            links[a].send(crate::agent::ToAgent::Write {
+                i,
+                line: line.to_string(),
+            });
+            Ok(())
+        }
+        None => match p.stdin.as_mut() {
+            Some(s) => {
+                s.write_all(format!("{line}\n").as_bytes())
+                    .await
+                    .map_err(|e| e.to_string())?;
+                let _ = s.flush().await;
+                Ok(())
+            }
+            None => Ok(()),
+        },
+    }
+}
+
+/// `START <epoch>` for process `i`: the run's epoch on the clock of the
+/// process's host.
+fn start_line(p: &Proc, links: &[crate::agent::Link], epoch: u64) -> String {
+    let e = p.link.map_or(epoch, |a| links[a].to_agent_clock(epoch));
+    format!("START {e}")
+}
+
+/// Start process `i` (or ask its host's agent to): pid 0 and no stdin
+/// until the agent says it started.
+fn start_proc(
+    i: usize,
+    l: &Launch,
+    dir: &Path,
+    attempt: u32,
+    tx: &mpsc::UnboundedSender<Ev>,
+    link: Option<(usize, &crate::agent::Link)>,
+) -> Result<(u32, Option<ChildStdin>), String> {
+    match link {
+        Some((_, a)) => {
+            a.send(crate::agent::ToAgent::Spawn { i, attempt });
+            Ok((0, None))
+        }
+        None => spawn_one(i, l, dir, attempt, tx),
+    }
 }
 
 async fn supervise(
@@ -774,32 +949,72 @@ async fn supervise(
     dir: &Path,
     launches: Vec<Launch>,
     quiet: bool,
-) -> Result<(String, u8, Vec<Proc>, Option<f64>), String> {
+    setup: crate::agent::LinkSetup<'_>,
+) -> Result<Supervised, String> {
     let spawned_at = std::time::Instant::now();
     let (tx, mut rx) = mpsc::unbounded_channel::<Ev>();
     let mut procs: Vec<Proc> = Vec::new();
     let mut spawn_error = None;
-    for (i, n) in launches.iter().enumerate() {
-        let (pid, stdin) = match spawn_one(i, n, dir, 0, &tx) {
-            Ok(x) => x,
+    // The other hosts' agents first: each authenticated, its clock
+    // measured, handed its processes.
+    let mut links: Vec<crate::agent::Link> = Vec::new();
+    for h in g.hosts.iter().filter(|h| !h.home) {
+        let mine: Vec<(usize, Launch)> = launches
+            .iter()
+            .enumerate()
+            .filter(|(_, l)| l.host.as_deref() == Some(h.name.as_str()))
+            .map(|(i, l)| (i, l.clone()))
+            .collect();
+        match crate::agent::open(g, &h.name, links.len(), mine, &setup, &tx).await {
+            Ok(l) => {
+                if !quiet {
+                    eprintln!(
+                        "lagnet: host {} on {} ({} agent), clock {:+.1} us ± {:.1} us",
+                        l.host,
+                        l.machine,
+                        if l.local { "local" } else { "remote" },
+                        l.clock.offset_ns * 1e-3,
+                        l.clock.uncertainty_ns * 1e-3
+                    );
+                }
+                links.push(l)
+            }
             Err(e) => {
                 spawn_error = Some(e);
                 break;
             }
-        };
-        procs.push(Proc {
-            name: n.name.clone(),
-            binary: n.binary,
-            pid,
-            stdin,
-            status: None,
-            success: None,
-            ready: false,
-            exited_at: None,
-            policy: n.policy,
-            kept_out: false,
-            restarts: 0,
-        });
+        }
+    }
+    let link_of = |l: &Launch| -> Option<usize> {
+        l.host
+            .as_deref()
+            .and_then(|h| links.iter().position(|k| k.host == h))
+    };
+    if spawn_error.is_none() {
+        for (i, n) in launches.iter().enumerate() {
+            let link = link_of(n);
+            let (pid, stdin) = match start_proc(i, n, dir, 0, &tx, link.map(|a| (a, &links[a]))) {
+                Ok(x) => x,
+                Err(e) => {
+                    spawn_error = Some(e);
+                    break;
+                }
+            };
+            procs.push(Proc {
+                name: n.name.clone(),
+                binary: n.binary.clone(),
+                pid,
+                stdin,
+                link,
+                status: None,
+                success: None,
+                ready: false,
+                exited_at: None,
+                policy: n.policy,
+                kept_out: false,
+                restarts: 0,
+            });
+        }
     }
     // restarts due: (process, when)
     let mut due: Vec<(usize, tokio::time::Instant)> = Vec::new();
@@ -819,6 +1034,12 @@ async fn supervise(
                 ev = rx.recv() => match ev {
                     Some(Ev::Line(i, l)) if l.trim() == "READY" => procs[i].ready = true,
                     Some(Ev::Line(..)) => {}
+                    Some(Ev::Spawned(i, pid)) => procs[i].pid = pid,
+                    Some(Ev::SpawnFailed(i, e)) => failure = Some(format!("node `{}`: {e}", procs[i].name)),
+                    Some(Ev::AgentEnded(a, r)) => {
+                        links[a].done = true;
+                        failure = Some(format!("host {}: its agent ended during start-up: {}", links[a].host, r.err().unwrap_or_else(|| "done".into())));
+                    }
                     Some(Ev::Exit(i, s)) => {
                         let (d, ok) = describe(&s);
                         procs[i].status = Some(d.clone());
@@ -849,16 +1070,14 @@ async fn supervise(
     }
     // Start-up: from the first spawn until every process had opened its ports.
     let startup_s = (failure.is_none() && !interrupted).then(|| spawned_at.elapsed().as_secs_f64());
-    // Phase 2: one epoch for all.
+    // Phase 2: one epoch for all, on each host's own clock.
     let epoch = monotonic_ns() + 100_000_000;
     let clock = Clock::new(epoch, g.speed);
     if failure.is_none() && !interrupted {
-        for p in procs.iter_mut() {
-            if let Some(s) = p.stdin.as_mut() {
-                if let Err(e) = s.write_all(format!("START {epoch}\n").as_bytes()).await {
-                    failure = Some(format!("node `{}`: cannot send START: {e}", p.name));
-                }
-                let _ = s.flush().await;
+        for (i, p) in procs.iter_mut().enumerate() {
+            let line = start_line(p, &links, epoch);
+            if let Err(e) = tell(p, i, &links, &line).await {
+                failure = Some(format!("node `{}`: cannot send START: {e}", p.name));
             }
         }
     }
@@ -881,10 +1100,11 @@ async fn supervise(
                 due.retain(|d| d.1 > now);
                 for i in ready {
                     let attempt = procs[i].restarts + 1;
-                    match spawn_one(i, &launches[i], dir, attempt, &tx) {
+                    let link = procs[i].link;
+                    match start_proc(i, &launches[i], dir, attempt, &tx, link.map(|a| (a, &links[a]))) {
                         Ok((pid, stdin)) => {
                             let p = &mut procs[i];
-                            eprintln!("lagnet: node `{}` started again (restart {attempt} of {}), pid {pid}", p.name, launches[i].restart.max);
+                            eprintln!("lagnet: node `{}` started again (restart {attempt} of {}){}", p.name, launches[i].restart.max, if pid > 0 { format!(", pid {pid}") } else { String::new() });
                             p.pid = pid;
                             p.stdin = stdin;
                             p.status = None;
@@ -900,10 +1120,15 @@ async fn supervise(
                 Some(Ev::Line(i, l)) if l.trim() == "READY" && procs[i].restarts > 0 && !procs[i].ready => {
                     // a restarted process joins the run's clock
                     procs[i].ready = true;
-                    if let Some(s) = procs[i].stdin.as_mut() {
-                        let _ = s.write_all(format!("START {epoch}\n").as_bytes()).await;
-                        let _ = s.flush().await;
-                    }
+                    let line = start_line(&procs[i], &links, epoch);
+                    let _ = tell(&mut procs[i], i, &links, &line).await;
+                }
+                Some(Ev::Spawned(i, pid)) => procs[i].pid = pid,
+                Some(Ev::SpawnFailed(i, e)) => failure = Some(format!("node `{}`: {e} (restart {})", procs[i].name, procs[i].restarts)),
+                Some(Ev::AgentEnded(a, r)) => {
+                    // its processes' exits (lost) follow from the link's reader
+                    links[a].done = true;
+                    eprintln!("lagnet: host {}: its agent is gone: {}", links[a].host, r.err().unwrap_or_else(|| "it ended the run".into()));
                 }
                 Some(Ev::Exit(i, s)) => {
                     let t = clock.now();
@@ -913,7 +1138,8 @@ async fn supervise(
                     p.success = Some(ok);
                     p.exited_at = Some(t);
                     let limits = launches[i].restart;
-                    if t < g.duration && p.policy == ExitPolicy::Restart && p.restarts < limits.max {
+                    let agent_gone = p.link.is_some_and(|a| links[a].done) || matches!(s, ExitDesc::Lost(_));
+                    if t < g.duration && p.policy == ExitPolicy::Restart && p.restarts < limits.max && !agent_gone {
                         let wait = limits.backoff * 2f64.powi(p.restarts as i32);
                         eprintln!(
                             "lagnet: node `{}` ({}, pid {}) exited early at t = {t:.3} s with {d}; starting it again in {wait:.2} s (policy restart, {} of {})",
@@ -928,6 +1154,13 @@ async fn supervise(
                             "lagnet: node `{}` ({}, pid {}) exited {} at t = {t:.3} s of {} s with {d}; the rest goes on without it (policy keep-safe); log {}",
                             p.name, p.binary, p.pid, if t < g.duration { "early" } else { "with a failure" }, g.duration, log.display()
                         );
+                    } else if let (ExitDesc::Lost(why), Some(a)) = (&s, p.link) {
+                        let l = &links[a];
+                        failure = Some(format!(
+                            "host {} ({}): lost at t = {t:.3} s of {} s: {why}; its processes went with it; stopping the rest (policy {}){}",
+                            l.host, l.machine, g.duration, p.policy.name(),
+                            if l.local { String::new() } else { format!("; what they wrote stays on {} in the agent's --work-dir (run {})", l.machine, setup.run_id) }
+                        ));
                     } else if !ok || t < g.duration {
                         let log = dir.join(format!("{}.log", p.name));
                         failure = Some(format!(
@@ -965,21 +1198,73 @@ async fn supervise(
     }
 
     // Stop whatever still runs: SIGTERM, then SIGKILL after 3 s.
-    stop_all(&mut procs, &mut rx, &clock).await;
+    stop_all(&mut procs, &mut rx, &clock, &mut links).await;
+    // Then the agents: files back, shared memory removed, link closed.
+    let agents = finish_agents(&mut rx, &mut links).await;
 
     let (status, code) = match (&failure, interrupted) {
         (Some(f), _) => (format!("failed: {f}"), 1),
         (None, true) => ("interrupted".to_string(), 130),
         (None, false) => ("ok".to_string(), 0),
     };
-    Ok((status, code, procs, startup_s))
+    Ok(Supervised {
+        status,
+        code,
+        procs,
+        startup_s,
+        agents,
+    })
+}
+
+/// Tell every agent still there that the run is over and wait (60 s at
+/// most: the files of a long run) until each has sent its files back and
+/// cleaned up.
+async fn finish_agents(
+    rx: &mut mpsc::UnboundedReceiver<Ev>,
+    links: &mut [crate::agent::Link],
+) -> Vec<crate::bridge::AgentInfo> {
+    let mut ended: Vec<Option<Result<(i64, Vec<String>), String>>> = vec![None; links.len()];
+    for (a, l) in links.iter().enumerate() {
+        if l.done {
+            ended[a] = Some(Err("lost during the run".into()));
+        } else {
+            l.send(crate::agent::ToAgent::Finish);
+        }
+    }
+    let until = tokio::time::Instant::now() + Duration::from_secs(60);
+    while ended.iter().any(Option::is_none) {
+        tokio::select! {
+            ev = rx.recv() => match ev {
+                Some(Ev::AgentEnded(a, r)) => { links[a].done = true; ended[a].get_or_insert(r); }
+                Some(_) => {}
+                None => break,
+            },
+            _ = tokio::time::sleep_until(until) => break,
+        }
+    }
+    links
+        .iter()
+        .zip(ended)
+        .map(|(l, e)| crate::bridge::AgentInfo {
+            host: l.host.clone(),
+            machine: l.machine.clone(),
+            local: l.local,
+            clock: l.clock,
+            end: e.unwrap_or_else(|| Err("no answer to the end of the run within 60 s".into())),
+        })
+        .collect()
 }
 
 /// Stop every process still running: the nodes first, then the taps
 /// (recorder, live view), so that they take the nodes' last samples before it stops (stopping
 /// them together lost those samples and gave a false "fell behind"), then
 /// the bridges of a run across hosts, which carry those last samples.
-async fn stop_all(procs: &mut [Proc], rx: &mut mpsc::UnboundedReceiver<Ev>, clock: &Clock) {
+async fn stop_all(
+    procs: &mut [Proc],
+    rx: &mut mpsc::UnboundedReceiver<Ev>,
+    clock: &Clock,
+    links: &mut [crate::agent::Link],
+) {
     let phase = |p: &Proc| {
         if crate::bridge::is_bridge(&p.name) {
             2
@@ -990,7 +1275,21 @@ async fn stop_all(procs: &mut [Proc], rx: &mut mpsc::UnboundedReceiver<Ev>, cloc
         }
     };
     for k in 0..3 {
-        stop_some(procs, rx, clock, |p| phase(p) == k).await;
+        stop_some(procs, rx, clock, links, |p| phase(p) == k).await;
+    }
+}
+
+/// Send `sig` to process `i`: our own child, or through its host's agent.
+fn signal(p: &Proc, i: usize, links: &[crate::agent::Link], sig: i32) {
+    if p.status.is_some() || p.pid == 0 {
+        return;
+    }
+    match p.link {
+        Some(a) => links[a].send(crate::agent::ToAgent::Signal { i, signal: sig }),
+        // SAFETY: signalling our own child by pid.
+        None => unsafe {
+            libc::kill(p.pid as i32, sig);
+        },
     }
 }
 
@@ -998,26 +1297,28 @@ async fn stop_some(
     procs: &mut [Proc],
     rx: &mut mpsc::UnboundedReceiver<Ev>,
     clock: &Clock,
+    links: &mut [crate::agent::Link],
     which: impl Fn(&Proc) -> bool,
 ) {
     let picked: Vec<usize> = (0..procs.len()).filter(|&i| which(&procs[i])).collect();
     for &i in &picked {
         let p = &mut procs[i];
         p.stdin = None; // EOF: the node's watchdog stops it
-        if p.status.is_none() && p.pid != 0 {
-            // SAFETY: signalling our own child by pid.
-            unsafe { libc::kill(p.pid as i32, libc::SIGTERM) };
+        if let Some(a) = p.link {
+            links[a].send(crate::agent::ToAgent::CloseStdin { i });
         }
+        signal(p, i, links, libc::SIGTERM);
     }
     let mut killed = false;
     let soft = tokio::time::Instant::now() + Duration::from_secs(3);
     let hard = soft + Duration::from_secs(3);
-    let running = |procs: &[Proc]| {
-        picked
-            .iter()
-            .any(|&i| procs[i].status.is_none() && procs[i].pid != 0)
+    let running = |procs: &[Proc], links: &[crate::agent::Link]| {
+        picked.iter().any(|&i| {
+            let p = &procs[i];
+            p.status.is_none() && p.pid != 0 && !p.link.is_some_and(|a| links[a].done)
+        })
     };
-    while running(procs) {
+    while running(procs, links) {
         tokio::select! {
             ev = rx.recv() => match ev {
                 Some(Ev::Exit(i, s)) => {
@@ -1026,16 +1327,18 @@ async fn stop_some(
                     procs[i].success = Some(ok);
                     procs[i].exited_at = Some(clock.now());
                 }
+                Some(Ev::Spawned(i, pid)) => {
+                    // a restart that raced the stop
+                    procs[i].pid = pid;
+                    signal(&procs[i], i, links, libc::SIGTERM);
+                }
+                Some(Ev::AgentEnded(a, _)) => links[a].done = true,
                 Some(_) => {}
                 None => break,
             },
             _ = tokio::time::sleep_until(soft), if !killed => {
                 for &i in &picked {
-                    let p = &procs[i];
-                    if p.status.is_none() && p.pid != 0 {
-                        // SAFETY: as above.
-                        unsafe { libc::kill(p.pid as i32, libc::SIGKILL) };
-                    }
+                    signal(&procs[i], i, links, libc::SIGKILL);
                 }
                 killed = true;
             }

@@ -205,11 +205,6 @@ impl Drop for EventFd {
     }
 }
 
-/// A host's answer to clock exchanges, while it lives ([`ZBus::serve_clock`]).
-pub struct ClockServer {
-    _queryable: zenoh::query::Queryable<()>,
-}
-
 /// The credentials of a run's sessions (zenoh's user/password
 /// authentication, checked when a link opens): a session proves `user` and
 /// `password` to the peers it connects to, and accepts only the peers that
@@ -484,79 +479,6 @@ impl ZBus {
         bus.registration = Some(file);
         drop(lock);
         Ok(bus)
-    }
-
-    /// Answer clock exchanges ([`lagnet::clock_sync`]) as `name` while the
-    /// returned server lives: a query on `lagnet/<run>/_clock/<name>` gets
-    /// this host's monotonic clock when it arrived (t2) and when the
-    /// answer left (t3), read on zenoh's own thread, nothing between them.
-    pub fn serve_clock(&self, name: &str) -> Result<ClockServer, TransportError> {
-        let key = full_key(&self.run, &format!("_clock/{name}"));
-        let reply_key = key.clone();
-        let queryable = self
-            .session
-            .declare_queryable(key.clone())
-            .callback(move |query| {
-                let t2 = lagnet_transport::monotonic_ns() as i64;
-                let mut b = Vec::with_capacity(16);
-                b.extend_from_slice(&t2.to_le_bytes());
-                let t3 = lagnet_transport::monotonic_ns() as i64;
-                b.extend_from_slice(&t3.to_le_bytes());
-                let _ = query.reply(reply_key.clone(), b).wait();
-            })
-            .wait()
-            .map_err(|e| err(format!("clock server {key}"), e))?;
-        Ok(ClockServer {
-            _queryable: queryable,
-        })
-    }
-
-    /// Exchange with the clock server `name` until the offset's bound is
-    /// below `target_ns`, or `max` exchanges, or `budget` of wall time:
-    /// the estimate of its clock minus ours.
-    pub fn sync_clock(
-        &self,
-        name: &str,
-        target_ns: f64,
-        max: usize,
-        budget: Duration,
-    ) -> Result<lagnet::clock_sync::OffsetEstimate, TransportError> {
-        use lagnet::clock_sync::{estimate, Exchange};
-        let key = full_key(&self.run, &format!("_clock/{name}"));
-        let until = std::time::Instant::now() + budget;
-        let mut xs = Vec::new();
-        while xs.len() < max && std::time::Instant::now() < until {
-            let t1 = lagnet_transport::monotonic_ns() as i64;
-            let replies = self
-                .session
-                .get(key.clone())
-                .timeout(Duration::from_millis(500))
-                .wait()
-                .map_err(|e| err(format!("clock of {name}"), e))?;
-            let Ok(r) = replies.recv() else { continue };
-            let t4 = lagnet_transport::monotonic_ns() as i64;
-            let Ok(sample) = r.result() else { continue };
-            let b = sample.payload().to_bytes();
-            if b.len() != 16 {
-                continue;
-            }
-            let word = |i: usize| i64::from_le_bytes(b[i..i + 8].try_into().expect("8 bytes"));
-            xs.push(Exchange {
-                t1,
-                t2: word(0),
-                t3: word(8),
-                t4,
-            });
-            if estimate(&xs).is_some_and(|e| e.uncertainty_ns < target_ns) {
-                break;
-            }
-        }
-        estimate(&xs).ok_or_else(|| {
-            TransportError(format!(
-                "clock of {name}: no answer to {} exchanges",
-                xs.len().max(1)
-            ))
-        })
     }
 
     /// A publisher whose puts zenoh may coalesce with the puts queued

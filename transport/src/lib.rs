@@ -26,7 +26,7 @@ pub use iox::{
     domain, run_config, run_prefix, run_root, Bus, IoxReactor, Pub, Sub, DOMAIN_ENV, ROOT,
     SUBSCRIBER_BUFFER,
 };
-pub use timer::{monotonic_ns, DeadlineTimer};
+pub use timer::{clock_offset_ns, monotonic_ns, DeadlineTimer, CLOCK_OFFSET_ENV};
 
 use lagnet::msg::Envelope;
 use std::time::Duration;

@@ -3,8 +3,28 @@
 use iceoryx2_bb_posix::file_descriptor::{FileDescriptor, FileDescriptorBased};
 use iceoryx2_bb_posix::file_descriptor_set::SynchronousMultiplexing;
 
-/// CLOCK_MONOTONIC now, in nanoseconds. The same clock in every process of
-/// the machine, which is what lets all nodes share one epoch.
+/// The variable that shifts this process's clock (ns, added to
+/// CLOCK_MONOTONIC by [`monotonic_ns`] and taken off again when a timer is
+/// armed). What another machine's clock looks like: the tests give a
+/// host's agent an offset of seconds, and a run across hosts must then
+/// still start every process at one instant (the agent translates the
+/// launcher's epoch with the offset it measured). Unset: 0.
+pub const CLOCK_OFFSET_ENV: &str = "LAGNET_CLOCK_OFFSET_NS";
+
+/// This process's clock offset ([`CLOCK_OFFSET_ENV`]), read once.
+pub fn clock_offset_ns() -> u64 {
+    static OFFSET: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
+    *OFFSET.get_or_init(|| {
+        std::env::var(CLOCK_OFFSET_ENV)
+            .ok()
+            .and_then(|v| v.trim().parse::<u64>().ok())
+            .unwrap_or(0)
+    })
+}
+
+/// CLOCK_MONOTONIC now, in nanoseconds (plus [`clock_offset_ns`]). The
+/// same clock in every process of the machine, which is what lets all
+/// nodes of a host share one epoch.
 pub fn monotonic_ns() -> u64 {
     let mut ts = libc::timespec {
         tv_sec: 0,
@@ -12,7 +32,7 @@ pub fn monotonic_ns() -> u64 {
     };
     // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists on Linux.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64 + clock_offset_ns()
 }
 
 /// A Linux timerfd armed at absolute CLOCK_MONOTONIC times.
@@ -51,9 +71,9 @@ impl DeadlineTimer {
         unsafe { self.fd.native_handle() }
     }
 
-    /// Fire once at `deadline_ns` (CLOCK_MONOTONIC); a past deadline fires at once.
+    /// Fire once at `deadline_ns` ([`monotonic_ns`]); a past deadline fires at once.
     pub fn arm_at(&self, deadline_ns: u64) {
-        let deadline_ns = deadline_ns.max(1);
+        let deadline_ns = deadline_ns.saturating_sub(clock_offset_ns()).max(1);
         let spec = libc::itimerspec {
             it_interval: libc::timespec {
                 tv_sec: 0,

@@ -43,6 +43,13 @@ pub struct HostSpec {
     /// (a veth pair), as two machines would.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub netns: Option<String>,
+    /// The control endpoint of an agent already running on that machine
+    /// (`lagnet agent --listen <endpoint>`), `tcp/<ip>:<port>`: the
+    /// launcher connects to it and the agent starts the host's processes.
+    /// Without it the launcher starts the host's agent itself, on this
+    /// machine (in `netns` if given).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub agent: Option<String>,
 }
 
 /// Parse an endpoint `tcp/<ip>:<port>` (the transports lagnet's zenoh is
@@ -116,12 +123,41 @@ pub(super) fn parse_hosts(top: &Reader) -> Result<Vec<HostSpec>, ConfigError> {
                 ));
             }
         }
+        let agent = h.opt_str("agent")?;
+        if let Some(a) = &agent {
+            let at = parse_endpoint(a).map_err(|m| h.error("agent", m))?;
+            if at.port() == 0 {
+                return Err(h.error(
+                    "agent",
+                    format!("{a}: an agent listens on a fixed port (the one given to `lagnet agent --listen`)"),
+                ));
+            }
+            if home {
+                return Err(h.error(
+                    "agent",
+                    "the home host's processes are the launcher's own: an agent is for the other hosts",
+                ));
+            }
+            if addr.port() == 0 {
+                return Err(h.error(
+                    "endpoint",
+                    format!("{endpoint}: a host with a running agent needs a fixed port (the launcher can pick a free port only on its own machine)"),
+                ));
+            }
+            if netns.is_some() {
+                return Err(h.error(
+                    "agent",
+                    "a host with a running agent is wherever that agent was started: `netns` is for hosts whose agent the launcher starts (drop one of the two)",
+                ));
+            }
+        }
         h.finish()?;
         hosts.push(HostSpec {
             name,
             endpoint,
             home,
             netns,
+            agent,
         });
         tables.push(h);
     }
