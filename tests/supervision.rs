@@ -305,7 +305,8 @@ fn nodes_survive_and_count_bad_messages() {
             e: 0.0,
         };
         p.send(&nan).unwrap();
-        p.send(&Envelope::new(
+        // a wrong dimension, tagged as this run's: the logic refuses it
+        let mut wrong = Envelope::new(
             1,
             "intruder",
             0.0,
@@ -315,8 +316,26 @@ fn nodes_survive_and_count_bad_messages() {
                 q_hat: vec![],
                 e: 0.0,
             },
-        ))
-        .unwrap();
+        );
+        wrong.run = lagnet::msg::run_tag(&run_id);
+        p.send(&wrong).unwrap();
+        // a well-formed wave of another run (or of none): dropped before
+        // the logic, counted apart
+        let mut other = Envelope::new(
+            2,
+            "intruder",
+            0.0,
+            Body::Wave {
+                w: vec![0.0, 0.0],
+                b: vec![0.3],
+                q_hat: vec![],
+                e: 0.0,
+            },
+        );
+        other.run = lagnet::msg::run_tag("another-run");
+        p.send(&other).unwrap();
+        other.run = 0;
+        p.send(&other).unwrap();
         std::thread::sleep(Duration::from_millis(300));
     }
     let (code, err) = finish(child);
@@ -328,11 +347,18 @@ fn nodes_survive_and_count_bad_messages() {
     assert_eq!(cmd["malformed"], 3, "{cmd}");
     assert_eq!(cmd["version_mismatch"], 1, "{cmd}");
     assert_eq!(cmd["refused"], 1, "{cmd}");
+    assert_eq!(cmd["foreign"], 2, "{cmd}");
     let log = std::fs::read_to_string(dir.join("plant.log")).unwrap();
     assert!(log.contains("dropped message"), "{log}");
     let s = summary(&dir);
     assert_eq!(s["status"], "ok");
     assert!(s["timing"]["malformed"].as_u64().unwrap() >= 4);
+    assert_eq!(s["timing"]["foreign_run"], 2);
+    assert!(
+        s["verdict"]["reasons"].to_string().contains("another run"),
+        "{}",
+        s["verdict"]
+    );
     assert_clean(&run_id);
     let _ = std::fs::remove_dir_all(&dir);
 }

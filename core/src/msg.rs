@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever [`Envelope`] or [`Body`] changes shape.
-pub const SCHEMA_VERSION: u16 = 7;
+pub const SCHEMA_VERSION: u16 = 8;
 
 /// First four bytes of every envelope on the wire: tells a lagnet message
 /// from arbitrary bytes before the version is even looked at.
@@ -21,6 +21,10 @@ pub const MAX_MESSAGE_BYTES: usize = 4096;
 pub struct Envelope {
     pub magic: [u8; 4],
     pub version: u16,
+    /// The run the message belongs to ([`run_tag`] of its run id; 0 for
+    /// one made outside a run: `sim`, tools). A node of a run refuses a
+    /// message with another run's tag, whatever key it came on.
+    pub run: u32,
     /// Sequence number per (sender, port), starting at 0.
     pub seq: u64,
     /// Name of the node that produced the sample (shared: a node stamps
@@ -569,6 +573,19 @@ pub fn column_names(kind: &str, fields: &[(&str, usize)]) -> Vec<String> {
     out
 }
 
+/// The tag of run `run` in its messages ([`Envelope::run`]): 32 bits of
+/// FNV-1a of the run id, never 0 (the tag of no run). Two runs alive at
+/// once share a tag with probability 2^-32; their keys differ anyway (the
+/// run id is in every key), so the tag is a second fence, not the first.
+pub fn run_tag(run: &str) -> u32 {
+    let mut h: u32 = 0x811c_9dc5;
+    for b in run.bytes() {
+        h ^= b as u32;
+        h = h.wrapping_mul(0x0100_0193);
+    }
+    h.max(1)
+}
+
 fn cfg() -> impl bincode::config::Config {
     bincode::config::standard().with_limit::<MAX_MESSAGE_BYTES>()
 }
@@ -583,6 +600,7 @@ impl Envelope {
         Self {
             magic: MAGIC,
             version: SCHEMA_VERSION,
+            run: 0,
             seq,
             sender,
             stamp,
@@ -646,6 +664,18 @@ impl Envelope {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn run_tags_tell_runs_apart_and_survive_the_wire() {
+        let (a, b) = (run_tag("r8c1f0a2b3c4d"), run_tag("r8c1f0a2b3c4e"));
+        assert_ne!(a, b);
+        assert_ne!(a, 0);
+        assert_eq!(a, run_tag("r8c1f0a2b3c4d"), "a tag is a function of the id");
+        let mut e = sample();
+        assert_eq!(e.run, 0, "a message made outside a run carries no tag");
+        e.run = a;
+        assert_eq!(Envelope::decode(&e.encode()).unwrap().run, a);
+    }
 
     fn sample() -> Envelope {
         Envelope::new(

@@ -182,7 +182,7 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
         }
     }
     let mut edges = Vec::new();
-    let (mut dropped, mut malformed, mut refused) = (0u64, 0u64, 0u64);
+    let (mut dropped, mut malformed, mut refused, mut foreign) = (0u64, 0u64, 0u64, 0u64);
     for n in &g.nodes {
         let Some(r) = reports.get(&n.name) else {
             continue;
@@ -195,8 +195,9 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
                 dropped += lost;
                 malformed += inp.malformed + inp.version_mismatch;
                 refused += inp.refused;
+                foreign += inp.foreign;
                 edges.push(json!({ "key": key, "from": n.name, "to": reader, "sent": sent, "received": inp.received, "dropped": lost,
-                    "malformed": inp.malformed, "version_mismatch": inp.version_mismatch, "refused": inp.refused,
+                    "malformed": inp.malformed, "version_mismatch": inp.version_mismatch, "refused": inp.refused, "foreign_run": inp.foreign,
                     "age_beyond_due_us": pct(&inp.age_beyond_due_us) }));
             }
         }
@@ -251,7 +252,7 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
                 .map(move |(port, n)| json!({ "node": name, "port": port, "rows": n }))
         })
         .collect();
-    json!({ "nodes": nodes, "routes": routes, "edges": edges, "dropped": dropped, "malformed": malformed, "refused": refused, "stale": stale, "csv_skipped": csv_skipped })
+    json!({ "nodes": nodes, "routes": routes, "edges": edges, "dropped": dropped, "malformed": malformed, "refused": refused, "foreign_run": foreign, "stale": stale, "csv_skipped": csv_skipped })
 }
 
 /// A constant delay as its number of seconds, any other model as itself.
@@ -405,6 +406,12 @@ pub fn verdict(s: &Value, g: &Graph) -> (&'static str, Vec<String>) {
     }
     if count(&t["malformed"]) > 0 {
         degraded.push(format!("{} malformed messages", t["malformed"]));
+    }
+    if count(&t["foreign_run"]) > 0 {
+        degraded.push(format!(
+            "{} messages of another run dropped (their run tag is not this run's)",
+            t["foreign_run"]
+        ));
     }
     for (name, n) in t["nodes"].as_object().into_iter().flatten() {
         let (ticks, over) = (count(&n["ticks"]), count(&n["overruns"]));
@@ -705,8 +712,8 @@ fn print_body(s: &Value, dir: &Path) {
             );
         }
         println!(
-            "  dropped {}  malformed {}  refused {}",
-            t["dropped"], t["malformed"], t["refused"]
+            "  dropped {}  malformed {}  refused {}  of another run {}",
+            t["dropped"], t["malformed"], t["refused"], t["foreign_run"]
         );
         for h in t["hosts"].as_array().into_iter().flatten() {
             let clock = match h["clock_offset_us"].as_f64() {

@@ -61,6 +61,10 @@ pub struct InputReport {
     pub malformed: u64,
     pub version_mismatch: u64,
     pub refused: u64,
+    /// Messages of another run (their [`Envelope::run`] tag is not this
+    /// run's): dropped before the logic sees them.
+    #[serde(default)]
+    pub foreign: u64,
     /// Messages that arrived after the tick that should have applied them
     /// (due by a tick already run): the only way a run's inputs can
     /// differ from `sim`'s. Periodic nodes only.
@@ -216,6 +220,9 @@ struct Input {
     publishers_seen: bool,
     /// The newest due time received (for the status' input age).
     newest_due: Option<f64>,
+    /// This run's tag ([`lagnet::msg::run_tag`]): a message with another
+    /// is not this run's.
+    run_tag: u32,
 }
 
 impl Input {
@@ -393,6 +400,7 @@ fn run_node_on_with<T: Transport>(
         epoch_ns: 0,
         period: logic.timing().map_or(0.0, |l| l.period),
         failed: false,
+        run_tag: lagnet::msg::run_tag(&a.run),
     };
     let mut inputs = Vec::new();
     let mut subs = Vec::new();
@@ -422,6 +430,7 @@ fn run_node_on_with<T: Transport>(
     tracing::info!(node = %a.node, run = %a.run, speed = graph.speed, duration = graph.duration, "started");
 
     let deadlines = graph.input_deadlines(&spec);
+    let run_tag = lagnet::msg::run_tag(&a.run);
     let mut ins: Vec<Input> = inputs
         .iter()
         .zip(deadlines)
@@ -438,6 +447,7 @@ fn run_node_on_with<T: Transport>(
             gave_up_at: None,
             publishers_seen: false,
             newest_due: None,
+            run_tag,
         })
         .collect();
     let mut report = NodeReport {
@@ -478,6 +488,7 @@ fn run_node_on_with<T: Transport>(
         } else {
             None
         },
+        run_tag,
     };
     let exit = bus
         .with_reactor(&subs, &timer, |r| {
@@ -622,6 +633,8 @@ struct LoopCtx<'a> {
     direct: Vec<Option<lagnet::node::DirectSource>>,
     /// The operator's terminal, for a logic that reads it.
     terminal: Option<crate::terminal::Terminal>,
+    /// This run's tag, on every message the node makes.
+    run_tag: u32,
 }
 
 impl LoopCtx<'_> {
@@ -643,6 +656,7 @@ struct StatusPort<P> {
     epoch_ns: u64,
     period: f64,
     failed: bool,
+    run_tag: u32,
 }
 
 impl<P: Publisher> StatusPort<P> {
@@ -692,12 +706,13 @@ impl<P: Publisher> StatusPort<P> {
             ins.iter().map(|i| i.report.refused).sum::<u64>() as f64,
         ];
         debug_assert_eq!(values.len(), lagnet::msg::STATUS_FIELDS.len());
-        let env = Envelope::new(
+        let mut env = Envelope::new(
             self.seq,
             &r.node,
             now,
             lagnet::msg::Body::NodeStatus { values },
         );
+        env.run = self.run_tag;
         self.seq += 1;
         if let Err(e) = self.pubr.send(&env) {
             if !self.failed {
@@ -1009,6 +1024,13 @@ fn drain_inputs<S: Subscriber>(
         let res = s.drain(&mut |bytes| {
             let t = clock.now();
             match Envelope::decode(bytes) {
+                Ok(env) if env.run != inp.run_tag => {
+                    inp.report.foreign += 1;
+                    inp.warn_once(&format!(
+                        "dropped a message of another run (tag {:08x}, this run's {:08x}) from {}",
+                        env.run, inp.run_tag, env.sender
+                    ));
+                }
                 Ok(env) => {
                     inp.report.received += 1;
                     if inp.newest_due.is_none_or(|d| env.due > d) {
@@ -1039,7 +1061,8 @@ fn publish<P: Publisher>(out: &mut Vec<Emit>, ports: &mut [Port<P>], now: f64, c
         let (port, env, t) = match e {
             Emit::Body { port, body } => {
                 let p = &mut ports[port];
-                let env = Envelope::new(p.seq, &report.node, now, body);
+                let mut env = Envelope::new(p.seq, &report.node, now, body);
+                env.run = cx.run_tag;
                 p.seq += 1;
                 (port, env, now)
             }
