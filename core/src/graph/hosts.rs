@@ -7,13 +7,16 @@
 //! endpoint = "tcp/127.0.0.1:0"     # where a's bridge listens (port 0: any free one)
 //! [hosts.b]
 //! endpoint = "tcp/127.0.0.1:0"
+//! # agent = "tcp/10.0.0.2:7600"  # on another machine: its running agent
 //!
 //! [nodes.plant]
 //! host = "b"                       # a node without `host` runs on the home host
 //! ```
 //!
 //! Within a host the nodes talk over iceoryx2 as on one machine; a bridge
-//! per host carries the keys that cross hosts over zenoh ([`BridgePlan`]).
+//! per host carries the keys that cross hosts over zenoh ([`BridgePlan`]);
+//! an agent per host other than the home one starts its processes (the
+//! launcher's `agent` module).
 //! A channel route runs on the host of the node that reads its output, so
 //! the route's delay counts the hop between the hosts: the channel delivers
 //! at the sample's stamp + the configured delay whatever the network took
