@@ -521,6 +521,8 @@ fn free_port() -> u16 {
 /// removed on drop.
 struct Agent {
     child: std::process::Child,
+    /// Where it listens: ip and port.
+    ip: String,
     port: u16,
     secret: std::path::PathBuf,
     work: std::path::PathBuf,
@@ -529,6 +531,12 @@ struct Agent {
 
 impl Agent {
     fn start(name: &str, offset_ns: u64) -> Agent {
+        Agent::start_in(name, offset_ns, None)
+    }
+
+    /// In network namespace `ns` (with its address), as a machine of its
+    /// own on the namespace's link.
+    fn start_in(name: &str, offset_ns: u64, ns: Option<(&str, &str)>) -> Agent {
         use std::os::unix::fs::PermissionsExt;
         let base = scratch(name);
         std::fs::create_dir_all(&base).unwrap();
@@ -542,11 +550,20 @@ impl Agent {
         let work = base.join("work");
         let log = base.join("agent.log");
         let port = free_port();
-        let child = lagnet()
+        let ip = ns.map_or("127.0.0.1".to_string(), |n| n.1.to_string());
+        let mut cmd = match ns {
+            None => lagnet(),
+            Some((ns, _)) => {
+                let mut c = std::process::Command::new("ip");
+                c.args(["netns", "exec", ns]).arg(lagnet().get_program());
+                c
+            }
+        };
+        let child = cmd
             .args([
                 "agent",
                 "--listen",
-                &format!("tcp/127.0.0.1:{port}"),
+                &format!("tcp/{ip}:{port}"),
                 "--secret-file",
                 secret.to_str().unwrap(),
                 "--work-dir",
@@ -565,6 +582,7 @@ impl Agent {
         });
         Agent {
             child,
+            ip,
             port,
             secret,
             work,
@@ -572,18 +590,35 @@ impl Agent {
         }
     }
 
-    /// The two-host manipulator with host b served by this agent.
+    /// The two-host manipulator with host b served by this agent (host
+    /// a's endpoint, if given, replaces the loopback one).
     fn graph(&self, dir: &std::path::Path) -> std::path::PathBuf {
+        self.graph_with(dir, None)
+    }
+
+    fn graph_with(&self, dir: &std::path::Path, a_endpoint: Option<&str>) -> std::path::PathBuf {
         let src = std::fs::read_to_string(graph("mrrc_manipulator_two_hosts.toml")).unwrap();
-        let src = src.replacen(
+        let b_port = if self.ip == "127.0.0.1" {
+            free_port()
+        } else {
+            17449
+        };
+        let mut src = src.replacen(
             "[hosts.b]\nendpoint = \"tcp/127.0.0.1:0\"",
             &format!(
-                "[hosts.b]\nendpoint = \"tcp/127.0.0.1:{}\"\nagent = \"tcp/127.0.0.1:{}\"",
-                free_port(),
-                self.port
+                "[hosts.b]\nendpoint = \"tcp/{}:{b_port}\"\nagent = \"tcp/{}:{}\"",
+                self.ip, self.ip, self.port
             ),
             1,
         );
+        if let Some(a) = a_endpoint {
+            src = src.replacen(
+                "[hosts.a]\nhome = true\nendpoint = \"tcp/127.0.0.1:0\"",
+                &format!("[hosts.a]\nhome = true\nendpoint = \"{a}\""),
+                1,
+            );
+            assert!(src.contains(a), "graph not rewritten");
+        }
         assert!(src.contains("agent = "), "graph not rewritten");
         let file = dir.with_extension("toml");
         std::fs::write(&file, src).unwrap();
@@ -839,6 +874,140 @@ fn killing_a_hosts_whole_namespace_stops_the_graph() {
     );
     assert_clean(run_id);
     assert!(!zenoh_dir(run_id).exists(), "zenoh rendezvous left");
+    drop(pair);
+    let _ = std::fs::remove_file(&file);
+}
+
+#[test]
+fn a_node_restarted_on_a_remote_host_joins_the_run_on_that_hosts_clock() {
+    let _l = graph_lock();
+    // the agent's clock 3 s ahead: a restarted plant must be told the
+    // run's epoch on it too
+    let agent = Agent::start("agent-restart", 3_000_000_000);
+    let dir = scratch("agent-restart-run");
+    let file = agent.graph(&dir);
+    let run_id = "agentrestart1";
+    let mut c = lagnet();
+    c.args([
+        "run",
+        file.to_str().unwrap(),
+        "--quiet",
+        "--run-id",
+        run_id,
+        "--out",
+        dir.to_str().unwrap(),
+        "--force",
+        "--duration",
+        "60",
+        "--agent-secret",
+        agent.secret.to_str().unwrap(),
+        "--set",
+        "plant.on_exit=restart",
+        "--set",
+        "plant.restart={ max = 1, backoff = 0.2 }",
+    ]);
+    c.stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    let child = c.spawn().expect("spawn");
+    let b_dir = agent.work.join(format!("{run_id}+b"));
+    wait_for("the run to start", Duration::from_secs(30), || {
+        b_dir.join("plant.state.csv").exists().then_some(())
+    });
+    std::thread::sleep(Duration::from_millis(800));
+    let first = pids_with(&["--run", run_id, "--node plant"]);
+    assert_eq!(first.len(), 1);
+    // SAFETY: a process of this test's run.
+    unsafe { libc::kill(first[0] as i32, libc::SIGKILL) };
+    let (code, err) = finish(child);
+    assert_eq!(code, 0, "{err}");
+    assert!(err.contains("started again (restart 1 of 1)"), "{err}");
+    let s = summary(&dir);
+    assert_eq!(s["status"], "ok");
+    let plant = s["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|n| n["name"] == "plant")
+        .unwrap()
+        .clone();
+    assert_eq!(plant["restarts"], 1, "{plant}");
+    assert_eq!(plant["exit_reason"], "duration", "ran to the end: {plant}");
+    // the restarted plant's rows continue on the run's time line: from
+    // before the kill to the end, none from a clock 3 s (30 simulated s)
+    // off
+    let (_, rows) = csv(&dir.join("plant.state.csv"));
+    let t: Vec<f64> = rows.iter().map(|r| r[0]).collect();
+    assert!(
+        t.first().unwrap() < &5.0 && t.last().unwrap() > &59.0,
+        "{:?}",
+        (t.first(), t.last())
+    );
+    assert!(
+        t.windows(2).all(|w| w[1] > w[0]),
+        "rows out of order: not one time line"
+    );
+    let gap = t.windows(2).map(|w| w[1] - w[0]).fold(0.0, f64::max);
+    assert!(gap > 0.1 && gap < 20.0, "the restart's downtime: {gap} s");
+    assert!(std::fs::read_to_string(dir.join("plant.log"))
+        .unwrap()
+        .contains("restart 1 of this process"));
+    assert_clean(run_id);
+}
+
+#[test]
+fn an_agent_in_its_own_network_namespace_is_reached_over_the_link() {
+    let _l = graph_lock();
+    let pair = match VethPair::new() {
+        Ok(p) => p,
+        Err(e) => {
+            eprintln!("skipped: cannot make network namespaces here ({e})");
+            return;
+        }
+    };
+    // b is a machine of its own: its agent started there (not by the
+    // launcher), listening on b's side of the link only
+    let mut agent = Agent::start_in("agent-netns", 0, Some((&pair.ns, &pair.b_ip)));
+    let a_port = std::net::TcpListener::bind((pair.a_ip.as_str(), 0))
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let dir = scratch("agent-netns-run");
+    let file = agent.graph_with(&dir, Some(&format!("tcp/{}:{a_port}", pair.a_ip)));
+    let out = run(&[
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+        "--duration",
+        "20",
+        "--force",
+        "--no-record",
+        "--agent-secret",
+        agent.secret.to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "lagnet run failed");
+    let s = summary(&dir);
+    assert_eq!(s["status"], "ok");
+    assert_bridges_agree(&dir, &s, 0.0);
+    let b: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("bridge-b.stats.json")).unwrap())
+            .unwrap();
+    let a: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("bridge-a.stats.json")).unwrap())
+            .unwrap();
+    assert_ne!(
+        a["netns"], b["netns"],
+        "b's bridge ran in the agent's namespace"
+    );
+    assert!(
+        b["locators"][0].as_str().unwrap().contains(&pair.b_ip),
+        "{b}"
+    );
+    assert!(dir.join("plant.state.csv").exists(), "b's files came back");
+    assert_clean(&run_id_of(&s));
+    assert!(agent.alive());
+    drop(agent);
     drop(pair);
     let _ = std::fs::remove_file(&file);
 }

@@ -16,8 +16,10 @@
 //!   over TCP loopback, `Block` and `express`.
 //!
 //! For each bridge window (the default 1 ms, and 0: woken by every
-//! message), at 1 kHz and at 40 Hz. `cargo build --release --workspace &&
-//! cargo bench -p lagnet-launch --bench hosts`.
+//! message), at 1 kHz and at 40 Hz. Then the delay top-up of a real run
+//! across the hosts and the clock it rests on ([`top_up`]).
+//! `cargo build --release --workspace && cargo bench -p lagnet-launch
+//! --bench hosts`.
 
 mod common;
 
@@ -314,4 +316,59 @@ fn main() {
         let _ = <lagnet_transport_zenoh::ZBus as Transport>::cleanup(&run);
     }
     let _ = std::fs::remove_dir_all(&dir);
+    top_up();
+}
+
+/// The delay top-up across hosts, and the clock it rests on: the
+/// two-host manipulator run as processes (`lagnet run`, host b through
+/// the agent the launcher starts), per route across the hosts the
+/// channel's delivery error (sent minus planned, the plan being stamp +
+/// delay - lead on the shared clock) and the reader's age beyond the
+/// delay (arrival minus due: negative, the sample waited for its tick;
+/// positive, the delivered delay was that much too long), and host b's
+/// clock offset with its bound.
+fn top_up() {
+    let out_dir = std::env::temp_dir().join(format!("lagnet-hbench-run-{}", std::process::id()));
+    let g = common::root().join("launch/graphs/mrrc_manipulator_two_hosts.toml");
+    let st = Command::new(common::lagnet())
+        .args([
+            "run",
+            g.to_str().unwrap(),
+            "--no-record",
+            "--quiet",
+            "--duration",
+            "60",
+            "--force",
+            "--out",
+        ])
+        .arg(&out_dir)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("summary.json")).unwrap())
+            .unwrap();
+    println!(
+        "delay top-up across hosts: mrrc_manipulator_two_hosts, 60 s simulated at speed {} ({} ; status {})",
+        s["speed"], if st.success() { "ok" } else { "FAILED" }, s["status"]
+    );
+    let f = |v: &serde_json::Value| v.as_f64().map_or("-".to_string(), |x| format!("{x:.1}"));
+    for r in s["timing"]["routes"].as_array().into_iter().flatten() {
+        let (d, a) = (&r["delivery_error_us"], &r["age_beyond_delay_us"]);
+        let late = r["late"].as_u64().unwrap_or(0);
+        // what the reader applied: at its due tick unless the sample came late
+        let err_p99 = a["p99"].as_f64().map_or(0.0, |x| x.max(0.0));
+        println!(
+            "  route {} -> {} ({} s): channel delivery error p50 {} p99 {} us; reader age beyond delay p50 {} p99 {} us; late {} of {}; delivered-delay error p99 {:.1} us",
+            r["from"].as_str().unwrap_or("?"), r["to"].as_str().unwrap_or("?"), r["delay_s"], f(&d["p50"]), f(&d["p99"]), f(&a["p50"]), f(&a["p99"]), late, r["received"], err_p99
+        );
+    }
+    for h in s["timing"]["hosts"].as_array().into_iter().flatten() {
+        println!(
+            "  host {}: clock offset {} us, uncertainty ± {} us ({} exchanges, min round trip {} us); crossing latency p50 {} p99 {} us",
+            h["host"].as_str().unwrap_or("?"), f(&h["clock_offset_us"]), f(&h["clock_uncertainty_us"]), h["clock_exchanges"], f(&h["clock_min_round_trip_us"]),
+            f(&h["crossing_latency_us"]["p50"]), f(&h["crossing_latency_us"]["p99"])
+        );
+    }
+    let _ = std::fs::remove_dir_all(&out_dir);
 }

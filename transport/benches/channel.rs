@@ -155,19 +155,17 @@ fn trial(node: &std::path::Path, wake: &str, bare: &Percentiles, bare_cpu_per_wa
     let timer = DeadlineTimer::new().unwrap();
     let mut fd = poll_fd(&timer);
     let period = 1.0 / RATE;
+    let tag = lagnet::msg::run_tag(&run);
     let mut late = Vec::new();
     let n = (SECONDS * RATE) as u64;
     for k in 0..n {
         let t = k as f64 * period;
         late.push(sleep_until(&timer, &mut fd, epoch + (t * 1e9) as u64));
         for (i, p) in pubs.iter_mut().enumerate() {
-            p.send(&Envelope::new(
-                k,
-                &format!("m{i}"),
-                t,
-                Body::Reference { q_d: vec![t, -t] },
-            ))
-            .unwrap();
+            // tagged as the run's, as a node of the run would
+            let mut e = Envelope::new(k, &format!("m{i}"), t, Body::Reference { q_d: vec![t, -t] });
+            e.run = tag;
+            p.send(&e).unwrap();
         }
     }
     let sources = Percentiles::of(&late);
