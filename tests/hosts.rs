@@ -20,16 +20,18 @@ fn zenoh_dir(run: &str) -> std::path::PathBuf {
     std::path::Path::new("/tmp/lagnet-zenoh").join(run)
 }
 
+/// What host `h`'s bridge wrote of its run in `dir`.
+fn bridge_stats(dir: &std::path::Path, h: &str) -> serde_json::Value {
+    serde_json::from_str(
+        &std::fs::read_to_string(dir.join(format!("bridge-{h}.stats.json"))).unwrap(),
+    )
+    .unwrap()
+}
+
 /// Two hosts' bridges agree: what b exported per key, a imported; b's
 /// clock offset was measured as `offset_us` (0 on this machine's clock).
 fn assert_bridges_agree(dir: &std::path::Path, s: &serde_json::Value, offset_us: f64) {
-    let read = |h: &str| -> serde_json::Value {
-        serde_json::from_str(
-            &std::fs::read_to_string(dir.join(format!("bridge-{h}.stats.json"))).unwrap(),
-        )
-        .unwrap()
-    };
-    let (a, b) = (read("a"), read("b"));
+    let (a, b) = (bridge_stats(dir, "a"), bridge_stats(dir, "b"));
     assert_eq!(a["exported"], b["imported"], "a -> b");
     assert_eq!(a["imported"], b["exported"], "b -> a");
     for st in [&a, &b] {
@@ -90,6 +92,23 @@ fn assert_plant_follows(dir: &std::path::Path, sdir: &std::path::Path) {
     let p99 = diffs[diffs.len() * 99 / 100];
     assert!(p99 < 5e-3, "p99 |q_run - q_sim| = {p99}");
     assert!(last < 5e-3, "final |q_run - q_sim| = {last}");
+}
+
+/// [`assert_plant_follows`] the one-host manipulator simulated for
+/// `duration` s into scratch directory `name`.
+fn assert_plant_follows_sim(dir: &std::path::Path, name: &str, duration: f64) {
+    let sdir = scratch(name);
+    let d = duration.to_string();
+    let out = run(&[
+        "sim",
+        &graph("mrrc_manipulator.toml"),
+        "--out",
+        sdir.to_str().unwrap(),
+        "--duration",
+        &d,
+    ]);
+    assert!(out.status.success());
+    assert_plant_follows(dir, &sdir);
 }
 
 #[test]
@@ -280,8 +299,7 @@ fn a_lost_host_stops_the_graph_and_leaves_nothing_on_either_host() {
     let _l = graph_lock();
     let dir = scratch("two-hosts-kill");
     let run_id = "hostkill1";
-    let mut c = lagnet();
-    c.args([
+    let child = spawn_lagnet(&[
         "run",
         &graph("mrrc_manipulator_two_hosts.toml"),
         "--quiet",
@@ -290,9 +308,6 @@ fn a_lost_host_stops_the_graph_and_leaves_nothing_on_either_host() {
         "--out",
         dir.to_str().unwrap(),
     ]);
-    c.stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped());
-    let child = c.spawn().expect("spawn");
     wait_running(&dir);
     // each host has its own shared memory: the home host's root and b's
     let roots: Vec<String> = std::fs::read_dir(lagnet_transport::ROOT)
@@ -419,49 +434,85 @@ impl Drop for VethPair {
     }
 }
 
-#[test]
-fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
-    let _l = graph_lock();
-    let pair = match VethPair::new() {
-        Ok(p) => p,
-        Err(e) => {
-            // CI runs as root, where namespaces work; elsewhere say why
-            eprintln!("skipped: cannot make network namespaces here ({e}); the loopback tests above cover the rest");
-            return;
-        }
-    };
-    // a free port on a's side of the link; b's namespace is new and empty
-    let a_port = std::net::TcpListener::bind((pair.a_ip.as_str(), 0))
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let src = std::fs::read_to_string(graph("mrrc_manipulator_two_hosts.toml")).unwrap();
-    let src = src
-        .replacen(
-            "[hosts.a]\nhome = true\nendpoint = \"tcp/127.0.0.1:0\"",
+impl VethPair {
+    /// A pair, or None (and why, said) where namespaces cannot be made:
+    /// CI runs as root, where they work; the loopback tests cover the rest.
+    fn or_skip() -> Option<VethPair> {
+        VethPair::new()
+            .map_err(|e| eprintln!("skipped: cannot make network namespaces here ({e})"))
+            .ok()
+    }
+
+    /// The two-host manipulator with host a on a's side of the link and
+    /// host b in the namespace, its bridge on port `b_port`.
+    fn graph(&self, b_port: u16) -> String {
+        two_host_graph(
+            Some(&self.a_endpoint()),
             &format!(
-                "[hosts.a]\nhome = true\nendpoint = \"tcp/{}:{a_port}\"",
-                pair.a_ip
+                "endpoint = \"tcp/{}:{b_port}\"\nnetns = \"{}\"",
+                self.b_ip, self.ns
             ),
-            1,
         )
-        .replacen(
-            "[hosts.b]\nendpoint = \"tcp/127.0.0.1:0\"",
-            &format!(
-                "[hosts.b]\nendpoint = \"tcp/{}:17447\"\nnetns = \"{}\"",
-                pair.b_ip, pair.ns
-            ),
-            1,
-        );
-    assert!(
-        src.contains(&pair.ns) && src.contains(&pair.a_ip),
-        "graph not rewritten"
-    );
-    let dir = scratch("two-hosts-netns");
+    }
+
+    /// An endpoint on a's side of the link with a port free now.
+    fn a_endpoint(&self) -> String {
+        let port = std::net::TcpListener::bind((self.a_ip.as_str(), 0))
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        format!("tcp/{}:{port}", self.a_ip)
+    }
+}
+
+/// A scratch run directory `name` and, next to it, a graph file of `src`.
+fn graph_file(name: &str, src: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+    let dir = scratch(name);
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.with_extension("toml");
     std::fs::write(&file, src).unwrap();
+    (dir, file)
+}
+
+/// `lagnet <args>` in the background, its output piped (see `finish`).
+fn spawn_lagnet(args: &[&str]) -> std::process::Child {
+    let mut c = lagnet();
+    c.args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    c.spawn().expect("spawn lagnet")
+}
+
+/// The two-host manipulator's text with host b's table given by `b` (its
+/// lines after `[hosts.b]`) and host a's endpoint replaced if given.
+fn two_host_graph(a_endpoint: Option<&str>, b: &str) -> String {
+    let src = std::fs::read_to_string(graph("mrrc_manipulator_two_hosts.toml")).unwrap();
+    let mut src = src.replacen(
+        "[hosts.b]\nendpoint = \"tcp/127.0.0.1:0\"",
+        &format!("[hosts.b]\n{b}"),
+        1,
+    );
+    assert!(src.contains(b), "host b not rewritten");
+    if let Some(a) = a_endpoint {
+        src = src.replacen(
+            "[hosts.a]\nhome = true\nendpoint = \"tcp/127.0.0.1:0\"",
+            &format!("[hosts.a]\nhome = true\nendpoint = \"{a}\""),
+            1,
+        );
+        assert!(src.contains(a), "host a not rewritten");
+    }
+    src
+}
+
+#[test]
+fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
+    let _l = graph_lock();
+    let Some(pair) = VethPair::or_skip() else {
+        return;
+    };
+    // a free port on a's side of the link; b's namespace is new and empty
+    let (dir, file) = graph_file("two-hosts-netns", &pair.graph(17447));
     let out = run(&[
         "run",
         file.to_str().unwrap(),
@@ -475,13 +526,7 @@ fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
     let s = summary(&dir);
     assert_eq!(s["status"], "ok");
     assert_bridges_agree(&dir, &s, 0.0);
-    let read = |h: &str| -> serde_json::Value {
-        serde_json::from_str(
-            &std::fs::read_to_string(dir.join(format!("bridge-{h}.stats.json"))).unwrap(),
-        )
-        .unwrap()
-    };
-    let (a, b) = (read("a"), read("b"));
+    let (a, b) = (bridge_stats(&dir, "a"), bridge_stats(&dir, "b"));
     // each bridge in its own namespace, on its side of the link
     assert_ne!(a["netns"], b["netns"], "{a} {b}");
     assert!(
@@ -490,17 +535,7 @@ fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
     );
     assert_clean(&run_id_of(&s));
     // the same as one host in sim
-    let sdir = scratch("two-hosts-netns-sim");
-    let out = run(&[
-        "sim",
-        &graph("mrrc_manipulator.toml"),
-        "--out",
-        sdir.to_str().unwrap(),
-        "--duration",
-        "30",
-    ]);
-    assert!(out.status.success());
-    assert_plant_follows(&dir, &sdir);
+    assert_plant_follows_sim(&dir, "two-hosts-netns-sim", 30.0);
     drop(pair);
     let _ = std::fs::remove_file(&file);
 }
@@ -597,32 +632,77 @@ impl Agent {
     }
 
     fn graph_with(&self, dir: &std::path::Path, a_endpoint: Option<&str>) -> std::path::PathBuf {
-        let src = std::fs::read_to_string(graph("mrrc_manipulator_two_hosts.toml")).unwrap();
         let b_port = if self.ip == "127.0.0.1" {
             free_port()
         } else {
             17449
         };
-        let mut src = src.replacen(
-            "[hosts.b]\nendpoint = \"tcp/127.0.0.1:0\"",
+        let src = two_host_graph(
+            a_endpoint,
             &format!(
-                "[hosts.b]\nendpoint = \"tcp/{}:{b_port}\"\nagent = \"tcp/{}:{}\"",
+                "endpoint = \"tcp/{}:{b_port}\"\nagent = \"tcp/{}:{}\"",
                 self.ip, self.ip, self.port
             ),
-            1,
         );
-        if let Some(a) = a_endpoint {
-            src = src.replacen(
-                "[hosts.a]\nhome = true\nendpoint = \"tcp/127.0.0.1:0\"",
-                &format!("[hosts.a]\nhome = true\nendpoint = \"{a}\""),
-                1,
-            );
-            assert!(src.contains(a), "graph not rewritten");
-        }
-        assert!(src.contains("agent = "), "graph not rewritten");
         let file = dir.with_extension("toml");
         std::fs::write(&file, src).unwrap();
         file
+    }
+
+    /// `lagnet run` of `file` into `dir` with this agent's secret (and
+    /// `extra`): it must succeed with status ok; its summary.
+    fn run_ok(
+        &self,
+        file: &std::path::Path,
+        dir: &std::path::Path,
+        extra: &[&str],
+    ) -> serde_json::Value {
+        let mut args = vec![
+            "run",
+            file.to_str().unwrap(),
+            "--out",
+            dir.to_str().unwrap(),
+            "--force",
+            "--agent-secret",
+            self.secret.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let out = run(&args);
+        assert!(out.status.success(), "lagnet run failed");
+        let s = summary(dir);
+        assert_eq!(s["status"], "ok");
+        s
+    }
+
+    /// `lagnet run` of `file` as run `run_id` in the background (with
+    /// `extra`), and the directory where b's processes write, once they
+    /// do (the run is past its start).
+    fn spawn_run(
+        &self,
+        file: &std::path::Path,
+        dir: &std::path::Path,
+        run_id: &str,
+        extra: &[&str],
+    ) -> (std::process::Child, std::path::PathBuf) {
+        let mut args = vec![
+            "run",
+            file.to_str().unwrap(),
+            "--quiet",
+            "--run-id",
+            run_id,
+            "--out",
+            dir.to_str().unwrap(),
+            "--force",
+            "--agent-secret",
+            self.secret.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let child = spawn_lagnet(&args);
+        let b_dir = self.work.join(format!("{run_id}+b"));
+        wait_for("the run to start", Duration::from_secs(30), || {
+            b_dir.join("plant.state.csv").exists().then_some(())
+        });
+        (child, b_dir)
     }
 
     fn alive(&mut self) -> bool {
@@ -652,20 +732,7 @@ fn an_agent_on_another_machine_with_its_own_clock_runs_host_b() {
     let mut agent = Agent::start("agent-remote", offset_ns);
     let dir = scratch("agent-remote-run");
     let file = agent.graph(&dir);
-    let out = run(&[
-        "run",
-        file.to_str().unwrap(),
-        "--out",
-        dir.to_str().unwrap(),
-        "--duration",
-        "30",
-        "--force",
-        "--agent-secret",
-        agent.secret.to_str().unwrap(),
-    ]);
-    assert!(out.status.success(), "lagnet run failed");
-    let s = summary(&dir);
-    assert_eq!(s["status"], "ok");
+    let s = agent.run_ok(&file, &dir, &["--duration", "30"]);
     assert_bridges_agree(&dir, &s, offset_ns as f64 * 1e-3);
     let b = s["timing"]["hosts"]
         .as_array()
@@ -697,17 +764,7 @@ fn an_agent_on_another_machine_with_its_own_clock_runs_host_b() {
     assert!(left.is_empty(), "the agent kept {left:?}");
     let run_id = run_id_of(&s);
     assert_clean(&run_id);
-    let sdir = scratch("agent-remote-sim");
-    let out = run(&[
-        "sim",
-        &graph("mrrc_manipulator.toml"),
-        "--out",
-        sdir.to_str().unwrap(),
-        "--duration",
-        "30",
-    ]);
-    assert!(out.status.success());
-    assert_plant_follows(&dir, &sdir);
+    assert_plant_follows_sim(&dir, "agent-remote-sim", 30.0);
 
     // a launcher without the secret is refused before anything starts;
     // the agent goes on serving
@@ -749,27 +806,8 @@ fn a_lost_agent_stops_the_graph_and_leaves_nothing_behind() {
     let dir = scratch("agent-lost-run");
     let file = agent.graph(&dir);
     let run_id = "agentlost1";
-    let mut c = lagnet();
-    c.args([
-        "run",
-        file.to_str().unwrap(),
-        "--quiet",
-        "--run-id",
-        run_id,
-        "--out",
-        dir.to_str().unwrap(),
-        "--force",
-        "--agent-secret",
-        agent.secret.to_str().unwrap(),
-    ]);
-    c.stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped());
-    let child = c.spawn().expect("spawn");
     // past the start: b's plant writes rows in the agent's directory
-    let b_dir = agent.work.join(format!("{run_id}+b"));
-    wait_for("the run to start", Duration::from_secs(30), || {
-        b_dir.join("plant.state.csv").exists().then_some(())
-    });
+    let (child, b_dir) = agent.spawn_run(&file, &dir, run_id, &[]);
     std::thread::sleep(Duration::from_millis(500));
     // SAFETY: killing the agent this test started.
     unsafe { libc::kill(agent.child.id() as i32, libc::SIGKILL) };
@@ -793,43 +831,12 @@ fn a_lost_agent_stops_the_graph_and_leaves_nothing_behind() {
 #[test]
 fn killing_a_hosts_whole_namespace_stops_the_graph() {
     let _l = graph_lock();
-    let pair = match VethPair::new() {
-        Ok(p) => p,
-        Err(e) => {
-            eprintln!("skipped: cannot make network namespaces here ({e})");
-            return;
-        }
+    let Some(pair) = VethPair::or_skip() else {
+        return;
     };
-    let a_port = std::net::TcpListener::bind((pair.a_ip.as_str(), 0))
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let src = std::fs::read_to_string(graph("mrrc_manipulator_two_hosts.toml")).unwrap();
-    let src = src
-        .replacen(
-            "[hosts.a]\nhome = true\nendpoint = \"tcp/127.0.0.1:0\"",
-            &format!(
-                "[hosts.a]\nhome = true\nendpoint = \"tcp/{}:{a_port}\"",
-                pair.a_ip
-            ),
-            1,
-        )
-        .replacen(
-            "[hosts.b]\nendpoint = \"tcp/127.0.0.1:0\"",
-            &format!(
-                "[hosts.b]\nendpoint = \"tcp/{}:17448\"\nnetns = \"{}\"",
-                pair.b_ip, pair.ns
-            ),
-            1,
-        );
-    let dir = scratch("netns-kill");
-    std::fs::create_dir_all(&dir).unwrap();
-    let file = dir.with_extension("toml");
-    std::fs::write(&file, src).unwrap();
+    let (dir, file) = graph_file("netns-kill", &pair.graph(17448));
     let run_id = "nskill1";
-    let mut c = lagnet();
-    c.args([
+    let child = spawn_lagnet(&[
         "run",
         file.to_str().unwrap(),
         "--quiet",
@@ -839,9 +846,6 @@ fn killing_a_hosts_whole_namespace_stops_the_graph() {
         dir.to_str().unwrap(),
         "--force",
     ]);
-    c.stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped());
-    let child = c.spawn().expect("spawn");
     wait_running(&dir);
     // every process in b's namespace: its agent, its nodes, its bridge
     let pids = String::from_utf8(
@@ -887,32 +891,19 @@ fn a_node_restarted_on_a_remote_host_joins_the_run_on_that_hosts_clock() {
     let dir = scratch("agent-restart-run");
     let file = agent.graph(&dir);
     let run_id = "agentrestart1";
-    let mut c = lagnet();
-    c.args([
-        "run",
-        file.to_str().unwrap(),
-        "--quiet",
-        "--run-id",
+    let (child, _) = agent.spawn_run(
+        &file,
+        &dir,
         run_id,
-        "--out",
-        dir.to_str().unwrap(),
-        "--force",
-        "--duration",
-        "60",
-        "--agent-secret",
-        agent.secret.to_str().unwrap(),
-        "--set",
-        "plant.on_exit=restart",
-        "--set",
-        "plant.restart={ max = 1, backoff = 0.2 }",
-    ]);
-    c.stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped());
-    let child = c.spawn().expect("spawn");
-    let b_dir = agent.work.join(format!("{run_id}+b"));
-    wait_for("the run to start", Duration::from_secs(30), || {
-        b_dir.join("plant.state.csv").exists().then_some(())
-    });
+        &[
+            "--duration",
+            "60",
+            "--set",
+            "plant.on_exit=restart",
+            "--set",
+            "plant.restart={ max = 1, backoff = 0.2 }",
+        ],
+    );
     std::thread::sleep(Duration::from_millis(800));
     let first = pids_with(&["--run", run_id, "--node plant"]);
     assert_eq!(first.len(), 1);
@@ -957,45 +948,17 @@ fn a_node_restarted_on_a_remote_host_joins_the_run_on_that_hosts_clock() {
 #[test]
 fn an_agent_in_its_own_network_namespace_is_reached_over_the_link() {
     let _l = graph_lock();
-    let pair = match VethPair::new() {
-        Ok(p) => p,
-        Err(e) => {
-            eprintln!("skipped: cannot make network namespaces here ({e})");
-            return;
-        }
+    let Some(pair) = VethPair::or_skip() else {
+        return;
     };
     // b is a machine of its own: its agent started there (not by the
     // launcher), listening on b's side of the link only
     let mut agent = Agent::start_in("agent-netns", 0, Some((&pair.ns, &pair.b_ip)));
-    let a_port = std::net::TcpListener::bind((pair.a_ip.as_str(), 0))
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
     let dir = scratch("agent-netns-run");
-    let file = agent.graph_with(&dir, Some(&format!("tcp/{}:{a_port}", pair.a_ip)));
-    let out = run(&[
-        "run",
-        file.to_str().unwrap(),
-        "--out",
-        dir.to_str().unwrap(),
-        "--duration",
-        "20",
-        "--force",
-        "--no-record",
-        "--agent-secret",
-        agent.secret.to_str().unwrap(),
-    ]);
-    assert!(out.status.success(), "lagnet run failed");
-    let s = summary(&dir);
-    assert_eq!(s["status"], "ok");
+    let file = agent.graph_with(&dir, Some(&pair.a_endpoint()));
+    let s = agent.run_ok(&file, &dir, &["--duration", "20", "--no-record"]);
     assert_bridges_agree(&dir, &s, 0.0);
-    let b: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("bridge-b.stats.json")).unwrap())
-            .unwrap();
-    let a: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("bridge-a.stats.json")).unwrap())
-            .unwrap();
+    let (a, b) = (bridge_stats(&dir, "a"), bridge_stats(&dir, "b"));
     assert_ne!(
         a["netns"], b["netns"],
         "b's bridge ran in the agent's namespace"
