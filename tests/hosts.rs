@@ -808,6 +808,27 @@ fn a_lost_agent_stops_the_graph_and_leaves_nothing_behind() {
     let run_id = "agentlost1";
     // past the start: b's plant writes rows in the agent's directory
     let (child, b_dir) = agent.spawn_run(&file, &dir, run_id, &[]);
+    // a second launcher meanwhile is told the agent is busy, at once
+    let dir2 = scratch("agent-busy-run");
+    let t = std::time::Instant::now();
+    let out = run(&[
+        "run",
+        file.to_str().unwrap(),
+        "--out",
+        dir2.to_str().unwrap(),
+        "--force",
+        "--agent-secret",
+        agent.secret.to_str().unwrap(),
+    ]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(t.elapsed() < Duration::from_secs(20), "{:?}", t.elapsed());
+    let busy = summary(&dir2);
+    assert!(
+        busy["status"].as_str().unwrap().contains("busy"),
+        "{}",
+        busy["status"]
+    );
+    assert_clean(&run_id_of(&busy));
     std::thread::sleep(Duration::from_millis(500));
     // SAFETY: killing the agent this test started.
     unsafe { libc::kill(agent.child.id() as i32, libc::SIGKILL) };

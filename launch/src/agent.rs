@@ -318,23 +318,44 @@ pub fn agent_main(mode: Mode) -> Result<u8, String> {
                 let mut sigint =
                     tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())
                         .map_err(|e| e.to_string())?;
+                // one launcher at a time; another one meanwhile is told so
+                let mut current: Option<(tokio::task::JoinHandle<()>, std::net::SocketAddr)> = None;
                 loop {
-                    // one launcher at a time: the next connection waits
-                    // in the listen queue until this run is over
                     let (s, peer) = tokio::select! {
                         a = l.accept() => a.map_err(|e| e.to_string())?,
-                        _ = sigterm.recv() => return Ok(0),
-                        _ = sigint.recv() => return Ok(0),
+                        _ = sigterm.recv() => break,
+                        _ = sigint.recv() => break,
                     };
-                    let _ = s.set_nodelay(true);
-                    eprintln!("lagnet agent: launcher at {peer}");
-                    let (r, w) = s.into_split();
-                    match serve(r, w, Some(&secret), None, Some(&work_dir)).await {
-                        Ok(Some(run)) => eprintln!("lagnet agent: run {run} done"),
-                        Ok(None) => eprintln!("lagnet agent: {peer} left before a run"),
-                        Err(e) => eprintln!("lagnet agent: {peer}: {e}"),
+                    if current.as_ref().is_some_and(|c| c.0.is_finished()) {
+                        current = None;
                     }
+                    let _ = s.set_nodelay(true);
+                    let (r, mut w) = s.into_split();
+                    if let Some((_, with)) = &current {
+                        eprintln!("lagnet agent: launcher at {peer} refused: busy with {with}");
+                        let reason = format!(
+                            "busy: this agent serves the launcher at {with} (one run at a time)"
+                        );
+                        let _ = send(&mut w, &FromAgent::Refused { reason }).await;
+                        continue;
+                    }
+                    eprintln!("lagnet agent: launcher at {peer}");
+                    let (secret, work_dir) = (secret.clone(), work_dir.clone());
+                    let task = tokio::spawn(async move {
+                        match serve(r, w, Some(&secret), None, Some(&work_dir)).await {
+                            Ok(Some(run)) => eprintln!("lagnet agent: run {run} done"),
+                            Ok(None) => eprintln!("lagnet agent: {peer} left before a run"),
+                            Err(e) => eprintln!("lagnet agent: {peer}: {e}"),
+                        }
+                    });
+                    current = Some((task, peer));
                 }
+                // a signal: the run in progress sees it too and stops its
+                // processes and cleans up before the agent exits
+                if let Some((task, _)) = current {
+                    let _ = task.await;
+                }
+                Ok(0)
             }
         }
     })
@@ -892,7 +913,11 @@ pub async fn open(
         None => format!("host {host}: the agent closed the link"),
         Some(o) => format!("host {host}: the agent said {o:?}"),
     };
-    let nonce = match recv(&mut rd).await.map_err(io)? {
+    // an agent answers at once (a busy one with its refusal)
+    let first = tokio::time::timeout(Duration::from_secs(10), recv(&mut rd))
+        .await
+        .map_err(|_| format!("host {host}: its agent did not answer within 10 s"))?;
+    let nonce = match first.map_err(io)? {
         Some(FromAgent::Challenge { nonce }) => nonce,
         m => return Err(refused(m)),
     };
