@@ -2,7 +2,7 @@
 //! 64-agent graph, `--set` on one expanded node, and a bad template refused
 //! with its location and index. No processes of a graph are started.
 
-use lagnet_tests::{graph, lagnet};
+use lagnet_tests::{graph, lagnet, run, scratch, summary};
 
 fn check(args: &[&str]) -> (i32, String, String) {
     let o = lagnet()
@@ -108,4 +108,35 @@ fn out_of_range_run_arguments_start_nothing() {
         assert!(err.contains(want), "{args:?}: {err}");
         assert!(!dir.exists(), "{args:?}: a run directory was made");
     }
+}
+
+/// A channel split over processes changes no result: `sim` of Section
+/// 7.4.2's four agents (each sensing the three others through its own
+/// route, with 0.3 m of noise drawn per route from the route's seeded
+/// RNG) gives the same metrics, to the bit, with its channel in one part
+/// or three.
+#[test]
+fn a_split_channel_gives_the_results_of_the_whole_one() {
+    let metrics = |sets: &[&str]| -> serde_json::Value {
+        let dir = scratch(&format!("split-sim-{}", sets.len()));
+        let g = graph("avoid_four_coop.toml");
+        let mut args = vec![
+            "sim",
+            &g,
+            "--no-record",
+            "--force",
+            "--out",
+            dir.to_str().unwrap(),
+        ];
+        args.extend_from_slice(sets);
+        let out = run(&args);
+        assert!(out.status.success(), "lagnet sim failed");
+        let s = summary(&dir);
+        let _ = std::fs::remove_dir_all(&dir);
+        s["metrics"].clone()
+    };
+    let whole = metrics(&[]);
+    let split = metrics(&["--set", "net.split=3"]);
+    assert!(whole.as_object().is_some_and(|m| !m.is_empty()), "{whole}");
+    assert_eq!(whole, split);
 }

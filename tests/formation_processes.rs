@@ -115,10 +115,12 @@ fn fig_4_4_has_heading_marks_and_the_trapezoid(svg: &std::path::Path) {
 
 /// Composition: the four vehicles in one OS process (`process = "fleet"`
 /// on their template, set from the command line), the other nodes in their
-/// own. Same topics, same logics: the vehicles end where `sim`'s do, the
-/// container exits cleanly as a unit, and the run leaves nothing behind.
+/// own; and the other way round, the channel's eight routes split over two
+/// processes (`split = 2`). Same topics, same logics: the vehicles end
+/// where `sim`'s do, the container exits cleanly as a unit, and the run
+/// leaves nothing behind.
 #[test]
-fn composed_vehicles_share_one_process_and_match_sim() {
+fn composed_vehicles_and_a_split_channel_match_sim() {
     let _l = graph_lock();
     let (dr, ds) = (scratch("formation-comp"), scratch("formation-comp-sim"));
     let g = graph("formation_static.toml");
@@ -126,7 +128,7 @@ fn composed_vehicles_share_one_process_and_match_sim() {
     // mid-transient, 7 samples of 4000 per route that came too late for
     // their tick on a loaded CI host moved a vehicle 0.2 m from sim's.
     let common = ["--duration", "40", "--speed", "4"];
-    let place = ["--set", "vehicle{i}.process=fleet"];
+    let place = ["--set", "vehicle{i}.process=fleet", "--set", "net.split=2"];
     // A freeze of the whole shared host (every process late by tens of
     // ms at once, as seen here: 73-110 ms in all nodes) makes the samples
     // of that instant late for their ticks and moves the vehicles off
@@ -176,13 +178,32 @@ fn composed_vehicles_share_one_process_and_match_sim() {
     for v in ["vehicle2", "vehicle3", "vehicle4"] {
         assert_eq!(pid(v), fleet, "{v} not in the container");
     }
-    for other in ["coord", "net", "master", "errors", "recorder"] {
+    for other in ["coord", "net-1", "net-2", "master", "errors", "recorder"] {
         assert_ne!(pid(other), fleet, "{other} was composed");
     }
+    assert_ne!(
+        pid("net-1"),
+        pid("net-2"),
+        "the channel's parts share a process"
+    );
     let mut pids: Vec<u64> = nodes.iter().map(|n| n["pid"].as_u64().unwrap()).collect();
     pids.sort();
     pids.dedup();
-    assert_eq!(pids.len(), 6, "coord, errors, master, net, fleet, recorder");
+    assert_eq!(
+        pids.len(),
+        7,
+        "coord, errors, master, net-1, net-2, fleet, recorder"
+    );
+    // each part carried its share of the routes (four each: the keys are
+    // dealt out in turn)
+    let routes = r["timing"]["routes"].as_array().unwrap();
+    assert_eq!(routes.len(), 8);
+    for part in ["net-1", "net-2"] {
+        let mine: Vec<&serde_json::Value> =
+            routes.iter().filter(|x| x["channel"] == part).collect();
+        assert_eq!(mine.len(), 4, "{part}: {mine:?}");
+        assert!(mine.iter().all(|x| x["delivered"].as_u64().unwrap() > 0));
+    }
     for n in nodes.iter().filter(|n| n["pid"].as_u64() == Some(fleet)) {
         assert_eq!(n["process"], "fleet", "{n}");
         assert_eq!(n["exit_reason"], "duration", "{n}");

@@ -85,7 +85,7 @@ fn law_cost(n: usize) -> (Percentiles, Percentiles) {
     (Percentiles::of(&a), Percentiles::of(&b))
 }
 
-fn lagnet_run(mode: &str, n: usize, seconds: f64) -> Result<Value, String> {
+fn lagnet_run(mode: &str, n: usize, seconds: f64, extra: &[&str]) -> Result<Value, String> {
     let dir = std::env::temp_dir().join(format!("lagnet-avoid-{mode}-{n}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let graph = root().join("launch/graphs/avoid_n_ring.toml");
@@ -105,6 +105,7 @@ fn lagnet_run(mode: &str, n: usize, seconds: f64) -> Result<Value, String> {
             dir.to_str().unwrap(),
         ])
         .args(["--set", &format!("vars.n={n}")])
+        .args(extra)
         .output()
         .expect("lagnet runs");
     let text = std::fs::read_to_string(dir.join("summary.json"));
@@ -146,7 +147,7 @@ fn main() {
         "N", "routes", "sim s/wall s", "msgs/wall s", "min dist m", "entered"
     );
     for n in [4usize, 16, 64] {
-        match lagnet_run("sim", n, seconds) {
+        match lagnet_run("sim", n, seconds, &[]) {
             Ok(s) => {
                 let rate = s["timing"]["sim_seconds_per_wall_second"]
                     .as_f64()
@@ -166,17 +167,36 @@ fn main() {
     let secs = (seconds / 4.0).max(5.0);
     println!("\nlagnet run (processes), {secs} s at speed 1, no recorder");
     println!(
-        "{:>6} {:>6} {:>10} {:>10} {:>9} {:>10}",
-        "N", "procs", "p50 us", "p99 us", "missed%", "cpu% all"
+        "{:>6} {:>6} {:>6} {:>10} {:>10} {:>9} {:>10} {:>12}",
+        "N", "split", "procs", "p50 us", "p99 us", "missed%", "cpu% all", "channel cpu%"
     );
-    for n in [4usize, 8, 16, 24, 32, 48] {
-        match lagnet_run("run", n, secs) {
+    // the channel in one process, and split over two (`split = 2`): its
+    // N (N - 1) routes on both cores
+    let rows = [
+        (4usize, 1usize),
+        (8, 1),
+        (16, 1),
+        (16, 2),
+        (24, 1),
+        (24, 2),
+        (32, 1),
+        (32, 2),
+        (48, 1),
+        (48, 2),
+    ];
+    for (n, split) in rows {
+        let set = format!("net.split={split}");
+        let extra: &[&str] = if split > 1 { &["--set", &set] } else { &[] };
+        match lagnet_run("run", n, secs, extra) {
             Ok(s) => {
                 let t = &s["timing"];
-                let (mut p50, mut p99, mut cpu) = (Vec::new(), Vec::new(), 0.0);
+                let (mut p50, mut p99, mut cpu, mut ch) = (Vec::new(), Vec::new(), 0.0, 0.0);
                 let (mut ticks, mut over) = (0u64, 0u64);
-                for v in t["nodes"].as_object().unwrap().values() {
+                for (name, v) in t["nodes"].as_object().unwrap() {
                     cpu += v["cpu_s"].as_f64().unwrap_or(0.0) / secs * 100.0;
+                    if name == "net" || name.starts_with("net-") {
+                        ch += v["cpu_s"].as_f64().unwrap_or(0.0) / secs * 100.0;
+                    }
                     if v["period_error_us"]["n"].as_u64().unwrap_or(0) > 0 {
                         p50.push(v["period_error_us"]["p50"].as_f64().unwrap());
                         p99.push(v["period_error_us"]["p99"].as_f64().unwrap());
@@ -187,12 +207,13 @@ fn main() {
                 p50.sort_by(f64::total_cmp);
                 p99.sort_by(f64::total_cmp);
                 println!(
-                    "{n:>6} {:>6} {:>10.1} {:>10.1} {:>9.3} {:>10.1}",
+                    "{n:>6} {split:>6} {:>6} {:>10.1} {:>10.1} {:>9.3} {:>10.1} {:>12.1}",
                     t["processes"],
                     p50[p50.len() / 2],
                     p99[p99.len() / 2],
                     over as f64 / ticks.max(1) as f64 * 100.0,
-                    cpu
+                    cpu,
+                    ch
                 );
             }
             Err(e) => {

@@ -662,6 +662,15 @@ fn read_inputs(r: &Reader) -> Result<BTreeMap<String, InputKeys>, ConfigError> {
     Ok(out)
 }
 
+/// Why a figure cannot draw `key`.
+fn unpublished(key: &str) -> String {
+    let mut m = format!("no node or route publishes key {key}");
+    if key.ends_with("/energy") {
+        m.push_str(" (a channel split over processes publishes its energy per part: <channel>-1/energy, <channel>-2/energy, ...)");
+    }
+    m
+}
+
 fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
     let top = Reader::new("", root)?;
     // template variables were used by the expansion
@@ -865,7 +874,6 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
 
     wire(&nodes, &readers)?;
     hosts::check_placement(&nodes, &host_list, &readers)?;
-    let producers = producers(&nodes);
 
     // Cross-checks of each kind against the rest of the graph.
     for (n, (_, r)) in nodes.iter().zip(&readers) {
@@ -882,6 +890,16 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         None => None,
         Some(m) => Some(kinds::parse_metrics(&m, &nodes)?),
     };
+    // Channels with `split = K`: K processes each (checked as one above);
+    // a split channel's energy goes out per part, on <part>/energy.
+    let nodes = kinds::channel::split_channels(nodes).map_err(|(ch, m)| {
+        let (_, r) = readers
+            .iter()
+            .find(|(x, _)| *x == ch)
+            .expect("a node read above");
+        r.error("split", m)
+    })?;
+    let producers = crate::graph::producers(&nodes);
 
     let mut figures = Vec::new();
     for f in top.tables("figures")? {
@@ -896,7 +914,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         for s in f.tables("series")? {
             let key = s.str("key")?;
             if !producers.contains_key(&key) {
-                return Err(s.error("key", format!("no node or route publishes key {key}")));
+                return Err(s.error("key", unpublished(&key)));
             }
             let field = s.str("field")?;
             let marks_every = s.opt_f64("marks_every")?;
@@ -932,7 +950,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         for p in f.tables("polygons")? {
             let key = p.str("key")?;
             if !producers.contains_key(&key) {
-                return Err(p.error("key", format!("no node or route publishes key {key}")));
+                return Err(p.error("key", unpublished(&key)));
             }
             let x = p.opt_strings("x")?.unwrap_or_default();
             let y = p.opt_strings("y")?.unwrap_or_default();
@@ -977,7 +995,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
                 }
                 Some(key) => {
                     if !producers.contains_key(&key) {
-                        return Err(c.error("key", format!("no node or route publishes key {key}")));
+                        return Err(c.error("key", unpublished(&key)));
                     }
                     let at = c.opt_f64("at")?;
                     if let Some(a) = at {
@@ -1141,6 +1159,18 @@ impl Graph {
             );
             match n.kind.get::<ChannelSpec>() {
                 Some(c) => {
+                    if let Some(p) = &c.part_of {
+                        let _ = writeln!(
+                            s,
+                            "  a part of channel {} (its routes {})",
+                            p.channel,
+                            p.routes
+                                .iter()
+                                .map(|i| i.to_string())
+                                .collect::<Vec<_>>()
+                                .join(", ")
+                        );
+                    }
                     for (i, r) in c.routes.iter().enumerate() {
                         let _ = writeln!(
                             s,
@@ -1786,6 +1816,70 @@ delay = 0.2
             .unwrap()
             .q0
             .clone()
+    }
+
+    /// `split = 3` on the 64 helicopters' channel (128 routes, 128 source
+    /// keys): three channel nodes in its place, every route in exactly one
+    /// of them with its RNG identity (channel and index) and its delay,
+    /// the keys dealt out evenly, inputs renumbered, every reader still
+    /// fed; bad splits refused with their field.
+    #[test]
+    fn a_split_channel_becomes_parts_that_cover_its_routes_once() {
+        let whole = scale(&[]);
+        let g = scale(&["nodes.net.split=3"]);
+        let net = whole
+            .node("net")
+            .unwrap()
+            .kind
+            .get::<ChannelSpec>()
+            .unwrap();
+        assert!(g.node("net").is_none());
+        let mut seen = vec![0usize; net.routes.len()];
+        let mut sizes = Vec::new();
+        for j in 1..=3 {
+            let n = g
+                .node(&format!("net-{j}"))
+                .unwrap_or_else(|| panic!("net-{j}"));
+            let c = n.kind.get::<ChannelSpec>().unwrap();
+            let p = c.part_of.as_ref().unwrap();
+            assert_eq!((p.channel.as_str(), c.split), ("net", 1));
+            assert_eq!(p.routes.len(), c.routes.len());
+            for (r, &i) in c.routes.iter().zip(&p.routes) {
+                assert_eq!(r, &net.routes[i], "route {i} changed in the part");
+                seen[i] += 1;
+            }
+            // each of its keys read once, under its own input numbering
+            let keys: Vec<String> = n.input_keys().into_iter().map(|(_, k)| k).collect();
+            assert_eq!(keys, c.sources());
+            sizes.push(c.routes.len());
+        }
+        assert!(seen.iter().all(|&k| k == 1), "{seen:?}");
+        assert!(
+            sizes.iter().max().unwrap() - sizes.iter().min().unwrap() <= 1,
+            "{sizes:?}"
+        );
+        // the graph's producers are the same keys as before the split
+        let keys = |g: &Graph| {
+            producers(&g.nodes)
+                .into_keys()
+                .filter(|k| !k.ends_with("/energy"))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(keys(&g), keys(&whole));
+        for bad in [
+            "nodes.net.split=0",
+            "nodes.net.split=65",
+            "nodes.net.split=129",
+        ] {
+            let e = Graph::from_toml(
+                "scale.toml",
+                include_str!("../../../launch/graphs/scale_helicopters.toml"),
+                &[bad.to_string()],
+            )
+            .unwrap_err()
+            .to_string();
+            assert!(e.contains("nodes.net.split"), "{bad}: {e}");
+        }
     }
 
     /// The 64-agent template: 64 plants, 64 controllers, 128 routes with

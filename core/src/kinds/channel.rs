@@ -63,7 +63,31 @@ pub struct ChannelSpec {
     /// default `"auto"` batches whenever that changes nothing.
     #[serde(default)]
     pub wake_on_arrival: bool,
+    /// `split = K`: the routes run in K channel processes instead of one
+    /// ([`split_channels`], after validation); 1 here once split.
+    #[serde(default = "one")]
+    pub split: usize,
+    /// A part of a split channel: which channel, and the routes' indices
+    /// in it, so that every route draws from the RNG it would have drawn
+    /// from unsplit (a split changes no result).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub part_of: Option<PartOf>,
 }
+
+/// What a part of a split channel was ([`ChannelSpec::part_of`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PartOf {
+    pub channel: String,
+    /// The index in the whole channel of each of this part's routes.
+    pub routes: Vec<usize>,
+}
+
+fn one() -> usize {
+    1
+}
+
+/// The most processes one channel may be split into.
+pub const MAX_SPLIT: usize = 64;
 
 fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let mut routes = Vec::new();
@@ -96,10 +120,30 @@ fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
             ))
         }
     };
-    Ok(Kind::new(ChannelSpec {
+    let split = match r.opt_u64("split")? {
+        None => 1,
+        Some(k) if (1..=MAX_SPLIT as u64).contains(&k) => k as usize,
+        Some(k) => {
+            return Err(r.error(
+                "split",
+                format!("{k}: a channel runs in 1 to {MAX_SPLIT} processes"),
+            ))
+        }
+    };
+    let ch = ChannelSpec {
         routes,
         wake_on_arrival,
-    }))
+        split,
+        part_of: None,
+    };
+    let keys = ch.sources().len();
+    if split > keys {
+        return Err(r.error(
+            "split",
+            format!("{split} processes, but the routes read {keys} key{}: at most {keys} (the routes of one key stay in one process, which reads the key once)", if keys == 1 { "" } else { "s" }),
+        ));
+    }
+    Ok(Kind::new(ch))
 }
 
 impl ChannelSpec {
@@ -125,6 +169,81 @@ impl ChannelSpec {
             .expect("a route reads one of the sources");
         format!("from{k}")
     }
+}
+
+/// Replace every channel with `split = K > 1` by K channels `<name>-1` ..
+/// `<name>-K`, each with the routes of some of its source keys (all the
+/// routes of one key in one part, which reads the key once; keys given
+/// to parts in order, each to the part with the fewest routes so far),
+/// in the channel's place in the graph and with everything else of its
+/// node (host, process, policies). Each part keeps its routes' RNG
+/// streams ([`PartOf`]): a split graph gives the results of the unsplit
+/// one. Run after validation (its errors point into the graph file);
+/// `Err` names a part whose name another node has.
+pub fn split_channels(nodes: Vec<NodeSpec>) -> Result<Vec<NodeSpec>, (String, String)> {
+    let taken: std::collections::BTreeSet<String> = nodes.iter().map(|n| n.name.clone()).collect();
+    let mut out = Vec::with_capacity(nodes.len());
+    for n in nodes {
+        let Some(c) = n.kind.get::<ChannelSpec>().filter(|c| c.split > 1) else {
+            out.push(n);
+            continue;
+        };
+        let k = c.split;
+        let mut parts: Vec<Vec<usize>> = vec![Vec::new(); k];
+        for key in c.sources() {
+            let of_key: Vec<usize> = (0..c.routes.len())
+                .filter(|&i| c.routes[i].from == key)
+                .collect();
+            let least = (0..k).min_by_key(|&j| (parts[j].len(), j)).expect("k >= 2");
+            parts[least].extend(of_key);
+        }
+        for (j, mut idx) in parts.into_iter().enumerate() {
+            idx.sort_unstable();
+            let name = format!("{}-{}", n.name, j + 1);
+            if taken.contains(&name) {
+                return Err((
+                    n.name.clone(),
+                    format!("split = {k} names its parts {}-1 .. {}-{k}, but {name} is another node's name", n.name, n.name),
+                ));
+            }
+            // a deadline names an input `from<k>`: renumbered in the part
+            let whole = c.sources();
+            let mine: Vec<String> = {
+                let mut v: Vec<String> = Vec::new();
+                for &i in &idx {
+                    if !v.contains(&c.routes[i].from) {
+                        v.push(c.routes[i].from.clone());
+                    }
+                }
+                v
+            };
+            let deadlines = n
+                .deadlines
+                .iter()
+                .filter_map(|(port, d)| {
+                    let k: usize = port.strip_prefix("from")?.parse().ok()?;
+                    let at = mine.iter().position(|m| *m == whole[k])?;
+                    Some((format!("from{at}"), *d))
+                })
+                .collect();
+            let part = ChannelSpec {
+                routes: idx.iter().map(|&i| c.routes[i].clone()).collect(),
+                wake_on_arrival: c.wake_on_arrival,
+                split: 1,
+                part_of: Some(PartOf {
+                    channel: n.name.clone(),
+                    routes: idx,
+                }),
+            };
+            out.push(NodeSpec {
+                name,
+                kind: Kind::new(part),
+                deadlines,
+                ..n.clone()
+            });
+        }
+    }
+    Ok(out)
 }
 
 impl KindSpec for ChannelSpec {
@@ -304,7 +423,11 @@ impl ChannelLogic {
                 from: r.from.clone(),
                 to: r.to.clone(),
                 imp: r.imp.clone(),
-                rng: RouteRng::new(seed, i, name),
+                rng: match &c.part_of {
+                    // the stream the route has in the whole channel
+                    Some(p) => RouteRng::new(seed, p.routes[i], &p.channel),
+                    None => RouteRng::new(seed, i, name),
+                },
                 queue: VecDeque::new(),
                 order: 0,
                 last_due: f64::NEG_INFINITY,
