@@ -228,6 +228,13 @@ fn trial(node: &std::path::Path, wake: &str, bare: &Percentiles, bare_cpu_per_wa
         n * ROUTES as u64,
         (DELAY * RATE) as usize * ROUTES
     );
+    // figures of a channel that delivered (almost) nothing mean nothing
+    // (it happened: sources the channel refused as another run's)
+    let expected = (n * ROUTES as u64) as f64 - ((DELAY * RATE) as usize * ROUTES) as f64;
+    assert!(
+        delivered >= 0.99 * expected,
+        "the channel delivered {delivered} of the {expected} messages expected: these figures are not a measurement"
+    );
     println!("channel process CPU time: {cpu:.2} s over {SECONDS} s ({:.1} % of one core), {:.2} us per message", cpu / SECONDS * 100.0, cpu / delivered * 1e6);
     let user = ru.ru_utime.tv_sec as f64 + ru.ru_utime.tv_usec as f64 * 1e-6;
     println!(
