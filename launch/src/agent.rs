@@ -702,7 +702,14 @@ fn prepare(
     let bin_dir = me.parent().map(Path::to_path_buf).unwrap_or_default();
     let mut launches = BTreeMap::new();
     for (i, mut l) in procs {
-        // this machine's binaries, run directory and graph
+        // this machine's binaries (by name: nothing outside the build's
+        // directory), run directory and graph
+        if l.binary.contains('/') || l.binary.starts_with('.') {
+            return Err(format!(
+                "process {}: {:?} is not a lagnet binary",
+                l.name, l.binary
+            ));
+        }
         l.path = if l.binary.starts_with("lagnet") {
             me.clone()
         } else {

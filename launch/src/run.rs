@@ -142,6 +142,24 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
             }
         }
     }
+    // The secret of the agents already running on other machines: read
+    // before anything starts.
+    let secret = if g.hosts.iter().any(|h| h.agent.is_some()) {
+        let path = a
+            .agent_secret
+            .clone()
+            .or_else(|| std::env::var_os("LAGNET_AGENT_SECRET_FILE").map(PathBuf::from))
+            .ok_or_else(|| {
+                format!(
+                    "{}: hosts {} have running agents: give their secret with --agent-secret FILE (or LAGNET_AGENT_SECRET_FILE)",
+                    a.check.graph.display(),
+                    g.hosts.iter().filter(|h| h.agent.is_some()).map(|h| h.name.as_str()).collect::<Vec<_>>().join(", ")
+                )
+            })?;
+        Some(crate::agent::read_secret(&path).map_err(|e| format!("--agent-secret {e}"))?)
+    } else {
+        None
+    };
     // Can this host hold the run? Refused before anything starts.
     let keys = crate::recorder::all_keys(&g);
     let mut processes: Vec<(String, usize)> = g
@@ -229,23 +247,6 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         !a.no_record,
         a.live.as_deref(),
     )?;
-    // the secret of the agents already running on other machines
-    let secret = if g.hosts.iter().any(|h| h.agent.is_some()) {
-        let path = a
-            .agent_secret
-            .clone()
-            .or_else(|| std::env::var_os("LAGNET_AGENT_SECRET_FILE").map(PathBuf::from))
-            .ok_or_else(|| {
-                format!(
-                    "{}: hosts {} have running agents: give their secret with --agent-secret FILE (or LAGNET_AGENT_SECRET_FILE)",
-                    a.check.graph.display(),
-                    g.hosts.iter().filter(|h| h.agent.is_some()).map(|h| h.name.as_str()).collect::<Vec<_>>().join(", ")
-                )
-            })?;
-        Some(crate::agent::read_secret(&path).map_err(|e| format!("--agent-secret {e}"))?)
-    } else {
-        None
-    };
     let graph_json = std::fs::read_to_string(&resolved).map_err(|e| e.to_string())?;
     let setup = crate::agent::LinkSetup {
         run_id: &run_id,
