@@ -87,6 +87,18 @@ pub fn summary(dir: &Path) -> Value {
     serde_json::from_str(&text).expect("summary.json is JSON")
 }
 
+/// `lagnet run <graph> --out <dir> <extra>`: it must succeed with status
+/// ok; its summary.
+pub fn run_ok(graph: &str, dir: &Path, extra: &[&str]) -> Value {
+    let mut args = vec!["run", graph, "--out", dir.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    let out = run(&args);
+    assert!(out.status.success(), "lagnet run failed");
+    let s = summary(dir);
+    assert_eq!(s["status"], "ok");
+    s
+}
+
 pub fn vec_of(v: &Value) -> Vec<f64> {
     v.as_array()
         .unwrap_or_else(|| panic!("not an array: {v}"))

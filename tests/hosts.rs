@@ -115,15 +115,7 @@ fn assert_plant_follows_sim(dir: &std::path::Path, name: &str, duration: f64) {
 fn manipulator_with_the_plant_on_another_host_matches_one_host() {
     let _l = graph_lock();
     let dir = scratch("two-hosts-mrrc");
-    let out = run(&[
-        "run",
-        &graph("mrrc_manipulator_two_hosts.toml"),
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
-    assert!(out.status.success(), "lagnet run failed");
-    let s = summary(&dir);
-    assert_eq!(s["status"], "ok");
+    let s = run_ok(&graph("mrrc_manipulator_two_hosts.toml"), &dir, &[]);
     // five nodes, the recorder and one bridge per host, each exited cleanly
     let names: Vec<&str> = s["nodes"]
         .as_array()
@@ -184,15 +176,7 @@ fn manipulator_with_the_plant_on_another_host_matches_one_host() {
 fn teleoperator_with_the_slave_on_another_host_matches_one_host() {
     let _l = graph_lock();
     let dir = scratch("two-hosts-teleop");
-    let out = run(&[
-        "run",
-        &graph("teleop_1dof_wall_two_hosts.toml"),
-        "--out",
-        dir.to_str().unwrap(),
-    ]);
-    assert!(out.status.success(), "lagnet run failed");
-    let s = summary(&dir);
-    assert_eq!(s["status"], "ok");
+    let s = run_ok(&graph("teleop_1dof_wall_two_hosts.toml"), &dir, &[]);
     assert_bridges_agree(&dir, &s, 0.0);
     assert_clean(&run_id_of(&s));
     let sdir = scratch("two-hosts-teleop-sim");
@@ -242,20 +226,17 @@ fn routes_on_the_real_network_alone_still_converge() {
     // the whole delay; MRRC's stability does not depend on its size
     let _l = graph_lock();
     let dir = scratch("two-hosts-network");
-    let out = run(&[
-        "run",
+    let s = run_ok(
         &graph("mrrc_manipulator_two_hosts.toml"),
-        "--out",
-        dir.to_str().unwrap(),
-        "--no-record",
-        "--set",
-        "net.routes.0.delay=\"network\"",
-        "--set",
-        "net_b.routes.0.delay=\"network\"",
-    ]);
-    assert!(out.status.success(), "lagnet run failed");
-    let s = summary(&dir);
-    assert_eq!(s["status"], "ok");
+        &dir,
+        &[
+            "--no-record",
+            "--set",
+            "net.routes.0.delay=\"network\"",
+            "--set",
+            "net_b.routes.0.delay=\"network\"",
+        ],
+    );
     // In sim there is no network: the same graph with zero delay. Link 2
     // converges more slowly without delay (its compensator, alpha = 25:
     // q2(120 s) = 2.87 in sim at zero delay as at 20 ms); link 1 reaches
@@ -513,18 +494,11 @@ fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
     };
     // a free port on a's side of the link; b's namespace is new and empty
     let (dir, file) = graph_file("two-hosts-netns", &pair.graph(17447));
-    let out = run(&[
-        "run",
+    let s = run_ok(
         file.to_str().unwrap(),
-        "--out",
-        dir.to_str().unwrap(),
-        "--duration",
-        "30",
-        "--force",
-    ]);
-    assert!(out.status.success(), "lagnet run failed");
-    let s = summary(&dir);
-    assert_eq!(s["status"], "ok");
+        &dir,
+        &["--duration", "30", "--force"],
+    );
     assert_bridges_agree(&dir, &s, 0.0);
     let (a, b) = (bridge_stats(&dir, "a"), bridge_stats(&dir, "b"));
     // each bridge in its own namespace, on its side of the link
@@ -657,21 +631,9 @@ impl Agent {
         dir: &std::path::Path,
         extra: &[&str],
     ) -> serde_json::Value {
-        let mut args = vec![
-            "run",
-            file.to_str().unwrap(),
-            "--out",
-            dir.to_str().unwrap(),
-            "--force",
-            "--agent-secret",
-            self.secret.to_str().unwrap(),
-        ];
+        let mut args = vec!["--force", "--agent-secret", self.secret.to_str().unwrap()];
         args.extend_from_slice(extra);
-        let out = run(&args);
-        assert!(out.status.success(), "lagnet run failed");
-        let s = summary(dir);
-        assert_eq!(s["status"], "ok");
-        s
+        run_ok(file.to_str().unwrap(), dir, &args)
     }
 
     /// `lagnet run` of `file` as run `run_id` in the background (with
