@@ -54,7 +54,7 @@ use tokio::sync::mpsc;
 pub const PROTOCOL: u32 = 1;
 
 /// The bound the launcher aims at for a host's clock offset (ns).
-pub const CLOCK_TARGET_NS: f64 = 50_000.0;
+pub const CLOCK_TARGET_NS: f64 = 20_000.0;
 
 /// The largest frame either side accepts (a file is sent in pieces of
 /// [`FILE_PIECE`]).
