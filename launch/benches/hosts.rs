@@ -73,6 +73,16 @@ fn free_port() -> u16 {
         .port()
 }
 
+/// The bare ping-pong's publisher on `key`: `Block` and `express`, as
+/// lagnet's zenoh publishers are.
+fn express_publisher(s: &zenoh::Session, key: &'static str) -> zenoh::pubsub::Publisher<'static> {
+    s.declare_publisher(key)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .express(true)
+        .wait()
+        .unwrap()
+}
+
 fn bare_config(listen: &str, connect: &[String]) -> zenoh::Config {
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", "\"peer\"").unwrap();
@@ -102,12 +112,7 @@ fn echo(spec: &str) {
     ))
     .wait()
     .unwrap();
-    let pong = bare
-        .declare_publisher("bench/pong")
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .express(true)
-        .wait()
-        .unwrap();
+    let pong = express_publisher(&bare, "bench/pong");
     let _ping = bare
         .declare_subscriber("bench/ping")
         .callback(move |s| pong.put(s.payload().clone()).wait().unwrap())
@@ -212,12 +217,7 @@ fn main() {
         })
         .wait()
         .unwrap();
-    let ping = bare
-        .declare_publisher("bench/ping")
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .express(true)
-        .wait()
-        .unwrap();
+    let ping = express_publisher(&bare, "bench/ping");
     let payload = state(0).encode();
 
     println!("round trip across two hosts on this machine (us): lagnet = controller -> bridge a -> zenoh -> bridge b -> plant and back; bare = a zenoh ping-pong between the same processes");

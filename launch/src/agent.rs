@@ -195,17 +195,21 @@ pub async fn recv<R: AsyncRead + Unpin, T: DeserializeOwned>(
         .map_err(|e| std::io::Error::other(format!("undecodable message: {e}")))
 }
 
-/// HMAC-SHA256 of `nonce` under `secret`.
-fn mac_of(secret: &[u8], nonce: &[u8]) -> Vec<u8> {
+/// HMAC-SHA256 under `secret`, fed `nonce`.
+fn hmac(secret: &[u8], nonce: &[u8]) -> Hmac<sha2::Sha256> {
     let mut m = Hmac::<sha2::Sha256>::new_from_slice(secret).expect("any key length");
     m.update(nonce);
-    m.finalize().into_bytes().to_vec()
+    m
 }
 
+/// The answer to `nonce` that proves `secret`.
+fn mac_of(secret: &[u8], nonce: &[u8]) -> Vec<u8> {
+    hmac(secret, nonce).finalize().into_bytes().to_vec()
+}
+
+/// Whether `mac` proves `secret` for `nonce` (compared in constant time).
 fn mac_ok(secret: &[u8], nonce: &[u8], mac: &[u8]) -> bool {
-    let mut m = Hmac::<sha2::Sha256>::new_from_slice(secret).expect("any key length");
-    m.update(nonce);
-    m.verify_slice(mac).is_ok()
+    hmac(secret, nonce).verify_slice(mac).is_ok()
 }
 
 /// Read a shared secret: a file only its owner can read, not empty.

@@ -189,10 +189,11 @@ pub fn split_channels(nodes: Vec<NodeSpec>) -> Result<Vec<NodeSpec>, (String, St
             continue;
         };
         let k = c.split;
+        let whole = c.sources();
         let mut parts: Vec<Vec<usize>> = vec![Vec::new(); k];
-        for key in c.sources() {
+        for key in &whole {
             let of_key: Vec<usize> = (0..c.routes.len())
-                .filter(|&i| c.routes[i].from == key)
+                .filter(|&i| c.routes[i].from == *key)
                 .collect();
             let least = (0..k).min_by_key(|&j| (parts[j].len(), j)).expect("k >= 2");
             parts[least].extend(of_key);
@@ -206,26 +207,6 @@ pub fn split_channels(nodes: Vec<NodeSpec>) -> Result<Vec<NodeSpec>, (String, St
                     format!("split = {k} names its parts {}-1 .. {}-{k}, but {name} is another node's name", n.name, n.name),
                 ));
             }
-            // a deadline names an input `from<k>`: renumbered in the part
-            let whole = c.sources();
-            let mine: Vec<String> = {
-                let mut v: Vec<String> = Vec::new();
-                for &i in &idx {
-                    if !v.contains(&c.routes[i].from) {
-                        v.push(c.routes[i].from.clone());
-                    }
-                }
-                v
-            };
-            let deadlines = n
-                .deadlines
-                .iter()
-                .filter_map(|(port, d)| {
-                    let k: usize = port.strip_prefix("from")?.parse().ok()?;
-                    let at = mine.iter().position(|m| *m == whole[k])?;
-                    Some((format!("from{at}"), *d))
-                })
-                .collect();
             let part = ChannelSpec {
                 routes: idx.iter().map(|&i| c.routes[i].clone()).collect(),
                 wake_on_arrival: c.wake_on_arrival,
@@ -235,6 +216,17 @@ pub fn split_channels(nodes: Vec<NodeSpec>) -> Result<Vec<NodeSpec>, (String, St
                     routes: idx,
                 }),
             };
+            // a deadline names an input `from<k>`: renumbered in the part
+            let mine = part.sources();
+            let deadlines = n
+                .deadlines
+                .iter()
+                .filter_map(|(port, d)| {
+                    let k: usize = port.strip_prefix("from")?.parse().ok()?;
+                    let at = mine.iter().position(|m| *m == whole[k])?;
+                    Some((format!("from{at}"), *d))
+                })
+                .collect();
             out.push(NodeSpec {
                 name,
                 kind: Kind::new(part),
