@@ -425,7 +425,9 @@ pub fn doorbell_names_the_inputs_rung<T: Transport>() {
 /// 0.10's event can lose its wake-up when a notification lands between
 /// the listener's state reset and its drain (the notifier then sees
 /// "notified" and sends nothing, for ever after); the reactor must
-/// recover from that within the sweep period, not at its timeout.
+/// recover from that within the sweep period, not at its timeout. The
+/// writers are held back by what the reader has taken (flow control), so
+/// a loaded machine slows the test down but cannot make it lose messages.
 pub fn doorbell_wakes_under_contention<T: Transport>() {
     let run = run_id("contend");
     const WRITERS: usize = 3;
@@ -443,9 +445,21 @@ pub fn doorbell_wakes_under_contention<T: Transport>() {
             .collect();
         let timer = DeadlineTimer::new().unwrap();
         let go = std::sync::Arc::new(std::sync::Barrier::new(WRITERS + 1));
+        // What the reader has taken of each writer's messages: a writer
+        // never runs more than half the subscriber's buffer (512) ahead,
+        // so a reader starved by the machine (2 cores shared with the
+        // other tests) makes its writers wait instead of overflowing its
+        // buffer: a message missing at the end is then a lost wake-up,
+        // not the load of the machine (CI once lost 333 of 60000 so).
+        let taken: std::sync::Arc<Vec<std::sync::atomic::AtomicU64>> = std::sync::Arc::new(
+            (0..WRITERS)
+                .map(|_| std::sync::atomic::AtomicU64::new(0))
+                .collect(),
+        );
         let writers: Vec<_> = (0..WRITERS)
             .map(|i| {
                 let (run, key, go) = (run.clone(), keys[i].clone(), go.clone());
+                let taken = taken.clone();
                 std::thread::spawn(move || {
                     let a = T::open(&run, &format!("writer{i}")).unwrap();
                     let bell = lagnet_transport::Doorbell {
@@ -456,6 +470,9 @@ pub fn doorbell_wakes_under_contention<T: Transport>() {
                     let mut p = a.publisher_ringing(&key, &[bell]).unwrap();
                     go.wait();
                     for k in 0..per_writer {
+                        while k >= taken[i].load(std::sync::atomic::Ordering::Acquire) + 256 {
+                            std::thread::sleep(Duration::from_micros(50));
+                        }
                         let sent = monotonic_ns() as f64 * 1e-9;
                         p.send(&env(k, sent)).unwrap();
                         // a few microseconds apart, so the reader keeps up
@@ -487,6 +504,7 @@ pub fn doorbell_wakes_under_contention<T: Transport>() {
                             got[i] += 1;
                         })
                         .unwrap();
+                    taken[i].store(got[i], std::sync::atomic::Ordering::Release);
                 }
             }
         })
