@@ -13,10 +13,19 @@
 //!   started: this process and the echo take their places).
 //! - bare: a payload of the same size, put by this process and put back by
 //!   the echo process's subscriber callback, both sessions peer-to-peer
-//!   over TCP loopback, `Block` and `express`.
+//!   over TCP loopback, `Block` and `express`; the reply is handed by our
+//!   subscriber's callback to the thread that put the request and waits
+//!   (as zenoh's z_ping waits on its subscriber), and the round trip ends
+//!   there, where lagnet's ends (until 2026-12-17 it ended in the callback,
+//!   one wake-up earlier than lagnet's).
+//!
+//! - direct: the same two processes, each with its own zenoh session
+//!   attached to its iceoryx2 bus (`crossing = "direct"`): the wave is put
+//!   on zenoh by this process and read from zenoh by the echo, the state
+//!   the other way; the bridges run, but carry neither key.
 //!
 //! For each bridge window (the default 1 ms, and 0: woken by every
-//! message), at 1 kHz and at 40 Hz. Then the delay top-up of a real run
+//! message) and for direct, at 1 kHz and at 40 Hz. Then the delay top-up of a real run
 //! across the hosts and the clock it rests on ([`top_up`]).
 //! `cargo build --release --workspace && cargo bench -p lagnet-launch
 //! --bench hosts`.
@@ -101,11 +110,14 @@ fn bare_config(listen: &str, connect: &[String]) -> zenoh::Config {
 /// bare echo in zenoh's callback, until killed.
 fn echo(spec: &str) {
     let mut it = spec.split('|');
-    let (bare_endpoint, run, fan_out) = (
+    let (bare_endpoint, run, fan_out, direct) = (
         it.next().unwrap(),
         it.next().unwrap(),
         it.next().unwrap().parse::<usize>().unwrap(),
+        it.next() == Some("direct"),
     );
+    // the direct set-up: (own endpoint, the pinger's, bridge a's)
+    let (own, pinger, home) = (it.next(), it.next(), it.next());
     let bare = zenoh::open(bare_config(
         &format!("tcp/127.0.0.1:{}", free_port()),
         &[bare_endpoint.to_string()],
@@ -120,6 +132,18 @@ fn echo(spec: &str) {
         .unwrap();
     // the run's limits, as the bridges open the services with
     let bus = Bus::open_sized(run, "echo", Limits::for_fan_out(fan_out)).unwrap();
+    if direct {
+        // the plant's own session (crossing = "direct"): it reads the wave
+        // and puts its state on zenoh itself
+        attach_direct(
+            &bus,
+            run,
+            "echo",
+            ("plant/state", "controller/wave"),
+            own.unwrap(),
+            &[pinger.unwrap(), home.unwrap()],
+        );
+    }
     let mut out = bus.publisher("plant/state").unwrap();
     let subs = [bus.subscriber("controller/wave").unwrap()];
     let timer = DeadlineTimer::new().unwrap();
@@ -137,17 +161,41 @@ fn echo(spec: &str) {
     .unwrap();
 }
 
+/// Attach a node's own zenoh session for `puts` and `reads`, as the
+/// runtime does in a graph with `crossing = "direct"`, listening on
+/// `listen` and connecting to `connect` (its peer, the home bridge).
+fn attach_direct(
+    bus: &Bus,
+    run: &str,
+    node: &str,
+    (puts, reads): (&str, &str),
+    listen: &str,
+    connect: &[&str],
+) {
+    let d = lagnet_transport_zenoh::Direct::open(
+        run,
+        node,
+        &[puts.to_string()],
+        &[reads.to_string()],
+        None,
+        &[listen.to_string()],
+        &connect.iter().map(|c| c.to_string()).collect::<Vec<_>>(),
+    )
+    .unwrap();
+    bus.attach_crossing(Box::new(d)).unwrap();
+}
+
 /// The two hosts' bridges of run `run`, started and past START.
+/// `(ea, eb)`: their endpoints; `extra`: more endpoints both connect to
+/// (the direct set-up's sessions).
 fn bridges(
     resolved: &std::path::Path,
     run: &str,
     dir: &std::path::Path,
     window_us: u64,
+    (ea, eb): (&str, &str),
+    extra: &[String],
 ) -> Vec<Child> {
-    let (ea, eb) = (
-        format!("tcp/127.0.0.1:{}", free_port()),
-        format!("tcp/127.0.0.1:{}", free_port()),
-    );
     let mut kids: Vec<Child> = [("a", &ea, &eb), ("b", &eb, &ea)]
         .iter()
         .map(|(h, own, other)| {
@@ -158,7 +206,13 @@ fn bridges(
                 .arg(dir)
                 .args(["--host", h])
                 .env("LAGNET_ZENOH_LISTEN", own)
-                .env("LAGNET_ZENOH_CONNECT", other)
+                .env(
+                    "LAGNET_ZENOH_CONNECT",
+                    std::iter::once(other.to_string())
+                        .chain(extra.iter().cloned())
+                        .collect::<Vec<_>>()
+                        .join(","),
+                )
                 .env("LAGNET_BRIDGE_WINDOW_US", window_us.to_string())
                 .stdin(Stdio::piped())
                 .stdout(Stdio::piped())
@@ -204,6 +258,12 @@ fn main() {
     .unwrap();
     let resolved = dir.join("graph.resolved.json");
     std::fs::write(&resolved, serde_json::to_string(&g).unwrap()).unwrap();
+    // the same graph with crossing = "direct", for the bridges of the
+    // direct set-up (they then carry neither of the two keys)
+    let mut gd = g.clone();
+    gd.crossing = lagnet::graph::hosts::CrossingMode::Direct;
+    let resolved_direct = dir.join("graph.direct.json");
+    std::fs::write(&resolved_direct, serde_json::to_string(&gd).unwrap()).unwrap();
 
     let bare_endpoint = format!("tcp/127.0.0.1:{}", free_port());
     let bare = zenoh::open(bare_config(&bare_endpoint, &[]))
@@ -220,32 +280,64 @@ fn main() {
     let ping = express_publisher(&bare, "bench/ping");
     let payload = state(0).encode();
 
-    println!("round trip across two hosts on this machine (us): lagnet = controller -> bridge a -> zenoh -> bridge b -> plant and back; bare = a zenoh ping-pong between the same processes");
-    for window_us in [1000u64, 0] {
-        let run = format!("hbench{pid}w{window_us}");
-        let mut kids = bridges(&resolved, &run, &dir, window_us);
+    println!("round trip across two hosts on this machine (us): lagnet = controller -> bridge a -> zenoh -> bridge b -> plant and back (bridge, per window), or controller -> zenoh -> plant and back with crossing = \"direct\"; bare = a zenoh ping-pong between the same processes");
+    // (label, bridge window, the nodes' own sessions)
+    for (label, window_us, direct) in [
+        ("bridge, window 1000 us", 1000u64, false),
+        ("bridge, window    0 us", 0, false),
+        ("direct                ", 1000, true),
+    ] {
+        let run = format!("hbench{pid}w{window_us}{}", if direct { "d" } else { "" });
+        let graph_file = if direct { &resolved_direct } else { &resolved };
+        let port = || format!("tcp/127.0.0.1:{}", free_port());
+        let (ea, eb, e_echo, e_pinger) = (port(), port(), port(), port());
+        // the echo first: in the direct set-up the home bridge waits for
+        // its put of the state (it imports it for the taps)
         let mut echo = Command::new(std::env::current_exe().unwrap())
-            .env(ECHO, format!("{bare_endpoint}|{run}|{}", g.max_fan_out()))
+            .env(
+                ECHO,
+                format!(
+                    "{bare_endpoint}|{run}|{}|{}|{e_echo}|{e_pinger}|{ea}",
+                    g.max_fan_out(),
+                    if direct { "direct" } else { "bus" }
+                ),
+            )
             .env(lagnet_transport::DOMAIN_ENV, "b")
             .spawn()
             .unwrap();
+        let extra = if direct {
+            vec![e_echo.clone(), e_pinger.clone()]
+        } else {
+            Vec::new()
+        };
+        let mut kids = bridges(graph_file, &run, &dir, window_us, (&ea, &eb), &extra);
         let bus = Bus::open_sized(&run, "pinger", Limits::for_fan_out(g.max_fan_out())).unwrap();
+        if direct {
+            attach_direct(
+                &bus,
+                &run,
+                "pinger",
+                ("controller/wave", "plant/state"),
+                &e_pinger,
+                &[&e_echo],
+            );
+        }
         let mut out = bus.publisher("controller/wave").unwrap();
         let subs = [bus.subscriber("plant/state").unwrap()];
         let timer = DeadlineTimer::new().unwrap();
+        // One reactor for the whole measurement, as a node has one for
+        // its life (making a WaitSet per round trip cost tens of us).
+        bus.with_reactor(&subs, &timer, |r| {
         let mut lagnet_rtt = |seq: u64| -> Option<f64> {
             let t = Instant::now();
             out.send(&wave(seq)).unwrap();
             let mut back = false;
-            bus.with_reactor(&subs, &timer, |r| {
-                while !back && t.elapsed() < Duration::from_millis(200) {
-                    let _ = r.wait(Duration::from_millis(200));
-                    subs[0]
-                        .drain(&mut |b| back |= Envelope::decode(b).is_ok_and(|e| e.seq == seq))
-                        .unwrap();
-                }
-            })
-            .unwrap();
+            while !back && t.elapsed() < Duration::from_millis(200) {
+                let _ = r.wait(Duration::from_millis(200));
+                subs[0]
+                    .drain(&mut |b| back |= Envelope::decode(b).is_ok_and(|e| e.seq == seq))
+                    .unwrap();
+            }
             back.then(|| t.elapsed().as_secs_f64() * 1e6)
         };
         // both paths joined
@@ -289,7 +381,10 @@ fn main() {
                             let t = Instant::now();
                             ping.put(payload.clone()).wait().unwrap();
                             match rx.recv_timeout(Duration::from_millis(200)) {
-                                Ok(at) => bare_v.push((at - t).as_secs_f64() * 1e6),
+                                // measured where lagnet's is: once the
+                                // waiting thread holds the reply (as
+                                // zenoh's own z_ping does, after recv)
+                                Ok(_) => bare_v.push(t.elapsed().as_secs_f64() * 1e6),
                                 Err(_) => lost.0 += 1,
                             }
                         }
@@ -298,11 +393,13 @@ fn main() {
             }
             let (b, l) = (Percentiles::of(&bare_v), Percentiles::of(&lag_v));
             println!(
-                "  window {window_us:4} us, {rate}: bare zenoh p50 {:.1} p99 {:.1} (n {}, lost {}) | lagnet p50 {:.1} p99 {:.1} (n {}, lost {}) | ratio p50 {:.2} p99 {:.2}",
+                "  {label}, {rate}: bare zenoh p50 {:.1} p99 {:.1} (n {}, lost {}) | lagnet p50 {:.1} p99 {:.1} (n {}, lost {}) | ratio p50 {:.2} p99 {:.2}",
                 b.p50, b.p99, b.n, lost.0, l.p50, l.p99, l.n, lost.1,
                 l.p50 / b.p50, l.p99 / b.p99
             );
         }
+        })
+        .unwrap();
         let _ = echo.kill();
         let _ = echo.wait();
         for k in &mut kids {

@@ -110,6 +110,9 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
                 g.event_readers_of(k)
                     .into_iter()
                     .filter(|(n, _, _)| g.node(n).is_some_and(|n| g.host_of(n) == host))
+                    // (a node reading the key from zenoh itself is woken
+                    // by its own session)
+                    .filter(|(n, _, _)| !g.direct_plan(n).reads.contains(k))
                     .collect(),
             )
         })

@@ -590,6 +590,83 @@ fn resolve_endpoints(g: &Graph) -> Result<Vec<(String, String)>, String> {
     Ok(out)
 }
 
+/// The endpoint each node with a zenoh session of its own listens on
+/// (`crossing = "direct"`): on a host whose endpoint has port 0, a port
+/// free now; on one with a fixed port P, P + 1 + its index among the
+/// host's direct nodes (`Graph::direct_nodes`), which the other hosts'
+/// sessions can be told in advance.
+fn direct_endpoints(g: &Graph) -> Result<BTreeMap<String, String>, String> {
+    let mut out = BTreeMap::new();
+    for h in &g.hosts {
+        let a = lagnet::graph::hosts::parse_endpoint(&h.endpoint)?;
+        for (i, n) in g.direct_nodes(&h.name).into_iter().enumerate() {
+            let port = if a.port() == 0 {
+                let l = std::net::TcpListener::bind((a.ip(), 0))
+                    .map_err(|e| format!("node {n}: no free port on {}: {e}", a.ip()))?;
+                l.local_addr().map_err(|e| e.to_string())?.port()
+            } else {
+                // checked when the graph was read: the ports exist and
+                // are no host's endpoint
+                a.port() + 1 + i as u16
+            };
+            out.insert(
+                n,
+                format!("tcp/{}", std::net::SocketAddr::new(a.ip(), port)),
+            );
+        }
+    }
+    Ok(out)
+}
+
+/// The environment of node `n`'s own zenoh session, if it has one: the
+/// keys it puts and reads itself, its endpoint, whom it connects to (its
+/// peers on other hosts, and, for a writer, every other host's bridge,
+/// which imports its keys for that host's taps), the run's secret.
+fn direct_env(
+    g: &Graph,
+    n: &lagnet::graph::NodeSpec,
+    endpoints: &[(String, String)],
+    direct: &BTreeMap<String, String>,
+    auth: Option<&lagnet_transport_zenoh::Auth>,
+) -> Vec<(String, String)> {
+    let plan = g.direct_plan(&n.name);
+    if plan.is_empty() {
+        return Vec::new();
+    }
+    let mut connect: Vec<&str> = Vec::new();
+    if !plan.puts.is_empty() {
+        connect.extend(
+            endpoints
+                .iter()
+                .filter(|(h, _)| h != g.host_of(n))
+                .map(|(_, e)| e.as_str()),
+        );
+    }
+    connect.extend(
+        plan.peers
+            .iter()
+            .filter_map(|w| direct.get(w))
+            .map(|e| e.as_str()),
+    );
+    let mut env = vec![
+        (
+            lagnet_transport_zenoh::DIRECT_PUTS_ENV.to_string(),
+            plan.puts.join(","),
+        ),
+        (
+            lagnet_transport_zenoh::DIRECT_READS_ENV.to_string(),
+            plan.reads.join(","),
+        ),
+        (
+            "LAGNET_ZENOH_LISTEN".to_string(),
+            direct.get(&n.name).cloned().unwrap_or_default(),
+        ),
+        ("LAGNET_ZENOH_CONNECT".to_string(), connect.join(",")),
+    ];
+    env.extend(auth.iter().flat_map(|a| a.env()));
+    env
+}
+
 /// The command line of an internal `lagnet` process of the run
 /// (`crate::RunProcess`): the subcommand, the resolved graph, the run id
 /// and the run directory.
@@ -615,13 +692,31 @@ fn launches(
     live: Option<&str>,
 ) -> Result<Vec<Launch>, String> {
     let me = std::env::current_exe().map_err(|e| e.to_string())?;
+    // A run across hosts: each host's zenoh endpoint (its bridge's), and
+    // one secret per run: a session accepts only the peers that prove it
+    // (zenoh user/password authentication), so nothing but this run's
+    // sessions can open a link to them. Removed when the run ends.
+    let endpoints = resolve_endpoints(g)?;
+    let auth = if endpoints.is_empty() {
+        None
+    } else {
+        Some(
+            lagnet_transport_zenoh::Auth::generate(run_id, &dir.join(PEERS_FILE))
+                .map_err(|e| e.to_string())?,
+        )
+    };
+    let direct = direct_endpoints(g)?;
     let mut v: Vec<Launch> = g
         .nodes
         .iter()
         .filter(|n| n.process.is_none())
         .map(|n| Launch {
             name: n.name.clone(),
-            env: host_env(g, g.host_of(n)),
+            env: {
+                let mut env = host_env(g, g.host_of(n));
+                env.extend(direct_env(g, n, &endpoints, &direct, auth.as_ref()));
+                env
+            },
             netns: host_netns(g, g.host_of(n)),
             host: away(g, g.host_of(n)),
             policy: g.exit_policy_of(n),
@@ -743,31 +838,25 @@ fn launches(
             },
         });
     }
-    // A run across hosts: one bridge per host, told its own endpoint to
-    // listen on and the others' to connect to. A bridge that fails cuts
-    // its host off: the graph's policy for nodes decides what follows.
-    let endpoints = resolve_endpoints(g)?;
-    // One secret per run: a bridge accepts only the peers that prove it
-    // (zenoh user/password authentication), so nothing but this run's
-    // bridges can open a link to them. Removed when the run ends.
-    let auth = if endpoints.is_empty() {
-        None
-    } else {
-        Some(
-            lagnet_transport_zenoh::Auth::generate(run_id, &dir.join(PEERS_FILE))
-                .map_err(|e| e.to_string())?,
-        )
-    };
+    // One bridge per host, told its own endpoint to listen on and the
+    // others' to connect to. A bridge that fails cuts its host off: the
+    // graph's policy for nodes decides what follows.
     for (h, own) in &endpoints {
         let mut env = host_env(g, h);
         env.extend(auth.iter().flat_map(|a| a.env()));
         env.push(("LAGNET_ZENOH_LISTEN".into(), own.clone()));
+        // the other hosts' bridges, and their nodes with sessions of their
+        // own (which connect to this bridge too: whichever is up first)
+        let others_direct = direct
+            .iter()
+            .filter(|(n, _)| g.node(n).is_some_and(|n| g.host_of(n) != h.as_str()));
         env.push((
             "LAGNET_ZENOH_CONNECT".into(),
             endpoints
                 .iter()
                 .filter(|(o, _)| o != h)
                 .map(|(_, e)| e.as_str())
+                .chain(others_direct.map(|(_, e)| e.as_str()))
                 .collect::<Vec<_>>()
                 .join(","),
         ));

@@ -261,6 +261,44 @@ pub fn handshake() -> Result<u64, String> {
     Ok(e)
 }
 
+/// How long a node waits at start-up for the writers on other hosts of
+/// the keys it reads from zenoh itself.
+const CROSSING_JOIN: Duration = Duration::from_secs(25);
+
+/// Ready only once every key read from another host's writer has that
+/// writer on zenoh: a sample put before the writer's session knows this
+/// reader would be lost, and the run starts right after READY.
+fn await_crossing_writers<S: Subscriber>(
+    run: &str,
+    node: &str,
+    subs: &[S],
+    reads: &[String],
+) -> Result<(), String> {
+    if reads.is_empty() {
+        return Ok(());
+    }
+    let until = std::time::Instant::now() + CROSSING_JOIN;
+    for s in subs {
+        if !reads
+            .iter()
+            .any(|k| s.key() == lagnet_transport::full_key(run, k))
+        {
+            continue;
+        }
+        while s.publishers().map_err(|e| e.to_string())? == 0 {
+            if std::time::Instant::now() > until || stop_requested() {
+                return Err(format!(
+                    "node {node}: no writer of {} on zenoh after {} s (is the writer's host up and its endpoint reachable?)",
+                    s.key(),
+                    CROSSING_JOIN.as_secs()
+                ));
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+    Ok(())
+}
+
 fn read_start_line() -> Result<u64, String> {
     let mut line = String::new();
     std::io::stdin()
@@ -378,6 +416,21 @@ fn run_node_on_with<T: Transport>(
 
     let limits = Limits::for_fan_out(graph.max_fan_out());
     let bus = T::open_sized(&a.run, &a.node, limits).map_err(|e| e.to_string())?;
+    // Keys this node exchanges with other hosts itself (a graph with
+    // `crossing = "direct"`): its own zenoh session, attached before any
+    // port is made, so that the ports of those keys use it.
+    let crossing_reads = match lagnet_transport_zenoh::Direct::from_env(&a.run, &a.node)
+        .map_err(|e| format!("node {}: its zenoh session: {e}", a.node))?
+    {
+        Some(d) => {
+            use lagnet_transport::Crossing;
+            let reads = d.reads();
+            bus.attach_crossing(Box::new(d))
+                .map_err(|e| e.to_string())?;
+            reads
+        }
+        None => Vec::new(),
+    };
     let mut ports = Vec::new();
     for (name, key) in spec.outputs() {
         let ring = Doorbell::of_readers(graph.event_readers_of(&key));
@@ -422,6 +475,7 @@ fn run_node_on_with<T: Transport>(
         inputs.push((name, key));
     }
     let timer = DeadlineTimer::new().map_err(|e| format!("timerfd: {e}"))?;
+    await_crossing_writers(&a.run, &a.node, &subs, &crossing_reads)?;
 
     let epoch = start()?;
     let clock = Clock::new(epoch, graph.speed);

@@ -29,8 +29,8 @@
 
 use lagnet::msg::Envelope;
 use lagnet_transport::{
-    full_key, valid_run_id, DeadlineTimer, Doorbell, Limits, Publisher, Reactor, Subscriber,
-    Transport, TransportError, Wake,
+    full_key, valid_run_id, Crossing, CrossingPub, CrossingSub, DeadlineTimer, Doorbell, Limits,
+    Publisher, Reactor, Subscriber, Transport, TransportError, Wake, WakeFd,
 };
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -175,36 +175,6 @@ fn next_id() -> u64 {
 }
 
 /// An eventfd a reactor sleeps on.
-struct EventFd(i32);
-
-impl EventFd {
-    fn new() -> Result<Self, TransportError> {
-        // SAFETY: plain syscall, result checked.
-        let fd = unsafe { libc::eventfd(0, libc::EFD_NONBLOCK | libc::EFD_CLOEXEC) };
-        if fd < 0 {
-            return Err(err("eventfd", std::io::Error::last_os_error()));
-        }
-        Ok(EventFd(fd))
-    }
-    fn signal(&self) {
-        let one: u64 = 1;
-        // SAFETY: writing 8 bytes from a local to our own fd.
-        unsafe { libc::write(self.0, (&one as *const u64).cast(), 8) };
-    }
-    fn reset(&self) {
-        let mut v: u64 = 0;
-        // SAFETY: reading 8 bytes into a local from our own fd.
-        unsafe { libc::read(self.0, (&mut v as *mut u64).cast(), 8) };
-    }
-}
-
-impl Drop for EventFd {
-    fn drop(&mut self) {
-        // SAFETY: closing the descriptor we opened, once.
-        unsafe { libc::close(self.0) };
-    }
-}
-
 /// The credentials of a run's sessions (zenoh's user/password
 /// authentication, checked when a link opens): a session proves `user` and
 /// `password` to the peers it connects to, and accepts only the peers that
@@ -275,7 +245,7 @@ impl Auth {
 pub struct ZBus {
     session: zenoh::Session,
     run: String,
-    wake: Arc<EventFd>,
+    wake: Arc<WakeFd>,
     /// The doorbell's input count, once opened.
     doorbell: Mutex<Option<usize>>,
     /// The rendezvous file of this session.
@@ -418,19 +388,56 @@ impl ZBus {
         node: &str,
         auth: Option<&Auth>,
     ) -> Result<Self, TransportError> {
+        Self::open_at(
+            run,
+            node,
+            auth,
+            &env_list("LAGNET_ZENOH_LISTEN"),
+            &env_list("LAGNET_ZENOH_CONNECT"),
+        )
+    }
+
+    /// Attach with explicit endpoints: `listen` (empty: a free loopback
+    /// port) and `connect`, besides the run's sessions on this host.
+    pub fn open_at(
+        run: &str,
+        node: &str,
+        auth: Option<&Auth>,
+        listen: &[String],
+        connect: &[String],
+    ) -> Result<Self, TransportError> {
+        Self::open_with(run, node, auth, listen, connect, true)
+    }
+
+    /// `rendezvous`: also connect to the run's sessions registered on this
+    /// host, and register (else only `connect`, as across machines).
+    fn open_with(
+        run: &str,
+        node: &str,
+        auth: Option<&Auth>,
+        listen: &[String],
+        connect: &[String],
+        rendezvous: bool,
+    ) -> Result<Self, TransportError> {
         if !valid_run_id(run) {
             return Err(TransportError(format!(
                 "bad run id \"{run}\": use 1-48 letters, digits or '-'"
             )));
         }
         let dir = run_dir(run);
-        let lock = DirLock::take(&dir)?;
-        let mut connect = env_list("LAGNET_ZENOH_CONNECT");
-        connect.extend(registered(&dir));
+        let lock = if rendezvous {
+            Some(DirLock::take(&dir)?)
+        } else {
+            None
+        };
+        let mut connect = connect.to_vec();
+        if rendezvous {
+            connect.extend(registered(&dir));
+        }
         // Listening on a free loopback port: zenoh's own report of its
         // locators is unstable API, so the port is chosen here (bound and
         // released, then given to zenoh; taken meanwhile: another one)
-        let given = env_list("LAGNET_ZENOH_LISTEN");
+        let given = listen.to_vec();
         let mut attempt = 0;
         let (session, listening) = loop {
             let listen = if given.is_empty() {
@@ -455,11 +462,14 @@ impl ZBus {
         let mut bus = ZBus {
             session,
             run: run.to_string(),
-            wake: Arc::new(EventFd::new()?),
+            wake: Arc::new(WakeFd::new()?),
             doorbell: Mutex::new(None),
             registration: None,
             listening,
         };
+        if !rendezvous {
+            return Ok(bus);
+        }
         let safe: String = node
             .chars()
             .map(|c| {
@@ -752,9 +762,134 @@ impl Subscriber for ZSub {
     }
 }
 
+/// The keys a node exchanges with other hosts itself
+/// (`crossing = "direct"` in the graph's `[hosts]`), from its environment:
+/// comma-separated run-relative keys.
+pub const DIRECT_PUTS_ENV: &str = "LAGNET_DIRECT_PUTS";
+/// See [`DIRECT_PUTS_ENV`]: the keys it reads from another host's writer.
+pub const DIRECT_READS_ENV: &str = "LAGNET_DIRECT_READS";
+
+/// A node's own zenoh session for the keys it exchanges with other hosts
+/// without a bridge: attached to its iceoryx2 bus
+/// ([`Transport::attach_crossing`]), its publishers of [`Direct::puts`]
+/// also put on zenoh (express, from the node's thread) and its
+/// subscribers of [`Direct::reads`] read what the other host's writer put
+/// (queued by zenoh's thread, which signals the bus's wake-up).
+pub struct Direct {
+    bus: ZBus,
+    puts: std::collections::BTreeSet<String>,
+    reads: std::collections::BTreeSet<String>,
+}
+
+impl Direct {
+    /// The session of node `node` if its environment names keys
+    /// ([`DIRECT_PUTS_ENV`], [`DIRECT_READS_ENV`]); its endpoints and
+    /// credentials as a bridge's (`LAGNET_ZENOH_LISTEN`, `_CONNECT`, the
+    /// run's secret).
+    pub fn from_env(run: &str, node: &str) -> Result<Option<Direct>, TransportError> {
+        let (puts, reads) = (env_list(DIRECT_PUTS_ENV), env_list(DIRECT_READS_ENV));
+        if puts.is_empty() && reads.is_empty() {
+            return Ok(None);
+        }
+        Self::open(
+            run,
+            node,
+            &puts,
+            &reads,
+            Auth::from_env().as_ref(),
+            &env_list("LAGNET_ZENOH_LISTEN"),
+            &env_list("LAGNET_ZENOH_CONNECT"),
+        )
+        .map(Some)
+    }
+
+    /// A session for `puts` and `reads` (run-relative keys), listening on
+    /// `listen` and connecting to `connect` only: it links with its peers
+    /// on other hosts and their bridges, not with the sessions of its own
+    /// host (one machine's tests thus take the path two machines take).
+    pub fn open(
+        run: &str,
+        node: &str,
+        puts: &[String],
+        reads: &[String],
+        auth: Option<&Auth>,
+        listen: &[String],
+        connect: &[String],
+    ) -> Result<Direct, TransportError> {
+        Ok(Direct {
+            bus: ZBus::open_with(run, node, auth, listen, connect, false)?,
+            puts: puts.iter().cloned().collect(),
+            reads: reads.iter().cloned().collect(),
+        })
+    }
+
+    /// The endpoints the session listens on.
+    pub fn locators(&self) -> &[String] {
+        self.bus.locators()
+    }
+}
+
+impl Crossing for Direct {
+    fn mirror(&self, rel: &str) -> Result<Option<Box<dyn CrossingPub>>, TransportError> {
+        if !self.puts.contains(rel) {
+            return Ok(None);
+        }
+        Ok(Some(Box::new(self.bus.make_publisher(rel, &[], true)?)))
+    }
+    fn subscriber(
+        &self,
+        rel: &str,
+        wakes: bool,
+    ) -> Result<Option<Box<dyn CrossingSub>>, TransportError> {
+        if !self.reads.contains(rel) {
+            return Ok(None);
+        }
+        Ok(Some(Box::new(self.bus.make_subscriber(rel, wakes)?)))
+    }
+    fn wake(&self) -> &WakeFd {
+        &self.bus.wake
+    }
+    fn reads(&self) -> Vec<String> {
+        self.reads.iter().cloned().collect()
+    }
+    fn puts(&self) -> Vec<String> {
+        self.puts.iter().cloned().collect()
+    }
+}
+
+impl CrossingPub for ZPub {
+    fn put(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
+        // one copy, into the buffer zenoh owns
+        self.publisher
+            .put(bytes.to_vec())
+            .wait()
+            .map_err(|e| err(format!("put on {}", self.key), e))?;
+        self.sent += 1;
+        Ok(())
+    }
+}
+
+impl CrossingSub for ZSub {
+    fn drain(&self, f: &mut dyn FnMut(&[u8])) -> Result<usize, TransportError> {
+        Subscriber::drain(self, f)
+    }
+    fn take_rung(&self) -> bool {
+        self.inbox.rung.swap(false, Ordering::AcqRel)
+    }
+    fn publishers(&self) -> Result<usize, TransportError> {
+        Subscriber::publishers(self)
+    }
+    fn live_publishers(&self) -> Result<usize, TransportError> {
+        Subscriber::live_publishers(self)
+    }
+    fn lost(&self) -> u64 {
+        ZSub::lost(self)
+    }
+}
+
 /// Sleeps on the bus's eventfd and the deadline timer.
 pub struct ZReactor<'a> {
-    wake: &'a EventFd,
+    wake: &'a WakeFd,
     timer: &'a DeadlineTimer,
     subs: &'a [ZSub],
     ready: Vec<usize>,
@@ -765,7 +900,7 @@ impl Reactor for ZReactor<'_> {
         self.ready.clear();
         let mut fds = [
             libc::pollfd {
-                fd: self.wake.0,
+                fd: self.wake.raw_fd(),
                 events: libc::POLLIN,
                 revents: 0,
             },

@@ -3,6 +3,7 @@
 //! WaitSet), a per-run file prefix and root directory, and a WaitSet with
 //! the subscribers' listeners and a `timerfd` deadline.
 
+use crate::crossing::{Crossing, CrossingPub, CrossingSub, WakeFd};
 use crate::{
     full_key, monotonic_ns, valid_run_id, DeadlineTimer, Doorbell, Limits, Publisher, Reactor,
     Subscriber, Transport, TransportError, Wake,
@@ -108,6 +109,9 @@ pub struct Bus {
     /// Notifiers of the doorbells this node rings, one per reader node,
     /// shared by all of this node's publishers that ring it.
     bells: RefCell<HashMap<String, Rc<Notifier>>>,
+    /// The session for the keys this node exchanges with other hosts
+    /// itself, once attached ([`Transport::attach_crossing`]).
+    crossing: RefCell<Option<Box<dyn Crossing>>>,
 }
 
 /// Name of a node's doorbell event service. Keys are `<node>/<port>`; a
@@ -164,6 +168,7 @@ impl Bus {
             config,
             doorbell: RefCell::new(None),
             bells: RefCell::new(HashMap::new()),
+            crossing: RefCell::new(None),
         })
     }
 
@@ -279,10 +284,15 @@ impl Bus {
             }
             rings.push((self.bell(d)?, EventId::new(d.input)));
         }
+        let mirror = match &*self.crossing.borrow() {
+            Some(c) => c.mirror(rel)?,
+            None => None,
+        };
         Ok(Pub {
             publisher,
             notifier,
             rings,
+            mirror,
             buf: Vec::with_capacity(256),
             key,
             sent: 0,
@@ -290,8 +300,19 @@ impl Bus {
     }
 
     fn make_subscriber(&self, rel: &str, wakes: bool) -> Result<Sub, TransportError> {
-        let (ps, ev) = self.services(rel)?;
         let key = full_key(&self.run, rel);
+        if let Some(c) = &*self.crossing.borrow() {
+            // read from the other host's writer itself: no iceoryx2 port
+            // (the bridge may bring the same key into this host's bus for
+            // the recorder; this node must not read it twice)
+            if let Some(x) = c.subscriber(rel, wakes)? {
+                return Ok(Sub {
+                    port: SubPort::Crossing(x),
+                    key,
+                });
+            }
+        }
+        let (ps, ev) = self.services(rel)?;
         let subscriber = ps
             .subscriber_builder()
             .buffer_size(SUBSCRIBER_BUFFER)
@@ -307,10 +328,12 @@ impl Bus {
             None
         };
         Ok(Sub {
-            subscriber,
-            listener,
-            service: ps,
-            config: self.config.clone(),
+            port: SubPort::Iox {
+                subscriber,
+                listener,
+                service: ps,
+                config: self.config.clone(),
+            },
             key,
         })
     }
@@ -343,7 +366,29 @@ impl Transport for Bus {
         self.make_subscriber(rel, true)
     }
     fn polled_subscriber(&self, rel: &str) -> Result<Sub, TransportError> {
+        if self.doorbell.borrow().is_some()
+            && self
+                .crossing
+                .borrow()
+                .as_ref()
+                .is_some_and(|c| c.reads().iter().any(|k| k == rel))
+        {
+            // an input of an event-driven reader that no local publisher
+            // rings: its arrivals from the other host wake the reactor
+            return self.make_subscriber(rel, true);
+        }
         self.make_subscriber(rel, false)
+    }
+    fn attach_crossing(&self, crossing: Box<dyn Crossing>) -> Result<(), TransportError> {
+        let mut c = self.crossing.borrow_mut();
+        if c.is_some() {
+            return Err(TransportError(format!(
+                "node {}: a crossing session is attached already",
+                self.name
+            )));
+        }
+        *c = Some(crossing);
+        Ok(())
     }
     fn with_reactor<R>(
         &self,
@@ -352,7 +397,9 @@ impl Transport for Bus {
         body: impl FnOnce(&mut dyn Reactor) -> R,
     ) -> Result<R, TransportError> {
         let bell = self.doorbell.borrow().clone();
-        with_waitset(subs, bell.as_deref(), timer, |r| body(r))
+        let crossing = self.crossing.borrow();
+        let wake = crossing.as_ref().map(|c| c.wake());
+        with_waitset(subs, bell.as_deref(), wake, timer, |r| body(r))
     }
     fn cleanup(run: &str) -> std::io::Result<usize> {
         crate::remove_run_files(run)
@@ -368,6 +415,8 @@ pub struct Pub {
     notifier: Notifier,
     /// The doorbells of the event-driven readers, with this key's input id.
     rings: Vec<(Rc<Notifier>, EventId)>,
+    /// The other host's readers of this key, reached directly.
+    mirror: Option<Box<dyn CrossingPub>>,
     buf: Vec<u8>,
     key: String,
     sent: u64,
@@ -411,6 +460,9 @@ impl Pub {
             n.notify_with_custom_event_id(*id)
                 .map_err(|e| err(format!("doorbell on {}", self.key), e))?;
         }
+        if let Some(m) = &mut self.mirror {
+            m.put(&self.buf)?;
+        }
         self.sent += 1;
         Ok(())
     }
@@ -418,13 +470,45 @@ impl Pub {
 
 /// Subscriber of envelopes on one key.
 pub struct Sub {
-    subscriber: iceoryx2::port::subscriber::Subscriber<Ipc, [u8], ()>,
-    /// `None` for a polled subscriber: nothing wakes for it, and a
-    /// publisher whose key has no listener notifies no one (no syscall).
-    listener: Option<Listener>,
-    service: publish_subscribe::PortFactory<Ipc, [u8], ()>,
-    config: Config,
+    port: SubPort,
     key: String,
+}
+
+enum SubPort {
+    Iox {
+        subscriber: iceoryx2::port::subscriber::Subscriber<Ipc, [u8], ()>,
+        /// `None` for a polled subscriber: nothing wakes for it, and a
+        /// publisher whose key has no listener notifies no one (no syscall).
+        listener: Option<Listener>,
+        service: publish_subscribe::PortFactory<Ipc, [u8], ()>,
+        config: Config,
+    },
+    /// Read from the other host's writer through the node's crossing.
+    Crossing(Box<dyn CrossingSub>),
+}
+
+impl Sub {
+    fn listener(&self) -> Option<&Listener> {
+        match &self.port {
+            SubPort::Iox { listener, .. } => listener.as_ref(),
+            SubPort::Crossing(_) => None,
+        }
+    }
+
+    /// Does this subscriber read from another host through the node's
+    /// crossing session?
+    pub fn crosses(&self) -> bool {
+        matches!(self.port, SubPort::Crossing(_))
+    }
+
+    /// Messages dropped because the queue was full (known for crossing
+    /// subscribers; iceoryx2 does not count them).
+    pub fn lost(&self) -> u64 {
+        match &self.port {
+            SubPort::Crossing(x) => x.lost(),
+            SubPort::Iox { .. } => 0,
+        }
+    }
 }
 
 impl Subscriber for Sub {
@@ -433,16 +517,22 @@ impl Subscriber for Sub {
     }
 
     fn publishers(&self) -> Result<usize, TransportError> {
+        let (service, config) = match &self.port {
+            SubPort::Iox {
+                service, config, ..
+            } => (service, config),
+            SubPort::Crossing(x) => return x.publishers(),
+        };
         // A process killed with SIGKILL leaves its node registered: reap
         // the dead nodes of the run first, so their ports stop counting.
-        Node::<Ipc>::list(&self.config, |state| {
+        Node::<Ipc>::list(config, |state| {
             if let NodeState::Dead(view) = state {
                 let _ = view.try_remove_stale_resources();
             }
             CallbackProgression::Continue
         })
         .map_err(|e| err(format!("listing the nodes of {}", self.key), e))?;
-        Ok(self.service.dynamic_config().number_of_publishers())
+        Ok(service.dynamic_config().number_of_publishers())
     }
 
     fn live_publishers(&self) -> Result<usize, TransportError> {
@@ -450,8 +540,12 @@ impl Subscriber for Sub {
         // node id the process that created the node: probe that process
         // (signal 0). A process killed with SIGKILL leaves its port
         // registered until someone reaps it; this sees it dead at once.
+        let service = match &self.port {
+            SubPort::Iox { service, .. } => service,
+            SubPort::Crossing(x) => return x.live_publishers(),
+        };
         let mut n = 0;
-        self.service.dynamic_config().list_publishers(|d| {
+        service.dynamic_config().list_publishers(|d| {
             let alive = match d.node_id.pid::<Ipc>() {
                 // SAFETY: kill with signal 0 only checks that the process exists.
                 Ok(pid) => {
@@ -469,9 +563,12 @@ impl Subscriber for Sub {
     fn drain(&self, f: &mut dyn FnMut(&[u8])) -> Result<usize, TransportError> {
         // The reactor resets the wake-up of the listeners that fired (before
         // this runs), so a message that arrives meanwhile wakes it again.
+        let subscriber = match &self.port {
+            SubPort::Iox { subscriber, .. } => subscriber,
+            SubPort::Crossing(x) => return x.drain(f),
+        };
         let mut n = 0;
-        while let Some(s) = self
-            .subscriber
+        while let Some(s) = subscriber
             .receive()
             .map_err(|e| err(format!("receive on {}", self.key), e))?
         {
@@ -496,6 +593,10 @@ pub struct IoxReactor<'a, 'g> {
     guards: &'g [WaitSetGuard<'a, 'a, Ipc>],
     /// The node's doorbell and its guard: its event ids are input indices.
     bell: Option<(&'a Listener, &'g WaitSetGuard<'a, 'a, Ipc>)>,
+    /// The crossing's wake-up and its guard, and the subscribers it feeds
+    /// with their index.
+    wake: Option<(&'a WakeFd, &'g WaitSetGuard<'a, 'a, Ipc>)>,
+    crossers: &'g [(usize, &'a dyn CrossingSub)],
     ready: Vec<usize>,
     /// When the listeners were last read without having fired (ns).
     last_sweep: u64,
@@ -516,6 +617,7 @@ pub const SWEEP_NS: u64 = 1_000_000;
 impl Reactor for IoxReactor<'_, '_> {
     fn wait(&mut self, timeout: Duration) -> Result<Wake, TransportError> {
         let (listeners, guards, bell) = (self.listeners, self.guards, self.bell);
+        let (wake, crossers) = (self.wake, self.crossers);
         let ready = &mut self.ready;
         ready.clear();
         let sweeps = bell.is_some() || !listeners.is_empty();
@@ -526,7 +628,16 @@ impl Reactor for IoxReactor<'_, '_> {
         };
         let r = self.ws.wait_and_process_once_with_timeout(
             |id| {
-                if let Some((l, _)) = bell.filter(|(_, g)| id.has_event_from(g)) {
+                if let Some((w, _)) = wake.filter(|(_, g)| id.has_event_from(g)) {
+                    // reset before reading the marks: an arrival after
+                    // its mark was read signals again
+                    w.reset();
+                    for &(i, x) in crossers {
+                        if x.take_rung() && !ready.contains(&i) {
+                            ready.push(i);
+                        }
+                    }
+                } else if let Some((l, _)) = bell.filter(|(_, g)| id.has_event_from(g)) {
                     let _ = l.try_wait(|a| {
                         let i = a.id.as_value();
                         if !ready.contains(&i) {
@@ -582,6 +693,7 @@ impl Reactor for IoxReactor<'_, '_> {
 fn with_waitset<R>(
     subs: &[Sub],
     bell: Option<&Listener>,
+    wake: Option<&WakeFd>,
     timer: &DeadlineTimer,
     body: impl FnOnce(&mut IoxReactor) -> R,
 ) -> Result<R, TransportError> {
@@ -591,8 +703,12 @@ fn with_waitset<R>(
         .map_err(|e| err("waitset", e))?;
     let mut guards = Vec::new();
     let mut listeners = Vec::new();
+    let mut crossers: Vec<(usize, &dyn CrossingSub)> = Vec::new();
     for (i, s) in subs.iter().enumerate() {
-        if let Some(l) = &s.listener {
+        if let SubPort::Crossing(x) = &s.port {
+            crossers.push((i, x.as_ref()));
+        }
+        if let Some(l) = s.listener() {
             guards.push(
                 ws.attach_notification(l)
                     .map_err(|e| err(format!("attach {}", s.key), e))?,
@@ -603,6 +719,14 @@ fn with_waitset<R>(
     let timer_guard = ws
         .attach_notification(timer)
         .map_err(|e| err("attach timer", e))?;
+    let wake = wake.filter(|_| !crossers.is_empty());
+    let wake_guard = match wake {
+        Some(w) => Some(
+            ws.attach_notification(w)
+                .map_err(|e| err("attach crossing wake-up", e))?,
+        ),
+        None => None,
+    };
     let bell_guard = match bell {
         Some(l) => Some(
             ws.attach_notification(l)
@@ -616,11 +740,14 @@ fn with_waitset<R>(
         listeners: &listeners,
         guards: &guards,
         bell: bell.zip(bell_guard.as_ref()),
+        wake: wake.zip(wake_guard.as_ref()),
+        crossers: &crossers,
         ready: Vec::with_capacity(subs.len()),
         last_sweep: monotonic_ns(),
     };
     let out = body(&mut r);
     drop(r);
+    drop(wake_guard);
     drop(bell_guard);
     drop(timer_guard);
     drop(guards);

@@ -18,10 +18,12 @@
 
 pub mod capacity;
 mod claim;
+pub mod crossing;
 mod iox;
 mod timer;
 
 pub use claim::{claim_run, run_claim_path, run_is_claimed, ClaimError, FileLock};
+pub use crossing::{Crossing, CrossingPub, CrossingSub, WakeFd};
 pub use iox::{
     domain, run_config, run_prefix, run_root, Bus, IoxReactor, Pub, Sub, DOMAIN_ENV, ROOT,
     SUBSCRIBER_BUFFER,
@@ -106,6 +108,16 @@ pub trait Transport: Sized {
         timer: &DeadlineTimer,
         body: impl FnOnce(&mut dyn Reactor) -> R,
     ) -> Result<R, TransportError>;
+    /// Attach another transport's session for the keys this node
+    /// exchanges with other hosts itself ([`crossing`]): publishers and
+    /// subscribers made afterwards on its keys use it. Backends that are
+    /// not a host's local bus refuse.
+    fn attach_crossing(&self, _crossing: Box<dyn Crossing>) -> Result<(), TransportError> {
+        Err(TransportError(format!(
+            "the {} backend takes no crossing session",
+            Self::NAME
+        )))
+    }
     /// Remove what run `run` left on this host once it is over; returns
     /// the number of resources removed.
     fn cleanup(run: &str) -> std::io::Result<usize>;

@@ -55,6 +55,23 @@ pub struct HostSpec {
     pub agent: Option<String>,
 }
 
+/// How the keys that a node reads straight from a node of another host
+/// travel (`[hosts] crossing = "bridge" | "direct"`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CrossingMode {
+    /// Through the two hosts' bridges: the writer and the reader stay
+    /// iceoryx2 ports; one zenoh session per host.
+    #[default]
+    Bridge,
+    /// The writer puts the key on zenoh itself and the reader reads it
+    /// from zenoh itself (each has its own session): no bridge and no
+    /// shared-memory hop on the way, one wake-up fewer at each end. The
+    /// bridges still carry everything else (the home host's taps, the
+    /// statuses, the keys of nodes that share a process).
+    Direct,
+}
+
 /// Parse an endpoint `tcp/<ip>:<port>` (the transports lagnet's zenoh is
 /// built with: tcp only).
 pub fn parse_endpoint(e: &str) -> Result<std::net::SocketAddr, String> {
@@ -74,14 +91,34 @@ pub fn parse_endpoint(e: &str) -> Result<std::net::SocketAddr, String> {
     Ok(a)
 }
 
-/// The `[hosts]` table (empty if absent).
-pub(super) fn parse_hosts(top: &Reader) -> Result<Vec<HostSpec>, ConfigError> {
+/// The `[hosts]` table (empty if absent) and its `crossing` setting.
+pub(super) fn parse_hosts(top: &Reader) -> Result<(Vec<HostSpec>, CrossingMode), ConfigError> {
     let Some(t) = top.opt_table("hosts")? else {
-        return Ok(Vec::new());
+        return Ok((Vec::new(), CrossingMode::Bridge));
     };
     let mut hosts: Vec<HostSpec> = Vec::new();
     let mut tables = Vec::new();
+    let mut crossing = CrossingMode::Bridge;
     for name in t.keys() {
+        if name == CROSSING {
+            if !t.is_str(CROSSING) {
+                return Err(t.error(
+                    CROSSING,
+                    "`crossing` is a setting of [hosts] (\"bridge\" or \"direct\"), not a host's name",
+                ));
+            }
+            crossing = match t.str(CROSSING)?.as_str() {
+                "bridge" => CrossingMode::Bridge,
+                "direct" => CrossingMode::Direct,
+                other => {
+                    return Err(t.error(
+                        CROSSING,
+                        format!("\"{other}\": expected \"bridge\" (through each host's bridge) or \"direct\" (writer and reader on zenoh themselves)"),
+                    ))
+                }
+            };
+            continue;
+        }
         let h = t.table(&name)?;
         if !valid_name(&name) || name.starts_with('_') {
             return Err(h.error(
@@ -188,8 +225,11 @@ pub(super) fn parse_hosts(top: &Reader) -> Result<Vec<HostSpec>, ConfigError> {
             "a [hosts] table names at least two hosts (a graph on one host needs none)",
         ));
     }
-    Ok(hosts)
+    Ok((hosts, crossing))
 }
+
+/// The setting of `[hosts]` that is not a host.
+const CROSSING: &str = "crossing";
 
 /// A node's `host`, checked against the `[hosts]` table.
 pub(super) fn read_node_host(
@@ -334,6 +374,157 @@ pub fn direct_crossings(nodes: &[NodeSpec], hosts: &[HostSpec]) -> Vec<String> {
     out
 }
 
+/// A key that its writer puts on zenoh itself for readers on other hosts
+/// that read it from zenoh themselves ([`CrossingMode::Direct`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct DirectKey {
+    pub key: String,
+    pub writer: String,
+    /// Its readers on other hosts than the writer's.
+    pub readers: Vec<String>,
+}
+
+/// The keys that cross hosts directly. A key crosses directly when a node
+/// on another host reads it, and neither its writer nor any such reader
+/// shares a process with other nodes (a process has one zenoh session's
+/// endpoint; such keys go through the bridges as in bridge mode).
+pub fn direct_keys(nodes: &[NodeSpec], hosts: &[HostSpec], mode: CrossingMode) -> Vec<DirectKey> {
+    let mut out = Vec::new();
+    if mode != CrossingMode::Direct || hosts.is_empty() {
+        return out;
+    }
+    for w in nodes {
+        for (_, key) in w.outputs() {
+            let readers: Vec<&NodeSpec> = nodes
+                .iter()
+                .filter(|r| {
+                    r.name != w.name
+                        && host_of(r, hosts) != host_of(w, hosts)
+                        && r.input_keys().iter().any(|(_, k)| *k == key)
+                })
+                .collect();
+            if readers.is_empty()
+                || w.process.is_some()
+                || readers.iter().any(|r| r.process.is_some())
+            {
+                continue;
+            }
+            out.push(DirectKey {
+                key,
+                writer: w.name.clone(),
+                readers: readers.iter().map(|r| r.name.clone()).collect(),
+            });
+        }
+    }
+    out
+}
+
+/// What one node puts on and reads from zenoh itself.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct DirectPlan {
+    /// Keys it writes and also puts on zenoh.
+    pub puts: Vec<String>,
+    /// Keys it reads from zenoh (not from iceoryx2).
+    pub reads: Vec<String>,
+    /// The nodes on other hosts it exchanges keys with directly: the
+    /// writers of `reads` and the readers of `puts` (its session connects
+    /// to theirs, and theirs to its, whichever is up first).
+    pub peers: Vec<String>,
+}
+
+impl DirectPlan {
+    pub fn is_empty(&self) -> bool {
+        self.puts.is_empty() && self.reads.is_empty()
+    }
+}
+
+/// The direct plan of node `node`.
+pub fn direct_plan(
+    nodes: &[NodeSpec],
+    hosts: &[HostSpec],
+    mode: CrossingMode,
+    node: &str,
+) -> DirectPlan {
+    let mut p = DirectPlan::default();
+    for d in direct_keys(nodes, hosts, mode) {
+        if d.writer == node {
+            p.puts.push(d.key.clone());
+            p.peers.extend(d.readers.iter().cloned());
+        }
+        if d.readers.iter().any(|r| r == node) {
+            p.reads.push(d.key);
+            p.peers.push(d.writer);
+        }
+    }
+    p.peers.sort();
+    p.peers.dedup();
+    p
+}
+
+/// The nodes of `host` with a zenoh session of their own (they put or
+/// read keys across hosts directly), sorted by name: on a host with a
+/// fixed port the i-th listens on the host's endpoint port + 1 + i, so
+/// that the other hosts' sessions know where to connect.
+pub fn direct_nodes(
+    nodes: &[NodeSpec],
+    hosts: &[HostSpec],
+    mode: CrossingMode,
+    host: &str,
+) -> Vec<String> {
+    let mut w: Vec<String> = direct_keys(nodes, hosts, mode)
+        .into_iter()
+        .flat_map(|d| std::iter::once(d.writer).chain(d.readers))
+        .filter(|n| {
+            nodes
+                .iter()
+                .find(|x| x.name == *n)
+                .is_some_and(|x| host_of(x, hosts) == host)
+        })
+        .collect();
+    w.sort();
+    w.dedup();
+    w
+}
+
+/// Direct mode: the ports after each fixed-port host's endpoint that its
+/// direct nodes listen on must be free of the other hosts' endpoints on
+/// the same address, and exist.
+pub(super) fn check_direct_ports(
+    nodes: &[NodeSpec],
+    hosts: &[HostSpec],
+    mode: CrossingMode,
+    table: &Reader,
+) -> Result<(), ConfigError> {
+    for h in hosts {
+        let Ok(a) = parse_endpoint(&h.endpoint) else {
+            continue;
+        };
+        if a.port() == 0 {
+            continue;
+        }
+        let n = direct_nodes(nodes, hosts, mode, &h.name).len();
+        for i in 0..n {
+            let port = a.port() as usize + 1 + i;
+            if port > u16::MAX as usize {
+                return Err(table.error(
+                    "hosts",
+                    format!("host {}: its {n} direct nodes listen on the ports after {} (port + 1 ...), past 65535: choose a lower port", h.name, h.endpoint),
+                ));
+            }
+            if let Some(o) = hosts.iter().find(|o| {
+                parse_endpoint(&o.endpoint)
+                    .is_ok_and(|b| b.ip() == a.ip() && b.port() as usize == port)
+            }) {
+                return Err(table.error(
+                    "hosts",
+                    format!("host {}: its direct nodes listen on the ports after {} (port + 1 ...), and {} is host {}'s endpoint: leave {n} ports free after each host's endpoint", h.name, h.endpoint, o.endpoint, o.name),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// What one host's bridge carries between its iceoryx2 bus and zenoh
 /// (run-relative keys, sorted).
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
@@ -345,9 +536,24 @@ pub struct BridgePlan {
 }
 
 /// The bridge plan of `host`. A key is wanted on a host when a node there
-/// reads it; the home host also wants every key (the recorder and the live
-/// view tap them all) and every node's status key (`lagnet top`).
-pub fn bridge_plan(nodes: &[NodeSpec], hosts: &[HostSpec], host: &str) -> BridgePlan {
+/// reads it from iceoryx2; the home host also wants every key (the
+/// recorder and the live view tap them all) and every node's status key
+/// (`lagnet top`). A key that crosses directly is exported by no bridge
+/// (its writer puts it), and its direct readers do not want it from
+/// their bridge (they read it themselves); the home host's bridge still
+/// imports it for the taps.
+pub fn bridge_plan(
+    nodes: &[NodeSpec],
+    hosts: &[HostSpec],
+    mode: CrossingMode,
+    host: &str,
+) -> BridgePlan {
+    let direct = direct_keys(nodes, hosts, mode);
+    let reads_directly = |n: &str, k: &str| {
+        direct
+            .iter()
+            .any(|d| d.key == k && d.readers.iter().any(|r| r == n))
+    };
     let home = hosts
         .iter()
         .find(|h| h.home)
@@ -365,7 +571,9 @@ pub fn bridge_plan(nodes: &[NodeSpec], hosts: &[HostSpec], host: &str) -> Bridge
     let mut wanted: BTreeMap<String, BTreeSet<&str>> = BTreeMap::new();
     for n in nodes {
         for (_, k) in n.input_keys() {
-            wanted.entry(k).or_default().insert(host_of(n, hosts));
+            if !reads_directly(&n.name, &k) {
+                wanted.entry(k).or_default().insert(host_of(n, hosts));
+            }
         }
     }
     for k in made.keys() {
@@ -375,7 +583,9 @@ pub fn bridge_plan(nodes: &[NodeSpec], hosts: &[HostSpec], host: &str) -> Bridge
     for (k, at) in &made {
         let w = wanted.get(k);
         if *at == host {
-            if w.is_some_and(|w| w.iter().any(|h| *h != host)) {
+            if w.is_some_and(|w| w.iter().any(|h| *h != host))
+                && !direct.iter().any(|d| d.key == *k)
+            {
                 plan.exports.push(k.clone());
             }
         } else if w.is_some_and(|w| w.contains(host)) {
@@ -401,8 +611,8 @@ mod tests {
     fn each_bridge_carries_what_crosses_its_host() {
         let g = graph(TWO).unwrap();
         assert_eq!(g.hosts.len(), 2);
-        let a = bridge_plan(&g.nodes, &g.hosts, "a");
-        let b = bridge_plan(&g.nodes, &g.hosts, "b");
+        let a = bridge_plan(&g.nodes, &g.hosts, g.crossing, "a");
+        let b = bridge_plan(&g.nodes, &g.hosts, g.crossing, "b");
         // b's channel reads the controller's wave; a's reads the plant's
         // state; the home host (a) also wants all of b's keys and statuses
         assert_eq!(a.exports, vec!["controller/wave"]);

@@ -173,6 +173,9 @@ pub struct Graph {
     /// The hosts the graph runs on (`[hosts]`, [`hosts`]); empty: one host.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub hosts: Vec<hosts::HostSpec>,
+    /// How keys read straight across hosts travel (`[hosts] crossing`).
+    #[serde(default)]
+    pub crossing: hosts::CrossingMode,
 }
 
 /// One figure: lines of recorded fields against time (or another field).
@@ -752,7 +755,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         }
     };
 
-    let host_list = hosts::parse_hosts(&top)?;
+    let (host_list, crossing) = hosts::parse_hosts(&top)?;
     let nodes_r = top.table("nodes")?;
     let mut names = nodes_r.keys();
     // natural order: heli2 before heli10 (templates number their nodes)
@@ -874,6 +877,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
 
     wire(&nodes, &readers)?;
     hosts::check_placement(&nodes, &host_list, &readers)?;
+    hosts::check_direct_ports(&nodes, &host_list, crossing, &top)?;
 
     // Cross-checks of each kind against the rest of the graph.
     for (n, (_, r)) in nodes.iter().zip(&readers) {
@@ -1077,6 +1081,7 @@ fn build(root: &Item, read: &FileReader) -> Result<Graph, ConfigError> {
         nodes,
         overrides: vec![],
         hosts: host_list,
+        crossing,
     })
 }
 
@@ -1093,7 +1098,18 @@ impl Graph {
 
     /// What the bridge of `host` carries.
     pub fn bridge_plan(&self, host: &str) -> hosts::BridgePlan {
-        hosts::bridge_plan(&self.nodes, &self.hosts, host)
+        hosts::bridge_plan(&self.nodes, &self.hosts, self.crossing, host)
+    }
+
+    /// What node `node` puts on and reads from zenoh itself.
+    pub fn direct_plan(&self, node: &str) -> hosts::DirectPlan {
+        hosts::direct_plan(&self.nodes, &self.hosts, self.crossing, node)
+    }
+
+    /// The nodes of `host` with a zenoh session of their own, in the
+    /// order of their listening ports.
+    pub fn direct_nodes(&self, host: &str) -> Vec<String> {
+        hosts::direct_nodes(&self.nodes, &self.hosts, self.crossing, host)
     }
 
     /// The graph as it will run, templates expanded: every node with its
@@ -1132,12 +1148,18 @@ impl Graph {
             let plan = self.bridge_plan(&h.name);
             let _ = writeln!(
                 s,
-                "host {}{} at {}: bridge exports {}, imports {}",
+                "host {}{} at {}: bridge exports {}, imports {}{}",
                 h.name,
                 if h.home { " (home)" } else { "" },
                 h.endpoint,
                 plan.exports.len(),
-                plan.imports.len()
+                plan.imports.len(),
+                match self.direct_nodes(&h.name).len() {
+                    0 => String::new(),
+                    n => format!(
+                        "; {n} nodes put or read keys on zenoh themselves (crossing = \"direct\")"
+                    ),
+                }
             );
         }
         for n in &self.nodes {
