@@ -31,9 +31,27 @@ fn bridge_stats(dir: &std::path::Path, h: &str) -> serde_json::Value {
 /// Two hosts' bridges agree: what b exported per key, a imported; b's
 /// clock offset was measured as `offset_us` (0 on this machine's clock).
 fn assert_bridges_agree(dir: &std::path::Path, s: &serde_json::Value, offset_us: f64) {
+    assert_bridges_agree_but(dir, s, offset_us, &[]);
+}
+
+/// [`assert_bridges_agree`], but for `direct`: keys a's bridge imports
+/// from b's node itself (`crossing = "direct"`), not from b's bridge.
+fn assert_bridges_agree_but(
+    dir: &std::path::Path,
+    s: &serde_json::Value,
+    offset_us: f64,
+    direct: &[&str],
+) {
     let (a, b) = (bridge_stats(dir, "a"), bridge_stats(dir, "b"));
     assert_eq!(a["exported"], b["imported"], "a -> b");
-    assert_eq!(a["imported"], b["exported"], "b -> a");
+    let mut a_in = a["imported"].clone();
+    for k in direct {
+        assert!(
+            a_in.as_object_mut().unwrap().remove(*k).is_some(),
+            "a's bridge did not import {k}: {a}"
+        );
+    }
+    assert_eq!(a_in, b["exported"], "b -> a");
     for st in [&a, &b] {
         assert_eq!(st["error"], serde_json::Value::Null, "{st}");
         assert!(
@@ -63,6 +81,9 @@ fn assert_bridges_agree(dir: &std::path::Path, s: &serde_json::Value, offset_us:
     assert_eq!(s["timing"]["clock_warnings"], serde_json::json!([]));
     for h in hosts {
         let lat = &h["crossing_latency_us"];
+        if !direct.is_empty() && lat["n"] == 0 {
+            continue; // (a bridge left with nothing timed to bring in)
+        }
         // stamp -> the other host's bridge: > 0, and far below the routes'
         // delays (50 ms of wall time at speed 10) that absorb it
         assert!(lat["p50"].as_f64().unwrap() > 0.0, "{h}");
@@ -510,6 +531,76 @@ fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
     assert_clean(&run_id_of(&s));
     // the same as one host in sim
     assert_plant_follows_sim(&dir, "two-hosts-netns-sim", 30.0);
+    drop(pair);
+    let _ = std::fs::remove_file(&file);
+}
+
+#[test]
+fn direct_crossing_across_a_veth_pair_matches_one_host() {
+    // crossing = "direct": the plant puts its state on zenoh itself and
+    // a's channel reads it from zenoh itself (the controller's wave and b's
+    // channel likewise), each over its own session across the link: no
+    // bridge carries them, and the results are one host's
+    let _l = graph_lock();
+    let Some(pair) = VethPair::or_skip() else {
+        return;
+    };
+    let src = pair.graph(17457).replacen(
+        "[hosts.a]",
+        "[hosts]\ncrossing = \"direct\"\n\n[hosts.a]",
+        1,
+    );
+    let (dir, file) = graph_file("two-hosts-direct", &src);
+    let s = run_ok(
+        file.to_str().unwrap(),
+        &dir,
+        &["--duration", "30", "--force"],
+    );
+    assert_bridges_agree_but(&dir, &s, 0.0, &["plant/state"]);
+    let (a, b) = (bridge_stats(&dir, "a"), bridge_stats(&dir, "b"));
+    let carried = |st: &serde_json::Value, dir: &str, k: &str| st[dir].get(k).is_some();
+    assert!(!carried(&a, "exported", "controller/wave"), "{a}");
+    assert!(!carried(&b, "exported", "plant/state"), "{b}");
+    assert!(!carried(&b, "imported", "controller/wave"), "{b}");
+    // the home bridge still brings the state in for the recorder
+    assert!(carried(&a, "imported", "plant/state"), "{a}");
+    let rec = &s["recording"]["topics"]["plant/state"];
+    assert!(
+        rec["recorded"].as_u64().unwrap() > 0 && rec["recorded"] == rec["published"],
+        "{rec}"
+    );
+    let stats = |n: &str| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(dir.join(format!("{n}.stats.json"))).unwrap())
+            .unwrap()
+    };
+    assert_eq!(
+        stats("plant")["crossing_puts"],
+        serde_json::json!(["plant/state"])
+    );
+    assert_eq!(
+        stats("net")["crossing_reads"],
+        serde_json::json!(["plant/state"])
+    );
+    assert_eq!(
+        stats("controller")["crossing_puts"],
+        serde_json::json!(["controller/wave"])
+    );
+    assert_eq!(
+        stats("net_b")["crossing_reads"],
+        serde_json::json!(["controller/wave"])
+    );
+    // every sample crossed: what the plant sent, a's channel received
+    let net = stats("net");
+    let got = net["inputs"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|i| i["received"].as_u64().unwrap_or(0))
+        .sum::<u64>();
+    let sent = stats("plant")["outputs"]["state"][1].as_u64().unwrap();
+    assert_eq!(got, sent, "{net}");
+    assert_clean(&run_id_of(&s));
+    assert_plant_follows_sim(&dir, "two-hosts-direct-sim", 30.0);
     drop(pair);
     let _ = std::fs::remove_file(&file);
 }

@@ -619,9 +619,10 @@ fn direct_endpoints(g: &Graph) -> Result<BTreeMap<String, String>, String> {
 }
 
 /// The environment of node `n`'s own zenoh session, if it has one: the
-/// keys it puts and reads itself, its endpoint, whom it connects to (its
-/// peers on other hosts, and, for a writer, every other host's bridge,
-/// which imports its keys for that host's taps), the run's secret.
+/// keys it puts and reads itself, its endpoint, whom it connects to (the
+/// writers of what it reads, and, for a writer, every other host's
+/// bridge, which imports its keys for that host's taps), the run's
+/// secret.
 fn direct_env(
     g: &Graph,
     n: &lagnet::graph::NodeSpec,
@@ -643,7 +644,7 @@ fn direct_env(
         );
     }
     connect.extend(
-        plan.peers
+        plan.writers
             .iter()
             .filter_map(|w| direct.get(w))
             .map(|e| e.as_str()),
@@ -845,18 +846,14 @@ fn launches(
         let mut env = host_env(g, h);
         env.extend(auth.iter().flat_map(|a| a.env()));
         env.push(("LAGNET_ZENOH_LISTEN".into(), own.clone()));
-        // the other hosts' bridges, and their nodes with sessions of their
-        // own (which connect to this bridge too: whichever is up first)
-        let others_direct = direct
-            .iter()
-            .filter(|(n, _)| g.node(n).is_some_and(|n| g.host_of(n) != h.as_str()));
+        // (the other hosts' nodes with sessions of their own connect to
+        // this bridge: one side only, see `DirectPlan::writers`)
         env.push((
             "LAGNET_ZENOH_CONNECT".into(),
             endpoints
                 .iter()
                 .filter(|(o, _)| o != h)
                 .map(|(_, e)| e.as_str())
-                .chain(others_direct.map(|(_, e)| e.as_str()))
                 .collect::<Vec<_>>()
                 .join(","),
         ));

@@ -131,6 +131,12 @@ pub struct NodeReport {
     /// port (output port -> rows).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub csv_skipped: BTreeMap<String, u64>,
+    /// Keys it put on zenoh itself and read from zenoh itself
+    /// (`crossing = "direct"`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub crossing_puts: Vec<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub crossing_reads: Vec<String>,
 }
 
 fn rusage(who: i32) -> libc::rusage {
@@ -419,18 +425,19 @@ fn run_node_on_with<T: Transport>(
     // Keys this node exchanges with other hosts itself (a graph with
     // `crossing = "direct"`): its own zenoh session, attached before any
     // port is made, so that the ports of those keys use it.
-    let crossing_reads = match lagnet_transport_zenoh::Direct::from_env(&a.run, &a.node)
-        .map_err(|e| format!("node {}: its zenoh session: {e}", a.node))?
-    {
-        Some(d) => {
-            use lagnet_transport::Crossing;
-            let reads = d.reads();
-            bus.attach_crossing(Box::new(d))
-                .map_err(|e| e.to_string())?;
-            reads
-        }
-        None => Vec::new(),
-    };
+    let (crossing_puts, crossing_reads) =
+        match lagnet_transport_zenoh::Direct::from_env(&a.run, &a.node)
+            .map_err(|e| format!("node {}: its zenoh session: {e}", a.node))?
+        {
+            Some(d) => {
+                use lagnet_transport::Crossing;
+                let keys = (d.puts(), d.reads());
+                bus.attach_crossing(Box::new(d))
+                    .map_err(|e| e.to_string())?;
+                keys
+            }
+            None => (Vec::new(), Vec::new()),
+        };
     let mut ports = Vec::new();
     for (name, key) in spec.outputs() {
         let ring = Doorbell::of_readers(graph.event_readers_of(&key));
@@ -508,6 +515,8 @@ fn run_node_on_with<T: Transport>(
         node: a.node.clone(),
         binary: binary.into(),
         speed: graph.speed,
+        crossing_puts,
+        crossing_reads: crossing_reads.clone(),
         ..Default::default()
     };
     let mut delivery: BTreeMap<usize, Vec<f64>> = BTreeMap::new();

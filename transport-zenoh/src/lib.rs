@@ -259,10 +259,14 @@ impl ZBus {
         &self.listening
     }
 
+    /// `retry`: keep trying the `connect` endpoints in the background
+    /// until they answer (a peer on another host that is not up yet);
+    /// otherwise one attempt each.
     fn config(
         listen: &[String],
         connect: &[String],
         auth: Option<&Auth>,
+        retry: bool,
     ) -> Result<zenoh::Config, TransportError> {
         let mut c = zenoh::Config::default();
         let set = |c: &mut zenoh::Config, k: &str, v: String| {
@@ -284,10 +288,21 @@ impl ZBus {
         set(&mut c, "scouting/gossip/enabled", "false".into())?;
         set(&mut c, "listen/endpoints", json_list(listen))?;
         set(&mut c, "connect/endpoints", json_list(connect))?;
-        // one attempt each: a registered session that just died must not
-        // hold the open up
-        set(&mut c, "connect/timeout_ms", "0".into())?;
         set(&mut c, "connect/exit_on_failure", "false".into())?;
+        if retry {
+            // in the background (zenoh's connector task), soon at first:
+            // the peers of a run start within a second of each other
+            set(&mut c, "connect/timeout_ms", "-1".into())?;
+            set(
+                &mut c,
+                "connect/retry",
+                "{ period_init_ms: 20, period_max_ms: 1000, period_increase_factor: 2 }".into(),
+            )?;
+        } else {
+            // one attempt each: a registered session that just died must
+            // not hold the open up
+            set(&mut c, "connect/timeout_ms", "0".into())?;
+        }
         if let Some(a) = auth {
             let q = |v: &str| format!("\"{}\"", v.replace(['"', '\\'], ""));
             set(&mut c, "transport/auth/usrpwd/user", q(&a.user))?;
@@ -445,7 +460,7 @@ impl ZBus {
             } else {
                 given.clone()
             };
-            match zenoh::open(Self::config(&listen, &connect, auth)?).wait() {
+            match zenoh::open(Self::config(&listen, &connect, auth, !rendezvous)?).wait() {
                 Ok(s) => break (s, listen),
                 Err(e) if given.is_empty() && attempt < 5 => {
                     attempt += 1;

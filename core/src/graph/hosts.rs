@@ -426,10 +426,11 @@ pub struct DirectPlan {
     pub puts: Vec<String>,
     /// Keys it reads from zenoh (not from iceoryx2).
     pub reads: Vec<String>,
-    /// The nodes on other hosts it exchanges keys with directly: the
-    /// writers of `reads` and the readers of `puts` (its session connects
-    /// to theirs, and theirs to its, whichever is up first).
-    pub peers: Vec<String>,
+    /// The writers of `reads`: its session connects to theirs (one side
+    /// only: two sessions connecting to each other at once with
+    /// authentication on can leave zenoh with a link that carries nothing;
+    /// zenoh retries a connection whose listener is not up yet).
+    pub writers: Vec<String>,
 }
 
 impl DirectPlan {
@@ -449,15 +450,14 @@ pub fn direct_plan(
     for d in direct_keys(nodes, hosts, mode) {
         if d.writer == node {
             p.puts.push(d.key.clone());
-            p.peers.extend(d.readers.iter().cloned());
         }
         if d.readers.iter().any(|r| r == node) {
             p.reads.push(d.key);
-            p.peers.push(d.writer);
+            p.writers.push(d.writer);
         }
     }
-    p.peers.sort();
-    p.peers.dedup();
+    p.writers.sort();
+    p.writers.dedup();
     p
 }
 
@@ -702,5 +702,85 @@ mod tests {
         assert!(parse_endpoint("tcp/10.0.0.2").is_err());
         assert!(parse_endpoint("10.0.0.2:7447").is_err());
         assert!(parse_endpoint("tcp/0.0.0.0:0").is_err());
+    }
+
+    fn direct(src: &str) -> Graph {
+        graph(&src.replacen(
+            "[hosts.a]",
+            "[hosts]\ncrossing = \"direct\"\n\n[hosts.a]",
+            1,
+        ))
+        .unwrap()
+    }
+
+    #[test]
+    fn direct_crossing_takes_the_read_keys_off_the_bridges() {
+        let g = direct(TWO);
+        assert_eq!(g.crossing, CrossingMode::Direct);
+        let d = direct_keys(&g.nodes, &g.hosts, g.crossing);
+        let named: Vec<(&str, &str, Vec<&str>)> = d
+            .iter()
+            .map(|d| {
+                (
+                    d.key.as_str(),
+                    d.writer.as_str(),
+                    d.readers.iter().map(|r| r.as_str()).collect(),
+                )
+            })
+            .collect();
+        assert_eq!(
+            named,
+            vec![
+                ("controller/wave", "controller", vec!["net_b"]),
+                ("plant/state", "plant", vec!["net"]),
+            ]
+        );
+        let p = g.direct_plan("plant");
+        assert_eq!(p.puts, vec!["plant/state"]);
+        assert!(p.reads.is_empty());
+        assert!(p.writers.is_empty());
+        let n = g.direct_plan("net_b");
+        assert_eq!(
+            (n.puts.len(), n.reads.clone()),
+            (0, vec!["controller/wave".to_string()])
+        );
+        assert_eq!(n.writers, vec!["controller"]);
+        assert!(g.direct_plan("master").is_empty());
+        assert_eq!(g.direct_nodes("a"), vec!["controller", "net"]);
+        assert_eq!(g.direct_nodes("b"), vec!["net_b", "plant"]);
+        let (a, b) = (g.bridge_plan("a"), g.bridge_plan("b"));
+        // nothing the readers read crosses a bridge; the home host's
+        // bridge still brings the plant's state in for the recorder
+        assert!(a.exports.is_empty(), "{:?}", a.exports);
+        assert!(a.imports.contains(&"plant/state".to_string()));
+        assert!(b.imports.is_empty(), "{:?}", b.imports);
+        assert!(!b.exports.contains(&"plant/state".to_string()));
+        assert!(b.exports.contains(&"controller/wave/rx".to_string()));
+        // bridge mode, for comparison: the same keys over the bridges
+        let g = graph(TWO).unwrap();
+        assert!(direct_keys(&g.nodes, &g.hosts, g.crossing).is_empty());
+        assert!(g.direct_nodes("a").is_empty());
+    }
+
+    #[test]
+    fn a_node_sharing_a_process_keeps_its_keys_on_the_bridges() {
+        // plant and net_b in one process: what they read and write goes
+        // through the bridges; the controller's state input still direct
+        let g = direct(
+            &TWO.replace(
+                "kind = \"plant\"\nhost = \"b\"",
+                "kind = \"plant\"\nhost = \"b\"\nprocess = \"robot\"",
+            )
+            .replace(
+                "kind = \"channel\"\nhost = \"b\"",
+                "kind = \"channel\"\nhost = \"b\"\nprocess = \"robot\"",
+            ),
+        );
+        assert!(direct_keys(&g.nodes, &g.hosts, g.crossing).is_empty());
+        assert_eq!(g.bridge_plan("a").exports, vec!["controller/wave"]);
+        assert!(g
+            .bridge_plan("b")
+            .imports
+            .contains(&"controller/wave".to_string()));
     }
 }
