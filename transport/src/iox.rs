@@ -442,6 +442,10 @@ impl Publisher for Pub {
 
 impl Pub {
     fn send_bytes_inner(&mut self) -> Result<(), TransportError> {
+        // the other host's readers first: their path is the long one
+        if let Some(m) = &mut self.mirror {
+            m.put(&self.buf)?;
+        }
         let sample = self
             .publisher
             .loan_slice_uninit(self.buf.len())
@@ -459,9 +463,6 @@ impl Pub {
         for (n, id) in &self.rings {
             n.notify_with_custom_event_id(*id)
                 .map_err(|e| err(format!("doorbell on {}", self.key), e))?;
-        }
-        if let Some(m) = &mut self.mirror {
-            m.put(&self.buf)?;
         }
         self.sent += 1;
         Ok(())
