@@ -165,15 +165,14 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
                 let _ = subs_tx.send(());
                 let until = std::time::Instant::now() + JOIN_TIMEOUT;
                 for s in &subs {
-                    while s.publishers().map_err(|e| e.to_string())? == 0 {
-                        if std::time::Instant::now() > until || stop_requested() {
-                            return Err(format!(
-                                "no bridge of another host publishes {} after {} s (is the other host's bridge up and its endpoint reachable?)",
-                                s.key(),
-                                JOIN_TIMEOUT.as_secs()
-                            ));
-                        }
-                        std::thread::sleep(Duration::from_millis(5));
+                    if !lagnet_transport::wait_for_publisher(s, until, stop_requested)
+                        .map_err(|e| e.to_string())?
+                    {
+                        return Err(format!(
+                            "nothing on another host publishes {} after {} s (is the other host's bridge, or with crossing = \"direct\" its writer, up and its endpoint reachable?)",
+                            s.key(),
+                            JOIN_TIMEOUT.as_secs()
+                        ));
                     }
                 }
                 Ok((bus, pubs, subs))

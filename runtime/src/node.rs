@@ -291,15 +291,14 @@ fn await_crossing_writers<S: Subscriber>(
         {
             continue;
         }
-        while s.publishers().map_err(|e| e.to_string())? == 0 {
-            if std::time::Instant::now() > until || stop_requested() {
-                return Err(format!(
-                    "node {node}: no writer of {} on zenoh after {} s (is the writer's host up and its endpoint reachable?)",
-                    s.key(),
-                    CROSSING_JOIN.as_secs()
-                ));
-            }
-            std::thread::sleep(Duration::from_millis(5));
+        if !lagnet_transport::wait_for_publisher(s, until, stop_requested)
+            .map_err(|e| e.to_string())?
+        {
+            return Err(format!(
+                "node {node}: no writer of {} on zenoh after {} s (is the writer's host up and its endpoint reachable?)",
+                s.key(),
+                CROSSING_JOIN.as_secs()
+            ));
         }
     }
     Ok(())

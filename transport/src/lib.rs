@@ -152,6 +152,23 @@ pub trait Subscriber {
     }
 }
 
+/// Wait, looking every 5 ms, until `sub` counts a publisher: `true` then,
+/// `false` if `until` came or `stop()` said so first (a reader that must
+/// not start before its writer on another host is known to it).
+pub fn wait_for_publisher<S: Subscriber + ?Sized>(
+    sub: &S,
+    until: std::time::Instant,
+    stop: impl Fn() -> bool,
+) -> Result<bool, TransportError> {
+    while sub.publishers()? == 0 {
+        if std::time::Instant::now() > until || stop() {
+            return Ok(false);
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Ok(true)
+}
+
 /// Per-key limits of a run's services. Every process of a run opens its
 /// services with the same limits (the launcher derives them from the
 /// graph, [`Limits::for_fan_out`]); the backend sizes its shared memory
