@@ -99,6 +99,34 @@ pub fn run_ok(graph: &str, dir: &Path, extra: &[&str]) -> Value {
     s
 }
 
+/// Samples that reached their reader after the tick that should have used
+/// them, over every route of a run's summary: the only way a run differs
+/// from `sim`, and what a stalled host (a shared 2-core CI machine) makes
+/// by the dozen at once.
+pub fn late_samples(s: &Value) -> u64 {
+    s["timing"]["routes"]
+        .as_array()
+        .map_or(0, |r| r.iter().filter_map(|x| x["late"].as_u64()).sum())
+}
+
+/// [`run_ok`], run once more (`--force`) if more than `max_late` samples
+/// came late: such a run measured the host, not the law or its processes
+/// (CI: 48 late waves moved the manipulator's q2(120 s) to 3.031; 181 late
+/// waves moved the teleoperator's force reflection error by 0.43 N).
+pub fn run_ok_unless_stalled(graph: &str, dir: &Path, extra: &[&str], max_late: u64) -> Value {
+    let mut s = run_ok(graph, dir, extra);
+    let n = late_samples(&s);
+    if n > max_late {
+        eprintln!("{n} samples late for their tick (the host stalled); running again");
+        let mut again = extra.to_vec();
+        if !again.contains(&"--force") {
+            again.push("--force");
+        }
+        s = run_ok(graph, dir, &again);
+    }
+    s
+}
+
 pub fn vec_of(v: &Value) -> Vec<f64> {
     v.as_array()
         .unwrap_or_else(|| panic!("not an array: {v}"))

@@ -136,7 +136,7 @@ fn assert_plant_follows_sim(dir: &std::path::Path, name: &str, duration: f64) {
 fn manipulator_with_the_plant_on_another_host_matches_one_host() {
     let _l = graph_lock();
     let dir = scratch("two-hosts-mrrc");
-    let s = run_ok(&graph("mrrc_manipulator_two_hosts.toml"), &dir, &[]);
+    let s = run_ok_unless_stalled(&graph("mrrc_manipulator_two_hosts.toml"), &dir, &[], 10);
     // five nodes, the recorder and one bridge per host, each exited cleanly
     let names: Vec<&str> = s["nodes"]
         .as_array()
@@ -197,7 +197,7 @@ fn manipulator_with_the_plant_on_another_host_matches_one_host() {
 fn teleoperator_with_the_slave_on_another_host_matches_one_host() {
     let _l = graph_lock();
     let dir = scratch("two-hosts-teleop");
-    let s = run_ok(&graph("teleop_1dof_wall_two_hosts.toml"), &dir, &[]);
+    let s = run_ok_unless_stalled(&graph("teleop_1dof_wall_two_hosts.toml"), &dir, &[], 10);
     assert_bridges_agree(&dir, &s, 0.0);
     assert_clean(&run_id_of(&s));
     let sdir = scratch("two-hosts-teleop-sim");
@@ -515,10 +515,11 @@ fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
     };
     // a free port on a's side of the link; b's namespace is new and empty
     let (dir, file) = graph_file("two-hosts-netns", &pair.graph(17447));
-    let s = run_ok(
+    let s = run_ok_unless_stalled(
         file.to_str().unwrap(),
         &dir,
         &["--duration", "30", "--force"],
+        10,
     );
     assert_bridges_agree(&dir, &s, 0.0);
     let (a, b) = (bridge_stats(&dir, "a"), bridge_stats(&dir, "b"));
@@ -551,10 +552,11 @@ fn direct_crossing_across_a_veth_pair_matches_one_host() {
         1,
     );
     let (dir, file) = graph_file("two-hosts-direct", &src);
-    let s = run_ok(
+    let s = run_ok_unless_stalled(
         file.to_str().unwrap(),
         &dir,
         &["--duration", "30", "--force"],
+        10,
     );
     assert_bridges_agree_but(&dir, &s, 0.0, &["plant/state"]);
     let (a, b) = (bridge_stats(&dir, "a"), bridge_stats(&dir, "b"));

@@ -16,34 +16,10 @@ fn run_id_of(s: &serde_json::Value) -> String {
 fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     let _l = graph_lock();
     let dir = scratch("fig35");
-    // Samples that reach their reader after the tick that should have used
-    // them are the only way a run differs from `sim`; on a shared 2-core
-    // host a stall can make dozens late at once (seen in CI: 48 late waves
-    // moved q2(120 s) to 3.031, link 2's slow convergence carrying the
-    // kick to the end). Such a run is retried once: what this test checks
-    // is the law and its processes, not the host.
-    let late = |s: &serde_json::Value| -> u64 {
-        s["timing"]["routes"]
-            .as_array()
-            .map_or(0, |r| r.iter().filter_map(|x| x["late"].as_u64()).sum())
-    };
-    for attempt in 0..2 {
-        let out = run(&[
-            "run",
-            &graph("mrrc_manipulator.toml"),
-            "--force",
-            "--out",
-            dir.to_str().unwrap(),
-        ]);
-        assert!(out.status.success(), "lagnet run failed");
-        let n = late(&summary(&dir));
-        if n <= 10 {
-            break;
-        }
-        eprintln!(
-            "attempt {attempt}: {n} samples late for their tick (the host stalled); running again"
-        );
-    }
+    // a run whose samples came late for their ticks in bulk is retried
+    // once (`run_ok_unless_stalled`): this test checks the law and its
+    // processes, not the host
+    run_ok_unless_stalled(&graph("mrrc_manipulator.toml"), &dir, &["--force"], 10);
     let s = summary(&dir);
     assert_eq!(s["mode"], "run");
     assert_eq!(s["status"], "ok");
