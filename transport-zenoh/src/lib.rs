@@ -897,9 +897,6 @@ impl CrossingSub for ZSub {
     fn live_publishers(&self) -> Result<usize, TransportError> {
         Subscriber::live_publishers(self)
     }
-    fn lost(&self) -> u64 {
-        ZSub::lost(self)
-    }
 }
 
 /// Sleeps on the bus's eventfd and the deadline timer.

@@ -104,6 +104,4 @@ pub trait CrossingSub {
     fn take_rung(&self) -> bool;
     fn publishers(&self) -> Result<usize, TransportError>;
     fn live_publishers(&self) -> Result<usize, TransportError>;
-    /// Messages dropped because its queue was full.
-    fn lost(&self) -> u64;
 }

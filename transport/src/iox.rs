@@ -501,15 +501,6 @@ impl Sub {
     pub fn crosses(&self) -> bool {
         matches!(self.port, SubPort::Crossing(_))
     }
-
-    /// Messages dropped because the queue was full (known for crossing
-    /// subscribers; iceoryx2 does not count them).
-    pub fn lost(&self) -> u64 {
-        match &self.port {
-            SubPort::Crossing(x) => x.lost(),
-            SubPort::Iox { .. } => 0,
-        }
-    }
 }
 
 impl Subscriber for Sub {
