@@ -837,11 +837,6 @@ impl Direct {
             reads: reads.iter().cloned().collect(),
         })
     }
-
-    /// The endpoints the session listens on.
-    pub fn locators(&self) -> &[String] {
-        self.bus.locators()
-    }
 }
 
 impl Crossing for Direct {
