@@ -81,7 +81,10 @@ pub fn finish<T: Transport>(run: &str) {
 }
 
 /// Every message, in the order sent, bytes intact, while the reader keeps
-/// within its buffer.
+/// within its buffer: it takes each batch of 100 before the next is sent
+/// (a network backend delivers on its own thread; a reader descheduled for
+/// a few ms while 2000 messages arrived at once would have overflowed its
+/// 512 and lost the oldest: zenoh in CI, 1796 of 2000).
 pub fn in_order_and_intact<T: Transport>() {
     let run = run_id("order");
     {
@@ -97,7 +100,12 @@ pub fn in_order_and_intact<T: Transport>() {
                 let seq = batch * 100 + k;
                 p.send(&env(seq, seq as f64 * 0.25)).unwrap();
             }
-            got.extend(decode_all(&s));
+            drain_until(
+                &s,
+                (batch as usize + 1) * 100,
+                &mut got,
+                Duration::from_secs(10),
+            );
         }
         drain_until(&s, 2000, &mut got, Duration::from_secs(10));
         assert_eq!(p.sent() - markers, 2000);
