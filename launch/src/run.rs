@@ -571,6 +571,14 @@ fn netns_path(ns: &str) -> PathBuf {
     Path::new("/var/run/netns").join(ns)
 }
 
+/// A TCP port free now on `ip` (bound and released: zenoh binds it next).
+fn free_port_on(ip: std::net::IpAddr) -> Result<u16, String> {
+    std::net::TcpListener::bind((ip, 0))
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .map_err(|e| format!("no free port on {ip}: {e}"))
+}
+
 /// Each host's zenoh endpoint for this run: a loopback endpoint with port
 /// 0 gets a port free now.
 fn resolve_endpoints(g: &Graph) -> Result<Vec<(String, String)>, String> {
@@ -578,9 +586,7 @@ fn resolve_endpoints(g: &Graph) -> Result<Vec<(String, String)>, String> {
     for h in &g.hosts {
         let a = lagnet::graph::hosts::parse_endpoint(&h.endpoint)?;
         let e = if a.port() == 0 {
-            let l = std::net::TcpListener::bind((a.ip(), 0))
-                .map_err(|e| format!("host {}: no free port on {}: {e}", h.name, a.ip()))?;
-            let port = l.local_addr().map_err(|e| e.to_string())?.port();
+            let port = free_port_on(a.ip()).map_err(|e| format!("host {}: {e}", h.name))?;
             format!("tcp/{}", std::net::SocketAddr::new(a.ip(), port))
         } else {
             h.endpoint.clone()
@@ -601,9 +607,7 @@ fn direct_endpoints(g: &Graph) -> Result<BTreeMap<String, String>, String> {
         let a = lagnet::graph::hosts::parse_endpoint(&h.endpoint)?;
         for (i, n) in g.direct_nodes(&h.name).into_iter().enumerate() {
             let port = if a.port() == 0 {
-                let l = std::net::TcpListener::bind((a.ip(), 0))
-                    .map_err(|e| format!("node {n}: no free port on {}: {e}", a.ip()))?;
-                l.local_addr().map_err(|e| e.to_string())?.port()
+                free_port_on(a.ip()).map_err(|e| format!("node {n}: {e}"))?
             } else {
                 // checked when the graph was read: the ports exist and
                 // are no host's endpoint
@@ -659,10 +663,13 @@ fn direct_env(
             plan.reads.join(","),
         ),
         (
-            "LAGNET_ZENOH_LISTEN".to_string(),
+            lagnet_transport_zenoh::LISTEN_ENV.to_string(),
             direct.get(&n.name).cloned().unwrap_or_default(),
         ),
-        ("LAGNET_ZENOH_CONNECT".to_string(), connect.join(",")),
+        (
+            lagnet_transport_zenoh::CONNECT_ENV.to_string(),
+            connect.join(","),
+        ),
     ];
     env.extend(auth.iter().flat_map(|a| a.env()));
     env
@@ -845,11 +852,11 @@ fn launches(
     for (h, own) in &endpoints {
         let mut env = host_env(g, h);
         env.extend(auth.iter().flat_map(|a| a.env()));
-        env.push(("LAGNET_ZENOH_LISTEN".into(), own.clone()));
+        env.push((lagnet_transport_zenoh::LISTEN_ENV.into(), own.clone()));
         // (the other hosts' nodes with sessions of their own connect to
         // this bridge: one side only, see `DirectPlan::writers`)
         env.push((
-            "LAGNET_ZENOH_CONNECT".into(),
+            lagnet_transport_zenoh::CONNECT_ENV.into(),
             endpoints
                 .iter()
                 .filter(|(o, _)| o != h)

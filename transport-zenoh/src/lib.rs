@@ -407,8 +407,8 @@ impl ZBus {
             run,
             node,
             auth,
-            &env_list("LAGNET_ZENOH_LISTEN"),
-            &env_list("LAGNET_ZENOH_CONNECT"),
+            &env_list(LISTEN_ENV),
+            &env_list(CONNECT_ENV),
         )
     }
 
@@ -777,6 +777,12 @@ impl Subscriber for ZSub {
     }
 }
 
+/// The endpoints a session listens on (comma-separated; default: a free
+/// loopback port).
+pub const LISTEN_ENV: &str = "LAGNET_ZENOH_LISTEN";
+/// The endpoints a session connects to (comma-separated).
+pub const CONNECT_ENV: &str = "LAGNET_ZENOH_CONNECT";
+
 /// The keys a node exchanges with other hosts itself
 /// (`crossing = "direct"` in the graph's `[hosts]`), from its environment:
 /// comma-separated run-relative keys.
@@ -799,7 +805,7 @@ pub struct Direct {
 impl Direct {
     /// The session of node `node` if its environment names keys
     /// ([`DIRECT_PUTS_ENV`], [`DIRECT_READS_ENV`]); its endpoints and
-    /// credentials as a bridge's (`LAGNET_ZENOH_LISTEN`, `_CONNECT`, the
+    /// credentials as a bridge's ([`LISTEN_ENV`], [`CONNECT_ENV`], the
     /// run's secret).
     pub fn from_env(run: &str, node: &str) -> Result<Option<Direct>, TransportError> {
         let (puts, reads) = (env_list(DIRECT_PUTS_ENV), env_list(DIRECT_READS_ENV));
@@ -812,8 +818,8 @@ impl Direct {
             &puts,
             &reads,
             Auth::from_env().as_ref(),
-            &env_list("LAGNET_ZENOH_LISTEN"),
-            &env_list("LAGNET_ZENOH_CONNECT"),
+            &env_list(LISTEN_ENV),
+            &env_list(CONNECT_ENV),
         )
         .map(Some)
     }
