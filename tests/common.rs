@@ -260,12 +260,13 @@ pub fn wait_nodes(run_id: &str, n: usize) -> Vec<u32> {
 }
 
 /// Wait until the manipulator run writing into `dir` is past its start
-/// (its plant has written rows): a node killed before that fails the
+/// (its plant has logged states: `plant.state.frames`, which becomes the
+/// CSV when the plant ends): a node killed before that fails the
 /// start-up, which is not what a mid-run kill tests, and a loaded machine
 /// may start a run later than any fixed sleep allows.
 pub fn wait_running(dir: &std::path::Path) {
     wait_for("the run to start", Duration::from_secs(30), || {
-        dir.join("plant.state.csv").exists().then_some(())
+        dir.join("plant.state.frames").exists().then_some(())
     });
 }
 

@@ -754,8 +754,9 @@ impl Agent {
         args.extend_from_slice(extra);
         let child = spawn_lagnet(&args);
         let b_dir = self.work.join(format!("{run_id}+b"));
+        // (the plant's log, during the run: it becomes the CSV at its end)
         wait_for("the run to start", Duration::from_secs(30), || {
-            b_dir.join("plant.state.csv").exists().then_some(())
+            b_dir.join("plant.state.frames").exists().then_some(())
         });
         (child, b_dir)
     }

@@ -661,6 +661,91 @@ impl Envelope {
     }
 }
 
+/// The fields of an envelope before its body, read without decoding the
+/// body or allocating ([`Envelope::peek`]): what a node that forwards the
+/// bytes (a channel) needs to schedule them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Header<'a> {
+    pub run: u32,
+    pub seq: u64,
+    pub sender: &'a str,
+    pub stamp: f64,
+    pub due: f64,
+    pub hops: u8,
+    /// Where the body starts in the bytes: `due` is the 8 bytes before
+    /// `hops`, the byte before it ([`Envelope::patch`]).
+    pub body_at: usize,
+}
+
+/// The envelope's fields up to `hops`, in wire order (bincode writes a
+/// struct as its fields in order, so decoding this prefix of an
+/// [`Envelope`] reads exactly its header and says where the body starts).
+#[derive(Deserialize)]
+struct HeaderWire<'a> {
+    magic: [u8; 4],
+    version: u16,
+    run: u32,
+    seq: u64,
+    #[serde(borrow)]
+    sender: &'a str,
+    stamp: f64,
+    due: f64,
+    hops: u8,
+}
+
+impl Envelope {
+    /// Rewrite `due` and `hops` in place in `bytes`, an encoding whose
+    /// header [`Envelope::peek`] read with body at `body_at`: both are
+    /// fixed-width on the wire (an f64 and a u8 end the header), so
+    /// nothing moves.
+    pub fn patch(bytes: &mut [u8], body_at: usize, due: f64, hops: u8) {
+        let h = body_at - 1;
+        bytes[h - 8..h].copy_from_slice(&due.to_le_bytes());
+        bytes[h] = hops;
+    }
+
+    /// Read and validate the header of an encoded envelope (size, magic,
+    /// version, a UTF-8 sender, finite stamp and due) without touching the
+    /// body. Never panics. A forwarder that does not look at bodies
+    /// leaves their validation to the node that decodes them.
+    pub fn peek(bytes: &[u8]) -> Result<Header<'_>, DecodeError> {
+        if bytes.len() > MAX_MESSAGE_BYTES {
+            return Err(DecodeError::TooLarge(bytes.len()));
+        }
+        let (w, used): (HeaderWire, usize) = bincode::serde::borrow_decode_from_slice(bytes, cfg())
+            .map_err(|e| DecodeError::Malformed(e.to_string()))?;
+        if w.magic != MAGIC {
+            return Err(DecodeError::Malformed(
+                "not a lagnet envelope (bad magic)".into(),
+            ));
+        }
+        if w.version != SCHEMA_VERSION {
+            return Err(DecodeError::Version {
+                got: w.version,
+                want: SCHEMA_VERSION,
+            });
+        }
+        if !w.stamp.is_finite() {
+            return Err(DecodeError::NonFinite { field: "stamp" });
+        }
+        if !w.due.is_finite() {
+            return Err(DecodeError::NonFinite { field: "due" });
+        }
+        if used >= bytes.len() {
+            return Err(DecodeError::Malformed("no body".into()));
+        }
+        Ok(Header {
+            run: w.run,
+            seq: w.seq,
+            sender: w.sender,
+            stamp: w.stamp,
+            due: w.due,
+            hops: w.hops,
+            body_at: used,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -692,6 +777,75 @@ mod tests {
                 line: vec![],
             },
         )
+    }
+
+    #[test]
+    fn peek_reads_the_header_and_patch_rewrites_due_and_hops() {
+        // names and numbers of every width the varints take
+        for (seq, sender, run) in [
+            (0u64, "p", 0u32),
+            (250, "plant", 7),
+            (251, "a-much-longer-node-name-than-usual", 70_000),
+            (u64::MAX, "vehicle1024", u32::MAX),
+        ] {
+            let mut e = sample();
+            e.seq = seq;
+            e.sender = sender.into();
+            e.run = run;
+            e.due = 3.5;
+            e.hops = 2;
+            let mut bytes = e.encode();
+            let h = Envelope::peek(&bytes).unwrap();
+            assert_eq!(
+                (h.run, h.seq, h.sender, h.stamp, h.due, h.hops),
+                (run, seq, sender, 1.25, 3.5, 2)
+            );
+            let at = h.body_at;
+            Envelope::patch(&mut bytes, at, 9.75, 3);
+            let mut want = e.clone();
+            want.due = 9.75;
+            want.hops = 3;
+            assert_eq!(Envelope::decode(&bytes).unwrap(), want, "seq {seq}");
+            assert_eq!(bytes, want.encode(), "patched bytes are the encoding");
+        }
+    }
+
+    #[test]
+    fn peek_refuses_what_decode_refuses_in_the_header() {
+        let e = sample();
+        let good = e.encode();
+        let mut bad = good.clone();
+        bad[0] = b'X';
+        assert!(matches!(
+            Envelope::peek(&bad),
+            Err(DecodeError::Malformed(_))
+        ));
+        let mut v = e.clone();
+        v.version += 1;
+        assert!(matches!(
+            Envelope::peek(&v.encode()),
+            Err(DecodeError::Version { .. })
+        ));
+        let mut n = e.clone();
+        n.due = f64::INFINITY;
+        assert_eq!(
+            Envelope::peek(&n.encode()),
+            Err(DecodeError::NonFinite { field: "due" })
+        );
+        n.due = 0.0;
+        n.stamp = f64::NAN;
+        assert_eq!(
+            Envelope::peek(&n.encode()),
+            Err(DecodeError::NonFinite { field: "stamp" })
+        );
+        for cut in 0..e.encode().len() {
+            // a truncated header is refused; a truncated body is for the decoder
+            let r = Envelope::peek(&good[..cut]);
+            if let Ok(h) = r {
+                assert!(h.body_at < cut);
+            }
+        }
+        assert!(Envelope::peek(&vec![0u8; MAX_MESSAGE_BYTES + 1]).is_err());
     }
 
     #[test]

@@ -8,7 +8,7 @@
 //! depends on it, never the other way round.
 
 use crate::graph::{Graph, NodeSpec};
-use crate::msg::{Body, Envelope};
+use crate::msg::{Body, Envelope, Header};
 pub use crate::net::PacketRecord;
 
 /// Something a node wants published on one of its output ports.
@@ -18,6 +18,14 @@ pub enum Emit {
     Body { port: usize, body: Body },
     /// A forwarded envelope (channels), published unchanged but for `due`.
     Forward { port: usize, env: Envelope },
+    /// A forwarded envelope still in the bytes it arrived in, `due` and
+    /// `hops` already rewritten ([`Envelope::patch`]): sent as they are,
+    /// neither decoded nor encoded (see [`NodeLogic::takes_bytes`]).
+    Bytes {
+        port: usize,
+        bytes: Vec<u8>,
+        due: f64,
+    },
 }
 
 /// The behaviour of a node.
@@ -28,6 +36,28 @@ pub trait NodeLogic: Send {
     /// is well-formed but unusable here (wrong body, wrong dimension); the
     /// shell drops and counts it.
     fn on_message(&mut self, now: f64, input: usize, env: &Envelope) -> Result<(), String>;
+    /// Does the logic take the messages of input `input` as their bytes
+    /// ([`NodeLogic::on_bytes`]) rather than decoded? Asked once, by the
+    /// process shell of an event-driven node, before the first message; a
+    /// logic that only schedules what it forwards (a channel route that
+    /// reads no body) then never decodes or encodes it. `sim` hands over
+    /// decoded messages whatever this says.
+    fn takes_bytes(&self, _input: usize) -> bool {
+        false
+    }
+    /// A message arrived on input `input` as `bytes`, whose header `h` is
+    /// read and checked ([`Envelope::peek`]); the body is not. Default:
+    /// decode and hand to [`NodeLogic::on_message`].
+    fn on_bytes(
+        &mut self,
+        now: f64,
+        input: usize,
+        _h: &Header<'_>,
+        bytes: &[u8],
+    ) -> Result<(), String> {
+        let env = Envelope::decode(bytes).map_err(|e| e.to_string())?;
+        self.on_message(now, input, &env)
+    }
     /// A tick of the periodic loop at exactly `now`.
     fn on_tick(&mut self, _now: f64, _out: &mut Vec<Emit>) {}
     /// Earliest time the node has something due (event-driven nodes).

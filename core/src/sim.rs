@@ -361,6 +361,16 @@ impl Simulator {
                     (port, env)
                 }
                 Emit::Forward { port, env } => (port, env),
+                // no logic is given bytes here (`sim` decodes nothing),
+                // but one that emits them is still read right
+                Emit::Bytes { port, bytes, .. } => match Envelope::decode(&bytes) {
+                    Ok(env) => (port, env),
+                    Err(e) => {
+                        let (pname, _) = &n.outputs[port];
+                        sink.refused(&n.name, pname, &format!("undecodable bytes: {e}"));
+                        return;
+                    }
+                },
             }
         };
         {

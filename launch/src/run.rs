@@ -371,6 +371,15 @@ pub struct Collected {
 }
 
 pub fn collect(g: &Graph, dir: &Path, record: bool) -> Collected {
+    // A node turns its logs into CSVs as it ends; one that died could not.
+    match lagnet_runtime::convert_left_frames(dir) {
+        Ok(left) if !left.is_empty() => tracing::info!(
+            "{} log(s) of nodes that did not end cleanly turned into CSVs",
+            left.len()
+        ),
+        Ok(_) => {}
+        Err(e) => eprintln!("lagnet: warning: the logs left in {}: {e}", dir.display()),
+    }
     let mut reports = BTreeMap::new();
     for n in &g.nodes {
         let f = dir.join(format!("{}.stats.json", n.name));

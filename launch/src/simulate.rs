@@ -11,7 +11,7 @@ use lagnet::metrics::SeriesStore;
 use lagnet::msg::Envelope;
 use lagnet::net::PacketRecord;
 use lagnet::sim::{SimSink, Simulator};
-use lagnet_runtime::PacketLog;
+use lagnet_runtime::write_packet_csvs;
 use serde_json::json;
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -121,9 +121,7 @@ fn write_csvs(
             .map_err(|e| format!("{}: {e}", p.display()))?;
     }
     for (node, recs) in packets {
-        let mut log = PacketLog::new(dir, node);
-        log.write(recs)
-            .and_then(|_| log.flush())
+        write_packet_csvs(dir, node, recs.iter().cloned())
             .map_err(|e| format!("packet log of {node}: {e}"))?;
     }
     Ok(())

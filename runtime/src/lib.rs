@@ -22,5 +22,5 @@ pub use node::{
     handshake, init_logging, node_main, process_usage, run_node, run_node_with_start, NodeArgs,
     NodeReport, DELIVERY_LEAD_NS, DRAIN_NS, STATUS_NS,
 };
-pub use recorder::{CsvRecorder, PacketLog};
+pub use recorder::{convert_left_frames, write_packet_csvs, CsvRecorder, PacketLog, PortLog};
 pub use signals::{install_signal_handlers, request_stop, stop_requested};

@@ -1,12 +1,12 @@
 //! The node loop.
 
 use crate::clock::Clock;
-use crate::recorder::{CsvRecorder, PacketLog};
+use crate::recorder::{PacketLog, PortLog};
 use crate::signals::{install_signal_handlers, request_stop, stop_requested};
 use clap::Parser;
 use lagnet::graph::{binary_of, Graph};
 use lagnet::kinds::plant::PlantSpec;
-use lagnet::msg::{DecodeError, Envelope};
+use lagnet::msg::{DecodeError, Envelope, Header};
 use lagnet::node::{build_logic, Emit, NodeLogic};
 use lagnet::stats::Percentiles;
 use lagnet_transport::{
@@ -120,6 +120,10 @@ pub struct NodeReport {
     /// CPU time of the node's thread (user + system), seconds.
     #[serde(default)]
     pub cpu_s: f64,
+    /// Of which the loop's, until the run's end (the rest: start-up, and
+    /// the end's work off the loop's path, as turning logs into CSVs).
+    #[serde(default)]
+    pub loop_cpu_s: f64,
     /// Peak resident memory of the node's process, KiB (in a container:
     /// the container's, shared by its nodes).
     #[serde(default)]
@@ -206,7 +210,7 @@ struct Port<P> {
     name: String,
     pubr: P,
     seq: u64,
-    rec: CsvRecorder,
+    rec: PortLog,
 }
 
 /// Statistics of one input; indexed like the subscribers (which the
@@ -229,9 +233,31 @@ struct Input {
     /// This run's tag ([`lagnet::msg::run_tag`]): a message with another
     /// is not this run's.
     run_tag: u32,
+    /// The logic takes this input's messages as bytes (only their header
+    /// is read here: [`NodeLogic::takes_bytes`]).
+    bytes: bool,
 }
 
 impl Input {
+    /// A message with a readable header arrived at `t`: is it this run's?
+    /// If so it is counted, with its age past due.
+    fn admit(&mut self, run: u32, sender: &str, due: f64, t: f64, clock: &Clock) -> bool {
+        if run != self.run_tag {
+            self.report.foreign += 1;
+            self.warn_once(&format!(
+                "dropped a message of another run (tag {run:08x}, this run's {:08x}) from {sender}",
+                self.run_tag
+            ));
+            return false;
+        }
+        self.report.received += 1;
+        if self.newest_due.is_none_or(|d| due > d) {
+            self.newest_due = Some(due);
+        }
+        self.ages.push(clock.wall_us(t - due));
+        true
+    }
+
     /// Count a message the logic refused; log the first one.
     fn refused(&mut self, why: &str) {
         self.report.refused += 1;
@@ -444,7 +470,7 @@ fn run_node_on_with<T: Transport>(
             .publisher_ringing(&key, &ring)
             .map_err(|e| e.to_string())?;
         ports.push(Port {
-            rec: CsvRecorder::new(&a.out, &a.node, &name),
+            rec: PortLog::new(&a.out, &a.node, &name),
             name,
             pubr,
             seq: 0,
@@ -483,6 +509,7 @@ fn run_node_on_with<T: Transport>(
     let timer = DeadlineTimer::new().map_err(|e| format!("timerfd: {e}"))?;
     await_crossing_writers(&a.run, &a.node, &subs, &crossing_reads)?;
 
+    let cpu_at_start = cpu_seconds(&rusage(libc::RUSAGE_THREAD));
     let epoch = start()?;
     let clock = Clock::new(epoch, graph.speed);
     status.epoch_ns = epoch;
@@ -508,8 +535,14 @@ fn run_node_on_with<T: Transport>(
             publishers_seen: false,
             newest_due: None,
             run_tag,
+            bytes: false,
         })
         .collect();
+    if logic.timing().is_none() {
+        for (i, inp) in ins.iter_mut().enumerate() {
+            inp.bytes = logic.takes_bytes(i);
+        }
+    }
     let mut report = NodeReport {
         node: a.node.clone(),
         binary: binary.into(),
@@ -532,7 +565,7 @@ fn run_node_on_with<T: Transport>(
         report: &mut report,
         delivery: &mut delivery,
         packets: &mut packets,
-        sent: &mut Vec::new(),
+        scratch: &mut Vec::new(),
         lead: (DELIVERY_LEAD_NS as f64 * 1e-9 * graph.speed).min(logic.max_lead()),
         window: if polls {
             POLL_WINDOW_NS as f64 * 1e-9 * graph.speed
@@ -566,22 +599,24 @@ fn run_node_on_with<T: Transport>(
         })
         .map_err(|e| e.to_string())??;
     report.exit = exit;
+    report.loop_cpu_s = cpu_seconds(&rusage(libc::RUSAGE_THREAD)) - cpu_at_start;
     logic.finish();
     let recs = logic.take_records();
-    if let Err(e) = packets.write(&recs).and_then(|_| packets.flush()) {
+    if let Err(e) = packets.write(&recs).and_then(|_| packets.finish()) {
         tracing::warn!("writing packet logs: {e}");
     }
     report.logic = logic.report();
     for p in &mut ports {
-        if let Err(e) = p.rec.flush() {
-            tracing::warn!("flushing {}: {e}", p.rec.path().display());
+        match p.rec.finish() {
+            Ok(c) if c.skipped > 0 => {
+                report.csv_skipped.insert(p.name.clone(), c.skipped);
+            }
+            Ok(_) => {}
+            Err(e) => tracing::warn!("writing {}: {e}", p.rec.path().display()),
         }
         report
             .outputs
             .insert(p.name.clone(), (p.pubr.key().to_string(), p.pubr.sent()));
-        if p.rec.skipped > 0 {
-            report.csv_skipped.insert(p.name.clone(), p.rec.skipped);
-        }
     }
     for mut i in ins {
         i.live.finish(report.last_t);
@@ -682,8 +717,8 @@ struct LoopCtx<'a> {
     report: &'a mut NodeReport,
     delivery: &'a mut BTreeMap<usize, Vec<f64>>,
     packets: &'a mut PacketLog,
-    /// What `publish` sent and has still to record (kept to reuse its buffer).
-    sent: &'a mut Vec<(usize, Envelope, f64)>,
+    /// Where `publish` encodes (kept to reuse its buffer).
+    scratch: &'a mut Vec<u8>,
     /// [`DELIVERY_LEAD_NS`] in simulation seconds.
     lead: f64,
     /// The batching window of a node that polls its inputs
@@ -854,8 +889,8 @@ fn node_loop<S: Subscriber, P: Publisher>(
         // first tick at or after its due time.)
         if let Some(l) = timing {
             seen.last_tick = l.previous_tick(k);
-            drain_inputs(subs, 0..subs.len(), ins, &clock, |_, i, env| {
-                seen.take(i, env, &mut pending);
+            drain_inputs(subs, 0..subs.len(), ins, &clock, |_, i, m| {
+                seen.take(i, &*m.decoded()?, &mut pending);
                 Ok(())
             });
         } else {
@@ -863,7 +898,10 @@ fn node_loop<S: Subscriber, P: Publisher>(
             // message arriving now cannot be due before now, and draining a
             // burst of arrivals first would make every delivery late.
             serve_due(logic, cx.horizon(), &mut out, ports, cx);
-            let deliver = |t: f64, i: usize, env: &Envelope| logic.on_message(t, i, env);
+            let deliver = |t: f64, i: usize, m: Msg<'_>| match m {
+                Msg::Env(env) => logic.on_message(t, i, env),
+                Msg::Bytes(h, bytes) => logic.on_bytes(t, i, h, bytes),
+            };
             if cx.window > 0.0 {
                 drain_inputs(subs, 0..subs.len(), ins, &clock, deliver);
             } else {
@@ -1015,8 +1053,8 @@ fn await_direct<S: Subscriber>(
         }
         ins[i].report.waited += 1;
         loop {
-            drain_inputs(subs, i..i + 1, ins, &clock, |_, i, env| {
-                seen.take(i, env, pending);
+            drain_inputs(subs, i..i + 1, ins, &clock, |_, i, m| {
+                seen.take(i, &*m.decoded()?, pending);
                 Ok(())
             });
             if seen.newest[i] >= want - 1e-9 {
@@ -1072,38 +1110,64 @@ pub const DRAIN_NS: u64 = 150_000_000;
 
 pub use lagnet::node::{DELIVERY_LEAD_NS, POLL_WINDOW_NS};
 
-/// Decode everything queued on the inputs `which` and hand it to `deliver`.
+/// A message [`drain_inputs`] hands over: decoded, or, on an input the
+/// logic takes as bytes, its checked header and its bytes.
+enum Msg<'a> {
+    Env(&'a Envelope),
+    Bytes(&'a Header<'a>, &'a [u8]),
+}
+
+impl Msg<'_> {
+    /// The message decoded (bytes are decoded here, once).
+    fn decoded(&self) -> Result<std::borrow::Cow<'_, Envelope>, String> {
+        match self {
+            Msg::Env(e) => Ok(std::borrow::Cow::Borrowed(*e)),
+            Msg::Bytes(_, b) => Envelope::decode(b)
+                .map(std::borrow::Cow::Owned)
+                .map_err(|e| e.to_string()),
+        }
+    }
+}
+
+/// Read everything queued on the inputs `which` (decoded, or for an input
+/// taken as bytes only its header) and hand it to `deliver`.
 fn drain_inputs<S: Subscriber>(
     subs: &[S],
     which: impl Iterator<Item = usize>,
     ins: &mut [Input],
     clock: &Clock,
-    mut deliver: impl FnMut(f64, usize, &Envelope) -> Result<(), String>,
+    mut deliver: impl FnMut(f64, usize, Msg<'_>) -> Result<(), String>,
 ) {
     for i in which {
         let s = &subs[i];
         let inp = &mut ins[i];
         let res = s.drain(&mut |bytes| {
             let t = clock.now();
-            match Envelope::decode(bytes) {
-                Ok(env) if env.run != inp.run_tag => {
-                    inp.report.foreign += 1;
-                    inp.warn_once(&format!(
-                        "dropped a message of another run (tag {:08x}, this run's {:08x}) from {}",
-                        env.run, inp.run_tag, env.sender
-                    ));
-                }
-                Ok(env) => {
-                    inp.report.received += 1;
-                    if inp.newest_due.is_none_or(|d| env.due > d) {
-                        inp.newest_due = Some(env.due);
+            let r = if inp.bytes {
+                match Envelope::peek(bytes) {
+                    Ok(h) if inp.admit(h.run, h.sender, h.due, t, clock) => {
+                        deliver(t, i, Msg::Bytes(&h, bytes))
                     }
-                    inp.ages.push(clock.wall_us(t - env.due));
-                    if let Err(why) = deliver(t, i, &env) {
-                        inp.refused(&why);
+                    Ok(_) => Ok(()),
+                    Err(e) => {
+                        inp.undecodable(&e);
+                        Ok(())
                     }
                 }
-                Err(e) => inp.undecodable(&e),
+            } else {
+                match Envelope::decode(bytes) {
+                    Ok(env) if inp.admit(env.run, &env.sender, env.due, t, clock) => {
+                        deliver(t, i, Msg::Env(&env))
+                    }
+                    Ok(_) => Ok(()),
+                    Err(e) => {
+                        inp.undecodable(&e);
+                        Ok(())
+                    }
+                }
+            };
+            if let Err(why) = r {
+                inp.refused(&why);
             }
         });
         if let Err(e) = res {
@@ -1112,48 +1176,55 @@ fn drain_inputs<S: Subscriber>(
     }
 }
 
-/// Send everything in `out`, then record it: a batch of deliveries due at
-/// one instant goes out before any CSV line is formatted.
+/// Send everything in `out`, each message logged as the bytes it went out
+/// as (a copy: see `crate::recorder`).
 fn publish<P: Publisher>(out: &mut Vec<Emit>, ports: &mut [Port<P>], now: f64, cx: &mut LoopCtx) {
     let clock = cx.clock;
     let report = &mut *cx.report;
-    let sent = &mut *cx.sent;
-    sent.clear();
+    let buf = &mut *cx.scratch;
+    // scheduling error of a forwarded message: sent minus when it was
+    // meant to be sent (a polling node means to send it at the planned
+    // wake-up of the window it falls in)
+    let (window, lead, planned) = (cx.window, cx.lead, cx.planned);
+    let delivery = &mut *cx.delivery;
+    let mut delivered = |port: usize, due: f64| {
+        let meant = if window > 0.0 {
+            (due - lead - window).max(planned)
+        } else {
+            due - lead
+        };
+        delivery
+            .entry(port)
+            .or_default()
+            .push(clock.wall_us(clock.now() - meant));
+    };
     for e in out.drain(..) {
-        let (port, env, t) = match e {
+        let (port, t, owned) = match e {
             Emit::Body { port, body } => {
                 let p = &mut ports[port];
                 let mut env = Envelope::new(p.seq, &report.node, now, body);
                 env.run = cx.run_tag;
                 p.seq += 1;
-                (port, env, now)
+                env.encode_into(buf);
+                (port, now, None)
             }
             Emit::Forward { port, env } => {
-                // scheduling error: sent minus when it was meant to be sent
-                // (a polling node means to send it at the planned wake-up
-                // of the window it falls in)
-                let meant = if cx.window > 0.0 {
-                    (env.due - cx.lead - cx.window).max(cx.planned)
-                } else {
-                    env.due - cx.lead
-                };
-                cx.delivery
-                    .entry(port)
-                    .or_default()
-                    .push(clock.wall_us(clock.now() - meant));
-                let t = env.due;
-                (port, env, t)
+                delivered(port, env.due);
+                env.encode_into(buf);
+                (port, env.due, None)
+            }
+            Emit::Bytes { port, bytes, due } => {
+                delivered(port, due);
+                (port, due, Some(bytes))
             }
         };
-        if let Err(e) = ports[port].pubr.send(&env) {
+        let bytes: &[u8] = owned.as_deref().unwrap_or(buf);
+        let p = &mut ports[port];
+        if let Err(e) = p.pubr.send_raw(bytes) {
             report.publish_errors += 1;
             tracing::warn!("{e}");
         }
-        sent.push((port, env, t));
-    }
-    for (port, env, t) in sent.drain(..) {
-        let p = &mut ports[port];
-        if let Err(e) = p.rec.record(t, &env) {
+        if let Err(e) = p.rec.record(t, bytes) {
             report.publish_errors += 1;
             tracing::warn!("recording {}: {e}", p.rec.path().display());
         }

@@ -6,10 +6,13 @@
 //!   the machine's own timer jitter, the physical limit of any delivery;
 //! - the channel's delivery error (publish time minus due time) over all
 //!   16 routes, while this process publishes the 16 sources at 1 kHz;
-//! - the CPU time the channel process used (user + system, from wait4).
+//! - the CPU time the channel process used (user + system, from wait4);
+//! - the CPU time of a bare forwarder process (receive, send on at once:
+//!   no logic, no logs) fed the same sources: the transport's own floor.
 //!
 //! Run: `cargo bench -p lagnet-transport --bench channel` after
-//! `cargo build --release --workspace`.
+//! `cargo build --release --workspace`; `LAGNET_BENCH_CHANNEL=<path>`
+//! measures another build's `channel-node` (before/after in one session).
 
 use lagnet::msg::{Body, Envelope};
 use lagnet::stats::Percentiles;
@@ -72,11 +75,19 @@ fn graph_toml(wake: &str) -> String {
 }
 
 fn main() {
-    if std::env::args().any(|a| a == "--list" || a == "--test") {
+    let args: Vec<String> = std::env::args().collect();
+    if args.iter().any(|a| a == "--list" || a == "--test") {
+        return;
+    }
+    if let Some(i) = args.iter().position(|a| a == "--forwarder") {
+        forwarder(&args[i + 1], args[i + 2].parse().unwrap());
         return;
     }
     let exe = std::env::current_exe().unwrap();
-    let node = exe.parent().unwrap().parent().unwrap().join("channel-node");
+    // LAGNET_BENCH_CHANNEL: another build's channel-node (an A/B in one run)
+    let node = std::env::var_os("LAGNET_BENCH_CHANNEL")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| exe.parent().unwrap().parent().unwrap().join("channel-node"));
     if !node.exists() {
         eprintln!(
             "{} missing: cargo build --release --workspace first",
@@ -91,14 +102,194 @@ fn main() {
     let bare_wakes = 5.0 * RATE;
     let bare_cpu_per_wake = ((c1.0 - c0.0) + (c1.1 - c0.1)) / bare_wakes * 1e6;
 
-    for wake in ["arrival", "auto"] {
-        trial(&node, wake, &bare, bare_cpu_per_wake);
+    transport_floor();
+    // the floor of a forwarding process, at the wake-up rates of the two
+    // channel modes (arrival: about one per ms here; auto: one per window)
+    let floors = [1_000u64, lagnet::node::POLL_WINDOW_NS / 1_000].map(|w| (w, floor_trial(w)));
+    for (wake, window_us) in [
+        ("arrival", 1_000),
+        ("auto", lagnet::node::POLL_WINDOW_NS / 1_000),
+    ] {
+        let floor = floors.iter().find(|f| f.0 == window_us).unwrap().1;
+        trial(&node, wake, &bare, bare_cpu_per_wake, floor);
     }
+}
+
+/// The bench run as a bare forwarder (`--forwarder <run> <window_us>`):
+/// every `window_us` it takes what arrived on the 16 source keys and sends
+/// each message's bytes on at once on `<key>/rx`. No logic, no queue, no
+/// logs: what a forwarding process costs with iceoryx2 between two
+/// processes on this machine, cold caches and all.
+fn forwarder(run: &str, window_us: u64) {
+    use lagnet_transport::Subscriber;
+    let bus = Bus::open(run, "floor-forwarder").unwrap();
+    let subs: Vec<_> = (0..ROUTES)
+        .map(|i| bus.polled_subscriber(&format!("m{i}/reference")).unwrap())
+        .collect();
+    let mut pubs: Vec<_> = (0..ROUTES)
+        .map(|i| bus.publisher(&format!("m{i}/reference/rx")).unwrap())
+        .collect();
+    println!("READY");
+    std::io::stdout().flush().unwrap();
+    let mut line = String::new();
+    std::io::stdin().read_line(&mut line).unwrap();
+    let epoch: u64 = line.trim().strip_prefix("START ").unwrap().parse().unwrap();
+    let timer = DeadlineTimer::new().unwrap();
+    let mut fd = poll_fd(&timer);
+    let end = epoch + (SECONDS * 1e9) as u64 + 100_000_000;
+    let mut next = epoch;
+    let mut n = 0u64;
+    while monotonic_ns() < end {
+        next += window_us * 1_000;
+        sleep_until(&timer, &mut fd, next);
+        for (s, p) in subs.iter().zip(pubs.iter_mut()) {
+            s.drain(&mut |b| {
+                p.send_raw(b).unwrap();
+                n += 1;
+            })
+            .unwrap();
+        }
+    }
+    eprintln!("forwarded {n}");
+}
+
+/// CPU per message of the bare forwarder between two processes, waking
+/// every `window_us`, fed the same 16 x 1 kHz sources as the channel.
+fn floor_trial(window_us: u64) -> f64 {
+    let run = format!("benchfl{}w{window_us}", std::process::id());
+    let bus = Bus::open(&run, "bench-sources").unwrap();
+    let mut pubs: Vec<_> = (0..ROUTES)
+        .map(|i| bus.publisher(&format!("m{i}/reference")).unwrap())
+        .collect();
+    let mut child = Command::new(std::env::current_exe().unwrap())
+        .args(["--forwarder", &run, &window_us.to_string()])
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    assert_eq!(line.trim(), "READY");
+    let epoch = monotonic_ns() + 100_000_000;
+    let mut stdin = child.stdin.take().unwrap();
+    writeln!(stdin, "START {epoch}").unwrap();
+    let sent = publish_sources(&mut pubs, epoch, lagnet::msg::run_tag(&run));
+    let (cpu, _) = reap(&child);
+    let _ = child.try_wait();
+    drop(stdin);
+    drop(pubs);
+    drop(bus);
+    let _ = lagnet_transport::cleanup_run(&run);
+    let us = cpu / sent as f64 * 1e6;
+    println!(
+        "floor: a bare forwarder process (receive, send on; waking every {window_us} us): {cpu:.2} s CPU, {us:.2} us per message"
+    );
+    us
+}
+
+/// Publish the 16 sources at 1 kHz for the run (paced on a timerfd from
+/// `epoch`): returns the messages sent; the sources' own lateness per tick
+/// goes to `late` when given.
+fn publish_sources<P: Publisher>(pubs: &mut [P], epoch: u64, tag: u32) -> u64 {
+    publish_sources_timed(pubs, epoch, tag, &mut Vec::new())
+}
+
+fn publish_sources_timed<P: Publisher>(
+    pubs: &mut [P],
+    epoch: u64,
+    tag: u32,
+    late: &mut Vec<f64>,
+) -> u64 {
+    let timer = DeadlineTimer::new().unwrap();
+    let mut fd = poll_fd(&timer);
+    let period = 1.0 / RATE;
+    let n = (SECONDS * RATE) as u64;
+    for k in 0..n {
+        let t = k as f64 * period;
+        late.push(sleep_until(&timer, &mut fd, epoch + (t * 1e9) as u64));
+        for (i, p) in pubs.iter_mut().enumerate() {
+            // tagged as the run's, as a node of the run would
+            let mut e = Envelope::new(k, &format!("m{i}"), t, Body::Reference { q_d: vec![t, -t] });
+            e.run = tag;
+            p.send(&e).unwrap();
+        }
+    }
+    n * pubs.len() as u64
+}
+
+/// Wait for `child` to end: its CPU time (user + system, s) and user time.
+fn reap(child: &std::process::Child) -> (f64, f64) {
+    let mut status = 0;
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    // wait4 reaps the child and gives its CPU time (Child::wait would not)
+    unsafe { libc::wait4(child.id() as i32, &mut status, 0, &mut ru) };
+    let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
+    (t(ru.ru_utime) + t(ru.ru_stime), t(ru.ru_utime))
+}
+
+/// The transport's own cost per forwarded message, measured here in one
+/// thread: send a channel-sized envelope's bytes on one key and take them
+/// from a subscriber, in batches of 16 (no wake-ups, no logic, no logs):
+/// iceoryx2's cost with every cache warm (a forwarder between processes
+/// pays more: [`floor_trial`]).
+fn transport_floor() -> f64 {
+    let run = format!("benchfloor{}", std::process::id());
+    let bus = Bus::open(&run, "floor").unwrap();
+    let mut p = bus.publisher("floor/reference").unwrap();
+    let sub = bus.polled_subscriber("floor/reference").unwrap();
+    let mut e = Envelope::new(
+        0,
+        "m0",
+        0.0,
+        Body::Reference {
+            q_d: vec![0.5, -0.5],
+        },
+    );
+    e.run = 7;
+    let bytes = e.encode();
+    let mut got = 0usize;
+    let mut held = Vec::with_capacity(16);
+    let mut round = |n: usize| {
+        for _ in 0..n {
+            for _ in 0..16 {
+                p.send_raw(&bytes).unwrap();
+            }
+            lagnet_transport::Subscriber::drain(&sub, &mut |b| {
+                held.clear();
+                held.extend_from_slice(b);
+                got += 1;
+            })
+            .unwrap();
+        }
+    };
+    round(1000); // warm
+    let c0 = thread_cpu();
+    let n = 20_000;
+    round(n);
+    let c1 = thread_cpu();
+    drop(p);
+    drop(sub);
+    drop(bus);
+    let _ = lagnet_transport::cleanup_run(&run);
+    let us = ((c1.0 - c0.0) + (c1.1 - c0.1)) / (n * 16) as f64 * 1e6;
+    println!(
+        "transport floor: iceoryx2 send + receive of the same {}-byte envelope, one thread: {us:.2} us of CPU per message",
+        bytes.len()
+    );
+    us
 }
 
 /// One run of the channel with `wake` ("arrival": woken by every arrival;
 /// "auto": polling once per batching window, as these delays allow).
-fn trial(node: &std::path::Path, wake: &str, bare: &Percentiles, bare_cpu_per_wake: f64) {
+fn trial(
+    node: &std::path::Path,
+    wake: &str,
+    bare: &Percentiles,
+    bare_cpu_per_wake: f64,
+    floor: f64,
+) {
     let run = format!("benchch{}{wake}", std::process::id());
     let dir = std::env::temp_dir().join(format!("lagnet-bench-{run}"));
     let _ = std::fs::remove_dir_all(&dir);
@@ -152,22 +343,9 @@ fn trial(node: &std::path::Path, wake: &str, bare: &Percentiles, bare_cpu_per_wa
     let mut stdin = child.stdin.take().unwrap();
     writeln!(stdin, "START {epoch}").unwrap();
 
-    let timer = DeadlineTimer::new().unwrap();
-    let mut fd = poll_fd(&timer);
-    let period = 1.0 / RATE;
-    let tag = lagnet::msg::run_tag(&run);
     let mut late = Vec::new();
     let n = (SECONDS * RATE) as u64;
-    for k in 0..n {
-        let t = k as f64 * period;
-        late.push(sleep_until(&timer, &mut fd, epoch + (t * 1e9) as u64));
-        for (i, p) in pubs.iter_mut().enumerate() {
-            // tagged as the run's, as a node of the run would
-            let mut e = Envelope::new(k, &format!("m{i}"), t, Body::Reference { q_d: vec![t, -t] });
-            e.run = tag;
-            p.send(&e).unwrap();
-        }
-    }
+    publish_sources_timed(&mut pubs, epoch, lagnet::msg::run_tag(&run), &mut late);
     let sources = Percentiles::of(&late);
     // the channel stops by itself at the end of the duration
     let mut status = 0;
@@ -236,6 +414,13 @@ fn trial(node: &std::path::Path, wake: &str, bare: &Percentiles, bare_cpu_per_wa
         "the channel delivered {delivered} of the {expected} messages expected: these figures are not a measurement"
     );
     println!("channel process CPU time: {cpu:.2} s over {SECONDS} s ({:.1} % of one core), {:.2} us per message", cpu / SECONDS * 100.0, cpu / delivered * 1e6);
+    let looped = stats["loop_cpu_s"].as_f64().unwrap_or(f64::NAN);
+    println!(
+        "  of which the loop (start to end of run) {looped:.2} s, {:.2} us per message ({:.2}x the bare forwarder's); the rest (start-up, logs into CSVs at the end) {:.2} us per message",
+        looped / delivered * 1e6,
+        looped / delivered * 1e6 / floor,
+        (cpu - looped) / delivered * 1e6
+    );
     let user = ru.ru_utime.tv_sec as f64 + ru.ru_utime.tv_usec as f64 * 1e-6;
     println!(
         "  user {:.2} us, system {:.2} us per message; {} wake-ups (voluntary switches), {:.1} messages per wake-up",

@@ -427,13 +427,14 @@ impl Publisher for Pub {
         &self.key
     }
     fn send(&mut self, env: &Envelope) -> Result<(), TransportError> {
-        env.encode_into(&mut self.buf);
-        self.send_bytes_inner()
+        let mut buf = std::mem::take(&mut self.buf);
+        env.encode_into(&mut buf);
+        let r = self.send_bytes(&buf);
+        self.buf = buf;
+        r
     }
     fn send_raw(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
-        self.buf.clear();
-        self.buf.extend_from_slice(bytes);
-        self.send_bytes_inner()
+        self.send_bytes(bytes)
     }
     fn sent(&self) -> u64 {
         self.sent
@@ -441,16 +442,16 @@ impl Publisher for Pub {
 }
 
 impl Pub {
-    fn send_bytes_inner(&mut self) -> Result<(), TransportError> {
+    fn send_bytes(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
         // the other host's readers first: their path is the long one
         if let Some(m) = &mut self.mirror {
-            m.put(&self.buf)?;
+            m.put(bytes)?;
         }
         let sample = self
             .publisher
-            .loan_slice_uninit(self.buf.len())
+            .loan_slice_uninit(bytes.len())
             .map_err(|e| err(format!("loan on {}", self.key), e))?;
-        let sample = sample.write_from_slice(&self.buf);
+        let sample = sample.write_from_slice(bytes);
         sample
             .send()
             .map_err(|e| err(format!("send on {}", self.key), e))?;

@@ -130,7 +130,9 @@ pub trait Publisher {
     fn key(&self) -> &str;
     /// Encode, send, and wake the readers.
     fn send(&mut self, env: &Envelope) -> Result<(), TransportError>;
-    /// Send raw bytes (tests and fault injection: a node must survive them).
+    /// Send bytes as they are: an encoded envelope (a node that forwards
+    /// what it received, or encoded once for sending and logging), or
+    /// anything at all (tests and fault injection: a node must survive it).
     fn send_raw(&mut self, bytes: &[u8]) -> Result<(), TransportError>;
     /// Messages sent so far.
     fn sent(&self) -> u64;

@@ -9,7 +9,7 @@
 use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx};
 use crate::config::{ConfigError, Reader};
 use crate::graph::{producers, published_list, valid_key, Graph, NodeSpec};
-use crate::msg::{Body, Envelope};
+use crate::msg::{Body, Envelope, Header};
 use crate::net::{
     parse_impairments, wave_power, Energy, Impairments, Order, PacketRecord, RouteRng,
 };
@@ -309,9 +309,90 @@ impl KindSpec for ChannelSpec {
     }
 }
 
+/// A message a route holds: decoded (in `sim`, and on routes whose
+/// impairments or energy accounting read the body), or as the bytes it
+/// arrived in (a channel process's routes that only schedule: see
+/// [`ChannelLogic::takes_bytes`]), with what scheduling needs of its header.
+#[derive(Debug, Clone)]
+enum Packet {
+    Env(Envelope),
+    Bytes {
+        bytes: Vec<u8>,
+        body_at: usize,
+        seq: u64,
+        stamp: f64,
+        due: f64,
+        hops: u8,
+    },
+}
+
+impl Packet {
+    fn seq(&self) -> u64 {
+        match self {
+            Packet::Env(e) => e.seq,
+            Packet::Bytes { seq, .. } => *seq,
+        }
+    }
+    fn stamp(&self) -> f64 {
+        match self {
+            Packet::Env(e) => e.stamp,
+            Packet::Bytes { stamp, .. } => *stamp,
+        }
+    }
+    fn due(&self) -> f64 {
+        match self {
+            Packet::Env(e) => e.due,
+            Packet::Bytes { due, .. } => *due,
+        }
+    }
+    /// Scheduled for `due`, one more hop.
+    fn forwarded(&mut self, at: f64) {
+        match self {
+            Packet::Env(e) => {
+                e.due = at;
+                e.hops = e.hops.saturating_add(1);
+            }
+            Packet::Bytes { due, hops, .. } => {
+                *due = at;
+                *hops = hops.saturating_add(1);
+            }
+        }
+    }
+    fn set_due(&mut self, at: f64) {
+        match self {
+            Packet::Env(e) => e.due = at,
+            Packet::Bytes { due, .. } => *due = at,
+        }
+    }
+    /// What goes out on `port`; bytes get their header rewritten.
+    fn emit(self, port: usize) -> Emit {
+        match self {
+            Packet::Env(env) => Emit::Forward { port, env },
+            Packet::Bytes {
+                mut bytes,
+                body_at,
+                due,
+                hops,
+                ..
+            } => {
+                Envelope::patch(&mut bytes, body_at, due, hops);
+                Emit::Bytes { port, bytes, due }
+            }
+        }
+    }
+    /// The wave power of the body (energy accounting reads decoded
+    /// messages only: a route with it never takes bytes).
+    fn wave_power(&self) -> Option<f64> {
+        match self {
+            Packet::Env(e) => wave_power(&e.body),
+            Packet::Bytes { .. } => None,
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Queued {
-    env: Envelope,
+    pkt: Packet,
     dup: bool,
     order: u64,
 }
@@ -326,7 +407,7 @@ struct Route {
     order: u64,
     last_due: f64,
     hold_k: u64,
-    held: Option<Envelope>,
+    held: Option<Packet>,
     max_seq: Option<u64>,
     energy: Option<Energy>,
     // statistics
@@ -353,17 +434,29 @@ impl Route {
             }
             return None;
         }
-        self.queue.front().map(|q| q.env.due)
+        self.queue.front().map(|q| q.pkt.due())
     }
 
-    fn insert(&mut self, env: Envelope, dup: bool) {
+    /// Queue in due order (ties in arrival order). A message is due no
+    /// earlier than the ones before it on most routes: the search starts
+    /// from the back.
+    fn insert(&mut self, pkt: Packet, dup: bool) {
         self.order += 1;
-        let key = (env.due, self.order);
-        let pos = self.queue.partition_point(|q| (q.env.due, q.order) <= key);
+        let key = (pkt.due(), self.order);
+        let pos = if self
+            .queue
+            .back()
+            .is_none_or(|q| (q.pkt.due(), q.order) <= key)
+        {
+            self.queue.len()
+        } else {
+            self.queue
+                .partition_point(|q| (q.pkt.due(), q.order) <= key)
+        };
         self.queue.insert(
             pos,
             Queued {
-                env,
+                pkt,
                 dup,
                 order: self.order,
             },
@@ -375,6 +468,8 @@ pub struct ChannelLogic {
     routes: Vec<Route>,
     /// Per input (distinct source key): the routes it feeds.
     fan_out: Vec<Vec<usize>>,
+    /// Per input: may it be taken as bytes ([`NodeLogic::takes_bytes`])?
+    bytes_ok: Vec<bool>,
     records: Vec<PacketRecord>,
     has_energy: bool,
     /// Each route's next due time, earliest first; an entry is current
@@ -440,14 +535,24 @@ impl ChannelLogic {
             .collect();
         let has_energy = routes.iter().any(|r| r.energy.is_some());
         let n = routes.len();
-        let fan_out = c
+        let fan_out: Vec<Vec<usize>> = c
             .sources()
             .iter()
             .map(|k| (0..n).filter(|&i| c.routes[i].from == *k).collect())
             .collect();
+        let bytes_ok = fan_out
+            .iter()
+            .map(|routes| {
+                routes.iter().all(|&i| {
+                    let imp = &c.routes[i].imp;
+                    imp.quantize.is_none() && imp.noise.is_none() && !imp.energy
+                })
+            })
+            .collect();
         Self {
             routes,
             fan_out,
+            bytes_ok,
             records: Vec::new(),
             has_energy,
             heap: BinaryHeap::new(),
@@ -458,18 +563,19 @@ impl ChannelLogic {
 
     /// Route `input` takes one message: loss, payload impairments, delay,
     /// ordering, duplication, in that order, from the route's own RNG.
-    fn accept(&mut self, input: usize, env: &Envelope) {
+    fn accept(&mut self, input: usize, mut pkt: Packet) {
         let r = &mut self.routes[input];
         r.n_in += 1;
-        if let (Some(e), Some(sq)) = (r.energy.as_mut(), wave_power(&env.body)) {
-            e.add_in(env.stamp, sq);
+        let stamp = pkt.stamp();
+        if let (Some(e), Some(sq)) = (r.energy.as_mut(), pkt.wave_power()) {
+            e.add_in(stamp, sq);
         }
         if r.rng.lost(&r.imp.loss) {
             r.dropped += 1;
             self.records.push(PacketRecord {
                 route: input,
-                seq: env.seq,
-                stamp: env.stamp,
+                seq: pkt.seq(),
+                stamp,
                 due: f64::NAN,
                 delivered: f64::NAN,
                 dropped: true,
@@ -478,32 +584,53 @@ impl ChannelLogic {
             });
             return;
         }
-        let mut e = env.clone();
-        apply_payload(&r.imp, &mut r.rng, &mut e.body);
-        let base = r.rng.base_delay(&r.imp.delay, env.stamp);
+        if let Packet::Env(e) = &mut pkt {
+            apply_payload(&r.imp, &mut r.rng, &mut e.body);
+        }
+        let base = r.rng.base_delay(&r.imp.delay, stamp);
         let jit = r.imp.jitter.map(|j| r.rng.jitter(&j)).unwrap_or(0.0);
         let mut d = base + jit;
         if d < 0.0 {
             r.clamped += 1;
             d = 0.0;
         }
-        let mut due = env.stamp + d;
+        let mut due = stamp + d;
         if r.imp.order == Order::Fifo {
             due = due.max(r.last_due);
             r.last_due = due;
         }
-        e.due = due;
-        e.hops = e.hops.saturating_add(1);
+        pkt.forwarded(due);
         r.nominal.push(base);
-        r.realized.push(due - env.stamp);
+        r.realized.push(due - stamp);
         let dup = r.imp.duplicate > 0.0 && r.rng.uniform() < r.imp.duplicate;
         if dup {
             r.duplicated += 1;
-            r.insert(e.clone(), true);
+            r.insert(pkt.clone(), true);
         }
-        r.insert(e, false);
+        r.insert(pkt, false);
         self.reschedule(input);
         self.settle();
+    }
+
+    /// Hand one message to every route from input `input`, each its own
+    /// copy (the last one gets `pkt` itself).
+    fn fan_out(&mut self, input: usize, pkt: Packet) -> Result<(), String> {
+        let n = self
+            .fan_out
+            .get(input)
+            .map(Vec::len)
+            .ok_or_else(|| format!("no input {input}"))?;
+        let mut pkt = Some(pkt);
+        for k in 0..n {
+            let i = self.fan_out[input][k];
+            let p = if k + 1 == n {
+                pkt.take().expect("moved once, at the last route")
+            } else {
+                pkt.clone().expect("kept until the last route")
+            };
+            self.accept(i, p);
+        }
+        Ok(())
     }
 
     /// Route `i` changed: put its next due time in the heap.
@@ -540,20 +667,20 @@ impl ChannelLogic {
                 while r
                     .queue
                     .front()
-                    .is_some_and(|q| q.env.due <= th + crate::net::staleness::TIME_EPS)
+                    .is_some_and(|q| q.pkt.due() <= th + crate::net::staleness::TIME_EPS)
                 {
                     let q = r.queue.pop_front().expect("front checked");
-                    if r.held.as_ref().is_none_or(|h| q.env.stamp >= h.stamp) {
-                        r.held = Some(q.env);
+                    if r.held.as_ref().is_none_or(|h| q.pkt.stamp() >= h.stamp()) {
+                        r.held = Some(q.pkt);
                     }
                 }
                 r.hold_k += 1;
                 if let Some(mut h) = r.held.clone() {
-                    h.due = th;
+                    h.set_due(th);
                     self.deliver(
                         i,
                         Queued {
-                            env: h,
+                            pkt: h,
                             dup: false,
                             order: 0,
                         },
@@ -566,7 +693,7 @@ impl ChannelLogic {
             while self.routes[i]
                 .queue
                 .front()
-                .is_some_and(|q| q.env.due <= now)
+                .is_some_and(|q| q.pkt.due() <= now)
             {
                 let q = self.routes[i].queue.pop_front().expect("front checked");
                 self.deliver(i, q, now, out);
@@ -576,29 +703,27 @@ impl ChannelLogic {
 
     fn deliver(&mut self, i: usize, q: Queued, now: f64, out: &mut Vec<Emit>) {
         let r = &mut self.routes[i];
-        let reordered = r.max_seq.is_some_and(|m| q.env.seq < m);
+        let (seq, due) = (q.pkt.seq(), q.pkt.due());
+        let reordered = r.max_seq.is_some_and(|m| seq < m);
         if reordered {
             r.reordered += 1;
         }
-        r.max_seq = Some(r.max_seq.map_or(q.env.seq, |m| m.max(q.env.seq)));
-        if let (Some(e), Some(sq)) = (r.energy.as_mut(), wave_power(&q.env.body)) {
-            e.add_out(q.env.due, sq);
+        r.max_seq = Some(r.max_seq.map_or(seq, |m| m.max(seq)));
+        if let (Some(e), Some(sq)) = (r.energy.as_mut(), q.pkt.wave_power()) {
+            e.add_out(due, sq);
         }
         r.n_out += 1;
         self.records.push(PacketRecord {
             route: i,
-            seq: q.env.seq,
-            stamp: q.env.stamp,
-            due: q.env.due,
+            seq,
+            stamp: q.pkt.stamp(),
+            due,
             delivered: now,
             dropped: false,
             duplicate: q.dup,
             reordered,
         });
-        out.push(Emit::Forward {
-            port: i,
-            env: q.env,
-        });
+        out.push(q.pkt.emit(i));
     }
 }
 
@@ -610,14 +735,40 @@ impl NodeLogic for ChannelLogic {
     /// A message on input `input` (one source key) goes to every route
     /// from that key, each with its own impairments and RNG.
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
-        let Some(routes) = self.fan_out.get(input) else {
-            return Err(format!("no input {input}"));
-        };
-        for k in 0..routes.len() {
-            let i = self.fan_out[input][k];
-            self.accept(i, env);
+        self.fan_out(input, Packet::Env(env.clone()))
+    }
+
+    /// Bytes, when no route from the input reads the body: no payload
+    /// impairment (quantization, noise) and no energy accounting. Those
+    /// routes then forward what arrived with only `due` and `hops`
+    /// rewritten, never decoding or encoding it; a malformed body passes
+    /// as a network passes it, and its reader refuses it.
+    fn takes_bytes(&self, input: usize) -> bool {
+        self.bytes_ok.get(input).copied().unwrap_or(false)
+    }
+
+    fn on_bytes(
+        &mut self,
+        now: f64,
+        input: usize,
+        h: &Header<'_>,
+        bytes: &[u8],
+    ) -> Result<(), String> {
+        if !self.takes_bytes(input) {
+            let env = Envelope::decode(bytes).map_err(|e| e.to_string())?;
+            return self.on_message(now, input, &env);
         }
-        Ok(())
+        self.fan_out(
+            input,
+            Packet::Bytes {
+                bytes: bytes.to_vec(),
+                body_at: h.body_at,
+                seq: h.seq,
+                stamp: h.stamp,
+                due: h.due,
+                hops: h.hops,
+            },
+        )
     }
 
     fn max_lead(&self) -> f64 {
@@ -670,7 +821,9 @@ impl NodeLogic for ChannelLogic {
     }
 
     fn take_records(&mut self) -> Vec<PacketRecord> {
-        std::mem::take(&mut self.records)
+        // the next batch is about as large: no regrowing it record by record
+        let room = self.records.capacity();
+        std::mem::replace(&mut self.records, Vec::with_capacity(room))
     }
 
     fn finish(&mut self) {
@@ -679,9 +832,9 @@ impl NodeLogic for ChannelLogic {
             for q in r.queue.drain(..) {
                 self.records.push(PacketRecord {
                     route: i,
-                    seq: q.env.seq,
-                    stamp: q.env.stamp,
-                    due: q.env.due,
+                    seq: q.pkt.seq(),
+                    stamp: q.pkt.stamp(),
+                    due: q.pkt.due(),
                     delivered: f64::NAN,
                     dropped: false,
                     duplicate: q.dup,
@@ -738,7 +891,7 @@ mod tests {
     //! the estimator at the sample size used (a false alarm about 1 in 16 000
     //! per check), with the dependence of the samples accounted for.
     use crate::graph::Graph;
-    use crate::msg::{Body, Envelope};
+    use crate::msg::{Body, Envelope, Header};
     use crate::net::interpolate;
     use crate::net::PacketRecord;
     use crate::sim::{SimSink, Simulator};
@@ -792,6 +945,87 @@ mod tests {
             .1;
         tap.records.sort_by_key(|r| (r.seq, r.duplicate));
         (tap, rep["routes"][0].clone(), g)
+    }
+
+    /// A channel process's routes that only schedule take the bytes as
+    /// they arrived and forward them with `due`/`hops` rewritten; what
+    /// they send and log is exactly what the same logic does with decoded
+    /// messages (`sim`), message for message.
+    #[test]
+    fn routes_fed_bytes_forward_what_routes_fed_envelopes_do() {
+        use super::{ChannelLogic, ChannelSpec, Emit, NodeLogic};
+        for route in [
+            "delay = 0.05\njitter = { dist = \"normal\", sigma = 0.02 }\norder = \"reorder\"\nduplicate = 0.1\nloss = { model = \"bernoulli\", p = 0.1 }",
+            "delay = { model = \"sine\", base = 0.2, amplitude = 0.1, frequency = 0.3 }\nloss = { model = \"gilbert-elliott\", p = 0.05, r = 0.3 }",
+            "delay = 0.03\nhold_rate = 100.0",
+        ] {
+            let g = graph(route, 1.0, 11);
+            let spec = g.node("net").unwrap().kind.get::<ChannelSpec>().unwrap();
+            let mut decoded = ChannelLogic::new(spec, 11, "net");
+            let mut raw = ChannelLogic::new(spec, 11, "net");
+            assert!(raw.takes_bytes(0), "{route}");
+            let (mut out_d, mut out_r) = (Vec::new(), Vec::new());
+            for k in 0..3000u64 {
+                let t = k as f64 * 1e-3;
+                let mut e = Envelope::new(k, "src", t, Body::Reference { q_d: vec![t.sin(), -t] });
+                e.run = 42;
+                let bytes = e.encode();
+                let h: Header = Envelope::peek(&bytes).unwrap();
+                decoded.on_message(t, 0, &e).unwrap();
+                raw.on_bytes(t, 0, &h, &bytes).unwrap();
+                decoded.on_due(t, &mut out_d);
+                raw.on_due(t, &mut out_r);
+            }
+            decoded.finish();
+            raw.finish();
+            // (Debug, not ==: a dropped message's NaNs are equal there)
+            assert_eq!(
+                format!("{:?}", decoded.take_records()),
+                format!("{:?}", raw.take_records()),
+                "{route}"
+            );
+            assert!(out_d.len() > 250, "{route}: {} delivered", out_d.len());
+            assert_eq!(out_d.len(), out_r.len(), "{route}");
+            for (d, r) in out_d.iter().zip(&out_r) {
+                let (Emit::Forward { port: pd, env }, Emit::Bytes { port: pr, bytes, due }) = (d, r)
+                else {
+                    panic!("{route}: {d:?} / {r:?}");
+                };
+                assert_eq!((pd, env.due), (pr, *due));
+                assert_eq!(&Envelope::decode(bytes).unwrap(), env, "{route}");
+                assert_eq!(bytes, &env.encode(), "{route}: the bytes are the encoding");
+            }
+        }
+    }
+
+    #[test]
+    fn routes_that_read_the_body_take_no_bytes() {
+        use super::{ChannelLogic, ChannelSpec, NodeLogic};
+        for route in [
+            "delay = 0.05\nenergy = true",
+            "delay = 0.05\nquantize = { step = 0.01, fields = [\"q_d\"] }",
+            "delay = 0.05\nnoise = { radius = 0.01, fields = [\"q_d\"] }",
+        ] {
+            let g = graph(route, 0.1, 1);
+            let spec = g.node("net").unwrap().kind.get::<ChannelSpec>().unwrap();
+            let mut c = ChannelLogic::new(spec, 1, "net");
+            assert!(!c.takes_bytes(0), "{route}");
+            // handed bytes anyway, it decodes them
+            let e = Envelope::new(
+                0,
+                "src",
+                0.0,
+                Body::Reference {
+                    q_d: vec![0.5, 0.25],
+                },
+            );
+            let b = e.encode();
+            c.on_bytes(0.0, 0, &Envelope::peek(&b).unwrap(), &b)
+                .unwrap();
+            let mut out = Vec::new();
+            c.on_due(1.0, &mut out);
+            assert!(matches!(out[0], super::Emit::Forward { .. }), "{route}");
+        }
     }
 
     fn moments(v: &[f64]) -> (f64, f64) {
