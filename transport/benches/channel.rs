@@ -138,19 +138,21 @@ fn forwarder(run: &str, window_us: u64) {
     let mut fd = poll_fd(&timer);
     let end = epoch + (SECONDS * 1e9) as u64 + 100_000_000;
     let mut next = epoch;
-    let mut n = 0u64;
+    let mut err = Vec::with_capacity(200_000);
     while monotonic_ns() < end {
         next += window_us * 1_000;
         sleep_until(&timer, &mut fd, next);
         for (s, p) in subs.iter().zip(pubs.iter_mut()) {
             s.drain(&mut |b| {
                 p.send_raw(b).unwrap();
-                n += 1;
+                // the channel's metric: sent minus the planned wake-up
+                err.push((monotonic_ns() - next) as f64 / 1e3);
             })
             .unwrap();
         }
     }
-    eprintln!("forwarded {n}");
+    let e = Percentiles::of(&err);
+    println!("{} {} {}", err.len(), e.p50, e.p99);
 }
 
 /// CPU per message of the bare forwarder between two processes, waking
@@ -167,10 +169,9 @@ fn floor_trial(window_us: u64) -> f64 {
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
     let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
+    out.read_line(&mut line).unwrap();
     assert_eq!(line.trim(), "READY");
     let epoch = monotonic_ns() + 100_000_000;
     let mut stdin = child.stdin.take().unwrap();
@@ -182,9 +183,21 @@ fn floor_trial(window_us: u64) -> f64 {
     drop(pubs);
     drop(bus);
     let _ = lagnet_transport::cleanup_run(&run);
+    line.clear();
+    out.read_line(&mut line).unwrap();
+    let f: Vec<f64> = line
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect();
+    assert!(
+        f[0] >= 0.99 * sent as f64,
+        "the forwarder sent {} of {sent}",
+        f[0]
+    );
     let us = cpu / sent as f64 * 1e6;
     println!(
-        "floor: a bare forwarder process (receive, send on; waking every {window_us} us): {cpu:.2} s CPU, {us:.2} us per message"
+        "floor: a bare forwarder process (receive, send on; waking every {window_us} us): {us:.2} us CPU per message; send minus planned wake-up p50 {:.1} p99 {:.1} us",
+        f[1], f[2]
     );
     us
 }
