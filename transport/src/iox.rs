@@ -274,6 +274,7 @@ impl Bus {
             .notifier_builder()
             .create()
             .map_err(|e| err(format!("notifier {key}"), e))?;
+        let events = ev;
         let mut rings = Vec::new();
         for d in ring {
             if d.input >= d.inputs {
@@ -291,6 +292,7 @@ impl Bus {
         Ok(Pub {
             publisher,
             notifier,
+            events,
             rings,
             mirror,
             buf: Vec::with_capacity(256),
@@ -413,6 +415,8 @@ impl Transport for Bus {
 pub struct Pub {
     publisher: iceoryx2::port::publisher::Publisher<Ipc, [u8], ()>,
     notifier: Notifier,
+    /// The key's event service: whether anyone listens on it.
+    events: event::PortFactory<Ipc>,
     /// The doorbells of the event-driven readers, with this key's input id.
     rings: Vec<(Rc<Notifier>, EventId)>,
     /// The other host's readers of this key, reached directly.
@@ -455,10 +459,15 @@ impl Pub {
         sample
             .send()
             .map_err(|e| err(format!("send on {}", self.key), e))?;
-        // Listeners of the key itself (tools); no listener, no syscall.
-        self.notifier
-            .notify()
-            .map_err(|e| err(format!("notify on {}", self.key), e))?;
+        // Listeners of the key itself (tools). None, as in most runs: not
+        // even the notifier's walk over its listener slots (one counter in
+        // shared memory says so; a tool attaching meanwhile is woken by
+        // the next message).
+        if self.events.dynamic_config().number_of_listeners() > 0 {
+            self.notifier
+                .notify()
+                .map_err(|e| err(format!("notify on {}", self.key), e))?;
+        }
         // A doorbell already rung and not yet read costs no syscall either:
         // a burst to one reader wakes it once.
         for (n, id) in &self.rings {
