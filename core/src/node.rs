@@ -55,8 +55,7 @@ pub trait NodeLogic: Send {
         _h: &Header<'_>,
         bytes: &[u8],
     ) -> Result<(), String> {
-        let env = Envelope::decode(bytes).map_err(|e| e.to_string())?;
-        self.on_message(now, input, &env)
+        decode_for(self, now, input, bytes)
     }
     /// A tick of the periodic loop at exactly `now`.
     fn on_tick(&mut self, _now: f64, _out: &mut Vec<Emit>) {}
@@ -98,6 +97,19 @@ pub trait NodeLogic: Send {
     fn report(&self) -> serde_json::Value {
         serde_json::Value::Null
     }
+}
+
+/// Decode `bytes` and hand them to `logic`'s [`NodeLogic::on_message`]:
+/// what [`NodeLogic::on_bytes`] does for a logic (or an input) that does
+/// not take bytes.
+pub fn decode_for<L: NodeLogic + ?Sized>(
+    logic: &mut L,
+    now: f64,
+    input: usize,
+    bytes: &[u8],
+) -> Result<(), String> {
+    let env = Envelope::decode(bytes).map_err(|e| e.to_string())?;
+    logic.on_message(now, input, &env)
 }
 
 /// How far ahead of its due time an event-driven node (a channel)

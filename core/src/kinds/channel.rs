@@ -755,8 +755,7 @@ impl NodeLogic for ChannelLogic {
         bytes: &[u8],
     ) -> Result<(), String> {
         if !self.takes_bytes(input) {
-            let env = Envelope::decode(bytes).map_err(|e| e.to_string())?;
-            return self.on_message(now, input, &env);
+            return crate::node::decode_for(self, now, input, bytes);
         }
         self.fan_out(
             input,
