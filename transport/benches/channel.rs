@@ -176,9 +176,13 @@ fn floor_trial(window_us: u64) -> f64 {
     let epoch = monotonic_ns() + 100_000_000;
     let mut stdin = child.stdin.take().unwrap();
     writeln!(stdin, "START {epoch}").unwrap();
-    let sent = publish_sources(&mut pubs, epoch, lagnet::msg::run_tag(&run));
-    let (cpu, _) = reap(&child);
-    let _ = child.try_wait();
+    let sent = publish_sources(
+        &mut pubs,
+        epoch,
+        lagnet::msg::run_tag(&run),
+        &mut Vec::new(),
+    );
+    let cpu = reap(&mut child).cpu;
     drop(stdin);
     drop(pubs);
     drop(bus);
@@ -204,17 +208,8 @@ fn floor_trial(window_us: u64) -> f64 {
 
 /// Publish the 16 sources at 1 kHz for the run (paced on a timerfd from
 /// `epoch`): returns the messages sent; the sources' own lateness per tick
-/// goes to `late` when given.
-fn publish_sources<P: Publisher>(pubs: &mut [P], epoch: u64, tag: u32) -> u64 {
-    publish_sources_timed(pubs, epoch, tag, &mut Vec::new())
-}
-
-fn publish_sources_timed<P: Publisher>(
-    pubs: &mut [P],
-    epoch: u64,
-    tag: u32,
-    late: &mut Vec<f64>,
-) -> u64 {
+/// goes to `late`.
+fn publish_sources<P: Publisher>(pubs: &mut [P], epoch: u64, tag: u32, late: &mut Vec<f64>) -> u64 {
     let timer = DeadlineTimer::new().unwrap();
     let mut fd = poll_fd(&timer);
     let period = 1.0 / RATE;
@@ -232,14 +227,29 @@ fn publish_sources_timed<P: Publisher>(
     n * pubs.len() as u64
 }
 
-/// Wait for `child` to end: its CPU time (user + system, s) and user time.
-fn reap(child: &std::process::Child) -> (f64, f64) {
+/// What a reaped child used.
+struct Used {
+    /// CPU time, user + system (s).
+    cpu: f64,
+    /// User time (s).
+    user: f64,
+    /// Voluntary context switches (its wake-ups).
+    wakes: i64,
+}
+
+/// Wait for `child` to end and say what it used.
+fn reap(child: &mut std::process::Child) -> Used {
     let mut status = 0;
     let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
     // wait4 reaps the child and gives its CPU time (Child::wait would not)
     unsafe { libc::wait4(child.id() as i32, &mut status, 0, &mut ru) };
+    let _ = child.try_wait();
     let t = |v: libc::timeval| v.tv_sec as f64 + v.tv_usec as f64 * 1e-6;
-    (t(ru.ru_utime) + t(ru.ru_stime), t(ru.ru_utime))
+    Used {
+        cpu: t(ru.ru_utime) + t(ru.ru_stime),
+        user: t(ru.ru_utime),
+        wakes: ru.ru_nvcsw,
+    }
 }
 
 /// The transport's own cost per forwarded message, measured here in one
@@ -358,19 +368,12 @@ fn trial(
 
     let mut late = Vec::new();
     let n = (SECONDS * RATE) as u64;
-    publish_sources_timed(&mut pubs, epoch, lagnet::msg::run_tag(&run), &mut late);
+    publish_sources(&mut pubs, epoch, lagnet::msg::run_tag(&run), &mut late);
     let sources = Percentiles::of(&late);
     // the channel stops by itself at the end of the duration
-    let mut status = 0;
-    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
-    // wait4 reaps the child and gives its CPU time (Child::wait would not)
-    unsafe { libc::wait4(child.id() as i32, &mut status, 0, &mut ru) };
-    let _ = child.try_wait();
+    let used = reap(&mut child);
     drop(stdin);
-    let cpu = ru.ru_utime.tv_sec as f64
-        + ru.ru_utime.tv_usec as f64 * 1e-6
-        + ru.ru_stime.tv_sec as f64
-        + ru.ru_stime.tv_usec as f64 * 1e-6;
+    let cpu = used.cpu;
     drop(pubs);
     drop(bus);
 
@@ -434,17 +437,17 @@ fn trial(
         looped / delivered * 1e6 / floor,
         (cpu - looped) / delivered * 1e6
     );
-    let user = ru.ru_utime.tv_sec as f64 + ru.ru_utime.tv_usec as f64 * 1e-6;
+    let user = used.user;
     println!(
         "  user {:.2} us, system {:.2} us per message; {} wake-ups (voluntary switches), {:.1} messages per wake-up",
         user / delivered * 1e6,
         (cpu - user) / delivered * 1e6,
-        ru.ru_nvcsw,
-        delivered / (ru.ru_nvcsw.max(1) as f64)
+        used.wakes,
+        delivered / (used.wakes.max(1) as f64)
     );
     println!(
         "  a bare timerfd wake-up costs {bare_cpu_per_wake:.1} us of CPU here: {:.2} us per message at the channel's wake-ups",
-        bare_cpu_per_wake * ru.ru_nvcsw as f64 / delivered
+        bare_cpu_per_wake * used.wakes as f64 / delivered
     );
     let _ = lagnet_transport::cleanup_run(&run);
     let _ = std::fs::remove_dir_all(&dir);
