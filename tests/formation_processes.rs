@@ -51,6 +51,15 @@ fn formation_runs_as_processes_like_in_sim() {
             "{}",
             r["metrics"]["agents"][i]
         );
+        // the proof's identity (4.21) along the real run, with real
+        // sampling phases and late ticks, within the sampled loop's
+        // tolerance (the records' largest spacing enters it)
+        let a = &r["metrics"]["agents"][i];
+        let (v, tol) = (
+            a["identity_4_21_max_violation"].as_f64(),
+            a["identity_4_21_tolerance"].as_f64(),
+        );
+        assert!(v.zip(tol).is_some_and(|(v, t)| v <= t), "{a}");
     }
     assert_clean(r["run_id"].as_str().unwrap());
     fig_4_4_has_heading_marks_and_the_trapezoid(&ds.join("plots/fig4_4_xy.svg"));

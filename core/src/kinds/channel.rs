@@ -171,6 +171,39 @@ impl ChannelSpec {
     }
 }
 
+/// The routes a message crosses on its way to `key`, from the last hop
+/// back to the first (through any number of channels); none for a key
+/// that no route delivers. Err: routes that feed each other in a loop.
+pub fn routes_into<'a>(nodes: &'a [NodeSpec], key: &str) -> Result<Vec<&'a RouteSpec>, String> {
+    let mut key = key.to_string();
+    let mut hops = Vec::new();
+    for _ in 0..=nodes.len() {
+        let hop = nodes.iter().find_map(|n| {
+            n.kind
+                .get::<ChannelSpec>()
+                .and_then(|c| c.routes.iter().find(|r| r.to == key))
+        });
+        let Some(r) = hop else {
+            return Ok(hops);
+        };
+        hops.push(r);
+        key = r.from.clone();
+    }
+    Err(format!("the routes into {key} form a loop"))
+}
+
+/// The delay from a key's producer to `key` when every route on the way
+/// is an exact delay line ([`Impairments::exact_delay`]), summed; 0 for a
+/// key no route delivers. Err: which route is not exact, and why.
+pub fn exact_delay_to(nodes: &[NodeSpec], key: &str) -> Result<f64, String> {
+    routes_into(nodes, key)?.iter().try_fold(0.0, |total, r| {
+        r.imp
+            .exact_delay()
+            .map(|d| total + d)
+            .map_err(|why| format!("route {} -> {}: {why}", r.from, r.to))
+    })
+}
+
 /// Replace every channel with `split = K > 1` by K channels `<name>-1` ..
 /// `<name>-K`, each with the routes of some of its source keys (all the
 /// routes of one key in one part, which reads the key once; keys given

@@ -429,9 +429,12 @@ impl NodeLogic for FormationLogic {
 /// error ‖(x_d + γ_i1, y_d + γ_i2) - (x_i, y_i)‖ (Figs 4.5, 4.8), the
 /// final heading error |φ_d + γ_i3 - φ_i| (Figs 4.6, 4.9), and when the
 /// position error last entered the tolerance; the centroid's final error
-/// ‖(1/N) Σ q_i - q_d‖ (4.28); and how far the identity (4.26) that drives
+/// ‖(1/N) Σ q_i - q_d‖ (4.28); how far the identity (4.26) that drives
 /// Corollary 4.3.1, q_md_i(t) - q_md_i(0) → q_i(t) - q_i(0), is from holding
-/// at the end of the run. Coordinates past the first two count as heading.
+/// at the end of the run; and (4.21), the identity it is the limit of,
+/// along the whole run: its largest violation, when, per coordinate, and
+/// the sampled loop's tolerance (`laws::formation::identity_4_21`), or why
+/// it was not checked. Coordinates past the first two count as heading.
 fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, String> {
     let ctl = g
         .node(m.role("controller"))
@@ -442,6 +445,17 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
     let law = ctl.law(&g.nodes)?;
     let q_md_end = monitor.last_vector("q_md").unwrap_or_default();
     let tol = m.param("settle_tolerance");
+    let me = g
+        .node(m.role("controller"))
+        .ok_or_else(|| format!("no node {}", m.role("controller")))?;
+    let state_keys = me.input_list("states");
+    let coord = CoordinatorRecord {
+        monitor: monitor.as_ref(),
+        t: monitor.times(),
+        q_m: vectors(&monitor, "q_m"),
+        qd_m: vectors(&monitor, "qd_m"),
+        q_md_cols: monitor.vector_cols("q_md"),
+    };
     let mut agents = Vec::new();
     let mut finals: Vec<Vec<f64>> = Vec::new();
     let mut t_end = f64::NAN;
@@ -482,14 +496,35 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
             .map(|x| x * x)
             .sum::<f64>()
             .sqrt();
-        agents.push(json!({
+        let along = identity_along_run(
+            g,
+            (i, a),
+            state_keys.get(i).map(String::as_str),
+            &law.agents[i],
+            &coord,
+            s.as_ref(),
+        );
+        let mut entry = json!({
             "agent": a,
             "final_q": qc.iter().map(|&c| last[c]).collect::<Vec<f64>>(),
             "final_position_error": pos,
             "final_heading_error": head,
             "settle_time_s": settled,
             "identity_4_26_final_violation": identity,
-        }));
+        });
+        match along {
+            Ok(Some(v)) => {
+                entry["identity_4_21_max_violation"] = json!(v.max);
+                entry["identity_4_21_max_violation_at_s"] = json!(v.at);
+                entry["identity_4_21_max_per_coordinate"] = json!(v.per_coordinate);
+                entry["identity_4_21_tolerance"] = json!(v.tolerance);
+            }
+            Ok(None) => {
+                entry["identity_4_21_not_checked"] = json!("the run is shorter than T_i");
+            }
+            Err(why) => entry["identity_4_21_not_checked"] = json!(why),
+        }
+        agents.push(entry);
     }
     let q_d = reference.vector_at("q_d", t_end).unwrap_or_default();
     let centroid: Vec<f64> = (0..q_d.len())
@@ -502,10 +537,16 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
             .map(|a| a[k].as_f64().unwrap_or(f64::NAN))
             .fold(0.0f64, f64::max)
     };
+    let checked: Vec<f64> = agents
+        .iter()
+        .filter_map(|a| a["identity_4_21_max_violation"].as_f64())
+        .collect();
     Ok(json!({
         "final_t": t_end,
         "final_q_d": q_d,
         "agents": agents,
+        "max_identity_4_21_violation": (checked.len() == agents.len())
+            .then(|| checked.iter().copied().fold(0.0f64, f64::max)),
         "max_final_position_error": worst("final_position_error"),
         "max_final_heading_error": worst("final_heading_error"),
         "final_centroid": centroid,
@@ -514,16 +555,95 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
     }))
 }
 
+/// Vector `name` of every row.
+fn vectors(s: &Series, name: &str) -> Vec<Vec<f64>> {
+    let cols = s.vector_cols(name);
+    s.rows()
+        .map(|r| cols.iter().map(|&c| r[c]).collect())
+        .collect()
+}
+
+/// The coordinator's recorded side of (4.21), shared by every agent.
+struct CoordinatorRecord<'a> {
+    monitor: &'a Series,
+    t: Vec<f64>,
+    q_m: Vec<Vec<f64>>,
+    qd_m: Vec<Vec<f64>>,
+    q_md_cols: Vec<usize>,
+}
+
+/// (4.21) along the run for agent `i` (`laws::formation::identity_4_21`),
+/// with T1_i the delay of the route that brings its state to the
+/// coordinator (`state_key`) and T2_i that of the route that brings its
+/// command. Err: why it cannot be checked (only exact delay lines make
+/// the identity's T1_i and T_i what every message gets).
+fn identity_along_run(
+    g: &Graph,
+    (i, agent): (usize, &str),
+    state_key: Option<&str>,
+    blk: &AgentBlock,
+    coord: &CoordinatorRecord,
+    state: &Series,
+) -> Result<Option<crate::laws::formation::IdentityViolation>, String> {
+    use super::channel::exact_delay_to;
+    let n = blk.b.len();
+    let state_key = state_key.ok_or("the coordinator has no state input for it")?;
+    let command = g
+        .node(agent)
+        .and_then(|p| p.input_list("command").first().cloned())
+        .ok_or("it reads no command")?;
+    let t1 = exact_delay_to(&g.nodes, state_key)?;
+    let t2 = exact_delay_to(&g.nodes, &command)?;
+    let cols = coord
+        .q_md_cols
+        .get(i * n..(i + 1) * n)
+        .ok_or("the monitor has no q_md for it")?;
+    let q_md: Vec<Vec<f64>> = coord
+        .monitor
+        .rows()
+        .map(|r| cols.iter().map(|&c| r[c]).collect())
+        .collect();
+    let qc = state.vector_cols("q");
+    if qc.len() != n {
+        return Err(format!("its state has {} coordinates, not {n}", qc.len()));
+    }
+    let q = vectors(state, "q");
+    let qd = vectors(state, "qd");
+    if qd.first().is_some_and(|v| v.len() != n) {
+        return Err(format!("its state has no {n} velocities"));
+    }
+    let t_p = state.times();
+    let rec = crate::laws::formation::IdentityRecord {
+        t_c: &coord.t,
+        q_m: &coord.q_m,
+        qd_m: &coord.qd_m,
+        q_md: &q_md,
+        t_p: &t_p,
+        q: &q,
+        qd: &qd,
+    };
+    Ok(crate::laws::formation::identity_4_21(
+        &rec,
+        blk,
+        t1,
+        t1 + t2,
+    ))
+}
+
 #[cfg(test)]
 mod tests {
     use crate::graph::Graph;
     use crate::sim::{KeepSeries, Simulator};
     use serde_json::Value;
 
-    fn run(src: &str, sets: &[&str]) -> (Value, Value) {
+    fn graph(src: &str, sets: &[&str]) -> Graph {
         let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
-        let g = Graph::from_toml("f.toml", src, &sets).unwrap_or_else(|e| panic!("{e}"));
-        let mut s = Simulator::new(&g).unwrap();
+        Graph::from_toml("f.toml", src, &sets).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    /// The run's series and the channel's report.
+    fn simulate(g: &Graph) -> (KeepSeries, Value) {
+        let mut s = Simulator::new(g).unwrap();
         let mut k = KeepSeries::default();
         s.run(g.duration, &mut k);
         assert!(k.refused.is_empty(), "{:?}", k.refused);
@@ -533,8 +653,17 @@ mod tests {
             .find(|(n, _)| n == "net")
             .unwrap()
             .1;
-        let m = crate::kinds::compute_metrics(g.metrics.as_ref().unwrap(), &g, &k.series).unwrap();
-        (m, net)
+        (k, net)
+    }
+
+    fn metrics_of(g: &Graph, k: &KeepSeries) -> Value {
+        crate::kinds::compute_metrics(g.metrics.as_ref().unwrap(), g, &k.series).unwrap()
+    }
+
+    fn run(src: &str, sets: &[&str]) -> (Value, Value) {
+        let g = graph(src, sets);
+        let (k, net) = simulate(&g);
+        (metrics_of(&g, &k), net)
     }
 
     fn err(m: &Value, i: usize, k: &str) -> f64 {
@@ -561,10 +690,16 @@ mod tests {
             );
         }
         assert!(m["final_centroid_error"].as_f64().unwrap() < 0.01, "{m}");
-        // (4.26) at the end: the sampled loop's residual, the same few cm
+        // (4.26) at the end: the sampled loop's residual, the same few cm;
+        // and (4.21) along the run within its tolerance
         for i in 0..4 {
             assert!(
                 err(&m, i, "identity_4_26_final_violation") < 0.06,
+                "{}",
+                m["agents"][i]
+            );
+            assert!(
+                err(&m, i, "identity_4_21_max_violation") <= err(&m, i, "identity_4_21_tolerance"),
                 "{}",
                 m["agents"][i]
             );
@@ -578,6 +713,87 @@ mod tests {
             let d = err(&m, i, "final_position_error") - err(&mx, i, "final_position_error");
             assert!(d.abs() < 0.01, "vehicle {}: {d}", i + 1);
         }
+    }
+
+    /// The identity of Corollary 4.3.1's proof, (4.21) with the print's
+    /// slips corrected (`laws::formation::identity_4_21`), along the run:
+    /// within its tolerance, and first order in the sample period (half
+    /// the violation at twice the rates). Read with a delay that is not
+    /// the one the channel applies (vehicle 1's measurement route at
+    /// 0.65 s in the graph the metrics read, 0.6 s in the run), the same
+    /// run breaks it by more than the tolerance, and the error does not
+    /// shrink with the period. A route with jitter is not checked, and
+    /// says why.
+    #[test]
+    fn proof_identity_holds_along_the_run_to_first_order_in_the_period() {
+        let src = include_str!("../../../launch/graphs/formation_static.toml");
+        let printed = "per_index = { delay = [0.6, 0.8, 0.5, 0.5] }";
+        assert!(src.contains(printed));
+        let misread = src.replace(printed, "per_index = { delay = [0.65, 0.8, 0.5, 0.5] }");
+        let mut right = Vec::new();
+        let mut wrong = Vec::new();
+        for rate in ["200", "400"] {
+            let sets = [
+                "scenario.duration=6".to_string(),
+                format!("coord.rate={rate}"),
+                format!("nodes.vehicle{{i}}.rate={rate}"),
+            ];
+            let sets: Vec<&str> = sets.iter().map(String::as_str).collect();
+            let g = graph(src, &sets);
+            let (k, _) = simulate(&g);
+            right.push(metrics_of(&g, &k));
+            wrong.push(metrics_of(&graph(&misread, &sets), &k));
+        }
+        for i in 0..4 {
+            let (v1, v2) = (
+                err(&right[0], i, "identity_4_21_max_violation"),
+                err(&right[1], i, "identity_4_21_max_violation"),
+            );
+            for m in &right {
+                assert!(
+                    err(m, i, "identity_4_21_max_violation")
+                        <= err(m, i, "identity_4_21_tolerance"),
+                    "{}",
+                    m["agents"][i]
+                );
+            }
+            assert!(
+                (0.4..0.6).contains(&(v2 / v1)),
+                "vehicle {}: {v1} -> {v2}",
+                i + 1
+            );
+        }
+        let (w1, w2) = (
+            err(&wrong[0], 0, "identity_4_21_max_violation"),
+            err(&wrong[1], 0, "identity_4_21_max_violation"),
+        );
+        assert!(
+            w2 > err(&wrong[1], 0, "identity_4_21_tolerance"),
+            "{}",
+            wrong[1]["agents"][0]
+        );
+        assert!(
+            w2 > 0.8 * w1,
+            "the misread delay's error does not vanish: {w1} -> {w2}"
+        );
+        // the other vehicles' routes are read right
+        assert_eq!(
+            err(&wrong[1], 1, "identity_4_21_max_violation"),
+            err(&right[1], 1, "identity_4_21_max_violation")
+        );
+        let jittery = src.replace(
+            printed,
+            &format!("{printed}\njitter = {{ dist = \"uniform\", sigma = 0.001 }}"),
+        );
+        let (m, _) = run(&jittery, &["scenario.duration=3"]);
+        let why = m["agents"][0]["identity_4_21_not_checked"]
+            .as_str()
+            .unwrap();
+        assert!(
+            why.contains("vehicle1/state") && why.contains("jitter"),
+            "{why}"
+        );
+        assert!(m["max_identity_4_21_violation"].is_null(), "{m}");
     }
 
     /// Figs 4.7-4.9: the moving formation is followed with a constant lag

@@ -18,7 +18,6 @@
 //! slave with the delays configured on its two routes (nominal + jitter
 //! margin), and the passivity of the sampled haptic coupling.
 
-use super::channel::ChannelSpec;
 use super::smms_slave::SmmsSlaveSpec;
 use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::config::{ConfigError, Reader};
@@ -308,18 +307,9 @@ fn parse_operator(r: &Reader) -> Result<OperatorSpec, ConfigError> {
 /// sample in 740 for normal jitter; the certificate says so). Err: a
 /// route whose delay has no such bound.
 pub fn route_delay(nodes: &[NodeSpec], key: &str) -> Result<(f64, Vec<String>), String> {
-    let mut key = key.to_string();
     let mut total = 0.0;
     let mut notes = Vec::new();
-    for _ in 0..=nodes.len() {
-        let hop = nodes.iter().find_map(|n| {
-            n.kind
-                .get::<ChannelSpec>()
-                .and_then(|c| c.routes.iter().find(|r| r.to == key))
-        });
-        let Some(r) = hop else {
-            return Ok((total, notes));
-        };
+    for r in super::channel::routes_into(nodes, key)? {
         let imp = &r.imp;
         total += imp.delay.max_delay();
         if let Some(j) = &imp.jitter {
@@ -339,9 +329,8 @@ pub fn route_delay(nodes: &[NodeSpec], key: &str) -> Result<(f64, Vec<String>), 
                 }
             ));
         }
-        key = r.from.clone();
     }
-    Err(format!("the routes into {key} form a loop"))
+    Ok((total, notes))
 }
 
 /// The configured round trip T_mi + T_im of every slave (margins included).

@@ -205,6 +205,174 @@ impl FormationMrrc {
     }
 }
 
+/// One agent's recorded signals for the identity of Corollary 4.3.1's
+/// proof: the coordinator's samples (q_m, q_md_i at times `t_c`) and the
+/// agent's own (its true q_i at times `t_p`), both in increasing time.
+pub struct IdentityRecord<'a> {
+    pub t_c: &'a [f64],
+    pub q_m: &'a [Vec<f64>],
+    pub qd_m: &'a [Vec<f64>],
+    pub q_md: &'a [Vec<f64>],
+    pub t_p: &'a [f64],
+    pub q: &'a [Vec<f64>],
+    pub qd: &'a [Vec<f64>],
+}
+
+/// How far a run is from the identity: the largest ‖residual‖ over the
+/// samples checked, when it happened, and the largest |residual| per
+/// coordinate; and the tolerance a sampled loop is held to (see
+/// [`identity_4_21`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct IdentityViolation {
+    pub max: f64,
+    pub at: f64,
+    pub per_coordinate: Vec<f64>,
+    pub checked: usize,
+    pub tolerance: f64,
+}
+
+/// The residual of the integrated (4.19), the identity (4.21)-(4.22) that
+/// the proof of Corollary 4.3.1 rests on, along a recorded run:
+///
+///   r_i(t) = q_md_i(t) - q_md_i(0) - (q_i(t - T1_i) - q_i(0))
+///            - ½ (q_m(t) - q_m(t - T_i)) - (K_m_i / 2b_i) ∫_{t-T_i}^t e_m_i,
+///
+/// per coordinate, with T_i = T1_i + T2_i and e_m_i = q_m - q_md_i.
+///
+/// Derivation (the print has two slips, corrected here): (4.6)-(4.8)
+/// give w_m_i = (b_i q̇_m + K_m_i e_m_i)/√(2b_i); with (4.11)-(4.14),
+/// √(2b_i) v_m_i(t) = b_i q̇_m(t-T_i) + K_m_i e_m_i(t-T_i) - 2b_i q̇_i(t-T1_i),
+/// so 2b_i q̇_md_i = b_i q̇_m + K_m_i e_m_i + 2b_i q̇_i(t-T1_i) - ... (the
+/// printed (4.19) has 2q̇_i without b_i). Integrating from 0 to t ≥ T_i
+/// with the lines empty before their first sample (w = 0 and the agent at
+/// rest for t < 0, as lagnet starts them) gives the expression above; the
+/// printed (4.21) has q_i(t) where the delayed q_i(t - T1_i) belongs (the
+/// two agree at rest, which is all (4.26) uses).
+///
+/// It holds exactly for the continuous-time loop, whatever the agent's
+/// dynamics (only its velocity and position enter). A sampled coordinator
+/// that holds each returning wave for a period, and an agent that holds
+/// each command, satisfy it to O(h): the residual is the quadrature error
+/// of the held samples, made mostly where the waves change fastest (the
+/// first returning wave at t = T_i carries K_m_i e_m_i(0), a step), and
+/// it halves when the rates double. The residual at the end of a run is
+/// the formation's own offset, since every other term of (4.22) vanishes
+/// at rest.
+///
+/// The tolerance: a sampled wave reaches the other end up to one agent
+/// period h_p plus one coordinator period h_c after the continuous loop
+/// would feel it (each side acts at its next tick), so each of the two
+/// transmitted terms, ½ q̇_m + (K_m_i/2b_i) e_m_i going out and q̇_i coming
+/// back, is integrated over a window off by up to h_p + h_c:
+/// tolerance = (h_p + h_c) (sup ‖½ q̇_m + (K_m_i/2b_i) e_m_i‖ + sup ‖q̇_i‖),
+/// with h the largest spacing of each record's samples. The first term is
+/// at its largest at t = 0, K_m_i e_m_i(0)/2b_i: the step the first wave
+/// carries, which is where the residual is made.
+///
+/// q_i(t - T1_i) is the agent's last sample at or before t - T1_i (what
+/// an exact delay delivers to the coordinator); q_m(t - T_i) and the
+/// integral are interpolated linearly in the coordinator's samples
+/// (trapezoids). Checked at every coordinator sample with t - T_i inside
+/// the record. `None`: nothing to check (a run shorter than T_i).
+pub fn identity_4_21(
+    r: &IdentityRecord,
+    blk: &AgentBlock,
+    t1: f64,
+    t_round: f64,
+) -> Option<IdentityViolation> {
+    let n = blk.b.len();
+    let (Some(&tc0), Some(q0)) = (r.t_c.first(), r.q.first()) else {
+        return None;
+    };
+    let len = r.t_c.len().min(r.q_m.len()).min(r.q_md.len());
+    // ∫ e_m from the first coordinator sample, by trapezoids
+    let e_m = |i: usize, j: usize| r.q_m[i][j] - r.q_md[i][j];
+    let mut cum = vec![vec![0.0; n]; len];
+    for k in 1..len {
+        let dt = r.t_c[k] - r.t_c[k - 1];
+        cum[k] = (0..n)
+            .map(|j| cum[k - 1][j] + 0.5 * (e_m(k, j) + e_m(k - 1, j)) * dt)
+            .collect();
+    }
+    let spacing = |t: &[f64]| t.windows(2).map(|w| w[1] - w[0]).fold(0.0f64, f64::max);
+    let sup = |f: &dyn Fn(usize) -> f64, len: usize| (0..len).map(f).fold(0.0f64, f64::max);
+    let out_term = sup(
+        &|k| {
+            (0..n)
+                .map(|j| {
+                    let x = 0.5 * r.qd_m[k][j] + blk.k_m[j] / (2.0 * blk.b[j]) * e_m(k, j);
+                    x * x
+                })
+                .sum::<f64>()
+                .sqrt()
+        },
+        len.min(r.qd_m.len()),
+    );
+    let back_term = sup(
+        &|k| r.qd[k].iter().map(|x| x * x).sum::<f64>().sqrt(),
+        r.qd.len(),
+    );
+    let mut worst = IdentityViolation {
+        max: 0.0,
+        at: f64::NAN,
+        per_coordinate: vec![0.0; n],
+        checked: 0,
+        tolerance: (spacing(&r.t_c[..len]) + spacing(r.t_p)) * (out_term + back_term),
+    };
+    let n_p = r.t_p.len().min(r.q.len());
+    // cursors that only move forward (the times asked increase): `c` the
+    // coordinator's sample at or before t - T_i, `p` the agent's at or
+    // before t - T1_i. Sample instants are stamps: one at exactly t - T1
+    // counts (eps).
+    let (mut c, mut p) = (0usize, 0usize);
+    let eps = 1e-9;
+    for k in 0..len {
+        let t = r.t_c[k];
+        let past = t - t_round;
+        if past < tc0 - eps {
+            continue;
+        }
+        while p + 1 < n_p && r.t_p[p + 1] <= t - t1 + eps {
+            p += 1;
+        }
+        if r.t_p[p] > t - t1 + eps {
+            continue; // no sample of the agent old enough yet
+        }
+        while c + 1 < len && r.t_c[c + 1] <= past {
+            c += 1;
+        }
+        let c1 = (c + 1).min(k);
+        let s = if r.t_c[c1] > r.t_c[c] {
+            ((past - r.t_c[c]) / (r.t_c[c1] - r.t_c[c])).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let mut sq = 0.0f64;
+        for j in 0..n {
+            let q_m_past = r.q_m[c][j] * (1.0 - s) + r.q_m[c1][j] * s;
+            let cum_past = cum[c][j] * (1.0 - s) + cum[c1][j] * s;
+            let res = (r.q_md[k][j] - blk.q_md0[j])
+                - (r.q[p][j] - q0[j])
+                - 0.5 * (r.q_m[k][j] - q_m_past)
+                - blk.k_m[j] / (2.0 * blk.b[j]) * (cum[k][j] - cum_past);
+            worst.per_coordinate[j] = worst.per_coordinate[j].max(res.abs());
+            sq += res * res;
+        }
+        worst.checked += 1;
+        if sq.is_nan() {
+            // a NaN in the record is a violation, not a maximum to skip
+            worst.max = f64::NAN;
+            worst.at = t;
+            break;
+        }
+        if worst.at.is_nan() || sq.sqrt() > worst.max {
+            worst.max = sq.sqrt();
+            worst.at = t;
+        }
+    }
+    (worst.checked > 0).then_some(worst)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -319,5 +487,125 @@ mod tests {
                 q[i]
             );
         }
+    }
+
+    /// Signals built to satisfy (4.21) exactly (e_m_i and q_i chosen, q_m
+    /// then solved from the identity on [T, ∞), q_md_i = q_m - e_m_i): the
+    /// check finds nothing but the trapezoids' O(h²); an agent record that
+    /// drifts by δ is found as δ; a NaN is a violation.
+    #[test]
+    fn identity_4_21_finds_what_breaks_it_and_nothing_else() {
+        let blk = AgentBlock {
+            b: vec![5.0, 2.0],
+            k_m: vec![250.0, 4.0],
+            q_md0: vec![0.4, -0.3],
+        };
+        let (t1, t_round, h) = (0.3, 0.5, 1e-3);
+        let steps = 4000;
+        let lag = (t_round / h) as usize;
+        let e = |t: f64, j: usize| 0.2 * (2.0 * t + j as f64).cos();
+        let e_int = |a: f64, b: f64, j: usize| {
+            0.1 * ((2.0 * b + j as f64).sin() - (2.0 * a + j as f64).sin())
+        };
+        let q_i = |t: f64, j: usize| 0.1 * t * t.max(0.0) + 0.3 * j as f64;
+        let t: Vec<f64> = (0..steps).map(|k| k as f64 * h).collect();
+        let mut q_m: Vec<Vec<f64>> = Vec::with_capacity(steps);
+        for (k, &tk) in t.iter().enumerate() {
+            let row = (0..2)
+                .map(|j| {
+                    if k < lag {
+                        blk.q_md0[j] + e(tk, j) + 0.05 * tk
+                    } else {
+                        let kb = blk.k_m[j] / (2.0 * blk.b[j]);
+                        let r = e(tk, j) + blk.q_md0[j] + q_i(tk - t1, j) - q_i(0.0, j)
+                            + kb * e_int(tk - t_round, tk, j);
+                        2.0 * r - q_m[k - lag][j]
+                    }
+                })
+                .collect();
+            q_m.push(row);
+        }
+        let q_md: Vec<Vec<f64>> = (0..steps)
+            .map(|k| (0..2).map(|j| q_m[k][j] - e(t[k], j)).collect())
+            .collect();
+        let q: Vec<Vec<f64>> = t
+            .iter()
+            .map(|&t| (0..2).map(|j| q_i(t, j)).collect())
+            .collect();
+        let zeros = vec![vec![0.0; 2]; steps];
+        let check = |q: &[Vec<f64>], q_md: &[Vec<f64>]| {
+            identity_4_21(
+                &IdentityRecord {
+                    t_c: &t,
+                    q_m: &q_m,
+                    qd_m: &zeros,
+                    q_md,
+                    t_p: &t,
+                    q,
+                    qd: &zeros,
+                },
+                &blk,
+                t1,
+                t_round,
+            )
+            .unwrap()
+        };
+        let v = check(&q, &q_md);
+        assert_eq!(v.checked, steps - lag);
+        assert!(v.max < 1e-5, "{v:?}");
+        // the agent's record drifts by δ from t = 2 s on: seen from t = 2 + T1
+        let delta = 0.01;
+        let drifted: Vec<Vec<f64>> = t
+            .iter()
+            .zip(&q)
+            .map(|(&t, q)| {
+                q.iter()
+                    .map(|x| x + if t >= 2.0 { delta } else { 0.0 })
+                    .collect()
+            })
+            .collect();
+        let v = check(&drifted, &q_md);
+        assert!((v.max - delta * 2f64.sqrt()).abs() < 1e-5, "{v:?}");
+        assert!(
+            v.at >= 2.0 + t1 - 1e-9 && v.at < 2.0 + t1 + 2.0 * h,
+            "{v:?}"
+        );
+        assert!(v.per_coordinate.iter().all(|x| (x - delta).abs() < 1e-5));
+        // the same record read with the wrong delay is far off
+        let wrong = identity_4_21(
+            &IdentityRecord {
+                t_c: &t,
+                q_m: &q_m,
+                qd_m: &zeros,
+                q_md: &q_md,
+                t_p: &t,
+                q: &q,
+                qd: &zeros,
+            },
+            &blk,
+            t1 + 0.05,
+            t_round + 0.05,
+        )
+        .unwrap();
+        assert!(wrong.max > 100.0 * 1e-5, "{wrong:?}");
+        let mut bad = q_md.clone();
+        bad[steps / 2][1] = f64::NAN;
+        assert!(check(&q, &bad).max.is_nan());
+        // a run shorter than the round trip checks nothing
+        let short = identity_4_21(
+            &IdentityRecord {
+                t_c: &t[..lag],
+                q_m: &q_m[..lag],
+                qd_m: &zeros[..lag],
+                q_md: &q_md[..lag],
+                t_p: &t[..lag],
+                q: &q[..lag],
+                qd: &zeros[..lag],
+            },
+            &blk,
+            t1,
+            t_round,
+        );
+        assert!(short.is_none());
     }
 }

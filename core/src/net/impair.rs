@@ -225,6 +225,28 @@ impl Impairments {
         }
     }
 
+    /// The delay every message gets, if the route is an exact delay line
+    /// (a constant delay, and no jitter, loss, duplication, hold, payload
+    /// change); otherwise what makes it something else.
+    pub fn exact_delay(&self) -> Result<f64, &'static str> {
+        let DelayModel::Constant(d) = self.delay else {
+            return Err("its delay varies");
+        };
+        if self.jitter.is_some() {
+            Err("it has jitter")
+        } else if !matches!(self.loss, LossModel::None) {
+            Err("it loses messages")
+        } else if self.duplicate > 0.0 {
+            Err("it duplicates messages")
+        } else if self.hold_rate.is_some() {
+            Err("it samples and holds")
+        } else if self.quantize.is_some() || self.noise.is_some() {
+            Err("it changes the payload")
+        } else {
+            Ok(d)
+        }
+    }
+
     /// Bounds of the error the route induces on the payload, for the laws
     /// that take such a bound (Δ of Chapters 7-8) as a parameter.
     pub fn error_bounds(&self) -> serde_json::Value {
