@@ -1326,7 +1326,9 @@ async fn finish_agents(
     rx: &mut mpsc::UnboundedReceiver<Ev>,
     links: &mut [crate::agent::Link],
 ) -> Vec<crate::bridge::AgentInfo> {
-    let mut ended: Vec<Option<Result<(i64, Vec<String>), String>>> = vec![None; links.len()];
+    // per agent: its exit code and the files it sent back, or why not
+    type AgentEnd = Result<(i64, Vec<String>), String>;
+    let mut ended: Vec<Option<AgentEnd>> = vec![None; links.len()];
     for (a, l) in links.iter().enumerate() {
         if l.done {
             ended[a] = Some(Err("lost during the run".into()));

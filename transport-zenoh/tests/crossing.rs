@@ -64,8 +64,8 @@ fn pair(run: &str, key: &str) -> (Bus, Bus) {
                 &[key.into()],
                 &[],
                 None,
-                &[ew.clone()],
-                &[er.clone()],
+                std::slice::from_ref(&ew),
+                std::slice::from_ref(&er),
             )
             .unwrap(),
         ))

@@ -485,6 +485,10 @@ pub struct Sub {
     key: String,
 }
 
+// One per subscription, read on every receive: the iceoryx2 variant stays
+// inline (boxing it would add a pointer chase to the hot path for no
+// memory that matters).
+#[allow(clippy::large_enum_variant)]
 enum SubPort {
     Iox {
         subscriber: iceoryx2::port::subscriber::Subscriber<Ipc, [u8], ()>,
