@@ -80,7 +80,8 @@ fn main() {
         return;
     }
     if let Some(i) = args.iter().position(|a| a == "--forwarder") {
-        forwarder(&args[i + 1], args[i + 2].parse().unwrap());
+        let bundle = args.get(i + 3).is_some_and(|a| a == "bundle");
+        forwarder(&args[i + 1], args[i + 2].parse().unwrap(), bundle);
         return;
     }
     let exe = std::env::current_exe().unwrap();
@@ -105,7 +106,13 @@ fn main() {
     transport_floor();
     // the floor of a forwarding process, at the wake-up rates of the two
     // channel modes (arrival: about one per ms here; auto: one per window)
-    let floors = [1_000u64, lagnet::node::POLL_WINDOW_NS / 1_000].map(|w| (w, floor_trial(w)));
+    let windows = [1_000u64, lagnet::node::POLL_WINDOW_NS / 1_000];
+    let floors = windows.map(|w| (w, floor_trial(w, false)));
+    // what one sample per wake-up for all the messages to one reader
+    // would cost (not what the channel does: a measure of that lever)
+    for w in windows {
+        floor_trial(w, true);
+    }
     for (wake, window_us) in [
         ("arrival", 1_000),
         ("auto", lagnet::node::POLL_WINDOW_NS / 1_000),
@@ -115,12 +122,15 @@ fn main() {
     }
 }
 
-/// The bench run as a bare forwarder (`--forwarder <run> <window_us>`):
-/// every `window_us` it takes what arrived on the 16 source keys and sends
-/// each message's bytes on at once on `<key>/rx`. No logic, no queue, no
-/// logs: what a forwarding process costs with iceoryx2 between two
-/// processes on this machine, cold caches and all.
-fn forwarder(run: &str, window_us: u64) {
+/// The bench run as a bare forwarder (`--forwarder <run> <window_us>
+/// [bundle]`): every `window_us` it takes what arrived on the 16 source
+/// keys and sends each message's bytes on at once on `<key>/rx`. No logic,
+/// no queue, no logs: what a forwarding process costs with iceoryx2
+/// between two processes on this machine, cold caches and all. With
+/// `bundle`, everything taken in one wake-up leaves as one sample on one
+/// key, each message framed as (key index u16, length u32, bytes): what
+/// a channel would pay if it sent one sample per reader and instant.
+fn forwarder(run: &str, window_us: u64, bundle: bool) {
     use lagnet_transport::Subscriber;
     let bus = Bus::open(run, "floor-forwarder").unwrap();
     let subs: Vec<_> = (0..ROUTES)
@@ -129,6 +139,8 @@ fn forwarder(run: &str, window_us: u64) {
     let mut pubs: Vec<_> = (0..ROUTES)
         .map(|i| bus.publisher(&format!("m{i}/reference/rx")).unwrap())
         .collect();
+    let mut one = bus.publisher("floor/bundle").unwrap();
+    let mut packed: Vec<u8> = Vec::with_capacity(1 << 16);
     println!("READY");
     std::io::stdout().flush().unwrap();
     let mut line = String::new();
@@ -142,6 +154,36 @@ fn forwarder(run: &str, window_us: u64) {
     while monotonic_ns() < end {
         next += window_us * 1_000;
         sleep_until(&timer, &mut fd, next);
+        if bundle {
+            // a sample holds at most MAX_MESSAGE_BYTES: a full one leaves
+            // and the next is started; every message of a sample leaves
+            // when the sample does
+            let mut flush = |packed: &mut Vec<u8>, count: &mut usize| {
+                if *count > 0 {
+                    one.send_raw(packed).unwrap();
+                    let sent = (monotonic_ns() - next) as f64 / 1e3;
+                    err.extend(std::iter::repeat_n(sent, *count));
+                }
+                packed.clear();
+                *count = 0;
+            };
+            let mut count = 0;
+            packed.clear();
+            for (i, s) in subs.iter().enumerate() {
+                s.drain(&mut |b| {
+                    if packed.len() + 6 + b.len() > lagnet::msg::MAX_MESSAGE_BYTES {
+                        flush(&mut packed, &mut count);
+                    }
+                    packed.extend_from_slice(&(i as u16).to_le_bytes());
+                    packed.extend_from_slice(&(b.len() as u32).to_le_bytes());
+                    packed.extend_from_slice(b);
+                    count += 1;
+                })
+                .unwrap();
+            }
+            flush(&mut packed, &mut count);
+            continue;
+        }
         for (s, p) in subs.iter().zip(pubs.iter_mut()) {
             s.drain(&mut |b| {
                 p.send_raw(b).unwrap();
@@ -157,14 +199,19 @@ fn forwarder(run: &str, window_us: u64) {
 
 /// CPU per message of the bare forwarder between two processes, waking
 /// every `window_us`, fed the same 16 x 1 kHz sources as the channel.
-fn floor_trial(window_us: u64) -> f64 {
-    let run = format!("benchfl{}w{window_us}", std::process::id());
+fn floor_trial(window_us: u64, bundle: bool) -> f64 {
+    let run = format!(
+        "benchfl{}w{window_us}{}",
+        std::process::id(),
+        if bundle { "b" } else { "" }
+    );
     let bus = Bus::open(&run, "bench-sources").unwrap();
     let mut pubs: Vec<_> = (0..ROUTES)
         .map(|i| bus.publisher(&format!("m{i}/reference")).unwrap())
         .collect();
     let mut child = Command::new(std::env::current_exe().unwrap())
         .args(["--forwarder", &run, &window_us.to_string()])
+        .args(bundle.then_some("bundle"))
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .spawn()
@@ -200,7 +247,8 @@ fn floor_trial(window_us: u64) -> f64 {
     );
     let us = cpu / sent as f64 * 1e6;
     println!(
-        "floor: a bare forwarder process (receive, send on; waking every {window_us} us): {us:.2} us CPU per message; send minus planned wake-up p50 {:.1} p99 {:.1} us",
+        "floor: a bare forwarder process (receive, send on{}; waking every {window_us} us): {us:.2} us CPU per message; send minus planned wake-up p50 {:.1} p99 {:.1} us",
+        if bundle { " as one sample per wake-up" } else { "" },
         f[1], f[2]
     );
     us
