@@ -6,9 +6,17 @@
 //!   the machine's own timer jitter, the physical limit of any delivery;
 //! - the channel's delivery error (publish time minus due time) over all
 //!   16 routes, while this process publishes the 16 sources at 1 kHz;
+//! - what a reader of the 16 delivered keys lives with: a periodic 1 kHz
+//!   process (the bench re-executed with `--reader`) whose tick applies the
+//!   messages due by it, as the runtime's plants and controllers do; its
+//!   error is the wall time a message was taken minus its due time, and a
+//!   message not there at the tick of its due time is counted late;
 //! - the CPU time the channel process used (user + system, from wait4);
 //! - the CPU time of a bare forwarder process (receive, send on at once:
-//!   no logic, no logs) fed the same sources: the transport's own floor.
+//!   no logic, no logs) fed the same sources: the transport's own floor
+//!   (with a consumer process taking what it sends, as the channel has its
+//!   reader); and the same forwarder sending all it took in one wake-up as
+//!   one sample, the lever of bundling deliveries per reader.
 //!
 //! Run: `cargo bench -p lagnet-transport --bench channel` after
 //! `cargo build --release --workspace`; `LAGNET_BENCH_CHANNEL=<path>`
@@ -82,6 +90,13 @@ fn main() {
     if let Some(i) = args.iter().position(|a| a == "--forwarder") {
         let bundle = args.get(i + 3).is_some_and(|a| a == "bundle");
         forwarder(&args[i + 1], args[i + 2].parse().unwrap(), bundle);
+        return;
+    }
+    if let Some(i) = args.iter().position(|a| a == "--reader") {
+        match args[i + 3].as_str() {
+            "due" => reader(&args[i + 1], args[i + 2].parse().unwrap()),
+            mode => consumer(&args[i + 1], mode == "bundle"),
+        }
         return;
     }
     let exe = std::env::current_exe().unwrap();
@@ -197,6 +212,144 @@ fn forwarder(run: &str, window_us: u64, bundle: bool) {
     println!("{} {} {}", err.len(), e.p50, e.p99);
 }
 
+/// Start the bench as a reader process (`--reader <run> <epoch> <mode>`:
+/// `due` for [`reader`], `rx` or `bundle` for [`consumer`]); returns it
+/// once it has opened its keys, with its output.
+fn spawn_reader(
+    run: &str,
+    epoch: u64,
+    mode: &str,
+) -> (std::process::Child, BufReader<std::process::ChildStdout>) {
+    let mut child = Command::new(std::env::current_exe().unwrap())
+        .args(["--reader", run, &epoch.to_string(), mode])
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let mut line = String::new();
+    out.read_line(&mut line).unwrap();
+    assert_eq!(line.trim(), "READY", "the reader ({mode}) did not start");
+    (child, out)
+}
+
+/// The least limits, as a tool joining the run: a reader opens the keys
+/// its writer created (with that writer's limits) and creates nothing.
+fn reader_bus(run: &str) -> Bus {
+    Bus::open_sized(run, "bench-reader", lagnet_transport::Limits::minimal()).unwrap()
+}
+
+/// The bare forwarder's consumer (`--reader <run> <epoch> rx|bundle`): it
+/// takes, once per millisecond until the run's end, what the forwarder
+/// sent on the 16 keys (or in its bundles, counting the messages packed in
+/// them), so the forwarder's sends reach a reader as the channel's do.
+/// Prints how many messages it took.
+fn consumer(run: &str, bundle: bool) {
+    use lagnet_transport::Subscriber;
+    let bus = reader_bus(run);
+    let keys: Vec<String> = if bundle {
+        vec!["floor/bundle".into()]
+    } else {
+        (0..ROUTES).map(|i| format!("m{i}/reference/rx")).collect()
+    };
+    let subs: Vec<_> = keys
+        .iter()
+        .map(|k| bus.polled_subscriber(k).unwrap())
+        .collect();
+    println!("READY");
+    std::io::stdout().flush().unwrap();
+    let timer = DeadlineTimer::new().unwrap();
+    let mut fd = poll_fd(&timer);
+    // the forwarder runs from its START (100 ms ahead) for the run and 100 ms
+    let end = monotonic_ns() + ((SECONDS + 0.5) * 1e9) as u64;
+    let mut taken = 0u64;
+    while monotonic_ns() < end {
+        sleep_until(&timer, &mut fd, monotonic_ns() + 1_000_000);
+        for s in &subs {
+            s.drain(&mut |b| {
+                if !bundle {
+                    taken += 1;
+                    return;
+                }
+                // frames of (key index u16, length u32, bytes)
+                let mut at = 0;
+                while at + 6 <= b.len() {
+                    let len = u32::from_le_bytes(b[at + 2..at + 6].try_into().unwrap()) as usize;
+                    at += 6 + len;
+                    taken += 1;
+                }
+            })
+            .unwrap();
+        }
+    }
+    println!("{taken}");
+}
+
+/// The bench run as the channel's reader (`--reader <run> <epoch_ns> due`):
+/// a periodic 1 kHz process that takes the 16 delivered keys as a plant or
+/// a controller of the runtime does. Its tick at t applies every message
+/// due by t (a message sent ahead waits for the tick of its due time), so
+/// what it measures is the delay a reader lives with: a message's error is
+/// the wall time its tick took it minus its due time. The ticks are the
+/// due times of the sources' samples (their 1 kHz grid plus the delay). A
+/// message that was not there at the tick of its due time is late: it is
+/// applied at the next tick that finds it, and its error says so. Prints
+/// `messages late p50 p99 max tick_p50 tick_p99` (us) at the end.
+fn reader(run: &str, epoch: u64) {
+    use lagnet_transport::Subscriber;
+    let bus = reader_bus(run);
+    let subs: Vec<_> = (0..ROUTES)
+        .map(|i| {
+            bus.polled_subscriber(&format!("m{i}/reference/rx"))
+                .unwrap()
+        })
+        .collect();
+    println!("READY");
+    std::io::stdout().flush().unwrap();
+    let timer = DeadlineTimer::new().unwrap();
+    let mut fd = poll_fd(&timer);
+    let wall_of = |t: f64| epoch as f64 + t * 1e9;
+    // the deliveries due before the channel's end: ticks at DELAY + j/RATE
+    let ticks = ((SECONDS - DELAY) * RATE).round() as u64;
+    let (mut pending, mut err, mut tick_late) = (Vec::new(), Vec::new(), Vec::new());
+    let mut late = 0u64;
+    for j in 0..ticks {
+        let t = DELAY + j as f64 / RATE;
+        tick_late.push(sleep_until(&timer, &mut fd, wall_of(t) as u64));
+        for s in &subs {
+            s.drain(&mut |b| {
+                if let Ok(h) = Envelope::peek(b) {
+                    pending.push(h.due);
+                }
+            })
+            .unwrap();
+        }
+        let now = monotonic_ns() as f64;
+        pending.retain(|&due| {
+            // due on the grid of the ticks (to rounding): the tick of its
+            // due time is j0; applied now, at tick j
+            if due > t + 1e-9 {
+                return true;
+            }
+            let j0 = ((due - DELAY) * RATE).round() as u64;
+            if j0 < j {
+                late += 1;
+            }
+            err.push((now - wall_of(due)) / 1e3);
+            false
+        });
+    }
+    let (e, k) = (Percentiles::of(&err), Percentiles::of(&tick_late));
+    println!(
+        "{} {late} {} {} {} {} {}",
+        err.len(),
+        e.p50,
+        e.p99,
+        e.max,
+        k.p50,
+        k.p99
+    );
+}
+
 /// CPU per message of the bare forwarder between two processes, waking
 /// every `window_us`, fed the same 16 x 1 kHz sources as the channel.
 fn floor_trial(window_us: u64, bundle: bool) -> f64 {
@@ -221,6 +374,9 @@ fn floor_trial(window_us: u64, bundle: bool) -> f64 {
     out.read_line(&mut line).unwrap();
     assert_eq!(line.trim(), "READY");
     let epoch = monotonic_ns() + 100_000_000;
+    // a consumer of what the forwarder sends, as the channel's trial has
+    let (mut reader, mut reader_out) =
+        spawn_reader(&run, epoch, if bundle { "bundle" } else { "rx" });
     let mut stdin = child.stdin.take().unwrap();
     writeln!(stdin, "START {epoch}").unwrap();
     let sent = publish_sources(
@@ -231,6 +387,9 @@ fn floor_trial(window_us: u64, bundle: bool) -> f64 {
     );
     let cpu = reap(&mut child).cpu;
     drop(stdin);
+    let mut taken = String::new();
+    reader_out.read_line(&mut taken).unwrap();
+    reap(&mut reader);
     drop(pubs);
     drop(bus);
     let _ = lagnet_transport::cleanup_run(&run);
@@ -245,9 +404,15 @@ fn floor_trial(window_us: u64, bundle: bool) -> f64 {
         "the forwarder sent {} of {sent}",
         f[0]
     );
+    let taken: f64 = taken.trim().parse().unwrap_or(0.0);
+    assert!(
+        taken >= 0.99 * f[0],
+        "its consumer took {taken} of the {} messages the forwarder sent",
+        f[0]
+    );
     let us = cpu / sent as f64 * 1e6;
     println!(
-        "floor: a bare forwarder process (receive, send on{}; waking every {window_us} us): {us:.2} us CPU per message; send minus planned wake-up p50 {:.1} p99 {:.1} us",
+        "floor: a bare forwarder process (receive, send on{}; waking every {window_us} us; a consumer took {taken:.0}): {us:.2} us CPU per message; send minus planned wake-up p50 {:.1} p99 {:.1} us",
         if bundle { " as one sample per wake-up" } else { "" },
         f[1], f[2]
     );
@@ -411,6 +576,8 @@ fn trial(
         dir.join("net.log").display()
     );
     let epoch = monotonic_ns() + 100_000_000;
+    // the reader of the 16 delivered keys, a process of its own
+    let (mut reader, mut reader_out) = spawn_reader(&run, epoch, "due");
     let mut stdin = child.stdin.take().unwrap();
     writeln!(stdin, "START {epoch}").unwrap();
 
@@ -421,6 +588,19 @@ fn trial(
     // the channel stops by itself at the end of the duration
     let used = reap(&mut child);
     drop(stdin);
+    line.clear();
+    reader_out.read_line(&mut line).unwrap();
+    reap(&mut reader);
+    let got: Vec<f64> = line
+        .split_whitespace()
+        .map(|v| v.parse().unwrap())
+        .collect();
+    assert_eq!(got.len(), 7, "the reader's figures: {line}");
+    assert!(
+        got[0] >= 0.99 * ((SECONDS - DELAY) * RATE) * ROUTES as f64,
+        "the reader took {} messages: these figures are not a measurement",
+        got[0]
+    );
     let cpu = used.cpu;
     drop(pubs);
     drop(bus);
@@ -463,6 +643,24 @@ fn trial(
         "ratio channel / bare loop (median route)",
         med(&p50s) / bare.p50,
         med(&p99s) / bare.p99
+    );
+    println!(
+        "{:<52} {:>9.1} {:>9.1} {:>9.1}",
+        "reader: taken at its tick minus due (all routes)", got[2], got[3], got[4]
+    );
+    println!(
+        "{:<52} {:>9.1} {:>9.1}",
+        "  the reader's own tick lateness", got[5], got[6]
+    );
+    println!(
+        "{:<52} {:>9.2} {:>9.2}",
+        "ratio reader / bare loop",
+        got[2] / bare.p50,
+        got[3] / bare.p99
+    );
+    println!(
+        "reader: {:.0} messages taken, {:.0} late (not there at the tick of their due time)",
+        got[0], got[1]
     );
     let delivered: f64 = ns.iter().sum();
     println!(
