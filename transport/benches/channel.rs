@@ -212,24 +212,31 @@ fn forwarder(run: &str, window_us: u64, bundle: bool) {
     println!("{} {} {}", err.len(), e.p50, e.p99);
 }
 
-/// Start the bench as a reader process (`--reader <run> <epoch> <mode>`:
-/// `due` for [`reader`], `rx` or `bundle` for [`consumer`]); returns it
-/// once it has opened its keys, with its output.
-fn spawn_reader(
-    run: &str,
-    epoch: u64,
-    mode: &str,
-) -> (std::process::Child, BufReader<std::process::ChildStdout>) {
+/// Start the bench again as a child (`--forwarder ...` or `--reader
+/// ...`); returns it once it has opened its keys (its READY line), with
+/// its output. Its stdin is a pipe (the forwarder waits there for START).
+fn spawn_self(args: &[&str]) -> (std::process::Child, BufReader<std::process::ChildStdout>) {
     let mut child = Command::new(std::env::current_exe().unwrap())
-        .args(["--reader", run, &epoch.to_string(), mode])
+        .args(args)
+        .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .spawn()
         .unwrap();
     let mut out = BufReader::new(child.stdout.take().unwrap());
     let mut line = String::new();
     out.read_line(&mut line).unwrap();
-    assert_eq!(line.trim(), "READY", "the reader ({mode}) did not start");
+    assert_eq!(line.trim(), "READY", "{args:?} did not start");
     (child, out)
+}
+
+/// The bench as a reader process (`--reader <run> <epoch> <mode>`: `due`
+/// for [`reader`], `rx` or `bundle` for [`consumer`]).
+fn spawn_reader(
+    run: &str,
+    epoch: u64,
+    mode: &str,
+) -> (std::process::Child, BufReader<std::process::ChildStdout>) {
+    spawn_self(&["--reader", run, &epoch.to_string(), mode])
 }
 
 /// The least limits, as a tool joining the run: a reader opens the keys
@@ -362,17 +369,11 @@ fn floor_trial(window_us: u64, bundle: bool) -> f64 {
     let mut pubs: Vec<_> = (0..ROUTES)
         .map(|i| bus.publisher(&format!("m{i}/reference")).unwrap())
         .collect();
-    let mut child = Command::new(std::env::current_exe().unwrap())
-        .args(["--forwarder", &run, &window_us.to_string()])
-        .args(bundle.then_some("bundle"))
-        .stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut out = BufReader::new(child.stdout.take().unwrap());
+    let window = window_us.to_string();
+    let mut args = vec!["--forwarder", &run, &window];
+    args.extend(bundle.then_some("bundle"));
+    let (mut child, mut out) = spawn_self(&args);
     let mut line = String::new();
-    out.read_line(&mut line).unwrap();
-    assert_eq!(line.trim(), "READY");
     let epoch = monotonic_ns() + 100_000_000;
     // a consumer of what the forwarder sends, as the channel's trial has
     let (mut reader, mut reader_out) =
