@@ -1,7 +1,9 @@
 //! Scale benchmark (prints figures; not a test): the Chapter 4 formation
 //! law with N vehicles (`launch/graphs/formation_n.toml`, loops at 100 Hz)
 //! as processes for N = 4, 16, 64, the same graphs composed (the vehicles
-//! in four container processes), and N = 1024 in `sim`.
+//! in four container processes), the same processes with every vehicle on
+//! one phase (`vars.stagger=0`; the graph spreads them over the period),
+//! and N = 1024 in `sim`.
 //!
 //! Per run: loop period error (wake-up minus deadline) p50 and p99, the
 //! median over the periodic nodes and the worst node; missed deadlines
@@ -29,9 +31,18 @@ fn median(v: &mut [f64]) -> f64 {
     }
 }
 
-fn run(mode: &str, n: usize, seconds: f64, composed: bool) -> Value {
+/// The composed variant: the vehicles as threads of four containers.
+const COMPOSED: &str = "vehicle{i}.process=fleet-{i % 4}";
+/// The graph spreads the vehicles' loops over the period (vehicle i ticks
+/// (i - 1)/N of a period after vehicle 1); this variant puts them all on
+/// one phase, so the N loops wake at one instant.
+const ONE_PHASE: &str = "vars.stagger=0";
+
+/// One run of formation_n.toml with N = `n`, and `sets` on top.
+fn run(mode: &str, n: usize, seconds: f64, sets: &[&str]) -> Value {
     let dir = std::env::temp_dir().join(format!(
-        "lagnet-scale-{mode}-{n}-{composed}-{}",
+        "lagnet-scale-{mode}-{n}-{}-{}",
+        sets.len(),
         std::process::id()
     ));
     let _ = std::fs::remove_dir_all(&dir);
@@ -52,8 +63,8 @@ fn run(mode: &str, n: usize, seconds: f64, composed: bool) -> Value {
         dir.to_str().unwrap(),
     ])
     .args(["--set", &format!("vars.n={n}"), "--set", "vars.rate=100"]);
-    if composed {
-        c.args(["--set", "vehicle{i}.process=fleet-{i % 4}"]);
+    for set in sets {
+        c.args(["--set", set]);
     }
     let out = c.output().expect("lagnet runs");
     assert!(
@@ -134,17 +145,18 @@ fn main() {
         "start s"
     );
     for n in [4usize, 16, 64] {
-        row(
-            &format!("N = {n} processes"),
-            &run("run", n, seconds, false),
-        );
+        row(&format!("N = {n} processes"), &run("run", n, seconds, &[]));
         row(
             &format!("N = {n} composed (4 fleets)"),
-            &run("run", n, seconds, true),
+            &run("run", n, seconds, &[COMPOSED]),
+        );
+        row(
+            &format!("N = {n} one phase"),
+            &run("run", n, seconds, &[ONE_PHASE]),
         );
     }
     let sim_s = 20.0;
-    let s = run("sim", 1024, sim_s, false);
+    let s = run("sim", 1024, sim_s, &[]);
     println!(
         "N = 1024 in sim ({sim_s} s simulated): {:.2} simulated s per wall s ({:.1} s wall stepping)",
         s["timing"]["sim_seconds_per_wall_second"].as_f64().unwrap_or(f64::NAN),

@@ -1453,13 +1453,21 @@ pub fn wave_line_report(
 
 /// Every wave line of a graph, receiver by receiver in node order.
 pub fn wave_lines(nodes: &[NodeSpec]) -> Vec<WaveLine> {
+    nodes
+        .iter()
+        .flat_map(|r| wave_lines_into(nodes, r))
+        .collect()
+}
+
+/// The wave lines whose receiving end is `r`, in its inputs' order. A
+/// node that only asks about itself calls this, not [`wave_lines`]: with N
+/// receivers asking about the whole graph, building a graph's logics cost
+/// O(N^3) (N = 1024 vehicles took 20 minutes before the first step).
+pub fn wave_lines_into(nodes: &[NodeSpec], r: &NodeSpec) -> Vec<WaveLine> {
     let mut out = Vec::new();
-    for r in nodes {
-        let spec = r.kind.spec();
-        let ports = spec.wave_inputs();
-        if ports.is_empty() {
-            continue;
-        }
+    let spec = r.kind.spec();
+    let ports = spec.wave_inputs();
+    if !ports.is_empty() {
         for (input, (port, key)) in r.input_keys().into_iter().enumerate() {
             let base = port.split('[').next().unwrap_or(&port);
             if !ports.contains(&base) {

@@ -159,10 +159,7 @@ impl KindSpec for PlantSpec {
         let mut l = PlantLogic::new(me, self)?;
         // fed by a wave line: its receiving end from the start, so every
         // state carries the line's figures (a fixed shape)
-        if crate::graph::wave_lines(&g.nodes)
-            .iter()
-            .any(|w| w.receiver == me.name)
-        {
+        if !crate::graph::wave_lines_into(&g.nodes, me).is_empty() {
             l.line = Some(LineReceiver::new(self.passivity));
         }
         Ok(Box::new(l))
