@@ -18,6 +18,23 @@ fn check(args: &[&str]) -> (i32, String, String) {
 }
 
 #[test]
+fn check_names_a_few_nodes_and_counts_the_rest() {
+    let g = graph("formation_n.toml");
+    let (code, out, err) = check(&[&g, "--set", "vars.n=64"]);
+    assert_eq!(code, 0, "{err}");
+    assert!(
+        out.contains("ok (68 nodes: coord, errors, master, net, vehicle1,"),
+        "{out}"
+    );
+    assert!(out.contains("vehicle8, ... and 56 more"), "{out}");
+    assert!(!out.contains("vehicle9"), "{out}");
+    let (code, out, err) = check(&[&graph("mrrc_manipulator.toml")]);
+    assert_eq!(code, 0, "{err}");
+    assert!(out.contains("ok (4 nodes: "), "{out}");
+    assert!(!out.contains("more"), "{out}");
+}
+
+#[test]
 fn check_expand_prints_64_agents_and_their_routes() {
     let g = graph("scale_helicopters.toml");
     let (code, out, err) = check(&["--expand", &g]);

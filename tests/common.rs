@@ -109,15 +109,37 @@ pub fn late_samples(s: &Value) -> u64 {
         .map_or(0, |r| r.iter().filter_map(|x| x["late"].as_u64()).sum())
 }
 
+/// The largest share of its ticks any node started more than a period
+/// late (`timing.nodes.<node>.overruns / ticks`): the verdict calls a run
+/// degraded above 1 %.
+pub fn missed_deadline_share(s: &Value) -> f64 {
+    s["timing"]["nodes"].as_object().map_or(0.0, |nodes| {
+        nodes
+            .values()
+            .filter_map(|n| {
+                let ticks = n["ticks"].as_u64().filter(|&t| t > 0)?;
+                Some(n["overruns"].as_u64().unwrap_or(0) as f64 / ticks as f64)
+            })
+            .fold(0.0, f64::max)
+    })
+}
+
 /// [`run_ok`], run once more (`--force`) if more than `max_late` samples
-/// came late: such a run measured the host, not the law or its processes
-/// (CI: 48 late waves moved the manipulator's q2(120 s) to 3.031; 181 late
-/// waves moved the teleoperator's force reflection error by 0.43 N).
+/// came late, or a node missed more than 1 % of its deadlines: such a run
+/// measured the host, not the law or its processes (CI: 48 late waves
+/// moved the manipulator's q2(120 s) to 3.031; 181 late waves moved the
+/// teleoperator's force reflection error by 0.43 N; a two-host run whose
+/// plant missed 9 % of its deadlines, with no sample late, was 0.0126 rad
+/// from `sim` at p99).
 pub fn run_ok_unless_stalled(graph: &str, dir: &Path, extra: &[&str], max_late: u64) -> Value {
     let mut s = run_ok(graph, dir, extra);
     let n = late_samples(&s);
-    if n > max_late {
-        eprintln!("{n} samples late for their tick (the host stalled); running again");
+    let missed = missed_deadline_share(&s);
+    if n > max_late || missed > 0.01 {
+        eprintln!(
+            "{n} samples late for their tick, {:.1} % of a node's deadlines missed (the host stalled); running again",
+            missed * 100.0
+        );
         let mut again = extra.to_vec();
         if !again.contains(&"--force") {
             again.push("--force");

@@ -339,15 +339,24 @@ fn main() -> ExitCode {
                 print!("{}", g.describe());
                 return 0;
             }
+            // the first names only: a 1024-agent graph's would fill pages
+            const SHOWN: usize = 12;
+            let mut names: Vec<&str> = g
+                .nodes
+                .iter()
+                .take(SHOWN)
+                .map(|n| n.name.as_str())
+                .collect();
+            let more = g.nodes.len().saturating_sub(SHOWN);
+            let tail = format!("... and {more} more (`--expand` lists them)");
+            if more > 0 {
+                names.push(&tail);
+            }
             println!(
                 "{}: ok ({} nodes: {})",
                 c.graph.display(),
                 g.nodes.len(),
-                g.nodes
-                    .iter()
-                    .map(|n| n.name.as_str())
-                    .collect::<Vec<_>>()
-                    .join(", ")
+                names.join(", ")
             );
             0
         }),
