@@ -40,9 +40,14 @@ const ONE_PHASE: &str = "vars.stagger=0";
 
 /// One run of formation_n.toml with N = `n`, and `sets` on top.
 fn run(mode: &str, n: usize, seconds: f64, sets: &[&str]) -> Value {
+    // one directory per variant: the sets' letters and digits name it
+    let variant: String = sets
+        .concat()
+        .chars()
+        .filter(char::is_ascii_alphanumeric)
+        .collect();
     let dir = std::env::temp_dir().join(format!(
-        "lagnet-scale-{mode}-{n}-{}-{}",
-        sets.len(),
+        "lagnet-scale-{mode}-{n}-{variant}-{}",
         std::process::id()
     ));
     let _ = std::fs::remove_dir_all(&dir);
