@@ -1462,7 +1462,7 @@ pub fn wave_lines(nodes: &[NodeSpec]) -> Vec<WaveLine> {
 /// The wave lines whose receiving end is `r`, in its inputs' order. A
 /// node that only asks about itself calls this, not [`wave_lines`]: with N
 /// receivers asking about the whole graph, building a graph's logics cost
-/// O(N^3) (N = 1024 vehicles took 20 minutes before the first step).
+/// O(N^3) (N = 1024 vehicles took 23 minutes before the first step).
 pub fn wave_lines_into(nodes: &[NodeSpec], r: &NodeSpec) -> Vec<WaveLine> {
     let mut out = Vec::new();
     let spec = r.kind.spec();

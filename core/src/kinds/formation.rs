@@ -436,18 +436,15 @@ impl NodeLogic for FormationLogic {
 /// the sampled loop's tolerance (`laws::formation::identity_4_21`), or why
 /// it was not checked. Coordinates past the first two count as heading.
 fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, String> {
-    let ctl = g
-        .node(m.role("controller"))
-        .and_then(|n| n.kind.get::<FormationSpec>())
+    let me = g.node(m.role("controller"));
+    let (me, ctl) = me
+        .and_then(|n| Some((n, n.kind.get::<FormationSpec>()?)))
         .ok_or_else(|| format!("{} is not a formation controller", m.role("controller")))?;
     let reference = src.series(m.role("reference"), "reference")?;
     let monitor = src.series(m.role("controller"), "monitor")?;
     let law = ctl.law(&g.nodes)?;
     let q_md_end = monitor.last_vector("q_md").unwrap_or_default();
     let tol = m.param("settle_tolerance");
-    let me = g
-        .node(m.role("controller"))
-        .ok_or_else(|| format!("no node {}", m.role("controller")))?;
     let state_keys = me.input_list("states");
     let coord = CoordinatorRecord {
         monitor: monitor.as_ref(),
@@ -557,7 +554,11 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
 
 /// Vector `name` of every row.
 fn vectors(s: &Series, name: &str) -> Vec<Vec<f64>> {
-    let cols = s.vector_cols(name);
+    columns_of(s, &s.vector_cols(name))
+}
+
+/// Columns `cols` of every row.
+fn columns_of(s: &Series, cols: &[usize]) -> Vec<Vec<f64>> {
     s.rows()
         .map(|r| cols.iter().map(|&c| r[c]).collect())
         .collect()
@@ -598,11 +599,7 @@ fn identity_along_run(
         .q_md_cols
         .get(i * n..(i + 1) * n)
         .ok_or("the monitor has no q_md for it")?;
-    let q_md: Vec<Vec<f64>> = coord
-        .monitor
-        .rows()
-        .map(|r| cols.iter().map(|&c| r[c]).collect())
-        .collect();
+    let q_md = columns_of(coord.monitor, cols);
     let qc = state.vector_cols("q");
     if qc.len() != n {
         return Err(format!("its state has {} coordinates, not {n}", qc.len()));
