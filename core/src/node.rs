@@ -36,6 +36,13 @@ pub trait NodeLogic: Send {
     /// is well-formed but unusable here (wrong body, wrong dimension); the
     /// shell drops and counts it.
     fn on_message(&mut self, now: f64, input: usize, env: &Envelope) -> Result<(), String>;
+    /// [`NodeLogic::on_message`] with the envelope handed over: the shell
+    /// calls this when no one else reads the message after this node, so a
+    /// logic that keeps what arrives (a channel queues it) takes it without
+    /// a copy. Default: lend it to `on_message`.
+    fn on_message_owned(&mut self, now: f64, input: usize, env: Envelope) -> Result<(), String> {
+        self.on_message(now, input, &env)
+    }
     /// Does the logic take the messages of input `input` as their bytes
     /// ([`NodeLogic::on_bytes`]) rather than decoded? Asked once, by the
     /// process shell of an event-driven node, before the first message; a
@@ -73,9 +80,14 @@ pub trait NodeLogic: Send {
     fn max_lead(&self) -> f64 {
         f64::INFINITY
     }
-    /// Ground-truth records accumulated since the last call (channels).
+    /// Move the ground-truth records accumulated since the last call
+    /// (channels) to the end of `out`. Default: none.
+    fn take_records_into(&mut self, _out: &mut Vec<PacketRecord>) {}
+    /// [`NodeLogic::take_records_into`] into a new vector.
     fn take_records(&mut self) -> Vec<PacketRecord> {
-        Vec::new()
+        let mut out = Vec::new();
+        self.take_records_into(&mut out);
+        out
     }
     /// The run is over: account for what is still queued.
     fn finish(&mut self) {}
@@ -109,7 +121,7 @@ pub fn decode_for<L: NodeLogic + ?Sized>(
     bytes: &[u8],
 ) -> Result<(), String> {
     let env = Envelope::decode(bytes).map_err(|e| e.to_string())?;
-    logic.on_message(now, input, &env)
+    logic.on_message_owned(now, input, env)
 }
 
 /// How far ahead of its due time an event-driven node (a channel)

@@ -118,6 +118,9 @@ pub struct Simulator {
     pub messages: u64,
     /// Nodes that ran or received during the current event.
     touched: Vec<usize>,
+    /// Scratch for the records a node hands over (kept: no allocation per
+    /// event).
+    records: Vec<crate::node::PacketRecord>,
 }
 
 impl Simulator {
@@ -168,6 +171,7 @@ impl Simulator {
             order: 0,
             messages: 0,
             touched: Vec::new(),
+            records: Vec::new(),
         };
         for i in 0..s.nodes.len() {
             if let Some(l) = s.nodes[i].logic.timing() {
@@ -308,18 +312,16 @@ impl Simulator {
 
     fn flush_node_records(&mut self, i: usize, sink: &mut dyn SimSink) {
         let n = &mut self.nodes[i];
-        let recs = n.logic.take_records();
-        if !recs.is_empty() {
-            sink.packets(&n.name, &recs);
+        n.logic.take_records_into(&mut self.records);
+        if !self.records.is_empty() {
+            sink.packets(&n.name, &self.records);
+            self.records.clear();
         }
     }
 
     fn flush_records(&mut self, sink: &mut dyn SimSink) {
-        for n in &mut self.nodes {
-            let recs = n.logic.take_records();
-            if !recs.is_empty() {
-                sink.packets(&n.name, &recs);
-            }
+        for i in 0..self.nodes.len() {
+            self.flush_node_records(i, sink);
         }
     }
 
@@ -379,14 +381,26 @@ impl Simulator {
             sink.published_slot(n.slot + port, &n.name, pname, key, now, &env);
         }
         self.messages += 1;
-        for k in 0..self.nodes[i].readers[port].len() {
+        let due = env.due;
+        let n_readers = self.nodes[i].readers[port].len();
+        // the last reader is handed the envelope itself (a channel queues
+        // it without a copy); the ones before it are lent it
+        let mut env = Some(env);
+        for k in 0..n_readers {
             let (j, input) = self.nodes[i].readers[port][k];
             if !self.touched.contains(&j) {
                 self.touched.push(j);
             }
             let before = self.nodes[j].logic.next_due();
-            match self.nodes[j].logic.on_message(now, input, &env) {
-                Ok(()) => self.nodes[j].live[input].arrived(env.due),
+            let got = if k + 1 == n_readers {
+                let env = env.take().expect("handed over once, to the last reader");
+                self.nodes[j].logic.on_message_owned(now, input, env)
+            } else {
+                let env = env.as_ref().expect("kept until the last reader");
+                self.nodes[j].logic.on_message(now, input, env)
+            };
+            match got {
+                Ok(()) => self.nodes[j].live[input].arrived(due),
                 Err(why) => {
                     let port = self.nodes[j].inputs[input].clone();
                     sink.refused(&self.nodes[j].name.clone(), &port, &why);

@@ -931,8 +931,9 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 pending.sort_by(|a, b| a.1.due.total_cmp(&b.1.due));
                 for (i, env) in pending.drain(..) {
                     if env.due <= t {
-                        match logic.on_message(t, i, &env) {
-                            Ok(()) => ins[i].live.arrived(env.due),
+                        let due = env.due;
+                        match logic.on_message_owned(t, i, env) {
+                            Ok(()) => ins[i].live.arrived(due),
                             Err(why) => ins[i].refused(&why),
                         }
                     } else {

@@ -3,6 +3,46 @@
 use super::{acceleration, acceleration_into, energy, AccelWork, LagrangianModel};
 use nalgebra::DVector;
 
+// The RK4 stage arithmetic on plain slices, element by element, with the
+// operations and their order of nalgebra's `copy_from` + `axpy(c, z, 1.0)`
+// (which computes c·z·1 + 1·y): the same numbers, without its generic
+// loops, which cost more than the arithmetic at n = 2. Shared by the
+// plants' and the MRRC reference model's integrators.
+
+/// y = x + c·z.
+pub(crate) fn x_plus_cz(y: &mut DVector<f64>, x: &DVector<f64>, c: f64, z: &DVector<f64>) {
+    let (y, x, z) = (y.as_mut_slice(), x.as_slice(), z.as_slice());
+    assert!(x.len() == y.len() && z.len() == y.len());
+    for i in 0..y.len() {
+        y[i] = c * z[i] + x[i];
+    }
+}
+
+/// y += c·z.
+pub(crate) fn add_cz(y: &mut DVector<f64>, c: f64, z: &DVector<f64>) {
+    let (y, z) = (y.as_mut_slice(), z.as_slice());
+    assert!(z.len() == y.len());
+    for i in 0..y.len() {
+        y[i] += c * z[i];
+    }
+}
+
+/// s = a + 2b + 2c + d, summed left to right.
+pub(crate) fn rk4_sum(
+    s: &mut DVector<f64>,
+    a: &DVector<f64>,
+    b: &DVector<f64>,
+    c: &DVector<f64>,
+    d: &DVector<f64>,
+) {
+    let s = s.as_mut_slice();
+    let (a, b, c, d) = (a.as_slice(), b.as_slice(), c.as_slice(), d.as_slice());
+    assert!(a.len() == s.len() && b.len() == s.len() && c.len() == s.len() && d.len() == s.len());
+    for i in 0..s.len() {
+        s[i] = (2.0 * c[i] + (2.0 * b[i] + a[i])) + d[i];
+    }
+}
+
 /// Generalized position and velocity.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlantState {
@@ -103,31 +143,19 @@ impl Rk4Plant {
             let [q2, v2, q3, v3, q4, v4, sum] = &mut *stages;
             let [a1, a2, a3, a4] = &mut *slopes;
             f(q, qd, a1);
-            q2.copy_from(q);
-            q2.axpy(h / 2.0, qd, 1.0);
-            v2.copy_from(qd);
-            v2.axpy(h / 2.0, a1, 1.0);
+            x_plus_cz(q2, q, h / 2.0, qd);
+            x_plus_cz(v2, qd, h / 2.0, a1);
             f(q2, v2, a2);
-            q3.copy_from(q);
-            q3.axpy(h / 2.0, v2, 1.0);
-            v3.copy_from(qd);
-            v3.axpy(h / 2.0, a2, 1.0);
+            x_plus_cz(q3, q, h / 2.0, v2);
+            x_plus_cz(v3, qd, h / 2.0, a2);
             f(q3, v3, a3);
-            q4.copy_from(q);
-            q4.axpy(h, v3, 1.0);
-            v4.copy_from(qd);
-            v4.axpy(h, a3, 1.0);
+            x_plus_cz(q4, q, h, v3);
+            x_plus_cz(v4, qd, h, a3);
             f(q4, v4, a4);
-            sum.copy_from(qd);
-            sum.axpy(2.0, v2, 1.0);
-            sum.axpy(2.0, v3, 1.0);
-            *sum += &*v4;
-            q.axpy(h / 6.0, sum, 1.0);
-            sum.copy_from(a1);
-            sum.axpy(2.0, a2, 1.0);
-            sum.axpy(2.0, a3, 1.0);
-            *sum += &*a4;
-            qd.axpy(h / 6.0, sum, 1.0);
+            rk4_sum(sum, qd, v2, v3, v4);
+            add_cz(q, h / 6.0, sum);
+            rk4_sum(sum, a1, a2, a3, a4);
+            add_cz(qd, h / 6.0, sum);
         }
     }
 

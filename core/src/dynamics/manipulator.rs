@@ -176,7 +176,7 @@ impl LagrangianModel for TwoLinkArm {
         out[1] = qd[1] * self.rho;
     }
     fn gravity_into(&self, _q: &DVector<f64>, out: &mut DVector<f64>) {
-        out.fill(0.0);
+        out.as_mut_slice().fill(0.0);
     }
 }
 

@@ -4,7 +4,7 @@
 
 mod environment;
 mod helicopter;
-mod integrator;
+pub(crate) mod integrator;
 mod manipulator;
 mod omni;
 
@@ -106,20 +106,35 @@ pub fn acceleration_into(
     out: &mut DVector<f64>,
 ) {
     let n = q.len();
-    // rhs = τ + f - C q̇ - ∂F/∂q̇ - g, left to right
-    out.copy_from(tau);
-    *out += f;
+    // rhs = τ + f - C q̇ - ∂F/∂q̇ - g, left to right, element by element on
+    // slices (the same operations in the same order as the vector
+    // expression; nalgebra's generic loops cost more than the arithmetic
+    // at n = 2)
+    assert!(tau.len() == n && f.len() == n && out.len() == n && ws.v.len() == n);
+    {
+        let (o, t, fe) = (out.as_mut_slice(), tau.as_slice(), f.as_slice());
+        for i in 0..n {
+            o[i] = t[i] + fe[i];
+        }
+    }
     model.coriolis_qd_into(q, qd, &mut ws.v);
-    *out -= &ws.v;
+    sub_assign(out.as_mut_slice(), ws.v.as_slice());
     model.dissipation_into(qd, &mut ws.v);
-    *out -= &ws.v;
+    sub_assign(out.as_mut_slice(), ws.v.as_slice());
     model.gravity_into(q, &mut ws.v);
-    *out -= &ws.v;
+    sub_assign(out.as_mut_slice(), ws.v.as_slice());
     if ws.m.shape() != (n, n) {
         ws.m = DMatrix::zeros(n, n);
     }
     model.inertia_into(q, &mut ws.m);
     solve_inertia(model, q, &mut ws.m, out);
+}
+
+/// `a -= b` element by element.
+fn sub_assign(a: &mut [f64], b: &[f64]) {
+    for (x, y) in a.iter_mut().zip(b) {
+        *x -= y;
+    }
 }
 
 /// Solve M x = rhs in place (`rhs` becomes x), M being the model's inertia

@@ -451,8 +451,8 @@ struct Route {
     reordered: u64,
     clamped: u64,
     in_flight_at_end: u64,
-    realized: Vec<f64>,
-    nominal: Vec<f64>,
+    realized: MeanStd,
+    nominal: MeanStd,
 }
 
 impl Route {
@@ -562,8 +562,8 @@ impl ChannelLogic {
                 reordered: 0,
                 clamped: 0,
                 in_flight_at_end: 0,
-                realized: Vec::new(),
-                nominal: Vec::new(),
+                realized: MeanStd::default(),
+                nominal: MeanStd::default(),
             })
             .collect();
         let has_energy = routes.iter().any(|r| r.energy.is_some());
@@ -771,6 +771,10 @@ impl NodeLogic for ChannelLogic {
         self.fan_out(input, Packet::Env(env.clone()))
     }
 
+    fn on_message_owned(&mut self, _now: f64, input: usize, env: Envelope) -> Result<(), String> {
+        self.fan_out(input, Packet::Env(env))
+    }
+
     /// Bytes, when no route from the input reads the body: no payload
     /// impairment (quantization, noise) and no energy accounting. Those
     /// routes then forward what arrived with only `due` and `hops`
@@ -852,10 +856,10 @@ impl NodeLogic for ChannelLogic {
         }
     }
 
-    fn take_records(&mut self) -> Vec<PacketRecord> {
-        // the next batch is about as large: no regrowing it record by record
-        let room = self.records.capacity();
-        std::mem::replace(&mut self.records, Vec::with_capacity(room))
+    fn take_records_into(&mut self, out: &mut Vec<PacketRecord>) {
+        // moved, not swapped: both vectors keep their capacity, so a
+        // steady stream of records allocates nothing
+        out.append(&mut self.records);
     }
 
     fn finish(&mut self) {
@@ -881,8 +885,8 @@ impl NodeLogic for ChannelLogic {
             .routes
             .iter()
             .map(|r| {
-                let (rm, rs) = mean_std(&r.realized);
-                let (nm, ns) = mean_std(&r.nominal);
+                let (rm, rs) = r.realized.get();
+                let (nm, ns) = r.nominal.get();
                 let sigma = r.imp.jitter.map(|j| j.sigma).unwrap_or(0.0);
                 json!({
                     "from": r.from, "to": r.to,
@@ -902,18 +906,44 @@ impl NodeLogic for ChannelLogic {
     }
 }
 
-fn mean_std(v: &[f64]) -> (f64, f64) {
-    if v.is_empty() {
-        return (f64::NAN, f64::NAN);
+/// Mean and sample standard deviation of a stream of delays, without
+/// keeping the stream (a list of every message's delay grew by doubling
+/// and was a tenth of the simulator's page faults). The sums are taken
+/// about the first value, so a nearly constant delay (the common case)
+/// loses no digits to cancellation: Σ(x - x₀) and Σ(x - x₀)².
+#[derive(Debug, Default, Clone, Copy)]
+struct MeanStd {
+    n: u64,
+    x0: f64,
+    s1: f64,
+    s2: f64,
+}
+
+impl MeanStd {
+    fn push(&mut self, x: f64) {
+        if self.n == 0 {
+            self.x0 = x;
+        }
+        let d = x - self.x0;
+        self.n += 1;
+        self.s1 += d;
+        self.s2 += d * d;
     }
-    let n = v.len() as f64;
-    let m = v.iter().sum::<f64>() / n;
-    let var = if v.len() > 1 {
-        v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0)
-    } else {
-        0.0
-    };
-    (m, var.sqrt())
+
+    /// (mean, sample standard deviation); NaN for no value, std 0 for one.
+    fn get(&self) -> (f64, f64) {
+        if self.n == 0 {
+            return (f64::NAN, f64::NAN);
+        }
+        let n = self.n as f64;
+        let m = self.s1 / n;
+        let var = if self.n > 1 {
+            ((self.s2 - self.s1 * m) / (n - 1.0)).max(0.0)
+        } else {
+            0.0
+        };
+        (self.x0 + m, var.sqrt())
+    }
 }
 
 #[cfg(test)]
@@ -1427,5 +1457,41 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("cannot read d.csv"), "{e}");
+    }
+
+    /// The streaming delay statistics against the two-pass mean and
+    /// sample standard deviation they replaced: a constant delay with
+    /// rounding noise, a spread one far from zero, one value, none.
+    #[test]
+    fn streaming_delay_statistics_match_two_passes() {
+        fn two_pass(v: &[f64]) -> (f64, f64) {
+            let n = v.len() as f64;
+            let m = v.iter().sum::<f64>() / n;
+            let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0);
+            (m, var.sqrt())
+        }
+        let mut state = 12345u64;
+        let mut u = move || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let constant: Vec<f64> = (0..50_000)
+            .map(|k| (k as f64 * 0.005 + 0.5) - k as f64 * 0.005)
+            .collect();
+        let spread: Vec<f64> = (0..50_000).map(|_| 1e3 + 0.2 * u()).collect();
+        for v in [constant, spread] {
+            let mut s = super::MeanStd::default();
+            v.iter().for_each(|&x| s.push(x));
+            let ((m, sd), (m2, sd2)) = (s.get(), two_pass(&v));
+            assert!((m - m2).abs() <= 1e-12 * m2.abs(), "{m} {m2}");
+            assert!((sd - sd2).abs() <= 1e-9 * sd2 + 1e-15, "{sd} {sd2}");
+        }
+        let mut one = super::MeanStd::default();
+        one.push(0.25);
+        assert_eq!(one.get(), (0.25, 0.0));
+        let none = super::MeanStd::default().get();
+        assert!(none.0.is_nan() && none.1.is_nan());
     }
 }

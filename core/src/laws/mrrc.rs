@@ -7,6 +7,7 @@
 //! without knowing T1 or T2 (Section 3.6). The full-state tracking
 //! compensator (3.27)-(3.30) then modifies v_m.
 
+use crate::dynamics::integrator::{add_cz, rk4_sum, x_plus_cz};
 use crate::laws::scattering as wave;
 use nalgebra::DVector;
 
@@ -318,14 +319,23 @@ impl Mrrc {
         v_m: &DVector<f64>,
         out: &mut [DVector<f64>; 3],
     ) {
-        let (q_m, qd_m, q_md) = (&x[0], &x[1], &x[2]);
+        let (q_m, qd_m, q_md) = (x[0].as_slice(), x[1].as_slice(), x[2].as_slice());
+        let (q_d, v_m) = (q_d.as_slice(), v_m.as_slice());
+        let (k_m, a_m, k_d) = (&self.p.k_m[..], &self.p.a_m[..], &self.p.k_d[..]);
         let b = self.p.b;
-        for i in 0..self.dof() {
+        let n = self.dof();
+        let [o0, o1, o2] = out;
+        let (o0, o1, o2) = (o0.as_mut_slice(), o1.as_mut_slice(), o2.as_mut_slice());
+        // one length check up front instead of one per index
+        for l in [q_m, qd_m, q_md, q_d, v_m, k_m, a_m, k_d, &*o0, &*o1, &*o2].map(<[f64]>::len) {
+            assert_eq!(l, n);
+        }
+        for i in 0..n {
             // τ_m,i as `tau_m` computes it
-            let tau = wave::controller_tau(b, qd_m[i], v_m[i], self.p.k_m[i] * (q_m[i] - q_md[i]));
-            out[0][i] = qd_m[i];
-            out[1][i] = self.p.a_m[i] * qd_m[i] - tau + self.p.k_d[i] * (q_d[i] - q_m[i]);
-            out[2][i] = wave::controller_qd_md(b, tau, v_m[i]);
+            let tau = wave::controller_tau(b, qd_m[i], v_m[i], k_m[i] * (q_m[i] - q_md[i]));
+            o0[i] = qd_m[i];
+            o1[i] = a_m[i] * qd_m[i] - tau + k_d[i] * (q_d[i] - q_m[i]);
+            o2[i] = wave::controller_qd_md(b, tau, v_m[i]);
         }
     }
 
@@ -347,8 +357,7 @@ impl Mrrc {
         let add =
             |out: &mut [DVector<f64>; 3], x: &[DVector<f64>; 3], k: &[DVector<f64>; 3], s: f64| {
                 for j in 0..3 {
-                    out[j].copy_from(&x[j]);
-                    out[j].axpy(s, &k[j], 1.0);
+                    x_plus_cz(&mut out[j], &x[j], s, &k[j]);
                 }
             };
         for _ in 0..self.substeps.max(1) {
@@ -362,11 +371,8 @@ impl Mrrc {
             self.deriv_into(stage, q_d, v_m, k4);
             for j in 0..3 {
                 // x += (k1 + 2 k2 + 2 k3 + k4) h/6
-                sum.copy_from(&k1[j]);
-                sum.axpy(2.0, &k2[j], 1.0);
-                sum.axpy(2.0, &k3[j], 1.0);
-                *sum += &k4[j];
-                x[j].axpy(h / 6.0, &*sum, 1.0);
+                rk4_sum(sum, &k1[j], &k2[j], &k3[j], &k4[j]);
+                add_cz(&mut x[j], h / 6.0, sum);
             }
         }
         self.q_m.copy_from(&x[0]);

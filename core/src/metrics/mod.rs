@@ -91,21 +91,17 @@ impl SeriesStore {
 
     fn append(&mut self, i: usize, t: f64, env: &Envelope) {
         let s = &mut self.series[i];
+        let fields = env.body.fields();
         // keep the series rectangular, as the CSV recorder does
-        let width: usize = BASE_COLUMNS.len()
-            + env
-                .body
-                .fields()
-                .iter()
-                .map(|(_, v)| v.len())
-                .sum::<usize>();
+        let width: usize = BASE_COLUMNS.len() + fields.iter().map(|(_, v)| v.len()).sum::<usize>();
         if width != s.columns.len() {
             self.skipped += 1;
             return;
         }
+        s.data.reserve(width);
         s.data
             .extend_from_slice(&[t, env.seq as f64, env.stamp, env.due]);
-        for (_, v) in env.body.fields() {
+        for (_, v) in fields.iter() {
             s.data.extend_from_slice(v);
         }
     }
