@@ -1,7 +1,7 @@
 //! Planar two-link arms: the manipulator of Section 3.4 (Fig. 3.3) and the
 //! teleoperation robots of Section 5.5.2 (5.23).
 
-use super::{LagrangianModel, ModelEntry, Param, Range};
+use super::{AccelWork, LagrangianModel, ModelEntry, Param, Range};
 use nalgebra::{DMatrix, DVector};
 
 /// Registry line of the Section 3.4 manipulator: ρ is its only parameter.
@@ -100,10 +100,23 @@ pub struct TwoLink {
 }
 
 impl TwoLink {
+    /// M11 and M12 = M21 from cos q2.
+    fn inertia_entries(&self, cos_q2: f64) -> (f64, f64) {
+        (self.a1 + 2.0 * self.c1 * cos_q2, self.a2 + self.c2 * cos_q2)
+    }
+
+    /// C(q, q̇) q̇ from sin q2, its entries (those of [`TwoLink::coriolis`])
+    /// times q̇ term by term.
+    fn coriolis_qd(&self, sin_q2: f64, d1: f64, d2: f64) -> [f64; 2] {
+        let s = sin_q2;
+        let c00 = -self.c1 * s * d2;
+        let c01 = -(self.c1 * d1 + self.c2 * d2) * s;
+        let c10 = self.c1 * s * d1;
+        [c00 * d1 + c01 * d2, c10 * d1 + 0.0 * d2]
+    }
+
     pub fn inertia(&self, q: &DVector<f64>) -> DMatrix<f64> {
-        let c = q[1].cos();
-        let m1 = self.a1 + 2.0 * self.c1 * c;
-        let m2 = self.a2 + self.c2 * c;
+        let (m1, m2) = self.inertia_entries(q[1].cos());
         DMatrix::from_row_slice(2, 2, &[m1, m2, m2, self.a3])
     }
 
@@ -151,25 +164,16 @@ impl LagrangianModel for TwoLinkArm {
         self.rho
     }
     fn inertia_into(&self, q: &DVector<f64>, m: &mut DMatrix<f64>) {
-        let l = &self.links;
-        let c = q[1].cos();
-        let m1 = l.a1 + 2.0 * l.c1 * c;
-        let m2 = l.a2 + l.c2 * c;
+        let (m1, m2) = self.links.inertia_entries(q[1].cos());
         m[(0, 0)] = m1;
         m[(0, 1)] = m2;
         m[(1, 0)] = m2;
-        m[(1, 1)] = l.a3;
+        m[(1, 1)] = self.links.a3;
     }
     fn coriolis_qd_into(&self, q: &DVector<f64>, qd: &DVector<f64>, out: &mut DVector<f64>) {
-        // the entries of `TwoLink::coriolis`, times q̇ term by term
-        let l = &self.links;
-        let s = q[1].sin();
-        let (d1, d2) = (qd[0], qd[1]);
-        let c00 = -l.c1 * s * d2;
-        let c01 = -(l.c1 * d1 + l.c2 * d2) * s;
-        let c10 = l.c1 * s * d1;
-        out[0] = c00 * d1 + c01 * d2;
-        out[1] = c10 * d1 + 0.0 * d2;
+        let [c0, c1] = self.links.coriolis_qd(q[1].sin(), qd[0], qd[1]);
+        out[0] = c0;
+        out[1] = c1;
     }
     fn dissipation_into(&self, qd: &DVector<f64>, out: &mut DVector<f64>) {
         out[0] = qd[0] * self.rho;
@@ -177,6 +181,34 @@ impl LagrangianModel for TwoLinkArm {
     }
     fn gravity_into(&self, _q: &DVector<f64>, out: &mut DVector<f64>) {
         out.as_mut_slice().fill(0.0);
+    }
+    /// The terms of the `_into` methods above with q2's sine and cosine
+    /// taken once, and rhs = ((τ + f - C q̇) - ρ q̇) - 0 in their order.
+    fn accel_terms_into(
+        &self,
+        q: &DVector<f64>,
+        qd: &DVector<f64>,
+        tau: &DVector<f64>,
+        f: &DVector<f64>,
+        ws: &mut AccelWork,
+        out: &mut DVector<f64>,
+    ) {
+        let (q, qd, tau, f) = (q.as_slice(), qd.as_slice(), tau.as_slice(), f.as_slice());
+        assert!(q.len() == 2 && qd.len() == 2 && tau.len() == 2 && f.len() == 2 && out.len() == 2);
+        let (s, c) = (q[1].sin(), q[1].cos());
+        let cq = self.links.coriolis_qd(s, qd[0], qd[1]);
+        let o = out.as_mut_slice();
+        for i in 0..2 {
+            // g = 0: subtracting it changes no bit, and is kept for the order
+            o[i] = tau[i] + f[i] - cq[i] - qd[i] * self.rho - 0.0;
+        }
+        ws.size_inertia(2);
+        let (m1, m2) = self.links.inertia_entries(c);
+        let m = ws.m.as_mut_slice(); // column-major
+        m[0] = m1;
+        m[1] = m2;
+        m[2] = m2;
+        m[3] = self.links.a3;
     }
 }
 

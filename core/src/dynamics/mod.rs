@@ -76,6 +76,40 @@ pub trait LagrangianModel: Send + Sync + std::fmt::Debug {
     fn gravity_into(&self, q: &DVector<f64>, out: &mut DVector<f64>) {
         out.copy_from(&self.gravity(q));
     }
+    /// All [`acceleration_into`] asks of the model at (q, q̇), in one call:
+    /// M(q) into `ws.m` and rhs = τ + f - C q̇ - ∂F/∂q̇ - g into `out`,
+    /// summed left to right. Default: the `_into` methods one by one. A
+    /// model overrides it to share work between the terms (one sine and
+    /// one cosine of q2 for the two-link arms) with the same arithmetic.
+    fn accel_terms_into(
+        &self,
+        q: &DVector<f64>,
+        qd: &DVector<f64>,
+        tau: &DVector<f64>,
+        f: &DVector<f64>,
+        ws: &mut AccelWork,
+        out: &mut DVector<f64>,
+    ) {
+        let n = q.len();
+        // element by element on slices: the operations, in the order, of
+        // the vector expression; nalgebra's generic loops cost more than
+        // the arithmetic at n = 2
+        assert!(tau.len() == n && f.len() == n && out.len() == n && ws.v.len() == n);
+        {
+            let (o, t, fe) = (out.as_mut_slice(), tau.as_slice(), f.as_slice());
+            for i in 0..n {
+                o[i] = t[i] + fe[i];
+            }
+        }
+        self.coriolis_qd_into(q, qd, &mut ws.v);
+        sub_assign(out.as_mut_slice(), ws.v.as_slice());
+        self.dissipation_into(qd, &mut ws.v);
+        sub_assign(out.as_mut_slice(), ws.v.as_slice());
+        self.gravity_into(q, &mut ws.v);
+        sub_assign(out.as_mut_slice(), ws.v.as_slice());
+        ws.size_inertia(n);
+        self.inertia_into(q, &mut ws.m);
+    }
 }
 
 /// Buffers [`acceleration_into`] reuses from call to call.
@@ -92,6 +126,13 @@ impl AccelWork {
             v: DVector::zeros(n),
         }
     }
+
+    /// `m` as an n x n matrix (reallocated only if its shape differs).
+    fn size_inertia(&mut self, n: usize) {
+        if self.m.shape() != (n, n) {
+            self.m = DMatrix::zeros(n, n);
+        }
+    }
 }
 
 /// [`acceleration`] into `out`, with the same arithmetic, allocating
@@ -105,28 +146,8 @@ pub fn acceleration_into(
     ws: &mut AccelWork,
     out: &mut DVector<f64>,
 ) {
-    let n = q.len();
-    // rhs = τ + f - C q̇ - ∂F/∂q̇ - g, left to right, element by element on
-    // slices (the same operations in the same order as the vector
-    // expression; nalgebra's generic loops cost more than the arithmetic
-    // at n = 2)
-    assert!(tau.len() == n && f.len() == n && out.len() == n && ws.v.len() == n);
-    {
-        let (o, t, fe) = (out.as_mut_slice(), tau.as_slice(), f.as_slice());
-        for i in 0..n {
-            o[i] = t[i] + fe[i];
-        }
-    }
-    model.coriolis_qd_into(q, qd, &mut ws.v);
-    sub_assign(out.as_mut_slice(), ws.v.as_slice());
-    model.dissipation_into(qd, &mut ws.v);
-    sub_assign(out.as_mut_slice(), ws.v.as_slice());
-    model.gravity_into(q, &mut ws.v);
-    sub_assign(out.as_mut_slice(), ws.v.as_slice());
-    if ws.m.shape() != (n, n) {
-        ws.m = DMatrix::zeros(n, n);
-    }
-    model.inertia_into(q, &mut ws.m);
+    // rhs = τ + f - C q̇ - ∂F/∂q̇ - g and M(q), then M⁻¹ rhs
+    model.accel_terms_into(q, qd, tau, f, ws, out);
     solve_inertia(model, q, &mut ws.m, out);
 }
 

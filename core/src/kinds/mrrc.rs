@@ -285,7 +285,10 @@ impl NodeLogic for MrrcLogic {
         let h = self.timing.period;
         let tick = self.line.tick(now, h, self.v.as_mut_slice());
         let plant = if tick.some { self.plant.as_ref() } else { None };
-        let q_d_now = self.q_d.clone().unwrap_or_else(|| self.ctl.q_m.clone());
+        let q_d_now = match &self.q_d {
+            Some(q_d) => std::borrow::Cow::Borrowed(q_d),
+            None => std::borrow::Cow::Owned(self.ctl.q_m.clone()),
+        };
         let o = self.ctl.step_with_wave(&q_d_now, plant, self.v.clone(), h);
         let sq: f64 = o.w_m.iter().map(|x| x * x).sum();
         out.push(Emit::Body {

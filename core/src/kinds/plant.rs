@@ -316,11 +316,10 @@ impl NodeLogic for PlantLogic {
             0.0
         };
         // the force sensor reads the environment's reaction at the sample time
-        let f = self
-            .wall
-            .as_ref()
-            .map(|w| w.force(&s.q, &s.qd))
-            .unwrap_or_else(|| DVector::zeros(n));
+        let f = match &self.wall {
+            Some(w) => w.force(&s.q, &s.qd).data.into(),
+            None => vec![0.0; n],
+        };
         out.push(Emit::Body {
             port: 0,
             body: Body::State {
@@ -328,16 +327,16 @@ impl NodeLogic for PlantLogic {
                 qd: s.qd.as_slice().to_vec(),
                 w: self.w.as_slice().to_vec(),
                 b: self.b.clone(),
-                f: f.as_slice().to_vec(),
+                f,
                 e,
                 line: line.unwrap_or_default(),
             },
         });
-        let tau = self.tau.clone();
+        let tau = &self.tau;
         // (4.30) as printed: wheel forces from the echoed q̂, felt through
         // B(q(t)) continuously within the step
         if let (Some((InputMap::Delayed, model)), Some(q_hat)) = (&self.map, &self.q_hat) {
-            let u_hat = model.input_map(q_hat).and_then(|b| b.lu().solve(&tau));
+            let u_hat = model.input_map(q_hat).and_then(|b| b.lu().solve(tau));
             if let Some(u_hat) = u_hat {
                 let zero = DVector::zeros(n);
                 let wall = self.wall.clone();
@@ -353,12 +352,12 @@ impl NodeLogic for PlantLogic {
                 return;
             }
         }
-        match self.wall.clone() {
+        match &self.wall {
             // the contact force acts continuously within the step
             Some(wall) => self
                 .plant
-                .step_with(&tau, self.timing.period, |q, qd| wall.force(q, qd)),
-            None => self.plant.step(&tau, self.timing.period),
+                .step_with(tau, self.timing.period, |q, qd| wall.force(q, qd)),
+            None => self.plant.step(tau, self.timing.period),
         }
     }
 }
