@@ -189,6 +189,7 @@ fn solve_inertia(
 /// stack up to n = 16). nalgebra's
 /// general factorization of a dynamic 2 x 2 matrix was the largest single
 /// cost of the simulator.
+#[inline]
 pub fn spd_solve_in_place(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
     debug_assert!(a.len() == n * n && b.len() == n);
     match n {
@@ -212,8 +213,14 @@ pub fn spd_solve_in_place(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
             b[1] = (m11 * b2 - m21 * b1) * inv;
             return true;
         }
-        _ => {}
+        _ => cholesky_solve_in_place(a, n, b),
     }
+}
+
+/// [`spd_solve_in_place`] for n > 2, kept out of line so that the closed
+/// forms inline into the integrator's inner loop.
+#[inline(never)]
+fn cholesky_solve_in_place(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
     let at = |i: usize, j: usize| j * n + i;
     // L's reciprocal diagonal: on the stack for the models' sizes
     let (mut stack, mut heap) = ([0.0; 16], Vec::new());
