@@ -1,6 +1,6 @@
 //! Fixed-step RK4 integration of a Lagrangian model under a held input.
 
-use super::{acceleration, acceleration_into, energy, AccelWork, LagrangianModel};
+use super::{acceleration_into, energy, AccelWork, LagrangianModel};
 use nalgebra::DVector;
 
 // The RK4 stage arithmetic on plain slices, element by element, with the
@@ -135,7 +135,7 @@ impl Rk4Plant {
         } = &mut self.work;
         let zero = &*zero;
         let mut f = |q: &DVector<f64>, qd: &DVector<f64>, out: &mut DVector<f64>| match env {
-            Some(e) => out.copy_from(&acceleration(m, q, qd, tau, &e(q, qd))),
+            Some(e) => acceleration_into(m, q, qd, tau, &e(q, qd), accel, out),
             None => acceleration_into(m, q, qd, tau, zero, accel, out),
         };
         let PlantState { q, qd } = &mut self.state;

@@ -506,7 +506,12 @@ mod tests {
                 let q = DVector::from_fn(n, |_, _| rnd());
                 let qd = DVector::from_fn(n, |_, _| rnd());
                 let tau = DVector::from_fn(n, |_, _| rnd());
-                let f = DVector::zeros(n);
+                // free motion and an environment force (a wall's reaction)
+                let f = if rnd() > 0.0 {
+                    DVector::from_fn(n, |_, _| rnd())
+                } else {
+                    DVector::zeros(n)
+                };
                 acceleration_into(m.as_ref(), &q, &qd, &tau, &f, &mut ws, &mut out);
                 let a = acceleration(m.as_ref(), &q, &qd, &tau, &f);
                 for i in 0..n {
