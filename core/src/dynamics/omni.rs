@@ -13,7 +13,7 @@
 //! Decision (units): the print gives g = 9.81 "kg·m/s²"; it is the
 //! acceleration of gravity, 9.81 m/s².
 
-use super::{LagrangianModel, ModelEntry, Param, Range};
+use super::{AccelWork, LagrangianModel, ModelEntry, Param, Range};
 use nalgebra::{DMatrix, DVector};
 use std::collections::BTreeMap;
 
@@ -121,6 +121,39 @@ impl LagrangianModel for Omni3 {
     }
     fn input_map(&self, q: &DVector<f64>) -> Option<DMatrix<f64>> {
         Some(self.input_matrix(q[2]))
+    }
+    /// The terms of `inertia`, `coriolis`, `dissipation` (and g = 0)
+    /// written into the buffers without building a matrix or a vector per
+    /// call. C q̇ = [-c q̇2, c q̇1, 0] with c = k φ̇: the zero entries of C
+    /// add nothing to the product, so these are its values (up to the
+    /// sign of a zero).
+    fn accel_terms_into(
+        &self,
+        q: &DVector<f64>,
+        qd: &DVector<f64>,
+        tau: &DVector<f64>,
+        f: &DVector<f64>,
+        ws: &mut AccelWork,
+        out: &mut DVector<f64>,
+    ) {
+        let (qd, tau, f) = (qd.as_slice(), tau.as_slice(), f.as_slice());
+        assert!(q.len() == 3 && qd.len() == 3 && tau.len() == 3 && f.len() == 3 && out.len() == 3);
+        let k = self.k();
+        let c = k * qd[2];
+        let cq = [-c * qd[1], c * qd[0], 0.0];
+        let (f1, f2) = (self.m_p * self.g * self.mu1, self.m_p * self.g * self.mu2);
+        let diss = [f1 * qd[0], f1 * qd[1], f2 * qd[2]];
+        let o = out.as_mut_slice();
+        for i in 0..3 {
+            o[i] = tau[i] + f[i] - cq[i] - diss[i] - 0.0;
+        }
+        ws.size_inertia(3);
+        let j = self.i_p + 3.0 * self.i_r * self.l * self.l / (self.r * self.r);
+        let m = ws.m.as_mut_slice();
+        m.fill(0.0);
+        m[0] = self.m_p + k;
+        m[4] = self.m_p + k;
+        m[8] = j;
     }
 }
 
