@@ -220,7 +220,7 @@ pub fn wait_for<T>(what: &str, timeout: Duration, mut f: impl FnMut() -> Option<
 pub fn csv(path: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
     let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let s = lagnet::metrics::Series::parse_csv(&text).expect("csv");
-    (s.columns.clone(), s.to_rows())
+    (s.columns().to_vec(), s.to_rows())
 }
 
 /// The processes of a finished run: the four kinds of node, plus the

@@ -58,7 +58,7 @@ fn column(fig: &FigureSpec, data: &Series, key: &str, field: &str) -> Result<usi
         format!(
             "figure {}: topic {key} has no field {field} (fields: {})",
             fig.file,
-            data.columns.join(", ")
+            data.columns().join(", ")
         )
     })
 }

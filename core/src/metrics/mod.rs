@@ -147,7 +147,11 @@ pub const BASE_COLUMNS: [&str; 4] = ["t", "seq", "stamp", "due"];
 /// page faults its largest cost).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Series {
-    pub columns: Vec<String>,
+    columns: Vec<String>,
+    /// The columns of each vector `name` (`name[0]`, `name[1]`, ...),
+    /// found once: metrics ask for a vector per row, and looking its
+    /// columns up by formatted name every time was most of their cost.
+    vectors: BTreeMap<String, Vec<usize>>,
     data: Vec<f64>,
 }
 
@@ -155,7 +159,33 @@ impl Series {
     /// An empty series with room for `rows` rows.
     pub fn with_capacity(columns: Vec<String>, rows: usize) -> Series {
         let data = Vec::with_capacity(rows.saturating_mul(columns.len()).min(RESERVE_BUDGET));
-        Series { columns, data }
+        Series::of(columns, data)
+    }
+
+    fn of(columns: Vec<String>, data: Vec<f64>) -> Series {
+        let position = |name: &str| columns.iter().position(|c| c == name);
+        let mut vectors = BTreeMap::new();
+        for c in &columns {
+            if let Some((name, _)) = c.split_once('[') {
+                if !vectors.contains_key(name) {
+                    // name[0], name[1], ... up to the first one missing
+                    let cols: Vec<usize> = (0..)
+                        .map_while(|i| position(&format!("{name}[{i}]")))
+                        .collect();
+                    vectors.insert(name.to_string(), cols);
+                }
+            }
+        }
+        Series {
+            columns,
+            vectors,
+            data,
+        }
+    }
+
+    /// The column names, in order.
+    pub fn columns(&self) -> &[String] {
+        &self.columns
     }
 
     /// A series of the given rows; every row must have one value per column.
@@ -252,7 +282,7 @@ impl Series {
                 ));
             }
         }
-        Ok(Series { columns, data })
+        Ok(Series::of(columns, data))
     }
 
     /// The CSV text of the series (the format `lagnet run`'s nodes write),
@@ -281,9 +311,12 @@ impl Series {
 
     /// Indices of `name[0]`, `name[1]`, ...
     pub fn vector_cols(&self, name: &str) -> Vec<usize> {
-        (0..)
-            .map_while(|i| self.col(&format!("{name}[{i}]")))
-            .collect()
+        self.vector_cols_ref(name).to_vec()
+    }
+
+    /// [`Series::vector_cols`] without a copy.
+    pub fn vector_cols_ref(&self, name: &str) -> &[usize] {
+        self.vectors.get(name).map_or(&[], Vec::as_slice)
     }
 
     pub fn times(&self) -> Vec<f64> {
@@ -293,7 +326,7 @@ impl Series {
 
     /// Value of vector `name` in the last row.
     pub fn last_vector(&self, name: &str) -> Option<Vec<f64>> {
-        let cols = self.vector_cols(name);
+        let cols = self.vector_cols_ref(name);
         let row = self.last_row()?;
         (!cols.is_empty()).then(|| cols.iter().map(|&c| row[c]).collect())
     }
@@ -301,7 +334,7 @@ impl Series {
     /// Vector `name` of the last row with t ≤ `t`.
     pub fn vector_at(&self, name: &str, t: f64) -> Option<Vec<f64>> {
         let tc = self.col("t")?;
-        let cols = self.vector_cols(name);
+        let cols = self.vector_cols_ref(name);
         let i = self.partition_point(|r| r[tc] <= t);
         let row = self.get(i.checked_sub(1)?)?;
         Some(cols.iter().map(|&c| row[c]).collect())
@@ -370,7 +403,10 @@ mod tests {
         st.push("a", "torque", 0.5, &env(0, vec![9.0]));
         assert_eq!(st.skipped, 1);
         let s = st.get("c", "torque").unwrap();
-        assert_eq!(s.columns, ["t", "seq", "stamp", "due", "tau[0]", "tau[1]"]);
+        assert_eq!(
+            s.columns(),
+            ["t", "seq", "stamp", "due", "tau[0]", "tau[1]"]
+        );
         assert_eq!(s.len(), 3);
         assert_eq!(s.row(1), &[1.0, 1.0, 1.0, 1.0, 3.0, 4.0]);
         assert_eq!(s.last_row().unwrap()[5], 6.0);
@@ -378,7 +414,7 @@ mod tests {
         assert_eq!(s.partition_point(|r| r[0] < 1.5), 2);
         let names: Vec<(&str, &str)> = st.iter().map(|(n, p, _)| (n, p)).collect();
         assert_eq!(names, [("a", "torque"), ("c", "torque")]);
-        let back = Series::from_rows(s.columns.clone(), &s.to_rows()).unwrap();
+        let back = Series::from_rows(s.columns().to_vec(), &s.to_rows()).unwrap();
         assert_eq!(&back, s);
     }
 
