@@ -106,6 +106,22 @@ fn bare_config(listen: &str, connect: &[String]) -> zenoh::Config {
     c
 }
 
+/// A child that is killed and reaped when dropped (a panic included).
+struct KilledOnDrop(Child);
+
+impl KilledOnDrop {
+    fn stop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+impl Drop for KilledOnDrop {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
 /// The echo process, in host b's domain: lagnet echo in a reactor loop,
 /// bare echo in zenoh's callback, until killed.
 fn echo(spec: &str) {
@@ -288,12 +304,13 @@ fn main() {
         ("direct                ", 1000, true),
     ] {
         let run = format!("hbench{pid}w{window_us}{}", if direct { "d" } else { "" });
+        let _files = lagnet_transport::RunFilesGuard::new(&run);
         let graph_file = if direct { &resolved_direct } else { &resolved };
         let port = || format!("tcp/127.0.0.1:{}", free_port());
         let (ea, eb, e_echo, e_pinger) = (port(), port(), port(), port());
         // the echo first: in the direct set-up the home bridge waits for
         // its put of the state (it imports it for the taps)
-        let mut echo = Command::new(std::env::current_exe().unwrap())
+        let echo = Command::new(std::env::current_exe().unwrap())
             .env(
                 ECHO,
                 format!(
@@ -305,6 +322,9 @@ fn main() {
             .env(lagnet_transport::DOMAIN_ENV, "b")
             .spawn()
             .unwrap();
+        // it runs until killed: killed on the way out of this block too
+        // when an assertion below fails
+        let mut echo = KilledOnDrop(echo);
         let extra = if direct {
             vec![e_echo.clone(), e_pinger.clone()]
         } else {
@@ -400,8 +420,7 @@ fn main() {
         }
         })
         .unwrap();
-        let _ = echo.kill();
-        let _ = echo.wait();
+        echo.stop();
         for k in &mut kids {
             drop(k.stdin.take()); // EOF: the bridge stops
         }
@@ -409,7 +428,6 @@ fn main() {
             let _ = k.wait();
         }
         drop(bus);
-        let _ = lagnet_transport::cleanup_run(&run);
         let _ = <lagnet_transport_zenoh::ZBus as Transport>::cleanup(&run);
     }
     let _ = std::fs::remove_dir_all(&dir);

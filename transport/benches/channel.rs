@@ -365,6 +365,7 @@ fn floor_trial(window_us: u64, bundle: bool) -> f64 {
         std::process::id(),
         if bundle { "b" } else { "" }
     );
+    let _files = lagnet_transport::RunFilesGuard::new(&run);
     let bus = Bus::open(&run, "bench-sources").unwrap();
     let mut pubs: Vec<_> = (0..ROUTES)
         .map(|i| bus.publisher(&format!("m{i}/reference")).unwrap())
@@ -393,7 +394,6 @@ fn floor_trial(window_us: u64, bundle: bool) -> f64 {
     reap(&mut reader);
     drop(pubs);
     drop(bus);
-    let _ = lagnet_transport::cleanup_run(&run);
     line.clear();
     out.read_line(&mut line).unwrap();
     let f: Vec<f64> = line
@@ -473,6 +473,7 @@ fn reap(child: &mut std::process::Child) -> Used {
 /// pays more: [`floor_trial`]).
 fn transport_floor() -> f64 {
     let run = format!("benchfloor{}", std::process::id());
+    let _files = lagnet_transport::RunFilesGuard::new(&run);
     let bus = Bus::open(&run, "floor").unwrap();
     let mut p = bus.publisher("floor/reference").unwrap();
     let sub = bus.polled_subscriber("floor/reference").unwrap();
@@ -509,7 +510,6 @@ fn transport_floor() -> f64 {
     drop(p);
     drop(sub);
     drop(bus);
-    let _ = lagnet_transport::cleanup_run(&run);
     let us = ((c1.0 - c0.0) + (c1.1 - c0.1)) / (n * 16) as f64 * 1e6;
     println!(
         "transport floor: iceoryx2 send + receive of the same {}-byte envelope, one thread: {us:.2} us of CPU per message",
@@ -528,6 +528,7 @@ fn trial(
     floor: f64,
 ) {
     let run = format!("benchch{}{wake}", std::process::id());
+    let _files = lagnet_transport::RunFilesGuard::new(&run);
     let dir = std::env::temp_dir().join(format!("lagnet-bench-{run}"));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -696,6 +697,5 @@ fn trial(
         "  a bare timerfd wake-up costs {bare_cpu_per_wake:.1} us of CPU here: {:.2} us per message at the channel's wake-ups",
         bare_cpu_per_wake * used.wakes as f64 / delivered
     );
-    let _ = lagnet_transport::cleanup_run(&run);
     let _ = std::fs::remove_dir_all(&dir);
 }

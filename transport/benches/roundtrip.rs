@@ -206,6 +206,7 @@ fn barrier(pinger: bool) {
 
 fn pair(kind: &str) -> Vec<f64> {
     let run = format!("bench{}{kind}", std::process::id());
+    let _files = lagnet_transport::RunFilesGuard::new(&run);
     let dir = std::env::temp_dir().join(format!("lagnet-bench-{run}"));
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).unwrap();
@@ -218,7 +219,6 @@ fn pair(kind: &str) -> Vec<f64> {
     std::env::set_var("LAGNET_BENCH_DIR", &dir);
     let rtt = role(kind, &run, true);
     child.wait().unwrap();
-    let _ = lagnet_transport::cleanup_run(&run);
     let _ = std::fs::remove_dir_all(&dir);
     rtt
 }

@@ -268,6 +268,25 @@ pub fn cleanup_run(run: &str) -> std::io::Result<usize> {
     <Bus as Transport>::cleanup(run)
 }
 
+/// Removes a run's files ([`cleanup_run`]) when dropped, and so also when
+/// the code holding it panics: a bench or a tool that opens a run of its
+/// own holds one from the run's first file on (declared before its `Bus`,
+/// so the bus is dropped first), and a failed assertion leaves nothing in
+/// /dev/shm.
+pub struct RunFilesGuard(String);
+
+impl RunFilesGuard {
+    pub fn new(run: &str) -> Self {
+        RunFilesGuard(run.to_string())
+    }
+}
+
+impl Drop for RunFilesGuard {
+    fn drop(&mut self) {
+        let _ = cleanup_run(&self.0);
+    }
+}
+
 /// Paths of a run still present (for tests: must be empty after a run).
 pub fn leftovers(run: &str) -> Vec<String> {
     <Bus as Transport>::leftovers(run)

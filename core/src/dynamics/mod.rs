@@ -193,13 +193,13 @@ fn solve_inertia(
 pub fn spd_solve_in_place(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
     debug_assert!(a.len() == n * n && b.len() == n);
     match n {
-        0 => return true,
+        0 => true,
         1 => {
             if !(a[0] > 0.0 && a[0].is_finite()) {
                 return false;
             }
             b[0] /= a[0];
-            return true;
+            true
         }
         2 => {
             let (m11, m21, m22) = (a[0], a[1], a[3]);
@@ -211,7 +211,7 @@ pub fn spd_solve_in_place(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
             let (b1, b2) = (b[0], b[1]);
             b[0] = (m22 * b1 - m21 * b2) * inv;
             b[1] = (m11 * b2 - m21 * b1) * inv;
-            return true;
+            true
         }
         _ => cholesky_solve_in_place(a, n, b),
     }
