@@ -56,6 +56,14 @@ pub trait LagrangianModel: Send + Sync + std::fmt::Debug {
         None
     }
 
+    /// The generalized force B(q) u of input `u` (`u` itself without an
+    /// input map), as `input_map(q) * u` computes it. A model overrides it
+    /// to skip building B per call, with the product's arithmetic
+    /// (column by column: ((B_i0 u0 + B_i1 u1) + B_i2 u2)).
+    fn input_force(&self, q: &DVector<f64>, u: &DVector<f64>) -> DVector<f64> {
+        self.input_map(q).map_or_else(|| u.clone(), |b| b * u)
+    }
+
     // Allocation-free forms for the integrator's inner loop. The defaults
     // go through the methods above; a model overrides them to write into
     // the caller's buffers with the same arithmetic.
@@ -213,8 +221,67 @@ pub fn spd_solve_in_place(a: &mut [f64], n: usize, b: &mut [f64]) -> bool {
             b[1] = (m11 * b2 - m21 * b1) * inv;
             true
         }
+        3 => cholesky3_solve_in_place(a, b),
         _ => cholesky_solve_in_place(a, n, b),
     }
+}
+
+/// [`cholesky_solve_in_place`] at n = 3 written out (the omni-wheel
+/// vehicles of Chapter 4): the same operations in the same order, without
+/// the loops' index arithmetic and bounds checks. Column-major: a[j*3 + i]
+/// is M_ij; L overwrites the lower triangle.
+#[inline]
+fn cholesky3_solve_in_place(a: &mut [f64], b: &mut [f64]) -> bool {
+    let (a, b): (&mut [f64; 9], &mut [f64; 3]) = match (a.try_into(), b.try_into()) {
+        (Ok(a), Ok(b)) => (a, b),
+        _ => return false,
+    };
+    let ok = |d: f64| d > 0.0 && d.is_finite();
+    // column 0
+    let d0 = a[0];
+    if !ok(d0) {
+        return false;
+    }
+    let r0 = 1.0 / d0.sqrt();
+    a[1] *= r0; // L10
+    a[2] *= r0; // L20
+                // column 1
+    let mut d1 = a[4];
+    d1 -= a[1] * a[1];
+    if !ok(d1) {
+        return false;
+    }
+    let r1 = 1.0 / d1.sqrt();
+    let mut s = a[5]; // M21
+    s -= a[2] * a[1];
+    a[5] = s * r1; // L21
+                   // column 2
+    let mut d2 = a[8];
+    d2 -= a[2] * a[2];
+    d2 -= a[5] * a[5];
+    if !ok(d2) {
+        return false;
+    }
+    let r2 = 1.0 / d2.sqrt();
+    // L y = b
+    b[0] *= r0;
+    let mut s = b[1];
+    s -= a[1] * b[0];
+    b[1] = s * r1;
+    let mut s = b[2];
+    s -= a[2] * b[0];
+    s -= a[5] * b[1];
+    b[2] = s * r2;
+    // Lᵀ x = y
+    b[2] *= r2;
+    let mut s = b[1];
+    s -= a[5] * b[2];
+    b[1] = s * r1;
+    let mut s = b[0];
+    s -= a[1] * b[1];
+    s -= a[2] * b[2];
+    b[0] = s * r0;
+    true
 }
 
 /// [`spd_solve_in_place`] for n > 2, kept out of line so that the closed
@@ -543,6 +610,33 @@ mod tests {
             let mut x = DVector::from_element(n, 1.0);
             assert!(!spd_solve_in_place(bad.as_mut_slice(), n, x.as_mut_slice()));
             assert_eq!(x, DVector::from_element(n, 1.0), "b untouched when refused");
+        }
+    }
+
+    /// The written-out 3 x 3 solve gives the general Cholesky's bits, and
+    /// refuses what it refuses.
+    #[test]
+    fn cholesky3_is_the_general_cholesky_bit_for_bit() {
+        let mut rnd = uniform(11, -1.0, 1.0);
+        for k in 0..20_000 {
+            let r = DMatrix::from_fn(3, 3, |_, _| rnd());
+            let mut m = &r * r.transpose() + DMatrix::identity(3, 3) * 0.01;
+            if k % 7 == 0 {
+                m[(2, 2)] = -m[(2, 2)]; // indefinite now and then
+            }
+            let b = DVector::from_fn(3, |_, _| rnd() * 10.0);
+            let (mut a1, mut x1) = (m.clone(), b.clone());
+            let (mut a2, mut x2) = (m.clone(), b.clone());
+            let ok1 = cholesky_solve_in_place(a1.as_mut_slice(), 3, x1.as_mut_slice());
+            let ok2 = cholesky3_solve_in_place(a2.as_mut_slice(), x2.as_mut_slice());
+            assert_eq!(ok1, ok2);
+            if ok1 {
+                for i in 0..3 {
+                    assert_eq!(x1[i].to_bits(), x2[i].to_bits());
+                }
+            } else {
+                assert_eq!(x2, b, "b untouched when refused");
+            }
         }
     }
 

@@ -63,22 +63,23 @@ impl Omni3 {
 
     /// B(φ) of (4.29): generalized force = B(φ) û.
     pub fn input_matrix(&self, phi: f64) -> DMatrix<f64> {
+        DMatrix::from_row_slice(3, 3, &self.input_rows(phi))
+    }
+
+    /// The entries of B(φ), row by row.
+    fn input_rows(&self, phi: f64) -> [f64; 9] {
         let (t, l) = (self.theta, self.l);
-        DMatrix::from_row_slice(
-            3,
-            3,
-            &[
-                -(t + phi).sin(),
-                -(t - phi).sin(),
-                phi.cos(),
-                (t + phi).cos(),
-                -(t - phi).cos(),
-                phi.sin(),
-                l,
-                l,
-                l,
-            ],
-        )
+        [
+            -(t + phi).sin(),
+            -(t - phi).sin(),
+            phi.cos(),
+            (t + phi).cos(),
+            -(t - phi).cos(),
+            phi.sin(),
+            l,
+            l,
+            l,
+        ]
     }
 
     /// (4.30): the wheel forces û = B(φ̂)⁻¹ u for a heading estimate φ̂
@@ -121,6 +122,16 @@ impl LagrangianModel for Omni3 {
     }
     fn input_map(&self, q: &DVector<f64>) -> Option<DMatrix<f64>> {
         Some(self.input_matrix(q[2]))
+    }
+    /// B(φ) û without building B: the product's sums in its order.
+    fn input_force(&self, q: &DVector<f64>, u: &DVector<f64>) -> DVector<f64> {
+        let b = self.input_rows(q[2]);
+        let u = u.as_slice();
+        assert!(u.len() == 3);
+        DVector::from_fn(3, |i, _| {
+            let row = &b[3 * i..3 * i + 3];
+            row[0] * u[0] + row[1] * u[1] + row[2] * u[2]
+        })
     }
     /// The terms of `inertia`, `coriolis`, `dissipation` (and g = 0)
     /// written into the buffers without building a matrix or a vector per
@@ -223,6 +234,27 @@ pub const OMNI3: ModelEntry = ModelEntry {
 
 #[cfg(test)]
 mod tests {
+    /// `input_force` is `input_map(q) * u`, bit for bit.
+    #[test]
+    fn input_force_is_the_input_map_product_exactly() {
+        let v = vehicle(false);
+        let mut seed = 5u64;
+        let mut rnd = move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64 * 20.0 - 10.0
+        };
+        for _ in 0..20_000 {
+            let q = DVector::from_fn(3, |_, _| rnd());
+            let u = DVector::from_fn(3, |_, _| rnd());
+            let want = v.input_map(&q).unwrap() * &u;
+            let got = v.input_force(&q, &u);
+            for i in 0..3 {
+                assert_eq!(got[i].to_bits(), want[i].to_bits(), "q = {q:?}, u = {u:?}");
+            }
+        }
+    }
     use super::*;
     use crate::dynamics::ModelSpec;
 

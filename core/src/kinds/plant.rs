@@ -341,9 +341,7 @@ impl NodeLogic for PlantLogic {
                 let zero = DVector::zeros(n);
                 let wall = self.wall.clone();
                 self.plant.step_with(&zero, self.timing.period, |q, qd| {
-                    let mut f = model
-                        .input_map(q)
-                        .map_or_else(|| u_hat.clone(), |b| b * &u_hat);
+                    let mut f = model.input_force(q, &u_hat);
                     if let Some(w) = &wall {
                         f += w.force(q, qd);
                     }

@@ -10,6 +10,7 @@
 //! Formation: with q_md_i(0) = q_i(0) - γ_i, Corollary 4.3.1 gives
 //! q_i → q_d + γ_i.
 
+use crate::dynamics::integrator::{add_cz, rk4_sum, x_plus_cz};
 use crate::laws::scattering as wave;
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
@@ -64,6 +65,34 @@ pub struct FormationMrrc {
     pub q_md: Vec<DVector<f64>>,
     /// RK4 sub-steps per `step`.
     pub substeps: usize,
+    /// Stage and slope buffers of `integrate`, kept from call to call.
+    work: RkWork,
+}
+
+/// [`FormationMrrc::integrate`]'s buffers: the state x = [q_m, q̇_m,
+/// q_md_1, ...], one stage, four slopes, a sum and τ_i.
+#[derive(Debug, Clone, Default)]
+struct RkWork {
+    x: Vec<DVector<f64>>,
+    stage: Vec<DVector<f64>>,
+    k: [Vec<DVector<f64>>; 4],
+    sum: DVector<f64>,
+    tau: DVector<f64>,
+    total: DVector<f64>,
+}
+
+impl RkWork {
+    fn sized(n: usize, parts: usize) -> Self {
+        let v = || vec![DVector::zeros(n); parts];
+        RkWork {
+            x: v(),
+            stage: v(),
+            k: [v(), v(), v(), v()],
+            sum: DVector::zeros(n),
+            tau: DVector::zeros(n),
+            total: DVector::zeros(n),
+        }
+    }
 }
 
 impl FormationMrrc {
@@ -78,6 +107,7 @@ impl FormationMrrc {
                 .map(|a| DVector::from_vec(a.q_md0.clone()))
                 .collect(),
             substeps: 1,
+            work: RkWork::default(),
             p,
         }
     }
@@ -159,49 +189,84 @@ impl FormationMrrc {
 
     /// d/dt of (q_m, q̇_m, q_md_1..N): (4.4)-(4.5) with u_m = -Σ τ_m_i
     /// (4.15), and (4.8) for each block.
-    fn deriv(
+    /// ẋ into `out` (sized as `x`), with `tau` and `total` as scratch: the
+    /// arithmetic, term by term, of building each part as a new vector.
+    fn deriv_into(
         &self,
         x: &[DVector<f64>],
         q_d: &DVector<f64>,
         v_m: &[DVector<f64>],
-    ) -> Vec<DVector<f64>> {
+        out: &mut [DVector<f64>],
+        tau: &mut DVector<f64>,
+        total: &mut DVector<f64>,
+    ) {
         let (q_m, qd_m) = (&x[0], &x[1]);
         let n = self.dof();
-        let mut sum = DVector::zeros(n);
-        let mut out = vec![qd_m.clone(), DVector::zeros(n)];
+        total.as_mut_slice().fill(0.0);
+        out[0].copy_from(qd_m);
         for (i, a) in self.p.agents.iter().enumerate() {
-            let tau = self.tau_i(i, q_m, qd_m, &x[2 + i], &v_m[i]);
-            out.push(DVector::from_fn(n, |j, _| {
-                wave::controller_qd_md(a.b[j], tau[j], v_m[i][j])
-            }));
-            sum += tau;
-        }
-        out[1] = DVector::from_fn(n, |j, _| {
-            self.p.a_m[j] * qd_m[j] - sum[j] + self.p.k_d[j] * (q_d[j] - q_m[j])
-        });
-        out
-    }
-
-    fn integrate(&mut self, q_d: &DVector<f64>, v_m: &[DVector<f64>], dt: f64) {
-        let h = dt / self.substeps.max(1) as f64;
-        let mut x: Vec<DVector<f64>> = vec![self.q_m.clone(), self.qd_m.clone()];
-        x.extend(self.q_md.iter().cloned());
-        let add = |x: &[DVector<f64>], k: &[DVector<f64>], s: f64| -> Vec<DVector<f64>> {
-            x.iter().zip(k).map(|(a, b)| a + b * s).collect()
-        };
-        for _ in 0..self.substeps.max(1) {
-            let k1 = self.deriv(&x, q_d, v_m);
-            let k2 = self.deriv(&add(&x, &k1, h / 2.0), q_d, v_m);
-            let k3 = self.deriv(&add(&x, &k2, h / 2.0), q_d, v_m);
-            let k4 = self.deriv(&add(&x, &k3, h), q_d, v_m);
-            for j in 0..x.len() {
-                x[j] += (&k1[j] + &k2[j] * 2.0 + &k3[j] * 2.0 + &k4[j]) * (h / 6.0);
+            let (q_md, v) = (&x[2 + i], &v_m[i]);
+            for j in 0..n {
+                // τ_m,i as `tau_i` computes it
+                tau[j] = wave::controller_tau(a.b[j], qd_m[j], v[j], a.k_m[j] * (q_m[j] - q_md[j]));
+                out[2 + i][j] = wave::controller_qd_md(a.b[j], tau[j], v[j]);
+                total[j] += tau[j];
             }
         }
-        let mut it = x.into_iter();
-        self.q_m = it.next().expect("q_m");
-        self.qd_m = it.next().expect("qd_m");
-        self.q_md = it.collect();
+        for j in 0..n {
+            out[1][j] = self.p.a_m[j] * qd_m[j] - total[j] + self.p.k_d[j] * (q_d[j] - q_m[j]);
+        }
+    }
+
+    /// RK4 over `dt`, the stage vectors kept in `self.work` (a tick
+    /// allocates nothing): x + s·k and x += (k1 + 2k2 + 2k3 + k4)·h/6 with
+    /// the integrator's shared slice helpers, the arithmetic of nalgebra's
+    /// `a + b * s` and of the vector sum.
+    fn integrate(&mut self, q_d: &DVector<f64>, v_m: &[DVector<f64>], dt: f64) {
+        let h = dt / self.substeps.max(1) as f64;
+        let (n, parts) = (self.dof(), 2 + self.q_md.len());
+        let mut w = std::mem::take(&mut self.work);
+        if w.x.len() != parts || w.sum.len() != n {
+            w = RkWork::sized(n, parts);
+        }
+        let RkWork {
+            x,
+            stage,
+            k,
+            sum,
+            tau,
+            total,
+        } = &mut w;
+        x[0].copy_from(&self.q_m);
+        x[1].copy_from(&self.qd_m);
+        for (xi, q_md) in x[2..].iter_mut().zip(&self.q_md) {
+            xi.copy_from(q_md);
+        }
+        let add = |stage: &mut [DVector<f64>], x: &[DVector<f64>], k: &[DVector<f64>], s: f64| {
+            for ((y, a), b) in stage.iter_mut().zip(x).zip(k) {
+                x_plus_cz(y, a, s, b);
+            }
+        };
+        for _ in 0..self.substeps.max(1) {
+            let [k1, k2, k3, k4] = k;
+            self.deriv_into(x, q_d, v_m, k1, tau, total);
+            add(stage, x, k1, h / 2.0);
+            self.deriv_into(stage, q_d, v_m, k2, tau, total);
+            add(stage, x, k2, h / 2.0);
+            self.deriv_into(stage, q_d, v_m, k3, tau, total);
+            add(stage, x, k3, h);
+            self.deriv_into(stage, q_d, v_m, k4, tau, total);
+            for j in 0..parts {
+                rk4_sum(sum, &k1[j], &k2[j], &k3[j], &k4[j]);
+                add_cz(&mut x[j], h / 6.0, sum);
+            }
+        }
+        self.q_m.copy_from(&x[0]);
+        self.qd_m.copy_from(&x[1]);
+        for (q_md, xi) in self.q_md.iter_mut().zip(&x[2..]) {
+            q_md.copy_from(xi);
+        }
+        self.work = w;
     }
 }
 
