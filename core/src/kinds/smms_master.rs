@@ -461,18 +461,42 @@ impl KindSpec for SmmsMasterSpec {
 }
 
 /// One RK4 step of a point mass q̈ = a(q, q̇), in place.
-pub fn rk4_point(q: &mut [f64], qd: &mut [f64], h: f64, a: impl Fn(&[f64], &[f64]) -> Vec<f64>) {
+pub fn rk4_point(q: &mut [f64], qd: &mut [f64], h: f64, a: impl Fn(&[f64], &[f64], &mut [f64])) {
     let n = q.len();
-    let add =
-        |x: &[f64], d: &[f64], s: f64| -> Vec<f64> { (0..n).map(|k| x[k] + s * d[k]).collect() };
-    let (q0, v0) = (q.to_vec(), qd.to_vec());
-    let a1 = a(&q0, &v0);
-    let (q2, v2) = (add(&q0, &v0, h / 2.0), add(&v0, &a1, h / 2.0));
-    let a2 = a(&q2, &v2);
-    let (q3, v3) = (add(&q0, &v2, h / 2.0), add(&v0, &a2, h / 2.0));
-    let a3 = a(&q3, &v3);
-    let (q4, v4) = (add(&q0, &v3, h), add(&v0, &a3, h));
-    let a4 = a(&q4, &v4);
+    if n == 0 {
+        return;
+    }
+    // the stages on the stack for the Cartesian points (n = 3), on the
+    // heap beyond: q0 v0 q2 v2 q3 v3 q4 v4 a1 a2 a3 a4
+    let (mut stack, mut heap) = ([0.0; 12 * DIM], Vec::new());
+    let buf: &mut [f64] = if 12 * n <= stack.len() {
+        &mut stack[..12 * n]
+    } else {
+        heap.resize(12 * n, 0.0);
+        &mut heap
+    };
+    let mut parts = buf.chunks_exact_mut(n);
+    let mut next = || parts.next().expect("12 parts");
+    let (q0, v0, q2, v2) = (next(), next(), next(), next());
+    let (q3, v3, q4, v4) = (next(), next(), next(), next());
+    let (a1, a2, a3, a4) = (next(), next(), next(), next());
+    let add = |out: &mut [f64], x: &[f64], d: &[f64], s: f64| {
+        for k in 0..n {
+            out[k] = x[k] + s * d[k];
+        }
+    };
+    q0.copy_from_slice(q);
+    v0.copy_from_slice(qd);
+    a(q0, v0, a1);
+    add(q2, q0, v0, h / 2.0);
+    add(v2, v0, a1, h / 2.0);
+    a(q2, v2, a2);
+    add(q3, q0, v2, h / 2.0);
+    add(v3, v0, a2, h / 2.0);
+    a(q3, v3, a3);
+    add(q4, q0, v3, h);
+    add(v4, v0, a3, h);
+    a(q4, v4, a4);
     for k in 0..n {
         q[k] = q0[k] + h / 6.0 * (v0[k] + 2.0 * v2[k] + 2.0 * v3[k] + v4[k]);
         qd[k] = v0[k] + h / 6.0 * (a1[k] + 2.0 * a2[k] + 2.0 * a3[k] + a4[k]);
@@ -590,20 +614,22 @@ impl NodeLogic for SmmsMasterLogic {
         let v = &self.v;
         let slaves = &self.slaves;
         for _ in 0..self.spec.substeps {
-            rk4_point(&mut self.q_v, &mut self.qd_v, h, |q, qd| {
-                let f = v.slaves_force(q, qd, slaves);
-                v.accel(&f, &q_m, &qd_m, q, qd)
+            rk4_point(&mut self.q_v, &mut self.qd_v, h, |q, qd, a| {
+                let mut f = [0.0; DIM];
+                v.slaves_force_into(q, qd, slaves, &mut f);
+                v.accel_into(&f, &q_m, &qd_m, q, qd, a)
             });
         }
         // the device: the hand acts continuously, the coupling is held
-        let (m, b) = (self.spec.device_mass, self.spec.device_damping.clone());
+        let (m, b) = (self.spec.device_mass, &self.spec.device_damping);
         for s in 0..self.spec.substeps {
             let t0 = t + s as f64 * h;
-            rk4_point(&mut self.q_m, &mut self.qd_m, h, |q, qd| {
-                let f = op.force(t0, q, qd);
-                (0..DIM)
-                    .map(|k| (f[k] + f_c[k] - b[k] * qd[k]) / m)
-                    .collect()
+            // the hand's reference at the sub-step's start, for its stages
+            let r = op.reference(t0);
+            rk4_point(&mut self.q_m, &mut self.qd_m, h, |q, qd, a| {
+                for k in 0..DIM {
+                    a[k] = (op.force_at(&r, q, qd, k) + f_c[k] - b[k] * qd[k]) / m;
+                }
             });
         }
     }
@@ -618,7 +644,7 @@ mod tests {
         // q̈ = -q from (1, 0): q(t) = cos t
         let (mut q, mut v) = (vec![1.0], vec![0.0]);
         for _ in 0..1000 {
-            rk4_point(&mut q, &mut v, 1e-3, |q, _| vec![-q[0]]);
+            rk4_point(&mut q, &mut v, 1e-3, |q, _, a| a[0] = -q[0]);
         }
         assert!((q[0] - 1f64.cos()).abs() < 1e-10);
         assert!((v[0] + 1f64.sin()).abs() < 1e-10);

@@ -28,8 +28,22 @@ pub fn master_term(
     qd_i: &[f64],
 ) -> Vec<f64> {
     (0..q_m.len())
-        .map(|k| -g.kp[k] * (q_m[k] - q_i[k]) - g.kv[k] * (qd_m[k] - qd_i[k]) - kd_i[k] * qd_m[k])
+        .map(|k| master_term_at(g, kd_i, q_m, qd_m, q_i, qd_i, k))
         .collect()
+}
+
+/// Coordinate `k` of [`master_term`].
+#[inline]
+fn master_term_at(
+    g: &PdGains,
+    kd_i: &[f64],
+    q_m: &[f64],
+    qd_m: &[f64],
+    q_i: &[f64],
+    qd_i: &[f64],
+    k: usize,
+) -> f64 {
+    -g.kp[k] * (q_m[k] - q_i[k]) - g.kv[k] * (qd_m[k] - qd_i[k]) - kd_i[k] * qd_m[k]
 }
 
 /// τ̄_i of (6.8): slave i's coordination input from the master's state and
@@ -82,8 +96,14 @@ impl VirtualHelicopter {
         qd_v: &[f64],
     ) -> Vec<f64> {
         (0..q_m.len())
-            .map(|k| self.kp_bar[k] * (q_v[k] - q_m[k]) + self.kv_bar[k] * (qd_v[k] - qd_m[k]))
+            .map(|k| self.coupling_at(q_m, qd_m, q_v, qd_v, k))
             .collect()
+    }
+
+    /// Coordinate `k` of [`VirtualHelicopter::coupling_on_master`].
+    #[inline]
+    fn coupling_at(&self, q_m: &[f64], qd_m: &[f64], q_v: &[f64], qd_v: &[f64], k: usize) -> f64 {
+        self.kp_bar[k] * (q_v[k] - q_m[k]) + self.kv_bar[k] * (qd_v[k] - qd_m[k])
     }
 
     /// (1/N) Σ τ_mi: the slaves' pull on the virtual helicopter. A slave
@@ -95,19 +115,32 @@ impl VirtualHelicopter {
         qd_v: &[f64],
         slaves: &[Option<(Vec<f64>, Vec<f64>)>],
     ) -> Vec<f64> {
+        let mut f = vec![0.0; q_v.len()];
+        self.slaves_force_into(q_v, qd_v, slaves, &mut f);
+        f
+    }
+
+    /// [`VirtualHelicopter::slaves_force`] into `f` (its length that of
+    /// `q_v`), slave after slave as there.
+    pub fn slaves_force_into(
+        &self,
+        q_v: &[f64],
+        qd_v: &[f64],
+        slaves: &[Option<(Vec<f64>, Vec<f64>)>],
+        f: &mut [f64],
+    ) {
         let n = q_v.len();
-        let mut f = vec![0.0; n];
+        f.fill(0.0);
         let count = slaves.len().max(1) as f64;
         for (i, s) in slaves.iter().enumerate() {
-            let t = match s {
-                Some((q, qd)) => master_term(&self.gains, &self.kd[i], q_v, qd_v, q, qd),
-                None => (0..n).map(|k| -self.kd[i][k] * qd_v[k]).collect(),
-            };
             for k in 0..n {
-                f[k] += t[k] / count;
+                let t = match s {
+                    Some((q, qd)) => master_term_at(&self.gains, &self.kd[i], q_v, qd_v, q, qd, k),
+                    None => -self.kd[i][k] * qd_v[k],
+                };
+                f[k] += t / count;
             }
         }
-        f
     }
 
     /// q̈_v for the slaves' force `f_slaves` ((1/N) Σ τ_mi) and the
@@ -120,10 +153,24 @@ impl VirtualHelicopter {
         q_v: &[f64],
         qd_v: &[f64],
     ) -> Vec<f64> {
-        let c = self.coupling_on_master(q_m, qd_m, q_v, qd_v);
-        (0..q_v.len())
-            .map(|k| (f_slaves[k] - c[k]) / self.mass)
-            .collect()
+        let mut a = vec![0.0; q_v.len()];
+        self.accel_into(f_slaves, q_m, qd_m, q_v, qd_v, &mut a);
+        a
+    }
+
+    /// [`VirtualHelicopter::accel`] into `a`.
+    pub fn accel_into(
+        &self,
+        f_slaves: &[f64],
+        q_m: &[f64],
+        qd_m: &[f64],
+        q_v: &[f64],
+        qd_v: &[f64],
+        a: &mut [f64],
+    ) {
+        for (k, a) in a.iter_mut().enumerate().take(q_v.len()) {
+            *a = (f_slaves[k] - self.coupling_at(q_m, qd_m, q_v, qd_v, k)) / self.mass;
+        }
     }
 }
 
@@ -300,12 +347,14 @@ impl PathOperator {
     /// The hand's force on the device at time t for the device state.
     pub fn force(&self, t: f64, q: &[f64], qd: &[f64]) -> Vec<f64> {
         let r = self.reference(t);
-        (0..q.len())
-            .map(|k| {
-                (self.kp[k] * (r[k] - q[k]) - self.kd[k] * qd[k])
-                    .clamp(-self.f_max[k], self.f_max[k])
-            })
-            .collect()
+        (0..q.len()).map(|k| self.force_at(&r, q, qd, k)).collect()
+    }
+
+    /// Coordinate `k` of [`PathOperator::force`], the reference `r` given
+    /// (an integrator stepping at one time asks for it once).
+    #[inline]
+    pub fn force_at(&self, r: &[f64], q: &[f64], qd: &[f64], k: usize) -> f64 {
+        (self.kp[k] * (r[k] - q[k]) - self.kd[k] * qd[k]).clamp(-self.f_max[k], self.f_max[k])
     }
 }
 
