@@ -460,7 +460,8 @@ impl KindSpec for SmmsMasterSpec {
     }
 }
 
-/// One RK4 step of a point mass q̈ = a(q, q̇), in place.
+/// One RK4 step of a point mass q̈ = a(q, q̇), in place; `a` writes q̈ into
+/// its third argument.
 pub fn rk4_point(q: &mut [f64], qd: &mut [f64], h: f64, a: impl Fn(&[f64], &[f64], &mut [f64])) {
     let n = q.len();
     if n == 0 {
