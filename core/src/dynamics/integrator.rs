@@ -43,6 +43,67 @@ pub(crate) fn rk4_sum(
     }
 }
 
+/// RK4 of a state made of several vectors of one length (a controller's
+/// reference model: q_m, q̇_m and one q_md per agent), the stage and slope
+/// vectors kept from call to call so that a step allocates nothing.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Rk4Parts {
+    x: Vec<DVector<f64>>,
+    stage: Vec<DVector<f64>>,
+    k: [Vec<DVector<f64>>; 4],
+    sum: DVector<f64>,
+}
+
+impl Rk4Parts {
+    /// The state, `parts` vectors of length `n` (the buffers are rebuilt
+    /// only when that shape changes): write the state here, then `step`.
+    pub(crate) fn state(&mut self, parts: usize, n: usize) -> &mut [DVector<f64>] {
+        if self.x.len() != parts || self.sum.len() != n {
+            let v = || vec![DVector::zeros(n); parts];
+            *self = Rk4Parts {
+                x: v(),
+                stage: v(),
+                k: [v(), v(), v(), v()],
+                sum: DVector::zeros(n),
+            };
+        }
+        &mut self.x
+    }
+
+    /// `substeps` classical RK4 steps of `h` on the state, ẋ written by
+    /// `deriv(x, out)`: stages x + s·k and x += (k1 + 2k2 + 2k3 + k4)·h/6,
+    /// the arithmetic of nalgebra's `&x + &k * s` and of the vector sum.
+    /// Returns the state reached.
+    pub(crate) fn step(
+        &mut self,
+        h: f64,
+        substeps: usize,
+        mut deriv: impl FnMut(&[DVector<f64>], &mut [DVector<f64>]),
+    ) -> &[DVector<f64>] {
+        let Rk4Parts { x, stage, k, sum } = self;
+        let add = |stage: &mut [DVector<f64>], x: &[DVector<f64>], k: &[DVector<f64>], s: f64| {
+            for ((y, a), b) in stage.iter_mut().zip(x).zip(k) {
+                x_plus_cz(y, a, s, b);
+            }
+        };
+        for _ in 0..substeps.max(1) {
+            let [k1, k2, k3, k4] = k;
+            deriv(x, k1);
+            add(stage, x, k1, h / 2.0);
+            deriv(stage, k2);
+            add(stage, x, k2, h / 2.0);
+            deriv(stage, k3);
+            add(stage, x, k3, h);
+            deriv(stage, k4);
+            for j in 0..x.len() {
+                rk4_sum(sum, &k1[j], &k2[j], &k3[j], &k4[j]);
+                add_cz(&mut x[j], h / 6.0, sum);
+            }
+        }
+        &self.x
+    }
+}
+
 /// Generalized position and velocity.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlantState {

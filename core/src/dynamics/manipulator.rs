@@ -163,27 +163,10 @@ impl LagrangianModel for TwoLinkArm {
     fn rho(&self) -> f64 {
         self.rho
     }
-    fn inertia_into(&self, q: &DVector<f64>, m: &mut DMatrix<f64>) {
-        let (m1, m2) = self.links.inertia_entries(q[1].cos());
-        m[(0, 0)] = m1;
-        m[(0, 1)] = m2;
-        m[(1, 0)] = m2;
-        m[(1, 1)] = self.links.a3;
-    }
-    fn coriolis_qd_into(&self, q: &DVector<f64>, qd: &DVector<f64>, out: &mut DVector<f64>) {
-        let [c0, c1] = self.links.coriolis_qd(q[1].sin(), qd[0], qd[1]);
-        out[0] = c0;
-        out[1] = c1;
-    }
-    fn dissipation_into(&self, qd: &DVector<f64>, out: &mut DVector<f64>) {
-        out[0] = qd[0] * self.rho;
-        out[1] = qd[1] * self.rho;
-    }
-    fn gravity_into(&self, _q: &DVector<f64>, out: &mut DVector<f64>) {
-        out.as_mut_slice().fill(0.0);
-    }
-    /// The terms of the `_into` methods above with q2's sine and cosine
-    /// taken once, and rhs = ((τ + f - C q̇) - ρ q̇) - 0 in their order.
+    /// M and C q̇ (the entries of `inertia` and `coriolis`, C times q̇ term
+    /// by term) with q2's sine and cosine taken once, and
+    /// rhs = ((τ + f - C q̇) - ρ q̇) - 0 in that order. (The one-term
+    /// `_into` forms are not overridden: nothing else asks for them.)
     fn accel_terms_into(
         &self,
         q: &DVector<f64>,

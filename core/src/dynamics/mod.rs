@@ -245,7 +245,8 @@ fn cholesky3_solve_in_place(a: &mut [f64], b: &mut [f64]) -> bool {
     let r0 = 1.0 / d0.sqrt();
     a[1] *= r0; // L10
     a[2] *= r0; // L20
-                // column 1
+
+    // column 1
     let mut d1 = a[4];
     d1 -= a[1] * a[1];
     if !ok(d1) {
@@ -255,7 +256,8 @@ fn cholesky3_solve_in_place(a: &mut [f64], b: &mut [f64]) -> bool {
     let mut s = a[5]; // M21
     s -= a[2] * a[1];
     a[5] = s * r1; // L21
-                   // column 2
+
+    // column 2
     let mut d2 = a[8];
     d2 -= a[2] * a[2];
     d2 -= a[5] * a[5];
@@ -529,7 +531,7 @@ mod tests {
 
     /// Uniform numbers in [lo, hi) from a 64-bit LCG: reproducible states
     /// for the property tests.
-    fn uniform(mut seed: u64, lo: f64, hi: f64) -> impl FnMut() -> f64 {
+    pub(super) fn uniform(mut seed: u64, lo: f64, hi: f64) -> impl FnMut() -> f64 {
         move || {
             seed = seed
                 .wrapping_mul(6364136223846793005)

@@ -61,6 +61,19 @@ impl Omni3 {
         3.0 * self.i_r / (2.0 * self.r * self.r)
     }
 
+    /// The diagonal of M: m_p + 3I_r/(2r²) twice, I_p + 3I_r L²/r².
+    fn inertia_diagonal(&self) -> [f64; 3] {
+        let k = self.k();
+        let j = self.i_p + 3.0 * self.i_r * self.l * self.l / (self.r * self.r);
+        [self.m_p + k, self.m_p + k, j]
+    }
+
+    /// ∂F/∂q̇ = diag(m_p g μ1, m_p g μ1, m_p g μ2) q̇.
+    fn friction(&self, qd: &[f64]) -> [f64; 3] {
+        let (f1, f2) = (self.m_p * self.g * self.mu1, self.m_p * self.g * self.mu2);
+        [f1 * qd[0], f1 * qd[1], f2 * qd[2]]
+    }
+
     /// B(φ) of (4.29): generalized force = B(φ) û.
     pub fn input_matrix(&self, phi: f64) -> DMatrix<f64> {
         DMatrix::from_row_slice(3, 3, &self.input_rows(phi))
@@ -105,17 +118,14 @@ impl LagrangianModel for Omni3 {
         3
     }
     fn inertia(&self, _q: &DVector<f64>) -> DMatrix<f64> {
-        let k = self.k();
-        let j = self.i_p + 3.0 * self.i_r * self.l * self.l / (self.r * self.r);
-        DMatrix::from_diagonal(&DVector::from_vec(vec![self.m_p + k, self.m_p + k, j]))
+        DMatrix::from_diagonal(&DVector::from_row_slice(&self.inertia_diagonal()))
     }
     fn coriolis(&self, _q: &DVector<f64>, qd: &DVector<f64>) -> DMatrix<f64> {
         let c = self.k() * qd[2];
         DMatrix::from_row_slice(3, 3, &[0.0, -c, 0.0, c, 0.0, 0.0, 0.0, 0.0, 0.0])
     }
     fn dissipation(&self, qd: &DVector<f64>) -> DVector<f64> {
-        let (f1, f2) = (self.m_p * self.g * self.mu1, self.m_p * self.g * self.mu2);
-        DVector::from_vec(vec![f1 * qd[0], f1 * qd[1], f2 * qd[2]])
+        DVector::from_row_slice(&self.friction(qd.as_slice()))
     }
     fn rho(&self) -> f64 {
         self.m_p * self.g * self.mu1.min(self.mu2)
@@ -149,22 +159,19 @@ impl LagrangianModel for Omni3 {
     ) {
         let (qd, tau, f) = (qd.as_slice(), tau.as_slice(), f.as_slice());
         assert!(q.len() == 3 && qd.len() == 3 && tau.len() == 3 && f.len() == 3 && out.len() == 3);
-        let k = self.k();
-        let c = k * qd[2];
+        let c = self.k() * qd[2];
         let cq = [-c * qd[1], c * qd[0], 0.0];
-        let (f1, f2) = (self.m_p * self.g * self.mu1, self.m_p * self.g * self.mu2);
-        let diss = [f1 * qd[0], f1 * qd[1], f2 * qd[2]];
+        let diss = self.friction(qd);
         let o = out.as_mut_slice();
         for i in 0..3 {
             o[i] = tau[i] + f[i] - cq[i] - diss[i] - 0.0;
         }
         ws.size_inertia(3);
-        let j = self.i_p + 3.0 * self.i_r * self.l * self.l / (self.r * self.r);
         let m = ws.m.as_mut_slice();
         m.fill(0.0);
-        m[0] = self.m_p + k;
-        m[4] = self.m_p + k;
-        m[8] = j;
+        for (i, d) in self.inertia_diagonal().into_iter().enumerate() {
+            m[4 * i] = d; // column-major diagonal
+        }
     }
 }
 
@@ -238,13 +245,7 @@ mod tests {
     #[test]
     fn input_force_is_the_input_map_product_exactly() {
         let v = vehicle(false);
-        let mut seed = 5u64;
-        let mut rnd = move || {
-            seed = seed
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (seed >> 11) as f64 / (1u64 << 53) as f64 * 20.0 - 10.0
-        };
+        let mut rnd = crate::dynamics::tests::uniform(5, -10.0, 10.0);
         for _ in 0..20_000 {
             let q = DVector::from_fn(3, |_, _| rnd());
             let u = DVector::from_fn(3, |_, _| rnd());

@@ -10,7 +10,7 @@
 //! Formation: with q_md_i(0) = q_i(0) - γ_i, Corollary 4.3.1 gives
 //! q_i → q_d + γ_i.
 
-use crate::dynamics::integrator::{add_cz, rk4_sum, x_plus_cz};
+use crate::dynamics::integrator::Rk4Parts;
 use crate::laws::scattering as wave;
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
@@ -66,33 +66,9 @@ pub struct FormationMrrc {
     /// RK4 sub-steps per `step`.
     pub substeps: usize,
     /// Stage and slope buffers of `integrate`, kept from call to call.
-    work: RkWork,
-}
-
-/// [`FormationMrrc::integrate`]'s buffers: the state x = [q_m, q̇_m,
-/// q_md_1, ...], one stage, four slopes, a sum and τ_i.
-#[derive(Debug, Clone, Default)]
-struct RkWork {
-    x: Vec<DVector<f64>>,
-    stage: Vec<DVector<f64>>,
-    k: [Vec<DVector<f64>>; 4],
-    sum: DVector<f64>,
-    tau: DVector<f64>,
-    total: DVector<f64>,
-}
-
-impl RkWork {
-    fn sized(n: usize, parts: usize) -> Self {
-        let v = || vec![DVector::zeros(n); parts];
-        RkWork {
-            x: v(),
-            stage: v(),
-            k: [v(), v(), v(), v()],
-            sum: DVector::zeros(n),
-            tau: DVector::zeros(n),
-            total: DVector::zeros(n),
-        }
-    }
+    work: Rk4Parts,
+    /// τ_i and Σ τ_i of `deriv_into`, kept likewise.
+    scratch: (DVector<f64>, DVector<f64>),
 }
 
 impl FormationMrrc {
@@ -107,7 +83,8 @@ impl FormationMrrc {
                 .map(|a| DVector::from_vec(a.q_md0.clone()))
                 .collect(),
             substeps: 1,
-            work: RkWork::default(),
+            work: Rk4Parts::default(),
+            scratch: (DVector::zeros(n), DVector::zeros(n)),
             p,
         }
     }
@@ -219,54 +196,27 @@ impl FormationMrrc {
     }
 
     /// RK4 over `dt`, the stage vectors kept in `self.work` (a tick
-    /// allocates nothing): x + s·k and x += (k1 + 2k2 + 2k3 + k4)·h/6 with
-    /// the integrator's shared slice helpers, the arithmetic of nalgebra's
-    /// `a + b * s` and of the vector sum.
+    /// allocates nothing).
     fn integrate(&mut self, q_d: &DVector<f64>, v_m: &[DVector<f64>], dt: f64) {
         let h = dt / self.substeps.max(1) as f64;
-        let (n, parts) = (self.dof(), 2 + self.q_md.len());
         let mut w = std::mem::take(&mut self.work);
-        if w.x.len() != parts || w.sum.len() != n {
-            w = RkWork::sized(n, parts);
-        }
-        let RkWork {
-            x,
-            stage,
-            k,
-            sum,
-            tau,
-            total,
-        } = &mut w;
+        let (mut tau, mut total) = std::mem::take(&mut self.scratch);
+        let x = w.state(2 + self.q_md.len(), self.dof());
         x[0].copy_from(&self.q_m);
         x[1].copy_from(&self.qd_m);
         for (xi, q_md) in x[2..].iter_mut().zip(&self.q_md) {
             xi.copy_from(q_md);
         }
-        let add = |stage: &mut [DVector<f64>], x: &[DVector<f64>], k: &[DVector<f64>], s: f64| {
-            for ((y, a), b) in stage.iter_mut().zip(x).zip(k) {
-                x_plus_cz(y, a, s, b);
-            }
-        };
-        for _ in 0..self.substeps.max(1) {
-            let [k1, k2, k3, k4] = k;
-            self.deriv_into(x, q_d, v_m, k1, tau, total);
-            add(stage, x, k1, h / 2.0);
-            self.deriv_into(stage, q_d, v_m, k2, tau, total);
-            add(stage, x, k2, h / 2.0);
-            self.deriv_into(stage, q_d, v_m, k3, tau, total);
-            add(stage, x, k3, h);
-            self.deriv_into(stage, q_d, v_m, k4, tau, total);
-            for j in 0..parts {
-                rk4_sum(sum, &k1[j], &k2[j], &k3[j], &k4[j]);
-                add_cz(&mut x[j], h / 6.0, sum);
-            }
-        }
+        let x = w.step(h, self.substeps, |x, out| {
+            self.deriv_into(x, q_d, v_m, out, &mut tau, &mut total)
+        });
         self.q_m.copy_from(&x[0]);
         self.qd_m.copy_from(&x[1]);
         for (q_md, xi) in self.q_md.iter_mut().zip(&x[2..]) {
             q_md.copy_from(xi);
         }
         self.work = w;
+        self.scratch = (tau, total);
     }
 }
 

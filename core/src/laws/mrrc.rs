@@ -7,7 +7,7 @@
 //! without knowing T1 or T2 (Section 3.6). The full-state tracking
 //! compensator (3.27)-(3.30) then modifies v_m.
 
-use crate::dynamics::integrator::{add_cz, rk4_sum, x_plus_cz};
+use crate::dynamics::integrator::Rk4Parts;
 use crate::laws::scattering as wave;
 use nalgebra::DVector;
 
@@ -156,7 +156,7 @@ pub struct Mrrc {
     pub energy: DVector<f64>,
     /// RK4 sub-steps per `step` call (internal model integration).
     pub substeps: usize,
-    work: RkWork,
+    work: Rk4Parts,
 }
 
 /// Branch choice of (3.28) for one coordinate, with the discrete-time guard.
@@ -208,7 +208,7 @@ impl Mrrc {
             q_m,
             energy: DVector::zeros(n),
             substeps: 1,
-            work: RkWork::new(n),
+            work: Rk4Parts::default(),
             p,
         })
     }
@@ -314,17 +314,19 @@ impl Mrrc {
     /// (3.7), written into `out`.
     fn deriv_into(
         &self,
-        x: &[DVector<f64>; 3],
+        x: &[DVector<f64>],
         q_d: &DVector<f64>,
         v_m: &DVector<f64>,
-        out: &mut [DVector<f64>; 3],
+        out: &mut [DVector<f64>],
     ) {
         let (q_m, qd_m, q_md) = (x[0].as_slice(), x[1].as_slice(), x[2].as_slice());
         let (q_d, v_m) = (q_d.as_slice(), v_m.as_slice());
         let (k_m, a_m, k_d) = (&self.p.k_m[..], &self.p.a_m[..], &self.p.k_d[..]);
         let b = self.p.b;
         let n = self.dof();
-        let [o0, o1, o2] = out;
+        let [o0, o1, o2] = out else {
+            panic!("the reference model has three parts")
+        };
         let (o0, o1, o2) = (o0.as_mut_slice(), o1.as_mut_slice(), o2.as_mut_slice());
         // one length check up front instead of one per index
         for l in [q_m, qd_m, q_md, q_d, v_m, k_m, a_m, k_d, &*o0, &*o1, &*o2].map(<[f64]>::len) {
@@ -339,68 +341,20 @@ impl Mrrc {
         }
     }
 
-    /// RK4 over `dt` in `substeps` sub-steps, with the stage and slope
-    /// vectors in a buffer kept from call to call (a controller tick
-    /// allocates nothing).
+    /// RK4 over `dt` in `substeps` sub-steps, the stage and slope
+    /// vectors kept in `self.work` (a controller tick allocates nothing).
     fn integrate(&mut self, q_d: &DVector<f64>, v_m: &DVector<f64>, dt: f64) {
         let h = dt / self.substeps.max(1) as f64;
-        let n = self.dof();
         let mut w = std::mem::take(&mut self.work);
-        if w.sum.len() != n {
-            w = RkWork::new(n);
-        }
-        let RkWork { x, stage, k, sum } = &mut w;
+        let x = w.state(3, self.dof());
         x[0].copy_from(&self.q_m);
         x[1].copy_from(&self.qd_m);
         x[2].copy_from(&self.q_md);
-        // x + s·k, into a stage buffer (the same arithmetic as &x + &k * s)
-        let add =
-            |out: &mut [DVector<f64>; 3], x: &[DVector<f64>; 3], k: &[DVector<f64>; 3], s: f64| {
-                for j in 0..3 {
-                    x_plus_cz(&mut out[j], &x[j], s, &k[j]);
-                }
-            };
-        for _ in 0..self.substeps.max(1) {
-            let [k1, k2, k3, k4] = &mut *k;
-            self.deriv_into(x, q_d, v_m, k1);
-            add(stage, x, k1, h / 2.0);
-            self.deriv_into(stage, q_d, v_m, k2);
-            add(stage, x, k2, h / 2.0);
-            self.deriv_into(stage, q_d, v_m, k3);
-            add(stage, x, k3, h);
-            self.deriv_into(stage, q_d, v_m, k4);
-            for j in 0..3 {
-                // x += (k1 + 2 k2 + 2 k3 + k4) h/6
-                rk4_sum(sum, &k1[j], &k2[j], &k3[j], &k4[j]);
-                add_cz(&mut x[j], h / 6.0, sum);
-            }
-        }
+        let x = w.step(h, self.substeps, |x, out| self.deriv_into(x, q_d, v_m, out));
         self.q_m.copy_from(&x[0]);
         self.qd_m.copy_from(&x[1]);
         self.q_md.copy_from(&x[2]);
         self.work = w;
-    }
-}
-
-/// Stage buffers of [`Mrrc`]'s reference-model integration.
-#[derive(Debug, Clone, Default)]
-struct RkWork {
-    x: [DVector<f64>; 3],
-    stage: [DVector<f64>; 3],
-    k: [[DVector<f64>; 3]; 4],
-    sum: DVector<f64>,
-}
-
-impl RkWork {
-    fn new(n: usize) -> Self {
-        let z = || DVector::zeros(n);
-        let three = || [z(), z(), z()];
-        Self {
-            x: three(),
-            stage: three(),
-            k: [three(), three(), three(), three()],
-            sum: z(),
-        }
     }
 }
 
