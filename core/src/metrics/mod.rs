@@ -98,7 +98,6 @@ impl SeriesStore {
             self.skipped += 1;
             return;
         }
-        s.data.reserve(width);
         s.data
             .extend_from_slice(&[t, env.seq as f64, env.stamp, env.due]);
         for (_, v) in fields.iter() {
