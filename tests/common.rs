@@ -223,6 +223,40 @@ pub fn csv(path: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
     (s.columns().to_vec(), s.to_rows())
 }
 
+/// The run in `run_dir` applied what `sim` applies until its first late
+/// sample (`timing.first_late_s` of its summary; the whole run when none
+/// was late), so every series named in `files` holds, row for row before
+/// then, the same numbers as `sim`'s in `sim_dir`: times, sequence
+/// numbers, stamps, due times and bodies, equal as f64. Returns the
+/// instant compared up to and the rows compared.
+pub fn assert_same_as_sim_until_late(
+    run_dir: &Path,
+    sim_dir: &Path,
+    files: &[&str],
+) -> (f64, usize) {
+    let until = summary(run_dir)["timing"]["first_late_s"]
+        .as_f64()
+        .unwrap_or(f64::INFINITY);
+    let mut rows = 0;
+    for f in files {
+        let (hr, rr) = csv(&run_dir.join(f));
+        let (hs, rs) = csv(&sim_dir.join(f));
+        assert_eq!(hr, hs, "{f}: columns");
+        let before = |r: &Vec<Vec<f64>>| r.iter().take_while(|x| x[0] < until).count();
+        let n = before(&rr);
+        assert_eq!(n, before(&rs), "{f}: rows before t = {until}");
+        for (a, b) in rr[..n].iter().zip(&rs[..n]) {
+            let same = a
+                .iter()
+                .zip(b)
+                .all(|(x, y)| x == y || (x.is_nan() && y.is_nan()));
+            assert!(same, "{f}: at t = {} the run differs from sim (first late sample due at {until})\n run {a:?}\n sim {b:?}", a[0]);
+        }
+        rows += n;
+    }
+    (until, rows)
+}
+
 /// The processes of a finished run: the four kinds of node, plus the
 /// launcher's recorder, each exited cleanly.
 pub fn assert_graph_processes(s: &Value) {

@@ -16,12 +16,22 @@ fn distance(a: &[f64], b: &[f64]) -> f64 {
         .sqrt()
 }
 
-/// Fig. 4.4 for 40 s: the run's vehicles end where the simulator's do (the
-/// same logics; timing differences only), every process exits cleanly and
-/// nothing of the run is left behind. Speed 2: five 200 Hz loops at 400 Hz
-/// of wall time leave the two cores room for the rest of the test suite.
-/// Tolerance 0.1 m (2 % of the ~5 m each vehicle travels): late ticks
-/// (overruns) change the sampled loop's O(dt) residual by a few cm.
+/// Fig. 4.4 for 40 s: the run's vehicles end where the simulator's do,
+/// every process exits cleanly and nothing of the run is left behind.
+/// Speed 2: five 200 Hz loops at 400 Hz of wall time leave the two cores
+/// room for the rest of the test suite.
+///
+/// A run applies each message at the tick `sim` applies it at unless the
+/// message came too late for it (the channel's process descheduled past
+/// its sending lead; late ticks alone change nothing, a late tick still
+/// applies what was due by its time). With no message applied late the
+/// run is `sim`, bit for bit. With some, the run is held to what the
+/// proof allows it: (4.21) along the run within the tolerance widened by
+/// the lateness the nodes measured (`laws::formation::identity_4_21`),
+/// and the formation reached (final errors < 0.2 m; `sim` ends at 3-13
+/// cm after 40 s). A fixed bound on the distance to `sim` is not one: a
+/// single 15 ms stall while the first returning wave's step passes moves
+/// a vehicle's end by ~0.1 m (seen on CI, `late` > 0).
 #[test]
 fn formation_runs_as_processes_like_in_sim() {
     let _l = graph_lock();
@@ -32,37 +42,56 @@ fn formation_runs_as_processes_like_in_sim() {
     assert!(out.status.success(), "lagnet run failed");
     let out = run(&[&["sim", &g, "--out", ds.to_str().unwrap()][..], &common[..]].concat());
     assert!(out.status.success(), "lagnet sim failed");
-    let (r, s) = (summary(&dr), summary(&ds));
+    let r = summary(&dr);
     assert_eq!(r["status"], "ok");
     assert_graph_processes(&r);
     // eight nodes (the evaluator included) and the recorder, which missed nothing
     assert_eq!(r["nodes"].as_array().unwrap().len(), 9);
     assert_eq!(r["recording"]["missed"], 0, "{}", r["recording"]);
     assert_eq!(r["timing"]["dropped"], 0, "{}", r["timing"]);
-    for i in 0..4 {
-        let (a, b) = (final_q(&r, i), final_q(&s, i));
-        let d = distance(&a, &b);
-        assert!(d < 0.1, "vehicle {}: run {a:?} vs sim {b:?}", i + 1);
-        assert!(
-            r["metrics"]["agents"][i]["final_position_error"]
-                .as_f64()
-                .unwrap()
-                < 0.2,
-            "{}",
-            r["metrics"]["agents"][i]
-        );
-        // the proof's identity (4.21) along the real run, with real
-        // sampling phases and late ticks, within the sampled loop's
-        // tolerance (the records' largest spacing enters it)
-        let a = &r["metrics"]["agents"][i];
-        let (v, tol) = (
-            a["identity_4_21_max_violation"].as_f64(),
-            a["identity_4_21_tolerance"].as_f64(),
-        );
-        assert!(v.zip(tol).is_some_and(|(v, t)| v <= t), "{a}");
-    }
+    the_run_is_sim_or_within_its_lateness(&dr, &ds);
     assert_clean(r["run_id"].as_str().unwrap());
     fig_4_4_has_heading_marks_and_the_trapezoid(&ds.join("plots/fig4_4_xy.svg"));
+}
+
+/// The run in `dr` against `sim`'s run of the same graph in `ds`, as the
+/// test above says: every series as `sim`'s, row for row, until the first
+/// sample that came late (bit for bit to the end when none did); then
+/// (4.21) within the tolerance its measured lateness widens; and the
+/// formation reached either way.
+fn the_run_is_sim_or_within_its_lateness(dr: &std::path::Path, ds: &std::path::Path) {
+    let (r, s) = (summary(dr), summary(ds));
+    let files = [
+        "coord.monitor.csv",
+        "errors.errors.csv",
+        "vehicle1.state.csv",
+        "vehicle2.state.csv",
+        "vehicle3.state.csv",
+        "vehicle4.state.csv",
+    ];
+    let (until, rows) = assert_same_as_sim_until_late(dr, ds, &files);
+    eprintln!("{rows} rows as in sim, until t = {until} s");
+    for i in 0..4 {
+        let (a, b) = (final_q(&r, i), final_q(&s, i));
+        if until.is_infinite() {
+            assert_eq!(a, b, "vehicle {}: nothing was late", i + 1);
+        }
+        eprintln!("vehicle {}: {:.2e} m from sim", i + 1, distance(&a, &b));
+        let m = &r["metrics"]["agents"][i];
+        assert!(m["final_position_error"].as_f64().unwrap() < 0.2, "{m}");
+        // the proof's identity (4.21) along the real run, with real
+        // sampling phases and late ticks, within the sampled loop's
+        // tolerance (the records' largest spacing enters it, and the
+        // lateness of any message applied late)
+        if until.is_infinite() {
+            assert_eq!(m["identity_4_21_lateness_s"], 0.0, "{m}");
+        }
+        let (v, tol) = (
+            m["identity_4_21_max_violation"].as_f64(),
+            m["identity_4_21_tolerance"].as_f64(),
+        );
+        assert!(v.zip(tol).is_some_and(|(v, t)| v <= t), "{m}");
+    }
 }
 
 /// Fig. 4.4 as printed: a triangle per vehicle every 0.5 s pointing along
@@ -126,44 +155,27 @@ fn fig_4_4_has_heading_marks_and_the_trapezoid(svg: &std::path::Path) {
 /// on their template, set from the command line), the other nodes in their
 /// own; and the other way round, the channel's eight routes split over two
 /// processes (`split = 2`). Same topics, same logics: the vehicles end
-/// where `sim`'s do, the container exits cleanly as a unit, and the run
-/// leaves nothing behind.
+/// where `sim`'s do (as above: exactly, unless messages came late), the
+/// container exits cleanly as a unit, and the run leaves nothing behind.
 #[test]
 fn composed_vehicles_and_a_split_channel_match_sim() {
     let _l = graph_lock();
     let (dr, ds) = (scratch("formation-comp"), scratch("formation-comp-sim"));
     let g = graph("formation_static.toml");
-    // 40 s: compared once the formation has settled, as above. At 20 s,
-    // mid-transient, 7 samples of 4000 per route that came too late for
-    // their tick on a loaded CI host moved a vehicle 0.2 m from sim's.
+    // 40 s: compared once the formation has settled, as above. A freeze
+    // of the whole shared host (every process late by tens of ms at once:
+    // 73-110 ms in all nodes was seen here) makes the samples of that
+    // instant late for their ticks; the comparison then allows for the
+    // lateness the nodes measured.
     let common = ["--duration", "40", "--speed", "4"];
     let place = ["--set", "vehicle{i}.process=fleet", "--set", "net.split=2"];
-    // A freeze of the whole shared host (every process late by tens of
-    // ms at once, as seen here: 73-110 ms in all nodes) makes the samples
-    // of that instant late for their ticks and moves the vehicles off
-    // sim's path; the verdict says so (degraded). Such a run is retried
-    // once: what this test checks is composition, not the host.
-    let stalled = |r: &serde_json::Value| {
-        r["timing"]["nodes"].as_object().is_some_and(|m| {
-            m.values()
-                .filter(|n| n["period_error_us"]["max"].as_f64().unwrap_or(0.0) > 50_000.0)
-                .count()
-                >= 3
-        })
-    };
-    for attempt in 0..2 {
-        let out = run(&[
-            &["run", &g, "--force", "--out", dr.to_str().unwrap()][..],
-            &common[..],
-            &place[..],
-        ]
-        .concat());
-        assert!(out.status.success(), "lagnet run failed");
-        if !stalled(&summary(&dr)) {
-            break;
-        }
-        eprintln!("attempt {attempt}: the host stalled every node for > 50 ms; running again");
-    }
+    let out = run(&[
+        &["run", &g, "--out", dr.to_str().unwrap()][..],
+        &common[..],
+        &place[..],
+    ]
+    .concat());
+    assert!(out.status.success(), "lagnet run failed");
     let out = run(&[
         &["sim", &g, "--out", ds.to_str().unwrap()][..],
         &common[..],
@@ -171,7 +183,7 @@ fn composed_vehicles_and_a_split_channel_match_sim() {
     ]
     .concat());
     assert!(out.status.success(), "lagnet sim failed");
-    let (r, s) = (summary(&dr), summary(&ds));
+    let r = summary(&dr);
     assert_eq!(r["status"], "ok");
     assert_graph_processes(&r);
     let nodes = r["nodes"].as_array().unwrap();
@@ -218,10 +230,6 @@ fn composed_vehicles_and_a_split_channel_match_sim() {
         assert_eq!(n["exit_reason"], "duration", "{n}");
     }
     assert_eq!(r["timing"]["dropped"], 0, "{}", r["timing"]);
-    for i in 0..4 {
-        let (a, b) = (final_q(&r, i), final_q(&s, i));
-        let d = distance(&a, &b);
-        assert!(d < 0.1, "vehicle {}: run {a:?} vs sim {b:?}", i + 1);
-    }
+    the_run_is_sim_or_within_its_lateness(&dr, &ds);
     assert_clean(r["run_id"].as_str().unwrap());
 }

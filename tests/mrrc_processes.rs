@@ -158,6 +158,54 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     let _ = std::fs::remove_dir_all(&sdir);
 }
 
+/// Instants that coincide: with the controller's phase at 0 its ticks fall
+/// on the plant's, and every delivery of both lines (delays that are
+/// multiples of the period) is due at a tick of its reader. `sim` runs
+/// the ticks of an instant before its deliveries, so each sample is
+/// applied a period after its due time; the processes, which get every
+/// sample ahead of due, must hold it as long. The run then applies what
+/// `sim` applies, sample for sample, until a sample comes late (none, on
+/// a quiet host): the first returning wave reaches the plant's tick at
+/// 0.5 s and the first measurement the controller's at 1.0 s, so the
+/// comparison must reach past 1.0 s (one rerun if the host stalled
+/// earlier).
+#[test]
+fn coinciding_ticks_and_deliveries_apply_what_sim_applies() {
+    let _l = graph_lock();
+    let (dr, ds) = (scratch("ties-run"), scratch("ties-sim"));
+    let g = graph("mrrc_manipulator.toml");
+    let args = [
+        "--duration",
+        "3",
+        "--speed",
+        "2",
+        "--set",
+        "controller.phase=0",
+    ];
+    let out = run(&[&["sim", &g, "--out", ds.to_str().unwrap()][..], &args[..]].concat());
+    assert!(out.status.success(), "lagnet sim failed");
+    let files = [
+        "plant.state.csv",
+        "controller.wave.csv",
+        "controller.monitor.csv",
+        "net.route0.csv",
+        "net.route1.csv",
+    ];
+    for attempt in 0..2 {
+        let s = run_ok(&g, &dr, &[&["--force"][..], &args[..]].concat());
+        let (until, rows) = assert_same_as_sim_until_late(&dr, &ds, &files);
+        eprintln!("attempt {attempt}: {rows} rows as in sim, until t = {until} s");
+        if until > 1.1 {
+            assert!(rows >= 5 * 220, "{rows} rows");
+            assert_clean(&run_id_of(&s));
+            let _ = std::fs::remove_dir_all(&dr);
+            let _ = std::fs::remove_dir_all(&ds);
+            return;
+        }
+    }
+    panic!("a sample came late before t = 1.1 s twice: the host stalled");
+}
+
 /// Fig. 3.4: without the compensator q_m → q_d and the offset
 /// q_m - q → q_m(0) - q(0) = [1/2, π/4] (3.26). Tolerance 0.02 rad: (3.26)
 /// is asymptotic and the reference model is within 1e-3 of q_d by 120 s.

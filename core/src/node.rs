@@ -194,6 +194,26 @@ impl LoopTiming {
         k.checked_sub(1).map_or(f64::NEG_INFINITY, |j| self.tick(j))
     }
 
+    /// The tick that applies, in `sim`, a message due at `due` (see
+    /// [`applies_by`]): the first tick at or after it when it is applied
+    /// at ties, else the first one after it; the first tick for anything
+    /// due before the loop starts.
+    pub fn applying_tick(&self, due: f64, at_ties: bool) -> f64 {
+        let by = |k: u64| applies_by(due, self.tick(k), at_ties);
+        if by(0) {
+            return self.tick(0);
+        }
+        let mut k = ((due - self.phase) / self.period).ceil().max(0.0) as u64;
+        // rounding of the division: step to the exact neighbour
+        while k > 0 && by(k - 1) {
+            k -= 1;
+        }
+        while !by(k) {
+            k += 1;
+        }
+        self.tick(k)
+    }
+
     /// The last tick before `t` (at `t` too when `inclusive`), if the loop
     /// has ticked by then: the sample of this publisher that a reader
     /// ticking at `t` uses in `sim`.
@@ -210,6 +230,24 @@ impl LoopTiming {
             k += 1;
         }
         Some(self.tick(k))
+    }
+}
+
+/// Does a periodic reader's tick at `t` apply a message due at `due`? As
+/// `sim` orders what happens at one instant: the ticks of the instant run
+/// in node order, then the deliveries due at it. So a message due exactly
+/// at the tick's time is applied by it only when `at_ties`: its producer
+/// is a periodic node that ticks before the reader (listed before it in
+/// the graph, [`DirectSource::first_at_ties`]). A delivery (a channel's,
+/// or any event-driven node's) due at t reaches the reader's tick after
+/// t, as does the sample of a periodic producer listed after the reader.
+/// The runtime applies the same rule to what arrived early, so a process
+/// run applies what `sim` applies even when instants coincide.
+pub fn applies_by(due: f64, t: f64, at_ties: bool) -> bool {
+    if at_ties {
+        due <= t
+    } else {
+        due < t
     }
 }
 
@@ -437,6 +475,32 @@ mod liveliness_tests {
                 Some(shifted.tick(k - 1))
             );
             assert_eq!(shifted.latest_tick_before(t, true), Some(t));
+        }
+    }
+
+    /// The tick that applies a message due at t: t itself when it is a
+    /// tick and ties apply, else the next one; the first tick for anything
+    /// due before it.
+    #[test]
+    fn applying_tick_is_the_tick_sim_applies_at() {
+        let l = LoopTiming {
+            period: 0.005,
+            phase: 0.0025,
+        };
+        for at_ties in [true, false] {
+            assert_eq!(l.applying_tick(-1.0, at_ties), l.tick(0));
+            assert_eq!(l.applying_tick(0.0026, at_ties), l.tick(1));
+        }
+        assert_eq!(l.applying_tick(0.0025, true), l.tick(0));
+        assert_eq!(l.applying_tick(0.0025, false), l.tick(1));
+        for k in 1..4000u64 {
+            let t = l.tick(k);
+            assert_eq!(l.applying_tick(t, true), t, "tick {k}");
+            assert_eq!(l.applying_tick(t, false), l.tick(k + 1), "tick {k}");
+            for at_ties in [true, false] {
+                assert_eq!(l.applying_tick(t - 1e-7, at_ties), t, "before tick {k}");
+                assert_eq!(l.applying_tick(t + 1e-7, at_ties), l.tick(k + 1));
+            }
         }
     }
 

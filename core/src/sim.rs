@@ -3,8 +3,10 @@
 //! Every node's logic is the object its binary would run; messages pass
 //! with zero transport latency, channel deliveries happen exactly at their
 //! due times, and ticks happen exactly at their deadlines. At equal times a
-//! tick runs before a delivery, which is what the real processes see: a
-//! message delivered "at" t reaches its reader a few microseconds after t.
+//! tick runs before a delivery, and ticks run in node order; the runtime
+//! applies a message that arrived early by the same rule
+//! (`node::applies_by`), so instants that coincide do not make a run
+//! differ from `sim`.
 
 use crate::graph::Graph;
 use crate::msg::Envelope;

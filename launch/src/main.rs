@@ -316,7 +316,7 @@ fn report(dir: &std::path::Path) -> Result<u8, String> {
     if !dir.join("summary.json").exists() {
         return run::report_unfinished(dir, &g);
     }
-    let files = summary::draw_figures(dir, &g, &summary::CsvDir(dir))?;
+    let files = summary::draw_figures(dir, &g, &summary::CsvDir::new(dir))?;
     for f in &files {
         println!("{}", f.display());
     }

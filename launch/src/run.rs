@@ -285,6 +285,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         }
     }
     let Collected {
+        reports,
         mut timing,
         channel,
         passivity,
@@ -343,7 +344,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         recording,
         t0.elapsed().as_secs_f64(),
         &status,
-        &summary::CsvDir(&dir),
+        &summary::CsvDir::of_run(&dir, &reports),
     )?;
     if a.quiet {
         println!("{}", dir.join("summary.json").display());
@@ -496,7 +497,7 @@ pub fn report_unfinished(dir: &Path, g: &Graph) -> Result<u8, String> {
         recording,
         f64::NAN,
         status,
-        &summary::CsvDir(dir),
+        &summary::CsvDir::of_run(dir, &reports),
     )?;
     summary::print(&s, dir);
     Ok(summary::exit_code(&s, g, 1))

@@ -117,12 +117,47 @@ fn read_series(dir: &Path, node: &str, port: &str) -> Result<Series, String> {
     Series::parse_csv(&text).map_err(|e| format!("{}: {e}", p.display()))
 }
 
-/// A run directory's CSVs as the source of metrics.
-pub struct CsvDir<'a>(pub &'a Path);
+/// A run directory's CSVs as the source of metrics, with what its nodes
+/// measured of how late they applied their inputs.
+pub struct CsvDir<'a> {
+    dir: &'a Path,
+    /// (node, input key) -> the largest lateness of an applied message.
+    late: BTreeMap<(String, String), f64>,
+}
+
+impl<'a> CsvDir<'a> {
+    /// The CSVs alone (figures; metrics then see no lateness).
+    pub fn new(dir: &'a Path) -> Self {
+        Self {
+            dir,
+            late: BTreeMap::new(),
+        }
+    }
+
+    /// The CSVs and the nodes' reports of the run that wrote them.
+    pub fn of_run(dir: &'a Path, reports: &BTreeMap<String, NodeReport>) -> Self {
+        let late = reports
+            .iter()
+            .flat_map(|(node, r)| {
+                r.inputs
+                    .values()
+                    .map(move |i| ((node.clone(), i.key.clone()), i.applied_late_max_s))
+            })
+            .collect();
+        Self { dir, late }
+    }
+}
 
 impl SeriesSource for CsvDir<'_> {
     fn series(&self, node: &str, port: &str) -> Result<Cow<'_, Series>, String> {
-        read_series(self.0, node, port).map(Cow::Owned)
+        read_series(self.dir, node, port).map(Cow::Owned)
+    }
+
+    fn applied_late_s(&self, node: &str, key: &str) -> f64 {
+        self.late
+            .get(&(node.to_string(), key.to_string()))
+            .copied()
+            .unwrap_or(0.0)
     }
 }
 
@@ -198,7 +233,7 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
                 foreign += inp.foreign;
                 edges.push(json!({ "key": key, "from": n.name, "to": reader, "sent": sent, "received": inp.received, "dropped": lost,
                     "malformed": inp.malformed, "version_mismatch": inp.version_mismatch, "refused": inp.refused, "foreign_run": inp.foreign,
-                    "age_beyond_due_us": pct(&inp.age_beyond_due_us) }));
+                    "age_beyond_due_us": pct(&inp.age_beyond_due_us), "late": inp.late, "applied_late_max_s": inp.applied_late_max_s, "first_late_due_s": inp.first_late_due_s }));
             }
         }
     }
@@ -225,6 +260,9 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
                 .map(|(_, rr, p)| rr.inputs[p].age_beyond_due_us)
                 .unwrap_or_default();
             let late = reader.map(|(_, rr, p)| rr.inputs[p].late).unwrap_or(0);
+            let applied_late = reader.map(|(_, rr, p)| rr.inputs[p].applied_late_max_s);
+            let applied_late_due =
+                reader.and_then(|(_, rr, p)| rr.inputs[p].applied_late_max_due_s);
             routes.push(json!({
                 "channel": n.name, "from": route.from, "to": route.to, "delay_s": delay_json(&route.imp.delay),
                 "received": received, "delivered": delivered, "in_flight_at_end": received.saturating_sub(delivered),
@@ -232,6 +270,9 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
                 // negative: sent ahead of due by the channel, held by the reader
                 "age_beyond_delay_us": pct(&age),
                 "late": late,
+                // the largest lateness of an applied message (simulation s)
+                "applied_late_max_s": applied_late,
+                "applied_late_max_due_s": applied_late_due,
             }));
         }
     }
@@ -252,7 +293,13 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
                 .map(move |(port, n)| json!({ "node": name, "port": port, "rows": n }))
         })
         .collect();
-    json!({ "nodes": nodes, "routes": routes, "edges": edges, "dropped": dropped, "malformed": malformed, "refused": refused, "foreign_run": foreign, "stale": stale, "csv_skipped": csv_skipped })
+    // The earliest due time of a message any node applied late: before it
+    // the run applied exactly what `sim` applies (null: nothing was late).
+    let first_late = reports
+        .values()
+        .flat_map(|r| r.inputs.values().filter_map(|i| i.first_late_due_s))
+        .reduce(f64::min);
+    json!({ "nodes": nodes, "routes": routes, "edges": edges, "dropped": dropped, "malformed": malformed, "refused": refused, "foreign_run": foreign, "stale": stale, "csv_skipped": csv_skipped, "first_late_s": first_late })
 }
 
 /// A constant delay as its number of seconds, any other model as itself.
@@ -698,7 +745,7 @@ fn print_body(s: &Value, dir: &Path) {
         }
         for r in t["routes"].as_array().into_iter().flatten() {
             println!(
-                "  route {} -> {} ({}): age beyond delay p50 {} p99 {}, {} late",
+                "  route {} -> {} ({}): age beyond delay p50 {} p99 {}, {} late{}",
                 r["from"].as_str().unwrap_or(""),
                 r["to"].as_str().unwrap_or(""),
                 match &r["delay_s"] {
@@ -708,13 +755,27 @@ fn print_body(s: &Value, dir: &Path) {
                 },
                 us(&r["age_beyond_delay_us"]["p50"]),
                 us(&r["age_beyond_delay_us"]["p99"]),
-                r["late"]
+                r["late"],
+                match r["applied_late_max_s"].as_f64() {
+                    Some(l) if l > 0.0 => format!(
+                        " (applied up to {:.0} ms late, due at {:.3} s)",
+                        l * 1e3,
+                        r["applied_late_max_due_s"].as_f64().unwrap_or(f64::NAN)
+                    ),
+                    _ => String::new(),
+                }
             );
         }
         println!(
             "  dropped {}  malformed {}  refused {}  of another run {}",
             t["dropped"], t["malformed"], t["refused"], t["foreign_run"]
         );
+        match t["first_late_s"].as_f64() {
+            Some(d) => println!(
+                "  inputs as in sim until t = {d:.3} s (the first sample that came too late for its tick was due then)"
+            ),
+            None => println!("  inputs as in sim: no sample came too late for its tick"),
+        }
         for h in t["hosts"].as_array().into_iter().flatten() {
             let clock = match h["clock_offset_us"].as_f64() {
                 Some(o) => format!(", clock {o:+.1} us ± {}", us(&h["clock_uncertainty_us"])),
@@ -793,6 +854,35 @@ fn fmt_val(v: &Value) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A run's metrics see how late each node applied each of its inputs,
+    /// by (node, key), from the nodes' reports; what no report names was
+    /// on time; the figures' source sees none.
+    #[test]
+    fn a_run_directory_gives_its_nodes_measured_lateness() {
+        let mut reports = BTreeMap::new();
+        let mut r = NodeReport::default();
+        for (port, key, late) in [
+            ("states[0]", "a/state/rx", 0.01),
+            ("reference", "m/ref", 0.0),
+        ] {
+            r.inputs.insert(
+                port.to_string(),
+                lagnet_runtime::InputReport {
+                    key: key.to_string(),
+                    applied_late_max_s: late,
+                    ..Default::default()
+                },
+            );
+        }
+        reports.insert("coord".to_string(), r);
+        let dir = Path::new("/nonexistent");
+        let src = CsvDir::of_run(dir, &reports);
+        assert_eq!(src.applied_late_s("coord", "a/state/rx"), 0.01);
+        assert_eq!(src.applied_late_s("coord", "m/ref"), 0.0);
+        assert_eq!(src.applied_late_s("other", "a/state/rx"), 0.0);
+        assert_eq!(CsvDir::new(dir).applied_late_s("coord", "a/state/rx"), 0.0);
+    }
 
     fn graph() -> Graph {
         let text = std::fs::read_to_string(concat!(

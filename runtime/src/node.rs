@@ -70,6 +70,19 @@ pub struct InputReport {
     /// differ from `sim`'s. Periodic nodes only.
     #[serde(default)]
     pub late: u64,
+    /// The largest lateness of an applied message, simulation seconds: the
+    /// tick that applied it minus the first tick at or after its due time
+    /// (the tick `sim` applies it at). 0 when every message was on time; a
+    /// whole number of periods otherwise.
+    #[serde(default)]
+    pub applied_late_max_s: f64,
+    /// The due time of that message (None: none was late).
+    #[serde(default)]
+    pub applied_late_max_due_s: Option<f64>,
+    /// The due time of the first message that came late: until then the
+    /// node applied on this input exactly what `sim` applies.
+    #[serde(default)]
+    pub first_late_due_s: Option<f64>,
     /// Reception time minus due time, wall-clock microseconds (negative:
     /// a channel sent it ahead and the node held it until due).
     pub age_beyond_due_us: Percentiles,
@@ -848,7 +861,17 @@ fn node_loop<S: Subscriber, P: Publisher>(
     let mut seen = Seen {
         newest: vec![f64::NEG_INFINITY; ins.len()],
         late: vec![0; ins.len()],
+        first_late: vec![None; ins.len()],
         last_tick: f64::NEG_INFINITY,
+        at_ties: (0..ins.len())
+            .map(|i| {
+                cx.direct
+                    .get(i)
+                    .copied()
+                    .flatten()
+                    .is_some_and(|d| d.first_at_ties)
+            })
+            .collect(),
     };
     let mut typed: Vec<u8> = Vec::new();
     let exit = loop {
@@ -882,11 +905,13 @@ fn node_loop<S: Subscriber, P: Publisher>(
             Wake::Ready => {}
         }
         // Everything that arrived, before anything is computed. A periodic
-        // node's tick at t sees exactly the messages due by t: when a tick
-        // runs late, samples that arrived after its deadline wait for the
-        // next tick, as they would have had the tick been on time. (This is
-        // causality of the sampler, not a delay: nothing is held past the
-        // first tick at or after its due time.)
+        // node's tick at t sees exactly the messages `sim` applies at t
+        // (due before t, or at t from a periodic source that ticks first:
+        // `lagnet::node::applies_by`): when a tick runs late, samples that
+        // arrived after its deadline wait for the next tick, as they would
+        // have had the tick been on time. (This is causality of the
+        // sampler, not a delay: nothing is held past the tick `sim`
+        // applies it at.)
         if let Some(l) = timing {
             seen.last_tick = l.previous_tick(k);
             drain_inputs(subs, 0..subs.len(), ins, &clock, |_, i, m| {
@@ -930,8 +955,14 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 // one due later than it.
                 pending.sort_by(|a, b| a.1.due.total_cmp(&b.1.due));
                 for (i, env) in pending.drain(..) {
-                    if env.due <= t {
+                    if lagnet::node::applies_by(env.due, t, seen.at_ties[i]) {
                         let due = env.due;
+                        let late_by = t - l.applying_tick(due, seen.at_ties[i]);
+                        let r = &mut ins[i].report;
+                        if late_by > 0.5 * p && late_by > r.applied_late_max_s {
+                            r.applied_late_max_s = late_by;
+                            r.applied_late_max_due_s = Some(due);
+                        }
                         match logic.on_message_owned(t, i, env) {
                             Ok(()) => ins[i].live.arrived(due),
                             Err(why) => ins[i].refused(&why),
@@ -972,6 +1003,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
     cx.report.liveness_check_us = Percentiles::of(&liveness_us);
     for (i, n) in seen.late.into_iter().enumerate() {
         ins[i].report.late = n;
+        ins[i].report.first_late_due_s = seen.first_late[i];
     }
     if exit == "duration" {
         // Every node stops at the same simulated instant. Keep reading for a
@@ -1007,16 +1039,24 @@ struct Seen {
     newest: Vec<f64>,
     /// Per input, messages that came after the tick that should have used them.
     late: Vec<u64>,
-    /// The previous tick (a message due by it is late).
+    /// The previous tick (a message it should have applied is late).
     last_tick: f64,
+    /// Per input: is a message due exactly at a tick applied by it
+    /// (`lagnet::node::applies_by`)?
+    at_ties: Vec<bool>,
+    /// Per input, the earliest due time of a late message.
+    first_late: Vec<Option<f64>>,
 }
 
 impl Seen {
-    /// A message drained from input `i`: counted late if it was due by the
-    /// previous tick, its stamp noted, queued for the tick that applies it.
+    /// A message drained from input `i`: counted late if the previous tick
+    /// should have applied it, its stamp noted, queued for the tick that
+    /// applies it.
     fn take(&mut self, i: usize, env: &Envelope, pending: &mut Vec<(usize, Envelope)>) {
-        if env.due <= self.last_tick {
+        if lagnet::node::applies_by(env.due, self.last_tick, self.at_ties[i]) {
             self.late[i] += 1;
+            let first = &mut self.first_late[i];
+            *first = Some(first.map_or(env.due, |d: f64| d.min(env.due)));
         }
         self.newest[i] = self.newest[i].max(env.stamp);
         pending.push((i, env.clone()));

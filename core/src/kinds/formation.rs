@@ -447,6 +447,7 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
     let tol = m.param("settle_tolerance");
     let state_keys = me.input_list("states");
     let coord = CoordinatorRecord {
+        node: m.role("controller").to_string(),
         monitor: monitor.as_ref(),
         t: monitor.times(),
         q_m: vectors(&monitor, "q_m"),
@@ -500,6 +501,7 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
             &law.agents[i],
             &coord,
             s.as_ref(),
+            src,
         );
         let mut entry = json!({
             "agent": a,
@@ -515,6 +517,7 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
                 entry["identity_4_21_max_violation_at_s"] = json!(v.at);
                 entry["identity_4_21_max_per_coordinate"] = json!(v.per_coordinate);
                 entry["identity_4_21_tolerance"] = json!(v.tolerance);
+                entry["identity_4_21_lateness_s"] = json!(v.late);
             }
             Ok(None) => {
                 entry["identity_4_21_not_checked"] = json!("the run is shorter than T_i");
@@ -566,6 +569,7 @@ fn columns_of(s: &Series, cols: &[usize]) -> Vec<Vec<f64>> {
 
 /// The coordinator's recorded side of (4.21), shared by every agent.
 struct CoordinatorRecord<'a> {
+    node: String,
     monitor: &'a Series,
     t: Vec<f64>,
     q_m: Vec<Vec<f64>>,
@@ -577,7 +581,9 @@ struct CoordinatorRecord<'a> {
 /// with T1_i the delay of the route that brings its state to the
 /// coordinator (`state_key`) and T2_i that of the route that brings its
 /// command. Err: why it cannot be checked (only exact delay lines make
-/// the identity's T1_i and T_i what every message gets).
+/// the identity's T1_i and T_i what every message gets). The tolerance
+/// takes the lateness with which the coordinator applied the agent's
+/// states and the agent its commands (a process run's; none in `sim`).
 fn identity_along_run(
     g: &Graph,
     (i, agent): (usize, &str),
@@ -585,6 +591,7 @@ fn identity_along_run(
     blk: &AgentBlock,
     coord: &CoordinatorRecord,
     state: &Series,
+    late: &dyn SeriesSource,
 ) -> Result<Option<crate::laws::formation::IdentityViolation>, String> {
     use super::channel::exact_delay_to;
     let n = blk.b.len();
@@ -624,6 +631,7 @@ fn identity_along_run(
         blk,
         t1,
         t1 + t2,
+        late.applied_late_s(&coord.node, state_key) + late.applied_late_s(agent, &command),
     ))
 }
 
@@ -709,6 +717,73 @@ mod tests {
         for i in 0..4 {
             let d = err(&m, i, "final_position_error") - err(&mx, i, "final_position_error");
             assert!(d.abs() < 0.01, "vehicle {}: {d}", i + 1);
+        }
+    }
+
+    /// The same series seen as a process run that applied some inputs
+    /// late: `late` per (node, input key).
+    struct LateRun<'a> {
+        series: &'a crate::metrics::SeriesStore,
+        late: &'a [(&'a str, &'a str, f64)],
+    }
+
+    impl crate::metrics::SeriesSource for LateRun<'_> {
+        fn series(
+            &self,
+            node: &str,
+            port: &str,
+        ) -> Result<std::borrow::Cow<'_, crate::metrics::Series>, String> {
+            self.series.series(node, port)
+        }
+        fn applied_late_s(&self, node: &str, key: &str) -> f64 {
+            self.late
+                .iter()
+                .find(|(n, k, _)| *n == node && *k == key)
+                .map_or(0.0, |x| x.2)
+        }
+    }
+
+    /// (4.21)'s tolerance takes the lateness of exactly the agent's two
+    /// lines, the coordinator's reading of its state and its own reading
+    /// of the command, summed: (h_v + h_c + late) in place of (h_v + h_c).
+    /// The violation is the records' and does not move.
+    #[test]
+    fn identity_tolerance_takes_the_lateness_of_the_agents_own_lines() {
+        let src = include_str!("../../../launch/graphs/formation_static.toml");
+        let g = graph(src, &["scenario.duration=4"]);
+        let (k, _) = simulate(&g);
+        let on_time = metrics_of(&g, &k);
+        let late = [
+            ("coord", "vehicle2/state/rx", 0.010),
+            ("vehicle2", "coord/wave_vehicle2/rx", 0.005),
+            // another reader of vehicle 2's state, and vehicle 3's command
+            ("errors", "vehicle2/state", 1.0),
+            ("vehicle3", "vehicle2/state/rx", 1.0),
+        ];
+        let src = LateRun {
+            series: &k.series,
+            late: &late,
+        };
+        let m = crate::kinds::compute_metrics(g.metrics.as_ref().unwrap(), &g, &src).unwrap();
+        for i in 0..4 {
+            let (a, b) = (&on_time["agents"][i], &m["agents"][i]);
+            assert_eq!(
+                a["identity_4_21_max_violation"],
+                b["identity_4_21_max_violation"]
+            );
+            assert_eq!(a["identity_4_21_lateness_s"], 0.0);
+            let (t0, t) = (
+                err(&on_time, i, "identity_4_21_tolerance"),
+                err(&m, i, "identity_4_21_tolerance"),
+            );
+            if i == 1 {
+                assert!((err(&m, i, "identity_4_21_lateness_s") - 0.015).abs() < 1e-15);
+                // the records' spacing: 5 ms each side
+                assert!((t / t0 - (0.01 + 0.015) / 0.01).abs() < 1e-9, "{t} vs {t0}");
+            } else {
+                assert_eq!(b["identity_4_21_lateness_s"], 0.0, "{b}");
+                assert_eq!(t, t0);
+            }
         }
     }
 

@@ -244,6 +244,8 @@ pub struct IdentityViolation {
     pub per_coordinate: Vec<f64>,
     pub checked: usize,
     pub tolerance: f64,
+    /// The lateness of applied samples the tolerance allows for.
+    pub late: f64,
 }
 
 /// The residual of the integrated (4.19), the identity (4.21)-(4.22) that
@@ -284,6 +286,14 @@ pub struct IdentityViolation {
 /// at its largest at t = 0, K_m_i e_m_i(0)/2b_i: the step the first wave
 /// carries, which is where the residual is made.
 ///
+/// `late`: how much later than that either end applied a sample of the
+/// agent's two lines, at most (simulation seconds; the runtime measures
+/// it per input, `sim` has none). A process run can apply a message a
+/// tick or more late, when the channel's process was descheduled past
+/// its sending lead; the window is then off by up to h_p + h_c + late,
+/// and the tolerance widens by that much. The residual it allows is the
+/// run's timing, not the law: the law's own share is (h_p + h_c).
+///
 /// q_i(t - T1_i) is the agent's last sample at or before t - T1_i (what
 /// an exact delay delivers to the coordinator); q_m(t - T_i) and the
 /// integral are interpolated linearly in the coordinator's samples
@@ -294,6 +304,7 @@ pub fn identity_4_21(
     blk: &AgentBlock,
     t1: f64,
     t_round: f64,
+    late: f64,
 ) -> Option<IdentityViolation> {
     let n = blk.b.len();
     let (Some(&tc0), Some(q0)) = (r.t_c.first(), r.q.first()) else {
@@ -332,7 +343,8 @@ pub fn identity_4_21(
         at: f64::NAN,
         per_coordinate: vec![0.0; n],
         checked: 0,
-        tolerance: (spacing(&r.t_c[..len]) + spacing(r.t_p)) * (out_term + back_term),
+        tolerance: (spacing(&r.t_c[..len]) + spacing(r.t_p) + late) * (out_term + back_term),
+        late,
     };
     let n_p = r.t_p.len().min(r.q.len());
     // cursors that only move forward (the times asked increase): `c` the
@@ -504,6 +516,86 @@ mod tests {
         }
     }
 
+    /// A sampled loop with exact delays (one point-mass agent, both ends
+    /// at 200 Hz, T1 = 0.3 s, T2 = 0.2 s) holds (4.21) within the sampled
+    /// tolerance. The same loop whose coordinator applies the agent's
+    /// samples 20 ticks late for 100 ms (holding the last one it had, as a
+    /// process run does while the channel's process is descheduled) breaks
+    /// that tolerance, and stays within the one the lateness widens.
+    #[test]
+    fn identity_4_21_tolerance_widens_by_the_lateness_of_applied_samples() {
+        let (h, d1, d2) = (0.005, 60usize, 40usize);
+        let (t1, t_round) = (d1 as f64 * h, (d1 + d2) as f64 * h);
+        let run = |stall: Option<(usize, usize)>, late: f64| -> IdentityViolation {
+            let mut p = params(1);
+            p.agents[0].q_md0 = vec![0.3 - 0.5, 0.1 + 0.5];
+            let blk = p.agents[0].clone();
+            let mut f = FormationMrrc::new(p);
+            let q_d = DVector::from_vec(vec![1.0, 2.0]);
+            let (mut q, mut qd) = (DVector::from_vec(vec![0.3, 0.1]), DVector::zeros(2));
+            let mut sent: Vec<AgentMeasurement> = Vec::new();
+            let mut waves: Vec<DVector<f64>> = Vec::new();
+            let (mut t_c, mut q_m, mut qd_m, mut q_md) = (vec![], vec![], vec![], vec![]);
+            let (mut t_p, mut qs, mut qds) = (vec![], vec![], vec![]);
+            for k in 0..2000usize {
+                let t = k as f64 * h;
+                // the agent: the command T2 old, its state sent at t
+                let w = if k >= d2 {
+                    waves[k - d2].clone()
+                } else {
+                    DVector::zeros(2)
+                };
+                sent.push(AgentMeasurement {
+                    q: q.clone(),
+                    qd: qd.clone(),
+                    w: w.clone(),
+                });
+                t_p.push(t);
+                qs.push(q.as_slice().to_vec());
+                qds.push(qd.as_slice().to_vec());
+                let tau = DVector::from_fn(2, |j, _| wave::plant_tau(blk.b[j], w[j]));
+                for _ in 0..5 {
+                    let acc = &tau - &qd * 8.0;
+                    qd += acc * (h / 5.0);
+                    q += &qd * (h / 5.0);
+                }
+                // the coordinator: the state T1 old, or held through a stall
+                let j = match stall {
+                    Some((s, m)) if (s..s + m).contains(&k) => s.checked_sub(1 + d1),
+                    _ => k.checked_sub(d1),
+                };
+                t_c.push(t);
+                q_m.push(f.q_m.as_slice().to_vec());
+                qd_m.push(f.qd_m.as_slice().to_vec());
+                q_md.push(f.q_md[0].as_slice().to_vec());
+                let o = f.step(&q_d, &[j.map(|j| sent[j].clone())], h);
+                waves.push(o.w_m[0].clone());
+            }
+            let rec = IdentityRecord {
+                t_c: &t_c,
+                q_m: &q_m,
+                qd_m: &qd_m,
+                q_md: &q_md,
+                t_p: &t_p,
+                q: &qs,
+                qd: &qds,
+            };
+            identity_4_21(&rec, &blk, t1, t_round, late).unwrap()
+        };
+        let on_time = run(None, 0.0);
+        eprintln!("{on_time:?}");
+        assert!(on_time.max <= on_time.tolerance, "{on_time:?}");
+        // the stall while the first returning wave (the step) arrives
+        let (s, m) = (d1 + d2, 20);
+        let stalled = run(Some((s, m)), 0.0);
+        eprintln!("{stalled:?}");
+        assert!(stalled.max > on_time.tolerance, "{stalled:?}");
+        let allowed = run(Some((s, m)), m as f64 * h);
+        eprintln!("{allowed:?}");
+        assert_eq!(allowed.max, stalled.max);
+        assert!(allowed.max <= allowed.tolerance, "{allowed:?}");
+    }
+
     /// Signals built to satisfy (4.21) exactly (e_m_i and q_i chosen, q_m
     /// then solved from the identity on [T, ∞), q_md_i = q_m - e_m_i): the
     /// check finds nothing but the trapezoids' O(h²); an agent record that
@@ -562,6 +654,7 @@ mod tests {
                 &blk,
                 t1,
                 t_round,
+                0.0,
             )
             .unwrap()
         };
@@ -600,6 +693,7 @@ mod tests {
             &blk,
             t1 + 0.05,
             t_round + 0.05,
+            0.0,
         )
         .unwrap();
         assert!(wrong.max > 100.0 * 1e-5, "{wrong:?}");
@@ -620,6 +714,7 @@ mod tests {
             &blk,
             t1,
             t_round,
+            0.0,
         );
         assert!(short.is_none());
     }

@@ -10,6 +10,14 @@ use std::collections::BTreeMap;
 /// directory, or the simulator's memory.
 pub trait SeriesSource {
     fn series(&self, node: &str, port: &str) -> Result<Cow<'_, Series>, String>;
+
+    /// How late, at most, `node` applied a message of its input key `key`
+    /// (simulation seconds past the first tick at or after its due time;
+    /// see the runtime's `InputReport::applied_late_max_s`). A process run
+    /// measures it; `sim` applies every message at that tick: 0.
+    fn applied_late_s(&self, _node: &str, _key: &str) -> f64 {
+        0.0
+    }
 }
 
 /// The series of a run in memory, one per (node, output port), with the
