@@ -309,9 +309,11 @@ fn four_agents_with_noise_over_20_seeds() {
 /// (a 10 ms period is 5 ms of wall time, so the 2 ms delivery lead and the
 /// shared CI host's stalls leave room; speed 5 agreed as well here),
 /// against `sim` of the same seed: every sensing route delivers every
-/// sample, and the runs agree to 0.05 m in the smallest distance and 0.01
-/// m at the end (measured: 0.004 m and 1e-4 m; they differ only where a
-/// sample reached a controller after the tick that should have used it).
+/// sample; every series is `sim`'s, number for number, until a sample
+/// reached a controller after the tick that should have used it (none, on
+/// a quiet host); and the runs agree to 0.05 m in the smallest distance
+/// and 0.01 m at the end (measured after late samples: 0.004 m and 1e-4
+/// m).
 #[test]
 fn four_agents_as_processes_match_sim() {
     let _l = graph_lock();
@@ -319,9 +321,16 @@ fn four_agents_as_processes_match_sim() {
     let g = graph("avoid_four_coop.toml");
     let out = run(&["run", &g, "--speed", "2", "--out", dr.to_str().unwrap()]);
     assert!(out.status.success(), "run failed");
-    let out = run(&["sim", &g, "--no-record", "--out", ds.to_str().unwrap()]);
+    let out = run(&["sim", &g, "--out", ds.to_str().unwrap()]);
     assert!(out.status.success());
     let (r, s) = (summary(&dr), summary(&ds));
+    let files: Vec<String> = (1..=4)
+        .flat_map(|i| [format!("agent{i}.state.csv"), format!("avoid{i}.force.csv")])
+        .chain(["distances.distances.csv".to_string()])
+        .collect();
+    let files: Vec<&str> = files.iter().map(String::as_str).collect();
+    let (until, rows) = assert_same_as_sim_until_late(&dr, &ds, &files);
+    eprintln!("{rows} rows as in sim, until t = {until} s");
     assert_eq!(r["status"], "ok");
     // no master in this chapter: plants, controllers, the channel, the recorder
     assert_processes(

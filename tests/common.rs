@@ -124,26 +124,31 @@ pub fn missed_deadline_share(s: &Value) -> f64 {
     })
 }
 
-/// [`run_ok`], run once more (`--force`) if more than `max_late` samples
-/// came late, or a node missed more than 1 % of its deadlines: such a run
-/// measured the host, not the law or its processes (CI: 48 late waves
-/// moved the manipulator's q2(120 s) to 3.031; 181 late waves moved the
-/// teleoperator's force reflection error by 0.43 N; a two-host run whose
-/// plant missed 9 % of its deadlines, with no sample late, was 0.0126 rad
-/// from `sim` at p99).
+/// [`run_ok`], run again (`--force`, at most twice) while more than
+/// `max_late` samples came late or a node missed more than 1 % of its
+/// deadlines: such a run measured the host, not the law or its processes
+/// (CI: 48 late waves moved the manipulator's q2(120 s) to 3.031; 181
+/// late waves moved the teleoperator's force reflection error by 0.43 N; a
+/// two-host run whose plant missed 9 % of its deadlines, with no sample
+/// late, was 0.0126 rad from `sim` at p99; and twice in a row a two-host
+/// run stalled, 1.3 % then 3.1 % of the controller's deadlines missed, the
+/// second 0.0095 rad from `sim` at p99).
 pub fn run_ok_unless_stalled(graph: &str, dir: &Path, extra: &[&str], max_late: u64) -> Value {
+    let mut again = extra.to_vec();
+    if !again.contains(&"--force") {
+        again.push("--force");
+    }
     let mut s = run_ok(graph, dir, extra);
-    let n = late_samples(&s);
-    let missed = missed_deadline_share(&s);
-    if n > max_late || missed > 0.01 {
+    for _ in 0..2 {
+        let n = late_samples(&s);
+        let missed = missed_deadline_share(&s);
+        if n <= max_late && missed <= 0.01 {
+            break;
+        }
         eprintln!(
             "{n} samples late for their tick, {:.1} % of a node's deadlines missed (the host stalled); running again",
             missed * 100.0
         );
-        let mut again = extra.to_vec();
-        if !again.contains(&"--force") {
-            again.push("--force");
-        }
         s = run_ok(graph, dir, &again);
     }
     s

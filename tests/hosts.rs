@@ -6,7 +6,10 @@
 //! agent's clock offset is measured to tens of us, a small fraction of the
 //! 1 ms tick at speed 10) the tolerance is the one-host run's against
 //! `sim` (a sample applied one period late on a loaded machine moves q by
-//! well under 1e-3 rad).
+//! well under 1e-3 rad). The 30 s runs across a veth pair go at speed 5:
+//! with two zenoh sessions, two bridges and seven processes on the two
+//! cores, speed 10 stalled CI's host twice in a row (1.3 % of deadlines
+//! missed, a sample applied 30 ms late).
 
 use lagnet_tests::*;
 use std::f64::consts::PI;
@@ -92,9 +95,12 @@ fn assert_bridges_agree_but(
 }
 
 /// The manipulator run in `dir` follows `sim` in `sdir` sample by sample:
-/// the same sample times, and |q_run - q_sim| within 5e-3 rad at the 99th
-/// percentile and at the end.
+/// the same numbers until its first late sample (`timing.first_late_s`),
+/// then the same sample times, and |q_run - q_sim| within 5e-3 rad at the
+/// 99th percentile and at the end.
 fn assert_plant_follows(dir: &std::path::Path, sdir: &std::path::Path) {
+    let (until, rows) = assert_same_as_sim_until_late(dir, sdir, &["plant.state.csv"]);
+    eprintln!("{rows} plant samples as in sim, until t = {until} s");
     let (hr, rr) = csv(&dir.join("plant.state.csv"));
     let (hs, rs) = csv(&sdir.join("plant.state.csv"));
     assert_eq!(hr, hs);
@@ -518,7 +524,7 @@ fn hosts_in_two_network_namespaces_joined_by_a_veth_pair() {
     let s = run_ok_unless_stalled(
         file.to_str().unwrap(),
         &dir,
-        &["--duration", "30", "--force"],
+        &["--duration", "30", "--speed", "5", "--force"],
         10,
     );
     assert_bridges_agree(&dir, &s, 0.0);
@@ -555,7 +561,7 @@ fn direct_crossing_across_a_veth_pair_matches_one_host() {
     let s = run_ok_unless_stalled(
         file.to_str().unwrap(),
         &dir,
-        &["--duration", "30", "--force"],
+        &["--duration", "30", "--speed", "5", "--force"],
         10,
     );
     assert_bridges_agree_but(&dir, &s, 0.0, &["plant/state"]);

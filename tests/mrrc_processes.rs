@@ -108,12 +108,13 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     assert_clean(&run_id_of(&s));
 
     // run vs sim, sample by sample. In `sim` every sample reaches its reader
-    // at the first tick after its due time; in `run` too, because readers
-    // tick half a period (250 us of wall time at speed 10) after the
-    // deliveries and a late tick only sees samples due by its own time.
-    // They differ only when a delivery takes longer than that half period;
-    // the reader then uses the previous sample for one period, which moves
-    // q by well under 1e-3 rad (measured: max 1.3e-5). Tolerance 5e-3 rad.
+    // at the first tick after its due time; in `run` too (the channel sends
+    // it ahead, the reader holds it, a late tick only sees samples due by
+    // its own time). They differ only from a delivery that came too late
+    // for its tick on: until the first one the run is `sim`, every number
+    // of every series; after it the reader used the previous sample for a
+    // period, which moves q by well under 1e-3 rad (measured: max 1.3e-5).
+    // Tolerance 5e-3 rad.
     let sdir = scratch("fig35-sim");
     let out = run(&[
         "sim",
@@ -124,6 +125,18 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     assert!(out.status.success());
     let ss = summary(&sdir);
     assert_eq!(ss["mode"], "sim");
+    let (until, rows) = assert_same_as_sim_until_late(
+        &dir,
+        &sdir,
+        &[
+            "plant.state.csv",
+            "controller.wave.csv",
+            "controller.monitor.csv",
+            "net.route0.csv",
+            "net.route1.csv",
+        ],
+    );
+    eprintln!("{rows} rows as in sim, until t = {until} s");
     let (hr, rr) = csv(&dir.join("plant.state.csv"));
     let (hs, rs) = csv(&sdir.join("plant.state.csv"));
     assert_eq!(hr, hs);
