@@ -124,6 +124,26 @@ pub fn missed_deadline_share(s: &Value) -> f64 {
     })
 }
 
+/// The most periods of its reader by which a sample was applied late
+/// (`timing.edges[].applied_late_max_s` times the reader's rate). One: the
+/// reader used the previous sample for a period. More: a process was held
+/// off the CPU for longer than the channel's sending lead and a period
+/// besides (a stall of the shared host), and the reader held its input
+/// that many periods; run-vs-`sim` tolerances widen by it.
+pub fn late_periods(s: &Value) -> f64 {
+    let t = &s["timing"];
+    t["edges"].as_array().map_or(0.0, |edges| {
+        edges
+            .iter()
+            .filter_map(|e| {
+                let late = e["applied_late_max_s"].as_f64()?;
+                let rate = t["nodes"][e["to"].as_str()?]["rate_hz"].as_f64()?;
+                Some(late * rate)
+            })
+            .fold(0.0, f64::max)
+    })
+}
+
 /// [`run_ok`], run again (`--force`, at most twice) while more than
 /// `max_late` samples came late or a node missed more than 1 % of its
 /// deadlines: such a run measured the host, not the law or its processes

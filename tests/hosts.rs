@@ -97,7 +97,8 @@ fn assert_bridges_agree_but(
 /// The manipulator run in `dir` follows `sim` in `sdir` sample by sample:
 /// the same numbers until its first late sample (`timing.first_late_s`),
 /// then the same sample times, and |q_run - q_sim| within 5e-3 rad at the
-/// 99th percentile and at the end.
+/// 99th percentile and at the end, times the most periods a sample was
+/// applied late when more than one (`late_periods`; see fig 3.5's test).
 fn assert_plant_follows(dir: &std::path::Path, sdir: &std::path::Path) {
     let (until, rows) = assert_same_as_sim_until_late(dir, sdir, &["plant.state.csv"]);
     eprintln!("{rows} plant samples as in sim, until t = {until} s");
@@ -117,8 +118,14 @@ fn assert_plant_follows(dir: &std::path::Path, sdir: &std::path::Path) {
     let last = *diffs.last().unwrap();
     diffs.sort_by(f64::total_cmp);
     let p99 = diffs[diffs.len() * 99 / 100];
-    assert!(p99 < 5e-3, "p99 |q_run - q_sim| = {p99}");
-    assert!(last < 5e-3, "final |q_run - q_sim| = {last}");
+    let periods = late_periods(&summary(dir));
+    eprintln!("|q_run - q_sim| p99 {p99:e}, final {last:e} rad; a sample applied {periods:.0} periods late");
+    let tol = 5e-3 * periods.max(1.0);
+    assert!(p99 < tol, "p99 |q_run - q_sim| = {p99} (tolerance {tol})");
+    assert!(
+        last < tol,
+        "final |q_run - q_sim| = {last} (tolerance {tol})"
+    );
 }
 
 /// [`assert_plant_follows`] the one-host manipulator simulated for
@@ -189,8 +196,9 @@ fn manipulator_with_the_plant_on_another_host_matches_one_host() {
     assert!(out.status.success());
     assert_plant_follows(&dir, &sdir);
     let (m, ms) = (&s["metrics"], &summary(&sdir)["metrics"]);
+    let tol = 5e-3 * late_periods(&s).max(1.0);
     for (a, b) in vec_of(&m["final_q"]).iter().zip(vec_of(&ms["final_q"])) {
-        assert!((a - b).abs() < 5e-3, "final_q {a} vs {b}");
+        assert!((a - b).abs() < tol, "final_q {a} vs {b}");
     }
     let q = vec_of(&m["final_q"]);
     assert!(

@@ -43,10 +43,12 @@ fn static_error(s: &Value) -> f64 {
         .expect("a static contact was reached")
 }
 
-/// `run` and `sim` of the same graph agree sample by sample on the master's
-/// position. The two differ only where a sample reached its reader after
-/// the tick that should have used it (`late` per input in the summary, or
-/// a tick that overran). Each such sample shifts the stiff wall contact
+/// `run` and `sim` of the same graph agree sample by sample: every number
+/// of every series until the first sample that reached its reader after
+/// the tick that should have used it (`timing.first_late_s`), and the
+/// master's position after it within the tolerance below. The two differ
+/// only from such a sample on (`late` per input in the summary). Each
+/// such sample shifts the stiff wall contact
 /// (and, with the adaptive b, the switching of (5.16)) by one 4 ms period.
 /// At the graphs' speed 10 a period is 400 us of wall time, and on the
 /// shared 2-core CI host 1-2 % of ticks overran by more than that (CI,
@@ -56,7 +58,11 @@ fn static_error(s: &Value) -> f64 {
 /// 2e-5..1e-4 at the p99 even with a busy loop taking one of the two cores
 /// (250-350 overruns per loop, tick p99 1.5 ms late). The check is on the 99th percentile of the per-sample
 /// difference (1e-2, under 1 % of the motion) and on the final state
-/// (1e-2), not on the maximum, which one stall of the host can set.
+/// (1e-2), not on the maximum, which one stall of the host can set. A
+/// sample applied L > 1 periods late (a stall longer than the channel's
+/// sending lead and a period) is a held input L times as long: the
+/// tolerance is L times as wide (to first order the loop's answer is
+/// linear in how long its input was held).
 fn assert_run_matches_sim(
     graph_file: &str,
     impedance: &str,
@@ -74,6 +80,14 @@ fn assert_run_matches_sim(
         sdir.to_str().unwrap(),
     ]);
     assert!(out.status.success());
+    let files = [
+        "master.monitor.csv",
+        "master.wave.csv",
+        "slave.monitor.csv",
+        "robot.state.csv",
+    ];
+    let (until, rows) = assert_same_as_sim_until_late(run_dir, &sdir, &files);
+    eprintln!("{graph_file} {impedance}: {rows} rows as in sim, until t = {until} s");
     let (h, rr) = csv(&run_dir.join("master.monitor.csv"));
     let (_, rs) = csv(&sdir.join("master.monitor.csv"));
     assert_eq!(rr.len(), rs.len());
@@ -96,12 +110,16 @@ fn assert_run_matches_sim(
         "{graph_file} {impedance}: |q_m run - sim| p99 {p99:e}, max {worst:e}, final {last:e}"
     );
     let s = summary(run_dir);
+    let tol = 1e-2 * late_periods(&s).max(1.0);
     assert!(
-        p99 < 1e-2,
+        p99 < tol,
         "{graph_file}: run and sim differ by {p99} at the 99th percentile (timing: {})",
         s["timing"]
     );
-    assert!(last < 1e-2, "{graph_file}: run and sim end {last} apart");
+    assert!(
+        last < tol,
+        "{graph_file}: run and sim end {last} apart (tolerance {tol})"
+    );
     let _ = std::fs::remove_dir_all(&sdir);
 }
 

@@ -71,8 +71,8 @@ pub struct InputReport {
     #[serde(default)]
     pub late: u64,
     /// The largest lateness of an applied message, simulation seconds: the
-    /// tick that applied it minus the first tick at or after its due time
-    /// (the tick `sim` applies it at). 0 when every message was on time; a
+    /// tick that applied it minus the tick `sim` applies it at
+    /// (`LoopTiming::applying_tick`). 0 when every message was on time; a
     /// whole number of periods otherwise.
     #[serde(default)]
     pub applied_late_max_s: f64,
@@ -957,11 +957,14 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 for (i, env) in pending.drain(..) {
                     if lagnet::node::applies_by(env.due, t, seen.at_ties[i]) {
                         let due = env.due;
-                        let late_by = t - l.applying_tick(due, seen.at_ties[i]);
-                        let r = &mut ins[i].report;
-                        if late_by > 0.5 * p && late_by > r.applied_late_max_s {
-                            r.applied_late_max_s = late_by;
-                            r.applied_late_max_due_s = Some(due);
+                        // one the previous tick should have applied: how late
+                        if lagnet::node::applies_by(due, l.previous_tick(k), seen.at_ties[i]) {
+                            let late_by = t - l.applying_tick(due, seen.at_ties[i]);
+                            let r = &mut ins[i].report;
+                            if late_by > r.applied_late_max_s {
+                                r.applied_late_max_s = late_by;
+                                r.applied_late_max_due_s = Some(due);
+                            }
                         }
                         match logic.on_message_owned(t, i, env) {
                             Ok(()) => ins[i].live.arrived(due),
