@@ -175,8 +175,10 @@ fn dissipation_condition_refuses_the_graph() {
 
 /// Experiment 1 for 15 s as processes: master-node at 1 kHz, two
 /// plant-nodes at 120 Hz, two controller-nodes at 40 Hz, the channel and
-/// the evaluator; the helicopters end where `sim`'s do and every loop's
-/// timing is in the summary.
+/// the evaluator; every series is `sim`'s, number for number, until the
+/// first sample that came late for its tick, the helicopters end where
+/// `sim`'s do (0.05 m, times the most periods a sample was applied late
+/// when more than one), and every loop's timing is in the summary.
 #[test]
 fn experiment_1_as_processes() {
     let _l = graph_lock();
@@ -190,6 +192,16 @@ fn experiment_1_as_processes() {
     let (r, s) = (summary(&dr), summary(&ds));
     assert_eq!(r["status"], "ok");
     assert_eq!(s["status"], "ok");
+    let files = [
+        "master.monitor.csv",
+        "heli1.state.csv",
+        "heli2.state.csv",
+        "pd1.force.csv",
+        "pd2.force.csv",
+        "errors.errors.csv",
+    ];
+    let (until, rows) = assert_same_as_sim_until_late(&dr, &ds, &files);
+    eprintln!("{rows} rows as in sim, until t = {until} s");
     // the recorder is `lagnet` itself
     assert_processes(
         &r,
@@ -236,8 +248,10 @@ fn experiment_1_as_processes() {
             .map(|(x, y)| (x - y).powi(2))
             .sum::<f64>()
             .sqrt();
-        // timing differences only (late ticks, jitter drawn in another order)
-        assert!(d < 0.05, "{h}: run {a:?} vs sim {b:?}");
+        // after the first late sample: the loop's answer to the inputs
+        // it held, one period or, in a stall, that many
+        let tol = 0.05 * late_periods(&r).max(1.0);
+        assert!(d < tol, "{h}: run {a:?} vs sim {b:?} (tolerance {tol})");
     }
     let mr = &r["metrics"];
     assert!(f(&mr["coordination_error_max"]["all"]) < 0.15, "{mr}");

@@ -756,7 +756,8 @@ mod tests {
         let late = [
             ("coord", "vehicle2/state/rx", 0.010),
             ("vehicle2", "coord/wave_vehicle2/rx", 0.005),
-            // another reader of vehicle 2's state, and vehicle 3's command
+            // another reader of vehicle 2's state, and a key vehicle 3
+            // does not read: neither counts for anyone
             ("errors", "vehicle2/state", 1.0),
             ("vehicle3", "vehicle2/state/rx", 1.0),
         ];
