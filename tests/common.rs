@@ -144,6 +144,14 @@ pub fn late_periods(s: &Value) -> f64 {
     })
 }
 
+/// The factor a run-vs-`sim` tolerance argued for one late period is
+/// widened by: the most periods a sample was applied late, at least one
+/// (a held input L periods long; to first order the loop's answer is
+/// linear in L).
+pub fn lateness_factor(s: &Value) -> f64 {
+    late_periods(s).max(1.0)
+}
+
 /// [`run_ok`], run again (`--force`, at most twice) while more than
 /// `max_late` samples came late or a node missed more than 1 % of its
 /// deadlines: such a run measured the host, not the law or its processes

@@ -38,10 +38,7 @@ fn formation_runs_as_processes_like_in_sim() {
     let (dr, ds) = (scratch("formation-run"), scratch("formation-sim"));
     let g = graph("formation_static.toml");
     let common = ["--duration", "40", "--speed", "2"];
-    let out = run(&[&["run", &g, "--out", dr.to_str().unwrap()][..], &common[..]].concat());
-    assert!(out.status.success(), "lagnet run failed");
-    let out = run(&[&["sim", &g, "--out", ds.to_str().unwrap()][..], &common[..]].concat());
-    assert!(out.status.success(), "lagnet sim failed");
+    run_and_sim(&g, (&dr, &ds), &common);
     let r = summary(&dr);
     assert_eq!(r["status"], "ok");
     assert_graph_processes(&r);
@@ -52,6 +49,15 @@ fn formation_runs_as_processes_like_in_sim() {
     the_run_is_sim_or_within_its_lateness(&dr, &ds);
     assert_clean(r["run_id"].as_str().unwrap());
     fig_4_4_has_heading_marks_and_the_trapezoid(&ds.join("plots/fig4_4_xy.svg"));
+}
+
+/// `lagnet run` of graph `g` into `dr`, then `lagnet sim` of it into `ds`,
+/// both with `args`; each must succeed.
+fn run_and_sim(g: &str, (dr, ds): (&std::path::Path, &std::path::Path), args: &[&str]) {
+    for (mode, dir) in [("run", dr), ("sim", ds)] {
+        let out = run(&[&[mode, g, "--out", dir.to_str().unwrap()][..], args].concat());
+        assert!(out.status.success(), "lagnet {mode} failed");
+    }
 }
 
 /// The run in `dr` against `sim`'s run of the same graph in `ds`, as the
@@ -169,20 +175,7 @@ fn composed_vehicles_and_a_split_channel_match_sim() {
     // lateness the nodes measured.
     let common = ["--duration", "40", "--speed", "4"];
     let place = ["--set", "vehicle{i}.process=fleet", "--set", "net.split=2"];
-    let out = run(&[
-        &["run", &g, "--out", dr.to_str().unwrap()][..],
-        &common[..],
-        &place[..],
-    ]
-    .concat());
-    assert!(out.status.success(), "lagnet run failed");
-    let out = run(&[
-        &["sim", &g, "--out", ds.to_str().unwrap()][..],
-        &common[..],
-        &place[..],
-    ]
-    .concat());
-    assert!(out.status.success(), "lagnet sim failed");
+    run_and_sim(&g, (&dr, &ds), &[&common[..], &place[..]].concat());
     let r = summary(&dr);
     assert_eq!(r["status"], "ok");
     assert_graph_processes(&r);

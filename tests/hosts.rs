@@ -118,9 +118,10 @@ fn assert_plant_follows(dir: &std::path::Path, sdir: &std::path::Path) {
     let last = *diffs.last().unwrap();
     diffs.sort_by(f64::total_cmp);
     let p99 = diffs[diffs.len() * 99 / 100];
-    let periods = late_periods(&summary(dir));
+    let s = summary(dir);
+    let periods = late_periods(&s);
     eprintln!("|q_run - q_sim| p99 {p99:e}, final {last:e} rad; a sample applied {periods:.0} periods late");
-    let tol = 5e-3 * periods.max(1.0);
+    let tol = 5e-3 * lateness_factor(&s);
     assert!(p99 < tol, "p99 |q_run - q_sim| = {p99} (tolerance {tol})");
     assert!(
         last < tol,
@@ -196,7 +197,7 @@ fn manipulator_with_the_plant_on_another_host_matches_one_host() {
     assert!(out.status.success());
     assert_plant_follows(&dir, &sdir);
     let (m, ms) = (&s["metrics"], &summary(&sdir)["metrics"]);
-    let tol = 5e-3 * late_periods(&s).max(1.0);
+    let tol = 5e-3 * lateness_factor(&s);
     for (a, b) in vec_of(&m["final_q"]).iter().zip(vec_of(&ms["final_q"])) {
         assert!((a - b).abs() < tol, "final_q {a} vs {b}");
     }

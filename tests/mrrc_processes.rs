@@ -166,7 +166,7 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     let (p99, worst) = (diffs[diffs.len() * 99 / 100], *diffs.last().unwrap());
     let periods = late_periods(&s);
     eprintln!("|q_run - q_sim| p99 {p99:e}, max {worst:e}, final {last:e} rad; a sample applied {periods:.0} periods late");
-    let tol = periods.max(1.0);
+    let tol = lateness_factor(&s);
     assert!(
         p99 < 5e-3 * tol && last < 5e-3 * tol,
         "run and sim differ: p99 {p99}, final {last} rad"

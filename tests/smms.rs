@@ -250,7 +250,7 @@ fn experiment_1_as_processes() {
             .sqrt();
         // after the first late sample: the loop's answer to the inputs
         // it held, one period or, in a stall, that many
-        let tol = 0.05 * late_periods(&r).max(1.0);
+        let tol = 0.05 * lateness_factor(&r);
         assert!(d < tol, "{h}: run {a:?} vs sim {b:?} (tolerance {tol})");
     }
     let mr = &r["metrics"];

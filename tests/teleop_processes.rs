@@ -110,7 +110,7 @@ fn assert_run_matches_sim(
         "{graph_file} {impedance}: |q_m run - sim| p99 {p99:e}, max {worst:e}, final {last:e}"
     );
     let s = summary(run_dir);
-    let tol = 1e-2 * late_periods(&s).max(1.0);
+    let tol = 1e-2 * lateness_factor(&s);
     assert!(
         p99 < tol,
         "{graph_file}: run and sim differ by {p99} at the 99th percentile (timing: {})",
