@@ -4,5 +4,5 @@
 //! `lagnet_runtime`. Usage: `channel-node --graph <graph> --node <name> --run <id> --out <dir>`.
 
 fn main() {
-    lagnet_runtime::node_main("channel-node")
+    lagnet_runtime::node_main("channel-node", &lagnet::kinds::builtin())
 }

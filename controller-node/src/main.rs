@@ -6,5 +6,5 @@
 //! `lagnet_runtime`. Usage: `controller-node --graph <graph> --node <name> --run <id> --out <dir>`.
 
 fn main() {
-    lagnet_runtime::node_main("controller-node")
+    lagnet_runtime::node_main("controller-node", &lagnet::kinds::builtin())
 }

@@ -121,7 +121,13 @@ fn main() {
         let src = std::fs::read_to_string(&p).unwrap();
         let base = p.parent().unwrap().to_path_buf();
         let read = move |f: &str| std::fs::read_to_string(base.join(f)).map_err(|e| e.to_string());
-        let g = match Graph::from_toml_with_files(&p.to_string_lossy(), &src, &[], &read) {
+        let g = match Graph::from_toml_with_files(
+            &lagnet::kinds::builtin(),
+            &p.to_string_lossy(),
+            &src,
+            &[],
+            &read,
+        ) {
             Ok(g) => g,
             Err(e) => {
                 println!("{name}: {e}");

@@ -1,24 +1,27 @@
-//! lagnet core: the pure, I/O-free part of lagnet.
+//! lagnet: the dissertation's kinds of node, models and control laws, on
+//! the graph layer (`lagnet-graph`).
 //!
 //! Everything in this crate is a plain type or function: Lagrangian plant
 //! models and their integrator, the wave (scattering) transformation, the
-//! control laws of the dissertation, the message envelope, the graph schema
-//! with its validation, and the node logics that the node binaries (and the
-//! one-process simulator) drive. No clock is read and no file or socket is
-//! touched here: time comes in as an argument, messages come in as values.
+//! control laws of the dissertation, the design rules of Chapters 7-8, and
+//! the node kinds whose logics the node binaries (and the one-process
+//! simulator) drive. [`kinds::builtin`] is the registry of them all. No
+//! clock is read and no file or socket is touched here.
+//!
+//! The graph layer's modules are re-exported under their own names
+//! (`lagnet::graph`, `lagnet::node`, ...), so a user's crate needs only
+//! this one dependency.
 
-pub mod clock_sync;
-pub mod config;
 pub mod design;
 pub mod dynamics;
-pub mod graph;
 pub mod kinds;
 pub mod laws;
-pub mod metrics;
-pub mod msg;
-pub mod net;
-pub mod node;
-pub mod sim;
-pub mod stats;
 
+pub use lagnet_graph::{
+    clock_sync, config, graph, kind, metrics, msg, net, node, passivity, registry, sim, stats,
+    Registry,
+};
 pub use nalgebra::{DMatrix, DVector};
+
+#[cfg(test)]
+mod graph_tests;

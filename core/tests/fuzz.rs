@@ -317,7 +317,9 @@ fn the_graph_parser_never_panics_on_mutated_files() {
         if let Ok(f) = std::env::var("LAGNET_FUZZ_TRACE") {
             let _ = std::fs::write(f, &m);
         }
-        let r = catch_unwind(AssertUnwindSafe(|| Graph::from_toml(path, &m, &[])));
+        let r = catch_unwind(AssertUnwindSafe(|| {
+            Graph::from_toml(&lagnet::kinds::builtin(), path, &m, &[])
+        }));
         match r {
             Err(_) => panic!("the graph parser panicked on a mutation of {path}:\n{m}"),
             Ok(Err(e)) => {
@@ -366,7 +368,12 @@ fn set_overrides_never_panic() {
             _ => format!("{k}={v}={v}"),
         };
         let r = catch_unwind(AssertUnwindSafe(|| {
-            Graph::from_toml(path, text, std::slice::from_ref(&over))
+            Graph::from_toml(
+                &lagnet::kinds::builtin(),
+                path,
+                text,
+                std::slice::from_ref(&over),
+            )
         }));
         assert!(r.is_ok(), "--set {over} on {path} panicked");
     }

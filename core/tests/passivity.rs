@@ -28,19 +28,22 @@ const REMEDIES: &[&str] = &["tv-gain", "energy-limit"];
 
 /// Metrics and the wave lines' certificates of one `sim` run.
 fn run(src: &str, sets: &[String]) -> (Value, Value) {
-    let g = Graph::from_toml("g.toml", src, sets).unwrap_or_else(|e| panic!("{e}"));
+    let g = Graph::from_toml(&lagnet::kinds::builtin(), "g.toml", src, sets)
+        .unwrap_or_else(|e| panic!("{e}"));
     let mut s = Simulator::new(&g).unwrap();
     let mut k = KeepSeries::default();
     s.run(g.duration, &mut k);
     assert!(k.refused.is_empty(), "{:?}", k.refused);
     let reports: BTreeMap<String, Value> = s.finish(&mut k).into_iter().collect();
-    let m = lagnet::kinds::compute_metrics(g.metrics.as_ref().unwrap(), &g, &k.series).unwrap();
-    (m, lagnet::graph::wave_line_report(&g.nodes, &reports))
+    let m = lagnet::kinds::builtin()
+        .compute_metrics(g.metrics.as_ref().unwrap(), &g, &k.series)
+        .unwrap();
+    (m, g.wave_line_report(&reports))
 }
 
 /// The nominal delay of each route of the scenario's channel `net`.
 fn delays(src: &str) -> Vec<f64> {
-    let g = Graph::from_toml("g.toml", src, &[]).unwrap();
+    let g = Graph::from_toml(&lagnet::kinds::builtin(), "g.toml", src, &[]).unwrap();
     let c = g
         .node("net")
         .and_then(|n| n.kind.get::<lagnet::kinds::channel::ChannelSpec>())
@@ -187,6 +190,7 @@ fn with_constant_delays_a_remedy_changes_no_result() {
 fn the_graph_default_and_a_node_override_pick_the_remedy() {
     let (_, src) = SCENARIOS[0];
     let g = Graph::from_toml(
+        &lagnet::kinds::builtin(),
         "g.toml",
         src,
         &[
@@ -195,7 +199,8 @@ fn the_graph_default_and_a_node_override_pick_the_remedy() {
         ],
     )
     .unwrap();
-    let got: Vec<(String, &str)> = lagnet::graph::wave_lines(&g.nodes)
+    let got: Vec<(String, &str)> = g
+        .wave_lines()
         .iter()
         .map(|l| (l.receiver.clone(), l.remedy.as_str()))
         .collect();
@@ -206,15 +211,22 @@ fn the_graph_default_and_a_node_override_pick_the_remedy() {
             ("plant".to_string(), "energy-limit")
         ]
     );
-    let err = Graph::from_toml("g.toml", src, &["plant.passivity=\"zero\"".into()]).unwrap_err();
+    let err = Graph::from_toml(
+        &lagnet::kinds::builtin(),
+        "g.toml",
+        src,
+        &["plant.passivity=\"zero\"".into()],
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("unknown remedy \"zero\""), "{err}");
     // a time-varying delay without a remedy is warned about, with one it is not
     let sine = "net.routes.0.delay={model=\"sine\",base=0.5,amplitude=0.2,frequency=0.1}";
-    let g = Graph::from_toml("g.toml", src, &[sine.into()]).unwrap();
+    let g = Graph::from_toml(&lagnet::kinds::builtin(), "g.toml", src, &[sine.into()]).unwrap();
     let w = g.warnings();
     assert_eq!(w.len(), 1, "{w:?}");
     assert!(w[0].contains("routes[0]") && w[0].contains("sine"), "{w:?}");
     let g = Graph::from_toml(
+        &lagnet::kinds::builtin(),
         "g.toml",
         src,
         &[sine.into(), "passivity.remedy=\"energy-limit\"".into()],

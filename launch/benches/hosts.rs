@@ -267,6 +267,7 @@ fn main() {
     let src = std::fs::read_to_string(&path).unwrap();
     // long enough that the bridges outlive the measurement
     let g = Graph::from_toml(
+        &lagnet::kinds::builtin(),
         path.to_str().unwrap(),
         &src,
         &["scenario.duration=100000".to_string()],

@@ -99,8 +99,14 @@ fn graph(dir: &Path, name: &str, sets: &[String]) -> Result<Graph, String> {
     let read = move |f: &str| -> Result<String, String> {
         std::fs::read_to_string(base.join(f)).map_err(|e| format!("{f}: {e}"))
     };
-    Graph::from_toml_with_files(&file.to_string_lossy(), &text, sets, &read)
-        .map_err(|e| e.to_string())
+    Graph::from_toml_with_files(
+        &lagnet::kinds::builtin(),
+        &file.to_string_lossy(),
+        &text,
+        sets,
+        &read,
+    )
+    .map_err(|e| e.to_string())
 }
 
 fn run(dir: &Path, scenario: &str, cond: &Condition, remedy: &str) -> Result<Value, String> {
@@ -120,14 +126,17 @@ fn run(dir: &Path, scenario: &str, cond: &Condition, remedy: &str) -> Result<Val
     let mut k = KeepSeries::default();
     s.run(g.duration, &mut k);
     let reports: BTreeMap<String, Value> = s.finish(&mut k).into_iter().collect();
-    let metrics =
-        lagnet::kinds::compute_metrics(g.metrics.as_ref().ok_or("no metrics")?, &g, &k.series)?;
+    let metrics = lagnet::kinds::builtin().compute_metrics(
+        g.metrics.as_ref().ok_or("no metrics")?,
+        &g,
+        &k.series,
+    )?;
     Ok(json!({
         "scenario": scenario,
         "condition": cond.0,
         "remedy": remedy,
         "metrics": metrics,
-        "passivity": lagnet::graph::wave_line_report(&g.nodes, &reports),
+        "passivity": g.wave_line_report(&reports),
     }))
 }
 

@@ -681,8 +681,8 @@ fn prepare(
     if !lagnet_transport::valid_run_id(run_id) {
         return Err(format!("run id {run_id:?}"));
     }
-    let g: lagnet::graph::Graph =
-        serde_json::from_str(graph_json).map_err(|e| format!("the resolved graph: {e}"))?;
+    let g = lagnet::graph::Graph::from_json(crate::registry(), graph_json)
+        .map_err(|e| format!("the resolved graph: {e}"))?;
     if !g.hosts.iter().any(|h| h.name == host && !h.home) {
         return Err(format!(
             "graph {} has no host {host} that is not home",
@@ -715,6 +715,10 @@ fn prepare(
             ));
         }
         l.path = if l.binary.starts_with("lagnet") {
+            me.clone()
+        } else if l.args.first().is_some_and(|a| a == "node") {
+            // the launcher's executable stands in for a node binary (its
+            // arguments say so): so does this host's
             me.clone()
         } else {
             bin_dir.join(&l.binary)

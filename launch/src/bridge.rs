@@ -91,7 +91,8 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
     install_signal_handlers();
     lagnet_transport::capacity::raise_fd_limit();
     let text = std::fs::read_to_string(graph).map_err(|e| format!("{}: {e}", graph.display()))?;
-    let g: Graph = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", graph.display()))?;
+    let g = Graph::from_json(crate::registry(), &text)
+        .map_err(|e| format!("{}: {e}", graph.display()))?;
     if !g.hosts.iter().any(|h| h.name == host) {
         return Err(format!("graph {} has no host {host}", g.name));
     }
@@ -480,12 +481,10 @@ pub fn clock_warnings(g: &Graph, hosts: &serde_json::Value) -> Vec<String> {
             .unwrap_or(0.0)
     };
     let mut out = Vec::new();
-    for n in &g.nodes {
-        let Some(c) = n.kind.get::<lagnet::kinds::channel::ChannelSpec>() else {
-            continue;
-        };
+    for e in g.routes() {
+        let (n, r) = (e.node, e.route);
         let at = g.host_of(n);
-        for r in &c.routes {
+        {
             let Some(p) = g
                 .nodes
                 .iter()
@@ -520,7 +519,7 @@ mod tests {
             "/graphs/mrrc_manipulator_two_hosts.toml"
         );
         let src = std::fs::read_to_string(path).unwrap();
-        Graph::from_toml(path, &src, overrides).unwrap()
+        Graph::from_toml(&lagnet::kinds::builtin(), path, &src, overrides).unwrap()
     }
 
     #[test]

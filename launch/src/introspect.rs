@@ -25,7 +25,7 @@ pub fn running() -> Vec<(String, Option<Graph>)> {
                 .windows(2)
                 .find(|w| w[0] == "--graph")
                 .map(|w| w[1].clone())?;
-            serde_json::from_str::<Graph>(&std::fs::read_to_string(path).ok()?).ok()
+            Graph::from_json(crate::registry(), &std::fs::read_to_string(path).ok()?).ok()
         });
         out.push((run, graph));
     }

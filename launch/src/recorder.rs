@@ -119,7 +119,8 @@ pub fn tap_node(
     install_signal_handlers();
     lagnet_transport::capacity::raise_fd_limit();
     let text = std::fs::read_to_string(graph).map_err(|e| format!("{}: {e}", graph.display()))?;
-    let g: Graph = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", graph.display()))?;
+    let g = Graph::from_json(crate::registry(), &text)
+        .map_err(|e| format!("{}: {e}", graph.display()))?;
     let keys = all_keys(&g);
     let limits = Limits::for_fan_out(g.max_fan_out());
     let bus = Bus::open_sized(run, name, limits).map_err(|e| e.to_string())?;
@@ -135,21 +136,9 @@ pub fn tap_node(
     let mut malformed = 0u64;
     let mut error: Option<String> = None;
     let topics: Vec<String> = keys.iter().map(|k| full_key(run, k)).collect();
-    let channel_outputs: Vec<String> = g
-        .nodes
-        .iter()
-        .filter(|n| {
-            n.kind
-                .get::<lagnet::kinds::channel::ChannelSpec>()
-                .is_some()
-        })
-        .flat_map(|n| {
-            n.outputs()
-                .into_iter()
-                .filter(|(p, _)| p.starts_with("route"))
-                .map(|(_, k)| k)
-        })
-        .collect();
+    // a route forwards its sender's sequence numbers (gaps there are the
+    // route's losses, not the recorder's)
+    let channel_outputs: Vec<String> = g.routes().map(|e| e.to().to_string()).collect();
     let numbered: Vec<bool> = keys.iter().map(|k| !channel_outputs.contains(k)).collect();
     let mut last_seq: Vec<Option<u64>> = vec![None; keys.len()];
     let mut gaps: Vec<u64> = vec![0; keys.len()];

@@ -112,23 +112,8 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         .parent()
         .map(Path::to_path_buf)
         .unwrap_or_default();
-    // Every binary must be there before anything starts (on a machine
-    // with a running agent, the agent checks its own).
-    let remote = |n: &lagnet::graph::NodeSpec| {
-        g.hosts
-            .iter()
-            .any(|h| h.name == g.host_of(n) && h.agent.is_some())
-    };
-    for n in g.nodes.iter().filter(|n| n.process.is_none() && !remote(n)) {
-        let b = bin_dir.join(binary_of(&n.kind));
-        if !b.exists() {
-            return Err(format!(
-                "node {}: binary {} not found (build the workspace: cargo build --release)",
-                n.name,
-                b.display()
-            ));
-        }
-    }
+    // (a node whose binary is not beside the launcher runs in the
+    // launcher's own executable, [`node_program`])
     // The hosts' network namespaces exist (`ip netns add`).
     for h in &g.hosts {
         if let Some(ns) = &h.netns {
@@ -740,17 +725,21 @@ fn launches(
             policy: g.exit_policy_of(n),
             restart: g.restart_limits_of(n),
             binary: binary_of(&n.kind).into(),
-            path: bin_dir.join(binary_of(&n.kind)),
-            args: vec![
-                "--graph".into(),
-                resolved.into(),
-                "--node".into(),
-                n.name.clone().into(),
-                "--run".into(),
-                run_id.into(),
-                "--out".into(),
-                dir.into(),
-            ],
+            path: node_program(bin_dir, &me, binary_of(&n.kind)).0,
+            args: {
+                let mut a = node_program(bin_dir, &me, binary_of(&n.kind)).1;
+                a.extend([
+                    "--graph".into(),
+                    resolved.into(),
+                    "--node".into(),
+                    n.name.clone().into(),
+                    "--run".into(),
+                    run_id.into(),
+                    "--out".into(),
+                    dir.into(),
+                ]);
+                a
+            },
         })
         .collect();
     // Composed nodes: one container process per process name, in the
@@ -889,6 +878,28 @@ fn launches(
         });
     }
     Ok(v)
+}
+
+/// The program that runs a node of binary `binary`, and the arguments
+/// before the node's own: the binary beside the launcher's executable
+/// (`bin_dir`) when there is one (lagnet's node binaries), else the
+/// launcher's executable `me` standing in for it (`node --as <binary>`),
+/// which knows every kind of its registry (a user's launcher built with
+/// `lagnet_launch::main_with` has no node binaries of its own).
+pub(crate) fn node_program(
+    bin_dir: &Path,
+    me: &Path,
+    binary: &str,
+) -> (std::path::PathBuf, Vec<std::ffi::OsString>) {
+    let own = bin_dir.join(binary);
+    if !binary.contains('/') && own.is_file() {
+        (own, Vec::new())
+    } else {
+        (
+            me.to_path_buf(),
+            vec!["node".into(), "--as".into(), binary.into()],
+        )
+    }
 }
 
 /// The command that starts `n` (`attempt` > 0: a restart, told so with

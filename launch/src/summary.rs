@@ -2,7 +2,6 @@
 //! node statuses, computed the same way for `run` and `sim`.
 
 use lagnet::graph::Graph;
-use lagnet::kinds::channel::ChannelSpec;
 use lagnet::metrics::{Series, SeriesSource};
 use lagnet_runtime::NodeReport;
 use serde_json::{json, Map, Value};
@@ -166,7 +165,9 @@ pub fn metrics(g: &Graph, src: &dyn SeriesSource) -> Value {
     let Some(m) = &g.metrics else {
         return Value::Null;
     };
-    lagnet::kinds::compute_metrics(m, g, src).unwrap_or_else(|e| json!({ "error": e }))
+    crate::registry()
+        .compute_metrics(m, g, src)
+        .unwrap_or_else(|e| json!({ "error": e }))
 }
 
 /// Percentiles as JSON; with no samples (a node that died before its
@@ -238,19 +239,17 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
         }
     }
     let mut routes = Vec::new();
-    for n in &g.nodes {
-        let Some(c) = n.kind.get::<ChannelSpec>() else {
-            continue;
-        };
+    for e in g.routes() {
+        let (n, route) = (e.node, e.route);
         let Some(r) = reports.get(&n.name) else {
             continue;
         };
-        for (i, route) in c.routes.iter().enumerate() {
-            let port = format!("route{i}");
-            // the channel reads each source key once and fans it out
-            let received = r
-                .inputs
-                .get(&c.input_port_of_route(i))
+        {
+            let port = e.output_port().unwrap_or_default();
+            // a channel reads each source key once and fans it out
+            let received = e
+                .input_port()
+                .and_then(|p| r.inputs.get(&p))
                 .map(|x| x.received)
                 .unwrap_or(0);
             let delivered = r.outputs.get(&port).map(|x| x.1).unwrap_or(0);
@@ -323,24 +322,22 @@ pub fn channel_routes(
 ) -> Value {
     let mut out = Vec::new();
     let mut energy_min: Option<f64> = None;
-    for n in &g.nodes {
-        let Some(c) = n.kind.get::<ChannelSpec>() else {
-            continue;
-        };
-        for (i, route) in c.routes.iter().enumerate() {
+    for e in g.routes() {
+        let (n, i, route) = (e.node, e.index, e.route);
+        {
             let mut r = logic
                 .get(&n.name)
                 .and_then(|v| v["routes"].get(i))
                 .cloned()
                 .unwrap_or_else(|| json!({}));
             r["channel"] = json!(n.name);
-            r["route"] = json!(format!("route{i}"));
+            r["route"] = json!(e.output_port());
             r["delay_model"] = serde_json::to_value(&route.imp.delay).unwrap_or(Value::Null);
             r["order"] = json!(format!("{:?}", route.imp.order).to_lowercase());
             if let Some(rep) = nodes.and_then(|m| m.get(&n.name)) {
                 let d = rep
                     .delivery_error_us
-                    .get(&format!("route{i}"))
+                    .get(&e.output_port().unwrap_or_default())
                     .cloned()
                     .unwrap_or_default();
                 r["delivery_error_us"] = pct(&d);
@@ -356,7 +353,7 @@ pub fn channel_routes(
 
 /// The certificate of every wave line (see `lagnet::graph::wave_line_report`).
 pub fn wave_lines(g: &Graph, logic: &BTreeMap<String, Value>) -> Value {
-    lagnet::graph::wave_line_report(&g.nodes, logic)
+    g.wave_line_report(logic)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -547,24 +544,16 @@ pub fn series_of<'a>(
 /// "delays T: key 0.5 s, ..." for plot titles.
 pub fn delays_subtitle(g: &Graph) -> String {
     let mut parts = Vec::new();
-    for n in &g.nodes {
-        if let Some(c) = n.kind.get::<ChannelSpec>() {
-            for r in &c.routes {
-                let d = r.imp.delay.short();
-                parts.push(format!("{} {d}", r.from));
-            }
-        }
+    for e in g.routes() {
+        parts.push(format!("{} {}", e.from(), e.imp().delay.short()));
     }
     if parts.is_empty() {
         String::new()
     } else if parts.len() > 4 {
         // many routes do not fit a title: their number and range
         let d: Vec<f64> = g
-            .nodes
-            .iter()
-            .filter_map(|n| n.kind.get::<ChannelSpec>())
-            .flat_map(|c| c.routes.iter())
-            .map(|r| match &r.imp.delay {
+            .routes()
+            .map(|e| match &e.imp().delay {
                 lagnet::net::DelayModel::Constant(v) => *v,
                 lagnet::net::DelayModel::Sine { base, .. } => *base,
                 lagnet::net::DelayModel::Walk { min, .. } => *min,
@@ -890,7 +879,13 @@ mod tests {
             "/graphs/mrrc_helicopter.toml"
         ))
         .unwrap();
-        Graph::from_toml("mrrc_helicopter.toml", &text, &[]).unwrap()
+        Graph::from_toml(
+            &lagnet::kinds::builtin(),
+            "mrrc_helicopter.toml",
+            &text,
+            &[],
+        )
+        .unwrap()
     }
 
     #[test]

@@ -16,7 +16,7 @@
 
 use foxglove::websocket::Capability;
 use foxglove::{ChannelBuilder, Context, PartialMetadata, RawChannel, Schema, WebSocketServer};
-use lagnet::msg::Envelope;
+use lagnet_graph::msg::Envelope;
 use lagnet_record::{envelope_cdr, log_time_ns, schema_name, schema_text};
 use std::collections::{BTreeMap, HashMap};
 use std::sync::Arc;

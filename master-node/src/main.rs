@@ -4,5 +4,5 @@
 //! `lagnet_runtime`. Usage: `master-node --graph <graph> --node <name> --run <id> --out <dir>`.
 
 fn main() {
-    lagnet_runtime::node_main("master-node")
+    lagnet_runtime::node_main("master-node", &lagnet::kinds::builtin())
 }

@@ -4,5 +4,5 @@
 //! `lagnet_runtime`. Usage: `plant-node --graph <graph> --node <name> --run <id> --out <dir>`.
 
 fn main() {
-    lagnet_runtime::node_main("plant-node")
+    lagnet_runtime::node_main("plant-node", &lagnet::kinds::builtin())
 }

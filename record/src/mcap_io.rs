@@ -1,6 +1,6 @@
 //! MCAP writing and reading.
 
-use lagnet::msg::{Body, Envelope};
+use lagnet_graph::msg::{Body, Envelope};
 use mcap::records::MessageHeader;
 use serde_json::{json, Map, Value};
 use std::collections::BTreeMap;
@@ -421,7 +421,7 @@ pub fn export_csv(
                 .iter()
                 .map(|f| (f.as_str(), obj[f].as_array().map(Vec::len).unwrap_or(0)))
                 .collect();
-            header.extend(lagnet::msg::column_names(
+            header.extend(lagnet_graph::msg::column_names(
                 obj["kind"].as_str().unwrap_or(""),
                 &lens,
             ));

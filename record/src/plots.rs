@@ -2,8 +2,8 @@
 //! as PNG and SVG. Text is set in DejaVu Sans (embedded, so no system font
 //! is needed).
 
-use lagnet::graph::{CircleSource, FigureSpec};
-use lagnet::metrics::Series;
+use lagnet_graph::graph::{CircleSource, FigureSpec};
+use lagnet_graph::metrics::Series;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use std::borrow::Cow;

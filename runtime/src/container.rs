@@ -7,12 +7,14 @@
 
 use crate::node::{handshake, run_node_with_start, NodeArgs};
 use crate::signals::{install_signal_handlers, request_stop};
-use lagnet::graph::{binary_of, Graph};
+use lagnet_graph::graph::{binary_of, Graph};
+use lagnet_graph::Registry;
 use std::path::Path;
 
 /// Run `nodes` of the resolved graph `graph` in this process until the
 /// run ends; an error names every node that failed.
 pub fn container_main(
+    reg: &Registry,
     graph: &Path,
     run: &str,
     out: &Path,
@@ -22,7 +24,7 @@ pub fn container_main(
     install_signal_handlers();
     lagnet_transport::capacity::raise_fd_limit();
     let text = std::fs::read_to_string(graph).map_err(|e| format!("{}: {e}", graph.display()))?;
-    let g: Graph = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", graph.display()))?;
+    let g = Graph::from_json(reg, &text).map_err(|e| format!("{}: {e}", graph.display()))?;
     if nodes.is_empty() {
         return Err("a container needs at least one node (--node)".into());
     }
@@ -54,6 +56,7 @@ pub fn container_main(
         };
         let ready = ready_tx.clone();
         let name = n.clone();
+        let reg = reg.clone();
         let t = std::thread::Builder::new()
             .name(n.clone())
             .spawn(move || {
@@ -67,7 +70,7 @@ pub fn container_main(
                         .flatten()
                         .ok_or_else(|| "the container stopped before START".to_string())
                 };
-                let r = run_node_with_start(bin, &args, start);
+                let r = run_node_with_start(&reg, bin, &args, start);
                 if let Err(e) = &r {
                     if !said_ready {
                         let _ = ready.send(Err(format!("node {name}: {e}")));

@@ -4,11 +4,11 @@ use crate::clock::Clock;
 use crate::recorder::{PacketLog, PortLog};
 use crate::signals::{install_signal_handlers, request_stop, stop_requested};
 use clap::Parser;
-use lagnet::graph::{binary_of, Graph};
-use lagnet::kinds::plant::PlantSpec;
-use lagnet::msg::{DecodeError, Envelope, Header};
-use lagnet::node::{build_logic, Emit, NodeLogic};
-use lagnet::stats::Percentiles;
+use lagnet_graph::graph::{binary_of, Graph};
+use lagnet_graph::msg::{DecodeError, Envelope, Header};
+use lagnet_graph::node::{build_logic, Emit, NodeLogic};
+use lagnet_graph::stats::Percentiles;
+use lagnet_graph::Registry;
 use lagnet_transport::{
     monotonic_ns, Bus, DeadlineTimer, Doorbell, Limits, Publisher, Reactor, Subscriber, Transport,
     Wake,
@@ -175,16 +175,16 @@ pub fn process_usage() -> (f64, u64) {
     (cpu_seconds(&r), r.ru_maxrss.max(0) as u64)
 }
 
-fn load_graph(a: &NodeArgs) -> Result<Graph, String> {
+fn load_graph(reg: &Registry, a: &NodeArgs) -> Result<Graph, String> {
     let text =
         std::fs::read_to_string(&a.graph).map_err(|e| format!("{}: {e}", a.graph.display()))?;
     if a.graph.extension().is_some_and(|e| e == "json") {
         if !a.set.is_empty() {
             return Err("--set applies to TOML graphs; a resolved JSON graph is final".into());
         }
-        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", a.graph.display()))
+        Graph::from_json(reg, &text).map_err(|e| format!("{}: {e}", a.graph.display()))
     } else {
-        Graph::from_toml(&a.graph.to_string_lossy(), &text, &a.set).map_err(|e| e.to_string())
+        Graph::from_toml(reg, &a.graph.to_string_lossy(), &text, &a.set).map_err(|e| e.to_string())
     }
 }
 
@@ -200,13 +200,19 @@ pub fn init_logging() {
         .init();
 }
 
-/// Entry point of a node binary: `binary` is its own name.
-pub fn node_main(binary: &str) -> ! {
+/// Entry point of a node binary: `binary` is its own name, `reg` the
+/// kinds it can run (lagnet's node binaries: `lagnet::kinds::builtin()`).
+pub fn node_main(binary: &str, reg: &Registry) -> ! {
+    node_main_with(reg, binary, NodeArgs::parse())
+}
+
+/// [`node_main`] with the arguments already parsed (a launcher that runs
+/// nodes in its own executable, `lagnet node --as <binary> ...`).
+pub fn node_main_with(reg: &Registry, binary: &str, args: NodeArgs) -> ! {
     install_signal_handlers();
     lagnet_transport::capacity::raise_fd_limit();
-    let args = NodeArgs::parse();
     init_logging();
-    match run_node(binary, &args) {
+    match run_node(reg, binary, &args) {
         Ok(r) => {
             tracing::info!(exit = %r.exit, ticks = r.ticks, "node {} done", r.node);
             std::process::exit(0)
@@ -233,7 +239,7 @@ struct Input {
     report: InputReport,
     ages: Vec<f64>,
     warned: bool,
-    live: lagnet::node::Liveliness,
+    live: lagnet_graph::node::Liveliness,
     /// The last wait for this direct input ran out with nothing new: the
     /// source is gone or stalled, so ticks stop waiting until it sends
     /// again (a dead source must not make every tick late).
@@ -243,7 +249,7 @@ struct Input {
     publishers_seen: bool,
     /// The newest due time received (for the status' input age).
     newest_due: Option<f64>,
-    /// This run's tag ([`lagnet::msg::run_tag`]): a message with another
+    /// This run's tag ([`lagnet_graph::msg::run_tag`]): a message with another
     /// is not this run's.
     run_tag: u32,
     /// The logic takes this input's messages as bytes (only their header
@@ -375,13 +381,17 @@ fn watch_stdin() {
 }
 
 /// Run one node to completion on the host's transport (iceoryx2).
-pub fn run_node(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
-    run_node_on::<Bus>(binary, a)
+pub fn run_node(reg: &Registry, binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
+    run_node_on::<Bus>(reg, binary, a)
 }
 
 /// Run one node to completion on transport `T`.
-pub fn run_node_on<T: Transport>(binary: &str, a: &NodeArgs) -> Result<NodeReport, String> {
-    run_node_on_with::<T>(binary, a, || match a.epoch_ns {
+pub fn run_node_on<T: Transport>(
+    reg: &Registry,
+    binary: &str,
+    a: &NodeArgs,
+) -> Result<NodeReport, String> {
+    run_node_on_with::<T>(reg, binary, a, || match a.epoch_ns {
         Some(e) => Ok(e),
         None => handshake(),
     })
@@ -390,19 +400,21 @@ pub fn run_node_on<T: Transport>(binary: &str, a: &NodeArgs) -> Result<NodeRepor
 /// Run one node on the host's transport, with `start` giving the epoch
 /// once every port is open (a container's barrier).
 pub fn run_node_with_start(
+    reg: &Registry,
     binary: &str,
     a: &NodeArgs,
     start: impl FnOnce() -> Result<u64, String>,
 ) -> Result<NodeReport, String> {
-    run_node_on_with::<Bus>(binary, a, start)
+    run_node_on_with::<Bus>(reg, binary, a, start)
 }
 
 fn run_node_on_with<T: Transport>(
+    reg: &Registry,
     binary: &str,
     a: &NodeArgs,
     start: impl FnOnce() -> Result<u64, String>,
 ) -> Result<NodeReport, String> {
-    let graph = load_graph(a)?;
+    let graph = load_graph(reg, a)?;
     let spec = graph
         .node(&a.node)
         .ok_or_else(|| format!("graph {} has no node {}", graph.name, a.node))?
@@ -415,7 +427,7 @@ fn run_node_on_with<T: Transport>(
         ));
     }
     if let Some(m) = &a.model {
-        let given = spec.kind.get::<PlantSpec>().map(|p| p.model.name.as_str());
+        let given = spec.kind.spec().model_name();
         if given != Some(m.as_str()) {
             return Err(format!(
                 "--model {m}, but the graph gives node {} {}",
@@ -491,14 +503,14 @@ fn run_node_on_with<T: Transport>(
     }
     let mut status = StatusPort {
         pubr: bus
-            .publisher(&lagnet::msg::status_key(&a.node))
+            .publisher(&lagnet_graph::msg::status_key(&a.node))
             .map_err(|e| e.to_string())?,
         seq: 0,
         next_ns: 0,
         epoch_ns: 0,
         period: logic.timing().map_or(0.0, |l| l.period),
         failed: false,
-        run_tag: lagnet::msg::run_tag(&a.run),
+        run_tag: lagnet_graph::msg::run_tag(&a.run),
     };
     let mut inputs = Vec::new();
     let mut subs = Vec::new();
@@ -510,7 +522,7 @@ fn run_node_on_with<T: Transport>(
     let in_keys = spec.input_keys();
     // ... unless every arrival may wait a batching window: then it polls
     // its inputs at its own wake-ups and nobody rings it.
-    let polls = lagnet::node::polls_inputs(&spec, graph.speed);
+    let polls = lagnet_graph::node::polls_inputs(&spec, graph.speed);
     if !spec.kind.spec().entry().periodic && !polls && !in_keys.is_empty() {
         bus.open_doorbell(in_keys.len())
             .map_err(|e| e.to_string())?;
@@ -530,7 +542,7 @@ fn run_node_on_with<T: Transport>(
     tracing::info!(node = %a.node, run = %a.run, speed = graph.speed, duration = graph.duration, "started");
 
     let deadlines = graph.input_deadlines(&spec);
-    let run_tag = lagnet::msg::run_tag(&a.run);
+    let run_tag = lagnet_graph::msg::run_tag(&a.run);
     let mut ins: Vec<Input> = inputs
         .iter()
         .zip(deadlines)
@@ -543,7 +555,7 @@ fn run_node_on_with<T: Transport>(
             },
             ages: Vec::new(),
             warned: false,
-            live: lagnet::node::Liveliness::new(d),
+            live: lagnet_graph::node::Liveliness::new(d),
             gave_up_at: None,
             publishers_seen: false,
             newest_due: None,
@@ -587,7 +599,7 @@ fn run_node_on_with<T: Transport>(
         },
         planned: 0.0,
         direct: if spec.kind.spec().entry().periodic {
-            lagnet::node::direct_sources(&graph, &spec)
+            lagnet_graph::node::direct_sources(&graph, &spec)
         } else {
             Vec::new()
         },
@@ -686,7 +698,10 @@ fn check_publishers<S: Subscriber>(
         }
         let change = inp.live.publisher_gone(t);
         tracing::warn!(input = %inp.name, key = %inp.report.key, "the publisher of this input is gone (no live process publishes it: iceoryx2 node liveness) at t = {t:.3} s; safe action");
-        if matches!(change, lagnet::node::LivelinessChange::WentStale { .. }) {
+        if matches!(
+            change,
+            lagnet_graph::node::LivelinessChange::WentStale { .. }
+        ) {
             logic.on_stale(i, true);
         }
     }
@@ -695,7 +710,7 @@ fn check_publishers<S: Subscriber>(
 /// Before a tick at `t`: inputs that went stale or came back, logged at
 /// once and handed to the logic (its safe action).
 fn check_liveliness(t: f64, ins: &mut [Input], logic: &mut dyn NodeLogic) {
-    use lagnet::node::LivelinessChange;
+    use lagnet_graph::node::LivelinessChange;
     for (i, inp) in ins.iter_mut().enumerate() {
         match inp.live.check(t) {
             LivelinessChange::Same => {}
@@ -740,7 +755,7 @@ struct LoopCtx<'a> {
     /// When the current wake-up was planned (simulation s).
     planned: f64,
     /// Per input, its direct periodic source (see `direct_sources`).
-    direct: Vec<Option<lagnet::node::DirectSource>>,
+    direct: Vec<Option<lagnet_graph::node::DirectSource>>,
     /// The operator's terminal, for a logic that reads it.
     terminal: Option<crate::terminal::Terminal>,
     /// This run's tag, on every message the node makes.
@@ -758,7 +773,7 @@ impl LoopCtx<'_> {
 /// How often (wall ns) a node publishes its status (`lagnet top`).
 pub const STATUS_NS: u64 = 500_000_000;
 
-/// A node's status port (`_status/<node>`, [`lagnet::msg::STATUS_FIELDS`]).
+/// A node's status port (`_status/<node>`, [`lagnet_graph::msg::STATUS_FIELDS`]).
 struct StatusPort<P> {
     pubr: P,
     seq: u64,
@@ -815,12 +830,12 @@ impl<P: Publisher> StatusPort<P> {
             late.iter().sum::<u64>() as f64,
             ins.iter().map(|i| i.report.refused).sum::<u64>() as f64,
         ];
-        debug_assert_eq!(values.len(), lagnet::msg::STATUS_FIELDS.len());
+        debug_assert_eq!(values.len(), lagnet_graph::msg::STATUS_FIELDS.len());
         let mut env = Envelope::new(
             self.seq,
             &r.node,
             now,
-            lagnet::msg::Body::NodeStatus { values },
+            lagnet_graph::msg::Body::NodeStatus { values },
         );
         env.run = self.run_tag;
         self.seq += 1;
@@ -907,7 +922,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
         // Everything that arrived, before anything is computed. A periodic
         // node's tick at t sees exactly the messages `sim` applies at t
         // (due before t, or at t from a periodic source that ticks first:
-        // `lagnet::node::applies_by`): when a tick runs late, samples that
+        // `lagnet_graph::node::applies_by`): when a tick runs late, samples that
         // arrived after its deadline wait for the next tick, as they would
         // have had the tick been on time. (This is causality of the
         // sampler, not a delay: nothing is held past the tick `sim`
@@ -955,10 +970,11 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 // one due later than it.
                 pending.sort_by(|a, b| a.1.due.total_cmp(&b.1.due));
                 for (i, env) in pending.drain(..) {
-                    if lagnet::node::applies_by(env.due, t, seen.at_ties[i]) {
+                    if lagnet_graph::node::applies_by(env.due, t, seen.at_ties[i]) {
                         let due = env.due;
                         // one the previous tick should have applied: how late
-                        if lagnet::node::applies_by(due, l.previous_tick(k), seen.at_ties[i]) {
+                        if lagnet_graph::node::applies_by(due, l.previous_tick(k), seen.at_ties[i])
+                        {
                             let late_by = t - l.applying_tick(due, seen.at_ties[i]);
                             let r = &mut ins[i].report;
                             if late_by > r.applied_late_max_s {
@@ -1045,7 +1061,7 @@ struct Seen {
     /// The previous tick (a message it should have applied is late).
     last_tick: f64,
     /// Per input: is a message due exactly at a tick applied by it
-    /// (`lagnet::node::applies_by`)?
+    /// (`lagnet_graph::node::applies_by`)?
     at_ties: Vec<bool>,
     /// Per input, the earliest due time of a late message.
     first_late: Vec<Option<f64>>,
@@ -1056,7 +1072,7 @@ impl Seen {
     /// should have applied it, its stamp noted, queued for the tick that
     /// applies it.
     fn take(&mut self, i: usize, env: &Envelope, pending: &mut Vec<(usize, Envelope)>) {
-        if lagnet::node::applies_by(env.due, self.last_tick, self.at_ties[i]) {
+        if lagnet_graph::node::applies_by(env.due, self.last_tick, self.at_ties[i]) {
             self.late[i] += 1;
             let first = &mut self.first_late[i];
             *first = Some(first.map_or(env.due, |d: f64| d.min(env.due)));
@@ -1152,7 +1168,7 @@ fn serve_due<P: Publisher>(
 /// How long a node keeps reading after the end of the run (wall time).
 pub const DRAIN_NS: u64 = 150_000_000;
 
-pub use lagnet::node::{DELIVERY_LEAD_NS, POLL_WINDOW_NS};
+pub use lagnet_graph::node::{DELIVERY_LEAD_NS, POLL_WINDOW_NS};
 
 /// A message [`drain_inputs`] hands over: decoded, or, on an input the
 /// logic takes as bytes, its checked header and its bytes.

@@ -10,9 +10,9 @@
 //! ([`convert_left_frames`]). Packet logs go the same way
 //! ([`PacketLog`]).
 
-use lagnet::metrics::{push_f64, BASE_COLUMNS};
-use lagnet::msg::Envelope;
-use lagnet::net::PacketRecord;
+use lagnet_graph::metrics::{push_f64, BASE_COLUMNS};
+use lagnet_graph::msg::Envelope;
+use lagnet_graph::net::PacketRecord;
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
@@ -397,7 +397,7 @@ pub fn write_packet_csvs(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use lagnet::msg::Body;
+    use lagnet_graph::msg::Body;
 
     #[test]
     fn a_body_of_another_shape_is_counted_not_written() {

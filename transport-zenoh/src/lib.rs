@@ -27,7 +27,7 @@
 //!   also probes with signal 0 the process of each token from this host,
 //!   so a publisher killed with SIGKILL stops counting at once.
 
-use lagnet::msg::Envelope;
+use lagnet_graph::msg::Envelope;
 use lagnet_transport::{
     full_key, valid_run_id, Crossing, CrossingPub, CrossingSub, DeadlineTimer, Doorbell, Limits,
     Publisher, Reactor, Subscriber, Transport, TransportError, Wake, WakeFd,

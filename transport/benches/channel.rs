@@ -535,7 +535,13 @@ fn trial(
     let graph = dir.join("bench_channel.toml");
     std::fs::write(&graph, graph_toml(wake)).unwrap();
 
-    let g = lagnet::graph::Graph::from_toml("bench_channel.toml", &graph_toml(wake), &[]).unwrap();
+    let g = lagnet::graph::Graph::from_toml(
+        &lagnet::kinds::builtin(),
+        "bench_channel.toml",
+        &graph_toml(wake),
+        &[],
+    )
+    .unwrap();
     println!(
         "\nchannel with wake = \"{wake}\" (polls its inputs: {})",
         lagnet::node::polls_inputs(g.node("net").unwrap(), g.speed)

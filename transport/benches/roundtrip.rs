@@ -35,7 +35,13 @@ fn graph() -> Graph {
         env!("CARGO_MANIFEST_DIR"),
         "/../launch/graphs/mrrc_manipulator.toml"
     );
-    Graph::from_toml(path, &std::fs::read_to_string(path).unwrap(), &[]).unwrap()
+    Graph::from_toml(
+        &lagnet::kinds::builtin(),
+        path,
+        &std::fs::read_to_string(path).unwrap(),
+        &[],
+    )
+    .unwrap()
 }
 
 // ---------- bare iceoryx2 ----------

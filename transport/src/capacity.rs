@@ -4,7 +4,7 @@
 //! descriptors per process, and processes.
 
 use crate::{Limits, SUBSCRIBER_BUFFER};
-use lagnet::msg::MAX_MESSAGE_BYTES;
+use lagnet_graph::msg::MAX_MESSAGE_BYTES;
 
 /// Bytes of one publisher's iceoryx2 data segment: one slot per sample
 /// each subscriber may hold, each slot a message plus its header. Measured

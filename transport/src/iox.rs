@@ -14,7 +14,7 @@ use iceoryx2::service::port_factory::{event, publish_subscribe};
 use iceoryx2::waitset::WaitSetRunResult;
 use iceoryx2_bb_system_types::file_name::FileName;
 use iceoryx2_bb_system_types::path::Path;
-use lagnet::msg::{Envelope, MAX_MESSAGE_BYTES};
+use lagnet_graph::msg::{Envelope, MAX_MESSAGE_BYTES};
 use std::cell::RefCell;
 use std::collections::HashMap;
 use std::rc::Rc;

@@ -30,7 +30,7 @@ pub use iox::{
 };
 pub use timer::{clock_offset_ns, monotonic_ns, DeadlineTimer, CLOCK_OFFSET_ENV};
 
-use lagnet::msg::Envelope;
+use lagnet_graph::msg::Envelope;
 use std::time::Duration;
 
 /// Transport failure, with the key it concerns.

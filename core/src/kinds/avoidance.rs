@@ -27,7 +27,6 @@ use super::{
 use crate::config::{ConfigError, Reader};
 use crate::design::{certify7, design7, Agent7, Condition, Design7, Mode};
 use crate::graph::{producers, Graph, NodeSpec};
-use crate::kinds::channel::ChannelSpec;
 use crate::laws::avoidance::{control7, objective7, saturate, Avoidance7};
 use crate::metrics::{diff, norm, Series, SeriesSource};
 use crate::msg::{Body, Envelope};
@@ -259,16 +258,6 @@ fn view(n: &NodeSpec) -> Option<View<'_>> {
     })
 }
 
-/// Every channel route of the graph by the key it delivers on.
-fn routes_by_to(nodes: &[NodeSpec]) -> BTreeMap<&str, &crate::kinds::channel::RouteSpec> {
-    nodes
-        .iter()
-        .filter_map(|n| n.kind.get::<ChannelSpec>())
-        .flat_map(|c| c.routes.iter())
-        .map(|r| (r.to.as_str(), r))
-        .collect()
-}
-
 fn timing_of(n: &NodeSpec) -> Option<LoopTiming> {
     n.period().map(|p| LoopTiming {
         period: p,
@@ -340,7 +329,7 @@ pub fn member_index(members: &[Member], name: &str) -> Result<usize, String> {
 pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, TeamError> {
     let views: Vec<View> = nodes.iter().filter_map(view).collect();
     let prod = producers(nodes);
-    let routes = routes_by_to(nodes);
+    let routes = crate::graph::RouteIndex::of(nodes);
     let state_key = |v: &View| v.node.input_key("state").unwrap_or_default();
     let node_index: BTreeMap<&str, usize> = nodes
         .iter()
@@ -371,7 +360,7 @@ pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, TeamError> {
         let mut sources = Vec::new();
         let mut d_routes: f64 = 0.0;
         for (k, key) in v.node.input_list("others").iter().enumerate() {
-            let Some(route) = routes.get(key.as_str()).copied() else {
+            let Some(route) = routes.into_key(nodes, key).map(|e| e.route) else {
                 return Err(fail(
                     "inputs",
                     format!("`others` entry {k} ({key}) is not the output of a channel route: an agent senses the others through the channel"),

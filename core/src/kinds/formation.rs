@@ -593,7 +593,7 @@ fn identity_along_run(
     state: &Series,
     late: &dyn SeriesSource,
 ) -> Result<Option<crate::laws::formation::IdentityViolation>, String> {
-    use super::channel::exact_delay_to;
+    use crate::graph::exact_delay_to;
     let n = blk.b.len();
     let state_key = state_key.ok_or("the coordinator has no state input for it")?;
     let command = g
@@ -643,7 +643,8 @@ mod tests {
 
     fn graph(src: &str, sets: &[&str]) -> Graph {
         let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
-        Graph::from_toml("f.toml", src, &sets).unwrap_or_else(|e| panic!("{e}"))
+        Graph::from_toml(&crate::kinds::builtin(), "f.toml", src, &sets)
+            .unwrap_or_else(|e| panic!("{e}"))
     }
 
     /// The run's series and the channel's report.
@@ -662,7 +663,9 @@ mod tests {
     }
 
     fn metrics_of(g: &Graph, k: &KeepSeries) -> Value {
-        crate::kinds::compute_metrics(g.metrics.as_ref().unwrap(), g, &k.series).unwrap()
+        crate::kinds::builtin()
+            .compute_metrics(g.metrics.as_ref().unwrap(), g, &k.series)
+            .unwrap()
     }
 
     fn run(src: &str, sets: &[&str]) -> (Value, Value) {
@@ -765,7 +768,9 @@ mod tests {
             series: &k.series,
             late: &late,
         };
-        let m = crate::kinds::compute_metrics(g.metrics.as_ref().unwrap(), &g, &src).unwrap();
+        let m = crate::kinds::builtin()
+            .compute_metrics(g.metrics.as_ref().unwrap(), &g, &src)
+            .unwrap();
         for i in 0..4 {
             let (a, b) = (&on_time["agents"][i], &m["agents"][i]);
             assert_eq!(
@@ -898,7 +903,13 @@ mod tests {
         assert_eq!(m["agents"].as_array().unwrap().len(), 16);
         assert!(m["max_final_position_error"].as_f64().unwrap() < 0.1, "{m}");
         assert!(m["final_centroid_error"].as_f64().unwrap() < 0.02, "{m}");
-        let g = Graph::from_toml("f.toml", src, &["vars.n=64".to_string()]).unwrap();
+        let g = Graph::from_toml(
+            &crate::kinds::builtin(),
+            "f.toml",
+            src,
+            &["vars.n=64".to_string()],
+        )
+        .unwrap();
         let c = g
             .node("coord")
             .unwrap()
@@ -942,7 +953,7 @@ mod tests {
             "at.4 = { model = \"double_integrator3\", mass = 12.0, damping = 12.0, input_map = \"\" }",
         );
         // a point mass has no input map: its line must not carry one
-        let e = Graph::from_toml("f.toml", &swapped, &[])
+        let e = Graph::from_toml(&crate::kinds::builtin(), "f.toml", &swapped, &[])
             .unwrap_err()
             .to_string();
         assert!(e.contains("nodes.vehicle4.input_map"), "{e}");
@@ -959,7 +970,7 @@ mod tests {
             );
         }
         let weak = swapped.replace("damping = 12.0", "damping = 3.0");
-        let e = Graph::from_toml("f.toml", &weak, &[])
+        let e = Graph::from_toml(&crate::kinds::builtin(), "f.toml", &weak, &[])
             .unwrap_err()
             .to_string();
         assert!(

@@ -140,6 +140,9 @@ impl KindSpec for PlantSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
     }
+    fn model_name(&self) -> Option<&str> {
+        Some(&self.model.name)
+    }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
         own_ports(node, &["state"])
     }
@@ -159,7 +162,7 @@ impl KindSpec for PlantSpec {
         let mut l = PlantLogic::new(me, self)?;
         // fed by a wave line: its receiving end from the start, so every
         // state carries the line's figures (a fixed shape)
-        if !crate::graph::wave_lines_into(&g.nodes, me).is_empty() {
+        if !g.wave_lines_into(me).is_empty() {
             l.line = Some(LineReceiver::new(self.passivity));
         }
         Ok(Box::new(l))

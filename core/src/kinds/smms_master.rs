@@ -18,10 +18,9 @@
 //! slave with the delays configured on its two routes (nominal + jitter
 //! margin), and the passivity of the sampled haptic coupling.
 
-use super::smms_slave::SmmsSlaveSpec;
 use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::config::{ConfigError, Reader};
-use crate::graph::{Graph, NodeSpec};
+use crate::graph::{trace_origin, Graph, NodeSpec};
 use crate::laws::smms::{
     apply_key, dissipation_conditions, haptic_passivity_conditions, Condition, KeyDecoder,
     PathOperator, PdGains, VirtualHelicopter,
@@ -309,14 +308,11 @@ fn parse_operator(r: &Reader) -> Result<OperatorSpec, ConfigError> {
 pub fn route_delay(nodes: &[NodeSpec], key: &str) -> Result<(f64, Vec<String>), String> {
     let mut total = 0.0;
     let mut notes = Vec::new();
-    for r in super::channel::routes_into(nodes, key)? {
+    for r in crate::graph::routes_into(nodes, key)? {
         let imp = &r.imp;
         total += imp.delay.max_delay();
         if let Some(j) = &imp.jitter {
-            let m = match j.dist {
-                JitterDist::Uniform => crate::net::staleness::jitter_bound(imp)?,
-                _ => 3.0 * j.sigma,
-            };
+            let m = imp.jitter_margin();
             total += m;
             notes.push(format!(
                 "{} -> {}: jitter margin {m:.4} s ({})",
@@ -343,22 +339,22 @@ pub fn round_trips(spec: &SmmsMasterSpec, g: &Graph) -> Result<Vec<f64>, String>
     let uplinks = me.input_list("slaves");
     let mut out = Vec::new();
     for (i, plant) in spec.slaves.iter().enumerate() {
-        let down = coord_key_of(&g.nodes, plant)?;
+        let down = coord_key_of(&g.nodes, &me.name, plant)?;
         out.push(route_delay(&g.nodes, &down)?.0 + route_delay(&g.nodes, &uplinks[i])?.0);
     }
     Ok(out)
 }
 
-/// The key slave `plant`'s controller reads the master's coordination on.
-fn coord_key_of(nodes: &[NodeSpec], plant: &str) -> Result<String, String> {
+/// The key slave `plant`'s controller reads the master's coordination on:
+/// the key of a `coord` input whose origin is this master's
+/// `<master>/coord_<plant>` output (the slave's check insists on that
+/// origin), found without knowing the slave controller's kind.
+fn coord_key_of(nodes: &[NodeSpec], master: &str, plant: &str) -> Result<String, String> {
+    let origin = format!("{master}/coord_{plant}");
     nodes
         .iter()
-        .filter(|n| {
-            n.kind
-                .get::<SmmsSlaveSpec>()
-                .is_some_and(|s| s.plant == plant)
-        })
-        .find_map(|n| n.input_list("coord").first().cloned())
+        .flat_map(|n| n.input_list("coord"))
+        .find(|k| trace_origin(nodes, k).as_deref() == Some(origin.as_str()))
         .ok_or_else(|| format!("no smms slave controller drives {plant}"))
 }
 
@@ -379,7 +375,7 @@ pub fn conditions(
         ));
     }
     for (i, plant) in spec.slaves.iter().enumerate() {
-        let (t_mi, _) = route_delay(nodes, &coord_key_of(nodes, plant)?)?;
+        let (t_mi, _) = route_delay(nodes, &coord_key_of(nodes, &me.name, plant)?)?;
         let (t_im, _) = route_delay(nodes, &uplinks[i])?;
         out.extend(dissipation_conditions(
             plant,

@@ -5,7 +5,6 @@
 //! slave's f_s); outputs `wave` (u_m with b_m(t)) and `monitor`. Owns the
 //! teleoperation metrics.
 
-use super::channel::ChannelSpec;
 use super::{
     from_json, own_ports, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
     Select,
@@ -227,12 +226,9 @@ fn metrics(m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, 
     // the nominal delay of the route that carries the master's wave
     let key = format!("{master_name}/wave");
     let t_m = g
-        .nodes
-        .iter()
-        .filter_map(|n| n.kind.get::<ChannelSpec>())
-        .flat_map(|c| c.routes.iter())
-        .find(|r| r.from == key)
-        .map(|r| match &r.imp.delay {
+        .routes_from(&key)
+        .next()
+        .map(|e| match &e.imp().delay {
             DelayModel::Constant(d) => *d,
             _ => 0.0,
         })

@@ -4,7 +4,9 @@
 pub mod avoidance;
 pub mod formation;
 pub mod mrrc;
-pub mod passivity;
+/// Wave lines under time-varying delay and loss: part of the graph layer
+/// (the graph's `[passivity] remedy` names its remedies), re-exported here.
+pub use lagnet_graph::passivity;
 pub mod scattering;
 pub mod smms;
 pub mod teleop;

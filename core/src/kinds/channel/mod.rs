@@ -10,9 +10,11 @@ use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx};
 use crate::config::{ConfigError, Reader};
 use crate::graph::{producers, published_list, valid_key, Graph, NodeSpec};
 use crate::msg::{Body, Envelope, Header};
-use crate::net::{
-    parse_impairments, wave_power, Energy, Impairments, Order, PacketRecord, RouteRng,
-};
+use crate::net::{parse_impairments, Impairments, Order, PacketRecord, RouteRng};
+use energy::{wave_power, Energy};
+use std::collections::BTreeSet;
+
+pub mod energy;
 use crate::node::{Emit, LoopTiming, NodeLogic};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -47,13 +49,8 @@ pub static ENTRY: KindEntry = KindEntry {
     doc: "the network: impaired routes from key to key (docs/channel.md)",
 };
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RouteSpec {
-    pub from: String,
-    pub to: String,
-    /// What the route does to each message (delay, loss, ...).
-    pub imp: Impairments,
-}
+/// A channel's route is a route of the graph (`lagnet_graph::graph::Route`).
+pub type RouteSpec = crate::graph::Route;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ChannelSpec {
@@ -64,7 +61,7 @@ pub struct ChannelSpec {
     #[serde(default)]
     pub wake_on_arrival: bool,
     /// `split = K`: the routes run in K channel processes instead of one
-    /// ([`split_channels`], after validation); 1 here once split.
+    /// ([`split_channel`], after validation); 1 here once split.
     #[serde(default = "one")]
     pub split: usize,
     /// A part of a split channel: which channel, and the routes' indices
@@ -171,56 +168,22 @@ impl ChannelSpec {
     }
 }
 
-/// The routes a message crosses on its way to `key`, from the last hop
-/// back to the first (through any number of channels); none for a key
-/// that no route delivers. Err: routes that feed each other in a loop.
-pub fn routes_into<'a>(nodes: &'a [NodeSpec], key: &str) -> Result<Vec<&'a RouteSpec>, String> {
-    let mut key = key.to_string();
-    let mut hops = Vec::new();
-    for _ in 0..=nodes.len() {
-        let hop = nodes.iter().find_map(|n| {
-            n.kind
-                .get::<ChannelSpec>()
-                .and_then(|c| c.routes.iter().find(|r| r.to == key))
-        });
-        let Some(r) = hop else {
-            return Ok(hops);
-        };
-        hops.push(r);
-        key = r.from.clone();
-    }
-    Err(format!("the routes into {key} form a loop"))
-}
-
-/// The delay from a key's producer to `key` when every route on the way
-/// is an exact delay line ([`Impairments::exact_delay`]), summed; 0 for a
-/// key no route delivers. Err: which route is not exact, and why.
-pub fn exact_delay_to(nodes: &[NodeSpec], key: &str) -> Result<f64, String> {
-    routes_into(nodes, key)?.iter().try_fold(0.0, |total, r| {
-        r.imp
-            .exact_delay()
-            .map(|d| total + d)
-            .map_err(|why| format!("route {} -> {}: {why}", r.from, r.to))
-    })
-}
-
-/// Replace every channel with `split = K > 1` by K channels `<name>-1` ..
+/// A channel with `split = K > 1` as K channels `<name>-1` ..
 /// `<name>-K`, each with the routes of some of its source keys (all the
 /// routes of one key in one part, which reads the key once; keys given
 /// to parts in order, each to the part with the fewest routes so far),
 /// in the channel's place in the graph and with everything else of its
 /// node (host, process, policies). Each part keeps its routes' RNG
 /// streams ([`PartOf`]): a split graph gives the results of the unsplit
-/// one. Run after validation (its errors point into the graph file);
-/// `Err` names a part whose name another node has.
-pub fn split_channels(nodes: Vec<NodeSpec>) -> Result<Vec<NodeSpec>, (String, String)> {
-    let taken: std::collections::BTreeSet<String> = nodes.iter().map(|n| n.name.clone()).collect();
-    let mut out = Vec::with_capacity(nodes.len());
-    for n in nodes {
-        let Some(c) = n.kind.get::<ChannelSpec>().filter(|c| c.split > 1) else {
-            out.push(n);
-            continue;
-        };
+/// one. The graph runs it after validation (its errors point into the
+/// graph file); `Err` names a part whose name another node has.
+fn split_channel(
+    c: &ChannelSpec,
+    n: &NodeSpec,
+    taken: &BTreeSet<String>,
+) -> Result<Vec<NodeSpec>, String> {
+    let mut out = Vec::with_capacity(c.split);
+    {
         let k = c.split;
         let whole = c.sources();
         let mut parts: Vec<Vec<usize>> = vec![Vec::new(); k];
@@ -235,9 +198,9 @@ pub fn split_channels(nodes: Vec<NodeSpec>) -> Result<Vec<NodeSpec>, (String, St
             idx.sort_unstable();
             let name = format!("{}-{}", n.name, j + 1);
             if taken.contains(&name) {
-                return Err((
-                    n.name.clone(),
-                    format!("split = {k} names its parts {}-1 .. {}-{k}, but {name} is another node's name", n.name, n.name),
+                return Err(format!(
+                    "split = {k} names its parts {}-1 .. {}-{k}, but {name} is another node's name",
+                    n.name, n.name
                 ));
             }
             let part = ChannelSpec {
@@ -274,6 +237,36 @@ pub fn split_channels(nodes: Vec<NodeSpec>) -> Result<Vec<NodeSpec>, (String, St
 impl KindSpec for ChannelSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
+    }
+    fn routes(&self) -> &[RouteSpec] {
+        &self.routes
+    }
+    /// `split = K > 1`: K channels ([`split_channel`]).
+    fn parts(
+        &self,
+        me: &NodeSpec,
+        taken: &BTreeSet<String>,
+    ) -> Result<Option<Vec<NodeSpec>>, (&'static str, String)> {
+        if self.split <= 1 {
+            return Ok(None);
+        }
+        split_channel(self, me, taken)
+            .map(Some)
+            .map_err(|m| ("split", m))
+    }
+    fn describe(&self) -> Vec<String> {
+        match &self.part_of {
+            None => Vec::new(),
+            Some(p) => vec![format!(
+                "a part of channel {} (its routes {})",
+                p.channel,
+                p.routes
+                    .iter()
+                    .map(|i| i.to_string())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )],
+        }
     }
     /// Route i publishes on its `to` key; with energy accounting, the
     /// stored energy of every route goes out on `<node>/energy`.
@@ -991,7 +984,8 @@ mod tests {
             );
         }
         src += &format!("\n[nodes.net]\nkind = \"channel\"\n[[nodes.net.routes]]\nfrom = \"src/reference\"\n{route}\n");
-        Graph::from_toml("t.toml", &src, &[]).unwrap_or_else(|e| panic!("{e}"))
+        Graph::from_toml(&crate::kinds::builtin(), "t.toml", &src, &[])
+            .unwrap_or_else(|e| panic!("{e}"))
     }
 
     fn run(route: &str, seconds: f64, seed: u64) -> (Tap, serde_json::Value, Graph) {
@@ -1358,7 +1352,8 @@ mod tests {
         let text: String = pts.iter().map(|(t, d)| format!("{t},{d}\n")).collect();
         let read = move |_: &str| Ok(text.clone());
         let gsrc = graph_src_with("delay = { model = \"trace\", file = \"d.csv\" }", 12.0);
-        let g = Graph::from_toml_with_files("t.toml", &gsrc, &[], &read).unwrap();
+        let g = Graph::from_toml_with_files(&crate::kinds::builtin(), "t.toml", &gsrc, &[], &read)
+            .unwrap();
         let mut sim = Simulator::new(&g).unwrap();
         let mut tap = Tap::default();
         sim.run(g.duration, &mut tap);
@@ -1429,9 +1424,14 @@ mod tests {
             ),
         ];
         for (route, field, want) in cases {
-            let e = Graph::from_toml("t.toml", &graph_src_with(route, 1.0), &[])
-                .unwrap_err()
-                .to_string();
+            let e = Graph::from_toml(
+                &crate::kinds::builtin(),
+                "t.toml",
+                &graph_src_with(route, 1.0),
+                &[],
+            )
+            .unwrap_err()
+            .to_string();
             assert!(
                 e.starts_with("t.toml:") && e.contains(field) && e.contains(want),
                 "{route}: {e}"
@@ -1444,18 +1444,30 @@ mod tests {
         ] {
             let t = text.to_string();
             let read = move |_: &str| Ok(t.clone());
-            let e = Graph::from_toml_with_files("t.toml", &graph_src_with(trace, 1.0), &[], &read)
-                .unwrap_err()
-                .to_string();
+            let e = Graph::from_toml_with_files(
+                &crate::kinds::builtin(),
+                "t.toml",
+                &graph_src_with(trace, 1.0),
+                &[],
+                &read,
+            )
+            .unwrap_err()
+            .to_string();
             assert!(
                 e.contains(want) && e.contains("routes[0].delay.file"),
                 "{e}"
             );
         }
         let missing = |f: &str| Err(format!("cannot read {f}: No such file or directory"));
-        let e = Graph::from_toml_with_files("t.toml", &graph_src_with(trace, 1.0), &[], &missing)
-            .unwrap_err()
-            .to_string();
+        let e = Graph::from_toml_with_files(
+            &crate::kinds::builtin(),
+            "t.toml",
+            &graph_src_with(trace, 1.0),
+            &[],
+            &missing,
+        )
+        .unwrap_err()
+        .to_string();
         assert!(e.contains("cannot read d.csv"), "{e}");
     }
 

@@ -1,15 +1,13 @@
-//! The node contract: what every node logic implements, what it emits, its
-//! loop timing, and the factory that builds the logic of a graph's node
-//! through the kinds registry. Pure: time is an argument, messages are
+//! The node contract: what every node logic implements, what it emits and
+//! its loop timing. Pure: time is an argument, messages are
 //! values. The node binaries (real processes) and `lagnet sim` (one
 //! process, virtual time) drive the very same objects.
 //!
 //! Nothing here knows any kind: this module sits below `kinds/`, which
 //! depends on it, never the other way round.
 
-use crate::graph::{Graph, NodeSpec};
 use crate::msg::{Body, Envelope, Header};
-pub use crate::net::PacketRecord;
+pub use crate::net::packet::PacketRecord;
 
 /// Something a node wants published on one of its output ports.
 #[derive(Debug, Clone, PartialEq)]
@@ -147,22 +145,6 @@ pub const POLL_WINDOW_NS: u64 = 4_000_000;
 /// that reads it may itself be this late.
 pub const POLL_MARGIN_NS: u64 = 2_000_000;
 
-/// Does event-driven node `spec` poll its inputs once per
-/// [`POLL_WINDOW_NS`] instead of being woken by every arrival? Only when
-/// every arrival may wait that long (its kind's `arrival_slack`, at the
-/// run's speed): a message then still reaches its readers at least the
-/// delivery lead before it is due, so nothing any node computes changes.
-/// The publishers of its inputs ring no doorbell for it (the graph says so
-/// to both sides, see `Graph::event_readers_of`).
-pub fn polls_inputs(spec: &NodeSpec, speed: f64) -> bool {
-    let e = spec.kind.spec();
-    if e.entry().periodic {
-        return false;
-    }
-    let need = (DELIVERY_LEAD_NS + POLL_WINDOW_NS + POLL_MARGIN_NS) as f64 * 1e-9 * speed;
-    e.arrival_slack(spec) >= need
-}
-
 /// The periodic loop of a node, in simulation seconds.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopTiming {
@@ -172,17 +154,6 @@ pub struct LoopTiming {
 }
 
 impl LoopTiming {
-    /// The loop of a validated node spec (periodic nodes have a rate).
-    pub fn of(spec: &NodeSpec) -> Self {
-        let period = spec
-            .period()
-            .expect("validated: periodic nodes have a rate");
-        Self {
-            period,
-            phase: spec.phase * period,
-        }
-    }
-
     /// t_k = phase + k·period, computed from k so that no rounding error
     /// accumulates.
     pub fn tick(&self, k: u64) -> f64 {
@@ -266,39 +237,6 @@ impl DirectSource {
     pub fn expected_at(&self, t: f64) -> Option<f64> {
         self.timing.latest_tick_before(t, self.first_at_ties)
     }
-}
-
-/// Per input of periodic node `spec`, its direct periodic source, if any.
-/// A process whose tick at t runs before that source's sample due by t has
-/// arrived waits for it briefly (the runtime's ordered read of direct
-/// edges), so a run applies what `sim` applies.
-pub fn direct_sources(graph: &Graph, spec: &NodeSpec) -> Vec<Option<DirectSource>> {
-    let me = graph.nodes.iter().position(|n| n.name == spec.name);
-    spec.input_keys()
-        .iter()
-        .map(|(_, key)| {
-            let (j, p) = graph
-                .nodes
-                .iter()
-                .enumerate()
-                .find(|(_, n)| n.outputs().iter().any(|(_, k)| k == key))?;
-            if !p.kind.spec().entry().periodic || p.period().is_none() {
-                return None;
-            }
-            Some(DirectSource {
-                timing: LoopTiming::of(p),
-                first_at_ties: me.is_some_and(|m| j < m),
-            })
-        })
-        .collect()
-}
-
-/// Build the logic of node `name` of a validated graph.
-pub fn build_logic(graph: &Graph, name: &str) -> Result<Box<dyn NodeLogic>, String> {
-    let spec = graph
-        .node(name)
-        .ok_or_else(|| format!("no node named {name} in graph {}", graph.name))?;
-    spec.kind.spec().build(spec, graph)
 }
 
 /// Liveliness of one input of a periodic node (the deadline QoS of ROS 2):
@@ -506,25 +444,6 @@ mod liveliness_tests {
 
     /// Direct sources: the master feeds the controller directly, the
     /// plant's state reaches it through the channel.
-    #[test]
-    fn direct_sources_are_the_periodic_producers_of_an_input() {
-        let src = include_str!("../../launch/graphs/mrrc_manipulator.toml");
-        let g = Graph::from_toml("mrrc_manipulator.toml", src, &[]).unwrap();
-        let ctl = g.node("controller").unwrap();
-        let d = direct_sources(&g, ctl);
-        let keys = ctl.input_keys();
-        assert_eq!(d.len(), keys.len());
-        for ((_, key), s) in keys.iter().zip(&d) {
-            let producer = g
-                .nodes
-                .iter()
-                .find(|n| n.outputs().iter().any(|(_, k)| k == key))
-                .unwrap();
-            assert_eq!(s.is_some(), producer.kind.spec().entry().periodic, "{key}");
-        }
-        assert!(d.iter().any(|s| s.is_some()) && d.iter().any(|s| s.is_none()));
-    }
-
     #[test]
     fn stale_after_the_deadline_and_recovered_when_data_returns() {
         let mut l = Liveliness::new(Some(0.03));

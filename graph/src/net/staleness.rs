@@ -4,7 +4,7 @@
 //! configured impairments and loop timings, no run needed.
 
 use super::impair::{Impairments, JitterDist, LossModel};
-use crate::node::LoopTiming;
+use crate::node::contract::LoopTiming;
 
 /// Tolerance of the time comparisons, as the channel's sample-and-hold
 /// uses it (a sample due within 1 ns of a hold instant is taken there).
@@ -24,6 +24,19 @@ pub fn jitter_bound(imp: &Impairments) -> Result<f64, String> {
             "{:?} jitter is unbounded: no finite delay bound (use uniform jitter, or state the bound)",
             j.dist
         )),
+    }
+}
+
+impl Impairments {
+    /// The margin a bound on this route's delay adds for its jitter: the
+    /// exact bound of uniform jitter ([`jitter_bound`]), 3 sigma for the
+    /// unbounded distributions (exceeded by about one sample in 740 for
+    /// normal jitter), 0 without jitter.
+    pub fn jitter_margin(&self) -> f64 {
+        match &self.jitter {
+            None => 0.0,
+            Some(j) => jitter_bound(self).unwrap_or(3.0 * j.sigma),
+        }
     }
 }
 

@@ -1,0 +1,174 @@
+use crate::graph::Graph;
+use crate::msg::*;
+use crate::sim::*;
+use std::collections::BTreeMap;
+
+#[derive(Default)]
+struct Collect {
+    last: BTreeMap<String, Envelope>,
+    count: BTreeMap<String, usize>,
+    refused: usize,
+}
+impl SimSink for Collect {
+    fn published(&mut self, _n: &str, _p: &str, key: &str, _now: f64, env: &Envelope) {
+        self.last.insert(key.to_string(), env.clone());
+        *self.count.entry(key.to_string()).or_default() += 1;
+    }
+    fn refused(&mut self, _n: &str, _p: &str, _w: &str) {
+        self.refused += 1;
+    }
+}
+
+fn graph(sets: &[&str]) -> Graph {
+    let src = include_str!("../../../launch/graphs/mrrc_manipulator.toml");
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    Graph::from_toml(
+        &crate::kinds::builtin(),
+        "mrrc_manipulator.toml",
+        src,
+        &sets,
+    )
+    .unwrap()
+}
+
+fn final_state(sets: &[&str], until: f64) -> (Vec<f64>, Vec<f64>, Collect) {
+    let g = graph(sets);
+    let mut sim = Simulator::new(&g).unwrap();
+    let mut c = Collect::default();
+    sim.run(until, &mut c);
+    let crate::msg::Body::State { q, .. } = c.last["plant/state"].body.clone() else {
+        panic!()
+    };
+    let crate::msg::Body::MrrcMonitor { q_m, .. } = c.last["controller/monitor"].body.clone()
+    else {
+        panic!()
+    };
+    (q, q_m, c)
+}
+
+/// Fig. 3.4: without the compensator q_m → q_d and q_m - q → q_m(0) - q(0)
+/// = [1/2, π/4] (3.26).
+#[test]
+fn fig_3_4_offset_without_compensator() {
+    let (q, q_m, c) = final_state(&["controller.compensator=false"], 120.0);
+    let pi = std::f64::consts::PI;
+    assert_eq!(c.refused, 0);
+    assert!(
+        (q_m[0] - pi).abs() < 0.02 && (q_m[1] - pi).abs() < 0.02,
+        "q_m = {q_m:?}"
+    );
+    assert!(
+        (q_m[0] - q[0] - 0.5).abs() < 0.02,
+        "offset 1 = {}",
+        q_m[0] - q[0]
+    );
+    assert!(
+        (q_m[1] - q[1] - pi / 4.0).abs() < 0.02,
+        "offset 2 = {}",
+        q_m[1] - q[1]
+    );
+}
+
+/// The simulator's size estimate covers what each publisher sends: one
+/// message per tick of a periodic node, and a channel's outputs at most
+/// twice what its busiest input receives.
+#[test]
+fn expected_rows_bound_the_published_counts() {
+    let g = graph(&[]);
+    let mut sim = Simulator::new(&g).unwrap();
+    let expected = sim.expected_rows(g.duration);
+    let mut c = Collect::default();
+    sim.run(g.duration, &mut c);
+    let keys: BTreeMap<(String, String), String> = g
+        .nodes
+        .iter()
+        .flat_map(|n| {
+            n.outputs()
+                .into_iter()
+                .map(|(p, k)| ((n.name.clone(), p), k))
+        })
+        .collect();
+    assert_eq!(expected.len(), keys.len());
+    for (node, port, rows) in expected {
+        let got = c
+            .count
+            .get(&keys[&(node.clone(), port.clone())])
+            .copied()
+            .unwrap_or(0);
+        assert!(got <= rows, "{node}.{port}: {got} of {rows}");
+        if !node.starts_with("net") {
+            assert!(got + 1 >= rows, "{node}.{port}: {got} of {rows}");
+        }
+    }
+    assert_eq!(sim.slots(), keys.len());
+}
+
+/// Fig. 3.5: with the compensator q → [π, π].
+#[test]
+fn fig_3_5_compensator_reaches_q_d() {
+    let (q, _, c) = final_state(&[], 120.0);
+    let pi = std::f64::consts::PI;
+    assert!(
+        (q[0] - pi).abs() < 0.05 && (q[1] - pi).abs() < 0.05,
+        "q = {q:?}"
+    );
+    // every sample the plant published reached the controller
+    assert_eq!(
+        c.count["plant/state"],
+        c.count["plant/state/rx"] + 200,
+        "1.0 s of samples still in flight"
+    );
+}
+
+fn energy_min(sets: &[&str]) -> (Vec<f64>, Vec<f64>) {
+    let g = graph(sets);
+    let mut sim = Simulator::new(&g).unwrap();
+    let mut c = Collect::default();
+    sim.run(g.duration, &mut c);
+    let rep = sim
+        .finish(&mut c)
+        .into_iter()
+        .find(|(n, _)| n == "net")
+        .unwrap()
+        .1;
+    let mins = rep["routes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["energy"]["min"].as_f64().unwrap())
+        .collect();
+    let crate::msg::Body::State { q, .. } = c.last["plant/state"].body.clone() else {
+        panic!()
+    };
+    (mins, q)
+}
+
+const SINE: &str = "net.routes=[{from=\"controller/wave\",to=\"controller/wave/rx\",delay={model=\"sine\",base=0.5,amplitude=0.3,frequency=0.1},energy=true},{from=\"plant/state\",to=\"plant/state/rx\",delay={model=\"sine\",base=1.0,amplitude=0.5,frequency=0.07},energy=true}]";
+const LOSSY: &str = "net.routes=[{from=\"controller/wave\",to=\"controller/wave/rx\",delay=0.5,loss={model=\"bernoulli\",p=0.1},energy=true},{from=\"plant/state\",to=\"plant/state/rx\",delay=1.0,loss={model=\"bernoulli\",p=0.1},energy=true}]";
+
+/// (3.15) made observable: with constant delays the energy stored in
+/// each line never goes below zero (the bound is the rounding of a sum
+/// of 24 000 terms); with a sinusoidal delay it does, and is reported.
+#[test]
+fn channel_energy_is_nonnegative_with_constant_delays_only() {
+    let (mins, _) = energy_min(&[]);
+    assert!(mins.iter().all(|m| *m >= -1e-12), "{mins:?}");
+    let (mins, _) = energy_min(&[SINE]);
+    assert!(
+        mins.iter().any(|m| *m < -1e-3),
+        "a time-varying delay should make a line active: {mins:?}"
+    );
+}
+
+/// Section 3.3's claim that the compensator recovers from transmission
+/// losses: 10 % Bernoulli loss on both lines, and the plant still ends
+/// within 0.05 rad of q_d.
+#[test]
+fn compensator_recovers_from_ten_percent_loss() {
+    let (_, q) = energy_min(&[LOSSY]);
+    let pi = std::f64::consts::PI;
+    assert!(
+        (q[0] - pi).abs() < 0.05 && (q[1] - pi).abs() < 0.05,
+        "q = {q:?}"
+    );
+}

@@ -1,0 +1,190 @@
+//! The network's routes as edges of the graph. A route takes what is
+//! published on one key and delivers it, delayed and impaired, on another;
+//! the node that carries it is a network node (a kind whose spec has
+//! routes, [`crate::kind::KindSpec::routes`]). Everything that needs a
+//! route's delay, jitter, loss or hold (deadlines, staleness bounds, the
+//! design rules, metrics, the summary, the bridges between hosts) asks the
+//! graph here, by the key the route delivers on, and never looks into the
+//! carrying kind's spec.
+
+use super::model::{Graph, NodeSpec, RouteIndex};
+use crate::net::route::Route;
+use crate::net::Impairments;
+use std::collections::BTreeMap;
+
+/// A route in its graph: the node that carries it and its index there.
+#[derive(Debug, Clone, Copy)]
+pub struct Edge<'a> {
+    pub node: &'a NodeSpec,
+    /// The route's index among its node's routes (`routes[i]`, output
+    /// port `route<i>`).
+    pub index: usize,
+    pub route: &'a Route,
+}
+
+impl<'a> Edge<'a> {
+    pub fn from(&self) -> &'a str {
+        &self.route.from
+    }
+    pub fn to(&self) -> &'a str {
+        &self.route.to
+    }
+    pub fn imp(&self) -> &'a Impairments {
+        &self.route.imp
+    }
+    /// The carrying node's input port that reads the route's `from` key.
+    pub fn input_port(&self) -> Option<String> {
+        self.node
+            .input_keys()
+            .into_iter()
+            .find(|(_, k)| *k == self.route.from)
+            .map(|(p, _)| p)
+    }
+    /// The carrying node's output port that publishes on the route's `to`.
+    pub fn output_port(&self) -> Option<String> {
+        self.node
+            .outputs()
+            .into_iter()
+            .find(|(_, k)| *k == self.route.to)
+            .map(|(p, _)| p)
+    }
+    /// Where the graph file configures it: `<node>.routes[<i>]`.
+    pub fn path(&self) -> String {
+        format!("{}.routes[{}]", self.node.name, self.index)
+    }
+}
+
+impl RouteIndex {
+    pub fn of(nodes: &[NodeSpec]) -> Self {
+        let mut into = BTreeMap::new();
+        for (n, node) in nodes.iter().enumerate() {
+            for (i, r) in node.kind.spec().routes().iter().enumerate() {
+                // wiring refuses a key published twice; the first wins here
+                into.entry(r.to.clone()).or_insert((n, i));
+            }
+        }
+        Self { into }
+    }
+
+    /// The route delivering on `key` among `nodes` (those it was built of).
+    pub fn into_key<'a>(&self, nodes: &'a [NodeSpec], key: &str) -> Option<Edge<'a>> {
+        let &(n, i) = self.into.get(key)?;
+        let node = &nodes[n];
+        Some(Edge {
+            node,
+            index: i,
+            route: &node.kind.spec().routes()[i],
+        })
+    }
+
+    /// The routes crossed on the way to `key`, last hop first.
+    pub fn chain<'a>(&self, nodes: &'a [NodeSpec], key: &str) -> Result<Vec<&'a Route>, String> {
+        let mut key = key;
+        let mut hops = Vec::new();
+        for _ in 0..=self.into.len() {
+            let Some(e) = self.into_key(nodes, key) else {
+                return Ok(hops);
+            };
+            hops.push(e.route);
+            key = e.from();
+        }
+        Err(format!("the routes into {key} form a loop"))
+    }
+
+    /// Follow routes back from `key` to the key a node that is not a
+    /// network node publishes. `None` when no such node publishes where the
+    /// routes lead, or for a loop of routes.
+    pub fn origin(&self, nodes: &[NodeSpec], key: &str) -> Option<String> {
+        let mut key = key;
+        for _ in 0..=self.into.len() {
+            match self.into_key(nodes, key) {
+                Some(e) => key = e.from(),
+                None => {
+                    let published = nodes
+                        .iter()
+                        .filter(|n| !is_network(n))
+                        .any(|n| n.outputs().iter().any(|(_, k)| k == key));
+                    return published.then(|| key.to_string());
+                }
+            }
+        }
+        None
+    }
+}
+
+/// The routes a message crosses on its way to `key`, from the last hop
+/// back to the first (through any number of network nodes); none for a key
+/// that no route delivers. Err: routes that feed each other in a loop.
+/// For checks that run before the graph is whole; a [`Graph`] answers
+/// [`Graph::routes_into`].
+pub fn routes_into<'a>(nodes: &'a [NodeSpec], key: &str) -> Result<Vec<&'a Route>, String> {
+    RouteIndex::of(nodes).chain(nodes, key)
+}
+
+/// The delay from a key's producer to `key` when every route on the way
+/// is an exact delay line ([`Impairments::exact_delay`]), summed; 0 for a
+/// key no route delivers. Err: which route is not exact, and why.
+pub fn exact_delay_to(nodes: &[NodeSpec], key: &str) -> Result<f64, String> {
+    exact_delay_of(&routes_into(nodes, key)?)
+}
+
+fn exact_delay_of(hops: &[&Route]) -> Result<f64, String> {
+    hops.iter().try_fold(0.0, |total, r| {
+        r.imp
+            .exact_delay()
+            .map(|d| total + d)
+            .map_err(|why| format!("route {} -> {}: {why}", r.from, r.to))
+    })
+}
+
+/// Is `n` a network node (does it carry routes)?
+pub fn is_network(n: &NodeSpec) -> bool {
+    !n.kind.spec().routes().is_empty()
+}
+
+impl Graph {
+    fn route_index(&self) -> &RouteIndex {
+        self.routes.get_or_init(|| RouteIndex::of(&self.nodes))
+    }
+
+    /// The route that delivers on `key`, if one does.
+    pub fn route_into(&self, key: &str) -> Option<Edge<'_>> {
+        self.route_index().into_key(&self.nodes, key)
+    }
+
+    /// Every route of the graph, node by node, each node's in order.
+    pub fn routes(&self) -> impl Iterator<Item = Edge<'_>> {
+        self.nodes.iter().flat_map(|node| {
+            node.kind
+                .spec()
+                .routes()
+                .iter()
+                .enumerate()
+                .map(move |(index, route)| Edge { node, index, route })
+        })
+    }
+
+    /// The routes a message crosses on its way to `key`, last hop first
+    /// (see [`routes_into`]).
+    pub fn routes_into(&self, key: &str) -> Result<Vec<&Route>, String> {
+        self.route_index().chain(&self.nodes, key)
+    }
+
+    /// The routes that read `key`, in graph order.
+    pub fn routes_from<'a>(&'a self, key: &'a str) -> impl Iterator<Item = Edge<'a>> {
+        self.routes().filter(move |e| e.from() == key)
+    }
+
+    /// The summed delay of the routes into `key` when every one is an
+    /// exact delay line (see [`exact_delay_to`]).
+    pub fn exact_delay_to(&self, key: &str) -> Result<f64, String> {
+        exact_delay_of(&self.routes_into(key)?)
+    }
+
+    /// The key whose publisher made what arrives on `key`, followed back
+    /// through every route on the way (itself when no route delivers it);
+    /// `None` if no node but a network node publishes it.
+    pub fn origin_of(&self, key: &str) -> Option<String> {
+        self.route_index().origin(&self.nodes, key)
+    }
+}
