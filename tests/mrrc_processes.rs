@@ -214,7 +214,10 @@ fn coinciding_ticks_and_deliveries_apply_what_sim_applies() {
         let (until, rows) = assert_same_as_sim_until_late(&dr, &ds, &files);
         eprintln!("attempt {attempt}: {rows} rows as in sim, until t = {until} s");
         if until > 1.1 {
-            assert!(rows >= 5 * 220, "{rows} rows");
+            // what the five files hold before t = 1.1 s: the plant's state,
+            // the wave and the monitor at 200 Hz (220 rows each), route0's
+            // deliveries from 0.5 s (120) and route1's from 1.0 s (20)
+            assert!(rows >= 3 * 220 + 120 + 20, "{rows} rows");
             assert_clean(&run_id_of(&s));
             let _ = std::fs::remove_dir_all(&dr);
             let _ = std::fs::remove_dir_all(&ds);

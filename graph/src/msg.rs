@@ -7,7 +7,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Bumped whenever [`Envelope`] or [`Body`] changes shape.
-pub const SCHEMA_VERSION: u16 = 8;
+pub const SCHEMA_VERSION: u16 = 9;
 
 /// First four bytes of every envelope on the wire: tells a lagnet message
 /// from arbitrary bytes before the version is even looked at.
@@ -206,6 +206,160 @@ pub enum Body {
     /// wall second for `lagnet top` (not a graph output: not recorded,
     /// read by no node). `values` in the order of [`STATUS_FIELDS`].
     NodeStatus { values: Vec<f64> },
+    /// A message of a kind defined outside lagnet (a user's crate, an
+    /// external node in another language): its type name (`kind`, a name
+    /// like `pd_monitor`: the recording's schema is
+    /// `lagnet_msgs/msg/PdMonitor`) and its named fields, each a vector of
+    /// numbers. It describes itself, so recording, export, `lagnet echo`,
+    /// the live view, figures and metrics read it as they read lagnet's own
+    /// bodies; the kind declares the same layout for `lagnet check`
+    /// ([`MessageDecl`]). Build it with [`Body::fields_message`], which
+    /// checks the names and sizes the decoder enforces.
+    Fields { kind: String, fields: Vec<Field> },
+}
+
+/// One named field of a [`Body::Fields`] message: a vector of numbers (a
+/// scalar is a vector of one; its column is `name[0]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Field {
+    pub name: String,
+    pub values: Vec<f64>,
+}
+
+/// The longest message type or field name of a [`Body::Fields`] message.
+pub const MAX_FIELD_NAME: usize = 64;
+
+/// A message type or field name: 1 to 64 lowercase letters, digits or
+/// '_', starting with a letter.
+pub fn valid_field_name(s: &str) -> bool {
+    !s.is_empty()
+        && s.len() <= MAX_FIELD_NAME
+        && s.starts_with(|c: char| c.is_ascii_lowercase())
+        && s.chars()
+            .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '_')
+}
+
+/// What a kind declares of a message it publishes on a port: its type
+/// name and its fields, in order (a field's length where the kind knows it
+/// before the run). `lagnet check` validates every figure against it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MessageDecl {
+    pub kind: String,
+    pub fields: Vec<FieldDecl>,
+}
+
+/// One declared field: name, length when known, and its unit where one
+/// applies (free text, for the reader: "rad", "N m", ...). `scalar` marks
+/// the few fields of lagnet's own bodies written as one column `name`
+/// (a state's `b` and `e`); every other field's columns are `name[i]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FieldDecl {
+    pub name: String,
+    pub len: Option<usize>,
+    #[serde(default)]
+    pub scalar: bool,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unit: Option<String>,
+}
+
+impl FieldDecl {
+    /// A vector field of `len` numbers (None: known at run time only).
+    pub fn vector(name: &str, len: Option<usize>) -> Self {
+        Self {
+            name: name.into(),
+            len,
+            scalar: false,
+            unit: None,
+        }
+    }
+    /// The same field with a unit.
+    pub fn unit(mut self, unit: &str) -> Self {
+        self.unit = Some(unit.into());
+        self
+    }
+}
+
+/// The envelope's own columns, valid in every figure and before a body's.
+pub const HEADER_COLUMNS: [&str; 4] = ["t", "seq", "stamp", "due"];
+
+impl MessageDecl {
+    /// The declaration of one of lagnet's own bodies (`kind` as
+    /// [`Body::kind`] names it): its field names, lengths unknown.
+    pub fn of_body(kind: &str) -> Option<Self> {
+        let proto = Body::prototype(kind)?;
+        let fields = proto
+            .fields()
+            .iter()
+            .map(|(n, _)| {
+                // a field lagnet writes as one column `name` when it has one entry
+                let scalar = column_names(kind, &[(n, 1)])
+                    .first()
+                    .is_some_and(|c| c == n);
+                FieldDecl {
+                    name: n.to_string(),
+                    len: scalar.then_some(1),
+                    scalar,
+                    unit: None,
+                }
+            })
+            .collect();
+        Some(Self {
+            kind: kind.into(),
+            fields,
+        })
+    }
+
+    /// Does a message of this declaration have column `col` (`t`, `q[1]`,
+    /// a scalar's `e`)? `Err` says why not, naming what it has.
+    pub fn check_column(&self, col: &str) -> Result<(), String> {
+        if HEADER_COLUMNS.contains(&col) {
+            return Ok(());
+        }
+        let (name, index) = match col.split_once('[') {
+            Some((n, rest)) => match rest.strip_suffix(']').and_then(|i| i.parse::<usize>().ok()) {
+                Some(i) => (n, Some(i)),
+                None => return Err(format!("\"{col}\" is not a column (`name` or `name[i]`)")),
+            },
+            None => (col, None),
+        };
+        let known = || {
+            self.fields
+                .iter()
+                .map(|f| {
+                    if f.scalar {
+                        f.name.clone()
+                    } else {
+                        format!("{}[..]", f.name)
+                    }
+                })
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        let Some(f) = self.fields.iter().find(|f| f.name == name) else {
+            return Err(format!(
+                "a {} message has no field \"{name}\" (its fields: t, seq, stamp, due, {})",
+                self.kind,
+                known()
+            ));
+        };
+        match (f.scalar, index) {
+            // one of lagnet's scalars: `b` when it has one entry, `b[i]`
+            // when a kind sends one per coordinate
+            (true, _) => Ok(()),
+            (false, None) => Err(format!(
+                "{name} of a {} message is a vector: write \"{name}[i]\"",
+                self.kind
+            )),
+            (false, Some(i)) => match f.len {
+                Some(n) if i >= n => Err(format!(
+                    "{name} of a {} message has {n} entries ({name}[0] .. {name}[{}])",
+                    self.kind,
+                    n.saturating_sub(1)
+                )),
+                _ => Ok(()),
+            },
+        }
+    }
 }
 
 /// What a receiving end reports of each wave line it reads, in the `line`
@@ -256,7 +410,7 @@ pub enum DecodeError {
     /// Another schema version (wire-format skew between binaries).
     Version { got: u16, want: u16 },
     /// A field carries NaN or ±∞.
-    NonFinite { field: &'static str },
+    NonFinite { field: String },
     /// Oversized payload.
     TooLarge(usize),
 }
@@ -277,18 +431,18 @@ impl std::fmt::Display for DecodeError {
 }
 
 /// Most named fields a body has.
-pub const MAX_FIELDS: usize = 8;
+pub const MAX_FIELDS: usize = 16;
 
 /// The named fields of a body (see [`Body::fields`]), held inline: the
 /// recorders ask for them once per message, so they allocate nothing.
 #[derive(Debug, Clone, Copy)]
 pub struct Fields<'a> {
-    items: [(&'static str, &'a [f64]); MAX_FIELDS],
+    items: [(&'a str, &'a [f64]); MAX_FIELDS],
     len: usize,
 }
 
 impl<'a> Fields<'a> {
-    fn of(items: &[(&'static str, &'a [f64])]) -> Self {
+    fn of(items: &[(&'a str, &'a [f64])]) -> Self {
         // a body with more fields is a compile-time fact that the
         // msg tests (every body's columns) would catch at once
         assert!(items.len() <= MAX_FIELDS, "raise MAX_FIELDS");
@@ -302,14 +456,14 @@ impl<'a> Fields<'a> {
 }
 
 impl<'a> std::ops::Deref for Fields<'a> {
-    type Target = [(&'static str, &'a [f64])];
+    type Target = [(&'a str, &'a [f64])];
     fn deref(&self) -> &Self::Target {
         &self.items[..self.len]
     }
 }
 
 impl<'a> IntoIterator for Fields<'a> {
-    type Item = (&'static str, &'a [f64]);
+    type Item = (&'a str, &'a [f64]);
     type IntoIter = std::iter::Take<std::array::IntoIter<Self::Item, MAX_FIELDS>>;
     fn into_iter(self) -> Self::IntoIter {
         self.items.into_iter().take(self.len)
@@ -324,7 +478,7 @@ macro_rules! fields {
 
 impl Body {
     /// Short name of the body type, used in CSV headers and logs.
-    pub fn kind(&self) -> &'static str {
+    pub fn kind(&self) -> &str {
         match self {
             Body::State { .. } => "state",
             Body::Wave { .. } => "wave",
@@ -343,6 +497,7 @@ impl Body {
             Body::SmmsSlave { .. } => "smms_slave",
             Body::SmmsErrors { .. } => "smms_errors",
             Body::NodeStatus { .. } => "node_status",
+            Body::Fields { kind, .. } => kind,
         }
     }
 
@@ -483,6 +638,16 @@ impl Body {
                 ("radii", radii),
             ],
             Body::NodeStatus { values } => fields![("values", values)],
+            Body::Fields { fields, .. } => {
+                let mut out = Fields {
+                    items: [("", &[]); MAX_FIELDS],
+                    len: fields.len().min(MAX_FIELDS),
+                };
+                for (slot, f) in out.items.iter_mut().zip(fields) {
+                    *slot = (f.name.as_str(), f.values.as_slice());
+                }
+                out
+            }
             Body::SmmsErrors {
                 e_cf,
                 centre,
@@ -537,15 +702,178 @@ impl Body {
 
     /// CSV column names for this body.
     pub fn columns(&self) -> Vec<String> {
+        if let Body::Fields { fields, .. } = self {
+            return fields
+                .iter()
+                .flat_map(|f| (0..f.values.len()).map(move |i| format!("{}[{i}]", f.name)))
+                .collect();
+        }
         let fields: Vec<(&str, usize)> = self.fields().iter().map(|(n, v)| (*n, v.len())).collect();
         column_names(self.kind(), &fields)
+    }
+
+    /// A [`Body::Fields`] message of type `kind` with `fields` (name,
+    /// values), or why the decoder would refuse it: names (1-64 of a-z,
+    /// 0-9, '_', from a letter), distinct field names, at most
+    /// [`MAX_FIELDS`] fields.
+    pub fn fields_message(kind: &str, fields: Vec<(String, Vec<f64>)>) -> Result<Body, String> {
+        let b = Body::Fields {
+            kind: kind.into(),
+            fields: fields
+                .into_iter()
+                .map(|(name, values)| Field { name, values })
+                .collect(),
+        };
+        b.check_shape()?;
+        Ok(b)
+    }
+
+    /// The shape rules of [`Body::fields_message`] (every other body is
+    /// shaped by its type).
+    pub fn check_shape(&self) -> Result<(), String> {
+        let Body::Fields { kind, fields } = self else {
+            return Ok(());
+        };
+        if !valid_field_name(kind) {
+            return Err(format!(
+                "message type {kind:?}: 1-64 of a-z, 0-9, '_', from a letter"
+            ));
+        }
+        if fields.len() > MAX_FIELDS {
+            return Err(format!(
+                "{kind}: {} fields (at most {MAX_FIELDS})",
+                fields.len()
+            ));
+        }
+        for (i, f) in fields.iter().enumerate() {
+            if !valid_field_name(&f.name) {
+                return Err(format!(
+                    "{kind}: field name {:?}: 1-64 of a-z, 0-9, '_', from a letter",
+                    f.name
+                ));
+            }
+            if fields[..i].iter().any(|g| g.name == f.name) {
+                return Err(format!("{kind}: field {} twice", f.name));
+            }
+        }
+        Ok(())
+    }
+
+    /// An empty body of one of lagnet's own kinds (`state`, `wave`, ...),
+    /// whose [`Body::fields`] name the kind's fields.
+    pub fn prototype(kind: &str) -> Option<Body> {
+        let v = Vec::new;
+        Some(match kind {
+            "state" => Body::State {
+                q: v(),
+                qd: v(),
+                w: v(),
+                b: v(),
+                f: v(),
+                e: 0.0,
+                line: v(),
+            },
+            "wave" => Body::Wave {
+                w: v(),
+                b: v(),
+                q_hat: v(),
+                e: 0.0,
+            },
+            "torque" => Body::Torque { tau: v() },
+            "reference" => Body::Reference { q_d: v() },
+            "mrrc_monitor" => Body::MrrcMonitor {
+                q_m: v(),
+                qd_m: v(),
+                q_md: v(),
+                q_d: v(),
+                v: v(),
+                v_m: v(),
+                energy: v(),
+                line: v(),
+            },
+            "formation_monitor" => Body::FormationMonitor {
+                q_m: v(),
+                qd_m: v(),
+                q_d: v(),
+                q_md: v(),
+                tau_m: v(),
+                line: v(),
+            },
+            "formation_errors" => Body::FormationErrors {
+                position: v(),
+                heading: v(),
+                desired_x: v(),
+                desired_y: v(),
+            },
+            "channel_energy" => Body::ChannelEnergy { stored: v() },
+            "teleop_wave" => Body::TeleopWave {
+                wave: v(),
+                b: v(),
+                force: v(),
+                e: 0.0,
+            },
+            "teleop_monitor" => Body::TeleopMonitor {
+                q: v(),
+                qd: v(),
+                f: v(),
+                tau: v(),
+                b: v(),
+                f_remote: v(),
+                line: v(),
+            },
+            "avoidance_monitor" => Body::AvoidanceMonitor {
+                u: v(),
+                u_o: v(),
+                u_a: v(),
+                own: v(),
+                sensed: v(),
+                radii: v(),
+                goal_error: v(),
+            },
+            "distances" => Body::Distances { d: v(), r: v() },
+            "coordination" => Body::Coordination {
+                q: v(),
+                qd: v(),
+                gamma: v(),
+            },
+            "smms_master" => Body::SmmsMaster {
+                q_m: v(),
+                qd_m: v(),
+                q_v: v(),
+                qd_v: v(),
+                f_h: v(),
+                f_c: v(),
+                reference: v(),
+                gamma: v(),
+            },
+            "smms_slave" => Body::SmmsSlave {
+                tau: v(),
+                u_a: v(),
+                own: v(),
+                qd: v(),
+                q_v: v(),
+                gamma: v(),
+                radii: v(),
+            },
+            "smms_errors" => Body::SmmsErrors {
+                e_cf: v(),
+                centre: v(),
+                e_gamma: v(),
+                d_agents: v(),
+                d_obstacles: v(),
+            },
+            "node_status" => Body::NodeStatus { values: v() },
+            _ => return None,
+        })
     }
 
     /// Check every numeric field is finite.
     pub fn check_finite(&self) -> Result<(), DecodeError> {
         for (name, v) in self.fields() {
             if v.iter().any(|x| !x.is_finite()) {
-                return Err(DecodeError::NonFinite { field: name });
+                return Err(DecodeError::NonFinite {
+                    field: name.to_string(),
+                });
             }
         }
         Ok(())
@@ -651,12 +979,17 @@ impl Envelope {
             )));
         }
         if !env.stamp.is_finite() {
-            return Err(DecodeError::NonFinite { field: "stamp" });
+            return Err(DecodeError::NonFinite {
+                field: "stamp".into(),
+            });
         }
         if !env.due.is_finite() {
-            return Err(DecodeError::NonFinite { field: "due" });
+            return Err(DecodeError::NonFinite {
+                field: "due".into(),
+            });
         }
         env.body.check_finite()?;
+        env.body.check_shape().map_err(DecodeError::Malformed)?;
         Ok(env)
     }
 }
@@ -726,10 +1059,14 @@ impl Envelope {
             });
         }
         if !w.stamp.is_finite() {
-            return Err(DecodeError::NonFinite { field: "stamp" });
+            return Err(DecodeError::NonFinite {
+                field: "stamp".into(),
+            });
         }
         if !w.due.is_finite() {
-            return Err(DecodeError::NonFinite { field: "due" });
+            return Err(DecodeError::NonFinite {
+                field: "due".into(),
+            });
         }
         if used >= bytes.len() {
             return Err(DecodeError::Malformed("no body".into()));
@@ -749,6 +1086,82 @@ impl Envelope {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_message_of_a_kind_outside_lagnet_describes_itself_and_survives_the_wire() {
+        let body = Body::fields_message(
+            "pd_monitor",
+            vec![("q".into(), vec![1.0, 2.0]), ("energy".into(), vec![0.5])],
+        )
+        .unwrap();
+        assert_eq!(body.kind(), "pd_monitor");
+        assert_eq!(body.columns(), ["q[0]", "q[1]", "energy[0]"]);
+        let names: Vec<&str> = body.fields().iter().map(|(n, _)| *n).collect();
+        assert_eq!(names, ["q", "energy"]);
+        let env = Envelope::new(3, "pd", 0.25, body.clone());
+        let back = Envelope::decode(&env.encode()).unwrap();
+        assert_eq!(back.body, body);
+        // what the decoder refuses, whoever encoded it
+        for (kind, fields, why) in [
+            ("PD", vec![("q", 1)], "message type"),
+            ("pd", vec![("Q", 1)], "field name"),
+            ("pd", vec![("q", 1), ("q", 2)], "twice"),
+        ] {
+            let bad = Body::Fields {
+                kind: kind.into(),
+                fields: fields
+                    .iter()
+                    .map(|(n, k)| Field {
+                        name: n.to_string(),
+                        values: vec![0.0; *k],
+                    })
+                    .collect(),
+            };
+            let e = Envelope::decode(&Envelope::new(0, "x", 0.0, bad).encode()).unwrap_err();
+            assert!(e.to_string().contains(why), "{e}");
+        }
+        let many: Vec<(String, Vec<f64>)> = (0..=MAX_FIELDS)
+            .map(|i| (format!("f{i}"), vec![0.0]))
+            .collect();
+        assert!(Body::fields_message("pd", many).is_err());
+        let nan = Body::fields_message("pd", vec![("q".into(), vec![f64::NAN])]).unwrap();
+        let e = Envelope::decode(&Envelope::new(0, "x", 0.0, nan).encode()).unwrap_err();
+        assert_eq!(e, DecodeError::NonFinite { field: "q".into() });
+    }
+
+    #[test]
+    fn a_declared_message_says_which_columns_it_has() {
+        let d = MessageDecl {
+            kind: "pd_monitor".into(),
+            fields: vec![
+                FieldDecl::vector("q", Some(2)),
+                FieldDecl::vector("e", None),
+            ],
+        };
+        for ok in ["t", "stamp", "q[0]", "q[1]", "e[7]"] {
+            assert!(d.check_column(ok).is_ok(), "{ok}");
+        }
+        for (bad, why) in [
+            ("q[2]", "has 2 entries"),
+            ("q", "is a vector"),
+            ("x[0]", "has no field \"x\""),
+            ("q[a]", "not a column"),
+        ] {
+            let e = d.check_column(bad).unwrap_err();
+            assert!(e.contains(why), "{bad}: {e}");
+        }
+        // lagnet's own bodies: every field by name; `b` and `e` of a state
+        // are scalars, `b` one per coordinate in Chapter 4
+        let s = MessageDecl::of_body("state").unwrap();
+        for ok in ["q[0]", "b", "b[2]", "e", "line[3]"] {
+            assert!(s.check_column(ok).is_ok(), "{ok}");
+        }
+        assert!(s.check_column("tau[0]").is_err());
+        // every body kind has a prototype with the same fields
+        let status = Body::NodeStatus { values: vec![] };
+        assert_eq!(MessageDecl::of_body(status.kind()).unwrap().fields.len(), 1);
+        assert!(MessageDecl::of_body("no_such_body").is_none());
+    }
 
     #[test]
     fn run_tags_tell_runs_apart_and_survive_the_wire() {
@@ -830,13 +1243,17 @@ mod tests {
         n.due = f64::INFINITY;
         assert_eq!(
             Envelope::peek(&n.encode()),
-            Err(DecodeError::NonFinite { field: "due" })
+            Err(DecodeError::NonFinite {
+                field: "due".into()
+            })
         );
         n.due = 0.0;
         n.stamp = f64::NAN;
         assert_eq!(
             Envelope::peek(&n.encode()),
-            Err(DecodeError::NonFinite { field: "stamp" })
+            Err(DecodeError::NonFinite {
+                field: "stamp".into()
+            })
         );
         for cut in 0..e.encode().len() {
             // a truncated header is refused; a truncated body is for the decoder
@@ -875,13 +1292,15 @@ mod tests {
         }
         assert_eq!(
             Envelope::decode(&e.encode()),
-            Err(DecodeError::NonFinite { field: "qd" })
+            Err(DecodeError::NonFinite { field: "qd".into() })
         );
         let mut e = sample();
         e.stamp = f64::INFINITY;
         assert_eq!(
             Envelope::decode(&e.encode()),
-            Err(DecodeError::NonFinite { field: "stamp" })
+            Err(DecodeError::NonFinite {
+                field: "stamp".into()
+            })
         );
     }
 

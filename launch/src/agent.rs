@@ -37,7 +37,7 @@
 //!
 //! Frames: a u32 length (little endian), then the message in bincode.
 
-use crate::run::{spawn_one, Ev, ExitDesc, Launch};
+use crate::process::{spawn_one, Ev, ExitDesc, Launch};
 use hmac::{Hmac, Mac};
 use lagnet::clock_sync::{estimate, Exchange, OffsetEstimate};
 use lagnet_transport::monotonic_ns;
@@ -913,7 +913,7 @@ pub async fn open(
                 policy: g.on_node_exit,
                 restart: Default::default(),
             };
-            let mut c = crate::run::command(&l, s.dir, 0)?;
+            let mut c = crate::process::command(&l, s.dir, 0)?;
             let mut child = c
                 .spawn()
                 .map_err(|e| format!("host {host}: cannot start its agent: {e}"))?;

@@ -102,11 +102,13 @@ pub fn topics(window: f64) -> Result<u8, String> {
             let full = format!("lagnet/{run}/{key}");
             let mut first: Option<(u64, f64)> = None;
             let mut last = (0u64, 0.0);
-            let mut kind = "";
+            let mut kind = String::new();
             let n = listen(&full, window, |ns, env| {
                 first.get_or_insert((ns, env.stamp));
                 last = (ns, env.stamp);
-                kind = env.body.kind();
+                if kind != env.body.kind() {
+                    kind = env.body.kind().to_string();
+                }
                 true
             })?;
             let rate = match first {

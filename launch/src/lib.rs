@@ -17,6 +17,7 @@ mod bridge;
 mod design_cmd;
 mod introspect;
 mod live;
+mod process;
 mod recorder;
 mod run;
 mod simulate;

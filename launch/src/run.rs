@@ -11,63 +11,28 @@
 //! SIGTERM from the kernel if the launcher dies (PR_SET_PDEATHSIG), and also
 //! stop when the launcher's end of their stdin closes.
 
+use crate::process::{netns_path, node_program, spawn_one, Ev, ExitDesc, Launch};
 use crate::recorder::{LIVE, RECORDER};
 use crate::summary;
 use crate::RunArgs;
 use lagnet::graph::{binary_of, ExitPolicy, Graph, RestartLimits};
 use lagnet_runtime::{Clock, NodeReport};
 use lagnet_transport::{cleanup_run, leftovers, monotonic_ns};
-use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
-use std::os::unix::process::ExitStatusExt;
 use std::path::{Path, PathBuf};
-use std::process::{ExitStatus, Stdio};
 use std::time::Duration;
-use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
-use tokio::process::{ChildStdin, Command};
+use tokio::io::AsyncWriteExt;
+use tokio::process::ChildStdin;
 use tokio::sync::mpsc;
-
-/// What the supervision hears, per process (by its index in the run's
-/// table): from its own pipes, or from the agent of its host.
-pub(crate) enum Ev {
-    Line(usize, String),
-    Exit(usize, ExitDesc),
-    /// Started by its host's agent, with that pid (on the agent's machine).
-    Spawned(usize, u32),
-    SpawnFailed(usize, String),
-    /// The link to agent `link` ended: its cleanup (files removed, what
-    /// could not be), or why it broke.
-    AgentEnded(usize, Result<(i64, Vec<String>), String>),
-}
-
-/// How a process ended.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub(crate) enum ExitDesc {
-    Code(i32),
-    Signal(i32),
-    WaitFailed(String),
-    /// Its host's agent is gone, and with it the news of the process.
-    Lost(String),
-}
-
-impl ExitDesc {
-    fn of(s: std::io::Result<ExitStatus>) -> ExitDesc {
-        match s {
-            Ok(s) => match (s.code(), s.signal()) {
-                (Some(c), _) => ExitDesc::Code(c),
-                (None, Some(sig)) => ExitDesc::Signal(sig),
-                _ => ExitDesc::WaitFailed("no code and no signal".into()),
-            },
-            Err(e) => ExitDesc::WaitFailed(e.to_string()),
-        }
-    }
-}
 
 struct Proc {
     name: String,
     binary: String,
+    /// The executable that runs it: its binary, or the launcher's own
+    /// (`node --as <binary>`) when no such binary is beside the launcher.
+    program: String,
     pid: u32,
     stdin: Option<ChildStdin>,
     /// The link to its host's agent (None: the launcher's own child).
@@ -301,7 +266,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
             } else {
                 p.binary.clone()
             };
-            Some(json!({ "name": name, "binary": binary, "process": composed, "pid": p.pid, "exit_status": p.status, "exit_reason": exit_reason(&dir, name), "exited_at_s": p.exited_at, "policy": p.policy.name(), "kept_out": p.kept_out, "restarts": p.restarts }))
+            Some(json!({ "name": name, "binary": binary, "program": p.program, "process": composed, "pid": p.pid, "exit_status": p.status, "exit_reason": exit_reason(&dir, name), "exited_at_s": p.exited_at, "policy": p.policy.name(), "kept_out": p.kept_out, "restarts": p.restarts }))
         })
         .collect();
     if !g.hosts.is_empty() {
@@ -509,28 +474,6 @@ fn run_id_from_logs(dir: &Path) -> Option<String> {
     None
 }
 
-/// One process of a run: a node, or the recorder.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub(crate) struct Launch {
-    pub name: String,
-    /// What it is: a node binary's file name, or `lagnet ...` (the
-    /// launcher's own executable).
-    pub binary: String,
-    pub path: PathBuf,
-    pub args: Vec<std::ffi::OsString>,
-    /// Environment of its own (a run across hosts: the host's iceoryx2
-    /// domain, a bridge's zenoh endpoints).
-    pub env: Vec<(String, String)>,
-    /// The network namespace it is started in (its host's `netns`).
-    pub netns: Option<String>,
-    pub policy: ExitPolicy,
-    pub restart: RestartLimits,
-    /// The host it runs on, when that is not the launcher's: its agent
-    /// starts it.
-    #[serde(default)]
-    pub host: Option<String>,
-}
-
 /// The environment of a process on host `host` of graph `g`: its iceoryx2
 /// domain when it is not the launcher's host.
 fn host_env(g: &Graph, host: &str) -> Vec<(String, String)> {
@@ -559,11 +502,6 @@ fn host_netns(g: &Graph, host: &str) -> Option<String> {
         .iter()
         .find(|h| h.name == host)
         .and_then(|h| h.netns.clone())
-}
-
-/// Where the namespace `ns` made by `ip netns add` is.
-fn netns_path(ns: &str) -> PathBuf {
-    Path::new("/var/run/netns").join(ns)
 }
 
 /// A TCP port free now on `ip` (bound and released: zenoh binds it next).
@@ -880,120 +818,6 @@ fn launches(
     Ok(v)
 }
 
-/// The program that runs a node of binary `binary`, and the arguments
-/// before the node's own: the binary beside the launcher's executable
-/// (`bin_dir`) when there is one (lagnet's node binaries), else the
-/// launcher's executable `me` standing in for it (`node --as <binary>`),
-/// which knows every kind of its registry (a user's launcher built with
-/// `lagnet_launch::main_with` has no node binaries of its own).
-pub(crate) fn node_program(
-    bin_dir: &Path,
-    me: &Path,
-    binary: &str,
-) -> (std::path::PathBuf, Vec<std::ffi::OsString>) {
-    let own = bin_dir.join(binary);
-    if !binary.contains('/') && own.is_file() {
-        (own, Vec::new())
-    } else {
-        (
-            me.to_path_buf(),
-            vec!["node".into(), "--as".into(), binary.into()],
-        )
-    }
-}
-
-/// The command that starts `n` (`attempt` > 0: a restart, told so with
-/// `--attempt`, its log appended to): stdin and stdout piped, stderr to
-/// `<dir>/<name>.log`, in its own process group, in its network
-/// namespace, SIGTERM when its parent dies.
-pub(crate) fn command(n: &Launch, dir: &Path, attempt: u32) -> Result<Command, String> {
-    let log_path = dir.join(format!("{}.log", n.name));
-    let log = if attempt == 0 {
-        std::fs::File::create(&log_path)
-    } else {
-        std::fs::OpenOptions::new()
-            .append(true)
-            .create(true)
-            .open(&log_path)
-            .and_then(|mut f| {
-                use std::io::Write;
-                writeln!(f, "--- lagnet: restart {attempt} of this process ---")?;
-                Ok(f)
-            })
-    }
-    .map_err(|e| format!("{}: {e}", log_path.display()))?;
-    let mut cmd = Command::new(&n.path);
-    cmd.args(&n.args);
-    cmd.envs(n.env.iter().map(|(k, v)| (k, v)));
-    if attempt > 0 {
-        cmd.arg("--attempt").arg(attempt.to_string());
-    }
-    cmd.stdin(Stdio::piped())
-        .stdout(Stdio::piped())
-        .stderr(Stdio::from(log))
-        .kill_on_drop(true);
-    let parent = std::process::id() as i32;
-    // The host's network namespace, opened here (no allocation after fork)
-    // and entered in the child before exec.
-    let ns = match &n.netns {
-        None => None,
-        Some(ns) => Some(
-            std::fs::File::open(netns_path(ns))
-                .map_err(|e| format!("node {}: network namespace {ns}: {e}", n.name))?,
-        ),
-    };
-    // SAFETY: only async-signal-safe calls between fork and exec (the
-    // namespace file moves into the closure: open until the command is
-    // spawned and dropped).
-    unsafe {
-        cmd.pre_exec(move || {
-            if let Some(f) = &ns {
-                if libc::setns(std::os::fd::AsRawFd::as_raw_fd(f), libc::CLONE_NEWNET) != 0 {
-                    return Err(std::io::Error::last_os_error());
-                }
-            }
-            libc::setpgid(0, 0);
-            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
-            if libc::getppid() != parent {
-                libc::_exit(3); // the launcher died before prctl took effect
-            }
-            Ok(())
-        });
-    }
-    Ok(cmd)
-}
-
-/// Start process `i` of the run (see [`command`]): its stdout lines and
-/// its exit go to `tx`. Returns its pid and stdin.
-pub(crate) fn spawn_one(
-    i: usize,
-    n: &Launch,
-    dir: &Path,
-    attempt: u32,
-    tx: &mpsc::UnboundedSender<Ev>,
-) -> Result<(u32, Option<ChildStdin>), String> {
-    let mut child = command(n, dir, attempt)?
-        .spawn()
-        .map_err(|e| format!("node {}: cannot start {}: {e}", n.name, n.binary))?;
-    let pid = child.id().unwrap_or(0);
-    let stdin = child.stdin.take();
-    if let Some(out) = child.stdout.take() {
-        let tx = tx.clone();
-        tokio::spawn(async move {
-            let mut lines = BufReader::new(out).lines();
-            while let Ok(Some(l)) = lines.next_line().await {
-                let _ = tx.send(Ev::Line(i, l));
-            }
-        });
-    }
-    let txe = tx.clone();
-    tokio::spawn(async move {
-        let s = child.wait().await;
-        let _ = txe.send(Ev::Exit(i, ExitDesc::of(s)));
-    });
-    Ok((pid, stdin))
-}
-
 /// How the supervision of a run ended.
 struct Supervised {
     status: String,
@@ -1118,6 +942,11 @@ async fn supervise(
             procs.push(Proc {
                 name: n.name.clone(),
                 binary: n.binary.clone(),
+                program: n
+                    .path
+                    .file_name()
+                    .map(|f| f.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
                 pid,
                 stdin,
                 link,

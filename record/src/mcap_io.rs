@@ -203,7 +203,9 @@ pub fn cdr_to_json(schema: &str, kind: &str, data: &[u8]) -> Result<Value, Strin
 pub struct McapRecorder {
     path: PathBuf,
     writer: mcap::Writer<BufWriter<File>>,
-    schemas: BTreeMap<&'static str, u16>,
+    /// Schema ids by body kind (by kind and field names for a message of
+    /// a kind defined outside lagnet, whose layout the kind chose).
+    schemas: BTreeMap<String, u16>,
     channels: BTreeMap<String, u16>,
     seq: BTreeMap<u16, u32>,
     pub counts: BTreeMap<String, u64>,
@@ -249,7 +251,18 @@ impl McapRecorder {
     /// Record `env` published on the full key `topic`.
     pub fn record(&mut self, topic: &str, env: &Envelope) -> Result<(), String> {
         let kind = env.body.kind();
-        let schema = match self.schemas.get(kind) {
+        let key: std::borrow::Cow<str> = match &env.body {
+            lagnet_graph::msg::Body::Fields { fields, .. } => std::borrow::Cow::Owned(format!(
+                "{kind}|{}",
+                fields
+                    .iter()
+                    .map(|f| f.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(",")
+            )),
+            _ => std::borrow::Cow::Borrowed(kind),
+        };
+        let schema = match self.schemas.get(key.as_ref()) {
             Some(id) => *id,
             None => {
                 let id = self
@@ -260,7 +273,7 @@ impl McapRecorder {
                         schema_text(&env.body).as_bytes(),
                     )
                     .map_err(|e| e.to_string())?;
-                self.schemas.insert(kind, id);
+                self.schemas.insert(key.into_owned(), id);
                 id
             }
         };

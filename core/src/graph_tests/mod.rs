@@ -5,4 +5,5 @@
 mod graph;
 mod hosts;
 mod node;
+mod registry;
 mod sim;

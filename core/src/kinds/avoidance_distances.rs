@@ -5,17 +5,29 @@
 //! `distances` the distance of every pair i < j, in order, with the team's
 //! avoidance radius r (Figs 7.5, 7.7, 8.3). It takes no part in the loop.
 
-use super::avoidance::team_summary;
+use super::avoidance::{team, team_error_text, team_summary7, TeamMember};
+use super::avoidance_n::team_summary8;
 use super::{
     from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
 };
 use crate::config::{ConfigError, Reader};
 use crate::graph::{Graph, NodeSpec};
+use crate::kind::{MetricEntry, MetricsSpec};
 use crate::metrics::{diff, norm};
+use crate::metrics::{Series, SeriesSource};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
 use serde::{Deserialize, Serialize};
+use serde_json::{json, Value};
 use std::any::Any;
+
+/// The metrics of an avoidance scenario, either chapter's law.
+pub static METRICS: MetricEntry = MetricEntry {
+    name: "avoidance",
+    roles: &[],
+    params: &[],
+    compute: metrics,
+};
 
 pub static ENTRY: KindEntry = KindEntry {
     name: "avoidance-distances",
@@ -52,6 +64,12 @@ fn plants(nodes: &[NodeSpec]) -> Result<(Vec<String>, f64), String> {
 impl KindSpec for DistancesSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
+    }
+    fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
+        crate::msg::MessageDecl::of_body(match port {
+            "distances" => "distances",
+            _ => return None,
+        })
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
         own_ports(node, &["distances"])
@@ -119,5 +137,157 @@ impl NodeLogic for DistancesLogic {
             port: 0,
             body: Body::Distances { d, r: vec![self.r] },
         });
+    }
+}
+
+/// q of a plant series at time t, linearly interpolated between samples.
+fn q_at(s: &Series, qc: &[usize], tc: usize, t: f64) -> Option<Vec<f64>> {
+    let i = s.partition_point(|r| r[tc] <= t);
+    if i == 0 {
+        return None;
+    }
+    let a = s.row(i - 1);
+    let Some(b) = s.get(i) else {
+        return Some(qc.iter().map(|&c| a[c]).collect());
+    };
+    let w = if b[tc] > a[tc] {
+        (t - a[tc]) / (b[tc] - a[tc])
+    } else {
+        0.0
+    };
+    Some(qc.iter().map(|&c| a[c] + w * (b[c] - a[c])).collect())
+}
+
+/// Metrics of an avoidance scenario (both laws): the smallest pairwise
+/// distance of the true states over the run (with the pair and the time),
+/// against r; per agent the final goal error, the largest speed (against
+/// η_i), the Δ_i the law used and the largest sensing error it actually
+/// had: ‖(q_i - q̂_j) - (q_i(t) - q_j(t))‖ over its ticks, with q_i, q̂_j as
+/// the monitor recorded them and the true positions interpolated from the
+/// plants' states at the tick's time; and the certificate.
+fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, String> {
+    let members = team(&g.nodes).map_err(team_error_text)?;
+    let summary = team_summary(&g.nodes)?;
+    let mut plants = Vec::new();
+    for m in &members {
+        let s = src.series(&m.plant, "state")?.into_owned();
+        plants.push(s);
+    }
+    let cols: Vec<(Vec<usize>, Vec<usize>, usize)> = plants
+        .iter()
+        .map(|s| {
+            (
+                s.vector_cols("q"),
+                s.vector_cols("qd"),
+                s.col("t").unwrap_or(0),
+            )
+        })
+        .collect();
+    // pairwise distances on the first agent's sample times
+    let (mut dmin, mut pair, mut tmin) = (f64::INFINITY, [0usize, 0usize], f64::NAN);
+    let (q0c, _, t0c) = &cols[0];
+    let _ = q0c;
+    for row in plants[0].rows() {
+        let t = row[*t0c];
+        let qs: Vec<Option<Vec<f64>>> = plants
+            .iter()
+            .zip(&cols)
+            .map(|(s, (qc, _, tc))| q_at(s, qc, *tc, t))
+            .collect();
+        for i in 0..qs.len() {
+            for j in i + 1..qs.len() {
+                if let (Some(a), Some(b)) = (&qs[i], &qs[j]) {
+                    let d = norm(&diff(a, b));
+                    if d < dmin {
+                        (dmin, pair, tmin) = (d, [i + 1, j + 1], t);
+                    }
+                }
+            }
+        }
+    }
+    let mut agents = Vec::new();
+    for (i, m) in members.iter().enumerate() {
+        let (qc, qdc, tc) = &cols[i];
+        let last = plants[i]
+            .last_row()
+            .ok_or_else(|| format!("{}: no samples", m.plant))?;
+        let goal = summary["agents"][i]["goal"]
+            .as_array()
+            .map(|a| a.iter().filter_map(Value::as_f64).collect::<Vec<f64>>())
+            .unwrap_or_default();
+        let fq: Vec<f64> = qc.iter().map(|&c| last[c]).collect();
+        let goal_err = norm(&diff(&fq, &goal));
+        let vmax = plants[i]
+            .rows()
+            .map(|r| norm(&qdc.iter().map(|&c| r[c]).collect::<Vec<_>>()))
+            .fold(0.0, f64::max);
+        // realized sensing error, from the monitor
+        let mon = src.series(&m.node, "monitor").ok();
+        let mut worst: f64 = 0.0;
+        let mut samples = 0u64;
+        if let Some(mon) = mon {
+            let (oc, sc, mt) = (
+                mon.vector_cols("own"),
+                mon.vector_cols("sensed"),
+                mon.col("t").unwrap_or(0),
+            );
+            let n = m.dim;
+            for row in mon.rows() {
+                let t = row[mt];
+                let Some(qi) = q_at(&plants[i], qc, *tc, t) else {
+                    continue;
+                };
+                for (k, &j) in m.sources.iter().enumerate() {
+                    let (qjc, _, tjc) = &cols[j];
+                    let Some(qj) = q_at(&plants[j], qjc, *tjc, t) else {
+                        continue;
+                    };
+                    let e: Vec<f64> = (0..n)
+                        .map(|c| (row[oc[c]] - row[sc[k * n + c]]) - (qi[c] - qj[c]))
+                        .collect();
+                    worst = worst.max(norm(&e));
+                }
+                samples += 1;
+            }
+        }
+        agents.push(json!({
+            "agent": m.node,
+            "plant": m.plant,
+            "final_q": fq,
+            "final_goal_error": goal_err,
+            "max_speed": vmax,
+            "eta": m.eta,
+            "delta_bound": m.delta,
+            "delta_from_routes": m.delta_routes,
+            "realized_sensing_error": if samples > 0 { json!(worst) } else { Value::Null },
+            "sensing_error_within_bound": samples > 0 && worst <= m.delta + 1e-9,
+            "conflict_radius": summary["agents"][i]["r_bar"].clone(),
+        }));
+    }
+    let r = summary["r"].as_f64().unwrap_or(f64::NAN);
+    Ok(json!({
+        "law": summary["law"],
+        "min_distance": dmin,
+        "min_distance_pair": pair,
+        "min_distance_time_s": tmin,
+        "avoidance_radius": r,
+        "entered_avoidance_region": dmin <= r,
+        "agents": agents,
+        "parameters": summary["parameters"],
+        "certificate": summary["conditions"],
+        "certificate_holds": summary["conditions"].as_array().is_some_and(|c| c.iter().all(|x| x["holds"] == true)),
+    }))
+}
+
+/// The team's law, radii, design and certificate as JSON (for `lagnet
+/// design <graph>` and the metrics), whichever chapter's law it runs.
+pub fn team_summary(nodes: &[NodeSpec]) -> Result<Value, String> {
+    let chapter8 = nodes
+        .iter()
+        .any(|n| n.kind.ask::<TeamMember>().is_some_and(|m| m.chapter == 8));
+    if chapter8 {
+        team_summary8(nodes)
+    } else {
+        team_summary7(nodes)
     }
 }

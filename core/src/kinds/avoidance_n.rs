@@ -13,7 +13,7 @@
 
 use super::avoidance::{
     checks_the_team, locate_team_error, member_index, parse_certify, refuse_failed, team,
-    team_error_text, Certify, Member, Sensing, TeamError,
+    team_error_text, Certify, Member, Sensing, TeamError, TeamMember,
 };
 use super::plant::PlantSpec;
 use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
@@ -297,7 +297,7 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, TeamError> {
     })
 }
 
-/// The Chapter 8 team as JSON (see `avoidance::team_summary`).
+/// The Chapter 8 team as JSON (see `avoidance_distances::team_summary`).
 pub fn team_summary8(nodes: &[NodeSpec]) -> Result<Value, String> {
     let t = team8(nodes).map_err(team_error_text)?;
     let d = &t.design;
@@ -332,6 +332,22 @@ pub fn team_summary8(nodes: &[NodeSpec]) -> Result<Value, String> {
 impl KindSpec for AvoidanceNSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
+    }
+    fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
+        crate::msg::MessageDecl::of_body(match port {
+            "force" => "torque",
+            "monitor" => "avoidance_monitor",
+            _ => return None,
+        })
+    }
+    fn offer(&self, what: std::any::TypeId) -> Option<Box<dyn Any>> {
+        (what == std::any::TypeId::of::<TeamMember>()).then(|| {
+            Box::new(TeamMember {
+                eta: self.speed_bound,
+                delta: self.delta,
+                chapter: 8,
+            }) as Box<dyn Any>
+        })
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
         super::own_ports(node, &["force", "monitor"])

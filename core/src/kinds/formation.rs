@@ -204,6 +204,13 @@ impl KindSpec for FormationSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
     }
+    fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
+        crate::msg::MessageDecl::of_body(match port {
+            "monitor" => "formation_monitor",
+            p if p.starts_with("wave_") => "wave",
+            _ => return None,
+        })
+    }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
         let mut v: Vec<(String, String)> = self
             .agents

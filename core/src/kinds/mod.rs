@@ -46,6 +46,6 @@ pub fn builtin() -> Registry {
         .with_metrics(&mrrc::METRICS)
         .with_metrics(&teleop_master::METRICS)
         .with_metrics(&formation::METRICS)
-        .with_metrics(&avoidance::METRICS)
+        .with_metrics(&avoidance_distances::METRICS)
         .with_metrics(&smms_errors::METRICS)
 }

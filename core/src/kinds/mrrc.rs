@@ -103,6 +103,13 @@ impl KindSpec for MrrcSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
     }
+    fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
+        crate::msg::MessageDecl::of_body(match port {
+            "wave" => "wave",
+            "monitor" => "mrrc_monitor",
+            _ => return None,
+        })
+    }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
         own_ports(node, &["wave", "monitor"])
     }

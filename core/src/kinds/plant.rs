@@ -140,6 +140,12 @@ impl KindSpec for PlantSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
     }
+    fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
+        crate::msg::MessageDecl::of_body(match port {
+            "state" => "state",
+            _ => return None,
+        })
+    }
     fn model_name(&self) -> Option<&str> {
         Some(&self.model.name)
     }

@@ -398,6 +398,13 @@ impl KindSpec for SmmsMasterSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
     }
+    fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
+        crate::msg::MessageDecl::of_body(match port {
+            "monitor" => "smms_master",
+            p if p.starts_with("coord_") => "coordination",
+            _ => return None,
+        })
+    }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
         let mut v: Vec<(String, String)> = self
             .slaves

@@ -182,6 +182,14 @@ impl KindSpec for SmmsSlaveSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
     }
+    fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
+        crate::msg::MessageDecl::of_body(match port {
+            "force" => "torque",
+            "uplink" => "state",
+            "monitor" => "smms_slave",
+            _ => return None,
+        })
+    }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
         own_ports(node, &["force", "uplink", "monitor"])
     }

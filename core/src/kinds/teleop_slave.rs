@@ -78,6 +78,14 @@ impl KindSpec for TeleopSlaveSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
     }
+    fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
+        crate::msg::MessageDecl::of_body(match port {
+            "torque" => "torque",
+            "wave" => "teleop_wave",
+            "monitor" => "teleop_monitor",
+            _ => return None,
+        })
+    }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
         own_ports(node, &["torque", "wave", "monitor"])
     }

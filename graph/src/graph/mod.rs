@@ -561,6 +561,15 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
     // processes, checked as one above) becomes its parts here.
     let nodes = split_into_parts(nodes, &readers)?;
     let producers = crate::graph::producers(&nodes);
+    // a recorded field of a figure is one the key's message has
+    let has = |t: &Reader, field: &str, key: &str, col: &str| -> Result<(), ConfigError> {
+        match message_on(&nodes, key) {
+            Some(m) => m
+                .check_column(col)
+                .map_err(|e| t.error(field, format!("key {key}: {e}"))),
+            None => Ok(()),
+        }
+    };
 
     let mut figures = Vec::new();
     for f in top.tables("figures")? {
@@ -578,6 +587,7 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
                 return Err(s.error("key", unpublished(&key)));
             }
             let field = s.str("field")?;
+            has(&s, "field", &key, &field)?;
             let marks_every = s.opt_f64("marks_every")?;
             if let Some(m) = marks_every {
                 if !(m.is_finite() && m > 0.0) {
@@ -585,6 +595,13 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
                 }
             }
             let heading = s.opt_str("heading")?;
+            if let Some(h) = &heading {
+                has(&s, "heading", &key, h)?;
+            }
+            let x_field = s.opt_str("x_field")?;
+            if let Some(x) = &x_field {
+                has(&s, "x_field", &key, x)?;
+            }
             if heading.is_some() && marks_every.is_none() {
                 return Err(s.error(
                     "heading",
@@ -599,7 +616,7 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
                     .unwrap_or_else(|| format!("{key} {field}")),
                 key,
                 field,
-                x_field: s.opt_str("x_field")?,
+                x_field,
                 dashed: s.opt_bool("dashed")?.unwrap_or(false),
             });
             s.finish()?;
@@ -615,6 +632,14 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
             }
             let x = p.opt_strings("x")?.unwrap_or_default();
             let y = p.opt_strings("y")?.unwrap_or_default();
+            for (name, cols) in [("x", &x), ("y", &y)] {
+                for (i, col) in cols.iter().enumerate() {
+                    has(&p, name, &key, col).map_err(|mut e| {
+                        e.message = format!("entry {i}: {}", e.message);
+                        e
+                    })?;
+                }
+            }
             if x.len() < 2 || x.len() != y.len() {
                 return Err(p.error(
                     "x",
@@ -664,10 +689,14 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
                             return Err(c.error("at", "expected a simulated time >= 0 (s)"));
                         }
                     }
+                    let (x, y, radius) = (c.str("x")?, c.str("y")?, c.str("radius")?);
+                    has(&c, "x", &key, &x)?;
+                    has(&c, "y", &key, &y)?;
+                    has(&c, "radius", &key, &radius)?;
                     CircleSource::Recorded {
-                        x: c.str("x")?,
-                        y: c.str("y")?,
-                        radius: c.str("radius")?,
+                        x,
+                        y,
+                        radius,
                         key,
                         at,
                     }
@@ -1015,6 +1044,27 @@ impl Graph {
         }
         out
     }
+}
+
+/// The message declared for what arrives on `key` ([`KindSpec::output_message`]
+/// of its publisher's port, followed back through the routes that deliver
+/// it); `None` when its publisher declares nothing.
+///
+/// [`KindSpec::output_message`]: crate::kind::KindSpec::output_message
+pub fn message_on(nodes: &[NodeSpec], key: &str) -> Option<crate::msg::MessageDecl> {
+    let index = RouteIndex::of(nodes);
+    let mut key = key.to_string();
+    for _ in 0..=nodes.len() {
+        if let Some(e) = index.into_key(nodes, &key) {
+            key = e.from().to_string();
+            continue;
+        }
+        return nodes.iter().find_map(|n| {
+            let (port, _) = n.outputs().into_iter().find(|(_, k)| *k == key)?;
+            n.kind.spec().output_message(&port)
+        });
+    }
+    None
 }
 
 /// Follow routes back from a key to the key a node that is not a network

@@ -303,6 +303,22 @@ pub trait KindSpec: AsJson + Debug + Send + Sync + 'static {
     ) -> Result<Option<Vec<NodeSpec>>, (&'static str, String)> {
         Ok(None)
     }
+    /// The message this kind publishes on output `port`: its type and
+    /// fields (lengths where known), for `lagnet check` to validate the
+    /// figures that plot it. `None`: not declared (nothing is checked).
+    /// A route's output is its origin's message; the graph follows it.
+    fn output_message(&self, _port: &str) -> Option<crate::msg::MessageDecl> {
+        None
+    }
+    /// What this kind tells other kinds about itself, by type. A kind
+    /// that needs a fact of another node (a team its members' bounds, a
+    /// controller its plant's model) asks `node.kind.ask::<Fact>()` for a
+    /// type the asking side defines, and a kind that can answer returns
+    /// it here when `what` is that type's id: neither names the other's
+    /// spec, so a user's kind can answer as lagnet's do. Default: nothing.
+    fn offer(&self, _what: std::any::TypeId) -> Option<Box<dyn Any>> {
+        None
+    }
     /// The plant model this node simulates, for a kind that simulates one
     /// (a node shell started with `--model M` refuses a node whose model is
     /// not M). Default: none.
@@ -342,6 +358,13 @@ impl Kind {
     /// The concrete spec, if the kind is a `T`.
     pub fn get<T: 'static>(&self) -> Option<&T> {
         self.0.as_any().downcast_ref::<T>()
+    }
+    /// The fact `T` this kind offers ([`KindSpec::offer`]), if it does.
+    pub fn ask<T: 'static>(&self) -> Option<T> {
+        self.0
+            .offer(std::any::TypeId::of::<T>())
+            .and_then(|b| b.downcast::<T>().ok())
+            .map(|b| *b)
     }
     pub fn name(&self) -> &'static str {
         self.0.entry().name

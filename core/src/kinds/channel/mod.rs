@@ -238,6 +238,10 @@ impl KindSpec for ChannelSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
     }
+    fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
+        // a route's output is its origin's message (the graph follows it)
+        (port == "energy").then(|| crate::msg::MessageDecl::of_body("channel_energy"))?
+    }
     fn routes(&self) -> &[RouteSpec] {
         &self.routes
     }
