@@ -44,6 +44,13 @@ pub fn registry() -> &'static Registry {
     REGISTRY.get_or_init(lagnet::kinds::builtin)
 }
 
+/// Does this launcher know exactly lagnet's own kinds? Only then may it
+/// start lagnet's node binaries (which know those and no others).
+pub(crate) fn only_builtin_kinds() -> bool {
+    let names = |r: &Registry| r.kinds().iter().map(|e| e.name).collect::<Vec<_>>();
+    names(registry()) == names(&lagnet::kinds::builtin())
+}
+
 #[derive(Parser)]
 #[command(
     name = "lagnet",

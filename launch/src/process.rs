@@ -77,22 +77,24 @@ pub(crate) fn netns_path(ns: &str) -> PathBuf {
 
 /// The program that runs a node of binary `binary`, and the arguments
 /// before the node's own: the binary beside the launcher's executable
-/// (`bin_dir`) when there is one (lagnet's node binaries), else the
-/// launcher's executable `me` standing in for it (`node --as <binary>`),
-/// which knows every kind of its registry (a user's launcher built with
-/// `lagnet_launch::main_with` has no node binaries of its own).
+/// (`bin_dir`) when there is one and this launcher knows only lagnet's
+/// kinds (lagnet's node binaries know those and no others: they read the
+/// whole graph), else the launcher's executable `me` standing in for it
+/// (`node --as <binary>`), which knows every kind of its registry (a
+/// user's launcher built with `lagnet_launch::main_with`).
 pub(crate) fn node_program(
     bin_dir: &Path,
     me: &Path,
     binary: &str,
-) -> (std::path::PathBuf, Vec<std::ffi::OsString>) {
+) -> (PathBuf, Vec<std::ffi::OsString>) {
+    if !crate::only_builtin_kinds() {
+        return (
+            me.to_path_buf(),
+            vec!["node".into(), "--as".into(), binary.into()],
+        );
+    }
     let own = bin_dir.join(binary);
-    let is_me = || match (own.canonicalize(), me.canonicalize()) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => false,
-    };
-    // (a kind may name the launcher itself as its binary)
-    if !binary.contains('/') && own.is_file() && !is_me() {
+    if !binary.contains('/') && own.is_file() {
         (own, Vec::new())
     } else {
         (
