@@ -123,6 +123,9 @@ pub struct Simulator {
     /// Scratch for the records a node hands over (kept: no allocation per
     /// event).
     records: Vec<crate::node::PacketRecord>,
+    /// Why the run stopped early: a node's logic failed
+    /// ([`crate::node::NodeLogic::fault`]).
+    pub fault: Option<String>,
 }
 
 impl Simulator {
@@ -174,6 +177,7 @@ impl Simulator {
             messages: 0,
             touched: Vec::new(),
             records: Vec::new(),
+            fault: None,
         };
         for i in 0..s.nodes.len() {
             if let Some(l) = s.nodes[i].logic.timing() {
@@ -278,6 +282,13 @@ impl Simulator {
                     }
                 }
                 self.nodes[i].logic.on_tick(ev.t, &mut out);
+                if let Some(f) = self.nodes[i].logic.fault() {
+                    self.fault = Some(format!(
+                        "node {} failed at t = {:.4} s: {f}",
+                        self.nodes[i].name, ev.t
+                    ));
+                    break;
+                }
                 let n = &mut self.nodes[i];
                 n.tick += 1;
                 let next = n

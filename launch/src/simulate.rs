@@ -166,6 +166,9 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         rec.series.expect(&node, &port, rows);
     }
     simr.run(g.duration, &mut rec);
+    if let Some(f) = simr.fault.take() {
+        return Err(f);
+    }
     let logic: BTreeMap<String, serde_json::Value> = simr.finish(&mut rec).into_iter().collect();
     let stepped_s = t0.elapsed().as_secs_f64();
     if let Some(e) = rec.error.take() {

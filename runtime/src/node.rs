@@ -1001,6 +1001,9 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 }
                 logic.on_tick(t, &mut out);
                 publish(&mut out, ports, t, cx);
+                if let Some(f) = logic.fault() {
+                    return Err(format!("the node's logic failed at t = {t:.4} s: {f}"));
+                }
                 cx.report.ticks += 1;
                 cx.report.last_t = t;
                 k += 1;

@@ -103,6 +103,13 @@ pub trait NodeLogic: Send {
     }
     /// Bytes typed on the terminal since the last tick.
     fn on_terminal(&mut self, _bytes: &[u8]) {}
+    /// The logic cannot go on (an external program it drives died or
+    /// broke the protocol): why. Asked after every tick; the process shell
+    /// then ends the node with that error (its exit policy applies) and
+    /// `sim` stops the run with it. Default: never.
+    fn fault(&self) -> Option<String> {
+        None
+    }
     /// The logic's own statistics for the summary (channels), or null.
     fn report(&self) -> serde_json::Value {
         serde_json::Value::Null
