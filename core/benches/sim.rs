@@ -99,6 +99,9 @@ fn main() {
         .flatten()
         .map(|e| e.path())
         .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        // a graph with an external node drives a program of its own (the
+        // launcher knows that kind, this bench only lagnet's)
+        .filter(|p| !std::fs::read_to_string(p).is_ok_and(|t| t.contains("kind = \"external\"")))
         .collect();
     files.sort();
     println!(

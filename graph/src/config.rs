@@ -520,6 +520,32 @@ impl<'a> Reader<'a> {
         }
     }
 
+    /// Field `key` as JSON, whatever its shape (a table of parameters
+    /// handed on to a program that reads them itself, as an external
+    /// node's `params`); numbers as [`Reader::f64`] checks them.
+    pub fn opt_json(&self, key: &str) -> Result<Option<serde_json::Value>, ConfigError> {
+        fn conv(r: &Reader, key: &str, item: &Item) -> Result<serde_json::Value, ConfigError> {
+            use serde_json::Value as J;
+            Ok(match &item.val {
+                Val::Str(s) => J::from(s.clone()),
+                Val::Bool(b) => J::from(*b),
+                Val::Int(i) => J::from(*i),
+                Val::Float(_) => J::from(r.num(key, item)?),
+                Val::Array(a) => J::Array(
+                    a.iter()
+                        .map(|x| conv(r, key, x))
+                        .collect::<Result<_, _>>()?,
+                ),
+                Val::Table(t) => J::Object(
+                    t.iter()
+                        .map(|(k, x)| Ok((k.clone(), conv(r, key, x)?)))
+                        .collect::<Result<_, ConfigError>>()?,
+                ),
+            })
+        }
+        self.get(key).map(|item| conv(self, key, item)).transpose()
+    }
+
     /// A table of strings (`{ a = "x", b = "y" }`).
     pub fn string_map(&self, key: &str) -> Result<BTreeMap<String, String>, ConfigError> {
         let mut out = BTreeMap::new();

@@ -5,6 +5,7 @@
 //! from a binary built against another schema before it decodes the body.
 
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// Bumped whenever [`Envelope`] or [`Body`] changes shape.
 pub const SCHEMA_VERSION: u16 = 9;
@@ -216,6 +217,13 @@ pub enum Body {
     /// ([`MessageDecl`]). Build it with [`Body::fields_message`], which
     /// checks the names and sizes the decoder enforces.
     Fields { kind: String, fields: Vec<Field> },
+}
+
+/// A field of a body, for [`Body::from_named`].
+enum Slot<'a> {
+    Vec(&'a mut Vec<f64>),
+    Scalar(&'a mut f64),
+    None,
 }
 
 /// One named field of a [`Body::Fields`] message: a vector of numbers (a
@@ -728,6 +736,134 @@ impl Body {
         Ok(b)
     }
 
+    /// A body from its type name and named fields, as an external node
+    /// writes it (`docs/protocol.md`): one of lagnet's own (`state`,
+    /// `wave`, ...: every field of the type, a scalar such as `e` as a
+    /// vector of one) or, for any other type name, a [`Body::Fields`]
+    /// message. `Err` names the field that is missing, unknown or
+    /// misshapen.
+    pub fn from_named(kind: &str, fields: Vec<(String, Vec<f64>)>) -> Result<Body, String> {
+        let Some(mut proto) = Body::prototype(kind) else {
+            return Body::fields_message(kind, fields);
+        };
+        let wanted: Vec<String> = proto.fields().iter().map(|(n, _)| n.to_string()).collect();
+        let mut given: BTreeMap<String, Vec<f64>> = BTreeMap::new();
+        for (n, v) in fields {
+            if !wanted.contains(&n) {
+                return Err(format!(
+                    "a {kind} has no field {n} (its fields: {})",
+                    wanted.join(", ")
+                ));
+            }
+            if given.insert(n.clone(), v).is_some() {
+                return Err(format!("{kind}: field {n} twice"));
+            }
+        }
+        for n in &wanted {
+            let Some(v) = given.remove(n) else {
+                return Err(format!(
+                    "a {kind} needs field {n} (its fields: {})",
+                    wanted.join(", ")
+                ));
+            };
+            match proto.slot(n) {
+                Slot::Vec(x) => *x = v,
+                Slot::Scalar(x) => match v.as_slice() {
+                    [one] => *x = *one,
+                    _ => {
+                        return Err(format!(
+                            "{kind}: {n} is a scalar: give one value, not {}",
+                            v.len()
+                        ))
+                    }
+                },
+                Slot::None => return Err(format!("{kind}: field {n} cannot be set")),
+            }
+        }
+        Ok(proto)
+    }
+
+    /// Where field `name` of this body lives (for [`Body::from_named`]).
+    fn slot(&mut self, name: &str) -> Slot<'_> {
+        use Body::*;
+        match (self, name) {
+            (State { e, .. } | Wave { e, .. } | TeleopWave { e, .. }, "e") => Slot::Scalar(e),
+            (State { q, .. }, "q")
+            | (State { qd: q, .. }, "qd")
+            | (State { w: q, .. }, "w")
+            | (State { b: q, .. }, "b")
+            | (State { f: q, .. }, "f")
+            | (State { line: q, .. }, "line") => Slot::Vec(q),
+            (Wave { w, .. }, "w") | (Wave { b: w, .. }, "b") | (Wave { q_hat: w, .. }, "q_hat") => {
+                Slot::Vec(w)
+            }
+            (Torque { tau }, "tau") => Slot::Vec(tau),
+            (Reference { q_d }, "q_d") => Slot::Vec(q_d),
+            (MrrcMonitor { q_m: x, .. }, "q_m")
+            | (MrrcMonitor { qd_m: x, .. }, "qd_m")
+            | (MrrcMonitor { q_md: x, .. }, "q_md")
+            | (MrrcMonitor { q_d: x, .. }, "q_d")
+            | (MrrcMonitor { v: x, .. }, "v")
+            | (MrrcMonitor { v_m: x, .. }, "v_m")
+            | (MrrcMonitor { energy: x, .. }, "energy")
+            | (MrrcMonitor { line: x, .. }, "line") => Slot::Vec(x),
+            (FormationMonitor { q_m: x, .. }, "q_m")
+            | (FormationMonitor { qd_m: x, .. }, "qd_m")
+            | (FormationMonitor { q_d: x, .. }, "q_d")
+            | (FormationMonitor { q_md: x, .. }, "q_md")
+            | (FormationMonitor { tau_m: x, .. }, "tau_m")
+            | (FormationMonitor { line: x, .. }, "line") => Slot::Vec(x),
+            (FormationErrors { position: x, .. }, "position")
+            | (FormationErrors { heading: x, .. }, "heading")
+            | (FormationErrors { desired_x: x, .. }, "desired_x")
+            | (FormationErrors { desired_y: x, .. }, "desired_y") => Slot::Vec(x),
+            (ChannelEnergy { stored }, "stored") => Slot::Vec(stored),
+            (TeleopWave { wave: x, .. }, "wave")
+            | (TeleopWave { b: x, .. }, "b")
+            | (TeleopWave { force: x, .. }, "force") => Slot::Vec(x),
+            (TeleopMonitor { q: x, .. }, "q")
+            | (TeleopMonitor { qd: x, .. }, "qd")
+            | (TeleopMonitor { f: x, .. }, "f")
+            | (TeleopMonitor { tau: x, .. }, "tau")
+            | (TeleopMonitor { b: x, .. }, "b")
+            | (TeleopMonitor { f_remote: x, .. }, "f_remote")
+            | (TeleopMonitor { line: x, .. }, "line") => Slot::Vec(x),
+            (AvoidanceMonitor { u: x, .. }, "u")
+            | (AvoidanceMonitor { u_o: x, .. }, "u_o")
+            | (AvoidanceMonitor { u_a: x, .. }, "u_a")
+            | (AvoidanceMonitor { own: x, .. }, "own")
+            | (AvoidanceMonitor { sensed: x, .. }, "sensed")
+            | (AvoidanceMonitor { radii: x, .. }, "radii")
+            | (AvoidanceMonitor { goal_error: x, .. }, "goal_error") => Slot::Vec(x),
+            (Distances { d: x, .. }, "d") | (Distances { r: x, .. }, "r") => Slot::Vec(x),
+            (Coordination { q: x, .. }, "q")
+            | (Coordination { qd: x, .. }, "qd")
+            | (Coordination { gamma: x, .. }, "gamma") => Slot::Vec(x),
+            (SmmsMaster { q_m: x, .. }, "q_m")
+            | (SmmsMaster { qd_m: x, .. }, "qd_m")
+            | (SmmsMaster { q_v: x, .. }, "q_v")
+            | (SmmsMaster { qd_v: x, .. }, "qd_v")
+            | (SmmsMaster { f_h: x, .. }, "f_h")
+            | (SmmsMaster { f_c: x, .. }, "f_c")
+            | (SmmsMaster { reference: x, .. }, "reference")
+            | (SmmsMaster { gamma: x, .. }, "gamma") => Slot::Vec(x),
+            (SmmsSlave { tau: x, .. }, "tau")
+            | (SmmsSlave { u_a: x, .. }, "u_a")
+            | (SmmsSlave { own: x, .. }, "own")
+            | (SmmsSlave { qd: x, .. }, "qd")
+            | (SmmsSlave { q_v: x, .. }, "q_v")
+            | (SmmsSlave { gamma: x, .. }, "gamma")
+            | (SmmsSlave { radii: x, .. }, "radii") => Slot::Vec(x),
+            (SmmsErrors { e_cf: x, .. }, "e_cf")
+            | (SmmsErrors { centre: x, .. }, "centre")
+            | (SmmsErrors { e_gamma: x, .. }, "e_gamma")
+            | (SmmsErrors { d_agents: x, .. }, "d_agents")
+            | (SmmsErrors { d_obstacles: x, .. }, "d_obstacles") => Slot::Vec(x),
+            (NodeStatus { values }, "values") => Slot::Vec(values),
+            _ => Slot::None,
+        }
+    }
+
     /// The shape rules of [`Body::fields_message`] (every other body is
     /// shaped by its type).
     pub fn check_shape(&self) -> Result<(), String> {
@@ -1127,6 +1263,71 @@ mod tests {
         let nan = Body::fields_message("pd", vec![("q".into(), vec![f64::NAN])]).unwrap();
         let e = Envelope::decode(&Envelope::new(0, "x", 0.0, nan).encode()).unwrap_err();
         assert_eq!(e, DecodeError::NonFinite { field: "q".into() });
+    }
+
+    #[test]
+    fn every_body_is_made_from_its_named_fields_and_gives_them_back() {
+        let kinds = [
+            "state",
+            "wave",
+            "torque",
+            "reference",
+            "mrrc_monitor",
+            "formation_monitor",
+            "formation_errors",
+            "channel_energy",
+            "teleop_wave",
+            "teleop_monitor",
+            "avoidance_monitor",
+            "distances",
+            "coordination",
+            "smms_master",
+            "smms_slave",
+            "smms_errors",
+            "node_status",
+        ];
+        for kind in kinds {
+            let proto = Body::prototype(kind).unwrap();
+            assert_eq!(proto.kind(), kind);
+            let named: Vec<(String, Vec<f64>)> = proto
+                .fields()
+                .iter()
+                .enumerate()
+                .map(|(i, (n, v))| {
+                    let len = if v.len() == 1 { 1 } else { i + 2 };
+                    (
+                        n.to_string(),
+                        (0..len).map(|k| (10 * i + k) as f64).collect(),
+                    )
+                })
+                .collect();
+            let b = Body::from_named(kind, named.clone()).unwrap();
+            let back: Vec<(String, Vec<f64>)> = b
+                .fields()
+                .iter()
+                .map(|(n, v)| (n.to_string(), v.to_vec()))
+                .collect();
+            assert_eq!(back, named, "{kind}");
+            // a missing field, an unknown one, a scalar given two values
+            let e = Body::from_named(kind, named[1..].to_vec()).unwrap_err();
+            assert!(e.contains("needs field"), "{kind}: {e}");
+            let mut extra = named.clone();
+            extra.push(("zz".into(), vec![]));
+            assert!(Body::from_named(kind, extra)
+                .unwrap_err()
+                .contains("no field zz"));
+        }
+        let mut s = Body::prototype("state")
+            .unwrap()
+            .fields()
+            .iter()
+            .map(|(n, v)| (n.to_string(), v.to_vec()))
+            .collect::<Vec<_>>();
+        s.iter_mut().find(|(n, _)| n == "e").unwrap().1 = vec![1.0, 2.0];
+        assert!(Body::from_named("state", s).unwrap_err().contains("scalar"));
+        // any other type name is a message of its own
+        let b = Body::from_named("pd_monitor", vec![("u".into(), vec![1.0])]).unwrap();
+        assert!(matches!(b, Body::Fields { .. }));
     }
 
     #[test]

@@ -38,17 +38,20 @@ use std::sync::OnceLock;
 /// `lagnet-graph` and `lagnet-runtime`, take it as an argument).
 static REGISTRY: OnceLock<Registry> = OnceLock::new();
 
-/// The registry [`main_with`] was given (lagnet's built-in kinds when a
-/// test or bench calls into the launcher without it).
+/// The registry [`main_with`] was given (lagnet's built-in kinds and
+/// `external` when a test or bench calls into the launcher without it).
 pub fn registry() -> &'static Registry {
-    REGISTRY.get_or_init(lagnet::kinds::builtin)
+    REGISTRY.get_or_init(|| lagnet::kinds::builtin().with(&lagnet_external::ENTRY))
 }
 
-/// Does this launcher know exactly lagnet's own kinds? Only then may it
-/// start lagnet's node binaries (which know those and no others).
-pub(crate) fn only_builtin_kinds() -> bool {
-    let names = |r: &Registry| r.kinds().iter().map(|e| e.name).collect::<Vec<_>>();
-    names(registry()) == names(&lagnet::kinds::builtin())
+/// Are all of `g`'s nodes of lagnet's own kinds? Only then may the
+/// launcher start lagnet's node binaries, which know those kinds and no
+/// others (each reads the whole graph).
+pub(crate) fn only_builtin_kinds(g: &Graph) -> bool {
+    let builtin = lagnet::kinds::builtin();
+    g.nodes
+        .iter()
+        .all(|n| builtin.kind(n.kind.name()).is_some())
 }
 
 #[derive(Parser)]
@@ -364,6 +367,11 @@ fn report(dir: &std::path::Path) -> Result<u8, String> {
 /// process's arguments, runs the command, returns its exit code. Call it
 /// once, from `main`.
 pub fn main_with(reg: Registry) -> ExitCode {
+    // every launcher runs external nodes (programs in any language)
+    let reg = match reg.kind(lagnet_external::ENTRY.name) {
+        Some(_) => reg,
+        None => reg.with(&lagnet_external::ENTRY),
+    };
     if REGISTRY.set(reg).is_err() {
         eprintln!("lagnet: main_with was called twice; the first registry stays");
     }
@@ -507,5 +515,41 @@ pub fn main_with(reg: Registry) -> ExitCode {
             eprintln!("lagnet: {e}");
             ExitCode::from(2)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use lagnet::graph::Graph;
+
+    /// Every shipped graph is valid, its figures' fields included: each
+    /// series, heading, polygon vertex and circle names a field the message
+    /// on its key has (`lagnet check` refuses one that does not).
+    #[test]
+    fn every_shipped_graph_and_its_figures_validate() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs");
+        let reg = crate::registry();
+        let mut n = 0;
+        for e in std::fs::read_dir(&dir).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_none_or(|x| x != "toml") {
+                continue;
+            }
+            let src = std::fs::read_to_string(&p).unwrap();
+            let at = dir.clone();
+            let read =
+                move |f: &str| std::fs::read_to_string(at.join(f)).map_err(|e| format!("{f}: {e}"));
+            let g = Graph::from_toml_with_files(reg, &p.display().to_string(), &src, &[], &read)
+                .unwrap_or_else(|e| panic!("{e}"));
+            for f in &g.figures {
+                for s in &f.series {
+                    let m = lagnet::graph::message_on(&g.nodes, &s.key)
+                        .unwrap_or_else(|| panic!("{}: {} declares no message", f.file, s.key));
+                    assert!(m.check_column(&s.field).is_ok(), "{}: {}", f.file, s.field);
+                }
+            }
+            n += 1;
+        }
+        assert!(n >= 20, "{n} graphs");
     }
 }

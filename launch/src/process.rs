@@ -77,17 +77,18 @@ pub(crate) fn netns_path(ns: &str) -> PathBuf {
 
 /// The program that runs a node of binary `binary`, and the arguments
 /// before the node's own: the binary beside the launcher's executable
-/// (`bin_dir`) when there is one and this launcher knows only lagnet's
-/// kinds (lagnet's node binaries know those and no others: they read the
-/// whole graph), else the launcher's executable `me` standing in for it
-/// (`node --as <binary>`), which knows every kind of its registry (a
-/// user's launcher built with `lagnet_launch::main_with`).
+/// (`bin_dir`) when there is one and the graph has only lagnet's kinds
+/// (`own_binaries`: lagnet's node binaries know those and no others, and
+/// each reads the whole graph), else the launcher's executable `me`
+/// standing in for it (`node --as <binary>`), which knows every kind of
+/// its registry (external nodes, a user's kinds).
 pub(crate) fn node_program(
     bin_dir: &Path,
     me: &Path,
     binary: &str,
+    own_binaries: bool,
 ) -> (PathBuf, Vec<std::ffi::OsString>) {
-    if !crate::only_builtin_kinds() {
+    if !own_binaries {
         return (
             me.to_path_buf(),
             vec!["node".into(), "--as".into(), binary.into()],

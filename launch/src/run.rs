@@ -647,6 +647,7 @@ fn launches(
         )
     };
     let direct = direct_endpoints(g)?;
+    let own_binaries = crate::only_builtin_kinds(g);
     let mut v: Vec<Launch> = g
         .nodes
         .iter()
@@ -663,9 +664,9 @@ fn launches(
             policy: g.exit_policy_of(n),
             restart: g.restart_limits_of(n),
             binary: binary_of(&n.kind).into(),
-            path: node_program(bin_dir, &me, binary_of(&n.kind)).0,
+            path: node_program(bin_dir, &me, binary_of(&n.kind), own_binaries).0,
             args: {
-                let mut a = node_program(bin_dir, &me, binary_of(&n.kind)).1;
+                let mut a = node_program(bin_dir, &me, binary_of(&n.kind), own_binaries).1;
                 a.extend([
                     "--graph".into(),
                     resolved.into(),

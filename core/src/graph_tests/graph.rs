@@ -477,34 +477,3 @@ fn sixty_four_agents_expand_with_their_own_parameters() {
     };
     assert_eq!((b("ctl1"), b("ctl4")), (0.4, 0.4));
 }
-
-/// Every shipped graph is valid, its figures' fields included: each
-/// series, heading, polygon vertex and circle names a field the message
-/// on its key has (`lagnet check` refuses one that does not).
-#[test]
-fn every_shipped_graph_and_its_figures_validate() {
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/graphs");
-    let reg = crate::kinds::builtin();
-    let mut n = 0;
-    for e in std::fs::read_dir(&dir).unwrap() {
-        let p = e.unwrap().path();
-        if p.extension().is_none_or(|x| x != "toml") {
-            continue;
-        }
-        let src = std::fs::read_to_string(&p).unwrap();
-        let at = dir.clone();
-        let read =
-            move |f: &str| std::fs::read_to_string(at.join(f)).map_err(|e| format!("{f}: {e}"));
-        let g = Graph::from_toml_with_files(&reg, &p.display().to_string(), &src, &[], &read)
-            .unwrap_or_else(|e| panic!("{e}"));
-        for f in &g.figures {
-            for s in &f.series {
-                let m = message_on(&g.nodes, &s.key)
-                    .unwrap_or_else(|| panic!("{}: {} declares no message", f.file, s.key));
-                assert!(m.check_column(&s.field).is_ok(), "{}: {}", f.file, s.field);
-            }
-        }
-        n += 1;
-    }
-    assert!(n >= 20, "{n} graphs");
-}

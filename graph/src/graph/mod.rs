@@ -929,9 +929,15 @@ fn wire(nodes: &[NodeSpec], readers: &[(String, Reader)]) -> Result<(), ConfigEr
     }
     for (n, (_, r)) in nodes.iter().zip(readers) {
         let decls = n.kind.spec().input_ports();
-        let names = || decls.iter().map(|d| d.name).collect::<Vec<_>>().join(", ");
+        let names = || {
+            decls
+                .iter()
+                .map(|d| d.name.as_ref())
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
         for d in &decls {
-            match n.inputs.get(d.name) {
+            match n.inputs.get(d.name.as_ref()) {
                 None => {
                     return Err(r.error(
                         "inputs",
@@ -941,7 +947,7 @@ fn wire(nodes: &[NodeSpec], readers: &[(String, Reader)]) -> Result<(), ConfigEr
                 Some(InputKeys::Many(_)) if !d.many => {
                     return Err(r
                         .table("inputs")?
-                        .error(d.name, "this port takes one key, not a list"))
+                        .error(&d.name, "this port takes one key, not a list"))
                 }
                 Some(_) => {}
             }
@@ -950,7 +956,7 @@ fn wire(nodes: &[NodeSpec], readers: &[(String, Reader)]) -> Result<(), ConfigEr
             continue;
         };
         for (p, keys) in &n.inputs {
-            if !decls.iter().any(|d| d.name == p) {
+            if !decls.iter().any(|d| d.name.as_ref() == p.as_str()) {
                 return Err(ir.error(
                     p,
                     format!("no input port `{p}` on this node (ports: {})", names()),

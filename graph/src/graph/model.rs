@@ -154,7 +154,7 @@ impl NodeSpec {
     pub fn declared_input_keys(&self, decls: &[PortDecl]) -> Vec<(String, String)> {
         let mut out = Vec::new();
         for d in decls {
-            match self.inputs.get(d.name) {
+            match self.inputs.get(d.name.as_ref()) {
                 Some(InputKeys::One(k)) => out.push((d.name.to_string(), k.clone())),
                 Some(InputKeys::Many(ks)) => {
                     for (i, k) in ks.iter().enumerate() {
@@ -223,10 +223,11 @@ impl CheckCtx<'_> {
     }
 }
 
-/// An input port a kind declares.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// An input port a kind declares (a name of the kind's code, or one a
+/// graph gave: an external node's).
+#[derive(Debug, Clone, PartialEq)]
 pub struct PortDecl {
-    pub name: &'static str,
+    pub name: std::borrow::Cow<'static, str>,
     /// A list of keys (`neighbors = ["a/state", "b/state"]`), delivered on
     /// ports `name[0]`, `name[1]`, ... in that order.
     pub many: bool,
@@ -234,10 +235,23 @@ pub struct PortDecl {
 
 impl PortDecl {
     pub const fn one(name: &'static str) -> Self {
-        Self { name, many: false }
+        Self {
+            name: std::borrow::Cow::Borrowed(name),
+            many: false,
+        }
     }
     pub const fn many(name: &'static str) -> Self {
-        Self { name, many: true }
+        Self {
+            name: std::borrow::Cow::Borrowed(name),
+            many: true,
+        }
+    }
+    /// A port named at run time.
+    pub fn named(name: String, many: bool) -> Self {
+        Self {
+            name: std::borrow::Cow::Owned(name),
+            many,
+        }
     }
 }
 

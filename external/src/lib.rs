@@ -1,0 +1,640 @@
+//! Kind `external`: a node whose logic is a program of its own, in any
+//! language (Python first: `python/` in lagnet), speaking the node
+//! protocol of `docs/protocol.md` over its standard input and output.
+//!
+//! ```toml
+//! [nodes.controller]
+//! kind = "external"
+//! command = ["python/.venv/bin/python", "python/examples/mrrc_controller.py"]
+//! rate = 200.0
+//! inputs = { reference = "master/reference", state = "plant/state/rx" }
+//! outputs = { wave = "wave", monitor = { kind = "mrrc_py", fields = { q_m = 2, v_m = 2 } } }
+//! params = { b = 0.3, a_m = [-10.0, -10.0] }
+//! ```
+//!
+//! The node is periodic (`rate`). lagnet's shell (a process of the run,
+//! or `sim`) owns everything a node does on the bus (ports, deadlines,
+//! liveness, statistics, supervision); the program owns the law: at each
+//! tick it gets the messages that arrived since the last one, in the order
+//! lagnet applies them, and answers with what to publish. In `sim` the
+//! same program runs in lockstep with virtual time, so a graph with an
+//! external node stays deterministic.
+//!
+//! This crate spawns processes and reads pipes: it is a shell, not part of
+//! the pure graph layer; the launcher registers it
+//! (`lagnet_launch::main_with`).
+
+use lagnet_graph::config::{ConfigError, Reader};
+use lagnet_graph::graph::{Graph, InputKeys, NodeSpec};
+use lagnet_graph::kind::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl};
+use lagnet_graph::msg::{Body, Envelope, FieldDecl, MessageDecl};
+use lagnet_graph::node::{Emit, LoopTiming, NodeLogic};
+use serde::{Deserialize, Serialize};
+use serde_json::{json, Map, Value};
+use std::any::Any;
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
+
+/// The version of the node protocol (`docs/protocol.md`) this shell speaks.
+pub const PROTOCOL: u32 = 1;
+
+pub static ENTRY: KindEntry = KindEntry {
+    name: "external",
+    kind: "external",
+    select: None,
+    binary: "external-node",
+    periodic: true,
+    parse,
+    from_json: from_json::<ExternalSpec>,
+    doc: "a node whose logic is a program in any language (docs/protocol.md)",
+};
+
+/// One output port: its name and the message it carries.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct OutputDecl {
+    pub port: String,
+    pub message: MessageDecl,
+}
+
+/// What a graph says about an external node.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ExternalSpec {
+    /// The program and its arguments (relative paths from the launcher's
+    /// working directory).
+    pub command: Vec<String>,
+    /// Input ports in the order of the graph's `inputs` table, each a key
+    /// or a list of keys.
+    pub inputs: Vec<(String, bool)>,
+    pub outputs: Vec<OutputDecl>,
+    /// Handed to the program as they are (`start.params`).
+    pub params: Value,
+}
+
+fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    let command = r
+        .opt_strings("command")?
+        .ok_or_else(|| r.error("command", "missing (expected [\"program\", \"arg\", ...])"))?;
+    if command.is_empty() || command[0].is_empty() {
+        return Err(r.error("command", "needs the program to run"));
+    }
+    let mut inputs = Vec::new();
+    if let Some(t) = r.opt_table("inputs")? {
+        for k in t.keys() {
+            inputs.push((k.clone(), t.is_array(&k)));
+        }
+    }
+    let out = r.table("outputs")?;
+    let mut outputs = Vec::new();
+    for port in out.keys() {
+        if !lagnet_graph::graph::valid_name(&port) {
+            return Err(out.error(&port, "a port name: lowercase letters, digits, '_' or '-'"));
+        }
+        let message = if out.is_str(&port) {
+            let kind = out.str(&port)?;
+            MessageDecl::of_body(&kind).ok_or_else(|| {
+                out.error(
+                    &port,
+                    format!("\"{kind}\" is not one of lagnet's messages (state, wave, torque, reference, ...); a message of your own is a table: {{ kind = \"...\", fields = {{ name = length, ... }} }}"),
+                )
+            })?
+        } else {
+            let m = out.table(&port)?;
+            let kind = m.str("kind")?;
+            if !lagnet_graph::msg::valid_field_name(&kind) {
+                return Err(m.error(
+                    "kind",
+                    "a message type: 1-64 of a-z, 0-9, '_', from a letter",
+                ));
+            }
+            if MessageDecl::of_body(&kind).is_some() {
+                return Err(m.error(
+                    "kind",
+                    format!("\"{kind}\" is one of lagnet's messages: write `{port} = \"{kind}\"`"),
+                ));
+            }
+            let f = m.table("fields")?;
+            let mut fields = Vec::new();
+            for name in f.keys() {
+                if !lagnet_graph::msg::valid_field_name(&name) {
+                    return Err(
+                        f.error(&name, "a field name: 1-64 of a-z, 0-9, '_', from a letter")
+                    );
+                }
+                let len = f.opt_u64(&name)?.unwrap_or(0) as usize;
+                if len == 0 || len > 4096 {
+                    return Err(f.error(&name, "the field's length: 1..=4096 numbers"));
+                }
+                fields.push(FieldDecl::vector(&name, Some(len)));
+            }
+            if fields.is_empty() || fields.len() > lagnet_graph::msg::MAX_FIELDS {
+                return Err(m.error(
+                    "fields",
+                    format!("1 to {} fields", lagnet_graph::msg::MAX_FIELDS),
+                ));
+            }
+            m.finish()?;
+            MessageDecl { kind, fields }
+        };
+        outputs.push(OutputDecl { port, message });
+    }
+    out.finish()?;
+    if outputs.is_empty() {
+        return Err(r.error("outputs", "an external node publishes at least one port"));
+    }
+    let params = r.opt_json("params")?.unwrap_or_else(|| json!({}));
+    if !params.is_object() {
+        return Err(r.error("params", "a table"));
+    }
+    Ok(Kind::new(ExternalSpec {
+        command,
+        inputs,
+        outputs,
+        params,
+    }))
+}
+
+impl KindSpec for ExternalSpec {
+    fn entry(&self) -> &'static KindEntry {
+        &ENTRY
+    }
+    fn outputs(&self, node: &str) -> Vec<(String, String)> {
+        self.outputs
+            .iter()
+            .map(|o| (o.port.clone(), format!("{node}/{}", o.port)))
+            .collect()
+    }
+    fn input_ports(&self) -> Vec<PortDecl> {
+        self.inputs
+            .iter()
+            .map(|(p, many)| PortDecl::named(p.clone(), *many))
+            .collect()
+    }
+    fn output_message(&self, port: &str) -> Option<MessageDecl> {
+        self.outputs
+            .iter()
+            .find(|o| o.port == port)
+            .map(|o| o.message.clone())
+    }
+    /// An output carrying lagnet's wave is the sending end of a wave line.
+    fn wave_outputs(&self) -> Vec<String> {
+        self.outputs
+            .iter()
+            .filter(|o| matches!(o.message.kind.as_str(), "wave" | "teleop_wave"))
+            .map(|o| o.port.clone())
+            .collect()
+    }
+    fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
+        for (p, keys) in &me.inputs {
+            if let InputKeys::Many(ks) = keys {
+                if ks.is_empty() {
+                    return Err(cx.table.error("inputs", format!("{p}: an empty list")));
+                }
+            }
+        }
+        Ok(())
+    }
+    fn build(&self, me: &NodeSpec, _g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
+        ExternalLogic::start(me, self).map(|l| Box::new(l) as Box<dyn NodeLogic>)
+    }
+    fn as_any(&self) -> &dyn Any {
+        self
+    }
+}
+
+/// The running program and the protocol's state.
+pub struct ExternalLogic {
+    node: String,
+    timing: LoopTiming,
+    outputs: Vec<OutputDecl>,
+    /// Input index -> port name (`p` or `p[i]`).
+    input_names: Vec<String>,
+    child: Child,
+    to: ChildStdin,
+    from: BufReader<ChildStdout>,
+    /// Messages applied since the last tick, as the protocol writes them.
+    pending: Vec<Value>,
+    /// Inputs that went stale or came back since the last tick.
+    stale: Map<String, Value>,
+    line: String,
+    fault: Option<String>,
+    ticks: u64,
+}
+
+impl ExternalLogic {
+    fn start(me: &NodeSpec, spec: &ExternalSpec) -> Result<Self, String> {
+        let timing = LoopTiming::of(me);
+        let mut cmd = Command::new(&spec.command[0]);
+        cmd.args(&spec.command[1..])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit());
+        // the program dies with the process that drives it
+        // SAFETY: prctl is async-signal-safe; nothing else runs between
+        // fork and exec.
+        unsafe {
+            use std::os::unix::process::CommandExt;
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                Ok(())
+            });
+        }
+        let mut child = cmd.spawn().map_err(|e| {
+            format!(
+                "node {}: cannot start {:?}: {e} (command = {:?})",
+                me.name, spec.command[0], spec.command
+            )
+        })?;
+        let to = child.stdin.take().ok_or("no stdin of the program")?;
+        let from = BufReader::new(child.stdout.take().ok_or("no stdout of the program")?);
+        let input_names = me.input_keys().into_iter().map(|(p, _)| p).collect();
+        let mut l = Self {
+            node: me.name.clone(),
+            timing,
+            outputs: spec.outputs.clone(),
+            input_names,
+            child,
+            to,
+            from,
+            pending: Vec::new(),
+            stale: Map::new(),
+            line: String::new(),
+            fault: None,
+            ticks: 0,
+        };
+        let start = json!({
+            "op": "start",
+            "protocol": PROTOCOL,
+            "node": me.name,
+            "period": timing.period,
+            "phase": timing.phase,
+            "params": spec.params,
+            "inputs": l.input_names,
+            "outputs": spec.outputs.iter().map(|o| json!({
+                "port": o.port,
+                "kind": o.message.kind,
+                "fields": o.message.fields.iter().map(|f| json!({"name": f.name, "len": f.len})).collect::<Vec<_>>(),
+            })).collect::<Vec<_>>(),
+        });
+        let reply = l
+            .ask(&start)
+            .map_err(|e| format!("node {}: at the start: {e}", me.name))?;
+        if reply["op"] != "ready" {
+            let _ = l.child.kill();
+            return Err(format!(
+                "node {}: the program answered the start with {reply} (expected {{\"op\": \"ready\"}})",
+                me.name
+            ));
+        }
+        Ok(l)
+    }
+
+    /// Write one line, read one line back.
+    fn ask(&mut self, v: &Value) -> Result<Value, String> {
+        let mut text = v.to_string();
+        text.push('\n');
+        self.to
+            .write_all(text.as_bytes())
+            .and_then(|()| self.to.flush())
+            .map_err(|e| format!("writing to the program: {e}"))?;
+        self.line.clear();
+        let n = self
+            .from
+            .read_line(&mut self.line)
+            .map_err(|e| format!("reading from the program: {e}"))?;
+        if n == 0 {
+            let status = self.child.try_wait().ok().flatten();
+            return Err(match status {
+                Some(s) => format!("the program ended ({s}) without answering"),
+                None => "the program closed its output without answering".into(),
+            });
+        }
+        serde_json::from_str(&self.line).map_err(|e| {
+            format!(
+                "the program wrote a line that is not JSON ({e}): {}",
+                self.line.trim_end()
+            )
+        })
+    }
+
+    /// The bodies of a reply's `outputs` (`{port: {field: [numbers]}}`).
+    fn bodies(&self, reply: &Value) -> Result<Vec<(usize, Body)>, String> {
+        if reply["op"] != "emit" {
+            return Err(format!("expected {{\"op\": \"emit\", ...}}, got {reply}"));
+        }
+        let Some(outs) = reply.get("outputs") else {
+            return Ok(Vec::new());
+        };
+        let outs = outs.as_object().ok_or("`outputs` is not an object")?;
+        let mut v = Vec::with_capacity(outs.len());
+        for (port, fields) in outs {
+            let i = self
+                .outputs
+                .iter()
+                .position(|o| o.port == *port)
+                .ok_or_else(|| format!("no output port `{port}` on this node"))?;
+            let decl = &self.outputs[i].message;
+            let fields = fields
+                .as_object()
+                .ok_or_else(|| format!("output {port}: not an object of fields"))?;
+            let mut named = Vec::with_capacity(fields.len());
+            for (name, x) in fields {
+                let nums = match x {
+                    Value::Number(n) => vec![n.as_f64().unwrap_or(f64::NAN)],
+                    Value::Array(a) => a
+                        .iter()
+                        .map(|e| {
+                            e.as_f64()
+                                .ok_or_else(|| format!("output {port}.{name}: {e} is not a number"))
+                        })
+                        .collect::<Result<Vec<f64>, String>>()?,
+                    other => {
+                        return Err(format!(
+                            "output {port}.{name}: {other} is not a number or a list of numbers"
+                        ))
+                    }
+                };
+                if let Some(bad) = nums.iter().find(|x| !x.is_finite()) {
+                    return Err(format!("output {port}.{name}: {bad} is not finite"));
+                }
+                if let Some(f) = decl.fields.iter().find(|f| f.name == *name) {
+                    if let Some(len) = f.len.filter(|_| !f.scalar) {
+                        if nums.len() != len {
+                            return Err(format!(
+                                "output {port}.{name}: {} numbers, declared {len}",
+                                nums.len()
+                            ));
+                        }
+                    }
+                }
+                named.push((name.clone(), nums));
+            }
+            let body =
+                Body::from_named(&decl.kind, named).map_err(|e| format!("output {port}: {e}"))?;
+            if let Body::Fields { fields, .. } = &body {
+                for d in &decl.fields {
+                    if !fields.iter().any(|f| f.name == d.name) {
+                        return Err(format!("output {port}: field {} missing", d.name));
+                    }
+                }
+                if fields.len() != decl.fields.len() {
+                    return Err(format!(
+                        "output {port}: fields {:?}, declared {:?}",
+                        fields.iter().map(|f| &f.name).collect::<Vec<_>>(),
+                        decl.fields.iter().map(|f| &f.name).collect::<Vec<_>>()
+                    ));
+                }
+            }
+            v.push((i, body));
+        }
+        Ok(v)
+    }
+
+    fn fail(&mut self, why: String) {
+        if self.fault.is_none() {
+            self.fault = Some(why);
+            let _ = self.child.kill();
+        }
+    }
+}
+
+/// A message as the protocol writes it to the program.
+pub fn message_json(input: &str, env: &Envelope) -> Value {
+    let mut fields = Map::new();
+    for (name, v) in env.body.fields() {
+        fields.insert(name.to_string(), json!(v));
+    }
+    json!({
+        "input": input,
+        "seq": env.seq,
+        "sender": &*env.sender,
+        "stamp": env.stamp,
+        "due": env.due,
+        "kind": env.body.kind(),
+        "fields": fields,
+    })
+}
+
+impl NodeLogic for ExternalLogic {
+    fn timing(&self) -> Option<LoopTiming> {
+        Some(self.timing)
+    }
+    fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
+        let name = self
+            .input_names
+            .get(input)
+            .ok_or_else(|| format!("no input {input}"))?;
+        self.pending.push(message_json(name, env));
+        Ok(())
+    }
+    fn on_stale(&mut self, input: usize, stale: bool) {
+        if let Some(name) = self.input_names.get(input) {
+            self.stale.insert(name.clone(), Value::Bool(stale));
+        }
+    }
+    fn on_tick(&mut self, now: f64, out: &mut Vec<Emit>) {
+        if self.fault.is_some() {
+            return;
+        }
+        let mut tick = json!({
+            "op": "tick",
+            "t": now,
+            "messages": std::mem::take(&mut self.pending),
+        });
+        if !self.stale.is_empty() {
+            tick["stale"] = Value::Object(std::mem::take(&mut self.stale));
+        }
+        let bodies = self.ask(&tick).and_then(|r| self.bodies(&r));
+        match bodies {
+            Ok(v) => {
+                self.ticks += 1;
+                out.extend(v.into_iter().map(|(port, body)| Emit::Body { port, body }));
+            }
+            Err(e) => self.fail(format!("tick at t = {now}: {e}")),
+        }
+    }
+    fn fault(&self) -> Option<String> {
+        self.fault
+            .as_ref()
+            .map(|f| format!("external node {}: {f}", self.node))
+    }
+    fn finish(&mut self) {
+        if self.fault.is_none() {
+            let _ = writeln!(self.to, "{}", json!({"op": "stop"}));
+            let _ = self.to.flush();
+        }
+        // a program that does not end within 2 s of `stop` is killed
+        for _ in 0..200 {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+    fn report(&self) -> Value {
+        json!({ "ticks_answered": self.ticks, "fault": self.fault })
+    }
+}
+
+impl Drop for ExternalLogic {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            let _ = self.child.kill();
+        }
+        let _ = self.child.wait();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use lagnet_graph::sim::{SimSink, Simulator};
+    use lagnet_graph::Registry;
+
+    fn reg() -> Registry {
+        lagnet::kinds::builtin().with(&ENTRY)
+    }
+
+    /// A reference source and an external node that answers with a shell
+    /// script (no Python needed), written to a file (a graph's strings
+    /// take `{...}` as expressions).
+    fn graph(script: &str, outputs: &str) -> Result<Graph, String> {
+        use std::sync::atomic::{AtomicUsize, Ordering};
+        static N: AtomicUsize = AtomicUsize::new(0);
+        let file = std::env::temp_dir().join(format!(
+            "lagnet-external-test-{}-{}.sh",
+            std::process::id(),
+            N.fetch_add(1, Ordering::Relaxed)
+        ));
+        std::fs::write(&file, script).unwrap();
+        let script = file.display();
+        let src = format!(
+            r#"
+[scenario]
+name = "t"
+duration = 0.05
+
+[nodes.master]
+kind = "master"
+rate = 100.0
+[[nodes.master.schedule]]
+at = 0.0
+q_d = [1.0, 2.0]
+
+[nodes.ext]
+kind = "external"
+command = ["sh", "{script}"]
+rate = 100.0
+phase = 0.5
+inputs = {{ r = "master/reference" }}
+outputs = {outputs}
+params = {{ gain = 2.0, name = "x", list = [1, 2] }}
+"#
+        );
+        Graph::from_toml(&reg(), "t.toml", &src, &[]).map_err(|e| e.to_string())
+    }
+
+    const ANSWER: &str = r#"while read l; do case "$l" in *start*) echo "{\"op\":\"ready\"}";; *tick*) echo "{\"op\":\"emit\",\"outputs\":{\"y\":{\"tau\":[1.5, -2]}}}";; *) exit 0;; esac; done"#;
+
+    #[derive(Default)]
+    struct Sink(Vec<(String, Envelope)>);
+    impl SimSink for Sink {
+        fn published(&mut self, node: &str, _p: &str, _k: &str, _now: f64, env: &Envelope) {
+            self.0.push((node.to_string(), env.clone()));
+        }
+        fn refused(&mut self, _n: &str, _p: &str, _w: &str) {}
+    }
+
+    #[test]
+    fn sim_drives_the_program_in_lockstep_and_publishes_what_it_answers() {
+        let g = graph(ANSWER, r#"{ y = "torque" }"#).unwrap();
+        let spec = g.node("ext").unwrap().kind.get::<ExternalSpec>().unwrap();
+        assert_eq!(spec.params["gain"], 2.0);
+        assert_eq!(spec.inputs, vec![("r".to_string(), false)]);
+        let mut sim = Simulator::new(&g).unwrap();
+        let mut sink = Sink::default();
+        sim.run(g.duration, &mut sink);
+        assert!(sim.fault.is_none(), "{:?}", sim.fault);
+        let ext: Vec<&Envelope> = sink
+            .0
+            .iter()
+            .filter(|(n, _)| n == "ext")
+            .map(|(_, e)| e)
+            .collect();
+        // ticks at 5, 15, 25, 35, 45 ms
+        assert_eq!(ext.len(), 5);
+        assert_eq!(
+            ext[0].body,
+            Body::Torque {
+                tau: vec![1.5, -2.0]
+            }
+        );
+        assert!((ext[0].stamp - 0.005).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_program_that_breaks_the_protocol_is_a_fault_that_stops_sim() {
+        let garbage = r#"while read l; do case "$l" in *start*) echo "{\"op\":\"ready\"}";; *) echo nonsense;; esac; done"#;
+        let g = graph(garbage, r#"{ y = "torque" }"#).unwrap();
+        let mut sim = Simulator::new(&g).unwrap();
+        sim.run(g.duration, &mut Sink::default());
+        let f = sim.fault.expect("a fault");
+        assert!(f.contains("ext") && f.contains("not JSON"), "{f}");
+        // a program that is not there: refused when the logic is built
+        let g = graph("exit 0", r#"{ y = "torque" }"#).unwrap();
+        let e = Simulator::new(&g).err().expect("refused");
+        assert!(e.contains("start"), "{e}");
+        // an answer on a port the node does not have, or missing a field
+        for (answer, why) in [
+            (
+                r#"{\"op\":\"emit\",\"outputs\":{\"z\":{}}}"#,
+                "no output port `z`",
+            ),
+            (
+                r#"{\"op\":\"emit\",\"outputs\":{\"y\":{}}}"#,
+                "needs field tau",
+            ),
+        ] {
+            let s = format!(
+                r#"while read l; do case "$l" in *start*) echo "{{\"op\":\"ready\"}}";; *) echo "{answer}";; esac; done"#
+            );
+            let g = graph(&s, r#"{ y = "torque" }"#).unwrap();
+            let mut sim = Simulator::new(&g).unwrap();
+            sim.run(g.duration, &mut Sink::default());
+            let f = sim.fault.expect("a fault");
+            assert!(f.contains(why), "{f}");
+        }
+    }
+
+    #[test]
+    fn an_external_node_is_refused_with_its_field_when_misdeclared() {
+        for (outputs, why) in [
+            (r#"{ y = "torcque" }"#, "not one of lagnet's messages"),
+            (
+                r#"{ y = { kind = "wave", fields = { w = 1 } } }"#,
+                "is one of lagnet's messages",
+            ),
+            (
+                r#"{ y = { kind = "mine", fields = { w = 0 } } }"#,
+                "the field's length",
+            ),
+            (
+                r#"{ y = { kind = "Mine", fields = { w = 1 } } }"#,
+                "a message type",
+            ),
+            ("{}", "at least one port"),
+        ] {
+            let e = graph(ANSWER, outputs).unwrap_err();
+            assert!(
+                e.contains(why) && e.starts_with("t.toml:"),
+                "{outputs}: {e}"
+            );
+        }
+        // its own message, declared, is what `check` validates figures by
+        let g = graph(ANSWER, r#"{ y = { kind = "mine", fields = { u = 2 } } }"#).unwrap();
+        let m = lagnet_graph::graph::message_on(&g.nodes, "ext/y").unwrap();
+        assert!(m.check_column("u[1]").is_ok());
+        assert!(m.check_column("u[2]").is_err());
+    }
+}

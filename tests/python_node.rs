@@ -1,0 +1,153 @@
+//! A node written in Python (`kind = "external"`, docs/protocol.md): the
+//! Section 3.4 graph with the Chapter 3 controller replaced by
+//! `python/examples/mrrc_controller.py`. In `sim` the plant ends where the
+//! built-in controller's graph ends it; as processes the run applies what
+//! its own sim applies until a sample comes late.
+
+use lagnet_tests::*;
+
+/// The Python environment `scripts/python-env` makes; without python3 it
+/// is absent and these tests say so and pass.
+fn python() -> Option<std::path::PathBuf> {
+    let p = workspace().join("python/.venv/bin/python");
+    if p.exists() {
+        Some(p)
+    } else {
+        eprintln!("python/.venv is missing (scripts/python-env found no python3): skipped");
+        None
+    }
+}
+
+fn final_q(s: &serde_json::Value) -> Vec<f64> {
+    vec_of(&s["metrics"]["final_q"])
+}
+
+#[test]
+fn the_python_controller_ends_where_the_built_in_one_does_in_sim() {
+    if python().is_none() {
+        return;
+    }
+    let _l = graph_lock();
+    let (py, rs) = (scratch("py-sim"), scratch("rs-sim"));
+    let sim = |g: &str, dir: &std::path::Path| {
+        let out = run(&["sim", &graph(g), "--out", dir.to_str().unwrap(), "--force"]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        summary(dir)
+    };
+    let (p, r) = (
+        sim("mrrc_manipulator_python.toml", &py),
+        sim("mrrc_manipulator.toml", &rs),
+    );
+    assert_eq!(p["status"], "ok", "{}", p["status"]);
+    let (qp, qr) = (final_q(&p), final_q(&r));
+    assert_eq!(qp.len(), 2);
+    for (a, b) in qp.iter().zip(&qr) {
+        assert!((a - b).abs() < 1e-6, "python {qp:?}, built-in {qr:?}");
+    }
+    // the same figures from the Python controller's monitor
+    assert!(py.join("plots/fig3_5_proximal.png").exists());
+    let e = vec_of(&p["metrics"]["compensator_energy_min"]);
+    assert!(e.iter().all(|x| *x >= 0.0), "{e:?}");
+}
+
+#[test]
+fn the_python_controller_runs_as_a_process_of_the_run() {
+    if python().is_none() {
+        return;
+    }
+    let _l = graph_lock();
+    let (dr, ds) = (scratch("py-run"), scratch("py-run-sim"));
+    let g = graph("mrrc_manipulator_python.toml");
+    // speed 2: the program has 2.5 ms of wall time per 200 Hz tick
+    let args = ["--duration", "10", "--speed", "2", "--force"];
+    let out = run(&[&["sim", &g, "--out", ds.to_str().unwrap()][..], &args[..]].concat());
+    assert!(out.status.success());
+    let s = run_ok_unless_stalled(&g, &dr, &args, 10);
+    // the controller is its own process, the launcher standing in for its binary
+    let ctl = s["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|n| n["name"] == "controller")
+        .cloned()
+        .unwrap();
+    assert_eq!(ctl["binary"], "external-node", "{ctl}");
+    assert_eq!(ctl["program"], "lagnet", "{ctl}");
+    assert_eq!(ctl["exit_status"], "exit code 0", "{ctl}");
+    let (until, rows) = assert_same_as_sim_until_late(
+        &dr,
+        &ds,
+        &[
+            "plant.state.csv",
+            "controller.wave.csv",
+            "controller.monitor.csv",
+        ],
+    );
+    eprintln!("{rows} rows as in sim, until t = {until} s");
+    assert!(rows > 0);
+    assert_clean(s["run_id"].as_str().unwrap());
+}
+
+#[test]
+fn a_python_node_that_breaks_the_protocol_stops_the_graph_and_says_why() {
+    if python().is_none() {
+        return;
+    }
+    let _l = graph_lock();
+    // a program that answers the start and then writes garbage
+    let dir = scratch("py-bad");
+    std::fs::create_dir_all(&dir).unwrap();
+    let script = dir.join("bad.py");
+    std::fs::write(
+        &script,
+        "import sys, json\nfor line in sys.stdin:\n    r = json.loads(line)\n    print(json.dumps({'op': 'ready'}) if r['op'] == 'start' else 'not json', flush=True)\n",
+    )
+    .unwrap();
+    let py = python().unwrap();
+    let cmd = format!(
+        "controller.command=[\"{}\", \"{}\"]",
+        py.display(),
+        script.display()
+    );
+    let g = graph("mrrc_manipulator_python.toml");
+    let out = run(&[
+        "sim",
+        &g,
+        "--out",
+        dir.join("sim").to_str().unwrap(),
+        "--duration",
+        "2",
+        "--set",
+        &cmd,
+    ]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("not JSON") && err.contains("controller"),
+        "{err}"
+    );
+    let out = run(&[
+        "run",
+        &g,
+        "--out",
+        dir.join("run").to_str().unwrap(),
+        "--duration",
+        "2",
+        "--set",
+        &cmd,
+    ]);
+    assert!(!out.status.success());
+    let s = summary(&dir.join("run"));
+    assert!(
+        s["status"].as_str().unwrap().contains("controller"),
+        "{}",
+        s["status"]
+    );
+    let log = std::fs::read_to_string(dir.join("run/controller.log")).unwrap();
+    assert!(log.contains("not JSON"), "{log}");
+    assert_clean(s["run_id"].as_str().unwrap());
+}
