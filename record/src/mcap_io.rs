@@ -542,6 +542,14 @@ mod tests {
                 f_remote: vec![6.0],
                 line: vec![],
             },
+            Body::fields_message(
+                "pd_monitor",
+                vec![
+                    ("q_d".into(), vec![1.0]),
+                    ("tau_m".into(), vec![-2.5, 0.125]),
+                ],
+            )
+            .unwrap(),
             Body::AvoidanceMonitor {
                 u: vec![1.0, 2.0],
                 u_o: vec![3.0, 4.0],
@@ -564,5 +572,44 @@ mod tests {
         let env = Envelope::new(0, "x", 0.0, Body::Torque { tau: vec![1.0] });
         let b = envelope_cdr(&env);
         assert!(cdr_to_json(&schema_text(&env.body), "torque", &b[..b.len() - 3]).is_err());
+    }
+
+    /// A message of a kind defined outside lagnet is recorded with a
+    /// `ros2msg` schema of its own fields, and the official `mcap` reader
+    /// reads it back: its schema, its channel, its message.
+    #[test]
+    fn a_message_of_its_own_kind_is_recorded_with_its_own_schema() {
+        let dir = std::env::temp_dir().join(format!("lagnet-mcap-fields-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("r.mcap");
+        let mut rec = McapRecorder::create(&path).unwrap();
+        for k in 0..3u64 {
+            let body = Body::fields_message(
+                "pd_monitor",
+                vec![
+                    ("q_d".into(), vec![1.0]),
+                    ("tau_m".into(), vec![k as f64, 0.5]),
+                ],
+            )
+            .unwrap();
+            let env = Envelope::new(k, "pd", 0.01 * k as f64, body);
+            rec.record("lagnet/r1/pd/monitor", &env).unwrap();
+        }
+        rec.finish().unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let msgs: Vec<_> = mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .collect::<Result<_, _>>()
+            .unwrap();
+        assert_eq!(msgs.len(), 3);
+        let schema = msgs[0].channel.schema.as_ref().unwrap();
+        assert_eq!(schema.name, "lagnet_msgs/msg/PdMonitor");
+        assert_eq!(schema.encoding, "ros2msg");
+        let text = String::from_utf8(schema.data.to_vec()).unwrap();
+        assert!(text.contains("float64[] q_d\nfloat64[] tau_m\n"), "{text}");
+        // and lagnet's own reader gives the fields back
+        let back = read_recording(&path).unwrap();
+        assert_eq!(back.len(), 3);
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

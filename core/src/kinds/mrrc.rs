@@ -6,7 +6,7 @@
 //! Cross-checks: the plant it names exists, has as many coordinates, and
 //! advertises ρ > b (Theorem 3.3.1); its state input comes from that plant.
 
-use super::plant::PlantSpec;
+use super::plant::PlantFacts;
 use super::reference::check_reference_input;
 use super::{
     from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx,
@@ -119,7 +119,8 @@ impl KindSpec for MrrcSpec {
     fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
         let r = cx.table;
         let plant = &self.plant;
-        let Some(p) = cx.node(plant).and_then(|n| n.kind.get::<PlantSpec>()) else {
+        // any plant kind that offers its facts (lagnet's, or one's own)
+        let Some(p) = cx.node(plant).and_then(|n| n.kind.ask::<PlantFacts>()) else {
             return Err(r.error("plant", format!("no plant node named \"{plant}\"")));
         };
         let n = self.params.a_m.len();
@@ -128,7 +129,7 @@ impl KindSpec for MrrcSpec {
                 "a_m",
                 format!(
                     "has {n} entries, plant `{plant}` (model {}) has {} coordinates",
-                    p.model.name, p.dof
+                    p.model, p.dof
                 ),
             ));
         }
@@ -138,7 +139,7 @@ impl KindSpec for MrrcSpec {
                 "b",
                 format!(
                     "violates the stability condition b < ρ of Theorem 3.3.1 (Remark 3.3.1): b = {} but plant `{plant}` (model {}) advertises ρ = {}",
-                    self.params.b, p.model.name, p.rho
+                    self.params.b, p.model, p.rho
                 ),
             ));
         }

@@ -26,6 +26,18 @@ pub static ENTRY: KindEntry = KindEntry {
     doc: "Lagrangian plant (model + parameters), wave or torque in, state out",
 };
 
+/// What a plant tells the controllers that ask
+/// (`node.kind.ask::<PlantFacts>()`): how many coordinates it has, the
+/// dissipation bound ρ of (2.2) it advertises (Theorem 3.3.1's b < ρ), and
+/// its model's name. lagnet's plant kind offers it; a plant kind of one's
+/// own offers it to be driven by lagnet's Chapter 3 controller.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlantFacts {
+    pub dof: usize,
+    pub rho: f64,
+    pub model: String,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PlantSpec {
     pub model: ModelSpec,
@@ -148,6 +160,15 @@ impl KindSpec for PlantSpec {
     }
     fn model_name(&self) -> Option<&str> {
         Some(&self.model.name)
+    }
+    fn offer(&self, what: std::any::TypeId) -> Option<Box<dyn Any>> {
+        (what == std::any::TypeId::of::<PlantFacts>()).then(|| {
+            Box::new(PlantFacts {
+                dof: self.dof,
+                rho: self.rho,
+                model: self.model.name.clone(),
+            }) as Box<dyn Any>
+        })
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
         own_ports(node, &["state"])
