@@ -203,6 +203,41 @@ impl Registry {
             }
             roles.insert(role.to_string(), v);
         }
+        // the fields the metrics read are on the messages of those nodes
+        for (role, port, fields) in e.reads {
+            let Some(node) = roles
+                .get(*role)
+                .and_then(|n| nodes.iter().find(|x| x.name == *n))
+            else {
+                continue;
+            };
+            let Some((_, key)) = node.outputs().into_iter().find(|(p, _)| p == port) else {
+                return Err(m.error(
+                    role,
+                    format!(
+                        "metrics {kind} read {}'s `{port}` output, and {} (a {}) has none",
+                        node.name,
+                        node.name,
+                        node.kind.name()
+                    ),
+                ));
+            };
+            let Some(decl) = crate::graph::message_on(nodes, &key) else {
+                continue;
+            };
+            for f in *fields {
+                if !decl.fields.iter().any(|d| d.name == *f) {
+                    return Err(m.error(
+                        role,
+                        format!(
+                            "metrics {kind} read field {f} of {key}, and its {} message has none (its fields: {})",
+                            decl.kind,
+                            decl.fields.iter().map(|d| d.name.as_str()).collect::<Vec<_>>().join(", ")
+                        ),
+                    ));
+                }
+            }
+        }
         let mut params = BTreeMap::new();
         for (p, default) in e.params {
             params.insert(p.to_string(), m.f64_or(p, *default)?);

@@ -26,6 +26,7 @@ pub static METRICS: MetricEntry = MetricEntry {
     name: "avoidance",
     roles: &[],
     params: &[],
+    reads: &[],
     compute: metrics,
 };
 

@@ -47,6 +47,7 @@ pub static METRICS: MetricEntry = MetricEntry {
     name: "formation",
     roles: &["controller", "reference"],
     params: &[("settle_tolerance", 0.05)],
+    reads: &[],
     compute: metrics,
 };
 

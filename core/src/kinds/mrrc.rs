@@ -43,6 +43,11 @@ pub static METRICS: MetricEntry = MetricEntry {
     name: "mrrc",
     roles: &["plant", "controller", "reference"],
     params: &[("settle_tolerance", 0.05)],
+    reads: &[
+        ("plant", "state", &["q"]),
+        ("controller", "monitor", &["q_m", "energy"]),
+        ("reference", "reference", &["q_d"]),
+    ],
     compute: metrics,
 };
 

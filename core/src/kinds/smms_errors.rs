@@ -46,6 +46,7 @@ pub static METRICS: MetricEntry = MetricEntry {
     name: "smms",
     roles: &["master", "errors"],
     params: &[("settle_time", 5.0), ("static_speed", 1e-3)],
+    reads: &[],
     compute: metrics,
 };
 

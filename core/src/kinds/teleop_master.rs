@@ -42,6 +42,7 @@ pub static METRICS: MetricEntry = MetricEntry {
     name: "teleop",
     roles: &["plant", "controller", "reference"],
     params: &[],
+    reads: &[],
     compute: metrics,
 };
 

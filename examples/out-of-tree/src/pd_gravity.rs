@@ -31,8 +31,8 @@ use crate::pendulum::Pendulum;
 use lagnet::config::{ConfigError, Reader};
 use lagnet::graph::{Graph, NodeSpec};
 use lagnet::kind::{
-    from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec,
-    ParseCtx, PortDecl, Select,
+    from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx,
+    PortDecl, Select,
 };
 use lagnet::laws::scattering;
 use lagnet::metrics::SeriesSource;
@@ -63,6 +63,11 @@ pub static METRICS: MetricEntry = MetricEntry {
     name: "pendulum-pd",
     roles: &["plant", "controller"],
     params: &[("tolerance", 0.01)],
+    // checked by `check`: the plant publishes q, the controller q_d
+    reads: &[
+        ("plant", "state", &["q"]),
+        ("controller", "monitor", &["q_d"]),
+    ],
     compute: metrics,
 };
 
@@ -99,7 +104,7 @@ pub fn controller_end(
 ) -> (f64, f64, f64) {
     let u = s.kp * (q_d - q) - s.kd * qd + gravity;
     let v_m = scattering::plant_return_wave(s.b, w_echo, qd); // (3.11)
-    // (3.5) with q̇_d = 0 and u in place of K_m e_m
+                                                              // (3.5) with q̇_d = 0 and u in place of K_m e_m
     let tau_m = scattering::controller_tau(s.b, 0.0, v_m, u);
     let w_m = scattering::controller_wave(s.b, tau_m, v_m); // (3.6)
     (tau_m, v_m, w_m)

@@ -36,7 +36,12 @@ fn ok(out: &Output) {
 #[test]
 fn the_pendulum_settles_at_its_reference_in_sim_with_its_own_message_recorded() {
     let dir = scratch("sim");
-    let out = lab(&["sim", "graphs/pendulum_pd.toml", "--out", dir.to_str().unwrap()]);
+    let out = lab(&[
+        "sim",
+        "graphs/pendulum_pd.toml",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
     ok(&out);
     let s = summary(&dir);
     assert_eq!(s["status"], "ok");
@@ -47,7 +52,10 @@ fn the_pendulum_settles_at_its_reference_in_sim_with_its_own_message_recorded() 
     // the user's own message, as a CSV and in the recording
     let csv = std::fs::read_to_string(dir.join("pd.monitor.csv")).unwrap();
     let header = csv.lines().next().unwrap();
-    assert_eq!(header, "t,seq,stamp,due,q_d[0],q_hat[0],tau_m[0],gravity[0],v_m[0]");
+    assert_eq!(
+        header,
+        "t,seq,stamp,due,q_d[0],q_hat[0],tau_m[0],gravity[0],v_m[0]"
+    );
     assert!(dir.join("recording.mcap").exists());
     assert!(dir.join("plots/torque.png").exists());
 }
@@ -55,8 +63,19 @@ fn the_pendulum_settles_at_its_reference_in_sim_with_its_own_message_recorded() 
 #[test]
 fn the_same_graph_runs_as_processes_and_ends_where_sim_does() {
     let (run, sim) = (scratch("run"), scratch("run-sim"));
-    ok(&lab(&["sim", "graphs/pendulum_pd.toml", "--out", sim.to_str().unwrap(), "--no-record"]));
-    let out = lab(&["run", "graphs/pendulum_pd.toml", "--out", run.to_str().unwrap()]);
+    ok(&lab(&[
+        "sim",
+        "graphs/pendulum_pd.toml",
+        "--out",
+        sim.to_str().unwrap(),
+        "--no-record",
+    ]));
+    let out = lab(&[
+        "run",
+        "graphs/pendulum_pd.toml",
+        "--out",
+        run.to_str().unwrap(),
+    ]);
     ok(&out);
     let (r, s) = (summary(&run), summary(&sim));
     assert_eq!(r["status"], "ok", "{}", r["status"]);
@@ -91,19 +110,38 @@ fn check_refuses_a_figure_on_a_field_the_message_lacks_and_a_plant_that_is_no_pe
     let out = lab(&["check", file.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(err.contains("a pd_monitor message has no field \"tau\""), "{err}");
+    assert!(
+        err.contains("a pd_monitor message has no field \"tau\""),
+        "{err}"
+    );
     let line = bad.lines().position(|l| l.contains("\"tau[0]\"")).unwrap() + 1;
     assert!(
         err.contains(&format!("bad_field.toml:{line}:")),
         "located at line {line}: {err}"
     );
     // the same through --set names the override
-    let out = lab(&["check", "graphs/pendulum_pd.toml", "--set", "figures.1.series.0.field=tau[0]"]);
+    let out = lab(&[
+        "check",
+        "graphs/pendulum_pd.toml",
+        "--set",
+        "figures.1.series.0.field=tau[0]",
+    ]);
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("--set figures.1.series.0.field=tau[0]"), "{err}");
+    assert!(
+        err.contains("--set figures.1.series.0.field=tau[0]"),
+        "{err}"
+    );
     // a controller whose plant is no pendulum
-    let out = lab(&["check", "graphs/pendulum_pd.toml", "--set", "pd.plant=master"]);
+    let out = lab(&[
+        "check",
+        "graphs/pendulum_pd.toml",
+        "--set",
+        "pd.plant=master",
+    ]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
-    assert!(err.contains("pd-gravity compensates a pendulum's gravity"), "{err}");
+    assert!(
+        err.contains("pd-gravity compensates a pendulum's gravity"),
+        "{err}"
+    );
 }

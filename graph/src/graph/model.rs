@@ -422,6 +422,11 @@ pub struct MetricEntry {
     pub roles: &'static [&'static str],
     /// Numeric parameters with their defaults.
     pub params: &'static [(&'static str, f64)],
+    /// What `compute` reads: (role, output port of the role's node, the
+    /// fields it takes from that port's messages). `lagnet check` refuses
+    /// a `[metrics]` table whose nodes do not publish them. Empty: not
+    /// declared, nothing checked.
+    pub reads: &'static [(&'static str, &'static str, &'static [&'static str])],
     pub compute: fn(&MetricsSpec, &Graph, &dyn SeriesSource) -> Result<Value, String>,
 }
 
