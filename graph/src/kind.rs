@@ -13,6 +13,7 @@ pub use crate::graph::model::{
 };
 use serde::de::DeserializeOwned;
 use serde_json::Value;
+use std::any::{Any, TypeId};
 
 /// The remedy a receiving end applies to the wave lines it reads: its own
 /// `passivity = "..."`, else the graph's `[passivity] remedy`.
@@ -84,4 +85,12 @@ pub fn parse_substeps(r: &Reader, default: u64) -> Result<usize, ConfigError> {
         ));
     }
     Ok(n as usize)
+}
+
+/// What [`KindSpec::offer`] returns for a kind that offers one fact of
+/// type `T`: the fact when `what` asks for a `T`, else nothing.
+///
+/// [`KindSpec::offer`]: crate::kind::KindSpec::offer
+pub fn offer_one<T: Any>(what: TypeId, fact: impl FnOnce() -> T) -> Option<Box<dyn Any>> {
+    (what == TypeId::of::<T>()).then(|| Box::new(fact()) as Box<dyn Any>)
 }

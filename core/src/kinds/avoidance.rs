@@ -49,6 +49,16 @@ pub static ENTRY: KindEntry = KindEntry {
     doc: "bounded collision avoidance of one agent under sensing uncertainty (Chapter 7)",
 };
 
+/// What an avoidance agent of either chapter publishes: its force on
+/// `force`, its monitor on `monitor`.
+pub fn agent_message(port: &str) -> Option<crate::msg::MessageDecl> {
+    crate::msg::MessageDecl::of_body(match port {
+        "force" => "torque",
+        "monitor" => "avoidance_monitor",
+        _ => return None,
+    })
+}
+
 /// What an avoidance agent of either chapter tells the team about itself
 /// ([`KindSpec::offer`]): the speed bound the Δ_i of the agents sensing it
 /// rest on (η_i in Chapter 7; the stated `speed_bound` in Chapter 8), its
@@ -595,19 +605,13 @@ impl KindSpec for AvoidanceSpec {
         &ENTRY
     }
     fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
-        crate::msg::MessageDecl::of_body(match port {
-            "force" => "torque",
-            "monitor" => "avoidance_monitor",
-            _ => return None,
-        })
+        agent_message(port)
     }
     fn offer(&self, what: std::any::TypeId) -> Option<Box<dyn Any>> {
-        (what == std::any::TypeId::of::<TeamMember>()).then(|| {
-            Box::new(TeamMember {
-                eta: self.eta,
-                delta: self.delta,
-                chapter: 7,
-            }) as Box<dyn Any>
+        super::offer_one(what, || TeamMember {
+            eta: self.eta,
+            delta: self.delta,
+            chapter: 7,
         })
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {

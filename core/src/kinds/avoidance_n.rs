@@ -334,19 +334,13 @@ impl KindSpec for AvoidanceNSpec {
         &ENTRY
     }
     fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
-        crate::msg::MessageDecl::of_body(match port {
-            "force" => "torque",
-            "monitor" => "avoidance_monitor",
-            _ => return None,
-        })
+        super::avoidance::agent_message(port)
     }
     fn offer(&self, what: std::any::TypeId) -> Option<Box<dyn Any>> {
-        (what == std::any::TypeId::of::<TeamMember>()).then(|| {
-            Box::new(TeamMember {
-                eta: self.speed_bound,
-                delta: self.delta,
-                chapter: 8,
-            }) as Box<dyn Any>
+        super::offer_one(what, || TeamMember {
+            eta: self.speed_bound,
+            delta: self.delta,
+            chapter: 8,
         })
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {

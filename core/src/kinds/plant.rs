@@ -162,12 +162,10 @@ impl KindSpec for PlantSpec {
         Some(&self.model.name)
     }
     fn offer(&self, what: std::any::TypeId) -> Option<Box<dyn Any>> {
-        (what == std::any::TypeId::of::<PlantFacts>()).then(|| {
-            Box::new(PlantFacts {
-                dof: self.dof,
-                rho: self.rho,
-                model: self.model.name.clone(),
-            }) as Box<dyn Any>
+        super::offer_one(what, || PlantFacts {
+            dof: self.dof,
+            rho: self.rho,
+            model: self.model.name.clone(),
         })
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {

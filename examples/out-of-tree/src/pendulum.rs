@@ -126,7 +126,7 @@ impl KindSpec for PendulumSpec {
         (port == "state").then(|| MessageDecl::of_body("state"))?
     }
     fn offer(&self, what: TypeId) -> Option<Box<dyn Any>> {
-        (what == TypeId::of::<Pendulum>()).then(|| Box::new(self.model) as Box<dyn Any>)
+        lagnet::kind::offer_one(what, || self.model)
     }
     fn model_name(&self) -> Option<&str> {
         Some("pendulum")
