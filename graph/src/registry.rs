@@ -222,7 +222,7 @@ impl Registry {
                     ),
                 ));
             };
-            let Some(decl) = crate::graph::message_on(nodes, &key) else {
+            let Some(decl) = crate::graph::routes::message_on(nodes, &key) else {
                 continue;
             };
             for f in *fields {

@@ -30,7 +30,7 @@ pub use figures::*;
 pub use model::*;
 pub use names::*;
 pub use policy::*;
-pub use routes::{exact_delay_to, is_network, routes_into, Edge};
+pub use routes::{exact_delay_to, is_network, message_on, routes_into, Edge};
 
 use crate::config::{apply_override_as, parse_toml, ConfigError, FileReader, Item, Reader, Val};
 use crate::kind;
@@ -1050,27 +1050,6 @@ impl Graph {
         }
         out
     }
-}
-
-/// The message declared for what arrives on `key` ([`KindSpec::output_message`]
-/// of its publisher's port, followed back through the routes that deliver
-/// it); `None` when its publisher declares nothing.
-///
-/// [`KindSpec::output_message`]: crate::kind::KindSpec::output_message
-pub fn message_on(nodes: &[NodeSpec], key: &str) -> Option<crate::msg::MessageDecl> {
-    let index = RouteIndex::of(nodes);
-    let mut key = key.to_string();
-    for _ in 0..=nodes.len() {
-        if let Some(e) = index.into_key(nodes, &key) {
-            key = e.from().to_string();
-            continue;
-        }
-        return nodes.iter().find_map(|n| {
-            let (port, _) = n.outputs().into_iter().find(|(_, k)| *k == key)?;
-            n.kind.spec().output_message(&port)
-        });
-    }
-    None
 }
 
 /// Follow routes back from a key to the key a node that is not a network

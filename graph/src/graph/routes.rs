@@ -137,6 +137,27 @@ fn exact_delay_of(hops: &[&Route]) -> Result<f64, String> {
     })
 }
 
+/// The message declared for what arrives on `key` ([`KindSpec::output_message`]
+/// of its publisher's port, followed back through the routes that deliver
+/// it); `None` when its publisher declares nothing.
+///
+/// [`KindSpec::output_message`]: crate::kind::KindSpec::output_message
+pub fn message_on(nodes: &[NodeSpec], key: &str) -> Option<crate::msg::MessageDecl> {
+    let index = RouteIndex::of(nodes);
+    let mut key = key.to_string();
+    for _ in 0..=nodes.len() {
+        if let Some(e) = index.into_key(nodes, &key) {
+            key = e.from().to_string();
+            continue;
+        }
+        return nodes.iter().find_map(|n| {
+            let (port, _) = n.outputs().into_iter().find(|(_, k)| *k == key)?;
+            n.kind.spec().output_message(&port)
+        });
+    }
+    None
+}
+
 /// Is `n` a network node (does it carry routes)?
 pub fn is_network(n: &NodeSpec) -> bool {
     !n.kind.spec().routes().is_empty()
