@@ -484,26 +484,24 @@ pub fn clock_warnings(g: &Graph, hosts: &serde_json::Value) -> Vec<String> {
     for e in g.routes() {
         let (n, r) = (e.node, e.route);
         let at = g.host_of(n);
-        {
-            let Some(p) = g
-                .nodes
-                .iter()
-                .find(|p| p.outputs().iter().any(|(_, k)| *k == r.from))
-            else {
-                continue;
-            };
-            let from = g.host_of(p);
-            if from == at || matches!(r.imp.delay, lagnet::net::DelayModel::Network) {
-                continue;
-            }
-            let bound_us = unc(from) + unc(at);
-            let delay_us = r.imp.delay.min_delay() / g.speed * 1e6;
-            if delay_us < bound_us {
-                out.push(format!(
-                    "route {} -> {} (host {from} to host {at}): its delay, {delay_us:.0} us of wall time at speed {}, is shorter than the hosts' clock uncertainty ({bound_us:.0} us): the delivered delay is only known to that",
-                    r.from, r.to, g.speed
-                ));
-            }
+        let Some(p) = g
+            .nodes
+            .iter()
+            .find(|p| p.outputs().iter().any(|(_, k)| *k == r.from))
+        else {
+            continue;
+        };
+        let from = g.host_of(p);
+        if from == at || matches!(r.imp.delay, lagnet::net::DelayModel::Network) {
+            continue;
+        }
+        let bound_us = unc(from) + unc(at);
+        let delay_us = r.imp.delay.min_delay() / g.speed * 1e6;
+        if delay_us < bound_us {
+            out.push(format!(
+                "route {} -> {} (host {from} to host {at}): its delay, {delay_us:.0} us of wall time at speed {}, is shorter than the hosts' clock uncertainty ({bound_us:.0} us): the delivered delay is only known to that",
+                r.from, r.to, g.speed
+            ));
         }
     }
     out

@@ -31,7 +31,7 @@ struct Proc {
     name: String,
     binary: String,
     /// The executable that runs it: its binary, or the launcher's own
-    /// (`node --as <binary>`) when no such binary is beside the launcher.
+    /// (`node --as <binary>`, [`node_program`] says when).
     program: String,
     pid: u32,
     stdin: Option<ChildStdin>,
@@ -77,8 +77,6 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         .parent()
         .map(Path::to_path_buf)
         .unwrap_or_default();
-    // (a node whose binary is not beside the launcher runs in the
-    // launcher's own executable, [`node_program`])
     // The hosts' network namespaces exist (`ip netns add`).
     for h in &g.hosts {
         if let Some(ns) = &h.netns {
@@ -652,33 +650,36 @@ fn launches(
         .nodes
         .iter()
         .filter(|n| n.process.is_none())
-        .map(|n| Launch {
-            name: n.name.clone(),
-            env: {
-                let mut env = host_env(g, g.host_of(n));
-                env.extend(direct_env(g, n, &endpoints, &direct, auth.as_ref()));
-                env
-            },
-            netns: host_netns(g, g.host_of(n)),
-            host: away(g, g.host_of(n)),
-            policy: g.exit_policy_of(n),
-            restart: g.restart_limits_of(n),
-            binary: binary_of(&n.kind).into(),
-            path: node_program(bin_dir, &me, binary_of(&n.kind), own_binaries).0,
-            args: {
-                let mut a = node_program(bin_dir, &me, binary_of(&n.kind), own_binaries).1;
-                a.extend([
-                    "--graph".into(),
-                    resolved.into(),
-                    "--node".into(),
-                    n.name.clone().into(),
-                    "--run".into(),
-                    run_id.into(),
-                    "--out".into(),
-                    dir.into(),
-                ]);
-                a
-            },
+        .map(|n| {
+            let program = node_program(bin_dir, &me, binary_of(&n.kind), own_binaries);
+            Launch {
+                name: n.name.clone(),
+                env: {
+                    let mut env = host_env(g, g.host_of(n));
+                    env.extend(direct_env(g, n, &endpoints, &direct, auth.as_ref()));
+                    env
+                },
+                netns: host_netns(g, g.host_of(n)),
+                host: away(g, g.host_of(n)),
+                policy: g.exit_policy_of(n),
+                restart: g.restart_limits_of(n),
+                binary: binary_of(&n.kind).into(),
+                path: program.0,
+                args: {
+                    let mut a = program.1;
+                    a.extend([
+                        "--graph".into(),
+                        resolved.into(),
+                        "--node".into(),
+                        n.name.clone().into(),
+                        "--run".into(),
+                        run_id.into(),
+                        "--out".into(),
+                        dir.into(),
+                    ]);
+                    a
+                },
+            }
         })
         .collect();
     // Composed nodes: one container process per process name, in the

@@ -244,36 +244,33 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
         let Some(r) = reports.get(&n.name) else {
             continue;
         };
-        {
-            let port = e.output_port().unwrap_or_default();
-            // a channel reads each source key once and fans it out
-            let received = e
-                .input_port()
-                .and_then(|p| r.inputs.get(&p))
-                .map(|x| x.received)
-                .unwrap_or(0);
-            let delivered = r.outputs.get(&port).map(|x| x.1).unwrap_or(0);
-            let d = r.delivery_error_us.get(&port).cloned().unwrap_or_default();
-            let reader = readers.get(&route.to).and_then(|v| v.first());
-            let age = reader
-                .map(|(_, rr, p)| rr.inputs[p].age_beyond_due_us)
-                .unwrap_or_default();
-            let late = reader.map(|(_, rr, p)| rr.inputs[p].late).unwrap_or(0);
-            let applied_late = reader.map(|(_, rr, p)| rr.inputs[p].applied_late_max_s);
-            let applied_late_due =
-                reader.and_then(|(_, rr, p)| rr.inputs[p].applied_late_max_due_s);
-            routes.push(json!({
-                "channel": n.name, "from": route.from, "to": route.to, "delay_s": delay_json(&route.imp.delay),
-                "received": received, "delivered": delivered, "in_flight_at_end": received.saturating_sub(delivered),
-                "delivery_error_us": pct(&d),
-                // negative: sent ahead of due by the channel, held by the reader
-                "age_beyond_delay_us": pct(&age),
-                "late": late,
-                // the largest lateness of an applied message (simulation s)
-                "applied_late_max_s": applied_late,
-                "applied_late_max_due_s": applied_late_due,
-            }));
-        }
+        let port = e.output_port().unwrap_or_default();
+        // a channel reads each source key once and fans it out
+        let received = e
+            .input_port()
+            .and_then(|p| r.inputs.get(&p))
+            .map(|x| x.received)
+            .unwrap_or(0);
+        let delivered = r.outputs.get(&port).map(|x| x.1).unwrap_or(0);
+        let d = r.delivery_error_us.get(&port).cloned().unwrap_or_default();
+        let reader = readers.get(&route.to).and_then(|v| v.first());
+        let age = reader
+            .map(|(_, rr, p)| rr.inputs[p].age_beyond_due_us)
+            .unwrap_or_default();
+        let late = reader.map(|(_, rr, p)| rr.inputs[p].late).unwrap_or(0);
+        let applied_late = reader.map(|(_, rr, p)| rr.inputs[p].applied_late_max_s);
+        let applied_late_due = reader.and_then(|(_, rr, p)| rr.inputs[p].applied_late_max_due_s);
+        routes.push(json!({
+            "channel": n.name, "from": route.from, "to": route.to, "delay_s": delay_json(&route.imp.delay),
+            "received": received, "delivered": delivered, "in_flight_at_end": received.saturating_sub(delivered),
+            "delivery_error_us": pct(&d),
+            // negative: sent ahead of due by the channel, held by the reader
+            "age_beyond_delay_us": pct(&age),
+            "late": late,
+            // the largest lateness of an applied message (simulation s)
+            "applied_late_max_s": applied_late,
+            "applied_late_max_due_s": applied_late_due,
+        }));
     }
     // inputs that went stale (nothing new within their deadline)
     let mut stale = Vec::new();
@@ -324,29 +321,27 @@ pub fn channel_routes(
     let mut energy_min: Option<f64> = None;
     for e in g.routes() {
         let (n, i, route) = (e.node, e.index, e.route);
-        {
-            let mut r = logic
-                .get(&n.name)
-                .and_then(|v| v["routes"].get(i))
+        let mut r = logic
+            .get(&n.name)
+            .and_then(|v| v["routes"].get(i))
+            .cloned()
+            .unwrap_or_else(|| json!({}));
+        r["channel"] = json!(n.name);
+        r["route"] = json!(e.output_port());
+        r["delay_model"] = serde_json::to_value(&route.imp.delay).unwrap_or(Value::Null);
+        r["order"] = json!(format!("{:?}", route.imp.order).to_lowercase());
+        if let Some(rep) = nodes.and_then(|m| m.get(&n.name)) {
+            let d = rep
+                .delivery_error_us
+                .get(&e.output_port().unwrap_or_default())
                 .cloned()
-                .unwrap_or_else(|| json!({}));
-            r["channel"] = json!(n.name);
-            r["route"] = json!(e.output_port());
-            r["delay_model"] = serde_json::to_value(&route.imp.delay).unwrap_or(Value::Null);
-            r["order"] = json!(format!("{:?}", route.imp.order).to_lowercase());
-            if let Some(rep) = nodes.and_then(|m| m.get(&n.name)) {
-                let d = rep
-                    .delivery_error_us
-                    .get(&e.output_port().unwrap_or_default())
-                    .cloned()
-                    .unwrap_or_default();
-                r["delivery_error_us"] = pct(&d);
-            }
-            if let Some(m) = r["energy"]["min"].as_f64() {
-                energy_min = Some(energy_min.map_or(m, |e: f64| e.min(m)));
-            }
-            out.push(r);
+                .unwrap_or_default();
+            r["delivery_error_us"] = pct(&d);
         }
+        if let Some(m) = r["energy"]["min"].as_f64() {
+            energy_min = Some(energy_min.map_or(m, |e: f64| e.min(m)));
+        }
+        out.push(r);
     }
     json!({ "routes": out, "energy_min": energy_min })
 }
