@@ -50,6 +50,22 @@ fn the_python_controller_ends_where_the_built_in_one_does_in_sim() {
     }
     // the same figures from the Python controller's monitor
     assert!(py.join("plots/fig3_5_proximal.png").exists());
+    // the event-driven node answered every state delivered to the
+    // controller's side, stamped with its due time, with q_d - q
+    let (h, states) = csv(&py.join("net.route1.csv"));
+    let (he, errs) = csv(&py.join("tracking.error.csv"));
+    assert_eq!(errs.len(), states.len());
+    assert!(errs.len() > 1000, "{}", errs.len());
+    let col = |h: &[String], c: &str| h.iter().position(|x| x == c).unwrap();
+    let pi = std::f64::consts::PI; // the graph's constant q_d
+    for (s, e) in states.iter().zip(&errs) {
+        assert_eq!(e[col(&he, "stamp")], s[col(&h, "due")]);
+        assert_eq!(e[col(&he, "e[0]")], pi - s[col(&h, "q[0]")]);
+        assert_eq!(e[col(&he, "e[1]")], pi - s[col(&h, "q[1]")]);
+        let age = e[col(&he, "age[0]")];
+        assert!((age - 1.0).abs() < 1e-9, "{age}"); // T1
+    }
+    assert!(py.join("plots/tracking_error.png").exists());
     let e = vec_of(&p["metrics"]["compensator_energy_min"]);
     assert!(e.iter().all(|x| *x >= 0.0), "{e:?}");
 }
@@ -78,6 +94,14 @@ fn the_python_controller_runs_as_a_process_of_the_run() {
     assert_eq!(ctl["binary"], "external-node", "{ctl}");
     assert_eq!(ctl["program"], "lagnet", "{ctl}");
     assert_eq!(ctl["exit_status"], "exit code 0", "{ctl}");
+    let tracking = s["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|n| n["name"] == "tracking")
+        .cloned()
+        .unwrap();
+    assert_eq!(tracking["exit_status"], "exit code 0", "{tracking}");
     let (until, rows) = assert_same_as_sim_until_late(
         &dr,
         &ds,
@@ -85,6 +109,7 @@ fn the_python_controller_runs_as_a_process_of_the_run() {
             "plant.state.csv",
             "controller.wave.csv",
             "controller.monitor.csv",
+            "tracking.error.csv",
         ],
     );
     eprintln!("{rows} rows as in sim, until t = {until} s");

@@ -12,23 +12,34 @@
 //! params = { b = 0.3, a_m = [-10.0, -10.0] }
 //! ```
 //!
-//! The node is periodic (`rate`). lagnet's shell (a process of the run,
-//! or `sim`) owns everything a node does on the bus (ports, deadlines,
-//! liveness, statistics, supervision); the program owns the law: at each
-//! tick it gets the messages that arrived since the last one, in the order
-//! lagnet applies them, and answers with what to publish. In `sim` the
-//! same program runs in lockstep with virtual time, so a graph with an
-//! external node stays deterministic.
+//! Two modes, two registry entries on the one word `external` (selected
+//! by `mode`):
+//! - `mode = "rate"` (the default, [`ENTRY`]): a periodic node (`rate`);
+//!   at each tick the program gets the messages that arrived since the
+//!   last one, in the order lagnet applies them, and answers with what to
+//!   publish.
+//! - `mode = "event"` ([`EVENT_ENTRY`]): no loop; the program gets each
+//!   message at its due time, one at a time in due order, and answers
+//!   with what to publish then, stamped with that due time.
+//!
+//! lagnet's shell (a process of the run, or `sim`) owns everything a node
+//! does on the bus (ports, deadlines, liveness, statistics, supervision);
+//! the program owns the law. In `sim` the same program runs in lockstep
+//! with virtual time, so a graph with an external node stays
+//! deterministic.
 //!
 //! This crate spawns processes and reads pipes: it is a shell, not part of
 //! the pure graph layer; the launcher registers it
-//! (`lagnet_launch::main_with`).
+//! (`lagnet_launch::main_with`, [`with_external`]).
 
 use lagnet_graph::config::{ConfigError, Reader};
 use lagnet_graph::graph::{Graph, InputKeys, NodeSpec};
-use lagnet_graph::kind::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl};
+use lagnet_graph::kind::{
+    from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
+};
 use lagnet_graph::msg::{Body, Envelope, FieldDecl, MessageDecl};
 use lagnet_graph::node::{Emit, LoopTiming, NodeLogic};
+use lagnet_graph::Registry;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Map, Value};
 use std::any::Any;
@@ -38,16 +49,48 @@ use std::process::{Child, ChildStdin, ChildStdout, Command, Stdio};
 /// The version of the node protocol (`docs/protocol.md`) this shell speaks.
 pub const PROTOCOL: u32 = 1;
 
+/// `kind = "external"` with a loop (`mode = "rate"`, the default).
 pub static ENTRY: KindEntry = KindEntry {
     name: "external",
     kind: "external",
-    select: None,
+    select: Some(Select {
+        field: "mode",
+        value: "rate",
+        default: true,
+    }),
     binary: "external-node",
     periodic: true,
-    parse,
+    parse: parse_rate,
     from_json: from_json::<ExternalSpec>,
-    doc: "a node whose logic is a program in any language (docs/protocol.md)",
+    doc: "a node whose logic is a program in any language, ticked at its rate (docs/protocol.md)",
 };
+
+/// `kind = "external"`, `mode = "event"`: answers each message at its due
+/// time.
+pub static EVENT_ENTRY: KindEntry = KindEntry {
+    name: "external-event",
+    kind: "external",
+    select: Some(Select {
+        field: "mode",
+        value: "event",
+        default: false,
+    }),
+    binary: "external-node",
+    periodic: false,
+    parse: parse_event,
+    from_json: from_json::<ExternalSpec>,
+    doc: "a node whose logic is a program in any language, asked at every message (docs/protocol.md)",
+};
+
+/// `reg` with both external kinds (those it lacks).
+pub fn with_external(reg: Registry) -> Registry {
+    [&ENTRY, &EVENT_ENTRY]
+        .into_iter()
+        .fold(reg, |r, e| match r.kind(e.name) {
+            Some(_) => r,
+            None => r.with(e),
+        })
+}
 
 /// One output port: its name and the message it carries.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -68,9 +111,29 @@ pub struct ExternalSpec {
     pub outputs: Vec<OutputDecl>,
     /// Handed to the program as they are (`start.params`).
     pub params: Value,
+    /// `mode = "event"`: no loop, a request per message.
+    #[serde(default)]
+    pub event: bool,
 }
 
-fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
+fn parse_rate(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    parse(r, cx, false)
+}
+
+fn parse_event(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
+    if r.opt_f64("rate")?.is_some() {
+        return Err(r.error(
+            "rate",
+            "an event-driven external node (mode = \"event\") has no loop: it answers each message at its due time (leave `rate` out, or use mode = \"rate\")",
+        ));
+    }
+    if r.opt_f64("phase")?.is_some_and(|p| p != 0.0) {
+        return Err(r.error("phase", "an event-driven node has no loop to shift"));
+    }
+    parse(r, cx, true)
+}
+
+fn parse(r: &Reader, _cx: &ParseCtx, event: bool) -> Result<Kind, ConfigError> {
     let command = r
         .opt_strings("command")?
         .ok_or_else(|| r.error("command", "missing (expected [\"program\", \"arg\", ...])"))?;
@@ -141,6 +204,12 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     if outputs.is_empty() {
         return Err(r.error("outputs", "an external node publishes at least one port"));
     }
+    if event && inputs.is_empty() {
+        return Err(r.error(
+            "inputs",
+            "an event-driven external node answers messages: it needs at least one input",
+        ));
+    }
     let params = r.opt_json("params")?.unwrap_or_else(|| json!({}));
     if !params.is_object() {
         return Err(r.error("params", "a table"));
@@ -150,12 +219,17 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
         inputs,
         outputs,
         params,
+        event,
     }))
 }
 
 impl KindSpec for ExternalSpec {
     fn entry(&self) -> &'static KindEntry {
-        &ENTRY
+        if self.event {
+            &EVENT_ENTRY
+        } else {
+            &ENTRY
+        }
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
         self.outputs
@@ -204,7 +278,8 @@ impl KindSpec for ExternalSpec {
 /// The running program and the protocol's state.
 pub struct ExternalLogic {
     node: String,
-    timing: LoopTiming,
+    /// The loop, `None` for an event-driven node.
+    timing: Option<LoopTiming>,
     outputs: Vec<OutputDecl>,
     /// Input index -> port name (`p` or `p[i]`).
     input_names: Vec<String>,
@@ -213,6 +288,10 @@ pub struct ExternalLogic {
     from: BufReader<ChildStdout>,
     /// Messages applied since the last tick, as the protocol writes them.
     pending: Vec<Value>,
+    /// Event-driven: the messages still to answer, by (due, input,
+    /// arrival).
+    queued: std::collections::BTreeMap<(OrdF64, usize, u64), Value>,
+    arrivals: u64,
     /// Inputs that went stale or came back since the last tick.
     stale: Map<String, Value>,
     line: String,
@@ -222,7 +301,7 @@ pub struct ExternalLogic {
 
 impl ExternalLogic {
     fn start(me: &NodeSpec, spec: &ExternalSpec) -> Result<Self, String> {
-        let timing = LoopTiming::of(me);
+        let timing = (!spec.event).then(|| LoopTiming::of(me));
         let mut cmd = Command::new(&spec.command[0]);
         cmd.args(&spec.command[1..])
             .stdin(Stdio::piped())
@@ -256,6 +335,8 @@ impl ExternalLogic {
             to,
             from,
             pending: Vec::new(),
+            queued: std::collections::BTreeMap::new(),
+            arrivals: 0,
             stale: Map::new(),
             line: String::new(),
             fault: None,
@@ -265,8 +346,9 @@ impl ExternalLogic {
             "op": "start",
             "protocol": PROTOCOL,
             "node": me.name,
-            "period": timing.period,
-            "phase": timing.phase,
+            "mode": if spec.event { "event" } else { "rate" },
+            "period": timing.map(|t| t.period),
+            "phase": timing.map(|t| t.phase),
             "params": spec.params,
             "inputs": l.input_names,
             "outputs": spec.outputs.iter().map(|o| json!({
@@ -397,6 +479,22 @@ impl ExternalLogic {
     }
 }
 
+/// A due time as a key of the event queue (due times are finite: the
+/// shell refuses non-finite stamps before a logic sees them).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct OrdF64(f64);
+impl Eq for OrdF64 {}
+impl PartialOrd for OrdF64 {
+    fn partial_cmp(&self, o: &Self) -> Option<std::cmp::Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for OrdF64 {
+    fn cmp(&self, o: &Self) -> std::cmp::Ordering {
+        self.0.total_cmp(&o.0)
+    }
+}
+
 /// A message as the protocol writes it to the program.
 pub fn message_json(input: &str, env: &Envelope) -> Value {
     let mut fields = Map::new();
@@ -416,15 +514,56 @@ pub fn message_json(input: &str, env: &Envelope) -> Value {
 
 impl NodeLogic for ExternalLogic {
     fn timing(&self) -> Option<LoopTiming> {
-        Some(self.timing)
+        self.timing
     }
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
         let name = self
             .input_names
             .get(input)
             .ok_or_else(|| format!("no input {input}"))?;
-        self.pending.push(message_json(name, env));
+        let m = message_json(name, env);
+        if self.timing.is_some() {
+            self.pending.push(m);
+        } else {
+            // answered at its due time, after everything due before it
+            // (from any input); at equal dues in input order, then in the
+            // order of arrival, which `sim` and a process share
+            self.arrivals += 1;
+            self.queued
+                .insert((OrdF64(env.due), input, self.arrivals), m);
+        }
         Ok(())
+    }
+    fn next_due(&self) -> Option<f64> {
+        self.queued.keys().next().map(|(d, _, _)| d.0)
+    }
+    /// Answer every message due by `now`, one request each, in due order;
+    /// what the program publishes in answer to a message due at d is
+    /// stamped d (in `sim` this runs at exactly d).
+    fn on_due(&mut self, now: f64, out: &mut Vec<Emit>) {
+        while let Some(entry) = self.queued.first_entry() {
+            if self.fault.is_some() || entry.key().0 .0 > now {
+                return;
+            }
+            let ((due, _, _), m) = entry.remove_entry();
+            let req = json!({"op": "message", "t": due.0, "message": m});
+            match self.ask(&req).and_then(|r| self.bodies(&r)) {
+                Ok(v) => {
+                    self.ticks += 1;
+                    out.extend(v.into_iter().map(|(port, body)| Emit::Stamped {
+                        port,
+                        body,
+                        stamp: due.0,
+                    }));
+                }
+                Err(e) => self.fail(format!("message due at t = {}: {e}", due.0)),
+            }
+        }
+    }
+    /// Nothing ahead of due: a message from another input, due earlier,
+    /// may still be on its way, and the program must see them in order.
+    fn max_lead(&self) -> f64 {
+        0.0
     }
     fn on_stale(&mut self, input: usize, stale: bool) {
         if let Some(name) = self.input_names.get(input) {
@@ -473,7 +612,15 @@ impl NodeLogic for ExternalLogic {
         let _ = self.child.wait();
     }
     fn report(&self) -> Value {
-        json!({ "ticks_answered": self.ticks, "fault": self.fault })
+        let answered = if self.timing.is_some() {
+            "ticks_answered"
+        } else {
+            "messages_answered"
+        };
+        let mut m = Map::new();
+        m.insert(answered.into(), json!(self.ticks));
+        m.insert("fault".into(), json!(self.fault));
+        Value::Object(m)
     }
 }
 
@@ -493,13 +640,18 @@ mod tests {
     use lagnet_graph::Registry;
 
     fn reg() -> Registry {
-        lagnet::kinds::builtin().with(&ENTRY)
+        with_external(lagnet::kinds::builtin())
     }
 
     /// A reference source and an external node that answers with a shell
     /// script (no Python needed), written to a file (a graph's strings
     /// take `{...}` as expressions).
     fn graph(script: &str, outputs: &str) -> Result<Graph, String> {
+        graph_with(script, outputs, "rate = 100.0\nphase = 0.5")
+    }
+
+    /// [`graph`] with the external node's loop lines (`rate`, `mode`, ...).
+    fn graph_with(script: &str, outputs: &str, lines: &str) -> Result<Graph, String> {
         use std::sync::atomic::{AtomicUsize, Ordering};
         static N: AtomicUsize = AtomicUsize::new(0);
         let file = std::env::temp_dir().join(format!(
@@ -525,8 +677,7 @@ q_d = [1.0, 2.0]
 [nodes.ext]
 kind = "external"
 command = ["sh", "{script}"]
-rate = 100.0
-phase = 0.5
+{lines}
 inputs = {{ r = "master/reference" }}
 outputs = {outputs}
 params = {{ gain = 2.0, name = "x", list = [1, 2] }}
@@ -604,6 +755,60 @@ params = {{ gain = 2.0, name = "x", list = [1, 2] }}
             sim.run(g.duration, &mut Sink::default());
             let f = sim.fault.expect("a fault");
             assert!(f.contains(why), "{f}");
+        }
+    }
+
+    /// Answers every `message` request with a torque whose tau is its `t`.
+    const ECHO_T: &str = r#"while read l; do case "$l" in *start*) echo "{\"op\":\"ready\"}";; *\"op\":\"message\"*) t=${l#*\"t\":}; t=${t%%,*}; echo "{\"op\":\"emit\",\"outputs\":{\"y\":{\"tau\":[$t]}}}";; *) exit 0;; esac; done"#;
+
+    #[test]
+    fn an_event_driven_program_answers_each_message_at_its_due_time() {
+        let g = graph_with(ECHO_T, r#"{ y = "torque" }"#, r#"mode = "event""#).unwrap();
+        let n = g.node("ext").unwrap();
+        assert_eq!(n.kind.spec().entry().name, "external-event");
+        assert!(!n.kind.spec().entry().periodic);
+        let mut sim = Simulator::new(&g).unwrap();
+        let mut sink = Sink::default();
+        sim.run(g.duration, &mut sink);
+        assert!(sim.fault.is_none(), "{:?}", sim.fault);
+        let from = |who: &str| -> Vec<Envelope> {
+            sink.0
+                .iter()
+                .filter(|(n, _)| n == who)
+                .map(|(_, e)| e.clone())
+                .collect()
+        };
+        let (refs, ext) = (from("master"), from("ext"));
+        // one answer per reference (ticks at 0, 10, ..., 40 ms), stamped
+        // with the reference's due time, which the program was told as `t`
+        assert_eq!(refs.len(), 5);
+        assert_eq!(ext.len(), refs.len());
+        for (r, e) in refs.iter().zip(&ext) {
+            assert_eq!(e.stamp, r.due);
+            assert_eq!(e.body, Body::Torque { tau: vec![r.due] });
+        }
+        // a program that breaks the protocol in event mode stops sim too
+        let g = graph_with(
+            r#"while read l; do case "$l" in *start*) echo "{\"op\":\"ready\"}";; *) echo nonsense;; esac; done"#,
+            r#"{ y = "torque" }"#,
+            r#"mode = "event""#,
+        )
+        .unwrap();
+        let mut sim = Simulator::new(&g).unwrap();
+        sim.run(g.duration, &mut Sink::default());
+        let f = sim.fault.expect("a fault");
+        assert!(f.contains("not JSON") && f.contains("message due at"), "{f}");
+    }
+
+    #[test]
+    fn the_mode_is_checked_with_its_field() {
+        for (lines, why) in [
+            ("mode = \"event\"\nrate = 10.0", "has no loop"),
+            ("mode = \"events\"", "unknown external mode \"events\""),
+            ("mode = \"rate\"", "rate`: missing"),
+        ] {
+            let e = graph_with(ECHO_T, r#"{ y = "torque" }"#, lines).unwrap_err();
+            assert!(e.contains(why) && e.starts_with("t.toml:"), "{lines}: {e}");
         }
     }
 

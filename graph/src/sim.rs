@@ -302,6 +302,13 @@ impl Simulator {
                     Some(d) if d <= ev.t => self.nodes[i].logic.on_due(ev.t, &mut out),
                     _ => continue, // stale wake-up
                 }
+                if let Some(f) = self.nodes[i].logic.fault() {
+                    self.fault = Some(format!(
+                        "node {} failed at t = {:.4} s: {f}",
+                        self.nodes[i].name, ev.t
+                    ));
+                    break;
+                }
                 if let Some(d) = self.nodes[i].logic.next_due() {
                     self.push(d, 1, i);
                 }
@@ -372,6 +379,11 @@ impl Simulator {
             match e {
                 Emit::Body { port, body } => {
                     let env = Envelope::from(n.seq[port], n.sender.clone(), now, body);
+                    n.seq[port] += 1;
+                    (port, env)
+                }
+                Emit::Stamped { port, body, stamp } => {
+                    let env = Envelope::from(n.seq[port], n.sender.clone(), stamp, body);
                     n.seq[port] += 1;
                     (port, env)
                 }

@@ -41,7 +41,7 @@ static REGISTRY: OnceLock<Registry> = OnceLock::new();
 /// The registry [`main_with`] was given (lagnet's built-in kinds and
 /// `external` when a test or bench calls into the launcher without it).
 pub fn registry() -> &'static Registry {
-    REGISTRY.get_or_init(|| lagnet::kinds::builtin().with(&lagnet_external::ENTRY))
+    REGISTRY.get_or_init(|| lagnet_external::with_external(lagnet::kinds::builtin()))
 }
 
 /// Are all of `g`'s nodes of lagnet's own kinds? Only then may the
@@ -368,10 +368,7 @@ fn report(dir: &std::path::Path) -> Result<u8, String> {
 /// once, from `main`.
 pub fn main_with(reg: Registry) -> ExitCode {
     // every launcher runs external nodes (programs in any language)
-    let reg = match reg.kind(lagnet_external::ENTRY.name) {
-        Some(_) => reg,
-        None => reg.with(&lagnet_external::ENTRY),
-    };
+    let reg = lagnet_external::with_external(reg);
     if REGISTRY.set(reg).is_err() {
         eprintln!("lagnet: main_with was called twice; the first registry stays");
     }

@@ -32,6 +32,18 @@ tick, in the order lagnet applies them) and reads one line back (what to
 publish). The protocol is in ``docs/protocol.md``; this module is one
 implementation of it. Write logs to standard error: standard output is
 the protocol's.
+
+An event-driven node (``mode = "event"`` in the graph, no ``rate``) has no
+ticks: lagnet hands it every message at its due time, in due order, and
+what ``on_message`` returns is published then, stamped with that time::
+
+    class Error(ln.Node):
+        def on_message(self, t, msg):
+            super().on_message(t, msg)           # keep it in self.inputs
+            r, s = self.inputs.get("reference"), self.inputs.get("state")
+            if msg.input != "state" or r is None:
+                return {}
+            return {"error": {"e": r["q_d"] - s["q"]}}
 """
 
 import json
@@ -73,14 +85,16 @@ class Message:
 
 
 class Start:
-    """What lagnet says when it starts the node: its name, loop period and
-    phase (simulated s), the ``params`` table of the graph, its input ports
-    and its output ports with the message each carries."""
+    """What lagnet says when it starts the node: its name, its ``mode``
+    (``"rate"`` or ``"event"``), loop period and phase (simulated s;
+    ``None`` for an event-driven node), the ``params`` table of the graph,
+    its input ports and its output ports with the message each carries."""
 
     def __init__(self, d):
         self.node = d["node"]
-        self.period = d["period"]
-        self.phase = d["phase"]
+        self.mode = d.get("mode", "rate")
+        self.period = d.get("period")
+        self.phase = d.get("phase")
         self.params = d.get("params", {})
         self.inputs = d.get("inputs", [])
         self.outputs = {o["port"]: o for o in d.get("outputs", [])}
@@ -102,8 +116,11 @@ class Node:
         """The node starts: read ``start.params``."""
 
     def on_message(self, t, msg):
-        """A message arrived (called in lagnet's order before the tick at
-        ``t``). Default: keep it as the port's newest."""
+        """A message arrived: in a periodic node, called in lagnet's order
+        before the tick at ``t`` (what it returns is ignored); in an
+        event-driven node, at its due time ``t``, and what it returns
+        (``{port: {field: numbers}}``, as ``on_tick``) is published at
+        ``t``. Default: keep it as the port's newest, publish nothing."""
         self.inputs[msg.input] = msg
 
     def on_stale(self, port, stale):
@@ -162,6 +179,9 @@ def serve(node, lines, write):
                 node.on_message(t, Message(m))
             live = {p: m for p, m in node.inputs.items() if p not in node.stale}
             out = node.on_tick(t, live)
+            write(json.dumps({"op": "emit", "outputs": _outputs(out)}))
+        elif op == "message":
+            out = node.on_message(req["t"], Message(req["message"]))
             write(json.dumps({"op": "emit", "outputs": _outputs(out)}))
         elif op == "stop":
             node.on_stop()

@@ -74,6 +74,39 @@ class Protocol(unittest.TestCase):
                            "phase": 0.0, "params": {"k": 1.0}}])
 
 
+class Relay(ln.Node):
+    """Event-driven: answers each message on `u` with twice its q."""
+
+    def on_message(self, t, msg):
+        super().on_message(t, msg)
+        return {"y": {"tau": 2.0 * msg["q"], "t": t}}
+
+
+class EventMode(unittest.TestCase):
+    def test_each_message_is_answered_at_its_due_time(self):
+        r = Relay()
+        replies = talk(r, [
+            {"op": "start", "protocol": 1, "node": "relay", "mode": "event",
+             "period": None, "phase": None, "params": {}, "inputs": ["u"],
+             "outputs": [{"port": "y", "kind": "torque", "fields": []}]},
+            {"op": "message", "t": 0.5, "message": state(0, [1.0, -0.5])},
+            {"op": "message", "t": 0.6, "message": state(1, [3.0, 0.25])},
+            {"op": "stop"},
+        ])
+        self.assertEqual(replies[0], {"op": "ready"})
+        self.assertEqual(replies[1]["outputs"]["y"], {"tau": [2.0, -1.0], "t": 0.5})
+        self.assertEqual(replies[2]["outputs"]["y"], {"tau": [6.0, 0.5], "t": 0.6})
+        # the messages are kept as the ports' newest, as in a periodic node
+        self.assertEqual(r.inputs["u"].seq, 1)
+
+    def test_the_default_on_message_publishes_nothing(self):
+        replies = talk(ln.Node(), [
+            {"op": "start", "protocol": 1, "node": "n", "mode": "event", "params": {}},
+            {"op": "message", "t": 0.5, "message": state(0, [1.0])},
+        ])
+        self.assertEqual(replies[1], {"op": "emit", "outputs": {}})
+
+
 class MrrcLaw(unittest.TestCase):
     """The Python controller's pieces against the dissertation's equations."""
 

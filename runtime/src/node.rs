@@ -937,7 +937,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
             // An event-driven node (a channel) first serves what is due: a
             // message arriving now cannot be due before now, and draining a
             // burst of arrivals first would make every delivery late.
-            serve_due(logic, cx.horizon(), &mut out, ports, cx);
+            serve_due(logic, cx.horizon(), &mut out, ports, cx)?;
             let deliver = |t: f64, i: usize, m: Msg<'_>| match m {
                 Msg::Env(env) => logic.on_message(t, i, env),
                 Msg::Bytes(h, bytes) => logic.on_bytes(t, i, h, bytes),
@@ -1018,7 +1018,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
                 }
             }
         }
-        serve_due(logic, cx.horizon(), &mut out, ports, cx);
+        serve_due(logic, cx.horizon(), &mut out, ports, cx)?;
         status.maybe_publish(cx, ins, &seen.late, ports);
     };
     cx.report.period_error_us = Percentiles::of(&period_err);
@@ -1142,11 +1142,14 @@ fn serve_due<P: Publisher>(
     out: &mut Vec<Emit>,
     ports: &mut [Port<P>],
     cx: &mut LoopCtx,
-) {
+) -> Result<(), String> {
     let due_now = horizon.min(cx.end - 1e-9);
     if logic.next_due().is_some_and(|d| d <= due_now) {
         out.clear();
         logic.on_due(due_now, out);
+        if let Some(f) = logic.fault() {
+            return Err(format!("the node's logic failed at t = {due_now:.4} s: {f}"));
+        }
         let now = horizon - cx.lead - cx.window;
         publish(out, ports, now, cx);
         let mut recs = logic.take_records();
@@ -1166,6 +1169,7 @@ fn serve_due<P: Publisher>(
         }
         cx.report.last_t = now;
     }
+    Ok(())
 }
 
 /// How long a node keeps reading after the end of the run (wall time).
@@ -1270,6 +1274,14 @@ fn publish<P: Publisher>(out: &mut Vec<Emit>, ports: &mut [Port<P>], now: f64, c
                 p.seq += 1;
                 env.encode_into(buf);
                 (port, now, None)
+            }
+            Emit::Stamped { port, body, stamp } => {
+                let p = &mut ports[port];
+                let mut env = Envelope::new(p.seq, &report.node, stamp, body);
+                env.run = cx.run_tag;
+                p.seq += 1;
+                env.encode_into(buf);
+                (port, stamp, None)
             }
             Emit::Forward { port, env } => {
                 delivered(port, env.due);

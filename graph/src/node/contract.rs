@@ -14,6 +14,16 @@ pub use crate::net::packet::PacketRecord;
 pub enum Emit {
     /// A new sample; the shell wraps it in an envelope stamped with `now`.
     Body { port: usize, body: Body },
+    /// A new sample stamped `stamp` rather than with the time the shell
+    /// happens to publish it: an event-driven node's answer to a message
+    /// due at `stamp`. `sim` calls [`NodeLogic::on_due`] at exactly that
+    /// time, a process a little after it (it wakes late); stamped alike,
+    /// the two publish the same messages.
+    Stamped {
+        port: usize,
+        body: Body,
+        stamp: f64,
+    },
     /// A forwarded envelope (channels), published unchanged but for `due`.
     Forward { port: usize, env: Envelope },
     /// A forwarded envelope still in the bytes it arrived in, `due` and
