@@ -118,6 +118,82 @@ fn the_python_controller_runs_as_a_process_of_the_run() {
 }
 
 #[test]
+fn a_python_node_on_the_bus_opens_its_own_ports_and_runs_as_its_sim() {
+    if python().is_none() {
+        return;
+    }
+    let _l = graph_lock();
+    let (dr, ds) = (scratch("py-bus"), scratch("py-bus-sim"));
+    let g = graph("mrrc_manipulator_python.toml");
+    let args = [
+        "--duration",
+        "10",
+        "--speed",
+        "2",
+        "--force",
+        "--set",
+        "controller.transport=\"bus\"",
+        // the event-driven node reads q_d from the controller's monitor:
+        // the bus controller then rings its doorbell
+        "--set",
+        "tracking.inputs.reference=\"controller/monitor\"",
+    ];
+    let out = run(&[&["sim", &g, "--out", ds.to_str().unwrap()][..], &args[..]].concat());
+    assert!(out.status.success());
+    let s = run_ok_unless_stalled(&g, &dr, &args, 10);
+    // the program was handed its plan and wrote the node's report itself
+    let plan: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dr.join("controller.plan.json")).unwrap())
+            .unwrap();
+    assert_eq!(plan["op"], "bus");
+    assert_eq!(plan["inputs"][1]["key"], "plant/state/rx");
+    // the monitor goes to an event-driven reader: its doorbell, input 0
+    // (the channel, which polls its inputs, has none)
+    let port = |p: &str| {
+        plan["outputs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|o| o["port"] == p)
+            .cloned()
+            .unwrap()
+    };
+    assert_eq!(port("monitor")["doorbells"][0]["event_id"], 0, "{plan}");
+    assert_eq!(port("wave")["doorbells"], serde_json::json!([]), "{plan}");
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dr.join("controller.stats.json")).unwrap())
+            .unwrap();
+    assert_eq!(stats["logic"]["transport"], "bus", "{stats}");
+    assert_eq!(stats["ticks"], 2000, "{stats}");
+    let ctl = s["nodes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|n| n["name"] == "controller")
+        .cloned()
+        .unwrap();
+    assert_eq!(ctl["exit_status"], "exit code 0", "{ctl}");
+    // what it published reached the plant through the channel, and the
+    // plant's state reached it: the same numbers as sim, row for row
+    let (until, rows) = assert_same_as_sim_until_late(
+        &dr,
+        &ds,
+        &[
+            "plant.state.csv",
+            "controller.wave.csv",
+            "controller.monitor.csv",
+            "tracking.error.csv",
+        ],
+    );
+    eprintln!("{rows} rows as in sim, until t = {until} s");
+    assert!(rows > 0);
+    // its messages are in the recording, and its shared memory is gone
+    let rec = &s["recording"]["topics"]["controller/wave"];
+    assert_eq!(rec["recorded"], 2000, "{}", s["recording"]);
+    assert_clean(s["run_id"].as_str().unwrap());
+}
+
+#[test]
 fn a_python_node_that_breaks_the_protocol_stops_the_graph_and_says_why() {
     if python().is_none() {
         return;

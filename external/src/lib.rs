@@ -79,7 +79,8 @@ pub static EVENT_ENTRY: KindEntry = KindEntry {
     periodic: false,
     parse: parse_event,
     from_json: from_json::<ExternalSpec>,
-    doc: "a node whose logic is a program in any language, asked at every message (docs/protocol.md)",
+    doc:
+        "a node whose logic is a program in any language, asked at every message (docs/protocol.md)",
 };
 
 /// `reg` with both external kinds (those it lacks).
@@ -114,6 +115,12 @@ pub struct ExternalSpec {
     /// `mode = "event"`: no loop, a request per message.
     #[serde(default)]
     pub event: bool,
+    /// `transport = "bus"`: in `run` the program is the node's process and
+    /// opens its ports itself (docs/protocol.md, "On the bus"); `sim`
+    /// still drives it over the pipe. Default `"pipe"`: lagnet's shell is
+    /// the process and speaks to the program over its standard streams.
+    #[serde(default)]
+    pub bus: bool,
 }
 
 fn parse_rate(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
@@ -210,6 +217,22 @@ fn parse(r: &Reader, _cx: &ParseCtx, event: bool) -> Result<Kind, ConfigError> {
             "an event-driven external node answers messages: it needs at least one input",
         ));
     }
+    let bus = match r.opt_str("transport")?.as_deref() {
+        None | Some("pipe") => false,
+        Some("bus") if event => {
+            return Err(r.error(
+                "transport",
+                "\"bus\" is for nodes with a loop (mode = \"rate\"); an event-driven node speaks over the pipe",
+            ))
+        }
+        Some("bus") => true,
+        Some(other) => {
+            return Err(r.error(
+                "transport",
+                format!("\"{other}\": expected \"pipe\" (lagnet's shell is the process, the default) or \"bus\" (the program opens its own ports)"),
+            ))
+        }
+    };
     let params = r.opt_json("params")?.unwrap_or_else(|| json!({}));
     if !params.is_object() {
         return Err(r.error("params", "a table"));
@@ -220,6 +243,7 @@ fn parse(r: &Reader, _cx: &ParseCtx, event: bool) -> Result<Kind, ConfigError> {
         outputs,
         params,
         event,
+        bus,
     }))
 }
 
@@ -257,7 +281,16 @@ impl KindSpec for ExternalSpec {
             .map(|o| o.port.clone())
             .collect()
     }
+    fn bus_program(&self) -> Option<&[String]> {
+        self.bus.then_some(self.command.as_slice())
+    }
     fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
+        if self.bus && me.process.is_some() {
+            return Err(cx.table.error(
+                "process",
+                "a node with transport = \"bus\" is its program's own process; it cannot share one",
+            ));
+        }
         for (p, keys) in &me.inputs {
             if let InputKeys::Many(ks) = keys {
                 if ks.is_empty() {
@@ -797,7 +830,10 @@ params = {{ gain = 2.0, name = "x", list = [1, 2] }}
         let mut sim = Simulator::new(&g).unwrap();
         sim.run(g.duration, &mut Sink::default());
         let f = sim.fault.expect("a fault");
-        assert!(f.contains("not JSON") && f.contains("message due at"), "{f}");
+        assert!(
+            f.contains("not JSON") && f.contains("message due at"),
+            "{f}"
+        );
     }
 
     #[test]
@@ -806,10 +842,39 @@ params = {{ gain = 2.0, name = "x", list = [1, 2] }}
             ("mode = \"event\"\nrate = 10.0", "has no loop"),
             ("mode = \"events\"", "unknown external mode \"events\""),
             ("mode = \"rate\"", "rate`: missing"),
+            ("rate = 10.0\ntransport = \"tcp\"", "expected \"pipe\""),
+            (
+                "mode = \"event\"\ntransport = \"bus\"",
+                "for nodes with a loop",
+            ),
+            (
+                "rate = 10.0\ntransport = \"bus\"\nprocess = \"shared\"",
+                "cannot share one",
+            ),
         ] {
             let e = graph_with(ECHO_T, r#"{ y = "torque" }"#, lines).unwrap_err();
             assert!(e.contains(why) && e.starts_with("t.toml:"), "{lines}: {e}");
         }
+    }
+
+    #[test]
+    fn a_bus_node_names_its_program_and_sim_still_drives_it_over_the_pipe() {
+        let g = graph_with(
+            ANSWER,
+            r#"{ y = "torque" }"#,
+            "rate = 100.0\ntransport = \"bus\"",
+        )
+        .unwrap();
+        let spec = g.node("ext").unwrap().kind.spec();
+        assert_eq!(spec.bus_program().unwrap()[0], "sh");
+        let mut sim = Simulator::new(&g).unwrap();
+        let mut sink = Sink::default();
+        sim.run(g.duration, &mut sink);
+        assert!(sim.fault.is_none(), "{:?}", sim.fault);
+        assert_eq!(sink.0.iter().filter(|(n, _)| n == "ext").count(), 5);
+        // the default is the pipe: no program of its own in `run`
+        let g = graph(ANSWER, r#"{ y = "torque" }"#).unwrap();
+        assert!(g.node("ext").unwrap().kind.spec().bus_program().is_none());
     }
 
     #[test]

@@ -1054,6 +1054,83 @@ fn cfg() -> impl bincode::config::Config {
     bincode::config::standard().with_limit::<MAX_MESSAGE_BYTES>()
 }
 
+/// Every body of lagnet's own, by the name [`Body::kind`] gives it (not
+/// the open [`Body::Fields`]).
+pub const BODY_KINDS: [&str; 17] = [
+    "state",
+    "wave",
+    "torque",
+    "reference",
+    "mrrc_monitor",
+    "formation_monitor",
+    "formation_errors",
+    "channel_energy",
+    "teleop_wave",
+    "teleop_monitor",
+    "avoidance_monitor",
+    "distances",
+    "coordination",
+    "smms_master",
+    "smms_slave",
+    "smms_errors",
+    "node_status",
+];
+
+/// How one body travels, for a program that encodes and decodes
+/// envelopes itself (`docs/protocol.md`, "Envelope bytes"): the tag of its
+/// variant in the encoding, and its fields in order, each one number
+/// (`scalar`) or a list of numbers.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WireBody {
+    pub kind: String,
+    pub variant: u32,
+    pub fields: Vec<WireField>,
+}
+
+/// One field of a [`WireBody`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WireField {
+    pub name: String,
+    pub scalar: bool,
+}
+
+/// The variant tag `body` is encoded with (bincode's enum tag, a varint).
+pub fn variant_tag(body: &Body) -> u32 {
+    let bytes = bincode::serde::encode_to_vec(body, cfg()).expect("a body encodes");
+    let (tag, _): (u32, usize) =
+        bincode::decode_from_slice(&bytes, bincode::config::standard()).expect("a varint first");
+    tag
+}
+
+/// The wire form of every body of [`BODY_KINDS`], and the variant tag of
+/// the open message [`Body::Fields`] (its fields travel by name).
+pub fn wire_bodies() -> (Vec<WireBody>, u32) {
+    let bodies = BODY_KINDS
+        .iter()
+        .map(|kind| {
+            let proto = Body::prototype(kind).expect("every listed kind has a prototype");
+            WireBody {
+                kind: kind.to_string(),
+                variant: variant_tag(&proto),
+                // a prototype's lists are empty, its numbers one each
+                fields: proto
+                    .fields()
+                    .iter()
+                    .map(|(n, v)| WireField {
+                        name: n.to_string(),
+                        scalar: v.len() == 1,
+                    })
+                    .collect(),
+            }
+        })
+        .collect();
+    let open = Body::Fields {
+        kind: "x".into(),
+        fields: Vec::new(),
+    };
+    (bodies, variant_tag(&open))
+}
+
 impl Envelope {
     pub fn new(seq: u64, sender: &str, stamp: f64, body: Body) -> Self {
         Self::from(seq, sender.into(), stamp, body)
@@ -1267,25 +1344,7 @@ mod tests {
 
     #[test]
     fn every_body_is_made_from_its_named_fields_and_gives_them_back() {
-        let kinds = [
-            "state",
-            "wave",
-            "torque",
-            "reference",
-            "mrrc_monitor",
-            "formation_monitor",
-            "formation_errors",
-            "channel_energy",
-            "teleop_wave",
-            "teleop_monitor",
-            "avoidance_monitor",
-            "distances",
-            "coordination",
-            "smms_master",
-            "smms_slave",
-            "smms_errors",
-            "node_status",
-        ];
+        let kinds = BODY_KINDS;
         for kind in kinds {
             let proto = Body::prototype(kind).unwrap();
             assert_eq!(proto.kind(), kind);

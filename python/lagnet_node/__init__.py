@@ -33,6 +33,10 @@ publish). The protocol is in ``docs/protocol.md``; this module is one
 implementation of it. Write logs to standard error: standard output is
 the protocol's.
 
+With ``transport = "bus"`` in the graph, ``lagnet run`` makes the program
+the node's own process on the run's iceoryx2 bus (``lagnet_node.bus``,
+needs ``pip install ./python[bus]``); the class stays the same.
+
 An event-driven node (``mode = "event"`` in the graph, no ``rate``) has no
 ticks: lagnet hands it every message at its due time, in due order, and
 what ``on_message`` returns is published then, stamped with that time::
@@ -47,6 +51,7 @@ what ``on_message`` returns is published then, stamped with that time::
 """
 
 import json
+import os
 import sys
 
 import numpy as np
@@ -191,9 +196,21 @@ def serve(node, lines, write):
 
 
 def run(node_class, *args, **kwargs):
-    """Run ``node_class(*args, **kwargs)`` on this process's standard
-    input and output (the program lagnet starts)."""
+    """Run ``node_class(*args, **kwargs)`` as the program lagnet starts:
+    over this process's standard input and output, or, when lagnet hands
+    it a plan (``transport = "bus"`` in ``lagnet run``), as its own process
+    on the run's iceoryx2 bus (``lagnet_node.bus``)."""
     node = node_class(*args, **kwargs)
+    if not hasattr(node, "inputs"):
+        node.inputs = {}
+    if not hasattr(node, "stale"):
+        node.stale = set()
+    plan = os.environ.get("LAGNET_NODE_PLAN")
+    if plan:
+        from .bus import serve_on_bus
+
+        serve_on_bus(node, plan)
+        return
     out = sys.stdout
 
     def write(s):

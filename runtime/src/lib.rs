@@ -8,10 +8,14 @@
 //! 3. loop at absolute deadlines `epoch + t/speed` until the duration ends,
 //!    a signal arrives, the launcher's pipe closes or the parent dies;
 //! 4. flush the CSVs, write `<node>.stats.json`, drop the ports, exit 0.
+//!
+//! A node whose program does all of that itself ([`own_process`]) gets
+//! its plan instead, and the shell becomes that program.
 
 mod clock;
 mod container;
 mod node;
+pub mod own_process;
 mod recorder;
 mod signals;
 mod terminal;

@@ -212,6 +212,20 @@ pub fn node_main_with(reg: &Registry, binary: &str, args: NodeArgs) -> ! {
     install_signal_handlers();
     lagnet_transport::capacity::raise_fd_limit();
     init_logging();
+    // a node whose program is its process: hand it the plan and become it
+    if let Ok(graph) = load_graph(reg, &args) {
+        if let Some(spec) = graph.node(&args.node) {
+            if let Some(cmd) = spec.kind.spec().bus_program() {
+                let why = match crate::own_process::plan(&graph, spec, &args) {
+                    Ok(plan) => crate::own_process::exec(cmd, &plan, &args.out, &args.node),
+                    Err(e) => e,
+                };
+                tracing::error!("{why}");
+                eprintln!("{binary} {}: {why}", args.node);
+                std::process::exit(2)
+            }
+        }
+    }
     match run_node(reg, binary, &args) {
         Ok(r) => {
             tracing::info!(exit = %r.exit, ticks = r.ticks, "node {} done", r.node);
@@ -1148,7 +1162,9 @@ fn serve_due<P: Publisher>(
         out.clear();
         logic.on_due(due_now, out);
         if let Some(f) = logic.fault() {
-            return Err(format!("the node's logic failed at t = {due_now:.4} s: {f}"));
+            return Err(format!(
+                "the node's logic failed at t = {due_now:.4} s: {f}"
+            ));
         }
         let now = horizon - cx.lead - cx.window;
         publish(out, ports, now, cx);

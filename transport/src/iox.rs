@@ -116,7 +116,7 @@ pub struct Bus {
 
 /// Name of a node's doorbell event service. Keys are `<node>/<port>`; a
 /// leading `_` is not a node name the graph accepts, so none collides.
-fn doorbell_key(run: &str, node: &str) -> String {
+pub fn doorbell_key(run: &str, node: &str) -> String {
     full_key(run, &format!("_doorbell/{node}"))
 }
 

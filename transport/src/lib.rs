@@ -25,8 +25,8 @@ mod timer;
 pub use claim::{claim_run, run_claim_path, run_is_claimed, ClaimError, FileLock};
 pub use crossing::{Crossing, CrossingPub, CrossingSub, WakeFd};
 pub use iox::{
-    domain, run_config, run_prefix, run_root, Bus, IoxReactor, Pub, Sub, DOMAIN_ENV, ROOT,
-    SUBSCRIBER_BUFFER,
+    domain, doorbell_key, run_config, run_prefix, run_root, Bus, IoxReactor, Pub, Sub, DOMAIN_ENV,
+    ROOT, SUBSCRIBER_BUFFER,
 };
 pub use timer::{clock_offset_ns, monotonic_ns, DeadlineTimer, CLOCK_OFFSET_ENV};
 

@@ -339,6 +339,15 @@ pub trait KindSpec: AsJson + Debug + Send + Sync + 'static {
     fn model_name(&self) -> Option<&str> {
         None
     }
+    /// In `lagnet run`, the program that is this node's process itself:
+    /// it opens the node's ports on the bus and does all of the node's
+    /// work (`docs/protocol.md`, "On the bus"); the node shell hands it the
+    /// node's plan and replaces itself with it. `sim` still builds the
+    /// logic ([`KindSpec::build`]). Default: none (the shell runs the
+    /// logic).
+    fn bus_program(&self) -> Option<&[String]> {
+        None
+    }
     /// Lines about this node for `lagnet check --expand`, besides its
     /// ports and routes (which the graph prints). Default: none.
     fn describe(&self) -> Vec<String> {

@@ -19,11 +19,7 @@ pub enum Emit {
     /// due at `stamp`. `sim` calls [`NodeLogic::on_due`] at exactly that
     /// time, a process a little after it (it wakes late); stamped alike,
     /// the two publish the same messages.
-    Stamped {
-        port: usize,
-        body: Body,
-        stamp: f64,
-    },
+    Stamped { port: usize, body: Body, stamp: f64 },
     /// A forwarded envelope (channels), published unchanged but for `due`.
     Forward { port: usize, env: Envelope },
     /// A forwarded envelope still in the bytes it arrived in, `due` and
