@@ -216,7 +216,15 @@ pub fn node_main_with(reg: &Registry, binary: &str, args: NodeArgs) -> ! {
     if let Ok(graph) = load_graph(reg, &args) {
         if let Some(spec) = graph.node(&args.node) {
             if let Some(cmd) = spec.kind.spec().bus_program() {
-                let why = match crate::own_process::plan(&graph, spec, &args) {
+                let plan = crate::own_process::plan(
+                    &graph,
+                    spec,
+                    &args.run,
+                    &args.out,
+                    args.attempt,
+                    args.epoch_ns,
+                );
+                let why = match plan {
                     Ok(plan) => crate::own_process::exec(cmd, &plan, &args.out, &args.node),
                     Err(e) => e,
                 };
@@ -1061,13 +1069,7 @@ fn node_loop<S: Subscriber, P: Publisher>(
     Ok(exit)
 }
 
-/// How long (wall ns past its deadline) a tick waits for a sample its
-/// direct periodic source published for it: the source ticked before this
-/// tick (in `sim` its sample is applied), but its process ran later than
-/// this one, as at start-up when its first publication touches fresh
-/// shared memory. Beyond it the tick runs without (the sample then counts
-/// as late).
-pub const DIRECT_WAIT_NS: u64 = 1_000_000;
+pub use lagnet_graph::node::DIRECT_WAIT_NS;
 
 /// What a periodic node tracks of its inputs as it drains them.
 struct Seen {

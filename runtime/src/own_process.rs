@@ -10,10 +10,9 @@
 //!
 //! [`KindSpec::bus_program`]: lagnet_graph::kind::KindSpec::bus_program
 
-use crate::node::{NodeArgs, DIRECT_WAIT_NS};
 use lagnet_graph::graph::{Graph, NodeSpec};
 use lagnet_graph::msg::{self, MAGIC, MAX_MESSAGE_BYTES, SCHEMA_VERSION};
-use lagnet_graph::node::{direct_sources, LoopTiming, DELIVERY_LEAD_NS};
+use lagnet_graph::node::{direct_sources, LoopTiming, DELIVERY_LEAD_NS, DIRECT_WAIT_NS};
 use lagnet_transport::{
     doorbell_key, full_key, run_prefix, run_root, Doorbell, Limits, SUBSCRIBER_BUFFER,
 };
@@ -23,14 +22,23 @@ use std::path::Path;
 /// The environment variable the plan's path is handed over in.
 pub const PLAN_ENV: &str = "LAGNET_NODE_PLAN";
 
-/// Everything node `spec` of `graph` needs to be a process of run `a.run`
-/// on its own (see the module docs; every field is in docs/protocol.md).
-pub fn plan(graph: &Graph, spec: &NodeSpec, a: &NodeArgs) -> Result<Value, String> {
+/// Everything node `spec` of `graph` needs to be a process of run `run` on
+/// its own, its files in `out`, after `attempt` restarts, started at
+/// `epoch_ns` if the launcher gave one (see the module docs; every field
+/// is in docs/protocol.md).
+pub fn plan(
+    graph: &Graph,
+    spec: &NodeSpec,
+    run: &str,
+    out: &Path,
+    attempt: u32,
+    epoch_ns: Option<u64>,
+) -> Result<Value, String> {
     let timing = spec.period().map(|_| LoopTiming::of(spec));
     let limits = Limits::for_fan_out(graph.max_fan_out());
     let direct = direct_sources(graph, spec);
     let deadlines = graph.input_deadlines(spec);
-    let out = std::path::absolute(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
+    let out = std::path::absolute(out).map_err(|e| format!("{}: {e}", out.display()))?;
     let inputs: Vec<Value> = spec
         .input_keys()
         .into_iter()
@@ -39,7 +47,7 @@ pub fn plan(graph: &Graph, spec: &NodeSpec, a: &NodeArgs) -> Result<Value, Strin
             json!({
                 "port": port,
                 "key": key,
-                "service": full_key(&a.run, &key),
+                "service": full_key(run, &key),
                 "deadline": deadlines.get(i).copied().flatten(),
                 "direct": direct.get(i).copied().flatten().map(|d| json!({
                     "period": d.timing.period,
@@ -56,7 +64,7 @@ pub fn plan(graph: &Graph, spec: &NodeSpec, a: &NodeArgs) -> Result<Value, Strin
             .into_iter()
             .map(|d| {
                 json!({
-                    "service": doorbell_key(&a.run, &d.node),
+                    "service": doorbell_key(run, &d.node),
                     "event_id": d.input,
                     "inputs": d.inputs,
                 })
@@ -65,7 +73,7 @@ pub fn plan(graph: &Graph, spec: &NodeSpec, a: &NodeArgs) -> Result<Value, Strin
         outputs.push(json!({
             "port": port,
             "key": key,
-            "service": full_key(&a.run, &key),
+            "service": full_key(run, &key),
             "message": message,
             "doorbells": bells,
             "frames": out.join(format!("{}.{port}.frames", spec.name)),
@@ -83,18 +91,18 @@ pub fn plan(graph: &Graph, spec: &NodeSpec, a: &NodeArgs) -> Result<Value, Strin
         "op": "bus",
         "protocol": 1,
         "node": spec.name,
-        "run": a.run,
-        "run_tag": msg::run_tag(&a.run),
-        "attempt": a.attempt,
-        "epoch_ns": a.epoch_ns,
+        "run": run,
+        "run_tag": msg::run_tag(run),
+        "attempt": attempt,
+        "epoch_ns": epoch_ns,
         "speed": graph.speed,
         "duration": graph.duration,
         "period": timing.map(|t| t.period),
         "phase": timing.map(|t| t.phase),
         "params": params,
         "iceoryx2": {
-            "prefix": run_prefix(&a.run),
-            "root": run_root(&a.run),
+            "prefix": run_prefix(run),
+            "root": run_root(run),
             "max_publishers": limits.publishers,
             "max_subscribers": limits.subscribers,
             "max_nodes": limits.nodes,

@@ -145,6 +145,14 @@ pub fn decode_for<L: NodeLogic + ?Sized>(
 /// wake-up latency under load.
 pub const DELIVERY_LEAD_NS: u64 = 2_000_000;
 
+/// How long (wall ns past its deadline) a tick waits for a sample its
+/// direct periodic source published for it: the source ticked before this
+/// tick (in `sim` its sample is applied), but its process ran later than
+/// this one, as at start-up when its first publication touches fresh
+/// shared memory. Beyond it the tick runs without (the sample then counts
+/// as late).
+pub const DIRECT_WAIT_NS: u64 = 1_000_000;
+
 /// The batching window of an event-driven node that polls its inputs
 /// (wall-clock ns): it wakes at most once per window, reads everything that
 /// arrived and publishes everything due within the delivery lead plus one
