@@ -91,7 +91,7 @@ class _Input:
         self.stale = False
         self.stale_since = None
         self.stats = {"key": self.key, "received": 0, "malformed": 0, "version_mismatch": 0,
-                      "refused": 0, "foreign": 0, "late": 0, "stale_events": 0, "stale_s": 0.0,
+                      "refused": 0, "foreign": 0, "late": 0, "first_late_due_s": None, "stale_events": 0, "stale_s": 0.0,
                       "deadline_s": self.deadline, "waited": 0, "wait_timeouts": 0}
         self.ages = []
 
@@ -202,7 +202,11 @@ class BusNode:
             inp.stats["received"] += 1
             inp.ages.append((self.sim_now() - env["due"]) / self.speed * 1e6)
             if _applies_by(env["due"], last_tick, inp.at_ties):
+                # the tick that should have applied it has run: from here
+                # on this input may differ from sim (the summary says when)
                 inp.stats["late"] += 1
+                first = inp.stats["first_late_due_s"]
+                inp.stats["first_late_due_s"] = env["due"] if first is None else min(first, env["due"])
             inp.newest_stamp = max(inp.newest_stamp, env["stamp"])
             pending.append((inp, env))
 
