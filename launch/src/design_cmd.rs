@@ -8,7 +8,7 @@ use lagnet::config::{parse_toml, Val};
 use lagnet::design::{
     certify7, certify8, corollary_design, design7, design8, Agent7, Agent8, Mode,
 };
-use lagnet::kinds::avoidance_distances::team_summary;
+use lagnet::kinds::avoidance::distances::team_summary;
 use lagnet::laws::avoidance::Objective8;
 use serde_json::{json, Value};
 use std::path::PathBuf;

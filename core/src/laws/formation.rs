@@ -15,6 +15,42 @@ use crate::laws::scattering as wave;
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
+/// How the coordinator samples the continuous blocks (4.6)-(4.14).
+///
+/// The text's blocks are continuous; lagnet's coordinator and vehicles run
+/// at ticks and hold what they receive. Evaluating the equations at each
+/// tick (`Held`) breaks the identity (4.21) by the quadrature error of the
+/// held waves, O(h) while the waves change (the first returning wave is a
+/// step), and nothing in (4.4)-(4.15) pulls the offset back: the vehicles
+/// settle off the formation by millimetres to centimetres, halving with h.
+///
+/// `Exact` keeps the position each line carries exact at the samples. By
+/// (4.8) q̇_md_i = (w_m_i - v_m_i)/√(2b_i), and at the vehicle √(2b_i) q̇_i =
+/// w_i - v_i: both ends turn the difference of the two waves into motion.
+/// So the coordinator sends, for its step [t_k, t_k + h), the mean of its
+/// continuous w_m_i over the step, w̄ = v + √(2b) (q_md_i(t_k + h) -
+/// q_md_i(t_k))/h (it integrates the step first, with v and q_d held: what
+/// it does anyway), and each vehicle returns the mean of its velocity over
+/// the period that ended with the wave it applied then
+/// (`plant::ReturnVelocity::PeriodMean`, which the vehicles ask the
+/// coordinator for). Held for one period at the other end, each sample then
+/// moves that end by exactly what it moved the sender: the sampled sums
+/// of (4.19) telescope, (4.21) holds at the samples, and Corollary 4.3.1's
+/// q_i → q_d + γ_i holds for the sampled loop (with the rates of a graph
+/// equal, or one a multiple of the other, and a constant delay; jitter
+/// and losses reopen an error of their size).
+///
+/// Passivity is kept: the mean has no more energy than the continuous wave
+/// it replaces over the step (½ w̄² h ≤ ½ ∫ w_m² dt, Jensen), and the
+/// vehicle's period-mean return wave leaves the vehicle's dissipation the
+/// same bound as in continuous time (`plant::ReturnVelocity`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum Sampling {
+    #[default]
+    Exact,
+    Held,
+}
+
 /// One agent's scattering block.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AgentBlock {
@@ -65,6 +101,8 @@ pub struct FormationMrrc {
     pub q_md: Vec<DVector<f64>>,
     /// RK4 sub-steps per `step`.
     pub substeps: usize,
+    /// How the outgoing waves are sampled ([`Sampling`]).
+    pub sampling: Sampling,
     /// Stage and slope buffers of `integrate`, kept from call to call.
     work: Rk4Parts,
     /// τ_i and Σ τ_i of `deriv_into`, kept likewise.
@@ -83,6 +121,8 @@ impl FormationMrrc {
                 .map(|a| DVector::from_vec(a.q_md0.clone()))
                 .collect(),
             substeps: 1,
+            // the text's form unless told (the node kind sets its spec's)
+            sampling: Sampling::Held,
             work: Rk4Parts::default(),
             scratch: (DVector::zeros(n), DVector::zeros(n)),
             p,
@@ -152,6 +192,21 @@ impl FormationMrrc {
         let tau_m: Vec<DVector<f64>> = (0..n_agents)
             .map(|i| self.tau_i(i, &self.q_m, &self.qd_m, &self.q_md[i], &v_m[i]))
             .collect();
+        if self.sampling == Sampling::Exact {
+            // the step first; then per block the mean of w_m over it,
+            // from (4.8): ∫ w_m = v h + √(2b) Δq_md
+            let before = self.q_md.clone();
+            self.integrate(q_d, v_m, dt);
+            let w_m = (0..n_agents)
+                .map(|i| {
+                    let b = &self.p.agents[i].b;
+                    DVector::from_fn(self.dof(), |j, _| {
+                        v_m[i][j] + (2.0 * b[j]).sqrt() * (self.q_md[i][j] - before[i][j]) / dt
+                    })
+                })
+                .collect();
+            return FormationOutput { w_m, tau_m };
+        }
         let w_m = (0..n_agents)
             .map(|i| {
                 let b = &self.p.agents[i].b;

@@ -386,7 +386,7 @@ mod tests {
     /// line (v = 0), a fresh one brings it back.
     #[test]
     fn a_stale_plant_state_is_an_empty_line() {
-        let src = include_str!("../../../launch/graphs/mrrc_manipulator.toml");
+        let src = include_str!("../../../../launch/graphs/mrrc_manipulator.toml");
         let g =
             Graph::from_toml(&crate::kinds::builtin(), "mrrc_manipulator.toml", src, &[]).unwrap();
         let mut l = build_logic(&g, "controller").unwrap();

@@ -10,7 +10,9 @@
 //! and the offsets satisfy (4.3). q_md_i(0) = q_i(0) - γ_i (Corollary
 //! 4.3.1) from the agents' q0. Owns the formation metrics.
 
-use super::plant::PlantSpec;
+pub mod errors;
+
+use super::plant::{PlantFacts, ReturnVelocity};
 use super::reference::check_reference_input;
 use super::{
     from_json, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
@@ -18,7 +20,7 @@ use super::{
 };
 use crate::config::{ConfigError, Reader};
 use crate::graph::{trace_origin, Graph, NodeSpec};
-use crate::laws::formation::{AgentBlock, FormationMrrc, FormationParams};
+use crate::laws::formation::{AgentBlock, FormationMrrc, FormationParams, Sampling};
 use crate::laws::passivity::{LineReceiver, LineSender, Remedy};
 use crate::metrics::{norm, Series, SeriesSource};
 use crate::msg::{Body, Envelope};
@@ -90,6 +92,12 @@ pub struct FormationSpec {
     /// q_m(0); `None`: the centroid of the q_md_i(0).
     pub q_m0: Option<Vec<f64>>,
     pub substeps: usize,
+    /// How the coordinator turns the continuous blocks into samples
+    /// (`laws::formation::Sampling`): `exact` (the default, the identity
+    /// (4.21) holds at the samples and the formation converges) or `held`
+    /// (the text's equations evaluated at each tick with the samples held).
+    #[serde(default)]
+    pub sampling: Sampling,
     /// How the coordinator treats the agents' returning lines (`laws::passivity`).
     #[serde(default)]
     pub passivity: Remedy,
@@ -152,6 +160,16 @@ fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
         Some(_) => Some(r.vec_len("q_m0", n)?),
     };
     let substeps = super::parse_substeps(r, 1)?;
+    let sampling = match r.opt_str("sampling")?.as_deref() {
+        Some("exact") => Sampling::Exact,
+        None | Some("held") => Sampling::Held,
+        Some(x) => {
+            return Err(r.error(
+                "sampling",
+                format!("unknown sampling \"{x}\" (known: exact, the default, whose formation converges at any rate; held, the text's equations at each tick with the samples held)"),
+            ))
+        }
+    };
     Ok(Kind::new(FormationSpec {
         agents,
         a_m,
@@ -161,16 +179,19 @@ fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
         gamma,
         q_m0,
         substeps,
+        sampling,
         passivity,
     }))
 }
 
 impl FormationSpec {
-    fn plant<'a>(&self, nodes: &'a [NodeSpec], i: usize) -> Option<&'a PlantSpec> {
+    /// What agent i's plant says of itself (any plant kind that offers
+    /// [`PlantFacts`]).
+    fn plant(&self, nodes: &[NodeSpec], i: usize) -> Option<PlantFacts> {
         nodes
             .iter()
             .find(|n| n.name == self.agents[i])
-            .and_then(|n| n.kind.get::<PlantSpec>())
+            .and_then(|n| n.kind.ask::<PlantFacts>())
     }
 
     /// The law's parameters, with q_md_i(0) = q_i(0) - γ_i (Corollary 4.3.1).
@@ -247,7 +268,7 @@ impl KindSpec for FormationSpec {
                     "agents",
                     format!(
                         "agent {agent} (model {}) has {} coordinates, the reference model {n}",
-                        p.model.name, p.dof
+                        p.model, p.dof
                     ),
                 ));
             }
@@ -259,7 +280,7 @@ impl KindSpec for FormationSpec {
                     format!(
                         "agent {} ({agent}): violates the stability condition b_i < ρ_i of Theorem 4.3.1: max b_i = {b_max} but plant `{agent}` (model {}) advertises ρ_i = {}",
                         i + 1,
-                        p.model.name,
+                        p.model,
                         p.rho
                     ),
                 ));
@@ -276,6 +297,14 @@ impl KindSpec for FormationSpec {
         }
         check_reference_input(me, cx, n)
     }
+    /// Its agents' plants ask what their returning waves are to be made
+    /// of: period means for the exact sampling (`plant::ReturnVelocity`).
+    fn offer(&self, what: std::any::TypeId) -> Option<Box<dyn Any>> {
+        super::offer_one(what, || match self.sampling {
+            Sampling::Exact => ReturnVelocity::PeriodMean,
+            Sampling::Held => ReturnVelocity::Sampled,
+        })
+    }
     fn wave_outputs(&self) -> Vec<String> {
         self.agents.iter().map(|a| format!("wave_{a}")).collect()
     }
@@ -288,13 +317,14 @@ impl KindSpec for FormationSpec {
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         let mut ctl = FormationMrrc::new(self.law(&g.nodes)?);
         ctl.substeps = self.substeps;
+        ctl.sampling = self.sampling;
         let (na, n) = (self.agents.len(), self.a_m.len());
         // q̂_i before the first measurement: the initial history of a delay
         // system at rest, q_i(t) = q_i(0) for t < 0
         let q_hat = (0..na)
             .map(|i| {
                 self.plant(&g.nodes, i)
-                    .map(|p| p.q0.clone())
+                    .map(|p| p.q0)
                     .ok_or_else(|| format!("no plant node named {}", self.agents[i]))
             })
             .collect::<Result<Vec<_>, String>>()?;
@@ -691,7 +721,7 @@ mod tests {
     /// O(dt) residual, and no line of the channel ever generates energy.
     #[test]
     fn static_formation_converges_with_per_vehicle_delays() {
-        let src = include_str!("../../../launch/graphs/formation_static.toml");
+        let src = include_str!("../../../../launch/graphs/formation_static.toml");
         let (m, net) = run(src, &[]);
         for i in 0..4 {
             assert!(
@@ -760,7 +790,7 @@ mod tests {
     /// The violation is the records' and does not move.
     #[test]
     fn identity_tolerance_takes_the_lateness_of_the_agents_own_lines() {
-        let src = include_str!("../../../launch/graphs/formation_static.toml");
+        let src = include_str!("../../../../launch/graphs/formation_static.toml");
         let g = graph(src, &["scenario.duration=4"]);
         let (k, _) = simulate(&g);
         let on_time = metrics_of(&g, &k);
@@ -812,7 +842,7 @@ mod tests {
     /// says why.
     #[test]
     fn proof_identity_holds_along_the_run_to_first_order_in_the_period() {
-        let src = include_str!("../../../launch/graphs/formation_static.toml");
+        let src = include_str!("../../../../launch/graphs/formation_static.toml");
         let printed = "per_index = { delay = [0.6, 0.8, 0.5, 0.5] }";
         assert!(src.contains(printed));
         let misread = src.replace(printed, "per_index = { delay = [0.65, 0.8, 0.5, 0.5] }");
@@ -886,7 +916,7 @@ mod tests {
     /// along the direction of motion and none across it.
     #[test]
     fn moving_formation_follows_with_a_constant_lag() {
-        let src = include_str!("../../../launch/graphs/formation_moving.toml");
+        let src = include_str!("../../../../launch/graphs/formation_moving.toml");
         let (m, _) = run(src, &[]);
         let q_d = m["final_q_d"].as_array().unwrap();
         assert!((q_d[0].as_f64().unwrap() - 80.0 / 20.0).abs() < 0.01, "{m}");
@@ -906,7 +936,7 @@ mod tests {
     /// coordinator, each certificate checked.
     #[test]
     fn n_vehicle_template_converges_and_scales() {
-        let src = include_str!("../../../launch/graphs/formation_n.toml");
+        let src = include_str!("../../../../launch/graphs/formation_n.toml");
         let (m, _) = run(src, &["vars.n=16"]);
         assert_eq!(m["agents"].as_array().unwrap().len(), 16);
         assert!(m["max_final_position_error"].as_f64().unwrap() < 0.1, "{m}");
@@ -953,7 +983,7 @@ mod tests {
     /// follows the new model (Theorem 4.3.1 refuses too little damping).
     #[test]
     fn a_vehicle_swapped_for_another_model_changes_only_its_line() {
-        let src = include_str!("../../../launch/graphs/formation_static.toml");
+        let src = include_str!("../../../../launch/graphs/formation_static.toml");
         let line = "at.4 = { m_p = 11.58, r = 0.089, l = 0.305 }";
         assert!(src.contains(line));
         let swapped = src.replace(

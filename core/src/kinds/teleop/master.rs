@@ -5,7 +5,7 @@
 //! slave's f_s); outputs `wave` (u_m with b_m(t)) and `monitor`. Owns the
 //! teleoperation metrics.
 
-use super::{
+use crate::kinds::{
     from_json, own_ports, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
     Select,
 };
@@ -63,7 +63,7 @@ pub struct TeleopMasterSpec {
 
 fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let model = ModelSpec::parse(r, "model")?;
-    let passivity = super::parse_remedy(r, cx)?;
+    let passivity = crate::kinds::parse_remedy(r, cx)?;
     let n = model
         .build()
         .map_err(|e| r.error("model", e.to_string()))?
@@ -312,7 +312,7 @@ impl NodeLogic for TeleopMasterLogic {
         match &env.body {
             Body::TeleopWave { wave, force, e, .. } if wave.len() == n && force.len() == n => {
                 // a remedy drops a reordered sample, its force reading too
-                if self.line.take(super::arrival(env, *e, wave)) {
+                if self.line.take(crate::kinds::arrival(env, *e, wave)) {
                     self.f_remote.copy_from_slice(force);
                 }
                 Ok(())

@@ -5,8 +5,8 @@
 //! `state` (the local robot); outputs `torque`, `wave` (v_s with f_s) and
 //! `monitor`. Paired with one teleoperation master by name.
 
-use super::teleop_master::TeleopMasterSpec;
-use super::{
+use crate::kinds::teleop::master::TeleopMasterSpec;
+use crate::kinds::{
     from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
 };
 use crate::config::{ConfigError, Reader};
@@ -49,7 +49,7 @@ pub struct TeleopSlaveSpec {
 
 fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
     let model = ModelSpec::parse(r, "model")?;
-    let passivity = super::parse_remedy(r, cx)?;
+    let passivity = crate::kinds::parse_remedy(r, cx)?;
     let n = model
         .build()
         .map_err(|e| r.error("model", e.to_string()))?
@@ -206,7 +206,7 @@ impl NodeLogic for TeleopSlaveLogic {
                 }
                 // b_s = b_m(t - T_m) of the sample applied: a remedy drops
                 // a reordered one, its impedance too
-                if self.line.take(super::arrival(env, *e, wave)) {
+                if self.line.take(crate::kinds::arrival(env, *e, wave)) {
                     self.b.copy_from_slice(b);
                 }
             }
@@ -312,7 +312,7 @@ mod tests {
     /// coordination torque); with its robot's state stale, zero torque.
     #[test]
     fn a_stale_master_wave_brakes_and_a_stale_state_gives_zero_torque() {
-        let src = include_str!("../../../launch/graphs/teleop_1dof_wall.toml");
+        let src = include_str!("../../../../launch/graphs/teleop_1dof_wall.toml");
         let g =
             Graph::from_toml(&crate::kinds::builtin(), "teleop_1dof_wall.toml", src, &[]).unwrap();
         let state = Envelope::new(

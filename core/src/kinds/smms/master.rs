@@ -18,7 +18,7 @@
 //! slave with the delays configured on its two routes (nominal + jitter
 //! margin), and the passivity of the sampled haptic coupling.
 
-use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
+use crate::kinds::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::config::{ConfigError, Reader};
 use crate::graph::{trace_origin, Graph, NodeSpec};
 use crate::laws::smms::{
@@ -194,7 +194,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
                 format!("has {} rows, there are {n} slaves", gamma.len()),
             ));
         }
-        if let Some(e) = super::formation::offsets_error(&gamma, &slaves) {
+        if let Some(e) = crate::kinds::formation::offsets_error(&gamma, &slaves) {
             return Err(f.error("gamma", e));
         }
         if let Some(prev) = formations.last().map(|p: &Formation| p.at) {
@@ -228,7 +228,7 @@ fn parse(r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
     if downlink_every == 0 {
         return Err(r.error("downlink_every", "0: expected a number of ticks >= 1"));
     }
-    let substeps = super::parse_substeps(r, 4)?;
+    let substeps = crate::kinds::parse_substeps(r, 4)?;
     Ok(Kind::new(SmmsMasterSpec {
         slaves,
         gains,
@@ -422,7 +422,7 @@ impl KindSpec for SmmsMasterSpec {
             match cx.node(s) {
                 Some(n)
                     if n.kind
-                        .get::<super::plant::PlantSpec>()
+                        .ask::<crate::kinds::plant::PlantFacts>()
                         .is_some_and(|p| p.dof == DIM) => {}
                 Some(_) => {
                     return Err(cx.table.error(

@@ -11,9 +11,9 @@
 //! the sign inside is flipped. We use γ_i - (q_i - centre), which for N = 2
 //! is γ_1 - ½(q_1 - q_2) = -e_γ2, as the text says.
 
-use super::smms_master::{SmmsMasterSpec, DIM};
-use super::smms_slave::SmmsSlaveSpec;
-use super::{
+use crate::kinds::smms::master::{SmmsMasterSpec, DIM};
+use crate::kinds::smms::slave::SmmsSlaveSpec;
+use crate::kinds::{
     from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx,
     PortDecl, Select,
 };
@@ -341,10 +341,9 @@ fn force_reflection(
         .slaves
         .first()
         .and_then(|p| g.node(p))
-        .and_then(|nd| nd.kind.get::<super::plant::PlantSpec>())
+        .and_then(|nd| nd.kind.ask::<crate::kinds::plant::PlantFacts>())
         .ok_or("the first slave is not a plant")?;
-    let param = |k: &str| plant.model.params.get(k).copied().unwrap_or(0.0);
-    let (m_s, rho, c_q) = (param("mass"), plant.rho, param("drag_quadratic"));
+    let (m_s, rho, c_q) = (plant.param("mass"), plant.rho, plant.param("drag_quadratic"));
     let velocities = |t: f64| -> Option<Vec<Vec<f64>>> {
         let mut v = vec![master.vector_at("qd_m", t)?, master.vector_at("qd_v", t)?];
         for s in &states {
@@ -405,7 +404,7 @@ fn force_reflection(
             }
         }
     }
-    let t_round = super::smms_master::round_trips(spec, g)?
+    let t_round = crate::kinds::smms::master::round_trips(spec, g)?
         .into_iter()
         .fold(0.0, f64::max);
     let per_coord = (0..DIM)

@@ -13,9 +13,9 @@
 //! (q_i and the velocity it estimated, to the master through T_im) and
 //! `monitor`.
 
-use super::plant::PlantSpec;
-use super::smms_master::{SmmsMasterSpec, DIM};
-use super::{
+use crate::kinds::plant::PlantFacts;
+use crate::kinds::smms::master::{SmmsMasterSpec, DIM};
+use crate::kinds::{
     from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
 };
 use crate::config::{ConfigError, Reader};
@@ -225,7 +225,7 @@ impl KindSpec for SmmsSlaveSpec {
                 ),
             ));
         }
-        match cx.node(&self.plant).and_then(|n| n.kind.get::<PlantSpec>()) {
+        match cx.node(&self.plant).and_then(|n| n.kind.ask::<PlantFacts>()) {
             Some(p) if p.dof == DIM => {}
             _ => {
                 return Err(err(

@@ -5,9 +5,9 @@
 //! `distances` the distance of every pair i < j, in order, with the team's
 //! avoidance radius r (Figs 7.5, 7.7, 8.3). It takes no part in the loop.
 
-use super::avoidance::{team, team_error_text, team_summary7, TeamMember};
-use super::avoidance_n::team_summary8;
-use super::{
+use crate::kinds::avoidance::{team, team_error_text, team_summary7, TeamMember};
+use crate::kinds::avoidance::n_agents::team_summary8;
+use crate::kinds::{
     from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
 };
 use crate::config::{ConfigError, Reader};
@@ -54,7 +54,7 @@ fn parse(_r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
 
 /// The team's plants' state keys, in team order, and its r.
 fn plants(nodes: &[NodeSpec]) -> Result<(Vec<String>, f64), String> {
-    let t = super::avoidance::team(nodes).map_err(super::avoidance::team_error_text)?;
+    let t = crate::kinds::avoidance::team(nodes).map_err(crate::kinds::avoidance::team_error_text)?;
     let s = team_summary(nodes)?;
     Ok((
         t.iter().map(|m| format!("{}/state", m.plant)).collect(),

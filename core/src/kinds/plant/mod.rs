@@ -26,16 +26,63 @@ pub static ENTRY: KindEntry = KindEntry {
     doc: "Lagrangian plant (model + parameters), wave or torque in, state out",
 };
 
-/// What a plant tells the controllers that ask
+/// What a plant tells the controllers, teams and metrics that ask
 /// (`node.kind.ask::<PlantFacts>()`): how many coordinates it has, the
-/// dissipation bound ρ of (2.2) it advertises (Theorem 3.3.1's b < ρ), and
-/// its model's name. lagnet's plant kind offers it; a plant kind of one's
-/// own offers it to be driven by lagnet's Chapter 3 controller.
+/// dissipation bound ρ of (2.2) it advertises (Theorem 3.3.1's b < ρ),
+/// its model's name and parameters, where it starts, and its inertia there.
+/// lagnet's plant kind offers it; a plant kind of one's own offers it to be
+/// driven by lagnet's controllers of Chapters 3, 4, 6, 7 and 8.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlantFacts {
     pub dof: usize,
     pub rho: f64,
     pub model: String,
+    /// The model's parameters by name (`mass`, `drag_quadratic`, ...), as
+    /// the graph gives them.
+    pub params: std::collections::BTreeMap<String, f64>,
+    /// The initial state q(0), q̇(0).
+    pub q0: Vec<f64>,
+    pub qd0: Vec<f64>,
+    /// The inertia matrix M(q(0)), row by row (Chapter 8's bounds on the
+    /// eigenvalues of M); `Err` says why the model could not give it.
+    pub inertia_q0: Result<Vec<Vec<f64>>, String>,
+}
+
+impl PlantFacts {
+    /// A parameter of the model, 0 when the graph does not give it.
+    pub fn param(&self, name: &str) -> f64 {
+        self.params.get(name).copied().unwrap_or(0.0)
+    }
+
+    /// The largest and smallest eigenvalue of M(q(0)).
+    pub fn inertia_eigen_range(&self) -> Result<(f64, f64), String> {
+        let rows = self.inertia_q0.as_ref().map_err(|e| e.clone())?;
+        let n = rows.len();
+        let m = nalgebra::DMatrix::from_fn(n, n, |i, j| rows[i][j]);
+        let e = m.symmetric_eigen().eigenvalues;
+        Ok((e.max(), e.min()))
+    }
+}
+
+/// Which velocity a plant's returning wave v = w - √(2b) q̇ (3.11) is made
+/// of, as the node that sends its command asks (`KindSpec::offer`; a
+/// source that says nothing gets `Sampled`, the text's form).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum ReturnVelocity {
+    /// The velocity at the tick, with the wave about to be applied: (3.11)
+    /// evaluated at the sample instant.
+    #[default]
+    Sampled,
+    /// The mean velocity over the period that just ended, (q(t_k) -
+    /// q(t_k-1))/h, with the wave applied over it: the state at t_k
+    /// carries that wave as `w` and that mean as `qd`, so the returning
+    /// wave it encodes integrates exactly to the distance moved,
+    /// Σ v h = Σ w h - √(2b) (q(t_k) - q(0)) (no quadrature error of the
+    /// held samples: the sampled form of the identity (4.21) then holds).
+    /// The plant stays passive: over a period ½(w² - v²) h = √(2b) w Δq -
+    /// b q̄̇² h, and b q̄̇² h ≤ b ∫ q̇² dt (Jensen), which the plant's own
+    /// dissipation ρ > b covers as in continuous time.
+    PeriodMean,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -166,6 +213,19 @@ impl KindSpec for PlantSpec {
             dof: self.dof,
             rho: self.rho,
             model: self.model.name.clone(),
+            params: self.model.params.clone(),
+            q0: self.q0.clone(),
+            qd0: self.qd0.clone(),
+            inertia_q0: self
+                .model
+                .build()
+                .map(|m| {
+                    let mm = m.inertia(&DVector::from_vec(self.q0.clone()));
+                    (0..mm.nrows())
+                        .map(|i| mm.row(i).iter().copied().collect())
+                        .collect()
+                })
+                .map_err(|e| e.to_string()),
         })
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
@@ -185,6 +245,19 @@ impl KindSpec for PlantSpec {
     }
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
         let mut l = PlantLogic::new(me, self)?;
+        // what the node that sends the command wants the returning wave
+        // made of (the Chapter 4 coordinator's exact sampling asks for
+        // period means)
+        l.return_velocity = me
+            .input_key("command")
+            .and_then(|k| g.origin_of(&k))
+            .and_then(|origin| {
+                g.nodes
+                    .iter()
+                    .find(|n| n.outputs().iter().any(|(_, k)| *k == origin))
+            })
+            .and_then(|n| n.kind.ask::<ReturnVelocity>())
+            .unwrap_or_default();
         // fed by a wave line: its receiving end from the start, so every
         // state carries the line's figures (a fixed shape)
         if !g.wave_lines_into(me).is_empty() {
@@ -217,6 +290,11 @@ pub struct PlantLogic {
     map: Option<(InputMap, Box<dyn crate::dynamics::LagrangianModel>)>,
     /// q̂ echoed by the controller with the wave, for (4.30).
     q_hat: Option<DVector<f64>>,
+    /// What the returning wave is made of ([`ReturnVelocity`]).
+    pub return_velocity: ReturnVelocity,
+    /// `PeriodMean`: the wave and impedance applied over the period that
+    /// is ending, and q at its start (None before the first tick).
+    last: Option<(DVector<f64>, Vec<f64>, DVector<f64>)>,
 }
 
 impl PlantLogic {
@@ -243,6 +321,8 @@ impl PlantLogic {
                 m => Some((m, p.model.build().map_err(|e| e.to_string())?)),
             },
             q_hat: None,
+            return_velocity: ReturnVelocity::Sampled,
+            last: None,
         })
     }
 }
@@ -325,6 +405,21 @@ impl NodeLogic for PlantLogic {
     }
     fn on_tick(&mut self, now: f64, out: &mut Vec<Emit>) {
         let h = self.timing.period;
+        // PeriodMean: what was applied over the period now ending, and the
+        // mean velocity over it (before the line gives this period's wave)
+        let mean = match (self.return_velocity, &self.last) {
+            (ReturnVelocity::PeriodMean, Some((w, b, q_start))) => {
+                let qd = (&self.plant.state.q - q_start) / h;
+                Some((w.clone(), b.clone(), qd))
+            }
+            // the first tick: nothing applied yet, the initial velocity
+            (ReturnVelocity::PeriodMean, None) => Some((
+                DVector::zeros(self.w.len()),
+                self.b.clone(),
+                self.plant.state.qd.clone(),
+            )),
+            (ReturnVelocity::Sampled, _) => None,
+        };
         // the wave applied over this period: the line's output
         let line = self.line.as_mut().map(|l| {
             let t = l.tick(now, h, self.w.as_mut_slice());
@@ -336,9 +431,15 @@ impl NodeLogic for PlantLogic {
         });
         let s = &self.plant.state;
         let n = s.q.len();
-        // the returning wave v = w - √(2b) q̇ (3.11) enters its line now
+        // the returning wave v = w - √(2b) q̇ (3.11) enters its line now:
+        // of the wave about to be applied and the velocity now (Sampled),
+        // or of the period that ended (PeriodMean)
+        let (w_rep, b_rep, qd_rep) = match &mean {
+            Some((w, b, qd)) => (w.as_slice(), b.as_slice(), qd.as_slice()),
+            None => (self.w.as_slice(), self.b.as_slice(), s.qd.as_slice()),
+        };
         let e = if line.is_some() {
-            let sq = scattering::return_wave_power(&self.b, self.w.as_slice(), s.qd.as_slice());
+            let sq = scattering::return_wave_power(b_rep, w_rep, qd_rep);
             self.sent.send(sq, h)
         } else {
             0.0
@@ -352,14 +453,17 @@ impl NodeLogic for PlantLogic {
             port: 0,
             body: Body::State {
                 q: s.q.as_slice().to_vec(),
-                qd: s.qd.as_slice().to_vec(),
-                w: self.w.as_slice().to_vec(),
-                b: self.b.clone(),
+                qd: qd_rep.to_vec(),
+                w: w_rep.to_vec(),
+                b: b_rep.to_vec(),
                 f,
                 e,
                 line: line.unwrap_or_default(),
             },
         });
+        if self.return_velocity == ReturnVelocity::PeriodMean {
+            self.last = Some((self.w.clone(), self.b.clone(), s.q.clone()));
+        }
         let tau = &self.tau;
         // (4.30) as printed: wheel forces from the echoed q̂, felt through
         // B(q(t)) continuously within the step

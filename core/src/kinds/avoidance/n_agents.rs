@@ -11,12 +11,12 @@
 //! and the graph is refused unless Theorem 8.4.1 (Corollary 8.4.1 when
 //! ε = 0) holds, with `certify = "warn"` to run anyway.
 
-use super::avoidance::{
+use crate::kinds::avoidance::{
     checks_the_team, locate_team_error, member_index, parse_certify, refuse_failed, team,
     team_error_text, Certify, Member, Sensing, TeamError, TeamMember,
 };
-use super::plant::PlantSpec;
-use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
+use crate::kinds::plant::PlantFacts;
+use crate::kinds::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::config::{ConfigError, Reader};
 use crate::design::{certify8, design8, Agent8, Condition, Design8};
 use crate::graph::{Graph, NodeSpec};
@@ -24,7 +24,6 @@ use crate::laws::avoidance::{saturate, Avoidance8, Law8, Objective8};
 use crate::metrics::{diff, norm};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
-use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use std::any::Any;
@@ -154,11 +153,8 @@ pub struct Team8 {
 
 /// The largest and smallest eigenvalues of M(q0) of a plant (λ̄_i of
 /// Theorem 8.4.1, and the λ_min_i that turns energy into a speed bound).
-fn eigen_range(p: &PlantSpec) -> Result<(f64, f64), String> {
-    let m = p.model.build().map_err(|e| e.to_string())?;
-    let mm = m.inertia(&DVector::from_vec(p.q0.clone()));
-    let e = mm.symmetric_eigen().eigenvalues;
-    Ok((e.max(), e.min()))
+fn eigen_range(p: &PlantFacts) -> Result<(f64, f64), String> {
+    p.inertia_eigen_range()
 }
 
 pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, TeamError> {
@@ -198,7 +194,7 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, TeamError> {
             return Err(err("r"));
         }
         if s.goal.len() != m.dim {
-            return Err(super::avoidance::goal_mismatch(m, s.goal.len()));
+            return Err(crate::kinds::avoidance::goal_mismatch(m, s.goal.len()));
         }
     }
     let mut agents = Vec::new();
@@ -207,9 +203,9 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, TeamError> {
         let p = nodes
             .iter()
             .find(|n| n.name == m.plant)
-            .and_then(|n| n.kind.get::<PlantSpec>())
+            .and_then(|n| n.kind.ask::<PlantFacts>())
             .expect("a member's plant");
-        let (hi, lo) = eigen_range(p).map_err(|e| (m.plant.clone(), "model".to_string(), e))?;
+        let (hi, lo) = eigen_range(&p).map_err(|e| (m.plant.clone(), "model".to_string(), e))?;
         lambda_min.push(lo);
         agents.push(Agent8 {
             name: m.node.clone(),
@@ -334,17 +330,17 @@ impl KindSpec for AvoidanceNSpec {
         &ENTRY
     }
     fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
-        super::avoidance::agent_message(port)
+        crate::kinds::avoidance::agent_message(port)
     }
     fn offer(&self, what: std::any::TypeId) -> Option<Box<dyn Any>> {
-        super::offer_one(what, || TeamMember {
+        crate::kinds::offer_one(what, || TeamMember {
             eta: self.speed_bound,
             delta: self.delta,
             chapter: 8,
         })
     }
     fn outputs(&self, node: &str) -> Vec<(String, String)> {
-        super::own_ports(node, &["force", "monitor"])
+        crate::kinds::own_ports(node, &["force", "monitor"])
     }
     fn input_ports(&self) -> Vec<PortDecl> {
         vec![PortDecl::one("state"), PortDecl::many("others")]

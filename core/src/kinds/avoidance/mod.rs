@@ -18,7 +18,10 @@
 //! Theorem 7.3.2 (all do) holds, with `certify = "warn"` to run anyway.
 //! Owns the avoidance metrics (shared with `avoidance-n`).
 
-use super::plant::PlantSpec;
+pub mod distances;
+pub mod n_agents;
+
+use super::plant::PlantFacts;
 use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::config::{ConfigError, Reader};
 use crate::design::{certify7, design7, Agent7, Condition, Design7, Mode};
@@ -353,7 +356,8 @@ pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, TeamError> {
         let fail = |field: &str, m: String| (name.clone(), field.to_string(), m);
         let sk = state_key(v);
         let plant_node = prod.get(&sk).map(|p| &nodes[node_index[p.as_str()]]);
-        let Some((pn, ps)) = plant_node.and_then(|n| n.kind.get::<PlantSpec>().map(|p| (n, p)))
+        // any plant kind that offers its facts
+        let Some((pn, ps)) = plant_node.and_then(|n| n.kind.ask::<PlantFacts>().map(|p| (n, p)))
         else {
             return Err(fail("inputs", format!("`state` ({sk}) must be the state of a plant node, directly (not through a channel)")));
         };
@@ -419,8 +423,8 @@ pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, TeamError> {
             plant: pn.name.clone(),
             dim: ps.dof,
             eta: v.eta,
-            q0: ps.q0.clone(),
-            qd0: ps.qd0.clone(),
+            q0: ps.q0,
+            qd0: ps.qd0,
             sources,
             delta_routes,
             delta: v.delta.unwrap_or(delta_routes),
