@@ -474,6 +474,43 @@ mod tests {
         }
     }
 
+    /// `Sampling::Exact`: each block's outgoing sample is the mean of its
+    /// continuous w_m over the step, so by (4.8) the step moved q_md_i by
+    /// exactly (w̄ - v) h / √(2b), whatever v and q_d were; `Held` sends the
+    /// value at the start of the step, off by the quadrature error.
+    #[test]
+    fn exact_sampling_sends_the_mean_wave_of_the_step() {
+        let v = [
+            DVector::from_vec(vec![0.7, -0.2]),
+            DVector::from_vec(vec![-1.1, 0.4]),
+        ];
+        let q_d = DVector::from_vec(vec![1.0, -0.5]);
+        let h = 0.005;
+        for (sampling, exact) in [(Sampling::Exact, true), (Sampling::Held, false)] {
+            let mut f = FormationMrrc::new(params(2));
+            f.substeps = 2;
+            f.sampling = sampling;
+            let mut worst = 0.0f64;
+            for _ in 0..200 {
+                let before = f.q_md.clone();
+                let o = f.step_with_waves(&q_d, &v, h);
+                for i in 0..2 {
+                    let b = &f.params().agents[i].b;
+                    for j in 0..2 {
+                        let moved = (f.q_md[i][j] - before[i][j]) * (2.0 * b[j]).sqrt();
+                        let carried = (o.w_m[i][j] - v[i][j]) * h;
+                        worst = worst.max((moved - carried).abs());
+                    }
+                }
+            }
+            if exact {
+                assert!(worst < 1e-13, "{worst}");
+            } else {
+                assert!(worst > 1e-6, "held: {worst}");
+            }
+        }
+    }
+
     /// With one agent, a scalar b and the compensator off, the multi-agent
     /// law is the Chapter 3 law: same waves, same reference model.
     #[test]

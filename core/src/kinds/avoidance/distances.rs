@@ -5,14 +5,14 @@
 //! `distances` the distance of every pair i < j, in order, with the team's
 //! avoidance radius r (Figs 7.5, 7.7, 8.3). It takes no part in the loop.
 
-use crate::kinds::avoidance::{team, team_error_text, team_summary7, TeamMember};
-use crate::kinds::avoidance::n_agents::team_summary8;
-use crate::kinds::{
-    from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
-};
 use crate::config::{ConfigError, Reader};
 use crate::graph::{Graph, NodeSpec};
 use crate::kind::{MetricEntry, MetricsSpec};
+use crate::kinds::avoidance::n_agents::team_summary8;
+use crate::kinds::avoidance::{team, team_error_text, team_summary7, TeamMember};
+use crate::kinds::{
+    from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
+};
 use crate::metrics::{diff, norm};
 use crate::metrics::{Series, SeriesSource};
 use crate::msg::{Body, Envelope};
@@ -54,7 +54,8 @@ fn parse(_r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
 
 /// The team's plants' state keys, in team order, and its r.
 fn plants(nodes: &[NodeSpec]) -> Result<(Vec<String>, f64), String> {
-    let t = crate::kinds::avoidance::team(nodes).map_err(crate::kinds::avoidance::team_error_text)?;
+    let t =
+        crate::kinds::avoidance::team(nodes).map_err(crate::kinds::avoidance::team_error_text)?;
     let s = team_summary(nodes)?;
     Ok((
         t.iter().map(|m| format!("{}/state", m.plant)).collect(),

@@ -11,15 +11,15 @@
 //! and the graph is refused unless Theorem 8.4.1 (Corollary 8.4.1 when
 //! ε = 0) holds, with `certify = "warn"` to run anyway.
 
+use crate::config::{ConfigError, Reader};
+use crate::design::{certify8, design8, Agent8, Condition, Design8};
+use crate::graph::{Graph, NodeSpec};
 use crate::kinds::avoidance::{
     checks_the_team, locate_team_error, member_index, parse_certify, refuse_failed, team,
     team_error_text, Certify, Member, Sensing, TeamError, TeamMember,
 };
 use crate::kinds::plant::PlantFacts;
 use crate::kinds::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
-use crate::config::{ConfigError, Reader};
-use crate::design::{certify8, design8, Agent8, Condition, Design8};
-use crate::graph::{Graph, NodeSpec};
 use crate::laws::avoidance::{saturate, Avoidance8, Law8, Objective8};
 use crate::metrics::{diff, norm};
 use crate::msg::{Body, Envelope};

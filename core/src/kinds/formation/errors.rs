@@ -6,12 +6,12 @@
 //! |φ_d + γ_i3 - φ_i| (Figs 4.5-4.6, 4.8-4.9), with the agents and offsets
 //! of the formation controller it names. It takes no part in the loop.
 
+use crate::config::{ConfigError, Reader};
+use crate::graph::{Graph, NodeSpec};
 use crate::kinds::formation::FormationSpec;
 use crate::kinds::{
     from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
 };
-use crate::config::{ConfigError, Reader};
-use crate::graph::{Graph, NodeSpec};
 use crate::metrics::norm;
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};

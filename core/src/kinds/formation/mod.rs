@@ -161,8 +161,8 @@ fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
     };
     let substeps = super::parse_substeps(r, 1)?;
     let sampling = match r.opt_str("sampling")?.as_deref() {
-        Some("exact") => Sampling::Exact,
-        None | Some("held") => Sampling::Held,
+        None | Some("exact") => Sampling::Exact,
+        Some("held") => Sampling::Held,
         Some(x) => {
             return Err(r.error(
                 "sampling",
@@ -717,30 +717,39 @@ mod tests {
     }
 
     /// Figs 4.4-4.6: with per-vehicle delays the four vehicles reach the
-    /// trapezoid around q_d (Corollary 4.3.1) up to the sampled loop's
-    /// O(dt) residual, and no line of the channel ever generates energy.
+    /// trapezoid around q_d (Corollary 4.3.1): with the exact sampling
+    /// (the default) within 5 mm at 100 s and settled in 5 cm by 75 s, as
+    /// the continuous-time loop (scripts/formation_continuous.py: 0.39-0.67
+    /// mm, settled by 55.4 s), and no line of the channel ever generates
+    /// energy.
     #[test]
     fn static_formation_converges_with_per_vehicle_delays() {
         let src = include_str!("../../../../launch/graphs/formation_static.toml");
         let (m, net) = run(src, &[]);
+        assert_eq!(m["final_t"].as_f64().unwrap().round(), 100.0, "{m}");
+        let mut last_settle = 0.0f64;
         for i in 0..4 {
             assert!(
-                err(&m, i, "final_position_error") < 0.06,
+                err(&m, i, "final_position_error") < 0.005,
                 "{}",
                 m["agents"][i]
             );
+            // the headings' blocks (k_m = 1, b = 1 and 0.8) are the slow
+            // ones: 4-7 mrad left at 100 s, in continuous time too
             assert!(
-                err(&m, i, "final_heading_error") < 0.02,
+                err(&m, i, "final_heading_error") < 0.01,
                 "{}",
                 m["agents"][i]
             );
+            last_settle = last_settle.max(err(&m, i, "settle_time_s"));
         }
+        assert!((40.0..75.0).contains(&last_settle), "{m}");
         assert!(m["final_centroid_error"].as_f64().unwrap() < 0.01, "{m}");
-        // (4.26) at the end: the sampled loop's residual, the same few cm;
-        // and (4.21) along the run within its tolerance
+        // (4.26) at the end holds to the transient still decaying; and
+        // (4.21) along the run within its tolerance
         for i in 0..4 {
             assert!(
-                err(&m, i, "identity_4_26_final_violation") < 0.06,
+                err(&m, i, "identity_4_26_final_violation") < 0.005,
                 "{}",
                 m["agents"][i]
             );
@@ -757,8 +766,52 @@ mod tests {
         let (mx, _) = run(src, &["nodes.vehicle{i}.input_map=exact"]);
         for i in 0..4 {
             let d = err(&m, i, "final_position_error") - err(&mx, i, "final_position_error");
-            assert!(d.abs() < 0.01, "vehicle {}: {d}", i + 1);
+            assert!(d.abs() < 0.005, "vehicle {}: {d}", i + 1);
         }
+    }
+
+    /// Why the exact sampling is the default: the text's equations run at
+    /// the ticks with the samples held (`sampling = "held"`) leave every
+    /// vehicle off its place for good, by the held waves' quadrature error,
+    /// which halves when the rates double and never vanishes; the exact
+    /// sampling ends within 5 mm at 100 s from the graph's start and from
+    /// another, and the offset it leaves at 100 s is the transient still
+    /// decaying (gone at 200 s), not a drift.
+    #[test]
+    fn exact_sampling_removes_the_held_loops_offset() {
+        let src = include_str!("../../../../launch/graphs/formation_static.toml");
+        let worst = |m: &Value| {
+            (0..4)
+                .map(|i| err(m, i, "final_position_error"))
+                .fold(0.0, f64::max)
+        };
+        let (held, _) = run(src, &["coord.sampling=\"held\""]);
+        let (held2, _) = run(
+            src,
+            &[
+                "coord.sampling=\"held\"",
+                "coord.rate=400",
+                "nodes.vehicle{i}.rate=400",
+            ],
+        );
+        assert!(worst(&held) > 0.03, "{held}");
+        let r = worst(&held2) / worst(&held);
+        assert!(
+            (0.4..0.6).contains(&r),
+            "held: {} -> {}",
+            worst(&held),
+            worst(&held2)
+        );
+        let elsewhere = "nodes.vehicle{i}.per_index.q0=[[3.0,2.0,-0.8],[6.0,3.0,0.2],[7.0,6.0,0.9],[2.0,7.0,-0.3]]";
+        for sets in [vec![], vec![elsewhere]] {
+            let (m, net) = run(src, &sets);
+            assert!(worst(&m) < 0.005, "{sets:?}: {m}");
+            for r in net["routes"].as_array().unwrap() {
+                assert!(r["energy"]["min"].as_f64().unwrap() >= -1e-9, "{r}");
+            }
+        }
+        let (long, _) = run(src, &["scenario.duration=200"]);
+        assert!(worst(&long) < 2e-4, "{long}");
     }
 
     /// The same series seen as a process run that applied some inputs
@@ -913,7 +966,10 @@ mod tests {
     }
 
     /// Figs 4.7-4.9: the moving formation is followed with a constant lag
-    /// along the direction of motion and none across it.
+    /// along the direction of motion and none across it; with the exact
+    /// sampling the lag is the continuous-time loop's (0.329, 0.345, 0.400,
+    /// 0.436 m at 80 s: scripts/formation_continuous.py --moving) within
+    /// 5 %.
     #[test]
     fn moving_formation_follows_with_a_constant_lag() {
         let src = include_str!("../../../../launch/graphs/formation_moving.toml");
@@ -921,12 +977,19 @@ mod tests {
         let q_d = m["final_q_d"].as_array().unwrap();
         assert!((q_d[0].as_f64().unwrap() - 80.0 / 20.0).abs() < 0.01, "{m}");
         let gamma = [[-0.5, 1.5], [0.5, 0.65], [0.5, -0.65], [-0.5, -1.5]];
+        let continuous = [0.329, 0.345, 0.400, 0.436];
         for (i, g) in gamma.iter().enumerate() {
             let q = m["agents"][i]["final_q"].as_array().unwrap();
             let lag = q_d[0].as_f64().unwrap() + g[0] - q[0].as_f64().unwrap();
             let across = q_d[1].as_f64().unwrap() + g[1] - q[1].as_f64().unwrap();
-            assert!(lag > 0.2 && lag < 0.6, "vehicle {}: lag {lag}", i + 1);
-            assert!(across.abs() < 0.06, "vehicle {}: {across}", i + 1);
+            let off = (lag - continuous[i]).abs() / continuous[i];
+            assert!(
+                off < 0.05,
+                "vehicle {}: lag {lag}, continuous {}",
+                i + 1,
+                continuous[i]
+            );
+            assert!(across.abs() < 0.01, "vehicle {}: {across}", i + 1);
         }
     }
 

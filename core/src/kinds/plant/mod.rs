@@ -248,16 +248,7 @@ impl KindSpec for PlantSpec {
         // what the node that sends the command wants the returning wave
         // made of (the Chapter 4 coordinator's exact sampling asks for
         // period means)
-        l.return_velocity = me
-            .input_key("command")
-            .and_then(|k| g.origin_of(&k))
-            .and_then(|origin| {
-                g.nodes
-                    .iter()
-                    .find(|n| n.outputs().iter().any(|(_, k)| *k == origin))
-            })
-            .and_then(|n| n.kind.ask::<ReturnVelocity>())
-            .unwrap_or_default();
+        l.return_velocity = return_velocity_of(me, g);
         // fed by a wave line: its receiving end from the start, so every
         // state carries the line's figures (a fixed shape)
         if !g.wave_lines_into(me).is_empty() {
@@ -268,6 +259,20 @@ impl KindSpec for PlantSpec {
     fn as_any(&self) -> &dyn Any {
         self
     }
+}
+
+/// What the node that sends plant `me` its command (through the routes)
+/// asks its returning wave to be made of; `Sampled` if it says nothing.
+pub fn return_velocity_of(me: &NodeSpec, g: &Graph) -> ReturnVelocity {
+    me.input_key("command")
+        .and_then(|k| g.origin_of(&k))
+        .and_then(|origin| {
+            g.nodes
+                .iter()
+                .find(|n| n.outputs().iter().any(|(_, k)| *k == origin))
+        })
+        .and_then(|n| n.kind.ask::<ReturnVelocity>())
+        .unwrap_or_default()
 }
 
 /// The plant: applies the latest input (zero-order hold, or what the wave
@@ -488,6 +493,94 @@ impl NodeLogic for PlantLogic {
                 .plant
                 .step_with(tau, self.timing.period, |q, qd| wall.force(q, qd)),
             None => self.plant.step(tau, self.timing.period),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// `ReturnVelocity::PeriodMean` changes what a state reports, not how
+    /// the plant moves: at tick k+1 it carries the wave the `Sampled`
+    /// plant applied from tick k and the mean velocity over that period,
+    /// so the returning wave it encodes integrates to the distance moved.
+    #[test]
+    fn a_period_mean_state_reports_the_period_that_ended() {
+        let src = include_str!("../../../../launch/graphs/mrrc_manipulator.toml");
+        let g = Graph::from_toml(&crate::kinds::builtin(), "g.toml", src, &[]).unwrap();
+        let me = g.node("plant").unwrap();
+        let spec = me.kind.get::<PlantSpec>().unwrap();
+        let h = LoopTiming::of(me).period;
+        let drive = |mode: ReturnVelocity| -> Vec<(Vec<f64>, Vec<f64>, Vec<f64>)> {
+            let mut l = PlantLogic::new(me, spec).unwrap();
+            l.line = Some(LineReceiver::new(spec.passivity));
+            l.return_velocity = mode;
+            let mut out = Vec::new();
+            let mut states = Vec::new();
+            for k in 0..40u64 {
+                let t = k as f64 * h;
+                if k % 3 == 0 {
+                    let w = vec![(k as f64 * 0.37).sin(), -0.5 + 0.01 * k as f64];
+                    let env = Envelope::new(
+                        k,
+                        "ctl",
+                        t,
+                        Body::Wave {
+                            w,
+                            b: vec![0.3],
+                            q_hat: vec![],
+                            e: 0.0,
+                        },
+                    );
+                    l.on_message(t, 0, &env).unwrap();
+                }
+                out.clear();
+                l.on_tick(t, &mut out);
+                for e in &out {
+                    if let Emit::Body {
+                        body: Body::State { q, qd, w, .. },
+                        ..
+                    } = e
+                    {
+                        states.push((q.clone(), qd.clone(), w.clone()));
+                    }
+                }
+            }
+            states
+        };
+        let (sampled, mean) = (
+            drive(ReturnVelocity::Sampled),
+            drive(ReturnVelocity::PeriodMean),
+        );
+        assert_eq!(sampled.len(), mean.len());
+        for k in 1..sampled.len() {
+            // the same motion
+            assert_eq!(sampled[k].0, mean[k].0, "tick {k}");
+            // the wave applied over [t_k-1, t_k), and the mean velocity
+            assert_eq!(mean[k].2, sampled[k - 1].2, "tick {k}");
+            for j in 0..2 {
+                let qd = (mean[k].0[j] - mean[k - 1].0[j]) / h;
+                assert!((mean[k].1[j] - qd).abs() < 1e-12, "tick {k}");
+            }
+        }
+        // who asks what: the Chapter 3 controller says nothing (the
+        // text's form); the Chapter 4 coordinator asks for period means
+        // unless its sampling is the text's
+        assert_eq!(return_velocity_of(me, &g), ReturnVelocity::Sampled);
+        let src = include_str!("../../../../launch/graphs/formation_static.toml");
+        for (sets, want) in [
+            (vec![], ReturnVelocity::PeriodMean),
+            (
+                vec!["coord.sampling=\"held\"".to_string()],
+                ReturnVelocity::Sampled,
+            ),
+        ] {
+            let g = Graph::from_toml(&crate::kinds::builtin(), "f.toml", src, &sets).unwrap();
+            for i in 1..=4 {
+                let v = g.node(&format!("vehicle{i}")).unwrap();
+                assert_eq!(return_velocity_of(v, &g), want, "{sets:?}");
+            }
         }
     }
 }

@@ -11,14 +11,14 @@
 //! the sign inside is flipped. We use γ_i - (q_i - centre), which for N = 2
 //! is γ_1 - ½(q_1 - q_2) = -e_γ2, as the text says.
 
+use crate::config::{ConfigError, Reader};
+use crate::graph::{Graph, NodeSpec};
 use crate::kinds::smms::master::{SmmsMasterSpec, DIM};
 use crate::kinds::smms::slave::SmmsSlaveSpec;
 use crate::kinds::{
     from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx,
     PortDecl, Select,
 };
-use crate::config::{ConfigError, Reader};
-use crate::graph::{Graph, NodeSpec};
 use crate::laws::smms::Obstacle;
 use crate::metrics::{norm, SeriesSource};
 use crate::msg::{Body, Envelope};
@@ -343,7 +343,11 @@ fn force_reflection(
         .and_then(|p| g.node(p))
         .and_then(|nd| nd.kind.ask::<crate::kinds::plant::PlantFacts>())
         .ok_or("the first slave is not a plant")?;
-    let (m_s, rho, c_q) = (plant.param("mass"), plant.rho, plant.param("drag_quadratic"));
+    let (m_s, rho, c_q) = (
+        plant.param("mass"),
+        plant.rho,
+        plant.param("drag_quadratic"),
+    );
     let velocities = |t: f64| -> Option<Vec<Vec<f64>>> {
         let mut v = vec![master.vector_at("qd_m", t)?, master.vector_at("qd_v", t)?];
         for s in &states {

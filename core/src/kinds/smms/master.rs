@@ -18,9 +18,9 @@
 //! slave with the delays configured on its two routes (nominal + jitter
 //! margin), and the passivity of the sampled haptic coupling.
 
-use crate::kinds::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::config::{ConfigError, Reader};
 use crate::graph::{trace_origin, Graph, NodeSpec};
+use crate::kinds::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::laws::smms::{
     apply_key, dissipation_conditions, haptic_passivity_conditions, Condition, KeyDecoder,
     PathOperator, PdGains, VirtualHelicopter,

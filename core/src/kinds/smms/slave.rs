@@ -13,13 +13,13 @@
 //! (q_i and the velocity it estimated, to the master through T_im) and
 //! `monitor`.
 
+use crate::config::{ConfigError, Reader};
+use crate::graph::{trace_origin, Graph, NodeSpec};
 use crate::kinds::plant::PlantFacts;
 use crate::kinds::smms::master::{SmmsMasterSpec, DIM};
 use crate::kinds::{
     from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
 };
-use crate::config::{ConfigError, Reader};
-use crate::graph::{trace_origin, Graph, NodeSpec};
 use crate::laws::smms::{avoidance_input, room_walls, slave_torque, Obstacle, PdGains};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
@@ -225,7 +225,10 @@ impl KindSpec for SmmsSlaveSpec {
                 ),
             ));
         }
-        match cx.node(&self.plant).and_then(|n| n.kind.ask::<PlantFacts>()) {
+        match cx
+            .node(&self.plant)
+            .and_then(|n| n.kind.ask::<PlantFacts>())
+        {
             Some(p) if p.dof == DIM => {}
             _ => {
                 return Err(err(

@@ -5,13 +5,13 @@
 //! slave's f_s); outputs `wave` (u_m with b_m(t)) and `monitor`. Owns the
 //! teleoperation metrics.
 
+use crate::config::{ConfigError, Reader};
+use crate::dynamics::{ModelSpec, Rk4Plant};
+use crate::graph::{Graph, NodeSpec};
 use crate::kinds::{
     from_json, own_ports, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
     Select,
 };
-use crate::config::{ConfigError, Reader};
-use crate::dynamics::{ModelSpec, Rk4Plant};
-use crate::graph::{Graph, NodeSpec};
 use crate::laws::passivity::{LineReceiver, LineSender, Remedy};
 use crate::laws::teleop::{pbc_torque, r_of, scatter_joints, Impedance, ImpedanceLaw, Operator};
 use crate::metrics::{diff, norm, Series, SeriesSource};

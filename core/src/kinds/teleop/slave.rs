@@ -5,13 +5,13 @@
 //! `state` (the local robot); outputs `torque`, `wave` (v_s with f_s) and
 //! `monitor`. Paired with one teleoperation master by name.
 
+use crate::config::{ConfigError, Reader};
+use crate::dynamics::{LagrangianModel, ModelSpec};
+use crate::graph::{Graph, NodeSpec};
 use crate::kinds::teleop::master::TeleopMasterSpec;
 use crate::kinds::{
     from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
 };
-use crate::config::{ConfigError, Reader};
-use crate::dynamics::{LagrangianModel, ModelSpec};
-use crate::graph::{Graph, NodeSpec};
 use crate::laws::passivity::{LineReceiver, LineSender, Remedy};
 use crate::laws::teleop::{pbc_torque, r_of, scatter_joints};
 use crate::msg::{Body, Envelope};
