@@ -44,6 +44,14 @@ use serde::{Deserialize, Serialize};
 /// it replaces over the step (½ w̄² h ≤ ½ ∫ w_m² dt, Jensen), and the
 /// vehicle's period-mean return wave leaves the vehicle's dissipation the
 /// same bound as in continuous time (`plant::ReturnVelocity`).
+///
+/// Where else the held samples could drift (measured in `sim`, 120 s):
+/// Chapter 3's MRRC without its compensator ends off q_d by the initial
+/// mismatch the text predicts (0.5, 0.785 rad) plus 1.3e-5 rad at 200 Hz,
+/// 5e-7 at 1 kHz (second order: its gains are small, b = 0.3, K_m = b²),
+/// and with the compensator the rate changes nothing; Chapter 6's
+/// coordination exchanges positions, not waves, and its q_v ends within
+/// 2e-9 m of the command. Neither needs this.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 pub enum Sampling {
     #[default]
