@@ -48,6 +48,20 @@ fn fig_3_5_compensator_brings_plant_to_q_d_and_run_matches_sim() {
     assert!(vec_of(&m["compensator_energy_final"])
         .iter()
         .all(|e| *e >= 0.0));
+    // the graph's [realtime]: every node says what the kernel gave it (a
+    // real-time policy, or why not), and the recorder runs below them
+    for node in ["controller", "plant", "master", "net"] {
+        let log = std::fs::read_to_string(dir.join(format!("{node}.log"))).unwrap();
+        assert!(
+            log.contains("realtime: SCHED_FIFO priority 20"),
+            "{node}: {log}"
+        );
+    }
+    let rec = std::fs::read_to_string(dir.join("recorder.log")).unwrap();
+    assert!(
+        rec.contains("tap: below the node loops (SCHED_BATCH set"),
+        "{rec}"
+    );
     // four kinds of processes (and the recorder), each exited cleanly at the end of the run
     assert_graph_processes(&s);
     let nodes = s["nodes"].as_array().unwrap();

@@ -279,6 +279,12 @@ pub struct RunArgs {
     /// Do not record the run to MCAP (recording is on by default).
     #[arg(long)]
     pub no_record: bool,
+    /// The node loops at a real-time priority with their memory locked:
+    /// `--set realtime.policy="fifo" --set realtime.lock_memory=true` over
+    /// the graph's `[realtime]` (a process the kernel refuses says so in
+    /// its log and runs as without). `run` only.
+    #[arg(long)]
+    pub rt: bool,
     /// Serve the run's topics live over the Foxglove WebSocket protocol
     /// (open ws://127.0.0.1:8765 in Foxglove); ADDR: HOST:PORT, :PORT or
     /// PORT (0: any free port, written to <run-dir>/live.json). `run` only.

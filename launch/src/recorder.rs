@@ -118,6 +118,9 @@ pub fn tap_node(
 ) -> Result<u8, String> {
     install_signal_handlers();
     lagnet_transport::capacity::raise_fd_limit();
+    // below the node loops: a tap may fall behind and catch up, a loop
+    // may not miss its deadline for it
+    tracing::info!("{}", lagnet_runtime::realtime::run_as_tap());
     let text = std::fs::read_to_string(graph).map_err(|e| format!("{}: {e}", graph.display()))?;
     let g = Graph::from_json(crate::registry(), &text)
         .map_err(|e| format!("{}: {e}", graph.display()))?;

@@ -71,7 +71,12 @@ fn exit_reason(dir: &Path, name: &str) -> Option<String> {
 }
 
 pub fn run(a: &RunArgs) -> Result<u8, String> {
-    let g = crate::load(&a.check, a.speed, a.duration, a.seed)?;
+    let mut check = a.check.clone();
+    if a.rt {
+        check.set.push("realtime.policy=\"fifo\"".into());
+        check.set.push("realtime.lock_memory=true".into());
+    }
+    let g = crate::load(&check, a.speed, a.duration, a.seed)?;
     let bin_dir = std::env::current_exe()
         .map_err(|e| e.to_string())?
         .parent()

@@ -16,6 +16,7 @@ mod clock;
 mod container;
 mod node;
 pub mod own_process;
+pub mod realtime;
 mod recorder;
 mod signals;
 mod terminal;

@@ -556,6 +556,10 @@ fn run_node_on_with<T: Transport>(
     let timer = DeadlineTimer::new().map_err(|e| format!("timerfd: {e}"))?;
     await_crossing_writers(&a.run, &a.node, &subs, &crossing_reads)?;
 
+    let rt = graph.realtime_of(&spec).clone();
+    for line in crate::realtime::apply(&rt) {
+        tracing::info!(node = %a.node, "{line}");
+    }
     let cpu_at_start = cpu_seconds(&rusage(libc::RUSAGE_THREAD));
     let epoch = start()?;
     let clock = Clock::new(epoch, graph.speed);
@@ -625,6 +629,7 @@ fn run_node_on_with<T: Transport>(
         } else {
             Vec::new()
         },
+        spin_ns: rt.spin_us * 1000,
         terminal: if logic.wants_terminal() {
             Some(crate::terminal::Terminal::open()?)
         } else {
@@ -778,6 +783,9 @@ struct LoopCtx<'a> {
     planned: f64,
     /// Per input, its direct periodic source (see `direct_sources`).
     direct: Vec<Option<lagnet_graph::node::DirectSource>>,
+    /// Wake this much (wall ns) before a tick's deadline and spin to it
+    /// (`[realtime] spin_us`; 0: sleep to the deadline).
+    spin_ns: u64,
     /// The operator's terminal, for a logic that reads it.
     terminal: Option<crate::terminal::Terminal>,
     /// This run's tag, on every message the node makes.
@@ -933,13 +941,24 @@ fn node_loop<S: Subscriber, P: Publisher>(
         }
         .min(end);
         cx.planned = target.max(now);
-        timer.arm_at(clock.deadline_ns(target));
+        let deadline = clock.deadline_ns(target);
+        timer.arm_at(deadline.saturating_sub(cx.spin_ns));
         match r
             .wait(Duration::from_millis(50))
             .map_err(|e| e.to_string())?
         {
             Wake::Interrupted => continue, // the flag decides
             Wake::Ready => {}
+        }
+        if cx.spin_ns > 0 && target == next_tick {
+            // woken early for a tick: spin the last microseconds to it
+            let mut t = monotonic_ns();
+            if t + cx.spin_ns >= deadline {
+                while t < deadline {
+                    std::hint::spin_loop();
+                    t = monotonic_ns();
+                }
+            }
         }
         // Everything that arrived, before anything is computed. A periodic
         // node's tick at t sees exactly the messages `sim` applies at t

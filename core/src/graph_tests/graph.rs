@@ -1,3 +1,4 @@
+use crate::graph::realtime;
 use crate::graph::*;
 use crate::kinds::channel::ChannelSpec;
 
@@ -476,4 +477,37 @@ fn sixty_four_agents_expand_with_their_own_parameters() {
             .b
     };
     assert_eq!((b("ctl1"), b("ctl4")), (0.4, 0.4));
+}
+
+/// `[realtime]` is graph data: a node without its own gets the graph's,
+/// a node's own table overrides field by field over the graph's, and the
+/// resolved JSON carries both (every node process reads them from it).
+#[test]
+fn realtime_options_are_the_graphs_then_the_nodes() {
+    let src = format!(
+        "{MANIP}\n[realtime]\npolicy = \"fifo\"\nlock_memory = true\n"
+    )
+    .replace(
+        "[nodes.master]\nkind = \"master\"\nrate = 50.0\n",
+        "[nodes.master]\nkind = \"master\"\nrate = 50.0\nrealtime = { priority = 5, cpus = [1], spin_us = 30 }\n",
+    );
+    let reg = crate::kinds::builtin();
+    let g = Graph::from_toml(&reg, "rt.toml", &src, &[]).unwrap();
+    let ctl = g.realtime_of(g.node("controller").unwrap());
+    assert_eq!(ctl.policy, realtime::RtPolicy::Fifo);
+    assert_eq!(ctl.priority, 50, "fifo without a priority: 50");
+    assert!(ctl.lock_memory);
+    let m = g.realtime_of(g.node("master").unwrap());
+    assert_eq!(
+        (m.policy, m.priority, m.cpus.clone(), m.spin_us),
+        (realtime::RtPolicy::Fifo, 5, vec![1], 30)
+    );
+    assert!(m.lock_memory, "the graph's, under the node's own");
+    let back = Graph::from_json(&reg, &serde_json::to_string(&g).unwrap()).unwrap();
+    assert_eq!(back.realtime_of(back.node("master").unwrap()), m);
+    assert_eq!(back.realtime_of(back.node("controller").unwrap()), ctl);
+    // nothing asked: the default scheduler, and nothing in the JSON
+    let plain = Graph::from_toml(&reg, "p.toml", MANIP, &[]).unwrap();
+    assert!(plain.realtime_of(plain.node("plant").unwrap()).is_default());
+    assert!(!serde_json::to_string(&plain).unwrap().contains("realtime"));
 }

@@ -23,6 +23,7 @@ pub mod hosts_spec;
 pub mod model;
 pub mod names;
 pub mod policy;
+pub mod realtime;
 pub mod routes;
 
 pub use crate::net::route::Route;
@@ -102,6 +103,7 @@ pub const TOP_LEVEL: &[&str] = &[
     "figures",
     "vars",
     "passivity",
+    "realtime",
 ];
 
 impl Graph {
@@ -418,6 +420,9 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
         }
     };
 
+    let realtime_all =
+        realtime::parse_realtime(&top, &realtime::Realtime::default())?.unwrap_or_default();
+
     let (host_list, crossing) = hosts::parse_hosts(&top)?;
     let nodes_r = top.table("nodes")?;
     let mut names = nodes_r.keys();
@@ -496,6 +501,7 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
         }
         let on_exit = exit_policy(r, "on_exit")?;
         let restart = restart_limits(r)?;
+        let node_realtime = realtime::parse_realtime(r, &realtime_all)?;
         let host = hosts::read_node_host(r, &host_list)?;
         let kind = (entry.parse)(
             r,
@@ -517,6 +523,7 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
             on_exit,
             restart,
             deadlines,
+            realtime: node_realtime,
         });
     }
     // A process name is not also a node's own process.
@@ -768,6 +775,7 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
         overrides: vec![],
         hosts: host_list,
         crossing,
+        realtime: realtime_all,
         routes: OnceLock::new(),
     })
 }

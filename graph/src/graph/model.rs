@@ -54,6 +54,10 @@ pub struct Graph {
     /// How keys read straight across hosts travel (`[hosts] crossing`).
     #[serde(default)]
     pub crossing: CrossingMode,
+    /// The loops' place in the scheduler (`[realtime]`), for every node
+    /// without its own.
+    #[serde(default, skip_serializing_if = "super::realtime::Realtime::is_default")]
+    pub realtime: super::realtime::Realtime,
     /// Which route delivers on each key, built at the first question
     /// ([`Graph::route_into`]); the nodes do not change after validation.
     #[serde(skip)]
@@ -98,6 +102,9 @@ pub struct NodeSpec {
     /// not named get the default of [`Graph::input_deadlines`].
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
     pub deadlines: BTreeMap<String, f64>,
+    /// This node's `realtime` table over the graph's, if it has one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub realtime: Option<super::realtime::Realtime>,
 }
 
 fn stop_all() -> ExitPolicy {
@@ -105,6 +112,12 @@ fn stop_all() -> ExitPolicy {
 }
 
 impl Graph {
+    /// What node `n` asks of the scheduler: its own `realtime`, else the
+    /// graph's.
+    pub fn realtime_of<'a>(&'a self, n: &'a NodeSpec) -> &'a super::realtime::Realtime {
+        n.realtime.as_ref().unwrap_or(&self.realtime)
+    }
+
     /// The exit policy of node `n` (its own, or the graph's).
     pub fn exit_policy_of(&self, n: &NodeSpec) -> ExitPolicy {
         n.on_exit.unwrap_or(self.on_node_exit)
