@@ -182,6 +182,15 @@ pub fn run_ok_unless_stalled(graph: &str, dir: &Path, extra: &[&str], max_late: 
     s
 }
 
+/// The entry of node `name` in a summary's `nodes` (panics if absent).
+pub fn summary_node(s: &Value, name: &str) -> Value {
+    s["nodes"]
+        .as_array()
+        .and_then(|n| n.iter().find(|n| n["name"] == name))
+        .cloned()
+        .unwrap_or_else(|| panic!("no node {name} in the summary"))
+}
+
 pub fn vec_of(v: &Value) -> Vec<f64> {
     v.as_array()
         .unwrap_or_else(|| panic!("not an array: {v}"))

@@ -84,23 +84,11 @@ fn the_python_controller_runs_as_a_process_of_the_run() {
     assert!(out.status.success());
     let s = run_ok_unless_stalled(&g, &dr, &args, 10);
     // the controller is its own process, the launcher standing in for its binary
-    let ctl = s["nodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|n| n["name"] == "controller")
-        .cloned()
-        .unwrap();
+    let ctl = summary_node(&s, "controller");
     assert_eq!(ctl["binary"], "external-node", "{ctl}");
     assert_eq!(ctl["program"], "lagnet", "{ctl}");
     assert_eq!(ctl["exit_status"], "exit code 0", "{ctl}");
-    let tracking = s["nodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|n| n["name"] == "tracking")
-        .cloned()
-        .unwrap();
+    let tracking = summary_node(&s, "tracking");
     assert_eq!(tracking["exit_status"], "exit code 0", "{tracking}");
     let (until, rows) = assert_same_as_sim_until_late(
         &dr,
@@ -165,13 +153,7 @@ fn a_python_node_on_the_bus_opens_its_own_ports_and_runs_as_its_sim() {
             .unwrap();
     assert_eq!(stats["logic"]["transport"], "bus", "{stats}");
     assert_eq!(stats["ticks"], 2000, "{stats}");
-    let ctl = s["nodes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|n| n["name"] == "controller")
-        .cloned()
-        .unwrap();
+    let ctl = summary_node(&s, "controller");
     assert_eq!(ctl["exit_status"], "exit code 0", "{ctl}");
     // what it published reached the plant through the channel, and the
     // plant's state reached it: the same numbers as sim, row for row

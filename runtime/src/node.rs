@@ -212,28 +212,6 @@ pub fn node_main_with(reg: &Registry, binary: &str, args: NodeArgs) -> ! {
     install_signal_handlers();
     lagnet_transport::capacity::raise_fd_limit();
     init_logging();
-    // a node whose program is its process: hand it the plan and become it
-    if let Ok(graph) = load_graph(reg, &args) {
-        if let Some(spec) = graph.node(&args.node) {
-            if let Some(cmd) = spec.kind.spec().bus_program() {
-                let plan = crate::own_process::plan(
-                    &graph,
-                    spec,
-                    &args.run,
-                    &args.out,
-                    args.attempt,
-                    args.epoch_ns,
-                );
-                let why = match plan {
-                    Ok(plan) => crate::own_process::exec(cmd, &plan, &args.out, &args.node),
-                    Err(e) => e,
-                };
-                tracing::error!("{why}");
-                eprintln!("{binary} {}: {why}", args.node);
-                std::process::exit(2)
-            }
-        }
-    }
     match run_node(reg, binary, &args) {
         Ok(r) => {
             tracing::info!(exit = %r.exit, ticks = r.ticks, "node {} done", r.node);
@@ -480,6 +458,12 @@ fn run_node_on_with<T: Transport>(
                 )
             ));
         }
+    }
+    // a node whose program is its process: hand it the plan and become it
+    // (returns only if the program cannot be started)
+    if let Some(cmd) = spec.kind.spec().bus_program() {
+        let plan = crate::own_process::plan(&graph, &spec, &a.run, &a.out, a.attempt, a.epoch_ns)?;
+        return Err(crate::own_process::exec(cmd, &plan, &a.out, &a.node));
     }
     let mut logic: Box<dyn NodeLogic> = build_logic(&graph, &a.node)?;
     if logic.timing().is_some() != spec.kind.spec().entry().periodic {
