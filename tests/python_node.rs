@@ -18,6 +18,23 @@ fn python() -> Option<std::path::PathBuf> {
     }
 }
 
+/// The Python graph's run in `dr` published what its sim in `ds` did, row
+/// for row, in the four series both Python nodes and the plant write.
+fn assert_graph_as_its_sim(dr: &std::path::Path, ds: &std::path::Path) {
+    let (until, rows) = assert_same_as_sim_until_late(
+        dr,
+        ds,
+        &[
+            "plant.state.csv",
+            "controller.wave.csv",
+            "controller.monitor.csv",
+            "tracking.error.csv",
+        ],
+    );
+    eprintln!("{rows} rows as in sim, until t = {until} s");
+    assert!(rows > 0);
+}
+
 fn final_q(s: &serde_json::Value) -> Vec<f64> {
     vec_of(&s["metrics"]["final_q"])
 }
@@ -90,18 +107,7 @@ fn the_python_controller_runs_as_a_process_of_the_run() {
     assert_eq!(ctl["exit_status"], "exit code 0", "{ctl}");
     let tracking = summary_node(&s, "tracking");
     assert_eq!(tracking["exit_status"], "exit code 0", "{tracking}");
-    let (until, rows) = assert_same_as_sim_until_late(
-        &dr,
-        &ds,
-        &[
-            "plant.state.csv",
-            "controller.wave.csv",
-            "controller.monitor.csv",
-            "tracking.error.csv",
-        ],
-    );
-    eprintln!("{rows} rows as in sim, until t = {until} s");
-    assert!(rows > 0);
+    assert_graph_as_its_sim(&dr, &ds);
     assert_clean(s["run_id"].as_str().unwrap());
 }
 
@@ -157,18 +163,7 @@ fn a_python_node_on_the_bus_opens_its_own_ports_and_runs_as_its_sim() {
     assert_eq!(ctl["exit_status"], "exit code 0", "{ctl}");
     // what it published reached the plant through the channel, and the
     // plant's state reached it: the same numbers as sim, row for row
-    let (until, rows) = assert_same_as_sim_until_late(
-        &dr,
-        &ds,
-        &[
-            "plant.state.csv",
-            "controller.wave.csv",
-            "controller.monitor.csv",
-            "tracking.error.csv",
-        ],
-    );
-    eprintln!("{rows} rows as in sim, until t = {until} s");
-    assert!(rows > 0);
+    assert_graph_as_its_sim(&dr, &ds);
     // its messages are in the recording, and its shared memory is gone
     let rec = &s["recording"]["topics"]["controller/wave"];
     assert_eq!(rec["recorded"], 2000, "{}", s["recording"]);

@@ -35,7 +35,7 @@
 use lagnet_graph::config::{ConfigError, Reader};
 use lagnet_graph::graph::{Graph, InputKeys, NodeSpec};
 use lagnet_graph::kind::{
-    from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
+    from_json, BusProgram, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select,
 };
 use lagnet_graph::msg::{Body, Envelope, FieldDecl, MessageDecl};
 use lagnet_graph::node::{Emit, LoopTiming, NodeLogic};
@@ -281,8 +281,11 @@ impl KindSpec for ExternalSpec {
             .map(|o| o.port.clone())
             .collect()
     }
-    fn bus_program(&self) -> Option<&[String]> {
-        self.bus.then_some(self.command.as_slice())
+    fn bus_program(&self) -> Option<BusProgram<'_>> {
+        self.bus.then_some(BusProgram {
+            command: &self.command,
+            params: &self.params,
+        })
     }
     fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
         if self.bus && me.process.is_some() {
@@ -866,7 +869,7 @@ params = {{ gain = 2.0, name = "x", list = [1, 2] }}
         )
         .unwrap();
         let spec = g.node("ext").unwrap().kind.spec();
-        assert_eq!(spec.bus_program().unwrap()[0], "sh");
+        assert_eq!(spec.bus_program().unwrap().command[0], "sh");
         let mut sim = Simulator::new(&g).unwrap();
         let mut sink = Sink::default();
         sim.run(g.duration, &mut sink);

@@ -8,8 +8,8 @@
 
 use crate::config::{ConfigError, Reader};
 pub use crate::graph::model::{
-    AsJson, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
-    Select,
+    AsJson, BusProgram, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx,
+    PortDecl, Select,
 };
 use serde::de::DeserializeOwned;
 use serde_json::Value;

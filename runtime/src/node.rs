@@ -461,9 +461,11 @@ fn run_node_on_with<T: Transport>(
     }
     // a node whose program is its process: hand it the plan and become it
     // (returns only if the program cannot be started)
-    if let Some(cmd) = spec.kind.spec().bus_program() {
-        let plan = crate::own_process::plan(&graph, &spec, &a.run, &a.out, a.attempt, a.epoch_ns)?;
-        return Err(crate::own_process::exec(cmd, &plan, &a.out, &a.node));
+    if let Some(p) = spec.kind.spec().bus_program() {
+        let plan = crate::own_process::plan(
+            &graph, &spec, p.params, &a.run, &a.out, a.attempt, a.epoch_ns,
+        )?;
+        return Err(crate::own_process::exec(p.command, &plan, &a.out, &a.node));
     }
     let mut logic: Box<dyn NodeLogic> = build_logic(&graph, &a.node)?;
     if logic.timing().is_some() != spec.kind.spec().entry().periodic {

@@ -22,13 +22,14 @@ use std::path::Path;
 /// The environment variable the plan's path is handed over in.
 pub const PLAN_ENV: &str = "LAGNET_NODE_PLAN";
 
-/// Everything node `spec` of `graph` needs to be a process of run `run` on
-/// its own, its files in `out`, after `attempt` restarts, started at
+/// Everything node `spec` of `graph` (its program's `params`) needs to be
+/// a process of run `run` on its own, its files in `out`, after `attempt` restarts, started at
 /// `epoch_ns` if the launcher gave one (see the module docs; every field
 /// is in docs/protocol.md).
 pub fn plan(
     graph: &Graph,
     spec: &NodeSpec,
+    params: &Value,
     run: &str,
     out: &Path,
     attempt: u32,
@@ -80,13 +81,6 @@ pub fn plan(
         }));
     }
     let (bodies, fields_variant) = msg::wire_bodies();
-    let params = spec
-        .kind
-        .spec()
-        .to_json()
-        .get("params")
-        .cloned()
-        .unwrap_or_else(|| json!({}));
     Ok(json!({
         "op": "bus",
         "protocol": 1,

@@ -358,7 +358,7 @@ pub trait KindSpec: AsJson + Debug + Send + Sync + 'static {
     /// node's plan and replaces itself with it. `sim` still builds the
     /// logic ([`KindSpec::build`]). Default: none (the shell runs the
     /// logic).
-    fn bus_program(&self) -> Option<&[String]> {
+    fn bus_program(&self) -> Option<BusProgram<'_>> {
         None
     }
     /// Lines about this node for `lagnet check --expand`, besides its
@@ -367,6 +367,15 @@ pub trait KindSpec: AsJson + Debug + Send + Sync + 'static {
         Vec::new()
     }
     fn as_any(&self) -> &dyn Any;
+}
+
+/// The program that is a node's process in `lagnet run`
+/// ([`KindSpec::bus_program`]): its command line and the parameters it is
+/// handed in its plan.
+#[derive(Debug, Clone, Copy)]
+pub struct BusProgram<'a> {
+    pub command: &'a [String],
+    pub params: &'a Value,
 }
 
 /// JSON form of a spec (blanket for every serializable spec).
