@@ -222,6 +222,32 @@ fn composed_vehicles_and_a_split_channel_match_sim() {
         assert_eq!(n["process"], "fleet", "{n}");
         assert_eq!(n["exit_reason"], "duration", "{n}");
     }
+    // The four vehicles' loops line up (one rate): one thread ticks them
+    // all from one timer, in the graph's order, one wake-up per tick.
+    let t = &r["timing"]["nodes"];
+    let group = ["vehicle1", "vehicle2", "vehicle3", "vehicle4"];
+    for v in group {
+        assert_eq!(
+            t[v]["loop_group"],
+            serde_json::json!(group),
+            "{v}: {}",
+            t[v]
+        );
+        assert_eq!(t[v]["loop_thread"], t["vehicle1"]["loop_thread"], "{v}");
+        let (ticks, wakeups) = (
+            t[v]["ticks"].as_u64().unwrap(),
+            t[v]["wakeups"].as_u64().unwrap(),
+        );
+        assert!(
+            ticks > 1000 && wakeups <= ticks + ticks / 20,
+            "{v}: {wakeups} wake-ups for {ticks} ticks"
+        );
+        assert!(t[v]["cpu_s"].as_f64().unwrap() > 0.0, "{v}: {}", t[v]);
+    }
+    // a node with a process of its own has a loop of its own
+    assert!(t["coord"]["loop_group"]
+        .as_array()
+        .is_none_or(|a| a.is_empty()));
     assert_eq!(r["timing"]["dropped"], 0, "{}", r["timing"]);
     the_run_is_sim_or_within_its_lateness(&dr, &ds);
     assert_clean(r["run_id"].as_str().unwrap());

@@ -71,3 +71,39 @@ fn a_launcher_without_node_binaries_runs_every_node_in_its_own_executable() {
     }
     std::fs::remove_file(&exe).ok();
 }
+
+/// Which composed loops tick from one timer: those whose periods are
+/// whole multiples of the shortest, at one phase, with the same real-time
+/// options, none asking for a thread of its own (`thread = "own"`); an
+/// event-driven node never does.
+#[test]
+fn composed_loops_share_a_timer_only_where_they_line_up() {
+    let reg = lagnet::kinds::builtin();
+    let path = graph("formation_static.toml");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let line_up = |sets: &[&str], names: &[&str]| {
+        let mut s: Vec<String> = vec!["vehicle{i}.process=fleet".into()];
+        s.extend(sets.iter().map(|x| x.to_string()));
+        let g = lagnet::graph::Graph::from_toml(&reg, "f.toml", &text, &s).unwrap();
+        let specs: Vec<&lagnet::graph::NodeSpec> =
+            names.iter().map(|n| g.node(n).unwrap()).collect();
+        lagnet_runtime::loops_line_up(&g, &specs)
+    };
+    let two = ["vehicle1", "vehicle2"];
+    assert!(line_up(&[], &two), "one rate");
+    assert!(line_up(&["vehicle2.rate=100"], &two), "twice the period");
+    assert!(!line_up(&["vehicle2.rate=300"], &two), "1.5 periods");
+    assert!(!line_up(&["vehicle2.phase=0.5"], &two), "another phase");
+    assert!(
+        !line_up(&["vehicle2.thread=own"], &two),
+        "asked for its own"
+    );
+    assert!(
+        !line_up(&["vehicle2.realtime={spin_us=20}"], &two),
+        "other real-time options"
+    );
+    assert!(
+        !line_up(&["net.process=fleet"], &["vehicle1", "net"]),
+        "a channel"
+    );
+}

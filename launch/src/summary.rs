@@ -201,6 +201,9 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
                 "overruns": r.overruns,
                 "cpu_s": r.cpu_s,
                 "max_rss_kb": r.max_rss_kb,
+                "wakeups": r.wakeups,
+                "loop_thread": r.loop_thread,
+                "loop_group": r.loop_group,
             }),
         );
     }

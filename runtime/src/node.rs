@@ -4,7 +4,7 @@ use crate::clock::Clock;
 use crate::recorder::{PacketLog, PortLog};
 use crate::signals::{install_signal_handlers, request_stop, stop_requested};
 use clap::Parser;
-use lagnet_graph::graph::{binary_of, Graph};
+use lagnet_graph::graph::{binary_of, Graph, NodeSpec};
 use lagnet_graph::msg::{DecodeError, Envelope, Header};
 use lagnet_graph::node::{build_logic, Emit, NodeLogic};
 use lagnet_graph::stats::Percentiles;
@@ -154,6 +154,17 @@ pub struct NodeReport {
     pub crossing_puts: Vec<String>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub crossing_reads: Vec<String>,
+    /// Wake-ups of the node's loop (in a loop group: of the group's one
+    /// loop, which ticks them all).
+    #[serde(default)]
+    pub wakeups: u64,
+    /// The thread its loop ran on (Linux thread id).
+    #[serde(default)]
+    pub loop_thread: u64,
+    /// The nodes ticked from one timer on that thread with it, itself
+    /// included, in the order they tick (empty: a loop of its own).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub loop_group: Vec<String>,
 }
 
 fn rusage(who: i32) -> libc::rusage {
@@ -408,13 +419,9 @@ pub fn run_node_with_start(
     run_node_on_with::<Bus>(reg, binary, a, start)
 }
 
-fn run_node_on_with<T: Transport>(
-    reg: &Registry,
-    binary: &str,
-    a: &NodeArgs,
-    start: impl FnOnce() -> Result<u64, String>,
-) -> Result<NodeReport, String> {
-    let graph = load_graph(reg, a)?;
+/// The graph's spec of the node `a` names, checked against what the
+/// process was started as (`binary`, `--model`, `--law`).
+fn checked_spec(graph: &Graph, binary: &str, a: &NodeArgs) -> Result<NodeSpec, String> {
     let spec = graph
         .node(&a.node)
         .ok_or_else(|| format!("graph {} has no node {}", graph.name, a.node))?
@@ -459,6 +466,17 @@ fn run_node_on_with<T: Transport>(
             ));
         }
     }
+    Ok(spec)
+}
+
+fn run_node_on_with<T: Transport>(
+    reg: &Registry,
+    binary: &str,
+    a: &NodeArgs,
+    start: impl FnOnce() -> Result<u64, String>,
+) -> Result<NodeReport, String> {
+    let graph = load_graph(reg, a)?;
+    let spec = checked_spec(&graph, binary, a)?;
     // a node whose program is its process: hand it the plan and become it
     // (returns only if the program cannot be started)
     if let Some(p) = spec.kind.spec().bus_program() {
@@ -467,167 +485,31 @@ fn run_node_on_with<T: Transport>(
         )?;
         return Err(crate::own_process::exec(p.command, &plan, &a.out, &a.node));
     }
-    let mut logic: Box<dyn NodeLogic> = build_logic(&graph, &a.node)?;
-    if logic.timing().is_some() != spec.kind.spec().entry().periodic {
-        // The publishers ring the doorbells of the kinds registered as
-        // event-driven; a logic that disagrees would sleep through arrivals.
-        return Err(format!(
-            "kind {}: its registry entry and its logic disagree on having a loop",
-            spec.kind.name()
-        ));
-    }
-    std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
-
-    let limits = Limits::for_fan_out(graph.max_fan_out());
-    let bus = T::open_sized(&a.run, &a.node, limits).map_err(|e| e.to_string())?;
-    // Keys this node exchanges with other hosts itself (a graph with
-    // `crossing = "direct"`): its own zenoh session, attached before any
-    // port is made, so that the ports of those keys use it.
-    let (crossing_puts, crossing_reads) =
-        match lagnet_transport_zenoh::Direct::from_env(&a.run, &a.node)
-            .map_err(|e| format!("node {}: its zenoh session: {e}", a.node))?
-        {
-            Some(d) => {
-                use lagnet_transport::Crossing;
-                let keys = (d.puts(), d.reads());
-                bus.attach_crossing(Box::new(d))
-                    .map_err(|e| e.to_string())?;
-                keys
-            }
-            None => (Vec::new(), Vec::new()),
-        };
-    let mut ports = Vec::new();
-    for (name, key) in spec.outputs() {
-        let ring = Doorbell::of_readers(graph.event_readers_of(&key));
-        let pubr = bus
-            .publisher_ringing(&key, &ring)
-            .map_err(|e| e.to_string())?;
-        ports.push(Port {
-            rec: PortLog::new(&a.out, &a.node, &name),
-            name,
-            pubr,
-            seq: 0,
-        });
-    }
-    let mut status = StatusPort {
-        pubr: bus
-            .publisher(&lagnet_graph::msg::status_key(&a.node))
-            .map_err(|e| e.to_string())?,
-        seq: 0,
-        next_ns: 0,
-        epoch_ns: 0,
-        period: logic.timing().map_or(0.0, |l| l.period),
-        failed: false,
-        run_tag: lagnet_graph::msg::run_tag(&a.run),
-    };
-    let mut inputs = Vec::new();
-    let mut subs = Vec::new();
-    // A periodic node reads its inputs at its ticks (every message due by
-    // t is in its queue at t), so arrivals need not wake it. An
-    // event-driven node (a channel) is woken by arrivals through its one
-    // doorbell, which the publishers of its inputs ring; a burst on many
-    // inputs wakes it once, and the wake-up names the inputs to read.
-    let in_keys = spec.input_keys();
-    // ... unless every arrival may wait a batching window: then it polls
-    // its inputs at its own wake-ups and nobody rings it.
-    let polls = lagnet_graph::node::polls_inputs(&spec, graph.speed);
-    if !spec.kind.spec().entry().periodic && !polls && !in_keys.is_empty() {
-        bus.open_doorbell(in_keys.len())
-            .map_err(|e| e.to_string())?;
-    }
-    for (name, key) in in_keys {
-        subs.push(bus.polled_subscriber(&key).map_err(|e| e.to_string())?);
-        inputs.push((name, key));
-    }
-    let timer = DeadlineTimer::new().map_err(|e| format!("timerfd: {e}"))?;
-    await_crossing_writers(&a.run, &a.node, &subs, &crossing_reads)?;
-
-    let rt = graph.realtime_of(&spec).clone();
-    for line in crate::realtime::apply(&rt) {
+    let mut node = OpenNode::<T>::open(&graph, &spec, binary, a)?;
+    for line in crate::realtime::apply(&node.rt) {
         tracing::info!(node = %a.node, "{line}");
     }
-    let cpu_at_start = cpu_seconds(&rusage(libc::RUSAGE_THREAD));
+    let cpu_at_start = thread_cpu_ns();
     let epoch = start()?;
-    let clock = Clock::new(epoch, graph.speed);
-    status.epoch_ns = epoch;
-    let parent = unsafe { libc::getppid() };
+    node.start(epoch);
     tracing::info!(node = %a.node, run = %a.run, speed = graph.speed, duration = graph.duration, "started");
-
-    let deadlines = graph.input_deadlines(&spec);
-    let run_tag = lagnet_graph::msg::run_tag(&a.run);
-    let mut ins: Vec<Input> = inputs
-        .iter()
-        .zip(deadlines)
-        .map(|((name, key), d)| Input {
-            name: name.clone(),
-            report: InputReport {
-                key: key.clone(),
-                deadline_s: d,
-                ..Default::default()
-            },
-            ages: Vec::new(),
-            warned: false,
-            live: lagnet_graph::node::Liveliness::new(d),
-            gave_up_at: None,
-            publishers_seen: false,
-            newest_due: None,
-            run_tag,
-            bytes: false,
-        })
-        .collect();
-    if logic.timing().is_none() {
-        for (i, inp) in ins.iter_mut().enumerate() {
-            inp.bytes = logic.takes_bytes(i);
-        }
-    }
-    let mut report = NodeReport {
-        node: a.node.clone(),
-        binary: binary.into(),
-        speed: graph.speed,
-        crossing_puts,
-        crossing_reads: crossing_reads.clone(),
-        ..Default::default()
-    };
-    let mut delivery: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
-    let mut packets = PacketLog::new(&a.out, &a.node);
-    if a.attempt > 0 {
-        crate::recorder::append_to_existing_files();
-    }
-    let mut ctx = LoopCtx {
-        restarted: a.attempt > 0,
-        clock,
-        end: graph.duration,
-        parent,
-        timer: &timer,
-        report: &mut report,
-        delivery: &mut delivery,
-        packets: &mut packets,
-        scratch: &mut Vec::new(),
-        lead: (DELIVERY_LEAD_NS as f64 * 1e-9 * graph.speed).min(logic.max_lead()),
-        window: if polls {
-            POLL_WINDOW_NS as f64 * 1e-9 * graph.speed
-        } else {
-            0.0
-        },
-        planned: 0.0,
-        direct: if spec.kind.spec().entry().periodic {
-            lagnet_graph::node::direct_sources(&graph, &spec)
-        } else {
-            Vec::new()
-        },
-        spin_ns: rt.spin_us * 1000,
-        terminal: if logic.wants_terminal() {
-            Some(crate::terminal::Terminal::open()?)
-        } else {
-            None
-        },
-        run_tag,
-    };
+    let OpenNode {
+        bus,
+        mut logic,
+        subs,
+        mut ins,
+        mut ports,
+        mut status,
+        timer,
+        mut cx,
+        ..
+    } = node;
     let exit = bus
         .with_reactor(&subs, &timer, |r| {
             node_loop(
                 r,
-                &mut ctx,
+                &timer,
+                &mut cx,
                 logic.as_mut(),
                 &subs,
                 &mut ins,
@@ -636,11 +518,352 @@ fn run_node_on_with<T: Transport>(
             )
         })
         .map_err(|e| e.to_string())??;
+    cx.report.loop_cpu_s = (thread_cpu_ns() - cpu_at_start) as f64 * 1e-9;
+    finish_node(cx, logic, ins, ports, exit, None)
+}
+
+/// Can these periodic nodes of one process tick from one timer? Their
+/// loops line up when every period is a whole multiple of the shortest
+/// and all tick at the same phase; they must also ask for the same
+/// real-time options (one thread has one policy) and none may be a
+/// program of its own or read keys from zenoh itself (a loop on another
+/// thread's reactor would not hear those wake-ups).
+pub fn loops_line_up(graph: &Graph, nodes: &[&NodeSpec]) -> bool {
+    let Some(first) = nodes.first() else {
+        return false;
+    };
+    if nodes.iter().any(|s| s.own_thread) {
+        return false;
+    }
+    let timing = |s: &NodeSpec| {
+        let e = s.kind.spec();
+        (e.entry().periodic && e.bus_program().is_none())
+            .then(|| s.period().map(|_| lagnet_graph::node::LoopTiming::of(s)))
+            .flatten()
+    };
+    let Some(timings) = nodes.iter().map(|s| timing(s)).collect::<Option<Vec<_>>>() else {
+        return false;
+    };
+    let shortest = timings
+        .iter()
+        .map(|t| t.period)
+        .fold(f64::INFINITY, f64::min);
+    let rt = graph.realtime_of(first);
+    timings.iter().all(|t| {
+        let m = t.period / shortest;
+        (m - m.round()).abs() < 1e-9 && (t.phase - timings[0].phase).abs() < 1e-12
+    }) && nodes.iter().all(|s| graph.realtime_of(s) == rt)
+        && !lagnet_transport_zenoh::Direct::configured()
+}
+
+/// Run the periodic nodes `args` (of one graph, whose loops line up:
+/// [`loops_line_up`]) on this thread from one timer: every wake-up ticks
+/// each node that is due, in the graph's order (the order `sim` ticks
+/// them at equal times, so a node fed by another of the group reads the
+/// sample that one just published). `ready` is called once per node
+/// opened, `start` once all are and gives the epoch.
+pub fn run_loop_group(
+    reg: &Registry,
+    args: &[(&'static str, NodeArgs)],
+    mut ready: impl FnMut(),
+    start: impl FnOnce() -> Result<u64, String>,
+) -> Result<Vec<NodeReport>, String> {
+    let Some((_, a0)) = args.first() else {
+        return Ok(Vec::new());
+    };
+    let graph = load_graph(reg, a0)?;
+    let mut members: Vec<Member<<Bus as Transport>::Pub, <Bus as Transport>::Sub>> = Vec::new();
+    let mut buses = Vec::new();
+    let mut order = Vec::new();
+    for (binary, a) in args {
+        let spec = checked_spec(&graph, binary, a)?;
+        let c0 = thread_cpu_ns();
+        let n = OpenNode::<Bus>::open(&graph, &spec, binary, a)?;
+        order.push(graph.nodes.iter().position(|s| s.name == spec.name));
+        let OpenNode {
+            bus,
+            logic,
+            subs,
+            ins,
+            ports,
+            status,
+            timer,
+            rt,
+            mut cx,
+        } = n;
+        drop(timer); // the group's one timer ticks it
+        cx.cpu_share_ns = Some(thread_cpu_ns() - c0);
+        cx.spin_ns = rt.spin_us * 1000;
+        buses.push(bus);
+        members.push(Member {
+            logic,
+            subs,
+            ins,
+            ports,
+            status,
+            cx,
+            rt,
+            stepper: None,
+        });
+        ready();
+    }
+    // in the graph's order: who ticks first at equal times
+    let mut idx: Vec<usize> = (0..members.len()).collect();
+    idx.sort_by_key(|&i| order[i]);
+    let mut sorted: Vec<Option<Member<_, _>>> = members.into_iter().map(Some).collect();
+    let mut members: Vec<Member<_, _>> = idx
+        .iter()
+        .map(|&i| sorted[i].take().expect("once"))
+        .collect();
+    let names: Vec<String> = members.iter().map(|m| m.cx.report.node.clone()).collect();
+    let tid = unsafe { libc::gettid() } as u64;
+    for m in &mut members {
+        m.cx.report.loop_group = names.clone();
+        m.cx.report.loop_thread = tid;
+    }
+    for line in crate::realtime::apply(&members[0].rt) {
+        tracing::info!(nodes = ?names, "{line}");
+    }
+    let timer = DeadlineTimer::new().map_err(|e| format!("timerfd: {e}"))?;
+    let epoch = start()?;
+    for m in &mut members {
+        m.cx.start(epoch, &mut m.status);
+        m.stepper = Some(Stepper::new(&m.cx, m.logic.as_ref(), &m.ins));
+    }
+    tracing::info!(nodes = ?names, run = %a0.run, speed = graph.speed, duration = graph.duration, "started, one loop");
+    let exits = buses[0]
+        .with_reactor(&[], &timer, |r| group_loop(r, &timer, &mut members))
+        .map_err(|e| e.to_string())??;
+    let mut reports = Vec::new();
+    for (m, exit) in members.into_iter().zip(exits) {
+        let c0 = thread_cpu_ns();
+        let mut cx = m.cx;
+        cx.report.loop_cpu_s = cx.cpu_share_ns.unwrap_or(0) as f64 * 1e-9;
+        reports.push(finish_node(cx, m.logic, m.ins, m.ports, exit, Some(c0))?);
+    }
+    drop(buses);
+    Ok(reports)
+}
+
+/// One node of a loop group.
+struct Member<P, S> {
+    logic: Box<dyn NodeLogic>,
+    subs: Vec<S>,
+    ins: Vec<Input>,
+    ports: Vec<Port<P>>,
+    status: StatusPort<P>,
+    cx: LoopCtx,
+    rt: crate::realtime::Realtime,
+    stepper: Option<Stepper>,
+}
+
+/// CPU time of the calling thread, ns.
+fn thread_cpu_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: valid pointer; the clock exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// A node with its ports open, not started yet.
+struct OpenNode<T: Transport> {
+    bus: T,
+    logic: Box<dyn NodeLogic>,
+    subs: Vec<T::Sub>,
+    ins: Vec<Input>,
+    ports: Vec<Port<T::Pub>>,
+    status: StatusPort<T::Pub>,
+    timer: DeadlineTimer,
+    rt: crate::realtime::Realtime,
+    cx: LoopCtx,
+}
+
+impl<T: Transport> OpenNode<T> {
+    /// Build the logic and open every port of node `spec` (checked).
+    fn open(graph: &Graph, spec: &NodeSpec, binary: &str, a: &NodeArgs) -> Result<Self, String> {
+        let logic: Box<dyn NodeLogic> = build_logic(graph, &a.node)?;
+        if logic.timing().is_some() != spec.kind.spec().entry().periodic {
+            // The publishers ring the doorbells of the kinds registered as
+            // event-driven; a logic that disagrees would sleep through arrivals.
+            return Err(format!(
+                "kind {}: its registry entry and its logic disagree on having a loop",
+                spec.kind.name()
+            ));
+        }
+        std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
+
+        let limits = Limits::for_fan_out(graph.max_fan_out());
+        let bus = T::open_sized(&a.run, &a.node, limits).map_err(|e| e.to_string())?;
+        // Keys this node exchanges with other hosts itself (a graph with
+        // `crossing = "direct"`): its own zenoh session, attached before any
+        // port is made, so that the ports of those keys use it.
+        let (crossing_puts, crossing_reads) =
+            match lagnet_transport_zenoh::Direct::from_env(&a.run, &a.node)
+                .map_err(|e| format!("node {}: its zenoh session: {e}", a.node))?
+            {
+                Some(d) => {
+                    use lagnet_transport::Crossing;
+                    let keys = (d.puts(), d.reads());
+                    bus.attach_crossing(Box::new(d))
+                        .map_err(|e| e.to_string())?;
+                    keys
+                }
+                None => (Vec::new(), Vec::new()),
+            };
+        let mut ports = Vec::new();
+        for (name, key) in spec.outputs() {
+            let ring = Doorbell::of_readers(graph.event_readers_of(&key));
+            let pubr = bus
+                .publisher_ringing(&key, &ring)
+                .map_err(|e| e.to_string())?;
+            ports.push(Port {
+                rec: PortLog::new(&a.out, &a.node, &name),
+                name,
+                pubr,
+                seq: 0,
+            });
+        }
+        let run_tag = lagnet_graph::msg::run_tag(&a.run);
+        let status = StatusPort {
+            pubr: bus
+                .publisher(&lagnet_graph::msg::status_key(&a.node))
+                .map_err(|e| e.to_string())?,
+            seq: 0,
+            next_ns: 0,
+            epoch_ns: 0,
+            period: logic.timing().map_or(0.0, |l| l.period),
+            failed: false,
+            run_tag,
+        };
+        let mut subs = Vec::new();
+        // A periodic node reads its inputs at its ticks (every message due by
+        // t is in its queue at t), so arrivals need not wake it. An
+        // event-driven node (a channel) is woken by arrivals through its one
+        // doorbell, which the publishers of its inputs ring; a burst on many
+        // inputs wakes it once, and the wake-up names the inputs to read.
+        let in_keys = spec.input_keys();
+        // ... unless every arrival may wait a batching window: then it polls
+        // its inputs at its own wake-ups and nobody rings it.
+        let polls = lagnet_graph::node::polls_inputs(spec, graph.speed);
+        if !spec.kind.spec().entry().periodic && !polls && !in_keys.is_empty() {
+            bus.open_doorbell(in_keys.len())
+                .map_err(|e| e.to_string())?;
+        }
+        for (_, key) in &in_keys {
+            subs.push(bus.polled_subscriber(key).map_err(|e| e.to_string())?);
+        }
+        let timer = DeadlineTimer::new().map_err(|e| format!("timerfd: {e}"))?;
+        await_crossing_writers(&a.run, &a.node, &subs, &crossing_reads)?;
+
+        let deadlines = graph.input_deadlines(spec);
+        let mut ins: Vec<Input> = in_keys
+            .iter()
+            .zip(deadlines)
+            .map(|((name, key), d)| Input {
+                name: name.clone(),
+                report: InputReport {
+                    key: key.clone(),
+                    deadline_s: d,
+                    ..Default::default()
+                },
+                ages: Vec::new(),
+                warned: false,
+                live: lagnet_graph::node::Liveliness::new(d),
+                gave_up_at: None,
+                publishers_seen: false,
+                newest_due: None,
+                run_tag,
+                bytes: false,
+            })
+            .collect();
+        if logic.timing().is_none() {
+            for (i, inp) in ins.iter_mut().enumerate() {
+                inp.bytes = logic.takes_bytes(i);
+            }
+        }
+        let rt = graph.realtime_of(spec).clone();
+        let report = NodeReport {
+            node: a.node.clone(),
+            binary: binary.into(),
+            speed: graph.speed,
+            crossing_puts,
+            crossing_reads,
+            process: spec.process.clone(),
+            // SAFETY: plain syscall
+            loop_thread: unsafe { libc::gettid() } as u64,
+            ..Default::default()
+        };
+        if a.attempt > 0 {
+            crate::recorder::append_to_existing_files();
+        }
+        let cx = LoopCtx {
+            restarted: a.attempt > 0,
+            clock: Clock::new(0, graph.speed),
+            end: graph.duration,
+            parent: 0,
+            out_dir: a.out.clone(),
+            report,
+            delivery: BTreeMap::new(),
+            packets: PacketLog::new(&a.out, &a.node),
+            scratch: Vec::new(),
+            lead: (DELIVERY_LEAD_NS as f64 * 1e-9 * graph.speed).min(logic.max_lead()),
+            window: if polls {
+                POLL_WINDOW_NS as f64 * 1e-9 * graph.speed
+            } else {
+                0.0
+            },
+            planned: 0.0,
+            direct: if spec.kind.spec().entry().periodic {
+                lagnet_graph::node::direct_sources(graph, spec)
+            } else {
+                Vec::new()
+            },
+            spin_ns: rt.spin_us * 1000,
+            terminal: if logic.wants_terminal() {
+                Some(crate::terminal::Terminal::open()?)
+            } else {
+                None
+            },
+            run_tag,
+            cpu_share_ns: None,
+        };
+        Ok(OpenNode {
+            bus,
+            logic,
+            subs,
+            ins,
+            ports,
+            status,
+            timer,
+            rt,
+            cx,
+        })
+    }
+
+    fn start(&mut self, epoch: u64) {
+        self.cx.start(epoch, &mut self.status);
+    }
+}
+
+/// After the loop: the logic's end, its records, the CSVs, the report.
+/// `cpu_from`: in a loop group, this thread's CPU clock when the node's
+/// share of the end began (its CPU is then what was measured for it).
+fn finish_node<P: Publisher>(
+    mut cx: LoopCtx,
+    mut logic: Box<dyn NodeLogic>,
+    ins: Vec<Input>,
+    mut ports: Vec<Port<P>>,
+    exit: String,
+    cpu_from: Option<u64>,
+) -> Result<NodeReport, String> {
+    let mut report = std::mem::take(&mut cx.report);
     report.exit = exit;
-    report.loop_cpu_s = cpu_seconds(&rusage(libc::RUSAGE_THREAD)) - cpu_at_start;
     logic.finish();
     let recs = logic.take_records();
-    if let Err(e) = packets.write(&recs).and_then(|_| packets.finish()) {
+    if let Err(e) = cx.packets.write(&recs).and_then(|_| cx.packets.finish()) {
         tracing::warn!("writing packet logs: {e}");
     }
     report.logic = logic.report();
@@ -665,15 +888,17 @@ fn run_node_on_with<T: Transport>(
         rep.age_beyond_due_us = Percentiles::of(&i.ages);
         report.inputs.insert(i.name, rep);
     }
-    for (route, v) in delivery {
+    for (route, v) in std::mem::take(&mut cx.delivery) {
         report
             .delivery_error_us
             .insert(format!("route{route}"), Percentiles::of(&v));
     }
-    report.cpu_s = cpu_seconds(&rusage(libc::RUSAGE_THREAD));
+    report.cpu_s = match (cpu_from, cx.cpu_share_ns) {
+        (Some(c0), Some(share)) => (share + (thread_cpu_ns() - c0)) as f64 * 1e-9,
+        _ => cpu_seconds(&rusage(libc::RUSAGE_THREAD)),
+    };
     report.max_rss_kb = rusage(libc::RUSAGE_SELF).ru_maxrss as u64;
-    report.process = spec.process.clone();
-    write_report(&a.out, &report)?;
+    write_report(&cx.out_dir, &report)?;
     Ok(report)
 }
 
@@ -748,18 +973,18 @@ fn write_report(dir: &Path, r: &NodeReport) -> Result<(), String> {
     .map_err(|e| format!("{}: {e}", p.display()))
 }
 
-struct LoopCtx<'a> {
+struct LoopCtx {
     /// A restarted process: start at the current tick.
     restarted: bool,
     clock: Clock,
     end: f64,
     parent: i32,
-    timer: &'a DeadlineTimer,
-    report: &'a mut NodeReport,
-    delivery: &'a mut BTreeMap<usize, Vec<f64>>,
-    packets: &'a mut PacketLog,
+    out_dir: PathBuf,
+    report: NodeReport,
+    delivery: BTreeMap<usize, Vec<f64>>,
+    packets: PacketLog,
     /// Where `publish` encodes (kept to reuse its buffer).
-    scratch: &'a mut Vec<u8>,
+    scratch: Vec<u8>,
     /// [`DELIVERY_LEAD_NS`] in simulation seconds.
     lead: f64,
     /// The batching window of a node that polls its inputs
@@ -776,13 +1001,46 @@ struct LoopCtx<'a> {
     terminal: Option<crate::terminal::Terminal>,
     /// This run's tag, on every message the node makes.
     run_tag: u32,
+    /// In a loop group (several nodes on one thread): the thread CPU time
+    /// measured for this node's work so far, ns. None: the node has the
+    /// thread to itself and its CPU is the thread's.
+    cpu_share_ns: Option<u64>,
 }
 
-impl LoopCtx<'_> {
+impl LoopCtx {
     /// Everything due by now plus the lead (and a polling node's window)
     /// goes out at this wake-up.
     fn horizon(&self) -> f64 {
         self.clock.now() + self.lead + self.window
+    }
+
+    /// The run starts at `epoch`.
+    fn start<P>(&mut self, epoch: u64, status: &mut StatusPort<P>) {
+        self.clock = Clock::new(epoch, self.clock.speed);
+        status.epoch_ns = epoch;
+        // SAFETY: plain syscall
+        self.parent = unsafe { libc::getppid() };
+    }
+
+    /// CPU seconds of this node so far.
+    fn cpu_s(&self) -> f64 {
+        match self.cpu_share_ns {
+            Some(ns) => ns as f64 * 1e-9,
+            None => cpu_seconds(&rusage(libc::RUSAGE_THREAD)),
+        }
+    }
+
+    /// Why the loop ends now, if it does.
+    fn stop_reason(&self) -> Option<&'static str> {
+        if stop_requested() {
+            Some("signal")
+        } else if unsafe { libc::getppid() } != self.parent {
+            Some("launcher-gone")
+        } else if self.clock.now() >= self.end {
+            Some("duration")
+        } else {
+            None
+        }
     }
 }
 
@@ -827,7 +1085,7 @@ impl<P: Publisher> StatusPort<P> {
                     acc
                 }
             });
-        let r = &*cx.report;
+        let r = &cx.report;
         let values = vec![
             std::process::id() as f64,
             wall.saturating_sub(self.epoch_ns) as f64 * 1e-9,
@@ -835,7 +1093,7 @@ impl<P: Publisher> StatusPort<P> {
             r.ticks as f64,
             r.overruns as f64,
             self.period,
-            cpu_seconds(&rusage(libc::RUSAGE_THREAD)),
+            cx.cpu_s(),
             ports.iter().map(|p| p.pubr.sent()).sum::<u64>() as f64,
             ins.len() as f64,
             ins.iter().filter(|i| i.live.is_stale()).count() as f64,
@@ -864,88 +1122,96 @@ impl<P: Publisher> StatusPort<P> {
     }
 }
 
-fn node_loop<S: Subscriber, P: Publisher>(
-    r: &mut dyn Reactor,
-    cx: &mut LoopCtx,
-    logic: &mut dyn NodeLogic,
-    subs: &[S],
-    ins: &mut [Input],
-    ports: &mut [Port<P>],
-    status: &mut StatusPort<P>,
-) -> Result<String, String> {
-    let clock = cx.clock;
-    let (end, parent, timer) = (cx.end, cx.parent, cx.timer);
-    let timing = logic.timing();
-    let mut k: u64 = 0;
-    if let (Some(l), true) = (timing, cx.restarted) {
-        // join at the first tick still ahead; the missed ones are gone
-        let now = clock.now();
-        while l.tick(k) < now {
-            k += ((now - l.tick(k)) / l.period).floor().max(1.0) as u64;
-        }
-    }
-    let mut period_err = Vec::new();
-    let mut liveness_us = Vec::new();
-    let mut next_liveness_ns = monotonic_ns() + LIVENESS_CHECK_NS;
-    let mut out: Vec<Emit> = Vec::new();
-    let mut pending: Vec<(usize, Envelope)> = Vec::new();
-    let mut seen = Seen {
-        newest: vec![f64::NEG_INFINITY; ins.len()],
-        late: vec![0; ins.len()],
-        first_late: vec![None; ins.len()],
-        last_tick: f64::NEG_INFINITY,
-        at_ties: (0..ins.len())
-            .map(|i| {
-                cx.direct
-                    .get(i)
-                    .copied()
-                    .flatten()
-                    .is_some_and(|d| d.first_at_ties)
-            })
-            .collect(),
-    };
-    let mut typed: Vec<u8> = Vec::new();
-    let exit = loop {
-        if stop_requested() {
-            break "signal".to_string();
-        }
-        if unsafe { libc::getppid() } != parent {
-            break "launcher-gone".to_string();
-        }
-        let now = clock.now();
-        if now >= end {
-            break "duration".to_string();
-        }
-        let next_tick = timing.map(|l| l.tick(k)).unwrap_or(f64::INFINITY);
-        // A polling node wakes once per window: each wake-up reads what
-        // arrived and sends everything due before the next one plus the
-        // lead, so the next delivery is never due before then.
-        let target = if cx.window > 0.0 {
-            now + cx.window
-        } else {
-            next_tick.min(logic.next_due().map_or(f64::INFINITY, |d| d - cx.lead))
-        }
-        .min(end);
-        cx.planned = target.max(now);
-        let deadline = clock.deadline_ns(target);
-        timer.arm_at(deadline.saturating_sub(cx.spin_ns));
-        match r
-            .wait(Duration::from_millis(50))
-            .map_err(|e| e.to_string())?
-        {
-            Wake::Interrupted => continue, // the flag decides
-            Wake::Ready => {}
-        }
-        if cx.spin_ns > 0 && target == next_tick {
-            // woken early for a tick: spin the last microseconds to it
-            let mut t = monotonic_ns();
-            if t + cx.spin_ns >= deadline {
-                while t < deadline {
-                    std::hint::spin_loop();
-                    t = monotonic_ns();
-                }
+/// What one node's loop keeps from one wake-up to the next.
+struct Stepper {
+    timing: Option<lagnet_graph::node::LoopTiming>,
+    /// The next tick's index.
+    k: u64,
+    period_err: Vec<f64>,
+    liveness_us: Vec<f64>,
+    next_liveness_ns: u64,
+    out: Vec<Emit>,
+    pending: Vec<(usize, Envelope)>,
+    seen: Seen,
+    typed: Vec<u8>,
+    /// Wake-ups of the loop (its thread's, in a loop group).
+    wakeups: u64,
+}
+
+impl Stepper {
+    fn new(cx: &LoopCtx, logic: &dyn NodeLogic, ins: &[Input]) -> Self {
+        let timing = logic.timing();
+        let mut k: u64 = 0;
+        if let (Some(l), true) = (timing, cx.restarted) {
+            // join at the first tick still ahead; the missed ones are gone
+            let now = cx.clock.now();
+            while l.tick(k) < now {
+                k += ((now - l.tick(k)) / l.period).floor().max(1.0) as u64;
             }
         }
+        Stepper {
+            timing,
+            k,
+            period_err: Vec::new(),
+            liveness_us: Vec::new(),
+            next_liveness_ns: monotonic_ns() + LIVENESS_CHECK_NS,
+            out: Vec::new(),
+            pending: Vec::new(),
+            seen: Seen {
+                newest: vec![f64::NEG_INFINITY; ins.len()],
+                late: vec![0; ins.len()],
+                first_late: vec![None; ins.len()],
+                last_tick: f64::NEG_INFINITY,
+                at_ties: (0..ins.len())
+                    .map(|i| {
+                        cx.direct
+                            .get(i)
+                            .copied()
+                            .flatten()
+                            .is_some_and(|d| d.first_at_ties)
+                    })
+                    .collect(),
+            },
+            typed: Vec::new(),
+            wakeups: 0,
+        }
+    }
+
+    fn next_tick(&self) -> f64 {
+        self.timing.map(|l| l.tick(self.k)).unwrap_or(f64::INFINITY)
+    }
+
+    /// When the loop should wake next (simulation s), now being `now`.
+    /// A polling node wakes once per window: each wake-up reads what
+    /// arrived and sends everything due before the next one plus the
+    /// lead, so the next delivery is never due before then.
+    fn target(&self, cx: &LoopCtx, logic: &dyn NodeLogic, now: f64) -> f64 {
+        if cx.window > 0.0 {
+            now + cx.window
+        } else {
+            self.next_tick()
+                .min(logic.next_due().map_or(f64::INFINITY, |d| d - cx.lead))
+        }
+        .min(cx.end)
+    }
+
+    /// One wake-up's work: read what arrived, run every tick due by now,
+    /// send what is due. `ready`: the inputs whose arrivals woke an
+    /// event-driven node.
+    #[allow(clippy::too_many_arguments)]
+    fn wake<S: Subscriber, P: Publisher>(
+        &mut self,
+        ready: &[usize],
+        cx: &mut LoopCtx,
+        logic: &mut dyn NodeLogic,
+        subs: &[S],
+        ins: &mut [Input],
+        ports: &mut [Port<P>],
+        status: &mut StatusPort<P>,
+    ) -> Result<(), String> {
+        let clock = cx.clock;
+        let end = cx.end;
+        let (seen, pending, out) = (&mut self.seen, &mut self.pending, &mut self.out);
         // Everything that arrived, before anything is computed. A periodic
         // node's tick at t sees exactly the messages `sim` applies at t
         // (due before t, or at t from a periodic source that ticks first:
@@ -954,17 +1220,17 @@ fn node_loop<S: Subscriber, P: Publisher>(
         // have had the tick been on time. (This is causality of the
         // sampler, not a delay: nothing is held past the tick `sim`
         // applies it at.)
-        if let Some(l) = timing {
-            seen.last_tick = l.previous_tick(k);
+        if let Some(l) = self.timing {
+            seen.last_tick = l.previous_tick(self.k);
             drain_inputs(subs, 0..subs.len(), ins, &clock, |_, i, m| {
-                seen.take(i, &*m.decoded()?, &mut pending);
+                seen.take(i, &*m.decoded()?, pending);
                 Ok(())
             });
         } else {
             // An event-driven node (a channel) first serves what is due: a
             // message arriving now cannot be due before now, and draining a
             // burst of arrivals first would make every delivery late.
-            serve_due(logic, cx.horizon(), &mut out, ports, cx)?;
+            serve_due(logic, cx.horizon(), out, ports, cx)?;
             let deliver = |t: f64, i: usize, m: Msg<'_>| match m {
                 Msg::Env(env) => logic.on_message(t, i, env),
                 Msg::Bytes(h, bytes) => logic.on_bytes(t, i, h, bytes),
@@ -972,25 +1238,27 @@ fn node_loop<S: Subscriber, P: Publisher>(
             if cx.window > 0.0 {
                 drain_inputs(subs, 0..subs.len(), ins, &clock, deliver);
             } else {
-                drain_inputs(subs, r.ready().iter().copied(), ins, &clock, deliver);
+                drain_inputs(subs, ready.iter().copied(), ins, &clock, deliver);
             }
         }
         let wake_ns = monotonic_ns();
         let now = clock.sim_at(wake_ns);
-        if let Some(l) = timing {
+        if let Some(l) = self.timing {
             let p = l.period;
             let mut first = true;
-            while l.tick(k) <= now && l.tick(k) < end {
+            while l.tick(self.k) <= now && l.tick(self.k) < end {
+                let k = self.k;
                 let t = l.tick(k);
                 if first {
-                    period_err.push((wake_ns as f64 - clock.deadline_ns(t) as f64) / 1e3);
+                    self.period_err
+                        .push((wake_ns as f64 - clock.deadline_ns(t) as f64) / 1e3);
                     first = false;
                 }
                 if now - t > p {
                     cx.report.overruns += 1;
                 }
                 seen.last_tick = l.previous_tick(k);
-                await_direct(t, subs, ins, cx, &mut seen, &mut pending);
+                await_direct(t, subs, ins, cx, seen, pending);
                 let mut kept = Vec::new();
                 // In due order, as `sim` delivers them: a channel sends
                 // ahead of due, so a reordered message can arrive after
@@ -1017,61 +1285,203 @@ fn node_loop<S: Subscriber, P: Publisher>(
                         kept.push((i, env));
                     }
                 }
-                pending = kept;
+                *pending = kept;
                 out.clear();
                 check_liveliness(t, ins, logic);
                 if let Some(term) = &cx.terminal {
-                    term.read_available(&mut typed);
-                    if !typed.is_empty() {
-                        logic.on_terminal(&typed);
+                    term.read_available(&mut self.typed);
+                    if !self.typed.is_empty() {
+                        logic.on_terminal(&self.typed);
                     }
                 }
-                logic.on_tick(t, &mut out);
-                publish(&mut out, ports, t, cx);
+                logic.on_tick(t, out);
+                publish(out, ports, t, cx);
                 if let Some(f) = logic.fault() {
                     return Err(format!("the node's logic failed at t = {t:.4} s: {f}"));
                 }
                 cx.report.ticks += 1;
                 cx.report.last_t = t;
-                k += 1;
+                self.k += 1;
                 // after the tick's samples are out: listing the run's
                 // nodes touches files, and must not delay what readers wait for
                 let wall = monotonic_ns();
-                if wall >= next_liveness_ns && t < end - LIVENESS_END_MARGIN_S * clock.speed {
+                if wall >= self.next_liveness_ns && t < end - LIVENESS_END_MARGIN_S * clock.speed {
                     check_publishers(t, subs, ins, logic);
                     let done = monotonic_ns();
-                    liveness_us.push((done - wall) as f64 / 1e3);
-                    next_liveness_ns = done + LIVENESS_CHECK_NS;
+                    self.liveness_us.push((done - wall) as f64 / 1e3);
+                    self.next_liveness_ns = done + LIVENESS_CHECK_NS;
                 }
             }
         }
-        serve_due(logic, cx.horizon(), &mut out, ports, cx)?;
+        serve_due(logic, cx.horizon(), out, ports, cx)?;
         status.maybe_publish(cx, ins, &seen.late, ports);
-    };
-    cx.report.period_error_us = Percentiles::of(&period_err);
-    cx.report.liveness_check_us = Percentiles::of(&liveness_us);
-    for (i, n) in seen.late.into_iter().enumerate() {
-        ins[i].report.late = n;
-        ins[i].report.first_late_due_s = seen.first_late[i];
+        Ok(())
     }
-    if exit == "duration" {
-        // Every node stops at the same simulated instant. Keep reading for a
-        // moment so the samples sent just before the end are counted as
-        // received, not lost: then `sent - received` per edge is a true
-        // drop count. Nothing is computed or published any more.
-        let quiet_until = monotonic_ns() + DRAIN_NS;
-        while monotonic_ns() < quiet_until && !stop_requested() {
-            timer.arm_at(quiet_until);
-            if r.wait(Duration::from_millis(20))
-                .map_err(|e| e.to_string())?
-                == Wake::Interrupted
-            {
-                continue;
-            }
-            drain_inputs(subs, 0..subs.len(), ins, &clock, |_, _, _| Ok(()));
+
+    /// The loop has ended: its timing into the report, the inputs' late counts.
+    fn finish(self, cx: &mut LoopCtx, ins: &mut [Input]) {
+        cx.report.period_error_us = Percentiles::of(&self.period_err);
+        cx.report.liveness_check_us = Percentiles::of(&self.liveness_us);
+        cx.report.wakeups = self.wakeups;
+        for (i, n) in self.seen.late.into_iter().enumerate() {
+            ins[i].report.late = n;
+            ins[i].report.first_late_due_s = self.seen.first_late[i];
         }
     }
+}
+
+/// Arm `timer` for `deadline` (less the spin) and wait; spin to the
+/// deadline when woken early for a tick. False: a signal interrupted it.
+fn sleep_to(
+    r: &mut dyn Reactor,
+    timer: &DeadlineTimer,
+    deadline: u64,
+    spin_ns: u64,
+    tick: bool,
+) -> Result<bool, String> {
+    timer.arm_at(deadline.saturating_sub(spin_ns));
+    if r.wait(Duration::from_millis(50))
+        .map_err(|e| e.to_string())?
+        == Wake::Interrupted
+    {
+        return Ok(false);
+    }
+    if spin_ns > 0 && tick {
+        // woken early for a tick: spin the last microseconds to it
+        let mut t = monotonic_ns();
+        if t + spin_ns >= deadline {
+            while t < deadline {
+                std::hint::spin_loop();
+                t = monotonic_ns();
+            }
+        }
+    }
+    Ok(true)
+}
+
+/// Every node stops at the same simulated instant. Keep reading for a
+/// moment so the samples sent just before the end are counted as
+/// received, not lost: then `sent - received` per edge is a true drop
+/// count. Nothing is computed or published any more.
+fn drain_after_end(
+    r: &mut dyn Reactor,
+    timer: &DeadlineTimer,
+    mut drain: impl FnMut(),
+) -> Result<(), String> {
+    let quiet_until = monotonic_ns() + DRAIN_NS;
+    while monotonic_ns() < quiet_until && !stop_requested() {
+        timer.arm_at(quiet_until);
+        if r.wait(Duration::from_millis(20))
+            .map_err(|e| e.to_string())?
+            == Wake::Interrupted
+        {
+            continue;
+        }
+        drain();
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn node_loop<S: Subscriber, P: Publisher>(
+    r: &mut dyn Reactor,
+    timer: &DeadlineTimer,
+    cx: &mut LoopCtx,
+    logic: &mut dyn NodeLogic,
+    subs: &[S],
+    ins: &mut [Input],
+    ports: &mut [Port<P>],
+    status: &mut StatusPort<P>,
+) -> Result<String, String> {
+    let mut st = Stepper::new(cx, logic, ins);
+    let exit = loop {
+        if let Some(why) = cx.stop_reason() {
+            break why.to_string();
+        }
+        let now = cx.clock.now();
+        let target = st.target(cx, logic, now);
+        cx.planned = target.max(now);
+        let deadline = cx.clock.deadline_ns(target);
+        st.wakeups += 1;
+        if !sleep_to(r, timer, deadline, cx.spin_ns, target == st.next_tick())? {
+            continue; // the flag decides
+        }
+        st.wake(r.ready(), cx, logic, subs, ins, ports, status)?;
+    };
+    st.finish(cx, ins);
+    if exit == "duration" {
+        let clock = cx.clock;
+        drain_after_end(r, timer, || {
+            drain_inputs(subs, 0..subs.len(), ins, &clock, |_, _, _| Ok(()))
+        })?;
+    }
     Ok(exit)
+}
+
+/// The loop of a loop group ([`run_loop_group`]): one timer, armed for the
+/// earliest next tick of its nodes; at each wake-up every node in order
+/// does its wake-up's work (a node with no tick due only reads). Each
+/// node's CPU is measured around its own work. A node whose logic fails
+/// stops the group (the container stops as a unit).
+fn group_loop<P: Publisher, S: Subscriber>(
+    r: &mut dyn Reactor,
+    timer: &DeadlineTimer,
+    members: &mut [Member<P, S>],
+) -> Result<Vec<String>, String> {
+    let spin_ns = members[0].cx.spin_ns;
+    let mut wakeups = 0;
+    let exit = loop {
+        if let Some(why) = members[0].cx.stop_reason() {
+            break why.to_string();
+        }
+        let now = members[0].cx.clock.now();
+        let mut target = f64::INFINITY;
+        let mut next_tick = f64::INFINITY;
+        for m in members.iter() {
+            let st = m.stepper.as_ref().expect("started");
+            target = target.min(st.target(&m.cx, m.logic.as_ref(), now));
+            next_tick = next_tick.min(st.next_tick());
+        }
+        for m in members.iter_mut() {
+            m.cx.planned = target.max(now);
+        }
+        let deadline = members[0].cx.clock.deadline_ns(target);
+        wakeups += 1;
+        if !sleep_to(r, timer, deadline, spin_ns, target == next_tick)? {
+            continue;
+        }
+        for m in members.iter_mut() {
+            let c0 = thread_cpu_ns();
+            let st = m.stepper.as_mut().expect("started");
+            let res = st.wake(
+                &[],
+                &mut m.cx,
+                m.logic.as_mut(),
+                &m.subs,
+                &mut m.ins,
+                &mut m.ports,
+                &mut m.status,
+            );
+            *m.cx.cpu_share_ns.get_or_insert(0) += thread_cpu_ns() - c0;
+            res.map_err(|e| format!("node {}: {e}", m.cx.report.node))?;
+        }
+    };
+    for m in members.iter_mut() {
+        let mut st = m.stepper.take().expect("started");
+        st.wakeups = wakeups;
+        st.finish(&mut m.cx, &mut m.ins);
+    }
+    if exit == "duration" {
+        drain_after_end(r, timer, || {
+            for m in members.iter_mut() {
+                let clock = m.cx.clock;
+                drain_inputs(&m.subs, 0..m.subs.len(), &mut m.ins, &clock, |_, _, _| {
+                    Ok(())
+                });
+            }
+        })?;
+    }
+    Ok(vec![exit; members.len()])
 }
 
 pub use lagnet_graph::node::DIRECT_WAIT_NS;
@@ -1270,13 +1680,13 @@ fn drain_inputs<S: Subscriber>(
 /// as (a copy: see `crate::recorder`).
 fn publish<P: Publisher>(out: &mut Vec<Emit>, ports: &mut [Port<P>], now: f64, cx: &mut LoopCtx) {
     let clock = cx.clock;
-    let report = &mut *cx.report;
-    let buf = &mut *cx.scratch;
+    let report = &mut cx.report;
+    let buf = &mut cx.scratch;
     // scheduling error of a forwarded message: sent minus when it was
     // meant to be sent (a polling node means to send it at the planned
     // wake-up of the window it falls in)
     let (window, lead, planned) = (cx.window, cx.lead, cx.planned);
-    let delivery = &mut *cx.delivery;
+    let delivery = &mut cx.delivery;
     let mut delivered = |port: usize, due: f64| {
         let meant = if window > 0.0 {
             (due - lead - window).max(planned)

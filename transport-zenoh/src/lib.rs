@@ -803,6 +803,12 @@ pub struct Direct {
 }
 
 impl Direct {
+    /// Does this process's environment give its nodes zenoh sessions of
+    /// their own ([`Direct::from_env`] would open one)?
+    pub fn configured() -> bool {
+        !env_list(DIRECT_PUTS_ENV).is_empty() || !env_list(DIRECT_READS_ENV).is_empty()
+    }
+
     /// The session of node `node` if its environment names keys
     /// ([`DIRECT_PUTS_ENV`], [`DIRECT_READS_ENV`]); its endpoints and
     /// credentials as a bridge's ([`LISTEN_ENV`], [`CONNECT_ENV`], the

@@ -7,6 +7,11 @@
 //!      real MRRC controller logic in the other process answers with its
 //!      wave envelope, through lagnet-transport (encode, send, notify,
 //!      WaitSet + timerfd reactor, decode, validate).
+//!    - the fair floor: the bare iceoryx2 ping-pong doing, between receive
+//!      and reply, the work lagnet's nodes do there (the same plant RK4
+//!      step and MRRC control law, fed the messages they would get,
+//!      decoded once before the run): lagnet's own cost is what it adds
+//!      over this, its encode, decode, validation and reactor.
 //! 2. Loop period error at 1 kHz: a bare absolute-deadline timerfd loop
 //!    alone (the machine's own timer jitter), then the four-node
 //!    manipulator graph with plant and controller at 1 kHz, speed 1.
@@ -65,6 +70,7 @@ fn bare_side(
     node: &Node<ipc::Service>,
     pinger: bool,
     len: usize,
+    work: bool,
 ) -> Vec<f64> {
     let mk = |n: &ServiceName| {
         let ps = node
@@ -93,6 +99,8 @@ fn bare_side(
     let _g = ws.attach_notification(&listener).unwrap();
     let payload = vec![7u8; len];
     let _ = run;
+    // the work of the node between receive and reply (the fair floor)
+    let mut node_work = work.then(|| NodeWork::new(pinger));
     barrier(pinger);
     let mut rtt = Vec::with_capacity(N);
     let send = |p: &[u8]| {
@@ -113,17 +121,74 @@ fn bare_side(
     for i in 0..N + WARMUP {
         if pinger {
             let t0 = monotonic_ns();
+            if let Some(w) = &mut node_work {
+                w.tick();
+            }
             send(&payload);
             recv_one();
+            if let Some(w) = &mut node_work {
+                w.take();
+            }
             if i >= WARMUP {
                 rtt.push((monotonic_ns() - t0) as f64 / 1e3);
             }
         } else {
             recv_one();
+            if let Some(w) = &mut node_work {
+                w.take();
+                w.tick();
+            }
             send(&payload);
         }
     }
     rtt
+}
+
+/// What a lagnet node computes between receive and reply, without the
+/// transport: the plant's or the controller's logic applying the message
+/// it would receive (decoded once, before the run) and ticking.
+struct NodeWork {
+    logic: Box<dyn lagnet::node::NodeLogic>,
+    input: usize,
+    msg: Envelope,
+    out: Vec<Emit>,
+    t: f64,
+}
+
+impl NodeWork {
+    fn new(pinger: bool) -> Self {
+        let g = graph();
+        // the message the other side sends: its first output
+        let (me, other, input) = if pinger {
+            ("plant", "controller", 0)
+        } else {
+            ("controller", "plant", 1)
+        };
+        let mut o = build_logic(&g, other).unwrap();
+        let mut out = Vec::new();
+        o.on_tick(0.0, &mut out);
+        let Emit::Body { body, .. } = out.remove(0) else {
+            unreachable!()
+        };
+        NodeWork {
+            logic: build_logic(&g, me).unwrap(),
+            input,
+            msg: Envelope::new(0, other, 0.0, body),
+            out,
+            t: 0.0,
+        }
+    }
+    fn take(&mut self) {
+        self.logic
+            .on_message(self.t, self.input, &self.msg)
+            .expect("accepted");
+    }
+    fn tick(&mut self) {
+        self.out.clear();
+        self.logic.on_tick(self.t, &mut self.out);
+        std::hint::black_box(&self.out);
+        self.t += 0.005;
+    }
 }
 
 // ---------- lagnet ----------
@@ -242,13 +307,14 @@ fn state_len() -> usize {
 
 fn role(kind: &str, run: &str, pinger: bool) -> Vec<f64> {
     match kind {
-        "bare" => {
+        "bare" | "barework" => {
             let (node, ping, pong) = bare_services(run);
             let len = state_len();
+            let work = kind == "barework";
             if pinger {
-                bare_side(run, &ping, &pong, &node, true, len)
+                bare_side(run, &ping, &pong, &node, true, len, work)
             } else {
-                bare_side(run, &pong, &ping, &node, false, len)
+                bare_side(run, &pong, &ping, &node, false, len, work)
             }
         }
         _ => lagnet_side(run, pinger),
@@ -339,12 +405,17 @@ fn main() {
         WARMUP
     );
     println!("payload: state envelope of {} bytes", state_len());
-    let (mut bare, mut lag) = (Vec::new(), Vec::new());
+    let (mut bare, mut work, mut lag) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..BLOCKS {
         bare.extend(pair("bare"));
+        work.extend(pair("barework"));
         lag.extend(pair("lagnet"));
     }
-    let (bare, lag) = (Percentiles::of(&bare), Percentiles::of(&lag));
+    let (bare, work, lag) = (
+        Percentiles::of(&bare),
+        Percentiles::of(&work),
+        Percentiles::of(&lag),
+    );
     println!(
         "{:<44} {:>9} {:>9} {:>9}",
         "round trip (2 processes)", "p50", "p99", "max"
@@ -355,6 +426,10 @@ fn main() {
     );
     println!(
         "{:<44} {:>9.1} {:>9.1} {:>9.1}",
+        "bare ping-pong + the nodes' work (floor)", work.p50, work.p99, work.max
+    );
+    println!(
+        "{:<44} {:>9.1} {:>9.1} {:>9.1}",
         "lagnet plant -> controller -> plant", lag.p50, lag.p99, lag.max
     );
     println!(
@@ -362,6 +437,12 @@ fn main() {
         "ratio lagnet / bare",
         lag.p50 / bare.p50,
         lag.p99 / bare.p99
+    );
+    println!(
+        "{:<44} {:>9.2} {:>9.2}",
+        "ratio lagnet / fair floor",
+        lag.p50 / work.p50,
+        lag.p99 / work.p99
     );
     if std::env::var("LAGNET_BENCH_ONLY").is_ok_and(|v| v == "roundtrip") {
         return;

@@ -511,3 +511,46 @@ fn realtime_options_are_the_graphs_then_the_nodes() {
     assert!(plain.realtime_of(plain.node("plant").unwrap()).is_default());
     assert!(!serde_json::to_string(&plain).unwrap().contains("realtime"));
 }
+
+/// `thread` places a node of a shared process: `"shared"` (the default:
+/// ticked from the container's one timer where loops line up) or `"own"`;
+/// anything else, or `thread` on a node with a process of its own, is
+/// refused naming the field.
+#[test]
+fn a_composed_node_may_keep_a_thread_of_its_own() {
+    let reg = crate::kinds::builtin();
+    let with = |extra: &str| {
+        MANIP.replace(
+            "[nodes.master]\nkind = \"master\"\nrate = 50.0\n",
+            &format!("[nodes.master]\nkind = \"master\"\nrate = 50.0\n{extra}\n"),
+        )
+    };
+    let g = Graph::from_toml(
+        &reg,
+        "t.toml",
+        &with("process = \"p\"\nthread = \"own\""),
+        &[],
+    )
+    .unwrap();
+    assert!(g.node("master").unwrap().own_thread);
+    let back = Graph::from_json(&reg, &serde_json::to_string(&g).unwrap()).unwrap();
+    assert!(back.node("master").unwrap().own_thread);
+    let g = Graph::from_toml(&reg, "t.toml", &with("process = \"p\""), &[]).unwrap();
+    assert!(!g.node("master").unwrap().own_thread);
+    let e = Graph::from_toml(
+        &reg,
+        "t.toml",
+        &with("process = \"p\"\nthread = \"mine\""),
+        &[],
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("t.toml") && e.contains("thread") && e.contains("\"mine\""),
+        "{e}"
+    );
+    let e = Graph::from_toml(&reg, "t.toml", &with("thread = \"own\""), &[])
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("thread") && e.contains("shared process"), "{e}");
+}

@@ -474,6 +474,22 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
                 ));
             }
         }
+        let own_thread = match r.opt_str("thread")?.as_deref() {
+            None | Some("shared") => false,
+            Some("own") => true,
+            Some(x) => {
+                return Err(r.error(
+                    "thread",
+                    format!("\"{x}\": expected \"shared\" (tick from the container's one timer where loops line up, the default) or \"own\""),
+                ))
+            }
+        };
+        if own_thread && process.is_none() {
+            return Err(r.error(
+                "thread",
+                "only for a node in a shared process (`process = ...`): a node of its own has its own thread",
+            ));
+        }
         let mut deadlines = BTreeMap::new();
         if let Some(t) = r.opt_table("deadlines")? {
             for port in t.keys() {
@@ -519,6 +535,7 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
             inputs,
             kind,
             process,
+            own_thread,
             host,
             on_exit,
             restart,

@@ -87,6 +87,11 @@ pub struct NodeSpec {
     /// `sim` ignores it: placement changes no result.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub process: Option<String>,
+    /// In a shared process: keep a thread of its own (`thread = "own"`)
+    /// instead of ticking from the container's one timer with the loops
+    /// it lines up with (the default, `"shared"`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub own_thread: bool,
     /// The host this node runs on (`host = "b"`), if not the home host.
     /// `sim` ignores it: placement changes no result.
     #[serde(default, skip_serializing_if = "Option::is_none")]
