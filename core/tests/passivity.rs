@@ -1,8 +1,10 @@
 //! Wave lines under time-varying delays and losses (`laws::passivity`), on
-//! the Chapter 3 and Chapter 5 scenarios in `sim`: without a remedy the
-//! stored energy goes negative where the theory says it can (a growing
-//! delay, a hold that replays a lost sample); with each remedy it never
-//! does; with a constant delay a remedy changes nothing.
+//! the Chapter 3 and Chapter 5 scenarios in `sim`: without a remedy (the
+//! dissertation's plain hold, `remedy = "none"`) the stored energy goes
+//! negative where the theory says it can (a growing delay, a hold that
+//! replays a lost sample); with each remedy it never does; with a constant
+//! delay a remedy changes nothing, which is why `energy-limit` is every
+//! line's default.
 
 use lagnet::graph::Graph;
 use lagnet::sim::{KeepSeries, Simulator};
@@ -89,7 +91,7 @@ fn a_sinusoidal_delay_makes_the_lines_active_unless_a_remedy_runs() {
                 [0.1, 0.07][i % 2]
             )
         });
-        let (_, plain) = run(src, &sine);
+        let (_, plain) = run(src, &with_remedy(sine.clone(), "none"));
         assert_eq!(plain["passive"], false, "{name}: {plain}");
         assert!(min_stored(&plain) < -1e-3, "{name}: {}", min_stored(&plain));
         for r in REMEDIES {
@@ -114,7 +116,7 @@ fn a_sinusoidal_delay_makes_the_lines_active_unless_a_remedy_runs() {
 fn losses_are_counted_and_a_remedy_never_replays_energy() {
     for (name, src) in SCENARIOS {
         let lossy = on_every_route(src, |_, _| "loss={model=\"bernoulli\",p=0.2}".into());
-        let (_, plain) = run(src, &lossy);
+        let (_, plain) = run(src, &with_remedy(lossy.clone(), "none"));
         for l in lines(&plain) {
             let (got, missing) = (
                 l["received"].as_f64().unwrap(),
@@ -156,7 +158,8 @@ fn reordered_samples_are_counted_and_the_line_stays_passive() {
 }
 
 /// A remedy must not act when nothing is wrong: with the scenarios' own
-/// constant delays every metric is the same with and without it.
+/// constant delays every metric is the same with and without it (and with
+/// the default, which is `energy-limit`).
 #[test]
 fn with_constant_delays_a_remedy_changes_no_result() {
     fn numbers(v: &Value, out: &mut Vec<f64>) {
@@ -168,12 +171,18 @@ fn with_constant_delays_a_remedy_changes_no_result() {
         }
     }
     for (name, src) in SCENARIOS {
-        let (m0, p0) = run(src, &[]);
+        let (m0, p0) = run(src, &with_remedy(vec![], "none"));
         assert_eq!(p0["passive"], true, "{name}: {p0}");
         let mut a = Vec::new();
         numbers(&m0, &mut a);
-        for r in REMEDIES {
-            let (m, p) = run(src, &with_remedy(vec![], r));
+        let (_, pd) = run(src, &[]);
+        assert!(
+            lines(&pd).iter().all(|l| l["remedy"] == "energy-limit"),
+            "{name}: the default remedy: {pd}"
+        );
+        for r in REMEDIES.iter().chain(&[""]) {
+            let sets = if r.is_empty() { vec![] } else { with_remedy(vec![], r) };
+            let (m, p) = run(src, &sets);
             let mut b = Vec::new();
             numbers(&m, &mut b);
             assert_eq!(a, b, "{name} {r}: the metrics changed");
@@ -221,7 +230,13 @@ fn the_graph_default_and_a_node_override_pick_the_remedy() {
     assert!(err.to_string().contains("unknown remedy \"zero\""), "{err}");
     // a time-varying delay without a remedy is warned about, with one it is not
     let sine = "net.routes.0.delay={model=\"sine\",base=0.5,amplitude=0.2,frequency=0.1}";
-    let g = Graph::from_toml(&lagnet::kinds::builtin(), "g.toml", src, &[sine.into()]).unwrap();
+    let g = Graph::from_toml(
+        &lagnet::kinds::builtin(),
+        "g.toml",
+        src,
+        &[sine.into(), "passivity.remedy=\"none\"".into()],
+    )
+    .unwrap();
     let w = g.warnings();
     assert_eq!(w.len(), 1, "{w:?}");
     assert!(w[0].contains("routes[0]") && w[0].contains("sine"), "{w:?}");
@@ -232,5 +247,9 @@ fn the_graph_default_and_a_node_override_pick_the_remedy() {
         &[sine.into(), "passivity.remedy=\"energy-limit\"".into()],
     )
     .unwrap();
+    assert!(g.warnings().is_empty());
+    // nothing said: every line has energy-limit, and nothing is warned about
+    let g = Graph::from_toml(&lagnet::kinds::builtin(), "g.toml", src, &[sine.into()]).unwrap();
+    assert!(g.wave_lines().iter().all(|l| l.remedy.as_str() == "energy-limit"));
     assert!(g.warnings().is_empty());
 }

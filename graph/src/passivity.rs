@@ -68,11 +68,20 @@ use serde::{Deserialize, Serialize};
 #[serde(rename_all = "kebab-case")]
 pub enum Remedy {
     /// Zero-order hold of the latest arrival (the dissertation's receiver).
-    #[default]
     None,
     /// f² = min(1, 1 - Ṫ) with a per-sample energy budget (Lozano, Chopra, Spong).
     TvGain,
     /// Output ≤ energy received, cumulatively (time domain passivity).
+    /// The default of every wave line: on a line whose delay is constant
+    /// it outputs exactly, bit for bit, what the plain hold does, and a
+    /// sample that a late tick applies late (a time-varying delay the
+    /// network did not configure: a stalled process, a busy machine)
+    /// cannot make the line generate energy. Measured (issue 27): every
+    /// shipped graph's `sim` metrics and certificates are identical with
+    /// it and with `none`; in `lagnet run` on a machine whose host steals
+    /// time, the plain hold's two MRRC lines went active in runs with as
+    /// few as 14 late samples.
+    #[default]
     EnergyLimit,
 }
 

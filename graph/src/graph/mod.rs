@@ -412,9 +412,9 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
     };
 
     let passivity = match top.opt_table("passivity")? {
-        None => Remedy::None,
+        None => Remedy::default(),
         Some(p) => {
-            let remedy = kind::read_remedy(&p, "remedy", Remedy::None)?;
+            let remedy = kind::read_remedy(&p, "remedy", Remedy::default())?;
             p.finish()?;
             remedy
         }

@@ -370,6 +370,13 @@ mod tests {
     use crate::graph::Graph;
     use crate::node::build_logic;
 
+    /// The messages below carry no energy counters (e = 0): the plain hold
+    /// applies them as they are (a remedy would output nothing of a line
+    /// that received no energy), and the safe actions are what is tested.
+    fn plain_hold() -> Vec<String> {
+        vec!["passivity.remedy=\"none\"".into()]
+    }
+
     fn monitor_v(out: &[Emit]) -> Vec<f64> {
         out.iter()
             .find_map(|e| match e {
@@ -388,7 +395,7 @@ mod tests {
     fn a_stale_plant_state_is_an_empty_line() {
         let src = include_str!("../../../../launch/graphs/mrrc_manipulator.toml");
         let g =
-            Graph::from_toml(&crate::kinds::builtin(), "mrrc_manipulator.toml", src, &[]).unwrap();
+            Graph::from_toml(&crate::kinds::builtin(), "mrrc_manipulator.toml", src, &plain_hold()).unwrap();
         let mut l = build_logic(&g, "controller").unwrap();
         let state = Envelope::new(
             0,

@@ -291,6 +291,13 @@ mod tests {
     use crate::graph::Graph;
     use crate::node::build_logic;
 
+    /// The messages below carry no energy counters (e = 0): the plain hold
+    /// applies them as they are (a remedy would output nothing of a line
+    /// that received no energy), and the safe actions are what is tested.
+    fn plain_hold() -> Vec<String> {
+        vec!["passivity.remedy=\"none\"".into()]
+    }
+
     fn w0_waves(lambda: &[f64]) -> Vec<f64> {
         crate::laws::teleop::at_rest_waves(&[10.0], &[0.5], lambda)
     }
@@ -314,7 +321,7 @@ mod tests {
     fn a_stale_master_wave_brakes_and_a_stale_state_gives_zero_torque() {
         let src = include_str!("../../../../launch/graphs/teleop_1dof_wall.toml");
         let g =
-            Graph::from_toml(&crate::kinds::builtin(), "teleop_1dof_wall.toml", src, &[]).unwrap();
+            Graph::from_toml(&crate::kinds::builtin(), "teleop_1dof_wall.toml", src, &plain_hold()).unwrap();
         let state = Envelope::new(
             0,
             "robot",
