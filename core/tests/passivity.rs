@@ -181,7 +181,11 @@ fn with_constant_delays_a_remedy_changes_no_result() {
             "{name}: the default remedy: {pd}"
         );
         for r in REMEDIES.iter().chain(&[""]) {
-            let sets = if r.is_empty() { vec![] } else { with_remedy(vec![], r) };
+            let sets = if r.is_empty() {
+                vec![]
+            } else {
+                with_remedy(vec![], r)
+            };
             let (m, p) = run(src, &sets);
             let mut b = Vec::new();
             numbers(&m, &mut b);
@@ -250,6 +254,9 @@ fn the_graph_default_and_a_node_override_pick_the_remedy() {
     assert!(g.warnings().is_empty());
     // nothing said: every line has energy-limit, and nothing is warned about
     let g = Graph::from_toml(&lagnet::kinds::builtin(), "g.toml", src, &[sine.into()]).unwrap();
-    assert!(g.wave_lines().iter().all(|l| l.remedy.as_str() == "energy-limit"));
+    assert!(g
+        .wave_lines()
+        .iter()
+        .all(|l| l.remedy.as_str() == "energy-limit"));
     assert!(g.warnings().is_empty());
 }

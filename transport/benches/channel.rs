@@ -16,7 +16,13 @@
 //!   no logic, no logs) fed the same sources: the transport's own floor
 //!   (with a consumer process taking what it sends, as the channel has its
 //!   reader); and the same forwarder sending all it took in one wake-up as
-//!   one sample, the lever of bundling deliveries per reader.
+//!   one sample, the lever of bundling deliveries per reader;
+//! - the fair floor of the delivery error: that forwarder doing, per
+//!   message, as much work as the channel's loop measurably did per message
+//!   in the trial just run (a calibrated spin of the channel's CPU per
+//!   message less the forwarder's own), its send minus planned wake-up
+//!   measured as the channel's delivery error is. The ratio to it is
+//!   lagnet's scheduling cost, not the machine's nor the work's.
 //!
 //! Run: `cargo bench -p lagnet-transport --bench channel` after
 //! `cargo build --release --workspace`; `LAGNET_BENCH_CHANNEL=<path>`
@@ -89,7 +95,11 @@ fn main() {
     }
     if let Some(i) = args.iter().position(|a| a == "--forwarder") {
         let bundle = args.get(i + 3).is_some_and(|a| a == "bundle");
-        forwarder(&args[i + 1], args[i + 2].parse().unwrap(), bundle);
+        let work_ns = args
+            .get(i + 3)
+            .and_then(|a| a.strip_prefix("work="))
+            .map_or(0, |w| w.parse().unwrap());
+        forwarder(&args[i + 1], args[i + 2].parse().unwrap(), bundle, work_ns);
         return;
     }
     if let Some(i) = args.iter().position(|a| a == "--reader") {
@@ -122,18 +132,36 @@ fn main() {
     // the floor of a forwarding process, at the wake-up rates of the two
     // channel modes (arrival: about one per ms here; auto: one per window)
     let windows = [1_000u64, lagnet::node::POLL_WINDOW_NS / 1_000];
-    let floors = windows.map(|w| (w, floor_trial(w, false)));
+    let floors = windows.map(|w| (w, floor_trial(w, false, 0)));
     // what one sample per wake-up for all the messages to one reader
     // would cost (not what the channel does: a measure of that lever)
     for w in windows {
-        floor_trial(w, true);
+        floor_trial(w, true, 0);
     }
     for (wake, window_us) in [
         ("arrival", 1_000),
         ("auto", lagnet::node::POLL_WINDOW_NS / 1_000),
     ] {
         let floor = floors.iter().find(|f| f.0 == window_us).unwrap().1;
-        trial(&node, wake, &bare, bare_cpu_per_wake, floor);
+        let (p50, p99, loop_us) = trial(&node, wake, &bare, bare_cpu_per_wake, floor);
+        // the fair floor: the forwarder doing the channel's work per message
+        let work_ns = ((loop_us - floor.0).max(0.0) * 1e3) as u64;
+        let fair = floor_trial(window_us, false, work_ns);
+        println!(
+            "{:<52} {:>9.1} {:>9.1}",
+            format!(
+                "fair floor: forwarder + {:.2} us work per message",
+                work_ns as f64 / 1e3
+            ),
+            fair.1,
+            fair.2
+        );
+        println!(
+            "{:<52} {:>9.2} {:>9.2}",
+            "ratio channel / fair floor (median route)",
+            p50 / fair.1,
+            p99 / fair.2
+        );
     }
 }
 
@@ -145,7 +173,7 @@ fn main() {
 /// `bundle`, everything taken in one wake-up leaves as one sample on one
 /// key, each message framed as (key index u16, length u32, bytes): what
 /// a channel would pay if it sent one sample per reader and instant.
-fn forwarder(run: &str, window_us: u64, bundle: bool) {
+fn forwarder(run: &str, window_us: u64, bundle: bool, work_ns: u64) {
     use lagnet_transport::Subscriber;
     let bus = Bus::open(run, "floor-forwarder").unwrap();
     let subs: Vec<_> = (0..ROUTES)
@@ -201,6 +229,13 @@ fn forwarder(run: &str, window_us: u64, bundle: bool) {
         }
         for (s, p) in subs.iter().zip(pubs.iter_mut()) {
             s.drain(&mut |b| {
+                if work_ns > 0 {
+                    // the work a channel does per message, as a spin
+                    let until = monotonic_ns() + work_ns;
+                    while monotonic_ns() < until {
+                        std::hint::spin_loop();
+                    }
+                }
                 p.send_raw(b).unwrap();
                 // the channel's metric: sent minus the planned wake-up
                 err.push((monotonic_ns() - next) as f64 / 1e3);
@@ -358,8 +393,10 @@ fn reader(run: &str, epoch: u64) {
 }
 
 /// CPU per message of the bare forwarder between two processes, waking
-/// every `window_us`, fed the same 16 x 1 kHz sources as the channel.
-fn floor_trial(window_us: u64, bundle: bool) -> f64 {
+/// every `window_us`, fed the same 16 x 1 kHz sources as the channel,
+/// doing `work_ns` of work per message; with its send minus planned
+/// wake-up, p50 and p99 (us).
+fn floor_trial(window_us: u64, bundle: bool, work_ns: u64) -> (f64, f64, f64) {
     let run = format!(
         "benchfl{}w{window_us}{}",
         std::process::id(),
@@ -371,8 +408,12 @@ fn floor_trial(window_us: u64, bundle: bool) -> f64 {
         .map(|i| bus.publisher(&format!("m{i}/reference")).unwrap())
         .collect();
     let window = window_us.to_string();
+    let work = format!("work={work_ns}");
     let mut args = vec!["--forwarder", &run, &window];
     args.extend(bundle.then_some("bundle"));
+    if work_ns > 0 {
+        args.push(&work);
+    }
     let (mut child, mut out) = spawn_self(&args);
     let mut line = String::new();
     let epoch = monotonic_ns() + 100_000_000;
@@ -413,11 +454,12 @@ fn floor_trial(window_us: u64, bundle: bool) -> f64 {
     );
     let us = cpu / sent as f64 * 1e6;
     println!(
-        "floor: a bare forwarder process (receive, send on{}; waking every {window_us} us; a consumer took {taken:.0}): {us:.2} us CPU per message; send minus planned wake-up p50 {:.1} p99 {:.1} us",
+        "floor: a bare forwarder process (receive, {}send on{}; waking every {window_us} us; a consumer took {taken:.0}): {us:.2} us CPU per message; send minus planned wake-up p50 {:.1} p99 {:.1} us",
+        if work_ns > 0 { format!("{:.2} us of work, ", work_ns as f64 / 1e3) } else { String::new() },
         if bundle { " as one sample per wake-up" } else { "" },
         f[1], f[2]
     );
-    us
+    (us, f[1], f[2])
 }
 
 /// Publish the 16 sources at 1 kHz for the run (paced on a timerfd from
@@ -525,8 +567,9 @@ fn trial(
     wake: &str,
     bare: &Percentiles,
     bare_cpu_per_wake: f64,
-    floor: f64,
-) {
+    floor: (f64, f64, f64),
+) -> (f64, f64, f64) {
+    let floor = floor.0;
     let run = format!("benchch{}{wake}", std::process::id());
     let _files = lagnet_transport::RunFilesGuard::new(&run);
     let dir = std::env::temp_dir().join(format!("lagnet-bench-{run}"));
@@ -704,4 +747,5 @@ fn trial(
         bare_cpu_per_wake * used.wakes as f64 / delivered
     );
     let _ = std::fs::remove_dir_all(&dir);
+    (med(&p50s), med(&p99s), looped / delivered * 1e6)
 }

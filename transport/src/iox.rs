@@ -593,6 +593,9 @@ impl Subscriber for Sub {
 pub struct IoxReactor<'a, 'g> {
     ws: &'a WaitSet<Ipc>,
     timer: &'a DeadlineTimer,
+    /// The timer's guard: a wake-up from it is acknowledged (read), one
+    /// from anything else leaves the timer armed and costs no read.
+    timer_guard: &'g WaitSetGuard<'a, 'a, Ipc>,
     /// The listeners attached, in the order of `guards`, with the index
     /// of their subscriber.
     listeners: &'g [(usize, &'a Listener)],
@@ -626,6 +629,8 @@ impl Reactor for IoxReactor<'_, '_> {
         let (wake, crossers) = (self.wake, self.crossers);
         let ready = &mut self.ready;
         ready.clear();
+        let timer_guard = self.timer_guard;
+        let mut timer_fired = false;
         let sweeps = bell.is_some() || !listeners.is_empty();
         let timeout = if sweeps {
             timeout.min(Duration::from_nanos(SWEEP_NS))
@@ -634,7 +639,9 @@ impl Reactor for IoxReactor<'_, '_> {
         };
         let r = self.ws.wait_and_process_once_with_timeout(
             |id| {
-                if let Some((w, _)) = wake.filter(|(_, g)| id.has_event_from(g)) {
+                if id.has_event_from(timer_guard) {
+                    timer_fired = true;
+                } else if let Some((w, _)) = wake.filter(|(_, g)| id.has_event_from(g)) {
                     // reset before reading the marks: an arrival after
                     // its mark was read signals again
                     w.reset();
@@ -661,7 +668,9 @@ impl Reactor for IoxReactor<'_, '_> {
             },
             timeout,
         );
-        self.timer.acknowledge();
+        if timer_fired {
+            self.timer.acknowledge();
+        }
         if sweeps {
             let now = monotonic_ns();
             if now.saturating_sub(self.last_sweep) >= SWEEP_NS {
@@ -743,6 +752,7 @@ fn with_waitset<R>(
     let mut r = IoxReactor {
         ws: &ws,
         timer,
+        timer_guard: &timer_guard,
         listeners: &listeners,
         guards: &guards,
         bell: bell.zip(bell_guard.as_ref()),

@@ -394,8 +394,13 @@ mod tests {
     #[test]
     fn a_stale_plant_state_is_an_empty_line() {
         let src = include_str!("../../../../launch/graphs/mrrc_manipulator.toml");
-        let g =
-            Graph::from_toml(&crate::kinds::builtin(), "mrrc_manipulator.toml", src, &plain_hold()).unwrap();
+        let g = Graph::from_toml(
+            &crate::kinds::builtin(),
+            "mrrc_manipulator.toml",
+            src,
+            &plain_hold(),
+        )
+        .unwrap();
         let mut l = build_logic(&g, "controller").unwrap();
         let state = Envelope::new(
             0,

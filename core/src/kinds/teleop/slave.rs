@@ -320,8 +320,13 @@ mod tests {
     #[test]
     fn a_stale_master_wave_brakes_and_a_stale_state_gives_zero_torque() {
         let src = include_str!("../../../../launch/graphs/teleop_1dof_wall.toml");
-        let g =
-            Graph::from_toml(&crate::kinds::builtin(), "teleop_1dof_wall.toml", src, &plain_hold()).unwrap();
+        let g = Graph::from_toml(
+            &crate::kinds::builtin(),
+            "teleop_1dof_wall.toml",
+            src,
+            &plain_hold(),
+        )
+        .unwrap();
         let state = Envelope::new(
             0,
             "robot",
