@@ -208,7 +208,9 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         graph_json: &graph_json,
         secret: secret.as_deref(),
     };
+    let steal_before = summary::steal_s();
     let outcome = rt.block_on(supervise(&g, &dir, plan, a.quiet, setup));
+    let steal = steal_before.zip(summary::steal_s()).map(|(a, b)| b - a);
     drop(rt);
     // the secret is of no use after the run
     let _ = std::fs::remove_file(dir.join(PEERS_FILE));
@@ -283,6 +285,8 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     }
     timing["startup_s"] = json!(startup_s);
     timing["processes"] = json!(procs.len());
+    // what the machine itself did meanwhile (this host's)
+    timing["machine"] = json!({ "steal_s": steal, "cpus": std::thread::available_parallelism().map_or(0, |n| n.get()) });
     timing["shared_memory"] =
         json!({ "removed": cleanup.as_ref().map(|n| *n as i64).unwrap_or(-1), "leftovers": left });
     let s = summary::write(

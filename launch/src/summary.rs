@@ -407,6 +407,28 @@ pub fn write(
     Ok(s)
 }
 
+/// Steal time (s, all CPUs) below which the verdict does not mention it:
+/// a few scheduler ticks of a quiet virtual machine.
+pub const STEAL_WORTH_SAYING_S: f64 = 0.05;
+
+/// CPU time (s, summed over the machine's CPUs) that the hypervisor ran
+/// something else while this machine wanted to run (`steal` of the `cpu`
+/// line of /proc/stat, in USER_HZ ticks). None where there is no such
+/// line (not Linux, or a kernel without it).
+pub fn steal_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let ticks = steal_ticks(&stat)?;
+    // SAFETY: sysconf with a constant argument
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    (hz > 0).then(|| ticks as f64 / hz as f64)
+}
+
+/// The steal ticks of the `cpu` line of a /proc/stat text (its 8th number).
+fn steal_ticks(stat: &str) -> Option<u64> {
+    let line = stat.lines().find(|l| l.starts_with("cpu "))?;
+    line.split_whitespace().nth(8)?.parse().ok()
+}
+
 /// The run's verdict from its summary (see [`lagnet::graph::VerdictPolicy`]):
 /// `ok`, `degraded` or `failed`, with every reason found.
 pub fn verdict(s: &Value, g: &Graph) -> (&'static str, Vec<String>) {
@@ -455,11 +477,22 @@ pub fn verdict(s: &Value, g: &Graph) -> (&'static str, Vec<String>) {
             t["foreign_run"]
         ));
     }
+    // a virtual machine whose host took its CPUs away meanwhile: said
+    // with the missed deadlines (the loops cannot run on a CPU they lack)
+    let stolen = t["machine"]["steal_s"]
+        .as_f64()
+        .filter(|s| *s >= STEAL_WORTH_SAYING_S)
+        .map(|s| {
+            format!(
+                "; the machine's hypervisor took {s:.2} s of its CPUs during the run (steal time, /proc/stat)"
+            )
+        })
+        .unwrap_or_default();
     for (name, n) in t["nodes"].as_object().into_iter().flatten() {
         let (ticks, over) = (count(&n["ticks"]), count(&n["overruns"]));
         if ticks > 0 && over as f64 > g.verdict.max_missed * ticks as f64 {
             degraded.push(format!(
-                "node {name} missed {over} of {ticks} deadlines ({:.2} %, more than {} %)",
+                "node {name} missed {over} of {ticks} deadlines ({:.2} %, more than {} %){stolen}",
                 100.0 * over as f64 / ticks as f64,
                 100.0 * g.verdict.max_missed
             ));
@@ -887,6 +920,18 @@ mod tests {
     }
 
     #[test]
+    fn steal_is_the_eighth_number_of_the_cpu_line() {
+        let stat =
+            "cpu  2456772 110375 160722 1710474 9489 0 5913 21669 0 0\ncpu0 1 2 3 4 5 6 7 8 0 0\n";
+        assert_eq!(steal_ticks(stat), Some(21669));
+        assert_eq!(steal_ticks("cpu0 1 2 3\n"), None);
+        assert!(
+            steal_s().is_some(),
+            "this is Linux: /proc/stat has a cpu line"
+        );
+    }
+
+    #[test]
     fn verdicts_name_every_reason() {
         let g = graph();
         let ok = json!({ "status": "ok", "timing": { "dropped": 0, "nodes": { "plant": { "ticks": 1000, "overruns": 5 } } } });
@@ -917,6 +962,18 @@ mod tests {
                 "{want}: {reasons:?}"
             );
         }
+        // a busy hypervisor is named with the missed deadlines, a quiet one not
+        let mut stolen = bad.clone();
+        stolen["timing"]["machine"] = json!({ "steal_s": 1.25 });
+        let (_, r) = verdict(&stolen, &g);
+        assert!(
+            r.iter()
+                .any(|x| x.contains("missed 50 of 1000") && x.contains("hypervisor took 1.25 s")),
+            "{r:?}"
+        );
+        stolen["timing"]["machine"] = json!({ "steal_s": 0.01 });
+        let (_, r) = verdict(&stolen, &g);
+        assert!(!r.iter().any(|x| x.contains("hypervisor")), "{r:?}");
         let failed = json!({ "status": "failed: node plant killed by signal 9", "timing": { "dropped": 3 } });
         let (v, reasons) = verdict(&failed, &g);
         assert_eq!(v, "failed");
