@@ -80,7 +80,8 @@ pub enum Remedy {
     /// shipped graph's `sim` metrics and certificates are identical with
     /// it and with `none`; in `lagnet run` on a machine whose host steals
     /// time, the plain hold's two MRRC lines went active in runs with as
-    /// few as 14 late samples.
+    /// few as 14 late samples. Where it acts it can cost performance (the
+    /// Chapter 5 wall: docs/passivity.md), so a graph may say `"none"`.
     #[default]
     EnergyLimit,
 }

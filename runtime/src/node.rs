@@ -1008,10 +1008,23 @@ struct LoopCtx {
 }
 
 impl LoopCtx {
-    /// Everything due by now plus the lead (and a polling node's window)
-    /// goes out at this wake-up.
-    fn horizon(&self) -> f64 {
-        self.clock.now() + self.lead + self.window
+    /// The horizon to serve at this wake-up: everything due by now plus
+    /// the lead (and a polling node's window) goes out, or,
+    /// when arrivals woke the node at most [`SERVE_EARLY_NS`] before the
+    /// wake-up it had planned, that plan's: the senders' ticks and the
+    /// deliveries fall on one grid, and what the plan was for then goes
+    /// out before the arrivals are read instead of after (a few us ahead of
+    /// the lead: nothing a reader computes changes, it holds every message
+    /// until due).
+    fn serve_horizon(&self) -> f64 {
+        let now = self.clock.now();
+        let early = SERVE_EARLY_NS as f64 * 1e-9 * self.clock.speed;
+        let at = if self.planned > now && self.planned - now <= early {
+            self.planned
+        } else {
+            now
+        };
+        at + self.lead + self.window
     }
 
     /// The run starts at `epoch`.
@@ -1043,6 +1056,11 @@ impl LoopCtx {
         }
     }
 }
+
+/// How much before its planned wake-up an event-driven node woken by
+/// arrivals serves what the plan was for (wall ns; see
+/// `LoopCtx::serve_horizon`).
+pub const SERVE_EARLY_NS: u64 = 200_000;
 
 /// How often (wall ns) a node publishes its status (`lagnet top`).
 pub const STATUS_NS: u64 = 500_000_000;
@@ -1230,7 +1248,7 @@ impl Stepper {
             // An event-driven node (a channel) first serves what is due: a
             // message arriving now cannot be due before now, and draining a
             // burst of arrivals first would make every delivery late.
-            serve_due(logic, cx.horizon(), out, ports, cx)?;
+            serve_due(logic, cx.serve_horizon(), out, ports, cx)?;
             let deliver = |t: f64, i: usize, m: Msg<'_>| match m {
                 Msg::Env(env) => logic.on_message(t, i, env),
                 Msg::Bytes(h, bytes) => logic.on_bytes(t, i, h, bytes),
@@ -1313,7 +1331,7 @@ impl Stepper {
                 }
             }
         }
-        serve_due(logic, cx.horizon(), out, ports, cx)?;
+        serve_due(logic, cx.serve_horizon(), out, ports, cx)?;
         status.maybe_publish(cx, ins, &seen.late, ports);
         Ok(())
     }
@@ -1583,7 +1601,9 @@ fn serve_due<P: Publisher>(
                 "the node's logic failed at t = {due_now:.4} s: {f}"
             ));
         }
-        let now = horizon - cx.lead - cx.window;
+        // the stamp of what it makes: now (a plan served a little early
+        // stamps nothing in the future)
+        let now = cx.clock.now().min(horizon - cx.lead - cx.window);
         publish(out, ports, now, cx);
         let mut recs = logic.take_records();
         // A message sent ahead is usable at its due time, one sent late
