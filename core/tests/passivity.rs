@@ -159,7 +159,7 @@ fn reordered_samples_are_counted_and_the_line_stays_passive() {
 
 /// A remedy must not act when nothing is wrong: with the scenarios' own
 /// constant delays every metric is the same with and without it (and with
-/// the default, which is `energy-limit`).
+/// what the graph file says).
 #[test]
 fn with_constant_delays_a_remedy_changes_no_result() {
     fn numbers(v: &Value, out: &mut Vec<f64>) {
@@ -175,10 +175,16 @@ fn with_constant_delays_a_remedy_changes_no_result() {
         assert_eq!(p0["passive"], true, "{name}: {p0}");
         let mut a = Vec::new();
         numbers(&m0, &mut a);
+        // what the file says (its [passivity]: energy-limit, the default,
+        // or the plain hold the teleoperation graphs keep) reaches every line
+        let said = Graph::from_toml(&lagnet::kinds::builtin(), "g.toml", src, &[])
+            .unwrap()
+            .passivity;
         let (_, pd) = run(src, &[]);
         assert!(
-            lines(&pd).iter().all(|l| l["remedy"] == "energy-limit"),
-            "{name}: the default remedy: {pd}"
+            lines(&pd).iter().all(|l| l["remedy"] == said.as_str()),
+            "{name}: the graph's remedy {}: {pd}",
+            said.as_str()
         );
         for r in REMEDIES.iter().chain(&[""]) {
             let sets = if r.is_empty() {
@@ -252,8 +258,11 @@ fn the_graph_default_and_a_node_override_pick_the_remedy() {
     )
     .unwrap();
     assert!(g.warnings().is_empty());
-    // nothing said: every line has energy-limit, and nothing is warned about
-    let g = Graph::from_toml(&lagnet::kinds::builtin(), "g.toml", src, &[sine.into()]).unwrap();
+    // nothing said (the file without its [passivity]): every line has
+    // energy-limit, and nothing is warned about
+    let silent = src.replace("[passivity]\nremedy = \"energy-limit\"\n", "");
+    assert_ne!(silent, src, "the file says its remedy");
+    let g = Graph::from_toml(&lagnet::kinds::builtin(), "g.toml", &silent, &[sine.into()]).unwrap();
     assert!(g
         .wave_lines()
         .iter()
