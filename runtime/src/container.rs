@@ -37,13 +37,11 @@ pub fn container_main(
         return Err("a container needs at least one node (--node)".into());
     }
     let mut binaries = Vec::new();
-    let mut specs = Vec::new();
     for n in nodes {
         let spec = g
             .node(n)
             .ok_or_else(|| format!("graph {} has no node {n}", g.name))?;
         binaries.push(binary_of(&spec.kind));
-        specs.push(spec);
     }
     // Every node opens its ports on its thread; the container says READY
     // when all have, and hands each thread the one epoch the launcher sends.

@@ -574,12 +574,13 @@ pub fn run_loop_group(
     let graph = load_graph(reg, a0)?;
     let mut members: Vec<Member<<Bus as Transport>::Pub, <Bus as Transport>::Sub>> = Vec::new();
     let mut buses = Vec::new();
-    let mut order = Vec::new();
+    // in the graph's order: who ticks first at equal times
+    let mut args: Vec<&(&'static str, NodeArgs)> = args.iter().collect();
+    args.sort_by_key(|(_, a)| graph.nodes.iter().position(|s| s.name == a.node));
     for (binary, a) in args {
         let spec = checked_spec(&graph, binary, a)?;
         let c0 = thread_cpu_ns();
         let n = OpenNode::<Bus>::open(&graph, &spec, binary, a)?;
-        order.push(graph.nodes.iter().position(|s| s.name == spec.name));
         let OpenNode {
             bus,
             logic,
@@ -593,7 +594,6 @@ pub fn run_loop_group(
         } = n;
         drop(timer); // the group's one timer ticks it
         cx.cpu_share_ns = Some(thread_cpu_ns() - c0);
-        cx.spin_ns = rt.spin_us * 1000;
         buses.push(bus);
         members.push(Member {
             logic,
@@ -607,14 +607,6 @@ pub fn run_loop_group(
         });
         ready();
     }
-    // in the graph's order: who ticks first at equal times
-    let mut idx: Vec<usize> = (0..members.len()).collect();
-    idx.sort_by_key(|&i| order[i]);
-    let mut sorted: Vec<Option<Member<_, _>>> = members.into_iter().map(Some).collect();
-    let mut members: Vec<Member<_, _>> = idx
-        .iter()
-        .map(|&i| sorted[i].take().expect("once"))
-        .collect();
     let names: Vec<String> = members.iter().map(|m| m.cx.report.node.clone()).collect();
     let tid = unsafe { libc::gettid() } as u64;
     for m in &mut members {
