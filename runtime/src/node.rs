@@ -574,6 +574,7 @@ pub fn run_loop_group(
     let graph = load_graph(reg, a0)?;
     let mut members: Vec<Member<<Bus as Transport>::Pub, <Bus as Transport>::Sub>> = Vec::new();
     let mut buses = Vec::new();
+    let mut group_rt = None;
     // in the graph's order: who ticks first at equal times
     let mut args: Vec<&(&'static str, NodeArgs)> = args.iter().collect();
     args.sort_by_key(|(_, a)| graph.nodes.iter().position(|s| s.name == a.node));
@@ -593,6 +594,9 @@ pub fn run_loop_group(
             mut cx,
         } = n;
         drop(timer); // the group's one timer ticks it
+                     // one thread, one policy: the group's options (loops_line_up
+                     // grouped only nodes that ask for the same)
+        group_rt.get_or_insert(rt);
         cx.cpu_share_ns = Some(thread_cpu_ns() - c0);
         buses.push(bus);
         members.push(Member {
@@ -602,7 +606,6 @@ pub fn run_loop_group(
             ports,
             status,
             cx,
-            rt,
             stepper: None,
         });
         ready();
@@ -613,7 +616,7 @@ pub fn run_loop_group(
         m.cx.report.loop_group = names.clone();
         m.cx.report.loop_thread = tid;
     }
-    for line in crate::realtime::apply(&members[0].rt) {
+    for line in crate::realtime::apply(&group_rt.unwrap_or_default()) {
         tracing::info!(nodes = ?names, "{line}");
     }
     let timer = DeadlineTimer::new().map_err(|e| format!("timerfd: {e}"))?;
@@ -645,7 +648,6 @@ struct Member<P, S> {
     ports: Vec<Port<P>>,
     status: StatusPort<P>,
     cx: LoopCtx,
-    rt: crate::realtime::Realtime,
     stepper: Option<Stepper>,
 }
 
