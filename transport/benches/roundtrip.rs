@@ -28,12 +28,12 @@ use lagnet_transport::{monotonic_ns, Bus, DeadlineTimer, Publisher, Subscriber, 
 use std::process::Command;
 use std::time::Duration;
 
-/// Round trips per block; bare and lagnet alternate in BLOCKS blocks each,
+/// Round trips per block; the three kinds alternate in BLOCKS blocks each,
 /// so a drift of the machine's state (frequency, idle states, neighbours)
-/// hits both alike.
-const N: usize = 5_000;
-const BLOCKS: usize = 4;
-const WARMUP: usize = 500;
+/// hits all alike.
+const N: usize = 1_000;
+const BLOCKS: usize = 20;
+const WARMUP: usize = 300;
 
 fn graph() -> Graph {
     let path = concat!(
@@ -204,12 +204,18 @@ fn lagnet_side(run: &str, pinger: bool) -> Vec<f64> {
     let mut publ = bus.publisher(tx_key).unwrap();
     let subs = vec![bus.subscriber(rx_key).unwrap()];
     let timer = DeadlineTimer::new().unwrap();
-    let mut logic = build_logic(&g, if pinger { "plant" } else { "controller" }).unwrap();
+    let name = if pinger { "plant" } else { "controller" };
+    let mut logic = build_logic(&g, name).unwrap();
+    // a node stamps every message with one shared name
+    let me: std::sync::Arc<str> = name.into();
     barrier(pinger);
     let mut rtt = Vec::with_capacity(N);
     let mut out = Vec::new();
     let mut seq = 0u64;
     bus.with_reactor(&subs, &timer, |r| {
+        // a node waits for arrivals with its next tick's deadline armed:
+        // one deadline, far ahead, for the whole block
+        let next_tick = monotonic_ns() + 100_000_000_000;
         let mut t = 0.0;
         for i in 0..N + WARMUP {
             let t0 = monotonic_ns();
@@ -219,13 +225,14 @@ fn lagnet_side(run: &str, pinger: bool) -> Vec<f64> {
                 let Emit::Body { body, .. } = out.remove(0) else {
                     unreachable!()
                 };
-                publ.send(&Envelope::new(seq, "plant", t, body)).unwrap();
+                publ.send(&Envelope::from(seq, me.clone(), t, body))
+                    .unwrap();
                 seq += 1;
             }
             // wait for one message
             let mut got = false;
             while !got {
-                timer.arm_at(monotonic_ns() + 100_000_000);
+                timer.arm_at(next_tick);
                 if r.wait(Duration::from_millis(100)).unwrap() == Wake::Interrupted {
                     continue;
                 }
@@ -249,7 +256,7 @@ fn lagnet_side(run: &str, pinger: bool) -> Vec<f64> {
                 let Emit::Body { body, .. } = out.remove(0) else {
                     unreachable!()
                 };
-                publ.send(&Envelope::new(seq, "controller", t, body))
+                publ.send(&Envelope::from(seq, me.clone(), t, body))
                     .unwrap();
                 seq += 1;
             }
@@ -275,7 +282,7 @@ fn barrier(pinger: bool) {
     std::thread::sleep(Duration::from_millis(100));
 }
 
-fn pair(kind: &str) -> Vec<f64> {
+fn pair(kind: &str, place: Place) -> Vec<f64> {
     let run = format!("bench{}{kind}", std::process::id());
     let _files = lagnet_transport::RunFilesGuard::new(&run);
     let dir = std::env::temp_dir().join(format!("lagnet-bench-{run}"));
@@ -285,27 +292,81 @@ fn pair(kind: &str) -> Vec<f64> {
         .env("LAGNET_BENCH_ROLE", format!("pong-{kind}"))
         .env("LAGNET_BENCH_RUN", &run)
         .env("LAGNET_BENCH_DIR", &dir)
+        .env("LAGNET_BENCH_PLACE", place.name())
         .spawn()
         .unwrap();
     std::env::set_var("LAGNET_BENCH_DIR", &dir);
-    let rtt = role(kind, &run, true);
+    let rtt = role(kind, &run, true, place);
     child.wait().unwrap();
     let _ = std::fs::remove_dir_all(&dir);
     rtt
 }
 
-fn state_len() -> usize {
-    let g = graph();
-    let mut l = build_logic(&g, "plant").unwrap();
+/// The first message a node of the graph publishes (its first tick's first output).
+fn first_body(g: &Graph, node: &str) -> lagnet::msg::Body {
+    let mut l = build_logic(g, node).unwrap();
     let mut out = Vec::new();
     l.on_tick(0.0, &mut out);
     let Emit::Body { body, .. } = out.remove(0) else {
         unreachable!()
     };
-    Envelope::new(0, "plant", 0.0, body).encode().len()
+    body
 }
 
-fn role(kind: &str, run: &str, pinger: bool) -> Vec<f64> {
+fn state_len() -> usize {
+    Envelope::new(0, "plant", 0.0, first_body(&graph(), "plant"))
+        .encode()
+        .len()
+}
+
+/// Where the two sides of a pair run. The scheduler left to itself puts a
+/// pair on one CPU in some blocks and on two in others (measured here:
+/// the floor's p50 went 12.4-32.2 us from run to run, the kinds' shares
+/// of one-CPU blocks differing), which compares placements, not kinds;
+/// so each kind is measured with the same placement, pinned.
+#[derive(Clone, Copy, PartialEq)]
+enum Place {
+    /// The pinger on CPU 0, the ponger on CPU 1: two processes on two
+    /// cores, as a graph's nodes run.
+    Apart,
+    /// Both on CPU 0: every microsecond either side spends is on the
+    /// round trip's path.
+    Together,
+    /// Wherever the scheduler puts them.
+    Free,
+}
+
+impl Place {
+    fn name(self) -> &'static str {
+        match self {
+            Place::Apart => "apart",
+            Place::Together => "together",
+            Place::Free => "free",
+        }
+    }
+    fn parse(s: &str) -> Option<Place> {
+        [Place::Apart, Place::Together, Place::Free]
+            .into_iter()
+            .find(|p| p.name() == s)
+    }
+    fn pin(self, pinger: bool) {
+        let cpu = match self {
+            Place::Apart => usize::from(!pinger),
+            Place::Together => 0,
+            Place::Free => return,
+        };
+        // SAFETY: a zeroed cpu_set_t is a valid empty set; the call only
+        // changes this thread's affinity.
+        unsafe {
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(cpu, &mut set);
+            libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+        }
+    }
+}
+
+fn role(kind: &str, run: &str, pinger: bool, place: Place) -> Vec<f64> {
+    place.pin(pinger);
     match kind {
         "bare" | "barework" => {
             let (node, ping, pong) = bare_services(run);
@@ -319,6 +380,44 @@ fn role(kind: &str, run: &str, pinger: bool) -> Vec<f64> {
         }
         _ => lagnet_side(run, pinger),
     }
+}
+
+/// What one hop costs lagnet in one process, without the wake-up: build
+/// encode the state envelope, decode and validate it, arm the timer
+/// again for the deadline it has (median of `n` repetitions each, ns).
+fn per_hop_costs(n: usize) -> [f64; 3] {
+    let body = first_body(&graph(), "plant");
+    let sender: std::sync::Arc<str> = "plant".into();
+    let timer = DeadlineTimer::new().unwrap();
+    let deadline = monotonic_ns() + 100_000_000_000;
+    let mut buf = Vec::with_capacity(256);
+    let med = |f: &mut dyn FnMut()| {
+        let mut v: Vec<f64> = (0..n)
+            .map(|_| {
+                let t0 = monotonic_ns();
+                for _ in 0..100 {
+                    f();
+                }
+                (monotonic_ns() - t0) as f64 / 100.0
+            })
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    // the body is the node's work (its logic builds it); the envelope
+    // around it and its encoding are the transport's
+    let mut env = Envelope::from(0, sender, 0.0, body);
+    let encode = med(&mut || {
+        env.seq += 1;
+        env.encode_into(&mut buf);
+        std::hint::black_box(&buf);
+    });
+    let bytes = buf.clone();
+    let decode = med(&mut || {
+        std::hint::black_box(Envelope::decode(std::hint::black_box(&bytes)).unwrap());
+    });
+    let arm = med(&mut || timer.arm_at(deadline));
+    [encode, decode, arm]
 }
 
 fn bare_timer_loop(rate: f64, seconds: f64) -> Percentiles {
@@ -393,7 +492,11 @@ fn main() {
     if let Ok(r) = std::env::var("LAGNET_BENCH_ROLE") {
         let run = std::env::var("LAGNET_BENCH_RUN").unwrap();
         let kind = r.trim_start_matches("pong-").to_string();
-        role(&kind, &run, false);
+        let place = std::env::var("LAGNET_BENCH_PLACE")
+            .ok()
+            .and_then(|p| Place::parse(&p))
+            .unwrap_or(Place::Free);
+        role(&kind, &run, false, place);
         return;
     }
     if std::env::args().any(|a| a == "--list" || a == "--test") {
@@ -405,45 +508,67 @@ fn main() {
         WARMUP
     );
     println!("payload: state envelope of {} bytes", state_len());
-    let (mut bare, mut work, mut lag) = (Vec::new(), Vec::new(), Vec::new());
-    for _ in 0..BLOCKS {
-        bare.extend(pair("bare"));
-        work.extend(pair("barework"));
-        lag.extend(pair("lagnet"));
+    let [enc, dec, arm] = per_hop_costs(200);
+    println!(
+        "per hop in one process (ns, median): encode {enc:.0}, decode + validate {dec:.0}, re-arm the timer for its deadline {arm:.0}"
+    );
+    // LAGNET_BENCH_KINDS=lagnet (for a profiler) runs only the kinds named;
+    // LAGNET_BENCH_PLACES=apart,together,free the placements named
+    let kinds = std::env::var("LAGNET_BENCH_KINDS").unwrap_or_default();
+    let runs = |k: &str| kinds.is_empty() || kinds.split(',').any(|x| x == k);
+    let places: Vec<Place> = std::env::var("LAGNET_BENCH_PLACES")
+        .ok()
+        .map(|v| v.split(',').filter_map(Place::parse).collect())
+        .unwrap_or_else(|| vec![Place::Apart, Place::Together]);
+    let two_cpus = std::thread::available_parallelism().is_ok_and(|n| n.get() >= 2);
+    for place in places {
+        if place == Place::Apart && !two_cpus {
+            println!("(one CPU: no apart placement)");
+            continue;
+        }
+        let (mut bare, mut work, mut lag) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..BLOCKS {
+            if runs("bare") {
+                bare.extend(pair("bare", place));
+            }
+            if runs("barework") {
+                work.extend(pair("barework", place));
+            }
+            if runs("lagnet") {
+                lag.extend(pair("lagnet", place));
+            }
+        }
+        let (bare, work, lag) = (
+            Percentiles::of(&bare),
+            Percentiles::of(&work),
+            Percentiles::of(&lag),
+        );
+        println!();
+        println!(
+            "{:<44} {:>9} {:>9} {:>9}",
+            format!("round trip, 2 processes {}", place.name()),
+            "p50",
+            "p99",
+            "max"
+        );
+        for (label, p) in [
+            ("bare iceoryx2 WaitSet ping-pong", &bare),
+            ("bare ping-pong + the nodes' work (floor)", &work),
+            ("lagnet plant -> controller -> plant", &lag),
+        ] {
+            println!("{label:<44} {:>9.1} {:>9.1} {:>9.1}", p.p50, p.p99, p.max);
+        }
+        for (label, base) in [
+            ("ratio lagnet / bare", &bare),
+            ("ratio lagnet / fair floor", &work),
+        ] {
+            println!(
+                "{label:<44} {:>9.2} {:>9.2}",
+                lag.p50 / base.p50,
+                lag.p99 / base.p99
+            );
+        }
     }
-    let (bare, work, lag) = (
-        Percentiles::of(&bare),
-        Percentiles::of(&work),
-        Percentiles::of(&lag),
-    );
-    println!(
-        "{:<44} {:>9} {:>9} {:>9}",
-        "round trip (2 processes)", "p50", "p99", "max"
-    );
-    println!(
-        "{:<44} {:>9.1} {:>9.1} {:>9.1}",
-        "bare iceoryx2 WaitSet ping-pong", bare.p50, bare.p99, bare.max
-    );
-    println!(
-        "{:<44} {:>9.1} {:>9.1} {:>9.1}",
-        "bare ping-pong + the nodes' work (floor)", work.p50, work.p99, work.max
-    );
-    println!(
-        "{:<44} {:>9.1} {:>9.1} {:>9.1}",
-        "lagnet plant -> controller -> plant", lag.p50, lag.p99, lag.max
-    );
-    println!(
-        "{:<44} {:>9.2} {:>9.2}",
-        "ratio lagnet / bare",
-        lag.p50 / bare.p50,
-        lag.p99 / bare.p99
-    );
-    println!(
-        "{:<44} {:>9.2} {:>9.2}",
-        "ratio lagnet / fair floor",
-        lag.p50 / work.p50,
-        lag.p99 / work.p99
-    );
     if std::env::var("LAGNET_BENCH_ONLY").is_ok_and(|v| v == "roundtrip") {
         return;
     }

@@ -36,9 +36,17 @@ pub fn monotonic_ns() -> u64 {
 }
 
 /// A Linux timerfd armed at absolute CLOCK_MONOTONIC times.
+///
+/// It remembers the deadline it was last armed for until that fires: a
+/// node woken by arrivals before its tick arms the same deadline again on
+/// every wake-up, and that costs no syscall (a `timerfd_settime` is
+/// ~0.27 us on this VM, one per arrival).
 #[derive(Debug)]
 pub struct DeadlineTimer {
     fd: FileDescriptor,
+    /// The kernel deadline (ns, after the clock offset) the timer is armed
+    /// for and has not been seen firing; 0: none.
+    armed: std::sync::atomic::AtomicU64,
 }
 
 impl DeadlineTimer {
@@ -58,7 +66,10 @@ impl DeadlineTimer {
         // Timer slack of 1 ns: the kernel may otherwise defer the wake-up by 50 us.
         // SAFETY: prctl with integer arguments.
         unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1, 0, 0, 0) };
-        Ok(Self { fd })
+        Ok(Self {
+            fd,
+            armed: std::sync::atomic::AtomicU64::new(0),
+        })
     }
 
     /// The timerfd, for a backend's own poll.
@@ -72,8 +83,16 @@ impl DeadlineTimer {
     }
 
     /// Fire once at `deadline_ns` ([`monotonic_ns`]); a past deadline fires at once.
+    /// The deadline it is already armed for (and has not fired, as far
+    /// as [`DeadlineTimer::acknowledge`] knows) costs nothing: if it has
+    /// fired meanwhile, the descriptor is still readable and the wait
+    /// returns at once, as a fresh arming would make it.
     pub fn arm_at(&self, deadline_ns: u64) {
+        use std::sync::atomic::Ordering::Relaxed;
         let deadline_ns = deadline_ns.saturating_sub(clock_offset_ns()).max(1);
+        if self.armed.swap(deadline_ns, Relaxed) == deadline_ns {
+            return;
+        }
         let spec = libc::itimerspec {
             it_interval: libc::timespec {
                 tv_sec: 0,
@@ -95,11 +114,16 @@ impl DeadlineTimer {
         };
     }
 
-    /// Consume an expiration, if any (non-blocking).
-    pub fn acknowledge(&self) {
+    /// Consume an expiration, if any (non-blocking). True if the timer had fired.
+    pub fn acknowledge(&self) -> bool {
         let mut buf = [0u8; 8];
         // SAFETY: reading 8 bytes into a local buffer from our own fd.
-        unsafe { libc::read(self.raw(), buf.as_mut_ptr().cast(), 8) };
+        let fired = unsafe { libc::read(self.raw(), buf.as_mut_ptr().cast(), 8) } == 8;
+        if fired {
+            // one-shot: it is armed for nothing now
+            self.armed.store(0, std::sync::atomic::Ordering::Relaxed);
+        }
+        fired
     }
 }
 
@@ -110,3 +134,45 @@ impl FileDescriptorBased for DeadlineTimer {
 }
 
 impl SynchronousMultiplexing for DeadlineTimer {}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn readable(t: &DeadlineTimer, wait_ms: i32) -> bool {
+        let mut p = libc::pollfd {
+            fd: t.raw_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        // SAFETY: one pollfd on the stack.
+        unsafe { libc::poll(&mut p, 1, wait_ms) == 1 }
+    }
+
+    #[test]
+    fn arming_the_same_deadline_again_keeps_it_and_a_fired_one_can_be_armed_anew() {
+        let t = DeadlineTimer::new().unwrap();
+        let d = monotonic_ns() + 20_000_000;
+        t.arm_at(d);
+        t.arm_at(d); // skipped: still armed for d
+        assert!(!readable(&t, 0), "not before its deadline");
+        assert!(readable(&t, 200), "fires at its deadline");
+        // fired but not yet read: arming the same deadline leaves it readable
+        t.arm_at(d);
+        assert!(readable(&t, 0));
+        assert!(t.acknowledge(), "one expiration to read");
+        assert!(!t.acknowledge(), "and only one");
+        // read: the same deadline (now past) arms it again, so it fires at once
+        t.arm_at(d);
+        assert!(readable(&t, 200), "a past deadline armed anew fires");
+        assert!(t.acknowledge());
+        // another deadline replaces the armed one
+        let far = monotonic_ns() + 10_000_000_000;
+        t.arm_at(far);
+        t.arm_at(monotonic_ns() + 5_000_000);
+        assert!(readable(&t, 200), "the later arming wins");
+        assert!(t.acknowledge());
+        t.arm_at(far);
+        assert!(!readable(&t, 20));
+    }
+}
