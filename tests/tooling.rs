@@ -11,6 +11,15 @@ fn json_file(p: &std::path::Path) -> Value {
     serde_json::from_str(&text).expect("json")
 }
 
+/// The live view's address, once the run writing into `dir` has written it.
+fn live_url(dir: &std::path::Path) -> String {
+    wait_for("live.json", Duration::from_secs(30), || {
+        let v: Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("live.json")).ok()?).ok()?;
+        v["url"].as_str().map(str::to_string)
+    })
+}
+
 /// A WebSocket client connects to a running graph's live view, receives
 /// an advertisement for every key of the graph with the recording's
 /// schemas and CDR messages whose content is the recording's, and the
@@ -21,11 +30,7 @@ fn live_view_serves_every_topic_as_the_recording_has_it() {
     let run_id = format!("live{}", std::process::id());
     let dir = scratch("live");
     let child = spawn_run(&run_id, &dir, &["--duration", "30", "--live", ":0"]);
-    let url = wait_for("live.json", Duration::from_secs(30), || {
-        let v: Value =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("live.json")).ok()?).ok()?;
-        v["url"].as_str().map(str::to_string)
-    });
+    let url = live_url(&dir);
     let rep = lagnet_live::probe(
         &url,
         &lagnet_live::ProbeOptions {
@@ -131,6 +136,124 @@ fn live_view_serves_every_topic_as_the_recording_has_it() {
     assert!(
         last > 0.8 * duration && last < duration + 5.0,
         "last time {last}"
+    );
+}
+
+/// Where a command is on PATH.
+fn on_path(cmd: &str) -> Option<std::path::PathBuf> {
+    std::env::var_os("PATH").and_then(|p| {
+        std::env::split_paths(&p)
+            .map(|d| d.join(cmd))
+            .find(|f| f.is_file())
+    })
+}
+
+/// An independent client: Foxglove's own `@foxglove/ws-protocol` client
+/// (npm, versions pinned in tests/live-js/package-lock.json) offering only
+/// the protocol's published subprotocol `foxglove.websocket.v1`, as
+/// Lichtblick and older Foxglove Studio releases do, and decoding every
+/// message with Foxglove's ROS 2 CDR reader from the advertised schemas.
+/// It is served (the front translates the name), decodes everything it
+/// receives with no error, and from its first message of a topic on
+/// receives every one to the run's end; what it decoded is the recording.
+#[test]
+fn an_independent_foxglove_websocket_v1_client_decodes_every_message() {
+    let (Some(node), Some(npm)) = (on_path("node"), on_path("npm")) else {
+        eprintln!("SKIPPED: node and npm are needed for the independent live-view client");
+        return;
+    };
+    let js = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("live-js");
+    if !js.join("node_modules/@foxglove/ws-protocol").exists() {
+        let st = std::process::Command::new(&npm)
+            .args(["ci", "--no-audit", "--no-fund", "--loglevel=error"])
+            .current_dir(&js)
+            .status()
+            .expect("npm ci");
+        assert!(st.success(), "npm ci in {}", js.display());
+    }
+    let _l = graph_lock();
+    let run_id = format!("livejs{}", std::process::id());
+    let dir = scratch("live-js");
+    let child = spawn_run(&run_id, &dir, &["--duration", "20", "--live", ":0"]);
+    let url = live_url(&dir);
+    let out = std::process::Command::new(&node)
+        .arg(js.join("probe.mjs"))
+        .args([url.as_str(), "3", "90"])
+        .output()
+        .expect("node probe.mjs");
+    let (code, err) = finish(child);
+    assert_eq!(code, 0, "{err}");
+    assert_clean(&run_id);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let rep: Value = serde_json::from_str(text.trim()).expect("the client's report");
+    assert_eq!(rep["subprotocol"], "foxglove.websocket.v1", "{rep}");
+    assert!(
+        rep["server_name"].as_str().unwrap().contains(&run_id),
+        "{rep}"
+    );
+    assert_eq!(rep["errors"], serde_json::json!([]), "{rep}");
+    assert_eq!(rep["decode_errors"], 0, "{}", rep["first_error"]);
+    let live = json_file(&dir.join("live.stats.json"));
+    let served = live["served_per_key"].as_object().unwrap();
+    let topics = rep["topics"].as_object().unwrap();
+    assert_eq!(
+        topics.len(),
+        served.len(),
+        "one channel per key: {topics:?}"
+    );
+    let (mut received, mut total) = (0, 0);
+    for (key, n) in served {
+        let t = &topics[&format!("lagnet/{run_id}/{key}")];
+        let (first, last, got) = (
+            t["first_seq"].as_u64().unwrap(),
+            t["last_seq"].as_u64().unwrap(),
+            t["received"].as_u64().unwrap(),
+        );
+        // node ports number from 0; every one from the first it got
+        assert_eq!(got, last - first + 1, "{key}: a gap");
+        assert_eq!(last + 1, n.as_u64().unwrap(), "{key}: to the run's end");
+        received += got;
+        total += n.as_u64().unwrap();
+    }
+    assert!(received * 10 >= total * 7, "received {received} of {total}");
+    // the first message of each topic, decoded by Foxglove's reader, is
+    // the recording's (the recording holds every field by name)
+    let recs = lagnet_record::read_recording(&dir.join(lagnet_record::RECORDING_FILE)).unwrap();
+    for (topic, t) in topics {
+        let seq = t["first_seq"].as_u64().unwrap();
+        let rec = recs
+            .iter()
+            .find(|m| &m.topic == topic && m.json["seq"] == seq)
+            .unwrap_or_else(|| panic!("{topic} seq {seq} not recorded"));
+        let mine = t["first"].as_object().unwrap();
+        // numbers by value (JavaScript writes 0.0 as 0)
+        fn same(a: &Value, b: &Value) -> bool {
+            match (a, b) {
+                (Value::Number(x), Value::Number(y)) => x.as_f64() == y.as_f64(),
+                (Value::Array(x), Value::Array(y)) => {
+                    x.len() == y.len() && x.iter().zip(y).all(|(p, q)| same(p, q))
+                }
+                _ => a == b,
+            }
+        }
+        for (field, v) in rec.json.as_object().unwrap() {
+            if field == "kind" {
+                continue; // the reader's name for the schema, not a field
+            }
+            let got = mine
+                .get(field)
+                .unwrap_or_else(|| panic!("{topic}: no {field} in {mine:?}"));
+            assert!(same(v, got), "{topic} {field}: {v} recorded, {got} live");
+        }
+    }
+    eprintln!(
+        "foxglove.websocket.v1 client: {received} of {total} messages decoded, {} time messages",
+        rep["time_messages"]
     );
 }
 

@@ -23,10 +23,13 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 pub mod client;
+pub mod front;
 pub use client::{probe, Advertised, ProbeOptions, ProbeReport, TopicCount};
 
 /// The WebSocket subprotocol the server speaks (inline schemas).
 pub const SUBPROTOCOL: &str = "foxglove.sdk.v1";
+/// The protocol's published name, accepted too (see [`front`]).
+pub use front::WEBSOCKET_V1;
 
 /// Where Foxglove's app looks by default.
 pub const DEFAULT_ADDR: &str = "127.0.0.1:8765";
@@ -59,6 +62,8 @@ pub fn parse_addr(s: &str) -> Result<(String, u16), String> {
 pub struct LiveServer {
     // declared before `rt`: the server's tasks must go before their runtime
     handle: Option<foxglove::WebSocketServerHandle>,
+    /// The front door's accept loop ([`front`]).
+    front: Option<tokio::task::JoinHandle<()>>,
     ctx: Arc<Context>,
     channels: HashMap<String, Arc<RawChannel>>,
     host: String,
@@ -81,22 +86,33 @@ impl LiveServer {
             .enable_all()
             .build()
             .map_err(|e| format!("live view: {e}"))?;
+        // the address clients use is the front's ([`front`]); the
+        // crate's server listens on a loopback port of its own behind it
+        let public = rt
+            .block_on(tokio::net::TcpListener::bind((host.as_str(), port)))
+            .map_err(|e| format!("live view on {host}:{port}: {e}"))?;
+        let port = public
+            .local_addr()
+            .map_err(|e| format!("live view on {host}:{port}: {e}"))?
+            .port();
         let ctx = Context::new();
         let handle = rt
             .block_on(
                 WebSocketServer::new()
                     .name(name)
-                    .bind(host.clone(), port)
+                    .bind("127.0.0.1", 0)
                     .context(&ctx)
                     .capabilities([Capability::Time])
                     .message_backlog_size(BACKLOG)
                     .tokio_runtime(rt.handle())
                     .start(),
             )
-            .map_err(|e| format!("live view on {host}:{port}: {e}"))?;
-        let port = handle.port();
+            .map_err(|e| format!("live view (its server behind {host}:{port}): {e}"))?;
+        let inner = std::net::SocketAddr::from(([127, 0, 0, 1], handle.port()));
+        let front = rt.spawn(front::run(public, inner));
         Ok(Self {
             handle: Some(handle),
+            front: Some(front),
             ctx,
             channels: HashMap::new(),
             host,
@@ -110,6 +126,13 @@ impl LiveServer {
     /// The port it listens on (the one chosen when asked for port 0).
     pub fn port(&self) -> u16 {
         self.port
+    }
+
+    /// The loopback port of the crate's server behind the front ([`front`]):
+    /// for measuring what the front costs (`cargo bench -p lagnet-live`);
+    /// clients use [`LiveServer::url`].
+    pub fn inner_port(&self) -> Option<u16> {
+        self.handle.as_ref().map(|h| h.port())
     }
 
     /// `ws://host:port`, what Foxglove's app is given.
@@ -166,6 +189,9 @@ impl LiveServer {
     /// Close the connections and stop (waits at most `grace` for the
     /// server's tasks).
     pub fn stop(mut self, grace: Duration) {
+        if let Some(f) = self.front.take() {
+            f.abort();
+        }
         if let Some(h) = self.handle.take() {
             let wait = h.stop();
             let _ = self
