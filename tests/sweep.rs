@@ -106,3 +106,58 @@ fn a_key_the_graph_does_not_have_starts_nothing() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("count"));
 }
+
+/// A new user's sweep (issue 31): loss settings as tables on the x axis,
+/// the compensator on and off, seeds. The loss values are categories of
+/// the plot, not an error after every point ran; a metric the graph does
+/// not have is refused before any point runs.
+#[test]
+fn tables_as_categories_and_a_plot_checked_before_the_points() {
+    let dir = scratch("sweep-categories");
+    let d = dir.to_str().unwrap();
+    let g = graph("mrrc_manipulator.toml");
+    let loss = "net.routes.1.loss={model=\"bernoulli\",p=0.0},{model=\"gilbert-elliott\",p=0.05,r=0.25},{model=\"gilbert-elliott\",p=0.2,r=0.1}";
+    let base = [
+        "sweep",
+        g.as_str(),
+        "--vary",
+        loss,
+        "--vary",
+        "controller.compensator=true,false",
+        "--seeds",
+        "2",
+        "--duration",
+        "20",
+        "--out",
+        d,
+    ];
+    let mut bad = base.to_vec();
+    bad.extend(["--plot", "final_q[7]"]);
+    let out = run(&bad);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--plot final_q[7]") && err.contains("final_q[1]"),
+        "{err}"
+    );
+    assert!(!dir.exists(), "nothing written, nothing run: {err}");
+
+    let mut good = base.to_vec();
+    good.extend(["--plot", "final_q[1]"]);
+    let out = run(&good);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let rows = table(&dir);
+    assert_eq!(rows.len(), 12);
+    assert!(rows.iter().all(|r| r["status"] == "ok"), "{rows:?}");
+    // the table keeps the loss setting as its text
+    assert_eq!(rows[0]["net.routes.1.loss"], "{model=\"bernoulli\",p=0.0}");
+    assert!(dir.join("final_q_1_.png").exists(), "{err}");
+    assert!(dir.join("final_q_1_.svg").exists());
+    let svg = std::fs::read_to_string(dir.join("final_q_1_.svg")).unwrap();
+    assert!(
+        svg.contains("gilbert-elliott"),
+        "the categories label the axis"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

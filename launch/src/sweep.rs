@@ -198,20 +198,14 @@ pub fn points(vary: &[Vary], base_seed: u64, seeds: u64) -> Vec<Point> {
         .collect()
 }
 
-/// The scalar metrics of a summary, flattened: `a.b`, `a[3]`, `a[0].b`;
-/// numbers and booleans (as 0/1) only.
-pub fn flatten_metrics(v: &Value) -> Vec<(String, f64)> {
-    fn walk(prefix: &str, v: &Value, out: &mut Vec<(String, f64)>) {
+/// Every leaf of a summary's metrics with its flattened name (`a.b`,
+/// `a[3]`, `a[0].b`), in order; tables and arrays are walked into.
+fn metric_leaves<'a>(v: &'a Value, f: &mut dyn FnMut(String, &'a Value)) {
+    fn walk<'a>(prefix: &str, v: &'a Value, f: &mut dyn FnMut(String, &'a Value)) {
         match v {
-            Value::Number(n) => {
-                if let Some(x) = n.as_f64() {
-                    out.push((prefix.to_string(), x));
-                }
-            }
-            Value::Bool(b) => out.push((prefix.to_string(), if *b { 1.0 } else { 0.0 })),
             Value::Array(a) => {
                 for (i, x) in a.iter().enumerate() {
-                    walk(&format!("{prefix}[{i}]"), x, out);
+                    walk(&format!("{prefix}[{i}]"), x, f);
                 }
             }
             Value::Object(m) => {
@@ -221,16 +215,148 @@ pub fn flatten_metrics(v: &Value) -> Vec<(String, f64)> {
                     } else {
                         format!("{prefix}.{k}")
                     };
-                    walk(&p, x, out);
+                    walk(&p, x, f);
                 }
             }
-            _ => {}
+            leaf => f(prefix.to_string(), leaf),
         }
     }
+    walk("", v, f);
+}
+
+/// The scalar metrics of a summary, flattened: `a.b`, `a[3]`, `a[0].b`;
+/// numbers and booleans (as 0/1) only.
+pub fn flatten_metrics(v: &Value) -> Vec<(String, f64)> {
     let mut out = Vec::new();
-    walk("", v, &mut out);
+    metric_leaves(v, &mut |name, x| match x {
+        Value::Number(n) => out.extend(n.as_f64().map(|x| (name, x))),
+        Value::Bool(b) => out.push((name, if *b { 1.0 } else { 0.0 })),
+        _ => {}
+    });
     out
 }
+
+/// The names [`flatten_metrics`] gives a summary's metrics, with the
+/// ones whose value is null (not computable in a short run) as well.
+pub fn metric_names(v: &Value) -> Vec<String> {
+    let mut out = Vec::new();
+    if !v.is_null() {
+        metric_leaves(v, &mut |name, x| {
+            if !x.is_string() {
+                out.push(name);
+            }
+        });
+    }
+    out
+}
+
+/// Is every `--plot` metric a column the points will have? Asked of a
+/// short `sim` of the sweep's first point (its metrics have the names a
+/// full run's have), before any point runs; `Ok` with a warning when the
+/// probe itself cannot tell (the graph does not simulate, its metrics
+/// fail on so short a run).
+fn check_plots(exe: &Path, a: &SweepArgs, first: &[String], seed: u64) -> Result<(), String> {
+    let dir = std::env::temp_dir().join(format!("lagnet-plot-check-{}", std::process::id()));
+    let mut cmd = Command::new(exe);
+    cmd.arg("sim").arg(&a.check.graph);
+    for s in a.check.set.iter().chain(first) {
+        cmd.arg("--set").arg(s);
+    }
+    let probe_s = a.duration.unwrap_or(f64::INFINITY).min(PLOT_CHECK_S);
+    cmd.args([
+        "--seed",
+        &seed.to_string(),
+        "--duration",
+        &probe_s.to_string(),
+    ])
+    .args(["--no-record", "--quiet", "--force", "--out"])
+    .arg(&dir)
+    .stdin(Stdio::null())
+    .stdout(Stdio::null())
+    .stderr(Stdio::null());
+    let summary = cmd
+        .status()
+        .ok()
+        .filter(|st| st.success())
+        .and_then(|_| std::fs::read_to_string(dir.join("summary.json")).ok())
+        .and_then(|t| serde_json::from_str::<Value>(&t).ok());
+    let _ = std::fs::remove_dir_all(&dir);
+    let Some(s) = summary.filter(|s| s["metrics"]["error"].is_null()) else {
+        eprintln!(
+            "lagnet sweep: could not check --plot before the points ({probe_s} s of `sim` of the first point gave no metrics); a metric no point has is reported at the end"
+        );
+        return Ok(());
+    };
+    let mut names = metric_names(&s["metrics"]);
+    names.extend(
+        passivity_columns(&s["passivity"])
+            .into_iter()
+            .map(|(k, _)| k),
+    );
+    names.push("wall_s".into());
+    // a metric a short run leaves null may become a table or an array in
+    // a full one (`contact_error` before any contact): its parts pass
+    let open: Vec<String> = names
+        .iter()
+        .filter(|n| {
+            s["metrics"]
+                .pointer(&json_pointer(n))
+                .is_some_and(Value::is_null)
+        })
+        .cloned()
+        .collect();
+    for m in &a.plot {
+        let inside_open = open.iter().any(|n| {
+            m.strip_prefix(n.as_str())
+                .is_some_and(|r| r.starts_with(['.', '[']))
+        });
+        if names.contains(m) || inside_open {
+            continue;
+        }
+        // the names that share the metric's stem, else the first few
+        let stem = m.split(['[', '.']).next().unwrap_or(m);
+        let near: Vec<&str> = names
+            .iter()
+            .filter(|n| n.split(['[', '.']).next() == Some(stem))
+            .map(String::as_str)
+            .collect();
+        let shown: Vec<&str> = if near.is_empty() {
+            names.iter().take(12).map(String::as_str).collect()
+        } else {
+            near.iter().take(12).copied().collect()
+        };
+        return Err(format!(
+            "--plot {m}: the graph's summary has no such metric (nothing was run); {} of its {} metrics: {}",
+            if near.is_empty() { "the first" } else { "the nearest" },
+            names.len(),
+            shown.join(", ")
+        ));
+    }
+    Ok(())
+}
+
+/// The JSON pointer of a flattened metric name (`a.b[2]` -> `/a/b/2`).
+fn json_pointer(name: &str) -> String {
+    let mut p = String::new();
+    for part in name.split('.') {
+        let (key, idx) = match part.split_once('[') {
+            Some((k, rest)) => (k, Some(rest)),
+            None => (part, None),
+        };
+        p.push('/');
+        p += &key.replace('~', "~0").replace('/', "~1");
+        if let Some(rest) = idx {
+            for i in rest.split('[') {
+                p.push('/');
+                p += i.trim_end_matches(']');
+            }
+        }
+    }
+    p
+}
+
+/// Simulated seconds of the probe that checks `--plot` (`check_plots`).
+const PLOT_CHECK_S: f64 = 0.5;
 
 /// What became of a point.
 #[derive(Debug, Clone)]
@@ -345,6 +471,7 @@ pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
             first.join(" ")
         )
     })?;
+    let exe = std::env::current_exe().map_err(|e| format!("lagnet executable: {e}"))?;
     let pts = points(&vary, g.seed, a.seeds);
     let jobs = a
         .jobs
@@ -353,6 +480,9 @@ pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
             Mode::Run => 1,
         })
         .max(1);
+    if !a.plot.is_empty() {
+        check_plots(&exe, a, &first, g.seed)?;
+    }
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
     let spec = json!({
         "graph": a.check.graph.display().to_string(),
@@ -413,7 +543,6 @@ pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
         todo.len()
     );
 
-    let exe = std::env::current_exe().map_err(|e| format!("lagnet executable: {e}"))?;
     let mode = match a.mode {
         Mode::Sim => "sim",
         Mode::Run => "run",
@@ -570,9 +699,7 @@ fn write_table(
         let mut r = Map::new();
         r.insert("point".into(), json!(p.name()));
         for (k, v) in &p.values {
-            // numbers as numbers, so the JSON plots and sorts
-            let val = v.parse::<f64>().map_or_else(|_| json!(v), |x| json!(x));
-            r.insert(k.clone(), val);
+            r.insert(k.clone(), cell_value(v));
         }
         r.insert("seed".into(), json!(p.seed));
         r.insert("status".into(), json!(o.status));
@@ -639,34 +766,81 @@ fn csv_quote(s: &str) -> String {
     }
 }
 
+/// How a table cell holds a varied value: numbers as numbers (so the JSON
+/// plots and sorts), anything else (a table, an array, a word) as its text.
+fn cell_value(v: &str) -> Value {
+    v.parse::<f64>().map_or_else(|_| json!(v), |x| json!(x))
+}
+
+/// The x axis of a sweep's plots: numbers, or the varied values as
+/// categories in `--vary` order when any of them is not a number (a
+/// table such as a Gilbert-Elliott loss setting, a word, an array).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Axis {
+    Numbers,
+    Categories(Vec<String>),
+}
+
+impl Axis {
+    pub fn of(v: &Vary) -> Axis {
+        if v.values.iter().all(|x| cell_value(x).is_number()) {
+            Axis::Numbers
+        } else {
+            Axis::Categories(v.values.clone())
+        }
+    }
+
+    /// Where a row's value falls on the axis: the number itself, or the
+    /// index of its category.
+    fn x(&self, cell: &Value) -> Option<f64> {
+        match self {
+            Axis::Numbers => cell.as_f64(),
+            Axis::Categories(c) => c
+                .iter()
+                .position(|v| cell_value(v) == *cell)
+                .map(|i| i as f64),
+        }
+    }
+}
+
 /// Lines of `metric` against the varied key `against`: one per value of
 /// the other varied keys, each x with the mean and the min-max over seeds.
+/// On a category axis ([`Axis::of`]) x is the category's index.
 pub fn plot_lines(
     vary: &[Vary],
     against: &str,
     metric: &str,
     rows: &[Map<String, Value>],
 ) -> Result<Vec<lagnet_record::plots::SweepLine>, String> {
-    let others: Vec<&str> = vary
+    let axis = vary
         .iter()
-        .map(|v| v.key.as_str())
-        .filter(|k| *k != against)
-        .collect();
+        .find(|v| v.key == against)
+        .map(Axis::of)
+        .ok_or_else(|| format!("--against {against}: not a varied key"))?;
+    let others: Vec<&Vary> = vary.iter().filter(|v| v.key != against).collect();
     let mut groups: BTreeMap<String, BTreeMap<u64, (f64, Vec<f64>)>> = BTreeMap::new();
     let mut order: Vec<String> = Vec::new();
     let mut any_metric = false;
     for r in rows {
-        let x = r
-            .get(against)
-            .and_then(Value::as_f64)
-            .ok_or_else(|| format!("--against {against}: its values must be numbers"))?;
+        let Some(x) = r.get(against).and_then(|c| axis.x(c)) else {
+            // a row of another sweep's table, or edited by hand
+            continue;
+        };
         let label = others
             .iter()
-            .map(|k| {
-                let v = r.get(*k).map_or(String::new(), |v| {
-                    v.as_str().map_or_else(|| v.to_string(), str::to_string)
-                });
-                format!("{k} = {v}")
+            .map(|o| {
+                // the value as the --vary wrote it
+                let cell = r.get(&o.key).cloned().unwrap_or(Value::Null);
+                let v = o
+                    .values
+                    .iter()
+                    .find(|v| cell_value(v) == cell)
+                    .cloned()
+                    .unwrap_or_else(|| {
+                        cell.as_str()
+                            .map_or_else(|| cell.to_string(), str::to_string)
+                    });
+                format!("{} = {v}", o.key)
             })
             .collect::<Vec<_>>()
             .join(", ");
@@ -726,11 +900,21 @@ fn plot(
         .chars()
         .map(|c| if c.is_ascii_alphanumeric() { c } else { '_' })
         .collect();
+    let categories = match vary.iter().find(|v| v.key == against).map(Axis::of) {
+        Some(Axis::Categories(c)) => Some(c),
+        _ => None,
+    };
+    let title = if categories.is_some() {
+        format!("{metric} for each {against} (mean, box: min-max over seeds)")
+    } else {
+        format!("{metric} against {against} (mean, min-max over seeds)")
+    };
     lagnet_record::plots::draw_sweep(
-        &format!("{metric} against {against} (mean, min-max over seeds)"),
+        &title,
         against,
         metric,
         &lines,
+        categories.as_deref(),
         &out.join(file),
     )
 }
@@ -837,6 +1021,47 @@ mod tests {
         );
         assert_eq!(l[1].points, vec![(1.0, 7.0, 7.0, 7.0)]);
         assert!(plot_lines(&v, "a", "nope", &rows).is_err());
-        assert!(plot_lines(&v, "b", "m", &rows).is_err(), "b is not numeric");
+        // b's values are words: categories in --vary order, x their index
+        let by_b = plot_lines(&v, "b", "m", &rows).unwrap();
+        assert_eq!(by_b[0].label, "a = 1");
+        assert_eq!(
+            by_b[0].points,
+            vec![(0.0, 2.0, 1.0, 3.0), (1.0, 7.0, 7.0, 7.0)]
+        );
+        assert_eq!(by_b[1].label, "a = 2");
+        assert_eq!(by_b[1].points, vec![(0.0, 5.0, 5.0, 5.0)]);
+    }
+
+    #[test]
+    fn metric_names_point_into_the_metrics() {
+        assert_eq!(json_pointer("a.b[2]"), "/a/b/2");
+        assert_eq!(json_pointer("final_q[1]"), "/final_q/1");
+        let m = json!({ "contact_error": null, "q": [1.0, 2.0] });
+        assert_eq!(metric_names(&m), ["contact_error", "q[0]", "q[1]"]);
+        assert!(m.pointer(&json_pointer("contact_error")).unwrap().is_null());
+        assert_eq!(m.pointer(&json_pointer("q[1]")), Some(&json!(2.0)));
+    }
+
+    #[test]
+    fn tables_and_words_make_a_category_axis_numbers_a_number_axis() {
+        let ge = parse_vary(
+            "net.routes.1.loss={good=0.01,bad=0.5,p=0.05,r=0.5},{good=0.0,bad=0.9,p=0.1,r=0.3}",
+        )
+        .unwrap();
+        assert_eq!(ge.values.len(), 2);
+        assert_eq!(Axis::of(&ge), Axis::Categories(ge.values.clone()));
+        assert_eq!(
+            Axis::of(&parse_vary("x=0.1,2,3e-2").unwrap()),
+            Axis::Numbers
+        );
+        assert!(matches!(
+            Axis::of(&parse_vary("x=1,off").unwrap()),
+            Axis::Categories(_)
+        ));
+        // a number among categories is found by its value, as the table holds it
+        let axis = Axis::of(&parse_vary("x=1.0,off").unwrap());
+        assert_eq!(axis.x(&json!(1.0)), Some(0.0));
+        assert_eq!(axis.x(&json!("off")), Some(1.0));
+        assert_eq!(axis.x(&json!("on")), None);
     }
 }

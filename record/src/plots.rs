@@ -427,21 +427,33 @@ where
         });
         chart.draw_series(marks).map_err(e)?;
     }
+    let at = match fig.legend.as_str() {
+        "upper-left" => SeriesLabelPosition::UpperLeft,
+        "lower-right" => SeriesLabelPosition::LowerRight,
+        "lower-left" => SeriesLabelPosition::LowerLeft,
+        _ => SeriesLabelPosition::UpperRight,
+    };
+    legend(&mut chart, at).map_err(e)?;
+    root.present().map_err(e)?;
+    Ok(())
+}
+
+/// Every figure's legend: the series' labels in a framed, lightly opaque box.
+fn legend<'a, DB: DrawingBackend + 'a>(
+    chart: &mut ChartContext<
+        'a,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    at: SeriesLabelPosition,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     chart
         .configure_series_labels()
         .label_font(("sans-serif", 15))
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
-        .position(match fig.legend.as_str() {
-            "upper-left" => SeriesLabelPosition::UpperLeft,
-            "lower-right" => SeriesLabelPosition::LowerRight,
-            "lower-left" => SeriesLabelPosition::LowerLeft,
-            _ => SeriesLabelPosition::UpperRight,
-        })
+        .position(at)
         .draw()
-        .map_err(e)?;
-    root.present().map_err(e)?;
-    Ok(())
 }
 
 /// Draw `fig` into `out_dir` as `<file>.png` and `<file>.svg`. `load` gives
@@ -488,6 +500,131 @@ pub fn draw<'a>(
 pub struct SweepLine {
     pub label: String,
     pub points: Vec<(f64, f64, f64, f64)>,
+}
+
+/// A category's name as an axis label: at most `max` characters.
+fn short_label(s: &str, max: usize) -> String {
+    if s.chars().count() <= max {
+        s.to_string()
+    } else {
+        s.chars()
+            .take(max - 1)
+            .chain(std::iter::once('…'))
+            .collect()
+    }
+}
+
+/// Where group `j` of `n` sits within its category (a dodge), and the
+/// width of its box, in category units.
+fn dodge(j: usize, n: usize) -> (f64, f64) {
+    let w = 0.8 / n.max(1) as f64;
+    (-0.4 + (j as f64 + 0.5) * w, w * 0.8)
+}
+
+/// A sweep figure over categories: for each category (x = its index) and
+/// each group, a box over the seeds' min-max with the mean as a bar
+/// across it and a dot, the groups side by side within a category.
+fn render_categories<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    lines: &[SweepLine],
+    categories: &[String],
+) -> Result<(), String>
+where
+    DB::ErrorType: 'static,
+{
+    let e = |x: DrawingAreaErrorKind<DB::ErrorType>| format!("sweep figure: {x:?}");
+    root.fill(&WHITE).map_err(e)?;
+    let ys: Vec<(f64, f64)> = lines
+        .iter()
+        .flat_map(|l| l.points.iter())
+        .flat_map(|p| [(0.0, p.2), (0.0, p.3)])
+        .filter(|(_, y)| y.is_finite())
+        .collect();
+    let (_, (y0, y1)) = bounds(
+        &[Line {
+            label: String::new(),
+            dashed: false,
+            points: ys,
+            marks: Vec::new(),
+        }],
+        &[],
+    );
+    let k = categories.len().max(1);
+    let area = root.titled(title, ("sans-serif", 20)).map_err(e)?;
+    // the width a category has on a 1000-pixel figure, at ~7 px a character
+    let max = (135 / k).clamp(10, 60);
+    let names: Vec<String> = categories.iter().map(|c| short_label(c, max)).collect();
+    // room above the boxes for the legend
+    let y1 = y1 + (y1 - y0) * 0.25;
+    let mut chart = ChartBuilder::on(&area)
+        .margin(18)
+        .x_label_area_size(60)
+        .y_label_area_size(80)
+        .build_cartesian_2d(-0.5..(k as f64 - 0.5), y0..y1)
+        .map_err(e)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(4 * k + 1)
+        .x_label_formatter(&|x: &f64| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < names.len() {
+                names[i as usize].clone()
+            } else {
+                String::new()
+            }
+        })
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .label_style(("sans-serif", 15))
+        .axis_desc_style(("sans-serif", 17))
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(e)?;
+    for (j, l) in lines.iter().enumerate() {
+        let color = PALETTE[j % PALETTE.len()];
+        let (off, w) = dodge(j, lines.len());
+        let boxes = l.points.iter().map(|&(x, _, lo, hi)| {
+            Rectangle::new(
+                [(x + off - w / 2.0, lo), (x + off + w / 2.0, hi)],
+                color.mix(0.25).filled(),
+            )
+        });
+        chart.draw_series(boxes).map_err(e)?;
+        let outline = l.points.iter().map(|&(x, _, lo, hi)| {
+            Rectangle::new(
+                [(x + off - w / 2.0, lo), (x + off + w / 2.0, hi)],
+                color.stroke_width(1),
+            )
+        });
+        chart.draw_series(outline).map_err(e)?;
+        let means = l.points.iter().map(|&(x, m, _, _)| {
+            PathElement::new(
+                vec![(x + off - w / 2.0, m), (x + off + w / 2.0, m)],
+                color.stroke_width(3),
+            )
+        });
+        chart
+            .draw_series(means)
+            .map_err(e)?
+            .label(l.label.as_str())
+            .legend(move |(x, y)| {
+                Rectangle::new([(x, y - 5), (x + 22, y + 5)], color.mix(0.5).filled())
+            });
+        chart
+            .draw_series(
+                l.points
+                    .iter()
+                    .map(|&(x, m, _, _)| Circle::new((x + off, m), 3, color.filled())),
+            )
+            .map_err(e)?;
+    }
+    legend(&mut chart, SeriesLabelPosition::UpperRight).map_err(e)?;
+    root.present().map_err(e)?;
+    Ok(())
 }
 
 fn render_sweep<DB: DrawingBackend>(
@@ -564,24 +701,38 @@ where
             )
             .map_err(e)?;
     }
-    chart
-        .configure_series_labels()
-        .label_font(("sans-serif", 15))
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::UpperRight)
-        .draw()
-        .map_err(e)?;
+    legend(&mut chart, SeriesLabelPosition::UpperRight).map_err(e)?;
     root.present().map_err(e)?;
     Ok(())
 }
 
-/// Draw a sweep figure as `<base>.png` and `<base>.svg`.
+/// One backend's sweep figure: boxes over `categories`, or lines.
+fn render_either<DB: DrawingBackend>(
+    root: DrawingArea<DB, Shift>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    lines: &[SweepLine],
+    categories: Option<&[String]>,
+) -> Result<(), String>
+where
+    DB::ErrorType: 'static,
+{
+    match categories {
+        Some(c) => render_categories(root, title, x_label, y_label, lines, c),
+        None => render_sweep(root, title, x_label, y_label, lines),
+    }
+}
+
+/// Draw a sweep figure as `<base>.png` and `<base>.svg`: lines with bands
+/// over a number axis, or, given `categories` (x = a category's index),
+/// one box per category and group.
 pub fn draw_sweep(
     title: &str,
     x_label: &str,
     y_label: &str,
     lines: &[SweepLine],
+    categories: Option<&[String]>,
     base: &Path,
 ) -> Result<Vec<PathBuf>, String> {
     fonts();
@@ -591,19 +742,21 @@ pub fn draw_sweep(
     let png = base.with_extension("png");
     let svg = base.with_extension("svg");
     let size = (1000, 620);
-    render_sweep(
+    render_either(
         BitMapBackend::new(&png, size).into_drawing_area(),
         title,
         x_label,
         y_label,
         lines,
+        categories,
     )?;
-    render_sweep(
+    render_either(
         SVGBackend::new(&svg, size).into_drawing_area(),
         title,
         x_label,
         y_label,
         lines,
+        categories,
     )?;
     Ok(vec![png, svg])
 }
