@@ -211,7 +211,10 @@ class BusNode:
             pending.append((inp, env))
 
     def _await_direct(self, t, pending, last_tick):
-        limit = self.deadline_ns(t) + self.plan["direct_wait_ns"]
+        deadline = self.deadline_ns(t)
+        # start-up gets a longer wait (a source may still be paging in)
+        start = deadline - self.epoch_ns < self.plan["start_window_ns"]
+        limit = deadline + self.plan["direct_wait_start_ns" if start else "direct_wait_ns"]
         for inp in self.inputs:
             d = inp.direct
             if not d:

@@ -1529,7 +1529,8 @@ impl Seen {
 }
 
 /// Before the tick at `t`: for every input fed directly by a periodic
-/// source, wait (up to [`DIRECT_WAIT_NS`] past the tick's deadline) until
+/// source, wait (up to [`DIRECT_WAIT_NS`] past the tick's deadline,
+/// [`lagnet_graph::node::DIRECT_WAIT_START_NS`] at start-up) until
 /// the sample that source published for this tick has arrived.
 fn await_direct<S: Subscriber>(
     t: f64,
@@ -1540,7 +1541,9 @@ fn await_direct<S: Subscriber>(
     pending: &mut Vec<(usize, Envelope)>,
 ) {
     let clock = cx.clock;
-    let limit = clock.deadline_ns(t) + DIRECT_WAIT_NS;
+    let deadline = clock.deadline_ns(t);
+    let limit = deadline
+        + lagnet_graph::node::direct_wait_ns(deadline.saturating_sub(clock.epoch_ns));
     for i in 0..ins.len() {
         let Some(want) = cx
             .direct

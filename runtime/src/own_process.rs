@@ -12,7 +12,10 @@
 
 use lagnet_graph::graph::{Graph, NodeSpec};
 use lagnet_graph::msg::{self, MAGIC, MAX_MESSAGE_BYTES, SCHEMA_VERSION};
-use lagnet_graph::node::{direct_sources, LoopTiming, DELIVERY_LEAD_NS, DIRECT_WAIT_NS};
+use lagnet_graph::node::{
+    direct_sources, LoopTiming, DELIVERY_LEAD_NS, DIRECT_WAIT_NS, DIRECT_WAIT_START_NS,
+    START_WINDOW_NS,
+};
 use lagnet_transport::{
     doorbell_key, full_key, run_prefix, run_root, Doorbell, Limits, SUBSCRIBER_BUFFER,
 };
@@ -110,6 +113,8 @@ pub fn plan(
             "fields_variant": fields_variant,
         },
         "direct_wait_ns": DIRECT_WAIT_NS,
+        "direct_wait_start_ns": DIRECT_WAIT_START_NS,
+        "start_window_ns": START_WINDOW_NS,
         "delivery_lead_ns": DELIVERY_LEAD_NS,
         "inputs": inputs,
         "outputs": outputs,

@@ -153,6 +153,29 @@ pub const DELIVERY_LEAD_NS: u64 = 2_000_000;
 /// as late).
 pub const DIRECT_WAIT_NS: u64 = 1_000_000;
 
+/// The wait of [`DIRECT_WAIT_NS`] for ticks due within the run's first
+/// [`START_WINDOW_NS`] of wall time. At start-up a source's process may
+/// still be paging in its binary and touching its ports' shared memory for
+/// the first time: on a clean clone's first run (cold page cache) the
+/// master's first sample reached the controller 7.9 ms after its deadline,
+/// so the controller's first tick ran without q_d and the whole run left
+/// `sim` at t = 0. A later tick that waits this long is a fault of the
+/// machine, not of start-up, and keeps the 1 ms.
+pub const DIRECT_WAIT_START_NS: u64 = 25_000_000;
+
+/// How long after the epoch (wall ns) ticks get [`DIRECT_WAIT_START_NS`].
+pub const START_WINDOW_NS: u64 = 250_000_000;
+
+/// How long past its deadline a tick whose deadline is `since_epoch_ns`
+/// after the run's epoch waits for a direct source's sample.
+pub fn direct_wait_ns(since_epoch_ns: u64) -> u64 {
+    if since_epoch_ns < START_WINDOW_NS {
+        DIRECT_WAIT_START_NS
+    } else {
+        DIRECT_WAIT_NS
+    }
+}
+
 /// The batching window of an event-driven node that polls its inputs
 /// (wall-clock ns): it wakes at most once per window, reads everything that
 /// arrived and publishes everything due within the delivery lead plus one
