@@ -767,6 +767,16 @@ fn every_command_the_guide_shows_works() {
                     if let Some(i) = args.iter().position(|a| a == "--out") {
                         args[i + 1] = dir.display().to_string();
                     }
+                    // a Slurm sweep runs here as a local one: the Slurm
+                    // engine itself is tested against a cluster of the
+                    // test's own (tests/sweep.rs)
+                    if let Some(i) = args.iter().position(|a| a == "--engine") {
+                        args.drain(i..i + 2);
+                        args.retain(|a| !a.starts_with("--sbatch="));
+                        if let Some(i) = args.iter().position(|a| a == "--per-task") {
+                            args.drain(i..i + 2);
+                        }
+                    }
                 }
                 "check" | "design" => {}
                 _ => continue, // tools of a running graph (topics, echo, ...)

@@ -3,7 +3,7 @@
 //! certificate, the table and the plot, and resuming a half-finished sweep
 //! runs only what is missing. A key that does not exist starts nothing.
 
-use lagnet_tests::{graph, run, scratch};
+use lagnet_tests::{graph, lagnet, run, scratch};
 use serde_json::Value;
 
 fn table(dir: &std::path::Path) -> Vec<serde_json::Map<String, Value>> {
@@ -160,4 +160,107 @@ fn tables_as_categories_and_a_plot_checked_before_the_points() {
         "the categories label the axis"
     );
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[path = "slurm_cluster.rs"]
+mod slurm_cluster;
+
+/// The rows of a sweep's table without what depends on the machine's
+/// moment (the wall time of each point).
+fn rows_without_wall(dir: &std::path::Path) -> Vec<serde_json::Map<String, Value>> {
+    table(dir)
+        .into_iter()
+        .map(|mut r| {
+            r.remove("wall_s");
+            r
+        })
+        .collect()
+}
+
+/// `--engine slurm` against a real (one-node) Slurm cluster the test
+/// starts: the 32 points of the book's delay-margin sweep go out as a job
+/// array, four points per task; a point whose run cannot start (a file
+/// stands where its run directory goes) fails and is reported while the
+/// 31 others finish, the three beside it in its task among them; the same
+/// command resumes, runs only that point (as a task of its own), and the
+/// table is `--engine local`'s, row for row.
+#[test]
+fn a_sweep_on_slurm_makes_the_table_a_local_sweep_makes_and_resumes() {
+    let Some(cluster) = slurm_cluster::Cluster::start("sweep") else {
+        return;
+    };
+    let g = graph("mrrc_manipulator.toml");
+    let (local, on_slurm) = (scratch("sweep-local"), scratch("sweep-slurm"));
+    let args = |dir: &std::path::Path| -> Vec<String> {
+        [
+            "sweep",
+            g.as_str(),
+            "--vary",
+            "net.routes.1.delay=0.25:2.0:8",
+            "--vary",
+            "vars.b=0.1,0.2,0.3,0.45",
+            "--duration",
+            "10",
+            "--plot",
+            "final_error_to_q_d[1]",
+            "--out",
+            dir.to_str().unwrap(),
+        ]
+        .map(String::from)
+        .to_vec()
+    };
+    let sweep = |extra: &[&str], dir: &std::path::Path| {
+        let mut a = args(dir);
+        a.extend(extra.iter().map(|s| s.to_string()));
+        lagnet()
+            .args(&a)
+            .env("SLURM_CONF", &cluster.conf)
+            .output()
+            .unwrap()
+    };
+    let out = sweep(&["--jobs", "2"], &local);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let want = rows_without_wall(&local);
+    assert_eq!(want.len(), 32);
+    assert!(want.iter().all(|r| r["status"] == "ok"), "{want:?}");
+
+    // point 5 cannot start: its run directory's place is taken
+    let blocked = on_slurm.join(want[5]["point"].as_str().unwrap());
+    std::fs::create_dir_all(&on_slurm).unwrap();
+    std::fs::write(&blocked, "not a directory").unwrap();
+    let out = sweep(&["--engine", "slurm", "--per-task", "4"], &on_slurm);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}\n{}", cluster.logs());
+    assert!(err.contains("submitted Slurm job"), "{err}");
+    assert!(err.contains("as Slurm job arrays"), "{err}");
+    let first = rows_without_wall(&on_slurm);
+    assert_eq!(first.len(), 32);
+    let failed: Vec<usize> = (0..32).filter(|&i| first[i]["status"] != "ok").collect();
+    assert_eq!(failed, [5], "{first:?}");
+    let why = first[5]["reasons"][0].as_str().unwrap();
+    assert!(why.contains("exit code 2") && why.contains("File exists"), "{why}");
+    for i in (0..32).filter(|&i| i != 5) {
+        assert_eq!(first[i], want[i], "point {i}");
+    }
+    // the job script is there for the user to read (and resubmit by hand)
+    let script = std::fs::read_to_string(on_slurm.join("slurm/sweep.sbatch")).unwrap();
+    assert!(script.contains("SLURM_ARRAY_TASK_ID") && script.contains("\n7)\n"));
+    assert!(!script.contains("\n8)\n"), "32 points, 4 per task: 8 tasks");
+
+    std::fs::remove_file(&blocked).unwrap();
+    let out = sweep(&["--engine", "slurm"], &on_slurm);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}\n{}", cluster.logs());
+    assert!(
+        err.contains("31 finished earlier, 0 refused, 1 to run"),
+        "{err}"
+    );
+    assert_eq!(rows_without_wall(&on_slurm), want, "the table --engine local made");
+    assert!(on_slurm.join("final_error_to_q_d_1_.png").exists());
+    let spec: Value =
+        serde_json::from_str(&std::fs::read_to_string(on_slurm.join("sweep.json")).unwrap())
+            .unwrap();
+    assert_eq!(spec["engine"], "slurm");
+    let _ = std::fs::remove_dir_all(&local);
+    let _ = std::fs::remove_dir_all(&on_slurm);
 }

@@ -21,6 +21,7 @@ mod process;
 mod recorder;
 mod run;
 mod simulate;
+mod slurm;
 mod summary;
 mod sweep;
 mod top;

@@ -1,7 +1,8 @@
 //! `lagnet sweep`: a graph over the cartesian product of parameter values
 //! (and seeds), each point a full run directory made by `lagnet sim` or
 //! `lagnet run` as a child process (a point that crashes or is refused
-//! does not stop the others), up to `--jobs` at a time; resumable (a point
+//! does not stop the others), up to `--jobs` at a time here or as Slurm
+//! job arrays (`--engine slurm`, `crate::slurm`); resumable (a point
 //! whose run finished is not run again); one table of every point's
 //! verdict and scalar metrics; plots of a metric against a parameter.
 //!
@@ -16,6 +17,7 @@ use crate::CheckArgs;
 use clap::{Args, ValueEnum};
 use serde_json::{json, Map, Value};
 use std::collections::BTreeMap;
+use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -24,6 +26,15 @@ use std::time::{Duration, Instant};
 pub enum Mode {
     Sim,
     Run,
+}
+
+/// Where a sweep's points run.
+#[derive(Clone, Copy, Debug, PartialEq, ValueEnum)]
+pub enum Engine {
+    // child processes on this machine, `--jobs` at a time
+    Local,
+    // Slurm job arrays (up to 1000 tasks each), submitted with sbatch
+    Slurm,
 }
 
 #[derive(Args, Clone)]
@@ -42,9 +53,25 @@ pub struct SweepArgs {
     #[arg(long, value_enum, default_value_t = Mode::Sim)]
     pub mode: Mode,
     /// Points run at once; default: the cores in `sim`, 1 in `run` (real
-    /// time runs compete for the CPU, which changes their results).
+    /// time runs compete for the CPU, which changes their results). With
+    /// `--engine slurm`: the array's throttle (`%N`), default none.
     #[arg(long)]
     pub jobs: Option<usize>,
+    /// Where the points run: `local` (processes on this machine) or
+    /// `slurm` (job arrays through sbatch; the sweep directory, the graph
+    /// and the lagnet executable must be at the same paths on the compute
+    /// nodes).
+    #[arg(long, value_enum, default_value_t = Engine::Local)]
+    pub engine: Engine,
+    /// With `--engine slurm`: an option for sbatch, as it is
+    /// (`--sbatch=--partition=batch`, `--sbatch=--time=10`); repeatable.
+    #[arg(long = "sbatch", value_name = "OPTION", allow_hyphen_values = true)]
+    pub sbatch: Vec<String>,
+    /// With `--engine slurm`: points per array task, run one after the
+    /// other. A scheduler spends about a second starting each task; pack
+    /// points that take less.
+    #[arg(long, default_value_t = 1)]
+    pub per_task: usize,
     /// Sweep directory.
     #[arg(long)]
     pub out: PathBuf,
@@ -447,6 +474,12 @@ pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
             return Err(format!("--vary {}: the key is varied twice", v.key));
         }
     }
+    if a.engine == Engine::Local && (!a.sbatch.is_empty() || a.per_task != 1) {
+        return Err("--sbatch and --per-task are options of --engine slurm".into());
+    }
+    if a.per_task == 0 {
+        return Err("--per-task: at least 1".into());
+    }
     if a.seeds == 0 || a.seeds > 100_000 {
         return Err("--seeds: from 1 to 100000".into());
     }
@@ -490,6 +523,7 @@ pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
         "vary": vary.iter().map(|v| json!({ "key": v.key, "values": v.values })).collect::<Vec<_>>(),
         "seeds": a.seeds,
         "mode": format!("{:?}", a.mode).to_lowercase(),
+        "engine": format!("{:?}", a.engine).to_lowercase(),
         "duration": a.duration,
         "points": pts.len(),
     });
@@ -531,8 +565,13 @@ pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
         .map_err(|e| format!("{}: {e}", pfile.display()))?;
         todo.push(i);
     }
+    let how = match (a.engine, a.jobs) {
+        (Engine::Local, _) => format!("{jobs} at a time"),
+        (Engine::Slurm, Some(j)) => format!("as Slurm job arrays, {j} at a time"),
+        (Engine::Slurm, None) => "as Slurm job arrays".to_string(),
+    };
     eprintln!(
-        "lagnet sweep: {} points ({} finished earlier, {} refused, {} to run, {jobs} at a time)",
+        "lagnet sweep: {} points ({} finished earlier, {} refused, {} to run, {how})",
         pts.len(),
         reused,
         outcomes
@@ -543,112 +582,10 @@ pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
         todo.len()
     );
 
-    let mode = match a.mode {
-        Mode::Sim => "sim",
-        Mode::Run => "run",
-    };
-    let mut running: Vec<(usize, Child, Instant)> = Vec::new();
-    let mut queue = todo.into_iter();
-    let (total, mut done) = (outcomes.iter().filter(|o| o.is_none()).count(), 0usize);
-    let started = Instant::now();
-    let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    loop {
-        while running.len() < jobs {
-            let Some(i) = queue.next() else { break };
-            let p = &pts[i];
-            let log = std::fs::File::create(a.out.join(format!("{}.log", p.name())))
-                .map_err(|e| format!("{}: {e}", a.out.display()))?;
-            let mut cmd = Command::new(&exe);
-            cmd.arg(mode).arg(&a.check.graph);
-            for s in a.check.set.iter().chain(p.sets().iter()) {
-                cmd.arg("--set").arg(s);
-            }
-            cmd.arg("--seed")
-                .arg(p.seed.to_string())
-                .arg("--out")
-                .arg(a.out.join(p.name()))
-                .arg("--force")
-                .arg("--quiet");
-            if let Some(d) = a.duration {
-                cmd.arg("--duration").arg(d.to_string());
-            }
-            if !a.record {
-                cmd.arg("--no-record");
-            }
-            let child = cmd
-                .stdin(Stdio::null())
-                .stdout(Stdio::null())
-                .stderr(Stdio::from(log))
-                .spawn()
-                .map_err(|e| format!("{}: {e}", exe.display()))?;
-            running.push((i, child, Instant::now()));
-        }
-        if running.is_empty() {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(10));
-        if lagnet_runtime::stop_requested() {
-            for (_, c, _) in &mut running {
-                let _ = c.kill();
-                let _ = c.wait();
-            }
-            return Err(
-                "interrupted: the finished points are kept; run the same sweep again to resume"
-                    .into(),
-            );
-        }
-        let mut k = 0;
-        while k < running.len() {
-            let status = running[k].1.try_wait().map_err(|e| e.to_string())?;
-            let Some(st) = status else {
-                k += 1;
-                continue;
-            };
-            let (i, _, t) = running.swap_remove(k);
-            let p = &pts[i];
-            let o = finished(&a.out.join(p.name())).unwrap_or_else(|| {
-                let log = std::fs::read_to_string(a.out.join(format!("{}.log", p.name())))
-                    .unwrap_or_default();
-                Outcome {
-                    status: "failed".into(),
-                    verdict: Value::Null,
-                    wall_s: Some(t.elapsed().as_secs_f64()),
-                    metrics: Vec::new(),
-                    reason: Some(format!(
-                        "{st}: {}",
-                        log.lines().last().unwrap_or("no output")
-                    )),
-                }
-            });
-            done += 1;
-            let eta = started.elapsed().as_secs_f64() / done as f64 * (total - done) as f64;
-            let line = format!(
-                "[{done}/{total}] {} seed={}: {}{} ({:.1} s), ETA {:.0} s",
-                p.sets().join(" "),
-                p.seed,
-                o.status,
-                o.reason
-                    .as_ref()
-                    .map(|r| format!(": {r}"))
-                    .unwrap_or_default(),
-                t.elapsed().as_secs_f64(),
-                eta
-            );
-            if tty {
-                // a bar redrawn in place; a point that is not ok gets its
-                // own line above it
-                if o.status != "ok" {
-                    eprintln!("\r\x1b[2K{line}");
-                }
-                eprint!("\r\x1b[2K{}", bar(done, total, eta, 30));
-                if done == total {
-                    eprintln!();
-                }
-            } else {
-                eprintln!("{line}");
-            }
-            outcomes[i] = Some(o);
-        }
+    let mut progress = Progress::new(todo.len());
+    match a.engine {
+        Engine::Local => run_local(a, &exe, &pts, todo, jobs, &mut outcomes, &mut progress)?,
+        Engine::Slurm => run_slurm(a, &exe, &pts, todo, &mut outcomes, &mut progress)?,
     }
 
     let outcomes: Vec<Outcome> = outcomes
@@ -676,6 +613,227 @@ pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
         reused
     );
     Ok(if failed > 0 { 1 } else { 0 })
+}
+
+/// The command line that runs point `p` into `out/<name>`, the lagnet
+/// executable first: what a local sweep starts and a Slurm task runs.
+fn point_argv(exe: &Path, a: &SweepArgs, graph: &Path, out: &Path, p: &Point) -> Vec<OsString> {
+    let mut v: Vec<OsString> = vec![exe.into()];
+    v.push(
+        match a.mode {
+            Mode::Sim => "sim",
+            Mode::Run => "run",
+        }
+        .into(),
+    );
+    v.push(graph.into());
+    for s in a.check.set.iter().chain(p.sets().iter()) {
+        v.push("--set".into());
+        v.push(s.into());
+    }
+    v.push("--seed".into());
+    v.push(p.seed.to_string().into());
+    v.push("--out".into());
+    v.push(out.join(p.name()).into());
+    v.push("--force".into());
+    v.push("--quiet".into());
+    if let Some(d) = a.duration {
+        v.push("--duration".into());
+        v.push(d.to_string().into());
+    }
+    if !a.record {
+        v.push("--no-record".into());
+    }
+    v
+}
+
+/// A point that ran and left no summary: failed, with `why` and the last
+/// line of its log.
+fn failed(out: &Path, p: &Point, why: &str, wall_s: Option<f64>) -> Outcome {
+    let log = std::fs::read_to_string(out.join(format!("{}.log", p.name()))).unwrap_or_default();
+    Outcome {
+        status: "failed".into(),
+        verdict: Value::Null,
+        wall_s,
+        metrics: Vec::new(),
+        reason: Some(format!(
+            "{why}: {}",
+            log.lines().last().unwrap_or("no output")
+        )),
+    }
+}
+
+/// The progress of the points that run: a bar redrawn in place in a
+/// terminal (a point that is not `ok` gets its own line above it), one
+/// line per point otherwise.
+struct Progress {
+    total: usize,
+    done: usize,
+    started: Instant,
+    tty: bool,
+}
+
+impl Progress {
+    fn new(total: usize) -> Self {
+        Self {
+            total,
+            done: 0,
+            started: Instant::now(),
+            tty: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        }
+    }
+
+    fn point(&mut self, p: &Point, o: &Outcome, took_s: f64) {
+        self.done += 1;
+        let (done, total) = (self.done, self.total);
+        let eta = self.started.elapsed().as_secs_f64() / done as f64 * (total - done) as f64;
+        let line = format!(
+            "[{done}/{total}] {} seed={}: {}{} ({took_s:.1} s), ETA {eta:.0} s",
+            p.sets().join(" "),
+            p.seed,
+            o.status,
+            o.reason
+                .as_ref()
+                .map(|r| format!(": {r}"))
+                .unwrap_or_default(),
+        );
+        if self.tty {
+            if o.status != "ok" {
+                eprintln!("\r\x1b[2K{line}");
+            }
+            eprint!("\r\x1b[2K{}", bar(done, total, eta, 30));
+            if done == total {
+                eprintln!();
+            }
+        } else {
+            eprintln!("{line}");
+        }
+    }
+}
+
+/// The local engine: `jobs` child processes at a time.
+fn run_local(
+    a: &SweepArgs,
+    exe: &Path,
+    pts: &[Point],
+    todo: Vec<usize>,
+    jobs: usize,
+    outcomes: &mut [Option<Outcome>],
+    progress: &mut Progress,
+) -> Result<(), String> {
+    let mut running: Vec<(usize, Child, Instant)> = Vec::new();
+    let mut queue = todo.into_iter();
+    loop {
+        while running.len() < jobs {
+            let Some(i) = queue.next() else { break };
+            let p = &pts[i];
+            let log = std::fs::File::create(a.out.join(format!("{}.log", p.name())))
+                .map_err(|e| format!("{}: {e}", a.out.display()))?;
+            let argv = point_argv(exe, a, &a.check.graph, &a.out, p);
+            let child = Command::new(&argv[0])
+                .args(&argv[1..])
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(Stdio::from(log))
+                .spawn()
+                .map_err(|e| format!("{}: {e}", exe.display()))?;
+            running.push((i, child, Instant::now()));
+        }
+        if running.is_empty() {
+            return Ok(());
+        }
+        std::thread::sleep(Duration::from_millis(10));
+        if lagnet_runtime::stop_requested() {
+            for (_, c, _) in &mut running {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+            return Err(
+                "interrupted: the finished points are kept; run the same sweep again to resume"
+                    .into(),
+            );
+        }
+        let mut k = 0;
+        while k < running.len() {
+            let Some(st) = running[k].1.try_wait().map_err(|e| e.to_string())? else {
+                k += 1;
+                continue;
+            };
+            let (i, _, t) = running.swap_remove(k);
+            let p = &pts[i];
+            let took = t.elapsed().as_secs_f64();
+            let o = finished(&a.out.join(p.name()))
+                .unwrap_or_else(|| failed(&a.out, p, &st.to_string(), Some(took)));
+            progress.point(p, &o, took);
+            outcomes[i] = Some(o);
+        }
+    }
+}
+
+/// The Slurm engine: the points as job arrays (`crate::slurm`), every
+/// path absolute (the tasks start in whatever directory a node gives).
+fn run_slurm(
+    a: &SweepArgs,
+    exe: &Path,
+    pts: &[Point],
+    todo: Vec<usize>,
+    outcomes: &mut [Option<Outcome>],
+    progress: &mut Progress,
+) -> Result<(), String> {
+    use crate::slurm::{self, TaskEnd};
+    if todo.is_empty() {
+        return Ok(());
+    }
+    let abs = |p: &Path| std::fs::canonicalize(p).map_err(|e| format!("{}: {e}", p.display()));
+    let (graph, out) = (abs(&a.check.graph)?, abs(&a.out)?);
+    let tasks: Vec<slurm::Task> = todo
+        .iter()
+        .map(|&i| slurm::Task {
+            name: pts[i].name(),
+            argv: point_argv(exe, a, &graph, &out, &pts[i]),
+        })
+        .collect();
+    let opt = slurm::Options {
+        throttle: a.jobs,
+        per_task: a.per_task,
+        sbatch: a.sbatch.clone(),
+    };
+    let sub = slurm::submit(&out, &tasks, &opt)?;
+    eprintln!(
+        "lagnet sweep: submitted Slurm job{} {} ({})",
+        if sub.job_ids().len() > 1 { "s" } else { "" },
+        sub.job_ids()
+            .iter()
+            .map(u64::to_string)
+            .collect::<Vec<_>>()
+            .join(", "),
+        out.join("slurm").display()
+    );
+    let started = Instant::now();
+    slurm::follow(
+        &out,
+        &tasks,
+        &sub,
+        &lagnet_runtime::stop_requested,
+        &mut |k, end| {
+            let (i, p) = (todo[k], &pts[todo[k]]);
+            let o = match finished(&out.join(p.name())) {
+                Some(o) => o,
+                None => match end {
+                    TaskEnd::Exited(c) => failed(&out, p, &format!("exit code {c}"), None),
+                    TaskEnd::Lost(state) => failed(
+                        &out,
+                        p,
+                        &format!("its Slurm task ended without an exit code ({state})"),
+                        None,
+                    ),
+                },
+            };
+            let took = o.wall_s.unwrap_or_else(|| started.elapsed().as_secs_f64());
+            progress.point(p, &o, took);
+            outcomes[i] = Some(o);
+        },
+    )
 }
 
 /// The table: one row per point (varied values, seed, status, verdict

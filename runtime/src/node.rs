@@ -99,7 +99,7 @@ pub struct InputReport {
     pub deadline_s: Option<f64>,
     /// Ticks that waited for this direct input's sample (published by its
     /// periodic source for that tick, not yet arrived), and those whose
-    /// wait ran out ([`DIRECT_WAIT_NS`]).
+    /// wait ran out ([`lagnet_graph::node::DIRECT_WAIT_NS`]).
     #[serde(default)]
     pub waited: u64,
     #[serde(default)]
@@ -1496,8 +1496,6 @@ fn group_loop<P: Publisher, S: Subscriber>(
     Ok(vec![exit; members.len()])
 }
 
-pub use lagnet_graph::node::DIRECT_WAIT_NS;
-
 /// What a periodic node tracks of its inputs as it drains them.
 struct Seen {
     /// Newest stamp received per input (what a direct source has sent).
@@ -1529,7 +1527,7 @@ impl Seen {
 }
 
 /// Before the tick at `t`: for every input fed directly by a periodic
-/// source, wait (up to [`DIRECT_WAIT_NS`] past the tick's deadline,
+/// source, wait (up to [`lagnet_graph::node::DIRECT_WAIT_NS`] past the tick's deadline,
 /// [`lagnet_graph::node::DIRECT_WAIT_START_NS`] at start-up) until
 /// the sample that source published for this tick has arrived.
 fn await_direct<S: Subscriber>(
