@@ -4,7 +4,9 @@
 //! - every relative link of every page reaches a file, and every `#anchor`
 //!   a heading of that page (ids as mdBook makes them);
 //! - every page is in `SUMMARY.md`, and every page `SUMMARY.md` names exists;
-//! - README.md is an entrance: at most 250 lines, its links resolve too.
+//! - README.md is an entrance: at most 250 lines, its links resolve too;
+//! - every key lagnet reads in a shipped graph's tables is named in the
+//!   reference (docs/graphs.md, channel.md, protocol.md).
 
 use lagnet_tests::{lagnet, summary, workspace};
 use std::collections::BTreeSet;
@@ -819,5 +821,181 @@ fn commands_are_read_off_the_pages_as_a_shell_would() {
     assert_eq!(
         shell_words("lagnet run g --set 'x=\"y z\"' --plot \"a[1]\""),
         ["lagnet", "run", "g", "--set", "x=\"y z\"", "--plot", "a[1]"]
+    );
+}
+
+// ---------- every graph key in the reference ----------
+
+/// The keys lagnet reads in one table of `graph`: a key nobody reads is
+/// refused, naming every key that was read ("known here: ..."), so an
+/// unknown key set on the table makes `lagnet check` list them.
+fn known_keys(graph: &Path, table: &str) -> Vec<String> {
+    let probe = format!("{table}.zz_not_a_key=1");
+    let out = lagnet()
+        .args(["check", graph.to_str().unwrap(), "--set", &probe])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    let list = err
+        .split("known here: ")
+        .nth(1)
+        .and_then(|r| r.split(')').next())
+        .unwrap_or_else(|| panic!("{}: {probe}: no list of known keys in {err:?}", graph.display()));
+    list.split(", ").map(str::to_string).collect()
+}
+
+/// The row of docs/graphs.md's kind table for an expanded kind name (as
+/// `lagnet check --expand` names it): its `kind` cell and selector.
+fn kind_row(kind: &str) -> Option<(&'static str, &'static str)> {
+    Some(match kind {
+        "plant" => ("plant", ""),
+        "channel" => ("channel", ""),
+        "reference" => ("master", "mode = \"reference\""),
+        "teleop-master" => ("master", "mode = \"teleop\""),
+        "smms-master" => ("master", "mode = \"smms\""),
+        "mrrc" => ("controller", "law = \"mrrc\""),
+        "teleop-slave" => ("controller", "law = \"teleop-slave\""),
+        "formation-mrrc" => ("controller", "law = \"formation-mrrc\""),
+        "avoidance" => ("controller", "law = \"avoidance\""),
+        "avoidance-n" => ("controller", "law = \"avoidance-n\""),
+        "smms-slave" => ("controller", "law = \"smms\""),
+        "formation-errors" => ("monitor", "of = \"formation\""),
+        "avoidance-distances" => ("monitor", "of = \"avoidance\""),
+        "smms-errors" => ("monitor", "of = \"smms\""),
+        _ => return None,
+    })
+}
+
+/// Does `text` name the graph key `key`: in backticks (`` `key` ``,
+/// `` `key = ...` ``, `` `[[key]]` ``) or as a line of a TOML example?
+fn names_key(text: &str, key: &str) -> bool {
+    [
+        format!("`{key}`"),
+        format!("`{key} ="),
+        format!("`{key}="),
+        format!("`[[{key}]]`"),
+        format!("`[{key}]`"),
+    ]
+    .iter()
+    .any(|f| text.contains(f.as_str()))
+        || text
+            .lines()
+            .any(|l| l.trim_start().starts_with(&format!("{key} =")))
+}
+
+/// Every key lagnet reads in a shipped graph's tables is in the reference:
+/// a node's keys in its kind's row of docs/graphs.md (a plant's model
+/// parameters in the paragraph on plant models; the keys every node has
+/// anywhere on the page), the top-level tables' keys in their rows, a
+/// channel route's keys in docs/channel.md, an external node's in
+/// docs/protocol.md. A kind the table does not list fails too.
+#[test]
+fn every_key_a_graph_can_have_is_in_the_reference() {
+    let docs = workspace().join("docs");
+    let page = std::fs::read_to_string(docs.join("graphs.md")).unwrap();
+    let channel = std::fs::read_to_string(docs.join("channel.md")).unwrap();
+    let protocol = std::fs::read_to_string(docs.join("protocol.md")).unwrap();
+    let row = |first: &str, selector: &str| -> Option<String> {
+        page.lines()
+            .find(|l| {
+                if first.starts_with('[') {
+                    return l.starts_with(&format!("| `{first}` |"));
+                }
+                let cells: Vec<&str> = l.split('|').map(str::trim).collect();
+                cells.len() > 3
+                    && cells[1] == format!("`{first}`")
+                    && (selector.is_empty() && cells[2].is_empty()
+                        || cells[2].contains(&format!("`{selector}`")))
+            })
+            .map(str::to_string)
+    };
+    let models = page
+        .split("Plant models")
+        .nth(1)
+        .and_then(|r| r.split("\n\n").next())
+        .expect("a paragraph on plant models")
+        .to_string();
+    // the keys every node has: the `[nodes.<name>]` row and the Hosts section
+    let common = format!(
+        "{}\n{}",
+        row("[nodes.<name>]", "").expect("a row for [nodes.<name>]"),
+        page.split("## Hosts").nth(1).expect("a Hosts section")
+    );
+    let mut missing: BTreeSet<String> = BTreeSet::new();
+    let mut checked = 0;
+    let mut seen: BTreeSet<(String, String)> = BTreeSet::new();
+    for g in graph_files() {
+        let src = std::fs::read_to_string(&g).unwrap();
+        let doc: toml::Table = src.parse().unwrap();
+        for table in ["scenario", "supervision", "verdict", "metrics", "passivity", "realtime"] {
+            if !doc.contains_key(table) || !seen.insert((table.into(), String::new())) {
+                continue;
+            }
+            let text = row(&format!("[{table}]"), "").unwrap_or_else(|| {
+                panic!("docs/graphs.md has no row for [{table}]")
+            });
+            for k in known_keys(&g, table) {
+                checked += 1;
+                if !names_key(&text, &k) {
+                    missing.insert(format!("[{table}] {k}"));
+                }
+            }
+        }
+        let out = lagnet()
+            .args(["check", "--expand", g.to_str().unwrap()])
+            .output()
+            .unwrap();
+        for line in String::from_utf8_lossy(&out.stdout).lines() {
+            let Some(rest) = line.strip_prefix("node ") else { continue };
+            let name = rest.split(' ').next().unwrap().to_string();
+            let kind = rest
+                .split('(')
+                .nth(1)
+                .and_then(|r| r.split(',').next())
+                .unwrap()
+                .to_string();
+            // a plant's keys depend on its model: one probe per model
+            let model = doc
+                .get("nodes")
+                .and_then(|n| n.get(&name))
+                .and_then(|n| n.get("model"))
+                .and_then(|m| m.as_str())
+                .unwrap_or("")
+                .to_string();
+            if !seen.insert((kind.clone(), model)) {
+                continue;
+            }
+            let keys = known_keys(&g, &name);
+            let (text, label) = if kind.starts_with("external") {
+                (protocol.clone(), format!("{kind} (docs/protocol.md)"))
+            } else {
+                let (first, sel) = kind_row(&kind).unwrap_or_else(|| {
+                    panic!("kind {kind} ({}): not in docs/graphs.md's kind table", g.display())
+                });
+                let r = row(first, sel)
+                    .unwrap_or_else(|| panic!("docs/graphs.md: no row `{first}` | `{sel}`"));
+                (format!("{r}\n{models}"), kind.clone())
+            };
+            for k in keys {
+                checked += 1;
+                if !names_key(&text, &k) && !names_key(&common, &k) {
+                    missing.insert(format!("{label}: {k}"));
+                }
+            }
+            if kind == "channel" && doc.get("nodes").and_then(|n| n.get(&name)).and_then(|n| n.get("routes")).is_some() && seen.insert(("route".into(), String::new())) {
+                for k in known_keys(&g, &format!("{name}.routes.0")) {
+                    checked += 1;
+                    if !names_key(&channel, &k) {
+                        missing.insert(format!("channel route: {k} (docs/channel.md)"));
+                    }
+                }
+            }
+        }
+    }
+    assert!(checked > 100, "{checked} keys checked");
+    assert!(
+        missing.is_empty(),
+        "keys lagnet reads that the reference does not name:\n{}",
+        missing.into_iter().collect::<Vec<_>>().join("\n")
     );
 }
