@@ -131,6 +131,10 @@ fn a_python_node_on_the_bus_opens_its_own_ports_and_runs_as_its_sim() {
         // the bus controller then rings its doorbell
         "--set",
         "tracking.inputs.reference=\"controller/monitor\"",
+        // the loop's real-time options reach the program (the shell sets
+        // the policy before exec, the program locks its own memory)
+        "--set",
+        "controller.realtime={policy=\"fifo\",priority=11,lock_memory=true}",
     ];
     let out = run(&[&["sim", &g, "--out", ds.to_str().unwrap()][..], &args[..]].concat());
     assert!(out.status.success());
@@ -159,6 +163,15 @@ fn a_python_node_on_the_bus_opens_its_own_ports_and_runs_as_its_sim() {
             .unwrap();
     assert_eq!(stats["logic"]["transport"], "bus", "{stats}");
     assert_eq!(stats["ticks"], 2000, "{stats}");
+    assert_eq!(plan["realtime"]["policy"], "fifo", "{plan}");
+    let rt = &stats["realtime"];
+    if unsafe { libc::geteuid() } == 0 {
+        assert_eq!((rt["policy"].as_str(), rt["priority"].as_i64()), (Some("fifo"), Some(11)), "{rt}");
+        assert!(rt["locked_kb"].as_u64().unwrap() > 0, "{rt}");
+    } else {
+        // refused by the kernel: said in the log, the run as without
+        assert_eq!(rt["policy"], "other", "{rt}");
+    }
     let ctl = summary_node(&s, "controller");
     assert_eq!(ctl["exit_status"], "exit code 0", "{ctl}");
     // what it published reached the plant through the channel, and the

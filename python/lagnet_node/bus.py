@@ -16,8 +16,11 @@ bindings:
    CLOCK_MONOTONIC, ``epoch + t / speed``): read everything that arrived,
    hand the node the messages due by ``t`` (those from a directly wired
    periodic source due exactly at ``t`` too when that source ticks first,
-   after waiting up to 1 ms for its sample), in due order; publish what
-   ``on_tick`` returns, stamped ``t``;
+   after waiting up to 1 ms for its sample, 25 ms at start-up), in due
+   order; publish what ``on_tick`` returns, stamped ``t``; the plan's
+   ``realtime`` options hold for the loop (the shell set the policy,
+   priority and CPUs before exec; this program locks its memory and spins
+   the last ``spin_us`` before each deadline);
 4. at the end write ``<node>.<port>.frames`` (what it sent) and
    ``<node>.stats.json`` (what the summary reads), and exit 0.
 
@@ -37,6 +40,46 @@ import time
 from . import wire
 
 _stop = threading.Event()
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+_PR_SET_TIMERSLACK = 29
+
+
+def _apply_realtime(rt):
+    """What the plan's real-time options need of this process itself:
+    the shell applied the policy, priority and CPUs before exec (they
+    survive it); locked memory does not, and the timer slack is set here
+    as lagnet's loops set theirs. Returns one line per option asked."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
+    said = []
+    if rt.get("policy", "other") != "other":
+        said.append(f"realtime: {_policy_name()} priority {os.sched_getparam(0).sched_priority} (set by the shell before exec)")
+    if rt.get("lock_memory"):
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            said.append("realtime: memory locked")
+        else:
+            said.append(f"realtime: mlockall refused ({os.strerror(ctypes.get_errno())}): memory not locked")
+    if rt.get("spin_us", 0) > 0:
+        said.append(f"realtime: spinning the last {rt['spin_us']} us before each deadline")
+    return said
+
+
+def _policy_name():
+    p = os.sched_getscheduler(0)
+    return {os.SCHED_OTHER: "other", os.SCHED_FIFO: "fifo", os.SCHED_RR: "rr",
+            getattr(os, "SCHED_BATCH", -1): "batch", getattr(os, "SCHED_IDLE", -2): "idle"}.get(p, str(p))
+
+
+def _realtime_report():
+    """Where this process sits in the scheduler, for its stats."""
+    locked_kb = 0
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmLck:"):
+                locked_kb = int(line.split()[1])
+    return {"policy": _policy_name(), "priority": os.sched_getparam(0).sched_priority,
+            "locked_kb": locked_kb, "cpus": sorted(os.sched_getaffinity(0))}
 
 
 def _watch_stdin():
@@ -290,6 +333,9 @@ class BusNode:
         start["outputs"] = [{"port": o["port"], "kind": o["message"]["kind"],
                              "fields": o["message"]["fields"]} for o in self.plan["outputs"]]
         self.node.on_start(Start(start))
+        for said in _apply_realtime(self.plan["realtime"]):
+            print(f"{self.name}: {said}", file=sys.stderr, flush=True)
+        spin_ns = int(self.plan["realtime"].get("spin_us", 0)) * 1000
         print("READY", flush=True)
         line = sys.stdin.readline().strip()
         if not line.startswith("START "):
@@ -309,12 +355,15 @@ class BusNode:
             if _stop.is_set() or os.getppid() == 1:
                 exit_why = "signal" if _stop.is_set() else "launcher-gone"
                 break
-            wait = (self.deadline_ns(t) - time.monotonic_ns()) * 1e-9
+            deadline = self.deadline_ns(t)
+            wait = (deadline - spin_ns - time.monotonic_ns()) * 1e-9
             if wait > 0:
                 _stop.wait(wait)
                 if _stop.is_set():
                     exit_why = "signal"
                     break
+            while spin_ns and time.monotonic_ns() < deadline:
+                pass
             woke = time.monotonic_ns()
             self.period_err_us.append((woke - self.deadline_ns(t)) / 1e3)
             if self.sim_now() - t > self.period:
@@ -365,6 +414,7 @@ class BusNode:
             "logic": {"transport": "bus", "ticks_answered": self.ticks},
             "cpu_s": time.process_time(), "loop_cpu_s": self.loop_cpu,
             "max_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+            "realtime": _realtime_report(),
         }
         with open(self.plan["stats"], "w") as f:
             json.dump(report, f, indent=1)

@@ -477,6 +477,14 @@ fn run_node_on_with<T: Transport>(
 ) -> Result<NodeReport, String> {
     let graph = load_graph(reg, a)?;
     let spec = checked_spec(&graph, binary, a)?;
+    // The loop's real-time options, before anything else starts: a program
+    // this node starts (an external node's, in lockstep with the loop)
+    // or becomes (a bus program) inherits the policy, priority and CPUs
+    // across fork and exec; locked memory does not survive exec, so a bus
+    // program locks its own (its plan says whether to).
+    for line in crate::realtime::apply(graph.realtime_of(&spec)) {
+        tracing::info!(node = %a.node, "{line}");
+    }
     // a node whose program is its process: hand it the plan and become it
     // (returns only if the program cannot be started)
     if let Some(p) = spec.kind.spec().bus_program() {
@@ -486,9 +494,6 @@ fn run_node_on_with<T: Transport>(
         return Err(crate::own_process::exec(p.command, &plan, &a.out, &a.node));
     }
     let mut node = OpenNode::<T>::open(&graph, &spec, binary, a)?;
-    for line in crate::realtime::apply(&node.rt) {
-        tracing::info!(node = %a.node, "{line}");
-    }
     let cpu_at_start = thread_cpu_ns();
     let epoch = start()?;
     node.start(epoch);

@@ -112,6 +112,7 @@ pub fn plan(
             "bodies": bodies,
             "fields_variant": fields_variant,
         },
+        "realtime": graph.realtime_of(spec),
         "direct_wait_ns": DIRECT_WAIT_NS,
         "direct_wait_start_ns": DIRECT_WAIT_START_NS,
         "start_window_ns": START_WINDOW_NS,
