@@ -27,8 +27,8 @@
 //! For each bridge window (the default 1 ms, and 0: woken by every
 //! message) and for direct, at 1 kHz and at 40 Hz. Then the delay top-up of a real run
 //! across the hosts and the clock it rests on ([`top_up`]).
-//! `cargo build --release --workspace && cargo bench -p lagnet-launch
-//! --bench hosts`.
+//! `cargo build --release --workspace --all-features && cargo bench -p
+//! lagnet-launch --features zenoh --bench hosts`.
 
 mod common;
 

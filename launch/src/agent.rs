@@ -307,7 +307,7 @@ pub fn agent_main(mode: Mode) -> Result<u8, String> {
                 for stale in lagnet_transport::sweep_stale_runs() {
                     eprintln!("lagnet agent: removed stale shared memory of run {stale}");
                 }
-                for stale in lagnet_transport_zenoh::sweep_stale_runs() {
+                for stale in lagnet_transport::hosts::sweep_stale_runs() {
                     eprintln!("lagnet agent: removed the stale zenoh rendezvous of run {stale}");
                 }
                 eprintln!(
@@ -510,8 +510,7 @@ where
             stop_children(s, &mut erx).await;
             let _ = lagnet_transport::cleanup_run(&s.run_id);
             {
-                use lagnet_transport::Transport;
-                let _ = lagnet_transport_zenoh::ZBus::cleanup(&s.run_id);
+                let _ = lagnet_transport::hosts::cleanup(&s.run_id);
             }
             if s.own_dir {
                 eprintln!(
@@ -646,9 +645,8 @@ async fn handle<W: AsyncWrite + Unpin>(
                         .unwrap_or(-1);
                     let mut left = lagnet_transport::leftovers(&s.run_id);
                     {
-                        use lagnet_transport::Transport;
-                        let _ = lagnet_transport_zenoh::ZBus::cleanup(&s.run_id);
-                        left.extend(lagnet_transport_zenoh::ZBus::leftovers(&s.run_id));
+                        let _ = lagnet_transport::hosts::cleanup(&s.run_id);
+                        left.extend(lagnet_transport::hosts::leftovers(&s.run_id));
                     }
                     if s.own_dir {
                         let _ = std::fs::remove_dir_all(&s.dir);
@@ -689,6 +687,7 @@ fn prepare(
             g.name
         ));
     }
+    crate::bridge::require_zenoh(&g)?;
     let (local_dir, own_dir) = match (out, work_dir) {
         (Some(o), _) => (o.clone(), false),
         (None, Some(w)) => (w.join(format!("{run_id}+{host}")), true),

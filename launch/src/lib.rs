@@ -14,6 +14,8 @@
 
 mod agent;
 mod bridge;
+#[cfg(feature = "zenoh")]
+mod bridge_process;
 mod design_cmd;
 mod introspect;
 mod live;
@@ -418,7 +420,7 @@ pub fn main_with(reg: Registry) -> ExitCode {
         Cmd::Design(a) => design_cmd::design(&a),
         Cmd::Clean => {
             let mut swept = lagnet_transport::sweep_stale_runs();
-            swept.extend(lagnet_transport_zenoh::sweep_stale_runs());
+            swept.extend(lagnet_transport::hosts::sweep_stale_runs());
             swept.sort();
             swept.dedup();
             println!(

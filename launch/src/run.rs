@@ -77,6 +77,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
         check.set.push("realtime.lock_memory=true".into());
     }
     let g = crate::load(&check, a.speed, a.duration, a.seed)?;
+    crate::bridge::require_zenoh(&g)?;
     let bin_dir = std::env::current_exe()
         .map_err(|e| e.to_string())?
         .parent()
@@ -169,7 +170,7 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     for stale in lagnet_transport::sweep_stale_runs() {
         eprintln!("lagnet: removed stale shared memory of run {stale}");
     }
-    for stale in lagnet_transport_zenoh::sweep_stale_runs() {
+    for stale in lagnet_transport::hosts::sweep_stale_runs() {
         eprintln!("lagnet: removed the stale zenoh rendezvous of run {stale}");
     }
     let dir = summary::out_dir(&a.out, &g, &run_id);
@@ -219,9 +220,8 @@ pub fn run(a: &RunArgs) -> Result<u8, String> {
     let cleanup = cleanup_run(&run_id);
     let mut left = leftovers(&run_id);
     {
-        use lagnet_transport::Transport;
-        let _ = lagnet_transport_zenoh::ZBus::cleanup(&run_id);
-        left.extend(lagnet_transport_zenoh::ZBus::leftovers(&run_id));
+        let _ = lagnet_transport::hosts::cleanup(&run_id);
+        left.extend(lagnet_transport::hosts::leftovers(&run_id));
     }
     let Supervised {
         status,
@@ -572,7 +572,7 @@ fn direct_env(
     n: &lagnet::graph::NodeSpec,
     endpoints: &[(String, String)],
     direct: &BTreeMap<String, String>,
-    auth: Option<&lagnet_transport_zenoh::Auth>,
+    auth: Option<&lagnet_transport::hosts::Auth>,
 ) -> Vec<(String, String)> {
     let plan = g.direct_plan(&n.name);
     if plan.is_empty() {
@@ -595,19 +595,19 @@ fn direct_env(
     );
     let mut env = vec![
         (
-            lagnet_transport_zenoh::DIRECT_PUTS_ENV.to_string(),
+            lagnet_transport::hosts::DIRECT_PUTS_ENV.to_string(),
             plan.puts.join(","),
         ),
         (
-            lagnet_transport_zenoh::DIRECT_READS_ENV.to_string(),
+            lagnet_transport::hosts::DIRECT_READS_ENV.to_string(),
             plan.reads.join(","),
         ),
         (
-            lagnet_transport_zenoh::LISTEN_ENV.to_string(),
+            lagnet_transport::hosts::LISTEN_ENV.to_string(),
             direct.get(&n.name).cloned().unwrap_or_default(),
         ),
         (
-            lagnet_transport_zenoh::CONNECT_ENV.to_string(),
+            lagnet_transport::hosts::CONNECT_ENV.to_string(),
             connect.join(","),
         ),
     ];
@@ -649,7 +649,7 @@ fn launches(
         None
     } else {
         Some(
-            lagnet_transport_zenoh::Auth::generate(run_id, &dir.join(PEERS_FILE))
+            lagnet_transport::hosts::Auth::generate(run_id, &dir.join(PEERS_FILE))
                 .map_err(|e| e.to_string())?,
         )
     };
@@ -800,11 +800,11 @@ fn launches(
     for (h, own) in &endpoints {
         let mut env = host_env(g, h);
         env.extend(auth.iter().flat_map(|a| a.env()));
-        env.push((lagnet_transport_zenoh::LISTEN_ENV.into(), own.clone()));
+        env.push((lagnet_transport::hosts::LISTEN_ENV.into(), own.clone()));
         // (the other hosts' nodes with sessions of their own connect to
         // this bridge: one side only, see `DirectPlan::writers`)
         env.push((
-            lagnet_transport_zenoh::CONNECT_ENV.into(),
+            lagnet_transport::hosts::CONNECT_ENV.into(),
             endpoints
                 .iter()
                 .filter(|(o, _)| o != h)

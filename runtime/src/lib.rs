@@ -14,6 +14,7 @@
 
 mod clock;
 mod container;
+mod direct;
 mod node;
 pub mod own_process;
 pub mod realtime;

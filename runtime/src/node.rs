@@ -558,7 +558,7 @@ pub fn loops_line_up(graph: &Graph, nodes: &[&NodeSpec]) -> bool {
         let m = t.period / shortest;
         (m - m.round()).abs() < 1e-9 && (t.phase - timings[0].phase).abs() < 1e-12
     }) && nodes.iter().all(|s| graph.realtime_of(s) == rt)
-        && !lagnet_transport_zenoh::Direct::configured()
+        && !crate::direct::configured()
 }
 
 /// Run the periodic nodes `args` (of one graph, whose loops line up:
@@ -699,19 +699,7 @@ impl<T: Transport> OpenNode<T> {
         // Keys this node exchanges with other hosts itself (a graph with
         // `crossing = "direct"`): its own zenoh session, attached before any
         // port is made, so that the ports of those keys use it.
-        let (crossing_puts, crossing_reads) =
-            match lagnet_transport_zenoh::Direct::from_env(&a.run, &a.node)
-                .map_err(|e| format!("node {}: its zenoh session: {e}", a.node))?
-            {
-                Some(d) => {
-                    use lagnet_transport::Crossing;
-                    let keys = (d.puts(), d.reads());
-                    bus.attach_crossing(Box::new(d))
-                        .map_err(|e| e.to_string())?;
-                    keys
-                }
-                None => (Vec::new(), Vec::new()),
-            };
+        let (crossing_puts, crossing_reads) = crate::direct::attach(&bus, &a.run, &a.node)?;
         let mut ports = Vec::new();
         for (name, key) in spec.outputs() {
             let ring = Doorbell::of_readers(graph.event_readers_of(&key));

@@ -19,6 +19,7 @@
 pub mod capacity;
 mod claim;
 pub mod crossing;
+pub mod hosts;
 mod iox;
 mod timer;
 

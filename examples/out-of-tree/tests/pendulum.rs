@@ -145,3 +145,24 @@ fn check_refuses_a_figure_on_a_field_the_message_lacks_and_a_plant_that_is_no_pe
         "{err}"
     );
 }
+
+/// This crate asks lagnet-launch for no zenoh (its Cargo.toml): its
+/// launcher checks and simulates a graph across hosts as any other, and
+/// refuses to run one, saying how to build it, before anything starts.
+#[test]
+fn a_launcher_without_zenoh_refuses_a_run_across_hosts_before_it_starts() {
+    let g = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../launch/graphs/mrrc_manipulator_two_hosts.toml"
+    );
+    ok(&lab(&["check", g]));
+    let dir = scratch("hosts");
+    let out = lab(&["run", g, "--duration", "1", "--out", dir.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("runs across hosts (a, b)") && err.contains("--features lagnet-launch/zenoh"),
+        "{err}"
+    );
+    assert!(!dir.exists(), "nothing was started or written");
+}
