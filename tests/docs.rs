@@ -840,7 +840,12 @@ fn known_keys(graph: &Path, table: &str) -> Vec<String> {
         .split("known here: ")
         .nth(1)
         .and_then(|r| r.split(')').next())
-        .unwrap_or_else(|| panic!("{}: {probe}: no list of known keys in {err:?}", graph.display()));
+        .unwrap_or_else(|| {
+            panic!(
+                "{}: {probe}: no list of known keys in {err:?}",
+                graph.display()
+            )
+        });
     list.split(", ").map(str::to_string).collect()
 }
 
@@ -927,13 +932,19 @@ fn every_key_a_graph_can_have_is_in_the_reference() {
     for g in graph_files() {
         let src = std::fs::read_to_string(&g).unwrap();
         let doc: toml::Table = src.parse().unwrap();
-        for table in ["scenario", "supervision", "verdict", "metrics", "passivity", "realtime"] {
+        for table in [
+            "scenario",
+            "supervision",
+            "verdict",
+            "metrics",
+            "passivity",
+            "realtime",
+        ] {
             if !doc.contains_key(table) || !seen.insert((table.into(), String::new())) {
                 continue;
             }
-            let text = row(&format!("[{table}]"), "").unwrap_or_else(|| {
-                panic!("docs/graphs.md has no row for [{table}]")
-            });
+            let text = row(&format!("[{table}]"), "")
+                .unwrap_or_else(|| panic!("docs/graphs.md has no row for [{table}]"));
             for k in known_keys(&g, table) {
                 checked += 1;
                 if !names_key(&text, &k) {
@@ -946,7 +957,9 @@ fn every_key_a_graph_can_have_is_in_the_reference() {
             .output()
             .unwrap();
         for line in String::from_utf8_lossy(&out.stdout).lines() {
-            let Some(rest) = line.strip_prefix("node ") else { continue };
+            let Some(rest) = line.strip_prefix("node ") else {
+                continue;
+            };
             let name = rest.split(' ').next().unwrap().to_string();
             let kind = rest
                 .split('(')
@@ -970,7 +983,10 @@ fn every_key_a_graph_can_have_is_in_the_reference() {
                 (protocol.clone(), format!("{kind} (docs/protocol.md)"))
             } else {
                 let (first, sel) = kind_row(&kind).unwrap_or_else(|| {
-                    panic!("kind {kind} ({}): not in docs/graphs.md's kind table", g.display())
+                    panic!(
+                        "kind {kind} ({}): not in docs/graphs.md's kind table",
+                        g.display()
+                    )
                 });
                 let r = row(first, sel)
                     .unwrap_or_else(|| panic!("docs/graphs.md: no row `{first}` | `{sel}`"));
@@ -982,7 +998,14 @@ fn every_key_a_graph_can_have_is_in_the_reference() {
                     missing.insert(format!("{label}: {k}"));
                 }
             }
-            if kind == "channel" && doc.get("nodes").and_then(|n| n.get(&name)).and_then(|n| n.get("routes")).is_some() && seen.insert(("route".into(), String::new())) {
+            if kind == "channel"
+                && doc
+                    .get("nodes")
+                    .and_then(|n| n.get(&name))
+                    .and_then(|n| n.get("routes"))
+                    .is_some()
+                && seen.insert(("route".into(), String::new()))
+            {
                 for k in known_keys(&g, &format!("{name}.routes.0")) {
                     checked += 1;
                     if !names_key(&channel, &k) {

@@ -166,7 +166,11 @@ fn a_python_node_on_the_bus_opens_its_own_ports_and_runs_as_its_sim() {
     assert_eq!(plan["realtime"]["policy"], "fifo", "{plan}");
     let rt = &stats["realtime"];
     if unsafe { libc::geteuid() } == 0 {
-        assert_eq!((rt["policy"].as_str(), rt["priority"].as_i64()), (Some("fifo"), Some(11)), "{rt}");
+        assert_eq!(
+            (rt["policy"].as_str(), rt["priority"].as_i64()),
+            (Some("fifo"), Some(11)),
+            "{rt}"
+        );
         assert!(rt["locked_kb"].as_u64().unwrap() > 0, "{rt}");
     } else {
         // refused by the kernel: said in the log, the run as without

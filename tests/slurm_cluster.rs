@@ -46,7 +46,14 @@ impl Cluster {
     /// README's test command installs it first.
     pub fn start(name: &str) -> Option<Cluster> {
         let need = [
-            "munged", "slurmctld", "slurmd", "sbatch", "squeue", "scancel", "scontrol", "sinfo",
+            "munged",
+            "slurmctld",
+            "slurmd",
+            "sbatch",
+            "squeue",
+            "scancel",
+            "scontrol",
+            "sinfo",
         ];
         let missing: Vec<&str> = need.iter().copied().filter(|c| find(c).is_none()).collect();
         if !missing.is_empty() {
@@ -95,9 +102,18 @@ impl Cluster {
                 .arg("--force")
                 .arg(format!("--key-file={}", key.display()))
                 .arg(format!("--socket={}", socket.display()))
-                .arg(format!("--pid-file={}", dir.join("munge/munged.pid").display()))
-                .arg(format!("--log-file={}", dir.join("log/munged.log").display()))
-                .arg(format!("--seed-file={}", dir.join("munge/munged.seed").display())),
+                .arg(format!(
+                    "--pid-file={}",
+                    dir.join("munge/munged.pid").display()
+                ))
+                .arg(format!(
+                    "--log-file={}",
+                    dir.join("log/munged.log").display()
+                ))
+                .arg(format!(
+                    "--seed-file={}",
+                    dir.join("munge/munged.seed").display()
+                )),
         );
         wait("munge socket", Duration::from_secs(10), || socket.exists());
 
@@ -205,7 +221,13 @@ impl Cluster {
     /// The daemons' logs, for a failure's message.
     pub fn logs(&self) -> String {
         let mut s = String::new();
-        for f in ["slurmctld.log", "slurmd.log", "munged.log", "slurmctld.stderr", "slurmd.stderr"] {
+        for f in [
+            "slurmctld.log",
+            "slurmd.log",
+            "munged.log",
+            "slurmctld.stderr",
+            "slurmd.stderr",
+        ] {
             let text = std::fs::read_to_string(self.dir.join("log").join(f)).unwrap_or_default();
             let tail: Vec<&str> = text.lines().rev().take(15).collect();
             s += &format!("--- {f}\n");
@@ -221,7 +243,10 @@ impl Cluster {
 fn wait(what: &str, timeout: Duration, f: impl Fn() -> bool) {
     let t0 = Instant::now();
     while !f() {
-        assert!(t0.elapsed() < timeout, "{what}: not there after {timeout:?}");
+        assert!(
+            t0.elapsed() < timeout,
+            "{what}: not there after {timeout:?}"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
 }

@@ -219,7 +219,11 @@ fn a_sweep_on_slurm_makes_the_table_a_local_sweep_makes_and_resumes() {
             .unwrap()
     };
     let out = sweep(&["--jobs", "2"], &local);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let want = rows_without_wall(&local);
     assert_eq!(want.len(), 32);
     assert!(want.iter().all(|r| r["status"] == "ok"), "{want:?}");
@@ -238,7 +242,10 @@ fn a_sweep_on_slurm_makes_the_table_a_local_sweep_makes_and_resumes() {
     let failed: Vec<usize> = (0..32).filter(|&i| first[i]["status"] != "ok").collect();
     assert_eq!(failed, [5], "{first:?}");
     let why = first[5]["reasons"][0].as_str().unwrap();
-    assert!(why.contains("exit code 2") && why.contains("File exists"), "{why}");
+    assert!(
+        why.contains("exit code 2") && why.contains("File exists"),
+        "{why}"
+    );
     for i in (0..32).filter(|&i| i != 5) {
         assert_eq!(first[i], want[i], "point {i}");
     }
@@ -255,7 +262,11 @@ fn a_sweep_on_slurm_makes_the_table_a_local_sweep_makes_and_resumes() {
         err.contains("31 finished earlier, 0 refused, 1 to run"),
         "{err}"
     );
-    assert_eq!(rows_without_wall(&on_slurm), want, "the table --engine local made");
+    assert_eq!(
+        rows_without_wall(&on_slurm),
+        want,
+        "the table --engine local made"
+    );
     assert!(on_slurm.join("final_error_to_q_d_1_.png").exists());
     let spec: Value =
         serde_json::from_str(&std::fs::read_to_string(on_slurm.join("sweep.json")).unwrap())

@@ -55,7 +55,11 @@ pub fn require_zenoh(g: &Graph) -> Result<(), String> {
     Err(format!(
         "graph {} runs across hosts ({}): {}",
         g.name,
-        g.hosts.iter().map(|h| h.name.as_str()).collect::<Vec<_>>().join(", "),
+        g.hosts
+            .iter()
+            .map(|h| h.name.as_str())
+            .collect::<Vec<_>>()
+            .join(", "),
         without_zenoh()
     ))
 }

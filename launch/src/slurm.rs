@@ -161,9 +161,8 @@ fn tool(name: &str) -> Command {
 }
 
 fn output(mut c: Command, what: &str) -> Result<std::process::Output, String> {
-    c.output().map_err(|e| {
-        format!("{what}: {e} (is Slurm installed, and its commands on PATH?)")
-    })
+    c.output()
+        .map_err(|e| format!("{what}: {e} (is Slurm installed, and its commands on PATH?)"))
 }
 
 /// A submitted sweep: its jobs (id, first script line, array tasks) and
@@ -386,9 +385,11 @@ mod tests {
         assert!(s.contains("sweep='/s w'\n"));
         assert!(s.contains("i=$(( $1 + SLURM_ARRAY_TASK_ID ))"));
         assert!(s.contains("0)\n  run 'p-1' '/bin/lagnet' 'sim' 'g.toml'\n  ;;"));
-        assert!(s.contains(r"1)
+        assert!(s.contains(
+            r"1)
   run 'p-2' '/bin/lagnet' '--set' 'a='\''b'\'''
-  ;;"));
+  ;;"
+        ));
         assert!(s.contains("*) echo"));
         // two per task: one line runs both
         let s = script(Path::new("/s"), &tasks, 2).unwrap();
@@ -426,7 +427,10 @@ mod tests {
         }
         assert_eq!(exit_code(&dir, "a"), Some(0));
         assert_eq!(exit_code(&dir, "b"), Some(3));
-        assert_eq!(std::fs::read_to_string(dir.join("a.log")).unwrap(), "it's\n");
+        assert_eq!(
+            std::fs::read_to_string(dir.join("a.log")).unwrap(),
+            "it's\n"
+        );
         // offset 1, task 0: the second point
         let _ = std::fs::remove_file(dir.join("b.exit"));
         let st = Command::new("sh")
@@ -449,7 +453,10 @@ mod tests {
             .status()
             .unwrap();
         assert_eq!(st.code(), Some(3));
-        assert_eq!((exit_code(&dir, "a"), exit_code(&dir, "b")), (Some(0), Some(3)));
+        assert_eq!(
+            (exit_code(&dir, "a"), exit_code(&dir, "b")),
+            (Some(0), Some(3))
+        );
         let _ = std::fs::remove_dir_all(&dir);
     }
 

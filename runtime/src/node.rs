@@ -1533,8 +1533,8 @@ fn await_direct<S: Subscriber>(
 ) {
     let clock = cx.clock;
     let deadline = clock.deadline_ns(t);
-    let limit = deadline
-        + lagnet_graph::node::direct_wait_ns(deadline.saturating_sub(clock.epoch_ns));
+    let limit =
+        deadline + lagnet_graph::node::direct_wait_ns(deadline.saturating_sub(clock.epoch_ns));
     for i in 0..ins.len() {
         let Some(want) = cx
             .direct

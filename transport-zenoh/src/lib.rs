@@ -28,13 +28,13 @@
 //!   so a publisher killed with SIGKILL stops counting at once.
 
 use lagnet_graph::msg::Envelope;
-use lagnet_transport::{
-    full_key, valid_run_id, Crossing, CrossingPub, CrossingSub, DeadlineTimer, Doorbell, Limits,
-    Publisher, Reactor, Subscriber, Transport, TransportError, Wake, WakeFd,
-};
 pub use lagnet_transport::hosts::{
     run_dir, sweep_stale_runs, Auth, CONNECT_ENV, DIRECT_PUTS_ENV, DIRECT_READS_ENV, LISTEN_ENV,
     ROOT,
+};
+use lagnet_transport::{
+    full_key, valid_run_id, Crossing, CrossingPub, CrossingSub, DeadlineTimer, Doorbell, Limits,
+    Publisher, Reactor, Subscriber, Transport, TransportError, Wake, WakeFd,
 };
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
