@@ -134,11 +134,7 @@ impl Graph {
                 let reader = reader?;
                 let route = self.route_into(key).map(|e| e.route);
                 let origin = self.origin_of(key)?;
-                let src = self
-                    .nodes
-                    .iter()
-                    .find(|n| n.outputs().iter().any(|(_, k)| *k == origin))?
-                    .period()?;
+                let src = self.publisher_of(&origin)?.0.period()?;
                 let mut slowest = reader.max(src);
                 let mut margin = 0.0;
                 if let Some(r) = route {
@@ -567,12 +563,14 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
     hosts::check_direct_ports(&nodes, &host_list, crossing, &top)?;
 
     // Cross-checks of each kind against the rest of the graph.
+    let index = RouteIndex::of(&nodes);
     for (n, (_, r)) in nodes.iter().zip(&readers) {
         n.kind.spec().check(
             n,
             &CheckCtx {
                 nodes: &nodes,
                 table: r,
+                index: &index,
             },
         )?;
     }
@@ -1168,14 +1166,18 @@ impl Graph {
             let Some(origin) = self.origin_of(&key) else {
                 continue;
             };
-            let Some(sender) = self.nodes.iter().find(|n| {
-                let waves = n.kind.spec().wave_outputs();
-                n.outputs()
-                    .iter()
-                    .any(|(p, k)| *k == origin && waves.contains(p))
-            }) else {
+            let Some((sender, sender_port)) = self.publisher_of(&origin) else {
                 continue;
             };
+            if !sender
+                .kind
+                .spec()
+                .wave_outputs()
+                .iter()
+                .any(|w| w == sender_port)
+            {
+                continue;
+            }
             let route = self
                 .route_into(&key)
                 .map(|e| (e.node.name.clone(), e.index));

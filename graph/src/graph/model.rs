@@ -233,11 +233,21 @@ pub struct ParseCtx<'a> {
 pub struct CheckCtx<'a> {
     pub nodes: &'a [NodeSpec],
     pub table: &'a Reader<'a>,
+    /// The routes of `nodes`, indexed once for every kind's check.
+    pub index: &'a RouteIndex,
 }
 
 impl CheckCtx<'_> {
     pub fn node(&self, name: &str) -> Option<&NodeSpec> {
         self.nodes.iter().find(|n| n.name == name)
+    }
+
+    /// The key a node outside the networks published that arrives on
+    /// `key` (through any routes): [`crate::graph::trace_origin`] from the
+    /// index every check shares (one per check made the coordinator's
+    /// check of N vehicles O(N^2)).
+    pub fn origin_of(&self, key: &str) -> Option<String> {
+        self.index.origin(self.nodes, key)
     }
 }
 
@@ -466,10 +476,16 @@ pub struct MetricEntry {
     pub compute: fn(&MetricsSpec, &Graph, &dyn SeriesSource) -> Result<Value, String>,
 }
 
-/// Which route delivers on each key: (node index, route index).
+/// Which route delivers on each key: (node index, route index); and,
+/// built at the first question, which node publishes each key outside the
+/// networks: (node index, port). A graph keeps one (`Graph::route_into`):
+/// asking every node's outputs per question (their names are formatted
+/// anew each time) made building the logics of `formation_n` at N = 1024
+/// spend seconds formatting port names.
 #[derive(Debug, Clone, Default)]
 pub struct RouteIndex {
     pub(crate) into: BTreeMap<String, (usize, usize)>,
+    pub(crate) published: OnceLock<BTreeMap<String, (usize, String)>>,
 }
 
 /// Which node publishes each key: every output key is produced once.

@@ -11,6 +11,7 @@ use super::model::{Graph, NodeSpec, RouteIndex};
 use crate::net::route::Route;
 use crate::net::Impairments;
 use std::collections::BTreeMap;
+use std::sync::OnceLock;
 
 /// A route in its graph: the node that carries it and its index there.
 #[derive(Debug, Clone, Copy)]
@@ -63,7 +64,32 @@ impl RouteIndex {
                 into.entry(r.to.clone()).or_insert((n, i));
             }
         }
-        Self { into }
+        Self {
+            into,
+            published: OnceLock::new(),
+        }
+    }
+
+    /// Who publishes each key outside the networks: (node index, port).
+    fn published<'s>(&'s self, nodes: &[NodeSpec]) -> &'s BTreeMap<String, (usize, String)> {
+        self.published.get_or_init(|| {
+            let mut m = BTreeMap::new();
+            for (i, n) in nodes.iter().enumerate().filter(|(_, n)| !is_network(n)) {
+                for (port, key) in n.outputs() {
+                    // wiring refuses a key published twice; the first wins here
+                    m.entry(key).or_insert((i, port));
+                }
+            }
+            m
+        })
+    }
+
+    /// The node (index among `nodes`) and port that publish `key`, if a
+    /// node outside the networks does.
+    pub fn publisher<'s>(&'s self, nodes: &[NodeSpec], key: &str) -> Option<(usize, &'s str)> {
+        self.published(nodes)
+            .get(key)
+            .map(|(i, port)| (*i, port.as_str()))
     }
 
     /// The route delivering on `key` among `nodes` (those it was built of).
@@ -100,11 +126,10 @@ impl RouteIndex {
             match self.into_key(nodes, key) {
                 Some(e) => key = e.from(),
                 None => {
-                    let published = nodes
-                        .iter()
-                        .filter(|n| !is_network(n))
-                        .any(|n| n.outputs().iter().any(|(_, k)| k == key));
-                    return published.then(|| key.to_string());
+                    return self
+                        .publisher(nodes, key)
+                        .is_some()
+                        .then(|| key.to_string());
                 }
             }
         }
@@ -207,5 +232,13 @@ impl Graph {
     /// `None` if no node but a network node publishes it.
     pub fn origin_of(&self, key: &str) -> Option<String> {
         self.route_index().origin(&self.nodes, key)
+    }
+
+    /// The node and port that publish `key`, if a node outside the
+    /// networks does.
+    pub fn publisher_of(&self, key: &str) -> Option<(&NodeSpec, &str)> {
+        self.route_index()
+            .publisher(&self.nodes, key)
+            .map(|(i, port)| (&self.nodes[i], port))
     }
 }

@@ -19,7 +19,7 @@ use super::{
     Select,
 };
 use crate::config::{ConfigError, Reader};
-use crate::graph::{trace_origin, Graph, NodeSpec};
+use crate::graph::{Graph, NodeSpec};
 use crate::laws::formation::{AgentBlock, FormationMrrc, FormationParams, Sampling};
 use crate::laws::passivity::{LineReceiver, LineSender, Remedy};
 use crate::metrics::{norm, Series, SeriesSource};
@@ -285,7 +285,7 @@ impl KindSpec for FormationSpec {
                     ),
                 ));
             }
-            if trace_origin(cx.nodes, &states[i]).as_deref() != Some(&format!("{agent}/state")) {
+            if cx.origin_of(&states[i]).as_deref() != Some(&format!("{agent}/state")) {
                 return Err(r.error(
                     "inputs",
                     format!(
@@ -631,15 +631,15 @@ fn identity_along_run(
     state: &Series,
     late: &dyn SeriesSource,
 ) -> Result<Option<crate::laws::formation::IdentityViolation>, String> {
-    use crate::graph::exact_delay_to;
     let n = blk.b.len();
     let state_key = state_key.ok_or("the coordinator has no state input for it")?;
     let command = g
         .node(agent)
         .and_then(|p| p.input_list("command").first().cloned())
         .ok_or("it reads no command")?;
-    let t1 = exact_delay_to(&g.nodes, state_key)?;
-    let t2 = exact_delay_to(&g.nodes, &command)?;
+    // the graph's own route index: built once, not once per vehicle
+    let t1 = g.exact_delay_to(state_key)?;
+    let t2 = g.exact_delay_to(&command)?;
     let cols = coord
         .q_md_cols
         .get(i * n..(i + 1) * n)

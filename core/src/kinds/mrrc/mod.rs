@@ -13,7 +13,7 @@ use super::{
     PortDecl, Select,
 };
 use crate::config::{ConfigError, Reader};
-use crate::graph::{trace_origin, Graph, NodeSpec};
+use crate::graph::{Graph, NodeSpec};
 use crate::laws::mrrc::{CompensatorParams, DelayedPlant, Mrrc, MrrcParams};
 use crate::laws::passivity::{LineReceiver, LineSender, Remedy};
 use crate::metrics::{settle_times, Series, SeriesSource};
@@ -150,7 +150,7 @@ impl KindSpec for MrrcSpec {
         }
         // The state input must come from that plant, possibly through routes.
         let state = me.input_key("state").unwrap_or_default();
-        if trace_origin(cx.nodes, &state).as_deref() != Some(&format!("{plant}/state")) {
+        if cx.origin_of(&state).as_deref() != Some(&format!("{plant}/state")) {
             return Err(r.error(
                 "plant",
                 format!("input `state` ({state}) is not the state of plant `{plant}`"),

@@ -5,7 +5,7 @@
 
 use super::{from_json, own_ports, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, Select};
 use crate::config::{ConfigError, Reader};
-use crate::graph::{trace_origin, Graph, NodeSpec};
+use crate::graph::{Graph, NodeSpec};
 use crate::msg::{Body, Envelope};
 use crate::node::{Emit, LoopTiming, NodeLogic};
 use serde::{Deserialize, Serialize};
@@ -46,8 +46,9 @@ impl ReferenceSpec {
 /// through routes) from a reference source with `n` coordinates.
 pub fn check_reference_input(me: &NodeSpec, cx: &CheckCtx, n: usize) -> Result<(), ConfigError> {
     let r = cx.table;
-    let src =
-        trace_origin(cx.nodes, &me.input_key("reference").unwrap_or_default()).unwrap_or_default();
+    let src = cx
+        .origin_of(&me.input_key("reference").unwrap_or_default())
+        .unwrap_or_default();
     let src_node = src.split('/').next().unwrap_or_default();
     match cx
         .node(src_node)

@@ -14,7 +14,7 @@
 //! `monitor`.
 
 use crate::config::{ConfigError, Reader};
-use crate::graph::{trace_origin, Graph, NodeSpec};
+use crate::graph::{Graph, NodeSpec};
 use crate::kinds::plant::PlantFacts;
 use crate::kinds::smms::master::{SmmsMasterSpec, DIM};
 use crate::kinds::{
@@ -238,11 +238,7 @@ impl KindSpec for SmmsSlaveSpec {
             }
         }
         let own = format!("{}/state", self.plant);
-        let from = |port: &str| {
-            me.input_list(port)
-                .first()
-                .and_then(|k| trace_origin(cx.nodes, k))
-        };
+        let from = |port: &str| me.input_list(port).first().and_then(|k| cx.origin_of(k));
         if from("state").as_deref() != Some(own.as_str()) {
             return Err(err(
                 "inputs",
@@ -254,7 +250,7 @@ impl KindSpec for SmmsSlaveSpec {
             return Err(err("inputs", format!("`coord` must come from {coord}")));
         }
         for k in me.input_list("others") {
-            let o = trace_origin(cx.nodes, &k).unwrap_or_default();
+            let o = cx.origin_of(&k).unwrap_or_default();
             let plant = o.strip_suffix("/state").unwrap_or("");
             if plant == self.plant || master.index_of(plant).is_none() {
                 return Err(err(
