@@ -387,3 +387,13 @@ pub fn wait_for_output(mut child: std::process::Child, timeout: Duration) -> std
     }
     child.wait_with_output().expect("output")
 }
+
+/// Where a command is: PATH, then the system's sbin directories (root's
+/// daemons are there, and a test's PATH may not have them).
+pub fn on_path(cmd: &str) -> Option<PathBuf> {
+    let path = std::env::var_os("PATH").unwrap_or_default();
+    std::env::split_paths(&path)
+        .chain(["/usr/sbin", "/sbin", "/usr/local/sbin"].map(PathBuf::from))
+        .map(|d| d.join(cmd))
+        .find(|f| f.is_file())
+}

@@ -15,15 +15,7 @@ pub struct Cluster {
     children: Vec<(String, Child)>,
 }
 
-/// Where a command is: PATH, then the system's sbin directories (root's
-/// daemons are there, and a test's PATH may not have them).
-fn find(cmd: &str) -> Option<PathBuf> {
-    let path = std::env::var_os("PATH").unwrap_or_default();
-    std::env::split_paths(&path)
-        .chain(["/usr/sbin", "/sbin", "/usr/local/sbin"].map(PathBuf::from))
-        .map(|d| d.join(cmd))
-        .find(|f| f.is_file())
-}
+use lagnet_tests::on_path as find;
 
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0")

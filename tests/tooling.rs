@@ -139,15 +139,6 @@ fn live_view_serves_every_topic_as_the_recording_has_it() {
     );
 }
 
-/// Where a command is on PATH.
-fn on_path(cmd: &str) -> Option<std::path::PathBuf> {
-    std::env::var_os("PATH").and_then(|p| {
-        std::env::split_paths(&p)
-            .map(|d| d.join(cmd))
-            .find(|f| f.is_file())
-    })
-}
-
 /// An independent client: Foxglove's own `@foxglove/ws-protocol` client
 /// (npm, versions pinned in tests/live-js/package-lock.json) offering only
 /// the protocol's published subprotocol `foxglove.websocket.v1`, as

@@ -537,21 +537,7 @@ where
 {
     let e = |x: DrawingAreaErrorKind<DB::ErrorType>| format!("sweep figure: {x:?}");
     root.fill(&WHITE).map_err(e)?;
-    let ys: Vec<(f64, f64)> = lines
-        .iter()
-        .flat_map(|l| l.points.iter())
-        .flat_map(|p| [(0.0, p.2), (0.0, p.3)])
-        .filter(|(_, y)| y.is_finite())
-        .collect();
-    let (_, (y0, y1)) = bounds(
-        &[Line {
-            label: String::new(),
-            dashed: false,
-            points: ys,
-            marks: Vec::new(),
-        }],
-        &[],
-    );
+    let (_, (y0, y1)) = spread_bounds(lines);
     let k = categories.len().max(1);
     let area = root.titled(title, ("sans-serif", 20)).map_err(e)?;
     // the width a category has on a 1000-pixel figure, at ~7 px a character
@@ -627,6 +613,24 @@ where
     Ok(())
 }
 
+/// The axes' bounds of a sweep figure: every point's min-max spread over
+/// the seeds (x the varied value, or a category's index), as [`bounds`]
+/// pads them.
+fn spread_bounds(lines: &[SweepLine]) -> ((f64, f64), (f64, f64)) {
+    let spread = Line {
+        label: String::new(),
+        dashed: false,
+        points: lines
+            .iter()
+            .flat_map(|l| l.points.iter())
+            .flat_map(|&(x, _, lo, hi)| [(x, lo), (x, hi)])
+            .filter(|(x, y)| x.is_finite() && y.is_finite())
+            .collect(),
+        marks: Vec::new(),
+    };
+    bounds(&[spread], &[])
+}
+
 fn render_sweep<DB: DrawingBackend>(
     root: DrawingArea<DB, Shift>,
     title: &str,
@@ -639,21 +643,7 @@ where
 {
     let e = |x: DrawingAreaErrorKind<DB::ErrorType>| format!("sweep figure: {x:?}");
     root.fill(&WHITE).map_err(e)?;
-    let as_lines: Vec<Line> = lines
-        .iter()
-        .map(|l| Line {
-            label: String::new(),
-            dashed: false,
-            points: l
-                .points
-                .iter()
-                .flat_map(|&(x, _, lo, hi)| [(x, lo), (x, hi)])
-                .filter(|(x, y)| x.is_finite() && y.is_finite())
-                .collect(),
-            marks: Vec::new(),
-        })
-        .collect();
-    let ((x0, x1), (y0, y1)) = bounds(&as_lines, &[]);
+    let ((x0, x1), (y0, y1)) = spread_bounds(lines);
     let area = root.titled(title, ("sans-serif", 20)).map_err(e)?;
     let mut chart = ChartBuilder::on(&area)
         .margin(18)
