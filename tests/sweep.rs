@@ -45,9 +45,15 @@ fn sweep_runs_the_product_refuses_what_the_theorem_refuses_and_resumes() {
     // the two run points differ (T1 changes the transient) and are real runs
     let e = |r: &serde_json::Map<String, Value>| r["final_error_to_q_d[0]"].as_f64().unwrap();
     assert!(e(&rows[0]) != e(&rows[1]));
-    for r in &rows[..2] {
+    // two points at once share the cores: a thread each on two cores
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = |r: &serde_json::Map<String, Value>| -> u64 {
         let p = dir.join(r["point"].as_str().unwrap()).join("summary.json");
-        assert!(p.exists(), "{}", p.display());
+        let s: Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
+        s["timing"]["threads"].as_u64().unwrap()
+    };
+    for r in &rows[..2] {
+        assert_eq!(threads(r), (cores / 2).clamp(1, 2) as u64);
     }
     let csv = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
     assert_eq!(csv.lines().count(), 5);
@@ -74,6 +80,8 @@ fn sweep_runs_the_product_refuses_what_the_theorem_refuses_and_resumes() {
         rows[1]["final_error_to_q_d[0]"],
         "sim is deterministic"
     );
+    // the one point of the rerun had the cores to itself
+    assert_eq!(threads(&rows[1]), cores.clamp(1, 2) as u64);
     let _ = std::fs::remove_dir_all(&dir);
 }
 

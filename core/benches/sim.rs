@@ -92,6 +92,8 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 fn main() {
+    // as `lagnet sim` does (its first step): freed memory stays in the process
+    lagnet_graph::allocator::keep_freed_memory();
     let filter: Option<String> = std::env::args().skip(1).find(|a| !a.starts_with('-'));
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/graphs");
     let mut files: Vec<_> = std::fs::read_dir(&dir)

@@ -20,6 +20,8 @@
 //! control law. It reads no clock and touches no file, socket or shared
 //! memory (time is an argument, messages are values).
 
+#[cfg(feature = "mimalloc")]
+pub mod allocator;
 pub mod clock_sync;
 pub mod config;
 pub mod graph;

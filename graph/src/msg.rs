@@ -219,11 +219,38 @@ pub enum Body {
     Fields { kind: String, fields: Vec<Field> },
 }
 
-/// A field of a body, for [`Body::from_named`].
+/// Where a field of a body lives ([`Body::from_named`], [`FlatBody`]).
+#[derive(Default)]
 enum Slot<'a> {
     Vec(&'a mut Vec<f64>),
     Scalar(&'a mut f64),
+    #[default]
     None,
+}
+
+/// A body's fields as places to write, in the order of [`Body::fields`],
+/// held inline.
+#[derive(Default)]
+struct Slots<'a> {
+    items: [Slot<'a>; MAX_FIELDS],
+    len: usize,
+}
+
+/// `slots![v a, s b, ...]`: the [`Slots`] of vector fields (`v`) and
+/// scalars (`s`), in this order.
+macro_rules! slots {
+    ($($how:ident $x:expr),* $(,)?) => {{
+        let mut out = Slots::default();
+        let mut k = 0;
+        $(
+            out.items[k] = slots!(@ $how $x);
+            k += 1;
+        )*
+        out.len = k;
+        out
+    }};
+    (@ v $x:expr) => { Slot::Vec($x) };
+    (@ s $x:expr) => { Slot::Scalar($x) };
 }
 
 /// One named field of a [`Body::Fields`] message: a vector of numbers (a
@@ -759,14 +786,14 @@ impl Body {
                 return Err(format!("{kind}: field {n} twice"));
             }
         }
-        for n in &wanted {
+        for (n, slot) in wanted.iter().zip(proto.slots_mut().items) {
             let Some(v) = given.remove(n) else {
                 return Err(format!(
                     "a {kind} needs field {n} (its fields: {})",
                     wanted.join(", ")
                 ));
             };
-            match proto.slot(n) {
+            match slot {
                 Slot::Vec(x) => *x = v,
                 Slot::Scalar(x) => match v.as_slice() {
                     [one] => *x = *one,
@@ -783,85 +810,133 @@ impl Body {
         Ok(proto)
     }
 
-    /// Where field `name` of this body lives (for [`Body::from_named`]).
-    fn slot(&mut self, name: &str) -> Slot<'_> {
+    /// Where each field of this body lives, in the order of
+    /// [`Body::fields`] (a test holds the two lists to each other).
+    fn slots_mut(&mut self) -> Slots<'_> {
         use Body::*;
-        match (self, name) {
-            (State { e, .. } | Wave { e, .. } | TeleopWave { e, .. }, "e") => Slot::Scalar(e),
-            (State { q, .. }, "q")
-            | (State { qd: q, .. }, "qd")
-            | (State { w: q, .. }, "w")
-            | (State { b: q, .. }, "b")
-            | (State { f: q, .. }, "f")
-            | (State { line: q, .. }, "line") => Slot::Vec(q),
-            (Wave { w, .. }, "w") | (Wave { b: w, .. }, "b") | (Wave { q_hat: w, .. }, "q_hat") => {
-                Slot::Vec(w)
+        match self {
+            State {
+                q,
+                qd,
+                w,
+                b,
+                f,
+                e,
+                line,
+            } => slots![v q, v qd, v w, v b, v f, s e, v line],
+            Wave { w, b, q_hat, e } => slots![v w, v b, v q_hat, s e],
+            Torque { tau } => slots![v tau],
+            Reference { q_d } => slots![v q_d],
+            MrrcMonitor {
+                q_m,
+                qd_m,
+                q_md,
+                q_d,
+                v,
+                v_m,
+                energy,
+                line,
+            } => slots![v q_m, v qd_m, v q_md, v q_d, v v, v v_m, v energy, v line],
+            ChannelEnergy { stored } => slots![v stored],
+            FormationErrors {
+                position,
+                heading,
+                desired_x,
+                desired_y,
+            } => slots![v position, v heading, v desired_x, v desired_y],
+            FormationMonitor {
+                q_m,
+                qd_m,
+                q_d,
+                q_md,
+                tau_m,
+                line,
+            } => slots![v q_m, v qd_m, v q_d, v q_md, v tau_m, v line],
+            TeleopWave { wave, b, force, e } => slots![v wave, v b, v force, s e],
+            AvoidanceMonitor {
+                u,
+                u_o,
+                u_a,
+                own,
+                sensed,
+                radii,
+                goal_error,
+            } => slots![v u, v u_o, v u_a, v own, v sensed, v radii, v goal_error],
+            Distances { d, r } => slots![v d, v r],
+            Coordination { q, qd, gamma } => slots![v q, v qd, v gamma],
+            SmmsMaster {
+                q_m,
+                qd_m,
+                q_v,
+                qd_v,
+                f_h,
+                f_c,
+                reference,
+                gamma,
+            } => slots![v q_m, v qd_m, v q_v, v qd_v, v f_h, v f_c, v reference, v gamma],
+            SmmsSlave {
+                tau,
+                u_a,
+                own,
+                qd,
+                q_v,
+                gamma,
+                radii,
+            } => slots![v tau, v u_a, v own, v qd, v q_v, v gamma, v radii],
+            NodeStatus { values } => slots![v values],
+            Fields { fields, .. } => {
+                let mut out = Slots {
+                    len: fields.len().min(MAX_FIELDS),
+                    ..Slots::default()
+                };
+                for (slot, f) in out.items.iter_mut().zip(fields) {
+                    *slot = Slot::Vec(&mut f.values);
+                }
+                out
             }
-            (Torque { tau }, "tau") => Slot::Vec(tau),
-            (Reference { q_d }, "q_d") => Slot::Vec(q_d),
-            (MrrcMonitor { q_m: x, .. }, "q_m")
-            | (MrrcMonitor { qd_m: x, .. }, "qd_m")
-            | (MrrcMonitor { q_md: x, .. }, "q_md")
-            | (MrrcMonitor { q_d: x, .. }, "q_d")
-            | (MrrcMonitor { v: x, .. }, "v")
-            | (MrrcMonitor { v_m: x, .. }, "v_m")
-            | (MrrcMonitor { energy: x, .. }, "energy")
-            | (MrrcMonitor { line: x, .. }, "line") => Slot::Vec(x),
-            (FormationMonitor { q_m: x, .. }, "q_m")
-            | (FormationMonitor { qd_m: x, .. }, "qd_m")
-            | (FormationMonitor { q_d: x, .. }, "q_d")
-            | (FormationMonitor { q_md: x, .. }, "q_md")
-            | (FormationMonitor { tau_m: x, .. }, "tau_m")
-            | (FormationMonitor { line: x, .. }, "line") => Slot::Vec(x),
-            (FormationErrors { position: x, .. }, "position")
-            | (FormationErrors { heading: x, .. }, "heading")
-            | (FormationErrors { desired_x: x, .. }, "desired_x")
-            | (FormationErrors { desired_y: x, .. }, "desired_y") => Slot::Vec(x),
-            (ChannelEnergy { stored }, "stored") => Slot::Vec(stored),
-            (TeleopWave { wave: x, .. }, "wave")
-            | (TeleopWave { b: x, .. }, "b")
-            | (TeleopWave { force: x, .. }, "force") => Slot::Vec(x),
-            (TeleopMonitor { q: x, .. }, "q")
-            | (TeleopMonitor { qd: x, .. }, "qd")
-            | (TeleopMonitor { f: x, .. }, "f")
-            | (TeleopMonitor { tau: x, .. }, "tau")
-            | (TeleopMonitor { b: x, .. }, "b")
-            | (TeleopMonitor { f_remote: x, .. }, "f_remote")
-            | (TeleopMonitor { line: x, .. }, "line") => Slot::Vec(x),
-            (AvoidanceMonitor { u: x, .. }, "u")
-            | (AvoidanceMonitor { u_o: x, .. }, "u_o")
-            | (AvoidanceMonitor { u_a: x, .. }, "u_a")
-            | (AvoidanceMonitor { own: x, .. }, "own")
-            | (AvoidanceMonitor { sensed: x, .. }, "sensed")
-            | (AvoidanceMonitor { radii: x, .. }, "radii")
-            | (AvoidanceMonitor { goal_error: x, .. }, "goal_error") => Slot::Vec(x),
-            (Distances { d: x, .. }, "d") | (Distances { r: x, .. }, "r") => Slot::Vec(x),
-            (Coordination { q: x, .. }, "q")
-            | (Coordination { qd: x, .. }, "qd")
-            | (Coordination { gamma: x, .. }, "gamma") => Slot::Vec(x),
-            (SmmsMaster { q_m: x, .. }, "q_m")
-            | (SmmsMaster { qd_m: x, .. }, "qd_m")
-            | (SmmsMaster { q_v: x, .. }, "q_v")
-            | (SmmsMaster { qd_v: x, .. }, "qd_v")
-            | (SmmsMaster { f_h: x, .. }, "f_h")
-            | (SmmsMaster { f_c: x, .. }, "f_c")
-            | (SmmsMaster { reference: x, .. }, "reference")
-            | (SmmsMaster { gamma: x, .. }, "gamma") => Slot::Vec(x),
-            (SmmsSlave { tau: x, .. }, "tau")
-            | (SmmsSlave { u_a: x, .. }, "u_a")
-            | (SmmsSlave { own: x, .. }, "own")
-            | (SmmsSlave { qd: x, .. }, "qd")
-            | (SmmsSlave { q_v: x, .. }, "q_v")
-            | (SmmsSlave { gamma: x, .. }, "gamma")
-            | (SmmsSlave { radii: x, .. }, "radii") => Slot::Vec(x),
-            (SmmsErrors { e_cf: x, .. }, "e_cf")
-            | (SmmsErrors { centre: x, .. }, "centre")
-            | (SmmsErrors { e_gamma: x, .. }, "e_gamma")
-            | (SmmsErrors { d_agents: x, .. }, "d_agents")
-            | (SmmsErrors { d_obstacles: x, .. }, "d_obstacles") => Slot::Vec(x),
-            (NodeStatus { values }, "values") => Slot::Vec(values),
-            _ => Slot::None,
+            SmmsErrors {
+                e_cf,
+                centre,
+                e_gamma,
+                d_agents,
+                d_obstacles,
+            } => slots![v e_cf, v centre, v e_gamma, v d_agents, v d_obstacles],
+            TeleopMonitor {
+                q,
+                qd,
+                f,
+                tau,
+                b,
+                f_remote,
+                line,
+            } => slots![v q, v qd, v f, v tau, v b, v f_remote, v line],
         }
+    }
+
+    /// Which of [`BODY_KINDS`] this body is (`None`: the open
+    /// [`Body::Fields`]).
+    pub fn kind_index(&self) -> Option<usize> {
+        use Body::*;
+        Some(match self {
+            State { .. } => 0,
+            Wave { .. } => 1,
+            Torque { .. } => 2,
+            Reference { .. } => 3,
+            MrrcMonitor { .. } => 4,
+            FormationMonitor { .. } => 5,
+            FormationErrors { .. } => 6,
+            ChannelEnergy { .. } => 7,
+            TeleopWave { .. } => 8,
+            TeleopMonitor { .. } => 9,
+            AvoidanceMonitor { .. } => 10,
+            Distances { .. } => 11,
+            Coordination { .. } => 12,
+            SmmsMaster { .. } => 13,
+            SmmsSlave { .. } => 14,
+            SmmsErrors { .. } => 15,
+            NodeStatus { .. } => 16,
+            Fields { .. } => return None,
+        })
     }
 
     /// The shape rules of [`Body::fields_message`] (every other body is
@@ -1131,7 +1206,159 @@ pub fn wire_bodies() -> (Vec<WireBody>, u32) {
     (bodies, variant_tag(&open))
 }
 
+/// A body's numbers in one block of memory, for messages that wait: a
+/// channel holds each message in flight this way. One allocation, read in
+/// one sweep when the message is delivered, instead of one per field
+/// scattered over the heap (at 1024 agents with the dissertation's delays
+/// some 200 000 messages are in flight, and every field of every message
+/// missed the cache at its delivery). The open [`Body::Fields`] has no
+/// flat form: its names travel with it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FlatBody {
+    /// Index into [`BODY_KINDS`].
+    kind: u8,
+    /// See [`flatten_into`].
+    data: Box<[f64]>,
+}
+
+impl FlatBody {
+    /// The flat form of `body` (`None` for a [`Body::Fields`]).
+    pub fn of(body: &Body) -> Option<FlatBody> {
+        let mut data = Vec::new();
+        let kind = flatten_into(body, &mut data)?;
+        Some(FlatBody {
+            kind,
+            data: data.into_boxed_slice(),
+        })
+    }
+
+    /// The body again, equal to the one it was made of.
+    pub fn body(&self) -> Body {
+        unflatten(self.kind, &self.data)
+    }
+}
+
+/// Append `body`'s flat form to `out`: its fields' lengths, then their
+/// values, in the order of [`Body::fields`]. Returns its kind (an index
+/// into [`BODY_KINDS`]), for [`unflatten`]; `None` (nothing appended) for
+/// a [`Body::Fields`].
+pub fn flatten_into(body: &Body, out: &mut Vec<f64>) -> Option<u8> {
+    let kind = body.kind_index()? as u8;
+    let fields = body.fields();
+    let values: usize = fields.iter().map(|(_, v)| v.len()).sum();
+    out.reserve(fields.len() + values);
+    // lengths are small integers: exact as f64
+    out.extend(fields.iter().map(|(_, v)| v.len() as f64));
+    for (_, v) in fields.iter() {
+        out.extend_from_slice(v);
+    }
+    Some(kind)
+}
+
+/// How many numbers the flat form of a body of `kind` starting at
+/// `data[0]` takes (its lengths and values).
+pub fn flat_len(kind: u8, data: &[f64]) -> usize {
+    let n = FIELDS_OF[usize::from(kind)];
+    n + data[..n].iter().map(|l| *l as usize).sum::<usize>()
+}
+
+/// How many fields each of [`BODY_KINDS`] has (a test holds it to
+/// [`Body::fields`]).
+const FIELDS_OF: [usize; 17] = [7, 4, 1, 1, 8, 6, 4, 1, 4, 7, 7, 2, 3, 8, 7, 5, 1];
+
+/// The body whose flat form ([`flatten_into`]) of kind `kind` starts at
+/// `data[0]`.
+pub fn unflatten(kind: u8, data: &[f64]) -> Body {
+    let mut body = Body::prototype(BODY_KINDS[usize::from(kind)])
+        .expect("a flat body's kind is one of BODY_KINDS");
+    let slots = body.slots_mut();
+    let (lens, mut values) = data.split_at(slots.len);
+    for (slot, len) in slots.items.into_iter().zip(lens) {
+        let (mine, rest) = values.split_at(*len as usize);
+        values = rest;
+        match slot {
+            Slot::Vec(x) => *x = mine.to_vec(),
+            Slot::Scalar(x) => *x = mine[0],
+            Slot::None => {}
+        }
+    }
+    body
+}
+
+/// An envelope without its body: what a message is besides its numbers
+/// (see [`Envelope::split`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Head {
+    pub magic: [u8; 4],
+    pub version: u16,
+    pub run: u32,
+    pub seq: u64,
+    pub sender: std::sync::Arc<str>,
+    pub stamp: f64,
+    pub due: f64,
+    pub hops: u8,
+}
+
+impl Head {
+    /// The envelope of this head with `body`.
+    pub fn with(self, body: Body) -> Envelope {
+        Envelope {
+            magic: self.magic,
+            version: self.version,
+            run: self.run,
+            seq: self.seq,
+            sender: self.sender,
+            stamp: self.stamp,
+            due: self.due,
+            hops: self.hops,
+            body,
+        }
+    }
+}
+
 impl Envelope {
+    /// The head and the body ([`Head::with`] puts them together again).
+    pub fn split(self) -> (Head, Body) {
+        let Envelope {
+            magic,
+            version,
+            run,
+            seq,
+            sender,
+            stamp,
+            due,
+            hops,
+            body,
+        } = self;
+        (
+            Head {
+                magic,
+                version,
+                run,
+                seq,
+                sender,
+                stamp,
+                due,
+                hops,
+            },
+            body,
+        )
+    }
+
+    /// The head alone (the sender's name is shared, not copied).
+    pub fn head(&self) -> Head {
+        Head {
+            magic: self.magic,
+            version: self.version,
+            run: self.run,
+            seq: self.seq,
+            sender: self.sender.clone(),
+            stamp: self.stamp,
+            due: self.due,
+            hops: self.hops,
+        }
+    }
+
     pub fn new(seq: u64, sender: &str, stamp: f64, body: Body) -> Self {
         Self::from(seq, sender.into(), stamp, body)
     }
@@ -1340,6 +1567,66 @@ mod tests {
         let nan = Body::fields_message("pd", vec![("q".into(), vec![f64::NAN])]).unwrap();
         let e = Envelope::decode(&Envelope::new(0, "x", 0.0, nan).encode()).unwrap_err();
         assert_eq!(e, DecodeError::NonFinite { field: "q".into() });
+    }
+
+    #[test]
+    fn the_places_of_a_bodys_fields_are_its_fields_in_order() {
+        for (i, kind) in BODY_KINDS.iter().enumerate() {
+            let mut b = Body::prototype(kind).unwrap();
+            assert_eq!(b.kind_index(), Some(i), "{kind}");
+            assert_eq!(b.kind(), *kind);
+            // field k gets k + 1 (a vector: k + 1 values of it)
+            let slots = b.slots_mut();
+            let n = slots.len;
+            for (k, slot) in slots.items.into_iter().enumerate() {
+                let x = (k + 1) as f64;
+                match slot {
+                    Slot::Vec(v) => *v = vec![x; k + 1],
+                    Slot::Scalar(s) => *s = x,
+                    Slot::None => assert!(k >= n, "{kind}: field {k} has no place"),
+                }
+            }
+            let fields = b.fields();
+            assert_eq!(fields.len(), n, "{kind}");
+            for (k, (name, v)) in fields.iter().enumerate() {
+                let x = (k + 1) as f64;
+                assert!(v.iter().all(|y| *y == x), "{kind}.{name}: {v:?}");
+                assert!(v.len() == 1 || v.len() == k + 1, "{kind}.{name}");
+            }
+        }
+        let open = Body::fields_message("x", vec![("a".into(), vec![1.0])]).unwrap();
+        assert_eq!(open.kind_index(), None);
+        assert!(FlatBody::of(&open).is_none());
+    }
+
+    #[test]
+    fn a_flat_body_gives_back_the_body_it_was_made_of() {
+        for kind in BODY_KINDS {
+            let mut b = Body::prototype(kind).unwrap();
+            // every field different, one left empty, values no decimal
+            // round trip would keep
+            for (k, slot) in b.slots_mut().items.into_iter().enumerate() {
+                match slot {
+                    Slot::Vec(v) if k == 1 => v.clear(),
+                    Slot::Vec(v) => {
+                        *v = (0..k + 2)
+                            .map(|j| (j as f64 + 0.1) / 3.0 - k as f64)
+                            .collect()
+                    }
+                    Slot::Scalar(s) => *s = -1.0 / 7.0 - k as f64,
+                    Slot::None => {}
+                }
+            }
+            let flat = FlatBody::of(&b).unwrap();
+            assert_eq!(flat.body(), b, "{kind}");
+            // in an arena, after something else
+            let mut arena = vec![9.0; 3];
+            let k = flatten_into(&b, &mut arena).unwrap();
+            assert_eq!(flat_len(k, &arena[3..]), arena.len() - 3, "{kind}");
+            assert_eq!(unflatten(k, &arena[3..]), b, "{kind}");
+            assert_eq!(FIELDS_OF[usize::from(k)], b.fields().len(), "{kind}");
+            assert_eq!(flat.body().columns(), b.columns(), "{kind}");
+        }
     }
 
     #[test]

@@ -293,6 +293,13 @@ pub struct RunArgs {
     /// PORT (0: any free port, written to <run-dir>/live.json). `run` only.
     #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = lagnet_live::DEFAULT_ADDR)]
     pub live: Option<String>,
+    /// `sim` only: threads to use. 1 steps the graph and records what it
+    /// publishes on one thread; 2 records on a thread of its own (the same
+    /// series, recording and metrics, bit for bit). Default: 2 where the
+    /// process may use two cores, else 1 (a sweep gives its points their
+    /// share of the cores).
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
     /// Use this run id instead of a fresh one (tools and tests that attach
     /// to the run's topics need to know it).
     #[arg(long)]
@@ -376,6 +383,7 @@ fn report(dir: &std::path::Path) -> Result<u8, String> {
 /// process's arguments, runs the command, returns its exit code. Call it
 /// once, from `main`.
 pub fn main_with(reg: Registry) -> ExitCode {
+    lagnet_graph::allocator::keep_freed_memory();
     // every launcher runs external nodes (programs in any language)
     let reg = lagnet_external::with_external(reg);
     if REGISTRY.set(reg).is_err() {

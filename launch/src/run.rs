@@ -71,6 +71,10 @@ fn exit_reason(dir: &Path, name: &str) -> Option<String> {
 }
 
 pub fn run(a: &RunArgs) -> Result<u8, String> {
+    if a.threads.is_some() {
+        // before anything is loaded or started
+        return Err("--threads sets how many threads `lagnet sim` steps and records with; a run's nodes are processes of their own (compose them with `process = ...` in the graph)".into());
+    }
     let mut check = a.check.clone();
     if a.rt {
         check.set.push("realtime.policy=\"fifo\"".into());

@@ -127,6 +127,12 @@ fn write_csvs(
     Ok(())
 }
 
+/// `lagnet sim`'s threads when `--threads` is not given: two (stepping,
+/// recording) where the process may use two cores or more.
+pub fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get().min(2))
+}
+
 pub fn sim(a: &RunArgs) -> Result<u8, String> {
     if a.live.is_some() {
         // before anything is loaded or written
@@ -165,11 +171,26 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     for (node, port, rows) in simr.expected_rows(g.duration) {
         rec.series.expect(&node, &port, rows);
     }
-    simr.run(g.duration, &mut rec);
-    if let Some(f) = simr.fault.take() {
-        return Err(f);
-    }
-    let logic: BTreeMap<String, serde_json::Value> = simr.finish(&mut rec).into_iter().collect();
+    let threads = a.threads.unwrap_or_else(default_threads).max(1);
+    // the whole run, then every node's account of it; None: a node failed
+    let step = |simr: &mut Simulator, sink: &mut dyn SimSink| {
+        simr.run(g.duration, sink);
+        if simr.fault.is_some() {
+            return None;
+        }
+        Some(simr.finish(sink))
+    };
+    let logic = if threads >= 2 {
+        // the recorders on a thread of their own: the same calls in the
+        // same order (lagnet_graph::sim::run_piped)
+        lagnet::sim::run_piped(&mut rec, |sink| step(&mut simr, sink))
+    } else {
+        step(&mut simr, &mut rec)
+    };
+    let Some(logic) = logic else {
+        return Err(simr.fault.take().unwrap_or_default());
+    };
+    let logic: BTreeMap<String, serde_json::Value> = logic.into_iter().collect();
     let stepped_s = t0.elapsed().as_secs_f64();
     if let Some(e) = rec.error.take() {
         return Err(e);
@@ -201,6 +222,7 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         "published": rec.counts,
         "refused": rec.refused,
         "stepping_wall_s": stepped_s,
+        "threads": threads,
         "sim_seconds_per_wall_second": g.duration / stepped_s.max(1e-9),
     });
     let nodes = json!(g

@@ -617,7 +617,16 @@ pub fn sweep(a: &SweepArgs) -> Result<u8, String> {
 
 /// The command line that runs point `p` into `out/<name>`, the lagnet
 /// executable first: what a local sweep starts and a Slurm task runs.
-fn point_argv(exe: &Path, a: &SweepArgs, graph: &Path, out: &Path, p: &Point) -> Vec<OsString> {
+/// The command line of point `p`; `threads`: the `--threads` of a
+/// simulated point (None: `lagnet sim`'s default where it runs).
+fn point_argv(
+    exe: &Path,
+    a: &SweepArgs,
+    graph: &Path,
+    out: &Path,
+    p: &Point,
+    threads: Option<usize>,
+) -> Vec<OsString> {
     let mut v: Vec<OsString> = vec![exe.into()];
     v.push(
         match a.mode {
@@ -644,7 +653,18 @@ fn point_argv(exe: &Path, a: &SweepArgs, graph: &Path, out: &Path, p: &Point) ->
     if !a.record {
         v.push("--no-record".into());
     }
+    if let (Mode::Sim, Some(t)) = (a.mode, threads) {
+        v.push("--threads".into());
+        v.push(t.to_string().into());
+    }
     v
+}
+
+/// The threads each of `running` simulated points may use so that they
+/// share `cores` without oversubscribing them: points in parallel first,
+/// threads within a point with the cores left over.
+fn threads_per_point(cores: usize, running: usize) -> usize {
+    (cores / running.max(1)).clamp(1, crate::simulate::default_threads().max(1))
 }
 
 /// A point that ran and left no summary: failed, with `why` and the last
@@ -722,6 +742,8 @@ fn run_local(
     progress: &mut Progress,
 ) -> Result<(), String> {
     let mut running: Vec<(usize, Child, Instant)> = Vec::new();
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let threads = threads_per_point(cores, jobs.min(todo.len()));
     let mut queue = todo.into_iter();
     loop {
         while running.len() < jobs {
@@ -729,7 +751,7 @@ fn run_local(
             let p = &pts[i];
             let log = std::fs::File::create(a.out.join(format!("{}.log", p.name())))
                 .map_err(|e| format!("{}: {e}", a.out.display()))?;
-            let argv = point_argv(exe, a, &a.check.graph, &a.out, p);
+            let argv = point_argv(exe, a, &a.check.graph, &a.out, p, Some(threads));
             let child = Command::new(&argv[0])
                 .args(&argv[1..])
                 .stdin(Stdio::null())
@@ -790,7 +812,7 @@ fn run_slurm(
         .iter()
         .map(|&i| slurm::Task {
             name: pts[i].name(),
-            argv: point_argv(exe, a, &graph, &out, &pts[i]),
+            argv: point_argv(exe, a, &graph, &out, &pts[i], None),
         })
         .collect();
     let opt = slurm::Options {
@@ -1097,6 +1119,21 @@ fn bar(done: usize, total: usize, eta_s: f64, width: usize) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn simulated_points_share_the_cores_without_oversubscribing_them() {
+        let most = crate::simulate::default_threads();
+        // as many points as cores: one thread each
+        assert_eq!(threads_per_point(2, 2), 1);
+        assert_eq!(threads_per_point(8, 8), 1);
+        assert_eq!(threads_per_point(8, 12), 1);
+        // fewer points than cores: the rest go to threads within a point,
+        // at most what `lagnet sim` uses by itself
+        assert_eq!(threads_per_point(2, 1), 2.min(most));
+        assert_eq!(threads_per_point(8, 3), 2.min(most));
+        assert_eq!(threads_per_point(1, 1), 1);
+        assert_eq!(threads_per_point(4, 0), 2.min(most));
+    }
 
     #[test]
     fn the_bar_fills_with_the_points_done() {

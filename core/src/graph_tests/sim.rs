@@ -70,8 +70,9 @@ fn fig_3_4_offset_without_compensator() {
 }
 
 /// The simulator's size estimate covers what each publisher sends: one
-/// message per tick of a periodic node, and a channel's outputs at most
-/// twice what its busiest input receives.
+/// message per tick of a periodic node; a channel's route what its input
+/// receives (this graph's channel neither loses nor duplicates), less what
+/// is still in flight at the end, and its energy report one per delivery.
 #[test]
 fn expected_rows_bound_the_published_counts() {
     let g = graph(&[]);
@@ -171,4 +172,109 @@ fn compensator_recovers_from_ten_percent_loss() {
         (q[0] - pi).abs() < 0.05 && (q[1] - pi).abs() < 0.05,
         "q = {q:?}"
     );
+}
+
+/// Every call a sink is given, in order, folded into one hash.
+#[derive(Default)]
+struct Transcript {
+    h: std::collections::hash_map::DefaultHasher,
+    calls: u64,
+}
+
+impl Transcript {
+    fn env(&mut self, now: f64, env: &Envelope) {
+        use std::hash::Hash;
+        self.calls += 1;
+        (now.to_bits(), env.magic, env.version, env.run, env.seq).hash(&mut self.h);
+        (
+            &*env.sender,
+            env.stamp.to_bits(),
+            env.due.to_bits(),
+            env.hops,
+        )
+            .hash(&mut self.h);
+        env.body.kind().hash(&mut self.h);
+        for (name, v) in env.body.fields() {
+            name.hash(&mut self.h);
+            v.iter().for_each(|x| x.to_bits().hash(&mut self.h));
+        }
+    }
+}
+
+impl SimSink for Transcript {
+    fn published(&mut self, node: &str, port: &str, key: &str, now: f64, env: &Envelope) {
+        use std::hash::Hash;
+        ("named", node, port, key).hash(&mut self.h);
+        self.env(now, env);
+    }
+    fn published_slot(
+        &mut self,
+        slot: usize,
+        node: &str,
+        port: &str,
+        key: &str,
+        now: f64,
+        env: &Envelope,
+    ) {
+        use std::hash::Hash;
+        ("slot", slot, node, port, key).hash(&mut self.h);
+        self.env(now, env);
+    }
+    fn refused(&mut self, node: &str, port: &str, why: &str) {
+        use std::hash::Hash;
+        self.calls += 1;
+        ("refused", node, port, why).hash(&mut self.h);
+    }
+    fn packets(&mut self, node: &str, recs: &[crate::node::PacketRecord]) {
+        use std::hash::Hash;
+        self.calls += 1;
+        ("packets", node).hash(&mut self.h);
+        for r in recs {
+            (r.route, r.seq, r.stamp.to_bits(), r.due.to_bits()).hash(&mut self.h);
+            (r.delivered.to_bits(), r.dropped, r.duplicate, r.reordered).hash(&mut self.h);
+        }
+    }
+}
+
+/// `lagnet sim --threads 2` records on a thread of its own
+/// ([`run_piped`]): for every graph of launch/graphs (their first 10 s),
+/// its sink is given exactly the calls, in exactly the order, the
+/// one-thread run gives, and the nodes' reports are the same.
+#[test]
+fn a_sink_on_its_own_thread_sees_what_the_one_thread_run_gives_it() {
+    use std::hash::Hasher;
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/graphs");
+    let mut n = 0;
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    files.sort();
+    for p in files {
+        let src = std::fs::read_to_string(&p).unwrap();
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        // a node of another language runs a program (the launcher's kind)
+        if src.contains("kind = \"external\"") {
+            continue;
+        }
+        let g = Graph::from_toml(&crate::kinds::builtin(), &name, &src, &[]).unwrap();
+        let until = g.duration.min(10.0);
+        let mut one = Transcript::default();
+        let mut s = Simulator::new(&g).unwrap();
+        s.run(until, &mut one);
+        let r1 = s.finish(&mut one);
+        let mut two = Transcript::default();
+        let mut s = Simulator::new(&g).unwrap();
+        let r2 = run_piped(&mut two, |sink| {
+            s.run(until, sink);
+            s.finish(sink)
+        });
+        assert!(one.calls > 100, "{name}: {} calls", one.calls);
+        assert_eq!(one.calls, two.calls, "{name}");
+        assert_eq!(one.h.finish(), two.h.finish(), "{name}");
+        assert_eq!(r1, r2, "{name}");
+        n += 1;
+    }
+    assert!(n >= 18, "{n} graphs");
 }

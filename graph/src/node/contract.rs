@@ -76,6 +76,13 @@ pub trait NodeLogic: Send {
     }
     /// Emit whatever is due at `now`.
     fn on_due(&mut self, _now: f64, _out: &mut Vec<Emit>) {}
+    /// About how many messages output `output` of an event-driven node
+    /// sends in a run whose inputs receive `inputs[k]` messages each (the
+    /// simulator sizes its series with it). Default: as many as the
+    /// busiest input.
+    fn expected_output(&self, _output: usize, inputs: &[usize]) -> usize {
+        inputs.iter().copied().max().unwrap_or(0)
+    }
     /// How far ahead of their due time (simulation s) this node may emit
     /// what [`NodeLogic::on_due`] gives, knowing that its inputs up to
     /// `now` may not all have arrived: a reader holds every message until

@@ -9,7 +9,7 @@
 use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx};
 use crate::config::{ConfigError, Reader};
 use crate::graph::{producers, published_list, valid_key, Graph, NodeSpec};
-use crate::msg::{Body, Envelope, Header};
+use crate::msg::{Body, Envelope, FlatBody, Head, Header};
 use crate::net::{parse_impairments, Impairments, Order, PacketRecord, RouteRng};
 use energy::{wave_power, Energy};
 use std::collections::BTreeSet;
@@ -339,13 +339,37 @@ impl KindSpec for ChannelSpec {
     }
 }
 
+/// From how many messages in flight (all routes of a channel together) a
+/// decoded message waits flat ([`Packet::Flat`]). Below it the queues stay
+/// in the cache and flattening (an allocation and a copy each way) is pure
+/// cost, about 90 ns of CPU a message at 8 agents. 4096 messages are some
+/// 2 MB as envelopes, twice the L2 of a core here (1 MB). Which form a message
+/// waits in changes no result.
+const FLAT_FROM: usize = 4096;
+
 /// A message a route holds: decoded (in `sim`, and on routes whose
 /// impairments or energy accounting read the body), or as the bytes it
 /// arrived in (a channel process's routes that only schedule: see
 /// [`ChannelLogic::takes_bytes`]), with what scheduling needs of its header.
+///
+/// A decoded message waits flat ([`Packet::Flat`]): its header and its
+/// body's numbers in one block. Routes hold many messages for long (the
+/// dissertation's delays are 0.2-0.8 s, so at 200 Hz a route holds up to
+/// 160), and an envelope's fields are allocations of their own: at 1024
+/// agents the 200 000 messages in flight made every delivery miss the
+/// cache once per field. `sim` stepped 2.2x slower per message than at 8
+/// agents, and 1.5x once the delays were shortened to 5-10 ms (same
+/// graph, same message count): the flat form brings the first towards the
+/// second. It is converted back at delivery, equal value for value.
 #[derive(Debug, Clone)]
 enum Packet {
-    Env(Envelope),
+    /// Decoded: a body with no flat form ([`Body::Fields`]), or a flat
+    /// one made whole again for delivery.
+    Env(Box<Envelope>),
+    Flat {
+        head: Head,
+        body: FlatBody,
+    },
     Bytes {
         bytes: Vec<u8>,
         body_at: usize,
@@ -360,44 +384,61 @@ impl Packet {
     fn seq(&self) -> u64 {
         match self {
             Packet::Env(e) => e.seq,
+            Packet::Flat { head, .. } => head.seq,
             Packet::Bytes { seq, .. } => *seq,
         }
     }
     fn stamp(&self) -> f64 {
         match self {
             Packet::Env(e) => e.stamp,
+            Packet::Flat { head, .. } => head.stamp,
             Packet::Bytes { stamp, .. } => *stamp,
         }
     }
     fn due(&self) -> f64 {
         match self {
             Packet::Env(e) => e.due,
+            Packet::Flat { head, .. } => head.due,
             Packet::Bytes { due, .. } => *due,
         }
     }
     /// Scheduled for `due`, one more hop.
     fn forwarded(&mut self, at: f64) {
-        match self {
-            Packet::Env(e) => {
-                e.due = at;
-                e.hops = e.hops.saturating_add(1);
-            }
-            Packet::Bytes { due, hops, .. } => {
-                *due = at;
-                *hops = hops.saturating_add(1);
-            }
-        }
+        let (due, hops) = match self {
+            Packet::Env(e) => (&mut e.due, &mut e.hops),
+            Packet::Flat { head, .. } => (&mut head.due, &mut head.hops),
+            Packet::Bytes { due, hops, .. } => (due, hops),
+        };
+        *due = at;
+        *hops = hops.saturating_add(1);
     }
     fn set_due(&mut self, at: f64) {
         match self {
             Packet::Env(e) => e.due = at,
+            Packet::Flat { head, .. } => head.due = at,
             Packet::Bytes { due, .. } => *due = at,
         }
     }
-    /// What goes out on `port`; bytes get their header rewritten.
+    /// A decoded message as it waits in a queue: flat if its body has a
+    /// flat form.
+    fn waiting(e: Envelope) -> Packet {
+        match FlatBody::of(&e.body) {
+            Some(body) => Packet::Flat {
+                head: e.split().0,
+                body,
+            },
+            None => Packet::Env(Box::new(e)),
+        }
+    }
+    /// What goes out on `port`: a flat message made whole again, bytes
+    /// with their header rewritten.
     fn emit(self, port: usize) -> Emit {
         match self {
-            Packet::Env(env) => Emit::Forward { port, env },
+            Packet::Env(env) => Emit::Forward { port, env: *env },
+            Packet::Flat { head, body } => Emit::Forward {
+                port,
+                env: head.with(body.body()),
+            },
             Packet::Bytes {
                 mut bytes,
                 body_at,
@@ -415,7 +456,37 @@ impl Packet {
     fn wave_power(&self) -> Option<f64> {
         match self {
             Packet::Env(e) => wave_power(&e.body),
-            Packet::Bytes { .. } => None,
+            // delivery reads it once the body is whole again
+            Packet::Flat { .. } | Packet::Bytes { .. } => None,
+        }
+    }
+}
+
+/// A message as it reaches a route: decoded, its route's payload
+/// impairments still to apply, or already in the form it waits in (bytes).
+#[derive(Debug, Clone)]
+enum Arrival {
+    Env(Envelope),
+    Packet(Packet),
+}
+
+impl Arrival {
+    fn seq(&self) -> u64 {
+        match self {
+            Arrival::Env(e) => e.seq,
+            Arrival::Packet(p) => p.seq(),
+        }
+    }
+    fn stamp(&self) -> f64 {
+        match self {
+            Arrival::Env(e) => e.stamp,
+            Arrival::Packet(p) => p.stamp(),
+        }
+    }
+    fn wave_power(&self) -> Option<f64> {
+        match self {
+            Arrival::Env(e) => wave_power(&e.body),
+            Arrival::Packet(p) => p.wave_power(),
         }
     }
 }
@@ -509,6 +580,8 @@ pub struct ChannelLogic {
     heap: BinaryHeap<Reverse<DueAt>>,
     scheduled: Vec<Option<f64>>,
     next: Option<f64>,
+    /// Messages in the routes' queues, all routes together.
+    queued: usize,
 }
 
 fn apply_payload(imp: &Impairments, rng: &mut RouteRng, body: &mut Body) {
@@ -588,12 +661,14 @@ impl ChannelLogic {
             heap: BinaryHeap::new(),
             scheduled: vec![None; n],
             next: None,
+            queued: 0,
         }
     }
 
     /// Route `input` takes one message: loss, payload impairments, delay,
     /// ordering, duplication, in that order, from the route's own RNG.
-    fn accept(&mut self, input: usize, mut pkt: Packet) {
+    fn accept(&mut self, input: usize, pkt: Arrival) {
+        let flat = self.queued >= FLAT_FROM;
         let r = &mut self.routes[input];
         r.n_in += 1;
         let stamp = pkt.stamp();
@@ -614,9 +689,17 @@ impl ChannelLogic {
             });
             return;
         }
-        if let Packet::Env(e) = &mut pkt {
-            apply_payload(&r.imp, &mut r.rng, &mut e.body);
-        }
+        let mut pkt = match pkt {
+            Arrival::Env(mut e) => {
+                apply_payload(&r.imp, &mut r.rng, &mut e.body);
+                if flat {
+                    Packet::waiting(e)
+                } else {
+                    Packet::Env(Box::new(e))
+                }
+            }
+            Arrival::Packet(p) => p,
+        };
         let base = r.rng.base_delay(&r.imp.delay, stamp);
         let jit = r.imp.jitter.map(|j| r.rng.jitter(&j)).unwrap_or(0.0);
         let mut d = base + jit;
@@ -636,15 +719,17 @@ impl ChannelLogic {
         if dup {
             r.duplicated += 1;
             r.insert(pkt.clone(), true);
+            self.queued += 1;
         }
         r.insert(pkt, false);
+        self.queued += 1;
         self.reschedule(input);
         self.settle();
     }
 
     /// Hand one message to every route from input `input`, each its own
     /// copy (the last one gets `pkt` itself).
-    fn fan_out(&mut self, input: usize, pkt: Packet) -> Result<(), String> {
+    fn fan_out(&mut self, input: usize, pkt: Arrival) -> Result<(), String> {
         let n = self
             .fan_out
             .get(input)
@@ -700,6 +785,7 @@ impl ChannelLogic {
                     .is_some_and(|q| q.pkt.due() <= th + crate::net::staleness::TIME_EPS)
                 {
                     let q = r.queue.pop_front().expect("front checked");
+                    self.queued -= 1;
                     if r.held.as_ref().is_none_or(|h| q.pkt.stamp() >= h.stamp()) {
                         r.held = Some(q.pkt);
                     }
@@ -726,6 +812,7 @@ impl ChannelLogic {
                 .is_some_and(|q| q.pkt.due() <= now)
             {
                 let q = self.routes[i].queue.pop_front().expect("front checked");
+                self.queued -= 1;
                 self.deliver(i, q, now, out);
             }
         }
@@ -733,27 +820,34 @@ impl ChannelLogic {
 
     fn deliver(&mut self, i: usize, q: Queued, now: f64, out: &mut Vec<Emit>) {
         let r = &mut self.routes[i];
-        let (seq, due) = (q.pkt.seq(), q.pkt.due());
+        let (seq, due, stamp) = (q.pkt.seq(), q.pkt.due(), q.pkt.stamp());
+        let emit = q.pkt.emit(i);
         let reordered = r.max_seq.is_some_and(|m| seq < m);
         if reordered {
             r.reordered += 1;
         }
         r.max_seq = Some(r.max_seq.map_or(seq, |m| m.max(seq)));
-        if let (Some(e), Some(sq)) = (r.energy.as_mut(), q.pkt.wave_power()) {
-            e.add_out(due, sq);
+        if let Some(e) = r.energy.as_mut() {
+            // energy accounting reads decoded messages only: a route with
+            // it never takes bytes
+            if let Emit::Forward { env, .. } = &emit {
+                if let Some(sq) = wave_power(&env.body) {
+                    e.add_out(due, sq);
+                }
+            }
         }
         r.n_out += 1;
         self.records.push(PacketRecord {
             route: i,
             seq,
-            stamp: q.pkt.stamp(),
+            stamp,
             due,
             delivered: now,
             dropped: false,
             duplicate: q.dup,
             reordered,
         });
-        out.push(q.pkt.emit(i));
+        out.push(emit);
     }
 }
 
@@ -765,11 +859,11 @@ impl NodeLogic for ChannelLogic {
     /// A message on input `input` (one source key) goes to every route
     /// from that key, each with its own impairments and RNG.
     fn on_message(&mut self, _now: f64, input: usize, env: &Envelope) -> Result<(), String> {
-        self.fan_out(input, Packet::Env(env.clone()))
+        self.fan_out(input, Arrival::Env(env.clone()))
     }
 
     fn on_message_owned(&mut self, _now: f64, input: usize, env: Envelope) -> Result<(), String> {
-        self.fan_out(input, Packet::Env(env))
+        self.fan_out(input, Arrival::Env(env))
     }
 
     /// Bytes, when no route from the input reads the body: no payload
@@ -793,14 +887,14 @@ impl NodeLogic for ChannelLogic {
         }
         self.fan_out(
             input,
-            Packet::Bytes {
+            Arrival::Packet(Packet::Bytes {
                 bytes: bytes.to_vec(),
                 body_at: h.body_at,
                 seq: h.seq,
                 stamp: h.stamp,
                 due: h.due,
                 hops: h.hops,
-            },
+            }),
         )
     }
 
@@ -851,6 +945,23 @@ impl NodeLogic for ChannelLogic {
                 body: Body::ChannelEnergy { stored },
             });
         }
+    }
+
+    /// A route sends what its input receives (more with duplication);
+    /// the energy report goes out at each delivery, so about once per
+    /// message of every input.
+    fn expected_output(&self, output: usize, inputs: &[usize]) -> usize {
+        let Some(r) = self.routes.get(output) else {
+            return inputs.iter().sum();
+        };
+        let fed = self
+            .fan_out
+            .iter()
+            .position(|rs| rs.contains(&output))
+            .and_then(|k| inputs.get(k))
+            .copied()
+            .unwrap_or(0);
+        (fed as f64 * (1.0 + r.imp.duplicate)).ceil() as usize
     }
 
     fn take_records_into(&mut self, out: &mut Vec<PacketRecord>) {
@@ -1055,6 +1166,51 @@ mod tests {
                 assert_eq!(&Envelope::decode(bytes).unwrap(), env, "{route}");
                 assert_eq!(bytes, &env.encode(), "{route}: the bytes are the encoding");
             }
+        }
+    }
+
+    /// With more than [`super::FLAT_FROM`] messages in flight the routes
+    /// hold them flat: what they deliver is still exactly what arrived
+    /// (against the same route fed bytes, which it never flattens), every
+    /// field of a state, the scalar `e` among them.
+    #[test]
+    fn messages_held_flat_are_delivered_as_they_arrived() {
+        use super::{ChannelLogic, ChannelSpec, Emit, NodeLogic, FLAT_FROM};
+        let route = "delay = 0.5\njitter = { dist = \"normal\", sigma = 0.01 }\norder = \"reorder\"\nduplicate = 0.05";
+        let g = graph(route, 1.0, 5);
+        let spec = g.node("net").unwrap().kind.get::<ChannelSpec>().unwrap();
+        let mut decoded = ChannelLogic::new(spec, 5, "net");
+        let mut raw = ChannelLogic::new(spec, 5, "net");
+        let (mut out_d, mut out_r) = (Vec::new(), Vec::new());
+        let mut most = 0;
+        for k in 0..12_000u64 {
+            let t = k as f64 * 1e-4;
+            let body = Body::State {
+                q: vec![t.sin(), t.cos(), -t],
+                qd: vec![1.0 / (1.0 + t), t * t],
+                w: vec![],
+                b: vec![0.5],
+                f: vec![0.0, -0.0],
+                e: t / 3.0,
+                line: vec![k as f64; 5],
+            };
+            let e = Envelope::new(k, "src", t, body);
+            let bytes = e.encode();
+            let h: Header = Envelope::peek(&bytes).unwrap();
+            decoded.on_message_owned(t, 0, e).unwrap();
+            raw.on_bytes(t, 0, &h, &bytes).unwrap();
+            most = most.max(decoded.queued);
+            decoded.on_due(t, &mut out_d);
+            raw.on_due(t, &mut out_r);
+        }
+        assert!(most > FLAT_FROM + 500, "{most} in flight at most");
+        assert!(out_d.len() > 6000, "{} delivered", out_d.len());
+        assert_eq!(out_d.len(), out_r.len());
+        for (d, r) in out_d.iter().zip(&out_r) {
+            let (Emit::Forward { env, .. }, Emit::Bytes { bytes, .. }) = (d, r) else {
+                panic!("{d:?} / {r:?}");
+            };
+            assert_eq!(&Envelope::decode(bytes).unwrap(), env);
         }
     }
 

@@ -8,6 +8,9 @@
 //! (`node::applies_by`), so instants that coincide do not make a run
 //! differ from `sim`.
 
+mod pipe;
+pub use pipe::run_piped;
+
 use crate::graph::Graph;
 use crate::msg::Envelope;
 use crate::node::{build_logic, Emit, Liveliness, LivelinessChange, NodeLogic};
@@ -80,6 +83,8 @@ struct SimNode {
     /// Per output port: the (node, input) pairs subscribed to its key.
     readers: Vec<Vec<(usize, usize)>>,
     inputs: Vec<String>,
+    /// The key each input reads.
+    input_keys: Vec<String>,
     seq: Vec<u64>,
     /// Publisher number of output port 0; port k is `slot + k`.
     slot: usize,
@@ -158,6 +163,7 @@ impl Simulator {
                 slot: nodes.iter().map(|n: &SimNode| n.outputs.len()).sum(),
                 readers: Vec::new(),
                 outputs,
+                input_keys: inputs.iter().map(|(_, k)| k.clone()).collect(),
                 inputs: inputs.into_iter().map(|(p, _)| p).collect(),
                 logic,
                 tick: 0,
@@ -189,9 +195,14 @@ impl Simulator {
 
     /// About how many messages each (node, output port) publishes in a run
     /// of `until` s: a periodic node one per tick, an event-driven node (a
-    /// channel) on each output as many as its busiest input receives. A
+    /// channel) what its logic expects ([`NodeLogic::expected_output`]). A
     /// sink sizes its buffers with it once instead of growing them by
-    /// copies; over-estimates cost address space only.
+    /// copies. An over-estimate is not free: the allocator backs the
+    /// series with transparent huge pages, so reserved rows next to
+    /// written ones are faulted in and zeroed with them (at N = 1024 a
+    /// channel's former margin of twice its busiest input doubled the
+    /// memory a message touched). An under-estimate costs a copy per
+    /// doubling of the series.
     pub fn expected_rows(&self, until: f64) -> Vec<(String, String, usize)> {
         let mut per_key: BTreeMap<&str, usize> = BTreeMap::new();
         let mut rows: Vec<Vec<usize>> = self
@@ -214,14 +225,15 @@ impl Simulator {
                 if n.logic.timing().is_some() {
                     continue;
                 }
-                let all: usize = self
-                    .input_keys(i)
-                    .filter_map(|k| per_key.get(k))
-                    .max()
-                    .map_or(0, |m| m * 2);
+                let inputs: Vec<usize> = n
+                    .input_keys
+                    .iter()
+                    .map(|k| per_key.get(k.as_str()).copied().unwrap_or(0))
+                    .collect();
                 for (k, (_, key)) in n.outputs.iter().enumerate() {
-                    rows[i][k] = all;
-                    per_key.insert(key.as_str(), all);
+                    let m = n.logic.expected_output(k, &inputs);
+                    rows[i][k] = m;
+                    per_key.insert(key.as_str(), m);
                 }
             }
         }
@@ -235,17 +247,6 @@ impl Simulator {
                     .map(|((port, _), rows)| (n.name.clone(), port.clone(), rows))
             })
             .collect()
-    }
-
-    /// The keys node `i` reads.
-    fn input_keys(&self, i: usize) -> impl Iterator<Item = &str> {
-        self.nodes.iter().flat_map(move |n| {
-            n.outputs
-                .iter()
-                .zip(&n.readers)
-                .filter(move |(_, rd)| rd.iter().any(|(j, _)| *j == i))
-                .map(|((_, key), _)| key.as_str())
-        })
     }
 
     /// How many (node, output port) publishers the graph has.
@@ -409,33 +410,54 @@ impl Simulator {
         let due = env.due;
         let n_readers = self.nodes[i].readers[port].len();
         // the last reader is handed the envelope itself (a channel queues
-        // it without a copy); the ones before it are lent it
-        let mut env = Some(env);
-        for k in 0..n_readers {
+        // it without a copy); the ones before it are lent it. (It was held
+        // in an Option taken at the last reader: each message's ~270-byte
+        // envelope was then copied in and out of it, 10 % of `sim`.)
+        let Some(last) = n_readers.checked_sub(1) else {
+            return;
+        };
+        for k in 0..last {
             let (j, input) = self.nodes[i].readers[port][k];
-            if !self.touched.contains(&j) {
-                self.touched.push(j);
+            let before = self.reader_before(j);
+            let got = self.nodes[j].logic.on_message(now, input, &env);
+            self.reader_after(j, input, due, before, got, sink);
+        }
+        let (j, input) = self.nodes[i].readers[port][last];
+        let before = self.reader_before(j);
+        let got = self.nodes[j].logic.on_message_owned(now, input, env);
+        self.reader_after(j, input, due, before, got, sink);
+    }
+
+    /// Reader `j` is about to be given a message: it was touched, and its
+    /// next due time before.
+    fn reader_before(&mut self, j: usize) -> Option<f64> {
+        if !self.touched.contains(&j) {
+            self.touched.push(j);
+        }
+        self.nodes[j].logic.next_due()
+    }
+
+    /// Reader `j` took (or refused) a message on `input`: its liveliness,
+    /// and a wake-up if it is now due earlier.
+    fn reader_after(
+        &mut self,
+        j: usize,
+        input: usize,
+        due: f64,
+        before: Option<f64>,
+        got: Result<(), String>,
+        sink: &mut dyn SimSink,
+    ) {
+        match got {
+            Ok(()) => self.nodes[j].live[input].arrived(due),
+            Err(why) => {
+                let n = &self.nodes[j];
+                sink.refused(&n.name, &n.inputs[input], &why);
             }
-            let before = self.nodes[j].logic.next_due();
-            let got = if k + 1 == n_readers {
-                let env = env.take().expect("handed over once, to the last reader");
-                self.nodes[j].logic.on_message_owned(now, input, env)
-            } else {
-                let env = env.as_ref().expect("kept until the last reader");
-                self.nodes[j].logic.on_message(now, input, env)
-            };
-            match got {
-                Ok(()) => self.nodes[j].live[input].arrived(due),
-                Err(why) => {
-                    let port = self.nodes[j].inputs[input].clone();
-                    sink.refused(&self.nodes[j].name.clone(), &port, &why);
-                }
-            }
-            let after = self.nodes[j].logic.next_due();
-            if let Some(d) = after {
-                if before.is_none_or(|b| d < b) {
-                    self.push(d, 1, j);
-                }
+        }
+        if let Some(d) = self.nodes[j].logic.next_due() {
+            if before.is_none_or(|b| d < b) {
+                self.push(d, 1, j);
             }
         }
     }
