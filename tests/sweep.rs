@@ -45,15 +45,15 @@ fn sweep_runs_the_product_refuses_what_the_theorem_refuses_and_resumes() {
     // the two run points differ (T1 changes the transient) and are real runs
     let e = |r: &serde_json::Map<String, Value>| r["final_error_to_q_d[0]"].as_f64().unwrap();
     assert!(e(&rows[0]) != e(&rows[1]));
-    // two points at once share the cores: a thread each on two cores
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    // points that do not record step on one thread each
+    // (sweep::threads_per_point)
     let threads = |r: &serde_json::Map<String, Value>| -> u64 {
         let p = dir.join(r["point"].as_str().unwrap()).join("summary.json");
         let s: Value = serde_json::from_str(&std::fs::read_to_string(&p).unwrap()).unwrap();
         s["timing"]["threads"].as_u64().unwrap()
     };
     for r in &rows[..2] {
-        assert_eq!(threads(r), (cores / 2).clamp(1, 2) as u64);
+        assert_eq!(threads(r), 1);
     }
     let csv = std::fs::read_to_string(dir.join("sweep.csv")).unwrap();
     assert_eq!(csv.lines().count(), 5);
@@ -80,9 +80,47 @@ fn sweep_runs_the_product_refuses_what_the_theorem_refuses_and_resumes() {
         rows[1]["final_error_to_q_d[0]"],
         "sim is deterministic"
     );
-    // the one point of the rerun had the cores to itself
-    assert_eq!(threads(&rows[1]), cores.clamp(1, 2) as u64);
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Recorded points share the cores: alone on the machine a point records
+/// on a thread of its own, two at once on two cores get one each.
+#[test]
+fn recorded_points_get_their_share_of_the_cores() {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    for (values, jobs, want) in [
+        ("0.1", "1", cores.clamp(1, 2)),
+        ("0.1,0.2", "2", (cores / 2).clamp(1, 2)),
+    ] {
+        let dir = scratch("sweep-threads");
+        let g = graph("mrrc_manipulator.toml");
+        let args = [
+            "sweep",
+            &g,
+            "--vary",
+            &format!("controller.b={values}"),
+            "--duration",
+            "5",
+            "--jobs",
+            jobs,
+            "--record",
+            "--out",
+            dir.to_str().unwrap(),
+        ];
+        assert!(run(&args).status.success());
+        for r in table(&dir) {
+            let p = dir.join(r["point"].as_str().unwrap());
+            assert!(p.join("recording.mcap").exists());
+            let s: Value =
+                serde_json::from_str(&std::fs::read_to_string(p.join("summary.json")).unwrap())
+                    .unwrap();
+            assert_eq!(
+                s["timing"]["threads"], want as u64,
+                "{values} --jobs {jobs}"
+            );
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
 
 #[test]

@@ -13,12 +13,29 @@
 //! had opened its ports). The bare timerfd loop of the channel benchmark
 //! is this machine's floor for the period error.
 //!
+//! Then `sim` against N: the cost of a message (stepping wall time over
+//! messages, and the process's CPU per message) for N = 8, 64, 256, 1024,
+//! each run simulating about the same number of messages (400 s at N = 8,
+//! 400 * 8 / N s at N), with `--threads 1` and `--threads 2`, three runs
+//! of each in turn (medians, and min-max); the ratio to N = 8 says what
+//! grows with N. Then the graph's own 80 s at N = 1024 once: simulated
+//! seconds per wall second.
+//!
 //! Run: `cargo build --release --workspace && cargo bench -p lagnet-launch --bench scale`
-//! (`LAGNET_SCALE_SECONDS`, default 20, sets each run's length).
+//! (`LAGNET_SCALE_SECONDS`, default 20, sets each process run's length;
+//! `-- sim` runs the `sim` part only). `LAGNET_BIN` measures another
+//! `lagnet` binary (an earlier build, for before/after tables).
 
 #[path = "common/mod.rs"]
 mod common;
-use common::{lagnet, require_build, root};
+use common::{require_build, root};
+
+/// The binary measured: `LAGNET_BIN`, else the build next to this bench.
+fn lagnet() -> std::path::PathBuf {
+    std::env::var_os("LAGNET_BIN")
+        .map(Into::into)
+        .unwrap_or_else(common::lagnet)
+}
 use serde_json::Value;
 use std::process::Command;
 
@@ -69,7 +86,11 @@ fn run(mode: &str, n: usize, seconds: f64, sets: &[&str]) -> Value {
     ])
     .args(["--set", &format!("vars.n={n}"), "--set", "vars.rate=100"]);
     for set in sets {
-        c.args(["--set", set]);
+        match set.strip_prefix("--") {
+            // a flag of its own, not a graph key
+            Some(flag) => c.arg(format!("--{flag}")),
+            None => c.args(["--set", set]),
+        };
     }
     let out = c.output().expect("lagnet runs");
     assert!(
@@ -124,11 +145,101 @@ fn row(label: &str, s: &Value) {
     );
 }
 
+/// CPU seconds (user + system) of the children that have ended so far.
+fn children_cpu() -> f64 {
+    // SAFETY: getrusage fills the struct it is given.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_CHILDREN, &mut u) };
+    let s = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    s(u.ru_utime) + s(u.ru_stime)
+}
+
+/// One `lagnet sim` of formation_n at `n` for `seconds`: (wall ns per
+/// message stepping, CPU ns per message of the whole process, simulated
+/// s per wall s, messages).
+fn sim_once(n: usize, seconds: f64, threads: usize) -> (f64, f64, f64, f64) {
+    let cpu0 = children_cpu();
+    let s = run(
+        "sim",
+        n,
+        seconds,
+        &["vars.rate=200", &format!("--threads={threads}")],
+    );
+    let cpu = children_cpu() - cpu0;
+    let t = &s["timing"];
+    let msgs = t["messages"].as_f64().unwrap();
+    let wall = t["stepping_wall_s"].as_f64().unwrap();
+    (
+        wall / msgs * 1e9,
+        cpu / msgs * 1e9,
+        t["sim_seconds_per_wall_second"].as_f64().unwrap(),
+        msgs,
+    )
+}
+
+fn sim_table() {
+    println!();
+    println!(
+        "sim: formation_n.toml at 200 Hz, about 2.7 M messages per run, 3 runs per cell in turn"
+    );
+    println!(
+        "{:>5} {:>8} {:>9} {:>22} {:>22} {:>10} {:>10} {:>9} {:>9}",
+        "N",
+        "sim s",
+        "messages",
+        "ns/msg 1 thread",
+        "ns/msg 2 threads",
+        "vs N=8 (1)",
+        "vs N=8 (2)",
+        "CPU ns 1",
+        "CPU ns 2"
+    );
+    let mut base = [f64::NAN; 2];
+    for n in [8usize, 64, 256, 1024] {
+        let seconds = 400.0 * 8.0 / n as f64;
+        let (mut wall, mut cpu) = ([vec![], vec![]], [vec![], vec![]]);
+        let mut msgs = 0.0;
+        for _ in 0..3 {
+            for (k, threads) in [1usize, 2].into_iter().enumerate() {
+                let (w, c, _, m) = sim_once(n, seconds, threads);
+                wall[k].push(w);
+                cpu[k].push(c);
+                msgs = m;
+            }
+        }
+        let cell = |v: &mut Vec<f64>| {
+            let lo = v.iter().cloned().fold(f64::INFINITY, f64::min);
+            let hi = v.iter().cloned().fold(0.0, f64::max);
+            (median(v), format!("{:.0} ({lo:.0}-{hi:.0})", median(v)))
+        };
+        let (m1, c1) = cell(&mut wall[0]);
+        let (m2, c2) = cell(&mut wall[1]);
+        if n == 8 {
+            base = [m1, m2];
+        }
+        println!(
+            "{n:>5} {seconds:>8.3} {msgs:>9.0} {c1:>22} {c2:>22} {:>10.2} {:>10.2} {:>9.0} {:>9.0}",
+            m1 / base[0],
+            m2 / base[1],
+            median(&mut cpu[0]),
+            median(&mut cpu[1]),
+        );
+    }
+    let (w, _, speed, m) = sim_once(1024, 80.0, 2);
+    println!(
+        "N = 1024, the graph's 80 s, --threads 2: {speed:.2} simulated s per wall s ({m:.0} messages, {w:.0} ns each)"
+    );
+}
+
 fn main() {
     if std::env::args().any(|a| a == "--list" || a == "--test") {
         return;
     }
     require_build();
+    if std::env::args().skip(1).any(|a| a == "sim") {
+        sim_table();
+        return;
+    }
     let seconds: f64 = std::env::var("LAGNET_SCALE_SECONDS")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -160,11 +271,5 @@ fn main() {
             &run("run", n, seconds, &[ONE_PHASE]),
         );
     }
-    let sim_s = 20.0;
-    let s = run("sim", 1024, sim_s, &[]);
-    println!(
-        "N = 1024 in sim ({sim_s} s simulated): {:.2} simulated s per wall s ({:.1} s wall stepping)",
-        s["timing"]["sim_seconds_per_wall_second"].as_f64().unwrap_or(f64::NAN),
-        s["timing"]["stepping_wall_s"].as_f64().unwrap_or(f64::NAN),
-    );
+    sim_table();
 }

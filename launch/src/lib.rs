@@ -295,9 +295,9 @@ pub struct RunArgs {
     pub live: Option<String>,
     /// `sim` only: threads to use. 1 steps the graph and records what it
     /// publishes on one thread; 2 records on a thread of its own (the same
-    /// series, recording and metrics, bit for bit). Default: 2 where the
-    /// process may use two cores, else 1 (a sweep gives its points their
-    /// share of the cores).
+    /// series, recording and metrics, bit for bit). Default: 2 for a
+    /// recorded run where the process may use two cores, else 1 (a sweep
+    /// gives its points their share of the cores).
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,
     /// Use this run id instead of a fresh one (tools and tests that attach

@@ -127,8 +127,13 @@ fn write_csvs(
     Ok(())
 }
 
-/// `lagnet sim`'s threads when `--threads` is not given: two (stepping,
-/// recording) where the process may use two cores or more.
+/// `lagnet sim`'s threads when `--threads` is not given and the run is
+/// recorded: two (stepping, recording) where the process may use two cores
+/// or more. Measured on this 2-core VM (formation_n, medians of 3-5 runs
+/// in turn): recorded, the second thread takes 14-25 % off the stepping
+/// time per message at N = 8 and 256; with `--no-record` it costs 33 % at
+/// N = 8 (flattening and the hand-over cost more than keeping the series)
+/// and gains nothing at N = 1024, so an unrecorded run steps on one.
 pub fn default_threads() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get().min(2))
 }
@@ -171,7 +176,10 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     for (node, port, rows) in simr.expected_rows(g.duration) {
         rec.series.expect(&node, &port, rows);
     }
-    let threads = a.threads.unwrap_or_else(default_threads).max(1);
+    let threads = a
+        .threads
+        .unwrap_or_else(|| if a.no_record { 1 } else { default_threads() })
+        .max(1);
     // the whole run, then every node's account of it; None: a node failed
     let step = |simr: &mut Simulator, sink: &mut dyn SimSink| {
         simr.run(g.duration, sink);

@@ -662,8 +662,13 @@ fn point_argv(
 
 /// The threads each of `running` simulated points may use so that they
 /// share `cores` without oversubscribing them: points in parallel first,
-/// threads within a point with the cores left over.
-fn threads_per_point(cores: usize, running: usize) -> usize {
+/// threads within a point with the cores left over, and only for points
+/// that record (an unrecorded `lagnet sim` is faster on one thread:
+/// `simulate::default_threads`).
+fn threads_per_point(cores: usize, running: usize, recorded: bool) -> usize {
+    if !recorded {
+        return 1;
+    }
     (cores / running.max(1)).clamp(1, crate::simulate::default_threads().max(1))
 }
 
@@ -743,7 +748,7 @@ fn run_local(
 ) -> Result<(), String> {
     let mut running: Vec<(usize, Child, Instant)> = Vec::new();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let threads = threads_per_point(cores, jobs.min(todo.len()));
+    let threads = threads_per_point(cores, jobs.min(todo.len()), a.record);
     let mut queue = todo.into_iter();
     loop {
         while running.len() < jobs {
@@ -1124,15 +1129,17 @@ mod tests {
     fn simulated_points_share_the_cores_without_oversubscribing_them() {
         let most = crate::simulate::default_threads();
         // as many points as cores: one thread each
-        assert_eq!(threads_per_point(2, 2), 1);
-        assert_eq!(threads_per_point(8, 8), 1);
-        assert_eq!(threads_per_point(8, 12), 1);
+        assert_eq!(threads_per_point(2, 2, true), 1);
+        assert_eq!(threads_per_point(8, 8, true), 1);
+        assert_eq!(threads_per_point(8, 12, true), 1);
         // fewer points than cores: the rest go to threads within a point,
         // at most what `lagnet sim` uses by itself
-        assert_eq!(threads_per_point(2, 1), 2.min(most));
-        assert_eq!(threads_per_point(8, 3), 2.min(most));
-        assert_eq!(threads_per_point(1, 1), 1);
-        assert_eq!(threads_per_point(4, 0), 2.min(most));
+        assert_eq!(threads_per_point(2, 1, true), 2.min(most));
+        assert_eq!(threads_per_point(8, 3, true), 2.min(most));
+        assert_eq!(threads_per_point(1, 1, true), 1);
+        assert_eq!(threads_per_point(4, 0, true), 2.min(most));
+        // a point that does not record steps on one thread
+        assert_eq!(threads_per_point(8, 1, false), 1);
     }
 
     #[test]

@@ -216,15 +216,20 @@ impl McapRecorder {
         let f = File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
         // Messages are CDR with `ros2msg` schemas (what ROS 2 bags carry;
         // Foxglove decodes them without ROS): 8 bytes per number instead
-        // of ~19 characters of JSON. Chunks are zstd-compressed (level 6,
-        // 4 MB chunks: the 120 s manipulator run is 6.0 MB instead of 46 MB
-        // of plain JSON). Single-threaded on purpose: the recorder shares
+        // of ~19 characters of JSON. Chunks are zstd-compressed in 4 MB
+        // chunks, at level 4: compressing was a third of a recorded `lagnet
+        // sim` at level 6, and level 4 makes a recorded sim 26-28 % faster
+        // per message for 0-7.5 % more bytes (2026-12-24: the 120 s
+        // manipulator run 6.31 -> 6.78 MB, 1420 -> 1046 ns per message;
+        // formation_n at N = 8 for 100 s 37.25 -> 37.24 MB, 2080 -> 1490
+        // ns; level 3: 6.84 and 38.0 MB, 4 % faster than 4; plain JSON was
+        // 46 MB for the manipulator). Single-threaded on purpose: the recorder shares
         // the machine with control loops and must not spawn a compression
         // pool that competes with them for cores.
         let writer = mcap::WriteOptions::new()
             .profile("lagnet")
             .compression(Some(mcap::Compression::Zstd))
-            .compression_level(6)
+            .compression_level(4)
             .chunk_size(Some(4 << 20))
             // Message indexes (16 uncompressed bytes per message after each
             // chunk) would be a third of the file; readers, Foxglove
