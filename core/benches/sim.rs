@@ -9,9 +9,8 @@
 //!   cargo bench -p lagnet --bench sim -- mrrc_manipulator    (one graph)
 
 use lagnet::graph::Graph;
-use lagnet::metrics::SeriesStore;
 use lagnet::msg::Envelope;
-use lagnet::sim::{SimSink, Simulator};
+use lagnet::sim::{KeepSeries, SimSink, Simulator};
 use std::path::Path;
 use std::time::Instant;
 
@@ -40,27 +39,6 @@ fn allocs() -> u64 {
     ALLOCS.load(std::sync::atomic::Ordering::Relaxed)
 }
 
-struct Keep(SeriesStore);
-impl SimSink for Keep {
-    fn published(&mut self, node: &str, port: &str, _key: &str, now: f64, env: &Envelope) {
-        let t = if env.hops > 0 { env.due } else { now };
-        self.0.push(node, port, t, env);
-    }
-    fn published_slot(
-        &mut self,
-        slot: usize,
-        node: &str,
-        port: &str,
-        _key: &str,
-        now: f64,
-        env: &Envelope,
-    ) {
-        let t = if env.hops > 0 { env.due } else { now };
-        self.0.push_slot(slot, node, port, t, env);
-    }
-    fn refused(&mut self, _: &str, _: &str, _: &str) {}
-}
-
 struct Discard;
 impl SimSink for Discard {
     fn published(&mut self, _: &str, _: &str, _: &str, _: f64, _: &Envelope) {}
@@ -72,13 +50,14 @@ fn once(g: &Graph, keep: bool) -> (f64, u64, u64) {
     let a0 = allocs();
     let t0 = Instant::now();
     if keep {
-        let mut k = Keep(SeriesStore::default());
+        // what `lagnet sim` keeps in memory (the series at due time)
+        let mut k = KeepSeries::default();
         for (node, port, rows) in s.expected_rows(g.duration) {
-            k.0.expect(&node, &port, rows);
+            k.series.expect(&node, &port, rows);
         }
         s.run(g.duration, &mut k);
         s.finish(&mut k);
-        std::hint::black_box(&k.0);
+        std::hint::black_box(&k.series);
     } else {
         s.run(g.duration, &mut Discard);
         s.finish(&mut Discard);

@@ -1286,17 +1286,35 @@ pub fn unflatten(kind: u8, data: &[f64]) -> Body {
 }
 
 /// An envelope without its body: what a message is besides its numbers
-/// (see [`Envelope::split`]).
+/// (see [`Envelope::split`]). `S` is how the sender is named: its name,
+/// or a number that stands for it where names are kept apart
+/// ([`crate::sim::run_piped`]).
 #[derive(Debug, Clone, PartialEq)]
-pub struct Head {
+pub struct Head<S = std::sync::Arc<str>> {
     pub magic: [u8; 4],
     pub version: u16,
     pub run: u32,
     pub seq: u64,
-    pub sender: std::sync::Arc<str>,
+    pub sender: S,
     pub stamp: f64,
     pub due: f64,
     pub hops: u8,
+}
+
+impl<S> Head<S> {
+    /// The same head with its sender named by `f` of it.
+    pub fn naming<T>(self, f: impl FnOnce(S) -> T) -> Head<T> {
+        Head {
+            magic: self.magic,
+            version: self.version,
+            run: self.run,
+            seq: self.seq,
+            sender: f(self.sender),
+            stamp: self.stamp,
+            due: self.due,
+            hops: self.hops,
+        }
+    }
 }
 
 impl Head {
@@ -1343,20 +1361,6 @@ impl Envelope {
             },
             body,
         )
-    }
-
-    /// The head alone (the sender's name is shared, not copied).
-    pub fn head(&self) -> Head {
-        Head {
-            magic: self.magic,
-            version: self.version,
-            run: self.run,
-            seq: self.seq,
-            sender: self.sender.clone(),
-            stamp: self.stamp,
-            due: self.due,
-            hops: self.hops,
-        }
     }
 
     pub fn new(seq: u64, sender: &str, stamp: f64, body: Body) -> Self {

@@ -27,18 +27,6 @@ const BATCH: usize = 2048;
 /// Batches queued towards the sink before the stepping thread waits.
 const DEPTH: usize = 8;
 
-/// An envelope's head with its sender by number.
-struct PipeHead {
-    magic: [u8; 4],
-    version: u16,
-    run: u32,
-    seq: u64,
-    sender: u32,
-    stamp: f64,
-    due: f64,
-    hops: u8,
-}
-
 enum Call {
     /// Sender number `index` is `name`.
     Sender { index: u32, name: String },
@@ -53,7 +41,8 @@ enum Call {
     Flat {
         slot: usize,
         now: f64,
-        head: PipeHead,
+        /// The sender by number.
+        head: Head<u32>,
         kind: u8,
         at: usize,
     },
@@ -201,7 +190,7 @@ impl SimSink for Pipe {
         self.push(Call::Flat {
             slot,
             now,
-            head: PipeHead {
+            head: Head {
                 magic: env.magic,
                 version: env.version,
                 run: env.run,
@@ -263,17 +252,7 @@ fn replay(sink: &mut dyn SimSink, from_sim: Receiver<Batch>, spare: Sender<Batch
                 } => {
                     let data = &b.data[at..];
                     let body = unflatten(kind, &data[..flat_len(kind, data)]);
-                    let env = Head {
-                        magic: h.magic,
-                        version: h.version,
-                        run: h.run,
-                        seq: h.seq,
-                        sender: senders[h.sender as usize].clone(),
-                        stamp: h.stamp,
-                        due: h.due,
-                        hops: h.hops,
-                    }
-                    .with(body);
+                    let env = h.naming(|i| senders[i as usize].clone()).with(body);
                     let (node, port, key) = slots[slot].as_ref().expect("a slot is named first");
                     sink.published_slot(slot, node, port, key, now, &env);
                 }
