@@ -6,8 +6,9 @@
 //! message bodies at the rate it steps (every message in flight in a
 //! channel is freed when it is delivered), so it kept paying for those
 //! faults: on this 2-core VM zeroing a page costs about 2 ns per byte, and
-//! `lagnet sim formation_n` at N = 8 spent 846 ns per message with purging
-//! and 450 ns without (2.67 M messages, the same run).
+//! `lagnet sim formation_n` at N = 1024 (4 s, 3.1 M messages) spent 1438
+//! ns per message with purging and 1022 without (medians of runs in
+//! turn); at N = 8 the difference is within this machine's noise.
 //!
 //! A `lagnet` process keeps what it freed for its own reuse instead: its
 //! memory is the peak it reached, returned at exit. Node processes (their

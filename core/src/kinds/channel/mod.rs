@@ -352,19 +352,20 @@ const FLAT_FROM: usize = 4096;
 /// arrived in (a channel process's routes that only schedule: see
 /// [`ChannelLogic::takes_bytes`]), with what scheduling needs of its header.
 ///
-/// A decoded message waits flat ([`Packet::Flat`]): its header and its
-/// body's numbers in one block. Routes hold many messages for long (the
-/// dissertation's delays are 0.2-0.8 s, so at 200 Hz a route holds up to
-/// 160), and an envelope's fields are allocations of their own: at 1024
-/// agents the 200 000 messages in flight made every delivery miss the
-/// cache once per field. `sim` stepped 2.2x slower per message than at 8
-/// agents, and 1.5x once the delays were shortened to 5-10 ms (same
-/// graph, same message count): the flat form brings the first towards the
-/// second. It is converted back at delivery, equal value for value.
+/// With more than [`FLAT_FROM`] messages in flight a decoded message waits
+/// flat ([`Packet::Flat`]): its header and its body's numbers in one
+/// block. Routes hold many messages for long (the dissertation's delays
+/// are 0.2-0.8 s, so at 200 Hz a route holds up to 160), and an
+/// envelope's fields are allocations of their own: at 1024 agents the
+/// 200 000 messages in flight made every delivery miss the cache once per
+/// field (`sim` stepped 2.2x slower per message than at 8 agents, 1.5x
+/// with the delays shortened to 5-10 ms, same message count). A flat
+/// message is made whole again when it is delivered, equal value for
+/// value.
 #[derive(Debug, Clone)]
 enum Packet {
-    /// Decoded: a body with no flat form ([`Body::Fields`]), or a flat
-    /// one made whole again for delivery.
+    /// Decoded, as it arrived (fewer than [`FLAT_FROM`] in flight, or a
+    /// body with no flat form: [`Body::Fields`]).
     Env(Box<Envelope>),
     Flat {
         head: Head,
@@ -971,6 +972,7 @@ impl NodeLogic for ChannelLogic {
     }
 
     fn finish(&mut self) {
+        self.queued = 0;
         for (i, r) in self.routes.iter_mut().enumerate() {
             r.in_flight_at_end = r.queue.len() as u64;
             for q in r.queue.drain(..) {
