@@ -156,8 +156,8 @@ fn children_cpu() -> f64 {
 
 /// One `lagnet sim` of formation_n at `n` for `seconds`: (wall ns per
 /// message stepping, CPU ns per message of the whole process, simulated
-/// s per wall s, messages).
-fn sim_once(n: usize, seconds: f64, threads: usize) -> (f64, f64, f64, f64) {
+/// s per wall s, messages, peak resident MiB).
+fn sim_once(n: usize, seconds: f64, threads: usize) -> (f64, f64, f64, f64, f64) {
     let cpu0 = children_cpu();
     let s = run(
         "sim",
@@ -174,6 +174,7 @@ fn sim_once(n: usize, seconds: f64, threads: usize) -> (f64, f64, f64, f64) {
         cpu / msgs * 1e9,
         t["sim_seconds_per_wall_second"].as_f64().unwrap(),
         msgs,
+        t["max_rss_kb"].as_f64().unwrap_or(f64::NAN) / 1024.0,
     )
 }
 
@@ -198,13 +199,13 @@ fn sim_table() {
     for n in [8usize, 64, 256, 1024] {
         let seconds = 400.0 * 8.0 / n as f64;
         let (mut wall, mut cpu) = ([vec![], vec![]], [vec![], vec![]]);
-        let mut msgs = 0.0;
+        let (mut msgs, mut rss) = (0.0, 0.0);
         for _ in 0..3 {
             for (k, threads) in [1usize, 2].into_iter().enumerate() {
-                let (w, c, _, m) = sim_once(n, seconds, threads);
+                let (w, c, _, m, r) = sim_once(n, seconds, threads);
                 wall[k].push(w);
                 cpu[k].push(c);
-                msgs = m;
+                (msgs, rss) = (m, r);
             }
         }
         let cell = |v: &mut Vec<f64>| {
@@ -218,16 +219,16 @@ fn sim_table() {
             base = [m1, m2];
         }
         println!(
-            "{n:>5} {seconds:>8.3} {msgs:>9.0} {c1:>22} {c2:>22} {:>10.2} {:>10.2} {:>9.0} {:>9.0}",
+            "{n:>5} {seconds:>8.3} {msgs:>9.0} {c1:>22} {c2:>22} {:>10.2} {:>10.2} {:>9.0} {:>9.0} {rss:>8.0}",
             m1 / base[0],
             m2 / base[1],
             median(&mut cpu[0]),
             median(&mut cpu[1]),
         );
     }
-    let (w, _, speed, m) = sim_once(1024, 80.0, 2);
+    let (w, _, speed, m, r) = sim_once(1024, 80.0, 1);
     println!(
-        "N = 1024, the graph's 80 s, --threads 2: {speed:.2} simulated s per wall s ({m:.0} messages, {w:.0} ns each)"
+        "N = 1024, the graph's 80 s, one thread: {speed:.2} simulated s per wall s ({m:.0} messages, {w:.0} ns each, {r:.0} MiB)"
     );
 }
 

@@ -232,6 +232,8 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         "stepping_wall_s": stepped_s,
         "threads": threads,
         "sim_seconds_per_wall_second": g.duration / stepped_s.max(1e-9),
+        // the series a run keeps grow with its messages (~175 bytes each)
+        "max_rss_kb": lagnet_runtime::process_usage().1,
     });
     let nodes = json!(g
         .nodes
