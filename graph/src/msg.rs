@@ -1255,19 +1255,8 @@ pub fn flatten_into(body: &Body, out: &mut Vec<f64>) -> Option<u8> {
     Some(kind)
 }
 
-/// How many numbers the flat form of a body of `kind` starting at
-/// `data[0]` takes (its lengths and values).
-pub fn flat_len(kind: u8, data: &[f64]) -> usize {
-    let n = FIELDS_OF[usize::from(kind)];
-    n + data[..n].iter().map(|l| *l as usize).sum::<usize>()
-}
-
-/// How many fields each of [`BODY_KINDS`] has (a test holds it to
-/// [`Body::fields`]).
-const FIELDS_OF: [usize; 17] = [7, 4, 1, 1, 8, 6, 4, 1, 4, 7, 7, 2, 3, 8, 7, 5, 1];
-
 /// The body whose flat form ([`flatten_into`]) of kind `kind` starts at
-/// `data[0]`.
+/// `data[0]` (what follows it in `data` is not read).
 pub fn unflatten(kind: u8, data: &[f64]) -> Body {
     let mut body = Body::prototype(BODY_KINDS[usize::from(kind)])
         .expect("a flat body's kind is one of BODY_KINDS");
@@ -1626,9 +1615,7 @@ mod tests {
             // in an arena, after something else
             let mut arena = vec![9.0; 3];
             let k = flatten_into(&b, &mut arena).unwrap();
-            assert_eq!(flat_len(k, &arena[3..]), arena.len() - 3, "{kind}");
             assert_eq!(unflatten(k, &arena[3..]), b, "{kind}");
-            assert_eq!(FIELDS_OF[usize::from(k)], b.fields().len(), "{kind}");
             assert_eq!(flat.body().columns(), b.columns(), "{kind}");
         }
     }

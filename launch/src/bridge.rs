@@ -93,7 +93,7 @@ pub struct AgentInfo {
 /// and its agent (machine, clock offset and bound, how it ended).
 pub fn hosts_summary(g: &Graph, dir: &Path, agents: &[AgentInfo]) -> serde_json::Value {
     let read = |h: &str| -> serde_json::Value {
-        std::fs::read_to_string(dir.join(format!("{}.stats.json", process_name(h))))
+        std::fs::read_to_string(lagnet_runtime::stats_path(dir, &process_name(h)))
             .ok()
             .and_then(|t| serde_json::from_str(&t).ok())
             .unwrap_or_default()

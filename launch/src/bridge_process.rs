@@ -117,50 +117,31 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
                 for (k, r) in plan.imports.iter().zip(rings) {
                     pubs.push(bus.publisher_ringing(k, r).map_err(|e| e.to_string())?);
                 }
-                let subs = plan
-                    .imports
-                    .iter()
-                    .map(|k| {
-                        if window > 0 {
-                            zb.polled_subscriber(k)
-                        } else {
-                            zb.subscriber(k)
-                        }
-                    })
-                    .collect::<Result<Vec<_>, _>>()
-                    .map_err(|e| e.to_string())?;
+                let subs = subscribers(zb, &plan.imports, window)?;
                 // our subscribers are declared: the exports may follow
                 let _ = subs_tx.send(());
-                let until = std::time::Instant::now() + JOIN_TIMEOUT;
-                for s in &subs {
-                    if !lagnet_transport::wait_for_publisher(s, until, stop_requested)
+                if let Some(key) =
+                    lagnet_transport::wait_for_publishers(&subs, JOIN_TIMEOUT, stop_requested)
                         .map_err(|e| e.to_string())?
-                    {
-                        return Err(format!(
-                            "nothing on another host publishes {} after {} s (is the other host's bridge, or with crossing = \"direct\" its writer, up and its endpoint reachable?)",
-                            s.key(),
-                            JOIN_TIMEOUT.as_secs()
-                        ));
-                    }
+                {
+                    return Err(format!(
+                        "nothing on another host publishes {key} after {} s (is the other host's bridge, or with crossing = \"direct\" its writer, up and its endpoint reachable?)",
+                        JOIN_TIMEOUT.as_secs()
+                    ));
                 }
                 Ok((bus, pubs, subs))
             };
-            let (bus, mut pubs, subs) = match setup() {
-                Ok(x) => x,
-                Err(e) => {
-                    let _ = subs_tx.send(());
-                    let _ = tx.send(Err(e));
-                    started.wait();
-                    return Flow::default();
-                }
-            };
-            let _ = tx.send(Ok("in"));
-            started.wait();
-            let mut flow = Flow::default();
-            if epoch.get().is_none() {
-                return flow;
+            let setup = setup();
+            if setup.is_err() {
+                // the exports wait for our subscribers: do not keep them
+                let _ = subs_tx.send(());
             }
-            let clock = Clock::new(*epoch.get().expect("checked"), speed);
+            let Some(((bus, mut pubs, subs), epoch)) = join_start(setup, &tx, started, epoch, "in")
+            else {
+                return Flow::default();
+            };
+            let mut flow = Flow::default();
+            let clock = Clock::new(epoch, speed);
             let mut latency = Vec::new();
             let timer = DeadlineTimer::new().expect("timerfd");
             let r = zb.with_reactor(&subs, &timer, |r| {
@@ -189,18 +170,7 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
             let setup = || -> Result<_, String> {
                 let bus = Bus::open_sized(run, &format!("{name}-out"), limits)
                     .map_err(|e| e.to_string())?;
-                let subs = plan
-                    .exports
-                    .iter()
-                    .map(|k| {
-                        if window > 0 {
-                            bus.polled_subscriber(k)
-                        } else {
-                            bus.subscriber(k)
-                        }
-                    })
-                    .collect::<Result<Vec<_>, _>>()
-                    .map_err(|e| e.to_string())?;
+                let subs = subscribers(&bus, &plan.exports, window)?;
                 let _ = subs_rx.recv();
                 let pubs = plan
                     .exports
@@ -216,20 +186,11 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
                     .map_err(|e| e.to_string())?;
                 Ok((bus, subs, pubs))
             };
-            let (bus, subs, mut pubs) = match setup() {
-                Ok(x) => x,
-                Err(e) => {
-                    let _ = tx.send(Err(e));
-                    started.wait();
-                    return Flow::default();
-                }
+            let Some(((bus, subs, mut pubs), _)) = join_start(setup(), &tx, started, epoch, "out")
+            else {
+                return Flow::default();
             };
-            let _ = tx.send(Ok("out"));
-            started.wait();
             let mut flow = Flow::default();
-            if epoch.get().is_none() {
-                return flow;
-            }
             let timer = DeadlineTimer::new().expect("timerfd");
             let r = bus.with_reactor(&subs, &timer, |r| {
                 pump(
@@ -318,13 +279,42 @@ pub fn bridge_node(graph: &Path, run: &str, out: &Path, host: &str) -> Result<u8
         "cpu_s": cpu_s,
         "max_rss_kb": max_rss_kb,
     });
-    let p = out.join(format!("{name}.stats.json"));
-    std::fs::write(&p, serde_json::to_string_pretty(&stats).expect("json"))
-        .map_err(|e| format!("{}: {e}", p.display()))?;
+    lagnet_runtime::write_stats(out, &name, &stats)?;
     match error {
         Some(e) => Err(format!("{name}: {e}")),
         None => Ok(0),
     }
+}
+
+/// One side of the bridge after its setup: say to the bridge that it is
+/// ready (`side`) or why not, wait with the other side for the start, and
+/// give back what was set up and the run's epoch; `None` if the setup
+/// failed or the run did not start.
+fn join_start<T>(
+    setup: Result<T, String>,
+    ready: &mpsc::Sender<Result<&'static str, String>>,
+    started: &std::sync::Barrier,
+    epoch: &std::sync::OnceLock<u64>,
+    side: &'static str,
+) -> Option<(T, u64)> {
+    let _ = ready.send(setup.as_ref().map(|_| side).map_err(Clone::clone));
+    started.wait();
+    Some((setup.ok()?, *epoch.get()?))
+}
+
+/// A subscriber of each of `keys` on `t`: polled when the bridge batches
+/// (`window` > 0), else woken by each arrival.
+fn subscribers<T: Transport>(t: &T, keys: &[String], window: u64) -> Result<Vec<T::Sub>, String> {
+    keys.iter()
+        .map(|k| {
+            if window > 0 {
+                t.polled_subscriber(k)
+            } else {
+                t.subscriber(k)
+            }
+        })
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| e.to_string())
 }
 
 /// Forward what each of `subs` queued to the publisher of the same index,

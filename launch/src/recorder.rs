@@ -218,9 +218,7 @@ pub fn tap_node(
             m.insert(k.clone(), v.clone());
         }
     }
-    let p = out.join(format!("{name}.stats.json"));
-    std::fs::write(&p, serde_json::to_string_pretty(&stats).expect("json"))
-        .map_err(|e| format!("{}: {e}", p.display()))?;
+    lagnet_runtime::write_stats(out, name, &stats)?;
     match error {
         Some(e) => Err(format!("{name} failed: {e}")),
         None => Ok(0),

@@ -65,7 +65,7 @@ fn tail(path: &Path, n: usize) -> String {
 
 /// Why a process of the run stopped, as it wrote in its stats file.
 fn exit_reason(dir: &Path, name: &str) -> Option<String> {
-    let text = std::fs::read_to_string(dir.join(format!("{name}.stats.json"))).ok()?;
+    let text = std::fs::read_to_string(lagnet_runtime::stats_path(dir, name)).ok()?;
     let v: Value = serde_json::from_str(&text).ok()?;
     v["exit"].as_str().map(str::to_string)
 }
@@ -344,7 +344,7 @@ pub fn collect(g: &Graph, dir: &Path, record: bool) -> Collected {
     }
     let mut reports = BTreeMap::new();
     for n in &g.nodes {
-        let f = dir.join(format!("{}.stats.json", n.name));
+        let f = lagnet_runtime::stats_path(dir, &n.name);
         if let Ok(text) = std::fs::read_to_string(&f) {
             if let Ok(r) = serde_json::from_str::<NodeReport>(&text) {
                 reports.insert(n.name.clone(), r);
@@ -369,7 +369,7 @@ pub fn collect(g: &Graph, dir: &Path, record: bool) -> Collected {
     let recorded: Option<BTreeMap<String, u64>> = if !record {
         None
     } else {
-        std::fs::read_to_string(dir.join("recorder.stats.json"))
+        std::fs::read_to_string(lagnet_runtime::stats_path(dir, "recorder"))
             .ok()
             .and_then(|t| serde_json::from_str::<Value>(&t).ok())
             .and_then(|v| serde_json::from_value(v["recorded"].clone()).ok())
@@ -416,7 +416,7 @@ pub fn report_unfinished(dir: &Path, g: &Graph) -> Result<u8, String> {
     } = collect(g, dir, record);
     // the recorder (killed with the launcher, or stopped by its signal)
     // may have left no stats: count what the file holds
-    if record && !dir.join("recorder.stats.json").exists() {
+    if record && !lagnet_runtime::stats_path(dir, "recorder").exists() {
         if let Ok((msgs, note)) = lagnet_record::read_recording_recovering(&rec_file) {
             let mut per: BTreeMap<String, u64> = BTreeMap::new();
             for m in &msgs {

@@ -339,25 +339,20 @@ fn await_crossing_writers<S: Subscriber>(
     if reads.is_empty() {
         return Ok(());
     }
-    let until = std::time::Instant::now() + CROSSING_JOIN;
-    for s in subs {
-        if !reads
+    let crossing = subs.iter().filter(|s| {
+        reads
             .iter()
             .any(|k| s.key() == lagnet_transport::full_key(run, k))
-        {
-            continue;
-        }
-        if !lagnet_transport::wait_for_publisher(s, until, stop_requested)
-            .map_err(|e| e.to_string())?
-        {
-            return Err(format!(
-                "node {node}: no writer of {} on zenoh after {} s (is the writer's host up and its endpoint reachable?)",
-                s.key(),
-                CROSSING_JOIN.as_secs()
-            ));
-        }
+    });
+    match lagnet_transport::wait_for_publishers(crossing, CROSSING_JOIN, stop_requested)
+        .map_err(|e| e.to_string())?
+    {
+        None => Ok(()),
+        Some(key) => Err(format!(
+            "node {node}: no writer of {key} on zenoh after {} s (is the writer's host up and its endpoint reachable?)",
+            CROSSING_JOIN.as_secs()
+        )),
     }
-    Ok(())
 }
 
 fn read_start_line() -> Result<u64, String> {
@@ -952,10 +947,21 @@ fn check_liveliness(t: f64, ins: &mut [Input], logic: &mut dyn NodeLogic) {
 }
 
 fn write_report(dir: &Path, r: &NodeReport) -> Result<(), String> {
-    let p = dir.join(format!("{}.stats.json", r.node));
+    write_stats(dir, &r.node, r)
+}
+
+/// Where process `name` of a run writes what it did: `<dir>/<name>.stats.json`
+/// (nodes, the recorder, the bridges; the launcher reads them back).
+pub fn stats_path(dir: &Path, name: &str) -> PathBuf {
+    dir.join(format!("{name}.stats.json"))
+}
+
+/// Write `stats` as pretty JSON to [`stats_path`]`(dir, name)`.
+pub fn write_stats(dir: &Path, name: &str, stats: &impl serde::Serialize) -> Result<(), String> {
+    let p = stats_path(dir, name);
     std::fs::write(
         &p,
-        serde_json::to_string_pretty(r).expect("report serializes"),
+        serde_json::to_string_pretty(stats).expect("stats serialize"),
     )
     .map_err(|e| format!("{}: {e}", p.display()))
 }

@@ -119,7 +119,7 @@ pub fn plan(
         "delivery_lead_ns": DELIVERY_LEAD_NS,
         "inputs": inputs,
         "outputs": outputs,
-        "stats": out.join(format!("{}.stats.json", spec.name)),
+        "stats": crate::node::stats_path(&out, &spec.name),
     }))
 }
 

@@ -155,21 +155,26 @@ pub trait Subscriber {
     }
 }
 
-/// Wait, looking every 5 ms, until `sub` counts a publisher: `true` then,
-/// `false` if `until` came or `stop()` said so first (a reader that must
-/// not start before its writer on another host is known to it).
-pub fn wait_for_publisher<S: Subscriber + ?Sized>(
-    sub: &S,
-    until: std::time::Instant,
+/// Wait, looking every 5 ms, until each of `subs` in turn counts a
+/// publisher, all within `within` (a reader that must not start before
+/// its writers on other hosts are known to it). `None` when every one
+/// has; else the key of the first that had none when the time was up or
+/// `stop()` said so.
+pub fn wait_for_publishers<'a, S: Subscriber + ?Sized + 'a>(
+    subs: impl IntoIterator<Item = &'a S>,
+    within: Duration,
     stop: impl Fn() -> bool,
-) -> Result<bool, TransportError> {
-    while sub.publishers()? == 0 {
-        if std::time::Instant::now() > until || stop() {
-            return Ok(false);
+) -> Result<Option<String>, TransportError> {
+    let until = std::time::Instant::now() + within;
+    for sub in subs {
+        while sub.publishers()? == 0 {
+            if std::time::Instant::now() > until || stop() {
+                return Ok(Some(sub.key().to_string()));
+            }
+            std::thread::sleep(Duration::from_millis(5));
         }
-        std::thread::sleep(Duration::from_millis(5));
     }
-    Ok(true)
+    Ok(None)
 }
 
 /// Per-key limits of a run's services. Every process of a run opens its

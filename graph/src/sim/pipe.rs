@@ -16,7 +16,7 @@
 //! every message).
 
 use super::SimSink;
-use crate::msg::{flat_len, flatten_into, unflatten, Envelope, Head};
+use crate::msg::{flatten_into, unflatten, Envelope, Head};
 use crate::net::PacketRecord;
 use std::collections::HashMap;
 use std::sync::mpsc::{channel, sync_channel, Receiver, Sender, SyncSender};
@@ -250,8 +250,7 @@ fn replay(sink: &mut dyn SimSink, from_sim: Receiver<Batch>, spare: Sender<Batch
                     kind,
                     at,
                 } => {
-                    let data = &b.data[at..];
-                    let body = unflatten(kind, &data[..flat_len(kind, data)]);
+                    let body = unflatten(kind, &b.data[at..]);
                     let env = h.naming(|i| senders[i as usize].clone()).with(body);
                     let (node, port, key) = slots[slot].as_ref().expect("a slot is named first");
                     sink.published_slot(slot, node, port, key, now, &env);
