@@ -268,7 +268,7 @@ fn from_graph(path: &PathBuf, a: &DesignArgs) -> Result<Value, String> {
         None,
         None,
     )?;
-    let s = team_summary(&g.nodes)?;
+    let s = team_summary(&g.nodes, g.net_bounds())?;
     // the same shape as from bounds: the global parameters, and per agent
     let mut parameters = s["parameters"].clone();
     parameters["agents"] = s["agents"].clone();

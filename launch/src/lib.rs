@@ -448,6 +448,10 @@ pub fn main_with(reg: Registry) -> ExitCode {
                 g.nodes.len(),
                 names.join(", ")
             );
+            // what the shared networks give the routes that cross them
+            for line in g.net_bounds().describe() {
+                println!("  {line}");
+            }
             0
         }),
         Cmd::Design(a) => design_cmd::design(&a),

@@ -232,3 +232,125 @@ fn over_the_radio_loss_follows_the_distance_between_the_agents() {
         "{lost} lost, {arrived} arrived"
     );
 }
+
+/// Issue 29, item 5: a CAN bus with every frame's size declared gives each
+/// route its worst case by response-time analysis, and no frame of the
+/// simulated bus exceeds it; with the bus overfull the lower route has
+/// none, and says why.
+#[test]
+fn a_can_route_never_waits_longer_than_its_response_time_bound() {
+    use crate::sim::{SimSink, Simulator};
+    #[derive(Default)]
+    struct Recs(Vec<crate::net::PacketRecord>);
+    impl SimSink for Recs {
+        fn published(&mut self, _: &str, _: &str, _: &str, _: f64, _: &crate::msg::Envelope) {}
+        fn refused(&mut self, _: &str, _: &str, _: &str) {}
+        fn packets(&mut self, _: &str, r: &[crate::net::PacketRecord]) {
+            self.0.extend_from_slice(r);
+        }
+    }
+    let sized = CAN
+        .replace("duration = 120.0", "duration = 5.0")
+        .replacen("priority = 5", "priority = 5\nbits = 600", 1)
+        .replacen("priority = 6", "priority = 6\nbits = 900", 1);
+    for load in [0.3, 0.5] {
+        let src = sized.replace("load = 0.3 ", &format!("load = {load} "));
+        let g = graph(&src).unwrap();
+        let b = g.net_bounds();
+        let worst: Vec<f64> = ["controller/wave/rx", "plant/state/rx"]
+            .iter()
+            .map(|k| b.get(k).unwrap().net.as_ref().unwrap().0)
+            .collect();
+        // by hand at 0.3: the wave frame (600 us) waits for the state
+        // frame (900 us) and three background frames (135 us each); the
+        // state frame for two background frames and the wave frame
+        if load == 0.3 {
+            assert!((worst[0] - 1905e-6).abs() < 1e-12, "{worst:?}");
+            assert!((worst[1] - 1770e-6).abs() < 1e-12, "{worst:?}");
+        }
+        let mut sink = Recs::default();
+        Simulator::new(&g).unwrap().run(5.0, &mut sink);
+        let mut seen = [0.0f64; 2];
+        for r in sink.0.iter().filter(|r| r.delivered.is_finite()) {
+            let n = r.net.unwrap();
+            seen[r.route] = seen[r.route].max(n.queued + n.tx);
+        }
+        for i in 0..2 {
+            assert!(
+                seen[i] > 0.0 && seen[i] <= worst[i] + 1e-9,
+                "load {load}: {seen:?} {worst:?}"
+            );
+        }
+    }
+    let g = graph(&sized.replace("load = 0.3 ", "load = 0.8 ")).unwrap();
+    let state = g.net_bounds().get("plant/state/rx").unwrap();
+    let e = state.net.as_ref().unwrap_err();
+    assert!(e.contains("110.0 %"), "{e}");
+    let lines = g.net_bounds().describe().join("\n");
+    assert!(
+        lines.contains("plant/state -> plant/state/rx: no delay bound"),
+        "{lines}"
+    );
+    // without declared sizes there is none, and the route is named
+    let g = graph(CAN).unwrap();
+    let e = g
+        .net_bounds()
+        .extra(&g.node("net").unwrap().kind.spec().routes()[0])
+        .unwrap_err();
+    assert!(
+        e.contains("declares no `bits`") && e.contains("network can"),
+        "{e}"
+    );
+}
+
+const SMMS: &str = include_str!("../../../launch/graphs/smms_free.toml");
+
+/// Chapter 6's (6.3), K_d >= (T_mi + T_im)/2 K_p, with the uplinks on a
+/// shared bus: the check adds the bus's worst case to the round trip and
+/// refuses a K_d that only the configured delays would allow, naming the
+/// condition; a bus that gives no bound refuses the graph naming the route.
+#[test]
+fn the_smms_round_trip_includes_what_the_bus_adds_at_most() {
+    let uplink = "from = \"pd{i}/uplink\"                    # T_im\nper_index = { delay = [0.0465, 0.062] }";
+    assert!(SMMS.contains(uplink));
+    let on_bus = |medium: &str, kd: f64| {
+        SMMS.replace(
+            uplink,
+            &format!("{uplink}\nnetwork = \"bus\"\nbits = 1000\npriority = 1"),
+        )
+        .replace(
+            "[nodes.master]",
+            &format!("[networks.bus]\nmedium = \"{medium}\"\nrate = 125e3\n\n[nodes.master]"),
+        )
+        .replace("kd = [0.3, 0.3, 0.3]", &format!("kd = [{kd}, {kd}, {kd}]"))
+    };
+    let g = graph(&on_bus("can", 0.3)).unwrap();
+    // two 8 ms frames every 25 ms of equal priority: each may wait for the
+    // other; the guard is 2 ms of wall time at speed 1
+    let b = g.net_bounds().get("pd1/uplink/rx").unwrap();
+    assert!((b.net.as_ref().unwrap().0 - 16e-3).abs() < 1e-12, "{b:?}");
+    assert!((b.extra().unwrap() - 18e-3).abs() < 1e-12);
+    // configured round trip of heli2: 0.124 s plus 3 sigma twice; K_p = 1
+    let spec = g
+        .node("master")
+        .unwrap()
+        .kind
+        .get::<crate::kinds::smms::master::SmmsMasterSpec>()
+        .unwrap();
+    let trips = crate::kinds::smms::master::round_trips(spec, &g).unwrap();
+    assert!(
+        (trips[1] - (0.124 + 6.0 * 0.0007 + 0.018)).abs() < 1e-9,
+        "{trips:?}"
+    );
+    // K_d = 0.07 holds without the bus (0.0641 needed), not with it (0.0731)
+    graph(&SMMS.replace("kd = [0.3, 0.3, 0.3]", "kd = [0.07, 0.07, 0.07]")).unwrap();
+    let e = graph(&on_bus("can", 0.07)).unwrap_err();
+    assert!(e.contains("(6.3) heli2") && e.contains("kd"), "{e}");
+    let e = graph(&on_bus("csma-cd", 0.3)).unwrap_err();
+    assert!(
+        e.contains("(6.3) needs a bound of slave heli1's round trip")
+            && e.contains("route pd1/uplink -> pd1/uplink/rx crosses network bus (csma-cd)")
+            && e.contains("2 sending stations"),
+        "{e}"
+    );
+}

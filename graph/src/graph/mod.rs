@@ -22,6 +22,7 @@ pub mod hosts;
 pub mod hosts_spec;
 pub mod model;
 pub mod names;
+pub mod net_bounds;
 pub mod network_ends;
 pub mod networks;
 pub mod policy;
@@ -567,8 +568,11 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
     hosts::check_placement(&nodes, &host_list, &readers)?;
     hosts::check_direct_ports(&nodes, &host_list, crossing, &top)?;
 
+    network_ends::check_networks(&top, &nodes, &networks, seed)?;
+
     // Cross-checks of each kind against the rest of the graph.
     let index = RouteIndex::of(&nodes);
+    let bounds = net_bounds::NetBounds::of(&nodes, &networks);
     for (n, (_, r)) in nodes.iter().zip(&readers) {
         n.kind.spec().check(
             n,
@@ -576,11 +580,10 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
                 nodes: &nodes,
                 table: r,
                 index: &index,
+                bounds: &bounds,
             },
         )?;
     }
-
-    network_ends::check_networks(&top, &nodes, &networks, seed)?;
 
     let metrics = match top.opt_table("metrics")? {
         None => None,
@@ -801,6 +804,7 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
         realtime: realtime_all,
         networks,
         routes: OnceLock::new(),
+        net_bounds: OnceLock::from(bounds),
     })
 }
 

@@ -69,6 +69,10 @@ pub struct Graph {
     /// ([`Graph::route_into`]); the nodes do not change after validation.
     #[serde(skip)]
     pub(crate) routes: OnceLock<RouteIndex>,
+    /// The network routes' delay bounds, derived at the first question
+    /// ([`Graph::net_bounds`]).
+    #[serde(skip)]
+    pub(crate) net_bounds: OnceLock<super::net_bounds::NetBounds>,
 }
 
 /// The key(s) wired to one input port.
@@ -244,6 +248,8 @@ pub struct CheckCtx<'a> {
     pub table: &'a Reader<'a>,
     /// The routes of `nodes`, indexed once for every kind's check.
     pub index: &'a RouteIndex,
+    /// The delay bounds of the routes that cross a shared network.
+    pub bounds: &'a super::net_bounds::NetBounds,
 }
 
 impl CheckCtx<'_> {

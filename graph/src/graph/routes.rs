@@ -155,6 +155,12 @@ pub fn exact_delay_to(nodes: &[NodeSpec], key: &str) -> Result<f64, String> {
 
 fn exact_delay_of(hops: &[&Route]) -> Result<f64, String> {
     hops.iter().try_fold(0.0, |total, r| {
+        if let Some(net) = &r.net {
+            return Err(format!(
+                "route {} -> {}: it crosses network {}, whose delay emerges from the traffic",
+                r.from, r.to, net.network
+            ));
+        }
         r.imp
             .exact_delay()
             .map(|d| total + d)
@@ -214,6 +220,13 @@ impl Graph {
     /// (see [`routes_into`]).
     pub fn routes_into(&self, key: &str) -> Result<Vec<&Route>, String> {
         self.route_index().chain(&self.nodes, key)
+    }
+
+    /// The delay bounds of the routes that cross a shared network
+    /// ([`super::net_bounds`]).
+    pub fn net_bounds(&self) -> &super::net_bounds::NetBounds {
+        self.net_bounds
+            .get_or_init(|| super::net_bounds::NetBounds::of(&self.nodes, &self.networks))
     }
 
     /// The routes that read `key`, in graph order.

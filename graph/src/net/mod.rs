@@ -3,6 +3,7 @@
 //! route (`graph::Route`) carries them; the kind that runs routes (lagnet's
 //! channel) drives them.
 
+pub mod bound;
 pub mod impair;
 pub mod medium;
 pub mod packet;

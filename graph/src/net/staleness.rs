@@ -50,9 +50,11 @@ impl Impairments {
 /// from the first hold instant k/f_s at or after its due time, until the
 /// next hold instant brings a newer one. Exact when the rates and the
 /// delay line up (as in Section 7.4.2: 0.2 s + 0.1 s), conservative
-/// otherwise.
+/// otherwise. `net`: the most a shared network the route crosses adds to
+/// its delay ([`crate::graph::net_bounds`]; 0 on none).
 pub fn max_age(
     imp: Option<&Impairments>,
+    net: f64,
     src: LoopTiming,
     reader: LoopTiming,
     horizon: f64,
@@ -65,7 +67,7 @@ pub fn max_age(
                     "the route loses samples: the age of the held sample is unbounded".into(),
                 );
             }
-            (i.delay.max_delay() + jitter_bound(i)?, i.hold_rate)
+            (i.delay.max_delay() + jitter_bound(i)? + net, i.hold_rate)
         }
     };
     let start = delay + hold.map_or(0.0, |f| 1.0 / f) + src.period + reader.period + src.phase;
@@ -125,7 +127,7 @@ mod tests {
     fn aligned_hold_is_exact() {
         let mut imp = Impairments::constant(0.2);
         imp.hold_rate = Some(10.0);
-        let a = max_age(Some(&imp), lt(100.0, 0.0), lt(100.0, 0.5), 5.0).unwrap();
+        let a = max_age(Some(&imp), 0.0, lt(100.0, 0.0), lt(100.0, 0.5), 5.0).unwrap();
         assert!((a - (0.2 + 0.1 - 0.005)).abs() < 1e-9, "{a}");
     }
 
@@ -134,12 +136,12 @@ mod tests {
     #[test]
     fn delay_and_direct_edges() {
         let imp = Impairments::constant(0.4);
-        let a = max_age(Some(&imp), lt(1000.0, 0.0), lt(1000.0, 0.5), 2.0).unwrap();
+        let a = max_age(Some(&imp), 0.0, lt(1000.0, 0.0), lt(1000.0, 0.5), 2.0).unwrap();
         assert!((a - 0.4005).abs() < 1e-9, "{a}");
-        let d = max_age(None, lt(1000.0, 0.0), lt(1000.0, 0.5), 2.0).unwrap();
+        let d = max_age(None, 0.0, lt(1000.0, 0.0), lt(1000.0, 0.5), 2.0).unwrap();
         assert!((d - 0.0005).abs() < 1e-9, "{d}");
         // a slower source: up to a whole source period more
-        let s = max_age(Some(&imp), lt(100.0, 0.0), lt(1000.0, 0.5), 2.0).unwrap();
+        let s = max_age(Some(&imp), 0.0, lt(100.0, 0.0), lt(1000.0, 0.5), 2.0).unwrap();
         assert!((s - (0.4 + 0.01 - 0.0005)).abs() < 1e-9, "{s}");
     }
 
@@ -173,6 +175,6 @@ mod tests {
     fn losses_and_unbounded_jitter_have_no_bound() {
         let mut imp = Impairments::constant(0.1);
         imp.loss = LossModel::Bernoulli { p: 0.01 };
-        assert!(max_age(Some(&imp), lt(100.0, 0.0), lt(100.0, 0.5), 1.0).is_err());
+        assert!(max_age(Some(&imp), 0.0, lt(100.0, 0.0), lt(100.0, 0.5), 1.0).is_err());
     }
 }

@@ -6,6 +6,7 @@
 //! avoidance radius r (Figs 7.5, 7.7, 8.3). It takes no part in the loop.
 
 use crate::config::{ConfigError, Reader};
+use crate::graph::net_bounds::NetBounds;
 use crate::graph::{Graph, NodeSpec};
 use crate::kind::{MetricEntry, MetricsSpec};
 use crate::kinds::avoidance::n_agents::team_summary8;
@@ -53,10 +54,10 @@ fn parse(_r: &Reader, _cx: &ParseCtx) -> Result<Kind, ConfigError> {
 }
 
 /// The team's plants' state keys, in team order, and its r.
-fn plants(nodes: &[NodeSpec]) -> Result<(Vec<String>, f64), String> {
-    let t =
-        crate::kinds::avoidance::team(nodes).map_err(crate::kinds::avoidance::team_error_text)?;
-    let s = team_summary(nodes)?;
+fn plants(nodes: &[NodeSpec], bounds: &NetBounds) -> Result<(Vec<String>, f64), String> {
+    let t = crate::kinds::avoidance::team(nodes, bounds)
+        .map_err(crate::kinds::avoidance::team_error_text)?;
+    let s = team_summary(nodes, bounds)?;
     Ok((
         t.iter().map(|m| format!("{}/state", m.plant)).collect(),
         s["r"].as_f64().unwrap_or(f64::NAN),
@@ -81,7 +82,7 @@ impl KindSpec for DistancesSpec {
     }
     /// The states are the team's own plants', in team order, undelayed.
     fn check(&self, me: &NodeSpec, cx: &CheckCtx) -> Result<(), ConfigError> {
-        let (want, _) = plants(cx.nodes).map_err(|e| cx.table.error("inputs", e))?;
+        let (want, _) = plants(cx.nodes, cx.bounds).map_err(|e| cx.table.error("inputs", e))?;
         if me.input_list("states") != want {
             return Err(cx.table.error(
                 "inputs",
@@ -94,7 +95,7 @@ impl KindSpec for DistancesSpec {
         Ok(())
     }
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
-        let (keys, r) = plants(&g.nodes)?;
+        let (keys, r) = plants(&g.nodes, g.net_bounds())?;
         Ok(Box::new(DistancesLogic {
             timing: LoopTiming::of(me),
             q: vec![None; keys.len()],
@@ -168,8 +169,8 @@ fn q_at(s: &Series, qc: &[usize], tc: usize, t: f64) -> Option<Vec<f64>> {
 /// the monitor recorded them and the true positions interpolated from the
 /// plants' states at the tick's time; and the certificate.
 fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value, String> {
-    let members = team(&g.nodes).map_err(team_error_text)?;
-    let summary = team_summary(&g.nodes)?;
+    let members = team(&g.nodes, g.net_bounds()).map_err(team_error_text)?;
+    let summary = team_summary(&g.nodes, g.net_bounds())?;
     let mut plants = Vec::new();
     for m in &members {
         let s = src.series(&m.plant, "state")?.into_owned();
@@ -307,13 +308,13 @@ fn metrics(_m: &MetricsSpec, g: &Graph, src: &dyn SeriesSource) -> Result<Value,
 
 /// The team's law, radii, design and certificate as JSON (for `lagnet
 /// design <graph>` and the metrics), whichever chapter's law it runs.
-pub fn team_summary(nodes: &[NodeSpec]) -> Result<Value, String> {
+pub fn team_summary(nodes: &[NodeSpec], bounds: &NetBounds) -> Result<Value, String> {
     let chapter8 = nodes
         .iter()
         .any(|n| n.kind.ask::<TeamMember>().is_some_and(|m| m.chapter == 8));
     if chapter8 {
-        team_summary8(nodes)
+        team_summary8(nodes, bounds)
     } else {
-        team_summary7(nodes)
+        team_summary7(nodes, bounds)
     }
 }

@@ -25,6 +25,7 @@ use super::plant::PlantFacts;
 use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::config::{ConfigError, Reader};
 use crate::design::{certify7, design7, Agent7, Condition, Design7, Mode};
+use crate::graph::net_bounds::NetBounds;
 use crate::graph::{producers, Graph, NodeSpec};
 use crate::laws::avoidance::{control7, objective7, saturate, Avoidance7};
 use crate::metrics::{diff, norm};
@@ -245,6 +246,38 @@ pub struct Member {
     pub delta_routes: f64,
     /// The Δ_i the law uses (the stated one if any, else the routes').
     pub delta: f64,
+    /// Sensing routes whose delay has no bound (a shared network that
+    /// gives none, or loses frames), each with why: `delta_routes`
+    /// leaves their network out, and the certificate fails
+    /// ([`unbounded_conditions`]).
+    pub unbounded: Vec<String>,
+}
+
+/// A failed condition per member with sensing routes without a delay
+/// bound (the first one named): Delta_i
+/// rests on one (Theorems 7.3.1, 7.3.2 and 8.4.1 take the sensing error
+/// as bounded).
+pub fn unbounded_conditions(members: &[Member]) -> Vec<Condition> {
+    members
+        .iter()
+        .filter_map(|m| {
+            let first = m.unbounded.first()?;
+            let more = match m.unbounded.len() - 1 {
+                0 => String::new(),
+                1 => " (and 1 more sensing route)".into(),
+                n => format!(" (and {n} more sensing routes)"),
+            };
+            Some(Condition {
+                name: format!(
+                    "Delta_i of {} bounds its sensing error: {first}{more}",
+                    m.node
+                ),
+                lhs: f64::INFINITY,
+                rhs: m.delta,
+                holds: false,
+            })
+        })
+        .collect()
 }
 
 /// The common view of the two avoidance kinds the team needs.
@@ -332,7 +365,7 @@ pub fn member_index(members: &[Member], name: &str) -> Result<usize, String> {
 
 /// Every avoidance controller of the graph, in graph order, with its plant,
 /// whom it senses and its Δ_i. Errors name the node and what is wrong.
-pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, TeamError> {
+pub fn team(nodes: &[NodeSpec], bounds: &NetBounds) -> Result<Vec<Member>, TeamError> {
     let views: Vec<View> = nodes.iter().filter_map(view).collect();
     let prod = producers(nodes);
     let routes = crate::graph::RouteIndex::of(nodes);
@@ -349,7 +382,7 @@ pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, TeamError> {
         .collect();
     // many routes share one configuration (the N (N - 1) sensing routes of
     // a template): the age is evaluated once per distinct case
-    let mut ages: Vec<(&Impairments, LoopTiming, LoopTiming, f64)> = Vec::new();
+    let mut ages: Vec<(&Impairments, f64, LoopTiming, LoopTiming, f64)> = Vec::new();
     let mut out = Vec::new();
     for v in &views {
         let name = v.node.name.clone();
@@ -363,8 +396,10 @@ pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, TeamError> {
         };
         let me_t = timing_of(v.node).expect("controllers are periodic");
         let own_t = timing_of(pn).expect("plants are periodic");
-        let own_age = max_age(None, own_t, me_t, AGE_HORIZON_S).map_err(|e| fail("inputs", e))?;
+        let own_age =
+            max_age(None, 0.0, own_t, me_t, AGE_HORIZON_S).map_err(|e| fail("inputs", e))?;
         let mut sources = Vec::new();
+        let mut unbounded = Vec::new();
         let mut d_routes: f64 = 0.0;
         for (k, key) in v.node.input_list("others").iter().enumerate() {
             let Some(route) = routes.into_key(nodes, key).map(|e| e.route) else {
@@ -388,17 +423,32 @@ pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, TeamError> {
             let src_plant = timing_of(&nodes[node_index[prod[&route.from].as_str()]])
                 .expect("a state key's producer is a periodic plant");
             let imp: &Impairments = &route.imp;
+            // a shared network adds its worst case, where it has one; a
+            // network that loses frames leaves the held sample unbounded
+            // (a failed condition of the certificate: the graph still
+            // runs under `certify = "warn"`, with Delta_i from the rest)
+            let net = match bounds.extra(route) {
+                Ok(d) => d,
+                Err(e) => {
+                    unbounded.push(e);
+                    0.0
+                }
+            };
+            if bounds.get(key).is_some_and(|b| b.loses) {
+                unbounded.push(format!("route {} -> {key} crosses network {}, which loses frames (loss > 0): the age of the held sample has no bound", route.from, bounds.get(key).map_or("", |b| b.network.as_str())));
+            }
             let known = ages
                 .iter()
-                .find(|(i, s, r, _)| **i == *imp && *s == src_plant && *r == me_t)
-                .map(|a| a.3);
+                .find(|(i, n, s, r, _)| **i == *imp && *n == net && *s == src_plant && *r == me_t)
+                .map(|a| a.4);
             let age = match known {
                 Some(a) => a,
                 None => {
-                    let a = max_age(Some(imp), src_plant, me_t, AGE_HORIZON_S).map_err(|e| {
-                        fail("inputs", format!("route {} -> {key}: {e}", route.from))
-                    })?;
-                    ages.push((imp, src_plant, me_t, a));
+                    let a =
+                        max_age(Some(imp), net, src_plant, me_t, AGE_HORIZON_S).map_err(|e| {
+                            fail("inputs", format!("route {} -> {key}: {e}", route.from))
+                        })?;
+                    ages.push((imp, net, src_plant, me_t, a));
                     a
                 }
             };
@@ -428,6 +478,7 @@ pub fn team(nodes: &[NodeSpec]) -> Result<Vec<Member>, TeamError> {
             sources,
             delta_routes,
             delta: v.delta.unwrap_or(delta_routes),
+            unbounded,
         });
     }
     Ok(out)
@@ -473,8 +524,8 @@ impl Team7 {
 }
 
 /// Build the Chapter 7 team of a graph: (node, field, message) on error.
-pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, TeamError> {
-    let members = team(nodes)?;
+pub fn team7(nodes: &[NodeSpec], bounds: &NetBounds) -> Result<Team7, TeamError> {
+    let members = team(nodes, bounds)?;
     let mut specs: Vec<AvoidanceSpec> = Vec::new();
     for m in &members {
         match nodes
@@ -571,6 +622,7 @@ pub fn team7(nodes: &[NodeSpec]) -> Result<Team7, TeamError> {
         .map(|(i, rb)| (i, *rb))
         .collect();
     let mut conditions = certify7(mode, &agents, first.r_star, r, first.epsilon, &pairs);
+    conditions.extend(unbounded_conditions(&t.members));
     // the initial conditions: q(0) outside W_i and Ω, speeds within η_i
     for (i, m) in t.members.iter().enumerate() {
         conditions.push(Condition {
@@ -630,7 +682,7 @@ impl KindSpec for AvoidanceSpec {
         if !checks_the_team(me, cx.nodes) {
             return Ok(());
         }
-        let t = team7(cx.nodes).map_err(|e| locate_team_error(me, cx.table, e))?;
+        let t = team7(cx.nodes, cx.bounds).map_err(|e| locate_team_error(me, cx.table, e))?;
         let refuse = t.certify() == Certify::Refuse;
         refuse_failed(&t.conditions, refuse, cx.table)?;
         // the crowd bound of Chapter 7's proofs: two agents
@@ -646,7 +698,7 @@ impl KindSpec for AvoidanceSpec {
         Ok(())
     }
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
-        let t = team7(&g.nodes).map_err(team_error_text)?;
+        let t = team7(&g.nodes, g.net_bounds()).map_err(team_error_text)?;
         let i = member_index(&t.members, &me.name)?;
         let m = &t.members[i];
         let params = Avoidance7 {
@@ -823,8 +875,8 @@ impl NodeLogic for AvoidanceLogic {
 
 /// The Chapter 7 team's law, radii, design and certificate as JSON (see
 /// `avoidance_distances::team_summary`, which picks the chapter).
-pub fn team_summary7(nodes: &[NodeSpec]) -> Result<Value, String> {
-    let t = team7(nodes).map_err(team_error_text)?;
+pub fn team_summary7(nodes: &[NodeSpec], bounds: &NetBounds) -> Result<Value, String> {
+    let t = team7(nodes, bounds).map_err(team_error_text)?;
     let agents: Vec<Value> = t
         .members
         .iter()

@@ -13,6 +13,7 @@
 
 use crate::config::{ConfigError, Reader};
 use crate::design::{certify8, crowd_bound8, design8, Agent8, Condition, CrowdBound, Design8};
+use crate::graph::net_bounds::NetBounds;
 use crate::graph::{Graph, NodeSpec};
 use crate::kinds::avoidance::{
     checks_the_team, locate_team_error, member_index, parse_certify, refuse_failed, team,
@@ -175,8 +176,8 @@ fn eigen_range(p: &PlantFacts) -> Result<(f64, f64), String> {
     p.inertia_eigen_range()
 }
 
-pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, TeamError> {
-    let members = team(nodes)?;
+pub fn team8(nodes: &[NodeSpec], bounds: &NetBounds) -> Result<Team8, TeamError> {
+    let members = team(nodes, bounds)?;
     let mut specs = Vec::new();
     for m in &members {
         let s = nodes
@@ -252,6 +253,7 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, TeamError> {
     )
     .map_err(|e| (members[0].node.clone(), "from_design".to_string(), e))?;
     let mut conditions = certify8(&agents, &design, dim, first.r_star);
+    conditions.extend(super::unbounded_conditions(&members));
     // Δ rests on the speed bounds; the theorem bounds the speeds only
     // through its energy, V(t) <= V(0) of (8.13), so ½ λ_min_i ‖q̇_i‖²/μ̄_i
     // <= V(0): the stated speed_bound_i must be at least √(2 μ̄_i V(0)/λ_min_i).
@@ -328,8 +330,8 @@ pub fn team8(nodes: &[NodeSpec]) -> Result<Team8, TeamError> {
 }
 
 /// The Chapter 8 team as JSON (see `avoidance_distances::team_summary`).
-pub fn team_summary8(nodes: &[NodeSpec]) -> Result<Value, String> {
-    let t = team8(nodes).map_err(team_error_text)?;
+pub fn team_summary8(nodes: &[NodeSpec], bounds: &NetBounds) -> Result<Value, String> {
+    let t = team8(nodes, bounds).map_err(team_error_text)?;
     let d = &t.design;
     let agents: Vec<Value> = t
         .members
@@ -413,7 +415,7 @@ impl KindSpec for AvoidanceNSpec {
         if !checks_the_team(me, cx.nodes) {
             return Ok(());
         }
-        let t = team8(cx.nodes).map_err(|e| locate_team_error(me, cx.table, e))?;
+        let t = team8(cx.nodes, cx.bounds).map_err(|e| locate_team_error(me, cx.table, e))?;
         let refuse = t.specs.iter().any(|s| s.certify == Certify::Refuse);
         refuse_failed(&t.conditions, refuse, cx.table).map_err(|mut e| {
             if let Some(c) = crowd_text(&t.crowd(), t.members.len()) {
@@ -423,7 +425,7 @@ impl KindSpec for AvoidanceNSpec {
         })
     }
     fn build(&self, me: &NodeSpec, g: &Graph) -> Result<Box<dyn NodeLogic>, String> {
-        let t = team8(&g.nodes).map_err(team_error_text)?;
+        let t = team8(&g.nodes, g.net_bounds()).map_err(team_error_text)?;
         let i = member_index(&t.members, &me.name)?;
         let d = &t.design;
         let p = &d.agents[i];

@@ -19,6 +19,7 @@
 //! margin), and the passivity of the sampled haptic coupling.
 
 use crate::config::{ConfigError, Reader};
+use crate::graph::net_bounds::NetBounds;
 use crate::graph::{trace_origin, Graph, NodeSpec};
 use crate::kinds::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx, PortDecl, Select};
 use crate::laws::smms::{
@@ -334,9 +335,15 @@ fn parse_operator(r: &Reader) -> Result<OperatorSpec, ConfigError> {
 /// The largest delay of the routes a key crossed on its way to `key`
 /// (summed over hops), with a jitter margin: the exact bound of uniform
 /// jitter, 3σ for the unbounded distributions (exceeded by about one
-/// sample in 740 for normal jitter; the certificate says so). Err: a
-/// route whose delay has no such bound.
-pub fn route_delay(nodes: &[NodeSpec], key: &str) -> Result<(f64, Vec<String>), String> {
+/// sample in 740 for normal jitter; the certificate says so); and what a
+/// shared network the route crosses adds at most (its medium's worst case
+/// and guard, [`crate::graph::net_bounds`]). Err: a route whose delay has
+/// no such bound (a network that gives none, named with its route).
+pub fn route_delay(
+    nodes: &[NodeSpec],
+    bounds: &NetBounds,
+    key: &str,
+) -> Result<(f64, Vec<String>), String> {
     let mut total = 0.0;
     let mut notes = Vec::new();
     for r in crate::graph::routes_into(nodes, key)? {
@@ -356,6 +363,15 @@ pub fn route_delay(nodes: &[NodeSpec], key: &str) -> Result<(f64, Vec<String>), 
                 }
             ));
         }
+        let net = bounds.extra(r)?;
+        if let Some(b) = bounds.get(&r.to) {
+            total += net;
+            let how = b.net.as_ref().map(|x| x.1).unwrap_or_default();
+            notes.push(format!(
+                "{} -> {}: network {} adds up to {net:.6} s ({how}, its guard included)",
+                r.from, r.to, b.network
+            ));
+        }
     }
     Ok((total, notes))
 }
@@ -371,7 +387,8 @@ pub fn round_trips(spec: &SmmsMasterSpec, g: &Graph) -> Result<Vec<f64>, String>
     let mut out = Vec::new();
     for (i, plant) in spec.slaves.iter().enumerate() {
         let down = coord_key_of(&g.nodes, &me.name, plant)?;
-        out.push(route_delay(&g.nodes, &down)?.0 + route_delay(&g.nodes, &uplinks[i])?.0);
+        let b = g.net_bounds();
+        out.push(route_delay(&g.nodes, b, &down)?.0 + route_delay(&g.nodes, b, &uplinks[i])?.0);
     }
     Ok(out)
 }
@@ -395,6 +412,7 @@ pub fn conditions(
     me: &NodeSpec,
     spec: &SmmsMasterSpec,
     nodes: &[NodeSpec],
+    bounds: &NetBounds,
 ) -> Result<Vec<Condition>, String> {
     let mut out = Vec::new();
     let uplinks = me.input_list("slaves");
@@ -406,8 +424,12 @@ pub fn conditions(
         ));
     }
     for (i, plant) in spec.slaves.iter().enumerate() {
-        let (t_mi, _) = route_delay(nodes, &coord_key_of(nodes, &me.name, plant)?)?;
-        let (t_im, _) = route_delay(nodes, &uplinks[i])?;
+        let needs = |e: String| {
+            format!("(6.3) needs a bound of slave {plant}'s round trip T_mi + T_im: {e}")
+        };
+        let (t_mi, _) =
+            route_delay(nodes, bounds, &coord_key_of(nodes, &me.name, plant)?).map_err(needs)?;
+        let (t_im, _) = route_delay(nodes, bounds, &uplinks[i]).map_err(needs)?;
         out.extend(dissipation_conditions(
             plant,
             &spec.kd[i],
@@ -466,7 +488,8 @@ impl KindSpec for SmmsMasterSpec {
                 None => return Err(cx.table.error("slaves", format!("no node named \"{s}\""))),
             }
         }
-        let conds = conditions(me, self, cx.nodes).map_err(|e| cx.table.error("slaves", e))?;
+        let conds =
+            conditions(me, self, cx.nodes, cx.bounds).map_err(|e| cx.table.error("slaves", e))?;
         if let Some(c) = conds.iter().find(|c| !c.holds) {
             let (field, why) = if c.name.starts_with("(6.3)") {
                 (

@@ -1,0 +1,205 @@
+//! Delay bounds of the routes that cross a shared network (issue 29,
+//! item 5), for the checks whose theorems need one: each network route's
+//! largest delay beyond its own configured delay and jitter, derived from
+//! the medium and every frame on it ([`crate::net::bound`]), or why the
+//! medium gives none, naming the route.
+//!
+//! A route's frames are one per message of its sender: a periodic node
+//! publishes at most one message per tick on a port, so its frames are at
+//! least one period apart. The bound needs each frame's size: a route
+//! without `bits` sends the envelope's encoded size, known only as it
+//! runs, and gives no bound.
+
+use super::model::NodeSpec;
+use super::network_ends::route_ends;
+use super::networks::NetworkDecl;
+use crate::net::bound::{worst_delays, Flow};
+use crate::net::route::Route;
+use std::collections::BTreeMap;
+
+/// One network route's bound.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RouteBound {
+    /// The key the route reads.
+    pub from: String,
+    pub network: String,
+    pub medium: String,
+    /// Largest time from the frame's sample time to its last bit's
+    /// arrival (s), and the analysis that gave it; or why there is none.
+    pub net: Result<(f64, &'static str), String>,
+    /// The guard every frame waits besides (simulation s).
+    pub guard: f64,
+    /// The medium loses frames (`loss > 0`): the bound holds for the
+    /// ones that arrive.
+    pub loses: bool,
+}
+
+impl RouteBound {
+    /// What the network adds to the route's own delay at most: its worst
+    /// case plus the guard.
+    pub fn extra(&self) -> Result<f64, &str> {
+        match &self.net {
+            Ok((w, _)) => Ok(w + self.guard),
+            Err(e) => Err(e),
+        }
+    }
+}
+
+/// The bounds of every network route of a graph, by the key it delivers
+/// on (a key is delivered by one route).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct NetBounds {
+    by_to: BTreeMap<String, RouteBound>,
+}
+
+impl NetBounds {
+    /// The bounds for `nodes` on `networks` (after both were checked: a
+    /// network whose model cannot be built gives its reason to each of
+    /// its routes).
+    pub fn of(nodes: &[NodeSpec], networks: &BTreeMap<String, NetworkDecl>) -> Self {
+        let mut by_to = BTreeMap::new();
+        for (name, decl) in networks {
+            let routes: Vec<&Route> = nodes
+                .iter()
+                .flat_map(|n| n.kind.spec().routes())
+                .filter(|r| r.net.as_ref().is_some_and(|x| &x.network == name))
+                .collect();
+            if routes.is_empty() {
+                continue;
+            }
+            let ends: Vec<(String, String)> = routes.iter().map(|r| route_ends(nodes, r)).collect();
+            let results = bounds_of(nodes, decl, &routes, &ends);
+            for (r, net) in routes.iter().zip(results) {
+                by_to.insert(
+                    r.to.clone(),
+                    RouteBound {
+                        from: r.from.clone(),
+                        network: name.clone(),
+                        medium: decl.medium.clone(),
+                        net,
+                        guard: decl.guard,
+                        loses: decl.loss > 0.0,
+                    },
+                );
+            }
+        }
+        NetBounds { by_to }
+    }
+
+    /// The bound of the route that delivers on `key`, if it crosses a
+    /// network.
+    pub fn get(&self, key: &str) -> Option<&RouteBound> {
+        self.by_to.get(key)
+    }
+
+    /// What `route` may take beyond its configured delay and jitter: 0 on
+    /// no network; `Err` names the route, its network and why there is no
+    /// bound.
+    pub fn extra(&self, route: &Route) -> Result<f64, String> {
+        match self.by_to.get(&route.to) {
+            None => Ok(0.0),
+            Some(b) => b.extra().map_err(|why| {
+                format!(
+                    "route {} -> {} crosses network {} ({}), which gives its delay no bound: {why}",
+                    route.from, route.to, b.network, b.medium
+                )
+            }),
+        }
+    }
+
+    /// Every network route's bound, by the key it delivers on.
+    pub fn iter(&self) -> impl Iterator<Item = (&str, &RouteBound)> {
+        self.by_to.iter().map(|(k, b)| (k.as_str(), b))
+    }
+
+    /// Lines for `lagnet check`: per network, its routes' bounds (one
+    /// line for a network whose routes all have none for one reason).
+    pub fn describe(&self) -> Vec<String> {
+        let mut nets: BTreeMap<&str, Vec<(&str, &RouteBound)>> = BTreeMap::new();
+        for (to, b) in self.iter() {
+            nets.entry(b.network.as_str()).or_default().push((to, b));
+        }
+        let mut out = Vec::new();
+        for (name, routes) in nets {
+            let (_, first) = routes[0];
+            let head = format!("network {name} ({}, {} routes)", first.medium, routes.len());
+            if let Err(why) = &first.net {
+                if routes
+                    .iter()
+                    .all(|(_, b)| b.net.as_ref().err() == Some(why))
+                {
+                    out.push(format!("{head}: no delay bound: {why}"));
+                    continue;
+                }
+            }
+            out.push(format!("{head}:"));
+            for (to, b) in routes {
+                let what = match &b.net {
+                    Ok((w, how)) => format!(
+                        "at most {:.6} s beyond its own delay ({how}: {w:.6} s, and the guard {:.6} s){}",
+                        w + b.guard,
+                        b.guard,
+                        if b.loses { "; the medium loses frames" } else { "" }
+                    ),
+                    Err(why) => format!("no delay bound: {why}"),
+                };
+                out.push(format!("  {} -> {to}: {what}", b.from));
+            }
+        }
+        out
+    }
+}
+
+/// Each route's worst case on one network, in order.
+fn bounds_of(
+    nodes: &[NodeSpec],
+    decl: &NetworkDecl,
+    routes: &[&Route],
+    ends: &[(String, String)],
+) -> Vec<Result<(f64, &'static str), String>> {
+    let stations = decl.stations(ends);
+    let spec = match decl.spec(&stations, 0) {
+        Ok(s) => s,
+        Err(e) => return vec![Err(e); routes.len()],
+    };
+    let at = |s: &str| stations.iter().position(|x| x == s).unwrap_or(0);
+    let mut flows = Vec::with_capacity(routes.len());
+    // a route without a declared size: the first one, to name it
+    let mut unsized_route: Option<String> = None;
+    for (r, (from, to)) in routes.iter().zip(ends) {
+        let net = r.net.as_ref().expect("a route on this network");
+        if net.bits.is_none() && unsized_route.is_none() {
+            unsized_route = Some(format!("route {} -> {} declares no `bits` (its frames are the envelope's encoded size, known only as it runs), and every frame's size is needed", r.from, r.to));
+        }
+        let period = nodes
+            .iter()
+            .filter(|n| n.kind.spec().routes().is_empty())
+            .find(|n| n.outputs().iter().any(|(_, k)| *k == r.from))
+            .and_then(NodeSpec::period);
+        let Some(gap) = period else {
+            let e = format!(
+                "route {} -> {}: its sender has no period, so its frames have no minimum gap",
+                r.from, r.to
+            );
+            return vec![Err(e); routes.len()];
+        };
+        flows.push(Flow {
+            station: at(from),
+            to: at(to),
+            bits: net.bits.unwrap_or(spec.min_frame),
+            priority: net.priority,
+            gap,
+            jitter: 0.0,
+        });
+    }
+    // the medium's own reason first (a radio gives no bound at any size),
+    // then the missing size
+    worst_delays(&spec, &flows)
+        .into_iter()
+        .map(|b| match (b, &unsized_route) {
+            (Err(e), _) => Err(e),
+            (Ok(_), Some(e)) => Err(e.clone()),
+            (Ok(b), None) => Ok((b.worst, b.method)),
+        })
+        .collect()
+}
