@@ -198,7 +198,7 @@ fn lines<'a>(
         let rows: Vec<&[f64]> = data.rows().filter(in_range).collect();
         let points = rows
             .iter()
-            .map(|r| (r[x], r[y]))
+            .map(|r| (r[x], r[y] + s.offset))
             .filter(|(a, b)| a.is_finite() && b.is_finite())
             .collect();
         let mut marks = Vec::new();
@@ -212,7 +212,11 @@ fn lines<'a>(
             for i in mark_rows(&times, every) {
                 let r = rows[i];
                 if r[x].is_finite() && r[y].is_finite() {
-                    marks.push((r[x], r[y], h.map(|h| r[h]).filter(|a| a.is_finite())));
+                    marks.push((
+                        r[x],
+                        r[y] + s.offset,
+                        h.map(|h| r[h]).filter(|a| a.is_finite()),
+                    ));
                 }
             }
         }

@@ -354,3 +354,91 @@ fn the_smms_round_trip_includes_what_the_bus_adds_at_most() {
         "{e}"
     );
 }
+
+/// Issue 29, item 4: the bus's activity as a schedule plot's data. On a
+/// CAN bus one station at most sends at a time, the background takes its
+/// share `load` of the window, and every frame of a route shows as a
+/// stretch of its station, from its last bit back by its transmit time.
+#[test]
+fn the_traced_bus_shows_who_sends_when() {
+    use crate::msg::Body;
+    use crate::sim::{SimSink, Simulator};
+    #[derive(Default)]
+    struct Sink {
+        rows: Vec<(f64, Vec<f64>)>,
+        recs: Vec<crate::net::PacketRecord>,
+    }
+    impl SimSink for Sink {
+        fn published(&mut self, _: &str, _: &str, key: &str, _: f64, e: &crate::msg::Envelope) {
+            if key != "net/can/activity" {
+                return;
+            }
+            let Body::Fields { kind, fields } = &e.body else {
+                panic!("{:?}", e.body)
+            };
+            assert_eq!(kind, "network_activity");
+            self.rows
+                .push((fields[0].values[0], fields[1].values.clone()));
+        }
+        fn refused(&mut self, _: &str, _: &str, _: &str) {}
+        fn packets(&mut self, _: &str, r: &[crate::net::PacketRecord]) {
+            self.recs.extend_from_slice(r);
+        }
+    }
+    let g = graph(&CAN.replace("trace = [0.0, 0.03]", "trace = [0.0, 0.2]")).unwrap();
+    let mut sink = Sink::default();
+    // (the frames of the window are delivered after their routes' delays)
+    Simulator::new(&g).unwrap().run(1.4, &mut sink);
+    let rows = &sink.rows;
+    assert!(rows.len() > 400, "{} rows", rows.len());
+    assert!(rows.windows(2).all(|w| w[0].0 <= w[1].0));
+    assert!(rows.iter().all(|r| r.0 <= 0.2 && r.1.len() == 3));
+    // a bus: one sender at a time, and no collisions on CAN
+    assert!(rows
+        .iter()
+        .all(|r| r.1.iter().all(|&l| l == 0.0 || l == 1.0) && r.1.iter().sum::<f64>() <= 1.0));
+    // each station's stretches (two rows per change: before, after)
+    let stretches = |s: usize| -> Vec<(f64, f64)> {
+        let mut out = Vec::new();
+        let mut from = None;
+        for w in rows.chunks(2) {
+            let (t, before, after) = (w[1].0, w[0].1[s], w[1].1[s]);
+            if before == 0.0 && after == 1.0 {
+                from = Some(t);
+            } else if before == 1.0 && after == 0.0 {
+                out.push((from.take().unwrap_or(0.0), t));
+            }
+        }
+        out
+    };
+    // stations sorted by name: controller, ecu, plant; ecu at load 0.3
+    let busy: f64 = stretches(1).iter().map(|(a, b)| b - a).sum();
+    assert!(
+        (busy / 0.2 - 0.3).abs() < 0.02,
+        "ecu busy {busy} s in 0.2 s"
+    );
+    for (route, station) in [(0, 0), (1, 2)] {
+        let mine = stretches(station);
+        let frames: Vec<(f64, f64)> = sink
+            .recs
+            .iter()
+            .filter(|r| r.route == route && r.delivered.is_finite())
+            .map(|r| {
+                let n = r.net.unwrap();
+                // the network's finish is due minus the guard and the route's delay
+                let finish = r.stamp + n.queued + n.tx;
+                (finish - n.tx, finish)
+            })
+            .filter(|f| f.1 < 0.2 - 1e-9)
+            .collect();
+        assert!(frames.len() >= 30, "route {route}: {} frames", frames.len());
+        for f in &frames {
+            assert!(
+                mine.iter()
+                    .any(|m| (m.0 - f.0).abs() < 1e-9 && (m.1 - f.1).abs() < 1e-9),
+                "route {route}: frame {f:?} not in the trace"
+            );
+        }
+        assert_eq!(mine.len(), frames.len(), "route {route}");
+    }
+}

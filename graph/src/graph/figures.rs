@@ -85,4 +85,9 @@ pub struct SeriesSpec {
     /// With marks: a field holding an angle (rad, from the +x axis); each
     /// mark is then a triangle pointing that way (a vehicle's heading).
     pub heading: Option<String>,
+    /// Added to every y value (`offset = 2.0`): lines that would lie on
+    /// each other drawn one above the other, as a schedule plot stacks its
+    /// stations.
+    #[serde(default)]
+    pub offset: f64,
 }

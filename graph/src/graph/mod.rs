@@ -640,9 +640,14 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
                     "a heading is drawn as marks: give `marks_every` (seconds) too",
                 ));
             }
+            let offset = s.f64_or("offset", 0.0)?;
+            if !offset.is_finite() {
+                return Err(s.error("offset", "expected a finite number"));
+            }
             series.push(SeriesSpec {
                 marks_every,
                 heading,
+                offset,
                 label: s
                     .opt_str("label")?
                     .unwrap_or_else(|| format!("{key} {field}")),

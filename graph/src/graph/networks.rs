@@ -10,6 +10,7 @@
 //! min_frame = 47        # bits: a shorter frame takes this long
 //! loss = 0.0            # a transmitted frame lost anyway
 //! guard = 1e-3          # s: see NetworkDecl::guard
+//! trace = [0.0, 0.1]    # publish its activity then (NetworkDecl::trace)
 //! [[networks.can0.background]]
 //! from = "ecu"          # a station (a node, or a name of its own)
 //! bits = 111
@@ -68,6 +69,12 @@ pub struct NetworkDecl {
     /// Wireless: the radio's numbers, fixed positions and tracked ones.
     #[serde(default)]
     pub radio: Option<RadioDecl>,
+    /// `trace = true` (the whole run) or `trace = [from, to]` (simulation
+    /// s): the channel publishes the medium's activity in that window, each
+    /// station idle, sending or colliding, on `<channel>/<network>/activity`
+    /// (a schedule plot's data).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub trace: Option<(f64, f64)>,
 }
 
 /// A wireless network's radio (`medium = "wireless"`).
@@ -204,6 +211,24 @@ fn positive(r: &Reader, key: &str, v: f64, unit: &str) -> Result<f64, ConfigErro
     Ok(v)
 }
 
+/// `trace = true | false | [from, to]`.
+fn parse_trace(r: &Reader) -> Result<Option<(f64, f64)>, ConfigError> {
+    if !r.has("trace") {
+        return Ok(None);
+    }
+    if let Ok(Some(on)) = r.opt_bool("trace") {
+        return Ok(on.then_some((0.0, f64::INFINITY)));
+    }
+    let w = r.opt_vec_f64("trace").ok().flatten().unwrap_or_default();
+    match w[..] {
+        [a, b] if a >= 0.0 && b > a && b.is_finite() => Ok(Some((a, b))),
+        _ => Err(r.error(
+            "trace",
+            "true (the whole run) or [from, to]: a window in simulation s, 0 <= from < to",
+        )),
+    }
+}
+
 fn small_u32(r: &Reader, key: &str, v: u64) -> Result<u32, ConfigError> {
     u32::try_from(v).map_err(|_| r.error(key, format!("{v}: at most {}", u32::MAX)))
 }
@@ -244,6 +269,7 @@ pub fn parse_networks(
             return Err(r.error("loss", format!("{loss}: a probability in [0, 1)")));
         }
         let guard = r.f64_or("guard", DEFAULT_GUARD_WALL_S * speed)?;
+        let trace = parse_trace(&r)?;
         if !(guard.is_finite() && guard > 0.0 && guard <= 1.0) {
             return Err(r.error("guard", format!("{guard} s: in (0, 1] s")));
         }
@@ -377,6 +403,7 @@ pub fn parse_networks(
                 background,
                 seed: i as u64,
                 radio,
+                trace,
             },
         );
     }

@@ -601,6 +601,25 @@ impl Network {
         std::mem::take(&mut self.trace)
     }
 
+    /// Keep an activity trace (the default), or not, from now on.
+    pub fn set_trace(&mut self, keep: bool) {
+        self.keep_trace = keep;
+    }
+
+    /// The time up to which the trace is whole: every stretch of activity
+    /// that started before it has been traced. A stretch is traced when it
+    /// starts, except a CSMA/CD send or a radio transmission, traced when
+    /// it ends (only then is it known whether it collided).
+    pub fn trace_settled(&self) -> f64 {
+        let sending = self
+            .csma
+            .iter()
+            .map(|a| a.start)
+            .chain(self.air.iter().filter(|a| !a.done).map(|a| a.start))
+            .fold(f64::INFINITY, f64::min);
+        self.committed.max(self.now).min(sending)
+    }
+
     /// Offer a frame (see the module's documentation).
     pub fn offer(&mut self, mut f: Frame) {
         if f.enter.is_nan() || f.enter <= self.committed {

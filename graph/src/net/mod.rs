@@ -9,6 +9,7 @@ pub mod medium;
 pub mod packet;
 pub mod parse;
 pub mod route;
+pub mod schedule;
 pub mod staleness;
 
 pub use impair::*;

@@ -9,9 +9,10 @@
 use super::{from_json, CheckCtx, Kind, KindEntry, KindSpec, ParseCtx};
 use crate::config::{ConfigError, Reader};
 use crate::graph::{producers, published_list, valid_key, Graph, NodeSpec};
-use crate::msg::{Body, Envelope, FlatBody, Head, Header};
+use crate::msg::{Body, Envelope, Field, FlatBody, Head, Header};
 use crate::net::medium::{Frame, Network, Outcome};
 use crate::net::route::RouteNet;
+use crate::net::schedule::Schedule;
 use crate::net::{parse_impairments, Impairments, NetRecord, Order, PacketRecord, RouteRng};
 use energy::{wave_power, Energy};
 use std::collections::BTreeSet;
@@ -75,6 +76,10 @@ pub struct ChannelSpec {
     /// stations (`track`), beside its routes' keys.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub tracks: Vec<TrackSpec>,
+    /// The networks it carries with `trace = true`, in the order their
+    /// activity ports follow its other outputs.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub traced: Vec<String>,
 }
 
 /// A station of a wireless network whose position follows a key.
@@ -179,12 +184,19 @@ fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
             });
         }
     }
+    let mut traced: Vec<String> = Vec::new();
+    for net in routes.iter().filter_map(|r| r.net.as_ref()) {
+        if cx.networks[&net.network].trace.is_some() && !traced.contains(&net.network) {
+            traced.push(net.network.clone());
+        }
+    }
     let ch = ChannelSpec {
         routes,
         wake_on_arrival,
         split,
         part_of: None,
         tracks,
+        traced,
     };
     let keys = ch.sources().len();
     if split > keys {
@@ -327,6 +339,7 @@ fn split_channel(
                 }),
                 // (a channel with networks is not split)
                 tracks: vec![],
+                traced: vec![],
             };
             // a deadline names an input `from<k>`: renumbered in the part
             let mine = part.sources();
@@ -350,12 +363,33 @@ fn split_channel(
     Ok(out)
 }
 
+/// The message type of a traced network's activity: `at` the instant of
+/// a change, `station` each station's level from then on (0 idle, 1
+/// sending, 2 colliding; in the order of the network's stations, sorted
+/// by name). Two messages per change, the levels before and after, so
+/// that a figure draws steps.
+pub const ACTIVITY_KIND: &str = "network_activity";
+
+/// The output port of network `n`'s activity.
+fn activity_port(n: &str) -> String {
+    format!("activity_{n}")
+}
+
 impl KindSpec for ChannelSpec {
     fn entry(&self) -> &'static KindEntry {
         &ENTRY
     }
     fn output_message(&self, port: &str) -> Option<crate::msg::MessageDecl> {
         // a route's output is its origin's message (the graph follows it)
+        if self.traced.iter().any(|n| activity_port(n) == port) {
+            return Some(crate::msg::MessageDecl {
+                kind: ACTIVITY_KIND.into(),
+                fields: vec![
+                    crate::msg::FieldDecl::vector("at", Some(1)),
+                    crate::msg::FieldDecl::vector("station", None),
+                ],
+            });
+        }
         (port == "energy").then(|| crate::msg::MessageDecl::of_body("channel_energy"))?
     }
     fn routes(&self) -> &[RouteSpec] {
@@ -399,6 +433,9 @@ impl KindSpec for ChannelSpec {
             .collect();
         if self.routes.iter().any(|r| r.imp.energy) {
             v.push(("energy".into(), format!("{node}/energy")));
+        }
+        for n in &self.traced {
+            v.push((activity_port(n), format!("{node}/{n}/activity")));
         }
         v
     }
@@ -634,6 +671,9 @@ struct NetState {
     net: Network,
     guard: f64,
     background: u64,
+    /// `trace`: the output port of its activity, the window, and the
+    /// sweep that turns the medium's trace into changes.
+    trace: Option<(usize, (f64, f64), Schedule)>,
 }
 
 /// A message inside a network: what its route does to it once it is out.
@@ -893,11 +933,22 @@ impl ChannelLogic {
                 // its body is read: never as bytes
                 me.bytes_ok[input] = false;
             }
+            // activity ports follow the routes' and the energy's
+            let base = c.routes.len() + usize::from(c.routes.iter().any(|r| r.imp.energy));
+            let trace = c
+                .traced
+                .iter()
+                .position(|n| n == net_name)
+                .zip(decl.trace)
+                .map(|(k, w)| (base + k, w, Schedule::new(stations.len())));
+            let mut net = Network::new(spec);
+            net.set_trace(trace.is_some());
             me.nets.push(NetState {
                 name: net_name.to_string(),
-                net: Network::new(spec).without_trace(),
+                net,
                 guard: decl.guard,
                 background: 0,
+                trace,
             });
         }
         Ok(me)
@@ -990,6 +1041,47 @@ impl ChannelLogic {
                 self.reschedule(m.route);
             }
             self.outcomes = outs;
+        }
+    }
+
+    /// Each traced network's activity decided so far: two messages per
+    /// change, the levels before and after ([`ACTIVITY_KIND`]).
+    fn emit_activity(&mut self, out: &mut Vec<Emit>) {
+        for n in &mut self.nets {
+            let Some((port, (from, to), sched)) = &mut n.trace else {
+                continue;
+            };
+            sched.push(n.net.take_trace());
+            let mut changes = Vec::new();
+            let settled = n.net.trace_settled();
+            sched.drain(settled, &mut changes);
+            let port = *port;
+            let (from, to) = (*from, *to);
+            if settled > to {
+                // the window is over: trace no more
+                n.net.set_trace(false);
+                n.trace = None;
+            }
+            for c in changes.into_iter().filter(|c| c.t >= from && c.t <= to) {
+                for levels in [c.before, c.after] {
+                    out.push(Emit::Body {
+                        port,
+                        body: Body::Fields {
+                            kind: ACTIVITY_KIND.into(),
+                            fields: vec![
+                                Field {
+                                    name: "at".into(),
+                                    values: vec![c.t],
+                                },
+                                Field {
+                                    name: "station".into(),
+                                    values: levels,
+                                },
+                            ],
+                        },
+                    });
+                }
+            }
         }
     }
 
@@ -1373,6 +1465,7 @@ impl NodeLogic for ChannelLogic {
                 body: Body::ChannelEnergy { stored },
             });
         }
+        self.emit_activity(out);
     }
 
     /// A route sends what its input receives (more with duplication);
