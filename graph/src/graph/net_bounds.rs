@@ -133,7 +133,27 @@ impl NetBounds {
                 }
             }
             out.push(format!("{head}:"));
-            for (to, b) in routes {
+            // a large network's first routes, then the worst of the rest
+            const SHOWN: usize = 12;
+            let rest = &routes[routes.len().min(SHOWN)..];
+            let mut more = None;
+            if !rest.is_empty() {
+                let unbounded = rest.iter().filter(|(_, b)| b.net.is_err()).count();
+                let worst = rest
+                    .iter()
+                    .filter_map(|(_, b)| b.extra().ok())
+                    .fold(f64::NEG_INFINITY, f64::max);
+                more = Some(format!(
+                    "  ... and {} more routes: {unbounded} without a bound{}",
+                    rest.len(),
+                    if worst.is_finite() {
+                        format!(", the others at most {worst:.6} s beyond their own delay")
+                    } else {
+                        String::new()
+                    }
+                ));
+            }
+            for (to, b) in routes.iter().take(SHOWN) {
                 let what = match &b.net {
                     Ok((w, how)) => format!(
                         "at most {:.6} s beyond its own delay ({how}: {w:.6} s, and the guard {:.6} s){}",
@@ -145,6 +165,7 @@ impl NetBounds {
                 };
                 out.push(format!("  {} -> {to}: {what}", b.from));
             }
+            out.extend(more);
         }
         out
     }
