@@ -236,6 +236,60 @@ fn a_shared_bus_decides_the_same_in_run_and_sim() {
 /// the channel process moves the radios with the agents' states and takes
 /// sim's decisions: nearly every frame is lost, or delivered at sim's due
 /// time, as in sim.
+/// Section 4.4's formation with every route on one radio channel (issue
+/// 29): `run` takes `sim`'s decisions for nearly every frame (a frame that
+/// reaches the channel after its guard is entered late, and the run goes
+/// its own way from there, as a late sample does on any route), and the
+/// formation it reaches is `sim`'s.
+#[test]
+fn the_formation_over_one_radio_follows_sim_in_run() {
+    let _l = graph_lock();
+    let sets = ["--duration", "20"];
+    let (rdir, sdir) = run_and_sim("formation_wifi.toml", &sets, "wifi");
+    let (mut same, mut all) = (0usize, 0usize);
+    for route in 0..8 {
+        let f = format!("net.route{route}.packets.csv");
+        let (_, rr) = csv(&rdir.join(&f));
+        let (_, sr) = csv(&sdir.join(&f));
+        let sim: std::collections::BTreeMap<u64, f64> = sr
+            .iter()
+            .filter(|x| x[1] < 19.5)
+            .map(|x| (x[0] as u64, x[2]))
+            .collect();
+        for x in rr.iter().filter(|x| x[1] < 19.5) {
+            if let Some(&due) = sim.get(&(x[0] as u64)) {
+                all += 1;
+                same += usize::from(x[2] == due);
+            }
+        }
+    }
+    let (fr, fs) = (summary(&rdir), summary(&sdir));
+    let err = |s: &serde_json::Value| s["metrics"]["max_final_position_error"].as_f64().unwrap();
+    println!(
+        "{same} of {all} frames at sim's due time; largest position error at 20 s: run {}, sim {}",
+        err(&fr),
+        err(&fs)
+    );
+    assert!(all > 25_000, "{all} frames");
+    // (with one stream of random draws for the whole medium, a single
+    // late frame shifted every later draw: 27 % of the frames as in sim)
+    assert!(
+        same as f64 > 0.9 * all as f64,
+        "only {same} of {all} frames as in sim"
+    );
+    assert!(
+        // (observed 2-8 % apart; decisions that differ early in the
+        // transient move it)
+        (err(&fr) - err(&fs)).abs() < 0.15 * err(&fs).max(0.1),
+        "run {} against sim {}",
+        err(&fr),
+        err(&fs)
+    );
+    assert_clean(fr["run_id"].as_str().unwrap());
+    let _ = std::fs::remove_dir_all(&rdir);
+    let _ = std::fs::remove_dir_all(&sdir);
+}
+
 #[test]
 fn a_radio_moving_with_the_agents_decides_as_in_sim() {
     let _l = graph_lock();

@@ -31,9 +31,8 @@ use std::process::Command;
 const RATE: f64 = 1000.0;
 
 fn graph(n: usize, network: bool, seconds: f64) -> String {
-    let mut s = format!(
-        "[scenario]\nname = \"network_scale\"\nduration = {seconds}\nspeed = 1.0\n\n"
-    );
+    let mut s =
+        format!("[scenario]\nname = \"network_scale\"\nduration = {seconds}\nspeed = 1.0\n\n");
     if network {
         s += "[networks.bus]\nmedium = \"can\"\nrate = 1e9\n\n";
     }
@@ -148,7 +147,16 @@ fn main() {
     );
     println!(
         "{:>4} {:<9} {:>9} {:>8} {:>9} {:>9} {:>8} {:>10} {:>10} {:>9}",
-        "N", "routes", "frames/s", "CPU %", "us/msg", "wakes/s", "late %", "err p50", "err p99", "missed %"
+        "N",
+        "routes",
+        "frames/s",
+        "CPU %",
+        "us/msg",
+        "wakes/s",
+        "late %",
+        "err p50",
+        "err p99",
+        "missed %"
     );
     let mut largest = None;
     let ladder: Vec<usize> = std::env::var("LAGNET_NETWORK_N")

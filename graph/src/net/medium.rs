@@ -19,7 +19,9 @@
 //! traffic) depends only on the frames offered and the network's seed, so
 //! the same frames give the same outcomes in `run` and in `sim` whatever
 //! order they were offered in: frames entering at one instant are admitted
-//! by (enter time, station, tag).
+//! by (enter time, station, receiver, priority), and every random draw
+//! comes from the frame it decides for ([`Network::draw`]), not from a
+//! stream that one frame more or less would shift.
 //!
 //! Transmit time of a frame: max(bits, minimum frame) / rate. A lost frame
 //! (probability `loss`) still used the medium for its transmit time.
@@ -37,6 +39,20 @@ pub const COLLISION_WINDOW: f64 = 1e-6;
 pub const BACKOFF_CAP: u32 = 10;
 /// Ethernet gives a frame up after this many attempts.
 pub const MAX_ATTEMPTS: u32 = 16;
+
+/// Salts of [`Network::draw`]: one per decision a frame's draw is for.
+const SALT_LOSS: u64 = 1;
+const SALT_BACKOFF: u64 = 2;
+const SALT_RETRY: u64 = 3;
+const SALT_POST_BACKOFF: u64 = 4;
+
+/// SplitMix64's finalizer: a well-mixed 64-bit hash of `x`.
+fn splitmix64(x: u64) -> u64 {
+    let mut z = x.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
 
 /// How stations share the medium.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -347,7 +363,10 @@ struct Queued {
     collisions: u32,
 }
 
-/// Admission order: enter time, then station, then tag.
+/// Admission order: enter time, station, the graph's frames before the
+/// background's, receiver, priority, then the owner's tag (which may
+/// differ between `run` and `sim`: it orders only frames alike in all
+/// else).
 #[derive(Debug, Clone, Copy)]
 struct Pending(Queued);
 impl PartialEq for Pending {
@@ -369,6 +388,8 @@ impl Ord for Pending {
             .total_cmp(&a.enter)
             .then(b.station.cmp(&a.station))
             .then(o.0.background.cmp(&self.0.background))
+            .then(b.to.cmp(&a.to))
+            .then(b.priority.cmp(&a.priority))
             .then(b.tag.cmp(&a.tag))
     }
 }
@@ -509,7 +530,6 @@ pub struct Network {
     pending: BinaryHeap<Pending>,
     stations: Vec<Station>,
     sources: Vec<Source>,
-    rng: RouteRng,
     /// FIFO link, CAN, TDMA: the one frame on the wire.
     wire: Vec<OnWire>,
     /// CSMA/CD: the sends on the bus.
@@ -548,7 +568,6 @@ impl Network {
             .map(|(i, b)| Source::new(b.clone(), spec.seed, i))
             .collect();
         Network {
-            rng: RouteRng::new(spec.seed, 0, "network"),
             now: 0.0,
             pending: BinaryHeap::new(),
             stations: (0..n).map(|_| Station::default()).collect(),
@@ -713,10 +732,34 @@ impl Network {
         }
     }
 
+    /// A uniform draw in [0, 1) for frame `q`'s decision `salt`, from the
+    /// frame's identity (station, receiver, enter time, priority; a
+    /// background frame's tag), its attempts so far and the seed: never
+    /// from how many draws came before. A frame that entered late in `run`
+    /// then perturbs only the frames it met, and once the queues drain
+    /// the network takes `sim`'s decisions again (with one stream of
+    /// draws, one draw more or less would shift every later one).
+    fn draw(&self, q: &Queued, salt: u64) -> f64 {
+        let tag = if q.background { q.f.tag } else { u64::MAX };
+        let mut h = self.spec.seed ^ 0x6a09_e667_f3bc_c908;
+        for v in [
+            q.f.station as u64,
+            q.f.to as u64,
+            q.f.enter.to_bits(),
+            q.f.priority as u64,
+            tag,
+            q.collisions as u64,
+            salt,
+        ] {
+            h = splitmix64(h ^ v);
+        }
+        (h >> 11) as f64 / (1u64 << 53) as f64
+    }
+
     /// A frame's last bit has arrived at `t`: lost on the way or not.
     fn arrived(&mut self, q: &Queued, t: f64, out: &mut Vec<Outcome>) {
-        let lost =
-            (self.spec.loss > 0.0 && self.rng.uniform() < self.spec.loss).then_some(Lost::Medium);
+        let lost = (self.spec.loss > 0.0 && self.draw(q, SALT_LOSS) < self.spec.loss)
+            .then_some(Lost::Medium);
         out.push(Self::done(q, t, lost));
     }
 
@@ -950,17 +993,21 @@ impl Network {
                     st.next = f64::INFINITY;
                 } else {
                     // the next frame waits a backoff (802.11's post-backoff)
-                    st.k = (self.rng.uniform() * (st.cw as f64 + 1.0)).floor() as u32;
+                    let head = self.stations[si].queue[0];
+                    let u = self.draw(&head, SALT_POST_BACKOFF);
+                    let st = &mut self.radio[si];
+                    st.k = (u * (st.cw as f64 + 1.0)).floor() as u32;
                     st.phase = Phase::WaitIdle;
                     st.next = x.end;
                 }
             } else {
                 q.collisions += 1;
+                let u = self.draw(&q, SALT_RETRY);
                 self.stations[si].queue.push_front(q);
                 let st = &mut self.radio[si];
                 st.retries += 1;
                 st.cw = (2 * st.cw + 1).min(r.cw_max);
-                st.k = (self.rng.uniform() * (st.cw as f64 + 1.0)).floor() as u32;
+                st.k = (u * (st.cw as f64 + 1.0)).floor() as u32;
                 st.phase = Phase::WaitAck;
                 st.next = x.end + r.ack_timeout;
             }
@@ -1110,7 +1157,7 @@ impl Network {
             } else {
                 q.collisions += 1;
                 let n = q.collisions.min(BACKOFF_CAP);
-                let k = (self.rng.uniform() * (1u64 << n) as f64).floor();
+                let k = (self.draw(&q, SALT_BACKOFF) * (1u64 << n) as f64).floor();
                 let st = &mut self.stations[a.station];
                 st.queue.push_front(q);
                 st.ready = a.end + k * slot;
