@@ -18,7 +18,7 @@ fn with(old: &str, new: &str) -> String {
 fn the_can_graph_declares_its_bus_and_the_routes_cross_it() {
     let g = graph(CAN).unwrap();
     let can = &g.networks["can"];
-    assert_eq!(can.medium, "can");
+    assert_eq!(can.medium.name(), "can");
     assert_eq!(can.rate, 1e6);
     // the background period comes from [vars] load = 0.3
     match can.background[0].pattern {
@@ -159,7 +159,7 @@ fn over_the_radio_loss_follows_the_distance_between_the_agents() {
         &[],
     )
     .unwrap();
-    let range = match &g.networks["radio"].radio {
+    let range = match g.networks["radio"].radio() {
         Some(r) => r.radio.range(),
         None => panic!("a radio"),
     };

@@ -50,6 +50,9 @@ impl RouteBound {
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct NetBounds {
     by_to: BTreeMap<String, RouteBound>,
+    /// Each network's stations, in the medium's order (sorted by name:
+    /// the order of a traced network's activity levels).
+    stations: BTreeMap<String, Vec<String>>,
 }
 
 impl NetBounds {
@@ -58,6 +61,7 @@ impl NetBounds {
     /// its routes).
     pub fn of(nodes: &[NodeSpec], networks: &BTreeMap<String, NetworkDecl>) -> Self {
         let mut by_to = BTreeMap::new();
+        let mut stations = BTreeMap::new();
         for (name, decl) in networks {
             let routes: Vec<&Route> = nodes
                 .iter()
@@ -68,6 +72,7 @@ impl NetBounds {
                 continue;
             }
             let ends: Vec<(String, String)> = routes.iter().map(|r| route_ends(nodes, r)).collect();
+            stations.insert(name.clone(), decl.stations(&ends));
             let results = bounds_of(nodes, decl, &routes, &ends);
             for (r, net) in routes.iter().zip(results) {
                 by_to.insert(
@@ -75,7 +80,7 @@ impl NetBounds {
                     RouteBound {
                         from: r.from.clone(),
                         network: name.clone(),
-                        medium: decl.medium.clone(),
+                        medium: decl.medium.name().to_string(),
                         net,
                         guard: decl.guard,
                         loses: decl.loss > 0.0,
@@ -83,7 +88,13 @@ impl NetBounds {
                 );
             }
         }
-        NetBounds { by_to }
+        NetBounds { by_to, stations }
+    }
+
+    /// The stations of network `name` in the medium's order, if any route
+    /// crosses it.
+    pub fn stations(&self, name: &str) -> Option<&[String]> {
+        self.stations.get(name).map(Vec::as_slice)
     }
 
     /// The bound of the route that delivers on `key`, if it crosses a
@@ -122,7 +133,12 @@ impl NetBounds {
         let mut out = Vec::new();
         for (name, routes) in nets {
             let (_, first) = routes[0];
-            let head = format!("network {name} ({}, {} routes)", first.medium, routes.len());
+            let stations = self.stations(name).unwrap_or_default().join(", ");
+            let head = format!(
+                "network {name} ({}, {} routes; stations {stations})",
+                first.medium,
+                routes.len()
+            );
             if let Err(why) = &first.net {
                 if routes
                     .iter()

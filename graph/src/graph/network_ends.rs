@@ -42,7 +42,7 @@ pub fn tracked_stations(
     ends: &[(String, String)],
     nodes: &[NodeSpec],
 ) -> Vec<String> {
-    let Some(track) = decl.radio.as_ref().and_then(|r| r.track.as_ref()) else {
+    let Some(track) = decl.radio().and_then(|r| r.track.as_ref()) else {
         return vec![];
     };
     let mut out: Vec<String> = Vec::new();
@@ -90,7 +90,7 @@ pub fn check_networks(
             ));
         }
         let stations = decl.stations(&ends);
-        if let Some(rd) = &decl.radio {
+        if let Some(rd) = decl.radio() {
             for p in rd.positions.keys() {
                 if !stations.contains(p) {
                     return Err(r.table("positions")?.error(
@@ -113,15 +113,8 @@ pub fn check_networks(
                 ));
             }
         }
-        decl.spec(&stations, seed).map_err(|e| {
-            let field =
-                if e.contains("schedule") || decl.medium == "tdma" && e.contains("no station") {
-                    "schedule"
-                } else {
-                    "background"
-                };
-            r.error(field, e)
-        })?;
+        decl.spec_at(&stations, seed)
+            .map_err(|(field, e)| r.error(field, e))?;
     }
     Ok(())
 }

@@ -42,7 +42,7 @@ pub const MEDIA: &[&str] = &["fifo", "csma-cd", "can", "tdma", "switched", "wire
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct NetworkDecl {
     pub name: String,
-    pub medium: String,
+    pub medium: MediumDecl,
     pub rate: f64,
     pub min_frame: u32,
     pub loss: f64,
@@ -56,25 +56,62 @@ pub struct NetworkDecl {
     /// and is counted late. Default: [`DEFAULT_GUARD_WALL_S`] of wall
     /// time at the graph's speed.
     pub guard: f64,
-    /// FIFO: frames that may wait besides the one on the wire.
-    pub queue: usize,
-    /// Switched: the switch's memory (bytes).
-    pub memory: usize,
-    /// TDMA: slot length (s) and the stations owning each slot of the cycle.
-    pub slot: f64,
-    pub schedule: Vec<String>,
     pub background: Vec<BackgroundDecl>,
-    /// Salt of the network's random stream (with the graph's seed).
+    /// Salt of the network's random draws (with the graph's seed).
     pub seed: u64,
-    /// Wireless: the radio's numbers, fixed positions and tracked ones.
-    #[serde(default)]
-    pub radio: Option<RadioDecl>,
     /// `trace = true` (the whole run) or `trace = [from, to]` (simulation
     /// s): the channel publishes the medium's activity in that window, each
     /// station idle, sending or colliding, on `<channel>/<network>/activity`
     /// (a schedule plot's data).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub trace: Option<(f64, f64)>,
+}
+
+/// A medium as the graph declares it, with its own numbers; stations by
+/// name ([`crate::net::medium::Access`] has them by index).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum MediumDecl {
+    /// `queue`: frames that may wait besides the one on the wire.
+    Fifo {
+        queue: usize,
+    },
+    CsmaCd,
+    Can,
+    /// Slot length (s) and the station owning each slot of the cycle.
+    Tdma {
+        slot: f64,
+        schedule: Vec<String>,
+    },
+    /// The switch's memory (bytes).
+    Switched {
+        memory: usize,
+    },
+    /// The radio's numbers, fixed positions and tracked ones.
+    Wireless(RadioDecl),
+}
+
+impl MediumDecl {
+    /// Its name in a graph file (`medium = "..."`).
+    pub fn name(&self) -> &'static str {
+        match self {
+            MediumDecl::Fifo { .. } => "fifo",
+            MediumDecl::CsmaCd => "csma-cd",
+            MediumDecl::Can => "can",
+            MediumDecl::Tdma { .. } => "tdma",
+            MediumDecl::Switched { .. } => "switched",
+            MediumDecl::Wireless(_) => "wireless",
+        }
+    }
+}
+
+impl NetworkDecl {
+    /// A wireless network's radio.
+    pub fn radio(&self) -> Option<&RadioDecl> {
+        match &self.medium {
+            MediumDecl::Wireless(r) => Some(r),
+            _ => None,
+        }
+    }
 }
 
 /// A wireless network's radio (`medium = "wireless"`).
@@ -284,9 +321,7 @@ pub fn parse_networks(
         if r.has("slot") && medium != "tdma" && medium != "wireless" {
             return Err(r.error("slot", "only a tdma or a wireless network has `slot`"));
         }
-        let radio = if medium == "wireless" {
-            Some(parse_radio(&r)?)
-        } else {
+        if medium != "wireless" {
             for k in [
                 "power_dbm",
                 "threshold_dbm",
@@ -302,28 +337,31 @@ pub fn parse_networks(
             ] {
                 only(k, "wireless")?;
             }
-            None
-        };
+        }
         only("schedule", "tdma")?;
-        let queue = r.opt_u64("queue")?.unwrap_or(1 << 20) as usize;
-        let memory = match r.opt_u64("memory")? {
-            Some(m) => m as usize,
-            None if medium == "switched" => {
-                return Err(r.error("memory", "missing (the switch's memory in bytes)"))
+        let medium = match medium.as_str() {
+            "fifo" => MediumDecl::Fifo {
+                queue: r.opt_u64("queue")?.unwrap_or(1 << 20) as usize,
+            },
+            "csma-cd" => MediumDecl::CsmaCd,
+            "can" => MediumDecl::Can,
+            "tdma" => {
+                let slot = positive(&r, "slot", r.f64("slot")?, "s")?;
+                let schedule = r
+                    .opt_strings("schedule")?
+                    .ok_or_else(|| r.error("schedule", "missing (the station of each slot)"))?;
+                if schedule.is_empty() {
+                    return Err(r.error("schedule", "at least one slot"));
+                }
+                MediumDecl::Tdma { slot, schedule }
             }
-            None => 0,
-        };
-        let (slot, schedule) = if medium == "tdma" {
-            let slot = positive(&r, "slot", r.f64("slot")?, "s")?;
-            let schedule = r
-                .opt_strings("schedule")?
-                .ok_or_else(|| r.error("schedule", "missing (the station of each slot)"))?;
-            if schedule.is_empty() {
-                return Err(r.error("schedule", "at least one slot"));
-            }
-            (slot, schedule)
-        } else {
-            (0.0, vec![])
+            "switched" => MediumDecl::Switched {
+                memory: r
+                    .opt_u64("memory")?
+                    .ok_or_else(|| r.error("memory", "missing (the switch's memory in bytes)"))?
+                    as usize,
+            },
+            _ => MediumDecl::Wireless(parse_radio(&r)?),
         };
         let mut background = Vec::new();
         for b in r.tables("background")? {
@@ -396,13 +434,8 @@ pub fn parse_networks(
                 min_frame,
                 loss,
                 guard,
-                queue,
-                memory,
-                slot,
-                schedule,
                 background,
                 seed: i as u64,
-                radio,
                 trace,
             },
         );
@@ -432,32 +465,37 @@ impl NetworkDecl {
     /// [`NetworkDecl::stations`]); `graph_seed` with the network's own
     /// salt seeds it.
     pub fn spec(&self, stations: &[String], graph_seed: u64) -> Result<NetworkSpec, String> {
-        let at = |name: &str| -> Result<usize, String> {
-            stations
-                .iter()
-                .position(|s| s == name)
-                .ok_or_else(|| format!("network {}: no station {name}", self.name))
-        };
-        let access = match self.medium.as_str() {
-            "fifo" => Access::Fifo { queue: self.queue },
-            "csma-cd" => Access::CsmaCd,
-            "can" => Access::Can,
-            "tdma" => Access::Tdma {
-                slot: self.slot,
-                schedule: self
-                    .schedule
+        self.spec_at(stations, graph_seed).map_err(|(_, e)| e)
+    }
+
+    /// [`NetworkDecl::spec`], its error with the field of the network's
+    /// table it is about (`schedule`, `background`; "" for the table).
+    pub fn spec_at(
+        &self,
+        stations: &[String],
+        graph_seed: u64,
+    ) -> Result<NetworkSpec, (&'static str, String)> {
+        let at = |field: &'static str| {
+            move |name: &String| -> Result<usize, (&'static str, String)> {
+                stations
                     .iter()
-                    .map(|s| at(s))
+                    .position(|s| s == name)
+                    .ok_or_else(|| (field, format!("network {}: no station {name}", self.name)))
+            }
+        };
+        let access = match &self.medium {
+            MediumDecl::Fifo { queue } => Access::Fifo { queue: *queue },
+            MediumDecl::CsmaCd => Access::CsmaCd,
+            MediumDecl::Can => Access::Can,
+            MediumDecl::Tdma { slot, schedule } => Access::Tdma {
+                slot: *slot,
+                schedule: schedule
+                    .iter()
+                    .map(at("schedule"))
                     .collect::<Result<_, _>>()?,
             },
-            "switched" => Access::Switched {
-                memory: self.memory,
-            },
-            "wireless" => {
-                let rd = self
-                    .radio
-                    .as_ref()
-                    .ok_or_else(|| format!("network {}: no radio", self.name))?;
+            MediumDecl::Switched { memory } => Access::Switched { memory: *memory },
+            MediumDecl::Wireless(rd) => {
                 let mut radio = rd.radio.clone();
                 // a tracked station without a fixed one starts at its
                 // first tracked position (the medium uses the track once
@@ -468,21 +506,20 @@ impl NetworkDecl {
                     .collect();
                 Access::Wireless(radio)
             }
-            m => return Err(format!("network {}: unknown medium {m}", self.name)),
         };
         let background = self
             .background
             .iter()
             .map(|b| {
                 Ok(Background {
-                    station: at(&b.from)?,
-                    to: at(&b.to)?,
+                    station: at("background")(&b.from)?,
+                    to: at("background")(&b.to)?,
                     bits: b.bits,
                     priority: b.priority,
                     pattern: b.pattern.clone(),
                 })
             })
-            .collect::<Result<_, String>>()?;
+            .collect::<Result<_, (&'static str, String)>>()?;
         let spec = NetworkSpec {
             access,
             rate: self.rate,
@@ -492,8 +529,10 @@ impl NetworkDecl {
             stations: stations.to_vec(),
             background,
         };
+        // (what the graph file's reader let through is valid: an error
+        // here is about the network as a whole)
         spec.validate()
-            .map_err(|e| format!("network {}: {e}", self.name))?;
+            .map_err(|e| ("", format!("network {}: {e}", self.name)))?;
         Ok(spec)
     }
 }

@@ -253,10 +253,9 @@ pub struct Member {
     pub unbounded: Vec<String>,
 }
 
-/// A failed condition per member with sensing routes without a delay
-/// bound (the first one named): Delta_i
-/// rests on one (Theorems 7.3.1, 7.3.2 and 8.4.1 take the sensing error
-/// as bounded).
+/// A failed condition per member with sensing routes whose delay has no
+/// bound (the first one named): Delta_i rests on one (Theorems 7.3.1,
+/// 7.3.2 and 8.4.1 take the sensing error as bounded).
 pub fn unbounded_conditions(members: &[Member]) -> Vec<Condition> {
     members
         .iter()
@@ -434,8 +433,8 @@ pub fn team(nodes: &[NodeSpec], bounds: &NetBounds) -> Result<Vec<Member>, TeamE
                     0.0
                 }
             };
-            if bounds.get(key).is_some_and(|b| b.loses) {
-                unbounded.push(format!("route {} -> {key} crosses network {}, which loses frames (loss > 0): the age of the held sample has no bound", route.from, bounds.get(key).map_or("", |b| b.network.as_str())));
+            if let Some(b) = bounds.get(key).filter(|b| b.loses) {
+                unbounded.push(format!("route {} -> {key} crosses network {}, which loses frames (loss > 0): the age of the held sample has no bound", route.from, b.network));
             }
             let known = ages
                 .iter()

@@ -161,8 +161,7 @@ fn parse(r: &Reader, cx: &ParseCtx) -> Result<Kind, ConfigError> {
     for route in &routes {
         let Some(net) = &route.net else { continue };
         let Some(track) = cx.networks[&net.network]
-            .radio
-            .as_ref()
+            .radio()
             .and_then(|r| r.track.as_ref())
         else {
             continue;
