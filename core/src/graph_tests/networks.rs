@@ -9,6 +9,17 @@ fn graph(src: &str) -> Result<Graph, String> {
     Graph::from_toml(&crate::kinds::builtin(), "can.toml", src, &[]).map_err(|e| e.to_string())
 }
 
+/// What a sink keeps of a simulated run: the channel's packet records.
+#[derive(Default)]
+struct Recs(Vec<crate::net::PacketRecord>);
+impl crate::sim::SimSink for Recs {
+    fn published(&mut self, _: &str, _: &str, _: &str, _: f64, _: &crate::msg::Envelope) {}
+    fn refused(&mut self, _: &str, _: &str, _: &str) {}
+    fn packets(&mut self, _: &str, r: &[crate::net::PacketRecord]) {
+        self.0.extend_from_slice(r);
+    }
+}
+
 fn with(old: &str, new: &str) -> String {
     assert!(CAN.contains(old), "{old}");
     CAN.replacen(old, new, 1)
@@ -112,17 +123,8 @@ fn bad_networks_are_named_with_file_line_and_field() {
 /// background (priority 1) and the other route.
 #[test]
 fn in_sim_a_delay_is_the_configured_one_plus_the_bus() {
-    use crate::sim::{SimSink, Simulator};
+    use crate::sim::Simulator;
     let g = graph(&CAN.replace("duration = 120.0", "duration = 5.0")).unwrap();
-    #[derive(Default)]
-    struct Recs(Vec<crate::net::PacketRecord>);
-    impl SimSink for Recs {
-        fn published(&mut self, _: &str, _: &str, _: &str, _: f64, _: &crate::msg::Envelope) {}
-        fn refused(&mut self, _: &str, _: &str, _: &str) {}
-        fn packets(&mut self, _: &str, r: &[crate::net::PacketRecord]) {
-            self.0.extend_from_slice(r);
-        }
-    }
     let mut sink = Recs::default();
     Simulator::new(&g).unwrap().run(5.0, &mut sink);
     let recs: Vec<_> = sink.0.iter().filter(|r| r.delivered.is_finite()).collect();
@@ -239,16 +241,7 @@ fn over_the_radio_loss_follows_the_distance_between_the_agents() {
 /// none, and says why.
 #[test]
 fn a_can_route_never_waits_longer_than_its_response_time_bound() {
-    use crate::sim::{SimSink, Simulator};
-    #[derive(Default)]
-    struct Recs(Vec<crate::net::PacketRecord>);
-    impl SimSink for Recs {
-        fn published(&mut self, _: &str, _: &str, _: &str, _: f64, _: &crate::msg::Envelope) {}
-        fn refused(&mut self, _: &str, _: &str, _: &str) {}
-        fn packets(&mut self, _: &str, r: &[crate::net::PacketRecord]) {
-            self.0.extend_from_slice(r);
-        }
-    }
+    use crate::sim::Simulator;
     let sized = CAN
         .replace("duration = 120.0", "duration = 5.0")
         .replacen("priority = 5", "priority = 5\nbits = 600", 1)

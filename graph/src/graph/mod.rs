@@ -572,7 +572,7 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
 
     // Cross-checks of each kind against the rest of the graph.
     let index = RouteIndex::of(&nodes);
-    let bounds = net_bounds::NetBounds::of(&nodes, &networks);
+    let bounds = network_ends::net_bounds(&nodes, &networks);
     for (n, (_, r)) in nodes.iter().zip(&readers) {
         n.kind.spec().check(
             n,

@@ -226,7 +226,7 @@ impl Graph {
     /// ([`super::net_bounds`]).
     pub fn net_bounds(&self) -> &super::net_bounds::NetBounds {
         self.net_bounds
-            .get_or_init(|| super::net_bounds::NetBounds::of(&self.nodes, &self.networks))
+            .get_or_init(|| super::network_ends::net_bounds(&self.nodes, &self.networks))
     }
 
     /// The routes that read `key`, in graph order.

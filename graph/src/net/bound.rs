@@ -290,17 +290,17 @@ fn full(u: f64, what: &str) -> String {
     )
 }
 
-/// FIFO: the worst time from release to the end of service, and the most
-/// frames in the system at once.
-fn fifo(jobs: &[Job]) -> Result<(f64, usize), String> {
-    let u = utilization(jobs);
-    if u >= 1.0 {
-        return Err(full(u, "sharing it"));
-    }
-    // the synchronous busy window: L = sum ceil((L + J) / T) C
-    let mut l: f64 = jobs.iter().map(|j| j.c).sum();
+/// The worst time from release to the end of service of a FIFO server
+/// that needs `time_for(w)` s, from its worst phase, to serve `w` s of
+/// work: over the synchronous busy window (every stream released at 0,
+/// then as early as its jitter lets it; the window lasts until all that
+/// was released before its end is served), a frame released at t ends by
+/// the time the work released up to t takes.
+fn busy_window_worst(jobs: &[Job], time_for: impl Fn(f64) -> f64) -> Result<f64, String> {
+    let mut l = time_for(jobs.iter().map(|j| j.c).sum());
     for _ in 0..MAX_POINTS {
-        let next: f64 = jobs.iter().map(|j| j.count_open(l).max(1.0) * j.c).sum();
+        let work: f64 = jobs.iter().map(|j| j.count_open(l).max(1.0) * j.c).sum();
+        let next = time_for(work);
         if next <= l * (1.0 + EPS) {
             break;
         }
@@ -309,8 +309,20 @@ fn fifo(jobs: &[Job]) -> Result<(f64, usize), String> {
     let mut worst: f64 = 0.0;
     for t in release_points(jobs, l)? {
         let work: f64 = jobs.iter().map(|j| j.count_closed(t) * j.c).sum();
-        worst = worst.max(work - t);
+        worst = worst.max(time_for(work) - t);
     }
+    Ok(worst)
+}
+
+/// FIFO: the worst time from release to the end of service, and the most
+/// frames in the system at once.
+fn fifo(jobs: &[Job]) -> Result<(f64, usize), String> {
+    let u = utilization(jobs);
+    if u >= 1.0 {
+        return Err(full(u, "sharing it"));
+    }
+    // a link serves work as it comes: `work` s of it take `work` s
+    let worst = busy_window_worst(jobs, |work| work)?;
     // every frame in the system arrived within the last `worst` s
     let n: f64 = jobs.iter().map(|j| j.count_closed(worst)).sum();
     Ok((worst, n as usize))
@@ -458,22 +470,7 @@ fn tdma(jobs: &[Job], supply: &Supply) -> Result<f64, String> {
             100.0 * supply.share()
         ));
     }
-    // the busy window: until everything released before it is served
-    let mut l = supply.time_for(jobs.iter().map(|j| j.c).sum());
-    for _ in 0..MAX_POINTS {
-        let work: f64 = jobs.iter().map(|j| j.count_open(l).max(1.0) * j.c).sum();
-        let next = supply.time_for(work);
-        if next <= l * (1.0 + EPS) {
-            break;
-        }
-        l = next;
-    }
-    let mut worst: f64 = 0.0;
-    for t in release_points(jobs, l)? {
-        let work: f64 = jobs.iter().map(|j| j.count_closed(t) * j.c).sum();
-        worst = worst.max(supply.time_for(work) - t);
-    }
-    Ok(worst)
+    busy_window_worst(jobs, |work| supply.time_for(work))
 }
 
 /// Switched Ethernet: each flow's sender link (a FIFO of the station's
