@@ -52,11 +52,33 @@ fn formation_runs_as_processes_like_in_sim() {
 }
 
 /// `lagnet run` of graph `g` into `dr`, then `lagnet sim` of it into `ds`,
-/// both with `args`; each must succeed.
+/// both with `args`; each must succeed. The run is made again (at most
+/// twice) while a node missed more than 5 % of its deadlines: the host
+/// took the CPUs from the loops (CI: the hypervisor took 6.9 s of a 20 s
+/// run, every loop missed 21-23 % of its ticks, and the vehicles ended
+/// 0.17-0.46 m from the formation). Such a run measures the host; the
+/// lateness a working host leaves (a few stalls) is what the checks below
+/// allow for.
 fn run_and_sim(g: &str, (dr, ds): (&std::path::Path, &std::path::Path), args: &[&str]) {
     for (mode, dir) in [("run", dr), ("sim", ds)] {
         let out = run(&[&[mode, g, "--out", dir.to_str().unwrap()][..], args].concat());
         assert!(out.status.success(), "lagnet {mode} failed");
+    }
+    for _ in 0..2 {
+        let missed = missed_deadline_share(&summary(dr));
+        if missed <= 0.05 {
+            break;
+        }
+        eprintln!(
+            "{:.1} % of a node's deadlines missed (the host stalled); running again",
+            100.0 * missed
+        );
+        let again = [
+            &["run", g, "--out", dr.to_str().unwrap(), "--force"][..],
+            args,
+        ]
+        .concat();
+        assert!(run(&again).status.success(), "lagnet run failed");
     }
 }
 
