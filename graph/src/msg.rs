@@ -5,6 +5,8 @@
 //! from a binary built against another schema before it decodes the body.
 
 use serde::{Deserialize, Serialize};
+
+mod fast;
 use std::collections::BTreeMap;
 
 /// Bumped whenever [`Envelope`] or [`Body`] changes shape.
@@ -1371,8 +1373,26 @@ impl Envelope {
         }
     }
 
-    /// Encode into `buf` (cleared first).
+    /// Encode into `buf` (cleared first). States and waves, the bodies a
+    /// loop sends at its rate, are written by hand (`msg::fast`: the same
+    /// bytes, a fifth of the time); every other body through serde.
     pub fn encode_into(&self, buf: &mut Vec<u8>) {
+        if !fast::encode(self, buf) {
+            self.encode_serde_into(buf);
+        }
+    }
+
+    /// [`Envelope::encode`] through serde and bincode alone (tests write
+    /// what the hand path would refuse, a NaN for one).
+    #[cfg(test)]
+    fn encode_serde_bytes(&self) -> Vec<u8> {
+        let mut v = Vec::new();
+        self.encode_serde_into(&mut v);
+        v
+    }
+
+    /// [`Envelope::encode_into`] through serde and bincode alone.
+    fn encode_serde_into(&self, buf: &mut Vec<u8>) {
         buf.clear();
         // Encoding a value of this shape cannot fail; a failure would be a bug.
         bincode::serde::encode_into_std_write(self, buf, cfg()).expect("envelope encodes");
@@ -1385,8 +1405,37 @@ impl Envelope {
     }
 
     /// Decode and validate: version first, then shape, then finiteness.
-    /// Never panics, whatever the bytes.
+    /// Never panics, whatever the bytes. A valid state or wave is read by
+    /// hand (`msg::fast`); everything else, and every invalid message,
+    /// through serde, which says what is wrong.
     pub fn decode(bytes: &[u8]) -> Result<Envelope, DecodeError> {
+        let mut env = Envelope::new(0, "", 0.0, Body::Torque { tau: Vec::new() });
+        if fast::decode_into(bytes, &mut env) {
+            return Ok(env);
+        }
+        Self::decode_serde(bytes)
+    }
+
+    /// [`Envelope::decode`] into `last`, the envelope the previous message
+    /// on the same input was decoded into: a state or wave like it reuses
+    /// its sender's name and its vectors, so a loop's input decodes without
+    /// allocating. `last` holds the result (and nothing after an error).
+    pub fn decode_reusing<'a>(
+        bytes: &[u8],
+        last: &'a mut Option<Envelope>,
+    ) -> Result<&'a Envelope, DecodeError> {
+        let reused = last
+            .as_mut()
+            .is_some_and(|env| fast::decode_into(bytes, env));
+        if !reused {
+            *last = None;
+            *last = Some(Self::decode(bytes)?);
+        }
+        Ok(last.as_ref().expect("decoded above"))
+    }
+
+    /// [`Envelope::decode`] through serde and bincode alone.
+    fn decode_serde(bytes: &[u8]) -> Result<Envelope, DecodeError> {
         if bytes.len() > MAX_MESSAGE_BYTES {
             return Err(DecodeError::TooLarge(bytes.len()));
         }

@@ -266,6 +266,9 @@ struct Input {
     /// The logic takes this input's messages as bytes (only their header
     /// is read here: [`NodeLogic::takes_bytes`]).
     bytes: bool,
+    /// The envelope the last message was decoded into: the next state or
+    /// wave is decoded into its buffers ([`Envelope::decode_reusing`]).
+    last: Option<Envelope>,
 }
 
 impl Input {
@@ -759,6 +762,7 @@ impl<T: Transport> OpenNode<T> {
                 newest_due: None,
                 run_tag,
                 bytes: false,
+                last: None,
             })
             .collect();
         if logic.timing().is_none() {
@@ -1653,16 +1657,19 @@ fn drain_inputs<S: Subscriber>(
                     }
                 }
             } else {
-                match Envelope::decode(bytes) {
+                let mut last = inp.last.take();
+                let r = match Envelope::decode_reusing(bytes, &mut last) {
                     Ok(env) if inp.admit(env.run, &env.sender, env.due, t, clock) => {
-                        deliver(t, i, Msg::Env(&env))
+                        deliver(t, i, Msg::Env(env))
                     }
                     Ok(_) => Ok(()),
                     Err(e) => {
                         inp.undecodable(&e);
                         Ok(())
                     }
-                }
+                };
+                inp.last = last;
+                r
             };
             if let Err(why) = r {
                 inp.refused(&why);

@@ -212,6 +212,7 @@ fn lagnet_side(run: &str, pinger: bool) -> Vec<f64> {
     let mut rtt = Vec::with_capacity(N);
     let mut out = Vec::new();
     let mut seq = 0u64;
+    let mut last = None;
     bus.with_reactor(&subs, &timer, |r| {
         // a node waits for arrivals with its next tick's deadline armed:
         // one deadline, far ahead, for the whole block
@@ -238,7 +239,8 @@ fn lagnet_side(run: &str, pinger: bool) -> Vec<f64> {
                 }
                 subs[0]
                     .drain(&mut |b| {
-                        let env = Envelope::decode(b).expect("valid envelope");
+                        // as a node's input decodes: into the last envelope
+                        let env = Envelope::decode_reusing(b, &mut last).expect("valid envelope");
                         logic
                             .on_message(t, if pinger { 0 } else { 1 }, &env)
                             .expect("accepted");
@@ -413,8 +415,11 @@ fn per_hop_costs(n: usize) -> [f64; 3] {
         std::hint::black_box(&buf);
     });
     let bytes = buf.clone();
+    let mut last = None;
     let decode = med(&mut || {
-        std::hint::black_box(Envelope::decode(std::hint::black_box(&bytes)).unwrap());
+        std::hint::black_box(
+            Envelope::decode_reusing(std::hint::black_box(&bytes), &mut last).unwrap(),
+        );
     });
     let arm = med(&mut || timer.arm_at(deadline));
     [encode, decode, arm]
