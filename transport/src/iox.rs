@@ -5,8 +5,8 @@
 
 use crate::crossing::{Crossing, CrossingPub, CrossingSub, WakeFd};
 use crate::{
-    full_key, monotonic_ns, valid_run_id, DeadlineTimer, Doorbell, Limits, Publisher, Reactor,
-    Subscriber, Transport, TransportError, Wake,
+    full_key, valid_run_id, DeadlineTimer, Doorbell, Limits, Publisher, Reactor, Subscriber,
+    Transport, TransportError, Wake, WatchdogTimer,
 };
 use iceoryx2::config::Config;
 use iceoryx2::prelude::*;
@@ -607,7 +607,10 @@ pub struct IoxReactor<'a, 'g> {
     wake: Option<(&'a WakeFd, &'g WaitSetGuard<'a, 'a, Ipc>)>,
     crossers: &'g [(usize, &'a dyn CrossingSub)],
     ready: Vec<usize>,
-    /// When the listeners were last read without having fired (ns).
+    /// The sweep's watchdog and its guard (a reactor with listeners): it
+    /// wakes a wait that nothing else woke for [`IDLE_SWEEP_NS`].
+    sweep: Option<(&'a WatchdogTimer, &'g WaitSetGuard<'a, 'a, Ipc>)>,
+    /// When the listeners were last read whether or not they fired (ns).
     last_sweep: u64,
 }
 
@@ -621,7 +624,19 @@ pub struct IoxReactor<'a, 'g> {
 /// 19 s; `doorbell_wakes_under_contention` loses a third of its messages
 /// without this). Reading the listener resets that state and returns the
 /// bits, so a sweep turns a lost wake-up into one at most this late.
+///
+/// A reactor sweeps at the first wake-up this long after its last sweep,
+/// whatever woke it (a tick, another input: a vDSO clock read per
+/// wake-up), and a watchdog of its own ([`WatchdogTimer`], pushed forward
+/// at each sweep) wakes it when nothing else did for [`IDLE_SWEEP_NS`].
+/// Neither a wait timeout nor a periodic timer: see the watchdog for what
+/// each cost.
 pub const SWEEP_NS: u64 = 1_000_000;
+
+/// How long a reactor that nothing wakes sleeps at most before it sweeps
+/// ([`SWEEP_NS`]): the longest a lost wake-up waits on a node that has
+/// nothing else to do.
+pub const IDLE_SWEEP_NS: u64 = 4_000_000;
 
 impl Reactor for IoxReactor<'_, '_> {
     fn wait(&mut self, timeout: Duration) -> Result<Wake, TransportError> {
@@ -631,16 +646,14 @@ impl Reactor for IoxReactor<'_, '_> {
         ready.clear();
         let timer_guard = self.timer_guard;
         let mut timer_fired = false;
-        let sweeps = bell.is_some() || !listeners.is_empty();
-        let timeout = if sweeps {
-            timeout.min(Duration::from_nanos(SWEEP_NS))
-        } else {
-            timeout
-        };
+        let sweep = self.sweep;
+        let mut sweep_due = false;
         let r = self.ws.wait_and_process_once_with_timeout(
             |id| {
                 if id.has_event_from(timer_guard) {
                     timer_fired = true;
+                } else if sweep.is_some_and(|(_, g)| id.has_event_from(g)) {
+                    sweep_due = true;
                 } else if let Some((w, _)) = wake.filter(|(_, g)| id.has_event_from(g)) {
                     // reset before reading the marks: an arrival after
                     // its mark was read signals again
@@ -671,10 +684,14 @@ impl Reactor for IoxReactor<'_, '_> {
         if timer_fired {
             self.timer.acknowledge();
         }
-        if sweeps {
-            let now = monotonic_ns();
+        if let Some((t, _)) = sweep {
+            if sweep_due {
+                t.acknowledge();
+            }
+            let now = crate::monotonic_ns();
             if now.saturating_sub(self.last_sweep) >= SWEEP_NS {
                 self.last_sweep = now;
+                t.push().map_err(|e| err("sweep watchdog", e))?;
                 if let Some((l, _)) = bell {
                     let _ = l.try_wait(|a| {
                         let i = a.id.as_value();
@@ -712,6 +729,12 @@ fn with_waitset<R>(
     timer: &DeadlineTimer,
     body: impl FnOnce(&mut IoxReactor) -> R,
 ) -> Result<R, TransportError> {
+    // (made before the WaitSet, which borrows it)
+    let sweep_timer = if bell.is_some() || subs.iter().any(|s| s.listener().is_some()) {
+        Some(WatchdogTimer::new(IDLE_SWEEP_NS).map_err(|e| err("sweep timer", e))?)
+    } else {
+        None
+    };
     let ws = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
@@ -749,6 +772,13 @@ fn with_waitset<R>(
         ),
         None => None,
     };
+    let sweep_guard = match &sweep_timer {
+        Some(t) => Some(
+            ws.attach_notification(t)
+                .map_err(|e| err("attach sweep timer", e))?,
+        ),
+        None => None,
+    };
     let mut r = IoxReactor {
         ws: &ws,
         timer,
@@ -759,10 +789,12 @@ fn with_waitset<R>(
         wake: wake.zip(wake_guard.as_ref()),
         crossers: &crossers,
         ready: Vec::with_capacity(subs.len()),
-        last_sweep: monotonic_ns(),
+        sweep: sweep_timer.as_ref().zip(sweep_guard.as_ref()),
+        last_sweep: crate::monotonic_ns(),
     };
     let out = body(&mut r);
     drop(r);
+    drop(sweep_guard);
     drop(wake_guard);
     drop(bell_guard);
     drop(timer_guard);

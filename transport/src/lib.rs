@@ -29,7 +29,7 @@ pub use iox::{
     domain, doorbell_key, run_config, run_prefix, run_root, Bus, IoxReactor, Pub, Sub, DOMAIN_ENV,
     ROOT, SUBSCRIBER_BUFFER,
 };
-pub use timer::{clock_offset_ns, monotonic_ns, DeadlineTimer, CLOCK_OFFSET_ENV};
+pub use timer::{clock_offset_ns, monotonic_ns, DeadlineTimer, WatchdogTimer, CLOCK_OFFSET_ENV};
 
 use lagnet_graph::msg::Envelope;
 use std::time::Duration;

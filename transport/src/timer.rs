@@ -127,6 +127,81 @@ impl DeadlineTimer {
     }
 }
 
+/// A Linux timerfd that fires once, `after` ns from its last arming: a
+/// watchdog that a reactor pushes forward each time it does some work
+/// anyway (the listener sweep of `iox::SWEEP_NS`), so that it fires only
+/// when nothing else woke the reactor for that long. Pushed forward at
+/// each sweep (a syscall per sweep), not at each wait, and never firing
+/// while the reactor is busy. The two ways it replaces, measured with the
+/// round-trip bench on this VM, both processes on one CPU: a 1 ms timeout
+/// on every wait (programmed at every wait) cost 11-13 us of a 15 us
+/// round trip at p50; a timer firing every 1-4 ms put its interrupts in
+/// the round trips' tail (p99 27 -> 44-53 us).
+#[derive(Debug)]
+pub struct WatchdogTimer {
+    fd: FileDescriptor,
+    after_ns: u64,
+}
+
+impl WatchdogTimer {
+    /// A watchdog of `after_ns`, armed now.
+    pub fn new(after_ns: u64) -> std::io::Result<Self> {
+        // SAFETY: plain syscall; the result is checked.
+        let raw = unsafe {
+            libc::timerfd_create(
+                libc::CLOCK_MONOTONIC,
+                libc::TFD_NONBLOCK | libc::TFD_CLOEXEC,
+            )
+        };
+        if raw < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        let fd = FileDescriptor::new(raw)
+            .ok_or_else(|| std::io::Error::other("timerfd is not a valid descriptor"))?;
+        let t = Self { fd, after_ns };
+        t.push()?;
+        Ok(t)
+    }
+
+    /// Fire `after` ns from now (and not before).
+    pub fn push(&self) -> std::io::Result<()> {
+        let zero = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        let spec = libc::itimerspec {
+            it_interval: zero,
+            it_value: libc::timespec {
+                tv_sec: (self.after_ns / 1_000_000_000) as i64,
+                tv_nsec: (self.after_ns % 1_000_000_000) as i64,
+            },
+        };
+        // SAFETY: valid fd and pointers.
+        let r = unsafe {
+            libc::timerfd_settime(self.fd.native_handle(), 0, &spec, std::ptr::null_mut())
+        };
+        if r < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        Ok(())
+    }
+
+    /// Consume an expiration, if any (non-blocking). True if it had fired.
+    pub fn acknowledge(&self) -> bool {
+        let mut buf = [0u8; 8];
+        // SAFETY: reading 8 bytes into a local buffer from our own fd.
+        unsafe { libc::read(self.fd.native_handle(), buf.as_mut_ptr().cast(), 8) == 8 }
+    }
+}
+
+impl FileDescriptorBased for WatchdogTimer {
+    fn file_descriptor(&self) -> &FileDescriptor {
+        &self.fd
+    }
+}
+
+impl SynchronousMultiplexing for WatchdogTimer {}
+
 impl FileDescriptorBased for DeadlineTimer {
     fn file_descriptor(&self) -> &FileDescriptor {
         &self.fd
