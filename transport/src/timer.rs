@@ -35,6 +35,30 @@ pub fn monotonic_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64 + clock_offset_ns()
 }
 
+/// A non-blocking CLOCK_MONOTONIC timerfd, not armed.
+fn timerfd() -> std::io::Result<FileDescriptor> {
+    // SAFETY: plain syscall; the result is checked.
+    let raw = unsafe {
+        libc::timerfd_create(
+            libc::CLOCK_MONOTONIC,
+            libc::TFD_NONBLOCK | libc::TFD_CLOEXEC,
+        )
+    };
+    if raw < 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    FileDescriptor::new(raw)
+        .ok_or_else(|| std::io::Error::other("timerfd is not a valid descriptor"))
+}
+
+/// Read a timerfd's count of expirations (non-blocking): true if it had
+/// fired since the last read.
+fn read_expirations(fd: &FileDescriptor) -> bool {
+    let mut buf = [0u8; 8];
+    // SAFETY: reading 8 bytes into a local buffer from a timerfd we own.
+    unsafe { libc::read(fd.native_handle(), buf.as_mut_ptr().cast(), 8) == 8 }
+}
+
 /// A Linux timerfd armed at absolute CLOCK_MONOTONIC times.
 ///
 /// It remembers the deadline it was last armed for until that fires: a
@@ -51,18 +75,7 @@ pub struct DeadlineTimer {
 
 impl DeadlineTimer {
     pub fn new() -> std::io::Result<Self> {
-        // SAFETY: plain syscall; the result is checked.
-        let raw = unsafe {
-            libc::timerfd_create(
-                libc::CLOCK_MONOTONIC,
-                libc::TFD_NONBLOCK | libc::TFD_CLOEXEC,
-            )
-        };
-        if raw < 0 {
-            return Err(std::io::Error::last_os_error());
-        }
-        let fd = FileDescriptor::new(raw)
-            .ok_or_else(|| std::io::Error::other("timerfd is not a valid descriptor"))?;
+        let fd = timerfd()?;
         // Timer slack of 1 ns: the kernel may otherwise defer the wake-up by 50 us.
         // SAFETY: prctl with integer arguments.
         unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1, 0, 0, 0) };
@@ -116,9 +129,7 @@ impl DeadlineTimer {
 
     /// Consume an expiration, if any (non-blocking). True if the timer had fired.
     pub fn acknowledge(&self) -> bool {
-        let mut buf = [0u8; 8];
-        // SAFETY: reading 8 bytes into a local buffer from our own fd.
-        let fired = unsafe { libc::read(self.raw(), buf.as_mut_ptr().cast(), 8) } == 8;
+        let fired = read_expirations(&self.fd);
         if fired {
             // one-shot: it is armed for nothing now
             self.armed.store(0, std::sync::atomic::Ordering::Relaxed);
@@ -146,19 +157,10 @@ pub struct WatchdogTimer {
 impl WatchdogTimer {
     /// A watchdog of `after_ns`, armed now.
     pub fn new(after_ns: u64) -> std::io::Result<Self> {
-        // SAFETY: plain syscall; the result is checked.
-        let raw = unsafe {
-            libc::timerfd_create(
-                libc::CLOCK_MONOTONIC,
-                libc::TFD_NONBLOCK | libc::TFD_CLOEXEC,
-            )
+        let t = Self {
+            fd: timerfd()?,
+            after_ns,
         };
-        if raw < 0 {
-            return Err(std::io::Error::last_os_error());
-        }
-        let fd = FileDescriptor::new(raw)
-            .ok_or_else(|| std::io::Error::other("timerfd is not a valid descriptor"))?;
-        let t = Self { fd, after_ns };
         t.push()?;
         Ok(t)
     }
@@ -188,9 +190,7 @@ impl WatchdogTimer {
 
     /// Consume an expiration, if any (non-blocking). True if it had fired.
     pub fn acknowledge(&self) -> bool {
-        let mut buf = [0u8; 8];
-        // SAFETY: reading 8 bytes into a local buffer from our own fd.
-        unsafe { libc::read(self.fd.native_handle(), buf.as_mut_ptr().cast(), 8) == 8 }
+        read_expirations(&self.fd)
     }
 }
 
@@ -214,9 +214,10 @@ impl SynchronousMultiplexing for DeadlineTimer {}
 mod tests {
     use super::*;
 
-    fn readable(t: &DeadlineTimer, wait_ms: i32) -> bool {
+    fn readable(t: &impl FileDescriptorBased, wait_ms: i32) -> bool {
         let mut p = libc::pollfd {
-            fd: t.raw_fd(),
+            // SAFETY: the descriptor outlives the poll.
+            fd: unsafe { t.file_descriptor().native_handle() },
             events: libc::POLLIN,
             revents: 0,
         };
@@ -249,5 +250,26 @@ mod tests {
         assert!(t.acknowledge());
         t.arm_at(far);
         assert!(!readable(&t, 20));
+    }
+
+    #[test]
+    fn a_watchdog_pushed_forward_in_time_never_fires_and_fires_once_left_alone() {
+        // (100 ms: a machine stalled for 90 ms between two pushes would
+        // fire it; CI has seen stalls of tens of ms)
+        let w = WatchdogTimer::new(100_000_000).unwrap();
+        // pushed forward every 10 ms for 150 ms, longer than its period:
+        // no expiry
+        for _ in 0..15 {
+            assert!(!readable(&w, 10), "fired though pushed forward");
+            w.push().unwrap();
+        }
+        assert!(!w.acknowledge());
+        // left alone, it fires once, 100 ms after the last push
+        assert!(!readable(&w, 20));
+        assert!(readable(&w, 1000), "fires when not pushed");
+        assert!(w.acknowledge(), "one expiration to read");
+        assert!(!readable(&w, 150), "and no more until pushed again");
+        w.push().unwrap();
+        assert!(readable(&w, 1000));
     }
 }
