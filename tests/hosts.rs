@@ -262,7 +262,10 @@ fn routes_on_the_real_network_alone_still_converge() {
     // the whole delay; MRRC's stability does not depend on its size
     let _l = graph_lock();
     let dir = scratch("two-hosts-network");
-    let s = run_ok(
+    // (run again while the host stalled the loops: CI had a run whose
+    // loops missed 3.8 % of their deadlines, 1.27 s of steal, end 0.022
+    // rad from sim)
+    let s = run_ok_unless_stalled(
         &graph("mrrc_manipulator_two_hosts.toml"),
         &dir,
         &[
@@ -272,6 +275,7 @@ fn routes_on_the_real_network_alone_still_converge() {
             "--set",
             "net_b.routes.0.delay=\"network\"",
         ],
+        10,
     );
     // In sim there is no network: the same graph with, on each route, a
     // constant delay of the median hop the run's readers measured (wall
