@@ -162,6 +162,18 @@ pub fn lateness_factor(s: &Value) -> f64 {
 /// run stalled, 1.3 % then 3.1 % of the controller's deadlines missed, the
 /// second 0.0095 rad from `sim` at p99).
 pub fn run_ok_unless_stalled(graph: &str, dir: &Path, extra: &[&str], max_late: u64) -> Value {
+    run_ok_unless_stalled_by(graph, dir, extra, max_late, 0.01)
+}
+
+/// [`run_ok_unless_stalled`] with the share of missed deadlines that
+/// counts as stalled (`max_missed`) chosen by the test.
+pub fn run_ok_unless_stalled_by(
+    graph: &str,
+    dir: &Path,
+    extra: &[&str],
+    max_late: u64,
+    max_missed: f64,
+) -> Value {
     let mut again = extra.to_vec();
     if !again.contains(&"--force") {
         again.push("--force");
@@ -170,7 +182,7 @@ pub fn run_ok_unless_stalled(graph: &str, dir: &Path, extra: &[&str], max_late: 
     for _ in 0..2 {
         let n = late_samples(&s);
         let missed = missed_deadline_share(&s);
-        if n <= max_late && missed <= 0.01 {
+        if n <= max_late && missed <= max_missed {
             break;
         }
         eprintln!(

@@ -60,26 +60,11 @@ fn formation_runs_as_processes_like_in_sim() {
 /// lateness a working host leaves (a few stalls) is what the checks below
 /// allow for.
 fn run_and_sim(g: &str, (dr, ds): (&std::path::Path, &std::path::Path), args: &[&str]) {
-    for (mode, dir) in [("run", dr), ("sim", ds)] {
-        let out = run(&[&[mode, g, "--out", dir.to_str().unwrap()][..], args].concat());
-        assert!(out.status.success(), "lagnet {mode} failed");
-    }
-    for _ in 0..2 {
-        let missed = missed_deadline_share(&summary(dr));
-        if missed <= 0.05 {
-            break;
-        }
-        eprintln!(
-            "{:.1} % of a node's deadlines missed (the host stalled); running again",
-            100.0 * missed
-        );
-        let again = [
-            &["run", g, "--out", dr.to_str().unwrap(), "--force"][..],
-            args,
-        ]
-        .concat();
-        assert!(run(&again).status.success(), "lagnet run failed");
-    }
+    // (late samples are what these tests check: only missed deadlines
+    // count as a stall here)
+    run_ok_unless_stalled_by(g, dr, args, u64::MAX, 0.05);
+    let out = run(&[&["sim", g, "--out", ds.to_str().unwrap()][..], args].concat());
+    assert!(out.status.success(), "lagnet sim failed");
 }
 
 /// The run in `dr` against `sim`'s run of the same graph in `ds`, as the
