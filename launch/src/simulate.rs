@@ -68,6 +68,67 @@ impl SimSink for Recorders {
                 .extend_from_slice(recs);
         }
     }
+
+    /// Without a recording, nothing here depends on how publishers'
+    /// calls interleave: each partition keeps its own series and counts.
+    fn fork(&self) -> Option<Box<dyn lagnet::sim::PartSink>> {
+        if self.mcap.is_some() {
+            return None;
+        }
+        Some(Box::new(Recorders {
+            series: self.series.fork(),
+            counts: BTreeMap::new(),
+            refused: BTreeMap::new(),
+            packets: self.packets.as_ref().map(|_| BTreeMap::new()),
+            mcap: None,
+            run_id: self.run_id.clone(),
+            published: BTreeMap::new(),
+            per_slot: Vec::new(),
+            error: None,
+        }))
+    }
+
+    fn join(&mut self, part: Box<dyn std::any::Any>) {
+        let Ok(p) = part.downcast::<Recorders>() else {
+            return;
+        };
+        let p = *p;
+        self.series.absorb(p.series);
+        for (k, n) in p.refused {
+            *self.refused.entry(k).or_default() += n;
+        }
+        if let (Some(mine), Some(theirs)) = (self.packets.as_mut(), p.packets) {
+            // (a channel stepped in parts: each route's records are one
+            // part's, in order, and the logs are written per route)
+            for (node, recs) in theirs {
+                mine.entry(node).or_default().extend(recs);
+            }
+        }
+        for (k, n) in p.published {
+            *self.published.entry(k).or_default() += n;
+        }
+        if self.per_slot.len() < p.per_slot.len() {
+            self.per_slot.resize(p.per_slot.len(), (String::new(), 0));
+        }
+        for (slot, (key, n)) in p.per_slot.into_iter().enumerate() {
+            if n > 0 {
+                let c = &mut self.per_slot[slot];
+                if c.1 == 0 {
+                    c.0 = key;
+                }
+                c.1 += n;
+            }
+        }
+        if self.error.is_none() {
+            self.error = p.error;
+        }
+    }
+}
+
+impl lagnet::sim::PartSink for Recorders {
+    fn into_any(self: Box<Self>) -> Box<dyn std::any::Any> {
+        self
+    }
 }
 
 impl Recorders {
@@ -127,6 +188,72 @@ fn write_csvs(
     Ok(())
 }
 
+/// The graph stepped on one thread, or in partitions on several
+/// ([`lagnet::sim::Partitioned`]: `--threads N` with a graph that splits).
+enum Stepper {
+    One(Simulator),
+    Parts(lagnet::sim::Partitioned),
+}
+
+impl Stepper {
+    fn new(g: &lagnet::graph::Graph, threads: usize) -> Result<Self, String> {
+        if threads >= 2 {
+            if let Some(p) = lagnet::sim::Partitioned::new(g, threads)? {
+                return Ok(Stepper::Parts(p));
+            }
+        }
+        Simulator::new(g).map(Stepper::One)
+    }
+    fn expected_rows(&self, until: f64) -> Vec<(String, String, usize)> {
+        match self {
+            Stepper::One(s) => s.expected_rows(until),
+            Stepper::Parts(p) => p.expected_rows(until),
+        }
+    }
+    fn run(&mut self, until: f64, sink: &mut dyn SimSink) {
+        match self {
+            Stepper::One(s) => s.run(until, sink),
+            Stepper::Parts(p) => p.run(until, sink),
+        }
+    }
+    fn fault(&self) -> Option<String> {
+        match self {
+            Stepper::One(s) => s.fault.clone(),
+            Stepper::Parts(p) => p.fault.clone(),
+        }
+    }
+    fn finish(&mut self, sink: &mut dyn SimSink) -> Vec<(String, serde_json::Value)> {
+        match self {
+            Stepper::One(s) => s.finish(sink),
+            Stepper::Parts(p) => p.finish(sink),
+        }
+    }
+    fn stale_inputs(&mut self, end: f64) -> Vec<(String, String, u64, f64)> {
+        match self {
+            Stepper::One(s) => s.stale_inputs(end),
+            Stepper::Parts(p) => p.stale_inputs(end),
+        }
+    }
+    fn messages(&self) -> u64 {
+        match self {
+            Stepper::One(s) => s.messages,
+            Stepper::Parts(p) => p.messages,
+        }
+    }
+    /// What `timing.partitions` says: null for one thread, else the
+    /// nodes per partition (the trailing ones last) and the window.
+    fn partitions(&self) -> serde_json::Value {
+        match self {
+            Stepper::One(_) => serde_json::Value::Null,
+            Stepper::Parts(p) => json!({
+                "nodes": p.sizes(),
+                "trailing": p.has_trailing(),
+                "window_s": p.lookahead,
+            }),
+        }
+    }
+}
+
 /// `lagnet sim`'s threads when `--threads` is not given and the run is
 /// recorded: two (stepping, recording) where the process may use two cores
 /// or more. Measured on this 2-core VM (formation_n, medians of 3-5 runs
@@ -155,7 +282,11 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     )
     .map_err(|e| e.to_string())?;
     let t0 = std::time::Instant::now();
-    let mut simr = Simulator::new(&g)?;
+    let threads = a
+        .threads
+        .unwrap_or_else(|| if a.no_record { 1 } else { default_threads() })
+        .max(1);
+    let mut simr = Stepper::new(&g, threads)?;
     let mut rec = Recorders {
         series: SeriesStore::default(),
         counts: BTreeMap::new(),
@@ -176,19 +307,15 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     for (node, port, rows) in simr.expected_rows(g.duration) {
         rec.series.expect(&node, &port, rows);
     }
-    let threads = a
-        .threads
-        .unwrap_or_else(|| if a.no_record { 1 } else { default_threads() })
-        .max(1);
     // the whole run, then every node's account of it; None: a node failed
-    let step = |simr: &mut Simulator, sink: &mut dyn SimSink| {
+    let step = |simr: &mut Stepper, sink: &mut dyn SimSink| {
         simr.run(g.duration, sink);
-        if simr.fault.is_some() {
+        if simr.fault().is_some() {
             return None;
         }
         Some(simr.finish(sink))
     };
-    let logic = if threads >= 2 {
+    let logic = if threads >= 2 && matches!(simr, Stepper::One(_)) {
         // the recorders on a thread of their own: the same calls in the
         // same order (lagnet_graph::sim::run_piped)
         lagnet::sim::run_piped(&mut rec, |sink| step(&mut simr, sink))
@@ -196,7 +323,7 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         step(&mut simr, &mut rec)
     };
     let Some(logic) = logic else {
-        return Err(simr.fault.take().unwrap_or_default());
+        return Err(simr.fault().unwrap_or_default());
     };
     let logic: BTreeMap<String, serde_json::Value> = logic.into_iter().collect();
     let stepped_s = t0.elapsed().as_secs_f64();
@@ -226,7 +353,8 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         .collect();
     let timing = json!({
         "stale": stale,
-        "messages": simr.messages,
+        "messages": simr.messages(),
+        "partitions": simr.partitions(),
         "published": rec.counts,
         "refused": rec.refused,
         "stepping_wall_s": stepped_s,

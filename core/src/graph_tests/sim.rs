@@ -278,3 +278,223 @@ fn a_sink_on_its_own_thread_sees_what_the_one_thread_run_gives_it() {
     }
     assert!(n >= 18, "{n} graphs");
 }
+
+/// What a partitioned run must give a sink: every message published and
+/// every refusal in the one-thread order (one hash over them), and each
+/// channel route's packet records in order (one hash per route: a channel
+/// stepped in parts hands its records over per part). With `fork`, each
+/// partition gets a sink of its own ([`SimSink::fork`]), and only each
+/// publisher's own order is kept (one hash per slot).
+#[derive(Default)]
+struct Order {
+    fork: bool,
+    calls: Transcript,
+    slots: BTreeMap<usize, Transcript>,
+    routes: BTreeMap<(String, usize), Transcript>,
+}
+
+impl SimSink for Order {
+    fn published(&mut self, node: &str, port: &str, key: &str, now: f64, env: &Envelope) {
+        self.calls.published(node, port, key, now, env);
+    }
+    fn published_slot(
+        &mut self,
+        slot: usize,
+        node: &str,
+        port: &str,
+        key: &str,
+        now: f64,
+        env: &Envelope,
+    ) {
+        if self.fork {
+            self.slots
+                .entry(slot)
+                .or_default()
+                .published_slot(slot, node, port, key, now, env);
+        } else {
+            self.calls.published_slot(slot, node, port, key, now, env);
+        }
+    }
+    fn refused(&mut self, node: &str, port: &str, why: &str) {
+        // (refusals by readers in two partitions of one message come in
+        // either order: counted, as every sink of lagnet counts them)
+        if self.fork {
+            self.slots.entry(usize::MAX).or_default().calls += 1;
+        } else {
+            self.calls.refused(node, port, why);
+        }
+    }
+    fn packets(&mut self, node: &str, recs: &[crate::node::PacketRecord]) {
+        for r in recs {
+            self.routes
+                .entry((node.to_string(), r.route))
+                .or_default()
+                .packets(node, std::slice::from_ref(r));
+        }
+    }
+    fn fork(&self) -> Option<Box<dyn PartSink>> {
+        self.fork.then(|| {
+            Box::new(Order {
+                fork: true,
+                ..Order::default()
+            }) as Box<dyn PartSink>
+        })
+    }
+    fn join(&mut self, part: Box<dyn std::any::Any>) {
+        let p = part.downcast::<Order>().expect("a part of an Order");
+        for (k, v) in p.slots {
+            let mine = self.slots.entry(k).or_default();
+            assert!(
+                mine.calls == 0 || k == usize::MAX,
+                "slot {k} in two partitions"
+            );
+            mine.calls += v.calls;
+            if k != usize::MAX {
+                mine.h = v.h;
+            }
+        }
+        for (k, v) in p.routes {
+            assert!(
+                !self.routes.contains_key(&k),
+                "route {k:?} in two partitions"
+            );
+            self.routes.insert(k, v);
+        }
+    }
+}
+
+impl PartSink for Order {
+    fn into_any(self: Box<Self>) -> Box<dyn std::any::Any> {
+        self
+    }
+}
+
+impl Order {
+    fn digest(
+        &self,
+    ) -> (
+        u64,
+        u64,
+        Vec<(usize, u64, u64)>,
+        Vec<(String, usize, u64, u64)>,
+    ) {
+        use std::hash::Hasher;
+        (
+            self.calls.calls,
+            self.calls.h.finish(),
+            self.slots
+                .iter()
+                .map(|(k, v)| (*k, v.calls, v.h.finish()))
+                .collect(),
+            self.routes
+                .iter()
+                .map(|((n, r), v)| (n.clone(), *r, v.calls, v.h.finish()))
+                .collect(),
+        )
+    }
+}
+
+/// `lagnet sim --threads N` steps a graph in partitions (issue 33): for
+/// every graph of launch/graphs that splits (their first 10 s), on 2 and
+/// 3 threads, its sink is given what the one-thread run gives it (every
+/// message in order, or each publisher's in order with a sink per
+/// partition), each route's packet records in order, and every node's
+/// report is the same, the channels stepped in parts included.
+#[test]
+fn a_partitioned_run_gives_the_sink_what_the_one_thread_run_gives_it() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/graphs");
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
+    files.sort();
+    let mut split = Vec::new();
+    for p in files {
+        let src = std::fs::read_to_string(&p).unwrap();
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        if src.contains("kind = \"external\"") {
+            continue;
+        }
+        let g = Graph::from_toml(&crate::kinds::builtin(), &name, &src, &[]).unwrap();
+        let until = g.duration.min(10.0);
+        for fork in [false, true] {
+            let mut one = Order {
+                fork,
+                ..Order::default()
+            };
+            let mut s = Simulator::new(&g).unwrap();
+            s.run(until, &mut one);
+            let r1 = s.finish(&mut one);
+            let stale1 = s.stale_inputs(until);
+            for threads in [2, 3] {
+                let Some(mut p) = Partitioned::new(&g, threads).unwrap() else {
+                    continue;
+                };
+                assert!(p.partitions() >= 2, "{name}");
+                let mut many = Order {
+                    fork,
+                    ..Order::default()
+                };
+                p.run(until, &mut many);
+                assert!(p.fault.is_none(), "{name}: {:?}", p.fault);
+                let r2 = p.finish(&mut many);
+                assert_eq!(p.messages, s.messages, "{name}");
+                assert_eq!(
+                    one.digest(),
+                    many.digest(),
+                    "{name}, {threads} threads, fork {fork}"
+                );
+                assert_eq!(r1, r2, "{name}, {threads} threads");
+                assert_eq!(stale1, p.stale_inputs(until), "{name}");
+                if !fork && threads == 2 {
+                    split.push(name.clone());
+                }
+            }
+        }
+    }
+    // (every graph with a channel between its agents and no shared
+    // network: the avoidance graphs, the formations at scale, the rings)
+    assert!(split.len() >= 8, "{split:?}");
+    for g in [
+        "formation_n.toml",
+        "avoid_n_ring.toml",
+        "scale_helicopters.toml",
+    ] {
+        assert!(
+            split.iter().any(|s| s == g),
+            "{g} does not split: {split:?}"
+        );
+    }
+}
+
+/// A graph whose routes have no smallest delay (none, or jitter) is one
+/// component: it steps on one thread, as it does with `--threads 1`.
+#[test]
+fn a_graph_without_a_lookahead_does_not_split() {
+    let src = include_str!("../../../launch/graphs/formation_n.toml");
+    let g = |src: &str| {
+        Graph::from_toml(&crate::kinds::builtin(), "formation_n.toml", src, &[]).unwrap()
+    };
+    let p = Partitioned::new(&g(src), 2)
+        .unwrap()
+        .expect("formation_n splits");
+    // both directions cross: the windows are the smallest T1_i, T2_i
+    assert!(p.lookahead > 0.2 && p.lookahead < 0.3, "{}", p.lookahead);
+    assert!(Partitioned::new(&g(src), 1).unwrap().is_none());
+    let down = "delay = \"=uniform(seed, 2 * i, 0.2, 0.6)\"";
+    let up = "delay = \"=uniform(seed, 2 * i + 1, 0.3, 0.8)\"";
+    assert!(src.contains(down) && src.contains(up));
+    // one direction without delay joins every vehicle to the coordinator
+    let none = src.replace(down, "delay = 0.0");
+    assert!(Partitioned::new(&g(&none), 2).unwrap().is_none());
+    let jitter = src.replace(
+        up,
+        &format!("{up}\njitter = {{ dist = \"normal\", sigma = 0.001 }}"),
+    );
+    assert!(Partitioned::new(&g(&jitter), 2).unwrap().is_none());
+    // constant delays of their own: the window is the smaller
+    let fixed = src.replace(down, "delay = 0.25").replace(up, "delay = 0.5");
+    let p = Partitioned::new(&g(&fixed), 2).unwrap().expect("splits");
+    assert!((p.lookahead - 0.25).abs() < 1e-6, "{}", p.lookahead);
+}

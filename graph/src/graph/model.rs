@@ -360,6 +360,20 @@ pub trait KindSpec: AsJson + Debug + Send + Sync + 'static {
     ) -> Result<Option<Vec<NodeSpec>>, (&'static str, String)> {
         Ok(None)
     }
+    /// For `sim --threads`: this node as parts that each carry some of
+    /// its routes (`groups[k]`: indices into [`KindSpec::routes`],
+    /// ascending), so that each part can step with the readers of its
+    /// routes. A part keeps the node's name; its outputs are its routes'
+    /// outputs in its routes' order, its inputs its routes' distinct
+    /// source keys; it makes of every message what its routes make of it
+    /// in the whole node (their random streams included), its records
+    /// name its routes by their place in the part, and its report holds
+    /// `"routes"` in the part's order ([`crate::sim::Partitioned`] puts
+    /// them back in the node's). `None` (the default): the node steps
+    /// whole (it couples its routes: a shared network, one energy port).
+    fn parts_by_routes(&self, _me: &NodeSpec, _groups: &[Vec<usize>]) -> Option<Vec<NodeSpec>> {
+        None
+    }
     /// The message this kind publishes on output `port`: its type and
     /// fields (lengths where known), for `lagnet check` to validate the
     /// figures that plot it. `None`: not declared (nothing is checked).

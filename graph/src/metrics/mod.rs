@@ -125,6 +125,41 @@ impl SeriesStore {
         Some(&self.series[*self.map.get(node)?.get(port)?])
     }
 
+    /// An empty store with this one's expectations, for the publishers
+    /// of one partition of a run ([`crate::sim::SimSink::fork`]).
+    pub fn fork(&self) -> SeriesStore {
+        SeriesStore {
+            hints: self.hints.clone(),
+            ..SeriesStore::default()
+        }
+    }
+
+    /// Take the series of `other` (a [`SeriesStore::fork`] of this one):
+    /// each (node, port) is one publisher's, kept by one of them; rows of
+    /// a series both hold are appended.
+    pub fn absorb(&mut self, mut other: SeriesStore) {
+        for (node, ports) in std::mem::take(&mut other.map) {
+            for (port, i) in ports {
+                let s =
+                    std::mem::replace(&mut other.series[i], Series::with_capacity(Vec::new(), 0));
+                match self.map.get(&node).and_then(|m| m.get(&port)).copied() {
+                    Some(j) if self.series[j].columns == s.columns => {
+                        self.series[j].data.extend_from_slice(&s.data)
+                    }
+                    Some(_) => self.skipped += s.len() as u64,
+                    None => {
+                        self.series.push(s);
+                        let j = self.series.len() - 1;
+                        self.map.entry(node.clone()).or_default().insert(port, j);
+                    }
+                }
+            }
+        }
+        self.skipped += other.skipped;
+        // (slot numbers index the series of this store only)
+        self.slots.clear();
+    }
+
     /// (node, port, series) in a stable order.
     pub fn iter(&self) -> impl Iterator<Item = (&str, &str, &Series)> {
         self.map.iter().flat_map(move |(n, m)| {

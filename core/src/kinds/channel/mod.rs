@@ -328,38 +328,52 @@ fn split_channel(
                     n.name, n.name
                 ));
             }
-            let part = ChannelSpec {
-                routes: idx.iter().map(|&i| c.routes[i].clone()).collect(),
-                wake_on_arrival: c.wake_on_arrival,
-                split: 1,
-                part_of: Some(PartOf {
-                    channel: n.name.clone(),
-                    routes: idx,
-                }),
-                // (a channel with networks is not split)
-                tracks: vec![],
-                traced: vec![],
-            };
-            // a deadline names an input `from<k>`: renumbered in the part
-            let mine = part.sources();
-            let deadlines = n
-                .deadlines
-                .iter()
-                .filter_map(|(port, d)| {
-                    let k: usize = port.strip_prefix("from")?.parse().ok()?;
-                    let at = mine.iter().position(|m| *m == whole[k])?;
-                    Some((format!("from{at}"), *d))
-                })
-                .collect();
-            out.push(NodeSpec {
-                name,
-                kind: Kind::new(part),
-                deadlines,
-                ..n.clone()
-            });
+            out.push(part_node(c, n, &idx, name));
         }
     }
     Ok(out)
+}
+
+/// Node `n` (channel `c`) as the part `name` that carries routes `idx`
+/// (ascending) of it, with the rest of its node (host, process,
+/// policies) and its deadlines renumbered to the part's inputs. The part
+/// keeps its routes' RNG streams ([`PartOf`]; a part of a part is a part
+/// of the first channel). Networks stay with the whole channel.
+fn part_node(c: &ChannelSpec, n: &NodeSpec, idx: &[usize], name: String) -> NodeSpec {
+    let part = ChannelSpec {
+        routes: idx.iter().map(|&i| c.routes[i].clone()).collect(),
+        wake_on_arrival: c.wake_on_arrival,
+        split: 1,
+        part_of: Some(match &c.part_of {
+            Some(p) => PartOf {
+                channel: p.channel.clone(),
+                routes: idx.iter().map(|&i| p.routes[i]).collect(),
+            },
+            None => PartOf {
+                channel: n.name.clone(),
+                routes: idx.to_vec(),
+            },
+        }),
+        tracks: vec![],
+        traced: vec![],
+    };
+    // a deadline names an input `from<k>`: renumbered in the part
+    let (whole, mine) = (c.sources(), part.sources());
+    let deadlines = n
+        .deadlines
+        .iter()
+        .filter_map(|(port, d)| {
+            let k: usize = port.strip_prefix("from")?.parse().ok()?;
+            let at = mine.iter().position(|m| *m == whole[k])?;
+            Some((format!("from{at}"), *d))
+        })
+        .collect();
+    NodeSpec {
+        name,
+        kind: Kind::new(part),
+        deadlines,
+        ..n.clone()
+    }
 }
 
 /// The message type of a traced network's activity: `at` the instant of
@@ -406,6 +420,24 @@ impl KindSpec for ChannelSpec {
         split_channel(self, me, taken)
             .map(Some)
             .map_err(|m| ("split", m))
+    }
+    /// Parts by routes for a partitioned `sim`, as [`split_channel`]
+    /// makes them ([`part_node`]), each keeping its routes' RNG streams.
+    /// Not for a channel whose routes share something: a network, or the
+    /// one energy port of all its routes.
+    fn parts_by_routes(&self, me: &NodeSpec, groups: &[Vec<usize>]) -> Option<Vec<NodeSpec>> {
+        let shared = self.routes.iter().any(|r| r.net.is_some() || r.imp.energy)
+            || !self.tracks.is_empty()
+            || !self.traced.is_empty();
+        if shared || groups.iter().flatten().any(|&i| i >= self.routes.len()) {
+            return None;
+        }
+        Some(
+            groups
+                .iter()
+                .map(|idx| part_node(self, me, idx, me.name.clone()))
+                .collect(),
+        )
     }
     fn describe(&self) -> Vec<String> {
         match &self.part_of {
