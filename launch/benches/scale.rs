@@ -16,10 +16,10 @@
 //! Then `sim` against N: the cost of a message (stepping wall time over
 //! messages, and the process's CPU per message) for N = 8, 64, 256, 1024,
 //! each run simulating about the same number of messages (400 s at N = 8,
-//! 400 * 8 / N s at N), with `--threads 1` and `--threads 2`, three runs
-//! of each in turn (medians, and min-max); the ratio to N = 8 says what
-//! grows with N. Then the graph's own 80 s at N = 1024 once: simulated
-//! seconds per wall second.
+//! 400 * 8 / N s at N), with `--threads 1` and `--threads 2` (the graph
+//! stepped in two partitions), three runs of each in turn (medians, and
+//! min-max); the ratio to N = 8 says what grows with N. Then the graph's
+//! own 80 s at N = 1024 once on each: simulated seconds per wall second.
 //!
 //! Run: `cargo build --release --workspace && cargo bench -p lagnet-launch --bench scale`
 //! (`LAGNET_SCALE_SECONDS`, default 20, sets each process run's length;
@@ -226,10 +226,12 @@ fn sim_table() {
             median(&mut cpu[1]),
         );
     }
-    let (w, _, speed, m, r) = sim_once(1024, 80.0, 1);
-    println!(
-        "N = 1024, the graph's 80 s, one thread: {speed:.2} simulated s per wall s ({m:.0} messages, {w:.0} ns each, {r:.0} MiB)"
-    );
+    for threads in [1, 2] {
+        let (w, _, speed, m, r) = sim_once(1024, 80.0, threads);
+        println!(
+            "N = 1024, the graph's 80 s, {threads} thread(s): {speed:.2} simulated s per wall s ({m:.0} messages, {w:.0} ns each, {r:.0} MiB)"
+        );
+    }
 }
 
 fn main() {

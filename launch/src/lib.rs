@@ -312,10 +312,13 @@ pub struct RunArgs {
     /// PORT (0: any free port, written to <run-dir>/live.json). `run` only.
     #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = lagnet_live::DEFAULT_ADDR)]
     pub live: Option<String>,
-    /// `sim` only: threads to use. 1 steps the graph and records what it
-    /// publishes on one thread; 2 records on a thread of its own (the same
-    /// series, recording and metrics, bit for bit). Default: 2 for a
-    /// recorded run where the process may use two cores, else 1 (a sweep
+    /// `sim` only: threads to use. With N >= 2 a graph whose agents talk
+    /// through delaying channel routes is stepped in up to N partitions,
+    /// one thread each (a recorded run: N - 1, and one records); a graph
+    /// that does not split steps on one and, recorded, records on
+    /// another. Series, recording and metrics are the same as on one
+    /// thread, bit for bit. Default: the cores for a run with
+    /// --no-record, else 2 where the process may use two cores (a sweep
     /// gives its points their share of the cores).
     #[arg(long, value_name = "N")]
     pub threads: Option<usize>,

@@ -196,9 +196,10 @@ enum Stepper {
 }
 
 impl Stepper {
-    fn new(g: &lagnet::graph::Graph, threads: usize) -> Result<Self, String> {
-        if threads >= 2 {
-            if let Some(p) = lagnet::sim::Partitioned::new(g, threads)? {
+    /// In up to `parts` partitions, if the graph splits.
+    fn new(g: &lagnet::graph::Graph, parts: usize) -> Result<Self, String> {
+        if parts >= 2 {
+            if let Some(p) = lagnet::sim::Partitioned::new(g, parts)? {
                 return Ok(Stepper::Parts(p));
             }
         }
@@ -254,15 +255,28 @@ impl Stepper {
     }
 }
 
-/// `lagnet sim`'s threads when `--threads` is not given and the run is
-/// recorded: two (stepping, recording) where the process may use two cores
-/// or more. Measured on this 2-core VM (formation_n, medians of 3-5 runs
-/// in turn): recorded, the second thread takes 14-25 % off the stepping
-/// time per message at N = 8 and 256; with `--no-record` it costs 33 % at
-/// N = 8 (flattening and the hand-over cost more than keeping the series)
-/// and gains nothing at N = 1024, so an unrecorded run steps on one.
-pub fn default_threads() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| n.get().min(2))
+/// `lagnet sim`'s threads when `--threads` is not given, on this
+/// machine ([`threads_for`]).
+pub fn default_threads(recorded: bool) -> usize {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    threads_for(cores, recorded)
+}
+
+/// `lagnet sim`'s threads on `cores` cores. Unrecorded: one per core,
+/// the graph stepped in as many partitions where it splits
+/// ([`lagnet::sim::Partitioned`]; measured on this 2-core VM,
+/// formation_n, medians of 5 runs in turn: 0.9x at N = 8, a few ms lost,
+/// 1.16x at N = 64 and 256, 1.54x at N = 1024). Recorded: two, stepping
+/// and recording (`sim::run_piped`): the recording wants every call in
+/// order, and on two cores a partitioned run that also records was no
+/// faster than one stepping thread (N = 8, 20 s: 0.50 against 0.39 s;
+/// N = 64: 2.9-4.6 against 2.3-4.7 s).
+pub fn threads_for(cores: usize, recorded: bool) -> usize {
+    if recorded {
+        cores.min(2)
+    } else {
+        cores
+    }
 }
 
 pub fn sim(a: &RunArgs) -> Result<u8, String> {
@@ -284,9 +298,11 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     let t0 = std::time::Instant::now();
     let threads = a
         .threads
-        .unwrap_or_else(|| if a.no_record { 1 } else { default_threads() })
+        .unwrap_or_else(|| default_threads(!a.no_record))
         .max(1);
-    let mut simr = Stepper::new(&g, threads)?;
+    // recorded, one of the threads records
+    let parts = if a.no_record { threads } else { threads - 1 };
+    let mut simr = Stepper::new(&g, parts)?;
     let mut rec = Recorders {
         series: SeriesStore::default(),
         counts: BTreeMap::new(),
@@ -315,7 +331,7 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         }
         Some(simr.finish(sink))
     };
-    let logic = if threads >= 2 && matches!(simr, Stepper::One(_)) {
+    let logic = if threads >= 2 && (matches!(simr, Stepper::One(_)) || !a.no_record) {
         // the recorders on a thread of their own: the same calls in the
         // same order (lagnet_graph::sim::run_piped)
         lagnet::sim::run_piped(&mut rec, |sink| step(&mut simr, sink))

@@ -672,14 +672,10 @@ fn point_argv(
 
 /// The threads each of `running` simulated points may use so that they
 /// share `cores` without oversubscribing them: points in parallel first,
-/// threads within a point with the cores left over, and only for points
-/// that record (an unrecorded `lagnet sim` is faster on one thread:
-/// `simulate::default_threads`).
+/// threads within a point with the cores left over, at most what `lagnet
+/// sim` takes by itself on that many cores (`simulate::threads_for`).
 fn threads_per_point(cores: usize, running: usize, recorded: bool) -> usize {
-    if !recorded {
-        return 1;
-    }
-    (cores / running.max(1)).clamp(1, crate::simulate::default_threads().max(1))
+    (cores / running.max(1)).clamp(1, crate::simulate::threads_for(cores, recorded).max(1))
 }
 
 /// A point that ran and left no summary: failed, with `why` and the last
@@ -1139,19 +1135,21 @@ mod tests {
 
     #[test]
     fn simulated_points_share_the_cores_without_oversubscribing_them() {
-        let most = crate::simulate::default_threads();
         // as many points as cores: one thread each
         assert_eq!(threads_per_point(2, 2, true), 1);
         assert_eq!(threads_per_point(8, 8, true), 1);
         assert_eq!(threads_per_point(8, 12, true), 1);
+        assert_eq!(threads_per_point(2, 2, false), 1);
         // fewer points than cores: the rest go to threads within a point,
-        // at most what `lagnet sim` uses by itself
-        assert_eq!(threads_per_point(2, 1, true), 2.min(most));
-        assert_eq!(threads_per_point(8, 3, true), 2.min(most));
+        // at most what `lagnet sim` uses by itself (recorded: stepping and
+        // recording; unrecorded: a partition per core)
+        assert_eq!(threads_per_point(2, 1, true), 2);
+        assert_eq!(threads_per_point(8, 3, true), 2);
         assert_eq!(threads_per_point(1, 1, true), 1);
-        assert_eq!(threads_per_point(4, 0, true), 2.min(most));
-        // a point that does not record steps on one thread
-        assert_eq!(threads_per_point(8, 1, false), 1);
+        assert_eq!(threads_per_point(4, 0, true), 2);
+        assert_eq!(threads_per_point(8, 1, false), 8);
+        assert_eq!(threads_per_point(8, 3, false), 2);
+        assert_eq!(threads_per_point(1, 1, false), 1);
     }
 
     #[test]
