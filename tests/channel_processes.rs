@@ -132,6 +132,18 @@ fn run_and_sim(
     (rdir, sdir)
 }
 
+/// `ok` if the run's verdict is ok, else `degraded` (printing the
+/// verdict's reasons): a run whose loops missed more deadlines than the
+/// verdict allows applied samples late and is compared loosely.
+fn by_verdict(summary: &serde_json::Value, ok: f64, degraded: f64) -> f64 {
+    let v = &summary["verdict"];
+    if v["verdict"] == "ok" {
+        return ok;
+    }
+    println!("run {}: {}", v["verdict"], v["reasons"]);
+    degraded
+}
+
 /// Frames the channel entered into its network after their guard (a sender
 /// or the channel stalled longer than it: on this VM, mostly the
 /// hypervisor taking the CPUs), from the channel node's stats.
@@ -263,15 +275,7 @@ fn a_shared_bus_decides_the_same_in_run_and_sim() {
     // hypervisor taking its CPUs, say), samples were applied late and the
     // arm moves otherwise; the verdict says so, and the end is compared
     // loosely (0.014-0.06 rad apart were seen with 10 % of ticks missed).
-    let tol = if fr["verdict"]["verdict"] == "ok" {
-        0.05
-    } else {
-        println!(
-            "run {}: {}",
-            fr["verdict"]["verdict"], fr["verdict"]["reasons"]
-        );
-        0.2
-    };
+    let tol = by_verdict(&fr, 0.05, 0.2);
     assert!(
         qr.iter().zip(&qs).all(|(a, b)| (a - b).abs() < tol),
         "{qr:?} vs {qs:?}"
@@ -323,15 +327,7 @@ fn the_formation_over_one_radio_follows_sim_in_run() {
     // in the transient move it. A run whose loops still missed more
     // deadlines than the verdict allows after its reruns is compared
     // loosely, saying so: 18 % apart with 5 % of ticks missed.)
-    let share = if fr["verdict"]["verdict"] == "ok" {
-        0.15
-    } else {
-        println!(
-            "run {}: {}",
-            fr["verdict"]["verdict"], fr["verdict"]["reasons"]
-        );
-        0.4
-    };
+    let share = by_verdict(&fr, 0.15, 0.4);
     assert!(
         (err(&fr) - err(&fs)).abs() < share * err(&fs).max(0.1),
         "run {} against sim {}",

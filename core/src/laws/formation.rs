@@ -111,6 +111,10 @@ pub struct FormationMrrc {
     pub substeps: usize,
     /// How the outgoing waves are sampled ([`Sampling`]).
     pub sampling: Sampling,
+    /// The spectral radius of the blocks' Jacobian ([`stiffness`]): a
+    /// step of RK4 is stable while it times the step stays within
+    /// [`RK4_REACH`].
+    rho: f64,
     /// Stage and slope buffers of `integrate`, kept from call to call.
     work: Rk4Parts,
     /// τ_i and Σ τ_i of `deriv_into`, kept likewise.
@@ -131,6 +135,7 @@ impl FormationMrrc {
             substeps: 1,
             // the text's form unless told (the node kind sets its spec's)
             sampling: Sampling::Held,
+            rho: stiffness(&p),
             work: Rk4Parts::default(),
             scratch: (DVector::zeros(n), DVector::zeros(n)),
             p,
@@ -258,10 +263,21 @@ impl FormationMrrc {
         }
     }
 
+    /// The RK4 sub-steps a step of `dt` takes: [`FormationMrrc::substeps`],
+    /// or more where the blocks are too stiff for it ([`stiffness`]).
+    pub fn substeps_for(&self, dt: f64) -> usize {
+        let stable = (dt * self.rho / RK4_REACH).ceil();
+        if !stable.is_finite() {
+            return self.substeps.max(1);
+        }
+        self.substeps.max(1).max(stable.min(MAX_SUBSTEPS) as usize)
+    }
+
     /// RK4 over `dt`, the stage vectors kept in `self.work` (a tick
     /// allocates nothing).
     fn integrate(&mut self, q_d: &DVector<f64>, v_m: &[DVector<f64>], dt: f64) {
-        let h = dt / self.substeps.max(1) as f64;
+        let substeps = self.substeps_for(dt);
+        let h = dt / substeps as f64;
         let mut w = std::mem::take(&mut self.work);
         let (mut tau, mut total) = std::mem::take(&mut self.scratch);
         let x = w.state(2 + self.q_md.len(), self.dof());
@@ -270,7 +286,7 @@ impl FormationMrrc {
         for (xi, q_md) in x[2..].iter_mut().zip(&self.q_md) {
             xi.copy_from(q_md);
         }
-        let x = w.step(h, self.substeps, |x, out| {
+        let x = w.step(h, substeps, |x, out| {
             self.deriv_into(x, q_d, v_m, out, &mut tau, &mut total)
         });
         self.q_m.copy_from(&x[0]);
@@ -281,6 +297,71 @@ impl FormationMrrc {
         self.work = w;
         self.scratch = (tau, total);
     }
+}
+
+/// How far along the negative real axis (|λ h|) classical RK4 stays
+/// stable is 2.785; its region reaches ±2.83 on the imaginary axis and
+/// less in between. 2.0 keeps every eigenvalue of the blocks well inside.
+pub const RK4_REACH: f64 = 2.0;
+
+/// The most sub-steps a step is given for stiffness (a block this stiff
+/// wants a faster loop, not a slower simulation).
+const MAX_SUBSTEPS: f64 = 64.0;
+
+/// The spectral radius of the Jacobian of (4.4)-(4.8) with u_m = -Σ τ_m_i
+/// (4.15), per coordinate (the blocks are diagonal: each coordinate is a
+/// linear system of its own), the largest over the coordinates. With
+/// x = (q_m, q̇_m, q_md_1..N) and τ_m_i = ½(b_i q̇_m + k_i (q_m - q_md_i))
+/// + (terms of the waves, held over a step):
+///   q̈_m = -(½Σk_i + K_d) q_m + (A_m - ½Σb_i) q̇_m + ½ Σ k_i q_md_i,
+///   q̇_md_i = k_i/(2b_i) (q_m - q_md_i) + ½ q̇_m.
+/// The reference model carries the damping of every block, ½Σb_i: with
+/// N agents it grows like N, and at 200 Hz one RK4 step per tick stops
+/// being stable near N = 200 for the scale graph's gains (b = 5: -½Σb_i h
+/// = -3.2 at N = 256), where the run diverged (1e149 m at 4 s). Power
+/// iteration on the arrow-shaped Jacobian (O(N) per product), the growth
+/// of the last products; 1.25x of it, as the estimate may approach ρ from
+/// below.
+pub fn stiffness(p: &FormationParams) -> f64 {
+    let dof = p.a_m.len();
+    let n = p.agents.len();
+    let mut rho: f64 = 0.0;
+    for j in 0..dof {
+        let k: Vec<f64> = p.agents.iter().map(|a| a.k_m[j]).collect();
+        let b: Vec<f64> = p.agents.iter().map(|a| a.b[j]).collect();
+        let (sk, sb): (f64, f64) = (k.iter().sum(), b.iter().sum());
+        let jx = |x: &[f64], out: &mut [f64]| {
+            out[0] = x[1];
+            let coupling: f64 = (0..n).map(|i| 0.5 * k[i] * x[2 + i]).sum();
+            out[1] = -(0.5 * sk + p.k_d[j]) * x[0] + (p.a_m[j] - 0.5 * sb) * x[1] + coupling;
+            for i in 0..n {
+                let c = k[i] / (2.0 * b[i]);
+                out[2 + i] = c * (x[0] - x[2 + i]) + 0.5 * x[1];
+            }
+        };
+        // a start with a part along every eigenvector, deterministically
+        let mut x: Vec<f64> = (0..n + 2).map(|i| 1.0 + 0.37 * (i as f64).sin()).collect();
+        let mut y = vec![0.0; n + 2];
+        let norm = |v: &[f64]| v.iter().map(|a| a * a).sum::<f64>().sqrt();
+        let (mut log_growth, mut counted) = (0.0, 0);
+        for it in 0..300 {
+            jx(&x, &mut y);
+            let g = norm(&y) / norm(&x);
+            if !g.is_finite() || g == 0.0 {
+                break;
+            }
+            if it >= 200 {
+                log_growth += g.ln();
+                counted += 1;
+            }
+            let s = norm(&y);
+            x.iter_mut().zip(&y).for_each(|(a, b)| *a = b / s);
+        }
+        if counted > 0 {
+            rho = rho.max((log_growth / counted as f64).exp());
+        }
+    }
+    1.25 * rho
 }
 
 /// One agent's recorded signals for the identity of Corollary 4.3.1's
@@ -479,6 +560,77 @@ mod tests {
                     q_md0: vec![0.1 * i as f64, -0.2],
                 })
                 .collect(),
+        }
+    }
+
+    /// The scale graph's blocks (b = 5, K_m = 250, A_m = -10, K_d = 5N)
+    /// for N agents, one coordinate.
+    fn scale(n: usize) -> FormationParams {
+        FormationParams {
+            a_m: vec![-10.0],
+            k_d: vec![5.0 * n as f64],
+            q_m0: vec![0.0],
+            agents: (0..n)
+                .map(|i| AgentBlock {
+                    b: vec![5.0],
+                    k_m: vec![250.0],
+                    q_md0: vec![(i as f64 * 0.7).sin()],
+                })
+                .collect(),
+        }
+    }
+
+    /// The Jacobian's spectral radius against a dense eigen-solve, and one
+    /// RK4 step per tick where it is stable: the section 4.4 gains at
+    /// 200 Hz need no more, N = 256 of the scale graph does.
+    #[test]
+    fn stiff_blocks_get_the_substeps_rk4_needs() {
+        for n in [1usize, 4, 32] {
+            let p = scale(n);
+            // the dense Jacobian of `stiffness`'s doc, per coordinate
+            let m = n + 2;
+            let mut jac = nalgebra::DMatrix::<f64>::zeros(m, m);
+            let (sk, sb) = (250.0 * n as f64, 5.0 * n as f64);
+            jac[(0, 1)] = 1.0;
+            jac[(1, 0)] = -(0.5 * sk + p.k_d[0]);
+            jac[(1, 1)] = p.a_m[0] - 0.5 * sb;
+            for i in 0..n {
+                jac[(1, 2 + i)] = 125.0;
+                jac[(2 + i, 0)] = 25.0;
+                jac[(2 + i, 1)] = 0.5;
+                jac[(2 + i, 2 + i)] = -25.0;
+            }
+            let rho = nalgebra::linalg::Schur::try_new(jac, 1e-12, 100_000)
+                .expect("the Schur form converges")
+                .complex_eigenvalues()
+                .iter()
+                .map(|z| z.norm())
+                .fold(0.0, f64::max);
+            let est = stiffness(&p) / 1.25;
+            assert!((est - rho).abs() < 0.02 * rho, "N = {n}: {est} vs {rho}");
+        }
+        let f = |n| FormationMrrc::new(scale(n)).substeps_for(0.005);
+        assert_eq!(f(4), 1);
+        assert_eq!(f(64), 1);
+        assert!(f(256) >= 2, "{}", f(256));
+        // the substeps keep the blocks bounded; one step per tick diverges
+        for (auto, bounded) in [(true, true), (false, false)] {
+            let mut m = FormationMrrc::new(scale(256));
+            m.sampling = Sampling::Exact;
+            if !auto {
+                m.rho = 0.0;
+            }
+            let q_d = DVector::from_vec(vec![1.0]);
+            let v = vec![DVector::zeros(1); 256];
+            for _ in 0..800 {
+                m.step_with_waves(&q_d, &v, 0.005);
+            }
+            let q = m.q_m[0];
+            assert_eq!(
+                q.is_finite() && q.abs() < 10.0,
+                bounded,
+                "auto {auto}: q_m = {q}"
+            );
         }
     }
 

@@ -65,6 +65,65 @@ pub trait PartSink: SimSink + Send {
     fn into_any(self: Box<Self>) -> Box<dyn std::any::Any>;
 }
 
+/// A sink call by names, kept to be replayed later ([`run_piped`],
+/// [`Partitioned`]).
+enum NamedCall {
+    Published {
+        node: String,
+        port: String,
+        key: String,
+        now: f64,
+        env: Box<Envelope>,
+    },
+    Refused {
+        node: String,
+        port: String,
+        why: String,
+    },
+    Packets {
+        node: String,
+        recs: Vec<crate::node::PacketRecord>,
+    },
+}
+
+impl NamedCall {
+    fn replay(self, sink: &mut dyn SimSink) {
+        match self {
+            NamedCall::Published {
+                node,
+                port,
+                key,
+                now,
+                env,
+            } => sink.published(&node, &port, &key, now, &env),
+            NamedCall::Refused { node, port, why } => sink.refused(&node, &port, &why),
+            NamedCall::Packets { node, recs } => sink.packets(&node, &recs),
+        }
+    }
+    fn published(node: &str, port: &str, key: &str, now: f64, env: &Envelope) -> Self {
+        NamedCall::Published {
+            node: node.into(),
+            port: port.into(),
+            key: key.into(),
+            now,
+            env: Box::new(env.clone()),
+        }
+    }
+    fn refused(node: &str, port: &str, why: &str) -> Self {
+        NamedCall::Refused {
+            node: node.into(),
+            port: port.into(),
+            why: why.into(),
+        }
+    }
+    fn packets(node: &str, recs: &[crate::node::PacketRecord]) -> Self {
+        NamedCall::Packets {
+            node: node.into(),
+            recs: recs.to_vec(),
+        }
+    }
+}
+
 /// Where a sink call falls in the one-thread run's order: the event that
 /// made it (its time, class and node, as events are ordered) and its
 /// place within the event (`2 k` the k-th message published, `2 k + 1`

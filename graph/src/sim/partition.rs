@@ -32,7 +32,7 @@
 //!
 //! [`KindSpec::parts_by_routes`]: crate::graph::KindSpec::parts_by_routes
 
-use super::{Crossing, Member, PartSink, Place, Remote, SimSink, Simulator};
+use super::{Crossing, Member, NamedCall, PartSink, Place, Remote, SimSink, Simulator};
 use crate::graph::Graph;
 use crate::msg::Envelope;
 use crate::net::PacketRecord;
@@ -50,22 +50,7 @@ enum Call {
         now: f64,
         env: Envelope,
     },
-    Named {
-        node: String,
-        port: String,
-        key: String,
-        now: f64,
-        env: Envelope,
-    },
-    Refused {
-        node: String,
-        port: String,
-        why: String,
-    },
-    Packets {
-        node: String,
-        recs: Vec<PacketRecord>,
-    },
+    Named(NamedCall),
 }
 
 /// A partition's sink: its calls with their places.
@@ -87,13 +72,7 @@ impl SimSink for Log {
         self.place = Some(place);
     }
     fn published(&mut self, node: &str, port: &str, key: &str, now: f64, env: &Envelope) {
-        self.push(Call::Named {
-            node: node.into(),
-            port: port.into(),
-            key: key.into(),
-            now,
-            env: env.clone(),
-        });
+        self.push(Call::Named(NamedCall::published(node, port, key, now, env)));
     }
     fn published_slot(
         &mut self,
@@ -111,17 +90,10 @@ impl SimSink for Log {
         });
     }
     fn refused(&mut self, node: &str, port: &str, why: &str) {
-        self.push(Call::Refused {
-            node: node.into(),
-            port: port.into(),
-            why: why.into(),
-        });
+        self.push(Call::Named(NamedCall::refused(node, port, why)));
     }
     fn packets(&mut self, node: &str, recs: &[PacketRecord]) {
-        self.push(Call::Packets {
-            node: node.into(),
-            recs: recs.to_vec(),
-        });
+        self.push(Call::Named(NamedCall::packets(node, recs)));
     }
 }
 
@@ -138,15 +110,7 @@ fn replay(
                 let (node, port, key) = &slots[slot];
                 sink.published_slot(slot, node, port, key, now, &env);
             }
-            Call::Named {
-                node,
-                port,
-                key,
-                now,
-                env,
-            } => sink.published(&node, &port, &key, now, &env),
-            Call::Refused { node, port, why } => sink.refused(&node, &port, &why),
-            Call::Packets { node, recs } => sink.packets(&node, &recs),
+            Call::Named(c) => c.replay(sink),
         }
     }
 }

@@ -15,7 +15,7 @@
 //! thread's would make both threads write the same reference counts at
 //! every message).
 
-use super::SimSink;
+use super::{NamedCall, SimSink};
 use crate::msg::{flatten_into, unflatten, Envelope, Head};
 use crate::net::PacketRecord;
 use std::collections::HashMap;
@@ -52,23 +52,8 @@ enum Call {
         now: f64,
         env: Box<Envelope>,
     },
-    /// A message given by names ([`SimSink::published`]).
-    Named {
-        node: String,
-        port: String,
-        key: String,
-        now: f64,
-        env: Box<Envelope>,
-    },
-    Refused {
-        node: String,
-        port: String,
-        why: String,
-    },
-    Packets {
-        node: String,
-        recs: Vec<PacketRecord>,
-    },
+    /// A message given by names, a refusal, packet records.
+    Named(NamedCall),
 }
 
 #[derive(Default)]
@@ -156,13 +141,7 @@ impl Pipe {
 
 impl SimSink for Pipe {
     fn published(&mut self, node: &str, port: &str, key: &str, now: f64, env: &Envelope) {
-        self.push(Call::Named {
-            node: node.to_string(),
-            port: port.to_string(),
-            key: key.to_string(),
-            now,
-            env: Box::new(env.clone()),
-        });
+        self.push(Call::Named(NamedCall::published(node, port, key, now, env)));
     }
 
     fn published_slot(
@@ -206,18 +185,11 @@ impl SimSink for Pipe {
     }
 
     fn refused(&mut self, node: &str, port: &str, why: &str) {
-        self.push(Call::Refused {
-            node: node.to_string(),
-            port: port.to_string(),
-            why: why.to_string(),
-        });
+        self.push(Call::Named(NamedCall::refused(node, port, why)));
     }
 
     fn packets(&mut self, node: &str, recs: &[PacketRecord]) {
-        self.push(Call::Packets {
-            node: node.to_string(),
-            recs: recs.to_vec(),
-        });
+        self.push(Call::Named(NamedCall::packets(node, recs)));
     }
 }
 
@@ -259,15 +231,7 @@ fn replay(sink: &mut dyn SimSink, from_sim: Receiver<Batch>, spare: Sender<Batch
                     let (node, port, key) = slots[slot].as_ref().expect("a slot is named first");
                     sink.published_slot(slot, node, port, key, now, &env);
                 }
-                Call::Named {
-                    node,
-                    port,
-                    key,
-                    now,
-                    env,
-                } => sink.published(&node, &port, &key, now, &env),
-                Call::Refused { node, port, why } => sink.refused(&node, &port, &why),
-                Call::Packets { node, recs } => sink.packets(&node, &recs),
+                Call::Named(c) => c.replay(sink),
             }
         }
         b.data.clear();
