@@ -225,16 +225,22 @@ fn plan(graph: &Graph, threads: usize) -> Option<Plan> {
         if split[i] {
             for (r, route) in routes[i].iter().enumerate() {
                 let u = route_unit[i][r];
+                // (a channel stepped in parts that reads this route's
+                // output is joined through its own routes' senders)
                 let rs: Vec<usize> = readers
                     .get(route.to.as_str())
-                    .map(|v| v.iter().copied().filter(|&j| !trailing[j]).collect())
+                    .map(|v| {
+                        v.iter()
+                            .copied()
+                            .filter(|&j| !trailing[j] && !split[j])
+                            .collect()
+                    })
                     .unwrap_or_default();
                 let senders = publishers
                     .get(route.from.as_str())
                     .cloned()
                     .unwrap_or_default();
                 for &j in &rs {
-                    // (a channel reading a route's output reads it whole)
                     sets.union(u, j);
                 }
                 let la = route_lookahead(route);
