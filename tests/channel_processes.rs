@@ -16,6 +16,31 @@ use lagnet_tests::*;
 /// can push the p99 past any bound that would still catch a broken channel.
 /// So the run is measured up to twice and the better run is judged; both
 /// attempts are printed. The median bound holds on every attempt.
+///
+/// The p99 bound is 5 ms or, when the same run's own loops woke later
+/// than that, [`JITTER_FACTOR`] times their worst p99 period error: the
+/// machine's timer jitter measured in the same 5 s, the baseline the
+/// channel cannot beat. (CI, 2026-12-24: under 1.4 s and 3.5 s of
+/// hypervisor steal the loops' p99 was 3.0 and 11.2 ms and the channel's
+/// 6.6 and 13.5 ms, 2.2x and 1.2x; the fixed 5 ms failed both.) On a quiet
+/// host the loops' p99 is ~0.3 ms, so the bound stays 5 ms there and still
+/// catches a channel that polls.
+const JITTER_FACTOR: f64 = 4.0;
+
+/// The p99 bound on a route's delivery error (us) for the run `s`: 5 ms,
+/// or [`JITTER_FACTOR`] times the worst p99 period error of its loops.
+fn delivery_p99_bound(s: &serde_json::Value) -> (f64, f64) {
+    let loops = s["timing"]["nodes"].as_object().expect("timing.nodes");
+    let jitter = loops
+        .values()
+        // periodic loops only: the channel under test is event-driven
+        .filter(|n| n["rate_hz"].is_number())
+        .filter_map(|n| n["period_error_us"]["p99"].as_f64())
+        .fold(0.0, f64::max);
+    assert!(jitter > 0.0, "no loop reported its period error: {loops:?}");
+    ((JITTER_FACTOR * jitter).max(5000.0), jitter)
+}
+
 #[test]
 fn delivery_error_at_1khz_is_within_bounds() {
     let _l = graph_lock();
@@ -51,14 +76,20 @@ fn delivery_error_at_1khz_is_within_bounds() {
                 "attempt {attempt}: delivery error p50 {p50} us ≥ 0.4 ms: {r}"
             );
         }
-        eprintln!("attempt {attempt}: worst route delivery error p99 {worst_p99} us");
+        let (bound, jitter) = delivery_p99_bound(&s);
+        eprintln!(
+            "attempt {attempt}: worst route delivery error p99 {worst_p99} us; \
+             the loops' worst p99 period error {jitter} us, bound {bound} us"
+        );
         assert_clean(s["run_id"].as_str().unwrap());
-        let better = best.as_ref().is_none_or(|b| worst_p99 < b.0);
+        // judged by how far under its own run's bound it came
+        let margin = worst_p99 / bound;
+        let better = best.as_ref().is_none_or(|b| margin < b.0);
         if better {
             if let Some((_, old, _)) = best.take() {
                 let _ = std::fs::remove_dir_all(old);
             }
-            best = Some((worst_p99, dir, s));
+            best = Some((margin, dir, s));
         } else {
             let _ = std::fs::remove_dir_all(&dir);
         }
@@ -67,6 +98,7 @@ fn delivery_error_at_1khz_is_within_bounds() {
         }
     }
     let (_, dir, s) = best.expect("one attempt ran");
+    let (bound, jitter) = delivery_p99_bound(&s);
     let routes = s["channel"]["routes"].as_array().unwrap();
     assert_eq!(routes.len(), 2);
     for r in routes {
@@ -79,7 +111,11 @@ fn delivery_error_at_1khz_is_within_bounds() {
         assert!(d["n"].as_u64().unwrap() > 3000, "{r}");
         let p50 = d["p50"].as_f64().unwrap();
         assert!(p50 < 400.0, "delivery error p50 {p50} us ≥ 0.4 ms: {r}");
-        assert!(p99 < 5000.0, "delivery error p99 {p99} us ≥ 5 ms: {r}");
+        assert!(
+            p99 < bound,
+            "delivery error p99 {p99} us ≥ {bound} us (5 ms, or {JITTER_FACTOR} x the loops' \
+             worst p99 period error {jitter} us in the same run): {r}"
+        );
         assert_eq!(r["dropped"], 0);
         assert_eq!(
             r["in"].as_u64().unwrap(),
