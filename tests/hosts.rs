@@ -278,48 +278,75 @@ fn routes_on_the_real_network_alone_still_converge() {
         ],
         u64::MAX,
     );
-    // In sim there is no network: the same graph with, on each route, a
-    // constant delay of the median hop the run's readers measured (wall
-    // time, at the graph's speed 10). Link 2 converges more slowly at
-    // small delays (its compensator, alpha = 25: q2(120 s) = 2.87 in sim
-    // at zero delay as at 20 ms); link 1 reaches q_d. The hop is 1-10 ms
-    // of wall time, more on a busy machine (CI once measured a run whose
-    // q2 was 0.025 below sim at zero delay): compared against the delay it
-    // had, the run is within 0.02 rad (its hops vary around the median).
-    let hop = |i: usize| {
-        s["timing"]["routes"][i]["age_beyond_delay_us"]["p50"]
+    // In sim there is no network. The reference is the same graph with, on
+    // each route, the hop the run's readers measured (wall time, at the
+    // graph's speed 10): once as a constant delay of the median hop, once
+    // with that hop's spread as jitter (normal, sigma from its p50-p99).
+    // Link 1 reaches q_d in both. Link 2 converges slowly (its
+    // compensator, alpha = 25: q2(120 s) = 2.87 in sim at zero delay as at
+    // 20 ms) and a varying delay slows it: the energy-limit remedy
+    // dissipates what a late sample would have generated. In sim,
+    // 2026-12-25, 13.1 ms median: q2 = 2.8724 constant, 2.8637 with 5 ms of
+    // jitter, 2.8577 with 10 ms (2.8698 with 10 ms and no remedy). So runs
+    // end below the constant-delay sim (CI: 0.010-0.022 rad on three runs
+    // of one test, quiet here 0.003-0.014): they are judged against the
+    // band between the two sims.
+    let hop = |i: usize, p: &str| {
+        s["timing"]["routes"][i]["age_beyond_delay_us"][p]
             .as_f64()
             .unwrap()
             .max(0.0)
             * 1e-6
             * 10.0
     };
-    let hops: Vec<f64> = (0..s["timing"]["routes"].as_array().unwrap().len())
-        .map(hop)
-        .collect();
-    let median = {
-        let mut v = hops.clone();
+    let routes = s["timing"]["routes"].as_array().unwrap().len();
+    let median_of = |mut v: Vec<f64>| {
         v.sort_by(f64::total_cmp);
         v[v.len() / 2]
     };
-    println!("hops {hops:?} (simulated s): sim with {median} s on each route");
-    let sdir = scratch("two-hosts-network-sim");
-    let d0 = format!("net.routes.0.delay={median}");
-    let d1 = format!("net_b.routes.0.delay={median}");
-    let out = run(&[
-        "sim",
-        &graph("mrrc_manipulator_two_hosts.toml"),
-        "--out",
-        sdir.to_str().unwrap(),
-        "--no-record",
-        "--set",
-        &d0,
-        "--set",
-        &d1,
-    ]);
-    assert!(out.status.success());
+    let hops: Vec<f64> = (0..routes).map(|i| hop(i, "p50")).collect();
+    let median = median_of(hops.clone());
+    // (2.326: the normal's 99th percentile in sigmas)
+    let sigma = median_of(
+        (0..routes)
+            .map(|i| (hop(i, "p99") - hop(i, "p50")).max(0.0) / 2.326)
+            .collect(),
+    );
+    println!(
+        "hops {hops:?} (simulated s): sim with {median} s on each route, and with {sigma} s of jitter"
+    );
+    let sim_final_q = |tag: &str, jitter: Option<f64>| {
+        let sdir = scratch(tag);
+        let mut args: Vec<String> = [
+            "sim",
+            &graph("mrrc_manipulator_two_hosts.toml"),
+            "--out",
+            sdir.to_str().unwrap(),
+            "--no-record",
+        ]
+        .iter()
+        .map(|a| a.to_string())
+        .collect();
+        for ch in ["net", "net_b"] {
+            args.push("--set".into());
+            args.push(format!("{ch}.routes.0.delay={median}"));
+            if let Some(sg) = jitter {
+                args.push("--set".into());
+                args.push(format!(
+                    "{ch}.routes.0.jitter={{ dist = \"normal\", sigma = {sg} }}"
+                ));
+            }
+        }
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let out = run(&args);
+        assert!(out.status.success(), "lagnet sim {args:?}");
+        let q = vec_of(&summary(&sdir)["metrics"]["final_q"]);
+        let _ = std::fs::remove_dir_all(&sdir);
+        q
+    };
     let q = vec_of(&s["metrics"]["final_q"]);
-    let qs = vec_of(&summary(&sdir)["metrics"]["final_q"]);
+    let q_const = sim_final_q("two-hosts-network-sim", None);
+    let q_jit = sim_final_q("two-hosts-network-sim-jitter", Some(sigma));
     assert!((q[0] - PI).abs() < 0.05, "{q:?}");
     // A run whose loops still missed deadlines after the reruns (the host
     // stalled three times in a row: CI, 6.9 % missed under 2.92 s of
@@ -334,10 +361,11 @@ fn routes_on_the_real_network_alone_still_converge() {
         );
         0.05
     };
-    for (a, b) in q.iter().zip(&qs) {
+    for k in 0..q.len() {
+        let (lo, hi) = (q_const[k].min(q_jit[k]), q_const[k].max(q_jit[k]));
         assert!(
-            (a - b).abs() < tol,
-            "final q {q:?} across hosts, {qs:?} in sim with {median} s delays"
+            q[k] > lo - tol && q[k] < hi + tol,
+            "final q {q:?} across hosts; in sim with {median} s delays {q_const:?}, with {sigma} s of jitter too {q_jit:?} (tolerance {tol})"
         );
     }
     // the readers measured the real latency: positive, below the window
