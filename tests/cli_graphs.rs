@@ -157,3 +157,56 @@ fn a_split_channel_gives_the_results_of_the_whole_one() {
     assert!(whole.as_object().is_some_and(|m| !m.is_empty()), "{whole}");
     assert_eq!(whole, split);
 }
+
+/// An unrecorded sim counts a channel's deliveries without keeping them;
+/// its summary is the recorded sim's all the same (counts per topic
+/// included). A figure that plots a delivery makes it step the run again
+/// keeping every series, say so, and draw what the recorded run draws.
+#[test]
+fn an_unrecorded_sim_keeps_the_deliveries_only_when_read() {
+    let sim = |tag: &str, extra: &[&str]| {
+        let dir = scratch(&format!("keep-{tag}"));
+        let g = graph("mrrc_manipulator.toml");
+        let mut args = vec![
+            "sim",
+            &g,
+            "--duration",
+            "10",
+            "--force",
+            "--out",
+            dir.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let out = run(&args);
+        assert!(out.status.success(), "lagnet sim {extra:?} failed");
+        let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+        let s = summary(&dir);
+        (dir, s, stderr)
+    };
+    let plot_rx = "figures.0.series.0.key=\"plant/state/rx\"";
+    let (d_rec, rec, _) = sim("rec", &["--set", plot_rx]);
+    let (d_plain, plain, e_plain) = sim("plain", &["--no-record"]);
+    let (d_rx, rx, e_rx) = sim("rx", &["--no-record", "--set", plot_rx]);
+    let again = "stepping the run again keeping every series";
+    assert!(!e_plain.contains(again), "{e_plain}");
+    assert!(e_rx.contains(again) && e_rx.contains("net.route"), "{e_rx}");
+    for s in [&plain, &rx] {
+        assert_eq!(s["metrics"], rec["metrics"]);
+        assert_eq!(s["passivity"], rec["passivity"]);
+        assert_eq!(s["channel"], rec["channel"]);
+        // the deliveries counted as the recorded run counts them
+        let p = &s["timing"]["published"];
+        assert_eq!(p, &rec["timing"]["published"]);
+        assert!(p["net.route0"].as_u64().unwrap() > 1000, "{p}");
+    }
+    let fig = |d: &std::path::Path| std::fs::read(d.join("plots/fig3_5_proximal.svg")).unwrap();
+    assert_eq!(fig(&d_rx), fig(&d_rec), "the figure of a delivery");
+    assert_ne!(
+        fig(&d_plain),
+        fig(&d_rec),
+        "(the plain run plots the plant's own state)"
+    );
+    for d in [d_rec, d_plain, d_rx] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}

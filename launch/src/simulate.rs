@@ -296,13 +296,51 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     )
     .map_err(|e| e.to_string())?;
     let t0 = std::time::Instant::now();
+    // Unrecorded, a channel's deliveries are counted, not kept: metrics
+    // and figures read what nodes publish (formation_n at N = 1024: about
+    // half the rows). Should one read a delivery after all, the run is
+    // stepped again keeping everything: the same results either way.
+    let mut keep_forwarded = !a.no_record;
+    let s = loop {
+        match step_and_summarize(a, &g, &dir, &run_id, t0, keep_forwarded)? {
+            Ok(s) => break s,
+            Err(missed) => {
+                eprintln!(
+                    "lagnet: the metrics or figures read {} (a channel's deliveries, which an unrecorded sim keeps only when asked for): stepping the run again keeping every series",
+                    missed.join(", ")
+                );
+                keep_forwarded = true;
+            }
+        }
+    };
+    if a.quiet {
+        println!("{}", dir.join("summary.json").display());
+    } else {
+        summary::print(&s, &dir);
+    }
+    Ok(summary::exit_code(&s, &g, 0))
+}
+
+/// Step the graph and write its summary; `Err` (inside `Ok`): the series
+/// the metrics or figures asked for that were only counted
+/// (`keep_forwarded` false), and the summary must be made again.
+fn step_and_summarize(
+    a: &RunArgs,
+    g: &lagnet::graph::Graph,
+    dir: &Path,
+    run_id: &str,
+    t0: std::time::Instant,
+    keep_forwarded: bool,
+) -> Result<Result<serde_json::Value, Vec<String>>, String> {
+    let (dir, run_id) = (dir.to_path_buf(), run_id.to_string());
+    let t1 = std::time::Instant::now();
     let threads = a
         .threads
         .unwrap_or_else(|| default_threads(!a.no_record))
         .max(1);
     // recorded, one of the threads records
     let parts = if a.no_record { threads } else { threads - 1 };
-    let mut simr = Stepper::new(&g, parts)?;
+    let mut simr = Stepper::new(g, parts)?;
     let mut rec = Recorders {
         series: SeriesStore::default(),
         counts: BTreeMap::new(),
@@ -320,6 +358,7 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         per_slot: Vec::new(),
         error: None,
     };
+    rec.series.keep_forwarded(keep_forwarded);
     for (node, port, rows) in simr.expected_rows(g.duration) {
         rec.series.expect(&node, &port, rows);
     }
@@ -342,15 +381,15 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         return Err(simr.fault().unwrap_or_default());
     };
     let logic: BTreeMap<String, serde_json::Value> = logic.into_iter().collect();
-    let stepped_s = t0.elapsed().as_secs_f64();
+    let stepped_s = t1.elapsed().as_secs_f64();
     if let Some(e) = rec.error.take() {
         return Err(e);
     }
     if let Some(p) = &rec.packets {
         write_csvs(&dir, &rec.series, p)?;
     }
-    for (node, port, s) in rec.series.iter() {
-        rec.counts.insert(format!("{node}.{port}"), s.len() as u64);
+    for (node, port, rows) in rec.series.rows() {
+        rec.counts.insert(format!("{node}.{port}"), rows);
     }
     let recorded: Option<BTreeMap<String, u64>> = match rec.mcap.take() {
         None => None,
@@ -384,11 +423,11 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         .iter()
         .map(|n| json!({ "name": n.name, "pid": null, "exit_status": null }))
         .collect::<Vec<_>>());
-    let channel = summary::channel_routes(&g, &logic, None);
-    let passivity = summary::wave_lines(&g, &logic);
+    let channel = summary::channel_routes(g, &logic, None);
+    let passivity = summary::wave_lines(g, &logic);
     let s = summary::write(
         &dir,
-        &g,
+        g,
         "sim",
         &run_id,
         timing,
@@ -400,10 +439,9 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
         "ok",
         &rec.series,
     )?;
-    if a.quiet {
-        println!("{}", dir.join("summary.json").display());
-    } else {
-        summary::print(&s, &dir);
+    let missed = rec.series.missed();
+    if !keep_forwarded && !missed.is_empty() {
+        return Ok(Err(missed));
     }
-    Ok(summary::exit_code(&s, &g, 0))
+    Ok(Ok(s))
 }

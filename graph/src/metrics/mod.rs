@@ -35,6 +35,14 @@ pub struct SeriesStore {
     reserved: usize,
     /// Messages whose body had another shape than the first on their port.
     pub skipped: u64,
+    /// Keep the rows of forwarded envelopes (a channel's deliveries)?
+    /// Default yes; see [`SeriesStore::keep_forwarded`].
+    drop_forwarded: bool,
+    /// Per series: rows counted but not kept (`None`: kept).
+    counted: Vec<Option<u64>>,
+    /// `node.port` of every series a reader asked for that was counted
+    /// and not kept ([`SeriesStore::missed`]).
+    missed: std::sync::Mutex<std::collections::BTreeSet<String>>,
 }
 
 /// Append `x` to a CSV line: the shortest text that reads back as the
@@ -71,11 +79,46 @@ impl SeriesStore {
         self.append(i, t, env);
     }
 
+    /// Keep (`true`, the default) or only count the series whose first
+    /// message was forwarded by a channel (`hops > 0`). A channel's
+    /// deliveries repeat their senders' numbers and are about half of a
+    /// networked graph's rows; metrics and figures read what the nodes
+    /// publish. A reader that asks for a series only counted gets an
+    /// error, and the store remembers it ([`SeriesStore::missed`]) so the
+    /// caller can step the run again keeping everything.
+    pub fn keep_forwarded(&mut self, keep: bool) {
+        self.drop_forwarded = !keep;
+    }
+
+    /// `node.port` of every series asked for ([`SeriesSource::series`])
+    /// that was only counted.
+    pub fn missed(&self) -> Vec<String> {
+        self.missed
+            .lock()
+            .map(|m| m.iter().cloned().collect())
+            .unwrap_or_default()
+    }
+
+    /// (node, port, rows) of every series, kept or only counted, in the
+    /// order of [`SeriesStore::iter`].
+    pub fn rows(&self) -> impl Iterator<Item = (&str, &str, u64)> {
+        self.map.iter().flat_map(move |(n, m)| {
+            m.iter().map(move |(p, i)| {
+                let rows = self.counted[*i].unwrap_or(self.series[*i].len() as u64);
+                (n.as_str(), p.as_str(), rows)
+            })
+        })
+    }
+
     /// The series of (`node`, `port`), created with the columns of `env`'s
     /// body if it is the first message.
     fn index_of(&mut self, node: &str, port: &str, env: &Envelope) -> usize {
         if let Some(i) = self.map.get(node).and_then(|m| m.get(port)) {
             return *i;
+        }
+        if self.drop_forwarded && env.hops > 0 {
+            let columns = BASE_COLUMNS.iter().map(|c| c.to_string()).collect();
+            return self.add(node, port, Series::with_capacity(columns, 0), Some(0));
         }
         let mut columns: Vec<String> = BASE_COLUMNS.iter().map(|c| c.to_string()).collect();
         columns.extend(env.body.columns());
@@ -88,7 +131,12 @@ impl SeriesStore {
             .unwrap_or(0)
             .min(RESERVE_BUDGET.saturating_sub(self.reserved) / width);
         self.reserved += rows * width;
-        self.series.push(Series::with_capacity(columns, rows));
+        self.add(node, port, Series::with_capacity(columns, rows), None)
+    }
+
+    fn add(&mut self, node: &str, port: &str, s: Series, counted: Option<u64>) -> usize {
+        self.series.push(s);
+        self.counted.push(counted);
         let i = self.series.len() - 1;
         self.map
             .entry(node.to_string())
@@ -98,6 +146,10 @@ impl SeriesStore {
     }
 
     fn append(&mut self, i: usize, t: f64, env: &Envelope) {
+        if let Some(n) = self.counted[i].as_mut() {
+            *n += 1;
+            return;
+        }
         let s = &mut self.series[i];
         let fields = env.body.fields();
         // keep the series rectangular, as the CSV recorder does
@@ -121,15 +173,19 @@ impl SeriesStore {
             .insert((node.to_string(), port.to_string()), rows);
     }
 
+    /// The series of (`node`, `port`), if it was published and kept.
     pub fn get(&self, node: &str, port: &str) -> Option<&Series> {
-        Some(&self.series[*self.map.get(node)?.get(port)?])
+        let i = *self.map.get(node)?.get(port)?;
+        self.counted[i].is_none().then(|| &self.series[i])
     }
 
-    /// An empty store with this one's expectations, for the publishers
-    /// of one partition of a run ([`crate::sim::SimSink::fork`]).
+    /// An empty store with this one's expectations and what it keeps,
+    /// for the publishers of one partition of a run
+    /// ([`crate::sim::SimSink::fork`]).
     pub fn fork(&self) -> SeriesStore {
         SeriesStore {
             hints: self.hints.clone(),
+            drop_forwarded: self.drop_forwarded,
             ..SeriesStore::default()
         }
     }
@@ -142,15 +198,17 @@ impl SeriesStore {
             for (port, i) in ports {
                 let s =
                     std::mem::replace(&mut other.series[i], Series::with_capacity(Vec::new(), 0));
+                let counted = other.counted[i];
                 match self.map.get(&node).and_then(|m| m.get(&port)).copied() {
-                    Some(j) if self.series[j].columns == s.columns => {
-                        self.series[j].data.extend_from_slice(&s.data)
-                    }
-                    Some(_) => self.skipped += s.len() as u64,
+                    Some(j) => match (self.counted[j].as_mut(), counted) {
+                        (Some(mine), Some(theirs)) => *mine += theirs,
+                        (None, None) if self.series[j].columns == s.columns => {
+                            self.series[j].data.extend_from_slice(&s.data)
+                        }
+                        _ => self.skipped += counted.unwrap_or(s.len() as u64),
+                    },
                     None => {
-                        self.series.push(s);
-                        let j = self.series.len() - 1;
-                        self.map.entry(node.clone()).or_default().insert(port, j);
+                        self.add(&node, &port, s, counted);
                     }
                 }
             }
@@ -160,10 +218,11 @@ impl SeriesStore {
         self.slots.clear();
     }
 
-    /// (node, port, series) in a stable order.
+    /// (node, port, series) of every kept series, in a stable order.
     pub fn iter(&self) -> impl Iterator<Item = (&str, &str, &Series)> {
         self.map.iter().flat_map(move |(n, m)| {
             m.iter()
+                .filter(move |(_, i)| self.counted[**i].is_none())
                 .map(move |(p, i)| (n.as_str(), p.as_str(), &self.series[*i]))
         })
     }
@@ -171,9 +230,18 @@ impl SeriesStore {
 
 impl SeriesSource for SeriesStore {
     fn series(&self, node: &str, port: &str) -> Result<Cow<'_, Series>, String> {
-        self.get(node, port)
-            .map(Cow::Borrowed)
-            .ok_or_else(|| format!("{node}.{port}: nothing was published"))
+        let Some(&i) = self.map.get(node).and_then(|m| m.get(port)) else {
+            return Err(format!("{node}.{port}: nothing was published"));
+        };
+        if self.counted[i].is_some() {
+            if let Ok(mut m) = self.missed.lock() {
+                m.insert(format!("{node}.{port}"));
+            }
+            return Err(format!(
+                "{node}.{port}: a channel's deliveries, counted and not kept (SeriesStore::keep_forwarded)"
+            ));
+        }
+        Ok(Cow::Borrowed(&self.series[i]))
     }
 }
 
@@ -458,6 +526,47 @@ mod tests {
         assert_eq!(names, [("a", "torque"), ("c", "torque")]);
         let back = Series::from_rows(s.columns().to_vec(), &s.to_rows()).unwrap();
         assert_eq!(&back, s);
+    }
+
+    /// Without forwarded envelopes kept, a channel's deliveries are
+    /// counted (also across a fork and its absorption), not listed nor
+    /// lent, and asking for one is an error the store remembers; what
+    /// nodes publish is kept as before.
+    #[test]
+    fn forwarded_rows_counted_not_kept() {
+        use crate::msg::Body;
+        let env = |seq: u64, hops: u8| {
+            let mut e = Envelope::new(seq, "p", seq as f64, Body::Torque { tau: vec![1.0] });
+            e.hops = hops;
+            e
+        };
+        let mut st = SeriesStore::default();
+        st.keep_forwarded(false);
+        let mut part = st.fork();
+        for k in 0..3 {
+            st.push_slot(0, "p", "torque", k as f64, &env(k, 0));
+            st.push_slot(1, "net", "route0", k as f64, &env(k, 1));
+            part.push("net", "route0", 9.0 + k as f64, &env(3 + k, 1));
+        }
+        st.absorb(part);
+        let rows: Vec<(&str, &str, u64)> = st.rows().collect();
+        assert_eq!(rows, [("net", "route0", 6), ("p", "torque", 3)]);
+        let kept: Vec<(&str, &str)> = st.iter().map(|(n, p, _)| (n, p)).collect();
+        assert_eq!(kept, [("p", "torque")]);
+        assert!(st.get("net", "route0").is_none());
+        assert_eq!(st.series("p", "torque").unwrap().len(), 3);
+        assert!(st.missed().is_empty());
+        let e = st.series("net", "route0").unwrap_err();
+        assert!(e.contains("not kept"), "{e}");
+        assert!(st
+            .series("x", "y")
+            .unwrap_err()
+            .contains("nothing was published"));
+        assert_eq!(st.missed(), ["net.route0"]);
+        // kept by default
+        let mut all = SeriesStore::default();
+        all.push("net", "route0", 0.0, &env(0, 1));
+        assert_eq!(all.series("net", "route0").unwrap().len(), 1);
     }
 
     #[test]
