@@ -127,6 +127,17 @@ fn out_of_range_run_arguments_start_nothing() {
     }
 }
 
+/// `lagnet sim` of launch/graphs/`file` into `dir` with `extra`, which
+/// must succeed: its standard error.
+fn sim_into(dir: &std::path::Path, file: &str, extra: &[&str]) -> String {
+    let g = graph(file);
+    let mut args = vec!["sim", &g, "--force", "--out", dir.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    let out = run(&args);
+    assert!(out.status.success(), "lagnet sim {file} {extra:?} failed");
+    String::from_utf8_lossy(&out.stderr).to_string()
+}
+
 /// A channel split over processes changes no result: `sim` of Section
 /// 7.4.2's four agents (each sensing the three others through its own
 /// route, with 0.3 m of noise drawn per route from the route's seeded
@@ -136,18 +147,8 @@ fn out_of_range_run_arguments_start_nothing() {
 fn a_split_channel_gives_the_results_of_the_whole_one() {
     let metrics = |sets: &[&str]| -> serde_json::Value {
         let dir = scratch(&format!("split-sim-{}", sets.len()));
-        let g = graph("avoid_four_coop.toml");
-        let mut args = vec![
-            "sim",
-            &g,
-            "--no-record",
-            "--force",
-            "--out",
-            dir.to_str().unwrap(),
-        ];
-        args.extend_from_slice(sets);
-        let out = run(&args);
-        assert!(out.status.success(), "lagnet sim failed");
+        let args = [&["--no-record"][..], sets].concat();
+        sim_into(&dir, "avoid_four_coop.toml", &args);
         let s = summary(&dir);
         let _ = std::fs::remove_dir_all(&dir);
         s["metrics"].clone()
@@ -166,20 +167,8 @@ fn a_split_channel_gives_the_results_of_the_whole_one() {
 fn an_unrecorded_sim_keeps_the_deliveries_only_when_read() {
     let sim = |tag: &str, extra: &[&str]| {
         let dir = scratch(&format!("keep-{tag}"));
-        let g = graph("mrrc_manipulator.toml");
-        let mut args = vec![
-            "sim",
-            &g,
-            "--duration",
-            "10",
-            "--force",
-            "--out",
-            dir.to_str().unwrap(),
-        ];
-        args.extend_from_slice(extra);
-        let out = run(&args);
-        assert!(out.status.success(), "lagnet sim {extra:?} failed");
-        let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+        let args = [&["--duration", "10"][..], extra].concat();
+        let stderr = sim_into(&dir, "mrrc_manipulator.toml", &args);
         let s = summary(&dir);
         (dir, s, stderr)
     };
