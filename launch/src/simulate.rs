@@ -332,7 +332,6 @@ fn step_and_summarize(
     t0: std::time::Instant,
     keep_forwarded: bool,
 ) -> Result<Result<serde_json::Value, Vec<String>>, String> {
-    let (dir, run_id) = (dir.to_path_buf(), run_id.to_string());
     let t1 = std::time::Instant::now();
     let threads = a
         .threads
@@ -353,7 +352,7 @@ fn step_and_summarize(
                 &dir.join(lagnet_record::RECORDING_FILE),
             )?)
         },
-        run_id: run_id.clone(),
+        run_id: run_id.to_string(),
         published: BTreeMap::new(),
         per_slot: Vec::new(),
         error: None,
@@ -386,7 +385,7 @@ fn step_and_summarize(
         return Err(e);
     }
     if let Some(p) = &rec.packets {
-        write_csvs(&dir, &rec.series, p)?;
+        write_csvs(dir, &rec.series, p)?;
     }
     for (node, port, rows) in rec.series.rows() {
         rec.counts.insert(format!("{node}.{port}"), rows);
@@ -400,7 +399,7 @@ fn step_and_summarize(
                 .collect(),
         ),
     };
-    let recording = summary::recording(&dir, &rec.published_per_key(), recorded.as_ref());
+    let recording = summary::recording(dir, &rec.published_per_key(), recorded.as_ref());
     let stale: Vec<serde_json::Value> = simr
         .stale_inputs(g.duration)
         .into_iter()
@@ -426,10 +425,10 @@ fn step_and_summarize(
     let channel = summary::channel_routes(g, &logic, None);
     let passivity = summary::wave_lines(g, &logic);
     let s = summary::write(
-        &dir,
+        dir,
         g,
         "sim",
-        &run_id,
+        run_id,
         timing,
         channel,
         passivity,
