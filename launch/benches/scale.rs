@@ -184,7 +184,7 @@ fn sim_table() {
         "sim: formation_n.toml at 200 Hz, about 2.7 M messages per run, 3 runs per cell in turn"
     );
     println!(
-        "{:>5} {:>8} {:>9} {:>22} {:>22} {:>10} {:>10} {:>9} {:>9}",
+        "{:>5} {:>8} {:>9} {:>22} {:>22} {:>10} {:>10} {:>9} {:>9} {:>8}",
         "N",
         "sim s",
         "messages",
@@ -193,7 +193,8 @@ fn sim_table() {
         "vs N=8 (1)",
         "vs N=8 (2)",
         "CPU ns 1",
-        "CPU ns 2"
+        "CPU ns 2",
+        "RSS MiB"
     );
     let mut base = [f64::NAN; 2];
     for n in [8usize, 64, 256, 1024] {
