@@ -3,6 +3,24 @@
 
 use lagnet_tests::*;
 
+/// How many times the same run's worst loop jitter (p99 period error) a
+/// route's p99 delivery error may reach when that is above 5 ms.
+const JITTER_FACTOR: f64 = 4.0;
+
+/// The p99 bound on a route's delivery error (us) for the run `s`: 5 ms,
+/// or [`JITTER_FACTOR`] times the worst p99 period error of its loops.
+fn delivery_p99_bound(s: &serde_json::Value) -> (f64, f64) {
+    let loops = s["timing"]["nodes"].as_object().expect("timing.nodes");
+    let jitter = loops
+        .values()
+        // periodic loops only: the channel under test is event-driven
+        .filter(|n| n["rate_hz"].is_number())
+        .filter_map(|n| n["period_error_us"]["p99"].as_f64())
+        .fold(0.0, f64::max);
+    assert!(jitter > 0.0, "no loop reported its period error: {loops:?}");
+    ((JITTER_FACTOR * jitter).max(5000.0), jitter)
+}
+
 /// Stated bounds: at 1 kHz and speed 1, the median delivery error is under
 /// 0.4 ms and the 99th percentile under 5 ms. Typical here: p50 ≈ 50 us,
 /// p99 ≈ 0.2 ms; the machine's own timer jitter (bare timerfd loop, see the
@@ -25,22 +43,6 @@ use lagnet_tests::*;
 /// 6.6 and 13.5 ms, 2.2x and 1.2x; the fixed 5 ms failed both.) On a quiet
 /// host the loops' p99 is ~0.3 ms, so the bound stays 5 ms there and still
 /// catches a channel that polls.
-const JITTER_FACTOR: f64 = 4.0;
-
-/// The p99 bound on a route's delivery error (us) for the run `s`: 5 ms,
-/// or [`JITTER_FACTOR`] times the worst p99 period error of its loops.
-fn delivery_p99_bound(s: &serde_json::Value) -> (f64, f64) {
-    let loops = s["timing"]["nodes"].as_object().expect("timing.nodes");
-    let jitter = loops
-        .values()
-        // periodic loops only: the channel under test is event-driven
-        .filter(|n| n["rate_hz"].is_number())
-        .filter_map(|n| n["period_error_us"]["p99"].as_f64())
-        .fold(0.0, f64::max);
-    assert!(jitter > 0.0, "no loop reported its period error: {loops:?}");
-    ((JITTER_FACTOR * jitter).max(5000.0), jitter)
-}
-
 #[test]
 fn delivery_error_at_1khz_is_within_bounds() {
     let _l = graph_lock();

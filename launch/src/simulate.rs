@@ -323,7 +323,8 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
 
 /// Step the graph and write its summary; `Err` (inside `Ok`): the series
 /// the metrics or figures asked for that were only counted
-/// (`keep_forwarded` false), and the summary must be made again.
+/// (`keep_forwarded` false), and the summary must be made again (the one
+/// written, and its figures, are then overwritten by the second pass).
 fn step_and_summarize(
     a: &RunArgs,
     g: &lagnet::graph::Graph,

@@ -35,8 +35,8 @@ pub struct SeriesStore {
     reserved: usize,
     /// Messages whose body had another shape than the first on their port.
     pub skipped: u64,
-    /// Keep the rows of forwarded envelopes (a channel's deliveries)?
-    /// Default yes; see [`SeriesStore::keep_forwarded`].
+    /// Count, and not keep, the rows of forwarded envelopes (a channel's
+    /// deliveries)? Default no; see [`SeriesStore::keep_forwarded`].
     drop_forwarded: bool,
     /// Per series: rows counted but not kept (`None`: kept).
     counted: Vec<Option<u64>>,
