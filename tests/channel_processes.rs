@@ -149,6 +149,7 @@ fn run_and_sim(
     graph_file: &str,
     sets: &[&str],
     tag: &str,
+    max_late: u64,
 ) -> (std::path::PathBuf, std::path::PathBuf) {
     let rdir = scratch(&format!("{tag}-run"));
     let sdir = scratch(&format!("{tag}-sim"));
@@ -158,8 +159,9 @@ fn run_and_sim(
     // their guard by the thousand, and the run goes its own way from the
     // first (CI: 5 % missed under 1.8 s of steal moved the formation's
     // end 18 % from sim's). Late frames alone do not rerun it: the tests
-    // account for them.
-    run_ok_unless_stalled_by(&g, &rdir, sets, u64::MAX, 0.02);
+    // account for them. More than `max_late` samples applied late for
+    // their tick does, for a test that compares where the run ends.
+    run_ok_unless_stalled_by(&g, &rdir, sets, max_late, 0.02);
     let args = [
         &["sim", g.as_str()][..],
         sets,
@@ -250,7 +252,7 @@ fn same_seed_same_decisions_in_run_and_sim() {
         "--seed",
         "1234",
     ];
-    let (rdir, sdir) = run_and_sim("mrrc_manipulator.toml", &sets, "seed");
+    let (rdir, sdir) = run_and_sim("mrrc_manipulator.toml", &sets, "seed", u64::MAX);
     for route in ["route0", "route1"] {
         let f = format!("net.{route}.packets.csv");
         let key = |rows: Vec<Vec<f64>>| -> Vec<String> {
@@ -277,6 +279,14 @@ fn same_seed_same_decisions_in_run_and_sim() {
     let _ = std::fs::remove_dir_all(&sdir);
 }
 
+/// Samples applied late for their tick beyond which the CAN run is made
+/// again (at most twice; a quiet host gives 0-13).
+const CAN_MAX_LATE: u64 = 15;
+
+/// The most periods of its reader an input of the CAN run may be held
+/// for its end to be compared closely with sim's.
+const CAN_MAX_HOLD: f64 = 5.0;
+
 /// A route's delay that emerges from a shared bus (issue 29): the
 /// Section 3.4 manipulator whose two routes cross one CAN bus beside
 /// higher-priority background traffic. The channel process takes the
@@ -290,7 +300,7 @@ fn same_seed_same_decisions_in_run_and_sim() {
 fn a_shared_bus_decides_the_same_in_run_and_sim() {
     let _l = graph_lock();
     let sets = ["--duration", "15", "--set", "vars.load=0.5"];
-    let (rdir, sdir) = run_and_sim("mrrc_manipulator_can.toml", &sets, "can");
+    let (rdir, sdir) = run_and_sim("mrrc_manipulator_can.toml", &sets, "can", CAN_MAX_LATE);
     let (mut same, mut all) = (0usize, 0usize);
     for route in ["route0", "route1"] {
         let f = format!("net.{route}.packets.csv");
@@ -324,12 +334,22 @@ fn a_shared_bus_decides_the_same_in_run_and_sim() {
         vec_of(&fr["metrics"]["final_q"]),
         vec_of(&fs["metrics"]["final_q"]),
     );
-    // The run's own loops decide how close it ends to sim: where they
-    // missed more deadlines than the verdict allows (the machine's
-    // hypervisor taking its CPUs, say), samples were applied late and the
-    // arm moves otherwise; the verdict says so, and the end is compared
-    // loosely (0.014-0.06 rad apart were seen with 10 % of ticks missed).
-    let tol = by_verdict(&fr, 0.05, 0.2);
+    // How close the run ends to sim depends on how its inputs went. The
+    // arm has not settled at 15 s (tracking error 0.4-0.8 rad), so a
+    // sample applied late moves where it ends: 13 samples held 3-4
+    // periods at 2.1 s, 0.012 rad; in CI (2026-12-25) one stall of the
+    // host early in the run (0.53 s) held 27 samples up to 27 periods,
+    // 0.074 rad, with every loop's deadlines kept and the verdict ok.
+    // The end is compared closely only when the verdict is ok and no
+    // input was held longer than CAN_MAX_HOLD periods; otherwise loosely,
+    // saying why (0.014-0.074 rad apart were seen).
+    let held = late_periods(&fr);
+    let tol = if held > CAN_MAX_HOLD {
+        println!("an input was held {held:.1} periods: the end is compared loosely");
+        0.2
+    } else {
+        by_verdict(&fr, 0.05, 0.2)
+    };
     assert!(
         qr.iter().zip(&qs).all(|(a, b)| (a - b).abs() < tol),
         "{qr:?} vs {qs:?}"
@@ -348,7 +368,7 @@ fn a_shared_bus_decides_the_same_in_run_and_sim() {
 fn the_formation_over_one_radio_follows_sim_in_run() {
     let _l = graph_lock();
     let sets = ["--duration", "20"];
-    let (rdir, sdir) = run_and_sim("formation_wifi.toml", &sets, "wifi");
+    let (rdir, sdir) = run_and_sim("formation_wifi.toml", &sets, "wifi", u64::MAX);
     let (mut same, mut all) = (0usize, 0usize);
     for route in 0..8 {
         let f = format!("net.route{route}.packets.csv");
@@ -401,7 +421,7 @@ fn the_formation_over_one_radio_follows_sim_in_run() {
 fn a_radio_moving_with_the_agents_decides_as_in_sim() {
     let _l = graph_lock();
     let sets = ["--duration", "6"];
-    let (rdir, sdir) = run_and_sim("avoid_four_coop_wireless.toml", &sets, "radio");
+    let (rdir, sdir) = run_and_sim("avoid_four_coop_wireless.toml", &sets, "radio", u64::MAX);
     let (mut same, mut all, mut lost) = (0usize, 0usize, 0usize);
     for route in 0..12 {
         let f = format!("net.route{route}.packets.csv");

@@ -163,52 +163,43 @@ fn an_independent_foxglove_websocket_v1_client_decodes_every_message() {
         assert!(st.success(), "npm ci in {}", js.display());
     }
     let _l = graph_lock();
-    let run_id = format!("livejs{}", std::process::id());
-    let dir = scratch("live-js");
-    // The client is started first and the run only once the client has
-    // loaded its libraries: node's start on a busy machine may take longer
-    // than the whole run (20 simulated s at speed 5 is 4 wall s), and a
-    // client that connects after the last message has nothing to check.
-    let port = {
-        let l = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
-        l.local_addr().unwrap().port()
+    // A topic the client got nothing of is reported with what the server
+    // said (its status messages to the client, the live process's warnings
+    // and errors, where the `foxglove` crate logs a subscription it
+    // refused) and the run is made once more; twice in a row fails. CI,
+    // 2026-12-25: once in some ten runs the client got nothing of the
+    // first channel advertised to it (`controller/monitor`) and every
+    // message of the six others from its first on. Not reproduced here in
+    // 15 runs, nor by a server making 5000 channels while a client
+    // subscribed to each, its publisher stalled at random points.
+    let mut attempt = 0;
+    let (run_id, dir, rep, live) = loop {
+        attempt += 1;
+        let (run_id, dir, rep, live) = live_js_run(&node, &js, attempt);
+        let served = live["served_per_key"].as_object().unwrap();
+        let empty: Vec<&String> = served
+            .keys()
+            .filter(|k| {
+                rep["topics"][format!("lagnet/{run_id}/{k}")]["received"].as_u64() == Some(0)
+            })
+            .collect();
+        if empty.is_empty() {
+            break (run_id, dir, rep, live);
+        }
+        let said = warnings_in(&dir.join("live.log"));
+        let why = format!(
+            "attempt {attempt}: nothing received of {empty:?}; the server's status messages: {}; \
+             the live view's warnings: {said:?}",
+            rep["status"]
+        );
+        assert!(attempt < 2, "{why}: {rep}");
+        eprintln!("{why}; running again");
     };
-    let url = format!("ws://127.0.0.1:{port}");
-    let mut probe = std::process::Command::new(&node)
-        .arg(js.join("probe.mjs"))
-        .args([url.as_str(), "3", "90"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .expect("node probe.mjs");
-    let mut probe_err = std::io::BufReader::new(probe.stderr.take().unwrap());
-    let mut line = String::new();
-    std::io::BufRead::read_line(&mut probe_err, &mut line).expect("the client's first line");
-    assert_eq!(line.trim(), "probe: loaded", "the client did not start");
-    let addr = format!("127.0.0.1:{port}");
-    let child = spawn_run(
-        &run_id,
-        &dir,
-        &["--duration", "20", "--speed", "5", "--live", addr.as_str()],
+    assert_eq!(
+        rep["status"],
+        serde_json::json!([]),
+        "the server said: {rep}"
     );
-    assert_eq!(live_url(&dir), url);
-    let out = probe.wait_with_output().expect("the client's report");
-    let mut rest = String::new();
-    std::io::Read::read_to_string(&mut probe_err, &mut rest).ok();
-    let (code, err) = finish(child);
-    assert_eq!(code, 0, "{err}");
-    assert_clean(&run_id);
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{text}{rest}");
-    let rep: Value = serde_json::from_str(text.trim()).expect("the client's report");
-    assert_eq!(rep["subprotocol"], "foxglove.websocket.v1", "{rep}");
-    assert!(
-        rep["server_name"].as_str().unwrap().contains(&run_id),
-        "{rep}"
-    );
-    assert_eq!(rep["errors"], serde_json::json!([]), "{rep}");
-    assert_eq!(rep["decode_errors"], 0, "{}", rep["first_error"]);
-    let live = json_file(&dir.join("live.stats.json"));
     let served = live["served_per_key"].as_object().unwrap();
     let topics = rep["topics"].as_object().unwrap();
     assert_eq!(
@@ -269,6 +260,74 @@ fn an_independent_foxglove_websocket_v1_client_decodes_every_message() {
         "foxglove.websocket.v1 client: {received} of {total} messages decoded, {} time messages",
         rep["time_messages"]
     );
+}
+
+/// One run of the manipulator with `--live` and the JavaScript client
+/// listening from before its start: (run id, run directory, the client's
+/// report, live.stats.json), the client's own checks done (subprotocol,
+/// server name, no error, nothing undecodable).
+fn live_js_run(
+    node: &std::path::Path,
+    js: &std::path::Path,
+    attempt: u32,
+) -> (String, std::path::PathBuf, Value, Value) {
+    let run_id = format!("livejs{}a{attempt}", std::process::id());
+    let dir = scratch(&format!("live-js-{attempt}"));
+    // The client is started first and the run only once the client has
+    // loaded its libraries: node's start on a busy machine may take longer
+    // than the whole run (20 simulated s at speed 5 is 4 wall s), and a
+    // client that connects after the last message has nothing to check.
+    let port = {
+        let l = std::net::TcpListener::bind("127.0.0.1:0").expect("a free port");
+        l.local_addr().unwrap().port()
+    };
+    let url = format!("ws://127.0.0.1:{port}");
+    let mut probe = std::process::Command::new(&node)
+        .arg(js.join("probe.mjs"))
+        .args([url.as_str(), "3", "90"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("node probe.mjs");
+    let mut probe_err = std::io::BufReader::new(probe.stderr.take().unwrap());
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut probe_err, &mut line).expect("the client's first line");
+    assert_eq!(line.trim(), "probe: loaded", "the client did not start");
+    let addr = format!("127.0.0.1:{port}");
+    let child = spawn_run(
+        &run_id,
+        &dir,
+        &["--duration", "20", "--speed", "5", "--live", addr.as_str()],
+    );
+    assert_eq!(live_url(&dir), url);
+    let out = probe.wait_with_output().expect("the client's report");
+    let mut rest = String::new();
+    std::io::Read::read_to_string(&mut probe_err, &mut rest).ok();
+    let (code, err) = finish(child);
+    assert_eq!(code, 0, "{err}");
+    assert_clean(&run_id);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{rest}");
+    let rep: Value = serde_json::from_str(text.trim()).expect("the client's report");
+    assert_eq!(rep["subprotocol"], "foxglove.websocket.v1", "{rep}");
+    assert!(
+        rep["server_name"].as_str().unwrap().contains(&run_id),
+        "{rep}"
+    );
+    assert_eq!(rep["errors"], serde_json::json!([]), "{rep}");
+    assert_eq!(rep["decode_errors"], 0, "{}", rep["first_error"]);
+    let live = json_file(&dir.join("live.stats.json"));
+    (run_id, dir, rep, live)
+}
+
+/// The WARN and ERROR lines of a node's log (empty if it has none).
+fn warnings_in(log: &std::path::Path) -> Vec<String> {
+    std::fs::read_to_string(log)
+        .unwrap_or_default()
+        .lines()
+        .filter(|l| l.contains(" WARN ") || l.contains(" ERROR "))
+        .map(String::from)
+        .collect()
 }
 
 /// `lagnet top` on a running graph: every node, with the pid the run

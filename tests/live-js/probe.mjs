@@ -26,6 +26,9 @@ const report = {
   time_messages: 0,
   last_time_ns: null,
   errors: [],
+  // the server's status messages (warnings, errors such as a refused
+  // subscription), in the order they came
+  status: [],
 };
 const bySub = new Map();
 let last = Date.now();
@@ -90,6 +93,9 @@ function connect(deadline) {
       report.decode_errors += 1;
       report.first_error ??= `${sub.topic}: ${e}`;
     }
+  });
+  client.on("status", ({ level, message }) => {
+    report.status.push({ level, message });
   });
   client.on("time", ({ timestamp }) => {
     report.time_messages += 1;
