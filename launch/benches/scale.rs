@@ -20,6 +20,8 @@
 //! stepped in two partitions), three runs of each in turn (medians, and
 //! min-max); the ratio to N = 8 says what grows with N. Then the graph's
 //! own 80 s at N = 1024 once on each: simulated seconds per wall second.
+//! Before those, what a `sim` costs besides stepping against N (set-up,
+//! metrics, summary), as wall time per agent.
 //!
 //! Run: `cargo build --release --workspace && cargo bench -p lagnet-launch --bench scale`
 //! (`LAGNET_SCALE_SECONDS`, default 20, sets each process run's length;
@@ -235,12 +237,43 @@ fn sim_table() {
     }
 }
 
+/// What `lagnet sim` costs besides stepping, against N: the whole
+/// process's wall time for 0.05 simulated s (loading and checking the
+/// graph, building every logic, sizing the series, the metrics and the
+/// summary) and its stepping, three runs each (medians). Linear costs
+/// give a flat time per agent; a lookup that lists the graph per agent
+/// shows as a time per agent growing with N.
+fn fixed_costs() {
+    println!();
+    println!("sim: set-up and summary, formation_n.toml for 0.05 simulated s, 3 runs (medians)");
+    println!(
+        "{:>5} {:>10} {:>12} {:>16}",
+        "N", "wall s", "stepping s", "wall ms / agent"
+    );
+    for n in [256usize, 1024, 4096] {
+        let (mut wall, mut step) = (Vec::new(), Vec::new());
+        for _ in 0..3 {
+            let t = std::time::Instant::now();
+            let s = run("sim", n, 0.05, &["--threads=1"]);
+            wall.push(t.elapsed().as_secs_f64());
+            step.push(s["timing"]["stepping_wall_s"].as_f64().unwrap());
+        }
+        let w = median(&mut wall);
+        println!(
+            "{n:>5} {w:>10.2} {:>12.2} {:>16.3}",
+            median(&mut step),
+            w * 1e3 / n as f64
+        );
+    }
+}
+
 fn main() {
     if std::env::args().any(|a| a == "--list" || a == "--test") {
         return;
     }
     require_build();
     if std::env::args().skip(1).any(|a| a == "sim") {
+        fixed_costs();
         sim_table();
         return;
     }

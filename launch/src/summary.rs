@@ -1,7 +1,7 @@
 //! The run directory's summary: scenario, parameters, metrics, timing and
 //! node statuses, computed the same way for `run` and `sim`.
 
-use lagnet::graph::Graph;
+use lagnet::graph::{EdgePorts, Graph};
 use lagnet::metrics::{Series, SeriesSource};
 use lagnet_runtime::NodeReport;
 use serde_json::{json, Map, Value};
@@ -242,15 +242,16 @@ pub fn timing(g: &Graph, reports: &BTreeMap<String, NodeReport>) -> Value {
         }
     }
     let mut routes = Vec::new();
+    let ports = EdgePorts::of(g);
     for e in g.routes() {
         let (n, route) = (e.node, e.route);
         let Some(r) = reports.get(&n.name) else {
             continue;
         };
-        let port = e.output_port().unwrap_or_default();
+        let port = ports.output_port(&e).unwrap_or_default();
         // a channel reads each source key once and fans it out
-        let received = e
-            .input_port()
+        let received = ports
+            .input_port(&e)
             .and_then(|p| r.inputs.get(&p))
             .map(|x| x.received)
             .unwrap_or(0);
@@ -322,6 +323,7 @@ pub fn channel_routes(
 ) -> Value {
     let mut out = Vec::new();
     let mut energy_min: Option<f64> = None;
+    let ports = EdgePorts::of(g);
     for e in g.routes() {
         let (n, i, route) = (e.node, e.index, e.route);
         let mut r = logic
@@ -330,13 +332,14 @@ pub fn channel_routes(
             .cloned()
             .unwrap_or_else(|| json!({}));
         r["channel"] = json!(n.name);
-        r["route"] = json!(e.output_port());
+        let port = ports.output_port(&e);
+        r["route"] = json!(port);
         r["delay_model"] = serde_json::to_value(&route.imp.delay).unwrap_or(Value::Null);
         r["order"] = json!(format!("{:?}", route.imp.order).to_lowercase());
         if let Some(rep) = nodes.and_then(|m| m.get(&n.name)) {
             let d = rep
                 .delivery_error_us
-                .get(&e.output_port().unwrap_or_default())
+                .get(&port.clone().unwrap_or_default())
                 .cloned()
                 .unwrap_or_default();
             r["delivery_error_us"] = pct(&d);

@@ -554,3 +554,59 @@ fn a_composed_node_may_keep_a_thread_of_its_own() {
         .to_string();
     assert!(e.contains("thread") && e.contains("shared process"), "{e}");
 }
+
+/// The graph-wide lookups made once per graph ([`crate::graph::EdgePorts`],
+/// [`Graph::is_wave_output`]) answer as the per-route and per-node ones
+/// they replace, for every route and node of every graph of
+/// launch/graphs (and of formation_n at N = 64).
+#[test]
+fn graph_wide_port_lookups_answer_as_the_per_route_ones() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../launch/graphs");
+    let mut graphs = Vec::new();
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "toml") {
+            let src = std::fs::read_to_string(&p).unwrap();
+            let name = p.file_name().unwrap().to_string_lossy().to_string();
+            graphs.push((name, src, Vec::new()));
+        }
+    }
+    let n64 = std::fs::read_to_string(dir.join("formation_n.toml")).unwrap();
+    graphs.push(("formation_n 64".into(), n64, vec!["vars.n=64".to_string()]));
+    let (mut routes, mut waves) = (0, 0);
+    for (name, src, sets) in &graphs {
+        let g = match Graph::from_toml(&crate::kinds::builtin(), name, src, sets) {
+            Ok(g) => g,
+            // (a graph of another crate's kinds: the Python node's)
+            Err(e) if e.to_string().contains("unknown kind \"external\"") => continue,
+            Err(e) => panic!("{name}: {e}"),
+        };
+        let ports = crate::graph::EdgePorts::of(&g);
+        for e in g.routes() {
+            assert_eq!(ports.input_port(&e), e.input_port(), "{name}: {}", e.path());
+            assert_eq!(
+                ports.output_port(&e),
+                e.output_port(),
+                "{name}: {}",
+                e.path()
+            );
+            routes += 1;
+        }
+        for (i, n) in g.nodes.iter().enumerate() {
+            let listed = n.kind.spec().wave_outputs();
+            for (port, _) in n.outputs() {
+                assert_eq!(
+                    g.is_wave_output(i, &port),
+                    listed.contains(&port),
+                    "{name}: {}.{port}",
+                    n.name
+                );
+                waves += usize::from(listed.contains(&port));
+            }
+        }
+    }
+    assert!(
+        routes > 400 && waves > 100,
+        "{routes} routes, {waves} wave outputs"
+    );
+}

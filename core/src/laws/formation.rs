@@ -119,6 +119,11 @@ pub struct FormationMrrc {
     work: Rk4Parts,
     /// τ_i and Σ τ_i of `deriv_into`, kept likewise.
     scratch: (DVector<f64>, DVector<f64>),
+    /// Per agent i and coordinate j (at i·dof + j): b_ij, √(2 b_ij) and
+    /// K_m,ij, side by side for `deriv_into`, which evaluates them
+    /// 4·substeps times a tick (at N = 1024 the square roots and the
+    /// walk through every agent's parameter vectors were most of it).
+    blocks: Vec<[f64; 3]>,
 }
 
 impl FormationMrrc {
@@ -138,6 +143,11 @@ impl FormationMrrc {
             rho: stiffness(&p),
             work: Rk4Parts::default(),
             scratch: (DVector::zeros(n), DVector::zeros(n)),
+            blocks: p
+                .agents
+                .iter()
+                .flat_map(|a| (0..n).map(|j| [a.b[j], wave::root_2b(a.b[j]), a.k_m[j]]))
+                .collect(),
             p,
         }
     }
@@ -249,12 +259,13 @@ impl FormationMrrc {
         let n = self.dof();
         total.as_mut_slice().fill(0.0);
         out[0].copy_from(qd_m);
-        for (i, a) in self.p.agents.iter().enumerate() {
+        for (i, blocks) in self.blocks.chunks_exact(n.max(1)).enumerate() {
             let (q_md, v) = (&x[2 + i], &v_m[i]);
-            for j in 0..n {
+            for (j, &[b, root, k_m]) in blocks.iter().enumerate() {
                 // τ_m,i as `tau_i` computes it
-                tau[j] = wave::controller_tau(a.b[j], qd_m[j], v[j], a.k_m[j] * (q_m[j] - q_md[j]));
-                out[2 + i][j] = wave::controller_qd_md(a.b[j], tau[j], v[j]);
+                tau[j] =
+                    wave::controller_tau_rooted(b, root, qd_m[j], v[j], k_m * (q_m[j] - q_md[j]));
+                out[2 + i][j] = wave::controller_qd_md_rooted(b, root, tau[j], v[j]);
                 total[j] += tau[j];
             }
         }

@@ -15,7 +15,18 @@
 /// τ_m = b(q̇_m - (τ_m - √(2b) v_m)/b) + K_m e_m, solved for τ_m:
 /// τ_m = (b q̇_m + √(2b) v_m + K_m e_m) / 2.
 pub fn controller_tau(b: f64, qd_m: f64, v_m: f64, km_e_m: f64) -> f64 {
-    0.5 * (b * qd_m + (2.0 * b).sqrt() * v_m + km_e_m)
+    controller_tau_rooted(b, root_2b(b), qd_m, v_m, km_e_m)
+}
+
+/// √(2b), the factor of the transformation (3.7), (3.10), (3.11).
+pub fn root_2b(b: f64) -> f64 {
+    (2.0 * b).sqrt()
+}
+
+/// [`controller_tau`] with √(2b) given (`root` = [`root_2b`]`(b)`), the
+/// same arithmetic: for a loop that evaluates it many times per `b`.
+pub fn controller_tau_rooted(b: f64, root: f64, qd_m: f64, v_m: f64, km_e_m: f64) -> f64 {
+    0.5 * (b * qd_m + root * v_m + km_e_m)
 }
 
 /// (3.6): the wave sent from the controller towards the plant.
@@ -25,7 +36,12 @@ pub fn controller_wave(b: f64, tau_m: f64, v_m: f64) -> f64 {
 
 /// (3.7): velocity of the reference model's "desired" coordinate.
 pub fn controller_qd_md(b: f64, tau_m: f64, v_m: f64) -> f64 {
-    (tau_m - (2.0 * b).sqrt() * v_m) / b
+    controller_qd_md_rooted(b, root_2b(b), tau_m, v_m)
+}
+
+/// [`controller_qd_md`] with √(2b) given, the same arithmetic.
+pub fn controller_qd_md_rooted(b: f64, root: f64, tau_m: f64, v_m: f64) -> f64 {
+    (tau_m - root * v_m) / b
 }
 
 /// (3.10): torque applied at the plant from the arriving wave.

@@ -34,7 +34,7 @@ pub use figures::*;
 pub use model::*;
 pub use names::*;
 pub use policy::*;
-pub use routes::{exact_delay_to, is_network, message_on, routes_into, Edge};
+pub use routes::{exact_delay_to, is_network, message_on, routes_into, Edge, EdgePorts};
 
 use crate::config::{apply_override_as, parse_toml, ConfigError, FileReader, Item, Reader, Val};
 use crate::kind;
@@ -810,6 +810,7 @@ fn build(root: &Item, read: &FileReader, reg: &Registry) -> Result<Graph, Config
         networks,
         routes: OnceLock::new(),
         net_bounds: OnceLock::from(bounds),
+        wave_outputs: OnceLock::new(),
     })
 }
 
@@ -1181,6 +1182,19 @@ impl Graph {
             .collect()
     }
 
+    /// Is `port` one of node `i`'s wave outputs
+    /// ([`crate::kind::KindSpec::wave_outputs`])? The lists are made once
+    /// per graph.
+    pub fn is_wave_output(&self, i: usize, port: &str) -> bool {
+        let lists = self.wave_outputs.get_or_init(|| {
+            self.nodes
+                .iter()
+                .map(|n| n.kind.spec().wave_outputs().into_iter().collect())
+                .collect()
+        });
+        lists.get(i).is_some_and(|l| l.contains(port))
+    }
+
     /// The wave lines whose receiving end is `r`, in its inputs' order. A
     /// node that only asks about itself calls this, not
     /// [`Graph::wave_lines`]: with N receivers asking about the whole graph,
@@ -1201,18 +1215,13 @@ impl Graph {
             let Some(origin) = self.origin_of(&key) else {
                 continue;
             };
-            let Some((sender, sender_port)) = self.publisher_of(&origin) else {
+            let Some((si, sender_port)) = self.publisher_index_of(&origin) else {
                 continue;
             };
-            if !sender
-                .kind
-                .spec()
-                .wave_outputs()
-                .iter()
-                .any(|w| w == sender_port)
-            {
+            if !self.is_wave_output(si, sender_port) {
                 continue;
             }
+            let sender = &self.nodes[si];
             let route = self
                 .route_into(&key)
                 .map(|e| (e.node.name.clone(), e.index));

@@ -73,6 +73,12 @@ pub struct Graph {
     /// ([`Graph::net_bounds`]).
     #[serde(skip)]
     pub(crate) net_bounds: OnceLock<super::net_bounds::NetBounds>,
+    /// Per node, its kind's wave output ports
+    /// ([`crate::kind::KindSpec::wave_outputs`]), listed at the first
+    /// question: every receiver's wave lines ask about their sender's, and
+    /// a coordinator of N agents lists N names per question.
+    #[serde(skip)]
+    pub(crate) wave_outputs: OnceLock<Vec<BTreeSet<String>>>,
 }
 
 /// The key(s) wired to one input port.

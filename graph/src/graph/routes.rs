@@ -55,6 +55,52 @@ impl<'a> Edge<'a> {
     }
 }
 
+/// The ports of every route's carrying node, by the keys its routes read
+/// and deliver: [`Edge::input_port`] and [`Edge::output_port`] for all
+/// routes at once. Each of those lists its node's ports per call, so
+/// asking them for every route of a channel of R routes lists R ports R
+/// times (at N = 1024 a summary spent 4 M string formats on it).
+pub struct EdgePorts {
+    /// (node, key) -> port, the first port on that key as the edge's own
+    /// lookups find it.
+    inputs: std::collections::HashMap<(String, String), String>,
+    outputs: std::collections::HashMap<(String, String), String>,
+}
+
+impl EdgePorts {
+    pub fn of(g: &Graph) -> Self {
+        let (mut inputs, mut outputs) = (
+            std::collections::HashMap::new(),
+            std::collections::HashMap::new(),
+        );
+        for node in g
+            .nodes
+            .iter()
+            .filter(|n| !n.kind.spec().routes().is_empty())
+        {
+            for (p, k) in node.input_keys() {
+                inputs.entry((node.name.clone(), k)).or_insert(p);
+            }
+            for (p, k) in node.outputs() {
+                outputs.entry((node.name.clone(), k)).or_insert(p);
+            }
+        }
+        EdgePorts { inputs, outputs }
+    }
+    /// [`Edge::input_port`].
+    pub fn input_port(&self, e: &Edge<'_>) -> Option<String> {
+        self.inputs
+            .get(&(e.node.name.clone(), e.route.from.clone()))
+            .cloned()
+    }
+    /// [`Edge::output_port`].
+    pub fn output_port(&self, e: &Edge<'_>) -> Option<String> {
+        self.outputs
+            .get(&(e.node.name.clone(), e.route.to.clone()))
+            .cloned()
+    }
+}
+
 impl RouteIndex {
     pub fn of(nodes: &[NodeSpec]) -> Self {
         let mut into = BTreeMap::new();
@@ -245,6 +291,11 @@ impl Graph {
     /// `None` if no node but a network node publishes it.
     pub fn origin_of(&self, key: &str) -> Option<String> {
         self.route_index().origin(&self.nodes, key)
+    }
+
+    /// [`Graph::publisher_of`], the node by its index.
+    pub fn publisher_index_of(&self, key: &str) -> Option<(usize, &str)> {
+        self.route_index().publisher(&self.nodes, key)
     }
 
     /// The node and port that publish `key`, if a node outside the

@@ -273,7 +273,15 @@ impl Series {
     }
 
     fn of(columns: Vec<String>, data: Vec<f64>) -> Series {
-        let position = |name: &str| columns.iter().position(|c| c == name);
+        // each name's first column, looked up by hash: a scan per name was
+        // quadratic in the columns (the coordinator's monitor at N = 1024
+        // has ten thousand)
+        let mut first: std::collections::HashMap<&str, usize> =
+            std::collections::HashMap::with_capacity(columns.len());
+        for (i, c) in columns.iter().enumerate() {
+            first.entry(c.as_str()).or_insert(i);
+        }
+        let position = |name: &str| first.get(name).copied();
         let mut vectors = BTreeMap::new();
         for c in &columns {
             if let Some((name, _)) = c.split_once('[') {

@@ -268,15 +268,18 @@ impl ChannelSpec {
     /// message out to every route from that key (N agents sensing one agent
     /// through N - 1 routes are one subscription, not N - 1).
     pub fn sources(&self) -> Vec<String> {
+        // (a set beside the list: a scan of the list per route was
+        // quadratic in the routes)
+        let mut seen: std::collections::HashSet<&str> = std::collections::HashSet::new();
         let mut v: Vec<String> = Vec::new();
         for r in &self.routes {
-            if !v.contains(&r.from) {
+            if seen.insert(&r.from) {
                 v.push(r.from.clone());
             }
         }
         // then the keys only a wireless network's positions read
         for t in &self.tracks {
-            if !v.contains(&t.key) {
+            if seen.insert(&t.key) {
                 v.push(t.key.clone());
             }
         }
@@ -795,6 +798,8 @@ pub struct ChannelLogic {
     routes: Vec<Route>,
     /// Per input (distinct source key): the routes it feeds.
     fan_out: Vec<Vec<usize>>,
+    /// Per route: the input that feeds it (its place in `fan_out`).
+    fed_by: Vec<usize>,
     /// Per input: may it be taken as bytes ([`NodeLogic::takes_bytes`])?
     bytes_ok: Vec<bool>,
     records: Vec<PacketRecord>,
@@ -876,11 +881,18 @@ impl ChannelLogic {
             .collect();
         let has_energy = routes.iter().any(|r| r.energy.is_some());
         let n = routes.len();
-        let fan_out: Vec<Vec<usize>> = c
-            .sources()
+        let sources = c.sources();
+        let input_of: std::collections::HashMap<&str, usize> = sources
             .iter()
-            .map(|k| (0..n).filter(|&i| c.routes[i].from == *k).collect())
+            .enumerate()
+            .map(|(k, key)| (key.as_str(), k))
             .collect();
+        let mut fan_out: Vec<Vec<usize>> = vec![Vec::new(); sources.len()];
+        for (i, r) in c.routes.iter().enumerate().take(n) {
+            fan_out[input_of[r.from.as_str()]].push(i);
+        }
+        // per route, the input that feeds it
+        let fed_by: Vec<usize> = c.routes.iter().map(|r| input_of[r.from.as_str()]).collect();
         let bytes_ok = fan_out
             .iter()
             .map(|routes| {
@@ -893,6 +905,7 @@ impl ChannelLogic {
         Self {
             routes,
             fan_out,
+            fed_by,
             bytes_ok,
             records: Vec::new(),
             has_energy,
@@ -1507,10 +1520,9 @@ impl NodeLogic for ChannelLogic {
             return inputs.iter().sum();
         };
         let fed = self
-            .fan_out
-            .iter()
-            .position(|rs| rs.contains(&output))
-            .and_then(|k| inputs.get(k))
+            .fed_by
+            .get(output)
+            .and_then(|&k| inputs.get(k))
             .copied()
             .unwrap_or(0);
         (fed as f64 * (1.0 + r.imp.duplicate)).ceil() as usize

@@ -262,11 +262,9 @@ impl KindSpec for PlantSpec {
 pub fn return_velocity_of(me: &NodeSpec, g: &Graph) -> ReturnVelocity {
     me.input_key("command")
         .and_then(|k| g.origin_of(&k))
-        .and_then(|origin| {
-            g.nodes
-                .iter()
-                .find(|n| n.outputs().iter().any(|(_, k)| *k == origin))
-        })
+        // (the graph's index of publishers: asking every node for its
+        // outputs per plant was quadratic in the agents)
+        .and_then(|origin| g.publisher_of(&origin).map(|(n, _)| n))
         .and_then(|n| n.kind.ask::<ReturnVelocity>())
         .unwrap_or_default()
 }
