@@ -887,12 +887,12 @@ impl ChannelLogic {
             .enumerate()
             .map(|(k, key)| (key.as_str(), k))
             .collect();
-        let mut fan_out: Vec<Vec<usize>> = vec![Vec::new(); sources.len()];
-        for (i, r) in c.routes.iter().enumerate().take(n) {
-            fan_out[input_of[r.from.as_str()]].push(i);
-        }
-        // per route, the input that feeds it
+        // per route, the input that feeds it; per input, its routes in order
         let fed_by: Vec<usize> = c.routes.iter().map(|r| input_of[r.from.as_str()]).collect();
+        let mut fan_out: Vec<Vec<usize>> = vec![Vec::new(); sources.len()];
+        for (i, &k) in fed_by.iter().enumerate() {
+            fan_out[k].push(i);
+        }
         let bytes_ok = fan_out
             .iter()
             .map(|routes| {
