@@ -225,10 +225,19 @@ fn teleoperator_with_the_slave_on_another_host_matches_one_host() {
     assert!(out.status.success());
     let (m, ms) = (&s["metrics"], &summary(&sdir)["metrics"]);
     // Section 5.5.1's figures: the drift at rest (0.0153 m, printed 0.016),
-    // force reflection, tracking, the contact interval
+    // force reflection, tracking, the contact interval. Each tolerance is
+    // for a run whose samples came at most one period late, widened by
+    // the periods they were held where the host stalled more (as the
+    // manipulator's above; CI, 2026-12-25: three runs in a row under 1.6-3
+    // s of steal, samples held up to 44 ms, rms tracking 0.0072 apart).
+    let widen = lateness_factor(&s);
     let close = |a: &serde_json::Value, b: &serde_json::Value, tol: f64, what: &str| {
         let (a, b) = (a.as_f64().unwrap(), b.as_f64().unwrap());
-        assert!((a - b).abs() <= tol, "{what}: {a} across hosts, {b} on one");
+        let tol = tol * widen;
+        assert!(
+            (a - b).abs() <= tol,
+            "{what}: {a} across hosts, {b} on one (tolerance {tol}, widened {widen:.1}x)"
+        );
     };
     close(
         &m["contact_error"]["static"],
