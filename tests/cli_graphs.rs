@@ -159,43 +159,79 @@ fn a_split_channel_gives_the_results_of_the_whole_one() {
     assert_eq!(whole, split);
 }
 
-/// An unrecorded sim counts a channel's deliveries without keeping them;
-/// its summary is the recorded sim's all the same (counts per topic
-/// included). A figure that plots a delivery makes it step the run again
-/// keeping every series, say so, and draw what the recorded run draws.
+/// An unrecorded sim keeps only what its metrics and figures say they
+/// read, and counts the rest; its summary is the recorded sim's all the
+/// same (counts per topic included). A figure that plots a channel's
+/// delivery says so itself: the delivery is kept from the start and the
+/// figure is the recorded run's. Where the metrics say nothing (the
+/// teleoperation metrics declare no reads), deliveries are only counted;
+/// a figure of one then makes the run be stepped again keeping every
+/// series, which the run says, and draws what the recorded run draws.
 #[test]
 fn an_unrecorded_sim_keeps_the_deliveries_only_when_read() {
-    let sim = |tag: &str, extra: &[&str]| {
+    let sim = |file: &str, tag: &str, extra: &[&str]| {
         let dir = scratch(&format!("keep-{tag}"));
         let args = [&["--duration", "10"][..], extra].concat();
-        let stderr = sim_into(&dir, "mrrc_manipulator.toml", &args);
+        let stderr = sim_into(&dir, file, &args);
         let s = summary(&dir);
         (dir, s, stderr)
     };
-    let plot_rx = "figures.0.series.0.key=\"plant/state/rx\"";
-    let (d_rec, rec, _) = sim("rec", &["--set", plot_rx]);
-    let (d_plain, plain, e_plain) = sim("plain", &["--no-record"]);
-    let (d_rx, rx, e_rx) = sim("rx", &["--no-record", "--set", plot_rx]);
     let again = "stepping the run again keeping every series";
-    assert!(!e_plain.contains(again), "{e_plain}");
-    assert!(e_rx.contains(again) && e_rx.contains("net.route"), "{e_rx}");
-    for s in [&plain, &rx] {
+    let same = |s: &serde_json::Value, rec: &serde_json::Value, route: &str| {
         assert_eq!(s["metrics"], rec["metrics"]);
         assert_eq!(s["passivity"], rec["passivity"]);
         assert_eq!(s["channel"], rec["channel"]);
         // the deliveries counted as the recorded run counts them
         let p = &s["timing"]["published"];
         assert_eq!(p, &rec["timing"]["published"]);
-        assert!(p["net.route0"].as_u64().unwrap() > 1000, "{p}");
+        assert!(p[route].as_u64().unwrap() > 1000, "{p}");
+    };
+    let fig =
+        |d: &std::path::Path, f: &str| std::fs::read(d.join(format!("plots/{f}.svg"))).unwrap();
+    // the MRRC metrics say what they read
+    let mrrc = "mrrc_manipulator.toml";
+    let plot_rx = "figures.0.series.0.key=\"plant/state/rx\"";
+    let (d_rec, rec, _) = sim(mrrc, "rec", &["--set", plot_rx]);
+    let (d_plain, plain, e_plain) = sim(mrrc, "plain", &["--no-record"]);
+    let (d_rx, rx, e_rx) = sim(mrrc, "rx", &["--no-record", "--set", plot_rx]);
+    assert!(!e_plain.contains(again), "{e_plain}");
+    assert!(!e_rx.contains(again), "{e_rx}");
+    for s in [&plain, &rx] {
+        same(s, &rec, "net.route0");
     }
-    let fig = |d: &std::path::Path| std::fs::read(d.join("plots/fig3_5_proximal.svg")).unwrap();
-    assert_eq!(fig(&d_rx), fig(&d_rec), "the figure of a delivery");
+    let proximal = "fig3_5_proximal";
+    assert_eq!(
+        fig(&d_rx, proximal),
+        fig(&d_rec, proximal),
+        "the figure of a delivery"
+    );
     assert_ne!(
-        fig(&d_plain),
-        fig(&d_rec),
+        fig(&d_plain, proximal),
+        fig(&d_rec, proximal),
         "(the plain run plots the plant's own state)"
     );
-    for d in [d_rec, d_plain, d_rx] {
+    // the teleoperation metrics do not
+    let teleop = "teleop_1dof_wall.toml";
+    let plot_wave = [
+        "--set",
+        "figures.0.series.0.key=\"master/wave/rx\"",
+        "--set",
+        "figures.0.series.0.field=\"wave[0]\"",
+    ];
+    let (d_trec, trec, _) = sim(teleop, "trec", &plot_wave);
+    let (d_twave, twave, e_twave) = sim(
+        teleop,
+        "twave",
+        &[&["--no-record"][..], &plot_wave].concat(),
+    );
+    assert!(
+        e_twave.contains(again) && e_twave.contains("net.route0"),
+        "{e_twave}"
+    );
+    same(&twave, &trec, "net.route0");
+    let positions = "fig5_3_positions";
+    assert_eq!(fig(&d_twave, positions), fig(&d_trec, positions));
+    for d in [d_rec, d_plain, d_rx, d_trec, d_twave] {
         let _ = std::fs::remove_dir_all(d);
     }
 }

@@ -9,7 +9,7 @@
 use crate::config::{ConfigError, Reader};
 pub use crate::graph::model::{
     AsJson, BusProgram, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx,
-    PortDecl, Select,
+    PortDecl, Select, SeriesRead,
 };
 use serde::de::DeserializeOwned;
 use serde_json::Value;

@@ -749,6 +749,22 @@ impl Body {
         column_names(self.kind(), &fields)
     }
 
+    /// Each field's name and its columns ([`Body::columns`], field by
+    /// field, in the order of [`Body::fields`]).
+    pub fn field_columns(&self) -> Vec<(&str, Vec<String>)> {
+        let kind = self.kind();
+        self.fields()
+            .iter()
+            .map(|(name, v)| {
+                let cols = match self {
+                    Body::Fields { .. } => (0..v.len()).map(|i| format!("{name}[{i}]")).collect(),
+                    _ => column_names(kind, &[(name, v.len())]),
+                };
+                (*name, cols)
+            })
+            .collect()
+    }
+
     /// A [`Body::Fields`] message of type `kind` with `fields` (name,
     /// values), or why the decoder would refuse it: names (1-64 of a-z,
     /// 0-9, '_', from a letter), distinct field names, at most

@@ -7,7 +7,7 @@
 
 use crate::summary;
 use crate::RunArgs;
-use lagnet::metrics::SeriesStore;
+use lagnet::metrics::{Keep, SeriesStore};
 use lagnet::msg::Envelope;
 use lagnet::net::PacketRecord;
 use lagnet::sim::{SimSink, Simulator};
@@ -296,20 +296,28 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     )
     .map_err(|e| e.to_string())?;
     let t0 = std::time::Instant::now();
-    // Unrecorded, a channel's deliveries are counted, not kept: metrics
-    // and figures read what nodes publish (formation_n at N = 1024: about
-    // half the rows). Should one read a delivery after all, the run is
-    // stepped again keeping everything: the same results either way.
-    let mut keep_forwarded = !a.no_record;
+    // Unrecorded, only what the metrics and figures say they read is
+    // kept, and the rest counted: formation_n at N = 1024 keeps q and q̇
+    // of the vehicles' states and three fields of the coordinator's
+    // monitor, not its N waves or a channel's deliveries. Where a reader
+    // says nothing, a channel's deliveries are counted, not kept (about
+    // half of a networked graph's rows). Should a reader take something
+    // not kept after all, the run is stepped again keeping everything:
+    // the same results either way.
+    let mut keep = match (a.no_record, summary::reads(&g)) {
+        (false, _) => Keep::All,
+        (true, Some(read)) => Keep::Only(read),
+        (true, None) => Keep::Published,
+    };
     let s = loop {
-        match step_and_summarize(a, &g, &dir, &run_id, t0, keep_forwarded)? {
+        match step_and_summarize(a, &g, &dir, &run_id, t0, keep.clone())? {
             Ok(s) => break s,
             Err(missed) => {
                 eprintln!(
-                    "lagnet: the metrics or figures read {} (a channel's deliveries, which an unrecorded sim keeps only when asked for): stepping the run again keeping every series",
+                    "lagnet: the metrics or figures read {}, which an unrecorded sim keeps only when a reader says it reads it: stepping the run again keeping every series",
                     missed.join(", ")
                 );
-                keep_forwarded = true;
+                keep = Keep::All;
             }
         }
     };
@@ -321,17 +329,18 @@ pub fn sim(a: &RunArgs) -> Result<u8, String> {
     Ok(summary::exit_code(&s, &g, 0))
 }
 
-/// Step the graph and write its summary; `Err` (inside `Ok`): the series
-/// the metrics or figures asked for that were only counted
-/// (`keep_forwarded` false), and the summary must be made again (the one
-/// written, and its figures, are then overwritten by the second pass).
+/// Step the graph and write its summary, keeping `keep` of the series;
+/// `Err` (inside `Ok`): the series and fields the metrics or figures
+/// asked for that were only counted, and the summary must be made again
+/// (the one written, and its figures, are then overwritten by the second
+/// pass).
 fn step_and_summarize(
     a: &RunArgs,
     g: &lagnet::graph::Graph,
     dir: &Path,
     run_id: &str,
     t0: std::time::Instant,
-    keep_forwarded: bool,
+    keep: Keep,
 ) -> Result<Result<serde_json::Value, Vec<String>>, String> {
     let t1 = std::time::Instant::now();
     let threads = a
@@ -358,7 +367,8 @@ fn step_and_summarize(
         per_slot: Vec::new(),
         error: None,
     };
-    rec.series.keep_forwarded(keep_forwarded);
+    let keeps_all = keep == Keep::All;
+    rec.series.keep(keep);
     for (node, port, rows) in simr.expected_rows(g.duration) {
         rec.series.expect(&node, &port, rows);
     }
@@ -440,7 +450,7 @@ fn step_and_summarize(
         &rec.series,
     )?;
     let missed = rec.series.missed();
-    if !keep_forwarded && !missed.is_empty() {
+    if !keeps_all && !missed.is_empty() {
         return Ok(Err(missed));
     }
     Ok(Ok(s))

@@ -6,7 +6,7 @@ use lagnet::metrics::{Series, SeriesSource};
 use lagnet_runtime::NodeReport;
 use serde_json::{json, Map, Value};
 use std::borrow::Cow;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 /// A unique run id: short, file-name safe.
@@ -576,12 +576,72 @@ pub fn series_of<'a>(
     g: &Graph,
     key: &str,
 ) -> Result<Cow<'a, Series>, String> {
-    for n in &g.nodes {
-        if let Some((port, _)) = n.outputs().into_iter().find(|(_, k)| k == key) {
-            return src.series(&n.name, &port);
+    match publisher(g, key) {
+        Some((node, port)) => src.series(&node, &port),
+        None => Err(format!("no node publishes {key}")),
+    }
+}
+
+/// The (node, port) that publishes a run-relative key, a channel's
+/// deliveries included.
+fn publisher(g: &Graph, key: &str) -> Option<(String, String)> {
+    g.nodes.iter().find_map(|n| {
+        n.outputs()
+            .into_iter()
+            .find(|(_, k)| k == key)
+            .map(|(port, _)| (n.name.clone(), port))
+    })
+}
+
+/// What the summary's readers (the metrics and the figures) read of a
+/// run's series: (node, port) -> fields; `None` when one of them does not
+/// say (a metrics kind that declares no reads,
+/// [`lagnet::graph::MetricEntry::series_read`]). An unrecorded `sim`
+/// keeps only these ([`lagnet::metrics::Keep::Only`]).
+pub fn reads(g: &Graph) -> Option<BTreeMap<(String, String), BTreeSet<String>>> {
+    let mut out: BTreeMap<(String, String), BTreeSet<String>> = BTreeMap::new();
+    if let Some(m) = &g.metrics {
+        let entry = crate::registry()
+            .metric_kinds()
+            .iter()
+            .find(|e| e.name == m.kind)?;
+        for r in entry.series_read(m, g)? {
+            out.entry((r.node, r.port)).or_default().extend(r.fields);
         }
     }
-    Err(format!("no node publishes {key}"))
+    // a figure names columns (`q[0]`, `e`): their fields are read
+    let mut read = |key: &str, cols: &[&str]| {
+        if let Some(at) = publisher(g, key) {
+            let fields = out.entry(at).or_default();
+            for c in cols {
+                let f = c.split('[').next().unwrap_or(c);
+                if !lagnet::metrics::BASE_COLUMNS.contains(&f) {
+                    fields.insert(f.to_string());
+                }
+            }
+        }
+    };
+    for f in &g.figures {
+        for sp in &f.series {
+            let x = sp.x_field.as_deref().unwrap_or("t");
+            let mut cols = vec![sp.field.as_str(), x];
+            cols.extend(sp.heading.as_deref());
+            read(&sp.key, &cols);
+        }
+        for p in &f.polygons {
+            let cols: Vec<&str> = p.x.iter().chain(&p.y).map(String::as_str).collect();
+            read(&p.key, &cols);
+        }
+        for c in &f.circles {
+            if let lagnet::graph::CircleSource::Recorded {
+                key, x, y, radius, ..
+            } = &c.source
+            {
+                read(key, &[x, y, radius]);
+            }
+        }
+    }
+    Some(out)
 }
 
 /// `x` to four significant digits, as `{}` prints that (1/30 s is
@@ -897,6 +957,89 @@ fn fmt_val(v: &Value) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every series published, into two stores: one keeping all, one
+    /// what the readers say.
+    struct Both(lagnet::metrics::SeriesStore, lagnet::metrics::SeriesStore);
+
+    impl lagnet::sim::SimSink for Both {
+        fn published(
+            &mut self,
+            node: &str,
+            port: &str,
+            _: &str,
+            now: f64,
+            env: &lagnet::msg::Envelope,
+        ) {
+            let t = if env.hops > 0 { env.due } else { now };
+            self.0.push(node, port, t, env);
+            self.1.push(node, port, t, env);
+        }
+        fn refused(&mut self, _: &str, _: &str, _: &str) {}
+    }
+
+    /// For every graph of launch/graphs (their first 10 s) whose readers
+    /// say what they read: the metrics and figures of a store that keeps
+    /// only that are those of one that keeps everything, and no reader
+    /// asked for anything not kept (an unrecorded `sim` steps such a
+    /// graph once). formation_n keeps about a fifth of the values.
+    #[test]
+    fn what_the_readers_say_they_read_is_all_they_read() {
+        use lagnet::metrics::{Keep, SeriesStore};
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let mut files: Vec<_> = std::fs::read_dir(root.join("launch/graphs"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+            .collect();
+        files.sort();
+        let (mut declared, mut not) = (Vec::new(), Vec::new());
+        let tmp = std::env::temp_dir().join(format!("lagnet-reads-{}", std::process::id()));
+        for p in files {
+            let src = std::fs::read_to_string(&p).unwrap();
+            let name = p.file_stem().unwrap().to_string_lossy().to_string();
+            if src.contains("kind = \"external\"") {
+                continue;
+            }
+            let mut g = Graph::from_toml(crate::registry(), &name, &src, &[]).unwrap();
+            g.duration = g.duration.min(10.0);
+            let Some(read) = reads(&g) else {
+                not.push(name);
+                continue;
+            };
+            let mut only = SeriesStore::default();
+            only.keep(Keep::Only(read));
+            let mut both = Both(SeriesStore::default(), only);
+            let mut sim = lagnet::sim::Simulator::new(&g).unwrap();
+            sim.run(g.duration, &mut both);
+            sim.finish(&mut both);
+            let Both(all, only) = both;
+            assert_eq!(metrics(&g, &only), metrics(&g, &all), "{name}");
+            let figs = |store: &SeriesStore, tag: &str| {
+                let d = tmp.join(format!("{name}-{tag}"));
+                draw_figures(&d, &g, store)
+                    .unwrap()
+                    .iter()
+                    .map(|f| std::fs::read(f).unwrap())
+                    .collect::<Vec<_>>()
+            };
+            assert_eq!(figs(&only, "only"), figs(&all, "all"), "{name}");
+            assert_eq!(only.missed(), Vec::<String>::new(), "{name}");
+            let values = |st: &SeriesStore| {
+                st.iter()
+                    .map(|(_, _, s)| s.len() * s.columns().len())
+                    .sum::<usize>()
+            };
+            if name == "formation_n" {
+                let (a, o) = (values(&all), values(&only));
+                assert!(o * 4 < a, "formation_n keeps {o} of {a} values");
+            }
+            declared.push(name);
+        }
+        let _ = std::fs::remove_dir_all(&tmp);
+        assert!(declared.len() >= 10, "declared {declared:?}, not {not:?}");
+        assert!(declared.iter().any(|n| n == "formation_n"), "{declared:?}");
+    }
 
     /// The subtitle's delay range prints four significant digits.
     #[test]

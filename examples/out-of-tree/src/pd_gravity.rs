@@ -68,6 +68,7 @@ pub static METRICS: MetricEntry = MetricEntry {
         ("plant", "state", &["q"]),
         ("controller", "monitor", &["q_d"]),
     ],
+    reads_in: None,
     compute: metrics,
 };
 

@@ -508,7 +508,57 @@ pub struct MetricEntry {
     /// a `[metrics]` table whose nodes do not publish them. Empty: not
     /// declared, nothing checked.
     pub reads: &'static [(&'static str, &'static str, &'static [&'static str])],
+    /// What `compute` reads of `graph`'s series, for a kind whose reads
+    /// depend on the graph (one state per agent of a coordinator's list)
+    /// and so cannot be written in `reads`. An unrecorded `lagnet sim`
+    /// keeps only the series, and the fields of them, that its readers
+    /// say they read ([`MetricEntry::series_read`]); `None` here and an
+    /// empty `reads`: nothing said, every series is kept. Saying too
+    /// little costs time, not results: a read of anything not kept makes
+    /// the run be stepped again keeping everything.
+    pub reads_in: Option<fn(&MetricsSpec, &Graph) -> Vec<SeriesRead>>,
     pub compute: fn(&MetricsSpec, &Graph, &dyn SeriesSource) -> Result<Value, String>,
+}
+
+/// One series a reader of a run takes (a node's output port), and the
+/// fields of its messages it reads: `q` for the columns `q[0]`, `q[1]`,
+/// ...; the columns every series starts with (`t`, `seq`, `stamp`, `due`)
+/// are always there.
+#[derive(Debug, Clone, PartialEq, Eq, PartialOrd, Ord)]
+pub struct SeriesRead {
+    pub node: String,
+    pub port: String,
+    pub fields: Vec<String>,
+}
+
+impl SeriesRead {
+    pub fn new(node: &str, port: &str, fields: &[&str]) -> Self {
+        SeriesRead {
+            node: node.to_string(),
+            port: port.to_string(),
+            fields: fields.iter().map(|f| f.to_string()).collect(),
+        }
+    }
+}
+
+impl MetricEntry {
+    /// What `compute` reads in graph `g` under `spec`: `reads_in`'s
+    /// answer, else `reads` with its roles named; `None` if the kind says
+    /// neither.
+    pub fn series_read(&self, spec: &MetricsSpec, g: &Graph) -> Option<Vec<SeriesRead>> {
+        if let Some(f) = self.reads_in {
+            return Some(f(spec, g));
+        }
+        if self.reads.is_empty() {
+            return None;
+        }
+        Some(
+            self.reads
+                .iter()
+                .map(|(role, port, fields)| SeriesRead::new(spec.role(role), port, fields))
+                .collect(),
+        )
+    }
 }
 
 /// Which route delivers on each key: (node index, route index); and,

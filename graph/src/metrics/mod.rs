@@ -4,7 +4,8 @@
 
 use crate::msg::Envelope;
 use std::borrow::Cow;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
+use std::sync::{Arc, Mutex};
 
 /// Where metrics get a node port's recorded series from: the CSVs of a run
 /// directory, or the simulator's memory.
@@ -35,14 +36,36 @@ pub struct SeriesStore {
     reserved: usize,
     /// Messages whose body had another shape than the first on their port.
     pub skipped: u64,
-    /// Count, and not keep, the rows of forwarded envelopes (a channel's
-    /// deliveries)? Default no; see [`SeriesStore::keep_forwarded`].
-    drop_forwarded: bool,
+    /// Which series, and which of their fields, are kept; the rest are
+    /// counted ([`SeriesStore::keep`]).
+    keep: Keep,
     /// Per series: rows counted but not kept (`None`: kept).
     counted: Vec<Option<u64>>,
-    /// `node.port` of every series a reader asked for that was counted
-    /// and not kept ([`SeriesStore::missed`]).
-    missed: std::sync::Mutex<std::collections::BTreeSet<String>>,
+    /// Per series: which fields of its messages (in [`crate::msg::Body::fields`]'s
+    /// order) it keeps (`None`: all).
+    masks: Vec<Option<Vec<bool>>>,
+    /// What a reader asked for that was counted and not kept: `node.port`
+    /// of a series, `node.port field` of a field
+    /// ([`SeriesStore::missed`]). Shared with the store's forks and the
+    /// series it made, which record a miss themselves.
+    missed: Arc<Mutex<BTreeSet<String>>>,
+}
+
+/// What a [`SeriesStore`] keeps of what is published.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub enum Keep {
+    /// Every row of every series (the default).
+    #[default]
+    All,
+    /// Every series but those whose first message was forwarded by a
+    /// channel (`hops > 0`), which are counted: a channel's deliveries
+    /// repeat their senders' numbers, and are about half of a networked
+    /// graph's rows.
+    Published,
+    /// Only these (node, port) series, and of each only these fields of
+    /// its messages (the columns every series starts with always): what
+    /// a run's readers say they read.
+    Only(BTreeMap<(String, String), BTreeSet<String>>),
 }
 
 /// Append `x` to a CSV line: the shortest text that reads back as the
@@ -79,19 +102,18 @@ impl SeriesStore {
         self.append(i, t, env);
     }
 
-    /// Keep (`true`, the default) or only count the series whose first
-    /// message was forwarded by a channel (`hops > 0`). A channel's
-    /// deliveries repeat their senders' numbers and are about half of a
-    /// networked graph's rows; metrics and figures read what the nodes
-    /// publish. A reader that asks for a series only counted gets an
-    /// error, and the store remembers it ([`SeriesStore::missed`]) so the
-    /// caller can step the run again keeping everything.
-    pub fn keep_forwarded(&mut self, keep: bool) {
-        self.drop_forwarded = !keep;
+    /// What to keep from the next series on (set it before the first
+    /// message). A reader that asks for a series only counted gets an
+    /// error, and one that asks a kept series for a field it did not keep
+    /// finds no such column; the store remembers both
+    /// ([`SeriesStore::missed`]), so the caller can step the run again
+    /// keeping everything.
+    pub fn keep(&mut self, keep: Keep) {
+        self.keep = keep;
     }
 
-    /// `node.port` of every series asked for ([`SeriesSource::series`])
-    /// that was only counted.
+    /// Every series ([`SeriesSource::series`]) and field asked for that
+    /// was only counted: `node.port`, `node.port field`.
     pub fn missed(&self) -> Vec<String> {
         self.missed
             .lock()
@@ -116,12 +138,32 @@ impl SeriesStore {
         if let Some(i) = self.map.get(node).and_then(|m| m.get(port)) {
             return *i;
         }
-        if self.drop_forwarded && env.hops > 0 {
-            let columns = BASE_COLUMNS.iter().map(|c| c.to_string()).collect();
-            return self.add(node, port, Series::with_capacity(columns, 0), Some(0));
-        }
+        let fields = match &self.keep {
+            Keep::All => None,
+            Keep::Published if env.hops == 0 => None,
+            Keep::Published => return self.add_counted(node, port),
+            Keep::Only(read) => match read.get(&(node.to_string(), port.to_string())) {
+                Some(f) => Some(f),
+                None => return self.add_counted(node, port),
+            },
+        };
         let mut columns: Vec<String> = BASE_COLUMNS.iter().map(|c| c.to_string()).collect();
-        columns.extend(env.body.columns());
+        let (mut mask, mut dropped) = (None, BTreeSet::new());
+        match fields {
+            None => columns.extend(env.body.columns()),
+            Some(keep) => {
+                let mut m = Vec::new();
+                for (name, cols) in env.body.field_columns() {
+                    m.push(keep.contains(name));
+                    if keep.contains(name) {
+                        columns.extend(cols);
+                    } else {
+                        dropped.insert(name.to_string());
+                    }
+                }
+                mask = Some(m);
+            }
+        }
         // reserve what the hint says, within a budget for the whole store
         // (a graph of thousands of topics must not reserve terabytes)
         let hint = self.hints.get(&(node.to_string(), port.to_string()));
@@ -131,12 +173,29 @@ impl SeriesStore {
             .unwrap_or(0)
             .min(RESERVE_BUDGET.saturating_sub(self.reserved) / width);
         self.reserved += rows * width;
-        self.add(node, port, Series::with_capacity(columns, rows), None)
+        let mut s = Series::with_capacity(columns, rows);
+        if !dropped.is_empty() {
+            s.pruned = Some(Arc::new(Pruned {
+                name: format!("{node}.{port}"),
+                fields: dropped,
+                missed: self.missed.clone(),
+            }));
+        }
+        let i = self.add(node, port, s, None);
+        self.masks[i] = mask;
+        i
+    }
+
+    /// A series only counted.
+    fn add_counted(&mut self, node: &str, port: &str) -> usize {
+        let columns = BASE_COLUMNS.iter().map(|c| c.to_string()).collect();
+        self.add(node, port, Series::with_capacity(columns, 0), Some(0))
     }
 
     fn add(&mut self, node: &str, port: &str, s: Series, counted: Option<u64>) -> usize {
         self.series.push(s);
         self.counted.push(counted);
+        self.masks.push(None);
         let i = self.series.len() - 1;
         self.map
             .entry(node.to_string())
@@ -152,16 +211,26 @@ impl SeriesStore {
         }
         let s = &mut self.series[i];
         let fields = env.body.fields();
+        let mask = self.masks[i].as_deref();
+        let kept = |k: usize| mask.is_none_or(|m| m.get(k).copied().unwrap_or(false));
         // keep the series rectangular, as the CSV recorder does
-        let width: usize = BASE_COLUMNS.len() + fields.iter().map(|(_, v)| v.len()).sum::<usize>();
-        if width != s.columns.len() {
+        let width: usize = BASE_COLUMNS.len()
+            + fields
+                .iter()
+                .enumerate()
+                .filter(|(k, _)| kept(*k))
+                .map(|(_, (_, v))| v.len())
+                .sum::<usize>();
+        if width != s.columns.len() || mask.is_some_and(|m| m.len() != fields.len()) {
             self.skipped += 1;
             return;
         }
         s.data
             .extend_from_slice(&[t, env.seq as f64, env.stamp, env.due]);
-        for (_, v) in fields.iter() {
-            s.data.extend_from_slice(v);
+        for (k, (_, v)) in fields.iter().enumerate() {
+            if kept(k) {
+                s.data.extend_from_slice(v);
+            }
         }
     }
 
@@ -185,7 +254,8 @@ impl SeriesStore {
     pub fn fork(&self) -> SeriesStore {
         SeriesStore {
             hints: self.hints.clone(),
-            drop_forwarded: self.drop_forwarded,
+            keep: self.keep.clone(),
+            missed: self.missed.clone(),
             ..SeriesStore::default()
         }
     }
@@ -208,7 +278,8 @@ impl SeriesStore {
                         _ => self.skipped += counted.unwrap_or(s.len() as u64),
                     },
                     None => {
-                        self.add(&node, &port, s, counted);
+                        let j = self.add(&node, &port, s, counted);
+                        self.masks[j] = other.masks[i].take();
                     }
                 }
             }
@@ -238,7 +309,7 @@ impl SeriesSource for SeriesStore {
                 m.insert(format!("{node}.{port}"));
             }
             return Err(format!(
-                "{node}.{port}: a channel's deliveries, counted and not kept (SeriesStore::keep_forwarded)"
+                "{node}.{port}: counted and not kept (SeriesStore::keep): no reader said it reads it"
             ));
         }
         Ok(Cow::Borrowed(&self.series[i]))
@@ -263,6 +334,24 @@ pub struct Series {
     /// columns up by formatted name every time was most of their cost.
     vectors: BTreeMap<String, Vec<usize>>,
     data: Vec<f64>,
+    /// The fields of its messages it did not keep ([`Keep::Only`]).
+    pruned: Option<Arc<Pruned>>,
+}
+
+/// The fields a series did not keep, and where a reader asking for one
+/// is noted.
+#[derive(Debug)]
+struct Pruned {
+    /// `node.port`.
+    name: String,
+    fields: BTreeSet<String>,
+    missed: Arc<Mutex<BTreeSet<String>>>,
+}
+
+impl PartialEq for Pruned {
+    fn eq(&self, o: &Self) -> bool {
+        self.name == o.name && self.fields == o.fields
+    }
 }
 
 impl Series {
@@ -298,6 +387,7 @@ impl Series {
             columns,
             vectors,
             data,
+            pruned: None,
         }
     }
 
@@ -424,7 +514,23 @@ impl Series {
     }
 
     pub fn col(&self, name: &str) -> Option<usize> {
-        self.columns.iter().position(|c| c == name)
+        let c = self.columns.iter().position(|c| c == name);
+        if c.is_none() {
+            self.asked_for(name.split('[').next().unwrap_or(name));
+        }
+        c
+    }
+
+    /// A reader looked for a column of field `field` and found none: if
+    /// the series did not keep that field, say so to its store.
+    fn asked_for(&self, field: &str) {
+        if let Some(p) = &self.pruned {
+            if p.fields.contains(field) {
+                if let Ok(mut m) = p.missed.lock() {
+                    m.insert(format!("{} field {field}", p.name));
+                }
+            }
+        }
     }
 
     /// Indices of `name[0]`, `name[1]`, ...
@@ -434,7 +540,13 @@ impl Series {
 
     /// [`Series::vector_cols`] without a copy.
     pub fn vector_cols_ref(&self, name: &str) -> &[usize] {
-        self.vectors.get(name).map_or(&[], Vec::as_slice)
+        match self.vectors.get(name) {
+            Some(v) => v,
+            None => {
+                self.asked_for(name);
+                &[]
+            }
+        }
     }
 
     pub fn times(&self) -> Vec<f64> {
@@ -549,7 +661,7 @@ mod tests {
             e
         };
         let mut st = SeriesStore::default();
-        st.keep_forwarded(false);
+        st.keep(Keep::Published);
         let mut part = st.fork();
         for k in 0..3 {
             st.push_slot(0, "p", "torque", k as f64, &env(k, 0));
@@ -575,6 +687,80 @@ mod tests {
         let mut all = SeriesStore::default();
         all.push("net", "route0", 0.0, &env(0, 1));
         assert_eq!(all.series("net", "route0").unwrap().len(), 1);
+    }
+
+    /// Keeping only what readers say they read: a series not listed is
+    /// counted; a listed one keeps the base columns and its listed fields,
+    /// in the body's order, also when a fork made it; asking for a field
+    /// it dropped finds none, and the store remembers the field (and one
+    /// it never had is not a miss).
+    #[test]
+    fn only_the_series_and_fields_read_are_kept() {
+        use crate::msg::Body;
+        let state = |k: u64| {
+            Envelope::new(
+                k,
+                "v",
+                k as f64,
+                Body::State {
+                    q: vec![k as f64, 1.0],
+                    qd: vec![2.0, 3.0],
+                    w: vec![4.0, 5.0],
+                    b: vec![6.0],
+                    f: vec![],
+                    e: 7.0 + k as f64,
+                    line: vec![8.0],
+                },
+            )
+        };
+        let wave = |k: u64| {
+            Envelope::new(
+                k,
+                "c",
+                k as f64,
+                Body::Wave {
+                    w: vec![1.0],
+                    b: vec![1.0],
+                    q_hat: vec![],
+                    e: 0.0,
+                },
+            )
+        };
+        let read = BTreeMap::from([(
+            ("v".to_string(), "state".to_string()),
+            BTreeSet::from(["e".to_string(), "q".to_string()]),
+        )]);
+        let mut st = SeriesStore::default();
+        st.keep(Keep::Only(read));
+        let mut part = st.fork();
+        for k in 0..3 {
+            st.push("v", "state", k as f64, &state(k));
+            st.push_slot(1, "c", "wave", k as f64, &wave(k));
+            part.push("u", "state", k as f64, &state(k));
+        }
+        st.absorb(part);
+        let rows: Vec<(&str, &str, u64)> = st.rows().collect();
+        assert_eq!(
+            rows,
+            [("c", "wave", 3), ("u", "state", 3), ("v", "state", 3)]
+        );
+        let s = st.series("v", "state").unwrap();
+        assert_eq!(
+            s.columns(),
+            ["t", "seq", "stamp", "due", "q[0]", "q[1]", "e"]
+        );
+        assert_eq!(s.row(2), &[2.0, 2.0, 2.0, 2.0, 2.0, 1.0, 9.0]);
+        assert_eq!(s.last_vector("q"), Some(vec![2.0, 1.0]));
+        assert!(st.missed().is_empty());
+        assert!(s.vector_cols("nothing").is_empty() && s.col("z").is_none());
+        assert!(st.missed().is_empty(), "a field no message had is no miss");
+        assert!(s.vector_cols("qd").is_empty());
+        assert_eq!(s.col("b"), None);
+        assert!(st.series("c", "wave").is_err());
+        assert_eq!(
+            st.missed(),
+            ["c.wave", "v.state field b", "v.state field qd"]
+        );
     }
 
     #[test]

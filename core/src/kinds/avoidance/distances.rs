@@ -28,6 +28,7 @@ pub static METRICS: MetricEntry = MetricEntry {
     roles: &[],
     params: &[],
     reads: &[],
+    reads_in: None,
     compute: metrics,
 };
 

@@ -16,7 +16,7 @@ use super::plant::{PlantFacts, ReturnVelocity};
 use super::reference::check_reference_input;
 use super::{
     from_json, CheckCtx, Kind, KindEntry, KindSpec, MetricEntry, MetricsSpec, ParseCtx, PortDecl,
-    Select,
+    Select, SeriesRead,
 };
 use crate::config::{ConfigError, Reader};
 use crate::graph::{Graph, NodeSpec};
@@ -52,8 +52,30 @@ pub static METRICS: MetricEntry = MetricEntry {
     // final distance against the offsets' (N² per sample: off by default)
     params: &[("settle_tolerance", 0.05), ("pairs", 0.0)],
     reads: &[],
+    reads_in: Some(metrics_reads),
     compute: metrics,
 };
+
+/// What [`metrics`] reads: q_d of the reference; the coordinator's
+/// reference model and q_md_i for (4.21) and (4.26); q and q̇ of every
+/// agent (its list is the coordinator's).
+fn metrics_reads(m: &MetricsSpec, g: &Graph) -> Vec<SeriesRead> {
+    let mut out = vec![
+        SeriesRead::new(m.role("reference"), "reference", &["q_d"]),
+        SeriesRead::new(m.role("controller"), "monitor", &["q_m", "qd_m", "q_md"]),
+    ];
+    if let Some(ctl) = g
+        .node(m.role("controller"))
+        .and_then(|n| n.kind.get::<FormationSpec>())
+    {
+        out.extend(
+            ctl.agents
+                .iter()
+                .map(|a| SeriesRead::new(a, "state", &["q", "qd"])),
+        );
+    }
+    out
+}
 
 /// (4.3) for a set of offsets (one row per agent, `names` in the same
 /// order): what is wrong, if anything. The offsets must sum to zero and be

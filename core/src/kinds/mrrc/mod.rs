@@ -48,6 +48,7 @@ pub static METRICS: MetricEntry = MetricEntry {
         ("controller", "monitor", &["q_m", "energy"]),
         ("reference", "reference", &["q_d"]),
     ],
+    reads_in: None,
     compute: metrics,
 };
 

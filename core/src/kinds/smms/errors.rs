@@ -47,6 +47,7 @@ pub static METRICS: MetricEntry = MetricEntry {
     roles: &["master", "errors"],
     params: &[("settle_time", 5.0), ("static_speed", 1e-3)],
     reads: &[],
+    reads_in: None,
     compute: metrics,
 };
 
@@ -60,6 +61,7 @@ pub static OPERATORS_METRICS: MetricEntry = MetricEntry {
     roles: &[],
     params: &[("settle_time", 5.0), ("static_speed", 1e-3)],
     reads: &[],
+    reads_in: None,
     compute: operators_metrics,
 };
 

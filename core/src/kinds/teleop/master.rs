@@ -43,6 +43,7 @@ pub static METRICS: MetricEntry = MetricEntry {
     roles: &["plant", "controller", "reference"],
     params: &[],
     reads: &[],
+    reads_in: None,
     compute: metrics,
 };
 
