@@ -16,9 +16,11 @@
 //! Then `sim` against N: the cost of a message (stepping wall time over
 //! messages, and the process's CPU per message) for N = 8, 64, 256, 1024,
 //! each run simulating about the same number of messages (400 s at N = 8,
-//! 400 * 8 / N s at N), with `--threads 1` and `--threads 2` (the graph
-//! stepped in two partitions), three runs of each in turn (medians, and
-//! min-max); the ratio to N = 8 says what grows with N. Then the graph's
+//! 400 * 8 / N s at N), and its marginal cost (a run twice as long, less
+//! that run, over the messages it adds: what a run pays once, filling the
+//! channel's queues, drops out), with `--threads 1` and `--threads 2`
+//! (the graph stepped in two partitions), three runs of each in turn
+//! (medians, and min-max); the ratio to N = 8 says what grows with N. Then the graph's
 //! own 80 s at N = 1024 once on each: simulated seconds per wall second.
 //! Before those, what a `sim` costs besides stepping against N (set-up,
 //! metrics, summary), as wall time per agent.
@@ -156,9 +158,8 @@ fn children_cpu() -> f64 {
     s(u.ru_utime) + s(u.ru_stime)
 }
 
-/// One `lagnet sim` of formation_n at `n` for `seconds`: (wall ns per
-/// message stepping, CPU ns per message of the whole process, simulated
-/// s per wall s, messages, peak resident MiB).
+/// One `lagnet sim` of formation_n at `n` for `seconds`: (stepping wall
+/// s, process CPU s, simulated s per wall s, messages, peak resident MiB).
 fn sim_once(n: usize, seconds: f64, threads: usize) -> (f64, f64, f64, f64, f64) {
     let cpu0 = children_cpu();
     let s = run(
@@ -169,70 +170,97 @@ fn sim_once(n: usize, seconds: f64, threads: usize) -> (f64, f64, f64, f64, f64)
     );
     let cpu = children_cpu() - cpu0;
     let t = &s["timing"];
-    let msgs = t["messages"].as_f64().unwrap();
-    let wall = t["stepping_wall_s"].as_f64().unwrap();
     (
-        wall / msgs * 1e9,
-        cpu / msgs * 1e9,
+        t["stepping_wall_s"].as_f64().unwrap(),
+        cpu,
         t["sim_seconds_per_wall_second"].as_f64().unwrap(),
-        msgs,
+        t["messages"].as_f64().unwrap(),
         t["max_rss_kb"].as_f64().unwrap_or(f64::NAN) / 1024.0,
     )
 }
 
+/// "median (min-max)" of `v`, and the median.
+fn cell(v: &mut [f64]) -> (f64, String) {
+    let lo = v.iter().cloned().fold(f64::INFINITY, f64::min);
+    let hi = v.iter().cloned().fold(0.0, f64::max);
+    let m = median(v);
+    (m, format!("{m:.0} ({lo:.0}-{hi:.0})"))
+}
+
+/// Per N: the cost of a message over a whole run of S simulated s (S =
+/// 400 * 8 / N: about 2.7 M messages), and its marginal cost, the wall
+/// time that a run of 2 S takes beyond the run of S over the messages it
+/// adds. The whole-run figure carries what a run pays once in proportion
+/// to N: filling the channel's queues (0.2-0.8 s of delay: some 200 000
+/// messages in flight at N = 1024, against 1 600 at N = 8, each queue
+/// grown into fresh pages the kernel zeroes), and accounting at the end
+/// for what is still in flight. At N = 8 those are a few ms of a 400 s
+/// run; at N = 1024 they fall in a run of 3 s. The marginal figure is
+/// what one more message costs once the graph runs steadily.
 fn sim_table() {
     println!();
     println!(
-        "sim: formation_n.toml at 200 Hz, about 2.7 M messages per run, 3 runs per cell in turn"
+        "sim: formation_n.toml at 200 Hz, runs of S = 400 * 8 / N and 2 S simulated s (about 2.7 and 5.4 M messages), 3 of each in turn; ns per message, medians (min-max)"
     );
     println!(
-        "{:>5} {:>8} {:>9} {:>22} {:>22} {:>10} {:>10} {:>9} {:>9} {:>8}",
+        "{:>5} {:>7} {:>9} {:>18} {:>18} {:>18} {:>18} {:>9} {:>9} {:>8}",
         "N",
-        "sim s",
+        "S s",
         "messages",
-        "ns/msg 1 thread",
-        "ns/msg 2 threads",
-        "vs N=8 (1)",
-        "vs N=8 (2)",
+        "whole run 1 thr",
+        "marginal 1 thr",
+        "whole run 2 thr",
+        "marginal 2 thr",
         "CPU ns 1",
         "CPU ns 2",
         "RSS MiB"
     );
-    let mut base = [f64::NAN; 2];
+    let mut ratios = Vec::new();
     for n in [8usize, 64, 256, 1024] {
         let seconds = 400.0 * 8.0 / n as f64;
-        let (mut wall, mut cpu) = ([vec![], vec![]], [vec![], vec![]]);
+        let (mut whole, mut marginal, mut cpu) = (
+            [vec![], vec![]],
+            [vec![], vec![]],
+            [vec![], vec![]],
+        );
         let (mut msgs, mut rss) = (0.0, 0.0);
         for _ in 0..3 {
             for (k, threads) in [1usize, 2].into_iter().enumerate() {
-                let (w, c, _, m, r) = sim_once(n, seconds, threads);
-                wall[k].push(w);
-                cpu[k].push(c);
-                (msgs, rss) = (m, r);
+                let (w1, c1, _, m1, r) = sim_once(n, seconds, threads);
+                let (w2, _, _, m2, _) = sim_once(n, 2.0 * seconds, threads);
+                whole[k].push(w1 / m1 * 1e9);
+                marginal[k].push((w2 - w1) / (m2 - m1) * 1e9);
+                cpu[k].push(c1 / m1 * 1e9);
+                (msgs, rss) = (m1, r);
             }
         }
-        let cell = |v: &mut Vec<f64>| {
-            let lo = v.iter().cloned().fold(f64::INFINITY, f64::min);
-            let hi = v.iter().cloned().fold(0.0, f64::max);
-            (median(v), format!("{:.0} ({lo:.0}-{hi:.0})", median(v)))
-        };
-        let (m1, c1) = cell(&mut wall[0]);
-        let (m2, c2) = cell(&mut wall[1]);
-        if n == 8 {
-            base = [m1, m2];
-        }
+        let (w1, s_w1) = cell(&mut whole[0]);
+        let (g1, s_g1) = cell(&mut marginal[0]);
+        let (w2, s_w2) = cell(&mut whole[1]);
+        let (g2, s_g2) = cell(&mut marginal[1]);
+        ratios.push((n, [w1, g1, w2, g2]));
         println!(
-            "{n:>5} {seconds:>8.3} {msgs:>9.0} {c1:>22} {c2:>22} {:>10.2} {:>10.2} {:>9.0} {:>9.0} {rss:>8.0}",
-            m1 / base[0],
-            m2 / base[1],
+            "{n:>5} {seconds:>7.3} {msgs:>9.0} {s_w1:>18} {s_g1:>18} {s_w2:>18} {s_g2:>18} {:>9.0} {:>9.0} {rss:>8.0}",
             median(&mut cpu[0]),
             median(&mut cpu[1]),
+        );
+    }
+    println!("against N = 8 (medians): whole run 1 thread, marginal 1 thread, whole run 2 threads, marginal 2 threads");
+    let base = ratios[0].1;
+    for (n, r) in &ratios {
+        println!(
+            "{n:>5} {:>8.2} {:>8.2} {:>8.2} {:>8.2}",
+            r[0] / base[0],
+            r[1] / base[1],
+            r[2] / base[2],
+            r[3] / base[3]
         );
     }
     for threads in [1, 2] {
         let (w, _, speed, m, r) = sim_once(1024, 80.0, threads);
         println!(
-            "N = 1024, the graph's 80 s, {threads} thread(s): {speed:.2} simulated s per wall s ({m:.0} messages, {w:.0} ns each, {r:.0} MiB)"
+            "N = 1024, the graph's 80 s, {threads} thread(s): {speed:.2} simulated s per wall s ({m:.0} messages, {:.0} ns each, {r:.0} MiB)",
+            w / m * 1e9
         );
     }
 }
