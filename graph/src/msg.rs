@@ -1254,6 +1254,11 @@ impl FlatBody {
     pub fn body(&self) -> Body {
         unflatten(self.kind, &self.data)
     }
+
+    /// Its flat form ([`flatten_into`]'s lengths, then values).
+    pub fn values(&self) -> &[f64] {
+        &self.data
+    }
 }
 
 /// Append `body`'s flat form to `out`: its fields' lengths, then their

@@ -218,11 +218,8 @@ fn sim_table() {
     let mut ratios = Vec::new();
     for n in [8usize, 64, 256, 1024] {
         let seconds = 400.0 * 8.0 / n as f64;
-        let (mut whole, mut marginal, mut cpu) = (
-            [vec![], vec![]],
-            [vec![], vec![]],
-            [vec![], vec![]],
-        );
+        let (mut whole, mut marginal, mut cpu) =
+            ([vec![], vec![]], [vec![], vec![]], [vec![], vec![]]);
         let (mut msgs, mut rss) = (0.0, 0.0);
         for _ in 0..3 {
             for (k, threads) in [1usize, 2].into_iter().enumerate() {

@@ -1037,8 +1037,10 @@ mod tests {
             declared.push(name);
         }
         let _ = std::fs::remove_dir_all(&tmp);
-        assert!(declared.len() >= 10, "declared {declared:?}, not {not:?}");
-        assert!(declared.iter().any(|n| n == "formation_n"), "{declared:?}");
+        assert!(declared.len() >= 16, "declared {declared:?}, not {not:?}");
+        for g in ["formation_n", "avoid_n_ring", "mrrc_manipulator"] {
+            assert!(declared.iter().any(|n| n == g), "{g}: {declared:?}");
+        }
     }
 
     /// The subtitle's delay range prints four significant digits.

@@ -8,7 +8,7 @@
 use crate::config::{ConfigError, Reader};
 use crate::graph::net_bounds::NetBounds;
 use crate::graph::{Graph, NodeSpec};
-use crate::kind::{MetricEntry, MetricsSpec};
+use crate::kind::{MetricEntry, MetricsSpec, SeriesRead};
 use crate::kinds::avoidance::n_agents::team_summary8;
 use crate::kinds::avoidance::{team, team_error_text, team_summary7, TeamMember};
 use crate::kinds::{
@@ -28,9 +28,27 @@ pub static METRICS: MetricEntry = MetricEntry {
     roles: &[],
     params: &[],
     reads: &[],
-    reads_in: None,
+    reads_in: Some(metrics_reads),
     compute: metrics,
 };
+
+/// What [`metrics`] reads: q and q̇ of every team member's plant, and
+/// what each member's monitor says it sensed (`own`, `sensed`). A graph
+/// with no team reads nothing (its metrics say why).
+fn metrics_reads(_m: &MetricsSpec, g: &Graph) -> Vec<SeriesRead> {
+    let Ok(members) = team(&g.nodes, g.net_bounds()) else {
+        return Vec::new();
+    };
+    members
+        .iter()
+        .flat_map(|m| {
+            [
+                SeriesRead::new(&m.plant, "state", &["q", "qd"]),
+                SeriesRead::new(&m.node, "monitor", &["own", "sensed"]),
+            ]
+        })
+        .collect()
+}
 
 pub static ENTRY: KindEntry = KindEntry {
     name: "avoidance-distances",

@@ -794,6 +794,24 @@ impl Route {
     }
 }
 
+/// A hint to bring the `len` bytes at `p` into the caches (x86-64; a
+/// no-op elsewhere). Prefetching reads nothing and cannot fault.
+fn prefetch(p: *const u8, len: usize) {
+    #[cfg(target_arch = "x86_64")]
+    for off in (0..len).step_by(64) {
+        // SAFETY: a prefetch is a hint that never dereferences or faults,
+        // whatever the address (`wrapping_add` keeps it a valid pointer
+        // value).
+        unsafe {
+            std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(
+                p.wrapping_add(off).cast(),
+            )
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (p, len);
+}
+
 pub struct ChannelLogic {
     routes: Vec<Route>,
     /// Per input (distinct source key): the routes it feeds.
@@ -1316,6 +1334,38 @@ impl ChannelLogic {
         self.next = self.heap.peek().map(|Reverse(DueAt(d, _))| *d);
     }
 
+    /// Ask the processor to bring in what the next delivery reads: its
+    /// route, the route's first queued message and that message's body.
+    /// With N agents some 400 N messages a second wait 0.2-0.8 s, far
+    /// more than the caches hold (64 MB at N = 1024), so each delivery
+    /// reads a message from memory; the events stepped before the next
+    /// delivery (other nodes' ticks) give the fetch time to arrive. A
+    /// hint only: nothing is read here, and no result depends on it.
+    fn prefetch_next(&self) {
+        let Some(Reverse(DueAt(_, i))) = self.heap.peek() else {
+            return;
+        };
+        let Some(r) = self.routes.get(*i) else {
+            return;
+        };
+        prefetch(std::ptr::from_ref(r).cast(), std::mem::size_of::<Route>());
+        let Some(q) = r.queue.front() else {
+            return;
+        };
+        prefetch(std::ptr::from_ref(q).cast(), std::mem::size_of::<Queued>());
+        match &q.pkt {
+            Packet::Env(e) => prefetch(
+                std::ptr::from_ref::<Envelope>(e).cast(),
+                std::mem::size_of::<Envelope>(),
+            ),
+            Packet::Flat { body, .. } => {
+                let v = body.values();
+                prefetch(v.as_ptr().cast(), std::mem::size_of_val(v));
+            }
+            Packet::Bytes { bytes, .. } => prefetch(bytes.as_ptr(), bytes.len()),
+        }
+    }
+
     /// Deliver what route `i` has due by `now`.
     fn serve_route(&mut self, i: usize, now: f64, out: &mut Vec<Emit>) {
         if self.routes[i].imp.hold_rate.is_some() {
@@ -1498,6 +1548,7 @@ impl NodeLogic for ChannelLogic {
             self.reschedule(i);
         }
         self.settle();
+        self.prefetch_next();
         if self.has_energy && !out.is_empty() {
             let stored = self
                 .routes
