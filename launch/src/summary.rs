@@ -614,7 +614,7 @@ pub fn reads(g: &Graph) -> Option<BTreeMap<(String, String), BTreeSet<String>>> 
         if let Some(at) = publisher(g, key) {
             let fields = out.entry(at).or_default();
             for c in cols {
-                let f = c.split('[').next().unwrap_or(c);
+                let f = lagnet::metrics::field_of(c);
                 if !lagnet::metrics::BASE_COLUMNS.contains(&f) {
                     fields.insert(f.to_string());
                 }

@@ -323,6 +323,11 @@ pub const RESERVE_BUDGET: usize = 1 << 27;
 /// Columns every recorded CSV starts with.
 pub const BASE_COLUMNS: [&str; 4] = ["t", "seq", "stamp", "due"];
 
+/// The field a column holds a value of: `q` of `q[0]`, `e` of `e`.
+pub fn field_of(column: &str) -> &str {
+    column.split('[').next().unwrap_or(column)
+}
+
 /// A recorded signal: named columns, one row per message, stored row after
 /// row in one buffer (a row per allocation made the simulator's memory and
 /// page faults its largest cost).
@@ -516,7 +521,7 @@ impl Series {
     pub fn col(&self, name: &str) -> Option<usize> {
         let c = self.columns.iter().position(|c| c == name);
         if c.is_none() {
-            self.asked_for(name.split('[').next().unwrap_or(name));
+            self.asked_for(field_of(name));
         }
         c
     }
