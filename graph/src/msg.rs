@@ -739,29 +739,31 @@ impl Body {
 
     /// CSV column names for this body.
     pub fn columns(&self) -> Vec<String> {
+        self.field_columns()
+            .into_iter()
+            .flat_map(|(_, cols)| cols)
+            .collect()
+    }
+
+    /// Each field's name and its columns, in the order of
+    /// [`Body::fields`]: `q[0]`, `q[1]`, ... (and a lone `b` or `e` of
+    /// a state or a wave as itself, [`column_names`]).
+    pub fn field_columns(&self) -> Vec<(&str, Vec<String>)> {
         if let Body::Fields { fields, .. } = self {
             return fields
                 .iter()
-                .flat_map(|f| (0..f.values.len()).map(move |i| format!("{}[{i}]", f.name)))
+                .map(|f| {
+                    let cols = (0..f.values.len())
+                        .map(|i| format!("{}[{i}]", f.name))
+                        .collect();
+                    (f.name.as_str(), cols)
+                })
                 .collect();
         }
-        let fields: Vec<(&str, usize)> = self.fields().iter().map(|(n, v)| (*n, v.len())).collect();
-        column_names(self.kind(), &fields)
-    }
-
-    /// Each field's name and its columns ([`Body::columns`], field by
-    /// field, in the order of [`Body::fields`]).
-    pub fn field_columns(&self) -> Vec<(&str, Vec<String>)> {
         let kind = self.kind();
         self.fields()
             .iter()
-            .map(|(name, v)| {
-                let cols = match self {
-                    Body::Fields { .. } => (0..v.len()).map(|i| format!("{name}[{i}]")).collect(),
-                    _ => column_names(kind, &[(name, v.len())]),
-                };
-                (*name, cols)
-            })
+            .map(|(name, v)| (*name, column_names(kind, &[(name, v.len())])))
             .collect()
     }
 

@@ -513,7 +513,8 @@ pub struct MetricEntry {
     /// and so cannot be written in `reads`. An unrecorded `lagnet sim`
     /// keeps only the series, and the fields of them, that its readers
     /// say they read ([`MetricEntry::series_read`]); `None` here and an
-    /// empty `reads`: nothing said, every series is kept. Saying too
+    /// empty `reads`: nothing said, every series but a channel's
+    /// deliveries is kept. Saying too
     /// little costs time, not results: a read of anything not kept makes
     /// the run be stepped again keeping everything.
     pub reads_in: Option<fn(&MetricsSpec, &Graph) -> Vec<SeriesRead>>,
