@@ -174,21 +174,51 @@ pub fn run_ok_unless_stalled_by(
     max_late: u64,
     max_missed: f64,
 ) -> Value {
+    let stalled = Stalled {
+        late: max_late,
+        held: f64::INFINITY,
+        missed: max_missed,
+    };
+    run_ok_unless(graph, dir, extra, stalled)
+}
+
+/// What makes a run one that measured the host rather than the law or
+/// its processes, for [`run_ok_unless`]: more than `late` samples applied
+/// after their tick, a sample held more than `held` periods of its reader
+/// ([`late_periods`]), or a node that missed more than the share `missed`
+/// of its deadlines.
+#[derive(Debug, Clone, Copy)]
+pub struct Stalled {
+    pub late: u64,
+    pub held: f64,
+    pub missed: f64,
+}
+
+impl Stalled {
+    /// Why the run of summary `s` is one that stalled (None: it is not).
+    pub fn why(&self, s: &Value) -> Option<String> {
+        let (n, periods, missed) = (late_samples(s), late_periods(s), missed_deadline_share(s));
+        (n > self.late || periods > self.held || missed > self.missed).then(|| {
+            format!(
+                "{n} samples late for their tick, one held {periods:.1} periods, {:.1} % of a node's deadlines missed",
+                missed * 100.0
+            )
+        })
+    }
+}
+
+/// [`run_ok`], run again (`--force`, at most twice) while the run
+/// `stalled` (the host took the processes off the CPU); the last run's
+/// summary.
+pub fn run_ok_unless(graph: &str, dir: &Path, extra: &[&str], stalled: Stalled) -> Value {
     let mut again = extra.to_vec();
     if !again.contains(&"--force") {
         again.push("--force");
     }
     let mut s = run_ok(graph, dir, extra);
     for _ in 0..2 {
-        let n = late_samples(&s);
-        let missed = missed_deadline_share(&s);
-        if n <= max_late && missed <= max_missed {
-            break;
-        }
-        eprintln!(
-            "{n} samples late for their tick, {:.1} % of a node's deadlines missed (the host stalled); running again",
-            missed * 100.0
-        );
+        let Some(why) = stalled.why(&s) else { break };
+        eprintln!("{why} (the host stalled); running again");
         s = run_ok(graph, dir, &again);
     }
     s

@@ -53,16 +53,31 @@ fn formation_runs_as_processes_like_in_sim() {
 
 /// `lagnet run` of graph `g` into `dr`, then `lagnet sim` of it into `ds`,
 /// both with `args`; each must succeed. The run is made again (at most
-/// twice) while a node missed more than 5 % of its deadlines: the host
-/// took the CPUs from the loops (CI: the hypervisor took 6.9 s of a 20 s
-/// run, every loop missed 21-23 % of its ticks, and the vehicles ended
-/// 0.17-0.46 m from the formation). Such a run measures the host; the
-/// lateness a working host leaves (a few stalls) is what the checks below
-/// allow for.
+/// twice) while it measured the host rather than the law:
+/// - a node missed more than 5 % of its deadlines (CI: the hypervisor
+///   took 6.9 s of a 20 s run, every loop missed 21-23 % of its ticks,
+///   and the vehicles ended 0.17-0.46 m from the formation);
+/// - or a sample was held more than 3 periods of its reader. A wave
+///   applied late is a wave the receiver did not have for its tick, and
+///   the energy-limit remedy outputs what the line's energy allows
+///   instead: nothing, on a line whose delay was constant until then
+///   (docs/passivity.md, "what it costs where it acts"). The waves the
+///   vehicle missed are not made up afterwards, so its end moves with how
+///   long the host held the channel off its CPU (CI,
+///   2026-12-25: every route's samples held 6-7 periods at t = 5.68 s
+///   with no deadline missed beyond 5 %; the coordinator's line to vehicle
+///   1 withheld 35.9 J, and vehicle 1 ended 0.237 m from its slot, `sim`
+///   3.6 mm; earlier a 15 ms stall (3 periods) moved an end by ~0.1 m).
+///
+/// Late samples by the dozen, each held a period or two, are what the
+/// checks below allow for and are not run again.
 fn run_and_sim(g: &str, (dr, ds): (&std::path::Path, &std::path::Path), args: &[&str]) {
-    // (late samples are what these tests check: only missed deadlines
-    // count as a stall here)
-    run_ok_unless_stalled_by(g, dr, args, u64::MAX, 0.05);
+    let stalled = Stalled {
+        late: u64::MAX,
+        held: 3.0,
+        missed: 0.05,
+    };
+    run_ok_unless(g, dr, args, stalled);
     let out = run(&[&["sim", g, "--out", ds.to_str().unwrap()][..], args].concat());
     assert!(out.status.success(), "lagnet sim failed");
 }

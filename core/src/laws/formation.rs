@@ -323,9 +323,13 @@ const MAX_SUBSTEPS: f64 = 64.0;
 /// (4.15), per coordinate (the blocks are diagonal: each coordinate is a
 /// linear system of its own), the largest over the coordinates. With
 /// x = (q_m, q̇_m, q_md_1..N) and τ_m_i = ½(b_i q̇_m + k_i (q_m - q_md_i))
-/// + (terms of the waves, held over a step):
-///   q̈_m = -(½Σk_i + K_d) q_m + (A_m - ½Σb_i) q̇_m + ½ Σ k_i q_md_i,
-///   q̇_md_i = k_i/(2b_i) (q_m - q_md_i) + ½ q̇_m.
+/// plus terms of the waves (held over a step):
+///
+/// ```text
+/// q̈_m = -(½Σk_i + K_d) q_m + (A_m - ½Σb_i) q̇_m + ½ Σ k_i q_md_i,
+/// q̇_md_i = k_i/(2b_i) (q_m - q_md_i) + ½ q̇_m.
+/// ```
+///
 /// The reference model carries the damping of every block, ½Σb_i: with
 /// N agents it grows like N, and at 200 Hz one RK4 step per tick stops
 /// being stable near N = 200 for the scale graph's gains (b = 5: -½Σb_i h
