@@ -218,10 +218,37 @@ pub fn run_ok_unless(graph: &str, dir: &Path, extra: &[&str], stalled: Stalled) 
     let mut s = run_ok(graph, dir, extra);
     for _ in 0..2 {
         let Some(why) = stalled.why(&s) else { break };
-        eprintln!("{why} (the host stalled); running again");
+        let waited = wait_for_a_quiet_host(Duration::from_secs(30));
+        eprintln!(
+            "{why} (the host stalled); running again, after {:.1} s waiting for the hypervisor to leave this machine its CPUs",
+            waited.as_secs_f64()
+        );
         s = run_ok(graph, dir, &again);
     }
     s
+}
+
+/// Wait, at most `most`, until the hypervisor has left this machine its
+/// CPUs for a whole second (stolen time under 2 % of one CPU, /proc/stat);
+/// how long it waited. Steal comes in spells (CI: 2.6 s, then 12.7 s of
+/// a 10 s run's CPU time): a run made again at once would likely fall in
+/// the same one.
+pub fn wait_for_a_quiet_host(most: Duration) -> Duration {
+    let start = Instant::now();
+    let Some(mut before) = lagnet_launch::steal_s() else {
+        return Duration::ZERO;
+    };
+    while start.elapsed() < most {
+        std::thread::sleep(Duration::from_secs(1));
+        let Some(now) = lagnet_launch::steal_s() else {
+            break;
+        };
+        if now - before < 0.02 {
+            break;
+        }
+        before = now;
+    }
+    start.elapsed()
 }
 
 /// The entry of node `name` in a summary's `nodes` (panics if absent).

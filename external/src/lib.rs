@@ -682,12 +682,33 @@ mod tests {
     /// A reference source and an external node that answers with a shell
     /// script (no Python needed), written to a file (a graph's strings
     /// take `{...}` as expressions).
-    fn graph(script: &str, outputs: &str) -> Result<Graph, String> {
+    fn graph(script: &str, outputs: &str) -> Result<Scripted, String> {
         graph_with(script, outputs, "rate = 100.0\nphase = 0.5")
     }
 
+    /// A test's graph and the script file its external node runs, removed
+    /// with it (nothing of a test is left in the temporary directory).
+    #[derive(Debug)]
+    struct Scripted {
+        graph: Graph,
+        file: std::path::PathBuf,
+    }
+
+    impl std::ops::Deref for Scripted {
+        type Target = Graph;
+        fn deref(&self) -> &Graph {
+            &self.graph
+        }
+    }
+
+    impl Drop for Scripted {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(&self.file);
+        }
+    }
+
     /// [`graph`] with the external node's loop lines (`rate`, `mode`, ...).
-    fn graph_with(script: &str, outputs: &str, lines: &str) -> Result<Graph, String> {
+    fn graph_with(script: &str, outputs: &str, lines: &str) -> Result<Scripted, String> {
         use std::sync::atomic::{AtomicUsize, Ordering};
         static N: AtomicUsize = AtomicUsize::new(0);
         let file = std::env::temp_dir().join(format!(
@@ -719,7 +740,13 @@ outputs = {outputs}
 params = {{ gain = 2.0, name = "x", list = [1, 2] }}
 "#
         );
-        Graph::from_toml(&reg(), "t.toml", &src, &[]).map_err(|e| e.to_string())
+        match Graph::from_toml(&reg(), "t.toml", &src, &[]) {
+            Ok(graph) => Ok(Scripted { graph, file }),
+            Err(e) => {
+                let _ = std::fs::remove_file(&file);
+                Err(e.to_string())
+            }
+        }
     }
 
     const ANSWER: &str = r#"while read l; do case "$l" in *start*) echo "{\"op\":\"ready\"}";; *tick*) echo "{\"op\":\"emit\",\"outputs\":{\"y\":{\"tau\":[1.5, -2]}}}";; *) exit 0;; esac; done"#;
@@ -758,6 +785,11 @@ params = {{ gain = 2.0, name = "x", list = [1, 2] }}
             }
         );
         assert!((ext[0].stamp - 0.005).abs() < 1e-12);
+        // the script file goes with the graph
+        let file = g.file.clone();
+        assert!(file.exists());
+        drop(g);
+        assert!(!file.exists(), "{} left behind", file.display());
     }
 
     #[test]

@@ -26,6 +26,8 @@ mod run;
 mod simulate;
 mod slurm;
 mod summary;
+/// The machine's stolen CPU time so far (tests wait out a spell of it).
+pub use summary::steal_s;
 mod sweep;
 mod tls_link;
 mod top;

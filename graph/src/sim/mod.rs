@@ -339,8 +339,13 @@ pub struct Simulator {
     queue: BinaryHeap<Event>,
     order: u64,
     pub messages: u64,
-    /// Nodes that ran or received during the current event.
+    /// Nodes that ran or received during the current event, in the order
+    /// they were first touched, and per node whether it is among them.
+    /// (A channel's event delivers to up to every node: at 1024 agents
+    /// some 2 000 messages to 1 025 readers at each tick, and asking the
+    /// list whether it held each reader already was quadratic in N.)
     touched: Vec<usize>,
+    is_touched: Vec<bool>,
     /// Scratch for the records a node hands over (kept: no allocation per
     /// event).
     records: Vec<crate::node::PacketRecord>,
@@ -440,12 +445,14 @@ impl Simulator {
                 .map(|(_, key)| subscribers.get(key).cloned().unwrap_or_default())
                 .collect();
         }
+        let is_touched = vec![false; nodes.len()];
         let mut s = Simulator {
             nodes,
             queue: BinaryHeap::new(),
             order: 0,
             messages: 0,
             touched: Vec::new(),
+            is_touched,
             records: Vec::new(),
             fault: None,
             placed: false,
@@ -593,7 +600,7 @@ impl Simulator {
             }
             // swapped, not taken: both buffers keep their capacity
             std::mem::swap(&mut out, &mut emits);
-            self.touched.push(i);
+            self.touch(i);
             for (k, e) in emits.drain(..).enumerate() {
                 self.publish(i, ev.t, k, e, sink);
             }
@@ -608,6 +615,7 @@ impl Simulator {
     fn flush_touched(&mut self, sink: &mut dyn SimSink) {
         let touched = std::mem::take(&mut self.touched);
         for &n in &touched {
+            self.is_touched[n] = false;
             self.flush_node_records(n, sink);
         }
         self.touched = touched;
@@ -786,10 +794,16 @@ impl Simulator {
     /// Reader `j` is about to be given a message: it was touched, and its
     /// next due time before.
     fn reader_before(&mut self, j: usize) -> Option<f64> {
-        if !self.touched.contains(&j) {
+        self.touch(j);
+        self.nodes[j].logic.next_due()
+    }
+
+    /// Node `j` ran or received in the current event.
+    fn touch(&mut self, j: usize) {
+        if !self.is_touched[j] {
+            self.is_touched[j] = true;
             self.touched.push(j);
         }
-        self.nodes[j].logic.next_due()
     }
 
     /// Reader `j` took (or refused, a call placed at `sub`) a message on
