@@ -217,7 +217,10 @@ fn composed_vehicles_and_a_split_channel_match_sim() {
     // 73-110 ms in all nodes was seen here) makes the samples of that
     // instant late for their ticks; the comparison then allows for the
     // lateness the nodes measured.
-    let common = ["--duration", "40", "--speed", "4"];
+    // Speed 2, as above: at speed 4 a 15 ms stall of the host held the
+    // samples 12 periods (CI's emulation, 2026-12-25, three runs in a
+    // row stalled).
+    let common = ["--duration", "40", "--speed", "2"];
     let place = ["--set", "vehicle{i}.process=fleet", "--set", "net.split=2"];
     let stalled = run_and_sim(&g, (&dr, &ds), &[&common[..], &place[..]].concat());
     let r = summary(&dr);

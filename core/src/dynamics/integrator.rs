@@ -44,27 +44,33 @@ pub(crate) fn rk4_sum(
 }
 
 /// RK4 of a state made of several vectors of one length (a controller's
-/// reference model: q_m, q̇_m and one q_md per agent), the stage and slope
-/// vectors kept from call to call so that a step allocates nothing.
+/// reference model: q_m, q̇_m and one q_md per agent), laid end to end in
+/// one block (part p at p·n..(p + 1)·n), the stage and slope blocks kept
+/// from call to call so that a step allocates nothing.
+///
+/// One block rather than a vector per part: the formation coordinator's
+/// state at N = 1024 is 1 026 parts of 3 numbers, swept four times a
+/// sub-step, and as 6 156 separate heap vectors its sweeps missed the
+/// first-level cache some 60 times per message of the run (cachegrind;
+/// 1 at N = 8). The arithmetic is element by element, as it was.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Rk4Parts {
-    x: Vec<DVector<f64>>,
-    stage: Vec<DVector<f64>>,
-    k: [Vec<DVector<f64>>; 4],
-    sum: DVector<f64>,
+    x: Vec<f64>,
+    stage: Vec<f64>,
+    k: [Vec<f64>; 4],
 }
 
 impl Rk4Parts {
-    /// The state, `parts` vectors of length `n` (the buffers are rebuilt
-    /// only when that shape changes): write the state here, then `step`.
-    pub(crate) fn state(&mut self, parts: usize, n: usize) -> &mut [DVector<f64>] {
-        if self.x.len() != parts || self.sum.len() != n {
-            let v = || vec![DVector::zeros(n); parts];
+    /// The state, `parts` parts of length `n` end to end (the blocks are
+    /// rebuilt only when that size changes): write the state here, then
+    /// `step`.
+    pub(crate) fn state(&mut self, parts: usize, n: usize) -> &mut [f64] {
+        let len = parts * n;
+        if self.x.len() != len {
             *self = Rk4Parts {
-                x: v(),
-                stage: v(),
-                k: [v(), v(), v(), v()],
-                sum: DVector::zeros(n),
+                x: vec![0.0; len],
+                stage: vec![0.0; len],
+                k: [(); 4].map(|_| vec![0.0; len]),
             };
         }
         &mut self.x
@@ -72,18 +78,19 @@ impl Rk4Parts {
 
     /// `substeps` classical RK4 steps of `h` on the state, ẋ written by
     /// `deriv(x, out)`: stages x + s·k and x += (k1 + 2k2 + 2k3 + k4)·h/6,
-    /// the arithmetic of nalgebra's `&x + &k * s` and of the vector sum.
-    /// Returns the state reached.
+    /// per element the arithmetic of nalgebra's `&x + &k * s` and of the
+    /// vector sum ([`x_plus_cz`], [`rk4_sum`], [`add_cz`]). Returns the
+    /// state reached.
     pub(crate) fn step(
         &mut self,
         h: f64,
         substeps: usize,
-        mut deriv: impl FnMut(&[DVector<f64>], &mut [DVector<f64>]),
-    ) -> &[DVector<f64>] {
-        let Rk4Parts { x, stage, k, sum } = self;
-        let add = |stage: &mut [DVector<f64>], x: &[DVector<f64>], k: &[DVector<f64>], s: f64| {
-            for ((y, a), b) in stage.iter_mut().zip(x).zip(k) {
-                x_plus_cz(y, a, s, b);
+        mut deriv: impl FnMut(&[f64], &mut [f64]),
+    ) -> &[f64] {
+        let Rk4Parts { x, stage, k } = self;
+        let add = |stage: &mut [f64], x: &[f64], k: &[f64], c: f64| {
+            for ((y, a), z) in stage.iter_mut().zip(x).zip(k) {
+                *y = c * z + a;
             }
         };
         for _ in 0..substeps.max(1) {
@@ -95,9 +102,10 @@ impl Rk4Parts {
             deriv(stage, k3);
             add(stage, x, k3, h);
             deriv(stage, k4);
-            for j in 0..x.len() {
-                rk4_sum(sum, &k1[j], &k2[j], &k3[j], &k4[j]);
-                add_cz(&mut x[j], h / 6.0, sum);
+            let c = h / 6.0;
+            for i in 0..x.len() {
+                let sum = (2.0 * k3[i] + (2.0 * k2[i] + k1[i])) + k4[i];
+                x[i] += c * sum;
             }
         }
         &self.x

@@ -117,8 +117,10 @@ pub struct FormationMrrc {
     rho: f64,
     /// Stage and slope buffers of `integrate`, kept from call to call.
     work: Rk4Parts,
-    /// τ_i and Σ τ_i of `deriv_into`, kept likewise.
-    scratch: (DVector<f64>, DVector<f64>),
+    /// Σ τ_i of `deriv_into`, and the agents' returning waves v_i end to
+    /// end (as the state is: read every stage of every sub-step), kept
+    /// likewise.
+    scratch: (Vec<f64>, Vec<f64>),
     /// Per agent i and coordinate j (at i·dof + j): b_ij, √(2 b_ij) and
     /// K_m,ij, side by side for `deriv_into`, which evaluates them
     /// 4·substeps times a tick (at N = 1024 the square roots and the
@@ -142,7 +144,7 @@ impl FormationMrrc {
             sampling: Sampling::Held,
             rho: stiffness(&p),
             work: Rk4Parts::default(),
-            scratch: (DVector::zeros(n), DVector::zeros(n)),
+            scratch: (vec![0.0; n], Vec::new()),
             blocks: p
                 .agents
                 .iter()
@@ -244,33 +246,42 @@ impl FormationMrrc {
 
     /// d/dt of (q_m, q̇_m, q_md_1..N): (4.4)-(4.5) with u_m = -Σ τ_m_i
     /// (4.15), and (4.8) for each block.
-    /// ẋ into `out` (sized as `x`), with `tau` and `total` as scratch: the
-    /// arithmetic, term by term, of building each part as a new vector.
+    /// ẋ into `out` (sized as `x`; both end to end, q_m, q̇_m, then each
+    /// q_md_i), the waves `v` end to end likewise, with `total` as
+    /// scratch: the arithmetic, term by term, of building each part as a
+    /// new vector.
     fn deriv_into(
         &self,
-        x: &[DVector<f64>],
+        x: &[f64],
         q_d: &DVector<f64>,
-        v_m: &[DVector<f64>],
-        out: &mut [DVector<f64>],
-        tau: &mut DVector<f64>,
-        total: &mut DVector<f64>,
+        v: &[f64],
+        out: &mut [f64],
+        total: &mut [f64],
     ) {
-        let (q_m, qd_m) = (&x[0], &x[1]);
         let n = self.dof();
-        total.as_mut_slice().fill(0.0);
-        out[0].copy_from(qd_m);
-        for (i, blocks) in self.blocks.chunks_exact(n.max(1)).enumerate() {
-            let (q_md, v) = (&x[2 + i], &v_m[i]);
+        let (q_m, rest) = x.split_at(n);
+        let (qd_m, q_md_all) = rest.split_at(n);
+        let (o_m, rest) = out.split_at_mut(n);
+        let (od_m, o_md_all) = rest.split_at_mut(n);
+        total.fill(0.0);
+        o_m.copy_from_slice(qd_m);
+        let parts = self
+            .blocks
+            .chunks_exact(n.max(1))
+            .zip(q_md_all.chunks_exact(n.max(1)))
+            .zip(v.chunks_exact(n.max(1)))
+            .zip(o_md_all.chunks_exact_mut(n.max(1)));
+        for (((blocks, q_md), v), o) in parts {
             for (j, &[b, root, k_m]) in blocks.iter().enumerate() {
                 // τ_m,i as `tau_i` computes it
-                tau[j] =
+                let tau =
                     wave::controller_tau_rooted(b, root, qd_m[j], v[j], k_m * (q_m[j] - q_md[j]));
-                out[2 + i][j] = wave::controller_qd_md_rooted(b, root, tau[j], v[j]);
-                total[j] += tau[j];
+                o[j] = wave::controller_qd_md_rooted(b, root, tau, v[j]);
+                total[j] += tau;
             }
         }
         for j in 0..n {
-            out[1][j] = self.p.a_m[j] * qd_m[j] - total[j] + self.p.k_d[j] * (q_d[j] - q_m[j]);
+            od_m[j] = self.p.a_m[j] * qd_m[j] - total[j] + self.p.k_d[j] * (q_d[j] - q_m[j]);
         }
     }
 
@@ -289,24 +300,32 @@ impl FormationMrrc {
     fn integrate(&mut self, q_d: &DVector<f64>, v_m: &[DVector<f64>], dt: f64) {
         let substeps = self.substeps_for(dt);
         let h = dt / substeps as f64;
+        let n = self.dof();
         let mut w = std::mem::take(&mut self.work);
-        let (mut tau, mut total) = std::mem::take(&mut self.scratch);
-        let x = w.state(2 + self.q_md.len(), self.dof());
-        x[0].copy_from(&self.q_m);
-        x[1].copy_from(&self.qd_m);
-        for (xi, q_md) in x[2..].iter_mut().zip(&self.q_md) {
-            xi.copy_from(q_md);
+        let (mut total, mut v) = std::mem::take(&mut self.scratch);
+        total.resize(n, 0.0);
+        v.clear();
+        for vi in v_m {
+            v.extend_from_slice(vi.as_slice());
+        }
+        // (a wave of another length would shift every block after it)
+        assert_eq!(v.len(), n * self.q_md.len(), "one wave of {n} per agent");
+        let x = w.state(2 + self.q_md.len(), n);
+        x[..n].copy_from_slice(self.q_m.as_slice());
+        x[n..2 * n].copy_from_slice(self.qd_m.as_slice());
+        for (xi, q_md) in x[2 * n..].chunks_exact_mut(n.max(1)).zip(&self.q_md) {
+            xi.copy_from_slice(q_md.as_slice());
         }
         let x = w.step(h, substeps, |x, out| {
-            self.deriv_into(x, q_d, v_m, out, &mut tau, &mut total)
+            self.deriv_into(x, q_d, &v, out, &mut total)
         });
-        self.q_m.copy_from(&x[0]);
-        self.qd_m.copy_from(&x[1]);
-        for (q_md, xi) in self.q_md.iter_mut().zip(&x[2..]) {
-            q_md.copy_from(xi);
+        self.q_m.as_mut_slice().copy_from_slice(&x[..n]);
+        self.qd_m.as_mut_slice().copy_from_slice(&x[n..2 * n]);
+        for (q_md, xi) in self.q_md.iter_mut().zip(x[2 * n..].chunks_exact(n.max(1))) {
+            q_md.as_mut_slice().copy_from_slice(xi);
         }
         self.work = w;
-        self.scratch = (tau, total);
+        self.scratch = (total, v);
     }
 }
 

@@ -312,22 +312,15 @@ impl Mrrc {
 
     /// Derivative of (q_m, q̇_m, q_md): (3.3)-(3.4) with u_m = -τ_m, and
     /// (3.7), written into `out`.
-    fn deriv_into(
-        &self,
-        x: &[DVector<f64>],
-        q_d: &DVector<f64>,
-        v_m: &DVector<f64>,
-        out: &mut [DVector<f64>],
-    ) {
-        let (q_m, qd_m, q_md) = (x[0].as_slice(), x[1].as_slice(), x[2].as_slice());
+    fn deriv_into(&self, x: &[f64], q_d: &DVector<f64>, v_m: &DVector<f64>, out: &mut [f64]) {
+        let n = self.dof();
+        let (q_m, rest) = x.split_at(n);
+        let (qd_m, q_md) = rest.split_at(n);
         let (q_d, v_m) = (q_d.as_slice(), v_m.as_slice());
         let (k_m, a_m, k_d) = (&self.p.k_m[..], &self.p.a_m[..], &self.p.k_d[..]);
         let b = self.p.b;
-        let n = self.dof();
-        let [o0, o1, o2] = out else {
-            panic!("the reference model has three parts")
-        };
-        let (o0, o1, o2) = (o0.as_mut_slice(), o1.as_mut_slice(), o2.as_mut_slice());
+        let (o0, rest) = out.split_at_mut(n);
+        let (o1, o2) = rest.split_at_mut(n);
         // one length check up front instead of one per index
         for l in [q_m, qd_m, q_md, q_d, v_m, k_m, a_m, k_d, &*o0, &*o1, &*o2].map(<[f64]>::len) {
             assert_eq!(l, n);
@@ -345,15 +338,16 @@ impl Mrrc {
     /// vectors kept in `self.work` (a controller tick allocates nothing).
     fn integrate(&mut self, q_d: &DVector<f64>, v_m: &DVector<f64>, dt: f64) {
         let h = dt / self.substeps.max(1) as f64;
+        let n = self.dof();
         let mut w = std::mem::take(&mut self.work);
-        let x = w.state(3, self.dof());
-        x[0].copy_from(&self.q_m);
-        x[1].copy_from(&self.qd_m);
-        x[2].copy_from(&self.q_md);
+        let x = w.state(3, n);
+        x[..n].copy_from_slice(self.q_m.as_slice());
+        x[n..2 * n].copy_from_slice(self.qd_m.as_slice());
+        x[2 * n..].copy_from_slice(self.q_md.as_slice());
         let x = w.step(h, self.substeps, |x, out| self.deriv_into(x, q_d, v_m, out));
-        self.q_m.copy_from(&x[0]);
-        self.qd_m.copy_from(&x[1]);
-        self.q_md.copy_from(&x[2]);
+        self.q_m.as_mut_slice().copy_from_slice(&x[..n]);
+        self.qd_m.as_mut_slice().copy_from_slice(&x[n..2 * n]);
+        self.q_md.as_mut_slice().copy_from_slice(&x[2 * n..]);
         self.work = w;
     }
 }
