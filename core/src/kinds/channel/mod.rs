@@ -18,9 +18,11 @@ use energy::{wave_power, Energy};
 use std::collections::BTreeSet;
 
 pub mod energy;
+mod slab;
 use crate::node::{Emit, LoopTiming, NodeLogic};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
+use slab::{Slab, Slot};
 use std::any::Any;
 use std::cmp::{Ordering, Reverse};
 use std::collections::{BinaryHeap, VecDeque};
@@ -554,18 +556,24 @@ enum Packet {
     /// Decoded, as it arrived (fewer than [`FLAT_FROM`] in flight, or a
     /// body with no flat form: [`Body::Fields`]).
     Env(Box<Envelope>),
-    Flat {
-        head: Head,
-        body: FlatBody,
-    },
-    Bytes {
-        bytes: Vec<u8>,
-        body_at: usize,
-        seq: u64,
-        stamp: f64,
-        due: f64,
-        hops: u8,
-    },
+    /// Flat, a block of its own (a route whose messages change shape, or
+    /// one that crosses a shared network or samples and holds).
+    Flat { head: Box<Head>, body: FlatBody },
+    /// Flat, in a row of its route's [`Slab`] (most messages in flight).
+    Slot(Slot),
+    /// (boxed: a queue entry stays a few words, see [`Queued`])
+    Bytes(Box<Raw>),
+}
+
+/// A message taken as bytes, with what scheduling needs of its header.
+#[derive(Debug, Clone)]
+struct Raw {
+    bytes: Vec<u8>,
+    body_at: usize,
+    seq: u64,
+    stamp: f64,
+    due: f64,
+    hops: u8,
 }
 
 impl Packet {
@@ -573,21 +581,24 @@ impl Packet {
         match self {
             Packet::Env(e) => e.seq,
             Packet::Flat { head, .. } => head.seq,
-            Packet::Bytes { seq, .. } => *seq,
+            Packet::Slot(s) => s.seq,
+            Packet::Bytes(r) => r.seq,
         }
     }
     fn stamp(&self) -> f64 {
         match self {
             Packet::Env(e) => e.stamp,
             Packet::Flat { head, .. } => head.stamp,
-            Packet::Bytes { stamp, .. } => *stamp,
+            Packet::Slot(s) => s.stamp,
+            Packet::Bytes(r) => r.stamp,
         }
     }
     fn due(&self) -> f64 {
         match self {
             Packet::Env(e) => e.due,
             Packet::Flat { head, .. } => head.due,
-            Packet::Bytes { due, .. } => *due,
+            Packet::Slot(s) => s.due,
+            Packet::Bytes(r) => r.due,
         }
     }
     /// Scheduled for `due`, one more hop.
@@ -595,7 +606,8 @@ impl Packet {
         let (due, hops) = match self {
             Packet::Env(e) => (&mut e.due, &mut e.hops),
             Packet::Flat { head, .. } => (&mut head.due, &mut head.hops),
-            Packet::Bytes { due, hops, .. } => (due, hops),
+            Packet::Slot(s) => (&mut s.due, &mut s.hops),
+            Packet::Bytes(r) => (&mut r.due, &mut r.hops),
         };
         *due = at;
         *hops = hops.saturating_add(1);
@@ -604,77 +616,86 @@ impl Packet {
         match self {
             Packet::Env(e) => e.due = at,
             Packet::Flat { head, .. } => head.due = at,
-            Packet::Bytes { due, .. } => *due = at,
+            Packet::Slot(s) => s.due = at,
+            Packet::Bytes(r) => r.due = at,
         }
     }
-    /// A decoded message as it waits in a queue: flat if its body has a
-    /// flat form.
-    fn waiting(e: Envelope) -> Packet {
+    /// A decoded message as it waits in a queue: in a row of `slab` if
+    /// given one and the message has its shape, else flat in a block of
+    /// its own if its body has a flat form, else as it is.
+    fn waiting(e: Envelope, slab: Option<&mut Slab>) -> Packet {
+        let Some(slab) = slab else {
+            return Packet::flat(e);
+        };
+        match slab.put(e) {
+            Ok(slot) => Packet::Slot(slot),
+            Err(e) => Packet::flat(e),
+        }
+    }
+    fn flat(e: Envelope) -> Packet {
         match FlatBody::of(&e.body) {
             Some(body) => Packet::Flat {
-                head: e.split().0,
+                head: Box::new(e.split().0),
                 body,
             },
             None => Packet::Env(Box::new(e)),
         }
     }
-    /// What goes out on `port`: a flat message made whole again, bytes
-    /// with their header rewritten.
-    fn emit(self, port: usize) -> Emit {
+    /// What goes out on `port`: a flat message made whole again (from
+    /// `slab`, its route's, if it waited there), bytes with their header
+    /// rewritten.
+    fn emit(self, port: usize, slab: &mut Slab) -> Emit {
         match self {
             Packet::Env(env) => Emit::Forward { port, env: *env },
             Packet::Flat { head, body } => Emit::Forward {
                 port,
-                env: head.with(body.body()),
+                env: (*head).with(body.body()),
             },
-            Packet::Bytes {
-                mut bytes,
-                body_at,
-                due,
-                hops,
-                ..
-            } => {
+            Packet::Slot(s) => Emit::Forward {
+                port,
+                env: slab.take(&s),
+            },
+            Packet::Bytes(raw) => {
+                let Raw {
+                    mut bytes,
+                    body_at,
+                    due,
+                    hops,
+                    ..
+                } = *raw;
                 Envelope::patch(&mut bytes, body_at, due, hops);
                 Emit::Bytes { port, bytes, due }
             }
         }
     }
-    /// The wave power of the body (energy accounting reads decoded
-    /// messages only: a route with it never takes bytes).
-    fn wave_power(&self) -> Option<f64> {
-        match self {
-            Packet::Env(e) => wave_power(&e.body),
-            // delivery reads it once the body is whole again
-            Packet::Flat { .. } | Packet::Bytes { .. } => None,
-        }
-    }
 }
 
 /// A message as it reaches a route: decoded, its route's payload
-/// impairments still to apply, or already in the form it waits in (bytes).
+/// impairments still to apply, or bytes (in the form it waits in).
 #[derive(Debug, Clone)]
 enum Arrival {
     Env(Envelope),
-    Packet(Packet),
+    Bytes(Box<Raw>),
 }
 
 impl Arrival {
     fn seq(&self) -> u64 {
         match self {
             Arrival::Env(e) => e.seq,
-            Arrival::Packet(p) => p.seq(),
+            Arrival::Bytes(r) => r.seq,
         }
     }
     fn stamp(&self) -> f64 {
         match self {
             Arrival::Env(e) => e.stamp,
-            Arrival::Packet(p) => p.stamp(),
+            Arrival::Bytes(r) => r.stamp,
         }
     }
     fn wave_power(&self) -> Option<f64> {
         match self {
             Arrival::Env(e) => wave_power(&e.body),
-            Arrival::Packet(p) => p.wave_power(),
+            // energy accounting reads decoded messages only
+            Arrival::Bytes(_) => None,
         }
     }
 }
@@ -683,9 +704,9 @@ impl Arrival {
 struct Queued {
     pkt: Packet,
     dup: bool,
-    order: u64,
-    /// Its passage through the route's shared network.
-    net: Option<NetRecord>,
+    /// Its passage through the route's shared network (boxed: most
+    /// routes cross none, and a queue entry stays a few words).
+    net: Option<Box<NetRecord>>,
 }
 
 /// How a route crosses a shared network: which of the channel's
@@ -730,7 +751,8 @@ struct Route {
     imp: Impairments,
     rng: RouteRng,
     queue: VecDeque<Queued>,
-    order: u64,
+    /// The rows of the messages in `queue` that wait in one ([`Packet::Slot`]).
+    slab: Slab,
     last_due: f64,
     hold_k: u64,
     held: Option<Packet>,
@@ -766,31 +788,41 @@ impl Route {
         self.queue.front().map(|q| q.pkt.due())
     }
 
-    /// Queue in due order (ties in arrival order). A message is due no
-    /// earlier than the ones before it on most routes: the search starts
-    /// from the back.
+    /// Queue in due order (ties in arrival order: after every message
+    /// due no later). A message is due no earlier than the ones before it
+    /// on most routes: the search starts from the back.
     fn insert(&mut self, pkt: Packet, dup: bool, net: Option<NetRecord>) {
-        self.order += 1;
-        let key = (pkt.due(), self.order);
-        let pos = if self
-            .queue
-            .back()
-            .is_none_or(|q| (q.pkt.due(), q.order) <= key)
-        {
+        let net = net.map(Box::new);
+        let due = pkt.due();
+        let pos = if self.queue.back().is_none_or(|q| q.pkt.due() <= due) {
             self.queue.len()
         } else {
-            self.queue
-                .partition_point(|q| (q.pkt.due(), q.order) <= key)
+            self.queue.partition_point(|q| q.pkt.due() <= due)
         };
-        self.queue.insert(
-            pos,
-            Queued {
-                pkt,
-                dup,
-                order: self.order,
-                net,
-            },
-        );
+        self.queue.insert(pos, Queued { pkt, dup, net });
+    }
+
+    /// A copy of `pkt` (a duplicate): a row of its own if it waits in one.
+    fn copy(&mut self, pkt: &Packet) -> Packet {
+        match pkt {
+            Packet::Slot(s) => Packet::Slot(self.slab.copy(s)),
+            p => p.clone(),
+        }
+    }
+
+    /// `pkt` in a block of its own (out of the slab if it was in it).
+    fn own(&mut self, pkt: Packet) -> Packet {
+        match pkt {
+            Packet::Slot(s) => Packet::flat(self.slab.take(&s)),
+            p => p,
+        }
+    }
+
+    /// Does this route keep its messages in its slab? Not when it samples
+    /// and holds (a held message is delivered again and again) or crosses
+    /// a shared network (a frame lost there never reaches the queue).
+    fn slabs(&self) -> bool {
+        self.imp.hold_rate.is_none() && self.net.is_none()
     }
 }
 
@@ -878,7 +910,7 @@ impl ChannelLogic {
                     None => RouteRng::new(seed, i, name),
                 },
                 queue: VecDeque::new(),
-                order: 0,
+                slab: Slab::default(),
                 last_due: f64::NEG_INFINITY,
                 hold_k: 0,
                 held: None,
@@ -1025,16 +1057,7 @@ impl ChannelLogic {
                 e.encode_into(scratch);
                 scratch
             }
-            Arrival::Packet(Packet::Bytes { bytes, .. }) => bytes,
-            Arrival::Packet(Packet::Env(e)) => {
-                e.encode_into(scratch);
-                scratch
-            }
-            // (a message waits flat only once it is queued, after this)
-            Arrival::Packet(Packet::Flat { head, body }) => {
-                head.clone().with(body.body()).encode_into(scratch);
-                scratch
-            }
+            Arrival::Bytes(r) => &r.bytes,
         };
         // the run tag's varint: 1, 3 or 5 bytes (bincode's standard
         // encoding), after the 4 magic bytes and the 1-byte version
@@ -1095,7 +1118,8 @@ impl ChannelLogic {
                 pkt.forwarded(due);
                 r.realized.push(due - stamp);
                 if m.dup {
-                    r.insert(pkt.clone(), true, Some(rec));
+                    let copy = r.copy(&pkt);
+                    r.insert(copy, true, Some(rec));
                     self.queued += 1;
                 }
                 r.insert(pkt, false, Some(rec));
@@ -1203,12 +1227,13 @@ impl ChannelLogic {
             Arrival::Env(mut e) => {
                 apply_payload(&r.imp, &mut r.rng, &mut e.body);
                 if flat {
-                    Packet::waiting(e)
+                    let slabs = r.slabs();
+                    Packet::waiting(e, slabs.then_some(&mut r.slab))
                 } else {
                     Packet::Env(Box::new(e))
                 }
             }
-            Arrival::Packet(p) => p,
+            Arrival::Bytes(raw) => Packet::Bytes(raw),
         };
         let base = r.rng.base_delay(&r.imp.delay, stamp);
         let jit = r.imp.jitter.map(|j| r.rng.jitter(&j)).unwrap_or(0.0);
@@ -1265,7 +1290,8 @@ impl ChannelLogic {
         let dup = r.imp.duplicate > 0.0 && r.rng.uniform() < r.imp.duplicate;
         if dup {
             r.duplicated += 1;
-            r.insert(pkt.clone(), true, None);
+            let copy = r.copy(&pkt);
+            r.insert(copy, true, None);
             self.queued += 1;
         }
         r.insert(pkt, false, None);
@@ -1362,7 +1388,11 @@ impl ChannelLogic {
                 let v = body.values();
                 prefetch(v.as_ptr().cast(), std::mem::size_of_val(v));
             }
-            Packet::Bytes { bytes, .. } => prefetch(bytes.as_ptr(), bytes.len()),
+            Packet::Slot(s) => {
+                let v = r.slab.values(s);
+                prefetch(v.as_ptr().cast(), std::mem::size_of_val(v));
+            }
+            Packet::Bytes(raw) => prefetch(raw.bytes.as_ptr(), raw.bytes.len()),
         }
     }
 
@@ -1383,8 +1413,9 @@ impl ChannelLogic {
                     let q = r.queue.pop_front().expect("front checked");
                     self.queued -= 1;
                     if r.held.as_ref().is_none_or(|h| q.pkt.stamp() >= h.stamp()) {
-                        r.held = Some(q.pkt);
-                        r.held_net = q.net;
+                        // (held, it is delivered again: a block of its own)
+                        r.held = Some(r.own(q.pkt));
+                        r.held_net = q.net.map(|n| *n);
                     }
                 }
                 r.hold_k += 1;
@@ -1395,8 +1426,7 @@ impl ChannelLogic {
                         Queued {
                             pkt: h,
                             dup: false,
-                            order: 0,
-                            net: self.routes[i].held_net,
+                            net: self.routes[i].held_net.map(Box::new),
                         },
                         now,
                         out,
@@ -1419,7 +1449,7 @@ impl ChannelLogic {
     fn deliver(&mut self, i: usize, q: Queued, now: f64, out: &mut Vec<Emit>) {
         let r = &mut self.routes[i];
         let (seq, due, stamp) = (q.pkt.seq(), q.pkt.due(), q.pkt.stamp());
-        let emit = q.pkt.emit(i);
+        let emit = q.pkt.emit(i, &mut r.slab);
         let reordered = r.max_seq.is_some_and(|m| seq < m);
         if reordered {
             r.reordered += 1;
@@ -1444,7 +1474,7 @@ impl ChannelLogic {
             dropped: false,
             duplicate: q.dup,
             reordered,
-            net: q.net,
+            net: q.net.map(|n| *n),
         });
         out.push(emit);
     }
@@ -1486,14 +1516,14 @@ impl NodeLogic for ChannelLogic {
         }
         self.fan_out(
             input,
-            Arrival::Packet(Packet::Bytes {
+            Arrival::Bytes(Box::new(Raw {
                 bytes: bytes.to_vec(),
                 body_at: h.body_at,
                 seq: h.seq,
                 stamp: h.stamp,
                 due: h.due,
                 hops: h.hops,
-            }),
+            })),
         )
     }
 
@@ -1599,9 +1629,10 @@ impl NodeLogic for ChannelLogic {
                     dropped: false,
                     duplicate: q.dup,
                     reordered: false,
-                    net: q.net,
+                    net: q.net.map(|n| *n),
                 });
             }
+            r.slab.clear();
         }
     }
 
@@ -1803,7 +1834,10 @@ mod tests {
     /// With more than [`super::FLAT_FROM`] messages in flight the routes
     /// hold them flat: what they deliver is still exactly what arrived
     /// (against the same route fed bytes, which it never flattens), every
-    /// field of a state, the scalar `e` among them.
+    /// field of a state, the scalar `e` among them; in the route's slab,
+    /// duplicates included, and in blocks of their own for the messages
+    /// of another shape that arrive meanwhile (a wave now and then, the
+    /// sender renamed for a while).
     #[test]
     fn messages_held_flat_are_delivered_as_they_arrived() {
         use super::{ChannelLogic, ChannelSpec, Emit, NodeLogic, FLAT_FROM};
@@ -1813,28 +1847,43 @@ mod tests {
         let mut decoded = ChannelLogic::new(spec, 5, "net");
         let mut raw = ChannelLogic::new(spec, 5, "net");
         let (mut out_d, mut out_r) = (Vec::new(), Vec::new());
-        let mut most = 0;
+        let (mut most, mut in_slab, mut on_own) = (0, 0, 0);
         for k in 0..12_000u64 {
             let t = k as f64 * 1e-4;
+            let odd = k % 97 == 0;
             let body = Body::State {
                 q: vec![t.sin(), t.cos(), -t],
                 qd: vec![1.0 / (1.0 + t), t * t],
-                w: vec![],
+                w: if odd { vec![t] } else { vec![] },
                 b: vec![0.5],
                 f: vec![0.0, -0.0],
                 e: t / 3.0,
                 line: vec![k as f64; 5],
             };
-            let e = Envelope::new(k, "src", t, body);
+            let sender = if (8000..8100).contains(&k) {
+                "other"
+            } else {
+                "src"
+            };
+            let e = Envelope::new(k, sender, t, body);
             let bytes = e.encode();
             let h: Header = Envelope::peek(&bytes).unwrap();
             decoded.on_message_owned(t, 0, e).unwrap();
             raw.on_bytes(t, 0, &h, &bytes).unwrap();
             most = most.max(decoded.queued);
+            let q = &decoded.routes[0].queue;
+            in_slab = in_slab.max(decoded.routes[0].slab.held());
+            on_own = on_own.max(
+                q.iter()
+                    .filter(|q| matches!(q.pkt, super::Packet::Flat { .. }))
+                    .count(),
+            );
             decoded.on_due(t, &mut out_d);
             raw.on_due(t, &mut out_r);
         }
         assert!(most > FLAT_FROM + 500, "{most} in flight at most");
+        assert!(in_slab > 4000, "{in_slab} in the slab at most");
+        assert!(on_own > 50, "{on_own} of another shape at most");
         assert!(out_d.len() > 6000, "{} delivered", out_d.len());
         assert_eq!(out_d.len(), out_r.len());
         for (d, r) in out_d.iter().zip(&out_r) {
