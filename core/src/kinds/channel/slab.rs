@@ -125,15 +125,11 @@ impl Slab {
         })
     }
 
-    fn row(&self, s: &Slot) -> &[f64] {
+    /// Slot `s`'s numbers, its message's flat body.
+    pub fn values(&self, s: &Slot) -> &[f64] {
         let len = self.shape.as_ref().map_or(0, |sh| sh.len);
         let at = s.row as usize * len;
         &self.data[at..at + len]
-    }
-
-    /// Where slot `s`'s numbers are (to prefetch them).
-    pub fn values(&self, s: &Slot) -> &[f64] {
-        self.row(s)
     }
 
     /// A second slot holding what `s` holds (a duplicate of its message).
@@ -161,7 +157,7 @@ impl Slab {
             .shape
             .as_ref()
             .expect("a slot is only made by a slab with a shape");
-        let body = unflatten(shape.kind, self.row(s));
+        let body = unflatten(shape.kind, self.values(s));
         let e = Envelope {
             magic: shape.magic,
             version: shape.version,
