@@ -11,11 +11,20 @@ use nalgebra::DVector;
 
 /// y = x + c·z.
 pub(crate) fn x_plus_cz(y: &mut DVector<f64>, x: &DVector<f64>, c: f64, z: &DVector<f64>) {
-    let (y, x, z) = (y.as_mut_slice(), x.as_slice(), z.as_slice());
+    x_plus_cz_slices(y.as_mut_slice(), x.as_slice(), c, z.as_slice());
+}
+
+/// [`x_plus_cz`] on slices.
+fn x_plus_cz_slices(y: &mut [f64], x: &[f64], c: f64, z: &[f64]) {
     assert!(x.len() == y.len() && z.len() == y.len());
     for i in 0..y.len() {
         y[i] = c * z[i] + x[i];
     }
+}
+
+/// a + 2b + 2c + d, summed left to right (one element of [`rk4_sum`]).
+fn rk4_weighted(a: f64, b: f64, c: f64, d: f64) -> f64 {
+    (2.0 * c + (2.0 * b + a)) + d
 }
 
 /// y += c·z.
@@ -39,7 +48,7 @@ pub(crate) fn rk4_sum(
     let (a, b, c, d) = (a.as_slice(), b.as_slice(), c.as_slice(), d.as_slice());
     assert!(a.len() == s.len() && b.len() == s.len() && c.len() == s.len() && d.len() == s.len());
     for i in 0..s.len() {
-        s[i] = (2.0 * c[i] + (2.0 * b[i] + a[i])) + d[i];
+        s[i] = rk4_weighted(a[i], b[i], c[i], d[i]);
     }
 }
 
@@ -88,11 +97,8 @@ impl Rk4Parts {
         mut deriv: impl FnMut(&[f64], &mut [f64]),
     ) -> &[f64] {
         let Rk4Parts { x, stage, k } = self;
-        let add = |stage: &mut [f64], x: &[f64], k: &[f64], c: f64| {
-            for ((y, a), z) in stage.iter_mut().zip(x).zip(k) {
-                *y = c * z + a;
-            }
-        };
+        let add =
+            |stage: &mut [f64], x: &[f64], k: &[f64], c: f64| x_plus_cz_slices(stage, x, c, k);
         for _ in 0..substeps.max(1) {
             let [k1, k2, k3, k4] = k;
             deriv(x, k1);
@@ -103,9 +109,9 @@ impl Rk4Parts {
             add(stage, x, k3, h);
             deriv(stage, k4);
             let c = h / 6.0;
+            // (rk4_sum then add_cz, element by element)
             for i in 0..x.len() {
-                let sum = (2.0 * k3[i] + (2.0 * k2[i] + k1[i])) + k4[i];
-                x[i] += c * sum;
+                x[i] += c * rk4_weighted(k1[i], k2[i], k3[i], k4[i]);
             }
         }
         &self.x
