@@ -78,6 +78,9 @@ fn delivery_error_at_1khz_is_within_bounds() {
     let _l = graph_lock();
     let mut best: Option<(f64, std::path::PathBuf, serde_json::Value)> = None;
     for attempt in 0..3 {
+        if attempt > 0 {
+            wait_for_a_quiet_host(std::time::Duration::from_secs(30));
+        }
         let dir = scratch(&format!("chan1k{attempt}"));
         let out = run(&[
             "run",

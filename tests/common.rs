@@ -228,6 +228,20 @@ pub fn run_ok_unless(graph: &str, dir: &Path, extra: &[&str], stalled: Stalled) 
     s
 }
 
+/// Seconds of CPU the machine's hypervisor took during the run of summary
+/// `s` (`timing.machine.steal_s`, both CPUs together; 0 where /proc/stat
+/// has no steal column). On a quiet host a few milliseconds per run; CI
+/// has had 0.44 s and 0.66 s in a 1.5 s run.
+pub fn stolen_s(s: &Value) -> f64 {
+    s["timing"]["machine"]["steal_s"].as_f64().unwrap_or(0.0)
+}
+
+/// Stolen time above which a run that came late is taken to have
+/// measured the host: 20 ms, ten times the channel's sending lead
+/// (`DELIVERY_LEAD_NS`), the longest the processes can be held off
+/// their CPUs before a sample misses its tick.
+pub const STOLEN_S: f64 = 0.02;
+
 /// Wait, at most `most`, until the hypervisor has left this machine its
 /// CPUs for a whole second (stolen time under 2 % of one CPU, /proc/stat);
 /// how long it waited. Steal comes in spells (CI: 2.6 s, then 12.7 s of

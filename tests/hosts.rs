@@ -1373,7 +1373,11 @@ fn an_agent_in_its_own_network_namespace_is_reached_over_tls() {
         if attempt == 3 || (late_samples(&s) <= 10 && missed_deadline_share(&s) <= 0.01) {
             break (run_id, peers, seen);
         }
-        eprintln!("the host stalled: running again");
+        let waited = wait_for_a_quiet_host(std::time::Duration::from_secs(30));
+        eprintln!(
+            "the host stalled: running again, after {:.1} s waiting for a quiet host",
+            waited.as_secs_f64()
+        );
     };
     let s = summary(&dir);
     assert_eq!(s["status"], "ok", "{}", s["status"]);
