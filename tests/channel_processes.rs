@@ -76,7 +76,7 @@ fn delivery_margin(s: &serde_json::Value) -> f64 {
 #[test]
 fn delivery_error_at_1khz_is_within_bounds() {
     let _l = graph_lock();
-    let mut best: Option<(f64, std::path::PathBuf, serde_json::Value)> = None;
+    let mut best: Option<(f64, Scratch, serde_json::Value)> = None;
     for attempt in 0..3 {
         if attempt > 0 {
             wait_for_a_quiet_host(std::time::Duration::from_secs(30));
@@ -169,12 +169,7 @@ fn delivery_error_at_1khz_is_within_bounds() {
 /// ground-truth packet logs. (Messages sent in the last 0.1 s are left out:
 /// in `run` some reach the channel after its loop ended.)
 /// Run `graph` with `sets` as processes and in `sim`: their directories.
-fn run_and_sim(
-    graph_file: &str,
-    sets: &[&str],
-    tag: &str,
-    max_late: u64,
-) -> (std::path::PathBuf, std::path::PathBuf) {
+fn run_and_sim(graph_file: &str, sets: &[&str], tag: &str, max_late: u64) -> (Scratch, Scratch) {
     let rdir = scratch(&format!("{tag}-run"));
     let sdir = scratch(&format!("{tag}-sim"));
     let g = graph(graph_file);

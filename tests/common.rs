@@ -74,11 +74,58 @@ pub fn graph_lock() -> GraphLock {
     GraphLock { _fd: f }
 }
 
-/// A fresh, empty directory for one run.
-pub fn scratch(name: &str) -> PathBuf {
+/// A fresh, empty directory for one run: removed when the test is done
+/// with it, kept (and its path printed) when the test fails, for the
+/// run's logs. (Before, every test run left its directories in /tmp: 842
+/// of them, 12 GB, on the CI machine.)
+pub fn scratch(name: &str) -> Scratch {
     let d = std::env::temp_dir().join(format!("lagnet-test-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
-    d
+    Scratch(d)
+}
+
+/// The directory [`scratch`] names, removed on drop unless the thread is
+/// panicking (a failed assertion).
+#[derive(Debug)]
+pub struct Scratch(PathBuf);
+
+impl Scratch {
+    pub fn path(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<std::ffi::OsStr> for Scratch {
+    fn as_ref(&self) -> &std::ffi::OsStr {
+        self.0.as_os_str()
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            if self.0.exists() {
+                eprintln!("kept for the failure: {}", self.0.display());
+            }
+        } else {
+            let _ = std::fs::remove_dir_all(&self.0);
+            // a graph file written beside it (`<dir>.toml`)
+            let _ = std::fs::remove_file(self.0.with_extension("toml"));
+        }
+    }
 }
 
 pub fn summary(dir: &Path) -> Value {

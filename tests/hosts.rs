@@ -646,7 +646,7 @@ fn holds(haystack: &[u8], needle: &[u8]) -> bool {
 }
 
 /// A scratch run directory `name` and, next to it, a graph file of `src`.
-fn graph_file(name: &str, src: &str) -> (std::path::PathBuf, std::path::PathBuf) {
+fn graph_file(name: &str, src: &str) -> (Scratch, std::path::PathBuf) {
     let dir = scratch(name);
     std::fs::create_dir_all(&dir).unwrap();
     let file = dir.with_extension("toml");
@@ -819,6 +819,8 @@ struct Agent {
     /// Over TLS: the launcher's identity directory (the agent has its
     /// own); the graph's endpoints and agent are then tls/.
     launcher_tls: Option<std::path::PathBuf>,
+    /// Its directory (secret, work directory, log), removed after it.
+    _base: Scratch,
 }
 
 impl Agent {
@@ -899,6 +901,7 @@ impl Agent {
             work,
             log,
             launcher_tls: tls.map(|t| t.1.to_path_buf()),
+            _base: base,
         }
     }
 
@@ -1014,7 +1017,6 @@ impl Drop for Agent {
             "--- agent log\n{}",
             std::fs::read_to_string(&self.log).unwrap_or_default()
         );
-        let _ = std::fs::remove_dir_all(self.secret.parent().unwrap());
     }
 }
 

@@ -239,7 +239,9 @@ fn coinciding_ticks_and_deliveries_apply_what_sim_applies() {
         let (until, rows) = assert_same_as_sim_until_late(&dr, &ds, &files);
         assert_clean(&run_id_of(&s));
         let stolen = stolen_s(&s);
-        eprintln!("attempt {attempt}: {rows} rows as in sim, until t = {until} s; {stolen:.2} s stolen");
+        eprintln!(
+            "attempt {attempt}: {rows} rows as in sim, until t = {until} s; {stolen:.2} s stolen"
+        );
         if until > 1.1 {
             // what the five files hold before t = 1.1 s: the plant's state,
             // the wave and the monitor at 200 Hz (220 rows each), route0's

@@ -11,7 +11,7 @@ fn sim(graph_file: &str, name: &str, extra: &[&str]) -> Value {
     sim_in(graph_file, name, extra).0
 }
 
-fn sim_in(graph_file: &str, name: &str, extra: &[&str]) -> (Value, std::path::PathBuf) {
+fn sim_in(graph_file: &str, name: &str, extra: &[&str]) -> (Value, Scratch) {
     let d = scratch(name);
     let out = run(&[
         &["sim", graph_file, "--out", d.to_str().unwrap()][..],

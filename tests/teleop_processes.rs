@@ -9,7 +9,7 @@ use serde_json::Value;
 /// [`assert_run_matches_sim`] for why not the graphs' speed 10.
 const COMPARE_SPEED: &str = "4";
 
-fn run_teleop(graph_file: &str, impedance: &str, name: &str) -> (Value, std::path::PathBuf) {
+fn run_teleop(graph_file: &str, impedance: &str, name: &str) -> (Value, Scratch) {
     let dir = scratch(name);
     let set = format!("master.impedance={impedance}");
     let out = run(&[

@@ -270,7 +270,7 @@ fn live_js_run(
     node: &std::path::Path,
     js: &std::path::Path,
     attempt: u32,
-) -> (String, std::path::PathBuf, Value, Value) {
+) -> (String, Scratch, Value, Value) {
     let run_id = format!("livejs{}a{attempt}", std::process::id());
     let dir = scratch(&format!("live-js-{attempt}"));
     // The client is started first and the run only once the client has

@@ -13,10 +13,29 @@ fn lab(args: &[&str]) -> Output {
         .expect("pendulum-lab runs")
 }
 
-fn scratch(name: &str) -> PathBuf {
+/// A fresh run directory, removed when the test is done with it (kept
+/// for a failing test's logs).
+fn scratch(name: &str) -> Scratch {
     let d = std::env::temp_dir().join(format!("pendulum-lab-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
-    d
+    Scratch(d)
+}
+
+struct Scratch(PathBuf);
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
 }
 
 fn summary(dir: &Path) -> Value {
@@ -98,7 +117,7 @@ fn the_same_graph_runs_as_processes_and_ends_where_sim_does() {
 fn check_refuses_a_figure_on_a_field_the_message_lacks_and_a_plant_that_is_no_pendulum() {
     // a figure on the controller's own message, naming a field it lacks
     let dir = scratch("check");
-    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::create_dir_all(&*dir).unwrap();
     let text = std::fs::read_to_string(
         Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/pendulum_pd.toml"),
     )
