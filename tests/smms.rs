@@ -140,7 +140,8 @@ fn four_slaves_from_the_same_template() {
         )
         .replace("[0.0465, 0.062]", "[0.0465, 0.062, 0.05, 0.07]");
     assert!(text.contains("n = 4") && text.contains("0.07]"));
-    let p = scratch("smms-four-graph").join("smms_four.toml");
+    let graph_dir = scratch("smms-four-graph");
+    let p = graph_dir.join("smms_four.toml");
     std::fs::create_dir_all(p.parent().unwrap()).unwrap();
     std::fs::write(&p, text).unwrap();
     let (s, d) = sim_in(p.to_str().unwrap(), "smms-four", &["--duration", "20"]);
