@@ -18,12 +18,20 @@ pub(crate) fn x_plus_cz(y: &mut DVector<f64>, x: &DVector<f64>, c: f64, z: &DVec
 fn x_plus_cz_slices(y: &mut [f64], x: &[f64], c: f64, z: &[f64]) {
     assert!(x.len() == y.len() && z.len() == y.len());
     for i in 0..y.len() {
-        y[i] = c * z[i] + x[i];
+        y[i] = stage_value(x[i], c, z[i]);
     }
 }
 
+/// One element of an RK4 stage, x + c·k, as [`x_plus_cz`] computes it
+/// (for an integrator that makes its stages as it reads them).
+#[inline(always)]
+pub(crate) fn stage_value(x: f64, c: f64, k: f64) -> f64 {
+    c * k + x
+}
+
 /// a + 2b + 2c + d, summed left to right (one element of [`rk4_sum`]).
-fn rk4_weighted(a: f64, b: f64, c: f64, d: f64) -> f64 {
+#[inline(always)]
+pub(crate) fn rk4_weighted(a: f64, b: f64, c: f64, d: f64) -> f64 {
     (2.0 * c + (2.0 * b + a)) + d
 }
 

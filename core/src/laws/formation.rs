@@ -10,7 +10,7 @@
 //! Formation: with q_md_i(0) = q_i(0) - γ_i, Corollary 4.3.1 gives
 //! q_i → q_d + γ_i.
 
-use crate::dynamics::integrator::Rk4Parts;
+use crate::dynamics::integrator::{rk4_weighted, stage_value};
 use crate::laws::scattering as wave;
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
@@ -115,17 +115,41 @@ pub struct FormationMrrc {
     /// step of RK4 is stable while it times the step stays within
     /// [`RK4_REACH`].
     rho: f64,
-    /// Stage and slope buffers of `integrate`, kept from call to call.
-    work: Rk4Parts,
-    /// Σ τ_i of `deriv_into`, and the agents' returning waves v_i end to
-    /// end (as the state is: read every stage of every sub-step), kept
-    /// likewise.
-    scratch: (Vec<f64>, Vec<f64>),
-    /// Per agent i and coordinate j (at i·dof + j): b_ij, √(2 b_ij) and
-    /// K_m,ij, side by side for `deriv_into`, which evaluates them
-    /// 4·substeps times a tick (at N = 1024 the square roots and the
-    /// walk through every agent's parameter vectors were most of it).
-    blocks: Vec<[f64; 3]>,
+    /// The state, slope and scratch buffers of `integrate`, kept from
+    /// call to call (a tick allocates nothing).
+    work: Work,
+    /// Per agent i and coordinate j (at i·dof + j): b_ij and K_m,ij side
+    /// by side, which every stage of every sub-step reads (at N = 1024
+    /// the square roots and the walk through every agent's parameter
+    /// vectors were most of it).
+    blocks: Vec<[f64; 2]>,
+    /// √(2 b_ij), likewise: once a tick, for √(2b)·v.
+    roots: Vec<f64>,
+}
+
+/// [`FormationMrrc::integrate`]'s buffers.
+#[derive(Debug, Clone, Default)]
+struct Work {
+    /// The state end to end: q_m, q̇_m, then each q_md_i.
+    x: Vec<f64>,
+    /// k1, k2, k3 of a sub-step (k4 is used as it is made).
+    k: [Vec<f64>; 3],
+    /// √(2 b_ij)·v_ij, held over the step (v_i the agent's returning wave).
+    rv: Vec<f64>,
+    /// A stage's q_m and q̇_m.
+    head: Vec<f64>,
+    /// Σ τ_m_i per coordinate.
+    total: Vec<f64>,
+}
+
+/// One block coordinate's slope at a stage: q̇_md (4.8) and τ_m (4.6),
+/// the arithmetic of `scattering::controller_tau_rooted` and
+/// `controller_qd_md_rooted` with √(2b)·v given (`rv`; 1·rv is rv
+/// exactly, so the numbers are those of √(2b) and v passed apart).
+#[inline(always)]
+fn block_slope(b: f64, k_m: f64, rv: f64, q_m: f64, qd_m: f64, q_md: f64) -> (f64, f64) {
+    let tau = wave::controller_tau_rooted(b, 1.0, qd_m, rv, k_m * (q_m - q_md));
+    (wave::controller_qd_md_rooted(b, 1.0, tau, rv), tau)
 }
 
 impl FormationMrrc {
@@ -143,12 +167,16 @@ impl FormationMrrc {
             // the text's form unless told (the node kind sets its spec's)
             sampling: Sampling::Held,
             rho: stiffness(&p),
-            work: Rk4Parts::default(),
-            scratch: (vec![0.0; n], Vec::new()),
+            work: Work::default(),
             blocks: p
                 .agents
                 .iter()
-                .flat_map(|a| (0..n).map(|j| [a.b[j], wave::root_2b(a.b[j]), a.k_m[j]]))
+                .flat_map(|a| (0..n).map(|j| [a.b[j], a.k_m[j]]))
+                .collect(),
+            roots: p
+                .agents
+                .iter()
+                .flat_map(|a| a.b.iter().map(|&b| wave::root_2b(b)))
                 .collect(),
             p,
         }
@@ -244,44 +272,106 @@ impl FormationMrrc {
         FormationOutput { w_m, tau_m }
     }
 
-    /// d/dt of (q_m, q̇_m, q_md_1..N): (4.4)-(4.5) with u_m = -Σ τ_m_i
-    /// (4.15), and (4.8) for each block.
-    /// ẋ into `out` (sized as `x`; both end to end, q_m, q̇_m, then each
-    /// q_md_i), the waves `v` end to end likewise, with `total` as
-    /// scratch: the arithmetic, term by term, of building each part as a
-    /// new vector.
-    fn deriv_into(
+    /// A stage's slope, d/dt of (q_m, q̇_m, q_md_1..N): (4.4)-(4.5) with
+    /// u_m = -Σ τ_m_i (4.15), and (4.8) for each block, into `out` (laid
+    /// out as `x`). The stage is x itself (`AHEAD` false) or x + c·k,
+    /// made element by element as it is read (`stage_value`, the
+    /// arithmetic of a stage vector made first).
+    #[allow(clippy::too_many_arguments)]
+    fn slope<const AHEAD: bool>(
         &self,
         x: &[f64],
+        c: f64,
+        k: &[f64],
         q_d: &DVector<f64>,
-        v: &[f64],
+        w: (&[f64], &mut [f64], &mut [f64]),
         out: &mut [f64],
-        total: &mut [f64],
     ) {
+        let (rv, head, total) = w;
         let n = self.dof();
-        let (q_m, rest) = x.split_at(n);
-        let (qd_m, q_md_all) = rest.split_at(n);
-        let (o_m, rest) = out.split_at_mut(n);
-        let (od_m, o_md_all) = rest.split_at_mut(n);
+        let at = |x: f64, k: f64| if AHEAD { stage_value(x, c, k) } else { x };
+        for i in 0..2 * n {
+            head[i] = at(x[i], k[i]);
+        }
+        let (q_m, qd_m) = head.split_at(n);
         total.fill(0.0);
-        o_m.copy_from_slice(qd_m);
+        let (o_head, o_blocks) = out.split_at_mut(2 * n);
         let parts = self
             .blocks
             .chunks_exact(n.max(1))
-            .zip(q_md_all.chunks_exact(n.max(1)))
-            .zip(v.chunks_exact(n.max(1)))
-            .zip(o_md_all.chunks_exact_mut(n.max(1)));
-        for (((blocks, q_md), v), o) in parts {
-            for (j, &[b, root, k_m]) in blocks.iter().enumerate() {
-                // τ_m,i as `tau_i` computes it
-                let tau =
-                    wave::controller_tau_rooted(b, root, qd_m[j], v[j], k_m * (q_m[j] - q_md[j]));
-                o[j] = wave::controller_qd_md_rooted(b, root, tau, v[j]);
-                total[j] += tau;
+            .zip(x[2 * n..].chunks_exact(n.max(1)))
+            .zip(k[2 * n..].chunks_exact(n.max(1)))
+            .zip(rv.chunks_exact(n.max(1)))
+            .zip(o_blocks.chunks_exact_mut(n.max(1)));
+        for ((((blocks, x), k), rv), o) in parts {
+            // (zipped, not indexed: no bounds checks in the sweep)
+            let each = blocks.iter().zip(x).zip(k).zip(rv).zip(o.iter_mut());
+            let heads = q_m.iter().zip(qd_m.iter()).zip(total.iter_mut());
+            for (((((&[b, k_m], &x), &k), &rv), o), ((&q_m, &qd_m), total)) in each.zip(heads) {
+                let (qd_md, tau) = block_slope(b, k_m, rv, q_m, qd_m, at(x, k));
+                *o = qd_md;
+                *total += tau;
             }
         }
         for j in 0..n {
-            od_m[j] = self.p.a_m[j] * qd_m[j] - total[j] + self.p.k_d[j] * (q_d[j] - q_m[j]);
+            o_head[j] = qd_m[j];
+            o_head[n + j] = self.head_slope(j, q_d, q_m[j], qd_m[j], total[j]);
+        }
+    }
+
+    /// q̈_m, coordinate j: (4.4)-(4.5) with u_m = -Σ τ_m_i (4.15).
+    #[inline(always)]
+    fn head_slope(&self, j: usize, q_d: &DVector<f64>, q_m: f64, qd_m: f64, total: f64) -> f64 {
+        self.p.a_m[j] * qd_m - total + self.p.k_d[j] * (q_d[j] - q_m)
+    }
+
+    /// The sub-step's last stage, x + c·k3: its slope k4 is used as each
+    /// element is made, x += (k1 + 2k2 + 2k3 + k4)·c6 (`rk4_weighted`),
+    /// a block's element once its own stage has been read, q_m and q̇_m
+    /// once every block's τ is summed.
+    fn last_slope(
+        &self,
+        x: &mut [f64],
+        c: f64,
+        k: [&[f64]; 3],
+        c6: f64,
+        q_d: &DVector<f64>,
+        w: (&[f64], &mut [f64], &mut [f64]),
+    ) {
+        let (rv, head, total) = w;
+        let n = self.dof();
+        let [k1, k2, k3] = k;
+        for i in 0..2 * n {
+            head[i] = stage_value(x[i], c, k3[i]);
+        }
+        let (q_m, qd_m) = head.split_at(n);
+        total.fill(0.0);
+        let (x_head, x_blocks) = x.split_at_mut(2 * n);
+        fn chunks(k: &[f64], n: usize) -> std::slice::ChunksExact<'_, f64> {
+            k[2 * n..].chunks_exact(n.max(1))
+        }
+        let parts = self
+            .blocks
+            .chunks_exact(n.max(1))
+            .zip(x_blocks.chunks_exact_mut(n.max(1)))
+            .zip(chunks(k1, n).zip(chunks(k2, n)).zip(chunks(k3, n)))
+            .zip(rv.chunks_exact(n.max(1)));
+        for (((blocks, x), ((k1, k2), k3)), rv) in parts {
+            let ks = k1.iter().zip(k2).zip(k3);
+            let each = blocks.iter().zip(x.iter_mut()).zip(ks).zip(rv);
+            let heads = q_m.iter().zip(qd_m.iter()).zip(total.iter_mut());
+            for ((((&[b, k_m], x), ((&k1, &k2), &k3)), &rv), ((&q_m, &qd_m), total)) in each.zip(heads) {
+                let q_md = stage_value(*x, c, k3);
+                let (k4, tau) = block_slope(b, k_m, rv, q_m, qd_m, q_md);
+                *total += tau;
+                *x += c6 * rk4_weighted(k1, k2, k3, k4);
+            }
+        }
+        for j in 0..n {
+            let k4 = [qd_m[j], self.head_slope(j, q_d, q_m[j], qd_m[j], total[j])];
+            for (p, k4) in [j, n + j].into_iter().zip(k4) {
+                x_head[p] += c6 * rk4_weighted(k1[p], k2[p], k3[p], k4);
+            }
         }
     }
 
@@ -295,37 +385,58 @@ impl FormationMrrc {
         self.substeps.max(1).max(stable.min(MAX_SUBSTEPS) as usize)
     }
 
-    /// RK4 over `dt`, the stage vectors kept in `self.work` (a tick
-    /// allocates nothing).
+    /// Classical RK4 over `dt` in `substeps_for(dt)` sub-steps, with q_d
+    /// and the waves held. Each stage is made as its slope reads it and
+    /// the last slope is added to the state as it is made, rather than
+    /// written out as vectors and read back: at N = 1024 the sweeps over
+    /// the 3 078 numbers of the state were most of the coordinator's
+    /// first-level cache misses (cachegrind). Per element the arithmetic
+    /// of plain RK4 (`x_plus_cz`, `rk4_sum`): the numbers are the same.
     fn integrate(&mut self, q_d: &DVector<f64>, v_m: &[DVector<f64>], dt: f64) {
         let substeps = self.substeps_for(dt);
         let h = dt / substeps as f64;
         let n = self.dof();
         let mut w = std::mem::take(&mut self.work);
-        let (mut total, mut v) = std::mem::take(&mut self.scratch);
-        total.resize(n, 0.0);
-        v.clear();
-        for vi in v_m {
-            v.extend_from_slice(vi.as_slice());
-        }
         // (a wave of another length would shift every block after it)
-        assert_eq!(v.len(), n * self.q_md.len(), "one wave of {n} per agent");
-        let x = w.state(2 + self.q_md.len(), n);
-        x[..n].copy_from_slice(self.q_m.as_slice());
-        x[n..2 * n].copy_from_slice(self.qd_m.as_slice());
-        for (xi, q_md) in x[2 * n..].chunks_exact_mut(n.max(1)).zip(&self.q_md) {
-            xi.copy_from_slice(q_md.as_slice());
+        assert!(
+            v_m.len() == self.q_md.len() && v_m.iter().all(|v| v.len() == n),
+            "one wave of {n} per agent"
+        );
+        w.rv.clear();
+        for (v, roots) in v_m.iter().zip(self.roots.chunks_exact(n.max(1))) {
+            w.rv.extend(roots.iter().zip(v.iter()).map(|(r, v)| r * v));
         }
-        let x = w.step(h, substeps, |x, out| {
-            self.deriv_into(x, q_d, &v, out, &mut total)
-        });
+        let len = (2 + self.q_md.len()) * n;
+        w.x.clear();
+        w.x.extend_from_slice(self.q_m.as_slice());
+        w.x.extend_from_slice(self.qd_m.as_slice());
+        for q_md in &self.q_md {
+            w.x.extend_from_slice(q_md.as_slice());
+        }
+        for k in &mut w.k {
+            k.resize(len, 0.0);
+        }
+        w.head.resize(2 * n, 0.0);
+        w.total.resize(n, 0.0);
+        let Work {
+            x,
+            k: [k1, k2, k3],
+            rv,
+            head,
+            total,
+        } = &mut w;
+        for _ in 0..substeps.max(1) {
+            self.slope::<false>(x, 0.0, x, q_d, (rv, head, total), k1);
+            self.slope::<true>(x, h / 2.0, k1, q_d, (rv, head, total), k2);
+            self.slope::<true>(x, h / 2.0, k2, q_d, (rv, head, total), k3);
+            self.last_slope(x, h, [k1, k2, k3], h / 6.0, q_d, (rv, head, total));
+        }
         self.q_m.as_mut_slice().copy_from_slice(&x[..n]);
         self.qd_m.as_mut_slice().copy_from_slice(&x[n..2 * n]);
         for (q_md, xi) in self.q_md.iter_mut().zip(x[2 * n..].chunks_exact(n.max(1))) {
             q_md.as_mut_slice().copy_from_slice(xi);
         }
         self.work = w;
-        self.scratch = (total, v);
     }
 }
 
@@ -594,6 +705,79 @@ mod tests {
                     q_md0: vec![0.1 * i as f64, -0.2],
                 })
                 .collect(),
+        }
+    }
+
+    /// The reference model stepped by plain RK4 (`Rk4Parts`: stage
+    /// vectors made, then read) with the derivative of (4.4)-(4.8)
+    /// written out term by term from the parameters: what `integrate`,
+    /// which makes its stages as it reads them, must give bit for bit.
+    fn plain_rk4(f: &FormationMrrc, q_d: &DVector<f64>, v: &[DVector<f64>], dt: f64) -> Vec<f64> {
+        let (n, p) = (f.dof(), f.params());
+        let substeps = f.substeps_for(dt);
+        let mut w = crate::dynamics::integrator::Rk4Parts::default();
+        let x = w.state(2 + p.agents.len(), n);
+        let init: Vec<f64> = f
+            .q_m
+            .iter()
+            .chain(f.qd_m.iter())
+            .chain(f.q_md.iter().flat_map(|q| q.iter()))
+            .copied()
+            .collect();
+        x.copy_from_slice(&init);
+        let v: Vec<f64> = v.iter().flat_map(|v| v.iter().copied()).collect();
+        w.step(dt / substeps as f64, substeps, |x, out| {
+            let (q_m, rest) = x.split_at(n);
+            let (qd_m, q_md) = rest.split_at(n);
+            let mut total = vec![0.0; n];
+            for (i, a) in p.agents.iter().enumerate() {
+                for j in 0..n {
+                    let (b, at) = (a.b[j], i * n + j);
+                    let root = wave::root_2b(b);
+                    let km_e = a.k_m[j] * (q_m[j] - q_md[at]);
+                    let tau = wave::controller_tau_rooted(b, root, qd_m[j], v[at], km_e);
+                    out[2 * n + at] = wave::controller_qd_md_rooted(b, root, tau, v[at]);
+                    total[j] += tau;
+                }
+            }
+            for j in 0..n {
+                out[j] = qd_m[j];
+                out[n + j] = p.a_m[j] * qd_m[j] - total[j] + p.k_d[j] * (q_d[j] - q_m[j]);
+            }
+        })
+        .to_vec()
+    }
+
+    /// The fused integrator gives plain RK4's numbers, bit for bit: three
+    /// agents of unequal blocks, two coordinates, changing waves, one and
+    /// several sub-steps, both samplings; and the scale graph's stiff
+    /// blocks (N = 256, where the sub-steps come from the stiffness).
+    #[test]
+    fn the_fused_rk4_is_plain_rk4_bit_for_bit() {
+        let cases = [(params(3), 1usize, Sampling::Held), (params(3), 3, Sampling::Exact)];
+        let stiff = (scale(256), 1usize, Sampling::Exact);
+        for (p, substeps, sampling) in cases.into_iter().chain([stiff]) {
+            let mut f = FormationMrrc::new(p);
+            f.substeps = substeps;
+            f.sampling = sampling;
+            let (na, n) = (f.params().agents.len(), f.dof());
+            let q_d = DVector::from_fn(n, |j, _| 1.0 - 0.5 * j as f64);
+            for step in 0..120 {
+                let v: Vec<DVector<f64>> = (0..na)
+                    .map(|i| DVector::from_fn(n, |j, _| ((step * 7 + i * 3 + j) as f64).sin()))
+                    .collect();
+                let want = plain_rk4(&f, &q_d, &v, 0.005);
+                f.step_with_waves(&q_d, &v, 0.005);
+                let got: Vec<f64> = f
+                    .q_m
+                    .iter()
+                    .chain(f.qd_m.iter())
+                    .chain(f.q_md.iter().flat_map(|q| q.iter()))
+                    .copied()
+                    .collect();
+                let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                assert!(same, "N = {na}, step {step}: {got:?} vs {want:?}");
+            }
         }
     }
 

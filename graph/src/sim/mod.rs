@@ -230,7 +230,7 @@ struct SimNode {
     live: Vec<Liveliness>,
 }
 
-#[derive(Debug, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 struct Event {
     t: f64,
     class: u8, // 0 = tick, 1 = due
@@ -494,13 +494,32 @@ impl Simulator {
 
     fn push(&mut self, t: f64, class: u8, node: usize) {
         self.order += 1;
-        self.queue.push(Event {
+        self.queue.push(self.event(t, class, node));
+    }
+
+    /// The event at the top (the one being run) replaced by node `node`'s
+    /// next at `t` (numbered as [`Self::push`] numbers it), or removed.
+    fn replace_top(&mut self, t: Option<f64>, class: u8, node: usize) {
+        match t {
+            Some(t) => {
+                self.order += 1;
+                let e = self.event(t, class, node);
+                *self.queue.peek_mut().expect("the event run is at the top") = e;
+            }
+            None => {
+                self.queue.pop();
+            }
+        }
+    }
+
+    fn event(&self, t: f64, class: u8, node: usize) -> Event {
+        Event {
             t,
             class,
             key: self.nodes[node].key,
             node,
             order: self.order,
-        });
+        }
     }
 
     /// Run every event with t < `until`.
@@ -539,7 +558,11 @@ impl Simulator {
             if self.fault.is_some() || !self.queue.peek().is_some_and(|ev| ev.t < until) {
                 break;
             }
-            let ev = self.queue.pop().expect("peeked");
+            // the event stays at the top while its node runs (nothing it
+            // calls queues events): a tick's successor, and a wake-up's,
+            // then takes its place with one sift down (`replace_top`)
+            // instead of a pop and a push
+            let ev = *self.queue.peek().expect("peeked");
             let i = ev.node;
             self.now_at = Place {
                 t: ev.t,
@@ -559,6 +582,7 @@ impl Simulator {
                 }
                 self.nodes[i].logic.on_tick(ev.t, &mut out);
                 if let Some(f) = self.nodes[i].logic.fault() {
+                    self.queue.pop();
                     self.fault = Some(format!(
                         "node {} failed at t = {:.4} s: {f}",
                         self.nodes[i].name, ev.t
@@ -572,22 +596,25 @@ impl Simulator {
                     .timing()
                     .expect("ticking node is periodic")
                     .tick(n.tick);
-                self.push(next, 0, i);
+                self.replace_top(Some(next), 0, i);
             } else {
                 match self.nodes[i].logic.next_due() {
                     Some(d) if d <= ev.t => self.nodes[i].logic.on_due(ev.t, &mut out),
-                    _ => continue, // stale wake-up
+                    _ => {
+                        self.queue.pop();
+                        continue; // stale wake-up
+                    }
                 }
                 if let Some(f) = self.nodes[i].logic.fault() {
+                    self.queue.pop();
                     self.fault = Some(format!(
                         "node {} failed at t = {:.4} s: {f}",
                         self.nodes[i].name, ev.t
                     ));
                     break;
                 }
-                if let Some(d) = self.nodes[i].logic.next_due() {
-                    self.push(d, 1, i);
-                }
+                let next = self.nodes[i].logic.next_due();
+                self.replace_top(next, 1, i);
             }
             if self.placed && ev.t < self.stepped_to && !out.is_empty() {
                 // (partitioned: a message taken late was due before the

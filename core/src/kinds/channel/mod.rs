@@ -1569,13 +1569,22 @@ impl NodeLogic for ChannelLogic {
             if d > now {
                 break;
             }
-            self.heap.pop();
             if self.scheduled[i] != Some(d) {
+                self.heap.pop();
                 continue; // stale
             }
-            self.scheduled[i] = None;
             self.serve_route(i, now, out);
-            self.reschedule(i);
+            // the route's next due time takes its entry's place at the top
+            // (serving touches no other entry): one sift down instead of
+            // a pop and a push, the same entries after it
+            let next = self.routes[i].next_due();
+            self.scheduled[i] = next;
+            match next {
+                Some(d) => *self.heap.peek_mut().expect("its entry is the top") = Reverse(DueAt(d, i)),
+                None => {
+                    self.heap.pop();
+                }
+            }
         }
         self.settle();
         self.prefetch_next();
