@@ -360,7 +360,9 @@ impl FormationMrrc {
             let ks = k1.iter().zip(k2).zip(k3);
             let each = blocks.iter().zip(x.iter_mut()).zip(ks).zip(rv);
             let heads = q_m.iter().zip(qd_m.iter()).zip(total.iter_mut());
-            for ((((&[b, k_m], x), ((&k1, &k2), &k3)), &rv), ((&q_m, &qd_m), total)) in each.zip(heads) {
+            for ((((&[b, k_m], x), ((&k1, &k2), &k3)), &rv), ((&q_m, &qd_m), total)) in
+                each.zip(heads)
+            {
                 let q_md = stage_value(*x, c, k3);
                 let (k4, tau) = block_slope(b, k_m, rv, q_m, qd_m, q_md);
                 *total += tau;
@@ -754,7 +756,10 @@ mod tests {
     /// blocks (N = 256, where the sub-steps come from the stiffness).
     #[test]
     fn the_fused_rk4_is_plain_rk4_bit_for_bit() {
-        let cases = [(params(3), 1usize, Sampling::Held), (params(3), 3, Sampling::Exact)];
+        let cases = [
+            (params(3), 1usize, Sampling::Held),
+            (params(3), 3, Sampling::Exact),
+        ];
         let stiff = (scale(256), 1usize, Sampling::Exact);
         for (p, substeps, sampling) in cases.into_iter().chain([stiff]) {
             let mut f = FormationMrrc::new(p);
@@ -775,7 +780,10 @@ mod tests {
                     .chain(f.q_md.iter().flat_map(|q| q.iter()))
                     .copied()
                     .collect();
-                let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                let same = got
+                    .iter()
+                    .zip(&want)
+                    .all(|(a, b)| a.to_bits() == b.to_bits());
                 assert!(same, "N = {na}, step {step}: {got:?} vs {want:?}");
             }
         }

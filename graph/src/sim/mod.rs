@@ -10,14 +10,16 @@
 
 mod partition;
 mod pipe;
+pub mod queue;
 pub use partition::Partitioned;
 pub use pipe::run_piped;
 
 use crate::graph::Graph;
 use crate::msg::Envelope;
 use crate::node::{Emit, Liveliness, LivelinessChange, NodeLogic};
+use queue::InOrderQueue;
 use std::cmp::Ordering;
-use std::collections::{BTreeMap, BinaryHeap};
+use std::collections::BTreeMap;
 
 /// Receives everything the simulated nodes publish and refuse.
 pub trait SimSink {
@@ -333,10 +335,18 @@ fn expected_rows<'a>(
         .collect()
 }
 
+/// The most tick periods given a lane of the event queue of their own
+/// (the rest share its heap).
+const TICK_LANES: usize = 8;
+
 /// The simulator of one graph.
 pub struct Simulator {
     nodes: Vec<SimNode>,
-    queue: BinaryHeap<Event>,
+    queue: InOrderQueue<Event>,
+    /// Per node, the queue's lane of its ticks: one per period (the
+    /// ticks of one period come in order), up to [`TICK_LANES`]; wake-ups
+    /// go to the queue's heap.
+    lanes: Vec<Option<usize>>,
     order: u64,
     pub messages: u64,
     /// Nodes that ran or received during the current event, in the order
@@ -446,9 +456,24 @@ impl Simulator {
                 .collect();
         }
         let is_touched = vec![false; nodes.len()];
+        let mut periods: Vec<u64> = Vec::new();
+        let lanes = nodes
+            .iter()
+            .map(|n| {
+                let p = n.logic.timing()?.period.to_bits();
+                let lane = periods.iter().position(|&q| q == p).or_else(|| {
+                    (periods.len() < TICK_LANES).then(|| {
+                        periods.push(p);
+                        periods.len() - 1
+                    })
+                });
+                lane
+            })
+            .collect();
         let mut s = Simulator {
             nodes,
-            queue: BinaryHeap::new(),
+            queue: InOrderQueue::with_lanes(periods.len()),
+            lanes,
             order: 0,
             messages: 0,
             touched: Vec::new(),
@@ -494,7 +519,16 @@ impl Simulator {
 
     fn push(&mut self, t: f64, class: u8, node: usize) {
         self.order += 1;
-        self.queue.push(self.event(t, class, node));
+        let lane = self.lane(class, node);
+        self.queue.push_in(lane, self.event(t, class, node));
+    }
+
+    fn lane(&self, class: u8, node: usize) -> Option<usize> {
+        if class == 0 {
+            self.lanes[node]
+        } else {
+            None
+        }
     }
 
     /// The event at the top (the one being run) replaced by node `node`'s
@@ -504,7 +538,7 @@ impl Simulator {
             Some(t) => {
                 self.order += 1;
                 let e = self.event(t, class, node);
-                *self.queue.peek_mut().expect("the event run is at the top") = e;
+                self.queue.replace_top(self.lane(class, node), e);
             }
             None => {
                 self.queue.pop();
@@ -560,8 +594,8 @@ impl Simulator {
             }
             // the event stays at the top while its node runs (nothing it
             // calls queues events): a tick's successor, and a wake-up's,
-            // then takes its place with one sift down (`replace_top`)
-            // instead of a pop and a push
+            // then takes its place (`replace_top`: at the queue's back
+            // when it is the latest, as a periodic tick is)
             let ev = *self.queue.peek().expect("peeked");
             let i = ev.node;
             self.now_at = Place {

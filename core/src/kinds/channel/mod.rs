@@ -20,12 +20,13 @@ use std::collections::BTreeSet;
 pub mod energy;
 mod slab;
 use crate::node::{Emit, LoopTiming, NodeLogic};
+use crate::sim::queue::InOrderQueue;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use slab::{Slab, Slot};
 use std::any::Any;
 use std::cmp::{Ordering, Reverse};
-use std::collections::{BinaryHeap, VecDeque};
+use std::collections::VecDeque;
 
 /// A due time ordered by `total_cmp`, then its route (so that routes due
 /// at one instant are served in route order, as they always were).
@@ -858,7 +859,7 @@ pub struct ChannelLogic {
     /// only while it equals `scheduled[route]` (older ones are skipped).
     /// With 2N routes for N agents, scanning every route per event made
     /// `sim` quadratic in N (62 % of a 1024-agent run).
-    heap: BinaryHeap<Reverse<DueAt>>,
+    heap: InOrderQueue<Reverse<DueAt>>,
     scheduled: Vec<Option<f64>>,
     next: Option<f64>,
     /// Messages in the routes' queues, all routes together.
@@ -959,7 +960,7 @@ impl ChannelLogic {
             bytes_ok,
             records: Vec::new(),
             has_energy,
-            heap: BinaryHeap::new(),
+            heap: InOrderQueue::new(),
             scheduled: vec![None; n],
             next: None,
             queued: 0,
@@ -1575,12 +1576,13 @@ impl NodeLogic for ChannelLogic {
             }
             self.serve_route(i, now, out);
             // the route's next due time takes its entry's place at the top
-            // (serving touches no other entry): one sift down instead of
-            // a pop and a push, the same entries after it
+            // (serving touches no other entry): the same entries after it,
+            // and a constant delay's next due, the latest, goes to the
+            // queue's back (`InOrderQueue`)
             let next = self.routes[i].next_due();
             self.scheduled[i] = next;
             match next {
-                Some(d) => *self.heap.peek_mut().expect("its entry is the top") = Reverse(DueAt(d, i)),
+                Some(d) => self.heap.replace_top(Some(0), Reverse(DueAt(d, i))),
                 None => {
                     self.heap.pop();
                 }
