@@ -710,6 +710,16 @@ mod tests {
         }
     }
 
+    /// q_m, q̇_m and every q_md_i, end to end.
+    fn state_of(f: &FormationMrrc) -> Vec<f64> {
+        f.q_m
+            .iter()
+            .chain(f.qd_m.iter())
+            .chain(f.q_md.iter().flat_map(|q| q.iter()))
+            .copied()
+            .collect()
+    }
+
     /// The reference model stepped by plain RK4 (`Rk4Parts`: stage
     /// vectors made, then read) with the derivative of (4.4)-(4.8)
     /// written out term by term from the parameters: what `integrate`,
@@ -719,14 +729,7 @@ mod tests {
         let substeps = f.substeps_for(dt);
         let mut w = crate::dynamics::integrator::Rk4Parts::default();
         let x = w.state(2 + p.agents.len(), n);
-        let init: Vec<f64> = f
-            .q_m
-            .iter()
-            .chain(f.qd_m.iter())
-            .chain(f.q_md.iter().flat_map(|q| q.iter()))
-            .copied()
-            .collect();
-        x.copy_from_slice(&init);
+        x.copy_from_slice(&state_of(f));
         let v: Vec<f64> = v.iter().flat_map(|v| v.iter().copied()).collect();
         w.step(dt / substeps as f64, substeps, |x, out| {
             let (q_m, rest) = x.split_at(n);
@@ -773,13 +776,7 @@ mod tests {
                     .collect();
                 let want = plain_rk4(&f, &q_d, &v, 0.005);
                 f.step_with_waves(&q_d, &v, 0.005);
-                let got: Vec<f64> = f
-                    .q_m
-                    .iter()
-                    .chain(f.qd_m.iter())
-                    .chain(f.q_md.iter().flat_map(|q| q.iter()))
-                    .copied()
-                    .collect();
+                let got = state_of(&f);
                 let same = got
                     .iter()
                     .zip(&want)
