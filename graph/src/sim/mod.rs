@@ -531,21 +531,6 @@ impl Simulator {
         }
     }
 
-    /// The event at the top (the one being run) replaced by node `node`'s
-    /// next at `t` (numbered as [`Self::push`] numbers it), or removed.
-    fn replace_top(&mut self, t: Option<f64>, class: u8, node: usize) {
-        match t {
-            Some(t) => {
-                self.order += 1;
-                let e = self.event(t, class, node);
-                self.queue.replace_top(self.lane(class, node), e);
-            }
-            None => {
-                self.queue.pop();
-            }
-        }
-    }
-
     fn event(&self, t: f64, class: u8, node: usize) -> Event {
         Event {
             t,
@@ -592,11 +577,7 @@ impl Simulator {
             if self.fault.is_some() || !self.queue.peek().is_some_and(|ev| ev.t < until) {
                 break;
             }
-            // the event stays at the top while its node runs (nothing it
-            // calls queues events): a tick's successor, and a wake-up's,
-            // then takes its place (`replace_top`: at the queue's back
-            // when it is the latest, as a periodic tick is)
-            let ev = *self.queue.peek().expect("peeked");
+            let ev = self.queue.pop().expect("peeked");
             let i = ev.node;
             self.now_at = Place {
                 t: ev.t,
@@ -616,7 +597,6 @@ impl Simulator {
                 }
                 self.nodes[i].logic.on_tick(ev.t, &mut out);
                 if let Some(f) = self.nodes[i].logic.fault() {
-                    self.queue.pop();
                     self.fault = Some(format!(
                         "node {} failed at t = {:.4} s: {f}",
                         self.nodes[i].name, ev.t
@@ -630,25 +610,22 @@ impl Simulator {
                     .timing()
                     .expect("ticking node is periodic")
                     .tick(n.tick);
-                self.replace_top(Some(next), 0, i);
+                self.push(next, 0, i);
             } else {
                 match self.nodes[i].logic.next_due() {
                     Some(d) if d <= ev.t => self.nodes[i].logic.on_due(ev.t, &mut out),
-                    _ => {
-                        self.queue.pop();
-                        continue; // stale wake-up
-                    }
+                    _ => continue, // stale wake-up
                 }
                 if let Some(f) = self.nodes[i].logic.fault() {
-                    self.queue.pop();
                     self.fault = Some(format!(
                         "node {} failed at t = {:.4} s: {f}",
                         self.nodes[i].name, ev.t
                     ));
                     break;
                 }
-                let next = self.nodes[i].logic.next_due();
-                self.replace_top(next, 1, i);
+                if let Some(d) = self.nodes[i].logic.next_due() {
+                    self.push(d, 1, i);
+                }
             }
             if self.placed && ev.t < self.stepped_to && !out.is_empty() {
                 // (partitioned: a message taken late was due before the

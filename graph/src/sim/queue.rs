@@ -122,14 +122,6 @@ impl<T: Ord> InOrderQueue<T> {
         self.top = self.find_top();
         x
     }
-
-    /// The greatest element removed and `x` queued in `lane` (what a
-    /// binary heap's `peek_mut` assignment does); nothing removed if
-    /// empty.
-    pub fn replace_top(&mut self, lane: Option<usize>, x: T) {
-        self.pop();
-        self.push_in(lane, x);
-    }
 }
 
 #[cfg(test)]
@@ -170,7 +162,9 @@ mod tests {
                     }
                     _ => {
                         if !h.is_empty() {
-                            q.replace_top(Some(rnd(3) as usize), x);
+                            // a binary heap's top replaced: ours popped
+                            q.pop();
+                            q.push_in(Some(rnd(3) as usize), x);
                             *h.peek_mut().unwrap() = x;
                         }
                     }
@@ -202,7 +196,8 @@ mod tests {
             for _ in 0..10_000 {
                 let std::cmp::Reverse((t, lane)) = *q.peek().unwrap();
                 let next = std::cmp::Reverse((t + period(lane), lane));
-                q.replace_top(Some(lane.min(lanes - 1)), next);
+                q.pop();
+                q.push_in(Some(lane.min(lanes - 1)), next);
             }
             assert_eq!(q.heap.is_empty(), lanes == 2, "{lanes} lanes");
             assert_eq!(q.len(), 101);

@@ -1570,23 +1570,15 @@ impl NodeLogic for ChannelLogic {
             if d > now {
                 break;
             }
+            self.heap.pop();
             if self.scheduled[i] != Some(d) {
-                self.heap.pop();
                 continue; // stale
             }
+            self.scheduled[i] = None;
             self.serve_route(i, now, out);
-            // the route's next due time takes its entry's place at the top
-            // (serving touches no other entry): the same entries after it,
-            // and a constant delay's next due, the latest, goes to the
-            // queue's back (`InOrderQueue`)
-            let next = self.routes[i].next_due();
-            self.scheduled[i] = next;
-            match next {
-                Some(d) => self.heap.replace_top(Some(0), Reverse(DueAt(d, i))),
-                None => {
-                    self.heap.pop();
-                }
-            }
+            // (a constant delay's next due is the latest queued: it goes
+            // to the back of the queue's lane, `InOrderQueue`)
+            self.reschedule(i);
         }
         self.settle();
         self.prefetch_next();
