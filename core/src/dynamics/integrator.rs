@@ -69,7 +69,10 @@ pub(crate) fn rk4_sum(
 /// state at N = 1024 is 1 026 parts of 3 numbers, swept four times a
 /// sub-step, and as 6 156 separate heap vectors its sweeps missed the
 /// first-level cache some 60 times per message of the run (cachegrind;
-/// 1 at N = 8). The arithmetic is element by element, as it was.
+/// 1 at N = 8). The arithmetic is element by element, as it was. The
+/// MRRC reference model steps with it; the formation coordinator now
+/// makes its stages as it reads them (`laws/formation.rs` `integrate`),
+/// and its test holds it to this one, bit for bit.
 #[derive(Debug, Clone, Default)]
 pub(crate) struct Rk4Parts {
     x: Vec<f64>,
