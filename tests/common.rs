@@ -89,12 +89,6 @@ pub fn scratch(name: &str) -> Scratch {
 #[derive(Debug)]
 pub struct Scratch(PathBuf);
 
-impl Scratch {
-    pub fn path(&self) -> &Path {
-        &self.0
-    }
-}
-
 impl std::ops::Deref for Scratch {
     type Target = Path;
     fn deref(&self) -> &Path {
@@ -105,12 +99,6 @@ impl std::ops::Deref for Scratch {
 impl AsRef<Path> for Scratch {
     fn as_ref(&self) -> &Path {
         &self.0
-    }
-}
-
-impl AsRef<std::ffi::OsStr> for Scratch {
-    fn as_ref(&self) -> &std::ffi::OsStr {
-        self.0.as_os_str()
     }
 }
 

@@ -247,8 +247,6 @@ fn coinciding_ticks_and_deliveries_apply_what_sim_applies() {
             // the wave and the monitor at 200 Hz (220 rows each), route0's
             // deliveries from 0.5 s (120) and route1's from 1.0 s (20)
             assert!(rows >= 3 * 220 + 120 + 20, "{rows} rows");
-            let _ = std::fs::remove_dir_all(&dr);
-            let _ = std::fs::remove_dir_all(&ds);
             return;
         }
         assert!(
@@ -261,8 +259,6 @@ fn coinciding_ticks_and_deliveries_apply_what_sim_applies() {
         "not shown past t = 1.1 s: the hypervisor stalled all three runs ({}); each was as in sim up to its first late sample",
         stalls.join("; ")
     );
-    let _ = std::fs::remove_dir_all(&dr);
-    let _ = std::fs::remove_dir_all(&ds);
 }
 
 /// Fig. 3.4: without the compensator q_m → q_d and the offset

@@ -232,7 +232,7 @@ struct SimNode {
     live: Vec<Liveliness>,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, PartialEq)]
 struct Event {
     t: f64,
     class: u8, // 0 = tick, 1 = due
@@ -461,13 +461,12 @@ impl Simulator {
             .iter()
             .map(|n| {
                 let p = n.logic.timing()?.period.to_bits();
-                let lane = periods.iter().position(|&q| q == p).or_else(|| {
+                periods.iter().position(|&q| q == p).or_else(|| {
                     (periods.len() < TICK_LANES).then(|| {
                         periods.push(p);
                         periods.len() - 1
                     })
-                });
-                lane
+                })
             })
             .collect();
         let mut s = Simulator {
@@ -519,26 +518,16 @@ impl Simulator {
 
     fn push(&mut self, t: f64, class: u8, node: usize) {
         self.order += 1;
-        let lane = self.lane(class, node);
-        self.queue.push_in(lane, self.event(t, class, node));
-    }
-
-    fn lane(&self, class: u8, node: usize) -> Option<usize> {
-        if class == 0 {
-            self.lanes[node]
-        } else {
-            None
-        }
-    }
-
-    fn event(&self, t: f64, class: u8, node: usize) -> Event {
-        Event {
+        // a tick in its period's lane, a wake-up in the heap
+        let lane = if class == 0 { self.lanes[node] } else { None };
+        let e = Event {
             t,
             class,
             key: self.nodes[node].key,
             node,
             order: self.order,
-        }
+        };
+        self.queue.push_in(lane, e);
     }
 
     /// Run every event with t < `until`.
