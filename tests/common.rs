@@ -196,8 +196,24 @@ pub fn lateness_factor(s: &Value) -> f64 {
 /// late, was 0.0126 rad from `sim` at p99; and twice in a row a two-host
 /// run stalled, 1.3 % then 3.1 % of the controller's deadlines missed, the
 /// second 0.0095 rad from `sim` at p99).
-pub fn run_ok_unless_stalled(graph: &str, dir: &Path, extra: &[&str], max_late: u64) -> Value {
+pub fn run_ok_unless_stalled(graph: &str, dir: &Path, extra: &[&str], max_late: u64) -> Tried {
     run_ok_unless_stalled_by(graph, dir, extra, max_late, 0.01)
+}
+
+/// The last try of [`run_ok_unless_stalled`]: its summary, and whether
+/// the host stalled it as well as the tries before it.
+#[derive(Debug)]
+pub struct Tried {
+    pub summary: Value,
+    /// Why the run measured the host and not the law or its processes:
+    /// it still stalled after the reruns, with more than [`STOLEN_S`] of
+    /// its CPU time taken by the hypervisor (CI's emulation, 2026-12-25:
+    /// 10-11 s of the CPUs' time in each of three 6 s runs). Such a run is
+    /// checked for what holds whatever the timing (clean processes, rows
+    /// as `sim`'s up to the first late sample), not for where it ends.
+    /// None for a run that stalled with its CPUs left to it: that is
+    /// judged in full, and fails where it went astray.
+    pub stalled: Option<String>,
 }
 
 /// [`run_ok_unless_stalled`] with the share of missed deadlines that
@@ -208,13 +224,20 @@ pub fn run_ok_unless_stalled_by(
     extra: &[&str],
     max_late: u64,
     max_missed: f64,
-) -> Value {
+) -> Tried {
     let stalled = Stalled {
         late: max_late,
         held: f64::INFINITY,
         missed: max_missed,
     };
-    run_ok_unless(graph, dir, extra, stalled)
+    let summary = run_ok_unless(graph, dir, extra, stalled);
+    let stalled = stalled.by_the_host(&summary);
+    if let Some(why) = &stalled {
+        eprintln!(
+            "the host stalled all three runs ({why}): judged for what holds whatever the timing"
+        );
+    }
+    Tried { summary, stalled }
 }
 
 /// What makes a run one that measured the host rather than the law or
@@ -239,6 +262,15 @@ impl Stalled {
                 missed * 100.0
             )
         })
+    }
+
+    /// [`Stalled::why`], for a run that also had more than [`STOLEN_S`]
+    /// of its CPU time stolen (how much, said).
+    pub fn by_the_host(&self, s: &Value) -> Option<String> {
+        let stolen = stolen_s(s);
+        self.why(s)
+            .filter(|_| stolen > STOLEN_S)
+            .map(|why| format!("{why}, {stolen:.2} s of CPU stolen"))
     }
 }
 
@@ -514,4 +546,45 @@ pub fn on_path(cmd: &str) -> Option<PathBuf> {
         .chain(["/usr/sbin", "/sbin", "/usr/local/sbin"].map(PathBuf::from))
         .map(|d| d.join(cmd))
         .find(|f| f.is_file())
+}
+
+#[cfg(test)]
+mod judging_the_host {
+    use super::*;
+    use serde_json::json;
+
+    /// A summary with `late` samples late on its one route, a node that
+    /// missed `missed` of 100 ticks, and `stolen` s of CPU stolen.
+    fn run(late: u64, missed: u64, stolen: f64) -> Value {
+        json!({"timing": {
+            "routes": [{"late": late}],
+            "nodes": {"plant": {"ticks": 100, "overruns": missed}},
+            "machine": {"steal_s": stolen},
+        }})
+    }
+
+    #[test]
+    fn only_a_stalled_run_with_its_cpu_stolen_is_the_hosts() {
+        let st = Stalled {
+            late: 10,
+            held: f64::INFINITY,
+            missed: 0.01,
+        };
+        // stalled, and the hypervisor took the time: the host's
+        let why = st.by_the_host(&run(50, 0, 0.5)).expect("the host's");
+        assert!(
+            why.contains("50 samples late") && why.contains("0.50 s of CPU stolen"),
+            "{why}"
+        );
+        assert!(st.by_the_host(&run(0, 5, 0.5)).is_some());
+        // stalled with the CPUs left to it: judged in full
+        assert_eq!(st.by_the_host(&run(50, 5, STOLEN_S)), None);
+        // on time, however much was stolen: judged in full
+        assert_eq!(st.by_the_host(&run(10, 1, 3.0)), None);
+        // a summary without a steal column stole nothing
+        assert_eq!(
+            st.by_the_host(&json!({"timing": {"routes": [{"late": 99}]}})),
+            None
+        );
+    }
 }
