@@ -19,7 +19,7 @@
 //! 400 * 8 / N s at N), and its marginal cost (a run twice as long, less
 //! that run, over the messages it adds: what a run pays once, filling the
 //! channel's queues, drops out), with `--threads 1` and `--threads 2`
-//! (the graph stepped in two partitions), three runs of each in turn
+//! (the graph stepped in partitions on two threads), three runs of each in turn
 //! (medians, and min-max); the ratio to N = 8 says what grows with N. Then the graph's
 //! own 80 s at N = 1024 once on each: simulated seconds per wall second.
 //! Before those, what a `sim` costs besides stepping against N (set-up,

@@ -315,8 +315,10 @@ pub struct RunArgs {
     #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = lagnet_live::DEFAULT_ADDR)]
     pub live: Option<String>,
     /// `sim` only: threads to use. With N >= 2 a graph whose agents talk
-    /// through delaying channel routes is stepped in up to N partitions,
-    /// one thread each (a recorded run: N - 1, and one records); a graph
+    /// through delaying channel routes is stepped in partitions (up to
+    /// 16 a thread: fewer agents each, kept in the cache while it steps)
+    /// that N threads take in turn (a recorded run: N - 1, and one
+    /// records); a graph
     /// that does not split steps on one and, recorded, records on
     /// another. Series, recording and metrics are the same as on one
     /// thread, bit for bit. Default: the cores for a run with

@@ -196,10 +196,10 @@ enum Stepper {
 }
 
 impl Stepper {
-    /// In up to `parts` partitions, if the graph splits.
-    fn new(g: &lagnet::graph::Graph, parts: usize) -> Result<Self, String> {
-        if parts >= 2 {
-            if let Some(p) = lagnet::sim::Partitioned::new(g, parts)? {
+    /// In partitions on `threads` threads, if the graph splits.
+    fn new(g: &lagnet::graph::Graph, threads: usize) -> Result<Self, String> {
+        if threads >= 2 {
+            if let Some(p) = lagnet::sim::Partitioned::new(g, threads)? {
                 return Ok(Stepper::Parts(p));
             }
         }
@@ -242,7 +242,10 @@ impl Stepper {
         }
     }
     /// What `timing.partitions` says: null for one thread, else the
-    /// nodes per partition (the trailing ones last) and the window.
+    /// nodes per partition (the trailing ones last), the window, the
+    /// windows stepped, each partition's thread's time stepping them
+    /// (wall s; the rest of the stepping it waited) and the calling
+    /// thread's time handing messages over and replaying calls.
     fn partitions(&self) -> serde_json::Value {
         match self {
             Stepper::One(_) => serde_json::Value::Null,
@@ -250,6 +253,9 @@ impl Stepper {
                 "nodes": p.sizes(),
                 "trailing": p.has_trailing(),
                 "window_s": p.lookahead,
+                "windows": p.windows,
+                "busy_s": p.busy_s,
+                "main_busy_s": p.main_busy_s,
             }),
         }
     }

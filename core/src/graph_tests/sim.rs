@@ -427,8 +427,14 @@ fn a_partitioned_run_gives_the_sink_what_the_one_thread_run_gives_it() {
             s.run(until, &mut one);
             let r1 = s.finish(&mut one);
             let stale1 = s.stale_inputs(until);
-            for threads in [2, 3] {
-                let Some(mut p) = Partitioned::new(&g, threads).unwrap() else {
+            // as many partitions as threads, more (each thread stepping
+            // several, any of them), and `--threads 2`'s
+            for (parts, threads) in [(2, 2), (3, 3), (7, 2), (0, 2)] {
+                let p = match parts {
+                    0 => Partitioned::new(&g, threads),
+                    _ => Partitioned::with_parts(&g, parts, threads),
+                };
+                let Some(mut p) = p.unwrap() else {
                     continue;
                 };
                 assert!(p.partitions() >= 2, "{name}");
@@ -443,11 +449,11 @@ fn a_partitioned_run_gives_the_sink_what_the_one_thread_run_gives_it() {
                 assert_eq!(
                     one.digest(),
                     many.digest(),
-                    "{name}, {threads} threads, fork {fork}"
+                    "{name}, {parts} partitions on {threads} threads, fork {fork}"
                 );
-                assert_eq!(r1, r2, "{name}, {threads} threads");
+                assert_eq!(r1, r2, "{name}, {parts} partitions on {threads} threads");
                 assert_eq!(stale1, p.stale_inputs(until), "{name}");
-                if !fork && threads == 2 {
+                if !fork && (parts, threads) == (2, 2) {
                     split.push(name.clone());
                 }
             }

@@ -1,9 +1,11 @@
-//! `sim --threads N`: the graph stepped in partitions, one thread each,
-//! with the one-thread run's results bit for bit.
+//! `sim --threads N`: the graph stepped in partitions on N threads, with
+//! the one-thread run's results bit for bit.
 //!
 //! Conservative windows (Chandy-Misra-Bryant with a global lookahead):
-//! every partition steps the events of a window [E_{k-1}, E_k) on its own
-//! thread. What crosses from one partition to another is a message into
+//! every partition steps the events of a window [E_{k-1}, E_k) at once,
+//! on whichever thread takes it (up to [`PARTS_PER_THREAD`] partitions a
+//! thread, so that a partition's agents stay in the cache while it
+//! steps). What crosses from one partition to another is a message into
 //! a channel's route that delays it by at least the window's length L:
 //! the channel is stepped in parts ([`KindSpec::parts_by_routes`]), each
 //! part with the readers of its routes, so the edge with the lookahead is
@@ -19,10 +21,12 @@
 //! positive smallest delay, a channel that cannot be split: a shared
 //! network, an energy port) joins its ends in one partition. Nodes whose
 //! outputs nobody stepped in a partition reads (monitors, loggers: the
-//! *trailing* nodes) step one window behind, on a thread of their own,
-//! with every message they read handed over at its exact place among
-//! their events. The components are spread over N partitions by their
-//! load (largest first, to the least loaded).
+//! *trailing* nodes) step one window behind, as a partition of their
+//! own, with every message they read handed over at its exact place
+//! among their events. The components are spread over the partitions by
+//! their load (largest first, to the least loaded); each window the
+//! threads take the partitions' steps from one queue, the longest of the
+//! last window first.
 //!
 //! The sink sees every call the one-thread run makes, in its order: each
 //! partition logs its calls with their place ([`Place`]), and a window's
@@ -42,6 +46,18 @@ use std::sync::mpsc::{channel, Receiver, Sender};
 /// Windows shorter than this do not pay their hand-over: the graph steps
 /// on one thread.
 const MIN_WINDOW: f64 = 1e-3;
+
+/// Partitions per thread where the graph has the components for them.
+/// A partition steps a whole window of its events at once, so the fewer
+/// agents it holds, the more of their state stays in the core's cache
+/// from one event to the next; the threads take the partitions' steps
+/// from one queue, the longest first, which also evens out their load.
+/// Measured, formation_n at N = 1024 on 2 threads (3.2 s, alternating
+/// runs): 2 partitions 4.3-4.7 s of wall time and 7.7 s of the threads'
+/// time, 32 partitions 3.2-3.4 s and 5.4-5.8 s, 128 partitions 3.6 s and
+/// 5.8 s; at N = 64, 4 to 32 partitions alike, all faster than 2
+/// (docs/internals/performance.md).
+pub const PARTS_PER_THREAD: usize = 16;
 
 /// A sink call, kept for its replay.
 enum Call {
@@ -377,61 +393,105 @@ pub struct Partitioned {
     slots: Vec<(String, String, String)>,
     pub messages: u64,
     pub fault: Option<String>,
+    /// Per partition (the trailing one last): the wall time its thread
+    /// spent stepping (s), the rest of the run it waited for the others
+    /// or for the next window. How evenly the plan spread the work.
+    pub busy_s: Vec<f64>,
+    /// The windows stepped.
+    pub windows: u64,
+    /// The wall time the calling thread spent handing messages over and
+    /// replaying calls into the sink (s), not waiting for the partitions.
+    pub main_busy_s: f64,
+    /// Threads the partitions are stepped on.
+    threads: usize,
 }
 
-enum Job {
-    Step {
-        end: f64,
-        late: Vec<Crossing>,
-        exact: Vec<Crossing>,
-    },
+/// One partition, with what it needs to step: handed to whichever
+/// thread takes it, and back.
+struct Lane<'a> {
+    part: usize,
+    sim: &'a mut Simulator,
+    fork: Option<Box<dyn PartSink>>,
 }
 
-struct Done {
+/// A partition's step: the late messages of the last window (main
+/// partitions) or the window's messages at their places (the trailing
+/// one), then its events up to `end`.
+struct Task<'a> {
+    lane: Lane<'a>,
+    end: f64,
+    late: Vec<Crossing>,
+    exact: Vec<Crossing>,
+}
+
+struct Done<'a> {
+    /// The partition, back, and how long it stepped the window.
+    lane: Lane<'a>,
+    busy: std::time::Duration,
     calls: Vec<(Place, Call)>,
     outbox: Vec<Crossing>,
     fault: Option<String>,
 }
 
-/// A partition's thread: each step, the late messages of the last window
-/// (main partitions) or the window's messages at their places (the
-/// trailing one), then its events up to the step's end.
-/// With a sink of its own (`fork`, [`SimSink::fork`]), it calls that one
-/// and logs nothing; it hands it back when the run is over.
-fn worker(
-    sim: &mut Simulator,
-    jobs: Receiver<Job>,
-    done: Sender<Done>,
-    mut fork: Option<Box<dyn PartSink>>,
-) -> Option<Box<dyn PartSink>> {
-    for Job::Step { end, late, exact } in jobs {
+/// A thread stepping the partitions it takes from `tasks`, one at a
+/// time, until the run drops the queue. A partition with a sink of its
+/// own (`fork`, [`SimSink::fork`]) calls that one and logs nothing.
+/// Which thread steps a partition changes nothing it computes.
+fn worker<'a>(tasks: &std::sync::Mutex<Receiver<Task<'a>>>, done: Sender<Done<'a>>) {
+    loop {
+        let task = match tasks.lock() {
+            Ok(rx) => rx.recv(),
+            Err(_) => return,
+        };
+        let Ok(Task {
+            mut lane,
+            end,
+            late,
+            exact,
+        }) = task
+        else {
+            return;
+        };
+        let start = std::time::Instant::now();
         let mut log = Log::default();
-        let sink: &mut dyn SimSink = match fork.as_mut() {
+        let sink: &mut dyn SimSink = match lane.fork.as_mut() {
             Some(f) => f.as_mut(),
             None => &mut log,
         };
+        let sim = &mut *lane.sim;
         sim.take_late(late, sink);
         if sim.fault.is_none() {
             sim.run_merged(end, sink, &mut VecDeque::from(exact));
         }
         let d = Done {
-            calls: log.calls,
             outbox: std::mem::take(&mut sim.outbox),
             fault: sim.fault.clone(),
+            busy: start.elapsed(),
+            calls: log.calls,
+            lane,
         };
         if done.send(d).is_err() {
-            break;
+            return;
         }
     }
-    fork
 }
 
 impl Partitioned {
-    /// `graph` in up to `threads` partitions (and a trailing one), or
-    /// `None` if it does not split so: one component, a window shorter
-    /// than [`MIN_WINDOW`].
+    /// `graph` on `threads` threads (at least 2), in up to
+    /// [`PARTS_PER_THREAD`] partitions a thread (and a trailing one), or
+    /// `None` if it does not split so: one thread, one component, a
+    /// window shorter than [`MIN_WINDOW`].
     pub fn new(graph: &Graph, threads: usize) -> Result<Option<Self>, String> {
-        let Some(plan) = plan(graph, threads) else {
+        if threads < 2 {
+            return Ok(None);
+        }
+        Self::with_parts(graph, threads * PARTS_PER_THREAD, threads)
+    }
+
+    /// `graph` in up to `parts` partitions (and a trailing one), stepped
+    /// on `threads` threads, or `None` if it does not split into two.
+    pub fn with_parts(graph: &Graph, parts: usize, threads: usize) -> Result<Option<Self>, String> {
+        let Some(plan) = plan(graph, parts) else {
             return Ok(None);
         };
         // every member's inputs, by key: (partition, index, input)
@@ -487,6 +547,10 @@ impl Partitioned {
             slots,
             messages: 0,
             fault: None,
+            busy_s: Vec::new(),
+            windows: 0,
+            main_busy_s: 0.0,
+            threads,
         }))
     }
 
@@ -521,25 +585,38 @@ impl Partitioned {
         let slots = &self.slots;
         let lookahead = self.lookahead;
         let has_trailing = self.trailing;
-        let fault = std::thread::scope(|sc| {
+        let started = std::time::Instant::now();
+        let mut waited = std::time::Duration::ZERO;
+        let (fault, busy, windows) = std::thread::scope(|sc| {
             let (done_tx, done_rx) = channel::<Done>();
-            let mut jobs = Vec::new();
+            let (task_tx, task_rx) = channel::<Task>();
             // a sink per partition where the sink can be split so
             let forks: Option<Vec<Box<dyn PartSink>>> = (0..parts).map(|_| sink.fork()).collect();
             let mut forks = forks.map(|v| v.into_iter().map(Some).collect::<Vec<_>>());
+            let mut lanes: Vec<Option<Lane>> = self
+                .sims
+                .iter_mut()
+                .enumerate()
+                .map(|(part, sim)| {
+                    let fork = forks.as_mut().and_then(|f| f[part].take());
+                    Some(Lane { part, sim, fork })
+                })
+                .collect();
+            // threads take the partitions' steps from one queue, the
+            // longest of the last window first
+            let tasks = std::sync::Arc::new(std::sync::Mutex::new(task_rx));
+            let threads = self.threads.clamp(1, parts);
             let mut handles = Vec::new();
-            for (p, sim) in self.sims.iter_mut().enumerate() {
-                let (tx, rx) = channel::<Job>();
-                let done = done_tx.clone();
-                let fork = forks.as_mut().and_then(|f| f[p].take());
+            for t in 0..threads {
+                let (done, tasks) = (done_tx.clone(), tasks.clone());
                 let h = std::thread::Builder::new()
-                    .name(format!("sim-part-{p}"))
-                    .spawn_scoped(sc, move || worker(sim, rx, done, fork))
-                    .expect("a thread for a partition");
-                jobs.push(tx);
+                    .name(format!("sim-part-{t}"))
+                    .spawn_scoped(sc, move || worker(&tasks, done))
+                    .expect("a thread for partitions");
                 handles.push(h);
             }
             drop(done_tx);
+            let mut last_busy = vec![std::time::Duration::ZERO; parts];
             let mut late: Vec<Vec<Crossing>> = (0..parts).map(|_| Vec::new()).collect();
             let mut exact: Vec<Crossing> = Vec::new();
             // calls of windows not yet complete, and the windows' ends
@@ -547,6 +624,7 @@ impl Partitioned {
             let mut ready: Vec<(Place, Call)> = Vec::new();
             let (mut prev_end, mut k, mut last) = (0.0f64, 1u64, false);
             let mut fault: Option<String> = None;
+            let (mut busy, mut windows) = (vec![std::time::Duration::ZERO; parts], 0u64);
             loop {
                 // the last step steps no event: it hands over the last
                 // window's messages (and steps it for the trailing nodes)
@@ -555,9 +633,12 @@ impl Partitioned {
                 } else {
                     (k as f64 * lookahead).min(until)
                 };
-                for (p, tx) in jobs.iter().enumerate() {
+                let mut order: Vec<usize> = (0..parts).collect();
+                order.sort_by(|&a, &b| last_busy[b].cmp(&last_busy[a]).then(a.cmp(&b)));
+                for p in order {
                     let trailing = has_trailing && p == main;
-                    let job = Job::Step {
+                    let task = Task {
+                        lane: lanes[p].take().expect("every partition is back"),
                         // the trailing nodes step one window behind
                         end: if trailing { prev_end } else { end },
                         late: std::mem::take(&mut late[p]),
@@ -567,16 +648,23 @@ impl Partitioned {
                             Vec::new()
                         },
                     };
-                    let _ = tx.send(job);
+                    let _ = task_tx.send(task);
                 }
                 // while they step: the window that is complete
                 replay(std::mem::take(&mut ready), slots, sink);
                 let mut got = 0;
                 while got < parts {
-                    let Ok(d) = done_rx.recv() else {
+                    let asked = std::time::Instant::now();
+                    let d = done_rx.recv();
+                    waited += asked.elapsed();
+                    let Ok(d) = d else {
                         break;
                     };
                     got += 1;
+                    let p = d.lane.part;
+                    busy[p] += d.busy;
+                    last_busy[p] = d.busy;
+                    lanes[p] = Some(d.lane);
                     if fault.is_none() {
                         fault = d.fault;
                     }
@@ -603,21 +691,27 @@ impl Partitioned {
                 if fault.is_some() || last {
                     break;
                 }
+                windows += 1;
                 prev_end = end;
                 k += 1;
                 last = end >= until;
             }
-            drop(jobs);
+            drop(task_tx);
             replay(ready, slots, sink);
             for h in handles {
-                match h.join() {
-                    Ok(Some(f)) => sink.join(f.into_any()),
-                    Ok(None) => {}
-                    Err(p) => std::panic::resume_unwind(p),
+                if let Err(p) = h.join() {
+                    std::panic::resume_unwind(p);
                 }
             }
-            fault
+            // the forks back in the partitions' order
+            for f in lanes.into_iter().flatten().filter_map(|l| l.fork) {
+                sink.join(f.into_any());
+            }
+            (fault, busy, windows)
         });
+        self.busy_s = busy.iter().map(std::time::Duration::as_secs_f64).collect();
+        self.windows = windows;
+        self.main_busy_s = started.elapsed().saturating_sub(waited).as_secs_f64();
         self.messages = self.sims.iter().map(|s| s.messages).sum();
         self.fault = fault;
     }
