@@ -384,6 +384,10 @@ pub struct PlantLogic<M: Mechanism = LagrangianBody> {
     /// `PeriodMean`: the wave and impedance applied over the period that
     /// is ending, and q at its start (None before the first tick).
     last: Option<(DVector<f64>, Vec<f64>, DVector<f64>)>,
+    /// `PeriodMean`: the mean velocity over the period that is ending
+    /// (kept from tick to tick, as `last` is: a tick allocates only the
+    /// state it publishes).
+    mean_qd: DVector<f64>,
 }
 
 impl PlantLogic {
@@ -410,6 +414,7 @@ impl<M: Mechanism> PlantLogic<M> {
             q_hat: None,
             return_velocity: ReturnVelocity::Sampled,
             last: None,
+            mean_qd: DVector::zeros(n),
         }
     }
 
@@ -513,20 +518,33 @@ impl<M: Mechanism> NodeLogic for PlantLogic<M> {
     fn on_tick(&mut self, now: f64, out: &mut Vec<Emit>) {
         let h = self.timing.period;
         // PeriodMean: what was applied over the period now ending, and the
-        // mean velocity over it (before the line gives this period's wave)
-        let mean = match (self.return_velocity, &self.last) {
-            (ReturnVelocity::PeriodMean, Some((w, b, q_start))) => {
-                let qd = (self.body.q() - q_start) / h;
-                Some((w.clone(), b.clone(), qd))
+        // mean velocity over it (before the line gives this period's wave);
+        // on the first tick nothing was applied yet, and the velocity is
+        // the initial one
+        let period_mean = self.return_velocity == ReturnVelocity::PeriodMean;
+        if period_mean {
+            let q = self.body.q();
+            match &self.last {
+                Some((_, _, q_start)) if q_start.len() == q.len() => {
+                    self.mean_qd.resize_vertically_mut(q.len(), 0.0);
+                    for ((m, a), s) in self.mean_qd.iter_mut().zip(q.iter()).zip(q_start.iter()) {
+                        // (q - q_start) / h, element by element
+                        *m = (a - s) / h;
+                    }
+                }
+                _ => {
+                    self.mean_qd.resize_vertically_mut(q.len(), 0.0);
+                    self.mean_qd.copy_from(self.body.qd());
+                }
             }
-            // the first tick: nothing applied yet, the initial velocity
-            (ReturnVelocity::PeriodMean, None) => Some((
-                DVector::zeros(self.w.len()),
-                self.b.clone(),
-                self.body.qd().clone(),
-            )),
-            (ReturnVelocity::Sampled, _) => None,
+        }
+        let first = period_mean && self.last.is_none();
+        let w_first = if first {
+            vec![0.0; self.w.len()]
+        } else {
+            Vec::new()
         };
+        let b_first = if first { self.b.clone() } else { Vec::new() };
         // the wave applied over this period: the line's output
         let line = self.line.as_mut().map(|l| {
             let t = l.tick(now, h, self.w.as_mut_slice());
@@ -540,9 +558,10 @@ impl<M: Mechanism> NodeLogic for PlantLogic<M> {
         // the returning wave v = w - √(2b) q̇ (3.11) enters its line now:
         // of the wave about to be applied and the velocity now (Sampled),
         // or of the period that ended (PeriodMean)
-        let (w_rep, b_rep, qd_rep) = match &mean {
-            Some((w, b, qd)) => (w.as_slice(), b.as_slice(), qd.as_slice()),
-            None => (self.w.as_slice(), self.b.as_slice(), qd.as_slice()),
+        let (w_rep, b_rep, qd_rep): (&[f64], &[f64], &[f64]) = match (period_mean, &self.last) {
+            (true, Some((w, b, _))) => (w.as_slice(), b.as_slice(), self.mean_qd.as_slice()),
+            (true, None) => (&w_first, &b_first, self.mean_qd.as_slice()),
+            (false, _) => (self.w.as_slice(), self.b.as_slice(), qd.as_slice()),
         };
         let e = if line.is_some() {
             let sq = scattering::return_wave_power(b_rep, w_rep, qd_rep);
@@ -564,8 +583,17 @@ impl<M: Mechanism> NodeLogic for PlantLogic<M> {
                 line: line.unwrap_or_default(),
             },
         });
-        if self.return_velocity == ReturnVelocity::PeriodMean {
-            self.last = Some((self.w.clone(), self.b.clone(), q.clone()));
+        if period_mean {
+            // what this period applies, and q at its start, in place
+            match &mut self.last {
+                Some((w, b, q_start)) if w.len() == self.w.len() && q_start.len() == q.len() => {
+                    w.copy_from(&self.w);
+                    b.clear();
+                    b.extend_from_slice(&self.b);
+                    q_start.copy_from(q);
+                }
+                last => *last = Some((self.w.clone(), self.b.clone(), q.clone())),
+            }
         }
         self.body.emit_more(out);
         self.body
