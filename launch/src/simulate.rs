@@ -269,10 +269,11 @@ pub fn default_threads(recorded: bool) -> usize {
 }
 
 /// `lagnet sim`'s threads on `cores` cores. Unrecorded: one per core,
-/// the graph stepped in as many partitions where it splits
+/// the graph stepped in partitions on them where it splits
 /// ([`lagnet::sim::Partitioned`]; measured on this 2-core VM,
-/// formation_n, medians of 5 runs in turn: 0.9x at N = 8, a few ms lost,
-/// 1.16x at N = 64 and 256, 1.54x at N = 1024). Recorded: two, stepping
+/// formation_n, the scale bench's whole runs, medians of 3: 0.77x at
+/// N = 8, a few ms lost, 0.90x at N = 64, 1.0x at 256, 2.0x at N = 1024;
+/// docs/internals/performance.md). Recorded: two, stepping
 /// and recording (`sim::run_piped`): the recording wants every call in
 /// order, and on two cores a partitioned run that also records was no
 /// faster than one stepping thread (N = 8, 20 s: 0.50 against 0.39 s;

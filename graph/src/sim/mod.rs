@@ -784,21 +784,42 @@ impl Simulator {
             sink.published_slot(n.slot + whole_port, &n.name, pname, key, now, &env);
         }
         self.messages += 1;
-        for r in 0..self.nodes[i].remote[port].len() {
+        let due = env.due;
+        let n_readers = self.nodes[i].readers[port].len();
+        let remotes = self.nodes[i].remote[port].len();
+        // readers in other partitions get a copy each, but the last one
+        // the envelope itself where no reader here wants it (a vehicle's
+        // state, read only by the coordinator's part of the channel)
+        let copies = if n_readers == 0 {
+            remotes.saturating_sub(1)
+        } else {
+            remotes
+        };
+        let at = Place {
+            sub: sub + 1,
+            ..self.now_at
+        };
+        for r in 0..copies {
             let Remote { part, node, input } = self.nodes[i].remote[port][r];
             self.outbox.push(Crossing {
-                at: Place {
-                    sub: sub + 1,
-                    ..self.now_at
-                },
+                at,
                 part,
                 node,
                 input,
                 env: env.clone(),
             });
         }
-        let due = env.due;
-        let n_readers = self.nodes[i].readers[port].len();
+        if copies < remotes {
+            let Remote { part, node, input } = self.nodes[i].remote[port][copies];
+            self.outbox.push(Crossing {
+                at,
+                part,
+                node,
+                input,
+                env,
+            });
+            return;
+        }
         // the last reader is handed the envelope itself (a channel queues
         // it without a copy); the ones before it are lent it. (It was held
         // in an Option taken at the last reader: each message's ~270-byte
