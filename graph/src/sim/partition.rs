@@ -113,6 +113,22 @@ impl SimSink for Log {
     }
 }
 
+/// Sort `msgs` stably by their places, moving each message once: the
+/// order of a stable sort of the messages themselves (equal places keep
+/// the order they came in), found on their indices. A window's list is a
+/// run per partition it came from, each already in order; a crossing
+/// holds a whole envelope (some 300 bytes), which a merge sort of the
+/// list would move once per pass.
+fn in_place_order(msgs: &mut Vec<Crossing>) {
+    if msgs.windows(2).all(|w| w[0].at.order(&w[1].at).is_le()) {
+        return;
+    }
+    let mut idx: Vec<u32> = (0..msgs.len() as u32).collect();
+    idx.sort_by(|&a, &b| msgs[a as usize].at.order(&msgs[b as usize].at));
+    let mut old: Vec<Option<Crossing>> = msgs.drain(..).map(Some).collect();
+    msgs.extend(idx.iter().filter_map(|&i| old[i as usize].take()));
+}
+
 /// Replay `calls` into `sink`, sorted by place.
 fn replay(
     mut calls: Vec<(Place, Call)>,
@@ -679,9 +695,9 @@ impl Partitioned {
                 }
                 // messages from several partitions, in the one-thread order
                 for l in &mut late {
-                    l.sort_by(|a, b| a.at.order(&b.at));
+                    in_place_order(l);
                 }
-                exact.sort_by(|a, b| a.at.order(&b.at));
+                in_place_order(&mut exact);
                 // every call placed before the last window's start is in
                 let (now_ready, still): (Vec<_>, Vec<_>) = std::mem::take(&mut pending)
                     .into_iter()
