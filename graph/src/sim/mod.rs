@@ -799,25 +799,20 @@ impl Simulator {
             sub: sub + 1,
             ..self.now_at
         };
+        let crossing = |r: &Remote, env: Envelope| Crossing {
+            at,
+            part: r.part,
+            node: r.node,
+            input: r.input,
+            env,
+        };
         for r in 0..copies {
-            let Remote { part, node, input } = self.nodes[i].remote[port][r];
-            self.outbox.push(Crossing {
-                at,
-                part,
-                node,
-                input,
-                env: env.clone(),
-            });
+            let c = crossing(&self.nodes[i].remote[port][r], env.clone());
+            self.outbox.push(c);
         }
         if copies < remotes {
-            let Remote { part, node, input } = self.nodes[i].remote[port][copies];
-            self.outbox.push(Crossing {
-                at,
-                part,
-                node,
-                input,
-                env,
-            });
+            let c = crossing(&self.nodes[i].remote[port][copies], env);
+            self.outbox.push(c);
             return;
         }
         // the last reader is handed the envelope itself (a channel queues
