@@ -316,8 +316,8 @@ pub struct RunArgs {
     pub live: Option<String>,
     /// `sim` only: threads to use. With N >= 2 a graph whose agents talk
     /// through delaying channel routes is stepped in partitions (up to
-    /// 16 a thread: fewer agents each, kept in the cache while it steps)
-    /// that N threads take in turn (a recorded run: N - 1, and one
+    /// 16 a thread, so the threads' loads even out) that N threads take
+    /// in turn (a recorded run: N - 1, and one
     /// records); a graph
     /// that does not split steps on one and, recorded, records on
     /// another. Series, recording and metrics are the same as on one

@@ -4,8 +4,7 @@
 //! Conservative windows (Chandy-Misra-Bryant with a global lookahead):
 //! every partition steps the events of a window [E_{k-1}, E_k) at once,
 //! on whichever thread takes it (up to [`PARTS_PER_THREAD`] partitions a
-//! thread, so that a partition's agents stay in the cache while it
-//! steps). What crosses from one partition to another is a message into
+//! thread, so that the threads' loads even out). What crosses from one partition to another is a message into
 //! a channel's route that delays it by at least the window's length L:
 //! the channel is stepped in parts ([`KindSpec::parts_by_routes`]), each
 //! part with the readers of its routes, so the edge with the lookahead is
@@ -48,15 +47,15 @@ use std::sync::mpsc::{channel, Receiver, Sender};
 const MIN_WINDOW: f64 = 1e-3;
 
 /// Partitions per thread where the graph has the components for them.
-/// A partition steps a whole window of its events at once, so the fewer
-/// agents it holds, the more of their state stays in the core's cache
-/// from one event to the next; the threads take the partitions' steps
-/// from one queue, the longest first, which also evens out their load.
-/// Measured, formation_n at N = 1024 on 2 threads (3.2 s, alternating
-/// runs): 2 partitions 4.3-4.7 s of wall time and 7.7 s of the threads'
-/// time, 32 partitions 3.2-3.4 s and 5.4-5.8 s, 128 partitions 3.6 s and
-/// 5.8 s; at N = 64, 4 to 32 partitions alike, all faster than 2
-/// (docs/internals/performance.md).
+/// The threads take the partitions' steps from one queue, the longest
+/// first, so many small partitions even out what each thread does, and
+/// each thread works on fewer agents' state at a time. Measured,
+/// formation_n at N = 1024 on 2 threads (3.2 s, alternating runs): 2
+/// partitions 4.3-4.7 s of wall time and 7.7 s of the threads' stepping,
+/// 32 partitions 3.2-3.4 s and 5.4-5.8 s, 128 partitions 3.6 s and 5.8 s
+/// (one thread does the work in about 4.5 s, and 32 partitions on one
+/// thread take as long). At N = 64, 4 to 32 partitions alike, all faster
+/// than 2 (docs/internals/performance.md).
 pub const PARTS_PER_THREAD: usize = 16;
 
 /// A sink call, kept for its replay.
@@ -119,7 +118,7 @@ impl SimSink for Log {
 /// run per partition it came from, each already in order; a crossing
 /// holds a whole envelope (some 300 bytes), which a merge sort of the
 /// list would move once per pass.
-fn in_place_order(msgs: &mut Vec<Crossing>) {
+fn put_in_order(msgs: &mut Vec<Crossing>) {
     if msgs.windows(2).all(|w| w[0].at.order(&w[1].at).is_le()) {
         return;
     }
@@ -695,9 +694,9 @@ impl Partitioned {
                 }
                 // messages from several partitions, in the one-thread order
                 for l in &mut late {
-                    in_place_order(l);
+                    put_in_order(l);
                 }
-                in_place_order(&mut exact);
+                put_in_order(&mut exact);
                 // every call placed before the last window's start is in
                 let (now_ready, still): (Vec<_>, Vec<_>) = std::mem::take(&mut pending)
                     .into_iter()
