@@ -225,11 +225,7 @@ pub fn run_ok_unless_stalled_by(
     max_late: u64,
     max_missed: f64,
 ) -> Tried {
-    let stalled = Stalled {
-        late: max_late,
-        held: f64::INFINITY,
-        missed: max_missed,
-    };
+    let stalled = Stalled::late_or_missed(max_late, max_missed);
     let summary = run_ok_unless(graph, dir, extra, stalled);
     let stalled = stalled.by_the_host(&summary);
     if let Some(why) = &stalled {
@@ -253,6 +249,16 @@ pub struct Stalled {
 }
 
 impl Stalled {
+    /// More than `late` samples late, or a node that missed more than
+    /// the share `missed` of its deadlines (however long a sample was held).
+    pub fn late_or_missed(late: u64, missed: f64) -> Self {
+        Stalled {
+            late,
+            held: f64::INFINITY,
+            missed,
+        }
+    }
+
     /// Why the run of summary `s` is one that stalled (None: it is not).
     pub fn why(&self, s: &Value) -> Option<String> {
         let (n, periods, missed) = (late_samples(s), late_periods(s), missed_deadline_share(s));
@@ -565,11 +571,7 @@ mod judging_the_host {
 
     #[test]
     fn only_a_stalled_run_with_its_cpu_stolen_is_the_hosts() {
-        let st = Stalled {
-            late: 10,
-            held: f64::INFINITY,
-            missed: 0.01,
-        };
+        let st = Stalled::late_or_missed(10, 0.01);
         // stalled, and the hypervisor took the time: the host's
         let why = st.by_the_host(&run(50, 0, 0.5)).expect("the host's");
         assert!(

@@ -1384,11 +1384,7 @@ fn an_agent_in_its_own_network_namespace_is_reached_over_tls() {
     );
     // (run again if the machine stalled, as run_ok_unless_stalled does:
     // the run must follow sim below)
-    let stalled = Stalled {
-        late: 10,
-        held: f64::INFINITY,
-        missed: 0.01,
-    };
+    let stalled = Stalled::late_or_missed(10, 0.01);
     let mut attempt = 0;
     let (run_id, peers, seen) = loop {
         attempt += 1;

@@ -524,27 +524,26 @@ impl<M: Mechanism> NodeLogic for PlantLogic<M> {
         let period_mean = self.return_velocity == ReturnVelocity::PeriodMean;
         if period_mean {
             let q = self.body.q();
+            if self.mean_qd.len() != q.len() {
+                self.mean_qd = DVector::zeros(q.len());
+            }
             match &self.last {
                 Some((_, _, q_start)) if q_start.len() == q.len() => {
-                    self.mean_qd.resize_vertically_mut(q.len(), 0.0);
                     for ((m, a), s) in self.mean_qd.iter_mut().zip(q.iter()).zip(q_start.iter()) {
                         // (q - q_start) / h, element by element
                         *m = (a - s) / h;
                     }
                 }
-                _ => {
-                    self.mean_qd.resize_vertically_mut(q.len(), 0.0);
-                    self.mean_qd.copy_from(self.body.qd());
-                }
+                _ => self.mean_qd.copy_from(self.body.qd()),
             }
         }
-        let first = period_mean && self.last.is_none();
-        let w_first = if first {
+        // (the first tick's applied wave: none; the line's tick below
+        // changes `w`, not `b`)
+        let w_first = if period_mean && self.last.is_none() {
             vec![0.0; self.w.len()]
         } else {
             Vec::new()
         };
-        let b_first = if first { self.b.clone() } else { Vec::new() };
         // the wave applied over this period: the line's output
         let line = self.line.as_mut().map(|l| {
             let t = l.tick(now, h, self.w.as_mut_slice());
@@ -560,7 +559,7 @@ impl<M: Mechanism> NodeLogic for PlantLogic<M> {
         // or of the period that ended (PeriodMean)
         let (w_rep, b_rep, qd_rep): (&[f64], &[f64], &[f64]) = match (period_mean, &self.last) {
             (true, Some((w, b, _))) => (w.as_slice(), b.as_slice(), self.mean_qd.as_slice()),
-            (true, None) => (&w_first, &b_first, self.mean_qd.as_slice()),
+            (true, None) => (&w_first, self.b.as_slice(), self.mean_qd.as_slice()),
             (false, _) => (self.w.as_slice(), self.b.as_slice(), qd.as_slice()),
         };
         let e = if line.is_some() {
